@@ -1,0 +1,1 @@
+"""agents: the analytic tracking law (10) and, later, learned policies."""

@@ -1,0 +1,515 @@
+"""Parameter design of the avoidance law (Section 4.3, Appendix C) and its certificate.
+
+From a vehicle's physical parameters (:class:`~unicycle_env.params.VehicleParams`), its detection
+radius R, the antitarget radius r*, the sensing error bound Δ (from a
+:class:`~unicycle_env.sensing.SensingModel` and the other agent's centroid speed bound η_j^c),
+and the design choices θ, ε, this module computes
+
+* ``r_eps = r + ε``, ``r_bar = (1 + θ) r_eps`` (20), ``h = r_bar + Δ`` (17),
+* ``Γ``, ``c`` and ``K_a = 4Γ(R² − r²)`` of Section 4.2,
+
+and a :class:`Certificate` listing which hypotheses of Theorems 4.1 / 4.2 hold and by what
+margin, together with Appendix C's sufficient conditions (30), (33) and the radius (34).
+
+Reading of the theorems (notes §4): ``ω = −(η_i + η_j^c)/r_eps``, ``δ = θ r_eps/(η_i + η_j^c)``,
+``k = mu_bar/η_i``; σ of (21) is ``1 + (η_j^c/η_i) e^{kδ}`` in the non-cooperative case
+(Theorem 4.1) and ``1 + L_j e^{kδ}/r_eps`` in the cooperative case (Theorem 4.2), as printed.
+With this reading Example 1 is certified and the other paper scenarios are not; the report says
+so rather than hiding it.
+
+Units: lengths [m], speeds [m/s], θ [rad], mu_bar [m/s^2], k and ω [1/s], δ [s], Γ and c
+[m^2/s^2], K_a [m^4/s^2] (the paper's tables label it 1/s^2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from unicycle_env.params import VehicleParams
+from unicycle_env.sensing import SensingModel
+
+__all__ = [
+    "MODES",
+    "Condition",
+    "Certificate",
+    "AvoidanceDesign",
+    "theta_upper",
+    "eq21_lhs",
+    "eq30_rhs",
+    "eq33_lhs",
+    "eq34_radius",
+    "design",
+    "auto_design",
+]
+
+MODES = ("noncooperative", "cooperative")
+
+
+# --- the formulas, vectorised over arrays of candidate designs -------------------------------
+
+def theta_upper(r_eps, Delta):
+    """Upper end of θ's range, ``asin(√(r_eps² − Δ²)/r_eps)`` [rad] (Lemma 4.1).
+
+    NaN where ``Δ >= r_eps`` (the range is empty).
+    """
+    r_eps, Delta = np.asarray(r_eps, dtype=float), np.asarray(Delta, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return np.where(Delta < r_eps, np.arcsin(np.sqrt(r_eps**2 - Delta**2) / r_eps), np.nan)
+
+
+def _sigma21(mode, k, delta, eta_i, eta_j, r_eps, other_L):
+    if mode == "noncooperative":
+        return 1.0 + (eta_j / eta_i) * np.exp(k * delta)
+    return 1.0 + other_L * np.exp(k * delta) / r_eps
+
+
+def eq21_lhs(k, eta_i, eta_j, r_eps, Delta, theta, *, mode="noncooperative", other_L=0.0):
+    """Left side of (21) [1/s]; the theorem needs it >= 0. Broadcasts over all arguments."""
+    k, eta_i, eta_j = (np.asarray(a, dtype=float) for a in (k, eta_i, eta_j))
+    r_eps, Delta, theta = (np.asarray(a, dtype=float) for a in (r_eps, Delta, theta))
+    with np.errstate(invalid="ignore", over="ignore"):
+        sq = np.sqrt(r_eps**2 - Delta**2)
+        omega = -(eta_i + eta_j) / r_eps
+        delta = theta * r_eps / (eta_i + eta_j)
+        sigma = _sigma21(mode, k, delta, eta_i, eta_j, r_eps, other_L)
+        return ((k + omega * Delta / sq) * (np.exp(k * delta) - np.cos(theta))
+                - (omega - k * Delta / sq) * np.sin(theta)
+                - r_eps * (k**2 + omega**2) / (k * sq) * sigma)
+
+
+def _alpha_sigma_c(mode, eta_i, eta_j, mu_bar, theta, R, Delta):
+    alpha = eta_i * (eta_i + eta_j) / mu_bar
+    if mode == "noncooperative":
+        with np.errstate(over="ignore"):
+            sigma = 1.0 + (eta_j / eta_i) * np.exp(theta * (R - Delta) / alpha)
+    else:
+        sigma = np.ones_like(np.asarray(theta, dtype=float))
+    return alpha, sigma
+
+
+def eq34_radius(eta_i, eta_j, mu_bar, theta, eps, R, Delta, r_star, *, mode="noncooperative"):
+    """Avoidance radius (34) of Theorem C.1 [m]."""
+    alpha, sigma = _alpha_sigma_c(mode, eta_i, eta_j, mu_bar, theta, R, Delta)
+    inner = (alpha * sigma + Delta * (1.0 - np.cos(theta))) / np.sin(theta)
+    return np.maximum(r_star, np.sqrt(inner**2 + Delta**2) - eps)
+
+
+def eq30_rhs(eta_i, eta_j, mu_bar, theta, eps, R, Delta, r_star, *, mode="noncooperative"):
+    """Right side of (30) [m]: Theorem C.1 guarantees a design when ``R`` exceeds it."""
+    r34 = eq34_radius(eta_i, eta_j, mu_bar, theta, eps, R, Delta, r_star, mode=mode)
+    return Delta + (theta + 1.0) * r34
+
+
+def eq33_lhs(eta_i, eta_j, mu_bar, theta, r_eps, R, Delta, *, mode="noncooperative"):
+    """Left side of (33) [m], Appendix C's conservative substitute for (21) (needs >= 0)."""
+    alpha, sigma = _alpha_sigma_c(mode, eta_i, eta_j, mu_bar, theta, R, Delta)
+    with np.errstate(invalid="ignore"):
+        return (np.sqrt(r_eps**2 - Delta**2) * np.sin(theta)
+                + Delta * (np.cos(theta) - 1.0) - alpha * sigma)
+
+
+# --- results ---------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    """One checked hypothesis: whether it holds, its margin (>= 0 or > 0 when it holds), the
+    paper's reference, and whether certification requires it (Appendix C's are sufficient only).
+    """
+
+    holds: bool
+    margin: float
+    reference: str
+    required: bool = True
+
+    def to_dict(self) -> dict:
+        return {"holds": self.holds, "margin": self.margin, "reference": self.reference,
+                "required": self.required}
+
+
+@dataclasses.dataclass(frozen=True)
+class Certificate:
+    """Which of the theorems' conditions hold for a design.
+
+    Attributes:
+        conditions: name -> :class:`Condition`.
+        suggestions: parameter changes that would certify an uncertified design.
+        theorem: ``"Theorem 4.1"`` (non-cooperative) or ``"Theorem 4.2"`` (cooperative).
+    """
+
+    conditions: dict
+    suggestions: tuple = ()
+    theorem: str = "Theorem 4.1"
+
+    @property
+    def certified(self) -> bool:
+        """True when every required condition holds."""
+        return all(c.holds for c in self.conditions.values() if c.required)
+
+    @property
+    def failed(self) -> list[str]:
+        """Names of the required conditions that fail."""
+        return [n for n, c in self.conditions.items() if c.required and not c.holds]
+
+    def to_dict(self) -> dict:
+        return {"certified": self.certified, "theorem": self.theorem,
+                "conditions": {n: c.to_dict() for n, c in self.conditions.items()},
+                "suggestions": list(self.suggestions)}
+
+
+@dataclasses.dataclass(frozen=True)
+class AvoidanceDesign:
+    """A complete design of the avoidance law (16)–(17) for one shielding vehicle.
+
+    Attributes:
+        vehicle: the shielding vehicle i.
+        R: detection radius R_i [m]; r_star: antitarget radius r*_ij [m]; r: avoidance radius [m].
+        Delta: sensing error bound Δ_ij [m]; theta: θ_i [rad]; eps: ε [m].
+        other_speed: η_j^c, bound on the other agent's centroid speed [m/s] (0: static).
+        other_L: L_j of the other vehicle [m] (cooperative σ); mode: one of :data:`MODES`.
+        certificate: the verdict, see :func:`certify`.
+    """
+
+    vehicle: VehicleParams
+    R: float
+    r_star: float
+    r: float
+    Delta: float
+    theta: float
+    eps: float
+    other_speed: float = 0.0
+    other_L: float = 0.0
+    mode: str = "noncooperative"
+    certificate: Certificate | None = None
+
+    @property
+    def mu_bar(self) -> float:
+        return float(self.vehicle.mu_bar)
+
+    @property
+    def eta(self) -> float:
+        return float(self.vehicle.eta)
+
+    @property
+    def r_eps(self) -> float:
+        """``r + ε`` [m]."""
+        return self.r + self.eps
+
+    @property
+    def r_bar(self) -> float:
+        """Conflict radius ``(1 + θ)(r + ε)`` (20) [m]."""
+        return (1.0 + self.theta) * self.r_eps
+
+    @property
+    def h(self) -> float:
+        """Inner radius of (17), ``r̄ + Δ`` [m]."""
+        return self.r_bar + self.Delta
+
+    @property
+    def Gamma(self) -> float:
+        """Γ of (17) [m^2/s^2]."""
+        h2, r2, R2 = self.h**2, self.r**2, self.R**2
+        return self.mu_bar * (h2 - r2) ** 3 / (4.0 * self.h * (R2 - h2) * (R2 - r2))
+
+    @property
+    def c(self) -> float:
+        """c of (17) [m^2/s^2]: the value of V^a at s = 0 is c, its maximum."""
+        h2, r2, R2 = self.h**2, self.r**2, self.R**2
+        return self.Gamma * (h2 - R2) ** 2 / (h2 - r2) ** 2 + self.mu_bar * self.h
+
+    @property
+    def K_a(self) -> float:
+        """``K_a = 4Γ(R² − r²)`` of (18) [m^4/s^2]."""
+        return 4.0 * self.Gamma * (self.R**2 - self.r**2)
+
+    @property
+    def delta(self) -> float:
+        """``δ = θ r_eps/(η_i + η_j^c)`` [s] (Lemma 4.1)."""
+        return self.theta * self.r_eps / (self.eta + self.other_speed)
+
+    @property
+    def omega(self) -> float:
+        """``ω = −(η_i + η_j^c)/r_eps`` [1/s] (Lemma 4.1)."""
+        return -(self.eta + self.other_speed) / self.r_eps
+
+    def gains(self) -> dict[str, float]:
+        """The arrays the law needs: ``r, R, h, mu_bar, K_a`` (see :mod:`safety.avoidance`)."""
+        return {"r": self.r, "R": self.R, "h": self.h, "mu_bar": self.mu_bar, "K_a": self.K_a}
+
+    def avoidance_dict(self) -> dict[str, float]:
+        return {"r": self.r, "r_eps": self.r_eps, "r_bar": self.r_bar, "h": self.h, "R": self.R,
+                "Delta": self.Delta, "theta": self.theta, "eps": self.eps,
+                "Gamma": self.Gamma, "c": self.c, "K_a": self.K_a}
+
+    def to_dict(self) -> dict:
+        return {"vehicle": self.vehicle.derived(), "avoidance": self.avoidance_dict(),
+                "certificate": self.certificate.to_dict() if self.certificate else None,
+                "assumptions": {"mode": self.mode, "r_star": self.r_star,
+                                "other_speed": self.other_speed, "other_L": self.other_L,
+                                "physical": self.vehicle.as_dict()}}
+
+
+# --- building and checking a design -----------------------------------------------------------
+
+def _check_number(name: str, value, *, positive: bool = True, unit: str = "m") -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number [{unit}], got {value!r}") from None
+    if not math.isfinite(value) or value < 0 or (positive and value == 0):
+        bound = "> 0" if positive else ">= 0"
+        raise ValueError(f"{name} must be finite and {bound} [{unit}], got {value!r}")
+    return value
+
+
+def _resolve_delta(Delta, sensing: SensingModel | None, other_speed: float) -> float:
+    if (Delta is None) == (sensing is None):
+        raise ValueError(
+            "give exactly one of Delta (the error bound, m) or sensing (a SensingModel)"
+        )
+    if sensing is not None:
+        Delta = sensing.error_bound(other_speed)
+    return _check_number("Delta", Delta, positive=False)
+
+
+def design(vehicle: VehicleParams, *, R: float, r_star: float, theta: float, eps: float,
+           Delta: float | None = None, sensing: SensingModel | None = None,
+           other_speed: float = 0.0, other_L: float = 0.0, r: float | None = None,
+           mode: str = "noncooperative", suggest: bool = True) -> AvoidanceDesign:
+    """Build the avoidance design for given θ and ε and certify it.
+
+    Args:
+        vehicle: the shielding vehicle.
+        R: detection radius [m]. r_star: antitarget radius [m].
+        theta: θ [rad], in ``(0, theta_upper(r + ε, Δ))``. eps: ε [m] (> 0).
+        Delta: the error bound [m], or ``sensing`` to derive it with ``other_speed``.
+        other_speed: η_j^c [m/s] (0 for static obstacles). other_L: L_j [m] (cooperative).
+        r: avoidance radius [m] (default ``r_star``; must be >= r_star).
+        mode: ``"noncooperative"`` (Theorem 4.1) or ``"cooperative"`` (Theorem 4.2).
+        suggest: compute suggestions when the design is not certified.
+
+    Raises:
+        ValueError: invalid numbers, or a law that cannot be built: ``Δ >= r + ε`` (θ's range is
+            empty) or ``h = r̄ + Δ >= R`` (Γ of (17) is undefined).
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    R = _check_number("R", R)
+    r_star = _check_number("r_star", r_star)
+    theta = _check_number("theta", theta, unit="rad")
+    eps = _check_number("eps", eps)
+    other_speed = _check_number("other_speed", other_speed, positive=False, unit="m/s")
+    other_L = _check_number("other_L", other_L, positive=False)
+    Delta = _resolve_delta(Delta, sensing, other_speed)
+    r = r_star if r is None else _check_number("r", r)
+    if mode == "cooperative" and other_L == 0.0:
+        raise ValueError("other_L (the other vehicle's L, m) must be > 0 in the cooperative mode")
+    d = AvoidanceDesign(vehicle, R, r_star, r, Delta, theta, eps, other_speed, other_L, mode)
+    if not Delta < d.r_eps:
+        raise ValueError(
+            f"infeasible design: Delta = {Delta:.4g} m must be < r + eps = {d.r_eps:.4g} m "
+            "(Lemma 4.1); enlarge r or reduce the sensing error"
+        )
+    if not d.h < R:
+        raise ValueError(
+            f"infeasible design: h = r_bar + Delta = {d.h:.4g} m must be < R = {R:.4g} m "
+            "(Gamma of (17) and (20)); enlarge R, or reduce theta, eps, r or Delta"
+        )
+    cert = certify(d)
+    if suggest and not cert.certified:
+        cert = dataclasses.replace(cert, suggestions=tuple(suggestions(d, cert)))
+    return dataclasses.replace(d, certificate=cert)
+
+
+def certify(d: AvoidanceDesign) -> Certificate:
+    """Check the hypotheses of Theorem 4.1 (non-cooperative) or 4.2 (cooperative) for ``d``."""
+    v = d.vehicle
+    k, eta_i, eta_j, mu = float(v.k), d.eta, d.other_speed, d.mu_bar
+    th_up = float(theta_upper(d.r_eps, d.Delta))
+    cond: dict[str, Condition] = {}
+    cond["r_ge_r_star"] = Condition(d.r >= d.r_star, d.r - d.r_star, "Section 4.1: r_ij >= r*_ij")
+    cond["r_gt_Delta"] = Condition(d.r > d.Delta, d.r - d.Delta, "Lemma 4.1: r_ij > Delta_ij")
+    cond["theta_range"] = Condition(
+        0 < d.theta < th_up, min(d.theta, th_up - d.theta),
+        "Lemma 4.1: 0 < theta < asin(sqrt(r_eps^2 - Delta^2)/r_eps)")
+    cond["eq20"] = Condition(d.r_bar < d.R - d.Delta, d.R - d.Delta - d.r_bar,
+                             "(20): r_bar = (1 + theta)(r + eps) < R - Delta")
+    if d.mode == "noncooperative":
+        cond["eta_i_gt_eta_j"] = Condition(eta_i > eta_j, eta_i - eta_j,
+                                           "Theorem 4.1: eta_i > eta_j^c (k_i < mu_bar/eta_j^c)")
+    lhs21 = float(eq21_lhs(k, eta_i, eta_j, d.r_eps, d.Delta, d.theta, mode=d.mode,
+                           other_L=d.other_L))
+    sig = "1 + (eta_j/eta_i) e^(k delta)" if d.mode == "noncooperative" else \
+        "1 + L_j e^(k delta)/r_eps"
+    cond["eq21"] = Condition(bool(lhs21 >= 0), lhs21, f"(21) with sigma = {sig}")
+    lhs33 = float(eq33_lhs(eta_i, eta_j, mu, d.theta, d.r_eps, d.R, d.Delta, mode=d.mode))
+    cond["eq33"] = Condition(bool(lhs33 >= 0), lhs33, "Appendix C (33): sufficient for (21)",
+                             required=False)
+    rhs30 = float(eq30_rhs(eta_i, eta_j, mu, d.theta, d.eps, d.R, d.Delta, d.r_star, mode=d.mode))
+    cond["eq30"] = Condition(bool(d.R > rhs30), d.R - rhs30,
+                             "Theorem C.1 (30): R > Delta + (1 + theta) r(34)",
+                             required=False)
+    theorem = "Theorem 4.1" if d.mode == "noncooperative" else "Theorem 4.2"
+    return Certificate(cond, (), theorem)
+
+
+# --- automatic design and suggestions ---------------------------------------------------------
+
+_N_THETA = 400
+_EPS_GRID = np.geomspace(1e-4, 0.2, 60)
+
+
+def _grid(vehicle, R, r_star, r, Delta, other_speed, other_L, mode, eps_grid=_EPS_GRID):
+    """Evaluate every (ε, θ) on a grid: returns eps, theta, h, lhs21 and the certified mask."""
+    k, eta_i = float(vehicle.k), float(vehicle.eta)
+    eps = np.asarray(eps_grid, dtype=float)[:, None]
+    r_eps = r + eps
+    up = theta_upper(r_eps, Delta)
+    frac = (np.arange(1, _N_THETA + 1) / (_N_THETA + 1))[None, :]
+    theta = np.where(np.isfinite(up), up, 0.0) * frac
+    r_bar = (1 + theta) * r_eps
+    h = r_bar + Delta
+    lhs = eq21_lhs(k, eta_i, other_speed, r_eps, Delta, theta, mode=mode, other_L=other_L)
+    buildable = np.isfinite(up) & (h < R) & (theta > 0)
+    ok = buildable & (lhs >= 0) & (r >= r_star) & (r > Delta)
+    if mode == "noncooperative":
+        ok &= eta_i > other_speed
+    eps_b = np.broadcast_to(eps, theta.shape)
+    return eps_b, theta, h, np.where(np.isfinite(lhs), lhs, -np.inf), buildable, ok
+
+
+def auto_design(vehicle: VehicleParams, *, R: float, r_star: float, Delta: float | None = None,
+                sensing: SensingModel | None = None, other_speed: float = 0.0,
+                other_L: float = 0.0, r: float | None = None, mode: str = "noncooperative",
+                objective: str = "min-conflict", suggest: bool = True) -> AvoidanceDesign:
+    """Search θ and ε for a certified design.
+
+    A grid of ε in [1e-4, 0.2] m (geometric) × θ across its admissible range is evaluated at
+    once. Among certified points, ``objective="min-conflict"`` takes the smallest h (the least
+    intrusive shield), ``"max-margin"`` the largest left side of (21). When none is certified,
+    the buildable point with the largest left side of (21) is returned, with suggestions.
+
+    Raises:
+        ValueError: invalid input, or no (θ, ε) gives a law that can be built.
+    """
+    if objective not in ("min-conflict", "max-margin"):
+        raise ValueError(f"objective must be 'min-conflict' or 'max-margin', got {objective!r}")
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    R = _check_number("R", R)
+    r_star = _check_number("r_star", r_star)
+    other_speed = _check_number("other_speed", other_speed, positive=False, unit="m/s")
+    Delta = _resolve_delta(Delta, sensing, other_speed)
+    r = r_star if r is None else _check_number("r", r)
+    eps, theta, h, lhs, buildable, ok = _grid(vehicle, R, r_star, r, Delta, other_speed,
+                                              other_L, mode)
+    if ok.any():
+        score = np.where(ok, -h if objective == "min-conflict" else lhs, -np.inf)
+    elif buildable.any():
+        score = np.where(buildable, lhs, -np.inf)
+    else:
+        raise ValueError(
+            "infeasible design: no theta, eps gives h = (1 + theta)(r + eps) + Delta < "
+            f"R = {R:.4g} m "
+            f"with r = {r:.4g} m and Delta = {Delta:.4g} m; enlarge R or reduce r or Delta"
+        )
+    i = np.unravel_index(int(np.argmax(score)), score.shape)
+    return design(vehicle, R=R, r_star=r_star, theta=float(theta[i]), eps=float(eps[i]),
+                  Delta=Delta, other_speed=other_speed, other_L=other_L, r=r, mode=mode,
+                  suggest=suggest)
+
+
+def _certifiable(d: AvoidanceDesign, *, R=None, Delta=None, r=None) -> bool:
+    R = d.R if R is None else R
+    Delta = d.Delta if Delta is None else Delta
+    r = d.r if r is None else r
+    *_, ok = _grid(d.vehicle, R, d.r_star, r, Delta, d.other_speed, d.other_L, d.mode)
+    return bool(ok.any())
+
+
+def suggestions(d: AvoidanceDesign, cert: Certificate) -> list[str]:
+    """Parameter changes that would certify ``d`` (each found by a search, not guessed)."""
+    out: list[str] = []
+    v = d.vehicle
+    if d.mode == "noncooperative" and d.eta <= d.other_speed:
+        k_best = math.sqrt(3.0 * float(v.tau_max))
+        eta_best = float(v.F) * (1.0 / k_best - float(v.tau_max) / k_best**3)
+        if eta_best > d.other_speed:
+            out.append(f"eta_i = mu_bar/k = {d.eta:.4g} m/s must exceed the other agent's speed "
+                       f"bound {d.other_speed:.4g} m/s: choose k near {k_best:.4g} 1/s "
+                       f"(eta_i up to {eta_best:.4g} m/s)")
+        else:
+            out.append(f"eta_i = {d.eta:.4g} m/s cannot exceed the other agent's speed bound "
+                       f"{d.other_speed:.4g} m/s for any k (at most {eta_best:.4g} m/s at "
+                       f"k = {k_best:.4g} 1/s): lower that bound below {eta_best:.4g} m/s, "
+                       "raise the torque bound M, or design cooperatively")
+        return out
+    if _certifiable(d):
+        best = auto_design(v, R=d.R, r_star=d.r_star, Delta=d.Delta, other_speed=d.other_speed,
+                           other_L=d.other_L, r=d.r, mode=d.mode, suggest=False)
+        out.append(f"theta = {best.theta:.4g} rad, eps = {best.eps:.4g} m would certify with "
+                   f"R, r and Delta unchanged (h = {best.h:.4g} m, (21) margin "
+                   f"{best.certificate.conditions['eq21'].margin:.4g})")
+        return out
+    # Smallest R: (21) does not involve R, so the best is the smallest h among points where
+    # every other condition holds, found on the grid with R unbounded.
+    eps, theta, h, lhs, _, ok = _grid(v, np.inf, d.r_star, d.r, d.Delta, d.other_speed,
+                                      d.other_L, d.mode)
+    if ok.any():
+        i = np.unravel_index(int(np.argmin(np.where(ok, h, np.inf))), h.shape)
+        if h[i] >= d.R:
+            out.append(f"R > {h[i]:.4g} m (now {d.R:.4g} m) would certify with "
+                       f"theta = {theta[i]:.4g} rad, eps = {eps[i]:.4g} m")
+    else:
+        out.append(f"(21) fails for every theta, eps at r = {d.r:.4g} m and "
+                   f"Delta = {d.Delta:.4g} m; no detection radius R helps")
+    # Largest Delta that certifies at this R (bisection; a smaller error never hurts (21)).
+    if d.Delta > 0 and _certifiable(d, Delta=0.0):
+        lo, hi = 0.0, d.Delta
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if _certifiable(d, Delta=mid) else (lo, mid)
+        out.append(f"Delta <= {lo:.4g} m (now {d.Delta:.4g} m) would certify at R = {d.R:.4g} m")
+    # Smallest larger r that certifies at this R.
+    for r_try in np.linspace(d.r, d.R, 200)[1:]:
+        if _certifiable(d, r=float(r_try)):
+            out.append(f"r = {r_try:.4g} m (now {d.r:.4g} m) would certify at R = {d.R:.4g} m")
+            break
+    # Appendix C, Theorem C.1 at this theta and eps.
+    rhs30 = float(eq30_rhs(d.eta, d.other_speed, d.mu_bar, d.theta, d.eps, d.R, d.Delta,
+                           d.r_star, mode=d.mode))
+    r34 = float(eq34_radius(d.eta, d.other_speed, d.mu_bar, d.theta, d.eps, d.R, d.Delta,
+                            d.r_star, mode=d.mode))
+    if math.isfinite(rhs30):
+        out.append(f"Theorem C.1: R > {rhs30:.4g} m with r = {r34:.4g} m (34) suffices at "
+                   f"theta = {d.theta:.4g} rad (a sufficient condition only)")
+    return out
+
+
+def scenario_designs(scenario) -> list[tuple[str, AvoidanceDesign]]:
+    """One design per shielding vehicle of a :class:`~unicycle_env.scenarios.Scenario`.
+
+    A vehicle among other vehicles is designed against the fastest of them (its spec's
+    ``other_speed`` and the largest L_j); a vehicle alone among static obstacles uses
+    η_j^c = 0. θ and ε are the spec's when given, otherwise found by :func:`auto_design`.
+    """
+    out = []
+    agents = scenario.agents
+    for i in scenario.shielding:
+        spec = agents[i]
+        others = [a for j, a in enumerate(agents) if j != i]
+        other_speed = spec.other_speed if others else 0.0
+        other_L = max((float(a.params.L) for a in others), default=0.0)
+        kwargs = dict(R=spec.R, r_star=spec.antitarget, sensing=spec.sensing,
+                      other_speed=other_speed, other_L=other_L, r=spec.r, mode=spec.mode)
+        if spec.theta is not None and spec.eps is not None:
+            d = design(spec.params, theta=spec.theta, eps=spec.eps, **kwargs)
+        else:
+            d = auto_design(spec.params, **kwargs)
+        against = "static obstacles" if not others else (
+            "vehicle 2" if len(agents) == 2 and i == 0 else
+            "vehicle 1" if len(agents) == 2 else "the other vehicles")
+        out.append((f"{scenario.name}: vehicle {i + 1} against {against}", d))
+    return out

@@ -1,0 +1,105 @@
+"""The ``unicycle`` command: design reports, JSON, errors, help, demo."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from train import cli, demo
+from train import design as design_cli
+
+RAW = ["--m", "2.5", "--l", "0.26", "--rho", "0.032", "--J", "0.08", "--M", "0.333333",
+       "--k", "8.23", "--R", "0.75", "--r-star", "0.443"]
+
+
+def test_scenario_json_has_the_documented_keys(capsys):
+    assert design_cli.main(["--scenario", "paper-example2", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert len(doc["vehicles"]) == 2
+    v = doc["vehicles"][0]
+    assert set(v["vehicle"]) == {"F", "tau_max", "L", "mu_bar", "eta", "v_max", "omega_max"}
+    assert set(v["avoidance"]) == {"r", "r_eps", "r_bar", "h", "R", "Delta", "theta", "eps",
+                                   "Gamma", "c", "K_a"}
+    cert = v["certificate"]
+    assert isinstance(cert["certified"], bool) and cert["suggestions"]
+    assert all(set(c) >= {"holds", "margin"} for c in cert["conditions"].values())
+
+
+def test_raw_parameters_with_paper_theta_reproduce_example1(capsys):
+    assert design_cli.main(RAW + ["--noise", "0.2", "--theta", "0.04", "--eps", "0.01",
+                                  "--json"]) == 0
+    v = json.loads(capsys.readouterr().out)["vehicles"][0]
+    assert v["avoidance"]["K_a"] == pytest.approx(0.341, abs=1e-3)
+    assert v["certificate"]["certified"] is True
+
+
+def test_automatic_design_and_report(capsys):
+    assert design_cli.main(RAW + ["--delay", "0.5", "--other-speed", "0.1"]) == 0
+    out = capsys.readouterr().out
+    assert "CERTIFIED by Theorem 4.1" in out and "eq21" in out
+
+
+def test_require_certified_exit_status(capsys):
+    assert design_cli.main(["--scenario", "paper-experiment1", "--require-certified"]) == 1
+    assert design_cli.main(["--scenario", "paper-example1", "--require-certified"]) == 0
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--m", "2.5"], "missing"),
+    (RAW[:-4] + ["--R", "-1"], "R must be finite"),
+    (RAW + ["--k", "3"], "sqrt\\(tau_max\\)"),
+    (RAW + ["--theta", "0.04"], "both --theta and --eps"),
+    (RAW + ["--noise", "0.5"], "infeasible"),
+    (["--scenario", "paper-example1", "--m", "3"], "cannot be combined"),
+])
+def test_invalid_input_is_one_line_and_exit_2(argv, match, capsys):
+    assert design_cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and err.startswith("error: ")
+    import re
+    assert re.search(match, err), err
+
+
+def test_help_documents_units(capsys):
+    with pytest.raises(SystemExit) as exc:
+        design_cli.main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for unit in ("[kg]", "[m]", "[N m]", "[1/s]", "[s]", "[m/s]", "[rad]"):
+        assert unit in out
+
+
+def test_dispatcher(capsys):
+    assert cli.main(["nope"]) == 2
+    assert "unknown command" in capsys.readouterr().err
+    assert cli.main(["--help"]) == 0
+    assert "design" in capsys.readouterr().out
+    assert cli.main(["design", "--scenario", "paper-example1"]) == 0
+
+
+def test_console_script_installed():
+    exe = Path(sys.executable).with_name("unicycle")
+    if not exe.exists():
+        pytest.skip("console script not installed in this interpreter's environment")
+    res = subprocess.run([str(exe), "design", "--scenario", "paper-experiment3", "--json"],
+                         capture_output=True, text=True, check=False, env={**os.environ})
+    assert res.returncode == 0, res.stderr
+    assert len(json.loads(res.stdout)["vehicles"]) == 2
+
+
+def test_python_m_module():
+    res = subprocess.run([sys.executable, "-m", "train.design", "--scenario", "paper-example1"],
+                         capture_output=True, text=True, check=False)
+    assert res.returncode == 0 and "CERTIFIED" in res.stdout
+
+
+def test_demo_writes_results(tmp_path, capsys):
+    assert demo.main(["--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "designs.json").read_text())
+    assert doc["schema_version"] == 1 and len(doc["designs"]) == 8
+    assert (tmp_path / "designs.png").stat().st_size > 10_000
+    assert "paper-example1" in (tmp_path / "designs.md").read_text()
+    assert not list(tmp_path.glob(".*.tmp"))

@@ -1,0 +1,1 @@
+"""train: the ``unicycle`` command-line tools (design, demo, ...)."""

@@ -1,0 +1,54 @@
+"""Build an argparse parser from a dataclass: each field is an option with type, default, help.
+
+Field metadata: ``help`` (required; state units), optional ``choices``. Underscores become
+dashes (``r_star`` -> ``--r-star``). ``bool`` fields become ``--flag`` switches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import typing
+from collections.abc import Callable, Sequence
+
+__all__ = ["add_dataclass_options", "parse_into", "run_cli"]
+
+
+def _base_type(tp):
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    return args[0] if args else tp
+
+
+def add_dataclass_options(parser: argparse.ArgumentParser, cls) -> argparse.ArgumentParser:
+    """Add one option per dataclass field of ``cls`` to ``parser``."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        tp = _base_type(hints[f.name])
+        help_text = f.metadata.get("help", "")
+        default = f.default if f.default is not dataclasses.MISSING else None
+        if tp is bool:
+            parser.add_argument(flag, dest=f.name, action="store_true", default=default,
+                                help=help_text)
+            continue
+        shown = "" if default is None else f" (default: {default})"
+        parser.add_argument(flag, dest=f.name, type=tp, default=default,
+                            choices=f.metadata.get("choices"), help=help_text + shown,
+                            metavar=f.metadata.get("metavar"))
+    return parser
+
+
+def parse_into(cls, parser: argparse.ArgumentParser, argv: Sequence[str] | None):
+    """Parse ``argv`` and return an instance of ``cls``."""
+    ns = parser.parse_args(argv)
+    return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)})
+
+
+def run_cli(fn: Callable[[], int]) -> int:
+    """Run ``fn``; a ``ValueError`` becomes one line on stderr and exit status 2."""
+    try:
+        return fn()
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,42 @@
+"""The ``unicycle`` command: one entry point, one module per subcommand.
+
+Each subcommand is also ``python -m train.<name>`` and owns its parser (``--help`` lists every
+option with units).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from collections.abc import Sequence
+
+__all__ = ["COMMANDS", "main"]
+
+COMMANDS = {
+    "design": ("train.design", "avoidance design of Section 4.3 and its certificate"),
+    "demo": ("train.demo", "the main job on the embedded paper scenarios (make demo)"),
+}
+
+
+def _usage() -> str:
+    rows = "\n".join(f"  {name:<8} {text}" for name, (_, text) in COMMANDS.items())
+    return ("usage: unicycle COMMAND [options]\n\ncommands:\n" + rows +
+            "\n\n'unicycle COMMAND --help' lists the options of a command, with units.")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Dispatch ``unicycle COMMAND ...`` to ``train.COMMAND.main``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"error: unknown command {name!r}; allowed: {', '.join(COMMANDS)}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    return module.main(rest, prog=f"unicycle {name}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,98 @@
+"""``unicycle demo`` (``make demo``): the main job on the embedded paper scenarios.
+
+For now: the avoidance design and certificate of every shielding vehicle of the five paper
+scenarios, the Theorem 3.1 feasibility of every reference, a results table (markdown + JSON)
+and a figure of the avoidance law's authority ``‖∇V‖/mu_bar`` against the estimated distance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from safety.avoidance import avoidance_gradient
+from safety.design import scenario_designs
+from unicycle_env.scenarios import PAPER_SCENARIOS, paper_scenario
+from unicycle_env.trajectories import feasibility
+
+from ._args import run_cli
+from .design import report
+from .io import atomic_write_bytes, atomic_write_json, atomic_write_text
+
+__all__ = ["main"]
+
+
+def _figure(rows, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for label, d in rows:
+        s = np.linspace(1e-3, d.R * 1.1, 800)
+        z = np.stack([s, np.zeros_like(s)], axis=-1)
+        g = avoidance_gradient(z, d.r, d.R, d.h, d.mu_bar, d.K_a)
+        (line,) = ax.plot(s, np.linalg.norm(g, axis=-1) / d.mu_bar, label=label)
+        ax.axvline(d.r, color=line.get_color(), lw=0.6, ls=":")
+    ax.set_xlabel("estimated distance ‖z_i − ẑ_j‖ [m]")
+    ax.set_ylabel("avoidance authority ‖∇V‖ / μ̄  [-]")
+    ax.set_title("Avoidance law (16)-(18) of each paper design (dotted: r)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=120)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__)
+    parser.add_argument("--out", default="results/demo",
+                        help="output folder (default: %(default)s)")
+    args = parser.parse_args(argv)
+
+    def run() -> int:
+        out = Path(args.out)
+        rows, table, feas = [], [], []
+        for name in PAPER_SCENARIOS:
+            scenario = paper_scenario(name)
+            for i, a in enumerate(scenario.agents):
+                f = feasibility(a.reference, float(a.params.k), float(a.params.mu_bar), a.G)
+                feas.append({"scenario": name, "vehicle": i + 1, "feasible": f.feasible,
+                             "worst_value": f.worst_value, "worst_time": f.worst_time,
+                             "limit": f.limit})
+            for label, d in scenario_designs(scenario):
+                rows.append((label, d))
+                print(report(label, d), end="\n\n")
+                table.append({"name": label, **d.to_dict()})
+        md = ["| design | Δ [m] | r [m] | r̄ [m] | h [m] | R [m] | K_a | (21) margin | certified |",
+              "|---|---|---|---|---|---|---|---|---|"]
+        for label, d in rows:
+            c = d.certificate
+            md.append(f"| {label} | {d.Delta:.3f} | {d.r:.3f} | {d.r_bar:.3f} | {d.h:.3f} | "
+                      f"{d.R:.3f} | {d.K_a:.3f} | {c.conditions['eq21'].margin:+.3f} | "
+                      f"{'yes' if c.certified else 'no: ' + ', '.join(c.failed)} |")
+        md += ["", "| scenario | vehicle | max ‖z̈d + k żd‖ [m/s²] | μ̄ − G [m/s²] | "
+               "Theorem 3.1 feasible |", "|---|---|---|---|---|"]
+        for f in feas:
+            md.append(f"| {f['scenario']} | {f['vehicle']} | {f['worst_value']:.4f} | "
+                      f"{f['limit']:.4f} | {'yes' if f['feasible'] else 'no'} |")
+        atomic_write_text(out / "designs.md", "\n".join(md) + "\n")
+        atomic_write_json(out / "designs.json", {"designs": table, "feasibility": feas})
+        _figure(rows, out / "designs.png")
+        print("\n".join(md))
+        print(f"\nresults: {out / 'designs.md'}, {out / 'designs.json'}, {out / 'designs.png'}")
+        return 0
+
+    return run_cli(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

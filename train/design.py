@@ -1,0 +1,159 @@
+"""``unicycle design``: the avoidance design of Section 4.3 / Appendix C, with its certificate.
+
+Either one design per shielding vehicle of a paper scenario (``--scenario NAME``) or one design
+from raw physical parameters (``--m --l --rho --J --M --k --R --r-star`` and a sensing model).
+Without ``--theta``/``--eps`` the automatic design searches them. ``--json`` prints
+``{"vehicles": [{"name", "vehicle", "avoidance", "certificate", "assumptions"}]}``.
+
+Exit status: 0 with a report (certified or not; ``--require-certified`` makes an uncertified
+design exit 1), 2 with a one-line reason for invalid or infeasible input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from collections.abc import Sequence
+
+from safety.design import MODES, AvoidanceDesign, auto_design, design, scenario_designs
+from unicycle_env.params import VehicleParams
+from unicycle_env.scenarios import PAPER_SCENARIOS, paper_scenario
+from unicycle_env.sensing import SensingModel
+
+from ._args import add_dataclass_options, parse_into, run_cli
+from .io import SCHEMA_VERSION
+
+__all__ = ["DesignArgs", "designs_for", "report", "main"]
+
+
+def _opt(help_text: str, **kw):
+    return dataclasses.field(default=None, metadata={"help": help_text, **kw})
+
+
+@dataclasses.dataclass
+class DesignArgs:
+    """Options of ``unicycle design`` (units in each help line)."""
+
+    scenario: str | None = _opt("paper scenario: one design per shielding vehicle",
+                                choices=list(PAPER_SCENARIOS))
+    m: float | None = _opt("mass [kg]")
+    l: float | None = _opt("distance between the wheels [m]")
+    rho: float | None = _opt("wheel radius [m]")
+    J: float | None = _opt("moment of inertia [kg m^2]")
+    M: float | None = _opt("wheel torque bound [N m]")
+    k: float | None = _opt("damping gain k [1/s], > sqrt(l M/(2 J rho))")
+    d: float = dataclasses.field(default=0.33, metadata={"help": "body diameter [m]"})
+    R: float | None = _opt("detection radius R [m]")
+    r_star: float | None = _opt("antitarget radius r* [m] (default: d + L)")
+    r: float | None = _opt("avoidance radius r [m] (default: r*)")
+    delay: float = dataclasses.field(default=0.0, metadata={"help": "sensing delay [s]"})
+    other_speed: float = dataclasses.field(
+        default=0.0, metadata={"help": "bound on the other agent's centroid speed eta_j^c [m/s]"})
+    noise: float = dataclasses.field(
+        default=0.0, metadata={"help": "radius of uniform disc noise [m]"})
+    quantization: float = dataclasses.field(
+        default=0.0, metadata={"help": "grid step of the reported position [m]"})
+    theta: float | None = _opt("design angle theta [rad] (default: automatic search)")
+    eps: float | None = _opt("epsilon [m] (default: automatic search)")
+    mode: str = dataclasses.field(default="noncooperative",
+                                  metadata={"help": "which theorem: 4.1 or 4.2",
+                                            "choices": list(MODES)})
+    other_L: float | None = _opt("L_j of the other vehicle [m] for the cooperative sigma "
+                                 "(default: this vehicle's L)")
+    objective: str = dataclasses.field(
+        default="min-conflict", metadata={"help": "automatic design: smallest h, or largest "
+                                                  "(21) margin",
+                                          "choices": ["min-conflict", "max-margin"]})
+    json: bool = dataclasses.field(default=False, metadata={"help": "print JSON"})
+    require_certified: bool = dataclasses.field(
+        default=False, metadata={"help": "exit 1 when a design is not certified"})
+
+
+_RAW = ("m", "l", "rho", "J", "M", "k", "R")
+
+
+def designs_for(args: DesignArgs) -> list[tuple[str, AvoidanceDesign]]:
+    """The designs the options ask for; ``ValueError`` for invalid or missing options."""
+    if args.scenario is not None:
+        given = [name for name in _RAW if getattr(args, name) is not None]
+        if given:
+            raise ValueError(f"--scenario cannot be combined with --{', --'.join(given)}")
+        return scenario_designs(paper_scenario(args.scenario))
+    missing = [name for name in _RAW if getattr(args, name) is None]
+    if missing:
+        raise ValueError("give --scenario NAME, or all of --m --l --rho --J --M --k --R "
+                         f"(missing: --{', --'.join(missing)})")
+    vehicle = VehicleParams(m=args.m, l=args.l, rho=args.rho, J=args.J, M=args.M, k=args.k,
+                            d=args.d)
+    sensing = SensingModel(delay=args.delay, noise_radius=args.noise,
+                           quantization=args.quantization)
+    r_star = float(vehicle.r_star) if args.r_star is None else args.r_star
+    other_L = float(vehicle.L) if args.other_L is None else args.other_L
+    kwargs = dict(R=args.R, r_star=r_star, sensing=sensing, other_speed=args.other_speed,
+                  other_L=other_L, r=args.r, mode=args.mode)
+    if (args.theta is None) != (args.eps is None):
+        raise ValueError("give both --theta and --eps, or neither (automatic design)")
+    if args.theta is None:
+        d = auto_design(vehicle, objective=args.objective, **kwargs)
+    else:
+        d = design(vehicle, theta=args.theta, eps=args.eps, **kwargs)
+    return [("vehicle", d)]
+
+
+def report(name: str, d: AvoidanceDesign) -> str:
+    """A readable report of one design."""
+    v, a, c = d.vehicle.derived(), d.avoidance_dict(), d.certificate
+    lines = [name]
+    lines.append(f"  vehicle     F = {v['F']:.4g} m/s^2   tau_max = {v['tau_max']:.4g} 1/s^2   "
+                 f"L = {v['L']:.4g} m   mu_bar = {v['mu_bar']:.4g} m/s^2")
+    lines.append(f"              eta = {v['eta']:.4g} m/s   v_max = {v['v_max']:.4g} m/s   "
+                 f"omega_max = {v['omega_max']:.4g} rad/s")
+    lines.append(f"  sensing     Delta = {a['Delta']:.4g} m   other speed eta_j^c = "
+                 f"{d.other_speed:.4g} m/s   mode = {d.mode}")
+    lines.append(f"  avoidance   r = {a['r']:.4g} m   r_eps = {a['r_eps']:.4g} m   r_bar = "
+                 f"{a['r_bar']:.4g} m   h = {a['h']:.4g} m   R = {a['R']:.4g} m")
+    lines.append(f"              theta = {a['theta']:.4g} rad   eps = {a['eps']:.4g} m   "
+                 f"Gamma = {a['Gamma']:.4g}   c = {a['c']:.4g}   K_a = {a['K_a']:.4g}")
+    verdict = "CERTIFIED" if c.certified else "NOT CERTIFIED"
+    lines.append(f"  certificate {verdict} by {c.theorem}")
+    for cname, cond in c.conditions.items():
+        mark = "ok  " if cond.holds else ("FAIL" if cond.required else "no  ")
+        note = "" if cond.required else "  (sufficient only)"
+        lines.append(f"    [{mark}] {cname:<15} margin {cond.margin:+.4g}   {cond.reference}{note}")
+    for s in c.suggestions:
+        lines.append(f"    suggestion: {s}")
+    return "\n".join(lines)
+
+
+def to_json(designs: list[tuple[str, AvoidanceDesign]]) -> dict:
+    """The ``--json`` document."""
+    return {"schema_version": SCHEMA_VERSION,
+            "vehicles": [{"name": name, **d.to_dict()} for name, d in designs]}
+
+
+def build_parser(prog: str = "unicycle design") -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    return add_dataclass_options(parser, DesignArgs)
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "unicycle design") -> int:
+    """Entry point of ``unicycle design`` / ``python -m train.design``."""
+    args = parse_into(DesignArgs, build_parser(prog), argv)
+
+    def run() -> int:
+        designs = designs_for(args)
+        if args.json:
+            print(json.dumps(to_json(designs), indent=2))
+        else:
+            print("\n\n".join(report(name, d) for name, d in designs))
+        certified = all(d.certificate.certified for _, d in designs)
+        return 1 if args.require_certified and not certified else 0
+
+    return run_cli(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,194 @@
+"""The vehicle model of the paper as pure, batched functions: the only copy of the physics.
+
+State layout (last axis, size 5): ``[x, y, phi, v, omega]`` — centroid position [m], heading
+[rad], linear speed [m/s], angular speed [rad/s]. Wheel torques (last axis, size 2):
+``[tau_L, tau_R]`` [N m]. Every function accepts arrays with any leading batch axes; vehicle
+parameters come from :class:`~unicycle_env.params.VehicleParams` whose fields broadcast against
+those axes (floats for one vehicle, ``(N,)`` arrays for N vehicles).
+
+Reading of (1). As printed, (1) gives ``ω̇ = (τ_R − τ_L)/(ρJ)``; with the pre-compensation (2)
+that yields ``ω̇ = (τ − kω)/l``, contradicting (3), the bound ``|τ − kω| <= lM/(Jρ)`` of
+Lemma 2.1, ``T = lM/(2Jρ)`` in Table 1 and Theorem 5.1. The only form consistent with (2), (3),
+the tables and the torque bound is ``ω̇ = l(τ_R − τ_L)/(ρJ)``, used here; the linear channel
+``v̇ = (τ_R + τ_L)/(ρm)`` is as printed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from .params import VehicleParams
+
+__all__ = [
+    "rhs",
+    "rhs_linearised",
+    "wheel_torques",
+    "force_torque",
+    "front_point",
+    "front_velocity",
+    "linearising_input",
+    "linearised_input",
+    "saturate",
+    "rk4",
+    "step_torque_hold",
+    "step_input_hold",
+]
+
+
+def _split(state: np.ndarray):
+    state = np.asarray(state, dtype=float)
+    return state[..., 0], state[..., 1], state[..., 2], state[..., 3], state[..., 4]
+
+
+def rhs(state: np.ndarray, torques: np.ndarray, p: VehicleParams) -> np.ndarray:
+    """Right-hand side of the dynamics (1) driven by wheel torques.
+
+    Args:
+        state: ``(..., 5)`` state ``[x, y, phi, v, omega]``.
+        torques: ``(..., 2)`` wheel torques ``[tau_L, tau_R]`` [N m].
+        p: vehicle parameters broadcasting against the batch axes.
+
+    Returns:
+        ``(..., 5)`` time derivative of the state (units of the state per second).
+    """
+    _, _, phi, v, omega = _split(state)
+    torques = np.asarray(torques, dtype=float)
+    tau_l, tau_r = torques[..., 0], torques[..., 1]
+    return np.stack(
+        [
+            v * np.cos(phi),
+            v * np.sin(phi),
+            omega,
+            (tau_r + tau_l) / (p.rho * p.m),
+            p.l * (tau_r - tau_l) / (p.rho * p.J),
+        ],
+        axis=-1,
+    )
+
+
+def rhs_linearised(state: np.ndarray, f: np.ndarray, tau: np.ndarray, k) -> np.ndarray:
+    """Right-hand side of the pre-compensated dynamics (3) with inputs f [m/s^2], τ [rad/s^2]."""
+    _, _, phi, v, omega = _split(state)
+    return np.stack(
+        [v * np.cos(phi), v * np.sin(phi), omega, f - k * v, tau - k * omega], axis=-1
+    )
+
+
+def wheel_torques(state: np.ndarray, f: np.ndarray, tau: np.ndarray,
+                  p: VehicleParams) -> np.ndarray:
+    """Wheel torques (2) from the new inputs f [m/s^2] and τ [rad/s^2]; returns ``(..., 2)`` [N m].
+
+    ``τ_R = ρm/2 (f − kv) + ρJ/(2l) (τ − kω)``, ``τ_L = ρm/2 (f − kv) − ρJ/(2l) (τ − kω)``.
+    """
+    _, _, _, v, omega = _split(state)
+    linear = 0.5 * p.rho * p.m * (f - p.k * v)
+    angular = 0.5 * p.rho * p.J / p.l * (tau - p.k * omega)
+    return np.stack([linear - angular, linear + angular], axis=-1)
+
+
+def force_torque(state: np.ndarray, torques: np.ndarray, p: VehicleParams):
+    """Exact inverse of (2): ``(f, τ)`` [m/s^2, rad/s^2] from wheel torques ``(..., 2)`` [N m]."""
+    _, _, _, v, omega = _split(state)
+    torques = np.asarray(torques, dtype=float)
+    tau_l, tau_r = torques[..., 0], torques[..., 1]
+    f = (tau_r + tau_l) / (p.rho * p.m) + p.k * v
+    tau = p.l * (tau_r - tau_l) / (p.rho * p.J) + p.k * omega
+    return f, tau
+
+
+def front_point(state: np.ndarray, L) -> np.ndarray:
+    """Front point (4), ``z = [x + L cos φ, y + L sin φ]`` [m]; returns ``(..., 2)``."""
+    x, y, phi, _, _ = _split(state)
+    return np.stack([x + L * np.cos(phi), y + L * np.sin(phi)], axis=-1)
+
+
+def front_velocity(state: np.ndarray, L) -> np.ndarray:
+    """Velocity of the front point, ``ż = [v cos φ − Lω sin φ, v sin φ + Lω cos φ]`` [m/s]."""
+    _, _, phi, v, omega = _split(state)
+    c, s = np.cos(phi), np.sin(phi)
+    return np.stack([v * c - L * omega * s, v * s + L * omega * c], axis=-1)
+
+
+def linearising_input(state: np.ndarray, u: np.ndarray, L):
+    """The input–output linearising map (5): ``(f, τ)`` from the linearised input u [m/s^2].
+
+    ``f = u₁ cos φ + u₂ sin φ + Lω²`` and ``Lτ = −u₁ sin φ + u₂ cos φ − vω`` (the closed form of
+    (5) used in the proof of Theorem 5.1). Applied through (2) it makes ``z̈ = u − kż`` (6).
+    """
+    _, _, phi, v, omega = _split(state)
+    u = np.asarray(u, dtype=float)
+    c, s = np.cos(phi), np.sin(phi)
+    f = u[..., 0] * c + u[..., 1] * s + L * omega**2
+    tau = (-u[..., 0] * s + u[..., 1] * c - v * omega) / L
+    return f, tau
+
+
+def linearised_input(state: np.ndarray, f: np.ndarray, tau: np.ndarray, L) -> np.ndarray:
+    """Exact inverse of (5): the linearised input u [m/s^2], ``(..., 2)``, realised by (f, τ)."""
+    _, _, phi, v, omega = _split(state)
+    c, s = np.cos(phi), np.sin(phi)
+    a = f - L * omega**2
+    b = L * tau + v * omega
+    return np.stack([a * c - b * s, a * s + b * c], axis=-1)
+
+
+def saturate(torques: np.ndarray, M):
+    """Actuator saturation: clip wheel torques to ``[-M, M]`` [N m].
+
+    Returns:
+        ``(clipped, saturated)`` where ``saturated`` (``(...,)`` bool) flags a batch element in
+        which either wheel was clipped.
+    """
+    torques = np.asarray(torques, dtype=float)
+    M = np.asarray(M, dtype=float)[..., None]
+    clipped = np.clip(torques, -M, M)
+    return clipped, np.any(clipped != torques, axis=-1)
+
+
+def rk4(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, dt: float, substeps: int = 1):
+    """Classical fourth-order Runge–Kutta for the autonomous ``ẋ = f(x)`` over ``dt`` [s].
+
+    The one integrator of the package. Inputs are held by ``f`` (a zero-order hold over the
+    whole interval); ``substeps`` equal RK4 steps of ``dt/substeps`` each are taken.
+    """
+    if substeps < 1 or int(substeps) != substeps:
+        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+    h = dt / substeps
+    for _ in range(int(substeps)):
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+def step_torque_hold(state, torques, p: VehicleParams, dt: float, substeps: int = 1):
+    """Advance (1) by ``dt`` [s] with wheel torques held constant (zero-order hold).
+
+    The torques are saturated at ±M first. Returns ``(next_state, applied_torques, saturated)``.
+    """
+    applied, saturated = saturate(torques, p.M)
+    nxt = rk4(lambda x: rhs(x, applied, p), np.asarray(state, dtype=float), dt, substeps)
+    return nxt, applied, saturated
+
+
+def step_input_hold(state, u, p: VehicleParams, dt: float, substeps: int = 1):
+    """Advance (1) by ``dt`` [s] holding the linearised input u, with (5) and (2) re-evaluated
+    at every RK4 stage (an inner loop at the physics rate) and torques saturated at ±M there.
+
+    Returns ``(next_state, saturated)`` where ``saturated`` flags any stage that clipped.
+    """
+    u = np.asarray(u, dtype=float)
+    flags = []
+
+    def f(x):
+        force, tau = linearising_input(x, u, p.L)
+        applied, sat = saturate(wheel_torques(x, force, tau, p), p.M)
+        flags.append(sat)
+        return rhs(x, applied, p)
+
+    nxt = rk4(f, np.asarray(state, dtype=float), dt, substeps)
+    return nxt, np.any(np.stack(flags), axis=0)

@@ -1,0 +1,91 @@
+"""Scenario data: vehicles with their references, controllers, sensing and avoidance designs.
+
+A scenario is plain data (frozen dataclasses). The environments wire it into spaces and
+stepping; :mod:`safety.design` turns each shielding vehicle's entry into a design.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ..params import VehicleParams
+from ..sensing import SensingModel
+from ..trajectories import Trajectory
+
+__all__ = ["AgentSpec", "Obstacle", "Scenario"]
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentSpec:
+    """One vehicle of a scenario.
+
+    Attributes:
+        params: physical parameters.
+        reference: desired trajectory of the front point.
+        initial_state: ``[x, y, phi, v, omega]`` at t = 0 [m, m, rad, m/s, rad/s].
+        G: bound of the tracking function g [m/s^2]; kappa: gain of (23) [1/s^2].
+        shield: whether this vehicle runs the avoidance law.
+        R: detection radius [m]; r_star: antitarget radius [m]; r: avoidance radius [m].
+        theta: θ [rad]; eps: ε [m] — the paper's design choices (``None``: automatic design).
+        sensing: how this vehicle senses the others.
+        other_speed: η_j^c used in its design [m/s] (the paper's figure, see the scenario).
+        mode: ``"noncooperative"`` or ``"cooperative"``.
+    """
+
+    params: VehicleParams
+    reference: Trajectory
+    initial_state: tuple[float, float, float, float, float]
+    G: float
+    kappa: float = 3.0
+    shield: bool = True
+    R: float = 0.75
+    r_star: float | None = None
+    r: float | None = None
+    theta: float | None = None
+    eps: float | None = None
+    sensing: SensingModel = SensingModel()
+    other_speed: float = 0.0
+    mode: str = "noncooperative"
+
+    def __post_init__(self) -> None:
+        if np.shape(self.initial_state) != (5,) or not np.all(np.isfinite(self.initial_state)):
+            raise ValueError(
+                "AgentSpec.initial_state must be 5 finite numbers [x, y, phi, v, omega], "
+                f"got {self.initial_state!r}"
+            )
+        if not 0 < self.G <= float(self.params.mu_bar):
+            raise ValueError(
+                f"AgentSpec.G must lie in (0, mu_bar = {float(self.params.mu_bar):.4g}] m/s^2, "
+                f"got {self.G!r}"
+            )
+
+    @property
+    def antitarget(self) -> float:
+        """r* [m]: given, or ``d + L`` of the vehicle."""
+        return float(self.params.r_star) if self.r_star is None else self.r_star
+
+
+@dataclasses.dataclass(frozen=True)
+class Obstacle:
+    """A static disc obstacle: centre [m] and diameter [m]."""
+
+    center: tuple[float, float]
+    diameter: float = 0.33
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """A world: vehicles, static obstacles, and a duration [s]."""
+
+    name: str
+    agents: tuple[AgentSpec, ...]
+    obstacles: tuple[Obstacle, ...] = ()
+    duration: float = 60.0
+    description: str = ""
+
+    @property
+    def shielding(self) -> list[int]:
+        """Indices of the vehicles that run the avoidance law."""
+        return [i for i, a in enumerate(self.agents) if a.shield]

@@ -1,0 +1,83 @@
+"""Sensing models: how a vehicle estimates another agent's centre, and the error bound Δ.
+
+Assumption 4.2 of the paper: the estimate is ``ẑ_j = z_j^c + d_ij`` with ``‖d_ij‖ <= Δ_ij``. A
+:class:`SensingModel` describes the error sources — delay (24), noise, quantisation, dropouts —
+and :meth:`SensingModel.error_bound` gives the Δ they imply for another agent whose centroid
+speed is bounded by ``other_speed`` [m/s]; :mod:`safety.design` consumes it (notes §3: Δ is
+derived from the model, never typed in).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+__all__ = ["SensingModel"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SensingModel:
+    """Error sources of one vehicle's sensing of others.
+
+    Attributes:
+        delay: constant detection delay T_i [s]; the error is ``−∫_{t−T}^t ż_j^c`` (24).
+        noise_radius: radius [m] of noise uniform in a disc (Examples 1 and 2).
+        noise_std: per-axis standard deviation [m] of optional Gaussian noise, truncated in
+            norm at ``noise_clip·noise_std`` so that Δ stays finite.
+        noise_clip: truncation of the Gaussian noise, in standard deviations.
+        quantization: grid step q [m] of the reported position (rounding per axis).
+        dropout_prob: probability that a sample is lost; the last estimate is then held.
+        max_dropout_time: longest hold caused by consecutive dropouts [s]; ``None`` means
+            unbounded (then Δ is infinite whenever ``dropout_prob > 0``).
+        sample_period: the estimate is refreshed every sample_period [s] and held between
+            refreshes (0 in the paper's continuous-time analysis; the envs set the control
+            period).
+    """
+
+    delay: float = 0.0
+    noise_radius: float = 0.0
+    noise_std: float = 0.0
+    noise_clip: float = 3.0
+    quantization: float = 0.0
+    dropout_prob: float = 0.0
+    max_dropout_time: float | None = None
+    sample_period: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("delay", "noise_radius", "noise_std", "noise_clip", "quantization",
+                     "sample_period"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"SensingModel.{name} must be a finite number >= 0, got {value!r}")
+        if not (0.0 <= self.dropout_prob < 1.0):
+            raise ValueError(
+                f"SensingModel.dropout_prob must lie in [0, 1), got {self.dropout_prob!r}"
+            )
+        if self.max_dropout_time is not None and not (
+            math.isfinite(self.max_dropout_time) and self.max_dropout_time >= 0
+        ):
+            raise ValueError(
+                "SensingModel.max_dropout_time must be None or a finite number >= 0 [s], "
+                f"got {self.max_dropout_time!r}"
+            )
+
+    @property
+    def staleness(self) -> float:
+        """Longest age [s] of the information in an estimate: delay + hold + dropouts."""
+        held = 0.0
+        if self.dropout_prob > 0:
+            held = math.inf if self.max_dropout_time is None else self.max_dropout_time
+        return self.delay + self.sample_period + held
+
+    def error_bound(self, other_speed: float) -> float:
+        """Δ [m] for another agent whose centroid speed is at most ``other_speed`` [m/s].
+
+        ``Δ = staleness·other_speed + noise_radius + noise_clip·noise_std + q/√2``: the delay
+        term bounds ``‖∫ ż_j^c‖`` (24), a per-axis rounding errs by at most q/2 on each axis.
+        Example 2: ``0.155·1.0 + 0.1 = 0.255`` m.
+        """
+        if not (math.isfinite(other_speed) and other_speed >= 0):
+            raise ValueError(f"other_speed must be a finite number >= 0 [m/s], got {other_speed!r}")
+        motion = 0.0 if other_speed == 0 else self.staleness * other_speed
+        return (motion + self.noise_radius + self.noise_clip * self.noise_std
+                + self.quantization * math.sqrt(0.5))
