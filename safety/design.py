@@ -43,6 +43,8 @@ __all__ = [
     "eq34_radius",
     "design",
     "auto_design",
+    "agent_designs",
+    "scenario_designs",
 ]
 
 MODES = ("noncooperative", "cooperative")
@@ -488,28 +490,67 @@ def suggestions(d: AvoidanceDesign, cert: Certificate) -> list[str]:
     return out
 
 
-def scenario_designs(scenario) -> list[tuple[str, AvoidanceDesign]]:
-    """One design per shielding vehicle of a :class:`~unicycle_env.scenarios.Scenario`.
+def _moving_speed(scenario, i: int) -> float:
+    spec = scenario.agents[i]
+    if spec.other_speed > 0:
+        return spec.other_speed
+    speeds = [float(a.params.v_max) for j, a in enumerate(scenario.agents) if j != i]
+    speeds += [m.speed_bound for m in getattr(scenario, "movers", ())]
+    return max(speeds, default=0.0)
 
-    A vehicle among other vehicles is designed against the fastest of them (its spec's
-    ``other_speed`` and the largest L_j); a vehicle alone among static obstacles uses
-    η_j^c = 0. θ and ε are the spec's when given, otherwise found by :func:`auto_design`.
+
+def agent_designs(scenario) -> list[dict[str, AvoidanceDesign]]:
+    """For every vehicle of a scenario, its designs by kind of the other agent.
+
+    ``"static"`` (η_j^c = 0) against obstacles, ``"moving"`` against the other vehicles and the
+    scripted movers. The moving design uses the spec's ``other_speed``, or else the largest of
+    the other vehicles' Lemma 2.1 bounds F/k and the movers' speed bounds (conservative: a
+    vehicle under the bounded law moves at most η <= F/k). Non-shielding vehicles get designs
+    too, for their avoidance radius r in the metrics. θ and ε are the spec's when given, else
+    found by :func:`auto_design` (which raises ``ValueError`` when no law can be built).
     """
     out = []
     agents = scenario.agents
-    for i in scenario.shielding:
-        spec = agents[i]
+    for i, spec in enumerate(agents):
         others = [a for j, a in enumerate(agents) if j != i]
-        other_speed = spec.other_speed if others else 0.0
+        movers = tuple(getattr(scenario, "movers", ()))
         other_L = max((float(a.params.L) for a in others), default=0.0)
-        kwargs = dict(R=spec.R, r_star=spec.antitarget, sensing=spec.sensing,
-                      other_speed=other_speed, other_L=other_L, r=spec.r, mode=spec.mode)
-        if spec.theta is not None and spec.eps is not None:
-            d = design(spec.params, theta=spec.theta, eps=spec.eps, **kwargs)
-        else:
-            d = auto_design(spec.params, **kwargs)
-        against = "static obstacles" if not others else (
-            "vehicle 2" if len(agents) == 2 and i == 0 else
-            "vehicle 1" if len(agents) == 2 else "the other vehicles")
-        out.append((f"{scenario.name}: vehicle {i + 1} against {against}", d))
+        base = dict(R=spec.R, r_star=spec.antitarget, sensing=spec.sensing, r=spec.r)
+        kinds = {}
+        if scenario.obstacles or not (others or movers):
+            kinds["static"] = dict(other_speed=0.0, other_L=0.0, mode="noncooperative")
+        if others or movers:
+            kinds["moving"] = dict(other_speed=_moving_speed(scenario, i), other_L=other_L,
+                                   mode=spec.mode if not movers else "noncooperative")
+        designs = {}
+        for kind, kw in kinds.items():
+            if kw["mode"] == "cooperative" and kw["other_L"] == 0.0:
+                kw["other_L"] = float(spec.params.L)
+            if spec.theta is not None and spec.eps is not None:
+                designs[kind] = design(spec.params, theta=spec.theta, eps=spec.eps, **base, **kw)
+            else:
+                designs[kind] = auto_design(spec.params, **base, **kw)
+        out.append(designs)
+    return out
+
+
+def scenario_designs(scenario) -> list[tuple[str, AvoidanceDesign]]:
+    """One labelled design per shielding vehicle and kind of other agent of a scenario.
+
+    A vehicle among other vehicles is designed against the fastest of them; a vehicle alone
+    among static obstacles uses η_j^c = 0 (see :func:`agent_designs`).
+    """
+    out = []
+    n = len(scenario.agents)
+    for i, designs in enumerate(agent_designs(scenario)):
+        if not scenario.agents[i].shield:
+            continue
+        for kind, d in designs.items():
+            if kind == "static":
+                against = "static obstacles"
+            elif n == 2 and not getattr(scenario, "movers", ()):
+                against = f"vehicle {2 - i}"
+            else:
+                against = "the moving agents"
+            out.append((f"{scenario.name}: vehicle {i + 1} against {against}", d))
     return out

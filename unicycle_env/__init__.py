@@ -5,8 +5,30 @@ Avoidance for Nonholonomic Vehicles with Acceleration Constraints and Limited Se
 The physics lives once, in :mod:`unicycle_env.dynamics`.
 """
 
+import gymnasium as _gym
+
 from .params import PRESETS, VehicleParams, preset
 from .sensing import SensingModel
 
 __version__ = "0.1.0"
-__all__ = ["PRESETS", "VehicleParams", "preset", "SensingModel", "__version__"]
+__all__ = ["PRESETS", "VehicleParams", "preset", "SensingModel", "multi_v0", "__version__"]
+
+ENV_IDS = ("unicycle_env/Tracking-v0",)
+"""Registered Gymnasium ids."""
+
+if "unicycle_env/Tracking-v0" not in _gym.registry:
+    # 9000 steps = the 180 s of Example 1 at the default 50 Hz control rate.
+    _gym.register(id="unicycle_env/Tracking-v0",
+                  entry_point="unicycle_env.envs.single:TrackingEnv",
+                  max_episode_steps=9000)
+
+
+
+def __getattr__(name: str):
+    # ``unicycle_env.multi_v0`` is imported on first use: the envs import ``safety``, which
+    # imports ``unicycle_env.params``, so an eager import here would be circular.
+    if name == "multi_v0":
+        import importlib
+
+        return importlib.import_module(".multi_v0", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

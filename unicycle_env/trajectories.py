@@ -18,10 +18,12 @@ import numpy as np
 
 __all__ = [
     "Trajectory",
+    "Lissajous",
     "Circle",
     "FigureEight",
     "SetPoint",
     "WaypointPath",
+    "lissajous",
     "Feasibility",
     "feasibility",
 ]
@@ -46,6 +48,68 @@ def _finite_positive(name: str, value) -> None:
     value = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(value)) or np.any(value <= 0):
         raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+
+
+def _lissajous_params(center, amp, freq, phase) -> dict[str, np.ndarray]:
+    arrays = [np.asarray(a, dtype=float) for a in (center, amp, freq, phase)]
+    shape = np.broadcast_shapes(*(a.shape for a in arrays))
+    c, a, f, p = (np.broadcast_to(x, shape) for x in arrays)
+    return {"center": c, "amp": a, "freq": f, "phase": p}
+
+
+def lissajous(t, center, amp, freq, phase):
+    """The common form of circles, figure-eights and set-points, per axis ``a``:
+
+    ``z_a = c_a + A_a sin(w_a t + p_a)``, ``ż_a = A_a w_a cos(w_a t + p_a)``,
+    ``z̈_a = −A_a w_a² sin(w_a t + p_a)``.
+
+    Args:
+        t: times [s], shape ``S``; center [m], amp [m], freq [rad/s], phase [rad]: ``(..., 2)``
+            broadcasting against ``S + (1,)``.
+
+    Returns:
+        ``(z_d, zd_d, zdd_d)`` of shape ``broadcast(S + (1,), params)``.
+    """
+    t = np.asarray(t, dtype=float)[..., None]
+    arg = freq * t + phase
+    s, c = np.sin(arg), np.cos(arg)
+    z = center + amp * s
+    return z, amp * freq * c, -amp * freq**2 * s
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Lissajous:
+    """General per-axis sinusoid ``z_a = c_a + A_a sin(w_a t + p_a)`` (see :func:`lissajous`).
+
+    Attributes:
+        center: c [m]; amp: A [m]; freq: w [rad/s] (>= 0); phase: p [rad]; each ``(..., 2)``.
+    """
+
+    center: tuple[float, float] = (0.0, 0.0)
+    amp: tuple[float, float] = (1.0, 0.0)
+    freq: tuple[float, float] = (0.1, 0.0)
+    phase: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        for name in ("center", "amp", "freq", "phase"):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.shape[-1:] != (2,) or not np.all(np.isfinite(value)):
+                raise ValueError(f"Lissajous.{name} must be finite with a last axis of 2, "
+                                 f"got {getattr(self, name)!r}")
+        if np.any(np.asarray(self.freq) < 0):
+            raise ValueError(f"Lissajous.freq must be >= 0 [rad/s], got {self.freq!r}")
+
+    @property
+    def horizon(self) -> float:
+        f = np.asarray(self.freq, dtype=float)
+        f = f[f > 0]
+        return float(2 * np.pi / f.min()) if f.size else 0.0
+
+    def lissajous(self) -> dict[str, np.ndarray]:
+        return _lissajous_params(self.center, self.amp, self.freq, self.phase)
+
+    def __call__(self, t):
+        return lissajous(t, **self.lissajous())
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -75,16 +139,14 @@ class Circle:
     def horizon(self) -> float:
         return float(np.max(2.0 * np.pi / np.abs(self.omega)))
 
+    def lissajous(self) -> dict[str, np.ndarray]:
+        """Parameters of :func:`lissajous` that trace this circle."""
+        w, rc, ph = (np.asarray(a, dtype=float) for a in (self.omega, self.radius, self.phase))
+        return _lissajous_params(self.center, _vec(rc, rc), _vec(w, w),
+                                 _vec(ph + np.pi / 2, ph))
+
     def __call__(self, t):
-        t = np.asarray(t, dtype=float)
-        a = np.asarray(self.omega) * t + np.asarray(self.phase)
-        w, rc = np.asarray(self.omega), np.asarray(self.radius)
-        c, s = np.cos(a), np.sin(a)
-        center = np.asarray(self.center, dtype=float)
-        z = center + _vec(rc * c, rc * s)
-        zd = _vec(-rc * w * s, rc * w * c)
-        zdd = _vec(-rc * w**2 * c, -rc * w**2 * s)
-        return z, zd, zdd
+        return lissajous(t, **self.lissajous())
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -118,16 +180,14 @@ class FigureEight:
     def horizon(self) -> float:
         return float(np.max(2.0 * np.pi / np.asarray(self.omega)))
 
+    def lissajous(self) -> dict[str, np.ndarray]:
+        """Parameters of :func:`lissajous` that trace this figure-eight."""
+        w, ph = np.asarray(self.omega, dtype=float), np.asarray(self.phase, dtype=float)
+        return _lissajous_params(self.center, _vec(self.A, self.B), _vec(w, 2 * w),
+                                 _vec(ph, 2 * ph))
+
     def __call__(self, t):
-        t = np.asarray(t, dtype=float)
-        w = np.asarray(self.omega)
-        a = w * t + np.asarray(self.phase)
-        A, B = np.asarray(self.A), np.asarray(self.B)
-        center = np.asarray(self.center, dtype=float)
-        z = center + _vec(A * np.sin(a), B * np.sin(2 * a))
-        zd = _vec(A * w * np.cos(a), 2 * B * w * np.cos(2 * a))
-        zdd = _vec(-A * w**2 * np.sin(a), -4 * B * w**2 * np.sin(2 * a))
-        return z, zd, zdd
+        return lissajous(t, **self.lissajous())
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -148,12 +208,14 @@ class SetPoint:
     def horizon(self) -> float:
         return 0.0
 
-    def __call__(self, t):
-        t = np.asarray(t, dtype=float)
+    def lissajous(self) -> dict[str, np.ndarray]:
+        """Parameters of :func:`lissajous` for a constant point (zero amplitudes)."""
         p = np.asarray(self.point, dtype=float)
-        z = np.broadcast_to(p, np.broadcast_shapes(t.shape + (1,), p.shape)).copy()
-        zero = np.zeros_like(z)
-        return z, zero, zero.copy()
+        zero = np.zeros_like(p)
+        return _lissajous_params(p, zero, zero, zero)
+
+    def __call__(self, t):
+        return lissajous(t, **self.lissajous())
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -14,7 +14,7 @@ from ..params import VehicleParams
 from ..sensing import SensingModel
 from ..trajectories import Trajectory
 
-__all__ = ["AgentSpec", "Obstacle", "Scenario"]
+__all__ = ["AgentSpec", "Obstacle", "Mover", "Scenario", "reference_bounds"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,16 +76,76 @@ class Obstacle:
 
 
 @dataclasses.dataclass(frozen=True)
+class Mover:
+    """A scripted, non-cooperative moving disc: its centre follows ``path`` [m], it senses
+    nothing and avoids nothing.
+
+    Attributes:
+        path: trajectory of the centre (a circle, figure-eight or set-point).
+        diameter: body diameter [m].
+    """
+
+    path: Trajectory
+    diameter: float = 0.33
+
+    @property
+    def speed_bound(self) -> float:
+        """Bound on the centre's speed [m/s] (exact for the Lissajous forms)."""
+        return reference_bounds(self.path)[0]
+
+
+def reference_bounds(ref: Trajectory) -> tuple[float, float, float]:
+    """``(max ‖ż‖, max |ż_a|, max |z̈_a|)`` of a reference: speed [m/s], per-axis velocity
+    [m/s] and acceleration [m/s^2] bounds, exact for circles, figure-eights and set-points,
+    from a dense sample plus 5 % for other paths."""
+    if hasattr(ref, "lissajous"):
+        p = ref.lissajous()
+        vel = np.abs(p["amp"] * p["freq"])
+        acc = np.abs(p["amp"] * p["freq"] ** 2)
+        return float(np.linalg.norm(vel)), float(vel.max()), float(acc.max())
+    t = np.linspace(0.0, max(ref.horizon, 1e-9), 20001)
+    _, zd, zdd = ref(t)
+    return (1.05 * float(np.linalg.norm(zd, axis=-1).max()), 1.05 * float(np.abs(zd).max()),
+            1.05 * float(np.abs(zdd).max()))
+
+
+@dataclasses.dataclass(frozen=True)
 class Scenario:
-    """A world: vehicles, static obstacles, and a duration [s]."""
+    """A world: vehicles, static obstacles, scripted movers, a duration [s] and an arena.
+
+    Attributes:
+        name: identifier.
+        agents: the vehicles.
+        obstacles: static discs. movers: scripted non-cooperative discs.
+        duration: episode length [s] (the time limit of the envs).
+        arena: half-width W [m] of the square ``[-W, W]²``; a front point leaving it ends the
+            episode.
+        description: one line.
+
+    :meth:`sample` returns the episode to play; a fixed scenario returns itself, generators
+    (see :mod:`unicycle_env.scenarios.generators`) draw a new one from the rng.
+    """
 
     name: str
     agents: tuple[AgentSpec, ...]
     obstacles: tuple[Obstacle, ...] = ()
     duration: float = 60.0
     description: str = ""
+    movers: tuple[Mover, ...] = ()
+    arena: float = 5.0
 
     @property
     def shielding(self) -> list[int]:
         """Indices of the vehicles that run the avoidance law."""
         return [i for i, a in enumerate(self.agents) if a.shield]
+
+    def sample(self, rng: np.random.Generator) -> Scenario:
+        """The episode to play: a fixed scenario is its own sample."""
+        return self
+
+    def bounds(self) -> dict[str, float]:
+        """Bounds the observation space is built from (see the env docstrings)."""
+        refs = [reference_bounds(a.reference) for a in self.agents]
+        return {"arena": self.arena,
+                "ref_velocity": max(b[1] for b in refs),
+                "ref_acceleration": max(b[2] for b in refs)}

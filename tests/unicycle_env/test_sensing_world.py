@@ -1,0 +1,89 @@
+"""Sensing in the world: errors within the reported Δ, nothing beyond R, the delay realised."""
+
+import numpy as np
+import pytest
+
+from unicycle_env.params import PRESETS
+from unicycle_env.scenarios import AgentSpec, Mover, Obstacle, Scenario, make_scenario
+from unicycle_env.sensing import SensingModel
+from unicycle_env.trajectories import Circle, Lissajous
+from unicycle_env.world import World
+
+P = PRESETS["irobot-create"]
+
+
+def _scenario(sensing):
+    specs = []
+    for i, (x, y, ph) in enumerate([(-1.0, 0.0, 0.0), (1.0, 0.1, np.pi), (0.0, 1.2, -1.5)]):
+        specs.append(AgentSpec(params=P, reference=Circle(0.8 + 0.2 * i, 0.05 * (i + 1)),
+                               initial_state=(x, y, ph, 0.0, 0.0), G=0.7, R=0.9,
+                               sensing=sensing, shield=True, mode="cooperative"))
+    mover = Mover(Lissajous(center=(0.0, -0.5), amp=(1.5, 0.0), freq=(0.1, 0.0)), 0.3)
+    return Scenario("sensing-test", tuple(specs), (Obstacle((0.5, -1.0)),), movers=(mover,),
+                    arena=4.0)
+
+
+@pytest.mark.parametrize("sensing", [
+    SensingModel(delay=0.3, noise_radius=0.05, quantization=0.02),
+    SensingModel(delay=0.13, noise_std=0.02, noise_clip=2.0, dropout_prob=0.3,
+                 max_dropout_time=0.1),
+    SensingModel(delay=1.0),
+])
+def test_errors_within_bound_and_nothing_beyond_R(sensing):
+    w = World(_scenario(sensing), 3)
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    speed_max = np.zeros(w.E)
+    worst_ratio, n_sensed = 0.0, 0
+    prev = w.entity_positions()
+    for _ in range(600):
+        a = rng.uniform(-1, 1, (3, w.N, 2))
+        w.step(a, rng)
+        pos = w.entity_positions()
+        speed_max = np.maximum(speed_max, (np.linalg.norm(pos - prev, axis=-1) / w.dt).max(0))
+        prev = pos
+        err = np.linalg.norm(w.est - pos[:, None], axis=-1)  # (B, N, E)
+        bound = w.error_bounds(speed_max * 1.001 + 1e-9)
+        held = w.has_est & w.not_self[None]
+        assert np.all(err[held] <= np.broadcast_to(bound, err.shape)[held] + 1e-12)
+        worst_ratio = max(worst_ratio, float((err[held] / np.broadcast_to(bound, err.shape)[held])
+                                             .max()))
+        dist = np.linalg.norm(w.true_offsets(), axis=-1)
+        assert np.all(dist[w.sensed] <= 0.9)
+        assert not np.any(w.sensed[:, np.arange(w.N), np.arange(w.N)])
+        n_sensed += int(w.sensed.sum())
+    assert n_sensed > 0 and worst_ratio > 0.3  # the check was exercised
+
+
+def test_delay_is_realised_by_interpolation():
+    sensing = SensingModel(delay=0.5)
+    w = World(_scenario(sensing), 1)
+    rng = np.random.default_rng(1)
+    w.reset(rng)
+    for _ in range(100):
+        w.step(np.zeros((1, w.N, 2)), rng)
+    mover = w.N + w.M
+    t = w.t[0]
+    from unicycle_env.trajectories import lissajous
+
+    true_then = lissajous(np.array(t - 0.5), **{k: v[0] for k, v in w.mover.items()})[0][0]
+    np.testing.assert_allclose(w.est[0, 0, mover], true_then, atol=1e-4)  # chord vs arc only
+
+
+def test_shield_uses_estimates_not_truth():
+    """Offsetting every estimate moves the shield's reaction with it."""
+    sc = make_scenario("paper-example1")
+    w = World(sc, 1, shield=[True])
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    w.state[0, 0] = [1.2, 0.0, np.pi / 2, 0.0, 0.0]  # 0.5 m from obstacle 2's centre
+    w._sense(rng, np.arange(1))
+    u0 = np.zeros((1, 1, 2))
+    u_a, active_a, _ = w.shield_inputs(u0, np.ones((1, 1), bool))
+    w.est[0, 0, 2] += np.array([0.0, 0.3])
+    u_b, active_b, _ = w.shield_inputs(u0, np.ones((1, 1), bool))
+    assert active_a.all() and active_b.all()
+    assert not np.allclose(u_a, u_b)
+    # The reaction points away from the (shifted) estimate.
+    rel = w.front_points()[0, 0] - w.est[0, 0, 2]
+    assert np.dot(u_b[0, 0], rel) > 0

@@ -1,0 +1,1 @@
+"""Gymnasium and PettingZoo environments over :class:`unicycle_env.world.World`."""

@@ -1,0 +1,193 @@
+"""PettingZoo multi-agent env: N torque-limited unicycles, each with its own sensing and shield."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+
+from ..actions import ACTION_TYPES, check_action
+from ..observations import ObservationLayout
+from ..scenarios import make_scenario
+from ..world import RewardWeights, World
+from .common import step_info, terminal_flags
+
+__all__ = ["MultiTrackingEnv", "parallel_env", "raw_env", "env"]
+
+
+class MultiTrackingEnv(ParallelEnv):
+    """N vehicles ``robot_0 … robot_{N-1}`` tracking their references among each other.
+
+    Every agent has the observation, action, reward and info of
+    :class:`unicycle_env.envs.single.TrackingEnv` (see its tables), computed from its own
+    sensing. ``state()`` is the global state for centralised critics: all vehicles' states
+    ``[x, y, φ, v, ω]`` [m, m, rad, m/s, rad/s], their tracking errors [m], the obstacle and mover
+    centres [m] and the time [s].
+
+    Episode end: when any body touches another, a front point leaves the arena, or a vehicle
+    over-speeds, every agent terminates (the world ends); at ``max_steps`` (default: the
+    scenario's duration / control_dt) every agent is truncated.
+
+    Arguments: ``scenario`` (name or object) with its options as keywords (for example
+    ``parallel_env(scenario="crossing", n_agents=4, shield=True)``), ``shield`` (True, False,
+    or a set of agent names — the non-cooperative case), ``action_type``, ``n_neighbours``,
+    ``control_dt`` [s], ``substeps``, ``rule``, ``reward_weights``, ``max_steps``,
+    ``render_mode``. Unknown or invalid options raise ``ValueError``.
+    """
+
+    metadata = {"name": "unicycle_multi_v0", "render_modes": ["human", "rgb_array"],
+                "render_fps": 50, "is_parallelizable": True}
+
+    def __init__(self, scenario="crossing", *, shield=True, action_type: str = "acceleration",
+                 n_neighbours: int = 4, control_dt: float = 0.02, substeps: int = 4,
+                 rule: str = "most_urgent", reward_weights: RewardWeights | None = None,
+                 max_steps: int | None = None, render_mode: str | None = None,
+                 **scenario_options: Any):
+        if action_type not in ACTION_TYPES:
+            raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
+                             f"None, got {render_mode!r}")
+        self.scenario = make_scenario(scenario, **scenario_options)
+        n = len(self.scenario.sample(np.random.default_rng(0)).agents)
+        self.possible_agents = [f"robot_{i}" for i in range(n)]
+        switches = self._shield_switches(shield, n)
+        self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
+                           shield=switches, rule=rule, reward_weights=reward_weights)
+        self.action_type = action_type
+        self._torque = np.full(n, action_type == "wheel_torque")
+        self.layout = ObservationLayout(self.world, n_neighbours)
+        self.observation_spaces = {
+            a: gym.spaces.Box(self.layout.low[i], self.layout.high[i], dtype=np.float32)
+            for i, a in enumerate(self.possible_agents)}
+        self.action_spaces = {a: gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+                              for a in self.possible_agents}
+        W = self.world.bounds["arena"]
+        big = 1e3
+        self.state_space = gym.spaces.Box(-big - 4 * W, big + 4 * W,
+                                          (7 * n + 2 * (self.world.M + self.world.P) + 1,),
+                                          dtype=np.float32)
+        if max_steps is None:
+            max_steps = int(round(self.world.template.duration / self.world.dt))
+        if int(max_steps) != max_steps or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        self.max_steps = int(max_steps)
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / control_dt))}
+        self._renderer = None
+        self._steps = 0
+        self.agents: list[str] = []
+        self._rng = np.random.default_rng()
+
+    def _shield_switches(self, shield, n: int) -> np.ndarray:
+        if isinstance(shield, (bool, np.bool_)):
+            return np.full(n, bool(shield))
+        try:
+            names = set(shield)
+        except TypeError:
+            raise ValueError(f"shield must be True, False or a set of agent names, "
+                             f"got {shield!r}") from None
+        unknown = names - set(self.possible_agents)
+        if unknown:
+            raise ValueError(f"shield names {sorted(unknown)} are not agents; allowed: "
+                             f"{', '.join(self.possible_agents)}")
+        return np.array([a in names for a in self.possible_agents])
+
+    def observation_space(self, agent):
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent):
+        return self.action_spaces[agent]
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None or not hasattr(self, "_seeded"):
+            self._rng = np.random.default_rng(seed)
+            self._seeded = True
+        self.world.reset(self._rng)
+        self.agents = list(self.possible_agents)
+        self._steps = 0
+        if self._renderer is not None:
+            self._renderer.reset()
+        obs = self.layout.build()[0]
+        return ({a: obs[i] for i, a in enumerate(self.agents)},
+                {a: {"time": 0.0} for a in self.agents})
+
+    def _actions(self, actions: dict) -> np.ndarray:
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict of agent name -> action, got "
+                             f"{type(actions).__name__}")
+        missing = [a for a in self.agents if a not in actions]
+        extra = [a for a in actions if a not in self.agents]
+        if missing or extra:
+            raise ValueError(f"actions must have exactly the live agents {self.agents}; "
+                             f"missing {missing}, unknown or dead {extra}")
+        arr = np.zeros((1, self.world.N, 2))
+        for i, a in enumerate(self.possible_agents):
+            arr[0, i] = check_action(actions[a], (2,), name=f"actions[{a!r}]")
+        return arr
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise ValueError("step() called on a finished episode; call reset() first")
+        w = self.world
+        out = w.step(self._actions(actions), self._rng, torque=self._torque)
+        self._steps += 1
+        terms = w.rewards(out)
+        obs = self.layout.build()[0]
+        done = bool(terminal_flags(out)[0].any())
+        trunc = self._steps >= self.max_steps
+        names = self.agents
+        observations = {a: obs[i] for i, a in enumerate(names)}
+        rewards = {a: float(sum(v[0, i] for v in terms.values())) for i, a in enumerate(names)}
+        terminations = {a: done for a in names}
+        truncations = {a: trunc and not done for a in names}
+        infos = {a: step_info(w, out, terms, 0, i) for i, a in enumerate(names)}
+        if done or trunc:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        elif self._renderer is not None:
+            self._renderer.record()
+        return observations, rewards, terminations, truncations, infos
+
+    def state(self) -> np.ndarray:
+        w = self.world
+        err = w.front_points()[0] - w.references()[0][0]
+        pos = w.entity_positions()[0, w.N:]
+        return np.concatenate([w.state[0].ravel(), err.ravel(), pos.ravel(),
+                               [w.t[0]]]).astype(np.float32)
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode=...")
+            return None
+        if self._renderer is None:
+            from ..render import Renderer
+
+            self._renderer = Renderer(self.world, mode=self.render_mode)
+        return self._renderer.render()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def parallel_env(**kwargs) -> MultiTrackingEnv:
+    """The parallel env (see :class:`MultiTrackingEnv` for the arguments)."""
+    return MultiTrackingEnv(**kwargs)
+
+
+def raw_env(**kwargs):
+    """The AEC form without the order-enforcing wrapper."""
+    return parallel_to_aec_wrapper(MultiTrackingEnv(**kwargs))
+
+
+def env(**kwargs):
+    """The AEC form, order-enforced (agents act in turn, the world steps when all have acted)."""
+    from pettingzoo.utils.conversions import parallel_to_aec
+
+    return parallel_to_aec(MultiTrackingEnv(**kwargs))

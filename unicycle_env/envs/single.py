@@ -1,0 +1,173 @@
+"""Gymnasium single-agent env: one torque-limited unicycle tracking a reference."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from ..actions import ACTION_TYPES, check_action, disc_to_square
+from ..observations import ObservationLayout
+from ..scenarios import make_scenario
+from ..world import RewardWeights, World
+from .common import step_info, terminal_flags
+
+__all__ = ["TrackingEnv"]
+
+
+class TrackingEnv(gym.Env):
+    """Trajectory tracking with a torque-limited unicycle (the paper's vehicle (1)).
+
+    ## Description
+    The ego vehicle (vehicle 0 of the scenario) must drive its front point z (4) along a
+    reference z^d(t) while staying clear of static obstacles, scripted movers and the scenario's
+    other vehicles, which follow their references with the analytic law (10) and their own
+    avoidance settings. It senses others only within its detection radius R, with the delays,
+    noise, quantisation and dropouts of its sensing model. With ``shield=True`` the bounded
+    avoidance law (16)–(18) of ``safety/`` sits between the action and the wheels, fed only by
+    the ego's estimates.
+
+    ## Action Space
+    ``Box(-1, 1, (2,), float32)``; out-of-range values are clipped to the box (NaN, inf or a
+    wrong shape raise ``ValueError``).
+
+    | action_type | meaning | unit |
+    |---|---|---|
+    | ``"acceleration"`` (default) | u = mu_bar·a‖a‖_∞/‖a‖₂, the input u of (6) | m/s^2 |
+    | ``"wheel_torque"`` | [τ_L, τ_R] = a·M | N m |
+
+    The acceleration map sends the square [−1, 1]² radially onto the disc ‖u‖ <= mu_bar.
+
+    ## Observation Space
+    ``Box(low, high, (16 + 4K,), float32)`` with finite bounds, K = ``n_neighbours``:
+
+    | index | name | unit |
+    |---|---|---|
+    | 0-1 | tracking error z − z^d | m |
+    | 2-3 | reference velocity ż^d | m/s |
+    | 4-5 | reference acceleration z̈^d | m/s^2 |
+    | 6-7 | front-point velocity ż | m/s |
+    | 8-9 | cos φ, sin φ | - |
+    | 10 | linear speed v | m/s |
+    | 11 | angular speed ω | rad/s |
+    | 12 | k | 1/s |
+    | 13 | mu_bar | m/s^2 |
+    | 14 | G | m/s^2 |
+    | 15 | kappa | 1/s^2 |
+    | 16+4j, 17+4j | j-th nearest sensed estimate minus z | m |
+    | 18+4j | present flag | - |
+    | 19+4j | moving flag | - |
+
+    ## Rewards
+    ``r = −w_tracking ‖z − z^d‖ − w_effort (‖u‖/mu_bar)² − w_safety·cost − w_contact·contact``,
+    each term in ``info["reward_terms"]`` (weights: :class:`~unicycle_env.world.RewardWeights`).
+
+    ## Starting State
+    The scenario's: fixed for the paper scenarios, drawn from the env's RNG for generators.
+
+    ## Episode End
+    - Termination: the ego's body touches another body; its front point leaves the arena; it
+      exceeds twice the speed bounds of Lemma 2.1 (possible only with raw torques unshielded).
+    - Truncation: the time limit set at registration (``max_episode_steps``); the env itself
+      never truncates.
+
+    ## Info
+    ``reward_terms``, ``cost`` (1 while any true distance ‖z − z_j^c‖ < r), ``min_distance``
+    [m], ``tracking_error`` [m], ``wheel_torques`` [N m], ``saturated``, ``contact``,
+    ``shield`` (``active``, ``u_nominal``, ``u``, ``intervention``), ``time`` [s].
+
+    ## Arguments
+    ``scenario`` (name or object, default ``"paper-example1"``; generator options as extra
+    keywords), ``shield`` (bool), ``action_type``, ``n_neighbours`` (K, default 4),
+    ``control_dt`` [s] (0.02), ``substeps`` (4), ``rule`` (several-neighbour composition),
+    ``reward_weights``, ``render_mode``.
+
+    ## Version History
+    - v0: initial version.
+
+    ## Example
+    >>> import gymnasium as gym, unicycle_env
+    >>> env = gym.make("unicycle_env/Tracking-v0", scenario="paper-example1", shield=True)
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape
+    (32,)
+    >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    >>> sorted(info["reward_terms"])
+    ['contact', 'effort', 'safety', 'tracking']
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 25}
+
+    def __init__(self, scenario="paper-example1", *, shield: bool = False,
+                 action_type: str = "acceleration", n_neighbours: int = 4,
+                 control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
+                 reward_weights: RewardWeights | None = None, render_mode: str | None = None,
+                 **scenario_options: Any):
+        if action_type not in ACTION_TYPES:
+            raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
+                             f"None, got {render_mode!r}")
+        if not isinstance(shield, (bool, np.bool_)):
+            raise ValueError(f"shield must be True or False, got {shield!r}")
+        self.scenario = make_scenario(scenario, **scenario_options)
+        probe = World(self.scenario, 1, control_dt=control_dt, substeps=substeps, rule=rule,
+                      reward_weights=reward_weights)
+        switches = probe.shield.copy()
+        switches[0] = bool(shield)
+        self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
+                           shield=switches, rule=rule, reward_weights=reward_weights)
+        self.action_type = action_type
+        self.shield = bool(shield)
+        self.layout = ObservationLayout(self.world, n_neighbours)
+        self.observation_space = gym.spaces.Box(self.layout.low[0], self.layout.high[0],
+                                                dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / control_dt))}
+        self._renderer = None
+        self._action = np.zeros((1, self.world.N, 2))
+        # Only the ego acts in torques; the other vehicles run law (10) in u.
+        self._torque = np.zeros(self.world.N, dtype=bool)
+        self._torque[0] = action_type == "wheel_torque"
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.world.reset(self.np_random)
+        if self._renderer is not None:
+            self._renderer.reset()
+        obs = self.layout.build()[0, 0]
+        return obs, {"time": 0.0}
+
+    def step(self, action):
+        a = check_action(action, (2,))
+        w = self.world
+        self._action[:] = np.clip(disc_to_square(w.tracking_inputs() / w.mu_bar[:, None]),
+                                  -1.0, 1.0)
+        self._action[0, 0] = a
+        out = w.step(self._action, self.np_random, torque=self._torque)
+        terms = w.rewards(out)
+        reward = float(sum(v[0, 0] for v in terms.values()))
+        terminated = bool(terminal_flags(out)[0, 0])
+        info = step_info(w, out, terms, 0, 0)
+        if self.render_mode == "human":
+            self.render()
+        elif self._renderer is not None:
+            self._renderer.record()
+        return self.layout.build()[0, 0], reward, terminated, False, info
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode=...")
+            return None
+        if self._renderer is None:
+            from ..render import Renderer
+
+            self._renderer = Renderer(self.world, mode=self.render_mode)
+        return self._renderer.render()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -1,0 +1,123 @@
+"""The per-vehicle observation, shared by the single-agent, multi-agent and vector envs.
+
+One row per vehicle, float32, world frame, SI units:
+
+=========================  ==========  =========================================================
+index                      unit        content
+=========================  ==========  =========================================================
+0-1   ``err_x, err_y``     m           tracking error z − z^d of the front point
+2-3   ``ref_vx, ref_vy``   m/s         reference velocity ż^d
+4-5   ``ref_ax, ref_ay``   m/s^2       reference acceleration z̈^d
+6-7   ``vel_x, vel_y``     m/s         front-point velocity ż
+8-9   ``cos_phi, sin_phi`` -           heading
+10    ``v``                m/s         linear speed
+11    ``omega``            rad/s       angular speed
+12    ``k``                1/s         damping gain of the vehicle (constant)
+13    ``mu_bar``           m/s^2       input bound (constant)
+14    ``G``                m/s^2       tracking bound of the scenario's law (10) (constant)
+15    ``kappa``            1/s^2       gain of (23) (constant)
+16+4j ``nb_dx, nb_dy``     m           j-th nearest sensed estimate minus the front point, ẑ_e − z
+18+4j ``nb_present``       -           1 if the j-th slot holds a sensed entity, else 0 (slot 0s)
+19+4j ``nb_moving``        -           1 for a vehicle or mover, 0 for a static obstacle
+=========================  ==========  =========================================================
+
+Entries 0–15 let the analytic tracking agent act from the observation alone. Neighbours are the
+K nearest entities the vehicle *senses* (within R, with its sensing errors), ordered by
+estimated distance. Bounds are finite: positions by the arena (an episode ends when a front
+point leaves it), speeds by the over-speed termination (twice the bounds of Lemma 2.1, plus one
+control period of the largest acceleration).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .world import MOVING, SPEED_LIMIT_FACTOR, World
+
+__all__ = ["ObservationLayout", "BASE_FIELDS", "NEIGHBOUR_FIELDS"]
+
+BASE_FIELDS = ("err_x", "err_y", "ref_vx", "ref_vy", "ref_ax", "ref_ay", "vel_x", "vel_y",
+               "cos_phi", "sin_phi", "v", "omega", "k", "mu_bar", "G", "kappa")
+NEIGHBOUR_FIELDS = ("nb_dx", "nb_dy", "nb_present", "nb_moving")
+UNITS = {"err": "m", "ref_v": "m/s", "ref_a": "m/s^2", "vel": "m/s", "cos": "-", "sin": "-",
+         "v": "m/s", "omega": "rad/s", "k": "1/s", "mu_bar": "m/s^2", "G": "m/s^2",
+         "kappa": "1/s^2", "nb_d": "m", "nb_p": "-", "nb_m": "-"}
+
+
+@dataclasses.dataclass
+class ObservationLayout:
+    """Builds observations ``(B, N, D)`` of a :class:`World` and their per-vehicle bounds."""
+
+    world: World
+    n_neighbours: int = 4
+
+    def __post_init__(self) -> None:
+        if int(self.n_neighbours) != self.n_neighbours or self.n_neighbours < 0:
+            raise ValueError(f"n_neighbours must be an integer >= 0, got {self.n_neighbours!r}")
+        w = self.world
+        p = w.params
+        b = w.bounds
+        pos = 2.0 * b["arena"] + 1.0 + float(np.max(w.noise_radius + w.noise_clip * w.noise_std
+                                                    + w.quant))
+        dv = 2.0 * p.M / (p.rho * p.m) * w.dt
+        dw = 2.0 * p.l * p.M / (p.rho * p.J) * w.dt
+        v_b = SPEED_LIMIT_FACTOR * p.v_max + dv
+        w_b = SPEED_LIMIT_FACTOR * p.omega_max + dw
+        const_b = 10.0 * np.maximum.reduce([p.k, p.mu_bar, w.G, w.kappa]) + 1.0
+        N = w.N
+        ones = np.ones(N)
+        high = [pos * ones, pos * ones,
+                (1.01 * b["ref_velocity"] + 1e-3) * ones, (1.01 * b["ref_velocity"] + 1e-3) * ones,
+                (1.01 * b["ref_acceleration"] + 1e-3) * ones,
+                (1.01 * b["ref_acceleration"] + 1e-3) * ones,
+                v_b + p.L * w_b, v_b + p.L * w_b, ones, ones, v_b, w_b,
+                const_b, const_b, const_b, const_b]
+        low = [-h for h in high[:12]] + [0.0 * ones] * 4
+        for _ in range(self.n_neighbours):
+            high += [pos * ones, pos * ones, ones, ones]
+            low += [-pos * ones, -pos * ones, 0.0 * ones, 0.0 * ones]
+        self.high = np.stack(high, axis=-1).astype(np.float32)
+        self.low = np.stack(low, axis=-1).astype(np.float32)
+        self.names = list(BASE_FIELDS) + [f"{f}_{j}" for j in range(self.n_neighbours)
+                                          for f in NEIGHBOUR_FIELDS]
+
+    @property
+    def dim(self) -> int:
+        return len(self.names)
+
+    def build(self) -> np.ndarray:
+        """``(B, N, D)`` float32 observations of the current state."""
+        w = self.world
+        z = w.front_points()
+        z_d, zd_d, zdd_d = w.references()
+        x = w.state
+        B, N = w.B, w.N
+        const = np.broadcast_to(np.stack([w.k * np.ones(N), w.mu_bar * np.ones(N), w.G, w.kappa],
+                                         axis=-1), (B, N, 4))
+        parts = [z - z_d, zd_d, zdd_d, w.front_velocities(),
+                 np.cos(x[..., 2:3]), np.sin(x[..., 2:3]), x[..., 3:5], const]
+        K = self.n_neighbours
+        if K:
+            rel = w.est - z[:, :, None, :]
+            dist = np.where(w.sensed, np.linalg.norm(rel, axis=-1), np.inf)
+            order = np.argsort(dist, axis=-1, kind="stable")[..., :K]
+            sel_rel = np.take_along_axis(rel, order[..., None], axis=-2)
+            present = np.take_along_axis(w.sensed, order, axis=-1)
+            moving = (w.kind[order] == MOVING) & present
+            sel_rel = np.where(present[..., None], sel_rel, 0.0)
+            nb = np.concatenate([sel_rel, present[..., None], moving[..., None]], axis=-1)
+            if nb.shape[2] < K:
+                nb = np.concatenate([nb, np.zeros((B, N, K - nb.shape[2], 4))], axis=2)
+            parts.append(nb.reshape(B, N, 4 * K))
+        return np.concatenate(parts, axis=-1).astype(np.float32)
+
+    def table(self) -> list[tuple[str, str, float, float]]:
+        """``(name, unit, low, high)`` of vehicle 0's entries, for docs and tests."""
+        rows = []
+        for i, name in enumerate(self.names):
+            key = next((k for k in sorted(UNITS, key=len, reverse=True) if name.startswith(k)),
+                       name)
+            rows.append((name, UNITS.get(key, "-"), float(self.low[0, i]), float(self.high[0, i])))
+        return rows

@@ -1,0 +1,141 @@
+"""Frames drawn like the paper's figures (Figures 3, 6, 11, 13, 15).
+
+Vehicles are filled discs of their body diameter with an inner triangle whose vertex is the
+front point z_i; around z_i the detection (dashed), conflict (fine) and avoidance (bold)
+circles; the front point and the centroid leave fine trails; references are bold light lines;
+obstacles light red discs with a cross; movers orange discs; sensed estimates small crosses.
+matplotlib is imported only when a frame is drawn.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .world import MOVING, World
+
+__all__ = ["Renderer", "draw_world"]
+
+COLORS = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown",
+          "tab:pink", "tab:olive", "tab:cyan", "tab:gray"]
+
+
+def _design_radii(world: World, i: int) -> tuple[float, float, float]:
+    d = world.designs[i].get("moving") or world.designs[i].get("static")
+    return d.R, d.r_bar, d.r
+
+
+def draw_world(ax, world: World, b: int = 0, trails=None, show_estimates: bool = True) -> None:
+    """Draw world ``b`` of ``world`` on a matplotlib axes (see the module docstring)."""
+    from matplotlib.patches import Circle as Disc
+    from matplotlib.patches import Polygon
+
+    W = world.bounds["arena"]
+    ax.set_xlim(-W, W)
+    ax.set_ylim(-W, W)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.2)
+    ts = world.t[b] + np.linspace(0.0, 400.0, 2001)
+    from .trajectories import lissajous
+
+    ref_params = {k: v[b] for k, v in world.ref.items()}
+    z_ref = lissajous(ts[:, None], **ref_params)[0]  # (T, N, 2)
+    for i in range(world.N):
+        c = COLORS[i % len(COLORS)]
+        ax.plot(z_ref[:, i, 0], z_ref[:, i, 1], color=c, alpha=0.25, lw=4, zorder=1)
+        if not np.any(ref_params["amp"][i]):
+            ax.plot(*ref_params["center"][i], marker="o", mfc="none", color=c, ms=10)
+            ax.plot(*ref_params["center"][i], marker="x", color=c, ms=8)
+    for m in range(world.M):
+        cx, cy = world.obstacles[b, m]
+        d = world.diam[world.N + m]
+        ax.add_patch(Disc((cx, cy), d / 2, color="lightcoral", alpha=0.6, zorder=2))
+        ax.plot(cx, cy, marker="+", color="darkred", ms=10, zorder=3)
+    pos = world.entity_positions()[b]
+    for j in range(world.P):
+        e = world.N + world.M + j
+        ax.add_patch(Disc(tuple(pos[e]), world.diam[e] / 2, color="orange", alpha=0.6, zorder=2))
+        ax.plot(*pos[e], marker="+", color="saddlebrown", ms=10, zorder=3)
+    z = world.front_points()[b]
+    x = world.state[b]
+    for i in range(world.N):
+        c = COLORS[i % len(COLORS)]
+        if trails is not None and len(trails[i]) > 1:
+            tr = np.asarray(trails[i])
+            ax.plot(tr[:, 0], tr[:, 1], color=c, lw=0.8, zorder=4)
+            ax.plot(tr[:, 2], tr[:, 3], color="green", lw=0.6, alpha=0.7, zorder=4)
+        d = float(np.asarray(world.params.d)[i])
+        ax.add_patch(Disc(tuple(x[i, :2]), d / 2, color=c, alpha=0.45, zorder=5))
+        phi = x[i, 2]
+        side = np.array([-np.sin(phi), np.cos(phi)]) * d * 0.3
+        back = x[i, :2] - 0.3 * d * np.array([np.cos(phi), np.sin(phi)])
+        ax.add_patch(Polygon([z[i], back + side, back - side], closed=True, color=c,
+                             alpha=0.9, zorder=6))
+        R, r_bar, r = _design_radii(world, i)
+        ax.add_patch(Disc(tuple(z[i]), R, fill=False, ls="--", lw=0.8, color=c, zorder=7))
+        ax.add_patch(Disc(tuple(z[i]), r_bar, fill=False, lw=0.6, color=c, zorder=7))
+        ax.add_patch(Disc(tuple(z[i]), r, fill=False, lw=1.8, color=c, zorder=7))
+        if show_estimates:
+            est = world.est[b, i][world.sensed[b, i]]
+            kinds = world.kind[world.sensed[b, i]]
+            for e, kd in zip(est, kinds, strict=True):
+                ax.plot(*e, marker="x", ms=5, color=c if kd == MOVING else "darkred", zorder=8)
+    ax.set_title(f"t = {world.t[b]:.1f} s")
+
+
+class Renderer:
+    """Keeps trails and a figure for one world; ``render()`` returns an RGB frame or shows it."""
+
+    def __init__(self, world: World, mode: str = "rgb_array", b: int = 0, size=(6.0, 6.0),
+                 dpi: int = 80):
+        import matplotlib
+
+        if mode == "rgb_array":
+            from matplotlib.backends.backend_agg import FigureCanvasAgg
+            from matplotlib.figure import Figure
+
+            self.fig = Figure(figsize=size, dpi=dpi)
+            FigureCanvasAgg(self.fig)
+        else:
+            import matplotlib.pyplot as plt
+
+            # On a machine without a display (a non-interactive backend such as Agg) the
+            # frame is drawn but no window can open; nothing is raised or warned.
+            self.interactive = matplotlib.get_backend().lower() not in ("agg", "pdf", "svg",
+                                                                      "ps", "cairo")
+            if self.interactive:
+                plt.ion()
+            self.fig = plt.figure(figsize=size, dpi=dpi)
+        self.ax = self.fig.add_subplot(1, 1, 1)
+        self.world, self.mode, self.b = world, mode, b
+        self.reset()
+
+    def reset(self) -> None:
+        self.trails = [[] for _ in range(self.world.N)]
+        self.record()
+
+    def record(self) -> None:
+        z = self.world.front_points()[self.b]
+        c = self.world.state[self.b, :, :2]
+        for i in range(self.world.N):
+            self.trails[i].append((z[i, 0], z[i, 1], c[i, 0], c[i, 1]))
+
+    def render(self):
+        self.ax.clear()
+        draw_world(self.ax, self.world, self.b, self.trails)
+        self.fig.canvas.draw()
+        if self.mode == "rgb_array":
+            buf = np.asarray(self.fig.canvas.buffer_rgba())
+            return buf[..., :3].copy()
+        if self.interactive:
+            import matplotlib.pyplot as plt
+
+            plt.pause(1e-3)
+        return None
+
+    def close(self) -> None:
+        if self.mode == "human":
+            import matplotlib.pyplot as plt
+
+            plt.close(self.fig)

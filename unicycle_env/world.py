@@ -1,0 +1,405 @@
+"""The batched world: B independent worlds × N vehicles, M static obstacles, P scripted movers.
+
+Every environment of the package (single-agent, multi-agent, vector) is a view of a
+:class:`World`. All per-step work is array work over ``(B, N, ...)``; the physics is
+:mod:`unicycle_env.dynamics`, the shield :mod:`safety.avoidance`, the tracking law
+:mod:`agents.tracking` — nothing here re-implements an equation.
+
+Entities. Each vehicle senses the *entities* ``e = 0 … E−1``: the N vehicles (itself excluded),
+then the M obstacles, then the P movers. Distances are measured as in the paper, from the
+sensing vehicle's front point ``z_i`` to the entity's centre ``z_e^c`` (notes §5).
+
+Sensing (Assumption 4.2). At every control instant vehicle i receives, for each entity within
+its detection radius ``R_i`` (true distance, the region D_ij of the paper), an estimate
+``ẑ_e = z_e^c(t − T_i) + noise``, quantised, possibly lost (dropout: the last estimate is held).
+The delay uses linear interpolation in a history buffer of past centres, so the delay error is
+bounded by ``T_i ·`` (speed bound) exactly as in (24). The shield uses only these estimates.
+
+Time. Control runs at ``1/control_dt`` (default 50 Hz); wheel torques are held over the control
+period (zero-order hold) and (1) is integrated by RK4 with ``substeps`` steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from agents.tracking import tracking_law
+from safety.avoidance import RULES, avoidance_value, clip_to_disc, shielded_input
+from safety.design import AvoidanceDesign, agent_designs
+
+from . import dynamics as dyn
+from .actions import square_to_disc
+from .params import VehicleParams
+from .scenarios.base import Scenario
+from .trajectories import lissajous
+
+__all__ = ["RewardWeights", "World", "STATIC", "MOVING"]
+
+STATIC, MOVING = 0, 1
+SPEED_LIMIT_FACTOR = 2.0
+"""Over-speed termination: |v| > 2 F/k or |ω| > 2 tau_max/k (never reached under the bounded
+law, by Lemma 2.1; only raw wheel torques without the shield can get there)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the named reward terms (each term is ``−weight · quantity``).
+
+    Attributes:
+        tracking: per metre of tracking error ‖z − z^d‖ [1/m].
+        effort: per unit of ``(‖u‖/mu_bar)²`` [-].
+        safety: per step with the cost flag set (inside an avoidance radius r) [-].
+        contact: once, on physical contact (bodies overlap) [-].
+    """
+
+    tracking: float = 1.0
+    effort: float = 0.01
+    safety: float = 1.0
+    contact: float = 10.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"RewardWeights.{f.name} must be a finite number >= 0, got {v!r}")
+
+
+def _as_lissajous(refs) -> dict[str, np.ndarray]:
+    """Stack references into Lissajous parameters ``(len(refs), 2)``; ValueError otherwise."""
+    params = []
+    for ref in refs:
+        if not hasattr(ref, "lissajous"):
+            raise ValueError(
+                f"references must be circles, figure-eights or set-points in the world, got "
+                f"{type(ref).__name__}"
+            )
+        params.append({k: np.broadcast_to(v, (2,)) for k, v in ref.lissajous().items()})
+    return {k: np.stack([p[k] for p in params]) if params else np.zeros((0, 2))
+            for k in ("center", "amp", "freq", "phase")}
+
+
+class World:
+    """B worlds of one scenario family, stepped together.
+
+    Args:
+        scenario: a :class:`~unicycle_env.scenarios.Scenario` or a generator with ``sample``.
+        n_worlds: B.
+        control_dt: control period [s] (> 0).
+        substeps: RK4 steps per control period (>= 1).
+        shield: per-vehicle avoidance switch, ``(N,)`` bools; ``None`` takes the scenario's.
+        rule: composition rule for several sensed entities, see :data:`safety.avoidance.RULES`.
+        reward_weights: :class:`RewardWeights`.
+
+    The structure (N, M, P, vehicle parameters, designs, sensing) is fixed at construction from
+    ``scenario.sample(default_rng(0))``; every reset samples a new episode of the same shape.
+    """
+
+    def __init__(self, scenario, n_worlds: int = 1, *, control_dt: float = 0.02,
+                 substeps: int = 4, shield=None, rule: str = "most_urgent",
+                 reward_weights: RewardWeights | None = None):
+        if int(n_worlds) != n_worlds or n_worlds < 1:
+            raise ValueError(f"n_worlds must be a positive integer, got {n_worlds!r}")
+        if not (isinstance(control_dt, (int, float)) and math.isfinite(control_dt)
+                and control_dt > 0):
+            raise ValueError(f"control_dt must be a finite number > 0 [s], got {control_dt!r}")
+        if int(substeps) != substeps or substeps < 1:
+            raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+        if rule not in RULES:
+            raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+        self.family = scenario
+        self.template: Scenario = scenario.sample(np.random.default_rng(0))
+        tpl = self.template
+        self.B, self.N = int(n_worlds), len(tpl.agents)
+        self.M, self.P = len(tpl.obstacles), len(tpl.movers)
+        self.E = self.N + self.M + self.P
+        if self.N == 0:
+            raise ValueError("a scenario needs at least one vehicle")
+        self.dt, self.substeps, self.rule = float(control_dt), int(substeps), rule
+        self.weights = reward_weights or RewardWeights()
+        self.params: VehicleParams = VehicleParams.stack([a.params for a in tpl.agents])
+        p = self.params
+        self.k, self.mu_bar, self.L = p.k, p.mu_bar, p.L
+        self.G = np.array([a.G for a in tpl.agents])
+        self.kappa = np.array([a.kappa for a in tpl.agents])
+        default_shield = np.array([a.shield for a in tpl.agents])
+        self.shield = default_shield if shield is None else np.asarray(shield, dtype=bool)
+        if self.shield.shape != (self.N,):
+            raise ValueError(f"shield must be {self.N} booleans, got shape {self.shield.shape}")
+
+        # Entities and their kinds.
+        self.kind = np.array([MOVING] * self.N + [STATIC] * self.M + [MOVING] * self.P)
+        self.diam = np.concatenate([np.asarray(p.d, dtype=float),
+                                    [o.diameter for o in tpl.obstacles],
+                                    [m.diameter for m in tpl.movers]])
+        self.not_self = np.ones((self.N, self.E), dtype=bool)
+        self.not_self[np.arange(self.N), np.arange(self.N)] = False
+
+        # Designs: per vehicle and kind, broadcast to (N, E) gain tables.
+        self.designs: list[dict[str, AvoidanceDesign]] = agent_designs(tpl)
+        names = {STATIC: "static", MOVING: "moving"}
+        table = {key: np.zeros((self.N, self.E)) for key in ("r", "R", "h", "K_a", "Delta")}
+        for i, ds in enumerate(self.designs):
+            fallback = next(iter(ds.values()))  # for pairs that never occur (itself)
+            for e in range(self.E):
+                d = ds.get(names[self.kind[e]], fallback)
+                for key in table:
+                    table[key][i, e] = getattr(d, key)
+        self.gain_r, self.gain_R, self.gain_h = table["r"], table["R"], table["h"]
+        self.gain_K, self.Delta = table["K_a"], table["Delta"]
+        self.R = np.array([a.R for a in tpl.agents])
+
+        # Sensing parameters per vehicle.
+        sens = [a.sensing for a in tpl.agents]
+        self.delay = np.array([s.delay for s in sens])
+        self.noise_radius = np.array([s.noise_radius for s in sens])
+        self.noise_std = np.array([s.noise_std for s in sens])
+        self.noise_clip = np.array([s.noise_clip for s in sens])
+        self.quant = np.array([s.quantization for s in sens])
+        self.dropout = np.array([s.dropout_prob for s in sens])
+        self.max_drops = np.array([
+            np.iinfo(np.int64).max if s.max_dropout_time is None
+            else int(math.floor(s.max_dropout_time / self.dt + 1e-9)) for s in sens])
+        steps = self.delay / self.dt
+        self._lag_lo = np.floor(steps + 1e-12).astype(int)
+        self._lag_frac = steps - self._lag_lo
+        self.H = int(self._lag_lo.max()) + 2
+
+        self.bounds = scenario.bounds()
+        self._allocate()
+
+    # --- state ---------------------------------------------------------------------------
+    def _allocate(self) -> None:
+        B, N, M, P, E = self.B, self.N, self.M, self.P, self.E
+        self.state = np.zeros((B, N, 5))
+        self.t = np.zeros(B)
+        self.ref = {k: np.zeros((B, N, 2)) for k in ("center", "amp", "freq", "phase")}
+        self.obstacles = np.zeros((B, M, 2))
+        self.mover = {k: np.zeros((B, P, 2)) for k in ("center", "amp", "freq", "phase")}
+        self.hist = np.zeros((B, self.H, E, 2))
+        self.ptr = 0
+        self.est = np.zeros((B, N, E, 2))
+        self.has_est = np.zeros((B, N, E), dtype=bool)
+        self.drops = np.zeros((B, N, E), dtype=np.int64)
+        self.sensed = np.zeros((B, N, E), dtype=bool)
+        self.last_u = np.zeros((B, N, 2))
+        self.last_torques = np.zeros((B, N, 2))
+
+    def reset(self, rng: np.random.Generator, worlds=None) -> None:
+        """Sample new episodes for ``worlds`` (indices; default all) from ``rng``."""
+        idx = np.arange(self.B) if worlds is None else np.atleast_1d(np.asarray(worlds))
+        for b in idx:
+            ep = self.family.sample(rng)
+            self._check_structure(ep)
+            self.state[b] = np.array([a.initial_state for a in ep.agents], dtype=float)
+            for key, val in _as_lissajous([a.reference for a in ep.agents]).items():
+                self.ref[key][b] = val
+            if self.M:
+                self.obstacles[b] = np.array([o.center for o in ep.obstacles], dtype=float)
+            if self.P:
+                for key, val in _as_lissajous([m.path for m in ep.movers]).items():
+                    self.mover[key][b] = val
+        self.t[idx] = 0.0
+        self.last_u[idx] = 0.0
+        self.last_torques[idx] = 0.0
+        pos = self.entity_positions()[idx]
+        self.hist[idx] = pos[:, None]
+        self.has_est[idx] = False
+        self.drops[idx] = 0
+        self._sense(rng, idx)
+
+    def _check_structure(self, ep: Scenario) -> None:
+        tpl = self.template
+        same = (len(ep.agents) == self.N and len(ep.obstacles) == self.M
+                and len(ep.movers) == self.P
+                and all(a.params.as_dict() == b.params.as_dict() and a.sensing == b.sensing
+                        and a.R == b.R
+                        for a, b in zip(ep.agents, tpl.agents, strict=True)))
+        if not same:
+            raise ValueError(f"scenario {tpl.name!r} sampled an episode of another structure "
+                             "(counts, vehicles or sensing changed)")
+
+    # --- geometry ------------------------------------------------------------------------
+    def front_points(self) -> np.ndarray:
+        """``(B, N, 2)`` front points z_i (4) [m]."""
+        return dyn.front_point(self.state, self.L)
+
+    def front_velocities(self) -> np.ndarray:
+        """``(B, N, 2)`` front-point velocities ż_i [m/s]."""
+        return dyn.front_velocity(self.state, self.L)
+
+    def entity_positions(self) -> np.ndarray:
+        """``(B, E, 2)`` true centres of vehicles, obstacles and movers [m]."""
+        parts = [self.state[..., :2], self.obstacles]
+        if self.P:
+            parts.append(lissajous(self.t[:, None], **self.mover)[0])
+        return np.concatenate(parts, axis=1)
+
+    def references(self):
+        """``(z_d, zd_d, zdd_d)``, each ``(B, N, 2)``, at the current time."""
+        return lissajous(self.t[:, None], **self.ref)
+
+    def true_offsets(self) -> np.ndarray:
+        """``(B, N, E, 2)`` vectors ``z_i − z_e^c`` from each entity's true centre [m]."""
+        return self.front_points()[:, :, None, :] - self.entity_positions()[:, None, :, :]
+
+    # --- sensing -------------------------------------------------------------------------
+    def _delayed_positions(self, idx) -> np.ndarray:
+        """``(b, N, E, 2)`` entity centres at ``t − T_i`` by linear interpolation (24)."""
+        lo = (self.ptr - self._lag_lo) % self.H
+        hi = (self.ptr - self._lag_lo - 1) % self.H
+        f = self._lag_frac[None, :, None, None]
+        h = self.hist[idx]
+        return (1.0 - f) * h[:, lo] + f * h[:, hi]
+
+    def _sense(self, rng: np.random.Generator, idx) -> None:
+        n = len(idx)
+        shape = (n, self.N, self.E)
+        meas = self._delayed_positions(idx)
+        if np.any(self.noise_radius > 0):
+            rad = self.noise_radius[None, :, None] * np.sqrt(rng.random(shape))
+            ang = rng.uniform(-np.pi, np.pi, shape)
+            meas = meas + np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=-1)
+        if np.any(self.noise_std > 0):
+            g = rng.standard_normal(shape + (2,)) * self.noise_std[None, :, None, None]
+            cap = (self.noise_clip * self.noise_std)[None, :, None]
+            gn = np.linalg.norm(g, axis=-1)
+            g = g * np.where(gn > cap, cap / np.where(gn > 0, gn, 1.0), 1.0)[..., None]
+            meas = meas + g
+        q = self.quant[None, :, None, None]
+        meas = np.where(q > 0, np.round(meas / np.where(q > 0, q, 1.0)) * q, meas)
+        fresh = np.ones(shape, dtype=bool)
+        if np.any(self.dropout > 0):
+            lost = rng.random(shape) < self.dropout[None, :, None]
+            forced = self.drops[idx] >= self.max_drops[None, :, None]
+            fresh = ~lost | forced | ~self.has_est[idx]
+        self.est[idx] = np.where(fresh[..., None], meas, self.est[idx])
+        self.drops[idx] = np.where(fresh, 0, self.drops[idx] + 1)
+        self.has_est[idx] = True
+        dist = np.linalg.norm(self.true_offsets()[idx], axis=-1)
+        self.sensed[idx] = (dist <= self.R[None, :, None]) & self.not_self[None]
+
+    def estimated_offsets(self) -> np.ndarray:
+        """``(B, N, E, 2)`` vectors ``z_i − ẑ_e`` from each estimate (what the shield uses)."""
+        return self.front_points()[:, :, None, :] - self.est
+
+    def error_bounds(self, speeds) -> np.ndarray:
+        """``(N, E)`` sensing error bounds Δ [m] given per-entity centroid speed bounds [m/s]."""
+        speeds = np.asarray(speeds, dtype=float)
+        held = np.where(self.dropout > 0,
+                        np.where(self.max_drops == np.iinfo(np.int64).max, np.inf,
+                                 self.max_drops * self.dt), 0.0)
+        stale = (self.delay + held)[:, None] * speeds[None, :]
+        stale = np.where(speeds[None, :] == 0, 0.0, stale)
+        return (stale + (self.noise_radius + self.noise_clip * self.noise_std)[:, None]
+                + self.quant[:, None] * math.sqrt(0.5))
+
+    # --- control -------------------------------------------------------------------------
+    def tracking_inputs(self) -> np.ndarray:
+        """``(B, N, 2)`` nominal inputs of the analytic law (10) with g = (23) [m/s^2]."""
+        z_d, zd_d, zdd_d = self.references()
+        return tracking_law(self.front_points(), z_d, zd_d, zdd_d, self.k, self.G,
+                            kappa=self.kappa)
+
+    def shield_inputs(self, u_nominal: np.ndarray, active_agents: np.ndarray):
+        """Apply the avoidance law (16) to ``u_nominal`` ``(B, N, 2)`` from the estimates.
+
+        Returns ``(u, active, values)``: the applied input, ``(B, N)`` flags of vehicles whose
+        shield acted (switched on and something sensed within R), and ``(B, N, E)`` avoidance
+        values. Where ``active`` is False the input is ``u_nominal`` bit for bit.
+        """
+        rel = self.estimated_offsets()
+        mask = self.sensed & active_agents[..., None]
+        u, _, values = shielded_input(u_nominal, rel, mask, self.gain_r, self.gain_R,
+                                      self.gain_h, self.mu_bar, self.gain_K, self.rule)
+        active = np.any(mask & (np.linalg.norm(rel, axis=-1) < self.gain_R), axis=-1)
+        return np.where(active[..., None], u, u_nominal), active, values
+
+    def step(self, action: np.ndarray, rng: np.random.Generator, *, torque=None,
+             shield=None) -> dict[str, np.ndarray]:
+        """Advance every world by one control period.
+
+        Args:
+            action: ``(B, N, 2)`` in ``[-1, 1]`` (already validated and clipped).
+            rng: the env's generator (sensing noise and dropouts).
+            torque: ``(N,)`` bools, True where the action is ``"wheel_torque"`` (``a·M``), else
+                ``"acceleration"`` (see :mod:`.actions`); default all acceleration.
+            shield: ``(N,)`` or ``(B, N)`` switches; default the world's.
+
+        The shield maps a torque action into u through the exact inverse of (2) and (5),
+        bounds it to ‖u^o‖ <= mu_bar, applies (16) and maps it back; where it does not act
+        (switched off, or nothing sensed within R) the action reaches the wheels bit for bit.
+
+        Returns:
+            Per-vehicle arrays of the step: the measurements of :meth:`_diagnostics`, and
+            ``u_nominal``, ``u``, ``shield_active``, ``saturated``, ``torques``,
+            ``avoidance_values``.
+        """
+        x = self.state
+        on = np.broadcast_to(self.shield if shield is None else np.asarray(shield, bool),
+                             (self.B, self.N))
+        u_nom = self.mu_bar[..., None] * square_to_disc(action)
+        u_in = u_nom
+        tq = None if torque is None else np.asarray(torque, dtype=bool)[:, None]
+        if tq is not None and tq.any():
+            torques_nom = action * np.asarray(self.params.M)[..., None]
+            f_nom, tau_nom = dyn.force_torque(x, torques_nom, self.params)
+            u_tq = dyn.linearised_input(x, f_nom, tau_nom, self.L)
+            u_nom = np.where(tq, u_tq, u_nom)
+            u_in = np.where(tq, clip_to_disc(u_tq, self.mu_bar), u_in)
+        u, active, values = self.shield_inputs(u_in, on)
+        force, tau = dyn.linearising_input(x, u, self.L)
+        torques = dyn.wheel_torques(x, force, tau, self.params)
+        if tq is not None and tq.any():
+            raw = tq & ~active[..., None]
+            torques = np.where(raw, torques_nom, torques)
+            u = np.where(raw, u_nom, u)
+        self.state, applied, saturated = dyn.step_torque_hold(x, torques, self.params, self.dt,
+                                                              self.substeps)
+        self.t = self.t + self.dt
+        self.last_u, self.last_torques = u, applied
+        self.ptr = (self.ptr + 1) % self.H
+        self.hist[:, self.ptr] = self.entity_positions()
+        self._sense(rng, np.arange(self.B))
+        out = self._diagnostics()
+        out.update(u_nominal=u_nom, u=u, shield_active=active, saturated=saturated,
+                   torques=applied, avoidance_values=values)
+        return out
+
+    # --- measurements --------------------------------------------------------------------
+    def _diagnostics(self) -> dict[str, np.ndarray]:
+        """Per-vehicle measurements at the current state (true positions, for metrics only)."""
+        off = self.true_offsets()
+        dist = np.where(self.not_self[None], np.linalg.norm(off, axis=-1), np.inf)
+        z_d = self.references()[0]
+        track = np.linalg.norm(self.front_points() - z_d, axis=-1)
+        centres = self.entity_positions()
+        cdist = np.linalg.norm(self.state[:, :, None, :2] - centres[:, None], axis=-1)
+        touch = (cdist < 0.5 * (np.asarray(self.params.d)[:, None] + self.diam[None, :]))
+        contact = np.any(touch & self.not_self[None], axis=-1)
+        cost = np.any(dist < self.gain_r[None], axis=-1)
+        z = self.front_points()
+        out_of_arena = np.any(np.abs(z) > self.bounds["arena"], axis=-1)
+        overspeed = ((np.abs(self.state[..., 3]) > SPEED_LIMIT_FACTOR * self.params.v_max)
+                     | (np.abs(self.state[..., 4]) > SPEED_LIMIT_FACTOR * self.params.omega_max))
+        return {"min_distance": dist.min(axis=-1),
+                "margin": (dist - self.gain_r[None]).min(axis=-1),
+                "tracking_error": track, "cost": cost, "contact": contact,
+                "out_of_arena": out_of_arena, "overspeed": overspeed}
+
+    def rewards(self, out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The named reward terms ``(B, N)`` of a step's output."""
+        w = self.weights
+        effort = np.sum(out["u"] ** 2, axis=-1) / self.mu_bar**2
+        return {"tracking": -w.tracking * out["tracking_error"],
+                "effort": -w.effort * effort,
+                "safety": -w.safety * out["cost"].astype(float),
+                "contact": -w.contact * out["contact"].astype(float)}
+
+    def avoidance_value(self) -> np.ndarray:
+        """``(B, N, E)`` avoidance function (17) of every sensed estimate (0 elsewhere)."""
+        v = avoidance_value(self.estimated_offsets(), self.gain_r, self.gain_R, self.gain_h,
+                            self.mu_bar[:, None])
+        return np.where(self.sensed, v, 0.0)
