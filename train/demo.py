@@ -1,8 +1,10 @@
 """``unicycle demo`` (``make demo``): the main job on the embedded paper scenarios.
 
 For now: the avoidance design and certificate of every shielding vehicle of the five paper
-scenarios, the Theorem 3.1 feasibility of every reference, a results table (markdown + JSON)
-and a figure of the avoidance law's authority ``‖∇V‖/mu_bar`` against the estimated distance.
+scenarios, the Theorem 3.1 feasibility of every reference, a results table (markdown + JSON),
+a figure of the avoidance law's authority ``‖∇V‖/mu_bar`` against the estimated distance, and
+a frame (``frames/NAME.png``) after a 10 s rollout of each paper scenario with the analytic law
+(10) and the scenario's own shields, drawn like the paper's figures.
 """
 
 from __future__ import annotations
@@ -52,6 +54,28 @@ def _figure(rows, path: Path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _frame(name: str, path: Path, seconds: float = 10.0) -> None:
+    from unicycle_env import multi_v0
+    from unicycle_env.actions import disc_to_square
+    from unicycle_env.scenarios import make_scenario
+
+    scenario = make_scenario(name)
+    shield = {f"robot_{i}" for i in scenario.shielding}
+    par = multi_v0.parallel_env(scenario=name, shield=shield, render_mode="rgb_array")
+    par.reset(seed=0)
+    w = par.world
+    par.render()
+    for _ in range(int(round(seconds / w.dt))):
+        a = np.clip(disc_to_square(w.tracking_inputs()[0] / w.mu_bar[:, None]), -1.0, 1.0)
+        par.step({agent: a[i] for i, agent in enumerate(par.agents)})
+    fig = par._renderer.fig
+    par.render()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    atomic_write_bytes(path, buf.getvalue())
+    par.close()
+
+
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__)
     parser.add_argument("--out", default="results/demo",
@@ -87,8 +111,11 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
         atomic_write_text(out / "designs.md", "\n".join(md) + "\n")
         atomic_write_json(out / "designs.json", {"designs": table, "feasibility": feas})
         _figure(rows, out / "designs.png")
+        for name in PAPER_SCENARIOS:
+            _frame(name, out / "frames" / f"{name}.png")
         print("\n".join(md))
-        print(f"\nresults: {out / 'designs.md'}, {out / 'designs.json'}, {out / 'designs.png'}")
+        print(f"\nresults: {out / 'designs.md'}, {out / 'designs.json'}, {out / 'designs.png'}, "
+              f"{out / 'frames'}/*.png")
         return 0
 
     return run_cli(run)

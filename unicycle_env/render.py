@@ -36,10 +36,12 @@ def draw_world(ax, world: World, b: int = 0, trails=None, show_estimates: bool =
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(alpha=0.2)
-    ts = world.t[b] + np.linspace(0.0, 400.0, 2001)
     from .trajectories import lissajous
 
     ref_params = {k: v[b] for k, v in world.ref.items()}
+    freq = ref_params["freq"][ref_params["freq"] > 0]
+    period = min(2 * np.pi / freq.min(), 2000.0) if freq.size else 0.0
+    ts = world.t[b] + np.linspace(0.0, period, 2001)
     z_ref = lissajous(ts[:, None], **ref_params)[0]  # (T, N, 2)
     for i in range(world.N):
         c = COLORS[i % len(COLORS)]

@@ -102,4 +102,5 @@ def test_demo_writes_results(tmp_path, capsys):
     assert doc["schema_version"] == 1 and len(doc["designs"]) == 8
     assert (tmp_path / "designs.png").stat().st_size > 10_000
     assert "paper-example1" in (tmp_path / "designs.md").read_text()
+    assert len(list((tmp_path / "frames").glob("paper-*.png"))) == 5
     assert not list(tmp_path.glob(".*.tmp"))

@@ -42,7 +42,7 @@ def example1() -> Scenario:
         sensing=SensingModel(noise_radius=0.2), other_speed=0.0, mode="noncooperative",
     )
     obstacles = (Obstacle((-1.5 - d / 2, 0.0), d), Obstacle((1.5 + d / 2, 0.0), d))
-    return Scenario("paper-example1", (vehicle,), obstacles, duration=180.0,
+    return Scenario("paper-example1", (vehicle,), obstacles, duration=180.0, arena=2.5,
                     description="Example 1: one vehicle on a circle, two static obstacles")
 
 
@@ -57,7 +57,7 @@ def example2() -> Scenario:
     v2 = AgentSpec(reference=FigureEight(A=-2.5, B=-1.25, omega=w),
                    initial_state=(0.25, 0.25, -np.pi / 4, 0.0, 0.0), G=0.273, theta=0.076,
                    sensing=SensingModel(delay=1.25, noise_radius=0.1), **common)
-    return Scenario("paper-example2", (v1, v2), duration=500.0,
+    return Scenario("paper-example2", (v1, v2), duration=500.0, arena=3.5,
                     description="Example 2: two cooperative vehicles on figure-eights")
 
 
@@ -75,7 +75,7 @@ def _experiment12(name: str, both_avoid: bool) -> Scenario:
                    initial_state=(0.5, -0.4, -np.pi / 2, 0.0, 0.0), G=0.916, kappa=6.0,
                    shield=both_avoid, **design)
     what = "both avoid" if both_avoid else "only vehicle 1 avoids"
-    return Scenario(name, (v1, v2), duration=180.0,
+    return Scenario(name, (v1, v2), duration=180.0, arena=2.5,
                     description=f"Experiment {'2' if both_avoid else '1'}: concentric circles, "
                                 f"{what}, 0.5 s delay")
 
@@ -100,7 +100,7 @@ def experiment3() -> Scenario:
                    initial_state=(-1.5, -1.5, np.pi / 4, 0.0, 0.0), **common)
     v2 = AgentSpec(reference=SetPoint((-1.25, -1.25)),
                    initial_state=(1.5, 1.5, -3 * np.pi / 4, 0.0, 0.0), **common)
-    return Scenario("paper-experiment3", (v1, v2), duration=60.0,
+    return Scenario("paper-experiment3", (v1, v2), duration=60.0, arena=2.5,
                     description="Experiment 3: set-points at opposite corners, cooperative")
 
 
