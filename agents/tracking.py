@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["g_saturated", "g_rational", "g_arctan", "G_FUNCTIONS", "tracking_law"]
+__all__ = ["g_saturated", "g_rational", "g_arctan", "G_FUNCTIONS", "tracking_law", "TrackingAgent"]
 
 
 def _norm(x: np.ndarray) -> np.ndarray:
@@ -100,3 +100,50 @@ def tracking_law(z: np.ndarray, z_d: np.ndarray, zd_d: np.ndarray, zdd_d: np.nda
         raise ValueError(f"g must be one of {sorted(G_FUNCTIONS)}, got {g!r}")
     k = np.asarray(k, dtype=float)[..., None]
     return np.asarray(zdd_d, dtype=float) + k * np.asarray(zd_d, dtype=float) - gx
+
+
+class TrackingAgent:
+    """The analytic tracking agent: law (10) from the observation alone.
+
+    Reads the tracking error, the reference velocity and acceleration and the constants
+    ``k, mu_bar, G, kappa`` from the observation rows (see :mod:`unicycle_env.observations`),
+    computes u^o by (10) with ``g`` (default (23)), and returns the acceleration action
+    ``disc_to_square(u^o/mu_bar)``. For ``action_type="wheel_torque"`` give the vehicle's
+    ``params``: u^o then goes through (5) and (2) using the heading and speeds of the
+    observation, and the torques are returned divided by M.
+    """
+
+    def __init__(self, action_type: str = "acceleration", g: str = "saturated", params=None):
+        from unicycle_env.actions import ACTION_TYPES
+
+        if action_type not in ACTION_TYPES:
+            raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
+        if action_type == "wheel_torque" and params is None:
+            raise ValueError("params (the VehicleParams) are needed for wheel_torque actions")
+        if g not in G_FUNCTIONS:
+            raise ValueError(f"g must be one of {sorted(G_FUNCTIONS)}, got {g!r}")
+        self.action_type, self.g, self.params = action_type, g, params
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        from unicycle_env import dynamics as dyn
+        from unicycle_env.actions import disc_to_square
+
+        obs = np.asarray(obs, dtype=float)
+        err, zd, zdd = obs[..., 0:2], obs[..., 2:4], obs[..., 4:6]
+        k, mu, G, kappa = (obs[..., i] for i in range(12, 16))
+        u = tracking_law(err, np.zeros_like(err), zd, zdd, k, G, kappa=kappa, g=self.g)
+        if self.action_type == "acceleration":
+            u = u / np.maximum(np.linalg.norm(u, axis=-1, keepdims=True) / mu[..., None], 1.0)
+            return np.clip(disc_to_square(u / mu[..., None]), -1.0, 1.0).astype(np.float32)
+        p = self.params
+        phi = np.arctan2(obs[..., 9], obs[..., 8])
+        state = np.stack([np.zeros_like(phi), np.zeros_like(phi), phi, obs[..., 10],
+                          obs[..., 11]], axis=-1)
+        force, tau = dyn.linearising_input(state, u, p.L)
+        torques = dyn.wheel_torques(state, force, tau, p)
+        return np.clip(torques / p.M, -1.0, 1.0).astype(np.float32)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        from .base import ArrayPolicy
+
+        return ArrayPolicy.predict(self, observation, state, episode_start, deterministic)

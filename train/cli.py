@@ -14,6 +14,8 @@ __all__ = ["COMMANDS", "main"]
 
 COMMANDS = {
     "design": ("train.design", "avoidance design of Section 4.3 and its certificate"),
+    "eval": ("train.evaluate", "evaluate a policy with the shield on, off or both"),
+    "reproduce": ("train.reproduce", "the paper's five scenarios: figures, summary, report"),
     "demo": ("train.demo", "the main job on the embedded paper scenarios (make demo)"),
 }
 

@@ -1,10 +1,13 @@
 """``unicycle demo`` (``make demo``): the main job on the embedded paper scenarios.
 
-For now: the avoidance design and certificate of every shielding vehicle of the five paper
-scenarios, the Theorem 3.1 feasibility of every reference, a results table (markdown + JSON),
-a figure of the avoidance law's authority ``‖∇V‖/mu_bar`` against the estimated distance, and
-a frame (``frames/NAME.png``) after a 10 s rollout of each paper scenario with the analytic law
-(10) and the scenario's own shields, drawn like the paper's figures.
+1. ``DIR/design``: the avoidance design and certificate of every shielding vehicle of the five
+   paper scenarios, the Theorem 3.1 feasibility of every reference (``designs.md``/``.json``),
+   the law's authority ``‖∇V‖/mu_bar`` against distance (``designs.png``) and a frame after
+   10 s of each scenario (``frames/NAME.png``).
+2. ``DIR/reproduce``: ``unicycle reproduce`` — the five scenarios in full with the analytic
+   agent and the shield: figures like the paper's, ``summary.json`` and ``report.md``.
+3. ``DIR/eval``: a short ``unicycle eval --shield both`` of the analytic agent on the
+   ``clutter`` generator (16 random episodes of 60 s).
 """
 
 from __future__ import annotations
@@ -63,15 +66,16 @@ def _frame(name: str, path: Path, seconds: float = 10.0) -> None:
     shield = {f"robot_{i}" for i in scenario.shielding}
     par = multi_v0.parallel_env(scenario=name, shield=shield, render_mode="rgb_array")
     par.reset(seed=0)
-    w = par.world
+    w = par.unwrapped.world
     par.render()
     for _ in range(int(round(seconds / w.dt))):
         a = np.clip(disc_to_square(w.tracking_inputs()[0] / w.mu_bar[:, None]), -1.0, 1.0)
         par.step({agent: a[i] for i, agent in enumerate(par.agents)})
-    fig = par._renderer.fig
-    par.render()
+    frame = par.render()
+    import matplotlib.image
+
     buf = io.BytesIO()
-    fig.savefig(buf, format="png")
+    matplotlib.image.imsave(buf, frame, format="png")
     atomic_write_bytes(path, buf.getvalue())
     par.close()
 
@@ -80,10 +84,13 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__)
     parser.add_argument("--out", default="results/demo",
                         help="output folder (default: %(default)s)")
+    parser.add_argument("--designs-only", action="store_true",
+                        help="only the design reports and frames (seconds, not minutes)")
     args = parser.parse_args(argv)
 
     def run() -> int:
-        out = Path(args.out)
+        root = Path(args.out)
+        out = root / "design"
         rows, table, feas = [], [], []
         for name in PAPER_SCENARIOS:
             scenario = paper_scenario(name)
@@ -114,8 +121,22 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
         for name in PAPER_SCENARIOS:
             _frame(name, out / "frames" / f"{name}.png")
         print("\n".join(md))
-        print(f"\nresults: {out / 'designs.md'}, {out / 'designs.json'}, {out / 'designs.png'}, "
-              f"{out / 'frames'}/*.png")
+        if args.designs_only:
+            print(f"\nresults: {out}")
+            return 0
+        from . import evaluate, reproduce
+
+        code = reproduce.main(["--out", str(root / "reproduce")])
+        if code:
+            return code
+        code = evaluate.main(["--policy", "tracking", "--scenario", "clutter", "--shield", "both",
+                              "--episodes", "16", "--max-steps", "3000", "--seed", "0",
+                              "--out", str(root / "eval")])
+        if code:
+            return code
+        print(f"\nresults:\n  designs and frames: {out}\n  reproduction: "
+              f"{root / 'reproduce' / 'report.md'} (figures beside it)\n  evaluation: "
+              f"{root / 'eval' / 'summary.md'}")
         return 0
 
     return run_cli(run)

@@ -31,7 +31,7 @@ from safety.avoidance import RULES, avoidance_value, clip_to_disc, shielded_inpu
 from safety.design import AvoidanceDesign, agent_designs
 
 from . import dynamics as dyn
-from .actions import square_to_disc
+from .actions import disc_to_square, square_to_disc
 from .params import VehicleParams
 from .scenarios.base import Scenario
 from .trajectories import lissajous
@@ -317,6 +317,56 @@ class World:
         active = np.any(mask & (np.linalg.norm(rel, axis=-1) < self.gain_R), axis=-1)
         return np.where(active[..., None], u, u_nominal), active, values
 
+    def nominal_inputs(self, action: np.ndarray, torque=None):
+        """The linearised inputs u^o ``(B, N, 2)`` [m/s^2] that actions in ``[-1, 1]`` ask for.
+
+        Acceleration actions map radially onto ‖u‖ <= mu_bar; torque actions (``torque`` True)
+        ``a·M`` go through the exact inverses of (2) and (5). Also returns the torques
+        ``(B, N, 2)`` [N m] of torque actions (zeros elsewhere).
+        """
+        u_nom = self.mu_bar[..., None] * square_to_disc(action)
+        torques = np.zeros_like(u_nom)
+        tq = None if torque is None else np.asarray(torque, dtype=bool)[:, None]
+        if tq is not None and tq.any():
+            torques = np.where(tq, action * np.asarray(self.params.M)[..., None], 0.0)
+            f_nom, tau_nom = dyn.force_torque(self.state, torques, self.params)
+            u_nom = np.where(tq, dyn.linearised_input(self.state, f_nom, tau_nom, self.L), u_nom)
+        return u_nom, torques
+
+    def shield_actions(self, action: np.ndarray, on, torque=None) -> tuple[np.ndarray, dict]:
+        """The shield on actions: the one implementation behind the world and the wrappers.
+
+        Args:
+            action: ``(B, N, 2)`` in ``[-1, 1]``.
+            on: ``(N,)`` or ``(B, N)`` switches of the vehicles that shield.
+            torque: ``(N,)`` True where actions are wheel torques (default: accelerations).
+
+        The nominal input u^o (:meth:`nominal_inputs`) is bounded to ‖u^o‖ <= mu_bar, shielded
+        by (16) from the estimates only (:meth:`shield_inputs`) and mapped back to an action.
+        Where the shield does not act (off, or nothing sensed within R) the action is returned
+        bit for bit. A mapped-back torque action lies in ``[-1, 1]`` whenever the state obeys
+        Lemma 2.1 (Theorem 5.1); otherwise the env's clipping saturates it.
+
+        Returns:
+            ``(action, diagnostics)`` with ``u_nominal``, ``u``, ``active`` ``(B, N)`` and the
+            per-entity avoidance ``values`` ``(B, N, E)``.
+        """
+        on = np.broadcast_to(np.asarray(on, dtype=bool), (self.B, self.N))
+        u_nom, _ = self.nominal_inputs(action, torque)
+        u_in = clip_to_disc(u_nom, self.mu_bar)
+        u, active, values = self.shield_inputs(u_in, on)
+        mapped = disc_to_square(u / self.mu_bar[..., None])
+        if torque is not None and np.any(torque):
+            force, tau = dyn.linearising_input(self.state, u, self.L)
+            torques = dyn.wheel_torques(self.state, force, tau, self.params)
+            tq = np.asarray(torque, dtype=bool)[:, None]
+            mapped = np.where(tq, torques / np.asarray(self.params.M)[..., None], mapped)
+        out = np.where(active[..., None], mapped, action)
+        rel = np.linalg.norm(self.estimated_offsets(), axis=-1)
+        nearest = np.where(self.sensed, rel, np.inf).min(axis=-1)
+        return out, {"u_nominal": u_nom, "u": np.where(active[..., None], u, u_nom),
+                     "active": active, "values": values, "nearest": nearest}
+
     def step(self, action: np.ndarray, rng: np.random.Generator, *, torque=None,
              shield=None) -> dict[str, np.ndarray]:
         """Advance every world by one control period.
@@ -326,46 +376,42 @@ class World:
             rng: the env's generator (sensing noise and dropouts).
             torque: ``(N,)`` bools, True where the action is ``"wheel_torque"`` (``a·M``), else
                 ``"acceleration"`` (see :mod:`.actions`); default all acceleration.
-            shield: ``(N,)`` or ``(B, N)`` switches; default the world's.
-
-        The shield maps a torque action into u through the exact inverse of (2) and (5),
-        bounds it to ‖u^o‖ <= mu_bar, applies (16) and maps it back; where it does not act
-        (switched off, or nothing sensed within R) the action reaches the wheels bit for bit.
+            shield: ``(N,)`` or ``(B, N)`` switches; default the world's. Shielding is
+                :meth:`shield_actions`, the same function the wrappers of ``safety.shield``
+                call.
 
         Returns:
             Per-vehicle arrays of the step: the measurements of :meth:`_diagnostics`, and
             ``u_nominal``, ``u``, ``shield_active``, ``saturated``, ``torques``,
             ``avoidance_values``.
         """
+        on = self.shield if shield is None else shield
+        if np.any(on):
+            action, diag = self.shield_actions(action, on, torque)
+            action = np.clip(action, -1.0, 1.0)
+        else:
+            diag = None
         x = self.state
-        on = np.broadcast_to(self.shield if shield is None else np.asarray(shield, bool),
-                             (self.B, self.N))
-        u_nom = self.mu_bar[..., None] * square_to_disc(action)
-        u_in = u_nom
-        tq = None if torque is None else np.asarray(torque, dtype=bool)[:, None]
-        if tq is not None and tq.any():
-            torques_nom = action * np.asarray(self.params.M)[..., None]
-            f_nom, tau_nom = dyn.force_torque(x, torques_nom, self.params)
-            u_tq = dyn.linearised_input(x, f_nom, tau_nom, self.L)
-            u_nom = np.where(tq, u_tq, u_nom)
-            u_in = np.where(tq, clip_to_disc(u_tq, self.mu_bar), u_in)
-        u, active, values = self.shield_inputs(u_in, on)
-        force, tau = dyn.linearising_input(x, u, self.L)
+        u_nom, torques_nom = self.nominal_inputs(action, torque)
+        force, tau = dyn.linearising_input(x, u_nom, self.L)
         torques = dyn.wheel_torques(x, force, tau, self.params)
-        if tq is not None and tq.any():
-            raw = tq & ~active[..., None]
-            torques = np.where(raw, torques_nom, torques)
-            u = np.where(raw, u_nom, u)
+        if torque is not None and np.any(torque):
+            torques = np.where(np.asarray(torque, dtype=bool)[:, None], torques_nom, torques)
         self.state, applied, saturated = dyn.step_torque_hold(x, torques, self.params, self.dt,
                                                               self.substeps)
         self.t = self.t + self.dt
-        self.last_u, self.last_torques = u, applied
+        self.last_u, self.last_torques = u_nom, applied
         self.ptr = (self.ptr + 1) % self.H
         self.hist[:, self.ptr] = self.entity_positions()
         self._sense(rng, np.arange(self.B))
         out = self._diagnostics()
-        out.update(u_nominal=u_nom, u=u, shield_active=active, saturated=saturated,
-                   torques=applied, avoidance_values=values)
+        if diag is None:
+            diag = {"u_nominal": u_nom, "u": u_nom, "active": np.zeros((self.B, self.N), bool),
+                    "values": np.zeros((self.B, self.N, self.E)),
+                    "nearest": np.full((self.B, self.N), np.inf)}
+        out.update(u_nominal=diag["u_nominal"], u=u_nom, shield_active=diag["active"],
+                   saturated=saturated, torques=applied, avoidance_values=diag["values"],
+                   nearest_estimate=diag["nearest"], action=action)
         return out
 
     # --- measurements --------------------------------------------------------------------

@@ -97,7 +97,8 @@ def test_python_m_module():
 
 
 def test_demo_writes_results(tmp_path, capsys):
-    assert demo.main(["--out", str(tmp_path)]) == 0
+    assert demo.main(["--out", str(tmp_path), "--designs-only"]) == 0
+    tmp_path = tmp_path / "design"
     doc = json.loads((tmp_path / "designs.json").read_text())
     assert doc["schema_version"] == 1 and len(doc["designs"]) == 8
     assert (tmp_path / "designs.png").stat().st_size > 10_000

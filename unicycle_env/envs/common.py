@@ -17,11 +17,10 @@ def terminal_flags(out: dict[str, np.ndarray]) -> np.ndarray:
 def step_info(world: World, out: dict[str, np.ndarray], terms: dict[str, np.ndarray], b: int,
               i: int) -> dict:
     """The info dict of vehicle ``i`` in world ``b`` after a step (plain Python types)."""
-    u, u_nom = out["u"][b, i], out["u_nominal"][b, i]
-    rel = world.estimated_offsets()[b, i]
-    sensed = world.sensed[b, i]
-    nearest = float(np.linalg.norm(rel[sensed], axis=-1).min()) if sensed.any() else np.inf
-    values = out["avoidance_values"][b, i]
+    from safety.shield import shield_info
+
+    diag = {"u": out["u"], "u_nominal": out["u_nominal"], "active": out["shield_active"],
+            "values": out["avoidance_values"], "nearest": out["nearest_estimate"]}
     return {
         "reward_terms": {k: float(v[b, i]) for k, v in terms.items()},
         "cost": float(out["cost"][b, i]),
@@ -31,12 +30,5 @@ def step_info(world: World, out: dict[str, np.ndarray], terms: dict[str, np.ndar
         "saturated": bool(out["saturated"][b, i]),
         "contact": bool(out["contact"][b, i]),
         "time": float(world.t[b]),
-        "shield": {
-            "active": bool(out["shield_active"][b, i]),
-            "u_nominal": u_nom.copy(),
-            "u": u.copy(),
-            "intervention": float(np.linalg.norm(u - u_nom)),
-            "V": float(values.max()) if values.size else 0.0,
-            "nearest_estimate": nearest,
-        },
+        "shield": shield_info(diag, b, i),
     }

@@ -32,8 +32,8 @@ class MultiTrackingEnv(ParallelEnv):
     scenario's duration / control_dt) every agent is truncated.
 
     Arguments: ``scenario`` (name or object) with its options as keywords (for example
-    ``parallel_env(scenario="crossing", n_agents=4, shield=True)``), ``shield`` (True, False,
-    or a set of agent names — the non-cooperative case), ``action_type``, ``n_neighbours``,
+    ``parallel_env(scenario="crossing", n_agents=4, shield=True)``), ``action_type``,
+    ``n_neighbours``,
     ``control_dt`` [s], ``substeps``, ``rule``, ``reward_weights``, ``max_steps``,
     ``render_mode``. Unknown or invalid options raise ``ValueError``.
     """
@@ -41,7 +41,7 @@ class MultiTrackingEnv(ParallelEnv):
     metadata = {"name": "unicycle_multi_v0", "render_modes": ["human", "rgb_array"],
                 "render_fps": 50, "is_parallelizable": True}
 
-    def __init__(self, scenario="crossing", *, shield=True, action_type: str = "acceleration",
+    def __init__(self, scenario="crossing", *, action_type: str = "acceleration",
                  n_neighbours: int = 4, control_dt: float = 0.02, substeps: int = 4,
                  rule: str = "most_urgent", reward_weights: RewardWeights | None = None,
                  max_steps: int | None = None, render_mode: str | None = None,
@@ -54,11 +54,12 @@ class MultiTrackingEnv(ParallelEnv):
         self.scenario = make_scenario(scenario, **scenario_options)
         n = len(self.scenario.sample(np.random.default_rng(0)).agents)
         self.possible_agents = [f"robot_{i}" for i in range(n)]
-        switches = self._shield_switches(shield, n)
+        # Shields come from safety.shield.ShieldParallelWrapper (see parallel_env).
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
-                           shield=switches, rule=rule, reward_weights=reward_weights)
+                           shield=np.zeros(n, dtype=bool), rule=rule,
+                           reward_weights=reward_weights)
         self.action_type = action_type
-        self._torque = np.full(n, action_type == "wheel_torque")
+        self.torque_mask = np.full(n, action_type == "wheel_torque")
         self.layout = ObservationLayout(self.world, n_neighbours)
         self.observation_spaces = {
             a: gym.spaces.Box(self.layout.low[i], self.layout.high[i], dtype=np.float32)
@@ -82,20 +83,6 @@ class MultiTrackingEnv(ParallelEnv):
         self.agents: list[str] = []
         self._rng = np.random.default_rng()
 
-    def _shield_switches(self, shield, n: int) -> np.ndarray:
-        if isinstance(shield, (bool, np.bool_)):
-            return np.full(n, bool(shield))
-        try:
-            names = set(shield)
-        except TypeError:
-            raise ValueError(f"shield must be True, False or a set of agent names, "
-                             f"got {shield!r}") from None
-        unknown = names - set(self.possible_agents)
-        if unknown:
-            raise ValueError(f"shield names {sorted(unknown)} are not agents; allowed: "
-                             f"{', '.join(self.possible_agents)}")
-        return np.array([a in names for a in self.possible_agents])
-
     def observation_space(self, agent):
         return self.observation_spaces[agent]
 
@@ -115,7 +102,8 @@ class MultiTrackingEnv(ParallelEnv):
         return ({a: obs[i] for i, a in enumerate(self.agents)},
                 {a: {"time": 0.0} for a in self.agents})
 
-    def _actions(self, actions: dict) -> np.ndarray:
+    def validate_actions(self, actions: dict) -> np.ndarray:
+        """``(1, N, 2)`` actions from a dict; ValueError for missing, extra or dead agents."""
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict of agent name -> action, got "
                              f"{type(actions).__name__}")
@@ -133,7 +121,7 @@ class MultiTrackingEnv(ParallelEnv):
         if not self.agents:
             raise ValueError("step() called on a finished episode; call reset() first")
         w = self.world
-        out = w.step(self._actions(actions), self._rng, torque=self._torque)
+        out = w.step(self.validate_actions(actions), self._rng, torque=self.torque_mask)
         self._steps += 1
         terms = w.rewards(out)
         obs = self.layout.build()[0]
@@ -176,18 +164,34 @@ class MultiTrackingEnv(ParallelEnv):
             self._renderer = None
 
 
-def parallel_env(**kwargs) -> MultiTrackingEnv:
-    """The parallel env (see :class:`MultiTrackingEnv` for the arguments)."""
-    return MultiTrackingEnv(**kwargs)
+def _shielded(shield, env: MultiTrackingEnv):
+    from safety.shield import ShieldParallelWrapper
+
+    if isinstance(shield, (bool, np.bool_)):
+        return ShieldParallelWrapper(env) if shield else env
+    try:
+        names = set(shield)
+    except TypeError:
+        raise ValueError(f"shield must be True, False or a set of agent names, "
+                         f"got {shield!r}") from None
+    return ShieldParallelWrapper(env, names)
+
+
+def parallel_env(*, shield=True, **kwargs):
+    """The parallel env (arguments: :class:`MultiTrackingEnv`), shielded by
+    :class:`safety.shield.ShieldParallelWrapper` for ``shield`` = True (every agent) or a set of
+    agent names (the non-cooperative case); ``shield=False`` gives the bare env."""
+    return _shielded(shield, MultiTrackingEnv(**kwargs))
 
 
 def raw_env(**kwargs):
-    """The AEC form without the order-enforcing wrapper."""
-    return parallel_to_aec_wrapper(MultiTrackingEnv(**kwargs))
+    """The AEC form of :func:`parallel_env` without the order-enforcing wrapper."""
+    return parallel_to_aec_wrapper(parallel_env(**kwargs))
 
 
 def env(**kwargs):
-    """The AEC form, order-enforced (agents act in turn, the world steps when all have acted)."""
+    """The AEC form of :func:`parallel_env`, order-enforced (agents act in turn, the world
+    steps when all have acted)."""
     from pettingzoo.utils.conversions import parallel_to_aec
 
-    return parallel_to_aec(MultiTrackingEnv(**kwargs))
+    return parallel_to_aec(parallel_env(**kwargs))

@@ -13,7 +13,7 @@ from ..scenarios import make_scenario
 from ..world import RewardWeights, World
 from .common import step_info, terminal_flags
 
-__all__ = ["TrackingEnv"]
+__all__ = ["TrackingEnv", "make_tracking_env"]
 
 
 class TrackingEnv(gym.Env):
@@ -79,7 +79,8 @@ class TrackingEnv(gym.Env):
 
     ## Arguments
     ``scenario`` (name or object, default ``"paper-example1"``; generator options as extra
-    keywords), ``shield`` (bool), ``action_type``, ``n_neighbours`` (K, default 4),
+    keywords), ``shield`` (bool; ``gymnasium.make`` then returns the env inside
+    :class:`safety.shield.ShieldWrapper`), ``action_type``, ``n_neighbours`` (K, default 4),
     ``control_dt`` [s] (0.02), ``substeps`` (4), ``rule`` (several-neighbour composition),
     ``reward_weights``, ``render_mode``.
 
@@ -99,8 +100,8 @@ class TrackingEnv(gym.Env):
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 25}
 
-    def __init__(self, scenario="paper-example1", *, shield: bool = False,
-                 action_type: str = "acceleration", n_neighbours: int = 4,
+    def __init__(self, scenario="paper-example1", *, action_type: str = "acceleration",
+                 n_neighbours: int = 4,
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  reward_weights: RewardWeights | None = None, render_mode: str | None = None,
                  **scenario_options: Any):
@@ -109,17 +110,14 @@ class TrackingEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
                              f"None, got {render_mode!r}")
-        if not isinstance(shield, (bool, np.bool_)):
-            raise ValueError(f"shield must be True or False, got {shield!r}")
         self.scenario = make_scenario(scenario, **scenario_options)
         probe = World(self.scenario, 1, control_dt=control_dt, substeps=substeps, rule=rule,
                       reward_weights=reward_weights)
         switches = probe.shield.copy()
-        switches[0] = bool(shield)
+        switches[0] = False  # the ego's shield is safety.shield.ShieldWrapper
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
                            shield=switches, rule=rule, reward_weights=reward_weights)
         self.action_type = action_type
-        self.shield = bool(shield)
         self.layout = ObservationLayout(self.world, n_neighbours)
         self.observation_space = gym.spaces.Box(self.layout.low[0], self.layout.high[0],
                                                 dtype=np.float32)
@@ -129,8 +127,8 @@ class TrackingEnv(gym.Env):
         self._renderer = None
         self._action = np.zeros((1, self.world.N, 2))
         # Only the ego acts in torques; the other vehicles run law (10) in u.
-        self._torque = np.zeros(self.world.N, dtype=bool)
-        self._torque[0] = action_type == "wheel_torque"
+        self.torque_mask = np.zeros(self.world.N, dtype=bool)
+        self.torque_mask[0] = action_type == "wheel_torque"
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -146,7 +144,7 @@ class TrackingEnv(gym.Env):
         self._action[:] = np.clip(disc_to_square(w.tracking_inputs() / w.mu_bar[:, None]),
                                   -1.0, 1.0)
         self._action[0, 0] = a
-        out = w.step(self._action, self.np_random, torque=self._torque)
+        out = w.step(self._action, self.np_random, torque=self.torque_mask)
         terms = w.rewards(out)
         reward = float(sum(v[0, 0] for v in terms.values()))
         terminated = bool(terminal_flags(out)[0, 0])
@@ -171,3 +169,16 @@ class TrackingEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+def make_tracking_env(*, shield: bool = False, **kwargs) -> gym.Env:
+    """Entry point of ``unicycle_env/Tracking-v0``: a :class:`TrackingEnv`, wrapped in
+    :class:`safety.shield.ShieldWrapper` when ``shield`` is True."""
+    if not isinstance(shield, (bool, np.bool_)):
+        raise ValueError(f"shield must be True or False, got {shield!r}")
+    env = TrackingEnv(**kwargs)
+    if shield:
+        from safety.shield import ShieldWrapper
+
+        env = ShieldWrapper(env)
+    return env

@@ -1,0 +1,111 @@
+"""The avoidance law as a shield over any policy: a Gymnasium and a PettingZoo wrapper.
+
+Both are thin: they call :meth:`unicycle_env.world.World.shield_actions` — the single
+implementation, which the batched world also uses for its own shielding vehicles — on the
+wrapped env's world, then step the env with the shielded action. Per step, for either action
+type, the action is mapped into the paper's u-space (through the exact inverses of (2) and (5)
+for wheel torques), bounded to ‖u^o‖ <= mu_bar, shielded by (16) from the vehicle's sensed
+estimates only, and mapped back. When nothing is sensed within R the action passes bit for bit.
+
+``info["shield"]`` per step: ``active``, ``u_nominal`` and ``u`` [m/s^2], ``intervention``
+``‖u − u^o‖`` [m/s^2], ``V`` (the largest avoidance value (17) over sensed entities, [m^2/s^2])
+and ``nearest_estimate`` (the nearest estimated distance ‖z − ẑ‖ [m], inf when nothing is
+sensed). ``gymnasium.make(..., shield=True)`` and ``multi_v0.parallel_env(shield=...)`` return
+these wrappers, so ``env.spec.make()`` re-creates the shielded env.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from pettingzoo.utils.wrappers import BaseParallelWrapper
+
+from unicycle_env.actions import check_action
+
+__all__ = ["ShieldWrapper", "ShieldParallelWrapper", "shield_info"]
+
+
+def shield_info(diag: dict, b: int, i: int) -> dict:
+    """The ``info["shield"]`` dict of vehicle ``i`` in world ``b`` from shield diagnostics."""
+    u, u_nom = diag["u"][b, i], diag["u_nominal"][b, i]
+    values = diag["values"][b, i]
+    return {"active": bool(diag["active"][b, i]), "u_nominal": np.array(u_nom),
+            "u": np.array(u), "intervention": float(np.linalg.norm(u - u_nom)),
+            "V": float(values.max()) if values.size else 0.0,
+            "nearest_estimate": float(diag["nearest"][b, i])}
+
+
+class ShieldWrapper(gym.Wrapper):
+    """Gymnasium wrapper: the bounded avoidance law between the policy and the ego vehicle.
+
+    Wraps :class:`unicycle_env.envs.single.TrackingEnv` (possibly under other wrappers that keep
+    ``unwrapped``). Actions are validated like the env's own (NaN, inf or a wrong shape raise
+    ``ValueError``; out-of-box values are clipped).
+    """
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        base = env.unwrapped
+        if not hasattr(base, "world") or not hasattr(base, "torque_mask"):
+            raise ValueError(f"ShieldWrapper needs a unicycle_env TrackingEnv, got {base!r}")
+        self._on = np.zeros(base.world.N, dtype=bool)
+        self._on[0] = True
+
+    def step(self, action):
+        base = self.env.unwrapped
+        w = base.world
+        a = check_action(action, (2,))
+        full = np.zeros((1, w.N, 2))
+        full[0, 0] = a
+        shielded, diag = w.shield_actions(full, self._on, base.torque_mask)
+        obs, reward, terminated, truncated, info = self.env.step(
+            np.clip(shielded[0, 0], -1.0, 1.0))
+        info["shield"] = shield_info(diag, 0, 0)
+        return obs, reward, terminated, truncated, info
+
+
+class ShieldParallelWrapper(BaseParallelWrapper):
+    """PettingZoo parallel wrapper: the avoidance law for a chosen set of agents.
+
+    Args:
+        env: a :class:`unicycle_env.envs.multi.MultiTrackingEnv`.
+        agents: the agents that shield (all by default; a subset is the non-cooperative case).
+    """
+
+    def __init__(self, env, agents=None):
+        super().__init__(env)
+        base = env.unwrapped
+        if not hasattr(base, "world"):
+            raise ValueError(f"ShieldParallelWrapper needs a MultiTrackingEnv, got {base!r}")
+        names = list(base.possible_agents)
+        chosen = set(names if agents is None else agents)
+        unknown = chosen - set(names)
+        if unknown:
+            raise ValueError(f"shield names {sorted(unknown)} are not agents; allowed: "
+                             f"{', '.join(names)}")
+        self.shielded_agents = frozenset(chosen)
+        self._on = np.array([n in chosen for n in names])
+        self.metadata = base.metadata
+        self.possible_agents = names
+        self.observation_spaces = base.observation_spaces
+        self.action_spaces = base.action_spaces
+
+    @property
+    def agents(self):
+        return self.env.agents
+
+    @property
+    def render_mode(self):
+        return self.env.render_mode
+
+    def step(self, actions):
+        base = self.env.unwrapped
+        arr = base.validate_actions(actions)
+        shielded, diag = base.world.shield_actions(arr, self._on, base.torque_mask)
+        shielded = np.clip(shielded, -1.0, 1.0)
+        names = list(base.agents)
+        obs, rewards, terms, truncs, infos = self.env.step(
+            {a: shielded[0, base.possible_agents.index(a)] for a in names})
+        for a in names:
+            infos[a]["shield"] = shield_info(diag, 0, base.possible_agents.index(a))
+        return obs, rewards, terms, truncs, infos

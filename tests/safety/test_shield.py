@@ -1,0 +1,133 @@
+"""The shield wrappers: identity out of range, same code path as the world, info, torques."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import unicycle_env  # noqa: F401
+from safety.shield import ShieldParallelWrapper, ShieldWrapper
+from unicycle_env import multi_v0
+
+
+def _roll(env, seed, actions):
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for a in actions:
+        obs, r, term, trunc, info = env.step(a)
+        out.append(obs)
+    return np.stack(out), info
+
+
+def test_make_returns_the_wrapper_and_spec_recreates_it():
+    env = gym.make("unicycle_env/Tracking-v0", shield=True)
+    assert any(isinstance(e, ShieldWrapper) for e in _chain(env))
+    again = env.spec.make()
+    assert any(isinstance(e, ShieldWrapper) for e in _chain(again))
+    plain = gym.make("unicycle_env/Tracking-v0")
+    assert not any(isinstance(e, ShieldWrapper) for e in _chain(plain))
+    with pytest.raises(ValueError, match="shield must be True or False"):
+        gym.make("unicycle_env/Tracking-v0", shield="yes")
+
+
+def _chain(env):
+    while True:
+        yield env
+        if not hasattr(env, "env"):
+            return
+        env = env.env
+
+
+@pytest.mark.parametrize("action_type", ["acceleration", "wheel_torque"])
+def test_identity_bit_for_bit_when_nothing_within_R(action_type):
+    actions = np.random.default_rng(0).uniform(-1, 1, (150, 2))
+    on, info = _roll(gym.make("unicycle_env/Tracking-v0", scenario="circle", shield=True,
+                              action_type=action_type), 5, actions)
+    off, _ = _roll(gym.make("unicycle_env/Tracking-v0", scenario="circle", shield=False,
+                            action_type=action_type), 5, actions)
+    assert np.array_equal(on, off)
+    assert info["shield"]["active"] is False and info["shield"]["intervention"] == 0.0
+    assert info["shield"]["nearest_estimate"] == np.inf
+
+
+def test_wrapper_and_world_shield_are_the_same_function():
+    """A shielded ego (wrapper) and a world-shielded vehicle step identically."""
+    from unicycle_env.actions import check_action
+    from unicycle_env.world import World
+
+    env = gym.make("unicycle_env/Tracking-v0", scenario="paper-example1", shield=True)
+    env.reset(seed=0)
+    world = World(env.unwrapped.scenario, 1, shield=[True])
+    rng = np.random.default_rng(0)
+    world.reset(rng)
+    env.unwrapped.world.state[:] = world.state = np.array([[[1.1, -0.2, 0.4, 0.05, 0.0]]])
+    for w in (world, env.unwrapped.world):
+        w._sense(np.random.default_rng(1), np.arange(1))
+    a = check_action([0.9, 0.3], (2,))
+    _, _, _, _, info = env.step(a)
+    out = world.step(a[None, None], np.random.default_rng(1))
+    assert info["shield"]["active"] and out["shield_active"][0, 0]
+    np.testing.assert_array_equal(env.unwrapped.world.state, world.state)
+
+
+def test_shield_bounds_and_info_on_an_approach():
+    env = gym.make("unicycle_env/Tracking-v0", scenario="paper-example1", shield=True,
+                   action_type="wheel_torque")
+    from agents.tracking import TrackingAgent
+
+    agent = TrackingAgent("wheel_torque", params=env.unwrapped.world.params[0])
+    obs, _ = env.reset(seed=0)
+    mu = float(env.unwrapped.world.mu_bar[0])
+    seen = 0
+    for _ in range(3000):
+        obs, _, term, trunc, info = env.step(agent.predict(obs)[0])
+        sh = info["shield"]
+        assert set(sh) == {"active", "u_nominal", "u", "intervention", "V", "nearest_estimate"}
+        if sh["active"]:
+            seen += 1
+            assert np.linalg.norm(sh["u"]) <= mu * (1 + 1e-9)
+            assert sh["nearest_estimate"] < 0.75 + 1e-9
+            assert np.all(np.abs(info["wheel_torques"]) <= env.unwrapped.world.params.M[0])
+        assert info["contact"] is False
+        if term or trunc:
+            break
+    assert seen > 0
+
+
+def test_parallel_wrapper_shields_only_the_named_agents():
+    par = multi_v0.parallel_env(scenario="paper-experiment1", shield={"robot_0"})
+    assert isinstance(par, ShieldParallelWrapper)
+    assert par.shielded_agents == frozenset({"robot_0"})
+    par.reset(seed=0)
+    active = {a: 0 for a in par.possible_agents}
+    from agents.tracking import TrackingAgent
+
+    agent = TrackingAgent()
+    obs, _ = par.reset(seed=0)
+    for _ in range(2500):
+        acts, _ = agent.predict(obs)
+        obs, _, terms, truncs, infos = par.step(acts)
+        for a in infos:
+            active[a] += infos[a]["shield"]["active"]
+        if not par.agents:
+            break
+    assert active["robot_0"] > 0 and active["robot_1"] == 0
+    with pytest.raises(ValueError, match="not agents"):
+        multi_v0.parallel_env(scenario="crossing", shield={"robot_9"})
+    bare = multi_v0.parallel_env(scenario="crossing", shield=False)
+    assert not isinstance(bare, ShieldParallelWrapper)
+
+
+def test_policies_satisfy_the_protocol():
+    from agents.base import Policy, RandomPolicy, ZeroPolicy
+    from agents.tracking import TrackingAgent
+
+    par = multi_v0.parallel_env(scenario="paper-example2")
+    obs, _ = par.reset(seed=0)
+    for p in (TrackingAgent(), ZeroPolicy(), RandomPolicy(0)):
+        assert isinstance(p, Policy)
+        acts, state = p.predict(obs)
+        assert set(acts) == set(obs) and state is None
+        arr, _ = p.predict(np.stack([obs["robot_0"]] * 3))
+        assert arr.shape == (3, 2) and np.all(np.abs(arr) <= 1)
+    with pytest.raises(ValueError, match="params"):
+        TrackingAgent("wheel_torque")

@@ -1,0 +1,118 @@
+"""The paper's scenarios with and without the shield; eval and reproduce end to end."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from agents.tracking import TrackingAgent
+from train import evaluate as ev
+from train import reproduce as rp
+from train.rollout import run_episodes
+from unicycle_env.scenarios import PAPER_SCENARIOS, make_scenario
+
+
+@pytest.fixture(scope="module")
+def shielded():
+    return {name: rp.reproduce_scenario(name) for name in PAPER_SCENARIOS}
+
+
+@pytest.mark.parametrize("name", list(PAPER_SCENARIOS))
+def test_shield_keeps_every_paper_scenario_out_of_the_avoidance_region(shielded, name):
+    summary, rec, world = shielded[name]
+    assert summary["duration"] == pytest.approx(make_scenario(name).duration)
+    assert not summary["entered_avoidance_region"]
+    assert summary["min_distance"] > summary["r"]
+    assert summary["peak_torque_ratio"] <= 1.0
+    assert not summary["collision"]
+
+
+def test_example1_returns_to_its_circle_once_the_obstacle_is_out_of_range(shielded):
+    summary, rec, _ = shielded["paper-example1"]
+    assert len(summary["error_after_free_stretches"]) >= 2  # several conflicts resolved
+    assert max(summary["error_after_free_stretches"]) < 0.01
+    assert summary["tracking_claim_holds"]
+
+
+@pytest.mark.parametrize("name", list(PAPER_SCENARIOS))
+def test_without_the_shield_the_references_conflict(name):
+    scenario = make_scenario(name)
+    rows, _ = run_episodes(scenario, TrackingAgent(), shield=False, episodes=1, seed=0, batch=1)
+    assert any(r["violation"] or r["collision"] for r in rows)
+
+
+def test_reproduce_cli_end_to_end(tmp_path, capsys):
+    assert rp.main(["--out", str(tmp_path), "--scenarios", "paper-example1,paper-experiment3",
+                    "--duration", "12", "--quiet"]) == 0
+    doc = json.loads((tmp_path / "summary.json").read_text())
+    assert doc["schema_version"] == 1
+    s = doc["scenarios"]["paper-experiment3"]
+    for key in ("min_distance", "r", "entered_avoidance_region", "peak_torque_ratio",
+                "final_tracking_error", "heading_settled", "certificate"):
+        assert key in s
+    assert s["heading_settled"] is not None
+    assert doc["scenarios"]["paper-example1"]["heading_settled"] is None
+    for kind in ("trajectories", "distances", "tracking", "torques"):
+        assert (tmp_path / f"paper-example1_{kind}.png").stat().st_size > 5000
+    report = (tmp_path / "report.md").read_text()
+    assert "paper-experiment3" in report and "safety holds" in report
+    assert rp.main(["--out", str(tmp_path), "--scenarios", "nope"]) == 2
+
+
+def test_eval_cli_end_to_end_and_keys(tmp_path, capsys):
+    out = tmp_path / "ev"
+    assert ev.main(["--scenario", "paper-example1", "--episodes", "3", "--batch", "2",
+                    "--max-steps", "400", "--out", str(out), "--quiet"]) == 0
+    doc = json.loads((out / "summary.json").read_text())
+    assert [r["shield"] for r in doc["runs"]] == ["on", "off"]
+    keys = {"collision_rate", "avoidance_violation_rate", "min_distance_margin",
+            "tracking_rmse", "intervention_rate", "peak_torque_ratio", "deadlock_rate",
+            "success_rate"}
+    for run in doc["runs"]:
+        assert keys <= set(run) and run["episodes"] == 3
+        for k in keys:
+            lo, hi = run[k]["ci95"]
+            assert lo <= run[k]["value"] + 1e-12 and run[k]["value"] <= hi + 1e-12
+    with (out / "episodes.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 2 * 3  # 2 runs x 3 episodes x 1 vehicle
+    assert (out / "summary.png").exists() and "| tracking |" in (out / "summary.md").read_text()
+    assert ev.main(["--policy", "nothing-here", "--out", str(out)]) == 2
+
+
+def test_eval_resumes_without_losing_or_double_counting(tmp_path, monkeypatch):
+    common = ["--scenario", "clutter", "--episodes", "4", "--batch", "2", "--max-steps", "150",
+              "--shield", "on", "--quiet", "--seed", "3"]
+    ref = tmp_path / "ref"
+    assert ev.main(common + ["--out", str(ref)]) == 0
+    cut = tmp_path / "cut"
+    import train.rollout as ro
+
+    real = ro._play
+    calls = {"n": 0}
+
+    def flaky(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ro, "_play", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        ev.evaluate(ev.parse_into(ev.EvalArgs, ev.build_parser(), common + ["--out", str(cut)]))
+    ckpt = json.loads((cut / "checkpoint.json").read_text())
+    assert ckpt["runs"]["on"]["batches"] == 1
+    monkeypatch.setattr(ro, "_play", real)
+    assert ev.main(common + ["--out", str(cut)]) == 0
+    assert (cut / "episodes.csv").read_text() == (ref / "episodes.csv").read_text()
+
+
+def test_random_and_zero_policies_evaluate(tmp_path):
+    for policy in ("zero", "random"):
+        out = tmp_path / policy
+        assert ev.main(["--policy", policy, "--scenario", "circle", "--episodes", "2",
+                        "--max-steps", "100", "--out", str(out), "--shield", "on",
+                        "--quiet"]) == 0
+        assert np.isfinite(json.loads((out / "summary.json").read_text())["runs"][0]
+                           ["tracking_rmse"]["value"])
