@@ -9,16 +9,15 @@ import numpy as np
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
-from ..actions import ACTION_TYPES, check_action
+from ..actions import check_action
 from ..observations import ObservationLayout
-from ..scenarios import make_scenario
 from ..world import RewardWeights, World
-from .common import step_info, terminal_flags
+from .common import RenderingMixin, step_info, terminal_flags
 
 __all__ = ["MultiTrackingEnv", "parallel_env", "raw_env", "env"]
 
 
-class MultiTrackingEnv(ParallelEnv):
+class MultiTrackingEnv(RenderingMixin, ParallelEnv):
     """N vehicles ``robot_0 … robot_{N-1}`` tracking their references among each other.
 
     Every agent has the observation, action, reward and info of
@@ -46,12 +45,8 @@ class MultiTrackingEnv(ParallelEnv):
                  rule: str = "most_urgent", reward_weights: RewardWeights | None = None,
                  max_steps: int | None = None, render_mode: str | None = None,
                  **scenario_options: Any):
-        if action_type not in ACTION_TYPES:
-            raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
-                             f"None, got {render_mode!r}")
-        self.scenario = make_scenario(scenario, **scenario_options)
+        self.scenario = self._check_options(action_type, render_mode, scenario,
+                                            scenario_options)
         n = len(self.scenario.sample(np.random.default_rng(0)).agents)
         self.possible_agents = [f"robot_{i}" for i in range(n)]
         # Shields come from safety.shield.ShieldParallelWrapper (see parallel_env).
@@ -147,21 +142,6 @@ class MultiTrackingEnv(ParallelEnv):
         pos = w.entity_positions()[0, w.N:]
         return np.concatenate([w.state[0].ravel(), err.ravel(), pos.ravel(),
                                [w.t[0]]]).astype(np.float32)
-
-    def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode=...")
-            return None
-        if self._renderer is None:
-            from ..render import Renderer
-
-            self._renderer = Renderer(self.world, mode=self.render_mode)
-        return self._renderer.render()
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
 
 def _shielded(shield, env: MultiTrackingEnv):

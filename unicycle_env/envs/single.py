@@ -7,16 +7,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ..actions import ACTION_TYPES, check_action, disc_to_square
+from ..actions import check_action, disc_to_square
 from ..observations import ObservationLayout
-from ..scenarios import make_scenario
 from ..world import RewardWeights, World
-from .common import step_info, terminal_flags
+from .common import RenderingMixin, step_info, terminal_flags
 
 __all__ = ["TrackingEnv", "make_tracking_env"]
 
 
-class TrackingEnv(gym.Env):
+class TrackingEnv(RenderingMixin, gym.Env):
     """Trajectory tracking with a torque-limited unicycle (the paper's vehicle (1)).
 
     ## Description
@@ -105,12 +104,8 @@ class TrackingEnv(gym.Env):
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  reward_weights: RewardWeights | None = None, render_mode: str | None = None,
                  **scenario_options: Any):
-        if action_type not in ACTION_TYPES:
-            raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
-                             f"None, got {render_mode!r}")
-        self.scenario = make_scenario(scenario, **scenario_options)
+        self.scenario = self._check_options(action_type, render_mode, scenario,
+                                            scenario_options)
         probe = World(self.scenario, 1, control_dt=control_dt, substeps=substeps, rule=rule,
                       reward_weights=reward_weights)
         switches = probe.shield.copy()
@@ -154,21 +149,6 @@ class TrackingEnv(gym.Env):
         elif self._renderer is not None:
             self._renderer.record()
         return self.layout.build()[0, 0], reward, terminated, False, info
-
-    def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode=...")
-            return None
-        if self._renderer is None:
-            from ..render import Renderer
-
-            self._renderer = Renderer(self.world, mode=self.render_mode)
-        return self._renderer.render()
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
 
 def make_tracking_env(*, shield: bool = False, **kwargs) -> gym.Env:
