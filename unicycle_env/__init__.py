@@ -20,6 +20,7 @@ if "unicycle_env/Tracking-v0" not in _gym.registry:
     # 9000 steps = the 180 s of Example 1 at the default 50 Hz control rate.
     _gym.register(id="unicycle_env/Tracking-v0",
                   entry_point="unicycle_env.envs.single:make_tracking_env",
+                  vector_entry_point="unicycle_env.envs.vector:TrackingVectorEnv",
                   max_episode_steps=9000)
 
 

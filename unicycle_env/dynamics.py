@@ -56,16 +56,13 @@ def rhs(state: np.ndarray, torques: np.ndarray, p: VehicleParams) -> np.ndarray:
     _, _, phi, v, omega = _split(state)
     torques = np.asarray(torques, dtype=float)
     tau_l, tau_r = torques[..., 0], torques[..., 1]
-    return np.stack(
-        [
-            v * np.cos(phi),
-            v * np.sin(phi),
-            omega,
-            (tau_r + tau_l) / (p.rho * p.m),
-            p.l * (tau_r - tau_l) / (p.rho * p.J),
-        ],
-        axis=-1,
-    )
+    out = np.empty(np.broadcast_shapes(np.shape(state), torques.shape[:-1] + (5,)))
+    out[..., 0] = v * np.cos(phi)
+    out[..., 1] = v * np.sin(phi)
+    out[..., 2] = omega
+    out[..., 3] = (tau_r + tau_l) / (p.rho * p.m)
+    out[..., 4] = p.l * (tau_r - tau_l) / (p.rho * p.J)
+    return out
 
 
 def rhs_linearised(state: np.ndarray, f: np.ndarray, tau: np.ndarray, k) -> np.ndarray:
@@ -85,7 +82,10 @@ def wheel_torques(state: np.ndarray, f: np.ndarray, tau: np.ndarray,
     _, _, _, v, omega = _split(state)
     linear = 0.5 * p.rho * p.m * (f - p.k * v)
     angular = 0.5 * p.rho * p.J / p.l * (tau - p.k * omega)
-    return np.stack([linear - angular, linear + angular], axis=-1)
+    out = np.empty(np.broadcast_shapes(np.shape(linear), np.shape(angular)) + (2,))
+    out[..., 0] = linear - angular
+    out[..., 1] = linear + angular
+    return out
 
 
 def force_torque(state: np.ndarray, torques: np.ndarray, p: VehicleParams):
@@ -101,14 +101,20 @@ def force_torque(state: np.ndarray, torques: np.ndarray, p: VehicleParams):
 def front_point(state: np.ndarray, L) -> np.ndarray:
     """Front point (4), ``z = [x + L cos φ, y + L sin φ]`` [m]; returns ``(..., 2)``."""
     x, y, phi, _, _ = _split(state)
-    return np.stack([x + L * np.cos(phi), y + L * np.sin(phi)], axis=-1)
+    out = np.empty(np.shape(x) + (2,))
+    out[..., 0] = x + L * np.cos(phi)
+    out[..., 1] = y + L * np.sin(phi)
+    return out
 
 
 def front_velocity(state: np.ndarray, L) -> np.ndarray:
     """Velocity of the front point, ``ż = [v cos φ − Lω sin φ, v sin φ + Lω cos φ]`` [m/s]."""
     _, _, phi, v, omega = _split(state)
     c, s = np.cos(phi), np.sin(phi)
-    return np.stack([v * c - L * omega * s, v * s + L * omega * c], axis=-1)
+    out = np.empty(np.broadcast_shapes(np.shape(v), np.shape(L)) + (2,))
+    out[..., 0] = v * c - L * omega * s
+    out[..., 1] = v * s + L * omega * c
+    return out
 
 
 def linearising_input(state: np.ndarray, u: np.ndarray, L):

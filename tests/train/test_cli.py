@@ -105,3 +105,14 @@ def test_demo_writes_results(tmp_path, capsys):
     assert "paper-example1" in (tmp_path / "designs.md").read_text()
     assert len(list((tmp_path / "frames").glob("paper-*.png"))) == 5
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_bench_smoke_writes_ratios(tmp_path, capsys):
+    from train import bench
+
+    assert bench.main(["--quick", "--repeats", "1", "--skip-ppo", "--scale", "0.05",
+                       "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "bench.json").read_text())
+    assert set(bench.RATIO_KEYS) == set(doc["ratios"])
+    assert doc["ratios"]["single_vs_pendulum"] > 0
+    assert "| single_vs_pendulum |" in (tmp_path / "bench.md").read_text()

@@ -1,0 +1,350 @@
+"""``unicycle bench``: our step times side by side with Pendulum-v1, MPE2 and VMAS.
+
+Installs nothing: peers come from the optional extra ``bench`` (``pip install -e .[bench]``:
+mpe2, vmas); a missing peer is skipped with a line saying so. Each comparison alternates ours
+and the peer in the same process (``--repeats`` rounds after a warm-up) and reports medians
+and min–max. Actions are pre-generated random actions on both sides.
+
+1. single env step: ``gym.make("unicycle_env/Tracking-v0")`` on a bench scenario with one
+   obstacle in range, sensing with delay and noise, shield on — against ``Pendulum-v1``;
+2. multi env, N = 3, shield on (``crossing``), agent-steps/s — against MPE2 ``simple_spread_v3``;
+3. batched engine, 4 agents (``crossing``), B in {1, 1024, 8192}, agent-steps/s — against VMAS
+   ``navigation`` with every agent on ``DiffDrive(rk4)``, CPU;
+4. shield on / off and sensing delay (0.5 s) on / off in the batched engine (B = 1024);
+5. one world with N in {4, 16, 64, 256}: time per agent-step;
+6. SB3 PPO fps on ``Tracking-v0`` against PPO on ``Pendulum-v1`` (DummyVecEnv × 8,
+   n_steps 256).
+
+Writes ``DIR/bench.json`` (raw figures and ``"ratios"``) and ``DIR/bench.md`` atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata as md
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ._args import run_cli
+from .io import atomic_write_json, atomic_write_text
+
+__all__ = ["bench_scenario", "main"]
+
+RATIO_KEYS = ("single_vs_pendulum", "multi_vs_mpe2", "batched_vs_vmas_1", "batched_vs_vmas_1024",
+              "batched_vs_vmas_8192", "shield_overhead", "delay_overhead", "scaling_256_vs_4",
+              "ppo_fps_vs_pendulum")
+
+
+def bench_scenario():
+    """One vehicle holding a set-point 0.6 m from an obstacle (always in range), with a 0.5 s
+    sensing delay and 0.05 m disc noise."""
+    from unicycle_env.params import PRESETS
+    from unicycle_env.scenarios import AgentSpec, Obstacle, Scenario
+    from unicycle_env.sensing import SensingModel
+    from unicycle_env.trajectories import Circle
+
+    p = PRESETS["irobot-create"]
+    agent = AgentSpec(params=p, reference=Circle(0.3, 0.05), initial_state=(0.3, 0.0, 1.57, 0, 0),
+                      G=0.7, R=0.75, sensing=SensingModel(delay=0.5, noise_radius=0.05),
+                      shield=True)
+    return Scenario("bench", (agent,), (Obstacle((0.0, 0.75)),), duration=1e6, arena=3.0)
+
+
+def _rounds(fns: dict[str, Callable[[], float]], repeats: int) -> dict[str, dict]:
+    """Alternate the timed functions ``repeats`` times after one warm-up each."""
+    for fn in fns.values():
+        fn()
+    samples: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            samples[k].append(fn())
+    return {k: {"median": statistics.median(v), "min": min(v), "max": max(v), "samples": v}
+            for k, v in samples.items()}
+
+
+def _timed(step: Callable[[int], None], n: int) -> Callable[[], float]:
+    def run() -> float:
+        t0 = time.perf_counter()
+        for i in range(n):
+            step(i)
+        return (time.perf_counter() - t0) / n
+    return run
+
+
+# --- 1. single env ---------------------------------------------------------------------------
+def _single(n: int, repeats: int, log) -> dict:
+    import gymnasium as gym
+
+    import unicycle_env  # noqa: F401
+
+    ours = gym.make("unicycle_env/Tracking-v0", scenario=bench_scenario(), shield=True)
+    pend = gym.make("Pendulum-v1")
+    ours.reset(seed=0)
+    pend.reset(seed=0)
+    acts = np.random.default_rng(0).uniform(-1, 1, (n, 2)).astype(np.float32)
+    pacts = np.random.default_rng(0).uniform(-2, 2, (n, 1)).astype(np.float32)
+
+    def step_ours(i):
+        _, _, term, trunc, _ = ours.step(acts[i])
+        if term or trunc:
+            ours.reset()
+
+    def step_pend(i):
+        _, _, term, trunc, _ = pend.step(pacts[i])
+        if term or trunc:
+            pend.reset()
+
+    res = _rounds({"ours": _timed(step_ours, n), "pendulum": _timed(step_pend, n)}, repeats)
+    log(f"1. single step: ours {res['ours']['median'] * 1e6:.1f} us, Pendulum-v1 "
+        f"{res['pendulum']['median'] * 1e6:.1f} us")
+    return {"unit": "s/step", **res,
+            "ratio": res["ours"]["median"] / res["pendulum"]["median"]}
+
+
+# --- 2. multi env ----------------------------------------------------------------------------
+def _multi(n: int, repeats: int, log) -> dict:
+    from unicycle_env import multi_v0
+
+    par = multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=True)
+    par.reset(seed=0)
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (n, 3, 2)).astype(np.float32)
+    names = list(par.possible_agents)
+
+    def step_ours(i):
+        if not par.agents:
+            par.reset()
+        par.step({a: acts[i, j] for j, a in enumerate(names)})
+
+    fns = {"ours": _timed(step_ours, n)}
+    try:
+        from mpe2 import simple_spread_v3
+    except ImportError:
+        log("2. multi env: MPE2 not installed (pip install -e .[bench]); peer skipped")
+        simple_spread_v3 = None
+    if simple_spread_v3 is not None:
+        peer = simple_spread_v3.parallel_env(N=3, continuous_actions=True, max_cycles=10**9)
+        peer.reset(seed=0)
+        pnames = list(peer.possible_agents)
+        pacts = rng.uniform(0, 1, (n, 3, 5)).astype(np.float32)
+
+        def step_peer(i):
+            if not peer.agents:
+                peer.reset()
+            peer.step({a: pacts[i, j] for j, a in enumerate(pnames)})
+
+        fns["mpe2"] = _timed(step_peer, n)
+    res = _rounds(fns, repeats)
+    out = {"unit": "s/step", "agents": 3, **res,
+           "ours_agent_steps_per_s": 3 / res["ours"]["median"]}
+    if "mpe2" in res:
+        out["mpe2_agent_steps_per_s"] = 3 / res["mpe2"]["median"]
+        out["ratio"] = out["ours_agent_steps_per_s"] / out["mpe2_agent_steps_per_s"]
+        log(f"2. multi N=3: ours {out['ours_agent_steps_per_s']:.0f} agent-steps/s, MPE2 "
+            f"{out['mpe2_agent_steps_per_s']:.0f}")
+    return out
+
+
+# --- 3-5. batched engine ---------------------------------------------------------------------
+def _world_stepper(B: int, n_agents: int = 4, shield: bool = True, steps: int = 100,
+                   **options) -> Callable[[], float]:
+    from unicycle_env.scenarios import make_scenario
+    from unicycle_env.world import World
+
+    radius = max(1.5, 0.95 / np.sin(np.pi / n_agents)) if n_agents > 2 else 1.5
+    scenario = make_scenario("crossing", n_agents=n_agents, radius=float(radius), jitter=0.0,
+                             **options)
+    w = World(scenario, B, shield=np.full(n_agents, shield))
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    acts = rng.uniform(-1, 1, (8, B, n_agents, 2))
+    return _timed(lambda i: w.step(acts[i % 8], rng), steps)
+
+
+def _vmas_stepper(B: int, steps: int):
+    import torch
+    import vmas
+    from vmas.simulator.dynamics.diff_drive import DiffDrive
+
+    nav = __import__("vmas.scenarios.navigation", fromlist=["Scenario"])
+
+    class DiffDriveNavigation(nav.Scenario):
+        def make_world(self, batch_dim, device, **kwargs):
+            world = super().make_world(batch_dim, device, **kwargs)
+            for agent in world.agents:
+                agent.dynamics = DiffDrive(world, integration="rk4")
+                agent.dynamics.agent = agent
+            return world
+
+    env = vmas.make_env(DiffDriveNavigation(), num_envs=B, device="cpu",
+                        continuous_actions=True, n_agents=4, seed=0)
+    env.reset()
+    acts = [[torch.rand(B, 2) * 2 - 1 for _ in range(4)] for _ in range(8)]
+    return _timed(lambda i: env.step(acts[i % 8]), steps)
+
+
+def _batched(sizes, steps, repeats, log) -> dict:
+    out = {}
+    try:
+        import vmas  # noqa: F401
+        have_vmas = True
+    except ImportError:
+        log("3. batched: VMAS not installed (pip install -e .[bench]); peer skipped")
+        have_vmas = False
+    for B in sizes:
+        n = max(2, steps // max(1, B // 64))
+        fns = {"ours": _world_stepper(B, steps=n)}
+        if have_vmas:
+            fns["vmas"] = _vmas_stepper(B, n)
+        res = _rounds(fns, repeats)
+        entry = {"unit": "s/step", "B": B, "agents": 4, **res,
+                 "ours_agent_steps_per_s": 4 * B / res["ours"]["median"]}
+        if "vmas" in res:
+            entry["vmas_agent_steps_per_s"] = 4 * B / res["vmas"]["median"]
+            entry["ratio"] = entry["ours_agent_steps_per_s"] / entry["vmas_agent_steps_per_s"]
+            log(f"3. batched B={B}: ours {entry['ours_agent_steps_per_s']:.0f} agent-steps/s, "
+                f"VMAS {entry['vmas_agent_steps_per_s']:.0f}")
+        else:
+            log(f"3. batched B={B}: ours {entry['ours_agent_steps_per_s']:.0f} agent-steps/s")
+        out[str(B)] = entry
+    return out
+
+
+def _overheads(B, steps, repeats, log) -> dict:
+    res = _rounds({"shield_on": _world_stepper(B, shield=True, steps=steps),
+                   "shield_off": _world_stepper(B, shield=False, steps=steps),
+                   "delay_on": _world_stepper(B, shield=True, steps=steps, delay=0.5),
+                   "delay_off": _world_stepper(B, shield=True, steps=steps, delay=0.0)},
+                  repeats)
+    out = {"B": B, **res,
+           "shield_overhead": res["shield_on"]["median"] / res["shield_off"]["median"],
+           "delay_overhead": res["delay_on"]["median"] / res["delay_off"]["median"]}
+    log(f"4. overheads B={B}: shield x{out['shield_overhead']:.2f}, delay "
+        f"x{out['delay_overhead']:.2f}")
+    return out
+
+
+def _scaling(sizes, steps, repeats, log) -> dict:
+    res = _rounds({str(N): _world_stepper(1, n_agents=N, steps=steps) for N in sizes}, repeats)
+    out = {N: {**r, "per_agent_step": r["median"] / int(N)} for N, r in res.items()}
+    log("5. scaling: " + ", ".join(f"N={N}: {v['per_agent_step'] * 1e6:.1f} us/agent-step"
+                                   for N, v in out.items()))
+    return out
+
+
+# --- 6. PPO ----------------------------------------------------------------------------------
+def _ppo(total: int, log) -> dict:
+    try:
+        import gymnasium as gym
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.env_util import make_vec_env
+    except ImportError:
+        log("6. PPO: stable-baselines3 not installed (pip install -e .[learn]); skipped")
+        return {}
+    import unicycle_env  # noqa: F401
+
+    def fps(env_id, **kw):
+        venv = make_vec_env(lambda: gym.make(env_id, **kw), n_envs=8, seed=0)
+        model = PPO("MlpPolicy", venv, n_steps=256, seed=0, device="cpu", verbose=0)
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=total)
+        return model.num_timesteps / (time.perf_counter() - t0)
+
+    ours = fps("unicycle_env/Tracking-v0", scenario="circle")
+    pend = fps("Pendulum-v1")
+    log(f"6. PPO fps: ours {ours:.0f}, Pendulum-v1 {pend:.0f}")
+    return {"ours_fps": ours, "pendulum_fps": pend, "ratio": ours / pend, "timesteps": total}
+
+
+def _versions() -> dict:
+    out = {"python": platform.python_version(), "machine": platform.machine()}
+    for pkg in ("numpy", "gymnasium", "pettingzoo", "stable-baselines3", "torch", "mpe2", "vmas"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def markdown(doc: dict) -> str:
+    r = doc["ratios"]
+    targets = {"single_vs_pendulum": "<= 1.5 (our step time / Pendulum's)",
+               "multi_vs_mpe2": ">= 10 (agent-steps/s ratio)",
+               "batched_vs_vmas_1": "> 1", "batched_vs_vmas_1024": ">= 5",
+               "batched_vs_vmas_8192": ">= 5", "shield_overhead": "<= 1.25",
+               "delay_overhead": "(report)", "scaling_256_vs_4": "<= 2",
+               "ppo_fps_vs_pendulum": ">= 0.9"}
+    lines = ["| ratio | measured | target |", "|---|---|---|"]
+    for k in RATIO_KEYS:
+        v = r.get(k)
+        lines.append(f"| {k} | {'skipped' if v is None else f'{v:.3g}'} | {targets[k]} |")
+    lines += ["", "Ours includes noisy delayed sensing, the avoidance shield and RK4 with 4 "
+              "substeps at 50 Hz; peers run their own default physics (VMAS: DiffDrive rk4)."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="results/bench", help="output folder")
+    parser.add_argument("--quick", action="store_true",
+                        help="fewer steps and repeats, B up to 1024, N up to 64, short PPO")
+    parser.add_argument("--repeats", type=int, default=None, help="timed rounds per pair [-]")
+    parser.add_argument("--skip-ppo", action="store_true", help="skip item 6")
+    parser.add_argument("--scale", type=float, default=1.0,
+                        help="multiplies every step count (a smoke run uses 0.05) [-]")
+    args = parser.parse_args(argv)
+
+    def run() -> int:
+        quick = args.quick
+        repeats = args.repeats or (3 if quick else 5)
+        if repeats < 1:
+            raise ValueError(f"--repeats must be >= 1, got {repeats}")
+        if not args.scale > 0:
+            raise ValueError(f"--scale must be > 0, got {args.scale}")
+
+        def s(k: int) -> int:
+            return max(2, int(k * args.scale))
+
+        n = s(300 if quick else 2000)
+        log = print
+        results = {"single": _single(n, repeats, log), "multi": _multi(n // 2, repeats, log)}
+        results["batched"] = _batched([1, 1024] if quick else [1, 1024, 8192],
+                                      s(200 if quick else 400), repeats, log)
+        results["overheads"] = _overheads(256 if quick else 1024, s(20 if quick else 50),
+                                          repeats, log)
+        sizes = [4, 16, 64] if quick else [4, 16, 64, 256]
+        results["scaling"] = _scaling(sizes, s(50 if quick else 200), repeats, log)
+        results["ppo"] = {} if args.skip_ppo else _ppo(2048 if quick else 20000, log)
+        b = results["batched"]
+        sc = results["scaling"]
+        ratios = {
+            "single_vs_pendulum": results["single"]["ratio"],
+            "multi_vs_mpe2": results["multi"].get("ratio"),
+            **{f"batched_vs_vmas_{B}": b.get(str(B), {}).get("ratio") for B in (1, 1024, 8192)},
+            "shield_overhead": results["overheads"]["shield_overhead"],
+            "delay_overhead": results["overheads"]["delay_overhead"],
+            "scaling_256_vs_4": (sc["256"]["per_agent_step"] / sc["4"]["per_agent_step"]
+                                 if "256" in sc else None),
+            "ppo_fps_vs_pendulum": results["ppo"].get("ratio"),
+        }
+        doc = {"versions": _versions(), "quick": quick, "repeats": repeats,
+               "results": results, "ratios": ratios}
+        out = Path(args.out)
+        atomic_write_json(out / "bench.json", doc)
+        atomic_write_text(out / "bench.md", markdown(doc))
+        print(markdown(doc))
+        print(f"results: {out / 'bench.json'}, {out / 'bench.md'}")
+        return 0
+
+    return run_cli(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
