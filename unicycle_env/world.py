@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from agents.tracking import tracking_law
-from safety.avoidance import RULES, avoidance_value, clip_to_disc, shielded_input
+from safety.avoidance import RULES, clip_to_disc, shielded_input
 from safety.design import AvoidanceDesign, agent_designs
 
 from . import dynamics as dyn
@@ -184,8 +184,6 @@ class World:
         self.has_est = np.zeros((B, N, E), dtype=bool)
         self.drops = np.zeros((B, N, E), dtype=np.int64)
         self.sensed = np.zeros((B, N, E), dtype=bool)
-        self.last_u = np.zeros((B, N, 2))
-        self.last_torques = np.zeros((B, N, 2))
 
     def reset(self, rng: np.random.Generator, worlds=None) -> None:
         """Sample new episodes for ``worlds`` (indices; default all) from ``rng``."""
@@ -202,8 +200,6 @@ class World:
                 for key, val in _as_lissajous([m.path for m in ep.movers]).items():
                     self.mover[key][b] = val
         self.t[idx] = 0.0
-        self.last_u[idx] = 0.0
-        self.last_torques[idx] = 0.0
         pos = self.entity_positions()[idx]
         self.hist[idx] = pos[:, None]
         self.has_est[idx] = False
@@ -241,9 +237,12 @@ class World:
         """``(z_d, zd_d, zdd_d)``, each ``(B, N, 2)``, at the current time."""
         return lissajous(self.t[:, None], **self.ref)
 
-    def true_offsets(self) -> np.ndarray:
-        """``(B, N, E, 2)`` vectors ``z_i − z_e^c`` from each entity's true centre [m]."""
-        return self.front_points()[:, :, None, :] - self.entity_positions()[:, None, :, :]
+    def true_offsets(self, z=None, pos=None) -> np.ndarray:
+        """``(B, N, E, 2)`` vectors ``z_i − z_e^c`` from each entity's true centre [m]
+        (``z``, ``pos``: the front points and entity positions, when already at hand)."""
+        z = self.front_points() if z is None else z
+        pos = self.entity_positions() if pos is None else pos
+        return z[:, :, None, :] - pos[:, None, :, :]
 
     # --- sensing -------------------------------------------------------------------------
     def _delayed_positions(self, idx) -> np.ndarray:
@@ -254,7 +253,7 @@ class World:
         h = self.hist[idx]
         return (1.0 - f) * h[:, lo] + f * h[:, hi]
 
-    def _sense(self, rng: np.random.Generator, idx) -> None:
+    def _sense(self, rng: np.random.Generator, idx, z=None, pos=None) -> None:
         n = len(idx)
         shape = (n, self.N, self.E)
         meas = self._delayed_positions(idx)
@@ -278,7 +277,7 @@ class World:
         self.est[idx] = np.where(fresh[..., None], meas, self.est[idx])
         self.drops[idx] = np.where(fresh, 0, self.drops[idx] + 1)
         self.has_est[idx] = True
-        dist = np.linalg.norm(self.true_offsets()[idx], axis=-1)
+        dist = np.linalg.norm(self.true_offsets(z, pos)[idx], axis=-1)
         self.sensed[idx] = (dist <= self.R[None, :, None]) & self.not_self[None]
 
     def estimated_offsets(self) -> np.ndarray:
@@ -400,11 +399,11 @@ class World:
         self.state, applied, saturated = dyn.step_torque_hold(x, torques, self.params, self.dt,
                                                               self.substeps)
         self.t = self.t + self.dt
-        self.last_u, self.last_torques = u_nom, applied
         self.ptr = (self.ptr + 1) % self.H
-        self.hist[:, self.ptr] = self.entity_positions()
-        self._sense(rng, np.arange(self.B))
-        out = self._diagnostics()
+        z, pos = self.front_points(), self.entity_positions()
+        self.hist[:, self.ptr] = pos
+        self._sense(rng, np.arange(self.B), z, pos)
+        out = self._diagnostics(z, pos)
         if diag is None:
             diag = {"u_nominal": u_nom, "u": u_nom, "active": np.zeros((self.B, self.N), bool),
                     "values": np.zeros((self.B, self.N, self.E)),
@@ -415,18 +414,16 @@ class World:
         return out
 
     # --- measurements --------------------------------------------------------------------
-    def _diagnostics(self) -> dict[str, np.ndarray]:
+    def _diagnostics(self, z: np.ndarray, centres: np.ndarray) -> dict[str, np.ndarray]:
         """Per-vehicle measurements at the current state (true positions, for metrics only)."""
-        off = self.true_offsets()
+        off = self.true_offsets(z, centres)
         dist = np.where(self.not_self[None], np.linalg.norm(off, axis=-1), np.inf)
         z_d = self.references()[0]
-        track = np.linalg.norm(self.front_points() - z_d, axis=-1)
-        centres = self.entity_positions()
+        track = np.linalg.norm(z - z_d, axis=-1)
         cdist = np.linalg.norm(self.state[:, :, None, :2] - centres[:, None], axis=-1)
         touch = (cdist < 0.5 * (np.asarray(self.params.d)[:, None] + self.diam[None, :]))
         contact = np.any(touch & self.not_self[None], axis=-1)
         cost = np.any(dist < self.gain_r[None], axis=-1)
-        z = self.front_points()
         out_of_arena = np.any(np.abs(z) > self.bounds["arena"], axis=-1)
         overspeed = ((np.abs(self.state[..., 3]) > SPEED_LIMIT_FACTOR * self.params.v_max)
                      | (np.abs(self.state[..., 4]) > SPEED_LIMIT_FACTOR * self.params.omega_max))
@@ -443,9 +440,3 @@ class World:
                 "effort": -w.effort * effort,
                 "safety": -w.safety * out["cost"].astype(float),
                 "contact": -w.contact * out["contact"].astype(float)}
-
-    def avoidance_value(self) -> np.ndarray:
-        """``(B, N, E)`` avoidance function (17) of every sensed estimate (0 elsewhere)."""
-        v = avoidance_value(self.estimated_offsets(), self.gain_r, self.gain_R, self.gain_h,
-                            self.mu_bar[:, None])
-        return np.where(self.sensed, v, 0.0)

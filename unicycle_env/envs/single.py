@@ -106,12 +106,9 @@ class TrackingEnv(RenderingMixin, gym.Env):
                  **scenario_options: Any):
         self.scenario = self._check_options(action_type, render_mode, scenario,
                                             scenario_options)
-        probe = World(self.scenario, 1, control_dt=control_dt, substeps=substeps, rule=rule,
-                      reward_weights=reward_weights)
-        switches = probe.shield.copy()
-        switches[0] = False  # the ego's shield is safety.shield.ShieldWrapper
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
-                           shield=switches, rule=rule, reward_weights=reward_weights)
+                           rule=rule, reward_weights=reward_weights)
+        self.world.shield[0] = False  # the ego's shield is safety.shield.ShieldWrapper
         self.action_type = action_type
         self.layout = ObservationLayout(self.world, n_neighbours)
         self.observation_space = gym.spaces.Box(self.layout.low[0], self.layout.high[0],
