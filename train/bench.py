@@ -238,6 +238,37 @@ def _scaling(sizes, steps, repeats, log) -> dict:
     return out
 
 
+# --- memory ---------------------------------------------------------------------------------
+_MEMORY_SCRIPT = """
+import resource, numpy as np
+from unicycle_env.scenarios import make_scenario
+from unicycle_env.world import World
+s = make_scenario("crossing", n_agents=4, delay=1.25, detection_radius=1.5, radius=2.5,
+                  jitter=0.0)
+w = World(s, 8192)
+rng = np.random.default_rng(0)
+w.reset(rng)
+a = rng.uniform(-1, 1, (8192, 4, 2))
+for _ in range(10):
+    w.step(a, rng)
+print(w.H, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def _memory(log) -> dict:
+    """Peak resident memory of a process stepping B = 8192 worlds of 4 vehicles with a 1.25 s
+    delay buffer (the issue's memory target: < 300 MB)."""
+    import subprocess
+
+    res = subprocess.run([sys.executable, "-c", _MEMORY_SCRIPT], capture_output=True,
+                         text=True, check=True)
+    history, kb = (int(x) for x in res.stdout.split())
+    out = {"B": 8192, "agents": 4, "delay_s": 1.25, "history_samples": history,
+           "peak_rss_mb": kb / 1024}
+    log(f"memory: B=8192, N=4, 1.25 s delay buffer: peak RSS {out['peak_rss_mb']:.0f} MB")
+    return out
+
+
 # --- 6. PPO ----------------------------------------------------------------------------------
 def _ppo(total: int, log) -> dict:
     try:
@@ -284,6 +315,10 @@ def markdown(doc: dict) -> str:
     for k in RATIO_KEYS:
         v = r.get(k)
         lines.append(f"| {k} | {'skipped' if v is None else f'{v:.3g}'} | {targets[k]} |")
+    mem = doc["results"].get("memory")
+    if mem:
+        lines += ["", f"Memory: B = 8192 worlds of 4 vehicles with a 1.25 s delay buffer: peak "
+                  f"RSS {mem['peak_rss_mb']:.0f} MB (target < 300 MB)."]
     lines += ["", "Ours includes noisy delayed sensing, the avoidance shield and RK4 with 4 "
               "substeps at 50 Hz; peers run their own default physics (VMAS: DiffDrive rk4)."]
     return "\n".join(lines) + "\n"
@@ -321,6 +356,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
                                           repeats, log)
         sizes = [4, 16, 64] if quick else [4, 16, 64, 256]
         results["scaling"] = _scaling(sizes, s(50 if quick else 200), repeats, log)
+        results["memory"] = _memory(log)
         results["ppo"] = {} if args.skip_ppo else _ppo(2048 if quick else 20000, log)
         b = results["batched"]
         sc = results["scaling"]

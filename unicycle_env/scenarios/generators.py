@@ -110,7 +110,7 @@ class Crossing:
         radius: radius of the start circle [m].
         jitter: random start angle perturbation [rad] (0 keeps the exact symmetry).
         delay: sensing delay [s]; noise: disc noise radius [m].
-        rule: not used here; the composition rule is an env option.
+        detection_radius: R of every vehicle [m].
         duration: episode length [s].
     """
 
@@ -119,6 +119,7 @@ class Crossing:
     jitter: float = 0.05
     delay: float = 0.2
     noise: float = 0.02
+    detection_radius: float = 0.75
     duration: float = 60.0
     name: str = "crossing"
 
@@ -128,14 +129,15 @@ class Crossing:
         _positive("jitter", self.jitter, minimum=0)
         _positive("delay", self.delay, minimum=0)
         _positive("noise", self.noise, minimum=0)
+        _positive("detection_radius", self.detection_radius)
         _positive("duration", self.duration)
         spacing = (2 * self.radius * math.sin(math.pi / self.n_agents)
                    - 2 * self.jitter * self.radius)
-        if spacing <= 0.75 + float(_IROBOT.L):
+        need = self.detection_radius + float(_IROBOT.L)
+        if spacing <= need:
             raise ValueError(
                 f"radius = {self.radius} m is too small for n_agents = {self.n_agents}: the "
-                f"starts must be more than R + L = {0.75 + float(_IROBOT.L):.3f} m apart "
-                f"(now {spacing:.3f} m)"
+                f"starts must be more than R + L = {need:.3f} m apart (now {spacing:.3f} m)"
             )
 
     def sample(self, rng: np.random.Generator) -> Scenario:
@@ -149,7 +151,8 @@ class Crossing:
             agents.append(AgentSpec(
                 params=_IROBOT, reference=SetPoint(tuple(goal)),
                 initial_state=(start[0], start[1], heading, 0.0, 0.0),
-                G=float(_IROBOT.mu_bar), kappa=6.0, shield=True, R=0.75, r_star=0.453,
+                G=float(_IROBOT.mu_bar), kappa=6.0, shield=True, R=self.detection_radius,
+                r_star=0.453,
                 sensing=SensingModel(delay=self.delay, noise_radius=self.noise),
                 mode="cooperative"))
         return Scenario(self.name, tuple(agents), duration=self.duration,
