@@ -26,11 +26,10 @@ def load_policy(path: str | Path):
         raise ValueError("loading a trained policy needs the 'learn' extra "
                          "(pip install -e .[learn])") from None
     with zipfile.ZipFile(path) as zf:
-        data = zf.read("data").decode("utf-8", "replace") if "data" in zf.namelist() else ""
+        if "data" not in zf.namelist():
+            raise ValueError(f"{path} is a zip archive but not an SB3 model (no 'data' entry)")
     errors = []
     for name in ALGORITHMS:
-        if f"stable_baselines3.{name.lower()}" not in data and data:
-            continue
         try:
             return getattr(sb3, name).load(str(path), device="cpu")
         except Exception as exc:  # noqa: BLE001 - report every failed attempt

@@ -14,7 +14,7 @@ __all__ = ["COMMANDS", "main"]
 
 COMMANDS = {
     "design": ("train.design", "avoidance design of Section 4.3 and its certificate"),
-    "eval": ("train.evaluate", "evaluate a policy with the shield on, off or both"),
+    "eval": ("train.eval", "evaluate a policy with the shield on, off or both"),
     "reproduce": ("train.reproduce", "the paper's five scenarios: figures, summary, report"),
     "bench": ("train.bench", "step times and ratios against Pendulum, MPE2 and VMAS"),
     "demo": ("train.demo", "the main job on the embedded paper scenarios (make demo)"),

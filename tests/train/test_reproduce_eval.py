@@ -116,3 +116,37 @@ def test_random_and_zero_policies_evaluate(tmp_path):
                         "--quiet"]) == 0
         assert np.isfinite(json.loads((out / "summary.json").read_text())["runs"][0]
                            ["tracking_rmse"]["value"])
+
+
+def test_eval_of_a_trained_sb3_model_path(tmp_path):
+    sb3 = pytest.importorskip("stable_baselines3")
+    import gymnasium as gym
+
+    import unicycle_env  # noqa: F401
+
+    model = sb3.PPO("MlpPolicy", gym.make("unicycle_env/Tracking-v0", scenario="circle"),
+                    n_steps=64, batch_size=32, seed=0, device="cpu")
+    model.learn(64)
+    path = tmp_path / "ppo.zip"
+    model.save(path)
+    out = tmp_path / "ev"
+    assert ev.main(["--policy", str(path), "--scenario", "circle", "--episodes", "2",
+                    "--max-steps", "50", "--shield", "on", "--out", str(out), "--quiet"]) == 0
+    run = json.loads((out / "summary.json").read_text())["runs"][0]
+    assert run["policy"] == str(path) and run["episodes"] == 2
+    bad = tmp_path / "bad.zip"
+    bad.write_bytes(b"not a zip")
+    assert ev.main(["--policy", str(bad), "--scenario", "circle", "--out", str(out)]) == 2
+
+
+def test_every_subcommand_has_a_module_form():
+    import subprocess
+    import sys
+
+    from train.cli import COMMANDS
+
+    for name, (module, _) in COMMANDS.items():
+        assert module == f"train.{name}"
+        res = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True,
+                             text=True, check=False)
+        assert res.returncode == 0 and "usage" in res.stdout, (name, res.stderr)
