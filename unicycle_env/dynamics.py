@@ -23,6 +23,7 @@ from .params import VehicleParams
 
 __all__ = [
     "rhs",
+    "rhs_terms",
     "rhs_linearised",
     "wheel_torques",
     "force_torque",
@@ -55,14 +56,21 @@ def rhs(state: np.ndarray, torques: np.ndarray, p: VehicleParams) -> np.ndarray:
     """
     _, _, phi, v, omega = _split(state)
     torques = np.asarray(torques, dtype=float)
-    tau_l, tau_r = torques[..., 0], torques[..., 1]
     out = np.empty(np.broadcast_shapes(np.shape(state), torques.shape[:-1] + (5,)))
-    out[..., 0] = v * np.cos(phi)
-    out[..., 1] = v * np.sin(phi)
-    out[..., 2] = omega
-    out[..., 3] = (tau_r + tau_l) / (p.rho * p.m)
-    out[..., 4] = p.l * (tau_r - tau_l) / (p.rho * p.J)
+    (out[..., 0], out[..., 1], out[..., 2], out[..., 3],
+     out[..., 4]) = rhs_terms(phi, v, omega, torques[..., 0], torques[..., 1], p.rho, p.m, p.l,
+                              p.J)
     return out
+
+
+def rhs_terms(phi, v, omega, tau_l, tau_r, rho, m, l, J):
+    """The five components of (1) — ẋ, ẏ, φ̇, v̇, ω̇ — elementwise on scalars or arrays.
+
+    The one copy of (1): :func:`rhs` applies it to state arrays and the compiled integrator
+    of :mod:`unicycle_env._accel` to scalars.
+    """
+    return (v * np.cos(phi), v * np.sin(phi), omega, (tau_r + tau_l) / (rho * m),
+            l * (tau_r - tau_l) / (rho * J))
 
 
 def rhs_linearised(state: np.ndarray, f: np.ndarray, tau: np.ndarray, k) -> np.ndarray:
@@ -175,9 +183,19 @@ def step_torque_hold(state, torques, p: VehicleParams, dt: float, substeps: int 
     """Advance (1) by ``dt`` [s] with wheel torques held constant (zero-order hold).
 
     The torques are saturated at ±M first. Returns ``(next_state, applied_torques, saturated)``.
+    With numba installed (and ``UNICYCLE_BACKEND`` not ``numpy``) the RK4 loop runs compiled
+    (:mod:`unicycle_env._accel`), evaluating the same :func:`rhs_terms`; the two agree to
+    1e-12 (tested).
     """
     applied, saturated = saturate(torques, p.M)
-    nxt = rk4(lambda x: rhs(x, applied, p), np.asarray(state, dtype=float), dt, substeps)
+    state = np.asarray(state, dtype=float)
+    from . import _accel
+
+    nxt = None
+    if _accel.enabled() and int(substeps) == substeps and substeps >= 1:
+        nxt = _accel.rk4_torque_hold(state, applied, p, dt, int(substeps))
+    if nxt is None:
+        nxt = rk4(lambda x: rhs(x, applied, p), state, dt, substeps)
     return nxt, applied, saturated
 
 

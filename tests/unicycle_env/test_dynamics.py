@@ -128,3 +128,44 @@ def test_batched_parameters_broadcast():
     out = dyn.rhs(x, torques, ps)
     for i in range(2):
         np.testing.assert_allclose(out[:, i], dyn.rhs(x[:, i], torques[:, i], ps[i]))
+
+
+def test_compiled_and_numpy_integrators_agree(monkeypatch):
+    """The compiled RK4 (numba) and the numpy RK4 give the same states to 1e-12."""
+    from unicycle_env import _accel
+
+    if not _accel.enabled():
+        pytest.skip("numba not installed: only the numpy path exists")
+    ps = VehicleParams.stack([PRESETS["paper-example1"], PRESETS["paper-example2"]])
+    rng = np.random.default_rng(9)
+    x = rng.normal(size=(64, 2, 5))
+    tq = rng.uniform(-0.2, 0.2, (64, 2, 2))
+    fast = dyn.step_torque_hold(x, tq, ps, 0.02, 4)[0]
+    monkeypatch.setenv("UNICYCLE_BACKEND", "numpy")
+    assert not _accel.enabled()
+    slow = dyn.step_torque_hold(x, tq, ps, 0.02, 4)[0]
+    assert np.abs(fast - slow).max() <= 1e-12
+
+
+def test_compiled_and_numpy_worlds_agree(monkeypatch):
+    """Whole rollouts of a shielded multi-vehicle world agree to 1e-12 across backends."""
+    from unicycle_env import _accel
+    from unicycle_env.scenarios import make_scenario
+    from unicycle_env.world import World
+
+    if not _accel.enabled():
+        pytest.skip("numba not installed: only the numpy path exists")
+
+    def roll():
+        w = World(make_scenario("paper-example2"), 3)
+        rng = np.random.default_rng(4)
+        w.reset(rng)
+        acts = np.random.default_rng(5).uniform(-1, 1, (400, 3, 2, 2))
+        for a in acts:
+            w.step(a, rng)
+        return w.state.copy()
+
+    fast = roll()
+    monkeypatch.setenv("UNICYCLE_BACKEND", "numpy")
+    slow = roll()
+    assert np.abs(fast - slow).max() <= 1e-12
