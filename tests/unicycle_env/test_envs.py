@@ -188,6 +188,8 @@ def test_invalid_options_raise():
         gym.make("unicycle_env/Tracking-v0", action_type="velocity")
     with pytest.raises(ValueError, match="too small"):
         multi_v0.parallel_env(scenario="crossing", n_agents=8, radius=1.0)
+    with pytest.raises(ValueError, match="do not fit"):
+        gym.make("unicycle_env/Tracking-v0", scenario="clutter", n_obstacles=40)
 
 
 def test_malformed_actions_raise():

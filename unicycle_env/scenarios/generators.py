@@ -192,12 +192,17 @@ class Clutter:
         start_angle = phase
         # Obstacles on the path, away from the start, never overlapping each other.
         obstacles: list[Obstacle] = []
-        while len(obstacles) < self.n_obstacles:
+        for _ in range(1000 * self.n_obstacles):
+            if len(obstacles) == self.n_obstacles:
+                break
             a = start_angle + rng.uniform(0.6, 2 * np.pi - 0.6)
             rr = self.radius + rng.uniform(-0.3, 0.3)
             c = (float(rr * np.cos(a)), float(rr * np.sin(a)))
             if all(math.dist(c, o.center) > self.obstacle_diameter + 0.9 for o in obstacles):
                 obstacles.append(Obstacle(c, self.obstacle_diameter))
+        if len(obstacles) < self.n_obstacles:
+            raise ValueError(f"n_obstacles = {self.n_obstacles} discs do not fit around a "
+                             f"circle of radius {self.radius} m; use fewer or a larger radius")
         start = self.radius * np.array([np.cos(start_angle), np.sin(start_angle)])
         agent = AgentSpec(params=_IROBOT, reference=Circle(self.radius, w, phase=phase),
                           initial_state=(start[0], start[1], phase + np.pi / 2, 0.0, 0.0),
