@@ -18,6 +18,10 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "value_terms",
+    "gradient_terms",
+    "disc_scale",
+    "gamma_c",
     "avoidance_value",
     "avoidance_gradient",
     "clip_to_disc",
@@ -38,22 +42,60 @@ with one neighbour:
   back to ``most_urgent`` when the sum cancels (``‖Σ‖ <= 1e-9 max_j ‖∇V_j‖``).
 """
 
-_E_X = np.array([1.0, 0.0])
+
+_TINY = 1e-300
+_DISC_TOL = 1e-14
 
 
-def _unit(z_rel: np.ndarray):
-    """``(ẑ/s, s)``; at ``s = 0`` the direction is the deterministic ``[1, 0]`` (no NaN)."""
-    s = np.linalg.norm(z_rel, axis=-1)
-    safe = np.where(s > 0.0, s, 1.0)[..., None]
-    unit = np.where((s > 0.0)[..., None], z_rel / safe, _E_X)
-    return unit, s
-
-
-def _gamma_c(r, R, h, mu_bar):
-    r2, R2, h2 = r**2, R**2, h**2
+def gamma_c(r, R, h, mu_bar):
+    """Γ and c of (17) [m^2/s^2], elementwise."""
+    r2, R2, h2 = r * r, R * R, h * h
     gamma = mu_bar * (h2 - r2) ** 3 / (4.0 * h * (R2 - h2) * (R2 - r2))
     c = gamma * (h2 - R2) ** 2 / (h2 - r2) ** 2 + mu_bar * h
     return gamma, c
+
+
+def value_terms(zx, zy, r, R, h, mu_bar, gamma, c):
+    """Avoidance function (17) from the components of ẑ_ij, elementwise (scalars or arrays),
+    given Γ and c of :func:`gamma_c`.
+
+    The one copy of (17): :func:`avoidance_value` and the compiled shield call it. Written
+    without branches (masks times values) so that the same code runs in numpy and numba.
+    """
+    s = np.sqrt(zx * zx + zy * zy)
+    s2 = s * s
+    ratio = np.minimum(0.0, (s2 - R * R) / np.maximum(s2 - r * r, h * h - r * r))
+    outer = gamma * ratio * ratio
+    inner = -mu_bar * s + c
+    near = 1.0 * (s < h)
+    return (1.0 - near) * outer + near * inner
+
+
+def gradient_terms(zx, zy, r, R, h, mu_bar, K_a):
+    """True gradient of (17), ``(∂V/∂z_x, ∂V/∂z_y)``, elementwise (the sign of (18) corrected).
+
+    The one copy of the gradient: :func:`avoidance_gradient` and the compiled shield call it.
+    ``0`` for ``s >= R``; ``−K_a (R² − s²)/(s² − r²)³ ẑ`` for ``h <= s < R``; ``−mu_bar ẑ/s``
+    for ``s < h``, with the direction ``[1, 0]`` at ``s = 0`` (no NaN).
+    """
+    s = np.sqrt(zx * zx + zy * zy)
+    pos = 1.0 * (s > 0.0)
+    safe = np.maximum(s, _TINY)
+    ux = pos * (zx / safe) + (1.0 - pos)
+    uy = pos * (zy / safe)
+    s2 = s * s
+    denom = np.maximum(s2 - r * r, h * h - r * r)
+    outer = K_a * (R * R - s2) * s / (denom * denom * denom)
+    near = 1.0 * (s < h)
+    mag = (1.0 * (s < R)) * ((1.0 - near) * outer + near * mu_bar)
+    return -mag * ux, -mag * uy
+
+
+def disc_scale(n, radius):
+    """Factor that projects a vector of norm ``n`` onto the disc of ``radius``: exactly 1
+    within a relative ``1e-14`` of the rim or inside (so the projection is idempotent)."""
+    outside = 1.0 * (n > radius * (1.0 + _DISC_TOL))
+    return outside * (radius / np.maximum(n, _TINY)) + (1.0 - outside)
 
 
 def avoidance_value(z_rel: np.ndarray, r, R, h, mu_bar) -> np.ndarray:
@@ -63,32 +105,19 @@ def avoidance_value(z_rel: np.ndarray, r, R, h, mu_bar) -> np.ndarray:
     with Γ and c of Section 4.2. Non-negative, continuous, zero for ``s >= R``, at most c.
     """
     z_rel = np.asarray(z_rel, dtype=float)
-    s = np.linalg.norm(z_rel, axis=-1)
-    gamma, c = _gamma_c(r, R, h, mu_bar)
-    s2 = s**2
-    ratio = np.minimum(0.0, (s2 - R**2) / np.where(s >= h, s2 - r**2, 1.0))
-    outer = gamma * ratio**2
-    inner = -mu_bar * s + c
-    return np.where(s >= h, outer, inner)
+    gamma, c = gamma_c(r, R, h, mu_bar)
+    return value_terms(z_rel[..., 0], z_rel[..., 1], r, R, h, mu_bar, gamma, c)
 
 
 def avoidance_gradient(z_rel: np.ndarray, r, R, h, mu_bar, K_a) -> np.ndarray:
-    """True gradient ∂V^a/∂z_i of (17) [m/s^2], ``(..., 2)`` (the sign of (18) corrected).
+    """True gradient ∂V^a/∂z_i of (17) [m/s^2], ``(..., 2)`` (see :func:`gradient_terms`).
 
-    ``0`` for ``s >= R``; ``−K_a (R² − s²)/(s² − r²)³ ẑ`` for ``h <= s < R``;
-    ``−mu_bar ẑ/s`` for ``s < h`` (``[−mu_bar, 0]`` at ``s = 0``). ``‖∇V‖`` equals mu_bar at h,
-    decreases strictly on ``(h, R)`` and vanishes at R, so ``‖∇V‖ <= mu_bar`` everywhere.
+    ``‖∇V‖`` equals mu_bar at h, decreases strictly on ``(h, R)`` and vanishes at R, so
+    ``‖∇V‖ <= mu_bar`` everywhere.
     """
     z_rel = np.asarray(z_rel, dtype=float)
-    unit, s = _unit(z_rel)
-    s2 = s**2
-    denom = np.where(s >= h, s2 - r**2, 1.0)
-    mag_outer = K_a * (R**2 - s2) * s / denom**3
-    mag = np.where(s >= R, 0.0, np.where(s >= h, mag_outer, mu_bar))
-    return -mag[..., None] * unit
-
-
-_DISC_TOL = 1e-14
+    gx, gy = gradient_terms(z_rel[..., 0], z_rel[..., 1], r, R, h, mu_bar, K_a)
+    return np.stack([gx, gy], axis=-1)
 
 
 def clip_to_disc(u: np.ndarray, radius) -> np.ndarray:
@@ -98,11 +127,8 @@ def clip_to_disc(u: np.ndarray, radius) -> np.ndarray:
     is idempotent in floating point (a projected vector's norm can round to just above radius).
     """
     u = np.asarray(u, dtype=float)
-    n = np.linalg.norm(u, axis=-1)
-    radius = np.asarray(radius, dtype=float)
-    outside = n > radius * (1.0 + _DISC_TOL)
-    scale = np.where(outside, radius / np.where(n > 0, n, 1.0), 1.0)
-    return np.where(outside[..., None], u * scale[..., None], u)
+    n = np.sqrt(u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1])
+    return u * disc_scale(n, np.asarray(radius, dtype=float))[..., None]
 
 
 def avoidance_law(u_nominal: np.ndarray, grad: np.ndarray, mu_bar) -> np.ndarray:

@@ -31,6 +31,8 @@ import numpy as np
 from unicycle_env.params import VehicleParams
 from unicycle_env.sensing import SensingModel
 
+from .avoidance import gamma_c
+
 __all__ = [
     "MODES",
     "Condition",
@@ -211,15 +213,13 @@ class AvoidanceDesign:
 
     @property
     def Gamma(self) -> float:
-        """Γ of (17) [m^2/s^2]."""
-        h2, r2, R2 = self.h**2, self.r**2, self.R**2
-        return self.mu_bar * (h2 - r2) ** 3 / (4.0 * self.h * (R2 - h2) * (R2 - r2))
+        """Γ of (17) [m^2/s^2] (:func:`safety.avoidance.gamma_c`)."""
+        return float(gamma_c(self.r, self.R, self.h, self.mu_bar)[0])
 
     @property
     def c(self) -> float:
         """c of (17) [m^2/s^2]: the value of V^a at s = 0 is c, its maximum."""
-        h2, r2, R2 = self.h**2, self.r**2, self.R**2
-        return self.Gamma * (h2 - R2) ** 2 / (h2 - r2) ** 2 + self.mu_bar * self.h
+        return float(gamma_c(self.r, self.R, self.h, self.mu_bar)[1])
 
     @property
     def K_a(self) -> float:

@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-__all__ = ["enabled", "rk4_torque_hold"]
+__all__ = ["enabled", "rk4_torque_hold", "shield_inputs"]
 
 try:  # pragma: no cover - depends on the installation
     import numba
@@ -76,3 +76,79 @@ def rk4_torque_hold(state: np.ndarray, torques: np.ndarray, p, dt: float, subste
     x = np.ascontiguousarray(state, dtype=np.float64).reshape(-1, 5)
     t = np.ascontiguousarray(torques, dtype=np.float64).reshape(-1, 2)
     return _KERNELS["rk4"](x, t, *par, float(dt), int(substeps)).reshape(state.shape)
+
+
+RULE_IDS = {"saturated_sum": 0, "most_urgent": 1, "normalised_sum": 2}
+
+
+def _build_shield():
+    from safety.avoidance import disc_scale, gamma_c, gradient_terms, value_terms
+
+    grad = numba.njit(cache=True)(gradient_terms)
+    value = numba.njit(cache=True)(value_terms)
+    gam = numba.njit(cache=True)(gamma_c)
+    scale = numba.njit(cache=True)(disc_scale)
+
+    @numba.njit(cache=True)
+    def kernel(u_in, rel, mask, r, R, h, mu, K, rule):
+        M, E = rel.shape[0], rel.shape[1]
+        P = mu.shape[0]
+        out = u_in.copy()
+        active = np.zeros(M, dtype=np.bool_)
+        values = np.zeros((M, E))
+        for q in range(M):
+            j = q % P
+            sx = sy = 0.0
+            bx = by = 0.0
+            best = -1.0
+            acts = False
+            for e in range(E):
+                if not mask[q, e]:
+                    continue
+                zx, zy = rel[q, e, 0], rel[q, e, 1]
+                gx, gy = grad(zx, zy, r[j, e], R[j, e], h[j, e], mu[j], K[j, e])
+                g_, c_ = gam(r[j, e], R[j, e], h[j, e], mu[j])
+                values[q, e] = value(zx, zy, r[j, e], R[j, e], h[j, e], mu[j], g_, c_)
+                if np.sqrt(zx * zx + zy * zy) < R[j, e]:
+                    acts = True
+                n = np.sqrt(gx * gx + gy * gy)
+                if n > best:
+                    best, bx, by = n, gx, gy
+                sx += gx
+                sy += gy
+            if not acts:
+                continue
+            if rule == 1:
+                cx, cy = bx, by
+            elif rule == 0:
+                f = scale(np.sqrt(sx * sx + sy * sy), mu[j])
+                cx, cy = sx * f, sy * f
+            else:
+                tn = np.sqrt(sx * sx + sy * sy)
+                if tn > 1e-9 * best:
+                    cx, cy = sx * (best / tn), sy * (best / tn)
+                else:
+                    cx, cy = bx, by
+            ux, uy = u_in[q, 0], u_in[q, 1]
+            f = scale(np.sqrt(ux * ux + uy * uy), mu[j])
+            a = np.sqrt(cx * cx + cy * cy) / mu[j]
+            out[q, 0] = ux * f * (1.0 - a) - cx
+            out[q, 1] = uy * f * (1.0 - a) - cy
+            active[q] = True
+        return out, active, values
+
+    return kernel
+
+
+def shield_inputs(u_nominal, rel, mask, r, R, h, mu_bar, K_a, rule: str):
+    """Compiled form of :meth:`unicycle_env.world.World.shield_inputs` for ``(B, N, ...)``
+    arrays with ``(N, E)`` gain tables: returns ``(u, active, values)``."""
+    if "shield" not in _KERNELS:
+        _KERNELS["shield"] = _build_shield()
+    B, N, E = mask.shape
+    u, active, values = _KERNELS["shield"](
+        np.ascontiguousarray(u_nominal, dtype=np.float64).reshape(-1, 2),
+        np.ascontiguousarray(rel, dtype=np.float64).reshape(-1, E, 2),
+        np.ascontiguousarray(mask).reshape(-1, E), r, R, h,
+        np.ascontiguousarray(mu_bar, dtype=np.float64), K_a, RULE_IDS[rule])
+    return u.reshape(B, N, 2), active.reshape(B, N), values.reshape(B, N, E)

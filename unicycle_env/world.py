@@ -311,6 +311,11 @@ class World:
         """
         rel = self.estimated_offsets()
         mask = self.sensed & active_agents[..., None]
+        from . import _accel
+
+        if _accel.enabled():
+            return _accel.shield_inputs(u_nominal, rel, mask, self.gain_r, self.gain_R,
+                                        self.gain_h, self.mu_bar, self.gain_K, self.rule)
         u, _, values = shielded_input(u_nominal, rel, mask, self.gain_r, self.gain_R,
                                       self.gain_h, self.mu_bar, self.gain_K, self.rule)
         active = np.any(mask & (np.linalg.norm(rel, axis=-1) < self.gain_R), axis=-1)

@@ -147,9 +147,14 @@ def test_compiled_and_numpy_integrators_agree(monkeypatch):
     assert np.abs(fast - slow).max() <= 1e-12
 
 
-def test_compiled_and_numpy_worlds_agree(monkeypatch):
-    """Whole rollouts of a shielded multi-vehicle world agree to 1e-12 across backends."""
+@pytest.mark.parametrize("name,rule", [("paper-example2", "most_urgent"),
+                                       ("crossing", "saturated_sum"),
+                                       ("crossing", "normalised_sum"),
+                                       ("clutter", "most_urgent")])
+def test_compiled_and_numpy_worlds_agree(monkeypatch, name, rule):
+    """Shielded rollouts (integrator and shield compiled or not) agree to 1e-12."""
     from unicycle_env import _accel
+    from unicycle_env.actions import disc_to_square
     from unicycle_env.scenarios import make_scenario
     from unicycle_env.world import World
 
@@ -157,15 +162,19 @@ def test_compiled_and_numpy_worlds_agree(monkeypatch):
         pytest.skip("numba not installed: only the numpy path exists")
 
     def roll():
-        w = World(make_scenario("paper-example2"), 3)
+        w = World(make_scenario(name), 3, rule=rule)
         rng = np.random.default_rng(4)
         w.reset(rng)
-        acts = np.random.default_rng(5).uniform(-1, 1, (400, 3, 2, 2))
-        for a in acts:
-            w.step(a, rng)
-        return w.state.copy()
+        noise = np.random.default_rng(5).uniform(-0.2, 0.2, (600, 3, w.N, 2))
+        active = 0
+        for a in noise:
+            base = disc_to_square(w.tracking_inputs() / w.mu_bar[:, None])
+            out = w.step(np.clip(base + a, -1, 1), rng)
+            active += int(out["shield_active"].sum())
+        return w.state.copy(), active
 
-    fast = roll()
+    fast, n_fast = roll()
     monkeypatch.setenv("UNICYCLE_BACKEND", "numpy")
-    slow = roll()
+    slow, n_slow = roll()
+    assert n_fast == n_slow > 0  # the shield acted, identically
     assert np.abs(fast - slow).max() <= 1e-12
