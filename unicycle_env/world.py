@@ -250,8 +250,8 @@ class World:
         lo = (self.ptr - self._lag_lo) % self.H
         hi = (self.ptr - self._lag_lo - 1) % self.H
         f = self._lag_frac[None, :, None, None]
-        h = self.hist[idx]
-        return (1.0 - f) * h[:, lo] + f * h[:, hi]
+        rows = np.asarray(idx)[:, None]
+        return (1.0 - f) * self.hist[rows, lo[None, :]] + f * self.hist[rows, hi[None, :]]
 
     def _sense(self, rng: np.random.Generator, idx, z=None, pos=None) -> None:
         n = len(idx)
