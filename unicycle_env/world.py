@@ -16,7 +16,12 @@ The delay uses linear interpolation in a history buffer of past centres, so the 
 bounded by ``T_i ·`` (speed bound) exactly as in (24). The shield uses only these estimates.
 
 Time. Control runs at ``1/control_dt`` (default 50 Hz); wheel torques are held over the control
-period (zero-order hold) and (1) is integrated by RK4 with ``substeps`` steps.
+period (zero-order hold) and (1) is integrated by RK4 with ``substeps`` steps (default 4);
+states agree to 1e-6 between 1 and 8 substeps over 10 s (tested).
+
+Backends. With numba installed the integrator and the shield run compiled
+(:mod:`unicycle_env._accel`) from the same elementwise functions; ``UNICYCLE_BACKEND=numpy``
+forces the numpy path. The two agree bit for bit on the tested rollouts.
 """
 
 from __future__ import annotations
