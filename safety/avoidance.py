@@ -21,6 +21,7 @@ __all__ = [
     "value_terms",
     "gradient_terms",
     "disc_scale",
+    "law_terms",
     "gamma_c",
     "avoidance_value",
     "avoidance_gradient",
@@ -138,10 +139,22 @@ def avoidance_law(u_nominal: np.ndarray, grad: np.ndarray, mu_bar) -> np.ndarray
     with ``‖∇V‖ <= mu_bar`` the result satisfies ``‖u‖ <= mu_bar``. When ``grad`` is zero and
     ``‖u^o‖ <= mu_bar`` the result is ``u^o`` bit for bit.
     """
-    u_o = clip_to_disc(u_nominal, mu_bar)
+    u = np.asarray(u_nominal, dtype=float)
     grad = np.asarray(grad, dtype=float)
-    a = np.linalg.norm(grad, axis=-1) / np.asarray(mu_bar, dtype=float)
-    return u_o * (1.0 - a)[..., None] - grad
+    mu_bar = np.asarray(mu_bar, dtype=float)
+    scale = disc_scale(np.sqrt(u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1]), mu_bar)
+    ux, uy = law_terms(u[..., 0], u[..., 1], grad[..., 0], grad[..., 1], mu_bar, scale)
+    return np.stack([ux, uy], axis=-1)
+
+
+def law_terms(ux, uy, gx, gy, mu_bar, scale):
+    """Law (9) with (16) elementwise: ``(1 − ‖∇V‖/mu_bar)·(scale·u^o) − ∇V`` [m/s^2], where
+    ``scale = disc_scale(‖u^o‖, mu_bar)`` projects u^o onto the disc first.
+
+    The one copy of (16): :func:`avoidance_law` and the compiled shield call it.
+    """
+    a = np.sqrt(gx * gx + gy * gy) / mu_bar
+    return ux * scale * (1.0 - a) - gx, uy * scale * (1.0 - a) - gy
 
 
 def compose_gradients(grads: np.ndarray, mask: np.ndarray, mu_bar, rule: str = "most_urgent"):

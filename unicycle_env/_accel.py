@@ -82,11 +82,12 @@ RULE_IDS = {"saturated_sum": 0, "most_urgent": 1, "normalised_sum": 2}
 
 
 def _build_shield():
-    from safety.avoidance import disc_scale, gamma_c, gradient_terms, value_terms
+    from safety.avoidance import disc_scale, gamma_c, gradient_terms, law_terms, value_terms
 
     grad = numba.njit(cache=True)(gradient_terms)
     value = numba.njit(cache=True)(value_terms)
     gam = numba.njit(cache=True)(gamma_c)
+    law = numba.njit(cache=True)(law_terms)
     scale = numba.njit(cache=True)(disc_scale)
 
     @numba.njit(cache=True)
@@ -131,9 +132,7 @@ def _build_shield():
                     cx, cy = bx, by
             ux, uy = u_in[q, 0], u_in[q, 1]
             f = scale(np.sqrt(ux * ux + uy * uy), mu[j])
-            a = np.sqrt(cx * cx + cy * cy) / mu[j]
-            out[q, 0] = ux * f * (1.0 - a) - cx
-            out[q, 1] = uy * f * (1.0 - a) - cy
+            out[q, 0], out[q, 1] = law(ux, uy, cx, cy, mu[j], f)
             active[q] = True
         return out, active, values
 
