@@ -108,7 +108,7 @@ class TrackingAgent:
     Reads the tracking error, the reference velocity and acceleration and the constants
     ``k, mu_bar, G, kappa`` from the observation rows (see :mod:`unicycle_env.observations`),
     computes u^o by (10) with ``g`` (default (23)), and returns the acceleration action
-    ``disc_to_square(u^o/mu_bar)``. For ``action_type="wheel_torque"`` give the vehicle's
+    ``acceleration_action(u^o, mu_bar)``. For ``action_type="wheel_torque"`` give the vehicle's
     ``params``: u^o then goes through (5) and (2) using the heading and speeds of the
     observation, and the torques are returned divided by M.
     """
@@ -126,15 +126,14 @@ class TrackingAgent:
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         from unicycle_env import dynamics as dyn
-        from unicycle_env.actions import disc_to_square
+        from unicycle_env.actions import acceleration_action
 
         obs = np.asarray(obs, dtype=float)
         err, zd, zdd = obs[..., 0:2], obs[..., 2:4], obs[..., 4:6]
         k, mu, G, kappa = (obs[..., i] for i in range(12, 16))
         u = tracking_law(err, np.zeros_like(err), zd, zdd, k, G, kappa=kappa, g=self.g)
         if self.action_type == "acceleration":
-            u = u / np.maximum(np.linalg.norm(u, axis=-1, keepdims=True) / mu[..., None], 1.0)
-            return np.clip(disc_to_square(u / mu[..., None]), -1.0, 1.0).astype(np.float32)
+            return acceleration_action(u, mu).astype(np.float32)
         p = self.params
         phi = np.arctan2(obs[..., 9], obs[..., 8])
         state = np.stack([np.zeros_like(phi), np.zeros_like(phi), phi, obs[..., 10],

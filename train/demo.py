@@ -59,7 +59,6 @@ def _figure(rows, path: Path) -> None:
 
 def _frame(name: str, path: Path, seconds: float = 10.0) -> None:
     from unicycle_env import multi_v0
-    from unicycle_env.actions import disc_to_square
     from unicycle_env.scenarios import make_scenario
 
     scenario = make_scenario(name)
@@ -69,7 +68,7 @@ def _frame(name: str, path: Path, seconds: float = 10.0) -> None:
     w = par.unwrapped.world
     par.render()
     for _ in range(int(round(seconds / w.dt))):
-        a = np.clip(disc_to_square(w.tracking_inputs()[0] / w.mu_bar[:, None]), -1.0, 1.0)
+        a = w.tracking_actions()[0]
         par.step({agent: a[i] for i, agent in enumerate(par.agents)})
     frame = par.render()
     import matplotlib.image

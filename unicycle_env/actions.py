@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ACTION_TYPES", "square_to_disc", "disc_to_square", "check_action"]
+__all__ = ["ACTION_TYPES", "square_to_disc", "disc_to_square", "acceleration_action",
+           "check_action"]
 
 ACTION_TYPES = ("acceleration", "wheel_torque")
 
@@ -32,6 +33,18 @@ def disc_to_square(u: np.ndarray) -> np.ndarray:
     n2 = np.linalg.norm(u, axis=-1, keepdims=True)
     ninf = np.max(np.abs(u), axis=-1, keepdims=True)
     return np.where(ninf > 0, u * (n2 / np.where(ninf > 0, ninf, 1.0)), 0.0)
+
+
+def acceleration_action(u: np.ndarray, mu_bar) -> np.ndarray:
+    """The ``"acceleration"`` action in ``[-1, 1]²`` that asks for the input u [m/s^2].
+
+    u is first projected onto ‖u‖ <= mu_bar (direction kept), then mapped by
+    :func:`disc_to_square`; the final clip only removes rounding.
+    """
+    from safety.avoidance import clip_to_disc
+
+    mu = np.asarray(mu_bar, dtype=float)[..., None]
+    return np.clip(disc_to_square(clip_to_disc(u, mu[..., 0]) / mu), -1.0, 1.0)
 
 
 def check_action(action, shape: tuple[int, ...], name: str = "action") -> np.ndarray:

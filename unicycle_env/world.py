@@ -36,7 +36,7 @@ from safety.avoidance import RULES, clip_to_disc, shielded_input
 from safety.design import AvoidanceDesign, agent_designs
 
 from . import dynamics as dyn
-from .actions import disc_to_square, square_to_disc
+from .actions import acceleration_action, disc_to_square, square_to_disc
 from .params import VehicleParams
 from .scenarios.base import Scenario
 from .trajectories import lissajous
@@ -157,7 +157,7 @@ class World:
         self.R = np.array([a.R for a in tpl.agents])
 
         # Sensing parameters per vehicle.
-        sens = [a.sensing for a in tpl.agents]
+        self.sensing = sens = [a.sensing for a in tpl.agents]
         self.delay = np.array([s.delay for s in sens])
         self.noise_radius = np.array([s.noise_radius for s in sens])
         self.noise_std = np.array([s.noise_std for s in sens])
@@ -292,13 +292,7 @@ class World:
     def error_bounds(self, speeds) -> np.ndarray:
         """``(N, E)`` sensing error bounds Δ [m] given per-entity centroid speed bounds [m/s]."""
         speeds = np.asarray(speeds, dtype=float)
-        held = np.where(self.dropout > 0,
-                        np.where(self.max_drops == np.iinfo(np.int64).max, np.inf,
-                                 self.max_drops * self.dt), 0.0)
-        stale = (self.delay + held)[:, None] * speeds[None, :]
-        stale = np.where(speeds[None, :] == 0, 0.0, stale)
-        return (stale + (self.noise_radius + self.noise_clip * self.noise_std)[:, None]
-                + self.quant[:, None] * math.sqrt(0.5))
+        return np.array([[s.error_bound(float(v)) for v in speeds] for s in self.sensing])
 
     # --- control -------------------------------------------------------------------------
     def tracking_inputs(self) -> np.ndarray:
@@ -306,6 +300,11 @@ class World:
         z_d, zd_d, zdd_d = self.references()
         return tracking_law(self.front_points(), z_d, zd_d, zdd_d, self.k, self.G,
                             kappa=self.kappa)
+
+    def tracking_actions(self) -> np.ndarray:
+        """``(B, N, 2)`` acceleration actions of the analytic law (10) (see
+        :func:`unicycle_env.actions.acceleration_action`)."""
+        return acceleration_action(self.tracking_inputs(), self.mu_bar)
 
     def shield_inputs(self, u_nominal: np.ndarray, active_agents: np.ndarray):
         """Apply the avoidance law (16) to ``u_nominal`` ``(B, N, 2)`` from the estimates.

@@ -7,7 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ..actions import check_action, disc_to_square
+from ..actions import check_action
 from ..observations import ObservationLayout
 from ..world import RewardWeights, World
 from .common import RenderingMixin, step_info, terminal_flags
@@ -133,8 +133,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
     def step(self, action):
         a = check_action(action, (2,))
         w = self.world
-        self._action[:] = np.clip(disc_to_square(w.tracking_inputs() / w.mu_bar[:, None]),
-                                  -1.0, 1.0)
+        self._action[:] = w.tracking_actions()
         self._action[0, 0] = a
         out = w.step(self._action, self.np_random, torque=self.torque_mask)
         terms = w.rewards(out)

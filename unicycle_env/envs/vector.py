@@ -24,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from ..actions import ACTION_TYPES, disc_to_square
+from ..actions import ACTION_TYPES
 from ..observations import ObservationLayout
 from ..scenarios import make_scenario
 from ..world import RewardWeights, World
@@ -94,8 +94,7 @@ class TrackingVectorEnv(VectorEnv):
         if not np.all(np.isfinite(a)):
             raise ValueError("actions must be finite (no NaN or inf)")
         w = self.world
-        self._actions[:] = np.clip(disc_to_square(w.tracking_inputs() / w.mu_bar[:, None]),
-                                   -1.0, 1.0)
+        self._actions[:] = w.tracking_actions()
         self._actions[:, 0] = np.clip(a, -1.0, 1.0)
         out = w.step(self._actions, self._rng, torque=self.torque_mask)
         terms = w.rewards(out)
