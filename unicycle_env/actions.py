@@ -48,11 +48,13 @@ def acceleration_action(u: np.ndarray, mu_bar) -> np.ndarray:
 
 
 def check_action(action, shape: tuple[int, ...], name: str = "action") -> np.ndarray:
-    """Validate and clip an action to ``[-1, 1]``; ``ValueError`` on a wrong shape or NaN/inf."""
-    try:
-        arr = np.asarray(action, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be numeric with shape {shape}, got {action!r}") from None
+    """Validate and clip an action to ``[-1, 1]``; ``ValueError`` on a wrong shape, a dtype
+    that is not real numbers (strings, booleans, complex, objects) or NaN/inf."""
+    raw = np.asarray(action)
+    if raw.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be real numbers (int or float) with shape {shape}, got "
+                         f"dtype {raw.dtype} ({action!r})")
+    arr = raw.astype(float)
     if arr.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):

@@ -8,6 +8,13 @@ B worlds live in one :class:`~unicycle_env.world.World`, so a step is one set of
 operations. With ``shield=True`` the ego's shield is :meth:`World.shield_actions`, the function
 behind :class:`safety.shield.ShieldWrapper`.
 
+Parameter sharing. With ``agents="all"`` every vehicle of every world is a sub-env
+(``num_envs`` worlds give ``num_envs × N`` sub-envs, world-major: sub-env ``b·N + i`` is
+vehicle i of world b), each with the observation, reward and shield of the PettingZoo env
+:class:`~unicycle_env.envs.multi.MultiTrackingEnv`; a world ends for all its vehicles at once
+(contact, arena, over-speed, or the time limit), as in the PettingZoo env. This is the form
+that multi-agent training with one shared policy uses (``train.sb3``).
+
 Autoreset follows Gymnasium 1.x's default ``AutoresetMode.NEXT_STEP``: when a sub-env ends
 (terminated or truncated) at step t, the step t + 1 ignores its action, resets it and returns
 its first observation with reward 0 and both flags False. The time limit
@@ -24,18 +31,28 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from ..actions import ACTION_TYPES
+from ..actions import ACTION_TYPES, check_action
 from ..observations import ObservationLayout
 from ..scenarios import make_scenario
 from ..world import RewardWeights, World
 from .common import terminal_flags
 
-__all__ = ["TrackingVectorEnv"]
+__all__ = ["TrackingVectorEnv", "AGENT_MODES"]
+
+AGENT_MODES = ("ego", "all")
 
 
 class TrackingVectorEnv(VectorEnv):
-    """B copies of ``Tracking-v0`` in one batched world (see the module docstring).
+    """B copies of ``Tracking-v0`` (or of the multi-agent task) in one batched world (see the
+    module docstring).
 
+    Args:
+        num_envs: the number of worlds B.
+        agents: ``"ego"`` (vehicle 0 learns, the others run law (10); ``num_envs`` sub-envs) or
+            ``"all"`` (every vehicle is a sub-env; ``num_envs × N`` sub-envs).
+        shield: whether the learning vehicles' actions pass through the avoidance law.
+
+    The other arguments are those of :class:`~unicycle_env.envs.single.TrackingEnv`.
     Infos are dicts of arrays with Gymnasium's ``_key`` masks: ``cost``, ``min_distance`` [m],
     ``tracking_error`` [m], ``shield_active``, ``contact``, ``saturated`` and one
     ``reward_<term>`` per named reward term.
@@ -43,13 +60,15 @@ class TrackingVectorEnv(VectorEnv):
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, scenario="paper-example1", *, shield: bool = False,
-                 action_type: str = "acceleration", n_neighbours: int = 4,
+    def __init__(self, num_envs: int = 1, scenario="paper-example1", *, agents: str = "ego",
+                 shield: bool = False, action_type: str = "acceleration", n_neighbours: int = 4,
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  reward_weights: RewardWeights | None = None,
                  max_episode_steps: int | None = None, **scenario_options: Any):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if agents not in AGENT_MODES:
+            raise ValueError(f"agents must be one of {AGENT_MODES}, got {agents!r}")
         if action_type not in ACTION_TYPES:
             raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
         if not isinstance(shield, (bool, np.bool_)):
@@ -59,72 +78,101 @@ class TrackingVectorEnv(VectorEnv):
             raise ValueError(f"max_episode_steps must be a positive integer or None, "
                              f"got {max_episode_steps!r}")
         self.scenario = make_scenario(scenario, **scenario_options)
-        self.num_envs = int(num_envs)
-        self.world = World(self.scenario, self.num_envs, control_dt=control_dt,
+        self.n_worlds = int(num_envs)
+        self.world = World(self.scenario, self.n_worlds, control_dt=control_dt,
                            substeps=substeps, rule=rule, reward_weights=reward_weights)
-        self.world.shield[0] = bool(shield)
+        N = self.world.N
+        self.agents = agents
+        self.learners = np.arange(N) if agents == "all" else np.array([0])
+        self.n_learners = len(self.learners)
+        self.num_envs = self.n_worlds * self.n_learners
+        self.world.shield[self.learners] = bool(shield)
+        self.shield = bool(shield)
+        self.action_type = action_type
         self.layout = ObservationLayout(self.world, n_neighbours)
-        self.single_observation_space = gym.spaces.Box(self.layout.low[0], self.layout.high[0],
-                                                       dtype=np.float32)
+        low = self.layout.low[self.learners].min(axis=0)
+        high = self.layout.high[self.learners].max(axis=0)
+        self.single_observation_space = gym.spaces.Box(low, high, dtype=np.float32)
         self.single_action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space,
                                                               self.num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space,
                                                          self.num_envs)
-        self.torque_mask = np.zeros(self.world.N, dtype=bool)
-        self.torque_mask[0] = action_type == "wheel_torque"
+        self.torque_mask = np.zeros(N, dtype=bool)
+        self.torque_mask[self.learners] = action_type == "wheel_torque"
         self.max_episode_steps = max_episode_steps
-        self._steps = np.zeros(self.num_envs, dtype=np.int64)
-        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self._steps = np.zeros(self.n_worlds, dtype=np.int64)
+        self._autoreset = np.zeros(self.n_worlds, dtype=bool)
         self._rng = np.random.default_rng()
-        self._actions = np.zeros((self.num_envs, self.world.N, 2))
+        self._actions = np.zeros((self.n_worlds, N, 2))
 
+    # --- the core, without autoreset (also used by train.sb3) -----------------------------
+    def observe(self) -> np.ndarray:
+        """``(num_envs, D)`` observations of the learning vehicles now."""
+        obs = self.layout.build()[:, self.learners]
+        return obs.reshape(self.num_envs, -1)
+
+    def per_env(self, world_values: np.ndarray) -> np.ndarray:
+        """Repeat per-world values ``(B,)`` for every sub-env ``(num_envs,)``."""
+        return np.repeat(world_values, self.n_learners)
+
+    def reset_worlds(self, idx) -> None:
+        """Start new episodes in worlds ``idx`` from the env's RNG."""
+        self.world.reset(self._rng, idx)
+        self._steps[idx] = 0
+
+    def advance(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        """Step every world once, no autoreset: ``(obs, reward, terminated, truncated,
+        infos)`` per sub-env, infos a dict of arrays (no masks)."""
+        a = check_action(actions, (self.num_envs, 2), name="actions")
+        w = self.world
+        if self.n_learners < w.N:
+            self._actions[:] = w.tracking_actions()
+        self._actions[:, self.learners] = a.reshape(self.n_worlds, self.n_learners, 2)
+        out = w.step(self._actions, self._rng, torque=self.torque_mask)
+        terms = w.rewards(out)
+        L = self.learners
+        reward = sum(v[:, L] for v in terms.values()).reshape(-1)
+        flags = terminal_flags(out)
+        ended = flags.any(axis=1) if self.agents == "all" else flags[:, 0]
+        self._steps += 1
+        truncated = np.zeros(self.n_worlds, dtype=bool)
+        if self.max_episode_steps is not None:
+            truncated = (self._steps >= self.max_episode_steps) & ~ended
+        infos = {key: val[:, L].reshape(-1) for key, val in (
+            ("cost", out["cost"]), ("min_distance", out["min_distance"]),
+            ("tracking_error", out["tracking_error"]), ("shield_active", out["shield_active"]),
+            ("contact", out["contact"]), ("saturated", out["saturated"]),
+            *((f"reward_{k}", v) for k, v in terms.items()))}
+        return (self.observe(), reward.astype(np.float64), self.per_env(ended),
+                self.per_env(truncated), infos)
+
+    # --- Gymnasium's VectorEnv -------------------------------------------------------------
     def reset(self, *, seed=None, options: dict | None = None):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        self.world.reset(self._rng)
-        self._steps[:] = 0
+        self.reset_worlds(np.arange(self.n_worlds))
         self._autoreset[:] = False
-        return self.layout.build()[:, 0], {}
+        return self.observe(), {}
 
     def step(self, actions):
-        a = np.asarray(actions, dtype=float)
-        if a.shape != (self.num_envs, 2):
-            raise ValueError(f"actions must have shape {(self.num_envs, 2)}, got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError("actions must be finite (no NaN or inf)")
-        w = self.world
-        self._actions[:] = w.tracking_actions()
-        self._actions[:, 0] = np.clip(a, -1.0, 1.0)
-        out = w.step(self._actions, self._rng, torque=self.torque_mask)
-        terms = w.rewards(out)
-        reward = sum(v[:, 0] for v in terms.values())
-        terminated = terminal_flags(out)[:, 0].copy()
-        self._steps += 1
-        truncated = np.zeros(self.num_envs, dtype=bool)
-        if self.max_episode_steps is not None:
-            truncated = (self._steps >= self.max_episode_steps) & ~terminated
         restart = self._autoreset
+        obs, reward, terminated, truncated, raw = self.advance(actions)
         if restart.any():
-            idx = np.flatnonzero(restart)
-            w.reset(self._rng, idx)
-            self._steps[idx] = 0
-            reward = np.where(restart, 0.0, reward)
-            terminated[idx] = False
-            truncated[idx] = False
-        self._autoreset = terminated | truncated
-        live = ~restart
+            self.reset_worlds(np.flatnonzero(restart))
+            obs = self.observe()
+            slots = self.per_env(restart)
+            reward = np.where(slots, 0.0, reward)
+            terminated = terminated & ~slots
+            truncated = truncated & ~slots
+        ended = (terminated | truncated).reshape(self.n_worlds, self.n_learners)
+        self._autoreset = ended.any(axis=1)
+        live = ~self.per_env(restart)
         infos: dict[str, np.ndarray] = {}
-        for key, val in (("cost", out["cost"][:, 0]), ("min_distance", out["min_distance"][:, 0]),
-                         ("tracking_error", out["tracking_error"][:, 0]),
-                         ("shield_active", out["shield_active"][:, 0]),
-                         ("contact", out["contact"][:, 0]),
-                         ("saturated", out["saturated"][:, 0]),
-                         *((f"reward_{k}", v[:, 0]) for k, v in terms.items())):
+        for key, val in raw.items():
             infos[key] = np.where(live, val, np.zeros_like(val))
             infos[f"_{key}"] = live.copy()
-        return (self.layout.build()[:, 0], reward.astype(np.float64), terminated, truncated,
-                infos)
+        return obs, reward, terminated, truncated, infos
 
     def close_extras(self, **kwargs):
         return None
