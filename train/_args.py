@@ -1,6 +1,7 @@
 """Build an argparse parser from a dataclass: each field is an option with type, default, help.
 
-Field metadata: ``help`` (required; state units), optional ``choices``. Underscores become
+Field metadata: ``help`` (required; state units), optional ``choices``; ``cli=False`` keeps a
+field off the command line (it keeps its default). Underscores become
 dashes (``r_star`` -> ``--r-star``). ``bool`` fields become ``--flag`` switches.
 """
 
@@ -12,7 +13,9 @@ import sys
 import typing
 from collections.abc import Callable, Sequence
 
-__all__ = ["add_dataclass_options", "parse_into", "run_cli"]
+import tomllib
+
+__all__ = ["add_dataclass_options", "parse_into", "parse_assignments", "run_cli"]
 
 
 def _base_type(tp):
@@ -24,6 +27,8 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls) -> argparse.Argu
     """Add one option per dataclass field of ``cls`` to ``parser``."""
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
+        if f.metadata.get("cli", True) is False:
+            continue
         flag = "--" + f.name.replace("_", "-")
         tp = _base_type(hints[f.name])
         help_text = f.metadata.get("help", "")
@@ -42,7 +47,8 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls) -> argparse.Argu
 def parse_into(cls, parser: argparse.ArgumentParser, argv: Sequence[str] | None):
     """Parse ``argv`` and return an instance of ``cls``."""
     ns = parser.parse_args(argv)
-    return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)})
+    return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)
+                  if hasattr(ns, f.name)})
 
 
 def run_cli(fn: Callable[[], int]) -> int:
@@ -52,3 +58,18 @@ def run_cli(fn: Callable[[], int]) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+
+
+def parse_assignments(items: Sequence[str], what: str) -> dict:
+    """``["key=value", ...]`` with TOML values (bare words are strings) -> dict."""
+    out = {}
+    for item in items or ():
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"{what} must be KEY=VALUE, got {item!r}")
+        try:
+            out[key] = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = raw.strip()
+    return out

@@ -16,6 +16,9 @@ COMMANDS = {
     "design": ("train.design", "avoidance design of Section 4.3 and its certificate"),
     "eval": ("train.eval", "evaluate a policy with the shield on, off or both"),
     "reproduce": ("train.reproduce", "the paper's five scenarios: figures, summary, report"),
+    "train": ("train.train", "train PPO, SAC or TD3 (single or shared multi-agent), resumable"),
+    "compare": ("train.compare", "every policy x scenario x shield: one table and plots"),
+    "certify": ("train.certify", "the safety claim at scale, inside and outside the assumptions"),
     "bench": ("train.bench", "step times and ratios against Pendulum, MPE2 and VMAS"),
     "demo": ("train.demo", "the main job on the embedded paper scenarios (make demo)"),
 }

@@ -7,7 +7,8 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["SCHEMA_VERSION", "atomic_write_bytes", "atomic_write_text", "atomic_write_json"]
+__all__ = ["SCHEMA_VERSION", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
+           "read_json"]
 
 SCHEMA_VERSION = 1
 """Version of every JSON file the package writes (the ``"schema_version"`` key)."""
@@ -40,3 +41,23 @@ def atomic_write_json(path: str | os.PathLike, obj: dict) -> Path:
     """Write a JSON object atomically, adding ``"schema_version"``."""
     payload = {"schema_version": SCHEMA_VERSION, **obj}
     return atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=False) + "\n")
+
+
+def read_json(path: Path, what: str, required: tuple[str, ...] = ()) -> dict:
+    """A JSON file of ours: ``ValueError`` if missing, corrupted, of another schema version or
+    lacking ``required`` keys."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path} not found ({what})")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path} is not valid JSON ({what}): {exc}") from None
+    if not isinstance(data, dict) or data.get("schema_version") != SCHEMA_VERSION:
+        found = data.get("schema_version") if isinstance(data, dict) else None
+        raise ValueError(f"{path} has schema version {found!r}, expected {SCHEMA_VERSION} "
+                         f"({what})")
+    missing = [k for k in required if k not in data]
+    if missing:
+        raise ValueError(f"{path} lacks {missing} ({what})")
+    return data

@@ -1,0 +1,338 @@
+"""Stable-Baselines3 plumbing: the batched env as an SB3 VecEnv, hyperparameter tables,
+normalisation statistics as JSON, and checkpoint callbacks.
+
+The env side is :class:`unicycle_env.envs.vector.TrackingVectorEnv` — one batched world — so
+single-agent training (``agents="ego"``) and multi-agent training with one shared policy
+(``agents="all"``: every vehicle of every world is one SB3 sub-env) step the same physics,
+sensing and shield as every other env of the package. :class:`SB3VecEnv` gives it SB3's
+same-step autoreset: when a world ends, the last observation goes to
+``info["terminal_observation"]``, time-outs carry ``info["TimeLimit.truncated"] = True`` (so
+SB3 bootstraps on them and not on terminations), and the world restarts in the same step.
+
+Normalisation (SB3's ``VecNormalize``) is saved as ``normalization.json`` — plain numbers, no
+pickle — and frozen at evaluation by :func:`normalize_observation`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecEnv
+
+from unicycle_env.envs.vector import TrackingVectorEnv
+
+from .io import atomic_write_json, read_json
+
+__all__ = ["ALGOS", "DEFAULTS", "SB3VecEnv", "resolve_hyperparameters", "build_model",
+           "normalization_state", "normalize_observation", "CheckpointCallback",
+           "ProgressCallback"]
+
+ALGOS = ("ppo", "sac", "td3")
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "ppo": {"learning_rate": 3e-4, "n_steps": 256, "batch_size": 256, "n_epochs": 10,
+            "gamma": 0.99, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0,
+            "vf_coef": 0.5, "max_grad_norm": 0.5, "net_arch": [64, 64], "log_std_init": -0.5,
+            "normalize_obs": True, "normalize_reward": True},
+    "sac": {"learning_rate": 3e-4, "buffer_size": 200_000, "batch_size": 256,
+            "learning_starts": 1000, "tau": 0.005, "gamma": 0.99, "train_freq": 1,
+            "gradient_steps": 1, "ent_coef": "auto", "net_arch": [256, 256],
+            "normalize_obs": True, "normalize_reward": False},
+    "td3": {"learning_rate": 1e-3, "buffer_size": 200_000, "batch_size": 256,
+            "learning_starts": 1000, "tau": 0.005, "gamma": 0.99, "train_freq": 1,
+            "gradient_steps": 1, "policy_delay": 2, "target_policy_noise": 0.2,
+            "target_noise_clip": 0.5, "action_noise": 0.1, "net_arch": [256, 256],
+            "normalize_obs": True, "normalize_reward": False},
+}
+"""Per-algorithm defaults. Keys are SB3 constructor arguments except: ``net_arch`` (hidden
+layer sizes of actor and critic), ``log_std_init`` (PPO's initial log standard deviation),
+``action_noise`` (TD3's Gaussian exploration noise, standard deviation in action units),
+``normalize_obs`` / ``normalize_reward`` (SB3 ``VecNormalize``; observations clipped at 10
+standard deviations). n_steps and train_freq count steps per sub-env."""
+
+_POLICY_KEYS = ("net_arch", "log_std_init")
+_ENV_KEYS = ("normalize_obs", "normalize_reward")
+_SIGNED_KEYS = ("log_std_init",)
+
+
+def resolve_hyperparameters(algo: str, *overrides: dict) -> dict[str, Any]:
+    """The defaults of ``algo`` updated by ``overrides`` (later wins); unknown keys or values of
+    the wrong type raise ``ValueError``."""
+    if algo not in ALGOS:
+        raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
+    hp = dict(DEFAULTS[algo])
+    for extra in overrides:
+        for key, value in extra.items():
+            if key not in hp:
+                raise ValueError(f"unknown hyperparameter {key!r} for {algo}; allowed: "
+                                 f"{', '.join(sorted(hp))}")
+            hp[key] = _check_type(algo, key, value, DEFAULTS[algo][key])
+    return hp
+
+
+def _check_type(algo: str, key: str, value, default):
+    def bad(kind):
+        return ValueError(f"hyperparameter {key!r} of {algo} must be {kind}, got {value!r}")
+
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise bad("true or false")
+        return value
+    if isinstance(default, list):
+        if (not isinstance(value, list) or not value
+                or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0
+                           for v in value)):
+            raise bad("a non-empty list of positive integers")
+        return list(value)
+    if isinstance(default, str):  # ent_coef: "auto", "auto_0.1" or a number
+        if isinstance(value, str) and value.startswith("auto"):
+            return value
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and value >= 0:
+            return float(value)
+        raise bad("'auto' or a number >= 0")
+    if isinstance(default, int):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise bad("an integer >= 1")
+        return value
+    signed = key in _SIGNED_KEYS
+    if (not isinstance(value, (int, float)) or isinstance(value, bool)
+            or not math.isfinite(value) or (value < 0 and not signed)):
+        raise bad("a finite number" + ("" if signed else " >= 0"))
+    return float(value)
+
+
+class SB3VecEnv(VecEnv):
+    """A :class:`TrackingVectorEnv` as an SB3 ``VecEnv`` with same-step autoreset (see the
+    module docstring). Also accumulates the shield's intervention and the safety cost for the
+    training logs (:meth:`pop_stats`)."""
+
+    def __init__(self, venv: TrackingVectorEnv):
+        self.venv = venv
+        super().__init__(venv.num_envs, venv.single_observation_space,
+                        venv.single_action_space)
+        self._actions = None
+        self._stats = np.zeros(4)  # steps, cost, shield active, tracking error
+
+    def reset(self):
+        obs, _ = self.venv.reset(seed=self._seeds[0])
+        self._reset_seeds()
+        self._reset_options()
+        return obs
+
+    def step_async(self, actions) -> None:
+        self._actions = actions
+
+    def step_wait(self):
+        v = self.venv
+        obs, reward, term, trunc, raw = v.advance(self._actions)
+        self._stats += (len(reward), raw["cost"].sum(), raw["shield_active"].sum(),
+                        raw["tracking_error"].sum())
+        done = term | trunc
+        infos: list[dict] = [{} for _ in range(self.num_envs)]
+        if done.any():
+            for i in np.flatnonzero(done):
+                infos[i]["terminal_observation"] = obs[i]
+                infos[i]["TimeLimit.truncated"] = bool(trunc[i] and not term[i])
+            worlds = np.flatnonzero(done.reshape(v.n_worlds, v.n_learners).any(axis=1))
+            v.reset_worlds(worlds)
+            obs = v.observe()
+        return obs, reward.astype(np.float32), done, infos
+
+    def pop_stats(self) -> dict[str, float]:
+        """Means since the last call: ``cost`` rate, ``shield_active`` rate, ``tracking_error``
+        [m]; empty before any step."""
+        n, cost, active, err = self._stats
+        self._stats = np.zeros(4)
+        if n == 0:
+            return {}
+        return {"cost": cost / n, "shield_active": active / n, "tracking_error": err / n}
+
+    def close(self) -> None:
+        self.venv.close()
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self.venv, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name, value, indices=None) -> None:
+        setattr(self.venv, attr_name, value)
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        result = getattr(self.venv, method_name)(*method_args, **method_kwargs)
+        return [result] * len(self._get_indices(indices))
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False] * len(self._get_indices(indices))
+
+    def _get_indices(self, indices):
+        if indices is None:
+            return range(self.num_envs)
+        return [indices] if isinstance(indices, int) else list(indices)
+
+
+def build_model(algo: str, env, hp: dict, seed: int, tensorboard_log: str | None):
+    """An SB3 model of ``algo`` on ``env`` (already normalised if asked) from resolved ``hp``."""
+    import stable_baselines3 as sb3
+
+    kwargs = {k: v for k, v in hp.items() if k not in _POLICY_KEYS + _ENV_KEYS
+              and k != "action_noise"}
+    policy_kwargs = {"net_arch": list(hp["net_arch"])}
+    if "log_std_init" in hp:
+        policy_kwargs["log_std_init"] = hp["log_std_init"]
+    if "action_noise" in hp and hp["action_noise"] > 0:
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        dim = env.action_space.shape[0]
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(dim), hp["action_noise"] * np.ones(dim))
+    cls = getattr(sb3, algo.upper())
+    return cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, policy_kwargs=policy_kwargs,
+               tensorboard_log=tensorboard_log, **kwargs)
+
+
+# --- normalisation ---------------------------------------------------------------------------
+def normalization_state(vec_normalize) -> dict:
+    """The statistics of an SB3 ``VecNormalize`` as plain numbers."""
+    vn = vec_normalize
+    return {"norm_obs": bool(vn.norm_obs), "norm_reward": bool(vn.norm_reward),
+            "obs_mean": vn.obs_rms.mean.tolist(), "obs_var": vn.obs_rms.var.tolist(),
+            "obs_count": float(vn.obs_rms.count), "ret_mean": float(vn.ret_rms.mean),
+            "ret_var": float(vn.ret_rms.var), "ret_count": float(vn.ret_rms.count),
+            "clip_obs": float(vn.clip_obs), "clip_reward": float(vn.clip_reward),
+            "epsilon": float(vn.epsilon), "gamma": float(vn.gamma)}
+
+
+def restore_normalization(vec_normalize, state: dict) -> None:
+    """Load :func:`normalization_state` output into an SB3 ``VecNormalize``."""
+    vn = vec_normalize
+    vn.obs_rms.mean = np.asarray(state["obs_mean"], dtype=np.float64)
+    vn.obs_rms.var = np.asarray(state["obs_var"], dtype=np.float64)
+    vn.obs_rms.count = state["obs_count"]
+    vn.ret_rms.mean, vn.ret_rms.var = np.float64(state["ret_mean"]), np.float64(state["ret_var"])
+    vn.ret_rms.count = state["ret_count"]
+
+
+def normalize_observation(state: dict | None, obs: np.ndarray) -> np.ndarray:
+    """Frozen observation normalisation of a trained run: ``clip((o − mean)/sqrt(var + ε),
+    ±clip_obs)`` with the saved statistics (the identity when none were used)."""
+    if state is None or not state["norm_obs"]:
+        return obs
+    mean = np.asarray(state["obs_mean"])
+    std = np.sqrt(np.asarray(state["obs_var"]) + state["epsilon"])
+    c = state["clip_obs"]
+    return np.clip((obs - mean) / std, -c, c).astype(np.float32)
+
+
+# --- callbacks -------------------------------------------------------------------------------
+class CheckpointCallback(BaseCallback):
+    """Saves a checkpoint every ``every`` steps at the start of a rollout (after the previous
+    one was trained on, so nothing counted is lost): the model, the normalisation, the replay
+    buffer of off-policy algorithms, and the env RNG; ``checkpoints/latest.json`` points at it.
+    Keeps the last ``keep`` checkpoints."""
+
+    def __init__(self, folder: Path, every: int, venv: SB3VecEnv, normalizer=None,
+                 keep: int = 3):
+        super().__init__()
+        self.folder, self.every, self.keep = Path(folder), int(every), int(keep)
+        self.env, self.normalizer = venv, normalizer
+        self.last = None
+
+    def _on_training_start(self) -> None:
+        self.last = self.model.num_timesteps
+
+    def _on_rollout_start(self) -> None:
+        if self.model.num_timesteps - self.last >= self.every:
+            self.save()
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.model.num_timesteps > self.last:
+            self.save()
+
+    def save(self) -> dict:
+        n = int(self.model.num_timesteps)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        model_path = self.folder / f"model_{n}.zip"
+        tmp = self.folder / f".model_{n}.tmp.zip"
+        self.model.save(tmp)
+        tmp.replace(model_path)
+        entry = {"timesteps": n, "model": model_path.name,
+                 "env_rng": self.env.venv._rng.bit_generator.state}
+        if self.normalizer is not None:
+            norm = self.folder / f"normalization_{n}.json"
+            atomic_write_json(norm, normalization_state(self.normalizer))
+            entry["normalization"] = norm.name
+        if hasattr(self.model, "replay_buffer") and self.model.replay_buffer is not None:
+            rb = self.folder / f"replay_{n}.pkl"
+            tmp_rb = self.folder / f".replay_{n}.tmp.pkl"
+            self.model.save_replay_buffer(tmp_rb)
+            tmp_rb.replace(rb)
+            entry["replay_buffer"] = rb.name
+        latest = read_json(self.folder / "latest.json", "checkpoint index") \
+            if (self.folder / "latest.json").exists() else {"history": []}
+        history = latest.get("history", []) + [entry]
+        for old in history[:-self.keep]:
+            for key in ("model", "normalization", "replay_buffer"):
+                if key in old:
+                    (self.folder / old[key]).unlink(missing_ok=True)
+        atomic_write_json(self.folder / "latest.json", {**entry, "history": history[-self.keep:]})
+        self.last = n
+        return entry
+
+
+class ProgressCallback(BaseCallback):
+    """A progress line on stderr (steps, %, steps/s, ETA, mean episode return) and, every
+    rollout, the shield's intervention rate, the cost rate and the tracking error in the logs
+    (TensorBoard ``rollout/``)."""
+
+    def __init__(self, total: int, venv: SB3VecEnv, label: str, enabled: bool = True,
+                 stream=None):
+        import sys
+
+        super().__init__()
+        self.total, self.env, self.label, self.enabled = int(total), venv, label, enabled
+        self.stream = stream or sys.stderr
+        self.t0 = self.last = time.monotonic()
+        self.start = None
+
+    def _on_training_start(self) -> None:
+        self.start = self.model.num_timesteps
+        self.t0 = time.monotonic()
+
+    def _on_rollout_end(self) -> None:
+        for key, value in self.env.pop_stats().items():
+            self.logger.record(f"rollout/{key}", value)
+        self._print()
+
+    def _on_step(self) -> bool:
+        now = time.monotonic()
+        if now - self.last >= (1.0 if self._tty() else 15.0):
+            self._print()
+        return True
+
+    def _on_training_end(self) -> None:
+        self._print(final=True)
+
+    def _tty(self) -> bool:
+        return getattr(self.stream, "isatty", lambda: False)()
+
+    def _print(self, final: bool = False) -> None:
+        if not self.enabled:
+            return
+        self.last = now = time.monotonic()
+        n = self.model.num_timesteps
+        rate = (n - self.start) / max(now - self.t0, 1e-9)
+        eta = (self.total - n) / rate if rate > 0 else float("inf")
+        buf = self.model.ep_info_buffer
+        ret = f", mean return {np.mean([e['r'] for e in buf]):.3g}" if buf else ""
+        tty = self._tty()
+        line = (f"{chr(13) if tty else ''}{self.label}: {n}/{self.total} steps "
+                f"({100 * n / max(self.total, 1):.0f} %), {rate:.0f} steps/s, "
+                f"ETA {eta:.0f} s{ret}")
+        self.stream.write(line + ("\n" if final or not tty else ""))
+        self.stream.flush()

@@ -1,0 +1,291 @@
+"""``unicycle train``: Stable-Baselines3 PPO, SAC or TD3 on the tracking task, shield on or off.
+
+``unicycle train --algo ppo --env circle --shield off --timesteps 200000 --n-envs 8 --seed 0
+--out runs/ppo``. ``--env`` is a scenario name (see ``unicycle eval --help``) or the Gymnasium
+id ``unicycle_env/Tracking-v0`` (its default scenario). ``--agents all`` trains one policy
+shared by every vehicle of the scenario (parameter sharing: all vehicles of all ``--n-envs``
+worlds are one SB3 VecEnv, see :mod:`train.sb3`); ``--agents ego`` (default) trains vehicle 0
+while the others run law (10) with their scenario shields.
+
+With ``--shield on`` the learning vehicles' actions pass through the avoidance law (16) inside
+every env step: the policy is trained *through* the shield and learns what it lets through
+(``args.json`` and ``run.json`` record ``"trained_through_shield"``).
+
+Hyperparameters: the per-algorithm table :data:`train.sb3.DEFAULTS`, then a TOML or JSON file
+(``--config FILE``: a flat table, or one table per algorithm such as ``[ppo]``), then
+``--hp KEY=VALUE`` (a TOML value: ``--hp learning_rate=1e-4 --hp net_arch=[128,128]``); unknown
+keys are errors. Scenario options: ``--option KEY=VALUE`` (``--option n_agents=4``).
+
+Outputs in ``DIR`` (all atomic): ``args.json`` (options and resolved hyperparameters),
+``checkpoints/`` every ``--checkpoint-every`` steps (model, normalisation, replay buffer,
+env RNG; ``latest.json``), TensorBoard logs in ``tb/`` (with the ``learn`` extra's
+``tensorboard``), and at the end ``model.zip``, ``normalization.json`` and ``run.json``.
+``unicycle train --resume DIR [--timesteps N]`` continues from the last checkpoint up to the
+run's (or the new) total: weights, optimiser, step count, normalisation, replay buffer and env
+RNG are restored; episodes in flight at the checkpoint restart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import tomllib
+
+from unicycle_env.actions import ACTION_TYPES
+
+from ._args import add_dataclass_options, parse_assignments, parse_into, run_cli
+from .io import atomic_write_json, read_json
+
+__all__ = ["TrainArgs", "train", "main"]
+
+ENV_ID = "unicycle_env/Tracking-v0"
+
+
+@dataclasses.dataclass
+class TrainArgs:
+    """Options of ``unicycle train``."""
+
+    algo: str = dataclasses.field(default="ppo", metadata={
+        "help": "SB3 algorithm", "choices": ["ppo", "sac", "td3"]})
+    env: str = dataclasses.field(default="circle", metadata={
+        "help": f"scenario name or the Gymnasium id {ENV_ID}"})
+    agents: str = dataclasses.field(default="ego", metadata={
+        "help": "ego: vehicle 0 learns; all: one policy shared by every vehicle",
+        "choices": ["ego", "all"]})
+    shield: str = dataclasses.field(default="off", metadata={
+        "help": "train through the avoidance law", "choices": ["on", "off"]})
+    timesteps: int | None = dataclasses.field(default=None, metadata={
+        "help": "total env steps over all sub-envs [-] (default 50000; on --resume the run's)"})
+    n_envs: int = dataclasses.field(default=8, metadata={
+        "help": "worlds stepped together [-] (with --agents all each gives N sub-envs)"})
+    seed: int = dataclasses.field(default=0, metadata={"help": "seed of model and env [-]"})
+    out: str = dataclasses.field(default="results/train", metadata={"help": "run folder"})
+    resume: str | None = dataclasses.field(default=None, metadata={
+        "help": "continue the run in this folder from its last checkpoint"})
+    config: str | None = dataclasses.field(default=None, metadata={
+        "help": "TOML or JSON file of hyperparameters"})
+    max_episode_steps: int = dataclasses.field(default=1000, metadata={
+        "help": "time limit per episode [steps of control_dt] (SB3 bootstraps on it)"})
+    checkpoint_every: int = dataclasses.field(default=20000, metadata={
+        "help": "env steps between checkpoints [-]"})
+    action_type: str = dataclasses.field(default="acceleration", metadata={
+        "help": "action space", "choices": list(ACTION_TYPES)})
+    n_neighbours: int = dataclasses.field(default=4, metadata={
+        "help": "nearest sensed entities in the observation [-]"})
+    quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress line"})
+
+
+def _read_config(path: str | None, algo: str) -> dict:
+    if path is None:
+        return {}
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"--config {path}: file not found")
+    try:
+        if p.suffix == ".json":
+            data = json.loads(p.read_text())
+        elif p.suffix == ".toml":
+            data = tomllib.loads(p.read_text())
+        else:
+            raise ValueError(f"--config must be a .toml or .json file, got {path}")
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"--config {path} is not valid: {exc}") from None
+    from .sb3 import ALGOS
+
+    if not isinstance(data, dict):
+        raise ValueError(f"--config {path} must hold a table of hyperparameters")
+    if any(k in ALGOS for k in data):
+        return dict(data.get(algo, {}))
+    return data
+
+
+def _scenario(env: str) -> str:
+    import gymnasium as gym
+
+    import unicycle_env  # noqa: F401 - registers the id
+
+    if env.startswith("unicycle_env/"):
+        if env not in gym.registry:
+            raise ValueError(f"--env {env!r} is not registered; allowed ids: {ENV_ID}")
+        return gym.registry[env].kwargs.get("scenario", "paper-example1")
+    from unicycle_env.scenarios import SCENARIOS
+
+    if env not in SCENARIOS:
+        raise ValueError(f"--env must be {ENV_ID} or a scenario ({', '.join(SCENARIOS)}), "
+                         f"got {env!r}")
+    return env
+
+
+def make_training_env(options: dict, hp: dict):
+    """``(vec_env, sb3_vec, normalizer)`` for the saved options of a run."""
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    from unicycle_env.envs.vector import TrackingVectorEnv
+
+    from .sb3 import SB3VecEnv
+
+    venv = TrackingVectorEnv(options["n_envs"], options["scenario"], agents=options["agents"],
+                             shield=options["shield"] == "on", action_type=options["action_type"],
+                             n_neighbours=options["n_neighbours"],
+                             max_episode_steps=options["max_episode_steps"],
+                             **options["scenario_options"])
+    sb = SB3VecEnv(venv)
+    env = VecMonitor(sb)
+    normalizer = None
+    if hp["normalize_obs"] or hp["normalize_reward"]:
+        normalizer = env = VecNormalize(env, norm_obs=hp["normalize_obs"],
+                                        norm_reward=hp["normalize_reward"], clip_obs=10.0,
+                                        gamma=hp["gamma"])
+    return env, sb, normalizer
+
+
+def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict) -> dict:
+    """Run (or resume) the training the options describe; returns ``run.json``'s content."""
+    from .sb3 import (
+        CheckpointCallback,
+        ProgressCallback,
+        build_model,
+        normalization_state,
+        resolve_hyperparameters,
+        restore_normalization,
+    )
+
+    if args.resume is not None:
+        out = Path(args.resume)
+        saved = read_json(out / "args.json", "the run's options",
+                          ("options", "hyperparameters"))
+        options, hp = saved["options"], saved["hyperparameters"]
+        if args.timesteps is not None:
+            options["timesteps"] = args.timesteps
+        hp = resolve_hyperparameters(options["algo"], hp)
+    else:
+        out = Path(args.out)
+        if (out / "args.json").exists():
+            raise ValueError(f"{out} already holds a run; continue it with --resume {out} or "
+                             "choose another --out")
+        for name in ("n_envs", "max_episode_steps", "checkpoint_every"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, "
+                                 f"got {getattr(args, name)}")
+        if args.n_neighbours < 0:
+            raise ValueError(f"--n-neighbours must be >= 0, got {args.n_neighbours}")
+        scenario = _scenario(args.env)
+        hp = resolve_hyperparameters(args.algo, _read_config(args.config, args.algo),
+                                     hp_overrides)
+        options = {k: v for k, v in dataclasses.asdict(args).items()
+                   if k not in ("resume", "quiet", "config")}
+        options.update(timesteps=args.timesteps or 50_000, scenario=scenario,
+                       scenario_options=scenario_options,
+                       trained_through_shield=args.shield == "on")
+    if options["timesteps"] < 1:
+        raise ValueError(f"--timesteps must be >= 1, got {options['timesteps']}")
+    env, sb, normalizer = make_training_env(options, hp)
+    if args.resume is None:
+        import numpy as np
+        import stable_baselines3 as sb3
+        import torch
+
+        atomic_write_json(out / "args.json", {
+            "options": options, "hyperparameters": hp,
+            "versions": {"python": platform.python_version(), "numpy": np.__version__,
+                         "torch": torch.__version__, "stable_baselines3": sb3.__version__}})
+    tb = _tensorboard_dir(out)
+    ckpt_dir = out / "checkpoints"
+    import stable_baselines3 as sb3
+
+    cls = getattr(sb3, options["algo"].upper())
+    if args.resume is not None and (ckpt_dir / "latest.json").exists():
+        entry = read_json(ckpt_dir / "latest.json", "the checkpoint index", ("timesteps",
+                                                                             "model"))
+        model = cls.load(ckpt_dir / entry["model"], env=env, device="cpu", tensorboard_log=tb)
+        if normalizer is not None and "normalization" in entry:
+            restore_normalization(normalizer, read_json(ckpt_dir / entry["normalization"],
+                                                        "normalisation statistics"))
+        if "replay_buffer" in entry:
+            model.load_replay_buffer(ckpt_dir / entry["replay_buffer"])
+        sb.venv._rng.bit_generator.state = entry["env_rng"]
+        reset = False
+    else:
+        if args.resume is not None:
+            print(f"{out}: no checkpoint yet, starting from step 0", file=sys.stderr)
+        model = build_model(options["algo"], env, hp, options["seed"], tb)
+        reset = True
+    total = int(options["timesteps"])
+    remaining = total - (0 if reset else model.num_timesteps)
+    label = (f"train {options['algo']} {options['scenario']} agents={options['agents']} "
+             f"shield={options['shield']}")
+    ckpt = CheckpointCallback(ckpt_dir, options["checkpoint_every"], sb, normalizer)
+    progress = ProgressCallback(total, sb, label, enabled=not args.quiet)
+    t0 = time.perf_counter()
+    start = 0 if reset else model.num_timesteps
+    if remaining > 0:
+        model.learn(remaining, callback=[ckpt, progress], reset_num_timesteps=reset,
+                    tb_log_name="run")
+    wall = time.perf_counter() - t0
+    tmp = out / ".model.tmp.zip"
+    model.save(tmp)
+    tmp.replace(out / "model.zip")
+    if normalizer is not None:
+        atomic_write_json(out / "normalization.json", normalization_state(normalizer))
+    returns = [float(e["r"]) for e in model.ep_info_buffer]
+    run = {"algo": options["algo"], "env": options["env"], "scenario": options["scenario"],
+           "scenario_options": options["scenario_options"], "agents": options["agents"],
+           "shield": options["shield"],
+           "trained_through_shield": options["trained_through_shield"],
+           "action_type": options["action_type"], "n_neighbours": options["n_neighbours"],
+           "observation_dim": int(env.observation_space.shape[0]),
+           "timesteps": int(model.num_timesteps), "wall_time_s": wall,
+           "fps": (model.num_timesteps - start) / max(wall, 1e-9),
+           "normalized": normalizer is not None,
+           "mean_episode_return_last_100": (sum(returns) / len(returns)) if returns else None}
+    atomic_write_json(out / "run.json", run)
+    env.close()
+    return run
+
+
+def _tensorboard_dir(out: Path) -> str | None:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        print("tensorboard is not installed (pip install -e .[learn]); no TensorBoard logs",
+              file=sys.stderr)
+        return None
+    return str(out / "tb")
+
+
+def build_parser(prog: str = "unicycle train") -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_dataclass_options(parser, TrainArgs)
+    parser.add_argument("--hp", action="append", default=[], metavar="KEY=VALUE",
+                        help="hyperparameter override (TOML value), repeatable")
+    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                        help="scenario option (TOML value), repeatable")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "unicycle train") -> int:
+    parser = build_parser(prog)
+    ns = parser.parse_args(argv)
+    args = parse_into(TrainArgs, parser, argv)
+
+    def run() -> int:
+        result = train(args, parse_assignments(ns.hp, "--hp"),
+                       parse_assignments(ns.option, "--option"))
+        out = Path(args.resume or args.out)
+        print(f"trained {result['timesteps']} steps in {result['wall_time_s']:.1f} s "
+              f"({result['fps']:.0f} steps/s); model: {out / 'model.zip'}")
+        return 0
+
+    return run_cli(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
