@@ -18,7 +18,6 @@ import argparse
 import csv
 import dataclasses
 import io
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,13 +27,14 @@ import numpy as np
 from unicycle_env.actions import ACTION_TYPES
 from unicycle_env.scenarios import SCENARIOS, make_scenario
 
-from ._args import add_dataclass_options, parse_into, run_cli
-from .io import SCHEMA_VERSION, atomic_write_bytes, atomic_write_json, atomic_write_text
+from ._args import add_dataclass_options, parse_assignments, parse_into, run_cli
+from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
 from .progress import Progress
 from .rollout import METRICS, run_episodes
 from .stats import summarise
 
-__all__ = ["EvalArgs", "make_policy", "evaluate", "aggregate", "main"]
+__all__ = ["EvalArgs", "make_policy", "policy_interface", "evaluate", "aggregate", "markdown",
+           "main"]
 
 KINDS = {"collision_rate": ("collision", "rate", "any"),
          "avoidance_violation_rate": ("violation", "rate", "any"),
@@ -43,6 +43,7 @@ KINDS = {"collision_rate": ("collision", "rate", "any"),
          "intervention_rate": ("intervention_rate", "mean", "mean"),
          "peak_torque_ratio": ("peak_torque_ratio", "mean", "max"),
          "deadlock_rate": ("deadlock", "rate", "any"),
+         "unsafe_rate": ("unsafe", "rate", "any"),
          "success_rate": ("success", "rate", "all")}
 
 
@@ -51,7 +52,8 @@ class EvalArgs:
     """Options of ``unicycle eval``."""
 
     policy: str = dataclasses.field(default="tracking", metadata={
-        "help": "tracking (law (10)), zero, random, or the path of a trained model (.zip)"})
+        "help": "tracking (law (10)), zero, random, or a run folder of unicycle train or an SB3 "
+                "model (.zip); a run acts with its own action type and neighbours"})
     scenario: str = dataclasses.field(default="paper-example1", metadata={
         "help": "scenario name", "choices": list(SCENARIOS)})
     shield: str = dataclasses.field(default="both", metadata={
@@ -67,6 +69,8 @@ class EvalArgs:
     action_type: str = dataclasses.field(default="acceleration", metadata={
         "help": "action space of the policy", "choices": list(ACTION_TYPES)})
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress line"})
+    scenario_options: dict = dataclasses.field(default_factory=dict, metadata={
+        "cli": False, "help": "scenario options (--option KEY=VALUE)"})
 
 
 def make_policy(name: str, scenario, action_type: str = "acceleration", seed: int = 0):
@@ -95,6 +99,14 @@ def make_policy(name: str, scenario, action_type: str = "acceleration", seed: in
     from agents.learned import load_policy
 
     return load_policy(path)
+
+
+def policy_interface(policy, action_type: str) -> tuple[str, int]:
+    """``(action_type, n_neighbours)`` a policy acts with: a trained run's own, else the given
+    action type and the envs' default of 4 neighbours."""
+    trained_type = getattr(policy, "action_type", None)
+    trained_k = getattr(policy, "n_neighbours", None)
+    return (trained_type or action_type), (4 if trained_k is None else int(trained_k))
 
 
 def aggregate(rows: list[dict]) -> dict:
@@ -130,21 +142,16 @@ def evaluate(args: EvalArgs) -> dict:
     """Run the evaluation the options describe and write its outputs; returns the summary."""
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    scenario = make_scenario(args.scenario)
+    scenario = make_scenario(args.scenario, **args.scenario_options)
     out = Path(args.out)
     ckpt_path = out / "checkpoint.json"
     options = dataclasses.asdict(args)
     options.pop("quiet")
     checkpoint = {"options": options, "runs": {}}
     if ckpt_path.exists():
-        try:
-            saved = json.loads(ckpt_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{ckpt_path} is corrupted ({exc}); delete it to start over") from None
-        if saved.get("schema_version") != SCHEMA_VERSION:
-            raise ValueError(f"{ckpt_path} has schema version {saved.get('schema_version')!r}, "
-                             f"expected {SCHEMA_VERSION}; delete it to start over")
-        if saved.get("options") == options:
+        saved = read_json(ckpt_path, "the checkpoint of an eval run; delete it to start over",
+                          ("options", "runs"))
+        if saved["options"] == options:
             checkpoint = saved
     all_rows, runs = [], []
     for shield in _runs(args):
@@ -153,6 +160,7 @@ def evaluate(args: EvalArgs) -> dict:
         label = f"eval {args.policy} {args.scenario} shield={key}"
         done = min(state["batches"] * args.batch, args.episodes)
         policy = make_policy(args.policy, scenario, args.action_type, args.seed)
+        action_type, n_neighbours = policy_interface(policy, args.action_type)
         prog = Progress(label, args.episodes, done, enabled=not args.quiet)
 
         def save(c, rows, key=key):
@@ -161,7 +169,8 @@ def evaluate(args: EvalArgs) -> dict:
 
         new_rows, _ = run_episodes(scenario, policy, shield=shield, episodes=args.episodes,
                                    seed=args.seed, batch=args.batch, max_steps=args.max_steps,
-                                   action_type=args.action_type, progress=prog,
+                                   action_type=action_type, n_neighbours=n_neighbours,
+                                   progress=prog,
                                    first_batch=state["batches"],
                                    on_batch=lambda c, rows, prev=state["rows"]: save(
                                        c, prev + rows))
@@ -243,13 +252,18 @@ def _plot(runs: list[dict], path: Path) -> None:
 def build_parser(prog: str = "unicycle eval") -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    return add_dataclass_options(parser, EvalArgs)
+    add_dataclass_options(parser, EvalArgs)
+    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                        help="scenario option (TOML value), repeatable, e.g. n_agents=4")
+    return parser
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle eval") -> int:
-    args = parse_into(EvalArgs, build_parser(prog), argv)
+    parser = build_parser(prog)
+    args = parse_into(EvalArgs, parser, argv)
 
     def run() -> int:
+        args.scenario_options = parse_assignments(parser.parse_args(argv).option, "--option")
         summary = evaluate(args)
         print(markdown(summary["runs"]))
         print(f"results: {Path(args.out) / 'summary.json'}, {Path(args.out) / 'episodes.csv'}")

@@ -12,8 +12,10 @@ Metrics per episode and vehicle (true positions, for measurement only):
 * ``min_margin``: min over time and entities of ‖z_i − z_e^c‖ − r [m].
 * ``tracking_rmse``: RMS of ‖z − z^d‖ over the steps with nothing sensed within R [m].
 * ``intervention_rate``: share of steps on which the shield acted.
-* ``peak_torque_ratio``: max |τ|/M over the episode.
+* ``peak_torque_ratio``: max |τ|/M over the episode of the wheel torques the controller asked
+  for (before saturation at ±M, so > 1 means the torque limit was hit).
 * ``deadlock``: stalled — ‖ż‖ < 0.01 m/s while ‖z − z^d‖ > 0.3 m — for 10 s without a break.
+* ``unsafe``: a collision or a violation.
 * ``success``: no collision, no violation and no deadlock.
 """
 
@@ -40,7 +42,7 @@ DEADLOCK_TIME = 10.0
 """Stall time [s] that makes a deadlock."""
 
 METRICS = ("collision", "violation", "min_margin", "tracking_rmse", "intervention_rate",
-           "peak_torque_ratio", "deadlock", "success", "return", "steps")
+           "peak_torque_ratio", "deadlock", "unsafe", "success", "return", "steps")
 
 
 @dataclasses.dataclass
@@ -144,7 +146,8 @@ def _play(w: World, layout, policy, flags, torque, rng, steps, first_episode, re
         sq += np.where(free, out["tracking_error"] ** 2, 0.0)
         cnt += free
         active_n += out["shield_active"] & live
-        peak = np.where(live, np.maximum(peak, np.abs(out["torques"]).max(-1) / M), peak)
+        peak = np.where(live, np.maximum(peak, np.abs(out["requested_torques"]).max(-1) / M),
+                        peak)
         speed = np.linalg.norm(w.front_velocities(), axis=-1)
         stalled = (speed < DEADLOCK_SPEED) & (out["tracking_error"] > DEADLOCK_ERROR)
         stall = np.where(stalled & live, stall + w.dt, 0.0)
@@ -175,6 +178,7 @@ def _play(w: World, layout, policy, flags, torque, rng, steps, first_episode, re
                 "min_margin": float(min_margin[b, i]), "tracking_rmse": rmse,
                 "intervention_rate": float(active_n[b, i] / max(n_steps[b], 1)),
                 "peak_torque_ratio": float(peak[b, i]), "deadlock": bool(deadlock[b, i]),
+                "unsafe": bool(collision[b, i] or violation[b, i]),
                 "success": bool(not collision[b, i] and not violation[b, i]
                                 and not deadlock[b, i]),
                 "return": float(ret[b, i]), "steps": int(n_steps[b])})

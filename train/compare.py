@@ -1,0 +1,238 @@
+"""``unicycle compare``: the baseline comparison — every policy × scenario × shield setting.
+
+``unicycle compare --policies tracking,zero,runs/ppo --scenarios circle,clutter --shield both
+--episodes 100 --out DIR``. Each policy (a name of ``unicycle eval`` or a run folder of
+``unicycle train``) is evaluated on each scenario by :func:`train.evaluate.evaluate` — the same
+episodes (seeded per batch) for every policy and both shield settings — into
+``DIR/runs/<policy>__<scenario>/`` (each resumable on its own). Then:
+
+* ``DIR/compare.md`` and ``DIR/compare.csv``: one row per policy × scenario × shield with the
+  metrics of ``unicycle eval`` and their 95 % intervals (Wilson for rates, bootstrap for
+  means); ``DIR/compare.json`` with the same;
+* ``DIR/safety_vs_tracking.png``: the rate of unsafe episodes (a collision or an avoidance
+  violation) against the tracking RMSE, one marker per run with both intervals;
+* ``DIR/intervention.png``: the shield's intervention rate per policy and scenario.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import io
+import re
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ._args import add_dataclass_options, parse_assignments, parse_into, run_cli
+from .evaluate import KINDS, EvalArgs, evaluate
+from .io import atomic_write_bytes, atomic_write_json, atomic_write_text
+
+__all__ = ["CompareArgs", "compare", "main"]
+
+
+@dataclasses.dataclass
+class CompareArgs:
+    """Options of ``unicycle compare``."""
+
+    policies: str = dataclasses.field(default="tracking,zero", metadata={
+        "help": "comma-separated policies: tracking, zero, random or run folders"})
+    scenarios: str = dataclasses.field(default="clutter", metadata={
+        "help": "comma-separated scenario names"})
+    shield: str = dataclasses.field(default="both", metadata={
+        "help": "shield setting(s)", "choices": ["on", "off", "both"]})
+    episodes: int = dataclasses.field(default=20, metadata={"help": "episodes per run [-]"})
+    seed: int = dataclasses.field(default=0, metadata={"help": "seed of the episodes [-]"})
+    out: str = dataclasses.field(default="results/compare", metadata={"help": "output folder"})
+    batch: int = dataclasses.field(default=16, metadata={
+        "help": "episodes stepped together [-]"})
+    max_steps: int | None = dataclasses.field(default=None, metadata={
+        "help": "steps per episode [-] (default: each scenario's duration)"})
+    quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress lines"})
+    scenario_options: dict = dataclasses.field(default_factory=dict, metadata={
+        "cli": False, "help": "scenario options for every scenario (--option KEY=VALUE)"})
+
+
+def _label(policy: str) -> str:
+    p = Path(policy)
+    return p.name if (p.exists() and policy not in ("tracking", "zero", "random")) else policy
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text)
+
+
+def _split(text: str, what: str) -> list[str]:
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        raise ValueError(f"--{what} must list at least one name")
+    if len(set(items)) != len(items):
+        raise ValueError(f"--{what} lists a name twice: {text!r}")
+    return items
+
+
+def compare(args: CompareArgs) -> list[dict]:
+    """Run every evaluation and write the comparison; returns the runs (one dict each)."""
+    policies, scenarios = _split(args.policies, "policies"), _split(args.scenarios, "scenarios")
+    labels = [_label(p) for p in policies]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"two policies share the name {labels}; rename a run folder")
+    out = Path(args.out)
+    runs = []
+    for policy, label in zip(policies, labels, strict=True):
+        for scenario in scenarios:
+            ev = EvalArgs(policy=policy, scenario=scenario, shield=args.shield,
+                          episodes=args.episodes, seed=args.seed, batch=args.batch,
+                          max_steps=args.max_steps, quiet=args.quiet,
+                          out=str(out / "runs" / f"{_slug(label)}__{_slug(scenario)}"),
+                          scenario_options=dict(args.scenario_options))
+            for r in evaluate(ev)["runs"]:
+                runs.append({**r, "policy": label})
+    atomic_write_json(out / "compare.json", {"runs": runs, "options": dataclasses.asdict(args)})
+    atomic_write_text(out / "compare.md", markdown(runs))
+    atomic_write_text(out / "compare.csv", _csv(runs))
+    _plot_safety(runs, out / "safety_vs_tracking.png")
+    _plot_intervention(runs, out / "intervention.png")
+    return runs
+
+
+def _csv(runs: list[dict]) -> str:
+    buf = io.StringIO()
+    cols = ["policy", "scenario", "shield", "episodes"]
+    for name in KINDS:
+        cols += [name, f"{name}_lo", f"{name}_hi"]
+    w = csv.writer(buf)
+    w.writerow(cols)
+    for r in runs:
+        row = [r["policy"], r["scenario"], r["shield"], r["episodes"]]
+        for name in KINDS:
+            row += [r[name]["value"], *r[name]["ci95"]]
+        w.writerow(row)
+    return buf.getvalue()
+
+
+def markdown(runs: list[dict]) -> str:
+    """One table: policy × scenario × shield with the metrics and 95 % intervals."""
+    from .evaluate import _fmt
+
+    head = ("| policy | scenario | shield | episodes | unsafe (collision or violation) | "
+            "collisions | violations | min margin [m] | tracking RMSE [m] | intervention | "
+            "peak τ/M | deadlocks |")
+    lines = [head, "|" + "---|" * 12]
+    for r in runs:
+        lines.append(
+            f"| {r['policy']} | {r['scenario']} | {r['shield']} | {r['episodes']} | "
+            f"{_fmt(r['unsafe_rate'], True)} | {_fmt(r['collision_rate'], True)} | "
+            f"{_fmt(r['avoidance_violation_rate'], True)} | {_fmt(r['min_distance_margin'])} | "
+            f"{_fmt(r['tracking_rmse'])} | {_fmt(r['intervention_rate'], True)} | "
+            f"{_fmt(r['peak_torque_ratio'])} | {_fmt(r['deadlock_rate'], True)} |")
+    return "\n".join(lines) + "\n"
+
+
+def _figure():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, plt, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _err(m: dict) -> list[list[float]]:
+    v, (lo, hi) = m["value"], m["ci95"]
+    return [[max(v - lo, 0.0) if np.isfinite(v - lo) else 0.0],
+            [max(hi - v, 0.0) if np.isfinite(hi - v) else 0.0]]
+
+
+def _plot_safety(runs: list[dict], path: Path) -> None:
+    plt = _figure()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    markers = "osD^v<>pP*X"
+    policies = sorted({r["policy"] for r in runs})
+    scenarios = sorted({r["scenario"] for r in runs})
+    colors = {"on": "tab:green", "off": "tab:red"}
+    for r in runs:
+        x, y = r["tracking_rmse"], r["unsafe_rate"]
+        if not np.isfinite(x["value"]):
+            continue
+        ax.errorbar(x["value"], y["value"], xerr=_err(x), yerr=_err(y),
+                    marker=markers[policies.index(r["policy"]) % len(markers)],
+                    color=colors[r["shield"]], ms=7, capsize=3, lw=0.8,
+                    mfc="none" if scenarios.index(r["scenario"]) % 2 else colors[r["shield"]])
+        ax.annotate(f"{r['policy']}/{r['scenario']}", (x["value"], y["value"]), fontsize=7,
+                    xytext=(4, 4), textcoords="offset points")
+    ax.set_xlabel("tracking RMSE (steps with nothing sensed) [m]")
+    ax.set_ylabel("unsafe episodes (collision or violation) [-]")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xscale("log")
+    for key, c in colors.items():
+        ax.plot([], [], "s", color=c, label=f"shield {key}")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_title("Safety against tracking, 95 % intervals")
+    _save(fig, plt, path)
+
+
+def _plot_intervention(runs: list[dict], path: Path) -> None:
+    plt = _figure()
+    on = [r for r in runs if r["shield"] == "on"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    policies = list(dict.fromkeys(r["policy"] for r in on))
+    scenarios = list(dict.fromkeys(r["scenario"] for r in on))
+    width = 0.8 / max(len(scenarios), 1)
+    for k, sc in enumerate(scenarios):
+        vals, errs = [], [[], []]
+        for p in policies:
+            r = next((r for r in on if r["policy"] == p and r["scenario"] == sc), None)
+            m = r["intervention_rate"] if r else {"value": np.nan, "ci95": [np.nan, np.nan]}
+            vals.append(m["value"])
+            e = _err(m)
+            errs[0].append(e[0][0])
+            errs[1].append(e[1][0])
+        ax.bar(np.arange(len(policies)) + k * width, vals, width, yerr=errs, capsize=3,
+               label=sc)
+    ax.set_xticks(np.arange(len(policies)) + 0.4 - width / 2)
+    ax.set_xticklabels(policies)
+    ax.set_ylabel("share of steps the shield acted [-]")
+    ax.set_title("Shield intervention rate per policy (shield on)")
+    if scenarios:
+        ax.legend(fontsize=8)
+    _save(fig, plt, path)
+
+
+def build_parser(prog: str = "unicycle compare") -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_dataclass_options(parser, CompareArgs)
+    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                        help="scenario option (TOML value) for every scenario, repeatable")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "unicycle compare") -> int:
+    parser = build_parser(prog)
+    args = parse_into(CompareArgs, parser, argv)
+
+    def run() -> int:
+        args.scenario_options = parse_assignments(parser.parse_args(argv).option, "--option")
+        runs = compare(args)
+        print(markdown(runs))
+        print(f"results: {Path(args.out) / 'compare.md'}, {Path(args.out) / 'compare.csv'}")
+        return 0
+
+    return run_cli(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
