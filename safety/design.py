@@ -507,7 +507,8 @@ def agent_designs(scenario) -> list[dict[str, AvoidanceDesign]]:
     the other vehicles' Lemma 2.1 bounds F/k and the movers' speed bounds (conservative: a
     vehicle under the bounded law moves at most η <= F/k). Non-shielding vehicles get designs
     too, for their avoidance radius r in the metrics. θ and ε are the spec's when given, else
-    found by :func:`auto_design` (which raises ``ValueError`` when no law can be built).
+    found by :func:`auto_design` (which raises ``ValueError`` when no law can be built). Δ
+    comes from the spec's ``assumed_sensing`` when set, else from its ``sensing``.
     """
     out = []
     agents = scenario.agents
@@ -515,7 +516,8 @@ def agent_designs(scenario) -> list[dict[str, AvoidanceDesign]]:
         others = [a for j, a in enumerate(agents) if j != i]
         movers = tuple(getattr(scenario, "movers", ()))
         other_L = max((float(a.params.L) for a in others), default=0.0)
-        base = dict(R=spec.R, r_star=spec.antitarget, sensing=spec.sensing, r=spec.r)
+        assumed = spec.sensing if spec.assumed_sensing is None else spec.assumed_sensing
+        base = dict(R=spec.R, r_star=spec.antitarget, sensing=assumed, r=spec.r)
         kinds = {}
         if scenario.obstacles or not (others or movers):
             kinds["static"] = dict(other_speed=0.0, other_L=0.0, mode="noncooperative")

@@ -390,8 +390,8 @@ class World:
 
         Returns:
             Per-vehicle arrays of the step: the measurements of :meth:`_diagnostics`, and
-            ``u_nominal``, ``u``, ``shield_active``, ``saturated``, ``torques``,
-            ``avoidance_values``.
+            ``u_nominal``, ``u``, ``shield_active``, ``saturated``, ``torques`` (applied, within
+            ±M), ``requested_torques`` (before saturation), ``avoidance_values``.
         """
         on = self.shield if shield is None else shield
         if np.any(on):
@@ -418,7 +418,8 @@ class World:
                     "values": np.zeros((self.B, self.N, self.E)),
                     "nearest": np.full((self.B, self.N), np.inf)}
         out.update(u_nominal=diag["u_nominal"], u=u_nom, shield_active=diag["active"],
-                   saturated=saturated, torques=applied, avoidance_values=diag["values"],
+                   saturated=saturated, torques=applied, requested_torques=torques,
+                   avoidance_values=diag["values"],
                    nearest_estimate=diag["nearest"], action=action)
         return out
 

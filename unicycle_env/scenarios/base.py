@@ -32,6 +32,9 @@ class AgentSpec:
         sensing: how this vehicle senses the others.
         other_speed: η_j^c used in its design [m/s] (the paper's figure, see the scenario).
         mode: ``"noncooperative"`` or ``"cooperative"``.
+        assumed_sensing: the sensing model its design assumes (``None``: ``sensing``). A
+            model with smaller errors than ``sensing`` under-estimates Δ and puts the vehicle
+            outside the theorems' assumptions (``unicycle certify`` uses this).
     """
 
     params: VehicleParams
@@ -48,6 +51,7 @@ class AgentSpec:
     sensing: SensingModel = SensingModel()
     other_speed: float = 0.0
     mode: str = "noncooperative"
+    assumed_sensing: SensingModel | None = None
 
     def __post_init__(self) -> None:
         if np.shape(self.initial_state) != (5,) or not np.all(np.isfinite(self.initial_state)):

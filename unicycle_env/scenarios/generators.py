@@ -23,7 +23,7 @@ from ..sensing import SensingModel
 from ..trajectories import Circle, Lissajous, SetPoint
 from .base import AgentSpec, Mover, Obstacle, Scenario
 
-__all__ = ["CircleTracking", "Crossing", "Clutter", "Intruder", "GENERATORS"]
+__all__ = ["feasible_omega", "CircleTracking", "Crossing", "Clutter", "Intruder", "GENERATORS"]
 
 _IROBOT = PRESETS["irobot-create"]
 
@@ -39,7 +39,7 @@ def _positive(name, value, *, integer=False, minimum=None):
         raise ValueError(f"{name} must be {kind} {bound}, got {value!r}")
 
 
-def _feasible_omega(radius: float, p: VehicleParams, G: float, fraction: float) -> float:
+def feasible_omega(radius: float, p: VehicleParams, G: float, fraction: float) -> float:
     """Angular rate [rad/s] whose circle uses ``fraction`` of Theorem 3.1's budget mu_bar − G."""
     budget = fraction * (float(p.mu_bar) - G)
     k = float(p.k)
@@ -83,7 +83,7 @@ class CircleTracking:
 
     def sample(self, rng: np.random.Generator) -> Scenario:
         radius = float(rng.uniform(*self.radius_range))
-        w = _feasible_omega(radius, _IROBOT, self.G, self.speed_fraction)
+        w = feasible_omega(radius, _IROBOT, self.G, self.speed_fraction)
         w = w if rng.random() < 0.5 else -w
         start = rng.uniform(-0.5, 0.5, 2)
         ref = Circle(radius, w, phase=rng.uniform(-np.pi, np.pi))
@@ -96,7 +96,7 @@ class CircleTracking:
 
     def bounds(self) -> dict[str, float]:
         radii = np.linspace(*self.radius_range, 201)
-        w = np.array([_feasible_omega(r, _IROBOT, self.G, self.speed_fraction) for r in radii])
+        w = np.array([feasible_omega(r, _IROBOT, self.G, self.speed_fraction) for r in radii])
         return {"arena": self.radius_range[1] + 1.5, "ref_velocity": float(np.max(radii * w)),
                 "ref_acceleration": float(np.max(radii * w**2))}
 
@@ -187,7 +187,7 @@ class Clutter:
         _positive("duration", self.duration)
 
     def sample(self, rng: np.random.Generator) -> Scenario:
-        w = _feasible_omega(self.radius, _IROBOT, 0.7, 0.8)
+        w = feasible_omega(self.radius, _IROBOT, 0.7, 0.8)
         phase = float(rng.uniform(-np.pi, np.pi))
         start_angle = phase
         # Obstacles on the path, away from the start, never overlapping each other.
@@ -212,7 +212,7 @@ class Clutter:
                         arena=self.radius + 1.5, description="one vehicle among static discs")
 
     def bounds(self) -> dict[str, float]:
-        w = _feasible_omega(self.radius, _IROBOT, 0.7, 0.8)
+        w = feasible_omega(self.radius, _IROBOT, 0.7, 0.8)
         return {"arena": self.radius + 1.5, "ref_velocity": self.radius * w,
                 "ref_acceleration": self.radius * w**2}
 
@@ -240,7 +240,7 @@ class Intruder:
         _positive("duration", self.duration)
 
     def sample(self, rng: np.random.Generator) -> Scenario:
-        w = _feasible_omega(self.radius, _IROBOT, 0.7, 0.8)
+        w = feasible_omega(self.radius, _IROBOT, 0.7, 0.8)
         amp = self.radius + 0.8
         y0 = float(rng.uniform(-0.5, 0.5) * self.radius)
         path = Lissajous(center=(0.0, y0), amp=(amp, 0.0),
@@ -256,7 +256,7 @@ class Intruder:
                         arena=amp + 1.0, description="one vehicle crossed by a mover")
 
     def bounds(self) -> dict[str, float]:
-        w = _feasible_omega(self.radius, _IROBOT, 0.7, 0.8)
+        w = feasible_omega(self.radius, _IROBOT, 0.7, 0.8)
         return {"arena": self.radius + 1.8, "ref_velocity": self.radius * w,
                 "ref_acceleration": self.radius * w**2}
 

@@ -1,0 +1,106 @@
+"""unicycle certify: the random certified families, the report, resuming."""
+
+import json
+
+import numpy as np
+import pytest
+
+from safety.design import agent_designs
+from train import certify as cf
+from train.stats import wilson
+
+
+@pytest.mark.parametrize("kind", ["static", "mover"])
+def test_inside_families_are_certified_and_start_outside_detection(kind):
+    rng = np.random.default_rng(3)
+    family, _ = cf.random_family(rng, kind)
+    assert family.assumed == family.sensing
+    for seed in range(5):
+        ep = family.sample(np.random.default_rng(seed))
+        designs = agent_designs(ep)[0]
+        assert all(d.certificate.certified for d in designs.values())
+        a = ep.agents[0]
+        z0 = np.asarray(a.reference(0.0)[0])
+        x = np.asarray(a.initial_state)
+        front = x[:2] + float(a.params.L) * np.array([np.cos(x[2]), np.sin(x[2])])
+        np.testing.assert_allclose(front, z0, atol=1e-12)  # starts on its reference
+        centres = [np.asarray(o.center) for o in ep.obstacles]
+        centres += [np.asarray(m.path(0.0)[0]) for m in ep.movers]
+        assert min(np.linalg.norm(c - z0) for c in centres) > a.R
+        if kind == "static":
+            assert np.linalg.norm(centres[0] - centres[1]) >= 2 * a.R
+        else:
+            assert ep.movers[0].speed_bound < float(a.params.eta)
+
+
+def test_outside_cases_perturb_only_what_they_say():
+    base, _ = cf.random_family(np.random.default_rng(5), "mover")
+    under = cf._perturb(base, "delta_under_50", None)
+    v = base.mover_speed
+    assert under.assumed.error_bound(v) == pytest.approx(0.5 * base.sensing.error_bound(v))
+    assert under.sensing == base.sensing
+    fast = cf._perturb(base, "fast_mover", None)
+    assert fast.mover_speed == pytest.approx(1.5 * float(base.vehicle.eta))
+    assert fast.design_speed < float(base.vehicle.eta) < fast.mover_speed
+    drop = cf._perturb(base, "dropouts", None)
+    assert drop.sensing.dropout_prob == 0.5 and drop.assumed.dropout_prob == 0.0
+
+
+def test_wilson_ends_are_exact():
+    assert wilson(0, 10)[0] == 0.0 and wilson(10, 10)[1] == 1.0
+    lo, hi = wilson(3, 10)
+    assert 0 < lo < 0.3 < hi < 1
+
+
+def test_small_run_report_and_resume(tmp_path, monkeypatch):
+    common = ["--episodes", "6", "--vehicles", "2", "--outside-episodes", "0", "--quiet",
+              "--duration", "5"]
+    ref = tmp_path / "ref"
+    assert cf.main(common + ["--out", str(ref)]) == 0
+    doc = json.loads((ref / "certify.json").read_text())
+    inside = doc["inside"]
+    for key in ("episodes", "violations", "collisions", "min_margin", "peak_torque_ratio"):
+        assert key in inside
+    assert inside["episodes"] == 6 and doc["outside"] == []
+    assert "smallest margin" in (ref / "certify.md").read_text()
+    assert (ref / "certify.png").read_bytes()[:4] == b"\x89PNG"
+
+    cut = tmp_path / "cut"
+    real = cf._run_unit
+    calls = {"n": 0}
+
+    def flaky(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(cf, "_run_unit", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        cf.main(common + ["--out", str(cut)])
+    assert len(json.loads((cut / "checkpoint.json").read_text())["units"]) == 1
+    calls["n"] = 10
+    assert cf.main(common + ["--out", str(cut)]) == 0
+    assert calls["n"] == 11  # only the missing unit ran
+    a = json.loads((ref / "certify.json").read_text())
+    b = json.loads((cut / "certify.json").read_text())
+    assert a == b
+
+
+def test_outside_case_table(tmp_path):
+    out = tmp_path / "o"
+    assert cf.main(["--episodes", "2", "--vehicles", "2", "--outside-episodes", "5",
+                    "--duration", "1", "--quiet", "--out", str(out)]) == 0
+    doc = json.loads((out / "certify.json").read_text())
+    cases = [o["case"] for o in doc["outside"]]
+    assert cases == [c for c in cf.CASES if c != "inside"]
+    for o in doc["outside"]:
+        assert o["episodes"] == 5 and 0 <= o["violation_rate"] <= 1
+        assert set(o["ci95"]) == {"violation", "collision"}
+
+
+def test_bad_options(capsys):
+    assert cf.main(["--episodes", "0", "--quiet"]) == 2
+    assert "--episodes must be >= 1" in capsys.readouterr().err
+    assert cf.main(["--episodes", "3", "--vehicles", "5", "--quiet"]) == 2
+    assert "--vehicles" in capsys.readouterr().err

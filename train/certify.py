@@ -1,0 +1,436 @@
+"""``unicycle certify``: the safety claim tested at scale, inside the theorems' assumptions and
+outside them.
+
+Inside. ``--episodes`` randomised episodes (default 10,000) over ``--vehicles`` random vehicle
+types (default 50). A type draws physical parameters from :data:`RANGES`, a sensing model
+(delay, disc noise, quantisation, refreshed every control period), a detection radius R, and
+either two static obstacles or one non-cooperative mover slower than its η_i; the automatic
+design of :mod:`safety.design` must **certify** it (Theorem 4.1), or the type is redrawn (the
+count is reported). Each episode of a type draws a reference circle (Theorem 3.1 feasible),
+places the obstacles near it (never two within 2R of each other, so at most one is sensed at a
+time, as the theorems assume) or sends the mover across it, and starts the vehicle on its
+reference outside every detection region. The analytic law (10) drives, the shield is on.
+Expected: no entry into an avoidance region (true ‖z_i − z_j^c‖ < r) and requested wheel
+torques within ±M, in every episode. The report gives the smallest margin and where.
+
+Outside. The same kind of episodes with: Δ under-estimated by 25 %, 50 % and 100 % (the design
+assumes a sensing model with smaller errors than the true one), dropouts (p = 0.5, unbounded
+holds) the design ignores, a delay 0.5 s beyond the design's, a mover at 1.5 η_i where the
+design assumes 0.9 η_i, and several neighbours at once (``crossing`` with N = 3 … 8, all
+cooperative). Violation and collision rates with Wilson 95 % intervals; nothing is tuned away.
+
+Outputs (atomic): ``DIR/certify.json`` (``{"inside": {"episodes", "violations", "collisions",
+"min_margin", "peak_torque_ratio", ...}, "outside": [{"case", "episodes", "violation_rate",
+"collision_rate", "ci95"}]}``), ``DIR/certify.md``, ``DIR/certify.png``. An interrupted run
+resumes from ``DIR/checkpoint.json`` with the same options: finished units (one vehicle type of
+one case) are neither lost nor counted twice.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import io
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from safety.design import agent_designs
+from unicycle_env.params import VehicleParams
+from unicycle_env.scenarios import AgentSpec, Mover, Obstacle, Scenario, make_scenario
+from unicycle_env.scenarios.generators import feasible_omega
+from unicycle_env.sensing import SensingModel
+from unicycle_env.trajectories import Circle, Lissajous
+
+from ._args import add_dataclass_options, parse_into, run_cli
+from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
+from .progress import Progress
+from .stats import wilson
+
+__all__ = ["RANGES", "CertifyArgs", "SafetyFamily", "random_family", "certify", "main"]
+
+RANGES = {"m": (2.0, 4.0), "l": (0.2, 0.3), "rho": (0.025, 0.04), "J": (0.04, 0.1),
+          "M": (0.2, 0.5)}
+"""Physical parameters of the random vehicles [kg, m, m, kg m^2, N m]; k is drawn in
+``[0.8, 1.5]·sqrt(3 tau_max)`` (η = mu_bar/k is largest at k = sqrt(3 tau_max)); d = 0.33 m."""
+CONTROL_DT = 0.02
+DURATION = 40.0
+CROSSING_N = (3, 4, 5, 6, 7, 8)
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyFamily:
+    """Episodes of one vehicle type: a random reference circle with obstacles near it, or a
+    mover crossing it (see the module docstring).
+
+    Attributes:
+        vehicle: physical parameters; sensing: the true sensing; assumed: the design's.
+        R: detection radius [m]; kind: ``"static"`` or ``"mover"``.
+        mover_speed: the mover's true speed bound [m/s]; design_speed: the one the design
+            assumes [m/s] (equal inside the assumptions).
+        G: tracking bound [m/s^2]; duration [s].
+    """
+
+    vehicle: VehicleParams
+    sensing: SensingModel
+    assumed: SensingModel
+    R: float
+    kind: str
+    mover_speed: float = 0.0
+    design_speed: float = 0.0
+    G_fraction: float = 0.3
+    duration: float = DURATION
+    name: str = "certify"
+
+    @property
+    def G(self) -> float:
+        return self.G_fraction * float(self.vehicle.mu_bar)
+
+    def _radius_range(self) -> tuple[float, float]:
+        return (max(1.0, 1.2 * self.R), max(2.0, 2.4 * self.R))
+
+    def bounds(self) -> dict[str, float]:
+        lo, hi = self._radius_range()
+        radii = np.linspace(lo, hi, 101)
+        w = np.array([feasible_omega(r, self.vehicle, self.G, 0.8) for r in radii])
+        return {"arena": hi + 2.5, "ref_velocity": float(np.max(radii * w)),
+                "ref_acceleration": float(np.max(radii * w**2))}
+
+    def sample(self, rng: np.random.Generator) -> Scenario:
+        p = self.vehicle
+        lo, hi = self._radius_range()
+        for _ in range(1000):
+            radius = float(rng.uniform(lo, hi))
+            w = feasible_omega(radius, p, self.G, 0.8) * (1 if rng.random() < 0.5 else -1)
+            phase = float(rng.uniform(-np.pi, np.pi))
+            ref = Circle(radius, w, phase=phase)
+            z0 = radius * np.array([math.cos(phase), math.sin(phase)])
+            heading = phase + math.copysign(math.pi / 2, w)
+            L = float(p.L)
+            c0 = z0 - L * np.array([math.cos(heading), math.sin(heading)])
+            obstacles, movers = (), ()
+            # Obstacles or the mover's crossing point lie ahead, within the arc the reference
+            # covers in the episode, so that most episodes meet them.
+            sgn = math.copysign(1.0, w)
+            reach = min(5 * np.pi / 3, max(np.pi, 0.8 * abs(w) * self.duration))
+            if self.kind == "static":
+                ang = phase + sgn * rng.uniform(np.pi / 3, reach, 2)
+                rad = radius + rng.uniform(-0.25, 0.25, 2)
+                pts = np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=-1)
+                if np.linalg.norm(pts[0] - pts[1]) < 2 * self.R + 0.2:
+                    continue
+                near = np.linalg.norm(pts - z0, axis=-1).min()
+                obstacles = tuple(Obstacle(tuple(map(float, q))) for q in pts)
+            else:
+                a = phase + sgn * rng.uniform(np.pi / 3, reach)
+                center = radius * np.array([math.cos(a), math.sin(a)])
+                psi = rng.uniform(-np.pi, np.pi)
+                amp = float(rng.uniform(1.0, 2.0))
+                path = Lissajous(center=tuple(center), amp=(amp * math.cos(psi),
+                                                            amp * math.sin(psi)),
+                                 freq=(self.mover_speed / amp,) * 2,
+                                 phase=(float(rng.uniform(-np.pi, np.pi)),) * 2)
+                start = np.asarray(path(0.0)[0])
+                near = float(np.linalg.norm(start - z0))
+                movers = (Mover(path),)
+            if near <= self.R + 0.1:
+                continue
+            agent = AgentSpec(params=p, reference=ref,
+                              initial_state=(float(c0[0]), float(c0[1]), heading, 0.0, 0.0),
+                              G=self.G, shield=True, R=self.R, sensing=self.sensing,
+                              assumed_sensing=self.assumed, other_speed=self.design_speed)
+            return Scenario(self.name, (agent,), obstacles, duration=self.duration,
+                            movers=movers, arena=hi + 2.5)
+        raise ValueError("could not place obstacles or a mover apart from the start; "
+                         f"R = {self.R:.3g} m is too large for the circles")
+
+
+def _scaled(s: SensingModel, factor: float) -> SensingModel:
+    return dataclasses.replace(s, delay=s.delay * factor, noise_radius=s.noise_radius * factor,
+                               quantization=s.quantization * factor,
+                               sample_period=s.sample_period * factor)
+
+
+CASES = {
+    "inside": "inside the assumptions (certified designs)",
+    "delta_under_25": "Δ under-estimated by 25 %",
+    "delta_under_50": "Δ under-estimated by 50 %",
+    "delta_under_100": "Δ under-estimated by 100 % (the design assumes exact sensing)",
+    "dropouts": "dropouts p = 0.5 with unbounded holds, ignored by the design",
+    "delay_beyond": "delay 0.5 s beyond the design's",
+    "fast_mover": "mover at 1.5 η_i, the design assumes 0.9 η_i",
+    **{f"crossing_{n}": f"{n} cooperative vehicles crossing (several neighbours at once)"
+       for n in CROSSING_N},
+}
+
+
+def random_family(rng: np.random.Generator, kind: str, case: str = "inside",
+                  max_tries: int = 200, duration: float = DURATION) -> tuple[SafetyFamily, int]:
+    """A vehicle type whose nominal design is certified, perturbed for ``case``; returns the
+    family and the number of redrawn (uncertified) types."""
+    for tries in range(max_tries):
+        v = {k: float(rng.uniform(*r)) for k, r in RANGES.items()}
+        tau = v["l"] * v["M"] / (2 * v["J"] * v["rho"])
+        v["k"] = float(rng.uniform(0.8, 1.5)) * math.sqrt(3 * tau)
+        p = VehicleParams(**v)
+        sensing = SensingModel(delay=float(rng.uniform(0.0, 0.25)),
+                               noise_radius=float(rng.uniform(0.0, 0.04)),
+                               quantization=float(rng.uniform(0.0, 0.02)),
+                               sample_period=CONTROL_DT)
+        R = float(rng.uniform(0.8, 1.1))
+        speed = float(rng.uniform(0.3, 0.9)) * float(p.eta) if kind == "mover" else 0.0
+        nominal = SafetyFamily(p, sensing, sensing, R, kind, speed, speed, duration=duration)
+        try:
+            designs = agent_designs(nominal.sample(np.random.default_rng(0)))[0]
+        except ValueError:
+            continue
+        if not all(d.certificate.certified for d in designs.values()):
+            continue
+        return _perturb(nominal, case, rng), tries
+    raise ValueError(f"no certified vehicle type in {max_tries} draws")
+
+
+def _perturb(f: SafetyFamily, case: str, rng) -> SafetyFamily:
+    if case.startswith("delta_under_"):
+        under = int(case.rsplit("_", 1)[1]) / 100.0
+        return dataclasses.replace(f, assumed=_scaled(f.sensing, 1.0 - under))
+    if case == "dropouts":
+        return dataclasses.replace(f, sensing=dataclasses.replace(f.sensing, dropout_prob=0.5))
+    if case == "delay_beyond":
+        return dataclasses.replace(f, sensing=dataclasses.replace(f.sensing,
+                                                                  delay=f.sensing.delay + 0.5))
+    if case == "fast_mover":
+        eta = float(f.vehicle.eta)
+        return dataclasses.replace(f, mover_speed=1.5 * eta, design_speed=0.9 * eta)
+    return f
+
+
+@dataclasses.dataclass
+class CertifyArgs:
+    """Options of ``unicycle certify``."""
+
+    episodes: int = dataclasses.field(default=10_000, metadata={
+        "help": "episodes inside the assumptions [-]"})
+    vehicles: int = dataclasses.field(default=50, metadata={
+        "help": "random vehicle types inside the assumptions [-]"})
+    outside_episodes: int = dataclasses.field(default=500, metadata={
+        "help": "episodes per case outside the assumptions [-] (0: skip them)"})
+    seed: int = dataclasses.field(default=0, metadata={"help": "seed [-]"})
+    duration: float = dataclasses.field(default=DURATION, metadata={
+        "help": "episode length [s]"})
+    out: str = dataclasses.field(default="results/certify", metadata={
+        "help": "output folder"})
+    quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress line"})
+
+
+def _units(args: CertifyArgs) -> list[tuple[str, int, int]]:
+    """``(case, unit index, episodes)`` in run order."""
+    units = []
+    per, extra = divmod(args.episodes, args.vehicles)
+    for t in range(args.vehicles):
+        units.append(("inside", t, per + (t < extra)))
+    if args.outside_episodes:
+        n_types = 5
+        per_o, extra_o = divmod(args.outside_episodes, n_types)
+        for case in CASES:
+            if case == "inside":
+                continue
+            if case.startswith("crossing_"):
+                units.append((case, 0, args.outside_episodes))
+                continue
+            units += [(case, t, per_o + (t < extra_o)) for t in range(n_types)]
+    return [u for u in units if u[2] > 0]
+
+
+def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float, progress) -> dict:
+    from agents.tracking import TrackingAgent
+
+    from .rollout import run_episodes
+
+    case_id = list(CASES).index(case)
+    rng = np.random.default_rng([seed, case_id, t])
+    rejected = 0
+    if case.startswith("crossing_"):
+        family = make_scenario("crossing", n_agents=int(case.rsplit("_", 1)[1]),
+                               duration=duration)
+        info = {"kind": "crossing"}
+    else:
+        kind = "static" if t % 2 == 0 else "mover"
+        if case == "fast_mover":
+            kind = "mover"
+        family, rejected = random_family(rng, kind, case, duration=duration)
+        info = {"kind": kind, "vehicle": family.vehicle.as_dict(), "R": family.R,
+                "sensing": dataclasses.asdict(family.sensing),
+                "mover_speed": family.mover_speed}
+    unit_seed = int(np.random.SeedSequence([seed, case_id, t, 1]).generate_state(1)[0])
+    rows, _ = run_episodes(family, TrackingAgent(), shield=True, episodes=episodes,
+                           seed=unit_seed, batch=min(episodes, 256), control_dt=CONTROL_DT,
+                           progress=progress)
+    by_ep: dict[int, list[dict]] = {}
+    for r in rows:
+        by_ep.setdefault(r["episode"], []).append(r)
+    margins = [min(r["min_margin"] for r in ep) for ep in by_ep.values()]
+    worst = int(np.argmin(margins))
+    return {"case": case, "unit": t, "episodes": len(by_ep), "rejected_types": rejected,
+            "violations": sum(any(r["violation"] for r in ep) for ep in by_ep.values()),
+            "collisions": sum(any(r["collision"] for r in ep) for ep in by_ep.values()),
+            "exercised": sum(any(r["intervention_rate"] > 0 for r in ep)
+                             for ep in by_ep.values()),
+            "min_margin": float(margins[worst]), "min_margin_episode": worst,
+            "peak_torque_ratio": max(r["peak_torque_ratio"] for r in rows), **info}
+
+
+def certify(args: CertifyArgs) -> dict:
+    """Run (or resume) the certification campaign and write its outputs."""
+    for name in ("episodes", "vehicles"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.vehicles > args.episodes:
+        raise ValueError(f"--vehicles ({args.vehicles}) must not exceed --episodes "
+                         f"({args.episodes})")
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise ValueError(f"--duration must be a finite number > 0 [s], got {args.duration}")
+    if args.outside_episodes < 0:
+        raise ValueError(f"--outside-episodes must be >= 0, got {args.outside_episodes}")
+    out = Path(args.out)
+    options = {k: v for k, v in dataclasses.asdict(args).items() if k not in ("out", "quiet")}
+    ckpt_path = out / "checkpoint.json"
+    done: dict[str, dict] = {}
+    if ckpt_path.exists():
+        saved = read_json(ckpt_path, "the checkpoint of a certify run; delete it to start over",
+                          ("options", "units"))
+        if saved["options"] == options:
+            done = saved["units"]
+    units = _units(args)
+    total = sum(u[2] for u in units)
+    prog = Progress("certify", total, sum(done[f"{c}/{t}"]["episodes"] for c, t, _ in units
+                                          if f"{c}/{t}" in done), enabled=not args.quiet)
+    for case, t, n in units:
+        key = f"{case}/{t}"
+        if key in done:
+            continue
+        done[key] = _run_unit(case, t, n, args.seed, args.duration, prog)
+        atomic_write_json(ckpt_path, {"options": options, "units": done})
+    result = summarise([done[f"{c}/{t}"] for c, t, _ in units])
+    result["options"] = options
+    atomic_write_json(out / "certify.json", result)
+    atomic_write_text(out / "certify.md", markdown(result))
+    _plot(result, out / "certify.png")
+    return result
+
+
+def summarise(units: list[dict]) -> dict:
+    """``certify.json``'s content from the finished units."""
+    inside = [u for u in units if u["case"] == "inside"]
+    worst = min(inside, key=lambda u: u["min_margin"])
+    res = {"inside": {
+        "episodes": sum(u["episodes"] for u in inside),
+        "vehicle_types": len(inside),
+        "rejected_types": sum(u["rejected_types"] for u in inside),
+        "violations": sum(u["violations"] for u in inside),
+        "collisions": sum(u["collisions"] for u in inside),
+        "episodes_with_shield_action": sum(u["exercised"] for u in inside),
+        "min_margin": worst["min_margin"],
+        "min_margin_where": {k: worst[k] for k in ("unit", "min_margin_episode", "kind",
+                                                   "vehicle", "R", "sensing", "mover_speed")},
+        "peak_torque_ratio": max(u["peak_torque_ratio"] for u in inside),
+        "violation_ci95": list(wilson(sum(u["violations"] for u in inside),
+                                      sum(u["episodes"] for u in inside))),
+    }, "outside": []}
+    for case in CASES:
+        us = [u for u in units if u["case"] == case and case != "inside"]
+        if not us:
+            continue
+        n = sum(u["episodes"] for u in us)
+        v, c = sum(u["violations"] for u in us), sum(u["collisions"] for u in us)
+        res["outside"].append({
+            "case": case, "description": CASES[case], "episodes": n,
+            "violation_rate": v / n, "collision_rate": c / n,
+            "ci95": {"violation": list(wilson(v, n)), "collision": list(wilson(c, n))},
+            "min_margin": min(u["min_margin"] for u in us),
+            "peak_torque_ratio": max(u["peak_torque_ratio"] for u in us)})
+    return res
+
+
+def markdown(res: dict) -> str:
+    i = res["inside"]
+    lo, hi = i["violation_ci95"]
+    lines = [
+        "# unicycle certify", "",
+        f"Inside the assumptions: {i['episodes']} episodes over {i['vehicle_types']} certified "
+        f"vehicle types ({i['rejected_types']} uncertified draws redrawn); the shield acted in "
+        f"{i['episodes_with_shield_action']} episodes.", "",
+        "| violations | collisions | violation rate 95 % | smallest margin [m] | "
+        "peak requested τ/M |", "|---|---|---|---|---|",
+        f"| {i['violations']} | {i['collisions']} | [{100 * lo:.3g} %, {100 * hi:.3g} %] | "
+        f"{i['min_margin']:.4g} | {i['peak_torque_ratio']:.3g} |", "",
+        "Outside the assumptions:", "",
+        "| case | episodes | violation rate [95 %] | collision rate [95 %] | smallest margin [m] "
+        "| peak τ/M |", "|---|---|---|---|---|---|"]
+    for o in res["outside"]:
+        v, c = o["ci95"]["violation"], o["ci95"]["collision"]
+        lines.append(
+            f"| {o['description']} | {o['episodes']} | {100 * o['violation_rate']:.3g} % "
+            f"[{100 * v[0]:.3g}, {100 * v[1]:.3g}] | {100 * o['collision_rate']:.3g} % "
+            f"[{100 * c[0]:.3g}, {100 * c[1]:.3g}] | {o['min_margin']:.4g} | "
+            f"{o['peak_torque_ratio']:.3g} |")
+    return "\n".join(lines) + "\n"
+
+
+def _plot(res: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    i = res["inside"]
+    rows = [("inside", i["violations"] / i["episodes"], i["violation_ci95"],
+             i["collisions"] / i["episodes"],
+             list(wilson(i["collisions"], i["episodes"])))]
+    rows += [(o["case"], o["violation_rate"], o["ci95"]["violation"], o["collision_rate"],
+              o["ci95"]["collision"]) for o in res["outside"]]
+    fig, ax = plt.subplots(figsize=(9, 4))
+    x = np.arange(len(rows))
+    for off, idx, label, color in ((-0.2, 1, "avoidance violation", "tab:orange"),
+                                   (0.2, 3, "collision", "tab:red")):
+        vals = np.array([r[idx] for r in rows])
+        ci = np.array([r[idx + 1] for r in rows])
+        ax.bar(x + off, vals, 0.4, color=color, label=label,
+               yerr=np.clip([vals - ci[:, 0], ci[:, 1] - vals], 0, None), capsize=3)
+    ax.set_xticks(x)
+    ax.set_xticklabels([r[0] for r in rows], rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("share of episodes [-]")
+    ax.set_ylim(0, 1.05)
+    ax.legend()
+    ax.set_title("unicycle certify: inside and outside the theorems' assumptions (95 % Wilson)")
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def build_parser(prog: str = "unicycle certify") -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    return add_dataclass_options(parser, CertifyArgs)
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "unicycle certify") -> int:
+    args = parse_into(CertifyArgs, build_parser(prog), argv)
+
+    def run() -> int:
+        res = certify(args)
+        print(markdown(res))
+        print(f"results: {Path(args.out) / 'certify.json'}, {Path(args.out) / 'certify.md'}")
+        return 0
+
+    return run_cli(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
