@@ -87,11 +87,13 @@ def load_policy(path: str | Path) -> LearnedPolicy:
         run = read_json(path / "run.json", "a unicycle train run",
                         ("algo", "action_type", "n_neighbours", "normalized"))
         norm = (read_json(path / "normalization.json", "normalisation statistics",
-                          ("norm_obs", "obs_mean", "obs_var", "epsilon", "clip_obs"))
+                          ("norm_obs", "epsilon", "clip_obs"))
                 if run["normalized"] else None)
+        if norm is not None and norm["norm_obs"] and not {"obs_mean", "obs_var"} <= set(norm):
+            raise ValueError(f"{path / 'normalization.json'} lacks the observation statistics")
         model = _load_model(path / "model.zip")
         policy = LearnedPolicy(model, norm, run)
-        if norm is not None and len(norm["obs_mean"]) != policy.obs_dim:
+        if norm is not None and norm["norm_obs"] and len(norm["obs_mean"]) != policy.obs_dim:
             raise ValueError(f"{path / 'normalization.json'} is for observations of size "
                              f"{len(norm['obs_mean'])}, the model's are {policy.obs_dim}")
         return policy

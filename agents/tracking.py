@@ -10,7 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["g_saturated", "g_rational", "g_arctan", "G_FUNCTIONS", "tracking_law", "TrackingAgent"]
+__all__ = ["g_saturated", "g_saturated_terms", "g_rational", "g_arctan", "G_FUNCTIONS",
+           "law10_terms", "tracking_law", "TrackingAgent"]
+
+
+_TINY = np.finfo(float).tiny
 
 
 def _norm(x: np.ndarray) -> np.ndarray:
@@ -29,12 +33,20 @@ def g_saturated(x: np.ndarray, kappa, G) -> np.ndarray:
         g(x) [m/s^2], ``(..., 2)``; ``‖g‖ <= G``, linear near 0 as Theorem 3.2 needs.
     """
     x = np.asarray(x, dtype=float)
-    kappa = np.asarray(kappa, dtype=float)[..., None]
-    G = np.asarray(G, dtype=float)[..., None]
-    n = _norm(x)
-    # min(κ, G/‖x‖)·x, written so that x = 0 never divides by zero.
-    scale = np.minimum(kappa, G / np.maximum(n, np.finfo(float).tiny))
-    return scale * x
+    return np.stack(g_saturated_terms(x[..., 0], x[..., 1], np.asarray(kappa, dtype=float),
+                                      np.asarray(G, dtype=float)), axis=-1)
+
+
+def g_saturated_terms(x1, x2, kappa, G):
+    """(23) elementwise on the two components of z̃ (the one copy): ``min(κ, G/‖x‖)·x``,
+    written so that x = 0 never divides by zero."""
+    scale = np.minimum(kappa, G / np.maximum(np.sqrt(x1 * x1 + x2 * x2), _TINY))
+    return scale * x1, scale * x2
+
+
+def law10_terms(zdd_d, zd_d, k, g):
+    """(10) elementwise: ``u^o = z̈^d + k ż^d − g`` [m/s^2] (the one copy)."""
+    return zdd_d + k * zd_d - g
 
 
 def g_rational(x: np.ndarray, G, p: int = 1, scale=1.0) -> np.ndarray:
@@ -99,7 +111,7 @@ def tracking_law(z: np.ndarray, z_d: np.ndarray, zd_d: np.ndarray, zdd_d: np.nda
     else:
         raise ValueError(f"g must be one of {sorted(G_FUNCTIONS)}, got {g!r}")
     k = np.asarray(k, dtype=float)[..., None]
-    return np.asarray(zdd_d, dtype=float) + k * np.asarray(zd_d, dtype=float) - gx
+    return law10_terms(np.asarray(zdd_d, dtype=float), np.asarray(zd_d, dtype=float), k, gx)
 
 
 class TrackingAgent:

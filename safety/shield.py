@@ -1,8 +1,9 @@
 """The avoidance law as a shield over any policy: a Gymnasium and a PettingZoo wrapper.
 
-Both are thin: they call :meth:`unicycle_env.world.World.shield_actions` — the single
-implementation, which the batched world also uses for its own shielding vehicles — on the
-wrapped env's world, then step the env with the shielded action. Per step, for either action
+Both are thin: they switch on :meth:`unicycle_env.world.World.shield_actions` — the single
+implementation, which the batched world also uses for its own shielding vehicles — inside the
+wrapped env's world step (``shielded_step``); wrapped around other wrappers, they call it on
+the env's world and step the env with the shielded action. Per step, for either action
 type, the action is mapped into the paper's u-space (through the exact inverses of (2) and (5)
 for wheel torques), bounded to ‖u^o‖ <= mu_bar, shielded by (16) from the vehicle's sensed
 estimates only, and mapped back. When nothing is sensed within R the action passes bit for bit.
@@ -15,6 +16,8 @@ these wrappers, so ``env.spec.make()`` re-creates the shielded env.
 """
 
 from __future__ import annotations
+
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -29,10 +32,11 @@ def shield_info(diag: dict, b: int, i: int) -> dict:
     """The ``info["shield"]`` dict of vehicle ``i`` in world ``b`` from shield diagnostics."""
     u, u_nom = diag["u"][b, i], diag["u_nominal"][b, i]
     values = diag["values"][b, i]
+    d1, d2 = (u - u_nom).tolist()
     return {"active": bool(diag["active"][b, i]), "u_nominal": np.array(u_nom),
-            "u": np.array(u), "intervention": float(np.linalg.norm(u - u_nom)),
-            "V": float(values.max()) if values.size else 0.0,
-            "nearest_estimate": float(diag["nearest"][b, i])}
+            "u": np.array(u), "intervention": math.hypot(d1, d2),
+            "V": values.max().item() if values.size else 0.0,
+            "nearest_estimate": diag["nearest"][b, i].item()}
 
 
 class ShieldWrapper(gym.Wrapper):
@@ -53,6 +57,8 @@ class ShieldWrapper(gym.Wrapper):
 
     def step(self, action):
         base = self.env.unwrapped
+        if self.env is base:  # the usual stack: the shield inside the one world step
+            return base.shielded_step(action, shield=True)
         w = base.world
         a = check_action(action, (2,))
         full = np.zeros((1, w.N, 2))
@@ -100,6 +106,8 @@ class ShieldParallelWrapper(BaseParallelWrapper):
 
     def step(self, actions):
         base = self.env.unwrapped
+        if self.env is base:  # the usual stack: the shield inside the one world step
+            return base.shielded_step(actions, self._on)
         arr = base.validate_actions(actions)
         shielded, diag = base.world.shield_actions(arr, self._on, base.torque_mask)
         shielded = np.clip(shielded, -1.0, 1.0)

@@ -15,7 +15,21 @@ from collections.abc import Callable, Sequence
 
 import tomllib
 
-__all__ = ["add_dataclass_options", "parse_into", "parse_assignments", "run_cli"]
+__all__ = ["Parser", "make_parser", "add_dataclass_options", "parse_into", "parse_assignments",
+           "run_cli"]
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``PROG: error: MESSAGE`` on stderr, exit status 2."""
+
+    def error(self, message: str):
+        sys.stderr.write(f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        sys.exit(2)
+
+
+def make_parser(prog: str, doc: str | None) -> Parser:
+    """The parser of one ``unicycle`` command, its module docstring as the description."""
+    return Parser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
 
 
 def _base_type(tp):

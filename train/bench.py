@@ -20,7 +20,6 @@ Writes ``DIR/bench.json`` (raw figures and ``"ratios"``) and ``DIR/bench.md`` at
 
 from __future__ import annotations
 
-import argparse
 import importlib.metadata as md
 import platform
 import statistics
@@ -31,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._args import run_cli
+from ._args import make_parser, run_cli
 from .io import atomic_write_json, atomic_write_text
 
 __all__ = ["bench_scenario", "main"]
@@ -160,11 +159,19 @@ def _world_stepper(B: int, n_agents: int = 4, shield: bool = True, steps: int = 
     radius = max(1.5, 0.95 / np.sin(np.pi / n_agents)) if n_agents > 2 else 1.5
     scenario = make_scenario("crossing", n_agents=n_agents, radius=float(radius), jitter=0.0,
                              **options)
+    from unicycle_env.observations import ObservationLayout
+
     w = World(scenario, B, shield=np.full(n_agents, shield))
+    layout = ObservationLayout(w)
     rng = np.random.default_rng(0)
     w.reset(rng)
     acts = rng.uniform(-1, 1, (8, B, n_agents, 2))
-    return _timed(lambda i: w.step(acts[i % 8], rng), steps)
+
+    def step(i):  # a step and its observations, as a peer's step returns them
+        w.step(acts[i % 8], rng)
+        layout.build()
+
+    return _timed(step, steps)
 
 
 def _vmas_stepper(B: int, steps: int):
@@ -331,8 +338,7 @@ def markdown(doc: dict) -> str:
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(prog, __doc__)
     parser.add_argument("--out", default="results/bench", help="output folder")
     parser.add_argument("--quick", action="store_true",
                         help="fewer steps and repeats, B up to 1024, N up to 64, short PPO")

@@ -45,7 +45,7 @@ from unicycle_env.scenarios.generators import feasible_omega
 from unicycle_env.sensing import SensingModel
 from unicycle_env.trajectories import Circle, Lissajous
 
-from ._args import add_dataclass_options, parse_into, run_cli
+from ._args import add_dataclass_options, make_parser, parse_into, run_cli
 from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
 from .progress import Progress
 from .stats import wilson
@@ -170,7 +170,7 @@ CASES = {
 def random_family(rng: np.random.Generator, kind: str, case: str = "inside",
                   max_tries: int = 200, duration: float = DURATION) -> tuple[SafetyFamily, int]:
     """A vehicle type whose nominal design is certified, perturbed for ``case``; returns the
-    family and the number of redrawn (uncertified) types."""
+    family and the number of types redrawn (uncertified, or no room to place the entities)."""
     for tries in range(max_tries):
         v = {k: float(rng.uniform(*r)) for k, r in RANGES.items()}
         tau = v["l"] * v["M"] / (2 * v["J"] * v["rho"])
@@ -181,7 +181,9 @@ def random_family(rng: np.random.Generator, kind: str, case: str = "inside",
                                quantization=float(rng.uniform(0.0, 0.02)),
                                sample_period=CONTROL_DT)
         R = float(rng.uniform(0.8, 1.1))
-        speed = float(rng.uniform(0.3, 0.9)) * float(p.eta) if kind == "mover" else 0.0
+        # fast_mover: the design is certified for the 0.9 η_i it assumes (_perturb).
+        frac = 0.9 if case == "fast_mover" else float(rng.uniform(0.3, 0.9))
+        speed = frac * float(p.eta) if kind == "mover" else 0.0
         nominal = SafetyFamily(p, sensing, sensing, R, kind, speed, speed, duration=duration)
         try:
             designs = agent_designs(nominal.sample(np.random.default_rng(0)))[0]
@@ -361,7 +363,8 @@ def markdown(res: dict) -> str:
     lines = [
         "# unicycle certify", "",
         f"Inside the assumptions: {i['episodes']} episodes over {i['vehicle_types']} certified "
-        f"vehicle types ({i['rejected_types']} uncertified draws redrawn); the shield acted in "
+        f"vehicle types ({i['rejected_types']} draws redrawn: uncertified or no room); the shield "
+        f"acted in "
         f"{i['episodes_with_shield_action']} episodes.", "",
         "| violations | collisions | violation rate 95 % | smallest margin [m] | "
         "peak requested τ/M |", "|---|---|---|---|---|",
@@ -414,8 +417,7 @@ def _plot(res: dict, path: Path) -> None:
 
 
 def build_parser(prog: str = "unicycle certify") -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(prog, __doc__)
     return add_dataclass_options(parser, CertifyArgs)
 
 

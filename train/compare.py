@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._args import add_dataclass_options, parse_assignments, parse_into, run_cli
+from ._args import add_dataclass_options, make_parser, parse_assignments, parse_into, run_cli
 from .evaluate import KINDS, EvalArgs, evaluate
 from .io import atomic_write_bytes, atomic_write_json, atomic_write_text
 
@@ -78,8 +78,9 @@ def compare(args: CompareArgs) -> list[dict]:
     """Run every evaluation and write the comparison; returns the runs (one dict each)."""
     policies, scenarios = _split(args.policies, "policies"), _split(args.scenarios, "scenarios")
     labels = [_label(p) for p in policies]
-    if len(set(labels)) != len(labels):
-        raise ValueError(f"two policies share the name {labels}; rename a run folder")
+    if len({_slug(x) for x in labels}) != len(labels):
+        raise ValueError(f"two policies share the name {labels} (as folder names); rename a "
+                         "run folder")
     out = Path(args.out)
     runs = []
     for policy, label in zip(policies, labels, strict=True):
@@ -212,8 +213,7 @@ def _plot_intervention(runs: list[dict], path: Path) -> None:
 
 
 def build_parser(prog: str = "unicycle compare") -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(prog, __doc__)
     add_dataclass_options(parser, CompareArgs)
     parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                         help="scenario option (TOML value) for every scenario, repeatable")

@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import argparse
 import io
 import sys
 from collections.abc import Sequence
@@ -25,7 +24,7 @@ from safety.design import scenario_designs
 from unicycle_env.scenarios import PAPER_SCENARIOS, paper_scenario
 from unicycle_env.trajectories import feasibility
 
-from ._args import run_cli
+from ._args import make_parser, run_cli
 from .design import report
 from .io import atomic_write_bytes, atomic_write_json, atomic_write_text
 
@@ -80,7 +79,7 @@ def _frame(name: str, path: Path, seconds: float = 10.0) -> None:
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__)
+    parser = make_parser(prog, __doc__)
     parser.add_argument("--out", default="results/demo",
                         help="output folder (default: %(default)s)")
     parser.add_argument("--designs-only", action="store_true",

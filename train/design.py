@@ -22,7 +22,7 @@ from unicycle_env.params import VehicleParams
 from unicycle_env.scenarios import PAPER_SCENARIOS, paper_scenario
 from unicycle_env.sensing import SensingModel
 
-from ._args import add_dataclass_options, parse_into, run_cli
+from ._args import add_dataclass_options, make_parser, parse_into, run_cli
 from .io import SCHEMA_VERSION
 
 __all__ = ["DesignArgs", "designs_for", "report", "main"]
@@ -134,8 +134,7 @@ def to_json(designs: list[tuple[str, AvoidanceDesign]]) -> dict:
 
 
 def build_parser(prog: str = "unicycle design") -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(prog, __doc__)
     return add_dataclass_options(parser, DesignArgs)
 
 

@@ -27,7 +27,7 @@ import numpy as np
 from unicycle_env.actions import ACTION_TYPES
 from unicycle_env.scenarios import SCENARIOS, make_scenario
 
-from ._args import add_dataclass_options, parse_assignments, parse_into, run_cli
+from ._args import add_dataclass_options, make_parser, parse_assignments, parse_into, run_cli
 from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
 from .progress import Progress
 from .rollout import METRICS, run_episodes
@@ -250,8 +250,7 @@ def _plot(runs: list[dict], path: Path) -> None:
 
 
 def build_parser(prog: str = "unicycle eval") -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(prog, __doc__)
     add_dataclass_options(parser, EvalArgs)
     parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                         help="scenario option (TOML value), repeatable, e.g. n_agents=4")

@@ -11,7 +11,6 @@ sets each claim of the paper beside the measured figure. All outputs are written
 
 from __future__ import annotations
 
-import argparse
 import io
 import sys
 from collections.abc import Sequence
@@ -23,7 +22,7 @@ from agents.tracking import TrackingAgent
 from safety.design import scenario_designs
 from unicycle_env.scenarios import PAPER_SCENARIOS, make_scenario
 
-from ._args import run_cli
+from ._args import make_parser, run_cli
 from .io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from .progress import Progress
 from .rollout import run_episodes
@@ -233,8 +232,7 @@ def report(results: dict) -> str:
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle reproduce") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(prog, __doc__)
     parser.add_argument("--out", default="results/reproduce", help="output folder")
     parser.add_argument("--scenarios", default=",".join(PAPER_SCENARIOS),
                         help="comma-separated paper scenarios (default: all five)")

@@ -189,28 +189,36 @@ def build_model(algo: str, env, hp: dict, seed: int, tensorboard_log: str | None
         dim = env.action_space.shape[0]
         kwargs["action_noise"] = NormalActionNoise(np.zeros(dim), hp["action_noise"] * np.ones(dim))
     cls = getattr(sb3, algo.upper())
-    return cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, policy_kwargs=policy_kwargs,
-               tensorboard_log=tensorboard_log, **kwargs)
+    try:
+        return cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0,
+                   policy_kwargs=policy_kwargs, tensorboard_log=tensorboard_log, **kwargs)
+    except (AssertionError, TypeError) as exc:  # SB3 checks its arguments with assert
+        raise ValueError(f"SB3 {algo.upper()} rejected the hyperparameters "
+                         f"{sorted(kwargs)}: {exc}") from None
 
 
 # --- normalisation ---------------------------------------------------------------------------
 def normalization_state(vec_normalize) -> dict:
     """The statistics of an SB3 ``VecNormalize`` as plain numbers."""
     vn = vec_normalize
-    return {"norm_obs": bool(vn.norm_obs), "norm_reward": bool(vn.norm_reward),
-            "obs_mean": vn.obs_rms.mean.tolist(), "obs_var": vn.obs_rms.var.tolist(),
-            "obs_count": float(vn.obs_rms.count), "ret_mean": float(vn.ret_rms.mean),
-            "ret_var": float(vn.ret_rms.var), "ret_count": float(vn.ret_rms.count),
-            "clip_obs": float(vn.clip_obs), "clip_reward": float(vn.clip_reward),
-            "epsilon": float(vn.epsilon), "gamma": float(vn.gamma)}
+    state = {"norm_obs": bool(vn.norm_obs), "norm_reward": bool(vn.norm_reward),
+             "ret_mean": float(vn.ret_rms.mean), "ret_var": float(vn.ret_rms.var),
+             "ret_count": float(vn.ret_rms.count), "clip_obs": float(vn.clip_obs),
+             "clip_reward": float(vn.clip_reward), "epsilon": float(vn.epsilon),
+             "gamma": float(vn.gamma)}
+    if vn.norm_obs:  # SB3 keeps observation statistics only when it normalises them
+        state.update(obs_mean=vn.obs_rms.mean.tolist(), obs_var=vn.obs_rms.var.tolist(),
+                     obs_count=float(vn.obs_rms.count))
+    return state
 
 
 def restore_normalization(vec_normalize, state: dict) -> None:
     """Load :func:`normalization_state` output into an SB3 ``VecNormalize``."""
     vn = vec_normalize
-    vn.obs_rms.mean = np.asarray(state["obs_mean"], dtype=np.float64)
-    vn.obs_rms.var = np.asarray(state["obs_var"], dtype=np.float64)
-    vn.obs_rms.count = state["obs_count"]
+    if vn.norm_obs:
+        vn.obs_rms.mean = np.asarray(state["obs_mean"], dtype=np.float64)
+        vn.obs_rms.var = np.asarray(state["obs_var"], dtype=np.float64)
+        vn.obs_rms.count = state["obs_count"]
     vn.ret_rms.mean, vn.ret_rms.var = np.float64(state["ret_mean"]), np.float64(state["ret_var"])
     vn.ret_rms.count = state["ret_count"]
 
@@ -297,7 +305,7 @@ class ProgressCallback(BaseCallback):
         super().__init__()
         self.total, self.env, self.label, self.enabled = int(total), venv, label, enabled
         self.stream = stream or sys.stderr
-        self.t0 = self.last = time.monotonic()
+        self.t0 = self.last = self.logged = time.monotonic()
         self.start = None
 
     def _on_training_start(self) -> None:
@@ -305,9 +313,13 @@ class ProgressCallback(BaseCallback):
         self.t0 = time.monotonic()
 
     def _on_rollout_end(self) -> None:
-        for key, value in self.env.pop_stats().items():
-            self.logger.record(f"rollout/{key}", value)
-        self._print()
+        # Off-policy rollouts can be one step long: log the shield and safety statistics over
+        # at least a second of training, not per rollout.
+        now = time.monotonic()
+        if now - self.logged >= 1.0:
+            self.logged = now
+            for key, value in self.env.pop_stats().items():
+                self.logger.record(f"rollout/{key}", value)
 
     def _on_step(self) -> bool:
         now = time.monotonic()

@@ -40,7 +40,7 @@ import tomllib
 
 from unicycle_env.actions import ACTION_TYPES
 
-from ._args import add_dataclass_options, parse_assignments, parse_into, run_cli
+from ._args import add_dataclass_options, make_parser, parse_assignments, parse_into, run_cli
 from .io import atomic_write_json, read_json
 
 __all__ = ["TrainArgs", "train", "main"]
@@ -102,8 +102,10 @@ def _read_config(path: str | None, algo: str) -> dict:
     if not isinstance(data, dict):
         raise ValueError(f"--config {path} must hold a table of hyperparameters")
     if any(k in ALGOS for k in data):
-        return dict(data.get(algo, {}))
-    return data
+        data = data.get(algo, {})
+        if not isinstance(data, dict):
+            raise ValueError(f"--config {path}: [{algo}] must be a table of hyperparameters")
+    return dict(data)
 
 
 def _scenario(env: str) -> str:
@@ -128,14 +130,16 @@ def make_training_env(options: dict, hp: dict):
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
     from unicycle_env.envs.vector import TrackingVectorEnv
+    from unicycle_env.scenarios import make_scenario
 
     from .sb3 import SB3VecEnv
 
-    venv = TrackingVectorEnv(options["n_envs"], options["scenario"], agents=options["agents"],
+    # The scenario is built first, so --option can only set the scenario's own options.
+    scenario = make_scenario(options["scenario"], **options["scenario_options"])
+    venv = TrackingVectorEnv(options["n_envs"], scenario, agents=options["agents"],
                              shield=options["shield"] == "on", action_type=options["action_type"],
                              n_neighbours=options["n_neighbours"],
-                             max_episode_steps=options["max_episode_steps"],
-                             **options["scenario_options"])
+                             max_episode_steps=options["max_episode_steps"])
     sb = SB3VecEnv(venv)
     env = VecMonitor(sb)
     normalizer = None
@@ -162,8 +166,9 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict) -> dict:
         saved = read_json(out / "args.json", "the run's options",
                           ("options", "hyperparameters"))
         options, hp = saved["options"], saved["hyperparameters"]
-        if args.timesteps is not None:
-            options["timesteps"] = args.timesteps
+        if args.timesteps is not None and args.timesteps != options["timesteps"]:
+            options["timesteps"] = args.timesteps  # the new total is kept for later resumes
+            atomic_write_json(out / "args.json", {**saved, "options": options})
         hp = resolve_hyperparameters(options["algo"], hp)
     else:
         out = Path(args.out)
@@ -181,35 +186,33 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict) -> dict:
                                      hp_overrides)
         options = {k: v for k, v in dataclasses.asdict(args).items()
                    if k not in ("resume", "quiet", "config")}
-        options.update(timesteps=args.timesteps or 50_000, scenario=scenario,
+        options.update(timesteps=50_000 if args.timesteps is None else args.timesteps,
+                       scenario=scenario,
                        scenario_options=scenario_options,
                        trained_through_shield=args.shield == "on")
     if options["timesteps"] < 1:
         raise ValueError(f"--timesteps must be >= 1, got {options['timesteps']}")
     env, sb, normalizer = make_training_env(options, hp)
-    if args.resume is None:
-        import numpy as np
-        import stable_baselines3 as sb3
-        import torch
-
-        atomic_write_json(out / "args.json", {
-            "options": options, "hyperparameters": hp,
-            "versions": {"python": platform.python_version(), "numpy": np.__version__,
-                         "torch": torch.__version__, "stable_baselines3": sb3.__version__}})
     tb = _tensorboard_dir(out)
     ckpt_dir = out / "checkpoints"
     import stable_baselines3 as sb3
 
     cls = getattr(sb3, options["algo"].upper())
     if args.resume is not None and (ckpt_dir / "latest.json").exists():
-        entry = read_json(ckpt_dir / "latest.json", "the checkpoint index", ("timesteps",
-                                                                             "model"))
+        entry = read_json(ckpt_dir / "latest.json", "the checkpoint index",
+                          ("timesteps", "model", "env_rng"))
+        for key in ("model", "normalization", "replay_buffer"):
+            if key in entry and not (ckpt_dir / entry[key]).is_file():
+                raise ValueError(f"checkpoint file {ckpt_dir / entry[key]} is missing; the "
+                                 "run cannot resume from it")
         model = cls.load(ckpt_dir / entry["model"], env=env, device="cpu", tensorboard_log=tb)
         if normalizer is not None and "normalization" in entry:
             restore_normalization(normalizer, read_json(ckpt_dir / entry["normalization"],
                                                         "normalisation statistics"))
         if "replay_buffer" in entry:
             model.load_replay_buffer(ckpt_dir / entry["replay_buffer"])
+        # load() re-seeds the env; keep the saved generator so episodes continue from it.
+        sb._reset_seeds()
         sb.venv._rng.bit_generator.state = entry["env_rng"]
         reset = False
     else:
@@ -217,6 +220,14 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict) -> dict:
             print(f"{out}: no checkpoint yet, starting from step 0", file=sys.stderr)
         model = build_model(options["algo"], env, hp, options["seed"], tb)
         reset = True
+    if args.resume is None:  # written once the model is built, so a bad run leaves no folder
+        import numpy as np
+        import torch
+
+        atomic_write_json(out / "args.json", {
+            "options": options, "hyperparameters": hp,
+            "versions": {"python": platform.python_version(), "numpy": np.__version__,
+                         "torch": torch.__version__, "stable_baselines3": sb3.__version__}})
     total = int(options["timesteps"])
     remaining = total - (0 if reset else model.num_timesteps)
     label = (f"train {options['algo']} {options['scenario']} agents={options['agents']} "
@@ -261,8 +272,7 @@ def _tensorboard_dir(out: Path) -> str | None:
 
 
 def build_parser(prog: str = "unicycle train") -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = make_parser(prog, __doc__)
     add_dataclass_options(parser, TrainArgs)
     parser.add_argument("--hp", action="append", default=[], metavar="KEY=VALUE",
                         help="hyperparameter override (TOML value), repeatable")

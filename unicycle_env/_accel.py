@@ -1,9 +1,20 @@
 """Optional compiled kernels (numba), each built from the package's own elementwise math.
 
-Used when numba is importable and the environment variable ``UNICYCLE_BACKEND`` is not
-``numpy``; otherwise the pure numpy path runs. The kernels call the same functions as the
-numpy path (:func:`unicycle_env.dynamics.rhs_terms`), compiled for scalars, so no equation is
-written twice; tests check both paths agree to 1e-12.
+Used when numba is importable and :data:`BACKEND` (the environment variable
+``UNICYCLE_BACKEND`` at import) is not ``numpy``; otherwise the pure numpy path runs. The
+kernels call the same elementwise functions as the numpy path (``*_terms`` of
+:mod:`unicycle_env.dynamics`, :mod:`unicycle_env.actions`, :mod:`unicycle_env.sensing`,
+:mod:`unicycle_env.trajectories`, :mod:`agents.tracking` and :mod:`safety.avoidance`),
+compiled for scalars, so no equation is written twice; what the kernels add is plumbing (loops,
+the order of the steps, the selection of the composition rule and of the nearest neighbours),
+and tests check that both paths agree to 1e-12 over whole rollouts.
+
+* :func:`world_step`: the whole control period of :meth:`World.step` — background vehicles'
+  law (10), the shield (16), torques (5)/(2), saturation, RK4 of (1), the delay buffer,
+  sensing with every error source (random numbers drawn by the caller from the env's RNG, in
+  the numpy path's order), and the measurements.
+* :func:`observe`: :meth:`ObservationLayout.build`.
+* From :data:`PARALLEL_MIN_WORLDS` worlds on, both run one world per thread on all cores.
 """
 
 from __future__ import annotations
@@ -22,9 +33,14 @@ except ImportError:  # pragma: no cover
 _KERNELS: dict = {}
 
 
+BACKEND = os.environ.get("UNICYCLE_BACKEND", "auto").lower()
+"""``"numpy"`` forces the numpy path; anything else uses numba when it is installed. Read from
+the environment variable ``UNICYCLE_BACKEND`` at import; assign it to switch at run time."""
+
+
 def enabled() -> bool:
     """Whether the compiled kernels are in use."""
-    return numba is not None and os.environ.get("UNICYCLE_BACKEND", "").lower() != "numpy"
+    return numba is not None and BACKEND != "numpy"
 
 
 def _build_rk4():
@@ -151,3 +167,342 @@ def shield_inputs(u_nominal, rel, mask, r, R, h, mu_bar, K_a, rule: str):
         np.ascontiguousarray(mask).reshape(-1, E), r, R, h,
         np.ascontiguousarray(mu_bar, dtype=np.float64), K_a, RULE_IDS[rule])
     return u.reshape(B, N, 2), active.reshape(B, N), values.reshape(B, N, E)
+
+
+def _build_step():
+    """The whole control period of :meth:`World.step` for B worlds in one compiled call."""
+    from agents.tracking import g_saturated_terms, law10_terms
+    from safety.avoidance import disc_scale, gamma_c, gradient_terms, law_terms, value_terms
+
+    from .actions import disc_to_square_terms, square_to_disc_terms
+    from .dynamics import (
+        force_torque_terms,
+        front_terms,
+        linearised_terms,
+        linearising_terms,
+        rhs_terms,
+        wheel_terms,
+    )
+    from .sensing import clip_norm_terms, disc_noise_terms, quantize_terms
+    from .trajectories import lissajous_terms
+
+    jit = numba.njit(cache=True)
+    rhs = jit(rhs_terms)
+    front, lin, lin_inv = jit(front_terms), jit(linearising_terms), jit(linearised_terms)
+    wheel, ft = jit(wheel_terms), jit(force_torque_terms)
+    s2d, d2s = jit(square_to_disc_terms), jit(disc_to_square_terms)
+    liss, gsat, law10 = jit(lissajous_terms), jit(g_saturated_terms), jit(law10_terms)
+    grad, value, gam = jit(gradient_terms), jit(value_terms), jit(gamma_c)
+    law, scale = jit(law_terms), jit(disc_scale)
+    dnoise, cnoise, quant = jit(disc_noise_terms), jit(clip_norm_terms), jit(quantize_terms)
+
+    @jit
+    def clip1(a):
+        return min(max(a, -1.0), 1.0)
+
+    @jit
+    def nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L):
+        """u^o of an action (:meth:`World.nominal_inputs`)."""
+        if tq:
+            f, tau = ft(x[3], x[4], a1 * M, a2 * M, rho, m, J, l, k)
+            return lin_inv(x[2], x[3], x[4], f, tau, L)
+        d1, d2 = s2d(a1, a2)
+        return mu * d1, mu * d2
+
+    def kernel(state, t, action, torque, on, background, any_on, vp, ref, obst, mover,
+               hist, ptr, est, has_est, drops, sensed, lag_lo, lag_frac, sens, max_drops,
+               gr, gR, gh, gK, not_self, diam, rule, dt, substeps, arena, draws_u, draws_ang,
+               draws_g, draws_drop, out_f, out_b, values):
+        B, N, E = est.shape[0], est.shape[1], est.shape[2]
+        Mo = obst.shape[1]
+        H = hist.shape[1]
+        new_ptr = (ptr + 1) % H
+        h_ = dt / substeps
+        for b in numba.prange(B):  # worlds are independent (threads when compiled parallel)
+            # --- actions: background vehicles run law (10); shields act on the others ------
+            for i in range(N):
+                rho, m, l, J, M, k = vp[i, 0], vp[i, 1], vp[i, 2], vp[i, 3], vp[i, 4], vp[i, 5]
+                L, mu, G, kap = vp[i, 6], vp[i, 7], vp[i, 8], vp[i, 9]
+                x = state[b, i]
+                zx, zy = front(x[0], x[1], x[2], L)
+                a1, a2 = action[b, i, 0], action[b, i, 1]
+                if background[i]:
+                    zd1, vd1, ad1 = liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0],
+                                         ref[b, i, 2, 0], ref[b, i, 3, 0])
+                    zd2, vd2, ad2 = liss(t[b], ref[b, i, 0, 1], ref[b, i, 1, 1],
+                                         ref[b, i, 2, 1], ref[b, i, 3, 1])
+                    g1, g2 = gsat(zx - zd1, zy - zd2, kap, G)
+                    u1, u2 = law10(ad1, vd1, k, g1), law10(ad2, vd2, k, g2)
+                    f = scale(np.sqrt(u1 * u1 + u2 * u2), mu)
+                    a1, a2 = d2s((u1 * f) / mu, (u2 * f) / mu)
+                    a1, a2 = clip1(a1), clip1(a2)
+                tq = torque[i]
+                un1, un2 = nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
+                out_f[b, i, 0], out_f[b, i, 1] = un1, un2          # u_nominal
+                nearest = np.inf
+                active = False
+                if any_on:
+                    for e in range(E):
+                        if sensed[b, i, e]:
+                            rx, ry = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
+                            nearest = min(nearest, np.sqrt(rx * rx + ry * ry))
+                if any_on and on[b % on.shape[0], i]:
+                    f = scale(np.sqrt(un1 * un1 + un2 * un2), mu)
+                    ui1, ui2 = un1 * f, un2 * f
+                    sx = sy = bx = by = 0.0
+                    best = -1.0
+                    for e in range(E):
+                        if not sensed[b, i, e]:
+                            continue
+                        rx, ry = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
+                        gx, gy = grad(rx, ry, gr[i, e], gR[i, e], gh[i, e], mu, gK[i, e])
+                        g_, c_ = gam(gr[i, e], gR[i, e], gh[i, e], mu)
+                        values[b, i, e] = value(rx, ry, gr[i, e], gR[i, e], gh[i, e], mu, g_,
+                                                c_)
+                        if np.sqrt(rx * rx + ry * ry) < gR[i, e]:
+                            active = True
+                        n_ = np.sqrt(gx * gx + gy * gy)
+                        if n_ > best:
+                            best, bx, by = n_, gx, gy
+                        sx += gx
+                        sy += gy
+                    if active:
+                        if rule == 1:
+                            cx, cy = bx, by
+                        elif rule == 0:
+                            f2 = scale(np.sqrt(sx * sx + sy * sy), mu)
+                            cx, cy = sx * f2, sy * f2
+                        else:
+                            tn = np.sqrt(sx * sx + sy * sy)
+                            if tn > 1e-9 * best:
+                                cx, cy = sx * (best / tn), sy * (best / tn)
+                            else:
+                                cx, cy = bx, by
+                        f3 = scale(np.sqrt(ui1 * ui1 + ui2 * ui2), mu)
+                        us1, us2 = law(ui1, ui2, cx, cy, mu, f3)
+                        out_f[b, i, 2], out_f[b, i, 3] = us1, us2      # shielded u
+                        if tq:
+                            f4, tau4 = lin(x[2], x[3], x[4], us1, us2, L)
+                            t1, t2 = wheel(x[3], x[4], f4, tau4, rho, m, J, l, k)
+                            a1, a2 = t1 / M, t2 / M
+                        else:
+                            a1, a2 = d2s(us1 / mu, us2 / mu)
+                        a1, a2 = clip1(a1), clip1(a2)
+                if not active:
+                    out_f[b, i, 2], out_f[b, i, 3] = un1, un2
+                out_b[b, i, 0] = active
+                out_f[b, i, 4] = nearest
+                out_f[b, i, 5], out_f[b, i, 6] = a1, a2                # action applied
+                # --- torques from the (shielded) action, saturation, RK4 ------------------
+                u1, u2 = nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
+                out_f[b, i, 7], out_f[b, i, 8] = u1, u2               # u of the step
+                if tq:
+                    tl, tr = a1 * M, a2 * M
+                else:
+                    f5, tau5 = lin(x[2], x[3], x[4], u1, u2, L)
+                    tl, tr = wheel(x[3], x[4], f5, tau5, rho, m, J, l, k)
+                out_f[b, i, 9], out_f[b, i, 10] = tl, tr              # requested torques
+                al, ar = min(max(tl, -M), M), min(max(tr, -M), M)
+                out_f[b, i, 11], out_f[b, i, 12] = al, ar             # applied torques
+                out_b[b, i, 1] = (al != tl) or (ar != tr)              # saturated
+            for i in range(N):
+                rho, m, l, J = vp[i, 0], vp[i, 1], vp[i, 2], vp[i, 3]
+                al, ar = out_f[b, i, 11], out_f[b, i, 12]
+                s0, s1, s2, s3, s4 = (state[b, i, 0], state[b, i, 1], state[b, i, 2],
+                                      state[b, i, 3], state[b, i, 4])
+                for _ in range(substeps):
+                    k1 = rhs(s2, s3, s4, al, ar, rho, m, l, J)
+                    k2 = rhs(s2 + 0.5 * h_ * k1[2], s3 + 0.5 * h_ * k1[3],
+                             s4 + 0.5 * h_ * k1[4], al, ar, rho, m, l, J)
+                    k3 = rhs(s2 + 0.5 * h_ * k2[2], s3 + 0.5 * h_ * k2[3],
+                             s4 + 0.5 * h_ * k2[4], al, ar, rho, m, l, J)
+                    k4 = rhs(s2 + h_ * k3[2], s3 + h_ * k3[3], s4 + h_ * k3[4], al, ar, rho,
+                             m, l, J)
+                    w = h_ / 6.0
+                    s0 = s0 + w * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+                    s1 = s1 + w * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+                    s2 = s2 + w * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+                    s3 = s3 + w * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
+                    s4 = s4 + w * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+                state[b, i, 0], state[b, i, 1], state[b, i, 2] = s0, s1, s2
+                state[b, i, 3], state[b, i, 4] = s3, s4
+            t[b] = t[b] + dt
+            # --- entity centres at the new time, into the history --------------------------
+            for i in range(N):
+                hist[b, new_ptr, i, 0], hist[b, new_ptr, i, 1] = state[b, i, 0], state[b, i, 1]
+            for j in range(Mo):
+                hist[b, new_ptr, N + j, 0] = obst[b, j, 0]
+                hist[b, new_ptr, N + j, 1] = obst[b, j, 1]
+            for j in range(mover.shape[1]):
+                for ax in range(2):
+                    z_, _, _ = liss(t[b], mover[b, j, 0, ax], mover[b, j, 1, ax],
+                                    mover[b, j, 2, ax], mover[b, j, 3, ax])
+                    hist[b, new_ptr, N + Mo + j, ax] = z_
+            # --- sensing and measurements ----------------------------------------------------
+            for i in range(N):
+                L, mu = vp[i, 6], vp[i, 7]
+                x = state[b, i]
+                zx, zy = front(x[0], x[1], x[2], L)
+                lo = (new_ptr - lag_lo[i]) % H
+                hi = (new_ptr - lag_lo[i] - 1) % H
+                fr = lag_frac[i]
+                zd1, _, _ = liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0], ref[b, i, 2, 0],
+                                 ref[b, i, 3, 0])
+                zd2, _, _ = liss(t[b], ref[b, i, 0, 1], ref[b, i, 1, 1], ref[b, i, 2, 1],
+                                 ref[b, i, 3, 1])
+                ex, ey = zx - zd1, zy - zd2
+                dmin = np.inf
+                margin = np.inf
+                cost = contact = False
+                for e in range(E):
+                    m1 = (1.0 - fr) * hist[b, lo, e, 0] + fr * hist[b, hi, e, 0]
+                    m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
+                    if draws_u.size:
+                        n1, n2 = dnoise(sens[i, 0], draws_u[b, i, e], draws_ang[b, i, e])
+                        m1, m2 = m1 + n1, m2 + n2
+                    if draws_g.size:
+                        std = sens[i, 1]
+                        g1, g2 = cnoise(draws_g[b, i, e, 0] * std, draws_g[b, i, e, 1] * std,
+                                        sens[i, 2] * std)
+                        m1, m2 = m1 + g1, m2 + g2
+                    m1, m2 = quant(m1, sens[i, 3]), quant(m2, sens[i, 3])
+                    fresh = True
+                    if draws_drop.size:
+                        fresh = ((not (draws_drop[b, i, e] < sens[i, 4]))
+                                 or drops[b, i, e] >= max_drops[i] or not has_est[b, i, e])
+                    if fresh:
+                        est[b, i, e, 0], est[b, i, e, 1] = m1, m2
+                        drops[b, i, e] = 0
+                    else:
+                        drops[b, i, e] += 1
+                    has_est[b, i, e] = True
+                    px, py = hist[b, new_ptr, e, 0], hist[b, new_ptr, e, 1]
+                    ox, oy = zx - px, zy - py
+                    dist = np.sqrt(ox * ox + oy * oy)
+                    sensed[b, i, e] = (dist <= sens[i, 5]) and not_self[i, e]
+                    if not_self[i, e]:
+                        dmin = min(dmin, dist)
+                        margin = min(margin, dist - gr[i, e])
+                        if dist < gr[i, e]:
+                            cost = True
+                        cx_, cy_ = x[0] - px, x[1] - py
+                        if np.sqrt(cx_ * cx_ + cy_ * cy_) < 0.5 * (vp[i, 10] + diam[e]):
+                            contact = True
+                out_f[b, i, 13], out_f[b, i, 14], out_f[b, i, 15] = dmin, margin, np.sqrt(
+                    ex * ex + ey * ey)
+                out_b[b, i, 2], out_b[b, i, 3] = cost, contact
+                out_b[b, i, 4] = abs(zx) > arena or abs(zy) > arena
+                out_b[b, i, 5] = (abs(x[3]) > vp[i, 11]) or (abs(x[4]) > vp[i, 12])
+        return new_ptr
+
+    return _serial_and_parallel(kernel)
+
+
+def _build_observe():
+    from .dynamics import front_terms, front_velocity_terms
+    from .trajectories import lissajous_terms
+
+    jit = numba.njit(cache=True)
+    front, fvel, liss = jit(front_terms), jit(front_velocity_terms), jit(lissajous_terms)
+
+    def kernel(state, t, ref, consts, est, sensed, moving, K, out):
+        B, N, E = est.shape[0], est.shape[1], est.shape[2]
+        taken_all = np.zeros((B, E), dtype=np.bool_)
+        dist_all = np.empty((B, E))
+        for b in numba.prange(B):
+            taken, dist = taken_all[b], dist_all[b]
+            for i in range(N):
+                x = state[b, i]
+                L = consts[i, 4]
+                zx, zy = front(x[0], x[1], x[2], L)
+                row = out[b, i]
+                for ax in range(2):
+                    z_, v_, a_ = liss(t[b], ref[b, i, 0, ax], ref[b, i, 1, ax], ref[b, i, 2, ax],
+                                      ref[b, i, 3, ax])
+                    row[ax] = (zx if ax == 0 else zy) - z_
+                    row[2 + ax] = v_
+                    row[4 + ax] = a_
+                row[6], row[7] = fvel(x[2], x[3], x[4], L)
+                row[8], row[9] = np.cos(x[2]), np.sin(x[2])
+                row[10], row[11] = x[3], x[4]
+                for c in range(4):
+                    row[12 + c] = consts[i, c]
+                for e in range(E):
+                    taken[e] = False
+                    if sensed[b, i, e]:
+                        rx, ry = est[b, i, e, 0] - zx, est[b, i, e, 1] - zy
+                        dist[e] = np.sqrt(rx * rx + ry * ry)
+                    else:
+                        dist[e] = np.inf
+                for j in range(K):
+                    base = 16 + 4 * j
+                    best = -1
+                    for e in range(E):  # the stable order: smallest distance, then index
+                        if not taken[e] and sensed[b, i, e] and (best < 0 or dist[e] < dist[best]):
+                            best = e
+                    if best < 0:
+                        row[base] = row[base + 1] = row[base + 2] = row[base + 3] = 0.0
+                        continue
+                    taken[best] = True
+                    row[base] = est[b, i, best, 0] - zx
+                    row[base + 1] = est[b, i, best, 1] - zy
+                    row[base + 2] = 1.0
+                    row[base + 3] = 1.0 if moving[best] else 0.0
+
+    return _serial_and_parallel(kernel)
+
+
+PARALLEL_MIN_WORLDS = 64
+"""From this many worlds on, the step and observation kernels run on all cores (numba threads,
+one world per iteration); below, one thread (the thread start-up would dominate)."""
+
+
+def _serial_and_parallel(fn):
+    """``fn`` compiled twice: ``(serial, parallel)``; ``numba.prange`` is ``range`` in the first."""
+    return (numba.njit(cache=True)(fn), numba.njit(cache=True, parallel=True)(fn))
+
+
+def _pick(name: str, B: int):
+    serial, parallel = _kernel(name)
+    return parallel if B >= PARALLEL_MIN_WORLDS else serial
+
+
+def _kernel(name: str):
+    if name not in _KERNELS:
+        _KERNELS[name] = {"step": _build_step, "observe": _build_observe}[name]()
+    return _KERNELS[name]
+
+
+def world_step(w, action, draws, torque, on, background) -> dict:
+    """The compiled :meth:`World.step` (same arguments, after validation); updates ``w`` in
+    place and returns the same per-vehicle arrays as the numpy path."""
+    B, N, E = w.B, w.N, w.E
+    out_f = np.empty((B, N, 16))
+    out_b = np.zeros((B, N, 6), dtype=np.bool_)
+    values = np.zeros((B, N, E))
+    on = np.asarray(on, dtype=np.bool_)
+    on = np.ascontiguousarray(on.reshape(1, N) if on.ndim == 1 else on)  # (1, N) or (B, N)
+    pk = w._packed()
+    w.ptr = int(_pick("step", B)(
+        w.state, w.t, np.ascontiguousarray(action, dtype=np.float64), torque, on, background,
+        bool(on.any()), pk["vp"], w._ref, pk["obst"], w._mover, w.hist, w.ptr, w.est,
+        w.has_est, w.drops, w.sensed, pk["lag_lo"], pk["lag_frac"], pk["sens"],
+        pk["max_drops"], w.gain_r, w.gain_R, w.gain_h, w.gain_K, w.not_self, w.diam,
+        RULE_IDS[w.rule], w.dt, w.substeps, float(w.bounds["arena"]), *draws, out_f, out_b,
+        values))
+    return {"min_distance": out_f[..., 13], "margin": out_f[..., 14],
+            "tracking_error": out_f[..., 15], "cost": out_b[..., 2], "contact": out_b[..., 3],
+            "out_of_arena": out_b[..., 4], "overspeed": out_b[..., 5],
+            "u_nominal": out_f[..., 0:2], "u": out_f[..., 7:9], "shield_active": out_b[..., 0],
+            "saturated": out_b[..., 1], "torques": out_f[..., 11:13],
+            "requested_torques": out_f[..., 9:11], "avoidance_values": values,
+            "nearest_estimate": out_f[..., 4], "action": out_f[..., 5:7]}
+
+
+def observe(layout) -> np.ndarray:
+    """The compiled :meth:`ObservationLayout.build`."""
+    w = layout.world
+    out = np.empty((w.B, w.N, layout.dim), dtype=np.float32)
+    _pick("observe", w.B)(w.state, w.t, w._ref, layout._consts, w.est, w.sensed,
+                       layout._moving, layout.n_neighbours, out)
+    return out

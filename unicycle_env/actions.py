@@ -13,26 +13,39 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ACTION_TYPES", "square_to_disc", "disc_to_square", "acceleration_action",
-           "check_action"]
+__all__ = ["ACTION_TYPES", "square_to_disc", "disc_to_square", "square_to_disc_terms",
+           "disc_to_square_terms", "acceleration_action", "check_action"]
 
 ACTION_TYPES = ("acceleration", "wheel_torque")
+
+
+_TINY = np.finfo(float).tiny
+
+
+def square_to_disc_terms(a1, a2):
+    """:func:`square_to_disc` elementwise on the two components (the one copy)."""
+    n2 = np.sqrt(a1 * a1 + a2 * a2)
+    f = np.maximum(np.abs(a1), np.abs(a2)) / np.maximum(n2, _TINY)
+    return a1 * f, a2 * f
+
+
+def disc_to_square_terms(u1, u2):
+    """:func:`disc_to_square` elementwise on the two components (the one copy)."""
+    ninf = np.maximum(np.abs(u1), np.abs(u2))
+    f = np.sqrt(u1 * u1 + u2 * u2) / np.maximum(ninf, _TINY)
+    return u1 * f, u2 * f
 
 
 def square_to_disc(a: np.ndarray) -> np.ndarray:
     """Radial map of the unit square onto the unit disc, ``a ‖a‖_∞/‖a‖₂`` (0 at 0)."""
     a = np.asarray(a, dtype=float)
-    n2 = np.linalg.norm(a, axis=-1, keepdims=True)
-    ninf = np.max(np.abs(a), axis=-1, keepdims=True)
-    return np.where(n2 > 0, a * (ninf / np.where(n2 > 0, n2, 1.0)), 0.0)
+    return np.stack(square_to_disc_terms(a[..., 0], a[..., 1]), axis=-1)
 
 
 def disc_to_square(u: np.ndarray) -> np.ndarray:
     """Inverse of :func:`square_to_disc`: the unit disc onto the unit square."""
     u = np.asarray(u, dtype=float)
-    n2 = np.linalg.norm(u, axis=-1, keepdims=True)
-    ninf = np.max(np.abs(u), axis=-1, keepdims=True)
-    return np.where(ninf > 0, u * (n2 / np.where(ninf > 0, ninf, 1.0)), 0.0)
+    return np.stack(disc_to_square_terms(u[..., 0], u[..., 1]), axis=-1)
 
 
 def acceleration_action(u: np.ndarray, mu_bar) -> np.ndarray:
@@ -51,6 +64,10 @@ def check_action(action, shape: tuple[int, ...], name: str = "action") -> np.nda
     """Validate and clip an action to ``[-1, 1]``; ``ValueError`` on a wrong shape, a dtype
     that is not real numbers (strings, booleans, complex, objects) or NaN/inf."""
     raw = np.asarray(action)
+    if raw.dtype.kind == "f" and raw.shape == shape:  # the common case, checked quickly
+        if not np.isfinite(raw).all():
+            raise ValueError(f"{name} must be finite (no NaN or inf), got {raw.tolist()}")
+        return np.clip(raw, -1.0, 1.0).astype(float, copy=False)
     if raw.dtype.kind not in "iuf":
         raise ValueError(f"{name} must be real numbers (int or float) with shape {shape}, got "
                          f"dtype {raw.dtype} ({action!r})")

@@ -26,7 +26,13 @@ __all__ = [
     "rhs_terms",
     "rhs_linearised",
     "wheel_torques",
+    "wheel_terms",
     "force_torque",
+    "force_torque_terms",
+    "front_terms",
+    "front_velocity_terms",
+    "linearising_terms",
+    "linearised_terms",
     "front_point",
     "front_velocity",
     "linearising_input",
@@ -88,21 +94,31 @@ def wheel_torques(state: np.ndarray, f: np.ndarray, tau: np.ndarray,
     ``τ_R = ρm/2 (f − kv) + ρJ/(2l) (τ − kω)``, ``τ_L = ρm/2 (f − kv) − ρJ/(2l) (τ − kω)``.
     """
     _, _, _, v, omega = _split(state)
-    linear = 0.5 * p.rho * p.m * (f - p.k * v)
-    angular = 0.5 * p.rho * p.J / p.l * (tau - p.k * omega)
-    out = np.empty(np.broadcast_shapes(np.shape(linear), np.shape(angular)) + (2,))
-    out[..., 0] = linear - angular
-    out[..., 1] = linear + angular
+    tl, tr = wheel_terms(v, omega, f, tau, p.rho, p.m, p.J, p.l, p.k)
+    out = np.empty(np.broadcast_shapes(np.shape(tl), np.shape(tr)) + (2,))
+    out[..., 0], out[..., 1] = tl, tr
     return out
+
+
+def wheel_terms(v, omega, f, tau, rho, m, J, l, k):
+    """(2) elementwise: ``(τ_L, τ_R)`` [N m] from f [m/s^2], τ [rad/s^2] (the one copy)."""
+    linear = 0.5 * rho * m * (f - k * v)
+    angular = 0.5 * rho * J / l * (tau - k * omega)
+    return linear - angular, linear + angular
 
 
 def force_torque(state: np.ndarray, torques: np.ndarray, p: VehicleParams):
     """Exact inverse of (2): ``(f, τ)`` [m/s^2, rad/s^2] from wheel torques ``(..., 2)`` [N m]."""
     _, _, _, v, omega = _split(state)
     torques = np.asarray(torques, dtype=float)
-    tau_l, tau_r = torques[..., 0], torques[..., 1]
-    f = (tau_r + tau_l) / (p.rho * p.m) + p.k * v
-    tau = p.l * (tau_r - tau_l) / (p.rho * p.J) + p.k * omega
+    return force_torque_terms(v, omega, torques[..., 0], torques[..., 1], p.rho, p.m, p.J, p.l,
+                              p.k)
+
+
+def force_torque_terms(v, omega, tau_l, tau_r, rho, m, J, l, k):
+    """Inverse of (2) elementwise: ``(f, τ)`` from wheel torques (the one copy)."""
+    f = (tau_r + tau_l) / (rho * m) + k * v
+    tau = l * (tau_r - tau_l) / (rho * J) + k * omega
     return f, tau
 
 
@@ -110,18 +126,26 @@ def front_point(state: np.ndarray, L) -> np.ndarray:
     """Front point (4), ``z = [x + L cos φ, y + L sin φ]`` [m]; returns ``(..., 2)``."""
     x, y, phi, _, _ = _split(state)
     out = np.empty(np.shape(x) + (2,))
-    out[..., 0] = x + L * np.cos(phi)
-    out[..., 1] = y + L * np.sin(phi)
+    out[..., 0], out[..., 1] = front_terms(x, y, phi, L)
     return out
+
+
+def front_terms(x, y, phi, L):
+    """(4) elementwise: the front point ``(z_1, z_2)`` [m] (the one copy)."""
+    return x + L * np.cos(phi), y + L * np.sin(phi)
+
+
+def front_velocity_terms(phi, v, omega, L):
+    """Elementwise ``ż = (v cos φ − Lω sin φ, v sin φ + Lω cos φ)`` [m/s] (the one copy)."""
+    c, s = np.cos(phi), np.sin(phi)
+    return v * c - L * omega * s, v * s + L * omega * c
 
 
 def front_velocity(state: np.ndarray, L) -> np.ndarray:
     """Velocity of the front point, ``ż = [v cos φ − Lω sin φ, v sin φ + Lω cos φ]`` [m/s]."""
     _, _, phi, v, omega = _split(state)
-    c, s = np.cos(phi), np.sin(phi)
     out = np.empty(np.broadcast_shapes(np.shape(v), np.shape(L)) + (2,))
-    out[..., 0] = v * c - L * omega * s
-    out[..., 1] = v * s + L * omega * c
+    out[..., 0], out[..., 1] = front_velocity_terms(phi, v, omega, L)
     return out
 
 
@@ -133,19 +157,29 @@ def linearising_input(state: np.ndarray, u: np.ndarray, L):
     """
     _, _, phi, v, omega = _split(state)
     u = np.asarray(u, dtype=float)
+    return linearising_terms(phi, v, omega, u[..., 0], u[..., 1], L)
+
+
+def linearising_terms(phi, v, omega, u1, u2, L):
+    """(5) elementwise: ``(f, τ)`` from u (the one copy)."""
     c, s = np.cos(phi), np.sin(phi)
-    f = u[..., 0] * c + u[..., 1] * s + L * omega**2
-    tau = (-u[..., 0] * s + u[..., 1] * c - v * omega) / L
+    f = u1 * c + u2 * s + L * omega * omega
+    tau = (-u1 * s + u2 * c - v * omega) / L
     return f, tau
+
+
+def linearised_terms(phi, v, omega, f, tau, L):
+    """Inverse of (5) elementwise: u from ``(f, τ)`` (the one copy)."""
+    c, s = np.cos(phi), np.sin(phi)
+    a = f - L * omega * omega
+    b = L * tau + v * omega
+    return a * c - b * s, a * s + b * c
 
 
 def linearised_input(state: np.ndarray, f: np.ndarray, tau: np.ndarray, L) -> np.ndarray:
     """Exact inverse of (5): the linearised input u [m/s^2], ``(..., 2)``, realised by (f, τ)."""
     _, _, phi, v, omega = _split(state)
-    c, s = np.cos(phi), np.sin(phi)
-    a = f - L * omega**2
-    b = L * tau + v * omega
-    return np.stack([a * c - b * s, a * s + b * c], axis=-1)
+    return np.stack(linearised_terms(phi, v, omega, f, tau, L), axis=-1)
 
 
 def saturate(torques: np.ndarray, M):

@@ -82,13 +82,22 @@ class ObservationLayout:
         self.low = np.stack(low, axis=-1).astype(np.float32)
         self.names = list(BASE_FIELDS) + [f"{f}_{j}" for j in range(self.n_neighbours)
                                           for f in NEIGHBOUR_FIELDS]
+        n = np.ones(N)
+        self._consts = np.ascontiguousarray(np.stack(
+            [w.k * n, w.mu_bar * n, w.G * n, w.kappa * n, p.L * n], axis=-1), dtype=float)
+        self._moving = np.ascontiguousarray(w.kind == MOVING)
 
     @property
     def dim(self) -> int:
         return len(self.names)
 
     def build(self) -> np.ndarray:
-        """``(B, N, D)`` float32 observations of the current state."""
+        """``(B, N, D)`` float32 observations of the current state (compiled when numba is
+        in use, from the same elementwise functions)."""
+        from . import _accel
+
+        if _accel.enabled():
+            return _accel.observe(self)
         w = self.world
         z = w.front_points()
         z_d, zd_d, zdd_d = w.references()

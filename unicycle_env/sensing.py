@@ -12,7 +12,11 @@ from __future__ import annotations
 import dataclasses
 import math
 
-__all__ = ["SensingModel"]
+import numpy as np
+
+__all__ = ["SensingModel", "disc_noise_terms", "clip_norm_terms", "quantize_terms"]
+
+_TINY = np.finfo(float).tiny
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,3 +85,25 @@ class SensingModel:
         motion = 0.0 if other_speed == 0 else self.staleness * other_speed
         return (motion + self.noise_radius + self.noise_clip * self.noise_std
                 + self.quantization * math.sqrt(0.5))
+
+
+# --- the error sources, elementwise (the numpy world and the compiled step both call these) ---
+def disc_noise_terms(radius, u, angle):
+    """A point uniform in the disc of ``radius`` [m] from ``u`` uniform in [0, 1) and ``angle``
+    uniform in [−π, π): ``radius·√u·(cos, sin)``."""
+    rad = radius * np.sqrt(u)
+    return rad * np.cos(angle), rad * np.sin(angle)
+
+
+def clip_norm_terms(g1, g2, cap):
+    """Gaussian noise ``g`` truncated in norm at ``cap`` [m] (radially)."""
+    gn = np.sqrt(g1 * g1 + g2 * g2)
+    over = 1.0 * (gn > cap)
+    f = over * (cap / np.maximum(gn, _TINY)) + (1.0 - over)
+    return g1 * f, g2 * f
+
+
+def quantize_terms(m, q):
+    """Rounding to the grid of step ``q`` [m] (round half to even); the identity for q = 0."""
+    on = 1.0 * (q > 0)
+    return on * (np.rint(m / (q + (1.0 - on))) * q) + (1.0 - on) * m

@@ -24,6 +24,7 @@ __all__ = [
     "SetPoint",
     "WaypointPath",
     "lissajous",
+    "lissajous_terms",
     "Feasibility",
     "feasibility",
 ]
@@ -71,10 +72,14 @@ def lissajous(t, center, amp, freq, phase):
         ``(z_d, zd_d, zdd_d)`` of shape ``broadcast(S + (1,), params)``.
     """
     t = np.asarray(t, dtype=float)[..., None]
+    return lissajous_terms(t, center, amp, freq, phase)
+
+
+def lissajous_terms(t, center, amp, freq, phase):
+    """:func:`lissajous` elementwise on scalars or broadcasting arrays (the one copy)."""
     arg = freq * t + phase
     s, c = np.sin(arg), np.cos(arg)
-    z = center + amp * s
-    return z, amp * freq * c, -amp * freq**2 * s
+    return center + amp * s, amp * freq * c, -amp * freq * freq * s
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -44,6 +44,7 @@ from .trajectories import lissajous
 __all__ = ["RewardWeights", "World", "STATIC", "MOVING"]
 
 STATIC, MOVING = 0, 1
+_NONE3, _NONE4 = np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 2))  # a noise source that is off
 SPEED_LIMIT_FACTOR = 2.0
 """Over-speed termination: |v| > 2 F/k or |ω| > 2 tau_max/k (never reached under the bounded
 law, by Lemma 2.1; only raw wheel torques without the shield can get there)."""
@@ -167,6 +168,8 @@ class World:
         self.max_drops = np.array([
             np.iinfo(np.int64).max if s.max_dropout_time is None
             else int(math.floor(s.max_dropout_time / self.dt + 1e-9)) for s in sens])
+        self._sources = (bool(np.any(self.noise_radius > 0)), bool(np.any(self.noise_std > 0)),
+                         bool(np.any(self.dropout > 0)))
         steps = self.delay / self.dt
         self._lag_lo = np.floor(steps + 1e-12).astype(int)
         self._lag_frac = steps - self._lag_lo
@@ -180,15 +183,38 @@ class World:
         B, N, M, P, E = self.B, self.N, self.M, self.P, self.E
         self.state = np.zeros((B, N, 5))
         self.t = np.zeros(B)
-        self.ref = {k: np.zeros((B, N, 2)) for k in ("center", "amp", "freq", "phase")}
+        keys = ("center", "amp", "freq", "phase")
+        # Lissajous parameters of references and movers, ``(B, ·, 4, 2)``; the dicts are views.
+        self._ref = np.zeros((B, N, 4, 2))
+        self._mover = np.zeros((B, P, 4, 2))
+        self.ref = {k: self._ref[:, :, j] for j, k in enumerate(keys)}
+        self.mover = {k: self._mover[:, :, j] for j, k in enumerate(keys)}
         self.obstacles = np.zeros((B, M, 2))
-        self.mover = {k: np.zeros((B, P, 2)) for k in ("center", "amp", "freq", "phase")}
         self.hist = np.zeros((B, self.H, E, 2))
         self.ptr = 0
         self.est = np.zeros((B, N, E, 2))
         self.has_est = np.zeros((B, N, E), dtype=bool)
         self.drops = np.zeros((B, N, E), dtype=np.int64)
         self.sensed = np.zeros((B, N, E), dtype=bool)
+
+    def _packed(self) -> dict[str, np.ndarray]:
+        """Per-vehicle constants as contiguous tables for the compiled step (built once)."""
+        if getattr(self, "_pack", None) is None:
+            p = self.params
+            n = np.ones(self.N)
+            cols = [p.rho, p.m, p.l, p.J, p.M, p.k, p.L, p.mu_bar, self.G, self.kappa, p.d,
+                    SPEED_LIMIT_FACTOR * p.v_max, SPEED_LIMIT_FACTOR * p.omega_max]
+            self._pack = {
+                "vp": np.ascontiguousarray(np.stack([np.asarray(c, float) * n for c in cols],
+                                                    axis=-1)),
+                "sens": np.ascontiguousarray(np.stack(
+                    [self.noise_radius, self.noise_std, self.noise_clip, self.quant,
+                     self.dropout, self.R], axis=-1).astype(float)),
+                "lag_lo": np.ascontiguousarray(self._lag_lo, dtype=np.int64),
+                "lag_frac": np.ascontiguousarray(self._lag_frac, dtype=float),
+                "max_drops": np.ascontiguousarray(self.max_drops, dtype=np.int64),
+                "obst": self.obstacles}
+        return self._pack
 
     def reset(self, rng: np.random.Generator, worlds=None) -> None:
         """Sample new episodes for ``worlds`` (indices; default all) from ``rng``."""
@@ -258,25 +284,34 @@ class World:
         rows = np.asarray(idx)[:, None]
         return (1.0 - f) * self.hist[rows, lo[None, :]] + f * self.hist[rows, hi[None, :]]
 
-    def _sense(self, rng: np.random.Generator, idx, z=None, pos=None) -> None:
-        n = len(idx)
+    def _draws(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, ...]:
+        """The random numbers of one sensing update of ``n`` worlds, in a fixed order: disc
+        radii and angles, Gaussian pairs, dropout draws (empty when the source is off)."""
         shape = (n, self.N, self.E)
+        src = self._sources
+        u, ang = ((rng.random(shape), rng.uniform(-np.pi, np.pi, shape)) if src[0]
+                  else (_NONE3, _NONE3))
+        gauss = rng.standard_normal(shape + (2,)) if src[1] else _NONE4
+        drop = rng.random(shape) if src[2] else _NONE3
+        return u, ang, gauss, drop
+
+    def _sense(self, rng: np.random.Generator, idx, z=None, pos=None, draws=None) -> None:
+        from .sensing import clip_norm_terms, disc_noise_terms, quantize_terms
+
+        u, ang, gauss, drop = self._draws(rng, len(idx)) if draws is None else draws
         meas = self._delayed_positions(idx)
-        if np.any(self.noise_radius > 0):
-            rad = self.noise_radius[None, :, None] * np.sqrt(rng.random(shape))
-            ang = rng.uniform(-np.pi, np.pi, shape)
-            meas = meas + np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=-1)
-        if np.any(self.noise_std > 0):
-            g = rng.standard_normal(shape + (2,)) * self.noise_std[None, :, None, None]
-            cap = (self.noise_clip * self.noise_std)[None, :, None]
-            gn = np.linalg.norm(g, axis=-1)
-            g = g * np.where(gn > cap, cap / np.where(gn > 0, gn, 1.0), 1.0)[..., None]
-            meas = meas + g
-        q = self.quant[None, :, None, None]
-        meas = np.where(q > 0, np.round(meas / np.where(q > 0, q, 1.0)) * q, meas)
-        fresh = np.ones(shape, dtype=bool)
-        if np.any(self.dropout > 0):
-            lost = rng.random(shape) < self.dropout[None, :, None]
+        if u.size:
+            nx, ny = disc_noise_terms(self.noise_radius[None, :, None], u, ang)
+            meas = meas + np.stack([nx, ny], axis=-1)
+        if gauss.size:
+            std = self.noise_std[None, :, None]
+            gx, gy = clip_norm_terms(gauss[..., 0] * std, gauss[..., 1] * std,
+                                     self.noise_clip[None, :, None] * std)
+            meas = meas + np.stack([gx, gy], axis=-1)
+        meas = quantize_terms(meas, self.quant[None, :, None, None])
+        fresh = np.ones(meas.shape[:-1], dtype=bool)
+        if drop.size:
+            lost = drop < self.dropout[None, :, None]
             forced = self.drops[idx] >= self.max_drops[None, :, None]
             fresh = ~lost | forced | ~self.has_est[idx]
         self.est[idx] = np.where(fresh[..., None], meas, self.est[idx])
@@ -376,7 +411,7 @@ class World:
                      "active": active, "values": values, "nearest": nearest}
 
     def step(self, action: np.ndarray, rng: np.random.Generator, *, torque=None,
-             shield=None) -> dict[str, np.ndarray]:
+             shield=None, background=None) -> dict[str, np.ndarray]:
         """Advance every world by one control period.
 
         Args:
@@ -387,6 +422,8 @@ class World:
             shield: ``(N,)`` or ``(B, N)`` switches; default the world's. Shielding is
                 :meth:`shield_actions`, the same function the wrappers of ``safety.shield``
                 call.
+            background: ``(N,)`` bools, True for vehicles whose action is replaced by the
+                analytic law's (:meth:`tracking_actions`) — the envs' non-learning vehicles.
 
         Returns:
             Per-vehicle arrays of the step: the measurements of :meth:`_diagnostics`, and
@@ -394,6 +431,19 @@ class World:
             ±M), ``requested_torques`` (before saturation), ``avoidance_values``.
         """
         on = self.shield if shield is None else shield
+        from . import _accel
+
+        if background is not None and np.any(background):  # they act in accelerations
+            bg = np.asarray(background, dtype=bool)
+            torque = None if torque is None else np.asarray(torque, dtype=bool) & ~bg
+        else:
+            bg = None
+        if _accel.enabled():
+            tq = np.zeros(self.N, bool) if torque is None else np.asarray(torque, bool)
+            return _accel.world_step(self, action, self._draws(rng, self.B), tq, on,
+                                     np.zeros(self.N, bool) if bg is None else bg)
+        if bg is not None:
+            action = np.where(bg[:, None], self.tracking_actions(), action)
         if np.any(on):
             action, diag = self.shield_actions(action, on, torque)
             action = np.clip(action, -1.0, 1.0)
@@ -411,7 +461,7 @@ class World:
         self.ptr = (self.ptr + 1) % self.H
         z, pos = self.front_points(), self.entity_positions()
         self.hist[:, self.ptr] = pos
-        self._sense(rng, np.arange(self.B), z, pos)
+        self._sense(rng, np.arange(self.B), z, pos, self._draws(rng, self.B))
         out = self._diagnostics(z, pos)
         if diag is None:
             diag = {"u_nominal": u_nom, "u": u_nom, "active": np.zeros((self.B, self.N), bool),
@@ -445,8 +495,9 @@ class World:
     def rewards(self, out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The named reward terms ``(B, N)`` of a step's output."""
         w = self.weights
-        effort = np.sum(out["u"] ** 2, axis=-1) / self.mu_bar**2
+        u = out["u"]
+        effort = (u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1]) / self.mu_bar**2
         return {"tracking": -w.tracking * out["tracking_error"],
                 "effort": -w.effort * effort,
-                "safety": -w.safety * out["cost"].astype(float),
-                "contact": -w.contact * out["contact"].astype(float)}
+                "safety": -w.safety * out["cost"],
+                "contact": -w.contact * out["contact"]}

@@ -104,3 +104,16 @@ def test_bad_options(capsys):
     assert "--episodes must be >= 1" in capsys.readouterr().err
     assert cf.main(["--episodes", "3", "--vehicles", "5", "--quiet"]) == 2
     assert "--vehicles" in capsys.readouterr().err
+
+
+def test_corrupted_or_foreign_checkpoint_is_a_clear_error(tmp_path, capsys):
+    out = tmp_path / "c"
+    out.mkdir()
+    (out / "checkpoint.json").write_text("{not json")
+    assert cf.main(["--episodes", "2", "--vehicles", "1", "--outside-episodes", "0",
+                    "--quiet", "--out", str(out)]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+    (out / "checkpoint.json").write_text(json.dumps({"schema_version": 99, "units": {}}))
+    assert cf.main(["--episodes", "2", "--vehicles", "1", "--outside-episodes", "0",
+                    "--quiet", "--out", str(out)]) == 2
+    assert "schema version 99" in capsys.readouterr().err

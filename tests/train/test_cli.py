@@ -116,3 +116,35 @@ def test_bench_smoke_writes_ratios(tmp_path, capsys):
     assert set(bench.RATIO_KEYS) == set(doc["ratios"])
     assert doc["ratios"]["single_vs_pendulum"] > 0
     assert "| single_vs_pendulum |" in (tmp_path / "bench.md").read_text()
+
+
+BAD = [
+    ("design", ["--m", "-1", "--l", "0.26", "--rho", "0.032", "--J", "0.08", "--M", "0.3",
+                "--k", "8.23", "--R", "0.75", "--r-star", "0.443"], "VehicleParams.m"),
+    ("design", ["--scenario", "nowhere"], "nowhere"),
+    ("eval", ["--scenario", "nowhere"], "--scenario"),
+    ("eval", ["--episodes", "0"], "--episodes"),
+    ("eval", ["--policy", "no/such/run"], "policy"),
+    ("eval", ["--option", "n_agents=3"], "n_agents"),
+    ("reproduce", ["--scenarios", "nowhere"], "nowhere"),
+    ("bench", ["--repeats", "x"], "--repeats"),
+    ("demo", ["--bogus"], "--bogus"),
+    ("train", ["--algo", "dqn"], "--algo"),
+    ("train", ["--n-envs", "0"], "--n-envs"),
+    ("compare", ["--scenarios", "nowhere"], "nowhere"),
+    ("compare", ["--policies", "tracking,tracking"], "twice"),
+    ("certify", ["--episodes", "0"], "--episodes"),
+    ("certify", ["--duration", "nan"], "--duration"),
+]
+
+
+@pytest.mark.parametrize("command,args,needle", BAD)
+def test_every_cli_fails_with_one_line(command, args, needle, capsys, tmp_path):
+    try:
+        code = cli.main([command, *args, "--out", str(tmp_path / "o")]
+                        if command not in ("design",) else [command, *args])
+    except SystemExit as exc:  # argparse
+        code = exc.code
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1 and needle in err, err

@@ -258,3 +258,63 @@ def test_eval_takes_scenario_options(tmp_path):
     rows = (out / "episodes.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 2 * 3  # shield on and off, three vehicles each
 
+
+
+def test_resume_of_a_broken_run_is_a_clear_error(tmp_path, capsys):
+    run = tmp_path / "r"
+    run.mkdir()
+    assert train_cli.main(["--resume", str(run), "--quiet"]) == 2
+    assert "args.json not found" in capsys.readouterr().err
+    (run / "args.json").write_text("\x00\x01")
+    assert train_cli.main(["--resume", str(run), "--quiet"]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+
+
+def test_reward_only_normalisation_trains_and_loads(tmp_path):
+    code, out = _train(tmp_path, "ppo", "--timesteps", "64", "--hp", "normalize_obs=false")
+    assert code == 0
+    policy = load_policy(out)
+    obs = np.ones((2, policy.obs_dim), np.float32)
+    assert normalize_observation(policy.normalization, obs) is obs
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--hp", "batch_size=1"], "rejected the hyperparameters"),
+    (["--option", "control_dt=0.1"], "control_dt"),
+    (["--option", "shield=true"], "shield"),
+    (["--timesteps", "0"], "--timesteps"),
+])
+def test_bad_runs_fail_cleanly_and_leave_no_run(tmp_path, capsys, extra, needle):
+    code, out = _train(tmp_path, "ppo", *extra)
+    assert code == 2 and needle in capsys.readouterr().err
+    assert not (out / "args.json").exists()
+
+
+def test_config_with_a_non_table_section(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("ppo = 3\n")
+    code = train_cli.main(["--config", str(cfg), "--out", str(tmp_path / "x"), "--quiet"])
+    assert code == 2 and "must be a table" in capsys.readouterr().err
+
+
+def test_resume_keeps_the_env_generator(tmp_path, monkeypatch):
+    code, out = _train(tmp_path, "ppo", "--timesteps", "64")
+    entry = json.loads((out / "checkpoints" / "latest.json").read_text())
+    seen = {}
+    real = train_cli.make_training_env
+
+    def spy(options, hp):
+        env, sb, norm = real(options, hp)
+        orig = sb.venv.reset
+
+        def reset(*, seed=None, options=None):
+            seen.setdefault("state", sb.venv._rng.bit_generator.state)
+            seen["seed"] = seed
+            return orig(seed=seed, options=options)
+
+        sb.venv.reset = reset
+        return env, sb, norm
+
+    monkeypatch.setattr(train_cli, "make_training_env", spy)
+    assert train_cli.main(["--resume", str(out), "--timesteps", "128", "--quiet"]) == 0
+    assert seen["seed"] is None and seen["state"] == entry["env_rng"]

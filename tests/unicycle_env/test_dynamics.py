@@ -141,7 +141,7 @@ def test_compiled_and_numpy_integrators_agree(monkeypatch):
     x = rng.normal(size=(64, 2, 5))
     tq = rng.uniform(-0.2, 0.2, (64, 2, 2))
     fast = dyn.step_torque_hold(x, tq, ps, 0.02, 4)[0]
-    monkeypatch.setenv("UNICYCLE_BACKEND", "numpy")
+    monkeypatch.setattr(_accel, "BACKEND", "numpy")
     assert not _accel.enabled()
     slow = dyn.step_torque_hold(x, tq, ps, 0.02, 4)[0]
     assert np.abs(fast - slow).max() <= 1e-12
@@ -174,7 +174,72 @@ def test_compiled_and_numpy_worlds_agree(monkeypatch, name, rule):
         return w.state.copy(), active
 
     fast, n_fast = roll()
-    monkeypatch.setenv("UNICYCLE_BACKEND", "numpy")
+    monkeypatch.setattr(_accel, "BACKEND", "numpy")
     slow, n_slow = roll()
     assert n_fast == n_slow > 0  # the shield acted, identically
     assert np.abs(fast - slow).max() <= 1e-12
+
+
+def _noisy(name, **opts):
+    """A scenario with every sensing error source on: delay, disc and Gaussian noise,
+    quantisation and dropouts with a bounded hold."""
+    import dataclasses as dc
+
+    from unicycle_env.scenarios import make_scenario
+    from unicycle_env.sensing import SensingModel
+
+    base = make_scenario(name, **opts)
+    tpl = base.sample(np.random.default_rng(0))
+    model = SensingModel(delay=0.13, noise_radius=0.03, noise_std=0.01, quantization=0.02,
+                         dropout_prob=0.3, max_dropout_time=0.1)
+    return dc.replace(tpl, agents=tuple(dc.replace(a, sensing=model) for a in tpl.agents))
+
+
+@pytest.mark.parametrize("case", ["experiment3", "intruder", "crossing-torque", "noisy-crossing",
+                                  "noisy-clutter-torque"])
+def test_fused_step_and_observation_match_numpy(monkeypatch, case):
+    """The compiled world step (background law, shield, integration, sensing with every error
+    source, measurements) and the compiled observation equal the numpy path to 1e-12 over
+    whole rollouts, every output and every observation entry."""
+    from unicycle_env import _accel
+    from unicycle_env.observations import ObservationLayout
+    from unicycle_env.scenarios import make_scenario
+    from unicycle_env.world import World
+
+    if not _accel.enabled():
+        pytest.skip("numba not installed: only the numpy path exists")
+    scenario = {"experiment3": lambda: make_scenario("paper-experiment3"),
+                "intruder": lambda: make_scenario("intruder"),
+                "crossing-torque": lambda: make_scenario("crossing", n_agents=3),
+                "noisy-crossing": lambda: _noisy("crossing", n_agents=4),
+                "noisy-clutter-torque": lambda: _noisy("clutter")}[case]()
+    torque = case.endswith("torque")
+
+    def roll():
+        w = World(scenario, 3)
+        layout = ObservationLayout(w, 3)
+        rng = np.random.default_rng(4)
+        w.reset(rng)
+        bg = np.ones(w.N, bool)  # law (10) (through the shield) except vehicle 0 ...
+        bg[0] = case != "experiment3"  # ... which acts at random, except in Experiment 3
+        acts = np.random.default_rng(5).uniform(-1, 1, (400 if bg[0] else 1200, 3, w.N, 2))
+        rows = []
+        for a in acts:
+            out = w.step(a, rng, torque=np.full(w.N, torque), shield=np.ones(w.N, bool),
+                         background=bg)
+            rows.append(({k: np.asarray(v, dtype=float).copy() for k, v in out.items()},
+                         layout.build().copy(), w.state.copy(), w.est.copy()))
+        return rows
+
+    fast = roll()
+    monkeypatch.setattr(_accel, "BACKEND", "numpy")
+    slow = roll()
+    acted = 0
+    for (of, bf, sf, ef), (os_, bs, ss, es) in zip(fast, slow, strict=True):
+        assert of.keys() == os_.keys()
+        for k in of:
+            np.testing.assert_allclose(of[k], os_[k], rtol=0, atol=1e-12, err_msg=k)
+        np.testing.assert_array_equal(bf, bs)  # float32 observations, identical
+        assert np.abs(sf - ss).max() <= 1e-12 and np.abs(ef - es).max() <= 1e-12
+        acted += int(of["shield_active"].sum())
+    assert acted > 0

@@ -67,9 +67,10 @@ def test_single_env_determinism(shield):
     assert not np.array_equal(a[: len(c)], c[: len(a)])
 
 
-def test_multi_env_determinism():
+@pytest.mark.parametrize("shield", [False, True])
+def test_multi_env_determinism(shield):
     def roll(seed):
-        par = multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=True)
+        par = multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=shield)
         obs, _ = par.reset(seed=seed)
         rng = np.random.default_rng(seed)
         rows = [np.stack(list(obs.values()))]

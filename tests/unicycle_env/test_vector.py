@@ -59,14 +59,18 @@ def test_next_step_autoreset():
     assert np.all(r2 != 0)
 
 
-def test_seeded_batches_are_reproducible():
+@pytest.mark.parametrize("shield", [False, True])
+@pytest.mark.parametrize("agents", ["ego", "all"])
+def test_seeded_batches_are_reproducible(shield, agents):
     def roll(seed):
-        env = _make(num_envs=4, scenario="clutter", shield=True)
+        scenario = {"ego": "clutter", "all": "crossing"}[agents]
+        env = _make(num_envs=4, scenario=scenario, shield=shield, agents=agents)
+        n = env.num_envs
         obs, _ = env.reset(seed=seed)
         rng = np.random.default_rng(5)
         out = [obs]
         for _ in range(50):
-            out.append(env.step(rng.uniform(-1, 1, (4, 2)))[0])
+            out.append(env.step(rng.uniform(-1, 1, (n, 2)))[0])
         return np.stack(out)
 
     assert np.array_equal(roll(2), roll(2))

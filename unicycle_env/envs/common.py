@@ -23,14 +23,14 @@ def step_info(world: World, out: dict[str, np.ndarray], terms: dict[str, np.ndar
     diag = {"u": out["u"], "u_nominal": out["u_nominal"], "active": out["shield_active"],
             "values": out["avoidance_values"], "nearest": out["nearest_estimate"]}
     return {
-        "reward_terms": {k: float(v[b, i]) for k, v in terms.items()},
+        "reward_terms": {k: v[b, i].item() for k, v in terms.items()},
         "cost": float(out["cost"][b, i]),
-        "min_distance": float(out["min_distance"][b, i]),
-        "tracking_error": float(out["tracking_error"][b, i]),
+        "min_distance": out["min_distance"][b, i].item(),
+        "tracking_error": out["tracking_error"][b, i].item(),
         "wheel_torques": out["torques"][b, i].copy(),
         "saturated": bool(out["saturated"][b, i]),
         "contact": bool(out["contact"][b, i]),
-        "time": float(world.t[b]),
+        "time": world.t[b].item(),
         "shield": shield_info(diag, b, i),
     }
 

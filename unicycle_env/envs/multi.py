@@ -113,10 +113,17 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         return arr
 
     def step(self, actions: dict):
+        return self.shielded_step(actions, None)
+
+    def shielded_step(self, actions: dict, shield):
+        """:meth:`step` with the avoidance law of the agents flagged in ``shield`` (``(N,)``
+        bools, ``None``: none) inside the world step (the path of
+        :class:`safety.shield.ShieldParallelWrapper`)."""
         if not self.agents:
             raise ValueError("step() called on a finished episode; call reset() first")
         w = self.world
-        out = w.step(self.validate_actions(actions), self._rng, torque=self.torque_mask)
+        out = w.step(self.validate_actions(actions), self._rng, torque=self.torque_mask,
+                     shield=shield)
         self._steps += 1
         terms = w.rewards(out)
         obs = self.layout.build()[0]

@@ -121,6 +121,10 @@ class TrackingEnv(RenderingMixin, gym.Env):
         # Only the ego acts in torques; the other vehicles run law (10) in u.
         self.torque_mask = np.zeros(self.world.N, dtype=bool)
         self.torque_mask[0] = action_type == "wheel_torque"
+        self._background = np.ones(self.world.N, dtype=bool)  # law (10) for the others
+        self._background[0] = False
+        self._shields = {False: self.world.shield.copy(), True: self.world.shield.copy()}
+        self._shields[True][0] = True
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -131,11 +135,16 @@ class TrackingEnv(RenderingMixin, gym.Env):
         return obs, {"time": 0.0}
 
     def step(self, action):
+        return self.shielded_step(action, shield=False)
+
+    def shielded_step(self, action, shield: bool):
+        """:meth:`step` with the ego's avoidance law switched on or off (the path of
+        :class:`safety.shield.ShieldWrapper`: one world step, the shield inside it)."""
         a = check_action(action, (2,))
         w = self.world
-        self._action[:] = w.tracking_actions()
         self._action[0, 0] = a
-        out = w.step(self._action, self.np_random, torque=self.torque_mask)
+        out = w.step(self._action, self.np_random, torque=self.torque_mask,
+                     shield=self._shields[bool(shield)], background=self._background)
         terms = w.rewards(out)
         reward = float(sum(v[0, 0] for v in terms.values()))
         terminated = bool(terminal_flags(out)[0, 0])

@@ -100,6 +100,8 @@ class TrackingVectorEnv(VectorEnv):
                                                          self.num_envs)
         self.torque_mask = np.zeros(N, dtype=bool)
         self.torque_mask[self.learners] = action_type == "wheel_torque"
+        self._background = np.ones(N, dtype=bool)  # the others run law (10)
+        self._background[self.learners] = False
         self.max_episode_steps = max_episode_steps
         self._steps = np.zeros(self.n_worlds, dtype=np.int64)
         self._autoreset = np.zeros(self.n_worlds, dtype=bool)
@@ -126,10 +128,9 @@ class TrackingVectorEnv(VectorEnv):
         infos)`` per sub-env, infos a dict of arrays (no masks)."""
         a = check_action(actions, (self.num_envs, 2), name="actions")
         w = self.world
-        if self.n_learners < w.N:
-            self._actions[:] = w.tracking_actions()
         self._actions[:, self.learners] = a.reshape(self.n_worlds, self.n_learners, 2)
-        out = w.step(self._actions, self._rng, torque=self.torque_mask)
+        out = w.step(self._actions, self._rng, torque=self.torque_mask,
+                     background=self._background)
         terms = w.rewards(out)
         L = self.learners
         reward = sum(v[:, L] for v in terms.values()).reshape(-1)
