@@ -17,8 +17,6 @@ these wrappers, so ``env.spec.make()`` re-creates the shielded env.
 
 from __future__ import annotations
 
-import math
-
 import gymnasium as gym
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
@@ -30,13 +28,10 @@ __all__ = ["ShieldWrapper", "ShieldParallelWrapper", "shield_info"]
 
 def shield_info(diag: dict, b: int, i: int) -> dict:
     """The ``info["shield"]`` dict of vehicle ``i`` in world ``b`` from shield diagnostics."""
-    u, u_nom = diag["u"][b, i], diag["u_nominal"][b, i]
-    values = diag["values"][b, i]
-    d1, d2 = (u - u_nom).tolist()
-    return {"active": bool(diag["active"][b, i]), "u_nominal": np.array(u_nom),
-            "u": np.array(u), "intervention": math.hypot(d1, d2),
-            "V": values.max().item() if values.size else 0.0,
-            "nearest_estimate": diag["nearest"][b, i].item()}
+    from unicycle_env.envs.common import shield_dicts
+
+    return shield_dicts(diag["u"][b], diag["u_nominal"][b], diag["active"][b],
+                        diag["values"][b], diag["nearest"][b])[i]
 
 
 class ShieldWrapper(gym.Wrapper):

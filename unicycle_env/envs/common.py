@@ -7,7 +7,7 @@ import numpy as np
 
 from ..world import World
 
-__all__ = ["terminal_flags", "step_info", "RenderingMixin"]
+__all__ = ["terminal_flags", "step_infos", "shield_dicts", "RenderingMixin"]
 
 
 def terminal_flags(out: dict[str, np.ndarray]) -> np.ndarray:
@@ -15,24 +15,36 @@ def terminal_flags(out: dict[str, np.ndarray]) -> np.ndarray:
     return out["contact"] | out["out_of_arena"] | out["overspeed"]
 
 
-def step_info(world: World, out: dict[str, np.ndarray], terms: dict[str, np.ndarray], b: int,
-              i: int) -> dict:
-    """The info dict of vehicle ``i`` in world ``b`` after a step (plain Python types)."""
-    from safety.shield import shield_info
+def step_infos(world: World, out: dict[str, np.ndarray], terms: dict[str, np.ndarray],
+               b: int, vehicles=None) -> list[dict]:
+    """The info dicts (plain Python types) of ``vehicles`` (default all) in world ``b`` after a
+    step; see the Info section of :class:`~unicycle_env.envs.single.TrackingEnv`."""
+    idx = range(world.N) if vehicles is None else vehicles
+    col = {k: out[k][b].tolist() for k in ("cost", "min_distance", "tracking_error",
+                                           "saturated", "contact", "shield_active",
+                                           "nearest_estimate")}
+    rew = {k: v[b].tolist() for k, v in terms.items()}
+    shields = shield_dicts(out["u"][b], out["u_nominal"][b], out["shield_active"][b],
+                           out["avoidance_values"][b], out["nearest_estimate"][b])
+    t = world.t[b].item()
+    return [{"reward_terms": {k: r[i] for k, r in rew.items()},
+             "cost": float(col["cost"][i]), "min_distance": col["min_distance"][i],
+             "tracking_error": col["tracking_error"][i],
+             "wheel_torques": out["torques"][b, i].copy(),
+             "saturated": col["saturated"][i], "contact": col["contact"][i], "time": t,
+             "shield": shields[i]}
+            for i in idx]
 
-    diag = {"u": out["u"], "u_nominal": out["u_nominal"], "active": out["shield_active"],
-            "values": out["avoidance_values"], "nearest": out["nearest_estimate"]}
-    return {
-        "reward_terms": {k: v[b, i].item() for k, v in terms.items()},
-        "cost": float(out["cost"][b, i]),
-        "min_distance": out["min_distance"][b, i].item(),
-        "tracking_error": out["tracking_error"][b, i].item(),
-        "wheel_torques": out["torques"][b, i].copy(),
-        "saturated": bool(out["saturated"][b, i]),
-        "contact": bool(out["contact"][b, i]),
-        "time": world.t[b].item(),
-        "shield": shield_info(diag, b, i),
-    }
+
+def shield_dicts(u, u_nominal, active, values, nearest) -> list[dict]:
+    """``info["shield"]`` of each vehicle from ``(N, 2)`` inputs u and u^o [m/s^2], ``(N,)``
+    flags, ``(N, E)`` avoidance values and ``(N,)`` nearest estimated distances [m]."""
+    gap = np.sqrt(((u - u_nominal) ** 2).sum(axis=-1)).tolist()
+    vmax = values.max(axis=-1).tolist() if values.shape[-1] else [0.0] * len(gap)
+    act, near = np.asarray(active).tolist(), np.asarray(nearest).tolist()
+    return [{"active": act[i], "u_nominal": u_nominal[i].copy(), "u": u[i].copy(),
+             "intervention": gap[i], "V": vmax[i], "nearest_estimate": near[i]}
+            for i in range(len(gap))]
 
 
 class RenderingMixin:

@@ -12,7 +12,7 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from ..actions import check_action
 from ..observations import ObservationLayout
 from ..world import RewardWeights, World
-from .common import RenderingMixin, step_info, terminal_flags
+from .common import RenderingMixin, step_infos, terminal_flags
 
 __all__ = ["MultiTrackingEnv", "parallel_env", "raw_env", "env"]
 
@@ -107,8 +107,15 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         if missing or extra:
             raise ValueError(f"actions must have exactly the live agents {self.agents}; "
                              f"missing {missing}, unknown or dead {extra}")
+        try:  # the common case: all well-formed, checked at once
+            fast = np.asarray([actions[a] for a in self.possible_agents])
+        except (ValueError, TypeError):
+            fast = None
+        if (fast is not None and fast.dtype.kind == "f" and fast.shape == (self.world.N, 2)
+                and np.isfinite(fast).all()):
+            return np.clip(fast, -1.0, 1.0).astype(float, copy=False)[None]
         arr = np.zeros((1, self.world.N, 2))
-        for i, a in enumerate(self.possible_agents):
+        for i, a in enumerate(self.possible_agents):  # one by one, to name the bad one
             arr[0, i] = check_action(actions[a], (2,), name=f"actions[{a!r}]")
         return arr
 
@@ -131,10 +138,11 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         trunc = self._steps >= self.max_steps
         names = self.agents
         observations = {a: obs[i] for i, a in enumerate(names)}
-        rewards = {a: float(sum(v[0, i] for v in terms.values())) for i, a in enumerate(names)}
+        total = sum(terms.values())[0].tolist()
+        rewards = {a: total[i] for i, a in enumerate(names)}
         terminations = {a: done for a in names}
         truncations = {a: trunc and not done for a in names}
-        infos = {a: step_info(w, out, terms, 0, i) for i, a in enumerate(names)}
+        infos = dict(zip(names, step_infos(w, out, terms, 0), strict=True))
         if done or trunc:
             self.agents = []
         if self.render_mode == "human":

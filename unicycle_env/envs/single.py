@@ -10,7 +10,7 @@ import numpy as np
 from ..actions import check_action
 from ..observations import ObservationLayout
 from ..world import RewardWeights, World
-from .common import RenderingMixin, step_info, terminal_flags
+from .common import RenderingMixin, step_infos, terminal_flags
 
 __all__ = ["TrackingEnv", "make_tracking_env"]
 
@@ -148,7 +148,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         terms = w.rewards(out)
         reward = float(sum(v[0, 0] for v in terms.values()))
         terminated = bool(terminal_flags(out)[0, 0])
-        info = step_info(w, out, terms, 0, 0)
+        info = step_infos(w, out, terms, 0, (0,))[0]
         if self.render_mode == "human":
             self.render()
         elif self._renderer is not None:
