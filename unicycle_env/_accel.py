@@ -355,31 +355,35 @@ def _build_step():
                 margin = np.inf
                 cost = contact = False
                 for e in range(E):
-                    m1 = (1.0 - fr) * hist[b, lo, e, 0] + fr * hist[b, hi, e, 0]
-                    m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
-                    if draws_u.size:
-                        n1, n2 = dnoise(sens[i, 0], draws_u[b, i, e], draws_ang[b, i, e])
-                        m1, m2 = m1 + n1, m2 + n2
-                    if draws_g.size:
-                        std = sens[i, 1]
-                        g1, g2 = cnoise(draws_g[b, i, e, 0] * std, draws_g[b, i, e, 1] * std,
-                                        sens[i, 2] * std)
-                        m1, m2 = m1 + g1, m2 + g2
-                    m1, m2 = quant(m1, sens[i, 3]), quant(m2, sens[i, 3])
-                    fresh = True
-                    if draws_drop.size:
-                        fresh = ((not (draws_drop[b, i, e] < sens[i, 4]))
-                                 or drops[b, i, e] >= max_drops[i] or not has_est[b, i, e])
-                    if fresh:
-                        est[b, i, e, 0], est[b, i, e, 1] = m1, m2
-                        drops[b, i, e] = 0
-                    else:
-                        drops[b, i, e] += 1
-                    has_est[b, i, e] = True
                     px, py = hist[b, new_ptr, e, 0], hist[b, new_ptr, e, 1]
                     ox, oy = zx - px, zy - py
                     dist = np.sqrt(ox * ox + oy * oy)
-                    sensed[b, i, e] = (dist <= sens[i, 5]) and not_self[i, e]
+                    inside = (dist <= sens[i, 5]) and not_self[i, e]
+                    sensed[b, i, e] = inside
+                    if inside:  # only entities in range are measured (see World._sense)
+                        m1 = (1.0 - fr) * hist[b, lo, e, 0] + fr * hist[b, hi, e, 0]
+                        m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
+                        if draws_u.size:
+                            n1, n2 = dnoise(sens[i, 0], draws_u[b, i, e], draws_ang[b, i, e])
+                            m1, m2 = m1 + n1, m2 + n2
+                        if draws_g.size:
+                            std = sens[i, 1]
+                            g1, g2 = cnoise(draws_g[b, i, e, 0] * std,
+                                            draws_g[b, i, e, 1] * std, sens[i, 2] * std)
+                            m1, m2 = m1 + g1, m2 + g2
+                        m1, m2 = quant(m1, sens[i, 3]), quant(m2, sens[i, 3])
+                        fresh = True
+                        if draws_drop.size:
+                            fresh = ((not (draws_drop[b, i, e] < sens[i, 4]))
+                                     or drops[b, i, e] >= max_drops[i] or not has_est[b, i, e])
+                        if fresh:
+                            est[b, i, e, 0], est[b, i, e, 1] = m1, m2
+                            drops[b, i, e] = 0
+                        else:
+                            drops[b, i, e] += 1
+                    else:
+                        drops[b, i, e] = 0
+                    has_est[b, i, e] = inside
                     if not_self[i, e]:
                         dmin = min(dmin, dist)
                         margin = min(margin, dist - gr[i, e])

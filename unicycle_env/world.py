@@ -12,6 +12,9 @@ sensing vehicle's front point ``z_i`` to the entity's centre ``z_e^c`` (notes §
 Sensing (Assumption 4.2). At every control instant vehicle i receives, for each entity within
 its detection radius ``R_i`` (true distance, the region D_ij of the paper), an estimate
 ``ẑ_e = z_e^c(t − T_i) + noise``, quantised, possibly lost (dropout: the last estimate is held).
+Entities out of range are not measured and their track is dropped, so the first sample after
+an entity enters range is always received. Random numbers are drawn for every pair each step
+(:meth:`_draws`), so the generator's stream does not depend on the geometry.
 The delay uses linear interpolation in a history buffer of past centres, so the delay error is
 bounded by ``T_i ·`` (speed bound) exactly as in (24). The shield uses only these estimates.
 
@@ -299,6 +302,8 @@ class World:
         from .sensing import clip_norm_terms, disc_noise_terms, quantize_terms
 
         u, ang, gauss, drop = self._draws(rng, len(idx)) if draws is None else draws
+        dist = np.linalg.norm(self.true_offsets(z, pos)[idx], axis=-1)
+        sensed = (dist <= self.R[None, :, None]) & self.not_self[None]
         meas = self._delayed_positions(idx)
         if u.size:
             nx, ny = disc_noise_terms(self.noise_radius[None, :, None], u, ang)
@@ -314,11 +319,12 @@ class World:
             lost = drop < self.dropout[None, :, None]
             forced = self.drops[idx] >= self.max_drops[None, :, None]
             fresh = ~lost | forced | ~self.has_est[idx]
-        self.est[idx] = np.where(fresh[..., None], meas, self.est[idx])
-        self.drops[idx] = np.where(fresh, 0, self.drops[idx] + 1)
-        self.has_est[idx] = True
-        dist = np.linalg.norm(self.true_offsets(z, pos)[idx], axis=-1)
-        self.sensed[idx] = (dist <= self.R[None, :, None]) & self.not_self[None]
+        # Only entities in range are measured; out of range a track is dropped, so the first
+        # sample after entering range is always received.
+        self.est[idx] = np.where((fresh & sensed)[..., None], meas, self.est[idx])
+        self.drops[idx] = np.where(sensed & ~fresh, self.drops[idx] + 1, 0)
+        self.has_est[idx] = sensed
+        self.sensed[idx] = sensed
 
     def estimated_offsets(self) -> np.ndarray:
         """``(B, N, E, 2)`` vectors ``z_i − ẑ_e`` from each estimate (what the shield uses)."""

@@ -46,8 +46,9 @@ def test_errors_within_bound_and_nothing_beyond_R(sensing):
         bound = w.error_bounds(speed_max * 1.001 + 1e-9)
         held = w.has_est & w.not_self[None]
         assert np.all(err[held] <= np.broadcast_to(bound, err.shape)[held] + 1e-12)
-        worst_ratio = max(worst_ratio, float((err[held] / np.broadcast_to(bound, err.shape)[held])
-                                             .max()))
+        if held.any():
+            worst_ratio = max(worst_ratio, float(
+                (err[held] / np.broadcast_to(bound, err.shape)[held]).max()))
         dist = np.linalg.norm(w.true_offsets(), axis=-1)
         assert np.all(dist[w.sensed] <= 0.9)
         assert not np.any(w.sensed[:, np.arange(w.N), np.arange(w.N)])
@@ -67,7 +68,11 @@ def test_delay_is_realised_by_interpolation():
     from unicycle_env.trajectories import lissajous
 
     true_then = lissajous(np.array(t - 0.5), **{k: v[0] for k, v in w.mover.items()})[0][0]
-    np.testing.assert_allclose(w.est[0, 0, mover], true_then, atol=1e-4)  # chord vs arc only
+    # The delayed centre every measurement starts from (an estimate exists only in range).
+    delayed = w._delayed_positions(np.array([0]))[0, 0, mover]
+    np.testing.assert_allclose(delayed, true_then, atol=1e-4)  # chord vs arc only
+    if w.sensed[0, 0, mover]:
+        np.testing.assert_allclose(w.est[0, 0, mover], true_then, atol=1e-4)
 
 
 def test_shield_uses_estimates_not_truth():
@@ -87,3 +92,22 @@ def test_shield_uses_estimates_not_truth():
     # The reaction points away from the (shifted) estimate.
     rel = w.front_points()[0, 0] - w.est[0, 0, 2]
     assert np.dot(u_b[0, 0], rel) > 0
+
+
+def test_tracks_exist_only_in_range_and_restart_fresh():
+    """Out of range nothing is measured and the track is dropped; the first sample after an
+    entity enters range is received even when samples are usually lost."""
+    sensing = SensingModel(delay=0.1, dropout_prob=0.9, max_dropout_time=1.0)
+    w = World(_scenario(sensing), 2)
+    rng = np.random.default_rng(3)
+    w.reset(rng)
+    entered = 0
+    for _ in range(1500):
+        before = w.sensed.copy()
+        w.step(rng.uniform(-1, 1, (2, w.N, 2)), rng)
+        np.testing.assert_array_equal(w.has_est, w.sensed)
+        assert not w.drops[~w.sensed].any()
+        new = w.sensed & ~before
+        assert not w.drops[new].any()  # a fresh sample on entering range
+        entered += int(new.sum())
+    assert entered > 0
