@@ -185,9 +185,11 @@ def _build_step():
     )
     from .sensing import clip_norm_terms, disc_noise_terms, quantize_terms
     from .trajectories import lissajous_terms
+    from .world import reward_terms
 
     jit = numba.njit(cache=True)
     rhs = jit(rhs_terms)
+    rewards = jit(reward_terms)
     front, lin, lin_inv = jit(front_terms), jit(linearising_terms), jit(linearised_terms)
     wheel, ft = jit(wheel_terms), jit(force_torque_terms)
     s2d, d2s = jit(square_to_disc_terms), jit(disc_to_square_terms)
@@ -212,7 +214,7 @@ def _build_step():
     def kernel(state, t, action, torque, on, background, any_on, vp, ref, obst, mover,
                hist, ptr, est, has_est, drops, sensed, lag_lo, lag_frac, sens, max_drops,
                gr, gR, gh, gK, not_self, diam, rule, dt, substeps, arena, draws_u, draws_ang,
-               draws_g, draws_drop, out_f, out_b, values):
+               draws_g, draws_drop, weights, out_f, out_b, values):
         B, N, E = est.shape[0], est.shape[1], est.shape[2]
         Mo = obst.shape[1]
         H = hist.shape[1]
@@ -395,6 +397,10 @@ def _build_step():
                 out_f[b, i, 13], out_f[b, i, 14], out_f[b, i, 15] = dmin, margin, np.sqrt(
                     ex * ex + ey * ey)
                 out_b[b, i, 2], out_b[b, i, 3] = cost, contact
+                u1, u2 = out_f[b, i, 7], out_f[b, i, 8]
+                (out_f[b, i, 16], out_f[b, i, 17], out_f[b, i, 18],
+                 out_f[b, i, 19]) = rewards(out_f[b, i, 15], u1, u2, mu, cost, contact,
+                                            weights[0], weights[1], weights[2], weights[3])
                 out_b[b, i, 4] = abs(zx) > arena or abs(zy) > arena
                 out_b[b, i, 5] = (abs(x[3]) > vp[i, 11]) or (abs(x[4]) > vp[i, 12])
         return new_ptr
@@ -481,7 +487,7 @@ def world_step(w, action, draws, torque, on, background) -> dict:
     """The compiled :meth:`World.step` (same arguments, after validation); updates ``w`` in
     place and returns the same per-vehicle arrays as the numpy path."""
     B, N, E = w.B, w.N, w.E
-    out_f = np.empty((B, N, 16))
+    out_f = np.empty((B, N, 20))
     out_b = np.zeros((B, N, 6), dtype=np.bool_)
     values = np.zeros((B, N, E))
     on = np.asarray(on, dtype=np.bool_)
@@ -490,17 +496,17 @@ def world_step(w, action, draws, torque, on, background) -> dict:
     w.ptr = int(_pick("step", B)(
         w.state, w.t, np.ascontiguousarray(action, dtype=np.float64), torque, on, background,
         bool(on.any()), pk["vp"], w._ref, pk["obst"], w._mover, w.hist, w.ptr, w.est,
-        w.has_est, w.drops, w.sensed, pk["lag_lo"], pk["lag_frac"], pk["sens"],
-        pk["max_drops"], w.gain_r, w.gain_R, w.gain_h, w.gain_K, w.not_self, w.diam,
-        RULE_IDS[w.rule], w.dt, w.substeps, float(w.bounds["arena"]), *draws, out_f, out_b,
+        w.has_est, w.drops, w.sensed, *pk["static"], *draws, pk["weights"], out_f, out_b,
         values))
+    terms = {"tracking": out_f[..., 16], "effort": out_f[..., 17], "safety": out_f[..., 18],
+             "contact": out_f[..., 19]}
     return {"min_distance": out_f[..., 13], "margin": out_f[..., 14],
             "tracking_error": out_f[..., 15], "cost": out_b[..., 2], "contact": out_b[..., 3],
             "out_of_arena": out_b[..., 4], "overspeed": out_b[..., 5],
             "u_nominal": out_f[..., 0:2], "u": out_f[..., 7:9], "shield_active": out_b[..., 0],
             "saturated": out_b[..., 1], "torques": out_f[..., 11:13],
             "requested_torques": out_f[..., 9:11], "avoidance_values": values,
-            "nearest_estimate": out_f[..., 4], "action": out_f[..., 5:7]}
+            "nearest_estimate": out_f[..., 4], "action": out_f[..., 5:7], "reward_terms": terms}
 
 
 def observe(layout) -> np.ndarray:

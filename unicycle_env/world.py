@@ -90,6 +90,17 @@ def _as_lissajous(refs) -> dict[str, np.ndarray]:
             for k in ("center", "amp", "freq", "phase")}
 
 
+REWARD_TERMS = ("tracking", "effort", "safety", "contact")
+
+
+def reward_terms(error, u1, u2, mu_bar, cost, contact, w_tracking, w_effort, w_safety,
+                 w_contact):
+    """The reward terms elementwise (the one copy): ``−w_tracking‖z − z^d‖``,
+    ``−w_effort (‖u‖/mu_bar)²``, ``−w_safety·cost``, ``−w_contact·contact``."""
+    return (-w_tracking * error, -w_effort * ((u1 * u1 + u2 * u2) / (mu_bar * mu_bar)),
+            -w_safety * (1.0 * cost), -w_contact * (1.0 * contact))
+
+
 class World:
     """B worlds of one scenario family, stepped together.
 
@@ -216,7 +227,16 @@ class World:
                 "lag_lo": np.ascontiguousarray(self._lag_lo, dtype=np.int64),
                 "lag_frac": np.ascontiguousarray(self._lag_frac, dtype=float),
                 "max_drops": np.ascontiguousarray(self.max_drops, dtype=np.int64),
-                "obst": self.obstacles}
+                "obst": self.obstacles,
+                "weights": np.array([self.weights.tracking, self.weights.effort,
+                                     self.weights.safety, self.weights.contact], dtype=float)}
+            pk = self._pack
+            from ._accel import RULE_IDS
+
+            pk["static"] = (pk["lag_lo"], pk["lag_frac"], pk["sens"], pk["max_drops"],
+                            self.gain_r, self.gain_R, self.gain_h, self.gain_K, self.not_self,
+                            self.diam, RULE_IDS[self.rule], self.dt, self.substeps,
+                            float(self.bounds["arena"]))
         return self._pack
 
     def reset(self, rng: np.random.Generator, worlds=None) -> None:
@@ -499,11 +519,13 @@ class World:
                 "out_of_arena": out_of_arena, "overspeed": overspeed}
 
     def rewards(self, out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """The named reward terms ``(B, N)`` of a step's output."""
+        """The named reward terms ``(B, N)`` of a step's output (:func:`reward_terms`; the
+        compiled step computes them in the same call and hands them over in ``out``)."""
+        if "reward_terms" in out:
+            return out["reward_terms"]
         w = self.weights
         u = out["u"]
-        effort = (u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1]) / self.mu_bar**2
-        return {"tracking": -w.tracking * out["tracking_error"],
-                "effort": -w.effort * effort,
-                "safety": -w.safety * out["cost"],
-                "contact": -w.contact * out["contact"]}
+        terms = reward_terms(out["tracking_error"], u[..., 0], u[..., 1], self.mu_bar,
+                             out["cost"], out["contact"], w.tracking, w.effort, w.safety,
+                             w.contact)
+        return dict(zip(REWARD_TERMS, terms, strict=True))

@@ -227,7 +227,9 @@ def test_fused_step_and_observation_match_numpy(monkeypatch, case):
         for a in acts:
             out = w.step(a, rng, torque=np.full(w.N, torque), shield=np.ones(w.N, bool),
                          background=bg)
-            rows.append(({k: np.asarray(v, dtype=float).copy() for k, v in out.items()},
+            flat = {k: v for k, v in out.items() if k != "reward_terms"}
+            flat.update({f"reward_{k}": v for k, v in w.rewards(out).items()})
+            rows.append(({k: np.asarray(v, dtype=float).copy() for k, v in flat.items()},
                          layout.build().copy(), w.state.copy(), w.est.copy()))
         return rows
 
