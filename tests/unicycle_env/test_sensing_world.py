@@ -15,7 +15,7 @@ P = PRESETS["irobot-create"]
 def _scenario(sensing):
     specs = []
     for i, (x, y, ph) in enumerate([(-1.0, 0.0, 0.0), (1.0, 0.1, np.pi), (0.0, 1.2, -1.5)]):
-        specs.append(AgentSpec(params=P, reference=Circle(0.8 + 0.2 * i, 0.05 * (i + 1)),
+        specs.append(AgentSpec(params=P, reference=Circle(0.8 + 0.2 * i, 0.02 * (i + 1)),
                                initial_state=(x, y, ph, 0.0, 0.0), G=0.7, R=0.9,
                                sensing=sensing, shield=True, mode="cooperative"))
     mover = Mover(Lissajous(center=(0.0, -0.5), amp=(1.5, 0.0), freq=(0.1, 0.0)), 0.3)
@@ -111,3 +111,20 @@ def test_tracks_exist_only_in_range_and_restart_fresh():
         assert not w.drops[new].any()  # a fresh sample on entering range
         entered += int(new.sum())
     assert entered > 0
+
+
+def test_scenarios_reject_infeasible_references_and_overlapping_starts():
+    from unicycle_env.scenarios import paper_scenario
+
+    fast = AgentSpec(params=P, reference=Circle(1.5, 0.5), initial_state=(1.5, 0, 0, 0, 0),
+                     G=0.7)
+    with pytest.raises(ValueError, match=r"vehicle 0 is infeasible \(Theorem 3.1\)"):
+        Scenario("too-fast", (fast,))
+    ok = AgentSpec(params=P, reference=Circle(1.5, 0.02), initial_state=(1.5, 0, 0, 0, 0),
+                   G=0.7)
+    with pytest.raises(ValueError, match="vehicle 0 starts overlapping obstacle 0"):
+        Scenario("overlap", (ok,), (Obstacle((1.6, 0.1)),))
+    with pytest.raises(ValueError, match="vehicle 0 starts overlapping vehicle 1"):
+        Scenario("overlap", (ok, ok))
+    # The paper's Experiment 1 misses Theorem 3.1 by 1.2e-4 m/s^2 and declares it.
+    assert paper_scenario("paper-experiment1").agents[0].feasibility_tolerance == 2e-4

@@ -35,6 +35,9 @@ class AgentSpec:
         assumed_sensing: the sensing model its design assumes (``None``: ``sensing``). A
             model with smaller errors than ``sensing`` under-estimates Δ and puts the vehicle
             outside the theorems' assumptions (``unicycle certify`` uses this).
+        feasibility_tolerance: how far [m/s^2] the reference may exceed Theorem 3.1's bound
+            ``max‖z̈^d + kż^d‖ <= mu_bar − G`` (0: not at all; the paper's Experiments 1–2
+            need 2e-4, see the notes); beyond it the scenario is rejected.
     """
 
     params: VehicleParams
@@ -52,6 +55,7 @@ class AgentSpec:
     other_speed: float = 0.0
     mode: str = "noncooperative"
     assumed_sensing: SensingModel | None = None
+    feasibility_tolerance: float = 0.0
 
     def __post_init__(self) -> None:
         if np.shape(self.initial_state) != (5,) or not np.all(np.isfinite(self.initial_state)):
@@ -137,6 +141,34 @@ class Scenario:
     description: str = ""
     movers: tuple[Mover, ...] = ()
     arena: float = 5.0
+
+    def __post_init__(self) -> None:
+        """Reject references that break Theorem 3.1 and starts with overlapping bodies."""
+        from ..trajectories import feasibility
+
+        for i, a in enumerate(self.agents):
+            f = feasibility(a.reference, float(a.params.k), float(a.params.mu_bar), a.G,
+                            samples=2001)
+            if f.worst_value > f.limit + a.feasibility_tolerance:
+                raise ValueError(
+                    f"scenario {self.name!r}: the reference of vehicle {i} is infeasible "
+                    f"(Theorem 3.1): max ‖z̈^d + k ż^d‖ = {f.worst_value:.6g} m/s^2 at t = "
+                    f"{f.worst_time:.4g} "
+                    f"s exceeds mu_bar − G = {f.limit:.6g} m/s^2; slow the reference or "
+                    "lower G")
+        starts = [(f"vehicle {i}", np.asarray(a.initial_state[:2], float), float(a.params.d))
+                  for i, a in enumerate(self.agents)]
+        starts += [(f"obstacle {j}", np.asarray(o.center, float), o.diameter)
+                   for j, o in enumerate(self.obstacles)]
+        starts += [(f"mover {j}", np.asarray(m.path(0.0)[0], float), m.diameter)
+                   for j, m in enumerate(self.movers)]
+        for i, (name, c, d) in enumerate(starts[:len(self.agents)]):
+            for other, c2, d2 in starts[i + 1:]:
+                gap = float(np.linalg.norm(c - c2))
+                if gap < 0.5 * (d + d2):
+                    raise ValueError(
+                        f"scenario {self.name!r}: {name} starts overlapping {other} (centres "
+                        f"{gap:.3g} m apart, bodies need {0.5 * (d + d2):.3g} m)")
 
     @property
     def shielding(self) -> list[int]:
