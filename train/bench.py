@@ -13,7 +13,8 @@ and min–max. Actions are pre-generated random actions on both sides.
 4. shield on / off and sensing delay (0.5 s) on / off in the batched engine (B = 1024);
 5. one world with N in {4, 16, 64, 256}: time per agent-step;
 6. SB3 PPO fps on ``Tracking-v0`` against PPO on ``Pendulum-v1`` (DummyVecEnv × 8,
-   n_steps 256).
+   n_steps 256), and, reported beside it, PPO on our own batched SB3 VecEnv (8 worlds, the
+   path of ``unicycle train``).
 
 Writes ``DIR/bench.json`` (raw figures and ``"ratios"``) and ``DIR/bench.md`` atomically.
 """
@@ -37,7 +38,7 @@ __all__ = ["bench_scenario", "main"]
 
 RATIO_KEYS = ("single_vs_pendulum", "multi_vs_mpe2", "batched_vs_vmas_1", "batched_vs_vmas_1024",
               "batched_vs_vmas_8192", "shield_overhead", "delay_overhead", "scaling_256_vs_4",
-              "ppo_fps_vs_pendulum")
+              "ppo_fps_vs_pendulum", "ppo_native_fps_vs_pendulum")
 
 
 def bench_scenario():
@@ -282,7 +283,7 @@ def _memory(log) -> dict:
 
 
 # --- 6. PPO ----------------------------------------------------------------------------------
-def _ppo(total: int, log) -> dict:
+def _ppo(total: int, repeats: int, log) -> dict:
     try:
         import gymnasium as gym
         from stable_baselines3 import PPO
@@ -292,17 +293,30 @@ def _ppo(total: int, log) -> dict:
         return {}
     import unicycle_env  # noqa: F401
 
-    def fps(env_id, **kw):
-        venv = make_vec_env(lambda: gym.make(env_id, **kw), n_envs=8, seed=0)
+    def learn(venv) -> float:
         model = PPO("MlpPolicy", venv, n_steps=256, seed=0, device="cpu", verbose=0)
         t0 = time.perf_counter()
         model.learn(total_timesteps=total)
         return model.num_timesteps / (time.perf_counter() - t0)
 
-    ours = fps("unicycle_env/Tracking-v0", scenario="circle")
-    pend = fps("Pendulum-v1")
-    log(f"6. PPO fps: ours {ours:.0f}, Pendulum-v1 {pend:.0f}")
-    return {"ours_fps": ours, "pendulum_fps": pend, "ratio": ours / pend, "timesteps": total}
+    def dummy(env_id, **kw):
+        return lambda: learn(make_vec_env(lambda: gym.make(env_id, **kw), n_envs=8, seed=0))
+
+    def native():  # our SB3 VecEnv over one batched world of 8 (what unicycle train uses)
+        from unicycle_env.envs.vector import TrackingVectorEnv
+
+        from .sb3 import SB3VecEnv
+
+        venv = SB3VecEnv(TrackingVectorEnv(8, "circle", max_episode_steps=9000))
+        venv.seed(0)
+        return learn(venv)
+
+    res = _rounds({"ours": dummy("unicycle_env/Tracking-v0", scenario="circle"),
+                   "pendulum": dummy("Pendulum-v1"), "ours_native": native}, repeats)
+    ours, pend, nat = (res[k]["median"] for k in ("ours", "pendulum", "ours_native"))
+    log(f"6. PPO fps (DummyVecEnv x 8, n_steps 256): ours {ours:.0f}, Pendulum-v1 {pend:.0f}; "
+        f"ours through our batched VecEnv (unicycle train) {nat:.0f}")
+    return {"fps": res, "ratio": ours / pend, "native_ratio": nat / pend, "timesteps": total}
 
 
 def _versions() -> dict:
@@ -322,7 +336,8 @@ def markdown(doc: dict) -> str:
                "batched_vs_vmas_1": "> 1", "batched_vs_vmas_1024": ">= 5",
                "batched_vs_vmas_8192": ">= 5", "shield_overhead": "<= 1.25",
                "delay_overhead": "(report)", "scaling_256_vs_4": "<= 2",
-               "ppo_fps_vs_pendulum": ">= 0.9"}
+               "ppo_fps_vs_pendulum": ">= 0.9",
+               "ppo_native_fps_vs_pendulum": "(report: our env through its own batched VecEnv)"}
     lines = ["| ratio | measured | target |", "|---|---|---|"]
     for k in RATIO_KEYS:
         v = r.get(k)
@@ -369,7 +384,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
         sizes = [4, 16, 64] if quick else [4, 16, 64, 256]
         results["scaling"] = _scaling(sizes, s(50 if quick else 200), repeats, log)
         results["memory"] = _memory(log)
-        results["ppo"] = {} if args.skip_ppo else _ppo(2048 if quick else 20000, log)
+        results["ppo"] = ({} if args.skip_ppo
+                          else _ppo(2048 if quick else 20000, 1 if quick else 3, log))
         b = results["batched"]
         sc = results["scaling"]
         ratios = {
@@ -381,6 +397,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
             "scaling_256_vs_4": (sc["256"]["per_agent_step"] / sc["4"]["per_agent_step"]
                                  if "256" in sc else None),
             "ppo_fps_vs_pendulum": results["ppo"].get("ratio"),
+            "ppo_native_fps_vs_pendulum": results["ppo"].get("native_ratio"),
         }
         doc = {"versions": _versions(), "quick": quick, "repeats": repeats,
                "results": results, "ratios": ratios}
