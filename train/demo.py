@@ -8,6 +8,8 @@
    agent and the shield: figures like the paper's, ``summary.json`` and ``report.md``.
 3. ``DIR/eval``: a short ``unicycle eval --shield both`` of the analytic agent on the
    ``clutter`` generator (16 random episodes of 60 s).
+4. ``DIR/certify``: a small ``unicycle certify`` (400 episodes inside the assumptions over 8
+   random certified vehicles, 40 per case outside them).
 """
 
 from __future__ import annotations
@@ -132,9 +134,16 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
                               "--out", str(root / "eval")])
         if code:
             return code
+        from . import certify
+
+        code = certify.main(["--episodes", "400", "--vehicles", "8", "--outside-episodes", "40",
+                             "--out", str(root / "certify")])
+        if code:
+            return code
         print(f"\nresults:\n  designs and frames: {out}\n  reproduction: "
               f"{root / 'reproduce' / 'report.md'} (figures beside it)\n  evaluation: "
-              f"{root / 'eval' / 'summary.md'}")
+              f"{root / 'eval' / 'summary.md'}\n  certification (small; `unicycle certify` "
+              f"for the full 10,000 episodes): {root / 'certify' / 'certify.md'}")
         return 0
 
     return run_cli(run)
