@@ -97,14 +97,58 @@ def rk4_torque_hold(state: np.ndarray, torques: np.ndarray, p, dt: float, subste
 RULE_IDS = {"saturated_sum": 0, "most_urgent": 1, "normalised_sum": 2}
 
 
-def _build_shield():
+def _build_compose():
+    """The avoidance law (16) of one vehicle against its sensed estimates: the plumbing both
+    compiled shields share (gradients, values, the composition rule, the law)."""
     from safety.avoidance import disc_scale, gamma_c, gradient_terms, law_terms, value_terms
 
-    grad = numba.njit(cache=True)(gradient_terms)
-    value = numba.njit(cache=True)(value_terms)
-    gam = numba.njit(cache=True)(gamma_c)
-    law = numba.njit(cache=True)(law_terms)
-    scale = numba.njit(cache=True)(disc_scale)
+    jit = numba.njit(cache=True)
+    grad, value, gam = jit(gradient_terms), jit(value_terms), jit(gamma_c)
+    law, scale = jit(law_terms), jit(disc_scale)
+
+    @jit
+    def shield_one(ux, uy, rel, mask, r, R, h, K, mu, rule, values):
+        """``(active, u_x, u_y)`` for the input u^o (already within the disc) of one vehicle;
+        ``rel`` ``(E, 2)`` are ``z − ẑ_e``, ``values`` ``(E,)`` receives (17)."""
+        sx = sy = bx = by = 0.0
+        best = -1.0
+        acts = False
+        for e in range(rel.shape[0]):
+            if not mask[e]:
+                continue
+            zx, zy = rel[e, 0], rel[e, 1]
+            gx, gy = grad(zx, zy, r[e], R[e], h[e], mu, K[e])
+            g_, c_ = gam(r[e], R[e], h[e], mu)
+            values[e] = value(zx, zy, r[e], R[e], h[e], mu, g_, c_)
+            if np.sqrt(zx * zx + zy * zy) < R[e]:
+                acts = True
+            n = np.sqrt(gx * gx + gy * gy)
+            if n > best:
+                best, bx, by = n, gx, gy
+            sx += gx
+            sy += gy
+        if not acts:
+            return False, ux, uy
+        if rule == 1:
+            cx, cy = bx, by
+        elif rule == 0:
+            f = scale(np.sqrt(sx * sx + sy * sy), mu)
+            cx, cy = sx * f, sy * f
+        else:
+            tn = np.sqrt(sx * sx + sy * sy)
+            if tn > 1e-9 * best:
+                cx, cy = sx * (best / tn), sy * (best / tn)
+            else:
+                cx, cy = bx, by
+        f = scale(np.sqrt(ux * ux + uy * uy), mu)
+        u1, u2 = law(ux, uy, cx, cy, mu, f)
+        return True, u1, u2
+
+    return shield_one
+
+
+def _build_shield():
+    shield_one = _kernel("compose")
 
     @numba.njit(cache=True)
     def kernel(u_in, rel, mask, r, R, h, mu, K, rule):
@@ -115,41 +159,9 @@ def _build_shield():
         values = np.zeros((M, E))
         for q in range(M):
             j = q % P
-            sx = sy = 0.0
-            bx = by = 0.0
-            best = -1.0
-            acts = False
-            for e in range(E):
-                if not mask[q, e]:
-                    continue
-                zx, zy = rel[q, e, 0], rel[q, e, 1]
-                gx, gy = grad(zx, zy, r[j, e], R[j, e], h[j, e], mu[j], K[j, e])
-                g_, c_ = gam(r[j, e], R[j, e], h[j, e], mu[j])
-                values[q, e] = value(zx, zy, r[j, e], R[j, e], h[j, e], mu[j], g_, c_)
-                if np.sqrt(zx * zx + zy * zy) < R[j, e]:
-                    acts = True
-                n = np.sqrt(gx * gx + gy * gy)
-                if n > best:
-                    best, bx, by = n, gx, gy
-                sx += gx
-                sy += gy
-            if not acts:
-                continue
-            if rule == 1:
-                cx, cy = bx, by
-            elif rule == 0:
-                f = scale(np.sqrt(sx * sx + sy * sy), mu[j])
-                cx, cy = sx * f, sy * f
-            else:
-                tn = np.sqrt(sx * sx + sy * sy)
-                if tn > 1e-9 * best:
-                    cx, cy = sx * (best / tn), sy * (best / tn)
-                else:
-                    cx, cy = bx, by
-            ux, uy = u_in[q, 0], u_in[q, 1]
-            f = scale(np.sqrt(ux * ux + uy * uy), mu[j])
-            out[q, 0], out[q, 1] = law(ux, uy, cx, cy, mu[j], f)
-            active[q] = True
+            active[q], out[q, 0], out[q, 1] = shield_one(u_in[q, 0], u_in[q, 1], rel[q],
+                                                         mask[q], r[j], R[j], h[j], K[j],
+                                                         mu[j], rule, values[q])
         return out, active, values
 
     return kernel
@@ -158,10 +170,8 @@ def _build_shield():
 def shield_inputs(u_nominal, rel, mask, r, R, h, mu_bar, K_a, rule: str):
     """Compiled form of :meth:`unicycle_env.world.World.shield_inputs` for ``(B, N, ...)``
     arrays with ``(N, E)`` gain tables: returns ``(u, active, values)``."""
-    if "shield" not in _KERNELS:
-        _KERNELS["shield"] = _build_shield()
     B, N, E = mask.shape
-    u, active, values = _KERNELS["shield"](
+    u, active, values = _kernel("shield")(
         np.ascontiguousarray(u_nominal, dtype=np.float64).reshape(-1, 2),
         np.ascontiguousarray(rel, dtype=np.float64).reshape(-1, E, 2),
         np.ascontiguousarray(mask).reshape(-1, E), r, R, h,
@@ -172,7 +182,7 @@ def shield_inputs(u_nominal, rel, mask, r, R, h, mu_bar, K_a, rule: str):
 def _build_step():
     """The whole control period of :meth:`World.step` for B worlds in one compiled call."""
     from agents.tracking import g_saturated_terms, law10_terms
-    from safety.avoidance import disc_scale, gamma_c, gradient_terms, law_terms, value_terms
+    from safety.avoidance import disc_scale
 
     from .actions import disc_to_square_terms, square_to_disc_terms
     from .dynamics import (
@@ -190,12 +200,12 @@ def _build_step():
     jit = numba.njit(cache=True)
     rhs = jit(rhs_terms)
     rewards = jit(reward_terms)
+    shield_one = _kernel("compose")
     front, lin, lin_inv = jit(front_terms), jit(linearising_terms), jit(linearised_terms)
     wheel, ft = jit(wheel_terms), jit(force_torque_terms)
     s2d, d2s = jit(square_to_disc_terms), jit(disc_to_square_terms)
     liss, gsat, law10 = jit(lissajous_terms), jit(g_saturated_terms), jit(law10_terms)
-    grad, value, gam = jit(gradient_terms), jit(value_terms), jit(gamma_c)
-    law, scale = jit(law_terms), jit(disc_scale)
+    scale = jit(disc_scale)
     dnoise, cnoise, quant = jit(disc_noise_terms), jit(clip_norm_terms), jit(quantize_terms)
 
     @jit
@@ -221,6 +231,7 @@ def _build_step():
         new_ptr = (ptr + 1) % H
         h_ = dt / substeps
         for b in numba.prange(B):  # worlds are independent (threads when compiled parallel)
+            rel = np.empty((E, 2))  # z_i − ẑ_e of one vehicle, for the shield
             # --- actions: background vehicles run law (10); shields act on the others ------
             for i in range(N):
                 rho, m, l, J, M, k = vp[i, 0], vp[i, 1], vp[i, 2], vp[i, 3], vp[i, 4], vp[i, 5]
@@ -250,38 +261,11 @@ def _build_step():
                             nearest = min(nearest, np.sqrt(rx * rx + ry * ry))
                 if any_on and on[b % on.shape[0], i]:
                     f = scale(np.sqrt(un1 * un1 + un2 * un2), mu)
-                    ui1, ui2 = un1 * f, un2 * f
-                    sx = sy = bx = by = 0.0
-                    best = -1.0
                     for e in range(E):
-                        if not sensed[b, i, e]:
-                            continue
-                        rx, ry = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
-                        gx, gy = grad(rx, ry, gr[i, e], gR[i, e], gh[i, e], mu, gK[i, e])
-                        g_, c_ = gam(gr[i, e], gR[i, e], gh[i, e], mu)
-                        values[b, i, e] = value(rx, ry, gr[i, e], gR[i, e], gh[i, e], mu, g_,
-                                                c_)
-                        if np.sqrt(rx * rx + ry * ry) < gR[i, e]:
-                            active = True
-                        n_ = np.sqrt(gx * gx + gy * gy)
-                        if n_ > best:
-                            best, bx, by = n_, gx, gy
-                        sx += gx
-                        sy += gy
+                        rel[e, 0], rel[e, 1] = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
+                    active, us1, us2 = shield_one(un1 * f, un2 * f, rel, sensed[b, i], gr[i],
+                                                  gR[i], gh[i], gK[i], mu, rule, values[b, i])
                     if active:
-                        if rule == 1:
-                            cx, cy = bx, by
-                        elif rule == 0:
-                            f2 = scale(np.sqrt(sx * sx + sy * sy), mu)
-                            cx, cy = sx * f2, sy * f2
-                        else:
-                            tn = np.sqrt(sx * sx + sy * sy)
-                            if tn > 1e-9 * best:
-                                cx, cy = sx * (best / tn), sy * (best / tn)
-                            else:
-                                cx, cy = bx, by
-                        f3 = scale(np.sqrt(ui1 * ui1 + ui2 * ui2), mu)
-                        us1, us2 = law(ui1, ui2, cx, cy, mu, f3)
                         out_f[b, i, 2], out_f[b, i, 3] = us1, us2      # shielded u
                         if tq:
                             f4, tau4 = lin(x[2], x[3], x[4], us1, us2, L)
@@ -479,7 +463,8 @@ def _pick(name: str, B: int):
 
 def _kernel(name: str):
     if name not in _KERNELS:
-        _KERNELS[name] = {"step": _build_step, "observe": _build_observe}[name]()
+        _KERNELS[name] = {"step": _build_step, "observe": _build_observe,
+                          "compose": _build_compose, "shield": _build_shield}[name]()
     return _KERNELS[name]
 
 

@@ -52,7 +52,7 @@ def test_wilson_ends_are_exact():
     assert 0 < lo < 0.3 < hi < 1
 
 
-def test_small_run_report_and_resume(tmp_path, monkeypatch):
+def test_small_run_report_and_resume(tmp_path, interrupt_call):
     common = ["--episodes", "6", "--vehicles", "2", "--outside-episodes", "0", "--quiet",
               "--duration", "5"]
     ref = tmp_path / "ref"
@@ -66,16 +66,7 @@ def test_small_run_report_and_resume(tmp_path, monkeypatch):
     assert (ref / "certify.png").read_bytes()[:4] == b"\x89PNG"
 
     cut = tmp_path / "cut"
-    real = cf._run_unit
-    calls = {"n": 0}
-
-    def flaky(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(cf, "_run_unit", flaky)
+    calls = interrupt_call(cf, "_run_unit")
     with pytest.raises(KeyboardInterrupt):
         cf.main(common + ["--out", str(cut)])
     assert len(json.loads((cut / "checkpoint.json").read_text())["units"]) == 1

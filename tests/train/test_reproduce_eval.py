@@ -81,7 +81,8 @@ def test_eval_cli_end_to_end_and_keys(tmp_path, capsys):
     assert ev.main(["--policy", "nothing-here", "--out", str(out)]) == 2
 
 
-def test_eval_resumes_without_losing_or_double_counting(tmp_path, monkeypatch):
+def test_eval_resumes_without_losing_or_double_counting(tmp_path, monkeypatch,
+                                                        interrupt_call):
     common = ["--scenario", "clutter", "--episodes", "4", "--batch", "2", "--max-steps", "150",
               "--shield", "on", "--quiet", "--seed", "3"]
     ref = tmp_path / "ref"
@@ -90,15 +91,7 @@ def test_eval_resumes_without_losing_or_double_counting(tmp_path, monkeypatch):
     import train.rollout as ro
 
     real = ro._play
-    calls = {"n": 0}
-
-    def flaky(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(ro, "_play", flaky)
+    interrupt_call(ro, "_play")
     with pytest.raises(KeyboardInterrupt):
         ev.evaluate(ev.parse_into(ev.EvalArgs, ev.build_parser(), common + ["--out", str(cut)]))
     ckpt = json.loads((cut / "checkpoint.json").read_text())
