@@ -43,34 +43,46 @@ def enabled() -> bool:
     return numba is not None and BACKEND != "numpy"
 
 
-def _build_rk4():
+def _build_rk4_one():
+    """RK4 of (1) for one vehicle under held torques: the stage loop both compiled
+    integrators share (the same arithmetic as :func:`unicycle_env.dynamics.rk4`)."""
     from .dynamics import rhs_terms
 
-    f = numba.njit(cache=True, fastmath=False)(rhs_terms)
+    f = numba.njit(cache=True)(rhs_terms)
 
-    @numba.njit(cache=True, fastmath=False)
+    @numba.njit(cache=True)
+    def rk4_one(s0, s1, s2, s3, s4, a, b, rho, m, l, J, h, substeps):
+        for _ in range(substeps):
+            k1 = f(s2, s3, s4, a, b, rho, m, l, J)
+            k2 = f(s2 + 0.5 * h * k1[2], s3 + 0.5 * h * k1[3], s4 + 0.5 * h * k1[4],
+                   a, b, rho, m, l, J)
+            k3 = f(s2 + 0.5 * h * k2[2], s3 + 0.5 * h * k2[3], s4 + 0.5 * h * k2[4],
+                   a, b, rho, m, l, J)
+            k4 = f(s2 + h * k3[2], s3 + h * k3[3], s4 + h * k3[4], a, b, rho, m, l, J)
+            w = h / 6.0
+            s0 = s0 + w * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+            s1 = s1 + w * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+            s2 = s2 + w * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+            s3 = s3 + w * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
+            s4 = s4 + w * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+        return s0, s1, s2, s3, s4
+
+    return rk4_one
+
+
+def _build_rk4():
+    rk4_one = _kernel("rk4_one")
+
+    @numba.njit(cache=True)
     def kernel(x, t, rho, m, l, J, dt, substeps):
         out = np.empty_like(x)
         h = dt / substeps
         P = rho.shape[0]
         for n in range(x.shape[0]):
             j = n % P
-            s0, s1, s2, s3, s4 = x[n, 0], x[n, 1], x[n, 2], x[n, 3], x[n, 4]
-            a, b, c, d, e, g = t[n, 0], t[n, 1], rho[j], m[j], l[j], J[j]
-            for _ in range(substeps):
-                k1 = f(s2, s3, s4, a, b, c, d, e, g)
-                k2 = f(s2 + 0.5 * h * k1[2], s3 + 0.5 * h * k1[3], s4 + 0.5 * h * k1[4],
-                       a, b, c, d, e, g)
-                k3 = f(s2 + 0.5 * h * k2[2], s3 + 0.5 * h * k2[3], s4 + 0.5 * h * k2[4],
-                       a, b, c, d, e, g)
-                k4 = f(s2 + h * k3[2], s3 + h * k3[3], s4 + h * k3[4], a, b, c, d, e, g)
-                w = h / 6.0
-                s0 = s0 + w * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
-                s1 = s1 + w * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
-                s2 = s2 + w * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
-                s3 = s3 + w * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
-                s4 = s4 + w * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
-            out[n, 0], out[n, 1], out[n, 2], out[n, 3], out[n, 4] = s0, s1, s2, s3, s4
+            (out[n, 0], out[n, 1], out[n, 2], out[n, 3],
+             out[n, 4]) = rk4_one(x[n, 0], x[n, 1], x[n, 2], x[n, 3], x[n, 4], t[n, 0], t[n, 1],
+                                  rho[j], m[j], l[j], J[j], h, substeps)
         return out
 
     return kernel
@@ -87,11 +99,9 @@ def rk4_torque_hold(state: np.ndarray, torques: np.ndarray, p, dt: float, subste
     P = par[0].shape[0]
     if any(q.shape != (P,) for q in par) or not (P == 1 or lead[-1] == P):
         return None
-    if "rk4" not in _KERNELS:
-        _KERNELS["rk4"] = _build_rk4()
     x = np.ascontiguousarray(state, dtype=np.float64).reshape(-1, 5)
     t = np.ascontiguousarray(torques, dtype=np.float64).reshape(-1, 2)
-    return _KERNELS["rk4"](x, t, *par, float(dt), int(substeps)).reshape(state.shape)
+    return _kernel("rk4")(x, t, *par, float(dt), int(substeps)).reshape(state.shape)
 
 
 RULE_IDS = {"saturated_sum": 0, "most_urgent": 1, "normalised_sum": 2}
@@ -190,7 +200,6 @@ def _build_step():
         front_terms,
         linearised_terms,
         linearising_terms,
-        rhs_terms,
         wheel_terms,
     )
     from .sensing import clip_norm_terms, disc_noise_terms, quantize_terms
@@ -198,9 +207,8 @@ def _build_step():
     from .world import reward_terms
 
     jit = numba.njit(cache=True)
-    rhs = jit(rhs_terms)
     rewards = jit(reward_terms)
-    shield_one = _kernel("compose")
+    shield_one, rk4_one = _kernel("compose"), _kernel("rk4_one")
     front, lin, lin_inv = jit(front_terms), jit(linearising_terms), jit(linearised_terms)
     wheel, ft = jit(wheel_terms), jit(force_torque_terms)
     s2d, d2s = jit(square_to_disc_terms), jit(disc_to_square_terms)
@@ -294,22 +302,9 @@ def _build_step():
             for i in range(N):
                 rho, m, l, J = vp[i, 0], vp[i, 1], vp[i, 2], vp[i, 3]
                 al, ar = out_f[b, i, 11], out_f[b, i, 12]
-                s0, s1, s2, s3, s4 = (state[b, i, 0], state[b, i, 1], state[b, i, 2],
-                                      state[b, i, 3], state[b, i, 4])
-                for _ in range(substeps):
-                    k1 = rhs(s2, s3, s4, al, ar, rho, m, l, J)
-                    k2 = rhs(s2 + 0.5 * h_ * k1[2], s3 + 0.5 * h_ * k1[3],
-                             s4 + 0.5 * h_ * k1[4], al, ar, rho, m, l, J)
-                    k3 = rhs(s2 + 0.5 * h_ * k2[2], s3 + 0.5 * h_ * k2[3],
-                             s4 + 0.5 * h_ * k2[4], al, ar, rho, m, l, J)
-                    k4 = rhs(s2 + h_ * k3[2], s3 + h_ * k3[3], s4 + h_ * k3[4], al, ar, rho,
-                             m, l, J)
-                    w = h_ / 6.0
-                    s0 = s0 + w * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
-                    s1 = s1 + w * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
-                    s2 = s2 + w * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
-                    s3 = s3 + w * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
-                    s4 = s4 + w * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+                s0, s1, s2, s3, s4 = rk4_one(state[b, i, 0], state[b, i, 1], state[b, i, 2],
+                                             state[b, i, 3], state[b, i, 4], al, ar, rho, m,
+                                             l, J, h_, substeps)
                 state[b, i, 0], state[b, i, 1], state[b, i, 2] = s0, s1, s2
                 state[b, i, 3], state[b, i, 4] = s3, s4
             t[b] = t[b] + dt
@@ -464,7 +459,8 @@ def _pick(name: str, B: int):
 def _kernel(name: str):
     if name not in _KERNELS:
         _KERNELS[name] = {"step": _build_step, "observe": _build_observe,
-                          "compose": _build_compose, "shield": _build_shield}[name]()
+                          "compose": _build_compose, "shield": _build_shield,
+                          "rk4_one": _build_rk4_one, "rk4": _build_rk4}[name]()
     return _KERNELS[name]
 
 
