@@ -457,6 +457,12 @@ class World:
             ±M), ``requested_torques`` (before saturation), ``avoidance_values``.
         """
         on = self.shield if shield is None else shield
+        if np.shape(action) != (self.B, self.N, 2):
+            raise ValueError(f"action must have shape {(self.B, self.N, 2)} (worlds, vehicles, "
+                             f"2), got {np.shape(action)}")
+        if np.shape(on) not in ((self.N,), (self.B, self.N)):
+            raise ValueError(f"shield must have shape {(self.N,)} or {(self.B, self.N)}, got "
+                             f"{np.shape(on)}")
         from . import _accel
 
         if background is not None and np.any(background):  # they act in accelerations

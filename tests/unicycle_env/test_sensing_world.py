@@ -128,3 +128,13 @@ def test_scenarios_reject_infeasible_references_and_overlapping_starts():
         Scenario("overlap", (ok, ok))
     # The paper's Experiment 1 misses Theorem 3.1 by 1.2e-4 m/s^2 and declares it.
     assert paper_scenario("paper-experiment1").agents[0].feasibility_tolerance == 2e-4
+
+
+def test_world_step_checks_shapes():
+    w = World(make_scenario("crossing", n_agents=3), 2)
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    with pytest.raises(ValueError, match=r"action must have shape \(2, 3, 2\)"):
+        w.step(np.zeros((3, 2)), rng)
+    with pytest.raises(ValueError, match="shield must have shape"):
+        w.step(np.zeros((2, 3, 2)), rng, shield=np.ones(4, bool))
