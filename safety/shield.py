@@ -49,10 +49,15 @@ class ShieldWrapper(gym.Wrapper):
             raise ValueError(f"ShieldWrapper needs a unicycle_env TrackingEnv, got {base!r}")
         self._on = np.zeros(base.world.N, dtype=bool)
         self._on[0] = True
+        from unicycle_env.envs.single import TrackingEnv
+
+        # The shield inside the one world step, unless other wrappers or an overridden step
+        # sit in between (then: shield the action on the world, and step the env with it).
+        self._inside = env is base and type(base).step is TrackingEnv.step
 
     def step(self, action):
         base = self.env.unwrapped
-        if self.env is base:  # the usual stack: the shield inside the one world step
+        if self._inside:
             return base.shielded_step(action, shield=True)
         w = base.world
         a = check_action(action, (2,))
@@ -86,6 +91,9 @@ class ShieldParallelWrapper(BaseParallelWrapper):
                              f"{', '.join(names)}")
         self.shielded_agents = frozenset(chosen)
         self._on = np.array([n in chosen for n in names])
+        from unicycle_env.envs.multi import MultiTrackingEnv
+
+        self._inside = env is base and type(base).step is MultiTrackingEnv.step
         self.metadata = base.metadata
         self.possible_agents = names
         self.observation_spaces = base.observation_spaces
@@ -101,7 +109,7 @@ class ShieldParallelWrapper(BaseParallelWrapper):
 
     def step(self, actions):
         base = self.env.unwrapped
-        if self.env is base:  # the usual stack: the shield inside the one world step
+        if self._inside:  # the shield inside the one world step (see ShieldWrapper)
             return base.shielded_step(actions, self._on)
         arr = base.validate_actions(actions)
         shielded, diag = base.world.shield_actions(arr, self._on, base.torque_mask)

@@ -246,7 +246,7 @@ def _build_step():
                 L, mu, G, kap = vp[i, 6], vp[i, 7], vp[i, 8], vp[i, 9]
                 x = state[b, i]
                 zx, zy = front(x[0], x[1], x[2], L)
-                a1, a2 = action[b, i, 0], action[b, i, 1]
+                a1, a2 = clip1(action[b, i, 0]), clip1(action[b, i, 1])
                 if background[i]:
                     zd1, vd1, ad1 = liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0],
                                          ref[b, i, 2, 0], ref[b, i, 3, 0])
@@ -262,11 +262,10 @@ def _build_step():
                 out_f[b, i, 0], out_f[b, i, 1] = un1, un2          # u_nominal
                 nearest = np.inf
                 active = False
-                if any_on:
-                    for e in range(E):
-                        if sensed[b, i, e]:
-                            rx, ry = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
-                            nearest = min(nearest, np.sqrt(rx * rx + ry * ry))
+                for e in range(E):
+                    if sensed[b, i, e]:
+                        rx, ry = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
+                        nearest = min(nearest, np.sqrt(rx * rx + ry * ry))
                 if any_on and on[b % on.shape[0], i]:
                     f = scale(np.sqrt(un1 * un1 + un2 * un2), mu)
                     for e in range(E):

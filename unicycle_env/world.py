@@ -47,6 +47,7 @@ from .trajectories import lissajous
 __all__ = ["RewardWeights", "World", "STATIC", "MOVING"]
 
 STATIC, MOVING = 0, 1
+_LISSAJOUS_KEYS = ("center", "amp", "freq", "phase")
 _NONE3, _NONE4 = np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 2))  # a noise source that is off
 SPEED_LIMIT_FACTOR = 2.0
 """Over-speed termination: |v| > 2 F/k or |ω| > 2 tau_max/k (never reached under the bounded
@@ -197,12 +198,9 @@ class World:
         B, N, M, P, E = self.B, self.N, self.M, self.P, self.E
         self.state = np.zeros((B, N, 5))
         self.t = np.zeros(B)
-        keys = ("center", "amp", "freq", "phase")
-        # Lissajous parameters of references and movers, ``(B, ·, 4, 2)``; the dicts are views.
+        # Lissajous parameters of references and movers, ``(B, ·, 4, 2)`` (see ``ref``).
         self._ref = np.zeros((B, N, 4, 2))
         self._mover = np.zeros((B, P, 4, 2))
-        self.ref = {k: self._ref[:, :, j] for j, k in enumerate(keys)}
-        self.mover = {k: self._mover[:, :, j] for j, k in enumerate(keys)}
         self.obstacles = np.zeros((B, M, 2))
         self.hist = np.zeros((B, self.H, E, 2))
         self.ptr = 0
@@ -210,6 +208,18 @@ class World:
         self.has_est = np.zeros((B, N, E), dtype=bool)
         self.drops = np.zeros((B, N, E), dtype=np.int64)
         self.sensed = np.zeros((B, N, E), dtype=bool)
+
+    @property
+    def ref(self) -> dict[str, np.ndarray]:
+        """The references' Lissajous parameters ``center, amp, freq, phase``, each
+        ``(B, N, 2)``: views into one array (built on access, so copies of a world keep them
+        linked)."""
+        return {k: self._ref[:, :, j] for j, k in enumerate(_LISSAJOUS_KEYS)}
+
+    @property
+    def mover(self) -> dict[str, np.ndarray]:
+        """The movers' Lissajous parameters, each ``(B, P, 2)`` (views, as :attr:`ref`)."""
+        return {k: self._mover[:, :, j] for j, k in enumerate(_LISSAJOUS_KEYS)}
 
     def _packed(self) -> dict[str, np.ndarray]:
         """Per-vehicle constants as contiguous tables for the compiled step (built once)."""
@@ -246,13 +256,15 @@ class World:
             ep = self.family.sample(rng)
             self._check_structure(ep)
             self.state[b] = np.array([a.initial_state for a in ep.agents], dtype=float)
+            ref = self.ref
             for key, val in _as_lissajous([a.reference for a in ep.agents]).items():
-                self.ref[key][b] = val
+                ref[key][b] = val
             if self.M:
                 self.obstacles[b] = np.array([o.center for o in ep.obstacles], dtype=float)
             if self.P:
+                mover = self.mover
                 for key, val in _as_lissajous([m.path for m in ep.movers]).items():
-                    self.mover[key][b] = val
+                    mover[key][b] = val
         self.t[idx] = 0.0
         pos = self.entity_positions()[idx]
         self.hist[idx] = pos[:, None]
@@ -350,6 +362,12 @@ class World:
         """``(B, N, E, 2)`` vectors ``z_i − ẑ_e`` from each estimate (what the shield uses)."""
         return self.front_points()[:, :, None, :] - self.est
 
+    def nearest_estimates(self) -> np.ndarray:
+        """``(B, N)`` nearest estimated distance ‖z_i − ẑ_e‖ over sensed entities [m] (inf when
+        nothing is sensed)."""
+        rel = np.linalg.norm(self.estimated_offsets(), axis=-1)
+        return np.where(self.sensed, rel, np.inf).min(axis=-1)
+
     def error_bounds(self, speeds) -> np.ndarray:
         """``(N, E)`` sensing error bounds Δ [m] given per-entity centroid speed bounds [m/s]."""
         speeds = np.asarray(speeds, dtype=float)
@@ -431,8 +449,7 @@ class World:
             tq = np.asarray(torque, dtype=bool)[:, None]
             mapped = np.where(tq, torques / np.asarray(self.params.M)[..., None], mapped)
         out = np.where(active[..., None], mapped, action)
-        rel = np.linalg.norm(self.estimated_offsets(), axis=-1)
-        nearest = np.where(self.sensed, rel, np.inf).min(axis=-1)
+        nearest = self.nearest_estimates()
         return out, {"u_nominal": u_nom, "u": np.where(active[..., None], u, u_nom),
                      "active": active, "values": values, "nearest": nearest}
 
@@ -441,7 +458,7 @@ class World:
         """Advance every world by one control period.
 
         Args:
-            action: ``(B, N, 2)`` in ``[-1, 1]`` (already validated and clipped).
+            action: ``(B, N, 2)``, validated by the caller; clipped here to ``[-1, 1]``.
             rng: the env's generator (sensing noise and dropouts).
             torque: ``(N,)`` bools, True where the action is ``"wheel_torque"`` (``a·M``), else
                 ``"acceleration"`` (see :mod:`.actions`); default all acceleration.
@@ -463,6 +480,9 @@ class World:
         if np.shape(on) not in ((self.N,), (self.B, self.N)):
             raise ValueError(f"shield must have shape {(self.N,)} or {(self.B, self.N)}, got "
                              f"{np.shape(on)}")
+        for name, flags in (("torque", torque), ("background", background)):
+            if flags is not None and np.shape(flags) != (self.N,):
+                raise ValueError(f"{name} must have shape {(self.N,)}, got {np.shape(flags)}")
         from . import _accel
 
         if background is not None and np.any(background):  # they act in accelerations
@@ -474,13 +494,14 @@ class World:
             tq = np.zeros(self.N, bool) if torque is None else np.asarray(torque, bool)
             return _accel.world_step(self, action, self._draws(rng, self.B), tq, on,
                                      np.zeros(self.N, bool) if bg is None else bg)
+        action = np.clip(action, -1.0, 1.0)
         if bg is not None:
             action = np.where(bg[:, None], self.tracking_actions(), action)
         if np.any(on):
             action, diag = self.shield_actions(action, on, torque)
             action = np.clip(action, -1.0, 1.0)
         else:
-            diag = None
+            diag, nearest = None, self.nearest_estimates()
         x = self.state
         u_nom, torques_nom = self.nominal_inputs(action, torque)
         force, tau = dyn.linearising_input(x, u_nom, self.L)
@@ -497,8 +518,7 @@ class World:
         out = self._diagnostics(z, pos)
         if diag is None:
             diag = {"u_nominal": u_nom, "u": u_nom, "active": np.zeros((self.B, self.N), bool),
-                    "values": np.zeros((self.B, self.N, self.E)),
-                    "nearest": np.full((self.B, self.N), np.inf)}
+                    "values": np.zeros((self.B, self.N, self.E)), "nearest": nearest}
         out.update(u_nominal=diag["u_nominal"], u=u_nom, shield_active=diag["active"],
                    saturated=saturated, torques=applied, requested_torques=torques,
                    avoidance_values=diag["values"],

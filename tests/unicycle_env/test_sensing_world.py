@@ -138,3 +138,48 @@ def test_world_step_checks_shapes():
         w.step(np.zeros((3, 2)), rng)
     with pytest.raises(ValueError, match="shield must have shape"):
         w.step(np.zeros((2, 3, 2)), rng, shield=np.ones(4, bool))
+
+
+def test_copied_worlds_keep_their_parameters_linked():
+    import copy
+    import pickle
+
+    w = World(make_scenario("intruder"), 2)
+    for clone in (copy.deepcopy(w), pickle.loads(pickle.dumps(w))):
+        clone.reset(np.random.default_rng(1))
+        assert np.shares_memory(clone.ref["center"], clone._ref)
+        np.testing.assert_array_equal(clone.ref["amp"], clone._ref[:, :, 1])
+        np.testing.assert_array_equal(clone.mover["freq"], clone._mover[:, :, 2])
+
+
+def test_nearest_estimate_is_reported_without_a_shield():
+    w = World(_scenario(SensingModel()), 1, shield=np.zeros(3, bool))
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    seen = False
+    for _ in range(400):
+        before = w.sensed.any(axis=-1)  # the step reports the estimates it acted on
+        near = w.step(np.zeros((1, w.N, 2)), rng)["nearest_estimate"]
+        np.testing.assert_array_equal(np.isfinite(near), before)
+        seen |= bool(before.any())
+    assert seen
+
+
+def test_shield_wrapper_keeps_an_overridden_step():
+    import gymnasium as gym
+
+    from safety.shield import ShieldWrapper
+    from unicycle_env.envs.single import TrackingEnv
+
+    class Counting(TrackingEnv):
+        calls = 0
+
+        def step(self, action):
+            Counting.calls += 1
+            return super().step(action)
+
+    env = ShieldWrapper(Counting(scenario="paper-example1"))
+    env.reset(seed=0)
+    obs, r, term, trunc, info = env.step(np.zeros(2))
+    assert Counting.calls == 1 and "shield" in info
+    assert isinstance(env, gym.Wrapper)
