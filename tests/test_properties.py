@@ -170,8 +170,6 @@ def test_env_observations_stay_in_bounds_and_the_shield_bounded(seed, actions, a
 @given(st.integers(0, 2**31 - 1), st.lists(st.tuples(big, big, big, big, big, big),
                                            min_size=1, max_size=20))
 def test_multi_env_with_shield_never_produces_nan(seed, steps):
-    from unicycle_env import multi_v0
-
     par = _multi()
     obs, _ = par.reset(seed=seed)
     for row in steps:
@@ -183,7 +181,6 @@ def test_multi_env_with_shield_never_produces_nan(seed, steps):
                 np.asarray(par.unwrapped.world.mu_bar)[0]) * (1 + 1e-12)
         if not par.agents:
             break
-    assert multi_v0 is not None
 
 
 @functools.cache

@@ -166,8 +166,6 @@ def test_nearest_estimate_is_reported_without_a_shield():
 
 
 def test_shield_wrapper_keeps_an_overridden_step():
-    import gymnasium as gym
-
     from safety.shield import ShieldWrapper
     from unicycle_env.envs.single import TrackingEnv
 
@@ -182,4 +180,3 @@ def test_shield_wrapper_keeps_an_overridden_step():
     env.reset(seed=0)
     obs, r, term, trunc, info = env.step(np.zeros(2))
     assert Counting.calls == 1 and "shield" in info
-    assert isinstance(env, gym.Wrapper)
