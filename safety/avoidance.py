@@ -30,14 +30,23 @@ __all__ = [
     "compose_gradients",
     "shielded_input",
     "RULES",
+    "UNSAFE_RULES",
 ]
 
 RULES = ("saturated_sum", "most_urgent", "normalised_sum")
+UNSAFE_RULES = ("saturated_sum",)
+"""Rules that break the guarantee with several neighbours (measured; see :data:`RULES`)."""
 """Composition rules for several neighbours; each keeps ‖u‖ <= mu_bar and reduces to (16)
 with one neighbour:
 
-* ``saturated_sum``: ``g = Σ_j ∇V_j``, scaled back onto ``‖g‖ <= mu_bar``. Symmetric
-  neighbours can cancel.
+* ``saturated_sum``: ``g = Σ_j ∇V_j``, scaled back onto ``‖g‖ <= mu_bar``. **Unsafe with
+  several neighbours** (kept as a baseline; :class:`~unicycle_env.world.World` warns): gradients
+  of neighbours on opposite sides cancel, so both the repulsion and the attenuation
+  ``‖g‖/mu_bar`` of u^o vanish and the tracking input drives the vehicle in. Measured
+  (``crossing``, every vehicle on law (10), 32 episodes, seed 0, ``python -m train.certify``'s
+  rule sweep): N = 3 and 5 no violation; N = 8: 32/32 episodes enter the avoidance region and
+  11/32 collide (smallest margin −0.22 m), where ``most_urgent`` and ``normalised_sum`` keep
+  0/32.
 * ``most_urgent``: ``g = ∇V_j*`` for the neighbour of largest ``‖∇V_j‖`` (ties: lowest index).
 * ``normalised_sum``: the direction of ``Σ_j ∇V_j`` with the magnitude ``max_j ‖∇V_j‖``; falls
   back to ``most_urgent`` when the sum cancels (``‖Σ‖ <= 1e-9 max_j ‖∇V_j‖``).
@@ -77,9 +86,11 @@ def gradient_terms(zx, zy, r, R, h, mu_bar, K_a):
 
     The one copy of the gradient: :func:`avoidance_gradient` and the compiled shield call it.
     ``0`` for ``s >= R``; ``−K_a (R² − s²)/(s² − r²)³ ẑ`` for ``h <= s < R``; ``−mu_bar ẑ/s``
-    for ``s < h``, with the direction ``[1, 0]`` at ``s = 0`` (no NaN).
+    for ``s < h``, with the direction ``[1, 0]`` at ``s = 0`` (no NaN). ``s`` is
+    ``hypot(z_x, z_y)``, exact where ``z_x² + z_y²`` would underflow, so ‖∇V‖ <= mu_bar holds
+    to rounding for every ẑ (found by the property tests at s = 6e-157).
     """
-    s = np.sqrt(zx * zx + zy * zy)
+    s = np.hypot(zx, zy)
     pos = 1.0 * (s > 0.0)
     safe = np.maximum(s, _TINY)
     ux = pos * (zx / safe) + (1.0 - pos)

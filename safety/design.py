@@ -17,8 +17,37 @@ Reading of the theorems (notes §4): ``ω = −(η_i + η_j^c)/r_eps``, ``δ = �
 With this reading Example 1 is certified and the other paper scenarios are not; the report says
 so rather than hiding it.
 
+Sampled data (``control_dt`` > 0). The theorems are in continuous time; the package's vehicles
+are controlled at a period ``dt`` with the wheel torques held in between (zero-order hold). The
+hold costs the guarantee three things, and the certificate charges the first two exactly:
+
+1. *The held pre-compensation −k v.* Under held torques v̇ and ω̇ are constant over a period, so
+   ``v_{n+1} = (1 − k dt) v_n + dt f_n`` (and likewise ω with τ). With ``|f_n| <= F`` this gives
+   ``|v_{n+1}| <= |1 − k dt| F/k + dt F``, which is ``<= F/k`` exactly when ``k dt <= 1``; for
+   ``1 < k dt < 2`` the bound of Lemma 2.1 is lost (``|v|`` can reach ``(2 dt − 1/k) F``) and for
+   ``k dt >= 2`` the held damping is unstable. Between samples v and ω are linear in time, so the
+   bound holds at every instant. Lemma 2.1 is what Theorem 5.1 (|τ| <= M) and every speed bound
+   below rest on, so the certificate requires ``k·dt <= 1`` (:data:`HOLD_KDT_MAX`,
+   :func:`max_control_dt`); the worlds refuse a shield beyond it.
+2. *The law acts on inputs one period old.* During ``[t_n, t_n + dt)`` the law uses ``z_i(t_n)``
+   and the estimate taken at ``t_n``, while the vehicles move on: the error between the law's
+   ``ẑ_ij`` and the true ``z_ij(t)`` grows by at most ``Δ_hold = (η_z + η_j^c)·dt``, where
+   ``η_z = sqrt((F/k)² + (L·tau_max/k)²)`` bounds ‖ż‖ = ‖(v, Lω)‖ under 1 exactly
+   (:func:`hold_speed`; the continuous-time η = mu_bar/k of Lemma 2.2 is not invariant under
+   the hold). The law's inner radius ``h = r̄ + Δ`` is fixed, so full repulsion is guaranteed
+   only while the true distance is below ``r̄ − Δ_hold``: the hold is charged as a larger error
+   ``Δ + Δ_hold`` inside a smaller conflict radius ``r̄ − Δ_hold``, and ``eq21_sampled`` is
+   (21) there, for the best split of that radius into ``(1 + θ')(r + ε')`` (the law depends on
+   r, h and R only, so every split is a valid reading of the theorems; :func:`sampled_eq21`).
+3. *The linearisation (6) holds only at the samples.* Between samples z̈ differs from
+   ``u − kż`` by terms of order dt (the frozen damping and the rotation of the body frame); at
+   the velocity level the difference is of order dt² per period. No inequality here covers it;
+   ``unicycle certify`` samples the control period up to the bound and the cross-entropy
+   adversary (:mod:`train.adversary`) searches for action sequences and in-bound sensing errors
+   that exploit it.
+
 Units: lengths [m], speeds [m/s], θ [rad], mu_bar [m/s^2], k and ω [1/s], δ [s], Γ and c
-[m^2/s^2], K_a [m^4/s^2] (the paper's tables label it 1/s^2).
+[m^2/s^2], K_a [m^4/s^2] (the paper's tables label it 1/s^2); control_dt [s].
 """
 
 from __future__ import annotations
@@ -35,6 +64,11 @@ from .avoidance import gamma_c
 
 __all__ = [
     "MODES",
+    "HOLD_KDT_MAX",
+    "hold_speed",
+    "max_control_dt",
+    "check_control_period",
+    "sampled_eq21",
     "Condition",
     "Certificate",
     "AvoidanceDesign",
@@ -50,6 +84,43 @@ __all__ = [
 ]
 
 MODES = ("noncooperative", "cooperative")
+
+HOLD_KDT_MAX = 1.0
+"""Largest ``k·control_dt`` [-] for which Lemma 2.1 holds under the held torques (module
+docstring, item 1)."""
+
+
+def hold_speed(vehicle: VehicleParams):
+    """``η_z = sqrt((F/k)² + (L·tau_max/k)²)`` [m/s]: the bound on the front-point speed
+    ‖ż‖ = ‖(v, Lω)‖ that Lemma 2.1 gives, exactly, under a zero-order hold with ``k·dt <= 1``."""
+    return np.hypot(vehicle.v_max, vehicle.L * vehicle.omega_max)
+
+
+def max_control_dt(vehicle: VehicleParams):
+    """Longest control period [s] for the guarantees: ``HOLD_KDT_MAX / k`` (module docstring)."""
+    return HOLD_KDT_MAX / np.asarray(vehicle.k, dtype=float)
+
+
+def check_control_period(vehicle: VehicleParams, control_dt: float, shielded=True,
+                         names=None) -> None:
+    """``ValueError`` when a shielded vehicle's control period exceeds :func:`max_control_dt`.
+
+    Args:
+        vehicle: one vehicle or a stack of N; control_dt: the period [s].
+        shielded: ``(N,)`` flags of the vehicles whose shield is on (default all).
+        names: labels of the vehicles for the message (default ``vehicle i``).
+    """
+    limit = np.atleast_1d(max_control_dt(vehicle))
+    on = np.broadcast_to(np.asarray(shielded, dtype=bool), limit.shape)
+    bad = np.flatnonzero(on & (control_dt > limit * (1.0 + 1e-12)))
+    if bad.size:
+        i = int(bad[0])
+        who = f"vehicle {i}" if names is None else str(names[i])
+        k = float(np.atleast_1d(np.asarray(vehicle.k, dtype=float))[i % limit.size])
+        raise ValueError(
+            f"control_dt = {control_dt:.4g} s is beyond the shield's bound for {who}: "
+            f"k·control_dt must be <= {HOLD_KDT_MAX:g} (Lemma 2.1 under the torque hold), i.e. "
+            f"control_dt <= {float(limit[i]):.4g} s for k = {k:.4g} 1/s")
 
 
 # --- the formulas, vectorised over arrays of candidate designs -------------------------------
@@ -173,6 +244,8 @@ class AvoidanceDesign:
         Delta: sensing error bound Δ_ij [m]; theta: θ_i [rad]; eps: ε [m].
         other_speed: η_j^c, bound on the other agent's centroid speed [m/s] (0: static).
         other_L: L_j of the other vehicle [m] (cooperative σ); mode: one of :data:`MODES`.
+        control_dt: the control period [s] the law runs at (0: continuous time, the paper's
+            setting); > 0 adds the sampled-data conditions (module docstring).
         certificate: the verdict, see :func:`certify`.
     """
 
@@ -186,6 +259,7 @@ class AvoidanceDesign:
     other_speed: float = 0.0
     other_L: float = 0.0
     mode: str = "noncooperative"
+    control_dt: float = 0.0
     certificate: Certificate | None = None
 
     @property
@@ -236,6 +310,12 @@ class AvoidanceDesign:
         """``ω = −(η_i + η_j^c)/r_eps`` [1/s] (Lemma 4.1)."""
         return -(self.eta + self.other_speed) / self.r_eps
 
+    @property
+    def Delta_hold(self) -> float:
+        """``(η_z + η_j^c)·control_dt`` [m]: what the zero-order hold adds to the error of the
+        law's inputs (module docstring, item 2); 0 in continuous time."""
+        return (float(hold_speed(self.vehicle)) + self.other_speed) * self.control_dt
+
     def gains(self) -> dict[str, float]:
         """The arrays the law needs: ``r, R, h, mu_bar, K_a`` (see :mod:`safety.avoidance`)."""
         return {"r": self.r, "R": self.R, "h": self.h, "mu_bar": self.mu_bar, "K_a": self.K_a}
@@ -243,7 +323,8 @@ class AvoidanceDesign:
     def avoidance_dict(self) -> dict[str, float]:
         return {"r": self.r, "r_eps": self.r_eps, "r_bar": self.r_bar, "h": self.h, "R": self.R,
                 "Delta": self.Delta, "theta": self.theta, "eps": self.eps,
-                "Gamma": self.Gamma, "c": self.c, "K_a": self.K_a}
+                "Gamma": self.Gamma, "c": self.c, "K_a": self.K_a,
+                "control_dt": self.control_dt, "Delta_hold": self.Delta_hold}
 
     def to_dict(self) -> dict:
         return {"vehicle": self.vehicle.derived(), "avoidance": self.avoidance_dict(),
@@ -255,14 +336,27 @@ class AvoidanceDesign:
 
 # --- building and checking a design -----------------------------------------------------------
 
+DESIGN_INPUT_MAX = 1e6
+"""Largest length [m], speed [m/s] or angle [rad] a design takes (R, r*, r, θ, ε, Δ, η_j^c,
+L_j): far beyond any vehicle (the paper's R is 0.75 m), and small enough that the design's
+squares and products (R², K_a = 4Γ(R² − r²), ...) stay finite (``R = 1e300`` overflowed)."""
+
+
 def _check_number(name: str, value, *, positive: bool = True, unit: str = "m") -> float:
+    """``value`` as a float; ``ValueError`` naming ``name`` unless it is a real number (not a
+    bool or a str), finite, ``> 0`` (``>= 0`` when not ``positive``) and at most
+    :data:`DESIGN_INPUT_MAX`."""
+    bound = "> 0" if positive else ">= 0"
+    if isinstance(value, (bool, np.bool_, str, bytes)):
+        raise ValueError(f"{name} must be a number [{unit}], got {value!r}")
     try:
         value = float(value)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a number [{unit}], got {value!r}") from None
-    if not math.isfinite(value) or value < 0 or (positive and value == 0):
-        bound = "> 0" if positive else ">= 0"
-        raise ValueError(f"{name} must be finite and {bound} [{unit}], got {value!r}")
+    if (not math.isfinite(value) or value < 0 or (positive and value == 0)
+            or value > DESIGN_INPUT_MAX):
+        raise ValueError(f"{name} must be finite, {bound} and <= {DESIGN_INPUT_MAX:g} [{unit}] "
+                         f"(DESIGN_INPUT_MAX), got {value!r}")
     return value
 
 
@@ -279,7 +373,8 @@ def _resolve_delta(Delta, sensing: SensingModel | None, other_speed: float) -> f
 def design(vehicle: VehicleParams, *, R: float, r_star: float, theta: float, eps: float,
            Delta: float | None = None, sensing: SensingModel | None = None,
            other_speed: float = 0.0, other_L: float = 0.0, r: float | None = None,
-           mode: str = "noncooperative", suggest: bool = True) -> AvoidanceDesign:
+           mode: str = "noncooperative", control_dt: float = 0.0,
+           suggest: bool = True) -> AvoidanceDesign:
     """Build the avoidance design for given θ and ε and certify it.
 
     Args:
@@ -290,6 +385,8 @@ def design(vehicle: VehicleParams, *, R: float, r_star: float, theta: float, eps
         other_speed: η_j^c [m/s] (0 for static obstacles). other_L: L_j [m] (cooperative).
         r: avoidance radius [m] (default ``r_star``; must be >= r_star).
         mode: ``"noncooperative"`` (Theorem 4.1) or ``"cooperative"`` (Theorem 4.2).
+        control_dt: the control period [s] (0: continuous time, as the paper); > 0 adds the
+            sampled-data conditions ``hold_stability``, ``theta_sampled``, ``eq21_sampled``.
         suggest: compute suggestions when the design is not certified.
 
     Raises:
@@ -304,11 +401,13 @@ def design(vehicle: VehicleParams, *, R: float, r_star: float, theta: float, eps
     eps = _check_number("eps", eps)
     other_speed = _check_number("other_speed", other_speed, positive=False, unit="m/s")
     other_L = _check_number("other_L", other_L, positive=False)
+    control_dt = _check_number("control_dt", control_dt, positive=False, unit="s")
     Delta = _resolve_delta(Delta, sensing, other_speed)
     r = r_star if r is None else _check_number("r", r)
     if mode == "cooperative" and other_L == 0.0:
         raise ValueError("other_L (the other vehicle's L, m) must be > 0 in the cooperative mode")
-    d = AvoidanceDesign(vehicle, R, r_star, r, Delta, theta, eps, other_speed, other_L, mode)
+    d = AvoidanceDesign(vehicle, R, r_star, r, Delta, theta, eps, other_speed, other_L, mode,
+                        control_dt)
     if not Delta < d.r_eps:
         raise ValueError(
             f"infeasible design: Delta = {Delta:.4g} m must be < r + eps = {d.r_eps:.4g} m "
@@ -353,8 +452,65 @@ def certify(d: AvoidanceDesign) -> Certificate:
     cond["eq30"] = Condition(bool(d.R > rhs30), d.R - rhs30,
                              "Theorem C.1 (30): R > Delta + (1 + theta) r(34)",
                              required=False)
+    if d.control_dt > 0:
+        cond.update(_sampled_conditions(d))
     theorem = "Theorem 4.1" if d.mode == "noncooperative" else "Theorem 4.2"
     return Certificate(cond, (), theorem)
+
+
+_N_SPLIT = 24
+
+
+def sampled_eq21(vehicle: VehicleParams, r, r_bar, Delta, other_speed, control_dt, *,
+                 mode="noncooperative", other_L=0.0):
+    """The sampled-data (21) [1/s] of the law with avoidance radius ``r`` and inner radius
+    ``h = r_bar + Δ``, at ``control_dt`` [s] (module docstring, item 2).
+
+    The held law is at full strength while the true distance is below ``r̄_sd = r̄ − Δ_hold``
+    with errors up to ``Δ_sd = Δ + Δ_hold``. The law depends on (r, h, R) only, so any split
+    ``r̄_sd = (1 + θ')(r + ε')`` with ε' > 0 is a valid reading of Theorems 4.1/4.2: this returns
+    ``(lhs, r_eps', theta')`` for the split that maximises the left side of (21) (searched on
+    :data:`_N_SPLIT` values of ``r_eps'`` in ``(r, r̄_sd)``, with θ' inside its range), ``-inf``
+    where no split exists. Broadcasts over r, r_bar, Delta.
+    """
+    k, eta_i = float(vehicle.k), float(vehicle.eta)
+    hold = (float(hold_speed(vehicle)) + other_speed) * control_dt
+    r, r_bar, Delta = (np.asarray(a, dtype=float)[..., None] for a in (r, r_bar, Delta))
+    r_bar_sd, Delta_sd = r_bar - hold, Delta + hold
+    frac = (np.arange(1, _N_SPLIT + 1) / (_N_SPLIT + 1))
+    r_eps = r + frac * (r_bar_sd - r)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        theta = r_bar_sd / r_eps - 1.0
+        up = theta_upper(r_eps, Delta_sd)
+        ok = (r_bar_sd > r) & (theta > 0) & (theta < np.where(np.isfinite(up), up, -np.inf))
+        lhs = np.where(ok, eq21_lhs(k, eta_i, other_speed, r_eps, Delta_sd,
+                                    np.where(ok, theta, 0.1), mode=mode, other_L=other_L),
+                       -np.inf)
+    lhs = np.where(np.isfinite(lhs), lhs, -np.inf)
+    best = np.argmax(lhs, axis=-1)[..., None]
+    return (np.take_along_axis(lhs, best, -1)[..., 0],
+            np.take_along_axis(np.broadcast_to(r_eps, lhs.shape), best, -1)[..., 0],
+            np.take_along_axis(np.broadcast_to(theta, lhs.shape), best, -1)[..., 0])
+
+
+def _sampled_conditions(d: AvoidanceDesign) -> dict[str, Condition]:
+    """The sampled-data conditions at ``d.control_dt`` (module docstring, items 1 and 2)."""
+    k = float(d.vehicle.k)
+    kdt = k * d.control_dt
+    cond = {"hold_stability": Condition(
+        kdt <= HOLD_KDT_MAX, HOLD_KDT_MAX - kdt,
+        f"sampled data: k·control_dt <= {HOLD_KDT_MAX:g} (Lemma 2.1 under the torque hold; "
+        f"control_dt <= {float(max_control_dt(d.vehicle)):.4g} s)")}
+    lhs, r_eps, theta = (float(a) for a in sampled_eq21(
+        d.vehicle, d.r, d.r_bar, d.Delta, d.other_speed, d.control_dt, mode=d.mode,
+        other_L=d.other_L))
+    where = (f"r_eps' = {r_eps:.4g} m, theta' = {theta:.4g} rad" if math.isfinite(lhs)
+             else f"no split of r_bar - Delta_hold = {d.r_bar - d.Delta_hold:.4g} m exists")
+    cond["eq21_sampled"] = Condition(
+        bool(lhs >= 0), lhs,
+        f"sampled data: (21) with Delta + Delta_hold = {d.Delta + d.Delta_hold:.4g} m inside "
+        f"r_bar - Delta_hold, best split {where}")
+    return cond
 
 
 # --- automatic design and suggestions ---------------------------------------------------------
@@ -363,8 +519,11 @@ _N_THETA = 400
 _EPS_GRID = np.geomspace(1e-4, 0.2, 60)
 
 
-def _grid(vehicle, R, r_star, r, Delta, other_speed, other_L, mode, eps_grid=_EPS_GRID):
-    """Evaluate every (ε, θ) on a grid: returns eps, theta, h, lhs21 and the certified mask."""
+def _grid(vehicle, R, r_star, r, Delta, other_speed, other_L, mode, control_dt=0.0,
+          eps_grid=_EPS_GRID):
+    """Evaluate every (ε, θ) on a grid: returns eps, theta, h, lhs21 and the certified mask
+    (with ``control_dt`` > 0, lhs21 is the sampled-data (21), see :func:`_sampled_conditions`).
+    """
     k, eta_i = float(vehicle.k), float(vehicle.eta)
     eps = np.asarray(eps_grid, dtype=float)[:, None]
     r_eps = r + eps
@@ -376,6 +535,14 @@ def _grid(vehicle, R, r_star, r, Delta, other_speed, other_L, mode, eps_grid=_EP
     lhs = eq21_lhs(k, eta_i, other_speed, r_eps, Delta, theta, mode=mode, other_L=other_L)
     buildable = np.isfinite(up) & (h < R) & (theta > 0)
     ok = buildable & (lhs >= 0) & (r >= r_star) & (r > Delta)
+    if control_dt > 0:  # the sampled (21), evaluated where everything else holds
+        ok &= k * control_dt <= HOLD_KDT_MAX
+        lhs_sd = np.full(theta.shape, -np.inf)
+        if ok.any():
+            lhs_sd[ok] = sampled_eq21(vehicle, r, r_bar[ok], Delta, other_speed, control_dt,
+                                      mode=mode, other_L=other_L)[0]
+        ok &= lhs_sd >= 0
+        lhs = np.where(ok, lhs_sd, lhs)
     if mode == "noncooperative":
         ok &= eta_i > other_speed
     eps_b = np.broadcast_to(eps, theta.shape)
@@ -385,13 +552,15 @@ def _grid(vehicle, R, r_star, r, Delta, other_speed, other_L, mode, eps_grid=_EP
 def auto_design(vehicle: VehicleParams, *, R: float, r_star: float, Delta: float | None = None,
                 sensing: SensingModel | None = None, other_speed: float = 0.0,
                 other_L: float = 0.0, r: float | None = None, mode: str = "noncooperative",
-                objective: str = "min-conflict", suggest: bool = True) -> AvoidanceDesign:
+                objective: str = "min-conflict", control_dt: float = 0.0,
+                suggest: bool = True) -> AvoidanceDesign:
     """Search θ and ε for a certified design.
 
     A grid of ε in [1e-4, 0.2] m (geometric) × θ across its admissible range is evaluated at
     once. Among certified points, ``objective="min-conflict"`` takes the smallest h (the least
     intrusive shield), ``"max-margin"`` the largest left side of (21). When none is certified,
     the buildable point with the largest left side of (21) is returned, with suggestions.
+    With ``control_dt`` > 0 the sampled-data conditions must hold too (see :func:`design`).
 
     Raises:
         ValueError: invalid input, or no (θ, ε) gives a law that can be built.
@@ -403,10 +572,11 @@ def auto_design(vehicle: VehicleParams, *, R: float, r_star: float, Delta: float
     R = _check_number("R", R)
     r_star = _check_number("r_star", r_star)
     other_speed = _check_number("other_speed", other_speed, positive=False, unit="m/s")
+    control_dt = _check_number("control_dt", control_dt, positive=False, unit="s")
     Delta = _resolve_delta(Delta, sensing, other_speed)
     r = r_star if r is None else _check_number("r", r)
     eps, theta, h, lhs, buildable, ok = _grid(vehicle, R, r_star, r, Delta, other_speed,
-                                              other_L, mode)
+                                              other_L, mode, control_dt)
     if ok.any():
         score = np.where(ok, -h if objective == "min-conflict" else lhs, -np.inf)
     elif buildable.any():
@@ -420,14 +590,21 @@ def auto_design(vehicle: VehicleParams, *, R: float, r_star: float, Delta: float
     i = np.unravel_index(int(np.argmax(score)), score.shape)
     return design(vehicle, R=R, r_star=r_star, theta=float(theta[i]), eps=float(eps[i]),
                   Delta=Delta, other_speed=other_speed, other_L=other_L, r=r, mode=mode,
-                  suggest=suggest)
+                  control_dt=control_dt, suggest=suggest)
+
+
+def _eq21_margin(cert: Certificate) -> float:
+    """The binding (21): the sampled-data one when present."""
+    c = cert.conditions
+    return c["eq21_sampled"].margin if "eq21_sampled" in c else c["eq21"].margin
 
 
 def _certifiable(d: AvoidanceDesign, *, R=None, Delta=None, r=None) -> bool:
     R = d.R if R is None else R
     Delta = d.Delta if Delta is None else Delta
     r = d.r if r is None else r
-    *_, ok = _grid(d.vehicle, R, d.r_star, r, Delta, d.other_speed, d.other_L, d.mode)
+    *_, ok = _grid(d.vehicle, R, d.r_star, r, Delta, d.other_speed, d.other_L, d.mode,
+                   d.control_dt)
     return bool(ok.any())
 
 
@@ -448,17 +625,22 @@ def suggestions(d: AvoidanceDesign, cert: Certificate) -> list[str]:
                        f"k = {k_best:.4g} 1/s): lower that bound below {eta_best:.4g} m/s, "
                        "raise the torque bound M, or design cooperatively")
         return out
+    if d.control_dt > 0 and float(v.k) * d.control_dt > HOLD_KDT_MAX:
+        out.append(f"control_dt <= {float(max_control_dt(v)):.4g} s (now {d.control_dt:.4g} s): "
+                   f"k·control_dt must be <= {HOLD_KDT_MAX:g} (Lemma 2.1 under the torque hold)")
+        return out
     if _certifiable(d):
         best = auto_design(v, R=d.R, r_star=d.r_star, Delta=d.Delta, other_speed=d.other_speed,
-                           other_L=d.other_L, r=d.r, mode=d.mode, suggest=False)
+                           other_L=d.other_L, r=d.r, mode=d.mode, control_dt=d.control_dt,
+                           suggest=False)
         out.append(f"theta = {best.theta:.4g} rad, eps = {best.eps:.4g} m would certify with "
                    f"R, r and Delta unchanged (h = {best.h:.4g} m, (21) margin "
-                   f"{best.certificate.conditions['eq21'].margin:.4g})")
+                   f"{_eq21_margin(best.certificate):.4g})")
         return out
     # Smallest R: (21) does not involve R, so the best is the smallest h among points where
     # every other condition holds, found on the grid with R unbounded.
     eps, theta, h, lhs, _, ok = _grid(v, np.inf, d.r_star, d.r, d.Delta, d.other_speed,
-                                      d.other_L, d.mode)
+                                      d.other_L, d.mode, d.control_dt)
     if ok.any():
         i = np.unravel_index(int(np.argmin(np.where(ok, h, np.inf))), h.shape)
         if h[i] >= d.R:
@@ -499,7 +681,7 @@ def _moving_speed(scenario, i: int) -> float:
     return max(speeds, default=0.0)
 
 
-def agent_designs(scenario) -> list[dict[str, AvoidanceDesign]]:
+def agent_designs(scenario, control_dt: float = 0.0) -> list[dict[str, AvoidanceDesign]]:
     """For every vehicle of a scenario, its designs by kind of the other agent.
 
     ``"static"`` (η_j^c = 0) against obstacles, ``"moving"`` against the other vehicles and the
@@ -509,6 +691,7 @@ def agent_designs(scenario) -> list[dict[str, AvoidanceDesign]]:
     too, for their avoidance radius r in the metrics. θ and ε are the spec's when given, else
     found by :func:`auto_design` (which raises ``ValueError`` when no law can be built). Δ
     comes from the spec's ``assumed_sensing`` when set, else from its ``sensing``.
+    ``control_dt`` [s] > 0 certifies the sampled-data law (see :func:`design`).
     """
     out = []
     agents = scenario.agents
@@ -517,7 +700,8 @@ def agent_designs(scenario) -> list[dict[str, AvoidanceDesign]]:
         movers = tuple(getattr(scenario, "movers", ()))
         other_L = max((float(a.params.L) for a in others), default=0.0)
         assumed = spec.sensing if spec.assumed_sensing is None else spec.assumed_sensing
-        base = dict(R=spec.R, r_star=spec.antitarget, sensing=assumed, r=spec.r)
+        base = dict(R=spec.R, r_star=spec.antitarget, sensing=assumed, r=spec.r,
+                    control_dt=control_dt)
         kinds = {}
         if scenario.obstacles or not (others or movers):
             kinds["static"] = dict(other_speed=0.0, other_L=0.0, mode="noncooperative")
@@ -536,15 +720,15 @@ def agent_designs(scenario) -> list[dict[str, AvoidanceDesign]]:
     return out
 
 
-def scenario_designs(scenario) -> list[tuple[str, AvoidanceDesign]]:
+def scenario_designs(scenario, control_dt: float = 0.0) -> list[tuple[str, AvoidanceDesign]]:
     """One labelled design per shielding vehicle and kind of other agent of a scenario.
 
     A vehicle among other vehicles is designed against the fastest of them; a vehicle alone
-    among static obstacles uses η_j^c = 0 (see :func:`agent_designs`).
+    among static obstacles uses η_j^c = 0 (see :func:`agent_designs`, also for ``control_dt``).
     """
     out = []
     n = len(scenario.agents)
-    for i, designs in enumerate(agent_designs(scenario)):
+    for i, designs in enumerate(agent_designs(scenario, control_dt)):
         if not scenario.agents[i].shield:
             continue
         for kind, d in designs.items():

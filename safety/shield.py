@@ -49,6 +49,7 @@ class ShieldWrapper(gym.Wrapper):
             raise ValueError(f"ShieldWrapper needs a unicycle_env TrackingEnv, got {base!r}")
         self._on = np.zeros(base.world.N, dtype=bool)
         self._on[0] = True
+        base.world.check_shield_period(self._on)  # k·control_dt <= 1 (safety.design)
         from unicycle_env.envs.single import TrackingEnv
 
         # The shield inside the one world step, unless other wrappers or an overridden step
@@ -75,7 +76,10 @@ class ShieldParallelWrapper(BaseParallelWrapper):
 
     Args:
         env: a :class:`unicycle_env.envs.multi.MultiTrackingEnv`.
-        agents: the agents that shield (all by default; a subset is the non-cooperative case).
+        agents: the agents that shield: ``None`` (all, the default), one agent name
+            (``"robot_0"``) or a set, frozenset, list or tuple of names (a subset is the
+            non-cooperative case). Other types raise ``TypeError``, unknown names
+            ``ValueError`` listing the agents.
     """
 
     def __init__(self, env, agents=None):
@@ -84,6 +88,15 @@ class ShieldParallelWrapper(BaseParallelWrapper):
         if not hasattr(base, "world"):
             raise ValueError(f"ShieldParallelWrapper needs a MultiTrackingEnv, got {base!r}")
         names = list(base.possible_agents)
+        if isinstance(agents, str):
+            agents = (agents,)  # one name, not its letters
+        allowed = ("shield must be True, False, an agent name or a set/list/tuple of agent "
+                   f"names ({', '.join(names)})")
+        if agents is not None and not isinstance(agents, (set, frozenset, list, tuple)):
+            raise TypeError(f"{allowed}, got {type(agents).__name__}")
+        wrong = [a for a in (agents or ()) if not isinstance(a, str)]
+        if wrong:
+            raise TypeError(f"{allowed}, got non-str entries {wrong!r}")
         chosen = set(names if agents is None else agents)
         unknown = chosen - set(names)
         if unknown:
@@ -91,6 +104,7 @@ class ShieldParallelWrapper(BaseParallelWrapper):
                              f"{', '.join(names)}")
         self.shielded_agents = frozenset(chosen)
         self._on = np.array([n in chosen for n in names])
+        base.world.check_shield_period(self._on)  # k·control_dt <= 1 (safety.design)
         from unicycle_env.envs.multi import MultiTrackingEnv
 
         self._inside = env is base and type(base).step is MultiTrackingEnv.step

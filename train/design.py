@@ -2,7 +2,9 @@
 
 Either one design per shielding vehicle of a paper scenario (``--scenario NAME``) or one design
 from raw physical parameters (``--m --l --rho --J --M --k --R --r-star`` and a sensing model).
-Without ``--theta``/``--eps`` the automatic design searches them. ``--json`` prints
+Without ``--theta``/``--eps`` the automatic design searches them. ``--control-dt`` (default
+0.02 s, the envs' period; 0 for the paper's continuous time) adds the sampled-data conditions
+(``hold_stability``, ``eq21_sampled``; see :mod:`safety.design`). ``--json`` prints
 ``{"vehicles": [{"name", "vehicle", "avoidance", "certificate", "assumptions"}]}``.
 
 Exit status: 0 with a report (certified or not; ``--require-certified`` makes an uncertified
@@ -66,6 +68,10 @@ class DesignArgs:
         default="min-conflict", metadata={"help": "automatic design: smallest h, or largest "
                                                   "(21) margin",
                                           "choices": ["min-conflict", "max-margin"]})
+    control_dt: float = dataclasses.field(
+        default=0.02, metadata={"help": "control period [s] the law runs at, as in the envs "
+                                        "(0: the paper's continuous time); adds the "
+                                        "sampled-data conditions of safety.design"})
     json: bool = dataclasses.field(default=False, metadata={"help": "print JSON"})
     require_certified: bool = dataclasses.field(
         default=False, metadata={"help": "exit 1 when a design is not certified"})
@@ -80,7 +86,7 @@ def designs_for(args: DesignArgs) -> list[tuple[str, AvoidanceDesign]]:
         given = [name for name in _RAW if getattr(args, name) is not None]
         if given:
             raise ValueError(f"--scenario cannot be combined with --{', --'.join(given)}")
-        return scenario_designs(paper_scenario(args.scenario))
+        return scenario_designs(paper_scenario(args.scenario), args.control_dt)
     missing = [name for name in _RAW if getattr(args, name) is None]
     if missing:
         raise ValueError("give --scenario NAME, or all of --m --l --rho --J --M --k --R "
@@ -92,7 +98,7 @@ def designs_for(args: DesignArgs) -> list[tuple[str, AvoidanceDesign]]:
     r_star = float(vehicle.r_star) if args.r_star is None else args.r_star
     other_L = float(vehicle.L) if args.other_L is None else args.other_L
     kwargs = dict(R=args.R, r_star=r_star, sensing=sensing, other_speed=args.other_speed,
-                  other_L=other_L, r=args.r, mode=args.mode)
+                  other_L=other_L, r=args.r, mode=args.mode, control_dt=args.control_dt)
     if (args.theta is None) != (args.eps is None):
         raise ValueError("give both --theta and --eps, or neither (automatic design)")
     if args.theta is None:
@@ -112,6 +118,8 @@ def report(name: str, d: AvoidanceDesign) -> str:
                  f"omega_max = {v['omega_max']:.4g} rad/s")
     lines.append(f"  sensing     Delta = {a['Delta']:.4g} m   other speed eta_j^c = "
                  f"{d.other_speed:.4g} m/s   mode = {d.mode}")
+    lines.append(f"  sampling    control_dt = {d.control_dt:.4g} s   Delta_hold = "
+                 f"{d.Delta_hold:.4g} m" + ("   (continuous time)" if d.control_dt == 0 else ""))
     lines.append(f"  avoidance   r = {a['r']:.4g} m   r_eps = {a['r_eps']:.4g} m   r_bar = "
                  f"{a['r_bar']:.4g} m   h = {a['h']:.4g} m   R = {a['R']:.4g} m")
     lines.append(f"              theta = {a['theta']:.4g} rad   eps = {a['eps']:.4g} m   "

@@ -262,6 +262,7 @@ def _build_step():
                 out_f[b, i, 0], out_f[b, i, 1] = un1, un2          # u_nominal
                 nearest = np.inf
                 active = False
+                rq1 = rq2 = np.nan  # the shield's torque request (torque actions)
                 for e in range(E):
                     if sensed[b, i, e]:
                         rx, ry = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
@@ -276,8 +277,8 @@ def _build_step():
                         out_f[b, i, 2], out_f[b, i, 3] = us1, us2      # shielded u
                         if tq:
                             f4, tau4 = lin(x[2], x[3], x[4], us1, us2, L)
-                            t1, t2 = wheel(x[3], x[4], f4, tau4, rho, m, J, l, k)
-                            a1, a2 = t1 / M, t2 / M
+                            rq1, rq2 = wheel(x[3], x[4], f4, tau4, rho, m, J, l, k)
+                            a1, a2 = rq1 / M, rq2 / M
                         else:
                             a1, a2 = d2s(us1 / mu, us2 / mu)
                         a1, a2 = clip1(a1), clip1(a2)
@@ -294,10 +295,13 @@ def _build_step():
                 else:
                     f5, tau5 = lin(x[2], x[3], x[4], u1, u2, L)
                     tl, tr = wheel(x[3], x[4], f5, tau5, rho, m, J, l, k)
-                out_f[b, i, 9], out_f[b, i, 10] = tl, tr              # requested torques
+                if active and tq:  # the shield's request, which clipping the action hides
+                    out_f[b, i, 9], out_f[b, i, 10] = rq1, rq2
+                else:
+                    out_f[b, i, 9], out_f[b, i, 10] = tl, tr          # requested torques
                 al, ar = min(max(tl, -M), M), min(max(tr, -M), M)
                 out_f[b, i, 11], out_f[b, i, 12] = al, ar             # applied torques
-                out_b[b, i, 1] = (al != tl) or (ar != tr)              # saturated
+                out_b[b, i, 1] = ((al != out_f[b, i, 9]) or (ar != out_f[b, i, 10]))  # saturated
             for i in range(N):
                 rho, m, l, J = vp[i, 0], vp[i, 1], vp[i, 2], vp[i, 3]
                 al, ar = out_f[b, i, 11], out_f[b, i, 12]

@@ -14,14 +14,38 @@ with numpy, so the same code serves both.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["VehicleParams", "PRESETS", "preset"]
+__all__ = ["VehicleParams", "PRESETS", "preset", "PARAM_RANGE"]
 
 _FIELDS = ("m", "l", "rho", "J", "M", "k", "d")
 _UNITS = {"m": "kg", "l": "m", "rho": "m", "J": "kg m^2", "M": "N m", "k": "1/s", "d": "m"}
+
+PARAM_RANGE = (1e-6, 1e6)
+"""Allowed range ``[low, high]`` of every field of :class:`VehicleParams`, in the field's SI
+unit. Far wider than any real vehicle (the paper's are 0.03 m to 8 1/s), and narrow enough that
+every derived bound (F, tau_max, L, mu_bar, eta and the design's products of them) stays finite
+and non-zero in double precision (beyond it, ``unicycle design --m 1e300`` divided by zero)."""
+
+
+def _describe(value) -> str:
+    """A one-line description of a rejected value (arrays by dtype and shape)."""
+    if isinstance(value, np.ndarray) and value.ndim > 0:
+        return f"an array of dtype {value.dtype} and shape {value.shape}"
+    text = repr(value)
+    text = text if len(text) <= 60 else text[:57] + "..."
+    return f"{text} ({type(value).__name__})"
+
+
+def _first(value, bad) -> str:
+    """The value, or for arrays the first entry where ``bad`` holds, as one line."""
+    if np.ndim(value) == 0:
+        return repr(value)
+    i = int(np.flatnonzero(np.ravel(bad))[0]) if np.any(bad) else 0
+    return f"{float(np.ravel(value)[i])!r} (entry {i})"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -39,9 +63,15 @@ class VehicleParams:
             dynamics, used for physical contact and for the antitarget radius r* = d + L.
             Defaults to the paper's 0.33 m (iRobot Create).
 
+    Every field is a real number (``int``, ``float`` or a numpy integer/float scalar; not a
+    ``bool`` or a ``str``) in :data:`PARAM_RANGE`, or — for a stack of vehicles — a 1-D numpy
+    array of them, all fields of one stack having the same shape.
+
     Raises:
-        ValueError: a value that is not finite and positive, or ``k <= sqrt(tau_max)`` (then
-            mu_bar <= 0 and no admissible input exists, Remark 2.1).
+        TypeError: a field of another type (naming the field and what is allowed).
+        ValueError: a value that is not finite, not in :data:`PARAM_RANGE` (in particular
+            <= 0), arrays that are not 1-D or of different shapes, or ``k <= sqrt(tau_max)``
+            (then mu_bar <= 0 and no admissible input exists, Remark 2.1).
     """
 
     m: float
@@ -53,18 +83,35 @@ class VehicleParams:
     d: float = 0.33
 
     def __post_init__(self) -> None:
+        lo, hi = PARAM_RANGE
+        shapes = {}
         for name in _FIELDS:
-            value = np.asarray(getattr(self, name), dtype=float)
-            if not np.all(np.isfinite(value)) or np.any(value <= 0.0):
+            raw = getattr(self, name)
+            is_array = isinstance(raw, np.ndarray)
+            if (is_array and raw.dtype.kind not in "iuf") or (not is_array and (
+                    isinstance(raw, bool) or not isinstance(raw, numbers.Real))):
+                raise TypeError(
+                    f"VehicleParams.{name} must be a real number (int or float, not bool or "
+                    f"str) or a 1-D numpy array of them [{_UNITS[name]}], got {_describe(raw)}")
+            if is_array and raw.ndim > 1:
+                raise ValueError(f"VehicleParams.{name} must be a number or a 1-D array, got an "
+                                 f"array of shape {raw.shape}")
+            value = np.asarray(raw, dtype=float)
+            bad = ~np.isfinite(value) | (value < lo) | (value > hi)
+            if np.any(bad):
                 raise ValueError(
-                    f"VehicleParams.{name} must be finite and > 0 [{_UNITS[name]}], "
-                    f"got {getattr(self, name)!r}"
-                )
+                    f"VehicleParams.{name} must be finite and in [{lo:g}, {hi:g}] "
+                    f"[{_UNITS[name]}] (PARAM_RANGE), got {_first(raw, bad)}")
+            shapes[name] = value.shape
+        if len(set(shapes.values())) > 1:
+            raise ValueError("VehicleParams fields must all be numbers or all 1-D arrays of one "
+                             f"shape (a stack), got shapes {shapes}")
         k_min = np.sqrt(self.tau_max)
-        if np.any(np.asarray(self.k) <= k_min):
+        low_k = np.asarray(self.k) <= k_min
+        if np.any(low_k):
             raise ValueError(
                 f"VehicleParams.k must exceed sqrt(tau_max) = {np.max(k_min):.6g} 1/s so that "
-                f"mu_bar = F(1 - tau_max/k^2) > 0 (Remark 2.1), got k = {self.k!r}"
+                f"mu_bar = F(1 - tau_max/k^2) > 0 (Remark 2.1), got k = {_first(self.k, low_k)}"
             )
 
     # --- derived bounds (Section 2, Remark 2.1, Theorem 5.1) -------------------------------
@@ -152,6 +199,10 @@ class VehicleParams:
         """Stack single vehicles into one batch whose fields are arrays of shape ``(N,)``."""
         if len(vehicles) == 0:
             raise ValueError("VehicleParams.stack needs at least one vehicle, got none")
+        for i, v in enumerate(vehicles):
+            if not isinstance(v, VehicleParams) or v.batch_shape != ():
+                raise TypeError(f"VehicleParams.stack needs single VehicleParams, got "
+                                f"{_describe(v)} at index {i}")
         return cls(**{name: np.array([float(getattr(v, name)) for v in vehicles])
                       for name in _FIELDS})
 

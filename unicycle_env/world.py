@@ -31,12 +31,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
+import warnings
+from collections.abc import Mapping
 
 import numpy as np
 
 from agents.tracking import tracking_law
-from safety.avoidance import RULES, clip_to_disc, shielded_input
-from safety.design import AvoidanceDesign, agent_designs
+from safety.avoidance import RULES, UNSAFE_RULES, clip_to_disc, shielded_input
+from safety.design import AvoidanceDesign, agent_designs, check_control_period, max_control_dt
 
 from . import dynamics as dyn
 from .actions import acceleration_action, disc_to_square, square_to_disc
@@ -44,14 +47,20 @@ from .params import VehicleParams
 from .scenarios.base import Scenario
 from .trajectories import lissajous
 
-__all__ = ["RewardWeights", "World", "STATIC", "MOVING"]
+__all__ = ["RewardWeights", "World", "STATIC", "MOVING", "MAX_SUBSTEPS", "MAX_WORLD_BYTES",
+           "world_bytes"]
 
 STATIC, MOVING = 0, 1
 _LISSAJOUS_KEYS = ("center", "amp", "freq", "phase")
 _NONE3, _NONE4 = np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 2))  # a noise source that is off
 SPEED_LIMIT_FACTOR = 2.0
-"""Over-speed termination: |v| > 2 F/k or |ω| > 2 tau_max/k (never reached under the bounded
-law, by Lemma 2.1; only raw wheel torques without the shield can get there)."""
+"""Over-speed termination: |v| > 2 F/k or |ω| > 2 tau_max/k. Under the bounded law (‖u‖ <=
+mu_bar, acceleration actions, or the shield acting) and ``k·control_dt <= 1`` Lemma 2.1 holds
+exactly under the torque hold (:mod:`safety.design`), so |v| <= F/k and the limit is never
+reached. It is reached by raw wheel-torque actions — (1) has no friction, so held torques
+accelerate without bound, shielded or not while nothing is sensed — and by control periods
+beyond ``1/k`` (the worlds refuse a shield there; unshielded vehicles at ``k·dt > 1`` can
+over-speed under law (10) too)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +72,10 @@ class RewardWeights:
         effort: per unit of ``(‖u‖/mu_bar)²`` [-].
         safety: per step with the cost flag set (inside an avoidance radius r) [-].
         contact: once, on physical contact (bodies overlap) [-].
+
+    Each weight is a real number (``int``, ``float``, numpy scalar; not ``bool`` or ``str``:
+    ``TypeError``) that is finite and >= 0 (``ValueError``); it is stored as a float.
+    :meth:`coerce` also takes a dict of some of the names.
     """
 
     tracking: float = 1.0
@@ -73,8 +86,35 @@ class RewardWeights:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real):
+                raise TypeError(f"RewardWeights.{f.name} must be a real number (int or float, "
+                                f"not bool or str), got {v!r} ({type(v).__name__})")
+            if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"RewardWeights.{f.name} must be a finite number >= 0, got {v!r}")
+            object.__setattr__(self, f.name, float(v))
+
+    @classmethod
+    def coerce(cls, value) -> RewardWeights:
+        """The weights ``value`` asks for: ``None`` (the defaults), a :class:`RewardWeights`,
+        or a mapping of some of the term names to weights (the others keep their defaults).
+
+        Raises:
+            TypeError: another type. ValueError: an unknown term name (listing the allowed).
+        """
+        names = [f.name for f in dataclasses.fields(cls)]
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        if isinstance(value, Mapping):
+            unknown = [k for k in value if k not in names]
+            if unknown:
+                raise ValueError(f"reward_weights has unknown key(s) "
+                                 f"{', '.join(sorted(map(repr, unknown)))}; allowed: "
+                                 f"{', '.join(names)}")
+            return cls(**value)
+        raise TypeError(f"reward_weights must be None, a RewardWeights or a dict of "
+                        f"{', '.join(names)} -> weight, got {type(value).__name__}")
 
 
 def _as_lissajous(refs) -> dict[str, np.ndarray]:
@@ -93,6 +133,26 @@ def _as_lissajous(refs) -> dict[str, np.ndarray]:
 
 REWARD_TERMS = ("tracking", "effort", "safety", "contact")
 
+MAX_SUBSTEPS = 1000
+"""Largest ``substeps`` (RK4 steps per control period) a :class:`World` takes. States agree to
+1e-6 between 1 and 8 substeps (module docstring); 1000 (a 20 µs step at 50 Hz) is far beyond
+any use, and a larger count only makes a step slower (``substeps=10**9`` never returned)."""
+
+MAX_WORLD_BYTES = 4 * 2**30
+"""Largest estimated memory of a :class:`World`'s arrays (:func:`world_bytes`): 4 GiB. Enough
+for 8192 worlds of 4 vehicles or about 200 worlds of 256 vehicles; a larger request (many
+worlds, vehicles or obstacles, or a long sensing delay over a short control period) is refused
+with the estimate instead of exhausting the machine's memory."""
+
+
+def world_bytes(n_worlds: int, n_vehicles: int, n_entities: int, history: float) -> float:
+    """Estimated peak memory [bytes] of a world: 8-byte floats ``B·(2·H·E + 40·N·E + 64·N)``
+    for B worlds, N vehicles, E entities and H history steps (the delayed centres ``(B, H, E,
+    2)``, then the per-pair estimates, masks and step temporaries: peaks of about 35 floats per
+    vehicle-entity pair were measured)."""
+    B, N, E = (float(min(n, 2**62)) for n in (n_worlds, n_vehicles, n_entities))
+    return 8.0 * B * (2.0 * min(float(history), 1e30) * E + 40.0 * N * E + 64.0 * N)
+
 
 def reward_terms(error, u1, u2, mu_bar, cost, contact, w_tracking, w_effort, w_safety,
                  w_contact):
@@ -107,13 +167,15 @@ class World:
 
     Args:
         scenario: a :class:`~unicycle_env.scenarios.Scenario` or a generator with ``sample``.
-        n_worlds: B.
+        n_worlds: B (an int >= 1; the arrays must fit :data:`MAX_WORLD_BYTES`).
         control_dt: control period [s] (> 0).
-        substeps: RK4 steps per control period (>= 1).
+        substeps: RK4 steps per control period (an int in ``[1, MAX_SUBSTEPS]``).
         shield: per-vehicle avoidance switch, ``(N,)`` bools; ``None`` takes the scenario's.
         rule: composition rule for several sensed entities, see :data:`safety.avoidance.RULES`.
-        reward_weights: :class:`RewardWeights`.
+        reward_weights: :class:`RewardWeights`, a dict of some of its names (see
+            :meth:`RewardWeights.coerce`) or None (the defaults).
 
+    Wrong types raise ``TypeError``, wrong values ``ValueError``, each naming the argument.
     The structure (N, M, P, vehicle parameters, designs, sensing) is fixed at construction from
     ``scenario.sample(default_rng(0))``; every reset samples a new episode of the same shape.
     """
@@ -121,13 +183,22 @@ class World:
     def __init__(self, scenario, n_worlds: int = 1, *, control_dt: float = 0.02,
                  substeps: int = 4, shield=None, rule: str = "most_urgent",
                  reward_weights: RewardWeights | None = None):
-        if int(n_worlds) != n_worlds or n_worlds < 1:
-            raise ValueError(f"n_worlds must be a positive integer, got {n_worlds!r}")
-        if not (isinstance(control_dt, (int, float)) and math.isfinite(control_dt)
-                and control_dt > 0):
+        for name, value, hi in (("n_worlds", n_worlds, None), ("substeps", substeps,
+                                                               MAX_SUBSTEPS)):
+            allowed = f"an int >= 1{'' if hi is None else f' and <= {hi} (MAX_SUBSTEPS)'}"
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                raise TypeError(f"{name} must be {allowed}, got {value!r} "
+                                f"({type(value).__name__})")
+            if value < 1 or (hi is not None and value > hi):
+                raise ValueError(f"{name} must be {allowed}, got {value!r}")
+        if isinstance(control_dt, bool) or not isinstance(control_dt, numbers.Real):
+            raise TypeError(f"control_dt must be a real number (int or float) > 0 [s], got "
+                            f"{control_dt!r} ({type(control_dt).__name__})")
+        if not (math.isfinite(control_dt) and control_dt > 0):
             raise ValueError(f"control_dt must be a finite number > 0 [s], got {control_dt!r}")
-        if int(substeps) != substeps or substeps < 1:
-            raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+        if not hasattr(scenario, "sample"):
+            raise TypeError(f"scenario must be a Scenario or a generator with sample(rng), got "
+                            f"{type(scenario).__name__}")
         if rule not in RULES:
             raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
         self.family = scenario
@@ -139,7 +210,7 @@ class World:
         if self.N == 0:
             raise ValueError("a scenario needs at least one vehicle")
         self.dt, self.substeps, self.rule = float(control_dt), int(substeps), rule
-        self.weights = reward_weights or RewardWeights()
+        self.weights = RewardWeights.coerce(reward_weights)
         self.params: VehicleParams = VehicleParams.stack([a.params for a in tpl.agents])
         p = self.params
         self.k, self.mu_bar, self.L = p.k, p.mu_bar, p.L
@@ -157,9 +228,20 @@ class World:
                                     [m.diameter for m in tpl.movers]])
         self.not_self = np.ones((self.N, self.E), dtype=bool)
         self.not_self[np.arange(self.N), np.arange(self.N)] = False
+        if rule in UNSAFE_RULES and self.E - 1 >= 2:
+            warnings.warn(
+                f"rule={rule!r} is unsafe when a vehicle senses several entities (their "
+                "gradients cancel; measured on crossing N = 8: 32/32 episodes inside the "
+                "avoidance region, see safety.avoidance.RULES); use 'most_urgent'",
+                UserWarning, stacklevel=2)
 
         # Designs: per vehicle and kind, broadcast to (N, E) gain tables.
-        self.designs: list[dict[str, AvoidanceDesign]] = agent_designs(tpl)
+        self.designs: list[dict[str, AvoidanceDesign]] = agent_designs(tpl, self.dt)
+        # Sampled data: a shield needs k·control_dt <= 1 (safety.design, Lemma 2.1 under the
+        # torque hold); checked here for the scenario's shields and at every step for others.
+        self._period_ok = np.atleast_1d(self.dt <= max_control_dt(self.params) * (1 + 1e-12))
+        self._all_periods_ok = bool(self._period_ok.all())
+        self.check_shield_period(self.shield)
         names = {STATIC: "static", MOVING: "moving"}
         table = {key: np.zeros((self.N, self.E)) for key in ("r", "R", "h", "K_a", "Delta")}
         for i, ds in enumerate(self.designs):
@@ -185,6 +267,14 @@ class World:
             else int(math.floor(s.max_dropout_time / self.dt + 1e-9)) for s in sens])
         self._sources = (bool(np.any(self.noise_radius > 0)), bool(np.any(self.noise_std > 0)),
                          bool(np.any(self.dropout > 0)))
+        need = world_bytes(self.B, self.N, self.E, float(np.max(self.delay)) / self.dt + 2)
+        if need > MAX_WORLD_BYTES:
+            raise ValueError(
+                f"n_worlds = {self.B} worlds of {self.N} vehicles and {self.E} entities with a "
+                f"{float(np.max(self.delay)):.3g} s sensing delay at control_dt = {self.dt:g} s "
+                f"need about {need / 2**30:.3g} GiB of arrays (world_bytes), more than "
+                f"MAX_WORLD_BYTES = {MAX_WORLD_BYTES / 2**30:g} GiB; use fewer worlds, vehicles "
+                "or obstacles, or a shorter delay")
         steps = self.delay / self.dt
         self._lag_lo = np.floor(steps + 1e-12).astype(int)
         self._lag_frac = steps - self._lag_lo
@@ -192,6 +282,17 @@ class World:
 
         self.bounds = scenario.bounds()
         self._allocate()
+
+    def check_shield_period(self, on) -> None:
+        """``ValueError`` when a vehicle switched on in ``on`` (``(N,)`` or ``(B, N)``) cannot
+        shield at this control period (``k·control_dt > 1``, :func:`safety.design.
+        check_control_period`)."""
+        if self._all_periods_ok:
+            return
+        on = np.asarray(on, dtype=bool)
+        flags = on.any(axis=0) if on.ndim == 2 else on
+        check_control_period(self.params, self.dt, flags,
+                             names=[f"vehicle {i} ({self.template.name})" for i in range(self.N)])
 
     # --- state ---------------------------------------------------------------------------
     def _allocate(self) -> None:
@@ -250,8 +351,22 @@ class World:
         return self._pack
 
     def reset(self, rng: np.random.Generator, worlds=None) -> None:
-        """Sample new episodes for ``worlds`` (indices; default all) from ``rng``."""
+        """Sample new episodes for ``worlds`` (indices; default all) from ``rng``.
+
+        Raises:
+            TypeError: ``rng`` is not a ``numpy.random.Generator``, or ``worlds`` is not None
+                or integer indices. ValueError: an index outside ``[0, n_worlds)``.
+        """
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy.random.Generator (numpy.random.default_rng("
+                            f"seed)), got {rng!r} ({type(rng).__name__})")
         idx = np.arange(self.B) if worlds is None else np.atleast_1d(np.asarray(worlds))
+        if idx.size and (idx.dtype.kind not in "iu" or idx.ndim != 1):
+            raise TypeError(f"worlds must be None or 1-D integer indices in [0, {self.B}), got "
+                            f"dtype {idx.dtype} and shape {idx.shape}")
+        idx = idx.astype(np.intp)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.B):
+            raise ValueError(f"worlds must be indices in [0, {self.B}), got {idx.tolist()}")
         for b in idx:
             ep = self.family.sample(rng)
             self._check_structure(ep)
@@ -435,23 +550,29 @@ class World:
         Lemma 2.1 (Theorem 5.1); otherwise the env's clipping saturates it.
 
         Returns:
-            ``(action, diagnostics)`` with ``u_nominal``, ``u``, ``active`` ``(B, N)`` and the
-            per-entity avoidance ``values`` ``(B, N, E)``.
+            ``(action, diagnostics)`` with ``u_nominal``, ``u``, ``active`` ``(B, N)``, the
+            per-entity avoidance ``values`` ``(B, N, E)`` and ``requested_torques``
+            ``(B, N, 2)`` [N m]: the wheel torques the shield asks for where it acts on a
+            torque action (NaN elsewhere; ``None`` without torque actions). A request beyond
+            ±M is saturated by the env; the world reports it (``saturated``).
         """
         on = np.broadcast_to(np.asarray(on, dtype=bool), (self.B, self.N))
         u_nom, _ = self.nominal_inputs(action, torque)
         u_in = clip_to_disc(u_nom, self.mu_bar)
         u, active, values = self.shield_inputs(u_in, on)
         mapped = disc_to_square(u / self.mu_bar[..., None])
+        requested = None
         if torque is not None and np.any(torque):
             force, tau = dyn.linearising_input(self.state, u, self.L)
             torques = dyn.wheel_torques(self.state, force, tau, self.params)
             tq = np.asarray(torque, dtype=bool)[:, None]
             mapped = np.where(tq, torques / np.asarray(self.params.M)[..., None], mapped)
+            requested = np.where(active[..., None] & tq, torques, np.nan)
         out = np.where(active[..., None], mapped, action)
         nearest = self.nearest_estimates()
         return out, {"u_nominal": u_nom, "u": np.where(active[..., None], u, u_nom),
-                     "active": active, "values": values, "nearest": nearest}
+                     "active": active, "values": values, "nearest": nearest,
+                     "requested_torques": requested}
 
     def step(self, action: np.ndarray, rng: np.random.Generator, *, torque=None,
              shield=None, background=None) -> dict[str, np.ndarray]:
@@ -470,8 +591,14 @@ class World:
 
         Returns:
             Per-vehicle arrays of the step: the measurements of :meth:`_diagnostics`, and
-            ``u_nominal``, ``u``, ``shield_active``, ``saturated``, ``torques`` (applied, within
-            ±M), ``requested_torques`` (before saturation), ``avoidance_values``.
+            ``u_nominal``, ``u``, ``shield_active``, ``saturated`` (True whenever a requested
+            torque exceeded ±M, the shield's request on a torque action included),
+            ``torques`` (applied, within ±M), ``requested_torques`` (before saturation: what
+            the action, or the shield where it acts, asked for), ``avoidance_values``.
+
+        Raises:
+            ValueError: a wrong shape, a non-finite action, or a shield switched on for a
+                vehicle whose ``k·control_dt > 1``. FloatingPointError: a non-finite state.
         """
         on = self.shield if shield is None else shield
         if np.shape(action) != (self.B, self.N, 2):
@@ -483,6 +610,15 @@ class World:
         for name, flags in (("torque", torque), ("background", background)):
             if flags is not None and np.shape(flags) != (self.N,):
                 raise ValueError(f"{name} must have shape {(self.N,)}, got {np.shape(flags)}")
+        action = np.asarray(action)
+        if action.dtype.kind not in "fiu":
+            raise ValueError(f"action must be an array of real numbers, got dtype {action.dtype}")
+        if not np.isfinite(action).all():
+            b, i = np.argwhere(~np.isfinite(action).all(axis=-1))[0]
+            raise ValueError(f"action must be finite: world {b}, vehicle {i} has "
+                             f"{action[b, i].tolist()}")
+        if not self._all_periods_ok:
+            self.check_shield_period(on)
         from . import _accel
 
         if background is not None and np.any(background):  # they act in accelerations
@@ -492,8 +628,10 @@ class World:
             bg = None
         if _accel.enabled():
             tq = np.zeros(self.N, bool) if torque is None else np.asarray(torque, bool)
-            return _accel.world_step(self, action, self._draws(rng, self.B), tq, on,
-                                     np.zeros(self.N, bool) if bg is None else bg)
+            out = _accel.world_step(self, action, self._draws(rng, self.B), tq, on,
+                                    np.zeros(self.N, bool) if bg is None else bg)
+            self._check_state()
+            return out
         action = np.clip(action, -1.0, 1.0)
         if bg is not None:
             action = np.where(bg[:, None], self.tracking_actions(), action)
@@ -508,8 +646,16 @@ class World:
         torques = dyn.wheel_torques(x, force, tau, self.params)
         if torque is not None and np.any(torque):
             torques = np.where(np.asarray(torque, dtype=bool)[:, None], torques_nom, torques)
+        requested = torques
+        if diag is not None and diag["requested_torques"] is not None:
+            # A shield request beyond ±M on a torque action: the clipped action hides it, the
+            # report does not (saturated, requested_torques).
+            asked = diag["requested_torques"]
+            requested = np.where(np.isnan(asked), torques, asked)
         self.state, applied, saturated = dyn.step_torque_hold(x, torques, self.params, self.dt,
                                                               self.substeps)
+        saturated = saturated | np.any(requested != applied, axis=-1)
+        self._check_state()
         self.t = self.t + self.dt
         self.ptr = (self.ptr + 1) % self.H
         z, pos = self.front_points(), self.entity_positions()
@@ -520,10 +666,18 @@ class World:
             diag = {"u_nominal": u_nom, "u": u_nom, "active": np.zeros((self.B, self.N), bool),
                     "values": np.zeros((self.B, self.N, self.E)), "nearest": nearest}
         out.update(u_nominal=diag["u_nominal"], u=u_nom, shield_active=diag["active"],
-                   saturated=saturated, torques=applied, requested_torques=torques,
+                   saturated=saturated, torques=applied, requested_torques=requested,
                    avoidance_values=diag["values"],
                    nearest_estimate=diag["nearest"], action=action)
         return out
+
+    def _check_state(self) -> None:
+        """``FloatingPointError`` naming the world and vehicle when the state is not finite
+        (never silently reported as safe)."""
+        if not np.isfinite(self.state).all():
+            b, i = np.argwhere(~np.isfinite(self.state).all(axis=-1))[0]
+            raise FloatingPointError(f"the state of world {b}, vehicle {i} is not finite: "
+                                     f"{self.state[b, i].tolist()}")
 
     # --- measurements --------------------------------------------------------------------
     def _diagnostics(self, z: np.ndarray, centres: np.ndarray) -> dict[str, np.ndarray]:

@@ -15,6 +15,8 @@ def _roll(env, seed, actions):
     for a in actions:
         obs, r, term, trunc, info = env.step(a)
         out.append(obs)
+        if term or trunc:  # stepping on after the end is refused (ResetNeeded)
+            break
     return np.stack(out), info
 
 

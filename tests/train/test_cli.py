@@ -22,7 +22,9 @@ def test_scenario_json_has_the_documented_keys(capsys):
     v = doc["vehicles"][0]
     assert set(v["vehicle"]) == {"F", "tau_max", "L", "mu_bar", "eta", "v_max", "omega_max"}
     assert set(v["avoidance"]) == {"r", "r_eps", "r_bar", "h", "R", "Delta", "theta", "eps",
-                                   "Gamma", "c", "K_a"}
+                                   "Gamma", "c", "K_a", "control_dt", "Delta_hold"}
+    assert v["avoidance"]["control_dt"] == 0.02  # the envs' period by default
+    assert {"hold_stability", "eq21_sampled"} <= set(v["certificate"]["conditions"])
     cert = v["certificate"]
     assert isinstance(cert["certified"], bool) and cert["suggestions"]
     assert all(set(c) >= {"holds", "margin"} for c in cert["conditions"].values())
@@ -100,7 +102,7 @@ def test_demo_writes_results(tmp_path, capsys):
     assert demo.main(["--out", str(tmp_path), "--designs-only"]) == 0
     tmp_path = tmp_path / "design"
     doc = json.loads((tmp_path / "designs.json").read_text())
-    assert doc["schema_version"] == 1 and len(doc["designs"]) == 8
+    assert doc["schema_version"] == 2 and len(doc["designs"]) == 8
     assert (tmp_path / "designs.png").stat().st_size > 10_000
     assert "paper-example1" in (tmp_path / "designs.md").read_text()
     assert len(list((tmp_path / "frames").glob("paper-*.png"))) == 5

@@ -147,6 +147,7 @@ def test_compiled_and_numpy_integrators_agree(monkeypatch):
     assert np.abs(fast - slow).max() <= 1e-12
 
 
+@pytest.mark.filterwarnings("ignore:rule=.saturated_sum. is unsafe:UserWarning")
 @pytest.mark.parametrize("name,rule", [("paper-example2", "most_urgent"),
                                        ("crossing", "saturated_sum"),
                                        ("crossing", "normalised_sum"),

@@ -12,9 +12,10 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from ..actions import check_action
 from ..observations import ObservationLayout
 from ..world import RewardWeights, World
+from ._checks import ResetNeeded, check_count, check_options, check_seed
 from .common import RenderingMixin, step_infos, terminal_flags
 
-__all__ = ["MultiTrackingEnv", "parallel_env", "raw_env", "env"]
+__all__ = ["MultiTrackingEnv", "CheckedParallelToAEC", "parallel_env", "raw_env", "env"]
 
 
 class MultiTrackingEnv(RenderingMixin, ParallelEnv):
@@ -28,13 +29,21 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
 
     Episode end: when any body touches another, a front point leaves the arena, or a vehicle
     over-speeds, every agent terminates (the world ends); at ``max_steps`` (default: the
-    scenario's duration / control_dt) every agent is truncated.
+    scenario's duration / control_dt) every agent is truncated. After the end, before the first
+    ``reset()`` and after ``close()``, ``step()`` raises
+    :class:`~unicycle_env.envs._checks.ResetNeeded` (a ``gymnasium.error.ResetNeeded`` and a
+    ``ValueError``) until ``reset()``.
+
+    Reset: ``seed`` an int >= 0 or None (``TypeError`` for other types, ``ValueError`` if
+    negative); ``options`` None or a dict (``TypeError`` otherwise). The env takes no option
+    keys but ignores unknown ones: PettingZoo's own API tests pass ``{"options": 1}``.
 
     Arguments: ``scenario`` (name or object) with its options as keywords (for example
     ``parallel_env(scenario="crossing", n_agents=4, shield=True)``), ``action_type``,
     ``n_neighbours``,
-    ``control_dt`` [s], ``substeps``, ``rule``, ``reward_weights``, ``max_steps``,
-    ``render_mode``. Unknown or invalid options raise ``ValueError``.
+    ``control_dt`` [s], ``substeps``, ``rule``, ``reward_weights`` (a
+    :class:`~unicycle_env.world.RewardWeights` or a dict of some of its names), ``max_steps``,
+    ``render_mode``. Unknown or invalid options raise ``ValueError``, wrong types ``TypeError``.
     """
 
     metadata = {"name": "unicycle_multi_v0", "render_modes": ["human", "rgb_array"],
@@ -68,15 +77,14 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
                                           dtype=np.float32)
         if max_steps is None:
             max_steps = int(round(self.world.template.duration / self.world.dt))
-        if int(max_steps) != max_steps or max_steps < 1:
-            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
-        self.max_steps = int(max_steps)
+        self.max_steps = check_count("max_steps", max_steps)
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / control_dt))}
         self._renderer = None
         self._steps = 0
         self.agents: list[str] = []
         self._rng = np.random.default_rng()
+        self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
 
     def observation_space(self, agent):
         return self.observation_spaces[agent]
@@ -85,12 +93,15 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         return self.action_spaces[agent]
 
     def reset(self, seed: int | None = None, options: dict | None = None):
+        seed = check_seed(seed)
+        check_options(options, where="MultiTrackingEnv.reset()", check_keys=False)
         if seed is not None or not hasattr(self, "_seeded"):
             self._rng = np.random.default_rng(seed)
             self._seeded = True
         self.world.reset(self._rng)
         self.agents = list(self.possible_agents)
         self._steps = 0
+        self._stopped = None
         if self._renderer is not None:
             self._renderer.reset()
         obs = self.layout.build()[0]
@@ -98,7 +109,10 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
                 {a: {"time": 0.0} for a in self.agents})
 
     def validate_actions(self, actions: dict) -> np.ndarray:
-        """``(1, N, 2)`` actions from a dict; ValueError for missing, extra or dead agents."""
+        """``(1, N, 2)`` actions from a dict; ValueError for missing, extra or dead agents, and
+        :class:`~unicycle_env.envs._checks.ResetNeeded` when no episode runs."""
+        if self._stopped is not None:
+            raise ResetNeeded(f"step() called {self._stopped}; call reset() to start an episode")
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict of agent name -> action, got "
                              f"{type(actions).__name__}")
@@ -126,8 +140,6 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         """:meth:`step` with the avoidance law of the agents flagged in ``shield`` (``(N,)``
         bools, ``None``: none) inside the world step (the path of
         :class:`safety.shield.ShieldParallelWrapper`)."""
-        if not self.agents:
-            raise ValueError("step() called on a finished episode; call reset() first")
         w = self.world
         out = w.step(self.validate_actions(actions), self._rng, torque=self.torque_mask,
                      shield=shield)
@@ -145,11 +157,18 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         infos = dict(zip(names, step_infos(w, out, terms, 0), strict=True))
         if done or trunc:
             self.agents = []
+            self._stopped = ("after the episode terminated" if done else
+                             "after the episode was truncated (max_steps)")
         if self.render_mode == "human":
             self.render()
         elif self._renderer is not None:
             self._renderer.record()
         return observations, rewards, terminations, truncations, infos
+
+    def close(self):
+        """Release the renderer; ``step()`` is refused until the next ``reset()``."""
+        super().close()
+        self._stopped = "after close()"
 
     def state(self) -> np.ndarray:
         w = self.world
@@ -164,29 +183,45 @@ def _shielded(shield, env: MultiTrackingEnv):
 
     if isinstance(shield, (bool, np.bool_)):
         return ShieldParallelWrapper(env) if shield else env
-    try:
-        names = set(shield)
-    except TypeError:
-        raise ValueError(f"shield must be True, False or a set of agent names, "
-                         f"got {shield!r}") from None
-    return ShieldParallelWrapper(env, names)
+    if shield is None:  # the wrapper's None means every agent; here it is no choice at all
+        raise TypeError("shield must be True, False, an agent name or a set/list/tuple of "
+                        f"agent names ({', '.join(env.possible_agents)}), got None")
+    return ShieldParallelWrapper(env, shield)  # an agent name or a collection of names
+
+
+class CheckedParallelToAEC(parallel_to_aec_wrapper):
+    """PettingZoo's ``parallel_to_aec_wrapper`` that validates each action when its agent
+    gives it (:func:`unicycle_env.actions.check_action`: ``ValueError`` naming the agent for NaN,
+    inf, a wrong shape or dtype), not when the last agent's turn steps the parallel env."""
+
+    def step(self, action):
+        agent = getattr(self, "agent_selection", None)
+        if agent is None:
+            raise ResetNeeded("step() called before reset(); call reset() to start an episode")
+        live = not (self.terminations.get(agent, True) or self.truncations.get(agent, True))
+        if live:
+            action = check_action(action, (2,), name=f"action of agent {agent!r}")
+        super().step(action)
 
 
 def parallel_env(*, shield=True, **kwargs):
     """The parallel env (arguments: :class:`MultiTrackingEnv`), shielded by
-    :class:`safety.shield.ShieldParallelWrapper` for ``shield`` = True (every agent) or a set of
-    agent names (the non-cooperative case); ``shield=False`` gives the bare env."""
+    :class:`safety.shield.ShieldParallelWrapper` for ``shield`` = True (every agent), one agent
+    name (``"robot_0"``) or a set, list or tuple of agent names (the non-cooperative case);
+    ``shield=False`` gives the bare env. Unknown names raise ``ValueError`` listing the agents,
+    other types ``TypeError``."""
     return _shielded(shield, MultiTrackingEnv(**kwargs))
 
 
 def raw_env(**kwargs):
-    """The AEC form of :func:`parallel_env` without the order-enforcing wrapper."""
-    return parallel_to_aec_wrapper(parallel_env(**kwargs))
+    """The AEC form of :func:`parallel_env` without the order-enforcing wrapper (each action
+    is validated at its agent's turn, :class:`CheckedParallelToAEC`)."""
+    return CheckedParallelToAEC(parallel_env(**kwargs))
 
 
 def env(**kwargs):
-    """The AEC form of :func:`parallel_env`, order-enforced (agents act in turn, the world
-    steps when all have acted)."""
-    from pettingzoo.utils.conversions import parallel_to_aec
+    """The AEC form of :func:`parallel_env`, order-enforced (agents act in turn, each action
+    is validated at its agent's turn, the world steps when all have acted)."""
+    from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-    return parallel_to_aec(parallel_env(**kwargs))
+    return OrderEnforcingWrapper(raw_env(**kwargs))

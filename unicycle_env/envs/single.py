@@ -10,6 +10,7 @@ import numpy as np
 from ..actions import check_action
 from ..observations import ObservationLayout
 from ..world import RewardWeights, World
+from ._checks import ResetNeeded, check_options, check_seed
 from .common import RenderingMixin, step_infos, terminal_flags
 
 __all__ = ["TrackingEnv", "make_tracking_env"]
@@ -67,9 +68,20 @@ class TrackingEnv(RenderingMixin, gym.Env):
 
     ## Episode End
     - Termination: the ego's body touches another body; its front point leaves the arena; it
-      exceeds twice the speed bounds of Lemma 2.1 (possible only with raw torques unshielded).
+      exceeds twice the speed bounds of Lemma 2.1 (never under acceleration actions, which
+      keep Lemma 2.1 exactly for ``k·control_dt <= 1``; raw wheel torques can get there, since
+      (1) has no friction — see :data:`unicycle_env.world.SPEED_LIMIT_FACTOR`).
     - Truncation: the time limit set at registration (``max_episode_steps``); the env itself
       never truncates.
+    - After termination, before the first ``reset()`` and after ``close()``, ``step()`` raises
+      :class:`~unicycle_env.envs._checks.ResetNeeded` (a ``gymnasium.error.ResetNeeded`` and a
+      ``ValueError``) until ``reset()``. The time limit is Gymnasium's ``TimeLimit`` wrapper,
+      which the env cannot see: a step past its truncation is not refused.
+
+    ## Reset
+    ``reset(seed=None, options=None)``: ``seed`` an int >= 0 or None (``TypeError`` for other
+    types, ``ValueError`` if negative); ``options`` None or a dict (``TypeError`` otherwise),
+    and the env takes no option keys (``ValueError`` for any).
 
     ## Info
     ``reward_terms``, ``cost`` (1 while any true distance ‖z − z_j^c‖ < r), ``min_distance``
@@ -80,8 +92,12 @@ class TrackingEnv(RenderingMixin, gym.Env):
     ``scenario`` (name or object, default ``"paper-example1"``; generator options as extra
     keywords), ``shield`` (bool; ``gymnasium.make`` then returns the env inside
     :class:`safety.shield.ShieldWrapper`), ``action_type``, ``n_neighbours`` (K, default 4),
-    ``control_dt`` [s] (0.02), ``substeps`` (4), ``rule`` (several-neighbour composition),
-    ``reward_weights``, ``render_mode``.
+    ``control_dt`` [s] (0.02; with a shield at most ``1/k``, the sampled-data bound of
+    :mod:`safety.design`), ``substeps`` (4, at most
+    :data:`~unicycle_env.world.MAX_SUBSTEPS`), ``rule`` (several-neighbour composition;
+    ``"saturated_sum"`` is unsafe with several neighbours and warns),
+    ``reward_weights`` (a :class:`~unicycle_env.world.RewardWeights` or a dict of some of its
+    names), ``render_mode``. Wrong types raise ``TypeError``, wrong values ``ValueError``.
 
     ## Version History
     - v0: initial version.
@@ -106,9 +122,12 @@ class TrackingEnv(RenderingMixin, gym.Env):
                  **scenario_options: Any):
         self.scenario = self._check_options(action_type, render_mode, scenario,
                                             scenario_options)
+        # The others keep their scenario shields; the ego's is safety.shield.ShieldWrapper.
+        flags = np.array([a.shield for a in self.scenario.sample(np.random.default_rng(0)).agents],
+                         dtype=bool)
+        flags[0] = False
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
-                           rule=rule, reward_weights=reward_weights)
-        self.world.shield[0] = False  # the ego's shield is safety.shield.ShieldWrapper
+                           shield=flags, rule=rule, reward_weights=reward_weights)
         self.action_type = action_type
         self.layout = ObservationLayout(self.world, n_neighbours)
         self.observation_space = gym.spaces.Box(self.layout.low[0], self.layout.high[0],
@@ -125,10 +144,14 @@ class TrackingEnv(RenderingMixin, gym.Env):
         self._background[0] = False
         self._shields = {False: self.world.shield.copy(), True: self.world.shield.copy()}
         self._shields[True][0] = True
+        self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        seed = check_seed(seed)
+        check_options(options, where="TrackingEnv.reset()")
         super().reset(seed=seed)
         self.world.reset(self.np_random)
+        self._stopped = None
         if self._renderer is not None:
             self._renderer.reset()
         obs = self.layout.build()[0, 0]
@@ -140,6 +163,8 @@ class TrackingEnv(RenderingMixin, gym.Env):
     def shielded_step(self, action, shield: bool):
         """:meth:`step` with the ego's avoidance law switched on or off (the path of
         :class:`safety.shield.ShieldWrapper`: one world step, the shield inside it)."""
+        if self._stopped is not None:
+            raise ResetNeeded(f"step() called {self._stopped}; call reset() to start an episode")
         a = check_action(action, (2,))
         w = self.world
         self._action[0, 0] = a
@@ -148,12 +173,19 @@ class TrackingEnv(RenderingMixin, gym.Env):
         terms = w.rewards(out)
         reward = float(sum(v[0, 0] for v in terms.values()))
         terminated = bool(terminal_flags(out)[0, 0])
+        if terminated:
+            self._stopped = "after the episode terminated"
         info = step_infos(w, out, terms, 0, (0,))[0]
         if self.render_mode == "human":
             self.render()
         elif self._renderer is not None:
             self._renderer.record()
         return self.layout.build()[0, 0], reward, terminated, False, info
+
+    def close(self):
+        """Release the renderer; ``step()`` is refused until the next ``reset()``."""
+        super().close()
+        self._stopped = "after close()"
 
 
 def make_tracking_env(*, shield: bool = False, **kwargs) -> gym.Env:

@@ -21,6 +21,12 @@ its first observation with reward 0 and both flags False. The time limit
 (``max_episode_steps``, from the registration) truncates inside the vector env. All B worlds
 draw from one RNG seeded by ``reset(seed=...)`` (an int seeds the batch; a list of ints is
 combined into one seed sequence), so results depend on B and the seed, deterministically.
+
+Reset arguments. ``seed``: None, an int >= 0, or — Gymnasium's per-sub-env form (as
+``SyncVectorEnv`` takes it) — a list or tuple of ``num_envs`` ints >= 0; ``TypeError`` for other
+types, ``ValueError`` for negative seeds or another length. ``options``: None or a dict
+(``TypeError`` otherwise) with no keys (``ValueError`` for any: there is no ``reset_mask``, the
+env autoresets by itself).
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ from ..actions import ACTION_TYPES, check_action
 from ..observations import ObservationLayout
 from ..scenarios import make_scenario
 from ..world import RewardWeights, World
+from ._checks import check_count, check_options, check_seed
 from .common import terminal_flags
 
 __all__ = ["TrackingVectorEnv", "AGENT_MODES"]
@@ -65,18 +72,15 @@ class TrackingVectorEnv(VectorEnv):
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  reward_weights: RewardWeights | None = None,
                  max_episode_steps: int | None = None, **scenario_options: Any):
-        if int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        num_envs = check_count("num_envs", num_envs)
         if agents not in AGENT_MODES:
             raise ValueError(f"agents must be one of {AGENT_MODES}, got {agents!r}")
         if action_type not in ACTION_TYPES:
             raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
         if not isinstance(shield, (bool, np.bool_)):
             raise ValueError(f"shield must be True or False, got {shield!r}")
-        if max_episode_steps is not None and (int(max_episode_steps) != max_episode_steps
-                                              or max_episode_steps < 1):
-            raise ValueError(f"max_episode_steps must be a positive integer or None, "
-                             f"got {max_episode_steps!r}")
+        if max_episode_steps is not None:
+            max_episode_steps = check_count("max_episode_steps", max_episode_steps)
         self.scenario = make_scenario(scenario, **scenario_options)
         self.n_worlds = int(num_envs)
         self.world = World(self.scenario, self.n_worlds, control_dt=control_dt,
@@ -87,6 +91,7 @@ class TrackingVectorEnv(VectorEnv):
         self.n_learners = len(self.learners)
         self.num_envs = self.n_worlds * self.n_learners
         self.world.shield[self.learners] = bool(shield)
+        self.world.check_shield_period(self.world.shield)
         self.shield = bool(shield)
         self.action_type = action_type
         self.layout = ObservationLayout(self.world, n_neighbours)
@@ -149,7 +154,24 @@ class TrackingVectorEnv(VectorEnv):
                 self.per_env(truncated), infos)
 
     # --- Gymnasium's VectorEnv -------------------------------------------------------------
+    def _check_seed(self, seed):
+        """``seed`` as None, an int or a list of ints (see the module docstring)."""
+        allowed = f"None, an int >= 0 or a list of num_envs = {self.num_envs} ints >= 0"
+        if not isinstance(seed, (list, tuple)):
+            try:
+                return check_seed(seed)
+            except (TypeError, ValueError) as exc:
+                raise type(exc)(f"seed must be {allowed}, got {seed!r} "
+                                f"({type(seed).__name__})") from None
+        if len(seed) != self.num_envs:
+            raise ValueError(f"seed must be {allowed}, got a {type(seed).__name__} of "
+                             f"{len(seed)}")
+        # The list is combined into one seed sequence, so every entry must be an int.
+        return [check_seed(s, name=f"seed[{i}]", allow_none=False) for i, s in enumerate(seed)]
+
     def reset(self, *, seed=None, options: dict | None = None):
+        seed = self._check_seed(seed)
+        check_options(options, where="TrackingVectorEnv.reset()")
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         self.reset_worlds(np.arange(self.n_worlds))

@@ -14,7 +14,23 @@ from ..params import VehicleParams
 from ..sensing import SensingModel
 from ..trajectories import Trajectory
 
-__all__ = ["AgentSpec", "Obstacle", "Mover", "Scenario", "reference_bounds"]
+__all__ = ["AgentSpec", "Obstacle", "Mover", "Scenario", "reference_bounds", "MAX_AGENTS",
+           "MAX_OBSTACLES", "MAX_MOVERS"]
+
+MAX_AGENTS = 256
+"""Most vehicles a scenario may have (``n_agents`` of ``crossing``). Every vehicle gets its own
+avoidance design (the set-up grows as N) and senses every entity (a step grows as N²: 256
+vehicles take about 2 ms per world step, 6 ms per step of the PettingZoo env with its
+per-agent dicts); at 256 vehicles a World's memory limit
+(:data:`unicycle_env.world.MAX_WORLD_BYTES`) allows about 200 worlds."""
+
+MAX_OBSTACLES = 256
+"""Most static obstacles a scenario may have (``n_obstacles`` of ``clutter``). Placing random
+discs costs up to ``1000·n`` tries of ``O(n)`` each (256: about 1.5 s before a clear "do not
+fit" error; ``n_obstacles=10**6`` never returned)."""
+
+MAX_MOVERS = 256
+"""Most scripted movers a scenario may have (same reasoning as :data:`MAX_OBSTACLES`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,9 +159,18 @@ class Scenario:
     arena: float = 5.0
 
     def __post_init__(self) -> None:
-        """Reject references that break Theorem 3.1 and starts with overlapping bodies."""
+        """Reject more entities than :data:`MAX_AGENTS`, :data:`MAX_OBSTACLES`,
+        :data:`MAX_MOVERS`, references that break Theorem 3.1 and starts with overlapping
+        bodies."""
         from ..trajectories import feasibility
 
+        for what, items, limit, limit_name in (
+                ("vehicles", self.agents, MAX_AGENTS, "MAX_AGENTS"),
+                ("obstacles", self.obstacles, MAX_OBSTACLES, "MAX_OBSTACLES"),
+                ("movers", self.movers, MAX_MOVERS, "MAX_MOVERS")):
+            if len(items) > limit:
+                raise ValueError(f"scenario {self.name!r} has {len(items)} {what}; at most "
+                                 f"{limit} are allowed ({limit_name})")
         for i, a in enumerate(self.agents):
             f = feasibility(a.reference, float(a.params.k), float(a.params.mu_bar), a.G,
                             samples=2001)

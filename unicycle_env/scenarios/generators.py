@@ -21,21 +21,24 @@ import numpy as np
 from ..params import PRESETS, VehicleParams
 from ..sensing import SensingModel
 from ..trajectories import Circle, Lissajous, SetPoint
-from .base import AgentSpec, Mover, Obstacle, Scenario
+from .base import MAX_AGENTS, MAX_OBSTACLES, AgentSpec, Mover, Obstacle, Scenario
 
 __all__ = ["feasible_omega", "CircleTracking", "Crossing", "Clutter", "Intruder", "GENERATORS"]
 
 _IROBOT = PRESETS["irobot-create"]
 
 
-def _positive(name, value, *, integer=False, minimum=None):
+def _positive(name, value, *, integer=False, minimum=None, maximum=None, limit_name=None):
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     if integer:
         ok = ok and int(value) == value
     lo = 0 if minimum is None else minimum
-    if not ok or value < lo or (minimum is None and value <= 0):
+    if (not ok or value < lo or (minimum is None and value <= 0)
+            or (maximum is not None and value > maximum)):
         kind = "an integer" if integer else "a number"
         bound = f">= {minimum}" if minimum is not None else "> 0"
+        if maximum is not None:
+            bound += f" and <= {maximum} ({limit_name})"
         raise ValueError(f"{name} must be {kind} {bound}, got {value!r}")
 
 
@@ -106,7 +109,7 @@ class Crossing:
     """N vehicles on a circle swap to the antipodal points, all avoiding cooperatively.
 
     Attributes:
-        n_agents: N >= 2.
+        n_agents: N, an integer in ``[2, MAX_AGENTS]`` (256, :data:`~.base.MAX_AGENTS`).
         radius: radius of the start circle [m].
         jitter: random start angle perturbation [rad] (0 keeps the exact symmetry).
         delay: sensing delay [s]; noise: disc noise radius [m].
@@ -124,7 +127,8 @@ class Crossing:
     name: str = "crossing"
 
     def __post_init__(self) -> None:
-        _positive("n_agents", self.n_agents, integer=True, minimum=2)
+        _positive("n_agents", self.n_agents, integer=True, minimum=2, maximum=MAX_AGENTS,
+                  limit_name="MAX_AGENTS")
         _positive("radius", self.radius)
         _positive("jitter", self.jitter, minimum=0)
         _positive("delay", self.delay, minimum=0)
@@ -167,7 +171,8 @@ class Clutter:
     """One vehicle on a circle among ``n_obstacles`` random static discs near its path.
 
     Attributes:
-        n_obstacles: number of discs (>= 1); obstacle_diameter [m].
+        n_obstacles: number of discs, an integer in ``[1, MAX_OBSTACLES]`` (256,
+            :data:`~.base.MAX_OBSTACLES`); obstacle_diameter [m].
         radius: reference circle radius [m]; noise: sensing disc-noise radius [m].
         duration: episode length [s].
     """
@@ -180,7 +185,8 @@ class Clutter:
     name: str = "clutter"
 
     def __post_init__(self) -> None:
-        _positive("n_obstacles", self.n_obstacles, integer=True, minimum=1)
+        _positive("n_obstacles", self.n_obstacles, integer=True, minimum=1,
+                  maximum=MAX_OBSTACLES, limit_name="MAX_OBSTACLES")
         _positive("obstacle_diameter", self.obstacle_diameter)
         _positive("radius", self.radius)
         _positive("noise", self.noise, minimum=0)

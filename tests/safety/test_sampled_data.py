@@ -1,0 +1,205 @@
+"""Issue 11: the sampled-data guarantee, saturation told as it is, the unsafe composition rule,
+and non-finite input into the world."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import unicycle_env  # noqa: F401  (registers the envs)
+from agents.tracking import TrackingAgent
+from safety.design import (
+    HOLD_KDT_MAX,
+    design,
+    hold_speed,
+    max_control_dt,
+    sampled_eq21,
+    scenario_designs,
+)
+from unicycle_env import _accel, multi_v0
+from unicycle_env.params import preset
+from unicycle_env.scenarios import make_scenario
+from unicycle_env.world import World
+
+BACKENDS = ["compiled", "numpy"] if _accel.enabled() else ["numpy"]
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request, monkeypatch):
+    if request.param == "numpy":
+        monkeypatch.setattr(_accel, "BACKEND", "numpy")
+    return request.param
+
+
+def _example1(control_dt):
+    (_, d), = scenario_designs(make_scenario("paper-example1"), control_dt)
+    return d
+
+
+# --- the certificate --------------------------------------------------------------------------
+
+def test_certificate_reports_the_control_period():
+    cont = _example1(0.0)
+    assert "hold_stability" not in cont.certificate.conditions  # continuous time, as the paper
+    d = _example1(0.02)
+    c = d.certificate.conditions
+    assert c["hold_stability"].holds and c["hold_stability"].margin == pytest.approx(
+        1 - float(d.vehicle.k) * 0.02)
+    assert d.Delta_hold == pytest.approx((float(hold_speed(d.vehicle)) + 0.0) * 0.02)
+    assert d.certificate.certified  # Example 1 stays certified at the envs' 50 Hz
+    # The same law, and its gains, whatever the period: only the certificate changes.
+    assert (d.r, d.h, d.K_a) == (cont.r, cont.h, cont.K_a)
+
+
+def test_hold_beyond_the_bound_fails_the_certificate_with_a_suggestion():
+    limit = float(max_control_dt(preset("paper-example1")))
+    d = _example1(1.01 * limit)
+    assert d.certificate.failed[0] == "hold_stability"
+    assert any("control_dt <=" in s for s in d.certificate.suggestions)
+
+
+def test_sampled_eq21_tightens_with_the_period():
+    """The hold costs margin: (21) at the sampled values falls as the period grows, and is
+    never above the best continuous-time split (control_dt = 0)."""
+    d = _example1(0.0)
+    lhs = [float(sampled_eq21(d.vehicle, d.r, d.r_bar, d.Delta, 0.0, dt)[0])
+           for dt in (0.0, 0.01, 0.02, 0.03, 0.05)]
+    assert all(a > b for a, b in zip(lhs, lhs[1:], strict=False))
+    assert lhs[2] >= 0 > lhs[-1]
+    assert _example1(0.02).certificate.certified and not _example1(0.05).certificate.certified
+
+
+def test_discrete_lemma_2_1_bound_is_exactly_k_dt_one():
+    """Under held torques v_{n+1} = (1 − k dt) v_n + dt f_n: the worst f (|f| = F, against the
+    sign of v) keeps |v| <= F/k iff k·dt <= 1 (the bound the certificate uses)."""
+    p = preset("paper-example1")
+    F, k = float(p.F), float(p.k)
+    for kdt, bounded in ((0.5, True), (HOLD_KDT_MAX, True), (1.2, False), (1.9, False)):
+        dt = kdt / k
+        v, peak = F / k, 0.0
+        for _ in range(400):
+            v = (1 - k * dt) * v + dt * (-F * np.sign(v) if kdt > 1 else F)
+            peak = max(peak, abs(v))
+        assert (peak <= F / k * (1 + 1e-12)) == bounded, kdt
+
+
+def test_shielded_tracking_at_the_bound_keeps_lemma_2_1(backend):
+    """At control_dt = 1/k the package's own agent through the shield, with the ego's actions
+    pushed around, stays within |v| <= F/k (it over-sped at 0.15 s before the bound)."""
+    env = gym.make("unicycle_env/Tracking-v0", scenario="paper-example1", shield=True,
+                   control_dt=0.99 * float(max_control_dt(preset("paper-example1"))))
+    obs, _ = env.reset(seed=0)
+    agent, rng = TrackingAgent(), np.random.default_rng(0)
+    w = env.unwrapped.world
+    peak = 0.0
+    for _ in range(1500):
+        a, _ = agent.predict(obs)
+        obs, _, term, trunc, info = env.step(np.clip(a + rng.uniform(-0.5, 0.5, 2), -1, 1))
+        peak = max(peak, abs(w.state[0, 0, 3]))
+        assert not term
+    assert peak <= float(w.params.v_max[0]) * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("make", [
+    lambda dt: gym.make("unicycle_env/Tracking-v0", shield=True, control_dt=dt),
+    lambda dt: multi_v0.parallel_env(scenario="crossing", n_agents=3, control_dt=dt),
+    lambda dt: multi_v0.env(scenario="crossing", n_agents=3, control_dt=dt),
+    lambda dt: gym.make_vec("unicycle_env/Tracking-v0", num_envs=2, shield=True, control_dt=dt,
+                            vectorization_mode="vector_entry_point"),
+    lambda dt: World(make_scenario("paper-example1"), 2, control_dt=dt),
+])
+def test_shield_refuses_a_control_period_beyond_the_bound(make):
+    with pytest.raises(ValueError, match=r"control_dt = 0\.15 s is beyond the shield's bound"):
+        make(0.15)
+    make(0.12)  # within 1/k = 0.1215 s
+
+
+def test_unshielded_worlds_take_any_period_and_step_checks_switches():
+    env = gym.make("unicycle_env/Tracking-v0", shield=False, control_dt=0.15)
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    w = World(make_scenario("paper-example1"), 1, control_dt=0.15, shield=[False])
+    w.reset(np.random.default_rng(0))
+    with pytest.raises(ValueError, match="beyond the shield's bound"):
+        w.step(np.zeros((1, 1, 2)), np.random.default_rng(0), shield=np.ones(1, bool))
+
+
+def test_design_rejects_a_bad_control_period():
+    with pytest.raises(ValueError, match="control_dt"):
+        design(preset("paper-example1"), R=0.75, r_star=0.443, theta=0.04, eps=0.01, Delta=0.2,
+               control_dt=-0.01)
+
+
+# --- saturation -------------------------------------------------------------------------------
+
+def test_shield_torque_requests_beyond_M_are_reported(backend):
+    """Raw wheel torques push the speed beyond Lemma 2.1's bound; the shield then asks for more
+    than M. The request is reported (``requested_torques``) and flagged (``saturated``), and the
+    applied torques stay within ±M."""
+    B = 64
+    w = World(make_scenario("paper-example1"), B)
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    g = np.random.default_rng(1)
+    c, n, turn = g.uniform(0.0, 0.3, B), g.integers(1, 40, B), g.uniform(-0.05, 0.05, B)
+    M = float(w.params.M[0])
+    peak, flagged = 0.0, 0
+    for t in range(1500):
+        a = np.zeros((B, 1, 2))
+        on = t < n
+        a[:, 0, 0], a[:, 0, 1] = np.where(on, c - turn, 0), np.where(on, c + turn, 0)
+        out = w.step(a, rng, torque=np.ones(1, bool))
+        act = out["shield_active"][:, 0]
+        ratio = np.abs(out["requested_torques"][:, 0]).max(-1) / M
+        peak = max(peak, float((ratio * act).max()))
+        over = act & (ratio > 1)
+        flagged += int(over.sum())
+        assert np.all(out["saturated"][:, 0][over])
+        assert np.abs(out["torques"]).max() <= M
+    assert peak > 1.0 and flagged > 0
+
+
+def test_acceleration_actions_within_lemma_2_1_never_saturate(backend):
+    env = gym.make("unicycle_env/Tracking-v0", scenario="clutter", shield=True)
+    obs, _ = env.reset(seed=3)
+    agent = TrackingAgent()
+    for _ in range(1500):
+        a, _ = agent.predict(obs)
+        obs, _, term, trunc, info = env.step(a)
+        assert not info["saturated"]
+        if term:
+            break
+
+
+# --- composition rules ------------------------------------------------------------------------
+
+def test_saturated_sum_warns_with_several_neighbours():
+    with pytest.warns(UserWarning, match="unsafe when a vehicle senses several entities"):
+        World(make_scenario("crossing", n_agents=3), 1, rule="saturated_sum")
+
+
+@pytest.mark.filterwarnings("ignore:rule='saturated_sum' is unsafe:UserWarning")
+def test_saturated_sum_fails_where_most_urgent_holds():
+    """The measured failure the docs state: crossing N = 8, every vehicle on law (10)."""
+    from train.rollout import run_episodes
+
+    res = {}
+    for rule in ("saturated_sum", "most_urgent"):
+        rows, _ = run_episodes(make_scenario("crossing", n_agents=8), TrackingAgent(),
+                               shield=True, episodes=16, seed=0, batch=16, rule=rule)
+        res[rule] = sum(r["violation"] for r in rows)
+    assert res["saturated_sum"] > 0 and res["most_urgent"] == 0
+
+
+# --- non-finite input -------------------------------------------------------------------------
+
+def test_world_step_rejects_nan_actions_and_reports_nan_states(backend):
+    w = World(make_scenario("clutter"), 2)
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    a = np.zeros((2, w.N, 2))
+    a[1, 0, 1] = np.nan
+    with pytest.raises(ValueError, match="world 1, vehicle 0"):
+        w.step(a, rng)
+    w.state[0, 0, 3] = np.nan
+    with pytest.raises(FloatingPointError, match="world 0, vehicle 0"):
+        w.step(np.zeros((2, w.N, 2)), rng)
