@@ -1,8 +1,11 @@
 """Build an argparse parser from a dataclass: each field is an option with type, default, help.
 
-Field metadata: ``help`` (required; state units), optional ``choices``; ``cli=False`` keeps a
-field off the command line (it keeps its default). Underscores become
-dashes (``r_star`` -> ``--r-star``). ``bool`` fields become ``--flag`` switches.
+Field metadata: ``help`` (required; state units), optional ``choices``; ``min`` (counts: the
+smallest value allowed, checked by :func:`check_minimums`); ``cli=False`` keeps a field off the
+command line (it keeps its default). Underscores become dashes (``r_star`` -> ``--r-star``).
+``bool`` fields become ``--flag`` switches.
+
+Errors: :class:`Parser` and :func:`run_cli` print one line on stderr and return exit status 2.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from collections.abc import Callable, Sequence
 import tomllib
 
 __all__ = ["Parser", "make_parser", "add_dataclass_options", "parse_into", "parse_assignments",
-           "run_cli"]
+           "check_minimums", "check_count", "run_cli"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -65,13 +68,32 @@ def parse_into(cls, parser: argparse.ArgumentParser, argv: Sequence[str] | None)
                   if hasattr(ns, f.name)})
 
 
+def check_count(flag: str, value, minimum: int = 1) -> None:
+    """``ValueError`` unless the count ``value`` of option ``flag`` is at least ``minimum``
+    (``None``, an unset option, passes)."""
+    if value is not None and value < minimum:
+        raise ValueError(f"{flag} must be >= {minimum}, got {value}")
+
+
+def check_minimums(args) -> None:
+    """Check every field of the dataclass instance ``args`` whose metadata gives ``min``."""
+    for f in dataclasses.fields(args):
+        if "min" in f.metadata:
+            check_count("--" + f.name.replace("_", "-"), getattr(args, f.name), f.metadata["min"])
+
+
 def run_cli(fn: Callable[[], int]) -> int:
-    """Run ``fn``; a ``ValueError`` becomes one line on stderr and exit status 2."""
+    """Run ``fn``; a ``ValueError`` or an ``OSError`` (the filesystem refused something)
+    becomes one line on stderr and exit status 2."""
     try:
         return fn()
     except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        message = str(exc)
+    except OSError as exc:
+        name = f"{exc.filename}: " if exc.filename else ""
+        message = f"{name}{exc.strerror or exc}"
+    print("error: " + " ".join(message.split()), file=sys.stderr)
+    return 2
 
 
 def parse_assignments(items: Sequence[str], what: str) -> dict:

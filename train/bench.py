@@ -16,25 +16,33 @@ and min–max. Actions are pre-generated random actions on both sides.
    n_steps 256), and, reported beside it, PPO on our own batched SB3 VecEnv (8 worlds, the
    path of ``unicycle train``).
 
-Writes ``DIR/bench.json`` (raw figures and ``"ratios"``) and ``DIR/bench.md`` atomically.
+Writes ``DIR/bench.json`` (raw figures, ``"ratios"``, the options as ``"args"`` and a sha256 of
+its content) and ``DIR/bench.md`` atomically. ``--out`` is checked before any work and before a
+peer is imported: it must be, or be creatable as, a writable folder, and must not hold another
+run's outputs (a ``bench.json`` of other options, or outputs that record none) unless
+``--overwrite``, which deletes them; the same options into the same folder measure again.
+Errors are one line on stderr with exit status 2.
 """
 
 from __future__ import annotations
 
 import importlib.metadata as md
+import math
 import platform
 import statistics
 import sys
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 
 import numpy as np
 
-from ._args import make_parser, run_cli
-from .io import atomic_write_json, atomic_write_text
+from ._args import check_count, make_parser, run_cli
+from .io import atomic_write_json, atomic_write_text, claim_out, run_record
 
-__all__ = ["bench_scenario", "main"]
+__all__ = ["bench_scenario", "OUTPUTS", "main"]
+
+OUTPUTS = ("bench.json", "bench.md")
+"""The files a bench run writes into its ``--out``."""
 
 RATIO_KEYS = ("single_vs_pendulum", "multi_vs_mpe2", "batched_vs_vmas_1", "batched_vs_vmas_1024",
               "batched_vs_vmas_8192", "shield_overhead", "delay_overhead", "scaling_256_vs_4",
@@ -361,15 +369,21 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
     parser.add_argument("--skip-ppo", action="store_true", help="skip item 6")
     parser.add_argument("--scale", type=float, default=1.0,
                         help="multiplies every step count (a smoke run uses 0.05) [-]")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="delete the outputs of an earlier run in --out first (without "
+                             "it --out must hold none, or those of the same options)")
     args = parser.parse_args(argv)
 
     def run() -> int:
         quick = args.quick
-        repeats = args.repeats or (3 if quick else 5)
-        if repeats < 1:
-            raise ValueError(f"--repeats must be >= 1, got {repeats}")
-        if not args.scale > 0:
-            raise ValueError(f"--scale must be > 0, got {args.scale}")
+        check_count("--repeats", args.repeats)
+        repeats = (3 if quick else 5) if args.repeats is None else args.repeats
+        if not (math.isfinite(args.scale) and args.scale > 0):
+            raise ValueError(f"--scale must be a finite number > 0, got {args.scale}")
+        options = {"quick": quick, "repeats": repeats, "skip_ppo": args.skip_ppo,
+                   "scale": args.scale}
+        out = claim_out(args.out, command="bench", args=options, files=OUTPUTS,
+                        overwrite=args.overwrite)
 
         def s(k: int) -> int:
             return max(2, int(k * args.scale))
@@ -399,9 +413,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
             "ppo_fps_vs_pendulum": results["ppo"].get("ratio"),
             "ppo_native_fps_vs_pendulum": results["ppo"].get("native_ratio"),
         }
-        doc = {"versions": _versions(), "quick": quick, "repeats": repeats,
-               "results": results, "ratios": ratios}
-        out = Path(args.out)
+        doc = {**run_record("bench", options), "versions": _versions(), "quick": quick,
+               "repeats": repeats, "results": results, "ratios": ratios}
         atomic_write_json(out / "bench.json", doc)
         atomic_write_text(out / "bench.md", markdown(doc))
         print(markdown(doc))

@@ -12,6 +12,14 @@ episodes (seeded per batch) for every policy and both shield settings — into
 * ``DIR/safety_vs_tracking.png``: the rate of unsafe episodes (a collision or an avoidance
   violation) against the tracking RMSE, one marker per run with both intervals;
 * ``DIR/intervention.png``: the shield's intervention rate per policy and scenario.
+
+``compare.json`` records the options (``"command"``, ``"args"``) and a sha256 of its content.
+Before any work every output folder is checked as ``unicycle eval`` checks its ``--out``:
+``DIR`` must be, or be creatable as, a writable folder holding no other run's outputs; a
+comparison or a run under ``DIR/runs/`` of other options (or a checkpoint edited since it was
+written) is an error, one line on stderr with exit status 2. The same options into the same
+folder resume the unfinished runs and reuse the finished ones. ``--overwrite`` deletes the
+earlier outputs (the comparison's and those under ``DIR/runs/``) and starts over.
 """
 
 from __future__ import annotations
@@ -27,11 +35,31 @@ from pathlib import Path
 
 import numpy as np
 
-from ._args import add_dataclass_options, make_parser, parse_assignments, parse_into, run_cli
+from ._args import (
+    add_dataclass_options,
+    check_minimums,
+    make_parser,
+    parse_assignments,
+    parse_into,
+    run_cli,
+)
 from .evaluate import KINDS, EvalArgs, evaluate
-from .io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from .evaluate import OUTPUTS as EVAL_OUTPUTS
+from .evaluate import prepare as prepare_eval
+from .io import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    claim_out,
+    remove_outputs,
+    run_record,
+)
 
-__all__ = ["CompareArgs", "compare", "main"]
+__all__ = ["CompareArgs", "OUTPUTS", "compare", "main"]
+
+OUTPUTS = ("compare.json", "compare.md", "compare.csv", "safety_vs_tracking.png",
+           "intervention.png")
+"""The files a comparison writes into its ``--out`` (beside the eval runs in ``runs/``)."""
 
 
 @dataclasses.dataclass
@@ -44,14 +72,19 @@ class CompareArgs:
         "help": "comma-separated scenario names"})
     shield: str = dataclasses.field(default="both", metadata={
         "help": "shield setting(s)", "choices": ["on", "off", "both"]})
-    episodes: int = dataclasses.field(default=20, metadata={"help": "episodes per run [-]"})
-    seed: int = dataclasses.field(default=0, metadata={"help": "seed of the episodes [-]"})
+    episodes: int = dataclasses.field(default=20, metadata={"help": "episodes per run [-]",
+                                                            "min": 1})
+    seed: int = dataclasses.field(default=0, metadata={"help": "seed of the episodes [-]",
+                                                       "min": 0})
     out: str = dataclasses.field(default="results/compare", metadata={"help": "output folder"})
     batch: int = dataclasses.field(default=16, metadata={
-        "help": "episodes stepped together [-]"})
+        "help": "episodes stepped together [-]", "min": 1})
     max_steps: int | None = dataclasses.field(default=None, metadata={
-        "help": "steps per episode [-] (default: each scenario's duration)"})
+        "help": "steps per episode [-] (default: each scenario's duration)", "min": 1})
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress lines"})
+    overwrite: bool = dataclasses.field(default=False, metadata={
+        "help": "delete the outputs of an earlier comparison in --out (and its runs/) and "
+                "start over"})
     scenario_options: dict = dataclasses.field(default_factory=dict, metadata={
         "cli": False, "help": "scenario options for every scenario (--option KEY=VALUE)"})
 
@@ -74,15 +107,32 @@ def _split(text: str, what: str) -> list[str]:
     return items
 
 
+def _run_args(args: CompareArgs) -> dict:
+    return {k: v for k, v in dataclasses.asdict(args).items()
+            if k not in ("out", "quiet", "overwrite")}
+
+
 def compare(args: CompareArgs) -> list[dict]:
     """Run every evaluation and write the comparison; returns the runs (one dict each)."""
+    from unicycle_env.scenarios import SCENARIOS
+
+    check_minimums(args)
     policies, scenarios = _split(args.policies, "policies"), _split(args.scenarios, "scenarios")
+    unknown = [s for s in scenarios if s not in SCENARIOS]
+    if unknown:
+        raise ValueError(f"--scenarios: unknown scenario(s) {', '.join(unknown)}; allowed: "
+                         f"{', '.join(SCENARIOS)}")
     labels = [_label(p) for p in policies]
     if len({_slug(x) for x in labels}) != len(labels):
         raise ValueError(f"two policies share the name {labels} (as folder names); rename a "
                          "run folder")
-    out = Path(args.out)
-    runs = []
+    out = claim_out(args.out, command="compare", args=_run_args(args), files=OUTPUTS,
+                    overwrite=args.overwrite)
+    if args.overwrite and (out / "runs").is_dir():  # the runs of the earlier comparison
+        for sub in (out / "runs").iterdir():
+            if sub.is_dir():
+                remove_outputs(sub, EVAL_OUTPUTS)
+    evals = []
     for policy, label in zip(policies, labels, strict=True):
         for scenario in scenarios:
             ev = EvalArgs(policy=policy, scenario=scenario, shield=args.shield,
@@ -90,9 +140,14 @@ def compare(args: CompareArgs) -> list[dict]:
                           max_steps=args.max_steps, quiet=args.quiet,
                           out=str(out / "runs" / f"{_slug(label)}__{_slug(scenario)}"),
                           scenario_options=dict(args.scenario_options))
-            for r in evaluate(ev)["runs"]:
-                runs.append({**r, "policy": label})
-    atomic_write_json(out / "compare.json", {"runs": runs, "options": dataclasses.asdict(args)})
+            prepare_eval(ev)  # every folder is checked before any run starts
+            evals.append((label, ev))
+    runs = []
+    for label, ev in evals:
+        for r in evaluate(ev)["runs"]:
+            runs.append({**r, "policy": label})
+    atomic_write_json(out / "compare.json", {**run_record("compare", _run_args(args)),
+                                             "runs": runs})
     atomic_write_text(out / "compare.md", markdown(runs))
     atomic_write_text(out / "compare.csv", _csv(runs))
     _plot_safety(runs, out / "safety_vs_tracking.png")

@@ -10,6 +10,10 @@
    ``clutter`` generator (16 random episodes of 60 s).
 4. ``DIR/certify``: a small ``unicycle certify`` (400 episodes inside the assumptions over 8
    random certified vehicles, 40 per case outside them).
+
+Every output folder is checked before any work, as each command checks its ``--out``: a
+writable folder (or one that can be created) holding no other run's outputs; ``--overwrite``
+deletes earlier outputs there first. Errors are one line on stderr with exit status 2.
 """
 
 from __future__ import annotations
@@ -26,11 +30,45 @@ from safety.design import scenario_designs
 from unicycle_env.scenarios import PAPER_SCENARIOS, paper_scenario
 from unicycle_env.trajectories import feasibility
 
-from ._args import make_parser, run_cli
+from ._args import make_parser, parse_into, run_cli
 from .design import report
-from .io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from .io import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    claim_out,
+    run_record,
+    validate_out,
+)
 
-__all__ = ["main"]
+__all__ = ["DESIGN_OUTPUTS", "main"]
+
+DESIGN_OUTPUTS = ("designs.md", "designs.json", "designs.png",
+                  *(f"frames/{name}.png" for name in PAPER_SCENARIOS))
+"""The files of ``DIR/design``."""
+
+EVAL_ARGV = ["--policy", "tracking", "--scenario", "clutter", "--shield", "both",
+             "--episodes", "16", "--max-steps", "3000", "--seed", "0"]
+CERTIFY_ARGV = ["--episodes", "400", "--vehicles", "8", "--outside-episodes", "40"]
+
+
+def _claim_all(root: Path, overwrite: bool, designs_only: bool) -> Path:
+    """Check every output folder of the demo before any work; returns ``DIR/design``."""
+    validate_out(root)
+    out = claim_out(root / "design", command="demo", args={}, files=DESIGN_OUTPUTS,
+                    overwrite=overwrite)
+    if designs_only:
+        return out
+    from . import certify, evaluate, reproduce
+
+    ow = ["--overwrite"] if overwrite else []
+    reproduce.prepare(reproduce.build_parser().parse_args(
+        ["--out", str(root / "reproduce"), *ow]))
+    evaluate.prepare(parse_into(evaluate.EvalArgs, evaluate.build_parser(),
+                                [*EVAL_ARGV, "--out", str(root / "eval"), *ow]))
+    certify.claim(parse_into(certify.CertifyArgs, certify.build_parser(),
+                             [*CERTIFY_ARGV, "--out", str(root / "certify"), *ow]))
+    return out
 
 
 def _figure(rows, path: Path) -> None:
@@ -86,11 +124,13 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
                         help="output folder (default: %(default)s)")
     parser.add_argument("--designs-only", action="store_true",
                         help="only the design reports and frames (seconds, not minutes)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="delete the outputs of an earlier demo in --out first")
     args = parser.parse_args(argv)
 
     def run() -> int:
         root = Path(args.out)
-        out = root / "design"
+        out = _claim_all(root, args.overwrite, args.designs_only)
         rows, table, feas = [], [], []
         for name in PAPER_SCENARIOS:
             scenario = paper_scenario(name)
@@ -116,7 +156,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
             md.append(f"| {f['scenario']} | {f['vehicle']} | {f['worst_value']:.4f} | "
                       f"{f['limit']:.4f} | {'yes' if f['feasible'] else 'no'} |")
         atomic_write_text(out / "designs.md", "\n".join(md) + "\n")
-        atomic_write_json(out / "designs.json", {"designs": table, "feasibility": feas})
+        atomic_write_json(out / "designs.json", {**run_record("demo", {}), "designs": table,
+                                                 "feasibility": feas})
         _figure(rows, out / "designs.png")
         for name in PAPER_SCENARIOS:
             _frame(name, out / "frames" / f"{name}.png")
@@ -126,18 +167,16 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
             return 0
         from . import evaluate, reproduce
 
-        code = reproduce.main(["--out", str(root / "reproduce")])
+        ow = ["--overwrite"] if args.overwrite else []
+        code = reproduce.main(["--out", str(root / "reproduce"), *ow])
         if code:
             return code
-        code = evaluate.main(["--policy", "tracking", "--scenario", "clutter", "--shield", "both",
-                              "--episodes", "16", "--max-steps", "3000", "--seed", "0",
-                              "--out", str(root / "eval")])
+        code = evaluate.main([*EVAL_ARGV, "--out", str(root / "eval"), *ow])
         if code:
             return code
         from . import certify
 
-        code = certify.main(["--episodes", "400", "--vehicles", "8", "--outside-episodes", "40",
-                             "--out", str(root / "certify")])
+        code = certify.main([*CERTIFY_ARGV, "--out", str(root / "certify"), *ow])
         if code:
             return code
         print(f"\nresults:\n  designs and frames: {out}\n  reproduction: "

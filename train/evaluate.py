@@ -1,15 +1,23 @@
 """``unicycle eval``: any policy on a scenario, with the shield on, off or both.
 
 Writes ``DIR/episodes.csv`` (one row per episode and vehicle), ``DIR/summary.json``
-(``{"schema_version", "runs": [{"policy", "scenario", "shield", "episodes", METRIC: {"value",
-"ci95", "n"}}]}``), ``DIR/summary.md`` and ``DIR/summary.png``, all atomically. Metrics are
-defined in :mod:`train.rollout`; per episode they are aggregated over vehicles (any collision,
-violation or deadlock; the smallest margin; the mean RMSE and intervention rate; the largest
-torque ratio; success when every vehicle succeeds), then given with 95 % intervals over
-episodes (Wilson for rates, a seeded bootstrap for means).
+(``{"schema_version", "command", "args", "runs": [{"policy", "scenario", "shield", "episodes",
+METRIC: {"value", "ci95", "n"}}], "sha256"}``), ``DIR/summary.md`` and ``DIR/summary.png``,
+all atomically. Metrics are defined in :mod:`train.rollout`; per episode they are aggregated
+over vehicles (any collision, violation or deadlock; the smallest margin; the mean RMSE and
+intervention rate; the largest torque ratio; success when every vehicle succeeds), then given
+with 95 % intervals over episodes (Wilson for rates, a seeded bootstrap for means).
 
 A run interrupted after some batches resumes from ``DIR/checkpoint.json`` when started again
-with the same options; finished batches are neither lost nor counted twice.
+with the same options; finished batches are neither lost nor counted twice. The checkpoint
+records the run's options and a sha256 of its content: one edited by hand or damaged is an
+error, never merged; so is one of other options.
+
+``--out`` is checked before any work: it must be, or be creatable as, a writable folder, and
+must not hold another run's outputs (a checkpoint or summary of other options, or outputs that
+record none); the same options into the same folder resume, or redo a finished run.
+``--overwrite`` deletes the previous outputs there and starts over. Errors are one line on
+stderr with exit status 2.
 """
 
 from __future__ import annotations
@@ -27,14 +35,32 @@ import numpy as np
 from unicycle_env.actions import ACTION_TYPES
 from unicycle_env.scenarios import SCENARIOS, make_scenario
 
-from ._args import add_dataclass_options, make_parser, parse_assignments, parse_into, run_cli
-from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
+from ._args import (
+    add_dataclass_options,
+    check_minimums,
+    make_parser,
+    parse_assignments,
+    parse_into,
+    run_cli,
+)
+from .io import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    claim_out,
+    read_checkpoint,
+    run_record,
+    write_checkpoint,
+)
 from .progress import Progress
 from .rollout import METRICS, run_episodes
 from .stats import summarise
 
-__all__ = ["EvalArgs", "make_policy", "policy_interface", "evaluate", "aggregate", "markdown",
-           "main"]
+__all__ = ["EvalArgs", "OUTPUTS", "run_args", "prepare", "make_policy", "policy_interface",
+           "evaluate", "aggregate", "markdown", "main"]
+
+OUTPUTS = ("checkpoint.json", "summary.json", "summary.md", "summary.png", "episodes.csv")
+"""The files an eval run writes into its ``--out``."""
 
 KINDS = {"collision_rate": ("collision", "rate", "any"),
          "avoidance_violation_rate": ("violation", "rate", "any"),
@@ -59,18 +85,37 @@ class EvalArgs:
     shield: str = dataclasses.field(default="both", metadata={
         "help": "avoidance law of the scenario's shielding vehicles", "choices": ["on", "off",
                                                                                   "both"]})
-    episodes: int = dataclasses.field(default=10, metadata={"help": "episodes per run [-]"})
-    seed: int = dataclasses.field(default=0, metadata={"help": "seed of the episodes [-]"})
+    episodes: int = dataclasses.field(default=10, metadata={"help": "episodes per run [-]",
+                                                            "min": 1})
+    seed: int = dataclasses.field(default=0, metadata={"help": "seed of the episodes [-]",
+                                                       "min": 0})
     out: str = dataclasses.field(default="results/eval", metadata={"help": "output folder"})
     batch: int = dataclasses.field(default=16, metadata={
-        "help": "episodes stepped together in one batched world [-]"})
+        "help": "episodes stepped together in one batched world [-]", "min": 1})
     max_steps: int | None = dataclasses.field(default=None, metadata={
-        "help": "steps per episode [-] (default: the scenario's duration / control period)"})
+        "help": "steps per episode [-] (default: the scenario's duration / control period)",
+        "min": 1})
     action_type: str = dataclasses.field(default="acceleration", metadata={
         "help": "action space of the policy", "choices": list(ACTION_TYPES)})
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress line"})
+    overwrite: bool = dataclasses.field(default=False, metadata={
+        "help": "delete the outputs of an earlier run in --out and start over (without it, "
+                "--out must hold no outputs or those of a run with the same options)"})
     scenario_options: dict = dataclasses.field(default_factory=dict, metadata={
         "cli": False, "help": "scenario options (--option KEY=VALUE)"})
+
+
+def run_args(args: EvalArgs) -> dict:
+    """The options that define an eval run's outputs (recorded in them, compared on resume)."""
+    return {k: v for k, v in dataclasses.asdict(args).items()
+            if k not in ("out", "quiet", "overwrite")}
+
+
+def prepare(args: EvalArgs) -> Path:
+    """Check the options and ``--out`` before any work (see the module docstring)."""
+    check_minimums(args)
+    return claim_out(args.out, command="eval", args=run_args(args), files=OUTPUTS,
+                     overwrite=args.overwrite)
 
 
 def make_policy(name: str, scenario, action_type: str = "acceleration", seed: int = 0):
@@ -140,23 +185,17 @@ def _runs(args: EvalArgs) -> list[bool]:
 
 def evaluate(args: EvalArgs) -> dict:
     """Run the evaluation the options describe and write its outputs; returns the summary."""
-    if args.episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    scenario = make_scenario(args.scenario, **args.scenario_options)
-    out = Path(args.out)
+    out = prepare(args)
+    options = run_args(args)
     ckpt_path = out / "checkpoint.json"
-    options = dataclasses.asdict(args)
-    options.pop("quiet")
-    checkpoint = {"options": options, "runs": {}}
-    if ckpt_path.exists():
-        saved = read_json(ckpt_path, "the checkpoint of an eval run; delete it to start over",
-                          ("options", "runs"))
-        if saved["options"] == options:
-            checkpoint = saved
+    saved = read_checkpoint(ckpt_path, "eval", options, ("runs",))
+    runs_state = saved["runs"] if saved is not None else {}
+    scenario = make_scenario(args.scenario, **args.scenario_options)
     all_rows, runs = [], []
     for shield in _runs(args):
         key = "on" if shield else "off"
-        state = checkpoint["runs"].get(key, {"batches": 0, "rows": []})
+        state = runs_state.get(key, {"batches": 0, "rows": []})
+        _check_state(ckpt_path, state, args)
         label = f"eval {args.policy} {args.scenario} shield={key}"
         done = min(state["batches"] * args.batch, args.episodes)
         policy = make_policy(args.policy, scenario, args.action_type, args.seed)
@@ -164,8 +203,8 @@ def evaluate(args: EvalArgs) -> dict:
         prog = Progress(label, args.episodes, done, enabled=not args.quiet)
 
         def save(c, rows, key=key):
-            checkpoint["runs"][key] = {"batches": c + 1, "rows": rows}
-            atomic_write_json(ckpt_path, checkpoint)
+            runs_state[key] = {"batches": c + 1, "rows": rows}
+            write_checkpoint(ckpt_path, "eval", options, {"runs": runs_state})
 
         new_rows, _ = run_episodes(scenario, policy, shield=shield, episodes=args.episodes,
                                    seed=args.seed, batch=args.batch, max_steps=args.max_steps,
@@ -178,11 +217,32 @@ def evaluate(args: EvalArgs) -> dict:
         for r in rows:
             all_rows.append({"policy": args.policy, "scenario": args.scenario, "shield": key,
                              **r})
+        metrics = aggregate(rows)
+        if metrics["episodes"] != args.episodes:  # a guard: never report fewer, silently
+            raise ValueError(f"{ckpt_path} and this run give {metrics['episodes']} of "
+                             f"{args.episodes} episodes (shield {key}); give --overwrite to "
+                             "start over")
         runs.append({"policy": args.policy, "scenario": args.scenario, "shield": key,
-                     **aggregate(rows)})
-    summary = {"runs": runs, "metric_definitions": "see train/rollout.py"}
+                     **metrics})
+    summary = {**run_record("eval", options), "runs": runs,
+               "metric_definitions": "see train/rollout.py"}
     _write_outputs(out, all_rows, summary)
     return summary
+
+
+def _check_state(path: Path, state: dict, args: EvalArgs) -> None:
+    """A checkpointed run (hash and options already verified) must hold the rows of exactly
+    its finished batches."""
+    try:
+        batches, rows = int(state["batches"]), state["rows"]
+        episodes = {int(r["episode"]) for r in rows}
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"{path} does not hold eval batches; give --overwrite to start "
+                         "over") from None
+    expected = set(range(min(batches * args.batch, args.episodes)))
+    if batches < 0 or episodes != expected:
+        raise ValueError(f"{path} is inconsistent: {batches} batches done but rows of "
+                         f"{len(episodes)} episodes; give --overwrite to start over")
 
 
 def _write_outputs(out: Path, rows: list[dict], summary: dict) -> None:

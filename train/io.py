@@ -1,25 +1,54 @@
-"""Atomic output files: write to a temporary file in the same folder, then rename."""
+"""Output files and folders of the ``unicycle`` commands.
+
+* Atomic writes: a temporary file in the same folder, then a rename, so a reader sees the old
+  file or the new one, never half of one. Files get the mode the user's umask gives (0644
+  under umask 022), like any file the user creates.
+* Self-checking JSON: every JSON file carries ``"schema_version"`` and ``"sha256"``, the hash
+  of a canonical JSON of its other content; :func:`read_json` refuses a file whose content no
+  longer matches (edited by hand or damaged).
+* Output folders: :func:`validate_out` checks that ``--out`` is, or can be made, a writable
+  folder before any work; :func:`claim_out` also refuses a folder holding another run's outputs
+  (JSON outputs record the ``"command"`` and ``"args"`` of their run) unless ``overwrite``.
+* Checkpoints: :func:`write_checkpoint` / :func:`read_checkpoint` record the run's arguments;
+  a checkpoint of other arguments, or one that fails its hash, is an error, never silently
+  resumed or dropped.
+"""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 __all__ = ["SCHEMA_VERSION", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
-           "read_json"]
+           "read_json", "content_hash", "validate_out", "claim_out", "remove_outputs",
+           "run_record", "differences", "write_checkpoint", "read_checkpoint"]
 
-SCHEMA_VERSION = 1
-"""Version of every JSON file the package writes (the ``"schema_version"`` key)."""
+SCHEMA_VERSION = 2
+"""Version of every JSON file the package writes (the ``"schema_version"`` key). 2: every file
+carries ``"sha256"``; run outputs and checkpoints record ``"command"`` and ``"args"``."""
+
+_MISSING = object()
+
+
+def _file_mode() -> int:
+    """``0o666`` less the process umask (read without changing it for long)."""
+    mask = os.umask(0o077)
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (a reader sees the old file or the new, never half)."""
+    """Write ``data`` to ``path`` atomically (a reader sees the old file or the new, never half),
+    with the mode the umask gives."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, _file_mode())  # mkstemp creates 0600
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -37,15 +66,33 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def _canonical(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+
+
+def _plain(obj):
+    """``obj`` as JSON gives it back (tuples become lists, keys strings)."""
+    return json.loads(json.dumps(obj))
+
+
+def content_hash(obj: dict) -> str:
+    """sha256 of the canonical JSON of ``obj`` without its ``"sha256"`` key."""
+    body = {k: v for k, v in _plain(obj).items() if k != "sha256"}
+    return hashlib.sha256(_canonical(body).encode("ascii")).hexdigest()
+
+
 def atomic_write_json(path: str | os.PathLike, obj: dict) -> Path:
-    """Write a JSON object atomically, adding ``"schema_version"``."""
+    """Write a JSON object atomically, adding ``"schema_version"`` and ``"sha256"``."""
     payload = {"schema_version": SCHEMA_VERSION, **obj}
+    payload.pop("sha256", None)
+    payload["sha256"] = content_hash(payload)
     return atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=False) + "\n")
 
 
 def read_json(path: Path, what: str, required: tuple[str, ...] = ()) -> dict:
-    """A JSON file of ours: ``ValueError`` if missing, corrupted, of another schema version or
-    lacking ``required`` keys."""
+    """A JSON file of ours: ``ValueError`` if missing, corrupted, of another schema version,
+    edited since it was written (its ``"sha256"`` does not match) or lacking ``required``
+    keys."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path} not found ({what})")
@@ -53,11 +100,188 @@ def read_json(path: Path, what: str, required: tuple[str, ...] = ()) -> dict:
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"{path} is not valid JSON ({what}): {exc}") from None
+    except OSError as exc:
+        raise ValueError(f"{path} cannot be read ({what}): {exc.strerror or exc}") from None
     if not isinstance(data, dict) or data.get("schema_version") != SCHEMA_VERSION:
         found = data.get("schema_version") if isinstance(data, dict) else None
         raise ValueError(f"{path} has schema version {found!r}, expected {SCHEMA_VERSION} "
                          f"({what})")
+    if "sha256" not in data:
+        raise ValueError(f"{path} has no sha256 content hash ({what})")
+    if data["sha256"] != content_hash(data):
+        raise ValueError(f"{path} does not match its sha256: it was edited or damaged after it "
+                         f"was written ({what})")
     missing = [k for k in required if k not in data]
     if missing:
         raise ValueError(f"{path} lacks {missing} ({what})")
+    return data
+
+
+# --- output folders --------------------------------------------------------------------------
+def _probe(folder: Path) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=".write-probe.", suffix=".tmp", dir=folder)
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def validate_out(path: str | os.PathLike, flag: str = "--out") -> Path:
+    """``path`` as a folder outputs can be written to: it is a writable folder, or it can be
+    created (a file is created in it and removed; folders made for the test are removed again).
+    ``ValueError`` with one line naming ``flag`` and why otherwise."""
+    path = Path(path)
+    where = f"{flag} {path}"
+    try:
+        if path.exists():
+            if not path.is_dir():
+                kind = "a file" if path.is_file() else "a device or other special file"
+                raise ValueError(f"{where} is {kind}, not a folder")
+            try:
+                _probe(path)
+            except OSError as exc:
+                raise ValueError(f"{where} is not writable: {exc.strerror or exc}") from None
+            return path
+        if path.is_symlink():
+            raise ValueError(f"{where} is a broken symbolic link")
+        ancestor = path.parent
+        while not ancestor.exists() and ancestor != ancestor.parent:
+            ancestor = ancestor.parent
+        if ancestor.exists() and not ancestor.is_dir():
+            raise ValueError(f"{where} cannot be created: {ancestor} is a file, not a folder")
+        made = []
+        try:
+            for folder in reversed([path, *path.parents]):
+                if not folder.exists():
+                    folder.mkdir()
+                    made.append(folder)
+            _probe(path)
+        except OSError as exc:
+            raise ValueError(f"{where} cannot be created: {exc.strerror or exc}") from None
+        finally:
+            for folder in reversed(made):
+                try:
+                    folder.rmdir()
+                except OSError:
+                    pass
+        return path
+    except OSError as exc:
+        raise ValueError(f"{where}: {exc.strerror or exc}") from None
+
+
+def run_record(command: str, args: dict) -> dict:
+    """The ``"command"`` and ``"args"`` keys every run output and checkpoint records."""
+    return {"command": command, "args": _plain(args)}
+
+
+_FLAGS = {"scenario_options": "--option", "hyperparameters": "--hp/--config"}
+
+
+def _flag(key: str) -> str:
+    if key.startswith("--"):
+        return key
+    return _FLAGS.get(key, "--" + key.replace("_", "-"))
+
+
+def _show(value) -> str:
+    if value is _MISSING:
+        return "(none)"
+    if value is None:
+        return "(default)"
+    if isinstance(value, str):
+        return value
+    return json.dumps(value)
+
+
+def differences(saved: dict, current: dict, limit: int = 4) -> str:
+    """``"--episodes 4 there, 8 here; ..."``: the options that differ, in a few words (keys
+    are option names with underscores, or shown as they are when they start with ``--``)."""
+    saved, current = _plain(saved), _plain(current)
+    keys = list(current) + [k for k in saved if k not in current]
+    diffs = [f"{_flag(k)} {_show(saved.get(k, _MISSING))} "
+             f"there, {_show(current.get(k, _MISSING))} here"
+             for k in keys if saved.get(k, _MISSING) != current.get(k, _MISSING)]
+    if len(diffs) > limit:
+        diffs = diffs[:limit] + [f"and {len(diffs) - limit} more"]
+    return "; ".join(diffs)
+
+
+def _existing(out: Path, files: Sequence[str]) -> list[Path]:
+    found = []
+    for name in files:
+        found += sorted(out.glob(name)) if any(c in name for c in "*?[") else [out / name]
+    return [p for p in found if p.is_file()]
+
+
+def remove_outputs(out: str | os.PathLike, files: Sequence[str]) -> list[Path]:
+    """Delete the files ``files`` (names or glob patterns relative to ``out``) that exist."""
+    gone = _existing(Path(out), files)
+    for p in gone:
+        p.unlink()
+    return gone
+
+
+def claim_out(out: str | os.PathLike, *, command: str, args: dict, files: Sequence[str],
+              overwrite: bool = False, flag: str = "--out") -> Path:
+    """Validate ``out`` (:func:`validate_out`) and make sure it holds no other run's outputs.
+
+    ``files`` are the names (or glob patterns) a run of ``command`` writes into ``out``. The
+    JSON ones record ``"command"`` and ``"args"``: outputs of the same command and arguments
+    are this run's (to resume or redo); other arguments, a file that fails its checks, or
+    outputs of ours that record no arguments are an error naming the folder and the differing
+    options, unless ``overwrite``, which deletes them. Call it once every other option is
+    checked and before any work.
+    """
+    out = validate_out(out, flag)
+    if overwrite:
+        remove_outputs(out, files)
+        return out
+    present = _existing(out, files)
+    hint = f"give --overwrite to replace the outputs in {flag} {out}, or choose another {flag}"
+    current = _plain(args)
+    recorded = False
+    for p in present:
+        if p.suffix != ".json":
+            continue
+        data = read_json(p, f"an output of an earlier run in {flag} {out}; {hint}")
+        if "args" not in data:
+            continue
+        recorded = True
+        if data.get("command") != command:
+            raise ValueError(f"{flag} {out} holds the outputs of unicycle "
+                             f"{data.get('command')} ({p.name}), not of unicycle {command}; "
+                             f"{hint}")
+        if data["args"] != current:
+            raise ValueError(f"{flag} {out} holds the outputs of a run with other options "
+                             f"({p.name}: {differences(data['args'], current)}); {hint}")
+    if present and not recorded:
+        names = ", ".join(str(p.relative_to(out)) for p in present[:3])
+        more = f" and {len(present) - 3} more" if len(present) > 3 else ""
+        raise ValueError(f"{flag} {out} holds outputs of another run ({names}{more}) that do "
+                         f"not record its options; {hint}")
+    return out
+
+
+# --- checkpoints -----------------------------------------------------------------------------
+def write_checkpoint(path: str | os.PathLike, command: str, args: dict, state: dict) -> Path:
+    """Write a checkpoint of a run of ``command`` with ``args``: ``state`` plus the record and
+    the content hash :func:`read_checkpoint` verifies."""
+    return atomic_write_json(path, {**run_record(command, args), **state})
+
+
+def read_checkpoint(path: str | os.PathLike, command: str, args: dict,
+                    required: tuple[str, ...] = ()) -> dict | None:
+    """The checkpoint at ``path`` of a run of ``command`` with ``args``, or ``None`` if there is
+    none. ``ValueError`` (one line saying which) if it is corrupted, of another schema version,
+    edited (its sha256 does not match), or of other arguments."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    what = (f"the checkpoint of a unicycle {command} run; give --overwrite or delete it to "
+            "start over")
+    data = read_json(path, what, ("command", "args", *required))
+    if data["command"] != command:
+        raise ValueError(f"{path} is a checkpoint of unicycle {data['command']}, not of "
+                         f"unicycle {command} ({what})")
+    if data["args"] != _plain(args):
+        raise ValueError(f"{path} is the checkpoint of a run with other options "
+                         f"({differences(data['args'], args)}); {what}")
     return data

@@ -5,13 +5,21 @@ figures like the paper's — ``NAME_trajectories.png`` (Figures 3, 6, 11, 13, 15
 with the detection, conflict and avoidance circles), ``NAME_distances.png`` (Figures 4, 7, 12,
 14, 16: ‖z_i − z_j^c‖ against time with r and R), ``NAME_tracking.png`` (tracking error and
 heading), ``NAME_torques.png`` (Figures 5, 8: wheel torques against ±M) — plus
-``summary.json`` (``{"schema_version", "scenarios": {NAME: {...}}}``) and ``report.md``, which
-sets each claim of the paper beside the measured figure. All outputs are written atomically.
+``summary.json`` (``{"schema_version", "command", "args", "scenarios": {NAME: {...}},
+"sha256"}``: the options and a sha256 of the content) and ``report.md``, which sets each claim
+of the paper beside the measured figure. All outputs are written atomically.
+
+``--out`` is checked before any work: it must be, or be creatable as, a writable folder, and
+must not hold another run's outputs (a ``summary.json`` of other options, or outputs that
+record none) unless ``--overwrite``, which deletes them; the same options into the same folder
+run again and replace the outputs. Errors are one line on stderr with exit status 2.
 """
 
 from __future__ import annotations
 
+import argparse
 import io
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -23,11 +31,16 @@ from safety.design import scenario_designs
 from unicycle_env.scenarios import PAPER_SCENARIOS, make_scenario
 
 from ._args import make_parser, run_cli
-from .io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, claim_out, run_record
 from .progress import Progress
 from .rollout import run_episodes
 
-__all__ = ["reproduce_scenario", "CLAIMS", "main"]
+__all__ = ["reproduce_scenario", "CLAIMS", "OUTPUTS", "build_parser", "prepare", "main"]
+
+FIGURES = ("trajectories", "distances", "tracking", "torques")
+OUTPUTS = ("summary.json", "report.md",
+           *(f"{name}_{kind}.png" for name in PAPER_SCENARIOS for kind in FIGURES))
+"""The files a reproduce run writes into its ``--out``."""
 
 CLAIMS = {
     "paper-example1": "The vehicle avoids both obstacles every time (Fig. 4a) and returns to "
@@ -231,7 +244,7 @@ def report(results: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None, prog: str = "unicycle reproduce") -> int:
+def build_parser(prog: str = "unicycle reproduce") -> argparse.ArgumentParser:
     parser = make_parser(prog, __doc__)
     parser.add_argument("--out", default="results/reproduce", help="output folder")
     parser.add_argument("--scenarios", default=",".join(PAPER_SCENARIOS),
@@ -239,24 +252,49 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle reproduce") ->
     parser.add_argument("--duration", type=float, default=None,
                         help="simulated time per scenario [s] (default: the paper's)")
     parser.add_argument("--quiet", action="store_true", help="no progress line")
-    args = parser.parse_args(argv)
+    parser.add_argument("--overwrite", action="store_true",
+                        help="delete the outputs of an earlier run in --out first (without "
+                             "it --out must hold none, or those of the same options)")
+    return parser
+
+
+def prepare(args: argparse.Namespace) -> tuple[Path, list[str]]:
+    """``(out, scenario names)``: the options and ``--out`` checked before any work."""
+    names = [s for s in args.scenarios.split(",") if s.strip()]
+    names = [s.strip() for s in names]
+    if not names:
+        raise ValueError("--scenarios must list at least one paper scenario; allowed: "
+                         f"{', '.join(PAPER_SCENARIOS)}")
+    unknown = [s for s in names if s not in PAPER_SCENARIOS]
+    if unknown:
+        raise ValueError(f"unknown paper scenario(s) {unknown}; allowed: "
+                         f"{', '.join(PAPER_SCENARIOS)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"--scenarios lists a scenario twice: {args.scenarios!r}")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ValueError(f"--duration must be a finite number > 0 [s], got {args.duration}")
+    out = claim_out(args.out, command="reproduce", args=_run_args(args, names), files=OUTPUTS,
+                    overwrite=args.overwrite)
+    return out, names
+
+
+def _run_args(args: argparse.Namespace, names: list[str]) -> dict:
+    return {"scenarios": names, "duration": args.duration}
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "unicycle reproduce") -> int:
+    args = build_parser(prog).parse_args(argv)
 
     def run() -> int:
-        names = [s for s in args.scenarios.split(",") if s]
-        unknown = [s for s in names if s not in PAPER_SCENARIOS]
-        if unknown:
-            raise ValueError(f"unknown paper scenario(s) {unknown}; allowed: "
-                             f"{', '.join(PAPER_SCENARIOS)}")
-        if args.duration is not None and not args.duration > 0:
-            raise ValueError(f"--duration must be > 0 [s], got {args.duration}")
-        out = Path(args.out)
+        out, names = prepare(args)
+        record = run_record("reproduce", _run_args(args, names))
         results = {}
         for name in names:
             summary, rec, world = reproduce_scenario(name, duration=args.duration,
                                                      quiet=args.quiet)
             summary["figures"] = [p.name for p in _figures(name, rec, world, out)]
             results[name] = summary
-            atomic_write_json(out / "summary.json", {"scenarios": results})
+            atomic_write_json(out / "summary.json", {**record, "scenarios": results})
         atomic_write_text(out / "report.md", report(results))
         print(report(results))
         print(f"results: {out / 'report.md'}, {out / 'summary.json'}, {out}/*.png")

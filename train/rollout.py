@@ -94,6 +94,8 @@ def run_episodes(scenario, policy, *, shield: bool, episodes: int, seed: int, ba
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if batch < 1 or int(batch) != batch:
         raise ValueError(f"batch must be a positive integer, got {batch!r}")
+    if max_steps is not None and (max_steps < 1 or int(max_steps) != max_steps):
+        raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
     rows: list[dict] = []
     recording = Recording() if record else None
     n_batches = math.ceil(episodes / batch)
@@ -105,7 +107,8 @@ def run_episodes(scenario, policy, *, shield: bool, episodes: int, seed: int, ba
         torque = np.full(w.N, action_type == "wheel_torque")
         rng = np.random.default_rng([seed, c])
         w.reset(rng)
-        steps = max_steps or int(round(w.template.duration / w.dt))
+        steps = (int(round(w.template.duration / w.dt)) if max_steps is None
+                 else int(max_steps))
         rows += _play(w, layout, policy, flags, torque, rng, steps, c * batch,
                       recording if c == 0 else None, snapshot_times, progress)
         if on_batch is not None:

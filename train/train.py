@@ -22,15 +22,26 @@ env RNG; ``latest.json``), TensorBoard logs in ``tb/`` (with the ``learn`` extra
 ``tensorboard``), and at the end ``model.zip``, ``normalization.json`` and ``run.json``.
 ``unicycle train --resume DIR [--timesteps N]`` continues from the last checkpoint up to the
 run's (or the new) total: weights, optimiser, step count, normalisation, replay buffer and env
-RNG are restored; episodes in flight at the checkpoint restart.
+RNG are restored; episodes in flight at the checkpoint restart. A resumed run keeps its
+options: any other option given with ``--resume`` must agree with ``args.json``. Every JSON
+file of the run carries a sha256 of its content; one edited by hand or damaged (``args.json``,
+``checkpoints/latest.json``, ...) is an error, never trusted.
+
+``--out`` is checked before any work and before Stable-Baselines3 is imported: it must be, or
+be creatable as, a writable folder, and must not hold a run (``args.json``: continue it with
+``--resume``) or other outputs of ours, unless ``--overwrite``, which deletes them (``tb/``
+included) and starts over. Counts must be >= 1 (``--n-neighbours`` >= 0, ``--seed`` >= 0).
+Errors are one line on stderr with exit status 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
 import json
 import platform
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -40,10 +51,29 @@ import tomllib
 
 from unicycle_env.actions import ACTION_TYPES
 
-from ._args import add_dataclass_options, make_parser, parse_assignments, parse_into, run_cli
-from .io import atomic_write_json, read_json
+from ._args import (
+    add_dataclass_options,
+    check_minimums,
+    make_parser,
+    parse_assignments,
+    parse_into,
+    run_cli,
+)
+from .io import (
+    atomic_write_bytes,
+    atomic_write_json,
+    claim_out,
+    differences,
+    read_json,
+    validate_out,
+)
 
-__all__ = ["TrainArgs", "train", "main"]
+__all__ = ["TrainArgs", "OUTPUTS", "train", "main"]
+
+OUTPUTS = ("args.json", "run.json", "model.zip", "normalization.json", "checkpoints/latest.json",
+           "checkpoints/model_*.zip", "checkpoints/normalization_*.json",
+           "checkpoints/replay_*.pkl")
+"""The files of a run folder (besides the TensorBoard logs in ``tb/``)."""
 
 ENV_ID = "unicycle_env/Tracking-v0"
 
@@ -62,23 +92,29 @@ class TrainArgs:
     shield: str = dataclasses.field(default="off", metadata={
         "help": "train through the avoidance law", "choices": ["on", "off"]})
     timesteps: int | None = dataclasses.field(default=None, metadata={
-        "help": "total env steps over all sub-envs [-] (default 50000; on --resume the run's)"})
+        "help": "total env steps over all sub-envs [-] (default 50000; on --resume the run's)",
+        "min": 1})
     n_envs: int = dataclasses.field(default=8, metadata={
-        "help": "worlds stepped together [-] (with --agents all each gives N sub-envs)"})
-    seed: int = dataclasses.field(default=0, metadata={"help": "seed of model and env [-]"})
+        "help": "worlds stepped together [-] (with --agents all each gives N sub-envs)",
+        "min": 1})
+    seed: int = dataclasses.field(default=0, metadata={"help": "seed of model and env [-]",
+                                                       "min": 0})
     out: str = dataclasses.field(default="results/train", metadata={"help": "run folder"})
     resume: str | None = dataclasses.field(default=None, metadata={
-        "help": "continue the run in this folder from its last checkpoint"})
+        "help": "continue the run in this folder from its last checkpoint, with its options"})
+    overwrite: bool = dataclasses.field(default=False, metadata={
+        "help": "delete the run in --out (its files and tb/) and start a new one"})
     config: str | None = dataclasses.field(default=None, metadata={
         "help": "TOML or JSON file of hyperparameters"})
     max_episode_steps: int = dataclasses.field(default=1000, metadata={
-        "help": "time limit per episode [steps of control_dt] (SB3 bootstraps on it)"})
+        "help": "time limit per episode [steps of control_dt] (SB3 bootstraps on it)",
+        "min": 1})
     checkpoint_every: int = dataclasses.field(default=20000, metadata={
-        "help": "env steps between checkpoints [-]"})
+        "help": "env steps between checkpoints [-]", "min": 1})
     action_type: str = dataclasses.field(default="acceleration", metadata={
         "help": "action space", "choices": list(ACTION_TYPES)})
     n_neighbours: int = dataclasses.field(default=4, metadata={
-        "help": "nearest sensed entities in the observation [-]"})
+        "help": "nearest sensed entities in the observation [-]", "min": 0})
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress line"})
 
 
@@ -150,8 +186,66 @@ def make_training_env(options: dict, hp: dict):
     return env, sb, normalizer
 
 
-def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict) -> dict:
-    """Run (or resume) the training the options describe; returns ``run.json``'s content."""
+def _new_options(args: TrainArgs, scenario_options: dict) -> dict:
+    options = {k: v for k, v in dataclasses.asdict(args).items()
+               if k not in ("resume", "quiet", "config", "overwrite")}
+    options.update(timesteps=50_000 if args.timesteps is None else args.timesteps,
+                   scenario=_scenario(args.env),
+                   scenario_options=scenario_options,
+                   trained_through_shield=args.shield == "on")
+    return options
+
+
+def _check_resumed(out: Path, saved: dict, args: TrainArgs, given: frozenset,
+                   hp_overrides: dict, scenario_options: dict) -> None:
+    """Options given with ``--resume`` must agree with the run's (``args.json``)."""
+    if args.overwrite:
+        raise ValueError("--overwrite cannot be combined with --resume (a resumed run keeps "
+                         "its files)")
+    if "out" in given and Path(args.out).resolve() != out.resolve():
+        raise ValueError(f"--out {args.out} and --resume {out} name different folders; a "
+                         "resumed run writes into its own folder")
+    options, hp = saved["options"], saved["hyperparameters"]
+    mine = {k: getattr(args, k) for k in given
+            if k in options and k not in ("out", "timesteps")}
+    if "option" in given:
+        mine["scenario_options"] = scenario_options
+    theirs = {k: options[k] for k in mine}
+    overrides = {**_read_config(args.config, options["algo"]), **hp_overrides}
+    for key, value in overrides.items():
+        mine[f"--hp {key}"], theirs[f"--hp {key}"] = value, hp.get(key)
+    if mine != theirs:
+        raise ValueError(f"--resume {out}: a resumed run keeps its options, these differ "
+                         f"({differences(theirs, mine)}); only --timesteps may change")
+
+
+def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
+          given: frozenset = frozenset()) -> dict:
+    """Run (or resume) the training the options describe; returns ``run.json``'s content.
+    ``given``: the options given on the command line (checked against a resumed run's)."""
+    check_minimums(args)
+    if args.resume is not None:
+        out = validate_out(args.resume, "--resume")
+        saved = read_json(out / "args.json", "the run's options",
+                          ("options", "hyperparameters"))
+        _check_resumed(out, saved, args, given, hp_overrides, scenario_options)
+        options = dict(saved["options"])
+        if args.timesteps is not None:
+            options["timesteps"] = args.timesteps  # the new total is kept for later resumes
+    else:
+        out = validate_out(args.out)
+        options = _new_options(args, scenario_options)
+        if not args.overwrite and (out / "args.json").exists():
+            saved = read_json(out / "args.json", f"a run in --out {out}; give --overwrite to "
+                              "replace it", ("options",))
+            diff = differences(saved["options"], options)
+            raise ValueError(f"--out {out} already holds a run (args.json, "
+                             f"{'other options: ' + diff if diff else 'the same options'}); "
+                             f"continue it with --resume {out}, give --overwrite to replace "
+                             "it, or choose another --out")
+        claim_out(out, command="train", args=options, files=OUTPUTS, overwrite=args.overwrite)
+        if args.overwrite and (out / "tb").is_dir():
+            shutil.rmtree(out / "tb")
     from .sb3 import (
         CheckpointCallback,
         ProgressCallback,
@@ -162,36 +256,10 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict) -> dict:
     )
 
     if args.resume is not None:
-        out = Path(args.resume)
-        saved = read_json(out / "args.json", "the run's options",
-                          ("options", "hyperparameters"))
-        options, hp = saved["options"], saved["hyperparameters"]
-        if args.timesteps is not None and args.timesteps != options["timesteps"]:
-            options["timesteps"] = args.timesteps  # the new total is kept for later resumes
-            atomic_write_json(out / "args.json", {**saved, "options": options})
-        hp = resolve_hyperparameters(options["algo"], hp)
+        hp = resolve_hyperparameters(options["algo"], saved["hyperparameters"])
     else:
-        out = Path(args.out)
-        if (out / "args.json").exists():
-            raise ValueError(f"{out} already holds a run; continue it with --resume {out} or "
-                             "choose another --out")
-        for name in ("n_envs", "max_episode_steps", "checkpoint_every"):
-            if getattr(args, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, "
-                                 f"got {getattr(args, name)}")
-        if args.n_neighbours < 0:
-            raise ValueError(f"--n-neighbours must be >= 0, got {args.n_neighbours}")
-        scenario = _scenario(args.env)
         hp = resolve_hyperparameters(args.algo, _read_config(args.config, args.algo),
                                      hp_overrides)
-        options = {k: v for k, v in dataclasses.asdict(args).items()
-                   if k not in ("resume", "quiet", "config")}
-        options.update(timesteps=50_000 if args.timesteps is None else args.timesteps,
-                       scenario=scenario,
-                       scenario_options=scenario_options,
-                       trained_through_shield=args.shield == "on")
-    if options["timesteps"] < 1:
-        raise ValueError(f"--timesteps must be >= 1, got {options['timesteps']}")
     env, sb, normalizer = make_training_env(options, hp)
     tb = _tensorboard_dir(out)
     ckpt_dir = out / "checkpoints"
@@ -215,11 +283,15 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict) -> dict:
         sb._reset_seeds()
         sb.venv._rng.bit_generator.state = entry["env_rng"]
         reset = False
+        if options["timesteps"] != saved["options"]["timesteps"]:
+            atomic_write_json(out / "args.json", {**saved, "options": options})
     else:
         if args.resume is not None:
             print(f"{out}: no checkpoint yet, starting from step 0", file=sys.stderr)
         model = build_model(options["algo"], env, hp, options["seed"], tb)
         reset = True
+        if args.resume is not None and options["timesteps"] != saved["options"]["timesteps"]:
+            atomic_write_json(out / "args.json", {**saved, "options": options})
     if args.resume is None:  # written once the model is built, so a bad run leaves no folder
         import numpy as np
         import torch
@@ -240,9 +312,9 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict) -> dict:
         model.learn(remaining, callback=[ckpt, progress], reset_num_timesteps=reset,
                     tb_log_name="run")
     wall = time.perf_counter() - t0
-    tmp = out / ".model.tmp.zip"
-    model.save(tmp)
-    tmp.replace(out / "model.zip")
+    buf = io.BytesIO()
+    model.save(buf)
+    atomic_write_bytes(out / "model.zip", buf.getvalue())
     if normalizer is not None:
         atomic_write_json(out / "normalization.json", normalization_state(normalizer))
     returns = [float(e["r"]) for e in model.ep_info_buffer]
@@ -281,6 +353,14 @@ def build_parser(prog: str = "unicycle train") -> argparse.ArgumentParser:
     return parser
 
 
+def _given(prog: str, argv: Sequence[str] | None) -> frozenset:
+    """The destinations of the options given on the command line."""
+    parser = build_parser(prog)
+    for action in parser._actions:
+        action.default = argparse.SUPPRESS
+    return frozenset(vars(parser.parse_args(argv)))
+
+
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle train") -> int:
     parser = build_parser(prog)
     ns = parser.parse_args(argv)
@@ -288,7 +368,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle train") -> int
 
     def run() -> int:
         result = train(args, parse_assignments(ns.hp, "--hp"),
-                       parse_assignments(ns.option, "--option"))
+                       parse_assignments(ns.option, "--option"), _given(prog, argv))
         out = Path(args.resume or args.out)
         print(f"trained {result['timesteps']} steps in {result['wall_time_s']:.1f} s "
               f"({result['fps']:.0f} steps/s); model: {out / 'model.zip'}")

@@ -46,7 +46,7 @@ def test_reproduce_cli_end_to_end(tmp_path, capsys):
     assert rp.main(["--out", str(tmp_path), "--scenarios", "paper-example1,paper-experiment3",
                     "--duration", "12", "--quiet"]) == 0
     doc = json.loads((tmp_path / "summary.json").read_text())
-    assert doc["schema_version"] == 1
+    assert doc["schema_version"] == 2
     s = doc["scenarios"]["paper-experiment3"]
     for key in ("min_distance", "r", "entered_avoidance_region", "peak_torque_ratio",
                 "final_tracking_error", "heading_settled", "certificate"):
