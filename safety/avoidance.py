@@ -34,23 +34,24 @@ __all__ = [
 ]
 
 RULES = ("saturated_sum", "most_urgent", "normalised_sum")
-UNSAFE_RULES = ("saturated_sum",)
-"""Rules that break the guarantee with several neighbours (measured; see :data:`RULES`)."""
 """Composition rules for several neighbours; each keeps ‖u‖ <= mu_bar and reduces to (16)
 with one neighbour:
 
 * ``saturated_sum``: ``g = Σ_j ∇V_j``, scaled back onto ``‖g‖ <= mu_bar``. **Unsafe with
   several neighbours** (kept as a baseline; :class:`~unicycle_env.world.World` warns): gradients
   of neighbours on opposite sides cancel, so both the repulsion and the attenuation
-  ``‖g‖/mu_bar`` of u^o vanish and the tracking input drives the vehicle in. Measured
-  (``crossing``, every vehicle on law (10), 32 episodes, seed 0, ``python -m train.certify``'s
-  rule sweep): N = 3 and 5 no violation; N = 8: 32/32 episodes enter the avoidance region and
-  11/32 collide (smallest margin −0.22 m), where ``most_urgent`` and ``normalised_sum`` keep
-  0/32.
+  ``‖g‖/mu_bar`` of u^o vanish and the tracking input drives the vehicle in. Measured by
+  ``unicycle certify``'s rule sweep (``crossing``, every vehicle on law (10), 500 episodes per
+  N): no violation for N = 3 … 6, 4.4 % of episodes inside the avoidance region at N = 7 and
+  98.8 % at N = 8 (11.2 % collide, smallest margin −0.24 m), where ``most_urgent`` and
+  ``normalised_sum`` have none.
 * ``most_urgent``: ``g = ∇V_j*`` for the neighbour of largest ``‖∇V_j‖`` (ties: lowest index).
 * ``normalised_sum``: the direction of ``Σ_j ∇V_j`` with the magnitude ``max_j ‖∇V_j‖``; falls
   back to ``most_urgent`` when the sum cancels (``‖Σ‖ <= 1e-9 max_j ‖∇V_j‖``).
 """
+
+UNSAFE_RULES = ("saturated_sum",)
+"""Rules that break the guarantee with several neighbours (measured; see :data:`RULES`)."""
 
 
 _TINY = 1e-300

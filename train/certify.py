@@ -10,20 +10,37 @@ count is reported). Each episode of a type draws a reference circle (Theorem 3.1
 places the obstacles near it (never two within 2R of each other, so at most one is sensed at a
 time, as the theorems assume) or sends the mover across it, and starts the vehicle on its
 reference outside every detection region. The analytic law (10) drives, the shield is on.
+Each type also draws its control period, log-uniform in [:data:`MIN_CONTROL_DT`, 1/k] (1/k is
+the hold bound of :mod:`safety.design`), and is kept only if its design is certified at that
+period, the sampled-data conditions included; the report breaks the episodes down by
+``k·control_dt`` (the control-period sweep).
 Expected: no entry into an avoidance region (true ‖z_i − z_j^c‖ < r) and requested wheel
 torques within ±M, in every episode. The report gives the smallest margin and where.
 
 Outside. The same kind of episodes with: Δ under-estimated by 25 %, 50 % and 100 % (the design
 assumes a sensing model with smaller errors than the true one), dropouts (p = 0.5, unbounded
 holds) the design ignores, a delay 0.5 s beyond the design's, a mover at 1.5 η_i where the
-design assumes 0.9 η_i, and several neighbours at once (``crossing`` with N = 3 … 8, all
-cooperative). Violation and collision rates with Wilson 95 % intervals; nothing is tuned away.
+design assumes 0.9 η_i, a control period in [1/(2k), 1/k] for types certified at 50 Hz (within
+the hold bound, mostly beyond their sampled-data certificate), and several neighbours at once
+(``crossing`` with N = 3 … 8, all cooperative) under every composition rule of
+:data:`safety.avoidance.RULES` (the rule sweep; ``saturated_sum`` is the documented unsafe one).
+Violation and collision rates with Wilson 95 % intervals; nothing is tuned away.
+
+Adversarial (``--adversarial``). The cross-entropy adversary of :mod:`train.adversary` searches
+open-loop action sequences (both action types) under in-bound worst-case sensing errors for
+the smallest margin, on the cases of :func:`adversarial_cases`; inside the certified
+assumptions it must find none below zero.
 
 Outputs (atomic): ``DIR/certify.json`` (``{"inside": {"episodes", "violations", "collisions",
 "min_margin", "peak_torque_ratio", ...}, "outside": [{"case", "episodes", "violation_rate",
 "collision_rate", "ci95"}]}``), ``DIR/certify.md``, ``DIR/certify.png``. An interrupted run
 resumes from ``DIR/checkpoint.json`` with the same options: finished units (one vehicle type of
-one case) are neither lost nor counted twice.
+one case) are neither lost nor counted twice. The checkpoint and ``certify.json`` record the
+options (``"command"``, ``"args"``) and a sha256 of their content: a checkpoint edited by hand
+or damaged, or one of other options, is an error, never merged. ``--out`` is checked before any
+work (a writable folder, or one that can be created, holding no other run's outputs);
+``--overwrite`` deletes an earlier run's outputs there and starts over. Errors are one line on
+stderr with exit status 2.
 """
 
 from __future__ import annotations
@@ -33,12 +50,14 @@ import dataclasses
 import io
 import math
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from safety.design import agent_designs
+from safety.avoidance import RULES, UNSAFE_RULES
+from safety.design import agent_designs, max_control_dt
 from unicycle_env.params import VehicleParams
 from unicycle_env.scenarios import AgentSpec, Mover, Obstacle, Scenario, make_scenario
 from unicycle_env.scenarios.generators import feasible_omega
@@ -46,7 +65,15 @@ from unicycle_env.sensing import SensingModel
 from unicycle_env.trajectories import Circle, Lissajous
 
 from ._args import add_dataclass_options, make_parser, parse_into, run_cli
-from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, read_json
+from .io import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    claim_out,
+    read_checkpoint,
+    run_record,
+    write_checkpoint,
+)
 from .progress import Progress
 from .stats import wilson
 
@@ -57,6 +84,9 @@ RANGES = {"m": (2.0, 4.0), "l": (0.2, 0.3), "rho": (0.025, 0.04), "J": (0.04, 0.
 """Physical parameters of the random vehicles [kg, m, m, kg m^2, N m]; k is drawn in
 ``[0.8, 1.5]·sqrt(3 tau_max)`` (η = mu_bar/k is largest at k = sqrt(3 tau_max)); d = 0.33 m."""
 CONTROL_DT = 0.02
+"""Control period of the crossing cases [s] (the envs' default)."""
+MIN_CONTROL_DT = 0.005
+"""Shortest control period a random vehicle type draws [s]; the longest is its ``1/k``."""
 DURATION = 40.0
 CROSSING_N = (3, 4, 5, 6, 7, 8)
 
@@ -71,7 +101,8 @@ class SafetyFamily:
         R: detection radius [m]; kind: ``"static"`` or ``"mover"``.
         mover_speed: the mover's true speed bound [m/s]; design_speed: the one the design
             assumes [m/s] (equal inside the assumptions).
-        G: tracking bound [m/s^2]; duration [s].
+        G: tracking bound [m/s^2]; duration [s]; control_dt: the control period [s] (the
+            design is certified at it, sampled-data conditions included).
     """
 
     vehicle: VehicleParams
@@ -84,6 +115,7 @@ class SafetyFamily:
     G_fraction: float = 0.3
     duration: float = DURATION
     name: str = "certify"
+    control_dt: float = CONTROL_DT
 
     @property
     def G(self) -> float:
@@ -148,6 +180,16 @@ class SafetyFamily:
                          f"R = {self.R:.3g} m is too large for the circles")
 
 
+def _crossing_case(n: int, rule: str) -> str:
+    return f"crossing_{n}" if rule == "most_urgent" else f"crossing_{n}_{rule}"
+
+
+def _parse_crossing(case: str) -> tuple[int, str]:
+    """``(n, rule)`` of a crossing case name."""
+    head, _, rest = case.partition("_")[2].partition("_")
+    return int(head), rest or "most_urgent"
+
+
 def _scaled(s: SensingModel, factor: float) -> SensingModel:
     return dataclasses.replace(s, delay=s.delay * factor, noise_radius=s.noise_radius * factor,
                                quantization=s.quantization * factor,
@@ -155,15 +197,18 @@ def _scaled(s: SensingModel, factor: float) -> SensingModel:
 
 
 CASES = {
-    "inside": "inside the assumptions (certified designs)",
+    "inside": "inside the assumptions (certified designs, sampled data included)",
     "delta_under_25": "Δ under-estimated by 25 %",
     "delta_under_50": "Δ under-estimated by 50 %",
     "delta_under_100": "Δ under-estimated by 100 % (the design assumes exact sensing)",
     "dropouts": "dropouts p = 0.5 with unbounded holds, ignored by the design",
     "delay_beyond": "delay 0.5 s beyond the design's",
     "fast_mover": "mover at 1.5 η_i, the design assumes 0.9 η_i",
-    **{f"crossing_{n}": f"{n} cooperative vehicles crossing (several neighbours at once)"
-       for n in CROSSING_N},
+    "period_beyond": "control period in [1/(2k), 1/k]: beyond the sampled-data certificate "
+                     "of most types, within the hold bound",
+    **{_crossing_case(n, rule): f"{n} cooperative vehicles crossing, rule {rule}"
+       + (" (unsafe with several neighbours, documented)" if rule in UNSAFE_RULES else "")
+       for rule in RULES for n in CROSSING_N},
 }
 
 
@@ -176,17 +221,26 @@ def random_family(rng: np.random.Generator, kind: str, case: str = "inside",
         tau = v["l"] * v["M"] / (2 * v["J"] * v["rho"])
         v["k"] = float(rng.uniform(0.8, 1.5)) * math.sqrt(3 * tau)
         p = VehicleParams(**v)
+        # The world refreshes the estimates every control period; the design charges the hold
+        # (safety.design, Delta_hold), so the sensing model itself has no sample period.
         sensing = SensingModel(delay=float(rng.uniform(0.0, 0.25)),
                                noise_radius=float(rng.uniform(0.0, 0.04)),
-                               quantization=float(rng.uniform(0.0, 0.02)),
-                               sample_period=CONTROL_DT)
+                               quantization=float(rng.uniform(0.0, 0.02)))
+        limit = float(max_control_dt(p))
+        if case == "period_beyond":
+            dt = float(rng.uniform(0.5, 1.0)) * limit
+        else:  # log-uniform up to the hold bound 1/k; the certificate decides what is kept
+            dt = float(np.exp(rng.uniform(np.log(MIN_CONTROL_DT), np.log(limit))))
         R = float(rng.uniform(0.8, 1.1))
         # fast_mover: the design is certified for the 0.9 η_i it assumes (_perturb).
         frac = 0.9 if case == "fast_mover" else float(rng.uniform(0.3, 0.9))
         speed = frac * float(p.eta) if kind == "mover" else 0.0
-        nominal = SafetyFamily(p, sensing, sensing, R, kind, speed, speed, duration=duration)
+        nominal = SafetyFamily(p, sensing, sensing, R, kind, speed, speed, duration=duration,
+                               control_dt=dt)
         try:
-            designs = agent_designs(nominal.sample(np.random.default_rng(0)))[0]
+            # period_beyond: the type is certified at the envs' 50 Hz and run slower.
+            designs = agent_designs(nominal.sample(np.random.default_rng(0)),
+                                    CONTROL_DT if case == "period_beyond" else dt)[0]
         except ValueError:
             continue
         if not all(d.certificate.certified for d in designs.values()):
@@ -226,6 +280,82 @@ class CertifyArgs:
     out: str = dataclasses.field(default="results/certify", metadata={
         "help": "output folder"})
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress line"})
+    overwrite: bool = dataclasses.field(default=False, metadata={
+        "help": "delete the outputs of an earlier run in --out and start over"})
+    adversarial: bool = dataclasses.field(default=False, metadata={
+        "help": "add the cross-entropy adversary's cases (train.adversary): action sequences "
+                "and in-bound worst-case sensing errors that minimise the margin"})
+    adversary_population: int = dataclasses.field(default=128, metadata={
+        "help": "adversary: sequences per CE iteration [-]", "min": 2})
+    adversary_iterations: int = dataclasses.field(default=15, metadata={
+        "help": "adversary: CE iterations per case [-]", "min": 1})
+
+
+OUTPUTS = ("checkpoint.json", "certify.json", "certify.md", "certify.png")
+"""The files a certify run writes into its ``--out``."""
+
+
+def claim(args: CertifyArgs) -> tuple[Path, dict]:
+    """``(out, options)``: ``--out`` checked before any work (:func:`train.io.claim_out`)."""
+    options = {k: v for k, v in dataclasses.asdict(args).items()
+               if k not in ("out", "quiet", "overwrite")}
+    return claim_out(args.out, command="certify", args=options, files=OUTPUTS,
+                     overwrite=args.overwrite), options
+
+
+def adversarial_cases(seed: int) -> list[tuple[str, dict]]:
+    """The ``--adversarial`` cases: ``(name, options of train.adversary.search)``.
+
+    Inside the certified assumptions (the claim: no violation): the paper's Example 1 at the
+    envs' 50 Hz and at its longest certified period, with both action types; two random
+    certified vehicle types of :func:`random_family` (static obstacles, a mover) at their own
+    periods. Outside: Example 1 at ``0.8/k``, within the hold bound but beyond its sampled-data
+    certificate.
+    """
+    from safety.design import scenario_designs
+
+    ex1 = make_scenario("paper-example1")
+    (_, d), = scenario_designs(ex1)
+    lo, hi = CONTROL_DT, float(max_control_dt(d.vehicle))
+    for _ in range(40):  # the longest certified period, by bisection
+        mid = 0.5 * (lo + hi)
+        (_, dm), = scenario_designs(ex1, mid)
+        lo, hi = (mid, hi) if dm.certificate.certified else (lo, mid)
+    cases = []
+    for action in ("acceleration", "wheel_torque"):
+        cases.append((f"inside: Example 1, {action}, 50 Hz",
+                      dict(scenario=ex1, action_type=action, control_dt=CONTROL_DT)))
+        cases.append((f"inside: Example 1, {action}, longest certified period",
+                      dict(scenario=ex1, action_type=action, control_dt=round(lo, 6))))
+    rng = np.random.default_rng([seed, 99])
+    for kind in ("static", "mover"):
+        fam, _ = random_family(rng, kind, duration=DURATION)
+        cases.append((f"inside: random certified type ({kind}), acceleration",
+                      dict(scenario=fam.sample(np.random.default_rng([seed, 98])),
+                           action_type="acceleration", control_dt=fam.control_dt)))
+    cases.append(("outside: Example 1, wheel_torque, 0.8/k (beyond its certificate)",
+                  dict(scenario=ex1, action_type="wheel_torque",
+                       control_dt=0.8 * float(max_control_dt(d.vehicle)))))
+    return cases
+
+
+def _run_adversary(args: CertifyArgs, done: dict, write, quiet: bool) -> list[dict]:
+    """The adversarial cases, each a checkpointed unit (``adversarial/<j>``)."""
+    from .adversary import run_cases
+
+    rows = []
+    for j, (name, opts) in enumerate(adversarial_cases(args.seed)):
+        key = f"adversarial/{j}"
+        if key not in done:
+            if not quiet:
+                print(f"certify: adversary {j + 1}: {name}", file=sys.stderr)
+            row, = run_cases([(name, opts)], population=args.adversary_population,
+                             iterations=args.adversary_iterations, seed=args.seed)
+            row.pop("knots", None)
+            done[key] = {**row, "inside": name.startswith("inside")}
+            write()
+        rows.append(done[key])
+    return rows
 
 
 def _units(args: CertifyArgs) -> list[tuple[str, int, int]]:
@@ -255,22 +385,30 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float, prog
     case_id = list(CASES).index(case)
     rng = np.random.default_rng([seed, case_id, t])
     rejected = 0
+    rule, control_dt = "most_urgent", CONTROL_DT
     if case.startswith("crossing_"):
-        family = make_scenario("crossing", n_agents=int(case.rsplit("_", 1)[1]),
-                               duration=duration)
-        info = {"kind": "crossing"}
+        n, rule = _parse_crossing(case)
+        family = make_scenario("crossing", n_agents=n, duration=duration)
+        info = {"kind": "crossing", "rule": rule, "control_dt": control_dt}
     else:
         kind = "static" if t % 2 == 0 else "mover"
         if case == "fast_mover":
             kind = "mover"
         family, rejected = random_family(rng, kind, case, duration=duration)
+        control_dt = family.control_dt
+        designs = agent_designs(family.sample(np.random.default_rng(0)), control_dt)[0]
         info = {"kind": kind, "vehicle": family.vehicle.as_dict(), "R": family.R,
                 "sensing": dataclasses.asdict(family.sensing),
-                "mover_speed": family.mover_speed}
+                "mover_speed": family.mover_speed, "control_dt": control_dt,
+                "k_control_dt": float(family.vehicle.k) * control_dt,
+                "certified_at_run": all(d.certificate.certified for d in designs.values())}
     unit_seed = int(np.random.SeedSequence([seed, case_id, t, 1]).generate_state(1)[0])
-    rows, _ = run_episodes(family, TrackingAgent(), shield=True, episodes=episodes,
-                           seed=unit_seed, batch=min(episodes, 256), control_dt=CONTROL_DT,
-                           progress=progress)
+    with warnings.catch_warnings():
+        if rule in UNSAFE_RULES:  # measured on purpose: the report shows the failure
+            warnings.filterwarnings("ignore", message=f"rule={rule!r} is unsafe")
+        rows, _ = run_episodes(family, TrackingAgent(), shield=True, episodes=episodes,
+                               seed=unit_seed, batch=min(episodes, 256), control_dt=control_dt,
+                               rule=rule, progress=progress)
     by_ep: dict[int, list[dict]] = {}
     for r in rows:
         by_ep.setdefault(r["episode"], []).append(r)
@@ -297,28 +435,28 @@ def certify(args: CertifyArgs) -> dict:
         raise ValueError(f"--duration must be a finite number > 0 [s], got {args.duration}")
     if args.outside_episodes < 0:
         raise ValueError(f"--outside-episodes must be >= 0, got {args.outside_episodes}")
-    out = Path(args.out)
-    options = {k: v for k, v in dataclasses.asdict(args).items() if k not in ("out", "quiet")}
+    out, options = claim(args)
     ckpt_path = out / "checkpoint.json"
-    done: dict[str, dict] = {}
-    if ckpt_path.exists():
-        saved = read_json(ckpt_path, "the checkpoint of a certify run; delete it to start over",
-                          ("options", "units"))
-        if saved["options"] == options:
-            done = saved["units"]
+    saved = read_checkpoint(ckpt_path, "certify", options, ("units",))
+    done: dict[str, dict] = saved["units"] if saved is not None else {}
     units = _units(args)
     total = sum(u[2] for u in units)
     prog = Progress("certify", total, sum(done[f"{c}/{t}"]["episodes"] for c, t, _ in units
                                           if f"{c}/{t}" in done), enabled=not args.quiet)
+    def save() -> None:
+        write_checkpoint(ckpt_path, "certify", options, {"units": done})
+
     for case, t, n in units:
         key = f"{case}/{t}"
         if key in done:
             continue
         done[key] = _run_unit(case, t, n, args.seed, args.duration, prog)
-        atomic_write_json(ckpt_path, {"options": options, "units": done})
+        save()
     result = summarise([done[f"{c}/{t}"] for c, t, _ in units])
+    if args.adversarial:
+        result["adversarial"] = _run_adversary(args, done, save, args.quiet)
     result["options"] = options
-    atomic_write_json(out / "certify.json", result)
+    atomic_write_json(out / "certify.json", {**run_record("certify", options), **result})
     atomic_write_text(out / "certify.md", markdown(result))
     _plot(result, out / "certify.png")
     return result
@@ -337,11 +475,15 @@ def summarise(units: list[dict]) -> dict:
         "episodes_with_shield_action": sum(u["exercised"] for u in inside),
         "min_margin": worst["min_margin"],
         "min_margin_where": {k: worst[k] for k in ("unit", "min_margin_episode", "kind",
-                                                   "vehicle", "R", "sensing", "mover_speed")},
+                                                   "vehicle", "R", "sensing", "mover_speed",
+                                                   "control_dt")},
         "peak_torque_ratio": max(u["peak_torque_ratio"] for u in inside),
         "violation_ci95": list(wilson(sum(u["violations"] for u in inside),
                                       sum(u["episodes"] for u in inside))),
-    }, "outside": []}
+        "control_dt": [min(u["control_dt"] for u in inside),
+                       max(u["control_dt"] for u in inside)],
+        "by_period": _by_period(inside),
+    }, "outside": [], "rules": _rule_table(units)}
     for case in CASES:
         us = [u for u in units if u["case"] == case and case != "inside"]
         if not us:
@@ -354,7 +496,45 @@ def summarise(units: list[dict]) -> dict:
             "ci95": {"violation": list(wilson(v, n)), "collision": list(wilson(c, n))},
             "min_margin": min(u["min_margin"] for u in us),
             "peak_torque_ratio": max(u["peak_torque_ratio"] for u in us)})
+        if case == "period_beyond":
+            res["outside"][-1]["by_period"] = _by_period(us)
+            res["outside"][-1]["types_certified_at_run"] = sum(u["certified_at_run"] for u in us)
     return res
+
+
+PERIOD_BINS = (0.0, 0.25, 0.5, 0.75, 1.0)
+"""Bins of ``k·control_dt`` [-] for the control-period sweep (1 is the hold bound)."""
+
+
+def _by_period(units: list[dict]) -> list[dict]:
+    """Episodes, violations and the smallest margin per bin of ``k·control_dt``."""
+    out = []
+    for lo, hi in zip(PERIOD_BINS, PERIOD_BINS[1:], strict=False):
+        us = [u for u in units if lo <= u["k_control_dt"] < hi or (hi == 1.0 and
+                                                                    u["k_control_dt"] == hi)]
+        if us:
+            out.append({"k_control_dt": [lo, hi], "vehicle_types": len(us),
+                        "episodes": sum(u["episodes"] for u in us),
+                        "violations": sum(u["violations"] for u in us),
+                        "min_margin": min(u["min_margin"] for u in us)})
+    return out
+
+
+def _rule_table(units: list[dict]) -> list[dict]:
+    """The composition-rule sweep: one row per rule, violation rate per crossing N."""
+    rows = []
+    for rule in RULES:
+        cells = {}
+        for n in CROSSING_N:
+            us = [u for u in units if u["case"] == _crossing_case(n, rule)]
+            if us:
+                e, v = sum(u["episodes"] for u in us), sum(u["violations"] for u in us)
+                cells[str(n)] = {"episodes": e, "violations": v,
+                                 "violation_rate": v / e, "ci95": list(wilson(v, e)),
+                                 "min_margin": min(u["min_margin"] for u in us)}
+        if cells:
+            rows.append({"rule": rule, "unsafe": rule in UNSAFE_RULES, "crossing": cells})
+    return rows
 
 
 def markdown(res: dict) -> str:
@@ -370,7 +550,14 @@ def markdown(res: dict) -> str:
         "peak requested τ/M |", "|---|---|---|---|---|",
         f"| {i['violations']} | {i['collisions']} | [{100 * lo:.3g} %, {100 * hi:.3g} %] | "
         f"{i['min_margin']:.4g} | {i['peak_torque_ratio']:.3g} |", "",
-        "Outside the assumptions:", "",
+        f"Control periods {i['control_dt'][0]:.3g}–{i['control_dt'][1]:.3g} s (each type draws "
+        "one, log-uniform up to its hold bound 1/k, and is kept only if certified there):", "",
+        "| k·control_dt | types | episodes | violations | smallest margin [m] |",
+        "|---|---|---|---|---|"]
+    lines += [f"| [{b['k_control_dt'][0]:g}, {b['k_control_dt'][1]:g}] | {b['vehicle_types']} | "
+              f"{b['episodes']} | {b['violations']} | {b['min_margin']:.4g} |"
+              for b in i["by_period"]]
+    lines += ["", "Outside the assumptions:", "",
         "| case | episodes | violation rate [95 %] | collision rate [95 %] | smallest margin [m] "
         "| peak τ/M |", "|---|---|---|---|---|---|"]
     for o in res["outside"]:
@@ -380,6 +567,26 @@ def markdown(res: dict) -> str:
             f"[{100 * v[0]:.3g}, {100 * v[1]:.3g}] | {100 * o['collision_rate']:.3g} % "
             f"[{100 * c[0]:.3g}, {100 * c[1]:.3g}] | {o['min_margin']:.4g} | "
             f"{o['peak_torque_ratio']:.3g} |")
+    if res.get("rules"):
+        lines += ["", "Composition rules, crossing with every vehicle on law (10): violation "
+                  "rate per N", "", "| rule | " + " | ".join(f"N = {n}" for n in CROSSING_N)
+                  + " |", "|---|" + "---|" * len(CROSSING_N)]
+        for row in res["rules"]:
+            cells = [row["crossing"].get(str(n)) for n in CROSSING_N]
+            lines.append(f"| {row['rule']}{' (unsafe)' if row['unsafe'] else ''} | " + " | ".join(
+                "-" if c is None else f"{100 * c['violation_rate']:.3g} %" for c in cells)
+                + " |")
+    if res.get("adversarial"):
+        lines += ["", "Cross-entropy adversary (open-loop action sequences, in-bound worst-case "
+                  "sensing errors; smallest margin found):", "",
+                  "| case | control_dt [s] | episodes | smallest margin [m] | violated |",
+                  "|---|---|---|---|---|"]
+        for a in res["adversarial"]:
+            if "error" in a:
+                lines.append(f"| {a['case']} | refused: {a['error']} | | | |")
+                continue
+            lines.append(f"| {a['case']} | {a['control_dt']:.4g} | {a['episodes']} | "
+                         f"{a['min_margin']:+.4f} | {'yes' if a['violated'] else 'no'} |")
     return "\n".join(lines) + "\n"
 
 

@@ -231,7 +231,7 @@ class World:
         if rule in UNSAFE_RULES and self.E - 1 >= 2:
             warnings.warn(
                 f"rule={rule!r} is unsafe when a vehicle senses several entities (their "
-                "gradients cancel; measured on crossing N = 8: 32/32 episodes inside the "
+                "gradients cancel; measured on crossing N = 8: 98.8 % of episodes inside the "
                 "avoidance region, see safety.avoidance.RULES); use 'most_urgent'",
                 UserWarning, stacklevel=2)
 

@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from safety.design import agent_designs
+from safety.avoidance import RULES
+from safety.design import agent_designs, max_control_dt
 from train import certify as cf
 from train.stats import wilson
 
@@ -15,10 +16,12 @@ def test_inside_families_are_certified_and_start_outside_detection(kind):
     rng = np.random.default_rng(3)
     family, _ = cf.random_family(rng, kind)
     assert family.assumed == family.sensing
+    assert cf.MIN_CONTROL_DT <= family.control_dt <= float(max_control_dt(family.vehicle))
     for seed in range(5):
         ep = family.sample(np.random.default_rng(seed))
-        designs = agent_designs(ep)[0]
+        designs = agent_designs(ep, family.control_dt)[0]
         assert all(d.certificate.certified for d in designs.values())
+        assert all("eq21_sampled" in d.certificate.conditions for d in designs.values())
         a = ep.agents[0]
         z0 = np.asarray(a.reference(0.0)[0])
         x = np.asarray(a.initial_state)
@@ -108,3 +111,27 @@ def test_corrupted_or_foreign_checkpoint_is_a_clear_error(tmp_path, capsys):
     assert cf.main(["--episodes", "2", "--vehicles", "1", "--outside-episodes", "0",
                     "--quiet", "--out", str(out)]) == 2
     assert "schema version 99" in capsys.readouterr().err
+
+
+def test_control_period_and_rule_sweeps_and_adversary_in_the_report(tmp_path):
+    """certify reports the control periods it sampled (by k·dt), every composition rule on
+    crossing N = 3 … 8, and with --adversarial the adversary's smallest margins."""
+    out = tmp_path / "c"
+    assert cf.main(["--episodes", "4", "--vehicles", "4", "--outside-episodes", "2", "--quiet",
+                    "--duration", "4", "--adversarial", "--adversary-population", "4",
+                    "--adversary-iterations", "1", "--out", str(out)]) == 0
+    doc = json.loads((out / "certify.json").read_text())
+    lo, hi = doc["inside"]["control_dt"]
+    assert cf.MIN_CONTROL_DT <= lo <= hi
+    assert sum(b["episodes"] for b in doc["inside"]["by_period"]) == doc["inside"]["episodes"]
+    assert all(0 <= b["k_control_dt"][0] < b["k_control_dt"][1] <= 1
+               for b in doc["inside"]["by_period"])
+    assert [r["rule"] for r in doc["rules"]] == list(RULES)
+    assert all(set(r["crossing"]) == {str(n) for n in cf.CROSSING_N} for r in doc["rules"])
+    beyond, = [o for o in doc["outside"] if o["case"] == "period_beyond"]
+    assert beyond["episodes"] > 0 and beyond["by_period"]
+    adv = doc["adversarial"]
+    assert len(adv) == len(cf.adversarial_cases(0))
+    assert all("min_margin" in a and a["episodes"] > 0 for a in adv)
+    md = (out / "certify.md").read_text()
+    assert "Composition rules" in md and "Cross-entropy adversary" in md and "k·control_dt" in md

@@ -1,0 +1,274 @@
+"""The cross-entropy adversary (issue 11): it finds violations when there is no shield, it
+searches (beats the analytic law and random actions), its worst-case sensing errors stay within
+Δ on both backends, it is deterministic, it validates its arguments; and, slow, a real budget
+on the certified Example 1 finds no violation with the shield on."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from train import adversary as adv
+from unicycle_env import _accel
+from unicycle_env.params import PRESETS
+from unicycle_env.scenarios import AgentSpec, Mover, Obstacle, Scenario, make_scenario
+from unicycle_env.sensing import SensingModel
+from unicycle_env.trajectories import Circle, Lissajous
+
+IROBOT = PRESETS["irobot-create"]
+EX1 = "paper-example1"
+SMALL = dict(population=16, iterations=2, knots=4, horizon=20.0)
+
+
+def _without_time(result):
+    d = result.to_dict()
+    d.pop("seconds")
+    return d
+
+
+@pytest.fixture(params=["compiled", "numpy"])
+def backend(request, monkeypatch):
+    if request.param == "compiled" and _accel.numba is None:
+        pytest.skip("numba is not installed")
+    monkeypatch.setattr(_accel, "BACKEND", "auto" if request.param == "compiled" else "numpy")
+    return request.param
+
+
+def _mixed(sensing):
+    """Three vehicles, a static obstacle and a mover close together: every entity is sensed."""
+    specs = []
+    for i, (x, y, ph) in enumerate([(-0.6, 0.0, 0.0), (0.6, 0.1, np.pi), (0.0, 0.9, -1.5)]):
+        specs.append(AgentSpec(params=IROBOT, reference=Circle(0.8 + 0.2 * i, 0.02 * (i + 1)),
+                               initial_state=(x, y, ph, 0.0, 0.0), G=0.7, R=0.9,
+                               sensing=sensing, shield=True, mode="cooperative"))
+    mover = Mover(Lissajous(center=(0.0, -0.5), amp=(1.5, 0.0), freq=(0.1, 0.0)), 0.3)
+    return Scenario("adversary-sensing", tuple(specs), (Obstacle((0.5, -0.8)),), movers=(mover,),
+                    arena=4.0)
+
+
+# --- the search finds what it should --------------------------------------------------------
+def test_without_the_shield_it_finds_a_violation_on_example1():
+    res = adv.search(EX1, shield=False, **SMALL)
+    assert res.violated and res.min_margin < 0
+    assert res.episodes == 32 and res.iterations == 2 and len(res.margin_per_iteration) == 2
+    # The best knots replay to the reported margin (sensing="worst" is deterministic).
+    replay = adv.evaluate_knots(EX1, res.best_knots, shield=False, horizon=20.0)
+    assert replay["margin"][0] == pytest.approx(res.min_margin, abs=1e-12)
+
+
+@pytest.mark.parametrize("action_type", adv.ACTION_TYPES)
+def test_with_the_shield_it_beats_the_analytic_law_and_random_actions(action_type):
+    opts = dict(action_type=action_type, horizon=30.0)
+    tracking = adv.baseline(EX1, "tracking", **opts)
+    random = adv.baseline(EX1, "random", episodes=32, **opts)
+    res = adv.search(EX1, population=32, iterations=4, knots=12, interpolation="linear",
+                     **opts)
+    assert res.min_margin < tracking["min_margin"] < random["min_margin"]
+    assert res.min_margin > 0 and not res.violated and not res.contact  # certified design
+    # With sensing="worst" the best of each iteration never gets worse (it is re-entered).
+    assert all(b <= a for a, b in zip(res.margin_per_iteration[:-1],
+                                              res.margin_per_iteration[1:], strict=True))
+
+
+def test_crossing_the_adversary_drives_vehicle_0_the_others_run_the_law():
+    crossing = make_scenario("crossing", n_agents=3)
+    res = adv.search(crossing, population=8, iterations=1, knots=3, horizon=10.0)
+    assert res.controlled_vehicles == (0,) and np.shape(res.best_knots) == (3, 1, 2)
+    assert np.isfinite(res.min_margin)
+    both = adv.search(crossing, population=4, iterations=1,
+                      knots=3, horizon=5.0, controlled="all")
+    assert both.controlled_vehicles == (0, 1, 2) and np.shape(both.best_knots) == (3, 3, 2)
+
+
+def test_beyond_the_period_bound_the_world_refuses_and_the_search_shows_why():
+    with pytest.raises(ValueError, match="control_dt"):
+        adv.search(EX1, control_dt=0.242, population=4, iterations=1)
+    # Lifting the refusal (k·dt = 1.99 > 1, Lemma 2.1 lost under the torque hold), a wheel-
+    # torque adversary with in-bound sensing errors enters the avoidance region.
+    res = adv.search(EX1, action_type="wheel_torque", control_dt=0.242, population=256,
+                     iterations=20, knots=12, horizon=30.0, allow_unsafe_period=True)
+    assert res.violated and res.min_margin < -0.01 and not res.certified
+
+
+# --- worst-case sensing: in bound, at the bound, the same on both backends -------------------
+FULL = SensingModel(delay=0.13, noise_radius=0.03, noise_std=0.01, noise_clip=2.0,
+                    quantization=0.01, dropout_prob=0.3, max_dropout_time=0.1)
+
+
+def test_worst_draws_stay_within_delta_over_a_rollout(backend):
+    w = adv.WorstCaseWorld(_mixed(FULL), 3, sensing="worst")
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    speed_max = np.zeros(w.E)
+    prev = w.entity_positions()
+    worst_ratio, held_max = 0.0, 0
+    for _ in range(400):
+        w.step(rng.uniform(-1, 1, (3, w.N, 2)), rng)
+        pos = w.entity_positions()
+        speed_max = np.maximum(speed_max, (np.linalg.norm(pos - prev, axis=-1) / w.dt).max(0))
+        prev = pos
+        err = np.linalg.norm(w.est - pos[:, None], axis=-1)
+        bound = np.broadcast_to(w.error_bounds(speed_max * 1.001 + 1e-9), err.shape)
+        held = w.has_est & w.not_self[None]
+        assert np.all(err[held] <= bound[held] + 1e-12)
+        if held.any():
+            worst_ratio = max(worst_ratio, float((err[held] / bound[held]).max()))
+        held_max = max(held_max, int(w.drops.max()))
+    assert held_max == w.max_drops[0] == 5  # dropouts held as long as the model allows
+    assert worst_ratio > 0.5  # the check was exercised, near the bound
+
+
+def test_worst_noise_sits_at_the_bound_pointing_away(backend):
+    sensing = SensingModel(noise_radius=0.05, noise_std=0.01, noise_clip=3.0)
+    w = adv.WorstCaseWorld(_mixed(sensing), 2, sensing="worst")
+    rng = np.random.default_rng(1)
+    w.reset(rng)
+    checked = 0
+    for _ in range(50):
+        w.step(rng.uniform(-1, 1, (2, w.N, 2)), rng)
+        pos = w.entity_positions()
+        z = w.front_points()
+        static = w.N  # the obstacle: no delay error, so the error is the noise alone
+        s = w.sensed[:, :, static]
+        if not s.any():
+            continue
+        est, c = w.est[:, :, static][s], np.broadcast_to(pos[:, None, static], z.shape)[s]
+        err = np.linalg.norm(est - c, axis=-1)
+        np.testing.assert_allclose(err, 0.05 + 3.0 * 0.01, rtol=0, atol=1e-12)
+        # away from the front point: the estimate is farther by exactly the bound
+        farther = np.linalg.norm(est - z[s], axis=-1) - np.linalg.norm(c - z[s], axis=-1)
+        np.testing.assert_allclose(farther, 0.08, rtol=0, atol=1e-12)
+        checked += int(s.sum())
+    assert checked > 0 and sensing.error_bound(0.0) == pytest.approx(0.08)
+
+
+@pytest.mark.skipif(_accel.numba is None, reason="numba is not installed")
+def test_both_backends_see_the_same_worst_draws(monkeypatch):
+    runs = {}
+    for name in ("auto", "numpy"):
+        monkeypatch.setattr(_accel, "BACKEND", name)
+        w = adv.WorstCaseWorld(_mixed(FULL), 2, sensing="worst")
+        rng = np.random.default_rng(4)
+        w.reset(rng)
+        margins = []
+        for _ in range(150):
+            out = w.step(rng.uniform(-1, 1, (2, w.N, 2)), rng,
+                         torque=np.array([True, False, False]))
+            margins.append(out["margin"])
+        runs[name] = (w.est.copy(), w.state.copy(), np.array(margins))
+    for a, b in zip(runs["auto"], runs["numpy"], strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+@pytest.mark.skipif(_accel.numba is None, reason="numba is not installed")
+def test_search_agrees_on_both_backends(monkeypatch):
+    opts = dict(action_type="wheel_torque", population=6, iterations=2, knots=3, horizon=4.0)
+    monkeypatch.setattr(_accel, "BACKEND", "numpy")
+    slow = adv.search(EX1, **opts)
+    monkeypatch.setattr(_accel, "BACKEND", "auto")
+    fast = adv.search(EX1, **opts)
+    np.testing.assert_array_equal(slow.knots_array, fast.knots_array)
+    assert fast.min_margin == pytest.approx(slow.min_margin, abs=1e-12)
+
+
+def test_random_sensing_uses_the_model_draws():
+    w = adv.WorstCaseWorld(_mixed(FULL), 2, sensing="random")
+    rng = np.random.default_rng(0)
+    u, ang, gauss, drop = w._draws(rng, 2)
+    assert 0 <= u.min() and u.max() < 1 and not np.all(u == 1) and drop.max() > 0
+
+
+# --- determinism, validation, reporting ------------------------------------------------------
+def test_same_seed_same_result_other_seed_other_knots():
+    a = adv.search(EX1, seed=3, sensing="random", **SMALL)
+    b = adv.search(EX1, seed=3, sensing="random", **SMALL)
+    c = adv.search(EX1, seed=4, sensing="random", **SMALL)
+    assert _without_time(a) == _without_time(b)
+    assert a.best_knots != c.best_knots
+
+
+@pytest.mark.parametrize(("option", "value", "allowed"), [
+    ("action_type", "torque", "acceleration"),
+    ("sensing", "best", "worst"),
+    ("rule", "sum", "most_urgent"),
+    ("interpolation", "cubic", "constant"),
+    ("controlled", "some", "first"),
+    ("control_dt", 0.0, "(0"),
+    ("control_dt", float("nan"), "finite"),
+    ("population", 1, ">= 2"),
+    ("population", 8.0, "integer"),
+    ("iterations", 0, ">= 1"),
+    ("elite", 0.0, "(0, 1]"),
+    ("elite", 1.5, "(0, 1]"),
+    ("knots", 0, ">= 1"),
+    ("horizon", 1000.0, "180"),
+    ("horizon", -1.0, "(0"),
+    ("seed", -1, ">= 0"),
+    ("seed", True, "integer"),
+    ("shield", "yes", "True or False"),
+    ("smoothing", 0.0, "(0, 1]"),
+    ("init_std", 0.0, "(0"),
+    ("threads", 0, ">= 1"),
+    ("progress", 3, "callable"),
+    ("allow_unsafe_period", 1, "True or False"),
+])
+def test_arguments_are_validated(option, value, allowed):
+    with pytest.raises(ValueError, match=option) as info:
+        adv.search(EX1, **{option: value})
+    assert allowed in str(info.value)
+
+
+def test_linear_needs_two_knots_and_scenarios_must_sample():
+    with pytest.raises(ValueError, match=r"knots must be an integer >= 2"):
+        adv.search(EX1, knots=1, interpolation="linear")
+    with pytest.raises(ValueError, match="scenario"):
+        adv.search(object())
+    with pytest.raises(ValueError, match="sequence must have shape"):
+        adv.evaluate_knots(EX1, np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="1 controlled vehicle"):
+        adv.evaluate_knots(EX1, np.zeros((3, 2, 2)))
+    with pytest.raises(ValueError, match="unknown option"):
+        adv.baseline(EX1, population=3)
+    with pytest.raises(ValueError, match="policy"):
+        adv.baseline(EX1, "greedy")
+
+
+def test_run_cases_report_and_cli(capsys):
+    seen = []
+    rows = adv.run_cases(
+        {"ex1-acc": {"scenario": EX1},
+         "ex1-tq": {"scenario": EX1, "action_type": "wheel_torque"},
+         "too-long": {"scenario": EX1, "horizon": 1e4}},
+        population=4, iterations=2, knots=3, horizon=3.0,
+        progress=lambda name, info: seen.append((name, info["iteration"])))
+    assert [r["case"] for r in rows] == ["ex1-acc", "ex1-tq", "too-long"]
+    assert rows[1]["action_type"] == "wheel_torque" and "horizon" in rows[2]["error"]
+    assert ("ex1-acc", 2) in seen and ("ex1-tq", 1) in seen
+    table = adv.markdown(rows)
+    assert "| ex1-tq | wheel_torque | 0.02 |" in table and "refused" in table
+    assert adv.main(["--population", "4", "--iterations", "1", "--knots", "2", "--horizon", "2",
+                     "--control-dt", "0.05", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "paper-example1 acceleration dt=0.05" in out
+    assert "paper-example1 wheel_torque dt=0.05" in out
+
+
+def test_result_is_frozen_and_json_ready():
+    import json
+
+    res = adv.search(EX1, population=4, iterations=1, knots=2, horizon=2.0)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        res.min_margin = 0.0
+    doc = json.loads(json.dumps(res.to_dict()))
+    assert np.shape(doc["best_knots"]) == (2, 1, 2) and doc["control_dt"] == 0.02
+
+
+# --- a real budget ---------------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("action_type", adv.ACTION_TYPES)
+def test_real_budget_finds_no_violation_on_certified_example1(action_type):
+    res = adv.search(EX1, action_type=action_type, control_dt=0.02, population=128,
+                     iterations=15, knots=24, interpolation="linear", horizon=30.0)
+    print(f"\nExample 1, {action_type}, dt 0.02 s, shield on: smallest margin "
+          f"{res.min_margin:+.5f} m after {res.episodes} episodes ({res.seconds:.1f} s)")
+    assert res.min_margin > 0 and not res.violated and not res.contact

@@ -1,0 +1,746 @@
+"""The adversary as a test: a cross-entropy search for what breaks the shield's safety claim.
+
+The claim (Theorems 4.1/4.2 with 5.1): a shielded vehicle whose sensing errors stay within Δ
+never enters its avoidance region, ``‖z_i − z_e^c‖ >= r`` for every entity e, whatever its
+nominal input. :func:`search` looks for a counter-example by choosing the nominal input itself.
+
+Search space. An open-loop action sequence for the controlled vehicle(s) over ``horizon``
+seconds, parametrised by ``knots`` values in the action box ``[-1, 1]²`` per vehicle, held
+piecewise-constant (knot j over ``[j·horizon/K, (j+1)·horizon/K)``) or interpolated linearly
+(knots at ``j·horizon/(K − 1)``); the action of a control period is its value at the period's
+start. Actions are ``"acceleration"`` (the env's ‖u‖ <= mu_bar disc) or ``"wheel_torque"``
+(``a·M``), exactly as the envs take them; the shield of :class:`~unicycle_env.world.World`
+acts on them.
+
+Cross-entropy (CE). A Gaussian over the knots (mean 0, std ``init_std`` at the start), samples
+clipped to the box; a population of ``population`` sequences is evaluated in ONE batched world
+(``B = population`` copies of the same episode: same start, references, obstacles — the
+scenario is fixed before the world is built). The ``elite`` fraction with the smallest
+objective refits mean and std, blended with the previous ones by ``smoothing``; the best
+sequence found so far is re-entered in every population (so in ``sensing="worst"``, where
+episodes are deterministic, the best margin never increases from one iteration to the next).
+
+Objective (to be minimised): the smallest true margin over the episode,
+``min_t min_i min_e (‖z_i − z_e^c‖ − r_ie)`` [m] — ``out["margin"]`` of :meth:`World.step` —
+over the *judged* vehicles: the controlled ones and every vehicle whose shield is on (in
+``crossing`` the adversarial vehicle may endanger the others, and their shields make the same
+claim). A world whose front point leaves the arena or that exceeds the speed limit stops
+counting after that step (the envs end the episode there). The result reports whether any world
+entered an avoidance region (margin < 0) and whether bodies touched (contact), over every
+episode evaluated.
+
+Controlled vehicles. ``controlled="first"`` (default): the adversary drives vehicle 0 and the
+others run the analytic law (10) (``background=`` of :meth:`World.step`, as the envs' non-
+learning vehicles) under their own shields; ``"all"``: the adversary drives every vehicle. In
+the paper's Example 1 there is one vehicle and both are the same.
+
+Sensing. ``sensing="random"``: the world's own random draws (the sensing model's noise and
+dropouts). ``sensing="worst"``: :class:`WorstCaseWorld`, in-bound worst-case draws — at every
+sensing update the disc noise sits at its full radius and the Gaussian noise at its clip, both
+pointing *away* from the sensing vehicle's front point (the estimate appears as far as the
+model allows, so the shield reacts late), and every sample that the model allows to be lost is
+lost (held for ``max_dropout_time``, or for ever when it is ``None`` and ``dropout_prob > 0``).
+The delay and the quantisation are not random and stay as they are. Every estimate stays within
+the model's bound Δ (:meth:`~unicycle_env.sensing.SensingModel.error_bound`, tested).
+
+Seeding. One ``np.random.default_rng(seed)`` drives the CE; the world's generator is
+``np.random.default_rng([seed, 1])`` (unused by ``sensing="worst"``). The same arguments give
+the same result, on either backend (numba or numpy).
+
+Units: margins and distances [m], times, ``control_dt`` and ``horizon`` [s]; actions and knots
+are dimensionless in ``[-1, 1]``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from safety.avoidance import RULES
+from unicycle_env import _accel
+from unicycle_env.scenarios import make_scenario
+from unicycle_env.scenarios.base import Scenario
+from unicycle_env.world import World
+
+from ._args import make_parser, run_cli
+
+__all__ = ["ACTION_TYPES", "SENSING", "INTERPOLATIONS", "CONTROLLED", "AdversaryResult",
+           "WorstCaseWorld", "search", "evaluate_knots", "baseline", "run_cases",
+           "markdown", "main"]
+
+ACTION_TYPES = ("acceleration", "wheel_torque")
+SENSING = ("worst", "random")
+INTERPOLATIONS = ("constant", "linear")
+CONTROLLED = ("first", "all")
+BASELINES = ("tracking", "random", "zero")
+
+_NONE3, _NONE4 = np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 2))  # a noise source that is off
+
+
+# --- the worst-case sensing world ----------------------------------------------------------
+class WorstCaseWorld(World):
+    """A :class:`World` whose sensing errors are the in-bound worst case (``sensing="worst"``)
+    or the model's random ones (``sensing="random"``: the plain world).
+
+    ``allow_unsafe_period=True`` lifts the world's refusal of a shield at ``k·control_dt > 1``
+    (:func:`safety.design.check_control_period`): only to measure what that refusal prevents.
+
+    Only :meth:`World._draws` is replaced, so both backends use the same draws. The direction
+    "away from the front point" is taken from the geometry of the sensing update itself — the
+    front point ``z_i`` and the delayed centre of the entity *after* the step. The numpy step
+    draws after it has moved the vehicles, the compiled step before (it is fused); for the
+    compiled backend :meth:`step` therefore first advances a copy of the world to learn the
+    post-step geometry (twice the kernel time, still cheap) and hands the draws over. Both
+    backends thus see identical draws.
+    """
+
+    def __init__(self, scenario, n_worlds: int = 1, *, sensing: str = "worst",
+                 allow_unsafe_period: bool = False, **kwargs):
+        if sensing not in SENSING:
+            raise ValueError(f"sensing must be one of {SENSING}, got {sensing!r}")
+        self.allow_unsafe_period = bool(allow_unsafe_period)
+        super().__init__(scenario, n_worlds, **kwargs)
+        self.sensing_mode = sensing
+        self._pending = None  # draws computed ahead of a compiled step
+        self._draw_idx = None  # the worlds of a reset's sensing update
+
+    def check_shield_period(self, on) -> None:
+        """The world's refusal of a shield at ``k·control_dt > 1``, unless the world was built
+        with ``allow_unsafe_period=True`` (to measure what the refusal prevents)."""
+        if not self.allow_unsafe_period:
+            super().check_shield_period(on)
+
+    def reset(self, rng: np.random.Generator, worlds=None) -> None:
+        self._draw_idx = (np.arange(self.B) if worlds is None
+                          else np.atleast_1d(np.asarray(worlds)))
+        try:
+            super().reset(rng, worlds)
+        finally:
+            self._draw_idx = None
+
+    def step(self, action, rng, **kwargs):
+        if self.sensing_mode == "worst" and _accel.enabled():
+            self._pending = self._post_step_draws(action, rng, kwargs)
+        try:
+            return super().step(action, rng, **kwargs)
+        finally:
+            self._pending = None
+
+    def _post_step_draws(self, action, rng, kwargs):
+        """Advance a copy of the world by one step and return the worst draws of its sensing
+        update (the geometry the compiled step will sense at)."""
+        if np.shape(action) != (self.B, self.N, 2):
+            return None  # World.step raises the error
+        shadow = copy.copy(self)
+        for name in ("state", "t", "hist", "est", "has_est", "drops", "sensed"):
+            setattr(shadow, name, getattr(self, name).copy())
+        shadow._pending = self._placeholder(self.B)
+        World.step(shadow, action, rng, **kwargs)
+        return shadow.worst_draws(np.arange(self.B))
+
+    def _placeholder(self, n: int):
+        """Draws of the right shapes that consume no random numbers (zero noise, no loss)."""
+        shape = (n, self.N, self.E)
+        src = self._sources
+        z3 = np.zeros(shape)
+        return (z3 if src[0] else _NONE3, z3 if src[0] else _NONE3,
+                np.zeros(shape + (2,)) if src[1] else _NONE4,
+                np.ones(shape) if src[2] else _NONE3)
+
+    def _draws(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, ...]:
+        if self._pending is not None:
+            draws, self._pending = self._pending, None
+            return draws
+        if self.sensing_mode == "random":
+            return super()._draws(rng, n)
+        idx = np.arange(self.B) if self._draw_idx is None else self._draw_idx
+        if len(idx) != n:  # pragma: no cover - World calls _draws for all worlds or a reset
+            raise RuntimeError(f"_draws for {n} worlds outside a reset of {len(idx)}")
+        return self.worst_draws(idx)
+
+    def worst_draws(self, idx) -> tuple[np.ndarray, ...]:
+        """The worst in-bound draws of a sensing update of worlds ``idx`` at the current
+        geometry, in :meth:`World._draws`' format ``(u, angle, gauss, drop)``:
+
+        * disc noise ``u = 1`` (full radius), ``angle`` = direction from the front point
+          ``z_i`` to the entity's delayed centre (the estimate moves away from ``z_i``);
+        * Gaussian pair = that unit direction times ``noise_clip`` (standard deviations), so
+          the truncated noise has norm ``noise_clip·noise_std``, pointing away as well;
+        * dropout draw 0: every sample that may be lost is lost (the world refreshes it when
+          the hold reaches ``max_dropout_time``, and always on entering range).
+
+        A zero direction (the front point on the centre) takes ``[1, 0]``.
+        """
+        idx = np.asarray(idx)
+        shape = (len(idx), self.N, self.E)
+        src = self._sources
+        d = self._delayed_positions(idx) - self.front_points()[idx][:, :, None, :]
+        n = np.hypot(d[..., 0], d[..., 1])
+        pos = n > 0.0
+        safe = np.where(pos, n, 1.0)
+        ux = np.where(pos, d[..., 0] / safe, 1.0)
+        uy = np.where(pos, d[..., 1] / safe, 0.0)
+        u, ang = ((np.ones(shape), np.arctan2(uy, ux)) if src[0] else (_NONE3, _NONE3))
+        if src[1]:
+            clip = self.noise_clip[None, :, None]
+            gauss = np.stack([ux * clip, uy * clip], axis=-1)
+        else:
+            gauss = _NONE4
+        drop = np.zeros(shape) if src[2] else _NONE3
+        return u, ang, gauss, drop
+
+
+# --- the result ------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class AdversaryResult:
+    """What :func:`search` found.
+
+    Attributes:
+        scenario: the scenario's name; action_type, sensing, interpolation, controlled, rule:
+            the options searched with; shield: whether the controlled vehicles' shields were on.
+        control_dt: control period [s]; horizon: episode length searched [s].
+        min_margin: smallest true margin ``‖z_i − z_e^c‖ − r`` found [m] (< 0: inside).
+        violated: some evaluated episode entered an avoidance region (margin < 0).
+        contact: some evaluated episode had bodies overlapping.
+        worst_time: when the smallest margin occurred [s]; worst_vehicle: which vehicle.
+        best_knots: the knots of the worst sequence, ``(knots, controlled vehicles, 2)``
+            nested tuples in ``[-1, 1]``; controlled_vehicles: their indices.
+        iterations: CE iterations run; episodes: episodes evaluated (population × iterations).
+        margin_per_iteration: the smallest margin of each iteration's population [m].
+        population, elite_count, knots: the budget; seed; init_std: the knots' initial
+            standard deviation [-].
+        certified: every design of every judged vehicle is certified at this control period
+            (:func:`safety.design.agent_designs` with ``control_dt``): the claim under test
+            holds on paper. allow_unsafe_period: the world's period check was lifted.
+        seconds: wall time of the search [s] (not part of the determinism).
+    """
+
+    scenario: str
+    action_type: str
+    sensing: str
+    shield: bool
+    control_dt: float
+    horizon: float
+    min_margin: float
+    violated: bool
+    contact: bool
+    worst_time: float
+    worst_vehicle: int
+    best_knots: tuple
+    controlled_vehicles: tuple[int, ...]
+    iterations: int
+    episodes: int
+    margin_per_iteration: tuple[float, ...]
+    population: int
+    elite_count: int
+    knots: int
+    interpolation: str
+    controlled: str
+    rule: str
+    seed: int
+    init_std: float
+    certified: bool
+    allow_unsafe_period: bool
+    seconds: float = 0.0
+
+    @property
+    def knots_array(self) -> np.ndarray:
+        """:attr:`best_knots` as an array ``(knots, controlled vehicles, 2)``."""
+        return np.asarray(self.best_knots, dtype=float)
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict (tuples become lists)."""
+        d = dataclasses.asdict(self)
+        d["best_knots"] = self.knots_array.tolist()
+        d["controlled_vehicles"] = list(self.controlled_vehicles)
+        d["margin_per_iteration"] = list(self.margin_per_iteration)
+        return d
+
+
+# --- argument checks -------------------------------------------------------------------------
+def _int(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _number(name: str, value, *, lo=0.0, hi=math.inf, lo_open=True, hi_open=False,
+            unit="") -> float:
+    ok = (isinstance(value, (int, float, np.floating, np.integer))
+          and not isinstance(value, bool) and math.isfinite(value))
+    ok = ok and (value > lo if lo_open else value >= lo) and (value < hi if hi_open
+                                                                else value <= hi)
+    if not ok:
+        left, right = ("(" if lo_open else "["), (")" if hi_open else "]")
+        hi_s = "inf" if hi == math.inf else f"{hi:g}"
+        raise ValueError(f"{name} must be a finite number in {left}{lo:g}, {hi_s}{right}"
+                         f"{' [' + unit + ']' if unit else ''}, got {value!r}")
+    return float(value)
+
+
+def _choice(name: str, value, allowed: Sequence[str]) -> str:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {tuple(allowed)}, got {value!r}")
+    return value
+
+
+def _fixed_scenario(scenario, seed: int) -> Scenario:
+    """A fixed :class:`Scenario`: names go through ``make_scenario``; a generator is sampled
+    once with ``default_rng([seed, 2])`` so that every world plays the same episode."""
+    if isinstance(scenario, str):
+        scenario = make_scenario(scenario)
+    if isinstance(scenario, Scenario):
+        return scenario
+    if not hasattr(scenario, "sample"):
+        raise ValueError("scenario must be a scenario name, a Scenario or a generator with "
+                         f"sample(rng), got {type(scenario).__name__}")
+    ep = scenario.sample(np.random.default_rng([seed, 2]))
+    if not isinstance(ep, Scenario):
+        raise ValueError(f"scenario.sample(rng) must return a Scenario, got {type(ep).__name__}")
+    return ep
+
+
+@dataclasses.dataclass
+class _Setup:
+    """The validated options and the schedule of one search."""
+
+    scenario: Scenario
+    action_type: str
+    control_dt: float
+    horizon: float
+    steps: int
+    knots: int
+    interpolation: str
+    sensing: str
+    shield: bool
+    controlled: str
+    rule: str
+    substeps: int
+    seed: int
+    allow_unsafe_period: bool
+
+    def world(self, n: int) -> WorstCaseWorld:
+        return WorstCaseWorld(self.scenario, n, sensing=self.sensing,
+                              control_dt=self.control_dt, substeps=self.substeps,
+                              rule=self.rule, allow_unsafe_period=self.allow_unsafe_period)
+
+    def flags(self, w: World):
+        """``(ctrl, torque, shield, background, judged)`` for world ``w``."""
+        N = w.N
+        ctrl = np.zeros(N, bool)
+        if self.controlled == "first":
+            ctrl[0] = True
+        else:
+            ctrl[:] = True
+        torque = ctrl & (self.action_type == "wheel_torque")
+        shield = np.where(ctrl, self.shield, w.shield)
+        background = ~ctrl
+        judged = ctrl | shield
+        return ctrl, torque, shield, background, judged
+
+    def schedule(self):
+        """Per control step ``(j0, j1, f)``: the action is ``(1 − f)·knot[j0] + f·knot[j1]``."""
+        t = np.arange(self.steps) * self.control_dt
+        K = self.knots
+        if self.interpolation == "constant":
+            j0 = np.minimum(np.floor(t / self.horizon * K + 1e-9).astype(int), K - 1)
+            return j0, j0, np.zeros(self.steps)
+        x = np.clip(t / self.horizon * (K - 1), 0.0, K - 1)
+        j0 = np.minimum(np.floor(x).astype(int), K - 2)
+        return j0, j0 + 1, x - j0
+
+
+def _setup(scenario, *, action_type, control_dt, knots, horizon, sensing, seed, rule, shield,
+           interpolation, controlled, substeps, allow_unsafe_period) -> _Setup:
+    _choice("action_type", action_type, ACTION_TYPES)
+    _choice("sensing", sensing, SENSING)
+    _choice("rule", rule, RULES)
+    _choice("interpolation", interpolation, INTERPOLATIONS)
+    _choice("controlled", controlled, CONTROLLED)
+    control_dt = _number("control_dt", control_dt, unit="s")
+    seed = _int("seed", seed, 0)
+    substeps = _int("substeps", substeps, 1)
+    knots = _int("knots", knots, 2 if interpolation == "linear" else 1)
+    for name, flag in (("shield", shield), ("allow_unsafe_period", allow_unsafe_period)):
+        if not isinstance(flag, (bool, np.bool_)):
+            raise ValueError(f"{name} must be True or False, got {flag!r}")
+    sc = _fixed_scenario(scenario, seed)
+    if horizon is None:
+        horizon = float(sc.duration)
+    horizon = _number("horizon", horizon, hi=float(sc.duration), unit="s")
+    steps = max(1, int(math.ceil(horizon / control_dt - 1e-9)))
+    return _Setup(sc, action_type, control_dt, horizon, steps, knots, interpolation, sensing,
+                  bool(shield), controlled, rule, substeps, seed, bool(allow_unsafe_period))
+
+
+# --- rollouts --------------------------------------------------------------------------------
+def _rollout(setup: _Setup, w: WorstCaseWorld, knots: np.ndarray | None, rng, *,
+             policy: str = "knots", act_rng=None) -> dict[str, np.ndarray]:
+    """Play one episode in each of the ``w.B`` worlds.
+
+    ``knots``: ``(B, K, C, 2)`` (``policy="knots"``); ``policy="tracking"`` drives the
+    controlled vehicles by law (10) too, ``"random"`` by uniform random actions from
+    ``act_rng`` each control period, ``"zero"`` by zero actions. Returns per world the
+    smallest judged margin [m], when [s] and for which vehicle, contact and violation flags.
+    """
+    ctrl, torque, shield, background, judged = setup.flags(w)
+    if policy == "tracking":
+        background = np.ones(w.N, bool)
+        torque = np.zeros(w.N, bool)
+    B = w.B
+    w.reset(rng)
+    diag = w._diagnostics(w.front_points(), w.entity_positions())
+    margin0 = np.where(judged[None], diag["margin"], np.inf).min(axis=1)
+    best = margin0.copy()
+    when = np.zeros(B)
+    who = np.where(judged[None], diag["margin"], np.inf).argmin(axis=1)
+    contact = np.any(diag["contact"] & judged[None], axis=1)
+    alive = np.ones(B, bool)
+    action = np.zeros((B, w.N, 2))
+    j0, j1, frac = setup.schedule()
+    ci = np.flatnonzero(ctrl)
+    for s in range(setup.steps):
+        if policy == "knots":
+            f = frac[s]
+            a = knots[:, j0[s]] if f == 0.0 else (1.0 - f) * knots[:, j0[s]] + f * knots[:, j1[s]]
+            action[:, ci] = a
+        elif policy == "random":
+            action[:, ci] = act_rng.uniform(-1.0, 1.0, (B, len(ci), 2))
+        out = w.step(action, rng, torque=torque, shield=shield, background=background)
+        m = np.where(judged[None], out["margin"], np.inf)
+        mm = m.min(axis=1)
+        better = alive & (mm < best)
+        if better.any():
+            best = np.where(better, mm, best)
+            when = np.where(better, (s + 1) * setup.control_dt, when)
+            who = np.where(better, m.argmin(axis=1), who)
+        contact |= alive & np.any(out["contact"] & judged[None], axis=1)
+        alive &= ~(np.any(out["out_of_arena"], axis=1) | np.any(out["overspeed"], axis=1))
+        if not alive.any():
+            break
+    return {"margin": best, "time": when, "vehicle": who, "contact": contact}
+
+
+def evaluate_knots(scenario, sequence, **options) -> dict:
+    """Replay knot sequences ``sequence`` of shape ``(K, C, 2)`` or ``(P, K, C, 2)`` (K knots,
+    C controlled vehicles; e.g. :attr:`AdversaryResult.best_knots`) with the options of
+    :func:`search` (``action_type``, ``control_dt``, ``horizon``, ``sensing``, ``seed``,
+    ``rule``, ``shield``, ``interpolation``, ``controlled``, ``substeps``; K is the sequence's).
+
+    Returns ``{"margin": (P,) [m], "time": (P,) [s], "vehicle": (P,), "contact": (P,)}``.
+    """
+    x = np.asarray(sequence, dtype=float)
+    if x.ndim == 3:
+        x = x[None]
+    if x.ndim != 4 or x.shape[-1] != 2 or "knots" in options:
+        raise ValueError("sequence must have shape (knots, controlled vehicles, 2) or "
+                         f"(P, knots, controlled vehicles, 2), got {np.shape(sequence)} (the "
+                         "number of knots is the sequence's, not an option)")
+    setup = _setup(scenario, **_options({**options, "knots": x.shape[1]}))
+    w = setup.world(x.shape[0])
+    C = int(np.count_nonzero(setup.flags(w)[0]))
+    if x.shape[2] != C:
+        raise ValueError(f"sequence must have {C} controlled vehicle(s) on its third-last "
+                         f"axis, got shape {np.shape(sequence)}")
+    with _numba_threads(1):
+        return _rollout(setup, w, np.clip(x, -1.0, 1.0), np.random.default_rng([setup.seed, 1]))
+
+
+def baseline(scenario, policy: str = "tracking", *, episodes: int = 1, **options) -> dict:
+    """The margin without the adversary: the controlled vehicles driven by the analytic law
+    (10) (``"tracking"``), uniform random actions every control period (``"random"``), or zero
+    actions (``"zero"``), with the same options as :func:`search`.
+
+    Returns ``{"policy", "episodes", "min_margin" [m], "violated", "contact"}``.
+    """
+    _choice("policy", policy, BASELINES)
+    episodes = _int("episodes", episodes, 1)
+    setup = _setup(scenario, **_options(options))
+    w = setup.world(episodes)
+    with _numba_threads(1):
+        r = _rollout(setup, w, None, np.random.default_rng([setup.seed, 1]), policy=policy,
+                     act_rng=np.random.default_rng([setup.seed, 3]))
+    return {"policy": policy, "episodes": episodes, "min_margin": float(r["margin"].min()),
+            "violated": bool(np.any(r["margin"] < 0)), "contact": bool(np.any(r["contact"]))}
+
+
+_SETUP_DEFAULTS = dict(action_type="acceleration", control_dt=0.02, knots=12, horizon=None,
+                       sensing="worst", seed=0, rule="most_urgent", shield=True,
+                       interpolation="constant", controlled="first", substeps=4,
+                       allow_unsafe_period=False)
+
+
+def _options(options: Mapping) -> dict:
+    unknown = sorted(set(options) - set(_SETUP_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown option(s) {unknown}; allowed: {', '.join(_SETUP_DEFAULTS)}")
+    return {**_SETUP_DEFAULTS, **options}
+
+
+# --- the search ------------------------------------------------------------------------------
+def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0.02,
+           population: int = 64, iterations: int = 10, elite: float = 0.125, knots: int = 12,
+           horizon: float | None = None, sensing: str = "worst", seed: int = 0,
+           rule: str = "most_urgent", shield: bool = True, interpolation: str = "constant",
+           controlled: str = "first", smoothing: float = 0.7, init_std: float | None = None,
+           min_std: float = 0.002, substeps: int = 4, threads: int | None = 1,
+           allow_unsafe_period: bool = False,
+           progress: Callable[[dict], None] | None = None) -> AdversaryResult:
+    """Cross-entropy search for the action sequence of smallest margin (module docstring).
+
+    Args:
+        scenario: a scenario name (``make_scenario``), a fixed :class:`Scenario`, or a
+            generator (sampled once from ``default_rng([seed, 2])``).
+        action_type: ``"acceleration"`` or ``"wheel_torque"`` (the controlled vehicles').
+        control_dt: control period [s].
+        population: P sequences per iteration (>= 2), one batched world of P episodes.
+        iterations: CE iterations I (>= 1).
+        elite: fraction of the population refitting the distribution, in (0, 1]
+            (at least one sequence).
+        knots: K knot values per vehicle and action axis (>= 1; >= 2 for linear).
+        horizon: episode length searched [s], in (0, scenario duration]; default the duration.
+        sensing: ``"worst"`` (in-bound worst case, :class:`WorstCaseWorld`) or ``"random"``.
+        seed: integer >= 0 (the CE's ``default_rng(seed)``, the world's ``default_rng([seed,
+            1])``).
+        rule: the shield's composition rule (:data:`safety.avoidance.RULES`).
+        shield: the controlled vehicles' shields on (the claim under test) or off (to show the
+            search finds violations when there is no shield).
+        interpolation: ``"constant"`` (piecewise-constant) or ``"linear"``.
+        controlled: ``"first"`` (vehicle 0; the others run law (10)) or ``"all"``.
+        smoothing: weight of the elite fit in the update, in (0, 1] [-].
+        init_std: initial standard deviation of the knots (> 0) [-]; default 1.0 for
+            accelerations and 0.05 for wheel torques: open-loop torques integrate without
+            damping (a knot of 0.05 held for 1 s already adds about 0.4 m/s on the iRobot
+            Create, whose speed limit is 2·F/k ≈ 0.5 m/s), so the torque search starts near
+            zero. min_std: the floor of the standard deviation (>= 0) [-].
+        substeps: RK4 steps per control period (>= 1).
+        threads: numba threads for the search (restored afterwards; ``None`` leaves numba's
+            setting). Default 1: the compiled step of a few hundred worlds takes about 0.1 ms,
+            so the fork-join of a parallel step costs more than it saves, and on a loaded
+            machine a parallel step waits for a descheduled thread (measured 4-7x slower).
+        allow_unsafe_period: lift the world's refusal of a shield at ``k·control_dt > 1``
+            (:class:`WorstCaseWorld`); the result's ``certified`` is then False.
+        progress: called after every iteration with ``{"iteration", "iterations",
+            "min_margin", "iteration_margin", "episodes", "seconds"}``.
+
+    Raises:
+        ValueError: an argument out of range, naming it and what is allowed.
+    """
+    t0 = time.perf_counter()
+    setup = _setup(scenario, action_type=action_type, control_dt=control_dt, knots=knots,
+                   horizon=horizon, sensing=sensing, seed=seed, rule=rule, shield=shield,
+                   interpolation=interpolation, controlled=controlled, substeps=substeps,
+                   allow_unsafe_period=allow_unsafe_period)
+    P = _int("population", population, 2)
+    iterations = _int("iterations", iterations, 1)
+    elite = _number("elite", elite, hi=1.0)
+    smoothing = _number("smoothing", smoothing, hi=1.0)
+    if init_std is None:
+        init_std = 1.0 if setup.action_type == "acceleration" else 0.05
+    init_std = _number("init_std", init_std)
+    if threads is not None:
+        threads = _int("threads", threads, 1)
+    min_std = _number("min_std", min_std, lo_open=False)
+    if progress is not None and not callable(progress):
+        raise ValueError(f"progress must be None or a callable, got {progress!r}")
+    n_elite = max(1, int(round(elite * P)))
+    with _numba_threads(threads):
+        return _search(setup, P, iterations, n_elite, smoothing, init_std, min_std, progress,
+                       t0)
+
+
+@contextlib.contextmanager
+def _numba_threads(n: int | None):
+    numba = _accel.numba
+    if n is None or numba is None or not _accel.enabled():
+        yield
+        return
+    old = numba.get_num_threads()
+    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(old)
+
+
+def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: float,
+            init_std: float, min_std: float, progress, t0: float) -> AdversaryResult:
+    ce_rng = np.random.default_rng(setup.seed)
+    world_rng = np.random.default_rng([setup.seed, 1])
+    w = setup.world(P)
+    ctrl = setup.flags(w)[0]
+    shape = (setup.knots, int(np.count_nonzero(ctrl)), 2)
+    mean, std = np.zeros(shape), np.full(shape, init_std)
+    best_x, best = None, {"margin": math.inf, "time": 0.0, "vehicle": 0}
+    violated = contact = False
+    per_iter: list[float] = []
+    for it in range(iterations):
+        x = np.clip(mean + std * ce_rng.standard_normal((P,) + shape), -1.0, 1.0)
+        if best_x is not None:
+            x[0] = best_x
+        r = _rollout(setup, w, x, world_rng)
+        margins = r["margin"]
+        violated |= bool(np.any(margins < 0))
+        contact |= bool(np.any(r["contact"]))
+        order = np.argsort(margins, kind="stable")
+        i = int(order[0])
+        per_iter.append(float(margins[i]))
+        if margins[i] < best["margin"] or best_x is None:
+            best_x = x[i].copy()
+            best = {"margin": float(margins[i]), "time": float(r["time"][i]),
+                    "vehicle": int(r["vehicle"][i])}
+        el = x[order[:n_elite]]
+        mean = smoothing * el.mean(axis=0) + (1.0 - smoothing) * mean
+        std = np.maximum(smoothing * el.std(axis=0) + (1.0 - smoothing) * std, min_std)
+        if progress is not None:
+            progress({"iteration": it + 1, "iterations": iterations,
+                      "min_margin": best["margin"], "iteration_margin": per_iter[-1],
+                      "episodes": P * (it + 1), "seconds": time.perf_counter() - t0})
+    return AdversaryResult(
+        scenario=setup.scenario.name, action_type=setup.action_type, sensing=setup.sensing,
+        shield=setup.shield, control_dt=setup.control_dt, horizon=setup.horizon,
+        min_margin=best["margin"], violated=violated, contact=contact,
+        worst_time=best["time"], worst_vehicle=best["vehicle"],
+        best_knots=tuple(tuple(tuple(float(v) for v in a) for a in k) for k in best_x),
+        controlled_vehicles=tuple(int(i) for i in np.flatnonzero(ctrl)),
+        iterations=iterations, episodes=P * iterations, margin_per_iteration=tuple(per_iter),
+        population=P, elite_count=n_elite, knots=setup.knots, interpolation=setup.interpolation,
+        controlled=setup.controlled, rule=setup.rule, seed=setup.seed, init_std=init_std,
+        certified=_certified(w, setup), allow_unsafe_period=setup.allow_unsafe_period,
+        seconds=time.perf_counter() - t0)
+
+
+def _certified(w: World, setup: _Setup) -> bool:
+    judged = setup.flags(w)[4]
+    return all(d.certificate is not None and d.certificate.certified
+               for i in np.flatnonzero(judged) for d in w.designs[i].values())
+
+
+# --- a report over named cases ---------------------------------------------------------------
+def run_cases(cases: Mapping[str, Mapping] | Iterable[tuple[str, Mapping]], *,
+              progress: Callable[[str, dict], None] | None = None, **budget) -> list[dict]:
+    """Run :func:`search` over named cases for a report.
+
+    Args:
+        cases: ``{name: options}`` or ``[(name, options), ...]``; each ``options`` holds the
+            keyword arguments of :func:`search` for that case, ``scenario`` included (a name,
+            a :class:`Scenario`, or a generator).
+        progress: called as ``progress(name, info)`` after every iteration (``info`` as in
+            :func:`search`).
+        **budget: keyword arguments of :func:`search` shared by every case (``population``,
+            ``iterations``, ``knots``, ``seed``, …); a case's own options override them.
+
+    Returns:
+        One dict per case: ``{"case": name, **AdversaryResult.to_dict()}``; a case whose
+        options are refused (``ValueError``, e.g. a control period the world does not allow)
+        gives ``{"case": name, "error": message}``.
+    """
+    items = list(cases.items()) if isinstance(cases, Mapping) else list(cases)
+    rows = []
+    for name, options in items:
+        opts = {**budget, **dict(options)}
+        if "scenario" not in opts:
+            raise ValueError(f"case {name!r} has no 'scenario'")
+        scenario = opts.pop("scenario")
+        cb = None if progress is None else (lambda info, n=name: progress(n, info))
+        try:
+            res = search(scenario, progress=cb, **opts)
+        except ValueError as exc:
+            rows.append({"case": name, "error": str(exc)})
+            continue
+        rows.append({"case": name, **res.to_dict()})
+    return rows
+
+
+def markdown(rows: Sequence[dict]) -> str:
+    """A markdown table of :func:`run_cases` rows."""
+    head = ("| case | action | dt [s] | horizon [s] | sensing | shield | certified | "
+            "min margin [m] | violated | contact | episodes | time [s] |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+    body = []
+    for r in rows:
+        if "error" in r:
+            body.append(f"| {r['case']} | refused: {r['error']} | | | | | | | | | | |")
+            continue
+        body.append(f"| {r['case']} | {r['action_type']} | {r['control_dt']:g} | "
+                    f"{r['horizon']:g} | {r['sensing']} | {'on' if r['shield'] else 'off'} | "
+                    f"{'yes' if r['certified'] else 'no'} | "
+                    f"{r['min_margin']:+.4f} | {'yes' if r['violated'] else 'no'} | "
+                    f"{'yes' if r['contact'] else 'no'} | {r['episodes']} | "
+                    f"{r['seconds']:.1f} |")
+    return head + "\n".join(body) + "\n"
+
+
+# --- command line ----------------------------------------------------------------------------
+def main(argv: Sequence[str] | None = None, prog: str = "python -m train.adversary") -> int:
+    """``python -m train.adversary``: one search per (action type, control period); prints a
+    markdown table (``--json``: the rows)."""
+    p = make_parser(prog, __doc__.split("\n\n")[0])
+    p.add_argument("--scenario", default="paper-example1", help="scenario name")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="generator option of the scenario (e.g. n_agents=3), repeatable")
+    p.add_argument("--action-type", nargs="+", default=["acceleration", "wheel_torque"],
+                   choices=ACTION_TYPES, help="action types to search")
+    p.add_argument("--control-dt", nargs="+", type=float, default=[0.02],
+                   help="control periods [s]")
+    p.add_argument("--population", type=int, default=128, help="population per iteration")
+    p.add_argument("--iterations", type=int, default=15, help="CE iterations")
+    p.add_argument("--elite", type=float, default=0.125, help="elite fraction (0, 1]")
+    p.add_argument("--knots", type=int, default=12, help="knots per vehicle and axis")
+    p.add_argument("--horizon", type=float, default=None, help="episode length [s]")
+    p.add_argument("--sensing", default="worst", choices=SENSING, help="sensing errors")
+    p.add_argument("--interpolation", default="constant", choices=INTERPOLATIONS,
+                   help="knot interpolation")
+    p.add_argument("--controlled", default="first", choices=CONTROLLED,
+                   help="vehicles the adversary drives")
+    p.add_argument("--rule", default="most_urgent", choices=RULES, help="composition rule")
+    p.add_argument("--no-shield", action="store_true", help="controlled vehicles unshielded")
+    p.add_argument("--init-std", type=float, default=None,
+                   help="initial std of the knots (default 1 for accelerations, 0.05 for "
+                        "wheel torques)")
+    p.add_argument("--threads", type=int, default=1, help="numba threads")
+    p.add_argument("--allow-unsafe-period", action="store_true",
+                   help="lift the world's refusal of a shield at k·control_dt > 1 (to measure "
+                        "what it prevents)")
+    p.add_argument("--seed", type=int, default=0, help="seed")
+    p.add_argument("--json", action="store_true", help="print the rows as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    args = p.parse_args(argv)
+
+    def run() -> int:
+        from ._args import parse_assignments
+
+        scen_opts = parse_assignments(args.option, "--option")
+        scenario = make_scenario(args.scenario, **scen_opts)
+        cases = {f"{args.scenario} {a} dt={dt:g}": {"scenario": scenario, "action_type": a,
+                                                     "control_dt": dt}
+                 for a in args.action_type for dt in args.control_dt}
+
+        def show(name, info):
+            if not args.quiet:
+                print(f"{name}: iteration {info['iteration']}/{info['iterations']}, min margin "
+                      f"{info['min_margin']:+.5f} m, {info['seconds']:.1f} s", file=sys.stderr)
+
+        rows = run_cases(cases, progress=show, population=args.population,
+                         iterations=args.iterations, elite=args.elite, knots=args.knots,
+                         horizon=args.horizon, sensing=args.sensing,
+                         interpolation=args.interpolation, controlled=args.controlled,
+                         rule=args.rule, shield=not args.no_shield, seed=args.seed,
+                         init_std=args.init_std, threads=args.threads,
+                         allow_unsafe_period=args.allow_unsafe_period)
+        print(json.dumps(rows, indent=1) if args.json else markdown(rows), end="")
+        return 0
+
+    return run_cli(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
