@@ -158,8 +158,9 @@ def eq21_lhs(k, eta_i, eta_j, r_eps, Delta, theta, *, mode="noncooperative", oth
 def _alpha_sigma_c(mode, eta_i, eta_j, mu_bar, theta, R, Delta):
     alpha = eta_i * (eta_i + eta_j) / mu_bar
     if mode == "noncooperative":
-        with np.errstate(over="ignore"):
+        with np.errstate(over="ignore", invalid="ignore"):  # 0·inf for static, huge R: no σ
             sigma = 1.0 + (eta_j / eta_i) * np.exp(theta * (R - Delta) / alpha)
+        sigma = np.where(np.asarray(eta_j) == 0, 1.0, sigma)
     else:
         sigma = np.ones_like(np.asarray(theta, dtype=float))
     return alpha, sigma

@@ -64,7 +64,7 @@ from unicycle_env.scenarios.generators import feasible_omega
 from unicycle_env.sensing import SensingModel
 from unicycle_env.trajectories import Circle, Lissajous
 
-from ._args import add_dataclass_options, make_parser, parse_into, run_cli
+from ._args import add_dataclass_options, check_minimums, make_parser, parse_into, run_cli
 from .io import (
     atomic_write_bytes,
     atomic_write_json,
@@ -274,7 +274,7 @@ class CertifyArgs:
         "help": "random vehicle types inside the assumptions [-]"})
     outside_episodes: int = dataclasses.field(default=500, metadata={
         "help": "episodes per case outside the assumptions [-] (0: skip them)"})
-    seed: int = dataclasses.field(default=0, metadata={"help": "seed [-]"})
+    seed: int = dataclasses.field(default=0, metadata={"help": "seed [-]", "min": 0})
     duration: float = dataclasses.field(default=DURATION, metadata={
         "help": "episode length [s]"})
     out: str = dataclasses.field(default="results/certify", metadata={
@@ -425,6 +425,7 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float, prog
 
 def certify(args: CertifyArgs) -> dict:
     """Run (or resume) the certification campaign and write its outputs."""
+    check_minimums(args)
     for name in ("episodes", "vehicles"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")

@@ -46,6 +46,11 @@ UNITS = {"err": "m", "ref_v": "m/s", "ref_a": "m/s^2", "vel": "m/s", "cos": "-",
          "kappa": "1/s^2", "nb_d": "m", "nb_p": "-", "nb_m": "-"}
 
 
+MAX_NEIGHBOURS = 1024
+"""Largest K of the observation (K nearest sensed estimates): more than any world's entities
+(:data:`unicycle_env.scenarios.base.MAX_AGENTS` + obstacles + movers stay far below it)."""
+
+
 @dataclasses.dataclass
 class ObservationLayout:
     """Builds observations ``(B, N, D)`` of a :class:`World` and their per-vehicle bounds."""
@@ -54,8 +59,14 @@ class ObservationLayout:
     n_neighbours: int = 4
 
     def __post_init__(self) -> None:
-        if int(self.n_neighbours) != self.n_neighbours or self.n_neighbours < 0:
-            raise ValueError(f"n_neighbours must be an integer >= 0, got {self.n_neighbours!r}")
+        k = self.n_neighbours
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+            raise TypeError(f"n_neighbours must be an int >= 0 and <= {MAX_NEIGHBOURS} "
+                            f"(MAX_NEIGHBOURS), got {k!r} ({type(k).__name__})")
+        if not 0 <= k <= MAX_NEIGHBOURS:
+            raise ValueError(f"n_neighbours must be an int >= 0 and <= {MAX_NEIGHBOURS} "
+                             f"(MAX_NEIGHBOURS), got {k!r}")
+        self.n_neighbours = int(k)
         w = self.world
         p = w.params
         b = w.bounds

@@ -292,3 +292,28 @@ def test_parallel_env_refuses_steps_after_the_end_and_close(shield):
     par.close()
     with pytest.raises(ResetNeeded, match=r"after close\(\)"):
         par.step(acts)
+
+
+def test_n_neighbours_type_and_bound():
+    import gymnasium as gym
+
+    with pytest.raises(TypeError, match="n_neighbours must be an int"):
+        gym.make("unicycle_env/Tracking-v0", n_neighbours="a")
+    with pytest.raises(ValueError, match="MAX_NEIGHBOURS"):
+        gym.make("unicycle_env/Tracking-v0", n_neighbours=10**6)
+
+
+def test_design_at_a_huge_detection_radius_is_warning_free():
+    """R = 600 m made 0·inf in Appendix C's σ (a RuntimeWarning, an error under pytest)."""
+    from safety.design import auto_design
+    from unicycle_env.params import preset
+
+    d = auto_design(preset("paper-example1"), R=600.0, r_star=0.443, Delta=0.0)
+    assert d.certificate is not None
+
+
+def test_certify_rejects_a_negative_seed(capsys):
+    from train import certify
+
+    assert certify.main(["--seed", "-1", "--out", "/tmp/unused-certify-out"]) == 2
+    assert "--seed must be >= 0" in capsys.readouterr().err
