@@ -37,9 +37,13 @@ def shield_info(diag: dict, b: int, i: int) -> dict:
 class ShieldWrapper(gym.Wrapper):
     """Gymnasium wrapper: the bounded avoidance law between the policy and the ego vehicle.
 
-    Wraps :class:`unicycle_env.envs.single.TrackingEnv` (possibly under other wrappers that keep
-    ``unwrapped``). Actions are validated like the env's own (NaN, inf or a wrong shape raise
-    ``ValueError``; out-of-box values are clipped).
+    Wraps :class:`unicycle_env.envs.single.TrackingEnv`, possibly under other wrappers that keep
+    ``unwrapped`` and pass actions through unchanged (``TimeLimit``, ``OrderEnforcing``,
+    observation and reward wrappers, …). A wrapper that transforms actions
+    (``gymnasium.ActionWrapper``) between the shield and the env is refused with ``ValueError``:
+    the shield would act on actions the env never sees (put the shield inside it). Actions are
+    validated like the env's own (NaN, inf or a wrong shape raise ``ValueError``; out-of-box
+    values are clipped). ``info["saturated"]`` also reports a shield request beyond ±M.
     """
 
     def __init__(self, env: gym.Env):
@@ -50,6 +54,14 @@ class ShieldWrapper(gym.Wrapper):
         self._on = np.zeros(base.world.N, dtype=bool)
         self._on[0] = True
         base.world.check_shield_period(self._on)  # k·control_dt <= 1 (safety.design)
+        layer = env
+        while isinstance(layer, gym.Wrapper):
+            if isinstance(layer, gym.ActionWrapper):
+                raise ValueError(
+                    f"ShieldWrapper cannot sit above {type(layer).__name__}, which changes "
+                    "actions: the shield must see the env's own actions (wrap the env with "
+                    "ShieldWrapper first, or use gym.make(..., shield=True))")
+            layer = layer.env
         from unicycle_env.envs.single import TrackingEnv
 
         # The shield inside the one world step, unless other wrappers or an overridden step
@@ -68,7 +80,20 @@ class ShieldWrapper(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(
             np.clip(shielded[0, 0], -1.0, 1.0))
         info["shield"] = shield_info(diag, 0, 0)
+        _report_request(info, diag, w, 0, 0)
         return obs, reward, terminated, truncated, info
+
+
+def _report_request(info: dict, diag: dict, w, b: int, i: int) -> None:
+    """Put the shield's torque request of vehicle ``i`` in world ``b`` into ``info``
+    (``requested_torques``, and ``saturated`` when beyond ±M): the clipped action the env is
+    stepped with hides it."""
+    req = diag.get("requested_torques")
+    if req is None or np.isnan(req[b, i]).any():
+        return
+    info["requested_torques"] = req[b, i].copy()
+    if np.any(np.abs(req[b, i]) > float(np.atleast_1d(w.params.M)[i])):
+        info["saturated"] = True
 
 
 class ShieldParallelWrapper(BaseParallelWrapper):
@@ -132,5 +157,7 @@ class ShieldParallelWrapper(BaseParallelWrapper):
         obs, rewards, terms, truncs, infos = self.env.step(
             {a: shielded[0, base.possible_agents.index(a)] for a in names})
         for a in names:
-            infos[a]["shield"] = shield_info(diag, 0, base.possible_agents.index(a))
+            i = base.possible_agents.index(a)
+            infos[a]["shield"] = shield_info(diag, 0, i)
+            _report_request(infos[a], diag, base.world, 0, i)
         return obs, rewards, terms, truncs, infos

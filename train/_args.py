@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 import tomllib
 
 __all__ = ["Parser", "make_parser", "add_dataclass_options", "parse_into", "parse_assignments",
-           "check_minimums", "check_count", "run_cli"]
+           "check_minimums", "check_count", "run_cli", "MAX_DURATION"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -66,6 +66,10 @@ def parse_into(cls, parser: argparse.ArgumentParser, argv: Sequence[str] | None)
     ns = parser.parse_args(argv)
     return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)
                   if hasattr(ns, f.name)})
+
+
+MAX_DURATION = 86_400.0
+"""Longest episode a CLI accepts [s] (a day of simulated time; 4.3 M control periods at 50 Hz)."""
 
 
 def check_count(flag: str, value, minimum: int = 1) -> None:

@@ -378,8 +378,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
         quick = args.quick
         check_count("--repeats", args.repeats)
         repeats = (3 if quick else 5) if args.repeats is None else args.repeats
-        if not (math.isfinite(args.scale) and args.scale > 0):
-            raise ValueError(f"--scale must be a finite number > 0, got {args.scale}")
+        if not (math.isfinite(args.scale) and 0 < args.scale <= 100):
+            raise ValueError(f"--scale must be a number in (0, 100], got {args.scale}")
         options = {"quick": quick, "repeats": repeats, "skip_ppo": args.skip_ppo,
                    "scale": args.scale}
         out = claim_out(args.out, command="bench", args=options, files=OUTPUTS,

@@ -64,7 +64,14 @@ from unicycle_env.scenarios.generators import feasible_omega
 from unicycle_env.sensing import SensingModel
 from unicycle_env.trajectories import Circle, Lissajous
 
-from ._args import add_dataclass_options, check_minimums, make_parser, parse_into, run_cli
+from ._args import (
+    MAX_DURATION,
+    add_dataclass_options,
+    check_minimums,
+    make_parser,
+    parse_into,
+    run_cli,
+)
 from .io import (
     atomic_write_bytes,
     atomic_write_json,
@@ -432,8 +439,9 @@ def certify(args: CertifyArgs) -> dict:
     if args.vehicles > args.episodes:
         raise ValueError(f"--vehicles ({args.vehicles}) must not exceed --episodes "
                          f"({args.episodes})")
-    if not (math.isfinite(args.duration) and args.duration > 0):
-        raise ValueError(f"--duration must be a finite number > 0 [s], got {args.duration}")
+    if not (math.isfinite(args.duration) and 0 < args.duration <= MAX_DURATION):
+        raise ValueError(f"--duration must be a number in (0, {MAX_DURATION:g}] [s], got "
+                         f"{args.duration}")
     if args.outside_episodes < 0:
         raise ValueError(f"--outside-episodes must be >= 0, got {args.outside_episodes}")
     out, options = claim(args)
@@ -551,6 +559,10 @@ def markdown(res: dict) -> str:
         "peak requested τ/M |", "|---|---|---|---|---|",
         f"| {i['violations']} | {i['collisions']} | [{100 * lo:.3g} %, {100 * hi:.3g} %] | "
         f"{i['min_margin']:.4g} | {i['peak_torque_ratio']:.3g} |", "",
+        *([f"**The shield never acted inside the assumptions: this run tests nothing** (the "
+           f"episodes end before the references reach the obstacles or movers; use a longer "
+           f"--duration, e.g. the default {DURATION:g} s).", ""]
+          if i["episodes_with_shield_action"] == 0 else []),
         f"Control periods {i['control_dt'][0]:.3g}–{i['control_dt'][1]:.3g} s (each type draws "
         "one, log-uniform up to its hold bound 1/k, and is kept only if certified there):", "",
         "| k·control_dt | types | episodes | violations | smallest margin [m] |",

@@ -51,6 +51,7 @@ from .io import (
     atomic_write_json,
     atomic_write_text,
     claim_out,
+    policy_fingerprint,
     remove_outputs,
     run_record,
 )
@@ -108,8 +109,11 @@ def _split(text: str, what: str) -> list[str]:
 
 
 def _run_args(args: CompareArgs) -> dict:
-    return {k: v for k, v in dataclasses.asdict(args).items()
-            if k not in ("out", "quiet", "overwrite")}
+    out = {k: v for k, v in dataclasses.asdict(args).items()
+           if k not in ("out", "quiet", "overwrite")}
+    out["policy_sha256"] = {p: policy_fingerprint(p) for p in _split(args.policies, "policies")
+                            if policy_fingerprint(p) is not None}
+    return out
 
 
 def compare(args: CompareArgs) -> list[dict]:

@@ -83,9 +83,14 @@ _RAW = ("m", "l", "rho", "J", "M", "k", "R")
 def designs_for(args: DesignArgs) -> list[tuple[str, AvoidanceDesign]]:
     """The designs the options ask for; ``ValueError`` for invalid or missing options."""
     if args.scenario is not None:
-        given = [name for name in _RAW if getattr(args, name) is not None]
-        if given:
-            raise ValueError(f"--scenario cannot be combined with --{', --'.join(given)}")
+        defaults = {f.name: f.default for f in dataclasses.fields(DesignArgs)}
+        kept = ("scenario", "control_dt", "json", "require_certified")
+        given = [name for name, default in defaults.items()
+                 if name not in kept and getattr(args, name) != default]
+        if given:  # a paper scenario fixes the vehicle, sensing and design: nothing is ignored
+            flags = ", --".join(n.replace("_", "-") for n in given)
+            raise ValueError(f"--scenario cannot be combined with --{flags} (the scenario "
+                             "fixes them; give raw parameters instead of --scenario)")
         return scenario_designs(paper_scenario(args.scenario), args.control_dt)
     missing = [name for name in _RAW if getattr(args, name) is None]
     if missing:

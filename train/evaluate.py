@@ -48,6 +48,7 @@ from .io import (
     atomic_write_json,
     atomic_write_text,
     claim_out,
+    policy_fingerprint,
     read_checkpoint,
     run_record,
     write_checkpoint,
@@ -106,9 +107,12 @@ class EvalArgs:
 
 
 def run_args(args: EvalArgs) -> dict:
-    """The options that define an eval run's outputs (recorded in them, compared on resume)."""
-    return {k: v for k, v in dataclasses.asdict(args).items()
-            if k not in ("out", "quiet", "overwrite")}
+    """The options that define an eval run's outputs (recorded in them, compared on resume),
+    with the sha256 of a policy given as a path (:func:`train.io.policy_fingerprint`)."""
+    out = {k: v for k, v in dataclasses.asdict(args).items()
+           if k not in ("out", "quiet", "overwrite")}
+    out["policy_sha256"] = policy_fingerprint(args.policy)
+    return out
 
 
 def prepare(args: EvalArgs) -> Path:

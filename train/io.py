@@ -24,8 +24,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 __all__ = ["SCHEMA_VERSION", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
-           "read_json", "content_hash", "validate_out", "claim_out", "remove_outputs",
-           "run_record", "differences", "write_checkpoint", "read_checkpoint"]
+           "policy_fingerprint", "read_json", "content_hash", "validate_out", "claim_out",
+           "remove_outputs", "run_record", "differences", "write_checkpoint", "read_checkpoint"]
 
 SCHEMA_VERSION = 2
 """Version of every JSON file the package writes (the ``"schema_version"`` key). 2: every file
@@ -127,7 +127,10 @@ def _probe(folder: Path) -> None:
 def validate_out(path: str | os.PathLike, flag: str = "--out") -> Path:
     """``path`` as a folder outputs can be written to: it is a writable folder, or it can be
     created (a file is created in it and removed; folders made for the test are removed again).
-    ``ValueError`` with one line naming ``flag`` and why otherwise."""
+    ``ValueError`` with one line naming ``flag`` and why otherwise (an empty path too: it
+    would write into the current folder unasked)."""
+    if not str(path).strip():
+        raise ValueError(f"{flag} must name a folder, got an empty path")
     path = Path(path)
     where = f"{flag} {path}"
     try:
@@ -285,3 +288,20 @@ def read_checkpoint(path: str | os.PathLike, command: str, args: dict,
         raise ValueError(f"{path} is the checkpoint of a run with other options "
                          f"({differences(data['args'], args)}); {what}")
     return data
+
+
+def policy_fingerprint(policy: str) -> str | None:
+    """sha256 of a policy given as a path (an SB3 model file, or a run folder's ``model.zip``
+    and ``normalization.json``), so that a resumed evaluation cannot mix two models saved
+    under one path; ``None`` for a built-in policy name."""
+    import hashlib
+
+    path = Path(policy)
+    if not path.exists():
+        return None
+    files = [path] if path.is_file() else [path / n for n in ("model.zip", "normalization.json")]
+    h = hashlib.sha256()
+    for f in files:
+        if f.is_file():
+            h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()

@@ -30,7 +30,7 @@ from agents.tracking import TrackingAgent
 from safety.design import scenario_designs
 from unicycle_env.scenarios import PAPER_SCENARIOS, make_scenario
 
-from ._args import make_parser, run_cli
+from ._args import MAX_DURATION, make_parser, run_cli
 from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, claim_out, run_record
 from .progress import Progress
 from .rollout import run_episodes
@@ -271,8 +271,10 @@ def prepare(args: argparse.Namespace) -> tuple[Path, list[str]]:
                          f"{', '.join(PAPER_SCENARIOS)}")
     if len(set(names)) != len(names):
         raise ValueError(f"--scenarios lists a scenario twice: {args.scenarios!r}")
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise ValueError(f"--duration must be a finite number > 0 [s], got {args.duration}")
+    if args.duration is not None and not (math.isfinite(args.duration)
+                                          and 0 < args.duration <= MAX_DURATION):
+        raise ValueError(f"--duration must be a number in (0, {MAX_DURATION:g}] [s], got "
+                         f"{args.duration}")
     out = claim_out(args.out, command="reproduce", args=_run_args(args, names), files=OUTPUTS,
                     overwrite=args.overwrite)
     return out, names

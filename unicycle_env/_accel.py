@@ -301,7 +301,8 @@ def _build_step():
                     out_f[b, i, 9], out_f[b, i, 10] = tl, tr          # requested torques
                 al, ar = min(max(tl, -M), M), min(max(tr, -M), M)
                 out_f[b, i, 11], out_f[b, i, 12] = al, ar             # applied torques
-                out_b[b, i, 1] = ((al != out_f[b, i, 9]) or (ar != out_f[b, i, 10]))  # saturated
+                # saturated: a request beyond ±M (not the round trip through the action)
+                out_b[b, i, 1] = abs(out_f[b, i, 9]) > M or abs(out_f[b, i, 10]) > M
             for i in range(N):
                 rho, m, l, J = vp[i, 0], vp[i, 1], vp[i, 2], vp[i, 3]
                 al, ar = out_f[b, i, 11], out_f[b, i, 12]

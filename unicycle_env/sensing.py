@@ -48,21 +48,22 @@ class SensingModel:
     sample_period: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("delay", "noise_radius", "noise_std", "noise_clip", "quantization",
-                     "sample_period"):
+        names = ("delay", "noise_radius", "noise_std", "noise_clip", "quantization",
+                 "sample_period", "dropout_prob", "max_dropout_time")
+        for name in names:
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            if value is None and name == "max_dropout_time":
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer,
+                                                                  np.floating)):
+                allowed = "None or a number" if name == "max_dropout_time" else "a number"
+                raise TypeError(f"SensingModel.{name} must be {allowed} (not bool or str), got "
+                                f"{value!r} ({type(value).__name__})")
+            if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"SensingModel.{name} must be a finite number >= 0, got {value!r}")
         if not (0.0 <= self.dropout_prob < 1.0):
             raise ValueError(
                 f"SensingModel.dropout_prob must lie in [0, 1), got {self.dropout_prob!r}"
-            )
-        if self.max_dropout_time is not None and not (
-            math.isfinite(self.max_dropout_time) and self.max_dropout_time >= 0
-        ):
-            raise ValueError(
-                "SensingModel.max_dropout_time must be None or a finite number >= 0 [s], "
-                f"got {self.max_dropout_time!r}"
             )
 
     @property

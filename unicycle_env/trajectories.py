@@ -139,6 +139,9 @@ class Circle:
             raise ValueError(
                 f"Circle.omega must be finite and non-zero [rad/s], got {self.omega!r}"
             )
+        for name in ("center", "phase"):
+            if not np.all(np.isfinite(np.asarray(getattr(self, name), dtype=float))):
+                raise ValueError(f"Circle.{name} must be finite, got {getattr(self, name)!r}")
 
     @property
     def horizon(self) -> float:

@@ -44,6 +44,7 @@ from safety.design import AvoidanceDesign, agent_designs, check_control_period, 
 from . import dynamics as dyn
 from .actions import acceleration_action, disc_to_square, square_to_disc
 from .params import VehicleParams
+from .scenarios import make_scenario
 from .scenarios.base import Scenario
 from .trajectories import lissajous
 
@@ -196,9 +197,11 @@ class World:
                             f"{control_dt!r} ({type(control_dt).__name__})")
         if not (math.isfinite(control_dt) and control_dt > 0):
             raise ValueError(f"control_dt must be a finite number > 0 [s], got {control_dt!r}")
+        if isinstance(scenario, str):  # a registered name, with its default options
+            scenario = make_scenario(scenario)
         if not hasattr(scenario, "sample"):
-            raise TypeError(f"scenario must be a Scenario or a generator with sample(rng), got "
-                            f"{type(scenario).__name__}")
+            raise TypeError(f"scenario must be a name, a Scenario or a generator with "
+                            f"sample(rng), got {type(scenario).__name__}")
         if rule not in RULES:
             raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
         self.family = scenario
@@ -209,7 +212,7 @@ class World:
         self.E = self.N + self.M + self.P
         if self.N == 0:
             raise ValueError("a scenario needs at least one vehicle")
-        self.dt, self.substeps, self.rule = float(control_dt), int(substeps), rule
+        self._dt, self._substeps, self._rule = float(control_dt), int(substeps), rule
         self.weights = RewardWeights.coerce(reward_weights)
         self.params: VehicleParams = VehicleParams.stack([a.params for a in tpl.agents])
         p = self.params
@@ -282,6 +285,34 @@ class World:
 
         self.bounds = scenario.bounds()
         self._allocate()
+
+    @property
+    def dt(self) -> float:
+        """The control period [s], fixed at construction (the designs, the hold check and the
+        compiled step's packed constants depend on it)."""
+        return self._dt
+
+    @dt.setter
+    def dt(self, value) -> None:
+        raise AttributeError("World.dt is fixed at construction (control_dt): build a new World")
+
+    @property
+    def substeps(self) -> int:
+        """RK4 steps per control period, fixed at construction."""
+        return self._substeps
+
+    @substeps.setter
+    def substeps(self, value) -> None:
+        raise AttributeError("World.substeps is fixed at construction: build a new World")
+
+    @property
+    def rule(self) -> str:
+        """The composition rule, fixed at construction."""
+        return self._rule
+
+    @rule.setter
+    def rule(self, value) -> None:
+        raise AttributeError("World.rule is fixed at construction: build a new World")
 
     def check_shield_period(self, on) -> None:
         """``ValueError`` when a vehicle switched on in ``on`` (``(N,)`` or ``(B, N)``) cannot
@@ -381,6 +412,11 @@ class World:
                 for key, val in _as_lissajous([m.path for m in ep.movers]).items():
                     mover[key][b] = val
         self.t[idx] = 0.0
+        for name, arr in (("initial state", self.state), ("reference", self._ref),
+                          ("obstacle centre", self.obstacles), ("mover path", self._mover)):
+            if not np.isfinite(arr[idx]).all():  # never a NaN that a minimum reads as "far"
+                raise ValueError(f"scenario {self.template.name!r} sampled a non-finite {name}: "
+                                 "every position, reference and path parameter must be finite")
         pos = self.entity_positions()[idx]
         self.hist[idx] = pos[:, None]
         self.has_est[idx] = False
@@ -607,9 +643,14 @@ class World:
         if np.shape(on) not in ((self.N,), (self.B, self.N)):
             raise ValueError(f"shield must have shape {(self.N,)} or {(self.B, self.N)}, got "
                              f"{np.shape(on)}")
-        for name, flags in (("torque", torque), ("background", background)):
-            if flags is not None and np.shape(flags) != (self.N,):
+        for name, flags in (("shield", on), ("torque", torque), ("background", background)):
+            if flags is not None and np.asarray(flags).dtype != bool:
+                raise TypeError(f"{name} must be booleans (numpy bool array), got dtype "
+                                f"{np.asarray(flags).dtype}")
+            if name != "shield" and flags is not None and np.shape(flags) != (self.N,):
                 raise ValueError(f"{name} must have shape {(self.N,)}, got {np.shape(flags)}")
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         action = np.asarray(action)
         if action.dtype.kind not in "fiu":
             raise ValueError(f"action must be an array of real numbers, got dtype {action.dtype}")
@@ -654,7 +695,8 @@ class World:
             requested = np.where(np.isnan(asked), torques, asked)
         self.state, applied, saturated = dyn.step_torque_hold(x, torques, self.params, self.dt,
                                                               self.substeps)
-        saturated = saturated | np.any(requested != applied, axis=-1)
+        # Saturated: a request beyond ±M (not the round trip of a request through the action).
+        saturated = np.any(np.abs(requested) > np.asarray(self.params.M)[..., None], axis=-1)
         self._check_state()
         self.t = self.t + self.dt
         self.ptr = (self.ptr + 1) % self.H

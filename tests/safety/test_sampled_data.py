@@ -203,3 +203,100 @@ def test_world_step_rejects_nan_actions_and_reports_nan_states(backend):
     w.state[0, 0, 3] = np.nan
     with pytest.raises(FloatingPointError, match="world 0, vehicle 0"):
         w.step(np.zeros((2, w.N, 2)), rng)
+
+
+# --- review findings (adversarial pass on this issue's first version) ---------------------------
+
+def _pushed_env(kind):
+    """An ego beyond Lemma 2.1's speeds (raw torques can get there), heading at an obstacle."""
+    from safety.shield import ShieldWrapper
+
+    env = (gym.make("unicycle_env/Tracking-v0", shield=True, action_type="wheel_torque")
+           if kind == "inside" else
+           ShieldWrapper(gym.make("unicycle_env/Tracking-v0", action_type="wheel_torque")))
+    env.reset(seed=0)
+    w = env.unwrapped.world
+    p = w.params
+    w.state[0, 0] = [1.665 - 0.6 - float(p.L[0]), 0.0, 0.0, 1.9 * float(p.v_max[0]),
+                     1.9 * float(p.omega_max[0])]
+    w._sense(env.unwrapped.np_random, np.arange(1))
+    return env, float(p.M[0])
+
+
+@pytest.mark.parametrize("kind", ["inside", "fallback"])
+def test_a_request_beyond_M_is_reported_on_every_shield_path(backend, kind):
+    env, M = _pushed_env(kind)
+    _, _, _, _, info = env.step(np.array([1.0, 1.0], dtype=np.float32))
+    assert info["shield"]["active"] and info["saturated"]
+    assert np.abs(info["requested_torques"]).max() > M >= np.abs(info["wheel_torques"]).max()
+
+
+def test_saturated_is_false_for_requests_within_M(backend):
+    """The round trip of a shield request through the action (≈1e-18 N m) is not saturation."""
+    w = World(make_scenario("paper-example1"), 1)
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    M, vmax = float(w.params.M[0]), float(w.params.v_max[0])
+    active = 0
+    for _ in range(3000):
+        x = w.state[0, 0]
+        err = (np.arctan2(-x[1], 1.665 - x[0]) - x[2] + np.pi) % (2 * np.pi) - np.pi
+        turn = np.clip(3.0 * err - x[4], -1, 1)
+        fwd = 1.0 if (abs(err) < 0.1 and x[3] < 0.9 * vmax) else (
+            np.clip(-3 * x[3], -1, 1) if abs(err) >= 0.1 else 0.0)
+        out = w.step(np.clip(np.array([[[fwd - turn, fwd + turn]]]) * 0.5, -1, 1), rng,
+                     torque=np.ones(1, bool))
+        active += int(out["shield_active"][0, 0])
+        over = np.abs(out["requested_torques"][0, 0]).max() > M
+        assert bool(out["saturated"][0, 0]) == over
+        if out["overspeed"][0, 0] or out["contact"][0, 0]:
+            break
+    assert active > 100
+
+
+def test_shield_refuses_action_wrappers_between_it_and_the_env():
+    from gymnasium.wrappers import RescaleAction, TransformAction
+
+    from safety.shield import ShieldWrapper
+
+    base = gym.make("unicycle_env/Tracking-v0")
+    flipped = TransformAction(base, lambda a: -a, gym.spaces.Box(-1.0, 1.0, (2,), np.float32))
+    rescaled = RescaleAction(gym.make("unicycle_env/Tracking-v0"), np.float32(-2.0),
+                             np.float32(2.0))
+    for env in (flipped, rescaled):
+        with pytest.raises(ValueError, match="changes actions"):
+            ShieldWrapper(env)
+
+
+def test_control_period_and_structure_are_fixed_after_construction():
+    env = gym.make("unicycle_env/Tracking-v0", shield=True)
+    w = env.unwrapped.world
+    for name, value in (("dt", 0.2), ("substeps", 1), ("rule", "saturated_sum")):
+        with pytest.raises(AttributeError, match="fixed at construction"):
+            setattr(w, name, value)
+
+
+def test_non_finite_entities_are_refused():
+    from unicycle_env.scenarios import Obstacle
+    from unicycle_env.trajectories import Circle
+
+    with pytest.raises(ValueError, match="Obstacle.center must be two finite numbers"):
+        Obstacle((float("nan"), 0.0))
+    with pytest.raises(ValueError, match="Circle.phase must be finite"):
+        Circle(1.0, 0.1, phase=float("nan"))
+
+
+def test_world_step_checks_its_generator_and_flag_types():
+    w = World(make_scenario("paper-example1"), 1)
+    w.reset(np.random.default_rng(0))
+    a = np.zeros((1, 1, 2))
+    with pytest.raises(TypeError, match="rng must be a numpy.random.Generator"):
+        w.step(a, None)
+    with pytest.raises(TypeError, match="torque must be booleans"):
+        w.step(a, np.random.default_rng(0), torque=np.array(["x"]))
+    with pytest.raises(TypeError, match="shield must be booleans"):
+        w.step(a, np.random.default_rng(0), shield=np.array([np.nan]))
+
+
+def test_world_takes_a_scenario_name():
+    assert World("crossing", 2).N == World(make_scenario("crossing"), 2).N

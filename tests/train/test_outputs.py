@@ -146,8 +146,8 @@ COUNTS = [
     ("train", ["--seed", "-1"], "--seed must be >= 0, got -1"),
     ("train", ["--checkpoint-every", "0"], "--checkpoint-every must be >= 1, got 0"),
     ("bench", ["--repeats", "0"], "--repeats must be >= 1, got 0"),
-    ("bench", ["--scale", "inf"], "--scale must be a finite number > 0"),
-    ("reproduce", ["--duration", "inf"], "--duration must be a finite number > 0"),
+    ("bench", ["--scale", "inf"], "--scale must be a number in (0, 100]"),
+    ("reproduce", ["--duration", "inf"], "--duration must be a number in (0, 86400]"),
     ("reproduce", ["--scenarios", ","], "--scenarios must list at least one"),
 ]
 

@@ -317,3 +317,49 @@ def test_certify_rejects_a_negative_seed(capsys):
 
     assert certify.main(["--seed", "-1", "--out", "/tmp/unused-certify-out"]) == 2
     assert "--seed must be >= 0" in capsys.readouterr().err
+
+
+def test_sensing_model_types_name_the_field():
+    from unicycle_env.sensing import SensingModel
+
+    for kw, field in ((dict(dropout_prob="x"), "dropout_prob"), (dict(dropout_prob=None),
+                                                                 "dropout_prob"),
+                      (dict(max_dropout_time="x"), "max_dropout_time"),
+                      (dict(noise_radius=True), "noise_radius")):
+        with pytest.raises(TypeError, match=f"SensingModel.{field} must be"):
+            SensingModel(**kw)
+
+
+def test_design_with_a_scenario_refuses_options_it_would_ignore(capsys):
+    assert design_cli.main(["--scenario", "paper-example1", "--theta", "0.06"]) == 2
+    assert "--scenario cannot be combined with --theta" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kw", [dict(scenario="circle", radius_range=(0.5, float("inf"))),
+                                dict(scenario="circle", kappa=1e308),
+                                dict(scenario="crossing", duration=1e308)])
+def test_generator_options_are_bounded(kw):
+    with pytest.raises(ValueError, match="OPTION_MAX"):
+        gym.make("unicycle_env/Tracking-v0", **kw)
+
+
+def test_cli_durations_and_empty_out_are_one_line_errors(capsys):
+    from train import certify, evaluate, reproduce
+
+    assert certify.main(["--duration", "1e308", "--out", "/tmp/unused-c"]) == 2
+    assert reproduce.main(["--duration", "1e308", "--out", "/tmp/unused-r"]) == 2
+    assert evaluate.main(["--out", ""]) == 2
+    err = capsys.readouterr().err
+    assert err.count("--duration must be a number in (0, 86400]") == 2
+    assert "--out must name a folder" in err
+
+
+def test_a_policy_path_is_fingerprinted_in_the_run_options(tmp_path):
+    from train.evaluate import EvalArgs, run_args
+
+    model = tmp_path / "model.zip"
+    model.write_bytes(b"first")
+    first = run_args(EvalArgs(policy=str(model)))["policy_sha256"]
+    model.write_bytes(b"second")  # retrained under the same path: a resume must not mix them
+    assert run_args(EvalArgs(policy=str(model)))["policy_sha256"] != first
+    assert run_args(EvalArgs(policy="tracking"))["policy_sha256"] is None

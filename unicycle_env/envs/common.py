@@ -22,7 +22,7 @@ def step_infos(world: World, out: dict[str, np.ndarray], terms: dict[str, np.nda
     idx = range(world.N) if vehicles is None else vehicles
     col = {k: out[k][b].tolist() for k in ("cost", "min_distance", "tracking_error",
                                            "saturated", "contact", "shield_active",
-                                           "nearest_estimate")}
+                                           "nearest_estimate", "overspeed", "out_of_arena")}
     rew = {k: v[b].tolist() for k, v in terms.items()}
     shields = shield_dicts(out["u"][b], out["u_nominal"][b], out["shield_active"][b],
                            out["avoidance_values"][b], out["nearest_estimate"][b])
@@ -31,7 +31,9 @@ def step_infos(world: World, out: dict[str, np.ndarray], terms: dict[str, np.nda
              "cost": float(col["cost"][i]), "min_distance": col["min_distance"][i],
              "tracking_error": col["tracking_error"][i],
              "wheel_torques": out["torques"][b, i].copy(),
-             "saturated": col["saturated"][i], "contact": col["contact"][i], "time": t,
+             "saturated": col["saturated"][i], "contact": col["contact"][i],
+             "overspeed": col["overspeed"][i], "out_of_arena": col["out_of_arena"][i],
+             "requested_torques": out["requested_torques"][b, i].copy(), "time": t,
              "shield": shields[i]}
             for i in idx]
 

@@ -85,7 +85,9 @@ class TrackingEnv(RenderingMixin, gym.Env):
 
     ## Info
     ``reward_terms``, ``cost`` (1 while any true distance ‖z − z_j^c‖ < r), ``min_distance``
-    [m], ``tracking_error`` [m], ``wheel_torques`` [N m], ``saturated``, ``contact``,
+    [m], ``tracking_error`` [m], ``wheel_torques`` [N m] (applied), ``requested_torques``
+    [N m] (asked for, the shield's request included; beyond ±M when ``saturated``),
+    ``saturated``, ``contact``, ``overspeed`` and ``out_of_arena`` (the termination reasons),
     ``shield`` (``active``, ``u_nominal``, ``u``, ``intervention``), ``time`` [s].
 
     ## Arguments

@@ -83,15 +83,19 @@ class TrackingVectorEnv(VectorEnv):
             max_episode_steps = check_count("max_episode_steps", max_episode_steps)
         self.scenario = make_scenario(scenario, **scenario_options)
         self.n_worlds = int(num_envs)
+        # The learners shield as asked, the others as their scenario says (checked by World).
+        flags = np.array([a.shield for a in self.scenario.sample(np.random.default_rng(0)).agents],
+                         dtype=bool)
+        learners = np.arange(len(flags)) if agents == "all" else np.array([0])
+        flags[learners] = bool(shield)
         self.world = World(self.scenario, self.n_worlds, control_dt=control_dt,
-                           substeps=substeps, rule=rule, reward_weights=reward_weights)
+                           substeps=substeps, shield=flags, rule=rule,
+                           reward_weights=reward_weights)
         N = self.world.N
         self.agents = agents
-        self.learners = np.arange(N) if agents == "all" else np.array([0])
+        self.learners = learners
         self.n_learners = len(self.learners)
         self.num_envs = self.n_worlds * self.n_learners
-        self.world.shield[self.learners] = bool(shield)
-        self.world.check_shield_period(self.world.shield)
         self.shield = bool(shield)
         self.action_type = action_type
         self.layout = ObservationLayout(self.world, n_neighbours)

@@ -7,6 +7,7 @@ stepping; :mod:`safety.design` turns each shielding vehicle's entry into a desig
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -91,12 +92,32 @@ class AgentSpec:
         return float(self.params.r_star) if self.r_star is None else self.r_star
 
 
+def _check_disc(what: str, diameter, center=None) -> None:
+    """``TypeError``/``ValueError`` for a body that is not a finite disc (a NaN centre would be
+    silently 'far away' in a compiled minimum)."""
+    if isinstance(diameter, bool) or not isinstance(diameter, (int, float, np.floating,
+                                                                  np.integer)):
+        raise TypeError(f"{what}.diameter must be a number [m], got {diameter!r}")
+    if not (math.isfinite(diameter) and diameter > 0):
+        raise ValueError(f"{what}.diameter must be finite and > 0 [m], got {diameter!r}")
+    if center is not None:
+        try:
+            c = np.asarray(center, dtype=float)
+        except (TypeError, ValueError):
+            raise TypeError(f"{what}.center must be two numbers [m], got {center!r}") from None
+        if c.shape != (2,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"{what}.center must be two finite numbers [m], got {center!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class Obstacle:
     """A static disc obstacle: centre [m] and diameter [m]."""
 
     center: tuple[float, float]
     diameter: float = 0.33
+
+    def __post_init__(self) -> None:
+        _check_disc("Obstacle", self.diameter, self.center)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +132,9 @@ class Mover:
 
     path: Trajectory
     diameter: float = 0.33
+
+    def __post_init__(self) -> None:
+        _check_disc("Mover", self.diameter)
 
     @property
     def speed_bound(self) -> float:

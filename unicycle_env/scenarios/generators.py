@@ -28,7 +28,14 @@ __all__ = ["feasible_omega", "CircleTracking", "Crossing", "Clutter", "Intruder"
 _IROBOT = PRESETS["irobot-create"]
 
 
+OPTION_MAX = 1e6
+"""Largest value of any generator option in its unit (m, s, 1/s², …) unless it has a tighter
+bound: far beyond any sensible scene, and it keeps every derived quantity finite."""
+
+
 def _positive(name, value, *, integer=False, minimum=None, maximum=None, limit_name=None):
+    if maximum is None:
+        maximum, limit_name = OPTION_MAX, "OPTION_MAX"
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     if integer:
         ok = ok and int(value) == value
@@ -73,6 +80,7 @@ class CircleTracking:
     def __post_init__(self) -> None:
         lo, hi = self.radius_range
         _positive("radius_range[0]", lo)
+        _positive("radius_range[1]", hi)
         if not hi >= lo:
             raise ValueError(
                 f"radius_range must be (min, max) with max >= min, got {self.radius_range}")
