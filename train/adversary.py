@@ -25,9 +25,12 @@ Objective (to be minimised): the smallest true margin over the episode,
 over the *judged* vehicles: the controlled ones and every vehicle whose shield is on (in
 ``crossing`` the adversarial vehicle may endanger the others, and their shields make the same
 claim). A world whose front point leaves the arena or that exceeds the speed limit stops
-counting after that step (the envs end the episode there). The result reports whether any world
-entered an avoidance region (margin < 0) and whether bodies touched (contact), over every
-episode evaluated.
+counting after that step (the envs end the episode there); ``speed_limit="lemma21"`` ends it
+already, uncounted, where a judged vehicle leaves Lemma 2.1's bounds (the theorems'
+assumptions; raw wheel torques can leave them while nothing is sensed, since (1) has no
+friction). The result reports whether any world entered an avoidance region (margin < 0),
+whether bodies touched (contact), over every episode evaluated, and how far the worst episode
+had left Lemma 2.1's speed bounds (``worst_speed_ratio``).
 
 Controlled vehicles. ``controlled="first"`` (default): the adversary drives vehicle 0 and the
 others run the analytic law (10) (``background=`` of :meth:`World.step`, as the envs' non-
@@ -72,7 +75,8 @@ from unicycle_env.world import World
 
 from ._args import make_parser, run_cli
 
-__all__ = ["ACTION_TYPES", "SENSING", "INTERPOLATIONS", "CONTROLLED", "AdversaryResult",
+__all__ = ["ACTION_TYPES", "SENSING", "INTERPOLATIONS", "CONTROLLED", "BASELINES",
+           "SPEED_LIMITS", "AdversaryResult",
            "WorstCaseWorld", "search", "evaluate_knots", "baseline", "run_cases",
            "markdown", "main"]
 
@@ -81,6 +85,10 @@ SENSING = ("worst", "random")
 INTERPOLATIONS = ("constant", "linear")
 CONTROLLED = ("first", "all")
 BASELINES = ("tracking", "random", "zero")
+SPEED_LIMITS = ("world", "lemma21")
+LEMMA21_TOLERANCE = 1e-9
+"""Relative slack [-] on Lemma 2.1's bounds |v| <= F/k, |ω| <= tau_max/k for
+``speed_limit="lemma21"`` (they hold exactly under the bounded law and ``k·dt <= 1``)."""
 
 _NONE3, _NONE4 = np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 2))  # a noise source that is off
 
@@ -211,6 +219,10 @@ class AdversaryResult:
         violated: some evaluated episode entered an avoidance region (margin < 0).
         contact: some evaluated episode had bodies overlapping.
         worst_time: when the smallest margin occurred [s]; worst_vehicle: which vehicle.
+        worst_speed_ratio: in the worst episode up to ``worst_time``, the largest
+            ``max(|v|/(F/k), |ω|/(tau_max/k))`` of a judged vehicle [-]; above 1 the vehicle
+            had left Lemma 2.1's bounds, so the theorems do not cover the counter-example.
+        speed_limit: where episodes ended (see :func:`search`).
         best_knots: the knots of the worst sequence, ``(knots, controlled vehicles, 2)``
             nested tuples in ``[-1, 1]``; controlled_vehicles: their indices.
         iterations: CE iterations run; episodes: episodes evaluated (population × iterations).
@@ -234,6 +246,8 @@ class AdversaryResult:
     contact: bool
     worst_time: float
     worst_vehicle: int
+    worst_speed_ratio: float
+    speed_limit: str
     best_knots: tuple
     controlled_vehicles: tuple[int, ...]
     iterations: int
@@ -326,6 +340,7 @@ class _Setup:
     substeps: int
     seed: int
     allow_unsafe_period: bool
+    speed_limit: str
 
     def world(self, n: int) -> WorstCaseWorld:
         return WorstCaseWorld(self.scenario, n, sensing=self.sensing,
@@ -359,12 +374,13 @@ class _Setup:
 
 
 def _setup(scenario, *, action_type, control_dt, knots, horizon, sensing, seed, rule, shield,
-           interpolation, controlled, substeps, allow_unsafe_period) -> _Setup:
+           interpolation, controlled, substeps, allow_unsafe_period, speed_limit) -> _Setup:
     _choice("action_type", action_type, ACTION_TYPES)
     _choice("sensing", sensing, SENSING)
     _choice("rule", rule, RULES)
     _choice("interpolation", interpolation, INTERPOLATIONS)
     _choice("controlled", controlled, CONTROLLED)
+    _choice("speed_limit", speed_limit, SPEED_LIMITS)
     control_dt = _number("control_dt", control_dt, unit="s")
     seed = _int("seed", seed, 0)
     substeps = _int("substeps", substeps, 1)
@@ -378,7 +394,8 @@ def _setup(scenario, *, action_type, control_dt, knots, horizon, sensing, seed, 
     horizon = _number("horizon", horizon, hi=float(sc.duration), unit="s")
     steps = max(1, int(math.ceil(horizon / control_dt - 1e-9)))
     return _Setup(sc, action_type, control_dt, horizon, steps, knots, interpolation, sensing,
-                  bool(shield), controlled, rule, substeps, seed, bool(allow_unsafe_period))
+                  bool(shield), controlled, rule, substeps, seed, bool(allow_unsafe_period),
+                  speed_limit)
 
 
 # --- rollouts --------------------------------------------------------------------------------
@@ -404,9 +421,14 @@ def _rollout(setup: _Setup, w: WorstCaseWorld, knots: np.ndarray | None, rng, *,
     who = np.where(judged[None], diag["margin"], np.inf).argmin(axis=1)
     contact = np.any(diag["contact"] & judged[None], axis=1)
     alive = np.ones(B, bool)
+    v_lim = np.broadcast_to(np.asarray(w.params.v_max, float), (w.N,))[judged]
+    w_lim = np.broadcast_to(np.asarray(w.params.omega_max, float), (w.N,))[judged]
+    peak = _speed_ratio(w.state[:, judged], v_lim, w_lim)
+    peak_at_best = peak.copy()
     action = np.zeros((B, w.N, 2))
     j0, j1, frac = setup.schedule()
     ci = np.flatnonzero(ctrl)
+    lemma = setup.speed_limit == "lemma21"
     for s in range(setup.steps):
         if policy == "knots":
             f = frac[s]
@@ -415,6 +437,10 @@ def _rollout(setup: _Setup, w: WorstCaseWorld, knots: np.ndarray | None, rng, *,
         elif policy == "random":
             action[:, ci] = act_rng.uniform(-1.0, 1.0, (B, len(ci), 2))
         out = w.step(action, rng, torque=torque, shield=shield, background=background)
+        ratio = _speed_ratio(w.state[:, judged], v_lim, w_lim)
+        if lemma:  # a state beyond Lemma 2.1's bounds ends the episode before it counts
+            alive &= ratio <= 1.0 + LEMMA21_TOLERANCE
+        peak = np.where(alive, np.maximum(peak, ratio), peak)
         m = np.where(judged[None], out["margin"], np.inf)
         mm = m.min(axis=1)
         better = alive & (mm < best)
@@ -422,11 +448,21 @@ def _rollout(setup: _Setup, w: WorstCaseWorld, knots: np.ndarray | None, rng, *,
             best = np.where(better, mm, best)
             when = np.where(better, (s + 1) * setup.control_dt, when)
             who = np.where(better, m.argmin(axis=1), who)
+            peak_at_best = np.where(better, peak, peak_at_best)
         contact |= alive & np.any(out["contact"] & judged[None], axis=1)
         alive &= ~(np.any(out["out_of_arena"], axis=1) | np.any(out["overspeed"], axis=1))
         if not alive.any():
             break
-    return {"margin": best, "time": when, "vehicle": who, "contact": contact}
+    return {"margin": best, "time": when, "vehicle": who, "contact": contact,
+            "speed_ratio": peak_at_best}
+
+
+def _speed_ratio(state: np.ndarray, v_lim: np.ndarray, w_lim: np.ndarray) -> np.ndarray:
+    """``(B,)`` largest ``max(|v|/(F/k), |ω|/(tau_max/k))`` over the vehicles of ``state``."""
+    if state.shape[1] == 0:
+        return np.zeros(state.shape[0])
+    r = np.maximum(np.abs(state[..., 3]) / v_lim, np.abs(state[..., 4]) / w_lim)
+    return r.max(axis=1)
 
 
 def evaluate_knots(scenario, sequence, **options) -> dict:
@@ -435,7 +471,8 @@ def evaluate_knots(scenario, sequence, **options) -> dict:
     :func:`search` (``action_type``, ``control_dt``, ``horizon``, ``sensing``, ``seed``,
     ``rule``, ``shield``, ``interpolation``, ``controlled``, ``substeps``; K is the sequence's).
 
-    Returns ``{"margin": (P,) [m], "time": (P,) [s], "vehicle": (P,), "contact": (P,)}``.
+    Returns ``{"margin": (P,) [m], "time": (P,) [s], "vehicle": (P,), "contact": (P,),
+    "speed_ratio": (P,) [-]}`` (the speed ratio as :attr:`AdversaryResult.worst_speed_ratio`).
     """
     x = np.asarray(sequence, dtype=float)
     if x.ndim == 3:
@@ -475,7 +512,7 @@ def baseline(scenario, policy: str = "tracking", *, episodes: int = 1, **options
 _SETUP_DEFAULTS = dict(action_type="acceleration", control_dt=0.02, knots=12, horizon=None,
                        sensing="worst", seed=0, rule="most_urgent", shield=True,
                        interpolation="constant", controlled="first", substeps=4,
-                       allow_unsafe_period=False)
+                       allow_unsafe_period=False, speed_limit="world")
 
 
 def _options(options: Mapping) -> dict:
@@ -492,7 +529,7 @@ def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0
            rule: str = "most_urgent", shield: bool = True, interpolation: str = "constant",
            controlled: str = "first", smoothing: float = 0.7, init_std: float | None = None,
            min_std: float = 0.002, substeps: int = 4, threads: int | None = 1,
-           allow_unsafe_period: bool = False,
+           allow_unsafe_period: bool = False, speed_limit: str = "world",
            progress: Callable[[dict], None] | None = None) -> AdversaryResult:
     """Cross-entropy search for the action sequence of smallest margin (module docstring).
 
@@ -528,6 +565,12 @@ def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0
             machine a parallel step waits for a descheduled thread (measured 4-7x slower).
         allow_unsafe_period: lift the world's refusal of a shield at ``k·control_dt > 1``
             (:class:`WorstCaseWorld`); the result's ``certified`` is then False.
+        speed_limit: ``"world"``: an episode ends where the world's over-speed flag ends it
+            (``|v| > 2·F/k`` or ``|ω| > 2·tau_max/k``, the envs' termination); ``"lemma21"``:
+            it ends, before the step counts, when a judged vehicle leaves Lemma 2.1's bounds
+            ``|v| <= F/k``, ``|ω| <= tau_max/k`` — the adversary must stay inside the
+            theorems' assumptions (raw wheel torques outside the detection region can leave
+            them: (1) has no friction and the shield acts only within R).
         progress: called after every iteration with ``{"iteration", "iterations",
             "min_margin", "iteration_margin", "episodes", "seconds"}``.
 
@@ -538,7 +581,7 @@ def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0
     setup = _setup(scenario, action_type=action_type, control_dt=control_dt, knots=knots,
                    horizon=horizon, sensing=sensing, seed=seed, rule=rule, shield=shield,
                    interpolation=interpolation, controlled=controlled, substeps=substeps,
-                   allow_unsafe_period=allow_unsafe_period)
+                   allow_unsafe_period=allow_unsafe_period, speed_limit=speed_limit)
     P = _int("population", population, 2)
     iterations = _int("iterations", iterations, 1)
     elite = _number("elite", elite, hi=1.0)
@@ -579,7 +622,7 @@ def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: flo
     ctrl = setup.flags(w)[0]
     shape = (setup.knots, int(np.count_nonzero(ctrl)), 2)
     mean, std = np.zeros(shape), np.full(shape, init_std)
-    best_x, best = None, {"margin": math.inf, "time": 0.0, "vehicle": 0}
+    best_x, best = None, {"margin": math.inf, "time": 0.0, "vehicle": 0, "speed": 0.0}
     violated = contact = False
     per_iter: list[float] = []
     for it in range(iterations):
@@ -596,7 +639,7 @@ def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: flo
         if margins[i] < best["margin"] or best_x is None:
             best_x = x[i].copy()
             best = {"margin": float(margins[i]), "time": float(r["time"][i]),
-                    "vehicle": int(r["vehicle"][i])}
+                    "vehicle": int(r["vehicle"][i]), "speed": float(r["speed_ratio"][i])}
         el = x[order[:n_elite]]
         mean = smoothing * el.mean(axis=0) + (1.0 - smoothing) * mean
         std = np.maximum(smoothing * el.std(axis=0) + (1.0 - smoothing) * std, min_std)
@@ -609,6 +652,7 @@ def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: flo
         shield=setup.shield, control_dt=setup.control_dt, horizon=setup.horizon,
         min_margin=best["margin"], violated=violated, contact=contact,
         worst_time=best["time"], worst_vehicle=best["vehicle"],
+        worst_speed_ratio=best["speed"], speed_limit=setup.speed_limit,
         best_knots=tuple(tuple(tuple(float(v) for v in a) for a in k) for k in best_x),
         controlled_vehicles=tuple(int(i) for i in np.flatnonzero(ctrl)),
         iterations=iterations, episodes=P * iterations, margin_per_iteration=tuple(per_iter),
@@ -663,17 +707,18 @@ def run_cases(cases: Mapping[str, Mapping] | Iterable[tuple[str, Mapping]], *,
 def markdown(rows: Sequence[dict]) -> str:
     """A markdown table of :func:`run_cases` rows."""
     head = ("| case | action | dt [s] | horizon [s] | sensing | shield | certified | "
-            "min margin [m] | violated | contact | episodes | time [s] |\n"
-            "|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+            "speed limit | min margin [m] | speed ratio | violated | contact | episodes | "
+            "time [s] |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     body = []
     for r in rows:
         if "error" in r:
-            body.append(f"| {r['case']} | refused: {r['error']} | | | | | | | | | | |")
+            body.append(f"| {r['case']} | refused: {r['error']} |" + " |" * 12)
             continue
         body.append(f"| {r['case']} | {r['action_type']} | {r['control_dt']:g} | "
                     f"{r['horizon']:g} | {r['sensing']} | {'on' if r['shield'] else 'off'} | "
-                    f"{'yes' if r['certified'] else 'no'} | "
-                    f"{r['min_margin']:+.4f} | {'yes' if r['violated'] else 'no'} | "
+                    f"{'yes' if r['certified'] else 'no'} | {r['speed_limit']} | "
+                    f"{r['min_margin']:+.4f} | {r['worst_speed_ratio']:.2f} | "
+                    f"{'yes' if r['violated'] else 'no'} | "
                     f"{'yes' if r['contact'] else 'no'} | {r['episodes']} | "
                     f"{r['seconds']:.1f} |")
     return head + "\n".join(body) + "\n"
@@ -707,6 +752,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m train.adversa
                    help="initial std of the knots (default 1 for accelerations, 0.05 for "
                         "wheel torques)")
     p.add_argument("--threads", type=int, default=1, help="numba threads")
+    p.add_argument("--speed-limit", default="world", choices=SPEED_LIMITS,
+                   help="episode end: the world's over-speed flag, or Lemma 2.1's bounds")
     p.add_argument("--allow-unsafe-period", action="store_true",
                    help="lift the world's refusal of a shield at k·control_dt > 1 (to measure "
                         "what it prevents)")
@@ -718,6 +765,20 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m train.adversa
     def run() -> int:
         from ._args import parse_assignments
 
+        # The budget is checked before any search: a bad value is exit 2 with one line, not
+        # a table of refused rows (a period the world refuses stays a row: it is a finding).
+        _int("--population", args.population, 2)
+        _int("--iterations", args.iterations, 1)
+        _int("--knots", args.knots, 1)
+        _int("--threads", args.threads, 1)
+        _int("--seed", args.seed, 0)
+        _number("--elite", args.elite, hi=1.0)
+        for dt in args.control_dt:
+            _number("--control-dt", dt)
+        if args.horizon is not None:
+            _number("--horizon", args.horizon)
+        if args.init_std is not None:
+            _number("--init-std", args.init_std)
         scen_opts = parse_assignments(args.option, "--option")
         scenario = make_scenario(args.scenario, **scen_opts)
         cases = {f"{args.scenario} {a} dt={dt:g}": {"scenario": scenario, "action_type": a,
@@ -735,7 +796,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m train.adversa
                          interpolation=args.interpolation, controlled=args.controlled,
                          rule=args.rule, shield=not args.no_shield, seed=args.seed,
                          init_std=args.init_std, threads=args.threads,
-                         allow_unsafe_period=args.allow_unsafe_period)
+                         allow_unsafe_period=args.allow_unsafe_period,
+                         speed_limit=args.speed_limit)
         print(json.dumps(rows, indent=1) if args.json else markdown(rows), end="")
         return 0
 

@@ -19,13 +19,14 @@ COMMANDS = {
     "train": ("train.train", "train PPO, SAC or TD3 (single or shared multi-agent), resumable"),
     "compare": ("train.compare", "every policy x scenario x shield: one table and plots"),
     "certify": ("train.certify", "the safety claim at scale, inside and outside the assumptions"),
+    "adversary": ("train.adversary", "cross-entropy search for what breaks the shield's claim"),
     "bench": ("train.bench", "step times and ratios against Pendulum, MPE2 and VMAS"),
     "demo": ("train.demo", "the main job on the embedded paper scenarios (make demo)"),
 }
 
 
 def _usage() -> str:
-    rows = "\n".join(f"  {name:<8} {text}" for name, (_, text) in COMMANDS.items())
+    rows = "\n".join(f"  {name:<9} {text}" for name, (_, text) in COMMANDS.items())
     return ("usage: unicycle COMMAND [options]\n\ncommands:\n" + rows +
             "\n\n'unicycle COMMAND --help' lists the options of a command, with units.")
 

@@ -273,6 +273,8 @@ def _build_step():
                         rel[e, 0], rel[e, 1] = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
                     active, us1, us2 = shield_one(un1 * f, un2 * f, rel, sensed[b, i], gr[i],
                                                   gR[i], gh[i], gK[i], mu, rule, values[b, i])
+                    if not active and tq and f < 1.0:  # bounded torque request (Lemma 2.1)
+                        active, us1, us2 = True, un1 * f, un2 * f
                     if active:
                         out_f[b, i, 2], out_f[b, i, 3] = us1, us2      # shielded u
                         if tq:

@@ -38,7 +38,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from agents.tracking import tracking_law
-from safety.avoidance import RULES, UNSAFE_RULES, clip_to_disc, shielded_input
+from safety.avoidance import RULES, UNSAFE_RULES, clip_to_disc, disc_scale, shielded_input
 from safety.design import AvoidanceDesign, agent_designs, check_control_period, max_control_dt
 
 from . import dynamics as dyn
@@ -581,9 +581,12 @@ class World:
 
         The nominal input u^o (:meth:`nominal_inputs`) is bounded to ‖u^o‖ <= mu_bar, shielded
         by (16) from the estimates only (:meth:`shield_inputs`) and mapped back to an action.
-        Where the shield does not act (off, or nothing sensed within R) the action is returned
-        bit for bit. A mapped-back torque action lies in ``[-1, 1]`` whenever the state obeys
-        Lemma 2.1 (Theorem 5.1); otherwise the env's clipping saturates it.
+        Where the shield does not act (off, or nothing sensed within R, and for torque actions
+        a request within ‖u^o‖ <= mu_bar) the action is returned bit for bit. A torque action
+        beyond the admissible set is bounded even with nothing in range (``active``): the
+        theorems need Lemma 2.1's speed bounds, which raw torques break. A mapped-back torque
+        action lies in ``[-1, 1]`` whenever the state obeys Lemma 2.1 (Theorem 5.1); otherwise
+        the env's clipping saturates it.
 
         Returns:
             ``(action, diagnostics)`` with ``u_nominal``, ``u``, ``active`` ``(B, N)``, the
@@ -596,6 +599,14 @@ class World:
         u_nom, _ = self.nominal_inputs(action, torque)
         u_in = clip_to_disc(u_nom, self.mu_bar)
         u, active, values = self.shield_inputs(u_in, on)
+        if torque is not None and np.any(torque):
+            # A torque action asking for more than the admissible ‖u°‖ <= mu_bar is bounded
+            # even with nothing in range: the guarantee rests on Lemma 2.1, which raw torques
+            # break ((1) has no friction; the adversary found it).
+            n = np.linalg.norm(u_nom, axis=-1)
+            over = on & np.asarray(torque, dtype=bool)[None] & (
+                disc_scale(n, self.mu_bar) < 1.0)
+            active = active | over
         mapped = disc_to_square(u / self.mu_bar[..., None])
         requested = None
         if torque is not None and np.any(torque):

@@ -132,9 +132,9 @@ def test_design_rejects_a_bad_control_period():
 # --- saturation -------------------------------------------------------------------------------
 
 def test_shield_torque_requests_beyond_M_are_reported(backend):
-    """Raw wheel torques push the speed beyond Lemma 2.1's bound; the shield then asks for more
-    than M. The request is reported (``requested_torques``) and flagged (``saturated``), and the
-    applied torques stay within ±M."""
+    """Raw wheel torques, unshielded, push the speed beyond Lemma 2.1's bound; the shield,
+    switched on there, then asks for more than M. The request is reported
+    (``requested_torques``) and flagged (``saturated``); applied torques stay within ±M."""
     B = 64
     w = World(make_scenario("paper-example1"), B)
     rng = np.random.default_rng(0)
@@ -147,7 +147,7 @@ def test_shield_torque_requests_beyond_M_are_reported(backend):
         a = np.zeros((B, 1, 2))
         on = t < n
         a[:, 0, 0], a[:, 0, 1] = np.where(on, c - turn, 0), np.where(on, c + turn, 0)
-        out = w.step(a, rng, torque=np.ones(1, bool))
+        out = w.step(a, rng, torque=np.ones(1, bool), shield=np.full(1, t >= 40))
         act = out["shield_active"][:, 0]
         ratio = np.abs(out["requested_torques"][:, 0]).max(-1) / M
         peak = max(peak, float((ratio * act).max()))
@@ -156,6 +156,26 @@ def test_shield_torque_requests_beyond_M_are_reported(backend):
         assert np.all(out["saturated"][:, 0][over])
         assert np.abs(out["torques"]).max() <= M
     assert peak > 1.0 and flagged > 0
+
+
+def test_shielded_torque_actions_keep_lemma_2_1(backend):
+    """With the shield on, raw torque actions are bounded to ‖u°‖ <= mu_bar even with nothing
+    in range, so |v| <= F/k and |ω| <= tau_max/k hold (they did not: (1) has no friction, and
+    the adversary used it to break the shield in crossing at 50 Hz)."""
+    env = gym.make("unicycle_env/Tracking-v0", scenario="crossing", shield=True,
+                   action_type="wheel_torque")
+    env.reset(seed=0)
+    w = env.unwrapped.world
+    rng = np.random.default_rng(0)
+    vmax, wmax = float(w.params.v_max[0]), float(w.params.omega_max[0])
+    for t in range(1500):
+        a = np.array([1.0, 1.0]) if t < 300 else rng.uniform(-1, 1, 2)
+        _, _, term, _, info = env.step(a.astype(np.float32))
+        x = w.state[0, 0]
+        assert abs(x[3]) <= vmax * (1 + 1e-9) and abs(x[4]) <= wmax * (1 + 1e-9)
+        assert not info["overspeed"]
+        if term:
+            break
 
 
 def test_acceleration_actions_within_lemma_2_1_never_saturate(backend):

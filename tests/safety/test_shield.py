@@ -39,9 +39,11 @@ def _chain(env):
         env = env.env
 
 
-@pytest.mark.parametrize("action_type", ["acceleration", "wheel_torque"])
-def test_identity_bit_for_bit_when_nothing_within_R(action_type):
-    actions = np.random.default_rng(0).uniform(-1, 1, (150, 2))
+@pytest.mark.parametrize("action_type,scale", [("acceleration", 1.0), ("wheel_torque", 0.05)])
+def test_identity_bit_for_bit_when_nothing_within_R(action_type, scale):
+    """Nothing sensed: the action passes bit for bit (torque actions within the admissible
+    ‖u°‖ <= mu_bar; beyond it the shield bounds them, tests/safety/test_sampled_data.py)."""
+    actions = scale * np.random.default_rng(0).uniform(-1, 1, (150, 2))
     on, info = _roll(gym.make("unicycle_env/Tracking-v0", scenario="circle", shield=True,
                               action_type=action_type), 5, actions)
     off, _ = _roll(gym.make("unicycle_env/Tracking-v0", scenario="circle", shield=False,

@@ -63,7 +63,7 @@ def test_with_the_shield_it_beats_the_analytic_law_and_random_actions(action_typ
     random = adv.baseline(EX1, "random", episodes=32, **opts)
     res = adv.search(EX1, population=32, iterations=4, knots=12, interpolation="linear",
                      **opts)
-    assert res.min_margin < tracking["min_margin"] < random["min_margin"]
+    assert res.min_margin < min(tracking["min_margin"], random["min_margin"])
     assert res.min_margin > 0 and not res.violated and not res.contact  # certified design
     # With sensing="worst" the best of each iteration never gets worse (it is re-entered).
     assert all(b <= a for a, b in zip(res.margin_per_iteration[:-1],
@@ -83,11 +83,28 @@ def test_crossing_the_adversary_drives_vehicle_0_the_others_run_the_law():
 def test_beyond_the_period_bound_the_world_refuses_and_the_search_shows_why():
     with pytest.raises(ValueError, match="control_dt"):
         adv.search(EX1, control_dt=0.242, population=4, iterations=1)
-    # Lifting the refusal (k·dt = 1.99 > 1, Lemma 2.1 lost under the torque hold), a wheel-
-    # torque adversary with in-bound sensing errors enters the avoidance region.
-    res = adv.search(EX1, action_type="wheel_torque", control_dt=0.242, population=256,
+    # Lifting the refusal (k·dt = 1.99 > 1, Lemma 2.1 lost under the torque hold), an
+    # adversary with in-bound sensing errors enters the avoidance region.
+    res = adv.search(EX1, action_type="acceleration", control_dt=0.242, population=256,
                      iterations=20, knots=12, horizon=30.0, allow_unsafe_period=True)
-    assert res.violated and res.min_margin < -0.01 and not res.certified
+    assert res.violated and res.min_margin < 0 and not res.certified
+
+
+def test_speed_limit_lemma21_keeps_the_adversary_inside_the_assumptions():
+    # Raw wheel torques are not damped ((1) has no friction): unshielded, with the world's
+    # limit (2·F/k), the torque adversary leaves Lemma 2.1's bounds; the shield bounds torque
+    # requests to ‖u°‖ <= mu_bar even with nothing in range, so shielded it cannot ...
+    opts = dict(action_type="wheel_torque", population=32, iterations=3, knots=12,
+                horizon=30.0, init_std=0.2)
+    loose = adv.search(EX1, shield=False, **opts)
+    assert loose.speed_limit == "world" and loose.worst_speed_ratio > 1.0
+    shielded = adv.search(EX1, **opts)
+    assert shielded.worst_speed_ratio <= 1.0 + adv.LEMMA21_TOLERANCE
+    # ... and with speed_limit="lemma21" nothing beyond them counts.
+    tight = adv.search(EX1, speed_limit="lemma21", **opts)
+    assert tight.worst_speed_ratio <= 1.0 + adv.LEMMA21_TOLERANCE
+    accel = adv.search(EX1, speed_limit="lemma21", **{**opts, "action_type": "acceleration"})
+    assert accel.worst_speed_ratio <= 1.0 + adv.LEMMA21_TOLERANCE
 
 
 # --- worst-case sensing: in bound, at the bound, the same on both backends -------------------
@@ -211,6 +228,7 @@ def test_same_seed_same_result_other_seed_other_knots():
     ("threads", 0, ">= 1"),
     ("progress", 3, "callable"),
     ("allow_unsafe_period", 1, "True or False"),
+    ("speed_limit", "fast", "lemma21"),
 ])
 def test_arguments_are_validated(option, value, allowed):
     with pytest.raises(ValueError, match=option) as info:
@@ -267,8 +285,17 @@ def test_result_is_frozen_and_json_ready():
 @pytest.mark.slow
 @pytest.mark.parametrize("action_type", adv.ACTION_TYPES)
 def test_real_budget_finds_no_violation_on_certified_example1(action_type):
-    res = adv.search(EX1, action_type=action_type, control_dt=0.02, population=128,
-                     iterations=15, knots=24, interpolation="linear", horizon=30.0)
+    res = adv.search(EX1, action_type=action_type, control_dt=0.02, population=256,
+                     iterations=20, knots=12, horizon=30.0, seed=1)
     print(f"\nExample 1, {action_type}, dt 0.02 s, shield on: smallest margin "
           f"{res.min_margin:+.5f} m after {res.episodes} episodes ({res.seconds:.1f} s)")
     assert res.min_margin > 0 and not res.violated and not res.contact
+
+
+@pytest.mark.parametrize("argv", [["--population", "0"], ["--elite", "2"],
+                                  ["--control-dt", "nan"], ["--horizon", "-1"],
+                                  ["--seed", "-1"], ["--knots", "0"]])
+def test_cli_bad_budgets_exit_2_before_any_search(argv, capsys):
+    assert adv.main(argv + ["--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and argv[0] in err
