@@ -333,7 +333,8 @@ def adversarial_cases(seed: int) -> list[tuple[str, dict]]:
         cases.append((f"inside: Example 1, {action}, 50 Hz",
                       dict(scenario=ex1, action_type=action, control_dt=CONTROL_DT)))
         cases.append((f"inside: Example 1, {action}, longest certified period",
-                      dict(scenario=ex1, action_type=action, control_dt=round(lo, 6))))
+                      dict(scenario=ex1, action_type=action,
+                           control_dt=math.floor(lo * 1e6) / 1e6)))
     rng = np.random.default_rng([seed, 99])
     for kind in ("static", "mover"):
         fam, _ = random_family(rng, kind, duration=DURATION)
