@@ -230,8 +230,10 @@ class AdversaryResult:
         population, elite_count, knots: the budget; seed; init_std: the knots' initial
             standard deviation [-].
         certified: every design of every judged vehicle is certified at this control period
-            (:func:`safety.design.agent_designs` with ``control_dt``): the claim under test
-            holds on paper. allow_unsafe_period: the world's period check was lifted.
+            (:func:`safety.design.agent_designs` with ``control_dt``) and the scene is
+            pairwise, as the theorems are (one other vehicle or mover and no obstacles, or only
+            obstacles at least 2R apart): the claim under test holds on paper.
+            allow_unsafe_period: the world's period check was lifted.
         seconds: wall time of the search [s] (not part of the determinism).
     """
 
@@ -664,8 +666,17 @@ def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: flo
 
 def _certified(w: World, setup: _Setup) -> bool:
     judged = setup.flags(w)[4]
-    return all(d.certificate is not None and d.certificate.certified
-               for i in np.flatnonzero(judged) for d in w.designs[i].values())
+    designs = all(d.certificate is not None and d.certificate.certified
+                  for i in np.flatnonzero(judged) for d in w.designs[i].values())
+    movers = w.N + w.P - 1  # the other vehicles and movers of each vehicle
+    if movers >= 1:
+        pairwise = movers == 1 and w.M == 0
+    else:  # obstacles only: never two within reach (2R apart), as the theorems assume
+        c = w.obstacles[0]
+        gaps = np.where(np.eye(w.M, dtype=bool), np.inf,
+                        np.linalg.norm(c[:, None] - c[None], axis=-1))
+        pairwise = w.M <= 1 or bool(gaps.min() >= 2 * float(np.max(w.R)))
+    return designs and pairwise
 
 
 # --- a report over named cases ---------------------------------------------------------------

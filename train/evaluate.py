@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from safety.avoidance import RULES
 from unicycle_env.actions import ACTION_TYPES
 from unicycle_env.scenarios import SCENARIOS, make_scenario
 
@@ -96,6 +97,12 @@ class EvalArgs:
     max_steps: int | None = dataclasses.field(default=None, metadata={
         "help": "steps per episode [-] (default: the scenario's duration / control period)",
         "min": 1})
+    control_dt: float = dataclasses.field(default=0.02, metadata={
+        "help": "control period [s]; with the shield at most 1/k (the hold bound of "
+                "safety.design)"})
+    rule: str = dataclasses.field(default="most_urgent", metadata={
+        "help": "composition rule for several sensed entities (saturated_sum is unsafe with "
+                "several neighbours)", "choices": list(RULES)})
     action_type: str = dataclasses.field(default="acceleration", metadata={
         "help": "action space of the policy", "choices": list(ACTION_TYPES)})
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress line"})
@@ -213,7 +220,7 @@ def evaluate(args: EvalArgs) -> dict:
         new_rows, _ = run_episodes(scenario, policy, shield=shield, episodes=args.episodes,
                                    seed=args.seed, batch=args.batch, max_steps=args.max_steps,
                                    action_type=action_type, n_neighbours=n_neighbours,
-                                   progress=prog,
+                                   control_dt=args.control_dt, rule=args.rule, progress=prog,
                                    first_batch=state["batches"],
                                    on_batch=lambda c, rows, prev=state["rows"]: save(
                                        c, prev + rows))

@@ -231,12 +231,6 @@ class World:
                                     [m.diameter for m in tpl.movers]])
         self.not_self = np.ones((self.N, self.E), dtype=bool)
         self.not_self[np.arange(self.N), np.arange(self.N)] = False
-        if rule in UNSAFE_RULES and self.E - 1 >= 2:
-            warnings.warn(
-                f"rule={rule!r} is unsafe when a vehicle senses several entities (their "
-                "gradients cancel; measured on crossing N = 8: 98.8 % of episodes inside the "
-                "avoidance region, see safety.avoidance.RULES); use 'most_urgent'",
-                UserWarning, stacklevel=2)
 
         # Designs: per vehicle and kind, broadcast to (N, E) gain tables.
         self.designs: list[dict[str, AvoidanceDesign]] = agent_designs(tpl, self.dt)
@@ -244,6 +238,7 @@ class World:
         # torque hold); checked here for the scenario's shields and at every step for others.
         self._period_ok = np.atleast_1d(self.dt <= max_control_dt(self.params) * (1 + 1e-12))
         self._all_periods_ok = bool(self._period_ok.all())
+        self._warned = False  # the unsafe-rule warning, once per world
         self.check_shield_period(self.shield)
         names = {STATIC: "static", MOVING: "moving"}
         table = {key: np.zeros((self.N, self.E)) for key in ("r", "R", "h", "K_a", "Delta")}
@@ -317,11 +312,19 @@ class World:
     def check_shield_period(self, on) -> None:
         """``ValueError`` when a vehicle switched on in ``on`` (``(N,)`` or ``(B, N)``) cannot
         shield at this control period (``k·control_dt > 1``, :func:`safety.design.
-        check_control_period`)."""
-        if self._all_periods_ok:
-            return
+        check_control_period`); a ``UserWarning`` (once) when shields are on under an unsafe
+        composition rule with several entities (:data:`safety.avoidance.UNSAFE_RULES`)."""
         on = np.asarray(on, dtype=bool)
         flags = on.any(axis=0) if on.ndim == 2 else on
+        if self.rule in UNSAFE_RULES and self.E - 1 >= 2 and flags.any() and not self._warned:
+            self._warned = True
+            warnings.warn(
+                f"rule={self.rule!r} is unsafe when a vehicle senses several entities (their "
+                "gradients cancel; measured on crossing N = 8: 98.8 % of episodes inside the "
+                "avoidance region, see safety.avoidance.RULES); use 'most_urgent'",
+                UserWarning, stacklevel=3)
+        if self._all_periods_ok:
+            return
         check_control_period(self.params, self.dt, flags,
                              names=[f"vehicle {i} ({self.template.name})" for i in range(self.N)])
 

@@ -2,6 +2,7 @@
 allowed (TypeError for a wrong type, ValueError for a wrong value, as Python would)."""
 
 import contextlib
+import json
 import signal
 
 import gymnasium as gym
@@ -363,3 +364,16 @@ def test_a_policy_path_is_fingerprinted_in_the_run_options(tmp_path):
     model.write_bytes(b"second")  # retrained under the same path: a resume must not mix them
     assert run_args(EvalArgs(policy=str(model)))["policy_sha256"] != first
     assert run_args(EvalArgs(policy="tracking"))["policy_sha256"] is None
+
+
+def test_eval_takes_the_control_period_and_rule(tmp_path, capsys):
+    from train import evaluate
+
+    assert evaluate.main(["--episodes", "1", "--control-dt", "0.15", "--quiet",
+                          "--out", str(tmp_path / "a")]) == 2
+    assert "beyond the shield's bound" in capsys.readouterr().err
+    assert evaluate.main(["--episodes", "1", "--control-dt", "0.05", "--max-steps", "20",
+                          "--rule", "normalised_sum", "--quiet",
+                          "--out", str(tmp_path / "b")]) == 0
+    doc = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert doc["args"]["control_dt"] == 0.05 and doc["args"]["rule"] == "normalised_sum"
