@@ -79,11 +79,22 @@ def check_count(flag: str, value, minimum: int = 1) -> None:
         raise ValueError(f"{flag} must be >= {minimum}, got {value}")
 
 
+COUNT_MAX = 10**9
+"""Largest value of a count option (episodes, steps, batch, ...) unless its metadata gives
+``max``: beyond it a request is a typo, not a study (1e9 episodes of Example 1 take years on
+one machine)."""
+
+
 def check_minimums(args) -> None:
-    """Check every field of the dataclass instance ``args`` whose metadata gives ``min``."""
+    """Check every count field of the dataclass instance ``args`` (metadata ``min``): at least
+    ``min`` and at most ``max`` (default :data:`COUNT_MAX`)."""
     for f in dataclasses.fields(args):
         if "min" in f.metadata:
-            check_count("--" + f.name.replace("_", "-"), getattr(args, f.name), f.metadata["min"])
+            flag, value = "--" + f.name.replace("_", "-"), getattr(args, f.name)
+            check_count(flag, value, f.metadata["min"])
+            top = f.metadata.get("max", COUNT_MAX)
+            if value is not None and value > top:
+                raise ValueError(f"{flag} must be <= {top:.3g}, got {value}")
 
 
 def run_cli(fn: Callable[[], int]) -> int:

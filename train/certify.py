@@ -276,11 +276,11 @@ class CertifyArgs:
     """Options of ``unicycle certify``."""
 
     episodes: int = dataclasses.field(default=10_000, metadata={
-        "help": "episodes inside the assumptions [-]"})
+        "help": "episodes inside the assumptions [-]", "min": 1})
     vehicles: int = dataclasses.field(default=50, metadata={
-        "help": "random vehicle types inside the assumptions [-]"})
+        "help": "random vehicle types inside the assumptions [-]", "min": 1})
     outside_episodes: int = dataclasses.field(default=500, metadata={
-        "help": "episodes per case outside the assumptions [-] (0: skip them)"})
+        "help": "episodes per case outside the assumptions [-] (0: skip them)", "min": 0})
     seed: int = dataclasses.field(default=0, metadata={"help": "seed [-]", "min": 0})
     duration: float = dataclasses.field(default=DURATION, metadata={
         "help": "episode length [s]"})

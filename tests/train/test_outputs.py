@@ -469,3 +469,13 @@ def test_atomic_writes_get_the_umask_mode(tmp_path):
         os.umask(old)
     assert stat.S_IMODE(path.stat().st_mode) == 0o664 and path.read_bytes() == b"abc"
     assert [p.name for p in path.parent.iterdir()] == ["x.bin"]
+
+
+@pytest.mark.parametrize("module,flag", [("evaluate", "--episodes"), ("evaluate", "--max-steps"),
+                                         ("certify", "--episodes"), ("compare", "--episodes")])
+def test_counts_have_an_upper_bound(module, flag, tmp_path, capsys):
+    import importlib
+
+    mod = importlib.import_module(f"train.{module}")
+    assert mod.main([flag, str(10**20), "--out", str(tmp_path / "o")]) == 2
+    assert f"{flag} must be <= 1e+09" in capsys.readouterr().err
