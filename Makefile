@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m train.demo --out results/demo
+	$(PY) -m train.demo --out results/demo --overwrite
 
 test: $(STAMP)
 	$(PY) -m ruff check .

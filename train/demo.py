@@ -49,6 +49,8 @@ DESIGN_OUTPUTS = ("designs.md", "designs.json", "designs.png",
 
 EVAL_ARGV = ["--policy", "tracking", "--scenario", "clutter", "--shield", "both",
              "--episodes", "16", "--max-steps", "3000", "--seed", "0"]
+CONTROL_DT = 0.02
+"""The envs' control period [s]: the designs are certified as they run (sampled data)."""
 CERTIFY_ARGV = ["--episodes", "400", "--vehicles", "8", "--outside-episodes", "40"]
 
 
@@ -139,16 +141,18 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
                 feas.append({"scenario": name, "vehicle": i + 1, "feasible": f.feasible,
                              "worst_value": f.worst_value, "worst_time": f.worst_time,
                              "limit": f.limit})
-            for label, d in scenario_designs(scenario):
+            for label, d in scenario_designs(scenario, CONTROL_DT):  # as the envs run it
                 rows.append((label, d))
                 print(report(label, d), end="\n\n")
                 table.append({"name": label, **d.to_dict()})
-        md = ["| design | Δ [m] | r [m] | r̄ [m] | h [m] | R [m] | K_a | (21) margin | certified |",
-              "|---|---|---|---|---|---|---|---|---|"]
+        md = [f"| design | Δ [m] | r [m] | r̄ [m] | h [m] | R [m] | K_a | (21) margin | "
+              f"sampled (21) at {CONTROL_DT:g} s | certified |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
         for label, d in rows:
             c = d.certificate
             md.append(f"| {label} | {d.Delta:.3f} | {d.r:.3f} | {d.r_bar:.3f} | {d.h:.3f} | "
                       f"{d.R:.3f} | {d.K_a:.3f} | {c.conditions['eq21'].margin:+.3f} | "
+                      f"{c.conditions['eq21_sampled'].margin:+.3f} | "
                       f"{'yes' if c.certified else 'no: ' + ', '.join(c.failed)} |")
         md += ["", "| scenario | vehicle | max ‖z̈d + k żd‖ [m/s²] | μ̄ − G [m/s²] | "
                "Theorem 3.1 feasible |", "|---|---|---|---|---|"]
