@@ -26,6 +26,14 @@ from unicycle_env.actions import check_action
 __all__ = ["ShieldWrapper", "ShieldParallelWrapper", "shield_info"]
 
 
+def _own_step(base) -> bool:
+    """Whether ``base.step`` is its env class's own (``_plain_step``), not a subclass's
+    override: then the shield runs inside the one world step (``shielded_step``)."""
+    cls = type(base)
+    return hasattr(base, "shielded_step") and getattr(cls, "step", None) is getattr(
+        cls, "_plain_step", object())
+
+
 def shield_info(diag: dict, b: int, i: int) -> dict:
     """The ``info["shield"]`` dict of vehicle ``i`` in world ``b`` from shield diagnostics."""
     from unicycle_env.envs.common import shield_dicts
@@ -62,11 +70,9 @@ class ShieldWrapper(gym.Wrapper):
                     "actions: the shield must see the env's own actions (wrap the env with "
                     "ShieldWrapper first, or use gym.make(..., shield=True))")
             layer = layer.env
-        from unicycle_env.envs.single import TrackingEnv
-
         # The shield inside the one world step, unless other wrappers or an overridden step
         # sit in between (then: shield the action on the world, and step the env with it).
-        self._inside = env is base and type(base).step is TrackingEnv.step
+        self._inside = env is base and _own_step(base)
 
     def step(self, action):
         base = self.env.unwrapped
@@ -130,9 +136,7 @@ class ShieldParallelWrapper(BaseParallelWrapper):
         self.shielded_agents = frozenset(chosen)
         self._on = np.array([n in chosen for n in names])
         base.world.check_shield_period(self._on)  # k·control_dt <= 1 (safety.design)
-        from unicycle_env.envs.multi import MultiTrackingEnv
-
-        self._inside = env is base and type(base).step is MultiTrackingEnv.step
+        self._inside = env is base and _own_step(base)
         self.metadata = base.metadata
         self.possible_agents = names
         self.observation_spaces = base.observation_spaces

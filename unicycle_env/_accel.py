@@ -202,9 +202,9 @@ def _build_step():
         linearising_terms,
         wheel_terms,
     )
+    from .rewards import reward_terms
     from .sensing import clip_norm_terms, disc_noise_terms, quantize_terms
     from .trajectories import lissajous_terms
-    from .world import reward_terms
 
     jit = numba.njit(cache=True)
     rewards = jit(reward_terms)

@@ -217,19 +217,12 @@ def step_torque_hold(state, torques, p: VehicleParams, dt: float, substeps: int 
     """Advance (1) by ``dt`` [s] with wheel torques held constant (zero-order hold).
 
     The torques are saturated at ±M first. Returns ``(next_state, applied_torques, saturated)``.
-    With numba installed (and ``UNICYCLE_BACKEND`` not ``numpy``) the RK4 loop runs compiled
-    (:mod:`unicycle_env._accel`), evaluating the same :func:`rhs_terms`; the two agree to
-    1e-12 (tested).
+    Pure numpy, the specification; the compiled integrator of :mod:`unicycle_env._accel`
+    (:func:`~unicycle_env._accel.rk4_torque_hold`, inside the fused world step) evaluates the
+    same :func:`rhs_terms` and agrees to 1e-12 (tested). This module knows no backend.
     """
     applied, saturated = saturate(torques, p.M)
-    state = np.asarray(state, dtype=float)
-    from . import _accel
-
-    nxt = None
-    if _accel.enabled() and int(substeps) == substeps and substeps >= 1:
-        nxt = _accel.rk4_torque_hold(state, applied, p, dt, int(substeps))
-    if nxt is None:
-        nxt = rk4(lambda x: rhs(x, applied, p), state, dt, substeps)
+    nxt = rk4(lambda x: rhs(x, applied, p), np.asarray(state, dtype=float), dt, substeps)
     return nxt, applied, saturated
 
 

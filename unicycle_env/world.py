@@ -44,6 +44,7 @@ from safety.design import AvoidanceDesign, agent_designs, check_control_period, 
 from . import dynamics as dyn
 from .actions import acceleration_action, disc_to_square, square_to_disc
 from .params import VehicleParams
+from .rewards import REWARD_TERMS, reward_terms
 from .scenarios import make_scenario
 from .scenarios.base import Scenario
 from .trajectories import lissajous
@@ -132,7 +133,6 @@ def _as_lissajous(refs) -> dict[str, np.ndarray]:
             for k in ("center", "amp", "freq", "phase")}
 
 
-REWARD_TERMS = ("tracking", "effort", "safety", "contact")
 
 MAX_SUBSTEPS = 1000
 """Largest ``substeps`` (RK4 steps per control period) a :class:`World` takes. States agree to
@@ -153,14 +153,6 @@ def world_bytes(n_worlds: int, n_vehicles: int, n_entities: int, history: float)
     vehicle-entity pair were measured)."""
     B, N, E = (float(min(n, 2**62)) for n in (n_worlds, n_vehicles, n_entities))
     return 8.0 * B * (2.0 * min(float(history), 1e30) * E + 40.0 * N * E + 64.0 * N)
-
-
-def reward_terms(error, u1, u2, mu_bar, cost, contact, w_tracking, w_effort, w_safety,
-                 w_contact):
-    """The reward terms elementwise (the one copy): ``−w_tracking‖z − z^d‖``,
-    ``−w_effort (‖u‖/mu_bar)²``, ``−w_safety·cost``, ``−w_contact·contact``."""
-    return (-w_tracking * error, -w_effort * ((u1 * u1 + u2 * u2) / (mu_bar * mu_bar)),
-            -w_safety * (1.0 * cost), -w_contact * (1.0 * contact))
 
 
 class World:

@@ -136,6 +136,8 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
     def step(self, actions: dict):
         return self.shielded_step(actions, None)
 
+    _plain_step = step  # safety.shield: is step this class's own (shield inside the step)?
+
     def shielded_step(self, actions: dict, shield):
         """:meth:`step` with the avoidance law of the agents flagged in ``shield`` (``(N,)``
         bools, ``None``: none) inside the world step (the path of

@@ -162,6 +162,8 @@ class TrackingEnv(RenderingMixin, gym.Env):
     def step(self, action):
         return self.shielded_step(action, shield=False)
 
+    _plain_step = step  # safety.shield: is step this class's own (shield inside the step)?
+
     def shielded_step(self, action, shield: bool):
         """:meth:`step` with the ego's avoidance law switched on or off (the path of
         :class:`safety.shield.ShieldWrapper`: one world step, the shield inside it)."""
