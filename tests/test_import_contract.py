@@ -1,0 +1,32 @@
+"""The import contract: the core imports no optional extra and no CLI module, and the package
+has no import cycles (function-local imports included)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXTRAS = ("torch", "stable_baselines3", "train", "tensorboard", "moviepy", "ray", "torchrl",
+          "benchmarl")
+
+
+def test_core_imports_no_optional_extra():
+    code = ("import sys, gymnasium as gym, unicycle_env, safety.shield, safety.design, "
+            "agents.tracking, agents.learned\n"
+            "from unicycle_env import multi_v0\n"
+            "env = gym.make('unicycle_env/Tracking-v0', shield=True); env.reset(seed=0)\n"
+            f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {EXTRAS!r})\n"
+            "print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == "", f"the core imported {out.stdout.strip()}"
+
+
+def test_no_import_cycles():
+    tool = Path(__file__).resolve().parents[2] / "shared" / "tools" / "import-cycles"
+    if not tool.exists():
+        pytest.skip("shared/tools/import-cycles is not beside this checkout")
+    out = subprocess.run([sys.executable, str(tool)], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert "0 import cycle(s)" in out.stdout, out.stdout[-2000:]
