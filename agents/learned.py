@@ -41,6 +41,12 @@ class LearnedPolicy(ArrayPolicy):
     def n_neighbours(self) -> int | None:
         return self.run.get("n_neighbours")
 
+    @property
+    def agents(self) -> str | None:
+        """``"ego"`` (trained on vehicle 0, the others on law (10)) or ``"all"`` (shared by
+        every vehicle), from the run's ``run.json``; ``None`` for a bare model."""
+        return self.run.get("agents")
+
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         from train.sb3 import normalize_observation
 

@@ -221,6 +221,7 @@ def evaluate(args: EvalArgs) -> dict:
                                    seed=args.seed, batch=args.batch, max_steps=args.max_steps,
                                    action_type=action_type, n_neighbours=n_neighbours,
                                    control_dt=args.control_dt, rule=args.rule, progress=prog,
+                                   agents=getattr(policy, "agents", None) or "all",
                                    first_batch=state["batches"],
                                    on_batch=lambda c, rows, prev=state["rows"]: save(
                                        c, prev + rows))

@@ -82,14 +82,18 @@ def run_episodes(scenario, policy, *, shield: bool, episodes: int, seed: int, ba
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  n_neighbours: int = 4, record: bool = False, snapshot_times=(),
                  progress: Progress | None = None, first_batch: int = 0,
-                 on_batch=None) -> tuple[list[dict], Recording | None]:
+                 on_batch=None, agents: str = "all") -> tuple[list[dict], Recording | None]:
     """Play ``episodes`` episodes in batches of ``batch`` and return one row per episode and
     vehicle (see the module docstring), plus a :class:`Recording` of episode 0 if ``record``.
 
     Batch c draws its episodes from ``default_rng([seed, c])``, so shield on and off see the
     same episodes, and a run resumed at ``first_batch`` continues as if never stopped.
-    ``on_batch(c, rows)`` is called after each batch (for checkpoints).
+    ``on_batch(c, rows)`` is called after each batch (for checkpoints). ``agents="ego"`` (a
+    policy trained on the single env) drives vehicle 0 only: the others run law (10) with their
+    scenario shields, as in ``Tracking-v0``, and the rows are vehicle 0's.
     """
+    if agents not in ("all", "ego"):
+        raise ValueError(f"agents must be 'all' or 'ego', got {agents!r}")
     if episodes < 1 or int(episodes) != episodes:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if batch < 1 or int(batch) != batch:
@@ -105,19 +109,26 @@ def run_episodes(scenario, policy, *, shield: bool, episodes: int, seed: int, ba
         layout = ObservationLayout(w, n_neighbours)
         flags = w.shield.copy() if shield else np.zeros(w.N, dtype=bool)
         torque = np.full(w.N, action_type == "wheel_torque")
+        background = None
+        if agents == "ego":  # as Tracking-v0: the others keep their scenario shields
+            flags = w.shield.copy()
+            flags[0] = bool(shield)
+            torque[1:] = False
+            background = np.arange(w.N) != 0
         rng = np.random.default_rng([seed, c])
         w.reset(rng)
         steps = (int(round(w.template.duration / w.dt)) if max_steps is None
                  else int(max_steps))
-        rows += _play(w, layout, policy, flags, torque, rng, steps, c * batch,
-                      recording if c == 0 else None, snapshot_times, progress)
+        new = _play(w, layout, policy, flags, torque, rng, steps, c * batch,
+                    recording if c == 0 else None, snapshot_times, progress, background)
+        rows += [r for r in new if agents == "all" or r["agent"] == 0]
         if on_batch is not None:
             on_batch(c, rows)
     return rows, recording
 
 
 def _play(w: World, layout, policy, flags, torque, rng, steps, first_episode, recording,
-          snapshot_times, progress) -> list[dict]:
+          snapshot_times, progress, background=None) -> list[dict]:
     import copy
 
     B, N = w.B, w.N
@@ -139,7 +150,7 @@ def _play(w: World, layout, policy, flags, torque, rng, steps, first_episode, re
     for _ in range(steps):
         action, _ = policy.predict(obs.reshape(B * N, -1), deterministic=True)
         action = np.clip(np.asarray(action, dtype=float).reshape(B, N, 2), -1.0, 1.0)
-        out = w.step(action, rng, torque=torque, shield=flags)
+        out = w.step(action, rng, torque=torque, shield=flags, background=background)
         terms = w.rewards(out)
         live = alive[:, None]
         collision |= out["contact"] & live
