@@ -30,3 +30,17 @@ def test_no_import_cycles():
     out = subprocess.run([sys.executable, str(tool)], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1])
     assert "0 import cycle(s)" in out.stdout, out.stdout[-2000:]
+
+
+def test_clis_validate_options_before_importing_extras():
+    """``unicycle train --n-envs 0`` is a one-line error even without the ``learn`` extra
+    (stable_baselines3 and torch made unimportable here)."""
+    code = ("import sys\n"
+            "for m in ('stable_baselines3', 'torch', 'tensorboard'):\n"
+            "    sys.modules[m] = None\n"
+            "from train import train\n"
+            "sys.exit(train.main(['--n-envs', '0', '--out', '/tmp/unused-train-out']))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "--n-envs must be >= 1" in out.stderr and "Traceback" not in out.stderr
