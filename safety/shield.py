@@ -72,7 +72,10 @@ class ShieldWrapper(gym.Wrapper):
             layer = layer.env
         # The shield inside the one world step, unless other wrappers or an overridden step
         # sit in between (then: shield the action on the world, and step the env with it).
+        # Inside, the env's own step is shielded too (env.unwrapped.step cannot bypass it).
         self._inside = env is base and _own_step(base)
+        if self._inside:
+            base._ego_shield = True
 
     def step(self, action):
         base = self.env.unwrapped
@@ -137,6 +140,8 @@ class ShieldParallelWrapper(BaseParallelWrapper):
         self._on = np.array([n in chosen for n in names])
         base.world.check_shield_period(self._on)  # k·control_dt <= 1 (safety.design)
         self._inside = env is base and _own_step(base)
+        if self._inside:  # the env's own step shields these agents too
+            base._shield_on = self._on
         self.metadata = base.metadata
         self.possible_agents = names
         self.observation_spaces = base.observation_spaces

@@ -135,3 +135,46 @@ def test_policies_satisfy_the_protocol():
         assert arr.shape == (3, 2) and np.all(np.abs(arr) <= 1)
     with pytest.raises(ValueError, match="params"):
         TrackingAgent("wheel_torque")
+
+
+def test_the_shield_is_part_of_the_envs_own_step():
+    """gym.make(..., shield=True).unwrapped.step is shielded (it ran unshielded, colliding on
+    clutter, when the shield lived in the wrapper only); the same for the PettingZoo env."""
+    from agents.tracking import TrackingAgent
+    from unicycle_env import multi_v0
+
+    def roll(env):
+        obs, _ = env.reset(seed=0)
+        agent, margins, active = TrackingAgent(), [], 0
+        for _ in range(3000):
+            a, _ = agent.predict(obs)
+            obs, _, term, trunc, info = env.step(a)
+            margins.append(info["min_distance"])
+            active += info["shield"]["active"]
+            if term or trunc:
+                break
+        return np.array(margins), active
+
+    wrapped, act = roll(gym.make("unicycle_env/Tracking-v0", scenario="clutter", shield=True))
+    inner_env = gym.make("unicycle_env/Tracking-v0", scenario="clutter", shield=True).unwrapped
+    inner, _ = roll(inner_env)
+    bare, _ = roll(gym.make("unicycle_env/Tracking-v0", scenario="clutter").unwrapped)
+    assert act > 0 and inner_env.shielded and np.array_equal(wrapped, inner)
+    assert not np.array_equal(bare, inner)  # the test can tell a shielded step from a bare one
+
+    def roll_multi(env):
+        env.reset(seed=0)
+        w, seen = env.unwrapped.world, []
+        for _ in range(1500):
+            a = w.tracking_actions()[0]
+            obs, _, _, _, infos = env.step({ag: a[i] for i, ag in enumerate(env.agents)})
+            seen.append([infos[k]["shield"]["active"] for k in sorted(infos)])
+            if not env.agents:
+                break
+        return np.array(seen)
+
+    par = roll_multi(multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=True))
+    base = roll_multi(multi_v0.parallel_env(scenario="crossing", n_agents=3,
+                                            shield=True).unwrapped)
+    bare = roll_multi(multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=False))
+    assert par.any() and np.array_equal(par, base) and not bare.any()

@@ -58,7 +58,9 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
                                             scenario_options)
         n = len(self.scenario.sample(np.random.default_rng(0)).agents)
         self.possible_agents = [f"robot_{i}" for i in range(n)]
-        # Shields come from safety.shield.ShieldParallelWrapper (see parallel_env).
+        # Shields come from safety.shield.ShieldParallelWrapper (see parallel_env), which
+        # switches them on in this env's own step when it wraps it directly (_shield_on).
+        self._shield_on = None
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
                            shield=np.zeros(n, dtype=bool), rule=rule,
                            reward_weights=reward_weights)
@@ -134,7 +136,7 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         return arr
 
     def step(self, actions: dict):
-        return self.shielded_step(actions, None)
+        return self.shielded_step(actions, self._shield_on)
 
     _plain_step = step  # safety.shield: is step this class's own (shield inside the step)?
 

@@ -146,7 +146,15 @@ class TrackingEnv(RenderingMixin, gym.Env):
         self._background[0] = False
         self._shields = {False: self.world.shield.copy(), True: self.world.shield.copy()}
         self._shields[True][0] = True
+        # The ego's shield, switched on by safety.shield.ShieldWrapper when it wraps this env
+        # directly (gym.make(..., shield=True)): then env.unwrapped.step is shielded too.
+        self._ego_shield = False
         self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
+
+    @property
+    def shielded(self) -> bool:
+        """Whether this env's own :meth:`step` applies the ego's shield."""
+        return self._ego_shield
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         seed = check_seed(seed)
@@ -160,7 +168,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         return obs, {"time": 0.0}
 
     def step(self, action):
-        return self.shielded_step(action, shield=False)
+        return self.shielded_step(action, shield=self._ego_shield)
 
     _plain_step = step  # safety.shield: is step this class's own (shield inside the step)?
 
