@@ -66,6 +66,7 @@ __all__ = [
     "MODES",
     "HOLD_KDT_MAX",
     "hold_speed",
+    "hold_error",
     "max_control_dt",
     "check_control_period",
     "sampled_eq21",
@@ -94,6 +95,12 @@ def hold_speed(vehicle: VehicleParams):
     """``η_z = sqrt((F/k)² + (L·tau_max/k)²)`` [m/s]: the bound on the front-point speed
     ‖ż‖ = ‖(v, Lω)‖ that Lemma 2.1 gives, exactly, under a zero-order hold with ``k·dt <= 1``."""
     return np.hypot(vehicle.v_max, vehicle.L * vehicle.omega_max)
+
+
+def hold_error(vehicle: VehicleParams, other_speed, control_dt):
+    """``Δ_hold = (η_z + η_j^c)·control_dt`` [m]: what the zero-order hold adds to the error of
+    the law's inputs (module docstring, item 2); 0 in continuous time."""
+    return (float(hold_speed(vehicle)) + other_speed) * control_dt
 
 
 def max_control_dt(vehicle: VehicleParams):
@@ -315,7 +322,7 @@ class AvoidanceDesign:
     def Delta_hold(self) -> float:
         """``(η_z + η_j^c)·control_dt`` [m]: what the zero-order hold adds to the error of the
         law's inputs (module docstring, item 2); 0 in continuous time."""
-        return (float(hold_speed(self.vehicle)) + self.other_speed) * self.control_dt
+        return hold_error(self.vehicle, self.other_speed, self.control_dt)
 
     def gains(self) -> dict[str, float]:
         """The arrays the law needs: ``r, R, h, mu_bar, K_a`` (see :mod:`safety.avoidance`)."""
@@ -475,7 +482,7 @@ def sampled_eq21(vehicle: VehicleParams, r, r_bar, Delta, other_speed, control_d
     where no split exists. Broadcasts over r, r_bar, Delta.
     """
     k, eta_i = float(vehicle.k), float(vehicle.eta)
-    hold = (float(hold_speed(vehicle)) + other_speed) * control_dt
+    hold = hold_error(vehicle, other_speed, control_dt)
     r, r_bar, Delta = (np.asarray(a, dtype=float)[..., None] for a in (r, r_bar, Delta))
     r_bar_sd, Delta_sd = r_bar - hold, Delta + hold
     frac = (np.arange(1, _N_SPLIT + 1) / (_N_SPLIT + 1))
