@@ -155,6 +155,16 @@ def world_bytes(n_worlds: int, n_vehicles: int, n_entities: int, history: float)
     return 8.0 * B * (2.0 * min(float(history), 1e30) * E + 40.0 * N * E + 64.0 * N)
 
 
+def _fixed(attr: str, doc: str, what: str) -> property:
+    """A read-only property over ``attr``: assigning it raises ``AttributeError`` (the value is
+    baked into the designs and the compiled step's packed constants)."""
+
+    def set_(self, value):
+        raise AttributeError(f"World.{what} is fixed at construction: build a new World")
+
+    return property(lambda self: getattr(self, attr), set_, doc=doc)
+
+
 class World:
     """B worlds of one scenario family, stepped together.
 
@@ -273,33 +283,11 @@ class World:
         self.bounds = scenario.bounds()
         self._allocate()
 
-    @property
-    def dt(self) -> float:
-        """The control period [s], fixed at construction (the designs, the hold check and the
-        compiled step's packed constants depend on it)."""
-        return self._dt
-
-    @dt.setter
-    def dt(self, value) -> None:
-        raise AttributeError("World.dt is fixed at construction (control_dt): build a new World")
-
-    @property
-    def substeps(self) -> int:
-        """RK4 steps per control period, fixed at construction."""
-        return self._substeps
-
-    @substeps.setter
-    def substeps(self, value) -> None:
-        raise AttributeError("World.substeps is fixed at construction: build a new World")
-
-    @property
-    def rule(self) -> str:
-        """The composition rule, fixed at construction."""
-        return self._rule
-
-    @rule.setter
-    def rule(self, value) -> None:
-        raise AttributeError("World.rule is fixed at construction: build a new World")
+    dt = _fixed("_dt", "The control period [s], fixed at construction (the designs, the hold "
+                "check and the compiled step's packed constants depend on it).", "dt (control_dt)")
+    substeps = _fixed("_substeps", "RK4 steps per control period, fixed at construction.",
+                      "substeps")
+    rule = _fixed("_rule", "The composition rule, fixed at construction.", "rule")
 
     def check_shield_period(self, on) -> None:
         """``ValueError`` when a vehicle switched on in ``on`` (``(N,)`` or ``(B, N)``) cannot
@@ -699,8 +687,8 @@ class World:
             # report does not (saturated, requested_torques).
             asked = diag["requested_torques"]
             requested = np.where(np.isnan(asked), torques, asked)
-        self.state, applied, saturated = dyn.step_torque_hold(x, torques, self.params, self.dt,
-                                                              self.substeps)
+        self.state, applied, _ = dyn.step_torque_hold(x, torques, self.params, self.dt,
+                                                      self.substeps)
         # Saturated: a request beyond ±M (not the round trip of a request through the action).
         saturated = np.any(np.abs(requested) > np.asarray(self.params.M)[..., None], axis=-1)
         self._check_state()
