@@ -15,6 +15,13 @@ def terminal_flags(out: dict[str, np.ndarray]) -> np.ndarray:
     return out["contact"] | out["out_of_arena"] | out["overspeed"]
 
 
+def scenario_shields(scenario) -> np.ndarray:
+    """``(N,)`` the shield flags a scenario gives its vehicles (its structure is fixed, so the
+    episode :class:`~unicycle_env.world.World` samples for it, from ``default_rng(0)``, tells)."""
+    return np.array([a.shield for a in scenario.sample(np.random.default_rng(0)).agents],
+                    dtype=bool)
+
+
 def step_infos(world: World, out: dict[str, np.ndarray], terms: dict[str, np.ndarray],
                b: int, vehicles=None) -> list[dict]:
     """The info dicts (plain Python types) of ``vehicles`` (default all) in world ``b`` after a

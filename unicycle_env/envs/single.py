@@ -11,7 +11,7 @@ from ..actions import check_action
 from ..observations import ObservationLayout
 from ..world import RewardWeights, World
 from ._checks import ResetNeeded, check_options, check_seed
-from .common import RenderingMixin, step_infos, terminal_flags
+from .common import RenderingMixin, scenario_shields, step_infos, terminal_flags
 
 __all__ = ["TrackingEnv", "make_tracking_env"]
 
@@ -125,8 +125,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         self.scenario = self._check_options(action_type, render_mode, scenario,
                                             scenario_options)
         # The others keep their scenario shields; the ego's is safety.shield.ShieldWrapper.
-        flags = np.array([a.shield for a in self.scenario.sample(np.random.default_rng(0)).agents],
-                         dtype=bool)
+        flags = scenario_shields(self.scenario)
         flags[0] = False
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
                            shield=flags, rule=rule, reward_weights=reward_weights)

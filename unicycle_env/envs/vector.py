@@ -42,7 +42,7 @@ from ..observations import ObservationLayout
 from ..scenarios import make_scenario
 from ..world import RewardWeights, World
 from ._checks import check_count, check_options, check_seed
-from .common import terminal_flags
+from .common import scenario_shields, terminal_flags
 
 __all__ = ["TrackingVectorEnv", "AGENT_MODES"]
 
@@ -84,8 +84,7 @@ class TrackingVectorEnv(VectorEnv):
         self.scenario = make_scenario(scenario, **scenario_options)
         self.n_worlds = int(num_envs)
         # The learners shield as asked, the others as their scenario says (checked by World).
-        flags = np.array([a.shield for a in self.scenario.sample(np.random.default_rng(0)).agents],
-                         dtype=bool)
+        flags = scenario_shields(self.scenario)
         learners = np.arange(len(flags)) if agents == "all" else np.array([0])
         flags[learners] = bool(shield)
         self.world = World(self.scenario, self.n_worlds, control_dt=control_dt,
