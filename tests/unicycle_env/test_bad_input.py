@@ -4,6 +4,7 @@ allowed (TypeError for a wrong type, ValueError for a wrong value, as Python wou
 import contextlib
 import json
 import signal
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -309,8 +310,10 @@ def test_design_at_a_huge_detection_radius_is_warning_free():
     from safety.design import auto_design
     from unicycle_env.params import preset
 
-    d = auto_design(preset("paper-example1"), R=600.0, r_star=0.443, Delta=0.0)
-    assert d.certificate is not None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the check itself, whatever pytest's filters
+        d = auto_design(preset("paper-example1"), R=600.0, r_star=0.443, Delta=0.0)
+    assert np.isfinite(d.certificate.conditions["eq30"].margin)
 
 
 def test_certify_rejects_a_negative_seed(capsys):
