@@ -13,6 +13,7 @@ from collections.abc import Sequence
 __all__ = ["COMMANDS", "main"]
 
 COMMANDS = {
+    "scenarios": ("train.scenarios", "every scenario with its options, defaults and units"),
     "design": ("train.design", "avoidance design of Section 4.3 and its certificate"),
     "eval": ("train.eval", "evaluate a policy with the shield on, off or both"),
     "reproduce": ("train.reproduce", "the paper's five scenarios: figures, summary, report"),

@@ -1,46 +1,53 @@
-"""Scenarios: plain data describing vehicles, references, sensing, designs and obstacles."""
+"""Scenarios: plain data describing vehicles, references, sensing, designs and obstacles.
+
+Every scenario is registered by name (:mod:`.registry`): the paper's five fixed ones
+(:mod:`.paper`) first, then the generators ``circle``, ``crossing``, ``clutter`` and
+``intruder`` (one module each). :func:`make_scenario` builds one from its name and options,
+:func:`options` lists a scenario's options with units, and :func:`register_scenario` /
+:func:`register_fixed` add new ones.
+"""
+
+import importlib
 
 from .base import AgentSpec, Mover, Obstacle, Scenario, reference_bounds
-from .paper import PAPER_SCENARIOS, paper_scenario
+from .registry import (
+    GENERATORS,
+    ScenarioInfo,
+    ScenarioOption,
+    describe,
+    make_scenario,
+    options,
+    register_fixed,
+    register_scenario,
+    scenario_names,
+    scenario_option,
+    unregister_scenario,
+)
+
+# Registration order is this import order (SCENARIOS, the "allowed:" lists, unicycle scenarios).
+for _module in ("paper", "circle", "crossing", "clutter", "intruder"):
+    importlib.import_module(f"{__name__}.{_module}")
+del _module
+
+from .circle import CircleTracking  # noqa: E402
+from .clutter import Clutter  # noqa: E402
+from .crossing import Crossing  # noqa: E402
+from .intruder import Intruder  # noqa: E402
+from .paper import PAPER_SCENARIOS, paper_scenario  # noqa: E402
 
 __all__ = ["AgentSpec", "Mover", "Obstacle", "Scenario", "reference_bounds", "PAPER_SCENARIOS",
-           "paper_scenario"]
-
-from .generators import GENERATORS, CircleTracking, Clutter, Crossing, Intruder  # noqa: E402
-
-__all__ += ["GENERATORS", "CircleTracking", "Clutter", "Crossing", "Intruder", "SCENARIOS",
-            "make_scenario"]
-
-SCENARIOS = tuple(PAPER_SCENARIOS) + tuple(GENERATORS)
-"""Every scenario name ``make_scenario`` accepts."""
+           "paper_scenario", "GENERATORS", "CircleTracking", "Clutter", "Crossing", "Intruder",
+           "SCENARIOS", "make_scenario", "options", "describe", "register_scenario",
+           "register_fixed", "unregister_scenario", "scenario_option", "scenario_names",
+           "ScenarioOption", "ScenarioInfo"]
 
 
-def make_scenario(scenario="paper-example1", **options):
-    """A scenario from a name (with generator options as keywords) or an object with ``sample``.
-
-    Raises:
-        ValueError: an unknown name, an unknown option (naming the allowed ones), options for
-            a fixed paper scenario, or an invalid option value.
-    """
-    import dataclasses
-
-    if not isinstance(scenario, str):
-        if not hasattr(scenario, "sample"):
-            raise ValueError(f"scenario must be a name or an object with sample(rng), "
-                             f"got {type(scenario).__name__}")
-        if options:
-            raise ValueError(f"options {sorted(options)} apply to scenario names only")
-        return scenario
-    if scenario in PAPER_SCENARIOS:
-        if options:
-            raise ValueError(f"scenario {scenario!r} takes no options, got {sorted(options)}")
-        return paper_scenario(scenario)
-    if scenario not in GENERATORS:
-        raise ValueError(f"unknown scenario {scenario!r}; allowed: {', '.join(SCENARIOS)}")
-    cls = GENERATORS[scenario]
-    allowed = [f.name for f in dataclasses.fields(cls) if f.name != "name"]
-    unknown = sorted(set(options) - set(allowed))
-    if unknown:
-        raise ValueError(f"unknown option(s) {unknown} for scenario {scenario!r}; "
-                         f"allowed: {', '.join(allowed)}")
-    return cls(**options)
+def __getattr__(name: str):
+    """``SCENARIOS``: every registered name (registration order, the paper's first), read
+    afresh at each access, so a scenario registered later is included. ``from
+    unicycle_env.scenarios import SCENARIOS`` at a module's top binds the names registered
+    by then (the built-ins, unless the user's were imported first); use
+    :func:`scenario_names` for the current ones."""
+    if name == "SCENARIOS":
+        return scenario_names()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -24,6 +24,7 @@ from ..params import PRESETS
 from ..sensing import SensingModel
 from ..trajectories import Circle, FigureEight, SetPoint
 from .base import AgentSpec, Obstacle, Scenario
+from .registry import register_fixed
 
 __all__ = ["PAPER_SCENARIOS", "paper_scenario"]
 
@@ -122,3 +123,7 @@ def paper_scenario(name: str) -> Scenario:
         raise ValueError(
             f"unknown scenario {name!r}; allowed: {', '.join(PAPER_SCENARIOS)}"
         ) from None
+
+
+for _name, _build in PAPER_SCENARIOS.items():
+    register_fixed(_name, _build)

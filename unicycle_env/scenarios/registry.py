@@ -1,0 +1,310 @@
+"""The scenario registry: every name :func:`make_scenario`, :class:`~unicycle_env.world.World`,
+``gym.make("unicycle_env/Tracking-v0", scenario=...)``, ``multi_v0.parallel_env`` and the
+``unicycle`` commands accept.
+
+A scenario is registered where it is defined, never in a central dict:
+
+* **Generators** — a dataclass whose fields are its options, decorated with
+  :func:`register_scenario`. Each option field has a default and ``metadata={"unit": ...,
+  "help": ...}`` (:func:`scenario_option` writes both; unit ``"-"`` when dimensionless). The
+  class has ``sample(rng) -> Scenario`` (one episode from the injected rng) and ``bounds() ->
+  {"arena": W [m], "ref_velocity": [m/s], "ref_acceleration": [m/s^2]}`` bounding every sample
+  (the observation space is built from it). A field called ``name`` is the label of the
+  sampled scenarios, not an option.
+* **Fixed scenarios** — a :class:`~unicycle_env.scenarios.base.Scenario` or a builder without
+  arguments, registered with :func:`register_fixed`. They take no options (the paper's five).
+
+:func:`options` lists a scenario's options as :class:`ScenarioOption` records (``unicycle
+scenarios`` prints them all); :data:`SCENARIOS` is the tuple of names in registration order,
+the paper's first, read afresh at each access (a scenario registered later is included; a
+module binding ``SCENARIOS`` at its top, as ``train.evaluate``'s ``--scenario`` choices do,
+holds the names registered by then — :func:`scenario_names` gives the current ones).
+Registering a name twice is a ``ValueError`` unless ``replace=True``.
+
+Option vocabulary of the built-in generators — one name for one concept:
+
+* ``radius`` [m]: radius of the scene's circle — the reference circle (``clutter``,
+  ``intruder``) or the circle the vehicles start on (``crossing``). ``circle`` draws it per
+  episode from ``[min_radius, max_radius]`` [m] (formerly the tuple ``radius_range``, which now
+  raises a ``ValueError`` naming them).
+* ``noise`` [m]: radius of the uniform disc noise of sensing
+  (:attr:`~unicycle_env.sensing.SensingModel.noise_radius`); ``delay`` [s]: sensing delay.
+* ``detection_radius`` [m]: the detection radius R of the paper.
+* ``n_agents``, ``n_obstacles`` [-]: counts; ``obstacle_diameter`` [m].
+* ``G`` [m/s^2], ``kappa`` [1/s^2]: tracking bound and gain of (23); ``speed_fraction`` [-]:
+  share of Theorem 3.1's budget ``mu_bar − G`` the reference uses.
+* ``duration`` [s]: episode length; ``jitter`` [rad]; ``intruder_speed`` [m/s].
+
+Example::
+
+    @register_scenario("ring")
+    @dataclasses.dataclass(frozen=True)
+    class Ring:
+        \"\"\"One vehicle on a circle.\"\"\"
+        radius: float = scenario_option(1.0, "m", "reference circle radius")
+        def sample(self, rng): ...
+        def bounds(self): ...
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import typing
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
+from typing import Any
+
+from .base import Scenario
+
+__all__ = ["ScenarioOption", "ScenarioInfo", "register_scenario", "register_fixed",
+           "unregister_scenario", "scenario_option", "make_scenario", "options", "describe",
+           "scenario_names", "GENERATORS", "KINDS"]  # and SCENARIOS (__getattr__)
+
+KINDS = ("fixed", "generator")
+"""The two kinds of scenario: fixed (no options) and generator (a dataclass of options)."""
+
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioOption:
+    """One option of a generator.
+
+    Attributes:
+        name: keyword of :func:`make_scenario` (and ``--option NAME=VALUE`` of the CLIs).
+        type: the field's annotation (``float``, ``int``, ...; the annotation text when it
+            cannot be resolved).
+        default: the value used when the option is not given.
+        unit: physical unit (``"m"``, ``"s"``, ``"rad"``, ``"m/s"``, ``"m/s^2"``, ``"1/s^2"``;
+            ``"-"`` when dimensionless).
+        help: one line.
+    """
+
+    name: str
+    type: Any
+    default: Any
+    unit: str
+    help: str
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioInfo:
+    """What the registry knows of one scenario.
+
+    Attributes:
+        name: the registered name. kind: ``"fixed"`` or ``"generator"`` (:data:`KINDS`).
+        description: one line. options: its :class:`ScenarioOption` records (none if fixed).
+        renamed: former option names -> what replaced them (their use is a ``ValueError``).
+        factory: the generator class, or the builder of a fixed scenario.
+    """
+
+    name: str
+    kind: str
+    description: str
+    options: tuple[ScenarioOption, ...]
+    renamed: Mapping[str, str]
+    factory: Callable[..., Any] = dataclasses.field(repr=False)
+
+
+_REGISTRY: dict[str, ScenarioInfo] = {}
+_GENERATOR_CLASSES: dict[str, type] = {}
+
+GENERATORS: Mapping[str, type] = MappingProxyType(_GENERATOR_CLASSES)
+"""Name -> generator class of every registered generator: a live, read-only view (register
+with :func:`register_scenario`)."""
+
+
+def scenario_option(default: Any, unit: str, help: str, **metadata: Any):
+    """A dataclass field for a generator option: ``default`` in ``unit`` (``"-"`` when
+    dimensionless), with a one-line ``help``."""
+    return dataclasses.field(default=default, metadata={"unit": unit, "help": help, **metadata})
+
+
+def scenario_names() -> tuple[str, ...]:
+    """Every registered name, in registration order (the paper's five first)."""
+    return tuple(_REGISTRY)
+
+
+def __getattr__(name: str):
+    if name == "SCENARIOS":  # read afresh: a scenario registered later is included
+        return scenario_names()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _unknown(name) -> ValueError:
+    return ValueError(f"unknown scenario {name!r}; allowed: {', '.join(_REGISTRY)}")
+
+
+def _check_name(name, replace: bool) -> None:
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise ValueError(f"a scenario name must be letters, digits, '_', '.' or '-' (not "
+                         f"starting with a punctuation mark), got {name!r}")
+    if name in _REGISTRY and not replace:
+        old = _REGISTRY[name].factory
+        raise ValueError(f"scenario {name!r} is already registered (by "
+                         f"{getattr(old, '__qualname__', type(old).__name__)}); pass "
+                         "replace=True to override it")
+
+
+def _first_line(obj) -> str:
+    doc = (getattr(obj, "__doc__", None) or "").strip()
+    return doc.splitlines()[0].strip().replace("``", "") if doc else ""
+
+
+def _add(info: ScenarioInfo) -> None:
+    _REGISTRY[info.name] = info
+    if info.kind == "generator":
+        _GENERATOR_CLASSES[info.name] = info.factory
+    else:
+        _GENERATOR_CLASSES.pop(info.name, None)
+
+
+def _generator_options(cls, name: str) -> tuple[ScenarioOption, ...]:
+    where = f"generator {cls.__qualname__} (scenario {name!r})"
+    try:
+        hints = typing.get_type_hints(cls)
+    except Exception:  # noqa: BLE001 - annotations naming local types: keep their text
+        hints = {}
+    out = []
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            raise ValueError(f"{where}: field {f.name!r} needs a default (make_scenario({name!r}) "
+                             "takes no option)")
+        if f.name == "name":
+            if default != name:
+                raise ValueError(f"{where}: field 'name' defaults to {default!r}, not the "
+                                 f"registered name {name!r}")
+            continue
+        unit, text = f.metadata.get("unit"), f.metadata.get("help")
+        if not (isinstance(unit, str) and unit and isinstance(text, str) and text):
+            raise ValueError(f"{where}: option {f.name!r} needs metadata 'unit' and 'help' "
+                             "(scenario_option(default, unit, help); unit '-' when "
+                             "dimensionless)")
+        out.append(ScenarioOption(f.name, hints.get(f.name, f.type), default, unit, text))
+    return tuple(out)
+
+
+def register_scenario(name: str, *, description: str | None = None, replace: bool = False,
+                      renamed: Mapping[str, str] | None = None):
+    """Class decorator: register a generator dataclass under ``name``.
+
+    Arguments:
+        name: letters, digits, ``_``, ``.``, ``-``.
+        description: one line (default: the first line of the class docstring).
+        replace: allow overriding a registered name (otherwise a ``ValueError``).
+        renamed: former option names -> their replacement, e.g. ``{"radius_range":
+            "min_radius and max_radius"}``: ``make_scenario`` rejects the old name naming the
+            new one.
+
+    Raises:
+        ValueError: a bad or taken name, a class that is no dataclass or lacks ``sample`` or
+            ``bounds``, an option without a default, unit or help.
+    """
+    _check_name(name, replace)
+
+    def decorate(cls):
+        _check_name(name, replace)
+        if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+            raise ValueError(f"register_scenario({name!r}) decorates a dataclass, got {cls!r}")
+        missing = [m for m in ("sample", "bounds") if not callable(getattr(cls, m, None))]
+        if missing:
+            raise ValueError(f"generator {cls.__qualname__} (scenario {name!r}) needs "
+                             f"{' and '.join(m + '()' for m in missing)}")
+        opts = _generator_options(cls, name)
+        old = dict(renamed or {})
+        clash = sorted(set(old) & {o.name for o in opts})
+        if clash:
+            raise ValueError(f"scenario {name!r}: renamed options {clash} are still options")
+        _add(ScenarioInfo(name, "generator", description or _first_line(cls), opts,
+                          MappingProxyType(old), cls))
+        return cls
+
+    return decorate
+
+
+def register_fixed(name: str, scenario: Scenario | Callable[[], Scenario], *,
+                   description: str | None = None, replace: bool = False):
+    """Register a fixed scenario (no options): a :class:`Scenario`, or a builder called with no
+    argument each time the name is made (its docstring's first line is the default
+    ``description``; a Scenario's own ``description`` is). Returns ``scenario``.
+
+    Raises:
+        ValueError: a bad or taken name (without ``replace=True``), neither a Scenario nor a
+            callable.
+    """
+    _check_name(name, replace)
+    if isinstance(scenario, Scenario):
+        def build(_s=scenario):
+            return _s
+        text = description or scenario.description
+    elif callable(scenario):
+        build, text = scenario, description or _first_line(scenario)
+    else:
+        raise ValueError(f"register_fixed({name!r}, ...) takes a Scenario or a builder without "
+                         f"arguments, got {type(scenario).__name__}")
+    _add(ScenarioInfo(name, "fixed", text, (), MappingProxyType({}), build))
+    return scenario
+
+
+def unregister_scenario(name: str) -> None:
+    """Remove a registered name (``ValueError`` if unknown)."""
+    if name not in _REGISTRY:
+        raise _unknown(name)
+    del _REGISTRY[name]
+    _GENERATOR_CLASSES.pop(name, None)
+
+
+def describe(name: str) -> ScenarioInfo:
+    """The registry's record of ``name`` (``ValueError`` naming the allowed names if unknown)."""
+    try:
+        return _REGISTRY[name]
+    except (KeyError, TypeError):
+        raise _unknown(name) from None
+
+
+def options(name: str) -> list[ScenarioOption]:
+    """The options of scenario ``name``, in field order (empty for a fixed scenario).
+
+    Raises:
+        ValueError: an unknown name (naming the allowed ones).
+    """
+    return list(describe(name).options)
+
+
+def make_scenario(scenario="paper-example1", **options):
+    """A scenario from a name (with generator options as keywords) or an object with ``sample``.
+
+    Raises:
+        ValueError: an unknown name, an unknown option (naming the allowed ones) or a renamed
+            one (naming its replacement), options for a fixed scenario, or an invalid option
+            value.
+    """
+    if not isinstance(scenario, str):
+        if not hasattr(scenario, "sample"):
+            raise ValueError(f"scenario must be a name or an object with sample(rng), "
+                             f"got {type(scenario).__name__}")
+        if options:
+            raise ValueError(f"options {sorted(options)} apply to scenario names only")
+        return scenario
+    info = describe(scenario)
+    if info.kind == "fixed":
+        if options:
+            raise ValueError(f"scenario {scenario!r} takes no options, got {sorted(options)}")
+        return info.factory()
+    old = sorted(set(options) & set(info.renamed))
+    if old:
+        raise ValueError("; ".join(f"option {o!r} of scenario {scenario!r} was renamed: use "
+                                   f"{info.renamed[o]}" for o in old))
+    allowed = [o.name for o in info.options]
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise ValueError(f"unknown option(s) {unknown} for scenario {scenario!r}; "
+                         f"allowed: {', '.join(allowed)}")
+    return info.factory(**options)
