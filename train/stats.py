@@ -6,9 +6,12 @@ import math
 
 import numpy as np
 
-__all__ = ["wilson", "bootstrap_mean", "summarise"]
+__all__ = ["KINDS", "wilson", "bootstrap_mean", "summarise"]
 
 Z95 = 1.959963984540054
+
+KINDS = ("rate", "mean", "min", "max")
+"""The aggregation kinds of :func:`summarise` (a metric's ``kind``, :mod:`train.metrics`)."""
 
 
 def wilson(successes: int, n: int) -> tuple[float, float]:
@@ -40,7 +43,10 @@ def bootstrap_mean(values, resamples: int = 2000, seed: int = 0) -> tuple[float,
 def summarise(values, kind: str) -> dict:
     """``{"value", "ci95", "n"}`` over episodes: a rate (``kind="rate"``, Wilson) or a mean
     (``"mean"``, bootstrap); ``"min"`` is the mean of per-episode minima with its bootstrap
-    interval, plus ``"worst"``, the smallest of them."""
+    interval, plus ``"worst"``, the smallest of them; ``"max"`` the same of maxima, ``"worst"``
+    the largest. NaN values are left out of means (``n`` counts the finite ones)."""
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
     v = np.asarray(values, dtype=float)
     n = int(v.size)
     if kind == "rate":
@@ -49,6 +55,7 @@ def summarise(values, kind: str) -> dict:
     finite = v[np.isfinite(v)]
     out = {"value": float(finite.mean()) if finite.size else float("nan"),
            "ci95": list(bootstrap_mean(finite)), "n": int(finite.size)}
-    if kind == "min":
-        out["worst"] = float(finite.min()) if finite.size else float("nan")
+    if kind in ("min", "max"):
+        worst = np.min if kind == "min" else np.max
+        out["worst"] = float(worst(finite)) if finite.size else float("nan")
     return out

@@ -1,0 +1,530 @@
+"""The metrics registry: every per-episode metric of :func:`train.rollout.run_episodes`, defined
+once, and used by ``unicycle eval``, ``unicycle compare`` and ``unicycle certify``.
+
+A metric is a :class:`Metric`: its per-step update (from the world's step output ``out``, the
+world ``w``, the mask ``live`` ``(B, 1)`` of the worlds whose episode still runs, and its own
+state arrays ``(B, N)``), its per-episode value (a float, bool or int per world × vehicle), and
+how it is summarised: ``kind`` over episodes (``"rate"``: a Wilson interval; ``"mean"``: a
+seeded bootstrap; ``"min"``/``"max"``: the mean of the per-episode extremes with its bootstrap
+interval, plus ``"worst"``; :func:`train.stats.summarise`) after combining the vehicles of an
+episode by ``vehicles`` (``any``, ``all``, ``min``, ``max`` or ``mean``). A label and a unit
+head the tables and plots; ``doc`` says what it measures. A metric computed from others
+(``unsafe``, ``success``) names them in ``depends`` and gets their values.
+
+A new metric is one file::
+
+    import numpy as np
+    from train.metrics import Metric, register_metric
+
+    @register_metric
+    class ShieldSteps(Metric):
+        name, kind, label, unit = "shield_steps", "mean", "shield steps", "-"
+        doc = "control periods on which the shield acted"
+
+        def start(self, w):
+            return {"n": np.zeros((w.B, w.N))}
+
+        def update(self, s, out, w, live):
+            s["n"] += out["shield_active"] & live
+
+        def value(self, s, deps):
+            return s["n"]
+
+Importing it registers it: the rows of ``run_episodes``, ``episodes.csv``, ``summary.json``,
+``compare.csv``/``compare.json`` and ``certify.json`` then hold it (the markdown tables too
+with ``table = True``, or when named in ``--columns``). The registry is read when a run starts,
+so a metric registered after import counts. :func:`unregister_metric` removes one.
+
+The built-in metrics, per episode and vehicle (true positions, for measurement only):
+
+* ``collision``: the bodies touched (the episode then ends).
+* ``violation``: some step had a distance ‖z_i − z_e^c‖ inside the avoidance radius r.
+* ``min_margin``: min over time and entities of ‖z_i − z_e^c‖ − r [m].
+* ``tracking_rmse``: RMS of ‖z − z^d‖ over the steps with nothing sensed within R [m] (NaN
+  when every step sensed something).
+* ``intervention_rate``: share of steps on which the shield acted.
+* ``peak_torque_ratio``: max |τ|/M over the episode of the wheel torques the controller asked
+  for (before saturation at ±M, so > 1 means the torque limit was hit).
+* ``deadlock``: stalled — ‖ż‖ < 0.01 m/s while ‖z − z^d‖ > 0.3 m — for 10 s without a break.
+* ``unsafe``: a collision or a violation.
+* ``success``: no collision, no violation and no deadlock.
+* ``return``: the sum of the reward terms over the episode.
+* ``steps``: control periods the episode ran (the same for every vehicle of a world).
+"""
+
+from __future__ import annotations
+
+import types
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+from .stats import KINDS, summarise
+
+__all__ = ["Metric", "METRICS", "KINDS", "VEHICLE_RULES", "RESERVED", "register_metric",
+           "unregister_metric", "metrics", "get_metric", "select_metrics", "definitions",
+           "MetricSet", "episode_values", "summarise_rows", "missing_metrics", "BUILTIN",
+           "DEADLOCK_SPEED", "DEADLOCK_ERROR", "DEADLOCK_TIME"]
+
+DEADLOCK_SPEED = 0.01
+"""Front-point speed [m/s] below which a vehicle counts as stalled."""
+DEADLOCK_ERROR = 0.3
+"""Tracking error [m] above which a stalled vehicle counts as far from its reference."""
+DEADLOCK_TIME = 10.0
+"""Stall time [s] that makes a deadlock."""
+
+VEHICLE_RULES = ("any", "all", "min", "max", "mean")
+"""How the vehicles of one episode combine into the episode's value (``mean`` skips NaN)."""
+_DEFAULT_RULE = {"rate": "any", "min": "min", "max": "max", "mean": "mean"}
+RESERVED = ("episode", "agent", "policy", "scenario", "shield", "episodes")
+"""Names no metric (nor its summary key) may take: the other columns of rows and runs."""
+_DTYPES = (bool, int, float)
+_FIELDS = ("name", "kind", "label", "unit", "doc", "key", "vehicles", "dtype", "percent",
+           "table", "depends")
+_METHODS = ("start", "update", "value")
+
+
+class Metric:
+    """One per-episode metric. Subclass it (class attributes and methods) or give the same
+    names as keyword arguments (``Metric(name=..., kind=..., value=lambda s, deps: ...)``).
+
+    Attributes:
+        name: the row and CSV column; an identifier, not one of :data:`RESERVED`.
+        kind: ``"rate"``, ``"mean"``, ``"min"`` or ``"max"`` (:data:`train.stats.KINDS`).
+        label: its name in tables and plots (default: the name with spaces); unit: ``"-"`` for
+            none; doc: one line on what it measures.
+        key: its key in the summaries (``summary.json`` runs, ``compare.csv``; default the name).
+        vehicles: how one episode's vehicles combine (:data:`VEHICLE_RULES`; default ``any``
+            for rates, ``min``/``max`` for those kinds, else ``mean``).
+        dtype: ``bool``, ``int`` or ``float``, the type of the per-episode values in the rows.
+        percent: shown as a percentage (default: for rates).
+        table: a default column of the markdown tables.
+        depends: the metrics whose per-episode values :meth:`value` reads (registered first).
+    """
+
+    name: str = ""
+    kind: str = "mean"
+    label: str = ""
+    unit: str = "-"
+    doc: str = ""
+    key: str = ""
+    vehicles: str = ""
+    dtype: type = float
+    percent: bool | None = None
+    table: bool = False
+    depends: tuple[str, ...] = ()
+
+    def __init__(self, **fields):
+        for k, v in fields.items():
+            if k not in _FIELDS + _METHODS:
+                raise TypeError(f"Metric got an unknown field {k!r}; fields: "
+                                f"{', '.join(_FIELDS + _METHODS)}")
+            if k in _METHODS and not callable(v):
+                raise TypeError(f"Metric field {k!r} must be callable, got {v!r}")
+            setattr(self, k, v)
+        self.depends = (self.depends,) if isinstance(self.depends, str) else tuple(self.depends)
+        self.label = self.label or self.name.replace("_", " ")
+        self.key = self.key or self.name
+        self.vehicles = self.vehicles or _DEFAULT_RULE.get(self.kind, "mean")
+        if self.percent is None:
+            self.percent = self.kind == "rate"
+        self._check()
+
+    def _check(self) -> None:
+        what = f"metric {self.name!r}"
+        if not isinstance(self.name, str) or not self.name.isidentifier():
+            raise ValueError(f"a metric's name must be an identifier, got {self.name!r}")
+        for attr in ("name", "key"):
+            if getattr(self, attr) in RESERVED:
+                raise ValueError(f"{what}: {attr} {getattr(self, attr)!r} is reserved "
+                                 f"({', '.join(RESERVED)})")
+        if self.kind not in KINDS:
+            raise ValueError(f"{what}: kind must be one of {', '.join(KINDS)}, got "
+                             f"{self.kind!r}")
+        if self.vehicles not in VEHICLE_RULES:
+            raise ValueError(f"{what}: vehicles must be one of {', '.join(VEHICLE_RULES)}, got "
+                             f"{self.vehicles!r}")
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"{what}: dtype must be bool, int or float, got {self.dtype!r}")
+        if self.name in self.depends:
+            raise ValueError(f"{what} depends on itself")
+
+    # --- the three methods a metric defines -------------------------------------------------
+    def start(self, w) -> dict:
+        """The state at the start of a batch of ``w.B`` episodes of ``w.N`` vehicles: a dict of
+        arrays, usually ``(B, N)`` (none for a metric computed from others)."""
+        return {}
+
+    def update(self, state: dict, out: dict, w, live: np.ndarray) -> None:
+        """Update ``state`` in place after one control period: ``out`` is the world's step
+        output, ``w`` the world after the step, ``live`` ``(B, 1)`` the worlds whose episode
+        ran this step (the others ended earlier and must not count)."""
+
+    def value(self, state: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
+        """The per-episode values ``(B, N)`` (or broadcastable to it) at the end of the
+        episodes; ``deps`` holds the values of the metrics in ``depends``."""
+        raise NotImplementedError(f"metric {self.name!r} defines no value()")
+
+    # --- presentation -----------------------------------------------------------------------
+    @property
+    def header(self) -> str:
+        """The label with its unit, as tables and axes show it: ``"min margin [m]"``."""
+        return self.label if self.unit in ("", "-") else f"{self.label} [{self.unit}]"
+
+    def definition(self) -> dict:
+        """What the summaries record of this metric."""
+        return {"name": self.name, "key": self.key, "kind": self.kind,
+                "vehicles": self.vehicles, "unit": self.unit, "label": self.label,
+                "doc": self.doc, "depends": list(self.depends)}
+
+    def __repr__(self) -> str:
+        return f"<Metric {self.name} ({self.kind}, {self.unit})>"
+
+
+_REGISTRY: dict[str, Metric] = {}
+METRICS = types.MappingProxyType(_REGISTRY)
+"""The registered metrics by name, in registration order (a live, read-only view)."""
+
+
+def register_metric(metric=None, *, replace: bool = False):
+    """Register a :class:`Metric` instance or subclass (instantiated with no arguments); as a
+    decorator it returns the class. ``replace=True`` redefines a metric of the same name in
+    its place; otherwise a taken name or summary key is a ``ValueError``, as are dependencies
+    that are not registered (or that would make a cycle)."""
+    if metric is None:
+        return lambda m: register_metric(m, replace=replace)
+    inst = metric() if isinstance(metric, type) and issubclass(metric, Metric) else metric
+    if not isinstance(inst, Metric):
+        raise TypeError(f"register_metric takes a Metric or a subclass, got {metric!r}")
+    if inst.name in _REGISTRY and not replace:
+        raise ValueError(f"a metric named {inst.name!r} is already registered (give "
+                         "replace=True to redefine it)")
+    missing = [d for d in inst.depends if d not in _REGISTRY]
+    if missing:
+        raise ValueError(f"metric {inst.name!r} depends on {', '.join(missing)}, which must be "
+                         "registered first")
+    for m in _REGISTRY.values():
+        if m.name != inst.name and inst.key in (m.key, m.name):
+            raise ValueError(f"metric {inst.name!r}: summary key {inst.key!r} is taken by "
+                             f"metric {m.name!r}")
+    _order({**_REGISTRY, inst.name: inst}.values())  # a ValueError on a cycle
+    _REGISTRY[inst.name] = inst  # a replaced metric keeps its place
+    return metric
+
+
+def _order(selected: Iterable[Metric]) -> list[Metric]:
+    """``selected`` with every metric after the metrics it depends on (otherwise in the given
+    order); ``ValueError`` on a dependency cycle or one outside ``selected``."""
+    by_name = {m.name: m for m in selected}
+    done: dict[str, Metric] = {}
+    visiting: list[str] = []
+
+    def visit(m: Metric) -> None:
+        if m.name in done:
+            return
+        if m.name in visiting:
+            cycle = " -> ".join(visiting[visiting.index(m.name):] + [m.name])
+            raise ValueError(f"metric dependencies make a cycle: {cycle}")
+        visiting.append(m.name)
+        for d in m.depends:
+            if d not in by_name:
+                raise ValueError(f"metric {m.name!r} depends on {d!r}, which is not among the "
+                                 "metrics computed")
+            visit(by_name[d])
+        visiting.pop()
+        done[m.name] = m
+
+    for m in by_name.values():
+        visit(m)
+    return list(done.values())
+
+
+def unregister_metric(name: str) -> Metric:
+    """Remove a registered metric (``ValueError`` if another one depends on it)."""
+    metric = get_metric(name)
+    users = [m.name for m in _REGISTRY.values() if name in m.depends]
+    if users:
+        raise ValueError(f"metric {name!r} is used by {', '.join(users)}; unregister them first")
+    del _REGISTRY[name]
+    return metric
+
+
+def metrics() -> tuple[Metric, ...]:
+    """The registered metrics in registration order (dependencies before their users)."""
+    return tuple(_REGISTRY.values())
+
+
+def get_metric(name: str) -> Metric:
+    """The registered metric ``name`` (``ValueError`` naming the known ones otherwise)."""
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown metric {name!r}; registered: {', '.join(_REGISTRY)}") \
+            from None
+
+
+def select_metrics(names: str | Sequence[str] | None = None, flag: str = "--columns",
+                   default: Iterable[str] | None = None) -> tuple[Metric, ...]:
+    """Metrics by name (a comma-separated string or a sequence; a metric's summary key works
+    too); none given: ``default`` (names), or every metric with ``table=True``."""
+    if isinstance(names, str):
+        names = [n.strip() for n in names.split(",") if n.strip()]
+    if not names:
+        if default is None:
+            return tuple(m for m in _REGISTRY.values() if m.table)
+        names = [n for n in default if n in _REGISTRY]
+    by_key = {m.key: m for m in _REGISTRY.values()}
+    out = []
+    for n in names:
+        m = _REGISTRY.get(n) or by_key.get(n)
+        if m is None:
+            raise ValueError(f"{flag}: unknown metric {n!r}; registered: "
+                             f"{', '.join(_REGISTRY)}")
+        if m not in out:
+            out.append(m)
+    return tuple(out)
+
+
+def definitions(selected: Iterable[Metric] | None = None) -> list[dict]:
+    """The definitions (:meth:`Metric.definition`) the summaries record."""
+    return [m.definition() for m in (metrics() if selected is None else selected)]
+
+
+# --- running them ------------------------------------------------------------------------------
+class MetricSet:
+    """The states of ``metrics`` over one batched world ``w``: :meth:`update` after every step,
+    :meth:`rows` at the end."""
+
+    def __init__(self, w, selected: Sequence[Metric] | None = None):
+        self.metrics = tuple(metrics() if selected is None else selected)
+        self._order = _order(self.metrics)
+        self.B, self.N = w.B, w.N
+        self.states = {m.name: m.start(w) for m in self.metrics}
+
+    def update(self, out: dict, w, live: np.ndarray) -> None:
+        for m in self.metrics:
+            m.update(self.states[m.name], out, w, live)
+
+    def values(self) -> dict[str, np.ndarray]:
+        """Every metric's per-episode values ``(B, N)`` (dependencies computed first)."""
+        vals: dict[str, np.ndarray] = {}
+        for m in self._order:
+            v = np.asarray(m.value(self.states[m.name], {d: vals[d] for d in m.depends}))
+            try:
+                v = np.broadcast_to(v, (self.B, self.N))
+            except ValueError:
+                raise ValueError(f"metric {m.name!r} gave values of shape {v.shape}, not "
+                                 f"({self.B}, {self.N})") from None
+            vals[m.name] = v
+        return vals
+
+    def rows(self, first_episode: int = 0) -> list[dict]:
+        """One row per episode and vehicle: ``episode``, ``agent`` and every metric."""
+        vals = self.values()
+        cols = {m.name: np.asarray(vals[m.name], dtype=m.dtype).tolist() for m in self.metrics}
+        return [{"episode": first_episode + b, "agent": i,
+                 **{name: col[b][i] for name, col in cols.items()}}
+                for b in range(self.B) for i in range(self.N)]
+
+
+# --- summaries ---------------------------------------------------------------------------------
+def _combine(v: np.ndarray, rule: str) -> float:
+    if rule == "any":
+        return float(v.any())
+    if rule == "all":
+        return float(v.all())
+    if rule == "min":
+        return float(v.min())
+    if rule == "max":
+        return float(v.max())
+    finite = v[np.isfinite(v)]
+    return float(finite.mean()) if finite.size else float("nan")
+
+
+def episode_values(rows: Sequence[dict], metric: Metric | str) -> list[float]:
+    """The metric's value per episode (in the order the episodes first appear), its vehicles
+    combined by ``metric.vehicles``."""
+    metric = get_metric(metric) if isinstance(metric, str) else metric
+    by_ep: dict[int, list] = {}
+    for r in rows:
+        by_ep.setdefault(r["episode"], []).append(r[metric.name])
+    return [_combine(np.array(v, dtype=float), metric.vehicles) for v in by_ep.values()]
+
+
+def summarise_rows(rows: Sequence[dict], selected: Iterable[Metric] | None = None) -> dict:
+    """``{key: {"value", "ci95", "n", ...}}`` of every (selected) metric over the episodes of
+    ``rows`` (:func:`train.stats.summarise` of :func:`episode_values`)."""
+    return {m.key: summarise(episode_values(rows, m), m.kind)
+            for m in (metrics() if selected is None else selected)}
+
+
+def missing_metrics(rows: Sequence[dict], selected: Iterable[Metric] | None = None) -> list[str]:
+    """The (selected) metrics some row lacks (rows of a run started before they were
+    registered)."""
+    return [m.name for m in (metrics() if selected is None else selected)
+            if any(m.name not in r for r in rows)]
+
+
+# --- the built-in metrics ----------------------------------------------------------------------
+class _Flag(Metric):
+    """Whether ``out[field]`` was ever true while the episode ran."""
+
+    kind, dtype, field = "rate", bool, ""
+
+    def start(self, w):
+        return {"any": np.zeros((w.B, w.N), bool)}
+
+    def update(self, s, out, w, live):
+        s["any"] |= out[self.field] & live
+
+    def value(self, s, deps):
+        return s["any"]
+
+
+class Collision(_Flag):
+    name, key, label, field, table = "collision", "collision_rate", "collisions", "contact", True
+    doc = "the bodies touched (the episode then ends)"
+
+
+class Violation(_Flag):
+    name, key, label, field, table = ("violation", "avoidance_violation_rate",
+                                      "avoidance violations", "cost", True)
+    doc = "some step had a distance ‖z_i − z_e^c‖ inside the avoidance radius r"
+
+
+class MinMargin(Metric):
+    name, key, kind, label, unit, table = ("min_margin", "min_distance_margin", "min",
+                                           "min margin", "m", True)
+    doc = "min over time and entities of ‖z_i − z_e^c‖ − r"
+
+    def start(self, w):
+        return {"min": np.full((w.B, w.N), np.inf)}
+
+    def update(self, s, out, w, live):
+        s["min"] = np.where(live, np.minimum(s["min"], out["margin"]), s["min"])
+
+    def value(self, s, deps):
+        return s["min"]
+
+
+class TrackingRMSE(Metric):
+    name, label, unit, table = "tracking_rmse", "tracking RMSE", "m", True
+    doc = "RMS of ‖z − z^d‖ over the steps with nothing sensed within R (NaN if none)"
+
+    def start(self, w):
+        return {"sq": np.zeros((w.B, w.N)), "n": np.zeros((w.B, w.N))}
+
+    def update(self, s, out, w, live):
+        free = live & ~w.sensed.any(axis=-1)
+        s["sq"] += np.where(free, out["tracking_error"] ** 2, 0.0)
+        s["n"] += free
+
+    def value(self, s, deps):
+        n = s["n"]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(n > 0, np.sqrt(s["sq"] / np.where(n > 0, n, 1.0)), np.nan)
+
+
+class InterventionRate(Metric):
+    name, label, percent, table, depends = ("intervention_rate", "intervention", True, True,
+                                            ("steps",))
+    doc = "share of steps on which the shield acted"
+
+    def start(self, w):
+        return {"n": np.zeros((w.B, w.N))}
+
+    def update(self, s, out, w, live):
+        s["n"] += out["shield_active"] & live
+
+    def value(self, s, deps):
+        return s["n"] / np.maximum(deps["steps"], 1)
+
+
+class PeakTorqueRatio(Metric):
+    name, label, vehicles, table = "peak_torque_ratio", "peak τ/M", "max", True
+    doc = ("max |τ|/M of the wheel torques the controller asked for, before saturation "
+           "(> 1: the torque limit was hit)")
+
+    def start(self, w):
+        return {"peak": np.zeros((w.B, w.N)), "M": np.asarray(w.params.M, dtype=float)}
+
+    def update(self, s, out, w, live):
+        ratio = np.abs(out["requested_torques"]).max(-1) / s["M"]
+        s["peak"] = np.where(live, np.maximum(s["peak"], ratio), s["peak"])
+
+    def value(self, s, deps):
+        return s["peak"]
+
+
+class Deadlock(Metric):
+    name, key, kind, dtype, label, table = ("deadlock", "deadlock_rate", "rate", bool,
+                                            "deadlocks", True)
+    doc = (f"stalled (‖ż‖ < {DEADLOCK_SPEED:g} m/s while ‖z − z^d‖ > {DEADLOCK_ERROR:g} m) for "
+           f"{DEADLOCK_TIME:g} s without a break")
+
+    def start(self, w):
+        return {"stall": np.zeros((w.B, w.N)), "any": np.zeros((w.B, w.N), bool)}
+
+    def update(self, s, out, w, live):
+        speed = np.linalg.norm(w.front_velocities(), axis=-1)
+        stalled = (speed < DEADLOCK_SPEED) & (out["tracking_error"] > DEADLOCK_ERROR)
+        s["stall"] = np.where(stalled & live, s["stall"] + w.dt, 0.0)
+        s["any"] |= s["stall"] >= DEADLOCK_TIME - 1e-9
+
+    def value(self, s, deps):
+        return s["any"]
+
+
+class Unsafe(Metric):
+    name, key, kind, dtype, label = ("unsafe", "unsafe_rate", "rate", bool,
+                                     "unsafe (collision or violation)")
+    depends = ("collision", "violation")
+    doc = "a collision or a violation"
+
+    def value(self, s, deps):
+        return deps["collision"] | deps["violation"]
+
+
+class Success(Metric):
+    name, key, kind, dtype, vehicles, table = "success", "success_rate", "rate", bool, "all", True
+    depends = ("collision", "violation", "deadlock")
+    doc = "no collision, no violation and no deadlock (an episode: every vehicle)"
+
+    def value(self, s, deps):
+        return ~(deps["collision"] | deps["violation"] | deps["deadlock"])
+
+
+class Return(Metric):
+    name = "return"
+    doc = "sum of the reward terms over the episode"
+
+    def start(self, w):
+        return {"sum": np.zeros((w.B, w.N))}
+
+    def update(self, s, out, w, live):
+        s["sum"] += np.where(live, sum(w.rewards(out).values()), 0.0)
+
+    def value(self, s, deps):
+        return s["sum"]
+
+
+class Steps(Metric):
+    name, dtype, vehicles = "steps", int, "max"
+    doc = "control periods the episode ran"
+
+    def start(self, w):
+        return {"n": np.zeros((w.B, w.N), dtype=int)}
+
+    def update(self, s, out, w, live):
+        s["n"] += live
+
+    def value(self, s, deps):
+        return s["n"]
+
+
+for _cls in (Collision, Violation, MinMargin, TrackingRMSE, InterventionRate, PeakTorqueRatio,
+             Deadlock, Unsafe, Success, Return, Steps):
+    _REGISTRY[_cls.name] = _cls()
+_order(_REGISTRY.values())
+BUILTIN = tuple(_REGISTRY)
+"""The names of the built-in metrics (in the order of the rows' columns)."""
