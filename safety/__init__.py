@@ -1,1 +1,18 @@
-"""safety: the bounded avoidance law (16)-(18) and its parameter design (Section 4.3, App. C)."""
+"""safety: the bounded avoidance law (16)-(18), its parameter design (Section 4.3, App. C), and
+the safety-filter interface every shield of the package plugs into (:mod:`safety.base`)."""
+
+from .avoidance_filter import AvoidanceFilter
+from .base import (
+    SHIELD_ALIASES,
+    FilterInputs,
+    NoFilter,
+    SafetyFilter,
+    filter_name,
+    filter_names,
+    make_filter,
+    register_filter,
+    unregister_filter,
+)
+
+__all__ = ["SafetyFilter", "FilterInputs", "NoFilter", "AvoidanceFilter", "register_filter",
+           "unregister_filter", "make_filter", "filter_names", "filter_name", "SHIELD_ALIASES"]

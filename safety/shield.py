@@ -1,18 +1,19 @@
-"""The avoidance law as a shield over any policy: a Gymnasium and a PettingZoo wrapper.
+"""A safety filter over an env made without one: a Gymnasium and a PettingZoo wrapper.
 
-Both are thin: they switch on :meth:`unicycle_env.world.World.shield_actions` — the single
-implementation, which the batched world also uses for its own shielding vehicles — inside the
-wrapped env's world step (``shielded_step``); wrapped around other wrappers, they call it on
-the env's world and step the env with the shielded action. Per step, for either action
-type, the action is mapped into the paper's u-space (through the exact inverses of (2) and (5)
-for wheel torques), bounded to ‖u^o‖ <= mu_bar, shielded by (16) from the vehicle's sensed
-estimates only, and mapped back. When nothing is sensed within R the action passes bit for bit.
+``gymnasium.make(..., shield=...)`` and ``multi_v0.parallel_env(shield=...)`` put the filter
+inside the env's own step; these wrappers are for an env made without one (or to change its
+filter). Both are thin: they set the world's :class:`~safety.base.SafetyFilter` and switch it
+on inside the wrapped env's world step (``shielded_step``); wrapped around other wrappers, they
+call :meth:`unicycle_env.world.World.shield_actions` — the single implementation — on the env's
+world and step the env with the shielded action. Per step, for either action type, the action
+is mapped into the paper's u-space (through the exact inverses of (2) and (5) for wheel
+torques), bounded to ‖u^o‖ <= mu_bar, filtered from the vehicle's sensed estimates only, and
+mapped back. Where the filter does not act the action passes bit for bit.
 
 ``info["shield"]`` per step: ``active``, ``u_nominal`` and ``u`` [m/s^2], ``intervention``
-``‖u − u^o‖`` [m/s^2], ``V`` (the largest avoidance value (17) over sensed entities, [m^2/s^2])
-and ``nearest_estimate`` (the nearest estimated distance ‖z − ẑ‖ [m], inf when nothing is
-sensed). ``gymnasium.make(..., shield=True)`` and ``multi_v0.parallel_env(shield=...)`` return
-these wrappers, so ``env.spec.make()`` re-creates the shielded env.
+``‖u − u^o‖`` [m/s^2], ``nearest_estimate`` (the nearest estimated distance ‖z − ẑ‖ [m], inf
+when nothing is sensed) and the filter's diagnostics (for the paper's law ``V``, the largest
+avoidance value (17) over sensed entities [m^2/s^2]).
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from unicycle_env.actions import check_action
+from unicycle_env.envs.common import agent_mask, shield_dicts
+
+from .base import NoFilter, make_filter
 
 __all__ = ["ShieldWrapper", "ShieldParallelWrapper", "shield_info"]
 
@@ -36,14 +40,17 @@ def _own_step(base) -> bool:
 
 def shield_info(diag: dict, b: int, i: int) -> dict:
     """The ``info["shield"]`` dict of vehicle ``i`` in world ``b`` from shield diagnostics."""
-    from unicycle_env.envs.common import shield_dicts
-
     return shield_dicts(diag["u"][b], diag["u_nominal"][b], diag["active"][b],
-                        diag["values"][b], diag["nearest"][b])[i]
+                        {k: v[b] for k, v in diag["diagnostics"].items()}, diag["nearest"][b])[i]
 
 
 class ShieldWrapper(gym.Wrapper):
-    """Gymnasium wrapper: the bounded avoidance law between the policy and the ego vehicle.
+    """Gymnasium wrapper: a safety filter between the policy and the ego vehicle.
+
+    Args:
+        env: the env (see below).
+        shield: the filter (:func:`safety.base.make_filter`; default the paper's law). It
+            becomes the world's filter, so the scenario's other shielding vehicles use it too.
 
     Wraps :class:`unicycle_env.envs.single.TrackingEnv`, possibly under other wrappers that keep
     ``unwrapped`` and pass actions through unchanged (``TimeLimit``, ``OrderEnforcing``,
@@ -54,14 +61,16 @@ class ShieldWrapper(gym.Wrapper):
     values are clipped). ``info["saturated"]`` also reports a shield request beyond ±M.
     """
 
-    def __init__(self, env: gym.Env):
+    def __init__(self, env: gym.Env, shield="avoidance"):
         super().__init__(env)
         base = env.unwrapped
         if not hasattr(base, "world") or not hasattr(base, "torque_mask"):
             raise ValueError(f"ShieldWrapper needs a unicycle_env TrackingEnv, got {base!r}")
+        chosen = make_filter(shield)
+        if isinstance(chosen, NoFilter):
+            raise ValueError("ShieldWrapper needs a filter, got 'none' (do not wrap instead)")
         self._on = np.zeros(base.world.N, dtype=bool)
         self._on[0] = True
-        base.world.check_shield_period(self._on)  # k·control_dt <= 1 (safety.design)
         layer = env
         while isinstance(layer, gym.Wrapper):
             if isinstance(layer, gym.ActionWrapper):
@@ -70,6 +79,8 @@ class ShieldWrapper(gym.Wrapper):
                     "actions: the shield must see the env's own actions (wrap the env with "
                     "ShieldWrapper first, or use gym.make(..., shield=True))")
             layer = layer.env
+        base.world.set_filter(chosen)
+        base.world.check_shield_period(self._on)  # k·control_dt <= 1 (safety.design)
         # The shield inside the one world step, unless other wrappers or an overridden step
         # sit in between (then: shield the action on the world, and step the env with it).
         # Inside, the env's own step is shielded too (env.unwrapped.step cannot bypass it).
@@ -106,38 +117,30 @@ def _report_request(info: dict, diag: dict, w, b: int, i: int) -> None:
 
 
 class ShieldParallelWrapper(BaseParallelWrapper):
-    """PettingZoo parallel wrapper: the avoidance law for a chosen set of agents.
+    """PettingZoo parallel wrapper: a safety filter for a chosen set of agents.
 
     Args:
         env: a :class:`unicycle_env.envs.multi.MultiTrackingEnv`.
-        agents: the agents that shield: ``None`` (all, the default), one agent name
+        shield: the filter (:func:`safety.base.make_filter`; default the paper's law).
+        shielded_agents: the agents that shield: ``None`` (all, the default), one agent name
             (``"robot_0"``) or a set, frozenset, list or tuple of names (a subset is the
             non-cooperative case). Other types raise ``TypeError``, unknown names
             ``ValueError`` listing the agents.
     """
 
-    def __init__(self, env, agents=None):
+    def __init__(self, env, shield="avoidance", shielded_agents=None):
         super().__init__(env)
         base = env.unwrapped
         if not hasattr(base, "world"):
             raise ValueError(f"ShieldParallelWrapper needs a MultiTrackingEnv, got {base!r}")
         names = list(base.possible_agents)
-        if isinstance(agents, str):
-            agents = (agents,)  # one name, not its letters
-        allowed = ("shield must be True, False, an agent name or a set/list/tuple of agent "
-                   f"names ({', '.join(names)})")
-        if agents is not None and not isinstance(agents, (set, frozenset, list, tuple)):
-            raise TypeError(f"{allowed}, got {type(agents).__name__}")
-        wrong = [a for a in (agents or ()) if not isinstance(a, str)]
-        if wrong:
-            raise TypeError(f"{allowed}, got non-str entries {wrong!r}")
-        chosen = set(names if agents is None else agents)
-        unknown = chosen - set(names)
-        if unknown:
-            raise ValueError(f"shield names {sorted(unknown)} are not agents; allowed: "
-                             f"{', '.join(names)}")
-        self.shielded_agents = frozenset(chosen)
-        self._on = np.array([n in chosen for n in names])
+        chosen = make_filter(shield)
+        if isinstance(chosen, NoFilter):
+            raise ValueError("ShieldParallelWrapper needs a filter, got 'none' (do not wrap "
+                             "instead)")
+        self._on = agent_mask(shielded_agents, names)
+        self.shielded_agents = frozenset(n for n, on in zip(names, self._on, strict=True) if on)
+        base.world.set_filter(chosen)
         base.world.check_shield_period(self._on)  # k·control_dt <= 1 (safety.design)
         self._inside = env is base and _own_step(base)
         if self._inside:  # the env's own step shields these agents too

@@ -68,6 +68,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from safety.avoidance import RULES
+from safety.base import make_filter
 from unicycle_env import _accel
 from unicycle_env.scenarios import make_scenario
 from unicycle_env.scenarios.base import Scenario
@@ -135,7 +136,7 @@ class WorstCaseWorld(World):
             self._draw_idx = None
 
     def step(self, action, rng, **kwargs):
-        if self.sensing_mode == "worst" and _accel.enabled():
+        if self.sensing_mode == "worst" and self.fused():
             self._pending = self._post_step_draws(action, rng, kwargs)
         try:
             return super().step(action, rng, **kwargs)
@@ -343,11 +344,13 @@ class _Setup:
     seed: int
     allow_unsafe_period: bool
     speed_limit: str
+    safety_filter: object = "avoidance"
 
     def world(self, n: int) -> WorstCaseWorld:
         return WorstCaseWorld(self.scenario, n, sensing=self.sensing,
                               control_dt=self.control_dt, substeps=self.substeps,
-                              rule=self.rule, allow_unsafe_period=self.allow_unsafe_period)
+                              rule=self.rule, allow_unsafe_period=self.allow_unsafe_period,
+                              shield=self.safety_filter)
 
     def flags(self, w: World):
         """``(ctrl, torque, shield, background, judged)`` for world ``w``."""
@@ -358,7 +361,7 @@ class _Setup:
         else:
             ctrl[:] = True
         torque = ctrl & (self.action_type == "wheel_torque")
-        shield = np.where(ctrl, self.shield, w.shield)
+        shield = np.where(ctrl, self.shield, w.shielded)
         background = ~ctrl
         judged = ctrl | shield
         return ctrl, torque, shield, background, judged
@@ -376,7 +379,8 @@ class _Setup:
 
 
 def _setup(scenario, *, action_type, control_dt, knots, horizon, sensing, seed, rule, shield,
-           interpolation, controlled, substeps, allow_unsafe_period, speed_limit) -> _Setup:
+           interpolation, controlled, substeps, allow_unsafe_period, speed_limit,
+           safety_filter="avoidance") -> _Setup:
     _choice("action_type", action_type, ACTION_TYPES)
     _choice("sensing", sensing, SENSING)
     _choice("rule", rule, RULES)
@@ -390,6 +394,7 @@ def _setup(scenario, *, action_type, control_dt, knots, horizon, sensing, seed, 
     for name, flag in (("shield", shield), ("allow_unsafe_period", allow_unsafe_period)):
         if not isinstance(flag, (bool, np.bool_)):
             raise ValueError(f"{name} must be True or False, got {flag!r}")
+    make_filter(safety_filter)  # a known name or an instance
     sc = _fixed_scenario(scenario, seed)
     if horizon is None:
         horizon = float(sc.duration)
@@ -397,7 +402,7 @@ def _setup(scenario, *, action_type, control_dt, knots, horizon, sensing, seed, 
     steps = max(1, int(math.ceil(horizon / control_dt - 1e-9)))
     return _Setup(sc, action_type, control_dt, horizon, steps, knots, interpolation, sensing,
                   bool(shield), controlled, rule, substeps, seed, bool(allow_unsafe_period),
-                  speed_limit)
+                  speed_limit, safety_filter)
 
 
 # --- rollouts --------------------------------------------------------------------------------
@@ -438,7 +443,7 @@ def _rollout(setup: _Setup, w: WorstCaseWorld, knots: np.ndarray | None, rng, *,
             action[:, ci] = a
         elif policy == "random":
             action[:, ci] = act_rng.uniform(-1.0, 1.0, (B, len(ci), 2))
-        out = w.step(action, rng, torque=torque, shield=shield, background=background)
+        out = w.step(action, rng, torque=torque, shielded=shield, background=background)
         ratio = _speed_ratio(w.state[:, judged], v_lim, w_lim)
         if lemma:  # a state beyond Lemma 2.1's bounds ends the episode before it counts
             alive &= ratio <= 1.0 + LEMMA21_TOLERANCE
@@ -532,6 +537,7 @@ def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0
            controlled: str = "first", smoothing: float = 0.7, init_std: float | None = None,
            min_std: float = 0.002, substeps: int = 4, threads: int | None = 1,
            allow_unsafe_period: bool = False, speed_limit: str = "world",
+           safety_filter="avoidance",
            progress: Callable[[dict], None] | None = None) -> AdversaryResult:
     """Cross-entropy search for the action sequence of smallest margin (module docstring).
 
@@ -552,6 +558,8 @@ def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0
         rule: the shield's composition rule (:data:`safety.avoidance.RULES`).
         shield: the controlled vehicles' shields on (the claim under test) or off (to show the
             search finds violations when there is no shield).
+        safety_filter: the filter of the shielding vehicles (:func:`safety.base.make_filter`:
+            a registered name or an instance; default the paper's law).
         interpolation: ``"constant"`` (piecewise-constant) or ``"linear"``.
         controlled: ``"first"`` (vehicle 0; the others run law (10)) or ``"all"``.
         smoothing: weight of the elite fit in the update, in (0, 1] [-].
@@ -583,7 +591,8 @@ def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0
     setup = _setup(scenario, action_type=action_type, control_dt=control_dt, knots=knots,
                    horizon=horizon, sensing=sensing, seed=seed, rule=rule, shield=shield,
                    interpolation=interpolation, controlled=controlled, substeps=substeps,
-                   allow_unsafe_period=allow_unsafe_period, speed_limit=speed_limit)
+                   allow_unsafe_period=allow_unsafe_period, speed_limit=speed_limit,
+                   safety_filter=safety_filter)
     P = _int("population", population, 2)
     iterations = _int("iterations", iterations, 1)
     elite = _number("elite", elite, hi=1.0)

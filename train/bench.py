@@ -170,7 +170,7 @@ def _world_stepper(B: int, n_agents: int = 4, shield: bool = True, steps: int = 
                              **options)
     from unicycle_env.observations import ObservationLayout
 
-    w = World(scenario, B, shield=np.full(n_agents, shield))
+    w = World(scenario, B, shielded_agents=np.full(n_agents, shield))
     layout = ObservationLayout(w)
     rng = np.random.default_rng(0)
     w.reset(rng)

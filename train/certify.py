@@ -26,14 +26,25 @@ the hold bound, mostly beyond their sampled-data certificate), and several neigh
 :data:`safety.avoidance.RULES` (the rule sweep; ``saturated_sum`` is the documented unsafe one).
 Violation and collision rates with Wilson 95 % intervals; nothing is tuned away.
 
+Filters (``--shield``). The claim tested is that of the safety filter the shielding vehicles run
+(default ``avoidance``, the paper's law; ``--shield NAME`` any registered filter, ``--plugin
+FILE`` to register one). A comma list (``--shield avoidance,none,NAME``) runs the whole campaign
+once per filter on the same episodes, into ``DIR/<filter>/`` each, and writes
+``DIR/filters.json`` and ``DIR/filters.md`` comparing them.
+
 Adversarial (``--adversarial``). The cross-entropy adversary of :mod:`train.adversary` searches
 open-loop action sequences (both action types) under in-bound worst-case sensing errors for
 the smallest margin, on the cases of :func:`adversarial_cases`; inside the certified
 assumptions it must find none below zero.
 
 Outputs (atomic): ``DIR/certify.json`` (``{"inside": {"episodes", "violations", "collisions",
-"min_margin", "peak_torque_ratio", ...}, "outside": [{"case", "episodes", "violation_rate",
-"collision_rate", "ci95"}]}``), ``DIR/certify.md``, ``DIR/certify.png``. An interrupted run
+"min_margin", "peak_torque_ratio", "metrics", ...}, "outside": [{"case", "episodes",
+"violation_rate", "collision_rate", "ci95", "metrics"}], "metric_definitions"}``),
+``DIR/certify.md``, ``DIR/certify.png``. The claim's counts come from the metrics of
+:mod:`train.metrics` (``violation``, ``collision``, ``min_margin``, ``peak_torque_ratio``,
+``intervention_rate``), each episode's vehicles combined by the metric's rule; ``"metrics"``
+holds every registered metric summarised over the case's episodes (value, 95 % interval, n; as
+``unicycle eval``), and the report tables those with ``table=True``. An interrupted run
 resumes from ``DIR/checkpoint.json`` with the same options: finished units (one vehicle type of
 one case) are neither lost nor counted twice. The checkpoint and ``certify.json`` record the
 options (``"command"``, ``"args"``) and a sha256 of their content: a checkpoint edited by hand
@@ -81,7 +92,10 @@ from .io import (
     run_record,
     write_checkpoint,
 )
+from .metrics import definitions, episode_values, metrics, select_metrics
+from .plugins import SHIELD_HELP, load_plugins, parse_shields, plugin_field
 from .progress import Progress
+from .stats import summarise as summarise_values
 from .stats import wilson
 
 __all__ = ["RANGES", "CertifyArgs", "SafetyFamily", "random_family", "certify", "main"]
@@ -296,6 +310,10 @@ class CertifyArgs:
         "help": "adversary: sequences per CE iteration [-]", "min": 2})
     adversary_iterations: int = dataclasses.field(default=15, metadata={
         "help": "adversary: CE iterations per case [-]", "min": 1})
+    shield: str = dataclasses.field(default="avoidance", metadata={
+        "help": "safety filter(s) whose claim is tested: " + SHIELD_HELP + "; several: one "
+                "campaign per filter in DIR/<filter>/ and DIR/filters.md comparing them"})
+    plugin: str = plugin_field()
 
 
 OUTPUTS = ("checkpoint.json", "certify.json", "certify.md", "certify.png")
@@ -357,7 +375,8 @@ def _run_adversary(args: CertifyArgs, done: dict, write, quiet: bool) -> list[di
         if key not in done:
             if not quiet:
                 print(f"certify: adversary {j + 1}: {name}", file=sys.stderr)
-            row, = run_cases([(name, opts)], population=args.adversary_population,
+            row, = run_cases([(name, {**opts, "safety_filter": args.shield})],
+                             population=args.adversary_population,
                              iterations=args.adversary_iterations, seed=args.seed)
             row.pop("knots", None)
             done[key] = {**row, "inside": name.startswith("inside")}
@@ -385,7 +404,8 @@ def _units(args: CertifyArgs) -> list[tuple[str, int, int]]:
     return [u for u in units if u[2] > 0]
 
 
-def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float, progress) -> dict:
+def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float, progress,
+              shield: str = "avoidance") -> dict:
     from agents.tracking import TrackingAgent
 
     from .rollout import run_episodes
@@ -414,21 +434,20 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float, prog
     with warnings.catch_warnings():
         if rule in UNSAFE_RULES:  # measured on purpose: the report shows the failure
             warnings.filterwarnings("ignore", message=f"rule={rule!r} is unsafe")
-        rows, _ = run_episodes(family, TrackingAgent(), shield=True, episodes=episodes,
+        rows, _ = run_episodes(family, TrackingAgent(), shield=shield, episodes=episodes,
                                seed=unit_seed, batch=min(episodes, 256), control_dt=control_dt,
                                rule=rule, progress=progress)
-    by_ep: dict[int, list[dict]] = {}
-    for r in rows:
-        by_ep.setdefault(r["episode"], []).append(r)
-    margins = [min(r["min_margin"] for r in ep) for ep in by_ep.values()]
+    # Per episode, every metric with its vehicles combined by the metric's rule (any violation,
+    # the smallest margin, the largest torque ratio, ...); the claim's counts come from them.
+    per_ep = {m.name: episode_values(rows, m) for m in metrics()}
+    margins = per_ep["min_margin"]
     worst = int(np.argmin(margins))
-    return {"case": case, "unit": t, "episodes": len(by_ep), "rejected_types": rejected,
-            "violations": sum(any(r["violation"] for r in ep) for ep in by_ep.values()),
-            "collisions": sum(any(r["collision"] for r in ep) for ep in by_ep.values()),
-            "exercised": sum(any(r["intervention_rate"] > 0 for r in ep)
-                             for ep in by_ep.values()),
+    return {"case": case, "unit": t, "episodes": len(margins), "rejected_types": rejected,
+            "violations": int(sum(per_ep["violation"])),
+            "collisions": int(sum(per_ep["collision"])),
+            "exercised": sum(v > 0 for v in per_ep["intervention_rate"]),
             "min_margin": float(margins[worst]), "min_margin_episode": worst,
-            "peak_torque_ratio": max(r["peak_torque_ratio"] for r in rows), **info}
+            "peak_torque_ratio": max(per_ep["peak_torque_ratio"]), "metrics": per_ep, **info}
 
 
 def certify(args: CertifyArgs) -> dict:
@@ -445,6 +464,11 @@ def certify(args: CertifyArgs) -> dict:
                          f"{args.duration}")
     if args.outside_episodes < 0:
         raise ValueError(f"--outside-episodes must be >= 0, got {args.outside_episodes}")
+    load_plugins([args.plugin])
+    names = parse_shields(args.shield)
+    args = dataclasses.replace(args, shield=",".join(names))
+    if len(names) > 1:
+        return _certify_filters(args, names)
     out, options = claim(args)
     ckpt_path = out / "checkpoint.json"
     saved = read_checkpoint(ckpt_path, "certify", options, ("units",))
@@ -456,20 +480,80 @@ def certify(args: CertifyArgs) -> dict:
     def save() -> None:
         write_checkpoint(ckpt_path, "certify", options, {"units": done})
 
+    names = [m.name for m in metrics()]
+    for key, unit in done.items():  # units of a run started before a metric was registered
+        lacking = [n for n in names if n not in unit.get("metrics", {})]
+        if not key.startswith("adversarial/") and lacking:
+            raise ValueError(f"{ckpt_path} holds units without the metric(s) "
+                             f"{', '.join(lacking)} (registered since it was written); give "
+                             "--overwrite to start over")
     for case, t, n in units:
         key = f"{case}/{t}"
         if key in done:
             continue
-        done[key] = _run_unit(case, t, n, args.seed, args.duration, prog)
+        done[key] = _run_unit(case, t, n, args.seed, args.duration, prog, args.shield)
         save()
     result = summarise([done[f"{c}/{t}"] for c, t, _ in units])
     if args.adversarial:
         result["adversarial"] = _run_adversary(args, done, save, args.quiet)
+    result["shield"] = args.shield
     result["options"] = options
+    result["metric_definitions"] = definitions()
     atomic_write_json(out / "certify.json", {**run_record("certify", options), **result})
     atomic_write_text(out / "certify.md", markdown(result))
     _plot(result, out / "certify.png")
     return result
+
+
+FILTER_OUTPUTS = ("filters.json", "filters.md")
+"""The comparison a multi-filter certify run writes beside its ``<filter>/`` folders."""
+
+
+def _certify_filters(args: CertifyArgs, names: list[str]) -> dict:
+    """One campaign per filter (``DIR/<filter>/``, each resumable), then their comparison."""
+    options = {k: v for k, v in dataclasses.asdict(args).items()
+               if k not in ("out", "quiet", "overwrite")}
+    out = claim_out(args.out, command="certify", args=options, files=FILTER_OUTPUTS,
+                    overwrite=args.overwrite)
+    results = {name: certify(dataclasses.replace(args, shield=name, out=str(out / name)))
+               for name in names}
+    rows = []
+    for name, res in results.items():
+        i = res["inside"]
+        rows.append({"shield": name, "episodes": i["episodes"], "violations": i["violations"],
+                     "collisions": i["collisions"], "violation_ci95": i["violation_ci95"],
+                     "min_margin": i["min_margin"], "peak_torque_ratio": i["peak_torque_ratio"],
+                     "episodes_with_shield_action": i["episodes_with_shield_action"],
+                     "outside": {o["case"]: o["violation_rate"] for o in res["outside"]}})
+    doc = {**run_record("certify", options), "filters": rows}
+    atomic_write_json(out / "filters.json", doc)
+    cases = list(dict.fromkeys(c for r in rows for c in r["outside"]))
+    lines = ["# unicycle certify: filters compared on the same episodes", "",
+             "Inside the assumptions of the paper's design:", "",
+             "| filter | episodes | violations | collisions | violation rate 95 % | smallest "
+             "margin [m] | peak requested τ/M | acted in |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lo, hi = r["violation_ci95"]
+        lines.append(f"| {r['shield']} | {r['episodes']} | {r['violations']} | "
+                     f"{r['collisions']} | [{100 * lo:.3g} %, {100 * hi:.3g} %] | "
+                     f"{r['min_margin']:.4g} | {r['peak_torque_ratio']:.3g} | "
+                     f"{r['episodes_with_shield_action']} |")
+    if cases:
+        lines += ["", "Outside: violation rate per case", "",
+                  "| filter | " + " | ".join(cases) + " |",
+                  "|---|" + "---|" * len(cases)]
+        lines += [f"| {r['shield']} | " + " | ".join(
+            f"{100 * r['outside'].get(c, float('nan')):.3g} %" for c in cases) + " |"
+            for r in rows]
+    atomic_write_text(out / "filters.md", "\n".join(lines) + "\n")
+    return {"filters": rows, "results": results}
+
+
+def _metrics(units: list[dict]) -> dict:
+    """Every registered metric summarised over the episodes of ``units`` (as ``unicycle
+    eval``: ``{KEY: {"value", "ci95", "n", ...}}``)."""
+    return {m.key: summarise_values([v for u in units for v in u["metrics"][m.name]], m.kind)
+            for m in metrics()}
 
 
 def summarise(units: list[dict]) -> dict:
@@ -493,6 +577,7 @@ def summarise(units: list[dict]) -> dict:
         "control_dt": [min(u["control_dt"] for u in inside),
                        max(u["control_dt"] for u in inside)],
         "by_period": _by_period(inside),
+        "metrics": _metrics(inside),
     }, "outside": [], "rules": _rule_table(units)}
     for case in CASES:
         us = [u for u in units if u["case"] == case and case != "inside"]
@@ -505,7 +590,8 @@ def summarise(units: list[dict]) -> dict:
             "violation_rate": v / n, "collision_rate": c / n,
             "ci95": {"violation": list(wilson(v, n)), "collision": list(wilson(c, n))},
             "min_margin": min(u["min_margin"] for u in us),
-            "peak_torque_ratio": max(u["peak_torque_ratio"] for u in us)})
+            "peak_torque_ratio": max(u["peak_torque_ratio"] for u in us),
+            "metrics": _metrics(us)})
         if case == "period_beyond":
             res["outside"][-1]["by_period"] = _by_period(us)
             res["outside"][-1]["types_certified_at_run"] = sum(u["certified_at_run"] for u in us)
@@ -551,7 +637,7 @@ def markdown(res: dict) -> str:
     i = res["inside"]
     lo, hi = i["violation_ci95"]
     lines = [
-        "# unicycle certify", "",
+        f"# unicycle certify: filter {res.get('shield', 'avoidance')}", "",
         f"Inside the assumptions: {i['episodes']} episodes over {i['vehicle_types']} certified "
         f"vehicle types ({i['rejected_types']} draws redrawn: uncertified or no room); the shield "
         f"acted in "
@@ -581,6 +667,7 @@ def markdown(res: dict) -> str:
             f"[{100 * v[0]:.3g}, {100 * v[1]:.3g}] | {100 * o['collision_rate']:.3g} % "
             f"[{100 * c[0]:.3g}, {100 * c[1]:.3g}] | {o['min_margin']:.4g} | "
             f"{o['peak_torque_ratio']:.3g} |")
+    lines += _metric_table(res)
     if res.get("rules"):
         lines += ["", "Composition rules, crossing with every vehicle on law (10): violation "
                   "rate per N", "", "| rule | " + " | ".join(f"N = {n}" for n in CROSSING_N)
@@ -602,6 +689,24 @@ def markdown(res: dict) -> str:
             lines.append(f"| {a['case']} | {a['control_dt']:.4g} | {a['episodes']} | "
                          f"{a['min_margin']:+.4f} | {'yes' if a['violated'] else 'no'} |")
     return "\n".join(lines) + "\n"
+
+
+def _metric_table(res: dict) -> list[str]:
+    """Markdown lines: the registered metrics with ``table=True`` per case (95 % intervals)."""
+    from .evaluate import _fmt
+
+    cols = select_metrics(None)
+    cases = [("inside the assumptions", res["inside"])]
+    cases += [(o["description"], o) for o in res["outside"]]
+    if not cols or not all("metrics" in c for _, c in cases):
+        return []
+    lines = ["", "Every metric per episode (95 % intervals; train.metrics):", "",
+             "| case | episodes | " + " | ".join(m.header for m in cols) + " |",
+             "|---|---|" + "---|" * len(cols)]
+    for name, c in cases:
+        lines.append(f"| {name} | {c['episodes']} | " + " | ".join(
+            _fmt(c["metrics"].get(m.key), m.percent) for m in cols) + " |")
+    return lines
 
 
 def _plot(res: dict, path: Path) -> None:
@@ -647,6 +752,10 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle certify") -> i
 
     def run() -> int:
         res = certify(args)
+        if "filters" in res:
+            print((Path(args.out) / "filters.md").read_text())
+            print(f"results: {Path(args.out) / 'filters.json'} and one folder per filter")
+            return 0
         print(markdown(res))
         print(f"results: {Path(args.out) / 'certify.json'}, {Path(args.out) / 'certify.md'}")
         return 0

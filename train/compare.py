@@ -1,14 +1,18 @@
-"""``unicycle compare``: the baseline comparison — every policy × scenario × shield setting.
+"""``unicycle compare``: the baseline comparison — every policy × scenario × safety filter.
 
-``unicycle compare --policies tracking,zero,runs/ppo --scenarios circle,clutter --shield both
---episodes 100 --out DIR``. Each policy (a name of ``unicycle eval`` or a run folder of
-``unicycle train``) is evaluated on each scenario by :func:`train.evaluate.evaluate` — the same
-episodes (seeded per batch) for every policy and both shield settings — into
+``unicycle compare --policies tracking,zero,runs/ppo --scenarios circle,clutter --shield
+none,avoidance --episodes 100 --out DIR``. Each policy (a name of ``unicycle eval`` or a run
+folder of ``unicycle train``) is evaluated on each scenario by :func:`train.evaluate.evaluate`
+— the same episodes (seeded per batch) for every policy and every filter of ``--shield`` (a
+comma list of registered names; ``both`` = avoidance,none; ``--plugin FILE`` registers more) —
+into
 ``DIR/runs/<policy>__<scenario>/`` (each resumable on its own). Then:
 
 * ``DIR/compare.md`` and ``DIR/compare.csv``: one row per policy × scenario × shield with the
   metrics of ``unicycle eval`` and their 95 % intervals (Wilson for rates, bootstrap for
-  means); ``DIR/compare.json`` with the same;
+  means); ``DIR/compare.json`` with the same and the metric definitions. The CSV and JSON hold
+  every metric registered in :mod:`train.metrics`; the markdown table the unsafe rate and the
+  metrics with ``table=True``, or those of ``--columns``;
 * ``DIR/safety_vs_tracking.png``: the rate of unsafe episodes (a collision or an avoidance
   violation) against the tracking RMSE, one marker per run with both intervals;
 * ``DIR/intervention.png``: the shield's intervention rate per policy and scenario.
@@ -43,8 +47,8 @@ from ._args import (
     parse_into,
     run_cli,
 )
-from .evaluate import KINDS, EvalArgs, evaluate
 from .evaluate import OUTPUTS as EVAL_OUTPUTS
+from .evaluate import EvalArgs, evaluate
 from .evaluate import prepare as prepare_eval
 from .io import (
     atomic_write_bytes,
@@ -55,6 +59,8 @@ from .io import (
     remove_outputs,
     run_record,
 )
+from .metrics import Metric, definitions, get_metric, metrics, select_metrics
+from .plugins import SHIELD_HELP, load_plugins, parse_shields, plugin_field
 
 __all__ = ["CompareArgs", "OUTPUTS", "compare", "main"]
 
@@ -71,8 +77,7 @@ class CompareArgs:
         "help": "comma-separated policies: tracking, zero, random or run folders"})
     scenarios: str = dataclasses.field(default="clutter", metadata={
         "help": "comma-separated scenario names"})
-    shield: str = dataclasses.field(default="both", metadata={
-        "help": "shield setting(s)", "choices": ["on", "off", "both"]})
+    shield: str = dataclasses.field(default="both", metadata={"help": SHIELD_HELP})
     episodes: int = dataclasses.field(default=20, metadata={"help": "episodes per run [-]",
                                                             "min": 1})
     seed: int = dataclasses.field(default=0, metadata={"help": "seed of the episodes [-]",
@@ -83,9 +88,14 @@ class CompareArgs:
     max_steps: int | None = dataclasses.field(default=None, metadata={
         "help": "steps per episode [-] (default: each scenario's duration)", "min": 1})
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress lines"})
+    columns: str = dataclasses.field(default="", metadata={
+        "help": "comma-separated metrics of the markdown tables (names of train.metrics; "
+                "default: unsafe and those with table=True); the CSV and JSON hold every "
+                "metric"})
     overwrite: bool = dataclasses.field(default=False, metadata={
         "help": "delete the outputs of an earlier comparison in --out (and its runs/) and "
                 "start over"})
+    plugin: str = plugin_field()
     scenario_options: dict = dataclasses.field(default_factory=dict, metadata={
         "cli": False, "help": "scenario options for every scenario (--option KEY=VALUE)"})
 
@@ -110,7 +120,7 @@ def _split(text: str, what: str) -> list[str]:
 
 def _run_args(args: CompareArgs) -> dict:
     out = {k: v for k, v in dataclasses.asdict(args).items()
-           if k not in ("out", "quiet", "overwrite")}
+           if k not in ("out", "quiet", "overwrite", "columns")}
     out["policy_sha256"] = {p: policy_fingerprint(p) for p in _split(args.policies, "policies")
                             if policy_fingerprint(p) is not None}
     return out
@@ -118,9 +128,12 @@ def _run_args(args: CompareArgs) -> dict:
 
 def compare(args: CompareArgs) -> list[dict]:
     """Run every evaluation and write the comparison; returns the runs (one dict each)."""
-    from unicycle_env.scenarios import SCENARIOS
+    from unicycle_env.scenarios import SCENARIOS  # read now: a plugin's are registered
 
     check_minimums(args)
+    load_plugins([args.plugin])
+    args.shield = ",".join(parse_shields(args.shield))
+    columns = _columns(args.columns)
     policies, scenarios = _split(args.policies, "policies"), _split(args.scenarios, "scenarios")
     unknown = [s for s in scenarios if s not in SCENARIOS]
     if unknown:
@@ -140,56 +153,66 @@ def compare(args: CompareArgs) -> list[dict]:
     for policy, label in zip(policies, labels, strict=True):
         for scenario in scenarios:
             ev = EvalArgs(policy=policy, scenario=scenario, shield=args.shield,
+                          plugin=args.plugin,
                           episodes=args.episodes, seed=args.seed, batch=args.batch,
-                          max_steps=args.max_steps, quiet=args.quiet,
+                          max_steps=args.max_steps, quiet=args.quiet, columns=args.columns,
                           out=str(out / "runs" / f"{_slug(label)}__{_slug(scenario)}"),
                           scenario_options=dict(args.scenario_options))
             prepare_eval(ev)  # every folder is checked before any run starts
             evals.append((label, ev))
+    selected = metrics()  # as the comparison starts
     runs = []
     for label, ev in evals:
         for r in evaluate(ev)["runs"]:
             runs.append({**r, "policy": label})
     atomic_write_json(out / "compare.json", {**run_record("compare", _run_args(args)),
-                                             "runs": runs})
-    atomic_write_text(out / "compare.md", markdown(runs))
-    atomic_write_text(out / "compare.csv", _csv(runs))
+                                             "runs": runs,
+                                             "metric_definitions": definitions(selected)})
+    atomic_write_text(out / "compare.md", markdown(runs, columns))
+    atomic_write_text(out / "compare.csv", _csv(runs, selected))
     _plot_safety(runs, out / "safety_vs_tracking.png")
     _plot_intervention(runs, out / "intervention.png")
     return runs
 
 
-def _csv(runs: list[dict]) -> str:
+def _csv(runs: list[dict], selected: Sequence[Metric] | None = None) -> str:
+    """One row per run: every metric's value and 95 % interval (``KEY``, ``KEY_lo``,
+    ``KEY_hi``; empty for a run without it)."""
+    selected = metrics() if selected is None else selected
     buf = io.StringIO()
     cols = ["policy", "scenario", "shield", "episodes"]
-    for name in KINDS:
-        cols += [name, f"{name}_lo", f"{name}_hi"]
+    for m in selected:
+        cols += [m.key, f"{m.key}_lo", f"{m.key}_hi"]
     w = csv.writer(buf)
     w.writerow(cols)
     for r in runs:
         row = [r["policy"], r["scenario"], r["shield"], r["episodes"]]
-        for name in KINDS:
-            row += [r[name]["value"], *r[name]["ci95"]]
+        for m in selected:
+            s = r.get(m.key)
+            row += ["", "", ""] if s is None else [s["value"], *s["ci95"]]
         w.writerow(row)
     return buf.getvalue()
 
 
-def markdown(runs: list[dict]) -> str:
-    """One table: policy × scenario × shield with the metrics and 95 % intervals."""
-    from .evaluate import _fmt
+DEFAULT_COLUMNS = ("unsafe",)
+"""The comparison's first table column(s); the metrics with ``table=True`` follow."""
 
-    head = ("| policy | scenario | shield | episodes | unsafe (collision or violation) | "
-            "collisions | violations | min margin [m] | tracking RMSE [m] | intervention | "
-            "peak τ/M | deadlocks |")
-    lines = [head, "|" + "---|" * 12]
-    for r in runs:
-        lines.append(
-            f"| {r['policy']} | {r['scenario']} | {r['shield']} | {r['episodes']} | "
-            f"{_fmt(r['unsafe_rate'], True)} | {_fmt(r['collision_rate'], True)} | "
-            f"{_fmt(r['avoidance_violation_rate'], True)} | {_fmt(r['min_distance_margin'])} | "
-            f"{_fmt(r['tracking_rmse'])} | {_fmt(r['intervention_rate'], True)} | "
-            f"{_fmt(r['peak_torque_ratio'])} | {_fmt(r['deadlock_rate'], True)} |")
-    return "\n".join(lines) + "\n"
+
+def _columns(columns: str | Sequence[Metric | str] | None) -> tuple[Metric, ...]:
+    if columns is not None and not isinstance(columns, str):
+        columns = [c if isinstance(c, str) else c.name for c in columns]
+    if columns:
+        return select_metrics(columns)
+    return select_metrics(None, default=[*DEFAULT_COLUMNS,
+                                         *(m.name for m in select_metrics(None))])
+
+
+def markdown(runs: list[dict], columns: str | Sequence[Metric | str] | None = None) -> str:
+    """One table: policy × scenario × shield with the metrics of ``columns`` (default: unsafe
+    and the metrics with ``table=True``) and their 95 % intervals."""
+    from .evaluate import markdown as eval_markdown
+
+    return eval_markdown(runs, _columns(columns))
 
 
 def _figure():
@@ -215,16 +238,23 @@ def _err(m: dict) -> list[list[float]]:
             [max(hi - v, 0.0) if np.isfinite(hi - v) else 0.0]]
 
 
-def _plot_safety(runs: list[dict], path: Path) -> None:
+def _plot_safety(runs: list[dict], path: Path, x: str = "tracking_rmse",
+                 y: str = "unsafe") -> None:
+    """Metric ``y`` against metric ``x`` (names), one marker per run with both intervals."""
+    mx, my = get_metric(x), get_metric(y)
     plt = _figure()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     markers = "osD^v<>pP*X"
     policies = sorted({r["policy"] for r in runs})
     scenarios = sorted({r["scenario"] for r in runs})
-    colors = {"on": "tab:green", "off": "tab:red"}
+    palette = ["tab:green", "tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink",
+               "tab:olive", "tab:cyan"]
+    named = [n for n in dict.fromkeys(r["shield"] for r in runs) if n != "none"]
+    colors = {"none": "tab:red", **{n: palette[k % len(palette)] for k, n in enumerate(named)}}
+    colors = {n: c for n, c in colors.items() if any(r["shield"] == n for r in runs)}
     for r in runs:
-        x, y = r["tracking_rmse"], r["unsafe_rate"]
-        if not np.isfinite(x["value"]):
+        x, y = r.get(mx.key), r.get(my.key)
+        if x is None or y is None or not np.isfinite(x["value"]):
             continue
         ax.errorbar(x["value"], y["value"], xerr=_err(x), yerr=_err(y),
                     marker=markers[policies.index(r["policy"]) % len(markers)],
@@ -232,30 +262,38 @@ def _plot_safety(runs: list[dict], path: Path) -> None:
                     mfc="none" if scenarios.index(r["scenario"]) % 2 else colors[r["shield"]])
         ax.annotate(f"{r['policy']}/{r['scenario']}", (x["value"], y["value"]), fontsize=7,
                     xytext=(4, 4), textcoords="offset points")
-    ax.set_xlabel("tracking RMSE (steps with nothing sensed) [m]")
-    ax.set_ylabel("unsafe episodes (collision or violation) [-]")
-    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlabel(mx.header)
+    ax.set_ylabel(my.header + (" [share of episodes]" if my.kind == "rate" else ""))
+    if my.percent:
+        ax.set_ylim(-0.05, 1.05)
     ax.set_xscale("log")
     for key, c in colors.items():
-        ax.plot([], [], "s", color=c, label=f"shield {key}")
+        ax.plot([], [], "s", color=c, label=f"filter {key}")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    ax.set_title("Safety against tracking, 95 % intervals")
+    ax.set_title(f"{my.label} against {mx.label}, 95 % intervals")
     _save(fig, plt, path)
 
 
-def _plot_intervention(runs: list[dict], path: Path) -> None:
+def _bar(run: dict, several: bool) -> str:
+    return f"{run['policy']}\n{run['shield']}" if several else run["policy"]
+
+
+def _plot_intervention(runs: list[dict], path: Path, name: str = "intervention_rate") -> None:
+    """Metric ``name`` per policy × filter and scenario, for the runs with a filter."""
+    metric = get_metric(name)
     plt = _figure()
-    on = [r for r in runs if r["shield"] == "on"]
+    on = [r for r in runs if r["shield"] != "none"]
+    several = len({r["shield"] for r in on}) > 1
     fig, ax = plt.subplots(figsize=(7, 4))
-    policies = list(dict.fromkeys(r["policy"] for r in on))
+    policies = list(dict.fromkeys(_bar(r, several) for r in on))
     scenarios = list(dict.fromkeys(r["scenario"] for r in on))
     width = 0.8 / max(len(scenarios), 1)
     for k, sc in enumerate(scenarios):
         vals, errs = [], [[], []]
         for p in policies:
-            r = next((r for r in on if r["policy"] == p and r["scenario"] == sc), None)
-            m = r["intervention_rate"] if r else {"value": np.nan, "ci95": [np.nan, np.nan]}
+            r = next((r for r in on if _bar(r, several) == p and r["scenario"] == sc), None)
+            m = (r or {}).get(metric.key) or {"value": np.nan, "ci95": [np.nan, np.nan]}
             vals.append(m["value"])
             e = _err(m)
             errs[0].append(e[0][0])
@@ -264,8 +302,8 @@ def _plot_intervention(runs: list[dict], path: Path) -> None:
                label=sc)
     ax.set_xticks(np.arange(len(policies)) + 0.4 - width / 2)
     ax.set_xticklabels(policies)
-    ax.set_ylabel("share of steps the shield acted [-]")
-    ax.set_title("Shield intervention rate per policy (shield on)")
+    ax.set_ylabel(metric.header + (f": {metric.doc}" if metric.doc else ""), fontsize=8)
+    ax.set_title(f"{metric.label} per policy (with a filter)")
     if scenarios:
         ax.legend(fontsize=8)
     _save(fig, plt, path)
@@ -286,7 +324,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle compare") -> i
     def run() -> int:
         args.scenario_options = parse_assignments(parser.parse_args(argv).option, "--option")
         runs = compare(args)
-        print(markdown(runs))
+        print(markdown(runs, args.columns))
         print(f"results: {Path(args.out) / 'compare.md'}, {Path(args.out) / 'compare.csv'}")
         return 0
 

@@ -104,7 +104,8 @@ def _frame(name: str, path: Path, seconds: float = 10.0) -> None:
 
     scenario = make_scenario(name)
     shield = {f"robot_{i}" for i in scenario.shielding}
-    par = multi_v0.parallel_env(scenario=name, shield=shield, render_mode="rgb_array")
+    par = multi_v0.parallel_env(scenario=name, shield="avoidance", shielded_agents=shield,
+                                render_mode="rgb_array")
     par.reset(seed=0)
     w = par.unwrapped.world
     par.render()

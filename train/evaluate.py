@@ -1,12 +1,20 @@
-"""``unicycle eval``: any policy on a scenario, with the shield on, off or both.
+"""``unicycle eval``: any policy on a scenario, under one or several safety filters.
+
+``--shield none,avoidance,NAME`` evaluates the policy under each filter on the same episodes
+(``both``, the default, is ``avoidance,none``; ``on``/``off`` are ``avoidance``/``none``);
+``--plugin FILE`` imports a file that registers filters, scenarios or metrics first.
 
 Writes ``DIR/episodes.csv`` (one row per episode and vehicle), ``DIR/summary.json``
 (``{"schema_version", "command", "args", "runs": [{"policy", "scenario", "shield", "episodes",
-METRIC: {"value", "ci95", "n"}}], "sha256"}``), ``DIR/summary.md`` and ``DIR/summary.png``,
-all atomically. Metrics are defined in :mod:`train.rollout`; per episode they are aggregated
-over vehicles (any collision, violation or deadlock; the smallest margin; the mean RMSE and
-intervention rate; the largest torque ratio; success when every vehicle succeeds), then given
-with 95 % intervals over episodes (Wilson for rates, a seeded bootstrap for means).
+KEY: {"value", "ci95", "n"}}], "metric_definitions": [{"name", "key", "kind", "unit", "label",
+...}], "sha256"}``), ``DIR/summary.md`` and ``DIR/summary.png``, all atomically. The metrics
+are those registered in :mod:`train.metrics` (a metric registered there is in every output
+with no edit here): per episode its vehicles are combined by the metric's rule (any
+collision, violation or deadlock; the smallest margin; the mean RMSE and intervention rate;
+the largest torque ratio; success when every vehicle succeeds), then summarised over episodes
+with a 95 % interval by its kind (Wilson for rates, a seeded bootstrap for means; minima also
+give the worst). The markdown table and the plot show the metrics with ``table=True``, or
+those of ``--columns``.
 
 A run interrupted after some batches resumes from ``DIR/checkpoint.json`` when started again
 with the same options; finished batches are neither lost nor counted twice. The checkpoint
@@ -33,8 +41,9 @@ from pathlib import Path
 import numpy as np
 
 from safety.avoidance import RULES
+from unicycle_env import scenarios as _scenarios
 from unicycle_env.actions import ACTION_TYPES
-from unicycle_env.scenarios import SCENARIOS, make_scenario
+from unicycle_env.scenarios import make_scenario
 
 from ._args import (
     add_dataclass_options,
@@ -54,26 +63,16 @@ from .io import (
     run_record,
     write_checkpoint,
 )
+from .metrics import Metric, definitions, metrics, missing_metrics, select_metrics, summarise_rows
+from .plugins import SHIELD_HELP, load_plugins, parse_shields, plugin_field
 from .progress import Progress
-from .rollout import METRICS, run_episodes
-from .stats import summarise
+from .rollout import run_episodes
 
 __all__ = ["EvalArgs", "OUTPUTS", "run_args", "prepare", "make_policy", "policy_interface",
            "evaluate", "aggregate", "markdown", "main"]
 
 OUTPUTS = ("checkpoint.json", "summary.json", "summary.md", "summary.png", "episodes.csv")
 """The files an eval run writes into its ``--out``."""
-
-KINDS = {"collision_rate": ("collision", "rate", "any"),
-         "avoidance_violation_rate": ("violation", "rate", "any"),
-         "min_distance_margin": ("min_margin", "min", "min"),
-         "tracking_rmse": ("tracking_rmse", "mean", "mean"),
-         "intervention_rate": ("intervention_rate", "mean", "mean"),
-         "peak_torque_ratio": ("peak_torque_ratio", "mean", "max"),
-         "deadlock_rate": ("deadlock", "rate", "any"),
-         "unsafe_rate": ("unsafe", "rate", "any"),
-         "success_rate": ("success", "rate", "all")}
-
 
 @dataclasses.dataclass
 class EvalArgs:
@@ -83,10 +82,9 @@ class EvalArgs:
         "help": "tracking (law (10)), zero, random, or a run folder of unicycle train or an SB3 "
                 "model (.zip); a run acts with its own action type and neighbours"})
     scenario: str = dataclasses.field(default="paper-example1", metadata={
-        "help": "scenario name", "choices": list(SCENARIOS)})
+        "help": "scenario name (unicycle scenarios lists them)"})
     shield: str = dataclasses.field(default="both", metadata={
-        "help": "avoidance law of the scenario's shielding vehicles", "choices": ["on", "off",
-                                                                                  "both"]})
+        "help": SHIELD_HELP + " of the scenario's shielding vehicles"})
     episodes: int = dataclasses.field(default=10, metadata={"help": "episodes per run [-]",
                                                             "min": 1})
     seed: int = dataclasses.field(default=0, metadata={"help": "seed of the episodes [-]",
@@ -106,9 +104,14 @@ class EvalArgs:
     action_type: str = dataclasses.field(default="acceleration", metadata={
         "help": "action space of the policy", "choices": list(ACTION_TYPES)})
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress line"})
+    columns: str = dataclasses.field(default="", metadata={
+        "help": "comma-separated metrics of the markdown table and plot (names of "
+                "train.metrics; default: those with table=True); the CSV and JSON hold every "
+                "metric"})
     overwrite: bool = dataclasses.field(default=False, metadata={
         "help": "delete the outputs of an earlier run in --out and start over (without it, "
                 "--out must hold no outputs or those of a run with the same options)"})
+    plugin: str = plugin_field()
     scenario_options: dict = dataclasses.field(default_factory=dict, metadata={
         "cli": False, "help": "scenario options (--option KEY=VALUE)"})
 
@@ -117,14 +120,22 @@ def run_args(args: EvalArgs) -> dict:
     """The options that define an eval run's outputs (recorded in them, compared on resume),
     with the sha256 of a policy given as a path (:func:`train.io.policy_fingerprint`)."""
     out = {k: v for k, v in dataclasses.asdict(args).items()
-           if k not in ("out", "quiet", "overwrite")}
+           if k not in ("out", "quiet", "overwrite", "columns")}
     out["policy_sha256"] = policy_fingerprint(args.policy)
     return out
 
 
 def prepare(args: EvalArgs) -> Path:
-    """Check the options and ``--out`` before any work (see the module docstring)."""
+    """Check the options and ``--out`` before any work (see the module docstring); the
+    plugins are imported first and ``args.shield`` becomes the list of filter names."""
     check_minimums(args)
+    load_plugins([args.plugin])
+    args.shield = ",".join(parse_shields(args.shield))
+    known = _scenarios.SCENARIOS  # read now: a plugin's are registered
+    if args.scenario not in known:
+        raise ValueError(f"--scenario: unknown scenario {args.scenario!r}; allowed: "
+                         f"{', '.join(known)} (unicycle scenarios lists them)")
+    select_metrics(args.columns)
     return claim_out(args.out, command="eval", args=run_args(args), files=OUTPUTS,
                      overwrite=args.overwrite)
 
@@ -165,33 +176,15 @@ def policy_interface(policy, action_type: str) -> tuple[str, int]:
     return (trained_type or action_type), (4 if trained_k is None else int(trained_k))
 
 
-def aggregate(rows: list[dict]) -> dict:
-    """The metrics of one run from its episode-and-vehicle rows."""
-    by_ep: dict[int, list[dict]] = {}
-    for r in rows:
-        by_ep.setdefault(r["episode"], []).append(r)
-    out = {"episodes": len(by_ep)}
-    for name, (field, kind, how) in KINDS.items():
-        per_ep = []
-        for ep_rows in by_ep.values():
-            v = np.array([r[field] for r in ep_rows], dtype=float)
-            if how == "any":
-                per_ep.append(float(v.any()))
-            elif how == "all":
-                per_ep.append(float(v.all()))
-            elif how == "min":
-                per_ep.append(float(v.min()))
-            elif how == "max":
-                per_ep.append(float(v.max()))
-            else:
-                finite = v[np.isfinite(v)]
-                per_ep.append(float(finite.mean()) if finite.size else float("nan"))
-        out[name] = summarise(per_ep, kind)
-    return out
+def aggregate(rows: list[dict], selected: Sequence[Metric] | None = None) -> dict:
+    """The metrics of one run from its episode-and-vehicle rows: ``{"episodes", KEY: {"value",
+    "ci95", "n"}}`` for every registered (or ``selected``) metric (:mod:`train.metrics`)."""
+    episodes = len({r["episode"] for r in rows})
+    return {"episodes": episodes, **summarise_rows(rows, selected)}
 
 
-def _runs(args: EvalArgs) -> list[bool]:
-    return {"on": [True], "off": [False], "both": [True, False]}[args.shield]
+def _runs(args: EvalArgs) -> list[str]:
+    return parse_shields(args.shield)
 
 
 def evaluate(args: EvalArgs) -> dict:
@@ -202,11 +195,12 @@ def evaluate(args: EvalArgs) -> dict:
     saved = read_checkpoint(ckpt_path, "eval", options, ("runs",))
     runs_state = saved["runs"] if saved is not None else {}
     scenario = make_scenario(args.scenario, **args.scenario_options)
+    selected = metrics()  # as the run starts
     all_rows, runs = [], []
     for shield in _runs(args):
-        key = "on" if shield else "off"
+        key = shield
         state = runs_state.get(key, {"batches": 0, "rows": []})
-        _check_state(ckpt_path, state, args)
+        _check_state(ckpt_path, state, args, selected)
         label = f"eval {args.policy} {args.scenario} shield={key}"
         done = min(state["batches"] * args.batch, args.episodes)
         policy = make_policy(args.policy, scenario, args.action_type, args.seed)
@@ -229,22 +223,23 @@ def evaluate(args: EvalArgs) -> dict:
         for r in rows:
             all_rows.append({"policy": args.policy, "scenario": args.scenario, "shield": key,
                              **r})
-        metrics = aggregate(rows)
-        if metrics["episodes"] != args.episodes:  # a guard: never report fewer, silently
-            raise ValueError(f"{ckpt_path} and this run give {metrics['episodes']} of "
+        result = aggregate(rows, selected)
+        if result["episodes"] != args.episodes:  # a guard: never report fewer, silently
+            raise ValueError(f"{ckpt_path} and this run give {result['episodes']} of "
                              f"{args.episodes} episodes (shield {key}); give --overwrite to "
                              "start over")
         runs.append({"policy": args.policy, "scenario": args.scenario, "shield": key,
-                     **metrics})
+                     **result})
     summary = {**run_record("eval", options), "runs": runs,
-               "metric_definitions": "see train/rollout.py"}
-    _write_outputs(out, all_rows, summary)
+               "metric_definitions": definitions(selected)}
+    _write_outputs(out, all_rows, summary, selected, select_metrics(args.columns))
     return summary
 
 
-def _check_state(path: Path, state: dict, args: EvalArgs) -> None:
+def _check_state(path: Path, state: dict, args: EvalArgs,
+                 selected: Sequence[Metric] | None = None) -> None:
     """A checkpointed run (hash and options already verified) must hold the rows of exactly
-    its finished batches."""
+    its finished batches, with every metric of this run."""
     try:
         batches, rows = int(state["batches"]), state["rows"]
         episodes = {int(r["episode"]) for r in rows}
@@ -255,64 +250,83 @@ def _check_state(path: Path, state: dict, args: EvalArgs) -> None:
     if batches < 0 or episodes != expected:
         raise ValueError(f"{path} is inconsistent: {batches} batches done but rows of "
                          f"{len(episodes)} episodes; give --overwrite to start over")
+    missing = missing_metrics(rows, selected)
+    if missing:
+        raise ValueError(f"{path} holds rows without the metric(s) {', '.join(missing)} "
+                         "(registered since it was written); give --overwrite to start over")
 
 
-def _write_outputs(out: Path, rows: list[dict], summary: dict) -> None:
+def _write_outputs(out: Path, rows: list[dict], summary: dict,
+                   selected: Sequence[Metric] | None = None,
+                   columns: Sequence[Metric] | None = None) -> None:
     buf = io.StringIO()
-    fields = ["policy", "scenario", "shield"] + ["episode", "agent"] + list(METRICS)
+    names = [m.name for m in (metrics() if selected is None else selected)]
+    fields = ["policy", "scenario", "shield"] + ["episode", "agent"] + names
     writer = csv.DictWriter(buf, fieldnames=fields)
     writer.writeheader()
     writer.writerows(rows)
     atomic_write_text(out / "episodes.csv", buf.getvalue())
     atomic_write_json(out / "summary.json", summary)
-    atomic_write_text(out / "summary.md", markdown(summary["runs"]))
-    _plot(summary["runs"], out / "summary.png")
+    atomic_write_text(out / "summary.md", markdown(summary["runs"], columns))
+    _plot(summary["runs"], out / "summary.png", columns)
 
 
-def _fmt(m: dict, pct: bool = False) -> str:
+def _fmt(m: dict | None, pct: bool = False) -> str:
+    """``value [lo, hi]`` of one summary entry (``–`` for a run without it)."""
+    if m is None:
+        return "–"
     f = (lambda x: f"{100 * x:.1f} %") if pct else (lambda x: f"{x:.4g}")
     lo, hi = m["ci95"]
     return f"{f(m['value'])} [{f(lo)}, {f(hi)}]"
 
 
-def markdown(runs: list[dict]) -> str:
-    """A markdown table of runs with 95 % intervals."""
-    head = ("| policy | scenario | shield | episodes | collisions | avoidance violations | "
-            "min margin [m] | tracking RMSE [m] | intervention | peak τ/M | deadlocks | "
-            "success |")
-    lines = [head, "|" + "---|" * 12]
+def _columns(columns: str | Sequence[Metric | str] | None) -> tuple[Metric, ...]:
+    if columns is None or isinstance(columns, str):
+        return select_metrics(columns)
+    return select_metrics([c if isinstance(c, str) else c.name for c in columns])
+
+
+def markdown(runs: list[dict], columns: str | Sequence[Metric | str] | None = None) -> str:
+    """A markdown table of runs with 95 % intervals: one column per metric of ``columns``
+    (metrics or their names; default: the registered metrics with ``table=True``)."""
+    cols = _columns(columns)
+    head = "| policy | scenario | shield | episodes | " + "".join(f"{m.header} | " for m in cols)
+    lines = [head.rstrip(), "|" + "---|" * (4 + len(cols))]
     for r in runs:
-        lines.append(
-            f"| {r['policy']} | {r['scenario']} | {r['shield']} | {r['episodes']} | "
-            f"{_fmt(r['collision_rate'], True)} | {_fmt(r['avoidance_violation_rate'], True)} | "
-            f"{_fmt(r['min_distance_margin'])} | {_fmt(r['tracking_rmse'])} | "
-            f"{_fmt(r['intervention_rate'], True)} | {_fmt(r['peak_torque_ratio'])} | "
-            f"{_fmt(r['deadlock_rate'], True)} | {_fmt(r['success_rate'], True)} |")
+        cells = "".join(f"{_fmt(r.get(m.key), m.percent)} | " for m in cols)
+        lines.append(f"| {r['policy']} | {r['scenario']} | {r['shield']} | {r['episodes']} | "
+                     + cells.rstrip())
     return "\n".join(lines) + "\n"
 
 
-def _plot(runs: list[dict], path: Path) -> None:
+def _plot(runs: list[dict], path: Path,
+          columns: str | Sequence[Metric | str] | None = None) -> None:
+    """Bars with 95 % intervals of the shares among ``columns`` (metrics shown as percent)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = ["collision_rate", "avoidance_violation_rate", "deadlock_rate", "success_rate",
-             "intervention_rate"]
+    shown = [m for m in _columns(columns) if m.percent]
     fig, ax = plt.subplots(figsize=(8, 4))
     width = 0.8 / max(len(runs), 1)
+    nan = {"value": np.nan, "ci95": [np.nan, np.nan]}
     for k, r in enumerate(runs):
-        vals = [r[n]["value"] for n in names]
-        err = np.array([[r[n]["value"] - r[n]["ci95"][0], r[n]["ci95"][1] - r[n]["value"]]
-                        for n in names]).T
-        ax.bar(np.arange(len(names)) + k * width, vals, width,
+        ms = [r.get(m.key, nan) for m in shown]
+        vals = [m["value"] for m in ms]
+        err = np.array([[m["value"] - m["ci95"][0], m["ci95"][1] - m["value"]]
+                        for m in ms]).reshape(-1, 2).T
+        ax.bar(np.arange(len(shown)) + k * width, vals, width,
                yerr=np.clip(np.nan_to_num(err), 0.0, None),
                capsize=3, label=f"{r['policy']} / {r['scenario']} / shield {r['shield']}")
-    ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2)
-    ax.set_xticklabels([n.replace("_rate", "").replace("_", " ") for n in names])
-    ax.set_ylabel("share of episodes (steps for intervention) [-]")
+    ax.set_xticks(np.arange(len(shown)) + 0.4 - width / 2)
+    ax.set_xticklabels([m.label for m in shown], fontsize=8)
+    per_step = [m.label for m in shown if m.kind != "rate"]
+    ax.set_ylabel("share of episodes [-]" + (f"; {', '.join(per_step)}: mean per episode"
+                                             if per_step else ""), fontsize=8)
     ax.set_ylim(0, 1.05)
-    ax.legend(fontsize=7)
+    if runs:
+        ax.legend(fontsize=7)
     ax.set_title("Evaluation with 95 % intervals")
     fig.tight_layout()
     buf = io.BytesIO()
@@ -336,7 +350,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle eval") -> int:
     def run() -> int:
         args.scenario_options = parse_assignments(parser.parse_args(argv).option, "--option")
         summary = evaluate(args)
-        print(markdown(summary["runs"]))
+        print(markdown(summary["runs"], args.columns))
         print(f"results: {Path(args.out) / 'summary.json'}, {Path(args.out) / 'episodes.csv'}")
         return 0
 

@@ -27,9 +27,13 @@ __all__ = ["SCHEMA_VERSION", "atomic_write_bytes", "atomic_write_text", "atomic_
            "policy_fingerprint", "read_json", "content_hash", "validate_out", "claim_out",
            "remove_outputs", "run_record", "differences", "write_checkpoint", "read_checkpoint"]
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Version of every JSON file the package writes (the ``"schema_version"`` key). 2: every file
-carries ``"sha256"``; run outputs and checkpoints record ``"command"`` and ``"args"``."""
+carries ``"sha256"``; run outputs and checkpoints record ``"command"`` and ``"args"``. 3: the
+metrics come from the registry of :mod:`train.metrics`: rows and summaries hold every
+registered metric (``return`` and ``steps`` summarised too), and the summaries of eval,
+compare and certify record their ``"metric_definitions"`` (name, key, kind, unit, label,
+...)."""
 
 _MISSING = object()
 

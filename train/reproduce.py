@@ -155,7 +155,7 @@ def _figures(name: str, rec, world, out: Path) -> list[Path]:
     paths.append(p)
 
     fig, ax = plt.subplots(figsize=(9, 4))
-    firsts = [i for i in range(world.N) if world.shield[i]] or list(range(world.N))
+    firsts = [i for i in range(world.N) if world.shielded[i]] or list(range(world.N))
     for i in firsts:
         for e in range(world.E):
             if e == i:

@@ -270,7 +270,7 @@ class CheckpointCallback(BaseCallback):
         self.model.save(tmp)
         tmp.replace(model_path)
         entry = {"timesteps": n, "model": model_path.name,
-                 "env_rng": self.env.venv._rng.bit_generator.state}
+                 "env_rng": self.env.venv.rng_state}
         if self.normalizer is not None:
             norm = self.folder / f"normalization_{n}.json"
             atomic_write_json(norm, normalization_state(self.normalizer))

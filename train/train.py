@@ -1,15 +1,17 @@
-"""``unicycle train``: Stable-Baselines3 PPO, SAC or TD3 on the tracking task, shield on or off.
+"""``unicycle train``: Stable-Baselines3 PPO, SAC or TD3 on the tracking task, shielded or not.
 
-``unicycle train --algo ppo --env circle --shield off --timesteps 200000 --n-envs 8 --seed 0
+``unicycle train --algo ppo --env circle --shield none --timesteps 200000 --n-envs 8 --seed 0
 --out runs/ppo``. ``--env`` is a scenario name (see ``unicycle eval --help``) or the Gymnasium
 id ``unicycle_env/Tracking-v0`` (its default scenario). ``--agents all`` trains one policy
 shared by every vehicle of the scenario (parameter sharing: all vehicles of all ``--n-envs``
 worlds are one SB3 VecEnv, see :mod:`train.sb3`); ``--agents ego`` (default) trains vehicle 0
 while the others run law (10) with their scenario shields.
 
-With ``--shield on`` the learning vehicles' actions pass through the avoidance law (16) inside
-every env step: the policy is trained *through* the shield and learns what it lets through
-(``args.json`` and ``run.json`` record ``"trained_through_shield"``).
+With ``--shield avoidance`` (alias ``on``) the learning vehicles' actions pass through the
+avoidance law (16) inside every env step — or through any registered safety filter
+(``--shield NAME``, ``--plugin FILE`` to register one): the policy is trained *through* the
+shield and learns what it lets through (``args.json`` and ``run.json`` record ``"shield"`` and
+``"trained_through_shield"``).
 
 Hyperparameters: the per-algorithm table :data:`train.sb3.DEFAULTS`, then a TOML or JSON file
 (``--config FILE``: a flat table, or one table per algorithm such as ``[ppo]``), then
@@ -67,6 +69,7 @@ from .io import (
     read_json,
     validate_out,
 )
+from .plugins import load_plugins, parse_shields, plugin_field
 
 __all__ = ["TrainArgs", "OUTPUTS", "train", "main"]
 
@@ -89,8 +92,9 @@ class TrainArgs:
     agents: str = dataclasses.field(default="ego", metadata={
         "help": "ego: vehicle 0 learns; all: one policy shared by every vehicle",
         "choices": ["ego", "all"]})
-    shield: str = dataclasses.field(default="off", metadata={
-        "help": "train through the avoidance law", "choices": ["on", "off"]})
+    shield: str = dataclasses.field(default="none", metadata={
+        "help": "train through this safety filter (one registered name: none, avoidance, or a "
+                "--plugin's; on = avoidance, off = none)"})
     timesteps: int | None = dataclasses.field(default=None, metadata={
         "help": "total env steps over all sub-envs [-] (default 50000; on --resume the run's)",
         "min": 1})
@@ -116,6 +120,7 @@ class TrainArgs:
     n_neighbours: int = dataclasses.field(default=4, metadata={
         "help": "nearest sensed entities in the observation [-]", "min": 0})
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress line"})
+    plugin: str = plugin_field()
 
 
 def _read_config(path: str | None, algo: str) -> dict:
@@ -173,7 +178,7 @@ def make_training_env(options: dict, hp: dict):
     # The scenario is built first, so --option can only set the scenario's own options.
     scenario = make_scenario(options["scenario"], **options["scenario_options"])
     venv = TrackingVectorEnv(options["n_envs"], scenario, agents=options["agents"],
-                             shield=options["shield"] == "on", action_type=options["action_type"],
+                             shield=options["shield"], action_type=options["action_type"],
                              n_neighbours=options["n_neighbours"],
                              max_episode_steps=options["max_episode_steps"])
     sb = SB3VecEnv(venv)
@@ -192,7 +197,7 @@ def _new_options(args: TrainArgs, scenario_options: dict) -> dict:
     options.update(timesteps=50_000 if args.timesteps is None else args.timesteps,
                    scenario=_scenario(args.env),
                    scenario_options=scenario_options,
-                   trained_through_shield=args.shield == "on")
+                   trained_through_shield=args.shield != "none")
     return options
 
 
@@ -224,6 +229,8 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     """Run (or resume) the training the options describe; returns ``run.json``'s content.
     ``given``: the options given on the command line (checked against a resumed run's)."""
     check_minimums(args)
+    load_plugins([args.plugin])
+    args = dataclasses.replace(args, shield=parse_shields(args.shield, single=True)[0])
     if args.resume is not None:
         out = validate_out(args.resume, "--resume")
         saved = read_json(out / "args.json", "the run's options",
@@ -281,7 +288,7 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
             model.load_replay_buffer(ckpt_dir / entry["replay_buffer"])
         # load() re-seeds the env; keep the saved generator so episodes continue from it.
         sb._reset_seeds()
-        sb.venv._rng.bit_generator.state = entry["env_rng"]
+        sb.venv.rng_state = entry["env_rng"]
         reset = False
         if options["timesteps"] != saved["options"]["timesteps"]:
             atomic_write_json(out / "args.json", {**saved, "options": options})

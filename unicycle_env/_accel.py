@@ -20,6 +20,7 @@ and tests check that both paths agree to 1e-12 over whole rollouts.
 from __future__ import annotations
 
 import os
+from typing import NamedTuple
 
 import numpy as np
 
@@ -105,6 +106,101 @@ def rk4_torque_hold(state: np.ndarray, torques: np.ndarray, p, dt: float, subste
 
 
 RULE_IDS = {"saturated_sum": 0, "most_urgent": 1, "normalised_sum": 2}
+
+
+# --- the fused step's named inputs and outputs ------------------------------------------------
+class StepState(NamedTuple):
+    """The world's arrays the step reads and updates in place (:class:`World` attributes)."""
+
+    state: np.ndarray     # (B, N, 5) [x, y, φ, v, ω]
+    t: np.ndarray         # (B,) time [s]
+    ref: np.ndarray       # (B, N, 4, 2) Lissajous parameters of the references
+    obst: np.ndarray      # (B, M, 2) obstacle centres [m]
+    mover: np.ndarray     # (B, P, 4, 2) Lissajous parameters of the movers
+    hist: np.ndarray      # (B, H, E, 2) past entity centres [m] (ring buffer)
+    est: np.ndarray       # (B, N, E, 2) estimates ẑ_e [m]
+    has_est: np.ndarray   # (B, N, E) an estimate is held
+    drops: np.ndarray     # (B, N, E) consecutive lost samples
+    sensed: np.ndarray    # (B, N, E) within R
+
+
+class StepControl(NamedTuple):
+    """What one step is asked to do."""
+
+    action: np.ndarray      # (B, N, 2) in [-1, 1] (clipped again here)
+    torque: np.ndarray      # (N,) wheel-torque actions
+    on: np.ndarray          # (1, N) or (B, N) shield switches
+    background: np.ndarray  # (N,) vehicles on law (10)
+    any_on: bool            # some shield is on
+    ptr: int                # the history's current slot
+
+
+class StepConsts(NamedTuple):
+    """Per-vehicle and per-pair constants, packed once per world (:func:`step_consts`)."""
+
+    vp: np.ndarray         # (N, 13) vehicle parameters, columns VP_COLUMNS
+    sens: np.ndarray       # (N, 6) sensing: noise radius, noise std, clip, quantum, dropout, R
+    lag_lo: np.ndarray     # (N,) whole control periods of the delay
+    lag_frac: np.ndarray   # (N,) fraction of a period of the delay
+    max_drops: np.ndarray  # (N,) longest dropout hold [periods]
+    gain_r: np.ndarray     # (N, E) design r [m]
+    gain_R: np.ndarray     # (N, E) design R [m]
+    gain_h: np.ndarray     # (N, E) design h [m]
+    gain_K: np.ndarray     # (N, E) design K_a [m^4/s^2]
+    not_self: np.ndarray   # (N, E)
+    diam: np.ndarray       # (E,) body diameters [m]
+    rule: int              # RULE_IDS
+    dt: float              # control period [s]
+    substeps: int          # RK4 steps per period
+    arena: float           # half-width of the arena [m]
+    weights: np.ndarray    # (4,) reward weights, in REWARD_TERMS' order
+
+
+class StepDraws(NamedTuple):
+    """The random numbers of one sensing update (:meth:`World._draws`; empty when off)."""
+
+    u: np.ndarray       # (B, N, E) disc-noise radii fractions
+    angle: np.ndarray   # (B, N, E) disc-noise angles [rad]
+    gauss: np.ndarray   # (B, N, E, 2) standard normal pairs
+    drop: np.ndarray    # (B, N, E) dropout draws
+
+
+VP_COLUMNS = ("rho", "m", "l", "J", "M", "k", "L", "mu_bar", "G", "kappa", "d", "v_limit",
+              "omega_limit")
+"""Columns of :attr:`StepConsts.vp` (``v_limit``, ``omega_limit``: the over-speed limits)."""
+(VP_RHO, VP_M, VP_L_AXLE, VP_J, VP_TORQUE, VP_K, VP_L, VP_MU, VP_G, VP_KAPPA, VP_D, VP_VLIM,
+ VP_WLIM) = range(len(VP_COLUMNS))
+
+
+def _offsets(columns) -> dict[str, int]:
+    out, at = {}, 0
+    for name, width in columns:
+        out[name] = at
+        at += width
+    return out
+
+
+FLOAT_COLUMNS = (("u_nominal", 2), ("u_filtered", 2), ("nearest_estimate", 1), ("action", 2),
+                 ("u", 2), ("V", 1), ("requested_torques", 2), ("torques", 2), ("min_distance", 1),
+                 ("margin", 1), ("tracking_error", 1), ("reward_tracking", 1),
+                 ("reward_effort", 1), ("reward_safety", 1), ("reward_contact", 1))
+"""The float outputs of the step per vehicle, ``(name, width)`` in column order: u^o, the
+filter's u (u^o where it did not act), the nearest estimated distance, the applied action, u of
+the applied action, the paper's law's largest avoidance value (17) over the sensed entities
+(its ``V`` diagnostic), requested and applied torques, the measurements and the reward
+terms."""
+BOOL_COLUMNS = (("shield_active", 1), ("saturated", 1), ("cost", 1), ("contact", 1),
+                ("out_of_arena", 1), ("overspeed", 1))
+"""The boolean outputs of the step per vehicle, in column order."""
+_FO, _BO = _offsets(FLOAT_COLUMNS), _offsets(BOOL_COLUMNS)
+N_FLOAT, N_BOOL = sum(w for _, w in FLOAT_COLUMNS), sum(w for _, w in BOOL_COLUMNS)
+# Column indices as module constants (numba freezes globals into the compiled kernel).
+F_UNOM, F_UFILT, F_NEAR, F_ACT, F_U, F_V = (_FO[k] for k in (
+    "u_nominal", "u_filtered", "nearest_estimate", "action", "u", "V"))
+F_REQ, F_TQ, F_DMIN, F_MARGIN, F_TRACK = (_FO[k] for k in (
+    "requested_torques", "torques", "min_distance", "margin", "tracking_error"))
+F_REWARD = _FO["reward_tracking"]  # the four reward terms follow in REWARD_TERMS' order
+B_ACTIVE, B_SAT, B_COST, B_CONTACT, B_ARENA, B_SPEED = (_BO[k] for k, _ in BOOL_COLUMNS)
 
 
 def _build_compose():
@@ -229,10 +325,14 @@ def _build_step():
         d1, d2 = s2d(a1, a2)
         return mu * d1, mu * d2
 
-    def kernel(state, t, action, torque, on, background, any_on, vp, ref, obst, mover,
-               hist, ptr, est, has_est, drops, sensed, lag_lo, lag_frac, sens, max_drops,
-               gr, gR, gh, gK, not_self, diam, rule, dt, substeps, arena, draws_u, draws_ang,
-               draws_g, draws_drop, weights, out_f, out_b, values):
+    def kernel(st, ctl, c, dr, out_f, out_b, values):
+        # The four tuples in the field order of StepState, StepControl, StepConsts and
+        # StepDraws (plain tuples: numba dispatches on them without the slow typeof path).
+        state, t, ref, obst, mover, hist, est, has_est, drops, sensed = st
+        action, torque, on, background, any_on, ptr = ctl
+        (vp, sens, lag_lo, lag_frac, max_drops, gr, gR, gh, gK, not_self, diam, rule, dt,
+         substeps, arena, weights) = c
+        draws_u, draws_ang, draws_g, draws_drop = dr
         B, N, E = est.shape[0], est.shape[1], est.shape[2]
         Mo = obst.shape[1]
         H = hist.shape[1]
@@ -242,9 +342,12 @@ def _build_step():
             rel = np.empty((E, 2))  # z_i − ẑ_e of one vehicle, for the shield
             # --- actions: background vehicles run law (10); shields act on the others ------
             for i in range(N):
-                rho, m, l, J, M, k = vp[i, 0], vp[i, 1], vp[i, 2], vp[i, 3], vp[i, 4], vp[i, 5]
-                L, mu, G, kap = vp[i, 6], vp[i, 7], vp[i, 8], vp[i, 9]
+                p = vp[i]
+                rho, m, l, J, M, k = (p[VP_RHO], p[VP_M], p[VP_L_AXLE], p[VP_J],
+                                      p[VP_TORQUE], p[VP_K])
+                L, mu, G, kap = p[VP_L], p[VP_MU], p[VP_G], p[VP_KAPPA]
                 x = state[b, i]
+                o = out_f[b, i]
                 zx, zy = front(x[0], x[1], x[2], L)
                 a1, a2 = clip1(action[b, i, 0]), clip1(action[b, i, 1])
                 if background[i]:
@@ -259,7 +362,7 @@ def _build_step():
                     a1, a2 = clip1(a1), clip1(a2)
                 tq = torque[i]
                 un1, un2 = nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
-                out_f[b, i, 0], out_f[b, i, 1] = un1, un2          # u_nominal
+                o[F_UNOM], o[F_UNOM + 1] = un1, un2
                 nearest = np.inf
                 active = False
                 rq1 = rq2 = np.nan  # the shield's torque request (torque actions)
@@ -276,7 +379,7 @@ def _build_step():
                     if not active and tq and f < 1.0:  # bounded torque request (Lemma 2.1)
                         active, us1, us2 = True, un1 * f, un2 * f
                     if active:
-                        out_f[b, i, 2], out_f[b, i, 3] = us1, us2      # shielded u
+                        o[F_UFILT], o[F_UFILT + 1] = us1, us2
                         if tq:
                             f4, tau4 = lin(x[2], x[3], x[4], us1, us2, L)
                             rq1, rq2 = wheel(x[3], x[4], f4, tau4, rho, m, J, l, k)
@@ -285,32 +388,36 @@ def _build_step():
                             a1, a2 = d2s(us1 / mu, us2 / mu)
                         a1, a2 = clip1(a1), clip1(a2)
                 if not active:
-                    out_f[b, i, 2], out_f[b, i, 3] = un1, un2
-                out_b[b, i, 0] = active
-                out_f[b, i, 4] = nearest
-                out_f[b, i, 5], out_f[b, i, 6] = a1, a2                # action applied
+                    o[F_UFILT], o[F_UFILT + 1] = un1, un2
+                vmax = 0.0
+                for e in range(E):
+                    vmax = max(vmax, values[b, i, e])
+                o[F_V] = vmax
+                out_b[b, i, B_ACTIVE] = active
+                o[F_NEAR] = nearest
+                o[F_ACT], o[F_ACT + 1] = a1, a2
                 # --- torques from the (shielded) action, saturation, RK4 ------------------
                 u1, u2 = nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
-                out_f[b, i, 7], out_f[b, i, 8] = u1, u2               # u of the step
+                o[F_U], o[F_U + 1] = u1, u2
                 if tq:
                     tl, tr = a1 * M, a2 * M
                 else:
                     f5, tau5 = lin(x[2], x[3], x[4], u1, u2, L)
                     tl, tr = wheel(x[3], x[4], f5, tau5, rho, m, J, l, k)
                 if active and tq:  # the shield's request, which clipping the action hides
-                    out_f[b, i, 9], out_f[b, i, 10] = rq1, rq2
+                    o[F_REQ], o[F_REQ + 1] = rq1, rq2
                 else:
-                    out_f[b, i, 9], out_f[b, i, 10] = tl, tr          # requested torques
+                    o[F_REQ], o[F_REQ + 1] = tl, tr
                 al, ar = min(max(tl, -M), M), min(max(tr, -M), M)
-                out_f[b, i, 11], out_f[b, i, 12] = al, ar             # applied torques
+                o[F_TQ], o[F_TQ + 1] = al, ar
                 # saturated: a request beyond ±M (not the round trip through the action)
-                out_b[b, i, 1] = abs(out_f[b, i, 9]) > M or abs(out_f[b, i, 10]) > M
+                out_b[b, i, B_SAT] = abs(o[F_REQ]) > M or abs(o[F_REQ + 1]) > M
             for i in range(N):
-                rho, m, l, J = vp[i, 0], vp[i, 1], vp[i, 2], vp[i, 3]
-                al, ar = out_f[b, i, 11], out_f[b, i, 12]
+                p = vp[i]
+                al, ar = out_f[b, i, F_TQ], out_f[b, i, F_TQ + 1]
                 s0, s1, s2, s3, s4 = rk4_one(state[b, i, 0], state[b, i, 1], state[b, i, 2],
-                                             state[b, i, 3], state[b, i, 4], al, ar, rho, m,
-                                             l, J, h_, substeps)
+                                             state[b, i, 3], state[b, i, 4], al, ar, p[VP_RHO],
+                                             p[VP_M], p[VP_L_AXLE], p[VP_J], h_, substeps)
                 state[b, i, 0], state[b, i, 1], state[b, i, 2] = s0, s1, s2
                 state[b, i, 3], state[b, i, 4] = s3, s4
             t[b] = t[b] + dt
@@ -327,7 +434,9 @@ def _build_step():
                     hist[b, new_ptr, N + Mo + j, ax] = z_
             # --- sensing and measurements ----------------------------------------------------
             for i in range(N):
-                L, mu = vp[i, 6], vp[i, 7]
+                p = vp[i]
+                L, mu = p[VP_L], p[VP_MU]
+                o = out_f[b, i]
                 x = state[b, i]
                 zx, zy = front(x[0], x[1], x[2], L)
                 lo = (new_ptr - lag_lo[i]) % H
@@ -377,17 +486,16 @@ def _build_step():
                         if dist < gr[i, e]:
                             cost = True
                         cx_, cy_ = x[0] - px, x[1] - py
-                        if np.sqrt(cx_ * cx_ + cy_ * cy_) < 0.5 * (vp[i, 10] + diam[e]):
+                        if np.sqrt(cx_ * cx_ + cy_ * cy_) < 0.5 * (p[VP_D] + diam[e]):
                             contact = True
-                out_f[b, i, 13], out_f[b, i, 14], out_f[b, i, 15] = dmin, margin, np.sqrt(
-                    ex * ex + ey * ey)
-                out_b[b, i, 2], out_b[b, i, 3] = cost, contact
-                u1, u2 = out_f[b, i, 7], out_f[b, i, 8]
-                (out_f[b, i, 16], out_f[b, i, 17], out_f[b, i, 18],
-                 out_f[b, i, 19]) = rewards(out_f[b, i, 15], u1, u2, mu, cost, contact,
-                                            weights[0], weights[1], weights[2], weights[3])
-                out_b[b, i, 4] = abs(zx) > arena or abs(zy) > arena
-                out_b[b, i, 5] = (abs(x[3]) > vp[i, 11]) or (abs(x[4]) > vp[i, 12])
+                o[F_DMIN], o[F_MARGIN], o[F_TRACK] = dmin, margin, np.sqrt(ex * ex + ey * ey)
+                out_b[b, i, B_COST], out_b[b, i, B_CONTACT] = cost, contact
+                u1, u2 = o[F_U], o[F_U + 1]
+                (o[F_REWARD], o[F_REWARD + 1], o[F_REWARD + 2],
+                 o[F_REWARD + 3]) = rewards(o[F_TRACK], u1, u2, mu, cost, contact, weights[0],
+                                            weights[1], weights[2], weights[3])
+                out_b[b, i, B_ARENA] = abs(zx) > arena or abs(zy) > arena
+                out_b[b, i, B_SPEED] = (abs(x[3]) > p[VP_VLIM]) or (abs(x[4]) > p[VP_WLIM])
         return new_ptr
 
     return _serial_and_parallel(kernel)
@@ -470,30 +578,73 @@ def _kernel(name: str):
     return _KERNELS[name]
 
 
+def step_consts(w) -> StepConsts:
+    """The :class:`StepConsts` of world ``w``, packed once (cached on the world)."""
+    if getattr(w, "_step_consts", None) is None:
+        p = w.params
+        n = np.ones(w.N)
+        cols = {"rho": p.rho, "m": p.m, "l": p.l, "J": p.J, "M": p.M, "k": p.k, "L": p.L,
+                "mu_bar": p.mu_bar, "G": w.G, "kappa": w.kappa, "d": p.d,
+                "v_limit": w.v_limit, "omega_limit": w.omega_limit}
+        vp = np.stack([np.asarray(cols[name], float) * n for name in VP_COLUMNS], axis=-1)
+        sens = np.stack([w.noise_radius, w.noise_std, w.noise_clip, w.quant, w.dropout, w.R],
+                        axis=-1).astype(float)
+        wt = w.weights
+        w._step_consts = StepConsts(
+            vp=np.ascontiguousarray(vp), sens=np.ascontiguousarray(sens),
+            lag_lo=np.ascontiguousarray(w._lag_lo, dtype=np.int64),
+            lag_frac=np.ascontiguousarray(w._lag_frac, dtype=float),
+            max_drops=np.ascontiguousarray(w.max_drops, dtype=np.int64),
+            gain_r=w.gain_r, gain_R=w.gain_R, gain_h=w.gain_h, gain_K=w.gain_K,
+            not_self=w.not_self, diam=w.diam, rule=RULE_IDS[w.rule], dt=float(w.dt),
+            substeps=int(w.substeps), arena=float(w.bounds["arena"]),
+            weights=np.array([wt.tracking, wt.effort, wt.safety, wt.contact], dtype=float))
+    return w._step_consts
+
+
+def _consts_tuple(w) -> tuple:
+    """:func:`step_consts` as the plain tuple the kernel takes (cached on the world)."""
+    if getattr(w, "_step_consts_tuple", None) is None:
+        w._step_consts_tuple = tuple(step_consts(w))
+    return w._step_consts_tuple
+
+
+def _index(name: str, width: int):
+    at = _FO[name]
+    return at if width == 1 else slice(at, at + width)
+
+
+# What world_step returns, read from the columns (u_filtered stays inside the kernel).
+_OUT_FLOAT = tuple((n, _index(n, k)) for n, k in FLOAT_COLUMNS
+                   if n not in ("u_filtered", "V") and not n.startswith("reward_"))
+_OUT_BOOL = tuple((n, _BO[n]) for n, _ in BOOL_COLUMNS)
+_OUT_REWARD = tuple((n[len("reward_"):], _FO[n]) for n, _ in FLOAT_COLUMNS
+                    if n.startswith("reward_"))
+
+
 def world_step(w, action, draws, torque, on, background) -> dict:
     """The compiled :meth:`World.step` (same arguments, after validation); updates ``w`` in
-    place and returns the same per-vehicle arrays as the numpy path."""
+    place and returns the same per-vehicle arrays as the numpy path, read from the kernel's
+    named columns (:data:`FLOAT_COLUMNS`, :data:`BOOL_COLUMNS`)."""
     B, N, E = w.B, w.N, w.E
-    out_f = np.empty((B, N, 20))
-    out_b = np.zeros((B, N, 6), dtype=np.bool_)
+    out_f = np.empty((B, N, N_FLOAT))
+    out_b = np.zeros((B, N, N_BOOL), dtype=np.bool_)
     values = np.zeros((B, N, E))
     on = np.asarray(on, dtype=np.bool_)
     on = np.ascontiguousarray(on.reshape(1, N) if on.ndim == 1 else on)  # (1, N) or (B, N)
-    pk = w._packed()
-    w.ptr = int(_pick("step", B)(
-        w.state, w.t, np.ascontiguousarray(action, dtype=np.float64), torque, on, background,
-        bool(on.any()), pk["vp"], w._ref, pk["obst"], w._mover, w.hist, w.ptr, w.est,
-        w.has_est, w.drops, w.sensed, *pk["static"], *draws, pk["weights"], out_f, out_b,
-        values))
-    terms = {"tracking": out_f[..., 16], "effort": out_f[..., 17], "safety": out_f[..., 18],
-             "contact": out_f[..., 19]}
-    return {"min_distance": out_f[..., 13], "margin": out_f[..., 14],
-            "tracking_error": out_f[..., 15], "cost": out_b[..., 2], "contact": out_b[..., 3],
-            "out_of_arena": out_b[..., 4], "overspeed": out_b[..., 5],
-            "u_nominal": out_f[..., 0:2], "u": out_f[..., 7:9], "shield_active": out_b[..., 0],
-            "saturated": out_b[..., 1], "torques": out_f[..., 11:13],
-            "requested_torques": out_f[..., 9:11], "avoidance_values": values,
-            "nearest_estimate": out_f[..., 4], "action": out_f[..., 5:7], "reward_terms": terms}
+    # Plain tuples in the field order of StepState and StepControl (numba dispatches on
+    # tuples in C; a NamedTuple argument would take its slow typeof path).
+    st = (w.state, w.t, w._ref, w.obstacles, w._mover, w.hist, w.est, w.has_est, w.drops,
+          w.sensed)
+    ctl = (np.ascontiguousarray(action, dtype=np.float64), torque, on, background,
+           bool(on.any()), int(w.ptr))
+    w.ptr = int(_pick("step", B)(st, ctl, _consts_tuple(w), tuple(draws), out_f, out_b,
+                                 values))
+    out = {name: out_f[..., ix] for name, ix in _OUT_FLOAT}
+    out.update({name: out_b[..., ix] for name, ix in _OUT_BOOL})
+    out["reward_terms"] = {name: out_f[..., ix] for name, ix in _OUT_REWARD}
+    out["shield_diagnostics"] = {"V": out_f[..., F_V]} if "V" in w.filter.diagnostics else {}
+    return out
 
 
 def observe(layout) -> np.ndarray:

@@ -38,9 +38,12 @@ from collections.abc import Mapping
 import numpy as np
 
 from agents.tracking import tracking_law
-from safety.avoidance import RULES, UNSAFE_RULES, clip_to_disc, disc_scale, shielded_input
+from safety.avoidance import RULES, UNSAFE_RULES, clip_to_disc, disc_scale
+from safety.avoidance_filter import AvoidanceFilter
+from safety.base import FilterInputs, NoFilter, SafetyFilter, make_filter
 from safety.design import AvoidanceDesign, agent_designs, check_control_period, max_control_dt
 
+from . import _accel
 from . import dynamics as dyn
 from .actions import acceleration_action, disc_to_square, square_to_disc
 from .params import VehicleParams
@@ -50,7 +53,17 @@ from .scenarios.base import Scenario
 from .trajectories import lissajous
 
 __all__ = ["RewardWeights", "World", "STATIC", "MOVING", "MAX_SUBSTEPS", "MAX_WORLD_BYTES",
-           "world_bytes"]
+           "world_bytes", "COMPILED_FILTERS", "FUSED_METHODS"]
+
+COMPILED_FILTERS = (NoFilter, AvoidanceFilter)
+"""The filter classes the fused compiled step implements (exact classes: a subclass, like any
+other filter, runs the numpy path, which is the specification)."""
+
+FUSED_METHODS = ("nominal_inputs", "shield_inputs", "filter_inputs", "shield_actions",
+                 "tracking_actions", "tracking_inputs", "_sense", "_diagnostics",
+                 "rewards", "entity_positions", "references", "front_points")
+"""The :class:`World` stages the compiled step fuses: a subclass (or an instance) that overrides
+any of them steps in numpy, so the override takes effect."""
 
 STATIC, MOVING = 0, 1
 _LISSAJOUS_KEYS = ("center", "amp", "freq", "phase")
@@ -169,12 +182,19 @@ class World:
     """B worlds of one scenario family, stepped together.
 
     Args:
-        scenario: a :class:`~unicycle_env.scenarios.Scenario` or a generator with ``sample``.
+        scenario: a registered scenario name (with its default options), a
+            :class:`~unicycle_env.scenarios.Scenario` or a generator with ``sample``.
         n_worlds: B (an int >= 1; the arrays must fit :data:`MAX_WORLD_BYTES`).
         control_dt: control period [s] (> 0).
         substeps: RK4 steps per control period (an int in ``[1, MAX_SUBSTEPS]``).
-        shield: per-vehicle avoidance switch, ``(N,)`` bools; ``None`` takes the scenario's.
-        rule: composition rule for several sensed entities, see :data:`safety.avoidance.RULES`.
+        shield: the safety filter (:func:`safety.base.make_filter`): ``None``/``True``/
+            ``"avoidance"`` (the paper's law (16), the default), ``False``/``"none"`` (no
+            filter: nobody shields), another registered name or a
+            :class:`safety.SafetyFilter` instance.
+        shielded_agents: which vehicles run the filter: ``None`` (the scenario's shielding
+            vehicles), ``(N,)`` booleans, or vehicle indices.
+        rule: composition rule for several sensed entities, see :data:`safety.avoidance.RULES`
+            (used by the paper's law; other filters may read it from ``inputs.rule``).
         reward_weights: :class:`RewardWeights`, a dict of some of its names (see
             :meth:`RewardWeights.coerce`) or None (the defaults).
 
@@ -184,8 +204,8 @@ class World:
     """
 
     def __init__(self, scenario, n_worlds: int = 1, *, control_dt: float = 0.02,
-                 substeps: int = 4, shield=None, rule: str = "most_urgent",
-                 reward_weights: RewardWeights | None = None):
+                 substeps: int = 4, shield=None, shielded_agents=None,
+                 rule: str = "most_urgent", reward_weights: RewardWeights | None = None):
         for name, value, hi in (("n_worlds", n_worlds, None), ("substeps", substeps,
                                                                MAX_SUBSTEPS)):
             allowed = f"an int >= 1{'' if hi is None else f' and <= {hi} (MAX_SUBSTEPS)'}"
@@ -219,18 +239,25 @@ class World:
         self.params: VehicleParams = VehicleParams.stack([a.params for a in tpl.agents])
         p = self.params
         self.k, self.mu_bar, self.L = p.k, p.mu_bar, p.L
+        # Over-speed termination limits [m/s], [rad/s] (SPEED_LIMIT_FACTOR).
+        self.v_limit = SPEED_LIMIT_FACTOR * np.asarray(p.v_max, float) * np.ones(self.N)
+        self.omega_limit = SPEED_LIMIT_FACTOR * np.asarray(p.omega_max, float) * np.ones(self.N)
         self.G = np.array([a.G for a in tpl.agents])
         self.kappa = np.array([a.kappa for a in tpl.agents])
-        default_shield = np.array([a.shield for a in tpl.agents])
-        self.shield = default_shield if shield is None else np.asarray(shield, dtype=bool)
-        if self.shield.shape != (self.N,):
-            raise ValueError(f"shield must be {self.N} booleans, got shape {self.shield.shape}")
+        self.filter: SafetyFilter = make_filter("avoidance" if shield is None else shield)
+        self._fusable = None  # (filter, whether the compiled step implements it): fused()
+        self.shielded_agents = self._agent_mask(shielded_agents,
+                                                np.array([a.shield for a in tpl.agents]))
 
         # Entities and their kinds.
         self.kind = np.array([MOVING] * self.N + [STATIC] * self.M + [MOVING] * self.P)
-        self.diam = np.concatenate([np.asarray(p.d, dtype=float),
+        self.cooperative = np.arange(self.E) < self.N
+        self.diam = np.concatenate([np.asarray(p.d, dtype=float) * np.ones(self.N),
                                     [o.diameter for o in tpl.obstacles],
                                     [m.diameter for m in tpl.movers]])
+        self.speed_bounds = np.concatenate([np.asarray(p.v_max, dtype=float) * np.ones(self.N),
+                                            np.zeros(self.M),
+                                            [m.speed_bound for m in tpl.movers]])
         self.not_self = np.ones((self.N, self.E), dtype=bool)
         self.not_self[np.arange(self.N), np.arange(self.N)] = False
 
@@ -241,7 +268,7 @@ class World:
         self._period_ok = np.atleast_1d(self.dt <= max_control_dt(self.params) * (1 + 1e-12))
         self._all_periods_ok = bool(self._period_ok.all())
         self._warned = False  # the unsafe-rule warning, once per world
-        self.check_shield_period(self.shield)
+        self.check_shield_period(self.shielded)
         names = {STATIC: "static", MOVING: "moving"}
         table = {key: np.zeros((self.N, self.E)) for key in ("r", "R", "h", "K_a", "Delta")}
         for i, ds in enumerate(self.designs):
@@ -289,6 +316,62 @@ class World:
                       "substeps")
     rule = _fixed("_rule", "The composition rule, fixed at construction.", "rule")
 
+    @property
+    def shielded(self) -> np.ndarray:
+        """``(N,)`` the vehicles that run the world's filter by default (none with
+        :class:`~safety.base.NoFilter`); :meth:`step`'s ``shielded`` overrides it per step."""
+        return self._default_on().copy()
+
+    def _default_on(self) -> np.ndarray:
+        """:attr:`shielded` without the copy (cached per filter; read-only)."""
+        cached = getattr(self, "_on_cache", None)
+        if cached is None or cached[0] is not self.filter or cached[1] is not self.shielded_agents:
+            on = (np.zeros(self.N, dtype=bool) if isinstance(self.filter, NoFilter)
+                  else self.shielded_agents.copy())
+            on.flags.writeable = False
+            cached = self._on_cache = (self.filter, self.shielded_agents, on)
+        return cached[2]
+
+    def _agent_mask(self, agents, default: np.ndarray) -> np.ndarray:
+        """``(N,)`` bools from ``None`` (``default``), N booleans or vehicle indices."""
+        if agents is None:
+            return default.astype(bool)
+        arr = np.asarray(list(agents) if isinstance(agents, (set, frozenset)) else agents)
+        allowed = (f"shielded_agents must be None, {self.N} booleans or vehicle indices in "
+                   f"[0, {self.N})")
+        if arr.dtype == bool:
+            if arr.shape != (self.N,):
+                raise ValueError(f"{allowed}, got {arr.size} booleans")
+            return arr.copy()
+        if arr.size and (arr.dtype.kind not in "iu" or arr.ndim != 1):
+            raise TypeError(f"{allowed}, got {agents!r}")
+        if arr.size and (arr.min() < 0 or arr.max() >= self.N):
+            raise ValueError(f"{allowed}, got {arr.tolist()}")
+        mask = np.zeros(self.N, dtype=bool)
+        mask[arr.astype(np.intp)] = True
+        return mask
+
+    def set_filter(self, shield) -> None:
+        """Replace the world's safety filter (a spec of :func:`safety.base.make_filter`); the
+        shielded vehicles stay. Checked like the constructor's (``k·control_dt <= 1``)."""
+        new = make_filter(shield)
+        self.filter = new
+        self.check_shield_period(self.shielded)
+
+    def fused(self) -> bool:
+        """Whether :meth:`step` runs the compiled kernel: numba in use, the filter one of
+        :data:`COMPILED_FILTERS` (exact class) and no stage of :data:`FUSED_METHODS`
+        overridden (by a subclass, or on the instance; checked when the filter is set).
+        Otherwise the numpy path runs, so a user's filter, reward or sensing change is never
+        bypassed."""
+        if self._fusable is None or self._fusable[0] is not self.filter:
+            cls = type(self)
+            ok = type(self.filter) in COMPILED_FILTERS and all(
+                getattr(cls, m) is getattr(World, m) and m not in self.__dict__
+                for m in FUSED_METHODS)
+            self._fusable = (self.filter, ok)
+        return self._fusable[1] and _accel.enabled()
+
     def check_shield_period(self, on) -> None:
         """``ValueError`` when a vehicle switched on in ``on`` (``(N,)`` or ``(B, N)``) cannot
         shield at this control period (``k·control_dt > 1``, :func:`safety.design.
@@ -296,7 +379,8 @@ class World:
         composition rule with several entities (:data:`safety.avoidance.UNSAFE_RULES`)."""
         on = np.asarray(on, dtype=bool)
         flags = on.any(axis=0) if on.ndim == 2 else on
-        if self.rule in UNSAFE_RULES and self.E - 1 >= 2 and flags.any() and not self._warned:
+        if (self.rule in UNSAFE_RULES and self.E - 1 >= 2 and flags.any() and not self._warned
+                and isinstance(self.filter, AvoidanceFilter)):
             self._warned = True
             warnings.warn(
                 f"rule={self.rule!r} is unsafe when a vehicle senses several entities (their "
@@ -336,44 +420,38 @@ class World:
         """The movers' Lissajous parameters, each ``(B, P, 2)`` (views, as :attr:`ref`)."""
         return {k: self._mover[:, :, j] for j, k in enumerate(_LISSAJOUS_KEYS)}
 
-    def _packed(self) -> dict[str, np.ndarray]:
-        """Per-vehicle constants as contiguous tables for the compiled step (built once)."""
-        if getattr(self, "_pack", None) is None:
-            p = self.params
-            n = np.ones(self.N)
-            cols = [p.rho, p.m, p.l, p.J, p.M, p.k, p.L, p.mu_bar, self.G, self.kappa, p.d,
-                    SPEED_LIMIT_FACTOR * p.v_max, SPEED_LIMIT_FACTOR * p.omega_max]
-            self._pack = {
-                "vp": np.ascontiguousarray(np.stack([np.asarray(c, float) * n for c in cols],
-                                                    axis=-1)),
-                "sens": np.ascontiguousarray(np.stack(
-                    [self.noise_radius, self.noise_std, self.noise_clip, self.quant,
-                     self.dropout, self.R], axis=-1).astype(float)),
-                "lag_lo": np.ascontiguousarray(self._lag_lo, dtype=np.int64),
-                "lag_frac": np.ascontiguousarray(self._lag_frac, dtype=float),
-                "max_drops": np.ascontiguousarray(self.max_drops, dtype=np.int64),
-                "obst": self.obstacles,
-                "weights": np.array([self.weights.tracking, self.weights.effort,
-                                     self.weights.safety, self.weights.contact], dtype=float)}
-            pk = self._pack
-            from ._accel import RULE_IDS
+    def _check_rng(self, rng):
+        """``rng`` as given: one ``numpy.random.Generator`` for all worlds, or a list/tuple of
+        :attr:`B` generators, one per world (world b then draws from ``rng[b]`` alone, so it
+        equals a B = 1 world stepped with that generator); ``TypeError`` otherwise."""
+        if isinstance(rng, np.random.Generator):
+            return rng
+        if (isinstance(rng, (list, tuple)) and len(rng) == self.B
+                and all(isinstance(g, np.random.Generator) for g in rng)):
+            return rng
+        raise TypeError(f"rng must be a numpy.random.Generator (numpy.random.default_rng("
+                        f"seed)) or a list of n_worlds = {self.B} of them, got {rng!r} "
+                        f"({type(rng).__name__})")
 
-            pk["static"] = (pk["lag_lo"], pk["lag_frac"], pk["sens"], pk["max_drops"],
-                            self.gain_r, self.gain_R, self.gain_h, self.gain_K, self.not_self,
-                            self.diam, RULE_IDS[self.rule], self.dt, self.substeps,
-                            float(self.bounds["arena"]))
-        return self._pack
+    def _step_draws(self, rng, idx) -> tuple[np.ndarray, ...]:
+        """The draws (:meth:`_draws`) of one sensing update of worlds ``idx``: from the one
+        generator, or world by world from each world's own generator."""
+        if isinstance(rng, np.random.Generator):
+            return self._draws(rng, len(idx))
+        parts = [self._draws(rng[b], 1) for b in idx]
+        return tuple(np.concatenate([p[j] for p in parts]) if parts[0][j].size else parts[0][j]
+                     for j in range(4))
 
-    def reset(self, rng: np.random.Generator, worlds=None) -> None:
-        """Sample new episodes for ``worlds`` (indices; default all) from ``rng``.
+    def reset(self, rng, worlds=None) -> None:
+        """Sample new episodes for ``worlds`` (indices; default all) from ``rng`` (one
+        generator, or one per world: see :meth:`_check_rng`).
 
         Raises:
-            TypeError: ``rng`` is not a ``numpy.random.Generator``, or ``worlds`` is not None
-                or integer indices. ValueError: an index outside ``[0, n_worlds)``.
+            TypeError: ``rng`` is not a ``numpy.random.Generator`` (or a list of B of them), or
+                ``worlds`` is not None or integer indices. ValueError: an index outside
+                ``[0, n_worlds)``.
         """
-        if not isinstance(rng, np.random.Generator):
-            raise TypeError(f"rng must be a numpy.random.Generator (numpy.random.default_rng("
-                            f"seed)), got {rng!r} ({type(rng).__name__})")
+        rng = self._check_rng(rng)
         idx = np.arange(self.B) if worlds is None else np.atleast_1d(np.asarray(worlds))
         if idx.size and (idx.dtype.kind not in "iu" or idx.ndim != 1):
             raise TypeError(f"worlds must be None or 1-D integer indices in [0, {self.B}), got "
@@ -382,7 +460,7 @@ class World:
         if idx.size and (idx.min() < 0 or idx.max() >= self.B):
             raise ValueError(f"worlds must be indices in [0, {self.B}), got {idx.tolist()}")
         for b in idx:
-            ep = self.family.sample(rng)
+            ep = self.family.sample(rng if isinstance(rng, np.random.Generator) else rng[b])
             self._check_structure(ep)
             self.state[b] = np.array([a.initial_state for a in ep.agents], dtype=float)
             ref = self.ref
@@ -467,7 +545,7 @@ class World:
     def _sense(self, rng: np.random.Generator, idx, z=None, pos=None, draws=None) -> None:
         from .sensing import clip_norm_terms, disc_noise_terms, quantize_terms
 
-        u, ang, gauss, drop = self._draws(rng, len(idx)) if draws is None else draws
+        u, ang, gauss, drop = self._step_draws(rng, idx) if draws is None else draws
         dist = np.linalg.norm(self.true_offsets(z, pos)[idx], axis=-1)
         sensed = (dist <= self.R[None, :, None]) & self.not_self[None]
         meas = self._delayed_positions(idx)
@@ -519,24 +597,65 @@ class World:
         :func:`unicycle_env.actions.acceleration_action`)."""
         return acceleration_action(self.tracking_inputs(), self.mu_bar)
 
-    def shield_inputs(self, u_nominal: np.ndarray, active_agents: np.ndarray):
-        """Apply the avoidance law (16) to ``u_nominal`` ``(B, N, 2)`` from the estimates.
+    def filter_inputs(self, u_nominal: np.ndarray, on: np.ndarray) -> FilterInputs:
+        """The :class:`~safety.base.FilterInputs` of the current state for nominal inputs
+        ``u_nominal`` ``(B, N, 2)`` (within the disc) and switches ``on`` ``(B, N)``."""
+        return FilterInputs(
+            u_nominal=u_nominal, z=self.front_points(), z_dot=self.front_velocities(),
+            estimates=self.est, sensed=self.sensed, on=on, kinds=self.kind,
+            cooperative=self.cooperative, radii=0.5 * self.diam, speed_bounds=self.speed_bounds,
+            mu_bar=np.asarray(self.mu_bar, float) * np.ones(self.N),
+            k=np.asarray(self.k, float) * np.ones(self.N),
+            L=np.asarray(self.L, float) * np.ones(self.N), r=self.gain_r, R=self.gain_R,
+            h=self.gain_h, K_a=self.gain_K, Delta=self.Delta, rule=self.rule, dt=self.dt,
+            t=self.t)
 
-        Returns ``(u, active, values)``: the applied input, ``(B, N)`` flags of vehicles whose
-        shield acted (switched on and something sensed within R), and ``(B, N, E)`` avoidance
-        values. Where ``active`` is False the input is ``u_nominal`` bit for bit.
+    def shield_inputs(self, u_nominal: np.ndarray, on: np.ndarray):
+        """The world's safety filter on ``u_nominal`` ``(B, N, 2)`` (within ‖u‖ <= mu_bar) for
+        the vehicles switched on in ``on`` ``(B, N)``.
+
+        Returns ``(u, active, diagnostics)``: the filtered input bounded to ‖u‖ <= mu_bar,
+        ``(B, N)`` flags of the vehicles whose filter acted, and the filter's named ``(B, N)``
+        diagnostics. Where ``active`` is False the input is ``u_nominal`` bit for bit. The
+        paper's law runs compiled when numba is in use (:data:`COMPILED_FILTERS`); every other
+        filter runs as written.
+
+        Raises:
+            ValueError: the filter returned a wrong shape, a non-finite u or diagnostic.
         """
-        rel = self.estimated_offsets()
-        mask = self.sensed & active_agents[..., None]
-        from . import _accel
-
-        if _accel.enabled():
-            return _accel.shield_inputs(u_nominal, rel, mask, self.gain_r, self.gain_R,
-                                        self.gain_h, self.mu_bar, self.gain_K, self.rule)
-        u, _, values = shielded_input(u_nominal, rel, mask, self.gain_r, self.gain_R,
-                                      self.gain_h, self.mu_bar, self.gain_K, self.rule)
-        active = np.any(mask & (np.linalg.norm(rel, axis=-1) < self.gain_R), axis=-1)
-        return np.where(active[..., None], u, u_nominal), active, values
+        on = np.broadcast_to(np.asarray(on, dtype=bool), (self.B, self.N))
+        f = self.filter
+        if type(f) is AvoidanceFilter and _accel.enabled():
+            mask = self.sensed & on[..., None]
+            u, active, values = _accel.shield_inputs(
+                u_nominal, self.estimated_offsets(), mask, self.gain_r, self.gain_R,
+                self.gain_h, self.mu_bar, self.gain_K, self.rule)
+            return u, active, {"V": values.max(axis=-1) if self.E else np.zeros(active.shape)}
+        res = f.filter(self.filter_inputs(u_nominal, on))
+        u, diag = res if isinstance(res, tuple) else (res, {})
+        who = f"safety filter {f.name!r} ({type(f).__name__})"
+        u = np.asarray(u, dtype=float)
+        if u.shape != (self.B, self.N, 2) or not np.isfinite(u).all():
+            raise ValueError(f"{who} must return finite inputs of shape {(self.B, self.N, 2)}, "
+                             f"got shape {u.shape}" + ("" if u.shape != (self.B, self.N, 2)
+                                                        else " with non-finite entries"))
+        diag = dict(diag)
+        active = diag.pop("active", None)
+        u = clip_to_disc(u, self.mu_bar)
+        if active is None:
+            active = np.any(u != u_nominal, axis=-1)
+        active = np.asarray(active, dtype=bool)
+        if active.shape != (self.B, self.N):
+            raise ValueError(f"{who}: diagnostic 'active' must have shape {(self.B, self.N)}, "
+                             f"got {active.shape}")
+        active = active & on
+        for name, val in diag.items():
+            val = np.asarray(val, dtype=float)
+            if val.shape != (self.B, self.N):
+                raise ValueError(f"{who}: diagnostic {name!r} must have shape "
+                                 f"{(self.B, self.N)}, got {val.shape}")
+            diag[name] = val
+        return np.where(active[..., None], u, u_nominal), active, diag
 
     def nominal_inputs(self, action: np.ndarray, torque=None):
         """The linearised inputs u^o ``(B, N, 2)`` [m/s^2] that actions in ``[-1, 1]`` ask for.
@@ -555,33 +674,35 @@ class World:
         return u_nom, torques
 
     def shield_actions(self, action: np.ndarray, on, torque=None) -> tuple[np.ndarray, dict]:
-        """The shield on actions: the one implementation behind the world and the wrappers.
+        """The world's safety filter on actions: the one implementation behind the world and the
+        wrappers.
 
         Args:
             action: ``(B, N, 2)`` in ``[-1, 1]``.
             on: ``(N,)`` or ``(B, N)`` switches of the vehicles that shield.
             torque: ``(N,)`` True where actions are wheel torques (default: accelerations).
 
-        The nominal input u^o (:meth:`nominal_inputs`) is bounded to ‖u^o‖ <= mu_bar, shielded
-        by (16) from the estimates only (:meth:`shield_inputs`) and mapped back to an action.
-        Where the shield does not act (off, or nothing sensed within R, and for torque actions
-        a request within ‖u^o‖ <= mu_bar) the action is returned bit for bit. A torque action
-        beyond the admissible set is bounded even with nothing in range (``active``): the
-        theorems need Lemma 2.1's speed bounds, which raw torques break. A mapped-back torque
-        action lies in ``[-1, 1]`` whenever the state obeys Lemma 2.1 (Theorem 5.1); otherwise
-        the env's clipping saturates it.
+        The nominal input u^o (:meth:`nominal_inputs`) is bounded to ‖u^o‖ <= mu_bar, filtered
+        from the estimates only (:meth:`shield_inputs`) and mapped back to an action.
+        Where the filter does not act (off, or, for the paper's law, nothing sensed within R;
+        and for torque actions a request within ‖u^o‖ <= mu_bar) the action is returned bit for
+        bit. A torque action beyond the admissible set is bounded even when the filter does not
+        act (``active``): the theorems need Lemma 2.1's speed bounds, which raw torques break. A
+        mapped-back torque action lies in ``[-1, 1]`` whenever the state obeys Lemma 2.1
+        (Theorem 5.1); otherwise the env's clipping saturates it.
 
         Returns:
             ``(action, diagnostics)`` with ``u_nominal``, ``u``, ``active`` ``(B, N)``, the
-            per-entity avoidance ``values`` ``(B, N, E)`` and ``requested_torques``
-            ``(B, N, 2)`` [N m]: the wheel torques the shield asks for where it acts on a
-            torque action (NaN elsewhere; ``None`` without torque actions). A request beyond
-            ±M is saturated by the env; the world reports it (``saturated``).
+            filter's named per-vehicle ``diagnostics``, ``nearest`` (the nearest estimated
+            distance [m]) and ``requested_torques`` ``(B, N, 2)`` [N m]: the wheel torques the
+            shield asks for where it acts on a torque action (NaN elsewhere; ``None`` without
+            torque actions). A request beyond ±M is saturated by the env; the world reports it
+            (``saturated``).
         """
         on = np.broadcast_to(np.asarray(on, dtype=bool), (self.B, self.N))
         u_nom, _ = self.nominal_inputs(action, torque)
         u_in = clip_to_disc(u_nom, self.mu_bar)
-        u, active, values = self.shield_inputs(u_in, on)
+        u, active, filt = self.shield_inputs(u_in, on)
         if torque is not None and np.any(torque):
             # A torque action asking for more than the admissible ‖u°‖ <= mu_bar is bounded
             # even with nothing in range: the guarantee rests on Lemma 2.1, which raw torques
@@ -599,23 +720,22 @@ class World:
             mapped = np.where(tq, torques / np.asarray(self.params.M)[..., None], mapped)
             requested = np.where(active[..., None] & tq, torques, np.nan)
         out = np.where(active[..., None], mapped, action)
-        nearest = self.nearest_estimates()
         return out, {"u_nominal": u_nom, "u": np.where(active[..., None], u, u_nom),
-                     "active": active, "values": values, "nearest": nearest,
+                     "active": active, "diagnostics": filt, "nearest": self.nearest_estimates(),
                      "requested_torques": requested}
 
     def step(self, action: np.ndarray, rng: np.random.Generator, *, torque=None,
-             shield=None, background=None) -> dict[str, np.ndarray]:
+             shielded=None, background=None) -> dict[str, np.ndarray]:
         """Advance every world by one control period.
 
         Args:
             action: ``(B, N, 2)``, validated by the caller; clipped here to ``[-1, 1]``.
-            rng: the env's generator (sensing noise and dropouts).
+            rng: the env's generator (sensing noise and dropouts), or one per world.
             torque: ``(N,)`` bools, True where the action is ``"wheel_torque"`` (``a·M``), else
                 ``"acceleration"`` (see :mod:`.actions`); default all acceleration.
-            shield: ``(N,)`` or ``(B, N)`` switches; default the world's. Shielding is
-                :meth:`shield_actions`, the same function the wrappers of ``safety.shield``
-                call.
+            shielded: ``(N,)`` or ``(B, N)`` switches of the world's filter; default
+                :attr:`shielded`. Filtering is :meth:`shield_actions`, the same function the
+                wrappers of ``safety.shield`` call.
             background: ``(N,)`` bools, True for vehicles whose action is replaced by the
                 analytic law's (:meth:`tracking_actions`) — the envs' non-learning vehicles.
 
@@ -624,27 +744,30 @@ class World:
             ``u_nominal``, ``u``, ``shield_active``, ``saturated`` (True whenever a requested
             torque exceeded ±M, the shield's request on a torque action included),
             ``torques`` (applied, within ±M), ``requested_torques`` (before saturation: what
-            the action, or the shield where it acts, asked for), ``avoidance_values``.
+            the action, or the shield where it acts, asked for), ``shield_diagnostics`` (the
+            filter's named ``(B, N)`` diagnostics, such as ``V``).
+
+        The compiled kernel runs when :meth:`fused` says so; otherwise the numpy stages, which
+        are the specification (both agree to 1e-12 on the tested rollouts).
 
         Raises:
             ValueError: a wrong shape, a non-finite action, or a shield switched on for a
                 vehicle whose ``k·control_dt > 1``. FloatingPointError: a non-finite state.
         """
-        on = self.shield if shield is None else shield
+        on = self._default_on() if shielded is None else shielded
         if np.shape(action) != (self.B, self.N, 2):
             raise ValueError(f"action must have shape {(self.B, self.N, 2)} (worlds, vehicles, "
                              f"2), got {np.shape(action)}")
         if np.shape(on) not in ((self.N,), (self.B, self.N)):
-            raise ValueError(f"shield must have shape {(self.N,)} or {(self.B, self.N)}, got "
+            raise ValueError(f"shielded must have shape {(self.N,)} or {(self.B, self.N)}, got "
                              f"{np.shape(on)}")
-        for name, flags in (("shield", on), ("torque", torque), ("background", background)):
+        for name, flags in (("shielded", on), ("torque", torque), ("background", background)):
             if flags is not None and np.asarray(flags).dtype != bool:
                 raise TypeError(f"{name} must be booleans (numpy bool array), got dtype "
                                 f"{np.asarray(flags).dtype}")
-            if name != "shield" and flags is not None and np.shape(flags) != (self.N,):
+            if name != "shielded" and flags is not None and np.shape(flags) != (self.N,):
                 raise ValueError(f"{name} must have shape {(self.N,)}, got {np.shape(flags)}")
-        if not isinstance(rng, np.random.Generator):
-            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        rng = self._check_rng(rng)
         action = np.asarray(action)
         if action.dtype.kind not in "fiu":
             raise ValueError(f"action must be an array of real numbers, got dtype {action.dtype}")
@@ -652,18 +775,18 @@ class World:
             b, i = np.argwhere(~np.isfinite(action).all(axis=-1))[0]
             raise ValueError(f"action must be finite: world {b}, vehicle {i} has "
                              f"{action[b, i].tolist()}")
-        if not self._all_periods_ok:
+        if isinstance(self.filter, NoFilter):
+            on = np.zeros(self.N, dtype=bool)
+        elif not self._all_periods_ok:
             self.check_shield_period(on)
-        from . import _accel
-
         if background is not None and np.any(background):  # they act in accelerations
             bg = np.asarray(background, dtype=bool)
             torque = None if torque is None else np.asarray(torque, dtype=bool) & ~bg
         else:
             bg = None
-        if _accel.enabled():
+        if self.fused():
             tq = np.zeros(self.N, bool) if torque is None else np.asarray(torque, bool)
-            out = _accel.world_step(self, action, self._draws(rng, self.B), tq, on,
+            out = _accel.world_step(self, action, self._step_draws(rng, range(self.B)), tq, on,
                                     np.zeros(self.N, bool) if bg is None else bg)
             self._check_state()
             return out
@@ -696,14 +819,16 @@ class World:
         self.ptr = (self.ptr + 1) % self.H
         z, pos = self.front_points(), self.entity_positions()
         self.hist[:, self.ptr] = pos
-        self._sense(rng, np.arange(self.B), z, pos, self._draws(rng, self.B))
+        self._sense(rng, np.arange(self.B), z, pos, self._step_draws(rng, range(self.B)))
         out = self._diagnostics(z, pos)
         if diag is None:
+            zero = np.zeros((self.B, self.N))
             diag = {"u_nominal": u_nom, "u": u_nom, "active": np.zeros((self.B, self.N), bool),
-                    "values": np.zeros((self.B, self.N, self.E)), "nearest": nearest}
+                    "diagnostics": {name: zero for name in self.filter.diagnostics},
+                    "nearest": nearest}
         out.update(u_nominal=diag["u_nominal"], u=u_nom, shield_active=diag["active"],
                    saturated=saturated, torques=applied, requested_torques=requested,
-                   avoidance_values=diag["values"],
+                   shield_diagnostics=diag["diagnostics"],
                    nearest_estimate=diag["nearest"], action=action)
         return out
 
@@ -727,8 +852,8 @@ class World:
         contact = np.any(touch & self.not_self[None], axis=-1)
         cost = np.any(dist < self.gain_r[None], axis=-1)
         out_of_arena = np.any(np.abs(z) > self.bounds["arena"], axis=-1)
-        overspeed = ((np.abs(self.state[..., 3]) > SPEED_LIMIT_FACTOR * self.params.v_max)
-                     | (np.abs(self.state[..., 4]) > SPEED_LIMIT_FACTOR * self.params.omega_max))
+        overspeed = ((np.abs(self.state[..., 3]) > self.v_limit)
+                     | (np.abs(self.state[..., 4]) > self.omega_limit))
         return {"min_distance": dist.min(axis=-1),
                 "margin": (dist - self.gain_r[None]).min(axis=-1),
                 "tracking_error": track, "cost": cost, "contact": contact,

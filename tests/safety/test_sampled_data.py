@@ -101,8 +101,9 @@ def test_shielded_tracking_at_the_bound_keeps_lemma_2_1(backend):
 
 @pytest.mark.parametrize("make", [
     lambda dt: gym.make("unicycle_env/Tracking-v0", shield=True, control_dt=dt),
-    lambda dt: multi_v0.parallel_env(scenario="crossing", n_agents=3, control_dt=dt),
-    lambda dt: multi_v0.env(scenario="crossing", n_agents=3, control_dt=dt),
+    lambda dt: multi_v0.parallel_env(scenario="crossing", n_agents=3, control_dt=dt,
+                                     shield=True),
+    lambda dt: multi_v0.env(scenario="crossing", n_agents=3, control_dt=dt, shield="avoidance"),
     lambda dt: gym.make_vec("unicycle_env/Tracking-v0", num_envs=2, shield=True, control_dt=dt,
                             vectorization_mode="vector_entry_point"),
     lambda dt: World(make_scenario("paper-example1"), 2, control_dt=dt),
@@ -117,10 +118,10 @@ def test_unshielded_worlds_take_any_period_and_step_checks_switches():
     env = gym.make("unicycle_env/Tracking-v0", shield=False, control_dt=0.15)
     env.reset(seed=0)
     env.step(env.action_space.sample())
-    w = World(make_scenario("paper-example1"), 1, control_dt=0.15, shield=[False])
+    w = World(make_scenario("paper-example1"), 1, control_dt=0.15, shielded_agents=[False])
     w.reset(np.random.default_rng(0))
     with pytest.raises(ValueError, match="beyond the shield's bound"):
-        w.step(np.zeros((1, 1, 2)), np.random.default_rng(0), shield=np.ones(1, bool))
+        w.step(np.zeros((1, 1, 2)), np.random.default_rng(0), shielded=np.ones(1, bool))
 
 
 def test_design_rejects_a_bad_control_period():
@@ -147,7 +148,7 @@ def test_shield_torque_requests_beyond_M_are_reported(backend):
         a = np.zeros((B, 1, 2))
         on = t < n
         a[:, 0, 0], a[:, 0, 1] = np.where(on, c - turn, 0), np.where(on, c + turn, 0)
-        out = w.step(a, rng, torque=np.ones(1, bool), shield=np.full(1, t >= 40))
+        out = w.step(a, rng, torque=np.ones(1, bool), shielded=np.full(1, t >= 40))
         act = out["shield_active"][:, 0]
         ratio = np.abs(out["requested_torques"][:, 0]).max(-1) / M
         peak = max(peak, float((ratio * act).max()))
@@ -314,8 +315,8 @@ def test_world_step_checks_its_generator_and_flag_types():
         w.step(a, None)
     with pytest.raises(TypeError, match="torque must be booleans"):
         w.step(a, np.random.default_rng(0), torque=np.array(["x"]))
-    with pytest.raises(TypeError, match="shield must be booleans"):
-        w.step(a, np.random.default_rng(0), shield=np.array([np.nan]))
+    with pytest.raises(TypeError, match="shielded must be booleans"):
+        w.step(a, np.random.default_rng(0), shielded=np.array([np.nan]))
 
 
 def test_world_takes_a_scenario_name():

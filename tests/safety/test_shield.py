@@ -20,15 +20,21 @@ def _roll(env, seed, actions):
     return np.stack(out), info
 
 
-def test_make_returns_the_wrapper_and_spec_recreates_it():
+def test_make_puts_the_filter_in_the_env_and_spec_recreates_it():
     env = gym.make("unicycle_env/Tracking-v0", shield=True)
-    assert any(isinstance(e, ShieldWrapper) for e in _chain(env))
+    assert env.unwrapped.shielded and env.unwrapped.safety_filter.name == "avoidance"
+    assert not any(isinstance(e, ShieldWrapper) for e in _chain(env))  # no wrapper needed
     again = env.spec.make()
-    assert any(isinstance(e, ShieldWrapper) for e in _chain(again))
+    assert again.unwrapped.shielded
     plain = gym.make("unicycle_env/Tracking-v0")
-    assert not any(isinstance(e, ShieldWrapper) for e in _chain(plain))
-    with pytest.raises(ValueError, match="shield must be True or False"):
+    assert not plain.unwrapped.shielded and plain.unwrapped.safety_filter.name == "none"
+    named = gym.make("unicycle_env/Tracking-v0", shield="avoidance")
+    assert named.unwrapped.shielded
+    with pytest.raises(ValueError, match="unknown safety filter 'yes'; registered: none, "
+                                         "avoidance"):
         gym.make("unicycle_env/Tracking-v0", shield="yes")
+    with pytest.raises(TypeError, match="shielded_agents"):
+        gym.make("unicycle_env/Tracking-v0", shield=[True])
 
 
 def _chain(env):
@@ -60,7 +66,7 @@ def test_wrapper_and_world_shield_are_the_same_function():
 
     env = gym.make("unicycle_env/Tracking-v0", scenario="paper-example1", shield=True)
     env.reset(seed=0)
-    world = World(env.unwrapped.scenario, 1, shield=[True])
+    world = World(env.unwrapped.scenario, 1, shielded_agents=[True])
     rng = np.random.default_rng(0)
     world.reset(rng)
     env.unwrapped.world.state[:] = world.state = np.array([[[1.1, -0.2, 0.4, 0.05, 0.0]]])
@@ -98,8 +104,8 @@ def test_shield_bounds_and_info_on_an_approach():
 
 
 def test_parallel_wrapper_shields_only_the_named_agents():
-    par = multi_v0.parallel_env(scenario="paper-experiment1", shield={"robot_0"})
-    assert isinstance(par, ShieldParallelWrapper)
+    par = multi_v0.parallel_env(scenario="paper-experiment1", shield=True,
+                                shielded_agents={"robot_0"})
     assert par.shielded_agents == frozenset({"robot_0"})
     par.reset(seed=0)
     active = {a: 0 for a in par.possible_agents}
@@ -116,9 +122,13 @@ def test_parallel_wrapper_shields_only_the_named_agents():
             break
     assert active["robot_0"] > 0 and active["robot_1"] == 0
     with pytest.raises(ValueError, match="not agents"):
-        multi_v0.parallel_env(scenario="crossing", shield={"robot_9"})
+        multi_v0.parallel_env(scenario="crossing", shield=True, shielded_agents={"robot_9"})
+    with pytest.raises(TypeError, match="names agents.*shielded_agents"):
+        multi_v0.parallel_env(scenario="crossing", shield={"robot_0"})
     bare = multi_v0.parallel_env(scenario="crossing", shield=False)
-    assert not isinstance(bare, ShieldParallelWrapper)
+    assert bare.shielded_agents == frozenset() and bare.safety_filter.name == "none"
+    wrapped = ShieldParallelWrapper(bare, "avoidance", {"robot_1"})
+    assert wrapped.shielded_agents == bare.shielded_agents == frozenset({"robot_1"})
 
 
 def test_policies_satisfy_the_protocol():

@@ -102,7 +102,7 @@ def test_demo_writes_results(tmp_path, capsys):
     assert demo.main(["--out", str(tmp_path), "--designs-only"]) == 0
     tmp_path = tmp_path / "design"
     doc = json.loads((tmp_path / "designs.json").read_text())
-    assert doc["schema_version"] == 2 and len(doc["designs"]) == 8
+    assert doc["schema_version"] == 3 and len(doc["designs"]) == 8
     assert (tmp_path / "designs.png").stat().st_size > 10_000
     assert "paper-example1" in (tmp_path / "designs.md").read_text()
     assert len(list((tmp_path / "frames").glob("paper-*.png"))) == 5

@@ -197,7 +197,7 @@ def test_eval_checkpoint_with_edited_batches_is_refused(tmp_path, capsys):
     ckpt = out / "checkpoint.json"
 
     def drop_a_batch(d):  # batch count kept, rows of one batch gone: 2 of 4 episodes
-        d["runs"]["on"]["rows"] = d["runs"]["on"]["rows"][:2]
+        d["runs"]["avoidance"]["rows"] = d["runs"]["avoidance"]["rows"][:2]
 
     _edit_json(ckpt, drop_a_batch)
     code, err = _run([*EVAL, "--out", out], capsys)
@@ -265,7 +265,7 @@ def test_compare_run_checkpoint_with_edited_content_is_refused(tmp_path, capsys,
     ckpt = out / "runs" / "tracking__circle" / "checkpoint.json"
 
     def collide(d):
-        d["runs"]["on"]["rows"][0]["collision"] = True
+        d["runs"]["avoidance"]["rows"][0]["collision"] = True
 
     _edit_json(ckpt, collide)
     _no_work(monkeypatch, "compare")
@@ -276,7 +276,7 @@ def test_compare_run_checkpoint_with_edited_content_is_refused(tmp_path, capsys,
 def test_read_json_keeps_its_clear_errors_and_checks_the_hash(tmp_path):
     from train.io import SCHEMA_VERSION, atomic_write_json, read_json
 
-    assert SCHEMA_VERSION == 2
+    assert SCHEMA_VERSION == 3
     path = tmp_path / "a.json"
     atomic_write_json(path, {"x": [1.5, float("nan"), None], "k": {"2": "b"}})
     assert read_json(path, "a test file", ("x",))["k"] == {"2": "b"}
@@ -284,7 +284,7 @@ def test_read_json_keeps_its_clear_errors_and_checks_the_hash(tmp_path):
     with pytest.raises(ValueError, match="does not match its sha256.*a test file"):
         read_json(path, "a test file")
     path.write_text(json.dumps({"schema_version": 1, "x": 1}))
-    with pytest.raises(ValueError, match="schema version 1, expected 2"):
+    with pytest.raises(ValueError, match="schema version 1, expected 3"):
         read_json(path, "a test file")
     path.write_text("{broken")
     with pytest.raises(ValueError, match="not valid JSON"):

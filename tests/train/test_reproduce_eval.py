@@ -46,7 +46,7 @@ def test_reproduce_cli_end_to_end(tmp_path, capsys):
     assert rp.main(["--out", str(tmp_path), "--scenarios", "paper-example1,paper-experiment3",
                     "--duration", "12", "--quiet"]) == 0
     doc = json.loads((tmp_path / "summary.json").read_text())
-    assert doc["schema_version"] == 2
+    assert doc["schema_version"] == 3
     s = doc["scenarios"]["paper-experiment3"]
     for key in ("min_distance", "r", "entered_avoidance_region", "peak_torque_ratio",
                 "final_tracking_error", "heading_settled", "certificate"):
@@ -65,7 +65,7 @@ def test_eval_cli_end_to_end_and_keys(tmp_path, capsys):
     assert ev.main(["--scenario", "paper-example1", "--episodes", "3", "--batch", "2",
                     "--max-steps", "400", "--out", str(out), "--quiet"]) == 0
     doc = json.loads((out / "summary.json").read_text())
-    assert [r["shield"] for r in doc["runs"]] == ["on", "off"]
+    assert [r["shield"] for r in doc["runs"]] == ["avoidance", "none"]
     keys = {"collision_rate", "avoidance_violation_rate", "min_distance_margin",
             "tracking_rmse", "intervention_rate", "peak_torque_ratio", "deadlock_rate",
             "success_rate"}
@@ -95,7 +95,7 @@ def test_eval_resumes_without_losing_or_double_counting(tmp_path, monkeypatch,
     with pytest.raises(KeyboardInterrupt):
         ev.evaluate(ev.parse_into(ev.EvalArgs, ev.build_parser(), common + ["--out", str(cut)]))
     ckpt = json.loads((cut / "checkpoint.json").read_text())
-    assert ckpt["runs"]["on"]["batches"] == 1
+    assert ckpt["runs"]["avoidance"]["batches"] == 1
     monkeypatch.setattr(ro, "_play", real)
     assert ev.main(common + ["--out", str(cut)]) == 0
     assert (cut / "episodes.csv").read_text() == (ref / "episodes.csv").read_text()

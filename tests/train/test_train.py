@@ -241,7 +241,7 @@ def test_compare_table_and_plots(tmp_path):
     assert code == 0
     data = json.loads((out / "compare.json").read_text())
     keys = {(r["policy"], r["scenario"], r["shield"]) for r in data["runs"]}
-    assert len(keys) == 3 * 2 * 2 and ("run", "intruder", "off") in keys
+    assert len(keys) == 3 * 2 * 2 and ("run", "intruder", "none") in keys
     table = (out / "compare.md").read_text()
     assert table.count("\n") == 2 + 12
     assert (out / "compare.csv").read_text().count("\n") == 1 + 12
@@ -308,7 +308,7 @@ def test_resume_keeps_the_env_generator(tmp_path, monkeypatch):
         orig = sb.venv.reset
 
         def reset(*, seed=None, options=None):
-            seen.setdefault("state", sb.venv._rng.bit_generator.state)
+            seen.setdefault("state", sb.venv.rng_state)
             seen["seed"] = seed
             return orig(seed=seed, options=options)
 

@@ -203,19 +203,24 @@ def test_vector_seed_lists():
 
 # --- 6. shield names -------------------------------------------------------------------------
 
-def test_shield_as_one_agent_name():
-    par = multi_v0.parallel_env(scenario="crossing", n_agents=3, shield="robot_1")
+def test_shielded_agents_as_one_agent_name():
+    par = multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=True,
+                                shielded_agents="robot_1")
     assert par.shielded_agents == frozenset({"robot_1"})
-    assert ShieldParallelWrapper(MultiTrackingEnv(n_agents=3), "robot_0").shielded_agents == \
-        frozenset({"robot_0"})
+    assert ShieldParallelWrapper(MultiTrackingEnv(n_agents=3), "avoidance",
+                                 "robot_0").shielded_agents == frozenset({"robot_0"})
     with pytest.raises(ValueError, match=r"\['robot_9'\] are not agents; allowed: robot_0"):
-        multi_v0.parallel_env(scenario="crossing", n_agents=3, shield="robot_9")
-    with pytest.raises(TypeError, match="shield must be True, False, an agent name"):
-        multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=3)
+        multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=True,
+                              shielded_agents="robot_9")
+    with pytest.raises(TypeError, match="shielded_agents must be None"):
+        multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=True, shielded_agents=3)
     with pytest.raises(TypeError, match="non-str entries"):
-        multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=["robot_0", 1])
-    with pytest.raises(TypeError, match="got None"):
-        multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=None)
+        multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=True,
+                              shielded_agents=["robot_0", 1])
+    with pytest.raises(TypeError, match="shield must be a filter name"):
+        multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=3)
+    with pytest.raises(TypeError, match="names agents"):
+        multi_v0.parallel_env(scenario="crossing", n_agents=3, shield="robot_1")
 
 
 # --- 7. AEC actions are checked at their agent's turn ----------------------------------------
@@ -339,7 +344,7 @@ def test_design_with_a_scenario_refuses_options_it_would_ignore(capsys):
     assert "--scenario cannot be combined with --theta" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("kw", [dict(scenario="circle", radius_range=(0.5, float("inf"))),
+@pytest.mark.parametrize("kw", [dict(scenario="circle", max_radius=float("inf")),
                                 dict(scenario="circle", kappa=1e308),
                                 dict(scenario="crossing", duration=1e308)])
 def test_generator_options_are_bounded(kw):

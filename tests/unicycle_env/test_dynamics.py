@@ -224,9 +224,11 @@ def test_fused_step_and_observation_match_numpy(monkeypatch, case):
         acts = np.random.default_rng(5).uniform(-1, 1, (400 if bg[0] else 1200, 3, w.N, 2))
         rows = []
         for a in acts:
-            out = w.step(a, rng, torque=np.full(w.N, torque), shield=np.ones(w.N, bool),
+            out = w.step(a, rng, torque=np.full(w.N, torque), shielded=np.ones(w.N, bool),
                          background=bg)
-            flat = {k: v for k, v in out.items() if k != "reward_terms"}
+            flat = {k: v for k, v in out.items() if k not in ("reward_terms",
+                                                              "shield_diagnostics")}
+            flat.update({f"shield_{k}": v for k, v in out["shield_diagnostics"].items()})
             flat.update({f"reward_{k}": v for k, v in w.rewards(out).items()})
             rows.append(({k: np.asarray(v, dtype=float).copy() for k, v in flat.items()},
                          layout.build().copy(), w.state.copy(), w.est.copy()))

@@ -184,7 +184,7 @@ def test_invalid_options_raise():
     with pytest.raises(ValueError, match="n_agents must be an integer >= 2"):
         multi_v0.parallel_env(scenario="crossing", n_agents=1)
     with pytest.raises(ValueError, match="not agents"):
-        multi_v0.parallel_env(scenario="crossing", shield={"robot_9"})
+        multi_v0.parallel_env(scenario="crossing", shield=True, shielded_agents={"robot_9"})
     with pytest.raises(ValueError, match="action_type"):
         gym.make("unicycle_env/Tracking-v0", action_type="velocity")
     with pytest.raises(ValueError, match="too small"):

@@ -78,7 +78,7 @@ def test_delay_is_realised_by_interpolation():
 def test_shield_uses_estimates_not_truth():
     """Offsetting every estimate moves the shield's reaction with it."""
     sc = make_scenario("paper-example1")
-    w = World(sc, 1, shield=[True])
+    w = World(sc, 1, shielded_agents=[True])
     rng = np.random.default_rng(0)
     w.reset(rng)
     w.state[0, 0] = [1.2, 0.0, np.pi / 2, 0.0, 0.0]  # 0.5 m from obstacle 2's centre
@@ -136,8 +136,8 @@ def test_world_step_checks_shapes():
     w.reset(rng)
     with pytest.raises(ValueError, match=r"action must have shape \(2, 3, 2\)"):
         w.step(np.zeros((3, 2)), rng)
-    with pytest.raises(ValueError, match="shield must have shape"):
-        w.step(np.zeros((2, 3, 2)), rng, shield=np.ones(4, bool))
+    with pytest.raises(ValueError, match="shielded must have shape"):
+        w.step(np.zeros((2, 3, 2)), rng, shielded=np.ones(4, bool))
 
 
 def test_copied_worlds_keep_their_parameters_linked():
@@ -153,7 +153,7 @@ def test_copied_worlds_keep_their_parameters_linked():
 
 
 def test_nearest_estimate_is_reported_without_a_shield():
-    w = World(_scenario(SensingModel()), 1, shield=np.zeros(3, bool))
+    w = World(_scenario(SensingModel()), 1, shielded_agents=np.zeros(3, bool))
     rng = np.random.default_rng(0)
     w.reset(rng)
     seen = False

@@ -7,7 +7,30 @@ import numpy as np
 
 from ..world import World
 
-__all__ = ["terminal_flags", "step_infos", "shield_dicts", "RenderingMixin"]
+__all__ = ["terminal_flags", "step_infos", "shield_dicts", "agent_mask", "scenario_shields",
+           "RenderingMixin"]
+
+
+def agent_mask(agents, names) -> np.ndarray:
+    """``(N,)`` bools of the agents ``agents`` names among ``names``: ``None`` (all), one agent
+    name, or a set, frozenset, list or tuple of names. Other types raise ``TypeError``, unknown
+    names ``ValueError`` listing the agents."""
+    names = list(names)
+    if isinstance(agents, str):
+        agents = (agents,)  # one name, not its letters
+    allowed = ("shielded_agents must be None (all), an agent name or a set/list/tuple of agent "
+               f"names ({', '.join(names)})")
+    if agents is not None and not isinstance(agents, (set, frozenset, list, tuple)):
+        raise TypeError(f"{allowed}, got {type(agents).__name__}")
+    wrong = [a for a in (agents or ()) if not isinstance(a, str)]
+    if wrong:
+        raise TypeError(f"{allowed}, got non-str entries {wrong!r}")
+    chosen = set(names if agents is None else agents)
+    unknown = chosen - set(names)
+    if unknown:
+        raise ValueError(f"shielded_agents names {sorted(unknown)} are not agents; allowed: "
+                         f"{', '.join(names)}")
+    return np.array([n in chosen for n in names], dtype=bool)
 
 
 def terminal_flags(out: dict[str, np.ndarray]) -> np.ndarray:
@@ -32,7 +55,8 @@ def step_infos(world: World, out: dict[str, np.ndarray], terms: dict[str, np.nda
                                            "nearest_estimate", "overspeed", "out_of_arena")}
     rew = {k: v[b].tolist() for k, v in terms.items()}
     shields = shield_dicts(out["u"][b], out["u_nominal"][b], out["shield_active"][b],
-                           out["avoidance_values"][b], out["nearest_estimate"][b])
+                           {k: v[b] for k, v in out["shield_diagnostics"].items()},
+                           out["nearest_estimate"][b])
     t = world.t[b].item()
     return [{"reward_terms": {k: r[i] for k, r in rew.items()},
              "cost": float(col["cost"][i]), "min_distance": col["min_distance"][i],
@@ -45,14 +69,18 @@ def step_infos(world: World, out: dict[str, np.ndarray], terms: dict[str, np.nda
             for i in idx]
 
 
-def shield_dicts(u, u_nominal, active, values, nearest) -> list[dict]:
+def shield_dicts(u, u_nominal, active, diagnostics, nearest) -> list[dict]:
     """``info["shield"]`` of each vehicle from ``(N, 2)`` inputs u and u^o [m/s^2], ``(N,)``
-    flags, ``(N, E)`` avoidance values and ``(N,)`` nearest estimated distances [m]."""
+    flags, the filter's named ``(N,)`` diagnostics (such as ``V``, the paper's law's largest
+    avoidance value (17) [m^2/s^2]) and ``(N,)`` nearest estimated distances [m]: ``active``,
+    ``u_nominal``, ``u``, ``intervention`` ‖u − u^o‖ [m/s^2], ``nearest_estimate`` and the
+    diagnostics."""
     gap = np.sqrt(((u - u_nominal) ** 2).sum(axis=-1)).tolist()
-    vmax = values.max(axis=-1).tolist() if values.shape[-1] else [0.0] * len(gap)
+    extra = {k: np.asarray(v).tolist() for k, v in diagnostics.items()}
     act, near = np.asarray(active).tolist(), np.asarray(nearest).tolist()
     return [{"active": act[i], "u_nominal": u_nominal[i].copy(), "u": u[i].copy(),
-             "intervention": gap[i], "V": vmax[i], "nearest_estimate": near[i]}
+             "intervention": gap[i], "nearest_estimate": near[i],
+             **{k: v[i] for k, v in extra.items()}}
             for i in range(len(gap))]
 
 

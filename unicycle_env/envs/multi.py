@@ -9,11 +9,13 @@ import numpy as np
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
+from safety.base import NoFilter, make_filter
+
 from ..actions import check_action
 from ..observations import ObservationLayout
 from ..world import RewardWeights, World
 from ._checks import ResetNeeded, check_count, check_options, check_seed
-from .common import RenderingMixin, step_infos, terminal_flags
+from .common import RenderingMixin, agent_mask, step_infos, terminal_flags
 
 __all__ = ["MultiTrackingEnv", "CheckedParallelToAEC", "parallel_env", "raw_env", "env"]
 
@@ -39,7 +41,11 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
     keys but ignores unknown ones: PettingZoo's own API tests pass ``{"options": 1}``.
 
     Arguments: ``scenario`` (name or object) with its options as keywords (for example
-    ``parallel_env(scenario="crossing", n_agents=4, shield=True)``), ``action_type``,
+    ``parallel_env(scenario="crossing", n_agents=4, shield=True)``), ``shield`` (the safety
+    filter, :func:`safety.base.make_filter`: default ``False``/``"none"`` as in
+    ``Tracking-v0``; ``True``/``"avoidance"`` is the paper's law; any registered name or a
+    :class:`safety.SafetyFilter` instance), ``shielded_agents`` (``None``: every agent; one
+    agent name or a set/list/tuple of names: the non-cooperative case), ``action_type``,
     ``n_neighbours``,
     ``control_dt`` [s], ``substeps``, ``rule``, ``reward_weights`` (a
     :class:`~unicycle_env.world.RewardWeights` or a dict of some of its names), ``max_steps``,
@@ -53,16 +59,22 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
                  n_neighbours: int = 4, control_dt: float = 0.02, substeps: int = 4,
                  rule: str = "most_urgent", reward_weights: RewardWeights | None = None,
                  max_steps: int | None = None, render_mode: str | None = None,
-                 **scenario_options: Any):
+                 shield=False, shielded_agents=None, **scenario_options: Any):
         self.scenario = self._check_options(action_type, render_mode, scenario,
                                             scenario_options)
         n = len(self.scenario.sample(np.random.default_rng(0)).agents)
         self.possible_agents = [f"robot_{i}" for i in range(n)]
-        # Shields come from safety.shield.ShieldParallelWrapper (see parallel_env), which
-        # switches them on in this env's own step when it wraps it directly (_shield_on).
-        self._shield_on = None
+        if isinstance(shield, (set, frozenset, list, tuple)) or (
+                isinstance(shield, str) and shield in self.possible_agents):
+            raise TypeError(f"shield={shield!r} names agents; the filter is shield=... and the "
+                            f"agents that run it are shielded_agents={shield!r}")
+        chosen = make_filter(shield)
+        mask = agent_mask(shielded_agents, self.possible_agents)
+        # The shield is part of this env's own step (_shield_on: None when nobody shields);
+        # safety.shield.ShieldParallelWrapper sets it for an env made without one.
+        self._shield_on = None if isinstance(chosen, NoFilter) or not mask.any() else mask
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
-                           shield=np.zeros(n, dtype=bool), rule=rule,
+                           shield=chosen, shielded_agents=mask, rule=rule,
                            reward_weights=reward_weights)
         self.action_type = action_type
         self.torque_mask = np.full(n, action_type == "wheel_torque")
@@ -140,13 +152,25 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
 
     _plain_step = step  # safety.shield: is step this class's own (shield inside the step)?
 
+    @property
+    def shielded_agents(self) -> frozenset:
+        """The agents whose actions pass through the world's safety filter in :meth:`step`."""
+        on = self._shield_on
+        return frozenset(() if on is None else
+                         (a for a, f in zip(self.possible_agents, on, strict=True) if f))
+
+    @property
+    def safety_filter(self):
+        """The :class:`safety.SafetyFilter` of the shielded agents (``NoFilter`` if none)."""
+        return self.world.filter if self._shield_on is not None else NoFilter()
+
     def shielded_step(self, actions: dict, shield):
-        """:meth:`step` with the avoidance law of the agents flagged in ``shield`` (``(N,)``
-        bools, ``None``: none) inside the world step (the path of
+        """:meth:`step` with the world's filter on for the agents flagged in ``shield``
+        (``(N,)`` bools, ``None``: none) inside the world step (also the path of
         :class:`safety.shield.ShieldParallelWrapper`)."""
         w = self.world
         out = w.step(self.validate_actions(actions), self._rng, torque=self.torque_mask,
-                     shield=shield)
+                     shielded=np.zeros(w.N, bool) if shield is None else shield)
         self._steps += 1
         terms = w.rewards(out)
         obs = self.layout.build()[0]
@@ -182,17 +206,6 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
                                [w.t[0]]]).astype(np.float32)
 
 
-def _shielded(shield, env: MultiTrackingEnv):
-    from safety.shield import ShieldParallelWrapper
-
-    if isinstance(shield, (bool, np.bool_)):
-        return ShieldParallelWrapper(env) if shield else env
-    if shield is None:  # the wrapper's None means every agent; here it is no choice at all
-        raise TypeError("shield must be True, False, an agent name or a set/list/tuple of "
-                        f"agent names ({', '.join(env.possible_agents)}), got None")
-    return ShieldParallelWrapper(env, shield)  # an agent name or a collection of names
-
-
 class CheckedParallelToAEC(parallel_to_aec_wrapper):
     """PettingZoo's ``parallel_to_aec_wrapper`` that validates each action when its agent
     gives it (:func:`unicycle_env.actions.check_action`: ``ValueError`` naming the agent for NaN,
@@ -208,13 +221,10 @@ class CheckedParallelToAEC(parallel_to_aec_wrapper):
         super().step(action)
 
 
-def parallel_env(*, shield=True, **kwargs):
-    """The parallel env (arguments: :class:`MultiTrackingEnv`), shielded by
-    :class:`safety.shield.ShieldParallelWrapper` for ``shield`` = True (every agent), one agent
-    name (``"robot_0"``) or a set, list or tuple of agent names (the non-cooperative case);
-    ``shield=False`` gives the bare env. Unknown names raise ``ValueError`` listing the agents,
-    other types ``TypeError``."""
-    return _shielded(shield, MultiTrackingEnv(**kwargs))
+def parallel_env(**kwargs):
+    """The parallel env :class:`MultiTrackingEnv` (see its arguments: ``shield`` is the
+    safety filter, default ``"none"``, and ``shielded_agents`` the agents that run it)."""
+    return MultiTrackingEnv(**kwargs)
 
 
 def raw_env(**kwargs):

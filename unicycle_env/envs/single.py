@@ -7,6 +7,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from safety.base import NoFilter, make_filter
+
 from ..actions import check_action
 from ..observations import ObservationLayout
 from ..world import RewardWeights, World
@@ -24,9 +26,10 @@ class TrackingEnv(RenderingMixin, gym.Env):
     reference z^d(t) while staying clear of static obstacles, scripted movers and the scenario's
     other vehicles, which follow their references with the analytic law (10) and their own
     avoidance settings. It senses others only within its detection radius R, with the delays,
-    noise, quantisation and dropouts of its sensing model. With ``shield=True`` the bounded
-    avoidance law (16)–(18) of ``safety/`` sits between the action and the wheels, fed only by
-    the ego's estimates.
+    noise, quantisation and dropouts of its sensing model. With a shield (``shield=True`` or
+    ``"avoidance"``: the bounded avoidance law (16)–(18); or any registered
+    :class:`safety.SafetyFilter`, by name or instance) the filter sits between the action and
+    the wheels inside the env's own step, fed only by the ego's estimates.
 
     ## Action Space
     ``Box(-1, 1, (2,), float32)``; out-of-range values are clipped to the box (NaN, inf or a
@@ -92,8 +95,10 @@ class TrackingEnv(RenderingMixin, gym.Env):
 
     ## Arguments
     ``scenario`` (name or object, default ``"paper-example1"``; generator options as extra
-    keywords), ``shield`` (bool; ``gymnasium.make`` then returns the env inside
-    :class:`safety.shield.ShieldWrapper`), ``action_type``, ``n_neighbours`` (K, default 4),
+    keywords), ``shield`` (the ego's safety filter, :func:`safety.base.make_filter`: default
+    ``False``/``"none"`` as in ``multi_v0``; ``True``/``"avoidance"`` is the paper's law; the
+    scenario's other vehicles shield with the same filter, or with the paper's law when the
+    ego's is ``"none"``), ``action_type``, ``n_neighbours`` (K, default 4),
     ``control_dt`` [s] (0.02; with a shield at most ``1/k``, the sampled-data bound of
     :mod:`safety.design`), ``substeps`` (4, at most
     :data:`~unicycle_env.world.MAX_SUBSTEPS`), ``rule`` (several-neighbour composition;
@@ -121,14 +126,16 @@ class TrackingEnv(RenderingMixin, gym.Env):
                  n_neighbours: int = 4,
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  reward_weights: RewardWeights | None = None, render_mode: str | None = None,
-                 **scenario_options: Any):
+                 shield=False, **scenario_options: Any):
         self.scenario = self._check_options(action_type, render_mode, scenario,
                                             scenario_options)
-        # The others keep their scenario shields; the ego's is safety.shield.ShieldWrapper.
+        chosen = make_filter(shield)
+        # The others keep their scenario shields (the paper's law when the ego has none).
         flags = scenario_shields(self.scenario)
         flags[0] = False
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
-                           shield=flags, rule=rule, reward_weights=reward_weights)
+                           shield="avoidance" if isinstance(chosen, NoFilter) else chosen,
+                           shielded_agents=flags, rule=rule, reward_weights=reward_weights)
         self.action_type = action_type
         self.layout = ObservationLayout(self.world, n_neighbours)
         self.observation_space = gym.spaces.Box(self.layout.low[0], self.layout.high[0],
@@ -143,17 +150,25 @@ class TrackingEnv(RenderingMixin, gym.Env):
         self.torque_mask[0] = action_type == "wheel_torque"
         self._background = np.ones(self.world.N, dtype=bool)  # law (10) for the others
         self._background[0] = False
-        self._shields = {False: self.world.shield.copy(), True: self.world.shield.copy()}
+        self._shields = {False: flags.copy(), True: flags.copy()}
         self._shields[True][0] = True
-        # The ego's shield, switched on by safety.shield.ShieldWrapper when it wraps this env
-        # directly (gym.make(..., shield=True)): then env.unwrapped.step is shielded too.
-        self._ego_shield = False
+        # The ego's shield: part of this env's own step (env.unwrapped.step is shielded), also
+        # when safety.shield.ShieldWrapper puts a filter over an env made without one.
+        self._ego_shield = not isinstance(chosen, NoFilter)
+        if self._ego_shield:
+            self.world.check_shield_period(self._shields[True])
         self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
 
     @property
     def shielded(self) -> bool:
         """Whether this env's own :meth:`step` applies the ego's shield."""
         return self._ego_shield
+
+    @property
+    def safety_filter(self):
+        """The ego's :class:`safety.SafetyFilter` (:class:`~safety.base.NoFilter` when
+        unshielded)."""
+        return self.world.filter if self._ego_shield else NoFilter()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         seed = check_seed(seed)
@@ -180,7 +195,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         w = self.world
         self._action[0, 0] = a
         out = w.step(self._action, self.np_random, torque=self.torque_mask,
-                     shield=self._shields[bool(shield)], background=self._background)
+                     shielded=self._shields[bool(shield)], background=self._background)
         terms = w.rewards(out)
         reward = float(sum(v[0, 0] for v in terms.values()))
         terminated = bool(terminal_flags(out)[0, 0])
@@ -199,14 +214,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         self._stopped = "after close()"
 
 
-def make_tracking_env(*, shield: bool = False, **kwargs) -> gym.Env:
-    """Entry point of ``unicycle_env/Tracking-v0``: a :class:`TrackingEnv`, wrapped in
-    :class:`safety.shield.ShieldWrapper` when ``shield`` is True."""
-    if not isinstance(shield, (bool, np.bool_)):
-        raise ValueError(f"shield must be True or False, got {shield!r}")
-    env = TrackingEnv(**kwargs)
-    if shield:
-        from safety.shield import ShieldWrapper
-
-        env = ShieldWrapper(env)
-    return env
+def make_tracking_env(**kwargs) -> gym.Env:
+    """Entry point of ``unicycle_env/Tracking-v0``: a :class:`TrackingEnv` (its ``shield``
+    argument puts the filter inside the env's own step)."""
+    return TrackingEnv(**kwargs)

@@ -18,9 +18,15 @@ that multi-agent training with one shared policy uses (``train.sb3``).
 Autoreset follows Gymnasium 1.x's default ``AutoresetMode.NEXT_STEP``: when a sub-env ends
 (terminated or truncated) at step t, the step t + 1 ignores its action, resets it and returns
 its first observation with reward 0 and both flags False. The time limit
-(``max_episode_steps``, from the registration) truncates inside the vector env. All B worlds
-draw from one RNG seeded by ``reset(seed=...)`` (an int seeds the batch; a list of ints is
-combined into one seed sequence), so results depend on B and the seed, deterministically.
+(``max_episode_steps``, from the registration) truncates inside the vector env.
+
+Seeding, as Gymnasium's ``SyncVectorEnv``: every world has its own generator, and
+``reset(seed=s)`` seeds world b with ``s + b`` (a list seeds world b with the seed of its first
+sub-env, ``seed[b·n_learners]``), so world b of a vector env equals
+``gym.make("unicycle_env/Tracking-v0", ...)`` reset with seed ``s + b`` — step for step, across
+autoresets (tested). The world of an ended sub-env is stepped once more inside the batch at the
+autoreset step; its generator is restored before it is reset, so the extra step changes
+nothing.
 
 Reset arguments. ``seed``: None, an int >= 0, or — Gymnasium's per-sub-env form (as
 ``SyncVectorEnv`` takes it) — a list or tuple of ``num_envs`` ints >= 0; ``TypeError`` for other
@@ -36,6 +42,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
+
+from safety.base import NoFilter, make_filter
 
 from ..actions import ACTION_TYPES, check_action
 from ..observations import ObservationLayout
@@ -57,7 +65,9 @@ class TrackingVectorEnv(VectorEnv):
         num_envs: the number of worlds B.
         agents: ``"ego"`` (vehicle 0 learns, the others run law (10); ``num_envs`` sub-envs) or
             ``"all"`` (every vehicle is a sub-env; ``num_envs × N`` sub-envs).
-        shield: whether the learning vehicles' actions pass through the avoidance law.
+        shield: the learning vehicles' safety filter (:func:`safety.base.make_filter`; default
+            ``False``/``"none"``, as the single and multi envs); the scenario's other vehicles
+            shield with it too, or with the paper's law when it is ``"none"``.
 
     The other arguments are those of :class:`~unicycle_env.envs.single.TrackingEnv`.
     Infos are dicts of arrays with Gymnasium's ``_key`` masks: ``cost``, ``min_distance`` [m],
@@ -77,8 +87,7 @@ class TrackingVectorEnv(VectorEnv):
             raise ValueError(f"agents must be one of {AGENT_MODES}, got {agents!r}")
         if action_type not in ACTION_TYPES:
             raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
-        if not isinstance(shield, (bool, np.bool_)):
-            raise ValueError(f"shield must be True or False, got {shield!r}")
+        chosen = make_filter(shield)
         if max_episode_steps is not None:
             max_episode_steps = check_count("max_episode_steps", max_episode_steps)
         self.scenario = make_scenario(scenario, **scenario_options)
@@ -86,16 +95,18 @@ class TrackingVectorEnv(VectorEnv):
         # The learners shield as asked, the others as their scenario says (checked by World).
         flags = scenario_shields(self.scenario)
         learners = np.arange(len(flags)) if agents == "all" else np.array([0])
-        flags[learners] = bool(shield)
+        none = isinstance(chosen, NoFilter)
+        flags[learners] = not none
         self.world = World(self.scenario, self.n_worlds, control_dt=control_dt,
-                           substeps=substeps, shield=flags, rule=rule,
-                           reward_weights=reward_weights)
+                           substeps=substeps, shield="avoidance" if none else chosen,
+                           shielded_agents=flags, rule=rule, reward_weights=reward_weights)
         N = self.world.N
         self.agents = agents
         self.learners = learners
         self.n_learners = len(self.learners)
         self.num_envs = self.n_worlds * self.n_learners
-        self.shield = bool(shield)
+        self.shield = not none
+        self.safety_filter = chosen
         self.action_type = action_type
         self.layout = ObservationLayout(self.world, n_neighbours)
         low = self.layout.low[self.learners].min(axis=0)
@@ -113,7 +124,7 @@ class TrackingVectorEnv(VectorEnv):
         self.max_episode_steps = max_episode_steps
         self._steps = np.zeros(self.n_worlds, dtype=np.int64)
         self._autoreset = np.zeros(self.n_worlds, dtype=bool)
-        self._rng = np.random.default_rng()
+        self._rng = [np.random.default_rng() for _ in range(self.n_worlds)]
         self._actions = np.zeros((self.n_worlds, N, 2))
 
     # --- the core, without autoreset (also used by train.sb3) -----------------------------
@@ -126,8 +137,22 @@ class TrackingVectorEnv(VectorEnv):
         """Repeat per-world values ``(B,)`` for every sub-env ``(num_envs,)``."""
         return np.repeat(world_values, self.n_learners)
 
+    @property
+    def rng_state(self) -> list[dict]:
+        """The worlds' generator states (``bit_generator.state``, one per world): what a
+        checkpoint saves to resume the same episodes."""
+        return [g.bit_generator.state for g in self._rng]
+
+    @rng_state.setter
+    def rng_state(self, states) -> None:
+        if not isinstance(states, (list, tuple)) or len(states) != self.n_worlds:
+            raise ValueError(f"rng_state must be a list of n_worlds = {self.n_worlds} generator "
+                             f"states, got {type(states).__name__}")
+        for g, st in zip(self._rng, states, strict=True):
+            g.bit_generator.state = st
+
     def reset_worlds(self, idx) -> None:
-        """Start new episodes in worlds ``idx`` from the env's RNG."""
+        """Start new episodes in worlds ``idx``, each from its own generator."""
         self.world.reset(self._rng, idx)
         self._steps[idx] = 0
 
@@ -175,16 +200,22 @@ class TrackingVectorEnv(VectorEnv):
     def reset(self, *, seed=None, options: dict | None = None):
         seed = self._check_seed(seed)
         check_options(options, where="TrackingVectorEnv.reset()")
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
+        if isinstance(seed, list):
+            self._rng = [np.random.default_rng(seed[b * self.n_learners])
+                         for b in range(self.n_worlds)]
+        elif seed is not None:
+            self._rng = [np.random.default_rng(seed + b) for b in range(self.n_worlds)]
         self.reset_worlds(np.arange(self.n_worlds))
         self._autoreset[:] = False
         return self.observe(), {}
 
     def step(self, actions):
         restart = self._autoreset
+        saved = {b: self._rng[b].bit_generator.state for b in np.flatnonzero(restart)}
         obs, reward, terminated, truncated, raw = self.advance(actions)
         if restart.any():
+            for b, st in saved.items():  # the extra step of an ended world draws nothing
+                self._rng[b].bit_generator.state = st
             self.reset_worlds(np.flatnonzero(restart))
             obs = self.observe()
             slots = self.per_env(restart)

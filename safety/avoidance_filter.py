@@ -1,0 +1,39 @@
+"""The paper's bounded avoidance law (16)–(18) as a safety filter: :class:`AvoidanceFilter`.
+
+Registered as ``"avoidance"`` (``shield=True`` means it). Per vehicle, against every sensed
+entity's estimate: the true gradient of (17) (the sign of (18) corrected, notes §1), composed
+over several entities by the world's rule (:data:`safety.avoidance.RULES`), then law (16)
+``u = u^o − (‖∇V‖/mu_bar) u^o − ∇V``. The math is :func:`safety.avoidance.shielded_input`; the
+compiled step of :mod:`unicycle_env._accel` runs the same elementwise functions when this exact
+class is the world's filter.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .avoidance import shielded_input
+from .base import FilterInputs, SafetyFilter, register_filter
+
+__all__ = ["AvoidanceFilter"]
+
+
+@register_filter("avoidance")
+class AvoidanceFilter(SafetyFilter):
+    """Law (16) of the paper with the design of Section 4.3 (``inputs.r, R, h, K_a``).
+
+    Diagnostics: ``V``, the largest avoidance value (17) over the sensed entities
+    [m^2/s^2] (0 when nothing is sensed). Active where the filter is on and some estimate lies
+    within R; elsewhere u = u^o bit for bit.
+    """
+
+    diagnostics = ("V",)
+
+    def filter(self, inputs: FilterInputs):
+        rel = inputs.offsets
+        mask = inputs.sensed & inputs.on[..., None]
+        u, _, values = shielded_input(inputs.u_nominal, rel, mask, inputs.r, inputs.R,
+                                      inputs.h, inputs.mu_bar, inputs.K_a, inputs.rule)
+        active = np.any(mask & (np.linalg.norm(rel, axis=-1) < inputs.R), axis=-1)
+        V = values.max(axis=-1) if values.shape[-1] else np.zeros(active.shape)
+        return u, {"active": active, "V": V}

@@ -1,0 +1,226 @@
+"""The safety-filter interface: what a shield is, and the registry that names them.
+
+A *safety filter* maps the nominal linearised inputs u^o of a batch of vehicles to filtered ones
+u, from what the vehicles sense. It sits between any policy and the wheels, in every env of the
+package (``gymnasium.make(..., shield=...)``, ``multi_v0.parallel_env(shield=...)``, the vector
+env, :class:`~unicycle_env.world.World`) and in every command (``unicycle eval|compare|certify|
+train --shield ...``). A filter is chosen by name (:func:`make_filter`) or given as an instance.
+
+Writing one (one new file)::
+
+    from safety import SafetyFilter, register_filter
+
+    @register_filter("brake")
+    class Brake(SafetyFilter):
+        '''Halve the input whenever anything is sensed.'''
+        def filter(self, inputs):
+            near = inputs.sensed.any(axis=-1, keepdims=True)           # (B, N, 1)
+            return np.where(near, 0.5 * inputs.u_nominal, inputs.u_nominal)
+
+The world does the rest, for every filter alike (so a filter cannot break these):
+
+* It hands the filter :class:`FilterInputs`; ``u_nominal`` is already bounded to ‖u^o‖ <= mu_bar
+  (the hypothesis of Theorems 4.1/4.2 for any nominal input).
+* It bounds the returned u to ‖u‖ <= mu_bar (:func:`safety.avoidance.clip_to_disc`), keeps
+  ``u = u^o`` bit for bit where the vehicle's filter is off (``inputs.on`` False) or where the
+  filter reports itself inactive, and maps u back to the action type (accelerations radially,
+  wheel torques through the exact inverses of (5) and (2)).
+* ``info["shield"]`` always shows ``active``, ``u_nominal``, ``u``, ``intervention`` ‖u − u^o‖
+  and ``nearest_estimate``, plus the filter's own per-vehicle diagnostics (such as ``V`` for the
+  paper's law), named in :attr:`SafetyFilter.diagnostics`.
+
+The numpy path is the specification: a filter runs as written, in numpy, whatever the backend.
+The compiled kernels of :mod:`unicycle_env._accel` accelerate only the built-in filters
+(:class:`NoFilter` and the paper's law, :class:`safety.avoidance_filter.AvoidanceFilter`, as
+listed in :data:`unicycle_env.world.COMPILED_FILTERS`), and only when their exact class is used:
+a subclass runs in numpy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+
+__all__ = ["FilterInputs", "SafetyFilter", "NoFilter", "register_filter", "unregister_filter",
+           "make_filter", "filter_names", "filter_name", "SHIELD_ALIASES"]
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterInputs:
+    """What a filter may use, for B worlds of N vehicles sensing E entities.
+
+    Entities ``e = 0 … E−1`` are the N vehicles (a vehicle never senses itself), then the
+    static obstacles, then the scripted movers (:mod:`unicycle_env.world`).
+
+    Attributes:
+        u_nominal: ``(B, N, 2)`` nominal linearised inputs u^o of (6), ‖u^o‖ <= mu_bar [m/s^2].
+        z: ``(B, N, 2)`` front points z_i (4) [m] (the vehicle's own state, known exactly).
+        z_dot: ``(B, N, 2)`` front-point velocities ż_i [m/s].
+        estimates: ``(B, N, E, 2)`` estimated entity centres ẑ_e (delayed, noisy, quantised,
+            held over dropouts) [m]; meaningful where ``sensed``.
+        sensed: ``(B, N, E)`` True where vehicle i holds an estimate of entity e (within its
+            detection radius R; never itself).
+        on: ``(B, N)`` True where the vehicle's filter is switched on.
+        kinds: ``(E,)`` 0 for static obstacles, 1 for vehicles and movers.
+        cooperative: ``(E,)`` True for the vehicles (entities that run a filter of their own
+            may share the avoidance effort; obstacles and movers do not).
+        radii: ``(E,)`` body radii of the entities [m].
+        speed_bounds: ``(E,)`` bounds on the entities' centre speeds [m/s]: F/k (Lemma 2.1)
+            for vehicles, the path's bound for movers, 0 for static obstacles.
+        mu_bar: ``(N,)`` input bounds of (6) [m/s^2]; k: ``(N,)`` damping [1/s]; L: ``(N,)``
+            front-point offsets [m].
+        r, R, h, K_a, Delta: ``(N, E)`` the avoidance design of Section 4.3 per vehicle and
+            entity: avoidance radius r [m], detection radius R [m], inner radius h = r̄ + Δ [m]
+            of (17), gain K_a of (18) [m^4/s^2], sensing error bound Δ of (24) [m].
+        rule: the composition rule for several entities (:data:`safety.avoidance.RULES`).
+        dt: control period [s]; t: ``(B,)`` time [s].
+    """
+
+    u_nominal: np.ndarray
+    z: np.ndarray
+    z_dot: np.ndarray
+    estimates: np.ndarray
+    sensed: np.ndarray
+    on: np.ndarray
+    kinds: np.ndarray
+    cooperative: np.ndarray
+    radii: np.ndarray
+    speed_bounds: np.ndarray
+    mu_bar: np.ndarray
+    k: np.ndarray
+    L: np.ndarray
+    r: np.ndarray
+    R: np.ndarray
+    h: np.ndarray
+    K_a: np.ndarray
+    Delta: np.ndarray
+    rule: str
+    dt: float
+    t: np.ndarray
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """``(B, N, E, 2)`` vectors ``z_i − ẑ_e`` from each estimate to the front point [m]."""
+        return self.z[:, :, None, :] - self.estimates
+
+
+class SafetyFilter:
+    """Base class of the safety filters (see the module docstring).
+
+    Subclasses implement :meth:`filter`. Class attributes:
+
+    * ``name``: the registered name (set by :func:`register_filter`), used in tables and info.
+    * ``diagnostics``: names of the per-vehicle ``(B, N)`` arrays :meth:`filter` returns besides
+      u (each appears in ``info["shield"]``); ``"active"`` is reserved for the activity flags.
+
+    A filter should be stateless (the same instance may serve several worlds); state that
+    depends on the episode belongs in the observation of the policy, not here.
+    """
+
+    name: str = "custom"
+    diagnostics: tuple[str, ...] = ()
+
+    def filter(self, inputs: FilterInputs):
+        """Filtered inputs from :class:`FilterInputs`.
+
+        Returns:
+            ``u`` ``(B, N, 2)`` [m/s^2], or ``(u, diagnostics)`` with a dict of named ``(B, N)``
+            arrays; an ``"active"`` entry (bools) says where the filter acted (default: where
+            u differs from ``inputs.u_nominal``).
+        """
+        raise NotImplementedError(f"{type(self).__name__} must implement filter(inputs)")
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+_REGISTRY: dict[str, Callable[[], SafetyFilter]] = {}
+
+SHIELD_ALIASES = {True: "avoidance", False: "none", "on": "avoidance", "off": "none"}
+"""What the booleans and the CLI's ``on``/``off`` mean: the paper's law, or no filter."""
+
+
+def register_filter(name: str, factory: Callable[[], SafetyFilter] | None = None, *,
+                    replace: bool = False):
+    """Register a filter under ``name``: ``register_filter("x")(cls)`` (a decorator) or
+    ``register_filter("x", factory)`` for a callable returning a configured instance (for
+    example ``lambda: MyFilter(gain=2)``). ``ValueError`` for an empty name, a name with a comma
+    (the CLIs split on commas), or a taken name unless ``replace=True``."""
+    if not isinstance(name, str) or not name or "," in name or name != name.strip():
+        raise ValueError(f"a filter name must be a non-empty string without commas or outer "
+                         f"spaces, got {name!r}")
+    if name in ("on", "off", "both"):
+        raise ValueError(f"{name!r} is a shield alias of the CLIs, not a filter name")
+
+    def add(obj):
+        if name in _REGISTRY and not replace:
+            raise ValueError(f"a safety filter named {name!r} is already registered; pass "
+                             "replace=True to replace it")
+        if isinstance(obj, type) and issubclass(obj, SafetyFilter):
+            obj.name = name
+        elif not callable(obj):
+            raise TypeError(f"register_filter needs a SafetyFilter subclass or a factory, got "
+                            f"{type(obj).__name__}")
+        _REGISTRY[name] = obj
+        return obj
+
+    return add if factory is None else add(factory)
+
+
+def unregister_filter(name: str) -> None:
+    """Remove a registered filter (``KeyError`` if absent); the built-ins can be removed too."""
+    del _REGISTRY[name]
+
+
+def filter_names() -> tuple[str, ...]:
+    """The registered filter names, in registration order (``none`` and ``avoidance`` first)."""
+    return tuple(_REGISTRY)
+
+
+def make_filter(spec) -> SafetyFilter:
+    """The filter ``spec`` names: ``None``/``False``/``"none"`` (:class:`NoFilter`), ``True``/
+    ``"avoidance"`` (the paper's law (16)), another registered name, or a
+    :class:`SafetyFilter` instance (returned as is).
+
+    Raises:
+        TypeError: another type (arrays of booleans included: which vehicles shield is a
+            separate argument, ``shielded_agents``). ValueError: an unknown name, listing the
+            registered ones.
+    """
+    if isinstance(spec, SafetyFilter):
+        return spec
+    if spec is None or isinstance(spec, (bool, np.bool_)):
+        spec = SHIELD_ALIASES[bool(spec) if spec is not None else False]
+    if not isinstance(spec, str):
+        raise TypeError(
+            f"shield must be a filter name ({', '.join(filter_names())}), True/False or a "
+            f"safety.SafetyFilter instance, got {type(spec).__name__}; which vehicles shield is "
+            "a separate argument (shielded_agents)")
+    spec = SHIELD_ALIASES.get(spec, spec)
+    if spec not in _REGISTRY:
+        raise ValueError(f"unknown safety filter {spec!r}; registered: "
+                         f"{', '.join(filter_names())} (or True/False, 'on'/'off')")
+    entry = _REGISTRY[spec]
+    made = entry()
+    if not isinstance(made, SafetyFilter):
+        raise TypeError(f"the factory registered as {spec!r} returned "
+                        f"{type(made).__name__}, not a safety.SafetyFilter")
+    if not isinstance(entry, type):  # a configured instance: named by its registration
+        made.name = spec
+    return made
+
+
+def filter_name(spec) -> str:
+    """The name a filter spec stands for in tables and run records (``"none"``,
+    ``"avoidance"``, a registered name, or an instance's ``name``)."""
+    return make_filter(spec).name
+
+
+@register_filter("none")
+class NoFilter(SafetyFilter):
+    """No safety filter: u = u^o (the vehicles it is given to do not shield)."""
+
+    def filter(self, inputs: FilterInputs):
+        return inputs.u_nominal, {"active": np.zeros(inputs.on.shape, dtype=bool)}
