@@ -28,6 +28,7 @@ class AvoidanceFilter(SafetyFilter):
     """
 
     diagnostics = ("V",)
+    uses_rule = True
 
     def filter(self, inputs: FilterInputs):
         rel = inputs.offsets

@@ -39,12 +39,20 @@ a subclass runs in numpy.
 from __future__ import annotations
 
 import dataclasses
+import re
 from collections.abc import Callable
 
 import numpy as np
 
 __all__ = ["FilterInputs", "SafetyFilter", "NoFilter", "register_filter", "unregister_filter",
-           "make_filter", "filter_names", "filter_name", "SHIELD_ALIASES"]
+           "make_filter", "filter_names", "filter_name", "is_no_filter", "SHIELD_ALIASES",
+           "BUILTIN_FILTERS", "RESERVED_DIAGNOSTICS"]
+
+RESERVED_DIAGNOSTICS = ("active", "u", "u_nominal", "intervention", "nearest_estimate")
+"""Keys of ``info["shield"]`` the world fills itself; a filter's diagnostics cannot take them
+(``"active"`` is the filter's activity flags, returned beside its diagnostics)."""
+
+_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +61,9 @@ class FilterInputs:
 
     Entities ``e = 0 … E−1`` are the N vehicles (a vehicle never senses itself), then the
     static obstacles, then the scripted movers (:mod:`unicycle_env.world`).
+
+    Every array is a read-only view or a copy: a filter cannot change the world through them
+    (writing raises ``ValueError: assignment destination is read-only``).
 
     Attributes:
         u_nominal: ``(B, N, 2)`` nominal linearised inputs u^o of (6), ‖u^o‖ <= mu_bar [m/s^2].
@@ -113,7 +124,10 @@ class SafetyFilter:
 
     * ``name``: the registered name (set by :func:`register_filter`), used in tables and info.
     * ``diagnostics``: names of the per-vehicle ``(B, N)`` arrays :meth:`filter` returns besides
-      u (each appears in ``info["shield"]``); ``"active"`` is reserved for the activity flags.
+      u, exactly these (each appears in ``info["shield"]``; the world refuses a missing or an
+      undeclared one); ``"active"`` is reserved for the activity flags.
+    * ``uses_rule``: whether the filter reads ``inputs.rule`` (the composition rule of several
+      entities); ``unicycle certify`` sweeps the rules only for filters that do.
 
     A filter should be stateless (the same instance may serve several worlds); state that
     depends on the episode belongs in the observation of the policy, not here.
@@ -121,6 +135,7 @@ class SafetyFilter:
 
     name: str = "custom"
     diagnostics: tuple[str, ...] = ()
+    uses_rule: bool = False
 
     def filter(self, inputs: FilterInputs):
         """Filtered inputs from :class:`FilterInputs`.
@@ -141,25 +156,37 @@ _REGISTRY: dict[str, Callable[[], SafetyFilter]] = {}
 SHIELD_ALIASES = {True: "avoidance", False: "none", "on": "avoidance", "off": "none"}
 """What the booleans and the CLI's ``on``/``off`` mean: the paper's law, or no filter."""
 
+BUILTIN_FILTERS = ("none", "avoidance")
+"""Names that cannot be replaced or removed: ``shield=True``/``False`` always mean them."""
+
 
 def register_filter(name: str, factory: Callable[[], SafetyFilter] | None = None, *,
                     replace: bool = False):
     """Register a filter under ``name``: ``register_filter("x")(cls)`` (a decorator) or
     ``register_filter("x", factory)`` for a callable returning a configured instance (for
     example ``lambda: MyFilter(gain=2)``). ``ValueError`` for an empty name, a name with a comma
-    (the CLIs split on commas), or a taken name unless ``replace=True``."""
-    if not isinstance(name, str) or not name or "," in name or name != name.strip():
-        raise ValueError(f"a filter name must be a non-empty string without commas or outer "
-                         f"spaces, got {name!r}")
+    (the CLIs split on commas), a taken name unless ``replace=True``, and the built-in names
+    (:data:`BUILTIN_FILTERS`) once registered."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise ValueError(f"a filter name must be letters, digits and _ . + - (not starting "
+                         f"with . + -; it names folders and CSV cells), got {name!r}")
     if name in ("on", "off", "both"):
         raise ValueError(f"{name!r} is a shield alias of the CLIs, not a filter name")
 
     def add(obj):
+        if name in _REGISTRY and name in BUILTIN_FILTERS:
+            raise ValueError(f"{name!r} is a built-in safety filter and cannot be replaced "
+                             "(shield=True/False mean it); register yours under another name")
         if name in _REGISTRY and not replace:
             raise ValueError(f"a safety filter named {name!r} is already registered; pass "
                              "replace=True to replace it")
         if isinstance(obj, type) and issubclass(obj, SafetyFilter):
-            obj.name = name
+            if obj.name == "custom":  # the class's own name: its first registration
+                obj.name = name
+            reserved = set(obj.diagnostics) & set(RESERVED_DIAGNOSTICS)
+            if reserved:
+                raise ValueError(f"{obj.__name__}.diagnostics uses reserved name(s) "
+                                 f"{sorted(reserved)} (the world fills them)")
         elif not callable(obj):
             raise TypeError(f"register_filter needs a SafetyFilter subclass or a factory, got "
                             f"{type(obj).__name__}")
@@ -170,7 +197,9 @@ def register_filter(name: str, factory: Callable[[], SafetyFilter] | None = None
 
 
 def unregister_filter(name: str) -> None:
-    """Remove a registered filter (``KeyError`` if absent); the built-ins can be removed too."""
+    """Remove a registered filter (``KeyError`` if absent; ``ValueError`` for a built-in)."""
+    if name in BUILTIN_FILTERS:
+        raise ValueError(f"{name!r} is a built-in safety filter and cannot be removed")
     del _REGISTRY[name]
 
 
@@ -180,7 +209,7 @@ def filter_names() -> tuple[str, ...]:
 
 
 def make_filter(spec) -> SafetyFilter:
-    """The filter ``spec`` names: ``None``/``False``/``"none"`` (:class:`NoFilter`), ``True``/
+    """The filter ``spec`` names: ``False``/``"none"`` (:class:`NoFilter`), ``True``/
     ``"avoidance"`` (the paper's law (16)), another registered name, or a
     :class:`SafetyFilter` instance (returned as is).
 
@@ -191,8 +220,14 @@ def make_filter(spec) -> SafetyFilter:
     """
     if isinstance(spec, SafetyFilter):
         return spec
-    if spec is None or isinstance(spec, (bool, np.bool_)):
-        spec = SHIELD_ALIASES[bool(spec) if spec is not None else False]
+    if isinstance(spec, (bool, np.bool_)):
+        spec = SHIELD_ALIASES[bool(spec)]
+    if spec is None:
+        raise TypeError("shield=None is not a filter: give False/'none' (no filter) or True/"
+                        "'avoidance' (the paper's law), another registered name or an instance")
+    if isinstance(spec, type) and issubclass(spec, SafetyFilter):
+        raise TypeError(f"shield must be a filter instance, got the class {spec.__name__} "
+                        f"(write {spec.__name__}())")
     if not isinstance(spec, str):
         raise TypeError(
             f"shield must be a filter name ({', '.join(filter_names())}), True/False or a "
@@ -202,14 +237,18 @@ def make_filter(spec) -> SafetyFilter:
     if spec not in _REGISTRY:
         raise ValueError(f"unknown safety filter {spec!r}; registered: "
                          f"{', '.join(filter_names())} (or True/False, 'on'/'off')")
-    entry = _REGISTRY[spec]
-    made = entry()
+    made = _REGISTRY[spec]()
     if not isinstance(made, SafetyFilter):
         raise TypeError(f"the factory registered as {spec!r} returned "
                         f"{type(made).__name__}, not a safety.SafetyFilter")
-    if not isinstance(entry, type):  # a configured instance: named by its registration
-        made.name = spec
+    made.name = spec  # the instance is named by its registration
     return made
+
+
+def is_no_filter(f) -> bool:
+    """Whether ``f`` is the built-in :class:`NoFilter` (exactly: a subclass is a filter that
+    runs)."""
+    return type(f) is NoFilter
 
 
 def filter_name(spec) -> str:

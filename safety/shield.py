@@ -20,12 +20,13 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+from pettingzoo import AECEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from unicycle_env.actions import check_action
 from unicycle_env.envs.common import agent_mask, shield_dicts
 
-from .base import NoFilter, make_filter
+from .base import is_no_filter, make_filter
 
 __all__ = ["ShieldWrapper", "ShieldParallelWrapper", "shield_info"]
 
@@ -67,8 +68,12 @@ class ShieldWrapper(gym.Wrapper):
         if not hasattr(base, "world") or not hasattr(base, "torque_mask"):
             raise ValueError(f"ShieldWrapper needs a unicycle_env TrackingEnv, got {base!r}")
         chosen = make_filter(shield)
-        if isinstance(chosen, NoFilter):
+        if is_no_filter(chosen):
             raise ValueError("ShieldWrapper needs a filter, got 'none' (do not wrap instead)")
+        if getattr(base, "shielded", False):
+            raise ValueError(f"ShieldWrapper: the env already has a safety filter "
+                             f"({base.safety_filter.name!r}, made with shield=...); make it "
+                             "with the filter you want instead of wrapping it")
         self._on = np.zeros(base.world.N, dtype=bool)
         self._on[0] = True
         layer = env
@@ -94,7 +99,12 @@ class ShieldWrapper(gym.Wrapper):
             return base.shielded_step(action, shield=True)
         w = base.world
         a = check_action(action, (2,))
+        # The other vehicles' actions as the env's step gives them (law (10)), so that the
+        # filter sees the same inputs on both paths.
         full = np.zeros((1, w.N, 2))
+        bg = getattr(base, "_background", None)
+        if bg is not None and bg.any():
+            full[0, bg] = w.tracking_actions()[0, bg]
         full[0, 0] = a
         shielded, diag = w.shield_actions(full, self._on, base.torque_mask)
         obs, reward, terminated, truncated, info = self.env.step(
@@ -131,13 +141,19 @@ class ShieldParallelWrapper(BaseParallelWrapper):
     def __init__(self, env, shield="avoidance", shielded_agents=None):
         super().__init__(env)
         base = env.unwrapped
-        if not hasattr(base, "world"):
-            raise ValueError(f"ShieldParallelWrapper needs a MultiTrackingEnv, got {base!r}")
+        if not hasattr(base, "world") or not hasattr(base, "possible_agents") or isinstance(
+                env, AECEnv):
+            raise ValueError(f"ShieldParallelWrapper needs a parallel MultiTrackingEnv (not the "
+                             f"AEC form), got {env!r}")
         names = list(base.possible_agents)
         chosen = make_filter(shield)
-        if isinstance(chosen, NoFilter):
+        if is_no_filter(chosen):
             raise ValueError("ShieldParallelWrapper needs a filter, got 'none' (do not wrap "
                              "instead)")
+        if getattr(base, "_shield_on", None) is not None:
+            raise ValueError(f"ShieldParallelWrapper: the env already has a safety filter "
+                             f"({base.safety_filter.name!r}, made with shield=...); make it "
+                             "with the filter and shielded_agents you want instead")
         self._on = agent_mask(shielded_agents, names)
         self.shielded_agents = frozenset(n for n, on in zip(names, self._on, strict=True) if on)
         base.world.set_filter(chosen)

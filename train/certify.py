@@ -68,6 +68,7 @@ from pathlib import Path
 import numpy as np
 
 from safety.avoidance import RULES, UNSAFE_RULES
+from safety.base import make_filter
 from safety.design import agent_designs, max_control_dt
 from unicycle_env.params import VehicleParams
 from unicycle_env.scenarios import AgentSpec, Mover, Obstacle, Scenario, make_scenario
@@ -93,7 +94,14 @@ from .io import (
     write_checkpoint,
 )
 from .metrics import definitions, episode_values, metrics, select_metrics
-from .plugins import SHIELD_HELP, load_plugins, parse_shields, plugin_field
+from .plugins import (
+    SHIELD_HELP,
+    canonical_plugins,
+    load_plugins,
+    parse_shields,
+    plugin_field,
+    plugin_fingerprints,
+)
 from .progress import Progress
 from .stats import summarise as summarise_values
 from .stats import wilson
@@ -324,6 +332,7 @@ def claim(args: CertifyArgs) -> tuple[Path, dict]:
     """``(out, options)``: ``--out`` checked before any work (:func:`train.io.claim_out`)."""
     options = {k: v for k, v in dataclasses.asdict(args).items()
                if k not in ("out", "quiet", "overwrite")}
+    options["plugin_sha256"] = plugin_fingerprints(args.plugin)
     return claim_out(args.out, command="certify", args=options, files=OUTPUTS,
                      overwrite=args.overwrite), options
 
@@ -386,7 +395,10 @@ def _run_adversary(args: CertifyArgs, done: dict, write, quiet: bool) -> list[di
 
 
 def _units(args: CertifyArgs) -> list[tuple[str, int, int]]:
-    """``(case, unit index, episodes)`` in run order."""
+    """``(case, unit index, episodes)`` in run order. The composition-rule sweep runs only
+    for a filter that reads the rule (``SafetyFilter.uses_rule``); others run the crossing
+    cases once."""
+    sweep = make_filter(args.shield).uses_rule
     units = []
     per, extra = divmod(args.episodes, args.vehicles)
     for t in range(args.vehicles):
@@ -398,7 +410,8 @@ def _units(args: CertifyArgs) -> list[tuple[str, int, int]]:
             if case == "inside":
                 continue
             if case.startswith("crossing_"):
-                units.append((case, 0, args.outside_episodes))
+                if sweep or _parse_crossing(case)[1] == "most_urgent":
+                    units.append((case, 0, args.outside_episodes))
                 continue
             units += [(case, t, per_o + (t < extra_o)) for t in range(n_types)]
     return [u for u in units if u[2] > 0]
@@ -410,7 +423,10 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float, prog
 
     from .rollout import run_episodes
 
-    case_id = list(CASES).index(case)
+    # The crossing cases of one N share their seed, so the rules compare on the same episodes.
+    seed_case = (_crossing_case(_parse_crossing(case)[0], "most_urgent")
+                 if case.startswith("crossing_") else case)
+    case_id = list(CASES).index(seed_case)
     rng = np.random.default_rng([seed, case_id, t])
     rejected = 0
     rule, control_dt = "most_urgent", CONTROL_DT
@@ -466,7 +482,8 @@ def certify(args: CertifyArgs) -> dict:
         raise ValueError(f"--outside-episodes must be >= 0, got {args.outside_episodes}")
     load_plugins([args.plugin])
     names = parse_shields(args.shield)
-    args = dataclasses.replace(args, shield=",".join(names))
+    args = dataclasses.replace(args, shield=",".join(names),
+                               plugin=canonical_plugins(args.plugin))
     if len(names) > 1:
         return _certify_filters(args, names)
     out, options = claim(args)
@@ -513,6 +530,7 @@ def _certify_filters(args: CertifyArgs, names: list[str]) -> dict:
     """One campaign per filter (``DIR/<filter>/``, each resumable), then their comparison."""
     options = {k: v for k, v in dataclasses.asdict(args).items()
                if k not in ("out", "quiet", "overwrite")}
+    options["plugin_sha256"] = plugin_fingerprints(args.plugin)
     out = claim_out(args.out, command="certify", args=options, files=FILTER_OUTPUTS,
                     overwrite=args.overwrite)
     results = {name: certify(dataclasses.replace(args, shield=name, out=str(out / name)))

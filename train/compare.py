@@ -60,7 +60,14 @@ from .io import (
     run_record,
 )
 from .metrics import Metric, definitions, get_metric, metrics, select_metrics
-from .plugins import SHIELD_HELP, load_plugins, parse_shields, plugin_field
+from .plugins import (
+    SHIELD_HELP,
+    canonical_plugins,
+    load_plugins,
+    parse_shields,
+    plugin_field,
+    plugin_fingerprints,
+)
 
 __all__ = ["CompareArgs", "OUTPUTS", "compare", "main"]
 
@@ -123,16 +130,18 @@ def _run_args(args: CompareArgs) -> dict:
            if k not in ("out", "quiet", "overwrite", "columns")}
     out["policy_sha256"] = {p: policy_fingerprint(p) for p in _split(args.policies, "policies")
                             if policy_fingerprint(p) is not None}
+    out["plugin_sha256"] = plugin_fingerprints(args.plugin)
     return out
 
 
 def compare(args: CompareArgs) -> list[dict]:
     """Run every evaluation and write the comparison; returns the runs (one dict each)."""
-    from unicycle_env.scenarios import SCENARIOS  # read now: a plugin's are registered
-
     check_minimums(args)
     load_plugins([args.plugin])
+    args.plugin = canonical_plugins(args.plugin)
     args.shield = ",".join(parse_shields(args.shield))
+    from unicycle_env.scenarios import SCENARIOS  # read now: a plugin's are registered
+
     columns = _columns(args.columns)
     policies, scenarios = _split(args.policies, "policies"), _split(args.scenarios, "scenarios")
     unknown = [s for s in scenarios if s not in SCENARIOS]

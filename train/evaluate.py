@@ -64,7 +64,14 @@ from .io import (
     write_checkpoint,
 )
 from .metrics import Metric, definitions, metrics, missing_metrics, select_metrics, summarise_rows
-from .plugins import SHIELD_HELP, load_plugins, parse_shields, plugin_field
+from .plugins import (
+    SHIELD_HELP,
+    canonical_plugins,
+    load_plugins,
+    parse_shields,
+    plugin_field,
+    plugin_fingerprints,
+)
 from .progress import Progress
 from .rollout import run_episodes
 
@@ -122,6 +129,7 @@ def run_args(args: EvalArgs) -> dict:
     out = {k: v for k, v in dataclasses.asdict(args).items()
            if k not in ("out", "quiet", "overwrite", "columns")}
     out["policy_sha256"] = policy_fingerprint(args.policy)
+    out["plugin_sha256"] = plugin_fingerprints(args.plugin)
     return out
 
 
@@ -130,11 +138,13 @@ def prepare(args: EvalArgs) -> Path:
     plugins are imported first and ``args.shield`` becomes the list of filter names."""
     check_minimums(args)
     load_plugins([args.plugin])
+    args.plugin = canonical_plugins(args.plugin)
     args.shield = ",".join(parse_shields(args.shield))
     known = _scenarios.SCENARIOS  # read now: a plugin's are registered
     if args.scenario not in known:
         raise ValueError(f"--scenario: unknown scenario {args.scenario!r}; allowed: "
-                         f"{', '.join(known)} (unicycle scenarios lists them)")
+                         f"{', '.join(known)} (unicycle scenarios lists them; a --plugin file "
+                         "can register more)")
     select_metrics(args.columns)
     return claim_out(args.out, command="eval", args=run_args(args), files=OUTPUTS,
                      overwrite=args.overwrite)

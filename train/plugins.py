@@ -21,8 +21,8 @@ from pathlib import Path
 
 from safety.base import SHIELD_ALIASES, filter_names
 
-__all__ = ["plugin_field", "load_plugins", "parse_shields", "SHIELD_HELP", "PLUGIN_HELP",
-           "ENV_VAR"]
+__all__ = ["plugin_field", "load_plugins", "parse_shields", "canonical_plugins",
+           "plugin_fingerprints", "plugin_path", "SHIELD_HELP", "PLUGIN_HELP", "ENV_VAR"]
 
 ENV_VAR = "UNICYCLE_PLUGINS"
 
@@ -47,9 +47,44 @@ def _split(items: Iterable[str]) -> list[str]:
     return [p.strip() for item in items for p in str(item).split(",") if p.strip()]
 
 
+def plugin_path(spec: str) -> Path | None:
+    """The file a ``--plugin`` spec names (a path ending in ``.py`` or containing a separator),
+    resolved; ``None`` for a module name."""
+    if spec.endswith(".py") or os.sep in spec or "/" in spec:
+        return Path(spec).expanduser().resolve()
+    return None
+
+
+def canonical_plugins(text: str) -> str:
+    """``--plugin``'s value as recorded with a run, ``$UNICYCLE_PLUGINS``' included: files as
+    absolute paths (so a resumed run finds them from any folder), modules as given,
+    comma-separated, each once."""
+    specs = _split([text]) + _split([os.environ.get(ENV_VAR, "")])
+    return ",".join(dict.fromkeys(str(plugin_path(p) or p) for p in specs))
+
+
+def _exec_file(path: Path) -> None:
+    key = "unicycle_plugin_" + hashlib.sha1(str(path).encode()).hexdigest()[:12]
+    if key in sys.modules:
+        return
+    module_spec = importlib.util.spec_from_file_location(key, path)
+    module = importlib.util.module_from_spec(module_spec)
+    sys.modules[key] = module
+    sys.path.insert(0, str(path.parent))  # the plugin may import modules beside it
+    try:
+        module_spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[key]
+        raise
+    finally:
+        sys.path.remove(str(path.parent))
+
+
 def load_plugins(specs: Iterable[str] = ()) -> list[str]:
     """Import every plugin of ``specs`` and of ``$UNICYCLE_PLUGINS`` (once each) and return
-    their names. A path ending in ``.py`` is imported as a file; anything else as a module.
+    their names. A path ending in ``.py`` (or containing a separator) is imported as a file,
+    with its folder on ``sys.path`` while it runs (it may import modules beside it); anything
+    else as a module, found on ``sys.path`` or in the current folder.
 
     Raises:
         ValueError: a file that does not exist, a module that cannot be found, or a plugin that
@@ -58,32 +93,41 @@ def load_plugins(specs: Iterable[str] = ()) -> list[str]:
     names = _split(specs) + _split([os.environ.get(ENV_VAR, "")])
     loaded = []
     for spec in dict.fromkeys(names):
+        path = plugin_path(spec)
+        if path is not None and not path.is_file():
+            raise ValueError(f"--plugin {spec!r}: no such file"
+                             + (" (a folder: give the .py file)" if path.is_dir() else ""))
         try:
-            if spec.endswith(".py") or os.sep in spec or "/" in spec:
-                path = Path(spec).expanduser().resolve()
-                if not path.is_file():
-                    raise ValueError(f"--plugin {spec!r}: no such file")
-                key = "unicycle_plugin_" + hashlib.sha1(str(path).encode()).hexdigest()[:12]
-                if key not in sys.modules:
-                    module_spec = importlib.util.spec_from_file_location(key, path)
-                    module = importlib.util.module_from_spec(module_spec)
-                    sys.modules[key] = module
-                    try:
-                        module_spec.loader.exec_module(module)
-                    except BaseException:
-                        del sys.modules[key]
-                        raise
+            if path is not None:
+                _exec_file(path)
             else:
+                if importlib.util.find_spec(spec.split(".")[0]) is None and "" not in sys.path:
+                    sys.path.insert(0, os.getcwd())  # as python -m: the current folder
+                if importlib.util.find_spec(spec.split(".")[0]) is None:
+                    raise ValueError(f"--plugin {spec!r}: no module of that name (give a "
+                                     "file as path.py, or a module on the Python path)")
                 importlib.import_module(spec)
-        except ValueError:
-            raise
-        except ModuleNotFoundError as exc:
-            raise ValueError(f"--plugin {spec!r}: module not found ({exc})") from None
-        except Exception as exc:
+        except ValueError as exc:
+            if str(exc).startswith(f"--plugin {spec!r}"):
+                raise
+            raise ValueError(f"--plugin {spec!r} failed to import: {exc}") from None
+        except (Exception, SystemExit) as exc:
             raise ValueError(f"--plugin {spec!r} failed to import: {type(exc).__name__}: "
                              f"{exc}") from None
         loaded.append(spec)
     return loaded
+
+
+def plugin_fingerprints(text: str) -> dict[str, str]:
+    """``{file: sha256}`` of the file plugins of ``text`` and of ``$UNICYCLE_PLUGINS``: what a
+    run records, so that a resume with an edited plugin is refused (as a policy's
+    ``policy_sha256``)."""
+    out = {}
+    for spec in _split([text]) + _split([os.environ.get(ENV_VAR, "")]):
+        path = plugin_path(spec)
+        if path is not None and path.is_file():
+            out[str(path)] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return out
 
 
 def parse_shields(text: str, *, single: bool = False) -> list[str]:

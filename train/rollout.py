@@ -83,10 +83,10 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
     registered name or an instance); with ``agents="ego"`` it is vehicle 0's, and the others
     shield with it too (with the paper's law when it is ``"none"``), as in ``Tracking-v0``.
     """
-    from safety.base import NoFilter, make_filter
+    from safety.base import is_no_filter, make_filter
 
     chosen = make_filter(shield)
-    none = isinstance(chosen, NoFilter)
+    none = is_no_filter(chosen)
     if agents not in ("all", "ego"):
         raise ValueError(f"agents must be 'all' or 'ego', got {agents!r}")
     if episodes < 1 or int(episodes) != episodes:

@@ -23,6 +23,7 @@ from unicycle_env.scenarios import ScenarioInfo, describe, scenario_names
 
 from ._args import make_parser, run_cli
 from .io import SCHEMA_VERSION
+from .plugins import PLUGIN_HELP, load_plugins
 
 __all__ = ["type_name", "to_json", "table", "main"]
 
@@ -79,9 +80,11 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle scenarios") ->
     parser.add_argument("names", nargs="*", metavar="NAME",
                         help="scenarios to list (default: every registered one)")
     parser.add_argument("--json", action="store_true", help="print JSON")
+    parser.add_argument("--plugin", default="", metavar="FILE_OR_MODULE", help=PLUGIN_HELP)
     args = parser.parse_args(argv)
 
     def run() -> int:
+        load_plugins([args.plugin])
         infos = [describe(n) for n in (args.names or scenario_names())]
         print(json.dumps(to_json(infos), indent=2) if args.json else table(infos))
         return 0

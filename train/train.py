@@ -69,7 +69,13 @@ from .io import (
     read_json,
     validate_out,
 )
-from .plugins import load_plugins, parse_shields, plugin_field
+from .plugins import (
+    canonical_plugins,
+    load_plugins,
+    parse_shields,
+    plugin_field,
+    plugin_fingerprints,
+)
 
 __all__ = ["TrainArgs", "OUTPUTS", "train", "main"]
 
@@ -197,7 +203,8 @@ def _new_options(args: TrainArgs, scenario_options: dict) -> dict:
     options.update(timesteps=50_000 if args.timesteps is None else args.timesteps,
                    scenario=_scenario(args.env),
                    scenario_options=scenario_options,
-                   trained_through_shield=args.shield != "none")
+                   trained_through_shield=args.shield != "none",
+                   plugin_sha256=plugin_fingerprints(args.plugin))
     return options
 
 
@@ -230,11 +237,19 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     ``given``: the options given on the command line (checked against a resumed run's)."""
     check_minimums(args)
     load_plugins([args.plugin])
-    args = dataclasses.replace(args, shield=parse_shields(args.shield, single=True)[0])
+    args = dataclasses.replace(args, shield=parse_shields(args.shield, single=True)[0],
+                               plugin=canonical_plugins(args.plugin))
     if args.resume is not None:
         out = validate_out(args.resume, "--resume")
         saved = read_json(out / "args.json", "the run's options",
                           ("options", "hyperparameters"))
+        load_plugins([saved["options"].get("plugin", "")])  # the run's filter, scenario, ...
+        recorded = saved["options"].get("plugin_sha256", {})
+        now = plugin_fingerprints(saved["options"].get("plugin", ""))
+        changed = [p for p, h in recorded.items() if now.get(p) != h]
+        if changed:
+            raise ValueError(f"--resume {out}: plugin(s) of the run changed since it was "
+                             f"trained ({', '.join(changed)}); restore them or train a new run")
         _check_resumed(out, saved, args, given, hp_overrides, scenario_options)
         options = dict(saved["options"])
         if args.timesteps is not None:

@@ -22,9 +22,21 @@ Time. Control runs at ``1/control_dt`` (default 50 Hz); wheel torques are held o
 period (zero-order hold) and (1) is integrated by RK4 with ``substeps`` steps (default 4);
 states agree to 1e-6 between 1 and 8 substeps over 10 s (tested).
 
-Backends. With numba installed the integrator and the shield run compiled
-(:mod:`unicycle_env._accel`) from the same elementwise functions; ``UNICYCLE_BACKEND=numpy``
-forces the numpy path. The two agree bit for bit on the tested rollouts.
+Safety filters. The world has one :class:`safety.SafetyFilter` (``shield=``; the paper's law
+by default) that the vehicles of ``shielded_agents`` run; see :mod:`safety.base` for what a
+filter sees and what the world enforces around it.
+
+Backends. The numpy stages of :meth:`World.step` are the specification. With numba installed
+the whole step runs as one compiled call (:mod:`unicycle_env._accel`, built from the same
+elementwise functions) when :meth:`World.fused` allows it: the filter is a built-in
+(:data:`COMPILED_FILTERS`) and no stage of :data:`FUSED_METHODS` is overridden; a user's
+filter, a subclass's sensing or reward change runs in numpy, never bypassed.
+``UNICYCLE_BACKEND=numpy`` forces the numpy path. The two agree to 1e-12 on the tested
+rollouts, and golden trajectories of the paper's scenarios guard both.
+
+Generators. :meth:`reset` and :meth:`step` take one ``numpy.random.Generator`` for all worlds
+or one per world (then world b equals a B = 1 world given that generator; the vector env
+uses this).
 """
 
 from __future__ import annotations
@@ -40,7 +52,7 @@ import numpy as np
 from agents.tracking import tracking_law
 from safety.avoidance import RULES, UNSAFE_RULES, clip_to_disc, disc_scale
 from safety.avoidance_filter import AvoidanceFilter
-from safety.base import FilterInputs, NoFilter, SafetyFilter, make_filter
+from safety.base import FilterInputs, NoFilter, SafetyFilter, is_no_filter, make_filter
 from safety.design import AvoidanceDesign, agent_designs, check_control_period, max_control_dt
 
 from . import _accel
@@ -60,10 +72,14 @@ COMPILED_FILTERS = (NoFilter, AvoidanceFilter)
 other filter, runs the numpy path, which is the specification)."""
 
 FUSED_METHODS = ("nominal_inputs", "shield_inputs", "filter_inputs", "shield_actions",
-                 "tracking_actions", "tracking_inputs", "_sense", "_diagnostics",
-                 "rewards", "entity_positions", "references", "front_points")
+                 "tracking_actions", "tracking_inputs", "_sense", "_diagnostics", "rewards",
+                 "entity_positions", "references", "front_points", "front_velocities",
+                 "true_offsets", "estimated_offsets", "nearest_estimates", "_delayed_positions")
 """The :class:`World` stages the compiled step fuses: a subclass (or an instance) that overrides
 any of them steps in numpy, so the override takes effect."""
+_FUSED_SET = frozenset(FUSED_METHODS)
+_CLASS_FUSABLE: dict[type, bool] = {}  # World subclasses: none of FUSED_METHODS overridden
+_BUILTIN_FILTER_FN = {cls: cls.filter for cls in COMPILED_FILTERS}
 
 STATIC, MOVING = 0, 1
 _LISSAJOUS_KEYS = ("center", "amp", "freq", "phase")
@@ -187,7 +203,7 @@ class World:
         n_worlds: B (an int >= 1; the arrays must fit :data:`MAX_WORLD_BYTES`).
         control_dt: control period [s] (> 0).
         substeps: RK4 steps per control period (an int in ``[1, MAX_SUBSTEPS]``).
-        shield: the safety filter (:func:`safety.base.make_filter`): ``None``/``True``/
+        shield: the safety filter (:func:`safety.base.make_filter`): ``True``/
             ``"avoidance"`` (the paper's law (16), the default), ``False``/``"none"`` (no
             filter: nobody shields), another registered name or a
             :class:`safety.SafetyFilter` instance.
@@ -204,7 +220,7 @@ class World:
     """
 
     def __init__(self, scenario, n_worlds: int = 1, *, control_dt: float = 0.02,
-                 substeps: int = 4, shield=None, shielded_agents=None,
+                 substeps: int = 4, shield="avoidance", shielded_agents=None,
                  rule: str = "most_urgent", reward_weights: RewardWeights | None = None):
         for name, value, hi in (("n_worlds", n_worlds, None), ("substeps", substeps,
                                                                MAX_SUBSTEPS)):
@@ -235,7 +251,7 @@ class World:
         if self.N == 0:
             raise ValueError("a scenario needs at least one vehicle")
         self._dt, self._substeps, self._rule = float(control_dt), int(substeps), rule
-        self.weights = RewardWeights.coerce(reward_weights)
+        self._weights = RewardWeights.coerce(reward_weights)
         self.params: VehicleParams = VehicleParams.stack([a.params for a in tpl.agents])
         p = self.params
         self.k, self.mu_bar, self.L = p.k, p.mu_bar, p.L
@@ -244,10 +260,10 @@ class World:
         self.omega_limit = SPEED_LIMIT_FACTOR * np.asarray(p.omega_max, float) * np.ones(self.N)
         self.G = np.array([a.G for a in tpl.agents])
         self.kappa = np.array([a.kappa for a in tpl.agents])
-        self.filter: SafetyFilter = make_filter("avoidance" if shield is None else shield)
-        self._fusable = None  # (filter, whether the compiled step implements it): fused()
+        self.filter: SafetyFilter = make_filter(shield)
         self.shielded_agents = self._agent_mask(shielded_agents,
                                                 np.array([a.shield for a in tpl.agents]))
+        self.shielded_agents.flags.writeable = False  # fixed: the default per-step switches
 
         # Entities and their kinds.
         self.kind = np.array([MOVING] * self.N + [STATIC] * self.M + [MOVING] * self.P)
@@ -315,6 +331,8 @@ class World:
     substeps = _fixed("_substeps", "RK4 steps per control period, fixed at construction.",
                       "substeps")
     rule = _fixed("_rule", "The composition rule, fixed at construction.", "rule")
+    weights = _fixed("_weights", "The reward weights, fixed at construction (packed into the "
+                     "compiled step).", "weights (reward_weights)")
 
     @property
     def shielded(self) -> np.ndarray:
@@ -326,7 +344,7 @@ class World:
         """:attr:`shielded` without the copy (cached per filter; read-only)."""
         cached = getattr(self, "_on_cache", None)
         if cached is None or cached[0] is not self.filter or cached[1] is not self.shielded_agents:
-            on = (np.zeros(self.N, dtype=bool) if isinstance(self.filter, NoFilter)
+            on = (np.zeros(self.N, dtype=bool) if is_no_filter(self.filter)
                   else self.shielded_agents.copy())
             on.flags.writeable = False
             cached = self._on_cache = (self.filter, self.shielded_agents, on)
@@ -336,9 +354,12 @@ class World:
         """``(N,)`` bools from ``None`` (``default``), N booleans or vehicle indices."""
         if agents is None:
             return default.astype(bool)
-        arr = np.asarray(list(agents) if isinstance(agents, (set, frozenset)) else agents)
+        items = list(agents) if isinstance(agents, (set, frozenset, list, tuple)) else None
         allowed = (f"shielded_agents must be None, {self.N} booleans or vehicle indices in "
                    f"[0, {self.N})")
+        if items is not None and len({isinstance(x, (bool, np.bool_)) for x in items}) > 1:
+            raise TypeError(f"{allowed}, not a mix of both: got {agents!r}")
+        arr = np.asarray(items if items is not None else agents)
         if arr.dtype == bool:
             if arr.shape != (self.N,):
                 raise ValueError(f"{allowed}, got {arr.size} booleans")
@@ -364,13 +385,19 @@ class World:
         overridden (by a subclass, or on the instance; checked when the filter is set).
         Otherwise the numpy path runs, so a user's filter, reward or sensing change is never
         bypassed."""
-        if self._fusable is None or self._fusable[0] is not self.filter:
-            cls = type(self)
-            ok = type(self.filter) in COMPILED_FILTERS and all(
-                getattr(cls, m) is getattr(World, m) and m not in self.__dict__
-                for m in FUSED_METHODS)
-            self._fusable = (self.filter, ok)
-        return self._fusable[1] and _accel.enabled()
+        if not _accel.enabled():
+            return False
+        f = self.filter
+        ft = type(f)
+        if (ft not in COMPILED_FILTERS or ft.filter is not _BUILTIN_FILTER_FN[ft]
+                or "filter" in vars(f) or not _FUSED_SET.isdisjoint(vars(self))):
+            return False
+        cls = type(self)
+        ok = _CLASS_FUSABLE.get(cls)
+        if ok is None:  # a class is checked once (patching a class later is not seen)
+            ok = _CLASS_FUSABLE[cls] = all(getattr(cls, m) is getattr(World, m)
+                                           for m in FUSED_METHODS)
+        return ok
 
     def check_shield_period(self, on) -> None:
         """``ValueError`` when a vehicle switched on in ``on`` (``(N,)`` or ``(B, N)``) cannot
@@ -599,16 +626,24 @@ class World:
 
     def filter_inputs(self, u_nominal: np.ndarray, on: np.ndarray) -> FilterInputs:
         """The :class:`~safety.base.FilterInputs` of the current state for nominal inputs
-        ``u_nominal`` ``(B, N, 2)`` (within the disc) and switches ``on`` ``(B, N)``."""
+        ``u_nominal`` ``(B, N, 2)`` (within the disc) and switches ``on`` ``(B, N)``: copies
+        or read-only views, so a filter cannot change the world through them."""
+
+        def ro(a):
+            v = np.asarray(a).view()
+            v.flags.writeable = False
+            return v
+
+        ones = np.ones(self.N)
         return FilterInputs(
-            u_nominal=u_nominal, z=self.front_points(), z_dot=self.front_velocities(),
-            estimates=self.est, sensed=self.sensed, on=on, kinds=self.kind,
-            cooperative=self.cooperative, radii=0.5 * self.diam, speed_bounds=self.speed_bounds,
-            mu_bar=np.asarray(self.mu_bar, float) * np.ones(self.N),
-            k=np.asarray(self.k, float) * np.ones(self.N),
-            L=np.asarray(self.L, float) * np.ones(self.N), r=self.gain_r, R=self.gain_R,
-            h=self.gain_h, K_a=self.gain_K, Delta=self.Delta, rule=self.rule, dt=self.dt,
-            t=self.t)
+            u_nominal=ro(np.array(u_nominal, dtype=float)), z=ro(self.front_points()),
+            z_dot=ro(self.front_velocities()), estimates=ro(self.est), sensed=ro(self.sensed),
+            on=ro(np.array(on, dtype=bool)), kinds=ro(self.kind),
+            cooperative=ro(self.cooperative), radii=ro(0.5 * self.diam),
+            speed_bounds=ro(self.speed_bounds), mu_bar=ro(np.asarray(self.mu_bar, float) * ones),
+            k=ro(np.asarray(self.k, float) * ones), L=ro(np.asarray(self.L, float) * ones),
+            r=ro(self.gain_r), R=ro(self.gain_R), h=ro(self.gain_h), K_a=ro(self.gain_K),
+            Delta=ro(self.Delta), rule=self.rule, dt=self.dt, t=ro(self.t.copy()))
 
     def shield_inputs(self, u_nominal: np.ndarray, on: np.ndarray):
         """The world's safety filter on ``u_nominal`` ``(B, N, 2)`` (within ‖u‖ <= mu_bar) for
@@ -617,44 +652,66 @@ class World:
         Returns ``(u, active, diagnostics)``: the filtered input bounded to ‖u‖ <= mu_bar,
         ``(B, N)`` flags of the vehicles whose filter acted, and the filter's named ``(B, N)``
         diagnostics. Where ``active`` is False the input is ``u_nominal`` bit for bit. The
-        paper's law runs compiled when numba is in use (:data:`COMPILED_FILTERS`); every other
-        filter runs as written.
+        paper's law runs compiled when :meth:`fused` allows it; every other filter runs as
+        written.
 
         Raises:
-            ValueError: the filter returned a wrong shape, a non-finite u or diagnostic.
+            ValueError: the filter returned something else than ``u`` or ``(u, dict)``, a u
+                of a wrong shape, complex or non-finite, ``active`` not booleans of shape
+                ``(B, N)``, or diagnostics other than its declared ones, of a wrong shape or
+                non-finite.
         """
         on = np.broadcast_to(np.asarray(on, dtype=bool), (self.B, self.N))
         f = self.filter
-        if type(f) is AvoidanceFilter and _accel.enabled():
+        if type(f) is AvoidanceFilter and self.fused():
             mask = self.sensed & on[..., None]
             u, active, values = _accel.shield_inputs(
                 u_nominal, self.estimated_offsets(), mask, self.gain_r, self.gain_R,
                 self.gain_h, self.mu_bar, self.gain_K, self.rule)
             return u, active, {"V": values.max(axis=-1) if self.E else np.zeros(active.shape)}
+        u_nominal = np.array(u_nominal, dtype=float)  # the world's own copy
         res = f.filter(self.filter_inputs(u_nominal, on))
-        u, diag = res if isinstance(res, tuple) else (res, {})
         who = f"safety filter {f.name!r} ({type(f).__name__})"
-        u = np.asarray(u, dtype=float)
-        if u.shape != (self.B, self.N, 2) or not np.isfinite(u).all():
-            raise ValueError(f"{who} must return finite inputs of shape {(self.B, self.N, 2)}, "
-                             f"got shape {u.shape}" + ("" if u.shape != (self.B, self.N, 2)
-                                                        else " with non-finite entries"))
+        shape = (self.B, self.N)
+        if isinstance(res, tuple):
+            if len(res) != 2 or not isinstance(res[1], Mapping):
+                raise ValueError(f"{who} must return u or (u, dict of diagnostics), got a "
+                                 f"tuple of {len(res)}" + ("" if len(res) != 2 else
+                                                           f" with a {type(res[1]).__name__}"))
+            u, diag = res
+        else:
+            u, diag = res, {}
+        u = np.asarray(u)
+        if u.dtype.kind not in "fiu" or u.shape != shape + (2,) or not np.isfinite(u).all():
+            raise ValueError(f"{who} must return finite real inputs of shape {shape + (2,)}, "
+                             f"got dtype {u.dtype} and shape {u.shape}"
+                             + ("" if u.shape != shape + (2,) or u.dtype.kind not in "fiu"
+                                else " with non-finite entries"))
+        u = u.astype(float)
+        big = np.abs(u).max(axis=-1, keepdims=True)
+        huge = big > 1e150
+        u = np.where(huge, u * (1e150 / np.where(huge, big, 1.0)), u)  # a finite norm
         diag = dict(diag)
         active = diag.pop("active", None)
+        if set(diag) != set(f.diagnostics):
+            missing, extra = set(f.diagnostics) - set(diag), set(diag) - set(f.diagnostics)
+            raise ValueError(f"{who} must return exactly its declared diagnostics "
+                             f"{tuple(f.diagnostics)} (and optionally 'active'); missing "
+                             f"{sorted(missing)}, undeclared {sorted(extra)}")
         u = clip_to_disc(u, self.mu_bar)
         if active is None:
             active = np.any(u != u_nominal, axis=-1)
-        active = np.asarray(active, dtype=bool)
-        if active.shape != (self.B, self.N):
-            raise ValueError(f"{who}: diagnostic 'active' must have shape {(self.B, self.N)}, "
-                             f"got {active.shape}")
+        active = np.asarray(active)
+        if active.dtype != bool or active.shape != shape:
+            raise ValueError(f"{who}: 'active' must be booleans of shape {shape}, got dtype "
+                             f"{active.dtype} and shape {active.shape}")
         active = active & on
         for name, val in diag.items():
-            val = np.asarray(val, dtype=float)
-            if val.shape != (self.B, self.N):
-                raise ValueError(f"{who}: diagnostic {name!r} must have shape "
-                                 f"{(self.B, self.N)}, got {val.shape}")
-            diag[name] = val
+            val = np.asarray(val)
+            if val.dtype.kind not in "biuf" or val.shape != shape or not np.isfinite(val).all():
+                raise ValueError(f"{who}: diagnostic {name!r} must be finite real numbers of "
+                                 f"shape {shape}, got dtype {val.dtype} and shape {val.shape}")
+            diag[name] = val.astype(float)
         return np.where(active[..., None], u, u_nominal), active, diag
 
     def nominal_inputs(self, action: np.ndarray, torque=None):
@@ -775,7 +832,7 @@ class World:
             b, i = np.argwhere(~np.isfinite(action).all(axis=-1))[0]
             raise ValueError(f"action must be finite: world {b}, vehicle {i} has "
                              f"{action[b, i].tolist()}")
-        if isinstance(self.filter, NoFilter):
+        if is_no_filter(self.filter):
             on = np.zeros(self.N, dtype=bool)
         elif not self._all_periods_ok:
             self.check_shield_period(on)

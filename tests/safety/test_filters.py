@@ -21,6 +21,9 @@ from safety import (
 from unicycle_env import _accel, multi_v0
 from unicycle_env.world import World
 
+needs_numba = pytest.mark.skipif(
+    not _accel.enabled(), reason="compiled backend off (no numba, or UNICYCLE_BACKEND=numpy)")
+
 
 class Freeze(SafetyFilter):
     """Brake to a stop (u = −k ż, the damping of (6) doubled) whenever anything is sensed."""
@@ -65,8 +68,18 @@ def test_registry_names_and_errors(freeze):
         make_filter("nope")
     with pytest.raises(ValueError, match="already registered"):
         register_filter("freeze")(Freeze)
-    with pytest.raises(ValueError, match="without commas"):
-        register_filter("a,b")
+    for bad in ("a,b", "../victim", ".", "a/b", "x\ny", ""):
+        with pytest.raises(ValueError, match="a filter name must be letters"):
+            register_filter(bad)(Freeze)
+    for builtin in ("none", "avoidance"):
+        with pytest.raises(ValueError, match="built-in"):
+            register_filter(builtin, lambda: Freeze(), replace=True)
+        with pytest.raises(ValueError, match="built-in"):
+            unregister_filter(builtin)
+    with pytest.raises(TypeError, match="shield=None is not a filter"):
+        make_filter(None)
+    with pytest.raises(TypeError, match="write Freeze\\(\\)"):
+        make_filter(Freeze)
     with pytest.raises(TypeError, match="shielded_agents"):
         make_filter(np.ones(3, bool))
     register_filter("freeze2", lambda: Freeze())
@@ -76,7 +89,7 @@ def test_registry_names_and_errors(freeze):
         unregister_filter("freeze2")
 
 
-@pytest.mark.skipif(not _accel.enabled(), reason="numba not installed")
+@needs_numba
 def test_a_user_filter_runs_in_numpy_and_changes_the_trajectory_with_numba(freeze):
     """With numba installed, the built-in law runs fused; a filter defined here runs as written
     (the numpy path) and its effect shows in the trajectory and in the diagnostics."""
@@ -102,7 +115,7 @@ def test_a_subclass_of_the_paper_law_runs_numpy_and_agrees_with_the_kernel():
     np.testing.assert_allclose(w_fast.state, w_spec.state, rtol=0, atol=1e-10)
 
 
-@pytest.mark.skipif(not _accel.enabled(), reason="numba not installed")
+@needs_numba
 def test_an_overridden_world_stage_runs_numpy():
     class Biased(World):
         def _sense(self, rng, idx, z=None, pos=None, draws=None):
@@ -185,3 +198,182 @@ def test_the_world_bounds_and_passes_through():
     assert active[:, 0].all() and not active[:, 1].any()
     np.testing.assert_array_equal(u[:, 1], u0[:, 1])
     np.testing.assert_allclose(np.linalg.norm(u[:, 0], axis=-1), float(w.mu_bar[0]), rtol=1e-12)
+
+
+def _shielded_world(filt):
+    w = World("crossing", 2)
+    rng = np.random.default_rng(3)
+    w.reset(rng)
+    for _ in range(250):  # until they sense each other (the paper's law meanwhile)
+        w.step(np.zeros((2, w.N, 2)), rng, background=np.ones(w.N, bool))
+    assert w.sensed.any()
+    w.set_filter(filt)
+    return w, rng
+
+
+def test_a_filter_cannot_write_into_the_world_or_be_discarded_by_writing_in_place():
+    class InPlace(SafetyFilter):
+        def filter(self, inputs):
+            u = inputs.u_nominal
+            u[...] = 0.0  # read-only: raises
+            return u
+
+    class Vandal(SafetyFilter):
+        def filter(self, inputs):
+            for name in ("estimates", "sensed", "r", "t", "z", "mu_bar"):
+                with pytest.raises(ValueError, match="read-only"):
+                    getattr(inputs, name)[...] = 0
+            return inputs.u_nominal.copy() * 0.0
+
+    w, rng = _shielded_world(InPlace())
+    with pytest.raises(ValueError, match="read-only"):
+        w.step(np.zeros((2, w.N, 2)), rng, background=np.ones(w.N, bool))
+    w, rng = _shielded_world(Vandal())
+    r, t = w.gain_r.copy(), w.t.copy()
+    out = w.step(np.zeros((2, w.N, 2)), rng, background=np.ones(w.N, bool))
+    assert out["shield_active"].any()  # u = 0 where u^o was not: active by default
+    np.testing.assert_array_equal(w.gain_r, r)
+    np.testing.assert_allclose(w.t, t + w.dt)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (lambda i: (i.u_nominal, None), "u or \\(u, dict"),
+    (lambda i: (i.u_nominal, {}, 1), "tuple of 3"),
+    (lambda i: i.u_nominal + 0j, "finite real inputs"),
+    (lambda i: (i.u_nominal, {"active": np.full(i.on.shape, 0.5)}), "'active' must be booleans"),
+    (lambda i: (i.u_nominal, {"extra": np.zeros(i.on.shape)}), "undeclared \\['extra'\\]"),
+])
+def test_malformed_filter_returns_are_named(bad, match):
+    class Bad(SafetyFilter):
+        def filter(self, inputs):
+            return bad(inputs)
+
+    w = World("crossing", 1, shield=Bad())
+    w.reset(np.random.default_rng(0))
+    with pytest.raises(ValueError, match=match):
+        w.shield_inputs(np.zeros((1, w.N, 2)), np.ones((1, w.N), bool))
+
+
+def test_diagnostics_are_declared_finite_and_not_reserved():
+    class NaNDiag(SafetyFilter):
+        diagnostics = ("x",)
+
+        def filter(self, inputs):
+            return inputs.u_nominal, {"x": np.full(inputs.on.shape, np.nan)}
+
+    w = World("crossing", 1, shield=NaNDiag())
+    w.reset(np.random.default_rng(0))
+    with pytest.raises(ValueError, match="diagnostic 'x' must be finite"):
+        w.shield_inputs(np.zeros((1, w.N, 2)), np.ones((1, w.N), bool))
+
+    class Spoof(SafetyFilter):
+        diagnostics = ("intervention",)
+
+        def filter(self, inputs):
+            return inputs.u_nominal
+
+    with pytest.raises(ValueError, match="reserved"):
+        register_filter("spoof")(Spoof)
+
+
+def test_huge_outputs_are_projected_onto_the_rim_not_to_zero():
+    class Huge(SafetyFilter):
+        def filter(self, inputs):
+            return np.full(inputs.u_nominal.shape, 1e300)
+
+    w = World("crossing", 1, shield=Huge())
+    w.reset(np.random.default_rng(0))
+    u, _, _ = w.shield_inputs(np.zeros((1, w.N, 2)), np.ones((1, w.N), bool))
+    np.testing.assert_allclose(np.linalg.norm(u, axis=-1), float(w.mu_bar[0]), rtol=1e-12)
+
+
+@needs_numba
+def test_patches_of_the_built_in_law_and_of_world_stages_are_never_bypassed():
+    calls = []
+
+    class Counting(AvoidanceFilter):
+        pass
+
+    f = AvoidanceFilter()
+    f.filter = lambda inputs: calls.append(1) or AvoidanceFilter.filter(f, inputs)
+    w = World("crossing", 1, shield=f)
+    assert not w.fused()
+    w.reset(np.random.default_rng(0))
+    w.step(np.zeros((1, w.N, 2)), np.random.default_rng(0))
+    assert calls  # the patched filter ran
+    for stage in ("estimated_offsets", "nearest_estimates", "_delayed_positions",
+                  "true_offsets", "front_velocities"):
+        cls = type("Sub", (World,), {stage: getattr(World, stage)})
+        assert cls("crossing", 1).fused()  # same function: still fused
+        cls = type("Sub2", (World,), {stage: lambda self, *a, **k: None})
+        assert not cls("crossing", 1).fused(), stage
+    w = World("crossing", 1)
+    assert w.fused()
+    w.nominal_inputs = lambda *a, **k: None  # an instance patch
+    assert not w.fused()
+    with pytest.raises(AttributeError, match="fixed at construction"):
+        w.weights = None
+
+
+def test_a_nofilter_subclass_is_a_filter_that_runs():
+    calls = []
+
+    class Logged(NoFilter):
+        def filter(self, inputs):
+            calls.append(1)
+            return super().filter(inputs)
+
+    w, rng = _shielded_world(Logged())
+    assert w.shielded.any()
+    w.step(np.zeros((2, w.N, 2)), rng, background=np.ones(w.N, bool))
+    assert calls
+
+
+def test_shielded_agents_are_fixed_and_not_a_mix():
+    w = World("crossing", 1)
+    with pytest.raises(ValueError, match="read-only"):
+        w.shielded_agents[0] = False
+    with pytest.raises(TypeError, match="not a mix"):
+        World("crossing", 1, shielded_agents=[True, 1])
+
+
+def test_wrappers_refuse_an_env_that_already_shields_and_the_aec_form():
+    from safety.shield import ShieldParallelWrapper, ShieldWrapper
+
+    with pytest.raises(ValueError, match="already has a safety filter"):
+        ShieldWrapper(gym.make("unicycle_env/Tracking-v0", shield=True), "avoidance")
+    par = multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=True)
+    with pytest.raises(ValueError, match="already has a safety filter"):
+        ShieldParallelWrapper(par)
+    with pytest.raises(ValueError, match="not the AEC form"):
+        ShieldParallelWrapper(multi_v0.env(scenario="crossing", n_agents=3))
+    with pytest.raises(ValueError, match="shielded_agents=.* given with shield=False"):
+        multi_v0.parallel_env(scenario="crossing", n_agents=3, shielded_agents={"robot_0"})
+
+
+def test_the_wrapper_fallback_gives_the_filter_the_same_inputs_as_the_env_step():
+    """Over other wrappers ShieldWrapper shields on the world itself; a filter reading the
+    other vehicles' nominal inputs sees the same ones as inside the env's own step."""
+    from safety.shield import ShieldWrapper
+
+    seen = {}
+
+    class Peek(SafetyFilter):
+        def __init__(self, key):
+            self.key = key
+
+        def filter(self, inputs):
+            seen.setdefault(self.key, []).append(inputs.u_nominal[0, 1:].copy())
+            return inputs.u_nominal.copy()
+
+    inside = gym.make("unicycle_env/Tracking-v0", scenario="paper-example2",
+                      shield=Peek("inside"))
+    outside = ShieldWrapper(gym.make("unicycle_env/Tracking-v0", scenario="paper-example2"),
+                            Peek("outside"))
+    for env in (inside, outside):
+        env.reset(seed=0)
+        for _ in range(5):
+            env.step(np.array([0.3, -0.2]))
+    # Outside, the env's own step then filters the other (shielding) vehicle: every 2nd call.
+    np.testing.assert_array_equal(np.array(seen["inside"]), np.array(seen["outside"][0::2]))
+    assert np.abs(np.array(seen["inside"])).max() > 0  # the other vehicle is driving

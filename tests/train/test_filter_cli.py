@@ -52,7 +52,7 @@ def test_parse_shields_and_plugin_errors(plugin, tmp_path):
         parse_shields("none,freeze_cli", single=True)
     with pytest.raises(ValueError, match="no such file"):
         load_plugins([str(tmp_path / "missing.py")])
-    with pytest.raises(ValueError, match="module not found"):
+    with pytest.raises(ValueError, match="no module of that name"):
         load_plugins(["no_such_module_xyz"])
 
 
@@ -187,3 +187,35 @@ def test_a_plugin_scenario_and_metric_through_eval(extensions, tmp_path):
     assert runs["avoidance"]["near_steps_cli"]["value"] > 0
     assert runs["avoidance"]["intervention_rate"]["value"] > 0
     assert "near_steps_cli" in {d["name"] for d in summary["metric_definitions"]}
+
+
+def test_an_edited_plugin_is_refused_on_resume(plugin, tmp_path, capsys):
+    from train import evaluate
+
+    out = tmp_path / "e"
+    argv = ["--plugin", plugin, "--shield", "freeze_cli", "--scenario", "clutter", "--episodes",
+            "2", "--batch", "1", "--max-steps", "20", "--quiet", "--out", str(out)]
+    assert evaluate.main(argv) == 0
+    doc = json.loads((out / "summary.json").read_text())
+    assert list(doc["args"]["plugin_sha256"].values())[0]  # recorded
+    with open(plugin, "a") as f:
+        f.write("\n# edited\n")
+    assert evaluate.main(argv) == 2
+    assert "--plugin-sha256" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_train_resume_loads_the_runs_plugin(plugin, tmp_path):
+    from train import train as train_cli
+
+    out = tmp_path / "run"
+    assert train_cli.main(["--plugin", plugin, "--shield", "freeze_cli", "--env", "clutter",
+                           "--timesteps", "64", "--n-envs", "1", "--checkpoint-every", "32",
+                           "--quiet", "--out", str(out)]) == 0
+    unregister_filter("freeze_cli")
+    for key in [k for k in sys.modules if k.startswith("unicycle_plugin_")]:
+        del sys.modules[key]
+    assert train_cli.main(["--resume", str(out), "--timesteps", "128", "--quiet"]) == 0
+    with open(plugin, "a") as f:
+        f.write("\n# edited\n")
+    assert train_cli.main(["--resume", str(out), "--timesteps", "192", "--quiet"]) == 2

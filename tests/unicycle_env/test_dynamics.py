@@ -135,7 +135,7 @@ def test_compiled_and_numpy_integrators_agree(monkeypatch):
     from unicycle_env import _accel
 
     if not _accel.enabled():
-        pytest.skip("numba not installed: only the numpy path exists")
+        pytest.skip("compiled backend off (no numba, or UNICYCLE_BACKEND=numpy): only numpy runs")
     ps = VehicleParams.stack([PRESETS["paper-example1"], PRESETS["paper-example2"]])
     rng = np.random.default_rng(9)
     x = rng.normal(size=(64, 2, 5))
@@ -158,7 +158,7 @@ def test_compiled_and_numpy_worlds_agree(monkeypatch, name, rule):
     from unicycle_env.world import World
 
     if not _accel.enabled():
-        pytest.skip("numba not installed: only the numpy path exists")
+        pytest.skip("compiled backend off (no numba, or UNICYCLE_BACKEND=numpy): only numpy runs")
 
     def roll():
         w = World(make_scenario(name), 3, rule=rule)
@@ -206,7 +206,7 @@ def test_fused_step_and_observation_match_numpy(monkeypatch, case):
     from unicycle_env.world import World
 
     if not _accel.enabled():
-        pytest.skip("numba not installed: only the numpy path exists")
+        pytest.skip("compiled backend off (no numba, or UNICYCLE_BACKEND=numpy): only numpy runs")
     scenario = {"experiment3": lambda: make_scenario("paper-experiment3"),
                 "intruder": lambda: make_scenario("intruder"),
                 "crossing-torque": lambda: make_scenario("crossing", n_agents=3),

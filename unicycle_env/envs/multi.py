@@ -9,7 +9,7 @@ import numpy as np
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
-from safety.base import NoFilter, make_filter
+from safety.base import NoFilter, is_no_filter, make_filter
 
 from ..actions import check_action
 from ..observations import ObservationLayout
@@ -69,10 +69,13 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
             raise TypeError(f"shield={shield!r} names agents; the filter is shield=... and the "
                             f"agents that run it are shielded_agents={shield!r}")
         chosen = make_filter(shield)
+        if is_no_filter(chosen) and shielded_agents is not None:
+            raise ValueError(f"shielded_agents={shielded_agents!r} given with shield="
+                             f"{shield!r} (no filter): give the filter, e.g. shield=True")
         mask = agent_mask(shielded_agents, self.possible_agents)
         # The shield is part of this env's own step (_shield_on: None when nobody shields);
         # safety.shield.ShieldParallelWrapper sets it for an env made without one.
-        self._shield_on = None if isinstance(chosen, NoFilter) or not mask.any() else mask
+        self._shield_on = None if is_no_filter(chosen) or not mask.any() else mask
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
                            shield=chosen, shielded_agents=mask, rule=rule,
                            reward_weights=reward_weights)

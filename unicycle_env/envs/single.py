@@ -7,7 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from safety.base import NoFilter, make_filter
+from safety.base import NoFilter, is_no_filter, make_filter
 
 from ..actions import check_action
 from ..observations import ObservationLayout
@@ -91,7 +91,9 @@ class TrackingEnv(RenderingMixin, gym.Env):
     [m], ``tracking_error`` [m], ``wheel_torques`` [N m] (applied), ``requested_torques``
     [N m] (asked for, the shield's request included; beyond ±M when ``saturated``),
     ``saturated``, ``contact``, ``overspeed`` and ``out_of_arena`` (the termination reasons),
-    ``shield`` (``active``, ``u_nominal``, ``u``, ``intervention``), ``time`` [s].
+    ``shield`` (``active``, ``u_nominal``, ``u`` [m/s^2], ``intervention`` ‖u − u^o‖
+    [m/s^2], ``nearest_estimate`` [m] and the filter's own diagnostics, such as ``V`` of the
+    paper's law [m^2/s^2]), ``time`` [s].
 
     ## Arguments
     ``scenario`` (name or object, default ``"paper-example1"``; generator options as extra
@@ -134,7 +136,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         flags = scenario_shields(self.scenario)
         flags[0] = False
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
-                           shield="avoidance" if isinstance(chosen, NoFilter) else chosen,
+                           shield="avoidance" if is_no_filter(chosen) else chosen,
                            shielded_agents=flags, rule=rule, reward_weights=reward_weights)
         self.action_type = action_type
         self.layout = ObservationLayout(self.world, n_neighbours)
@@ -154,7 +156,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         self._shields[True][0] = True
         # The ego's shield: part of this env's own step (env.unwrapped.step is shielded), also
         # when safety.shield.ShieldWrapper puts a filter over an env made without one.
-        self._ego_shield = not isinstance(chosen, NoFilter)
+        self._ego_shield = not is_no_filter(chosen)
         if self._ego_shield:
             self.world.check_shield_period(self._shields[True])
         self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)

@@ -43,7 +43,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from safety.base import NoFilter, make_filter
+from safety.base import is_no_filter, make_filter
 
 from ..actions import ACTION_TYPES, check_action
 from ..observations import ObservationLayout
@@ -95,7 +95,7 @@ class TrackingVectorEnv(VectorEnv):
         # The learners shield as asked, the others as their scenario says (checked by World).
         flags = scenario_shields(self.scenario)
         learners = np.arange(len(flags)) if agents == "all" else np.array([0])
-        none = isinstance(chosen, NoFilter)
+        none = is_no_filter(chosen)
         flags[learners] = not none
         self.world = World(self.scenario, self.n_worlds, control_dt=control_dt,
                            substeps=substeps, shield="avoidance" if none else chosen,

@@ -55,6 +55,8 @@ from collections.abc import Callable, Mapping
 from types import MappingProxyType
 from typing import Any
 
+import numpy as np
+
 from .base import Scenario
 
 __all__ = ["ScenarioOption", "ScenarioInfo", "register_scenario", "register_fixed",
@@ -307,4 +309,33 @@ def make_scenario(scenario="paper-example1", **options):
     if unknown:
         raise ValueError(f"unknown option(s) {unknown} for scenario {scenario!r}; "
                          f"allowed: {', '.join(allowed)}")
+    for o in info.options:  # the declared type; the value's range is the scenario's to check
+        if o.name in options:
+            options[o.name] = _typed(scenario, o, options[o.name])
     return info.factory(**options)
+
+
+def _typed(scenario: str, option: ScenarioOption, value):
+    """``value`` of ``option`` checked against its declared ``int``/``float``/``bool``/``str``
+    type (an int is a float too; a float with an integral value is an int); ``ValueError``
+    naming the option otherwise. Other annotations are passed through."""
+    tp = option.type
+    bad = ValueError(f"option {option.name!r} of scenario {scenario!r} must be "
+                     f"{getattr(tp, '__name__', tp)} [{option.unit}], got {value!r} "
+                     f"({type(value).__name__})")
+    if tp is bool:
+        if not isinstance(value, (bool, np.bool_)):
+            raise bad
+        return bool(value)
+    if tp in (int, float) and (isinstance(value, (bool, np.bool_))
+                               or not isinstance(value, (int, float, np.integer, np.floating))):
+        raise bad
+    if tp is int:
+        if not float(value).is_integer():
+            raise bad
+        return int(value)
+    if tp is float:
+        return float(value)
+    if tp is str and not isinstance(value, str):
+        raise bad
+    return value
