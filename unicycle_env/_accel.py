@@ -342,12 +342,10 @@ def _build_step():
             rel = np.empty((E, 2))  # z_i − ẑ_e of one vehicle, for the shield
             # --- actions: background vehicles run law (10); shields act on the others ------
             for i in range(N):
-                p = vp[i]
-                rho, m, l, J, M, k = (p[VP_RHO], p[VP_M], p[VP_L_AXLE], p[VP_J],
-                                      p[VP_TORQUE], p[VP_K])
-                L, mu, G, kap = p[VP_L], p[VP_MU], p[VP_G], p[VP_KAPPA]
+                rho, m, l, J, M, k = (vp[i, VP_RHO], vp[i, VP_M], vp[i, VP_L_AXLE], vp[i, VP_J],
+                                      vp[i, VP_TORQUE], vp[i, VP_K])
+                L, mu, G, kap = vp[i, VP_L], vp[i, VP_MU], vp[i, VP_G], vp[i, VP_KAPPA]
                 x = state[b, i]
-                o = out_f[b, i]
                 zx, zy = front(x[0], x[1], x[2], L)
                 a1, a2 = clip1(action[b, i, 0]), clip1(action[b, i, 1])
                 if background[i]:
@@ -362,7 +360,7 @@ def _build_step():
                     a1, a2 = clip1(a1), clip1(a2)
                 tq = torque[i]
                 un1, un2 = nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
-                o[F_UNOM], o[F_UNOM + 1] = un1, un2
+                out_f[b, i, F_UNOM], out_f[b, i, F_UNOM + 1] = un1, un2
                 nearest = np.inf
                 active = False
                 rq1 = rq2 = np.nan  # the shield's torque request (torque actions)
@@ -379,7 +377,7 @@ def _build_step():
                     if not active and tq and f < 1.0:  # bounded torque request (Lemma 2.1)
                         active, us1, us2 = True, un1 * f, un2 * f
                     if active:
-                        o[F_UFILT], o[F_UFILT + 1] = us1, us2
+                        out_f[b, i, F_UFILT], out_f[b, i, F_UFILT + 1] = us1, us2
                         if tq:
                             f4, tau4 = lin(x[2], x[3], x[4], us1, us2, L)
                             rq1, rq2 = wheel(x[3], x[4], f4, tau4, rho, m, J, l, k)
@@ -388,36 +386,36 @@ def _build_step():
                             a1, a2 = d2s(us1 / mu, us2 / mu)
                         a1, a2 = clip1(a1), clip1(a2)
                 if not active:
-                    o[F_UFILT], o[F_UFILT + 1] = un1, un2
+                    out_f[b, i, F_UFILT], out_f[b, i, F_UFILT + 1] = un1, un2
                 vmax = 0.0
                 for e in range(E):
                     vmax = max(vmax, values[b, i, e])
-                o[F_V] = vmax
+                out_f[b, i, F_V] = vmax
                 out_b[b, i, B_ACTIVE] = active
-                o[F_NEAR] = nearest
-                o[F_ACT], o[F_ACT + 1] = a1, a2
+                out_f[b, i, F_NEAR] = nearest
+                out_f[b, i, F_ACT], out_f[b, i, F_ACT + 1] = a1, a2
                 # --- torques from the (shielded) action, saturation, RK4 ------------------
                 u1, u2 = nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
-                o[F_U], o[F_U + 1] = u1, u2
+                out_f[b, i, F_U], out_f[b, i, F_U + 1] = u1, u2
                 if tq:
                     tl, tr = a1 * M, a2 * M
                 else:
                     f5, tau5 = lin(x[2], x[3], x[4], u1, u2, L)
                     tl, tr = wheel(x[3], x[4], f5, tau5, rho, m, J, l, k)
                 if active and tq:  # the shield's request, which clipping the action hides
-                    o[F_REQ], o[F_REQ + 1] = rq1, rq2
+                    out_f[b, i, F_REQ], out_f[b, i, F_REQ + 1] = rq1, rq2
                 else:
-                    o[F_REQ], o[F_REQ + 1] = tl, tr
+                    out_f[b, i, F_REQ], out_f[b, i, F_REQ + 1] = tl, tr
                 al, ar = min(max(tl, -M), M), min(max(tr, -M), M)
-                o[F_TQ], o[F_TQ + 1] = al, ar
+                out_f[b, i, F_TQ], out_f[b, i, F_TQ + 1] = al, ar
                 # saturated: a request beyond ±M (not the round trip through the action)
-                out_b[b, i, B_SAT] = abs(o[F_REQ]) > M or abs(o[F_REQ + 1]) > M
+                out_b[b, i, B_SAT] = abs(out_f[b, i, F_REQ]) > M or abs(out_f[b, i, F_REQ + 1]) > M
             for i in range(N):
-                p = vp[i]
                 al, ar = out_f[b, i, F_TQ], out_f[b, i, F_TQ + 1]
                 s0, s1, s2, s3, s4 = rk4_one(state[b, i, 0], state[b, i, 1], state[b, i, 2],
-                                             state[b, i, 3], state[b, i, 4], al, ar, p[VP_RHO],
-                                             p[VP_M], p[VP_L_AXLE], p[VP_J], h_, substeps)
+                                             state[b, i, 3], state[b, i, 4], al, ar,
+                                             vp[i, VP_RHO], vp[i, VP_M], vp[i, VP_L_AXLE],
+                                             vp[i, VP_J], h_, substeps)
                 state[b, i, 0], state[b, i, 1], state[b, i, 2] = s0, s1, s2
                 state[b, i, 3], state[b, i, 4] = s3, s4
             t[b] = t[b] + dt
@@ -434,9 +432,7 @@ def _build_step():
                     hist[b, new_ptr, N + Mo + j, ax] = z_
             # --- sensing and measurements ----------------------------------------------------
             for i in range(N):
-                p = vp[i]
-                L, mu = p[VP_L], p[VP_MU]
-                o = out_f[b, i]
+                L, mu = vp[i, VP_L], vp[i, VP_MU]
                 x = state[b, i]
                 zx, zy = front(x[0], x[1], x[2], L)
                 lo = (new_ptr - lag_lo[i]) % H
@@ -486,16 +482,19 @@ def _build_step():
                         if dist < gr[i, e]:
                             cost = True
                         cx_, cy_ = x[0] - px, x[1] - py
-                        if np.sqrt(cx_ * cx_ + cy_ * cy_) < 0.5 * (p[VP_D] + diam[e]):
+                        if np.sqrt(cx_ * cx_ + cy_ * cy_) < 0.5 * (vp[i, VP_D] + diam[e]):
                             contact = True
-                o[F_DMIN], o[F_MARGIN], o[F_TRACK] = dmin, margin, np.sqrt(ex * ex + ey * ey)
+                track = np.sqrt(ex * ex + ey * ey)
+                out_f[b, i, F_DMIN], out_f[b, i, F_MARGIN] = dmin, margin
+                out_f[b, i, F_TRACK] = track
                 out_b[b, i, B_COST], out_b[b, i, B_CONTACT] = cost, contact
-                u1, u2 = o[F_U], o[F_U + 1]
-                (o[F_REWARD], o[F_REWARD + 1], o[F_REWARD + 2],
-                 o[F_REWARD + 3]) = rewards(o[F_TRACK], u1, u2, mu, cost, contact, weights[0],
-                                            weights[1], weights[2], weights[3])
+                u1, u2 = out_f[b, i, F_U], out_f[b, i, F_U + 1]
+                r1, r2, r3, r4 = rewards(track, u1, u2, mu, cost, contact, weights[0],
+                                         weights[1], weights[2], weights[3])
+                out_f[b, i, F_REWARD], out_f[b, i, F_REWARD + 1] = r1, r2
+                out_f[b, i, F_REWARD + 2], out_f[b, i, F_REWARD + 3] = r3, r4
                 out_b[b, i, B_ARENA] = abs(zx) > arena or abs(zy) > arena
-                out_b[b, i, B_SPEED] = (abs(x[3]) > p[VP_VLIM]) or (abs(x[4]) > p[VP_WLIM])
+                out_b[b, i, B_SPEED] = (abs(x[3]) > vp[i, VP_VLIM]) or (abs(x[4]) > vp[i, VP_WLIM])
         return new_ptr
 
     return _serial_and_parallel(kernel)
@@ -609,17 +608,6 @@ def _consts_tuple(w) -> tuple:
     return w._step_consts_tuple
 
 
-def _index(name: str, width: int):
-    at = _FO[name]
-    return at if width == 1 else slice(at, at + width)
-
-
-# What world_step returns, read from the columns (u_filtered stays inside the kernel).
-_OUT_FLOAT = tuple((n, _index(n, k)) for n, k in FLOAT_COLUMNS
-                   if n not in ("u_filtered", "V") and not n.startswith("reward_"))
-_OUT_BOOL = tuple((n, _BO[n]) for n, _ in BOOL_COLUMNS)
-_OUT_REWARD = tuple((n[len("reward_"):], _FO[n]) for n, _ in FLOAT_COLUMNS
-                    if n.startswith("reward_"))
 
 
 def world_step(w, action, draws, torque, on, background) -> dict:
@@ -640,11 +628,19 @@ def world_step(w, action, draws, torque, on, background) -> dict:
            bool(on.any()), int(w.ptr))
     w.ptr = int(_pick("step", B)(st, ctl, _consts_tuple(w), tuple(draws), out_f, out_b,
                                  values))
-    out = {name: out_f[..., ix] for name, ix in _OUT_FLOAT}
-    out.update({name: out_b[..., ix] for name, ix in _OUT_BOOL})
-    out["reward_terms"] = {name: out_f[..., ix] for name, ix in _OUT_REWARD}
-    out["shield_diagnostics"] = {"V": out_f[..., F_V]} if "V" in w.filter.diagnostics else {}
-    return out
+    return {  # the named columns (FLOAT_COLUMNS, BOOL_COLUMNS; u_filtered stays inside)
+        "u_nominal": out_f[:, :, F_UNOM:F_UNOM + 2], "nearest_estimate": out_f[:, :, F_NEAR],
+        "action": out_f[:, :, F_ACT:F_ACT + 2], "u": out_f[:, :, F_U:F_U + 2],
+        "requested_torques": out_f[:, :, F_REQ:F_REQ + 2], "torques": out_f[:, :, F_TQ:F_TQ + 2],
+        "min_distance": out_f[:, :, F_DMIN], "margin": out_f[:, :, F_MARGIN],
+        "tracking_error": out_f[:, :, F_TRACK], "shield_active": out_b[:, :, B_ACTIVE],
+        "saturated": out_b[:, :, B_SAT], "cost": out_b[:, :, B_COST],
+        "contact": out_b[:, :, B_CONTACT], "out_of_arena": out_b[:, :, B_ARENA],
+        "overspeed": out_b[:, :, B_SPEED],
+        "reward_terms": {"tracking": out_f[:, :, F_REWARD], "effort": out_f[:, :, F_REWARD + 1],
+                         "safety": out_f[:, :, F_REWARD + 2],
+                         "contact": out_f[:, :, F_REWARD + 3]},
+        "shield_diagnostics": ({"V": out_f[:, :, F_V]} if "V" in w.filter.diagnostics else {})}
 
 
 def observe(layout) -> np.ndarray:

@@ -261,9 +261,12 @@ class World:
         self.G = np.array([a.G for a in tpl.agents])
         self.kappa = np.array([a.kappa for a in tpl.agents])
         self.filter: SafetyFilter = make_filter(shield)
+        self._fused_key, self._fused_ok = None, False  # fused()'s cache
         self.shielded_agents = self._agent_mask(shielded_agents,
                                                 np.array([a.shield for a in tpl.agents]))
         self.shielded_agents.flags.writeable = False  # fixed: the default per-step switches
+        self._no_flags = np.zeros(self.N, dtype=bool)  # (N,) all False, for the kernel
+        self._no_flags.flags.writeable = False
 
         # Entities and their kinds.
         self.kind = np.array([MOVING] * self.N + [STATIC] * self.M + [MOVING] * self.P)
@@ -389,14 +392,21 @@ class World:
             return False
         f = self.filter
         ft = type(f)
-        if (ft not in COMPILED_FILTERS or ft.filter is not _BUILTIN_FILTER_FN[ft]
-                or "filter" in vars(f) or not _FUSED_SET.isdisjoint(vars(self))):
-            return False
-        cls = type(self)
-        ok = _CLASS_FUSABLE.get(cls)
-        if ok is None:  # a class is checked once (patching a class later is not seen)
-            ok = _CLASS_FUSABLE[cls] = all(getattr(cls, m) is getattr(World, m)
-                                           for m in FUSED_METHODS)
+        # Rechecked whenever the filter, its class's method or either instance's attributes
+        # change (an instance patch adds an attribute); a World class is checked once.
+        key = (f, ft.filter, len(vars(f)), len(vars(self)))
+        if self._fused_key == key:
+            return self._fused_ok
+        ok = (ft in COMPILED_FILTERS and ft.filter is _BUILTIN_FILTER_FN[ft]
+              and "filter" not in vars(f) and _FUSED_SET.isdisjoint(vars(self)))
+        if ok:
+            cls = type(self)
+            ok = _CLASS_FUSABLE.get(cls)
+            if ok is None:
+                ok = _CLASS_FUSABLE[cls] = all(getattr(cls, m) is getattr(World, m)
+                                               for m in FUSED_METHODS)
+        self._fused_key, self._fused_ok = None, ok
+        self._fused_key = (f, ft.filter, len(vars(f)), len(vars(self)))
         return ok
 
     def check_shield_period(self, on) -> None:
@@ -842,9 +852,12 @@ class World:
         else:
             bg = None
         if self.fused():
-            tq = np.zeros(self.N, bool) if torque is None else np.asarray(torque, bool)
-            out = _accel.world_step(self, action, self._step_draws(rng, range(self.B)), tq, on,
-                                    np.zeros(self.N, bool) if bg is None else bg)
+            none = self._no_flags
+            draws = (self._draws(rng, self.B) if isinstance(rng, np.random.Generator)
+                     else self._step_draws(rng, range(self.B)))
+            out = _accel.world_step(self, action, draws,
+                                    none if torque is None else np.asarray(torque, bool), on,
+                                    none if bg is None else bg)
             self._check_state()
             return out
         action = np.clip(action, -1.0, 1.0)
