@@ -54,7 +54,7 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls) -> argparse.Argu
             parser.add_argument(flag, dest=f.name, action="store_true", default=default,
                                 help=help_text)
             continue
-        shown = "" if default is None else f" (default: {default})"
+        shown = "" if default in (None, "") else f" (default: {default})"
         parser.add_argument(flag, dest=f.name, type=tp, default=default,
                             choices=f.metadata.get("choices"), help=help_text + shown,
                             metavar=f.metadata.get("metavar"))

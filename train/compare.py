@@ -147,7 +147,7 @@ def compare(args: CompareArgs) -> list[dict]:
     unknown = [s for s in scenarios if s not in SCENARIOS]
     if unknown:
         raise ValueError(f"--scenarios: unknown scenario(s) {', '.join(unknown)}; allowed: "
-                         f"{', '.join(SCENARIOS)}")
+                         f"{', '.join(SCENARIOS)} (a --plugin file can register more)")
     labels = [_label(p) for p in policies]
     if len({_slug(x) for x in labels}) != len(labels):
         raise ValueError(f"two policies share the name {labels} (as folder names); rename a "
