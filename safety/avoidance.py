@@ -43,7 +43,8 @@ with one neighbour:
   ``‖g‖/mu_bar`` of u^o vanish and the tracking input drives the vehicle in. Measured by
   ``unicycle certify``'s rule sweep (``crossing``, every vehicle on law (10), 500 episodes per
   N): no violation for N = 3 … 6, 4.4 % of episodes inside the avoidance region at N = 7 and
-  98.8 % at N = 8 (11.2 % collide, smallest margin −0.24 m), where ``most_urgent`` and
+  96.6 % at N = 8 (10.6 % collide, smallest margin −0.23 m; the three rules on the same
+  episodes), where ``most_urgent`` and
   ``normalised_sum`` have none.
 * ``most_urgent``: ``g = ∇V_j*`` for the neighbour of largest ``‖∇V_j‖`` (ties: lowest index).
 * ``normalised_sum``: the direction of ``Σ_j ∇V_j`` with the magnitude ``max_j ‖∇V_j‖``; falls

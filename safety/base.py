@@ -52,7 +52,9 @@ RESERVED_DIAGNOSTICS = ("active", "u", "u_nominal", "intervention", "nearest_est
 """Keys of ``info["shield"]`` the world fills itself; a filter's diagnostics cannot take them
 (``"active"`` is the filter's activity flags, returned beside its diagnostics)."""
 
-_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*")
+_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]{0,63}")
+_DEVICES = {"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)),
+            *(f"lpt{i}" for i in range(10))}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,9 +169,15 @@ def register_filter(name: str, factory: Callable[[], SafetyFilter] | None = None
     example ``lambda: MyFilter(gain=2)``). ``ValueError`` for an empty name, a name with a comma
     (the CLIs split on commas), a taken name unless ``replace=True``, and the built-in names
     (:data:`BUILTIN_FILTERS`) once registered."""
-    if not isinstance(name, str) or not _NAME.fullmatch(name):
-        raise ValueError(f"a filter name must be letters, digits and _ . + - (not starting "
-                         f"with . + -; it names folders and CSV cells), got {name!r}")
+    if (not isinstance(name, str) or not _NAME.fullmatch(name) or name.endswith(".")
+            or name.split(".")[0].lower() in _DEVICES):
+        raise ValueError(f"a filter name must be at most 64 letters, digits and _ . + - (not "
+                         f"starting with . + -, not ending with ., not a device name: it names "
+                         f"folders and CSV cells), got {name!r}")
+    clash = [n for n in _REGISTRY if n.lower() == name.lower() and n != name]
+    if clash:
+        raise ValueError(f"filter name {name!r} differs from the registered {clash[0]!r} only "
+                         "by case (one folder on some file systems)")
     if name in ("on", "off", "both"):
         raise ValueError(f"{name!r} is a shield alias of the CLIs, not a filter name")
 
@@ -181,12 +189,9 @@ def register_filter(name: str, factory: Callable[[], SafetyFilter] | None = None
             raise ValueError(f"a safety filter named {name!r} is already registered; pass "
                              "replace=True to replace it")
         if isinstance(obj, type) and issubclass(obj, SafetyFilter):
-            if obj.name == "custom":  # the class's own name: its first registration
+            check_filter(obj)
+            if "name" not in vars(obj):  # the class's own name: its first registration
                 obj.name = name
-            reserved = set(obj.diagnostics) & set(RESERVED_DIAGNOSTICS)
-            if reserved:
-                raise ValueError(f"{obj.__name__}.diagnostics uses reserved name(s) "
-                                 f"{sorted(reserved)} (the world fills them)")
         elif not callable(obj):
             raise TypeError(f"register_filter needs a SafetyFilter subclass or a factory, got "
                             f"{type(obj).__name__}")
@@ -219,7 +224,7 @@ def make_filter(spec) -> SafetyFilter:
             registered ones.
     """
     if isinstance(spec, SafetyFilter):
-        return spec
+        return check_filter(spec)
     if isinstance(spec, (bool, np.bool_)):
         spec = SHIELD_ALIASES[bool(spec)]
     if spec is None:
@@ -242,13 +247,29 @@ def make_filter(spec) -> SafetyFilter:
         raise TypeError(f"the factory registered as {spec!r} returned "
                         f"{type(made).__name__}, not a safety.SafetyFilter")
     made.name = spec  # the instance is named by its registration
-    return made
+    return check_filter(made)
+
+
+def check_filter(f):
+    """``f`` (a filter or its class) with ``diagnostics`` a tuple of distinct strings, none of
+    :data:`RESERVED_DIAGNOSTICS`; ``ValueError`` naming the filter otherwise."""
+    diags = getattr(f, "diagnostics", ())
+    label = f.__name__ if isinstance(f, type) else type(f).__name__
+    if (not isinstance(diags, (tuple, list)) or not all(isinstance(d, str) for d in diags)
+            or len(set(diags)) != len(diags)):
+        raise ValueError(f"{label}.diagnostics must be a tuple of distinct names, got {diags!r}")
+    reserved = set(diags) & set(RESERVED_DIAGNOSTICS)
+    if reserved:
+        raise ValueError(f"{label}.diagnostics uses reserved name(s) {sorted(reserved)} (the "
+                         f"world fills {', '.join(RESERVED_DIAGNOSTICS)})")
+    return f
 
 
 def is_no_filter(f) -> bool:
-    """Whether ``f`` is the built-in :class:`NoFilter` (exactly: a subclass is a filter that
-    runs)."""
-    return type(f) is NoFilter
+    """Whether ``f`` is the built-in :class:`NoFilter`, unpatched (a subclass, or a patched
+    ``filter``, is a filter that runs)."""
+    return (type(f) is NoFilter and NoFilter.filter is _NOFILTER_FN
+            and "filter" not in vars(f))
 
 
 def filter_name(spec) -> str:
@@ -263,3 +284,6 @@ class NoFilter(SafetyFilter):
 
     def filter(self, inputs: FilterInputs):
         return inputs.u_nominal, {"active": np.zeros(inputs.on.shape, dtype=bool)}
+
+
+_NOFILTER_FN = NoFilter.filter

@@ -57,7 +57,10 @@ class ShieldWrapper(gym.Wrapper):
     ``unwrapped`` and pass actions through unchanged (``TimeLimit``, ``OrderEnforcing``,
     observation and reward wrappers, …). A wrapper that transforms actions
     (``gymnasium.ActionWrapper``) between the shield and the env is refused with ``ValueError``:
-    the shield would act on actions the env never sees (put the shield inside it). Actions are
+    the shield would act on actions the env never sees (put the shield inside it). Over other
+    wrappers the filter runs twice per step — for the ego here, then for the scenario's other
+    shielding vehicles inside the env's step — each time on the inputs the env's own step
+    would give it. An env that already has a filter is refused. Actions are
     validated like the env's own (NaN, inf or a wrong shape raise ``ValueError``; out-of-box
     values are clipped). ``info["saturated"]`` also reports a shield request beyond ±M.
     """
@@ -70,10 +73,10 @@ class ShieldWrapper(gym.Wrapper):
         chosen = make_filter(shield)
         if is_no_filter(chosen):
             raise ValueError("ShieldWrapper needs a filter, got 'none' (do not wrap instead)")
-        if getattr(base, "shielded", False):
+        if getattr(base, "shielded", False) or getattr(base, "_wrapped_shield", False):
             raise ValueError(f"ShieldWrapper: the env already has a safety filter "
-                             f"({base.safety_filter.name!r}, made with shield=...); make it "
-                             "with the filter you want instead of wrapping it")
+                             f"({base.world.filter.name!r}, made with shield=... or another "
+                             "ShieldWrapper); make it with the filter you want instead")
         self._on = np.zeros(base.world.N, dtype=bool)
         self._on[0] = True
         layer = env
@@ -92,6 +95,8 @@ class ShieldWrapper(gym.Wrapper):
         self._inside = env is base and _own_step(base)
         if self._inside:
             base._ego_shield = True
+        else:  # the fallback path: a second ShieldWrapper would filter twice
+            base._wrapped_shield = True
 
     def step(self, action):
         base = self.env.unwrapped
@@ -150,10 +155,12 @@ class ShieldParallelWrapper(BaseParallelWrapper):
         if is_no_filter(chosen):
             raise ValueError("ShieldParallelWrapper needs a filter, got 'none' (do not wrap "
                              "instead)")
-        if getattr(base, "_shield_on", None) is not None:
+        if (getattr(base, "_shield_on", None) is not None
+                or getattr(base, "_wrapped_shield", False)):
             raise ValueError(f"ShieldParallelWrapper: the env already has a safety filter "
-                             f"({base.safety_filter.name!r}, made with shield=...); make it "
-                             "with the filter and shielded_agents you want instead")
+                             f"({base.world.filter.name!r}, made with shield=... or another "
+                             "ShieldParallelWrapper); make it with the filter and "
+                             "shielded_agents you want instead")
         self._on = agent_mask(shielded_agents, names)
         self.shielded_agents = frozenset(n for n, on in zip(names, self._on, strict=True) if on)
         base.world.set_filter(chosen)
@@ -161,6 +168,8 @@ class ShieldParallelWrapper(BaseParallelWrapper):
         self._inside = env is base and _own_step(base)
         if self._inside:  # the env's own step shields these agents too
             base._shield_on = self._on
+        else:
+            base._wrapped_shield = True
         self.metadata = base.metadata
         self.possible_agents = names
         self.observation_spaces = base.observation_spaces

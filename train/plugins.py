@@ -22,7 +22,8 @@ from pathlib import Path
 from safety.base import SHIELD_ALIASES, filter_names
 
 __all__ = ["plugin_field", "load_plugins", "parse_shields", "canonical_plugins",
-           "plugin_fingerprints", "plugin_path", "SHIELD_HELP", "PLUGIN_HELP", "ENV_VAR"]
+           "plugin_fingerprints", "changed_plugins", "plugin_path", "SHIELD_HELP",
+           "PLUGIN_HELP", "ENV_VAR"]
 
 ENV_VAR = "UNICYCLE_PLUGINS"
 
@@ -63,6 +64,21 @@ def canonical_plugins(text: str) -> str:
     return ",".join(dict.fromkeys(str(plugin_path(p) or p) for p in specs))
 
 
+_FILES: dict[str, list[str]] = {}
+"""Per loaded plugin spec, the source files it brought in: its own and the modules beside it
+(or in its package) that it imported. :func:`plugin_fingerprints` hashes them."""
+
+
+def _new_files(before: set, root: Path) -> list[str]:
+    """Files of the modules imported since ``before`` that live under ``root``."""
+    out = []
+    for name in set(sys.modules) - before:
+        f = getattr(sys.modules.get(name), "__file__", None)
+        if f and Path(f).resolve().is_relative_to(root):
+            out.append(str(Path(f).resolve()))
+    return sorted(out)
+
+
 def _exec_file(path: Path) -> None:
     key = "unicycle_plugin_" + hashlib.sha1(str(path).encode()).hexdigest()[:12]
     if key in sys.modules:
@@ -97,16 +113,22 @@ def load_plugins(specs: Iterable[str] = ()) -> list[str]:
         if path is not None and not path.is_file():
             raise ValueError(f"--plugin {spec!r}: no such file"
                              + (" (a folder: give the .py file)" if path.is_dir() else ""))
+        before = set(sys.modules)
         try:
             if path is not None:
                 _exec_file(path)
+                _FILES.setdefault(spec, sorted({str(path), *_new_files(before, path.parent)}))
             else:
                 if importlib.util.find_spec(spec.split(".")[0]) is None and "" not in sys.path:
                     sys.path.insert(0, os.getcwd())  # as python -m: the current folder
                 if importlib.util.find_spec(spec.split(".")[0]) is None:
                     raise ValueError(f"--plugin {spec!r}: no module of that name (give a "
                                      "file as path.py, or a module on the Python path)")
-                importlib.import_module(spec)
+                module = importlib.import_module(spec)
+                f = getattr(module, "__file__", None)
+                if f and spec not in _FILES:
+                    root = Path(f).resolve().parent
+                    _FILES[spec] = sorted({str(Path(f).resolve()), *_new_files(before, root)})
         except ValueError as exc:
             if str(exc).startswith(f"--plugin {spec!r}"):
                 raise
@@ -119,14 +141,24 @@ def load_plugins(specs: Iterable[str] = ()) -> list[str]:
 
 
 def plugin_fingerprints(text: str) -> dict[str, str]:
-    """``{file: sha256}`` of the file plugins of ``text`` and of ``$UNICYCLE_PLUGINS``: what a
-    run records, so that a resume with an edited plugin is refused (as a policy's
-    ``policy_sha256``)."""
-    out = {}
-    for spec in _split([text]) + _split([os.environ.get(ENV_VAR, "")]):
-        path = plugin_path(spec)
-        if path is not None and path.is_file():
-            out[str(path)] = hashlib.sha256(path.read_bytes()).hexdigest()
+    """``{file: sha256}`` of the source files the plugins of ``text`` and of
+    ``$UNICYCLE_PLUGINS`` brought in (loaded first if they are not): each file plugin, each
+    module plugin's file, and the modules beside them that they imported. A run records them,
+    so that a resume with an edited plugin is refused (as a policy's ``policy_sha256``)."""
+    specs = list(dict.fromkeys(_split([text]) + _split([os.environ.get(ENV_VAR, "")])))
+    load_plugins(specs)
+    files = sorted({f for s in specs for f in _FILES.get(s, [])})
+    return {f: hashlib.sha256(Path(f).read_bytes()).hexdigest() for f in files}
+
+
+def changed_plugins(recorded: dict[str, str]) -> list[str]:
+    """The files of a run's ``plugin_sha256`` that are missing or differ now (read, not
+    executed)."""
+    out = []
+    for f, h in recorded.items():
+        p = Path(f)
+        if not p.is_file() or hashlib.sha256(p.read_bytes()).hexdigest() != h:
+            out.append(f)
     return out
 
 

@@ -70,7 +70,9 @@ from .io import (
     validate_out,
 )
 from .plugins import (
+    ENV_VAR,
     canonical_plugins,
+    changed_plugins,
     load_plugins,
     parse_shields,
     plugin_field,
@@ -236,20 +238,26 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     """Run (or resume) the training the options describe; returns ``run.json``'s content.
     ``given``: the options given on the command line (checked against a resumed run's)."""
     check_minimums(args)
-    load_plugins([args.plugin])
-    args = dataclasses.replace(args, shield=parse_shields(args.shield, single=True)[0],
-                               plugin=canonical_plugins(args.plugin))
+    args = dataclasses.replace(args, plugin=canonical_plugins(args.plugin))
+    if args.resume is None:
+        load_plugins([args.plugin])
+        args = dataclasses.replace(args, shield=parse_shields(args.shield, single=True)[0])
     if args.resume is not None:
         out = validate_out(args.resume, "--resume")
         saved = read_json(out / "args.json", "the run's options",
                           ("options", "hyperparameters"))
-        load_plugins([saved["options"].get("plugin", "")])  # the run's filter, scenario, ...
-        recorded = saved["options"].get("plugin_sha256", {})
-        now = plugin_fingerprints(saved["options"].get("plugin", ""))
-        changed = [p for p, h in recorded.items() if now.get(p) != h]
+        # The run's plugins, checked before they run: unchanged, and no others added.
+        changed = changed_plugins(saved["options"].get("plugin_sha256", {}))
         if changed:
             raise ValueError(f"--resume {out}: plugin(s) of the run changed since it was "
                              f"trained ({', '.join(changed)}); restore them or train a new run")
+        theirs = set(filter(None, saved["options"].get("plugin", "").split(",")))
+        extra = set(filter(None, args.plugin.split(","))) - theirs
+        if extra:
+            raise ValueError(f"--resume {out}: plugin(s) {sorted(extra)} (--plugin or "
+                             f"${ENV_VAR}) were not part of the run; resume without them")
+        load_plugins([saved["options"].get("plugin", "")])  # the run's filter, scenario, ...
+        args = dataclasses.replace(args, shield=parse_shields(args.shield, single=True)[0])
         _check_resumed(out, saved, args, given, hp_overrides, scenario_options)
         options = dict(saved["options"])
         if args.timesteps is not None:

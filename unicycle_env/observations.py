@@ -107,7 +107,7 @@ class ObservationLayout:
         in use, from the same elementwise functions)."""
         from . import _accel
 
-        if _accel.enabled():
+        if self.world.observe_fused():
             return _accel.observe(self)
         w = self.world
         z = w.front_points()

@@ -74,12 +74,20 @@ other filter, runs the numpy path, which is the specification)."""
 FUSED_METHODS = ("nominal_inputs", "shield_inputs", "filter_inputs", "shield_actions",
                  "tracking_actions", "tracking_inputs", "_sense", "_diagnostics", "rewards",
                  "entity_positions", "references", "front_points", "front_velocities",
-                 "true_offsets", "estimated_offsets", "nearest_estimates", "_delayed_positions")
-"""The :class:`World` stages the compiled step fuses: a subclass (or an instance) that overrides
-any of them steps in numpy, so the override takes effect."""
+                 "true_offsets", "estimated_offsets", "nearest_estimates", "_delayed_positions",
+                 "ref", "mover")
+"""The :class:`World` stages the compiled step fuses: a subclass, an instance or a patch of
+``World`` itself that replaces any of them steps in numpy, so the change takes effect
+(checked at every step against the functions of this module)."""
+OBSERVE_STAGES = ("front_points", "front_velocities", "references", "ref")
+"""The stages the compiled observation fuses (:meth:`World.observe_fused`)."""
 _FUSED_SET = frozenset(FUSED_METHODS)
-_CLASS_FUSABLE: dict[type, bool] = {}  # World subclasses: none of FUSED_METHODS overridden
 _BUILTIN_FILTER_FN = {cls: cls.filter for cls in COMPILED_FILTERS}
+PACKED = frozenset({"params", "G", "kappa", "noise_radius", "noise_std", "noise_clip", "quant",
+                    "dropout", "R", "max_drops", "_lag_lo", "_lag_frac", "gain_r", "gain_R",
+                    "gain_h", "gain_K", "not_self", "diam", "bounds", "v_limit", "omega_limit",
+                    "mu_bar", "k", "L", "H"})
+"""Attributes packed into the compiled step's constants: assigning one rebuilds them."""
 
 STATIC, MOVING = 0, 1
 _LISSAJOUS_KEYS = ("center", "amp", "freq", "phase")
@@ -261,7 +269,6 @@ class World:
         self.G = np.array([a.G for a in tpl.agents])
         self.kappa = np.array([a.kappa for a in tpl.agents])
         self.filter: SafetyFilter = make_filter(shield)
-        self._fused_key, self._fused_ok = None, False  # fused()'s cache
         self.shielded_agents = self._agent_mask(shielded_agents,
                                                 np.array([a.shield for a in tpl.agents]))
         self.shielded_agents.flags.writeable = False  # fixed: the default per-step switches
@@ -378,8 +385,7 @@ class World:
     def set_filter(self, shield) -> None:
         """Replace the world's safety filter (a spec of :func:`safety.base.make_filter`); the
         shielded vehicles stay. Checked like the constructor's (``k·control_dt <= 1``)."""
-        new = make_filter(shield)
-        self.filter = new
+        self.filter = make_filter(shield)
         self.check_shield_period(self.shielded)
 
     def fused(self) -> bool:
@@ -392,22 +398,26 @@ class World:
             return False
         f = self.filter
         ft = type(f)
-        # Rechecked whenever the filter, its class's method or either instance's attributes
-        # change (an instance patch adds an attribute); a World class is checked once.
-        key = (f, ft.filter, len(vars(f)), len(vars(self)))
-        if self._fused_key == key:
-            return self._fused_ok
-        ok = (ft in COMPILED_FILTERS and ft.filter is _BUILTIN_FILTER_FN[ft]
-              and "filter" not in vars(f) and _FUSED_SET.isdisjoint(vars(self)))
-        if ok:
-            cls = type(self)
-            ok = _CLASS_FUSABLE.get(cls)
-            if ok is None:
-                ok = _CLASS_FUSABLE[cls] = all(getattr(cls, m) is getattr(World, m)
-                                               for m in FUSED_METHODS)
-        self._fused_key, self._fused_ok = None, ok
-        self._fused_key = (f, ft.filter, len(vars(f)), len(vars(self)))
-        return ok
+        return (ft in COMPILED_FILTERS and ft.filter is _BUILTIN_FILTER_FN[ft]
+                and "filter" not in vars(f) and self._stages_ok(FUSED_METHODS))
+
+    def observe_fused(self) -> bool:
+        """Whether :class:`~unicycle_env.observations.ObservationLayout` may build the
+        observations compiled: numba in use and none of :data:`OBSERVE_STAGES` replaced."""
+        return _accel.enabled() and self._stages_ok(OBSERVE_STAGES)
+
+    def _stages_ok(self, stages) -> bool:
+        """None of ``stages`` replaced on the instance, its class or ``World`` itself."""
+        if not _FUSED_SET.isdisjoint(vars(self)):
+            return False
+        cls = type(self)
+        return all(getattr(cls, m) is _ORIGINAL[m] for m in stages)
+
+    def __setattr__(self, name, value):
+        if name in PACKED and "_step_consts" in self.__dict__:  # rebuild the packed tables
+            self.__dict__.pop("_step_consts", None)
+            self.__dict__.pop("_step_consts_tuple", None)
+        object.__setattr__(self, name, value)
 
     def check_shield_period(self, on) -> None:
         """``ValueError`` when a vehicle switched on in ``on`` (``(N,)`` or ``(B, N)``) cannot
@@ -421,7 +431,7 @@ class World:
             self._warned = True
             warnings.warn(
                 f"rule={self.rule!r} is unsafe when a vehicle senses several entities (their "
-                "gradients cancel; measured on crossing N = 8: 98.8 % of episodes inside the "
+                "gradients cancel; measured on crossing N = 8: 96.6 % of episodes inside the "
                 "avoidance region, see safety.avoidance.RULES); use 'most_urgent'",
                 UserWarning, stacklevel=3)
         if self._all_periods_ok:
@@ -636,24 +646,25 @@ class World:
 
     def filter_inputs(self, u_nominal: np.ndarray, on: np.ndarray) -> FilterInputs:
         """The :class:`~safety.base.FilterInputs` of the current state for nominal inputs
-        ``u_nominal`` ``(B, N, 2)`` (within the disc) and switches ``on`` ``(B, N)``: copies
-        or read-only views, so a filter cannot change the world through them."""
+        ``u_nominal`` ``(B, N, 2)`` (within the disc) and switches ``on`` ``(B, N)``: read-only
+        copies, so a filter cannot change the world through them (not even by setting the
+        flag back)."""
 
         def ro(a):
-            v = np.asarray(a).view()
+            v = np.array(a, copy=True)
             v.flags.writeable = False
             return v
 
         ones = np.ones(self.N)
         return FilterInputs(
-            u_nominal=ro(np.array(u_nominal, dtype=float)), z=ro(self.front_points()),
+            u_nominal=ro(np.asarray(u_nominal, dtype=float)), z=ro(self.front_points()),
             z_dot=ro(self.front_velocities()), estimates=ro(self.est), sensed=ro(self.sensed),
-            on=ro(np.array(on, dtype=bool)), kinds=ro(self.kind),
+            on=ro(np.asarray(on, dtype=bool)), kinds=ro(self.kind),
             cooperative=ro(self.cooperative), radii=ro(0.5 * self.diam),
             speed_bounds=ro(self.speed_bounds), mu_bar=ro(np.asarray(self.mu_bar, float) * ones),
             k=ro(np.asarray(self.k, float) * ones), L=ro(np.asarray(self.L, float) * ones),
             r=ro(self.gain_r), R=ro(self.gain_R), h=ro(self.gain_h), K_a=ro(self.gain_K),
-            Delta=ro(self.Delta), rule=self.rule, dt=self.dt, t=ro(self.t.copy()))
+            Delta=ro(self.Delta), rule=self.rule, dt=self.dt, t=ro(self.t))
 
     def shield_inputs(self, u_nominal: np.ndarray, on: np.ndarray):
         """The world's safety filter on ``u_nominal`` ``(B, N, 2)`` (within ‖u‖ <= mu_bar) for
@@ -692,12 +703,15 @@ class World:
         else:
             u, diag = res, {}
         u = np.asarray(u)
-        if u.dtype.kind not in "fiu" or u.shape != shape + (2,) or not np.isfinite(u).all():
+        real = u.dtype.kind in "fiu"
+        if real:
+            with np.errstate(over="ignore"):
+                u = u.astype(float)  # float64; a long double beyond its range is then inf
+        if not real or u.shape != shape + (2,) or not np.isfinite(u).all():
             raise ValueError(f"{who} must return finite real inputs of shape {shape + (2,)}, "
                              f"got dtype {u.dtype} and shape {u.shape}"
-                             + ("" if u.shape != shape + (2,) or u.dtype.kind not in "fiu"
-                                else " with non-finite entries"))
-        u = u.astype(float)
+                             + ("" if u.shape != shape + (2,) or not real
+                                else " with non-finite entries (as float64)"))
         big = np.abs(u).max(axis=-1, keepdims=True)
         huge = big > 1e150
         u = np.where(huge, u * (1e150 / np.where(huge, big, 1.0)), u)  # a finite norm
@@ -718,10 +732,14 @@ class World:
         active = active & on
         for name, val in diag.items():
             val = np.asarray(val)
-            if val.dtype.kind not in "biuf" or val.shape != shape or not np.isfinite(val).all():
+            ok = val.dtype.kind in "biuf"
+            if ok:
+                with np.errstate(over="ignore"):
+                    val = val.astype(float)
+            if not ok or val.shape != shape or not np.isfinite(val).all():
                 raise ValueError(f"{who}: diagnostic {name!r} must be finite real numbers of "
                                  f"shape {shape}, got dtype {val.dtype} and shape {val.shape}")
-            diag[name] = val.astype(float)
+            diag[name] = val
         return np.where(active[..., None], u, u_nominal), active, diag
 
     def nominal_inputs(self, action: np.ndarray, torque=None):
@@ -940,3 +958,7 @@ class World:
                              out["cost"], out["contact"], w.tracking, w.effort, w.safety,
                              w.contact)
         return dict(zip(REWARD_TERMS, terms, strict=True))
+
+
+_ORIGINAL = {m: World.__dict__[m] for m in FUSED_METHODS}
+"""The stages as this module defines them: what :meth:`World.fused` compares against."""

@@ -69,7 +69,7 @@ def test_registry_names_and_errors(freeze):
     with pytest.raises(ValueError, match="already registered"):
         register_filter("freeze")(Freeze)
     for bad in ("a,b", "../victim", ".", "a/b", "x\ny", ""):
-        with pytest.raises(ValueError, match="a filter name must be letters"):
+        with pytest.raises(ValueError, match="a filter name must be"):
             register_filter(bad)(Freeze)
     for builtin in ("none", "avoidance"):
         with pytest.raises(ValueError, match="built-in"):
@@ -377,3 +377,110 @@ def test_the_wrapper_fallback_gives_the_filter_the_same_inputs_as_the_env_step()
     # Outside, the env's own step then filters the other (shielding) vehicle: every 2nd call.
     np.testing.assert_array_equal(np.array(seen["inside"]), np.array(seen["outside"][0::2]))
     assert np.abs(np.array(seen["inside"])).max() > 0  # the other vehicle is driving
+
+
+def test_a_filter_cannot_reach_the_world_by_resetting_the_flag():
+    class Sly(SafetyFilter):
+        def filter(self, inputs):
+            for a in (inputs.estimates, inputs.r, inputs.sensed):
+                a.flags.writeable = True  # an owned copy: allowed, and harmless
+                a[...] = 0
+            return inputs.u_nominal.copy()
+
+    w, rng = _shielded_world(Sly())
+    est, r = w.est.copy(), w.gain_r.copy()
+    w.shield_inputs(np.zeros((2, w.N, 2)), np.ones((2, w.N), bool))
+    np.testing.assert_array_equal(w.est, est)
+    np.testing.assert_array_equal(w.gain_r, r)
+
+
+@needs_numba
+def test_world_patched_after_a_step_and_property_overrides_run_numpy(monkeypatch):
+    w = World("crossing", 1)
+    w.reset(np.random.default_rng(0))
+    w.step(np.zeros((1, w.N, 2)), np.random.default_rng(0))
+    assert w.fused() and w.observe_fused()
+    monkeypatch.setattr(World, "_diagnostics", lambda self, z, c: World.__dict__["_diagnostics"])
+    assert not w.fused()  # World itself patched, after a step
+    monkeypatch.undo()
+    assert w.fused()
+
+    class Shifted(World):
+        @property
+        def ref(self):
+            return super().ref
+
+    s = Shifted("crossing", 1)
+    assert not s.fused() and not s.observe_fused()
+
+
+@needs_numba
+def test_reassigned_packed_data_is_seen_by_the_compiled_step():
+    def roll(change):
+        w = World("crossing", 1)
+        rng = np.random.default_rng(0)
+        w.reset(rng)
+        for k in range(300):
+            if k == 1:
+                change(w)
+            w.step(np.zeros((1, w.N, 2)), rng, background=np.ones(w.N, bool))
+        return int(w.sensed.sum())
+
+    def blind(w):
+        w.R = np.zeros(w.N)  # detection radius 0: nothing is sensed any more
+
+    assert roll(lambda w: None) > 0 and roll(blind) == 0
+
+
+def test_instances_with_reserved_or_bad_diagnostics_and_long_doubles_are_refused():
+    class Spoof(SafetyFilter):
+        def filter(self, inputs):
+            return inputs.u_nominal.copy(), {"u": np.zeros(inputs.on.shape)}
+
+    s = Spoof()
+    s.diagnostics = ("u",)
+    with pytest.raises(ValueError, match="reserved"):
+        World("crossing", 1, shield=s)
+
+    class Long(SafetyFilter):
+        def filter(self, inputs):
+            return np.full(inputs.u_nominal.shape, np.longdouble("1e4000"))
+
+    if np.finfo(np.longdouble).max > 1e400:
+        w = World("crossing", 1, shield=Long())
+        w.reset(np.random.default_rng(0))
+        with pytest.raises(ValueError, match="non-finite entries"):
+            w.shield_inputs(np.zeros((1, w.N, 2)), np.ones((1, w.N), bool))
+
+
+def test_a_subclass_is_named_by_its_own_registration_and_names_do_not_clash_by_case():
+    class MyAvoid(AvoidanceFilter):
+        pass
+
+    register_filter("myavoid")(MyAvoid)
+    try:
+        assert MyAvoid.name == "myavoid" and AvoidanceFilter.name == "avoidance"
+        with pytest.raises(ValueError, match="only by case"):
+            register_filter("MyAvoid")(MyAvoid)
+        for bad in ("con", "x.", "a" * 65):
+            with pytest.raises(ValueError, match="a filter name must be"):
+                register_filter(bad)(MyAvoid)
+    finally:
+        unregister_filter("myavoid")
+
+
+def test_a_second_shield_wrapper_is_refused():
+    from safety.shield import ShieldWrapper
+
+    once = ShieldWrapper(gym.make("unicycle_env/Tracking-v0"))  # over gym.make's wrappers
+    with pytest.raises(ValueError, match="already has a safety filter"):
+        ShieldWrapper(once)
+
+
+def test_a_patched_nofilter_runs():
+    calls = []
+    f = NoFilter()
+    f.filter = lambda inputs: calls.append(1) or inputs.u_nominal.copy()
+    w, rng = _shielded_world(f)
+    w.step(np.zeros((2, w.N, 2)), rng, background=np.ones(w.N, bool))
+    assert calls

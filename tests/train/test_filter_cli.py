@@ -7,6 +7,7 @@ import csv
 import json
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -219,3 +220,41 @@ def test_train_resume_loads_the_runs_plugin(plugin, tmp_path):
     with open(plugin, "a") as f:
         f.write("\n# edited\n")
     assert train_cli.main(["--resume", str(out), "--timesteps", "192", "--quiet"]) == 2
+
+
+def test_a_module_plugin_and_its_siblings_are_fingerprinted(tmp_path, monkeypatch):
+    from train.plugins import changed_plugins, plugin_fingerprints
+
+    pkg = tmp_path / "mods"
+    pkg.mkdir()
+    (pkg / "helper_fp.py").write_text("GAIN = 0.5\n")
+    (pkg / "plug_fp.py").write_text(textwrap.dedent('''
+        import numpy as np
+        import helper_fp
+        from safety import SafetyFilter, register_filter
+
+        @register_filter("half_fp")
+        class HalfFP(SafetyFilter):
+            def filter(self, inputs):
+                return helper_fp.GAIN * np.asarray(inputs.u_nominal)
+    '''))
+    monkeypatch.chdir(pkg)
+    try:
+        prints = plugin_fingerprints("plug_fp")
+        assert {Path(p).name for p in prints} == {"plug_fp.py", "helper_fp.py"}
+        assert changed_plugins(prints) == []
+        (pkg / "helper_fp.py").write_text("GAIN = 0.25\n")
+        assert [Path(p).name for p in changed_plugins(prints)] == ["helper_fp.py"]
+    finally:
+        unregister_filter("half_fp")
+        for name in ("plug_fp", "helper_fp"):
+            sys.modules.pop(name, None)
+
+
+def test_a_huge_integer_scenario_option_is_one_line(tmp_path, capsys):
+    from train import evaluate
+
+    code = evaluate.main(["--scenario", "crossing", "--option", f"n_agents={10**400}",
+                          "--episodes", "1", "--quiet", "--out", str(tmp_path / "e")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "n_agents" in err

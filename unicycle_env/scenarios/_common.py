@@ -48,7 +48,8 @@ def _positive(name, value, *, integer=False, minimum=None, maximum=None, limit_n
     ``integer``) > 0, or >= ``minimum``, and <= ``maximum`` (default :data:`OPTION_MAX`)."""
     if maximum is None:
         maximum, limit_name = OPTION_MAX, "OPTION_MAX"
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
+          and (isinstance(value, int) or math.isfinite(value)))
     if integer:
         ok = ok and int(value) == value
     lo = 0 if minimum is None else minimum

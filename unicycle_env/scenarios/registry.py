@@ -331,7 +331,9 @@ def _typed(scenario: str, option: ScenarioOption, value):
                                or not isinstance(value, (int, float, np.integer, np.floating))):
         raise bad
     if tp is int:
-        if not float(value).is_integer():
+        if isinstance(value, (int, np.integer)):
+            return int(value)
+        if not (np.isfinite(value) and float(value).is_integer()):
             raise bad
         return int(value)
     if tp is float:
