@@ -89,6 +89,25 @@ PACKED = frozenset({"params", "G", "kappa", "noise_radius", "noise_std", "noise_
                     "mu_bar", "k", "L", "H"})
 """Attributes packed into the compiled step's constants: assigning one rebuilds them."""
 
+
+class _StageWatch(type):
+    """The metaclass of :class:`World`: counts every change of a class attribute (a patch of
+    ``World`` or of a subclass, even after stepping), so that :meth:`World.fused` can cache its
+    class check and still see the change."""
+
+    version = 0
+
+    def __setattr__(cls, name, value):
+        _StageWatch.version += 1
+        super().__setattr__(name, value)
+
+    def __delattr__(cls, name):
+        _StageWatch.version += 1
+        super().__delattr__(name)
+
+
+_CLASS_OK: dict[tuple, bool] = {}  # (class, stages, version) -> none replaced
+
 STATIC, MOVING = 0, 1
 _LISSAJOUS_KEYS = ("center", "amp", "freq", "phase")
 _NONE3, _NONE4 = np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 2))  # a noise source that is off
@@ -202,7 +221,7 @@ def _fixed(attr: str, doc: str, what: str) -> property:
     return property(lambda self: getattr(self, attr), set_, doc=doc)
 
 
-class World:
+class World(metaclass=_StageWatch):
     """B worlds of one scenario family, stepped together.
 
     Args:
@@ -410,8 +429,13 @@ class World:
         """None of ``stages`` replaced on the instance, its class or ``World`` itself."""
         if not _FUSED_SET.isdisjoint(vars(self)):
             return False
-        cls = type(self)
-        return all(getattr(cls, m) is _ORIGINAL[m] for m in stages)
+        key = (type(self), stages, _StageWatch.version)
+        ok = _CLASS_OK.get(key)
+        if ok is None:
+            if len(_CLASS_OK) > 256:
+                _CLASS_OK.clear()
+            ok = _CLASS_OK[key] = all(getattr(key[0], m) is _ORIGINAL[m] for m in stages)
+        return ok
 
     def __setattr__(self, name, value):
         if name in PACKED and "_step_consts" in self.__dict__:  # rebuild the packed tables
