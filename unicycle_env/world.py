@@ -287,6 +287,7 @@ class World(metaclass=_StageWatch):
         self.omega_limit = SPEED_LIMIT_FACTOR * np.asarray(p.omega_max, float) * np.ones(self.N)
         self.G = np.array([a.G for a in tpl.agents])
         self.kappa = np.array([a.kappa for a in tpl.agents])
+        self.__dict__.update(_fused_cache=(None, False), _observe_cache=(None, False))
         self.filter: SafetyFilter = make_filter(shield)
         self.shielded_agents = self._agent_mask(shielded_agents,
                                                 np.array([a.shield for a in tpl.agents]))
@@ -417,13 +418,31 @@ class World(metaclass=_StageWatch):
             return False
         f = self.filter
         ft = type(f)
-        return (ft in COMPILED_FILTERS and ft.filter is _BUILTIN_FILTER_FN[ft]
-                and "filter" not in vars(f) and self._stages_ok(FUSED_METHODS))
+        d = self.__dict__
+        # Cached until the filter, its method or attributes, the instance's attributes (an
+        # instance patch adds one) or any World class attribute (_StageWatch) change.
+        key = (f, ft.filter, len(f.__dict__), len(d), _StageWatch.version)
+        cached = d["_fused_cache"]
+        if cached[0] == key:
+            return cached[1]
+        ok = (ft in COMPILED_FILTERS and ft.filter is _BUILTIN_FILTER_FN[ft]
+              and "filter" not in f.__dict__ and self._stages_ok(FUSED_METHODS))
+        d["_fused_cache"] = (key, ok)
+        return ok
 
     def observe_fused(self) -> bool:
         """Whether :class:`~unicycle_env.observations.ObservationLayout` may build the
         observations compiled: numba in use and none of :data:`OBSERVE_STAGES` replaced."""
-        return _accel.enabled() and self._stages_ok(OBSERVE_STAGES)
+        if not _accel.enabled():
+            return False
+        d = self.__dict__
+        key = (len(d), _StageWatch.version)
+        cached = d["_observe_cache"]
+        if cached[0] == key:
+            return cached[1]
+        ok = self._stages_ok(OBSERVE_STAGES)
+        d["_observe_cache"] = (key, ok)
+        return ok
 
     def _stages_ok(self, stages) -> bool:
         """None of ``stages`` replaced on the instance, its class or ``World`` itself."""
