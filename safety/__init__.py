@@ -13,6 +13,8 @@ from .base import (
     register_filter,
     unregister_filter,
 )
+from .cbf import CBFQPFilter
 
-__all__ = ["SafetyFilter", "FilterInputs", "NoFilter", "AvoidanceFilter", "register_filter",
+__all__ = ["SafetyFilter", "FilterInputs", "NoFilter", "AvoidanceFilter", "CBFQPFilter",
+           "register_filter",
            "unregister_filter", "make_filter", "filter_names", "filter_name", "SHIELD_ALIASES"]

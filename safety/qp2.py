@@ -42,8 +42,8 @@ _BIG = np.inf
 def _unit(a, b):
     """Rows scaled to unit ‖a‖ (zero rows kept zero): ``(a', b')``."""
     n = np.hypot(a[..., 0], a[..., 1])
-    s = np.where(n > 0, 1.0 / np.where(n > 0, n, 1.0), 1.0)
-    return a * s[..., None], b * s
+    n = np.where(n > 0, n, 1.0)
+    return a / n[..., None], b / n
 
 
 def _feasible(u, a, b, mask, rho, tol):
@@ -107,8 +107,8 @@ def project(u0, a, b, rho, mask=None):
     lead = u0.shape[:-1]
     cands = [u0[..., None, :]]
     n0 = np.hypot(u0[..., 0], u0[..., 1])
-    radial = np.where(n0[..., None] > 0, u0 * (rho / np.where(n0 > 0, n0, 1.0))[..., None],
-                      np.stack([rho, np.zeros_like(rho)], axis=-1))
+    radial = np.where(n0[..., None] > 0, (u0 / np.where(n0 > 0, n0, 1.0)[..., None])
+                      * rho[..., None], np.stack([rho, np.zeros_like(rho)], axis=-1))
     cands.append(radial[..., None, :])
     if K:
         viol = b - np.einsum("...ki,...i->...k", a, u0)
@@ -126,6 +126,10 @@ def project(u0, a, b, rho, mask=None):
     j = np.argmin(d, axis=-1)
     best = np.take_along_axis(c, j[..., None, None], axis=-2)[..., 0, :]
     feasible = np.isfinite(np.take_along_axis(d, j[..., None], axis=-1)[..., 0])
+    # A candidate accepted within the tolerance outside the disc is put on its rim.
+    nb = np.hypot(best[..., 0], best[..., 1])
+    best = np.where((nb > rho)[..., None], best / np.where(nb > rho, nb, 1.0)[..., None]
+                    * rho[..., None], best)
     return np.where(feasible[..., None], best, np.nan), feasible
 
 

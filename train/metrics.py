@@ -522,8 +522,26 @@ class Steps(Metric):
         return s["n"]
 
 
+class InfeasibleRate(Metric):
+    name, label, percent, table, depends = ("infeasible_rate", "infeasible", True, False,
+                                            ("steps",))
+    doc = ("share of steps on which the filter's program was infeasible (solved with a slack; "
+           "filters reporting an 'infeasible' diagnostic, such as cbf-qp; 0 for the others)")
+
+    def start(self, w):
+        return {"n": np.zeros((w.B, w.N))}
+
+    def update(self, s, out, w, live):
+        flag = out.get("shield_diagnostics", {}).get("infeasible")
+        if flag is not None:
+            s["n"] += (np.asarray(flag) > 0) & live
+
+    def value(self, s, deps):
+        return s["n"] / np.maximum(deps["steps"], 1)
+
+
 for _cls in (Collision, Violation, MinMargin, TrackingRMSE, InterventionRate, PeakTorqueRatio,
-             Deadlock, Unsafe, Success, Return, Steps):
+             Deadlock, Unsafe, Success, Return, Steps, InfeasibleRate):
     _REGISTRY[_cls.name] = _cls()
 _order(_REGISTRY.values())
 BUILTIN = tuple(_REGISTRY)

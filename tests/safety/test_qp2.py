@@ -61,7 +61,7 @@ def _unit(a, b):
     return a[keep] / n[keep, None], b[keep] / n[keep]
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(programs)
 def test_the_exact_solution_equals_clarabels(program):
     u0, a, b, rho = program

@@ -20,8 +20,11 @@ from train.stats import summarise
 from unicycle_env.scenarios import make_scenario
 from unicycle_env.world import World
 
-BUILTIN = ("collision", "violation", "min_margin", "tracking_rmse", "intervention_rate",
-           "peak_torque_ratio", "deadlock", "unsafe", "success", "return", "steps")
+FORMER = ("collision", "violation", "min_margin", "tracking_rmse", "intervention_rate",
+          "peak_torque_ratio", "deadlock", "unsafe", "success", "return", "steps")
+"""The built-ins of the registry's first version, in their column order (checked against a
+copy of the code they replaced)."""
+BUILTIN = FORMER + ("infeasible_rate",)  # added with the CBF-QP filter (issue 13)
 
 CASES = {  # scenario, policy, run_episodes options: contacts, deadlocks, NaN, ego, torques
     "crossing_off": ("crossing", lambda: TrackingAgent(),
@@ -186,7 +189,7 @@ FROZEN = {
 @pytest.mark.parametrize("case", list(FROZEN))
 def test_builtin_metrics_equal_the_numbers_computed_before_the_registry(case):
     rows = _run(case)
-    got = [tuple(r[k] for k in ("episode", "agent", *BUILTIN)) for r in rows]
+    got = [tuple(r[k] for k in ("episode", "agent", *FORMER)) for r in rows]
     assert len(got) == len(FROZEN[case])
     for g, want in zip(got, FROZEN[case], strict=True):
         assert all(_same(a, b) for a, b in zip(g, want, strict=True)), (g, want)
