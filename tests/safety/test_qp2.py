@@ -48,6 +48,34 @@ def _reference_projection(u0, a, b, rho):
     return np.asarray(sol.x), str(sol.status)
 
 
+def _polish(u_ref, u0, a, b, rho, tol=1e-4):
+    """Clarabel's solution polished on its own active set (as OSQP polishes): the constraints
+    within ``tol`` of active at ``u_ref`` are made exact — the projection of u0 onto that
+    line, the circle, or their intersection nearest ``u_ref``. Interior-point solutions are
+    only ~sqrt(tol)-accurate on degenerate active sets; the polished one is exact there."""
+    lines = [k for k in range(len(b)) if abs(a[k] @ u_ref - b[k]) < tol]
+    on_circle = abs(np.linalg.norm(u_ref) - rho) < tol
+    cands = []
+    if not lines and not on_circle:
+        return u_ref
+    for k in lines:
+        cands.append(u0 + (b[k] - a[k] @ u0) * a[k])
+        if on_circle:
+            foot, t = a[k] * b[k], np.array([-a[k][1], a[k][0]])
+            h2 = rho * rho - b[k] * b[k]
+            if h2 >= -1e-12:
+                cands += [foot + np.sqrt(max(h2, 0)) * t, foot - np.sqrt(max(h2, 0)) * t]
+    if on_circle:
+        n0 = np.linalg.norm(u0)
+        cands.append(u0 / n0 * rho if n0 > 0 else np.array([rho, 0.0]))
+    for i in lines:
+        for j in lines:
+            M = np.array([a[i], a[j]])
+            if i < j and abs(np.linalg.det(M)) > 1e-12:
+                cands.append(np.linalg.solve(M, [b[i], b[j]]))
+    return min(cands, key=lambda c: np.linalg.norm(c - u_ref))
+
+
 programs = st.integers(0, 5).flatmap(lambda K: st.tuples(
     st.lists(st.floats(-3, 3), min_size=2, max_size=2),
     st.lists(st.floats(-1, 1), min_size=2 * K, max_size=2 * K),
@@ -85,15 +113,12 @@ def test_the_exact_solution_equals_clarabels(program):
         # reference is inexact: compare the projection onto a set relaxed a little further.
         b = b - s_ref - 0.05
         u = project(u0[None], a[None], b[None], np.array([rho]))[0][0]
-    ref, status = _reference_projection(u0, a, b, rho)
+    raw, status = _reference_projection(u0, a, b, rho)
     assert status in ("Solved", "AlmostSolved"), status
-    # The interior-point reference reaches ~1e-6 where strict complementarity holds and only
-    # ~1e-5 on degenerate active sets (u° on the rim, a vertex with a zero multiplier); ours is
-    # never worse than it: its objective is at most the reference's.
-    d, d_ref = np.sum((u - u0) ** 2), np.sum((ref - u0) ** 2)
-    assert d <= d_ref + 1e-6 * max(1.0, d_ref), (d, d_ref)
-    assert abs(d - d_ref) <= 1e-4 * max(1.0, d_ref), (d, d_ref)
-    np.testing.assert_allclose(u, ref, atol=1e-4)
+    d, d_raw = np.sum((u - u0) ** 2), np.sum((raw - u0) ** 2)
+    assert d <= d_raw + 1e-6 * max(1.0, d_raw), (d, d_raw)  # never worse than Clarabel's
+    ref = _polish(raw, u0, a, b, rho)
+    np.testing.assert_allclose(u, ref, atol=1e-6)
 
 
 def test_degenerate_and_infeasible_cases():
