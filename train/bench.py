@@ -10,7 +10,8 @@ and min–max. Actions are pre-generated random actions on both sides.
 2. multi env, N = 3, shield on (``crossing``), agent-steps/s — against MPE2 ``simple_spread_v3``;
 3. batched engine, 4 agents (``crossing``), B in {1, 1024, 8192}, agent-steps/s — against VMAS
    ``navigation`` with every agent on ``DiffDrive(rk4)``, CPU;
-4. shield on / off and sensing delay (0.5 s) on / off in the batched engine (B = 1024);
+4. shield on / off, sensing delay (0.5 s) on / off, and the CBF-QP filter (``cbf-qp``) against
+   the paper's law in the batched engine (B = 1024, N = 4);
 5. one world with N in {4, 16, 64, 256}: time per agent-step;
 6. SB3 PPO fps on ``Tracking-v0`` against PPO on ``Pendulum-v1`` (DummyVecEnv × 8,
    n_steps 256), and, reported beside it, PPO on our own batched SB3 VecEnv (8 worlds, the
@@ -45,7 +46,8 @@ OUTPUTS = ("bench.json", "bench.md")
 """The files a bench run writes into its ``--out``."""
 
 RATIO_KEYS = ("single_vs_pendulum", "multi_vs_mpe2", "batched_vs_vmas_1", "batched_vs_vmas_1024",
-              "batched_vs_vmas_8192", "shield_overhead", "delay_overhead", "scaling_256_vs_4",
+              "batched_vs_vmas_8192", "shield_overhead", "delay_overhead",
+              "cbf_vs_avoidance_step", "scaling_256_vs_4",
               "ppo_fps_vs_pendulum", "ppo_native_fps_vs_pendulum")
 
 
@@ -161,7 +163,7 @@ def _multi(n: int, repeats: int, log) -> dict:
 
 # --- 3-5. batched engine ---------------------------------------------------------------------
 def _world_stepper(B: int, n_agents: int = 4, shield: bool = True, steps: int = 100,
-                   **options) -> Callable[[], float]:
+                   safety_filter: str = "avoidance", **options) -> Callable[[], float]:
     from unicycle_env.scenarios import make_scenario
     from unicycle_env.world import World
 
@@ -170,7 +172,7 @@ def _world_stepper(B: int, n_agents: int = 4, shield: bool = True, steps: int = 
                              **options)
     from unicycle_env.observations import ObservationLayout
 
-    w = World(scenario, B, shielded_agents=np.full(n_agents, shield))
+    w = World(scenario, B, shield=safety_filter, shielded_agents=np.full(n_agents, shield))
     layout = ObservationLayout(w)
     rng = np.random.default_rng(0)
     w.reset(rng)
@@ -236,13 +238,16 @@ def _overheads(B, steps, repeats, log) -> dict:
     res = _rounds({"shield_on": _world_stepper(B, shield=True, steps=steps),
                    "shield_off": _world_stepper(B, shield=False, steps=steps),
                    "delay_on": _world_stepper(B, shield=True, steps=steps, delay=0.5),
-                   "delay_off": _world_stepper(B, shield=True, steps=steps, delay=0.0)},
+                   "delay_off": _world_stepper(B, shield=True, steps=steps, delay=0.0),
+                   "cbf_on": _world_stepper(B, shield=True, steps=steps,
+                                            safety_filter="cbf-qp")},
                   repeats)
     out = {"B": B, **res,
            "shield_overhead": res["shield_on"]["median"] / res["shield_off"]["median"],
-           "delay_overhead": res["delay_on"]["median"] / res["delay_off"]["median"]}
+           "delay_overhead": res["delay_on"]["median"] / res["delay_off"]["median"],
+           "cbf_vs_avoidance_step": res["cbf_on"]["median"] / res["shield_on"]["median"]}
     log(f"4. overheads B={B}: shield x{out['shield_overhead']:.2f}, delay "
-        f"x{out['delay_overhead']:.2f}")
+        f"x{out['delay_overhead']:.2f}, cbf-qp / avoidance x{out['cbf_vs_avoidance_step']:.2f}")
     return out
 
 
@@ -343,7 +348,9 @@ def markdown(doc: dict) -> str:
                "multi_vs_mpe2": ">= 10 (agent-steps/s ratio)",
                "batched_vs_vmas_1": "> 1", "batched_vs_vmas_1024": ">= 5",
                "batched_vs_vmas_8192": ">= 5", "shield_overhead": "<= 1.25",
-               "delay_overhead": "(report)", "scaling_256_vs_4": "<= 2",
+               "delay_overhead": "(report)",
+               "cbf_vs_avoidance_step": "<= 1.5 (cbf-qp step time / the paper's law's, N = 4)",
+               "scaling_256_vs_4": "<= 2",
                "ppo_fps_vs_pendulum": ">= 0.9",
                "ppo_native_fps_vs_pendulum": "(report: our env through its own batched VecEnv)"}
     lines = ["| ratio | measured | target |", "|---|---|---|"]
@@ -408,6 +415,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
             **{f"batched_vs_vmas_{B}": b.get(str(B), {}).get("ratio") for B in (1, 1024, 8192)},
             "shield_overhead": results["overheads"]["shield_overhead"],
             "delay_overhead": results["overheads"]["delay_overhead"],
+            "cbf_vs_avoidance_step": results["overheads"]["cbf_vs_avoidance_step"],
             "scaling_256_vs_4": (sc["256"]["per_agent_step"] / sc["4"]["per_agent_step"]
                                  if "256" in sc else None),
             "ppo_fps_vs_pendulum": results["ppo"].get("ratio"),
