@@ -83,7 +83,8 @@ class FilterInputs:
         speed_bounds: ``(E,)`` bounds on the entities' centre speeds [m/s]: F/k (Lemma 2.1)
             for vehicles, the path's bound for movers, 0 for static obstacles.
         mu_bar: ``(N,)`` input bounds of (6) [m/s^2]; k: ``(N,)`` damping [1/s]; L: ``(N,)``
-            front-point offsets [m].
+            front-point offsets [m]; front_speed: ``(N,)`` the front-point speed bound η_z
+            [m/s] that Lemma 2.1 gives under the torque hold (:func:`safety.design.hold_speed`).
         r, R, h, K_a, Delta: ``(N, E)`` the avoidance design of Section 4.3 per vehicle and
             entity: avoidance radius r [m], detection radius R [m], inner radius h = r̄ + Δ [m]
             of (17), gain K_a of (18) [m^4/s^2], sensing error bound Δ of (24) [m].
@@ -104,6 +105,7 @@ class FilterInputs:
     mu_bar: np.ndarray
     k: np.ndarray
     L: np.ndarray
+    front_speed: np.ndarray
     r: np.ndarray
     R: np.ndarray
     h: np.ndarray

@@ -19,6 +19,10 @@ which ``−k v_n >= −k η_e``: then ``a = mu_bar − k η_e``, positive exactl
 outrun the entity (η_e < mu_bar/k, the speed condition of Theorem 4.1); it is floored at
 5 % of mu_bar (no guarantee below, as for the paper's law).
 
+*Sampled data.* The robust filter also adds the hold error of the paper's design,
+``Δ_hold = (η_z + η_e)·dt`` (:func:`safety.design.hold_error`: how far the two can move while
+the input is held over one control period), to D.
+
 *Barrier.* Full braking stops the approach within v_n²/(2a), so
 
     h = sqrt(2 a β (d − D)) + v_n − w_e            (β = 1/2 cooperative, 1 otherwise)
@@ -64,8 +68,8 @@ class CBFQPFilter(SafetyFilter):
     Args:
         gamma: class-K gain γ [1/s] of ``ḣ >= −γ h`` (> 0).
         safety_distance: D [m]; ``None`` takes the design's r per vehicle and entity.
-        robust: inflate D by the sensing bound Δ and take the entities' speed bounds into the
-            constraint (``"cbf-qp-robust"``).
+        robust: inflate D by the sensing bound Δ and the hold error, and take the entities'
+            speed bounds into the constraint (``"cbf-qp-robust"``).
 
     Diagnostics: ``infeasible`` (1 where the program needed a slack) and ``slack`` [m/s^2].
     """
@@ -110,8 +114,9 @@ class CBFQPFilter(SafetyFilter):
         coop[..., vehicle] = inputs.on[:, None, :N] & np.asarray(inputs.cooperative)[vehicle]
         moving = np.asarray(inputs.kinds)[None, None, :] == 1
         w = np.where(self.robust & moving, eta, 0.0)                   # approach speed
-        if self.robust:
-            D = D + inputs.Delta
+        if self.robust:  # the sensing bound and the hold error (module docstring)
+            hold = (np.asarray(inputs.front_speed)[None, :, None] + eta) * inputs.dt
+            D = D + inputs.Delta + hold
         a_brake = np.where(moving & ~coop & self.robust, mu - k * eta, mu)
         a_brake = np.maximum(a_brake, BRAKING_FLOOR * mu)
         beta = np.where(coop, 0.5, 1.0)

@@ -53,7 +53,13 @@ from agents.tracking import tracking_law
 from safety.avoidance import RULES, UNSAFE_RULES, clip_to_disc, disc_scale
 from safety.avoidance_filter import AvoidanceFilter
 from safety.base import FilterInputs, NoFilter, SafetyFilter, is_no_filter, make_filter
-from safety.design import AvoidanceDesign, agent_designs, check_control_period, max_control_dt
+from safety.design import (
+    AvoidanceDesign,
+    agent_designs,
+    check_control_period,
+    hold_speed,
+    max_control_dt,
+)
 
 from . import _accel
 from . import dynamics as dyn
@@ -706,6 +712,7 @@ class World(metaclass=_StageWatch):
             cooperative=ro(self.cooperative), radii=ro(0.5 * self.diam),
             speed_bounds=ro(self.speed_bounds), mu_bar=ro(np.asarray(self.mu_bar, float) * ones),
             k=ro(np.asarray(self.k, float) * ones), L=ro(np.asarray(self.L, float) * ones),
+            front_speed=ro(np.asarray(hold_speed(self.params), float) * ones),
             r=ro(self.gain_r), R=ro(self.gain_R), h=ro(self.gain_h), K_a=ro(self.gain_K),
             Delta=ro(self.Delta), rule=self.rule, dt=self.dt, t=ro(self.t))
 
