@@ -83,11 +83,12 @@ class FilterInputs:
         speed_bounds: ``(E,)`` bounds on the entities' centre speeds [m/s]: F/k (Lemma 2.1)
             for vehicles, the path's bound for movers, 0 for static obstacles.
         mu_bar: ``(N,)`` input bounds of (6) [m/s^2]; k: ``(N,)`` damping [1/s]; L: ``(N,)``
-            front-point offsets [m]; front_speed: ``(N,)`` the front-point speed bound η_z
-            [m/s] that Lemma 2.1 gives under the torque hold (:func:`safety.design.hold_speed`).
+            front-point offsets [m].
         r, R, h, K_a, Delta: ``(N, E)`` the avoidance design of Section 4.3 per vehicle and
             entity: avoidance radius r [m], detection radius R [m], inner radius h = r̄ + Δ [m]
-            of (17), gain K_a of (18) [m^4/s^2], sensing error bound Δ of (24) [m].
+            of (17), gain K_a of (18) [m^4/s^2], sensing error bound Δ of (24) [m];
+        Delta_hold: ``(N, E)`` what the torque hold adds to that error over one control period,
+            ``(η_z + η_j^c)·dt`` [m] (:attr:`safety.design.AvoidanceDesign.Delta_hold`).
         rule: the composition rule for several entities (:data:`safety.avoidance.RULES`).
         dt: control period [s]; t: ``(B,)`` time [s].
     """
@@ -105,12 +106,12 @@ class FilterInputs:
     mu_bar: np.ndarray
     k: np.ndarray
     L: np.ndarray
-    front_speed: np.ndarray
     r: np.ndarray
     R: np.ndarray
     h: np.ndarray
     K_a: np.ndarray
     Delta: np.ndarray
+    Delta_hold: np.ndarray
     rule: str
     dt: float
     t: np.ndarray

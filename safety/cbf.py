@@ -20,8 +20,9 @@ outrun the entity (η_e < mu_bar/k, the speed condition of Theorem 4.1); it is f
 5 % of mu_bar (no guarantee below, as for the paper's law).
 
 *Sampled data.* The robust filter also adds the hold error of the paper's design,
-``Δ_hold = (η_z + η_e)·dt`` (:func:`safety.design.hold_error`: how far the two can move while
-the input is held over one control period), to D.
+``Δ_hold = (η_z + η_j^c)·dt`` (``inputs.Delta_hold``, the design's
+:attr:`~safety.design.AvoidanceDesign.Delta_hold`: how far the two can move while the input is
+held over one control period), to D.
 
 *Barrier.* Full braking stops the approach within v_n²/(2a), so
 
@@ -115,8 +116,7 @@ class CBFQPFilter(SafetyFilter):
         moving = np.asarray(inputs.kinds)[None, None, :] == 1
         w = np.where(self.robust & moving, eta, 0.0)                   # approach speed
         if self.robust:  # the sensing bound and the hold error (module docstring)
-            hold = (np.asarray(inputs.front_speed)[None, :, None] + eta) * inputs.dt
-            D = D + inputs.Delta + hold
+            D = D + inputs.Delta + inputs.Delta_hold
         a_brake = np.where(moving & ~coop & self.robust, mu - k * eta, mu)
         a_brake = np.maximum(a_brake, BRAKING_FLOOR * mu)
         beta = np.where(coop, 0.5, 1.0)

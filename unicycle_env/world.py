@@ -53,13 +53,7 @@ from agents.tracking import tracking_law
 from safety.avoidance import RULES, UNSAFE_RULES, clip_to_disc, disc_scale
 from safety.avoidance_filter import AvoidanceFilter
 from safety.base import FilterInputs, NoFilter, SafetyFilter, is_no_filter, make_filter
-from safety.design import (
-    AvoidanceDesign,
-    agent_designs,
-    check_control_period,
-    hold_speed,
-    max_control_dt,
-)
+from safety.design import AvoidanceDesign, agent_designs, check_control_period, max_control_dt
 
 from . import _accel
 from . import dynamics as dyn
@@ -322,7 +316,8 @@ class World(metaclass=_StageWatch):
         self._warned = False  # the unsafe-rule warning, once per world
         self.check_shield_period(self.shielded)
         names = {STATIC: "static", MOVING: "moving"}
-        table = {key: np.zeros((self.N, self.E)) for key in ("r", "R", "h", "K_a", "Delta")}
+        table = {key: np.zeros((self.N, self.E))
+                 for key in ("r", "R", "h", "K_a", "Delta", "Delta_hold")}
         for i, ds in enumerate(self.designs):
             fallback = next(iter(ds.values()))  # for pairs that never occur (itself)
             for e in range(self.E):
@@ -331,6 +326,7 @@ class World(metaclass=_StageWatch):
                     table[key][i, e] = getattr(d, key)
         self.gain_r, self.gain_R, self.gain_h = table["r"], table["R"], table["h"]
         self.gain_K, self.Delta = table["K_a"], table["Delta"]
+        self.Delta_hold = table["Delta_hold"]  # (η_z + η_j^c)·control_dt of each design
         self.R = np.array([a.R for a in tpl.agents])
 
         # Sensing parameters per vehicle.
@@ -712,9 +708,9 @@ class World(metaclass=_StageWatch):
             cooperative=ro(self.cooperative), radii=ro(0.5 * self.diam),
             speed_bounds=ro(self.speed_bounds), mu_bar=ro(np.asarray(self.mu_bar, float) * ones),
             k=ro(np.asarray(self.k, float) * ones), L=ro(np.asarray(self.L, float) * ones),
-            front_speed=ro(np.asarray(hold_speed(self.params), float) * ones),
             r=ro(self.gain_r), R=ro(self.gain_R), h=ro(self.gain_h), K_a=ro(self.gain_K),
-            Delta=ro(self.Delta), rule=self.rule, dt=self.dt, t=ro(self.t))
+            Delta=ro(self.Delta), Delta_hold=ro(self.Delta_hold), rule=self.rule, dt=self.dt,
+            t=ro(self.t))
 
     def shield_inputs(self, u_nominal: np.ndarray, on: np.ndarray):
         """The world's safety filter on ``u_nominal`` ``(B, N, 2)`` (within ‖u‖ <= mu_bar) for

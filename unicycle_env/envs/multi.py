@@ -173,7 +173,7 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         :class:`safety.shield.ShieldParallelWrapper`)."""
         w = self.world
         out = w.step(self.validate_actions(actions), self._rng, torque=self.torque_mask,
-                     shielded=np.zeros(w.N, bool) if shield is None else shield)
+                     shielded=w._no_flags if shield is None else shield)
         self._steps += 1
         terms = w.rewards(out)
         obs = self.layout.build()[0]
