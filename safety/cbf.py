@@ -34,14 +34,30 @@ entity is another vehicle whose filter is on (``inputs.on``): each takes half of
 budget (the reciprocal split of Wang et al.); obstacles, movers and unshielded vehicles leave
 the vehicle the whole constraint.
 
-*Constraint.* With s = sqrt(2aβ(d − D)), ḋ = nᵀ(ż_i − ż_e) and ż_e = 0 (nominal),
+*Boundary layer.* The square root has an unbounded slope at d = D: near the boundary the
+constraint is dominated by ``aβ ḋ / s`` and, once an estimate jumps inside D (noise, a late
+detection), it flips between "no constraint" (moving away) and "infeasible" (approaching)
+from one step to the next, while the tracking input drives the vehicle in (measured: the
+first ``unicycle certify`` of this filter, 8 of 400 episodes). So the square root is replaced
+below ``d = D + 2ε`` by its tangent line, and shifted by ε:
 
-    ḣ = aβ ḋ / s + ‖ż_⊥‖²/d + nᵀu − k v_n >= −γ h
+    ψ(d) = sqrt(2aβ(d − D − ε))                  for d >= D + 2ε
+    ψ(d) = s_ε + (aβ/s_ε)(d − D − 2ε)            below (s_ε = sqrt(2aβε))
+    h = ψ(d) + v_n − w_e
 
-is one half-plane ``nᵀu >= b`` with ``b = −γh − aβ v_n/s − ‖ż_⊥‖²/d + k v_n``. The robust
-filter adds the worst case of the unknown ż_e (‖ż_e‖ <= η_e) to b: ``η_e (aβ/s + ‖ż_⊥‖/d)``.
-Inside D (s = 0) s is floored at 1e-6 m/s, which makes the constraint push out as hard as the
-disc allows. The filter solves ``min ‖u − u°‖² s.t. nᵀu >= b (every sensed entity within R),
+ψ is C¹ with slope ``ψ' = aβ / max(ψ, s_ε)`` bounded by aβ/s_ε, and defined for every d (the
+constraint keeps pushing out, boundedly, inside D). The zero level of h at v_n = w_e is d = D,
+and crossing d = D inward needs ḋ < 0, hence h < 0 there: {h >= 0} still keeps d >= D
+(ε = ``boundary_layer``, 1 cm by default).
+
+*Constraint.* With ḋ = nᵀ(ż_i − ż_e) and ż_e = 0 (nominal),
+
+    ḣ = ψ'(d) ḋ + ‖ż_⊥‖²/d + nᵀu − k v_n >= −γ h
+
+is one half-plane ``nᵀu >= b`` with ``b = −γh − ψ' v_n − ‖ż_⊥‖²/d + k v_n``. The robust
+filter adds the worst case of the unknown ż_e (‖ż_e‖ <= η_e) to b: ``η_e (ψ' + ‖ż_⊥‖/d)``.
+:func:`barrier_terms` is the one copy of h and b (the numpy filter and the compiled step call
+it). The filter solves ``min ‖u − u°‖² s.t. nᵀu >= b (every sensed entity within R),
 ‖u‖ <= mu_bar`` exactly (:mod:`safety.qp2`); an infeasible program is relaxed by the smallest
 uniform slack and reported (diagnostics ``infeasible`` 0/1 and ``slack`` [m/s^2]).
 
@@ -57,10 +73,59 @@ import numpy as np
 from .base import FilterInputs, SafetyFilter, register_filter
 from .qp2 import solve
 
-__all__ = ["CBFQPFilter"]
+__all__ = ["CBFQPFilter", "barrier_terms", "braking_terms", "BOUNDARY_LAYER"]
 
 BRAKING_FLOOR = 0.05
 """Smallest available braking, as a share of mu_bar (see the module docstring)."""
+
+BOUNDARY_LAYER = 0.01
+"""ε [m]: the default width of the barrier's linear tail (module docstring)."""
+
+_TINY = 1e-6
+
+
+def braking_terms(mu_bar, k, eta, moving, cooperative, robust):
+    """``(a, β, w)`` of the barrier for one vehicle and entity, elementwise (module docstring):
+    the available braking a [m/s^2] (floored at :data:`BRAKING_FLOOR`·mu_bar), the share β of
+    the distance budget (1/2 against a cooperative vehicle) and the entity's approach speed w
+    [m/s] (its bound η_e in the robust filter, else 0). ``moving``, ``cooperative`` and
+    ``robust`` are 0/1 (floats or bools). Branch-free, so numpy and numba run the same code."""
+    fast = 1.0 * moving * (1.0 - cooperative) * robust
+    a = np.maximum(fast * (mu_bar - k * eta) + (1.0 - fast) * mu_bar, BRAKING_FLOOR * mu_bar)
+    beta = 1.0 - 0.5 * cooperative
+    w = 1.0 * robust * moving * eta
+    return a, beta, w
+
+
+def barrier_terms(dx, dy, vx, vy, D, eps, a, beta, w, k, gamma):
+    """The barrier h and its half-plane ``nᵀu >= b`` for one vehicle and entity, elementwise:
+    ``(n_x, n_y, b, h)``.
+
+    Args:
+        dx, dy: ``z_i − ẑ_e`` [m]; vx, vy: ż_i [m/s]; D: safety distance [m]; eps: the
+            boundary layer ε [m]; a, beta, w: :func:`braking_terms`; k: damping [1/s];
+            gamma: class-K gain [1/s].
+
+    The one copy of h and of the constraint (module docstring: ψ with its linear tail, the
+    worst case of the entity's velocity when ``w > 0``). ``n = [1, 0]`` at ``d = 0``.
+    """
+    d = np.hypot(dx, dy)
+    pos = 1.0 * (d > 0.0)
+    safe = np.maximum(d, _TINY)
+    nx = pos * (dx / safe) + (1.0 - pos)
+    ny = pos * (dy / safe)
+    vn = nx * vx + ny * vy
+    perp2 = np.maximum(vx * vx + vy * vy - vn * vn, 0.0)
+    ab = a * beta
+    s_eps = np.sqrt(2.0 * ab * eps)
+    far = 1.0 * (d >= D + 2.0 * eps)
+    root = np.sqrt(np.maximum(2.0 * ab * (d - D - eps), 0.0))
+    psi = far * root + (1.0 - far) * (s_eps + (ab / s_eps) * (d - D - 2.0 * eps))
+    slope = ab / np.maximum(psi, s_eps)
+    h = psi + vn - w
+    b = (-gamma * h - slope * vn - perp2 / safe + k * vn
+         + w * (slope + np.sqrt(perp2) / safe))
+    return nx, ny, b, h
 
 
 class CBFQPFilter(SafetyFilter):
@@ -71,6 +136,7 @@ class CBFQPFilter(SafetyFilter):
         safety_distance: D [m]; ``None`` takes the design's r per vehicle and entity.
         robust: inflate D by the sensing bound Δ and the hold error, and take the entities'
             speed bounds into the constraint (``"cbf-qp-robust"``).
+        boundary_layer: ε [m] of the barrier's linear tail (> 0; module docstring).
 
     Diagnostics: ``infeasible`` (1 where the program needed a slack) and ``slack`` [m/s^2].
     """
@@ -78,7 +144,7 @@ class CBFQPFilter(SafetyFilter):
     diagnostics = ("infeasible", "slack")
 
     def __init__(self, gamma: float = 1.0, safety_distance: float | None = None,
-                 robust: bool = False):
+                 robust: bool = False, boundary_layer: float = BOUNDARY_LAYER):
         if not (isinstance(gamma, (int, float)) and np.isfinite(gamma) and gamma > 0):
             raise ValueError(f"gamma must be a finite number > 0 [1/s], got {gamma!r}")
         if safety_distance is not None and not (
@@ -86,11 +152,24 @@ class CBFQPFilter(SafetyFilter):
                 and safety_distance > 0):
             raise ValueError(f"safety_distance must be None or a finite number > 0 [m], got "
                              f"{safety_distance!r}")
+        if not (isinstance(boundary_layer, (int, float)) and np.isfinite(boundary_layer)
+                and boundary_layer > 0):
+            raise ValueError(f"boundary_layer must be a finite number > 0 [m], got "
+                             f"{boundary_layer!r}")
         self.gamma, self.safety_distance, self.robust = float(gamma), safety_distance, bool(robust)
+        self.boundary_layer = float(boundary_layer)
 
     def __repr__(self) -> str:
         return (f"CBFQPFilter(gamma={self.gamma}, safety_distance={self.safety_distance}, "
-                f"robust={self.robust})")
+                f"robust={self.robust}, boundary_layer={self.boundary_layer})")
+
+    def distances(self, r, Delta, Delta_hold) -> np.ndarray:
+        """D [m] per vehicle and entity ``(N, E)`` from the design tables r, Δ and the hold
+        error (:class:`~safety.base.FilterInputs`): r (or ``safety_distance``), plus Δ and the
+        hold error when robust."""
+        r = np.asarray(r, float)
+        D = r if self.safety_distance is None else np.full(r.shape, float(self.safety_distance))
+        return D + Delta + Delta_hold if self.robust else np.array(D, float)
 
     def constraints(self, inputs: FilterInputs):
         """``(a, b, mask)``: the half-planes ``aᵀu >= b`` ``(B, N, E, 2)``, ``(B, N, E)`` and
@@ -98,36 +177,21 @@ class CBFQPFilter(SafetyFilter):
         rel = inputs.offsets                                           # (B, N, E, 2)
         d = np.hypot(rel[..., 0], rel[..., 1])
         mask = inputs.sensed & inputs.on[..., None] & (d < inputs.R)
-        safe = np.where(d > 0, d, 1.0)
-        n = np.where((d > 0)[..., None], rel / safe[..., None], np.array([1.0, 0.0]))
         zd = np.asarray(inputs.z_dot)[:, :, None, :]                   # (B, N, 1, 2)
-        vn = (n * zd).sum(axis=-1)
-        perp2 = np.maximum((zd * zd).sum(axis=-1) - vn * vn, 0.0)
         mu = np.asarray(inputs.mu_bar)[None, :, None]
         k = np.asarray(inputs.k)[None, :, None]
-        D = inputs.r if self.safety_distance is None else np.full(inputs.r.shape,
-                                                                  self.safety_distance)
         eta = np.asarray(inputs.speed_bounds)[None, None, :]
-        N = inputs.on.shape[1]
-        E = d.shape[-1]
+        N, E = inputs.on.shape[1], d.shape[-1]
         vehicle = np.arange(E) < N
         coop = np.zeros(d.shape, bool)
         coop[..., vehicle] = inputs.on[:, None, :N] & np.asarray(inputs.cooperative)[vehicle]
         moving = np.asarray(inputs.kinds)[None, None, :] == 1
-        w = np.where(self.robust & moving, eta, 0.0)                   # approach speed
-        if self.robust:  # the sensing bound and the hold error (module docstring)
-            D = D + inputs.Delta + inputs.Delta_hold
-        a_brake = np.where(moving & ~coop & self.robust, mu - k * eta, mu)
-        a_brake = np.maximum(a_brake, BRAKING_FLOOR * mu)
-        beta = np.where(coop, 0.5, 1.0)
-        budget = 2.0 * a_brake * beta * (d - D)
-        s = np.sqrt(np.maximum(budget, 0.0))
-        h = np.where(budget > 0, s, -np.sqrt(np.maximum(-budget, 0.0))) + vn - w
-        s = np.maximum(s, 1e-6)
-        b = (-self.gamma * h - a_brake * beta * vn / s - perp2 / safe + k * vn)
-        if self.robust:
-            b = b + w * (a_brake * beta / s + np.sqrt(perp2) / safe)
-        return n, b, mask
+        a, beta, w = braking_terms(mu, k, eta, moving, coop, self.robust)
+        nx, ny, b, _ = barrier_terms(rel[..., 0], rel[..., 1], zd[..., 0], zd[..., 1],
+                                     self.distances(inputs.r, inputs.Delta, inputs.Delta_hold),
+                                     self.boundary_layer, a, beta, w,
+                                     k, self.gamma)
+        return np.stack([nx, ny], axis=-1), b, mask
 
     def filter(self, inputs: FilterInputs):
         a, b, mask = self.constraints(inputs)

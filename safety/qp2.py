@@ -31,7 +31,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["project", "min_slack", "solve", "TOL"]
+__all__ = ["project", "min_slack", "solve", "TOL", "line_circle_terms", "line_line_terms",
+           "three_pieces_terms"]
 
 TOL = 1e-9
 """Feasibility tolerance of the candidates, relative to the data's scale (max of ρ, |b|, ‖u°‖)."""
@@ -55,29 +56,54 @@ def _feasible(u, a, b, mask, rho, tol):
     return ok_lin & ok_disc & np.isfinite(u).all(axis=-1)
 
 
+def line_circle_terms(ax, ay, b, rho, tol):
+    """The intersections of the line ``aᵀu = b`` (unit a) with the circle ``‖u‖ = ρ``,
+    elementwise: ``(x1, y1, x2, y2, ok)``, ``ok`` 1.0 where they meet (a line within ``tol``
+    of tangent touches at its foot), else 0.0 (the points are then meaningless). The one copy
+    of this candidate: the batched :func:`project` and the compiled solver call it."""
+    h2 = rho * rho - b * b
+    ok = 1.0 * (h2 >= -2.0 * rho * tol)
+    h = np.sqrt(np.maximum(h2, 0.0))
+    cx, cy = ax * b, ay * b                                          # the foot of the line
+    return cx - h * ay, cy + h * ax, cx + h * ay, cy - h * ax, ok
+
+
+def line_line_terms(a1x, a1y, b1, a2x, a2y, b2):
+    """The intersection of the lines ``a1ᵀu = b1`` and ``a2ᵀu = b2``, elementwise:
+    ``(x, y, ok)``, ``ok`` 0.0 where they are parallel (``|det| <= 1e-12``)."""
+    det = a1x * a2y - a1y * a2x
+    ok = 1.0 * (np.abs(det) > 1e-12)
+    d = ok * det + (1.0 - ok)
+    return (b1 * a2y - b2 * a1y) / d, (a1x * b2 - a2x * b1) / d, ok
+
+
+def three_pieces_terms(a1x, a1y, b1, a2x, a2y, b2, a3x, a3y, b3):
+    """The point where three affine pieces ``b_k − a_kᵀu`` are equal, elementwise (Cramer's
+    rule on ``a_kᵀu + t = b_k``): ``(x, y, ok)``, ``ok`` 0.0 where the system is singular
+    (``|det| <= 1e-12``)."""
+    det = (a1x * (a2y - a3y) - a1y * (a2x - a3x) + (a2x * a3y - a3x * a2y))
+    ok = 1.0 * (np.abs(det) > 1e-12)
+    d = ok * det + (1.0 - ok)
+    x = (b1 * (a2y - a3y) - a1y * (b2 - b3) + (b2 * a3y - b3 * a2y)) / d
+    y = (a1x * (b2 - b3) - b1 * (a2x - a3x) + (a2x * b3 - a3x * b2)) / d
+    return x, y, ok
+
+
 def _line_circle(a, b, rho, tol=0.0):
-    """The two intersections of the lines ``aᵀu = b`` (unit a) with the circle ``‖u‖ = ρ``:
-    ``(..., K, 2, 2)``, NaN where they do not meet (a line within ``tol`` of tangent touches
-    at its foot)."""
-    c = a * b[..., None]                                             # the foot of the line
-    h2 = rho[..., None] ** 2 - b * b
-    tol = np.asarray(tol, float)
-    h2 = np.where((h2 < 0) & (h2 >= -2.0 * rho[..., None] * tol[..., None]), 0.0, h2)
-    h = np.sqrt(np.where(h2 >= 0, h2, np.nan))
-    t = np.stack([-a[..., 1], a[..., 0]], axis=-1)                   # along the line
-    return np.stack([c + h[..., None] * t, c - h[..., None] * t], axis=-2)
+    """:func:`line_circle_terms` of lines ``(..., K)``: ``(..., K, 2, 2)``, NaN where they do
+    not meet."""
+    r = np.asarray(rho, float)[..., None]
+    x1, y1, x2, y2, ok = line_circle_terms(a[..., 0], a[..., 1], b, r,
+                                           np.asarray(tol, float)[..., None])
+    pts = np.stack([np.stack([x1, y1], axis=-1), np.stack([x2, y2], axis=-1)], axis=-2)
+    return np.where((ok > 0)[..., None, None], pts, np.nan)
 
 
 def _line_line(a, b):
     """Intersections of every pair of lines ``(..., K, K, 2)`` (NaN where parallel)."""
-    a1, a2 = a[..., :, None, :], a[..., None, :, :]
-    det = a1[..., 0] * a2[..., 1] - a1[..., 1] * a2[..., 0]
-    b1, b2 = b[..., :, None], b[..., None, :]
-    ok = np.abs(det) > 1e-12
-    d = np.where(ok, det, 1.0)
-    x = (b1 * a2[..., 1] - b2 * a1[..., 1]) / d
-    y = (a1[..., 0] * b2 - a2[..., 0] * b1) / d
-    return np.where(ok[..., None], np.stack([x, y], axis=-1), np.nan)
+    x, y, ok = line_line_terms(a[..., :, None, 0], a[..., :, None, 1], b[..., :, None],
+                               a[..., None, :, 0], a[..., None, :, 1], b[..., None, :])
+    return np.where((ok > 0)[..., None], np.stack([x, y], axis=-1), np.nan)
 
 
 def _scale(u0, b, rho, mask):
@@ -149,7 +175,9 @@ def min_slack(a, b, rho, mask=None):
     def f(u):  # (..., C, 2) -> (..., C)
         return np.max(bm[..., None, :] - np.einsum("...ci,...ki->...ck", u, a), axis=-1)
 
-    cands = [np.zeros(lead + (1, 2)), rho[..., None, None] * a]       # 0; each piece's best
+    # Only the applying pieces' candidates (the compiled solver sees those alone).
+    cands = [np.zeros(lead + (1, 2)),
+             np.where(mask[..., None], rho[..., None, None] * a, np.nan)]  # 0; each piece's
     # Two pieces equal on the circle: (a_k − a_l)ᵀu = b_k − b_l with ‖u‖ = ρ.
     da = a[..., :, None, :] - a[..., None, :, :]
     db = b[..., :, None] - b[..., None, :]
@@ -157,6 +185,7 @@ def min_slack(a, b, rho, mask=None):
     okd = dn > 1e-12
     ua, ub = da / np.where(okd, dn, 1.0)[..., None], db / np.where(okd, dn, 1.0)
     lc = _line_circle(ua.reshape(lead + (K * K, 2)), ub.reshape(lead + (K * K,)), rho)
+    okd = okd & mask[..., :, None] & mask[..., None, :]
     lc = np.where(np.repeat(okd.reshape(lead + (K * K,)), 2, axis=-1)[..., None],
                   lc.reshape(lead + (2 * K * K, 2)), np.nan)
     cands.append(lc)
@@ -164,14 +193,12 @@ def min_slack(a, b, rho, mask=None):
     if K >= 3:
         tri = np.array([(p, q, r) for p in range(K) for q in range(p + 1, K)
                         for r in range(q + 1, K)]).T
-        ones = np.ones(lead + (tri.shape[1], 1))
-        M = np.stack([np.concatenate([a[..., idx, :], ones], axis=-1) for idx in tri],
-                     axis=-2)                                          # (..., T, 3, 3)
-        rhs = np.stack([b[..., idx] for idx in tri], axis=-1)         # aᵀu + t = b
-        okm = np.abs(np.linalg.det(M)) > 1e-12
-        sol = np.linalg.solve(np.where(okm[..., None, None], M, np.eye(3)), rhs[..., None])
-        use = okm & mask[..., tri[0]] & mask[..., tri[1]] & mask[..., tri[2]]
-        cands.append(np.where(use[..., None], sol[..., :2, 0], np.nan))
+        p, q, r = tri
+        x, y, okm = three_pieces_terms(a[..., p, 0], a[..., p, 1], b[..., p], a[..., q, 0],
+                                       a[..., q, 1], b[..., q], a[..., r, 0], a[..., r, 1],
+                                       b[..., r])
+        use = (okm > 0) & mask[..., p] & mask[..., q] & mask[..., r]
+        cands.append(np.where(use[..., None], np.stack([x, y], axis=-1), np.nan))
     c = np.concatenate(cands, axis=-2)
     inside = np.hypot(c[..., 0], c[..., 1]) <= rho[..., None] * (1 + 1e-12)
     val = np.where(inside & np.isfinite(c).all(axis=-1), f(np.nan_to_num(c)), np.inf)

@@ -1,21 +1,33 @@
-"""``unicycle compare``: the baseline comparison — every policy × scenario × safety filter.
+"""``unicycle compare``: the baseline comparison — every policy × scenario × sensing
+condition × safety filter.
 
-``unicycle compare --policies tracking,zero,runs/ppo --scenarios circle,clutter --shield
-none,avoidance --episodes 100 --out DIR``. Each policy (a name of ``unicycle eval`` or a run
-folder of ``unicycle train``) is evaluated on each scenario by :func:`train.evaluate.evaluate`
-— the same episodes (seeded per batch) for every policy and every filter of ``--shield`` (a
-comma list of registered names; ``both`` = avoidance,none; ``--plugin FILE`` registers more) —
-into
-``DIR/runs/<policy>__<scenario>/`` (each resumable on its own). Then:
+``unicycle compare --policies tracking,zero,runs/ppo --scenarios circle,clutter --conditions
+as-designed,delta-2x --shield none,avoidance --episodes 100 --out DIR``. Each policy (a name of
+``unicycle eval`` or a run folder of ``unicycle train``) is evaluated on each scenario under
+each sensing condition of ``--conditions`` (:mod:`unicycle_env.scenarios.conditions`; ``all``
+= every registered one; default ``as-designed``, the scenario as written) by
+:func:`train.evaluate.evaluate` — the same episodes (seeded per batch) for every policy,
+condition and filter of ``--shield`` (a comma list of registered names; ``both`` =
+avoidance,none; ``--plugin FILE`` registers more filters and conditions) — into
+``DIR/runs/<policy>__<scenario>/`` (``as-designed``) and
+``DIR/runs/<policy>__<scenario>__<condition>/`` (the others), each resumable on its own. Then:
 
-* ``DIR/compare.md`` and ``DIR/compare.csv``: one row per policy × scenario × shield with the
-  metrics of ``unicycle eval`` and their 95 % intervals (Wilson for rates, bootstrap for
-  means); ``DIR/compare.json`` with the same and the metric definitions. The CSV and JSON hold
-  every metric registered in :mod:`train.metrics`; the markdown table the unsafe rate and the
-  metrics with ``table=True``, or those of ``--columns``;
+* ``DIR/compare.md`` and ``DIR/compare.csv``: one row per policy × scenario × condition ×
+  shield with the metrics of ``unicycle eval`` and their 95 % intervals (Wilson for rates,
+  bootstrap for means) and the measured step time; ``DIR/compare.json`` with the same and the
+  metric definitions. The CSV and JSON hold every metric registered in :mod:`train.metrics`
+  and always a ``condition`` column; the markdown table the unsafe rate and the metrics with
+  ``table=True`` (or those of ``--columns``), a ``condition`` column when a condition other
+  than ``as-designed`` is run, and ``step [µs]``: the wall time of one environment step of one
+  episode (``step_time_us`` of :mod:`train.evaluate`, a measurement without interval, never
+  part of the recorded options);
 * ``DIR/safety_vs_tracking.png``: the rate of unsafe episodes (a collision or an avoidance
   violation) against the tracking RMSE, one marker per run with both intervals;
-* ``DIR/intervention.png``: the shield's intervention rate per policy and scenario.
+* ``DIR/intervention.png``: the shield's intervention rate per policy and scenario;
+* ``DIR/conditions.png`` (only with more than one condition): one column of panels per
+  scenario, the unsafe-episode rate (Wilson intervals) above the tracking RMSE (bootstrap
+  intervals), x = condition, one bar per shield (per policy and shield with several
+  policies).
 
 ``compare.json`` records the options (``"command"``, ``"args"``) and a sha256 of its content.
 Before any work every output folder is checked as ``unicycle eval`` checks its ``--out``:
@@ -39,6 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
+from unicycle_env.scenarios import DEFAULT_CONDITION
+
 from ._args import (
     add_dataclass_options,
     check_minimums,
@@ -61,9 +75,11 @@ from .io import (
 )
 from .metrics import Metric, definitions, get_metric, metrics, select_metrics
 from .plugins import (
+    CONDITION_HELP,
     SHIELD_HELP,
     canonical_plugins,
     load_plugins,
+    parse_conditions,
     parse_shields,
     plugin_field,
     plugin_fingerprints,
@@ -72,8 +88,9 @@ from .plugins import (
 __all__ = ["CompareArgs", "OUTPUTS", "compare", "main"]
 
 OUTPUTS = ("compare.json", "compare.md", "compare.csv", "safety_vs_tracking.png",
-           "intervention.png")
-"""The files a comparison writes into its ``--out`` (beside the eval runs in ``runs/``)."""
+           "intervention.png", "conditions.png")
+"""The files a comparison writes into its ``--out`` (beside the eval runs in ``runs/``);
+``conditions.png`` only with more than one sensing condition."""
 
 
 @dataclasses.dataclass
@@ -84,6 +101,8 @@ class CompareArgs:
         "help": "comma-separated policies: tracking, zero, random or run folders"})
     scenarios: str = dataclasses.field(default="clutter", metadata={
         "help": "comma-separated scenario names"})
+    conditions: str = dataclasses.field(default=DEFAULT_CONDITION, metadata={
+        "help": "comma-separated " + CONDITION_HELP + "; all = every registered one"})
     shield: str = dataclasses.field(default="both", metadata={"help": SHIELD_HELP})
     episodes: int = dataclasses.field(default=20, metadata={"help": "episodes per run [-]",
                                                             "min": 1})
@@ -140,6 +159,8 @@ def compare(args: CompareArgs) -> list[dict]:
     load_plugins([args.plugin])
     args.plugin = canonical_plugins(args.plugin)
     args.shield = ",".join(parse_shields(args.shield))
+    conditions = parse_conditions(args.conditions)
+    args.conditions = ",".join(conditions)  # canonical ("all" expanded) as recorded
     from unicycle_env.scenarios import SCENARIOS  # read now: a plugin's are registered
 
     columns = _columns(args.columns)
@@ -152,6 +173,9 @@ def compare(args: CompareArgs) -> list[dict]:
     if len({_slug(x) for x in labels}) != len(labels):
         raise ValueError(f"two policies share the name {labels} (as folder names); rename a "
                          "run folder")
+    if len({_slug(c) for c in conditions}) != len(conditions):
+        raise ValueError(f"--conditions: two conditions share a folder name "
+                         f"({', '.join(conditions)} as {', '.join(map(_slug, conditions))})")
     out = claim_out(args.out, command="compare", args=_run_args(args), files=OUTPUTS,
                     overwrite=args.overwrite)
     if args.overwrite and (out / "runs").is_dir():  # the runs of the earlier comparison
@@ -161,14 +185,15 @@ def compare(args: CompareArgs) -> list[dict]:
     evals = []
     for policy, label in zip(policies, labels, strict=True):
         for scenario in scenarios:
-            ev = EvalArgs(policy=policy, scenario=scenario, shield=args.shield,
-                          plugin=args.plugin,
-                          episodes=args.episodes, seed=args.seed, batch=args.batch,
-                          max_steps=args.max_steps, quiet=args.quiet, columns=args.columns,
-                          out=str(out / "runs" / f"{_slug(label)}__{_slug(scenario)}"),
-                          scenario_options=dict(args.scenario_options))
-            prepare_eval(ev)  # every folder is checked before any run starts
-            evals.append((label, ev))
+            for condition in conditions:
+                ev = EvalArgs(policy=policy, scenario=scenario, condition=condition,
+                              shield=args.shield, plugin=args.plugin,
+                              episodes=args.episodes, seed=args.seed, batch=args.batch,
+                              max_steps=args.max_steps, quiet=args.quiet, columns=args.columns,
+                              out=str(out / "runs" / _run_folder(label, scenario, condition)),
+                              scenario_options=dict(args.scenario_options))
+                prepare_eval(ev)  # every folder is checked before any run starts
+                evals.append((label, ev))
     selected = metrics()  # as the comparison starts
     runs = []
     for label, ev in evals:
@@ -181,25 +206,37 @@ def compare(args: CompareArgs) -> list[dict]:
     atomic_write_text(out / "compare.csv", _csv(runs, selected))
     _plot_safety(runs, out / "safety_vs_tracking.png")
     _plot_intervention(runs, out / "intervention.png")
+    if len(conditions) > 1:
+        _plot_conditions(runs, out / "conditions.png")
     return runs
 
 
+def _run_folder(label: str, scenario: str, condition: str) -> str:
+    """``<policy>__<scenario>`` (``as-designed``, as before conditions existed) or
+    ``<policy>__<scenario>__<condition>``: the folder of one eval run under ``DIR/runs/``."""
+    name = f"{_slug(label)}__{_slug(scenario)}"
+    return name if condition == DEFAULT_CONDITION else f"{name}__{_slug(condition)}"
+
+
 def _csv(runs: list[dict], selected: Sequence[Metric] | None = None) -> str:
-    """One row per run: every metric's value and 95 % interval (``KEY``, ``KEY_lo``,
-    ``KEY_hi``; empty for a run without it)."""
+    """One row per run: its sensing condition, every metric's value and 95 % interval
+    (``KEY``, ``KEY_lo``, ``KEY_hi``; empty for a run without it) and the measured
+    ``step_time_us`` [µs] last (empty when none was measured)."""
     selected = metrics() if selected is None else selected
     buf = io.StringIO()
-    cols = ["policy", "scenario", "shield", "episodes"]
+    cols = ["policy", "scenario", "condition", "shield", "episodes"]
     for m in selected:
         cols += [m.key, f"{m.key}_lo", f"{m.key}_hi"]
     w = csv.writer(buf)
-    w.writerow(cols)
+    w.writerow(cols + ["step_time_us"])
     for r in runs:
-        row = [r["policy"], r["scenario"], r["shield"], r["episodes"]]
+        row = [r["policy"], r["scenario"], r.get("condition", DEFAULT_CONDITION), r["shield"],
+               r["episodes"]]
         for m in selected:
             s = r.get(m.key)
             row += ["", "", ""] if s is None else [s["value"], *s["ci95"]]
-        w.writerow(row)
+        step = r.get("step_time_us")
+        w.writerow(row + ["" if step is None else step])
     return buf.getvalue()
 
 
@@ -217,11 +254,12 @@ def _columns(columns: str | Sequence[Metric | str] | None) -> tuple[Metric, ...]
 
 
 def markdown(runs: list[dict], columns: str | Sequence[Metric | str] | None = None) -> str:
-    """One table: policy × scenario × shield with the metrics of ``columns`` (default: unsafe
-    and the metrics with ``table=True``) and their 95 % intervals."""
+    """One table: policy × scenario (× condition, when not only ``as-designed``) × shield with
+    the metrics of ``columns`` (default: unsafe and the metrics with ``table=True``), their 95 %
+    intervals, and the measured step time [µs]."""
     from .evaluate import markdown as eval_markdown
 
-    return eval_markdown(runs, _columns(columns))
+    return eval_markdown(runs, _columns(columns), step_time=True)
 
 
 def _figure():
@@ -247,6 +285,15 @@ def _err(m: dict) -> list[list[float]]:
             [max(hi - v, 0.0) if np.isfinite(hi - v) else 0.0]]
 
 
+def _shield_colors(runs: list[dict]) -> dict[str, str]:
+    """One colour per filter of the runs (``none`` red), the same in every figure."""
+    palette = ["tab:green", "tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink",
+               "tab:olive", "tab:cyan"]
+    named = [n for n in dict.fromkeys(r["shield"] for r in runs) if n != "none"]
+    colors = {"none": "tab:red", **{n: palette[k % len(palette)] for k, n in enumerate(named)}}
+    return {n: c for n, c in colors.items() if any(r["shield"] == n for r in runs)}
+
+
 def _plot_safety(runs: list[dict], path: Path, x: str = "tracking_rmse",
                  y: str = "unsafe") -> None:
     """Metric ``y`` against metric ``x`` (names), one marker per run with both intervals."""
@@ -256,11 +303,8 @@ def _plot_safety(runs: list[dict], path: Path, x: str = "tracking_rmse",
     markers = "osD^v<>pP*X"
     policies = sorted({r["policy"] for r in runs})
     scenarios = sorted({r["scenario"] for r in runs})
-    palette = ["tab:green", "tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink",
-               "tab:olive", "tab:cyan"]
-    named = [n for n in dict.fromkeys(r["shield"] for r in runs) if n != "none"]
-    colors = {"none": "tab:red", **{n: palette[k % len(palette)] for k, n in enumerate(named)}}
-    colors = {n: c for n, c in colors.items() if any(r["shield"] == n for r in runs)}
+    colors = _shield_colors(runs)
+    several = len(_conditions_of(runs)) > 1
     for r in runs:
         x, y = r.get(mx.key), r.get(my.key)
         if x is None or y is None or not np.isfinite(x["value"]):
@@ -269,7 +313,8 @@ def _plot_safety(runs: list[dict], path: Path, x: str = "tracking_rmse",
                     marker=markers[policies.index(r["policy"]) % len(markers)],
                     color=colors[r["shield"]], ms=7, capsize=3, lw=0.8,
                     mfc="none" if scenarios.index(r["scenario"]) % 2 else colors[r["shield"]])
-        ax.annotate(f"{r['policy']}/{r['scenario']}", (x["value"], y["value"]), fontsize=7,
+        text = f"{r['policy']}/{r['scenario']}" + (f"/{_condition(r)}" if several else "")
+        ax.annotate(text, (x["value"], y["value"]), fontsize=7,
                     xytext=(4, 4), textcoords="offset points")
     ax.set_xlabel(mx.header)
     ax.set_ylabel(my.header + (" [share of episodes]" if my.kind == "rate" else ""))
@@ -284,8 +329,18 @@ def _plot_safety(runs: list[dict], path: Path, x: str = "tracking_rmse",
     _save(fig, plt, path)
 
 
-def _bar(run: dict, several: bool) -> str:
-    return f"{run['policy']}\n{run['shield']}" if several else run["policy"]
+def _condition(run: dict) -> str:
+    return run.get("condition", DEFAULT_CONDITION)
+
+
+def _conditions_of(runs: list[dict]) -> list[str]:
+    """The runs' sensing conditions, in order of appearance."""
+    return list(dict.fromkeys(_condition(r) for r in runs))
+
+
+def _bar(run: dict, several: bool, conditions: bool = False) -> str:
+    text = f"{run['policy']}\n{run['shield']}" if several else run["policy"]
+    return f"{text}\n{_condition(run)}" if conditions else text
 
 
 def _plot_intervention(runs: list[dict], path: Path, name: str = "intervention_rate") -> None:
@@ -294,14 +349,16 @@ def _plot_intervention(runs: list[dict], path: Path, name: str = "intervention_r
     plt = _figure()
     on = [r for r in runs if r["shield"] != "none"]
     several = len({r["shield"] for r in on}) > 1
+    conds = len(_conditions_of(on)) > 1
     fig, ax = plt.subplots(figsize=(7, 4))
-    policies = list(dict.fromkeys(_bar(r, several) for r in on))
+    policies = list(dict.fromkeys(_bar(r, several, conds) for r in on))
     scenarios = list(dict.fromkeys(r["scenario"] for r in on))
     width = 0.8 / max(len(scenarios), 1)
     for k, sc in enumerate(scenarios):
         vals, errs = [], [[], []]
         for p in policies:
-            r = next((r for r in on if _bar(r, several) == p and r["scenario"] == sc), None)
+            r = next((r for r in on if _bar(r, several, conds) == p and r["scenario"] == sc),
+                     None)
             m = (r or {}).get(metric.key) or {"value": np.nan, "ci95": [np.nan, np.nan]}
             vals.append(m["value"])
             e = _err(m)
@@ -315,6 +372,57 @@ def _plot_intervention(runs: list[dict], path: Path, name: str = "intervention_r
     ax.set_title(f"{metric.label} per policy (with a filter)")
     if scenarios:
         ax.legend(fontsize=8)
+    _save(fig, plt, path)
+
+
+def _plot_conditions(runs: list[dict], path: Path,
+                     names: Sequence[str] = ("unsafe", "tracking_rmse")) -> None:
+    """One column of panels per scenario, one row per metric of ``names`` (default: the
+    unsafe-episode rate with its Wilson interval, the tracking RMSE with its bootstrap
+    interval): x = sensing condition, one bar per shield (per policy and shield when the runs
+    have several policies), 95 % intervals as error bars."""
+    shown = [get_metric(n) for n in names]
+    plt = _figure()
+    scenarios = list(dict.fromkeys(r["scenario"] for r in runs))
+    conditions = _conditions_of(runs)
+    several = len({r["policy"] for r in runs}) > 1
+
+    def group(r: dict) -> str:
+        return f"{r['policy']} / {r['shield']}" if several else r["shield"]
+
+    groups = list(dict.fromkeys(group(r) for r in runs))
+    colors = {} if several else _shield_colors(runs)
+    width = 0.8 / max(len(groups), 1)
+    nan = {"value": np.nan, "ci95": [np.nan, np.nan]}
+    fig, axes = plt.subplots(len(shown), len(scenarios), squeeze=False, sharex=True,
+                             figsize=(max(4.0, 1.1 * len(conditions) + 1.5) * len(scenarios)
+                                      + 2.0, 3.2 * len(shown)))
+    x = np.arange(len(conditions))
+    for col, sc in enumerate(scenarios):
+        for row, metric in enumerate(shown):
+            ax = axes[row][col]
+            for k, g in enumerate(groups):
+                ms = [next((r.get(metric.key) or nan for r in runs if r["scenario"] == sc
+                            and _condition(r) == c and group(r) == g), nan)
+                      for c in conditions]
+                errs = np.array([e for m in ms for e in _err(m)]).reshape(-1, 2).T
+                ax.bar(x + (k - (len(groups) - 1) / 2) * width, [m["value"] for m in ms],
+                       width, yerr=errs, capsize=3, label=g, color=colors.get(g))
+            if metric.percent:
+                ax.set_ylim(0, 1.05)
+            ax.set_ylabel(metric.header + (" [share of episodes]" if metric.kind == "rate"
+                                           else ""), fontsize=8)
+            ax.grid(axis="y", alpha=0.3)
+            if row == 0:
+                ax.set_title(sc)
+            if row == len(shown) - 1:
+                ax.set_xticks(x)
+                ax.set_xticklabels(conditions, fontsize=8)
+                ax.set_xlabel("sensing condition")
+    axes[0][-1].legend(fontsize=7, title="policy / shield" if several else "shield",
+                       title_fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.suptitle(f"{' and '.join(m.label for m in shown)}\nper sensing condition, 95 % "
+                 "intervals", fontsize=9)
     _save(fig, plt, path)
 
 

@@ -2,14 +2,23 @@
 
 ``--shield none,avoidance,NAME`` evaluates the policy under each filter on the same episodes
 (``both``, the default, is ``avoidance,none``; ``on``/``off`` are ``avoidance``/``none``);
-``--plugin FILE`` imports a file that registers filters, scenarios or metrics first.
+``--condition NAME`` plays the scenario under a sensing condition of
+:mod:`unicycle_env.scenarios.conditions` (``as-designed``, the default, is the scenario as
+written; ``exact``, ``delta-2x``, ``delay+0.5``): the same episodes, other sensing.
+``--plugin FILE`` imports a file that registers filters, scenarios, conditions or metrics
+first.
 
 Writes ``DIR/episodes.csv`` (one row per episode and vehicle), ``DIR/summary.json``
-(``{"schema_version", "command", "args", "runs": [{"policy", "scenario", "shield", "episodes",
-KEY: {"value", "ci95", "n"}}], "metric_definitions": [{"name", "key", "kind", "unit", "label",
-...}], "sha256"}``), ``DIR/summary.md`` and ``DIR/summary.png``, all atomically. The metrics
-are those registered in :mod:`train.metrics` (a metric registered there is in every output
-with no edit here): per episode its vehicles are combined by the metric's rule (any
+(``{"schema_version", "command", "args", "runs": [{"policy", "scenario", "condition",
+"shield", "episodes", KEY: {"value", "ci95", "n"}, "step_time_us"}], "metric_definitions":
+[{"name", "key", "kind", "unit", "label", ...}], "sha256"}``), ``DIR/summary.md`` and
+``DIR/summary.png``, all atomically. ``step_time_us`` is a measurement, not a metric: the wall
+time [µs] of one environment step of one episode, the run's stepping loops (observations,
+policy, filter, world step, metrics) divided by control periods × episodes of each batch
+(:func:`train.rollout.run_episodes`' ``timing``; ``null`` when nothing was timed); it varies
+with the machine and its load, has no interval and is never part of the recorded options.
+The metrics are those registered in :mod:`train.metrics` (a metric registered there is in
+every output with no edit here): per episode its vehicles are combined by the metric's rule (any
 collision, violation or deadlock; the smallest margin; the mean RMSE and intervention rate;
 the largest torque ratio; success when every vehicle succeeds), then summarised over episodes
 with a 95 % interval by its kind (Wilson for rates, a seeded bootstrap for means; minima also
@@ -43,7 +52,7 @@ import numpy as np
 from safety.avoidance import RULES
 from unicycle_env import scenarios as _scenarios
 from unicycle_env.actions import ACTION_TYPES
-from unicycle_env.scenarios import make_scenario
+from unicycle_env.scenarios import DEFAULT_CONDITION, conditioned, make_scenario
 
 from ._args import (
     add_dataclass_options,
@@ -65,9 +74,11 @@ from .io import (
 )
 from .metrics import Metric, definitions, metrics, missing_metrics, select_metrics, summarise_rows
 from .plugins import (
+    CONDITION_HELP,
     SHIELD_HELP,
     canonical_plugins,
     load_plugins,
+    parse_conditions,
     parse_shields,
     plugin_field,
     plugin_fingerprints,
@@ -76,7 +87,7 @@ from .progress import Progress
 from .rollout import run_episodes
 
 __all__ = ["EvalArgs", "OUTPUTS", "run_args", "prepare", "make_policy", "policy_interface",
-           "evaluate", "aggregate", "markdown", "main"]
+           "evaluate", "aggregate", "step_time_us", "markdown", "main"]
 
 OUTPUTS = ("checkpoint.json", "summary.json", "summary.md", "summary.png", "episodes.csv")
 """The files an eval run writes into its ``--out``."""
@@ -92,6 +103,8 @@ class EvalArgs:
         "help": "scenario name (unicycle scenarios lists them)"})
     shield: str = dataclasses.field(default="both", metadata={
         "help": SHIELD_HELP + " of the scenario's shielding vehicles"})
+    condition: str = dataclasses.field(default=DEFAULT_CONDITION, metadata={
+        "help": CONDITION_HELP.replace("condition(s)", "condition", 1)})
     episodes: int = dataclasses.field(default=10, metadata={"help": "episodes per run [-]",
                                                             "min": 1})
     seed: int = dataclasses.field(default=0, metadata={"help": "seed of the episodes [-]",
@@ -135,11 +148,13 @@ def run_args(args: EvalArgs) -> dict:
 
 def prepare(args: EvalArgs) -> Path:
     """Check the options and ``--out`` before any work (see the module docstring); the
-    plugins are imported first and ``args.shield`` becomes the list of filter names."""
+    plugins are imported first, ``args.shield`` becomes the list of filter names and
+    ``args.condition`` is checked."""
     check_minimums(args)
     load_plugins([args.plugin])
     args.plugin = canonical_plugins(args.plugin)
     args.shield = ",".join(parse_shields(args.shield))
+    args.condition = parse_conditions(args.condition, flag="--condition", single=True)[0]
     known = _scenarios.SCENARIOS  # read now: a plugin's are registered
     if args.scenario not in known:
         raise ValueError(f"--scenario: unknown scenario {args.scenario!r}; allowed: "
@@ -204,21 +219,24 @@ def evaluate(args: EvalArgs) -> dict:
     ckpt_path = out / "checkpoint.json"
     saved = read_checkpoint(ckpt_path, "eval", options, ("runs",))
     runs_state = saved["runs"] if saved is not None else {}
-    scenario = make_scenario(args.scenario, **args.scenario_options)
+    scenario = conditioned(make_scenario(args.scenario, **args.scenario_options), args.condition)
     selected = metrics()  # as the run starts
+    names = {"policy": args.policy, "scenario": args.scenario, "condition": args.condition}
     all_rows, runs = [], []
     for shield in _runs(args):
         key = shield
         state = runs_state.get(key, {"batches": 0, "rows": []})
         _check_state(ckpt_path, state, args, selected)
-        label = f"eval {args.policy} {args.scenario} shield={key}"
+        timing = dict(state.get("timing", {}))  # the finished batches' (a measurement)
+        label = (f"eval {args.policy} {args.scenario} shield={key}"
+                 + ("" if args.condition == DEFAULT_CONDITION else f" {args.condition}"))
         done = min(state["batches"] * args.batch, args.episodes)
         policy = make_policy(args.policy, scenario, args.action_type, args.seed)
         action_type, n_neighbours = policy_interface(policy, args.action_type)
         prog = Progress(label, args.episodes, done, enabled=not args.quiet)
 
-        def save(c, rows, key=key):
-            runs_state[key] = {"batches": c + 1, "rows": rows}
+        def save(c, rows, key=key, timing=timing):
+            runs_state[key] = {"batches": c + 1, "rows": rows, "timing": dict(timing)}
             write_checkpoint(ckpt_path, "eval", options, {"runs": runs_state})
 
         new_rows, _ = run_episodes(scenario, policy, shield=shield, episodes=args.episodes,
@@ -226,33 +244,41 @@ def evaluate(args: EvalArgs) -> dict:
                                    action_type=action_type, n_neighbours=n_neighbours,
                                    control_dt=args.control_dt, rule=args.rule, progress=prog,
                                    agents=getattr(policy, "agents", None) or "all",
-                                   first_batch=state["batches"],
+                                   first_batch=state["batches"], timing=timing,
                                    on_batch=lambda c, rows, prev=state["rows"]: save(
                                        c, prev + rows))
         rows = state["rows"] + new_rows
         for r in rows:
-            all_rows.append({"policy": args.policy, "scenario": args.scenario, "shield": key,
-                             **r})
+            all_rows.append({**names, "shield": key, **r})
         result = aggregate(rows, selected)
         if result["episodes"] != args.episodes:  # a guard: never report fewer, silently
             raise ValueError(f"{ckpt_path} and this run give {result['episodes']} of "
                              f"{args.episodes} episodes (shield {key}); give --overwrite to "
                              "start over")
-        runs.append({"policy": args.policy, "scenario": args.scenario, "shield": key,
-                     **result})
+        runs.append({**names, "shield": key, **result, "step_time_us": step_time_us(timing)})
     summary = {**run_record("eval", options), "runs": runs,
                "metric_definitions": definitions(selected)}
     _write_outputs(out, all_rows, summary, selected, select_metrics(args.columns))
     return summary
 
 
+def step_time_us(timing: dict) -> float | None:
+    """Wall time [µs] of one environment step of one episode from a ``timing`` dict of
+    :func:`train.rollout.run_episodes` (``None`` when no step was timed)."""
+    steps = timing.get("steps", 0)
+    return 1e6 * float(timing["seconds"]) / steps if steps else None
+
+
 def _check_state(path: Path, state: dict, args: EvalArgs,
                  selected: Sequence[Metric] | None = None) -> None:
     """A checkpointed run (hash and options already verified) must hold the rows of exactly
-    its finished batches, with every metric of this run."""
+    its finished batches, with every metric of this run (and, from checkpoints that have
+    it, their stepping time)."""
     try:
         batches, rows = int(state["batches"]), state["rows"]
         episodes = {int(r["episode"]) for r in rows}
+        timing = state.get("timing", {"seconds": 0.0, "steps": 0})
+        float(timing["seconds"]), int(timing["steps"])
     except (KeyError, TypeError, ValueError):
         raise ValueError(f"{path} does not hold eval batches; give --overwrite to start "
                          "over") from None
@@ -271,7 +297,7 @@ def _write_outputs(out: Path, rows: list[dict], summary: dict,
                    columns: Sequence[Metric] | None = None) -> None:
     buf = io.StringIO()
     names = [m.name for m in (metrics() if selected is None else selected)]
-    fields = ["policy", "scenario", "shield"] + ["episode", "agent"] + names
+    fields = ["policy", "scenario", "condition", "shield"] + ["episode", "agent"] + names
     writer = csv.DictWriter(buf, fieldnames=fields)
     writer.writeheader()
     writer.writerows(rows)
@@ -296,16 +322,29 @@ def _columns(columns: str | Sequence[Metric | str] | None) -> tuple[Metric, ...]
     return select_metrics([c if isinstance(c, str) else c.name for c in columns])
 
 
-def markdown(runs: list[dict], columns: str | Sequence[Metric | str] | None = None) -> str:
+def _fmt_time(us: float | None) -> str:
+    """A step time [µs] in a table cell (``–`` when none was measured)."""
+    if us is None:
+        return "–"
+    return f"{us:.3g}" if us < 1000 else f"{us:.0f}"
+
+
+def markdown(runs: list[dict], columns: str | Sequence[Metric | str] | None = None, *,
+             step_time: bool = False) -> str:
     """A markdown table of runs with 95 % intervals: one column per metric of ``columns``
-    (metrics or their names; default: the registered metrics with ``table=True``)."""
+    (metrics or their names; default: the registered metrics with ``table=True``). A
+    ``condition`` column follows the scenario when a run has another sensing condition than
+    ``as-designed``; ``step_time`` adds the measured ``step [µs]`` last."""
     cols = _columns(columns)
-    head = "| policy | scenario | shield | episodes | " + "".join(f"{m.header} | " for m in cols)
-    lines = [head.rstrip(), "|" + "---|" * (4 + len(cols))]
+    cond = any(r.get("condition", DEFAULT_CONDITION) != DEFAULT_CONDITION for r in runs)
+    keys = ["policy", "scenario", *(["condition"] if cond else []), "shield", "episodes"]
+    heads = keys + [m.header for m in cols] + (["step [µs]"] if step_time else [])
+    lines = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
     for r in runs:
-        cells = "".join(f"{_fmt(r.get(m.key), m.percent)} | " for m in cols)
-        lines.append(f"| {r['policy']} | {r['scenario']} | {r['shield']} | {r['episodes']} | "
-                     + cells.rstrip())
+        cells = [str(r.get(k, DEFAULT_CONDITION)) for k in keys]
+        cells += [_fmt(r.get(m.key), m.percent) for m in cols]
+        cells += [_fmt_time(r.get("step_time_us"))] if step_time else []
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -328,7 +367,9 @@ def _plot(runs: list[dict], path: Path,
                         for m in ms]).reshape(-1, 2).T
         ax.bar(np.arange(len(shown)) + k * width, vals, width,
                yerr=np.clip(np.nan_to_num(err), 0.0, None),
-               capsize=3, label=f"{r['policy']} / {r['scenario']} / shield {r['shield']}")
+               capsize=3, label=f"{r['policy']} / {r['scenario']} / shield {r['shield']}"
+               + ("" if r.get("condition", DEFAULT_CONDITION) == DEFAULT_CONDITION
+                  else f" / {r['condition']}"))
     ax.set_xticks(np.arange(len(shown)) + 0.4 - width / 2)
     ax.set_xticklabels([m.label for m in shown], fontsize=8)
     per_step = [m.label for m in shown if m.kind != "rate"]

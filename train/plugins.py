@@ -1,10 +1,12 @@
-"""Extensions on the command line: ``--plugin`` files and modules, and ``--shield`` lists.
+"""Extensions on the command line: ``--plugin`` files and modules, ``--shield`` and
+``--condition(s)`` lists.
 
-A researcher's filter, scenario or metric is one file that registers itself
+A researcher's filter, scenario, sensing condition or metric is one file that registers itself
 (:func:`safety.register_filter`, :func:`unicycle_env.scenarios.register_scenario`,
-:func:`train.metrics.register_metric`). ``unicycle eval|compare|certify|train --plugin
-my_filter.py`` imports it before the options are checked, so its names are valid there;
-``--plugin`` takes a file path or a dotted module name, repeated or comma-separated. The
+:func:`unicycle_env.scenarios.register_condition`, :func:`train.metrics.register_metric`).
+``unicycle eval|compare|certify|train --plugin my_filter.py`` imports it before the options
+are checked, so its names are valid there; ``--plugin`` takes a file path or a dotted module
+name, repeated or comma-separated. The
 environment variable ``UNICYCLE_PLUGINS`` (comma-separated) is read too, so worker processes
 started by a command see the same plugins.
 """
@@ -20,16 +22,21 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from safety.base import SHIELD_ALIASES, filter_names
+from unicycle_env.scenarios.conditions import DEFAULT_CONDITION, condition_names
 
-__all__ = ["plugin_field", "load_plugins", "parse_shields", "canonical_plugins",
-           "plugin_fingerprints", "changed_plugins", "plugin_path", "SHIELD_HELP",
-           "PLUGIN_HELP", "ENV_VAR"]
+__all__ = ["plugin_field", "load_plugins", "parse_shields", "parse_conditions",
+           "canonical_plugins", "plugin_fingerprints", "changed_plugins", "plugin_path",
+           "SHIELD_HELP", "CONDITION_HELP", "PLUGIN_HELP", "ENV_VAR"]
 
 ENV_VAR = "UNICYCLE_PLUGINS"
 
 SHIELD_HELP = ("safety filter(s), a comma list of registered names (none, avoidance, or a "
                "--plugin's; 'on' = avoidance, 'off' = none, 'both' = avoidance,none)")
 
+CONDITION_HELP = (f"sensing condition(s) of unicycle_env.scenarios.conditions "
+                  f"({DEFAULT_CONDITION}: the scenario as written; "
+                  f"{', '.join(n for n in condition_names() if n != DEFAULT_CONDITION)} or a "
+                  "--plugin's)")
 
 PLUGIN_HELP = ("comma-separated files (path.py) or modules that register safety filters, "
                f"scenarios or metrics, imported before the options are checked (also ${ENV_VAR})")
@@ -184,4 +191,30 @@ def parse_shields(text: str, *, single: bool = False) -> list[str]:
                          "--plugin file can register more)")
     if single and len(names) != 1:
         raise ValueError(f"--shield takes one filter here, got {', '.join(names)}")
+    return names
+
+
+def parse_conditions(text: str, *, flag: str = "--conditions", single: bool = False
+                     ) -> list[str]:
+    """The sensing condition names of a ``--conditions`` (or, ``single=True``, ``--condition``)
+    value: a comma list of registered names (:func:`unicycle_env.scenarios.condition_names`),
+    ``all`` for every registered one; duplicates are dropped, the order kept.
+
+    Raises:
+        ValueError: an empty list, an unknown name (listing the registered ones), or several
+            conditions (``all`` included) where one is allowed.
+    """
+    known = condition_names()
+    names: list[str] = []
+    for p in _split([text]):
+        names += list(known) if p == "all" else [p]
+    names = list(dict.fromkeys(names))
+    unknown = [n for n in names if n not in known]
+    if not names or unknown:
+        raise ValueError(f"{flag} {text!r}: unknown sensing condition(s) "
+                         f"{', '.join(unknown) or repr(text)}; registered: {', '.join(known)}"
+                         f"{'' if single else ' (all = every one)'}; a --plugin file can "
+                         "register more")
+    if single and len(names) != 1:
+        raise ValueError(f"{flag} takes one sensing condition, got {', '.join(names)}")
     return names

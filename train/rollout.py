@@ -68,7 +68,8 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  n_neighbours: int = 4, record: bool = False, snapshot_times=(),
                  progress: Progress | None = None, first_batch: int = 0,
-                 on_batch=None, agents: str = "all") -> tuple[list[dict], Recording | None]:
+                 on_batch=None, agents: str = "all",
+                 timing: dict | None = None) -> tuple[list[dict], Recording | None]:
     """Play ``episodes`` episodes in batches of ``batch`` and return one row per episode and
     vehicle (see the module docstring), plus a :class:`Recording` of episode 0 if ``record``.
 
@@ -82,6 +83,15 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
     (:func:`safety.base.make_filter`: ``True``/``"avoidance"``, ``False``/``"none"``, a
     registered name or an instance); with ``agents="ego"`` it is vehicle 0's, and the others
     shield with it too (with the paper's law when it is ``"none"``), as in ``Tracking-v0``.
+
+    ``timing``, a dict, accumulates the stepping cost of the batches played: ``"seconds"``,
+    the wall time [s] of their stepping loops (observations, the policy, the world's step with
+    the filter, the metrics; not building or resetting the world, and not each batch's first
+    control period, which loads the compiled kernels), and ``"steps"``, the control periods
+    timed × episodes in the batch [-] (a batch steps until its last episode ends, finished
+    episodes included), so ``seconds / steps`` is the wall time of one environment step of
+    one episode. It is updated before ``on_batch`` is called. A measurement: it varies with
+    the machine and its load, and is never part of a row.
     """
     from safety.base import is_no_filter, make_filter
 
@@ -118,7 +128,7 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
                  else int(max_steps))
         new = _play(w, layout, policy, flags, torque, rng, steps, c * batch,
                     recording if c == 0 else None, snapshot_times, progress, background,
-                    metrics=selected)
+                    metrics=selected, timing=timing)
         rows += [r for r in new if agents == "all" or r["agent"] == 0]
         if on_batch is not None:
             on_batch(c, rows)
@@ -126,11 +136,14 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
 
 
 def _play(w: World, layout, policy, flags, torque, rng, steps, first_episode, recording,
-          snapshot_times, progress, background=None, metrics=None) -> list[dict]:
+          snapshot_times, progress, background=None, metrics=None,
+          timing=None) -> list[dict]:
     """Step the batch ``w`` for at most ``steps`` control periods (each world until its episode
     ends) and return its rows: one per episode and vehicle with every metric of ``metrics``
-    (default: the registered ones)."""
+    (default: the registered ones). ``timing`` (a dict) accumulates the loop's wall time and
+    steps × B (see :func:`run_episodes`)."""
     import copy
+    import time
 
     B, N = w.B, w.N
     alive = np.ones(B, dtype=bool)
@@ -138,8 +151,12 @@ def _play(w: World, layout, policy, flags, torque, rng, steps, first_episode, re
     snaps = sorted(snapshot_times)
     if recording is not None:
         recording.append(w, None)
+    start, stepped = None, 0  # timed from the end of the first step (kernels loaded by then)
     obs = layout.build()
     for _ in range(steps):
+        if stepped == 1:
+            start = time.perf_counter()
+        stepped += 1
         action, _ = policy.predict(obs.reshape(B * N, -1), deterministic=True)
         action = np.clip(np.asarray(action, dtype=float).reshape(B, N, 2), -1.0, 1.0)
         out = w.step(action, rng, torque=torque, shielded=flags, background=background)
@@ -158,6 +175,10 @@ def _play(w: World, layout, policy, flags, torque, rng, steps, first_episode, re
         if not alive.any():
             break
         obs = layout.build()
+    if timing is not None:
+        timed = 0.0 if start is None else time.perf_counter() - start
+        timing["seconds"] = timing.get("seconds", 0.0) + timed
+        timing["steps"] = timing.get("steps", 0) + max(stepped - 1, 0) * B
     rows = tracked.rows(first_episode)
     if progress is not None:
         progress.advance_episodes(B)

@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["enabled", "rk4_torque_hold", "shield_inputs"]
+__all__ = ["enabled", "rk4_torque_hold", "shield_inputs", "qp_solve"]
 
 try:  # pragma: no cover - depends on the installation
     import numba
@@ -154,6 +154,24 @@ class StepConsts(NamedTuple):
     substeps: int          # RK4 steps per period
     arena: float           # half-width of the arena [m]
     weights: np.ndarray    # (4,) reward weights, in REWARD_TERMS' order
+    eta: np.ndarray        # (E,) entity speed bounds [m/s]
+    moving: np.ndarray     # (E,) 1.0 for vehicles and movers
+    cooperative: np.ndarray  # (E,) the vehicles
+
+
+class StepFilter(NamedTuple):
+    """Which built-in filter the step runs and its options (:func:`step_filter`)."""
+
+    kind: int          # FILTER_IDS
+    gamma: float       # CBF-QP: class-K gain [1/s]
+    eps: float         # CBF-QP: boundary layer [m]
+    robust: float      # CBF-QP: 1.0 for the robust variant
+    D: np.ndarray      # (N, E) CBF-QP: safety distances [m]
+
+
+FILTER_IDS = {"avoidance": 0, "cbf": 1}
+"""The built-in filters of the fused step (:class:`~safety.avoidance_filter.AvoidanceFilter`
+and :class:`~safety.cbf.CBFQPFilter`; ``none`` switches every shield off instead)."""
 
 
 class StepDraws(NamedTuple):
@@ -181,13 +199,15 @@ def _offsets(columns) -> dict[str, int]:
 
 
 FLOAT_COLUMNS = (("u_nominal", 2), ("u_filtered", 2), ("nearest_estimate", 1), ("action", 2),
-                 ("u", 2), ("V", 1), ("requested_torques", 2), ("torques", 2), ("min_distance", 1),
+                 ("u", 2), ("V", 1), ("slack", 1),
+                 ("requested_torques", 2), ("torques", 2), ("min_distance", 1),
                  ("margin", 1), ("tracking_error", 1), ("reward_tracking", 1),
                  ("reward_effort", 1), ("reward_safety", 1), ("reward_contact", 1))
 """The float outputs of the step per vehicle, ``(name, width)`` in column order: u^o, the
 filter's u (u^o where it did not act), the nearest estimated distance, the applied action, u of
 the applied action, the paper's law's largest avoidance value (17) over the sensed entities
-(its ``V`` diagnostic), requested and applied torques, the measurements and the reward
+(its ``V`` diagnostic), the CBF-QP filter's slack (its ``slack`` diagnostic), requested and
+applied torques, the measurements and the reward
 terms."""
 BOOL_COLUMNS = (("shield_active", 1), ("saturated", 1), ("cost", 1), ("contact", 1),
                 ("out_of_arena", 1), ("overspeed", 1))
@@ -195,8 +215,8 @@ BOOL_COLUMNS = (("shield_active", 1), ("saturated", 1), ("cost", 1), ("contact",
 _FO, _BO = _offsets(FLOAT_COLUMNS), _offsets(BOOL_COLUMNS)
 N_FLOAT, N_BOOL = sum(w for _, w in FLOAT_COLUMNS), sum(w for _, w in BOOL_COLUMNS)
 # Column indices as module constants (numba freezes globals into the compiled kernel).
-F_UNOM, F_UFILT, F_NEAR, F_ACT, F_U, F_V = (_FO[k] for k in (
-    "u_nominal", "u_filtered", "nearest_estimate", "action", "u", "V"))
+F_UNOM, F_UFILT, F_NEAR, F_ACT, F_U, F_V, F_SLACK = (_FO[k] for k in (
+    "u_nominal", "u_filtered", "nearest_estimate", "action", "u", "V", "slack"))
 F_REQ, F_TQ, F_DMIN, F_MARGIN, F_TRACK = (_FO[k] for k in (
     "requested_torques", "torques", "min_distance", "margin", "tracking_error"))
 F_REWARD = _FO["reward_tracking"]  # the four reward terms follow in REWARD_TERMS' order
@@ -285,6 +305,225 @@ def shield_inputs(u_nominal, rel, mask, r, R, h, mu_bar, K_a, rule: str):
     return u.reshape(B, N, 2), active.reshape(B, N), values.reshape(B, N, E)
 
 
+def _build_qp():
+    """The exact two-variable QP of :mod:`safety.qp2` for one program, compiled: the same
+    candidates (the faces of the feasible set, then the smallest uniform slack) from the same
+    elementwise primitives, in the same order, so it equals :func:`safety.qp2.solve`."""
+    from safety.qp2 import TOL, line_circle_terms, line_line_terms, three_pieces_terms
+
+    jit = numba.njit(cache=True)
+    lc, ll, three = jit(line_circle_terms), jit(line_line_terms), jit(three_pieces_terms)
+
+    @jit
+    def unit(ax, ay, b, K):
+        for q in range(K):
+            n = np.hypot(ax[q], ay[q])
+            if not n > 0:
+                n = 1.0
+            ax[q], ay[q], b[q] = ax[q] / n, ay[q] / n, b[q] / n
+
+    @jit
+    def project(u0x, u0y, ax, ay, b, mask, rho, K):
+        """``(x, y, feasible)`` of :func:`safety.qp2.project` (a, b already unit-scaled)."""
+        big = 0.0
+        for q in range(K):
+            if mask[q]:
+                big = max(big, abs(b[q]))
+        tol = TOL * max(rho, big, np.hypot(u0x, u0y))
+        best, bx, by = np.inf, np.nan, np.nan
+        n0 = np.hypot(u0x, u0y)
+        for c in range(2 + 4 * K + K * K):  # u°, radial, feet, line–circle, line–line
+            if c == 0:
+                x, y = u0x, u0y
+            elif c == 1:
+                if n0 > 0:
+                    x, y = u0x / n0 * rho, u0y / n0 * rho
+                else:
+                    x, y = rho, 0.0
+            elif c < 2 + K:
+                q = c - 2
+                if not mask[q]:
+                    continue
+                v = b[q] - (ax[q] * u0x + ay[q] * u0y)
+                x, y = u0x + v * ax[q], u0y + v * ay[q]
+            elif c < 2 + 3 * K:
+                q, side = (c - 2 - K) // 2, (c - 2 - K) % 2
+                if not mask[q]:
+                    continue
+                x1, y1, x2, y2, ok = lc(ax[q], ay[q], b[q], rho, tol)
+                if not ok > 0:
+                    continue
+                x, y = (x1, y1) if side == 0 else (x2, y2)
+            else:
+                q, p = (c - 2 - 3 * K) // K, (c - 2 - 3 * K) % K
+                if not (mask[q] and mask[p]):
+                    continue
+                x, y, ok = ll(ax[q], ay[q], b[q], ax[p], ay[p], b[p])
+                if not ok > 0:
+                    continue
+            if not (np.isfinite(x) and np.isfinite(y)):
+                continue
+            if np.hypot(x, y) > rho * (1 + 1e-12) + tol:
+                continue
+            good = True
+            for q in range(K):
+                if mask[q] and x * ax[q] + y * ay[q] < b[q] - tol:
+                    good = False
+                    break
+            if not good:
+                continue
+            dist = (x - u0x) ** 2 + (y - u0y) ** 2
+            if dist < best:
+                best, bx, by = dist, x, y
+        if not best < np.inf:
+            return np.nan, np.nan, False
+        nb = np.hypot(bx, by)
+        if nb > rho:
+            bx, by = bx / nb * rho, by / nb * rho
+        return bx, by, True
+
+    @jit
+    def piece_max(x, y, ax, ay, b, mask, K):
+        out = -np.inf
+        for q in range(K):
+            if mask[q]:
+                out = max(out, b[q] - (x * ax[q] + y * ay[q]))
+        return out
+
+    @jit
+    def min_slack(ax, ay, b, mask, rho, K):
+        """:func:`safety.qp2.min_slack` (a, b already unit-scaled)."""
+        best = np.inf
+        anyk = False
+        for q in range(K):
+            anyk = anyk or mask[q]
+        if not anyk:
+            return -np.inf
+        lim = rho * (1 + 1e-12)
+        for c in range(1 + K):  # 0; each applying piece's best on the circle
+            if c > 0 and not mask[c - 1]:
+                continue
+            x, y = (0.0, 0.0) if c == 0 else (rho * ax[c - 1], rho * ay[c - 1])
+            if np.isfinite(x) and np.isfinite(y) and np.hypot(x, y) <= lim:
+                best = min(best, piece_max(x, y, ax, ay, b, mask, K))
+        for q in range(K):  # two applying pieces equal on the circle
+            for p in range(K):
+                if not (mask[q] and mask[p]):
+                    continue
+                dax, day, db = ax[q] - ax[p], ay[q] - ay[p], b[q] - b[p]
+                dn = np.hypot(dax, day)
+                if not dn > 1e-12:
+                    continue
+                x1, y1, x2, y2, ok = lc(dax / dn, day / dn, db / dn, rho, 0.0)
+                if not ok > 0:
+                    continue
+                for x, y in ((x1, y1), (x2, y2)):
+                    if np.isfinite(x) and np.isfinite(y) and np.hypot(x, y) <= lim:
+                        best = min(best, piece_max(x, y, ax, ay, b, mask, K))
+        for q in range(K):  # three pieces equal inside
+            for p in range(q + 1, K):
+                for r in range(p + 1, K):
+                    if not (mask[q] and mask[p] and mask[r]):
+                        continue
+                    x, y, ok = three(ax[q], ay[q], b[q], ax[p], ay[p], b[p], ax[r], ay[r], b[r])
+                    if ok > 0 and np.isfinite(x) and np.isfinite(y) and np.hypot(x, y) <= lim:
+                        best = min(best, piece_max(x, y, ax, ay, b, mask, K))
+        return best
+
+    @jit
+    def copy_unit(ax, ay, b, wx, wy, wb, shift, K):
+        for q in range(K):
+            wx[q], wy[q], wb[q] = ax[q], ay[q], b[q] - shift
+        unit(wx, wy, wb, K)
+
+    @jit
+    def solve(u0x, u0y, ax, ay, b, mask, rho, K, wx, wy, wb):
+        """``(x, y, slack)`` of :func:`safety.qp2.solve`: the same scalings in the same order
+        (at the smallest slack the relaxed set is a point, whose position moves as the square
+        root of a rounding difference). ``ax, ay, b`` are scaled in place; ``w*`` scratch."""
+        unit(ax, ay, b, K)
+        copy_unit(ax, ay, b, wx, wy, wb, 0.0, K)
+        x, y, ok = project(u0x, u0y, wx, wy, wb, mask, rho, K)
+        if ok:
+            return x, y, 0.0
+        copy_unit(ax, ay, b, wx, wy, wb, 0.0, K)
+        s = max(min_slack(wx, wy, wb, mask, rho, K), 0.0)
+        copy_unit(ax, ay, b, wx, wy, wb, s, K)
+        x, y, _ = project(u0x, u0y, wx, wy, wb, mask, rho, K)
+        return x, y, s
+
+    return solve
+
+
+def _build_qp_batch():
+    solve = _kernel("qp")
+
+    @numba.njit(cache=True)
+    def kernel(u0, a, b, rho, mask):
+        M, K = b.shape
+        out = np.empty((M, 2))
+        slack = np.empty(M)
+        ax, ay, bb = np.empty(K), np.empty(K), np.empty(K)
+        wx, wy, wb = np.empty(K), np.empty(K), np.empty(K)
+        for m in range(M):
+            for q in range(K):
+                ax[q], ay[q], bb[q] = a[m, q, 0], a[m, q, 1], b[m, q]
+            out[m, 0], out[m, 1], slack[m] = solve(u0[m, 0], u0[m, 1], ax, ay, bb, mask[m],
+                                                   rho[m], K, wx, wy, wb)
+        return out, slack
+
+    return kernel
+
+
+def qp_solve(u0, a, b, rho, mask=None):
+    """The compiled :func:`safety.qp2.solve` for ``(..., 2)``, ``(..., K, 2)``, ``(..., K)``
+    arrays (tested equal to it): ``(u, slack)``."""
+    u0 = np.asarray(u0, float)
+    lead, K = u0.shape[:-1], np.shape(b)[-1]
+    mask = np.ones(np.shape(b), bool) if mask is None else np.asarray(mask, bool)
+    rho = np.broadcast_to(np.asarray(rho, float), lead)
+    M = int(np.prod(lead))
+    u, s = _kernel("qp_batch")(np.ascontiguousarray(u0.reshape(-1, 2)),
+                               np.ascontiguousarray(np.asarray(a, float).reshape(M, K, 2)),
+                               np.ascontiguousarray(np.asarray(b, float).reshape(M, K)),
+                               np.ascontiguousarray(rho.reshape(-1)),
+                               np.ascontiguousarray(mask.reshape(M, K)))
+    return u.reshape(lead + (2,)), s.reshape(lead)
+
+
+def _build_cbf():
+    """The CBF-QP filter (:class:`safety.cbf.CBFQPFilter`) of one vehicle, compiled from the
+    same :func:`~safety.cbf.braking_terms`, :func:`~safety.cbf.barrier_terms` and QP."""
+    from safety.cbf import barrier_terms, braking_terms
+
+    jit = numba.njit(cache=True)
+    brake, barrier = jit(braking_terms), jit(barrier_terms)
+    solve = _kernel("qp")
+
+    @jit
+    def cbf_one(ux, uy, rel, vx, vy, sensed, R, D, eps, gamma, robust, mu, k, eta, moving,
+                cooperative, on_row, ax, ay, bb, mk, wx, wy, wb):
+        """``(active, u_x, u_y, slack)`` for the input u° (within the disc) of one vehicle."""
+        E = rel.shape[0]
+        N = on_row.shape[0]
+        K = 0  # the applying constraints, compacted in entity order (the QP's order)
+        for e in range(E):
+            if not sensed[e] or not np.hypot(rel[e, 0], rel[e, 1]) < R[e]:
+                continue
+            coop = 1.0 if (e < N and on_row[e] and cooperative[e]) else 0.0
+            a, beta, w = brake(mu, k, eta[e], moving[e], coop, robust)
+            ax[K], ay[K], bb[K], _ = barrier(rel[e, 0], rel[e, 1], vx, vy, D[e], eps, a, beta,
+                                             w, k, gamma)
+            mk[K] = True
+            K += 1
+        if K == 0:
+            return False, ux, uy, 0.0
+        x, y, s = solve(ux, uy, ax, ay, bb, mk, mu, K, wx, wy, wb)
+        return True, x, y, s
+
+    return cbf_one
+
+
 def _build_step():
     """The whole control period of :meth:`World.step` for B worlds in one compiled call."""
     from agents.tracking import g_saturated_terms, law10_terms
@@ -294,6 +533,7 @@ def _build_step():
     from .dynamics import (
         force_torque_terms,
         front_terms,
+        front_velocity_terms,
         linearised_terms,
         linearising_terms,
         wheel_terms,
@@ -304,8 +544,9 @@ def _build_step():
 
     jit = numba.njit(cache=True)
     rewards = jit(reward_terms)
-    shield_one, rk4_one = _kernel("compose"), _kernel("rk4_one")
+    shield_one, rk4_one, cbf_one = _kernel("compose"), _kernel("rk4_one"), _kernel("cbf")
     front, lin, lin_inv = jit(front_terms), jit(linearising_terms), jit(linearised_terms)
+    fvel = jit(front_velocity_terms)
     wheel, ft = jit(wheel_terms), jit(force_torque_terms)
     s2d, d2s = jit(square_to_disc_terms), jit(disc_to_square_terms)
     liss, gsat, law10 = jit(lissajous_terms), jit(g_saturated_terms), jit(law10_terms)
@@ -325,13 +566,15 @@ def _build_step():
         d1, d2 = s2d(a1, a2)
         return mu * d1, mu * d2
 
-    def kernel(st, ctl, c, dr, out_f, out_b, values):
-        # The four tuples in the field order of StepState, StepControl, StepConsts and
-        # StepDraws (plain tuples: numba dispatches on them without the slow typeof path).
+    def kernel(st, ctl, c, fc, dr, out_f, out_b, values):
+        # The five tuples in the field order of StepState, StepControl, StepConsts,
+        # StepFilter and StepDraws (plain tuples: numba dispatches on them without the slow
+        # typeof path).
         state, t, ref, obst, mover, hist, est, has_est, drops, sensed = st
         action, torque, on, background, any_on, ptr = ctl
         (vp, sens, lag_lo, lag_frac, max_drops, gr, gR, gh, gK, not_self, diam, rule, dt,
-         substeps, arena, weights) = c
+         substeps, arena, weights, eta, moving, cooperative) = c
+        fkind, fgamma, feps, frobust, fD = fc
         draws_u, draws_ang, draws_g, draws_drop = dr
         B, N, E = est.shape[0], est.shape[1], est.shape[2]
         Mo = obst.shape[1]
@@ -340,6 +583,8 @@ def _build_step():
         h_ = dt / substeps
         for b in numba.prange(B):  # worlds are independent (threads when compiled parallel)
             rel = np.empty((E, 2))  # z_i − ẑ_e of one vehicle, for the shield
+            qx, qy, qb, qw = np.empty(E), np.empty(E), np.empty(E), np.empty((3, E))
+            qm = np.empty(E, dtype=np.bool_)  # the CBF-QP's constraints and scratch
             # --- actions: background vehicles run law (10); shields act on the others ------
             for i in range(N):
                 rho, m, l, J, M, k = (vp[i, VP_RHO], vp[i, VP_M], vp[i, VP_L_AXLE], vp[i, VP_J],
@@ -372,8 +617,21 @@ def _build_step():
                     f = scale(np.sqrt(un1 * un1 + un2 * un2), mu)
                     for e in range(E):
                         rel[e, 0], rel[e, 1] = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
-                    active, us1, us2 = shield_one(un1 * f, un2 * f, rel, sensed[b, i], gr[i],
-                                                  gR[i], gh[i], gK[i], mu, rule, values[b, i])
+                    slack = 0.0
+                    if fkind == 0:
+                        active, us1, us2 = shield_one(un1 * f, un2 * f, rel, sensed[b, i],
+                                                      gr[i], gR[i], gh[i], gK[i], mu, rule,
+                                                      values[b, i])
+                    else:
+                        vx, vy = fvel(x[2], x[3], x[4], L)
+                        active, us1, us2, slack = cbf_one(
+                            un1 * f, un2 * f, rel, vx, vy, sensed[b, i], gR[i], fD[i], feps,
+                            fgamma, frobust, mu, k, eta, moving, cooperative,
+                            on[b % on.shape[0]], qx, qy, qb, qm, qw[0], qw[1], qw[2])
+                        if active:  # onto the disc, as the world does with any filter's u
+                            g = scale(np.sqrt(us1 * us1 + us2 * us2), mu)
+                            us1, us2 = us1 * g, us2 * g
+                    out_f[b, i, F_SLACK] = slack
                     if not active and tq and f < 1.0:  # bounded torque request (Lemma 2.1)
                         active, us1, us2 = True, un1 * f, un2 * f
                     if active:
@@ -385,6 +643,8 @@ def _build_step():
                         else:
                             a1, a2 = d2s(us1 / mu, us2 / mu)
                         a1, a2 = clip1(a1), clip1(a2)
+                else:
+                    out_f[b, i, F_SLACK] = 0.0
                 if not active:
                     out_f[b, i, F_UFILT], out_f[b, i, F_UFILT + 1] = un1, un2
                 vmax = 0.0
@@ -573,7 +833,8 @@ def _kernel(name: str):
     if name not in _KERNELS:
         _KERNELS[name] = {"step": _build_step, "observe": _build_observe,
                           "compose": _build_compose, "shield": _build_shield,
-                          "rk4_one": _build_rk4_one, "rk4": _build_rk4}[name]()
+                          "rk4_one": _build_rk4_one, "rk4": _build_rk4, "qp": _build_qp,
+                          "qp_batch": _build_qp_batch, "cbf": _build_cbf}[name]()
     return _KERNELS[name]
 
 
@@ -597,8 +858,33 @@ def step_consts(w) -> StepConsts:
             gain_r=w.gain_r, gain_R=w.gain_R, gain_h=w.gain_h, gain_K=w.gain_K,
             not_self=w.not_self, diam=w.diam, rule=RULE_IDS[w.rule], dt=float(w.dt),
             substeps=int(w.substeps), arena=float(w.bounds["arena"]),
-            weights=np.array([wt.tracking, wt.effort, wt.safety, wt.contact], dtype=float))
+            weights=np.array([wt.tracking, wt.effort, wt.safety, wt.contact], dtype=float),
+            eta=np.ascontiguousarray(w.speed_bounds, dtype=float),
+            moving=np.ascontiguousarray(w.kind == 1, dtype=float),
+            cooperative=np.ascontiguousarray(w.cooperative, dtype=np.bool_))
     return w._step_consts
+
+
+def step_filter(w) -> tuple:
+    """The :class:`StepFilter` of world ``w``'s filter as a plain tuple (cached on the world
+    and on the filter's options, which are read at every step)."""
+    from safety.cbf import CBFQPFilter
+
+    f = w.filter
+    if type(f) is CBFQPFilter:
+        key = (f.gamma, f.boundary_layer, f.robust, f.safety_distance)
+    else:
+        key = None
+    cached = w.__dict__.get("_step_filter")
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    if key is None:
+        fc = (FILTER_IDS["avoidance"], 0.0, 1.0, 0.0, np.zeros((w.N, w.E)))
+    else:
+        fc = (FILTER_IDS["cbf"], float(f.gamma), float(f.boundary_layer), float(f.robust),
+              np.ascontiguousarray(f.distances(w.gain_r, w.Delta, w.Delta_hold), dtype=float))
+    w.__dict__["_step_filter"] = (key, fc)
+    return fc
 
 
 def _consts_tuple(w) -> tuple:
@@ -626,8 +912,8 @@ def world_step(w, action, draws, torque, on, background) -> dict:
           w.sensed)
     ctl = (np.ascontiguousarray(action, dtype=np.float64), torque, on, background,
            bool(on.any()), int(w.ptr))
-    w.ptr = int(_pick("step", B)(st, ctl, _consts_tuple(w), tuple(draws), out_f, out_b,
-                                 values))
+    w.ptr = int(_pick("step", B)(st, ctl, _consts_tuple(w), step_filter(w), tuple(draws),
+                                 out_f, out_b, values))
     return {  # the named columns (FLOAT_COLUMNS, BOOL_COLUMNS; u_filtered stays inside)
         "u_nominal": out_f[:, :, F_UNOM:F_UNOM + 2], "nearest_estimate": out_f[:, :, F_NEAR],
         "action": out_f[:, :, F_ACT:F_ACT + 2], "u": out_f[:, :, F_U:F_U + 2],
@@ -640,7 +926,14 @@ def world_step(w, action, draws, torque, on, background) -> dict:
         "reward_terms": {"tracking": out_f[:, :, F_REWARD], "effort": out_f[:, :, F_REWARD + 1],
                          "safety": out_f[:, :, F_REWARD + 2],
                          "contact": out_f[:, :, F_REWARD + 3]},
-        "shield_diagnostics": ({"V": out_f[:, :, F_V]} if "V" in w.filter.diagnostics else {})}
+        "shield_diagnostics": _diagnostics(w.filter.diagnostics, out_f)}
+
+
+def _diagnostics(names, out_f) -> dict:
+    """The filter's declared diagnostics from the kernel's columns."""
+    cols = {"V": lambda: out_f[:, :, F_V], "slack": lambda: out_f[:, :, F_SLACK],
+            "infeasible": lambda: (out_f[:, :, F_SLACK] > 0).astype(float)}
+    return {name: cols[name]() for name in names}
 
 
 def observe(layout) -> np.ndarray:

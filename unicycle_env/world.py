@@ -53,6 +53,7 @@ from agents.tracking import tracking_law
 from safety.avoidance import RULES, UNSAFE_RULES, clip_to_disc, disc_scale
 from safety.avoidance_filter import AvoidanceFilter
 from safety.base import FilterInputs, NoFilter, SafetyFilter, is_no_filter, make_filter
+from safety.cbf import CBFQPFilter
 from safety.design import AvoidanceDesign, agent_designs, check_control_period, max_control_dt
 
 from . import _accel
@@ -67,7 +68,7 @@ from .trajectories import lissajous
 __all__ = ["RewardWeights", "World", "STATIC", "MOVING", "MAX_SUBSTEPS", "MAX_WORLD_BYTES",
            "world_bytes", "COMPILED_FILTERS", "FUSED_METHODS"]
 
-COMPILED_FILTERS = (NoFilter, AvoidanceFilter)
+COMPILED_FILTERS = (NoFilter, AvoidanceFilter, CBFQPFilter)
 """The filter classes the fused compiled step implements (exact classes: a subclass, like any
 other filter, runs the numpy path, which is the specification)."""
 
@@ -86,7 +87,8 @@ _BUILTIN_FILTER_FN = {cls: cls.filter for cls in COMPILED_FILTERS}
 PACKED = frozenset({"params", "G", "kappa", "noise_radius", "noise_std", "noise_clip", "quant",
                     "dropout", "R", "max_drops", "_lag_lo", "_lag_frac", "gain_r", "gain_R",
                     "gain_h", "gain_K", "not_self", "diam", "bounds", "v_limit", "omega_limit",
-                    "mu_bar", "k", "L", "H"})
+                    "mu_bar", "k", "L", "H", "Delta", "Delta_hold", "speed_bounds", "kind",
+                    "cooperative"})
 """Attributes packed into the compiled step's constants: assigning one rebuilds them."""
 
 
@@ -462,6 +464,7 @@ class World(metaclass=_StageWatch):
         if name in PACKED and "_step_consts" in self.__dict__:  # rebuild the packed tables
             self.__dict__.pop("_step_consts", None)
             self.__dict__.pop("_step_consts_tuple", None)
+            self.__dict__.pop("_step_filter", None)
         object.__setattr__(self, name, value)
 
     def check_shield_period(self, on) -> None:

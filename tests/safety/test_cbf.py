@@ -28,7 +28,8 @@ def test_names_options_and_errors():
 
 def test_the_constraint_is_the_derived_half_plane():
     """One static obstacle straight ahead: n points from it to the front point, and
-    b = −γh − a v_n/s + k v_n with h = s + v_n, s = sqrt(2 a (d − r)) (nominal filter)."""
+    b = −γh − a v_n/s − ‖ż_⊥‖²/d + k v_n with h = s + v_n, s = sqrt(2 a (d − r − ε)) outside
+    the boundary layer (nominal filter)."""
     w = World("clutter", 1, shield="cbf-qp")
     rng = np.random.default_rng(0)
     w.reset(rng)
@@ -46,11 +47,37 @@ def test_the_constraint_is_the_derived_half_plane():
     zd = inputs.z_dot[0, 0]
     vn = n @ zd
     mu, k, r = float(inputs.mu_bar[0]), float(inputs.k[0]), float(inputs.r[0, e])
-    s = np.sqrt(2 * mu * (d - r))
+    eps = w.filter.boundary_layer
+    assert d > r + 2 * eps
+    s = np.sqrt(2 * mu * (d - r - eps))
     h = s + vn
     perp2 = zd @ zd - vn * vn
     want = -1.0 * h - mu * vn / s - perp2 / d + k * vn
     np.testing.assert_allclose(b[0, 0, e], want, rtol=1e-10)
+
+
+def test_the_barrier_is_c1_with_its_zero_level_at_D():
+    """ψ and its slope are continuous at d = D + 2ε (the tangent tail), h = 0 at d = D with
+    v_n = w, and the constraint stays finite and pushes out (b > 0 when approaching) inside D,
+    where the square root alone was singular."""
+    from safety.cbf import barrier_terms
+
+    D, eps, a, beta, k, gamma = 0.5, 0.01, 1.2, 0.5, 2.0, 1.0
+    j = D + 2 * eps
+    d = np.array([j - 1e-9, j + 1e-9, D, 0.3 * D])
+    zero = np.zeros_like(d)
+    _, _, _, h = barrier_terms(d, zero, zero, zero, D, eps, a, beta, 0.0, k, gamma)
+    assert abs(h[0] - h[1]) < 1e-6                       # continuous at the junction
+    assert abs(h[2]) < 1e-12                             # the zero level at d = D
+    # The slope: the constraint's coefficient of v_n, from b at two speeds.
+    vn = 1e-3
+    b0 = barrier_terms(d, zero, zero, zero, D, eps, a, beta, 0.0, k, gamma)[2]
+    b1 = barrier_terms(d, zero, zero + vn, zero, D, eps, a, beta, 0.0, k, gamma)[2]
+    slope = -(b1 - b0) / vn - gamma + k                  # b = −γh − ψ' v_n + k v_n
+    np.testing.assert_allclose(slope[0], slope[1], rtol=1e-6)   # C¹
+    assert np.all(np.isfinite(b1)) and slope.max() <= a * beta / np.sqrt(2 * a * beta * eps) + 1e-9
+    approach = barrier_terms(d, zero, zero - 0.1, zero, D, eps, a, beta, 0.0, k, gamma)[2]
+    assert np.all(approach[2:] > 0)
 
 
 @pytest.mark.parametrize("scenario, episodes", [("clutter", 6), ("paper-example1", 1),

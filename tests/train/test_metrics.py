@@ -180,8 +180,10 @@ FROZEN = {
          False, False, True, -12.34396963161234, 200),
         (1, 0, False, False, 1.109096678158877, 0.06615149861025098, 0.0, 0.03921061673107694,
          False, False, True, -12.34396963161234, 200),
-        (2, 0, False, False, 0.08188230337842356, math.nan, 1.0, 0.03880136509323043, False,
-         False, True, -32.557527731597, 200),
+        # Episode 2 re-recorded when intruder stopped starting its mover within R of the
+        # vehicle (its former start was 0.08 m away); episodes 0 and 1 are the former code's.
+        (2, 0, False, False, 2.8058464918071797, 0.06615149861025098, 0.0, 0.03921061673107694,
+         False, False, True, -12.34396963161234, 200),
     ],
 }
 

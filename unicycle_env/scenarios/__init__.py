@@ -4,7 +4,9 @@ Every scenario is registered by name (:mod:`.registry`): the paper's five fixed 
 (:mod:`.paper`) first, then the generators ``circle``, ``crossing``, ``clutter`` and
 ``intruder`` (one module each). :func:`make_scenario` builds one from its name and options,
 :func:`options` lists a scenario's options with units, and :func:`register_scenario` /
-:func:`register_fixed` add new ones.
+:func:`register_fixed` add new ones. :mod:`.conditions` holds the sensing conditions
+(``as-designed``, ``exact``, ``delta-2x``, ``delay+0.5``; :func:`register_condition`) and
+:func:`conditioned`, a scenario played under one.
 """
 
 import importlib
@@ -31,6 +33,19 @@ del _module
 
 from .circle import CircleTracking  # noqa: E402
 from .clutter import Clutter  # noqa: E402
+from .conditions import (  # noqa: E402
+    DEFAULT_CONDITION,
+    ConditionedScenario,
+    SensingCondition,
+    apply_condition,
+    condition_names,
+    conditioned,
+    describe_condition,
+    design_model,
+    each_agent,
+    register_condition,
+    unregister_condition,
+)
 from .crossing import Crossing  # noqa: E402
 from .intruder import Intruder  # noqa: E402
 from .paper import PAPER_SCENARIOS, paper_scenario  # noqa: E402
@@ -39,7 +54,10 @@ __all__ = ["AgentSpec", "Mover", "Obstacle", "Scenario", "reference_bounds", "PA
            "paper_scenario", "GENERATORS", "CircleTracking", "Clutter", "Crossing", "Intruder",
            "SCENARIOS", "make_scenario", "options", "describe", "register_scenario",
            "register_fixed", "unregister_scenario", "scenario_option", "scenario_names",
-           "ScenarioOption", "ScenarioInfo"]
+           "ScenarioOption", "ScenarioInfo", "DEFAULT_CONDITION", "SensingCondition",
+           "ConditionedScenario", "register_condition", "unregister_condition",
+           "condition_names", "describe_condition", "apply_condition", "conditioned",
+           "each_agent", "design_model"]
 
 
 def __getattr__(name: str):

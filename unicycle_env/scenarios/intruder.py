@@ -32,8 +32,11 @@ class Intruder:
 
     The mover's centre follows ``[A sin(ωt + ψ), y0]`` with amplitude A = ``radius +
     OVERSHOOT`` [m], ω = ``intruder_speed / A`` and ``y0`` drawn from ``±radius/2``; the arena
-    is ``A + ARENA_MARGIN`` [m]. A draw whose mover would start overlapping the vehicle is
-    drawn again. The vehicle tracks and shields as in ``clutter``.
+    is ``A + ARENA_MARGIN`` [m]. A draw whose mover would start within the detection radius R
+    (+ :attr:`START_CLEARANCE`) of the vehicle is drawn again, so every episode starts outside
+    the avoidance regions, as the theorems assume. The vehicle tracks and shields as in
+    ``clutter``; its design assumes the mover's true speed bound (``other_speed`` =
+    ``intruder_speed``: Theorem 4.1's speed condition and the delay's share of Δ).
 
     Attributes:
         intruder_speed: the mover's peak speed [m/s].
@@ -54,7 +57,9 @@ class Intruder:
     MOVER_DIAMETER: ClassVar[float] = 0.33
     """Body diameter of the mover [m]."""
     TRIES: ClassVar[int] = 1000
-    """Draws of the mover's start before giving up (one in ten overlaps the vehicle's)."""
+    """Draws of the mover's start before giving up (about one in four starts too close)."""
+    START_CLEARANCE: ClassVar[float] = 0.1
+    """How far beyond R [m] the mover starts from the vehicle's front point."""
 
     def __post_init__(self) -> None:
         _positive("intruder_speed", self.intruder_speed)
@@ -81,19 +86,24 @@ class Intruder:
         w = self.omega
         amp = self.amplitude
         start = np.array([self.radius, 0.0])
-        clear = 0.5 * (float(_IROBOT.d) + self.MOVER_DIAMETER)
-        for _ in range(self.TRIES):  # redraw a mover starting on the vehicle (a first draw
-            y0 = float(rng.uniform(-0.5, 0.5) * self.radius)  # that fits is kept as it was)
+        front = start + np.array([0.0, float(_IROBOT.L)])  # heading π/2
+        clear = DETECTION_RADIUS + self.START_CLEARANCE
+        for _ in range(self.TRIES):  # redraw a mover starting within R of the vehicle
+            y0 = float(rng.uniform(-0.5, 0.5) * self.radius)
             path = Lissajous(center=(0.0, y0), amp=(amp, 0.0),
                              freq=(self.intruder_speed / amp, 0.0),
                              phase=(float(rng.uniform(-np.pi, np.pi)), 0.0))
-            if np.linalg.norm(np.asarray(path(0.0)[0], float) - start) >= clear:
+            if np.linalg.norm(np.asarray(path(0.0)[0], float) - front) >= clear:
                 break
+        else:
+            raise ValueError(f"intruder: no mover start {clear:.3g} m from the vehicle in "
+                             f"{self.TRIES} draws")
         mover = Mover(path, self.MOVER_DIAMETER)
         agent = AgentSpec(params=_IROBOT, reference=Circle(self.radius, w),
                           initial_state=(start[0], start[1], np.pi / 2, 0.0, 0.0),
                           G=TRACKING_G, kappa=TRACKING_KAPPA, shield=True, R=DETECTION_RADIUS,
-                          sensing=SensingModel(delay=self.delay), mode="noncooperative")
+                          sensing=SensingModel(delay=self.delay),
+                          other_speed=self.intruder_speed, mode="noncooperative")
         return Scenario(self.name, (agent,), movers=(mover,), duration=self.duration,
                         arena=self.arena, description="one vehicle crossed by a mover")
 

@@ -83,8 +83,9 @@ CASES: dict[str, dict] = {
     "crossing-noisy": dict(scenario=lambda: WithSensing(make_scenario("crossing", n_agents=4),
                                                         NOISY),
                            n_worlds=2, steps=265, every=5),
-    "intruder": dict(scenario=lambda: make_scenario("intruder"), n_worlds=2, steps=3000,
-                     every=25, reset_world1_after=1500),
+    # A faster mover than the default, so both worlds meet it within the horizon.
+    "intruder": dict(scenario=lambda: make_scenario("intruder", intruder_speed=0.2), n_worlds=2,
+                     steps=3000, every=25, reset_world1_after=1500),
 }
 assert set(PAPER_SCENARIOS) <= set(CASES)
 
