@@ -59,7 +59,9 @@ filter adds the worst case of the unknown ż_e (‖ż_e‖ <= η_e) to b: ``η_e
 :func:`barrier_terms` is the one copy of h and b (the numpy filter and the compiled step call
 it). The filter solves ``min ‖u − u°‖² s.t. nᵀu >= b (every sensed entity within R),
 ‖u‖ <= mu_bar`` exactly (:mod:`safety.qp2`); an infeasible program is relaxed by the smallest
-uniform slack and reported (diagnostics ``infeasible`` 0/1 and ``slack`` [m/s^2]).
+uniform slack and reported (diagnostics ``infeasible`` 0/1 and ``slack`` [m/s^2]). The
+filter is *active* (``info["shield"]["active"]``, the intervention rate) where the program
+changed u°: a constraint that applies but does not bind leaves u° as it is.
 
 What is not claimed: the barrier is a continuous-time argument; the sampled-data hold, the
 delay (only covered by Δ in the robust variant) and infeasible steps are not covered by a
@@ -197,9 +199,12 @@ class CBFQPFilter(SafetyFilter):
         a, b, mask = self.constraints(inputs)
         u0 = np.asarray(inputs.u_nominal)
         u, slack = solve(u0, a, b, np.asarray(inputs.mu_bar)[None, :], mask)
-        act = mask.any(axis=-1)
+        applies = mask.any(axis=-1)
+        slack = np.where(applies, slack, 0.0)
+        # Active where the program changed u° (a constraint binding, or a slack): with every
+        # constraint slack the QP returns u° itself and the filter has not intervened.
+        act = applies & ((slack > 0) | (u != u0).any(axis=-1))
         u = np.where(act[..., None], u, u0)
-        slack = np.where(act, slack, 0.0)
         return u, {"active": act, "infeasible": (slack > 0).astype(float), "slack": slack}
 
 

@@ -100,9 +100,11 @@ def _line_circle(a, b, rho, tol=0.0):
 
 
 def _line_line(a, b):
-    """Intersections of every pair of lines ``(..., K, K, 2)`` (NaN where parallel)."""
-    x, y, ok = line_line_terms(a[..., :, None, 0], a[..., :, None, 1], b[..., :, None],
-                               a[..., None, :, 0], a[..., None, :, 1], b[..., None, :])
+    """Intersections of every pair of lines ``q < p``, ``(..., K(K−1)/2, 2)`` (NaN where
+    parallel; the pair ``(p, q)`` is the same point, bit for bit, so it is not repeated)."""
+    q, p = np.triu_indices(b.shape[-1], 1)
+    x, y, ok = line_line_terms(a[..., q, 0], a[..., q, 1], b[..., q], a[..., p, 0],
+                               a[..., p, 1], b[..., p])
     return np.where((ok > 0)[..., None], np.stack([x, y], axis=-1), np.nan)
 
 
@@ -121,9 +123,13 @@ def project(u0, a, b, rho, mask=None):
         rho: ``(...)`` or scalar, the disc radius (> 0).
         mask: ``(..., K)`` True where the constraint applies (default all).
     """
-    u0 = np.asarray(u0, float)
     a, b = _unit(np.asarray(a, float), np.asarray(b, float))
     mask = np.ones(b.shape, bool) if mask is None else np.asarray(mask, bool)
+    return _project(np.asarray(u0, float), a, b, rho, mask)
+
+
+def _project(u0, a, b, rho, mask):
+    """:func:`project` of rows already scaled to unit normals (:func:`_unit`)."""
     rho = np.broadcast_to(np.asarray(rho, float), u0.shape[:-1])
     tol = TOL * _scale(u0, b, rho, mask)
     K = b.shape[-1]
@@ -143,9 +149,9 @@ def project(u0, a, b, rho, mask=None):
         bb = np.where(mask, b, 0.0)
         lc = _line_circle(a, bb, rho, tol).reshape(lead + (2 * K, 2))
         cands.append(np.where(np.repeat(mask, 2, axis=-1)[..., None], lc, np.nan))
-        ll = _line_line(a, bb)
-        both = mask[..., :, None] & mask[..., None, :]
-        cands.append(np.where(both[..., None], ll, np.nan).reshape(lead + (K * K, 2)))
+        q, p = np.triu_indices(K, 1)
+        both = mask[..., q] & mask[..., p]
+        cands.append(np.where(both[..., None], _line_line(a, bb), np.nan))
     c = np.concatenate(cands, axis=-2)                                # (..., C, 2)
     ok = _feasible(c, a, np.where(mask, b, -_BIG), mask, rho, tol)
     d = np.where(ok, ((c - u0[..., None, :]) ** 2).sum(axis=-1), np.inf)
@@ -165,6 +171,11 @@ def min_slack(a, b, rho, mask=None):
     a distance [m/s^2 for the filter]."""
     a, b = _unit(np.asarray(a, float), np.asarray(b, float))
     mask = np.ones(b.shape, bool) if mask is None else np.asarray(mask, bool)
+    return _min_slack(a, b, rho, mask)
+
+
+def _min_slack(a, b, rho, mask):
+    """:func:`min_slack` of rows already scaled to unit normals (:func:`_unit`)."""
     rho = np.broadcast_to(np.asarray(rho, float), b.shape[:-1])
     K = b.shape[-1]
     lead = b.shape[:-1]
@@ -178,16 +189,19 @@ def min_slack(a, b, rho, mask=None):
     # Only the applying pieces' candidates (the compiled solver sees those alone).
     cands = [np.zeros(lead + (1, 2)),
              np.where(mask[..., None], rho[..., None, None] * a, np.nan)]  # 0; each piece's
-    # Two pieces equal on the circle: (a_k − a_l)ᵀu = b_k − b_l with ‖u‖ = ρ.
-    da = a[..., :, None, :] - a[..., None, :, :]
-    db = b[..., :, None] - b[..., None, :]
+    # Two pieces equal on the circle: (a_k − a_l)ᵀu = b_k − b_l with ‖u‖ = ρ, k < l (the pair
+    # (l, k) is the same line, whose two points come out swapped, bit for bit).
+    k, j = np.triu_indices(K, 1)
+    da = a[..., k, :] - a[..., j, :]
+    db = b[..., k] - b[..., j]
     dn = np.hypot(da[..., 0], da[..., 1])
     okd = dn > 1e-12
     ua, ub = da / np.where(okd, dn, 1.0)[..., None], db / np.where(okd, dn, 1.0)
-    lc = _line_circle(ua.reshape(lead + (K * K, 2)), ub.reshape(lead + (K * K,)), rho)
-    okd = okd & mask[..., :, None] & mask[..., None, :]
-    lc = np.where(np.repeat(okd.reshape(lead + (K * K,)), 2, axis=-1)[..., None],
-                  lc.reshape(lead + (2 * K * K, 2)), np.nan)
+    P = k.size
+    lc = _line_circle(ua, ub, rho)
+    okd = okd & mask[..., k] & mask[..., j]
+    lc = np.where(np.repeat(okd, 2, axis=-1)[..., None], lc.reshape(lead + (2 * P, 2)),
+                  np.nan)
     cands.append(lc)
     # Three pieces equal inside: b_k − a_kᵀu = t for three k (a 3×3 system in u and t).
     if K >= 3:
@@ -213,10 +227,10 @@ def solve(u0, a, b, rho, mask=None):
     u0 = np.asarray(u0, float)
     a_u, b_u = _unit(np.asarray(a, float), np.asarray(b, float))
     mask = np.ones(b_u.shape, bool) if mask is None else np.asarray(mask, bool)
-    u, ok = project(u0, a_u, b_u, rho, mask)
+    u, ok = _project(u0, a_u, b_u, rho, mask)
     if ok.all():
         return u, np.zeros(u0.shape[:-1])
-    s = np.maximum(min_slack(a_u, b_u, rho, mask), 0.0)
-    relaxed, _ = project(u0, a_u, b_u - s[..., None], rho, mask)  # within TOL of the set
+    s = np.maximum(_min_slack(a_u, b_u, rho, mask), 0.0)
+    relaxed, _ = _project(u0, a_u, b_u - s[..., None], rho, mask)  # within TOL of the set
     u = np.where(ok[..., None], u, relaxed)
     return u, np.where(ok, 0.0, s)

@@ -11,7 +11,9 @@ and min–max. Actions are pre-generated random actions on both sides.
 3. batched engine, 4 agents (``crossing``), B in {1, 1024, 8192}, agent-steps/s — against VMAS
    ``navigation`` with every agent on ``DiffDrive(rk4)``, CPU;
 4. shield on / off, sensing delay (0.5 s) on / off, and the CBF-QP filter (``cbf-qp``) against
-   the paper's law in the batched engine (B = 1024, N = 4);
+   the paper's law in the batched engine (B = 1024, N = 4), the last in conflict: every vehicle
+   on law (10) driven into the centre of ``crossing`` first, so that the filters act (the
+   share of vehicle-steps where they did is reported);
 5. one world with N in {4, 16, 64, 256}: time per agent-step;
 6. SB3 PPO fps on ``Tracking-v0`` against PPO on ``Pendulum-v1`` (DummyVecEnv × 8,
    n_steps 256), and, reported beside it, PPO on our own batched SB3 VecEnv (8 worlds, the
@@ -163,7 +165,12 @@ def _multi(n: int, repeats: int, log) -> dict:
 
 # --- 3-5. batched engine ---------------------------------------------------------------------
 def _world_stepper(B: int, n_agents: int = 4, shield: bool = True, steps: int = 100,
-                   safety_filter: str = "avoidance", **options) -> Callable[[], float]:
+                   safety_filter: str = "avoidance", conflict: dict | None = None,
+                   **options) -> Callable[[], float]:
+    """A timed step (and its observations) of B ``crossing`` worlds under random actions, or,
+    with ``conflict`` (a dict that receives the share of vehicles whose filter acted), under
+    law (10) for every vehicle after it has driven them into the centre, where every filter
+    acts (the crossing deadlocks, Remark 4.4, so the conflict lasts through the timing)."""
     from unicycle_env.scenarios import make_scenario
     from unicycle_env.world import World
 
@@ -177,10 +184,20 @@ def _world_stepper(B: int, n_agents: int = 4, shield: bool = True, steps: int = 
     rng = np.random.default_rng(0)
     w.reset(rng)
     acts = rng.uniform(-1, 1, (8, B, n_agents, 2))
+    background = None
+    if conflict is not None:
+        background = np.ones(n_agents, bool)
+        for _ in range(2000):  # into the conflict: most vehicles' filters acting
+            out = w.step(acts[0], rng, background=background)
+            if out["shield_active"].mean() >= 0.9:
+                break
+        conflict.setdefault("active", [])
 
     def step(i):  # a step and its observations, as a peer's step returns them
-        w.step(acts[i % 8], rng)
+        out = w.step(acts[i % 8], rng, background=background)
         layout.build()
+        if conflict is not None:
+            conflict["active"].append(float(out["shield_active"].mean()))
 
     return _timed(step, steps)
 
@@ -235,19 +252,26 @@ def _batched(sizes, steps, repeats, log) -> dict:
 
 
 def _overheads(B, steps, repeats, log) -> dict:
+    acted_a, acted_c = {}, {}
     res = _rounds({"shield_on": _world_stepper(B, shield=True, steps=steps),
                    "shield_off": _world_stepper(B, shield=False, steps=steps),
                    "delay_on": _world_stepper(B, shield=True, steps=steps, delay=0.5),
                    "delay_off": _world_stepper(B, shield=True, steps=steps, delay=0.0),
-                   "cbf_on": _world_stepper(B, shield=True, steps=steps,
-                                            safety_filter="cbf-qp")},
+                   "conflict_avoidance": _world_stepper(B, steps=steps, conflict=acted_a),
+                   "conflict_cbf": _world_stepper(B, steps=steps, safety_filter="cbf-qp",
+                                                  conflict=acted_c)},
                   repeats)
     out = {"B": B, **res,
            "shield_overhead": res["shield_on"]["median"] / res["shield_off"]["median"],
            "delay_overhead": res["delay_on"]["median"] / res["delay_off"]["median"],
-           "cbf_vs_avoidance_step": res["cbf_on"]["median"] / res["shield_on"]["median"]}
+           "cbf_vs_avoidance_step": (res["conflict_cbf"]["median"]
+                                     / res["conflict_avoidance"]["median"]),
+           "conflict_active_share": {"avoidance": float(np.mean(acted_a["active"])),
+                                     "cbf-qp": float(np.mean(acted_c["active"]))}}
     log(f"4. overheads B={B}: shield x{out['shield_overhead']:.2f}, delay "
-        f"x{out['delay_overhead']:.2f}, cbf-qp / avoidance x{out['cbf_vs_avoidance_step']:.2f}")
+        f"x{out['delay_overhead']:.2f}, cbf-qp / avoidance x{out['cbf_vs_avoidance_step']:.2f} "
+        f"(in conflict: filters acting for {100 * out['conflict_active_share']['cbf-qp']:.0f} % "
+        f"/ {100 * out['conflict_active_share']['avoidance']:.0f} % of the vehicle-steps)")
     return out
 
 

@@ -323,58 +323,61 @@ def _build_qp():
             ax[q], ay[q], b[q] = ax[q] / n, ay[q] / n, b[q] / n
 
     @jit
+    def consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx, by):
+        """The candidate (x, y) kept if feasible and strictly nearer than the best so far
+        (the spec's argmin: the first of equal distances)."""
+        if not (np.isfinite(x) and np.isfinite(y)):
+            return best, bx, by
+        if np.hypot(x, y) > rho * (1 + 1e-12) + tol:
+            return best, bx, by
+        dist = (x - u0x) ** 2 + (y - u0y) ** 2
+        if not dist < best:
+            return best, bx, by
+        for q in range(K):
+            if mask[q] and x * ax[q] + y * ay[q] < b[q] - tol:
+                return best, bx, by
+        return dist, x, y
+
+    @jit
     def project(u0x, u0y, ax, ay, b, mask, rho, K):
-        """``(x, y, feasible)`` of :func:`safety.qp2.project` (a, b already unit-scaled)."""
+        """``(x, y, feasible)`` of :func:`safety.qp2.project` (rows already unit-scaled)."""
         big = 0.0
         for q in range(K):
             if mask[q]:
                 big = max(big, abs(b[q]))
-        tol = TOL * max(rho, big, np.hypot(u0x, u0y))
-        best, bx, by = np.inf, np.nan, np.nan
         n0 = np.hypot(u0x, u0y)
-        for c in range(2 + 4 * K + K * K):  # u°, radial, feet, line–circle, line–line
-            if c == 0:
-                x, y = u0x, u0y
-            elif c == 1:
-                if n0 > 0:
-                    x, y = u0x / n0 * rho, u0y / n0 * rho
-                else:
-                    x, y = rho, 0.0
-            elif c < 2 + K:
-                q = c - 2
-                if not mask[q]:
-                    continue
+        tol = TOL * max(rho, big, n0)
+        best, bx, by = np.inf, np.nan, np.nan
+        best, bx, by = consider(u0x, u0y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx,
+                                by)
+        done = best == 0.0  # u° itself: no later candidate is strictly nearer
+        if n0 > 0:  # radial
+            x, y = u0x / n0 * rho, u0y / n0 * rho
+        else:
+            x, y = rho, 0.0
+        if not done:
+            best, bx, by = consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx,
+                                    by)
+        for q in range(0 if done else K):  # feet
+            if mask[q]:
                 v = b[q] - (ax[q] * u0x + ay[q] * u0y)
-                x, y = u0x + v * ax[q], u0y + v * ay[q]
-            elif c < 2 + 3 * K:
-                q, side = (c - 2 - K) // 2, (c - 2 - K) % 2
-                if not mask[q]:
-                    continue
+                best, bx, by = consider(u0x + v * ax[q], u0y + v * ay[q], u0x, u0y, ax, ay, b,
+                                        mask, K, rho, tol, best, bx, by)
+        for q in range(0 if done else K):  # line–circle
+            if mask[q]:
                 x1, y1, x2, y2, ok = lc(ax[q], ay[q], b[q], rho, tol)
-                if not ok > 0:
-                    continue
-                x, y = (x1, y1) if side == 0 else (x2, y2)
-            else:
-                q, p = (c - 2 - 3 * K) // K, (c - 2 - 3 * K) % K
-                if not (mask[q] and mask[p]):
-                    continue
-                x, y, ok = ll(ax[q], ay[q], b[q], ax[p], ay[p], b[p])
-                if not ok > 0:
-                    continue
-            if not (np.isfinite(x) and np.isfinite(y)):
-                continue
-            if np.hypot(x, y) > rho * (1 + 1e-12) + tol:
-                continue
-            good = True
-            for q in range(K):
-                if mask[q] and x * ax[q] + y * ay[q] < b[q] - tol:
-                    good = False
-                    break
-            if not good:
-                continue
-            dist = (x - u0x) ** 2 + (y - u0y) ** 2
-            if dist < best:
-                best, bx, by = dist, x, y
+                if ok > 0:
+                    best, bx, by = consider(x1, y1, u0x, u0y, ax, ay, b, mask, K, rho, tol,
+                                            best, bx, by)
+                    best, bx, by = consider(x2, y2, u0x, u0y, ax, ay, b, mask, K, rho, tol,
+                                            best, bx, by)
+        for q in range(0 if done else K):  # line–line, q < p
+            for p in range(q + 1, K):
+                if mask[q] and mask[p]:
+                    x, y, ok = ll(ax[q], ay[q], b[q], ax[p], ay[p], b[p])
+                    if ok > 0:
+                        best, bx, by = consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol,
+                                                best, bx, by)
         if not best < np.inf:
             return np.nan, np.nan, False
         nb = np.hypot(bx, by)
@@ -391,23 +394,26 @@ def _build_qp():
         return out
 
     @jit
+    def slack_at(x, y, ax, ay, b, mask, K, lim, best):
+        if np.isfinite(x) and np.isfinite(y) and np.hypot(x, y) <= lim:
+            return min(best, piece_max(x, y, ax, ay, b, mask, K))
+        return best
+
+    @jit
     def min_slack(ax, ay, b, mask, rho, K):
-        """:func:`safety.qp2.min_slack` (a, b already unit-scaled)."""
-        best = np.inf
+        """:func:`safety.qp2.min_slack` (rows already unit-scaled)."""
         anyk = False
         for q in range(K):
             anyk = anyk or mask[q]
         if not anyk:
             return -np.inf
         lim = rho * (1 + 1e-12)
-        for c in range(1 + K):  # 0; each applying piece's best on the circle
-            if c > 0 and not mask[c - 1]:
-                continue
-            x, y = (0.0, 0.0) if c == 0 else (rho * ax[c - 1], rho * ay[c - 1])
-            if np.isfinite(x) and np.isfinite(y) and np.hypot(x, y) <= lim:
-                best = min(best, piece_max(x, y, ax, ay, b, mask, K))
-        for q in range(K):  # two applying pieces equal on the circle
-            for p in range(K):
+        best = slack_at(0.0, 0.0, ax, ay, b, mask, K, lim, np.inf)
+        for q in range(K):  # each applying piece's best on the circle
+            if mask[q]:
+                best = slack_at(rho * ax[q], rho * ay[q], ax, ay, b, mask, K, lim, best)
+        for q in range(K):  # two applying pieces equal on the circle, q < p
+            for p in range(q + 1, K):
                 if not (mask[q] and mask[p]):
                     continue
                 dax, day, db = ax[q] - ax[p], ay[q] - ay[p], b[q] - b[p]
@@ -415,41 +421,33 @@ def _build_qp():
                 if not dn > 1e-12:
                     continue
                 x1, y1, x2, y2, ok = lc(dax / dn, day / dn, db / dn, rho, 0.0)
-                if not ok > 0:
-                    continue
-                for x, y in ((x1, y1), (x2, y2)):
-                    if np.isfinite(x) and np.isfinite(y) and np.hypot(x, y) <= lim:
-                        best = min(best, piece_max(x, y, ax, ay, b, mask, K))
+                if ok > 0:
+                    best = slack_at(x1, y1, ax, ay, b, mask, K, lim, best)
+                    best = slack_at(x2, y2, ax, ay, b, mask, K, lim, best)
         for q in range(K):  # three pieces equal inside
             for p in range(q + 1, K):
                 for r in range(p + 1, K):
                     if not (mask[q] and mask[p] and mask[r]):
                         continue
                     x, y, ok = three(ax[q], ay[q], b[q], ax[p], ay[p], b[p], ax[r], ay[r], b[r])
-                    if ok > 0 and np.isfinite(x) and np.isfinite(y) and np.hypot(x, y) <= lim:
-                        best = min(best, piece_max(x, y, ax, ay, b, mask, K))
+                    if ok > 0:
+                        best = slack_at(x, y, ax, ay, b, mask, K, lim, best)
         return best
 
     @jit
-    def copy_unit(ax, ay, b, wx, wy, wb, shift, K):
-        for q in range(K):
-            wx[q], wy[q], wb[q] = ax[q], ay[q], b[q] - shift
-        unit(wx, wy, wb, K)
-
-    @jit
-    def solve(u0x, u0y, ax, ay, b, mask, rho, K, wx, wy, wb):
-        """``(x, y, slack)`` of :func:`safety.qp2.solve`: the same scalings in the same order
-        (at the smallest slack the relaxed set is a point, whose position moves as the square
-        root of a rounding difference). ``ax, ay, b`` are scaled in place; ``w*`` scratch."""
+    def solve(u0x, u0y, ax, ay, b, mask, rho, K, wb):
+        """``(x, y, slack)`` of :func:`safety.qp2.solve`, with the same scalings in the same
+        order (at the smallest slack the relaxed set is a point, whose position moves as the
+        square root of a rounding difference). ``ax, ay, b`` are scaled in place; ``wb``
+        scratch."""
         unit(ax, ay, b, K)
-        copy_unit(ax, ay, b, wx, wy, wb, 0.0, K)
-        x, y, ok = project(u0x, u0y, wx, wy, wb, mask, rho, K)
+        x, y, ok = project(u0x, u0y, ax, ay, b, mask, rho, K)
         if ok:
             return x, y, 0.0
-        copy_unit(ax, ay, b, wx, wy, wb, 0.0, K)
-        s = max(min_slack(wx, wy, wb, mask, rho, K), 0.0)
-        copy_unit(ax, ay, b, wx, wy, wb, s, K)
-        x, y, _ = project(u0x, u0y, wx, wy, wb, mask, rho, K)
+        s = max(min_slack(ax, ay, b, mask, rho, K), 0.0)
+        for q in range(K):
+            wb[q] = b[q] - s
+        x, y, _ = project(u0x, u0y, ax, ay, wb, mask, rho, K)
         return x, y, s
 
     return solve
@@ -463,13 +461,12 @@ def _build_qp_batch():
         M, K = b.shape
         out = np.empty((M, 2))
         slack = np.empty(M)
-        ax, ay, bb = np.empty(K), np.empty(K), np.empty(K)
-        wx, wy, wb = np.empty(K), np.empty(K), np.empty(K)
+        ax, ay, bb, wb = np.empty(K), np.empty(K), np.empty(K), np.empty(K)
         for m in range(M):
             for q in range(K):
                 ax[q], ay[q], bb[q] = a[m, q, 0], a[m, q, 1], b[m, q]
             out[m, 0], out[m, 1], slack[m] = solve(u0[m, 0], u0[m, 1], ax, ay, bb, mask[m],
-                                                   rho[m], K, wx, wy, wb)
+                                                   rho[m], K, wb)
         return out, slack
 
     return kernel
@@ -502,7 +499,7 @@ def _build_cbf():
 
     @jit
     def cbf_one(ux, uy, rel, vx, vy, sensed, R, D, eps, gamma, robust, mu, k, eta, moving,
-                cooperative, on_row, ax, ay, bb, mk, wx, wy, wb):
+                cooperative, on_row, ax, ay, bb, mk, wb):
         """``(active, u_x, u_y, slack)`` for the input u° (within the disc) of one vehicle."""
         E = rel.shape[0]
         N = on_row.shape[0]
@@ -518,8 +515,10 @@ def _build_cbf():
             K += 1
         if K == 0:
             return False, ux, uy, 0.0
-        x, y, s = solve(ux, uy, ax, ay, bb, mk, mu, K, wx, wy, wb)
-        return True, x, y, s
+        x, y, s = solve(ux, uy, ax, ay, bb, mk, mu, K, wb)
+        if s > 0 or x != ux or y != uy:  # the program changed u°
+            return True, x, y, s
+        return False, ux, uy, 0.0
 
     return cbf_one
 
@@ -581,10 +580,13 @@ def _build_step():
         H = hist.shape[1]
         new_ptr = (ptr + 1) % H
         h_ = dt / substeps
+        # Scratch of every world, allocated once per step (views inside the loop): z_i − ẑ_e
+        # of one vehicle for the shield, the CBF-QP's constraints and its solver's scratch.
+        rel_all, q_all = np.empty((B, E, 2)), np.empty((B, 4, E))
+        qm_all = np.empty((B, E), dtype=np.bool_)
         for b in numba.prange(B):  # worlds are independent (threads when compiled parallel)
-            rel = np.empty((E, 2))  # z_i − ẑ_e of one vehicle, for the shield
-            qx, qy, qb, qw = np.empty(E), np.empty(E), np.empty(E), np.empty((3, E))
-            qm = np.empty(E, dtype=np.bool_)  # the CBF-QP's constraints and scratch
+            rel, qm = rel_all[b], qm_all[b]
+            qx, qy, qb, qw = q_all[b, 0], q_all[b, 1], q_all[b, 2], q_all[b, 3]
             # --- actions: background vehicles run law (10); shields act on the others ------
             for i in range(N):
                 rho, m, l, J, M, k = (vp[i, VP_RHO], vp[i, VP_M], vp[i, VP_L_AXLE], vp[i, VP_J],
@@ -627,7 +629,7 @@ def _build_step():
                         active, us1, us2, slack = cbf_one(
                             un1 * f, un2 * f, rel, vx, vy, sensed[b, i], gR[i], fD[i], feps,
                             fgamma, frobust, mu, k, eta, moving, cooperative,
-                            on[b % on.shape[0]], qx, qy, qb, qm, qw[0], qw[1], qw[2])
+                            on[b % on.shape[0]], qx, qy, qb, qm, qw)
                         if active:  # onto the disc, as the world does with any filter's u
                             g = scale(np.sqrt(us1 * us1 + us2 * us2), mu)
                             us1, us2 = us1 * g, us2 * g

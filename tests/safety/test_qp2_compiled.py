@@ -15,6 +15,7 @@ from safety import CBFQPFilter
 from safety.qp2 import solve
 from unicycle_env import _accel
 from unicycle_env.observations import ObservationLayout
+from unicycle_env.scenarios import make_scenario
 from unicycle_env.world import World
 
 pytestmark = pytest.mark.skipif(
@@ -85,8 +86,11 @@ def _rollout(backend, scenario, shield, torque, steps=500, B=3):
 @pytest.mark.parametrize("shield", ["cbf-qp", "cbf-qp-robust"])
 @pytest.mark.parametrize("torque", [False, True])
 def test_the_compiled_cbf_step_equals_the_numpy_step(scenario, shield, torque):
-    w_np, t_np = _rollout("numpy", scenario, shield, torque)
-    w_c, t_c = _rollout("auto", scenario, shield, torque)
+    steps = 500
+    if scenario == "intruder":  # a faster mover, which meets both filters within 20 s
+        scenario, steps = make_scenario("intruder", intruder_speed=0.2), 1000
+    w_np, t_np = _rollout("numpy", scenario, shield, torque, steps)
+    w_c, t_c = _rollout("auto", scenario, shield, torque, steps)
     assert w_c.fused() and type(w_c.filter) is CBFQPFilter
     np.testing.assert_allclose(w_c.state, w_np.state, rtol=0, atol=1e-10)
     for (u1, a1, s1, i1), (u2, a2, s2, i2) in zip(t_np, t_c, strict=True):
@@ -111,3 +115,14 @@ def test_a_subclass_or_changed_options_are_seen():
     assert _accel.step_filter(w)[1:4] == (3.0, f.boundary_layer, 1.0)
     np.testing.assert_array_equal(_accel.step_filter(w)[4],
                                   f.distances(w.gain_r, w.Delta, w.Delta_hold))
+
+
+def test_a_nominal_input_on_the_rim_within_the_tolerance():
+    """u° a hair outside the disc with every constraint slack: both put it on the rim."""
+    u0 = np.array([[1.0 + 1e-11, 0.0], [0.0, -(1.0 + 5e-10)]])
+    a = np.array([[[1.0, 0.0]], [[0.0, 1.0]]])
+    b = np.array([[-5.0], [-5.0]])
+    u_ref, _ = solve(u0, a, b, 1.0)
+    u, _ = _accel.qp_solve(u0, a, b, 1.0)
+    np.testing.assert_array_equal(u, u_ref)
+    assert np.all(np.hypot(u[:, 0], u[:, 1]) <= 1.0)
