@@ -147,19 +147,32 @@ class CBFQPFilter(SafetyFilter):
 
     def __init__(self, gamma: float = 1.0, safety_distance: float | None = None,
                  robust: bool = False, boundary_layer: float = BOUNDARY_LAYER):
-        if not (isinstance(gamma, (int, float)) and np.isfinite(gamma) and gamma > 0):
-            raise ValueError(f"gamma must be a finite number > 0 [1/s], got {gamma!r}")
-        if safety_distance is not None and not (
-                isinstance(safety_distance, (int, float)) and np.isfinite(safety_distance)
-                and safety_distance > 0):
-            raise ValueError(f"safety_distance must be None or a finite number > 0 [m], got "
-                             f"{safety_distance!r}")
-        if not (isinstance(boundary_layer, (int, float)) and np.isfinite(boundary_layer)
-                and boundary_layer > 0):
-            raise ValueError(f"boundary_layer must be a finite number > 0 [m], got "
-                             f"{boundary_layer!r}")
-        self.gamma, self.safety_distance, self.robust = float(gamma), safety_distance, bool(robust)
+        self.gamma, self.safety_distance, self.robust = gamma, safety_distance, robust
+        self.boundary_layer = boundary_layer
+        self.check_options()
+        self.gamma, self.robust = float(gamma), bool(robust)
         self.boundary_layer = float(boundary_layer)
+        if type(self) is CBFQPFilter and self.robust:
+            self.name = "cbf-qp-robust"  # as its registration names it
+
+    def check_options(self) -> None:
+        """``ValueError`` naming the option when one is out of its range (run at construction
+        and whenever the step reads options that were changed on the instance)."""
+        def number(x):
+            return (isinstance(x, (int, float, np.integer, np.floating))
+                    and not isinstance(x, (bool, np.bool_)) and bool(np.isfinite(x)))
+
+        if not (number(self.gamma) and self.gamma > 0):
+            raise ValueError(f"gamma must be a finite number > 0 [1/s], got {self.gamma!r}")
+        if self.safety_distance is not None and not (number(self.safety_distance)
+                                                     and self.safety_distance > 0):
+            raise ValueError(f"safety_distance must be None or a finite number > 0 [m], got "
+                             f"{self.safety_distance!r}")
+        if not isinstance(self.robust, (bool, np.bool_)):
+            raise ValueError(f"robust must be True or False, got {self.robust!r}")
+        if not (number(self.boundary_layer) and self.boundary_layer > 0):
+            raise ValueError(f"boundary_layer must be a finite number > 0 [m], got "
+                             f"{self.boundary_layer!r}")
 
     def __repr__(self) -> str:
         return (f"CBFQPFilter(gamma={self.gamma}, safety_distance={self.safety_distance}, "
@@ -176,6 +189,7 @@ class CBFQPFilter(SafetyFilter):
     def constraints(self, inputs: FilterInputs):
         """``(a, b, mask)``: the half-planes ``aᵀu >= b`` ``(B, N, E, 2)``, ``(B, N, E)`` and
         where they apply (the entity sensed, within R, the vehicle's filter on)."""
+        self.check_options()
         rel = inputs.offsets                                           # (B, N, E, 2)
         d = np.hypot(rel[..., 0], rel[..., 1])
         mask = inputs.sensed & inputs.on[..., None] & (d < inputs.R)

@@ -561,8 +561,8 @@ def _certify_filters(args: CertifyArgs, names: list[str]) -> dict:
                   "| filter | " + " | ".join(cases) + " |",
                   "|---|" + "---|" * len(cases)]
         lines += [f"| {r['shield']} | " + " | ".join(
-            f"{100 * r['outside'].get(c, float('nan')):.3g} %" for c in cases) + " |"
-            for r in rows]
+            f"{100 * r['outside'][c]:.3g} %" if c in r["outside"] else "–"  # not run for it
+            for c in cases) + " |" for r in rows]
     atomic_write_text(out / "filters.md", "\n".join(lines) + "\n")
     return {"filters": rows, "results": results}
 
@@ -675,9 +675,10 @@ def markdown(res: dict) -> str:
     lines += [f"| [{b['k_control_dt'][0]:g}, {b['k_control_dt'][1]:g}] | {b['vehicle_types']} | "
               f"{b['episodes']} | {b['violations']} | {b['min_margin']:.4g} |"
               for b in i["by_period"]]
-    lines += ["", "Outside the assumptions:", "",
-        "| case | episodes | violation rate [95 %] | collision rate [95 %] | smallest margin [m] "
-        "| peak τ/M |", "|---|---|---|---|---|---|"]
+    if res["outside"]:
+        lines += ["", "Outside the assumptions:", "",
+                  "| case | episodes | violation rate [95 %] | collision rate [95 %] | smallest "
+                  "margin [m] | peak τ/M |", "|---|---|---|---|---|---|"]
     for o in res["outside"]:
         v, c = o["ci95"]["violation"], o["ci95"]["collision"]
         lines.append(
@@ -752,7 +753,8 @@ def _plot(res: dict, path: Path) -> None:
     ax.set_ylabel("share of episodes [-]")
     ax.set_ylim(0, 1.05)
     ax.legend()
-    ax.set_title("unicycle certify: inside and outside the theorems' assumptions (95 % Wilson)")
+    ax.set_title(f"unicycle certify, filter {res.get('shield', 'avoidance')}: inside and outside "
+                 "the theorems' assumptions (95 % Wilson)", fontsize=9)
     buf = io.BytesIO()
     fig.tight_layout()
     fig.savefig(buf, format="png", dpi=110)

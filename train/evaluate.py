@@ -308,12 +308,16 @@ def _write_outputs(out: Path, rows: list[dict], summary: dict,
 
 
 def _fmt(m: dict | None, pct: bool = False) -> str:
-    """``value [lo, hi]`` of one summary entry (``–`` for a run without it)."""
+    """``value [lo, hi]`` of one summary entry (``–`` for a run without it), and ``; worst w``
+    for the metrics that keep their extreme over the episodes (``min_margin``: the mean of the
+    per-episode minima, and the smallest of them)."""
     if m is None:
         return "–"
     f = (lambda x: f"{100 * x:.1f} %") if pct else (lambda x: f"{x:.4g}")
     lo, hi = m["ci95"]
-    return f"{f(m['value'])} [{f(lo)}, {f(hi)}]"
+    worst = m.get("worst")  # a minimum or maximum metric: its extreme over the episodes too
+    extra = "" if worst is None or worst == m["value"] else f"; worst {f(worst)}"
+    return f"{f(m['value'])} [{f(lo)}, {f(hi)}]{extra}"
 
 
 def _columns(columns: str | Sequence[Metric | str] | None) -> tuple[Metric, ...]:

@@ -32,6 +32,7 @@ from unicycle_env.scenarios import PAPER_SCENARIOS, make_scenario
 
 from ._args import MAX_DURATION, make_parser, run_cli
 from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, claim_out, run_record
+from .plugins import PLUGIN_HELP, SHIELD_HELP, canonical_plugins, load_plugins, parse_shields
 from .progress import Progress
 from .rollout import run_episodes
 
@@ -69,9 +70,16 @@ def _save(fig, path: Path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def reproduce_scenario(name: str, *, shield: bool = True, seed: int = 0,
+def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
                        duration: float | None = None, quiet: bool = True):
-    """Run one paper scenario with law (10) and return ``(summary, recording, scenario)``."""
+    """Run one paper scenario with law (10) and return ``(summary, recording, scenario)``.
+
+    ``shield`` is the safety filter of the scenario's shielding vehicles (a spec of
+    :func:`safety.base.make_filter`: ``True``/``"avoidance"``, the paper's law; ``"none"``; any
+    registered name or an instance)."""
+    from safety.base import is_no_filter, make_filter
+
+    chosen = make_filter(shield)
     scenario = make_scenario(name)
     template = scenario.sample(np.random.default_rng(0))
     dt = 0.02
@@ -79,12 +87,12 @@ def reproduce_scenario(name: str, *, shield: bool = True, seed: int = 0,
     steps = int(round(T / dt))
     snaps = [T * f for f in (0.25, 0.5, 0.75, 1.0)]
     prog = Progress(f"reproduce {name}", 1, enabled=not quiet)
-    rows, rec = run_episodes(scenario, TrackingAgent(), shield=shield, episodes=1, seed=seed,
+    rows, rec = run_episodes(scenario, TrackingAgent(), shield=chosen, episodes=1, seed=seed,
                              batch=1, max_steps=steps, record=True, snapshot_times=snaps,
                              progress=prog)
     arr = rec.arrays()
     designs = scenario_designs(template)
-    shielding = template.shielding if shield else []
+    shielding = [] if is_no_filter(chosen) else template.shielding
     n = len(template.agents)
     # Distances of the ordered pairs whose first vehicle shields (all vehicles if none does).
     firsts = shielding or list(range(n))
@@ -131,12 +139,12 @@ def reproduce_scenario(name: str, *, shield: bool = True, seed: int = 0,
         "duration": float(arr["t"][-1]),
         "certificate": {label: d.certificate.certified for label, d in designs},
         "certificate_failed": {label: d.certificate.failed for label, d in designs},
-        "shield": shield,
+        "shield": chosen.name,
     }
     return summary, rec, world
 
 
-def _figures(name: str, rec, world, out: Path) -> list[Path]:
+def _figures(name: str, rec, world, out: Path, shield: str = "avoidance") -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -147,6 +155,7 @@ def _figures(name: str, rec, world, out: Path) -> list[Path]:
     paths = []
     arr = rec.arrays()
     t = arr["t"]
+    title = name if shield == "avoidance" else f"{name} ({shield})"  # names another filter
     fig, axes = plt.subplots(2, 2, figsize=(10, 10))
     for ax, (snap_world, trails) in zip(axes.ravel(), rec.snapshots, strict=False):
         draw_world(ax, snap_world, 0, trails, show_estimates=True)
@@ -173,7 +182,7 @@ def _figures(name: str, rec, world, out: Path) -> list[Path]:
     ax.set_xlabel("t [s]")
     ax.set_ylabel("‖z_i − z_j^c‖ [m]")
     ax.legend(fontsize=7, ncol=2)
-    ax.set_title(f"{name}: distances (Figures 4a, 7a, 12a, 14a, 16a)")
+    ax.set_title(f"{title}: distances (Figures 4a, 7a, 12a, 14a, 16a)")
     p = out / f"{name}_distances.png"
     _save(fig, p)
     paths.append(p)
@@ -189,7 +198,7 @@ def _figures(name: str, rec, world, out: Path) -> list[Path]:
     ax2.set_ylabel("heading φ [rad]")
     ax.legend(loc="upper left", fontsize=7)
     ax2.legend(loc="upper right", fontsize=7)
-    ax.set_title(f"{name}: tracking error and heading (Figures 4b, 7b, 12b, 14b, 16b)")
+    ax.set_title(f"{title}: tracking error and heading (Figures 4b, 7b, 12b, 14b, 16b)")
     p = out / f"{name}_tracking.png"
     _save(fig, p)
     paths.append(p)
@@ -205,19 +214,21 @@ def _figures(name: str, rec, world, out: Path) -> list[Path]:
         ax.set_ylabel("torque [mN m]")
         ax.legend(fontsize=7)
     axes[-1, 0].set_xlabel("t [s]")
-    axes[0, 0].set_title(f"{name}: wheel torques against ±M (Figures 5, 8)")
+    axes[0, 0].set_title(f"{title}: wheel torques against ±M (Figures 5, 8)")
     p = out / f"{name}_torques.png"
     _save(fig, p)
     paths.append(p)
     return paths
 
 
-def report(results: dict) -> str:
+def report(results: dict, shield: str = "avoidance") -> str:
     """``report.md``: each claim of the paper beside the measured figure."""
+    law = ("the avoidance law (16)-(18) with the true gradient of (17)" if shield == "avoidance"
+           else f"the safety filter {shield!r}")
     lines = ["# Reproduction of the paper's examples and experiments", "",
-             "Analytic tracking law (10) with g = (23), the avoidance law (16)-(18) with the true "
-             "gradient of (17) as the shield of each scenario's avoiding vehicles, 50 Hz control, "
-             "RK4 with 4 substeps, torques held between control instants.", "",
+             f"Analytic tracking law (10) with g = (23), {law} as the shield of each scenario's "
+             "avoiding vehicles, 50 Hz control, RK4 with 4 substeps, torques held between "
+             "control instants.", "",
              "Safety: no distance below r and |τ| <= M. Tracking: after every stretch of at "
              "least 20 s with nothing sensed the error is below 1 cm (trajectories), or the "
              "set-point is reached within 5 cm with the heading settled (set-points).", "",
@@ -251,6 +262,11 @@ def build_parser(prog: str = "unicycle reproduce") -> argparse.ArgumentParser:
                         help="comma-separated paper scenarios (default: all five)")
     parser.add_argument("--duration", type=float, default=None,
                         help="simulated time per scenario [s] (default: the paper's)")
+    parser.add_argument("--shield", default="avoidance",
+                        help="the safety filter of each scenario's avoiding vehicles: "
+                             + SHIELD_HELP + " (one; default: avoidance, the paper's law)")
+    parser.add_argument("--plugin", default="", metavar="FILE_OR_MODULE",
+                        help=PLUGIN_HELP)
     parser.add_argument("--quiet", action="store_true", help="no progress line")
     parser.add_argument("--overwrite", action="store_true",
                         help="delete the outputs of an earlier run in --out first (without "
@@ -260,6 +276,8 @@ def build_parser(prog: str = "unicycle reproduce") -> argparse.ArgumentParser:
 
 def prepare(args: argparse.Namespace) -> tuple[Path, list[str]]:
     """``(out, scenario names)``: the options and ``--out`` checked before any work."""
+    load_plugins([p for p in args.plugin.split(",") if p.strip()])
+    args.shield = parse_shields(args.shield, single=True)[0]
     names = [s for s in args.scenarios.split(",") if s.strip()]
     names = [s.strip() for s in names]
     if not names:
@@ -281,7 +299,8 @@ def prepare(args: argparse.Namespace) -> tuple[Path, list[str]]:
 
 
 def _run_args(args: argparse.Namespace, names: list[str]) -> dict:
-    return {"scenarios": names, "duration": args.duration}
+    return {"scenarios": names, "duration": args.duration, "shield": args.shield,
+            "plugin": canonical_plugins(args.plugin)}
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle reproduce") -> int:
@@ -292,13 +311,13 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle reproduce") ->
         record = run_record("reproduce", _run_args(args, names))
         results = {}
         for name in names:
-            summary, rec, world = reproduce_scenario(name, duration=args.duration,
-                                                     quiet=args.quiet)
-            summary["figures"] = [p.name for p in _figures(name, rec, world, out)]
+            summary, rec, world = reproduce_scenario(name, shield=args.shield,
+                                                     duration=args.duration, quiet=args.quiet)
+            summary["figures"] = [p.name for p in _figures(name, rec, world, out, args.shield)]
             results[name] = summary
             atomic_write_json(out / "summary.json", {**record, "scenarios": results})
-        atomic_write_text(out / "report.md", report(results))
-        print(report(results))
+        atomic_write_text(out / "report.md", report(results, args.shield))
+        print(report(results, args.shield))
         print(f"results: {out / 'report.md'}, {out / 'summary.json'}, {out}/*.png")
         return 0
 

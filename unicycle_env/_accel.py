@@ -883,6 +883,7 @@ def step_filter(w) -> tuple:
     if key is None:
         fc = (FILTER_IDS["avoidance"], 0.0, 1.0, 0.0, np.zeros((w.N, w.E)))
     else:
+        f.check_options()  # options changed on the instance are checked as at construction
         fc = (FILTER_IDS["cbf"], float(f.gamma), float(f.boundary_layer), float(f.robust),
               np.ascontiguousarray(f.distances(w.gain_r, w.Delta, w.Delta_hold), dtype=float))
     w.__dict__["_step_filter"] = (key, fc)

@@ -21,9 +21,30 @@ def test_names_options_and_errors():
     assert isinstance(make_filter("cbf-qp"), CBFQPFilter) and not make_filter("cbf-qp").robust
     robust = make_filter("cbf-qp-robust")
     assert robust.robust and robust.name == "cbf-qp-robust"
-    for bad in (dict(gamma=0), dict(gamma=float("nan")), dict(safety_distance=-1.0)):
+    assert CBFQPFilter(robust=True).name == "cbf-qp-robust"
+    for bad in (dict(gamma=0), dict(gamma=float("nan")), dict(gamma=True),
+                dict(safety_distance=-1.0), dict(robust="yes"), dict(boundary_layer=0.0),
+                dict(boundary_layer=float("inf"))):
         with pytest.raises(ValueError, match="must be"):
             CBFQPFilter(**bad)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "auto"])
+def test_options_changed_on_the_instance_are_checked(backend, monkeypatch):
+    """An option set to a bad value after construction is refused at the next step, on the
+    numpy path and on the compiled one alike."""
+    from unicycle_env import _accel
+
+    monkeypatch.setattr(_accel, "BACKEND", backend)
+    f = CBFQPFilter()
+    w = World("crossing", 1, shield=f)
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    for _ in range(400):  # until the filter is asked (the numpy path calls it only then)
+        w.step(np.zeros((1, w.N, 2)), rng, background=np.ones(w.N, bool))
+    f.gamma = -1.0
+    with pytest.raises(ValueError, match="gamma must be"):
+        w.step(np.zeros((1, w.N, 2)), rng, background=np.ones(w.N, bool))
 
 
 def test_the_constraint_is_the_derived_half_plane():

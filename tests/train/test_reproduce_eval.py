@@ -60,6 +60,22 @@ def test_reproduce_cli_end_to_end(tmp_path, capsys):
     assert rp.main(["--out", str(tmp_path), "--scenarios", "nope"]) == 2
 
 
+def test_reproduce_with_another_filter(tmp_path, capsys):
+    """--shield runs the paper's scenarios with another filter: the summary records it, the
+    report and the figures' titles name it, and the run differs from the paper's law's."""
+    out = tmp_path / "cbf"
+    assert rp.main(["--out", str(out), "--scenarios", "paper-example1", "--duration", "60",
+                    "--shield", "cbf-qp-robust", "--quiet"]) == 0
+    s = json.loads((out / "summary.json").read_text())["scenarios"]["paper-example1"]
+    assert s["shield"] == "cbf-qp-robust" and s["safety_claim_holds"]
+    assert "'cbf-qp-robust'" in (out / "report.md").read_text()
+    paper, _, _ = rp.reproduce_scenario("paper-example1", duration=60)
+    assert paper["shield"] == "avoidance" and paper["min_distance"] != s["min_distance"]
+    capsys.readouterr()
+    assert rp.main(["--out", str(tmp_path / "bad"), "--shield", "nope"]) == 2
+    assert "nope" in capsys.readouterr().err
+
+
 def test_eval_cli_end_to_end_and_keys(tmp_path, capsys):
     out = tmp_path / "ev"
     assert ev.main(["--scenario", "paper-example1", "--episodes", "3", "--batch", "2",

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 import unicycle_env  # noqa: F401  (registers the ids)
+from safety.base import RESERVED_DIAGNOSTICS
 from unicycle_env.scenarios import make_scenario
 from unicycle_env.sensing import SensingModel
 
@@ -115,15 +116,21 @@ def _same_step(where, vec, single, b, restarted):
     _close(f"{where}: reward", rew_v[b], rew_s)
     assert bool(term_v[b]) == term_s, f"{where}: terminated"
     assert bool(trunc_v[b]) == trunc_s, f"{where}: truncated"
-    expected = set(INFO) | {f"reward_{k}" for k in info_s.get("reward_terms", {})}
+    diag = [k for k in info_s.get("shield", {}) if k not in RESERVED_DIAGNOSTICS]
+    expected = (set(INFO) | {f"reward_{k}" for k in info_s.get("reward_terms", {})}
+                | {f"shield_{k}" for k in diag})
     for key in sorted(k for k in info_v if not k.startswith("_")):
         assert info_v[f"_{key}"][b] == (not restarted), f"{where}: mask _{key}"
         if restarted:
             assert info_v[key][b] == 0, f"{where}: {key} on the autoreset step"
             continue
         assert key in expected, f"{where}: info {key!r} has no single-env counterpart"
-        want = (info_s["reward_terms"][key[len("reward_"):]] if key.startswith("reward_")
-                else INFO[key](info_s))
+        if key.startswith("reward_"):
+            want = info_s["reward_terms"][key[len("reward_"):]]
+        elif key in INFO:
+            want = INFO[key](info_s)
+        else:  # a filter diagnostic
+            want = info_s["shield"][key[len("shield_"):]]
         _close(f"{where}: {key}", info_v[key][b], want)
     if not restarted:
         assert {k for k in info_v if not k.startswith("_")} == expected

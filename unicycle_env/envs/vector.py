@@ -71,8 +71,10 @@ class TrackingVectorEnv(VectorEnv):
 
     The other arguments are those of :class:`~unicycle_env.envs.single.TrackingEnv`.
     Infos are dicts of arrays with Gymnasium's ``_key`` masks: ``cost``, ``min_distance`` [m],
-    ``tracking_error`` [m], ``shield_active``, ``contact``, ``saturated`` and one
-    ``reward_<term>`` per named reward term.
+    ``tracking_error`` [m], ``shield_active``, ``contact``, ``saturated``, one
+    ``reward_<term>`` per named reward term and one ``shield_<name>`` per diagnostic of the
+    filter (``shield_V`` of the paper's law; ``shield_infeasible``, ``shield_slack`` [m/s^2] of
+    the CBF-QP filters).
     """
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -177,7 +179,8 @@ class TrackingVectorEnv(VectorEnv):
             ("cost", out["cost"]), ("min_distance", out["min_distance"]),
             ("tracking_error", out["tracking_error"]), ("shield_active", out["shield_active"]),
             ("contact", out["contact"]), ("saturated", out["saturated"]),
-            *((f"reward_{k}", v) for k, v in terms.items()))}
+            *((f"reward_{k}", v) for k, v in terms.items()),
+            *((f"shield_{k}", v) for k, v in out["shield_diagnostics"].items()))}
         return (self.observe(), reward.astype(np.float64), self.per_env(ended),
                 self.per_env(truncated), infos)
 
