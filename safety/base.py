@@ -76,6 +76,10 @@ class FilterInputs:
         sensed: ``(B, N, E)`` True where vehicle i holds an estimate of entity e (within its
             detection radius R; never itself).
         on: ``(B, N)`` True where the vehicle's filter is switched on.
+        shielding: ``(B, N)`` True where the vehicle runs a safety filter in this env: ``on``,
+            and the vehicles filtered outside this call (:attr:`World.cooperating
+            <unicycle_env.world.World.cooperating>`, set by a wrapper that filters some vehicles
+            itself). What a cooperative filter (the CBF-QP's reciprocal split) reads.
         kinds: ``(E,)`` 0 for static obstacles, 1 for vehicles and movers.
         cooperative: ``(E,)`` True for the vehicles (entities that run a filter of their own
             may share the avoidance effort; obstacles and movers do not).
@@ -99,6 +103,7 @@ class FilterInputs:
     estimates: np.ndarray
     sensed: np.ndarray
     on: np.ndarray
+    shielding: np.ndarray
     kinds: np.ndarray
     cooperative: np.ndarray
     radii: np.ndarray

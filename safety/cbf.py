@@ -7,8 +7,12 @@ the vehicle's **estimates** only, like the paper's law.
 
 Derivation. For vehicle i and a sensed entity e let Δp = z_i − ẑ_e, d = ‖Δp‖, n = Δp/d (from
 the entity to the front point, as the paper measures), v_n = nᵀż_i and D the safety distance:
-the design's r (``safety_distance=None``; the two filters protect the same region), inflated by
-the sensing bound Δ when ``robust``.
+the design's r (``safety_distance=None``; the two filters protect the same region), raised to
+the body clearance ``L_i + (d_i + d_e)/2`` where r is smaller (:func:`clearance`: the paper's
+law keeps a wide margin beyond r, a minimally invasive filter holds the front point at D, and a
+vehicle reversing towards an obstacle brings its body L_i closer than its front point — the
+adversary found a contact with D = r in Example 1, whose r = 0.443 m is 1 cm short of it),
+inflated by the sensing bound Δ when ``robust``.
 
 *Available braking.* Braking means raising v_n (moving away). With u = mu_bar n,
 ``d(v_n)/dt = nᵀz̈_i + ṅᵀż_i = mu_bar − k v_n + ‖ż_⊥‖²/d`` where ż_⊥ = (I − nnᵀ)ż_i, so while
@@ -30,7 +34,7 @@ held over one control period), to D.
 
 is >= 0 while the vehicle can still stop before D: w_e = η_e is the entity's approach speed in
 the robust filter (0 in the nominal one, which takes the estimate as static). A cooperative
-entity is another vehicle whose filter is on (``inputs.on``): each takes half of the distance
+entity is another vehicle that runs a filter (``inputs.shielding``): each takes half of the distance
 budget (the reciprocal split of Wang et al.); obstacles, movers and unshielded vehicles leave
 the vehicle the whole constraint.
 
@@ -75,7 +79,7 @@ import numpy as np
 from .base import FilterInputs, SafetyFilter, register_filter
 from .qp2 import solve
 
-__all__ = ["CBFQPFilter", "barrier_terms", "braking_terms", "BOUNDARY_LAYER"]
+__all__ = ["CBFQPFilter", "barrier_terms", "braking_terms", "clearance", "BOUNDARY_LAYER"]
 
 BRAKING_FLOOR = 0.05
 """Smallest available braking, as a share of mu_bar (see the module docstring)."""
@@ -84,6 +88,18 @@ BOUNDARY_LAYER = 0.01
 """ε [m]: the default width of the barrier's linear tail (module docstring)."""
 
 _TINY = 1e-6
+
+
+def clearance(L, radii) -> np.ndarray:
+    """``(N, E)`` the front-point distance ``L_i + (d_i + d_e)/2`` [m] that keeps the bodies of
+    vehicle i and entity e apart whatever the heading: ‖c_i − c_e‖ >= ‖z_i − c_e‖ − L_i, so a
+    front point that stays beyond it keeps the centroids ``(d_i + d_e)/2`` apart even when the
+    vehicle reverses into the entity. ``L`` ``(N,)`` [m], ``radii`` ``(E,)`` body radii [m], the
+    vehicles first."""
+    L = np.asarray(L, float)
+    radii = np.asarray(radii, float)
+    N = L.shape[0]
+    return L[:, None] + radii[:N, None] + radii[None, :]
 
 
 def braking_terms(mu_bar, k, eta, moving, cooperative, robust):
@@ -135,7 +151,8 @@ class CBFQPFilter(SafetyFilter):
 
     Args:
         gamma: class-K gain γ [1/s] of ``ḣ >= −γ h`` (> 0).
-        safety_distance: D [m]; ``None`` takes the design's r per vehicle and entity.
+        safety_distance: D [m]; ``None`` takes the design's r per vehicle and entity, raised to
+            the body clearance where r is smaller.
         robust: inflate D by the sensing bound Δ and the hold error, and take the entities'
             speed bounds into the constraint (``"cbf-qp-robust"``).
         boundary_layer: ε [m] of the barrier's linear tail (> 0; module docstring).
@@ -178,12 +195,16 @@ class CBFQPFilter(SafetyFilter):
         return (f"CBFQPFilter(gamma={self.gamma}, safety_distance={self.safety_distance}, "
                 f"robust={self.robust}, boundary_layer={self.boundary_layer})")
 
-    def distances(self, r, Delta, Delta_hold) -> np.ndarray:
+    def distances(self, r, Delta, Delta_hold, clearance) -> np.ndarray:
         """D [m] per vehicle and entity ``(N, E)`` from the design tables r, Δ and the hold
-        error (:class:`~safety.base.FilterInputs`): r (or ``safety_distance``), plus Δ and the
-        hold error when robust."""
+        error (:class:`~safety.base.FilterInputs`) and the body clearance ``L_i + (d_i +
+        d_e)/2`` (:func:`clearance`): r, raised to the clearance where it is smaller (or
+        ``safety_distance``), plus Δ and the hold error when robust."""
         r = np.asarray(r, float)
-        D = r if self.safety_distance is None else np.full(r.shape, float(self.safety_distance))
+        if self.safety_distance is None:
+            D = np.maximum(r, clearance)
+        else:
+            D = np.full(r.shape, float(self.safety_distance))
         return D + Delta + Delta_hold if self.robust else np.array(D, float)
 
     def constraints(self, inputs: FilterInputs):
@@ -200,11 +221,13 @@ class CBFQPFilter(SafetyFilter):
         N, E = inputs.on.shape[1], d.shape[-1]
         vehicle = np.arange(E) < N
         coop = np.zeros(d.shape, bool)
-        coop[..., vehicle] = inputs.on[:, None, :N] & np.asarray(inputs.cooperative)[vehicle]
+        coop[..., vehicle] = (inputs.shielding[:, None, :N]
+                              & np.asarray(inputs.cooperative)[vehicle])
         moving = np.asarray(inputs.kinds)[None, None, :] == 1
         a, beta, w = braking_terms(mu, k, eta, moving, coop, self.robust)
         nx, ny, b, _ = barrier_terms(rel[..., 0], rel[..., 1], zd[..., 0], zd[..., 1],
-                                     self.distances(inputs.r, inputs.Delta, inputs.Delta_hold),
+                                     self.distances(inputs.r, inputs.Delta, inputs.Delta_hold,
+                                                    clearance(inputs.L, inputs.radii)),
                                      self.boundary_layer, a, beta, w,
                                      k, self.gamma)
         return np.stack([nx, ny], axis=-1), b, mask

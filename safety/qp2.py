@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .avoidance import disc_scale
+
 __all__ = ["project", "min_slack", "solve", "TOL", "line_circle_terms", "line_line_terms",
            "three_pieces_terms"]
 
@@ -131,6 +133,9 @@ def project(u0, a, b, rho, mask=None):
 def _project(u0, a, b, rho, mask):
     """:func:`project` of rows already scaled to unit normals (:func:`_unit`)."""
     rho = np.broadcast_to(np.asarray(rho, float), u0.shape[:-1])
+    # A row with b <= −ρ holds on the whole disc: it never binds, and it must not loosen the
+    # tolerance of the others (a far entity's row of b = −1e9 would make it 1).
+    mask = mask & (b > -rho[..., None])
     tol = TOL * _scale(u0, b, rho, mask)
     K = b.shape[-1]
     # Constraints that do not apply become 0ᵀu >= -inf: never active.
@@ -158,10 +163,10 @@ def _project(u0, a, b, rho, mask):
     j = np.argmin(d, axis=-1)
     best = np.take_along_axis(c, j[..., None, None], axis=-2)[..., 0, :]
     feasible = np.isfinite(np.take_along_axis(d, j[..., None], axis=-1)[..., 0])
-    # A candidate accepted within the tolerance outside the disc is put on its rim.
+    # A candidate accepted within the tolerance outside the disc is put on its rim (left as
+    # it is within 1e-14 of it, as clip_to_disc leaves u°: no phantom change of u°).
     nb = np.hypot(best[..., 0], best[..., 1])
-    best = np.where((nb > rho)[..., None], best / np.where(nb > rho, nb, 1.0)[..., None]
-                    * rho[..., None], best)
+    best = best * disc_scale(nb, rho)[..., None]
     return np.where(feasible[..., None], best, np.nan), feasible
 
 
@@ -174,13 +179,15 @@ def min_slack(a, b, rho, mask=None):
     return _min_slack(a, b, rho, mask)
 
 
-def _min_slack(a, b, rho, mask):
-    """:func:`min_slack` of rows already scaled to unit normals (:func:`_unit`)."""
+def _min_slack(a, b, rho, mask, point=False):
+    """:func:`min_slack` of rows already scaled to unit normals (:func:`_unit`); with
+    ``point`` also a minimiser ``(..., 2)`` in the disc."""
     rho = np.broadcast_to(np.asarray(rho, float), b.shape[:-1])
     K = b.shape[-1]
     lead = b.shape[:-1]
     if K == 0:
-        return np.full(lead, -np.inf)
+        return (np.full(lead, -np.inf), np.zeros(lead + (2,))) if point else np.full(lead,
+                                                                                      -np.inf)
     bm = np.where(mask, b, -_BIG)
 
     def f(u):  # (..., C, 2) -> (..., C)
@@ -216,21 +223,42 @@ def _min_slack(a, b, rho, mask):
     c = np.concatenate(cands, axis=-2)
     inside = np.hypot(c[..., 0], c[..., 1]) <= rho[..., None] * (1 + 1e-12)
     val = np.where(inside & np.isfinite(c).all(axis=-1), f(np.nan_to_num(c)), np.inf)
-    out = val.min(axis=-1)
-    return np.where(mask.any(axis=-1), out, -np.inf)
+    j = np.argmin(val, axis=-1)
+    out = np.where(mask.any(axis=-1), np.take_along_axis(val, j[..., None], axis=-1)[..., 0],
+                   -np.inf)
+    if point:
+        return out, np.take_along_axis(c, j[..., None, None], axis=-2)[..., 0, :]
+    return out
 
 
 def solve(u0, a, b, rho, mask=None):
     """The program with the smallest uniform relaxation that makes it feasible (module
     docstring): ``(u, slack)``, ``u`` ``(..., 2)`` within the disc and ``slack`` ``(...)`` >= 0
     (0 where the program was feasible; with unit-normalised constraints)."""
-    u0 = np.asarray(u0, float)
-    a_u, b_u = _unit(np.asarray(a, float), np.asarray(b, float))
+    u0, a, b, rho = _finite(u0, a, b, rho)
+    a_u, b_u = _unit(a, b)
     mask = np.ones(b_u.shape, bool) if mask is None else np.asarray(mask, bool)
     u, ok = _project(u0, a_u, b_u, rho, mask)
     if ok.all():
         return u, np.zeros(u0.shape[:-1])
-    s = np.maximum(_min_slack(a_u, b_u, rho, mask), 0.0)
-    relaxed, _ = _project(u0, a_u, b_u - s[..., None], rho, mask)  # within TOL of the set
+    s, at = _min_slack(a_u, b_u, rho, mask, point=True)
+    s = np.maximum(s, 0.0)
+    relaxed, found = _project(u0, a_u, b_u - s[..., None], rho, mask)  # within TOL of the set
+    # At a slack much larger than ρ the relaxed set (a point) can be missed by more than the
+    # tolerance: the minimiser of the slack itself is then the answer (it meets every relaxed
+    # row and lies in the disc).
+    relaxed = np.where(found[..., None], relaxed, at)
     u = np.where(ok[..., None], u, relaxed)
     return u, np.where(ok, 0.0, s)
+
+
+def _finite(u0, a, b, rho):
+    """The arrays as floats; ``ValueError`` naming the first non-finite one (a NaN row would
+    otherwise read as satisfied or violated depending on the comparison)."""
+    out = []
+    for name, x in (("u0", u0), ("a", a), ("b", b), ("rho", rho)):
+        x = np.asarray(x, float)
+        if not np.isfinite(x).all():
+            raise ValueError(f"qp2: {name} must be finite, got non-finite entries")
+        out.append(x)
+    return out

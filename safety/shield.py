@@ -97,6 +97,9 @@ class ShieldWrapper(gym.Wrapper):
             base._ego_shield = True
         else:  # the fallback path: a second ShieldWrapper would filter twice
             base._wrapped_shield = True
+            # The ego is filtered here and the others in the env's step: each call must count
+            # the other side as shielding (a cooperative filter reads it).
+            base.world.cooperating = self._on | base._shields[False]
 
     def step(self, action):
         base = self.env.unwrapped

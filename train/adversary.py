@@ -519,7 +519,8 @@ def baseline(scenario, policy: str = "tracking", *, episodes: int = 1, **options
 _SETUP_DEFAULTS = dict(action_type="acceleration", control_dt=0.02, knots=12, horizon=None,
                        sensing="worst", seed=0, rule="most_urgent", shield=True,
                        interpolation="constant", controlled="first", substeps=4,
-                       allow_unsafe_period=False, speed_limit="world")
+                       allow_unsafe_period=False, speed_limit="world",
+                       safety_filter="avoidance")
 
 
 def _options(options: Mapping) -> dict:

@@ -687,7 +687,7 @@ def markdown(res: dict) -> str:
             f"[{100 * c[0]:.3g}, {100 * c[1]:.3g}] | {o['min_margin']:.4g} | "
             f"{o['peak_torque_ratio']:.3g} |")
     lines += _metric_table(res)
-    if res.get("rules"):
+    if res.get("rules") and make_filter(res.get("shield", "avoidance")).uses_rule:
         lines += ["", "Composition rules, crossing with every vehicle on law (10): violation "
                   "rate per N", "", "| rule | " + " | ".join(f"N = {n}" for n in CROSSING_N)
                   + " |", "|---|" + "---|" * len(CROSSING_N)]

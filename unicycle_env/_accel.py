@@ -130,6 +130,7 @@ class StepControl(NamedTuple):
     action: np.ndarray      # (B, N, 2) in [-1, 1] (clipped again here)
     torque: np.ndarray      # (N,) wheel-torque actions
     on: np.ndarray          # (1, N) or (B, N) shield switches
+    shielding: np.ndarray   # (1, N) or (B, N) vehicles running a filter (on | cooperating)
     background: np.ndarray  # (N,) vehicles on law (10)
     any_on: bool            # some shield is on
     ptr: int                # the history's current slot
@@ -309,10 +310,12 @@ def _build_qp():
     """The exact two-variable QP of :mod:`safety.qp2` for one program, compiled: the same
     candidates (the faces of the feasible set, then the smallest uniform slack) from the same
     elementwise primitives, in the same order, so it equals :func:`safety.qp2.solve`."""
+    from safety.avoidance import disc_scale
     from safety.qp2 import TOL, line_circle_terms, line_line_terms, three_pieces_terms
 
     jit = numba.njit(cache=True)
     lc, ll, three = jit(line_circle_terms), jit(line_line_terms), jit(three_pieces_terms)
+    scale = jit(disc_scale)
 
     @jit
     def unit(ax, ay, b, K):
@@ -321,6 +324,11 @@ def _build_qp():
             if not n > 0:
                 n = 1.0
             ax[q], ay[q], b[q] = ax[q] / n, ay[q] / n, b[q] / n
+
+    @jit
+    def live(mask, b, q, rho):
+        """Row q applies and can bind (b > −ρ; the spec drops the others, see qp2)."""
+        return mask[q] and b[q] > -rho
 
     @jit
     def consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx, by):
@@ -334,7 +342,7 @@ def _build_qp():
         if not dist < best:
             return best, bx, by
         for q in range(K):
-            if mask[q] and x * ax[q] + y * ay[q] < b[q] - tol:
+            if live(mask, b, q, rho) and x * ax[q] + y * ay[q] < b[q] - tol:
                 return best, bx, by
         return dist, x, y
 
@@ -343,7 +351,7 @@ def _build_qp():
         """``(x, y, feasible)`` of :func:`safety.qp2.project` (rows already unit-scaled)."""
         big = 0.0
         for q in range(K):
-            if mask[q]:
+            if live(mask, b, q, rho):
                 big = max(big, abs(b[q]))
         n0 = np.hypot(u0x, u0y)
         tol = TOL * max(rho, big, n0)
@@ -359,12 +367,12 @@ def _build_qp():
             best, bx, by = consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx,
                                     by)
         for q in range(0 if done else K):  # feet
-            if mask[q]:
+            if live(mask, b, q, rho):
                 v = b[q] - (ax[q] * u0x + ay[q] * u0y)
                 best, bx, by = consider(u0x + v * ax[q], u0y + v * ay[q], u0x, u0y, ax, ay, b,
                                         mask, K, rho, tol, best, bx, by)
         for q in range(0 if done else K):  # line–circle
-            if mask[q]:
+            if live(mask, b, q, rho):
                 x1, y1, x2, y2, ok = lc(ax[q], ay[q], b[q], rho, tol)
                 if ok > 0:
                     best, bx, by = consider(x1, y1, u0x, u0y, ax, ay, b, mask, K, rho, tol,
@@ -373,17 +381,15 @@ def _build_qp():
                                             best, bx, by)
         for q in range(0 if done else K):  # line–line, q < p
             for p in range(q + 1, K):
-                if mask[q] and mask[p]:
+                if live(mask, b, q, rho) and live(mask, b, p, rho):
                     x, y, ok = ll(ax[q], ay[q], b[q], ax[p], ay[p], b[p])
                     if ok > 0:
                         best, bx, by = consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol,
                                                 best, bx, by)
         if not best < np.inf:
             return np.nan, np.nan, False
-        nb = np.hypot(bx, by)
-        if nb > rho:
-            bx, by = bx / nb * rho, by / nb * rho
-        return bx, by, True
+        f = scale(np.hypot(bx, by), rho)  # onto the rim, as the spec (within 1e-14: as it is)
+        return bx * f, by * f, True
 
     @jit
     def piece_max(x, y, ax, ay, b, mask, K):
@@ -394,24 +400,27 @@ def _build_qp():
         return out
 
     @jit
-    def slack_at(x, y, ax, ay, b, mask, K, lim, best):
+    def slack_at(x, y, ax, ay, b, mask, K, lim, best, bx, by):
         if np.isfinite(x) and np.isfinite(y) and np.hypot(x, y) <= lim:
-            return min(best, piece_max(x, y, ax, ay, b, mask, K))
-        return best
+            v = piece_max(x, y, ax, ay, b, mask, K)
+            if v < best:
+                return v, x, y
+        return best, bx, by
 
     @jit
     def min_slack(ax, ay, b, mask, rho, K):
-        """:func:`safety.qp2.min_slack` (rows already unit-scaled)."""
+        """:func:`safety.qp2.min_slack` and its minimiser ``(s, x, y)`` (rows unit-scaled)."""
         anyk = False
         for q in range(K):
             anyk = anyk or mask[q]
         if not anyk:
-            return -np.inf
+            return -np.inf, 0.0, 0.0
         lim = rho * (1 + 1e-12)
-        best = slack_at(0.0, 0.0, ax, ay, b, mask, K, lim, np.inf)
+        best, bx, by = slack_at(0.0, 0.0, ax, ay, b, mask, K, lim, np.inf, 0.0, 0.0)
         for q in range(K):  # each applying piece's best on the circle
             if mask[q]:
-                best = slack_at(rho * ax[q], rho * ay[q], ax, ay, b, mask, K, lim, best)
+                best, bx, by = slack_at(rho * ax[q], rho * ay[q], ax, ay, b, mask, K, lim,
+                                        best, bx, by)
         for q in range(K):  # two applying pieces equal on the circle, q < p
             for p in range(q + 1, K):
                 if not (mask[q] and mask[p]):
@@ -422,8 +431,8 @@ def _build_qp():
                     continue
                 x1, y1, x2, y2, ok = lc(dax / dn, day / dn, db / dn, rho, 0.0)
                 if ok > 0:
-                    best = slack_at(x1, y1, ax, ay, b, mask, K, lim, best)
-                    best = slack_at(x2, y2, ax, ay, b, mask, K, lim, best)
+                    best, bx, by = slack_at(x1, y1, ax, ay, b, mask, K, lim, best, bx, by)
+                    best, bx, by = slack_at(x2, y2, ax, ay, b, mask, K, lim, best, bx, by)
         for q in range(K):  # three pieces equal inside
             for p in range(q + 1, K):
                 for r in range(p + 1, K):
@@ -431,8 +440,8 @@ def _build_qp():
                         continue
                     x, y, ok = three(ax[q], ay[q], b[q], ax[p], ay[p], b[p], ax[r], ay[r], b[r])
                     if ok > 0:
-                        best = slack_at(x, y, ax, ay, b, mask, K, lim, best)
-        return best
+                        best, bx, by = slack_at(x, y, ax, ay, b, mask, K, lim, best, bx, by)
+        return best, bx, by
 
     @jit
     def solve(u0x, u0y, ax, ay, b, mask, rho, K, wb):
@@ -444,10 +453,13 @@ def _build_qp():
         x, y, ok = project(u0x, u0y, ax, ay, b, mask, rho, K)
         if ok:
             return x, y, 0.0
-        s = max(min_slack(ax, ay, b, mask, rho, K), 0.0)
+        s, sx, sy = min_slack(ax, ay, b, mask, rho, K)
+        s = max(s, 0.0)
         for q in range(K):
             wb[q] = b[q] - s
-        x, y, _ = project(u0x, u0y, ax, ay, wb, mask, rho, K)
+        x, y, ok = project(u0x, u0y, ax, ay, wb, mask, rho, K)
+        if not ok:  # the relaxed point missed by more than the tolerance: the minimiser
+            x, y = sx, sy
         return x, y, s
 
     return solve
@@ -475,7 +487,9 @@ def _build_qp_batch():
 def qp_solve(u0, a, b, rho, mask=None):
     """The compiled :func:`safety.qp2.solve` for ``(..., 2)``, ``(..., K, 2)``, ``(..., K)``
     arrays (tested equal to it): ``(u, slack)``."""
-    u0 = np.asarray(u0, float)
+    from safety.qp2 import _finite
+
+    u0, a, b, rho = _finite(u0, a, b, rho)
     lead, K = u0.shape[:-1], np.shape(b)[-1]
     mask = np.ones(np.shape(b), bool) if mask is None else np.asarray(mask, bool)
     rho = np.broadcast_to(np.asarray(rho, float), lead)
@@ -570,7 +584,7 @@ def _build_step():
         # StepFilter and StepDraws (plain tuples: numba dispatches on them without the slow
         # typeof path).
         state, t, ref, obst, mover, hist, est, has_est, drops, sensed = st
-        action, torque, on, background, any_on, ptr = ctl
+        action, torque, on, shielding, background, any_on, ptr = ctl
         (vp, sens, lag_lo, lag_frac, max_drops, gr, gR, gh, gK, not_self, diam, rule, dt,
          substeps, arena, weights, eta, moving, cooperative) = c
         fkind, fgamma, feps, frobust, fD = fc
@@ -629,7 +643,7 @@ def _build_step():
                         active, us1, us2, slack = cbf_one(
                             un1 * f, un2 * f, rel, vx, vy, sensed[b, i], gR[i], fD[i], feps,
                             fgamma, frobust, mu, k, eta, moving, cooperative,
-                            on[b % on.shape[0]], qx, qy, qb, qm, qw)
+                            shielding[b % shielding.shape[0]], qx, qy, qb, qm, qw)
                         if active:  # onto the disc, as the world does with any filter's u
                             g = scale(np.sqrt(us1 * us1 + us2 * us2), mu)
                             us1, us2 = us1 * g, us2 * g
@@ -870,7 +884,7 @@ def step_consts(w) -> StepConsts:
 def step_filter(w) -> tuple:
     """The :class:`StepFilter` of world ``w``'s filter as a plain tuple (cached on the world
     and on the filter's options, which are read at every step)."""
-    from safety.cbf import CBFQPFilter
+    from safety.cbf import CBFQPFilter, clearance
 
     f = w.filter
     if type(f) is CBFQPFilter:
@@ -885,7 +899,9 @@ def step_filter(w) -> tuple:
     else:
         f.check_options()  # options changed on the instance are checked as at construction
         fc = (FILTER_IDS["cbf"], float(f.gamma), float(f.boundary_layer), float(f.robust),
-              np.ascontiguousarray(f.distances(w.gain_r, w.Delta, w.Delta_hold), dtype=float))
+              np.ascontiguousarray(f.distances(w.gain_r, w.Delta, w.Delta_hold,
+                                               clearance(w.L * np.ones(w.N), 0.5 * w.diam)),
+                                   dtype=float))
     w.__dict__["_step_filter"] = (key, fc)
     return fc
 
@@ -913,7 +929,8 @@ def world_step(w, action, draws, torque, on, background) -> dict:
     # tuples in C; a NamedTuple argument would take its slow typeof path).
     st = (w.state, w.t, w._ref, w.obstacles, w._mover, w.hist, w.est, w.has_est, w.drops,
           w.sensed)
-    ctl = (np.ascontiguousarray(action, dtype=np.float64), torque, on, background,
+    shielding = on | w.cooperating if w.cooperating.any() else on
+    ctl = (np.ascontiguousarray(action, dtype=np.float64), torque, on, shielding, background,
            bool(on.any()), int(w.ptr))
     w.ptr = int(_pick("step", B)(st, ctl, _consts_tuple(w), step_filter(w), tuple(draws),
                                  out_f, out_b, values))

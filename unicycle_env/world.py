@@ -66,7 +66,7 @@ from .scenarios.base import Scenario
 from .trajectories import lissajous
 
 __all__ = ["RewardWeights", "World", "STATIC", "MOVING", "MAX_SUBSTEPS", "MAX_WORLD_BYTES",
-           "world_bytes", "COMPILED_FILTERS", "FUSED_METHODS"]
+           "world_bytes", "COMPILED_FILTERS", "FUSED_METHODS", "FUSED_FILTER_METHODS"]
 
 COMPILED_FILTERS = (NoFilter, AvoidanceFilter, CBFQPFilter)
 """The filter classes the fused compiled step implements (exact classes: a subclass, like any
@@ -83,7 +83,12 @@ FUSED_METHODS = ("nominal_inputs", "shield_inputs", "filter_inputs", "shield_act
 OBSERVE_STAGES = ("front_points", "front_velocities", "references", "ref")
 """The stages the compiled observation fuses (:meth:`World.observe_fused`)."""
 _FUSED_SET = frozenset(FUSED_METHODS)
-_BUILTIN_FILTER_FN = {cls: cls.filter for cls in COMPILED_FILTERS}
+FUSED_FILTER_METHODS = {NoFilter: ("filter",), AvoidanceFilter: ("filter",),
+                        CBFQPFilter: ("filter", "constraints", "distances", "check_options")}
+"""Per compiled filter class, the methods the fused step implements: one replaced on the class
+or the instance sends the step down the numpy path, which calls it."""
+_BUILTIN_FILTER_FN = {cls: {m: getattr(cls, m) for m in ms}
+                      for cls, ms in FUSED_FILTER_METHODS.items()}
 PACKED = frozenset({"params", "G", "kappa", "noise_radius", "noise_std", "noise_clip", "quant",
                     "dropout", "R", "max_drops", "_lag_lo", "_lag_frac", "gain_r", "gain_R",
                     "gain_h", "gain_K", "not_self", "diam", "bounds", "v_limit", "omega_limit",
@@ -296,6 +301,11 @@ class World(metaclass=_StageWatch):
         self.shielded_agents.flags.writeable = False  # fixed: the default per-step switches
         self._no_flags = np.zeros(self.N, dtype=bool)  # (N,) all False, for the kernel
         self._no_flags.flags.writeable = False
+        self.cooperating = np.zeros(self.N, dtype=bool)
+        """(N,) vehicles that run a safety filter in this env even where a step switches them
+        off, because something else filters them (``ShieldWrapper`` over other wrappers filters
+        the ego before the env's step, which then shields only the others): the filters'
+        ``shielding`` input is ``on | cooperating``."""
 
         # Entities and their kinds.
         self.kind = np.array([MOVING] * self.N + [STATIC] * self.M + [MOVING] * self.P)
@@ -425,12 +435,16 @@ class World(metaclass=_StageWatch):
         d = self.__dict__
         # Cached until the filter, its method or attributes, the instance's attributes (an
         # instance patch adds one) or any World class attribute (_StageWatch) change.
-        key = (f, ft.filter, len(f.__dict__), len(d), _StageWatch.version)
+        methods = FUSED_FILTER_METHODS.get(ft, ("filter",))
+        key = (f, *(getattr(ft, m) for m in methods), len(f.__dict__), len(d),
+               _StageWatch.version)
         cached = d["_fused_cache"]
         if cached[0] == key:
             return cached[1]
-        ok = (ft in COMPILED_FILTERS and ft.filter is _BUILTIN_FILTER_FN[ft]
-              and "filter" not in f.__dict__ and self._stages_ok(FUSED_METHODS))
+        ok = (ft in COMPILED_FILTERS
+              and all(getattr(ft, m) is fn and m not in f.__dict__
+                      for m, fn in _BUILTIN_FILTER_FN[ft].items())
+              and self._stages_ok(FUSED_METHODS))
         d["_fused_cache"] = (key, ok)
         return ok
 
@@ -707,7 +721,8 @@ class World(metaclass=_StageWatch):
         return FilterInputs(
             u_nominal=ro(np.asarray(u_nominal, dtype=float)), z=ro(self.front_points()),
             z_dot=ro(self.front_velocities()), estimates=ro(self.est), sensed=ro(self.sensed),
-            on=ro(np.asarray(on, dtype=bool)), kinds=ro(self.kind),
+            on=ro(np.asarray(on, dtype=bool)),
+            shielding=ro(np.asarray(on, dtype=bool) | self.cooperating), kinds=ro(self.kind),
             cooperative=ro(self.cooperative), radii=ro(0.5 * self.diam),
             speed_bounds=ro(self.speed_bounds), mu_bar=ro(np.asarray(self.mu_bar, float) * ones),
             k=ro(np.asarray(self.k, float) * ones), L=ro(np.asarray(self.L, float) * ones),

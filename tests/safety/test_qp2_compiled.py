@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from agents.tracking import TrackingAgent
 from safety import CBFQPFilter
+from safety.cbf import clearance
 from safety.qp2 import solve
 from unicycle_env import _accel
 from unicycle_env.observations import ObservationLayout
@@ -113,8 +114,8 @@ def test_a_subclass_or_changed_options_are_seen():
     w.step(np.zeros((2, w.N, 2)), rng, background=np.ones(w.N, bool))
     f.gamma, f.robust = 3.0, True
     assert _accel.step_filter(w)[1:4] == (3.0, f.boundary_layer, 1.0)
-    np.testing.assert_array_equal(_accel.step_filter(w)[4],
-                                  f.distances(w.gain_r, w.Delta, w.Delta_hold))
+    np.testing.assert_array_equal(_accel.step_filter(w)[4], f.distances(
+        w.gain_r, w.Delta, w.Delta_hold, clearance(w.L * np.ones(w.N), 0.5 * w.diam)))
 
 
 def test_a_nominal_input_on_the_rim_within_the_tolerance():
