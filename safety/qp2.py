@@ -44,7 +44,7 @@ _BIG = np.inf
 
 def _unit(a, b):
     """Rows scaled to unit ‖a‖ (zero rows kept zero): ``(a', b')``."""
-    n = np.hypot(a[..., 0], a[..., 1])
+    n = np.sqrt(a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1])
     n = np.where(n > 0, n, 1.0)
     return a / n[..., None], b / n
 
@@ -54,7 +54,8 @@ def _feasible(u, a, b, mask, rho, tol):
     lhs = np.einsum("...ci,...ki->...ck", u, a)                      # (..., C, K)
     ok_lin = np.all(~mask[..., None, :] | (lhs >= b[..., None, :] - tol[..., None, None]),
                     axis=-1)
-    ok_disc = np.hypot(u[..., 0], u[..., 1]) <= rho[..., None] * (1 + 1e-12) + tol[..., None]
+    lim = rho[..., None] * (1 + 1e-12) + tol[..., None]
+    ok_disc = u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1] <= lim * lim
     return ok_lin & ok_disc & np.isfinite(u).all(axis=-1)
 
 

@@ -320,7 +320,7 @@ def _build_qp():
     @jit
     def unit(ax, ay, b, K):
         for q in range(K):
-            n = np.hypot(ax[q], ay[q])
+            n = np.sqrt(ax[q] * ax[q] + ay[q] * ay[q])  # the spec's scaling
             if not n > 0:
                 n = 1.0
             ax[q], ay[q], b[q] = ax[q] / n, ay[q] / n, b[q] / n
@@ -336,7 +336,8 @@ def _build_qp():
         (the spec's argmin: the first of equal distances)."""
         if not (np.isfinite(x) and np.isfinite(y)):
             return best, bx, by
-        if np.hypot(x, y) > rho * (1 + 1e-12) + tol:
+        lim = rho * (1 + 1e-12) + tol
+        if not x * x + y * y <= lim * lim:  # the spec's disc test
             return best, bx, by
         dist = (x - u0x) ** 2 + (y - u0y) ** 2
         if not dist < best:
