@@ -442,7 +442,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle compare") -> i
         args.scenario_options = parse_assignments(parser.parse_args(argv).option, "--option")
         runs = compare(args)
         print(markdown(runs, args.columns))
-        print(f"results: {Path(args.out) / 'compare.md'}, {Path(args.out) / 'compare.csv'}")
+        out = Path(args.out)
+        print(f"results: {out / 'compare.md'}, {out / 'compare.csv'}, {out / 'compare.json'} "
+              f"and the figures beside them")
         return 0
 
     return run_cli(run)

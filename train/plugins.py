@@ -30,8 +30,9 @@ __all__ = ["plugin_field", "load_plugins", "parse_shields", "parse_conditions",
 
 ENV_VAR = "UNICYCLE_PLUGINS"
 
-SHIELD_HELP = ("safety filter(s), a comma list of registered names (none, avoidance, or a "
-               "--plugin's; 'on' = avoidance, 'off' = none, 'both' = avoidance,none)")
+SHIELD_HELP = ("safety filter(s), a comma list of registered names (none, avoidance, "
+               "cbf-qp, cbf-qp-robust, or a --plugin's; 'on' = avoidance, 'off' = none, "
+               "'both' = avoidance,none)")
 
 CONDITION_HELP = (f"sensing condition(s) of unicycle_env.scenarios.conditions "
                   f"({DEFAULT_CONDITION}: the scenario as written; "
