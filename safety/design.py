@@ -707,8 +707,7 @@ def agent_designs(scenario, control_dt: float = 0.0) -> list[dict[str, Avoidance
         others = [a for j, a in enumerate(agents) if j != i]
         movers = tuple(getattr(scenario, "movers", ()))
         other_L = max((float(a.params.L) for a in others), default=0.0)
-        assumed = spec.sensing if spec.assumed_sensing is None else spec.assumed_sensing
-        base = dict(R=spec.R, r_star=spec.antitarget, sensing=assumed, r=spec.r,
+        base = dict(R=spec.R, r_star=spec.antitarget, sensing=spec.design_sensing, r=spec.r,
                     control_dt=control_dt)
         kinds = {}
         if scenario.obstacles or not (others or movers):

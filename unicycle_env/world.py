@@ -68,9 +68,6 @@ from .trajectories import lissajous
 __all__ = ["RewardWeights", "World", "STATIC", "MOVING", "MAX_SUBSTEPS", "MAX_WORLD_BYTES",
            "world_bytes", "COMPILED_FILTERS", "FUSED_METHODS", "FUSED_FILTER_METHODS"]
 
-COMPILED_FILTERS = (NoFilter, AvoidanceFilter, CBFQPFilter)
-"""The filter classes the fused compiled step implements (exact classes: a subclass, like any
-other filter, runs the numpy path, which is the specification)."""
 
 FUSED_METHODS = ("nominal_inputs", "shield_inputs", "filter_inputs", "shield_actions",
                  "tracking_actions", "tracking_inputs", "_sense", "_diagnostics", "rewards",
@@ -87,6 +84,9 @@ FUSED_FILTER_METHODS = {NoFilter: ("filter",), AvoidanceFilter: ("filter",),
                         CBFQPFilter: ("filter", "constraints", "distances", "check_options")}
 """Per compiled filter class, the methods the fused step implements: one replaced on the class
 or the instance sends the step down the numpy path, which calls it."""
+COMPILED_FILTERS = tuple(FUSED_FILTER_METHODS)
+"""The filter classes the fused compiled step implements (exact classes: a subclass, like any
+other filter, runs the numpy path, which is the specification)."""
 _BUILTIN_FILTER_FN = {cls: {m: getattr(cls, m) for m in ms}
                       for cls, ms in FUSED_FILTER_METHODS.items()}
 PACKED = frozenset({"params", "G", "kappa", "noise_radius", "noise_std", "noise_clip", "quant",

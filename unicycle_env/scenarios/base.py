@@ -87,6 +87,12 @@ class AgentSpec:
             )
 
     @property
+    def design_sensing(self) -> SensingModel:
+        """The sensing model the vehicle's avoidance design assumes: ``assumed_sensing`` when
+        set, else ``sensing``."""
+        return self.sensing if self.assumed_sensing is None else self.assumed_sensing
+
+    @property
     def antitarget(self) -> float:
         """r* [m]: given, or ``d + L`` of the vehicle."""
         return float(self.params.r_star) if self.r_star is None else self.r_star

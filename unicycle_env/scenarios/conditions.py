@@ -183,9 +183,9 @@ def each_agent(fn: Callable[[AgentSpec], AgentSpec]) -> Callable[[Scenario], Sce
 
 
 def design_model(spec: AgentSpec) -> SensingModel:
-    """The sensing model ``spec``'s design assumes: its ``assumed_sensing`` when set, else its
-    ``sensing`` (as :func:`safety.design.agent_designs` reads it)."""
-    return spec.sensing if spec.assumed_sensing is None else spec.assumed_sensing
+    """The sensing model ``spec``'s design assumes (:attr:`AgentSpec.design_sensing`, which
+    :func:`safety.design.agent_designs` reads)."""
+    return spec.design_sensing
 
 
 @dataclasses.dataclass(frozen=True)
