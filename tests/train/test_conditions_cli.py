@@ -8,22 +8,12 @@ import json
 
 import pytest
 
-from train import cli
+from tests.helpers import run_unicycle as _run
 from train import compare as cmp
 from train import evaluate as ev
 from train.plugins import parse_conditions
 
 TINY = ["--episodes", "2", "--max-steps", "20", "--quiet"]
-
-
-def _run(argv, capsys):
-    """``(exit status, stderr)`` of ``unicycle ARGV``."""
-    capsys.readouterr()
-    try:
-        code = cli.main([str(a) for a in argv])
-    except SystemExit as exc:  # argparse
-        code = exc.code
-    return code, capsys.readouterr().err.strip()
 
 
 def _no_work(monkeypatch):

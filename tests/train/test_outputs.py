@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.helpers import run_unicycle as _run
 from train import cli
 
 # Valid, tiny options of each command that writes into --out.
@@ -32,16 +33,6 @@ WORK = {"eval": ("train.evaluate", "make_scenario"), "certify": ("train.certify"
         "train": ("train.train", "make_training_env"), "bench": ("train.bench", "_single"),
         "reproduce": ("train.reproduce", "reproduce_scenario"),
         "demo": ("train.demo", "paper_scenario")}
-
-
-def _run(argv, capsys):
-    """``(exit status, stderr)`` of ``unicycle ARGV``."""
-    capsys.readouterr()
-    try:
-        code = cli.main([str(a) for a in argv])
-    except SystemExit as exc:  # argparse
-        code = exc.code
-    return code, capsys.readouterr().err.strip()
 
 
 def _no_work(monkeypatch, command):
