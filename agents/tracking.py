@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["g_saturated", "g_saturated_terms", "g_rational", "g_arctan", "G_FUNCTIONS",
-           "law10_terms", "tracking_law", "TrackingAgent"]
+           "law10_terms", "tracking_law", "observed_state", "input_to_action",
+           "action_to_input", "TrackingAgent"]
 
 
 _TINY = np.finfo(float).tiny
@@ -114,6 +115,52 @@ def tracking_law(z: np.ndarray, z_d: np.ndarray, zd_d: np.ndarray, zdd_d: np.nda
     return law10_terms(np.asarray(zdd_d, dtype=float), np.asarray(zd_d, dtype=float), k, gx)
 
 
+def observed_state(obs: np.ndarray) -> np.ndarray:
+    """``(..., 5)`` states ``[0, 0, φ, v, ω]`` from observation rows (heading and speeds; the
+    position does not enter (2) or (5))."""
+    obs = np.asarray(obs, dtype=float)
+    phi = np.arctan2(obs[..., 9], obs[..., 8])
+    zero = np.zeros_like(phi)
+    return np.stack([zero, zero, phi, obs[..., 10], obs[..., 11]], axis=-1)
+
+
+def input_to_action(u: np.ndarray, obs: np.ndarray, action_type: str = "acceleration",
+                    params=None) -> np.ndarray:
+    """The action in ``[-1, 1]²`` that asks for the linearised input u [m/s^2] ``(..., 2)``.
+
+    ``"acceleration"``: :func:`~unicycle_env.actions.acceleration_action` with the observed
+    mu_bar (u projected onto its disc). ``"wheel_torque"``: u through (5) and (2) at the
+    observed heading and speeds of the vehicle ``params``, divided by M and clipped to ±1.
+    """
+    from unicycle_env import dynamics as dyn
+    from unicycle_env.actions import acceleration_action
+
+    obs = np.asarray(obs, dtype=float)
+    if action_type == "acceleration":
+        return acceleration_action(u, obs[..., 13]).astype(np.float32)
+    state = observed_state(obs)
+    force, tau = dyn.linearising_input(state, u, params.L)
+    torques = dyn.wheel_torques(state, force, tau, params)
+    return np.clip(torques / params.M, -1.0, 1.0).astype(np.float32)
+
+
+def action_to_input(action: np.ndarray, obs: np.ndarray, action_type: str = "acceleration",
+                    params=None) -> np.ndarray:
+    """The linearised input u [m/s^2] ``(..., 2)`` an action in ``[-1, 1]²`` asks for: the
+    inverse of :func:`input_to_action` (for wheel torques the exact inverses of (2) and (5); u
+    may then lie outside ‖u‖ <= mu_bar)."""
+    from unicycle_env import dynamics as dyn
+    from unicycle_env.actions import square_to_disc
+
+    obs = np.asarray(obs, dtype=float)
+    a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
+    if action_type == "acceleration":
+        return obs[..., 13:14] * square_to_disc(a)
+    state = observed_state(obs)
+    force, tau = dyn.force_torque(state, a * params.M, params)
+    return dyn.linearised_input(state, force, tau, params.L)
+
+
 class TrackingAgent:
     """The analytic tracking agent: law (10) from the observation alone.
 
@@ -136,23 +183,15 @@ class TrackingAgent:
             raise ValueError(f"g must be one of {sorted(G_FUNCTIONS)}, got {g!r}")
         self.action_type, self.g, self.params = action_type, g, params
 
-    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        from unicycle_env import dynamics as dyn
-        from unicycle_env.actions import acceleration_action
-
+    def nominal_input(self, obs: np.ndarray) -> np.ndarray:
+        """Law (10) from observation rows ``(..., D)``: u^o [m/s^2], ``(..., 2)``."""
         obs = np.asarray(obs, dtype=float)
         err, zd, zdd = obs[..., 0:2], obs[..., 2:4], obs[..., 4:6]
-        k, mu, G, kappa = (obs[..., i] for i in range(12, 16))
-        u = tracking_law(err, np.zeros_like(err), zd, zdd, k, G, kappa=kappa, g=self.g)
-        if self.action_type == "acceleration":
-            return acceleration_action(u, mu).astype(np.float32)
-        p = self.params
-        phi = np.arctan2(obs[..., 9], obs[..., 8])
-        state = np.stack([np.zeros_like(phi), np.zeros_like(phi), phi, obs[..., 10],
-                          obs[..., 11]], axis=-1)
-        force, tau = dyn.linearising_input(state, u, p.L)
-        torques = dyn.wheel_torques(state, force, tau, p)
-        return np.clip(torques / p.M, -1.0, 1.0).astype(np.float32)
+        k, G, kappa = obs[..., 12], obs[..., 14], obs[..., 15]
+        return tracking_law(err, np.zeros_like(err), zd, zdd, k, G, kappa=kappa, g=self.g)
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        return input_to_action(self.nominal_input(obs), obs, self.action_type, self.params)
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         from .base import ArrayPolicy

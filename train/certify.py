@@ -9,7 +9,9 @@ design of :mod:`safety.design` must **certify** it (Theorem 4.1), or the type is
 count is reported). Each episode of a type draws a reference circle (Theorem 3.1 feasible),
 places the obstacles near it (never two within 2R of each other, so at most one is sensed at a
 time, as the theorems assume) or sends the mover across it, and starts the vehicle on its
-reference outside every detection region. The analytic law (10) drives, the shield is on.
+reference outside every detection region. The analytic law (10) drives (``--policy
+tracking-resolve``: with the deadlock resolution of :mod:`agents.resolve` above it), the shield
+is on.
 Each type also draws its control period, log-uniform in [:data:`MIN_CONTROL_DT`, 1/k] (1/k is
 the hold bound of :mod:`safety.design`), and is kept only if its design is certified at that
 period, the sampled-data conditions included; the report breaks the episodes down by
@@ -321,6 +323,11 @@ class CertifyArgs:
     shield: str = dataclasses.field(default="avoidance", metadata={
         "help": "safety filter(s) whose claim is tested: " + SHIELD_HELP + "; several: one "
                 "campaign per filter in DIR/<filter>/ and DIR/filters.md comparing them"})
+    policy: str = dataclasses.field(default="tracking", metadata={
+        "help": "nominal layer above the shield: tracking (law (10)) or tracking-resolve "
+                "(law (10) with the deadlock resolution of agents.resolve; the theorems hold "
+                "for any nominal input within mu_bar, so the claim must not change)",
+        "choices": ["tracking", "tracking-resolve"]})
     plugin: str = plugin_field()
 
 
@@ -418,9 +425,8 @@ def _units(args: CertifyArgs) -> list[tuple[str, int, int]]:
 
 
 def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float, progress,
-              shield: str = "avoidance") -> dict:
-    from agents.tracking import TrackingAgent
-
+              shield: str = "avoidance", policy: str = "tracking") -> dict:
+    from .evaluate import make_policy
     from .rollout import run_episodes
 
     # The crossing cases of one N share their seed, so the rules compare on the same episodes.
@@ -450,7 +456,8 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float, prog
     with warnings.catch_warnings():
         if rule in UNSAFE_RULES:  # measured on purpose: the report shows the failure
             warnings.filterwarnings("ignore", message=f"rule={rule!r} is unsafe")
-        rows, _ = run_episodes(family, TrackingAgent(), shield=shield, episodes=episodes,
+        rows, _ = run_episodes(family, make_policy(policy, family, control_dt=control_dt),
+                               shield=shield, episodes=episodes,
                                seed=unit_seed, batch=min(episodes, 256), control_dt=control_dt,
                                rule=rule, progress=progress)
     # Per episode, every metric with its vehicles combined by the metric's rule (any violation,
@@ -508,12 +515,14 @@ def certify(args: CertifyArgs) -> dict:
         key = f"{case}/{t}"
         if key in done:
             continue
-        done[key] = _run_unit(case, t, n, args.seed, args.duration, prog, args.shield)
+        done[key] = _run_unit(case, t, n, args.seed, args.duration, prog, args.shield,
+                              args.policy)
         save()
     result = summarise([done[f"{c}/{t}"] for c, t, _ in units])
     if args.adversarial:
         result["adversarial"] = _run_adversary(args, done, save, args.quiet)
     result["shield"] = args.shield
+    result["policy"] = args.policy
     result["options"] = options
     result["metric_definitions"] = definitions()
     atomic_write_json(out / "certify.json", {**run_record("certify", options), **result})
@@ -656,6 +665,8 @@ def markdown(res: dict) -> str:
     lo, hi = i["violation_ci95"]
     lines = [
         f"# unicycle certify: filter {res.get('shield', 'avoidance')}", "",
+        *([f"Nominal layer: {res['policy']} (the deadlock resolution of agents.resolve above "
+           "law (10)).", ""] if res.get("policy", "tracking") != "tracking" else []),
         f"Inside the assumptions: {i['episodes']} episodes over {i['vehicle_types']} certified "
         f"vehicle types ({i['rejected_types']} draws redrawn: uncertified or no room); the shield "
         f"acted in "

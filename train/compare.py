@@ -61,8 +61,8 @@ from ._args import (
     parse_into,
     run_cli,
 )
+from .evaluate import NAMED_POLICIES, EvalArgs, evaluate
 from .evaluate import OUTPUTS as EVAL_OUTPUTS
-from .evaluate import EvalArgs, evaluate
 from .evaluate import prepare as prepare_eval
 from .io import (
     atomic_write_bytes,
@@ -98,7 +98,8 @@ class CompareArgs:
     """Options of ``unicycle compare``."""
 
     policies: str = dataclasses.field(default="tracking,zero", metadata={
-        "help": "comma-separated policies: tracking, zero, random or run folders"})
+        "help": "comma-separated policies: tracking, tracking-resolve, zero, random or run "
+                "folders"})
     scenarios: str = dataclasses.field(default="clutter", metadata={
         "help": "comma-separated scenario names"})
     conditions: str = dataclasses.field(default=DEFAULT_CONDITION, metadata={
@@ -128,7 +129,7 @@ class CompareArgs:
 
 def _label(policy: str) -> str:
     p = Path(policy)
-    return p.name if (p.exists() and policy not in ("tracking", "zero", "random")) else policy
+    return p.name if (p.exists() and policy not in NAMED_POLICIES) else policy
 
 
 def _slug(text: str) -> str:

@@ -86,8 +86,11 @@ from .plugins import (
 from .progress import Progress
 from .rollout import run_episodes
 
-__all__ = ["EvalArgs", "OUTPUTS", "run_args", "prepare", "make_policy", "policy_interface",
-           "evaluate", "aggregate", "step_time_us", "markdown", "main"]
+__all__ = ["EvalArgs", "NAMED_POLICIES", "OUTPUTS", "run_args", "prepare", "make_policy",
+           "policy_interface", "evaluate", "aggregate", "step_time_us", "markdown", "main"]
+
+NAMED_POLICIES = ("tracking", "tracking-resolve", "zero", "random")
+"""The policies ``--policy`` knows by name (anything else is a path to a trained model)."""
 
 OUTPUTS = ("checkpoint.json", "summary.json", "summary.md", "summary.png", "episodes.csv")
 """The files an eval run writes into its ``--out``."""
@@ -97,7 +100,8 @@ class EvalArgs:
     """Options of ``unicycle eval``."""
 
     policy: str = dataclasses.field(default="tracking", metadata={
-        "help": "tracking (law (10)), zero, random, or a run folder of unicycle train or an SB3 "
+        "help": "tracking (law (10)), tracking-resolve (law (10) with deadlock resolution, "
+                "agents.resolve), zero, random, or a run folder of unicycle train or an SB3 "
                 "model (.zip); a run acts with its own action type and neighbours"})
     scenario: str = dataclasses.field(default="paper-example1", metadata={
         "help": "scenario name (unicycle scenarios lists them)"})
@@ -165,12 +169,16 @@ def prepare(args: EvalArgs) -> Path:
                      overwrite=args.overwrite)
 
 
-def make_policy(name: str, scenario, action_type: str = "acceleration", seed: int = 0):
-    """A policy from a name (tracking, zero, random) or a path to a trained model."""
+def make_policy(name: str, scenario, action_type: str = "acceleration", seed: int = 0,
+                control_dt: float = 0.02):
+    """A policy from a name of :data:`NAMED_POLICIES` or a path to a trained model;
+    ``tracking-resolve`` is law (10) with the deadlock resolution of :mod:`agents.resolve`
+    (its default parameters, called every ``control_dt`` [s])."""
     from agents.base import RandomPolicy, ZeroPolicy
+    from agents.resolve import ResolvingPolicy
     from agents.tracking import TrackingAgent
 
-    if name == "tracking":
+    if name in ("tracking", "tracking-resolve"):
         params = None
         if action_type == "wheel_torque":
             agents = scenario.sample(np.random.default_rng(0)).agents
@@ -179,6 +187,8 @@ def make_policy(name: str, scenario, action_type: str = "acceleration", seed: in
                 raise ValueError("the tracking agent acts in wheel torques only when all "
                                  "vehicles share their physical parameters")
             params = agents[0].params
+        if name == "tracking-resolve":
+            return ResolvingPolicy(action_type=action_type, params=params, control_dt=control_dt)
         return TrackingAgent(action_type, params=params)
     if name == "zero":
         return ZeroPolicy()
@@ -186,8 +196,8 @@ def make_policy(name: str, scenario, action_type: str = "acceleration", seed: in
         return RandomPolicy(seed)
     path = Path(name)
     if not path.exists():
-        raise ValueError(f"policy must be tracking, zero, random or an existing path; "
-                         f"{name!r} is none of them")
+        raise ValueError(f"policy must be one of {', '.join(NAMED_POLICIES)} or an existing "
+                         f"path; {name!r} is none of them")
     from agents.learned import load_policy
 
     return load_policy(path)
@@ -231,7 +241,8 @@ def evaluate(args: EvalArgs) -> dict:
         label = (f"eval {args.policy} {args.scenario} shield={key}"
                  + ("" if args.condition == DEFAULT_CONDITION else f" {args.condition}"))
         done = min(state["batches"] * args.batch, args.episodes)
-        policy = make_policy(args.policy, scenario, args.action_type, args.seed)
+        policy = make_policy(args.policy, scenario, args.action_type, args.seed,
+                             args.control_dt)
         action_type, n_neighbours = policy_interface(policy, args.action_type)
         prog = Progress(label, args.episodes, done, enabled=not args.quiet)
 

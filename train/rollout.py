@@ -152,12 +152,16 @@ def _play(w: World, layout, policy, flags, torque, rng, steps, first_episode, re
     if recording is not None:
         recording.append(w, None)
     start, stepped = None, 0  # timed from the end of the first step (kernels loaded by then)
+    state = None
     obs = layout.build()
     for _ in range(steps):
         if stepped == 1:
             start = time.perf_counter()
         stepped += 1
-        action, _ = policy.predict(obs.reshape(B * N, -1), deterministic=True)
+        # SB3's recurrent convention: the policy's state is carried, episodes start together.
+        action, state = policy.predict(obs.reshape(B * N, -1), state=state,
+                                       episode_start=np.full(B * N, stepped == 1),
+                                       deterministic=True)
         action = np.clip(np.asarray(action, dtype=float).reshape(B, N, 2), -1.0, 1.0)
         out = w.step(action, rng, torque=torque, shielded=flags, background=background)
         tracked.update(out, w, alive[:, None])

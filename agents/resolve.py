@@ -1,0 +1,271 @@
+"""Deadlock detection and resolution in the nominal layer, above any safety filter.
+
+Theorems 4.1 and 4.2 hold for *any* nominal input with ``‖u^o‖ <= mu_bar`` (Theorem 5.1's
+hypothesis), so liveness can be added above the shield without touching its guarantee: the
+filter, its design and its certificate are unchanged. Remark 4.4 names what goes wrong
+without it: symmetric potential-field deadlocks, where the repulsion of (16) cancels the
+tracking input and the vehicles stand still (a head-on swap, N vehicles meeting at a centre).
+
+The rule (a consistent right-hand rule, the roundabout of "Merry-Go-Round" and of Grover, Liu &
+Sycara, "Deadlock analysis and resolution for multi-robot systems"), from the observation row
+alone (what the vehicle senses and its constants; :mod:`unicycle_env.observations`):
+
+1. **Progress** toward the reference ``p = −d‖z̃‖/dt = −z̃·(ż − ż^d)/‖z̃‖`` [m/s], smoothed by
+   a first-order filter of time constant ``window`` (the bouncing of delayed sensing, Section
+   7.4, makes the raw rate oscillate): ``p̄ ← p̄ + (dt/window)(p − p̄)``, ``p̄ = 0`` at the start.
+2. **Stall**: the vehicle is *blocked* when an entity is sensed (the nearest estimate, within
+   ``conflict_radius`` if given: the paper's law acts only then), it is farther than
+   ``tolerance`` from its reference and ``p̄ < progress·η``, with ``η = mu_bar/k`` the bound of
+   the front point's speed under law (10) (both constants are in the observation). Blocked
+   for ``window`` seconds without a break is a stall. The shield's activity is not part of
+   the observation; an entity sensed is its proxy (law (16) acts on every sensed estimate
+   within R).
+3. **Resolution**: from a stall on, for at least ``hold`` seconds (and as long as the stall
+   lasts), the nominal input gets a tangential component, ``u' = Π(u^o + gain·mu_bar·t̂)``:
+   ``t̂`` is the unit vector toward the reference, ``−z̃/‖z̃‖``, turned by −90° (``side="right"``: the
+   vehicle veers right, so two vehicles meeting head-on pass each other, and N vehicles meeting
+   at a centre circle it counter-clockwise — a roundabout) or +90° (``"left"``), or, with
+   ``about="nearest"``, the unit vector toward the nearest sensed estimate ẑ_e turned the same
+   way (pass with the entity on the left); Π is the projection onto ``‖u‖ <= mu_bar``. So
+   ``‖u'‖ <= mu_bar`` always: the shield's hypothesis. The component must act before the
+   vehicles are deep in each other's conflict regions: inside ``h`` law (16) is ``mu_bar ẑ/s``
+   whatever u^o is (the attenuation ``1 − ‖∇V‖/mu_bar`` is 0 there), so a nominal-layer rule
+   can only steer in the annulus ``h < ‖z_i − ẑ_e‖ < R``; hence the short window and a
+   progress threshold at half the free speed. ``gain = 2`` turns a full-size u^o by 63°.
+
+Where the rule does not act the base policy's action is returned bit for bit.
+
+Parameters (defaults for the paper's iRobot Create, η = mu_bar/k = 0.19 m/s):
+
+==================  =========  =====  ===================================================
+parameter           default    unit   meaning
+==================  =========  =====  ===================================================
+``window``          0.5        s      stall time before resolving; time constant of p̄
+``hold``            2.0        s      least time the tangential component stays on
+``progress``        0.5        -      share of η = mu_bar/k below which p̄ is blocked
+``tolerance``       0.1        m      tracking error below which a vehicle never stalls
+``gain``            2.0        -      tangential component as a share of mu_bar
+``conflict_radius`` None       m      nearest estimate within it makes a conflict (None: any)
+``side``            "right"    -      "right" or "left"
+``about``           "goal"     -      turn the direction to the reference, or ``"nearest"``
+``control_dt``      0.02       s      the period between calls (the env's control period)
+==================  =========  =====  ===================================================
+
+State. The rule keeps three numbers per observation row (p̄, the blocked time, the remaining
+hold time). :meth:`ResolvingPolicy.predict` follows SB3's recurrent convention: it returns the
+state, takes it back with ``state=``, and ``episode_start`` (True rows) clears it. Called
+without ``state`` it keeps the state on the object (one stream of calls: a plain
+``gym``/PettingZoo loop); :meth:`ResolvingPolicy.reset` clears that memory between episodes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["RESOLVE_DEFAULTS", "SIDES", "ABOUT", "progress_rate", "tangent", "resolved_input",
+           "stall_update", "ResolvingPolicy"]
+
+SIDES = ("right", "left")
+ABOUT = ("goal", "nearest")
+RESOLVE_DEFAULTS = {"window": 0.5, "hold": 2.0, "progress": 0.5, "tolerance": 0.1,
+                    "gain": 2.0, "conflict_radius": None, "side": "right",
+                    "control_dt": 0.02, "about": "goal"}
+"""The rule's parameters and their defaults (module docstring)."""
+
+_TINY = np.finfo(float).tiny
+_FIRST = 16  # index of the first neighbour slot of the observation row
+_STATE = ("progress", "blocked", "hold")
+
+
+def progress_rate(err: np.ndarray, vel: np.ndarray, ref_vel: np.ndarray) -> np.ndarray:
+    """``−d‖z̃‖/dt = −z̃·(ż − ż^d)/‖z̃‖`` [m/s], ``(...)`` from ``(..., 2)`` tracking error [m],
+    front-point velocity and reference velocity [m/s] (0 at z̃ = 0)."""
+    err = np.asarray(err, dtype=float)
+    rate = np.asarray(vel, dtype=float) - np.asarray(ref_vel, dtype=float)
+    n = np.sqrt(err[..., 0] ** 2 + err[..., 1] ** 2)
+    return -(err[..., 0] * rate[..., 0] + err[..., 1] * rate[..., 1]) / np.maximum(n, _TINY)
+
+
+def tangent(rel: np.ndarray, side: str = "right") -> np.ndarray:
+    """Unit vector ``(..., 2)`` of ``rel = ẑ_e − z`` turned by −90° (``"right"``: pass with the
+    entity on the left) or +90° (``"left"``); 0 where ``rel`` is 0."""
+    rel = np.asarray(rel, dtype=float)
+    n = np.maximum(np.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2), _TINY)[..., None]
+    t = np.stack([rel[..., 1], -rel[..., 0]], axis=-1) / n
+    return t if side == "right" else -t
+
+
+def resolved_input(u: np.ndarray, rel: np.ndarray, mu_bar, gain: float,
+                   side: str = "right") -> np.ndarray:
+    """The resolved nominal input ``Π(u + gain·mu_bar·t̂)`` [m/s^2] ``(..., 2)``: ``t̂`` of
+    :func:`tangent` around the estimate at ``rel`` [m], Π onto ``‖u‖ <= mu_bar`` [m/s^2]."""
+    from safety.avoidance import clip_to_disc
+
+    mu = np.asarray(mu_bar, dtype=float)
+    return clip_to_disc(np.asarray(u, dtype=float) + gain * mu[..., None] * tangent(rel, side),
+                        mu)
+
+
+def stall_update(state: dict, progress: np.ndarray, blocked_now: np.ndarray, *, dt: float,
+                 window: float, hold: float, progress_speed) -> np.ndarray:
+    """Advance the rule's state by one period ``dt`` [s] (in place) and return ``(...)`` bool:
+    resolve on this period. ``progress`` is the rate of :func:`progress_rate` [m/s];
+    ``blocked_now`` the conflict-and-far condition; the smoothed progress must also be below
+    ``progress_speed`` [m/s] (module docstring, steps 1–3)."""
+    state["progress"] += (dt / window) * (progress - state["progress"])
+    blocked = blocked_now & (state["progress"] < progress_speed)
+    state["blocked"] = np.where(blocked, state["blocked"] + dt, 0.0)
+    stalled = state["blocked"] >= window - 1e-9
+    state["hold"] = np.where(stalled, hold, np.maximum(state["hold"] - dt, 0.0))
+    return state["hold"] > 0.0
+
+
+def _check(name: str, value, *, positive: bool = True) -> float:
+    ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
+          and math.isfinite(value) and (value > 0 if positive else value >= 0))
+    if not ok:
+        raise ValueError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, "
+                         f"got {value!r}")
+    return float(value)
+
+
+class ResolvingPolicy:
+    """A policy with deadlock resolution in its nominal layer (module docstring).
+
+    Args:
+        base: the policy whose actions are resolved (anything with SB3's ``predict`` acting on
+            arrays of observation rows); ``None``: law (10) (:class:`~agents.tracking.
+            TrackingAgent`), resolved on its input u^o directly.
+        action_type: the action space of the base policy (and of the returned actions).
+        params: the :class:`~unicycle_env.params.VehicleParams` (``"wheel_torque"`` only).
+        window, hold, progress, tolerance, gain, conflict_radius, side, about, control_dt:
+            the rule's parameters (:data:`RESOLVE_DEFAULTS`).
+
+    ``ValueError`` names a parameter out of its range. The rule needs the nearest sensed
+    estimate: observations without neighbour slots (``n_neighbours=0``) are refused.
+    """
+
+    def __init__(self, base=None, *, action_type: str = "acceleration", params=None,
+                 window: float = 0.5, hold: float = 2.0, progress: float = 0.5,
+                 tolerance: float = 0.1, gain: float = 2.0, conflict_radius: float | None = None,
+                 side: str = "right", control_dt: float = 0.02, about: str = "goal"):
+        from unicycle_env.actions import ACTION_TYPES
+
+        from .tracking import TrackingAgent
+
+        if action_type not in ACTION_TYPES:
+            raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
+        if action_type == "wheel_torque" and params is None:
+            raise ValueError("params (the VehicleParams) are needed for wheel_torque actions")
+        if side not in SIDES:
+            raise ValueError(f"side must be one of {SIDES}, got {side!r}")
+        if base is not None and not callable(getattr(base, "predict", None)):
+            raise ValueError(f"base must be a policy with predict(), got {type(base).__name__}")
+        self.window = _check("window", window)
+        self.hold = _check("hold", hold, positive=False)
+        self.progress = _check("progress", progress, positive=False)
+        self.tolerance = _check("tolerance", tolerance, positive=False)
+        self.gain = _check("gain", gain)
+        self.control_dt = _check("control_dt", control_dt)
+        self.conflict_radius = (None if conflict_radius is None
+                                else _check("conflict_radius", conflict_radius))
+        if about not in ABOUT:
+            raise ValueError(f"about must be one of {ABOUT}, got {about!r}")
+        self.side, self.about, self.action_type, self.params = side, about, action_type, params
+        self.tracking = TrackingAgent(action_type, params=params) if base is None else None
+        self.base = base
+        self._memory = None
+
+    @property
+    def parameters(self) -> dict:
+        """The rule's parameters (the keys of :data:`RESOLVE_DEFAULTS`)."""
+        return {k: getattr(self, k) for k in RESOLVE_DEFAULTS}
+
+    def reset(self) -> None:
+        """Forget the state kept for calls without ``state`` (a new episode)."""
+        self._memory = None
+
+    def initial_state(self, shape: tuple[int, ...]) -> dict:
+        """The state of ``shape`` rows at the start of an episode."""
+        return {k: np.zeros(shape) for k in _STATE}
+
+    def resolve(self, obs: np.ndarray, state: dict,
+                episode_start=None) -> tuple[np.ndarray, np.ndarray]:
+        """``(action, resolving)`` for observation rows ``(..., D)``; ``state`` (arrays of the
+        rows' shape) is advanced in place; ``resolving`` ``(...)`` marks the rows changed."""
+        from .tracking import action_to_input, input_to_action
+
+        obs = np.asarray(obs, dtype=float)
+        if obs.ndim < 1 or obs.shape[-1] < _FIRST + 4:
+            raise ValueError("the resolution rule needs the nearest sensed estimate: give "
+                             "observations with n_neighbours >= 1 (rows of at least "
+                             f"{_FIRST + 4} entries), got shape {obs.shape}")
+        if episode_start is not None:
+            start = np.broadcast_to(np.asarray(episode_start, dtype=bool), obs.shape[:-1])
+            for k in _STATE:
+                state[k] = np.where(start, 0.0, state[k])
+        err, ref_v, vel = obs[..., 0:2], obs[..., 2:4], obs[..., 6:8]
+        rel, present = obs[..., _FIRST:_FIRST + 2], obs[..., _FIRST + 2] > 0.5
+        conflict = present
+        if self.conflict_radius is not None:
+            conflict = conflict & (np.linalg.norm(rel, axis=-1) <= self.conflict_radius)
+        far = np.linalg.norm(err, axis=-1) > self.tolerance
+        resolving = stall_update(state, progress_rate(err, vel, ref_v), conflict & far,
+                                 dt=self.control_dt, window=self.window, hold=self.hold,
+                                 progress_speed=self.progress * obs[..., 13] / obs[..., 12]
+                                 ) & present
+        if self.tracking is not None:
+            u = self.tracking.nominal_input(obs)
+            action = input_to_action(u, obs, self.action_type, self.params)
+        else:
+            action, _ = self.base.predict(obs.astype(np.float32), deterministic=True)
+            action = np.asarray(action, dtype=np.float32).reshape(obs.shape[:-1] + (2,))
+            if not resolving.any():
+                return action, resolving
+            u = action_to_input(action, obs, self.action_type, self.params)
+        if resolving.any():
+            from safety.avoidance import clip_to_disc
+
+            mu = obs[..., 13]
+            about = -err if self.about == "goal" else rel
+            resolved = resolved_input(clip_to_disc(u, mu), about, mu, self.gain, self.side)
+            action = np.where(resolving[..., None],
+                              input_to_action(resolved, obs, self.action_type, self.params),
+                              action)
+        return action, resolving
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        """SB3's ``predict``: arrays of rows ``(..., D)`` or agent dicts (PettingZoo); returns
+        ``(action, state)`` (module docstring, *State*)."""
+        names = list(observation) if isinstance(observation, dict) else None
+        obs = (np.stack([np.asarray(observation[n]) for n in names]) if names is not None
+               else np.asarray(observation))
+        keep = state is None
+        if keep:
+            state = self._memory
+        state = self._state_for(state, names, obs.shape[:-1])
+        action, _ = self.resolve(obs, state, episode_start)
+        out = state if names is None else {n: {k: state[k][i] for k in _STATE}
+                                           for i, n in enumerate(names)}
+        if keep:
+            self._memory = out
+        if names is not None:
+            return {n: action[i] for i, n in enumerate(names)}, out
+        return action, out
+
+    def _state_for(self, state, names, shape) -> dict:
+        if state is None:
+            return self.initial_state(shape)
+        if names is not None:  # agent name -> that agent's numbers (new agents start fresh)
+            fresh = self.initial_state(())
+            return {k: np.array([state.get(n, fresh)[k] for n in names], dtype=float)
+                    for k in _STATE}
+        if not (isinstance(state, dict) and set(state) == set(_STATE)
+                and all(np.shape(state[k]) == shape for k in _STATE)):
+            if state is self._memory:  # another stream of calls: start over
+                return self.initial_state(shape)
+            raise ValueError(f"state must be the dict this policy returned for observations "
+                             f"of {shape} rows (keys {_STATE}), got {type(state).__name__}")
+        return {k: np.array(state[k], dtype=float) for k in _STATE}

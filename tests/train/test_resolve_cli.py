@@ -1,0 +1,104 @@
+"""``--policy tracking-resolve`` in the CLIs, the rollout's recurrent-state convention, and the
+attack on the claim that the resolution cannot break the shield (Theorems 4.1/4.2 hold for any
+nominal input within mu_bar)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from agents.base import RandomPolicy, ZeroPolicy
+from agents.resolve import ResolvingPolicy
+from tests.helpers import run_unicycle
+from train import certify as cf
+from train import compare, evaluate
+from train.certify import random_family
+from train.metrics import episode_values
+from train.rollout import run_episodes
+from unicycle_env.scenarios import make_scenario
+
+
+class StateSpy(ZeroPolicy):
+    """Records the state and episode_start it is given; returns a counter as its state."""
+
+    def __init__(self):
+        self.calls = []
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        self.calls.append((state, None if episode_start is None else episode_start.copy()))
+        action, _ = super().predict(observation)
+        return action, (0 if state is None else state + 1)
+
+
+def test_rollout_carries_the_policys_state_and_marks_the_episode_start():
+    spy = StateSpy()
+    run_episodes(make_scenario("crossing", n_agents=2), spy, shield=True, episodes=3, seed=0,
+                 batch=3, max_steps=4)
+    states = [s for s, _ in spy.calls]
+    assert states == [None, 0, 1, 2]
+    starts = [e for _, e in spy.calls]
+    assert starts[0].shape == (6,) and starts[0].all()
+    assert not any(e.any() for e in starts[1:])
+
+
+def test_make_policy_knows_tracking_resolve():
+    sc = make_scenario("crossing")
+    pol = evaluate.make_policy("tracking-resolve", sc, control_dt=0.05)
+    assert isinstance(pol, ResolvingPolicy) and pol.control_dt == 0.05
+    assert "tracking-resolve" in evaluate.NAMED_POLICIES
+    with pytest.raises(ValueError, match="tracking-resolve"):
+        evaluate.make_policy("no-such-policy", sc)
+
+
+def test_eval_and_compare_run_tracking_resolve(tmp_path):
+    out = tmp_path / "e"
+    assert evaluate.main(["--policy", "tracking-resolve", "--scenario", "crossing",
+                          "--episodes", "2", "--batch", "2", "--max-steps", "50",
+                          "--shield", "on", "--quiet", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["runs"][0]["policy"] == "tracking-resolve"
+    cmp_out = tmp_path / "c"
+    assert compare.main(["--policies", "tracking,tracking-resolve", "--scenarios", "crossing",
+                         "--episodes", "2", "--batch", "2", "--max-steps", "50", "--quiet",
+                         "--out", str(cmp_out)]) == 0
+    doc = json.loads((cmp_out / "compare.json").read_text())
+    assert {r["policy"] for r in doc["runs"]} == {"tracking", "tracking-resolve"}
+
+
+def test_certify_with_the_resolution_as_nominal_layer(tmp_path, capsys):
+    out = tmp_path / "c"
+    assert cf.main(["--policy", "tracking-resolve", "--episodes", "4", "--vehicles", "2",
+                    "--outside-episodes", "0", "--duration", "20", "--quiet",
+                    "--out", str(out)]) == 0
+    doc = json.loads((out / "certify.json").read_text())
+    assert doc["policy"] == "tracking-resolve" and doc["inside"]["violations"] == 0
+    assert "Nominal layer: tracking-resolve" in (out / "certify.md").read_text()
+    code, err = run_unicycle(["certify", "--policy", "bogus", "--quiet", "--out",
+                              tmp_path / "x"], capsys)
+    assert code == 2 and "tracking-resolve" in err
+
+
+ATTACKS = [  # the rule's parameters an attacker would pick: the largest, quickest push
+    dict(gain=100.0, window=0.02, hold=50.0, progress=10.0, tolerance=0.0, side="right"),
+    dict(gain=100.0, window=0.02, hold=50.0, progress=10.0, tolerance=0.0, side="left",
+         about="nearest"),
+    dict(gain=1e-3, window=5.0, hold=0.0, progress=0.0),
+]
+
+
+@pytest.mark.parametrize("attack", ATTACKS)
+def test_no_resolution_parameters_break_the_shield_inside_the_assumptions(attack):
+    """Inside the assumptions (certified random vehicle types, static obstacles and movers) the
+    shield must hold whatever the resolution does above it, over random base actions too."""
+    worst = np.inf
+    for t in range(4):
+        rng = np.random.default_rng([7, t])
+        family, _ = random_family(rng, "static" if t % 2 == 0 else "mover", "inside",
+                                  duration=30.0)
+        for base in (None, RandomPolicy(seed=t)):
+            policy = ResolvingPolicy(base, control_dt=family.control_dt, **attack)
+            rows, _ = run_episodes(family, policy, shield="avoidance", episodes=8, seed=t,
+                                   batch=8, control_dt=family.control_dt)
+            assert not any(episode_values(rows, "violation")), (attack, t, base)
+            worst = min(worst, min(episode_values(rows, "min_margin")))
+    assert worst > 0
