@@ -61,7 +61,7 @@ from ._args import (
     parse_into,
     run_cli,
 )
-from .evaluate import NAMED_POLICIES, EvalArgs, evaluate
+from .evaluate import NAMED_POLICIES, RESOLVE_PREFIX, EvalArgs, evaluate, policy_path
 from .evaluate import OUTPUTS as EVAL_OUTPUTS
 from .evaluate import prepare as prepare_eval
 from .io import (
@@ -99,7 +99,7 @@ class CompareArgs:
 
     policies: str = dataclasses.field(default="tracking,zero", metadata={
         "help": "comma-separated policies: tracking, tracking-resolve, zero, random or run "
-                "folders"})
+                "folders, each also as resolve:POLICY (with the deadlock resolution)"})
     scenarios: str = dataclasses.field(default="clutter", metadata={
         "help": "comma-separated scenario names"})
     conditions: str = dataclasses.field(default=DEFAULT_CONDITION, metadata={
@@ -128,6 +128,9 @@ class CompareArgs:
 
 
 def _label(policy: str) -> str:
+    inner = policy_path(policy)
+    if inner != policy:
+        return RESOLVE_PREFIX + _label(inner)
     p = Path(policy)
     return p.name if (p.exists() and policy not in NAMED_POLICIES) else policy
 
@@ -148,8 +151,9 @@ def _split(text: str, what: str) -> list[str]:
 def _run_args(args: CompareArgs) -> dict:
     out = {k: v for k, v in dataclasses.asdict(args).items()
            if k not in ("out", "quiet", "overwrite", "columns")}
-    out["policy_sha256"] = {p: policy_fingerprint(p) for p in _split(args.policies, "policies")
-                            if policy_fingerprint(p) is not None}
+    out["policy_sha256"] = {p: policy_fingerprint(policy_path(p))
+                            for p in _split(args.policies, "policies")
+                            if policy_fingerprint(policy_path(p)) is not None}
     out["plugin_sha256"] = plugin_fingerprints(args.plugin)
     return out
 

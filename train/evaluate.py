@@ -86,8 +86,9 @@ from .plugins import (
 from .progress import Progress
 from .rollout import run_episodes
 
-__all__ = ["EvalArgs", "NAMED_POLICIES", "OUTPUTS", "run_args", "prepare", "make_policy",
-           "policy_interface", "evaluate", "aggregate", "step_time_us", "markdown", "main"]
+__all__ = ["EvalArgs", "NAMED_POLICIES", "RESOLVE_PREFIX", "policy_path", "OUTPUTS",
+           "run_args", "prepare", "make_policy", "policy_interface", "evaluate", "aggregate",
+           "step_time_us", "markdown", "main"]
 
 NAMED_POLICIES = ("tracking", "tracking-resolve", "zero", "random")
 """The policies ``--policy`` knows by name (anything else is a path to a trained model)."""
@@ -102,7 +103,8 @@ class EvalArgs:
     policy: str = dataclasses.field(default="tracking", metadata={
         "help": "tracking (law (10)), tracking-resolve (law (10) with deadlock resolution, "
                 "agents.resolve), zero, random, or a run folder of unicycle train or an SB3 "
-                "model (.zip); a run acts with its own action type and neighbours"})
+                "model (.zip); a run acts with its own action type and neighbours; resolve:POLICY "
+                "adds the deadlock resolution to any of them"})
     scenario: str = dataclasses.field(default="paper-example1", metadata={
         "help": "scenario name (unicycle scenarios lists them)"})
     shield: str = dataclasses.field(default="both", metadata={
@@ -145,7 +147,7 @@ def run_args(args: EvalArgs) -> dict:
     with the sha256 of a policy given as a path (:func:`train.io.policy_fingerprint`)."""
     out = {k: v for k, v in dataclasses.asdict(args).items()
            if k not in ("out", "quiet", "overwrite", "columns")}
-    out["policy_sha256"] = policy_fingerprint(args.policy)
+    out["policy_sha256"] = policy_fingerprint(policy_path(args.policy))
     out["plugin_sha256"] = plugin_fingerprints(args.plugin)
     return out
 
@@ -169,26 +171,52 @@ def prepare(args: EvalArgs) -> Path:
                      overwrite=args.overwrite)
 
 
+RESOLVE_PREFIX = "resolve:"
+"""``--policy resolve:NAME`` is policy NAME (a name or a run folder) with the deadlock
+resolution of :mod:`agents.resolve` in its nominal layer; ``tracking-resolve`` is
+``resolve:tracking``."""
+
+
+def policy_path(name: str) -> str:
+    """The policy a ``--policy`` value names, without the :data:`RESOLVE_PREFIX` (what a
+    fingerprint or a label is taken of)."""
+    return name[len(RESOLVE_PREFIX):] if name.startswith(RESOLVE_PREFIX) else name
+
+
+def _shared_params(scenario):
+    agents = scenario.sample(np.random.default_rng(0)).agents
+    if len({tuple(a.params.as_dict().items()) for a in agents}) > 1:
+        raise ValueError("the tracking agent and the resolution act in wheel torques only when "
+                         "all vehicles share their physical parameters")
+    return agents[0].params
+
+
 def make_policy(name: str, scenario, action_type: str = "acceleration", seed: int = 0,
                 control_dt: float = 0.02):
-    """A policy from a name of :data:`NAMED_POLICIES` or a path to a trained model;
-    ``tracking-resolve`` is law (10) with the deadlock resolution of :mod:`agents.resolve`
-    (its default parameters, called every ``control_dt`` [s])."""
+    """A policy from a name of :data:`NAMED_POLICIES`, a path to a trained model, or either
+    behind :data:`RESOLVE_PREFIX`: ``tracking-resolve`` = ``resolve:tracking`` is law (10) with
+    the deadlock resolution of :mod:`agents.resolve` (its default parameters, called every
+    ``control_dt`` [s]); ``resolve:runs/ppo`` resolves a trained policy's actions."""
     from agents.base import RandomPolicy, ZeroPolicy
     from agents.resolve import ResolvingPolicy
     from agents.tracking import TrackingAgent
 
-    if name in ("tracking", "tracking-resolve"):
-        params = None
-        if action_type == "wheel_torque":
-            agents = scenario.sample(np.random.default_rng(0)).agents
-            dicts = {tuple(a.params.as_dict().items()) for a in agents}
-            if len(dicts) > 1:
-                raise ValueError("the tracking agent acts in wheel torques only when all "
-                                 "vehicles share their physical parameters")
-            params = agents[0].params
-        if name == "tracking-resolve":
-            return ResolvingPolicy(action_type=action_type, params=params, control_dt=control_dt)
+    if name == "tracking-resolve":
+        name = RESOLVE_PREFIX + "tracking"
+    if name.startswith(RESOLVE_PREFIX):
+        inner = policy_path(name)
+        if inner.startswith(RESOLVE_PREFIX) or inner == "tracking-resolve":
+            raise ValueError(f"policy {name!r} resolves a policy twice; give it once")
+        base = make_policy(inner, scenario, action_type, seed, control_dt)
+        kind = getattr(base, "action_type", None) or action_type
+        policy = ResolvingPolicy(None if inner == "tracking" else base, action_type=kind,
+                                 params=_shared_params(scenario) if kind == "wheel_torque"
+                                 else None, control_dt=control_dt)
+        policy.n_neighbours = getattr(base, "n_neighbours", None)
+        policy.agents = getattr(base, "agents", None)
+        return policy
+    if name == "tracking":
+        params = _shared_params(scenario) if action_type == "wheel_torque" else None
         return TrackingAgent(action_type, params=params)
     if name == "zero":
         return ZeroPolicy()
@@ -196,8 +224,8 @@ def make_policy(name: str, scenario, action_type: str = "acceleration", seed: in
         return RandomPolicy(seed)
     path = Path(name)
     if not path.exists():
-        raise ValueError(f"policy must be one of {', '.join(NAMED_POLICIES)} or an existing "
-                         f"path; {name!r} is none of them")
+        raise ValueError(f"policy must be one of {', '.join(NAMED_POLICIES)}, an existing "
+                         f"path, or either behind {RESOLVE_PREFIX!r}; {name!r} is none of them")
     from agents.learned import load_policy
 
     return load_policy(path)

@@ -102,3 +102,17 @@ def test_no_resolution_parameters_break_the_shield_inside_the_assumptions(attack
             assert not any(episode_values(rows, "violation")), (attack, t, base)
             worst = min(worst, min(episode_values(rows, "min_margin")))
     assert worst > 0
+
+
+def test_resolve_prefix_wraps_any_policy():
+    sc = make_scenario("crossing")
+    pol = evaluate.make_policy("resolve:zero", sc)
+    assert isinstance(pol, ResolvingPolicy) and isinstance(pol.base, ZeroPolicy)
+    assert evaluate.make_policy("resolve:tracking", sc).base is None  # law (10) on u^o itself
+    for twice in ("resolve:resolve:zero", "resolve:tracking-resolve"):
+        with pytest.raises(ValueError, match="twice"):
+            evaluate.make_policy(twice, sc)
+    with pytest.raises(ValueError, match="resolve:"):
+        evaluate.make_policy("resolve:nowhere/model.zip", sc)
+    assert compare._label("resolve:zero") == "resolve:zero"
+    assert evaluate.policy_path("resolve:runs/x") == "runs/x"
