@@ -73,8 +73,9 @@ class FilterInputs:
         z_dot: ``(B, N, 2)`` front-point velocities ż_i [m/s].
         estimates: ``(B, N, E, 2)`` estimated entity centres ẑ_e (delayed, noisy, quantised,
             held over dropouts) [m]; meaningful where ``sensed``.
-        sensed: ``(B, N, E)`` True where vehicle i holds an estimate of entity e (within its
-            detection radius R; never itself).
+        sensed: ``(B, N, E)`` True where vehicle i holds an estimate of entity e (its delayed
+            centre z_e^c(t − T_i) within the detection radius R of z_i, see
+            :mod:`unicycle_env.world`; never itself).
         on: ``(B, N)`` True where the vehicle's filter is switched on.
         shielding: ``(B, N)`` True where the vehicle runs a safety filter in this env: ``on``,
             and the vehicles filtered outside this call (:attr:`World.cooperating

@@ -76,7 +76,15 @@ def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
 
     ``shield`` is the safety filter of the scenario's shielding vehicles (a spec of
     :func:`safety.base.make_filter`: ``True``/``"avoidance"``, the paper's law; ``"none"``; any
-    registered name or an instance)."""
+    registered name or an instance).
+
+    ``tracking_claim_holds`` is judged over the whole horizon: for trajectories every free
+    stretch of >= 20 s ends below 1 cm *and* the run ends with nothing sensed and every error
+    below 1 cm (the paper's claim is convergence once apart, so a run cut inside a conflict or
+    stalled at the horizon fails); for set-points the final errors are below 5 cm and the
+    headings settled (Theorem 3.2). ``converged_at`` [s] is the first recorded time from which
+    every error stays below that tolerance (``convergence_tolerance`` [m]) to the end, or None;
+    ``ends_in_conflict``: something is sensed at the last step."""
     from safety.base import is_no_filter, make_filter
 
     chosen = make_filter(shield)
@@ -121,10 +129,21 @@ def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
                 returns.append(float(arr["error"][k - 1].max()))
             start = None
     final = [float(e) for e in arr["error"][-1]]
+    # The claim is judged at the horizon too, never vacuously: a trajectory run must end with
+    # nothing sensed and every error below 1 cm (a run cut inside a conflict, or stalled,
+    # fails); a set-point run within 5 cm with the heading settled.
+    tol = 0.05 if set_point else 0.01
+    ends_in_conflict = bool(not free[-1])
     if set_point:
-        tracking_ok = max(final) < 0.05 and bool(heading)
+        tracking_ok = max(final) < tol and bool(heading)
     else:
-        tracking_ok = all(e < 0.01 for e in returns)
+        tracking_ok = (all(e < tol for e in returns) and not ends_in_conflict
+                       and max(final) < tol)
+    # Convergence: the first recorded time from which every error stays below tol to the end.
+    below = arr["error"].max(axis=1) < tol
+    late = np.flatnonzero(~below)
+    converged_at = (None if not below[-1] else
+                    float(arr["t"][late[-1] + 1] if late.size else arr["t"][0]))
     stalled = arr["error"].max(axis=1) > 0.3
     summary = {
         "min_distance": pair_min, "r": r, "entered_avoidance_region": entered,
@@ -132,6 +151,9 @@ def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
         "final_tracking_error": final,
         "heading_settled": heading,
         "error_after_free_stretches": returns,
+        "ends_in_conflict": ends_in_conflict,
+        "convergence_tolerance": tol,
+        "converged_at": converged_at,
         "time_far_from_reference": float(stalled.sum() * dt),
         "safety_claim_holds": bool(not entered and peak <= 1.0),
         "tracking_claim_holds": bool(tracking_ok),
@@ -229,9 +251,12 @@ def report(results: dict, shield: str = "avoidance") -> str:
              f"Analytic tracking law (10) with g = (23), {law} as the shield of each scenario's "
              "avoiding vehicles, 50 Hz control, RK4 with 4 substeps, torques held between "
              "control instants.", "",
-             "Safety: no distance below r and |τ| <= M. Tracking: after every stretch of at "
-             "least 20 s with nothing sensed the error is below 1 cm (trajectories), or the "
-             "set-point is reached within 5 cm with the heading settled (set-points).", "",
+             "Safety: no distance below r and |τ| <= M. Tracking (trajectories): after every "
+             "stretch of at least 20 s with nothing sensed the error is below 1 cm, and the run "
+             "ends with nothing sensed and every error below 1 cm (a run cut inside a conflict "
+             "fails); (set-points) the set-point is reached within 5 cm with the heading "
+             "settled. Converged: the time from which every error stays below that tolerance "
+             "to the end.", "",
              "| scenario | the paper's claim | measured | safety holds | tracking holds |",
              "|---|---|---|---|---|"]
     for name, s in results.items():
@@ -241,6 +266,11 @@ def report(results: dict, shield: str = "avoidance") -> str:
                     f"{s['time_far_from_reference']:.0f} s with an error above 0.3 m")
         if s["heading_settled"] is not None:
             measured += f"; heading settled: {'yes' if s['heading_settled'] else 'no'}"
+        tol = f"{100 * s['convergence_tolerance']:.0f} cm"
+        measured += (f"; below {tol} from t = {s['converged_at']:.1f} s on"
+                     if s["converged_at"] is not None else f"; not below {tol} at the end")
+        if s["ends_in_conflict"]:
+            measured += "; ends inside a conflict"
         yes = {True: "yes", False: "no"}
         lines.append(f"| {name} | {CLAIMS[name]} | {measured} | {yes[s['safety_claim_holds']]} "
                      f"| {yes[s['tracking_claim_holds']]} |")

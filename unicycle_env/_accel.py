@@ -121,7 +121,7 @@ class StepState(NamedTuple):
     est: np.ndarray       # (B, N, E, 2) estimates ẑ_e [m]
     has_est: np.ndarray   # (B, N, E) an estimate is held
     drops: np.ndarray     # (B, N, E) consecutive lost samples
-    sensed: np.ndarray    # (B, N, E) within R
+    sensed: np.ndarray    # (B, N, E) delayed centre within R
 
 
 class StepControl(NamedTuple):
@@ -727,11 +727,13 @@ def _build_step():
                     px, py = hist[b, new_ptr, e, 0], hist[b, new_ptr, e, 1]
                     ox, oy = zx - px, zy - py
                     dist = np.sqrt(ox * ox + oy * oy)
-                    inside = (dist <= sens[i, 5]) and not_self[i, e]
+                    # the gate: the delayed noise-free centre within R (see World._sense)
+                    m1 = (1.0 - fr) * hist[b, lo, e, 0] + fr * hist[b, hi, e, 0]
+                    m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
+                    sx, sy = zx - m1, zy - m2
+                    inside = (np.sqrt(sx * sx + sy * sy) <= sens[i, 5]) and not_self[i, e]
                     sensed[b, i, e] = inside
                     if inside:  # only entities in range are measured (see World._sense)
-                        m1 = (1.0 - fr) * hist[b, lo, e, 0] + fr * hist[b, hi, e, 0]
-                        m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
                         if draws_u.size:
                             n1, n2 = dnoise(sens[i, 0], draws_u[b, i, e], draws_ang[b, i, e])
                             m1, m2 = m1 + n1, m2 + n2

@@ -10,8 +10,19 @@ then the M obstacles, then the P movers. Distances are measured as in the paper,
 sensing vehicle's front point ``z_i`` to the entity's centre ``z_e^c`` (notes §5).
 
 Sensing (Assumption 4.2). At every control instant vehicle i receives, for each entity within
-its detection radius ``R_i`` (true distance, the region D_ij of the paper), an estimate
+its detection radius ``R_i`` (the region D_ij of the paper), an estimate
 ``ẑ_e = z_e^c(t − T_i) + noise``, quantised, possibly lost (dropout: the last estimate is held).
+"Within R_i" is judged on the position the measurement reports: entity e is sensed iff
+``‖z_i(t) − z_e^c(t − T_i)‖ <= R_i`` (the delayed, noise-free centre against the present front
+point; with ``T_i = 0`` the true distance). The law (16)–(17) is zero beyond R in the
+*estimated* distance, so this gate and the law's support coincide up to the noise: the
+avoidance input never drops out while the delayed estimate is still inside h, as a gate on the
+present true distance did (Experiment 3, 1 s delay: off for 0.44 s from t ≈ 10.4 s with the
+estimate inside h; peak torque in the conflict 0.37 M against 0.24 M with this gate from
+diagonal headings, 0.47 M against 0.25 M from the scenario's edge headings). The
+interpolated centre is within ``T_i·η_e^c`` of the true one (24), so an entity truly within
+``R_i − T_i·η_e^c`` is sensed and (20)'s ``r̄ < R − Δ`` still puts the conflict region inside
+the gate.
 Entities out of range are not measured and their track is dropped, so the first sample after
 an entity enters range is always received. Random numbers are drawn for every pair each step
 (:meth:`_draws`), so the generator's stream does not depend on the geometry.
@@ -652,12 +663,18 @@ class World(metaclass=_StageWatch):
         return u, ang, gauss, drop
 
     def _sense(self, rng: np.random.Generator, idx, z=None, pos=None, draws=None) -> None:
+        """Measure the entities of worlds ``idx`` (module docstring, "Sensing"): ``z`` the
+        front points ``(B, N, 2)`` when at hand, ``draws`` those of :meth:`_draws`; ``pos`` (the
+        present centres) is not needed, the gate and the measurement read the history."""
         from .sensing import clip_norm_terms, disc_noise_terms, quantize_terms
 
         u, ang, gauss, drop = self._step_draws(rng, idx) if draws is None else draws
-        dist = np.linalg.norm(self.true_offsets(z, pos)[idx], axis=-1)
-        sensed = (dist <= self.R[None, :, None]) & self.not_self[None]
+        z = self.front_points() if z is None else z
         meas = self._delayed_positions(idx)
+        # The gate: the delayed noise-free centre z_e^c(t − T_i) within R_i of z_i(t), the
+        # position the measurement reports (module docstring, "Sensing").
+        dist = np.linalg.norm(z[idx][:, :, None, :] - meas, axis=-1)
+        sensed = (dist <= self.R[None, :, None]) & self.not_self[None]
         if u.size:
             nx, ny = disc_noise_terms(self.noise_radius[None, :, None], u, ang)
             meas = meas + np.stack([nx, ny], axis=-1)

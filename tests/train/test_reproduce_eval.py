@@ -32,7 +32,43 @@ def test_example1_returns_to_its_circle_once_the_obstacle_is_out_of_range(shield
     summary, rec, _ = shielded["paper-example1"]
     assert len(summary["error_after_free_stretches"]) >= 2  # several conflicts resolved
     assert max(summary["error_after_free_stretches"]) < 0.01
-    assert summary["tracking_claim_holds"]
+    # Its 180 s end inside the fifth encounter (173-187 s); 210 s cover the return.
+    longer, _, _ = rp.reproduce_scenario("paper-example1", duration=210.0)
+    assert longer["tracking_claim_holds"] and 187.0 < longer["converged_at"] < 210.0
+
+
+ENDS_IN_CONFLICT = {"paper-example1"}
+"""Paper scenarios whose horizon cuts a conflict: Example 1's 180 s, its fifth encounter."""
+
+
+@pytest.mark.parametrize("name", list(PAPER_SCENARIOS))
+def test_every_paper_scenario_converges_within_its_horizon(shielded, name):
+    """The tracking claim holds at the scenarios' own horizons where they end outside conflict
+    (Example 2 runs 600 s, past its third conflict; Experiment 3 starts off the diagonal)."""
+    summary, rec, _ = shielded[name]
+    if name in ENDS_IN_CONFLICT:
+        assert summary["ends_in_conflict"] and not summary["tracking_claim_holds"]
+        return
+    assert summary["tracking_claim_holds"] and not summary["ends_in_conflict"]
+    t = summary["converged_at"]
+    assert t is not None and t < summary["duration"]
+    err = rec.arrays()["error"].max(axis=1)
+    times = rec.arrays()["t"]
+    assert np.all(err[times >= t] < summary["convergence_tolerance"])
+    assert err[times < t][-1] >= summary["convergence_tolerance"]
+
+
+@pytest.mark.parametrize("duration,why", [(180.0, "cut inside the fifth encounter"),
+                                          (195.0, "apart, but not yet back on the circle")])
+def test_the_tracking_claim_is_never_judged_vacuously(duration, why):
+    """Example 1 cut at the horizon inside a conflict (173-187 s), or 8 s after it with the
+    error still 0.3 m: every free stretch of 20 s before ended below 1 cm, which alone judged
+    the claim true; the honest judgement also checks the end of the run."""
+    summary, _, _ = rp.reproduce_scenario("paper-example1", duration=duration)
+    assert all(e < 0.01 for e in summary["error_after_free_stretches"])  # the old test passes
+    assert not summary["tracking_claim_holds"], why
+    assert summary["converged_at"] is None
+    assert summary["ends_in_conflict"] == (duration == 180.0)
 
 
 @pytest.mark.parametrize("name", list(PAPER_SCENARIOS))

@@ -1,4 +1,5 @@
-"""Sensing in the world: errors within the reported Δ, nothing beyond R, the delay realised."""
+"""Sensing in the world: errors within the reported Δ, the gate on the delayed centre (nothing
+beyond R in the reported position), the delay realised."""
 
 import numpy as np
 import pytest
@@ -49,11 +50,63 @@ def test_errors_within_bound_and_nothing_beyond_R(sensing):
         if held.any():
             worst_ratio = max(worst_ratio, float(
                 (err[held] / np.broadcast_to(bound, err.shape)[held]).max()))
+        # The gate is the delayed noise-free centre z_e^c(t − T) within R of z_i(t), so the
+        # true distance of a sensed entity exceeds R by at most the delay's T·(speed bound).
+        gate = np.linalg.norm(w.front_points()[:, :, None] - w._delayed_positions(np.arange(3)),
+                              axis=-1)
+        assert np.array_equal(w.sensed, (gate <= 0.9) & w.not_self[None])
         dist = np.linalg.norm(w.true_offsets(), axis=-1)
-        assert np.all(dist[w.sensed] <= 0.9)
+        lag = sensing.delay * speed_max * 1.001 + 1e-9
+        assert np.all(dist[w.sensed] <= (0.9 + np.broadcast_to(lag, dist.shape))[w.sensed])
         assert not np.any(w.sensed[:, np.arange(w.N), np.arange(w.N)])
         n_sensed += int(w.sensed.sum())
     assert n_sensed > 0 and worst_ratio > 0.3  # the check was exercised
+
+
+@pytest.mark.parametrize("delay", [0.0, 1.0])
+def test_the_gate_is_the_reported_position_not_the_present_one(delay):
+    """Entity e is sensed iff ‖z_i(t) − z_e^c(t − T_i)‖ <= R_i: a mover that has just left R
+    is still sensed while its delayed centre is inside, and one that has just entered is not
+    yet (Assumption 4.2 read as in World's module docstring). With T = 0 the gate is the true
+    distance. Both backends agree (the compiled step implements the same gate)."""
+    from unicycle_env import _accel
+    from unicycle_env.trajectories import SetPoint
+
+    # A vehicle at rest on its set-point, and a mover passing 0.3 m beside it at <= 0.3 m/s.
+    vehicle = AgentSpec(params=P, reference=SetPoint((float(P.L), 0.0)),
+                        initial_state=(0.0, 0.0, 0.0, 0.0, 0.0), G=0.7, R=0.9,
+                        sensing=SensingModel(delay=delay), shield=False)
+    mover = Mover(Lissajous(center=(0.0, 0.3), amp=(3.0, 0.0), freq=(0.1, 0.0),
+                            phase=(-np.pi / 2, 0.0)), 0.1)
+    sc = Scenario("gate", (vehicle,), movers=(mover,), arena=4.0)
+    flips = {}
+    for backend in ("numpy", "auto"):
+        old = _accel.BACKEND
+        _accel.BACKEND = backend
+        try:
+            w = World(sc, 1)
+            rng = np.random.default_rng(0)
+            w.reset(rng)
+            changed = []
+            for _ in range(2000):
+                before = bool(w.sensed[0, 0, 1])
+                w.step(np.zeros((1, 1, 2)), rng)
+                gate = np.linalg.norm(w.front_points()[0, 0] - w._delayed_positions([0])[0, 0, 1])
+                true = np.linalg.norm(w.true_offsets()[0, 0, 1])
+                assert bool(w.sensed[0, 0, 1]) == (gate <= 0.9)
+                if bool(w.sensed[0, 0, 1]) != before:
+                    changed.append(true)
+        finally:
+            _accel.BACKEND = old
+        flips[backend] = changed
+    assert flips["numpy"] == flips["auto"] and len(flips["numpy"]) >= 2
+    # At a switch the true distance is R shifted by the distance covered in the delay.
+    for true in flips["numpy"]:
+        assert abs(true - 0.9) <= 0.3 * delay + 0.3 * 0.02 + 1e-9
+    if delay:
+        assert max(abs(d - 0.9) for d in flips["numpy"]) > 0.2
+    else:
+        assert max(abs(d - 0.9) for d in flips["numpy"]) < 0.3 * 0.02 + 1e-9
 
 
 def test_delay_is_realised_by_interpolation():

@@ -14,6 +14,13 @@ What the paper leaves open, and the choices made here (notes §5):
   non-cooperative although both vehicles avoid.
 * Initial states of Experiments 1–2 ("started outside of their circular paths") and 3 ("at
   opposite corners") are chosen outside each other's detection region; see each builder.
+* Experiment 3's headings are not given. The start is point-symmetric, as the paper describes
+  the run ("nearly identical position errors and opposite headings"), with both vehicles along
+  the square's edge (φ_1 = 0, φ_2 = π) rather than along the diagonal: starts, headings and
+  set-points all on y = x add a mirror symmetry the closed loop never leaves (a deadlock).
+* The paper states no horizons. Example 2 runs 600 s, past the end of its third conflict
+  (≈ 454–508 s); Experiment 3 60 s, past its convergence (≈ 35 s). Example 1's 180 s end
+  inside its fifth encounter (≈ 173–187 s), so its tracking claim is not shown at the horizon.
 """
 
 from __future__ import annotations
@@ -48,7 +55,13 @@ def example1() -> Scenario:
 
 
 def example2() -> Scenario:
-    """Example 2 (Section 6.2): two cooperative vehicles on figure-eights, delays and noise."""
+    """Example 2 (Section 6.2): two cooperative vehicles on figure-eights, delays and noise.
+
+    Duration 600 s: the references cross the origin at t = 0, 230 and 460 s, and the last
+    conflict lasts until t ≈ 508 s; at 500 s the vehicles would still be in it (errors of
+    about 2 m), at 600 s both tracking errors are below 1e-5 m. The paper states no horizon
+    (it reports conflicts near 225 s and 450 s and convergence once apart, Fig. 7).
+    """
     w = np.pi / 230.0
     common = dict(params=_EX2, kappa=3.0, R=0.75, r_star=0.407, r=0.407, eps=0.001,
                   other_speed=0.155, mode="cooperative")
@@ -58,7 +71,7 @@ def example2() -> Scenario:
     v2 = AgentSpec(reference=FigureEight(A=-2.5, B=-1.25, omega=w),
                    initial_state=(0.25, 0.25, -np.pi / 4, 0.0, 0.0), G=0.273, theta=0.076,
                    sensing=SensingModel(delay=1.25, noise_radius=0.1), **common)
-    return Scenario("paper-example2", (v1, v2), duration=500.0, arena=3.5,
+    return Scenario("paper-example2", (v1, v2), duration=600.0, arena=3.5,
                     description="Example 2: two cooperative vehicles on figure-eights")
 
 
@@ -93,15 +106,28 @@ def experiment2() -> Scenario:
 
 
 def experiment3() -> Scenario:
-    """Experiment 3 (Section 7.4): set-points at opposite corners, cooperative, 1.0 s delay."""
+    """Experiment 3 (Section 7.4): set-points at opposite corners, cooperative, 1.0 s delay.
+
+    The centroids start at the corners (∓1.5, ∓1.5) m, at rest, headings φ_1 = 0 and
+    φ_2 = π [rad]: along the square's edge, point-symmetric (z_2 = −z_1, φ_2 = φ_1 + π, as the
+    paper's "nearly identical position errors and opposite headings"), but not mirror-symmetric
+    about y = x (φ_1 = π/2, its mirror image, gives the mirrored run). The paper gives no
+    headings. Headings along the diagonal (π/4, −3π/4) put
+    starts, headings and set-points on y = x, a symmetry the closed loop never leaves: the
+    vehicles deadlock face to face (Remark 4.4; errors of 2.07 m after 400 s). With the edge
+    headings they sense each other from t ≈ 9.7 s (the paper: t ≈ 12 s), the conflict ends at
+    t ≈ 26 s and both errors stay below 0.05 m from t ≈ 35 s (1 cm from ≈ 37 s); other
+    point-symmetric headings converge too (π/8: 40 s, −π/4: 33 s, π/4 + 0.01: 76 s). The
+    60 s duration covers that; the paper states no horizon.
+    """
     mu = float(_IROBOT.mu_bar)
     common = dict(params=_IROBOT, G=mu, kappa=6.0, R=0.75, r_star=0.443, r=0.463, theta=0.090,
                   eps=0.006, sensing=SensingModel(delay=1.0), other_speed=0.191,
                   mode="cooperative")
     v1 = AgentSpec(reference=SetPoint((1.25, 1.25)),
-                   initial_state=(-1.5, -1.5, np.pi / 4, 0.0, 0.0), **common)
+                   initial_state=(-1.5, -1.5, 0.0, 0.0, 0.0), **common)
     v2 = AgentSpec(reference=SetPoint((-1.25, -1.25)),
-                   initial_state=(1.5, 1.5, -3 * np.pi / 4, 0.0, 0.0), **common)
+                   initial_state=(1.5, 1.5, np.pi, 0.0, 0.0), **common)
     return Scenario("paper-experiment3", (v1, v2), duration=60.0, arena=2.5,
                     description="Experiment 3: set-points at opposite corners, cooperative")
 

@@ -65,7 +65,11 @@ CASES: dict[str, dict] = {
     # name: scenario factory, worlds B, control steps (50 Hz), sampling period (steps), and
     # for B > 1 the step after which world 1 alone is reset (a partial reset mid-stream).
     # The lengths reach well into the avoidance manoeuvres (first shield action: example1
-    # step ~1916, experiments 1-2 ~1820, example2 ~50, experiment3 ~475).
+    # step ~1916, experiments 1-2 ~1820, example2 ~56, experiment3 ~486).
+    # Regenerated (issue 14) for two intentional changes: the sensing gate is the delayed
+    # centre z_e^c(t − T_i) within R_i, not the present true distance (every case with a
+    # delay: all but paper-example1, which has none and is unchanged), and Experiment 3
+    # starts with headings along the square's edge instead of its diagonal.
     "paper-example1": dict(scenario=lambda: make_scenario("paper-example1"), n_worlds=1,
                            steps=2500, every=25),
     "paper-example2": dict(scenario=lambda: make_scenario("paper-example2"), n_worlds=1,
