@@ -45,11 +45,35 @@ The built-in metrics, per episode and vehicle (true positions, for measurement o
 * ``intervention_rate``: share of steps on which the shield acted.
 * ``peak_torque_ratio``: max |τ|/M over the episode of the wheel torques the controller asked
   for (before saturation at ±M, so > 1 means the torque limit was hit).
-* ``deadlock``: stalled — ‖ż‖ < 0.01 m/s while ‖z − z^d‖ > 0.3 m — for 10 s without a break.
+* ``deadlock``: stuck far from the reference — for 10 s without a break ‖z − z^d‖ > 0.3 m,
+  the error never 0.05 m below its value at the stretch's start and the front point within
+  0.3 m of where it was then (standing still or bouncing in place under delayed sensing counts;
+  going round a roundabout does not).
 * ``unsafe``: a collision or a violation.
 * ``success``: no collision, no violation and no deadlock.
 * ``return``: the sum of the reward terms over the episode.
 * ``steps``: control periods the episode ran (the same for every vehicle of a world).
+* ``time_to_arrival`` [s]: when the vehicle arrived — the start of the stretch of time, lasting
+  until the episode's end, over which ‖z − z^d‖ stayed below :data:`ARRIVAL_TOLERANCE` (the
+  initial state counts, so a vehicle started at its set-point arrives at 0), provided that
+  stretch lasted at least :data:`ARRIVAL_HOLD` and the vehicle's body touched nothing; NaN
+  otherwise (an episode's value is the mean over its vehicles that arrived).
+* ``arrival`` (``arrival_rate``): the vehicle arrived (a finite ``time_to_arrival``): it is at
+  its reference when the episode ends, at the horizon or earlier. Arriving and being pushed off
+  again does not count; an episode cut short by other vehicles' contact counts the vehicles
+  that had been at their references for the hold by then; a vehicle in contact never arrived.
+  An episode: every vehicle.
+* ``makespan`` [s]: the last arrival of the episode, the largest ``time_to_arrival`` of its
+  vehicles (all of them, also with ``agents="ego"``; the same in each of its rows); NaN when
+  some vehicle did not arrive, so its summary is over the episodes in which every vehicle did
+  (``n`` counts them) and is read with the arrival rate.
+* ``path_length_ratio``: length of the front point's path over the episode divided by the
+  ideal length ‖z(0) − z^d(0)‖ + ∫‖ż^d‖dt (the straight line for a set-point), both summed as
+  chords at the control period; ≈ 1 for a direct motion, > 1 for detours, < 1 for a vehicle
+  that stopped short (or cut across a moving reference); NaN when the ideal length is below
+  :data:`PATH_MIN_LENGTH` (a vehicle started at its set-point). Every back-and-forth counts:
+  a vehicle chattering in place under sensing noise adds path without progress, so it is read
+  with ``arrival``, not as a measure of progress.
 """
 
 from __future__ import annotations
@@ -64,17 +88,42 @@ from .stats import KINDS, summarise
 __all__ = ["Metric", "METRICS", "KINDS", "VEHICLE_RULES", "RESERVED", "register_metric",
            "unregister_metric", "metrics", "get_metric", "select_metrics", "definitions",
            "MetricSet", "episode_values", "summarise_rows", "missing_metrics", "BUILTIN",
-           "DEADLOCK_SPEED", "DEADLOCK_ERROR", "DEADLOCK_TIME"]
+           "DEADLOCK_PROGRESS", "DEADLOCK_RADIUS", "DEADLOCK_ERROR", "DEADLOCK_TIME",
+           "ARRIVAL_TOLERANCE", "ARRIVAL_HOLD", "PATH_MIN_LENGTH"]
 
-DEADLOCK_SPEED = 0.01
-"""Front-point speed [m/s] below which a vehicle counts as stalled."""
+DEADLOCK_RADIUS = 0.3
+"""Motion [m]: a far vehicle whose front point moves this far from where its stall began is not
+stuck in place (its stall time restarts there): a roundabout is not a deadlock."""
+DEADLOCK_PROGRESS = 0.05
+"""Progress [m]: a far vehicle whose tracking error falls this much below its value when it
+became far, or at its last progress, is not stalled (its stall time restarts there).
+Issue 14 replaced the former rule (speed below 0.01 m/s for 10 s), which missed vehicles that
+jitter in place at 0.01–0.04 m/s under sensing noise and delay."""
 DEADLOCK_ERROR = 0.3
 """Tracking error [m] above which a stalled vehicle counts as far from its reference."""
 DEADLOCK_TIME = 10.0
-"""Stall time [s] that makes a deadlock."""
+"""Time [s] without progress, far from the reference, that makes a deadlock."""
+
+ARRIVAL_TOLERANCE = 0.05
+"""Tracking error ‖z − z^d‖ [m] below which a vehicle is at its reference: a sixth of the body
+diameter d = 0.33 m, far inside the deadlock threshold :data:`DEADLOCK_ERROR` and any avoidance
+radius r, and reached within seconds by law (10) once nothing is sensed (its error decays
+exponentially), so it separates "there" from "stuck near it" without asking for numerical
+convergence."""
+ARRIVAL_HOLD = 1.0
+"""Time [s] the tracking error must stay below :data:`ARRIVAL_TOLERANCE` for an arrival: a
+vehicle passing through the 2·0.05 m wide disc around its reference at 0.1 m/s or faster
+(about half the front-point speed bound η = mu_bar/k = 0.19 m/s of the iRobot Create) leaves
+it sooner, so only a vehicle that has practically stopped at its reference arrives; short
+against the episodes (60 s and more), and the time of arrival is the stretch's start, so the
+hold does not delay it."""
+PATH_MIN_LENGTH = 1e-9
+"""Ideal path length [m] below which ``path_length_ratio`` is NaN (nothing to travel)."""
 
 VEHICLE_RULES = ("any", "all", "min", "max", "mean")
-"""How the vehicles of one episode combine into the episode's value (``mean`` skips NaN)."""
+"""How the vehicles of one episode combine into the episode's value (``mean`` skips NaN;
+``min`` and ``max`` propagate it: one NaN vehicle makes the episode NaN, which the summaries
+of the ``mean``, ``min`` and ``max`` kinds then leave out, ``n`` counting the others)."""
 _DEFAULT_RULE = {"rate": "any", "min": "min", "max": "max", "mean": "mean"}
 RESERVED = ("episode", "agent", "policy", "scenario", "shield", "episodes")
 """Names no metric (nor its summary key) may take: the other columns of rows and runs."""
@@ -459,16 +508,22 @@ class PeakTorqueRatio(Metric):
 class Deadlock(Metric):
     name, key, kind, dtype, label, table = ("deadlock", "deadlock_rate", "rate", bool,
                                             "deadlocks", True)
-    doc = (f"stalled (‖ż‖ < {DEADLOCK_SPEED:g} m/s while ‖z − z^d‖ > {DEADLOCK_ERROR:g} m) for "
-           f"{DEADLOCK_TIME:g} s without a break")
+    doc = (f"stuck far from the reference: for {DEADLOCK_TIME:g} s without a break "
+           f"‖z − z^d‖ > {DEADLOCK_ERROR:g} m, never {DEADLOCK_PROGRESS:g} m below its value at "
+           f"the stretch's start, the front point within {DEADLOCK_RADIUS:g} m of where it was")
 
     def start(self, w):
-        return {"stall": np.zeros((w.B, w.N)), "any": np.zeros((w.B, w.N), bool)}
+        return {"stall": np.zeros((w.B, w.N)), "err": np.full((w.B, w.N), np.inf),
+                "at": np.zeros((w.B, w.N, 2)), "any": np.zeros((w.B, w.N), bool)}
 
     def update(self, s, out, w, live):
-        speed = np.linalg.norm(w.front_velocities(), axis=-1)
-        stalled = (speed < DEADLOCK_SPEED) & (out["tracking_error"] > DEADLOCK_ERROR)
-        s["stall"] = np.where(stalled & live, s["stall"] + w.dt, 0.0)
+        err, z = out["tracking_error"], w.front_points()
+        far = (err > DEADLOCK_ERROR) & live
+        restart = ((err < s["err"] - DEADLOCK_PROGRESS)
+                   | (np.linalg.norm(z - s["at"], axis=-1) > DEADLOCK_RADIUS))
+        s["err"] = np.where(far, np.where(restart, err, s["err"]), np.inf)
+        s["at"] = np.where((far & restart)[..., None], z, s["at"])
+        s["stall"] = np.where(far & ~restart, s["stall"] + w.dt, 0.0)
         s["any"] |= s["stall"] >= DEADLOCK_TIME - 1e-9
 
     def value(self, s, deps):
@@ -540,8 +595,81 @@ class InfeasibleRate(Metric):
         return s["n"] / np.maximum(deps["steps"], 1)
 
 
+def _tracking_errors(w) -> np.ndarray:
+    """``(B, N)`` ‖z − z^d‖ [m] of the world's present state (the step output's
+    ``tracking_error``, for the state before the first step)."""
+    return np.linalg.norm(w.front_points() - w.references()[0], axis=-1)
+
+
+class TimeToArrival(Metric):
+    name, label, unit, depends = "time_to_arrival", "time to arrival", "s", ("collision",)
+    doc = (f"start of the final stretch, lasting until the episode's end and at least "
+           f"{ARRIVAL_HOLD:g} s, with ‖z − z^d‖ < {ARRIVAL_TOLERANCE:g} m (NaN: not arrived, "
+           "or the body touched something)")
+
+    def start(self, w):
+        t = np.broadcast_to(np.asarray(w.t, float)[:, None], (w.B, w.N))
+        below = _tracking_errors(w) < ARRIVAL_TOLERANCE
+        return {"since": np.where(below, t, np.nan), "end": t.copy()}
+
+    def update(self, s, out, w, live):
+        t = np.broadcast_to(np.asarray(w.t, float)[:, None], s["end"].shape)
+        below = out["tracking_error"] < ARRIVAL_TOLERANCE
+        since = np.where(below, np.where(np.isnan(s["since"]), t, s["since"]), np.nan)
+        s["since"] = np.where(live, since, s["since"])
+        s["end"] = np.where(live, t, s["end"])
+
+    def value(self, s, deps):
+        held = np.isfinite(s["since"])
+        held[held] = s["end"][held] - s["since"][held] >= ARRIVAL_HOLD - 1e-9
+        return np.where(held & ~deps["collision"], s["since"], np.nan)
+
+
+class Arrival(Metric):
+    name, key, kind, dtype, vehicles, table = ("arrival", "arrival_rate", "rate", bool, "all",
+                                               True)
+    label, depends = "arrivals", ("time_to_arrival",)
+    doc = ("at its reference when the episode ends: a finite time_to_arrival (an episode: every "
+           "vehicle)")
+
+    def value(self, s, deps):
+        return np.isfinite(deps["time_to_arrival"])
+
+
+class Makespan(Metric):
+    name, kind, unit, vehicles, table = "makespan", "max", "s", "max", True
+    depends = ("time_to_arrival",)
+    doc = ("the last arrival of the episode, max of time_to_arrival over its vehicles (NaN: one "
+           "did not arrive)")
+
+    def value(self, s, deps):
+        t = deps["time_to_arrival"]  # NaN propagates: the episode has no makespan
+        return np.broadcast_to(t.max(axis=-1, keepdims=True), t.shape)
+
+
+class PathLengthRatio(Metric):
+    name = "path_length_ratio"
+    doc = (f"front-point path length over ‖z(0) − z^d(0)‖ + ∫‖ż^d‖dt (NaN when that is below "
+           f"{PATH_MIN_LENGTH:g} m)")
+
+    def start(self, w):
+        return {"z": w.front_points().copy(), "ref": w.references()[0].copy(),
+                "path": np.zeros((w.B, w.N)), "ideal": _tracking_errors(w)}
+
+    def update(self, s, out, w, live):
+        z, ref = w.front_points(), w.references()[0]
+        s["path"] += np.where(live, np.linalg.norm(z - s["z"], axis=-1), 0.0)
+        s["ideal"] += np.where(live, np.linalg.norm(ref - s["ref"], axis=-1), 0.0)
+        s["z"], s["ref"] = z.copy(), ref.copy()
+
+    def value(self, s, deps):
+        ok = s["ideal"] >= PATH_MIN_LENGTH
+        return np.where(ok, s["path"] / np.where(ok, s["ideal"], 1.0), np.nan)
+
+
 for _cls in (Collision, Violation, MinMargin, TrackingRMSE, InterventionRate, PeakTorqueRatio,
-             Deadlock, Unsafe, Success, Return, Steps, InfeasibleRate):
+             Deadlock, Unsafe, Success, Return, Steps, InfeasibleRate, TimeToArrival, Arrival,
+             Makespan, PathLengthRatio):
     _REGISTRY[_cls.name] = _cls()
 _order(_REGISTRY.values())
 BUILTIN = tuple(_REGISTRY)

@@ -24,10 +24,10 @@ import numpy as np
 from unicycle_env.observations import ObservationLayout
 from unicycle_env.world import World
 
-from .metrics import DEADLOCK_ERROR, DEADLOCK_SPEED, DEADLOCK_TIME, METRICS, MetricSet, metrics
+from .metrics import DEADLOCK_ERROR, DEADLOCK_PROGRESS, DEADLOCK_TIME, METRICS, MetricSet, metrics
 from .progress import Progress
 
-__all__ = ["METRICS", "DEADLOCK_SPEED", "DEADLOCK_ERROR", "DEADLOCK_TIME", "Recording",
+__all__ = ["METRICS", "DEADLOCK_PROGRESS", "DEADLOCK_ERROR", "DEADLOCK_TIME", "Recording",
            "run_episodes"]
 
 

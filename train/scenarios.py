@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import sys
+import types
 import typing
 from collections.abc import Sequence
 
@@ -29,9 +30,12 @@ __all__ = ["type_name", "to_json", "table", "main"]
 
 
 def type_name(tp) -> str:
-    """``float``, ``int``, ``tuple[float, float]``, ...: an option's type as text."""
+    """``float``, ``int``, ``tuple[float, float]``, ``float|None``, ...: an option's type as
+    text (one word: a union's members are joined by ``|``)."""
     if isinstance(tp, str):
         return tp
+    if isinstance(tp, types.UnionType):
+        return "|".join("None" if a is type(None) else type_name(a) for a in typing.get_args(tp))
     if isinstance(tp, type) and not typing.get_args(tp):
         return tp.__name__
     return str(tp).replace("typing.", "")

@@ -14,10 +14,8 @@ from agents.resolve import (
     tangent,
 )
 from agents.tracking import TrackingAgent, action_to_input, input_to_action
-from unicycle_env.observations import ObservationLayout
 from unicycle_env.params import PRESETS
 from unicycle_env.scenarios import make_scenario
-from unicycle_env.world import World
 
 IROBOT = PRESETS["irobot-create"]
 
@@ -166,23 +164,21 @@ def test_observations_without_neighbours_are_refused():
         ResolvingPolicy().predict(np.zeros((2, 20), np.float32), state={"x": 1})
 
 
-def _final_errors(policy, n_agents, seconds=60.0, batch=4, seed=0):
-    sc = make_scenario("crossing", n_agents=n_agents, duration=seconds)
-    w = World(sc, batch, shield="avoidance")
-    layout = ObservationLayout(w, 4)
-    rng = np.random.default_rng(seed)
-    w.reset(rng)
-    state, margin = None, np.inf
-    for _ in range(int(round(seconds / w.dt))):
-        action, state = policy.predict(layout.build().reshape(batch * n_agents, -1), state)
-        out = w.step(np.asarray(action).reshape(batch, n_agents, 2), rng, shielded=w.shielded)
-        margin = min(margin, float(out["margin"].min()))
-    return out["tracking_error"], margin
-
-
 def test_resolution_makes_crossing_arrive_where_law_10_deadlocks():
-    stuck, m0 = _final_errors(TrackingAgent(), 4)
-    arrived, m1 = _final_errors(ResolvingPolicy(), 4)
-    assert stuck.max() > 1.0, "law (10) alone no longer deadlocks here: the test tests nothing"
-    assert arrived.max() < 0.05, f"not every vehicle arrived: {arrived}"
-    assert m0 > 0 and m1 > 0
+    """crossing N = 4 with the shield: law (10) alone deadlocks (the progress-based deadlock
+    metric sees the vehicles bouncing in place), the resolution arrives, both stay safe."""
+    from train.metrics import episode_values
+    from train.rollout import run_episodes
+
+    sc = make_scenario("crossing", n_agents=4)
+    got = {}
+    for name, policy in (("tracking", TrackingAgent()), ("resolve", ResolvingPolicy())):
+        rows, _ = run_episodes(sc, policy, shield="avoidance", episodes=4, seed=0, batch=4)
+        got[name] = {m: episode_values(rows, m) for m in
+                     ("deadlock", "arrival", "violation", "min_margin", "makespan")}
+    assert all(got["tracking"]["deadlock"]) and not any(got["tracking"]["arrival"]), \
+        "law (10) alone no longer deadlocks here: the test tests nothing"
+    assert all(got["resolve"]["arrival"]) and not any(got["resolve"]["deadlock"])
+    assert max(got["resolve"]["makespan"]) < sc.duration
+    for g in got.values():
+        assert not any(g["violation"]) and min(g["min_margin"]) > 0

@@ -17,14 +17,17 @@ from train import evaluate as ev
 from train import metrics as mt
 from train import rollout as ro
 from train.stats import summarise
-from unicycle_env.scenarios import make_scenario
+from unicycle_env.params import PRESETS
+from unicycle_env.scenarios import AgentSpec, Obstacle, Scenario, make_scenario
+from unicycle_env.trajectories import SetPoint
 from unicycle_env.world import World
 
 FORMER = ("collision", "violation", "min_margin", "tracking_rmse", "intervention_rate",
           "peak_torque_ratio", "deadlock", "unsafe", "success", "return", "steps")
 """The built-ins of the registry's first version, in their column order (checked against a
 copy of the code they replaced)."""
-BUILTIN = FORMER + ("infeasible_rate",)  # added with the CBF-QP filter (issue 13)
+ARRIVAL = ("time_to_arrival", "arrival", "makespan", "path_length_ratio")  # issue 14
+BUILTIN = FORMER + ("infeasible_rate",) + ARRIVAL  # infeasible_rate: the CBF-QP filter (13)
 
 CASES = {  # scenario, policy, run_episodes options: contacts, deadlocks, NaN, ego, torques
     "crossing_off": ("crossing", lambda: TrackingAgent(),
@@ -56,7 +59,8 @@ def _same(a, b) -> bool:
 def _reference_rows(w, trace, first_episode):
     """The per-episode metrics exactly as ``train.rollout._play`` computed them before the
     registry (commit 1df58cb), fed from the recorded step outputs of one batch: the same
-    accumulators, statement by statement (only ``out``/``w`` read from the trace)."""
+    accumulators, statement by statement (only ``out``/``w`` read from the trace); the deadlock
+    accumulator is the rule of issue 14, written out per vehicle."""
     B, N = w.B, w.N
     alive = np.ones(B, dtype=bool)
     collision = np.zeros((B, N), bool)
@@ -66,10 +70,11 @@ def _reference_rows(w, trace, first_episode):
     active_n = np.zeros((B, N))
     peak = np.zeros((B, N))
     stall, deadlock = np.zeros((B, N)), np.zeros((B, N), bool)
+    ref, at = np.full((B, N), math.inf), np.zeros((B, N, 2))
     ret = np.zeros((B, N))
     n_steps = np.zeros(B, dtype=int)
     M = np.asarray(w.params.M, dtype=float)
-    for out, sensed, velocities, terms in trace:
+    for out, sensed, front, terms in trace:
         live = alive[:, None]
         collision |= out["contact"] & live
         violation |= out["cost"] & live
@@ -80,9 +85,18 @@ def _reference_rows(w, trace, first_episode):
         active_n += out["shield_active"] & live
         peak = np.where(live, np.maximum(peak, np.abs(out["requested_torques"]).max(-1) / M),
                         peak)
-        speed = np.linalg.norm(velocities, axis=-1)
-        stalled = (speed < 0.01) & (out["tracking_error"] > 0.3)
-        stall = np.where(stalled & live, stall + w.dt, 0.0)
+        # deadlock as redefined in issue 14: far (> 0.3 m), without 5 cm of progress and within
+        # 0.3 m of where the stretch began, for 10 s
+        e = out["tracking_error"]
+        for b in range(B):
+            for i in range(N):
+                if not (live[b, 0] and e[b, i] > 0.3):
+                    stall[b, i], ref[b, i] = 0.0, math.inf
+                elif (e[b, i] < ref[b, i] - 0.05
+                      or math.dist(front[b, i], at[b, i]) > 0.3):
+                    stall[b, i], ref[b, i], at[b, i] = 0.0, e[b, i], front[b, i]
+                else:
+                    stall[b, i] += w.dt
         deadlock |= stall >= 10.0 - 1e-9
         ret += np.where(live, sum(terms.values()), 0.0)
         n_steps += alive
@@ -122,7 +136,7 @@ def test_builtin_metrics_equal_the_former_play_exactly(case, monkeypatch):
         out = real(self, *args, **kwargs)
         if not batches or batches[-1][0] is not self:
             batches.append((self, []))
-        batches[-1][1].append((_copy(out), self.sensed.copy(), self.front_velocities().copy(),
+        batches[-1][1].append((_copy(out), self.sensed.copy(), self.front_points().copy(),
                                _copy(self.rewards(out))))
         return out
 
@@ -146,21 +160,24 @@ def test_builtin_metrics_equal_the_former_play_exactly(case, monkeypatch):
 # changed, not the metrics.
 FROZEN = {
     "crossing_off": [
-        (0, 0, True, True, -0.19305075621042606, 2.4488063998997363, 0.0, 0.18752266873022508,
+        # tracking_rmse re-recorded (issue 14) when the sensing gate became the delayed centre
+        # within R: the steps with nothing sensed changed (0.2 s delay); the shield is off, so
+        # every other column is the former code's.
+        (0, 0, True, True, -0.19305075621042606, 2.439982225478508, 0.0, 0.18752266873022508,
          False, True, False, -813.2638403730457, 338),
-        (0, 1, True, True, -0.19305075620583428, 2.448806399899737, 0.0, 0.1875226689038298,
+        (0, 1, True, True, -0.19305075620583428, 2.439982225478509, 0.0, 0.1875226689038298,
          False, True, False, -813.2638403730462, 338),
-        (0, 2, False, True, -0.19160703410308788, 2.4470402160242273, 0.0, 0.18752266921389088,
+        (0, 2, False, True, -0.19160703410308788, 2.4382194224394325, 0.0, 0.18752266921389088,
          False, True, False, -803.263840373046, 338),
-        (0, 3, False, True, -0.18948830574182418, 2.4452747049735852, 0.0, 0.18752266880649582,
+        (0, 3, False, True, -0.18948830574182418, 2.4346958615932652, 0.0, 0.18752266880649582,
          False, True, False, -802.2638403730457, 338),
-        (1, 0, False, True, -0.19346271040309582, 2.4435098684181495, 0.0, 0.1875226687405834,
+        (1, 0, False, True, -0.19346271040309582, 2.434695861593265, 0.0, 0.1875226687405834,
          False, True, False, -804.8845689754603, 339),
-        (1, 1, True, True, -0.19738100602567188, 2.4488063998997336, 0.0, 0.18752266910132226,
+        (1, 1, True, True, -0.19738100602567188, 2.4382194224394294, 0.0, 0.18752266910132226,
          False, True, False, -815.8845689754594, 339),
-        (1, 2, True, True, -0.1973810060288364, 2.4488063998997363, 0.0, 0.18752266874270793,
+        (1, 2, True, True, -0.1973810060288364, 2.4382194224394325, 0.0, 0.18752266874270793,
          False, True, False, -815.8845689754608, 339),
-        (1, 3, False, True, -0.19346271034775003, 2.44350986841815, 0.0, 0.18752266882325025,
+        (1, 3, False, True, -0.19346271034775003, 2.4346958615932652, 0.0, 0.18752266882325025,
          False, True, False, -804.8845689754605, 339),
     ],
     "clutter_random_torque": [
@@ -170,7 +187,10 @@ FROZEN = {
          0.43239519000053406, False, False, True, -56.970248418129295, 300),
     ],
     "circle_zero": [
-        (0, 0, False, False, math.inf, 1.3636970275471962, 0.0, 0.0, True, False, False,
+        # Episode 0's deadlock re-recorded (issue 14, progress-based rule): standing still, its
+        # error shrinks by more than 5 cm as the circle's reference comes toward it within the
+        # 10.4 s, so it is no longer a deadlock (the former rule: speed < 0.01 m/s for 10 s).
+        (0, 0, False, False, math.inf, 1.3636970275471962, 0.0, 0.0, False, False, True,
          -705.9723309859049, 520),
         (1, 0, False, False, math.inf, 0.8038530621740765, 0.0, 0.0, True, False, False,
          -417.8649940271406, 520),
@@ -426,3 +446,174 @@ def test_the_readme_metric_example_runs_and_cleans_up():
     assert "register_metric" in code and "run_episodes" in code
     exec(compile(code, "README.md <!-- example: metric -->", "exec"), {"__name__": "readme"})
     assert tuple(mt.METRICS) == BUILTIN
+
+
+# --- 4. the arrival metrics -------------------------------------------------------------------
+class _Track:
+    """A stand-in world for the arrival metrics: B worlds of N vehicles whose front points are
+    set by hand (``move``), their set-points ``goal`` fixed, time advancing by ``dt``."""
+
+    def __init__(self, z, goal, dt=0.25):
+        self.z, self.goal = np.array(z, float), np.array(goal, float)
+        self.B, self.N = self.z.shape[:2]
+        self.dt, self.t = dt, np.zeros(self.B)
+
+    def front_points(self):
+        return self.z
+
+    def references(self):
+        zero = np.zeros_like(self.goal)
+        return self.goal, zero, zero
+
+    def move(self, z, contact=None):
+        """One step to front points ``z``: the step output the metrics read."""
+        self.t = self.t + self.dt
+        self.z = np.array(z, float)
+        return {"tracking_error": np.linalg.norm(self.z - self.goal, axis=-1),
+                "contact": np.zeros((self.B, self.N), bool) if contact is None else contact}
+
+
+def _arrival_values(errors, contact_at=None, live_until=None, dt=0.25):
+    """The arrival metrics of one stand-in world per row of ``errors`` ``(B, N, T + 1)``: the
+    vehicles' tracking errors [m] at t = 0, dt, …, T·dt (along x from set-points at the origin);
+    ``contact_at``: (b, i, step) of a contact; ``live_until[b]``: the last step world b runs."""
+    errors = np.asarray(errors, float)
+    B, N, T = errors.shape[0], errors.shape[1], errors.shape[2] - 1
+    w = _Track(np.stack([errors[..., 0], np.zeros((B, N))], -1), np.zeros((B, N, 2)), dt)
+    chosen = [mt.get_metric(n) for n in ("collision", *ARRIVAL)]
+    tracked = mt.MetricSet(w, chosen)
+    for k in range(1, T + 1):
+        contact = np.zeros((B, N), bool)
+        if contact_at is not None and contact_at[2] == k:
+            contact[contact_at[0], contact_at[1]] = True
+        out = w.move(np.stack([errors[..., k], np.zeros((B, N))], -1), contact)
+        live = np.ones((B, 1), bool) if live_until is None else \
+            (k <= np.asarray(live_until))[:, None]
+        tracked.update(out, w, live)
+    return tracked.values()
+
+
+def test_arrival_is_being_at_the_reference_when_the_episode_ends():
+    assert (mt.ARRIVAL_TOLERANCE, mt.ARRIVAL_HOLD) == (0.05, 1.0)
+    far, near = 1.0, 0.01
+    steps = 20  # 5 s at dt = 0.25 s; the hold is 4 samples apart
+    rows = [
+        [near] * (steps + 1),                       # at its set-point from t = 0
+        [far] * 8 + [near] * (steps - 7),           # arrives at t = 2 s (the first sample)
+        [near] * 12 + [far] * (steps - 11),         # arrived, then pushed off: not arrived
+        [near] * 4 + [far] * 4 + [near] * (steps - 7),  # left once, back at 2 s for good
+        [far] * 18 + [near] * 3,                    # below for the last 0.5 s < hold
+        [far] * 16 + [near] * 5,                    # below for the last 1 s = hold: arrived
+        [mt.ARRIVAL_TOLERANCE] * (steps + 1),       # at the tolerance: not below it
+    ]
+    v = _arrival_values([rows])
+    want = [0.0, 2.0, math.nan, 2.0, math.nan, 4.0, math.nan]
+    np.testing.assert_allclose(v["time_to_arrival"][0], want, atol=1e-12)
+    assert v["arrival"][0].tolist() == [True, True, False, True, False, True, False]
+    assert np.isnan(v["makespan"][0]).all()  # some vehicle did not arrive
+    # a body in contact at the end never arrived (vehicle 0, at its set-point throughout)
+    hit = _arrival_values([rows], contact_at=(0, 0, steps))
+    assert hit["arrival"][0].tolist() == [False, True, False, True, False, True, False]
+
+
+def test_an_episode_shorter_than_the_hold_arrives_nowhere_and_the_end_counts():
+    near, far = 0.0, 1.0
+    short = _arrival_values([[[near] * 4]])  # 0.75 s of a vehicle on its set-point
+    assert not short["arrival"][0, 0] and math.isnan(short["makespan"][0, 0])
+    # world 1 ends at step 8 (2 s, on its reference since 0): what follows does not count;
+    # world 0 runs on and is pushed off at the end
+    errs = [[[near] * 9 + [far] * 4], [[near] * 9 + [far] * 4]]
+    v = _arrival_values(errs, live_until=[12, 8])
+    assert v["arrival"][:, 0].tolist() == [False, True]
+    assert v["time_to_arrival"][1, 0] == 0.0
+
+
+def test_makespan_is_the_last_arrival_and_nan_without_one():
+    near, far = 0.0, 1.0
+    ok = [[far] * 4 + [near] * 17, [far] * 9 + [near] * 12, [near] * 21]  # arrive 1, 2.25, 0 s
+    bad = [ok[0], ok[1], [far] * 21]
+    v = _arrival_values([ok, bad])
+    np.testing.assert_allclose(v["makespan"][0], [2.25] * 3)
+    assert np.isnan(v["makespan"][1]).all()
+    rows = [{"episode": b, "agent": i, **{n: v[n][b, i].item() for n in ARRIVAL}}
+            for b in range(2) for i in range(3)]
+    assert mt.episode_values(rows, "makespan")[0] == 2.25
+    assert math.isnan(mt.episode_values(rows, "makespan")[1])
+    assert mt.episode_values(rows, "arrival") == [1.0, 0.0]  # every vehicle
+    assert mt.episode_values(rows, "time_to_arrival") == pytest.approx([3.25 / 3, 1.625])
+    summary = mt.summarise_rows(rows, [mt.get_metric(n) for n in ("arrival", "makespan")])
+    assert summary["arrival_rate"]["value"] == 0.5 and summary["arrival_rate"]["n"] == 2
+    assert summary["makespan"] == summarise([2.25], "max")  # the NaN episode is left out
+    assert summary["makespan"]["n"] == 1 and summary["makespan"]["worst"] == 2.25
+
+
+def test_path_length_ratio_over_the_ideal_length():
+    # vehicle 0: a detour of 4 + 3 + 4 m to a set-point 3 m away; vehicle 1: on its set-point
+    w = _Track([[[0.0, 0.0], [5.0, 5.0]]], [[[3.0, 0.0], [5.0, 5.0]]])
+    tracked = mt.MetricSet(w, [mt.get_metric("path_length_ratio")])
+    for p in ([0.0, 2.0], [0.0, 4.0], [3.0, 4.0], [3.0, 0.0]):
+        tracked.update(w.move([[p, [5.0, 5.0]]]), w, np.ones((1, 1), bool))
+    ratio = tracked.values()["path_length_ratio"][0]
+    assert ratio[0] == pytest.approx(11 / 3, abs=1e-12) and math.isnan(ratio[1])
+
+    class Moving(_Track):  # a reference along x at 1 m/s, the vehicle 1 m behind on it
+        def references(self):
+            goal = np.stack([self.t[:, None] + np.zeros((self.B, self.N)),
+                             np.zeros((self.B, self.N))], -1)
+            return goal, np.zeros_like(goal), np.zeros_like(goal)
+
+    w = Moving([[[-1.0, 0.0]]], np.zeros((1, 1, 2)), dt=0.5)
+    tracked = mt.MetricSet(w, [mt.get_metric("path_length_ratio")])
+    for k in range(1, 9):  # 4 s; the vehicle moves as the reference: path 4 m, ideal 1 + 4 m
+        tracked.update(w.move([[[k * 0.5 - 1.0, 0.0]]]), w, np.ones((1, 1), bool))
+    assert tracked.values()["path_length_ratio"][0, 0] == pytest.approx(4 / 5, abs=1e-12)
+
+
+IROBOT = PRESETS["irobot-create"]
+
+
+def _line(y: float, trip: float) -> AgentSpec:
+    """A shielding vehicle at (−2, y) heading +x, its set-point ``trip`` [m] ahead of its front
+    point."""
+    return AgentSpec(params=IROBOT, reference=SetPoint((-2.0 + float(IROBOT.L) + trip, y)),
+                     initial_state=(-2.0, y, 0.0, 0.0, 0.0), G=float(IROBOT.mu_bar),
+                     kappa=6.0, shield=True, R=0.75)
+
+
+def _rows(obstacles=(), trips=(0.5, 1.5, 3.0), shield=True, **kw):
+    """Three vehicles on lines 2 m apart (never within R of each other), the last one's line
+    through ``obstacles``; law (10), 30 s."""
+    s = Scenario("lines", tuple(_line(2.0 - 2.0 * i, t) for i, t in enumerate(trips)),
+                 tuple(obstacles), duration=30.0, arena=4.0)
+    return ro.run_episodes(s, TrackingAgent(), shield=shield, episodes=1, seed=0, batch=1,
+                           **kw)[0]
+
+
+def test_arrival_in_rollouts_free_blocked_and_at_the_start():
+    eta = float(IROBOT.eta)  # the front point's speed bound: nobody arrives sooner
+    free = _rows()
+    times = [r["time_to_arrival"] for r in free]
+    assert all(r["arrival"] for r in free)
+    for t, trip in zip(times, (0.5, 1.5, 3.0), strict=True):
+        assert (trip - mt.ARRIVAL_TOLERANCE) / eta <= t < 30.0 - mt.ARRIVAL_HOLD
+    assert times[0] < times[1] < times[2]
+    assert all(r["makespan"] == max(times) for r in free)
+    assert all(r["path_length_ratio"] == pytest.approx(1.0, abs=1e-3) for r in free)  # straight
+
+    block = Obstacle((0.0, -2.0), 0.33)  # on the third vehicle's line
+    blocked = _rows([block])
+    assert [r["arrival"] for r in blocked] == [True, True, False]
+    assert blocked[2]["deadlock"] and math.isnan(blocked[2]["time_to_arrival"])
+    assert all(math.isnan(r["makespan"]) for r in blocked)
+    assert blocked[2]["path_length_ratio"] < 0.6  # stopped in front of the disc
+    # shield off: it hits the disc, which ends the episode; the vehicle that had arrived counts
+    hit = _rows([block], shield=False)
+    assert [r["collision"] for r in hit] == [False, False, True]
+    assert [r["arrival"] for r in hit] == [True, False, False]
+
+    # started at its set-point (the reference is its front point): arrived at t = 0, exactly
+    # when the run lasts the hold
+    at = _rows(trips=(0.0, 0.0, 0.0), max_steps=50)
+    assert all(r["arrival"] and r["time_to_arrival"] == 0.0 for r in at)
+    assert all(math.isnan(r["path_length_ratio"]) for r in at)  # nothing to travel
+    assert not any(r["arrival"] for r in _rows(trips=(0.0, 0.0, 0.0), max_steps=49))

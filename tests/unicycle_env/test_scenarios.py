@@ -36,7 +36,7 @@ from unicycle_env.trajectories import Circle
 from unicycle_env.world import World
 
 UNITS = {"-", "m", "rad", "s", "m/s", "m/s^2", "1/s^2", "rad/s"}
-BUILT_IN = tuple(PAPER_SCENARIOS) + ("circle", "crossing", "clutter", "intruder")
+BUILT_IN = tuple(PAPER_SCENARIOS) + ("circle", "crossing", "clutter", "intruder", "swap")
 USER = "test-ring"
 IROBOT = PRESETS["irobot-create"]
 
@@ -82,7 +82,7 @@ def user_scenario():
 def test_built_ins_are_registered_in_order():
     assert scenario_names()[:len(BUILT_IN)] == BUILT_IN
     assert scenarios.SCENARIOS[:len(BUILT_IN)] == BUILT_IN
-    assert list(GENERATORS) == ["circle", "crossing", "clutter", "intruder"]
+    assert list(GENERATORS) == ["circle", "crossing", "clutter", "intruder", "swap"]
     assert {describe(n).kind for n in PAPER_SCENARIOS} == {"fixed"}
     assert all(describe(n).description for n in BUILT_IN)
 
@@ -216,12 +216,14 @@ def test_generators_is_a_read_only_view():
 
 # --- bounds contain every sample --------------------------------------------------------------
 
-CASES = [(name, {}) for name in ("circle", "crossing", "clutter", "intruder")] + [
+CASES = [(name, {}) for name in ("circle", "crossing", "clutter", "intruder", "swap")] + [
     ("circle", dict(min_radius=0.3, max_radius=3.0, speed_fraction=0.95, G=0.2)),
     ("circle", dict(min_radius=1.1, max_radius=1.1)),
     ("crossing", dict(n_agents=8, radius=3.0, jitter=0.0)),
     ("clutter", dict(n_obstacles=6, radius=2.5, obstacle_diameter=0.2)),
     ("intruder", dict(radius=0.8, intruder_speed=0.5)),
+    ("swap", dict(n_agents=16, jitter=0.1)),
+    ("swap", dict(n_agents=3, radius=4.0, jitter=0.3)),
 ]
 
 
@@ -276,7 +278,7 @@ class _Shrunk:
         return {k: 0.9 * v for k, v in self.inner.bounds().items()}
 
 
-@pytest.mark.parametrize("name", ["circle", "crossing", "clutter", "intruder"])
+@pytest.mark.parametrize("name", ["circle", "crossing", "clutter", "intruder", "swap"])
 def test_the_bounds_check_catches_bounds_too_small(name):
     assert _violations(_Shrunk(make_scenario(name)), seeds=range(5))
 

@@ -24,7 +24,8 @@ Registering a name twice is a ``ValueError`` unless ``replace=True``.
 Option vocabulary of the built-in generators — one name for one concept:
 
 * ``radius`` [m]: radius of the scene's circle — the reference circle (``clutter``,
-  ``intruder``) or the circle the vehicles start on (``crossing``). ``circle`` draws it per
+  ``intruder``) or the circle the vehicles start on (``crossing``, ``swap``; ``swap``'s
+  ``None`` chooses it, as its ``duration``'s does the episode length). ``circle`` draws it per
   episode from ``[min_radius, max_radius]`` [m] (formerly the tuple ``radius_range``, which now
   raises a ``ValueError`` naming them).
 * ``noise`` [m]: radius of the uniform disc noise of sensing
