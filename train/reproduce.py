@@ -31,10 +31,15 @@ from safety.design import scenario_designs
 from unicycle_env.scenarios import PAPER_SCENARIOS, make_scenario
 
 from ._args import MAX_DURATION, make_parser, run_cli
+from .evaluate import make_policy
 from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, claim_out, run_record
 from .plugins import PLUGIN_HELP, SHIELD_HELP, canonical_plugins, load_plugins, parse_shields
 from .progress import Progress
 from .rollout import run_episodes
+
+REPRODUCE_POLICIES = ("tracking", "tracking-resolve")
+"""The nominal layers ``unicycle reproduce --policy`` runs (the paper's law (10), or with the
+deadlock resolution of :mod:`agents.resolve` above it)."""
 
 __all__ = ["reproduce_scenario", "CLAIMS", "OUTPUTS", "build_parser", "prepare", "main"]
 
@@ -71,7 +76,8 @@ def _save(fig, path: Path) -> None:
 
 
 def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
-                       duration: float | None = None, quiet: bool = True):
+                       duration: float | None = None, quiet: bool = True,
+                       policy: str = "tracking"):
     """Run one paper scenario with law (10) and return ``(summary, recording, scenario)``.
 
     ``shield`` is the safety filter of the scenario's shielding vehicles (a spec of
@@ -95,7 +101,8 @@ def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
     steps = int(round(T / dt))
     snaps = [T * f for f in (0.25, 0.5, 0.75, 1.0)]
     prog = Progress(f"reproduce {name}", 1, enabled=not quiet)
-    rows, rec = run_episodes(scenario, TrackingAgent(), shield=chosen, episodes=1, seed=seed,
+    agent = TrackingAgent() if policy == "tracking" else make_policy(policy, scenario)
+    rows, rec = run_episodes(scenario, agent, shield=chosen, episodes=1, seed=seed,
                              batch=1, max_steps=steps, record=True, snapshot_times=snaps,
                              progress=prog)
     arr = rec.arrays()
@@ -243,12 +250,15 @@ def _figures(name: str, rec, world, out: Path, shield: str = "avoidance") -> lis
     return paths
 
 
-def report(results: dict, shield: str = "avoidance") -> str:
+def report(results: dict, shield: str = "avoidance", policy: str = "tracking") -> str:
     """``report.md``: each claim of the paper beside the measured figure."""
     law = ("the avoidance law (16)-(18) with the true gradient of (17)" if shield == "avoidance"
            else f"the safety filter {shield!r}")
+    nominal = ("Analytic tracking law (10) with g = (23)" if policy == "tracking" else
+               "Analytic tracking law (10) with g = (23) and the deadlock resolution of "
+               "agents.resolve above it")
     lines = ["# Reproduction of the paper's examples and experiments", "",
-             f"Analytic tracking law (10) with g = (23), {law} as the shield of each scenario's "
+             f"{nominal}, {law} as the shield of each scenario's "
              "avoiding vehicles, 50 Hz control, RK4 with 4 substeps, torques held between "
              "control instants.", "",
              "Safety: no distance below r and |τ| <= M. Tracking (trajectories): after every "
@@ -295,6 +305,9 @@ def build_parser(prog: str = "unicycle reproduce") -> argparse.ArgumentParser:
     parser.add_argument("--shield", default="avoidance",
                         help="the safety filter of each scenario's avoiding vehicles: "
                              + SHIELD_HELP + " (one; default: avoidance, the paper's law)")
+    parser.add_argument("--policy", default="tracking", choices=REPRODUCE_POLICIES,
+                        help="the vehicles' nominal layer: tracking (law (10), the paper's) or "
+                             "tracking-resolve (with the deadlock resolution of agents.resolve)")
     parser.add_argument("--plugin", default="", metavar="FILE_OR_MODULE",
                         help=PLUGIN_HELP)
     parser.add_argument("--quiet", action="store_true", help="no progress line")
@@ -329,7 +342,8 @@ def prepare(args: argparse.Namespace) -> tuple[Path, list[str]]:
 
 
 def _run_args(args: argparse.Namespace, names: list[str]) -> dict:
-    return {"scenarios": names, "duration": args.duration, "shield": args.shield,
+    extra = {} if args.policy == "tracking" else {"policy": args.policy}  # older runs resume
+    return {**extra, "scenarios": names, "duration": args.duration, "shield": args.shield,
             "plugin": canonical_plugins(args.plugin)}
 
 
@@ -341,13 +355,14 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle reproduce") ->
         record = run_record("reproduce", _run_args(args, names))
         results = {}
         for name in names:
-            summary, rec, world = reproduce_scenario(name, shield=args.shield,
+            summary, rec, world = reproduce_scenario(name, shield=args.shield, policy=args.policy,
                                                      duration=args.duration, quiet=args.quiet)
             summary["figures"] = [p.name for p in _figures(name, rec, world, out, args.shield)]
             results[name] = summary
             atomic_write_json(out / "summary.json", {**record, "scenarios": results})
-        atomic_write_text(out / "report.md", report(results, args.shield))
-        print(report(results, args.shield))
+        text = report(results, args.shield, args.policy)
+        atomic_write_text(out / "report.md", text)
+        print(text)
         print(f"results: {out / 'report.md'}, {out / 'summary.json'}, {out}/*.png")
         return 0
 

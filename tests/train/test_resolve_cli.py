@@ -116,3 +116,17 @@ def test_resolve_prefix_wraps_any_policy():
         evaluate.make_policy("resolve:nowhere/model.zip", sc)
     assert compare._label("resolve:zero") == "resolve:zero"
     assert evaluate.policy_path("resolve:runs/x") == "runs/x"
+
+
+def test_reproduce_runs_the_resolution_as_nominal_layer(tmp_path, capsys):
+    out = tmp_path / "r"
+    code, err = run_unicycle(["reproduce", "--scenarios", "paper-experiment3", "--policy",
+                              "tracking-resolve", "--duration", "20", "--quiet", "--out", out],
+                             capsys)
+    assert code == 0, err
+    assert "deadlock resolution" in (out / "report.md").read_text()
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["args"]["policy"] == "tracking-resolve"
+    assert doc["scenarios"]["paper-experiment3"]["safety_claim_holds"]
+    code, err = run_unicycle(["reproduce", "--policy", "zero", "--out", tmp_path / "z"], capsys)
+    assert code == 2 and "tracking-resolve" in err
