@@ -60,7 +60,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import io
 import math
 import sys
 import warnings
@@ -86,8 +85,8 @@ from ._args import (
     parse_into,
     run_cli,
 )
+from .figures import pyplot, save_png
 from .io import (
-    atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
     claim_out,
@@ -742,10 +741,7 @@ def _metric_table(res: dict) -> list[str]:
 
 
 def _plot(res: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     i = res["inside"]
     rows = [("inside", i["violations"] / i["episodes"], i["violation_ci95"],
@@ -768,11 +764,7 @@ def _plot(res: dict, path: Path) -> None:
     ax.legend()
     ax.set_title(f"unicycle certify, filter {res.get('shield', 'avoidance')}: inside and outside "
                  "the theorems' assumptions (95 % Wilson)", fontsize=9)
-    buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_png(fig, path)
 
 
 def build_parser(prog: str = "unicycle certify") -> argparse.ArgumentParser:

@@ -24,6 +24,8 @@ avoidance,none; ``--plugin FILE`` registers more filters and conditions) — int
 * ``DIR/safety_vs_tracking.png``: the rate of unsafe episodes (a collision or an avoidance
   violation) against the tracking RMSE, one marker per run with both intervals;
 * ``DIR/intervention.png``: the shield's intervention rate per policy and scenario;
+* ``DIR/arrivals.png``: the share of vehicles arrived against time (``time_to_arrival`` of
+  every vehicle and episode), one line per run;
 * ``DIR/conditions.png`` (only with more than one condition): one column of panels per
   scenario, the unsafe-episode rate (Wilson intervals) above the tracking RMSE (bootstrap
   intervals), x = condition, one bar per shield (per policy and shield with several
@@ -44,7 +46,6 @@ import argparse
 import csv
 import dataclasses
 import io
-import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -61,11 +62,11 @@ from ._args import (
     parse_into,
     run_cli,
 )
-from .evaluate import NAMED_POLICIES, RESOLVE_PREFIX, EvalArgs, evaluate, policy_path
+from .evaluate import NAMED_POLICIES, RESOLVE_PREFIX, EvalArgs, evaluate, file_slug, policy_path
 from .evaluate import OUTPUTS as EVAL_OUTPUTS
 from .evaluate import prepare as prepare_eval
+from .figures import pyplot, save_png
 from .io import (
-    atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
     claim_out,
@@ -88,7 +89,7 @@ from .plugins import (
 __all__ = ["CompareArgs", "OUTPUTS", "compare", "main"]
 
 OUTPUTS = ("compare.json", "compare.md", "compare.csv", "safety_vs_tracking.png",
-           "intervention.png", "conditions.png")
+           "intervention.png", "arrivals.png", "conditions.png")
 """The files a comparison writes into its ``--out`` (beside the eval runs in ``runs/``);
 ``conditions.png`` only with more than one sensing condition."""
 
@@ -135,10 +136,6 @@ def _label(policy: str) -> str:
     return p.name if (p.exists() and policy not in NAMED_POLICIES) else policy
 
 
-def _slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text)
-
-
 def _split(text: str, what: str) -> list[str]:
     items = [t.strip() for t in text.split(",") if t.strip()]
     if not items:
@@ -175,12 +172,12 @@ def compare(args: CompareArgs) -> list[dict]:
         raise ValueError(f"--scenarios: unknown scenario(s) {', '.join(unknown)}; allowed: "
                          f"{', '.join(SCENARIOS)} (a --plugin file can register more)")
     labels = [_label(p) for p in policies]
-    if len({_slug(x) for x in labels}) != len(labels):
+    if len({file_slug(x) for x in labels}) != len(labels):
         raise ValueError(f"two policies share the name {labels} (as folder names); rename a "
                          "run folder")
-    if len({_slug(c) for c in conditions}) != len(conditions):
+    if len({file_slug(c) for c in conditions}) != len(conditions):
         raise ValueError(f"--conditions: two conditions share a folder name "
-                         f"({', '.join(conditions)} as {', '.join(map(_slug, conditions))})")
+                         f"({', '.join(conditions)} as {', '.join(map(file_slug, conditions))})")
     out = claim_out(args.out, command="compare", args=_run_args(args), files=OUTPUTS,
                     overwrite=args.overwrite)
     if args.overwrite and (out / "runs").is_dir():  # the runs of the earlier comparison
@@ -213,14 +210,15 @@ def compare(args: CompareArgs) -> list[dict]:
     _plot_intervention(runs, out / "intervention.png")
     if len(conditions) > 1:
         _plot_conditions(runs, out / "conditions.png")
+    _plot_arrivals([(label, ev.out) for label, ev in evals], out / "arrivals.png")
     return runs
 
 
 def _run_folder(label: str, scenario: str, condition: str) -> str:
     """``<policy>__<scenario>`` (``as-designed``, as before conditions existed) or
     ``<policy>__<scenario>__<condition>``: the folder of one eval run under ``DIR/runs/``."""
-    name = f"{_slug(label)}__{_slug(scenario)}"
-    return name if condition == DEFAULT_CONDITION else f"{name}__{_slug(condition)}"
+    name = f"{file_slug(label)}__{file_slug(scenario)}"
+    return name if condition == DEFAULT_CONDITION else f"{name}__{file_slug(condition)}"
 
 
 def _csv(runs: list[dict], selected: Sequence[Metric] | None = None) -> str:
@@ -267,23 +265,6 @@ def markdown(runs: list[dict], columns: str | Sequence[Metric | str] | None = No
     return eval_markdown(runs, _columns(columns), step_time=True)
 
 
-def _figure():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, plt, path: Path) -> None:
-    buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def _err(m: dict) -> list[list[float]]:
     v, (lo, hi) = m["value"], m["ci95"]
     return [[max(v - lo, 0.0) if np.isfinite(v - lo) else 0.0],
@@ -303,7 +284,7 @@ def _plot_safety(runs: list[dict], path: Path, x: str = "tracking_rmse",
                  y: str = "unsafe") -> None:
     """Metric ``y`` against metric ``x`` (names), one marker per run with both intervals."""
     mx, my = get_metric(x), get_metric(y)
-    plt = _figure()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     markers = "osD^v<>pP*X"
     policies = sorted({r["policy"] for r in runs})
@@ -331,7 +312,7 @@ def _plot_safety(runs: list[dict], path: Path, x: str = "tracking_rmse",
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     ax.set_title(f"{my.label} against {mx.label}, 95 % intervals")
-    _save(fig, plt, path)
+    save_png(fig, path)
 
 
 def _condition(run: dict) -> str:
@@ -348,10 +329,48 @@ def _bar(run: dict, several: bool, conditions: bool = False) -> str:
     return f"{text}\n{_condition(run)}" if conditions else text
 
 
+def _plot_arrivals(folders: list[tuple[str, str]], path: Path,
+                   name: str = "time_to_arrival") -> None:
+    """The share of vehicles arrived against time (:mod:`train.metrics`' ``time_to_arrival``,
+    every vehicle of every episode), one line per run (policy × scenario × condition × shield),
+    from the runs' ``episodes.csv``; nothing when that metric is not registered."""
+    import math
+
+    from .metrics import METRICS
+
+    if name not in METRICS:
+        return
+    curves = []
+    for label, folder in folders:
+        with open(Path(folder) / "episodes.csv", newline="") as f:
+            for r in csv.DictReader(f):
+                curves.append(((label, r["scenario"], r["condition"], r["shield"]),
+                               float(r[name]) if r[name] not in ("", "nan") else math.nan))
+    runs = list(dict.fromkeys(k for k, _ in curves))
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    several = len({k[1] for k in runs}) > 1
+    for k in runs:
+        t = np.array([v for kk, v in curves if kk == k])
+        done = np.sort(t[np.isfinite(t)])
+        share = np.arange(1, done.size + 1) / max(t.size, 1)
+        label = " / ".join([k[0]] + ([k[1]] if several else []) + [f"shield {k[3]}"]
+                           + ([] if k[2] == DEFAULT_CONDITION else [k[2]]))
+        ax.step(np.r_[0.0, done], np.r_[0.0, share], where="post",
+                label=f"{label} ({100 * done.size / max(t.size, 1):.0f} %)")
+    ax.set_xlabel("time to arrival [s] (tracking error below tolerance to the end)")
+    ax.set_ylabel("vehicles arrived [share]")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("Arrivals: the share of vehicles at their references, against time")
+    save_png(fig, path)
+
+
 def _plot_intervention(runs: list[dict], path: Path, name: str = "intervention_rate") -> None:
     """Metric ``name`` per policy × filter and scenario, for the runs with a filter."""
     metric = get_metric(name)
-    plt = _figure()
+    plt = pyplot()
     on = [r for r in runs if r["shield"] != "none"]
     several = len({r["shield"] for r in on}) > 1
     conds = len(_conditions_of(on)) > 1
@@ -377,7 +396,7 @@ def _plot_intervention(runs: list[dict], path: Path, name: str = "intervention_r
     ax.set_title(f"{metric.label} per policy (with a filter)")
     if scenarios:
         ax.legend(fontsize=8)
-    _save(fig, plt, path)
+    save_png(fig, path)
 
 
 def _plot_conditions(runs: list[dict], path: Path,
@@ -387,7 +406,7 @@ def _plot_conditions(runs: list[dict], path: Path,
     interval): x = sensing condition, one bar per shield (per policy and shield when the runs
     have several policies), 95 % intervals as error bars."""
     shown = [get_metric(n) for n in names]
-    plt = _figure()
+    plt = pyplot()
     scenarios = list(dict.fromkeys(r["scenario"] for r in runs))
     conditions = _conditions_of(runs)
     several = len({r["policy"] for r in runs}) > 1
@@ -428,7 +447,7 @@ def _plot_conditions(runs: list[dict], path: Path,
                        title_fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.suptitle(f"{' and '.join(m.label for m in shown)}\nper sensing condition, 95 % "
                  "intervals", fontsize=9)
-    _save(fig, plt, path)
+    save_png(fig, path)
 
 
 def build_parser(prog: str = "unicycle compare") -> argparse.ArgumentParser:

@@ -32,6 +32,7 @@ from unicycle_env.trajectories import feasibility
 
 from ._args import make_parser, parse_into, run_cli
 from .design import report
+from .figures import pyplot, save_png
 from .io import (
     atomic_write_bytes,
     atomic_write_json,
@@ -74,10 +75,7 @@ def _claim_all(root: Path, overwrite: bool, designs_only: bool) -> Path:
 
 
 def _figure(rows, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     for label, d in rows:
@@ -91,11 +89,7 @@ def _figure(rows, path: Path) -> None:
     ax.set_title("Avoidance law (16)-(18) of each paper design (dotted: r)")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=120)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_png(fig, path, dpi=120)
 
 
 def _frame(name: str, path: Path, seconds: float = 10.0) -> None:

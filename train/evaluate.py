@@ -43,6 +43,7 @@ import argparse
 import csv
 import dataclasses
 import io
+import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -62,8 +63,8 @@ from ._args import (
     parse_into,
     run_cli,
 )
+from .figures import pyplot, save_png, trajectory_panels
 from .io import (
-    atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
     claim_out,
@@ -86,14 +87,15 @@ from .plugins import (
 from .progress import Progress
 from .rollout import run_episodes
 
-__all__ = ["EvalArgs", "NAMED_POLICIES", "RESOLVE_PREFIX", "policy_path", "OUTPUTS",
+__all__ = ["EvalArgs", "NAMED_POLICIES", "RESOLVE_PREFIX", "policy_path", "file_slug", "OUTPUTS",
            "run_args", "prepare", "make_policy", "policy_interface", "evaluate", "aggregate",
            "step_time_us", "markdown", "main"]
 
 NAMED_POLICIES = ("tracking", "tracking-resolve", "zero", "random")
 """The policies ``--policy`` knows by name (anything else is a path to a trained model)."""
 
-OUTPUTS = ("checkpoint.json", "summary.json", "summary.md", "summary.png", "episodes.csv")
+OUTPUTS = ("checkpoint.json", "summary.json", "summary.md", "summary.png", "episodes.csv",
+           "trajectories_*.png")
 """The files an eval run writes into its ``--out``."""
 
 @dataclasses.dataclass
@@ -134,6 +136,10 @@ class EvalArgs:
         "help": "comma-separated metrics of the markdown table and plot (names of "
                 "train.metrics; default: those with table=True); the CSV and JSON hold every "
                 "metric"})
+    trajectories: bool = dataclasses.field(default=False, metadata={
+        "help": "also draw episode 0 of each run at four moments (10, 20, 35 and 100 %% of the "
+                "horizon) with the detection, conflict and avoidance circles: "
+                "trajectories_<shield>.png"})
     overwrite: bool = dataclasses.field(default=False, metadata={
         "help": "delete the outputs of an earlier run in --out and start over (without it, "
                 "--out must hold no outputs or those of a run with the same options)"})
@@ -146,7 +152,7 @@ def run_args(args: EvalArgs) -> dict:
     """The options that define an eval run's outputs (recorded in them, compared on resume),
     with the sha256 of a policy given as a path (:func:`train.io.policy_fingerprint`)."""
     out = {k: v for k, v in dataclasses.asdict(args).items()
-           if k not in ("out", "quiet", "overwrite", "columns")}
+           if k not in ("out", "quiet", "overwrite", "columns", "trajectories")}
     out["policy_sha256"] = policy_fingerprint(policy_path(args.policy))
     out["plugin_sha256"] = plugin_fingerprints(args.plugin)
     return out
@@ -278,14 +284,24 @@ def evaluate(args: EvalArgs) -> dict:
             runs_state[key] = {"batches": c + 1, "rows": rows, "timing": dict(timing)}
             write_checkpoint(ckpt_path, "eval", options, {"runs": runs_state})
 
-        new_rows, _ = run_episodes(scenario, policy, shield=shield, episodes=args.episodes,
-                                   seed=args.seed, batch=args.batch, max_steps=args.max_steps,
-                                   action_type=action_type, n_neighbours=n_neighbours,
-                                   control_dt=args.control_dt, rule=args.rule, progress=prog,
-                                   agents=getattr(policy, "agents", None) or "all",
-                                   first_batch=state["batches"], timing=timing,
-                                   on_batch=lambda c, rows, prev=state["rows"]: save(
-                                       c, prev + rows))
+        play = dict(seed=args.seed, batch=args.batch, max_steps=args.max_steps,
+                    action_type=action_type, n_neighbours=n_neighbours,
+                    control_dt=args.control_dt, rule=args.rule,
+                    agents=getattr(policy, "agents", None) or "all",
+                    snapshot_times=_snapshot_times(scenario, args) if args.trajectories else ())
+        new_rows, rec = run_episodes(scenario, policy, shield=shield, episodes=args.episodes,
+                                     progress=prog, first_batch=state["batches"], timing=timing,
+                                     record=args.trajectories and state["batches"] == 0,
+                                     on_batch=lambda c, rows, prev=state["rows"]: save(
+                                         c, prev + rows), **play)
+        if args.trajectories:
+            if rec is None:  # resumed past the first batch: play it again (the same episodes)
+                fresh = make_policy(args.policy, scenario, args.action_type, args.seed,
+                                    args.control_dt)
+                _, rec = run_episodes(scenario, fresh, shield=shield, record=True,
+                                      episodes=min(args.batch, args.episodes), **play)
+            trajectory_panels(rec, out / f"trajectories_{file_slug(key)}.png",
+                              f"{args.policy} / {args.scenario} / shield {key}: episode 0")
         rows = state["rows"] + new_rows
         for r in rows:
             all_rows.append({**names, "shield": key, **r})
@@ -299,6 +315,21 @@ def evaluate(args: EvalArgs) -> dict:
                "metric_definitions": definitions(selected)}
     _write_outputs(out, all_rows, summary, selected, select_metrics(args.columns))
     return summary
+
+
+TRAJECTORY_FRACTIONS = (0.1, 0.2, 0.35, 1.0)
+"""The moments of ``--trajectories``' four panels, as shares of the horizon."""
+
+
+def _snapshot_times(scenario, args: EvalArgs) -> list[float]:
+    steps = (int(round(scenario.sample(np.random.default_rng(0)).duration / args.control_dt))
+             if args.max_steps is None else args.max_steps)
+    return [f * steps * args.control_dt for f in TRAJECTORY_FRACTIONS]
+
+
+def file_slug(text: str) -> str:
+    """``text`` as a file name part: runs of other characters than ``A-Za-z0-9_.-`` -> ``_``."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text)
 
 
 def step_time_us(timing: dict) -> float | None:
@@ -394,10 +425,7 @@ def markdown(runs: list[dict], columns: str | Sequence[Metric | str] | None = No
 def _plot(runs: list[dict], path: Path,
           columns: str | Sequence[Metric | str] | None = None) -> None:
     """Bars with 95 % intervals of the shares among ``columns`` (metrics shown as percent)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     shown = [m for m in _columns(columns) if m.percent]
     fig, ax = plt.subplots(figsize=(8, 4))
@@ -422,11 +450,7 @@ def _plot(runs: list[dict], path: Path,
     if runs:
         ax.legend(fontsize=7)
     ax.set_title("Evaluation with 95 % intervals")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_png(fig, path)
 
 
 def build_parser(prog: str = "unicycle eval") -> argparse.ArgumentParser:

@@ -18,7 +18,6 @@ run again and replace the outputs. Errors are one line on stderr with exit statu
 from __future__ import annotations
 
 import argparse
-import io
 import math
 import sys
 from collections.abc import Sequence
@@ -32,7 +31,8 @@ from unicycle_env.scenarios import PAPER_SCENARIOS, make_scenario
 
 from ._args import MAX_DURATION, make_parser, run_cli
 from .evaluate import make_policy
-from .io import atomic_write_bytes, atomic_write_json, atomic_write_text, claim_out, run_record
+from .figures import pyplot, save_png, trajectory_panels
+from .io import atomic_write_json, atomic_write_text, claim_out, run_record
 from .plugins import PLUGIN_HELP, SHIELD_HELP, canonical_plugins, load_plugins, parse_shields
 from .progress import Progress
 from .rollout import run_episodes
@@ -63,16 +63,6 @@ CLAIMS = {
                          "to their set-points and their headings settle (Theorem 3.2).",
 }
 """The paper's claim for each scenario (Sections 6 and 7)."""
-
-
-def _save(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
 
 
 def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
@@ -174,22 +164,13 @@ def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
 
 
 def _figures(name: str, rec, world, out: Path, shield: str = "avoidance") -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from unicycle_env.render import draw_world
-
+    plt = pyplot()
     paths = []
     arr = rec.arrays()
     t = arr["t"]
     title = name if shield == "avoidance" else f"{name} ({shield})"  # names another filter
-    fig, axes = plt.subplots(2, 2, figsize=(10, 10))
-    for ax, (snap_world, trails) in zip(axes.ravel(), rec.snapshots, strict=False):
-        draw_world(ax, snap_world, 0, trails, show_estimates=True)
     p = out / f"{name}_trajectories.png"
-    _save(fig, p)
+    trajectory_panels(rec, p)
     paths.append(p)
 
     fig, ax = plt.subplots(figsize=(9, 4))
@@ -213,7 +194,7 @@ def _figures(name: str, rec, world, out: Path, shield: str = "avoidance") -> lis
     ax.legend(fontsize=7, ncol=2)
     ax.set_title(f"{title}: distances (Figures 4a, 7a, 12a, 14a, 16a)")
     p = out / f"{name}_distances.png"
-    _save(fig, p)
+    save_png(fig, p)
     paths.append(p)
 
     fig, ax = plt.subplots(figsize=(9, 4))
@@ -229,7 +210,7 @@ def _figures(name: str, rec, world, out: Path, shield: str = "avoidance") -> lis
     ax2.legend(loc="upper right", fontsize=7)
     ax.set_title(f"{title}: tracking error and heading (Figures 4b, 7b, 12b, 14b, 16b)")
     p = out / f"{name}_tracking.png"
-    _save(fig, p)
+    save_png(fig, p)
     paths.append(p)
 
     fig, axes = plt.subplots(world.N, 1, figsize=(9, 3 * world.N), squeeze=False)
@@ -245,7 +226,7 @@ def _figures(name: str, rec, world, out: Path, shield: str = "avoidance") -> lis
     axes[-1, 0].set_xlabel("t [s]")
     axes[0, 0].set_title(f"{title}: wheel torques against ±M (Figures 5, 8)")
     p = out / f"{name}_torques.png"
-    _save(fig, p)
+    save_png(fig, p)
     paths.append(p)
     return paths
 

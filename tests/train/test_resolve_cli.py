@@ -52,17 +52,30 @@ def test_make_policy_knows_tracking_resolve():
 
 def test_eval_and_compare_run_tracking_resolve(tmp_path):
     out = tmp_path / "e"
-    assert evaluate.main(["--policy", "tracking-resolve", "--scenario", "crossing",
-                          "--episodes", "2", "--batch", "2", "--max-steps", "50",
-                          "--shield", "on", "--quiet", "--out", str(out)]) == 0
+    argv = ["--policy", "tracking-resolve", "--scenario", "crossing", "--episodes", "4",
+            "--batch", "2", "--max-steps", "50", "--shield", "both", "--quiet", "--out",
+            str(out), "--trajectories"]
+    assert evaluate.main(argv) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runs"][0]["policy"] == "tracking-resolve"
+    for shield in ("avoidance", "none"):
+        png = out / f"trajectories_{shield}.png"
+        assert png.read_bytes()[:4] == b"\x89PNG"
+        png.unlink()
+    # A run resumed past its first batch plays that batch again for the figure; --trajectories
+    # is not part of the run's options (the rows do not depend on it).
+    ckpt = json.loads((out / "checkpoint.json").read_text())
+    assert all(r["batches"] == 2 for r in ckpt["runs"].values())
+    assert evaluate.main(argv) == 0
+    assert (out / "trajectories_avoidance.png").stat().st_size > 0
+    assert evaluate.main(argv[:-1]) == 0
     cmp_out = tmp_path / "c"
     assert compare.main(["--policies", "tracking,tracking-resolve", "--scenarios", "crossing",
                          "--episodes", "2", "--batch", "2", "--max-steps", "50", "--quiet",
                          "--out", str(cmp_out)]) == 0
     doc = json.loads((cmp_out / "compare.json").read_text())
     assert {r["policy"] for r in doc["runs"]} == {"tracking", "tracking-resolve"}
+    assert (cmp_out / "arrivals.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_certify_with_the_resolution_as_nominal_layer(tmp_path, capsys):
