@@ -378,11 +378,14 @@ def _write_outputs(out: Path, rows: list[dict], summary: dict,
 
 
 def _fmt(m: dict | None, pct: bool = False) -> str:
-    """``value [lo, hi]`` of one summary entry (``–`` for a run without it), and ``; worst w``
+    """``value [lo, hi]`` of one summary entry (``–`` for a run without it, ``– (n = 0)`` when
+    no episode has a value), and ``; worst w``
     for the metrics that keep their extreme over the episodes (``min_margin``: the mean of the
     per-episode minima, and the smallest of them)."""
     if m is None:
         return "–"
+    if m.get("n") == 0:  # no episode had a value (every makespan NaN: nobody arrived in all)
+        return "– (n = 0)"
     f = (lambda x: f"{100 * x:.1f} %") if pct else (lambda x: f"{x:.4g}")
     lo, hi = m["ci95"]
     worst = m.get("worst")  # a minimum or maximum metric: its extreme over the episodes too

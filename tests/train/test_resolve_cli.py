@@ -143,3 +143,9 @@ def test_reproduce_runs_the_resolution_as_nominal_layer(tmp_path, capsys):
     assert doc["scenarios"]["paper-experiment3"]["safety_claim_holds"]
     code, err = run_unicycle(["reproduce", "--policy", "zero", "--out", tmp_path / "z"], capsys)
     assert code == 2 and "tracking-resolve" in err
+
+
+def test_a_metric_no_episode_has_reads_as_a_dash():
+    nan = float("nan")
+    assert evaluate._fmt({"value": nan, "ci95": [nan, nan], "n": 0, "worst": nan}) == "– (n = 0)"
+    assert evaluate._fmt({"value": 2.0, "ci95": [1.0, 3.0], "n": 4}) == "2 [1, 3]"
