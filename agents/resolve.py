@@ -54,8 +54,11 @@ parameter           default    unit   meaning
 State. The rule keeps three numbers per observation row (p̄, the blocked time, the remaining
 hold time). :meth:`ResolvingPolicy.predict` follows SB3's recurrent convention: it returns the
 state, takes it back with ``state=``, and ``episode_start`` (True rows) clears it. Called
-without ``state`` it keeps the state on the object (one stream of calls: a plain
-``gym``/PettingZoo loop); :meth:`ResolvingPolicy.reset` clears that memory between episodes.
+without ``state`` it keeps the state on the object — per agent name for PettingZoo's
+dicts, otherwise for one stream of calls of the same rows (a ``gym`` loop; in an AEC loop
+keep one state per agent: ``actions[a], states[a] = policy.predict(obs, states.get(a))``);
+:meth:`ResolvingPolicy.reset` clears that memory between episodes. ``control_dt`` must be the
+env's control period (the CLIs pass theirs).
 """
 
 from __future__ import annotations
@@ -163,6 +166,8 @@ class ResolvingPolicy:
             raise ValueError(f"side must be one of {SIDES}, got {side!r}")
         if base is not None and not callable(getattr(base, "predict", None)):
             raise ValueError(f"base must be a policy with predict(), got {type(base).__name__}")
+        if isinstance(base, ResolvingPolicy):
+            raise ValueError("base is already a ResolvingPolicy: resolve a policy once")
         self.window = _check("window", window)
         self.hold = _check("hold", hold, positive=False)
         self.progress = _check("progress", progress, positive=False)

@@ -337,8 +337,7 @@ OUTPUTS = ("checkpoint.json", "certify.json", "certify.md", "certify.png")
 def claim(args: CertifyArgs) -> tuple[Path, dict]:
     """``(out, options)``: ``--out`` checked before any work (:func:`train.io.claim_out`)."""
     options = {k: v for k, v in dataclasses.asdict(args).items()
-               if k not in ("out", "quiet", "overwrite")
-               and not (k == "policy" and v == "tracking")}  # runs from before --policy resume
+               if k not in ("out", "quiet", "overwrite")}
     options["plugin_sha256"] = plugin_fingerprints(args.plugin)
     return claim_out(args.out, command="certify", args=options, files=OUTPUTS,
                      overwrite=args.overwrite), options
@@ -538,8 +537,7 @@ FILTER_OUTPUTS = ("filters.json", "filters.md")
 def _certify_filters(args: CertifyArgs, names: list[str]) -> dict:
     """One campaign per filter (``DIR/<filter>/``, each resumable), then their comparison."""
     options = {k: v for k, v in dataclasses.asdict(args).items()
-               if k not in ("out", "quiet", "overwrite")
-               and not (k == "policy" and v == "tracking")}  # runs from before --policy resume
+               if k not in ("out", "quiet", "overwrite")}
     options["plugin_sha256"] = plugin_fingerprints(args.plugin)
     out = claim_out(args.out, command="certify", args=options, files=FILTER_OUTPUTS,
                     overwrite=args.overwrite)

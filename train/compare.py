@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from unicycle_env.scenarios import DEFAULT_CONDITION
+from unicycle_env.scenarios import DEFAULT_CONDITION, make_scenario
 
 from ._args import (
     add_dataclass_options,
@@ -62,7 +62,15 @@ from ._args import (
     parse_into,
     run_cli,
 )
-from .evaluate import NAMED_POLICIES, RESOLVE_PREFIX, EvalArgs, evaluate, file_slug, policy_path
+from .evaluate import (
+    NAMED_POLICIES,
+    RESOLVE_PREFIX,
+    EvalArgs,
+    evaluate,
+    file_slug,
+    horizon,
+    policy_path,
+)
 from .evaluate import OUTPUTS as EVAL_OUTPUTS
 from .evaluate import prepare as prepare_eval
 from .figures import pyplot, save_png
@@ -210,7 +218,9 @@ def compare(args: CompareArgs) -> list[dict]:
     _plot_intervention(runs, out / "intervention.png")
     if len(conditions) > 1:
         _plot_conditions(runs, out / "conditions.png")
-    _plot_arrivals([(label, ev.out) for label, ev in evals], out / "arrivals.png")
+    _plot_arrivals([(label, ev.out) for label, ev in evals], out / "arrivals.png",
+                   max(horizon(make_scenario(ev.scenario, **ev.scenario_options), ev)
+                       for _, ev in evals))
     return runs
 
 
@@ -329,11 +339,12 @@ def _bar(run: dict, several: bool, conditions: bool = False) -> str:
     return f"{text}\n{_condition(run)}" if conditions else text
 
 
-def _plot_arrivals(folders: list[tuple[str, str]], path: Path,
+def _plot_arrivals(folders: list[tuple[str, str]], path: Path, until: float,
                    name: str = "time_to_arrival") -> None:
-    """The share of vehicles arrived against time (:mod:`train.metrics`' ``time_to_arrival``,
-    every vehicle of every episode), one line per run (policy × scenario × condition × shield),
-    from the runs' ``episodes.csv``; nothing when that metric is not registered."""
+    """The share of vehicles arrived against time up to the horizon ``until`` [s]
+    (:mod:`train.metrics`' ``time_to_arrival``, every vehicle of every episode), one line per
+    run (policy × scenario × condition × shield), from the runs' ``episodes.csv``; nothing
+    when that metric is not registered."""
     import math
 
     from .metrics import METRICS
@@ -350,17 +361,20 @@ def _plot_arrivals(folders: list[tuple[str, str]], path: Path,
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.5))
     several = len({k[1] for k in runs}) > 1
-    for k in runs:
+    styles = ["-", "--", ":", "-."]
+    for n, k in enumerate(runs):
         t = np.array([v for kk, v in curves if kk == k])
         done = np.sort(t[np.isfinite(t)])
         share = np.arange(1, done.size + 1) / max(t.size, 1)
         label = " / ".join([k[0]] + ([k[1]] if several else []) + [f"shield {k[3]}"]
                            + ([] if k[2] == DEFAULT_CONDITION else [k[2]]))
-        ax.step(np.r_[0.0, done], np.r_[0.0, share], where="post",
-                label=f"{label} ({100 * done.size / max(t.size, 1):.0f} %)")
+        ax.step(np.r_[0.0, done, until], np.r_[0.0, share, share[-1] if share.size else 0.0],
+                where="post", ls=styles[n % len(styles)], lw=1.5,
+                label=f"{label}: {100 * done.size / max(t.size, 1):.0f} % of vehicles")
     ax.set_xlabel("time to arrival [s] (tracking error below tolerance to the end)")
     ax.set_ylabel("vehicles arrived [share]")
-    ax.set_ylim(0, 1.02)
+    ax.set_xlim(0, until)
+    ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     ax.set_title("Arrivals: the share of vehicles at their references, against time")

@@ -87,7 +87,8 @@ from .plugins import (
 from .progress import Progress
 from .rollout import run_episodes
 
-__all__ = ["EvalArgs", "NAMED_POLICIES", "RESOLVE_PREFIX", "policy_path", "file_slug", "OUTPUTS",
+__all__ = ["EvalArgs", "NAMED_POLICIES", "RESOLVE_PREFIX", "policy_path", "check_policy",
+           "file_slug", "horizon", "OUTPUTS",
            "run_args", "prepare", "make_policy", "policy_interface", "evaluate", "aggregate",
            "step_time_us", "markdown", "main"]
 
@@ -172,6 +173,8 @@ def prepare(args: EvalArgs) -> Path:
         raise ValueError(f"--scenario: unknown scenario {args.scenario!r}; allowed: "
                          f"{', '.join(known)} (unicycle scenarios lists them; a --plugin file "
                          "can register more)")
+    check_policy(args.policy)
+    _scenarios.make_scenario(args.scenario, **args.scenario_options)  # options: a check
     select_metrics(args.columns)
     return claim_out(args.out, command="eval", args=run_args(args), files=OUTPUTS,
                      overwrite=args.overwrite)
@@ -187,6 +190,22 @@ def policy_path(name: str) -> str:
     """The policy a ``--policy`` value names, without the :data:`RESOLVE_PREFIX` (what a
     fingerprint or a label is taken of)."""
     return name[len(RESOLVE_PREFIX):] if name.startswith(RESOLVE_PREFIX) else name
+
+
+def check_policy(name: str) -> None:
+    """``ValueError`` unless ``name`` is a policy :func:`make_policy` can build: a name of
+    :data:`NAMED_POLICIES`, an existing path, or either behind :data:`RESOLVE_PREFIX` once
+    (checked without loading a model)."""
+    inner = policy_path(name)
+    if inner.startswith(RESOLVE_PREFIX) or (inner != name and inner == "tracking-resolve"):
+        raise ValueError(f"policy {name!r} resolves a policy twice; give it once")
+    if not inner.strip():
+        raise ValueError(f"the policy name is empty ({name!r}); give one of "
+                         f"{', '.join(NAMED_POLICIES)} or a run folder")
+    if inner not in NAMED_POLICIES and not Path(inner).exists():
+        raise ValueError(f"policy must be one of {', '.join(NAMED_POLICIES)}, an existing "
+                         f"path, or one of them after {RESOLVE_PREFIX!r} (the deadlock "
+                         f"resolution over it); {name!r} is none of them")
 
 
 def _shared_params(scenario):
@@ -207,12 +226,11 @@ def make_policy(name: str, scenario, action_type: str = "acceleration", seed: in
     from agents.resolve import ResolvingPolicy
     from agents.tracking import TrackingAgent
 
+    check_policy(name)
     if name == "tracking-resolve":
         name = RESOLVE_PREFIX + "tracking"
     if name.startswith(RESOLVE_PREFIX):
         inner = policy_path(name)
-        if inner.startswith(RESOLVE_PREFIX) or inner == "tracking-resolve":
-            raise ValueError(f"policy {name!r} resolves a policy twice; give it once")
         base = make_policy(inner, scenario, action_type, seed, control_dt)
         kind = getattr(base, "action_type", None) or action_type
         policy = ResolvingPolicy(None if inner == "tracking" else base, action_type=kind,
@@ -228,13 +246,9 @@ def make_policy(name: str, scenario, action_type: str = "acceleration", seed: in
         return ZeroPolicy()
     if name == "random":
         return RandomPolicy(seed)
-    path = Path(name)
-    if not path.exists():
-        raise ValueError(f"policy must be one of {', '.join(NAMED_POLICIES)}, an existing "
-                         f"path, or either behind {RESOLVE_PREFIX!r}; {name!r} is none of them")
     from agents.learned import load_policy
 
-    return load_policy(path)
+    return load_policy(Path(name))
 
 
 def policy_interface(policy, action_type: str) -> tuple[str, int]:
@@ -321,10 +335,16 @@ TRAJECTORY_FRACTIONS = (0.1, 0.2, 0.35, 1.0)
 """The moments of ``--trajectories``' four panels, as shares of the horizon."""
 
 
-def _snapshot_times(scenario, args: EvalArgs) -> list[float]:
+def horizon(scenario, args: EvalArgs) -> float:
+    """The episodes' horizon [s]: ``--max-steps`` periods, else the scenario's duration, in
+    whole control periods."""
     steps = (int(round(scenario.sample(np.random.default_rng(0)).duration / args.control_dt))
              if args.max_steps is None else args.max_steps)
-    return [f * steps * args.control_dt for f in TRAJECTORY_FRACTIONS]
+    return steps * args.control_dt
+
+
+def _snapshot_times(scenario, args: EvalArgs) -> list[float]:
+    return [f * horizon(scenario, args) for f in TRAJECTORY_FRACTIONS]
 
 
 def file_slug(text: str) -> str:

@@ -163,14 +163,16 @@ def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
     return summary, rec, world
 
 
-def _figures(name: str, rec, world, out: Path, shield: str = "avoidance") -> list[Path]:
+def _figures(name: str, rec, world, out: Path, shield: str = "avoidance",
+             policy: str = "tracking") -> list[Path]:
     plt = pyplot()
     paths = []
     arr = rec.arrays()
     t = arr["t"]
-    title = name if shield == "avoidance" else f"{name} ({shield})"  # names another filter
+    extra = [x for x, default in ((shield, "avoidance"), (policy, "tracking")) if x != default]
+    title = f"{name} ({', '.join(extra)})" if extra else name  # names another filter or policy
     p = out / f"{name}_trajectories.png"
-    trajectory_panels(rec, p)
+    trajectory_panels(rec, p, title if extra else None)
     paths.append(p)
 
     fig, ax = plt.subplots(figsize=(9, 4))
@@ -323,9 +325,8 @@ def prepare(args: argparse.Namespace) -> tuple[Path, list[str]]:
 
 
 def _run_args(args: argparse.Namespace, names: list[str]) -> dict:
-    extra = {} if args.policy == "tracking" else {"policy": args.policy}  # older runs resume
-    return {**extra, "scenarios": names, "duration": args.duration, "shield": args.shield,
-            "plugin": canonical_plugins(args.plugin)}
+    return {"policy": args.policy, "scenarios": names, "duration": args.duration,
+            "shield": args.shield, "plugin": canonical_plugins(args.plugin)}
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle reproduce") -> int:
@@ -338,7 +339,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle reproduce") ->
         for name in names:
             summary, rec, world = reproduce_scenario(name, shield=args.shield, policy=args.policy,
                                                      duration=args.duration, quiet=args.quiet)
-            summary["figures"] = [p.name for p in _figures(name, rec, world, out, args.shield)]
+            summary["figures"] = [p.name for p in _figures(name, rec, world, out, args.shield,
+                                                           args.policy)]
             results[name] = summary
             atomic_write_json(out / "summary.json", {**record, "scenarios": results})
         text = report(results, args.shield, args.policy)

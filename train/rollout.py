@@ -165,14 +165,17 @@ def _play(w: World, layout, policy, flags, torque, rng, steps, first_episode, re
         action = np.clip(np.asarray(action, dtype=float).reshape(B, N, 2), -1.0, 1.0)
         out = w.step(action, rng, torque=torque, shielded=flags, background=background)
         tracked.update(out, w, alive[:, None])
+        done = (out["contact"] | out["out_of_arena"] | out["overspeed"]).any(axis=-1)
         if recording is not None and alive[0]:
             recording.append(w, out)
-            while snaps and w.t[0] >= snaps[0] - 1e-9:
+            # Snapshots at their times; when episode 0 ends first (a contact, or the last
+            # step), one more at its end, so the figure shows how it ended.
+            last = bool(done[0]) or stepped == steps
+            while snaps and (w.t[0] >= snaps[0] - 1e-9 or last):
                 recording.snapshots.append((copy.deepcopy(w), [list(map(tuple, np.c_[
                     np.asarray(recording.z)[:, i], np.asarray(recording.centroid)[:, i]]))
                     for i in range(N)]))
-                snaps.pop(0)
-        done = (out["contact"] | out["out_of_arena"] | out["overspeed"]).any(axis=-1)
+                snaps = [] if w.t[0] < snaps[0] - 1e-9 else snaps[1:]
         alive &= ~done
         if progress is not None:
             progress.advance_steps(1)

@@ -182,3 +182,31 @@ def test_resolution_makes_crossing_arrive_where_law_10_deadlocks():
     assert max(got["resolve"]["makespan"]) < sc.duration
     for g in got.values():
         assert not any(g["violation"]) and min(g["min_margin"]) > 0
+
+
+def test_resolution_breaks_the_mirror_symmetric_start_of_experiment_3():
+    """Experiment 3 with the headings on the diagonal too (the former start): a mirror symmetry
+    law (10) cannot leave (it deadlocks); the right-hand rule is point-symmetric, not mirror-
+    symmetric, so it converges (measured: 28.3 s)."""
+    import dataclasses
+
+    from train.metrics import episode_values
+    from train.rollout import run_episodes
+    from unicycle_env.scenarios import paper
+
+    sc = paper.experiment3()
+    a1, a2 = sc.agents
+    mirror = dataclasses.replace(sc, agents=(
+        dataclasses.replace(a1, initial_state=(-1.5, -1.5, np.pi / 4, 0.0, 0.0)),
+        dataclasses.replace(a2, initial_state=(1.5, 1.5, -3 * np.pi / 4, 0.0, 0.0))))
+    got = {}
+    for name, policy in (("tracking", TrackingAgent()), ("resolve", ResolvingPolicy())):
+        rows, _ = run_episodes(mirror, policy, shield="avoidance", episodes=1, seed=0, batch=1)
+        got[name] = {m: episode_values(rows, m)[0] for m in ("arrival", "makespan", "violation")}
+    assert not got["tracking"]["arrival"] and got["resolve"]["arrival"]
+    assert got["resolve"]["makespan"] < 40.0 and not got["resolve"]["violation"]
+
+
+def test_a_resolving_policy_is_not_resolved_twice():
+    with pytest.raises(ValueError, match="once"):
+        ResolvingPolicy(ResolvingPolicy())

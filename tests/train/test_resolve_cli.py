@@ -149,3 +149,25 @@ def test_a_metric_no_episode_has_reads_as_a_dash():
     nan = float("nan")
     assert evaluate._fmt({"value": nan, "ci95": [nan, nan], "n": 0, "worst": nan}) == "– (n = 0)"
     assert evaluate._fmt({"value": 2.0, "ci95": [1.0, 3.0], "n": 4}) == "2 [1, 3]"
+
+
+def test_compare_checks_every_policy_and_option_before_any_work(tmp_path, capsys):
+    for argv, what in ((["--policies", "tracking-resolve,bogus", "--scenarios", "swap"], "bogus"),
+                       (["--policies", "tracking", "--scenarios", "swap,clutter", "--option",
+                         "n_agents=4"], "n_agents")):
+        out = tmp_path / what
+        code, err = run_unicycle(["compare", *argv, "--episodes", "2", "--quiet", "--out", out],
+                                 capsys)
+        assert code == 2 and what in err
+        assert not list(out.rglob("episodes.csv")), "a run started before the check"
+    code, err = run_unicycle(["eval", "--policy", "resolve:", "--out", tmp_path / "e"], capsys)
+    assert code == 2 and "empty" in err
+
+
+def test_an_episode_that_ends_early_still_gets_its_last_snapshot():
+    sc = make_scenario("swap", n_agents=8)
+    rows, rec = run_episodes(sc, ResolvingPolicy(), shield="none", episodes=1, seed=0, batch=1,
+                             record=True, snapshot_times=[10.0, 20.0, 35.0, 99.0])
+    assert rows[0]["collision"] and rows[0]["steps"] * 0.02 < 10.0  # ends before the first
+    assert len(rec.snapshots) == 1
+    assert abs(float(rec.snapshots[0][0].t[0]) - rows[0]["steps"] * 0.02) < 1e-9
