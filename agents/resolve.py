@@ -54,7 +54,9 @@ parameter           default    unit   meaning
 State. The rule keeps three numbers per observation row (p̄, the blocked time, the remaining
 hold time). :meth:`ResolvingPolicy.predict` follows SB3's recurrent convention: it returns the
 state, takes it back with ``state=``, and ``episode_start`` (True rows) clears it. Called
-without ``state`` it keeps the state on the object — per agent name for PettingZoo's
+without ``state`` in every call it keeps the state on the object (a call with ``state``
+forgets it, so a new episode started with ``state=None`` starts afresh) — per agent name for
+PettingZoo's
 dicts, otherwise for one stream of calls of the same rows (a ``gym`` loop; in an AEC loop
 keep one state per agent: ``actions[a], states[a] = policy.predict(obs, states.get(a))``);
 :meth:`ResolvingPolicy.reset` clears that memory between episodes. ``control_dt`` must be the
@@ -226,7 +228,7 @@ class ResolvingPolicy:
             action = input_to_action(u, obs, self.action_type, self.params)
         else:
             action, _ = self.base.predict(obs.astype(np.float32), deterministic=True)
-            action = np.asarray(action, dtype=np.float32).reshape(obs.shape[:-1] + (2,))
+            action = np.asarray(action).reshape(obs.shape[:-1] + (2,))  # its dtype kept
             if not resolving.any():
                 return action, resolving
             u = action_to_input(action, obs, self.action_type, self.params)
@@ -250,7 +252,14 @@ class ResolvingPolicy:
         keep = state is None
         if keep:
             state = self._memory
+        else:  # the caller carries the state: a later call without one starts afresh
+            self._memory = None
         state = self._state_for(state, names, obs.shape[:-1])
+        if isinstance(episode_start, dict):  # PettingZoo: per agent name
+            if names is None:
+                raise ValueError("episode_start is a dict of agent names but the observation "
+                                 "is an array; give an array of the rows' shape")
+            episode_start = np.array([bool(episode_start.get(n, False)) for n in names])
         action, _ = self.resolve(obs, state, episode_start)
         out = state if names is None else {n: {k: state[k][i] for k in _STATE}
                                            for i, n in enumerate(names)}

@@ -109,7 +109,9 @@ def disc_scale(n, radius):
     """Factor that projects a vector of norm ``n`` onto the disc of ``radius``: exactly 1
     within a relative ``1e-14`` of the rim or inside (so the projection is idempotent)."""
     outside = 1.0 * (n > radius * (1.0 + _DISC_TOL))
-    return outside * (radius / np.maximum(n, _TINY)) + (1.0 - outside)
+    # The denominator is at least the radius: the same quotient wherever the vector is outside,
+    # and never 0·inf inside (a radius above ~1e8 over the bare 1e-300 overflowed to NaN).
+    return outside * (radius / np.maximum(n, np.maximum(radius, _TINY))) + (1.0 - outside)
 
 
 def avoidance_value(z_rel: np.ndarray, r, R, h, mu_bar) -> np.ndarray:

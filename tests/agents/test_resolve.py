@@ -210,3 +210,33 @@ def test_resolution_breaks_the_mirror_symmetric_start_of_experiment_3():
 def test_a_resolving_policy_is_not_resolved_twice():
     with pytest.raises(ValueError, match="once"):
         ResolvingPolicy(ResolvingPolicy())
+
+
+def test_state_none_after_carried_state_starts_afresh_and_dict_starts_are_per_agent():
+    policy = ResolvingPolicy(window=0.04)
+    obs = _row(nb=(-0.6, 0.0))[None].astype(np.float32)
+    first, state = policy.predict(obs, None)
+    for _ in range(5):
+        _, state = policy.predict(obs, state)  # the caller carries it
+    again, _ = policy.predict(obs, None)  # a new episode
+    np.testing.assert_array_equal(again, first)
+    d = {"x": obs[0], "y": obs[0]}
+    _, s = policy.predict(d, None)
+    _, s = policy.predict(d, s)
+    kept = {n: float(s[n]["blocked"]) for n in d}
+    _, s2 = policy.predict(d, s, episode_start={"x": False, "y": True})
+    assert float(s2["x"]["blocked"]) > kept["x"] and float(s2["y"]["blocked"]) <= 0.02 + 1e-12
+    with pytest.raises(ValueError, match="episode_start"):
+        policy.predict(obs, None, episode_start={"x": True})
+
+
+def test_a_huge_input_bound_stays_finite():
+    from safety.avoidance import avoidance_law, clip_to_disc
+
+    assert np.all(clip_to_disc(np.zeros(2), 2e8) == 0) and np.all(
+        np.isfinite(avoidance_law(np.zeros(2), np.zeros(2), 2e8)))
+    obs = _row(nb=(-0.6, 0.0), mu=5e11)[None]
+    policy, state = ResolvingPolicy(base=RandomPolicy(0)), None
+    for _ in range(40):
+        action, state = policy.predict(obs.astype(np.float32), state)
+        assert np.isfinite(action).all()

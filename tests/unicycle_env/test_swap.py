@@ -174,3 +174,17 @@ def test_it_is_crossing_with_other_defaults():
         assert not _same(swap, cross)  # the names
     assert isinstance(make_scenario("crossing"), Crossing)
     assert not isinstance(make_scenario("swap"), Crossing)
+
+
+@pytest.mark.parametrize("jitter", [math.sin(math.pi / 8), math.nextafter(math.sin(math.pi / 8), 0),
+                                    math.sin(math.pi / 8) - 1e-13, 0.5])
+@pytest.mark.parametrize("radius", [None, 3.0])
+def test_a_jitter_no_radius_absorbs_names_the_jitter(jitter, radius):
+    kw = {} if radius is None else {"radius": radius}
+    # Just below sin(pi/N) a radius beyond OPTION_MAX would absorb it: a given radius is then
+    # the option named (too small), the automatic one names the jitter.
+    name = "jitter" if radius is None or jitter >= math.sin(math.pi / 8) else "radius"
+    with pytest.raises(ValueError, match=name):
+        make_scenario("swap", n_agents=8, jitter=jitter, **kw)
+    with pytest.raises(ValueError, match="jitter"):
+        make_scenario("crossing", n_agents=8, jitter=max(jitter, math.sin(math.pi / 8)))

@@ -79,6 +79,11 @@ class AntipodalSwap:
         _positive("noise", self.noise, minimum=0)
         _positive("detection_radius", self.detection_radius)
         self._check_automatic("duration")
+        if self.start_spacing(1.0) <= 0:
+            raise ValueError(
+                f"jitter must be < sin(pi/n_agents) = {math.sin(math.pi / self.n_agents):.4g} "
+                f"rad for n_agents = {self.n_agents} (neighbouring starts could meet on any "
+                f"circle), got {self.jitter!r}")
         spacing = self.start_spacing(self.start_radius)
         need = self.start_gap
         if spacing <= need:

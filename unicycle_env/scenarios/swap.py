@@ -13,7 +13,7 @@ import dataclasses
 import math
 from typing import ClassVar
 
-from ._common import _IROBOT
+from ._common import _IROBOT, OPTION_MAX
 from .crossing import START_RADIUS, AntipodalSwap
 from .registry import register_scenario, scenario_option
 
@@ -65,15 +65,18 @@ class Swap(AntipodalSwap):
         proportional to the radius. 1.5 m up to N = 10 with the defaults; 2.26 m at N = 16.
 
         Raises:
-            ValueError: a jitter of ``sin(π/N)`` or more, which no radius can absorb.
+            ValueError: naming jitter, for a jitter of ``sin(π/N)`` or more (no radius can
+                absorb it) or one so close to it that the radius would exceed OPTION_MAX.
         """
         per_metre = self.start_spacing(1.0)
-        if per_metre <= 0:
+        radius = (math.inf if per_metre <= 0
+                  else max(START_RADIUS, (self.start_gap + self.CLEARANCE) / per_metre))
+        if not radius <= OPTION_MAX:
             raise ValueError(
-                f"jitter must be < sin(pi/n_agents) = {math.sin(math.pi / self.n_agents):.4g} "
-                f"rad for n_agents = {self.n_agents} (neighbouring starts could meet on any "
-                f"circle), got {self.jitter!r}")
-        return max(START_RADIUS, (self.start_gap + self.CLEARANCE) / per_metre)
+                f"jitter = {self.jitter!r} rad leaves no room for n_agents = {self.n_agents}: "
+                f"it must be < sin(pi/n_agents) = {math.sin(math.pi / self.n_agents):.4g} rad "
+                f"and small enough that the automatic radius stays <= {OPTION_MAX:g} m")
+        return radius
 
     def automatic_duration(self) -> float:
         """Episode length [s]: :attr:`ROUNDABOUT_FACTOR` times ``π·r/η``, the time to go round
