@@ -7,11 +7,13 @@ The physics lives once, in :mod:`unicycle_env.dynamics`.
 
 import gymnasium as _gym
 
+from .errors import OptionError
 from .params import PRESETS, VehicleParams, preset
 from .sensing import SensingModel
 
 __version__ = "0.1.0"
-__all__ = ["PRESETS", "VehicleParams", "preset", "SensingModel", "multi_v0", "__version__"]
+__all__ = ["PRESETS", "VehicleParams", "preset", "SensingModel", "OptionError", "multi_v0",
+           "__version__"]
 
 ENV_IDS = ("unicycle_env/Tracking-v0",)
 """Registered Gymnasium ids."""

@@ -49,7 +49,10 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
     ``n_neighbours``,
     ``control_dt`` [s], ``substeps``, ``rule``, ``reward_weights`` (a
     :class:`~unicycle_env.world.RewardWeights` or a dict of some of its names), ``max_steps``,
-    ``render_mode``. Unknown or invalid options raise ``ValueError``, wrong types ``TypeError``.
+    ``max_cycles`` (PettingZoo's name for ``max_steps``: every agent is truncated after that
+    many parallel steps), ``render_mode``. Unknown options raise
+    :class:`~unicycle_env.errors.OptionError` (a ``TypeError`` and a ``ValueError``), invalid
+    ones ``ValueError``, wrong types ``TypeError``.
     """
 
     metadata = {"name": "unicycle_multi_v0", "render_modes": ["human", "rgb_array"],
@@ -58,8 +61,9 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
     def __init__(self, scenario="crossing", *, action_type: str = "acceleration",
                  n_neighbours: int = 4, control_dt: float = 0.02, substeps: int = 4,
                  rule: str = "most_urgent", reward_weights: RewardWeights | None = None,
-                 max_steps: int | None = None, render_mode: str | None = None,
-                 shield=False, shielded_agents=None, **scenario_options: Any):
+                 max_steps: int | None = None, max_cycles: int | None = None,
+                 render_mode: str | None = None, shield=False, shielded_agents=None,
+                 **scenario_options: Any):
         self.scenario = self._check_options(action_type, render_mode, scenario,
                                             scenario_options)
         n = len(self.scenario.sample(np.random.default_rng(0)).agents)
@@ -92,9 +96,16 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         self.state_space = gym.spaces.Box(-big - 4 * W, big + 4 * W,
                                           (7 * n + 2 * (self.world.M + self.world.P) + 1,),
                                           dtype=np.float32)
+        if max_cycles is not None:  # PettingZoo's name for it
+            max_cycles = check_count("max_cycles", max_cycles)
+            if max_steps is not None and check_count("max_steps", max_steps) != max_cycles:
+                raise ValueError(f"max_cycles={max_cycles} and max_steps={max_steps} disagree; "
+                                 "give one (max_cycles is PettingZoo's name for max_steps)")
+            max_steps = max_cycles
         if max_steps is None:
             max_steps = int(round(self.world.template.duration / self.world.dt))
         self.max_steps = check_count("max_steps", max_steps)
+        self.max_cycles = self.max_steps
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / control_dt))}
         self._renderer = None

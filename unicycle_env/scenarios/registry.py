@@ -58,6 +58,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import OptionError
 from .base import Scenario
 
 __all__ = ["ScenarioOption", "ScenarioInfo", "register_scenario", "register_fixed",
@@ -281,35 +282,45 @@ def options(name: str) -> list[ScenarioOption]:
     return list(describe(name).options)
 
 
+def _unexpected(names) -> str:
+    """Python's own words for unexpected keywords, ``"unexpected keyword argument 'x': "``:
+    clients such as TorchRL's ``GymEnv`` drop an option an env refuses only when the
+    ``TypeError`` says so (it tries ``frameskip``)."""
+    return "".join(f"unexpected keyword argument {n!r}: " for n in sorted(names))
+
+
 def make_scenario(scenario="paper-example1", **options):
     """A scenario from a name (with generator options as keywords) or an object with ``sample``.
 
     Raises:
-        ValueError: an unknown name, an unknown option (naming the allowed ones) or a renamed
-            one (naming its replacement), options for a fixed scenario, or an invalid option
-            value.
+        OptionError: (a ``TypeError`` and a ``ValueError``) an unknown option (naming the
+            allowed ones) or a renamed one (naming its replacement), options for a fixed
+            scenario or for a scenario object.
+        ValueError: an unknown name or an invalid option value.
     """
     if not isinstance(scenario, str):
         if not hasattr(scenario, "sample"):
             raise ValueError(f"scenario must be a name or an object with sample(rng), "
                              f"got {type(scenario).__name__}")
         if options:
-            raise ValueError(f"options {sorted(options)} apply to scenario names only")
+            raise OptionError(f"{_unexpected(options)}options {sorted(options)} apply to "
+                              "scenario names only")
         return scenario
     info = describe(scenario)
     if info.kind == "fixed":
         if options:
-            raise ValueError(f"scenario {scenario!r} takes no options, got {sorted(options)}")
+            raise OptionError(f"{_unexpected(options)}scenario {scenario!r} takes no options, "
+                              f"got {sorted(options)}")
         return info.factory()
     old = sorted(set(options) & set(info.renamed))
     if old:
-        raise ValueError("; ".join(f"option {o!r} of scenario {scenario!r} was renamed: use "
-                                   f"{info.renamed[o]}" for o in old))
+        raise OptionError("; ".join(f"option {o!r} of scenario {scenario!r} was renamed: use "
+                                    f"{info.renamed[o]}" for o in old))
     allowed = [o.name for o in info.options]
     unknown = sorted(set(options) - set(allowed))
     if unknown:
-        raise ValueError(f"unknown option(s) {unknown} for scenario {scenario!r}; "
-                         f"allowed: {', '.join(allowed)}")
+        raise OptionError(f"{_unexpected(unknown)}unknown option(s) {unknown} for scenario "
+                          f"{scenario!r}; allowed: {', '.join(allowed)}")
     for o in info.options:  # the declared type; the value's range is the scenario's to check
         if o.name in options:
             options[o.name] = _typed(scenario, o, options[o.name])
