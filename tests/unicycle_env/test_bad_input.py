@@ -255,8 +255,11 @@ def test_reset_options_must_be_a_dict(kind):
         env.reset(options="junk")
     one_line(e)
     env.reset(options={})
-    if kind in ("single", "vector"):
+    if kind == "single":
         with pytest.raises(ValueError, match=r"unknown key\(s\) 'x' .*allowed: none"):
+            env.reset(options={"x": 1})
+    elif kind == "vector":  # Gymnasium's reset_mask is its one key (issue 15)
+        with pytest.raises(ValueError, match=r"unknown key\(s\) 'x' .*allowed: reset_mask"):
             env.reset(options={"x": 1})
     else:  # PettingZoo's API tests pass {"options": 1}: keys are ignored (documented)
         env.reset(options={"options": 1})

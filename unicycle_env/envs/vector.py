@@ -15,10 +15,22 @@ vehicle i of world b), each with the observation, reward and shield of the Petti
 (contact, arena, over-speed, or the time limit), as in the PettingZoo env. This is the form
 that multi-agent training with one shared policy uses (``train.sb3``).
 
-Autoreset follows Gymnasium 1.x's default ``AutoresetMode.NEXT_STEP``: when a sub-env ends
-(terminated or truncated) at step t, the step t + 1 ignores its action, resets it and returns
-its first observation with reward 0 and both flags False. The time limit
-(``max_episode_steps``, from the registration) truncates inside the vector env.
+Autoreset (``autoreset_mode``, Gymnasium 1.x's :class:`~gymnasium.vector.AutoresetMode`, the
+enum or its name or value; also ``env.autoreset_mode`` and ``metadata["autoreset_mode"]``):
+
+* ``NEXT_STEP`` (default): when a sub-env ends (terminated or truncated) at step t, the step
+  t + 1 ignores its action, resets it and returns its first observation with reward 0 and both
+  flags False.
+* ``SAME_STEP``: the step that ends it resets it and returns the new episode's first
+  observation; the last one is ``infos["final_obs"]`` (an object array, ``None`` for the others,
+  mask ``infos["_final_obs"]``) and its infos ``infos["final_info"]`` (with ``_key`` masks).
+* ``DISABLED``: nothing resets by itself; stepping while a sub-env has ended raises
+  ``ValueError`` until ``reset(options={"reset_mask": mask})`` (a bool array of ``num_envs``)
+  resets the worlds it names (with ``agents="all"`` every vehicle of a world or none).
+
+The three play the same episodes (tested). The time limit (``max_episode_steps``, from the
+registration) truncates inside the vector env. ``render()`` (``render_mode="rgb_array"``) draws
+world 0 as the single env does.
 
 Seeding, as Gymnasium's ``SyncVectorEnv``: every world has its own generator, and
 ``reset(seed=s)`` seeds world b with ``s + b`` (a list seeds world b with the seed of its first
@@ -31,8 +43,8 @@ nothing.
 Reset arguments. ``seed``: None, an int >= 0, or — Gymnasium's per-sub-env form (as
 ``SyncVectorEnv`` takes it) — a list or tuple of ``num_envs`` ints >= 0; ``TypeError`` for other
 types, ``ValueError`` for negative seeds or another length. ``options``: None or a dict
-(``TypeError`` otherwise) with no keys (``ValueError`` for any: there is no ``reset_mask``, the
-env autoresets by itself).
+(``TypeError`` otherwise) whose only key may be ``reset_mask`` (``ValueError`` for others):
+only the worlds it names are reset (and seeded, when a seed is given).
 """
 
 from __future__ import annotations
@@ -50,7 +62,7 @@ from ..observations import ObservationLayout
 from ..scenarios import make_scenario
 from ..world import RewardWeights, World
 from ._checks import check_count, check_options, check_seed
-from .common import scenario_shields, terminal_flags
+from .common import RenderingMixin, scenario_shields, terminal_flags
 
 __all__ = ["TrackingVectorEnv", "AGENT_MODES"]
 
@@ -77,14 +89,24 @@ class TrackingVectorEnv(VectorEnv):
     the CBF-QP filters).
     """
 
-    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, scenario="paper-example1", *, agents: str = "ego",
                  shield: bool = False, action_type: str = "acceleration", n_neighbours: int = 4,
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  reward_weights: RewardWeights | None = None,
-                 max_episode_steps: int | None = None, **scenario_options: Any):
+                 max_episode_steps: int | None = None,
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+                 render_mode: str | None = None, **scenario_options: Any):
         num_envs = check_count("num_envs", num_envs)
+        self.autoreset_mode = _autoreset_mode(autoreset_mode)
+        self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode,
+                         "render_fps": int(round(1.0 / control_dt))}
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
+                             f"None, got {render_mode!r}")
+        self.render_mode = render_mode
+        self._renderer = None
         if agents not in AGENT_MODES:
             raise ValueError(f"agents must be one of {AGENT_MODES}, got {agents!r}")
         if action_type not in ACTION_TYPES:
@@ -126,6 +148,7 @@ class TrackingVectorEnv(VectorEnv):
         self.max_episode_steps = max_episode_steps
         self._steps = np.zeros(self.n_worlds, dtype=np.int64)
         self._autoreset = np.zeros(self.n_worlds, dtype=bool)
+        self._ended = np.zeros(self.n_worlds, dtype=bool)  # DISABLED: ended, not yet reset
         self._rng = [np.random.default_rng() for _ in range(self.n_worlds)]
         self._actions = np.zeros((self.n_worlds, N, 2))
 
@@ -202,17 +225,71 @@ class TrackingVectorEnv(VectorEnv):
 
     def reset(self, *, seed=None, options: dict | None = None):
         seed = self._check_seed(seed)
-        check_options(options, where="TrackingVectorEnv.reset()")
-        if isinstance(seed, list):
-            self._rng = [np.random.default_rng(seed[b * self.n_learners])
-                         for b in range(self.n_worlds)]
-        elif seed is not None:
-            self._rng = [np.random.default_rng(seed + b) for b in range(self.n_worlds)]
-        self.reset_worlds(np.arange(self.n_worlds))
-        self._autoreset[:] = False
+        options = check_options(options, ("reset_mask",), where="TrackingVectorEnv.reset()")
+        worlds = (self._reset_worlds_of(options["reset_mask"]) if "reset_mask" in options
+                  else np.arange(self.n_worlds))
+        for b in worlds:
+            if isinstance(seed, list):
+                self._rng[b] = np.random.default_rng(seed[b * self.n_learners])
+            elif seed is not None:
+                self._rng[b] = np.random.default_rng(seed + b)
+        self.reset_worlds(worlds)
+        self._autoreset[worlds] = False
+        self._ended[worlds] = False
         return self.observe(), {}
 
+    def _reset_worlds_of(self, mask) -> np.ndarray:
+        """The worlds a Gymnasium ``reset_mask`` ``(num_envs,)`` of bools names: with
+        ``agents="all"`` every vehicle of a world is in it or none (a world resets whole)."""
+        if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_:
+            raise TypeError(f"options['reset_mask'] must be a numpy array of bools, got "
+                            f"{type(mask).__name__}")
+        if mask.shape != (self.num_envs,):
+            raise ValueError(f"options['reset_mask'] must have shape ({self.num_envs},), got "
+                             f"{mask.shape}")
+        per = mask.reshape(self.n_worlds, self.n_learners)
+        if (per.any(axis=1) != per.all(axis=1)).any():
+            raise ValueError("options['reset_mask'] must name every sub-env of a world or none: "
+                             "the vehicles of one world reset together")
+        if not per.any():
+            raise ValueError("options['reset_mask'] must contain at least one True value")
+        return np.flatnonzero(per[:, 0])
+
     def step(self, actions):
+        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
+            return self._step_next_step(actions)
+        if self.autoreset_mode == AutoresetMode.DISABLED and self._ended.any():
+            raise ValueError(
+                f"sub-env(s) {np.flatnonzero(self.per_env(self._ended)).tolist()} ended and "
+                "autoreset_mode is DISABLED: reset them first, reset(options={'reset_mask': "
+                "mask})")
+        obs, reward, terminated, truncated, infos = self.advance(actions)
+        ended = (terminated | truncated).reshape(self.n_worlds, self.n_learners).any(axis=1)
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and ended.any():
+            slots = self.per_env(ended)
+            final = np.full(self.num_envs, None, dtype=object)
+            for k in np.flatnonzero(slots):
+                final[k] = obs[k]
+            infos["final_obs"], infos["_final_obs"] = final, slots.copy()
+            infos["final_info"] = {**{key: np.where(slots, val, np.zeros_like(val))
+                                      for key, val in infos.items()
+                                      if not key.startswith(("final", "_"))},
+                                   **{f"_{key}": slots.copy() for key in list(infos)
+                                      if not key.startswith(("final", "_"))}}
+            self.reset_worlds(np.flatnonzero(ended))
+            obs = self.observe()
+        else:
+            self._ended = ended
+        for key in [k for k in infos if not k.startswith(("final", "_"))]:
+            infos[f"_{key}"] = np.ones(self.num_envs, dtype=bool)
+        return obs, reward, terminated, truncated, infos
+
+    def render(self):
+        """World 0 as an RGB array (``render_mode="rgb_array"``), drawn like the single env's;
+        ``None`` with a warning without a render mode."""
+        return RenderingMixin.render(self)
+
+    def _step_next_step(self, actions):
         restart = self._autoreset
         saved = {b: self._rng[b].bit_generator.state for b in np.flatnonzero(restart)}
         obs, reward, terminated, truncated, raw = self.advance(actions)
@@ -235,4 +312,17 @@ class TrackingVectorEnv(VectorEnv):
         return obs, reward, terminated, truncated, infos
 
     def close_extras(self, **kwargs):
-        return None
+        RenderingMixin.close(self)
+
+
+def _autoreset_mode(mode) -> AutoresetMode:
+    """``mode`` as an :class:`gymnasium.vector.AutoresetMode` (the enum, its value such as
+    ``"SameStep"``, or its name such as ``"SAME_STEP"``); ``ValueError`` naming the allowed."""
+    if isinstance(mode, AutoresetMode):
+        return mode
+    for m in AutoresetMode:
+        if mode in (m.value, m.name):
+            return m
+    raise ValueError(f"autoreset_mode must be one of "
+                     f"{', '.join(m.name for m in AutoresetMode)} (gymnasium.vector."
+                     f"AutoresetMode), got {mode!r}")
