@@ -156,14 +156,9 @@ class ResolvingPolicy:
                  window: float = 0.5, hold: float = 2.0, progress: float = 0.5,
                  tolerance: float = 0.1, gain: float = 2.0, conflict_radius: float | None = None,
                  side: str = "right", control_dt: float = 0.02, about: str = "goal"):
-        from unicycle_env.actions import ACTION_TYPES
+        from .tracking import TrackingAgent, check_action_type
 
-        from .tracking import TrackingAgent
-
-        if action_type not in ACTION_TYPES:
-            raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
-        if action_type == "wheel_torque" and params is None:
-            raise ValueError("params (the VehicleParams) are needed for wheel_torque actions")
+        check_action_type(action_type, params)
         if side not in SIDES:
             raise ValueError(f"side must be one of {SIDES}, got {side!r}")
         if base is not None and not callable(getattr(base, "predict", None)):
@@ -229,18 +224,17 @@ class ResolvingPolicy:
         else:
             action, _ = self.base.predict(obs.astype(np.float32), deterministic=True)
             action = np.asarray(action).reshape(obs.shape[:-1] + (2,))  # its dtype kept
-            if not resolving.any():
-                return action, resolving
+        if not resolving.any():
+            return action, resolving
+        if self.tracking is None:
             u = action_to_input(action, obs, self.action_type, self.params)
-        if resolving.any():
-            from safety.avoidance import clip_to_disc
+        from safety.avoidance import clip_to_disc
 
-            mu = obs[..., 13]
-            about = -err if self.about == "goal" else rel
-            resolved = resolved_input(clip_to_disc(u, mu), about, mu, self.gain, self.side)
-            action = np.where(resolving[..., None],
-                              input_to_action(resolved, obs, self.action_type, self.params),
-                              action)
+        mu = obs[..., 13]
+        about = -err if self.about == "goal" else rel
+        resolved = resolved_input(clip_to_disc(u, mu), about, mu, self.gain, self.side)
+        action = np.where(resolving[..., None],
+                          input_to_action(resolved, obs, self.action_type, self.params), action)
         return action, resolving
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):

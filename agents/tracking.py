@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["g_saturated", "g_saturated_terms", "g_rational", "g_arctan", "G_FUNCTIONS",
-           "law10_terms", "tracking_law", "observed_state", "input_to_action",
+           "law10_terms", "tracking_law", "observed_state", "check_action_type", "input_to_action",
            "action_to_input", "TrackingAgent"]
 
 
@@ -124,6 +124,18 @@ def observed_state(obs: np.ndarray) -> np.ndarray:
     return np.stack([zero, zero, phi, obs[..., 10], obs[..., 11]], axis=-1)
 
 
+def check_action_type(action_type: str, params=None) -> None:
+    """``ValueError`` unless ``action_type`` is one of
+    :data:`~unicycle_env.actions.ACTION_TYPES`, with the vehicle's ``params`` for
+    ``"wheel_torque"`` (what :func:`input_to_action` and :func:`action_to_input` need)."""
+    from unicycle_env.actions import ACTION_TYPES
+
+    if action_type not in ACTION_TYPES:
+        raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
+    if action_type == "wheel_torque" and params is None:
+        raise ValueError("params (the VehicleParams) are needed for wheel_torque actions")
+
+
 def input_to_action(u: np.ndarray, obs: np.ndarray, action_type: str = "acceleration",
                     params=None) -> np.ndarray:
     """The action in ``[-1, 1]²`` that asks for the linearised input u [m/s^2] ``(..., 2)``.
@@ -173,12 +185,7 @@ class TrackingAgent:
     """
 
     def __init__(self, action_type: str = "acceleration", g: str = "saturated", params=None):
-        from unicycle_env.actions import ACTION_TYPES
-
-        if action_type not in ACTION_TYPES:
-            raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
-        if action_type == "wheel_torque" and params is None:
-            raise ValueError("params (the VehicleParams) are needed for wheel_torque actions")
+        check_action_type(action_type, params)
         if g not in G_FUNCTIONS:
             raise ValueError(f"g must be one of {sorted(G_FUNCTIONS)}, got {g!r}")
         self.action_type, self.g, self.params = action_type, g, params
