@@ -85,7 +85,7 @@ from .plugins import (
     plugin_fingerprints,
 )
 from .progress import Progress
-from .rollout import run_episodes
+from .rollout import episode_steps, run_episodes
 
 __all__ = ["EvalArgs", "NAMED_POLICIES", "RESOLVE_PREFIX", "policy_path", "check_policy",
            "file_slug", "horizon", "OUTPUTS",
@@ -338,9 +338,8 @@ TRAJECTORY_FRACTIONS = (0.1, 0.2, 0.35, 1.0)
 def horizon(scenario, args: EvalArgs) -> float:
     """The episodes' horizon [s]: ``--max-steps`` periods, else the scenario's duration, in
     whole control periods."""
-    steps = (int(round(scenario.sample(np.random.default_rng(0)).duration / args.control_dt))
-             if args.max_steps is None else args.max_steps)
-    return steps * args.control_dt
+    duration = scenario.sample(np.random.default_rng(0)).duration
+    return episode_steps(duration, args.control_dt, args.max_steps) * args.control_dt
 
 
 def _snapshot_times(scenario, args: EvalArgs) -> list[float]:

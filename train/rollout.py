@@ -28,7 +28,7 @@ from .metrics import DEADLOCK_ERROR, DEADLOCK_PROGRESS, DEADLOCK_TIME, METRICS, 
 from .progress import Progress
 
 __all__ = ["METRICS", "DEADLOCK_PROGRESS", "DEADLOCK_ERROR", "DEADLOCK_TIME", "Recording",
-           "run_episodes"]
+           "episode_steps", "run_episodes"]
 
 
 @dataclasses.dataclass
@@ -61,6 +61,12 @@ class Recording:
     def arrays(self) -> dict[str, np.ndarray]:
         return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)
                 if f.name != "snapshots"}
+
+
+def episode_steps(duration: float, control_dt: float, max_steps: int | None = None) -> int:
+    """Control periods an episode runs: ``max_steps``, else the scenario's ``duration`` [s] in
+    whole periods of ``control_dt`` [s]."""
+    return int(round(duration / control_dt)) if max_steps is None else int(max_steps)
 
 
 def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: int = 16,
@@ -124,8 +130,7 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
             background = np.arange(w.N) != 0
         rng = np.random.default_rng([seed, c])
         w.reset(rng)
-        steps = (int(round(w.template.duration / w.dt)) if max_steps is None
-                 else int(max_steps))
+        steps = episode_steps(w.template.duration, w.dt, max_steps)
         new = _play(w, layout, policy, flags, torque, rng, steps, c * batch,
                     recording if c == 0 else None, snapshot_times, progress, background,
                     metrics=selected, timing=timing)
