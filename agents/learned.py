@@ -1,9 +1,11 @@
-"""Trained Stable-Baselines3 models as policies.
+"""Trained models as policies: Stable-Baselines3 models and BenchMARL actors.
 
 :func:`load_policy` opens a run folder written by ``unicycle train`` (``run.json``,
 ``model.zip`` and, if the run normalised observations, ``normalization.json``) or a bare SB3
 model file (``.zip``, PPO, SAC or TD3) and returns a :class:`LearnedPolicy`: observations are
-normalised with the run's *frozen* statistics, and actions are deterministic by default.
+normalised with the run's *frozen* statistics, and actions are deterministic by default. A run
+of ``unicycle train --engine benchmarl`` (``run.json`` with ``"engine": "benchmarl"`` and
+``policy.pt``) gives a :class:`BenchMARLPolicy`.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 
 from .base import ArrayPolicy
 
-__all__ = ["LearnedPolicy", "load_policy"]
+__all__ = ["LearnedPolicy", "BenchMARLPolicy", "load_policy"]
 
 ALGORITHMS = ("PPO", "SAC", "TD3")
 
@@ -63,6 +65,71 @@ class LearnedPolicy(ArrayPolicy):
         return super().predict(observation, state, episode_start, deterministic)
 
 
+class BenchMARLPolicy(ArrayPolicy):
+    """The actor of a ``unicycle train --engine benchmarl`` run (``policy.pt``, a TorchRL
+    module reading ``("agents", "observation")`` ``(..., N, D)`` and writing
+    ``("agents", "action")``).
+
+    Rows of observations are read world-major (row ``b·N + i`` is vehicle i of world b, as
+    :func:`train.rollout.run_episodes` and the vector env give them), so each vehicle meets the
+    parameters it trained with. With shared parameters (BenchMARL's default) any number of rows
+    works: each row is evaluated as every agent's input and the first agent's output is kept.
+    Deterministic actions are the distribution's mode (TorchRL's ``DETERMINISTIC``
+    exploration), stochastic ones a sample.
+    """
+
+    def __init__(self, module, run: dict):
+        self.module, self.run = module, run
+        self.obs_dim = int(run["observation_dim"])
+        self.n_agents = int(run["n_agents"])
+        self.shared = bool(run.get("share_policy_params", True))
+
+    action_type = LearnedPolicy.action_type
+    n_neighbours = LearnedPolicy.n_neighbours
+    agents = LearnedPolicy.agents
+
+    def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        import torch
+        from tensordict import TensorDict
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.shape[-1] != self.obs_dim:
+            raise ValueError(f"the policy was trained on observations of size {self.obs_dim} "
+                             f"(n_neighbours={self.n_neighbours}), got {obs.shape[-1]}")
+        lead, N = obs.shape[:-1], self.n_agents
+        rows = obs.reshape(-1, self.obs_dim)
+        if len(rows) % N == 0:
+            x, tiled = torch.from_numpy(rows.reshape(-1, N, self.obs_dim)), False
+        elif self.shared:
+            x, tiled = torch.from_numpy(rows)[:, None, :].expand(-1, N, -1), True
+        else:
+            raise ValueError(f"the policy has one set of parameters per agent ({N} agents): "
+                             f"give rows of whole worlds (a multiple of {N}), got {len(rows)}")
+        mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+        with torch.no_grad(), set_exploration_type(mode):
+            td = TensorDict({("agents", "observation"): x}, batch_size=x.shape[:1])
+            action = self.module(td).get(("agents", "action"))
+        action = (action[:, 0] if tiled else action.reshape(-1, 2)).numpy()
+        return np.clip(action, -1.0, 1.0).astype(np.float32).reshape(lead + (2,))
+
+
+def _load_benchmarl(path: Path, run: dict) -> BenchMARLPolicy:
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - the marl extra brings torch
+        raise ValueError("loading a BenchMARL policy needs the 'marl' extra "
+                         "(pip install -c constraints.txt -e .[marl])") from None
+    file = path / "policy.pt"
+    if not file.is_file():
+        raise ValueError(f"{file} is missing: the BenchMARL run did not finish (resume it)")
+    try:
+        module = torch.load(file, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is reported the same way
+        raise ValueError(f"{file} could not be loaded as a TorchRL policy: {exc}") from None
+    return BenchMARLPolicy(module, run)
+
+
 def _load_model(path: Path):
     try:
         import stable_baselines3 as sb3
@@ -92,6 +159,8 @@ def load_policy(path: str | Path) -> LearnedPolicy:
 
         run = read_json(path / "run.json", "a unicycle train run",
                         ("algo", "action_type", "n_neighbours", "normalized"))
+        if run.get("engine") == "benchmarl":
+            return _load_benchmarl(path, run)
         norm = (read_json(path / "normalization.json", "normalisation statistics",
                           ("norm_obs", "epsilon", "clip_obs"))
                 if run["normalized"] else None)

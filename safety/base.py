@@ -25,9 +25,10 @@ The world does the rest, for every filter alike (so a filter cannot break these)
   ``u = u^o`` bit for bit where the vehicle's filter is off (``inputs.on`` False) or where the
   filter reports itself inactive, and maps u back to the action type (accelerations radially,
   wheel torques through the exact inverses of (5) and (2)).
-* ``info["shield"]`` always shows ``active``, ``u_nominal``, ``u``, ``intervention`` ‖u − u^o‖
-  and ``nearest_estimate``, plus the filter's own per-vehicle diagnostics (such as ``V`` for the
-  paper's law), named in :attr:`SafetyFilter.diagnostics`.
+* the infos always show ``shield_active``, ``shield_u_nominal``, ``shield_u``,
+  ``shield_intervention`` ‖u − u^o‖ and ``shield_nearest_estimate``, plus ``shield_<name>`` for
+  the filter's own per-vehicle diagnostics (such as ``shield_V`` for the paper's law), named in
+  :attr:`SafetyFilter.diagnostics` (``info["shield"][name]`` with ``info_format="nested"``).
 
 The numpy path is the specification: a filter runs as written, in numpy, whatever the backend.
 The compiled kernels of :mod:`unicycle_env._accel` accelerate only the built-in filters
@@ -49,8 +50,8 @@ __all__ = ["FilterInputs", "SafetyFilter", "NoFilter", "register_filter", "unreg
            "BUILTIN_FILTERS", "RESERVED_DIAGNOSTICS"]
 
 RESERVED_DIAGNOSTICS = ("active", "u", "u_nominal", "intervention", "nearest_estimate")
-"""Keys of ``info["shield"]`` the world fills itself; a filter's diagnostics cannot take them
-(``"active"`` is the filter's activity flags, returned beside its diagnostics)."""
+"""Shield info keys (``shield_<key>``) the world fills itself; a filter's diagnostics cannot
+take them (``"active"`` is the filter's activity flags, returned beside its diagnostics)."""
 
 _NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]{0,63}")
 _DEVICES = {"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)),
@@ -135,8 +136,8 @@ class SafetyFilter:
 
     * ``name``: the registered name (set by :func:`register_filter`), used in tables and info.
     * ``diagnostics``: names of the per-vehicle ``(B, N)`` arrays :meth:`filter` returns besides
-      u, exactly these (each appears in ``info["shield"]``; the world refuses a missing or an
-      undeclared one); ``"active"`` is reserved for the activity flags.
+      u, exactly these (each appears in the infos as ``shield_<name>``; the world refuses a
+      missing or an undeclared one); ``"active"`` is reserved for the activity flags.
     * ``uses_rule``: whether the filter reads ``inputs.rule`` (the composition rule of several
       entities); ``unicycle certify`` sweeps the rules only for filters that do.
 

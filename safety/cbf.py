@@ -64,7 +64,7 @@ filter adds the worst case of the unknown ż_e (‖ż_e‖ <= η_e) to b: ``η_e
 it). The filter solves ``min ‖u − u°‖² s.t. nᵀu >= b (every sensed entity within R),
 ‖u‖ <= mu_bar`` exactly (:mod:`safety.qp2`); an infeasible program is relaxed by the smallest
 uniform slack and reported (diagnostics ``infeasible`` 0/1 and ``slack`` [m/s^2]). The
-filter is *active* (``info["shield"]["active"]``, the intervention rate) where the program
+filter is *active* (``info["shield_active"]``, the intervention rate) where the program
 changed u°: a constraint that applies but does not bind leaves u° as it is.
 
 What is not claimed: the barrier is a continuous-time argument; the sampled-data hold, the

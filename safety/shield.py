@@ -10,10 +10,12 @@ is mapped into the paper's u-space (through the exact inverses of (2) and (5) fo
 torques), bounded to ‖u^o‖ <= mu_bar, filtered from the vehicle's sensed estimates only, and
 mapped back. Where the filter does not act the action passes bit for bit.
 
-``info["shield"]`` per step: ``active``, ``u_nominal`` and ``u`` [m/s^2], ``intervention``
-``‖u − u^o‖`` [m/s^2], ``nearest_estimate`` (the nearest estimated distance ‖z − ẑ‖ [m], inf
-when nothing is sensed) and the filter's diagnostics (for the paper's law ``V``, the largest
-avoidance value (17) over sensed entities [m^2/s^2]).
+The shield's info keys per step (flat, in the env's ``info_format``; nested under
+``info["shield"]`` without the prefix with ``info_format="nested"``): ``shield_active``,
+``shield_u_nominal`` and ``shield_u`` [m/s^2], ``shield_intervention`` ``‖u − u^o‖`` [m/s^2],
+``shield_nearest_estimate`` (the nearest estimated distance ‖z − ẑ‖ [m], inf when nothing is
+sensed) and ``shield_<name>`` per diagnostic of the filter (for the paper's law ``shield_V``, the
+largest avoidance value (17) over sensed entities [m^2/s^2]).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from pettingzoo import AECEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from unicycle_env.actions import check_action
-from unicycle_env.envs.common import agent_mask, shield_dicts
+from unicycle_env.envs.common import agent_mask, put_shield_info, shield_arrays, vehicle_rows
 
 from .base import is_no_filter, make_filter
 
@@ -40,9 +42,11 @@ def _own_step(base) -> bool:
 
 
 def shield_info(diag: dict, b: int, i: int) -> dict:
-    """The ``info["shield"]`` dict of vehicle ``i`` in world ``b`` from shield diagnostics."""
-    return shield_dicts(diag["u"][b], diag["u_nominal"][b], diag["active"][b],
-                        {k: v[b] for k, v in diag["diagnostics"].items()}, diag["nearest"][b])[i]
+    """The flat ``shield_`` info keys of vehicle ``i`` in world ``b`` from the diagnostics of
+    :meth:`~unicycle_env.world.World.shield_actions`."""
+    arrays = shield_arrays(diag["u"], diag["u_nominal"], diag["active"], diag["diagnostics"],
+                           diag["nearest"])
+    return vehicle_rows(arrays, b, (i,))[0]
 
 
 class ShieldWrapper(gym.Wrapper):
@@ -117,7 +121,7 @@ class ShieldWrapper(gym.Wrapper):
         shielded, diag = w.shield_actions(full, self._on, base.torque_mask)
         obs, reward, terminated, truncated, info = self.env.step(
             np.clip(shielded[0, 0], -1.0, 1.0))
-        info["shield"] = shield_info(diag, 0, 0)
+        put_shield_info(info, shield_info(diag, 0, 0))
         _report_request(info, diag, w, 0, 0)
         return obs, reward, terminated, truncated, info
 
@@ -131,7 +135,7 @@ def _report_request(info: dict, diag: dict, w, b: int, i: int) -> None:
         return
     info["requested_torques"] = req[b, i].copy()
     if np.any(np.abs(req[b, i]) > float(np.atleast_1d(w.params.M)[i])):
-        info["saturated"] = True
+        info["saturated"] = np.array(True)  # the type of every flag (envs.common.vehicle_rows)
 
 
 class ShieldParallelWrapper(BaseParallelWrapper):
@@ -198,6 +202,6 @@ class ShieldParallelWrapper(BaseParallelWrapper):
             {a: shielded[0, base.possible_agents.index(a)] for a in names})
         for a in names:
             i = base.possible_agents.index(a)
-            infos[a]["shield"] = shield_info(diag, 0, i)
+            put_shield_info(infos[a], shield_info(diag, 0, i))
             _report_request(infos[a], diag, base.world, 0, i)
         return obs, rewards, terms, truncs, infos

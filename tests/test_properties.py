@@ -160,8 +160,8 @@ def test_env_observations_stay_in_bounds_and_the_shield_bounded(seed, actions, a
         assert np.isfinite(reward)
         assert np.all(np.abs(info["wheel_torques"]) <= M)
         assert np.all(np.isfinite(base.world.state))
-        if shield and info["shield"]["active"]:
-            assert np.linalg.norm(info["shield"]["u"]) <= mu * (1 + 1e-12)
+        if shield and info["shield_active"]:
+            assert np.linalg.norm(info["shield_u"]) <= mu * (1 + 1e-12)
         if terminated or truncated:
             break
 
@@ -177,7 +177,7 @@ def test_multi_env_with_shield_never_produces_nan(seed, steps):
         obs, rew, term, trunc, infos = par.step(acts)
         for a in obs:
             assert par.observation_space(a).contains(obs[a]) and np.isfinite(rew[a])
-            assert np.linalg.norm(infos[a]["shield"]["u"]) <= float(
+            assert np.linalg.norm(infos[a]["shield_u"]) <= float(
                 np.asarray(par.unwrapped.world.mu_bar)[0]) * (1 + 1e-12)
         if not par.agents:
             break

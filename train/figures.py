@@ -45,3 +45,20 @@ def trajectory_panels(rec, path: Path, title: str | None = None) -> None:
     if title:
         fig.suptitle(title)
     save_png(fig, path)
+
+
+def learning_curves(curves: dict, path: Path, title: str | None = None) -> None:
+    """Mean episode return [-] against frames (world steps, millions) of one or more training
+    runs (``{label: {"frames": [...], "episode_return": [...]}}``, a run's ``curve.json``)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.0, 3.6))
+    for label, curve in curves.items():
+        ax.plot([f / 1e6 for f in curve["frames"]], curve["episode_return"], lw=1.2, label=label)
+    ax.set_xlabel("frames [millions of world steps]")
+    ax.set_ylabel("mean episode return (training reward)")
+    ax.grid(alpha=0.3)
+    if len(curves) > 1:
+        ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=9)
+    save_png(fig, path)

@@ -26,13 +26,14 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from unicycle_env.envs.vector import TrackingVectorEnv
 
+from .algos import SB3_ALGOS
 from .io import atomic_write_json, read_json
 
 __all__ = ["ALGOS", "DEFAULTS", "SB3VecEnv", "resolve_hyperparameters", "build_model",
            "normalization_state", "normalize_observation", "CheckpointCallback",
            "ProgressCallback"]
 
-ALGOS = ("ppo", "sac", "td3")
+ALGOS = SB3_ALGOS
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     "ppo": {"learning_rate": 3e-4, "n_steps": 256, "batch_size": 256, "n_epochs": 10,

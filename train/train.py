@@ -61,6 +61,7 @@ from ._args import (
     parse_into,
     run_cli,
 )
+from .algos import BENCHMARL_ALGOS, ENGINES, SB3_ALGOS, check_engine
 from .io import (
     atomic_write_bytes,
     atomic_write_json,
@@ -86,6 +87,9 @@ OUTPUTS = ("args.json", "run.json", "model.zip", "normalization.json", "checkpoi
            "checkpoints/replay_*.pkl")
 """The files of a run folder (besides the TensorBoard logs in ``tb/``)."""
 
+MARL_OUTPUTS = ("policy.pt", "curve.json", "curve.png")
+"""The files a BenchMARL run adds (:mod:`train.marl`; its experiment is in ``benchmarl/``)."""
+
 ENV_ID = "unicycle_env/Tracking-v0"
 
 
@@ -94,7 +98,12 @@ class TrainArgs:
     """Options of ``unicycle train``."""
 
     algo: str = dataclasses.field(default="ppo", metadata={
-        "help": "SB3 algorithm", "choices": ["ppo", "sac", "td3"]})
+        "help": "algorithm: ppo, sac, td3 (--engine sb3); mappo, ippo, masac (--engine "
+                "benchmarl)", "choices": [*SB3_ALGOS, *BENCHMARL_ALGOS]})
+    engine: str = dataclasses.field(default="sb3", metadata={
+        "help": "sb3: Stable-Baselines3 (the learn extra); benchmarl: BenchMARL over the "
+                "batched TorchRL env, every vehicle learning (the marl extra)",
+        "choices": list(ENGINES)})
     env: str = dataclasses.field(default="circle", metadata={
         "help": f"scenario name or the Gymnasium id {ENV_ID}"})
     agents: str = dataclasses.field(default="ego", metadata={
@@ -127,6 +136,13 @@ class TrainArgs:
         "help": "action space", "choices": list(ACTION_TYPES)})
     n_neighbours: int = dataclasses.field(default=4, metadata={
         "help": "nearest sensed entities in the observation [-]", "min": 0})
+    termination_penalty: bool = dataclasses.field(default=False, metadata={
+        "help": "training reward: a terminating episode (contact, arena, over-speed) also pays "
+                "the tracking penalty of the steps left to --max-episode-steps (discounted by "
+                "the run's gamma), so a policy cannot shorten its penalty by leaving the arena"})
+    threads: int = dataclasses.field(default=1, metadata={
+        "help": "torch threads of --engine benchmarl [-] (1: no oversubscription beside the "
+                "collector on small machines)", "min": 1})
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress line"})
     plugin: str = plugin_field()
 
@@ -146,11 +162,9 @@ def _read_config(path: str | None, algo: str) -> dict:
             raise ValueError(f"--config must be a .toml or .json file, got {path}")
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
         raise ValueError(f"--config {path} is not valid: {exc}") from None
-    from .sb3 import ALGOS
-
     if not isinstance(data, dict):
         raise ValueError(f"--config {path} must hold a table of hyperparameters")
-    if any(k in ALGOS for k in data):
+    if any(k in SB3_ALGOS + BENCHMARL_ALGOS for k in data):
         data = data.get(algo, {})
         if not isinstance(data, dict):
             raise ValueError(f"--config {path}: [{algo}] must be a table of hyperparameters")
@@ -188,7 +202,10 @@ def make_training_env(options: dict, hp: dict):
     venv = TrackingVectorEnv(options["n_envs"], scenario, agents=options["agents"],
                              shield=options["shield"], action_type=options["action_type"],
                              n_neighbours=options["n_neighbours"],
-                             max_episode_steps=options["max_episode_steps"])
+                             max_episode_steps=options["max_episode_steps"],
+                             termination_penalty=bool(options.get("termination_penalty",
+                                                                  False)),
+                             termination_discount=float(hp["gamma"]))
     sb = SB3VecEnv(venv)
     env = VecMonitor(sb)
     normalizer = None
@@ -201,7 +218,9 @@ def make_training_env(options: dict, hp: dict):
 
 def _new_options(args: TrainArgs, scenario_options: dict) -> dict:
     options = {k: v for k, v in dataclasses.asdict(args).items()
-               if k not in ("resume", "quiet", "config", "overwrite")}
+               if k not in ("resume", "quiet", "config", "overwrite", "threads")}
+    if args.engine == "benchmarl":
+        options["agents"] = "all"  # every vehicle learns
     options.update(timesteps=50_000 if args.timesteps is None else args.timesteps,
                    scenario=_scenario(args.env),
                    scenario_options=scenario_options,
@@ -238,6 +257,11 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     """Run (or resume) the training the options describe; returns ``run.json``'s content.
     ``given``: the options given on the command line (checked against a resumed run's)."""
     check_minimums(args)
+    if args.resume is None:
+        check_engine(args.engine, args.algo)
+        if args.engine == "benchmarl" and "agents" in given and args.agents != "all":
+            raise ValueError("--engine benchmarl trains every vehicle: --agents all (or leave "
+                             "--agents out)")
     args = dataclasses.replace(args, plugin=canonical_plugins(args.plugin))
     if args.resume is None:
         load_plugins([args.plugin])
@@ -273,9 +297,21 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
                              f"{'other options: ' + diff if diff else 'the same options'}); "
                              f"continue it with --resume {out}, give --overwrite to replace "
                              "it, or choose another --out")
-        claim_out(out, command="train", args=options, files=OUTPUTS, overwrite=args.overwrite)
-        if args.overwrite and (out / "tb").is_dir():
-            shutil.rmtree(out / "tb")
+        claim_out(out, command="train", args=options, files=OUTPUTS + MARL_OUTPUTS,
+                  overwrite=args.overwrite)
+        if args.overwrite:
+            for sub in ("tb", "benchmarl"):
+                if (out / sub).is_symlink():
+                    (out / sub).unlink()
+                elif (out / sub).is_dir():
+                    shutil.rmtree(out / sub)
+    if options.get("engine", "sb3") == "benchmarl":
+        from .marl import train_benchmarl
+
+        overrides = () if args.resume is not None else (
+            _read_config(args.config, args.algo), hp_overrides)
+        return train_benchmarl(options, overrides, saved if args.resume is not None else None,
+                               out, quiet=args.quiet, threads=args.threads)
     from .sb3 import (
         CheckpointCallback,
         ProgressCallback,
@@ -400,8 +436,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle train") -> int
         result = train(args, parse_assignments(ns.hp, "--hp"),
                        parse_assignments(ns.option, "--option"), _given(prog, argv))
         out = Path(args.resume or args.out)
+        model = "policy.pt" if result.get("engine") == "benchmarl" else "model.zip"
         print(f"trained {result['timesteps']} steps in {result['wall_time_s']:.1f} s "
-              f"({result['fps']:.0f} steps/s); model: {out / 'model.zip'}")
+              f"({result['fps']:.0f} steps/s); model: {out / model}")
         return 0
 
     return run_cli(run)

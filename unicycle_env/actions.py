@@ -66,7 +66,7 @@ def check_action(action, shape: tuple[int, ...], name: str = "action") -> np.nda
     raw = np.asarray(action)
     if raw.dtype.kind == "f" and raw.shape == shape:  # the common case, checked quickly
         if not np.isfinite(raw).all():
-            raise ValueError(f"{name} must be finite (no NaN or inf), got {raw.tolist()}")
+            raise ValueError(_not_finite(name, raw))
         return np.clip(raw, -1.0, 1.0).astype(float, copy=False)
     if raw.dtype.kind not in "iuf":
         raise ValueError(f"{name} must be real numbers (int or float) with shape {shape}, got "
@@ -75,5 +75,16 @@ def check_action(action, shape: tuple[int, ...], name: str = "action") -> np.nda
     if arr.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite (no NaN or inf), got {arr.tolist()}")
+        raise ValueError(_not_finite(name, arr))
     return np.clip(arr, -1.0, 1.0)
+
+
+def _not_finite(name: str, arr: np.ndarray) -> str:
+    """The message for a non-finite action: the whole action when small, else the first bad
+    row and how many there are (a batch of thousands is not printed)."""
+    if arr.size <= 8:
+        return f"{name} must be finite (no NaN or inf), got {arr.tolist()}"
+    bad = ~np.isfinite(arr).reshape(-1, arr.shape[-1]).all(axis=-1)
+    first = int(np.argmax(bad))
+    return (f"{name} must be finite (no NaN or inf): {int(bad.sum())} of {bad.size} rows are "
+            f"not, the first is row {first}, {arr.reshape(-1, arr.shape[-1])[first].tolist()}")

@@ -1028,6 +1028,24 @@ class World(metaclass=_StageWatch):
                 "tracking_error": track, "cost": cost, "contact": contact,
                 "out_of_arena": out_of_arena, "overspeed": overspeed}
 
+    def idle_output(self) -> dict[str, np.ndarray]:
+        """What :meth:`step` returns, at the current state with no step taken (the envs' infos
+        at reset): the measurements of :meth:`_diagnostics`, zero inputs, actions and torques,
+        nothing active or saturated, the filter's diagnostics 0, the nearest estimates, and
+        every reward term 0 (``reward_terms``)."""
+        out = self._diagnostics(self.front_points(), self.entity_positions())
+        zero = np.zeros((self.B, self.N))
+        no = np.zeros((self.B, self.N), dtype=bool)
+        out.update(u_nominal=np.zeros((self.B, self.N, 2)), u=np.zeros((self.B, self.N, 2)),
+                   shield_active=no, saturated=no.copy(),
+                   torques=np.zeros((self.B, self.N, 2)),
+                   requested_torques=np.zeros((self.B, self.N, 2)),
+                   shield_diagnostics={name: zero for name in self.filter.diagnostics},
+                   nearest_estimate=self.nearest_estimates(),
+                   action=np.zeros((self.B, self.N, 2)),
+                   reward_terms={name: zero for name in REWARD_TERMS})
+        return out
+
     def rewards(self, out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The named reward terms ``(B, N)`` of a step's output (:func:`reward_terms`; the
         compiled step computes them in the same call and hands them over in ``out``)."""

@@ -139,8 +139,8 @@ def test_cbf_in_every_env():
     seen = False
     for _ in range(1500):
         obs, _, term, trunc, info = env.step(agent.predict(obs)[0])
-        assert {"infeasible", "slack"} <= set(info["shield"])
-        seen |= info["shield"]["active"]
+        assert {"shield_infeasible", "shield_slack"} <= set(info)
+        seen |= info["shield_active"]
         if term or trunc:
             break
     assert seen
@@ -148,7 +148,7 @@ def test_cbf_in_every_env():
     obs, _ = par.reset(seed=0)
     for _ in range(50):
         obs, _, _, _, infos = par.step(agent.predict(obs)[0])
-    assert all("slack" in infos[a]["shield"] for a in infos)
+    assert all("shield_slack" in infos[a] for a in infos)
     vec = gym.make_vec("unicycle_env/Tracking-v0", num_envs=2, scenario="clutter",
                        shield="cbf-qp", vectorization_mode="vector_entry_point")
     obs, _ = vec.reset(seed=0)

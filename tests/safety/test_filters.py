@@ -140,10 +140,11 @@ def test_user_filter_in_every_env(freeze):
     agent = TrackingAgent()
     for _ in range(2000):
         obs, _, term, trunc, info = env.step(agent.predict(obs)[0])
-        assert {"active", "u", "u_nominal", "intervention", "sensed_count"} <= set(info["shield"])
-        if info["shield"]["active"]:
+        assert {"shield_active", "shield_u", "shield_u_nominal", "shield_intervention",
+                "shield_sensed_count"} <= set(info)
+        if info["shield_active"]:
             seen = True
-            assert info["shield"]["sensed_count"] >= 1
+            assert info["shield_sensed_count"] >= 1
         if term or trunc:
             break
     assert seen
@@ -155,7 +156,7 @@ def test_user_filter_in_every_env(freeze):
     for _ in range(1500):
         obs, _, _, _, infos = par.step(agent.predict(obs)[0])
         for a in infos:
-            counts[a] += infos[a]["shield"]["active"]
+            counts[a] += infos[a]["shield_active"]
         if not par.agents:
             break
     assert counts["robot_0"] > 0 and counts["robot_1"] == counts["robot_2"] == 0

@@ -248,7 +248,7 @@ def _pushed_env(kind):
 def test_a_request_beyond_M_is_reported_on_every_shield_path(backend, kind):
     env, M = _pushed_env(kind)
     _, _, _, _, info = env.step(np.array([1.0, 1.0], dtype=np.float32))
-    assert info["shield"]["active"] and info["saturated"]
+    assert info["shield_active"] and info["saturated"]
     assert np.abs(info["requested_torques"]).max() > M >= np.abs(info["wheel_torques"]).max()
 
 

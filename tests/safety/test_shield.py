@@ -55,8 +55,9 @@ def test_identity_bit_for_bit_when_nothing_within_R(action_type, scale):
     off, _ = _roll(gym.make("unicycle_env/Tracking-v0", scenario="circle", shield=False,
                             action_type=action_type), 5, actions)
     assert np.array_equal(on, off)
-    assert info["shield"]["active"] is False and info["shield"]["intervention"] == 0.0
-    assert info["shield"]["nearest_estimate"] == np.inf
+    assert np.asarray(info["shield_active"]).dtype == bool and not info["shield_active"]
+    assert info["shield_intervention"] == 0.0
+    assert info["shield_nearest_estimate"] == np.inf
 
 
 def test_wrapper_and_world_shield_are_the_same_function():
@@ -75,7 +76,7 @@ def test_wrapper_and_world_shield_are_the_same_function():
     a = check_action([0.9, 0.3], (2,))
     _, _, _, _, info = env.step(a)
     out = world.step(a[None, None], np.random.default_rng(1))
-    assert info["shield"]["active"] and out["shield_active"][0, 0]
+    assert info["shield_active"] and out["shield_active"][0, 0]
     np.testing.assert_array_equal(env.unwrapped.world.state, world.state)
 
 
@@ -90,14 +91,15 @@ def test_shield_bounds_and_info_on_an_approach():
     seen = 0
     for _ in range(3000):
         obs, _, term, trunc, info = env.step(agent.predict(obs)[0])
-        sh = info["shield"]
-        assert set(sh) == {"active", "u_nominal", "u", "intervention", "V", "nearest_estimate"}
-        if sh["active"]:
+        assert {k for k in info if k.startswith("shield_")} == {
+            "shield_active", "shield_u_nominal", "shield_u", "shield_intervention", "shield_V",
+            "shield_nearest_estimate"}
+        if info["shield_active"]:
             seen += 1
-            assert np.linalg.norm(sh["u"]) <= mu * (1 + 1e-9)
-            assert sh["nearest_estimate"] < 0.75 + 1e-9
+            assert np.linalg.norm(info["shield_u"]) <= mu * (1 + 1e-9)
+            assert info["shield_nearest_estimate"] < 0.75 + 1e-9
             assert np.all(np.abs(info["wheel_torques"]) <= env.unwrapped.world.params.M[0])
-        assert info["contact"] is False
+        assert np.asarray(info["contact"]).dtype == bool and not info["contact"]
         if term or trunc:
             break
     assert seen > 0
@@ -117,7 +119,7 @@ def test_parallel_wrapper_shields_only_the_named_agents():
         acts, _ = agent.predict(obs)
         obs, _, terms, truncs, infos = par.step(acts)
         for a in infos:
-            active[a] += infos[a]["shield"]["active"]
+            active[a] += infos[a]["shield_active"]
         if not par.agents:
             break
     assert active["robot_0"] > 0 and active["robot_1"] == 0
@@ -160,7 +162,7 @@ def test_the_shield_is_part_of_the_envs_own_step():
             a, _ = agent.predict(obs)
             obs, _, term, trunc, info = env.step(a)
             margins.append(info["min_distance"])
-            active += info["shield"]["active"]
+            active += info["shield_active"]
             if term or trunc:
                 break
         return np.array(margins), active
@@ -178,7 +180,7 @@ def test_the_shield_is_part_of_the_envs_own_step():
         for _ in range(1500):
             a = w.tracking_actions()[0]
             obs, _, _, _, infos = env.step({ag: a[i] for i, ag in enumerate(env.agents)})
-            seen.append([infos[k]["shield"]["active"] for k in sorted(infos)])
+            seen.append([infos[k]["shield_active"] for k in sorted(infos)])
             if not env.agents:
                 break
         return np.array(seen)

@@ -129,7 +129,7 @@ def test_reward_weights_as_a_dict():
     env = gym.make(TRACKING, scenario="circle", reward_weights={"tracking": 2.0})
     env.reset(seed=0)
     *_, info = env.step(np.zeros(2))
-    assert info["reward_terms"]["tracking"] == pytest.approx(-2.0 * info["tracking_error"])
+    assert info["reward_tracking"] == pytest.approx(-2.0 * info["tracking_error"])
     par = multi_v0.parallel_env(scenario="crossing", n_agents=3, reward_weights={"safety": 0})
     par.reset(seed=0)
     par.step({a: np.zeros(2) for a in par.agents})

@@ -232,4 +232,5 @@ def test_shield_wrapper_keeps_an_overridden_step():
     env = ShieldWrapper(Counting(scenario="paper-example1"))
     env.reset(seed=0)
     obs, r, term, trunc, info = env.step(np.zeros(2))
-    assert Counting.calls == 1 and "shield" in info
+    assert Counting.calls == 1 and {"shield_active", "shield_u", "shield_V"} <= set(info)
+    assert "shield" not in info  # flat by default, also on the wrapper's fallback path

@@ -46,14 +46,25 @@ def test_one_env_matches_the_single_env_exactly(shield, action_type):
 
 def test_next_step_autoreset():
     env = _make(num_envs=3, scenario="circle", max_episode_steps=5)
-    first, _ = env.reset(seed=1)
+    first, first_info = env.reset(seed=1)
     a = np.zeros((3, 2))
     for _ in range(5):
         obs, r, term, trunc, info = env.step(a)
     assert trunc.all() and not term.any()
+    assert np.all(info["time"] > 0) and np.all(info["reward_tracking"] != 0)
     obs, r, term, trunc, info = env.step(a)  # the autoreset step
     assert not trunc.any() and not term.any() and np.all(r == 0)
-    assert not info["_cost"].any()
+    # As Gymnasium's SyncVectorEnv: the restarted sub-envs report their reset infos (masked in).
+    assert info.keys() == first_info.keys()
+    assert info["_cost"].all() and np.all(info["time"] == 0)
+    assert np.all(info["reward_tracking"] == 0) and not info["shield_active"].any()
+    for key in ("wheel_torques", "requested_torques", "shield_u", "shield_u_nominal"):
+        np.testing.assert_array_equal(info[key], 0.0, err_msg=key)
+    # the measurements are those of the new episode's start (observation 0-1: z - z^d)
+    np.testing.assert_allclose(info["tracking_error"], np.linalg.norm(obs[:, :2], axis=1),
+                               rtol=1e-6)
+    np.testing.assert_allclose(first_info["tracking_error"],
+                               np.linalg.norm(first[:, :2], axis=1), rtol=1e-6)
     np.testing.assert_array_equal(env.unwrapped.world.t, 0.0)
     obs2, r2, *_ = env.step(a)
     assert np.all(r2 != 0)

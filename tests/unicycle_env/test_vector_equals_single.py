@@ -9,7 +9,8 @@ ended world once more at the NEXT_STEP autoreset; it restores that world's gener
 resets it, so the single env needs no extra step.
 
 Compared step by step to 1e-12: observations, rewards, terminations, truncations and every
-info field the vector env reports (with its ``_key`` masks on the autoreset steps).
+info field (the vector env reports the single env's flat keys, all masked in; on the autoreset
+steps its restarted sub-envs report the single env's reset infos, as ``SyncVectorEnv`` does).
 """
 
 import dataclasses
@@ -19,7 +20,6 @@ import numpy as np
 import pytest
 
 import unicycle_env  # noqa: F401  (registers the ids)
-from safety.base import RESERVED_DIAGNOSTICS
 from unicycle_env.scenarios import make_scenario
 from unicycle_env.sensing import SensingModel
 
@@ -94,46 +94,37 @@ def _policy(obs, k, rng, action_type):
 
 
 # --- the comparison -------------------------------------------------------------------------
-INFO = {"cost": lambda i: i["cost"], "min_distance": lambda i: i["min_distance"],
-        "tracking_error": lambda i: i["tracking_error"],
-        "shield_active": lambda i: i["shield"]["active"], "contact": lambda i: i["contact"],
-        "saturated": lambda i: i["saturated"]}
-
-
 def _close(where, got, want):
     """``got`` equals ``want`` to 1e-12 (a cheap check; ``assert_allclose`` tells on failure)."""
     g, w = np.asarray(got, dtype=float), np.asarray(want, dtype=float)
-    if g.shape != w.shape or not np.all((g == w) | (np.abs(g - w) <= 1e-12 + 1e-12 * np.abs(w))):
+    with np.errstate(invalid="ignore"):  # inf - inf (nothing sensed: nearest_estimate inf)
+        near = np.abs(g - w) <= 1e-12 + 1e-12 * np.abs(w)
+    if g.shape != w.shape or not np.all((g == w) | near):
         np.testing.assert_allclose(g, w, **TOL, err_msg=where)
+
+
+def _same_infos(where, info_v, info_s, b):
+    """Sub-env ``b`` of the vector infos ``info_v`` equals the single env's flat ``info_s``:
+    the same keys, each masked in, the same values (``(2,)`` rows for the 2-vectors)."""
+    assert {k for k in info_v if not k.startswith("_")} - {"final_obs", "final_info"} == set(
+        info_s), f"{where}: info keys"
+    for key, want in info_s.items():
+        assert info_v[f"_{key}"][b], f"{where}: mask _{key}"
+        _close(f"{where}: {key}", info_v[key][b], want)
 
 
 def _same_step(where, vec, single, b, restarted):
     """Compare sub-env ``b`` of a vector step with a single env's step (or, where the vector
-    env autoreset ``b``, with the single env's reset)."""
+    env autoreset ``b``, with the single env's reset, whose infos the vector env reports)."""
     obs_v, rew_v, term_v, trunc_v, info_v = vec
     obs_s, rew_s, term_s, trunc_s, info_s = single
     _close(f"{where}: observation", obs_v[b], obs_s)
     _close(f"{where}: reward", rew_v[b], rew_s)
     assert bool(term_v[b]) == term_s, f"{where}: terminated"
     assert bool(trunc_v[b]) == trunc_s, f"{where}: truncated"
-    diag = [k for k in info_s.get("shield", {}) if k not in RESERVED_DIAGNOSTICS]
-    expected = (set(INFO) | {f"reward_{k}" for k in info_s.get("reward_terms", {})}
-                | {f"shield_{k}" for k in diag})
-    for key in sorted(k for k in info_v if not k.startswith("_")):
-        assert info_v[f"_{key}"][b] == (not restarted), f"{where}: mask _{key}"
-        if restarted:
-            assert info_v[key][b] == 0, f"{where}: {key} on the autoreset step"
-            continue
-        assert key in expected, f"{where}: info {key!r} has no single-env counterpart"
-        if key.startswith("reward_"):
-            want = info_s["reward_terms"][key[len("reward_"):]]
-        elif key in INFO:
-            want = INFO[key](info_s)
-        else:  # a filter diagnostic
-            want = info_s["shield"][key[len("shield_"):]]
-        _close(f"{where}: {key}", info_v[key][b], want)
-    if not restarted:
-        assert {k for k in info_v if not k.startswith("_")} == expected
+    if restarted:
+        assert info_v["time"][b] == 0.0, f"{where}: time on the autoreset step"
+    _same_infos(where, info_v, info_s, b)
 
 
 def _run(case, shield, action_type, *, n_worlds=B, seeds=SEEDS, max_steps=None, steps=None,
@@ -147,11 +138,12 @@ def _run(case, shield, action_type, *, n_worlds=B, seeds=SEEDS, max_steps=None, 
     kw = dict(shield=shield, action_type=action_type)
     vec = _vector(scenario, max_steps, n=n_worlds, **kw)
     singles = [_single(scenario, max_steps, **kw) for _ in range(n_worlds)]
-    obs_v, _ = vec.reset(seed=vector_seed if vector_seed is not None
-                         else (seeds if n_worlds > 1 else seeds[0]))
-    obs_s = [env.reset(seed=s)[0] for env, s in zip(singles, seeds, strict=False)]
-    for b in range(n_worlds):
-        np.testing.assert_allclose(obs_v[b], obs_s[b], **TOL, err_msg=f"reset, env {b}")
+    obs_v, info_v = vec.reset(seed=vector_seed if vector_seed is not None
+                              else (seeds if n_worlds > 1 else seeds[0]))
+    resets = [env.reset(seed=s) for env, s in zip(singles, seeds, strict=False)]
+    for b, (obs_s, info_s) in enumerate(resets):
+        np.testing.assert_allclose(obs_v[b], obs_s, **TOL, err_msg=f"reset, env {b}")
+        _same_infos(f"{case}, shield={shield}, {action_type}: reset, env {b}", info_v, info_s, b)
     rng = np.random.default_rng(7)
     ended = np.zeros(n_worlds, bool)
     seen = {"autoresets": 0, "terminations": 0, "truncations": 0, "shield": 0}
@@ -162,7 +154,8 @@ def _run(case, shield, action_type, *, n_worlds=B, seeds=SEEDS, max_steps=None, 
         for b, env in enumerate(singles):
             where = f"{case}, shield={shield}, {action_type}: step {k}, env {b}"
             if ended[b]:
-                out_s = (env.reset()[0], 0.0, False, False, {})
+                obs_r, info_r = env.reset()
+                out_s = (obs_r, 0.0, False, False, info_r)
                 seen["autoresets"] += 1
             else:
                 out_s = env.step(actions[b])

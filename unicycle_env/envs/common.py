@@ -7,8 +7,10 @@ import numpy as np
 
 from ..world import World
 
-__all__ = ["terminal_flags", "step_infos", "shield_dicts", "agent_mask", "scenario_shields",
-           "RenderingMixin"]
+__all__ = ["terminal_flags", "step_infos", "reset_infos", "info_arrays", "nest_info",
+           "put_shield_info", "shield_arrays", "vehicle_rows", "check_info_format", "INFO_FORMATS",
+           "agent_mask",
+           "scenario_shields", "RenderingMixin"]
 
 
 def agent_mask(agents, names) -> np.ndarray:
@@ -45,43 +47,108 @@ def scenario_shields(scenario) -> np.ndarray:
                     dtype=bool)
 
 
+INFO_FORMATS = ("flat", "nested")
+"""``info_format`` values of the single and multi-agent envs: ``"flat"`` (the default) gives one
+number or fixed-size array per key, the same keys at reset and at every step (what TorchRL's
+wrappers and BenchMARL read); ``"nested"`` groups the reward terms under ``reward_terms`` and the
+shield's keys under ``shield`` (dicts)."""
+
+NESTED = {"reward": "reward_terms", "shield": "shield"}
+"""Flat key prefixes and the nested dict each one becomes: ``shield_active`` is
+``info["shield"]["active"]``, ``reward_tracking`` is ``info["reward_terms"]["tracking"]``."""
+
+
+def check_info_format(value) -> str:
+    """``value`` if it is one of :data:`INFO_FORMATS`, else ``ValueError`` naming them."""
+    if not isinstance(value, str) or value not in INFO_FORMATS:
+        raise ValueError(f"info_format must be one of {INFO_FORMATS}, got {value!r}")
+    return value
+
+
+def info_arrays(world: World, out: dict[str, np.ndarray],
+                terms: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The flat infos of every vehicle of every world after a step (or at reset, from
+    :meth:`~unicycle_env.world.World.idle_output`): ``(B, N)`` arrays, ``(B, N, 2)`` for the
+    torques and the inputs. The keys, in every env (see the Info section of
+    :class:`~unicycle_env.envs.single.TrackingEnv`): ``time`` [s], ``cost`` (1.0 while any true
+    distance is below r), ``min_distance`` and ``tracking_error`` [m], ``wheel_torques`` and
+    ``requested_torques`` [N m], ``saturated``, ``contact``, ``overspeed``, ``out_of_arena``,
+    ``shield_active``, ``shield_u_nominal`` and ``shield_u`` [m/s^2], ``shield_intervention``
+    ‖u − u^o‖ [m/s^2], ``shield_nearest_estimate`` [m] (inf when nothing is sensed),
+    ``shield_<name>`` for each diagnostic of the filter and ``reward_<term>`` for each reward
+    term."""
+    return {"time": np.broadcast_to(np.asarray(world.t, dtype=float)[:, None],
+                                    (world.B, world.N)),
+            "cost": out["cost"].astype(float), "min_distance": out["min_distance"],
+            "tracking_error": out["tracking_error"], "wheel_torques": out["torques"],
+            "requested_torques": out["requested_torques"], "saturated": out["saturated"],
+            "contact": out["contact"], "overspeed": out["overspeed"],
+            "out_of_arena": out["out_of_arena"],
+            **shield_arrays(out["u"], out["u_nominal"], out["shield_active"],
+                            out["shield_diagnostics"], out["nearest_estimate"]),
+            **{f"reward_{k}": np.asarray(v) for k, v in terms.items()}}
+
+
+def nest_info(info: dict) -> dict:
+    """The nested form of one vehicle's flat info: the ``shield_`` keys in ``info["shield"]``
+    and the ``reward_`` keys in ``info["reward_terms"]`` (see :data:`NESTED`)."""
+    nested: dict = {name: {} for name in NESTED.values()}
+    for key, value in info.items():
+        prefix, _, rest = key.partition("_")
+        if prefix in NESTED:
+            nested[NESTED[prefix]][rest] = value
+        else:
+            nested[key] = value
+    return nested
+
+
 def step_infos(world: World, out: dict[str, np.ndarray], terms: dict[str, np.ndarray],
-               b: int, vehicles=None) -> list[dict]:
-    """The info dicts (plain Python types) of ``vehicles`` (default all) in world ``b`` after a
-    step; see the Info section of :class:`~unicycle_env.envs.single.TrackingEnv`."""
+               b: int, vehicles=None, info_format: str = "flat") -> list[dict]:
+    """The info dicts (see :func:`vehicle_rows` for the types) of ``vehicles``
+    (default all) in world ``b``: the keys of :func:`info_arrays`, nested when
+    ``info_format="nested"``."""
     idx = range(world.N) if vehicles is None else vehicles
-    col = {k: out[k][b].tolist() for k in ("cost", "min_distance", "tracking_error",
-                                           "saturated", "contact", "shield_active",
-                                           "nearest_estimate", "overspeed", "out_of_arena")}
-    rew = {k: v[b].tolist() for k, v in terms.items()}
-    shields = shield_dicts(out["u"][b], out["u_nominal"][b], out["shield_active"][b],
-                           {k: v[b] for k, v in out["shield_diagnostics"].items()},
-                           out["nearest_estimate"][b])
-    t = world.t[b].item()
-    return [{"reward_terms": {k: r[i] for k, r in rew.items()},
-             "cost": float(col["cost"][i]), "min_distance": col["min_distance"][i],
-             "tracking_error": col["tracking_error"][i],
-             "wheel_torques": out["torques"][b, i].copy(),
-             "saturated": col["saturated"][i], "contact": col["contact"][i],
-             "overspeed": col["overspeed"][i], "out_of_arena": col["out_of_arena"][i],
-             "requested_torques": out["requested_torques"][b, i].copy(), "time": t,
-             "shield": shields[i]}
-            for i in idx]
+    infos = vehicle_rows(info_arrays(world, out, terms), b, idx)
+    return infos if info_format == "flat" else [nest_info(info) for info in infos]
 
 
-def shield_dicts(u, u_nominal, active, diagnostics, nearest) -> list[dict]:
-    """``info["shield"]`` of each vehicle from ``(N, 2)`` inputs u and u^o [m/s^2], ``(N,)``
-    flags, the filter's named ``(N,)`` diagnostics (such as ``V``, the paper's law's largest
-    avoidance value (17) [m^2/s^2]) and ``(N,)`` nearest estimated distances [m]: ``active``,
-    ``u_nominal``, ``u``, ``intervention`` ‖u − u^o‖ [m/s^2], ``nearest_estimate`` and the
-    diagnostics."""
-    gap = np.sqrt(((u - u_nominal) ** 2).sum(axis=-1)).tolist()
-    extra = {k: np.asarray(v).tolist() for k, v in diagnostics.items()}
-    act, near = np.asarray(active).tolist(), np.asarray(nearest).tolist()
-    return [{"active": act[i], "u_nominal": u_nominal[i].copy(), "u": u[i].copy(),
-             "intervention": gap[i], "nearest_estimate": near[i],
-             **{k: v[i] for k, v in extra.items()}}
-            for i in range(len(gap))]
+def reset_infos(world: World, b: int, vehicles=None, info_format: str = "flat") -> list[dict]:
+    """The infos at reset: the keys of :func:`step_infos` with the measurements of the start
+    state, no input, nothing active and every reward term 0."""
+    out = world.idle_output()
+    return step_infos(world, out, out["reward_terms"], b, vehicles, info_format)
+
+
+def shield_arrays(u, u_nominal, active, diagnostics, nearest) -> dict[str, np.ndarray]:
+    """The ``shield_`` keys of :func:`info_arrays` from the inputs u and u^o ``(..., 2)``
+    [m/s^2], the ``(...)`` flags, the filter's named ``(...)`` diagnostics (such as ``V``, the
+    paper's law's largest avoidance value (17) [m^2/s^2]) and the nearest estimated distances
+    [m]."""
+    return {"shield_active": np.asarray(active), "shield_u_nominal": u_nominal, "shield_u": u,
+            "shield_intervention": np.sqrt(((u - u_nominal) ** 2).sum(axis=-1)),
+            "shield_nearest_estimate": np.asarray(nearest),
+            **{f"shield_{k}": np.asarray(v) for k, v in diagnostics.items()}}
+
+
+def vehicle_rows(arrays: dict[str, np.ndarray], b: int, vehicles) -> list[dict]:
+    """Per-vehicle dicts of ``(B, N)``/``(B, N, 2)`` arrays in world ``b``: numbers as
+    ``np.float64`` scalars, flags as 0-d numpy bool arrays, numpy copies for the 2-vectors.
+
+    Both kinds have a ``dtype`` (TorchRL's info readers need one) and are batched into numeric
+    arrays by Gymnasium's vector envs (which turn ``np.bool_`` scalars into object arrays)."""
+    rows = {k: v[b] for k, v in arrays.items()}
+    return [{k: (v[i].copy() if v.ndim == 2 else
+                 np.array(v[i]) if v.dtype == bool else v[i]) for k, v in rows.items()}
+            for i in vehicles]
+
+
+def put_shield_info(info: dict, shield: dict) -> None:
+    """Write one vehicle's ``shield_`` keys (a row of :func:`shield_arrays`) into ``info``, in
+    the format ``info`` has (nested when it holds a ``shield`` dict)."""
+    if isinstance(info.get("shield"), dict):
+        info["shield"] = nest_info(shield)["shield"]
+    else:
+        info.update(shield)
 
 
 class RenderingMixin:

@@ -15,9 +15,17 @@ from ..actions import check_action
 from ..observations import ObservationLayout
 from ..world import RewardWeights, World
 from ._checks import ResetNeeded, check_count, check_options, check_seed
-from .common import RenderingMixin, agent_mask, step_infos, terminal_flags
+from .common import (
+    RenderingMixin,
+    agent_mask,
+    check_info_format,
+    reset_infos,
+    step_infos,
+    terminal_flags,
+)
 
-__all__ = ["MultiTrackingEnv", "CheckedParallelToAEC", "parallel_env", "raw_env", "env"]
+__all__ = ["MultiTrackingEnv", "CheckedParallelToAEC", "global_state", "parallel_env", "raw_env",
+           "env"]
 
 
 class MultiTrackingEnv(RenderingMixin, ParallelEnv):
@@ -50,7 +58,8 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
     ``control_dt`` [s], ``substeps``, ``rule``, ``reward_weights`` (a
     :class:`~unicycle_env.world.RewardWeights` or a dict of some of its names), ``max_steps``,
     ``max_cycles`` (PettingZoo's name for ``max_steps``: every agent is truncated after that
-    many parallel steps), ``render_mode``. Unknown options raise
+    many parallel steps), ``render_mode``, ``info_format`` (``"flat"``, default, or
+    ``"nested"``: see the Info section of ``TrackingEnv``). Unknown options raise
     :class:`~unicycle_env.errors.OptionError` (a ``TypeError`` and a ``ValueError``), invalid
     ones ``ValueError``, wrong types ``TypeError``.
     """
@@ -63,7 +72,8 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
                  rule: str = "most_urgent", reward_weights: RewardWeights | None = None,
                  max_steps: int | None = None, max_cycles: int | None = None,
                  render_mode: str | None = None, shield=False, shielded_agents=None,
-                 **scenario_options: Any):
+                 info_format: str = "flat", **scenario_options: Any):
+        self.info_format = check_info_format(info_format)
         self.scenario = self._check_options(action_type, render_mode, scenario,
                                             scenario_options)
         n = len(self.scenario.sample(np.random.default_rng(0)).agents)
@@ -134,7 +144,8 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
             self._renderer.reset()
         obs = self.layout.build()[0]
         return ({a: obs[i] for i, a in enumerate(self.agents)},
-                {a: {"time": 0.0} for a in self.agents})
+                dict(zip(self.agents, reset_infos(self.world, 0, None, self.info_format),
+                         strict=True)))
 
     def validate_actions(self, actions: dict) -> np.ndarray:
         """``(1, N, 2)`` actions from a dict; ValueError for missing, extra or dead agents, and
@@ -196,7 +207,7 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         rewards = {a: total[i] for i, a in enumerate(names)}
         terminations = {a: done for a in names}
         truncations = {a: trunc and not done for a in names}
-        infos = dict(zip(names, step_infos(w, out, terms, 0), strict=True))
+        infos = dict(zip(names, step_infos(w, out, terms, 0, None, self.info_format), strict=True))
         if done or trunc:
             self.agents = []
             self._stopped = ("after the episode terminated" if done else
@@ -213,11 +224,19 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         self._stopped = "after close()"
 
     def state(self) -> np.ndarray:
-        w = self.world
-        err = w.front_points()[0] - w.references()[0][0]
-        pos = w.entity_positions()[0, w.N:]
-        return np.concatenate([w.state[0].ravel(), err.ravel(), pos.ravel(),
-                               [w.t[0]]]).astype(np.float32)
+        return global_state(self.world)[0]
+
+
+def global_state(w: World) -> np.ndarray:
+    """``(B, 7N + 2(M + P) + 1)`` float32 global state of each world: every vehicle's state
+    ``[x, y, φ, v, ω]`` [m, m, rad, m/s, rad/s], their tracking errors z − z^d [m], the obstacle
+    and mover centres [m] and the time [s] (``MultiTrackingEnv.state()``)."""
+    B = w.B
+    err = w.front_points() - w.references()[0]
+    pos = w.entity_positions()[:, w.N:]
+    return np.concatenate([w.state.reshape(B, -1), err.reshape(B, -1), pos.reshape(B, -1),
+                           np.asarray(w.t, dtype=float).reshape(B, 1)], axis=1).astype(
+                               np.float32)
 
 
 class CheckedParallelToAEC(parallel_to_aec_wrapper):

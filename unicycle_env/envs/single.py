@@ -13,7 +13,14 @@ from ..actions import check_action
 from ..observations import ObservationLayout
 from ..world import RewardWeights, World
 from ._checks import ResetNeeded, check_options, check_seed
-from .common import RenderingMixin, scenario_shields, step_infos, terminal_flags
+from .common import (
+    RenderingMixin,
+    check_info_format,
+    reset_infos,
+    scenario_shields,
+    step_infos,
+    terminal_flags,
+)
 
 __all__ = ["TrackingEnv", "make_tracking_env"]
 
@@ -64,7 +71,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
 
     ## Rewards
     ``r = −w_tracking ‖z − z^d‖ − w_effort (‖u‖/mu_bar)² − w_safety·cost − w_contact·contact``,
-    each term in ``info["reward_terms"]`` (weights: :class:`~unicycle_env.world.RewardWeights`).
+    each term in ``info["reward_<term>"]`` (weights: :class:`~unicycle_env.world.RewardWeights`).
 
     ## Starting State
     The scenario's: fixed for the paper scenarios, drawn from the env's RNG for generators.
@@ -87,13 +94,18 @@ class TrackingEnv(RenderingMixin, gym.Env):
     and the env takes no option keys (``ValueError`` for any).
 
     ## Info
-    ``reward_terms``, ``cost`` (1 while any true distance ‖z − z_j^c‖ < r), ``min_distance``
-    [m], ``tracking_error`` [m], ``wheel_torques`` [N m] (applied), ``requested_torques``
-    [N m] (asked for, the shield's request included; beyond ±M when ``saturated``),
-    ``saturated``, ``contact``, ``overspeed`` and ``out_of_arena`` (the termination reasons),
-    ``shield`` (``active``, ``u_nominal``, ``u`` [m/s^2], ``intervention`` ‖u − u^o‖
-    [m/s^2], ``nearest_estimate`` [m] and the filter's own diagnostics, such as ``V`` of the
-    paper's law [m^2/s^2]), ``time`` [s].
+    Flat and numeric, the same keys at ``reset()`` (the start's measurements, zero inputs, zero
+    rewards) and at every step: ``reward_tracking``, ``reward_effort``, ``reward_safety``,
+    ``reward_contact`` (the reward's terms), ``cost`` (1.0 while any true distance
+    ‖z − z_j^c‖ < r), ``min_distance`` [m], ``tracking_error`` [m], ``wheel_torques`` [N m]
+    (applied), ``requested_torques`` [N m] (asked for, the shield's request included; beyond
+    ±M when ``saturated``), ``saturated``, ``contact``, ``overspeed`` and ``out_of_arena`` (the
+    termination reasons), ``shield_active``, ``shield_u_nominal``, ``shield_u`` [m/s^2],
+    ``shield_intervention`` ‖u − u^o‖ [m/s^2], ``shield_nearest_estimate`` [m] (inf when
+    nothing is sensed), ``shield_<name>`` for the filter's own diagnostics (such as
+    ``shield_V`` of the paper's law [m^2/s^2]), ``time`` [s]. Numbers are ``np.float64``,
+    flags 0-d bool arrays, 2-vectors arrays. ``info_format="nested"`` groups the ``reward_``
+    and ``shield_`` keys as dicts ``info["reward_terms"]`` and ``info["shield"]``.
 
     ## Arguments
     ``scenario`` (name or object, default ``"paper-example1"``; generator options as extra
@@ -106,7 +118,8 @@ class TrackingEnv(RenderingMixin, gym.Env):
     :data:`~unicycle_env.world.MAX_SUBSTEPS`), ``rule`` (several-neighbour composition;
     ``"saturated_sum"`` is unsafe with several neighbours and warns),
     ``reward_weights`` (a :class:`~unicycle_env.world.RewardWeights` or a dict of some of its
-    names), ``render_mode``. Wrong types raise ``TypeError``, wrong values ``ValueError``.
+    names), ``render_mode``, ``info_format`` (``"flat"``, default, or ``"nested"``). Wrong
+    types raise ``TypeError``, wrong values ``ValueError``.
 
     ## Version History
     - v0: initial version.
@@ -118,8 +131,8 @@ class TrackingEnv(RenderingMixin, gym.Env):
     >>> obs.shape
     (32,)
     >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
-    >>> sorted(info["reward_terms"])
-    ['contact', 'effort', 'safety', 'tracking']
+    >>> sorted(k for k in info if k.startswith("reward_"))
+    ['reward_contact', 'reward_effort', 'reward_safety', 'reward_tracking']
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 25}
@@ -128,7 +141,8 @@ class TrackingEnv(RenderingMixin, gym.Env):
                  n_neighbours: int = 4,
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  reward_weights: RewardWeights | None = None, render_mode: str | None = None,
-                 shield=False, **scenario_options: Any):
+                 shield=False, info_format: str = "flat", **scenario_options: Any):
+        self.info_format = check_info_format(info_format)
         self.scenario = self._check_options(action_type, render_mode, scenario,
                                             scenario_options)
         chosen = make_filter(shield)
@@ -181,7 +195,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         if self._renderer is not None:
             self._renderer.reset()
         obs = self.layout.build()[0, 0]
-        return obs, {"time": 0.0}
+        return obs, reset_infos(self.world, 0, (0,), self.info_format)[0]
 
     def step(self, action):
         return self.shielded_step(action, shield=self._ego_shield)
@@ -203,7 +217,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         terminated = bool(terminal_flags(out)[0, 0])
         if terminated:
             self._stopped = "after the episode terminated"
-        info = step_infos(w, out, terms, 0, (0,))[0]
+        info = step_infos(w, out, terms, 0, (0,), self.info_format)[0]
         if self.render_mode == "human":
             self.render()
         elif self._renderer is not None:

@@ -23,7 +23,8 @@ enum or its name or value; also ``env.autoreset_mode`` and ``metadata["autoreset
   flags False.
 * ``SAME_STEP``: the step that ends it resets it and returns the new episode's first
   observation; the last one is ``infos["final_obs"]`` (an object array, ``None`` for the others,
-  mask ``infos["_final_obs"]``) and its infos ``infos["final_info"]`` (with ``_key`` masks).
+  mask ``infos["_final_obs"]``) and its infos ``infos["final_info"]`` (with ``_key`` masks;
+  mask ``infos["_final_info"]``).
 * ``DISABLED``: nothing resets by itself; stepping while a sub-env has ended raises
   ``ValueError`` until ``reset(options={"reset_mask": mask})`` (a bool array of ``num_envs``)
   resets the worlds it names (with ``agents="all"`` every vehicle of a world or none).
@@ -62,7 +63,7 @@ from ..observations import ObservationLayout
 from ..scenarios import make_scenario
 from ..world import RewardWeights, World
 from ._checks import check_count, check_options, check_seed
-from .common import RenderingMixin, scenario_shields, terminal_flags
+from .common import RenderingMixin, info_arrays, scenario_shields, terminal_flags
 
 __all__ = ["TrackingVectorEnv", "AGENT_MODES"]
 
@@ -81,12 +82,21 @@ class TrackingVectorEnv(VectorEnv):
             ``False``/``"none"``, as the single and multi envs); the scenario's other vehicles
             shield with it too, or with the paper's law when it is ``"none"``.
 
+        termination_penalty: a training option (default False: the rewards of the single
+            and multi envs). When True, a sub-env whose episode *terminates* (contact, arena,
+            over-speed; not the time limit) also gets ``−w_tracking·‖z − z^d‖·S`` with S the
+            steps left to ``max_episode_steps`` discounted by ``termination_discount`` γ
+            (``S = Σ_{k<left} γ^k``; γ = 1, the default, counts them): ending an episode early
+            cannot shorten the tracking penalty — without it a policy learns to leave the
+            arena. Give the learner's discount as γ for the same incentive at a tenth of the
+            size (long episodes). Needs ``max_episode_steps``.
+
     The other arguments are those of :class:`~unicycle_env.envs.single.TrackingEnv`.
-    Infos are dicts of arrays with Gymnasium's ``_key`` masks: ``cost``, ``min_distance`` [m],
-    ``tracking_error`` [m], ``shield_active``, ``contact``, ``saturated``, one
-    ``reward_<term>`` per named reward term and one ``shield_<name>`` per diagnostic of the
-    filter (``shield_V`` of the paper's law; ``shield_infeasible``, ``shield_slack`` [m/s^2] of
-    the CBF-QP filters).
+    Infos are dicts of arrays with Gymnasium's ``_key`` masks, the keys of
+    :func:`~unicycle_env.envs.common.info_arrays` (those of the single env's infos: ``cost``,
+    ``min_distance`` [m], ``tracking_error`` [m], ``shield_active``, ``wheel_torques`` [N m],
+    one ``reward_<term>`` per named reward term, one ``shield_<name>`` per diagnostic of the
+    filter, ...), the same at reset and at every step.
     """
 
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -97,7 +107,12 @@ class TrackingVectorEnv(VectorEnv):
                  reward_weights: RewardWeights | None = None,
                  max_episode_steps: int | None = None,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-                 render_mode: str | None = None, **scenario_options: Any):
+                 render_mode: str | None = None, termination_penalty: bool = False,
+                 termination_discount: float = 1.0, info_format: str = "flat",
+                 **scenario_options: Any):
+        if info_format != "flat":
+            raise ValueError(f"info_format must be 'flat' for the vector env (its infos are "
+                             f"arrays per key), got {info_format!r}")
         num_envs = check_count("num_envs", num_envs)
         self.autoreset_mode = _autoreset_mode(autoreset_mode)
         self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode,
@@ -146,6 +161,7 @@ class TrackingVectorEnv(VectorEnv):
         self._background = np.ones(N, dtype=bool)  # the others run law (10)
         self._background[self.learners] = False
         self.max_episode_steps = max_episode_steps
+        self.set_termination_penalty(termination_penalty, termination_discount)
         self._steps = np.zeros(self.n_worlds, dtype=np.int64)
         self._autoreset = np.zeros(self.n_worlds, dtype=bool)
         self._ended = np.zeros(self.n_worlds, dtype=bool)  # DISABLED: ended, not yet reset
@@ -195,17 +211,48 @@ class TrackingVectorEnv(VectorEnv):
         flags = terminal_flags(out)
         ended = flags.any(axis=1) if self.agents == "all" else flags[:, 0]
         self._steps += 1
+        if self.termination_penalty and ended.any():
+            left = np.where(ended, self.max_episode_steps - self._steps, 0)[:, None]
+            g = self.termination_discount
+            steps = left if g == 1.0 else (1.0 - g ** left) / (1.0 - g)
+            reward = reward - (w.weights.tracking * steps * out["tracking_error"][:, L]).reshape(-1)
         truncated = np.zeros(self.n_worlds, dtype=bool)
         if self.max_episode_steps is not None:
             truncated = (self._steps >= self.max_episode_steps) & ~ended
-        infos = {key: val[:, L].reshape(-1) for key, val in (
-            ("cost", out["cost"]), ("min_distance", out["min_distance"]),
-            ("tracking_error", out["tracking_error"]), ("shield_active", out["shield_active"]),
-            ("contact", out["contact"]), ("saturated", out["saturated"]),
-            *((f"reward_{k}", v) for k, v in terms.items()),
-            *((f"shield_{k}", v) for k, v in out["shield_diagnostics"].items()))}
         return (self.observe(), reward.astype(np.float64), self.per_env(ended),
-                self.per_env(truncated), infos)
+                self.per_env(truncated), self.sub_env_infos(out, terms))
+
+    def set_termination_penalty(self, on: bool, discount: float = 1.0) -> None:
+        """Switch the training reward ``termination_penalty`` (see the class docstring) with
+        its discount γ in (0, 1]; ``TypeError``/``ValueError`` naming the argument."""
+        if not isinstance(on, bool):
+            raise TypeError(f"termination_penalty must be a bool, got {on!r}")
+        if isinstance(discount, bool) or not isinstance(discount, (int, float)) or not (
+                0.0 < discount <= 1.0):
+            raise ValueError(f"termination_discount must be a number in (0, 1], got "
+                             f"{discount!r}")
+        if on and self.max_episode_steps is None:
+            raise ValueError("termination_penalty=True needs max_episode_steps (the steps left "
+                             "are counted to it)")
+        self.termination_penalty, self.termination_discount = on, float(discount)
+
+    def sub_env_infos(self, out, terms) -> dict[str, np.ndarray]:
+        """The flat infos of :func:`~unicycle_env.envs.common.info_arrays` per sub-env:
+        ``(num_envs,)`` arrays, ``(num_envs, 2)`` for the 2-vectors (no masks)."""
+        L = self.learners
+        return {key: val[:, L].reshape(self.num_envs, *val.shape[2:])
+                for key, val in info_arrays(self.world, out, terms).items()}
+
+    def _reset_infos(self) -> dict[str, np.ndarray]:
+        """:meth:`sub_env_infos` at the current state (the start of an episode)."""
+        out = self.world.idle_output()
+        return self.sub_env_infos(out, out["reward_terms"])
+
+    def _with_reset_infos(self, infos, slots) -> dict[str, np.ndarray]:
+        """``infos`` with the sub-envs ``slots`` (just reset) reporting their reset infos, as
+        Gymnasium's vector envs do after an autoreset."""
+        start = self._reset_infos()
+        return {key: np.where(_column(slots, val), start[key], val) for key, val in infos.items()}
 
     # --- Gymnasium's VectorEnv -------------------------------------------------------------
     def _check_seed(self, seed):
@@ -236,7 +283,9 @@ class TrackingVectorEnv(VectorEnv):
         self.reset_worlds(worlds)
         self._autoreset[worlds] = False
         self._ended[worlds] = False
-        return self.observe(), {}
+        slots = np.zeros(self.n_worlds, dtype=bool)
+        slots[worlds] = True
+        return self.observe(), _masked(self._reset_infos(), self.per_env(slots))
 
     def _reset_worlds_of(self, mask) -> np.ndarray:
         """The worlds a Gymnasium ``reset_mask`` ``(num_envs,)`` of bools names: with
@@ -270,19 +319,15 @@ class TrackingVectorEnv(VectorEnv):
             final = np.full(self.num_envs, None, dtype=object)
             for k in np.flatnonzero(slots):
                 final[k] = obs[k]
-            infos["final_obs"], infos["_final_obs"] = final, slots.copy()
-            infos["final_info"] = {**{key: np.where(slots, val, np.zeros_like(val))
-                                      for key, val in infos.items()
-                                      if not key.startswith(("final", "_"))},
-                                   **{f"_{key}": slots.copy() for key in list(infos)
-                                      if not key.startswith(("final", "_"))}}
+            final_info = _masked(infos, slots)
             self.reset_worlds(np.flatnonzero(ended))
             obs = self.observe()
-        else:
-            self._ended = ended
-        for key in [k for k in infos if not k.startswith(("final", "_"))]:
-            infos[f"_{key}"] = np.ones(self.num_envs, dtype=bool)
-        return obs, reward, terminated, truncated, infos
+            infos = _masked(self._with_reset_infos(infos, slots), np.ones(self.num_envs, bool))
+            infos["final_obs"], infos["_final_obs"] = final, slots.copy()
+            infos["final_info"], infos["_final_info"] = final_info, slots.copy()
+            return obs, reward, terminated, truncated, infos
+        self._ended = ended
+        return obs, reward, terminated, truncated, _masked(infos, np.ones(self.num_envs, bool))
 
     def render(self):
         """World 0 as an RGB array (``render_mode="rgb_array"``), drawn like the single env's;
@@ -304,15 +349,26 @@ class TrackingVectorEnv(VectorEnv):
             truncated = truncated & ~slots
         ended = (terminated | truncated).reshape(self.n_worlds, self.n_learners)
         self._autoreset = ended.any(axis=1)
-        live = ~self.per_env(restart)
-        infos: dict[str, np.ndarray] = {}
-        for key, val in raw.items():
-            infos[key] = np.where(live, val, np.zeros_like(val))
-            infos[f"_{key}"] = live.copy()
-        return obs, reward, terminated, truncated, infos
+        if restart.any():
+            raw = self._with_reset_infos(raw, self.per_env(restart))
+        return obs, reward, terminated, truncated, _masked(raw, np.ones(self.num_envs, bool))
 
     def close_extras(self, **kwargs):
         RenderingMixin.close(self)
+
+
+def _column(mask: np.ndarray, val: np.ndarray) -> np.ndarray:
+    """``(num_envs,)`` ``mask`` shaped to broadcast against ``val`` ``(num_envs, ...)``."""
+    return mask.reshape(mask.shape + (1,) * (val.ndim - 1))
+
+
+def _masked(infos: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
+    """Gymnasium's vector infos: each value where ``mask`` (else 0) and its ``_key`` mask."""
+    out: dict[str, np.ndarray] = {}
+    for key, val in infos.items():
+        out[key] = np.where(_column(mask, val), val, np.zeros_like(val))
+        out[f"_{key}"] = mask.copy()
+    return out
 
 
 def _autoreset_mode(mode) -> AutoresetMode:
