@@ -77,13 +77,13 @@ _OURS = ("sampling_device", "train_device", "buffer_device", "max_n_iters", "max
 DEFAULTS: dict[str, Any] = {
     "gamma": 0.995, "on_policy_n_minibatch_iters": 10,
     "on_policy_minibatch_size": 1000, "evaluation": False, "num_cells": [256, 256],
-    "lr": 1e-4, "entropy_coef": 1e-3, "lmbda": 0.95, "reward_scale": 0.05,
+    "lr": 1e-4, "entropy_coef": 0.01, "lmbda": 0.95, "reward_scale": 0.05,
 }
 """Our departures from BenchMARL's own defaults (its ``base_experiment.yaml``, the algorithm's
 yaml and ``mlp.yaml`` give the rest): learning rate 1e-4, 10 passes over the batch in
 minibatches of 1000 frames, γ = 0.995 (a 4 s horizon at 50 Hz), no periodic evaluation
-(``unicycle eval`` evaluates), and — for the PPO algorithms — an entropy bonus of 1e-3 (a
-smaller one let the action spread collapse and then blow up) and λ = 0.95. The collected
+(``unicycle eval`` evaluates), and — for the PPO algorithms — an entropy bonus of 0.01 (with
+1e-4 or 1e-3 the action spread collapsed within 20 batches on ``crossing``) and λ = 0.95. The collected
 frames per batch default to ``--n-envs`` × 100 (one batch of 100 steps of every world). Keys
 that an algorithm does not have (``entropy_coef`` for MASAC) are dropped for it.
 ``reward_scale`` is ours, not BenchMARL's: the task's rewards are multiplied by it (TorchRL's
