@@ -88,6 +88,16 @@ class BenchMARLPolicy(ArrayPolicy):
     n_neighbours = LearnedPolicy.n_neighbours
     agents = LearnedPolicy.agents
 
+    @property
+    def team_size(self) -> int | None:
+        """The number of vehicles a scenario must have for this policy (its agents' own
+        parameters), or None with shared parameters (any number);
+        :func:`train.rollout.run_episodes` refuses a scenario of another size."""
+        return None if self.shared else self.n_agents
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return super().predict(observation, state, episode_start, deterministic)
+
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
         import torch
         from tensordict import TensorDict
@@ -157,6 +167,9 @@ def load_policy(path: str | Path) -> LearnedPolicy:
     if path.is_dir():
         from train.io import read_json
 
+        if not (path / "run.json").is_file() and (path / "args.json").is_file():
+            raise ValueError(f"{path} holds a unicycle train run that did not finish (no "
+                             f"run.json); continue it with: unicycle train --resume {path}")
         run = read_json(path / "run.json", "a unicycle train run",
                         ("algo", "action_type", "n_neighbours", "normalized"))
         if run.get("engine") == "benchmarl":

@@ -238,6 +238,7 @@ def make_policy(name: str, scenario, action_type: str = "acceleration", seed: in
                                  else None, control_dt=control_dt)
         policy.n_neighbours = getattr(base, "n_neighbours", None)
         policy.agents = getattr(base, "agents", None)
+        policy.team_size = getattr(base, "team_size", None)
         return policy
     if name == "tracking":
         params = _shared_params(scenario) if action_type == "wheel_torque" else None
@@ -246,9 +247,17 @@ def make_policy(name: str, scenario, action_type: str = "acceleration", seed: in
         return ZeroPolicy()
     if name == "random":
         return RandomPolicy(seed)
-    from agents.learned import load_policy
+    from agents.learned import BenchMARLPolicy, load_policy
 
-    return load_policy(Path(name))
+    policy = load_policy(Path(name))
+    if isinstance(policy, BenchMARLPolicy):
+        # A small network called once per control period: torch's thread pool costs more than
+        # it gives (8.3 ms a call with 2 threads, 1.0 ms with 1, measured here). The commands own
+        # their process, so they set it; library users keep theirs.
+        import torch
+
+        torch.set_num_threads(1)
+    return policy
 
 
 def policy_interface(policy, action_type: str) -> tuple[str, int]:

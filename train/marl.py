@@ -49,6 +49,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import math
 import os
 import platform
 import shutil
@@ -58,7 +59,7 @@ from pathlib import Path
 from typing import Any
 
 from .algos import BENCHMARL_ALGOS as ALGOS
-from .io import atomic_write_bytes, atomic_write_json
+from .io import atomic_write_bytes, atomic_write_json, read_json
 
 __all__ = ["ALGOS", "DEFAULTS", "resolve_hyperparameters", "train_benchmarl", "task_config",
            "latest_checkpoint"]  # and UnicycleTask, UnicycleTaskClass (built on first access)
@@ -78,18 +79,21 @@ DEFAULTS: dict[str, Any] = {
     "gamma": 0.995, "on_policy_n_minibatch_iters": 10,
     "on_policy_minibatch_size": 1000, "evaluation": False, "num_cells": [256, 256],
     "lr": 1e-4, "entropy_coef": 0.01, "lmbda": 0.95, "reward_scale": 0.05,
+    "off_policy_memory_size": 200_000, "off_policy_n_optimizer_steps": 100,
 }
 """Our departures from BenchMARL's own defaults (its ``base_experiment.yaml``, the algorithm's
 yaml and ``mlp.yaml`` give the rest): learning rate 1e-4, 10 passes over the batch in
 minibatches of 1000 frames, γ = 0.995 (a 4 s horizon at 50 Hz), no periodic evaluation
 (``unicycle eval`` evaluates), and — for the PPO algorithms — an entropy bonus of 0.01 (with
-1e-4 or 1e-3 the action spread collapsed within 20 batches on ``crossing``) and λ = 0.95. The collected
-frames per batch default to ``--n-envs`` × 100 (one batch of 100 steps of every world). Keys
-that an algorithm does not have (``entropy_coef`` for MASAC) are dropped for it.
-``reward_scale`` is ours, not BenchMARL's: the task's rewards are multiplied by it (TorchRL's
-``RewardScaling``) so that returns are of order ten (a step's reward is −‖z − z^d‖ [m] at
-50 Hz, thousands over an episode); the logged returns and ``curve.json`` are in these scaled
-units."""
+1e-4 or 1e-3 the action spread collapsed within 20 batches on ``crossing``) and λ = 0.95.
+The collected frames per batch default to ``--n-envs`` × 100 (one batch of 100 steps of
+every world). Keys that an algorithm does not have (``entropy_coef`` for MASAC) are dropped
+for it. Off-policy (MASAC): a replay memory of 200,000 frames (BenchMARL's 1,000,000 made
+every checkpoint 445 MB) and 100 optimiser steps per batch (1,000 ran at 7 frames/s here).
+``reward_scale`` is ours, not BenchMARL's: the task's rewards are multiplied by it
+(TorchRL's ``RewardScaling``) so that returns are of order ten (a step's reward is
+−‖z − z^d‖ [m] at 50 Hz, thousands over an episode); the logged returns and ``curve.json``
+are in these scaled units."""
 
 
 def _benchmarl():
@@ -117,11 +121,18 @@ def _task_base():
 def task_config(scenario: str, config: dict | None = None) -> dict:
     """The task config of ``scenario``: ``config`` checked (its scenario options are the
     scenario's own, the other keys :data:`TASK_KEYS`), default ``shield="none"``."""
+    from safety.base import make_filter
+    from unicycle_env.errors import OptionError
     from unicycle_env.scenarios import make_scenario
 
     config = {"shield": "none", **(config or {})}
+    make_filter(config["shield"])  # an unknown filter is an error now, not when envs are built
     options = {k: v for k, v in config.items() if k not in TASK_KEYS}
-    make_scenario(scenario, **options)  # unknown options raise here, naming them
+    try:
+        make_scenario(scenario, **options)  # unknown options raise here, naming them
+    except OptionError as exc:
+        raise OptionError(f"{exc}; the task's own keys: "
+                          f"{', '.join(k for k in TASK_KEYS if k != 'seed_offset')}") from None
     return config
 
 
@@ -277,16 +288,51 @@ def resolve_hyperparameters(algo: str, n_envs: int, *overrides: dict) -> dict[st
             if key not in hp:
                 raise ValueError(f"unknown hyperparameter {key!r} for {algo} (BenchMARL); "
                                  f"allowed: {', '.join(sorted(hp))}")
-            default = hp[key]
-            numeric = isinstance(default, (int, float)) and not isinstance(default, bool)
-            ok = (default is None or (numeric and isinstance(value, (int, float))
-                                      and not isinstance(value, bool))
-                  or isinstance(value, type(default)))
-            if not ok:
-                raise ValueError(f"hyperparameter {key!r} of {algo} must be a "
-                                 f"{type(default).__name__}, got {value!r}")
-            hp[key] = value
+            hp[key] = _checked(algo, key, value, hp[key])
     return hp
+
+
+POSITIVE = ("lr", "reward_scale", "gamma", "adam_eps", "polyak_tau", "clip_epsilon",
+            "clip_grad_val")
+"""Float hyperparameters that must be > 0 (every integer one must be >= 1, ``gamma`` and
+``lmbda`` at most 1)."""
+
+
+def _checked(algo: str, key: str, value, default):
+    """``value`` for ``key`` if it has the default's type and an allowed value, else
+    ``ValueError`` naming the key and what is allowed."""
+    def bad(kind):
+        return ValueError(f"hyperparameter {key!r} of {algo} must be {kind}, got {value!r}")
+
+    def is_int(v):
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    def is_number(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    if key == "num_cells":
+        if not isinstance(value, list) or not all(is_int(v) and v >= 1 for v in value):
+            raise bad("a list of layer sizes (integers >= 1)")
+        return value
+    if default is None or isinstance(default, (dict, list, str)):
+        if default is not None and not isinstance(value, type(default)):
+            raise bad(f"a {type(default).__name__}")
+        return value
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise bad("true or false")
+        return value
+    if is_int(default):
+        if not is_int(value) or (default >= 1 and value < 1):
+            raise bad("an integer" + (" >= 1" if default >= 1 else ""))
+        return value
+    if not is_number(value):
+        raise bad("a finite number")
+    if key in POSITIVE and value <= 0:
+        raise bad("a number > 0")
+    if key in ("gamma", "lmbda") and not 0 <= value <= 1:
+        raise bad("a number in [0, 1]")
+    return float(value)
 
 
 # --- the run --------------------------------------------------------------------------------
@@ -328,7 +374,8 @@ def _experiment(options: dict, hp: dict, out: Path, restore: Path | None):
                   max_steps=options["max_episode_steps"],
                   n_neighbours=options["n_neighbours"], action_type=options["action_type"],
                   termination_penalty=bool(options.get("termination_penalty", False)),
-                  termination_discount=float(hp["gamma"]),
+                  termination_discount=(float(hp["gamma"]) if options.get(
+                      "termination_penalty") else 1.0),
                   reward_scale=float(hp["reward_scale"]))
     if restore is not None:
         config["seed_offset"] = _frames_of(restore)
@@ -338,13 +385,34 @@ def _experiment(options: dict, hp: dict, out: Path, restore: Path | None):
                       seed=int(options["seed"]), config=exp)
 
 
+NOTICES = (("SyncDataCollector has been deprecated", DeprecationWarning),
+           ("Creating .*WeightUpdater which inherits", DeprecationWarning),
+           ("No episode terminated this iteration", UserWarning))
+"""TorchRL's and BenchMARL's notices that say nothing about the run (a renamed class, and "no
+episode ended in this batch", normal when episodes are longer than a batch): not shown."""
+
+
+def _quiet_notices() -> None:
+    import warnings
+
+    for message, category in NOTICES:
+        warnings.filterwarnings("ignore", message=message, category=category)
+
+
 def _frames_of(checkpoint: Path) -> int:
     return int(checkpoint.stem.rpartition("_")[2])
 
 
 def latest_checkpoint(out: Path) -> Path | None:
-    """The BenchMARL checkpoint of the most frames in the run folder ``out``, or None."""
-    found = sorted((out / "benchmarl").glob("*/checkpoints/checkpoint_*.pt"), key=_frames_of)
+    """The checkpoint of the most frames of the run in ``out`` — in its own experiment folder,
+    the one ``args.json`` records, never another experiment's — or None."""
+    args = out / "args.json"
+    if not args.is_file():
+        return None
+    folder = read_json(args, "the run's options").get("experiment_folder")
+    if not folder:
+        return None
+    found = sorted((out / folder / "checkpoints").glob("checkpoint_*.pt"), key=_frames_of)
     return found[-1] if found else None
 
 
@@ -357,8 +425,11 @@ def _curve(folder: Path) -> dict:
         rows = [line.split(",") for line in files[0].read_text().splitlines() if line]
         return [(int(float(r[0])), float(r[1])) for r in rows]
 
+    def as_int(pairs):
+        return [(step, int(value)) for step, value in pairs]
+
     ret = dict(column("collection_agents_reward_episode_reward_mean"))
-    frames = dict(column("counters_total_frames"))
+    frames = dict(as_int(column("counters_total_frames")))
     steps = sorted(set(ret) & set(frames))
     return {"frames": [frames[s] for s in steps], "episode_return": [ret[s] for s in steps]}
 
@@ -372,6 +443,10 @@ def train_benchmarl(options: dict, overrides: tuple[dict, ...], saved: dict | No
     machine, not of the run: not recorded)."""
     if quiet:  # read by tqdm when it is imported (with BenchMARL, just below)
         os.environ["TQDM_DISABLE"] = "1"
+        import logging
+
+        logging.getLogger("torchrl").setLevel(logging.WARNING)
+    _quiet_notices()
     if saved is None:
         hp = resolve_hyperparameters(options["algo"], options["n_envs"], *overrides)
     else:
@@ -381,23 +456,28 @@ def train_benchmarl(options: dict, overrides: tuple[dict, ...], saved: dict | No
     if saved is not None and restore is None:
         print(f"{out}: no checkpoint yet, starting from frame 0", file=sys.stderr)
         shutil.rmtree(out / "benchmarl", ignore_errors=True)
+    if restore is not None and _frames_of(restore) >= int(options["timesteps"]):
+        raise ValueError(f"--timesteps {options['timesteps']}: the run has already trained "
+                         f"{_frames_of(restore)} frames, nothing to do; give a larger total")
     import torch
 
     torch.set_num_threads(threads)
     experiment = _experiment(options, hp, out, restore)
+    folder = str(Path(experiment.folder_name).resolve().relative_to(out.resolve()))
     if saved is None:
         import benchmarl
         import numpy as np
-        import torch
         import torchrl
 
         atomic_write_json(out / "args.json", {
-            "options": options, "hyperparameters": hp,
+            "options": options, "hyperparameters": hp, "experiment_folder": folder,
             "versions": {"python": platform.python_version(), "numpy": np.__version__,
                          "torch": torch.__version__, "torchrl": torchrl.__version__,
                          "benchmarl": getattr(benchmarl, "__version__", "unknown")}})
-    elif options["timesteps"] != saved["options"]["timesteps"]:
-        atomic_write_json(out / "args.json", {**saved, "options": options})
+    elif (options["timesteps"] != saved["options"]["timesteps"]
+          or saved.get("experiment_folder") != folder):
+        atomic_write_json(out / "args.json", {**saved, "options": options,
+                                              "experiment_folder": folder})
     _link_tensorboard(experiment, out)
     start = experiment.total_frames
     t0 = time.perf_counter()
@@ -429,9 +509,9 @@ def train_benchmarl(options: dict, overrides: tuple[dict, ...], saved: dict | No
            "share_policy_params": bool(hp["share_policy_params"]),
            "timesteps": int(experiment.total_frames), "frames": int(experiment.total_frames),
            "agent_steps": int(experiment.total_frames) * n_agents, "wall_time_s": wall,
+           "frames_this_session": int(experiment.total_frames - start),
            "fps": (experiment.total_frames - start) / max(wall, 1e-9),
-           "normalized": False, "experiment_folder": str(
-               Path(experiment.folder_name).relative_to(out)),
+           "normalized": False, "experiment_folder": folder,
            "mean_episode_return_last": (curve["episode_return"][-1]
                                         if curve["episode_return"] else None)}
     atomic_write_json(out / "run.json", run)
@@ -440,16 +520,14 @@ def train_benchmarl(options: dict, overrides: tuple[dict, ...], saved: dict | No
 
 def _link_tensorboard(experiment, out: Path) -> None:
     """Point ``tb/`` at BenchMARL's TensorBoard folder (a JSON note where links fail)."""
-    folder = Path(experiment.folder_name)
+    folder = Path(experiment.folder_name).resolve()
     tb = out / "tb"
-    if tb.is_symlink() or tb.exists():
-        if tb.is_symlink() or tb.is_file():
-            tb.unlink()
-        else:
-            shutil.rmtree(tb)
+    if tb.is_symlink() or tb.is_file():
+        tb.unlink()
+    elif tb.exists():
+        shutil.rmtree(tb)
     try:
-        tb.symlink_to(folder.relative_to(out.resolve()) if folder.is_absolute() else
-                      Path("..") / folder.relative_to(out), target_is_directory=True)
+        tb.symlink_to(folder.relative_to(out.resolve()), target_is_directory=True)
     except (OSError, ValueError):
         tb.mkdir(exist_ok=True)
         (tb / "WHERE.json").write_text(json.dumps({"tensorboard": str(folder)}))

@@ -111,6 +111,13 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
         raise ValueError(f"batch must be a positive integer, got {batch!r}")
     if max_steps is not None and (max_steps < 1 or int(max_steps) != max_steps):
         raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+    team = getattr(policy, "team_size", None)  # a policy with one set of weights per agent
+    if team is not None:
+        n = len(scenario.sample(np.random.default_rng(0)).agents)
+        if agents != "all" or n != team:
+            raise ValueError(f"the policy has its own parameters for each of {team} agents; "
+                             f"it drives scenarios of {team} vehicles, all of them (agents="
+                             f"'all'), got {n} vehicles with agents={agents!r}")
     rows: list[dict] = []
     selected = metrics()  # the registry as the run starts: every batch has the same columns
     recording = Recording() if record else None

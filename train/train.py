@@ -1,4 +1,8 @@
-"""``unicycle train``: Stable-Baselines3 PPO, SAC or TD3 on the tracking task, shielded or not.
+"""``unicycle train``: Stable-Baselines3 PPO, SAC or TD3 on the tracking task, shielded or not;
+or, with ``--engine benchmarl``, BenchMARL's MAPPO, IPPO or MASAC with every vehicle learning
+(:mod:`train.marl`: the run folder also holds ``policy.pt``, ``curve.json``, ``curve.png`` and
+BenchMARL's experiment in ``benchmarl/``; ``--timesteps`` then counts frames — world steps —
+rounded up to whole batches of ``--n-envs`` × 100, and ``--hp`` takes BenchMARL's keys).
 
 ``unicycle train --algo ppo --env circle --shield none --timesteps 200000 --n-envs 8 --seed 0
 --out runs/ppo``. ``--env`` is a scenario name (see ``unicycle eval --help``) or the Gymnasium
@@ -87,7 +91,8 @@ OUTPUTS = ("args.json", "run.json", "model.zip", "normalization.json", "checkpoi
            "checkpoints/replay_*.pkl")
 """The files of a run folder (besides the TensorBoard logs in ``tb/``)."""
 
-MARL_OUTPUTS = ("policy.pt", "curve.json", "curve.png")
+MARL_OUTPUTS = ("policy.pt", "curve.json", "curve.png", "benchmarl/*/config.pkl",
+                "benchmarl/*/checkpoints/checkpoint_*.pt")
 """The files a BenchMARL run adds (:mod:`train.marl`; its experiment is in ``benchmarl/``)."""
 
 ENV_ID = "unicycle_env/Tracking-v0"
@@ -113,7 +118,8 @@ class TrainArgs:
         "help": "train through this safety filter (one registered name: none, avoidance, or a "
                 "--plugin's; on = avoidance, off = none)"})
     timesteps: int | None = dataclasses.field(default=None, metadata={
-        "help": "total env steps over all sub-envs [-] (default 50000; on --resume the run's)",
+        "help": "total env steps over all sub-envs [-] (default 50000; on --resume the run's; "
+                "--engine benchmarl: frames, one step of one world, in whole batches)",
         "min": 1})
     n_envs: int = dataclasses.field(default=8, metadata={
         "help": "worlds stepped together [-] (with --agents all each gives N sub-envs)",
@@ -128,7 +134,8 @@ class TrainArgs:
     config: str | None = dataclasses.field(default=None, metadata={
         "help": "TOML or JSON file of hyperparameters"})
     max_episode_steps: int = dataclasses.field(default=1000, metadata={
-        "help": "time limit per episode [steps of control_dt] (SB3 bootstraps on it)",
+        "help": "time limit per episode [steps of control_dt] (a truncation, bootstrapped; "
+                "set it to the scenario's duration / control_dt to train whole episodes)",
         "min": 1})
     checkpoint_every: int = dataclasses.field(default=20000, metadata={
         "help": "env steps between checkpoints [-]", "min": 1})
@@ -205,7 +212,8 @@ def make_training_env(options: dict, hp: dict):
                              max_episode_steps=options["max_episode_steps"],
                              termination_penalty=bool(options.get("termination_penalty",
                                                                   False)),
-                             termination_discount=float(hp["gamma"]))
+                             termination_discount=(float(hp["gamma"]) if options.get(
+                                 "termination_penalty") else 1.0))
     sb = SB3VecEnv(venv)
     env = VecMonitor(sb)
     normalizer = None
@@ -437,7 +445,10 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle train") -> int
                        parse_assignments(ns.option, "--option"), _given(prog, argv))
         out = Path(args.resume or args.out)
         model = "policy.pt" if result.get("engine") == "benchmarl" else "model.zip"
-        print(f"trained {result['timesteps']} steps in {result['wall_time_s']:.1f} s "
+        now = result.get("frames_this_session")
+        done = f" ({now} in this session)" if now is not None and now != result["timesteps"] \
+            else ""
+        print(f"trained {result['timesteps']} steps{done} in {result['wall_time_s']:.1f} s "
               f"({result['fps']:.0f} steps/s); model: {out / model}")
         return 0
 

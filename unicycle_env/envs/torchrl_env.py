@@ -87,7 +87,9 @@ class TorchRLTrackingEnv(EnvBase):
         space = v.single_observation_space
         low = torch.as_tensor(np.broadcast_to(space.low, (B, N) + space.shape).copy())
         high = torch.as_tensor(np.broadcast_to(space.high, (B, N) + space.shape).copy())
-        infos = self._info_arrays(v.reset(seed=0)[1])
+        first = v.reset()[1]  # unseeded: fresh entropy, as multi_v0
+        self._last_infos = first
+        infos = self._info_arrays(first)
         info_spec = Composite({k: Unbounded(shape=a.shape, dtype=torch.float32)
                                for k, a in infos.items()}, shape=(B, N))
         state = self._state()
@@ -136,19 +138,33 @@ class TorchRLTrackingEnv(EnvBase):
     # --- EnvBase ---------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None if tensordict is None else tensordict.get("_reset", None)
+        B = self.venv.n_worlds
+        if mask is not None:
+            if mask.dtype != torch.bool or mask.numel() != B:
+                raise ValueError(f"_reset must be {B} booleans (shape ({B}, 1)), got "
+                                 f"{mask.dtype} of shape {tuple(mask.shape)}")
+            if not bool(mask.any()):  # nothing to reset: the worlds as they are
+                return self._pack(self.venv.observe(), self._last_infos)
         seed, self._seed = self._seed, None
         if mask is None or bool(mask.all()):
             obs, infos = self.venv.reset(seed=seed)
         else:
-            worlds = mask.reshape(-1).cpu().numpy().astype(bool)
+            worlds = mask.reshape(-1).cpu().numpy()
             obs, infos = self.venv.reset(seed=seed, options={
                 "reset_mask": np.repeat(worlds, self.n_agents)})
+        self._last_infos = infos
         return self._pack(obs, infos)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get((GROUP, "action")).detach().cpu().numpy()
+        want = (self.venv.n_worlds, self.n_agents, 2)
+        if action.shape != want:
+            raise ValueError(f"('{GROUP}', 'action') must have shape {want} (worlds, agents, "
+                             f"2), got {action.shape}")
+        # Validated (dtype, NaN/inf) and clipped to [-1, 1] by the vector env's check_action.
         obs, reward, terminated, truncated, infos = self.venv.step(
-            action.reshape(self.venv.num_envs, 2).astype(np.float64))
+            action.reshape(self.venv.num_envs, 2))
+        self._last_infos = infos
         return self._pack(obs, infos, reward, terminated, truncated)
 
     def _set_seed(self, seed: int | None):
