@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) --upgrade pip
 	$(PIP) torch==2.13.0
-	$(PIP) -e '.[learn,dev,video,fast,cbf,marl]'
+	$(PIP) -e '.[learn,dev,video,fast,cbf,marl,distributed]'
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -85,6 +85,7 @@ from ._args import (
     parse_into,
     run_cli,
 )
+from .distributed import check_ray_options, ray_field, run_units, workers_field
 from .figures import pyplot, save_png
 from .io import (
     atomic_write_json,
@@ -328,16 +329,22 @@ class CertifyArgs:
                 "for any nominal input within mu_bar, so the claim must not change)",
         "choices": ["tracking", "tracking-resolve"]})
     plugin: str = plugin_field()
+    ray: str | None = ray_field()
+    workers: int | None = workers_field()
 
 
 OUTPUTS = ("checkpoint.json", "certify.json", "certify.md", "certify.png")
 """The files a certify run writes into its ``--out``."""
 
+WHERE = ("ray", "workers")
+"""Options that say where the units run, not what they compute: not recorded, so a run
+started here resumes on Ray and the other way round, with the same results."""
+
 
 def claim(args: CertifyArgs) -> tuple[Path, dict]:
     """``(out, options)``: ``--out`` checked before any work (:func:`train.io.claim_out`)."""
     options = {k: v for k, v in dataclasses.asdict(args).items()
-               if k not in ("out", "quiet", "overwrite")}
+               if k not in ("out", "quiet", "overwrite", *WHERE)}
     options["plugin_sha256"] = plugin_fingerprints(args.plugin)
     return claim_out(args.out, command="certify", args=options, files=OUTPUTS,
                      overwrite=args.overwrite), options
@@ -486,6 +493,7 @@ def certify(args: CertifyArgs) -> dict:
                          f"{args.duration}")
     if args.outside_episodes < 0:
         raise ValueError(f"--outside-episodes must be >= 0, got {args.outside_episodes}")
+    check_ray_options(args.ray, args.workers)
     load_plugins([args.plugin])
     names = parse_shields(args.shield)
     args = dataclasses.replace(args, shield=",".join(names),
@@ -510,13 +518,18 @@ def certify(args: CertifyArgs) -> dict:
             raise ValueError(f"{ckpt_path} holds units without the metric(s) "
                              f"{', '.join(lacking)} (registered since it was written); give "
                              "--overwrite to start over")
-    for case, t, n in units:
-        key = f"{case}/{t}"
-        if key in done:
-            continue
-        done[key] = _run_unit(case, t, n, args.seed, args.duration, prog, args.shield,
-                              args.policy)
+    todo = [(f"{case}/{t}", (case, t, n, args.seed, args.duration,
+                             None if args.ray else prog, args.shield, args.policy))
+            for case, t, n in units if f"{case}/{t}" not in done]
+
+    def finished(key: str, unit: dict) -> None:
+        done[key] = unit
         save()
+        if args.ray:  # in this process the unit advanced the bar step by step
+            prog.advance_episodes(unit["episodes"])
+
+    run_units(todo, _run_unit, finished, ray=args.ray, workers=args.workers,
+              plugin=args.plugin)
     result = summarise([done[f"{c}/{t}"] for c, t, _ in units])
     if args.adversarial:
         result["adversarial"] = _run_adversary(args, done, save, args.quiet)
@@ -537,7 +550,7 @@ FILTER_OUTPUTS = ("filters.json", "filters.md")
 def _certify_filters(args: CertifyArgs, names: list[str]) -> dict:
     """One campaign per filter (``DIR/<filter>/``, each resumable), then their comparison."""
     options = {k: v for k, v in dataclasses.asdict(args).items()
-               if k not in ("out", "quiet", "overwrite")}
+               if k not in ("out", "quiet", "overwrite", *WHERE)}
     options["plugin_sha256"] = plugin_fingerprints(args.plugin)
     out = claim_out(args.out, command="certify", args=options, files=FILTER_OUTPUTS,
                     overwrite=args.overwrite)
