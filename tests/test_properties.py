@@ -93,15 +93,17 @@ def test_bounded_input_gives_torques_within_M(data):
 @SETTINGS
 @given(st.data())
 def test_bounded_law_keeps_the_speeds_of_lemma_2_1(data):
-    """Lemma 2.1 under the bounded law, sampled at 50 Hz with torques held: any inputs
+    """Lemma 2.1 under the bounded law, sampled at 50 Hz (or at 1/k when k > 50 /s: the hold
+    keeps the lemma only for k·dt <= 1, safety/design.py) with torques held: any inputs
     ‖u‖ <= mu_bar keep |v| <= F/k and |ω| <= tau_max/k (to 1 % for the zero-order hold), and
     raw torques within ±M are applied as they are and integrate to finite states."""
     p = data.draw(vehicles())
     x = data.draw(bounded_states(p))
+    dt = min(0.02, 1.0 / float(p.k))  # vehicles() draws k up to 58 /s
     for _ in range(30):
         u = float(p.mu_bar) * square_to_disc(np.array([data.draw(unit), data.draw(unit)]))
         torques = dyn.wheel_torques(x, *dyn.linearising_input(x, u, p.L), p)
-        x, applied, saturated = dyn.step_torque_hold(x, torques, p, 0.02, 4)
+        x, applied, saturated = dyn.step_torque_hold(x, torques, p, dt, 4)
         assert np.all(np.isfinite(x)) and not saturated.any()
         assert abs(x[3]) <= float(p.v_max) * 1.01
         assert abs(x[4]) <= float(p.omega_max) * 1.01
