@@ -15,6 +15,7 @@ from safety.design import (
     sampled_eq21,
     scenario_designs,
 )
+from tests.helpers import push_beyond_lemma_2_1
 from unicycle_env import _accel, multi_v0
 from unicycle_env.params import preset
 from unicycle_env.scenarios import make_scenario
@@ -236,12 +237,7 @@ def _pushed_env(kind):
            if kind == "inside" else
            ShieldWrapper(gym.make("unicycle_env/Tracking-v0", action_type="wheel_torque")))
     env.reset(seed=0)
-    w = env.unwrapped.world
-    p = w.params
-    w.state[0, 0] = [1.665 - 0.6 - float(p.L[0]), 0.0, 0.0, 1.9 * float(p.v_max[0]),
-                     1.9 * float(p.omega_max[0])]
-    w._sense(env.unwrapped.np_random, np.arange(1))
-    return env, float(p.M[0])
+    return env, push_beyond_lemma_2_1(env)
 
 
 @pytest.mark.parametrize("kind", ["inside", "fallback"])

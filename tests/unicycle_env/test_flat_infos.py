@@ -19,6 +19,7 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 import unicycle_env  # noqa: F401  (registers the ids)
 from agents.tracking import TrackingAgent
 from safety.shield import ShieldParallelWrapper, ShieldWrapper
+from tests.helpers import push_beyond_lemma_2_1
 from unicycle_env import multi_v0
 from unicycle_env.envs.common import NESTED, nest_info
 from unicycle_env.envs.multi import MultiTrackingEnv
@@ -422,15 +423,11 @@ def test_shield_wrapper_fallback_reports_a_request_beyond_M_in_both_formats():
     for fmt in ("flat", "nested"):
         env = ShieldWrapper(gym.make(TRACKING, action_type="wheel_torque", info_format=fmt))
         env.reset(seed=0)
-        w = env.unwrapped.world
-        p = w.params
-        w.state[0, 0] = [1.665 - 0.6 - float(p.L[0]), 0.0, 0.0, 1.9 * float(p.v_max[0]),
-                         1.9 * float(p.omega_max[0])]
-        w._sense(env.unwrapped.np_random, np.arange(1))
+        M = push_beyond_lemma_2_1(env)
         out[fmt] = env.step(np.array([1.0, 1.0], dtype=np.float32))[4]
     _check_flat(out["flat"])
     assert out["flat"]["shield_active"] and out["flat"]["saturated"]
-    assert np.abs(out["flat"]["requested_torques"]).max() > float(p.M[0])
+    assert np.abs(out["flat"]["requested_torques"]).max() > M
     _check_nested(out["flat"], out["nested"])
 
 
