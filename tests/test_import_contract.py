@@ -23,6 +23,18 @@ def test_core_imports_no_optional_extra():
     assert out.stdout.strip() == "", f"the core imported {out.stdout.strip()}"
 
 
+def test_engine_modules_import_no_engine():
+    """The CLI checks --engine, --algo and --ray before it imports BenchMARL, TorchRL, torch or
+    Ray: train.marl, train.algos and train.distributed import none of them."""
+    code = ("import sys, unicycle_env, train.marl, train.algos, train.distributed\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('torch', 'torchrl', 'benchmarl', 'ray'))\n"
+            "print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == "", f"imported {out.stdout.strip()}"
+
+
 def test_no_import_cycles():
     tool = Path(__file__).resolve().parents[2] / "shared" / "tools" / "import-cycles"
     if not tool.exists():

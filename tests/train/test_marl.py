@@ -11,7 +11,7 @@ import torch
 from torchrl.envs import GymEnv, GymWrapper, PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
 
-import unicycle_env
+import unicycle_env  # noqa: F401  (registers the ids)
 from agents.learned import BenchMARLPolicy, load_policy
 from tests.helpers import run_unicycle
 from train import marl
@@ -224,14 +224,3 @@ def test_train_engine_errors(argv, message, tmp_path, capsys):
     code, err = run_unicycle(["train", "--env", "crossing", "--timesteps", "60",
                               "--out", tmp_path / "x", *argv], capsys)
     assert code == 2 and message in err, err
-
-
-def test_the_package_import_stays_free_of_torch():
-    import subprocess
-    import sys
-
-    code = ("import sys, unicycle_env, train.marl, train.algos; "
-            "bad = [m for m in ('torch', 'torchrl', 'benchmarl') if m in sys.modules]; "
-            "assert not bad, bad")
-    subprocess.run([sys.executable, "-c", code], check=True)
-    assert unicycle_env  # the module imported here too
