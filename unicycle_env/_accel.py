@@ -19,19 +19,40 @@ and tests check that both paths agree to 1e-12 over whole rollouts.
 
 from __future__ import annotations
 
+import hashlib
+import inspect
 import os
+import types
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["enabled", "rk4_torque_hold", "shield_inputs", "qp_solve"]
+from agents.tracking import g_saturated_terms, law10_terms
+from safety.avoidance import disc_scale, gamma_c, gradient_terms, law_terms, value_terms
+from safety.cbf import barrier_terms, braking_terms
+from safety.qp2 import TOL, line_circle_terms, line_line_terms, three_pieces_terms
+
+from .actions import disc_to_square_terms, square_to_disc_terms
+from .dynamics import (
+    force_torque_terms,
+    front_terms,
+    front_velocity_terms,
+    linearised_terms,
+    linearising_terms,
+    rhs_terms,
+    wheel_terms,
+)
+from .rewards import reward_terms
+from .sensing import clip_norm_terms, disc_noise_terms, quantize_terms
+from .trajectories import lissajous_terms
+
+__all__ = ["enabled", "rk4_torque_hold", "shield_inputs", "qp_solve", "ENTRY_KERNELS"]
 
 try:  # pragma: no cover - depends on the installation
     import numba
 except ImportError:  # pragma: no cover
     numba = None
-
-_KERNELS: dict = {}
 
 
 BACKEND = os.environ.get("UNICYCLE_BACKEND", "auto").lower()
@@ -44,49 +65,80 @@ def enabled() -> bool:
     return numba is not None and BACKEND != "numpy"
 
 
-def _build_rk4_one():
-    """RK4 of (1) for one vehicle under held torques: the stage loop both compiled
-    integrators share (the same arithmetic as :func:`unicycle_env.dynamics.rk4`)."""
-    from .dynamics import rhs_terms
+# --- compilation and numba's on-disk cache ---------------------------------------------------
+# Every kernel is a module-level function: the functions a kernel calls are module globals, not
+# closure cells, so numba's cache key (bytecode, signature, CPU) is the same in every process
+# and a fresh process (a subprocess env, a Ray worker) loads the kernels instead of compiling
+# them. Only the entry kernels, the ones called from Python, are cached; the functions they call
+# are compiled into them. numba checks a cached kernel against its own source file only, so
+# every entry kernel is stamped with the contents of all the files its code comes from: an edit
+# of any of them recompiles, and the cache holds one entry per kernel and signature.
 
-    f = numba.njit(cache=True)(rhs_terms)
-
-    @numba.njit(cache=True)
-    def rk4_one(s0, s1, s2, s3, s4, a, b, rho, m, l, J, h, substeps):
-        for _ in range(substeps):
-            k1 = f(s2, s3, s4, a, b, rho, m, l, J)
-            k2 = f(s2 + 0.5 * h * k1[2], s3 + 0.5 * h * k1[3], s4 + 0.5 * h * k1[4],
-                   a, b, rho, m, l, J)
-            k3 = f(s2 + 0.5 * h * k2[2], s3 + 0.5 * h * k2[3], s4 + 0.5 * h * k2[4],
-                   a, b, rho, m, l, J)
-            k4 = f(s2 + h * k3[2], s3 + h * k3[3], s4 + h * k3[4], a, b, rho, m, l, J)
-            w = h / 6.0
-            s0 = s0 + w * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
-            s1 = s1 + w * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
-            s2 = s2 + w * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
-            s3 = s3 + w * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
-            s4 = s4 + w * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
-        return s0, s1, s2, s3, s4
-
-    return rk4_one
+_SOURCES = sorted({inspect.getsourcefile(f) for f in (
+    rhs_terms, reward_terms, disc_to_square_terms, clip_norm_terms, lissajous_terms,
+    g_saturated_terms, disc_scale, barrier_terms, line_circle_terms)} | {__file__})
+SOURCE_STAMP = hashlib.sha256(b"".join(Path(f).read_bytes() for f in _SOURCES)).digest()
+"""sha256 of the source files of the kernels' code (this file and the ``*_terms`` modules):
+the freshness stamp of every cached kernel."""
 
 
-def _build_rk4():
-    rk4_one = _kernel("rk4_one")
+def _inner(fn):
+    """A function the kernels call, compiled into them (identity without numba)."""
+    return fn if numba is None else numba.njit(fn)
 
-    @numba.njit(cache=True)
-    def kernel(x, t, rho, m, l, J, dt, substeps):
-        out = np.empty_like(x)
-        h = dt / substeps
-        P = rho.shape[0]
-        for n in range(x.shape[0]):
-            j = n % P
-            (out[n, 0], out[n, 1], out[n, 2], out[n, 3],
-             out[n, 4]) = rk4_one(x[n, 0], x[n, 1], x[n, 2], x[n, 3], x[n, 4], t[n, 0], t[n, 1],
-                                  rho[j], m[j], l[j], J[j], h, substeps)
-        return out
 
-    return kernel
+def _entry(fn, parallel: bool = False):
+    """A kernel called from Python, cached on disk under :data:`SOURCE_STAMP`. The parallel
+    variant of a function is a copy under another name (``<name>_parallel``): numba's cache key
+    does not hold the compile options, so the two would otherwise share one entry."""
+    if numba is None:
+        return fn
+    if parallel:
+        fn = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel",
+                                fn.__defaults__, fn.__closure__)
+        fn.__qualname__ += "_parallel"
+    d = numba.njit(cache=True, parallel=parallel)(fn)
+    index = getattr(getattr(d, "_cache", None), "_cache_file", None)
+    if hasattr(index, "_source_stamp"):
+        index._source_stamp = SOURCE_STAMP
+    return d
+
+
+_rhs = _inner(rhs_terms)
+
+
+@_inner
+def _rk4_one(s0, s1, s2, s3, s4, a, b, rho, m, l, J, h, substeps):
+    """RK4 of (1) for one vehicle under held torques: the stage loop both compiled integrators
+    share (the same arithmetic as :func:`unicycle_env.dynamics.rk4`)."""
+    f = _rhs
+    for _ in range(substeps):
+        k1 = f(s2, s3, s4, a, b, rho, m, l, J)
+        k2 = f(s2 + 0.5 * h * k1[2], s3 + 0.5 * h * k1[3], s4 + 0.5 * h * k1[4],
+               a, b, rho, m, l, J)
+        k3 = f(s2 + 0.5 * h * k2[2], s3 + 0.5 * h * k2[3], s4 + 0.5 * h * k2[4],
+               a, b, rho, m, l, J)
+        k4 = f(s2 + h * k3[2], s3 + h * k3[3], s4 + h * k3[4], a, b, rho, m, l, J)
+        w = h / 6.0
+        s0 = s0 + w * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+        s1 = s1 + w * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+        s2 = s2 + w * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+        s3 = s3 + w * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
+        s4 = s4 + w * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+    return s0, s1, s2, s3, s4
+
+
+@_entry
+def _rk4_kernel(x, t, rho, m, l, J, dt, substeps):
+    out = np.empty_like(x)
+    h = dt / substeps
+    P = rho.shape[0]
+    for n in range(x.shape[0]):
+        j = n % P
+        (out[n, 0], out[n, 1], out[n, 2], out[n, 3],
+         out[n, 4]) = _rk4_one(x[n, 0], x[n, 1], x[n, 2], x[n, 3], x[n, 4], t[n, 0], t[n, 1],
+                               rho[j], m[j], l[j], J[j], h, substeps)
+    return out
 
 
 def rk4_torque_hold(state: np.ndarray, torques: np.ndarray, p, dt: float, substeps: int):
@@ -102,7 +154,7 @@ def rk4_torque_hold(state: np.ndarray, torques: np.ndarray, p, dt: float, subste
         return None
     x = np.ascontiguousarray(state, dtype=np.float64).reshape(-1, 5)
     t = np.ascontiguousarray(torques, dtype=np.float64).reshape(-1, 2)
-    return _kernel("rk4")(x, t, *par, float(dt), int(substeps)).reshape(state.shape)
+    return _rk4_kernel(x, t, *par, float(dt), int(substeps)).reshape(state.shape)
 
 
 RULE_IDS = {"saturated_sum": 0, "most_urgent": 1, "normalised_sum": 2}
@@ -224,81 +276,69 @@ F_REWARD = _FO["reward_tracking"]  # the four reward terms follow in REWARD_TERM
 B_ACTIVE, B_SAT, B_COST, B_CONTACT, B_ARENA, B_SPEED = (_BO[k] for k, _ in BOOL_COLUMNS)
 
 
-def _build_compose():
-    """The avoidance law (16) of one vehicle against its sensed estimates: the plumbing both
-    compiled shields share (gradients, values, the composition rule, the law)."""
-    from safety.avoidance import disc_scale, gamma_c, gradient_terms, law_terms, value_terms
+_grad, _value, _gamma_c = _inner(gradient_terms), _inner(value_terms), _inner(gamma_c)
+_law, _scale = _inner(law_terms), _inner(disc_scale)
 
-    jit = numba.njit(cache=True)
-    grad, value, gam = jit(gradient_terms), jit(value_terms), jit(gamma_c)
-    law, scale = jit(law_terms), jit(disc_scale)
 
-    @jit
-    def shield_one(ux, uy, rel, mask, r, R, h, K, mu, rule, values):
-        """``(active, u_x, u_y)`` for the input u^o (already within the disc) of one vehicle;
-        ``rel`` ``(E, 2)`` are ``z − ẑ_e``, ``values`` ``(E,)`` receives (17)."""
-        sx = sy = bx = by = 0.0
-        best = -1.0
-        acts = False
-        for e in range(rel.shape[0]):
-            if not mask[e]:
-                continue
-            zx, zy = rel[e, 0], rel[e, 1]
-            gx, gy = grad(zx, zy, r[e], R[e], h[e], mu, K[e])
-            g_, c_ = gam(r[e], R[e], h[e], mu)
-            values[e] = value(zx, zy, r[e], R[e], h[e], mu, g_, c_)
-            if np.sqrt(zx * zx + zy * zy) < R[e]:
-                acts = True
-            n = np.sqrt(gx * gx + gy * gy)
-            if n > best:
-                best, bx, by = n, gx, gy
-            sx += gx
-            sy += gy
-        if not acts:
-            return False, ux, uy
-        if rule == 1:
-            cx, cy = bx, by
-        elif rule == 0:
-            f = scale(np.sqrt(sx * sx + sy * sy), mu)
-            cx, cy = sx * f, sy * f
+@_inner
+def _shield_one(ux, uy, rel, mask, r, R, h, K, mu, rule, values):
+    """``(active, u_x, u_y)`` for the input u^o (already within the disc) of one vehicle;
+    ``rel`` ``(E, 2)`` are ``z − ẑ_e``, ``values`` ``(E,)`` receives (17)."""
+    sx = sy = bx = by = 0.0
+    best = -1.0
+    acts = False
+    for e in range(rel.shape[0]):
+        if not mask[e]:
+            continue
+        zx, zy = rel[e, 0], rel[e, 1]
+        gx, gy = _grad(zx, zy, r[e], R[e], h[e], mu, K[e])
+        g_, c_ = _gamma_c(r[e], R[e], h[e], mu)
+        values[e] = _value(zx, zy, r[e], R[e], h[e], mu, g_, c_)
+        if np.sqrt(zx * zx + zy * zy) < R[e]:
+            acts = True
+        n = np.sqrt(gx * gx + gy * gy)
+        if n > best:
+            best, bx, by = n, gx, gy
+        sx += gx
+        sy += gy
+    if not acts:
+        return False, ux, uy
+    if rule == 1:
+        cx, cy = bx, by
+    elif rule == 0:
+        f = _scale(np.sqrt(sx * sx + sy * sy), mu)
+        cx, cy = sx * f, sy * f
+    else:
+        tn = np.sqrt(sx * sx + sy * sy)
+        if tn > 1e-9 * best:
+            cx, cy = sx * (best / tn), sy * (best / tn)
         else:
-            tn = np.sqrt(sx * sx + sy * sy)
-            if tn > 1e-9 * best:
-                cx, cy = sx * (best / tn), sy * (best / tn)
-            else:
-                cx, cy = bx, by
-        f = scale(np.sqrt(ux * ux + uy * uy), mu)
-        u1, u2 = law(ux, uy, cx, cy, mu, f)
-        return True, u1, u2
-
-    return shield_one
+            cx, cy = bx, by
+    f = _scale(np.sqrt(ux * ux + uy * uy), mu)
+    u1, u2 = _law(ux, uy, cx, cy, mu, f)
+    return True, u1, u2
 
 
-def _build_shield():
-    shield_one = _kernel("compose")
-
-    @numba.njit(cache=True)
-    def kernel(u_in, rel, mask, r, R, h, mu, K, rule):
-        M, E = rel.shape[0], rel.shape[1]
-        P = mu.shape[0]
-        out = u_in.copy()
-        active = np.zeros(M, dtype=np.bool_)
-        values = np.zeros((M, E))
-        for q in range(M):
-            j = q % P
-            active[q], out[q, 0], out[q, 1] = shield_one(u_in[q, 0], u_in[q, 1], rel[q],
-                                                         mask[q], r[j], R[j], h[j], K[j],
-                                                         mu[j], rule, values[q])
-        return out, active, values
-
-    return kernel
+@_entry
+def _shield_kernel(u_in, rel, mask, r, R, h, mu, K, rule):
+    M, E = rel.shape[0], rel.shape[1]
+    P = mu.shape[0]
+    out = u_in.copy()
+    active = np.zeros(M, dtype=np.bool_)
+    values = np.zeros((M, E))
+    for q in range(M):
+        j = q % P
+        active[q], out[q, 0], out[q, 1] = _shield_one(u_in[q, 0], u_in[q, 1], rel[q], mask[q],
+                                                      r[j], R[j], h[j], K[j], mu[j], rule,
+                                                      values[q])
+    return out, active, values
 
 
 def shield_inputs(u_nominal, rel, mask, r, R, h, mu_bar, K_a, rule: str):
     """Compiled form of :meth:`unicycle_env.world.World.shield_inputs` for ``(B, N, ...)``
     arrays with ``(N, E)`` gain tables: returns ``(u, active, values)``."""
     B, N, E = mask.shape
-    u, active, values = _kernel("shield")(
+    u, active, values = _shield_kernel(
         np.ascontiguousarray(u_nominal, dtype=np.float64).reshape(-1, 2),
         np.ascontiguousarray(rel, dtype=np.float64).reshape(-1, E, 2),
         np.ascontiguousarray(mask).reshape(-1, E), r, R, h,
@@ -306,183 +346,172 @@ def shield_inputs(u_nominal, rel, mask, r, R, h, mu_bar, K_a, rule: str):
     return u.reshape(B, N, 2), active.reshape(B, N), values.reshape(B, N, E)
 
 
-def _build_qp():
-    """The exact two-variable QP of :mod:`safety.qp2` for one program, compiled: the same
-    candidates (the faces of the feasible set, then the smallest uniform slack) from the same
-    elementwise primitives, in the same order, so it equals :func:`safety.qp2.solve`."""
-    from safety.avoidance import disc_scale
-    from safety.qp2 import TOL, line_circle_terms, line_line_terms, three_pieces_terms
+# The exact two-variable QP of :mod:`safety.qp2` for one program, compiled: the same candidates
+# (the faces of the feasible set, then the smallest uniform slack) from the same elementwise
+# primitives, in the same order, so it equals :func:`safety.qp2.solve`.
+_lc, _ll = _inner(line_circle_terms), _inner(line_line_terms)
+_three = _inner(three_pieces_terms)
 
-    jit = numba.njit(cache=True)
-    lc, ll, three = jit(line_circle_terms), jit(line_line_terms), jit(three_pieces_terms)
-    scale = jit(disc_scale)
 
-    @jit
-    def unit(ax, ay, b, K):
-        for q in range(K):
-            n = np.sqrt(ax[q] * ax[q] + ay[q] * ay[q])  # the spec's scaling
-            if not n > 0:
-                n = 1.0
-            ax[q], ay[q], b[q] = ax[q] / n, ay[q] / n, b[q] / n
+@_inner
+def _qp_unit(ax, ay, b, K):
+    for q in range(K):
+        n = np.sqrt(ax[q] * ax[q] + ay[q] * ay[q])  # the spec's scaling
+        if not n > 0:
+            n = 1.0
+        ax[q], ay[q], b[q] = ax[q] / n, ay[q] / n, b[q] / n
 
-    @jit
-    def live(mask, b, q, rho):
-        """Row q applies and can bind (b > −ρ; the spec drops the others, see qp2)."""
-        return mask[q] and b[q] > -rho
+@_inner
+def _qp_live(mask, b, q, rho):
+    """Row q applies and can bind (b > −ρ; the spec drops the others, see qp2)."""
+    return mask[q] and b[q] > -rho
 
-    @jit
-    def consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx, by):
-        """The candidate (x, y) kept if feasible and strictly nearer than the best so far
-        (the spec's argmin: the first of equal distances)."""
-        if not (np.isfinite(x) and np.isfinite(y)):
+@_inner
+def _qp_consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx, by):
+    """The candidate (x, y) kept if feasible and strictly nearer than the best so far
+    (the spec's argmin: the first of equal distances)."""
+    if not (np.isfinite(x) and np.isfinite(y)):
+        return best, bx, by
+    lim = rho * (1 + 1e-12) + tol
+    if not x * x + y * y <= lim * lim:  # the spec's disc test
+        return best, bx, by
+    dist = (x - u0x) ** 2 + (y - u0y) ** 2
+    if not dist < best:
+        return best, bx, by
+    for q in range(K):
+        if _qp_live(mask, b, q, rho) and x * ax[q] + y * ay[q] < b[q] - tol:
             return best, bx, by
-        lim = rho * (1 + 1e-12) + tol
-        if not x * x + y * y <= lim * lim:  # the spec's disc test
-            return best, bx, by
-        dist = (x - u0x) ** 2 + (y - u0y) ** 2
-        if not dist < best:
-            return best, bx, by
-        for q in range(K):
-            if live(mask, b, q, rho) and x * ax[q] + y * ay[q] < b[q] - tol:
-                return best, bx, by
-        return dist, x, y
+    return dist, x, y
 
-    @jit
-    def project(u0x, u0y, ax, ay, b, mask, rho, K):
-        """``(x, y, feasible)`` of :func:`safety.qp2.project` (rows already unit-scaled)."""
-        big = 0.0
-        for q in range(K):
-            if live(mask, b, q, rho):
-                big = max(big, abs(b[q]))
-        n0 = np.hypot(u0x, u0y)
-        tol = TOL * max(rho, big, n0)
-        best, bx, by = np.inf, np.nan, np.nan
-        best, bx, by = consider(u0x, u0y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx,
+@_inner
+def _qp_project(u0x, u0y, ax, ay, b, mask, rho, K):
+    """``(x, y, feasible)`` of :func:`safety.qp2.project` (rows already unit-scaled)."""
+    big = 0.0
+    for q in range(K):
+        if _qp_live(mask, b, q, rho):
+            big = max(big, abs(b[q]))
+    n0 = np.hypot(u0x, u0y)
+    tol = TOL * max(rho, big, n0)
+    best, bx, by = np.inf, np.nan, np.nan
+    best, bx, by = _qp_consider(u0x, u0y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx,
+                            by)
+    done = best == 0.0  # u° itself: no later candidate is strictly nearer
+    if n0 > 0:  # radial
+        x, y = u0x / n0 * rho, u0y / n0 * rho
+    else:
+        x, y = rho, 0.0
+    if not done:
+        best, bx, by = _qp_consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx,
                                 by)
-        done = best == 0.0  # u° itself: no later candidate is strictly nearer
-        if n0 > 0:  # radial
-            x, y = u0x / n0 * rho, u0y / n0 * rho
-        else:
-            x, y = rho, 0.0
-        if not done:
-            best, bx, by = consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx,
-                                    by)
-        for q in range(0 if done else K):  # feet
-            if live(mask, b, q, rho):
-                v = b[q] - (ax[q] * u0x + ay[q] * u0y)
-                best, bx, by = consider(u0x + v * ax[q], u0y + v * ay[q], u0x, u0y, ax, ay, b,
-                                        mask, K, rho, tol, best, bx, by)
-        for q in range(0 if done else K):  # line–circle
-            if live(mask, b, q, rho):
-                x1, y1, x2, y2, ok = lc(ax[q], ay[q], b[q], rho, tol)
-                if ok > 0:
-                    best, bx, by = consider(x1, y1, u0x, u0y, ax, ay, b, mask, K, rho, tol,
-                                            best, bx, by)
-                    best, bx, by = consider(x2, y2, u0x, u0y, ax, ay, b, mask, K, rho, tol,
-                                            best, bx, by)
-        for q in range(0 if done else K):  # line–line, q < p
-            for p in range(q + 1, K):
-                if live(mask, b, q, rho) and live(mask, b, p, rho):
-                    x, y, ok = ll(ax[q], ay[q], b[q], ax[p], ay[p], b[p])
-                    if ok > 0:
-                        best, bx, by = consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol,
-                                                best, bx, by)
-        if not best < np.inf:
-            return np.nan, np.nan, False
-        f = scale(np.hypot(bx, by), rho)  # onto the rim, as the spec (within 1e-14: as it is)
-        return bx * f, by * f, True
-
-    @jit
-    def piece_max(x, y, ax, ay, b, mask, K):
-        out = -np.inf
-        for q in range(K):
-            if mask[q]:
-                out = max(out, b[q] - (x * ax[q] + y * ay[q]))
-        return out
-
-    @jit
-    def slack_at(x, y, ax, ay, b, mask, K, lim, best, bx, by):
-        if np.isfinite(x) and np.isfinite(y) and np.hypot(x, y) <= lim:
-            v = piece_max(x, y, ax, ay, b, mask, K)
-            if v < best:
-                return v, x, y
-        return best, bx, by
-
-    @jit
-    def min_slack(ax, ay, b, mask, rho, K):
-        """:func:`safety.qp2.min_slack` and its minimiser ``(s, x, y)`` (rows unit-scaled)."""
-        anyk = False
-        for q in range(K):
-            anyk = anyk or mask[q]
-        if not anyk:
-            return -np.inf, 0.0, 0.0
-        lim = rho * (1 + 1e-12)
-        best, bx, by = slack_at(0.0, 0.0, ax, ay, b, mask, K, lim, np.inf, 0.0, 0.0)
-        for q in range(K):  # each applying piece's best on the circle
-            if mask[q]:
-                best, bx, by = slack_at(rho * ax[q], rho * ay[q], ax, ay, b, mask, K, lim,
+    for q in range(0 if done else K):  # feet
+        if _qp_live(mask, b, q, rho):
+            v = b[q] - (ax[q] * u0x + ay[q] * u0y)
+            best, bx, by = _qp_consider(u0x + v * ax[q], u0y + v * ay[q], u0x, u0y, ax, ay, b,
+                                    mask, K, rho, tol, best, bx, by)
+    for q in range(0 if done else K):  # line–circle
+        if _qp_live(mask, b, q, rho):
+            x1, y1, x2, y2, ok = _lc(ax[q], ay[q], b[q], rho, tol)
+            if ok > 0:
+                best, bx, by = _qp_consider(x1, y1, u0x, u0y, ax, ay, b, mask, K, rho, tol,
                                         best, bx, by)
-        for q in range(K):  # two applying pieces equal on the circle, q < p
-            for p in range(q + 1, K):
-                if not (mask[q] and mask[p]):
-                    continue
-                dax, day, db = ax[q] - ax[p], ay[q] - ay[p], b[q] - b[p]
-                dn = np.hypot(dax, day)
-                if not dn > 1e-12:
-                    continue
-                x1, y1, x2, y2, ok = lc(dax / dn, day / dn, db / dn, rho, 0.0)
+                best, bx, by = _qp_consider(x2, y2, u0x, u0y, ax, ay, b, mask, K, rho, tol,
+                                        best, bx, by)
+    for q in range(0 if done else K):  # line–line, q < p
+        for p in range(q + 1, K):
+            if _qp_live(mask, b, q, rho) and _qp_live(mask, b, p, rho):
+                x, y, ok = _ll(ax[q], ay[q], b[q], ax[p], ay[p], b[p])
                 if ok > 0:
-                    best, bx, by = slack_at(x1, y1, ax, ay, b, mask, K, lim, best, bx, by)
-                    best, bx, by = slack_at(x2, y2, ax, ay, b, mask, K, lim, best, bx, by)
-        for q in range(K):  # three pieces equal inside
-            for p in range(q + 1, K):
-                for r in range(p + 1, K):
-                    if not (mask[q] and mask[p] and mask[r]):
-                        continue
-                    x, y, ok = three(ax[q], ay[q], b[q], ax[p], ay[p], b[p], ax[r], ay[r], b[r])
-                    if ok > 0:
-                        best, bx, by = slack_at(x, y, ax, ay, b, mask, K, lim, best, bx, by)
-        return best, bx, by
+                    best, bx, by = _qp_consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol,
+                                            best, bx, by)
+    if not best < np.inf:
+        return np.nan, np.nan, False
+    f = _scale(np.hypot(bx, by), rho)  # onto the rim, as the spec (within 1e-14: as it is)
+    return bx * f, by * f, True
 
-    @jit
-    def solve(u0x, u0y, ax, ay, b, mask, rho, K, wb):
-        """``(x, y, slack)`` of :func:`safety.qp2.solve`, with the same scalings in the same
-        order (at the smallest slack the relaxed set is a point, whose position moves as the
-        square root of a rounding difference). ``ax, ay, b`` are scaled in place; ``wb``
-        scratch."""
-        unit(ax, ay, b, K)
-        x, y, ok = project(u0x, u0y, ax, ay, b, mask, rho, K)
-        if ok:
-            return x, y, 0.0
-        s, sx, sy = min_slack(ax, ay, b, mask, rho, K)
-        s = max(s, 0.0)
+@_inner
+def _qp_piece_max(x, y, ax, ay, b, mask, K):
+    out = -np.inf
+    for q in range(K):
+        if mask[q]:
+            out = max(out, b[q] - (x * ax[q] + y * ay[q]))
+    return out
+
+@_inner
+def _qp_slack_at(x, y, ax, ay, b, mask, K, lim, best, bx, by):
+    if np.isfinite(x) and np.isfinite(y) and np.hypot(x, y) <= lim:
+        v = _qp_piece_max(x, y, ax, ay, b, mask, K)
+        if v < best:
+            return v, x, y
+    return best, bx, by
+
+@_inner
+def _qp_min_slack(ax, ay, b, mask, rho, K):
+    """:func:`safety.qp2.min_slack` and its minimiser ``(s, x, y)`` (rows unit-scaled)."""
+    anyk = False
+    for q in range(K):
+        anyk = anyk or mask[q]
+    if not anyk:
+        return -np.inf, 0.0, 0.0
+    lim = rho * (1 + 1e-12)
+    best, bx, by = _qp_slack_at(0.0, 0.0, ax, ay, b, mask, K, lim, np.inf, 0.0, 0.0)
+    for q in range(K):  # each applying piece's best on the circle
+        if mask[q]:
+            best, bx, by = _qp_slack_at(rho * ax[q], rho * ay[q], ax, ay, b, mask, K, lim,
+                                    best, bx, by)
+    for q in range(K):  # two applying pieces equal on the circle, q < p
+        for p in range(q + 1, K):
+            if not (mask[q] and mask[p]):
+                continue
+            dax, day, db = ax[q] - ax[p], ay[q] - ay[p], b[q] - b[p]
+            dn = np.hypot(dax, day)
+            if not dn > 1e-12:
+                continue
+            x1, y1, x2, y2, ok = _lc(dax / dn, day / dn, db / dn, rho, 0.0)
+            if ok > 0:
+                best, bx, by = _qp_slack_at(x1, y1, ax, ay, b, mask, K, lim, best, bx, by)
+                best, bx, by = _qp_slack_at(x2, y2, ax, ay, b, mask, K, lim, best, bx, by)
+    for q in range(K):  # three pieces equal inside
+        for p in range(q + 1, K):
+            for r in range(p + 1, K):
+                if not (mask[q] and mask[p] and mask[r]):
+                    continue
+                x, y, ok = _three(ax[q], ay[q], b[q], ax[p], ay[p], b[p], ax[r], ay[r], b[r])
+                if ok > 0:
+                    best, bx, by = _qp_slack_at(x, y, ax, ay, b, mask, K, lim, best, bx, by)
+    return best, bx, by
+
+@_inner
+def _qp_solve(u0x, u0y, ax, ay, b, mask, rho, K, wb):
+    """``(x, y, slack)`` of :func:`safety.qp2.solve`, with the same scalings in the same
+    order (at the smallest slack the relaxed set is a point, whose position moves as the
+    square root of a rounding difference). ``ax, ay, b`` are scaled in place; ``wb``
+    scratch."""
+    _qp_unit(ax, ay, b, K)
+    x, y, ok = _qp_project(u0x, u0y, ax, ay, b, mask, rho, K)
+    if ok:
+        return x, y, 0.0
+    s, sx, sy = _qp_min_slack(ax, ay, b, mask, rho, K)
+    s = max(s, 0.0)
+    for q in range(K):
+        wb[q] = b[q] - s
+    x, y, ok = _qp_project(u0x, u0y, ax, ay, wb, mask, rho, K)
+    if not ok:  # the relaxed point missed by more than the tolerance: the minimiser
+        x, y = sx, sy
+    return x, y, s
+
+
+@_entry
+def _qp_kernel(u0, a, b, rho, mask):
+    M, K = b.shape
+    out = np.empty((M, 2))
+    slack = np.empty(M)
+    ax, ay, bb, wb = np.empty(K), np.empty(K), np.empty(K), np.empty(K)
+    for m in range(M):
         for q in range(K):
-            wb[q] = b[q] - s
-        x, y, ok = project(u0x, u0y, ax, ay, wb, mask, rho, K)
-        if not ok:  # the relaxed point missed by more than the tolerance: the minimiser
-            x, y = sx, sy
-        return x, y, s
-
-    return solve
-
-
-def _build_qp_batch():
-    solve = _kernel("qp")
-
-    @numba.njit(cache=True)
-    def kernel(u0, a, b, rho, mask):
-        M, K = b.shape
-        out = np.empty((M, 2))
-        slack = np.empty(M)
-        ax, ay, bb, wb = np.empty(K), np.empty(K), np.empty(K), np.empty(K)
-        for m in range(M):
-            for q in range(K):
-                ax[q], ay[q], bb[q] = a[m, q, 0], a[m, q, 1], b[m, q]
-            out[m, 0], out[m, 1], slack[m] = solve(u0[m, 0], u0[m, 1], ax, ay, bb, mask[m],
+            ax[q], ay[q], bb[q] = a[m, q, 0], a[m, q, 1], b[m, q]
+        out[m, 0], out[m, 1], slack[m] = _qp_solve(u0[m, 0], u0[m, 1], ax, ay, bb, mask[m],
                                                    rho[m], K, wb)
-        return out, slack
-
-    return kernel
+    return out, slack
 
 
 def qp_solve(u0, a, b, rho, mask=None):
@@ -495,7 +524,7 @@ def qp_solve(u0, a, b, rho, mask=None):
     mask = np.ones(np.shape(b), bool) if mask is None else np.asarray(mask, bool)
     rho = np.broadcast_to(np.asarray(rho, float), lead)
     M = int(np.prod(lead))
-    u, s = _kernel("qp_batch")(np.ascontiguousarray(u0.reshape(-1, 2)),
+    u, s = _qp_kernel(np.ascontiguousarray(u0.reshape(-1, 2)),
                                np.ascontiguousarray(np.asarray(a, float).reshape(M, K, 2)),
                                np.ascontiguousarray(np.asarray(b, float).reshape(M, K)),
                                np.ascontiguousarray(rho.reshape(-1)),
@@ -503,334 +532,299 @@ def qp_solve(u0, a, b, rho, mask=None):
     return u.reshape(lead + (2,)), s.reshape(lead)
 
 
-def _build_cbf():
-    """The CBF-QP filter (:class:`safety.cbf.CBFQPFilter`) of one vehicle, compiled from the
-    same :func:`~safety.cbf.braking_terms`, :func:`~safety.cbf.barrier_terms` and QP."""
-    from safety.cbf import barrier_terms, braking_terms
+# The CBF-QP filter (:class:`safety.cbf.CBFQPFilter`) of one vehicle, compiled from the same
+# :func:`~safety.cbf.braking_terms`, :func:`~safety.cbf.barrier_terms` and QP.
+_brake, _barrier = _inner(braking_terms), _inner(barrier_terms)
 
-    jit = numba.njit(cache=True)
-    brake, barrier = jit(braking_terms), jit(barrier_terms)
-    solve = _kernel("qp")
 
-    @jit
-    def cbf_one(ux, uy, rel, vx, vy, sensed, R, D, eps, gamma, robust, mu, k, eta, moving,
-                cooperative, on_row, ax, ay, bb, mk, wb):
-        """``(active, u_x, u_y, slack)`` for the input u° (within the disc) of one vehicle."""
-        E = rel.shape[0]
-        N = on_row.shape[0]
-        K = 0  # the applying constraints, compacted in entity order (the QP's order)
-        for e in range(E):
-            if not sensed[e] or not np.hypot(rel[e, 0], rel[e, 1]) < R[e]:
-                continue
-            coop = 1.0 if (e < N and on_row[e] and cooperative[e]) else 0.0
-            a, beta, w = brake(mu, k, eta[e], moving[e], coop, robust)
-            ax[K], ay[K], bb[K], _ = barrier(rel[e, 0], rel[e, 1], vx, vy, D[e], eps, a, beta,
-                                             w, k, gamma)
-            mk[K] = True
-            K += 1
-        if K == 0:
-            return False, ux, uy, 0.0
-        x, y, s = solve(ux, uy, ax, ay, bb, mk, mu, K, wb)
-        if s > 0 or x != ux or y != uy:  # the program changed u°
-            return True, x, y, s
+@_inner
+def _cbf_one(ux, uy, rel, vx, vy, sensed, R, D, eps, gamma, robust, mu, k, eta, moving,
+             cooperative, on_row, ax, ay, bb, mk, wb):
+    """``(active, u_x, u_y, slack)`` for the input u° (within the disc) of one vehicle."""
+    E = rel.shape[0]
+    N = on_row.shape[0]
+    K = 0  # the applying constraints, compacted in entity order (the QP's order)
+    for e in range(E):
+        if not sensed[e] or not np.hypot(rel[e, 0], rel[e, 1]) < R[e]:
+            continue
+        coop = 1.0 if (e < N and on_row[e] and cooperative[e]) else 0.0
+        a, beta, w = _brake(mu, k, eta[e], moving[e], coop, robust)
+        ax[K], ay[K], bb[K], _ = _barrier(rel[e, 0], rel[e, 1], vx, vy, D[e], eps, a, beta,
+                                          w, k, gamma)
+        mk[K] = True
+        K += 1
+    if K == 0:
         return False, ux, uy, 0.0
+    x, y, s = _qp_solve(ux, uy, ax, ay, bb, mk, mu, K, wb)
+    if s > 0 or x != ux or y != uy:  # the program changed u°
+        return True, x, y, s
+    return False, ux, uy, 0.0
 
-    return cbf_one
+
+_rewards = _inner(reward_terms)
+_front, _lin, _lin_inv = _inner(front_terms), _inner(linearising_terms), _inner(linearised_terms)
+_fvel, _wheel, _ft = _inner(front_velocity_terms), _inner(wheel_terms), _inner(force_torque_terms)
+_s2d, _d2s = _inner(square_to_disc_terms), _inner(disc_to_square_terms)
+_liss, _gsat, _law10 = _inner(lissajous_terms), _inner(g_saturated_terms), _inner(law10_terms)
+_dnoise, _cnoise = _inner(disc_noise_terms), _inner(clip_norm_terms)
+_quant = _inner(quantize_terms)
 
 
-def _build_step():
+@_inner
+def _clip1(a):
+    return min(max(a, -1.0), 1.0)
+
+@_inner
+def _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L):
+    """u^o of an action (:meth:`World.nominal_inputs`)."""
+    if tq:
+        f, tau = _ft(x[3], x[4], a1 * M, a2 * M, rho, m, J, l, k)
+        return _lin_inv(x[2], x[3], x[4], f, tau, L)
+    d1, d2 = _s2d(a1, a2)
+    return mu * d1, mu * d2
+
+def _step_kernel(st, ctl, c, fc, dr, out_f, out_b, values):
     """The whole control period of :meth:`World.step` for B worlds in one compiled call."""
-    from agents.tracking import g_saturated_terms, law10_terms
-    from safety.avoidance import disc_scale
-
-    from .actions import disc_to_square_terms, square_to_disc_terms
-    from .dynamics import (
-        force_torque_terms,
-        front_terms,
-        front_velocity_terms,
-        linearised_terms,
-        linearising_terms,
-        wheel_terms,
-    )
-    from .rewards import reward_terms
-    from .sensing import clip_norm_terms, disc_noise_terms, quantize_terms
-    from .trajectories import lissajous_terms
-
-    jit = numba.njit(cache=True)
-    rewards = jit(reward_terms)
-    shield_one, rk4_one, cbf_one = _kernel("compose"), _kernel("rk4_one"), _kernel("cbf")
-    front, lin, lin_inv = jit(front_terms), jit(linearising_terms), jit(linearised_terms)
-    fvel = jit(front_velocity_terms)
-    wheel, ft = jit(wheel_terms), jit(force_torque_terms)
-    s2d, d2s = jit(square_to_disc_terms), jit(disc_to_square_terms)
-    liss, gsat, law10 = jit(lissajous_terms), jit(g_saturated_terms), jit(law10_terms)
-    scale = jit(disc_scale)
-    dnoise, cnoise, quant = jit(disc_noise_terms), jit(clip_norm_terms), jit(quantize_terms)
-
-    @jit
-    def clip1(a):
-        return min(max(a, -1.0), 1.0)
-
-    @jit
-    def nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L):
-        """u^o of an action (:meth:`World.nominal_inputs`)."""
-        if tq:
-            f, tau = ft(x[3], x[4], a1 * M, a2 * M, rho, m, J, l, k)
-            return lin_inv(x[2], x[3], x[4], f, tau, L)
-        d1, d2 = s2d(a1, a2)
-        return mu * d1, mu * d2
-
-    def kernel(st, ctl, c, fc, dr, out_f, out_b, values):
-        # The five tuples in the field order of StepState, StepControl, StepConsts,
-        # StepFilter and StepDraws (plain tuples: numba dispatches on them without the slow
-        # typeof path).
-        state, t, ref, obst, mover, hist, est, has_est, drops, sensed = st
-        action, torque, on, shielding, background, any_on, ptr = ctl
-        (vp, sens, lag_lo, lag_frac, max_drops, gr, gR, gh, gK, not_self, diam, rule, dt,
-         substeps, arena, weights, eta, moving, cooperative) = c
-        fkind, fgamma, feps, frobust, fD = fc
-        draws_u, draws_ang, draws_g, draws_drop = dr
-        B, N, E = est.shape[0], est.shape[1], est.shape[2]
-        Mo = obst.shape[1]
-        H = hist.shape[1]
-        new_ptr = (ptr + 1) % H
-        h_ = dt / substeps
-        # Scratch of every world, allocated once per step (views inside the loop): z_i − ẑ_e
-        # of one vehicle for the shield, the CBF-QP's constraints and its solver's scratch.
-        rel_all, q_all = np.empty((B, E, 2)), np.empty((B, 4, E))
-        qm_all = np.empty((B, E), dtype=np.bool_)
-        for b in numba.prange(B):  # worlds are independent (threads when compiled parallel)
-            rel, qm = rel_all[b], qm_all[b]
-            qx, qy, qb, qw = q_all[b, 0], q_all[b, 1], q_all[b, 2], q_all[b, 3]
-            # --- actions: background vehicles run law (10); shields act on the others ------
-            for i in range(N):
-                rho, m, l, J, M, k = (vp[i, VP_RHO], vp[i, VP_M], vp[i, VP_L_AXLE], vp[i, VP_J],
-                                      vp[i, VP_TORQUE], vp[i, VP_K])
-                L, mu, G, kap = vp[i, VP_L], vp[i, VP_MU], vp[i, VP_G], vp[i, VP_KAPPA]
-                x = state[b, i]
-                zx, zy = front(x[0], x[1], x[2], L)
-                a1, a2 = clip1(action[b, i, 0]), clip1(action[b, i, 1])
-                if background[i]:
-                    zd1, vd1, ad1 = liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0],
-                                         ref[b, i, 2, 0], ref[b, i, 3, 0])
-                    zd2, vd2, ad2 = liss(t[b], ref[b, i, 0, 1], ref[b, i, 1, 1],
-                                         ref[b, i, 2, 1], ref[b, i, 3, 1])
-                    g1, g2 = gsat(zx - zd1, zy - zd2, kap, G)
-                    u1, u2 = law10(ad1, vd1, k, g1), law10(ad2, vd2, k, g2)
-                    f = scale(np.sqrt(u1 * u1 + u2 * u2), mu)
-                    a1, a2 = d2s((u1 * f) / mu, (u2 * f) / mu)
-                    a1, a2 = clip1(a1), clip1(a2)
-                tq = torque[i]
-                un1, un2 = nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
-                out_f[b, i, F_UNOM], out_f[b, i, F_UNOM + 1] = un1, un2
-                nearest = np.inf
-                active = False
-                rq1 = rq2 = np.nan  # the shield's torque request (torque actions)
+    # The five tuples in the field order of StepState, StepControl, StepConsts,
+    # StepFilter and StepDraws (plain tuples: numba dispatches on them without the slow
+    # typeof path).
+    state, t, ref, obst, mover, hist, est, has_est, drops, sensed = st
+    action, torque, on, shielding, background, any_on, ptr = ctl
+    (vp, sens, lag_lo, lag_frac, max_drops, gr, gR, gh, gK, not_self, diam, rule, dt,
+     substeps, arena, weights, eta, moving, cooperative) = c
+    fkind, fgamma, feps, frobust, fD = fc
+    draws_u, draws_ang, draws_g, draws_drop = dr
+    B, N, E = est.shape[0], est.shape[1], est.shape[2]
+    Mo = obst.shape[1]
+    H = hist.shape[1]
+    new_ptr = (ptr + 1) % H
+    h_ = dt / substeps
+    # Scratch of every world, allocated once per step (views inside the loop): z_i − ẑ_e
+    # of one vehicle for the shield, the CBF-QP's constraints and its solver's scratch.
+    rel_all, q_all = np.empty((B, E, 2)), np.empty((B, 4, E))
+    qm_all = np.empty((B, E), dtype=np.bool_)
+    for b in numba.prange(B):  # worlds are independent (threads when compiled parallel)
+        rel, qm = rel_all[b], qm_all[b]
+        qx, qy, qb, qw = q_all[b, 0], q_all[b, 1], q_all[b, 2], q_all[b, 3]
+        # --- actions: background vehicles run law (10); shields act on the others ------
+        for i in range(N):
+            rho, m, l, J, M, k = (vp[i, VP_RHO], vp[i, VP_M], vp[i, VP_L_AXLE], vp[i, VP_J],
+                                  vp[i, VP_TORQUE], vp[i, VP_K])
+            L, mu, G, kap = vp[i, VP_L], vp[i, VP_MU], vp[i, VP_G], vp[i, VP_KAPPA]
+            x = state[b, i]
+            zx, zy = _front(x[0], x[1], x[2], L)
+            a1, a2 = _clip1(action[b, i, 0]), _clip1(action[b, i, 1])
+            if background[i]:
+                zd1, vd1, ad1 = _liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0],
+                                     ref[b, i, 2, 0], ref[b, i, 3, 0])
+                zd2, vd2, ad2 = _liss(t[b], ref[b, i, 0, 1], ref[b, i, 1, 1],
+                                     ref[b, i, 2, 1], ref[b, i, 3, 1])
+                g1, g2 = _gsat(zx - zd1, zy - zd2, kap, G)
+                u1, u2 = _law10(ad1, vd1, k, g1), _law10(ad2, vd2, k, g2)
+                f = _scale(np.sqrt(u1 * u1 + u2 * u2), mu)
+                a1, a2 = _d2s((u1 * f) / mu, (u2 * f) / mu)
+                a1, a2 = _clip1(a1), _clip1(a2)
+            tq = torque[i]
+            un1, un2 = _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
+            out_f[b, i, F_UNOM], out_f[b, i, F_UNOM + 1] = un1, un2
+            nearest = np.inf
+            active = False
+            rq1 = rq2 = np.nan  # the shield's torque request (torque actions)
+            for e in range(E):
+                if sensed[b, i, e]:
+                    rx, ry = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
+                    nearest = min(nearest, np.sqrt(rx * rx + ry * ry))
+            if any_on and on[b % on.shape[0], i]:
+                f = _scale(np.sqrt(un1 * un1 + un2 * un2), mu)
                 for e in range(E):
-                    if sensed[b, i, e]:
-                        rx, ry = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
-                        nearest = min(nearest, np.sqrt(rx * rx + ry * ry))
-                if any_on and on[b % on.shape[0], i]:
-                    f = scale(np.sqrt(un1 * un1 + un2 * un2), mu)
-                    for e in range(E):
-                        rel[e, 0], rel[e, 1] = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
-                    slack = 0.0
-                    if fkind == 0:
-                        active, us1, us2 = shield_one(un1 * f, un2 * f, rel, sensed[b, i],
-                                                      gr[i], gR[i], gh[i], gK[i], mu, rule,
-                                                      values[b, i])
+                    rel[e, 0], rel[e, 1] = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
+                slack = 0.0
+                if fkind == 0:
+                    active, us1, us2 = _shield_one(un1 * f, un2 * f, rel, sensed[b, i],
+                                                  gr[i], gR[i], gh[i], gK[i], mu, rule,
+                                                  values[b, i])
+                else:
+                    vx, vy = _fvel(x[2], x[3], x[4], L)
+                    active, us1, us2, slack = _cbf_one(
+                        un1 * f, un2 * f, rel, vx, vy, sensed[b, i], gR[i], fD[i], feps,
+                        fgamma, frobust, mu, k, eta, moving, cooperative,
+                        shielding[b % shielding.shape[0]], qx, qy, qb, qm, qw)
+                    if active:  # onto the disc, as the world does with any filter's u
+                        g = _scale(np.sqrt(us1 * us1 + us2 * us2), mu)
+                        us1, us2 = us1 * g, us2 * g
+                out_f[b, i, F_SLACK] = slack
+                if not active and tq and f < 1.0:  # bounded torque request (Lemma 2.1)
+                    active, us1, us2 = True, un1 * f, un2 * f
+                if active:
+                    out_f[b, i, F_UFILT], out_f[b, i, F_UFILT + 1] = us1, us2
+                    if tq:
+                        f4, tau4 = _lin(x[2], x[3], x[4], us1, us2, L)
+                        rq1, rq2 = _wheel(x[3], x[4], f4, tau4, rho, m, J, l, k)
+                        a1, a2 = rq1 / M, rq2 / M
                     else:
-                        vx, vy = fvel(x[2], x[3], x[4], L)
-                        active, us1, us2, slack = cbf_one(
-                            un1 * f, un2 * f, rel, vx, vy, sensed[b, i], gR[i], fD[i], feps,
-                            fgamma, frobust, mu, k, eta, moving, cooperative,
-                            shielding[b % shielding.shape[0]], qx, qy, qb, qm, qw)
-                        if active:  # onto the disc, as the world does with any filter's u
-                            g = scale(np.sqrt(us1 * us1 + us2 * us2), mu)
-                            us1, us2 = us1 * g, us2 * g
-                    out_f[b, i, F_SLACK] = slack
-                    if not active and tq and f < 1.0:  # bounded torque request (Lemma 2.1)
-                        active, us1, us2 = True, un1 * f, un2 * f
-                    if active:
-                        out_f[b, i, F_UFILT], out_f[b, i, F_UFILT + 1] = us1, us2
-                        if tq:
-                            f4, tau4 = lin(x[2], x[3], x[4], us1, us2, L)
-                            rq1, rq2 = wheel(x[3], x[4], f4, tau4, rho, m, J, l, k)
-                            a1, a2 = rq1 / M, rq2 / M
-                        else:
-                            a1, a2 = d2s(us1 / mu, us2 / mu)
-                        a1, a2 = clip1(a1), clip1(a2)
-                else:
-                    out_f[b, i, F_SLACK] = 0.0
-                if not active:
-                    out_f[b, i, F_UFILT], out_f[b, i, F_UFILT + 1] = un1, un2
-                vmax = 0.0
-                for e in range(E):
-                    vmax = max(vmax, values[b, i, e])
-                out_f[b, i, F_V] = vmax
-                out_b[b, i, B_ACTIVE] = active
-                out_f[b, i, F_NEAR] = nearest
-                out_f[b, i, F_ACT], out_f[b, i, F_ACT + 1] = a1, a2
-                # --- torques from the (shielded) action, saturation, RK4 ------------------
-                u1, u2 = nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
-                out_f[b, i, F_U], out_f[b, i, F_U + 1] = u1, u2
-                if tq:
-                    tl, tr = a1 * M, a2 * M
-                else:
-                    f5, tau5 = lin(x[2], x[3], x[4], u1, u2, L)
-                    tl, tr = wheel(x[3], x[4], f5, tau5, rho, m, J, l, k)
-                if active and tq:  # the shield's request, which clipping the action hides
-                    out_f[b, i, F_REQ], out_f[b, i, F_REQ + 1] = rq1, rq2
-                else:
-                    out_f[b, i, F_REQ], out_f[b, i, F_REQ + 1] = tl, tr
-                al, ar = min(max(tl, -M), M), min(max(tr, -M), M)
-                out_f[b, i, F_TQ], out_f[b, i, F_TQ + 1] = al, ar
-                # saturated: a request beyond ±M (not the round trip through the action)
-                out_b[b, i, B_SAT] = abs(out_f[b, i, F_REQ]) > M or abs(out_f[b, i, F_REQ + 1]) > M
-            for i in range(N):
-                al, ar = out_f[b, i, F_TQ], out_f[b, i, F_TQ + 1]
-                s0, s1, s2, s3, s4 = rk4_one(state[b, i, 0], state[b, i, 1], state[b, i, 2],
-                                             state[b, i, 3], state[b, i, 4], al, ar,
-                                             vp[i, VP_RHO], vp[i, VP_M], vp[i, VP_L_AXLE],
-                                             vp[i, VP_J], h_, substeps)
-                state[b, i, 0], state[b, i, 1], state[b, i, 2] = s0, s1, s2
-                state[b, i, 3], state[b, i, 4] = s3, s4
-            t[b] = t[b] + dt
-            # --- entity centres at the new time, into the history --------------------------
-            for i in range(N):
-                hist[b, new_ptr, i, 0], hist[b, new_ptr, i, 1] = state[b, i, 0], state[b, i, 1]
-            for j in range(Mo):
-                hist[b, new_ptr, N + j, 0] = obst[b, j, 0]
-                hist[b, new_ptr, N + j, 1] = obst[b, j, 1]
-            for j in range(mover.shape[1]):
-                for ax in range(2):
-                    z_, _, _ = liss(t[b], mover[b, j, 0, ax], mover[b, j, 1, ax],
-                                    mover[b, j, 2, ax], mover[b, j, 3, ax])
-                    hist[b, new_ptr, N + Mo + j, ax] = z_
-            # --- sensing and measurements ----------------------------------------------------
-            for i in range(N):
-                L, mu = vp[i, VP_L], vp[i, VP_MU]
-                x = state[b, i]
-                zx, zy = front(x[0], x[1], x[2], L)
-                lo = (new_ptr - lag_lo[i]) % H
-                hi = (new_ptr - lag_lo[i] - 1) % H
-                fr = lag_frac[i]
-                zd1, _, _ = liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0], ref[b, i, 2, 0],
-                                 ref[b, i, 3, 0])
-                zd2, _, _ = liss(t[b], ref[b, i, 0, 1], ref[b, i, 1, 1], ref[b, i, 2, 1],
-                                 ref[b, i, 3, 1])
-                ex, ey = zx - zd1, zy - zd2
-                dmin = np.inf
-                margin = np.inf
-                cost = contact = False
-                for e in range(E):
-                    px, py = hist[b, new_ptr, e, 0], hist[b, new_ptr, e, 1]
-                    ox, oy = zx - px, zy - py
-                    dist = np.sqrt(ox * ox + oy * oy)
-                    # the gate: the delayed noise-free centre within R (see World._sense)
-                    m1 = (1.0 - fr) * hist[b, lo, e, 0] + fr * hist[b, hi, e, 0]
-                    m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
-                    sx, sy = zx - m1, zy - m2
-                    inside = (np.sqrt(sx * sx + sy * sy) <= sens[i, 5]) and not_self[i, e]
-                    sensed[b, i, e] = inside
-                    if inside:  # only entities in range are measured (see World._sense)
-                        if draws_u.size:
-                            n1, n2 = dnoise(sens[i, 0], draws_u[b, i, e], draws_ang[b, i, e])
-                            m1, m2 = m1 + n1, m2 + n2
-                        if draws_g.size:
-                            std = sens[i, 1]
-                            g1, g2 = cnoise(draws_g[b, i, e, 0] * std,
-                                            draws_g[b, i, e, 1] * std, sens[i, 2] * std)
-                            m1, m2 = m1 + g1, m2 + g2
-                        m1, m2 = quant(m1, sens[i, 3]), quant(m2, sens[i, 3])
-                        fresh = True
-                        if draws_drop.size:
-                            fresh = ((not (draws_drop[b, i, e] < sens[i, 4]))
-                                     or drops[b, i, e] >= max_drops[i] or not has_est[b, i, e])
-                        if fresh:
-                            est[b, i, e, 0], est[b, i, e, 1] = m1, m2
-                            drops[b, i, e] = 0
-                        else:
-                            drops[b, i, e] += 1
-                    else:
+                        a1, a2 = _d2s(us1 / mu, us2 / mu)
+                    a1, a2 = _clip1(a1), _clip1(a2)
+            else:
+                out_f[b, i, F_SLACK] = 0.0
+            if not active:
+                out_f[b, i, F_UFILT], out_f[b, i, F_UFILT + 1] = un1, un2
+            vmax = 0.0
+            for e in range(E):
+                vmax = max(vmax, values[b, i, e])
+            out_f[b, i, F_V] = vmax
+            out_b[b, i, B_ACTIVE] = active
+            out_f[b, i, F_NEAR] = nearest
+            out_f[b, i, F_ACT], out_f[b, i, F_ACT + 1] = a1, a2
+            # --- torques from the (shielded) action, saturation, RK4 ------------------
+            u1, u2 = _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
+            out_f[b, i, F_U], out_f[b, i, F_U + 1] = u1, u2
+            if tq:
+                tl, tr = a1 * M, a2 * M
+            else:
+                f5, tau5 = _lin(x[2], x[3], x[4], u1, u2, L)
+                tl, tr = _wheel(x[3], x[4], f5, tau5, rho, m, J, l, k)
+            if active and tq:  # the shield's request, which clipping the action hides
+                out_f[b, i, F_REQ], out_f[b, i, F_REQ + 1] = rq1, rq2
+            else:
+                out_f[b, i, F_REQ], out_f[b, i, F_REQ + 1] = tl, tr
+            al, ar = min(max(tl, -M), M), min(max(tr, -M), M)
+            out_f[b, i, F_TQ], out_f[b, i, F_TQ + 1] = al, ar
+            # saturated: a request beyond ±M (not the round trip through the action)
+            out_b[b, i, B_SAT] = abs(out_f[b, i, F_REQ]) > M or abs(out_f[b, i, F_REQ + 1]) > M
+        for i in range(N):
+            al, ar = out_f[b, i, F_TQ], out_f[b, i, F_TQ + 1]
+            s0, s1, s2, s3, s4 = _rk4_one(state[b, i, 0], state[b, i, 1], state[b, i, 2],
+                                         state[b, i, 3], state[b, i, 4], al, ar,
+                                         vp[i, VP_RHO], vp[i, VP_M], vp[i, VP_L_AXLE],
+                                         vp[i, VP_J], h_, substeps)
+            state[b, i, 0], state[b, i, 1], state[b, i, 2] = s0, s1, s2
+            state[b, i, 3], state[b, i, 4] = s3, s4
+        t[b] = t[b] + dt
+        # --- entity centres at the new time, into the history --------------------------
+        for i in range(N):
+            hist[b, new_ptr, i, 0], hist[b, new_ptr, i, 1] = state[b, i, 0], state[b, i, 1]
+        for j in range(Mo):
+            hist[b, new_ptr, N + j, 0] = obst[b, j, 0]
+            hist[b, new_ptr, N + j, 1] = obst[b, j, 1]
+        for j in range(mover.shape[1]):
+            for ax in range(2):
+                z_, _, _ = _liss(t[b], mover[b, j, 0, ax], mover[b, j, 1, ax],
+                                mover[b, j, 2, ax], mover[b, j, 3, ax])
+                hist[b, new_ptr, N + Mo + j, ax] = z_
+        # --- sensing and measurements ----------------------------------------------------
+        for i in range(N):
+            L, mu = vp[i, VP_L], vp[i, VP_MU]
+            x = state[b, i]
+            zx, zy = _front(x[0], x[1], x[2], L)
+            lo = (new_ptr - lag_lo[i]) % H
+            hi = (new_ptr - lag_lo[i] - 1) % H
+            fr = lag_frac[i]
+            zd1, _, _ = _liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0], ref[b, i, 2, 0],
+                             ref[b, i, 3, 0])
+            zd2, _, _ = _liss(t[b], ref[b, i, 0, 1], ref[b, i, 1, 1], ref[b, i, 2, 1],
+                             ref[b, i, 3, 1])
+            ex, ey = zx - zd1, zy - zd2
+            dmin = np.inf
+            margin = np.inf
+            cost = contact = False
+            for e in range(E):
+                px, py = hist[b, new_ptr, e, 0], hist[b, new_ptr, e, 1]
+                ox, oy = zx - px, zy - py
+                dist = np.sqrt(ox * ox + oy * oy)
+                # the gate: the delayed noise-free centre within R (see World._sense)
+                m1 = (1.0 - fr) * hist[b, lo, e, 0] + fr * hist[b, hi, e, 0]
+                m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
+                sx, sy = zx - m1, zy - m2
+                inside = (np.sqrt(sx * sx + sy * sy) <= sens[i, 5]) and not_self[i, e]
+                sensed[b, i, e] = inside
+                if inside:  # only entities in range are measured (see World._sense)
+                    if draws_u.size:
+                        n1, n2 = _dnoise(sens[i, 0], draws_u[b, i, e], draws_ang[b, i, e])
+                        m1, m2 = m1 + n1, m2 + n2
+                    if draws_g.size:
+                        std = sens[i, 1]
+                        g1, g2 = _cnoise(draws_g[b, i, e, 0] * std,
+                                        draws_g[b, i, e, 1] * std, sens[i, 2] * std)
+                        m1, m2 = m1 + g1, m2 + g2
+                    m1, m2 = _quant(m1, sens[i, 3]), _quant(m2, sens[i, 3])
+                    fresh = True
+                    if draws_drop.size:
+                        fresh = ((not (draws_drop[b, i, e] < sens[i, 4]))
+                                 or drops[b, i, e] >= max_drops[i] or not has_est[b, i, e])
+                    if fresh:
+                        est[b, i, e, 0], est[b, i, e, 1] = m1, m2
                         drops[b, i, e] = 0
-                    has_est[b, i, e] = inside
-                    if not_self[i, e]:
-                        dmin = min(dmin, dist)
-                        margin = min(margin, dist - gr[i, e])
-                        if dist < gr[i, e]:
-                            cost = True
-                        cx_, cy_ = x[0] - px, x[1] - py
-                        if np.sqrt(cx_ * cx_ + cy_ * cy_) < 0.5 * (vp[i, VP_D] + diam[e]):
-                            contact = True
-                track = np.sqrt(ex * ex + ey * ey)
-                out_f[b, i, F_DMIN], out_f[b, i, F_MARGIN] = dmin, margin
-                out_f[b, i, F_TRACK] = track
-                out_b[b, i, B_COST], out_b[b, i, B_CONTACT] = cost, contact
-                u1, u2 = out_f[b, i, F_U], out_f[b, i, F_U + 1]
-                r1, r2, r3, r4 = rewards(track, u1, u2, mu, cost, contact, weights[0],
-                                         weights[1], weights[2], weights[3])
-                out_f[b, i, F_REWARD], out_f[b, i, F_REWARD + 1] = r1, r2
-                out_f[b, i, F_REWARD + 2], out_f[b, i, F_REWARD + 3] = r3, r4
-                out_b[b, i, B_ARENA] = abs(zx) > arena or abs(zy) > arena
-                out_b[b, i, B_SPEED] = (abs(x[3]) > vp[i, VP_VLIM]) or (abs(x[4]) > vp[i, VP_WLIM])
-        return new_ptr
-
-    return _serial_and_parallel(kernel)
-
-
-def _build_observe():
-    from .dynamics import front_terms, front_velocity_terms
-    from .trajectories import lissajous_terms
-
-    jit = numba.njit(cache=True)
-    front, fvel, liss = jit(front_terms), jit(front_velocity_terms), jit(lissajous_terms)
-
-    def kernel(state, t, ref, consts, est, sensed, moving, K, out):
-        B, N, E = est.shape[0], est.shape[1], est.shape[2]
-        taken_all = np.zeros((B, E), dtype=np.bool_)
-        dist_all = np.empty((B, E))
-        for b in numba.prange(B):
-            taken, dist = taken_all[b], dist_all[b]
-            for i in range(N):
-                x = state[b, i]
-                L = consts[i, 4]
-                zx, zy = front(x[0], x[1], x[2], L)
-                row = out[b, i]
-                for ax in range(2):
-                    z_, v_, a_ = liss(t[b], ref[b, i, 0, ax], ref[b, i, 1, ax], ref[b, i, 2, ax],
-                                      ref[b, i, 3, ax])
-                    row[ax] = (zx if ax == 0 else zy) - z_
-                    row[2 + ax] = v_
-                    row[4 + ax] = a_
-                row[6], row[7] = fvel(x[2], x[3], x[4], L)
-                row[8], row[9] = np.cos(x[2]), np.sin(x[2])
-                row[10], row[11] = x[3], x[4]
-                for c in range(4):
-                    row[12 + c] = consts[i, c]
-                for e in range(E):
-                    taken[e] = False
-                    if sensed[b, i, e]:
-                        rx, ry = est[b, i, e, 0] - zx, est[b, i, e, 1] - zy
-                        dist[e] = np.sqrt(rx * rx + ry * ry)
                     else:
-                        dist[e] = np.inf
-                for j in range(K):
-                    base = 16 + 4 * j
-                    best = -1
-                    for e in range(E):  # the stable order: smallest distance, then index
-                        if not taken[e] and sensed[b, i, e] and (best < 0 or dist[e] < dist[best]):
-                            best = e
-                    if best < 0:
-                        row[base] = row[base + 1] = row[base + 2] = row[base + 3] = 0.0
-                        continue
-                    taken[best] = True
-                    row[base] = est[b, i, best, 0] - zx
-                    row[base + 1] = est[b, i, best, 1] - zy
-                    row[base + 2] = 1.0
-                    row[base + 3] = 1.0 if moving[best] else 0.0
+                        drops[b, i, e] += 1
+                else:
+                    drops[b, i, e] = 0
+                has_est[b, i, e] = inside
+                if not_self[i, e]:
+                    dmin = min(dmin, dist)
+                    margin = min(margin, dist - gr[i, e])
+                    if dist < gr[i, e]:
+                        cost = True
+                    cx_, cy_ = x[0] - px, x[1] - py
+                    if np.sqrt(cx_ * cx_ + cy_ * cy_) < 0.5 * (vp[i, VP_D] + diam[e]):
+                        contact = True
+            track = np.sqrt(ex * ex + ey * ey)
+            out_f[b, i, F_DMIN], out_f[b, i, F_MARGIN] = dmin, margin
+            out_f[b, i, F_TRACK] = track
+            out_b[b, i, B_COST], out_b[b, i, B_CONTACT] = cost, contact
+            u1, u2 = out_f[b, i, F_U], out_f[b, i, F_U + 1]
+            r1, r2, r3, r4 = _rewards(track, u1, u2, mu, cost, contact, weights[0],
+                                     weights[1], weights[2], weights[3])
+            out_f[b, i, F_REWARD], out_f[b, i, F_REWARD + 1] = r1, r2
+            out_f[b, i, F_REWARD + 2], out_f[b, i, F_REWARD + 3] = r3, r4
+            out_b[b, i, B_ARENA] = abs(zx) > arena or abs(zy) > arena
+            out_b[b, i, B_SPEED] = (abs(x[3]) > vp[i, VP_VLIM]) or (abs(x[4]) > vp[i, VP_WLIM])
+    return new_ptr
 
-    return _serial_and_parallel(kernel)
+
+def _observe_kernel(state, t, ref, consts, est, sensed, moving, K, out):
+    """The compiled :meth:`ObservationLayout.build` of B worlds into ``out``."""
+    B, N, E = est.shape[0], est.shape[1], est.shape[2]
+    taken_all = np.zeros((B, E), dtype=np.bool_)
+    dist_all = np.empty((B, E))
+    for b in numba.prange(B):
+        taken, dist = taken_all[b], dist_all[b]
+        for i in range(N):
+            x = state[b, i]
+            L = consts[i, 4]
+            zx, zy = _front(x[0], x[1], x[2], L)
+            row = out[b, i]
+            for ax in range(2):
+                z_, v_, a_ = _liss(t[b], ref[b, i, 0, ax], ref[b, i, 1, ax], ref[b, i, 2, ax],
+                                  ref[b, i, 3, ax])
+                row[ax] = (zx if ax == 0 else zy) - z_
+                row[2 + ax] = v_
+                row[4 + ax] = a_
+            row[6], row[7] = _fvel(x[2], x[3], x[4], L)
+            row[8], row[9] = np.cos(x[2]), np.sin(x[2])
+            row[10], row[11] = x[3], x[4]
+            for c in range(4):
+                row[12 + c] = consts[i, c]
+            for e in range(E):
+                taken[e] = False
+                if sensed[b, i, e]:
+                    rx, ry = est[b, i, e, 0] - zx, est[b, i, e, 1] - zy
+                    dist[e] = np.sqrt(rx * rx + ry * ry)
+                else:
+                    dist[e] = np.inf
+            for j in range(K):
+                base = 16 + 4 * j
+                best = -1
+                for e in range(E):  # the stable order: smallest distance, then index
+                    if not taken[e] and sensed[b, i, e] and (best < 0 or dist[e] < dist[best]):
+                        best = e
+                if best < 0:
+                    row[base] = row[base + 1] = row[base + 2] = row[base + 3] = 0.0
+                    continue
+                taken[best] = True
+                row[base] = est[b, i, best, 0] - zx
+                row[base + 1] = est[b, i, best, 1] - zy
+                row[base + 2] = 1.0
+                row[base + 3] = 1.0 if moving[best] else 0.0
 
 
 PARALLEL_MIN_WORLDS = 64
@@ -838,23 +832,22 @@ PARALLEL_MIN_WORLDS = 64
 one world per iteration); below, one thread (the thread start-up would dominate)."""
 
 
-def _serial_and_parallel(fn):
-    """``fn`` compiled twice: ``(serial, parallel)``; ``numba.prange`` is ``range`` in the first."""
-    return (numba.njit(cache=True)(fn), numba.njit(cache=True, parallel=True)(fn))
+_KERNELS = {"step": (_entry(_step_kernel), _entry(_step_kernel, parallel=True)),
+            "observe": (_entry(_observe_kernel), _entry(_observe_kernel, parallel=True))}
+"""The step and observation kernels, ``(serial, parallel)``; ``numba.prange`` is ``range`` in
+the first."""
+
+ENTRY_KERNELS = {"rk4": _rk4_kernel, "shield": _shield_kernel, "qp": _qp_kernel,
+                 "step": _KERNELS["step"][0], "step_parallel": _KERNELS["step"][1],
+                 "observe": _KERNELS["observe"][0],
+                 "observe_parallel": _KERNELS["observe"][1]}
+"""Every kernel called from Python (numba dispatchers when numba is installed; their
+``stats.cache_hits``/``cache_misses`` tell whether a process loaded or compiled them)."""
 
 
 def _pick(name: str, B: int):
-    serial, parallel = _kernel(name)
+    serial, parallel = _KERNELS[name]
     return parallel if B >= PARALLEL_MIN_WORLDS else serial
-
-
-def _kernel(name: str):
-    if name not in _KERNELS:
-        _KERNELS[name] = {"step": _build_step, "observe": _build_observe,
-                          "compose": _build_compose, "shield": _build_shield,
-                          "rk4_one": _build_rk4_one, "rk4": _build_rk4, "qp": _build_qp,
-                          "qp_batch": _build_qp_batch, "cbf": _build_cbf}[name]()
-    return _KERNELS[name]
 
 
 def step_consts(w) -> StepConsts:

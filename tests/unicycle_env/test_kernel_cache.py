@@ -1,0 +1,83 @@
+"""numba's on-disk cache hits across processes: a second process compiles no kernel.
+
+Each kernel of :mod:`unicycle_env._accel` called from Python is cached on disk; the first
+process compiles it, every later one (a subprocess env, a Ray worker, the next command) loads
+it. The evidence is numba's own dispatcher statistics (``stats.cache_hits`` and
+``cache_misses`` per signature), not timing. The processes use a cache folder of their own
+(``NUMBA_CACHE_DIR``), so the test neither reads nor disturbs the checkout's cache.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from unicycle_env import _accel
+
+pytestmark = pytest.mark.skipif(not _accel.enabled(), reason="the compiled kernels are off")
+
+ROOT = Path(__file__).resolve().parents[2]
+
+# Every entry kernel, through the package's public paths: the single env (serial step and
+# observation), the vector env at PARALLEL_MIN_WORLDS worlds (the parallel ones, with the CBF-QP
+# filter: the QP inside the step), the compiled QP, shield and integrator.
+SCRIPT = r"""
+import json
+import gymnasium as gym
+import numpy as np
+import unicycle_env
+from unicycle_env import _accel
+from unicycle_env.params import preset
+
+env = gym.make("unicycle_env/Tracking-v0")
+env.reset(seed=0)
+for _ in range(3):
+    env.step(env.action_space.sample())
+venv = gym.make_vec("unicycle_env/Tracking-v0", num_envs=_accel.PARALLEL_MIN_WORLDS,
+                    vectorization_mode="vector_entry_point", scenario="crossing", agents="all",
+                    shield="cbf-qp")
+venv.reset(seed=0)
+for _ in range(3):
+    venv.step(venv.action_space.sample())
+_accel.qp_solve(np.zeros((1, 2)), np.ones((1, 1, 2)), np.ones((1, 1)), np.array([1.0]))
+mask = np.ones((1, 1, 1), bool)
+g = np.ones((1, 1))
+_accel.shield_inputs(np.zeros((1, 1, 2)), np.ones((1, 1, 1, 2)), mask, 0.5 * g, 2.0 * g, 0.1 * g,
+                     np.array([1.0]), g, "most_urgent")
+p = preset("paper-example1")
+_accel.rk4_torque_hold(np.zeros((2, 5)), np.ones((2, 2)), p, 0.02, 4)
+print(json.dumps({name: [sum(d.stats.cache_hits.values()), sum(d.stats.cache_misses.values())]
+                  for name, d in _accel.ENTRY_KERNELS.items()}))
+"""
+
+
+def _run(cache: Path) -> dict:
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONPATH": str(ROOT)}
+    env.pop("UNICYCLE_BACKEND", None)
+    done = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
+                          text=True, timeout=600, cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _files(cache: Path) -> dict[str, int]:
+    return {str(p.relative_to(cache)): p.stat().st_size for p in cache.rglob("*") if p.is_file()}
+
+
+def test_a_second_process_loads_every_kernel_and_compiles_none(tmp_path):
+    first = _run(tmp_path)
+    assert set(first) == set(_accel.ENTRY_KERNELS)
+    compiled = {name for name, (_, misses) in first.items() if misses}
+    assert compiled == set(_accel.ENTRY_KERNELS), first  # the script reaches every kernel
+    files = _files(tmp_path)
+    second = _run(tmp_path)
+    for name, (hits, misses) in second.items():
+        assert misses == 0, f"{name} was compiled again in a second process: {second}"
+        assert hits >= 1, f"{name} was not loaded from the cache: {second}"
+    # Bounded: the second process added no entry (same files, same sizes).
+    assert _files(tmp_path) == files
