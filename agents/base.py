@@ -46,10 +46,18 @@ class ZeroPolicy(ArrayPolicy):
 
 
 class RandomPolicy(ArrayPolicy):
-    """Uniform actions in ``[-1, 1]²`` from its own seeded generator."""
+    """Uniform actions in ``[-1, 1]²`` from its own seeded generator. :meth:`reseed` starts
+    the stream of batch ``c`` (``default_rng([seed, c])``), so that a batch's actions depend on
+    the seed and its index alone (:func:`train.rollout.run_episodes` calls it)."""
 
     def __init__(self, seed: int | None = None):
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
+
+    def reseed(self, c: int) -> None:
+        """Restart the generator for batch ``c``: ``default_rng([seed, c])`` (fresh entropy
+        with ``seed=None``)."""
+        self.rng = np.random.default_rng(None if self.seed is None else [self.seed, c])
 
     def act(self, obs, deterministic):
         return self.rng.uniform(-1.0, 1.0, obs.shape[:-1] + (2,)).astype(np.float32)

@@ -189,6 +189,13 @@ class ResolvingPolicy:
         """Forget the state kept for calls without ``state`` (a new episode)."""
         self._memory = None
 
+    def reseed(self, c: int) -> None:
+        """Reseed the policy under the resolution for batch ``c``, if it has seeds
+        (:meth:`agents.base.RandomPolicy.reseed`)."""
+        reseed = getattr(self.base, "reseed", None)
+        if reseed is not None:
+            reseed(c)
+
     def initial_state(self, shape: tuple[int, ...]) -> dict:
         """The state of ``shape`` rows at the start of an episode."""
         return {k: np.zeros(shape) for k in _STATE}

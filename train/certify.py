@@ -85,7 +85,7 @@ from ._args import (
     parse_into,
     run_cli,
 )
-from .distributed import check_ray_options, ray_field, run_units, workers_field
+from .distributed import WHERE, check_ray_options, ray_field, run_units, workers_field
 from .figures import pyplot, save_png
 from .io import (
     atomic_write_json,
@@ -335,11 +335,6 @@ class CertifyArgs:
 
 OUTPUTS = ("checkpoint.json", "certify.json", "certify.md", "certify.png")
 """The files a certify run writes into its ``--out``."""
-
-WHERE = ("ray", "workers")
-"""Options that say where the units run, not what they compute: not recorded, so a run
-started here resumes on Ray and the other way round, with the same results."""
-
 
 def claim(args: CertifyArgs) -> tuple[Path, dict]:
     """``(out, options)``: ``--out`` checked before any work (:func:`train.io.claim_out`)."""

@@ -31,6 +31,10 @@ avoidance,none; ``--plugin FILE`` registers more filters and conditions) — int
   intervals), x = condition, one bar per shield (per policy and shield with several
   policies).
 
+``--ray local|auto|ADDRESS`` (``--workers N``) runs the units of every eval run (policy ×
+scenario × condition × filter × batch, :class:`train.evaluate.EvalRun`) as Ray tasks, all in
+one pool, and gives the same ``compare.json`` as the comparison here (step times aside).
+
 ``compare.json`` records the options (``"command"``, ``"args"``) and a sha256 of its content.
 Before any work every output folder is checked as ``unicycle eval`` checks its ``--out``:
 ``DIR`` must be, or be creatable as, a writable folder holding no other run's outputs; a
@@ -62,17 +66,18 @@ from ._args import (
     parse_into,
     run_cli,
 )
+from .distributed import WHERE, check_ray_options, ray_field, workers_field
 from .evaluate import (
     NAMED_POLICIES,
     RESOLVE_PREFIX,
     EvalArgs,
-    evaluate,
+    EvalRun,
     file_slug,
     horizon,
     policy_path,
+    run_all,
 )
 from .evaluate import OUTPUTS as EVAL_OUTPUTS
-from .evaluate import prepare as prepare_eval
 from .figures import pyplot, save_png
 from .io import (
     atomic_write_json,
@@ -132,6 +137,8 @@ class CompareArgs:
         "help": "delete the outputs of an earlier comparison in --out (and its runs/) and "
                 "start over"})
     plugin: str = plugin_field()
+    ray: str | None = ray_field()
+    workers: int | None = workers_field()
     scenario_options: dict = dataclasses.field(default_factory=dict, metadata={
         "cli": False, "help": "scenario options for every scenario (--option KEY=VALUE)"})
 
@@ -155,7 +162,7 @@ def _split(text: str, what: str) -> list[str]:
 
 def _run_args(args: CompareArgs) -> dict:
     out = {k: v for k, v in dataclasses.asdict(args).items()
-           if k not in ("out", "quiet", "overwrite", "columns")}
+           if k not in ("out", "quiet", "overwrite", "columns", *WHERE)}
     out["policy_sha256"] = {p: policy_fingerprint(policy_path(p))
                             for p in _split(args.policies, "policies")
                             if policy_fingerprint(policy_path(p)) is not None}
@@ -166,6 +173,7 @@ def _run_args(args: CompareArgs) -> dict:
 def compare(args: CompareArgs) -> list[dict]:
     """Run every evaluation and write the comparison; returns the runs (one dict each)."""
     check_minimums(args)
+    check_ray_options(args.ray, args.workers)
     load_plugins([args.plugin])
     args.plugin = canonical_plugins(args.plugin)
     args.shield = ",".join(parse_shields(args.shield))
@@ -202,12 +210,12 @@ def compare(args: CompareArgs) -> list[dict]:
                               max_steps=args.max_steps, quiet=args.quiet, columns=args.columns,
                               out=str(out / "runs" / _run_folder(label, scenario, condition)),
                               scenario_options=dict(args.scenario_options))
-                prepare_eval(ev)  # every folder is checked before any run starts
-                evals.append((label, ev))
+                evals.append((label, ev, EvalRun(ev)))  # every folder checked before any run
     selected = metrics()  # as the comparison starts
+    run_all([run for _, _, run in evals], args.ray, args.workers, args.plugin, "compare")
     runs = []
-    for label, ev in evals:
-        for r in evaluate(ev)["runs"]:
+    for label, _, run in evals:
+        for r in run.finish()["runs"]:
             runs.append({**r, "policy": label})
     atomic_write_json(out / "compare.json", {**run_record("compare", _run_args(args)),
                                              "runs": runs,
@@ -218,9 +226,9 @@ def compare(args: CompareArgs) -> list[dict]:
     _plot_intervention(runs, out / "intervention.png")
     if len(conditions) > 1:
         _plot_conditions(runs, out / "conditions.png")
-    _plot_arrivals([(label, ev.out) for label, ev in evals], out / "arrivals.png",
+    _plot_arrivals([(label, ev.out) for label, ev, _ in evals], out / "arrivals.png",
                    max(horizon(make_scenario(ev.scenario, **ev.scenario_options), ev)
-                       for _, ev in evals))
+                       for _, ev, _ in evals))
     return runs
 
 

@@ -24,7 +24,12 @@ import os
 from collections.abc import Callable, Sequence
 from typing import Any
 
-__all__ = ["ray_field", "workers_field", "check_ray_options", "run_units", "MAX_RETRIES"]
+__all__ = ["ray_field", "workers_field", "check_ray_options", "init_ray", "run_units",
+           "MAX_RETRIES", "WHERE"]
+
+WHERE = ("ray", "workers")
+"""The options that say where the units run, not what they compute: never recorded in a run's
+options, so a run started here resumes on Ray and the other way round, with the same results."""
 
 MAX_RETRIES = 3
 """How often Ray reruns a unit whose worker died (a unit that raises is not rerun: a bug or a
@@ -76,6 +81,16 @@ def _init(ray_module, address: str, workers: int | None) -> None:
                         runtime_env=runtime)
     else:
         ray_module.init(address=address, log_to_driver=False, runtime_env=runtime)
+
+
+def init_ray(address: str, workers: int | None = None) -> None:
+    """Connect to Ray as :func:`run_units` does (``address``: ``local``, ``auto`` or a cluster
+    address; ``workers``: the CPUs of a ``local`` instance), the checkout on the workers'
+    ``PYTHONPATH`` and one numba thread per task; nothing if Ray is already initialised. For
+    drivers that hand their units to Ray themselves (``unicycle sweep``: Ray Tune)."""
+    import ray as ray_module
+
+    _init(ray_module, address, workers)
 
 
 def _call(fn: Callable, args: tuple, plugin: str) -> Any:

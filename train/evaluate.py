@@ -25,8 +25,17 @@ with a 95 % interval by its kind (Wilson for rates, a seeded bootstrap for means
 give the worst). The markdown table and the plot show the metrics with ``table=True``, or
 those of ``--columns``.
 
-A run interrupted after some batches resumes from ``DIR/checkpoint.json`` when started again
-with the same options; finished batches are neither lost nor counted twice. The checkpoint
+The work is cut into units, one per filter and batch of ``--batch`` episodes, each seeded from
+the run's seed and its batch index alone (a ``random`` policy too: it is reseeded per batch).
+``--ray local|auto|ADDRESS`` runs them as Ray tasks (:mod:`train.distributed`; ``--workers N``
+caps the tasks in flight) and gives the same ``summary.json`` and ``episodes.csv`` as the run
+here (``step_time_us`` aside, a measurement); one progress line counts the episodes as units
+finish. ``--ray`` and ``--workers`` are not recorded: a run started here resumes on Ray and the
+other way round.
+
+A run interrupted after some units resumes from ``DIR/checkpoint.json`` when started again
+with the same options; finished units (``"batches"``: their indices, per filter) are neither
+lost nor counted twice. The checkpoint
 records the run's options and a sha256 of its content: one edited by hand or damaged is an
 error, never merged; so is one of other options.
 
@@ -42,6 +51,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import io
 import re
 import sys
@@ -63,6 +73,7 @@ from ._args import (
     parse_into,
     run_cli,
 )
+from .distributed import WHERE, check_ray_options, ray_field, run_units, workers_field
 from .figures import pyplot, save_png, trajectory_panels
 from .io import (
     atomic_write_json,
@@ -145,6 +156,8 @@ class EvalArgs:
         "help": "delete the outputs of an earlier run in --out and start over (without it, "
                 "--out must hold no outputs or those of a run with the same options)"})
     plugin: str = plugin_field()
+    ray: str | None = ray_field()
+    workers: int | None = workers_field()
     scenario_options: dict = dataclasses.field(default_factory=dict, metadata={
         "cli": False, "help": "scenario options (--option KEY=VALUE)"})
 
@@ -153,7 +166,7 @@ def run_args(args: EvalArgs) -> dict:
     """The options that define an eval run's outputs (recorded in them, compared on resume),
     with the sha256 of a policy given as a path (:func:`train.io.policy_fingerprint`)."""
     out = {k: v for k, v in dataclasses.asdict(args).items()
-           if k not in ("out", "quiet", "overwrite", "columns", "trajectories")}
+           if k not in ("out", "quiet", "overwrite", "columns", "trajectories", *WHERE)}
     out["policy_sha256"] = policy_fingerprint(policy_path(args.policy))
     out["plugin_sha256"] = plugin_fingerprints(args.plugin)
     return out
@@ -279,65 +292,196 @@ def _runs(args: EvalArgs) -> list[str]:
     return parse_shields(args.shield)
 
 
+_UNIT_SETUP: dict = {}
+"""The scenario and policy of the last unit spec this process ran (a worker runs many units of
+one run: the policy, a model perhaps, is loaded once)."""
+
+
+def unit_spec(args: EvalArgs) -> dict:
+    """What a work unit of the eval run needs, as plain values (sent to Ray workers)."""
+    return {k: getattr(args, k) for k in (
+        "policy", "scenario", "condition", "episodes", "seed", "batch", "max_steps",
+        "control_dt", "rule", "action_type", "scenario_options")}
+
+
+def run_unit(spec: dict, shield: str, c: int, record: bool = False,
+             progress=None) -> dict:
+    """Batch ``c`` of an eval run (``spec`` of :func:`unit_spec`) under the filter ``shield``:
+    ``{"rows", "timing", "recording"}``. Its rows depend on the run's seed and ``c`` alone
+    (:func:`train.rollout.run_episodes`), so it runs here or on a Ray worker alike.
+    ``progress``, a callable returning a :class:`~train.progress.Progress`, is advanced step by
+    step (in this process only); ``record`` keeps a :class:`~train.rollout.Recording` of
+    episode 0 (batch 0, in this process only)."""
+    import json
+
+    key = json.dumps(spec, sort_keys=True, default=str)
+    if _UNIT_SETUP.get("key") != key:
+        scenario = conditioned(make_scenario(spec["scenario"], **spec["scenario_options"]),
+                               spec["condition"])
+        policy = make_policy(spec["policy"], scenario, spec["action_type"], spec["seed"],
+                             spec["control_dt"])
+        _UNIT_SETUP.clear()
+        _UNIT_SETUP.update(key=key, scenario=scenario, policy=policy)
+    scenario, policy = _UNIT_SETUP["scenario"], _UNIT_SETUP["policy"]
+    action_type, n_neighbours = policy_interface(policy, spec["action_type"])
+    timing: dict = {}
+    count = _Count() if progress is None else progress()
+    args = EvalArgs(**{k: spec[k] for k in ("max_steps", "control_dt")})
+    rows, rec = run_episodes(
+        scenario, policy, shield=shield, episodes=spec["episodes"], seed=spec["seed"],
+        batch=spec["batch"], max_steps=spec["max_steps"], action_type=action_type,
+        n_neighbours=n_neighbours, control_dt=spec["control_dt"], rule=spec["rule"],
+        agents=getattr(policy, "agents", None) or "all", first_batch=c, stop_batch=c + 1,
+        timing=timing, record=record and c == 0,
+        snapshot_times=_snapshot_times(scenario, args) if record else (),
+        progress=count)
+    return {"rows": rows, "timing": timing, "recording": rec,
+            "periods": count.steps if isinstance(count, _Count) else None}
+
+
+class _Count:
+    """Counts the control periods a unit played (the progress of a unit run elsewhere)."""
+
+    steps = 0
+
+    def advance_steps(self, n: int) -> None:
+        self.steps += n
+
+    def advance_episodes(self, n: int) -> None:
+        pass
+
+
+class EvalRun:
+    """One eval run cut into work units (filter × batch of episodes; :mod:`train.distributed`):
+    built from checked options (``--out`` claimed, the checkpoint read), it lists the units not
+    done yet (:meth:`units`), records each as it finishes (:meth:`finished`: into the checkpoint,
+    in any order) and writes the outputs once all are in (:meth:`finish`)."""
+
+    def __init__(self, args: EvalArgs):
+        self.args = args
+        self.out = prepare(args)
+        self.options = run_args(args)
+        self.ckpt_path = self.out / "checkpoint.json"
+        saved = read_checkpoint(self.ckpt_path, "eval", self.options, ("runs",))
+        self.state = saved["runs"] if saved is not None else {}
+        self.selected = metrics()  # as the run starts
+        self.shields = _runs(args)
+        self.n_batches = -(-args.episodes // args.batch)
+        for shield in self.shields:
+            st = self.state.setdefault(shield, {"batches": [], "rows": []})
+            _check_state(self.ckpt_path, st, args, self.selected)
+            if isinstance(st["batches"], int):  # a checkpoint of batches played in order
+                st["batches"] = list(range(st["batches"]))
+        self.spec = unit_spec(args)
+        self._progress: dict = {}
+        self.recordings: dict = {}
+
+    def _label(self, shield: str) -> str:
+        a = self.args
+        return (f"eval {a.policy} {a.scenario} shield={shield}"
+                + ("" if a.condition == DEFAULT_CONDITION else f" {a.condition}"))
+
+    def progress(self, shield: str) -> Progress:
+        """The progress line of one filter's episodes, made on first use."""
+        if shield not in self._progress:
+            st = self.state[shield]
+            done = sum(self._size(c) for c in st["batches"])
+            self._progress[shield] = Progress(self._label(shield), self.args.episodes, done,
+                                              enabled=not self.args.quiet)
+        return self._progress[shield]
+
+    def _size(self, c: int) -> int:
+        return min(self.args.batch, self.args.episodes - c * self.args.batch)
+
+    def episodes_left(self) -> int:
+        return sum(self._size(c) for shield in self.shields for c in range(self.n_batches)
+                   if c not in self.state[shield]["batches"])
+
+    def units(self, here: bool = True) -> list[tuple[tuple[str, int], tuple]]:
+        """The units not done yet, ``((shield, c), args of run_unit)``; ``here``: they run in
+        this process (progress step by step, episode 0 recorded for ``--trajectories``)."""
+        out = []
+        for shield in self.shields:
+            for c in range(self.n_batches):
+                if c in self.state[shield]["batches"]:
+                    continue
+                extra = (self.args.trajectories, functools.partial(self.progress, shield)) \
+                    if here else ()
+                out.append(((shield, c), (self.spec, shield, c, *extra)))
+        return out
+
+    def finished(self, key: tuple[str, int], result: dict) -> None:
+        """Record a finished unit in the checkpoint (rows kept in episode order)."""
+        shield, c = key
+        st = self.state[shield]
+        if c in st["batches"]:  # a guard: a unit is never counted twice
+            return
+        st["batches"] = sorted(st["batches"] + [c])
+        st["rows"] = sorted(st["rows"] + result["rows"],
+                            key=lambda r: (int(r["episode"]), int(r["agent"])))
+        timing = st.setdefault("timing", {"seconds": 0.0, "steps": 0})
+        timing["seconds"] = timing["seconds"] + result["timing"].get("seconds", 0.0)
+        timing["steps"] = timing["steps"] + result["timing"].get("steps", 0)
+        if result.get("recording") is not None:
+            self.recordings[shield] = result["recording"]
+        write_checkpoint(self.ckpt_path, "eval", self.options, {"runs": self.state})
+
+    def finish(self) -> dict:
+        """Write the outputs (every unit done) and return the summary."""
+        args, out = self.args, self.out
+        names = {"policy": args.policy, "scenario": args.scenario, "condition": args.condition}
+        all_rows, runs = [], []
+        for shield in self.shields:
+            st = self.state[shield]
+            if args.trajectories:
+                rec = self.recordings.get(shield)
+                if rec is None:  # resumed or run elsewhere: play batch 0 again (the same episodes)
+                    _UNIT_SETUP.clear()  # a fresh policy, as batch 0 had
+                    rec = run_unit(self.spec, shield, 0, record=True)["recording"]
+                trajectory_panels(rec, out / f"trajectories_{file_slug(shield)}.png",
+                                  f"{args.policy} / {args.scenario} / shield {shield}: episode 0")
+            for r in st["rows"]:
+                all_rows.append({**names, "shield": shield, **r})
+            result = aggregate(st["rows"], self.selected)
+            if result["episodes"] != args.episodes:  # a guard: never report fewer, silently
+                raise ValueError(f"{self.ckpt_path} and this run give {result['episodes']} of "
+                                 f"{args.episodes} episodes (shield {shield}); give --overwrite "
+                                 "to start over")
+            runs.append({**names, "shield": shield, **result,
+                         "step_time_us": step_time_us(st.get("timing", {}))})
+        summary = {**run_record("eval", self.options), "runs": runs,
+                   "metric_definitions": definitions(self.selected)}
+        _write_outputs(out, all_rows, summary, self.selected, select_metrics(args.columns))
+        return summary
+
+
+def run_all(runs: Sequence[EvalRun], ray: str | None, workers: int | None, plugin: str,
+            label: str) -> None:
+    """Every unit of ``runs``, here in order or on Ray (:func:`train.distributed.run_units`);
+    on Ray one progress line counts the episodes of all runs as their units finish."""
+    here = ray is None
+    units = [((i, *key), args) for i, run in enumerate(runs) for key, args in run.units(here)]
+    bar = None
+    if not here:
+        total = sum(r.args.episodes * len(r.shields) for r in runs)
+        bar = Progress(f"{label} on Ray", total, total - sum(r.episodes_left() for r in runs),
+                       enabled=not all(r.args.quiet for r in runs))
+
+    def finished(key, result) -> None:
+        runs[key[0]].finished(key[1:], result)
+        if bar is not None:
+            bar.steps += result["periods"] or 0
+            bar.advance_episodes(len({r["episode"] for r in result["rows"]}))
+
+    run_units(units, run_unit, finished, ray=ray, workers=workers, plugin=plugin)
+
+
 def evaluate(args: EvalArgs) -> dict:
     """Run the evaluation the options describe and write its outputs; returns the summary."""
-    out = prepare(args)
-    options = run_args(args)
-    ckpt_path = out / "checkpoint.json"
-    saved = read_checkpoint(ckpt_path, "eval", options, ("runs",))
-    runs_state = saved["runs"] if saved is not None else {}
-    scenario = conditioned(make_scenario(args.scenario, **args.scenario_options), args.condition)
-    selected = metrics()  # as the run starts
-    names = {"policy": args.policy, "scenario": args.scenario, "condition": args.condition}
-    all_rows, runs = [], []
-    for shield in _runs(args):
-        key = shield
-        state = runs_state.get(key, {"batches": 0, "rows": []})
-        _check_state(ckpt_path, state, args, selected)
-        timing = dict(state.get("timing", {}))  # the finished batches' (a measurement)
-        label = (f"eval {args.policy} {args.scenario} shield={key}"
-                 + ("" if args.condition == DEFAULT_CONDITION else f" {args.condition}"))
-        done = min(state["batches"] * args.batch, args.episodes)
-        policy = make_policy(args.policy, scenario, args.action_type, args.seed,
-                             args.control_dt)
-        action_type, n_neighbours = policy_interface(policy, args.action_type)
-        prog = Progress(label, args.episodes, done, enabled=not args.quiet)
-
-        def save(c, rows, key=key, timing=timing):
-            runs_state[key] = {"batches": c + 1, "rows": rows, "timing": dict(timing)}
-            write_checkpoint(ckpt_path, "eval", options, {"runs": runs_state})
-
-        play = dict(seed=args.seed, batch=args.batch, max_steps=args.max_steps,
-                    action_type=action_type, n_neighbours=n_neighbours,
-                    control_dt=args.control_dt, rule=args.rule,
-                    agents=getattr(policy, "agents", None) or "all",
-                    snapshot_times=_snapshot_times(scenario, args) if args.trajectories else ())
-        new_rows, rec = run_episodes(scenario, policy, shield=shield, episodes=args.episodes,
-                                     progress=prog, first_batch=state["batches"], timing=timing,
-                                     record=args.trajectories and state["batches"] == 0,
-                                     on_batch=lambda c, rows, prev=state["rows"]: save(
-                                         c, prev + rows), **play)
-        if args.trajectories:
-            if rec is None:  # resumed past the first batch: play it again (the same episodes)
-                fresh = make_policy(args.policy, scenario, args.action_type, args.seed,
-                                    args.control_dt)
-                _, rec = run_episodes(scenario, fresh, shield=shield, record=True,
-                                      episodes=min(args.batch, args.episodes), **play)
-            trajectory_panels(rec, out / f"trajectories_{file_slug(key)}.png",
-                              f"{args.policy} / {args.scenario} / shield {key}: episode 0")
-        rows = state["rows"] + new_rows
-        for r in rows:
-            all_rows.append({**names, "shield": key, **r})
-        result = aggregate(rows, selected)
-        if result["episodes"] != args.episodes:  # a guard: never report fewer, silently
-            raise ValueError(f"{ckpt_path} and this run give {result['episodes']} of "
-                             f"{args.episodes} episodes (shield {key}); give --overwrite to "
-                             "start over")
-        runs.append({**names, "shield": key, **result, "step_time_us": step_time_us(timing)})
-    summary = {**run_record("eval", options), "runs": runs,
-               "metric_definitions": definitions(selected)}
-    _write_outputs(out, all_rows, summary, selected, select_metrics(args.columns))
-    return summary
+    check_ray_options(args.ray, args.workers)
+    run = EvalRun(args)
+    run_all([run], args.ray, args.workers, args.plugin, "eval")
+    return run.finish()
 
 
 TRAJECTORY_FRACTIONS = (0.1, 0.2, 0.35, 1.0)
@@ -370,19 +514,25 @@ def step_time_us(timing: dict) -> float | None:
 def _check_state(path: Path, state: dict, args: EvalArgs,
                  selected: Sequence[Metric] | None = None) -> None:
     """A checkpointed run (hash and options already verified) must hold the rows of exactly
-    its finished batches, with every metric of this run (and, from checkpoints that have
-    it, their stepping time)."""
+    its finished batches (a list of batch indices, or a count of the first ones in older
+    checkpoints), with every metric of this run (and, from checkpoints that have it, their
+    stepping time)."""
     try:
-        batches, rows = int(state["batches"]), state["rows"]
+        batches, rows = state["batches"], state["rows"]
+        done = set(range(int(batches))) if isinstance(batches, int) else {int(c) for c in batches}
         episodes = {int(r["episode"]) for r in rows}
         timing = state.get("timing", {"seconds": 0.0, "steps": 0})
         float(timing["seconds"]), int(timing["steps"])
     except (KeyError, TypeError, ValueError):
         raise ValueError(f"{path} does not hold eval batches; give --overwrite to start "
                          "over") from None
-    expected = set(range(min(batches * args.batch, args.episodes)))
-    if batches < 0 or episodes != expected:
-        raise ValueError(f"{path} is inconsistent: {batches} batches done but rows of "
+    n_batches = -(-args.episodes // args.batch)
+    expected = {e for c in done for e in range(c * args.batch, min((c + 1) * args.batch,
+                                                                   args.episodes))}
+    if not done <= set(range(n_batches)) or (isinstance(batches, list)
+                                               and len(batches) != len(done)) \
+            or episodes != expected:
+        raise ValueError(f"{path} is inconsistent: {len(done)} batches done but rows of "
                          f"{len(episodes)} episodes; give --overwrite to start over")
     missing = missing_metrics(rows, selected)
     if missing:

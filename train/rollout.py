@@ -74,13 +74,17 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  n_neighbours: int = 4, record: bool = False, snapshot_times=(),
                  progress: Progress | None = None, first_batch: int = 0,
-                 on_batch=None, agents: str = "all",
-                 timing: dict | None = None) -> tuple[list[dict], Recording | None]:
+                 on_batch=None, agents: str = "all", timing: dict | None = None,
+                 stop_batch: int | None = None) -> tuple[list[dict], Recording | None]:
     """Play ``episodes`` episodes in batches of ``batch`` and return one row per episode and
     vehicle (see the module docstring), plus a :class:`Recording` of episode 0 if ``record``.
 
-    Batch c draws its episodes from ``default_rng([seed, c])``, so shield on and off see the
-    same episodes, and a run resumed at ``first_batch`` continues as if never stopped.
+    Batch c draws its episodes from ``default_rng([seed, c])``, and a policy with a
+    ``reseed(c)`` method (:class:`agents.base.RandomPolicy`) is reseeded with c before it, so
+    shield on and off see the same episodes, a batch's rows depend on the run's seed and c
+    alone, and a run resumed at ``first_batch`` continues as if never stopped. The batches
+    played are ``first_batch`` up to ``stop_batch`` (excluded; default: all), so one batch can
+    be played anywhere (a work unit of :mod:`train.distributed`).
     ``on_batch(c, rows)`` is called after each batch (for checkpoints). ``agents="ego"`` (a
     policy trained on the single env) drives vehicle 0 only: the others run law (10) with their
     scenario shields, as in ``Tracking-v0``, and the rows are vehicle 0's.
@@ -122,7 +126,10 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
     selected = metrics()  # the registry as the run starts: every batch has the same columns
     recording = Recording() if record else None
     n_batches = math.ceil(episodes / batch)
-    for c in range(first_batch, n_batches):
+    reseed = getattr(policy, "reseed", None)
+    for c in range(first_batch, n_batches if stop_batch is None else min(stop_batch, n_batches)):
+        if reseed is not None:
+            reseed(c)
         size = min(batch, episodes - c * batch)
         w = World(scenario, size, control_dt=control_dt, substeps=substeps, rule=rule,
                   shield="avoidance" if none and agents == "ego" else chosen)

@@ -86,3 +86,91 @@ def test_certify_on_ray_equals_the_local_run_and_resumes(tmp_path, capsys, monke
     here = json.loads((tmp_path / "here" / "certify.json").read_text())
     there = json.loads((tmp_path / "ray" / "certify.json").read_text())
     assert _strip(here) == _strip(there)
+
+
+# --- eval and compare: units of filter × batch ------------------------------------------------
+EVAL = ["--scenario", "crossing", "--episodes", "6", "--batch", "2", "--max-steps", "30",
+        "--shield", "both", "--quiet"]
+
+
+def _summary(path):
+    """summary.json/compare.json without its content hash and the measured step times."""
+    d = json.loads(path.read_text())
+    d.pop("sha256")
+    for r in d["runs"]:
+        r.pop("step_time_us")
+    return d
+
+
+def test_a_batch_played_alone_equals_the_same_batch_of_a_whole_run():
+    """A unit's rows depend on the seed and its index alone — the random policy too, which is
+    reseeded per batch instead of drawing on from the batches before."""
+    from train import evaluate as ev
+
+    args = ev.EvalArgs(policy="random", scenario="crossing", episodes=6, batch=2, max_steps=30)
+    spec = ev.unit_spec(args)
+    whole = [r for c in range(3) for r in ev.run_unit(spec, "none", c)["rows"]]
+    ev._UNIT_SETUP.clear()  # a fresh process: nothing loaded
+    alone = json.dumps(ev.run_unit(spec, "none", 2)["rows"])  # NaN-aware equality
+    assert alone == json.dumps([r for r in whole if r["episode"] in (4, 5)])
+    assert alone != json.dumps([{**r, "episode": r["episode"] + 2} for r in whole
+                                if r["episode"] in (2, 3)])  # the batches differ
+
+
+def test_eval_on_ray_equals_the_local_run_and_resumes(tmp_path, capsys, monkeypatch):
+    from train import evaluate as ev
+
+    code, err = run_unicycle(["eval", "--policy", "random", *EVAL, "--out", tmp_path / "here"],
+                             capsys)
+    assert code == 0, err
+    # Interrupted here after two units, resumed on Ray.
+    real = ev.run_units
+
+    def stop_after_two(units, fn, on_done, **kw):
+        seen = []
+
+        def record(key, result):
+            on_done(key, result)
+            seen.append(key)
+            if len(seen) == 2:
+                raise KeyboardInterrupt
+
+        real(units, fn, record, **kw)
+
+    monkeypatch.setattr(ev, "run_units", stop_after_two)
+    with pytest.raises(KeyboardInterrupt):
+        ev.main(["--policy", "random", *EVAL, "--out", str(tmp_path / "ray")])
+    saved = json.loads((tmp_path / "ray" / "checkpoint.json").read_text())
+    assert sum(len(s["batches"]) for s in saved["runs"].values()) == 2
+    monkeypatch.setattr(ev, "run_units", real)
+    code, err = run_unicycle(["eval", "--policy", "random", *EVAL[:-1], "--ray", "local",
+                              "--workers", "2", "--out", tmp_path / "ray"], capsys)
+    assert code == 0, err
+    # one bar counts the episodes of all units: the 4 done before, then each unit's 2
+    assert "eval on Ray: 4/12 episodes" in err and "eval on Ray: 12/12 episodes" in err
+    assert _summary(tmp_path / "here" / "summary.json") == \
+        _summary(tmp_path / "ray" / "summary.json")
+    assert (tmp_path / "here" / "episodes.csv").read_bytes() == \
+        (tmp_path / "ray" / "episodes.csv").read_bytes()
+    # --ray/--workers say where, not what: not recorded
+    assert "ray" not in json.loads((tmp_path / "ray" / "summary.json").read_text())["args"]
+
+
+def test_compare_on_ray_equals_the_local_comparison(tmp_path, capsys):
+    opts = ["--policies", "tracking,random", "--scenarios", "crossing", "--episodes", "4",
+            "--batch", "2", "--max-steps", "30", "--quiet"]
+    code, err = run_unicycle(["compare", *opts, "--out", tmp_path / "here"], capsys)
+    assert code == 0, err
+    code, err = run_unicycle(["compare", *opts, "--ray", "local", "--workers", "2",
+                              "--out", tmp_path / "ray"], capsys)
+    assert code == 0, err
+    assert _summary(tmp_path / "here" / "compare.json") == \
+        _summary(tmp_path / "ray" / "compare.json")
+    assert (tmp_path / "here" / "compare.csv").read_text().count("\n") == 5  # 2 × 2 runs
+
+
+@pytest.mark.parametrize("command", ["eval", "compare"])
+def test_workers_without_ray_is_an_error_before_any_work(tmp_path, capsys, command):
+    code, err = run_unicycle([command, "--workers", "2", "--out", tmp_path / "x"], capsys)
+    assert code == 2 and "--workers is an option of --ray" in err
+    assert not (tmp_path / "x").exists()

@@ -147,7 +147,7 @@ def test_eval_resumes_without_losing_or_double_counting(tmp_path, monkeypatch,
     with pytest.raises(KeyboardInterrupt):
         ev.evaluate(ev.parse_into(ev.EvalArgs, ev.build_parser(), common + ["--out", str(cut)]))
     ckpt = json.loads((cut / "checkpoint.json").read_text())
-    assert ckpt["runs"]["avoidance"]["batches"] == 1
+    assert ckpt["runs"]["avoidance"]["batches"] == [0]  # the finished batches
     monkeypatch.setattr(ro, "_play", real)
     assert ev.main(common + ["--out", str(cut)]) == 0
     assert (cut / "episodes.csv").read_text() == (ref / "episodes.csv").read_text()

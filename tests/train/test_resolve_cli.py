@@ -65,7 +65,7 @@ def test_eval_and_compare_run_tracking_resolve(tmp_path):
     # A run resumed past its first batch plays that batch again for the figure; --trajectories
     # is not part of the run's options (the rows do not depend on it).
     ckpt = json.loads((out / "checkpoint.json").read_text())
-    assert all(r["batches"] == 2 for r in ckpt["runs"].values())
+    assert all(r["batches"] == [0, 1] for r in ckpt["runs"].values())
     assert evaluate.main(argv) == 0
     assert (out / "trajectories_avoidance.png").stat().st_size > 0
     assert evaluate.main(argv[:-1]) == 0
