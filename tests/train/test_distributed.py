@@ -174,3 +174,15 @@ def test_workers_without_ray_is_an_error_before_any_work(tmp_path, capsys, comma
     code, err = run_unicycle([command, "--workers", "2", "--out", tmp_path / "x"], capsys)
     assert code == 2 and "--workers is an option of --ray" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_workers_load_the_kernels_from_the_cache():
+    """A Ray worker (a fresh process) compiles no kernel the driver's machine compiled."""
+    from unicycle_env import _accel
+
+    if not _accel.enabled():
+        pytest.skip("the compiled kernels are off")
+    ray_units.kernel_misses()  # here: compiled at most once, then on disk
+    got = {}
+    run_units([(0, ())], ray_units.kernel_misses, got.__setitem__, ray="local", workers=2)
+    assert got[0] == {"step": 0, "observe": 0}
