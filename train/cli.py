@@ -18,6 +18,7 @@ COMMANDS = {
     "eval": ("train.eval", "evaluate a policy with the shield on, off or both"),
     "reproduce": ("train.reproduce", "the paper's five scenarios: figures, summary, report"),
     "train": ("train.train", "train PPO, SAC, TD3 (SB3) or MAPPO, IPPO, MASAC (BenchMARL)"),
+    "sweep": ("train.sweep", "training sweeps over seeds and hyperparameters (Ray Tune: --ray)"),
     "compare": ("train.compare", "every policy x scenario x shield: one table and plots"),
     "certify": ("train.certify", "the safety claim at scale, inside and outside the assumptions"),
     "adversary": ("train.adversary", "cross-entropy search for what breaks the shield's claim"),
