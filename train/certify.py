@@ -88,6 +88,7 @@ from ._args import (
 from .distributed import WHERE, check_ray_options, ray_field, run_units, workers_field
 from .figures import pyplot, save_png
 from .io import (
+    Throttled,
     atomic_write_json,
     atomic_write_text,
     claim_out,
@@ -517,14 +518,17 @@ def certify(args: CertifyArgs) -> dict:
                              None if args.ray else prog, args.shield, args.policy))
             for case, t, n in units if f"{case}/{t}" not in done]
 
+    checkpoint = Throttled(save)  # the whole checkpoint grows with the units: not every time
+
     def finished(key: str, unit: dict) -> None:
         done[key] = unit
-        save()
+        checkpoint.touch()
         if args.ray:  # in this process the unit advanced the bar step by step
             prog.advance_episodes(unit["episodes"])
 
-    run_units(todo, _run_unit, finished, ray=args.ray, workers=args.workers,
-              plugin=args.plugin)
+    with checkpoint:  # written at the end, also when interrupted
+        run_units(todo, _run_unit, finished, ray=args.ray, workers=args.workers,
+                  plugin=args.plugin)
     result = summarise([done[f"{c}/{t}"] for c, t, _ in units])
     if args.adversarial:
         result["adversarial"] = _run_adversary(args, done, save, args.quiet)

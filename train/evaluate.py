@@ -76,6 +76,7 @@ from ._args import (
 from .distributed import WHERE, check_ray_options, ray_field, run_units, workers_field
 from .figures import pyplot, save_png, trajectory_panels
 from .io import (
+    Throttled,
     atomic_write_json,
     atomic_write_text,
     claim_out,
@@ -373,6 +374,8 @@ class EvalRun:
             if isinstance(st["batches"], int):  # a checkpoint of batches played in order
                 st["batches"] = list(range(st["batches"]))
         self.spec = unit_spec(args)
+        self.checkpoint = Throttled(lambda: write_checkpoint(
+            self.ckpt_path, "eval", self.options, {"runs": self.state}))
         self._progress: dict = {}
         self.recordings: dict = {}
 
@@ -424,7 +427,7 @@ class EvalRun:
         timing["steps"] = timing["steps"] + result["timing"].get("steps", 0)
         if result.get("recording") is not None:
             self.recordings[shield] = result["recording"]
-        write_checkpoint(self.ckpt_path, "eval", self.options, {"runs": self.state})
+        self.checkpoint.touch()
 
     def finish(self) -> dict:
         """Write the outputs (every unit done) and return the summary."""
@@ -473,7 +476,11 @@ def run_all(runs: Sequence[EvalRun], ray: str | None, workers: int | None, plugi
             bar.steps += result["periods"] or 0
             bar.advance_episodes(len({r["episode"] for r in result["rows"]}))
 
-    run_units(units, run_unit, finished, ray=ray, workers=workers, plugin=plugin)
+    try:
+        run_units(units, run_unit, finished, ray=ray, workers=workers, plugin=plugin)
+    finally:  # the checkpoints are written at the end, also when interrupted
+        for run in runs:
+            run.checkpoint.flush()
 
 
 def evaluate(args: EvalArgs) -> dict:

@@ -18,14 +18,17 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
 __all__ = ["SCHEMA_VERSION", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
            "policy_fingerprint", "read_json", "content_hash", "validate_out", "claim_out",
-           "remove_outputs", "run_record", "differences", "write_checkpoint", "read_checkpoint"]
+           "remove_outputs", "run_record", "differences", "write_checkpoint", "read_checkpoint",
+           "Throttled"]
 
 SCHEMA_VERSION = 3
 """Version of every JSON file the package writes (the ``"schema_version"`` key). 2: every file
@@ -272,6 +275,38 @@ def write_checkpoint(path: str | os.PathLike, command: str, args: dict, state: d
     """Write a checkpoint of a run of ``command`` with ``args``: ``state`` plus the record and
     the content hash :func:`read_checkpoint` verifies."""
     return atomic_write_json(path, {**run_record(command, args), **state})
+
+
+class Throttled:
+    """A write (a checkpoint's) done at most every so often: :meth:`touch` after each change
+    writes when the last write is ``min_interval`` seconds old, or ``share``⁻¹ times as old as
+    it took (so writing a large checkpoint costs at most about ``share`` of the run's time);
+    :meth:`flush` writes what is pending — call it when the work ends, also on an exception or
+    an interrupt (``with`` does). Only a process killed outright loses the changes of its last
+    interval, which a resumed run redoes (the same units, the same results)."""
+
+    def __init__(self, write, min_interval: float = 1.0, share: float = 0.05):
+        self.write, self.min_interval, self.share = write, min_interval, share
+        self.last, self.cost, self.pending = -math.inf, 0.0, False
+
+    def touch(self) -> None:
+        self.pending = True
+        if time.monotonic() - self.last >= max(self.min_interval, self.cost / self.share):
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.pending:
+            return
+        t0 = time.monotonic()
+        self.write()
+        self.last = time.monotonic()
+        self.cost, self.pending = self.last - t0, False
+
+    def __enter__(self) -> Throttled:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.flush()
 
 
 def read_checkpoint(path: str | os.PathLike, command: str, args: dict,

@@ -470,3 +470,19 @@ def test_counts_have_an_upper_bound(module, flag, tmp_path, capsys):
     mod = importlib.import_module(f"train.{module}")
     assert mod.main([flag, str(10**20), "--out", str(tmp_path / "o")]) == 2
     assert f"{flag} must be <= 1e+09" in capsys.readouterr().err
+
+
+def test_a_throttled_checkpoint_writes_at_most_once_an_interval_and_always_at_the_end():
+    from train.io import Throttled
+
+    writes = []
+    ckpt = Throttled(lambda: writes.append(len(writes)), min_interval=3600.0)
+    with pytest.raises(KeyboardInterrupt), ckpt:
+        ckpt.touch()  # the first change is written at once
+        ckpt.touch()
+        ckpt.touch()  # within the interval: pending
+        assert writes == [0]
+        raise KeyboardInterrupt
+    assert writes == [0, 1]  # flushed on the way out
+    ckpt.flush()
+    assert writes == [0, 1]  # nothing pending: no write
