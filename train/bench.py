@@ -15,6 +15,8 @@ and min–max. Actions are pre-generated random actions on both sides.
    on law (10) driven into the centre of ``crossing`` first, so that the filters act (the
    share of vehicle-steps where they did is reported);
 5. one world with N in {4, 16, 64, 256}: time per agent-step;
+   and the cold start: the first step of item 1's env in a fresh process (two processes in a
+   row: the second loads the compiled kernels from numba's on-disk cache);
 6. SB3 PPO fps on ``Tracking-v0`` against PPO on ``Pendulum-v1`` (DummyVecEnv × 8,
    n_steps 256), and, reported beside it, PPO on our own batched SB3 VecEnv (8 worlds, the
    path of ``unicycle train``).
@@ -319,6 +321,44 @@ def _memory(log) -> dict:
     return out
 
 
+# --- cold start -----------------------------------------------------------------------------
+_COLD_SCRIPT = """
+import json, time
+t0 = time.perf_counter()
+import gymnasium as gym
+import unicycle_env
+from unicycle_env import _accel
+from train.bench import bench_scenario
+env = gym.make("unicycle_env/Tracking-v0", scenario=bench_scenario(), shield=True)
+env.reset(seed=0)
+t1 = time.perf_counter()
+env.step(env.action_space.sample())
+t2 = time.perf_counter()
+print(json.dumps({"ready_s": t1 - t0, "first_step_s": t2 - t1, "compiled": sum(
+    sum(d.stats.cache_misses.values()) for d in _accel.ENTRY_KERNELS.values()
+    if hasattr(d, "stats"))}))
+"""
+
+
+def _cold_start(log) -> dict:
+    """A fresh process's first step of the single env (item 1's configuration), twice: the
+    first process may compile the kernels (a new checkout or an edited source), the second must
+    load them from numba's on-disk cache; ``ready_s`` is the import, ``gym.make`` and reset
+    before it [s], ``compiled`` the kernel signatures the process compiled."""
+    import json
+    import subprocess
+
+    runs = [json.loads(subprocess.run([sys.executable, "-c", _COLD_SCRIPT], capture_output=True,
+                                      text=True, check=True).stdout.strip().splitlines()[-1])
+            for _ in range(2)]
+    out = {"first": runs[0], "second": runs[1], "first_step_s": runs[1]["first_step_s"]}
+    log(f"cold start: a fresh process's first step {runs[1]['first_step_s']:.3f} s after "
+        f"{runs[1]['ready_s']:.2f} s of import, make and reset, {runs[1]['compiled']} kernels "
+        f"compiled (the process before: {runs[0]['first_step_s']:.2f} s, "
+        f"{runs[0]['compiled']} compiled)")
+    return out
+
+
 # --- 6. PPO ----------------------------------------------------------------------------------
 def _ppo(total: int, repeats: int, log) -> dict:
     try:
@@ -386,6 +426,14 @@ def markdown(doc: dict) -> str:
         lines += ["", f"Memory: B = 8192 worlds of 4 vehicles with a 1.25 s delay buffer: "
                   f"{mem['rss_mb']:.0f} MB resident while stepping, peak "
                   f"{mem['peak_rss_mb']:.0f} MB (target < 300 MB resident)."]
+    cold = doc["results"].get("cold_start")
+    if cold:
+        c = cold["second"]
+        lines += ["", f"Cold start: a fresh process's first single-env step took "
+                  f"{c['first_step_s']:.3f} s (target <= 0.5 s) after {c['ready_s']:.2f} s of "
+                  f"import, make and reset; it compiled {c['compiled']} kernels (the process "
+                  f"before it: {cold['first']['first_step_s']:.2f} s, "
+                  f"{cold['first']['compiled']} compiled)."]
     lines += ["", "Ours includes noisy delayed sensing, the avoidance shield and RK4 with 4 "
               "substeps at 50 Hz; peers run their own default physics (VMAS: DiffDrive rk4)."]
     return "\n".join(lines) + "\n"
@@ -429,6 +477,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
         sizes = [4, 16, 64] if quick else [4, 16, 64, 256]
         results["scaling"] = _scaling(sizes, s(50 if quick else 200), repeats, log)
         results["memory"] = _memory(log)
+        results["cold_start"] = _cold_start(log)
         results["ppo"] = ({} if args.skip_ppo
                           else _ppo(2048 if quick else 20000, 1 if quick else 3, log))
         b = results["batched"]

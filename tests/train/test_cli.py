@@ -118,6 +118,9 @@ def test_bench_smoke_writes_ratios(tmp_path, capsys):
     assert set(bench.RATIO_KEYS) == set(doc["ratios"])
     assert doc["ratios"]["single_vs_pendulum"] > 0
     assert "| single_vs_pendulum |" in (tmp_path / "bench.md").read_text()
+    cold = doc["results"]["cold_start"]["second"]  # a second fresh process compiles nothing
+    assert cold["compiled"] == 0 and cold["first_step_s"] > 0
+    assert "Cold start:" in (tmp_path / "bench.md").read_text()
 
 
 BAD = [
