@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 import tomllib
 
 __all__ = ["Parser", "make_parser", "add_dataclass_options", "parse_into", "parse_assignments",
-           "check_minimums", "check_count", "run_cli", "MAX_DURATION"]
+           "check_minimums", "check_count", "run_cli", "MAX_DURATION", "INTERRUPTED"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -97,11 +97,20 @@ def check_minimums(args) -> None:
                 raise ValueError(f"{flag} must be <= {top:.3g}, got {value}")
 
 
+INTERRUPTED = 130
+"""The exit status of a command stopped by Ctrl-C (128 + SIGINT, the shell's convention)."""
+
+
 def run_cli(fn: Callable[[], int]) -> int:
     """Run ``fn``; a ``ValueError`` or an ``OSError`` (the filesystem refused something)
-    becomes one line on stderr and exit status 2."""
+    becomes one line on stderr and exit status 2, Ctrl-C one line and :data:`INTERRUPTED`
+    (what was finished is in the command's checkpoint: the same command resumes)."""
     try:
         return fn()
+    except KeyboardInterrupt:
+        print("interrupted: the finished work is in the checkpoint (eval, compare, certify, "
+              "reproduce, train, sweep); the same command resumes from it", file=sys.stderr)
+        return INTERRUPTED
     except ValueError as exc:
         message = str(exc)
     except OSError as exc:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -59,8 +60,9 @@ def check_ray_options(ray: str | None, workers: int | None) -> None:
                          "address)")
     if ray is None:
         return
-    if not ray.strip():
-        raise ValueError("--ray must be local, auto or a cluster address, got ''")
+    if ray not in ("local", "auto") and not re.fullmatch(r"(ray://)?[\w.\-\[\]:]+:\d+", ray):
+        raise ValueError(f"--ray must be local, auto or a cluster address HOST:PORT (such as "
+                         f"10.0.0.5:6379, or ray://HOST:PORT), got {ray!r}")
     import importlib.util
 
     if importlib.util.find_spec("ray") is None:
@@ -76,9 +78,9 @@ def _init(ray_module, address: str, workers: int | None) -> None:
     # spread every batch over all cores (numba's prange), several tasks fighting for them.
     runtime = {"env_vars": {"PYTHONPATH": os.pathsep.join(
         p for p in (here, os.environ.get("PYTHONPATH", "")) if p), "NUMBA_NUM_THREADS": "1"}}
-    if address == "local":
-        ray_module.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
-                        runtime_env=runtime)
+    if address == "local":  # a new instance here, never a cluster RAY_ADDRESS points to
+        ray_module.init(address="local", num_cpus=workers, include_dashboard=False,
+                        log_to_driver=False, runtime_env=runtime)
     else:
         ray_module.init(address=address, log_to_driver=False, runtime_env=runtime)
 
@@ -113,6 +115,8 @@ def run_units(units: Sequence[tuple[Any, tuple]], fn: Callable, on_done: Callabl
         for key, args in units:
             on_done(key, fn(*args))
         return
+    if not units:  # nothing left (a finished run started again): no Ray to start
+        return
     import ray as ray_module
 
     _init(ray_module, ray, workers)
@@ -126,4 +130,16 @@ def run_units(units: Sequence[tuple[Any, tuple]], fn: Callable, on_done: Callabl
             flying[task.remote(fn, args, plugin)] = key
         ready, _ = ray_module.wait(list(flying), num_returns=1)
         for ref in ready:
-            on_done(flying.pop(ref), ray_module.get(ref))
+            key = flying.pop(ref)
+            try:
+                result = ray_module.get(ref)
+            except ray_module.exceptions.RayTaskError as exc:
+                # A unit raised: the run stops with the unit's own error, as it would here,
+                # and the units in flight are cancelled (the finished ones are recorded).
+                for other in flying:
+                    ray_module.cancel(other, force=True)
+                cause = getattr(exc, "cause", None)
+                if isinstance(cause, Exception):
+                    raise cause from None
+                raise
+            on_done(key, result)

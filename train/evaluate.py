@@ -299,10 +299,17 @@ one run: the policy, a model perhaps, is loaded once)."""
 
 
 def unit_spec(args: EvalArgs) -> dict:
-    """What a work unit of the eval run needs, as plain values (sent to Ray workers)."""
-    return {k: getattr(args, k) for k in (
+    """What a work unit of the eval run needs, as plain values (sent to Ray workers). A policy
+    given as a path is made absolute (a worker may run in another folder) and carries its
+    sha256 (:func:`train.io.policy_fingerprint`), which every unit checks before it plays."""
+    spec = {k: getattr(args, k) for k in (
         "policy", "scenario", "condition", "episodes", "seed", "batch", "max_steps",
         "control_dt", "rule", "action_type", "scenario_options")}
+    inner = policy_path(args.policy)
+    if inner not in NAMED_POLICIES:
+        spec["policy"] = args.policy[:len(args.policy) - len(inner)] + str(Path(inner).resolve())
+    spec["policy_sha256"] = policy_fingerprint(policy_path(spec["policy"]))
+    return spec
 
 
 def run_unit(spec: dict, shield: str, c: int, record: bool = False,
@@ -315,6 +322,14 @@ def run_unit(spec: dict, shield: str, c: int, record: bool = False,
     episode 0 (batch 0, in this process only)."""
     import json
 
+    if spec["policy_sha256"] is not None:  # the driver's model, not another under its path
+        found = policy_fingerprint(policy_path(spec["policy"]))
+        if found != spec["policy_sha256"]:
+            raise ValueError(f"the policy {policy_path(spec['policy'])} is not the model the run "
+                             f"started with (sha256 {spec['policy_sha256'][:12]}..., found "
+                             f"{'none' if found is None else found[:12] + '...'} here): on a "
+                             "cluster every node needs the same file at that path; a model "
+                             "saved over it during the run is refused")
     key = json.dumps(spec, sort_keys=True, default=str)
     if _UNIT_SETUP.get("key") != key:
         scenario = conditioned(make_scenario(spec["scenario"], **spec["scenario_options"]),
@@ -419,12 +434,15 @@ class EvalRun:
         st = self.state[shield]
         if c in st["batches"]:  # a guard: a unit is never counted twice
             return
-        st["batches"] = sorted(st["batches"] + [c])
-        st["rows"] = sorted(st["rows"] + result["rows"],
-                            key=lambda r: (int(r["episode"]), int(r["agent"])))
-        timing = st.setdefault("timing", {"seconds": 0.0, "steps": 0})
-        timing["seconds"] = timing["seconds"] + result["timing"].get("seconds", 0.0)
-        timing["steps"] = timing["steps"] + result["timing"].get("steps", 0)
+        timing = st.get("timing", {"seconds": 0.0, "steps": 0})
+        # One assignment: an interrupt lands before or after it, never between the batch list
+        # and its rows (the checkpoint written on the way out stays consistent).
+        self.state[shield] = {
+            "batches": sorted(st["batches"] + [c]),
+            "rows": sorted(st["rows"] + result["rows"],
+                           key=lambda r: (int(r["episode"]), int(r["agent"]))),
+            "timing": {"seconds": timing["seconds"] + result["timing"].get("seconds", 0.0),
+                       "steps": timing["steps"] + result["timing"].get("steps", 0)}}
         if result.get("recording") is not None:
             self.recordings[shield] = result["recording"]
         self.checkpoint.touch()
@@ -521,26 +539,53 @@ def step_time_us(timing: dict) -> float | None:
 def _check_state(path: Path, state: dict, args: EvalArgs,
                  selected: Sequence[Metric] | None = None) -> None:
     """A checkpointed run (hash and options already verified) must hold the rows of exactly
-    its finished batches (a list of batch indices, or a count of the first ones in older
-    checkpoints), with every metric of this run (and, from checkpoints that have it, their
-    stepping time)."""
+    its finished batches — a list of distinct batch indices (integers), or a count of the first
+    ones in older checkpoints — one row per episode of those batches and vehicle, each once,
+    with every metric of this run (and, from checkpoints that have it, their stepping time). A
+    count of a seeded policy's batches (``random``) is refused: those batches drew from one
+    stream across batches, the batches played now are reseeded per batch."""
+    def bad(why: str) -> ValueError:
+        return ValueError(f"{path} is inconsistent: {why}; give --overwrite to start over")
+
     try:
         batches, rows = state["batches"], state["rows"]
-        done = set(range(int(batches))) if isinstance(batches, int) else {int(c) for c in batches}
-        episodes = {int(r["episode"]) for r in rows}
         timing = state.get("timing", {"seconds": 0.0, "steps": 0})
         float(timing["seconds"]), int(timing["steps"])
+        pairs = [(r["episode"], r["agent"]) for r in rows]
     except (KeyError, TypeError, ValueError):
         raise ValueError(f"{path} does not hold eval batches; give --overwrite to start "
                          "over") from None
     n_batches = -(-args.episodes // args.batch)
+
+    def index(c) -> bool:
+        return isinstance(c, int) and not isinstance(c, bool)
+
+    if index(batches):
+        if policy_path(args.policy) == "random":
+            raise ValueError(f"{path} was written before the random policy was reseeded per "
+                             "batch: its batches cannot be continued; give --overwrite to start "
+                             "over")
+        done = set(range(batches))
+    elif isinstance(batches, list) and all(index(c) for c in batches):
+        if len(set(batches)) != len(batches):
+            raise bad(f"a batch is listed twice ({sorted(batches)})")
+        done = set(batches)
+    else:
+        raise bad(f"the finished batches must be batch indices, got {batches!r}")
+    if not done <= set(range(n_batches)):
+        raise bad(f"batches {sorted(done - set(range(n_batches)))} are not batches of "
+                  f"{args.episodes} episodes in batches of {args.batch}")
+    if not all(index(e) and index(a) for e, a in pairs):
+        raise bad("episode and agent numbers must be integers")
+    if len(set(pairs)) != len(pairs):
+        raise bad("a row of an episode and vehicle is there twice")
     expected = {e for c in done for e in range(c * args.batch, min((c + 1) * args.batch,
                                                                    args.episodes))}
-    if not done <= set(range(n_batches)) or (isinstance(batches, list)
-                                               and len(batches) != len(done)) \
-            or episodes != expected:
-        raise ValueError(f"{path} is inconsistent: {len(done)} batches done but rows of "
-                         f"{len(episodes)} episodes; give --overwrite to start over")
+    agents = {a for _, a in pairs}
+    if {e for e, _ in pairs} != expected or set(pairs) != {(e, a) for e in expected
+                                                           for a in agents}:
+        raise bad(f"{len(done)} batches done but rows of {len({e for e, _ in pairs})} "
+                  "episodes, or an episode without a row of every vehicle")
     missing = missing_metrics(rows, selected)
     if missing:
         raise ValueError(f"{path} holds rows without the metric(s) {', '.join(missing)} "

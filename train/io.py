@@ -28,7 +28,7 @@ from pathlib import Path
 __all__ = ["SCHEMA_VERSION", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
            "policy_fingerprint", "read_json", "content_hash", "validate_out", "claim_out",
            "remove_outputs", "run_record", "differences", "write_checkpoint", "read_checkpoint",
-           "Throttled"]
+           "Throttled", "RUN_FILES"]
 
 SCHEMA_VERSION = 3
 """Version of every JSON file the package writes (the ``"schema_version"`` key). 2: every file
@@ -229,6 +229,33 @@ def remove_outputs(out: str | os.PathLike, files: Sequence[str]) -> list[Path]:
     return gone
 
 
+RUN_FILES = {"args.json": "train", "run.json": "train", "summary.json": None,
+             "checkpoint.json": None, "compare.json": "compare", "certify.json": "certify",
+             "filters.json": "certify", "sweep.json": "sweep", "bench.json": "bench",
+             "designs.json": "demo"}
+"""The files that mark a folder as the run folder of one of the commands (``None``: the file
+records which, in its ``"command"``): a command refuses an ``--out`` holding another command's,
+``--overwrite`` or not (it deletes only its own outputs)."""
+
+
+def _refuse_other_commands(out: Path, command: str, files: Sequence[str], flag: str) -> None:
+    own = {p.relative_to(out).as_posix() for p in _existing(out, files)}
+    for name, owner in RUN_FILES.items():
+        path = out / name
+        if name in own or not path.is_file():
+            continue
+        if owner is None:
+            try:
+                owner = json.loads(path.read_text()).get("command")
+            except (OSError, ValueError, AttributeError):
+                owner = None
+        if owner == command:
+            continue
+        raise ValueError(f"{flag} {out} holds the outputs of unicycle {owner or 'another run'} "
+                         f"({name}), not of unicycle {command}; choose another {flag} "
+                         "(--overwrite deletes only the outputs of this command)")
+
+
 def claim_out(out: str | os.PathLike, *, command: str, args: dict, files: Sequence[str],
               overwrite: bool = False, flag: str = "--out") -> Path:
     """Validate ``out`` (:func:`validate_out`) and make sure it holds no other run's outputs.
@@ -241,6 +268,7 @@ def claim_out(out: str | os.PathLike, *, command: str, args: dict, files: Sequen
     checked and before any work.
     """
     out = validate_out(out, flag)
+    _refuse_other_commands(out, command, files, flag)
     if overwrite:
         remove_outputs(out, files)
         return out
@@ -331,14 +359,16 @@ def read_checkpoint(path: str | os.PathLike, command: str, args: dict,
 
 def policy_fingerprint(policy: str) -> str | None:
     """sha256 of a policy given as a path (an SB3 model file, or a run folder's ``model.zip``
-    and ``normalization.json``), so that a resumed evaluation cannot mix two models saved
-    under one path; ``None`` for a built-in policy name."""
+    and ``normalization.json``, or a BenchMARL run's ``policy.pt``), so that a resumed
+    evaluation cannot mix two models saved under one path; ``None`` for a built-in policy
+    name."""
     import hashlib
 
     path = Path(policy)
     if not path.exists():
         return None
-    files = [path] if path.is_file() else [path / n for n in ("model.zip", "normalization.json")]
+    files = [path] if path.is_file() else [path / n for n in ("model.zip", "normalization.json",
+                                                               "policy.pt")]
     h = hashlib.sha256()
     for f in files:
         if f.is_file():

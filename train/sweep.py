@@ -199,6 +199,20 @@ def _owned(keys, where: str) -> str:
             + ("; hyperparameters go in [train.hp]" if "config" in owned else "") + ")")
 
 
+def _numbers_as_floats(value):
+    """``value`` with every int (not bool) as a float, in lists and tables too: 1 and 1.0 are
+    one value to a hyperparameter or an option."""
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int):
+        return float(value)
+    if isinstance(value, list):
+        return [_numbers_as_floats(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _numbers_as_floats(v) for k, v in value.items()}
+    return value
+
+
 def _grid(raw: dict, where: str) -> list[list]:
     """``[[key, values], ...]`` in the file's order; ``hp.NAME`` / ``option.NAME`` written as
     dotted keys (nested tables) are flattened."""
@@ -227,10 +241,14 @@ def _grid(raw: dict, where: str) -> list[list]:
         if not values:
             raise ValueError(f"{where} {key} is an empty list (a grid key needs one value or "
                              "more)")
-        shown = [json.dumps(v, sort_keys=True, default=str) for v in values]
-        dup = next((s for i, s in enumerate(shown) if s in shown[:i]), None)
+        shown = [json.dumps(_numbers_as_floats(v), sort_keys=True, default=str)
+                 for v in values]
+        dup = next((i for i, s in enumerate(shown) if s in shown[:i]), None)
         if dup is not None:
-            raise ValueError(f"{where} {key} lists {dup} twice")
+            first = shown.index(shown[dup])
+            raise ValueError(f"{where} {key} lists {json.dumps(values[dup], default=str)} "
+                             f"twice (as {json.dumps(values[first], default=str)}: the same "
+                             "value, the same trial)")
         if "." not in key:
             values = [_checked(TrainArgs, key, v, f"{where} {key}: value") for v in values]
         grid.append([key, list(values)])
@@ -244,6 +262,8 @@ def read_sweep(path: str | None) -> dict:
         raise ValueError("--config FILE is required: the sweep's TOML file (see unicycle "
                          "sweep --help)")
     p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"--config {path} is a folder; give the sweep's TOML file")
     if not p.is_file():
         raise ValueError(f"--config {path}: file not found")
     if p.suffix != ".toml":
@@ -283,6 +303,9 @@ def read_sweep(path: str | None) -> dict:
             raise ValueError(f"{path}: [eval.option] needs [eval] scenario (without it the "
                              "trials are evaluated on their training scenario with its "
                              "options)")
+    if "train" not in data and "grid" not in data:  # an empty file: not the defaults, unasked
+        raise ValueError(f"{path}: neither a [train] nor a [grid] table; a sweep gives at least "
+                         "one (unicycle sweep --help shows the format)")
     count = math.prod(len(v) for _, v in grid)
     if count > MAX_TRIALS:
         raise ValueError(f"{path}: [grid] makes {count} trials, more than {MAX_TRIALS}; split "
@@ -453,6 +476,12 @@ def run_trial(spec: dict) -> dict:
     is returned: ``{"index", "action"}`` with action ``trained``, ``resumed``, ``evaluated``
     (the training was done) or ``skipped``. A module-level function of plain arguments, so a
     Ray worker runs it as the driver would."""
+    import torch
+
+    # The trial's torch threads (train's --threads, default 1) for its training and its
+    # evaluation, here and on a Ray worker alike: the weights and metrics then do not depend
+    # on where the trial ran (torch's default, all cores, sums in another order).
+    torch.set_num_threads(int(spec["train"].get("threads", 1)))
     folder = Path(spec["folder"])
     quiet = bool(spec.get("quiet"))
     action = "skipped"
@@ -490,11 +519,10 @@ def _guarded(spec: dict) -> dict:
 
 
 def _tune_trial(config: dict, specs: list[dict]) -> None:
-    """The Ray Tune trainable: one trial, one torch thread (Tune counts it as one CPU)."""
-    import torch
+    """The Ray Tune trainable: one trial (Tune counts it as one CPU; the trial sets its torch
+    threads, :func:`run_trial`)."""
     from ray import tune
 
-    torch.set_num_threads(1)
     result = _guarded(specs[config["trial"]])
     tune.report({"action": result.get("action", ""), "error": result.get("error", "")})
 
@@ -722,6 +750,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle sweep") -> int
         print(f"results: {out / 'sweep.json'}, {out / 'sweep.csv'}, trial folders in "
               f"{out / 'trials'}")
         failed = [r for r in summary["trials"] if r["status"] != "done"]
+        if failed and all(r["status"] == "pending" for r in failed):
+            raise ValueError(f"{len(failed)} of {len(summary['trials'])} trials are not finished "
+                             "(interrupted); the same command resumes them")
         if failed:
             first = failed[0]
             raise ValueError(f"{len(failed)} of {len(summary['trials'])} trials did not finish "

@@ -148,7 +148,7 @@ class TrainArgs:
                 "the tracking penalty of the steps left to --max-episode-steps (discounted by "
                 "the run's gamma), so a policy cannot shorten its penalty by leaving the arena"})
     threads: int = dataclasses.field(default=1, metadata={
-        "help": "torch threads of --engine benchmarl [-] (1: no oversubscription beside the "
+        "help": "torch threads of the training [-] (1: no oversubscription beside the "
                 "collector on small machines)", "min": 1})
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress line"})
     plugin: str = plugin_field()
@@ -334,6 +334,9 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     else:
         hp = resolve_hyperparameters(args.algo, _read_config(args.config, args.algo),
                                      hp_overrides)
+    import torch
+
+    torch.set_num_threads(args.threads)  # the same weights whatever the machine's cores
     env, sb, normalizer = make_training_env(options, hp)
     tb = _tensorboard_dir(out)
     ckpt_dir = out / "checkpoints"

@@ -23,6 +23,7 @@ import hashlib
 import inspect
 import os
 import types
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -87,6 +88,9 @@ def _inner(fn):
     return fn if numba is None else numba.njit(fn)
 
 
+_UNCACHED = False  # set when numba could not cache a kernel (warned once)
+
+
 def _entry(fn, parallel: bool = False):
     """A kernel called from Python, cached on disk under :data:`SOURCE_STAMP`. The parallel
     variant of a function is a copy under another name (``<name>_parallel``): numba's cache key
@@ -97,7 +101,16 @@ def _entry(fn, parallel: bool = False):
         fn = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel",
                                 fn.__defaults__, fn.__closure__)
         fn.__qualname__ += "_parallel"
-    d = numba.njit(cache=True, parallel=parallel)(fn)
+    try:
+        d = numba.njit(cache=True, parallel=parallel)(fn)
+    except RuntimeError:  # no writable cache folder (numba: "no locator available")
+        global _UNCACHED
+        if not _UNCACHED:
+            _UNCACHED = True
+            warnings.warn("numba finds no writable cache folder: the kernels are compiled in "
+                          "every process (a few seconds at its first step); set "
+                          "NUMBA_CACHE_DIR to a writable folder", RuntimeWarning, stacklevel=2)
+        return numba.njit(parallel=parallel)(fn)
     index = getattr(getattr(d, "_cache", None), "_cache_file", None)
     if hasattr(index, "_source_stamp"):
         index._source_stamp = SOURCE_STAMP

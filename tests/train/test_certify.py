@@ -8,6 +8,7 @@ import pytest
 from safety.avoidance import RULES
 from safety.design import agent_designs, max_control_dt
 from train import certify as cf
+from train._args import INTERRUPTED
 from train.stats import wilson
 
 
@@ -70,8 +71,7 @@ def test_small_run_report_and_resume(tmp_path, interrupt_call):
 
     cut = tmp_path / "cut"
     calls = interrupt_call(cf, "_run_unit")
-    with pytest.raises(KeyboardInterrupt):
-        cf.main(common + ["--out", str(cut)])
+    assert cf.main(common + ["--out", str(cut)]) == INTERRUPTED
     assert len(json.loads((cut / "checkpoint.json").read_text())["units"]) == 1
     calls["n"] = 10
     assert cf.main(common + ["--out", str(cut)]) == 0

@@ -9,6 +9,7 @@ import ray  # noqa: E402 - the distributed extra is part of make test's install
 from tests.helpers import run_unicycle
 from tests.train import ray_units
 from train import certify as certify_mod
+from train._args import INTERRUPTED
 from train.distributed import check_ray_options, run_units
 
 TINY = ["--episodes", "12", "--vehicles", "3", "--outside-episodes", "5", "--duration", "4",
@@ -74,9 +75,8 @@ def test_certify_on_ray_equals_the_local_run_and_resumes(tmp_path, capsys, monke
         real(units, fn, record, **kw)
 
     monkeypatch.setattr(certify_mod, "run_units", stop_after_two)
-    with pytest.raises(KeyboardInterrupt):
-        certify_mod.main([*TINY, "--ray", "local", "--workers", "2",
-                          "--out", str(tmp_path / "ray")])
+    assert certify_mod.main([*TINY, "--ray", "local", "--workers", "2",
+                             "--out", str(tmp_path / "ray")]) == INTERRUPTED
     saved = json.loads((tmp_path / "ray" / "checkpoint.json").read_text())
     assert len(saved["units"]) == 2
     monkeypatch.setattr(certify_mod, "run_units", real)
@@ -138,8 +138,7 @@ def test_eval_on_ray_equals_the_local_run_and_resumes(tmp_path, capsys, monkeypa
         real(units, fn, record, **kw)
 
     monkeypatch.setattr(ev, "run_units", stop_after_two)
-    with pytest.raises(KeyboardInterrupt):
-        ev.main(["--policy", "random", *EVAL, "--out", str(tmp_path / "ray")])
+    assert ev.main(["--policy", "random", *EVAL, "--out", str(tmp_path / "ray")]) == INTERRUPTED
     saved = json.loads((tmp_path / "ray" / "checkpoint.json").read_text())
     assert sum(len(s["batches"]) for s in saved["runs"].values()) == 2
     monkeypatch.setattr(ev, "run_units", real)

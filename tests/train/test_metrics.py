@@ -16,6 +16,7 @@ from train import compare as cmp
 from train import evaluate as ev
 from train import metrics as mt
 from train import rollout as ro
+from train._args import INTERRUPTED
 from train.stats import summarise
 from unicycle_env.params import PRESETS
 from unicycle_env.scenarios import AgentSpec, Obstacle, Scenario, make_scenario
@@ -364,8 +365,7 @@ def test_a_checkpoint_without_a_metric_registered_since_is_refused(tmp_path, cap
     out = tmp_path / "ev"
     args = [*EVAL[:5], "1", *EVAL[6:], "--shield", "on"]  # --batch 1: two batches
     interrupt_call(ro, "_play")
-    with pytest.raises(KeyboardInterrupt):
-        ev.main([*args, "--out", str(out)])
+    assert ev.main([*args, "--out", str(out)]) == INTERRUPTED
     mt.register_metric(ShieldSteps)
     try:
         assert ev.main([*args, "--out", str(out)]) == 2

@@ -14,6 +14,7 @@ import pytest
 
 from tests.helpers import run_unicycle as _run
 from train import cli
+from train._args import INTERRUPTED
 
 # Valid, tiny options of each command that writes into --out.
 BASE = {
@@ -201,8 +202,7 @@ def test_eval_checkpoint_of_other_options_is_refused(tmp_path, capsys, interrupt
 
     out = tmp_path / "ev"
     interrupt_call(ro, "_play")
-    with pytest.raises(KeyboardInterrupt):
-        cli.main([*EVAL, "--out", str(out)])
+    assert cli.main([*EVAL, "--out", str(out)]) == INTERRUPTED
     assert json.loads((out / "checkpoint.json").read_text())["args"]["episodes"] == 4
     longer = [a if a != "4" else "6" for a in EVAL]  # --episodes 6
     code, err = _run([*longer, "--out", out], capsys)

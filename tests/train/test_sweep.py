@@ -17,6 +17,7 @@ pytest.importorskip("stable_baselines3")
 from tests.helpers import run_unicycle  # noqa: E402
 from train import cli  # noqa: E402
 from train import sweep as sweep_mod  # noqa: E402
+from train._args import INTERRUPTED
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -154,8 +155,7 @@ def test_a_rerun_skips_finished_trials_and_resumes_an_interrupted_one(
         return entry
 
     monkeypatch.setattr(sb3.CheckpointCallback, "save", save_then_stop)
-    with pytest.raises(KeyboardInterrupt):
-        sweep_mod.main(["--config", str(config), "--out", str(out), "--quiet"])
+    assert sweep_mod.main(["--config", str(config), "--out", str(out), "--quiet"]) == INTERRUPTED
     monkeypatch.setattr(sb3.CheckpointCallback, "save", real)
     first, second = out / "trials" / "0-seed=0", out / "trials" / "1-seed=1"
     partial = _read(out / "sweep.json")
@@ -250,6 +250,10 @@ ERRORS = {
     "bad scenario option": ("[train.option]\nn_agents = 3\n", "n_agents"),
     "bad eval key": ("[eval]\nepisodes = 2\nbogus = 1\n", "[eval] has unknown key(s) bogus"),
     "bad toml": ("[train\n", "is not valid TOML"),
+    "empty file": ("", "neither a [train] nor a [grid] table"),
+    "only eval": ("[eval]\nepisodes = 2\n", "neither a [train] nor a [grid] table"),
+    "duplicate after coercion": ("[grid]\n'hp.gamma' = [1, 1.0]\n",
+                                 "[grid] hp.gamma lists 1.0 twice (as 1"),
     "too many trials": (f"[grid]\nseed = {list(range(101))}\n'hp.gamma' = {list(range(100))}\n",
                         "makes 10100 trials, more than 10000"),
 }
@@ -267,6 +271,9 @@ def test_option_errors_are_one_line_before_any_extra_is_imported(tmp_path):
                                         "--workers is an option of --ray")
     cases["missing config"] = (["sweep", "--config", str(tmp_path / "none.toml")],
                                "none.toml: file not found")
+    cases["config a folder"] = (["sweep", "--config", str(tmp_path)], "is a folder")
+    cases["bad ray address"] = (["sweep", "--config", str(good), "--ray", "lokal"],
+                                "--ray must be local, auto or a cluster address")
     cases["no config"] = (["sweep"], "--config FILE is required")
     code = (
         "import contextlib, io, json, sys\n"
