@@ -408,17 +408,21 @@ def _checked_trial(trial: dict, options: dict, path: str) -> dict:
             "n_envs": args.n_envs, "eval": ev, "given": given}
 
 
-def _check_hyperparameters(specs: list[dict]) -> None:
-    """The trials' hyperparameters against their engine's table (imports the engine)."""
+def _check_hyperparameters(specs: list[dict], path: str) -> None:
+    """The trials' hyperparameters against their engine's table (imports the engine); an error
+    names the config file and the trial, as the other checks do."""
     for spec in specs:
-        if spec["engine"] == "benchmarl":
-            from .marl import resolve_hyperparameters as marl_hp
+        try:
+            if spec["engine"] == "benchmarl":
+                from .marl import resolve_hyperparameters as marl_hp
 
-            marl_hp(spec["algo"], spec["n_envs"], spec["hp"])
-        else:
-            from .sb3 import resolve_hyperparameters
+                marl_hp(spec["algo"], spec["n_envs"], spec["hp"])
+            else:
+                from .sb3 import resolve_hyperparameters
 
-            resolve_hyperparameters(spec["algo"], spec["hp"])
+                resolve_hyperparameters(spec["algo"], spec["hp"])
+        except ValueError as exc:
+            raise ValueError(f"{path}: trial {spec['name']}: {exc}") from None
 
 
 # --- one trial ---------------------------------------------------------------------------------
@@ -649,7 +653,7 @@ def sweep(args: SweepArgs) -> dict:
         specs.append(spec)
     columns = select_metrics((options["eval"] or {}).get("columns") or None,
                              flag="[eval] columns", default=HEADLINE)
-    _check_hyperparameters(specs)  # imports the engine: the last check
+    _check_hyperparameters(specs, args.config)  # imports the engine: the last check
     claim_out(args.out, command="sweep", args=options, files=OUTPUTS, overwrite=args.overwrite)
     out = out_dir
     if args.overwrite:

@@ -298,3 +298,13 @@ def test_option_errors_are_one_line_before_any_extra_is_imported(tmp_path):
         assert status == 2, (name, err)
         assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), (name, err)
         assert needle in err, (name, err)
+
+
+def test_a_bad_hyperparameter_names_the_config_and_the_trial(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    config = tmp_path / "bad.toml"
+    config.write_text("[train]\nalgo = 'ppo'\n[train.hp]\nlearnin_rate = 1e-3\n")
+    code, err = run_unicycle(["sweep", "--config", config, "--out", tmp_path / "o"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert f"{config}: trial 0: " in err and "learnin_rate" in err
+    assert not (tmp_path / "o").exists()  # checked before any work
