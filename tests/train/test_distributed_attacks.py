@@ -168,6 +168,7 @@ max_steps = 20
 """
 
 
+@pytest.mark.slow  # CI time: run with -m slow
 def test_fixed_sweep_on_ray_trains_other_models_than_here(tmp_path):
     """The Tune trainable calls ``torch.set_num_threads(1)``; a trial run here trains with
     torch's default (all cores). With the default net (64, 64) and n_envs = 2 the weights and
@@ -319,6 +320,7 @@ def test_fixed_checkpoint_rows_missing_or_duplicated_are_merged(tmp_path, edit):
 
 
 # --- D9: no writable cache folder -> the package cannot be imported -------------------------------
+@pytest.mark.slow  # CI time: run with -m slow
 def test_fixed_import_fails_when_numba_finds_no_writable_cache_folder():
     """``_entry`` uses ``numba.njit(cache=True)``, which raises at decoration ("cannot cache
     function '_rk4_kernel': no locator available") when neither the package's __pycache__
@@ -443,7 +445,7 @@ def test_ray_options_fail_in_one_line_before_any_work(tmp_path, command, where,
 
 
 @pytest.mark.parametrize("policy, size", [
-    ("resolve:random", ["--episodes", "5", "--batch", "2"]),
+    pytest.param("resolve:random", ["--episodes", "5", "--batch", "2"], marks=pytest.mark.slow),
     pytest.param("random", ["--episodes", "3", "--batch", "8"], marks=pytest.mark.slow)])
 def test_eval_on_ray_equals_here_with_filters_condition_and_figures(tmp_path, policy,
                                                                           size):
@@ -470,6 +472,7 @@ def test_eval_of_a_trained_ego_policy_on_ray_equals_here(models, tmp_path):
         (tmp_path / "ray" / "episodes.csv").read_bytes()
 
 
+@pytest.mark.slow  # CI time: run with -m slow
 def test_kill_9_of_the_driver_then_resume_equals_an_uninterrupted_run(tmp_path):
     argv = ["eval", "--policy", "random", "--scenario", "crossing", "--episodes", "40",
             "--batch", "2", "--max-steps", "200", "--shield", "both", "--quiet"]
@@ -527,6 +530,7 @@ def _probe(cwd, *args, env=None) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # CI time: run with -m slow
 def test_editing_a_terms_file_recompiles_and_runs_the_new_code(tmp_path):
     """A copy of the packages (its own __pycache__): the second process loads, an edit of
     unicycle_env/rewards.py recompiles and uses the new reward, the cache stays one entry per

@@ -308,3 +308,21 @@ def test_a_bad_hyperparameter_names_the_config_and_the_trial(tmp_path, capsys):
     assert code == 2 and len(err.strip().splitlines()) == 1
     assert f"{config}: trial 0: " in err and "learnin_rate" in err
     assert not (tmp_path / "o").exists()  # checked before any work
+
+
+def test_a_trial_sets_its_torch_threads_wherever_it_runs(tmp_path):
+    """A trial trains and evaluates with train's ``threads`` (default 1), here as on a Ray
+    worker: with torch's default (all cores) here and 1 on Ray, the weights differed."""
+    torch = pytest.importorskip("torch")
+    folder = tmp_path / "trial"
+    folder.mkdir()
+    (folder / "run.json").write_text("{}")  # finished: run_trial only sets up and skips
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        for threads, want in (({}, 1), ({"threads": 2}, 2)):
+            result = sweep_mod.run_trial({"index": 0, "folder": str(folder), "quiet": True,
+                                          "train": threads, "eval": None})
+            assert result["action"] == "skipped" and torch.get_num_threads() == want
+    finally:
+        torch.set_num_threads(old)
