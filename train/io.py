@@ -20,6 +20,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import tempfile
 import time
 from collections.abc import Sequence
@@ -27,8 +28,8 @@ from pathlib import Path
 
 __all__ = ["SCHEMA_VERSION", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
            "policy_fingerprint", "read_json", "content_hash", "validate_out", "claim_out",
-           "remove_outputs", "run_record", "differences", "write_checkpoint", "read_checkpoint",
-           "Throttled", "RUN_FILES"]
+           "remove_outputs", "remove_folders", "run_record", "differences", "write_checkpoint",
+           "read_checkpoint", "Throttled", "RUN_FILES"]
 
 SCHEMA_VERSION = 3
 """Version of every JSON file the package writes (the ``"schema_version"`` key). 2: every file
@@ -227,6 +228,17 @@ def remove_outputs(out: str | os.PathLike, files: Sequence[str]) -> list[Path]:
     for p in gone:
         p.unlink()
     return gone
+
+
+def remove_folders(out: str | os.PathLike, names: Sequence[str]) -> None:
+    """Delete the sub-folders ``names`` of ``out`` that exist (a symbolic link is unlinked, not
+    followed): the folders an ``--overwrite`` replaces (``tb/``, ``trials/``, ...)."""
+    for name in names:
+        path = Path(out) / name
+        if path.is_symlink():
+            path.unlink()
+        elif path.is_dir():
+            shutil.rmtree(path)
 
 
 RUN_FILES = {"args.json": "train", "run.json": "train", "summary.json": None,

@@ -79,7 +79,6 @@ import itertools
 import json
 import math
 import re
-import shutil
 import sys
 import traceback
 import typing
@@ -100,6 +99,7 @@ from .io import (
     claim_out,
     differences,
     read_json,
+    remove_folders,
     run_record,
 )
 from .metrics import definitions, metrics, select_metrics
@@ -657,11 +657,7 @@ def sweep(args: SweepArgs) -> dict:
     claim_out(args.out, command="sweep", args=options, files=OUTPUTS, overwrite=args.overwrite)
     out = out_dir
     if args.overwrite:
-        for sub in ("trials", "tune"):
-            if (out / sub).is_symlink():
-                (out / sub).unlink()
-            elif (out / sub).is_dir():
-                shutil.rmtree(out / sub)
+        remove_folders(out, ("trials", "tune"))
     n = len(specs)
     errors: dict[int, str] = {}
     for spec in specs:
@@ -718,8 +714,7 @@ def _run_tune(pending: list[dict], args: SweepArgs, out: Path, done) -> None:
                 done(pending[k], {"action": result.get("action"),
                                   "error": result.get("error") or None})
 
-    if (out / "tune").is_dir():
-        shutil.rmtree(out / "tune")
+    remove_folders(out, ("tune",))  # Tune's state of an earlier --ray run
     trainable = tune.with_resources(tune.with_parameters(_tune_trial, specs=pending),
                                     {"cpu": 1})
     tuner = tune.Tuner(

@@ -47,7 +47,6 @@ import dataclasses
 import io
 import json
 import platform
-import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -72,6 +71,7 @@ from .io import (
     claim_out,
     differences,
     read_json,
+    remove_folders,
     validate_out,
 )
 from .plugins import (
@@ -308,11 +308,7 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
         claim_out(out, command="train", args=options, files=OUTPUTS + MARL_OUTPUTS,
                   overwrite=args.overwrite)
         if args.overwrite:
-            for sub in ("tb", "benchmarl"):
-                if (out / sub).is_symlink():
-                    (out / sub).unlink()
-                elif (out / sub).is_dir():
-                    shutil.rmtree(out / sub)
+            remove_folders(out, ("tb", "benchmarl"))
     if options.get("engine", "sb3") == "benchmarl":
         from .marl import train_benchmarl
 

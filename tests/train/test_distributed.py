@@ -33,6 +33,22 @@ def _strip(d):
     return d
 
 
+def _stop_after_two(run_units):
+    """``run_units`` of a driver interrupted (Ctrl-C) once two units are recorded."""
+    def stopping(units, fn, on_done, **kw):
+        seen = []
+
+        def record(key, result):
+            on_done(key, result)
+            seen.append(key)
+            if len(seen) == 2:
+                raise KeyboardInterrupt
+
+        run_units(units, fn, record, **kw)
+
+    return stopping
+
+
 def test_options_are_checked_before_ray():
     with pytest.raises(ValueError, match="--workers is an option of --ray"):
         check_ray_options(None, 2)
@@ -62,19 +78,7 @@ def test_certify_on_ray_equals_the_local_run_and_resumes(tmp_path, capsys, monke
     assert code == 0, err
     # An interrupted driver: stop after two finished units, then resume on Ray.
     real = certify_mod.run_units
-
-    def stop_after_two(units, fn, on_done, **kw):
-        seen = []
-
-        def record(key, result):
-            on_done(key, result)
-            seen.append(key)
-            if len(seen) == 2:
-                raise KeyboardInterrupt
-
-        real(units, fn, record, **kw)
-
-    monkeypatch.setattr(certify_mod, "run_units", stop_after_two)
+    monkeypatch.setattr(certify_mod, "run_units", _stop_after_two(real))
     assert certify_mod.main([*TINY, "--ray", "local", "--workers", "2",
                              "--out", str(tmp_path / "ray")]) == INTERRUPTED
     saved = json.loads((tmp_path / "ray" / "checkpoint.json").read_text())
@@ -125,19 +129,7 @@ def test_eval_on_ray_equals_the_local_run_and_resumes(tmp_path, capsys, monkeypa
     assert code == 0, err
     # Interrupted here after two units, resumed on Ray.
     real = ev.run_units
-
-    def stop_after_two(units, fn, on_done, **kw):
-        seen = []
-
-        def record(key, result):
-            on_done(key, result)
-            seen.append(key)
-            if len(seen) == 2:
-                raise KeyboardInterrupt
-
-        real(units, fn, record, **kw)
-
-    monkeypatch.setattr(ev, "run_units", stop_after_two)
+    monkeypatch.setattr(ev, "run_units", _stop_after_two(real))
     assert ev.main(["--policy", "random", *EVAL, "--out", str(tmp_path / "ray")]) == INTERRUPTED
     saved = json.loads((tmp_path / "ray" / "checkpoint.json").read_text())
     assert sum(len(s["batches"]) for s in saved["runs"].values()) == 2
