@@ -47,7 +47,14 @@ import numpy as np
 
 __all__ = ["FilterInputs", "SafetyFilter", "NoFilter", "register_filter", "unregister_filter",
            "make_filter", "filter_names", "filter_name", "is_no_filter", "SHIELD_ALIASES",
-           "BUILTIN_FILTERS", "RESERVED_DIAGNOSTICS"]
+           "BUILTIN_FILTERS", "RESERVED_DIAGNOSTICS", "intervention_terms"]
+
+
+def intervention_terms(du1, du2):
+    """The intervention ‖u − u^o‖ [m/s^2] from the components of ``u − u^o`` (elementwise;
+    numbers or arrays): how far a filter moved the nominal input (``shield_intervention``)."""
+    return np.sqrt(du1 * du1 + du2 * du2)
+
 
 RESERVED_DIAGNOSTICS = ("active", "u", "u_nominal", "intervention", "nearest_estimate")
 """Shield info keys (``shield_<key>``) the world fills itself; a filter's diagnostics cannot

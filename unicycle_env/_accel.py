@@ -31,6 +31,7 @@ import numpy as np
 
 from agents.tracking import g_saturated_terms, law10_terms
 from safety.avoidance import disc_scale, gamma_c, gradient_terms, law_terms, value_terms
+from safety.base import intervention_terms
 from safety.cbf import barrier_terms, braking_terms
 from safety.qp2 import TOL, line_circle_terms, line_line_terms, three_pieces_terms
 
@@ -77,7 +78,8 @@ def enabled() -> bool:
 
 _SOURCES = sorted({inspect.getsourcefile(f) for f in (
     rhs_terms, reward_terms, disc_to_square_terms, clip_norm_terms, lissajous_terms,
-    g_saturated_terms, disc_scale, barrier_terms, line_circle_terms)} | {__file__})
+    g_saturated_terms, disc_scale, barrier_terms, line_circle_terms, intervention_terms)}
+    | {__file__})
 SOURCE_STAMP = hashlib.sha256(b"".join(Path(f).read_bytes() for f in _SOURCES)).digest()
 """sha256 of the source files of the kernels' code (this file and the ``*_terms`` modules):
 the freshness stamp of every cached kernel."""
@@ -268,13 +270,14 @@ FLOAT_COLUMNS = (("u_nominal", 2), ("u_filtered", 2), ("nearest_estimate", 1), (
                  ("u", 2), ("V", 1), ("slack", 1),
                  ("requested_torques", 2), ("torques", 2), ("min_distance", 1),
                  ("margin", 1), ("tracking_error", 1), ("reward_tracking", 1),
-                 ("reward_effort", 1), ("reward_safety", 1), ("reward_contact", 1))
+                 ("reward_effort", 1), ("reward_safety", 1), ("reward_contact", 1),
+                 ("intervention", 1))
 """The float outputs of the step per vehicle, ``(name, width)`` in column order: u^o, the
 filter's u (u^o where it did not act), the nearest estimated distance, the applied action, u of
 the applied action, the paper's law's largest avoidance value (17) over the sensed entities
 (its ``V`` diagnostic), the CBF-QP filter's slack (its ``slack`` diagnostic), requested and
-applied torques, the measurements and the reward
-terms."""
+applied torques, the measurements, the reward terms and the intervention ‖u − u^o‖ of u and
+u^o (:func:`safety.base.intervention_terms`, the infos' ``shield_intervention``)."""
 BOOL_COLUMNS = (("shield_active", 1), ("saturated", 1), ("cost", 1), ("contact", 1),
                 ("out_of_arena", 1), ("overspeed", 1))
 """The boolean outputs of the step per vehicle, in column order."""
@@ -286,11 +289,13 @@ F_UNOM, F_UFILT, F_NEAR, F_ACT, F_U, F_V, F_SLACK = (_FO[k] for k in (
 F_REQ, F_TQ, F_DMIN, F_MARGIN, F_TRACK = (_FO[k] for k in (
     "requested_torques", "torques", "min_distance", "margin", "tracking_error"))
 F_REWARD = _FO["reward_tracking"]  # the four reward terms follow in REWARD_TERMS' order
+F_INTERV = _FO["intervention"]
 B_ACTIVE, B_SAT, B_COST, B_CONTACT, B_ARENA, B_SPEED = (_BO[k] for k, _ in BOOL_COLUMNS)
 
 
 _grad, _value, _gamma_c = _inner(gradient_terms), _inner(value_terms), _inner(gamma_c)
 _law, _scale = _inner(law_terms), _inner(disc_scale)
+_interv = _inner(intervention_terms)
 
 
 @_inner
@@ -616,6 +621,7 @@ def _step_kernel(st, ctl, c, fc, dr, out_f, out_b, values):
     # of one vehicle for the shield, the CBF-QP's constraints and its solver's scratch.
     rel_all, q_all = np.empty((B, E, 2)), np.empty((B, 4, E))
     qm_all = np.empty((B, E), dtype=np.bool_)
+    bad = 0  # vehicles whose state is no longer finite
     for b in numba.prange(B):  # worlds are independent (threads when compiled parallel)
         rel, qm = rel_all[b], qm_all[b]
         qx, qy, qb, qw = q_all[b, 0], q_all[b, 1], q_all[b, 2], q_all[b, 3]
@@ -691,6 +697,7 @@ def _step_kernel(st, ctl, c, fc, dr, out_f, out_b, values):
             # --- torques from the (shielded) action, saturation, RK4 ------------------
             u1, u2 = _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
             out_f[b, i, F_U], out_f[b, i, F_U + 1] = u1, u2
+            out_f[b, i, F_INTERV] = _interv(u1 - un1, u2 - un2)
             if tq:
                 tl, tr = a1 * M, a2 * M
             else:
@@ -712,6 +719,9 @@ def _step_kernel(st, ctl, c, fc, dr, out_f, out_b, values):
                                          vp[i, VP_J], h_, substeps)
             state[b, i, 0], state[b, i, 1], state[b, i, 2] = s0, s1, s2
             state[b, i, 3], state[b, i, 4] = s3, s4
+            if not (np.isfinite(s0) and np.isfinite(s1) and np.isfinite(s2)
+                    and np.isfinite(s3) and np.isfinite(s4)):
+                bad += 1  # World.step raises (the numpy path's check, not repeated in Python)
         t[b] = t[b] + dt
         # --- entity centres at the new time, into the history --------------------------
         for i in range(N):
@@ -791,7 +801,7 @@ def _step_kernel(st, ctl, c, fc, dr, out_f, out_b, values):
             out_f[b, i, F_REWARD + 2], out_f[b, i, F_REWARD + 3] = r3, r4
             out_b[b, i, B_ARENA] = abs(zx) > arena or abs(zy) > arena
             out_b[b, i, B_SPEED] = (abs(x[3]) > vp[i, VP_VLIM]) or (abs(x[4]) > vp[i, VP_WLIM])
-    return new_ptr
+    return new_ptr, bad
 
 
 def _observe_kernel(state, t, ref, consts, est, sensed, moving, K, out):
@@ -850,8 +860,22 @@ _KERNELS = {"step": (_entry(_step_kernel), _entry(_step_kernel, parallel=True)),
 """The step and observation kernels, ``(serial, parallel)``; ``numba.prange`` is ``range`` in
 the first."""
 
+_step_serial, _observe_serial = _KERNELS["step"][0], _KERNELS["observe"][0]
+
+
+def _step_observe_kernel(st, ctl, c, fc, dr, out_f, out_b, values, oc, moving, K, obs):
+    """The serial step kernel, then the serial observation kernel of the new state into
+    ``obs``: one call from Python for an env's step and its observations."""
+    res = _step_serial(st, ctl, c, fc, dr, out_f, out_b, values)
+    _observe_serial(st[0], st[1], st[2], oc, st[6], st[9], moving, K, obs)
+    return res
+
+
+_STEP_OBSERVE = _entry(_step_observe_kernel)
+
 ENTRY_KERNELS = {"rk4": _rk4_kernel, "shield": _shield_kernel, "qp": _qp_kernel,
                  "step": _KERNELS["step"][0], "step_parallel": _KERNELS["step"][1],
+                 "step_observe": _STEP_OBSERVE,
                  "observe": _KERNELS["observe"][0],
                  "observe_parallel": _KERNELS["observe"][1]}
 """Every kernel called from Python (numba dispatchers when numba is installed; their
@@ -924,26 +948,47 @@ def _consts_tuple(w) -> tuple:
 
 
 
-def world_step(w, action, draws, torque, on, background) -> dict:
-    """The compiled :meth:`World.step` (same arguments, after validation); updates ``w`` in
-    place and returns the same per-vehicle arrays as the numpy path, read from the kernel's
-    named columns (:data:`FLOAT_COLUMNS`, :data:`BOOL_COLUMNS`)."""
+def world_step(w, action, draws, flags, layout=None):
+    """The compiled :meth:`World.step` of validated arguments (``flags``: the world's
+    :class:`~unicycle_env.world.StepFlags`); updates ``w`` in place and returns the kernel's
+    fresh output arrays ``out_f`` ``(B, N, N_FLOAT)`` and ``out_b`` ``(B, N, N_BOOL)`` (named
+    columns :data:`FLOAT_COLUMNS`, :data:`BOOL_COLUMNS`; :func:`unpack` names them), the
+    number of vehicles whose state is no longer finite, and, with an
+    :class:`~unicycle_env.observations.ObservationLayout` of ``w`` whose build may be compiled,
+    its observations of the new state (:func:`observe`; else None): for a few worlds in the
+    same compiled call."""
     B, N, E = w.B, w.N, w.E
     out_f = np.empty((B, N, N_FLOAT))
-    out_b = np.zeros((B, N, N_BOOL), dtype=np.bool_)
+    out_b = np.empty((B, N, N_BOOL), dtype=np.bool_)
     values = np.zeros((B, N, E))
-    on = np.asarray(on, dtype=np.bool_)
-    on = np.ascontiguousarray(on.reshape(1, N) if on.ndim == 1 else on)  # (1, N) or (B, N)
+    on = flags.kernel_on
     # Plain tuples in the field order of StepState and StepControl (numba dispatches on
     # tuples in C; a NamedTuple argument would take its slow typeof path).
     st = (w.state, w.t, w._ref, w.obstacles, w._mover, w.hist, w.est, w.has_est, w.drops,
           w.sensed)
-    shielding = on | w.cooperating if w.cooperating.any() else on
-    ctl = (np.ascontiguousarray(action, dtype=np.float64), torque, on, shielding, background,
-           bool(on.any()), int(w.ptr))
-    w.ptr = int(_pick("step", B)(st, ctl, _consts_tuple(w), step_filter(w), tuple(draws),
-                                 out_f, out_b, values))
-    return {  # the named columns (FLOAT_COLUMNS, BOOL_COLUMNS; u_filtered stays inside)
+    ctl = (action if action.dtype == np.float64 and action.flags.c_contiguous
+           else np.ascontiguousarray(action, dtype=np.float64),
+           flags.kernel_torque, on, on | w.cooperating if w._any_cooperating else on,
+           flags.kernel_background, flags.any_on, w.ptr)
+    obs = None
+    if layout is not None and B < PARALLEL_MIN_WORLDS:
+        obs = np.empty((B, N, layout.dim), dtype=np.float32)
+        ptr, bad = _STEP_OBSERVE(st, ctl, _consts_tuple(w), step_filter(w), draws, out_f,
+                                 out_b, values, layout._consts, layout._moving,
+                                 layout.n_neighbours, obs)
+    else:
+        ptr, bad = _pick("step", B)(st, ctl, _consts_tuple(w), step_filter(w), draws, out_f,
+                                    out_b, values)
+    w.__dict__["ptr"] = ptr  # an int (not a packed constant: World.__setattr__ not needed)
+    if layout is not None and obs is None:
+        obs = observe(layout)
+    return out_f, out_b, bad, obs
+
+
+def unpack(w, out_f, out_b) -> dict:
+    """The per-vehicle arrays of :meth:`World.step` from the kernel's columns (views; the
+    filter's u, ``u_filtered``, stays inside)."""
+    return {
         "u_nominal": out_f[:, :, F_UNOM:F_UNOM + 2], "nearest_estimate": out_f[:, :, F_NEAR],
         "action": out_f[:, :, F_ACT:F_ACT + 2], "u": out_f[:, :, F_U:F_U + 2],
         "requested_torques": out_f[:, :, F_REQ:F_REQ + 2], "torques": out_f[:, :, F_TQ:F_TQ + 2],
@@ -958,11 +1003,20 @@ def world_step(w, action, draws, torque, on, background) -> dict:
         "shield_diagnostics": _diagnostics(w.filter.diagnostics, out_f)}
 
 
+DIAGNOSTIC_COLUMNS = {"V": (F_V, False), "slack": (F_SLACK, False),
+                      "infeasible": (F_SLACK, True)}
+"""The built-in filters' diagnostics in the kernel's float columns: ``name: (column,
+positive)``, ``positive`` for a flag that is 1.0 where the column is > 0 (``infeasible``: the
+CBF-QP needed slack)."""
+
+
 def _diagnostics(names, out_f) -> dict:
-    """The filter's declared diagnostics from the kernel's columns."""
-    cols = {"V": lambda: out_f[:, :, F_V], "slack": lambda: out_f[:, :, F_SLACK],
-            "infeasible": lambda: (out_f[:, :, F_SLACK] > 0).astype(float)}
-    return {name: cols[name]() for name in names}
+    """The filter's declared diagnostics from the kernel's columns (:data:`DIAGNOSTIC_COLUMNS`)."""
+    out = {}
+    for name in names:
+        col, positive = DIAGNOSTIC_COLUMNS[name]
+        out[name] = (out_f[:, :, col] > 0).astype(float) if positive else out_f[:, :, col]
+    return out
 
 
 def observe(layout) -> np.ndarray:

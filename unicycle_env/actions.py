@@ -11,6 +11,8 @@ infinite actions are rejected with ``ValueError``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ["ACTION_TYPES", "square_to_disc", "disc_to_square", "square_to_disc_terms",
@@ -60,14 +62,18 @@ def acceleration_action(u: np.ndarray, mu_bar) -> np.ndarray:
     return np.clip(disc_to_square(clip_to_disc(u, mu[..., 0]) / mu), -1.0, 1.0)
 
 
-def check_action(action, shape: tuple[int, ...], name: str = "action") -> np.ndarray:
-    """Validate and clip an action to ``[-1, 1]``; ``ValueError`` on a wrong shape, a dtype
-    that is not real numbers (strings, booleans, complex, objects) or NaN/inf."""
-    raw = np.asarray(action)
+def check_action(action, shape: tuple[int, ...], name: str = "action",
+                 clip: bool = True) -> np.ndarray:
+    """Validate an action and clip it to ``[-1, 1]`` (``clip=False``: unclipped, for a caller
+    whose world step clips it); ``ValueError`` on a wrong shape, a dtype that is not real
+    numbers (strings, booleans, complex, objects) or NaN/inf. Returns float64 when clipped
+    (unclipped: the float array as given)."""
+    raw = action if type(action) is np.ndarray else np.asarray(action)
     if raw.dtype.kind == "f" and raw.shape == shape:  # the common case, checked quickly
-        if not np.isfinite(raw).all():
+        if not (all(map(math.isfinite, raw.tolist())) if raw.ndim == 1
+                else np.isfinite(raw).all()):
             raise ValueError(_not_finite(name, raw))
-        return np.clip(raw, -1.0, 1.0).astype(float, copy=False)
+        return np.clip(raw, -1.0, 1.0).astype(float, copy=False) if clip else raw
     if raw.dtype.kind not in "iuf":
         raise ValueError(f"{name} must be real numbers (int or float) with shape {shape}, got "
                          f"dtype {raw.dtype} ({action!r})")
@@ -76,7 +82,7 @@ def check_action(action, shape: tuple[int, ...], name: str = "action") -> np.nda
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(_not_finite(name, arr))
-    return np.clip(arr, -1.0, 1.0)
+    return np.clip(arr, -1.0, 1.0) if clip else arr
 
 
 def _not_finite(name: str, arr: np.ndarray) -> str:

@@ -98,6 +98,12 @@ class ObservationLayout:
             [w.k * n, w.mu_bar * n, w.G * n, w.kappa * n, p.L * n], axis=-1), dtype=float)
         self._moving = np.ascontiguousarray(w.kind == MOVING)
 
+    def compiled(self) -> bool:
+        """Whether :meth:`build` runs compiled (:meth:`World.observe_fused
+        <unicycle_env.world.World.observe_fused>`) and is this class's own (not a subclass's):
+        then the envs' step builds the observations in the step's compiled call."""
+        return type(self).build is ObservationLayout.build and self.world.observe_fused()
+
     @property
     def dim(self) -> int:
         return len(self.names)

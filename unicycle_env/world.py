@@ -55,8 +55,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+import operator
 import warnings
 from collections.abc import Mapping
+from typing import NamedTuple
 
 import numpy as np
 
@@ -76,8 +78,9 @@ from .scenarios import make_scenario
 from .scenarios.base import Scenario
 from .trajectories import lissajous
 
-__all__ = ["RewardWeights", "World", "STATIC", "MOVING", "MAX_SUBSTEPS", "MAX_WORLD_BYTES",
-           "world_bytes", "COMPILED_FILTERS", "FUSED_METHODS", "FUSED_FILTER_METHODS"]
+__all__ = ["RewardWeights", "World", "StepFlags", "STATIC", "MOVING", "MAX_SUBSTEPS",
+           "MAX_WORLD_BYTES", "world_bytes", "COMPILED_FILTERS", "FUSED_METHODS",
+           "FUSED_FILTER_METHODS"]
 
 
 FUSED_METHODS = ("nominal_inputs", "shield_inputs", "filter_inputs", "shield_actions",
@@ -100,6 +103,8 @@ COMPILED_FILTERS = tuple(FUSED_FILTER_METHODS)
 other filter, runs the numpy path, which is the specification)."""
 _BUILTIN_FILTER_FN = {cls: {m: getattr(cls, m) for m in ms}
                       for cls, ms in FUSED_FILTER_METHODS.items()}
+_METHOD_GETTERS = {cls: operator.attrgetter(*ms) for cls, ms in FUSED_FILTER_METHODS.items()}
+_FILTER_GETTER = operator.attrgetter("filter")
 PACKED = frozenset({"params", "G", "kappa", "noise_radius", "noise_std", "noise_clip", "quant",
                     "dropout", "R", "max_drops", "_lag_lo", "_lag_frac", "gain_r", "gain_R",
                     "gain_h", "gain_K", "not_self", "diam", "bounds", "v_limit", "omega_limit",
@@ -239,6 +244,20 @@ def _fixed(attr: str, doc: str, what: str) -> property:
     return property(lambda self: getattr(self, attr), set_, doc=doc)
 
 
+class StepFlags(NamedTuple):
+    """The switches of one kind of step, checked once (:meth:`World.step_flags`)."""
+
+    on: np.ndarray                 # (N,) or (B, N) the vehicles whose filter is on (read-only)
+    torque: np.ndarray | None      # (N,) wheel-torque actions (not the background's), or None
+    background: np.ndarray | None  # (N,) vehicles on law (10), or None (none)
+    filter: SafetyFilter           # the world's filter they were made for
+    kernel_on: np.ndarray          # on as (1, N) or (B, N), contiguous
+    kernel_torque: np.ndarray      # torque, all False for None
+    kernel_background: np.ndarray  # background, all False for None
+    any_on: bool                   # some filter is on
+    given: tuple                   # (torque, shielded, background) as given
+
+
 class World(metaclass=_StageWatch):
     """B worlds of one scenario family, stepped together.
 
@@ -316,7 +335,8 @@ class World(metaclass=_StageWatch):
         """(N,) vehicles that run a safety filter in this env even where a step switches them
         off, because something else filters them (``ShieldWrapper`` over other wrappers filters
         the ego before the env's step, which then shields only the others): the filters'
-        ``shielding`` input is ``on | cooperating``."""
+        ``shielding`` input is ``on | cooperating``. Assigned as a whole (it is kept as a
+        read-only copy)."""
 
         # Entities and their kinds.
         self.kind = np.array([MOVING] * self.N + [STATIC] * self.M + [MOVING] * self.P)
@@ -446,8 +466,7 @@ class World(metaclass=_StageWatch):
         d = self.__dict__
         # Cached until the filter, its method or attributes, the instance's attributes (an
         # instance patch adds one) or any World class attribute (_StageWatch) change.
-        methods = FUSED_FILTER_METHODS.get(ft, ("filter",))
-        key = (f, *(getattr(ft, m) for m in methods), len(f.__dict__), len(d),
+        key = (f, _METHOD_GETTERS.get(ft, _FILTER_GETTER)(ft), len(f.__dict__), len(d),
                _StageWatch.version)
         cached = d["_fused_cache"]
         if cached[0] == key:
@@ -486,6 +505,13 @@ class World(metaclass=_StageWatch):
         return ok
 
     def __setattr__(self, name, value):
+        if name == "cooperating":  # read-only (N,) bools; whether any is set, for the step
+            value = np.array(value, dtype=bool)
+            if value.shape != (self.N,):
+                raise ValueError(f"cooperating must be {self.N} booleans, got shape "
+                                 f"{value.shape}")
+            value.flags.writeable = False
+            self.__dict__["_any_cooperating"] = bool(value.any())
         if name in PACKED and "_step_consts" in self.__dict__:  # rebuild the packed tables
             self.__dict__.pop("_step_consts", None)
             self.__dict__.pop("_step_consts_tuple", None)
@@ -890,6 +916,86 @@ class World(metaclass=_StageWatch):
                      "active": active, "diagnostics": filt, "nearest": self.nearest_estimates(),
                      "requested_torques": requested}
 
+    def step_flags(self, *, torque=None, shielded=None, background=None) -> StepFlags:
+        """The switches of :meth:`step` checked once, for steps that reuse them
+        (:meth:`step_columns`); ``TypeError``/``ValueError`` as :meth:`step` raises them.
+
+        Made for the world's current filter: with :class:`~safety.base.NoFilter` nobody
+        shields, and a vehicle switched on at a control period it cannot shield at raises here.
+        :meth:`step_columns` remakes them when the filter has changed since."""
+        on = self._default_on() if shielded is None else shielded
+        if np.shape(on) not in ((self.N,), (self.B, self.N)):
+            raise ValueError(f"shielded must have shape {(self.N,)} or {(self.B, self.N)}, got "
+                             f"{np.shape(on)}")
+        for name, flags in (("shielded", on), ("torque", torque), ("background", background)):
+            if flags is not None and np.asarray(flags).dtype != bool:
+                raise TypeError(f"{name} must be booleans (numpy bool array), got dtype "
+                                f"{np.asarray(flags).dtype}")
+            if name != "shielded" and flags is not None and np.shape(flags) != (self.N,):
+                raise ValueError(f"{name} must have shape {(self.N,)}, got {np.shape(flags)}")
+        f = self.filter
+        if is_no_filter(f):
+            on = np.zeros(self.N, dtype=bool)
+        elif not self._all_periods_ok:
+            self.check_shield_period(on)
+        on = np.array(on, dtype=bool)  # a copy: later changes of the caller's array stay out
+        if background is not None and np.any(background):  # they act in accelerations
+            bg = np.array(background, dtype=bool)
+            torque = None if torque is None else np.asarray(torque, dtype=bool) & ~bg
+        else:
+            bg = None
+        torque = None if torque is None else np.array(torque, dtype=bool)
+        none = self._no_flags
+        for a in (on, bg, torque):
+            if a is not None:
+                a.flags.writeable = False
+        return StepFlags(on=on, torque=torque, background=bg, filter=f,
+                         kernel_on=np.ascontiguousarray(on.reshape(1, self.N) if on.ndim == 1
+                                                        else on),
+                         kernel_torque=none if torque is None else torque,
+                         kernel_background=none if bg is None else bg,
+                         any_on=bool(on.any()),
+                         given=(torque, shielded, background))
+
+    def columns_ok(self) -> bool:
+        """Whether :meth:`step_columns` may stand for :meth:`step`: the compiled step runs
+        (:meth:`fused`) and ``step`` itself is this module's (not replaced on a subclass, the
+        instance or ``World``)."""
+        return (self.fused() and "step" not in self.__dict__
+                and type(self).step is _ORIGINAL_STEP)
+
+    def step_columns(self, action: np.ndarray, rng: np.random.Generator, flags: StepFlags,
+                     layout=None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """:meth:`step` of ``(B, N, 2)`` float64 actions already checked by the caller (finite;
+        clipped to ``[-1, 1]`` here) with switches made once by :meth:`step_flags`, through the
+        compiled kernel (only when :meth:`columns_ok`; ``RuntimeError`` otherwise).
+
+        Returns the kernel's fresh arrays ``(out_f, out_b)``, whose named columns
+        (:data:`~unicycle_env._accel.FLOAT_COLUMNS`, :data:`~unicycle_env._accel.BOOL_COLUMNS`)
+        hold what :meth:`step` returns (:func:`~unicycle_env._accel.unpack` names them; the
+        envs read their infos from the rows without building the dict), and the observations
+        of ``layout`` (an :class:`~unicycle_env.observations.ObservationLayout` of this world
+        whose :meth:`~unicycle_env.observations.ObservationLayout.compiled` is True, built in
+        the same compiled call) or None."""
+        if not self.columns_ok():
+            raise RuntimeError("step_columns needs the compiled step (World.columns_ok())")
+        if layout is not None and not (layout.world is self and layout.compiled()):
+            raise ValueError("layout must be an ObservationLayout of this world whose build "
+                             "is compiled (layout.compiled())")
+        return self._step_columns(action, rng, flags, layout)
+
+    def _step_columns(self, action, rng, flags, layout=None):
+        """:meth:`step_columns` after the caller's checks."""
+        if flags.filter is not self.filter:  # set_filter since: the switches depend on it
+            t, s, b = flags.given
+            flags = self.step_flags(torque=t, shielded=s, background=b)
+        draws = (self._draws(rng, self.B) if isinstance(rng, np.random.Generator)
+                 else self._step_draws(self._check_rng(rng), range(self.B)))
+        out_f, out_b, bad, obs = _accel.world_step(self, action, draws, flags, layout)
+        if bad:
+            self._check_state()
+        return out_f, out_b, obs
+
     def step(self, action: np.ndarray, rng: np.random.Generator, *, torque=None,
              shielded=None, background=None) -> dict[str, np.ndarray]:
         """Advance every world by one control period.
@@ -920,19 +1026,10 @@ class World(metaclass=_StageWatch):
             ValueError: a wrong shape, a non-finite action, or a shield switched on for a
                 vehicle whose ``k·control_dt > 1``. FloatingPointError: a non-finite state.
         """
-        on = self._default_on() if shielded is None else shielded
         if np.shape(action) != (self.B, self.N, 2):
             raise ValueError(f"action must have shape {(self.B, self.N, 2)} (worlds, vehicles, "
                              f"2), got {np.shape(action)}")
-        if np.shape(on) not in ((self.N,), (self.B, self.N)):
-            raise ValueError(f"shielded must have shape {(self.N,)} or {(self.B, self.N)}, got "
-                             f"{np.shape(on)}")
-        for name, flags in (("shielded", on), ("torque", torque), ("background", background)):
-            if flags is not None and np.asarray(flags).dtype != bool:
-                raise TypeError(f"{name} must be booleans (numpy bool array), got dtype "
-                                f"{np.asarray(flags).dtype}")
-            if name != "shielded" and flags is not None and np.shape(flags) != (self.N,):
-                raise ValueError(f"{name} must have shape {(self.N,)}, got {np.shape(flags)}")
+        flags = self.step_flags(torque=torque, shielded=shielded, background=background)
         rng = self._check_rng(rng)
         action = np.asarray(action)
         if action.dtype.kind not in "fiu":
@@ -941,24 +1038,11 @@ class World(metaclass=_StageWatch):
             b, i = np.argwhere(~np.isfinite(action).all(axis=-1))[0]
             raise ValueError(f"action must be finite: world {b}, vehicle {i} has "
                              f"{action[b, i].tolist()}")
-        if is_no_filter(self.filter):
-            on = np.zeros(self.N, dtype=bool)
-        elif not self._all_periods_ok:
-            self.check_shield_period(on)
-        if background is not None and np.any(background):  # they act in accelerations
-            bg = np.asarray(background, dtype=bool)
-            torque = None if torque is None else np.asarray(torque, dtype=bool) & ~bg
-        else:
-            bg = None
         if self.fused():
-            none = self._no_flags
-            draws = (self._draws(rng, self.B) if isinstance(rng, np.random.Generator)
-                     else self._step_draws(rng, range(self.B)))
-            out = _accel.world_step(self, action, draws,
-                                    none if torque is None else np.asarray(torque, bool), on,
-                                    none if bg is None else bg)
-            self._check_state()
-            return out
+            action = (action if action.dtype == np.float64 and action.flags.c_contiguous
+                      else np.ascontiguousarray(action, dtype=np.float64))
+            return _accel.unpack(self, *self._step_columns(action, rng, flags)[:2])
+        on, torque, bg = flags.on, flags.torque, flags.background
         action = np.clip(action, -1.0, 1.0)
         if bg is not None:
             action = np.where(bg[:, None], self.tracking_actions(), action)
@@ -1060,4 +1144,5 @@ class World(metaclass=_StageWatch):
 
 
 _ORIGINAL = {m: World.__dict__[m] for m in FUSED_METHODS}
+_ORIGINAL_STEP = World.__dict__["step"]
 """The stages as this module defines them: what :meth:`World.fused` compares against."""

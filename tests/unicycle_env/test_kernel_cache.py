@@ -23,9 +23,10 @@ pytestmark = pytest.mark.skipif(not _accel.enabled(), reason="the compiled kerne
 
 ROOT = Path(__file__).resolve().parents[2]
 
-# Every entry kernel, through the package's public paths: the single env (serial step and
-# observation), the vector env at PARALLEL_MIN_WORLDS worlds (the parallel ones, with the CBF-QP
-# filter: the QP inside the step), the compiled QP, shield and integrator.
+# Every entry kernel, through the package's public paths: the single env (the serial step and
+# observation in one call), World.step of one world (the serial step), the vector env at
+# PARALLEL_MIN_WORLDS worlds (the parallel ones, with the CBF-QP filter: the QP inside the
+# step), the compiled QP, shield and integrator.
 SCRIPT = r"""
 import json
 import gymnasium as gym
@@ -38,6 +39,10 @@ env = gym.make("unicycle_env/Tracking-v0")
 env.reset(seed=0)
 for _ in range(3):
     env.step(env.action_space.sample())
+from unicycle_env.world import World
+w = World("crossing", 1)
+w.reset(np.random.default_rng(0))
+w.step(np.zeros((1, w.N, 2)), np.random.default_rng(0))
 venv = gym.make_vec("unicycle_env/Tracking-v0", num_envs=_accel.PARALLEL_MIN_WORLDS,
                     vectorization_mode="vector_entry_point", scenario="crossing", agents="all",
                     shield="cbf-qp")

@@ -5,12 +5,32 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from ..world import World
+from safety.base import intervention_terms
 
-__all__ = ["terminal_flags", "step_infos", "reset_infos", "info_arrays", "nest_info",
-           "put_shield_info", "shield_arrays", "vehicle_rows", "check_info_format", "INFO_FORMATS",
-           "agent_mask",
-           "scenario_shields", "RenderingMixin"]
+from .. import _accel
+from .._accel import (
+    B_ACTIVE,
+    B_ARENA,
+    B_CONTACT,
+    B_COST,
+    B_SAT,
+    B_SPEED,
+    F_DMIN,
+    F_INTERV,
+    F_NEAR,
+    F_REQ,
+    F_REWARD,
+    F_TQ,
+    F_TRACK,
+    F_U,
+    F_UNOM,
+)
+from ..world import StepFlags, World
+
+__all__ = ["terminal_flags", "step_infos", "env_step", "column_infos", "reset_infos",
+           "info_arrays", "nest_info", "put_shield_info", "shield_arrays", "vehicle_rows",
+           "check_info_format", "INFO_FORMATS", "agent_mask", "scenario_shields",
+           "RenderingMixin"]
 
 
 def agent_mask(agents, names) -> np.ndarray:
@@ -112,6 +132,78 @@ def step_infos(world: World, out: dict[str, np.ndarray], terms: dict[str, np.nda
     return infos if info_format == "flat" else [nest_info(info) for info in infos]
 
 
+def env_step(world: World, action: np.ndarray, rng, flags: StepFlags, vehicles,
+             info_format: str = "flat", layout=None):
+    """One step of world 0 for an env: the rewards (the sum of the reward terms, Python
+    floats), the termination flags (:func:`terminal_flags`) and the infos (:func:`step_infos`)
+    of ``vehicles``, and the ``(B, N, D)`` observations of ``layout`` (an
+    :class:`~unicycle_env.observations.ObservationLayout` of ``world``) after
+    :meth:`World.step` of ``action`` ``(1, N, 2)`` (finite; clipped by the world) with the
+    switches ``flags`` (:meth:`World.step_flags`).
+
+    When the compiled step runs (:meth:`World.columns_ok`) the values are read from the
+    kernel's columns (:meth:`World.step_columns`, :func:`column_infos`) without building the
+    step's dict, and the observations come from the same compiled call when
+    ``layout.compiled()``; otherwise from :meth:`World.step`'s output and
+    ``layout.build()``, the specification (tests check that both give the same values, types
+    and keys)."""
+    if world.columns_ok():
+        fuse = layout is not None and layout.world is world and layout.compiled()
+        out_f, out_b, obs = world._step_columns(action, rng, flags, layout if fuse else None)
+        rewards, terminated = [], []
+        for i in vehicles:
+            r = out_f[0, i, F_REWARD:F_REWARD + 4].tolist()  # REWARD_TERMS' order
+            rewards.append(0 + r[0] + r[1] + r[2] + r[3])  # as sum(): the same rounding
+            br = out_b[0, i]
+            terminated.append(bool(br[B_CONTACT] or br[B_ARENA] or br[B_SPEED]))
+        infos = column_infos(world, out_f, out_b, 0, vehicles, info_format)
+    else:
+        torque, shielded, background = flags.given
+        out = world.step(action, rng, torque=torque, shielded=shielded, background=background)
+        terms = world.rewards(out)
+        total = sum(terms.values())[0]
+        done = terminal_flags(out)[0]
+        rewards = [float(total[i]) for i in vehicles]
+        terminated = [bool(done[i]) for i in vehicles]
+        infos = step_infos(world, out, terms, 0, vehicles, info_format)
+        obs = None
+    if obs is None and layout is not None:
+        obs = layout.build()
+    return rewards, terminated, infos, obs
+
+
+_F64 = np.float64
+
+
+def column_infos(world: World, out_f: np.ndarray, out_b: np.ndarray, b: int, vehicles,
+                 info_format: str = "flat") -> list[dict]:
+    """:func:`step_infos` read from the compiled step's columns (:meth:`World.step_columns`:
+    fresh arrays, so the infos' arrays are views that nothing else writes): the same keys in
+    the same order, the same types and values."""
+    t = world.t[b]
+    diag = world.__dict__.get("_info_diag")
+    if diag is None or diag[0] is not world.filter:
+        diag = world.__dict__["_info_diag"] = (world.filter, tuple(
+            (f"shield_{name}", *_accel.DIAGNOSTIC_COLUMNS[name])
+            for name in world.filter.diagnostics))
+    infos = []
+    for i in vehicles:
+        fr, br = out_f[b, i], out_b[b, i]
+        info = {"time": t, "cost": _F64(br[B_COST]), "min_distance": fr[F_DMIN],
+                "tracking_error": fr[F_TRACK], "wheel_torques": fr[F_TQ:F_TQ + 2],
+                "requested_torques": fr[F_REQ:F_REQ + 2], "saturated": br[B_SAT, ...],
+                "contact": br[B_CONTACT, ...], "overspeed": br[B_SPEED, ...],
+                "out_of_arena": br[B_ARENA, ...], "shield_active": br[B_ACTIVE, ...],
+                "shield_u_nominal": fr[F_UNOM:F_UNOM + 2], "shield_u": fr[F_U:F_U + 2],
+                "shield_intervention": fr[F_INTERV], "shield_nearest_estimate": fr[F_NEAR]}
+        for key, col, positive in diag[1]:
+            info[key] = _F64(fr[col] > 0) if positive else fr[col]
+        info["reward_tracking"], info["reward_effort"] = fr[F_REWARD], fr[F_REWARD + 1]
+        info["reward_safety"], info["reward_contact"] = fr[F_REWARD + 2], fr[F_REWARD + 3]
+        infos.append(info)
+    return infos if info_format == "flat" else [nest_info(info) for info in infos]
+
+
 def reset_infos(world: World, b: int, vehicles=None, info_format: str = "flat") -> list[dict]:
     """The infos at reset: the keys of :func:`step_infos` with the measurements of the start
     state, no input, nothing active and every reward term 0."""
@@ -125,7 +217,8 @@ def shield_arrays(u, u_nominal, active, diagnostics, nearest) -> dict[str, np.nd
     paper's law's largest avoidance value (17) [m^2/s^2]) and the nearest estimated distances
     [m]."""
     return {"shield_active": np.asarray(active), "shield_u_nominal": u_nominal, "shield_u": u,
-            "shield_intervention": np.sqrt(((u - u_nominal) ** 2).sum(axis=-1)),
+            "shield_intervention": intervention_terms(u[..., 0] - u_nominal[..., 0],
+                                                      u[..., 1] - u_nominal[..., 1]),
             "shield_nearest_estimate": np.asarray(nearest),
             **{f"shield_{k}": np.asarray(v) for k, v in diagnostics.items()}}
 

@@ -19,9 +19,8 @@ from .common import (
     RenderingMixin,
     agent_mask,
     check_info_format,
+    env_step,
     reset_infos,
-    step_infos,
-    terminal_flags,
 )
 
 __all__ = ["MultiTrackingEnv", "CheckedParallelToAEC", "global_state", "parallel_env", "raw_env",
@@ -123,6 +122,9 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         self.agents: list[str] = []
         self._rng = np.random.default_rng()
         self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
+        self._flags: dict = {}  # World.step_flags per shield switches, made at their first step
+        self._all = tuple(range(n))
+        self.torque_mask.flags.writeable = False  # fixed: the step's switches are made once
 
     def observation_space(self, agent):
         return self.observation_spaces[agent]
@@ -147,17 +149,18 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
                 dict(zip(self.agents, reset_infos(self.world, 0, None, self.info_format),
                          strict=True)))
 
-    def validate_actions(self, actions: dict) -> np.ndarray:
-        """``(1, N, 2)`` actions from a dict; ValueError for missing, extra or dead agents, and
-        :class:`~unicycle_env.envs._checks.ResetNeeded` when no episode runs."""
+    def validate_actions(self, actions: dict, clip: bool = True) -> np.ndarray:
+        """``(1, N, 2)`` float64 actions from a dict, clipped to ``[-1, 1]`` (``clip=False``:
+        unclipped, for the world step, which clips); ValueError for missing, extra or dead
+        agents, and :class:`~unicycle_env.envs._checks.ResetNeeded` when no episode runs."""
         if self._stopped is not None:
             raise ResetNeeded(f"step() called {self._stopped}; call reset() to start an episode")
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict of agent name -> action, got "
                              f"{type(actions).__name__}")
-        missing = [a for a in self.agents if a not in actions]
-        extra = [a for a in actions if a not in self.agents]
-        if missing or extra:
+        if actions.keys() != set(self.agents):
+            missing = [a for a in self.agents if a not in actions]
+            extra = [a for a in actions if a not in self.agents]
             raise ValueError(f"actions must have exactly the live agents {self.agents}; "
                              f"missing {missing}, unknown or dead {extra}")
         try:  # the common case: all well-formed, checked at once
@@ -166,10 +169,11 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
             fast = None
         if (fast is not None and fast.dtype.kind == "f" and fast.shape == (self.world.N, 2)
                 and np.isfinite(fast).all()):
-            return np.clip(fast, -1.0, 1.0).astype(float, copy=False)[None]
+            fast = fast[None].astype(float, copy=False)
+            return np.clip(fast, -1.0, 1.0) if clip else fast
         arr = np.zeros((1, self.world.N, 2))
         for i, a in enumerate(self.possible_agents):  # one by one, to name the bad one
-            arr[0, i] = check_action(actions[a], (2,), name=f"actions[{a!r}]")
+            arr[0, i] = check_action(actions[a], (2,), name=f"actions[{a!r}]", clip=clip)
         return arr
 
     def step(self, actions: dict):
@@ -194,20 +198,23 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         (``(N,)`` bools, ``None``: none) inside the world step (also the path of
         :class:`safety.shield.ShieldParallelWrapper`)."""
         w = self.world
-        out = w.step(self.validate_actions(actions), self._rng, torque=self.torque_mask,
-                     shielded=w._no_flags if shield is None else shield)
+        action = self.validate_actions(actions, clip=False)  # the world clips
+        key = None if shield is None else np.asarray(shield, dtype=bool).tobytes()
+        flags = self._flags.get(key)
+        if flags is None or flags.filter is not w.filter:
+            flags = self._flags[key] = w.step_flags(
+                torque=self.torque_mask, shielded=w._no_flags if shield is None else shield)
+        rewards, terminal, infos, obs = env_step(w, action, self._rng, flags, self._all,
+                                                 self.info_format, self.layout)
         self._steps += 1
-        terms = w.rewards(out)
-        obs = self.layout.build()[0]
-        done = bool(terminal_flags(out)[0].any())
+        done = any(terminal)
         trunc = self._steps >= self.max_steps
         names = self.agents
-        observations = {a: obs[i] for i, a in enumerate(names)}
-        total = sum(terms.values())[0].tolist()
-        rewards = {a: total[i] for i, a in enumerate(names)}
-        terminations = {a: done for a in names}
-        truncations = {a: trunc and not done for a in names}
-        infos = dict(zip(names, step_infos(w, out, terms, 0, None, self.info_format), strict=True))
+        observations = dict(zip(names, obs[0], strict=True))
+        rewards = dict(zip(names, rewards, strict=True))
+        terminations = dict.fromkeys(names, done)
+        truncations = dict.fromkeys(names, trunc and not done)
+        infos = dict(zip(names, infos, strict=True))
         if done or trunc:
             self.agents = []
             self._stopped = ("after the episode terminated" if done else

@@ -16,10 +16,9 @@ from ._checks import ResetNeeded, check_options, check_seed
 from .common import (
     RenderingMixin,
     check_info_format,
+    env_step,
     reset_infos,
     scenario_shields,
-    step_infos,
-    terminal_flags,
 )
 
 __all__ = ["TrackingEnv", "make_tracking_env"]
@@ -168,12 +167,15 @@ class TrackingEnv(RenderingMixin, gym.Env):
         self._background[0] = False
         self._shields = {False: flags.copy(), True: flags.copy()}
         self._shields[True][0] = True
+        for flags in (self.torque_mask, self._background, *self._shields.values()):
+            flags.flags.writeable = False  # fixed: the step's switches are made from them once
         # The ego's shield: part of this env's own step (env.unwrapped.step is shielded), also
         # when safety.shield.ShieldWrapper puts a filter over an env made without one.
         self._ego_shield = not is_no_filter(chosen)
         if self._ego_shield:
             self.world.check_shield_period(self._shields[True])
         self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
+        self._flags: dict = {}  # World.step_flags per shield switch, made at the first step
 
     @property
     def shielded(self) -> bool:
@@ -207,22 +209,23 @@ class TrackingEnv(RenderingMixin, gym.Env):
         :class:`safety.shield.ShieldWrapper`: one world step, the shield inside it)."""
         if self._stopped is not None:
             raise ResetNeeded(f"step() called {self._stopped}; call reset() to start an episode")
-        a = check_action(action, (2,))
+        self._action[0, 0] = check_action(action, (2,), clip=False)  # the world clips
         w = self.world
-        self._action[0, 0] = a
-        out = w.step(self._action, self.np_random, torque=self.torque_mask,
-                     shielded=self._shields[bool(shield)], background=self._background)
-        terms = w.rewards(out)
-        reward = float(sum(v[0, 0] for v in terms.values()))
-        terminated = bool(terminal_flags(out)[0, 0])
+        flags = self._flags.get(bool(shield))
+        if flags is None or flags.filter is not w.filter:
+            flags = self._flags[bool(shield)] = w.step_flags(
+                torque=self.torque_mask, shielded=self._shields[bool(shield)],
+                background=self._background)
+        rewards, terminal, infos, obs = env_step(w, self._action, self.np_random, flags, (0,),
+                                                 self.info_format, self.layout)
+        reward, terminated, info = rewards[0], terminal[0], infos[0]
         if terminated:
             self._stopped = "after the episode terminated"
-        info = step_infos(w, out, terms, 0, (0,), self.info_format)[0]
         if self.render_mode == "human":
             self.render()
         elif self._renderer is not None:
             self._renderer.record()
-        return self.layout.build()[0, 0], reward, terminated, False, info
+        return obs[0, 0], reward, terminated, False, info
 
     def close(self):
         """Release the renderer; ``step()`` is refused until the next ``reset()``."""

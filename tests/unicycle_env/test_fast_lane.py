@@ -1,0 +1,208 @@
+"""The envs' compiled lane equals their specification.
+
+With the compiled step in use, the single and multi env read a step's rewards, terminations
+and infos from the kernel's columns (:meth:`World.step_columns`,
+:func:`unicycle_env.envs.common.column_infos`) and take the observations from the same
+compiled call. The specification is the path through :meth:`World.step`'s dict and
+``ObservationLayout.build``: switched on here by replacing ``World.columns_ok`` and
+``ObservationLayout.compiled`` on the instances (compiled kernel, dict path: must be *equal*,
+keys in order, types, dtypes, shapes and bits), and by the numpy backend (the numpy stages:
+same keys and types, values to 1e-12). Every configuration of the measured step is covered:
+shields (the paper's law, the CBF-QP, none, some agents), torque actions, sensing with every
+error source, the nested info format, the ShieldWrappers (inside the step and around other
+wrappers) and episodes that end.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import unicycle_env  # noqa: F401
+from safety.shield import ShieldParallelWrapper, ShieldWrapper
+from train.bench import bench_scenario
+from unicycle_env import _accel, multi_v0
+
+pytestmark = pytest.mark.skipif(not _accel.enabled(), reason="the compiled kernels are off")
+
+
+def _noisy_crossing(n):
+    import dataclasses as dc
+
+    from unicycle_env.scenarios import make_scenario
+    from unicycle_env.sensing import SensingModel
+
+    tpl = make_scenario("crossing", n_agents=n).sample(np.random.default_rng(0))
+    model = SensingModel(delay=0.13, noise_radius=0.03, noise_std=0.01, quantization=0.02,
+                         dropout_prob=0.3, max_dropout_time=0.1)
+    return dc.replace(tpl, agents=tuple(dc.replace(a, sensing=model) for a in tpl.agents))
+
+
+def _spec_lane(env):
+    """Send ``env``'s steps through World.step's dict and ObservationLayout.build."""
+    base = env.unwrapped if hasattr(env, "unwrapped") else env
+    while hasattr(base, "env") and not hasattr(base, "world"):
+        base = base.env
+    base.world.columns_ok = lambda: False
+    base.layout.compiled = lambda: False
+    return env
+
+
+def _same(a, b, exact: bool, where: str):
+    assert type(a) is type(b), f"{where}: {type(a)} != {type(b)}"
+    if isinstance(a, dict):
+        assert list(a) == list(b), f"{where}: keys {list(a)} != {list(b)}"
+        for k in a:
+            _same(a[k], b[k], exact, f"{where}[{k!r}]")
+        return
+    if isinstance(a, (np.ndarray, np.generic)):
+        assert a.dtype == b.dtype and np.shape(a) == np.shape(b), where
+        if exact or a.dtype.kind == "b":
+            np.testing.assert_array_equal(a, b, err_msg=where)
+        else:
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=where)
+        return
+    if isinstance(a, float) and not exact:
+        assert abs(a - b) <= 1e-12 or (np.isnan(a) and np.isnan(b)), where
+        return
+    assert a == b or (a != a and b != b), f"{where}: {a!r} != {b!r}"
+
+
+SINGLE = {
+    "bench (obstacle, delay, noise, law)": lambda: gym.make(
+        "unicycle_env/Tracking-v0", scenario=bench_scenario(), shield=True),
+    "bench, cbf-qp, nested (driven at the obstacle)": lambda: gym.make(
+        "unicycle_env/Tracking-v0", scenario=bench_scenario(), shield="cbf-qp",
+        info_format="nested"),
+    "noisy crossing, torques": lambda: gym.make(
+        "unicycle_env/Tracking-v0", scenario=_noisy_crossing(4), shield=True,
+        action_type="wheel_torque"),
+    "clutter, no shield, torques, driven (episodes end)": lambda: gym.make(
+        "unicycle_env/Tracking-v0", scenario="clutter", action_type="wheel_torque"),
+    "bench, no shield, driven (episodes end)": lambda: gym.make(
+        "unicycle_env/Tracking-v0", scenario=bench_scenario()),
+    "ShieldWrapper inside": lambda: ShieldWrapper(gym.make(
+        "unicycle_env/Tracking-v0", scenario=bench_scenario()).unwrapped),
+    "ShieldWrapper around wrappers, torques": lambda: ShieldWrapper(gym.make(
+        "unicycle_env/Tracking-v0", scenario=bench_scenario(), action_type="wheel_torque")),
+}
+
+
+def _roll_single(case, spec: bool, steps: int = 300):
+    env = SINGLE[case]()
+    if spec:
+        _spec_lane(env)
+    rng = np.random.default_rng(3)  # small actions (the shield acts), large ones (clipped)
+    acts = (rng.uniform(-0.3, 0.3, (steps, 2)) * np.where(rng.random((steps, 1)) < 0.1, 5, 1)
+            + (np.array([0.0, 0.8]) if "driven" in case else 0.0)).astype(np.float32)
+    rows = [env.reset(seed=5)]
+    ends = 0
+    for a in acts:
+        obs, reward, term, trunc, info = env.step(a)
+        rows.append((obs, reward, term, trunc, info))
+        if term or trunc:
+            ends += 1
+            rows.append(env.reset())
+    return rows, ends
+
+
+@pytest.mark.parametrize("case", list(SINGLE))
+def test_single_env_lane_equals_the_dict_path_and_numpy(case, monkeypatch):
+    fast, ends = _roll_single(case, spec=False)
+    spec, _ = _roll_single(case, spec=True)
+    for j, (a, b) in enumerate(zip(fast, spec, strict=True)):
+        for x, y in zip(a, b, strict=True):
+            _same(x, y, exact=True, where=f"{case}, row {j}")
+    monkeypatch.setattr(_accel, "BACKEND", "numpy")
+    slow, _ = _roll_single(case, spec=False)
+    for j, (a, b) in enumerate(zip(fast, slow, strict=True)):
+        for x, y in zip(a, b, strict=True):
+            _same(x, y, exact=False, where=f"{case} (numpy), row {j}")
+    acted = sum(bool(np.asarray(r[4].get("shield_active", r[4].get("shield", {}).get(
+        "active", False)))) for r in fast if len(r) == 5)
+    if "no shield" not in case:
+        assert acted > 0, "the shield never acted: the comparison would not cover it"
+    if "episodes end" in case:
+        assert ends > 0
+    if case.startswith("bench, no shield"):  # ended by contact: every reward term covered
+        assert any(r[4]["reward_contact"] < 0 for r in fast if len(r) == 5)
+
+
+MULTI = {
+    "crossing 3, law": lambda: multi_v0.parallel_env(scenario="crossing", n_agents=3,
+                                                     shield=True),
+    "noisy crossing 4, cbf-qp, torques, nested": lambda: multi_v0.parallel_env(
+        scenario=_noisy_crossing(4), shield="cbf-qp", action_type="wheel_torque",
+        info_format="nested"),
+    "crossing 3, one agent shielded": lambda: multi_v0.parallel_env(
+        scenario="crossing", n_agents=3, shield=True, shielded_agents={"robot_1"}),
+    "crossing 3, ShieldParallelWrapper": lambda: ShieldParallelWrapper(
+        multi_v0.parallel_env(scenario="crossing", n_agents=3, max_cycles=60)),
+}
+
+
+def _roll_multi(make, spec: bool, steps: int = 150):
+    env = make()
+    if spec:
+        _spec_lane(env)
+    rows = [env.reset(seed=5)]
+    names = list(env.possible_agents)
+    acts = np.random.default_rng(3).uniform(-1.3, 1.3, (steps, len(names), 2)).astype(
+        np.float32)
+    for a in acts:
+        if not env.agents:
+            rows.append(env.reset())
+        rows.append(env.step({n: a[i] for i, n in enumerate(names)}))
+    return rows
+
+
+@pytest.mark.parametrize("case", list(MULTI))
+def test_multi_env_lane_equals_the_dict_path_and_numpy(case, monkeypatch):
+    fast = _roll_multi(MULTI[case], spec=False)
+    spec = _roll_multi(MULTI[case], spec=True)
+    for j, (a, b) in enumerate(zip(fast, spec, strict=True)):
+        for x, y in zip(a, b, strict=True):
+            _same(x, y, exact=True, where=f"{case}, row {j}")
+    monkeypatch.setattr(_accel, "BACKEND", "numpy")
+    slow = _roll_multi(MULTI[case], spec=False)
+    for j, (a, b) in enumerate(zip(fast, slow, strict=True)):
+        for x, y in zip(a, b, strict=True):
+            _same(x, y, exact=False, where=f"{case} (numpy), row {j}")
+
+
+def test_the_lane_follows_a_new_filter_and_a_patched_step():
+    """set_filter after steps remakes the switches; a World.step replaced on the instance is
+    called (the lane never bypasses a user's step)."""
+    env = gym.make("unicycle_env/Tracking-v0", scenario="crossing", shield=True)
+    env.reset(seed=0)
+    w = env.unwrapped.world
+    env.step(np.zeros(2, np.float32))
+    w.set_filter("cbf-qp")
+    info = env.step(np.zeros(2, np.float32))[4]
+    assert "shield_slack" in info and "shield_V" not in info
+    calls = []
+    plain = w.step
+
+    def spy(*args, **kwargs):
+        calls.append(1)
+        return plain(*args, **kwargs)
+
+    w.step = spy
+    env.step(np.zeros(2, np.float32))
+    assert calls == [1]
+
+
+def test_switch_arrays_are_read_only():
+    """The switches are made once from the env's masks: changing one in place is refused,
+    not silently ignored."""
+    env = gym.make("unicycle_env/Tracking-v0", scenario="crossing", shield=True).unwrapped
+    with pytest.raises(ValueError, match="read-only"):
+        env.torque_mask[0] = True
+    par = multi_v0.parallel_env(scenario="crossing", n_agents=3)
+    with pytest.raises(ValueError, match="read-only"):
+        par.torque_mask[0] = True
+    with pytest.raises(ValueError, match="read-only"):
+        par.world.cooperating[0] = True
+    with pytest.raises(ValueError, match="cooperating must be 3 booleans"):
+        par.world.cooperating = np.zeros(2, bool)
