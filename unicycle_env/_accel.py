@@ -32,7 +32,7 @@ import numpy as np
 from agents.tracking import g_saturated_terms, law10_terms
 from safety.avoidance import disc_scale, gamma_c, gradient_terms, law_terms, value_terms
 from safety.base import intervention_terms
-from safety.cbf import barrier_terms, braking_terms
+from safety.cbf import CBFQPFilter, barrier_terms, braking_terms, clearance
 from safety.qp2 import TOL, line_circle_terms, line_line_terms, three_pieces_terms
 
 from .actions import disc_to_square_terms, square_to_disc_terms
@@ -603,16 +603,16 @@ def _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L):
 
 def _step_kernel(st, ctl, c, fc, dr, out_f, out_b, values):
     """The whole control period of :meth:`World.step` for B worlds in one compiled call."""
-    # The five tuples in the field order of StepState, StepControl, StepConsts,
-    # StepFilter and StepDraws (plain tuples: numba dispatches on them without the slow
-    # typeof path).
+    # The five tuples in the field order of StepState, StepControl, StepConsts (packed:
+    # _consts_tuple), StepFilter and StepDraws (plain tuples: numba dispatches on them
+    # without the slow typeof path).
     state, t, ref, obst, mover, hist, est, has_est, drops, sensed = st
     action, torque, on, shielding, background, any_on, ptr = ctl
+    B, N, E = est.shape[0], est.shape[1], est.shape[2]
     (vp, sens, lag_lo, lag_frac, max_drops, gr, gR, gh, gK, not_self, diam, rule, dt,
-     substeps, arena, weights, eta, moving, cooperative) = c
+     substeps, arena, weights, eta, moving, cooperative) = _unpack_consts(c, N, E)
     fkind, fgamma, feps, frobust, fD = fc
     draws_u, draws_ang, draws_g, draws_drop = dr
-    B, N, E = est.shape[0], est.shape[1], est.shape[2]
     Mo = obst.shape[1]
     H = hist.shape[1]
     new_ptr = (ptr + 1) % H
@@ -917,14 +917,14 @@ def step_consts(w) -> StepConsts:
 def step_filter(w) -> tuple:
     """The :class:`StepFilter` of world ``w``'s filter as a plain tuple (cached on the world
     and on the filter's options, which are read at every step)."""
-    from safety.cbf import CBFQPFilter, clearance
-
     f = w.filter
-    if type(f) is CBFQPFilter:
-        key = (f.gamma, f.boundary_layer, f.robust, f.safety_distance)
-    else:
-        key = None
     cached = w.__dict__.get("_step_filter")
+    if type(f) is CBFQPFilter:
+        key = (f, f.gamma, f.boundary_layer, f.robust, f.safety_distance)
+    else:
+        if cached is not None and cached[0] is None:
+            return cached[1]
+        key = None
     if cached is not None and cached[0] == key:
         return cached[1]
     if key is None:
@@ -939,13 +939,53 @@ def step_filter(w) -> tuple:
     return fc
 
 
+_CONST_FLOATS = ("vp", "sens", "lag_frac", "gain_r", "gain_R", "gain_h", "gain_K", "diam",
+                 "weights", "eta", "moving")
+_CONST_INTS = ("lag_lo", "max_drops")
+_CONST_BOOLS = ("not_self", "cooperative")
+N_VP, N_SENS = len(VP_COLUMNS), 6
+
+
 def _consts_tuple(w) -> tuple:
-    """:func:`step_consts` as the plain tuple the kernel takes (cached on the world)."""
+    """:func:`step_consts` as the kernel takes them (cached on the world): its arrays flattened
+    into one float, one int and one bool array in :class:`StepConsts`' field order, then
+    ``rule, dt, substeps, arena`` (each array argument costs the call ~0.1 µs;
+    :func:`_unpack_consts` takes them apart inside the kernel)."""
     if getattr(w, "_step_consts_tuple", None) is None:
-        w._step_consts_tuple = tuple(step_consts(w))
+        c = step_consts(w)
+
+        def flat(names, dtype):
+            return np.ascontiguousarray(np.concatenate(
+                [np.ravel(getattr(c, k)).astype(dtype) for k in names]))
+
+        w._step_consts_tuple = (flat(_CONST_FLOATS, np.float64), flat(_CONST_INTS, np.int64),
+                                flat(_CONST_BOOLS, np.bool_), c.rule, c.dt, c.substeps, c.arena)
     return w._step_consts_tuple
 
 
+@_inner
+def _unpack_consts(c, N, E):
+    """The :class:`StepConsts` fields (views) of :func:`_consts_tuple`'s packed arrays."""
+    cf, ci, cb, rule, dt, substeps, arena = c
+    o = 0
+    vp = cf[o:o + N * N_VP].reshape((N, N_VP))
+    o += N * N_VP
+    sens = cf[o:o + N * N_SENS].reshape((N, N_SENS))
+    o += N * N_SENS
+    lag_frac = cf[o:o + N]
+    o += N
+    gr = cf[o:o + N * E].reshape((N, E))
+    gR = cf[o + N * E:o + 2 * N * E].reshape((N, E))
+    gh = cf[o + 2 * N * E:o + 3 * N * E].reshape((N, E))
+    gK = cf[o + 3 * N * E:o + 4 * N * E].reshape((N, E))
+    o += 4 * N * E
+    diam = cf[o:o + E]
+    weights = cf[o + E:o + E + 4]
+    eta = cf[o + E + 4:o + 2 * E + 4]
+    moving = cf[o + 2 * E + 4:o + 3 * E + 4]
+    not_self = cb[0:N * E].reshape((N, E))
+    return (vp, sens, ci[0:N], lag_frac, ci[N:2 * N], gr, gR, gh, gK, not_self, diam, rule,
+            dt, substeps, arena, weights, eta, moving, cb[N * E:N * E + E])
 
 
 def world_step(w, action, draws, flags, layout=None):

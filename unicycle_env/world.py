@@ -682,8 +682,11 @@ class World(metaclass=_StageWatch):
         radii and angles, Gaussian pairs, dropout draws (empty when the source is off)."""
         shape = (n, self.N, self.E)
         src = self._sources
-        u, ang = ((rng.random(shape), rng.uniform(-np.pi, np.pi, shape)) if src[0]
-                  else (_NONE3, _NONE3))
+        if src[0]:  # the angles: rng.uniform(-pi, pi, shape) bit for bit, in the same call
+            raw = rng.random((2,) + shape)
+            u, ang = raw[0], -np.pi + (2.0 * np.pi) * raw[1]
+        else:
+            u, ang = _NONE3, _NONE3
         gauss = rng.standard_normal(shape + (2,)) if src[1] else _NONE4
         drop = rng.random(shape) if src[2] else _NONE3
         return u, ang, gauss, drop

@@ -206,3 +206,57 @@ def test_switch_arrays_are_read_only():
         par.world.cooperating[0] = True
     with pytest.raises(ValueError, match="cooperating must be 3 booleans"):
         par.world.cooperating = np.zeros(2, bool)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_one_call_draws_equal_the_uniform_angles(seed):
+    """World._draws takes the disc noise's radii and angles from one ``rng.random`` call:
+    the angles equal ``rng.uniform(-pi, pi)`` bit for bit, and the stream goes on alike."""
+    from unicycle_env.world import World
+
+    w = World(_noisy_crossing(4), 3)
+    shape = (3, w.N, w.E)
+    a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+    u, ang, gauss, drop = w._draws(a, 3)
+    want_u, want_ang = b.random(shape), b.uniform(-np.pi, np.pi, shape)
+    np.testing.assert_array_equal(u, want_u)
+    np.testing.assert_array_equal(ang, want_ang)
+    np.testing.assert_array_equal(gauss, b.standard_normal(shape + (2,)))
+    np.testing.assert_array_equal(drop, b.random(shape))
+    assert a.random() == b.random()
+    big = np.random.default_rng(seed).random(10**6)
+    np.testing.assert_array_equal(-np.pi + (2.0 * np.pi) * big,
+                                  np.random.default_rng(seed).uniform(-np.pi, np.pi, 10**6))
+
+
+@pytest.mark.parametrize("info_format", ["flat", "nested"])
+def test_a_deep_copy_of_an_info_is_equal_and_independent(info_format):
+    """StepInfo's deep copy (what SB3's DummyVecEnv takes of every info at every step) equals
+    the info, shares no array with it, and a change of the copy leaves the info alone."""
+    import copy
+    import pickle
+
+    from unicycle_env.envs.common import StepInfo
+
+    env = gym.make("unicycle_env/Tracking-v0", scenario=bench_scenario(), shield=True,
+                   info_format=info_format)
+    env.reset(seed=0)
+    info = env.step(np.float32([0.1, 0.2]))[4]
+    assert type(info) is StepInfo and isinstance(info, dict)
+    dup = copy.deepcopy(info)
+    _same(dup, info, exact=True, where="deepcopy")
+
+    def arrays(d):
+        for v in d.values():
+            if isinstance(v, dict):
+                yield from arrays(v)
+            elif isinstance(v, np.ndarray):
+                yield v
+
+    originals = [a.copy() for a in arrays(info)]
+    for a, b in zip(arrays(dup), arrays(info), strict=True):
+        assert not np.shares_memory(a, b)
+        a[...] = ~a if a.dtype == bool else a + 1.0
+    for a, want in zip(arrays(info), originals, strict=True):
+        np.testing.assert_array_equal(a, want)
+    _same(pickle.loads(pickle.dumps(info)), info, exact=True, where="pickle")

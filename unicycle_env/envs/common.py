@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import gymnasium as gym
 import numpy as np
 
@@ -27,7 +29,7 @@ from .._accel import (
 )
 from ..world import StepFlags, World
 
-__all__ = ["terminal_flags", "step_infos", "env_step", "column_infos", "reset_infos",
+__all__ = ["StepInfo", "terminal_flags", "step_infos", "env_step", "column_infos", "reset_infos",
            "info_arrays", "nest_info", "put_shield_info", "shield_arrays", "vehicle_rows",
            "check_info_format", "INFO_FORMATS", "agent_mask", "scenario_shields",
            "RenderingMixin"]
@@ -78,6 +80,29 @@ NESTED = {"reward": "reward_terms", "shield": "shield"}
 ``info["shield"]["active"]``, ``reward_tracking`` is ``info["reward_terms"]["tracking"]``."""
 
 
+_SHARED = frozenset({np.float64, float, int, bool, str, np.bool_, type(None)})
+"""Immutable value types a :class:`StepInfo`'s deep copy shares instead of copying."""
+
+
+class StepInfo(dict):
+    """The info dict of one vehicle's step (a plain ``dict`` to every reader) whose deep copy
+    is quick: ``copy.deepcopy`` of a dict of numpy scalars goes through numpy's
+    ``__deepcopy__`` once per value, and Stable-Baselines3's ``DummyVecEnv`` deep-copies every
+    env's info at every step (15 % of a PPO run's time on this env, measured). Immutable
+    numbers are shared, arrays copied, anything else deep-copied as usual."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo):
+        new = type(self)(self)  # the shared values; the others replaced below
+        memo[id(self)] = new
+        for key, value in self.items():
+            kind = type(value)
+            if kind not in _SHARED:
+                new[key] = value.copy() if kind is np.ndarray else copy.deepcopy(value, memo)
+        return new
+
+
 def check_info_format(value) -> str:
     """``value`` if it is one of :data:`INFO_FORMATS`, else ``ValueError`` naming them."""
     if not isinstance(value, str) or value not in INFO_FORMATS:
@@ -112,7 +137,7 @@ def info_arrays(world: World, out: dict[str, np.ndarray],
 def nest_info(info: dict) -> dict:
     """The nested form of one vehicle's flat info: the ``shield_`` keys in ``info["shield"]``
     and the ``reward_`` keys in ``info["reward_terms"]`` (see :data:`NESTED`)."""
-    nested: dict = {name: {} for name in NESTED.values()}
+    nested: dict = StepInfo({name: StepInfo() for name in NESTED.values()})
     for key, value in info.items():
         prefix, _, rest = key.partition("_")
         if prefix in NESTED:
@@ -189,13 +214,13 @@ def column_infos(world: World, out_f: np.ndarray, out_b: np.ndarray, b: int, veh
     infos = []
     for i in vehicles:
         fr, br = out_f[b, i], out_b[b, i]
-        info = {"time": t, "cost": _F64(br[B_COST]), "min_distance": fr[F_DMIN],
+        info = StepInfo({"time": t, "cost": _F64(br[B_COST]), "min_distance": fr[F_DMIN],
                 "tracking_error": fr[F_TRACK], "wheel_torques": fr[F_TQ:F_TQ + 2],
                 "requested_torques": fr[F_REQ:F_REQ + 2], "saturated": br[B_SAT, ...],
                 "contact": br[B_CONTACT, ...], "overspeed": br[B_SPEED, ...],
                 "out_of_arena": br[B_ARENA, ...], "shield_active": br[B_ACTIVE, ...],
                 "shield_u_nominal": fr[F_UNOM:F_UNOM + 2], "shield_u": fr[F_U:F_U + 2],
-                "shield_intervention": fr[F_INTERV], "shield_nearest_estimate": fr[F_NEAR]}
+                "shield_intervention": fr[F_INTERV], "shield_nearest_estimate": fr[F_NEAR]})
         for key, col, positive in diag[1]:
             info[key] = _F64(fr[col] > 0) if positive else fr[col]
         info["reward_tracking"], info["reward_effort"] = fr[F_REWARD], fr[F_REWARD + 1]
@@ -230,8 +255,8 @@ def vehicle_rows(arrays: dict[str, np.ndarray], b: int, vehicles) -> list[dict]:
     Both kinds have a ``dtype`` (TorchRL's info readers need one) and are batched into numeric
     arrays by Gymnasium's vector envs (which turn ``np.bool_`` scalars into object arrays)."""
     rows = {k: v[b] for k, v in arrays.items()}
-    return [{k: (v[i].copy() if v.ndim == 2 else
-                 np.array(v[i]) if v.dtype == bool else v[i]) for k, v in rows.items()}
+    return [StepInfo({k: (v[i].copy() if v.ndim == 2 else
+                          np.array(v[i]) if v.dtype == bool else v[i]) for k, v in rows.items()})
             for i in vehicles]
 
 
