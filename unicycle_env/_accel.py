@@ -87,7 +87,7 @@ the freshness stamp of every cached kernel."""
 
 def _inner(fn):
     """A function the kernels call, compiled into them (identity without numba)."""
-    return fn if numba is None else numba.njit(fn)
+    return fn if numba is None else numba.njit(error_model="numpy")(fn)
 
 
 _UNCACHED = False  # set when numba could not cache a kernel (warned once)
@@ -104,7 +104,7 @@ def _entry(fn, parallel: bool = False):
                                 fn.__defaults__, fn.__closure__)
         fn.__qualname__ += "_parallel"
     try:
-        d = numba.njit(cache=True, parallel=parallel)(fn)
+        d = numba.njit(cache=True, parallel=parallel, error_model="numpy")(fn)
     except RuntimeError:  # no writable cache folder (numba: "no locator available")
         global _UNCACHED
         if not _UNCACHED:
@@ -112,7 +112,7 @@ def _entry(fn, parallel: bool = False):
             warnings.warn("numba finds no writable cache folder: the kernels are compiled in "
                           "every process (a few seconds at its first step); set "
                           "NUMBA_CACHE_DIR to a writable folder", RuntimeWarning, stacklevel=2)
-        return numba.njit(parallel=parallel)(fn)
+        return numba.njit(parallel=parallel, error_model="numpy")(fn)
     index = getattr(getattr(d, "_cache", None), "_cache_file", None)
     if hasattr(index, "_source_stamp"):
         index._source_stamp = SOURCE_STAMP
@@ -266,7 +266,7 @@ def _offsets(columns) -> dict[str, int]:
     return out
 
 
-FLOAT_COLUMNS = (("u_nominal", 2), ("u_filtered", 2), ("nearest_estimate", 1), ("action", 2),
+FLOAT_COLUMNS = (("u_nominal", 2), ("nearest_estimate", 1), ("action", 2),
                  ("u", 2), ("V", 1), ("slack", 1),
                  ("requested_torques", 2), ("torques", 2), ("min_distance", 1),
                  ("margin", 1), ("tracking_error", 1), ("reward_tracking", 1),
@@ -284,8 +284,8 @@ BOOL_COLUMNS = (("shield_active", 1), ("saturated", 1), ("cost", 1), ("contact",
 _FO, _BO = _offsets(FLOAT_COLUMNS), _offsets(BOOL_COLUMNS)
 N_FLOAT, N_BOOL = sum(w for _, w in FLOAT_COLUMNS), sum(w for _, w in BOOL_COLUMNS)
 # Column indices as module constants (numba freezes globals into the compiled kernel).
-F_UNOM, F_UFILT, F_NEAR, F_ACT, F_U, F_V, F_SLACK = (_FO[k] for k in (
-    "u_nominal", "u_filtered", "nearest_estimate", "action", "u", "V", "slack"))
+F_UNOM, F_NEAR, F_ACT, F_U, F_V, F_SLACK = (_FO[k] for k in (
+    "u_nominal", "nearest_estimate", "action", "u", "V", "slack"))
 F_REQ, F_TQ, F_DMIN, F_MARGIN, F_TRACK = (_FO[k] for k in (
     "requested_torques", "torques", "min_distance", "margin", "tracking_error"))
 F_REWARD = _FO["reward_tracking"]  # the four reward terms follow in REWARD_TERMS' order
@@ -601,7 +601,7 @@ def _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L):
     d1, d2 = _s2d(a1, a2)
     return mu * d1, mu * d2
 
-def _step_kernel(st, ctl, c, fc, dr, out_f, out_b, values):
+def _step_kernel(st, ctl, c, fc, dr, out_f, out_b):
     """The whole control period of :meth:`World.step` for B worlds in one compiled call."""
     # The five tuples in the field order of StepState, StepControl, StepConsts (packed:
     # _consts_tuple), StepFilter and StepDraws (plain tuples: numba dispatches on them
@@ -618,12 +618,13 @@ def _step_kernel(st, ctl, c, fc, dr, out_f, out_b, values):
     new_ptr = (ptr + 1) % H
     h_ = dt / substeps
     # Scratch of every world, allocated once per step (views inside the loop): z_i − ẑ_e
-    # of one vehicle for the shield, the CBF-QP's constraints and its solver's scratch.
-    rel_all, q_all = np.empty((B, E, 2)), np.empty((B, 4, E))
+    # of one vehicle for the shield, its values (17), the CBF-QP's constraints and its
+    # solver's scratch.
+    rel_all, q_all, val_all = np.empty((B, E, 2)), np.empty((B, 4, E)), np.empty((B, E))
     qm_all = np.empty((B, E), dtype=np.bool_)
     bad = 0  # vehicles whose state is no longer finite
     for b in numba.prange(B):  # worlds are independent (threads when compiled parallel)
-        rel, qm = rel_all[b], qm_all[b]
+        rel, qm, values = rel_all[b], qm_all[b], val_all[b]
         qx, qy, qb, qw = q_all[b, 0], q_all[b, 1], q_all[b, 2], q_all[b, 3]
         # --- actions: background vehicles run law (10); shields act on the others ------
         for i in range(N):
@@ -653,6 +654,8 @@ def _step_kernel(st, ctl, c, fc, dr, out_f, out_b, values):
                 if sensed[b, i, e]:
                     rx, ry = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
                     nearest = min(nearest, np.sqrt(rx * rx + ry * ry))
+            for e in range(E):  # (17) of the entities the shield sees (0 elsewhere)
+                values[e] = 0.0
             if any_on and on[b % on.shape[0], i]:
                 f = _scale(np.sqrt(un1 * un1 + un2 * un2), mu)
                 for e in range(E):
@@ -661,7 +664,7 @@ def _step_kernel(st, ctl, c, fc, dr, out_f, out_b, values):
                 if fkind == 0:
                     active, us1, us2 = _shield_one(un1 * f, un2 * f, rel, sensed[b, i],
                                                   gr[i], gR[i], gh[i], gK[i], mu, rule,
-                                                  values[b, i])
+                                                  values)
                 else:
                     vx, vy = _fvel(x[2], x[3], x[4], L)
                     active, us1, us2, slack = _cbf_one(
@@ -675,7 +678,6 @@ def _step_kernel(st, ctl, c, fc, dr, out_f, out_b, values):
                 if not active and tq and f < 1.0:  # bounded torque request (Lemma 2.1)
                     active, us1, us2 = True, un1 * f, un2 * f
                 if active:
-                    out_f[b, i, F_UFILT], out_f[b, i, F_UFILT + 1] = us1, us2
                     if tq:
                         f4, tau4 = _lin(x[2], x[3], x[4], us1, us2, L)
                         rq1, rq2 = _wheel(x[3], x[4], f4, tau4, rho, m, J, l, k)
@@ -685,11 +687,9 @@ def _step_kernel(st, ctl, c, fc, dr, out_f, out_b, values):
                     a1, a2 = _clip1(a1), _clip1(a2)
             else:
                 out_f[b, i, F_SLACK] = 0.0
-            if not active:
-                out_f[b, i, F_UFILT], out_f[b, i, F_UFILT + 1] = un1, un2
             vmax = 0.0
             for e in range(E):
-                vmax = max(vmax, values[b, i, e])
+                vmax = max(vmax, values[e])
             out_f[b, i, F_V] = vmax
             out_b[b, i, B_ACTIVE] = active
             out_f[b, i, F_NEAR] = nearest
@@ -863,10 +863,10 @@ the first."""
 _step_serial, _observe_serial = _KERNELS["step"][0], _KERNELS["observe"][0]
 
 
-def _step_observe_kernel(st, ctl, c, fc, dr, out_f, out_b, values, oc, moving, K, obs):
+def _step_observe_kernel(st, ctl, c, fc, dr, out_f, out_b, oc, moving, K, obs):
     """The serial step kernel, then the serial observation kernel of the new state into
     ``obs``: one call from Python for an env's step and its observations."""
-    res = _step_serial(st, ctl, c, fc, dr, out_f, out_b, values)
+    res = _step_serial(st, ctl, c, fc, dr, out_f, out_b)
     _observe_serial(st[0], st[1], st[2], oc, st[6], st[9], moving, K, obs)
     return res
 
@@ -997,10 +997,9 @@ def world_step(w, action, draws, flags, layout=None):
     :class:`~unicycle_env.observations.ObservationLayout` of ``w`` whose build may be compiled,
     its observations of the new state (:func:`observe`; else None): for a few worlds in the
     same compiled call."""
-    B, N, E = w.B, w.N, w.E
+    B, N = w.B, w.N
     out_f = np.empty((B, N, N_FLOAT))
     out_b = np.empty((B, N, N_BOOL), dtype=np.bool_)
-    values = np.zeros((B, N, E))
     on = flags.kernel_on
     # Plain tuples in the field order of StepState and StepControl (numba dispatches on
     # tuples in C; a NamedTuple argument would take its slow typeof path).
@@ -1014,11 +1013,11 @@ def world_step(w, action, draws, flags, layout=None):
     if layout is not None and B < PARALLEL_MIN_WORLDS:
         obs = np.empty((B, N, layout.dim), dtype=np.float32)
         ptr, bad = _STEP_OBSERVE(st, ctl, _consts_tuple(w), step_filter(w), draws, out_f,
-                                 out_b, values, layout._consts, layout._moving,
-                                 layout.n_neighbours, obs)
+                                 out_b, layout._consts, layout._moving, layout.n_neighbours,
+                                 obs)
     else:
         ptr, bad = _pick("step", B)(st, ctl, _consts_tuple(w), step_filter(w), draws, out_f,
-                                    out_b, values)
+                                    out_b)
     w.__dict__["ptr"] = ptr  # an int (not a packed constant: World.__setattr__ not needed)
     if layout is not None and obs is None:
         obs = observe(layout)
@@ -1026,8 +1025,7 @@ def world_step(w, action, draws, flags, layout=None):
 
 
 def unpack(w, out_f, out_b) -> dict:
-    """The per-vehicle arrays of :meth:`World.step` from the kernel's columns (views; the
-    filter's u, ``u_filtered``, stays inside)."""
+    """The per-vehicle arrays of :meth:`World.step` from the kernel's columns (views)."""
     return {
         "u_nominal": out_f[:, :, F_UNOM:F_UNOM + 2], "nearest_estimate": out_f[:, :, F_NEAR],
         "action": out_f[:, :, F_ACT:F_ACT + 2], "u": out_f[:, :, F_U:F_U + 2],

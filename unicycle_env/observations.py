@@ -106,7 +106,8 @@ class ObservationLayout:
 
     @property
     def dim(self) -> int:
-        return len(self.names)
+        """D, the length of one vehicle's observation (16 + 4K)."""
+        return 16 + 4 * self.n_neighbours
 
     def build(self) -> np.ndarray:
         """``(B, N, D)`` float32 observations of the current state (compiled when numba is

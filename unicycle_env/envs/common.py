@@ -175,12 +175,11 @@ def env_step(world: World, action: np.ndarray, rng, flags: StepFlags, vehicles,
     if world.columns_ok():
         fuse = layout is not None and layout.world is world and layout.compiled()
         out_f, out_b, obs = world._step_columns(action, rng, flags, layout if fuse else None)
-        rewards, terminated = [], []
-        for i in vehicles:
-            r = out_f[0, i, F_REWARD:F_REWARD + 4].tolist()  # REWARD_TERMS' order
-            rewards.append(0 + r[0] + r[1] + r[2] + r[3])  # as sum(): the same rounding
-            br = out_b[0, i]
-            terminated.append(bool(br[B_CONTACT] or br[B_ARENA] or br[B_SPEED]))
+        terms, flags_ = out_f[0, :, F_REWARD:F_REWARD + 4].tolist(), out_b[0].tolist()
+        # the terms in REWARD_TERMS' order, summed as sum() does (the same rounding)
+        rewards = [0 + terms[i][0] + terms[i][1] + terms[i][2] + terms[i][3] for i in vehicles]
+        terminated = [flags_[i][B_CONTACT] or flags_[i][B_ARENA] or flags_[i][B_SPEED]
+                      for i in vehicles]
         infos = column_infos(world, out_f, out_b, 0, vehicles, info_format)
     else:
         torque, shielded, background = flags.given

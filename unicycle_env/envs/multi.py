@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -124,6 +125,7 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
         self._flags: dict = {}  # World.step_flags per shield switches, made at their first step
         self._all = tuple(range(n))
+        self._action_buffer = np.zeros((1, n, 2))
         self.torque_mask.flags.writeable = False  # fixed: the step's switches are made once
 
     def observation_space(self, agent):
@@ -151,8 +153,10 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
 
     def validate_actions(self, actions: dict, clip: bool = True) -> np.ndarray:
         """``(1, N, 2)`` float64 actions from a dict, clipped to ``[-1, 1]`` (``clip=False``:
-        unclipped, for the world step, which clips); ValueError for missing, extra or dead
-        agents, and :class:`~unicycle_env.envs._checks.ResetNeeded` when no episode runs."""
+        unclipped, for the world step, which clips: then possibly the env's own buffer,
+        overwritten at the next call); ValueError for missing, extra or dead agents, a wrong
+        shape, dtype or a non-finite value (naming the agent), and
+        :class:`~unicycle_env.envs._checks.ResetNeeded` when no episode runs."""
         if self._stopped is not None:
             raise ResetNeeded(f"step() called {self._stopped}; call reset() to start an episode")
         if not isinstance(actions, dict):
@@ -163,14 +167,15 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
             extra = [a for a in actions if a not in self.agents]
             raise ValueError(f"actions must have exactly the live agents {self.agents}; "
                              f"missing {missing}, unknown or dead {extra}")
-        try:  # the common case: all well-formed, checked at once
-            fast = np.asarray([actions[a] for a in self.possible_agents])
-        except (ValueError, TypeError):
-            fast = None
-        if (fast is not None and fast.dtype.kind == "f" and fast.shape == (self.world.N, 2)
-                and np.isfinite(fast).all()):
-            fast = fast[None].astype(float, copy=False)
-            return np.clip(fast, -1.0, 1.0) if clip else fast
+        buf = self._action_buffer  # the common case: float arrays of shape (2,), all finite
+        for i, a in enumerate(self.possible_agents):
+            v = actions[a]
+            if type(v) is not np.ndarray or v.shape != (2,) or v.dtype.kind != "f":
+                break
+            buf[0, i] = v
+        else:
+            if all(map(math.isfinite, buf.ravel().tolist())):
+                return np.clip(buf, -1.0, 1.0) if clip else buf
         arr = np.zeros((1, self.world.N, 2))
         for i, a in enumerate(self.possible_agents):  # one by one, to name the bad one
             arr[0, i] = check_action(actions[a], (2,), name=f"actions[{a!r}]", clip=clip)
