@@ -410,12 +410,12 @@ def markdown(doc: dict) -> str:
     r = doc["ratios"]
     targets = {"single_vs_pendulum": "<= 1.5 (our step time / Pendulum's)",
                "multi_vs_mpe2": ">= 10 (agent-steps/s ratio)",
-               "batched_vs_vmas_1": "> 1", "batched_vs_vmas_1024": ">= 5",
-               "batched_vs_vmas_8192": ">= 5", "shield_overhead": "<= 1.25",
+               "batched_vs_vmas_1": "> 1", "batched_vs_vmas_1024": ">= 5 (moonshot 10)",
+               "batched_vs_vmas_8192": ">= 5 (moonshot 10)", "shield_overhead": "<= 1.25",
                "delay_overhead": "(report)",
                "cbf_vs_avoidance_step": "<= 1.5 (cbf-qp step time / the paper's law's, N = 4)",
                "scaling_256_vs_4": "<= 2",
-               "ppo_fps_vs_pendulum": ">= 0.9",
+               "ppo_fps_vs_pendulum": ">= 1.0",
                "ppo_native_fps_vs_pendulum": "(report: our env through its own batched VecEnv)"}
     lines = ["| ratio | measured | target |", "|---|---|---|"]
     for k in RATIO_KEYS:
