@@ -260,3 +260,23 @@ def test_a_deep_copy_of_an_info_is_equal_and_independent(info_format):
     for a, want in zip(arrays(info), originals, strict=True):
         np.testing.assert_array_equal(a, want)
     _same(pickle.loads(pickle.dumps(info)), info, exact=True, where="pickle")
+
+
+@pytest.mark.parametrize("B", [2, _accel.PARALLEL_MIN_WORLDS])
+def test_the_kernel_reports_a_non_finite_state(B):
+    """The kernel counts the vehicles whose state is no longer finite (serial and parallel);
+    the step raises FloatingPointError naming the first, in the world step and in the envs'
+    lane alike."""
+    from unicycle_env.world import World
+
+    w = World("clutter", B)
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    w.state[B - 1, 0, 4] = np.inf
+    with pytest.raises(FloatingPointError, match=f"world {B - 1}, vehicle 0"):
+        w.step(np.zeros((B, w.N, 2)), rng)
+    env = gym.make("unicycle_env/Tracking-v0", scenario=bench_scenario(), shield=True)
+    env.reset(seed=0)
+    env.unwrapped.world.state[0, 0, 3] = np.nan
+    with pytest.raises(FloatingPointError, match="world 0, vehicle 0"):
+        env.step(np.zeros(2, np.float32))

@@ -205,11 +205,11 @@ def column_infos(world: World, out_f: np.ndarray, out_b: np.ndarray, b: int, veh
     fresh arrays, so the infos' arrays are views that nothing else writes): the same keys in
     the same order, the same types and values."""
     t = world.t[b]
+    f = world.filter
     diag = world.__dict__.get("_info_diag")
-    if diag is None or diag[0] is not world.filter:
-        diag = world.__dict__["_info_diag"] = (world.filter, tuple(
-            (f"shield_{name}", *_accel.DIAGNOSTIC_COLUMNS[name])
-            for name in world.filter.diagnostics))
+    if diag is None or diag[0] is not f or diag[1] is not f.diagnostics:
+        diag = world.__dict__["_info_diag"] = (f, f.diagnostics, tuple(
+            (f"shield_{name}", *_accel.DIAGNOSTIC_COLUMNS[name]) for name in f.diagnostics))
     infos = []
     for i in vehicles:
         fr, br = out_f[b, i], out_b[b, i]
@@ -220,7 +220,7 @@ def column_infos(world: World, out_f: np.ndarray, out_b: np.ndarray, b: int, veh
                 "out_of_arena": br[B_ARENA, ...], "shield_active": br[B_ACTIVE, ...],
                 "shield_u_nominal": fr[F_UNOM:F_UNOM + 2], "shield_u": fr[F_U:F_U + 2],
                 "shield_intervention": fr[F_INTERV], "shield_nearest_estimate": fr[F_NEAR]})
-        for key, col, positive in diag[1]:
+        for key, col, positive in diag[2]:
             info[key] = _F64(fr[col] > 0) if positive else fr[col]
         info["reward_tracking"], info["reward_effort"] = fr[F_REWARD], fr[F_REWARD + 1]
         info["reward_safety"], info["reward_contact"] = fr[F_REWARD + 2], fr[F_REWARD + 3]
@@ -248,8 +248,9 @@ def shield_arrays(u, u_nominal, active, diagnostics, nearest) -> dict[str, np.nd
 
 
 def vehicle_rows(arrays: dict[str, np.ndarray], b: int, vehicles) -> list[dict]:
-    """Per-vehicle dicts of ``(B, N)``/``(B, N, 2)`` arrays in world ``b``: numbers as
-    ``np.float64`` scalars, flags as 0-d numpy bool arrays, numpy copies for the 2-vectors.
+    """Per-vehicle :class:`StepInfo` dicts of ``(B, N)``/``(B, N, 2)`` arrays in world ``b``:
+    numbers as ``np.float64`` scalars, flags as 0-d numpy bool arrays, numpy copies for the
+    2-vectors.
 
     Both kinds have a ``dtype`` (TorchRL's info readers need one) and are batched into numeric
     arrays by Gymnasium's vector envs (which turn ``np.bool_`` scalars into object arrays)."""

@@ -103,7 +103,9 @@ class TrackingEnv(RenderingMixin, gym.Env):
     ``shield_intervention`` ‖u − u^o‖ [m/s^2], ``shield_nearest_estimate`` [m] (inf when
     nothing is sensed), ``shield_<name>`` for the filter's own diagnostics (such as
     ``shield_V`` of the paper's law [m^2/s^2]), ``time`` [s]. Numbers are ``np.float64``,
-    flags 0-d bool arrays, 2-vectors arrays. ``info_format="nested"`` groups the ``reward_``
+    flags 0-d bool arrays, 2-vectors arrays of their own (never views of the world's state).
+    The dict is a :class:`~unicycle_env.envs.common.StepInfo`, a ``dict`` whose deep copy
+    shares the (immutable) numbers. ``info_format="nested"`` groups the ``reward_``
     and ``shield_`` keys as dicts ``info["reward_terms"]`` and ``info["shield"]``.
 
     ## Arguments
