@@ -49,7 +49,7 @@ def shield_info(diag: dict, b: int, i: int) -> dict:
     return vehicle_rows(arrays, b, (i,))[0]
 
 
-class ShieldWrapper(gym.Wrapper):
+class ShieldWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Gymnasium wrapper: a safety filter between the policy and the ego vehicle.
 
     Args:
@@ -70,7 +70,9 @@ class ShieldWrapper(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, shield="avoidance"):
-        super().__init__(env)
+        # recorded, so that env.spec can make the wrapped env again (Gymnasium's check_env)
+        gym.utils.RecordConstructorArgs.__init__(self, shield=shield)
+        gym.Wrapper.__init__(self, env)
         base = env.unwrapped
         if not hasattr(base, "world") or not hasattr(base, "torque_mask"):
             raise ValueError(f"ShieldWrapper needs a unicycle_env TrackingEnv, got {base!r}")

@@ -162,6 +162,8 @@ def _multi(n: int, repeats: int, log) -> dict:
         out["ratio"] = out["ours_agent_steps_per_s"] / out["mpe2_agent_steps_per_s"]
         log(f"2. multi N=3: ours {out['ours_agent_steps_per_s']:.0f} agent-steps/s, MPE2 "
             f"{out['mpe2_agent_steps_per_s']:.0f}")
+    else:
+        log(f"2. multi N=3: ours {out['ours_agent_steps_per_s']:.0f} agent-steps/s")
     return out
 
 
@@ -314,10 +316,13 @@ def _memory(log) -> dict:
     res = subprocess.run([sys.executable, "-c", _MEMORY_SCRIPT], capture_output=True,
                          text=True, check=True)
     history, peak_kb, now_kb = (int(x) for x in res.stdout.split())
+    # ru_maxrss and /proc/self/statm count pages slightly differently: the peak is at least
+    # what is resident now
     out = {"B": 8192, "agents": 4, "delay_s": 1.25, "history_samples": history,
-           "rss_mb": now_kb / 1024, "peak_rss_mb": peak_kb / 1024}
+           "rss_mb": now_kb / 1024, "peak_rss_mb": max(peak_kb, now_kb) / 1024}
     log(f"memory: B=8192, N=4, 1.25 s delay buffer: resident {out['rss_mb']:.0f} MB while "
-        f"stepping (peak {out['peak_rss_mb']:.0f} MB, JIT compilation included)")
+        f"stepping (peak {out['peak_rss_mb']:.0f} MB over the process, its import and any "
+        "kernel compilation included)")
     return out
 
 
@@ -396,6 +401,24 @@ def _ppo(total: int, repeats: int, log) -> dict:
     return {"fps": res, "ratio": ours / pend, "native_ratio": nat / pend, "timesteps": total}
 
 
+def _load_warning() -> str:
+    """A warning line when other processes load the machine (1-minute load average above half
+    its cores), else ''. numba's OpenMP threads spin-wait at every parallel step: with a core
+    taken by another process, B = 1024 measured 24 ms per step instead of 1.8 ms."""
+    import os
+
+    try:
+        load, cores = os.getloadavg()[0], os.cpu_count() or 1
+    except OSError:
+        return ""
+    if load <= 0.5 * cores:
+        return ""
+    return (f"warning: load average {load:.2f} on {cores} cores: other processes share the "
+            "machine, timings are unreliable, and the parallel kernels (B >= 64) spin-wait "
+            "for busy cores; measure on an idle machine, or set OMP_WAIT_POLICY=passive or "
+            "NUMBA_NUM_THREADS=1")
+
+
 def _versions() -> dict:
     out = {"python": platform.python_version(), "machine": platform.machine()}
     for pkg in ("numpy", "gymnasium", "pettingzoo", "stable-baselines3", "torch", "mpe2", "vmas"):
@@ -425,7 +448,7 @@ def markdown(doc: dict) -> str:
     if mem:
         lines += ["", f"Memory: B = 8192 worlds of 4 vehicles with a 1.25 s delay buffer: "
                   f"{mem['rss_mb']:.0f} MB resident while stepping, peak "
-                  f"{mem['peak_rss_mb']:.0f} MB (target < 300 MB resident)."]
+                  f"{mem['peak_rss_mb']:.0f} MB over the process (target < 300 MB resident)."]
     cold = doc["results"].get("cold_start")
     if cold:
         c = cold["second"]
@@ -469,6 +492,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
 
         n = s(300 if quick else 2000)
         log = print
+        load = _load_warning()
+        if load:
+            log(load)
         results = {"single": _single(n, repeats, log), "multi": _multi(n // 2, repeats, log)}
         results["batched"] = _batched([1, 1024] if quick else [1, 1024, 8192],
                                       s(200 if quick else 400), repeats, log)

@@ -107,6 +107,9 @@ def _check_type(algo: str, key: str, value, default):
     return float(value)
 
 
+_STAT_KEYS = ("cost", "shield_active", "tracking_error")  # the infos pop_stats averages
+
+
 class SB3VecEnv(VecEnv):
     """A :class:`TrackingVectorEnv` as an SB3 ``VecEnv`` with same-step autoreset (see the
     module docstring). Also accumulates the shield's intervention and the safety cost for the
@@ -130,7 +133,7 @@ class SB3VecEnv(VecEnv):
 
     def step_wait(self):
         v = self.venv
-        obs, reward, term, trunc, raw = v.advance(self._actions)
+        obs, reward, term, trunc, raw = v.advance(self._actions, _STAT_KEYS)
         self._stats += (len(reward), raw["cost"].sum(), raw["shield_active"].sum(),
                         raw["tracking_error"].sum())
         done = term | trunc

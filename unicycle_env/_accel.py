@@ -1007,7 +1007,7 @@ def world_step(w, action, draws, flags, layout=None):
           w.sensed)
     ctl = (action if action.dtype == np.float64 and action.flags.c_contiguous
            else np.ascontiguousarray(action, dtype=np.float64),
-           flags.kernel_torque, on, on | w.cooperating if w._any_cooperating else on,
+           flags.kernel_torque, on, on | w.cooperating if _cooperating(w) else on,
            flags.kernel_background, flags.any_on, w.ptr)
     obs = None
     if layout is not None and B < PARALLEL_MIN_WORLDS:
@@ -1022,6 +1022,14 @@ def world_step(w, action, draws, flags, layout=None):
     if layout is not None and obs is None:
         obs = observe(layout)
     return out_f, out_b, bad, obs
+
+
+def _cooperating(w) -> bool:
+    """Whether any vehicle of ``w`` is :attr:`~unicycle_env.world.World.cooperating`: cached
+    when the array is assigned (read-only); a copied world's array (writeable again after
+    ``copy.deepcopy`` or ``pickle``) is read afresh."""
+    coop = w.cooperating
+    return bool(coop.any()) if coop.flags.writeable else w._any_cooperating
 
 
 def unpack(w, out_f, out_b) -> dict:

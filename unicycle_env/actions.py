@@ -70,8 +70,8 @@ def check_action(action, shape: tuple[int, ...], name: str = "action",
     (unclipped: the float array as given)."""
     raw = action if type(action) is np.ndarray else np.asarray(action)
     if raw.dtype.kind == "f" and raw.shape == shape:  # the common case, checked quickly
-        if not (all(map(math.isfinite, raw.tolist())) if raw.ndim == 1
-                else np.isfinite(raw).all()):
+        if not (all(map(math.isfinite, raw.tolist())) if raw.ndim == 1 and raw.itemsize <= 8
+                else np.isfinite(raw).all()):  # (longdouble: beyond a Python float's range)
             raise ValueError(_not_finite(name, raw))
         return np.clip(raw, -1.0, 1.0).astype(float, copy=False) if clip else raw
     if raw.dtype.kind not in "iuf":

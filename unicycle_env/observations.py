@@ -100,9 +100,11 @@ class ObservationLayout:
 
     def compiled(self) -> bool:
         """Whether :meth:`build` runs compiled (:meth:`World.observe_fused
-        <unicycle_env.world.World.observe_fused>`) and is this class's own (not a subclass's):
-        then the envs' step builds the observations in the step's compiled call."""
-        return type(self).build is ObservationLayout.build and self.world.observe_fused()
+        <unicycle_env.world.World.observe_fused>`) and is this module's own (not replaced on a
+        subclass, the class or the instance): then the envs' step builds the observations in
+        the step's compiled call."""
+        return (type(self).build is _ORIGINAL_BUILD and "build" not in self.__dict__
+                and self.world.observe_fused())
 
     @property
     def dim(self) -> int:
@@ -148,3 +150,8 @@ class ObservationLayout:
                        name)
             rows.append((name, UNITS.get(key, "-"), float(self.low[0, i]), float(self.high[0, i])))
         return rows
+
+
+_ORIGINAL_BUILD = ObservationLayout.build
+"""``build`` as this module defines it: :meth:`ObservationLayout.compiled` compares against it
+(a patch of the class or the instance is seen)."""

@@ -968,35 +968,45 @@ class World(metaclass=_StageWatch):
                 and type(self).step is _ORIGINAL_STEP)
 
     def step_columns(self, action: np.ndarray, rng: np.random.Generator, flags: StepFlags,
-                     layout=None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """:meth:`step` of ``(B, N, 2)`` float64 actions already checked by the caller (finite;
-        clipped to ``[-1, 1]`` here) with switches made once by :meth:`step_flags`, through the
-        compiled kernel (only when :meth:`columns_ok`; ``RuntimeError`` otherwise).
+                     layout=None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+        """:meth:`step` through the compiled kernel, for callers that checked the action and
+        made the switches once (:meth:`step_flags`); None when :meth:`columns_ok` is False (the
+        caller then calls :meth:`step`, the specification).
+
+        ``action``: ``(B, N, 2)`` float64, C-contiguous (``ValueError`` otherwise), finite
+        (checked by the caller: a non-finite action ends in the state check's
+        ``FloatingPointError``), clipped to ``[-1, 1]`` here.
 
         Returns the kernel's fresh arrays ``(out_f, out_b)``, whose named columns
         (:data:`~unicycle_env._accel.FLOAT_COLUMNS`, :data:`~unicycle_env._accel.BOOL_COLUMNS`)
         hold what :meth:`step` returns (:func:`~unicycle_env._accel.unpack` names them; the
         envs read their infos from the rows without building the dict), and the observations
-        of ``layout`` (an :class:`~unicycle_env.observations.ObservationLayout` of this world
-        whose :meth:`~unicycle_env.observations.ObservationLayout.compiled` is True, built in
-        the same compiled call) or None."""
+        of ``layout`` (an :class:`~unicycle_env.observations.ObservationLayout`) when it is
+        this world's and its build is compiled
+        (:meth:`~unicycle_env.observations.ObservationLayout.compiled`; built in the same
+        compiled call), else None (the caller builds them)."""
         if not self.columns_ok():
-            raise RuntimeError("step_columns needs the compiled step (World.columns_ok())")
+            return None
+        if (type(action) is not np.ndarray or action.shape != (self.B, self.N, 2)
+                or action.dtype != np.float64 or not action.flags.c_contiguous):
+            raise ValueError(f"action must be a C-contiguous float64 array of shape "
+                             f"{(self.B, self.N, 2)}, got {type(action).__name__} "
+                             f"{getattr(action, 'dtype', '')} {np.shape(action)}")
         if layout is not None and not (layout.world is self and layout.compiled()):
-            raise ValueError("layout must be an ObservationLayout of this world whose build "
-                             "is compiled (layout.compiled())")
+            layout = None
         return self._step_columns(action, rng, flags, layout)
 
     def _step_columns(self, action, rng, flags, layout=None):
-        """:meth:`step_columns` after the caller's checks."""
+        """:meth:`step_columns` after its checks."""
         if flags.filter is not self.filter:  # set_filter since: the switches depend on it
             t, s, b = flags.given
             flags = self.step_flags(torque=t, shielded=s, background=b)
         draws = (self._draws(rng, self.B) if isinstance(rng, np.random.Generator)
                  else self._step_draws(self._check_rng(rng), range(self.B)))
         out_f, out_b, bad, obs = _accel.world_step(self, action, draws, flags, layout)
-        if bad:
-            self._check_state()
+        if (bad or "_check_state" in self.__dict__
+                or type(self)._check_state is not _ORIGINAL_CHECK):
+            self._check_state()  # the kernel counted the non-finite states; a replaced check runs
         return out_f, out_b, obs
 
     def step(self, action: np.ndarray, rng: np.random.Generator, *, torque=None,
@@ -1148,4 +1158,5 @@ class World(metaclass=_StageWatch):
 
 _ORIGINAL = {m: World.__dict__[m] for m in FUSED_METHODS}
 _ORIGINAL_STEP = World.__dict__["step"]
+_ORIGINAL_CHECK = World.__dict__["_check_state"]
 """The stages as this module defines them: what :meth:`World.fused` compares against."""

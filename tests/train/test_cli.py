@@ -123,6 +123,21 @@ def test_bench_smoke_writes_ratios(tmp_path, capsys):
     assert "Cold start:" in (tmp_path / "bench.md").read_text()
 
 
+def test_bench_warns_on_a_loaded_machine(monkeypatch):
+    """A load average above half the cores gives the warning line (a reviewer measured a
+    B = 1024 step 13x slower with one core taken), an idle machine none."""
+    import os
+
+    from train import bench
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.9, 1.0, 1.0))
+    assert "load average 1.90 on 2 cores" in bench._load_warning()
+    assert "OMP_WAIT_POLICY=passive" in bench._load_warning()
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.4, 1.0, 1.0))
+    assert bench._load_warning() == ""
+
+
 BAD = [
     ("design", ["--m", "-1", "--l", "0.26", "--rho", "0.032", "--J", "0.08", "--M", "0.3",
                 "--k", "8.23", "--R", "0.75", "--r-star", "0.443"], "VehicleParams.m"),

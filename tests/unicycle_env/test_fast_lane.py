@@ -193,19 +193,130 @@ def test_the_lane_follows_a_new_filter_and_a_patched_step():
     assert calls == [1]
 
 
-def test_switch_arrays_are_read_only():
-    """The switches are made once from the env's masks: changing one in place is refused,
-    not silently ignored."""
-    env = gym.make("unicycle_env/Tracking-v0", scenario="crossing", shield=True).unwrapped
-    with pytest.raises(ValueError, match="read-only"):
-        env.torque_mask[0] = True
+def test_a_changed_torque_mask_and_cooperating_take_effect():
+    """The switches are made once per torque mask: a torque mask reassigned or edited in
+    place acts at the next step, as it did before the lane (a reviewer's finding); the
+    world's cooperating flags are assigned as a whole (read-only, checked)."""
+    env = gym.make("unicycle_env/Tracking-v0", scenario="crossing").unwrapped
+    env.reset(seed=0)
+    a = np.float32([0.5, 0.5])
+    env.step(a)
+    env.torque_mask = np.array([True, False, False, False])
+    M = float(np.atleast_1d(env.world.params.M)[0])
+    np.testing.assert_allclose(env.step(a)[4]["wheel_torques"], 0.5 * M)
+    env.torque_mask[0] = False
+    assert not np.allclose(env.step(a)[4]["wheel_torques"], 0.5 * M)
     par = multi_v0.parallel_env(scenario="crossing", n_agents=3)
-    with pytest.raises(ValueError, match="read-only"):
-        par.torque_mask[0] = True
+    par.reset(seed=0)
+    par.step({n: a for n in par.agents})
+    par.torque_mask = np.ones(3, bool)
+    np.testing.assert_allclose(par.step({n: a for n in par.agents})[4]["robot_1"][
+        "wheel_torques"], 0.5 * M)
     with pytest.raises(ValueError, match="read-only"):
         par.world.cooperating[0] = True
     with pytest.raises(ValueError, match="cooperating must be 3 booleans"):
         par.world.cooperating = np.zeros(2, bool)
+
+
+def test_a_copied_worlds_cooperating_edit_acts_on_both_paths(monkeypatch):
+    """A deep copy's cooperating array is writeable again; an edit in place acts in the
+    compiled step as in numpy (a reviewer's finding: a stale cached flag)."""
+    import copy
+
+    from unicycle_env.world import World
+
+    def roll(backend):
+        monkeypatch.setattr(_accel, "BACKEND", backend)
+        w = World("crossing", 1, shield="cbf-qp", shielded_agents=[0])
+        w.reset(np.random.default_rng(0))
+        w = copy.deepcopy(w)
+        w.cooperating[1:] = True
+        rng = np.random.default_rng(1)
+        return np.array([w.step(w.tracking_actions(), rng)["u"][0, 0] for _ in range(300)])
+
+    np.testing.assert_allclose(roll("auto"), roll("numpy"), rtol=0, atol=1e-12)
+
+
+def test_replaced_methods_the_lane_stands_for_are_called():
+    """A World subclass's _check_state runs at every compiled step; a step_columns replaced
+    on the instance is what the env calls; a MultiTrackingEnv subclass whose
+    validate_actions predates clip= still steps (reviewers' findings)."""
+    from unicycle_env.envs.multi import MultiTrackingEnv
+    from unicycle_env.world import World
+
+    class Checked(World):
+        calls = 0
+
+        def _check_state(self):
+            Checked.calls += 1
+            super()._check_state()
+
+    w = Checked("crossing", 1)
+    w.reset(np.random.default_rng(0))
+    for _ in range(5):
+        w.step(np.zeros((1, 4, 2)), np.random.default_rng(1))
+    assert Checked.calls == 5
+    env = gym.make("unicycle_env/Tracking-v0", scenario="crossing").unwrapped
+    env.reset(seed=0)
+    calls, plain = [], env.world.step_columns
+    env.world.step_columns = lambda *a, **k: (calls.append(1), plain(*a, **k))[1]
+    env.step(np.zeros(2, np.float32))
+    assert calls == [1]
+
+    class Mine(MultiTrackingEnv):
+        def validate_actions(self, actions):
+            return super().validate_actions(actions)
+
+    par = Mine(scenario="crossing", n_agents=3)
+    par.reset(seed=0)
+    par.step({n: np.zeros(2, np.float32) for n in par.agents})
+
+
+def test_step_columns_refuses_what_the_kernel_cannot_read():
+    """The kernel does no bounds checks: step_columns refuses a wrong shape, dtype or layout
+    (a reviewer read memory past a (1, 1, 2) action)."""
+    from unicycle_env.world import World
+
+    w = World("crossing", 2)
+    w.reset(np.random.default_rng(0))
+    flags = w.step_flags()
+    rng = np.random.default_rng(0)
+    for bad in (np.zeros((1, 4, 2)), np.zeros((2, 4, 3)), np.zeros((2, 4, 2), np.float32),
+                np.zeros((2, 4, 2, 2))[..., 0], np.zeros((2, 4, 2)).tolist()):
+        with pytest.raises(ValueError, match="C-contiguous float64 array of shape"):
+            w.step_columns(bad, rng, flags)
+    assert w.step_columns(np.zeros((2, 4, 2)), rng, flags) is not None
+
+
+def test_a_deep_copy_keeps_aliases_and_copies_object_arrays():
+    import copy
+
+    env = gym.make("unicycle_env/Tracking-v0", scenario="crossing")
+    env.reset(seed=0)
+    info = env.step(np.zeros(2, np.float32))[4]
+    info["events"] = np.empty(1, dtype=object)
+    info["events"][0] = [1]
+    info["alias"] = info["wheel_torques"]
+    dup = copy.deepcopy(info)
+    dup["events"][0].append(2)
+    assert info["events"][0] == [1]
+    assert dup["alias"] is dup["wheel_torques"] and dup["alias"] is not info["alias"]
+
+
+def test_small_validation_corners():
+    """A finite longdouble beyond float64 is clipped, not called non-finite; a shield switch
+    of floats is refused even after a bool one was used (reviewers' findings)."""
+    from unicycle_env.actions import check_action
+
+    big = np.array([1e300, 0.0], dtype=np.longdouble) * np.longdouble(1e100)
+    if np.isfinite(big).all():  # a platform whose longdouble is wider than float64
+        np.testing.assert_array_equal(check_action(big, (2,)), [1.0, 0.0])
+    par = multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=True)
+    par.reset(seed=0)
+    acts = {n: np.zeros(2) for n in par.agents}
+    par.shielded_step(acts, np.array([True, False, True]))
+    with pytest.raises(TypeError, match="booleans"):
+        par.shielded_step(dict(acts), np.array([1.0, 0.0, 1.0]))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -280,3 +391,55 @@ def test_the_kernel_reports_a_non_finite_state(B):
     env.unwrapped.world.state[0, 0, 3] = np.nan
     with pytest.raises(FloatingPointError, match="world 0, vehicle 0"):
         env.step(np.zeros(2, np.float32))
+
+
+@pytest.mark.parametrize("where", ["class", "instance"])
+@pytest.mark.parametrize("kind", ["single", "multi"])
+def test_a_replaced_observation_build_is_called_by_the_step(where, kind, monkeypatch):
+    """The lane builds the observations in the kernel only when ObservationLayout.build is
+    this module's: a patch of the class or of the instance is what reset and step return
+    (a reviewer found the step bypassing both)."""
+    from unicycle_env.observations import ObservationLayout
+
+    plain = ObservationLayout.build
+
+    def marked(self):
+        obs = plain(self)
+        obs[..., 0] = 0.125  # inside the box (the env checker would warn)
+        return obs
+
+    if kind == "single":
+        env = gym.make("unicycle_env/Tracking-v0", scenario=bench_scenario(), shield=True)
+        layout = env.unwrapped.layout
+    else:
+        env = multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=True)
+        layout = env.layout
+    if where == "class":
+        monkeypatch.setattr(ObservationLayout, "build", marked)
+    else:
+        layout.build = marked.__get__(layout)
+    obs = env.reset(seed=0)[0]
+    first = obs[0] if kind == "single" else obs["robot_0"][0]
+    step = env.step(np.zeros(2, np.float32) if kind == "single"
+                    else {a: np.zeros(2, np.float32) for a in env.possible_agents})[0]
+    after = step[0] if kind == "single" else step["robot_1"][0]
+    assert first == after == 0.125
+
+
+def test_check_env_passes_on_a_shield_wrapper_and_its_spec_remakes_it():
+    """ShieldWrapper records its arguments: Gymnasium's check_env (which remakes the env from
+    its spec) passes, and env.spec.make() gives the same wrapper (a reviewer's finding)."""
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    env = ShieldWrapper(gym.make("unicycle_env/Tracking-v0", scenario="clutter"), "avoidance")
+    with warnings.catch_warnings():  # check_env's note that the env is wrapped (it is)
+        warnings.filterwarnings("ignore", message=".*different from the unwrapped")
+        check_env(env, skip_render_check=False)
+    again = env.spec.make()
+    assert isinstance(again, ShieldWrapper)
+    a = np.float32([0.3, -0.2])
+    env.reset(seed=1)
+    again.reset(seed=1)
+    _same(env.step(a)[4], again.step(a)[4], exact=True, where="remade")

@@ -29,7 +29,8 @@ from .._accel import (
 )
 from ..world import StepFlags, World
 
-__all__ = ["StepInfo", "terminal_flags", "step_infos", "env_step", "column_infos", "reset_infos",
+__all__ = ["StepInfo", "terminal_flags", "step_infos", "env_step", "step_output",
+           "column_infos", "reset_infos",
            "info_arrays", "nest_info", "put_shield_info", "shield_arrays", "vehicle_rows",
            "check_info_format", "INFO_FORMATS", "agent_mask", "scenario_shields",
            "RenderingMixin"]
@@ -89,7 +90,8 @@ class StepInfo(dict):
     is quick: ``copy.deepcopy`` of a dict of numpy scalars goes through numpy's
     ``__deepcopy__`` once per value, and Stable-Baselines3's ``DummyVecEnv`` deep-copies every
     env's info at every step (15 % of a PPO run's time on this env, measured). Immutable
-    numbers are shared, arrays copied, anything else deep-copied as usual."""
+    numbers are shared, numeric arrays copied (once each, as ``deepcopy`` keeps aliases),
+    anything else deep-copied as usual."""
 
     __slots__ = ()
 
@@ -98,8 +100,15 @@ class StepInfo(dict):
         memo[id(self)] = new
         for key, value in self.items():
             kind = type(value)
-            if kind not in _SHARED:
-                new[key] = value.copy() if kind is np.ndarray else copy.deepcopy(value, memo)
+            if kind in _SHARED:
+                continue
+            if kind is np.ndarray and value.dtype.kind != "O":  # numbers: a copy (once)
+                dup = memo.get(id(value))
+                if dup is None:
+                    dup = memo[id(value)] = value.copy()
+                new[key] = dup
+            else:
+                new[key] = copy.deepcopy(value, memo)
         return new
 
 
@@ -166,15 +175,14 @@ def env_step(world: World, action: np.ndarray, rng, flags: StepFlags, vehicles,
     :meth:`World.step` of ``action`` ``(1, N, 2)`` (finite; clipped by the world) with the
     switches ``flags`` (:meth:`World.step_flags`).
 
-    When the compiled step runs (:meth:`World.columns_ok`) the values are read from the
-    kernel's columns (:meth:`World.step_columns`, :func:`column_infos`) without building the
-    step's dict, and the observations come from the same compiled call when
-    ``layout.compiled()``; otherwise from :meth:`World.step`'s output and
-    ``layout.build()``, the specification (tests check that both give the same values, types
-    and keys)."""
-    if world.columns_ok():
-        fuse = layout is not None and layout.world is world and layout.compiled()
-        out_f, out_b, obs = world._step_columns(action, rng, flags, layout if fuse else None)
+    When the compiled step runs (:meth:`World.step_columns` is not None) the values are read
+    from the kernel's columns (:func:`column_infos`) without building the step's dict, and
+    the observations come from the same compiled call when ``layout.compiled()``; otherwise
+    from :meth:`World.step`'s output and ``layout.build()``, the specification (tests check
+    that both give the same values, types and keys)."""
+    cols = world.step_columns(action, rng, flags, layout)
+    if cols is not None:
+        out_f, out_b, obs = cols
         terms, flags_ = out_f[0, :, F_REWARD:F_REWARD + 4].tolist(), out_b[0].tolist()
         # the terms in REWARD_TERMS' order, summed as sum() does (the same rounding)
         rewards = [0 + terms[i][0] + terms[i][1] + terms[i][2] + terms[i][3] for i in vehicles]
@@ -194,6 +202,17 @@ def env_step(world: World, action: np.ndarray, rng, flags: StepFlags, vehicles,
     if obs is None and layout is not None:
         obs = layout.build()
     return rewards, terminated, infos, obs
+
+
+def step_output(world: World, action: np.ndarray, rng, flags: StepFlags) -> dict:
+    """:meth:`World.step`'s output for the switches ``flags`` (:meth:`World.step_flags`) and
+    checked, finite float64 ``action`` ``(B, N, 2)``: from the compiled kernel's columns
+    without the step's checks when :meth:`World.columns_ok`, else from :meth:`World.step`."""
+    cols = world.step_columns(action, rng, flags)
+    if cols is not None:
+        return _accel.unpack(world, *cols[:2])
+    torque, shielded, background = flags.given
+    return world.step(action, rng, torque=torque, shielded=shielded, background=background)
 
 
 _F64 = np.float64

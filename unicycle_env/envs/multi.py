@@ -123,10 +123,9 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         self.agents: list[str] = []
         self._rng = np.random.default_rng()
         self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
-        self._flags: dict = {}  # World.step_flags per shield switches, made at their first step
+        self._flags: dict = {}  # World.step_flags per shield switches and torque mask
         self._all = tuple(range(n))
         self._action_buffer = np.zeros((1, n, 2))
-        self.torque_mask.flags.writeable = False  # fixed: the step's switches are made once
 
     def observation_space(self, agent):
         return self.observation_spaces[agent]
@@ -203,12 +202,21 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         (``(N,)`` bools, ``None``: none) inside the world step (also the path of
         :class:`safety.shield.ShieldParallelWrapper`)."""
         w = self.world
-        action = self.validate_actions(actions, clip=False)  # the world clips
-        key = None if shield is None else np.asarray(shield, dtype=bool).tobytes()
+        if type(self).validate_actions is _VALIDATE:
+            action = self.validate_actions(actions, clip=False)  # the world clips
+        else:  # a subclass's, with the signature it had before clip
+            action = self.validate_actions(actions)
+        # the switches, made once per shield switches and torque mask (reassigned or edited)
+        on = None if shield is None else np.asarray(shield)
+        key = (np.asarray(self.torque_mask).tobytes(),
+               None if on is None else (on.dtype.str, on.shape, on.tobytes()))
         flags = self._flags.get(key)
         if flags is None or flags.filter is not w.filter:
+            if len(self._flags) > 8:
+                self._flags.clear()
             flags = self._flags[key] = w.step_flags(
-                torque=self.torque_mask, shielded=w._no_flags if shield is None else shield)
+                torque=self.torque_mask,
+                shielded=w._no_flags if shield is None else shield)
         rewards, terminal, infos, obs = env_step(w, action, self._rng, flags, self._all,
                                                  self.info_format, self.layout)
         self._steps += 1
@@ -237,6 +245,9 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
 
     def state(self) -> np.ndarray:
         return global_state(self.world)[0]
+
+
+_VALIDATE = MultiTrackingEnv.validate_actions
 
 
 def global_state(w: World) -> np.ndarray:

@@ -169,7 +169,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         self._background[0] = False
         self._shields = {False: flags.copy(), True: flags.copy()}
         self._shields[True][0] = True
-        for flags in (self.torque_mask, self._background, *self._shields.values()):
+        for flags in (self._background, *self._shields.values()):
             flags.flags.writeable = False  # fixed: the step's switches are made from them once
         # The ego's shield: part of this env's own step (env.unwrapped.step is shielded), also
         # when safety.shield.ShieldWrapper puts a filter over an env made without one.
@@ -177,7 +177,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         if self._ego_shield:
             self.world.check_shield_period(self._shields[True])
         self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
-        self._flags: dict = {}  # World.step_flags per shield switch, made at the first step
+        self._flags: dict = {}  # World.step_flags per shield switch and torque mask
 
     @property
     def shielded(self) -> bool:
@@ -213,11 +213,15 @@ class TrackingEnv(RenderingMixin, gym.Env):
             raise ResetNeeded(f"step() called {self._stopped}; call reset() to start an episode")
         self._action[0, 0] = check_action(action, (2,), clip=False)  # the world clips
         w = self.world
-        flags = self._flags.get(bool(shield))
+        # the switches, made once per shield switch and torque mask (reassigned or edited)
+        key = (bool(shield), np.asarray(self.torque_mask).tobytes())
+        flags = self._flags.get(key)
         if flags is None or flags.filter is not w.filter:
-            flags = self._flags[bool(shield)] = w.step_flags(
-                torque=self.torque_mask, shielded=self._shields[bool(shield)],
-                background=self._background)
+            if len(self._flags) > 8:
+                self._flags.clear()
+            flags = self._flags[key] = w.step_flags(
+                torque=self.torque_mask,
+                shielded=self._shields[bool(shield)], background=self._background)
         rewards, terminal, infos, obs = env_step(w, self._action, self.np_random, flags, (0,),
                                                  self.info_format, self.layout)
         reward, terminated, info = rewards[0], terminal[0], infos[0]

@@ -63,7 +63,7 @@ from ..observations import ObservationLayout
 from ..scenarios import make_scenario
 from ..world import RewardWeights, World
 from ._checks import check_count, check_options, check_seed
-from .common import RenderingMixin, info_arrays, scenario_shields, terminal_flags
+from .common import RenderingMixin, info_arrays, scenario_shields, step_output, terminal_flags
 
 __all__ = ["TrackingVectorEnv", "AGENT_MODES"]
 
@@ -160,6 +160,12 @@ class TrackingVectorEnv(VectorEnv):
         self.torque_mask[self.learners] = action_type == "wheel_torque"
         self._background = np.ones(N, dtype=bool)  # the others run law (10)
         self._background[self.learners] = False
+        self._flags = None  # World.step_flags and the masks they were made from
+        # The learners as a slice when they are consecutive (views instead of copies).
+        lo = int(self.learners[0])
+        self._L = (slice(lo, lo + self.n_learners)
+                   if np.array_equal(self.learners, np.arange(lo, lo + self.n_learners))
+                   else self.learners)
         self.max_episode_steps = max_episode_steps
         self.set_termination_penalty(termination_penalty, termination_discount)
         self._steps = np.zeros(self.n_worlds, dtype=np.int64)
@@ -171,7 +177,7 @@ class TrackingVectorEnv(VectorEnv):
     # --- the core, without autoreset (also used by train.sb3) -----------------------------
     def observe(self) -> np.ndarray:
         """``(num_envs, D)`` observations of the learning vehicles now."""
-        obs = self.layout.build()[:, self.learners]
+        obs = self.layout.build()[:, self._L]
         return obs.reshape(self.num_envs, -1)
 
     def per_env(self, world_values: np.ndarray) -> np.ndarray:
@@ -197,16 +203,21 @@ class TrackingVectorEnv(VectorEnv):
         self.world.reset(self._rng, idx)
         self._steps[idx] = 0
 
-    def advance(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+    def advance(self, actions, info_keys=None) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                         np.ndarray, dict]:
         """Step every world once, no autoreset: ``(obs, reward, terminated, truncated,
-        infos)`` per sub-env, infos a dict of arrays (no masks)."""
+        infos)`` per sub-env, infos a dict of arrays (no masks; only ``info_keys`` when
+        given)."""
         a = check_action(actions, (self.num_envs, 2), name="actions")
         w = self.world
-        self._actions[:, self.learners] = a.reshape(self.n_worlds, self.n_learners, 2)
-        out = w.step(self._actions, self._rng, torque=self.torque_mask,
-                     background=self._background)
+        self._actions[:, self._L] = a.reshape(self.n_worlds, self.n_learners, 2)
+        key = (np.asarray(self.torque_mask).tobytes(), self._background.tobytes())
+        if self._flags is None or self._flags[0].filter is not w.filter or self._flags[1] != key:
+            self._flags = (w.step_flags(torque=self.torque_mask,
+                                        background=self._background), key)
+        out = step_output(w, self._actions, self._rng, self._flags[0])
         terms = w.rewards(out)
-        L = self.learners
+        L = self._L
         reward = sum(v[:, L] for v in terms.values()).reshape(-1)
         flags = terminal_flags(out)
         ended = flags.any(axis=1) if self.agents == "all" else flags[:, 0]
@@ -220,7 +231,7 @@ class TrackingVectorEnv(VectorEnv):
         if self.max_episode_steps is not None:
             truncated = (self._steps >= self.max_episode_steps) & ~ended
         return (self.observe(), reward.astype(np.float64), self.per_env(ended),
-                self.per_env(truncated), self.sub_env_infos(out, terms))
+                self.per_env(truncated), self.sub_env_infos(out, terms, info_keys))
 
     def set_termination_penalty(self, on: bool, discount: float = 1.0) -> None:
         """Switch the training reward ``termination_penalty`` (see the class docstring) with
@@ -236,12 +247,14 @@ class TrackingVectorEnv(VectorEnv):
                              "are counted to it)")
         self.termination_penalty, self.termination_discount = on, float(discount)
 
-    def sub_env_infos(self, out, terms) -> dict[str, np.ndarray]:
+    def sub_env_infos(self, out, terms, keys=None) -> dict[str, np.ndarray]:
         """The flat infos of :func:`~unicycle_env.envs.common.info_arrays` per sub-env:
-        ``(num_envs,)`` arrays, ``(num_envs, 2)`` for the 2-vectors (no masks)."""
-        L = self.learners
-        return {key: val[:, L].reshape(self.num_envs, *val.shape[2:])
-                for key, val in info_arrays(self.world, out, terms).items()}
+        ``(num_envs,)`` arrays, ``(num_envs, 2)`` for the 2-vectors (no masks; only ``keys``
+        when given)."""
+        L = self._L
+        arrays = info_arrays(self.world, out, terms)
+        return {key: arrays[key][:, L].reshape(self.num_envs, *arrays[key].shape[2:])
+                for key in (arrays if keys is None else keys)}
 
     def _reset_infos(self) -> dict[str, np.ndarray]:
         """:meth:`sub_env_infos` at the current state (the start of an episode)."""
