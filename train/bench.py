@@ -401,22 +401,35 @@ def _ppo(total: int, repeats: int, log) -> dict:
     return {"fps": res, "ratio": ours / pend, "native_ratio": nat / pend, "timesteps": total}
 
 
-def _load_warning() -> str:
-    """A warning line when other processes load the machine (1-minute load average above half
-    its cores), else ''. numba's OpenMP threads spin-wait at every parallel step: with a core
-    taken by another process, B = 1024 measured 24 ms per step instead of 1.8 ms."""
+def _busy_cores(interval: float = 0.5) -> float | None:
+    """How many cores other processes kept busy over ``interval`` seconds while this one
+    slept (from ``/proc/stat``; None where it cannot be read)."""
     import os
 
+    def read():
+        with open("/proc/stat") as fh:
+            vals = [int(x) for x in fh.readline().split()[1:9]]
+        return sum(vals), vals[3] + vals[4]  # all, idle + iowait (jiffies)
+
     try:
-        load, cores = os.getloadavg()[0], os.cpu_count() or 1
-    except OSError:
+        t0, i0 = read()
+        time.sleep(interval)
+        t1, i1 = read()
+    except (OSError, ValueError, IndexError):
+        return None
+    return (1.0 - (i1 - i0) / max(1, t1 - t0)) * (os.cpu_count() or 1)
+
+
+def _load_warning(busy: float | None = None) -> str:
+    """A warning line when other processes keep more than half a core busy
+    (:func:`_busy_cores`), else ''. numba's OpenMP threads spin-wait at every parallel step:
+    with a core taken by another process, B = 1024 measured 24 ms per step instead of 1.8 ms."""
+    busy = _busy_cores() if busy is None else busy
+    if busy is None or busy <= 0.5:
         return ""
-    if load <= 0.5 * cores:
-        return ""
-    return (f"warning: load average {load:.2f} on {cores} cores: other processes share the "
-            "machine, timings are unreliable, and the parallel kernels (B >= 64) spin-wait "
-            "for busy cores; measure on an idle machine, or set OMP_WAIT_POLICY=passive or "
-            "NUMBA_NUM_THREADS=1")
+    return (f"warning: other processes keep {busy:.1f} cores busy: timings are unreliable, and "
+            "the parallel kernels (B >= 64) spin-wait for busy cores; measure on an idle "
+            "machine, or set OMP_WAIT_POLICY=passive or NUMBA_NUM_THREADS=1")
 
 
 def _versions() -> dict:

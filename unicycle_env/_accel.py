@@ -989,7 +989,8 @@ def _unpack_consts(c, N, E):
 
 
 def world_step(w, action, draws, flags, layout=None):
-    """The compiled :meth:`World.step` of validated arguments (``flags``: the world's
+    """The compiled :meth:`World.step` of validated arguments (``action`` C-contiguous float64
+    ``(B, N, 2)``, ``flags`` the world's
     :class:`~unicycle_env.world.StepFlags`); updates ``w`` in place and returns the kernel's
     fresh output arrays ``out_f`` ``(B, N, N_FLOAT)`` and ``out_b`` ``(B, N, N_BOOL)`` (named
     columns :data:`FLOAT_COLUMNS`, :data:`BOOL_COLUMNS`; :func:`unpack` names them), the
@@ -1005,9 +1006,7 @@ def world_step(w, action, draws, flags, layout=None):
     # tuples in C; a NamedTuple argument would take its slow typeof path).
     st = (w.state, w.t, w._ref, w.obstacles, w._mover, w.hist, w.est, w.has_est, w.drops,
           w.sensed)
-    ctl = (action if action.dtype == np.float64 and action.flags.c_contiguous
-           else np.ascontiguousarray(action, dtype=np.float64),
-           flags.kernel_torque, on, on | w.cooperating if _cooperating(w) else on,
+    ctl = (action, flags.kernel_torque, on, on | w.cooperating if _cooperating(w) else on,
            flags.kernel_background, flags.any_on, w.ptr)
     obs = None
     if layout is not None and B < PARALLEL_MIN_WORLDS:

@@ -87,7 +87,7 @@ FUSED_METHODS = ("nominal_inputs", "shield_inputs", "filter_inputs", "shield_act
                  "tracking_actions", "tracking_inputs", "_sense", "_diagnostics", "rewards",
                  "entity_positions", "references", "front_points", "front_velocities",
                  "true_offsets", "estimated_offsets", "nearest_estimates", "_delayed_positions",
-                 "ref", "mover")
+                 "ref", "mover", "_check_state")
 """The :class:`World` stages the compiled step fuses: a subclass, an instance or a patch of
 ``World`` itself that replaces any of them steps in numpy, so the change takes effect
 (checked at every step against the functions of this module)."""
@@ -1004,9 +1004,8 @@ class World(metaclass=_StageWatch):
         draws = (self._draws(rng, self.B) if isinstance(rng, np.random.Generator)
                  else self._step_draws(self._check_rng(rng), range(self.B)))
         out_f, out_b, bad, obs = _accel.world_step(self, action, draws, flags, layout)
-        if (bad or "_check_state" in self.__dict__
-                or type(self)._check_state is not _ORIGINAL_CHECK):
-            self._check_state()  # the kernel counted the non-finite states; a replaced check runs
+        if bad:  # the kernel counted the non-finite states (a replaced check: the numpy path)
+            self._check_state()
         return out_f, out_b, obs
 
     def step(self, action: np.ndarray, rng: np.random.Generator, *, torque=None,
@@ -1158,5 +1157,4 @@ class World(metaclass=_StageWatch):
 
 _ORIGINAL = {m: World.__dict__[m] for m in FUSED_METHODS}
 _ORIGINAL_STEP = World.__dict__["step"]
-_ORIGINAL_CHECK = World.__dict__["_check_state"]
 """The stages as this module defines them: what :meth:`World.fused` compares against."""

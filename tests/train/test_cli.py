@@ -124,18 +124,16 @@ def test_bench_smoke_writes_ratios(tmp_path, capsys):
 
 
 def test_bench_warns_on_a_loaded_machine(monkeypatch):
-    """A load average above half the cores gives the warning line (a reviewer measured a
-    B = 1024 step 13x slower with one core taken), an idle machine none."""
-    import os
-
+    """Other processes keeping cores busy give the warning line (a reviewer measured a
+    B = 1024 step 13x slower with one core taken), an idle machine none; /proc/stat is read
+    while the bench sleeps."""
     from train import bench
 
-    monkeypatch.setattr(os, "cpu_count", lambda: 2)
-    monkeypatch.setattr(os, "getloadavg", lambda: (1.9, 1.0, 1.0))
-    assert "load average 1.90 on 2 cores" in bench._load_warning()
-    assert "OMP_WAIT_POLICY=passive" in bench._load_warning()
-    monkeypatch.setattr(os, "getloadavg", lambda: (0.4, 1.0, 1.0))
-    assert bench._load_warning() == ""
+    assert "keep 1.9 cores busy" in bench._load_warning(1.9)
+    assert "OMP_WAIT_POLICY=passive" in bench._load_warning(1.0)
+    assert bench._load_warning(0.3) == ""
+    busy = bench._busy_cores(0.05)
+    assert busy is None or 0.0 <= busy <= (__import__("os").cpu_count() or 1) + 1e-9
 
 
 BAD = [
