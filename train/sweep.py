@@ -658,6 +658,9 @@ def sweep(args: SweepArgs) -> dict:
     out = out_dir
     if args.overwrite:
         remove_folders(out, ("trials", "tune"))
+    # made here, before trials run at once: a trial's --out check creates and removes the
+    # folders missing above its own, and would remove this shared one under another trial
+    (out / "trials").mkdir(parents=True, exist_ok=True)
     n = len(specs)
     errors: dict[int, str] = {}
     for spec in specs:

@@ -197,6 +197,28 @@ def test_another_sweep_into_the_same_folder_needs_overwrite(local_sweep, tmp_pat
     assert not (out / "trials").exists()
 
 
+def test_the_trials_folder_exists_before_any_trial_runs(tmp_path, capsys, monkeypatch):
+    """Trials that run at once (Ray) each check their --out, which creates and removes the
+    folders missing above it: the shared trials/ folder is made first, so one trial's check
+    cannot remove it under another (a fresh-clone CI run failed that way)."""
+    seen = []
+
+    def trial(spec):
+        parent = Path(spec["folder"]).parent
+        seen.append(parent.is_dir())
+        from train.io import validate_out
+
+        validate_out(spec["folder"])  # the check a trial makes: it must leave trials/ alone
+        seen.append(parent.is_dir())
+        return {"error": "stopped by the test"}
+
+    monkeypatch.setattr(sweep_mod, "_guarded", trial)
+    config = _config(tmp_path)
+    code, err = run_unicycle(["sweep", "--config", config, "--out", tmp_path / "s", "--quiet"],
+                           capsys)
+    assert code == 2 and seen == [True] * 4, err
+
+
 def test_a_failing_trial_is_recorded_and_the_others_run(tmp_path, capsys):
     # batch_size = 1 passes the table's checks; SB3's PPO refuses it when the model is built.
     config = _config(tmp_path, '"hp.batch_size" = [64, 1]',
