@@ -30,6 +30,7 @@ from .._accel import (
 from ..world import StepFlags, World
 
 __all__ = ["StepInfo", "terminal_flags", "step_infos", "env_step", "step_output",
+           "remembered_flags",
            "column_infos", "reset_infos",
            "info_arrays", "nest_info", "put_shield_info", "shield_arrays", "vehicle_rows",
            "check_info_format", "INFO_FORMATS", "agent_mask", "scenario_shields",
@@ -202,6 +203,20 @@ def env_step(world: World, action: np.ndarray, rng, flags: StepFlags, vehicles,
     if obs is None and layout is not None:
         obs = layout.build()
     return rewards, terminated, infos, obs
+
+
+def remembered_flags(cache: dict, world: World, key, torque=None, shielded=None,
+                     background=None) -> StepFlags:
+    """:meth:`World.step_flags` of the switches, kept in the env's ``cache`` under ``key`` (the
+    caller's quick description of their values, so that a mask reassigned or edited in place
+    gets its own) and remade when the world's filter has changed; a few at a time."""
+    flags = cache.get(key)
+    if flags is None or flags.filter is not world.filter:
+        if len(cache) > 8:
+            cache.clear()
+        flags = cache[key] = world.step_flags(torque=torque, shielded=shielded,
+                                              background=background)
+    return flags
 
 
 def step_output(world: World, action: np.ndarray, rng, flags: StepFlags) -> dict:

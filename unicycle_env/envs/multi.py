@@ -21,6 +21,7 @@ from .common import (
     agent_mask,
     check_info_format,
     env_step,
+    remembered_flags,
     reset_infos,
 )
 
@@ -206,17 +207,11 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
             action = self.validate_actions(actions, clip=False)  # the world clips
         else:  # a subclass's, with the signature it had before clip
             action = self.validate_actions(actions)
-        # the switches, made once per shield switches and torque mask (reassigned or edited)
         on = None if shield is None else np.asarray(shield)
-        key = (np.asarray(self.torque_mask).tobytes(),
-               None if on is None else (on.dtype.str, on.shape, on.tobytes()))
-        flags = self._flags.get(key)
-        if flags is None or flags.filter is not w.filter:
-            if len(self._flags) > 8:
-                self._flags.clear()
-            flags = self._flags[key] = w.step_flags(
-                torque=self.torque_mask,
-                shielded=w._no_flags if shield is None else shield)
+        flags = remembered_flags(  # per shield switches and torque mask
+            self._flags, w, (np.asarray(self.torque_mask).tobytes(),
+                             None if on is None else (on.dtype.str, on.shape, on.tobytes())),
+            self.torque_mask, w._no_flags if shield is None else shield)
         rewards, terminal, infos, obs = env_step(w, action, self._rng, flags, self._all,
                                                  self.info_format, self.layout)
         self._steps += 1

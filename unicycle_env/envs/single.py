@@ -17,6 +17,7 @@ from .common import (
     RenderingMixin,
     check_info_format,
     env_step,
+    remembered_flags,
     reset_infos,
     scenario_shields,
 )
@@ -213,15 +214,9 @@ class TrackingEnv(RenderingMixin, gym.Env):
             raise ResetNeeded(f"step() called {self._stopped}; call reset() to start an episode")
         self._action[0, 0] = check_action(action, (2,), clip=False)  # the world clips
         w = self.world
-        # the switches, made once per shield switch and torque mask (reassigned or edited)
-        key = (bool(shield), np.asarray(self.torque_mask).tobytes())
-        flags = self._flags.get(key)
-        if flags is None or flags.filter is not w.filter:
-            if len(self._flags) > 8:
-                self._flags.clear()
-            flags = self._flags[key] = w.step_flags(
-                torque=self.torque_mask,
-                shielded=self._shields[bool(shield)], background=self._background)
+        flags = remembered_flags(  # per shield switch and torque mask
+            self._flags, w, (bool(shield), np.asarray(self.torque_mask).tobytes()),
+            self.torque_mask, self._shields[bool(shield)], self._background)
         rewards, terminal, infos, obs = env_step(w, self._action, self.np_random, flags, (0,),
                                                  self.info_format, self.layout)
         reward, terminated, info = rewards[0], terminal[0], infos[0]

@@ -63,7 +63,14 @@ from ..observations import ObservationLayout
 from ..scenarios import make_scenario
 from ..world import RewardWeights, World
 from ._checks import check_count, check_options, check_seed
-from .common import RenderingMixin, info_arrays, scenario_shields, step_output, terminal_flags
+from .common import (
+    RenderingMixin,
+    info_arrays,
+    remembered_flags,
+    scenario_shields,
+    step_output,
+    terminal_flags,
+)
 
 __all__ = ["TrackingVectorEnv", "AGENT_MODES"]
 
@@ -160,7 +167,7 @@ class TrackingVectorEnv(VectorEnv):
         self.torque_mask[self.learners] = action_type == "wheel_torque"
         self._background = np.ones(N, dtype=bool)  # the others run law (10)
         self._background[self.learners] = False
-        self._flags = None  # World.step_flags and the masks they were made from
+        self._flags: dict = {}  # World.step_flags per torque and background mask
         # The learners as a slice when they are consecutive (views instead of copies).
         lo = int(self.learners[0])
         self._L = (slice(lo, lo + self.n_learners)
@@ -211,11 +218,10 @@ class TrackingVectorEnv(VectorEnv):
         a = check_action(actions, (self.num_envs, 2), name="actions")
         w = self.world
         self._actions[:, self._L] = a.reshape(self.n_worlds, self.n_learners, 2)
-        key = (np.asarray(self.torque_mask).tobytes(), self._background.tobytes())
-        if self._flags is None or self._flags[0].filter is not w.filter or self._flags[1] != key:
-            self._flags = (w.step_flags(torque=self.torque_mask,
-                                        background=self._background), key)
-        out = step_output(w, self._actions, self._rng, self._flags[0])
+        flags = remembered_flags(  # per torque and background mask
+            self._flags, w, (np.asarray(self.torque_mask).tobytes(), self._background.tobytes()),
+            self.torque_mask, None, self._background)
+        out = step_output(w, self._actions, self._rng, flags)
         terms = w.rewards(out)
         L = self._L
         reward = sum(v[:, L] for v in terms.values()).reshape(-1)
