@@ -273,11 +273,11 @@ FLOAT_COLUMNS = (("u_nominal", 2), ("nearest_estimate", 1), ("action", 2),
                  ("reward_effort", 1), ("reward_safety", 1), ("reward_contact", 1),
                  ("intervention", 1))
 """The float outputs of the step per vehicle, ``(name, width)`` in column order: u^o, the
-filter's u (u^o where it did not act), the nearest estimated distance, the applied action, u of
-the applied action, the paper's law's largest avoidance value (17) over the sensed entities
-(its ``V`` diagnostic), the CBF-QP filter's slack (its ``slack`` diagnostic), requested and
-applied torques, the measurements, the reward terms and the intervention ‖u − u^o‖ of u and
-u^o (:func:`safety.base.intervention_terms`, the infos' ``shield_intervention``)."""
+nearest estimated distance, the applied action, u of the applied action, the paper's law's
+largest avoidance value (17) over the sensed entities (its ``V`` diagnostic), the CBF-QP
+filter's slack (its ``slack`` diagnostic), requested and applied torques, the measurements,
+the reward terms and the intervention ‖u − u^o‖ of u and u^o
+(:func:`safety.base.intervention_terms`, the infos' ``shield_intervention``)."""
 BOOL_COLUMNS = (("shield_active", 1), ("saturated", 1), ("cost", 1), ("contact", 1),
                 ("out_of_arena", 1), ("overspeed", 1))
 """The boolean outputs of the step per vehicle, in column order."""

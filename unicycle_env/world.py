@@ -926,6 +926,7 @@ class World(metaclass=_StageWatch):
         Made for the world's current filter: with :class:`~safety.base.NoFilter` nobody
         shields, and a vehicle switched on at a control period it cannot shield at raises here.
         :meth:`step_columns` remakes them when the filter has changed since."""
+        given = (torque, shielded, background)
         on = self._default_on() if shielded is None else shielded
         if np.shape(on) not in ((self.N,), (self.B, self.N)):
             raise ValueError(f"shielded must have shape {(self.N,)} or {(self.B, self.N)}, got "
@@ -958,7 +959,7 @@ class World(metaclass=_StageWatch):
                          kernel_torque=none if torque is None else torque,
                          kernel_background=none if bg is None else bg,
                          any_on=bool(on.any()),
-                         given=(torque, shielded, background))
+                         given=given)
 
     def columns_ok(self) -> bool:
         """Whether :meth:`step_columns` may stand for :meth:`step`: the compiled step runs
