@@ -16,10 +16,22 @@ from pathlib import Path
 import numpy as np
 
 from .base import ArrayPolicy
+from .runfiles import read_json
 
 __all__ = ["LearnedPolicy", "BenchMARLPolicy", "load_policy"]
 
 ALGORITHMS = ("PPO", "SAC", "TD3")
+
+
+def normalize_observation(state: dict | None, obs: np.ndarray) -> np.ndarray:
+    """Frozen observation normalisation of a trained run: ``clip((o − mean)/sqrt(var + ε),
+    ±clip_obs)`` with the saved statistics (the identity when none were used)."""
+    if state is None or not state["norm_obs"]:
+        return obs
+    mean = np.asarray(state["obs_mean"])
+    std = np.sqrt(np.asarray(state["obs_var"]) + state["epsilon"])
+    c = state["clip_obs"]
+    return np.clip((obs - mean) / std, -c, c).astype(np.float32)
 
 
 class LearnedPolicy(ArrayPolicy):
@@ -50,8 +62,6 @@ class LearnedPolicy(ArrayPolicy):
         return self.run.get("agents")
 
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
-        from train.sb3 import normalize_observation
-
         obs = np.asarray(obs, dtype=np.float32)
         if obs.shape[-1] != self.obs_dim:
             raise ValueError(f"the policy was trained on observations of size {self.obs_dim} "
@@ -165,8 +175,6 @@ def load_policy(path: str | Path) -> LearnedPolicy:
     one of ours to read (missing, corrupted or foreign files, another schema version)."""
     path = Path(path)
     if path.is_dir():
-        from train.io import read_json
-
         if not (path / "run.json").is_file() and (path / "args.json").is_file():
             raise ValueError(f"{path} holds a unicycle train run that did not finish (no "
                              f"run.json); continue it with: unicycle train --resume {path}")

@@ -8,7 +8,7 @@ tracking input and the vehicles stand still (a head-on swap, N vehicles meeting 
 
 The rule (a consistent right-hand rule, the roundabout of "Merry-Go-Round" and of Grover, Liu &
 Sycara, "Deadlock analysis and resolution for multi-robot systems"), from the observation row
-alone (what the vehicle senses and its constants; :mod:`unicycle_env.observations`):
+alone (what the vehicle senses and its constants; :mod:`unicycle_env.world.observations`):
 
 1. **Progress** toward the reference ``p = −d‖z̃‖/dt = −z̃·(ż − ż^d)/‖z̃‖`` [m/s], smoothed by
    a first-order filter of time constant ``window`` (the bouncing of delayed sensing, Section
@@ -69,6 +69,8 @@ import math
 
 import numpy as np
 
+from unicycle_env.world.consts import OBS
+
 __all__ = ["RESOLVE_DEFAULTS", "SIDES", "ABOUT", "progress_rate", "tangent", "resolved_input",
            "stall_update", "ResolvingPolicy"]
 
@@ -80,7 +82,7 @@ RESOLVE_DEFAULTS = {"window": 0.5, "hold": 2.0, "progress": 0.5, "tolerance": 0.
 """The rule's parameters and their defaults (module docstring)."""
 
 _TINY = np.finfo(float).tiny
-_FIRST = 16  # index of the first neighbour slot of the observation row
+_FIRST = OBS["neighbours"]  # index of the first neighbour slot of the observation row
 _STATE = ("progress", "blocked", "hold")
 
 
@@ -215,16 +217,16 @@ class ResolvingPolicy:
             start = np.broadcast_to(np.asarray(episode_start, dtype=bool), obs.shape[:-1])
             for k in _STATE:
                 state[k] = np.where(start, 0.0, state[k])
-        err, ref_v, vel = obs[..., 0:2], obs[..., 2:4], obs[..., 6:8]
+        err, ref_v, vel = (obs[..., OBS[k]:OBS[k] + 2] for k in ("err", "ref_v", "vel"))
         rel, present = obs[..., _FIRST:_FIRST + 2], obs[..., _FIRST + 2] > 0.5
         conflict = present
         if self.conflict_radius is not None:
             conflict = conflict & (np.linalg.norm(rel, axis=-1) <= self.conflict_radius)
         far = np.linalg.norm(err, axis=-1) > self.tolerance
+        speed = self.progress * obs[..., OBS["mu_bar"]] / obs[..., OBS["k"]]
         resolving = stall_update(state, progress_rate(err, vel, ref_v), conflict & far,
                                  dt=self.control_dt, window=self.window, hold=self.hold,
-                                 progress_speed=self.progress * obs[..., 13] / obs[..., 12]
-                                 ) & present
+                                 progress_speed=speed) & present
         if self.tracking is not None:
             u = self.tracking.nominal_input(obs)
             action = input_to_action(u, obs, self.action_type, self.params)
@@ -237,7 +239,7 @@ class ResolvingPolicy:
             u = action_to_input(action, obs, self.action_type, self.params)
         from safety.avoidance import clip_to_disc
 
-        mu = obs[..., 13]
+        mu = obs[..., OBS["mu_bar"]]
         about = -err if self.about == "goal" else rel
         resolved = resolved_input(clip_to_disc(u, mu), about, mu, self.gain, self.side)
         action = np.where(resolving[..., None],

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from unicycle_env.actions import clip_to_disc, disc_scale
+
 __all__ = [
     "value_terms",
     "gradient_terms",
@@ -56,7 +58,6 @@ UNSAFE_RULES = ("saturated_sum",)
 
 
 _TINY = 1e-300
-_DISC_TOL = 1e-14
 
 
 def gamma_c(r, R, h, mu_bar):
@@ -105,15 +106,6 @@ def gradient_terms(zx, zy, r, R, h, mu_bar, K_a):
     return -mag * ux, -mag * uy
 
 
-def disc_scale(n, radius):
-    """Factor that projects a vector of norm ``n`` onto the disc of ``radius``: exactly 1
-    within a relative ``1e-14`` of the rim or inside (so the projection is idempotent)."""
-    outside = 1.0 * (n > radius * (1.0 + _DISC_TOL))
-    # The denominator is at least the radius: the same quotient wherever the vector is outside,
-    # and never 0·inf inside (a radius above ~1e8 over the bare 1e-300 overflowed to NaN).
-    return outside * (radius / np.maximum(n, np.maximum(radius, _TINY))) + (1.0 - outside)
-
-
 def avoidance_value(z_rel: np.ndarray, r, R, h, mu_bar) -> np.ndarray:
     """Avoidance function (17) V^a [m^2/s^2], ``(...,)``.
 
@@ -134,17 +126,6 @@ def avoidance_gradient(z_rel: np.ndarray, r, R, h, mu_bar, K_a) -> np.ndarray:
     z_rel = np.asarray(z_rel, dtype=float)
     gx, gy = gradient_terms(z_rel[..., 0], z_rel[..., 1], r, R, h, mu_bar, K_a)
     return np.stack([gx, gy], axis=-1)
-
-
-def clip_to_disc(u: np.ndarray, radius) -> np.ndarray:
-    """Project u onto the disc ``‖u‖ <= radius``; exactly the identity inside it.
-
-    Vectors within a relative ``1e-14`` of the rim are left as they are, so that the projection
-    is idempotent in floating point (a projected vector's norm can round to just above radius).
-    """
-    u = np.asarray(u, dtype=float)
-    n = np.sqrt(u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1])
-    return u * disc_scale(n, np.asarray(radius, dtype=float))[..., None]
 
 
 def avoidance_law(u_nominal: np.ndarray, grad: np.ndarray, mu_bar) -> np.ndarray:

@@ -4,8 +4,8 @@ Registered as ``"avoidance"`` (``shield=True`` means it). Per vehicle, against e
 entity's estimate: the true gradient of (17) (the sign of (18) corrected, notes §1), composed
 over several entities by the world's rule (:data:`safety.avoidance.RULES`), then law (16)
 ``u = u^o − (‖∇V‖/mu_bar) u^o − ∇V``. The math is :func:`safety.avoidance.shielded_input`; the
-compiled step of :mod:`unicycle_env._accel` runs the same elementwise functions when this exact
-class is the world's filter.
+world's compiled filter stage runs the same elementwise functions (:meth:`AvoidanceFilter.
+compiled`) unless a subclass overrides ``filter``.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from .avoidance import shielded_input
-from .base import FilterInputs, SafetyFilter, register_filter
+from .base import CompiledFilter, FilterInputs, SafetyFilter, inherits, register_filter
 
 __all__ = ["AvoidanceFilter"]
 
@@ -38,3 +38,13 @@ class AvoidanceFilter(SafetyFilter):
         active = np.any(mask & (np.linalg.norm(rel, axis=-1) < inputs.R), axis=-1)
         V = values.max(axis=-1) if values.shape[-1] else np.zeros(active.shape)
         return u, {"active": active, "V": V}
+
+    def compiled(self) -> CompiledFilter | None:
+        """The compiled paper's law, unless ``filter`` or ``diagnostics`` were changed."""
+        if inherits(self, _ORIGINALS) and self.diagnostics == ("V",):
+            return CompiledFilter("avoidance")
+        return None
+
+
+_ORIGINALS = {"filter": AvoidanceFilter.filter}
+"""What the compiled stage stands for (a subclass's or a patch's own runs its Python)."""

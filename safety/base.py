@@ -30,11 +30,14 @@ The world does the rest, for every filter alike (so a filter cannot break these)
   the filter's own per-vehicle diagnostics (such as ``shield_V`` for the paper's law), named in
   :attr:`SafetyFilter.diagnostics` (``info["shield"][name]`` with ``info_format="nested"``).
 
-The numpy path is the specification: a filter runs as written, in numpy, whatever the backend.
-The compiled kernels of :mod:`unicycle_env._accel` accelerate only the built-in filters
-(:class:`NoFilter` and the paper's law, :class:`safety.avoidance_filter.AvoidanceFilter`, as
-listed in :data:`unicycle_env.world.COMPILED_FILTERS`), and only when their exact class is used:
-a subclass runs in numpy.
+How it runs. A filter's ``filter`` is the specification, and it runs as written, in Python,
+between two compiled calls of the world's step (the stages before and after it stay
+compiled): a filter of one's own pays for its own numpy and little more. A filter may name a
+compiled stage that stands for its ``filter`` (:meth:`SafetyFilter.compiled`): the built-ins
+do (the paper's law, the CBF-QP), and the world's compiled step then runs the filter inside
+its one call. A subclass that overrides ``filter`` (or what the compiled stage implements)
+runs its own Python. The world reads this when the filter is set
+(:meth:`unicycle_env.world.World.set_filter`), never per step.
 """
 
 from __future__ import annotations
@@ -45,9 +48,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["FilterInputs", "SafetyFilter", "NoFilter", "register_filter", "unregister_filter",
-           "make_filter", "filter_names", "filter_name", "is_no_filter", "SHIELD_ALIASES",
-           "BUILTIN_FILTERS", "RESERVED_DIAGNOSTICS", "intervention_terms"]
+__all__ = ["FilterInputs", "SafetyFilter", "CompiledFilter", "NoFilter", "register_filter",
+           "unregister_filter", "make_filter", "filter_names", "filter_name", "is_no_filter",
+           "SHIELD_ALIASES", "BUILTIN_FILTERS", "RESERVED_DIAGNOSTICS", "COMPILED_KINDS",
+           "intervention_terms", "inherits"]
 
 
 def intervention_terms(du1, du2):
@@ -85,10 +89,9 @@ class FilterInputs:
             centre z_e^c(t − T_i) within the detection radius R of z_i, see
             :mod:`unicycle_env.world`; never itself).
         on: ``(B, N)`` True where the vehicle's filter is switched on.
-        shielding: ``(B, N)`` True where the vehicle runs a safety filter in this env: ``on``,
-            and the vehicles filtered outside this call (:attr:`World.cooperating
-            <unicycle_env.world.World.cooperating>`, set by a wrapper that filters some vehicles
-            itself). What a cooperative filter (the CBF-QP's reciprocal split) reads.
+        shielding: ``(B, N)`` True where the vehicle runs a safety filter in this step (equal
+            to ``on``: every filter runs inside the world's step). What a cooperative filter
+            (the CBF-QP's reciprocal split) reads.
         kinds: ``(E,)`` 0 for static obstacles, 1 for vehicles and movers.
         cooperative: ``(E,)`` True for the vehicles (entities that run a filter of their own
             may share the avoidance effort; obstacles and movers do not).
@@ -136,6 +139,40 @@ class FilterInputs:
         return self.z[:, :, None, :] - self.estimates
 
 
+COMPILED_KINDS = ("avoidance", "cbf-qp")
+"""The compiled filter stages the world's kernels implement (:class:`CompiledFilter`)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CompiledFilter:
+    """A compiled stage that stands for a filter's ``filter`` (:meth:`SafetyFilter.compiled`).
+
+    Attributes:
+        kind: one of :data:`COMPILED_KINDS`: ``"avoidance"`` (the paper's law with the world's
+            designs and rule) or ``"cbf-qp"`` (the CBF-QP with these options and the
+            filter's ``distances``).
+        gamma, boundary_layer, robust: the CBF-QP's options.
+    """
+
+    kind: str
+    gamma: float = 0.0
+    boundary_layer: float = 1.0
+    robust: bool = False
+
+    def __post_init__(self) -> None:
+        if self.kind not in COMPILED_KINDS:
+            raise ValueError(f"CompiledFilter.kind must be one of {COMPILED_KINDS}, got "
+                             f"{self.kind!r}")
+
+
+def inherits(obj, originals: dict) -> bool:
+    """Whether ``obj``'s methods are the ``originals`` (name -> function, as the class defined
+    them): not overridden by a subclass, set on the instance or patched on the class. Then a
+    compiled stage written for them still stands for them."""
+    return all(getattr(type(obj), n, None) is fn and n not in vars(obj)
+               for n, fn in originals.items())
+
+
 class SafetyFilter:
     """Base class of the safety filters (see the module docstring).
 
@@ -156,6 +193,14 @@ class SafetyFilter:
     diagnostics: tuple[str, ...] = ()
     uses_rule: bool = False
 
+    def __setattr__(self, name, value):
+        if getattr(self, "_compiled_in", False) and name != "name":
+            raise AttributeError(
+                f"{type(self).__name__}.{name} cannot be assigned: a World runs this filter "
+                "compiled, from what it read when the filter was set; make a new filter and "
+                "set it (world.set_filter)")
+        object.__setattr__(self, name, value)
+
     def filter(self, inputs: FilterInputs):
         """Filtered inputs from :class:`FilterInputs`.
 
@@ -165,6 +210,13 @@ class SafetyFilter:
             u differs from ``inputs.u_nominal``).
         """
         raise NotImplementedError(f"{type(self).__name__} must implement filter(inputs)")
+
+    def compiled(self) -> CompiledFilter | None:
+        """The compiled stage that stands for :meth:`filter`, or None (the default: the world
+        runs :meth:`filter` itself, in Python, between two compiled calls). Read when the
+        filter is set on a world; a filter a world runs compiled refuses new attributes from
+        then on (``AttributeError``), so no later patch is silently ignored."""
+        return None
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"

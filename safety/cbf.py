@@ -76,7 +76,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import FilterInputs, SafetyFilter, register_filter
+from .base import CompiledFilter, FilterInputs, SafetyFilter, inherits, register_filter
 from .qp2 import solve
 
 __all__ = ["CBFQPFilter", "barrier_terms", "braking_terms", "clearance", "BOUNDARY_LAYER"]
@@ -158,23 +158,43 @@ class CBFQPFilter(SafetyFilter):
         boundary_layer: ε [m] of the barrier's linear tail (> 0; module docstring).
 
     Diagnostics: ``infeasible`` (1 where the program needed a slack) and ``slack`` [m/s^2].
+    The options are fixed at construction (assigning one raises ``AttributeError``: a world
+    reads them when the filter is set).
     """
 
     diagnostics = ("infeasible", "slack")
+    _OPTIONS = ("gamma", "safety_distance", "robust", "boundary_layer")
 
     def __init__(self, gamma: float = 1.0, safety_distance: float | None = None,
                  robust: bool = False, boundary_layer: float = BOUNDARY_LAYER):
-        self.gamma, self.safety_distance, self.robust = gamma, safety_distance, robust
-        self.boundary_layer = boundary_layer
+        set_ = object.__setattr__
+        set_(self, "gamma", gamma)
+        set_(self, "safety_distance", safety_distance)
+        set_(self, "robust", robust)
+        set_(self, "boundary_layer", boundary_layer)
         self.check_options()
-        self.gamma, self.robust = float(gamma), bool(robust)
-        self.boundary_layer = float(boundary_layer)
+        set_(self, "gamma", float(gamma))
+        set_(self, "robust", bool(robust))
+        set_(self, "boundary_layer", float(boundary_layer))
         if type(self) is CBFQPFilter and self.robust:
             self.name = "cbf-qp-robust"  # as its registration names it
 
+    def __setattr__(self, name, value):
+        if name in self._OPTIONS:
+            raise AttributeError(f"CBFQPFilter.{name} is fixed at construction (a world reads "
+                                 f"the options when the filter is set): make a new "
+                                 f"CBFQPFilter({name}=...)")
+        super().__setattr__(name, value)
+
+    def compiled(self) -> CompiledFilter | None:
+        """The compiled CBF-QP with these options, unless ``filter``, ``constraints``,
+        ``distances`` or ``diagnostics`` were changed."""
+        if inherits(self, _ORIGINALS) and self.diagnostics == ("infeasible", "slack"):
+            return CompiledFilter("cbf-qp", self.gamma, self.boundary_layer, self.robust)
+        return None
+
     def check_options(self) -> None:
-        """``ValueError`` naming the option when one is out of its range (run at construction
-        and whenever the step reads options that were changed on the instance)."""
+        """``ValueError`` naming the option when one is out of its range (at construction)."""
         def number(x):
             return (isinstance(x, (int, float, np.integer, np.floating))
                     and not isinstance(x, (bool, np.bool_)) and bool(np.isfinite(x)))
@@ -210,7 +230,6 @@ class CBFQPFilter(SafetyFilter):
     def constraints(self, inputs: FilterInputs):
         """``(a, b, mask)``: the half-planes ``aᵀu >= b`` ``(B, N, E, 2)``, ``(B, N, E)`` and
         where they apply (the entity sensed, within R, the vehicle's filter on)."""
-        self.check_options()
         rel = inputs.offsets                                           # (B, N, E, 2)
         d = np.hypot(rel[..., 0], rel[..., 1])
         mask = inputs.sensed & inputs.on[..., None] & (d < inputs.R)
@@ -244,6 +263,9 @@ class CBFQPFilter(SafetyFilter):
         u = np.where(act[..., None], u, u0)
         return u, {"active": act, "infeasible": (slack > 0).astype(float), "slack": slack}
 
+
+_ORIGINALS = {n: CBFQPFilter.__dict__[n] for n in ("filter", "constraints", "distances")}
+"""What the compiled stage stands for (a subclass's or a patch's own runs its Python)."""
 
 register_filter("cbf-qp", CBFQPFilter)
 register_filter("cbf-qp-robust", lambda: CBFQPFilter(robust=True))

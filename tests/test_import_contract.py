@@ -12,7 +12,7 @@ EXTRAS = ("torch", "stable_baselines3", "train", "tensorboard", "moviepy", "ray"
 
 
 def test_core_imports_no_optional_extra():
-    code = ("import sys, gymnasium as gym, unicycle_env, safety.shield, safety.design, "
+    code = ("import sys, gymnasium as gym, unicycle_env, unicycle_env.envs.shield, safety.design, "
             "agents.tracking, agents.learned\n"
             "from unicycle_env import multi_v0\n"
             "env = gym.make('unicycle_env/Tracking-v0', shield=True); env.reset(seed=0)\n"

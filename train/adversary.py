@@ -38,7 +38,7 @@ learning vehicles) under their own shields; ``"all"``: the adversary drives ever
 the paper's Example 1 there is one vehicle and both are the same.
 
 Sensing. ``sensing="random"``: the world's own random draws (the sensing model's noise and
-dropouts). ``sensing="worst"``: :class:`WorstCaseWorld`, in-bound worst-case draws — at every
+dropouts). ``sensing="worst"``: :class:`WorstCaseNoise`, in-bound worst-case draws — at every
 sensing update the disc noise sits at its full radius and the Gaussian noise at its clip, both
 pointing *away* from the sensing vehicle's front point (the estimate appears as far as the
 model allows, so the shield reacts late), and every sample that the model allows to be lost is
@@ -57,7 +57,6 @@ are dimensionless in ``[-1, 1]``.
 from __future__ import annotations
 
 import contextlib
-import copy
 import dataclasses
 import json
 import math
@@ -69,16 +68,15 @@ import numpy as np
 
 from safety.avoidance import RULES
 from safety.base import make_filter
-from unicycle_env import _accel
 from unicycle_env.scenarios import make_scenario
 from unicycle_env.scenarios.base import Scenario
-from unicycle_env.world import World
+from unicycle_env.world import SensingNoise, SensingView, StepDraws, World, kernels, who_shields
 
 from ._args import make_parser, run_cli
 
 __all__ = ["ACTION_TYPES", "SENSING", "INTERPOLATIONS", "CONTROLLED", "BASELINES",
            "SPEED_LIMITS", "AdversaryResult",
-           "WorstCaseWorld", "search", "evaluate_knots", "baseline", "run_cases",
+           "WorstCaseNoise", "search", "evaluate_knots", "baseline", "run_cases",
            "markdown", "main"]
 
 ACTION_TYPES = ("acceleration", "wheel_torque")
@@ -94,117 +92,42 @@ LEMMA21_TOLERANCE = 1e-9
 _NONE3, _NONE4 = np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 2))  # a noise source that is off
 
 
-# --- the worst-case sensing world ----------------------------------------------------------
-class WorstCaseWorld(World):
-    """A :class:`World` whose sensing errors are the in-bound worst case (``sensing="worst"``)
-    or the model's random ones (``sensing="random"``: the plain world).
+# --- the worst-case sensing noise -----------------------------------------------------------
+class WorstCaseNoise(SensingNoise):
+    """The in-bound worst case of the sensing errors (``sensing="worst"``), as a world's noise
+    (:mod:`unicycle_env.world.noise`): at every sensing update, from its geometry (the front
+    points after the move and the delayed centres the vehicles measure), so the world draws it
+    between two compiled calls and both backends see the same draws.
 
-    ``allow_unsafe_period=True`` lifts the world's refusal of a shield at ``k·control_dt > 1``
-    (:func:`safety.design.check_control_period`): only to measure what that refusal prevents.
+    * disc noise ``u = 1`` (full radius), ``angle`` = direction from the front point ``z_i``
+      to the entity's delayed centre (the estimate moves away from ``z_i``);
+    * Gaussian pair = that unit direction times ``noise_clip`` (standard deviations), so the
+      truncated noise has norm ``noise_clip·noise_std``, pointing away as well;
+    * dropout draw 0: every sample that may be lost is lost (the world refreshes it when the
+      hold reaches ``max_dropout_time``, and always on entering range).
 
-    Only :meth:`World._draws` is replaced, so both backends use the same draws. The direction
-    "away from the front point" is taken from the geometry of the sensing update itself — the
-    front point ``z_i`` and the delayed centre of the entity *after* the step. The numpy step
-    draws after it has moved the vehicles, the compiled step before (it is fused); for the
-    compiled backend :meth:`step` therefore first advances a copy of the world to learn the
-    post-step geometry (twice the kernel time, still cheap) and hands the draws over. Both
-    backends thus see identical draws.
+    A zero direction (the front point on the centre) takes ``[1, 0]``. The generator is not
+    read.
     """
 
-    def __init__(self, scenario, n_worlds: int = 1, *, sensing: str = "worst",
-                 allow_unsafe_period: bool = False, **kwargs):
-        if sensing not in SENSING:
-            raise ValueError(f"sensing must be one of {SENSING}, got {sensing!r}")
-        self.allow_unsafe_period = bool(allow_unsafe_period)
-        super().__init__(scenario, n_worlds, **kwargs)
-        self.sensing_mode = sensing
-        self._pending = None  # draws computed ahead of a compiled step
-        self._draw_idx = None  # the worlds of a reset's sensing update
+    geometric = True
 
-    def check_shield_period(self, on) -> None:
-        """The world's refusal of a shield at ``k·control_dt > 1``, unless the world was built
-        with ``allow_unsafe_period=True`` (to measure what the refusal prevents)."""
-        if not self.allow_unsafe_period:
-            super().check_shield_period(on)
-
-    def reset(self, rng: np.random.Generator, worlds=None) -> None:
-        self._draw_idx = (np.arange(self.B) if worlds is None
-                          else np.atleast_1d(np.asarray(worlds)))
-        try:
-            super().reset(rng, worlds)
-        finally:
-            self._draw_idx = None
-
-    def step(self, action, rng, **kwargs):
-        if self.sensing_mode == "worst" and self.fused():
-            self._pending = self._post_step_draws(action, rng, kwargs)
-        try:
-            return super().step(action, rng, **kwargs)
-        finally:
-            self._pending = None
-
-    def _post_step_draws(self, action, rng, kwargs):
-        """Advance a copy of the world by one step and return the worst draws of its sensing
-        update (the geometry the compiled step will sense at)."""
-        if np.shape(action) != (self.B, self.N, 2):
-            return None  # World.step raises the error
-        shadow = copy.copy(self)
-        for name in ("state", "t", "hist", "est", "has_est", "drops", "sensed"):
-            setattr(shadow, name, getattr(self, name).copy())
-        shadow._pending = self._placeholder(self.B)
-        World.step(shadow, action, rng, **kwargs)
-        return shadow.worst_draws(np.arange(self.B))
-
-    def _placeholder(self, n: int):
-        """Draws of the right shapes that consume no random numbers (zero noise, no loss)."""
-        shape = (n, self.N, self.E)
-        src = self._sources
-        z3 = np.zeros(shape)
-        return (z3 if src[0] else _NONE3, z3 if src[0] else _NONE3,
-                np.zeros(shape + (2,)) if src[1] else _NONE4,
-                np.ones(shape) if src[2] else _NONE3)
-
-    def _draws(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, ...]:
-        if self._pending is not None:
-            draws, self._pending = self._pending, None
-            return draws
-        if self.sensing_mode == "random":
-            return super()._draws(rng, n)
-        idx = np.arange(self.B) if self._draw_idx is None else self._draw_idx
-        if len(idx) != n:  # pragma: no cover - World calls _draws for all worlds or a reset
-            raise RuntimeError(f"_draws for {n} worlds outside a reset of {len(idx)}")
-        return self.worst_draws(idx)
-
-    def worst_draws(self, idx) -> tuple[np.ndarray, ...]:
-        """The worst in-bound draws of a sensing update of worlds ``idx`` at the current
-        geometry, in :meth:`World._draws`' format ``(u, angle, gauss, drop)``:
-
-        * disc noise ``u = 1`` (full radius), ``angle`` = direction from the front point
-          ``z_i`` to the entity's delayed centre (the estimate moves away from ``z_i``);
-        * Gaussian pair = that unit direction times ``noise_clip`` (standard deviations), so
-          the truncated noise has norm ``noise_clip·noise_std``, pointing away as well;
-        * dropout draw 0: every sample that may be lost is lost (the world refreshes it when
-          the hold reaches ``max_dropout_time``, and always on entering range).
-
-        A zero direction (the front point on the centre) takes ``[1, 0]``.
-        """
-        idx = np.asarray(idx)
-        shape = (len(idx), self.N, self.E)
-        src = self._sources
-        d = self._delayed_positions(idx) - self.front_points()[idx][:, :, None, :]
+    def draws(self, rng, view: SensingView) -> StepDraws:
+        shape = view.shape
+        disc, gaussian, dropout = view.sources
+        d = view.delayed_centres - view.front_points[:, :, None, :]
         n = np.hypot(d[..., 0], d[..., 1])
         pos = n > 0.0
         safe = np.where(pos, n, 1.0)
         ux = np.where(pos, d[..., 0] / safe, 1.0)
         uy = np.where(pos, d[..., 1] / safe, 0.0)
-        u, ang = ((np.ones(shape), np.arctan2(uy, ux)) if src[0] else (_NONE3, _NONE3))
-        if src[1]:
-            clip = self.noise_clip[None, :, None]
+        u, ang = (np.ones(shape), np.arctan2(uy, ux)) if disc else (_NONE3, _NONE3)
+        if gaussian:
+            clip = view.noise_clip[None, :, None]
             gauss = np.stack([ux * clip, uy * clip], axis=-1)
         else:
             gauss = _NONE4
-        drop = np.zeros(shape) if src[2] else _NONE3
-        return u, ang, gauss, drop
+        return StepDraws(u, ang, gauss, np.zeros(shape) if dropout else _NONE3)
 
 
 # --- the result ------------------------------------------------------------------------------
@@ -346,11 +269,11 @@ class _Setup:
     speed_limit: str
     safety_filter: object = "avoidance"
 
-    def world(self, n: int) -> WorstCaseWorld:
-        return WorstCaseWorld(self.scenario, n, sensing=self.sensing,
-                              control_dt=self.control_dt, substeps=self.substeps,
-                              rule=self.rule, allow_unsafe_period=self.allow_unsafe_period,
-                              shield=self.safety_filter)
+    def world(self, n: int) -> World:
+        return World(self.scenario, n, control_dt=self.control_dt, substeps=self.substeps,
+                     rule=self.rule, allow_unsafe_period=self.allow_unsafe_period,
+                     shield=self.safety_filter,
+                     noise=WorstCaseNoise() if self.sensing == "worst" else None)
 
     def flags(self, w: World):
         """``(ctrl, torque, shield, background, judged)`` for world ``w``."""
@@ -361,7 +284,9 @@ class _Setup:
         else:
             ctrl[:] = True
         torque = ctrl & (self.action_type == "wheel_torque")
-        shield = np.where(ctrl, self.shield, w.shielded)
+        # who shields: the rule of every entry point (unicycle_env.world.shielding), the
+        # controlled vehicles' filters on or off
+        shield = who_shields(w.shielded_agents, w.filter, ctrl).flags(self.shield)
         background = ~ctrl
         judged = ctrl | shield
         return ctrl, torque, shield, background, judged
@@ -406,7 +331,7 @@ def _setup(scenario, *, action_type, control_dt, knots, horizon, sensing, seed, 
 
 
 # --- rollouts --------------------------------------------------------------------------------
-def _rollout(setup: _Setup, w: WorstCaseWorld, knots: np.ndarray | None, rng, *,
+def _rollout(setup: _Setup, w: World, knots: np.ndarray | None, rng, *,
              policy: str = "knots", act_rng=None) -> dict[str, np.ndarray]:
     """Play one episode in each of the ``w.B`` worlds.
 
@@ -419,9 +344,10 @@ def _rollout(setup: _Setup, w: WorstCaseWorld, knots: np.ndarray | None, rng, *,
     if policy == "tracking":
         background = np.ones(w.N, bool)
         torque = np.zeros(w.N, bool)
+    switches = w.switches(torque=torque, shielded=shield, background=background)
     B = w.B
     w.reset(rng)
-    diag = w._diagnostics(w.front_points(), w.entity_positions())
+    diag = w.idle_output()
     margin0 = np.where(judged[None], diag["margin"], np.inf).min(axis=1)
     best = margin0.copy()
     when = np.zeros(B)
@@ -443,7 +369,7 @@ def _rollout(setup: _Setup, w: WorstCaseWorld, knots: np.ndarray | None, rng, *,
             action[:, ci] = a
         elif policy == "random":
             action[:, ci] = act_rng.uniform(-1.0, 1.0, (B, len(ci), 2))
-        out = w.step(action, rng, torque=torque, shielded=shield, background=background)
+        out = w.step(action, rng, switches=switches)
         ratio = _speed_ratio(w.state[:, judged], v_lim, w_lim)
         if lemma:  # a state beyond Lemma 2.1's bounds ends the episode before it counts
             alive &= ratio <= 1.0 + LEMMA21_TOLERANCE
@@ -553,7 +479,7 @@ def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0
             (at least one sequence).
         knots: K knot values per vehicle and action axis (>= 1; >= 2 for linear).
         horizon: episode length searched [s], in (0, scenario duration]; default the duration.
-        sensing: ``"worst"`` (in-bound worst case, :class:`WorstCaseWorld`) or ``"random"``.
+        sensing: ``"worst"`` (in-bound worst case, :class:`WorstCaseNoise`) or ``"random"``.
         seed: integer >= 0 (the CE's ``default_rng(seed)``, the world's ``default_rng([seed,
             1])``).
         rule: the shield's composition rule (:data:`safety.avoidance.RULES`).
@@ -575,7 +501,7 @@ def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0
             so the fork-join of a parallel step costs more than it saves, and on a loaded
             machine a parallel step waits for a descheduled thread (measured 4-7x slower).
         allow_unsafe_period: lift the world's refusal of a shield at ``k·control_dt > 1``
-            (:class:`WorstCaseWorld`); the result's ``certified`` is then False.
+            (:class:`WorstCaseNoise`); the result's ``certified`` is then False.
         speed_limit: ``"world"``: an episode ends where the world's over-speed flag ends it
             (``|v| > 2·F/k`` or ``|ω| > 2·tau_max/k``, the envs' termination); ``"lemma21"``:
             it ends, before the step counts, when a judged vehicle leaves Lemma 2.1's bounds
@@ -614,8 +540,8 @@ def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0
 
 @contextlib.contextmanager
 def _numba_threads(n: int | None):
-    numba = _accel.numba
-    if n is None or numba is None or not _accel.enabled():
+    numba = kernels.numba
+    if n is None or numba is None or not kernels.enabled():
         yield
         return
     old = numba.get_num_threads()

@@ -7,7 +7,9 @@ and min–max. Actions are pre-generated random actions on both sides.
 
 1. single env step: ``gym.make("unicycle_env/Tracking-v0")`` on a bench scenario with one
    obstacle in range, sensing with delay and noise, shield on — against ``Pendulum-v1``;
-2. multi env, N = 3, shield on (``crossing``), agent-steps/s — against MPE2 ``simple_spread_v3``;
+2. multi env, N = 3, shield on (``crossing``), agent-steps/s — against MPE2 ``simple_spread``
+   (``simple_spread_v3``, or ``simple_spread_v4`` from mpe2 1.2 on; an installed mpe2 that offers
+   neither is an error, not a skip);
 3. batched engine, 4 agents (``crossing``), B in {1, 1024, 8192}, agent-steps/s — against VMAS
    ``navigation`` with every agent on ``DiffDrive(rk4)``, CPU;
 4. shield on / off, sensing delay (0.5 s) on / off, and the CBF-QP filter (``cbf-qp``) against
@@ -15,6 +17,9 @@ and min–max. Actions are pre-generated random actions on both sides.
    on law (10) driven into the centre of ``crossing`` first, so that the filters act (the
    share of vehicle-steps where they did is reported);
 5. one world with N in {4, 16, 64, 256}: time per agent-step;
+   and a user's safety filter against the built-in paper's law: an empty subclass of
+   :class:`~safety.avoidance_filter.AvoidanceFilter` and a Python filter that returns u°, in
+   the single env of item 1 and in one World of B = 1024 × 4 vehicles (item 4's);
    and the cold start: the first step of item 1's env in a fresh process (two processes in a
    row: the second loads the compiled kernels from numba's on-disk cache);
 6. SB3 PPO fps on ``Tracking-v0`` against PPO on ``Pendulum-v1`` (DummyVecEnv × 8,
@@ -51,8 +56,9 @@ OUTPUTS = ("bench.json", "bench.md")
 
 RATIO_KEYS = ("single_vs_pendulum", "multi_vs_mpe2", "batched_vs_vmas_1", "batched_vs_vmas_1024",
               "batched_vs_vmas_8192", "shield_overhead", "delay_overhead",
-              "cbf_vs_avoidance_step", "scaling_256_vs_4",
-              "ppo_fps_vs_pendulum", "ppo_native_fps_vs_pendulum")
+              "cbf_vs_avoidance_step", "scaling_256_vs_4", "user_subclass_vs_builtin_single",
+              "user_python_vs_builtin_single", "user_subclass_vs_builtin_1024",
+              "user_python_vs_builtin_1024", "ppo_fps_vs_pendulum", "ppo_native_fps_vs_pendulum")
 
 
 def bench_scenario():
@@ -137,13 +143,11 @@ def _multi(n: int, repeats: int, log) -> dict:
         par.step({a: acts[i, j] for j, a in enumerate(names)})
 
     fns = {"ours": _timed(step_ours, n)}
-    try:
-        from mpe2 import simple_spread_v3
-    except ImportError:
+    spread = _mpe2_spread()
+    if spread is None:
         log("2. multi env: MPE2 not installed (pip install -e .[bench]); peer skipped")
-        simple_spread_v3 = None
-    if simple_spread_v3 is not None:
-        peer = simple_spread_v3.parallel_env(N=3, continuous_actions=True, max_cycles=10**9)
+    else:
+        peer = spread.parallel_env(N=3, continuous_actions=True, max_cycles=10**9)
         peer.reset(seed=0)
         pnames = list(peer.possible_agents)
         pacts = rng.uniform(0, 1, (n, 3, 5)).astype(np.float32)
@@ -167,6 +171,25 @@ def _multi(n: int, repeats: int, log) -> dict:
     return out
 
 
+def _mpe2_spread():
+    """MPE2's simple_spread module (``simple_spread_v3``; ``simple_spread_v4`` from mpe2 1.2),
+    None when mpe2 is not installed; an installed mpe2 that offers neither raises
+    ``RuntimeError`` (a peer that fails to load is an error, not a skip)."""
+    import importlib
+    import importlib.util
+
+    if importlib.util.find_spec("mpe2") is None:
+        return None
+    for name in ("simple_spread_v4", "simple_spread_v3"):
+        try:
+            return importlib.import_module(f"mpe2.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"mpe2.{name}":
+                raise
+    raise RuntimeError(f"mpe2 {md.version('mpe2')} is installed but offers neither "
+                       "simple_spread_v4 nor simple_spread_v3: the multi-env peer cannot load")
+
+
 # --- 3-5. batched engine ---------------------------------------------------------------------
 def _world_stepper(B: int, n_agents: int = 4, shield: bool = True, steps: int = 100,
                    safety_filter: str = "avoidance", conflict: dict | None = None,
@@ -181,25 +204,23 @@ def _world_stepper(B: int, n_agents: int = 4, shield: bool = True, steps: int = 
     radius = max(1.5, 0.95 / np.sin(np.pi / n_agents)) if n_agents > 2 else 1.5
     scenario = make_scenario("crossing", n_agents=n_agents, radius=float(radius), jitter=0.0,
                              **options)
-    from unicycle_env.observations import ObservationLayout
+    from unicycle_env.world.observations import ObservationLayout
 
     w = World(scenario, B, shield=safety_filter, shielded_agents=np.full(n_agents, shield))
     layout = ObservationLayout(w)
     rng = np.random.default_rng(0)
     w.reset(rng)
     acts = rng.uniform(-1, 1, (8, B, n_agents, 2))
-    background = None
+    switches = w.switches(background=None if conflict is None else np.ones(n_agents, bool))
     if conflict is not None:
-        background = np.ones(n_agents, bool)
         for _ in range(2000):  # into the conflict: most vehicles' filters acting
-            out = w.step(acts[0], rng, background=background)
+            out = w.step(acts[0], rng, switches=switches)
             if out["shield_active"].mean() >= 0.9:
                 break
         conflict.setdefault("active", [])
 
     def step(i):  # a step and its observations, as a peer's step returns them
-        out = w.step(acts[i % 8], rng, background=background)
-        layout.build()
+        out = w.step(acts[i % 8], rng, switches=switches, layout=layout)
         if conflict is not None:
             conflict["active"].append(float(out["shield_active"].mean()))
 
@@ -287,6 +308,60 @@ def _scaling(sizes, steps, repeats, log) -> dict:
     return out
 
 
+# --- a user's filter ---------------------------------------------------------------------------
+def _user_filters():
+    """The built-in paper's law, an empty subclass of it and a Python filter returning u°."""
+    from safety.avoidance_filter import AvoidanceFilter
+    from safety.base import SafetyFilter
+
+    class Subclass(AvoidanceFilter):
+        """An empty subclass of the paper's law (its compiled stage stands for it)."""
+
+    class PassThrough(SafetyFilter):
+        """A Python filter: u = u°."""
+
+        name = "pass-through"
+
+        def filter(self, inputs):
+            return inputs.u_nominal
+
+    return {"builtin": AvoidanceFilter(), "subclass": Subclass(), "python": PassThrough()}
+
+
+def _user_filter(n: int, steps_1024: int, repeats: int, log) -> dict:
+    import gymnasium as gym
+
+    import unicycle_env  # noqa: F401
+
+    filters = _user_filters()
+    acts = np.random.default_rng(0).uniform(-1, 1, (n, 2)).astype(np.float32)
+
+    def single(f):
+        env = gym.make("unicycle_env/Tracking-v0", scenario=bench_scenario(), shield=f)
+        env.reset(seed=0)
+
+        def step(i):
+            _, _, term, trunc, _ = env.step(acts[i])
+            if term or trunc:
+                env.reset()
+
+        return _timed(step, n)
+
+    res_single = _rounds({k: single(f) for k, f in filters.items()}, repeats)
+    res_1024 = _rounds({k: _world_stepper(1024, steps=steps_1024, safety_filter=f)
+                        for k, f in filters.items()}, repeats)
+    out = {"single": res_single, "batched_1024": res_1024}
+    for where, res in (("single", res_single), ("1024", res_1024)):
+        for k in ("subclass", "python"):
+            out[f"{k}_vs_builtin_{where}"] = res[k]["median"] / res["builtin"]["median"]
+    log(f"5b. a user's filter / the built-in: single env {out['subclass_vs_builtin_single']:.2f} "
+        f"(empty subclass), {out['python_vs_builtin_single']:.2f} (Python, u = u°; "
+        f"{res_single['python']['median'] * 1e6:.1f} us vs "
+        f"{res_single['builtin']['median'] * 1e6:.1f} us); B = 1024: "
+        f"{out['subclass_vs_builtin_1024']:.2f}, {out['python_vs_builtin_1024']:.2f}")
+    return out
+
+
 # --- memory ---------------------------------------------------------------------------------
 _MEMORY_SCRIPT = """
 import resource, numpy as np
@@ -298,8 +373,9 @@ w = World(s, 8192)
 rng = np.random.default_rng(0)
 w.reset(rng)
 a = rng.uniform(-1, 1, (8192, 4, 2))
+sw = w.switches()
 for _ in range(10):
-    w.step(a, rng)
+    w.step(a, rng, switches=sw)
 with open("/proc/self/statm") as fh:
     rss_pages = int(fh.read().split()[1])
 import os
@@ -332,7 +408,7 @@ import json, time
 t0 = time.perf_counter()
 import gymnasium as gym
 import unicycle_env
-from unicycle_env import _accel
+from unicycle_env.world import kernels as _accel
 from train.bench import bench_scenario
 env = gym.make("unicycle_env/Tracking-v0", scenario=bench_scenario(), shield=True)
 env.reset(seed=0)
@@ -451,6 +527,10 @@ def markdown(doc: dict) -> str:
                "delay_overhead": "(report)",
                "cbf_vs_avoidance_step": "<= 1.5 (cbf-qp step time / the paper's law's, N = 4)",
                "scaling_256_vs_4": "<= 2",
+               "user_subclass_vs_builtin_single": "<= 3 (an empty subclass of the paper's law)",
+               "user_python_vs_builtin_single": "<= 3 (a Python filter returning u°)",
+               "user_subclass_vs_builtin_1024": "<= 1.5 (B = 1024, 4 vehicles)",
+               "user_python_vs_builtin_1024": "<= 1.5 (B = 1024, 4 vehicles)",
                "ppo_fps_vs_pendulum": ">= 1.0",
                "ppo_native_fps_vs_pendulum": "(report: our env through its own batched VecEnv)"}
     lines = ["| ratio | measured | target |", "|---|---|---|"]
@@ -515,6 +595,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
                                           repeats, log)
         sizes = [4, 16, 64] if quick else [4, 16, 64, 256]
         results["scaling"] = _scaling(sizes, s(50 if quick else 200), repeats, log)
+        results["user_filter"] = _user_filter(n, s(20 if quick else 50), repeats, log)
         results["memory"] = _memory(log)
         results["cold_start"] = _cold_start(log)
         results["ppo"] = ({} if args.skip_ppo
@@ -530,6 +611,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
             "cbf_vs_avoidance_step": results["overheads"]["cbf_vs_avoidance_step"],
             "scaling_256_vs_4": (sc["256"]["per_agent_step"] / sc["4"]["per_agent_step"]
                                  if "256" in sc else None),
+            **{f"user_{k}": results["user_filter"][k] for k in (
+                "subclass_vs_builtin_single", "python_vs_builtin_single",
+                "subclass_vs_builtin_1024", "python_vs_builtin_1024")},
             "ppo_fps_vs_pendulum": results["ppo"].get("ratio"),
             "ppo_native_fps_vs_pendulum": results["ppo"].get("native_ratio"),
         }

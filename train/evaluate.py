@@ -60,6 +60,8 @@ from pathlib import Path
 
 import numpy as np
 
+from agents import registry
+from agents.registry import NAMED_POLICIES, RESOLVE_PREFIX, check_policy, policy_path
 from safety.avoidance import RULES
 from unicycle_env import scenarios as _scenarios
 from unicycle_env.actions import ACTION_TYPES
@@ -103,9 +105,6 @@ __all__ = ["EvalArgs", "NAMED_POLICIES", "RESOLVE_PREFIX", "policy_path", "check
            "file_slug", "horizon", "OUTPUTS",
            "run_args", "prepare", "make_policy", "policy_interface", "evaluate", "aggregate",
            "step_time_us", "markdown", "main"]
-
-NAMED_POLICIES = ("tracking", "tracking-resolve", "zero", "random")
-"""The policies ``--policy`` knows by name (anything else is a path to a trained model)."""
 
 OUTPUTS = ("checkpoint.json", "summary.json", "summary.md", "summary.png", "episodes.csv",
            "trajectories_*.png")
@@ -194,80 +193,16 @@ def prepare(args: EvalArgs) -> Path:
                      overwrite=args.overwrite)
 
 
-RESOLVE_PREFIX = "resolve:"
-"""``--policy resolve:NAME`` is policy NAME (a name or a run folder) with the deadlock
-resolution of :mod:`agents.resolve` in its nominal layer; ``tracking-resolve`` is
-``resolve:tracking``."""
-
-
-def policy_path(name: str) -> str:
-    """The policy a ``--policy`` value names, without the :data:`RESOLVE_PREFIX` (what a
-    fingerprint or a label is taken of)."""
-    return name[len(RESOLVE_PREFIX):] if name.startswith(RESOLVE_PREFIX) else name
-
-
-def check_policy(name: str) -> None:
-    """``ValueError`` unless ``name`` is a policy :func:`make_policy` can build: a name of
-    :data:`NAMED_POLICIES`, an existing path, or either behind :data:`RESOLVE_PREFIX` once
-    (checked without loading a model)."""
-    inner = policy_path(name)
-    if inner.startswith(RESOLVE_PREFIX) or (inner != name and inner == "tracking-resolve"):
-        raise ValueError(f"policy {name!r} resolves a policy twice; give it once")
-    if not inner.strip():
-        raise ValueError(f"the policy name is empty ({name!r}); give one of "
-                         f"{', '.join(NAMED_POLICIES)} or a run folder")
-    if inner not in NAMED_POLICIES and not Path(inner).exists():
-        raise ValueError(f"policy must be one of {', '.join(NAMED_POLICIES)}, an existing "
-                         f"path, or one of them after {RESOLVE_PREFIX!r} (the deadlock "
-                         f"resolution over it); {name!r} is none of them")
-
-
-def _shared_params(scenario):
-    agents = scenario.sample(np.random.default_rng(0)).agents
-    if len({tuple(a.params.as_dict().items()) for a in agents}) > 1:
-        raise ValueError("the tracking agent and the resolution act in wheel torques only when "
-                         "all vehicles share their physical parameters")
-    return agents[0].params
-
-
 def make_policy(name: str, scenario, action_type: str = "acceleration", seed: int = 0,
                 control_dt: float = 0.02):
-    """A policy from a name of :data:`NAMED_POLICIES`, a path to a trained model, or either
-    behind :data:`RESOLVE_PREFIX`: ``tracking-resolve`` = ``resolve:tracking`` is law (10) with
-    the deadlock resolution of :mod:`agents.resolve` (its default parameters, called every
-    ``control_dt`` [s]); ``resolve:runs/ppo`` resolves a trained policy's actions."""
-    from agents.base import RandomPolicy, ZeroPolicy
-    from agents.resolve import ResolvingPolicy
-    from agents.tracking import TrackingAgent
+    """:func:`agents.registry.make_policy`, with torch limited to one thread for a BenchMARL
+    actor: a small network called once per control period, where torch's thread pool costs
+    more than it gives (8.3 ms a call with 2 threads, 1.0 ms with 1, measured here). The
+    commands own their process, so they set it; library users keep theirs."""
+    from agents.learned import BenchMARLPolicy
 
-    check_policy(name)
-    if name == "tracking-resolve":
-        name = RESOLVE_PREFIX + "tracking"
-    if name.startswith(RESOLVE_PREFIX):
-        inner = policy_path(name)
-        base = make_policy(inner, scenario, action_type, seed, control_dt)
-        kind = getattr(base, "action_type", None) or action_type
-        policy = ResolvingPolicy(None if inner == "tracking" else base, action_type=kind,
-                                 params=_shared_params(scenario) if kind == "wheel_torque"
-                                 else None, control_dt=control_dt)
-        policy.n_neighbours = getattr(base, "n_neighbours", None)
-        policy.agents = getattr(base, "agents", None)
-        policy.team_size = getattr(base, "team_size", None)
-        return policy
-    if name == "tracking":
-        params = _shared_params(scenario) if action_type == "wheel_torque" else None
-        return TrackingAgent(action_type, params=params)
-    if name == "zero":
-        return ZeroPolicy()
-    if name == "random":
-        return RandomPolicy(seed)
-    from agents.learned import BenchMARLPolicy, load_policy
-
-    policy = load_policy(Path(name))
+    policy = registry.make_policy(name, scenario, action_type, seed, control_dt)
     if isinstance(policy, BenchMARLPolicy):
-        # A small network called once per control period: torch's thread pool costs more than
-        # it gives (8.3 ms a call with 2 threads, 1.0 ms with 1, measured here). The commands own
-        # their process, so they set it; library users keep theirs.
         import torch
 
         torch.set_num_threads(1)

@@ -16,7 +16,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -26,18 +25,12 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from agents.runfiles import SCHEMA_VERSION, _plain, content_hash, read_json
+
 __all__ = ["SCHEMA_VERSION", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
            "policy_fingerprint", "read_json", "content_hash", "validate_out", "claim_out",
            "remove_outputs", "remove_folders", "run_record", "differences", "write_checkpoint",
            "read_checkpoint", "Throttled", "RUN_FILES"]
-
-SCHEMA_VERSION = 3
-"""Version of every JSON file the package writes (the ``"schema_version"`` key). 2: every file
-carries ``"sha256"``; run outputs and checkpoints record ``"command"`` and ``"args"``. 3: the
-metrics come from the registry of :mod:`train.metrics`: rows and summaries hold every
-registered metric (``return`` and ``steps`` summarised too), and the summaries of eval,
-compare and certify record their ``"metric_definitions"`` (name, key, kind, unit, label,
-...)."""
 
 _MISSING = object()
 
@@ -74,55 +67,12 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def _canonical(obj) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
-
-
-def _plain(obj):
-    """``obj`` as JSON gives it back (tuples become lists, keys strings)."""
-    return json.loads(json.dumps(obj))
-
-
-def content_hash(obj: dict) -> str:
-    """sha256 of the canonical JSON of ``obj`` without its ``"sha256"`` key."""
-    body = {k: v for k, v in _plain(obj).items() if k != "sha256"}
-    return hashlib.sha256(_canonical(body).encode("ascii")).hexdigest()
-
-
 def atomic_write_json(path: str | os.PathLike, obj: dict) -> Path:
     """Write a JSON object atomically, adding ``"schema_version"`` and ``"sha256"``."""
     payload = {"schema_version": SCHEMA_VERSION, **obj}
     payload.pop("sha256", None)
     payload["sha256"] = content_hash(payload)
     return atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=False) + "\n")
-
-
-def read_json(path: Path, what: str, required: tuple[str, ...] = ()) -> dict:
-    """A JSON file of ours: ``ValueError`` if missing, corrupted, of another schema version,
-    edited since it was written (its ``"sha256"`` does not match) or lacking ``required``
-    keys."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path} not found ({what})")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path} is not valid JSON ({what}): {exc}") from None
-    except OSError as exc:
-        raise ValueError(f"{path} cannot be read ({what}): {exc.strerror or exc}") from None
-    if not isinstance(data, dict) or data.get("schema_version") != SCHEMA_VERSION:
-        found = data.get("schema_version") if isinstance(data, dict) else None
-        raise ValueError(f"{path} has schema version {found!r}, expected {SCHEMA_VERSION} "
-                         f"({what})")
-    if "sha256" not in data:
-        raise ValueError(f"{path} has no sha256 content hash ({what})")
-    if data["sha256"] != content_hash(data):
-        raise ValueError(f"{path} does not match its sha256: it was edited or damaged after it "
-                         f"was written ({what})")
-    missing = [k for k in required if k not in data]
-    if missing:
-        raise ValueError(f"{path} lacks {missing} ({what})")
-    return data
 
 
 # --- output folders --------------------------------------------------------------------------

@@ -1,9 +1,10 @@
 """Batched episodes of any policy on any scenario, shield on or off, with per-episode metrics.
 
 One :class:`~unicycle_env.world.World` of B episodes steps them together; the policy acts for
-every vehicle from the observations of :class:`~unicycle_env.observations.ObservationLayout`
-(the same rows the envs return). With ``shield=True`` the scenario's shielding vehicles run the
-avoidance law through :meth:`World.shield_actions`, the same function the wrappers call.
+every vehicle from the observations of :class:`~unicycle_env.world.observations.ObservationLayout`
+(the same rows the envs return). Who shields follows the rule of every entry point
+(:func:`unicycle_env.world.who_shields`): with ``agents="all"`` the policy drives every vehicle,
+as ``multi_v0``; with ``agents="ego"`` vehicle 0, as ``Tracking-v0``.
 
 Each row holds one episode and vehicle: ``episode``, ``agent`` and every metric registered in
 :mod:`train.metrics` when the run starts (true positions, for measurement only): today
@@ -21,8 +22,8 @@ import math
 
 import numpy as np
 
-from unicycle_env.observations import ObservationLayout
-from unicycle_env.world import World
+from unicycle_env.world import World, scenario_flags, who_shields
+from unicycle_env.world.observations import ObservationLayout
 
 from .metrics import DEADLOCK_ERROR, DEADLOCK_PROGRESS, DEADLOCK_TIME, METRICS, MetricSet, metrics
 from .progress import Progress
@@ -103,10 +104,6 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
     one episode. It is updated before ``on_batch`` is called. A measurement: it varies with
     the machine and its load, and is never part of a row.
     """
-    from safety.base import is_no_filter, make_filter
-
-    chosen = make_filter(shield)
-    none = is_no_filter(chosen)
     if agents not in ("all", "ego"):
         raise ValueError(f"agents must be 'all' or 'ego', got {agents!r}")
     if episodes < 1 or int(episodes) != episodes:
@@ -122,6 +119,9 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
             raise ValueError(f"the policy has its own parameters for each of {team} agents; "
                              f"it drives scenarios of {team} vehicles, all of them (agents="
                              f"'all'), got {n} vehicles with agents={agents!r}")
+    flags = scenario_flags(scenario)
+    learners = np.ones(len(flags), bool) if agents == "all" else np.arange(len(flags)) == 0
+    shielding = who_shields(flags, shield, learners)
     rows: list[dict] = []
     selected = metrics()  # the registry as the run starts: every batch has the same columns
     recording = Recording() if record else None
@@ -132,21 +132,16 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
             reseed(c)
         size = min(batch, episodes - c * batch)
         w = World(scenario, size, control_dt=control_dt, substeps=substeps, rule=rule,
-                  shield="avoidance" if none and agents == "ego" else chosen)
+                  shield=shielding.filter, shielded_agents=shielding.on)
         layout = ObservationLayout(w, n_neighbours)
-        flags = w.shielded
-        torque = np.full(w.N, action_type == "wheel_torque")
-        background = None
-        if agents == "ego":  # as Tracking-v0: the others keep their scenario shields
-            flags = w.shielded
-            flags[0] = not none
-            torque[1:] = False
-            background = np.arange(w.N) != 0
+        switches = w.switches(torque=learners & (action_type == "wheel_torque"),
+                              shielded=shielding.flags(shielding.learners_shield),
+                              background=~learners)
         rng = np.random.default_rng([seed, c])
         w.reset(rng)
         steps = episode_steps(w.template.duration, w.dt, max_steps)
-        new = _play(w, layout, policy, flags, torque, rng, steps, c * batch,
-                    recording if c == 0 else None, snapshot_times, progress, background,
+        new = _play(w, layout, policy, switches, rng, steps, c * batch,
+                    recording if c == 0 else None, snapshot_times, progress,
                     metrics=selected, timing=timing)
         rows += [r for r in new if agents == "all" or r["agent"] == 0]
         if on_batch is not None:
@@ -154,9 +149,8 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
     return rows, recording
 
 
-def _play(w: World, layout, policy, flags, torque, rng, steps, first_episode, recording,
-          snapshot_times, progress, background=None, metrics=None,
-          timing=None) -> list[dict]:
+def _play(w: World, layout, policy, switches, rng, steps, first_episode, recording,
+          snapshot_times, progress, metrics=None, timing=None) -> list[dict]:
     """Step the batch ``w`` for at most ``steps`` control periods (each world until its episode
     ends) and return its rows: one per episode and vehicle with every metric of ``metrics``
     (default: the registered ones). ``timing`` (a dict) accumulates the loop's wall time and
@@ -181,10 +175,10 @@ def _play(w: World, layout, policy, flags, torque, rng, steps, first_episode, re
         action, state = policy.predict(obs.reshape(B * N, -1), state=state,
                                        episode_start=np.full(B * N, stepped == 1),
                                        deterministic=True)
-        action = np.clip(np.asarray(action, dtype=float).reshape(B, N, 2), -1.0, 1.0)
-        out = w.step(action, rng, torque=torque, shielded=flags, background=background)
+        action = np.asarray(action, dtype=float).reshape(B, N, 2)  # the world clips it
+        out = w.step(action, rng, switches=switches, layout=layout)
         tracked.update(out, w, alive[:, None])
-        done = (out["contact"] | out["out_of_arena"] | out["overspeed"]).any(axis=-1)
+        done = out.terminated.any(axis=-1)
         if recording is not None and alive[0]:
             recording.append(w, out)
             # Snapshots at their times; when episode 0 ends first (a contact, or the last
@@ -200,7 +194,7 @@ def _play(w: World, layout, policy, flags, torque, rng, steps, first_episode, re
             progress.advance_steps(1)
         if not alive.any():
             break
-        obs = layout.build()
+        obs = out.obs
     if timing is not None:
         timed = 0.0 if start is None else time.perf_counter() - start
         timing["seconds"] = timing.get("seconds", 0.0) + timed

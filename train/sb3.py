@@ -10,7 +10,7 @@ same-step autoreset: when a world ends, the last observation goes to
 SB3 bootstraps on them and not on terminations), and the world restarts in the same step.
 
 Normalisation (SB3's ``VecNormalize``) is saved as ``normalization.json`` — plain numbers, no
-pickle — and frozen at evaluation by :func:`normalize_observation`.
+pickle — and frozen at evaluation by :func:`agents.learned.normalize_observation`.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from .algos import SB3_ALGOS
 from .io import atomic_write_json, read_json
 
 __all__ = ["ALGOS", "DEFAULTS", "SB3VecEnv", "resolve_hyperparameters", "build_model",
-           "normalization_state", "normalize_observation", "CheckpointCallback",
+           "normalization_state", "CheckpointCallback",
            "ProgressCallback"]
 
 ALGOS = SB3_ALGOS
@@ -225,17 +225,6 @@ def restore_normalization(vec_normalize, state: dict) -> None:
         vn.obs_rms.count = state["obs_count"]
     vn.ret_rms.mean, vn.ret_rms.var = np.float64(state["ret_mean"]), np.float64(state["ret_var"])
     vn.ret_rms.count = state["ret_count"]
-
-
-def normalize_observation(state: dict | None, obs: np.ndarray) -> np.ndarray:
-    """Frozen observation normalisation of a trained run: ``clip((o − mean)/sqrt(var + ε),
-    ±clip_obs)`` with the saved statistics (the identity when none were used)."""
-    if state is None or not state["norm_obs"]:
-        return obs
-    mean = np.asarray(state["obs_mean"])
-    std = np.sqrt(np.asarray(state["obs_var"]) + state["epsilon"])
-    c = state["clip_obs"]
-    return np.clip((obs - mean) / std, -c, c).astype(np.float32)
 
 
 # --- callbacks -------------------------------------------------------------------------------

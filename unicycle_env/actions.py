@@ -16,12 +16,35 @@ import math
 import numpy as np
 
 __all__ = ["ACTION_TYPES", "square_to_disc", "disc_to_square", "square_to_disc_terms",
-           "disc_to_square_terms", "acceleration_action", "check_action"]
+           "disc_to_square_terms", "disc_scale", "clip_to_disc", "acceleration_action",
+           "check_action"]
 
 ACTION_TYPES = ("acceleration", "wheel_torque")
 
 
 _TINY = np.finfo(float).tiny
+_DISC_TOL = 1e-14
+_SCALE_TINY = 1e-300
+
+
+def disc_scale(n, radius):
+    """Factor that projects a vector of norm ``n`` onto the disc of ``radius``: exactly 1
+    within a relative ``1e-14`` of the rim or inside (so the projection is idempotent)."""
+    outside = 1.0 * (n > radius * (1.0 + _DISC_TOL))
+    # The denominator is at least the radius: the same quotient wherever the vector is outside,
+    # and never 0·inf inside (a radius above ~1e8 over the bare 1e-300 overflowed to NaN).
+    return outside * (radius / np.maximum(n, np.maximum(radius, _SCALE_TINY))) + (1.0 - outside)
+
+
+def clip_to_disc(u: np.ndarray, radius) -> np.ndarray:
+    """Project u onto the disc ``‖u‖ <= radius``; exactly the identity inside it.
+
+    Vectors within a relative ``1e-14`` of the rim are left as they are, so that the projection
+    is idempotent in floating point (a projected vector's norm can round to just above radius).
+    """
+    u = np.asarray(u, dtype=float)
+    n = np.sqrt(u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1])
+    return u * disc_scale(n, np.asarray(radius, dtype=float))[..., None]
 
 
 def square_to_disc_terms(a1, a2):
@@ -56,8 +79,6 @@ def acceleration_action(u: np.ndarray, mu_bar) -> np.ndarray:
     u is first projected onto ‖u‖ <= mu_bar (direction kept), then mapped by
     :func:`disc_to_square`; the final clip only removes rounding.
     """
-    from safety.avoidance import clip_to_disc
-
     mu = np.asarray(mu_bar, dtype=float)[..., None]
     return np.clip(disc_to_square(clip_to_disc(u, mu[..., 0]) / mu), -1.0, 1.0)
 

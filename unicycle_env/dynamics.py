@@ -73,7 +73,7 @@ def rhs_terms(phi, v, omega, tau_l, tau_r, rho, m, l, J):
     """The five components of (1) — ẋ, ẏ, φ̇, v̇, ω̇ — elementwise on scalars or arrays.
 
     The one copy of (1): :func:`rhs` applies it to state arrays and the compiled integrator
-    of :mod:`unicycle_env._accel` to scalars.
+    of :mod:`unicycle_env.world.kernels` to scalars.
     """
     return (v * np.cos(phi), v * np.sin(phi), omega, (tau_r + tau_l) / (rho * m),
             l * (tau_r - tau_l) / (rho * J))
@@ -217,8 +217,8 @@ def step_torque_hold(state, torques, p: VehicleParams, dt: float, substeps: int 
     """Advance (1) by ``dt`` [s] with wheel torques held constant (zero-order hold).
 
     The torques are saturated at ±M first. Returns ``(next_state, applied_torques, saturated)``.
-    Pure numpy, the specification; the compiled integrator of :mod:`unicycle_env._accel`
-    (:func:`~unicycle_env._accel.rk4_torque_hold`, inside the fused world step) evaluates the
+    Pure numpy, the specification; the compiled integrator of :mod:`unicycle_env.world.kernels`
+    (:func:`~unicycle_env.world.kernels.rk4_torque_hold`, inside the fused world step) evaluates the
     same :func:`rhs_terms` and agrees to 1e-12 (tested). This module knows no backend.
     """
     applied, saturated = saturate(torques, p.M)

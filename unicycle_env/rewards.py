@@ -1,5 +1,5 @@
 """The reward terms of every env, elementwise: the one copy, which the numpy world and the
-compiled step (:mod:`unicycle_env._accel`) both call."""
+compiled step (:mod:`unicycle_env.world.kernels`) both call."""
 
 from __future__ import annotations
 

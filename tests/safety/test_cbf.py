@@ -29,22 +29,17 @@ def test_names_options_and_errors():
             CBFQPFilter(**bad)
 
 
-@pytest.mark.parametrize("backend", ["numpy", "auto"])
-def test_options_changed_on_the_instance_are_checked(backend, monkeypatch):
-    """An option set to a bad value after construction is refused at the next step, on the
-    numpy path and on the compiled one alike."""
-    from unicycle_env import _accel
-
-    monkeypatch.setattr(_accel, "BACKEND", backend)
+def test_options_cannot_be_changed_on_the_instance():
+    """The options are fixed at construction (a world reads them when the filter is set):
+    assigning one raises, before and after the filter is set; a new filter is the way."""
     f = CBFQPFilter()
-    w = World("crossing", 1, shield=f)
-    rng = np.random.default_rng(0)
-    w.reset(rng)
-    for _ in range(400):  # until the filter is asked (the numpy path calls it only then)
-        w.step(np.zeros((1, w.N, 2)), rng, background=np.ones(w.N, bool))
-    f.gamma = -1.0
-    with pytest.raises(ValueError, match="gamma must be"):
-        w.step(np.zeros((1, w.N, 2)), rng, background=np.ones(w.N, bool))
+    for name, value in (("gamma", -1.0), ("robust", True), ("boundary_layer", 0.1),
+                        ("safety_distance", 0.5)):
+        with pytest.raises(AttributeError, match=f"CBFQPFilter.{name} is fixed"):
+            setattr(f, name, value)
+    World("crossing", 1, shield=f)
+    with pytest.raises(AttributeError, match="fixed"):
+        f.gamma = 2.0
 
 
 def test_the_constraint_is_the_derived_half_plane():
@@ -121,7 +116,7 @@ def test_an_infeasible_program_is_relaxed_and_counted():
     w.reset(rng)
     c = w.obstacles[0, 0]
     w.state[0, 0] = [c[0] - 0.35, c[1], 0.0, 0.2, 0.0]  # heading into it at speed
-    w._sense(rng, np.arange(1))
+    w.sense(rng)
     out = w.step(np.zeros((1, w.N, 2)), rng)
     diag = out["shield_diagnostics"]
     assert out["shield_active"][0, 0] and diag["infeasible"][0, 0] == 1.0

@@ -1,9 +1,9 @@
 """What an adversarial review of the CBF-QP filter (safety/cbf.py, safety/qp2.py, the fused
 compiled step) found, kept as tests: each failed on the code as reviewed and asserts the
 documented behaviour — a body contact inside the certified assumptions (the adversary's action
-sequence, replayed), patched methods bypassed by the compiled step, the wrapper's inputs, the
-solver's tolerance, huge slacks, non-finite rows, phantom interventions on the rim, and the
-replay of a CBF counter-example.
+sequence, replayed), patched methods (run as Python, or refused once compiled), the wrapper's
+inputs, the solver's tolerance, huge slacks, non-finite rows, phantom interventions on the
+rim, and the replay of a CBF counter-example.
 """
 
 from __future__ import annotations
@@ -18,8 +18,9 @@ import unicycle_env  # noqa: F401  (registers the envs)
 from safety import CBFQPFilter
 from safety.avoidance import clip_to_disc
 from safety.qp2 import solve
-from unicycle_env import _accel
+from tests.helpers import compiled_qp_solve
 from unicycle_env.world import World
+from unicycle_env.world import kernels as _accel
 
 compiled = pytest.mark.skipif(not _accel.enabled(), reason="compiled backend off")
 
@@ -53,16 +54,18 @@ def _never_constrain(original):
     return constraints
 
 
-# --- 2. the fused path must not bypass a user's change ---------------------------------------
+# --- 2. the compiled step must not bypass a user's change ----------------------------------
 @compiled
-def test_an_instance_patch_of_constraints_is_not_bypassed():
-    """World.fused() only checks ``filter``; a patched ``constraints`` is ignored by the
-    compiled step (numpy: never active; compiled: the built-in barrier acts)."""
-    def mutate(f):
+def test_an_instance_patch_of_constraints_runs_its_python_on_both_backends():
+    """A filter whose ``constraints`` is patched before it is set has no compiled stage: its
+    Python runs on both backends (never active here), alike."""
+    def make():
+        f = CBFQPFilter()
         f.constraints = _never_constrain(f.constraints)
+        return f
 
-    s_np, a_np = _rollout("numpy", CBFQPFilter, mutate)
-    s_c, a_c = _rollout("auto", CBFQPFilter, mutate)
+    s_np, a_np = _rollout("numpy", make)
+    s_c, a_c = _rollout("auto", make)
     assert a_np == 0
     assert a_c == a_np and np.array_equal(s_c, s_np), (a_np, a_c)
 
@@ -71,21 +74,22 @@ def test_an_instance_patch_of_constraints_is_not_bypassed():
 def test_a_class_patch_of_constraints_is_not_bypassed(monkeypatch):
     monkeypatch.setattr(CBFQPFilter, "constraints",
                         _never_constrain(CBFQPFilter.constraints))
+    assert World("crossing", 1, shield=CBFQPFilter()).plan.filter == "python"
     s_np, a_np = _rollout("numpy", CBFQPFilter)
     s_c, a_c = _rollout("auto", CBFQPFilter)
-    assert a_c == a_np and np.array_equal(s_c, s_np), (a_np, a_c)
+    assert a_c == a_np == 0 and np.array_equal(s_c, s_np), (a_np, a_c)
 
 
 @compiled
-def test_distances_patched_after_stepping_are_honoured():
-    """step_filter caches D under (gamma, boundary_layer, robust, safety_distance): a patched
-    ``distances`` (instance or class) after the first step is never read again."""
-    def mutate(f):
-        f.distances = lambda r, Delta, hold, clear: 3.0 * np.asarray(r, float)
-
-    s_np, a_np = _rollout("numpy", CBFQPFilter, mutate)
-    s_c, a_c = _rollout("auto", CBFQPFilter, mutate)
-    assert a_c == a_np and np.array_equal(s_c, s_np), (a_np, a_c)
+def test_a_patch_after_the_filter_is_set_is_refused_not_ignored():
+    """A world runs a built-in filter from what it read when the filter was set: a later
+    patch of ``distances`` or ``constraints`` raises instead of being silently ignored."""
+    f = CBFQPFilter()
+    World("crossing", 1, shield=f)
+    for name, value in (("distances", lambda r, Delta, hold, clear: 3.0 * np.asarray(r)),
+                        ("constraints", _never_constrain(f.constraints))):
+        with pytest.raises(AttributeError, match="runs this filter compiled"):
+            setattr(f, name, value)
 
 
 # --- 1. the solver ---------------------------------------------------------------------------
@@ -98,8 +102,8 @@ def test_a_slack_row_does_not_loosen_the_feasibility_tolerance():
     b = np.array([[0.5, -1e9]])
     u, s = solve(u0, a, b, np.array([1.0]))
     np.testing.assert_allclose(u[0], [0.5, 0.0], atol=1e-6)
-    if _accel.enabled():
-        uc, _ = _accel.qp_solve(u0, a, b, np.array([1.0]))
+    if _accel.available():
+        uc, _ = compiled_qp_solve(u0, a, b, np.array([1.0]))
         np.testing.assert_allclose(uc[0], [0.5, 0.0], atol=1e-6)
 
 
@@ -113,8 +117,8 @@ def test_a_finite_infeasible_program_has_a_finite_solution():
     rho = np.array([1e-06])
     u, s = solve(u0, a, b, rho)
     assert np.isfinite(u).all(), (u, s)
-    if _accel.enabled():
-        uc, sc = _accel.qp_solve(u0, a, b, rho)
+    if _accel.available():
+        uc, sc = compiled_qp_solve(u0, a, b, rho)
         assert np.isfinite(uc).all(), (uc, sc)
 
 
@@ -134,9 +138,9 @@ def test_non_finite_rows_are_refused_by_both_solvers(where):
     name = "a" if where == "a_nan" else "b"
     with pytest.raises(ValueError, match=f"{name} must be finite"):
         solve(u0, a, b, np.array([1.0]))
-    if _accel.enabled():
+    if _accel.available():
         with pytest.raises(ValueError, match=f"{name} must be finite"):
-            _accel.qp_solve(u0, a, b, np.array([1.0]))
+            compiled_qp_solve(u0, a, b, np.array([1.0]))
 
 
 def test_a_nominal_input_on_the_rim_with_slack_constraints_is_left_as_it_is():
@@ -173,14 +177,11 @@ def test_a_large_but_valid_gamma_does_not_crash_the_step(backend):
 # --- 5. the same filter inputs on every path -------------------------------------------------
 @pytest.mark.parametrize("shield", ["cbf-qp", "cbf-qp-robust"])
 def test_shield_wrapper_over_wrappers_equals_the_shield_inside_the_step(shield):
-    """safety.shield: 'each time on the inputs the env's own step would give it'. Over a
-    wrapped env (gym.make adds OrderEnforcing, so the wrapper takes its fallback path) the ego
-    is filtered with on = [ego only] (the other vehicle then counts as non-cooperative) and the
-    env's step runs the others with the ego off (the ego non-cooperative for them): the CBF
-    reads inputs.on (beta = 1/2 against a shielded vehicle), so the trajectories differ from
-    gym.make(shield=...) (first at step 111 for cbf-qp-robust). The paper's law does not read
-    `on` and matches."""
-    from safety.shield import ShieldWrapper
+    """A ShieldWrapper over a wrapped env (gym.make adds OrderEnforcing) filters inside the
+    env's own step, so the CBF's reciprocal split (it reads ``inputs.on``: beta = 1/2 against
+    a shielded vehicle) sees every shielded vehicle at once, as with gym.make(shield=...)
+    (when the wrapper filtered the ego apart, the trajectories differed from step 111 on)."""
+    from unicycle_env.envs.shield import ShieldWrapper
 
     def run(wrapped):
         with warnings.catch_warnings():

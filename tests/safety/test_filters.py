@@ -1,5 +1,6 @@
-"""The safety-filter interface: a filter written in a test file runs everywhere, in numpy,
-and changes what happens; the built-ins keep the compiled path; names mean one thing."""
+"""The safety-filter interface: a filter written in a test file runs everywhere, as its own
+Python between compiled stages, and changes what happens; the built-ins (and subclasses that
+keep their ``filter``) run compiled; the World is closed; names mean one thing."""
 
 from __future__ import annotations
 
@@ -18,8 +19,9 @@ from safety import (
     register_filter,
     unregister_filter,
 )
-from unicycle_env import _accel, multi_v0
+from unicycle_env import multi_v0
 from unicycle_env.world import World
+from unicycle_env.world import kernels as _accel
 
 needs_numba = pytest.mark.skipif(
     not _accel.enabled(), reason="compiled backend off (no numba, or UNICYCLE_BACKEND=numpy)")
@@ -90,12 +92,14 @@ def test_registry_names_and_errors(freeze):
 
 
 @needs_numba
-def test_a_user_filter_runs_in_numpy_and_changes_the_trajectory_with_numba(freeze):
-    """With numba installed, the built-in law runs fused; a filter defined here runs as written
-    (the numpy path) and its effect shows in the trajectory and in the diagnostics."""
+def test_a_user_filter_runs_its_python_between_compiled_stages_and_changes_the_trajectory(freeze):
+    """The built-in law runs inside the one compiled call; a filter defined here runs as
+    written between two compiled calls, and its effect shows in the trajectory and in the
+    diagnostics."""
     w_paper, act_paper = _roll_world(True)
     w_user, act_user = _roll_world(freeze)
-    assert w_paper.fused() and not w_user.fused()
+    assert w_paper.plan == ("compiled", "compiled", "compiled", 1)
+    assert w_user.plan == ("compiled", "python", "compiled", 2)
     assert act_paper > 0 and act_user > 0
     assert np.abs(w_paper.state - w_user.state).max() > 0.1
     # Freeze brakes whoever senses something: those vehicles have all but stopped.
@@ -104,32 +108,49 @@ def test_a_user_filter_runs_in_numpy_and_changes_the_trajectory_with_numba(freez
     assert np.linalg.norm(w_user.front_velocities(), axis=-1)[frozen].max() < 1e-3
 
 
-def test_a_subclass_of_the_paper_law_runs_numpy_and_agrees_with_the_kernel():
+@pytest.mark.parametrize("backend", ["numpy", "compiled"])
+def test_subclasses_of_the_paper_law_agree_with_it_bit_for_bit(backend):
+    """An empty subclass keeps the compiled stage; one that overrides ``filter`` (calling the
+    paper's own) runs its Python between the compiled stages: both equal the built-in, bit for
+    bit, on either backend."""
+    if backend == "compiled" and not _accel.available():
+        pytest.skip("numba is not installed")
+
     class Same(AvoidanceFilter):
         pass
 
-    w_fast, a_fast = _roll_world(True, steps=400)
-    w_spec, a_spec = _roll_world(Same(), steps=400)
-    assert not w_spec.fused()
-    assert a_fast == a_spec > 0
-    np.testing.assert_allclose(w_fast.state, w_spec.state, rtol=0, atol=1e-10)
+    class Wrapped(AvoidanceFilter):
+        def filter(self, inputs):
+            return AvoidanceFilter.filter(self, inputs)
+
+    w_fast, a_fast = _roll_world(True, steps=400, backend=backend)
+    w_same, a_same = _roll_world(Same(), steps=400, backend=backend)
+    w_spec, a_spec = _roll_world(Wrapped(), steps=400, backend=backend)
+    if backend == "compiled":
+        assert w_same.plan.filter == "compiled" and w_spec.plan.filter == "python"
+    assert a_fast == a_same == a_spec > 0
+    np.testing.assert_array_equal(w_fast.state, w_same.state)
+    np.testing.assert_array_equal(w_fast.state, w_spec.state)
 
 
-@needs_numba
-def test_an_overridden_world_stage_runs_numpy():
-    class Biased(World):
-        def _sense(self, rng, idx, z=None, pos=None, draws=None):
-            super()._sense(rng, idx, z, pos, draws)
-            self.est[idx] += 0.3  # a sensing change written in numpy
-
-    plain, _ = _roll_world(True, steps=300)
-    w = Biased("crossing", 2)
-    assert not w.fused() and plain.fused()
-    rng = np.random.default_rng(3)
-    w.reset(rng)
-    for _ in range(300):
-        w.step(np.zeros((2, w.N, 2)), rng, background=np.ones(w.N, bool))
-    assert np.abs(w.state - plain.state).max() > 1e-3
+def test_the_world_is_closed():
+    """No subclass, no reassigned attribute, no edit of a constant: the extension points are
+    the filter, the noise, the reward weights, the scenario and the metrics."""
+    with pytest.raises(TypeError, match="World is closed"):
+        type("Biased", (World,), {})
+    w = World("crossing", 1)
+    for name, value in (("nominal_inputs", lambda *a: None), ("weights", None),
+                        ("R", np.zeros(w.N)), ("step", lambda *a, **k: None)):
+        with pytest.raises(AttributeError, match="cannot be assigned"):
+            setattr(w, name, value)
+    for table in (w.R, w.gain_h, w.noise_radius, w.G, w.gain_r, w.consts.vp):
+        with pytest.raises(ValueError, match="read-only"):
+            table[0] = 0.0
+    with pytest.raises(AttributeError, match="edit it in place"):
+        w.state = np.zeros_like(w.state)
+    w.state[0, 0, 3] = 0.01  # the state is edited in place
+    with pytest.raises(AttributeError, match="cannot be deleted"):
+        del w.filter
 
 
 def test_user_filter_in_every_env(freeze):
@@ -288,32 +309,17 @@ def test_huge_outputs_are_projected_onto_the_rim_not_to_zero():
     np.testing.assert_allclose(np.linalg.norm(u, axis=-1), float(w.mu_bar[0]), rtol=1e-12)
 
 
-@needs_numba
-def test_patches_of_the_built_in_law_and_of_world_stages_are_never_bypassed():
+def test_a_patched_built_in_law_runs_its_python():
+    """A filter whose ``filter`` is replaced on the instance has no compiled stage any more:
+    the patch runs (read once, when the filter is set)."""
     calls = []
-
-    class Counting(AvoidanceFilter):
-        pass
-
     f = AvoidanceFilter()
     f.filter = lambda inputs: calls.append(1) or AvoidanceFilter.filter(f, inputs)
     w = World("crossing", 1, shield=f)
-    assert not w.fused()
+    assert w.plan.filter == "python"
     w.reset(np.random.default_rng(0))
     w.step(np.zeros((1, w.N, 2)), np.random.default_rng(0))
     assert calls  # the patched filter ran
-    for stage in ("estimated_offsets", "nearest_estimates", "_delayed_positions",
-                  "true_offsets", "front_velocities"):
-        cls = type("Sub", (World,), {stage: getattr(World, stage)})
-        assert cls("crossing", 1).fused()  # same function: still fused
-        cls = type("Sub2", (World,), {stage: lambda self, *a, **k: None})
-        assert not cls("crossing", 1).fused(), stage
-    w = World("crossing", 1)
-    assert w.fused()
-    w.nominal_inputs = lambda *a, **k: None  # an instance patch
-    assert not w.fused()
-    with pytest.raises(AttributeError, match="fixed at construction"):
-        w.weights = None
 
 
 def test_a_nofilter_subclass_is_a_filter_that_runs():
@@ -339,7 +345,7 @@ def test_shielded_agents_are_fixed_and_not_a_mix():
 
 
 def test_wrappers_refuse_an_env_that_already_shields_and_the_aec_form():
-    from safety.shield import ShieldParallelWrapper, ShieldWrapper
+    from unicycle_env.envs.shield import ShieldParallelWrapper, ShieldWrapper
 
     with pytest.raises(ValueError, match="already has a safety filter"):
         ShieldWrapper(gym.make("unicycle_env/Tracking-v0", shield=True), "avoidance")
@@ -348,14 +354,14 @@ def test_wrappers_refuse_an_env_that_already_shields_and_the_aec_form():
         ShieldParallelWrapper(par)
     with pytest.raises(ValueError, match="not the AEC form"):
         ShieldParallelWrapper(multi_v0.env(scenario="crossing", n_agents=3))
-    with pytest.raises(ValueError, match="shielded_agents=.* given with shield=False"):
+    with pytest.raises(ValueError, match="shielded_agents is given with shield='none'"):
         multi_v0.parallel_env(scenario="crossing", n_agents=3, shielded_agents={"robot_0"})
 
 
-def test_the_wrapper_fallback_gives_the_filter_the_same_inputs_as_the_env_step():
-    """Over other wrappers ShieldWrapper shields on the world itself; a filter reading the
-    other vehicles' nominal inputs sees the same ones as inside the env's own step."""
-    from safety.shield import ShieldWrapper
+def test_the_wrapper_over_other_wrappers_gives_the_filter_the_env_steps_inputs():
+    """ShieldWrapper over gym.make's wrappers shields inside the env's own step: a filter
+    reading every vehicle's nominal inputs sees what it sees with gym.make(shield=...)."""
+    from unicycle_env.envs.shield import ShieldWrapper
 
     seen = {}
 
@@ -364,7 +370,7 @@ def test_the_wrapper_fallback_gives_the_filter_the_same_inputs_as_the_env_step()
             self.key = key
 
         def filter(self, inputs):
-            seen.setdefault(self.key, []).append(inputs.u_nominal[0, 1:].copy())
+            seen.setdefault(self.key, []).append(inputs.u_nominal.copy())
             return inputs.u_nominal.copy()
 
     inside = gym.make("unicycle_env/Tracking-v0", scenario="paper-example2",
@@ -375,17 +381,21 @@ def test_the_wrapper_fallback_gives_the_filter_the_same_inputs_as_the_env_step()
         env.reset(seed=0)
         for _ in range(5):
             env.step(np.array([0.3, -0.2]))
-    # Outside, the env's own step then filters the other (shielding) vehicle: every 2nd call.
-    np.testing.assert_array_equal(np.array(seen["inside"]), np.array(seen["outside"][0::2]))
-    assert np.abs(np.array(seen["inside"])).max() > 0  # the other vehicle is driving
+    np.testing.assert_array_equal(np.array(seen["inside"]), np.array(seen["outside"]))
+    assert len(seen["inside"]) == 5
+    assert np.abs(np.array(seen["inside"])[:, 0, 1:]).max() > 0  # the other vehicle drives
 
 
 def test_a_filter_cannot_reach_the_world_by_resetting_the_flag():
+    """The per-step arrays are copies (a filter may make them writeable: harmless); the
+    design tables are read-only views of the world's constants, whose flag cannot be set."""
     class Sly(SafetyFilter):
         def filter(self, inputs):
-            for a in (inputs.estimates, inputs.r, inputs.sensed):
+            for a in (inputs.estimates, inputs.sensed):
                 a.flags.writeable = True  # an owned copy: allowed, and harmless
                 a[...] = 0
+            with pytest.raises(ValueError, match="WRITEABLE"):
+                inputs.r.flags.writeable = True
             return inputs.u_nominal.copy()
 
     w, rng = _shielded_world(Sly())
@@ -393,44 +403,6 @@ def test_a_filter_cannot_reach_the_world_by_resetting_the_flag():
     w.shield_inputs(np.zeros((2, w.N, 2)), np.ones((2, w.N), bool))
     np.testing.assert_array_equal(w.est, est)
     np.testing.assert_array_equal(w.gain_r, r)
-
-
-@needs_numba
-def test_world_patched_after_a_step_and_property_overrides_run_numpy(monkeypatch):
-    w = World("crossing", 1)
-    w.reset(np.random.default_rng(0))
-    w.step(np.zeros((1, w.N, 2)), np.random.default_rng(0))
-    assert w.fused() and w.observe_fused()
-    monkeypatch.setattr(World, "_diagnostics", lambda self, z, c: World.__dict__["_diagnostics"])
-    assert not w.fused()  # World itself patched, after a step
-    monkeypatch.undo()
-    assert w.fused()
-
-    class Shifted(World):
-        @property
-        def ref(self):
-            return super().ref
-
-    s = Shifted("crossing", 1)
-    assert not s.fused() and not s.observe_fused()
-
-
-@needs_numba
-def test_reassigned_packed_data_is_seen_by_the_compiled_step():
-    def roll(change):
-        w = World("crossing", 1)
-        rng = np.random.default_rng(0)
-        w.reset(rng)
-        for k in range(300):
-            if k == 1:
-                change(w)
-            w.step(np.zeros((1, w.N, 2)), rng, background=np.ones(w.N, bool))
-        return int(w.sensed.sum())
-
-    def blind(w):
-        w.R = np.zeros(w.N)  # detection radius 0: nothing is sensed any more
-
-    assert roll(lambda w: None) > 0 and roll(blind) == 0
 
 
 def test_instances_with_reserved_or_bad_diagnostics_and_long_doubles_are_refused():
@@ -471,7 +443,7 @@ def test_a_subclass_is_named_by_its_own_registration_and_names_do_not_clash_by_c
 
 
 def test_a_second_shield_wrapper_is_refused():
-    from safety.shield import ShieldWrapper
+    from unicycle_env.envs.shield import ShieldWrapper
 
     once = ShieldWrapper(gym.make("unicycle_env/Tracking-v0"))  # over gym.make's wrappers
     with pytest.raises(ValueError, match="already has a safety filter"):

@@ -9,7 +9,8 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from safety.qp2 import min_slack, project, solve
-from unicycle_env import _accel
+from tests.helpers import compiled_qp_solve
+from unicycle_env.world import kernels as _accel
 
 clarabel = pytest.importorskip("clarabel")
 sparse = pytest.importorskip("scipy.sparse")
@@ -120,8 +121,8 @@ def test_the_exact_solution_equals_clarabels(program):
     assert d <= d_raw + 1e-6 * max(1.0, d_raw), (d, d_raw)  # never worse than Clarabel's
     ref = _polish(raw, u0, a, b, rho)
     np.testing.assert_allclose(u, ref, atol=1e-6)
-    if _accel.enabled():  # the compiled solver of the batched step, against the same reference
-        uc = _accel.qp_solve(u0[None], a[None], b[None], np.array([rho]))[0][0]
+    if _accel.available():  # the compiled solver of the filter stage, against the same reference
+        uc = compiled_qp_solve(u0[None], a[None], b[None], np.array([rho]))[0][0]
         np.testing.assert_allclose(uc, ref, atol=1e-6)
 
 

@@ -16,10 +16,11 @@ from safety.design import (
     scenario_designs,
 )
 from tests.helpers import push_beyond_lemma_2_1
-from unicycle_env import _accel, multi_v0
+from unicycle_env import multi_v0
 from unicycle_env.params import preset
 from unicycle_env.scenarios import make_scenario
 from unicycle_env.world import World
+from unicycle_env.world import kernels as _accel
 
 BACKENDS = ["compiled", "numpy"] if _accel.enabled() else ["numpy"]
 
@@ -231,17 +232,17 @@ def test_world_step_rejects_nan_actions_and_reports_nan_states(backend):
 
 def _pushed_env(kind):
     """An ego beyond Lemma 2.1's speeds (raw torques can get there), heading at an obstacle."""
-    from safety.shield import ShieldWrapper
+    from unicycle_env.envs.shield import ShieldWrapper
 
     env = (gym.make("unicycle_env/Tracking-v0", shield=True, action_type="wheel_torque")
-           if kind == "inside" else
+           if kind == "make" else
            ShieldWrapper(gym.make("unicycle_env/Tracking-v0", action_type="wheel_torque")))
     env.reset(seed=0)
     return env, push_beyond_lemma_2_1(env)
 
 
-@pytest.mark.parametrize("kind", ["inside", "fallback"])
-def test_a_request_beyond_M_is_reported_on_every_shield_path(backend, kind):
+@pytest.mark.parametrize("kind", ["make", "wrapper"])
+def test_a_request_beyond_M_is_reported_with_the_shield_made_or_wrapped(backend, kind):
     env, M = _pushed_env(kind)
     _, _, _, _, info = env.step(np.array([1.0, 1.0], dtype=np.float32))
     assert info["shield_active"] and info["saturated"]
@@ -271,18 +272,31 @@ def test_saturated_is_false_for_requests_within_M(backend):
     assert active > 100
 
 
-def test_shield_refuses_action_wrappers_between_it_and_the_env():
-    from gymnasium.wrappers import RescaleAction, TransformAction
+def test_the_shield_filters_the_action_an_action_wrapper_hands_the_env():
+    """ShieldWrapper over an action wrapper filters inside the env's own step, so it acts on
+    the action the env receives (after the wrapper), exactly as gym.make(shield=True) fed the
+    transformed action."""
+    from gymnasium.wrappers import TransformAction
 
-    from safety.shield import ShieldWrapper
+    from train.bench import bench_scenario  # an obstacle always in range
+    from unicycle_env.envs.shield import ShieldWrapper
 
-    base = gym.make("unicycle_env/Tracking-v0")
-    flipped = TransformAction(base, lambda a: -a, gym.spaces.Box(-1.0, 1.0, (2,), np.float32))
-    rescaled = RescaleAction(gym.make("unicycle_env/Tracking-v0"), np.float32(-2.0),
-                             np.float32(2.0))
-    for env in (flipped, rescaled):
-        with pytest.raises(ValueError, match="changes actions"):
-            ShieldWrapper(env)
+    base = gym.make("unicycle_env/Tracking-v0", scenario=bench_scenario())
+    flipped = ShieldWrapper(TransformAction(base, lambda a: -a, base.action_space))
+    plain = gym.make("unicycle_env/Tracking-v0", scenario=bench_scenario(), shield=True)
+    rng = np.random.default_rng(0)
+    flipped.reset(seed=1)
+    plain.reset(seed=1)
+    active = 0
+    for _ in range(400):
+        a = rng.uniform(-1, 1, 2).astype(np.float32)
+        o1, _, t1, _, i1 = flipped.step(a)
+        o2, _, t2, _, i2 = plain.step(-a)
+        np.testing.assert_array_equal(o1, o2)
+        active += bool(i1["shield_active"])
+        if t1 or t2:
+            break
+    assert active > 0
 
 
 def test_control_period_and_structure_are_fixed_after_construction():

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 import unicycle_env  # noqa: F401
-from safety.shield import ShieldParallelWrapper, ShieldWrapper
 from unicycle_env import multi_v0
+from unicycle_env.envs.shield import ShieldParallelWrapper, ShieldWrapper
 
 
 def _roll(env, seed, actions):
@@ -70,9 +70,9 @@ def test_wrapper_and_world_shield_are_the_same_function():
     world = World(env.unwrapped.scenario, 1, shielded_agents=[True])
     rng = np.random.default_rng(0)
     world.reset(rng)
-    env.unwrapped.world.state[:] = world.state = np.array([[[1.1, -0.2, 0.4, 0.05, 0.0]]])
+    env.unwrapped.world.state[:] = world.state[:] = np.array([[[1.1, -0.2, 0.4, 0.05, 0.0]]])
     for w in (world, env.unwrapped.world):
-        w._sense(np.random.default_rng(1), np.arange(1))
+        w.sense(np.random.default_rng(1))
     a = check_action([0.9, 0.3], (2,))
     _, _, _, _, info = env.step(a)
     out = world.step(a[None, None], np.random.default_rng(1))

@@ -21,15 +21,15 @@ def die_once(x: int, marker: str) -> int:
 
 
 def kernel_misses() -> dict:
-    """Step the single env (the serial step and observation kernels) and return how many
-    kernel signatures this process compiled instead of loading from numba's cache."""
+    """Step the single env (the serial stages' kernel) and return how many kernel signatures
+    this process compiled instead of loading from numba's cache."""
     import gymnasium as gym
 
     import unicycle_env  # noqa: F401
-    from unicycle_env import _accel
+    from unicycle_env.world import kernels as _accel
 
     env = gym.make("unicycle_env/Tracking-v0")
     env.reset(seed=0)
     env.step(env.action_space.sample())
     return {name: sum(_accel.ENTRY_KERNELS[name].stats.cache_misses.values())
-            for name in ("step", "observe")}
+            for name in ("run",)}

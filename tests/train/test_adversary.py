@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 from train import adversary as adv
-from unicycle_env import _accel
 from unicycle_env.params import PRESETS
 from unicycle_env.scenarios import AgentSpec, Mover, Obstacle, Scenario, make_scenario
 from unicycle_env.sensing import SensingModel
 from unicycle_env.trajectories import Circle, Lissajous
+from unicycle_env.world import RandomNoise, World
+from unicycle_env.world import kernels as _accel
 
 IROBOT = PRESETS["irobot-create"]
 EX1 = "paper-example1"
@@ -113,7 +114,7 @@ FULL = SensingModel(delay=0.13, noise_radius=0.03, noise_std=0.01, noise_clip=2.
 
 
 def test_worst_draws_stay_within_delta_over_a_rollout(backend):
-    w = adv.WorstCaseWorld(_mixed(FULL), 3, sensing="worst")
+    w = World(_mixed(FULL), 3, noise=adv.WorstCaseNoise())
     rng = np.random.default_rng(0)
     w.reset(rng)
     speed_max = np.zeros(w.E)
@@ -137,7 +138,7 @@ def test_worst_draws_stay_within_delta_over_a_rollout(backend):
 
 def test_worst_noise_sits_at_the_bound_pointing_away(backend):
     sensing = SensingModel(noise_radius=0.05, noise_std=0.01, noise_clip=3.0)
-    w = adv.WorstCaseWorld(_mixed(sensing), 2, sensing="worst")
+    w = World(_mixed(sensing), 2, noise=adv.WorstCaseNoise())
     rng = np.random.default_rng(1)
     w.reset(rng)
     checked = 0
@@ -164,7 +165,8 @@ def test_both_backends_see_the_same_worst_draws(monkeypatch):
     runs = {}
     for name in ("auto", "numpy"):
         monkeypatch.setattr(_accel, "BACKEND", name)
-        w = adv.WorstCaseWorld(_mixed(FULL), 2, sensing="worst")
+        w = World(_mixed(FULL), 2, noise=adv.WorstCaseNoise())
+        assert w.plan.noise == "python"
         rng = np.random.default_rng(4)
         w.reset(rng)
         margins = []
@@ -189,9 +191,17 @@ def test_search_agrees_on_both_backends(monkeypatch):
 
 
 def test_random_sensing_uses_the_model_draws():
-    w = adv.WorstCaseWorld(_mixed(FULL), 2, sensing="random")
-    rng = np.random.default_rng(0)
-    u, ang, gauss, drop = w._draws(rng, 2)
+    from train.adversary import _setup
+
+    setup = _setup(_mixed(FULL), action_type="acceleration", control_dt=0.02, knots=2,
+                   horizon=1.0, sensing="random", seed=0, rule="most_urgent", shield=True,
+                   interpolation="constant", controlled="first", substeps=4,
+                   allow_unsafe_period=False, speed_limit="world")
+    w = setup.world(2)
+    assert type(w.noise) is RandomNoise
+    from unicycle_env.world import SensingView
+
+    u, ang, gauss, drop = w.noise.draws(np.random.default_rng(0), SensingView(w, np.arange(2), 0))
     assert 0 <= u.min() and u.max() < 1 and not np.all(u == 1) and drop.max() > 0
 
 

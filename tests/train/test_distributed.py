@@ -169,11 +169,11 @@ def test_workers_without_ray_is_an_error_before_any_work(tmp_path, capsys, comma
 
 def test_workers_load_the_kernels_from_the_cache():
     """A Ray worker (a fresh process) compiles no kernel the driver's machine compiled."""
-    from unicycle_env import _accel
+    from unicycle_env.world import kernels as _accel
 
     if not _accel.enabled():
         pytest.skip("the compiled kernels are off")
     ray_units.kernel_misses()  # here: compiled at most once, then on disk
     got = {}
     run_units([(0, ())], ray_units.kernel_misses, got.__setitem__, ray="local", workers=2)
-    assert got[0] == {"step": 0, "observe": 0}
+    assert got[0] == {"run": 0}

@@ -333,7 +333,7 @@ def test_fixed_import_fails_when_numba_finds_no_writable_cache_folder():
         def deny(self):
             raise PermissionError(13, "Permission denied", self.get_cache_path())
         c._CacheLocator.ensure_cache_path = deny
-        import unicycle_env._accel  # noqa: F401
+        import unicycle_env.world.kernels  # noqa: F401
         from train.rollout import run_episodes
         from train.evaluate import make_policy
         from unicycle_env.scenarios import make_scenario
@@ -501,7 +501,7 @@ def test_kill_9_of_the_driver_then_resume_equals_an_uninterrupted_run(tmp_path):
 PROBE = textwrap.dedent("""
     import json, sys
     import numba
-    import unicycle_env._accel as A
+    import unicycle_env.world.kernels as A
     from train.rollout import run_episodes
     from train.evaluate import make_policy
     from unicycle_env.scenarios import make_scenario
@@ -568,7 +568,7 @@ def test_serial_and_parallel_kernels_are_distinct_and_agree():
 
 
 def test_every_entry_kernel_carries_the_source_stamp():
-    from unicycle_env import _accel
+    from unicycle_env.world import kernels as _accel
 
     if not _accel.enabled():
         pytest.skip("numba off")

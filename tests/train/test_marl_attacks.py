@@ -23,10 +23,10 @@ import unicycle_env  # noqa: F401  (registers the ids)
 from agents.learned import BenchMARLPolicy, load_policy
 from safety import SafetyFilter, register_filter
 from safety.base import unregister_filter
-from safety.shield import ShieldParallelWrapper, ShieldWrapper
 from tests.helpers import run_unicycle
 from train import cli, marl
 from unicycle_env import multi_v0
+from unicycle_env.envs.shield import ShieldParallelWrapper, ShieldWrapper
 from unicycle_env.envs.torchrl_env import TorchRLTrackingEnv
 from unicycle_env.envs.vector import TrackingVectorEnv
 

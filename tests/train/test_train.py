@@ -12,14 +12,13 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from agents.learned import LearnedPolicy, load_policy  # noqa: E402
+from agents.learned import LearnedPolicy, load_policy, normalize_observation  # noqa: E402
 from train import compare as compare_cli  # noqa: E402
 from train import train as train_cli  # noqa: E402
 from train.sb3 import (  # noqa: E402
     DEFAULTS,
     SB3VecEnv,
     normalization_state,
-    normalize_observation,
     resolve_hyperparameters,
 )
 from unicycle_env.envs.vector import TrackingVectorEnv  # noqa: E402

@@ -12,12 +12,12 @@ import pytest
 
 import unicycle_env  # noqa: F401  (registers the env ids)
 from safety.design import auto_design, design
-from safety.shield import ShieldParallelWrapper
 from train import cli
 from train import design as design_cli
 from unicycle_env import multi_v0
 from unicycle_env.envs._checks import ResetNeeded
 from unicycle_env.envs.multi import MultiTrackingEnv
+from unicycle_env.envs.shield import ShieldParallelWrapper
 from unicycle_env.envs.single import TrackingEnv
 from unicycle_env.envs.vector import TrackingVectorEnv
 from unicycle_env.params import PRESETS, VehicleParams

@@ -14,8 +14,8 @@ from unicycle_env import dynamics as dyn
 from unicycle_env import multi_v0
 from unicycle_env.actions import disc_to_square, square_to_disc
 from unicycle_env.envs import single
-from unicycle_env.observations import BASE_FIELDS, NEIGHBOUR_FIELDS
 from unicycle_env.scenarios import SCENARIOS
+from unicycle_env.world.observations import BASE_FIELDS, NEIGHBOUR_FIELDS
 
 ACTION_TYPES = ("acceleration", "wheel_torque")
 
@@ -117,7 +117,7 @@ def test_observation_tables_match_spaces():
     idx = re.findall(r"^\s*\| (\d+)(?:-(\d+))? \|", section, flags=re.M)
     covered = sorted({i for lo, hi in idx for i in range(int(lo), int(hi or lo) + 1)})
     assert covered == list(range(16))
-    import unicycle_env.observations as obs_mod
+    import unicycle_env.world.observations as obs_mod
 
     names = re.findall(r"``([A-Za-z_]+)(?:, ([A-Za-z_]+))?``", obs_mod.__doc__)
     flat = [n for pair in names for n in pair if n]

@@ -1,12 +1,12 @@
 """Flat infos: one number or fixed-size numeric array per key, the same keys at reset and at
 every step, in every env and on every shield path; ``info_format="nested"`` is the same content
-grouped (``unicycle_env.envs.common.nest_info``).
+grouped (``unicycle_env.world.columns.nest_info``).
 
 Covered: the single env (no shield, the paper's law, the CBF-QP filter; acceleration and
 wheel-torque actions), the PettingZoo env (parallel and AEC), the native vector env (its three
-autoreset modes, against Gymnasium's ``SyncVectorEnv`` of single envs) and the fallback paths of
-:mod:`safety.shield` (``ShieldWrapper`` over other wrappers or an overridden ``step``,
-``ShieldParallelWrapper`` inside and outside the env's step).
+autoreset modes, against Gymnasium's ``SyncVectorEnv`` of single envs) and the wrappers of
+:mod:`unicycle_env.envs.shield` (``ShieldWrapper`` over other wrappers or a subclass with its own
+``step``, ``ShieldParallelWrapper`` over the env or a subclass).
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import unicycle_env  # noqa: F401  (registers the ids)
 from agents.tracking import TrackingAgent
-from safety.shield import ShieldParallelWrapper, ShieldWrapper
 from tests.helpers import push_beyond_lemma_2_1
 from unicycle_env import multi_v0
 from unicycle_env.envs.common import NESTED, nest_info
 from unicycle_env.envs.multi import MultiTrackingEnv
+from unicycle_env.envs.shield import ShieldParallelWrapper, ShieldWrapper
 from unicycle_env.envs.single import TrackingEnv
 
 TRACKING = "unicycle_env/Tracking-v0"
@@ -142,10 +142,10 @@ def test_single_env_infos_are_flat_after_a_termination():
     """The step that terminates (here: over-speed under raw torques) has the reset's keys."""
     env = gym.make(TRACKING, scenario="circle", action_type="wheel_torque")
     _, info = env.reset(seed=0)
-    reset = _check_flat(info)
+    reset = _check_flat(info, ())  # no filter anywhere (no scripted vehicle): no diagnostic
     for _ in range(2000):
         _, _, term, trunc, info = env.step(np.ones(2, dtype=np.float32))
-        assert _check_flat(info) == reset
+        assert _check_flat(info, ()) == reset
         if term or trunc:
             break
     assert term and (info["overspeed"] or info["out_of_arena"] or info["contact"])
@@ -284,7 +284,9 @@ def test_vector_env_infos_are_flat_and_those_of_sync_vector_env(mode, shield):
                          autoreset_mode=mode)
     single_reset = gym.make(TRACKING, **kw).reset(seed=0)[1]
     keys = set(single_reset)  # the single env's flat keys
-    assert keys == BASE_KEYS | SHIELD_KEYS | REWARD_KEYS | DIAGNOSTICS[shield]
+    # paper-example1 has one vehicle: without a shield no filter runs, so no diagnostic
+    assert keys == BASE_KEYS | SHIELD_KEYS | REWARD_KEYS | (DIAGNOSTICS[shield] if shield
+                                                           else set())
     obs, infos = native.reset(seed=5)
     obs_s, infos_s = sync.reset(seed=5)
     _check_vector(infos, "reset", keys)
@@ -374,10 +376,10 @@ def test_vector_env_infos_of_every_learner(agents):
             assert step_infos[key].dtype == infos[key].dtype, key
 
 
-# --- the wrappers' fallback paths ---------------------------------------------------------------
+# --- the wrappers over other wrappers and over subclasses --------------------------------------
 
 class OwnStep(TrackingEnv):
-    """A subclass with its own ``step``: ShieldWrapper takes the fallback path over it."""
+    """A subclass with its own ``step``: ShieldWrapper shields inside it all the same."""
 
     def step(self, action):
         return super().step(action)
@@ -394,10 +396,10 @@ def _own_step(info_format):
 
 @pytest.mark.parametrize("make", [_over_wrappers, _own_step], ids=["wrappers", "own-step"])
 @pytest.mark.parametrize("shield", ["avoidance", "cbf-qp"])
-def test_shield_wrapper_fallback_writes_flat_or_nested_keys(make, shield):
+def test_shield_wrapper_writes_flat_or_nested_keys(make, shield):
     flat = ShieldWrapper(make("flat"), shield)
     nested = ShieldWrapper(make("nested"), shield)
-    assert not flat._inside and not nested._inside  # the fallback path
+    assert flat.unwrapped.shielded and nested.unwrapped.shielded  # inside the env's step
     diag = DIAGNOSTICS[True if shield == "avoidance" else shield]
     agent = TrackingAgent()
     obs, info = flat.reset(seed=0)
@@ -417,8 +419,8 @@ def test_shield_wrapper_fallback_writes_flat_or_nested_keys(make, shield):
     assert active > 0  # the wrapper's filter acted and wrote its keys
 
 
-def test_shield_wrapper_fallback_reports_a_request_beyond_M_in_both_formats():
-    """``_report_request`` writes top-level keys in either format (a saturated shield)."""
+def test_shield_wrapper_reports_a_request_beyond_M_in_both_formats():
+    """A saturated shield's request is the env's own top-level key in either format."""
     out = {}
     for fmt in ("flat", "nested"):
         env = ShieldWrapper(gym.make(TRACKING, action_type="wheel_torque", info_format=fmt))
@@ -432,19 +434,19 @@ def test_shield_wrapper_fallback_reports_a_request_beyond_M_in_both_formats():
 
 
 class OwnParallelStep(MultiTrackingEnv):
-    """A PettingZoo env with its own ``step``: ShieldParallelWrapper's fallback path."""
+    """A PettingZoo env with its own ``step``: ShieldParallelWrapper shields inside it."""
 
     def step(self, actions):
         return super().step(actions)
 
 
-@pytest.mark.parametrize("inside", [True, False], ids=["inside", "fallback"])
+@pytest.mark.parametrize("own_step", [False, True], ids=["env", "subclass"])
 @pytest.mark.parametrize("shield", ["avoidance", "cbf-qp"])
-def test_shield_parallel_wrapper_writes_flat_or_nested_keys(inside, shield):
-    cls = MultiTrackingEnv if inside else OwnParallelStep
+def test_shield_parallel_wrapper_writes_flat_or_nested_keys(own_step, shield):
+    cls = OwnParallelStep if own_step else MultiTrackingEnv
     flat = ShieldParallelWrapper(cls(**MULTI), shield, "robot_1")
     nested = ShieldParallelWrapper(cls(info_format="nested", **MULTI), shield, "robot_1")
-    assert flat._inside is nested._inside is inside
+    assert flat.shielded_agents == nested.shielded_agents == {"robot_1"}
     diag = DIAGNOSTICS[True if shield == "avoidance" else shield]
     obs, infos = flat.reset(seed=0)
     _, infos_n = nested.reset(seed=0)
@@ -461,3 +463,98 @@ def test_shield_parallel_wrapper_writes_flat_or_nested_keys(inside, shield):
             _check_nested(infos[a], infos_n[a], a)
             active[a] += infos[a]["shield_active"]
     assert active["robot_0"] == 0 and active["robot_1"] > 0
+
+
+def _equal(a, b, exact: bool, where: str):
+    assert type(a) is type(b), f"{where}: {type(a)} != {type(b)}"
+    if isinstance(a, dict):
+        assert list(a) == list(b), f"{where}: keys {list(a)} != {list(b)}"
+        for k in a:
+            _equal(a[k], b[k], exact, f"{where}[{k!r}]")
+        return
+    if isinstance(a, (np.ndarray, np.generic)):
+        assert a.dtype == b.dtype and np.shape(a) == np.shape(b), where
+        if exact or a.dtype.kind == "b":
+            np.testing.assert_array_equal(a, b, err_msg=where)
+        else:
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=where)
+        return
+    if isinstance(a, float) and not exact:
+        assert abs(a - b) <= 1e-12 or (np.isnan(a) and np.isnan(b)), where
+        return
+    assert a == b or (a != a and b != b), f"{where}: {a!r} != {b!r}"
+
+
+def test_a_deep_copy_keeps_aliases_and_copies_object_arrays():
+    import copy
+
+    env = gym.make("unicycle_env/Tracking-v0", scenario="crossing")
+    env.reset(seed=0)
+    info = env.step(np.zeros(2, np.float32))[4]
+    info["events"] = np.empty(1, dtype=object)
+    info["events"][0] = [1]
+    info["alias"] = info["wheel_torques"]
+    dup = copy.deepcopy(info)
+    dup["events"][0].append(2)
+    assert info["events"][0] == [1]
+    assert dup["alias"] is dup["wheel_torques"] and dup["alias"] is not info["alias"]
+
+
+@pytest.mark.parametrize("info_format", ["flat", "nested"])
+def test_a_deep_copy_of_an_info_is_equal_and_independent(info_format):
+    """StepInfo's deep copy (what SB3's DummyVecEnv takes of every info at every step) equals
+    the info, shares no array with it, and a change of the copy leaves the info alone."""
+    import copy
+    import pickle
+
+    from unicycle_env.world.columns import StepInfo
+
+    env = gym.make("unicycle_env/Tracking-v0", scenario="clutter", shield=True,
+                   info_format=info_format)
+    env.reset(seed=0)
+    info = env.step(np.float32([0.1, 0.2]))[4]
+    assert type(info) is StepInfo and isinstance(info, dict)
+    dup = copy.deepcopy(info)
+    _equal(dup, info, exact=True, where="deepcopy")
+
+    def arrays(d):
+        for v in d.values():
+            if isinstance(v, dict):
+                yield from arrays(v)
+            elif isinstance(v, np.ndarray):
+                yield v
+
+    originals = [a.copy() for a in arrays(info)]
+    for a, b in zip(arrays(dup), arrays(info), strict=True):
+        assert not np.shares_memory(a, b)
+        a[...] = ~a if a.dtype == bool else a + 1.0
+    for a, want in zip(arrays(info), originals, strict=True):
+        np.testing.assert_array_equal(a, want)
+    _equal(pickle.loads(pickle.dumps(info)), info, exact=True, where="pickle")
+
+
+def test_check_env_passes_on_a_shield_wrapper_and_its_spec_remakes_it():
+    """ShieldWrapper records its arguments: Gymnasium's check_env (which remakes the env from
+    its spec) passes, and env.spec.make() gives the same wrapper (a reviewer's finding)."""
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    env = ShieldWrapper(gym.make("unicycle_env/Tracking-v0", scenario="clutter"), "avoidance")
+    with warnings.catch_warnings():  # check_env's note that the env is wrapped (it is)
+        warnings.filterwarnings("ignore", message=".*different from the unwrapped")
+        check_env(env, skip_render_check=False)
+    again = env.spec.make()
+    assert isinstance(again, ShieldWrapper)
+    a = np.float32([0.3, -0.2])
+    env.reset(seed=1)
+    again.reset(seed=1)
+    _equal(env.step(a)[4], again.step(a)[4], exact=True, where="remade")
+
+
+def test_a_finite_longdouble_beyond_float64_is_clipped_not_called_non_finite():
+    from unicycle_env.actions import check_action
+
+    big = np.array([1e300, 0.0], dtype=np.longdouble) * np.longdouble(1e100)
+    if np.isfinite(big).all():  # a platform whose longdouble is wider than float64
+        np.testing.assert_array_equal(check_action(big, (2,)), [1.0, 0.0])

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from unicycle_env import _accel
+from unicycle_env.world import kernels as _accel
 
 GOLDEN = Path(__file__).resolve().parents[1] / "data" / "golden"
 _spec = importlib.util.spec_from_file_location("golden_make_golden", GOLDEN / "make_golden.py")

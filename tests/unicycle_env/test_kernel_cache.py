@@ -1,6 +1,6 @@
 """numba's on-disk cache hits across processes: a second process compiles no kernel.
 
-Each kernel of :mod:`unicycle_env._accel` called from Python is cached on disk; the first
+Each kernel of :mod:`unicycle_env.world.kernels` called from Python is cached on disk; the first
 process compiles it, every later one (a subprocess env, a Ray worker, the next command) loads
 it. The evidence is numba's own dispatcher statistics (``stats.cache_hits`` and
 ``cache_misses`` per signature), not timing. The processes use a cache folder of their own
@@ -17,30 +17,35 @@ from pathlib import Path
 
 import pytest
 
-from unicycle_env import _accel
+from unicycle_env.world import kernels as _accel
 
 pytestmark = pytest.mark.skipif(not _accel.enabled(), reason="the compiled kernels are off")
 
 ROOT = Path(__file__).resolve().parents[2]
 
-# Every entry kernel, through the package's public paths: the single env (the serial step and
-# observation in one call), World.step of one world (the serial step), the vector env at
-# PARALLEL_MIN_WORLDS worlds (the parallel ones, with the CBF-QP filter: the QP inside the
-# step), the compiled QP, shield and integrator.
+# Every entry kernel, through the package's public paths: the single env (the serial stages in
+# one call, a reset's sensing), World.step of one world with a Python filter (the stages split
+# around it), the vector env at PARALLEL_MIN_WORLDS worlds (the parallel kernel, with the
+# CBF-QP filter: the QP inside the step).
 SCRIPT = r"""
 import json
 import gymnasium as gym
 import numpy as np
 import unicycle_env
-from unicycle_env import _accel
-from unicycle_env.params import preset
+from unicycle_env.world import kernels as _accel
 
 env = gym.make("unicycle_env/Tracking-v0")
 env.reset(seed=0)
 for _ in range(3):
     env.step(env.action_space.sample())
+from safety import SafetyFilter
 from unicycle_env.world import World
-w = World("crossing", 1)
+
+class Mine(SafetyFilter):
+    def filter(self, inputs):
+        return inputs.u_nominal
+
+w = World("crossing", 1, shield=Mine())
 w.reset(np.random.default_rng(0))
 w.step(np.zeros((1, w.N, 2)), np.random.default_rng(0))
 venv = gym.make_vec("unicycle_env/Tracking-v0", num_envs=_accel.PARALLEL_MIN_WORLDS,
@@ -49,13 +54,6 @@ venv = gym.make_vec("unicycle_env/Tracking-v0", num_envs=_accel.PARALLEL_MIN_WOR
 venv.reset(seed=0)
 for _ in range(3):
     venv.step(venv.action_space.sample())
-_accel.qp_solve(np.zeros((1, 2)), np.ones((1, 1, 2)), np.ones((1, 1)), np.array([1.0]))
-mask = np.ones((1, 1, 1), bool)
-g = np.ones((1, 1))
-_accel.shield_inputs(np.zeros((1, 1, 2)), np.ones((1, 1, 1, 2)), mask, 0.5 * g, 2.0 * g, 0.1 * g,
-                     np.array([1.0]), g, "most_urgent")
-p = preset("paper-example1")
-_accel.rk4_torque_hold(np.zeros((2, 5)), np.ones((2, 2)), p, 0.02, 4)
 print(json.dumps({name: [sum(d.stats.cache_hits.values()), sum(d.stats.cache_misses.values())]
                   for name, d in _accel.ENTRY_KERNELS.items()}))
 """

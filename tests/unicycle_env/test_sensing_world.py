@@ -52,7 +52,7 @@ def test_errors_within_bound_and_nothing_beyond_R(sensing):
                 (err[held] / np.broadcast_to(bound, err.shape)[held]).max()))
         # The gate is the delayed noise-free centre z_e^c(t − T) within R of z_i(t), so the
         # true distance of a sensed entity exceeds R by at most the delay's T·(speed bound).
-        gate = np.linalg.norm(w.front_points()[:, :, None] - w._delayed_positions(np.arange(3)),
+        gate = np.linalg.norm(w.front_points()[:, :, None] - w.delayed_centres(),
                               axis=-1)
         assert np.array_equal(w.sensed, (gate <= 0.9) & w.not_self[None])
         dist = np.linalg.norm(w.true_offsets(), axis=-1)
@@ -69,8 +69,8 @@ def test_the_gate_is_the_reported_position_not_the_present_one(delay):
     is still sensed while its delayed centre is inside, and one that has just entered is not
     yet (Assumption 4.2 read as in World's module docstring). With T = 0 the gate is the true
     distance. Both backends agree (the compiled step implements the same gate)."""
-    from unicycle_env import _accel
     from unicycle_env.trajectories import SetPoint
+    from unicycle_env.world import kernels as _accel
 
     # A vehicle at rest on its set-point, and a mover passing 0.3 m beside it at <= 0.3 m/s.
     vehicle = AgentSpec(params=P, reference=SetPoint((float(P.L), 0.0)),
@@ -91,7 +91,7 @@ def test_the_gate_is_the_reported_position_not_the_present_one(delay):
             for _ in range(2000):
                 before = bool(w.sensed[0, 0, 1])
                 w.step(np.zeros((1, 1, 2)), rng)
-                gate = np.linalg.norm(w.front_points()[0, 0] - w._delayed_positions([0])[0, 0, 1])
+                gate = np.linalg.norm(w.front_points()[0, 0] - w.delayed_centres()[0, 0, 1])
                 true = np.linalg.norm(w.true_offsets()[0, 0, 1])
                 assert bool(w.sensed[0, 0, 1]) == (gate <= 0.9)
                 if bool(w.sensed[0, 0, 1]) != before:
@@ -122,7 +122,7 @@ def test_delay_is_realised_by_interpolation():
 
     true_then = lissajous(np.array(t - 0.5), **{k: v[0] for k, v in w.mover.items()})[0][0]
     # The delayed centre every measurement starts from (an estimate exists only in range).
-    delayed = w._delayed_positions(np.array([0]))[0, 0, mover]
+    delayed = w.delayed_centres()[0, 0, mover]
     np.testing.assert_allclose(delayed, true_then, atol=1e-4)  # chord vs arc only
     if w.sensed[0, 0, mover]:
         np.testing.assert_allclose(w.est[0, 0, mover], true_then, atol=1e-4)
@@ -135,7 +135,7 @@ def test_shield_uses_estimates_not_truth():
     rng = np.random.default_rng(0)
     w.reset(rng)
     w.state[0, 0] = [1.2, 0.0, np.pi / 2, 0.0, 0.0]  # 0.5 m from obstacle 2's centre
-    w._sense(rng, np.arange(1))
+    w.sense(rng)
     u0 = np.zeros((1, 1, 2))
     u_a, active_a, _ = w.shield_inputs(u0, np.ones((1, 1), bool))
     w.est[0, 0, 2] += np.array([0.0, 0.3])
@@ -219,7 +219,7 @@ def test_nearest_estimate_is_reported_without_a_shield():
 
 
 def test_shield_wrapper_keeps_an_overridden_step():
-    from safety.shield import ShieldWrapper
+    from unicycle_env.envs.shield import ShieldWrapper
     from unicycle_env.envs.single import TrackingEnv
 
     class Counting(TrackingEnv):

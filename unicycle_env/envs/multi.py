@@ -10,20 +10,14 @@ import numpy as np
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
-from safety.base import NoFilter, is_no_filter, make_filter
+from safety.base import NoFilter
 
 from ..actions import check_action
-from ..observations import ObservationLayout
-from ..world import RewardWeights, World
+from ..world import RewardWeights, World, scenario_flags, who_shields
+from ..world.columns import vehicle_infos, vehicle_steps
+from ..world.observations import ObservationLayout
 from ._checks import ResetNeeded, check_count, check_options, check_seed
-from .common import (
-    RenderingMixin,
-    agent_mask,
-    check_info_format,
-    env_step,
-    remembered_flags,
-    reset_infos,
-)
+from .common import RenderingMixin, agent_mask, check_info_format
 
 __all__ = ["MultiTrackingEnv", "CheckedParallelToAEC", "global_state", "parallel_env", "raw_env",
            "env"]
@@ -53,8 +47,10 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
     ``parallel_env(scenario="crossing", n_agents=4, shield=True)``), ``shield`` (the safety
     filter, :func:`safety.base.make_filter`: default ``False``/``"none"`` as in
     ``Tracking-v0``; ``True``/``"avoidance"`` is the paper's law; any registered name or a
-    :class:`safety.SafetyFilter` instance), ``shielded_agents`` (``None``: every agent; one
-    agent name or a set/list/tuple of names: the non-cooperative case), ``action_type``,
+    :class:`safety.SafetyFilter` instance), ``shielded_agents`` (``None``: the scenario's
+    shielding vehicles, :mod:`unicycle_env.world.shielding` — every agent of the generators,
+    vehicle 1 alone in ``paper-experiment1``; one agent name or a set/list/tuple of names: the
+    non-cooperative case), ``action_type``,
     ``n_neighbours``,
     ``control_dt`` [s], ``substeps``, ``rule``, ``reward_weights`` (a
     :class:`~unicycle_env.world.RewardWeights` or a dict of some of its names), ``max_steps``,
@@ -77,25 +73,25 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         self.info_format = check_info_format(info_format)
         self.scenario = self._check_options(action_type, render_mode, scenario,
                                             scenario_options)
-        n = len(self.scenario.sample(np.random.default_rng(0)).agents)
+        flags = scenario_flags(self.scenario)
+        n = len(flags)
         self.possible_agents = [f"robot_{i}" for i in range(n)]
         if isinstance(shield, (set, frozenset, list, tuple)) or (
                 isinstance(shield, str) and shield in self.possible_agents):
             raise TypeError(f"shield={shield!r} names agents; the filter is shield=... and the "
                             f"agents that run it are shielded_agents={shield!r}")
-        chosen = make_filter(shield)
-        if is_no_filter(chosen) and shielded_agents is not None:
-            raise ValueError(f"shielded_agents={shielded_agents!r} given with shield="
-                             f"{shield!r} (no filter): give the filter, e.g. shield=True")
-        mask = agent_mask(shielded_agents, self.possible_agents)
-        # The shield is part of this env's own step (_shield_on: None when nobody shields);
-        # safety.shield.ShieldParallelWrapper sets it for an env made without one.
-        self._shield_on = None if is_no_filter(chosen) or not mask.any() else mask
+        mask = (None if shielded_agents is None
+                else agent_mask(shielded_agents, self.possible_agents))
+        # Who shields: the rule of unicycle_env.world.shielding, as every entry point (the
+        # scenario's shielding vehicles unless shielded_agents names others).
+        shielding = who_shields(flags, shield, np.ones(n, bool), mask)
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
-                           shield=chosen, shielded_agents=mask, rule=rule,
+                           shield=shielding.filter, shielded_agents=shielding.on, rule=rule,
                            reward_weights=reward_weights)
         self.action_type = action_type
-        self.torque_mask = np.full(n, action_type == "wheel_torque")
+        torque = np.full(n, action_type == "wheel_torque")
+        torque.flags.writeable = False
+        self._torque = torque
         self.layout = ObservationLayout(self.world, n_neighbours)
         self.observation_spaces = {
             a: gym.spaces.Box(self.layout.low[i], self.layout.high[i], dtype=np.float32)
@@ -124,9 +120,32 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         self.agents: list[str] = []
         self._rng = np.random.default_rng()
         self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
-        self._flags: dict = {}  # World.step_flags per shield switches and torque mask
         self._all = tuple(range(n))
         self._action_buffer = np.zeros((1, n, 2))
+        self._use(shielding)
+
+    def _use(self, shielding) -> None:
+        """Step with the shielding of :func:`~unicycle_env.world.who_shields` (switches made
+        once)."""
+        self._shielding = shielding
+        self._switches = self.world.switches(torque=self._torque,
+                                             shielded=shielding.flags(shielding.learners_shield))
+
+    def set_safety_filter(self, shield, shielded_agents=None) -> None:
+        """Give the agents the filter ``shield`` (:func:`safety.base.make_filter`): those of
+        ``shielded_agents`` (names; None: the scenario's shielding vehicles), inside this env's
+        own step (what :class:`~unicycle_env.envs.shield.ShieldParallelWrapper` does)."""
+        mask = (None if shielded_agents is None
+                else agent_mask(shielded_agents, self.possible_agents))
+        shielding = who_shields(scenario_flags(self.scenario), shield,
+                                np.ones(self.world.N, bool), mask)
+        self.world.set_filter(shielding.filter)
+        self._use(shielding)
+
+    @property
+    def torque_mask(self) -> np.ndarray:
+        """``(N,)`` the vehicles that act in wheel torques (read-only)."""
+        return self._torque
 
     def observation_space(self, agent):
         return self.observation_spaces[agent]
@@ -147,9 +166,9 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         if self._renderer is not None:
             self._renderer.reset()
         obs = self.layout.build()[0]
+        infos = vehicle_infos(self.world.idle_output(), 0, self._all, self.info_format)
         return ({a: obs[i] for i, a in enumerate(self.agents)},
-                dict(zip(self.agents, reset_infos(self.world, 0, None, self.info_format),
-                         strict=True)))
+                dict(zip(self.agents, infos, strict=True)))
 
     def validate_actions(self, actions: dict, clip: bool = True) -> np.ndarray:
         """``(1, N, 2)`` float64 actions from a dict, clipped to ``[-1, 1]`` (``clip=False``:
@@ -181,44 +200,29 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
             arr[0, i] = check_action(actions[a], (2,), name=f"actions[{a!r}]", clip=clip)
         return arr
 
-    def step(self, actions: dict):
-        return self.shielded_step(actions, self._shield_on)
-
-    _plain_step = step  # safety.shield: is step this class's own (shield inside the step)?
-
     @property
     def shielded_agents(self) -> frozenset:
         """The agents whose actions pass through the world's safety filter in :meth:`step`."""
-        on = self._shield_on
-        return frozenset(() if on is None else
-                         (a for a, f in zip(self.possible_agents, on, strict=True) if f))
+        sh = self._shielding
+        on = sh.on if sh.learners_shield else np.zeros(self.world.N, bool)
+        return frozenset(a for a, f in zip(self.possible_agents, on, strict=True) if f)
 
     @property
     def safety_filter(self):
         """The :class:`safety.SafetyFilter` of the shielded agents (``NoFilter`` if none)."""
-        return self.world.filter if self._shield_on is not None else NoFilter()
+        return self.world.filter if self._shielding.learners_shield else NoFilter()
 
-    def shielded_step(self, actions: dict, shield):
-        """:meth:`step` with the world's filter on for the agents flagged in ``shield``
-        (``(N,)`` bools, ``None``: none) inside the world step (also the path of
-        :class:`safety.shield.ShieldParallelWrapper`)."""
+    def step(self, actions: dict):
         w = self.world
-        if type(self).validate_actions is _VALIDATE:
-            action = self.validate_actions(actions, clip=False)  # the world clips
-        else:  # a subclass's, with the signature it had before clip
-            action = self.validate_actions(actions)
-        on = None if shield is None else np.asarray(shield)
-        flags = remembered_flags(  # per shield switches and torque mask
-            self._flags, w, (np.asarray(self.torque_mask).tobytes(),
-                             None if on is None else (on.dtype.str, on.shape, on.tobytes())),
-            self.torque_mask, w._no_flags if shield is None else shield)
-        rewards, terminal, infos, obs = env_step(w, action, self._rng, flags, self._all,
-                                                 self.info_format, self.layout)
+        action = self.validate_actions(actions, clip=False)  # the world clips
+        out = w.advance(action, self._rng, self._switches, self.layout)
+        rewards, terminal = vehicle_steps(out, 0, self._all)
+        infos = vehicle_infos(out, 0, self._all, self.info_format)
         self._steps += 1
         done = any(terminal)
         trunc = self._steps >= self.max_steps
         names = self.agents
-        observations = dict(zip(names, obs[0], strict=True))
+        observations = dict(zip(names, out.obs[0], strict=True))
         rewards = dict(zip(names, rewards, strict=True))
         terminations = dict.fromkeys(names, done)
         truncations = dict.fromkeys(names, trunc and not done)
@@ -241,8 +245,6 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
     def state(self) -> np.ndarray:
         return global_state(self.world)[0]
 
-
-_VALIDATE = MultiTrackingEnv.validate_actions
 
 
 def global_state(w: World) -> np.ndarray:

@@ -7,20 +7,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from safety.base import NoFilter, is_no_filter, make_filter
+from safety.base import NoFilter
 
 from ..actions import check_action
-from ..observations import ObservationLayout
-from ..world import RewardWeights, World
+from ..world import RewardWeights, World, scenario_flags, who_shields
+from ..world.columns import vehicle_infos, vehicle_steps
+from ..world.observations import ObservationLayout
 from ._checks import ResetNeeded, check_options, check_seed
-from .common import (
-    RenderingMixin,
-    check_info_format,
-    env_step,
-    remembered_flags,
-    reset_infos,
-    scenario_shields,
-)
+from .common import RenderingMixin, check_info_format
 
 __all__ = ["TrackingEnv", "make_tracking_env"]
 
@@ -105,16 +99,17 @@ class TrackingEnv(RenderingMixin, gym.Env):
     nothing is sensed), ``shield_<name>`` for the filter's own diagnostics (such as
     ``shield_V`` of the paper's law [m^2/s^2]), ``time`` [s]. Numbers are ``np.float64``,
     flags 0-d bool arrays, 2-vectors arrays of their own (never views of the world's state).
-    The dict is a :class:`~unicycle_env.envs.common.StepInfo`, a ``dict`` whose deep copy
+    The dict is a :class:`~unicycle_env.world.columns.StepInfo`, a ``dict`` whose deep copy
     shares the (immutable) numbers. ``info_format="nested"`` groups the ``reward_``
     and ``shield_`` keys as dicts ``info["reward_terms"]`` and ``info["shield"]``.
 
     ## Arguments
     ``scenario`` (name or object, default ``"paper-example1"``; generator options as extra
     keywords), ``shield`` (the ego's safety filter, :func:`safety.base.make_filter`: default
-    ``False``/``"none"`` as in ``multi_v0``; ``True``/``"avoidance"`` is the paper's law; the
-    scenario's other vehicles shield with the same filter, or with the paper's law when the
-    ego's is ``"none"``), ``action_type``, ``n_neighbours`` (K, default 4),
+    ``False``/``"none"`` as in ``multi_v0``; ``True``/``"avoidance"`` is the paper's law; who
+    shields follows :mod:`unicycle_env.world.shielding`: the scenario's shielding vehicles run
+    it, the ego among them, and the scenario's other vehicles keep their shields, with the
+    paper's law when the ego's is ``"none"``), ``action_type``, ``n_neighbours`` (K, default 4),
     ``control_dt`` [s] (0.02; with a shield at most ``1/k``, the sampled-data bound of
     :mod:`safety.design`), ``substeps`` (4, at most
     :data:`~unicycle_env.world.MAX_SUBSTEPS`), ``rule`` (several-neighbour composition;
@@ -147,13 +142,13 @@ class TrackingEnv(RenderingMixin, gym.Env):
         self.info_format = check_info_format(info_format)
         self.scenario = self._check_options(action_type, render_mode, scenario,
                                             scenario_options)
-        chosen = make_filter(shield)
-        # The others keep their scenario shields (the paper's law when the ego has none).
-        flags = scenario_shields(self.scenario)
-        flags[0] = False
+        flags = scenario_flags(self.scenario)
+        self._learners = np.arange(len(flags)) == 0  # the ego; the others run law (10)
+        # Who shields: the rule of unicycle_env.world.shielding, as every entry point.
+        shielding = who_shields(flags, shield, self._learners)
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
-                           shield="avoidance" if is_no_filter(chosen) else chosen,
-                           shielded_agents=flags, rule=rule, reward_weights=reward_weights)
+                           shield=shielding.filter, shielded_agents=shielding.on, rule=rule,
+                           reward_weights=reward_weights)
         self.action_type = action_type
         self.layout = ObservationLayout(self.world, n_neighbours)
         self.observation_space = gym.spaces.Box(self.layout.low[0], self.layout.high[0],
@@ -163,33 +158,43 @@ class TrackingEnv(RenderingMixin, gym.Env):
         self.metadata = {**self.metadata, "render_fps": int(round(1.0 / control_dt))}
         self._renderer = None
         self._action = np.zeros((1, self.world.N, 2))
-        # Only the ego acts in torques; the other vehicles run law (10) in u.
-        self.torque_mask = np.zeros(self.world.N, dtype=bool)
-        self.torque_mask[0] = action_type == "wheel_torque"
-        self._background = np.ones(self.world.N, dtype=bool)  # law (10) for the others
-        self._background[0] = False
-        self._shields = {False: flags.copy(), True: flags.copy()}
-        self._shields[True][0] = True
-        for flags in (self._background, *self._shields.values()):
-            flags.flags.writeable = False  # fixed: the step's switches are made from them once
-        # The ego's shield: part of this env's own step (env.unwrapped.step is shielded), also
-        # when safety.shield.ShieldWrapper puts a filter over an env made without one.
-        self._ego_shield = not is_no_filter(chosen)
-        if self._ego_shield:
-            self.world.check_shield_period(self._shields[True])
+        torque = self._learners & (action_type == "wheel_torque")  # the others act in u
+        torque.flags.writeable = False
+        self._torque = torque
+        self._use(shielding)
         self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
-        self._flags: dict = {}  # World.step_flags per shield switch and torque mask
+
+    def _use(self, shielding) -> None:
+        """Step with the shielding of :func:`~unicycle_env.world.who_shields`: the ego's filter
+        on when one was chosen (the scripted vehicles keep theirs), switches made once."""
+        self._shielding = shielding
+        self._switches = self.world.switches(torque=self._torque,
+                                             shielded=shielding.flags(shielding.learners_shield),
+                                             background=~self._learners)
+
+    def set_safety_filter(self, shield) -> None:
+        """Give the ego the filter ``shield`` (:func:`safety.base.make_filter`), inside this
+        env's own step (what :class:`~unicycle_env.envs.shield.ShieldWrapper` does)."""
+        shielding = who_shields(scenario_flags(self.scenario), shield, self._learners)
+        self.world.set_filter(shielding.filter)
+        self._use(shielding)
+
+    @property
+    def torque_mask(self) -> np.ndarray:
+        """``(N,)`` the vehicles that act in wheel torques (the ego with
+        ``action_type="wheel_torque"``; read-only)."""
+        return self._torque
 
     @property
     def shielded(self) -> bool:
         """Whether this env's own :meth:`step` applies the ego's shield."""
-        return self._ego_shield
+        return self._shielding.learners_shield
 
     @property
     def safety_filter(self):
         """The ego's :class:`safety.SafetyFilter` (:class:`~safety.base.NoFilter` when
         unshielded)."""
-        return self.world.filter if self._ego_shield else NoFilter()
+        return self.world.filter if self.shielded else NoFilter()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         seed = check_seed(seed)
@@ -200,33 +205,23 @@ class TrackingEnv(RenderingMixin, gym.Env):
         if self._renderer is not None:
             self._renderer.reset()
         obs = self.layout.build()[0, 0]
-        return obs, reset_infos(self.world, 0, (0,), self.info_format)[0]
+        return obs, vehicle_infos(self.world.idle_output(), 0, (0,), self.info_format)[0]
 
     def step(self, action):
-        return self.shielded_step(action, shield=self._ego_shield)
-
-    _plain_step = step  # safety.shield: is step this class's own (shield inside the step)?
-
-    def shielded_step(self, action, shield: bool):
-        """:meth:`step` with the ego's avoidance law switched on or off (the path of
-        :class:`safety.shield.ShieldWrapper`: one world step, the shield inside it)."""
         if self._stopped is not None:
             raise ResetNeeded(f"step() called {self._stopped}; call reset() to start an episode")
         self._action[0, 0] = check_action(action, (2,), clip=False)  # the world clips
-        w = self.world
-        flags = remembered_flags(  # per shield switch and torque mask
-            self._flags, w, (bool(shield), np.asarray(self.torque_mask).tobytes()),
-            self.torque_mask, self._shields[bool(shield)], self._background)
-        rewards, terminal, infos, obs = env_step(w, self._action, self.np_random, flags, (0,),
-                                                 self.info_format, self.layout)
-        reward, terminated, info = rewards[0], terminal[0], infos[0]
+        out = self.world.advance(self._action, self.np_random, self._switches, self.layout)
+        rewards, terminal = vehicle_steps(out, 0, (0,))
+        terminated = terminal[0]
+        info = vehicle_infos(out, 0, (0,), self.info_format)[0]
         if terminated:
             self._stopped = "after the episode terminated"
         if self.render_mode == "human":
             self.render()
         elif self._renderer is not None:
             self._renderer.record()
-        return obs[0, 0], reward, terminated, False, info
+        return out.obs[0, 0], rewards[0], terminated, False, info
 
     def close(self):
         """Release the renderer; ``step()`` is refused until the next ``reset()``."""

@@ -6,7 +6,7 @@ as :class:`~unicycle_env.envs.single.TrackingEnv` (ego = vehicle 0 of each world
 vehicles run law (10) with their scenario shields), the same observation and reward, but all
 B worlds live in one :class:`~unicycle_env.world.World`, so a step is one set of array
 operations. With ``shield=True`` the ego's shield is :meth:`World.shield_actions`, the function
-behind :class:`safety.shield.ShieldWrapper`.
+behind :class:`unicycle_env.envs.shield.ShieldWrapper`.
 
 Parameter sharing. With ``agents="all"`` every vehicle of every world is a sub-env
 (``num_envs`` worlds give ``num_envs × N`` sub-envs, world-major: sub-env ``b·N + i`` is
@@ -56,21 +56,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from safety.base import is_no_filter, make_filter
-
 from ..actions import ACTION_TYPES, check_action
-from ..observations import ObservationLayout
 from ..scenarios import make_scenario
-from ..world import RewardWeights, World
+from ..world import RewardWeights, World, scenario_flags, who_shields
+from ..world.columns import info_arrays
+from ..world.observations import ObservationLayout
 from ._checks import check_count, check_options, check_seed
-from .common import (
-    RenderingMixin,
-    info_arrays,
-    remembered_flags,
-    scenario_shields,
-    step_output,
-    terminal_flags,
-)
+from .common import RenderingMixin
 
 __all__ = ["TrackingVectorEnv", "AGENT_MODES"]
 
@@ -100,7 +92,7 @@ class TrackingVectorEnv(VectorEnv):
 
     The other arguments are those of :class:`~unicycle_env.envs.single.TrackingEnv`.
     Infos are dicts of arrays with Gymnasium's ``_key`` masks, the keys of
-    :func:`~unicycle_env.envs.common.info_arrays` (those of the single env's infos: ``cost``,
+    :func:`~unicycle_env.world.columns.info_arrays` (those of the single env's infos: ``cost``,
     ``min_distance`` [m], ``tracking_error`` [m], ``shield_active``, ``wheel_torques`` [N m],
     one ``reward_<term>`` per named reward term, one ``shield_<name>`` per diagnostic of the
     filter, ...), the same at reset and at every step.
@@ -133,26 +125,26 @@ class TrackingVectorEnv(VectorEnv):
             raise ValueError(f"agents must be one of {AGENT_MODES}, got {agents!r}")
         if action_type not in ACTION_TYPES:
             raise ValueError(f"action_type must be one of {ACTION_TYPES}, got {action_type!r}")
-        chosen = make_filter(shield)
         if max_episode_steps is not None:
             max_episode_steps = check_count("max_episode_steps", max_episode_steps)
         self.scenario = make_scenario(scenario, **scenario_options)
         self.n_worlds = int(num_envs)
-        # The learners shield as asked, the others as their scenario says (checked by World).
-        flags = scenario_shields(self.scenario)
+        flags = scenario_flags(self.scenario)
         learners = np.arange(len(flags)) if agents == "all" else np.array([0])
-        none = is_no_filter(chosen)
-        flags[learners] = not none
+        is_learner = np.isin(np.arange(len(flags)), learners)
+        # Who shields: the rule of unicycle_env.world.shielding, as every entry point.
+        shielding = who_shields(flags, shield, is_learner)
         self.world = World(self.scenario, self.n_worlds, control_dt=control_dt,
-                           substeps=substeps, shield="avoidance" if none else chosen,
-                           shielded_agents=flags, rule=rule, reward_weights=reward_weights)
+                           substeps=substeps, shield=shielding.filter,
+                           shielded_agents=shielding.on, rule=rule,
+                           reward_weights=reward_weights)
         N = self.world.N
         self.agents = agents
         self.learners = learners
         self.n_learners = len(self.learners)
         self.num_envs = self.n_worlds * self.n_learners
-        self.shield = not none
-        self.safety_filter = chosen
+        self.shield = shielding.learners_shield
+        self.safety_filter = shielding.chosen
         self.action_type = action_type
         self.layout = ObservationLayout(self.world, n_neighbours)
         low = self.layout.low[self.learners].min(axis=0)
@@ -163,11 +155,13 @@ class TrackingVectorEnv(VectorEnv):
                                                               self.num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space,
                                                          self.num_envs)
-        self.torque_mask = np.zeros(N, dtype=bool)
-        self.torque_mask[self.learners] = action_type == "wheel_torque"
-        self._background = np.ones(N, dtype=bool)  # the others run law (10)
-        self._background[self.learners] = False
-        self._flags: dict = {}  # World.step_flags per torque and background mask
+        torque = is_learner & (action_type == "wheel_torque")
+        torque.flags.writeable = False
+        self.torque_mask = torque
+        """``(N,)`` the vehicles that act in wheel torques (read-only)."""
+        self._switches = self.world.switches(torque=torque,
+                                             shielded=shielding.flags(self.shield),
+                                             background=~is_learner)
         # The learners as a slice when they are consecutive (views instead of copies).
         lo = int(self.learners[0])
         self._L = (slice(lo, lo + self.n_learners)
@@ -215,17 +209,13 @@ class TrackingVectorEnv(VectorEnv):
         """Step every world once, no autoreset: ``(obs, reward, terminated, truncated,
         infos)`` per sub-env, infos a dict of arrays (no masks; only ``info_keys`` when
         given)."""
-        a = check_action(actions, (self.num_envs, 2), name="actions")
+        a = check_action(actions, (self.num_envs, 2), name="actions", clip=False)
         w = self.world
         self._actions[:, self._L] = a.reshape(self.n_worlds, self.n_learners, 2)
-        flags = remembered_flags(  # per torque and background mask
-            self._flags, w, (np.asarray(self.torque_mask).tobytes(), self._background.tobytes()),
-            self.torque_mask, None, self._background)
-        out = step_output(w, self._actions, self._rng, flags)
-        terms = w.rewards(out)
+        out = w.advance(self._actions, self._rng, self._switches)
         L = self._L
-        reward = sum(v[:, L] for v in terms.values()).reshape(-1)
-        flags = terminal_flags(out)
+        reward = out.reward[:, L].reshape(-1)
+        flags = out.terminated
         ended = flags.any(axis=1) if self.agents == "all" else flags[:, 0]
         self._steps += 1
         if self.termination_penalty and ended.any():
@@ -237,7 +227,7 @@ class TrackingVectorEnv(VectorEnv):
         if self.max_episode_steps is not None:
             truncated = (self._steps >= self.max_episode_steps) & ~ended
         return (self.observe(), reward.astype(np.float64), self.per_env(ended),
-                self.per_env(truncated), self.sub_env_infos(out, terms, info_keys))
+                self.per_env(truncated), self.sub_env_infos(out, info_keys))
 
     def set_termination_penalty(self, on: bool, discount: float = 1.0) -> None:
         """Switch the training reward ``termination_penalty`` (see the class docstring) with
@@ -253,19 +243,18 @@ class TrackingVectorEnv(VectorEnv):
                              "are counted to it)")
         self.termination_penalty, self.termination_discount = on, float(discount)
 
-    def sub_env_infos(self, out, terms, keys=None) -> dict[str, np.ndarray]:
-        """The flat infos of :func:`~unicycle_env.envs.common.info_arrays` per sub-env:
+    def sub_env_infos(self, out, keys=None) -> dict[str, np.ndarray]:
+        """The flat infos of :func:`~unicycle_env.world.columns.info_arrays` per sub-env:
         ``(num_envs,)`` arrays, ``(num_envs, 2)`` for the 2-vectors (no masks; only ``keys``
         when given)."""
         L = self._L
-        arrays = info_arrays(self.world, out, terms)
-        return {key: arrays[key][:, L].reshape(self.num_envs, *arrays[key].shape[2:])
-                for key in (arrays if keys is None else keys)}
+        arrays = info_arrays(out, keys)
+        return {key: val[:, L].reshape(self.num_envs, *val.shape[2:])
+                for key, val in arrays.items()}
 
     def _reset_infos(self) -> dict[str, np.ndarray]:
         """:meth:`sub_env_infos` at the current state (the start of an episode)."""
-        out = self.world.idle_output()
-        return self.sub_env_infos(out, out["reward_terms"])
+        return self.sub_env_infos(self.world.idle_output())
 
     def _with_reset_infos(self, infos, slots) -> dict[str, np.ndarray]:
         """``infos`` with the sub-envs ``slots`` (just reset) reporting their reset infos, as

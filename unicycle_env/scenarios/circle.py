@@ -78,7 +78,7 @@ class CircleTracking:
         ref = Circle(radius, w, phase=rng.uniform(-np.pi, np.pi))
         agent = AgentSpec(params=_IROBOT, reference=ref,
                           initial_state=(start[0], start[1], rng.uniform(-np.pi, np.pi), 0, 0),
-                          G=self.G, kappa=self.kappa, shield=False)
+                          G=self.G, kappa=self.kappa, shield=True)
         return Scenario(self.name, (agent,), duration=self.duration, arena=self.arena,
                         description="one vehicle on a random circle, no obstacles")
 

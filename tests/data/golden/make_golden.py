@@ -179,7 +179,7 @@ def sensitivity(case: str) -> float:
 
 
 def main(argv: list[str]) -> None:
-    from unicycle_env import _accel
+    from unicycle_env.world import kernels as _accel
 
     check = "--check-sensitivity" in argv
     argv = [a for a in argv if a != "--check-sensitivity"]

@@ -34,13 +34,13 @@ import dataclasses
 
 import numpy as np
 
+from .consts import OBS, OBS_FIELDS, OBS_NEIGHBOUR_FIELDS
 from .world import MOVING, SPEED_LIMIT_FACTOR, World
 
-__all__ = ["ObservationLayout", "BASE_FIELDS", "NEIGHBOUR_FIELDS"]
+__all__ = ["ObservationLayout", "BASE_FIELDS", "NEIGHBOUR_FIELDS", "OBS"]
 
-BASE_FIELDS = ("err_x", "err_y", "ref_vx", "ref_vy", "ref_ax", "ref_ay", "vel_x", "vel_y",
-               "cos_phi", "sin_phi", "v", "omega", "k", "mu_bar", "G", "kappa")
-NEIGHBOUR_FIELDS = ("nb_dx", "nb_dy", "nb_present", "nb_moving")
+BASE_FIELDS = OBS_FIELDS
+NEIGHBOUR_FIELDS = OBS_NEIGHBOUR_FIELDS
 UNITS = {"err": "m", "ref_v": "m/s", "ref_a": "m/s^2", "vel": "m/s", "cos": "-", "sin": "-",
          "v": "m/s", "omega": "rad/s", "k": "1/s", "mu_bar": "m/s^2", "G": "m/s^2",
          "kappa": "1/s^2", "nb_d": "m", "nb_p": "-", "nb_m": "-"}
@@ -94,17 +94,10 @@ class ObservationLayout:
         self.names = list(BASE_FIELDS) + [f"{f}_{j}" for j in range(self.n_neighbours)
                                           for f in NEIGHBOUR_FIELDS]
         n = np.ones(N)
-        self._consts = np.ascontiguousarray(np.stack(
+        consts = np.ascontiguousarray(np.stack(
             [w.k * n, w.mu_bar * n, w.G * n, w.kappa * n, p.L * n], axis=-1), dtype=float)
-        self._moving = np.ascontiguousarray(w.kind == MOVING)
-
-    def compiled(self) -> bool:
-        """Whether :meth:`build` runs compiled (:meth:`World.observe_fused
-        <unicycle_env.world.World.observe_fused>`) and is this module's own (not replaced on a
-        subclass, the class or the instance): then the envs' step builds the observations in
-        the step's compiled call."""
-        return (type(self).build is _ORIGINAL_BUILD and "build" not in self.__dict__
-                and self.world.observe_fused())
+        moving = np.ascontiguousarray(w.kind == MOVING)
+        self._stage = (consts, moving, self.n_neighbours)
 
     @property
     def dim(self) -> int:
@@ -112,35 +105,15 @@ class ObservationLayout:
         return 16 + 4 * self.n_neighbours
 
     def build(self) -> np.ndarray:
-        """``(B, N, D)`` float32 observations of the current state (compiled when numba is
-        in use, from the same elementwise functions)."""
-        from . import _accel
+        """``(B, N, D)`` float32 observations of the current state: the observation stage of
+        the world's backend (:meth:`World.observe <unicycle_env.world.World.observe>`)."""
+        return self.world.observe(self)
 
-        if self.world.observe_fused():
-            return _accel.observe(self)
-        w = self.world
-        z = w.front_points()
-        z_d, zd_d, zdd_d = w.references()
-        x = w.state
-        B, N = w.B, w.N
-        const = np.broadcast_to(np.stack([w.k * np.ones(N), w.mu_bar * np.ones(N), w.G, w.kappa],
-                                         axis=-1), (B, N, 4))
-        parts = [z - z_d, zd_d, zdd_d, w.front_velocities(),
-                 np.cos(x[..., 2:3]), np.sin(x[..., 2:3]), x[..., 3:5], const]
-        K = self.n_neighbours
-        if K:
-            rel = w.est - z[:, :, None, :]
-            dist = np.where(w.sensed, np.linalg.norm(rel, axis=-1), np.inf)
-            order = np.argsort(dist, axis=-1, kind="stable")[..., :K]
-            sel_rel = np.take_along_axis(rel, order[..., None], axis=-2)
-            present = np.take_along_axis(w.sensed, order, axis=-1)
-            moving = (w.kind[order] == MOVING) & present
-            sel_rel = np.where(present[..., None], sel_rel, 0.0)
-            nb = np.concatenate([sel_rel, present[..., None], moving[..., None]], axis=-1)
-            if nb.shape[2] < K:
-                nb = np.concatenate([nb, np.zeros((B, N, K - nb.shape[2], 4))], axis=2)
-            parts.append(nb.reshape(B, N, 4 * K))
-        return np.concatenate(parts, axis=-1).astype(np.float32)
+    @property
+    def stage_consts(self) -> tuple:
+        """What the observation stage reads: ``(consts (N, 5) [k, mu_bar, G, kappa, L],
+        moving (E,), K)``."""
+        return self._stage
 
     def table(self) -> list[tuple[str, str, float, float]]:
         """``(name, unit, low, high)`` of vehicle 0's entries, for docs and tests."""
@@ -150,8 +123,3 @@ class ObservationLayout:
                        name)
             rows.append((name, UNITS.get(key, "-"), float(self.low[0, i]), float(self.high[0, i])))
         return rows
-
-
-_ORIGINAL_BUILD = ObservationLayout.build
-"""``build`` as this module defines it: :meth:`ObservationLayout.compiled` compares against it
-(a patch of the class or the instance is seen)."""

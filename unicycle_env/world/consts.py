@@ -1,0 +1,168 @@
+"""The arrays every stage reads: the world's state, one step's control, the packed constants.
+
+The stages of :mod:`.stages` (numpy) and :mod:`.kernels` (compiled) take the same arguments:
+plain tuples of arrays in the field order of :class:`StepState` and :class:`StepControl`, and
+the world's constants packed into three flat arrays (:func:`pack_consts`; each array argument
+costs a compiled call about 0.1 µs, so 29 tables travel as 3), which :func:`unpack_consts`
+takes apart into the named views of :class:`StepConsts` (in numpy and inside the kernels
+alike).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = ["OBS_FIELDS", "OBS_NEIGHBOUR_FIELDS", "OBS", "StepState", "StepControl",
+           "StepConsts", "StepDraws", "VP_COLUMNS", "SENS_COLUMNS", "RULE_IDS", "FILTER_IDS",
+           "pack_consts", "unpack_consts", "STAGES"]
+
+STAGES = ("command", "filter", "actuate", "sense", "observe")
+"""The stages of one control period, in order (their numbers are the indices here):
+
+0. ``command``: the action in ``[-1, 1]²`` (law (10) for the scripted vehicles), the input u^o
+   it asks for, the front point and its velocity, the nearest estimate;
+1. ``filter``: the safety filter on u^o (compiled for the built-in filters, else the filter's
+   own Python, between two compiled calls);
+2. ``actuate``: the filtered input back to an action, the wheel torques (5)/(2), saturation at
+   ±M, RK4 of (1) under the torque hold, the time, the entities' centres into the delay buffer;
+3. ``sense``: the draws of the sensing noise (given), the gate, delayed noisy quantised
+   estimates with dropouts, the measurements and the reward terms;
+4. ``observe``: the observation rows of :class:`~unicycle_env.world.observations.ObservationLayout`.
+"""
+
+
+OBS_FIELDS = ("err_x", "err_y", "ref_vx", "ref_vy", "ref_ax", "ref_ay", "vel_x", "vel_y",
+              "cos_phi", "sin_phi", "v", "omega", "k", "mu_bar", "G", "kappa")
+"""The base entries of an observation row, in order (table and units:
+:mod:`unicycle_env.world.observations`); the neighbour slots follow."""
+OBS_NEIGHBOUR_FIELDS = ("nb_dx", "nb_dy", "nb_present", "nb_moving")
+"""The entries of each neighbour slot, in order."""
+(O_ERR, O_REF_V, O_REF_A, O_VEL, O_COS, O_SIN, O_V, O_OMEGA, O_K, O_MU, O_G, O_KAPPA,
+ O_NB) = (0, 2, 4, 6, 8, 9, 10, 11, 12, 13, 14, 15, len(OBS_FIELDS))
+OBS = {"err": O_ERR, "ref_v": O_REF_V, "ref_a": O_REF_A, "vel": O_VEL, "cos_phi": O_COS,
+       "sin_phi": O_SIN, "v": O_V, "omega": O_OMEGA, "k": O_K, "mu_bar": O_MU, "G": O_G,
+       "kappa": O_KAPPA, "neighbours": O_NB}
+"""Where each entry of an observation row starts (a 2-vector takes two entries): the one place
+the observation stages and the agents that read rows (:mod:`agents.tracking`,
+:mod:`agents.resolve`) take their indices from (``O_*``, the same as ints)."""
+
+
+class StepState(NamedTuple):
+    """The world's arrays the stages read and update in place (persistent: never rebound)."""
+
+    state: np.ndarray     # (B, N, 5) [x, y, φ, v, ω]
+    t: np.ndarray         # (B,) time [s]
+    ref: np.ndarray       # (B, N, 4, 2) Lissajous parameters of the references
+    obst: np.ndarray      # (B, M, 2) obstacle centres [m]
+    mover: np.ndarray     # (B, P, 4, 2) Lissajous parameters of the movers
+    hist: np.ndarray      # (B, H, E, 2) past entity centres [m] (ring buffer)
+    est: np.ndarray       # (B, N, E, 2) estimates ẑ_e [m]
+    has_est: np.ndarray   # (B, N, E) an estimate is held
+    drops: np.ndarray     # (B, N, E) consecutive lost samples
+    sensed: np.ndarray    # (B, N, E) delayed centre within R
+
+
+class StepControl(NamedTuple):
+    """What one step is asked to do."""
+
+    action: np.ndarray      # (B, N, 2) float64 (clipped to [-1, 1] by the command stage)
+    torque: np.ndarray      # (N,) wheel-torque actions
+    on: np.ndarray          # (1, N) or (B, N) the vehicles whose filter is on
+    background: np.ndarray  # (N,) vehicles on law (10)
+    any_on: bool            # some filter is on
+    ptr: int                # the history's current slot
+    rewards: bool           # compute the reward terms (False at a reset)
+
+
+class StepDraws(NamedTuple):
+    """The random numbers of one sensing update (:mod:`.noise`; empty arrays when off)."""
+
+    u: np.ndarray       # (B, N, E) disc-noise radius fractions in [0, 1]
+    angle: np.ndarray   # (B, N, E) disc-noise angles [rad]
+    gauss: np.ndarray   # (B, N, E, 2) standard normal pairs
+    drop: np.ndarray    # (B, N, E) dropout draws in [0, 1)
+
+
+class StepConsts(NamedTuple):
+    """Per-vehicle and per-pair constants (:func:`unpack_consts` of the packed arrays)."""
+
+    vp: np.ndarray         # (N, 13) vehicle parameters, columns VP_COLUMNS
+    sens: np.ndarray       # (N, 6) sensing, columns SENS_COLUMNS
+    lag_lo: np.ndarray     # (N,) whole control periods of the delay
+    lag_frac: np.ndarray   # (N,) fraction of a period of the delay
+    max_drops: np.ndarray  # (N,) longest dropout hold [periods]
+    gain_r: np.ndarray     # (N, E) design r [m]
+    gain_R: np.ndarray     # (N, E) design R [m]
+    gain_h: np.ndarray     # (N, E) design h [m]
+    gain_K: np.ndarray     # (N, E) design K_a [m^4/s^2]
+    not_self: np.ndarray   # (N, E)
+    diam: np.ndarray       # (E,) body diameters [m]
+    rule: int              # RULE_IDS
+    dt: float              # control period [s]
+    substeps: int          # RK4 steps per period
+    arena: float           # half-width of the arena [m]
+    weights: np.ndarray    # (4,) reward weights, in REWARD_TERMS' order
+    eta: np.ndarray        # (E,) entity speed bounds [m/s]
+    moving: np.ndarray     # (E,) 1.0 for vehicles and movers
+    cooperative: np.ndarray  # (E,) the vehicles
+
+
+VP_COLUMNS = ("rho", "m", "l", "J", "M", "k", "L", "mu_bar", "G", "kappa", "d", "v_limit",
+              "omega_limit")
+"""Columns of :attr:`StepConsts.vp` (``v_limit``, ``omega_limit``: the over-speed limits)."""
+(VP_RHO, VP_M, VP_L_AXLE, VP_J, VP_TORQUE, VP_K, VP_L, VP_MU, VP_G, VP_KAPPA, VP_D, VP_VLIM,
+ VP_WLIM) = range(len(VP_COLUMNS))
+SENS_COLUMNS = ("noise_radius", "noise_std", "noise_clip", "quantization", "dropout", "R")
+"""Columns of :attr:`StepConsts.sens` (R: the detection radius [m])."""
+N_VP, N_SENS = len(VP_COLUMNS), len(SENS_COLUMNS)
+
+RULE_IDS = {"saturated_sum": 0, "most_urgent": 1, "normalised_sum": 2}
+"""The composition rules (:data:`safety.avoidance.RULES`) as the stages number them."""
+FILTER_IDS = {"avoidance": 0, "cbf-qp": 1}
+"""The built-in filters the compiled filter stage implements
+(:meth:`safety.base.SafetyFilter.compiled`)."""
+
+_CONST_FLOATS = ("vp", "sens", "lag_frac", "gain_r", "gain_R", "gain_h", "gain_K", "diam",
+                 "weights", "eta", "moving")
+_CONST_INTS = ("lag_lo", "max_drops")
+_CONST_BOOLS = ("not_self", "cooperative")
+
+
+def pack_consts(c: StepConsts) -> tuple:
+    """``c`` as the stages take it: its arrays flattened into one float, one int and one bool
+    array in :class:`StepConsts`' field order, then ``rule, dt, substeps, arena``."""
+
+    def flat(names, dtype):
+        return np.ascontiguousarray(np.concatenate(
+            [np.ravel(getattr(c, k)).astype(dtype) for k in names]))
+
+    return (flat(_CONST_FLOATS, np.float64), flat(_CONST_INTS, np.int64),
+            flat(_CONST_BOOLS, np.bool_), int(c.rule), float(c.dt), int(c.substeps),
+            float(c.arena))
+
+
+def unpack_consts(c, N, E):
+    """The :class:`StepConsts` fields (views, as a plain tuple) of :func:`pack_consts`' arrays
+    for N vehicles and E entities (compiled into the kernels too)."""
+    cf, ci, cb, rule, dt, substeps, arena = c
+    o = 0
+    vp = cf[o:o + N * N_VP].reshape((N, N_VP))
+    o += N * N_VP
+    sens = cf[o:o + N * N_SENS].reshape((N, N_SENS))
+    o += N * N_SENS
+    lag_frac = cf[o:o + N]
+    o += N
+    gr = cf[o:o + N * E].reshape((N, E))
+    gR = cf[o + N * E:o + 2 * N * E].reshape((N, E))
+    gh = cf[o + 2 * N * E:o + 3 * N * E].reshape((N, E))
+    gK = cf[o + 3 * N * E:o + 4 * N * E].reshape((N, E))
+    o += 4 * N * E
+    diam = cf[o:o + E]
+    weights = cf[o + E:o + E + 4]
+    eta = cf[o + E + 4:o + 2 * E + 4]
+    moving = cf[o + 2 * E + 4:o + 3 * E + 4]
+    not_self = cb[0:N * E].reshape((N, E))
+    return (vp, sens, ci[0:N], lag_frac, ci[N:2 * N], gr, gR, gh, gK, not_self, diam, rule,
+            dt, substeps, arena, weights, eta, moving, cb[N * E:N * E + E])

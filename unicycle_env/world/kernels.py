@@ -1,0 +1,795 @@
+"""The compiled stages (numba): the same signatures as the numpy stages of :mod:`.stages`.
+
+Used when numba is importable and the world's backend is ``"compiled"`` (the default then;
+``UNICYCLE_BACKEND=numpy`` at import, or ``World(..., backend="numpy")``, picks numpy). Every
+stage is a per-world function built from the package's own elementwise math (``*_terms`` of
+:mod:`unicycle_env.dynamics`, :mod:`unicycle_env.actions`, :mod:`unicycle_env.sensing`,
+:mod:`unicycle_env.trajectories`, :mod:`unicycle_env.tracking`, :mod:`unicycle_env.rewards`,
+:mod:`safety.avoidance`, :mod:`safety.cbf` and :mod:`safety.qp2`), compiled for scalars, so no
+equation is written twice; what the stages add is plumbing (loops, the selection of the
+composition rule and of the nearest neighbours, the QP's candidate order). Tests check every
+stage against its numpy twin on random inputs.
+
+:func:`run` is the one entry: it runs the stages ``first … last`` of :data:`.consts.STAGES`
+for each world of ``idx``, world by world (the stages of one world in one pass, from
+:data:`PARALLEL_MIN_WORLDS` worlds on one world per thread). The world calls it once per step
+when its filter and noise are built-in (every stage fused), and otherwise around the Python
+hook: ``command`` → the filter's ``filter`` → ``actuate … observe``, or ``… actuate`` → the
+noise's draws → ``sense … observe``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import os
+import types
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from safety.avoidance import gamma_c, gradient_terms, law_terms, value_terms
+from safety.base import intervention_terms
+from safety.cbf import barrier_terms, braking_terms
+from safety.qp2 import TOL, line_circle_terms, line_line_terms, three_pieces_terms
+
+from ..actions import disc_scale, disc_to_square_terms, square_to_disc_terms
+from ..dynamics import (
+    force_torque_terms,
+    front_terms,
+    front_velocity_terms,
+    linearised_terms,
+    linearising_terms,
+    rhs_terms,
+    wheel_terms,
+)
+from ..rewards import reward_terms
+from ..sensing import clip_norm_terms, disc_noise_terms, quantize_terms
+from ..tracking import g_saturated_terms, law10_terms
+from ..trajectories import lissajous_terms
+from . import columns as _columns
+from . import consts as _consts
+from .columns import (
+    B_ACTIVE,
+    B_ARENA,
+    B_CONTACT,
+    B_COST,
+    B_SAT,
+    B_SPEED,
+    F_ACT,
+    F_DIAG,
+    F_DMIN,
+    F_INTERV,
+    F_MARGIN,
+    F_NEAR,
+    F_REQ,
+    F_REWARD,
+    F_TQ,
+    F_TRACK,
+    F_U,
+    F_UFILT,
+    F_UNOM,
+    F_Z,
+    F_ZDOT,
+)
+from .consts import (
+    O_COS,
+    O_ERR,
+    O_K,
+    O_NB,
+    O_OMEGA,
+    O_REF_A,
+    O_REF_V,
+    O_SIN,
+    O_V,
+    O_VEL,
+    VP_D,
+    VP_G,
+    VP_J,
+    VP_K,
+    VP_KAPPA,
+    VP_L,
+    VP_L_AXLE,
+    VP_M,
+    VP_MU,
+    VP_RHO,
+    VP_TORQUE,
+    VP_VLIM,
+    VP_WLIM,
+    unpack_consts,
+)
+
+__all__ = ["enabled", "available", "run_for", "BACKEND", "ENTRY_KERNELS",
+           "PARALLEL_MIN_WORLDS", "SOURCE_STAMP"]
+
+try:  # pragma: no cover - depends on the installation
+    import numba
+except ImportError:  # pragma: no cover
+    numba = None
+
+
+BACKEND = os.environ.get("UNICYCLE_BACKEND", "auto").lower()
+"""The default backend of a new :class:`~unicycle_env.world.World`: ``"numpy"`` forces the
+numpy stages; anything else uses the compiled ones when numba is installed. Read from the
+environment variable ``UNICYCLE_BACKEND`` at import; a World reads it when it is built."""
+
+
+def available() -> bool:
+    """Whether numba is installed (the compiled stages can run)."""
+    return numba is not None
+
+
+def enabled() -> bool:
+    """Whether a World built now uses the compiled stages by default (:data:`BACKEND`)."""
+    return numba is not None and BACKEND != "numpy"
+
+
+# --- compilation and numba's on-disk cache ---------------------------------------------------
+# Every kernel is a module-level function: the functions a kernel calls are module globals, not
+# closure cells, so numba's cache key (bytecode, signature, CPU) is the same in every process
+# and a fresh process (a subprocess env, a Ray worker) loads the kernels instead of compiling
+# them. Only the entry kernels, the ones called from Python, are cached; the functions they call
+# are compiled into them. numba checks a cached kernel against its own source file only, so
+# every entry kernel is stamped with the contents of all the files its code comes from: an edit
+# of any of them recompiles, and the cache holds one entry per kernel and signature.
+
+_SOURCES = sorted({inspect.getsourcefile(f) for f in (
+    rhs_terms, reward_terms, disc_to_square_terms, clip_norm_terms, lissajous_terms,
+    g_saturated_terms, gradient_terms, barrier_terms, line_circle_terms, intervention_terms)}
+    | {__file__, _columns.__file__, _consts.__file__})
+SOURCE_STAMP = hashlib.sha256(b"".join(Path(f).read_bytes() for f in _SOURCES)).digest()
+"""sha256 of the source files of the kernels' code (this file, the column and constant
+layouts and the ``*_terms`` modules): the freshness stamp of every cached kernel."""
+
+
+def _inner(fn):
+    """A function the kernels call, compiled into them (identity without numba)."""
+    return fn if numba is None else numba.njit(error_model="numpy")(fn)
+
+
+_UNCACHED = False  # set when numba could not cache a kernel (warned once)
+
+
+def _entry(fn, parallel: bool = False):
+    """A kernel called from Python, cached on disk under :data:`SOURCE_STAMP`. The parallel
+    variant of a function is a copy under another name (``<name>_parallel``): numba's cache key
+    does not hold the compile options, so the two would otherwise share one entry."""
+    if numba is None:
+        return fn
+    if parallel:
+        fn = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel",
+                                fn.__defaults__, fn.__closure__)
+        fn.__qualname__ += "_parallel"
+    try:
+        d = numba.njit(cache=True, parallel=parallel, error_model="numpy")(fn)
+    except RuntimeError:  # no writable cache folder (numba: "no locator available")
+        global _UNCACHED
+        if not _UNCACHED:
+            _UNCACHED = True
+            warnings.warn("numba finds no writable cache folder: the kernels are compiled in "
+                          "every process (a few seconds at its first step); set "
+                          "NUMBA_CACHE_DIR to a writable folder", RuntimeWarning, stacklevel=2)
+        return numba.njit(parallel=parallel, error_model="numpy")(fn)
+    index = getattr(getattr(d, "_cache", None), "_cache_file", None)
+    if hasattr(index, "_source_stamp"):
+        index._source_stamp = SOURCE_STAMP
+    return d
+
+
+_unpack = _inner(unpack_consts)
+_rhs = _inner(rhs_terms)
+
+
+@_inner
+def _rk4_one(s0, s1, s2, s3, s4, a, b, rho, m, l, J, h, substeps):
+    """RK4 of (1) for one vehicle under held torques: the stage loop both compiled integrators
+    share (the same arithmetic as :func:`unicycle_env.dynamics.rk4`)."""
+    f = _rhs
+    for _ in range(substeps):
+        k1 = f(s2, s3, s4, a, b, rho, m, l, J)
+        k2 = f(s2 + 0.5 * h * k1[2], s3 + 0.5 * h * k1[3], s4 + 0.5 * h * k1[4],
+               a, b, rho, m, l, J)
+        k3 = f(s2 + 0.5 * h * k2[2], s3 + 0.5 * h * k2[3], s4 + 0.5 * h * k2[4],
+               a, b, rho, m, l, J)
+        k4 = f(s2 + h * k3[2], s3 + h * k3[3], s4 + h * k3[4], a, b, rho, m, l, J)
+        w = h / 6.0
+        s0 = s0 + w * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+        s1 = s1 + w * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+        s2 = s2 + w * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+        s3 = s3 + w * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
+        s4 = s4 + w * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+    return s0, s1, s2, s3, s4
+
+
+_grad, _value, _gamma_c = _inner(gradient_terms), _inner(value_terms), _inner(gamma_c)
+_law, _scale = _inner(law_terms), _inner(disc_scale)
+_interv = _inner(intervention_terms)
+
+
+@_inner
+def _shield_one(ux, uy, rel, mask, r, R, h, K, mu, rule, values):
+    """``(active, u_x, u_y)`` for the input u^o (already within the disc) of one vehicle;
+    ``rel`` ``(E, 2)`` are ``z − ẑ_e``, ``values`` ``(E,)`` receives (17)."""
+    sx = sy = bx = by = 0.0
+    best = -1.0
+    acts = False
+    for e in range(rel.shape[0]):
+        if not mask[e]:
+            continue
+        zx, zy = rel[e, 0], rel[e, 1]
+        gx, gy = _grad(zx, zy, r[e], R[e], h[e], mu, K[e])
+        g_, c_ = _gamma_c(r[e], R[e], h[e], mu)
+        values[e] = _value(zx, zy, r[e], R[e], h[e], mu, g_, c_)
+        if np.sqrt(zx * zx + zy * zy) < R[e]:
+            acts = True
+        n = np.sqrt(gx * gx + gy * gy)
+        if n > best:
+            best, bx, by = n, gx, gy
+        sx += gx
+        sy += gy
+    if not acts:
+        return False, ux, uy
+    if rule == 1:
+        cx, cy = bx, by
+    elif rule == 0:
+        f = _scale(np.sqrt(sx * sx + sy * sy), mu)
+        cx, cy = sx * f, sy * f
+    else:
+        tn = np.sqrt(sx * sx + sy * sy)
+        if tn > 1e-9 * best:
+            cx, cy = sx * (best / tn), sy * (best / tn)
+        else:
+            cx, cy = bx, by
+    f = _scale(np.sqrt(ux * ux + uy * uy), mu)
+    u1, u2 = _law(ux, uy, cx, cy, mu, f)
+    return True, u1, u2
+
+
+# The exact two-variable QP of :mod:`safety.qp2` for one program, compiled: the same candidates
+# (the faces of the feasible set, then the smallest uniform slack) from the same elementwise
+# primitives, in the same order, so it equals :func:`safety.qp2.solve`.
+_lc, _ll = _inner(line_circle_terms), _inner(line_line_terms)
+_three = _inner(three_pieces_terms)
+
+
+@_inner
+def _qp_unit(ax, ay, b, K):
+    for q in range(K):
+        n = np.sqrt(ax[q] * ax[q] + ay[q] * ay[q])  # the spec's scaling
+        if not n > 0:
+            n = 1.0
+        ax[q], ay[q], b[q] = ax[q] / n, ay[q] / n, b[q] / n
+
+@_inner
+def _qp_live(mask, b, q, rho):
+    """Row q applies and can bind (b > −ρ; the spec drops the others, see qp2)."""
+    return mask[q] and b[q] > -rho
+
+@_inner
+def _qp_consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx, by):
+    """The candidate (x, y) kept if feasible and strictly nearer than the best so far
+    (the spec's argmin: the first of equal distances)."""
+    if not (np.isfinite(x) and np.isfinite(y)):
+        return best, bx, by
+    lim = rho * (1 + 1e-12) + tol
+    if not x * x + y * y <= lim * lim:  # the spec's disc test
+        return best, bx, by
+    dist = (x - u0x) ** 2 + (y - u0y) ** 2
+    if not dist < best:
+        return best, bx, by
+    for q in range(K):
+        if _qp_live(mask, b, q, rho) and x * ax[q] + y * ay[q] < b[q] - tol:
+            return best, bx, by
+    return dist, x, y
+
+@_inner
+def _qp_project(u0x, u0y, ax, ay, b, mask, rho, K):
+    """``(x, y, feasible)`` of :func:`safety.qp2.project` (rows already unit-scaled)."""
+    big = 0.0
+    for q in range(K):
+        if _qp_live(mask, b, q, rho):
+            big = max(big, abs(b[q]))
+    n0 = np.hypot(u0x, u0y)
+    tol = TOL * max(rho, big, n0)
+    best, bx, by = np.inf, np.nan, np.nan
+    best, bx, by = _qp_consider(u0x, u0y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx,
+                            by)
+    done = best == 0.0  # u° itself: no later candidate is strictly nearer
+    if n0 > 0:  # radial
+        x, y = u0x / n0 * rho, u0y / n0 * rho
+    else:
+        x, y = rho, 0.0
+    if not done:
+        best, bx, by = _qp_consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx,
+                                by)
+    for q in range(0 if done else K):  # feet
+        if _qp_live(mask, b, q, rho):
+            v = b[q] - (ax[q] * u0x + ay[q] * u0y)
+            best, bx, by = _qp_consider(u0x + v * ax[q], u0y + v * ay[q], u0x, u0y, ax, ay, b,
+                                    mask, K, rho, tol, best, bx, by)
+    for q in range(0 if done else K):  # line–circle
+        if _qp_live(mask, b, q, rho):
+            x1, y1, x2, y2, ok = _lc(ax[q], ay[q], b[q], rho, tol)
+            if ok > 0:
+                best, bx, by = _qp_consider(x1, y1, u0x, u0y, ax, ay, b, mask, K, rho, tol,
+                                        best, bx, by)
+                best, bx, by = _qp_consider(x2, y2, u0x, u0y, ax, ay, b, mask, K, rho, tol,
+                                        best, bx, by)
+    for q in range(0 if done else K):  # line–line, q < p
+        for p in range(q + 1, K):
+            if _qp_live(mask, b, q, rho) and _qp_live(mask, b, p, rho):
+                x, y, ok = _ll(ax[q], ay[q], b[q], ax[p], ay[p], b[p])
+                if ok > 0:
+                    best, bx, by = _qp_consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol,
+                                            best, bx, by)
+    if not best < np.inf:
+        return np.nan, np.nan, False
+    f = _scale(np.hypot(bx, by), rho)  # onto the rim, as the spec (within 1e-14: as it is)
+    return bx * f, by * f, True
+
+@_inner
+def _qp_piece_max(x, y, ax, ay, b, mask, K):
+    out = -np.inf
+    for q in range(K):
+        if mask[q]:
+            out = max(out, b[q] - (x * ax[q] + y * ay[q]))
+    return out
+
+@_inner
+def _qp_slack_at(x, y, ax, ay, b, mask, K, lim, best, bx, by):
+    if np.isfinite(x) and np.isfinite(y) and np.hypot(x, y) <= lim:
+        v = _qp_piece_max(x, y, ax, ay, b, mask, K)
+        if v < best:
+            return v, x, y
+    return best, bx, by
+
+@_inner
+def _qp_min_slack(ax, ay, b, mask, rho, K):
+    """:func:`safety.qp2.min_slack` and its minimiser ``(s, x, y)`` (rows unit-scaled)."""
+    anyk = False
+    for q in range(K):
+        anyk = anyk or mask[q]
+    if not anyk:
+        return -np.inf, 0.0, 0.0
+    lim = rho * (1 + 1e-12)
+    best, bx, by = _qp_slack_at(0.0, 0.0, ax, ay, b, mask, K, lim, np.inf, 0.0, 0.0)
+    for q in range(K):  # each applying piece's best on the circle
+        if mask[q]:
+            best, bx, by = _qp_slack_at(rho * ax[q], rho * ay[q], ax, ay, b, mask, K, lim,
+                                    best, bx, by)
+    for q in range(K):  # two applying pieces equal on the circle, q < p
+        for p in range(q + 1, K):
+            if not (mask[q] and mask[p]):
+                continue
+            dax, day, db = ax[q] - ax[p], ay[q] - ay[p], b[q] - b[p]
+            dn = np.hypot(dax, day)
+            if not dn > 1e-12:
+                continue
+            x1, y1, x2, y2, ok = _lc(dax / dn, day / dn, db / dn, rho, 0.0)
+            if ok > 0:
+                best, bx, by = _qp_slack_at(x1, y1, ax, ay, b, mask, K, lim, best, bx, by)
+                best, bx, by = _qp_slack_at(x2, y2, ax, ay, b, mask, K, lim, best, bx, by)
+    for q in range(K):  # three pieces equal inside
+        for p in range(q + 1, K):
+            for r in range(p + 1, K):
+                if not (mask[q] and mask[p] and mask[r]):
+                    continue
+                x, y, ok = _three(ax[q], ay[q], b[q], ax[p], ay[p], b[p], ax[r], ay[r], b[r])
+                if ok > 0:
+                    best, bx, by = _qp_slack_at(x, y, ax, ay, b, mask, K, lim, best, bx, by)
+    return best, bx, by
+
+@_inner
+def _qp_solve(u0x, u0y, ax, ay, b, mask, rho, K, wb):
+    """``(x, y, slack)`` of :func:`safety.qp2.solve`, with the same scalings in the same
+    order (at the smallest slack the relaxed set is a point, whose position moves as the
+    square root of a rounding difference). ``ax, ay, b`` are scaled in place; ``wb``
+    scratch."""
+    _qp_unit(ax, ay, b, K)
+    x, y, ok = _qp_project(u0x, u0y, ax, ay, b, mask, rho, K)
+    if ok:
+        return x, y, 0.0
+    s, sx, sy = _qp_min_slack(ax, ay, b, mask, rho, K)
+    s = max(s, 0.0)
+    for q in range(K):
+        wb[q] = b[q] - s
+    x, y, ok = _qp_project(u0x, u0y, ax, ay, wb, mask, rho, K)
+    if not ok:  # the relaxed point missed by more than the tolerance: the minimiser
+        x, y = sx, sy
+    return x, y, s
+
+
+# The CBF-QP filter (:class:`safety.cbf.CBFQPFilter`) of one vehicle, compiled from the same
+# :func:`~safety.cbf.braking_terms`, :func:`~safety.cbf.barrier_terms` and QP.
+_brake, _barrier = _inner(braking_terms), _inner(barrier_terms)
+
+
+@_inner
+def _cbf_one(ux, uy, rel, vx, vy, sensed, R, D, eps, gamma, robust, mu, k, eta, moving,
+             cooperative, on_row, ax, ay, bb, mk, wb):
+    """``(active, u_x, u_y, slack)`` for the input u° (within the disc) of one vehicle."""
+    E = rel.shape[0]
+    N = on_row.shape[0]
+    K = 0  # the applying constraints, compacted in entity order (the QP's order)
+    for e in range(E):
+        if not sensed[e] or not np.hypot(rel[e, 0], rel[e, 1]) < R[e]:
+            continue
+        coop = 1.0 if (e < N and on_row[e] and cooperative[e]) else 0.0
+        a, beta, w = _brake(mu, k, eta[e], moving[e], coop, robust)
+        ax[K], ay[K], bb[K], _ = _barrier(rel[e, 0], rel[e, 1], vx, vy, D[e], eps, a, beta,
+                                          w, k, gamma)
+        mk[K] = True
+        K += 1
+    if K == 0:
+        return False, ux, uy, 0.0
+    x, y, s = _qp_solve(ux, uy, ax, ay, bb, mk, mu, K, wb)
+    if s > 0 or x != ux or y != uy:  # the program changed u°
+        return True, x, y, s
+    return False, ux, uy, 0.0
+
+
+_rewards = _inner(reward_terms)
+_front, _lin, _lin_inv = _inner(front_terms), _inner(linearising_terms), _inner(linearised_terms)
+_fvel, _wheel, _ft = _inner(front_velocity_terms), _inner(wheel_terms), _inner(force_torque_terms)
+_s2d, _d2s = _inner(square_to_disc_terms), _inner(disc_to_square_terms)
+_liss, _gsat, _law10 = _inner(lissajous_terms), _inner(g_saturated_terms), _inner(law10_terms)
+_dnoise, _cnoise = _inner(disc_noise_terms), _inner(clip_norm_terms)
+_quant = _inner(quantize_terms)
+
+
+@_inner
+def _clip1(a):
+    return min(max(a, -1.0), 1.0)
+
+
+@_inner
+def _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L):
+    """u^o of an action: accelerations radially onto the disc, torques ``a·M`` through the
+    inverses of (2) and (5) (:func:`.stages.nominal_inputs`)."""
+    if tq:
+        f, tau = _ft(x[3], x[4], a1 * M, a2 * M, rho, m, J, l, k)
+        return _lin_inv(x[2], x[3], x[4], f, tau, L)
+    d1, d2 = _s2d(a1, a2)
+    return mu * d1, mu * d2
+
+
+# --- the stages of one world ----------------------------------------------------------------
+@_inner
+def _command(b, state, t, ref, est, sensed, action, torque, background, vp, out_f, out_b):
+    """Stage 0 of world ``b``: the action (clipped; law (10) for the scripted vehicles), u^o,
+    u^o on the disc as the filter's default output, z, ż, the nearest estimate; the filter's
+    outputs cleared."""
+    N, E = est.shape[1], est.shape[2]
+    n_diag = out_f.shape[2] - F_DIAG
+    for i in range(N):
+        rho, m, l, J, M, k = (vp[i, VP_RHO], vp[i, VP_M], vp[i, VP_L_AXLE], vp[i, VP_J],
+                              vp[i, VP_TORQUE], vp[i, VP_K])
+        L, mu, G, kap = vp[i, VP_L], vp[i, VP_MU], vp[i, VP_G], vp[i, VP_KAPPA]
+        x = state[b, i]
+        zx, zy = _front(x[0], x[1], x[2], L)
+        a1, a2 = _clip1(action[b, i, 0]), _clip1(action[b, i, 1])
+        if background[i]:
+            zd1, vd1, ad1 = _liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0], ref[b, i, 2, 0],
+                                  ref[b, i, 3, 0])
+            zd2, vd2, ad2 = _liss(t[b], ref[b, i, 0, 1], ref[b, i, 1, 1], ref[b, i, 2, 1],
+                                  ref[b, i, 3, 1])
+            g1, g2 = _gsat(zx - zd1, zy - zd2, kap, G)
+            u1, u2 = _law10(ad1, vd1, k, g1), _law10(ad2, vd2, k, g2)
+            f = _scale(np.sqrt(u1 * u1 + u2 * u2), mu)
+            a1, a2 = _d2s((u1 * f) / mu, (u2 * f) / mu)
+            a1, a2 = _clip1(a1), _clip1(a2)
+        un1, un2 = _nominal(x, a1, a2, torque[i], mu, M, rho, m, J, l, k, L)
+        f = _scale(np.sqrt(un1 * un1 + un2 * un2), mu)
+        row = out_f[b, i]
+        row[F_ACT], row[F_ACT + 1] = a1, a2
+        row[F_UNOM], row[F_UNOM + 1] = un1, un2
+        row[F_UFILT], row[F_UFILT + 1] = un1 * f, un2 * f
+        row[F_Z], row[F_Z + 1] = zx, zy
+        row[F_ZDOT], row[F_ZDOT + 1] = _fvel(x[2], x[3], x[4], L)
+        nearest = np.inf
+        for e in range(E):
+            if sensed[b, i, e]:
+                rx, ry = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
+                nearest = min(nearest, np.sqrt(rx * rx + ry * ry))
+        row[F_NEAR] = nearest
+        for j in range(n_diag):
+            row[F_DIAG + j] = 0.0
+        out_b[b, i, B_ACTIVE] = False
+
+
+@_inner
+def _filter(b, est, sensed, on, vp, gr, gR, gh, gK, rule, eta, moving, cooperative, fc,
+            out_f, out_b, rel, values, qx, qy, qb, qm, qw):
+    """Stage 1 of world ``b``: the built-in filter ``fc`` (:data:`.consts.FILTER_IDS`) on the
+    disc-bounded u^o of every vehicle switched on; where it acts, its u and the flag."""
+    N, E = est.shape[1], est.shape[2]
+    fkind, fgamma, feps, frobust, fD = fc
+    on_row = on[b % on.shape[0]]
+    for i in range(N):
+        if not on_row[i]:
+            continue
+        row = out_f[b, i]
+        mu, k = vp[i, VP_MU], vp[i, VP_K]
+        zx, zy = row[F_Z], row[F_Z + 1]
+        for e in range(E):
+            rel[e, 0], rel[e, 1] = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
+            values[e] = 0.0
+        u1, u2 = row[F_UFILT], row[F_UFILT + 1]
+        if fkind == 0:
+            active, us1, us2 = _shield_one(u1, u2, rel, sensed[b, i], gr[i], gR[i], gh[i],
+                                           gK[i], mu, rule, values)
+            vmax = 0.0
+            for e in range(E):
+                vmax = max(vmax, values[e])
+            row[F_DIAG] = vmax
+        else:
+            active, us1, us2, slack = _cbf_one(
+                u1, u2, rel, row[F_ZDOT], row[F_ZDOT + 1], sensed[b, i], gR[i], fD[i], feps,
+                fgamma, frobust, mu, k, eta, moving, cooperative, on_row, qx, qy, qb, qm, qw)
+            if active:  # onto the disc, as the world does with any filter's u
+                g = _scale(np.sqrt(us1 * us1 + us2 * us2), mu)
+                us1, us2 = us1 * g, us2 * g
+            row[F_DIAG] = 1.0 if slack > 0 else 0.0
+            row[F_DIAG + 1] = slack
+        if active:
+            row[F_UFILT], row[F_UFILT + 1] = us1, us2
+            out_b[b, i, B_ACTIVE] = True
+
+
+@_inner
+def _actuate(b, state, t, obst, mover, hist, torque, on, any_on, vp, dt, substeps, p, out_f,
+             out_b):
+    """Stage 2 of world ``b``: the filtered input back to an action where the filter acted (a
+    torque action beyond the disc is bounded even where it did not), the wheel torques,
+    saturation, RK4 of (1) under the torque hold, the time, the centres into the history slot
+    ``p``. Returns the number of vehicles whose state is no longer finite."""
+    N = state.shape[1]
+    h_ = dt / substeps
+    on_row = on[b % on.shape[0]]
+    for i in range(N):
+        rho, m, l, J, M, k = (vp[i, VP_RHO], vp[i, VP_M], vp[i, VP_L_AXLE], vp[i, VP_J],
+                              vp[i, VP_TORQUE], vp[i, VP_K])
+        L, mu = vp[i, VP_L], vp[i, VP_MU]
+        x = state[b, i]
+        row = out_f[b, i]
+        a1, a2 = row[F_ACT], row[F_ACT + 1]
+        un1, un2 = row[F_UNOM], row[F_UNOM + 1]
+        tq = torque[i]
+        on_i = any_on and on_row[i]
+        active = out_b[b, i, B_ACTIVE] and on_i  # the filter acts only where it is on
+        rq1 = rq2 = np.nan  # the filter's torque request (torque actions)
+        if on_i:
+            f = _scale(np.sqrt(un1 * un1 + un2 * un2), mu)
+            if not active and tq and f < 1.0:  # bounded torque request (Lemma 2.1)
+                active = True  # u_filtered holds u^o on the disc
+            if active:
+                us1, us2 = row[F_UFILT], row[F_UFILT + 1]
+                if tq:
+                    f4, tau4 = _lin(x[2], x[3], x[4], us1, us2, L)
+                    rq1, rq2 = _wheel(x[3], x[4], f4, tau4, rho, m, J, l, k)
+                    a1, a2 = rq1 / M, rq2 / M
+                else:
+                    a1, a2 = _d2s(us1 / mu, us2 / mu)
+                a1, a2 = _clip1(a1), _clip1(a2)
+        out_b[b, i, B_ACTIVE] = active
+        row[F_ACT], row[F_ACT + 1] = a1, a2
+        u1, u2 = _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
+        row[F_U], row[F_U + 1] = u1, u2
+        row[F_INTERV] = _interv(u1 - un1, u2 - un2)
+        if tq:
+            tl, tr = a1 * M, a2 * M
+        else:
+            f5, tau5 = _lin(x[2], x[3], x[4], u1, u2, L)
+            tl, tr = _wheel(x[3], x[4], f5, tau5, rho, m, J, l, k)
+        if active and tq:  # the filter's request, which clipping the action hides
+            row[F_REQ], row[F_REQ + 1] = rq1, rq2
+        else:
+            row[F_REQ], row[F_REQ + 1] = tl, tr
+        row[F_TQ], row[F_TQ + 1] = min(max(tl, -M), M), min(max(tr, -M), M)
+        # saturated: a request beyond ±M (not the round trip through the action)
+        out_b[b, i, B_SAT] = abs(row[F_REQ]) > M or abs(row[F_REQ + 1]) > M
+    bad = 0
+    for i in range(N):
+        al, ar = out_f[b, i, F_TQ], out_f[b, i, F_TQ + 1]
+        s0, s1, s2, s3, s4 = _rk4_one(state[b, i, 0], state[b, i, 1], state[b, i, 2],
+                                      state[b, i, 3], state[b, i, 4], al, ar, vp[i, VP_RHO],
+                                      vp[i, VP_M], vp[i, VP_L_AXLE], vp[i, VP_J], h_, substeps)
+        state[b, i, 0], state[b, i, 1], state[b, i, 2] = s0, s1, s2
+        state[b, i, 3], state[b, i, 4] = s3, s4
+        if not (np.isfinite(s0) and np.isfinite(s1) and np.isfinite(s2) and np.isfinite(s3)
+                and np.isfinite(s4)):
+            bad += 1
+    t[b] = t[b] + dt
+    Mo = obst.shape[1]
+    for i in range(N):
+        hist[b, p, i, 0], hist[b, p, i, 1] = state[b, i, 0], state[b, i, 1]
+    for j in range(Mo):
+        hist[b, p, N + j, 0], hist[b, p, N + j, 1] = obst[b, j, 0], obst[b, j, 1]
+    for j in range(mover.shape[1]):
+        for ax in range(2):
+            z_, _, _ = _liss(t[b], mover[b, j, 0, ax], mover[b, j, 1, ax], mover[b, j, 2, ax],
+                             mover[b, j, 3, ax])
+            hist[b, p, N + Mo + j, ax] = z_
+    return bad
+
+
+@_inner
+def _sense(q, b, state, t, ref, hist, est, has_est, drops, sensed, vp, sens, lag_lo, lag_frac,
+           max_drops, gr, not_self, diam, weights, arena, draws_u, draws_ang, draws_g,
+           draws_drop, p, rewards, out_f, out_b):
+    """Stage 3 of world ``b`` (row ``q`` of the draws): the gate on the delayed centre, the
+    estimates with the noise of the draws, quantisation and dropouts, then the measurements
+    at the present centres (history slot ``p``) and, with ``rewards``, the reward terms."""
+    N, E = est.shape[1], est.shape[2]
+    H = hist.shape[1]
+    for i in range(N):
+        L, mu = vp[i, VP_L], vp[i, VP_MU]
+        x = state[b, i]
+        zx, zy = _front(x[0], x[1], x[2], L)
+        lo = (p - lag_lo[i]) % H
+        hi = (p - lag_lo[i] - 1) % H
+        fr = lag_frac[i]
+        zd1, _, _ = _liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0], ref[b, i, 2, 0],
+                          ref[b, i, 3, 0])
+        zd2, _, _ = _liss(t[b], ref[b, i, 0, 1], ref[b, i, 1, 1], ref[b, i, 2, 1],
+                          ref[b, i, 3, 1])
+        ex, ey = zx - zd1, zy - zd2
+        dmin = np.inf
+        margin = np.inf
+        cost = contact = False
+        for e in range(E):
+            px, py = hist[b, p, e, 0], hist[b, p, e, 1]
+            ox, oy = zx - px, zy - py
+            dist = np.sqrt(ox * ox + oy * oy)
+            # the gate: the delayed noise-free centre within R (see the world's docstring)
+            m1 = (1.0 - fr) * hist[b, lo, e, 0] + fr * hist[b, hi, e, 0]
+            m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
+            sx, sy = zx - m1, zy - m2
+            inside = (np.sqrt(sx * sx + sy * sy) <= sens[i, 5]) and not_self[i, e]
+            sensed[b, i, e] = inside
+            if inside:  # only entities in range are measured
+                if draws_u.size:
+                    n1, n2 = _dnoise(sens[i, 0], draws_u[q, i, e], draws_ang[q, i, e])
+                    m1, m2 = m1 + n1, m2 + n2
+                if draws_g.size:
+                    std = sens[i, 1]
+                    g1, g2 = _cnoise(draws_g[q, i, e, 0] * std, draws_g[q, i, e, 1] * std,
+                                     sens[i, 2] * std)
+                    m1, m2 = m1 + g1, m2 + g2
+                m1, m2 = _quant(m1, sens[i, 3]), _quant(m2, sens[i, 3])
+                fresh = True
+                if draws_drop.size:
+                    fresh = ((not (draws_drop[q, i, e] < sens[i, 4]))
+                             or drops[b, i, e] >= max_drops[i] or not has_est[b, i, e])
+                if fresh:
+                    est[b, i, e, 0], est[b, i, e, 1] = m1, m2
+                    drops[b, i, e] = 0
+                else:
+                    drops[b, i, e] += 1
+            else:
+                drops[b, i, e] = 0
+            has_est[b, i, e] = inside
+            if not_self[i, e]:
+                dmin = min(dmin, dist)
+                margin = min(margin, dist - gr[i, e])
+                if dist < gr[i, e]:
+                    cost = True
+                cx_, cy_ = x[0] - px, x[1] - py
+                if np.sqrt(cx_ * cx_ + cy_ * cy_) < 0.5 * (vp[i, VP_D] + diam[e]):
+                    contact = True
+        track = np.sqrt(ex * ex + ey * ey)
+        row = out_f[b, i]
+        row[F_DMIN], row[F_MARGIN], row[F_TRACK] = dmin, margin, track
+        out_b[b, i, B_COST], out_b[b, i, B_CONTACT] = cost, contact
+        if rewards:
+            r1, r2, r3, r4 = _rewards(track, row[F_U], row[F_U + 1], mu, cost, contact,
+                                      weights[0], weights[1], weights[2], weights[3])
+            row[F_REWARD], row[F_REWARD + 1], row[F_REWARD + 2], row[F_REWARD + 3] = (
+                r1, r2, r3, r4)
+        out_b[b, i, B_ARENA] = abs(zx) > arena or abs(zy) > arena
+        out_b[b, i, B_SPEED] = (abs(x[3]) > vp[i, VP_VLIM]) or (abs(x[4]) > vp[i, VP_WLIM])
+
+
+@_inner
+def _observe(b, state, t, ref, est, sensed, oconsts, omoving, K, obs, taken, dist):
+    """Stage 4 of world ``b``: the observation rows (:mod:`.observations`)."""
+    N, E = est.shape[1], est.shape[2]
+    for i in range(N):
+        x = state[b, i]
+        L = oconsts[i, 4]
+        zx, zy = _front(x[0], x[1], x[2], L)
+        row = obs[b, i]
+        for ax in range(2):
+            z_, v_, a_ = _liss(t[b], ref[b, i, 0, ax], ref[b, i, 1, ax], ref[b, i, 2, ax],
+                               ref[b, i, 3, ax])
+            row[O_ERR + ax] = (zx if ax == 0 else zy) - z_
+            row[O_REF_V + ax] = v_
+            row[O_REF_A + ax] = a_
+        row[O_VEL], row[O_VEL + 1] = _fvel(x[2], x[3], x[4], L)
+        row[O_COS], row[O_SIN] = np.cos(x[2]), np.sin(x[2])
+        row[O_V], row[O_OMEGA] = x[3], x[4]
+        for c in range(4):  # k, mu_bar, G, kappa
+            row[O_K + c] = oconsts[i, c]
+        for e in range(E):
+            taken[e] = False
+            if sensed[b, i, e]:
+                rx, ry = est[b, i, e, 0] - zx, est[b, i, e, 1] - zy
+                dist[e] = np.sqrt(rx * rx + ry * ry)
+            else:
+                dist[e] = np.inf
+        for j in range(K):
+            base = O_NB + 4 * j
+            best = -1
+            for e in range(E):  # the stable order: smallest distance, then index
+                if not taken[e] and sensed[b, i, e] and (best < 0 or dist[e] < dist[best]):
+                    best = e
+            if best < 0:
+                row[base] = row[base + 1] = row[base + 2] = row[base + 3] = 0.0
+                continue
+            taken[best] = True
+            row[base] = est[b, i, best, 0] - zx
+            row[base + 1] = est[b, i, best, 1] - zy
+            row[base + 2] = 1.0
+            row[base + 3] = 1.0 if omoving[best] else 0.0
+
+
+def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
+    """Stages ``first … last`` (:data:`.consts.STAGES`) of the worlds ``idx``, world by world;
+    returns ``(ptr, bad)``: the history's slot after the step and the number of vehicles whose
+    state is no longer finite. The arguments are those of :func:`.stages.run`."""
+    state, t, ref, obst, mover, hist, est, has_est, drops, sensed = st
+    action, torque, on, background, any_on, ptr, rewards = ctl
+    N, E = est.shape[1], est.shape[2]
+    (vp, sens, lag_lo, lag_frac, max_drops, gr, gR, gh, gK, not_self, diam, rule, dt,
+     substeps, arena, weights, eta, moving, cooperative) = _unpack(c, N, E)
+    draws_u, draws_ang, draws_g, draws_drop = dr
+    oconsts, omoving, K = oc
+    H = hist.shape[1]
+    p = (ptr + 1) % H if first <= 2 <= last else ptr
+    W = idx.shape[0]
+    # Scratch of every world, allocated once per call (rows inside the loop): z_i − ẑ_e of
+    # one vehicle, its values (17), the CBF-QP's constraints and its solver's scratch, the
+    # observation's neighbour selection.
+    rel_all, val_all, dist_all = np.empty((W, E, 2)), np.empty((W, E)), np.empty((W, E))
+    q_all = np.empty((W, 4, E))
+    qm_all = np.empty((W, E), dtype=np.bool_)
+    taken_all = np.empty((W, E), dtype=np.bool_)
+    bad = 0
+    for q in numba.prange(W):  # worlds are independent (threads when compiled parallel)
+        b = idx[q]
+        if first <= 0 <= last:
+            _command(b, state, t, ref, est, sensed, action, torque, background, vp, out_f,
+                     out_b)
+        if first <= 1 <= last and any_on:
+            _filter(b, est, sensed, on, vp, gr, gR, gh, gK, rule, eta, moving, cooperative, fc,
+                    out_f, out_b, rel_all[q], val_all[q], q_all[q, 0], q_all[q, 1],
+                    q_all[q, 2], qm_all[q], q_all[q, 3])
+        if first <= 2 <= last:
+            bad += _actuate(b, state, t, obst, mover, hist, torque, on, any_on, vp, dt,
+                            substeps, p, out_f, out_b)
+        if first <= 3 <= last:
+            _sense(q, b, state, t, ref, hist, est, has_est, drops, sensed, vp, sens, lag_lo,
+                   lag_frac, max_drops, gr, not_self, diam, weights, arena, draws_u, draws_ang,
+                   draws_g, draws_drop, p, rewards, out_f, out_b)
+        if first <= 4 <= last:
+            _observe(b, state, t, ref, est, sensed, oconsts, omoving, K, obs, taken_all[q],
+                     dist_all[q])
+    return p, bad
+
+
+PARALLEL_MIN_WORLDS = 64
+"""From this many worlds on, :func:`run` runs on all cores (numba threads, one world per
+iteration); below, one thread (the thread start-up would dominate)."""
+
+_RUN_SERIAL, _RUN_PARALLEL = _entry(_run), _entry(_run, parallel=True)
+
+ENTRY_KERNELS = {"run": _RUN_SERIAL, "run_parallel": _RUN_PARALLEL}
+"""Every kernel called from Python (numba dispatchers when numba is installed; their
+``stats.cache_hits``/``cache_misses`` tell whether a process loaded or compiled them)."""
+
+
+def run_for(n_worlds: int):
+    """The compiled :func:`run` for a world of ``n_worlds`` worlds: serial below
+    :data:`PARALLEL_MIN_WORLDS`, parallel from there (chosen once, when a world is built)."""
+    return _RUN_PARALLEL if n_worlds >= PARALLEL_MIN_WORLDS else _RUN_SERIAL

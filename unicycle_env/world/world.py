@@ -1,0 +1,1011 @@
+"""The batched world: B independent worlds × N vehicles, M static obstacles, P scripted movers.
+
+Every environment of the package (single-agent, multi-agent, vector, TorchRL) and every command
+steps a :class:`World`. All per-step work is array work over ``(B, N, ...)``; the physics is
+:mod:`unicycle_env.dynamics`, law (10) :mod:`unicycle_env.tracking`, the shield a
+:class:`safety.SafetyFilter` — nothing here re-implements an equation.
+
+Entities. Each vehicle senses the *entities* ``e = 0 … E−1``: the N vehicles (itself excluded),
+then the M obstacles, then the P movers. Distances are measured as in the paper, from the
+sensing vehicle's front point ``z_i`` to the entity's centre ``z_e^c`` (notes §5).
+
+Sensing (Assumption 4.2). At every control instant vehicle i receives, for each entity within
+its detection radius ``R_i`` (the region D_ij of the paper), an estimate
+``ẑ_e = z_e^c(t − T_i) + noise``, quantised, possibly lost (dropout: the last estimate is held).
+"Within R_i" is judged on the position the measurement reports: entity e is sensed iff
+``‖z_i(t) − z_e^c(t − T_i)‖ <= R_i`` (the delayed, noise-free centre against the present front
+point; with ``T_i = 0`` the true distance). The law (16)–(17) is zero beyond R in the
+*estimated* distance, so this gate and the law's support coincide up to the noise: the
+avoidance input never drops out while the delayed estimate is still inside h, as a gate on the
+present true distance did (Experiment 3, 1 s delay: off for 0.44 s from t ≈ 10.4 s with the
+estimate inside h; peak torque in the conflict 0.37 M against 0.24 M with this gate from
+diagonal headings, 0.47 M against 0.25 M from the scenario's edge headings). The
+interpolated centre is within ``T_i·η_e^c`` of the true one (24), so an entity truly within
+``R_i − T_i·η_e^c`` is sensed and (20)'s ``r̄ < R − Δ`` still puts the conflict region inside
+the gate. Entities out of range are not measured and their track is dropped, so the first
+sample after an entity enters range is always received. The random parts of the errors come
+from the world's :class:`~unicycle_env.world.noise.SensingNoise` (by default drawn from the
+env's generator for every pair each step, so its stream does not depend on the geometry). The
+delay uses linear interpolation in a history buffer of past centres, so the delay error is
+bounded by ``T_i ·`` (speed bound) exactly as in (24). The shield uses only these estimates.
+
+Time. Control runs at ``1/control_dt`` (default 50 Hz); wheel torques are held over the control
+period (zero-order hold) and (1) is integrated by RK4 with ``substeps`` steps (default 4);
+states agree to 1e-6 between 1 and 8 substeps over 10 s (tested).
+
+The step. One control period is the stages of :data:`~unicycle_env.world.consts.STAGES` —
+command, filter, actuate, sense, observe — each with a numpy implementation
+(:mod:`.stages`, the specification) and a compiled one (:mod:`.kernels`, numba) of the same
+signature. The world's backend (``backend=``) is chosen when it is built, and its plan when its
+filter or noise is set (:meth:`World.set_filter`, :meth:`World.set_noise`), never per step:
+with a built-in filter (:meth:`safety.base.SafetyFilter.compiled`) and the built-in noise the
+compiled step is one call; a filter of one's own runs its Python ``filter`` between two
+compiled calls, a geometric noise its ``draws`` between two more. What stays open is objects:
+the filter, the noise, the reward weights, the scenario, the metrics. The World itself is
+closed — it cannot be subclassed, and its attributes cannot be reassigned; its state arrays
+(``state``, ``est``, …) may be edited in place.
+
+Generators. :meth:`reset` and :meth:`step` take one ``numpy.random.Generator`` for all worlds
+or one per world (then world b equals a B = 1 world given that generator; the vector env
+uses this).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+import warnings
+from collections.abc import Mapping
+from typing import NamedTuple
+
+import numpy as np
+
+from safety.avoidance import RULES, UNSAFE_RULES
+from safety.avoidance_filter import AvoidanceFilter
+from safety.base import FilterInputs, SafetyFilter, is_no_filter, make_filter
+from safety.cbf import clearance
+from safety.design import AvoidanceDesign, agent_designs, check_control_period, max_control_dt
+
+from .. import dynamics as dyn
+from ..actions import acceleration_action, clip_to_disc
+from ..params import VehicleParams
+from ..scenarios import make_scenario
+from ..scenarios.base import Scenario
+from ..tracking import tracking_law
+from ..trajectories import lissajous
+from . import kernels, stages
+from .columns import B_ACTIVE, F_DIAG, F_NEAR, F_UFILT, F_Z, F_ZDOT, N_BOOL, N_FLOAT, StepOutput
+from .consts import FILTER_IDS, RULE_IDS, StepConsts, pack_consts
+from .noise import (
+    RandomNoise,
+    SensingNoise,
+    SensingView,
+    check_draws,
+    empty_draws,
+    random_draws,
+)
+
+__all__ = ["RewardWeights", "World", "StepSwitches", "StepPlan", "STATIC", "MOVING", "MAX_SUBSTEPS",
+           "MAX_WORLD_BYTES", "world_bytes", "SPEED_LIMIT_FACTOR", "BACKENDS"]
+
+STATIC, MOVING = 0, 1
+_LISSAJOUS_KEYS = ("center", "amp", "freq", "phase")
+BACKENDS = ("numpy", "compiled")
+"""The step's backends: the numpy stages (the specification) and the compiled ones (numba)."""
+
+SPEED_LIMIT_FACTOR = 2.0
+"""Over-speed termination: |v| > 2 F/k or |ω| > 2 tau_max/k. Under the bounded law (‖u‖ <=
+mu_bar, acceleration actions, or the shield acting) and ``k·control_dt <= 1`` Lemma 2.1 holds
+exactly under the torque hold (:mod:`safety.design`), so |v| <= F/k and the limit is never
+reached. It is reached by raw wheel-torque actions — (1) has no friction, so held torques
+accelerate without bound, shielded or not while nothing is sensed — and by control periods
+beyond ``1/k`` (the worlds refuse a shield there; unshielded vehicles at ``k·dt > 1`` can
+over-speed under law (10) too)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the named reward terms (each term is ``−weight · quantity``).
+
+    Attributes:
+        tracking: per metre of tracking error ‖z − z^d‖ [1/m].
+        effort: per unit of ``(‖u‖/mu_bar)²`` [-].
+        safety: per step with the cost flag set (inside an avoidance radius r) [-].
+        contact: once, on physical contact (bodies overlap) [-].
+
+    Each weight is a real number (``int``, ``float``, numpy scalar; not ``bool`` or ``str``:
+    ``TypeError``) that is finite and >= 0 (``ValueError``); it is stored as a float.
+    :meth:`coerce` also takes a dict of some of the names.
+    """
+
+    tracking: float = 1.0
+    effort: float = 0.01
+    safety: float = 1.0
+    contact: float = 10.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real):
+                raise TypeError(f"RewardWeights.{f.name} must be a real number (int or float, "
+                                f"not bool or str), got {v!r} ({type(v).__name__})")
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"RewardWeights.{f.name} must be a finite number >= 0, got {v!r}")
+            object.__setattr__(self, f.name, float(v))
+
+    @classmethod
+    def coerce(cls, value) -> RewardWeights:
+        """The weights ``value`` asks for: ``None`` (the defaults), a :class:`RewardWeights`,
+        or a mapping of some of the term names to weights (the others keep their defaults).
+
+        Raises:
+            TypeError: another type. ValueError: an unknown term name (listing the allowed).
+        """
+        names = [f.name for f in dataclasses.fields(cls)]
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        if isinstance(value, Mapping):
+            unknown = [k for k in value if k not in names]
+            if unknown:
+                raise ValueError(f"reward_weights has unknown key(s) "
+                                 f"{', '.join(sorted(map(repr, unknown)))}; allowed: "
+                                 f"{', '.join(names)}")
+            return cls(**value)
+        raise TypeError(f"reward_weights must be None, a RewardWeights or a dict of "
+                        f"{', '.join(names)} -> weight, got {type(value).__name__}")
+
+
+def _as_lissajous(refs, what: str = "reference") -> dict[str, np.ndarray]:
+    """Stack references (or mover paths) into Lissajous parameters ``(len(refs), 2)``;
+    ValueError for a path the world's stages cannot run."""
+    params = []
+    for ref in refs:
+        if not hasattr(ref, "lissajous"):
+            raise ValueError(
+                f"a World runs {what}s that are circles, figure-eights or set-points (one "
+                f"Lissajous form, which its compiled stages evaluate), got "
+                f"{type(ref).__name__}; a {type(ref).__name__} can be evaluated outside the "
+                "world (it is a Trajectory), not stepped in it")
+        params.append({k: np.broadcast_to(v, (2,)) for k, v in ref.lissajous().items()})
+    return {k: np.stack([p[k] for p in params]) if params else np.zeros((0, 2))
+            for k in ("center", "amp", "freq", "phase")}
+
+MAX_SUBSTEPS = 1000
+"""Largest ``substeps`` (RK4 steps per control period) a :class:`World` takes. States agree to
+1e-6 between 1 and 8 substeps (module docstring); 1000 (a 20 µs step at 50 Hz) is far beyond
+any use, and a larger count only makes a step slower (``substeps=10**9`` never returned)."""
+
+MAX_WORLD_BYTES = 4 * 2**30
+"""Largest estimated memory of a :class:`World`'s arrays (:func:`world_bytes`): 4 GiB. Enough
+for 8192 worlds of 4 vehicles or about 200 worlds of 256 vehicles; a larger request (many
+worlds, vehicles or obstacles, or a long sensing delay over a short control period) is refused
+with the estimate instead of exhausting the machine's memory."""
+
+
+def world_bytes(n_worlds: int, n_vehicles: int, n_entities: int, history: float) -> float:
+    """Estimated peak memory [bytes] of a world: 8-byte floats ``B·(2·H·E + 40·N·E + 64·N)``
+    for B worlds, N vehicles, E entities and H history steps (the delayed centres ``(B, H, E,
+    2)``, then the per-pair estimates, masks and step temporaries: peaks of about 35 floats per
+    vehicle-entity pair were measured)."""
+    B, N, E = (float(min(n, 2**62)) for n in (n_worlds, n_vehicles, n_entities))
+    return 8.0 * B * (2.0 * min(float(history), 1e30) * E + 40.0 * N * E + 64.0 * N)
+
+
+class StepSwitches(NamedTuple):
+    """The switches of one kind of step, checked once (:meth:`World.switches`): pass them to
+    :meth:`World.step` (``switches=``) to step with them."""
+
+    torque: np.ndarray      # (N,) wheel-torque actions (not the scripted vehicles')
+    on: np.ndarray          # (1, N) or (B, N) the vehicles whose filter is on
+    background: np.ndarray  # (N,) scripted vehicles (law (10))
+    any_on: bool            # some filter is on
+    filter: SafetyFilter    # the world's filter they were made for
+
+
+class StepPlan(NamedTuple):
+    """How a :class:`World` steps (:attr:`World.plan`)."""
+
+    backend: str   # "compiled" or "numpy"
+    filter: str    # "compiled" (inside the step's call), "python" (its own filter() between
+    #                two calls) or "none"
+    noise: str     # "compiled" (the built-in, drawn before the call), "numpy" (the built-in
+    #                on the numpy backend) or "python" (a noise hook)
+    calls: int     # calls of the stages per step (1: everything fused)
+
+
+class _Plan(NamedTuple):
+    """How the world steps, chosen when its filter or noise is set."""
+
+    run: object             # stages.run or a compiled kernel (the same signature)
+    hook: bool              # the filter runs as its Python filter() (else compiled, stage 1)
+    fc: tuple               # the compiled filter's options (FILTER_IDS kind, γ, ε, robust, D)
+    n_float: int            # float columns: N_FLOAT + the filter's diagnostics
+
+
+_NO_OBS = np.zeros((0, 0, 0), dtype=np.float32)
+_NO_DRAWS = tuple(empty_draws())
+_MUTABLE = frozenset({"ptr", "_plan", "filter", "noise", "_noise_builtin", "_warned",
+                      "_filter_consts", "_idle"})
+"""Attributes a World changes itself after construction (through its methods)."""
+
+
+class World:
+    """B worlds of one scenario family, stepped together.
+
+    Args:
+        scenario: a registered scenario name (with its default options), a
+            :class:`~unicycle_env.scenarios.Scenario` or a generator with ``sample``.
+        n_worlds: B (an int >= 1; the arrays must fit :data:`MAX_WORLD_BYTES`).
+        control_dt: control period [s] (> 0).
+        substeps: RK4 steps per control period (an int in ``[1, MAX_SUBSTEPS]``).
+        shield: the safety filter (:func:`safety.base.make_filter`): ``True``/
+            ``"avoidance"`` (the paper's law (16), the default), ``False``/``"none"`` (no
+            filter: nobody shields), another registered name or a
+            :class:`safety.SafetyFilter` instance.
+        shielded_agents: which vehicles run the filter by default: ``None`` (the scenario's
+            shielding vehicles), ``(N,)`` booleans, or vehicle indices.
+        rule: composition rule for several sensed entities, see :data:`safety.avoidance.RULES`
+            (used by the paper's law; other filters may read it from ``inputs.rule``).
+        reward_weights: :class:`RewardWeights`, a dict of some of its names (see
+            :meth:`RewardWeights.coerce`) or None (the defaults).
+        noise: the sensing noise (:class:`~unicycle_env.world.noise.SensingNoise`; default
+            :class:`~unicycle_env.world.noise.RandomNoise`).
+        backend: ``"numpy"``, ``"compiled"`` (numba) or None (compiled when numba is installed
+            and ``UNICYCLE_BACKEND`` is not ``numpy``).
+        allow_unsafe_period: lift the refusal of a filter at ``k·control_dt > 1``
+            (:func:`safety.design.check_control_period`), only to measure what that refusal
+            prevents (``unicycle adversary``).
+
+    Wrong types raise ``TypeError``, wrong values ``ValueError``, each naming the argument.
+    The structure (N, M, P, vehicle parameters, designs, sensing) is fixed at construction from
+    ``scenario.sample(default_rng(0))``; every reset samples a new episode of the same shape.
+    """
+
+    def __init_subclass__(cls, **kwargs):
+        raise TypeError("World is closed: its extension points are objects — the safety filter "
+                        "(shield=, set_filter), the sensing noise (noise=, set_noise), the "
+                        "reward weights, the scenario, the metrics — not overridden methods")
+
+    def __init__(self, scenario, n_worlds: int = 1, *, control_dt: float = 0.02,
+                 substeps: int = 4, shield="avoidance", shielded_agents=None,
+                 rule: str = "most_urgent", reward_weights: RewardWeights | None = None,
+                 noise: SensingNoise | None = None, backend: str | None = None,
+                 allow_unsafe_period: bool = False):
+        for name, value, hi in (("n_worlds", n_worlds, None), ("substeps", substeps,
+                                                               MAX_SUBSTEPS)):
+            allowed = f"an int >= 1{'' if hi is None else f' and <= {hi} (MAX_SUBSTEPS)'}"
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                raise TypeError(f"{name} must be {allowed}, got {value!r} "
+                                f"({type(value).__name__})")
+            if value < 1 or (hi is not None and value > hi):
+                raise ValueError(f"{name} must be {allowed}, got {value!r}")
+        if isinstance(control_dt, bool) or not isinstance(control_dt, numbers.Real):
+            raise TypeError(f"control_dt must be a real number (int or float) > 0 [s], got "
+                            f"{control_dt!r} ({type(control_dt).__name__})")
+        if not (math.isfinite(control_dt) and control_dt > 0):
+            raise ValueError(f"control_dt must be a finite number > 0 [s], got {control_dt!r}")
+        if isinstance(scenario, str):  # a registered name, with its default options
+            scenario = make_scenario(scenario)
+        if not hasattr(scenario, "sample"):
+            raise TypeError(f"scenario must be a name, a Scenario or a generator with "
+                            f"sample(rng), got {type(scenario).__name__}")
+        if rule not in RULES:
+            raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+        if backend is None:
+            backend = "compiled" if kernels.enabled() else "numpy"
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS} or None, got {backend!r}")
+        if backend == "compiled" and not kernels.available():
+            raise ValueError("backend='compiled' needs numba (pip install numba, the 'fast' "
+                             "extra); use backend='numpy'")
+        self.backend = backend
+        self.allow_unsafe_period = bool(allow_unsafe_period)
+        self.family = scenario
+        self.template: Scenario = scenario.sample(np.random.default_rng(0))
+        tpl = self.template
+        self.B, self.N = int(n_worlds), len(tpl.agents)
+        self.M, self.P = len(tpl.obstacles), len(tpl.movers)
+        self.E = self.N + self.M + self.P
+        if self.N == 0:
+            raise ValueError("a scenario needs at least one vehicle")
+        for what, paths in (("reference", [a.reference for a in tpl.agents]),
+                            ("mover path", [m.path for m in tpl.movers])):
+            _as_lissajous(paths, what)  # refused here, at make, not at the first reset
+        self.dt, self.substeps, self.rule = float(control_dt), int(substeps), rule
+        self.weights = RewardWeights.coerce(reward_weights)
+        self.params: VehicleParams = VehicleParams.stack([a.params for a in tpl.agents])
+        p = self.params
+        n = np.ones(self.N)
+        self.k, self.mu_bar, self.L = (_ro(np.asarray(v, float) * n) for v in (p.k, p.mu_bar, p.L))
+        # Over-speed termination limits [m/s], [rad/s] (SPEED_LIMIT_FACTOR).
+        self.v_limit = _ro(SPEED_LIMIT_FACTOR * np.asarray(p.v_max, float) * n)
+        self.omega_limit = _ro(SPEED_LIMIT_FACTOR * np.asarray(p.omega_max, float) * n)
+        self.G = _ro(np.array([a.G for a in tpl.agents], float))
+        self.kappa = _ro(np.array([a.kappa for a in tpl.agents], float))
+        self.shielded_agents = _ro(self._agent_mask(shielded_agents,
+                                                    np.array([a.shield for a in tpl.agents])))
+
+        # Entities and their kinds.
+        self.kind = _ro(np.array([MOVING] * self.N + [STATIC] * self.M + [MOVING] * self.P))
+        self.cooperative = _ro(np.arange(self.E) < self.N)
+        self.diam = _ro(np.concatenate([np.asarray(p.d, dtype=float) * n,
+                                        [o.diameter for o in tpl.obstacles],
+                                        [m.diameter for m in tpl.movers]]))
+        self.speed_bounds = _ro(np.concatenate([np.asarray(p.v_max, dtype=float) * n,
+                                                np.zeros(self.M),
+                                                [m.speed_bound for m in tpl.movers]]))
+        not_self = np.ones((self.N, self.E), dtype=bool)
+        not_self[np.arange(self.N), np.arange(self.N)] = False
+        self.not_self = _ro(not_self)
+
+        # Designs: per vehicle and kind, broadcast to (N, E) gain tables.
+        self.designs: list[dict[str, AvoidanceDesign]] = agent_designs(tpl, self.dt)
+        # Sampled data: a shield needs k·control_dt <= 1 (safety.design, Lemma 2.1 under the
+        # torque hold); checked for the default shields here and for others when switched on.
+        self._all_periods_ok = bool(np.all(self.dt <= max_control_dt(self.params)
+                                           * (1 + 1e-12)))
+        self._warned = False  # the unsafe-rule warning, once per world
+        names = {STATIC: "static", MOVING: "moving"}
+        table = {key: np.zeros((self.N, self.E))
+                 for key in ("r", "R", "h", "K_a", "Delta", "Delta_hold")}
+        for i, ds in enumerate(self.designs):
+            fallback = next(iter(ds.values()))  # for pairs that never occur (itself)
+            for e in range(self.E):
+                d = ds.get(names[self.kind[e]], fallback)
+                for key in table:
+                    table[key][i, e] = getattr(d, key)
+        self.gain_r, self.gain_R, self.gain_h = (_ro(table[k]) for k in ("r", "R", "h"))
+        self.gain_K, self.Delta = _ro(table["K_a"]), _ro(table["Delta"])
+        self.Delta_hold = _ro(table["Delta_hold"])  # (η_z + η_j^c)·control_dt of each design
+        self.R = _ro(np.array([a.R for a in tpl.agents], float))
+
+        # Sensing parameters per vehicle.
+        self.sensing = sens = tuple(a.sensing for a in tpl.agents)
+        self.delay = _ro(np.array([s.delay for s in sens], float))
+        self.noise_radius = _ro(np.array([s.noise_radius for s in sens], float))
+        self.noise_std = _ro(np.array([s.noise_std for s in sens], float))
+        self.noise_clip = _ro(np.array([s.noise_clip for s in sens], float))
+        self.quant = _ro(np.array([s.quantization for s in sens], float))
+        self.dropout = _ro(np.array([s.dropout_prob for s in sens], float))
+        self.max_drops = _ro(np.array([
+            np.iinfo(np.int64).max if s.max_dropout_time is None
+            else int(math.floor(s.max_dropout_time / self.dt + 1e-9)) for s in sens]))
+        self._sources = (bool(np.any(self.noise_radius > 0)), bool(np.any(self.noise_std > 0)),
+                         bool(np.any(self.dropout > 0)))
+        need = world_bytes(self.B, self.N, self.E, float(np.max(self.delay)) / self.dt + 2)
+        if need > MAX_WORLD_BYTES:
+            raise ValueError(
+                f"n_worlds = {self.B} worlds of {self.N} vehicles and {self.E} entities with a "
+                f"{float(np.max(self.delay)):.3g} s sensing delay at control_dt = {self.dt:g} s "
+                f"need about {need / 2**30:.3g} GiB of arrays (world_bytes), more than "
+                f"MAX_WORLD_BYTES = {MAX_WORLD_BYTES / 2**30:g} GiB; use fewer worlds, vehicles "
+                "or obstacles, or a shorter delay")
+        steps = self.delay / self.dt
+        self._lag_lo = _ro(np.floor(steps + 1e-12).astype(np.int64))
+        self._lag_frac = _ro(steps - self._lag_lo)
+        self.H = int(self._lag_lo.max()) + 2
+        self.bounds = scenario.bounds()
+        self._allocate()
+        wt = self.weights
+        cols = {"rho": p.rho, "m": p.m, "l": p.l, "J": p.J, "M": p.M, "k": p.k, "L": p.L,
+                "mu_bar": p.mu_bar, "G": self.G, "kappa": self.kappa, "d": p.d,
+                "v_limit": self.v_limit, "omega_limit": self.omega_limit}
+        from .consts import VP_COLUMNS
+
+        self.consts = StepConsts(
+            vp=_ro(np.stack([np.asarray(cols[k], float) * n for k in VP_COLUMNS], axis=-1)),
+            sens=_ro(np.stack([self.noise_radius, self.noise_std, self.noise_clip, self.quant,
+                               self.dropout, self.R], axis=-1)),
+            lag_lo=self._lag_lo, lag_frac=self._lag_frac, max_drops=self.max_drops,
+            gain_r=self.gain_r, gain_R=self.gain_R, gain_h=self.gain_h, gain_K=self.gain_K,
+            not_self=self.not_self, diam=self.diam, rule=RULE_IDS[rule], dt=self.dt,
+            substeps=self.substeps, arena=float(self.bounds["arena"]),
+            weights=_ro(np.array([wt.tracking, wt.effort, wt.safety, wt.contact], float)),
+            eta=self.speed_bounds, moving=_ro((self.kind == MOVING).astype(float)),
+            cooperative=self.cooperative)
+        """The constants every stage reads (:class:`~unicycle_env.world.consts.StepConsts`)."""
+        self._c = pack_consts(self.consts)
+        self._all = np.arange(self.B, dtype=np.int64)
+        self._no_oc = (np.zeros((self.N, 5)), np.zeros(self.E, dtype=bool), 0)
+        self._idle = (np.zeros((self.B, self.N, N_FLOAT)), np.zeros((self.B, self.N, N_BOOL),
+                                                                    bool))
+        self.noise: SensingNoise = RandomNoise()
+        self._noise_builtin = True
+        self.filter: SafetyFilter = make_filter("none")
+        self.set_filter(shield)
+        self.set_noise(noise)
+        self.__dict__["_closed"] = True
+
+    def __setattr__(self, name, value):
+        if self.__dict__.get("_closed") and name not in _MUTABLE:
+            what = ("edit it in place (world.state[...] = ...)"
+                    if isinstance(self.__dict__.get(name), np.ndarray)
+                    and self.__dict__[name].flags.writeable
+                    else "it is fixed at construction: build a new World")
+            raise AttributeError(f"World.{name} cannot be assigned: {what} (World is closed; "
+                                 "set_filter and set_noise change its filter and noise)")
+        object.__setattr__(self, name, value)
+
+    def __delattr__(self, name):
+        raise AttributeError(f"World.{name} cannot be deleted (World is closed)")
+
+    # --- the filter, the noise and the plan -------------------------------------------------
+    def set_filter(self, shield) -> None:
+        """Make ``shield`` (a spec of :func:`safety.base.make_filter`) the world's filter and
+        choose how it runs: compiled when the backend is compiled and the filter has a
+        compiled stage (:meth:`safety.base.SafetyFilter.compiled`), else its own ``filter``
+        between two compiled calls. Checked like the constructor's (``k·control_dt <= 1`` for
+        the default shields). Switches made before (:meth:`switches`) must be made again."""
+        f = make_filter(shield)
+        spec = None if self.backend == "numpy" else f.compiled()
+        if spec is None:
+            fc = (0, 0.0, 1.0, 0.0, np.zeros((self.N, self.E)))
+        elif spec.kind == "avoidance":
+            fc = (FILTER_IDS["avoidance"], 0.0, 1.0, 0.0, np.zeros((self.N, self.E)))
+        elif spec.kind == "cbf-qp":
+            D = f.distances(self.gain_r, self.Delta, self.Delta_hold,
+                            clearance(self.L, 0.5 * self.diam))
+            fc = (FILTER_IDS["cbf-qp"], float(spec.gamma), float(spec.boundary_layer),
+                  float(spec.robust), np.ascontiguousarray(D, dtype=float))
+        else:  # pragma: no cover - safety.base.CompiledFilter checks its kind
+            raise ValueError(f"unknown compiled filter kind {spec.kind!r}")
+        run = stages.run if self.backend == "numpy" else kernels.run_for(self.B)
+        if spec is not None:  # what the compiled stage read stays as it was read
+            object.__setattr__(f, "_compiled_in", True)
+        self.filter = f
+        self._plan = _Plan(run=run, hook=spec is None and not is_no_filter(f), fc=fc,
+                           n_float=N_FLOAT + len(f.diagnostics))
+        self._filter_consts = None  # FilterInputs' constant part, made at the first hook call
+        self._idle = (np.zeros((self.B, self.N, self._plan.n_float)), self._idle[1])
+        self.check_shield_period(self.shielded)
+
+    def set_noise(self, noise: SensingNoise | None) -> None:
+        """Make ``noise`` (a :class:`~unicycle_env.world.noise.SensingNoise`, None: the
+        built-in :class:`~unicycle_env.world.noise.RandomNoise`) the world's sensing noise."""
+        if noise is None:
+            noise = RandomNoise()
+        if not isinstance(noise, SensingNoise):
+            raise TypeError(f"noise must be a unicycle_env.world.noise.SensingNoise, got "
+                            f"{type(noise).__name__}")
+        self.noise = noise
+        self._noise_builtin = type(noise) is RandomNoise
+
+    @property
+    def plan(self) -> StepPlan:
+        """How a step runs (:class:`StepPlan`): the backend, and where the filter and the
+        noise run — chosen when they were set, never per step."""
+        compiled = self.backend == "compiled"
+        filt = ("none" if is_no_filter(self.filter) else
+                "python" if self._plan.hook else "compiled")
+        noise = ("compiled" if compiled and self._noise_builtin and not self.noise.geometric
+                 else "numpy" if self._noise_builtin else "python")
+        calls = 1 + (filt == "python") + bool(self.noise.geometric)
+        return StepPlan(self.backend, filt, noise, calls)
+
+    @property
+    def shielded(self) -> np.ndarray:
+        """``(N,)`` the vehicles that run the world's filter by default (none with
+        :class:`~safety.base.NoFilter`); :meth:`step`'s ``shielded`` overrides it per step."""
+        return (np.zeros(self.N, dtype=bool) if is_no_filter(self.filter)
+                else self.shielded_agents.copy())
+
+    def _agent_mask(self, agents, default: np.ndarray) -> np.ndarray:
+        """``(N,)`` bools from ``None`` (``default``), N booleans or vehicle indices."""
+        if agents is None:
+            return default.astype(bool)
+        items = list(agents) if isinstance(agents, (set, frozenset, list, tuple)) else None
+        allowed = (f"shielded_agents must be None, {self.N} booleans or vehicle indices in "
+                   f"[0, {self.N})")
+        if items is not None and len({isinstance(x, (bool, np.bool_)) for x in items}) > 1:
+            raise TypeError(f"{allowed}, not a mix of both: got {agents!r}")
+        arr = np.asarray(items if items is not None else agents)
+        if arr.dtype == bool:
+            if arr.shape != (self.N,):
+                raise ValueError(f"{allowed}, got {arr.size} booleans")
+            return arr.copy()
+        if arr.size and (arr.dtype.kind not in "iu" or arr.ndim != 1):
+            raise TypeError(f"{allowed}, got {agents!r}")
+        if arr.size and (arr.min() < 0 or arr.max() >= self.N):
+            raise ValueError(f"{allowed}, got {arr.tolist()}")
+        mask = np.zeros(self.N, dtype=bool)
+        mask[arr.astype(np.intp)] = True
+        return mask
+
+    def switches(self, *, torque=None, shielded=None, background=None) -> StepSwitches:
+        """The switches of :meth:`step`, checked once, for steps that reuse them.
+
+        Args:
+            torque: ``(N,)`` bools, True where the action is ``"wheel_torque"`` (``a·M``), else
+                ``"acceleration"`` (see :mod:`unicycle_env.actions`); default all acceleration.
+            shielded: ``(N,)`` or ``(B, N)`` switches of the world's filter; default
+                :attr:`shielded`. With :class:`~safety.base.NoFilter` nobody shields.
+            background: ``(N,)`` bools, True for vehicles whose action is replaced by law (10)
+                (:meth:`tracking_actions`): the envs' scripted vehicles. They act in
+                accelerations.
+
+        Raises:
+            TypeError: switches that are not numpy booleans. ValueError: a wrong shape, or a
+                filter switched on for a vehicle whose ``k·control_dt > 1``.
+        """
+        on = self.shielded if shielded is None else shielded
+        if np.shape(on) not in ((self.N,), (self.B, self.N)):
+            raise ValueError(f"shielded must have shape {(self.N,)} or {(self.B, self.N)}, got "
+                             f"{np.shape(on)}")
+        for name, flags in (("shielded", on), ("torque", torque), ("background", background)):
+            if flags is not None and np.asarray(flags).dtype != bool:
+                raise TypeError(f"{name} must be booleans (numpy bool array), got dtype "
+                                f"{np.asarray(flags).dtype}")
+            if name != "shielded" and flags is not None and np.shape(flags) != (self.N,):
+                raise ValueError(f"{name} must have shape {(self.N,)}, got {np.shape(flags)}")
+        if is_no_filter(self.filter):
+            on = np.zeros(self.N, dtype=bool)
+        else:
+            self.check_shield_period(on)
+        on = np.array(on, dtype=bool)  # copies: later changes of the caller's arrays stay out
+        bg = np.zeros(self.N, bool) if background is None else np.array(background, bool)
+        tq = np.zeros(self.N, bool) if torque is None else np.array(torque, bool) & ~bg
+        on = np.ascontiguousarray(on.reshape(1, self.N) if on.ndim == 1 else on)
+        return StepSwitches(torque=tq, on=on, background=bg, any_on=bool(on.any()),
+                            filter=self.filter)
+
+    def step(self, action: np.ndarray, rng, *, torque=None, shielded=None, background=None,
+             switches: StepSwitches | None = None, layout=None) -> StepOutput:
+        """Advance every world by one control period.
+
+        Args:
+            action: ``(B, N, 2)`` real numbers, finite; clipped here to ``[-1, 1]`` (the only
+                clipping).
+            rng: the env's generator (the sensing noise's draws), or one per world.
+            torque, shielded, background: the switches of :meth:`switches`, or
+            switches: made once by :meth:`switches` (then the three are not given).
+            layout: an :class:`~unicycle_env.world.observations.ObservationLayout` of this
+                world: its observations of the new state are built in the same call
+                (``out.obs``).
+
+        Returns:
+            The :class:`~unicycle_env.world.columns.StepOutput` of the step: per-vehicle named
+            columns (the measurements, ``u_nominal``, ``u``, ``action``, ``shield_active``,
+            ``saturated`` — True whenever a requested torque exceeded ±M, the filter's request
+            on a torque action included —, ``torques`` (applied, within ±M),
+            ``requested_torques``, ``shield_diagnostics`` (the filter's named ``(B, N)``
+            diagnostics, such as ``V``), ``reward_terms``), ``out.obs`` with a layout.
+
+        Raises:
+            ValueError: a wrong shape, a non-finite action, or a filter switched on for a
+                vehicle whose ``k·control_dt > 1``. FloatingPointError: a non-finite state.
+        """
+        if switches is None:
+            switches = self.switches(torque=torque, shielded=shielded, background=background)
+        elif not (torque is None and shielded is None and background is None):
+            raise TypeError("give the switches either made (switches=) or as torque=, "
+                            "shielded=, background=, not both")
+        if (type(action) is not np.ndarray or action.dtype != np.float64
+                or not action.flags.c_contiguous):
+            raw = np.asarray(action)
+            if raw.dtype.kind not in "fiu":
+                raise ValueError(f"action must be an array of real numbers, got dtype "
+                                 f"{raw.dtype}")
+            action = np.ascontiguousarray(raw, dtype=np.float64)
+        if action.shape != (self.B, self.N, 2):
+            raise ValueError(f"action must have shape {(self.B, self.N, 2)} (worlds, vehicles, "
+                             f"2), got {action.shape}")
+        if not np.isfinite(action).all():
+            b, i = np.argwhere(~np.isfinite(action).all(axis=-1))[0]
+            raise ValueError(f"action must be finite: world {b}, vehicle {i} has "
+                             f"{action[b, i].tolist()}")
+        return self.advance(action, self._check_rng(rng), switches, layout)
+
+    def advance(self, action: np.ndarray, rng, switches: StepSwitches,
+                layout=None) -> StepOutput:
+        """:meth:`step` of a checked action (a finite C-contiguous float64 ``(B, N, 2)`` array),
+        generator and switches: the envs' path, which validated them. See :meth:`step`."""
+        if switches.filter is not self.filter:
+            raise ValueError("these switches were made for another filter (set_filter since): "
+                             "make them again with world.switches(...)")
+        plan = self._plan
+        B, N = self.B, self.N
+        out_f = np.empty((B, N, plan.n_float))
+        out_b = np.empty((B, N, N_BOOL), dtype=np.bool_)
+        if layout is not None:
+            obs, oc, last = np.empty((B, N, layout.dim), np.float32), layout._stage, 4
+        else:
+            obs, oc, last = _NO_OBS, self._no_oc, 3
+        st, c, fc, idx, run = self._st, self._c, plan.fc, self._all, plan.run
+        ctl = (action, switches.torque, switches.on, switches.background, switches.any_on,
+               self.ptr, True)
+        hook = plan.hook and switches.any_on
+        if self.noise.geometric:  # draws after the move, at the geometry they are for
+            if hook:
+                run(0, 0, idx, st, ctl, c, fc, _NO_DRAWS, out_f, out_b, oc, obs)
+                self._run_filter(out_f, out_b, switches)
+            ptr, bad = run(2 if hook else 0, 2, idx, st, ctl, c, fc, _NO_DRAWS, out_f,
+                           out_b, oc, obs)
+            ctl = ctl[:5] + (ptr, True)
+            run(3, last, idx, st, ctl, c, fc, self._draws(rng, idx, ptr), out_f, out_b, oc,
+                obs)
+        else:
+            draws = self._draws(rng, idx, self.ptr)
+            if hook:
+                run(0, 0, idx, st, ctl, c, fc, draws, out_f, out_b, oc, obs)
+                self._run_filter(out_f, out_b, switches)
+            ptr, bad = run(2 if hook else 0, last, idx, st, ctl, c, fc, draws, out_f, out_b,
+                           oc, obs)
+        self.__dict__["ptr"] = ptr  # (World.__setattr__ checks assignments from outside)
+        if bad:
+            b, i = np.argwhere(~np.isfinite(self.state).all(axis=-1))[0]
+            raise FloatingPointError(f"the state of world {b}, vehicle {i} is not finite: "
+                                     f"{self.state[b, i].tolist()}")
+        return StepOutput(out_f, out_b, self.filter.diagnostics, self.t.copy(),
+                          obs if layout is not None else None)
+
+    def _run_filter(self, out_f, out_b, switches: StepSwitches) -> None:
+        """The filter stage as the filter's own Python: on u^o within the disc (column
+        ``u_filtered``, written by the command stage), checked like every filter's output
+        (:meth:`filter_outputs`), written back where it acted."""
+        on = np.broadcast_to(switches.on, (self.B, self.N))
+        u_in = out_f[:, :, F_UFILT:F_UFILT + 2].copy()
+        inputs = self._inputs(u_in.copy(), out_f[:, :, F_Z:F_Z + 2].copy(),
+                              out_f[:, :, F_ZDOT:F_ZDOT + 2].copy(), on)
+        u, active, diag = self.filter_outputs(self.filter.filter(inputs), u_in, on)
+        out_f[:, :, F_UFILT:F_UFILT + 2] = u
+        out_b[:, :, B_ACTIVE] = active
+        for j, name in enumerate(self.filter.diagnostics):
+            out_f[:, :, F_DIAG + j] = diag[name]
+
+    def _draws(self, rng, idx, p: int):
+        """The noise's draws of a sensing update of worlds ``idx`` with the history's present
+        slot ``p``: from the one generator, or world by world from each world's own (the
+        built-in noise's unchecked, any other's checked by :func:`.noise.check_draws`)."""
+        noise = self.noise
+        if isinstance(rng, np.random.Generator):
+            if self._noise_builtin:  # the built-in noise reads no geometry: no view
+                return random_draws(rng, (len(idx), self.N, self.E), self._sources)
+            view = SensingView(self, idx, p)
+            d = noise.draws(rng, view)
+            return tuple(d if self._noise_builtin else check_draws(d, view, repr(noise)))
+        parts = []
+        for b in idx:
+            view = SensingView(self, np.array([b]), p)
+            d = noise.draws(rng[b], view)
+            parts.append(d if self._noise_builtin else check_draws(d, view, repr(noise)))
+        return tuple(np.concatenate([q[j] for q in parts]) if parts[0][j].size else parts[0][j]
+                     for j in range(4))
+
+    def filter_outputs(self, res, u_nominal: np.ndarray, on: np.ndarray):
+        """``(u, active, diagnostics)`` of a filter's result ``res`` for the disc-bounded
+        nominal inputs ``u_nominal`` ``(B, N, 2)`` and switches ``on`` ``(B, N)``: u bounded to
+        ‖u‖ <= mu_bar and equal to ``u_nominal`` bit for bit where the filter is off or did
+        not act; the flags (default: where u differs from ``u_nominal``), and the declared
+        diagnostics as ``(B, N)`` floats.
+
+        Raises:
+            ValueError: the filter returned something else than ``u`` or ``(u, dict)``, a u
+                of a wrong shape, complex or non-finite, ``active`` not booleans of shape
+                ``(B, N)``, or diagnostics other than its declared ones, of a wrong shape or
+                non-finite.
+        """
+        f = self.filter
+        who = f"safety filter {f.name!r} ({type(f).__name__})"
+        shape = (self.B, self.N)
+        if isinstance(res, tuple):
+            if len(res) != 2 or not isinstance(res[1], Mapping):
+                raise ValueError(f"{who} must return u or (u, dict of diagnostics), got a "
+                                 f"tuple of {len(res)}" + ("" if len(res) != 2 else
+                                                           f" with a {type(res[1]).__name__}"))
+            u, diag = res
+        else:
+            u, diag = res, {}
+        u = np.asarray(u)
+        real = u.dtype.kind in "fiu"
+        if real:
+            with np.errstate(over="ignore"):
+                u = u.astype(float)  # float64; a long double beyond its range is then inf
+        if not real or u.shape != shape + (2,) or not np.isfinite(u).all():
+            raise ValueError(f"{who} must return finite real inputs of shape {shape + (2,)}, "
+                             f"got dtype {u.dtype} and shape {u.shape}"
+                             + ("" if u.shape != shape + (2,) or not real
+                                else " with non-finite entries (as float64)"))
+        big = np.abs(u).max(axis=-1, keepdims=True)
+        huge = big > 1e150
+        u = np.where(huge, u * (1e150 / np.where(huge, big, 1.0)), u)  # a finite norm
+        diag = dict(diag)
+        active = diag.pop("active", None)
+        if set(diag) != set(f.diagnostics):
+            missing, extra = set(f.diagnostics) - set(diag), set(diag) - set(f.diagnostics)
+            raise ValueError(f"{who} must return exactly its declared diagnostics "
+                             f"{tuple(f.diagnostics)} (and optionally 'active'); missing "
+                             f"{sorted(missing)}, undeclared {sorted(extra)}")
+        u = clip_to_disc(u, self.mu_bar)
+        if active is None:
+            active = np.any(u != u_nominal, axis=-1)
+        active = np.asarray(active)
+        if active.dtype != bool or active.shape != shape:
+            raise ValueError(f"{who}: 'active' must be booleans of shape {shape}, got dtype "
+                             f"{active.dtype} and shape {active.shape}")
+        active = active & on
+        for name, val in diag.items():
+            val = np.asarray(val)
+            ok = val.dtype.kind in "biuf"
+            if ok:
+                with np.errstate(over="ignore"):
+                    val = val.astype(float)
+            if not ok or val.shape != shape or not np.isfinite(val).all():
+                raise ValueError(f"{who}: diagnostic {name!r} must be finite real numbers of "
+                                 f"shape {shape}, got dtype {val.dtype} and shape {val.shape}")
+            diag[name] = val
+        return np.where(active[..., None], u, u_nominal), active, diag
+
+    def _inputs(self, u_nominal, z, z_dot, on) -> FilterInputs:
+        """The :class:`~safety.base.FilterInputs` of the current state: read-only arrays, so a
+        filter cannot change the world through them (not even by setting the flag back)."""
+        const = self._filter_consts
+        if const is None:
+            ones = np.ones(self.N)
+            const = self._filter_consts = dict(
+                kinds=self.kind, cooperative=self.cooperative, radii=_ro(0.5 * self.diam),
+                speed_bounds=self.speed_bounds, mu_bar=self.mu_bar, k=_ro(self.k * ones),
+                L=self.L, r=self.gain_r, R=self.gain_R, h=self.gain_h, K_a=self.gain_K,
+                Delta=self.Delta, Delta_hold=self.Delta_hold, rule=self.rule, dt=self.dt)
+        on = _frozen(np.array(on, dtype=bool))
+        return FilterInputs(u_nominal=_frozen(u_nominal), z=_frozen(z), z_dot=_frozen(z_dot),
+                            estimates=_frozen(self.est.copy()),
+                            sensed=_frozen(self.sensed.copy()), on=on, shielding=on,
+                            t=_frozen(self.t.copy()), **const)
+
+    def shield_inputs(self, u_nominal: np.ndarray, on):
+        """The world's filter on ``u_nominal`` ``(B, N, 2)`` (within ‖u‖ <= mu_bar) for the
+        vehicles switched on in ``on`` (``(N,)`` or ``(B, N)``), at the current state, as its
+        Python ``filter`` runs in the step: ``(u, active, diagnostics)`` of
+        :meth:`filter_outputs` (research code: the filter on inputs of one's own)."""
+        on = np.broadcast_to(np.asarray(on, dtype=bool), (self.B, self.N))
+        u_nominal = np.array(u_nominal, dtype=float)
+        return self.filter_outputs(self.filter.filter(self.filter_inputs(u_nominal, on)),
+                                   u_nominal, on)  # the filter's inputs are copies
+
+    def filter_inputs(self, u_nominal: np.ndarray, on: np.ndarray) -> FilterInputs:
+        """The :class:`~safety.base.FilterInputs` a filter sees at the current state for
+        nominal inputs ``u_nominal`` ``(B, N, 2)`` (within the disc) and switches ``on``
+        ``(B, N)`` (read-only copies)."""
+        return self._inputs(np.array(u_nominal, dtype=float), self.front_points(),
+                            self.front_velocities(), np.broadcast_to(on, (self.B, self.N)))
+
+    def check_shield_period(self, on) -> None:
+        """``ValueError`` when a vehicle switched on in ``on`` (``(N,)`` or ``(B, N)``) cannot
+        shield at this control period (``k·control_dt > 1``, :func:`safety.design.
+        check_control_period`; lifted by ``allow_unsafe_period``); a ``UserWarning`` (once)
+        when shields are on under an unsafe composition rule with several entities
+        (:data:`safety.avoidance.UNSAFE_RULES`)."""
+        on = np.asarray(on, dtype=bool)
+        flags = on.any(axis=0) if on.ndim == 2 else on
+        if (self.rule in UNSAFE_RULES and self.E - 1 >= 2 and flags.any() and not self._warned
+                and isinstance(self.filter, AvoidanceFilter)):
+            self._warned = True
+            warnings.warn(
+                f"rule={self.rule!r} is unsafe when a vehicle senses several entities (their "
+                "gradients cancel; measured on crossing N = 8: 96.6 % of episodes inside the "
+                "avoidance region, see safety.avoidance.RULES); use 'most_urgent'",
+                UserWarning, stacklevel=3)
+        if self._all_periods_ok or self.allow_unsafe_period:
+            return
+        check_control_period(self.params, self.dt, flags,
+                             names=[f"vehicle {i} ({self.template.name})" for i in range(self.N)])
+
+    # --- state ---------------------------------------------------------------------------
+    def _allocate(self) -> None:
+        B, N, M, P, E = self.B, self.N, self.M, self.P, self.E
+        self.state = np.zeros((B, N, 5))
+        self.t = np.zeros(B)
+        # Lissajous parameters of references and movers, ``(B, ·, 4, 2)`` (see ``ref``).
+        self._ref = np.zeros((B, N, 4, 2))
+        self._mover = np.zeros((B, P, 4, 2))
+        self.obstacles = np.zeros((B, M, 2))
+        self.hist = np.zeros((B, self.H, E, 2))
+        self.ptr = 0
+        self.est = np.zeros((B, N, E, 2))
+        self.has_est = np.zeros((B, N, E), dtype=bool)
+        self.drops = np.zeros((B, N, E), dtype=np.int64)
+        self.sensed = np.zeros((B, N, E), dtype=bool)
+        self._st = (self.state, self.t, self._ref, self.obstacles, self._mover, self.hist,
+                    self.est, self.has_est, self.drops, self.sensed)
+        """The :class:`~unicycle_env.world.consts.StepState` the stages update in place."""
+
+    @property
+    def ref(self) -> dict[str, np.ndarray]:
+        """The references' Lissajous parameters ``center, amp, freq, phase``, each
+        ``(B, N, 2)``: views into one array (built on access, so copies of a world keep them
+        linked)."""
+        return {k: self._ref[:, :, j] for j, k in enumerate(_LISSAJOUS_KEYS)}
+
+    @property
+    def mover(self) -> dict[str, np.ndarray]:
+        """The movers' Lissajous parameters, each ``(B, P, 2)`` (views, as :attr:`ref`)."""
+        return {k: self._mover[:, :, j] for j, k in enumerate(_LISSAJOUS_KEYS)}
+
+    def _check_rng(self, rng):
+        """``rng`` as given: one ``numpy.random.Generator`` for all worlds, or a list/tuple of
+        :attr:`B` generators, one per world (world b then draws from ``rng[b]`` alone, so it
+        equals a B = 1 world stepped with that generator); ``TypeError`` otherwise."""
+        if isinstance(rng, np.random.Generator):
+            return rng
+        if (isinstance(rng, (list, tuple)) and len(rng) == self.B
+                and all(isinstance(g, np.random.Generator) for g in rng)):
+            return rng
+        raise TypeError(f"rng must be a numpy.random.Generator (numpy.random.default_rng("
+                        f"seed)) or a list of n_worlds = {self.B} of them, got {rng!r} "
+                        f"({type(rng).__name__})")
+
+    def reset(self, rng, worlds=None) -> None:
+        """Sample new episodes for ``worlds`` (indices; default all) from ``rng`` (one
+        generator, or one per world: see :meth:`_check_rng`), and sense once.
+
+        Raises:
+            TypeError: ``rng`` is not a ``numpy.random.Generator`` (or a list of B of them), or
+                ``worlds`` is not None or integer indices. ValueError: an index outside
+                ``[0, n_worlds)``.
+        """
+        rng = self._check_rng(rng)
+        idx = np.arange(self.B) if worlds is None else np.atleast_1d(np.asarray(worlds))
+        if idx.size and (idx.dtype.kind not in "iu" or idx.ndim != 1):
+            raise TypeError(f"worlds must be None or 1-D integer indices in [0, {self.B}), got "
+                            f"dtype {idx.dtype} and shape {idx.shape}")
+        idx = idx.astype(np.intp)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.B):
+            raise ValueError(f"worlds must be indices in [0, {self.B}), got {idx.tolist()}")
+        for b in idx:
+            ep = self.family.sample(rng if isinstance(rng, np.random.Generator) else rng[b])
+            self._check_structure(ep)
+            self.state[b] = np.array([a.initial_state for a in ep.agents], dtype=float)
+            ref = self.ref
+            for key, val in _as_lissajous([a.reference for a in ep.agents]).items():
+                ref[key][b] = val
+            if self.M:
+                self.obstacles[b] = np.array([o.center for o in ep.obstacles], dtype=float)
+            if self.P:
+                mover = self.mover
+                paths = _as_lissajous([m.path for m in ep.movers], "mover path")
+                for key, val in paths.items():
+                    mover[key][b] = val
+        self.t[idx] = 0.0
+        for name, arr in (("initial state", self.state), ("reference", self._ref),
+                          ("obstacle centre", self.obstacles), ("mover path", self._mover)):
+            if not np.isfinite(arr[idx]).all():  # never a NaN that a minimum reads as "far"
+                raise ValueError(f"scenario {self.template.name!r} sampled a non-finite {name}: "
+                                 "every position, reference and path parameter must be finite")
+        pos = self.entity_positions()[idx]
+        self.hist[idx] = pos[:, None]
+        self.has_est[idx] = False
+        self.drops[idx] = 0
+        self.sense(rng, idx)
+
+    def sense(self, rng, worlds=None) -> None:
+        """A sensing update of ``worlds`` (indices; default all) at the current state, no step
+        taken: the gate, fresh estimates (the world's noise, from ``rng``), the measurements
+        and nearest estimates of :meth:`idle_output`. :meth:`reset` ends with it; research code
+        that places vehicles by hand (``world.state[...] = ...``) calls it to sense there."""
+        rng = self._check_rng(rng)
+        idx = self._all if worlds is None else np.ascontiguousarray(worlds, dtype=np.int64)
+        out_f, out_b = self._idle
+        out_f[idx] = 0.0
+        out_b[idx] = False
+        self._plan.run(3, 3, idx, self._st, self._idle_ctl, self._c, self._plan.fc,
+                       self._draws(rng, idx, self.ptr), out_f, out_b, self._no_oc, _NO_OBS)
+        out_f[idx, :, F_NEAR] = stages.nearest_estimates(self.front_points()[idx], self.est[idx],
+                                                         self.sensed[idx])
+
+    @property
+    def _idle_ctl(self) -> tuple:
+        """The control of a stage run without a step (sensing at a reset, observing)."""
+        return (np.zeros((self.B, self.N, 2)), np.zeros(self.N, bool),
+                np.zeros((1, self.N), bool), np.zeros(self.N, bool), False, self.ptr, False)
+
+    def idle_output(self) -> StepOutput:
+        """What :meth:`step` returns, at the current state with no step taken (the envs' infos
+        at reset): the measurements of the last reset's sensing, the nearest estimates, zero
+        inputs, actions, torques and reward terms, nothing active or saturated, the filter's
+        diagnostics 0 (copies)."""
+        f, b = self._idle
+        return StepOutput(f.copy(), b.copy(), self.filter.diagnostics, self.t.copy())
+
+    def observe(self, layout) -> np.ndarray:
+        """``(B, N, D)`` float32 observations of ``layout`` (an
+        :class:`~unicycle_env.world.observations.ObservationLayout` of this world) at the
+        current state: the observation stage of the world's backend."""
+        if layout.world is not self:
+            raise ValueError("the layout belongs to another world")
+        obs = np.empty((self.B, self.N, layout.dim), np.float32)
+        self._plan.run(4, 4, self._all, self._st, self._idle_ctl, self._c, self._plan.fc,
+                       _NO_DRAWS, self._idle[0], self._idle[1], layout.stage_consts, obs)
+        return obs
+
+    @staticmethod
+    def rewards(out: StepOutput) -> dict[str, np.ndarray]:
+        """The named reward terms ``(B, N)`` of a step's output."""
+        return out["reward_terms"]
+
+    def _check_structure(self, ep: Scenario) -> None:
+        tpl = self.template
+        same = (len(ep.agents) == self.N and len(ep.obstacles) == self.M
+                and len(ep.movers) == self.P
+                and all(a.params.as_dict() == b.params.as_dict() and a.sensing == b.sensing
+                        and a.R == b.R
+                        for a, b in zip(ep.agents, tpl.agents, strict=True)))
+        if not same:
+            raise ValueError(f"scenario {tpl.name!r} sampled an episode of another structure "
+                             "(counts, vehicles or sensing changed)")
+
+    # --- geometry (queries of the current state, numpy) ----------------------------------
+    def front_points(self) -> np.ndarray:
+        """``(B, N, 2)`` front points z_i (4) [m]."""
+        return dyn.front_point(self.state, self.L)
+
+    def front_velocities(self) -> np.ndarray:
+        """``(B, N, 2)`` front-point velocities ż_i [m/s]."""
+        return dyn.front_velocity(self.state, self.L)
+
+    def entity_positions(self) -> np.ndarray:
+        """``(B, E, 2)`` true centres of vehicles, obstacles and movers [m]."""
+        parts = [self.state[..., :2], self.obstacles]
+        if self.P:
+            parts.append(lissajous(self.t[:, None], **self.mover)[0])
+        return np.concatenate(parts, axis=1)
+
+    def references(self):
+        """``(z_d, zd_d, zdd_d)``, each ``(B, N, 2)``, at the current time."""
+        return lissajous(self.t[:, None], **self.ref)
+
+    def true_offsets(self, z=None, pos=None) -> np.ndarray:
+        """``(B, N, E, 2)`` vectors ``z_i − z_e^c`` from each entity's true centre [m]
+        (``z``, ``pos``: the front points and entity positions, when already at hand)."""
+        z = self.front_points() if z is None else z
+        pos = self.entity_positions() if pos is None else pos
+        return z[:, :, None, :] - pos[:, None, :, :]
+
+    def delayed_centres(self, idx=None, p: int | None = None) -> np.ndarray:
+        """``(b, N, E, 2)`` the entities' centres at ``t − T_i`` (24) of worlds ``idx``
+        (default all), what the vehicles measure before the noise [m]."""
+        idx = self._all if idx is None else idx
+        return stages.delayed_centres(self.hist[idx], self.ptr if p is None else p,
+                                      self._lag_lo, self._lag_frac)
+
+    def estimated_offsets(self) -> np.ndarray:
+        """``(B, N, E, 2)`` vectors ``z_i − ẑ_e`` from each estimate (what the shield uses)."""
+        return self.front_points()[:, :, None, :] - self.est
+
+    def nearest_estimates(self) -> np.ndarray:
+        """``(B, N)`` nearest estimated distance ‖z_i − ẑ_e‖ over sensed entities [m] (inf when
+        nothing is sensed)."""
+        return stages.nearest_estimates(self.front_points(), self.est, self.sensed)
+
+    def error_bounds(self, speeds) -> np.ndarray:
+        """``(N, E)`` sensing error bounds Δ [m] given per-entity centroid speed bounds [m/s]."""
+        speeds = np.asarray(speeds, dtype=float)
+        return np.array([[s.error_bound(float(v)) for v in speeds] for s in self.sensing])
+
+    def tracking_inputs(self) -> np.ndarray:
+        """``(B, N, 2)`` nominal inputs of the analytic law (10) with g = (23) [m/s^2]."""
+        z_d, zd_d, zdd_d = self.references()
+        return tracking_law(self.front_points(), z_d, zd_d, zdd_d, self.k, self.G,
+                            kappa=self.kappa)
+
+    def tracking_actions(self) -> np.ndarray:
+        """``(B, N, 2)`` acceleration actions of the analytic law (10) (see
+        :func:`unicycle_env.actions.acceleration_action`): what the scripted vehicles do."""
+        return acceleration_action(self.tracking_inputs(), self.mu_bar)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """``a`` (a fresh array of the caller's, e.g. a copy for a filter) made read-only."""
+    a.flags.writeable = False
+    return a
+
+
+def _ro(a: np.ndarray) -> np.ndarray:
+    """A read-only view of a read-only copy of ``a`` (a constant of the world, packed into the
+    stages' constants): its flag cannot be set back (numpy refuses it on a view of a read-only
+    array), so nothing writes the world's constants through it."""
+    own = np.array(a, copy=True, order="C")
+    own.flags.writeable = False
+    return own.view()
