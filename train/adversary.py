@@ -99,8 +99,9 @@ class WorstCaseNoise(SensingNoise):
     points after the move and the delayed centres the vehicles measure), so the world draws it
     between two compiled calls and both backends see the same draws.
 
-    * disc noise ``u = 1`` (full radius), ``angle`` = direction from the front point ``z_i``
-      to the entity's delayed centre (the estimate moves away from ``z_i``);
+    * disc noise ``u = 1`` (full radius), its angle (``turn``, a fraction of the turn from −π)
+      the direction from the front point ``z_i`` to the entity's delayed centre (the estimate
+      moves away from ``z_i``);
     * Gaussian pair = that unit direction times ``noise_clip`` (standard deviations), so the
       truncated noise has norm ``noise_clip·noise_std``, pointing away as well;
     * dropout draw 0: every sample that may be lost is lost (the world refreshes it when the
@@ -121,13 +122,14 @@ class WorstCaseNoise(SensingNoise):
         safe = np.where(pos, n, 1.0)
         ux = np.where(pos, d[..., 0] / safe, 1.0)
         uy = np.where(pos, d[..., 1] / safe, 0.0)
-        u, ang = (np.ones(shape), np.arctan2(uy, ux)) if disc else (_NONE3, _NONE3)
+        turn = (np.arctan2(uy, ux) + np.pi) / (2.0 * np.pi)
+        u, turn = (np.ones(shape), turn) if disc else (_NONE3, _NONE3)
         if gaussian:
             clip = view.noise_clip[None, :, None]
             gauss = np.stack([ux * clip, uy * clip], axis=-1)
         else:
             gauss = _NONE4
-        return StepDraws(u, ang, gauss, np.zeros(shape) if dropout else _NONE3)
+        return StepDraws(u, turn, gauss, np.zeros(shape) if dropout else _NONE3)
 
 
 # --- the result ------------------------------------------------------------------------------

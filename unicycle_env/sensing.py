@@ -89,10 +89,12 @@ class SensingModel:
 
 
 # --- the error sources, elementwise (the numpy world and the compiled step both call these) ---
-def disc_noise_terms(radius, u, angle):
-    """A point uniform in the disc of ``radius`` [m] from ``u`` uniform in [0, 1) and ``angle``
-    uniform in [−π, π): ``radius·√u·(cos, sin)``."""
+def disc_noise_terms(radius, u, turn):
+    """A point uniform in the disc of ``radius`` [m] from ``u`` and ``turn`` uniform in
+    [0, 1): ``radius·√u·(cos φ, sin φ)`` at the angle ``φ = −π + 2π·turn`` [rad] (for a uniform
+    ``turn`` the angle is ``rng.uniform(-π, π)``'s, bit for bit)."""
     rad = radius * np.sqrt(u)
+    angle = -np.pi + (2.0 * np.pi) * turn
     return rad * np.cos(angle), rad * np.sin(angle)
 
 

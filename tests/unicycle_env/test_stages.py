@@ -290,8 +290,9 @@ class Louder(SensingNoise):
     def draws(self, rng, view):
         d = RandomNoise().draws(rng, view)
         away = view.delayed_centres - view.front_points[:, :, None, :]
+        turn = (np.arctan2(away[..., 1], away[..., 0]) + np.pi) / (2 * np.pi)
         return d._replace(u=np.ones(view.shape) if d.u.size else d.u,
-                          angle=np.arctan2(away[..., 1], away[..., 0]) if d.u.size else d.angle)
+                          turn=turn if d.u.size else d.turn)
 
 
 class PassThrough(SafetyFilter):
@@ -351,22 +352,31 @@ def test_a_geometric_noise_runs_and_its_draws_are_checked():
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_one_call_draws_equal_the_uniform_angles(seed):
-    """RandomNoise takes the disc noise's radii and angles from one ``rng.random`` call: the
-    angles equal ``rng.uniform(-pi, pi)`` bit for bit, and the stream goes on alike."""
+def test_one_call_draws_give_the_uniform_angles(seed):
+    """RandomNoise takes the disc noise's radius and angle draws from one ``rng.random``
+    call, and the stages turn a draw v into the angle −π + 2π·v: ``rng.uniform(-π, π)``'s
+    angles bit for bit, in numpy and compiled alike; the stream goes on as with separate
+    calls."""
+    from unicycle_env.sensing import disc_noise_terms
+    from unicycle_env.world.kernels import _dnoise
+
     w = World(_noisy("crossing", n_agents=4), 3)
     shape = (3, w.N, w.E)
     a, b = np.random.default_rng(seed), np.random.default_rng(seed)
-    u, ang, gauss, drop = RandomNoise().draws(a, _view(w, 3))
+    u, turn, gauss, drop = RandomNoise().draws(a, _view(w, 3))
     want_u, want_ang = b.random(shape), b.uniform(-np.pi, np.pi, shape)
     np.testing.assert_array_equal(u, want_u)
-    np.testing.assert_array_equal(ang, want_ang)
+    np.testing.assert_array_equal(-np.pi + (2.0 * np.pi) * turn, want_ang)
     np.testing.assert_array_equal(gauss, b.standard_normal(shape + (2,)))
     np.testing.assert_array_equal(drop, b.random(shape))
     assert a.random() == b.random()
-    big = np.random.default_rng(seed).random(10**6)
-    np.testing.assert_array_equal(-np.pi + (2.0 * np.pi) * big,
-                                  np.random.default_rng(seed).uniform(-np.pi, np.pi, 10**6))
+    big = np.random.default_rng(seed).random(10**5)
+    ang = np.random.default_rng(seed).uniform(-np.pi, np.pi, 10**5)
+    nx, ny = disc_noise_terms(1.0, 1.0, big)
+    np.testing.assert_array_equal(nx, np.cos(ang))
+    np.testing.assert_array_equal(ny, np.sin(ang))
+    for v, want in zip(big[:2000], zip(nx[:2000], ny[:2000], strict=True), strict=True):
+        assert _dnoise(1.0, 1.0, v) == want  # the compiled term, one value at a time
 
 
 @pytest.mark.parametrize("B", [2, _accel.PARALLEL_MIN_WORLDS])

@@ -118,6 +118,7 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         self._renderer = None
         self._steps = 0
         self.agents: list[str] = []
+        self._live: frozenset = frozenset()  # self.agents as a set (the action dict's check)
         self._rng = np.random.default_rng()
         self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
         self._all = tuple(range(n))
@@ -161,6 +162,7 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
             self._seeded = True
         self.world.reset(self._rng)
         self.agents = list(self.possible_agents)
+        self._live = frozenset(self.agents)
         self._steps = 0
         self._stopped = None
         if self._renderer is not None:
@@ -181,7 +183,7 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict of agent name -> action, got "
                              f"{type(actions).__name__}")
-        if actions.keys() != set(self.agents):
+        if actions.keys() != self._live:
             missing = [a for a in self.agents if a not in actions]
             extra = [a for a in actions if a not in self.agents]
             raise ValueError(f"actions must have exactly the live agents {self.agents}; "
@@ -229,6 +231,7 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         infos = dict(zip(names, infos, strict=True))
         if done or trunc:
             self.agents = []
+            self._live = frozenset()
             self._stopped = ("after the episode terminated" if done else
                              "after the episode was truncated (max_steps)")
         if self.render_mode == "human":

@@ -20,13 +20,13 @@ from ..rewards import REWARD_TERMS
 
 __all__ = ["FLOAT_COLUMNS", "BOOL_COLUMNS", "N_FLOAT", "N_BOOL", "StepOutput", "StepInfo",
            "INFO_FORMATS", "NESTED", "check_info_format", "nest_info", "vehicle_infos",
-           "info_arrays", "info_keys", "vehicle_steps", "TERMINAL"]
+           "info_arrays", "info_keys", "vehicle_steps"]
 
 FLOAT_COLUMNS = (("u_nominal", 2), ("u_filtered", 2), ("z", 2), ("z_dot", 2),
                  ("nearest_estimate", 1), ("action", 2), ("u", 2), ("requested_torques", 2),
                  ("torques", 2), ("min_distance", 1), ("margin", 1), ("tracking_error", 1),
                  ("reward_tracking", 1), ("reward_effort", 1), ("reward_safety", 1),
-                 ("reward_contact", 1), ("intervention", 1))
+                 ("reward_contact", 1), ("reward", 1), ("intervention", 1))
 """The float columns per vehicle, ``(name, width)`` in order:
 
 * ``u_nominal`` [m/s^2]: u^o, the linearised input (6) the action asks for (the law (10) of a
@@ -40,14 +40,17 @@ FLOAT_COLUMNS = (("u_nominal", 2), ("u_filtered", 2), ("z", 2), ("z_dot", 2),
 * ``min_distance`` [m]: min over entities of the true ‖z_i − z_e^c‖ after the step;
   ``margin`` [m]: min of ‖z_i − z_e^c‖ − r_ie; ``tracking_error`` [m]: ‖z − z^d‖;
 * ``reward_<term>``: the reward terms (:data:`~unicycle_env.rewards.REWARD_TERMS`);
-  ``intervention`` [m/s^2]: ‖u − u^o‖ (:func:`safety.base.intervention_terms`).
+  ``reward``: their sum, in that order; ``intervention`` [m/s^2]: ‖u − u^o‖
+  (:func:`safety.base.intervention_terms`).
 
 The filter's declared diagnostics follow from column :data:`N_FLOAT` on, in declared order."""
 BOOL_COLUMNS = (("shield_active", 1), ("saturated", 1), ("cost", 1), ("contact", 1),
-                ("out_of_arena", 1), ("overspeed", 1))
+                ("out_of_arena", 1), ("overspeed", 1), ("terminated", 1))
 """The boolean columns per vehicle: the filter acted; a requested torque exceeded ±M; a true
 distance is inside r (the safety cost); bodies touch; the front point left the arena; a speed
-exceeded twice Lemma 2.1's bound (:data:`unicycle_env.world.SPEED_LIMIT_FACTOR`)."""
+exceeded twice Lemma 2.1's bound (:data:`unicycle_env.world.SPEED_LIMIT_FACTOR`); the episode
+ends here (contact, out of arena or over-speed: the one termination test, in the sense
+stage)."""
 
 
 def _offsets(columns) -> dict[str, int]:
@@ -67,19 +70,18 @@ F_UNOM, F_UFILT, F_Z, F_ZDOT, F_NEAR = (_FO[k] for k in (
 F_ACT, F_U, F_REQ, F_TQ = (_FO[k] for k in ("action", "u", "requested_torques", "torques"))
 F_DMIN, F_MARGIN, F_TRACK = (_FO[k] for k in ("min_distance", "margin", "tracking_error"))
 F_REWARD = _FO["reward_tracking"]  # the four reward terms follow in REWARD_TERMS' order
-F_INTERV = _FO["intervention"]
+F_RSUM, F_INTERV = _FO["reward"], _FO["intervention"]
 F_DIAG = N_FLOAT  # the filter's diagnostics
-B_ACTIVE, B_SAT, B_COST, B_CONTACT, B_ARENA, B_SPEED = (_BO[k] for k, _ in BOOL_COLUMNS)
-TERMINAL = (B_CONTACT, B_ARENA, B_SPEED)
-"""The boolean columns that end an episode: contact, leaving the arena, over-speed."""
+B_ACTIVE, B_SAT, B_COST, B_CONTACT, B_ARENA, B_SPEED, B_TERM = (_BO[k] for k, _ in
+                                                                BOOL_COLUMNS)
 
 _WIDTH = dict(FLOAT_COLUMNS)
 _FLOAT_VIEW = {k: (slice(i, i + 2) if _WIDTH[k] == 2 else i) for k, i in _FO.items()}
 _BOOL_VIEW = dict(_BO)
 _OUTPUT_KEYS = ("u_nominal", "nearest_estimate", "action", "u", "requested_torques", "torques",
                 "min_distance", "margin", "tracking_error", "intervention", "shield_active",
-                "saturated", "cost", "contact", "out_of_arena", "overspeed", "reward_terms",
-                "shield_diagnostics")
+                "saturated", "cost", "contact", "out_of_arena", "overspeed", "terminated",
+                "reward", "reward_terms", "shield_diagnostics")
 
 
 class StepOutput(Mapping):
@@ -125,26 +127,22 @@ class StepOutput(Mapping):
 
     @property
     def terminated(self) -> np.ndarray:
-        """``(B, N)`` the vehicles whose episode ends here (:data:`TERMINAL`: contact, leaving
-        the arena or over-speed; the one termination test of every env)."""
-        return self.b[:, :, TERMINAL].any(axis=-1)
+        """``(B, N)`` the vehicles whose episode ends here: contact, leaving the arena or
+        over-speed (the one termination test of every env, made by the sense stage)."""
+        return self.b[:, :, B_TERM]
 
     @property
     def reward(self) -> np.ndarray:
         """``(B, N)`` the reward: the sum of the reward terms, in their order."""
-        f = self.f
-        return (f[:, :, F_REWARD] + f[:, :, F_REWARD + 1] + f[:, :, F_REWARD + 2]
-                + f[:, :, F_REWARD + 3])
+        return self.f[:, :, F_RSUM]
 
 
 def vehicle_steps(out: StepOutput, b: int, vehicles) -> tuple[list[float], list[bool]]:
     """The rewards (Python floats, :attr:`StepOutput.reward`) and terminations (Python bools,
     :attr:`StepOutput.terminated`) of ``vehicles`` in world ``b``, read row by row (what the
     single and multi env return)."""
-    f = out.f[b, :, F_REWARD:F_REWARD + 4].tolist()
-    bo = out.b[b][:, TERMINAL].tolist()
-    return ([f[i][0] + f[i][1] + f[i][2] + f[i][3] for i in vehicles],
-            [bo[i][0] or bo[i][1] or bo[i][2] for i in vehicles])
+    r, e = out.f[b, :, F_RSUM].tolist(), out.b[b, :, B_TERM].tolist()
+    return [r[i] for i in vehicles], [e[i] for i in vehicles]
 
 
 # --- infos ------------------------------------------------------------------------------------
@@ -224,26 +222,41 @@ def vehicle_infos(out: StepOutput, b: int, vehicles, info_format: str = "flat") 
     ``shield_nearest_estimate`` [m], ``shield_<name>`` per diagnostic of the filter, and
     ``reward_<term>`` per reward term. Numbers are ``np.float64``, flags 0-d bool arrays,
     2-vectors arrays; ``info_format="nested"`` groups them (:func:`nest_info`)."""
-    t = _F64(out.t[b])
+    t = out.t[b]
     f, bo = out.f[b], out.b[b]
-    diags = [(f"shield_{name}", F_DIAG + j) for j, name in enumerate(out.diagnostics)]
+    cost = out.b[b, :, B_COST].tolist()  # Python bools (a numpy bool is a slow dict key)
+    diags = _diag_keys(out.diagnostics)
     infos = []
     for i in vehicles:
         fr, br = f[i], bo[i]
-        info = StepInfo({"time": t, "cost": _F64(br[B_COST]), "min_distance": fr[F_DMIN],
-                         "tracking_error": fr[F_TRACK], "wheel_torques": fr[F_TQ:F_TQ + 2],
-                         "requested_torques": fr[F_REQ:F_REQ + 2], "saturated": br[B_SAT, ...],
-                         "contact": br[B_CONTACT, ...], "overspeed": br[B_SPEED, ...],
-                         "out_of_arena": br[B_ARENA, ...], "shield_active": br[B_ACTIVE, ...],
-                         "shield_u_nominal": fr[F_UNOM:F_UNOM + 2], "shield_u": fr[F_U:F_U + 2],
-                         "shield_intervention": fr[F_INTERV],
-                         "shield_nearest_estimate": fr[F_NEAR]})
-        for key, col in diags:
-            info[key] = fr[col]
-        info["reward_tracking"], info["reward_effort"] = fr[F_REWARD], fr[F_REWARD + 1]
-        info["reward_safety"], info["reward_contact"] = fr[F_REWARD + 2], fr[F_REWARD + 3]
+        info = StepInfo(
+            time=t, cost=_COST[cost[i]], min_distance=fr[F_DMIN],
+            tracking_error=fr[F_TRACK], wheel_torques=fr[F_TQ:F_TQ + 2],
+            requested_torques=fr[F_REQ:F_REQ + 2], saturated=br[B_SAT, ...],
+            contact=br[B_CONTACT, ...], overspeed=br[B_SPEED, ...],
+            out_of_arena=br[B_ARENA, ...], shield_active=br[B_ACTIVE, ...],
+            shield_u_nominal=fr[F_UNOM:F_UNOM + 2], shield_u=fr[F_U:F_U + 2],
+            shield_intervention=fr[F_INTERV], shield_nearest_estimate=fr[F_NEAR],
+            **{key: fr[col] for key, col in diags},
+            reward_tracking=fr[F_REWARD], reward_effort=fr[F_REWARD + 1],
+            reward_safety=fr[F_REWARD + 2], reward_contact=fr[F_REWARD + 3])
         infos.append(info)
     return infos if info_format == "flat" else [nest_info(info) for info in infos]
+
+
+_COST = (_F64(0.0), _F64(1.0))  # the cost flag as the float64 info value
+_DIAG_KEYS: dict = {}
+
+
+def _diag_keys(diagnostics: tuple[str, ...]) -> tuple:
+    """``(info key, column)`` of a filter's diagnostics (made once per tuple of names)."""
+    keys = _DIAG_KEYS.get(diagnostics)
+    if keys is None:
+        if len(_DIAG_KEYS) > 64:
+            _DIAG_KEYS.clear()
+        keys = _DIAG_KEYS[diagnostics] = tuple(
+            (f"shield_{name}", F_DIAG + j) for j, name in enumerate(diagnostics))
+    return keys
 
 
 def info_keys(diagnostics: tuple[str, ...]) -> tuple[str, ...]:

@@ -79,8 +79,8 @@ class StepControl(NamedTuple):
 class StepDraws(NamedTuple):
     """The random numbers of one sensing update (:mod:`.noise`; empty arrays when off)."""
 
-    u: np.ndarray       # (B, N, E) disc-noise radius fractions in [0, 1]
-    angle: np.ndarray   # (B, N, E) disc-noise angles [rad]
+    u: np.ndarray       # (B, N, E) disc noise: radius draws in [0, 1] (the radius is √u·r)
+    turn: np.ndarray    # (B, N, E) disc noise: angle draws in [0, 1] (the angle −π + 2π·turn)
     gauss: np.ndarray   # (B, N, E, 2) standard normal pairs
     drop: np.ndarray    # (B, N, E) dropout draws in [0, 1)
 

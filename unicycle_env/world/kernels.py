@@ -57,6 +57,7 @@ from .columns import (
     B_COST,
     B_SAT,
     B_SPEED,
+    B_TERM,
     F_ACT,
     F_DIAG,
     F_DMIN,
@@ -65,6 +66,7 @@ from .columns import (
     F_NEAR,
     F_REQ,
     F_REWARD,
+    F_RSUM,
     F_TQ,
     F_TRACK,
     F_U,
@@ -100,7 +102,7 @@ from .consts import (
     unpack_consts,
 )
 
-__all__ = ["enabled", "available", "run_for", "BACKEND", "ENTRY_KERNELS",
+__all__ = ["enabled", "available", "run_for", "Runner", "BACKEND", "ENTRY_KERNELS",
            "PARALLEL_MIN_WORLDS", "SOURCE_STAMP"]
 
 try:  # pragma: no cover - depends on the installation
@@ -616,7 +618,7 @@ def _actuate(b, state, t, obst, mover, hist, torque, on, any_on, vp, dt, substep
 
 @_inner
 def _sense(q, b, state, t, ref, hist, est, has_est, drops, sensed, vp, sens, lag_lo, lag_frac,
-           max_drops, gr, not_self, diam, weights, arena, draws_u, draws_ang, draws_g,
+           max_drops, gr, not_self, diam, weights, arena, draws_u, draws_turn, draws_g,
            draws_drop, p, rewards, out_f, out_b):
     """Stage 3 of world ``b`` (row ``q`` of the draws): the gate on the delayed centre, the
     estimates with the noise of the draws, quantisation and dropouts, then the measurements
@@ -650,7 +652,7 @@ def _sense(q, b, state, t, ref, hist, est, has_est, drops, sensed, vp, sens, lag
             sensed[b, i, e] = inside
             if inside:  # only entities in range are measured
                 if draws_u.size:
-                    n1, n2 = _dnoise(sens[i, 0], draws_u[q, i, e], draws_ang[q, i, e])
+                    n1, n2 = _dnoise(sens[i, 0], draws_u[q, i, e], draws_turn[q, i, e])
                     m1, m2 = m1 + n1, m2 + n2
                 if draws_g.size:
                     std = sens[i, 1]
@@ -687,8 +689,11 @@ def _sense(q, b, state, t, ref, hist, est, has_est, drops, sensed, vp, sens, lag
                                       weights[0], weights[1], weights[2], weights[3])
             row[F_REWARD], row[F_REWARD + 1], row[F_REWARD + 2], row[F_REWARD + 3] = (
                 r1, r2, r3, r4)
-        out_b[b, i, B_ARENA] = abs(zx) > arena or abs(zy) > arena
-        out_b[b, i, B_SPEED] = (abs(x[3]) > vp[i, VP_VLIM]) or (abs(x[4]) > vp[i, VP_WLIM])
+            row[F_RSUM] = r1 + r2 + r3 + r4
+        arena_out = abs(zx) > arena or abs(zy) > arena
+        speed_out = (abs(x[3]) > vp[i, VP_VLIM]) or (abs(x[4]) > vp[i, VP_WLIM])
+        out_b[b, i, B_ARENA], out_b[b, i, B_SPEED] = arena_out, speed_out
+        out_b[b, i, B_TERM] = contact or arena_out or speed_out
 
 
 @_inner
@@ -743,7 +748,7 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
     N, E = est.shape[1], est.shape[2]
     (vp, sens, lag_lo, lag_frac, max_drops, gr, gR, gh, gK, not_self, diam, rule, dt,
      substeps, arena, weights, eta, moving, cooperative) = _unpack(c, N, E)
-    draws_u, draws_ang, draws_g, draws_drop = dr
+    draws_u, draws_turn, draws_g, draws_drop = dr
     oconsts, omoving, K = oc
     H = hist.shape[1]
     p = (ptr + 1) % H if first <= 2 <= last else ptr
@@ -770,7 +775,7 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
                             substeps, p, out_f, out_b)
         if first <= 3 <= last:
             _sense(q, b, state, t, ref, hist, est, has_est, drops, sensed, vp, sens, lag_lo,
-                   lag_frac, max_drops, gr, not_self, diam, weights, arena, draws_u, draws_ang,
+                   lag_frac, max_drops, gr, not_self, diam, weights, arena, draws_u, draws_turn,
                    draws_g, draws_drop, p, rewards, out_f, out_b)
         if first <= 4 <= last:
             _observe(b, state, t, ref, est, sensed, oconsts, omoving, K, obs, taken_all[q],
@@ -789,7 +794,37 @@ ENTRY_KERNELS = {"run": _RUN_SERIAL, "run_parallel": _RUN_PARALLEL}
 ``stats.cache_hits``/``cache_misses`` tell whether a process loaded or compiled them)."""
 
 
-def run_for(n_worlds: int):
+class Runner:
+    """The compiled stages of one world: numba's dispatcher at the first call, then the
+    compiled function it chose for those argument types, called directly.
+
+    A World builds every argument of a call itself with fixed dtypes, dimensions and layouts
+    (its state and output arrays, the switches, the packed constants, draws as float64
+    C arrays), so all its calls have the types of the first, and the dispatcher's look-up of
+    ~30 arguments (about 2 µs a call) is done once. Where numba offers no such entry (another
+    version), every call goes through the dispatcher."""
+
+    __slots__ = ("dispatcher", "_entry")
+
+    def __init__(self, dispatcher):
+        self.dispatcher, self._entry = dispatcher, None
+
+    def __call__(self, *args):
+        entry = self._entry
+        if entry is not None:
+            return entry(*args)
+        res = self.dispatcher(*args)
+        if numba is not None:
+            sig = tuple(numba.typeof(a) for a in args)
+            cres = self.dispatcher.overloads.get(sig)
+            self._entry = getattr(cres, "entry_point", None)
+        return res
+
+    def __reduce__(self):  # a copied world resolves its entry again
+        return (Runner, (self.dispatcher,))
+
+
+def run_for(n_worlds: int) -> Runner:
     """The compiled :func:`run` for a world of ``n_worlds`` worlds: serial below
     :data:`PARALLEL_MIN_WORLDS`, parallel from there (chosen once, when a world is built)."""
-    return _RUN_PARALLEL if n_worlds >= PARALLEL_MIN_WORLDS else _RUN_SERIAL
+    return Runner(_RUN_PARALLEL if n_worlds >= PARALLEL_MIN_WORLDS else _RUN_SERIAL)

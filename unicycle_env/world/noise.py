@@ -93,9 +93,9 @@ class SensingNoise:
 
 
 class RandomNoise(SensingNoise):
-    """The sensing models' random errors, drawn from the generator in a fixed order (disc radii
-    and angles in one call, Gaussian pairs, dropout draws; nothing for a source that is off),
-    so the generator's stream does not depend on the geometry."""
+    """The sensing models' random errors, drawn from the generator in a fixed order (the disc
+    noise's radius and angle draws in one call, Gaussian pairs, dropout draws; nothing for a
+    source that is off), so the generator's stream does not depend on the geometry."""
 
     def draws(self, rng: np.random.Generator, view: SensingView) -> StepDraws:
         return StepDraws(*random_draws(rng, view.shape, view.sources))
@@ -105,12 +105,12 @@ def random_draws(rng: np.random.Generator, shape: tuple, sources: tuple) -> tupl
     """:class:`RandomNoise`'s draws for ``shape`` ``(n, N, E)`` and the ``sources`` that are
     on, as a plain tuple in :class:`~.consts.StepDraws`' order."""
     disc, gauss, drop = sources
-    if disc:  # the angles: rng.uniform(-pi, pi, shape) bit for bit, in the same call
+    if disc:  # radius and angle draws in one call (the angles rng.uniform(-pi, pi)'s)
         raw = rng.random((2,) + shape)
-        u, ang = raw[0], -np.pi + (2.0 * np.pi) * raw[1]
+        u, turn = raw[0], raw[1]
     else:
-        u, ang = _NONE3, _NONE3
-    return (u, ang, rng.standard_normal(shape + (2,)) if gauss else _NONE4,
+        u, turn = _NONE3, _NONE3
+    return (u, turn, rng.standard_normal(shape + (2,)) if gauss else _NONE4,
             rng.random(shape) if drop else _NONE3)
 
 
@@ -122,9 +122,10 @@ def empty_draws() -> StepDraws:
 def check_draws(draws, view: SensingView, who: str) -> StepDraws:
     """``draws`` as a :class:`StepDraws` of float64 arrays, or ``ValueError`` naming ``who``:
     each source's array of shape ``view.shape`` (``(…, 2)`` for the Gaussian pairs) when the
-    source is on, empty when off; ``u`` in [0, 1], ``drop`` in [0, 1], everything finite."""
+    source is on, empty when off; ``u``, ``turn`` and ``drop`` in [0, 1], everything
+    finite."""
     if not (isinstance(draws, tuple) and len(draws) == 4):
-        raise ValueError(f"{who} must return a StepDraws (u, angle, gauss, drop), got "
+        raise ValueError(f"{who} must return a StepDraws (u, turn, gauss, drop), got "
                          f"{type(draws).__name__}")
     shape = view.shape
     out = []
@@ -145,7 +146,7 @@ def check_draws(draws, view: SensingView, who: str) -> StepDraws:
             raise ValueError(f"{who}: {name} must have shape {want}, got {a.shape}")
         if not np.isfinite(a).all():
             raise ValueError(f"{who}: {name} must be finite")
-        if name in ("u", "drop") and (a.min() < 0.0 or a.max() > 1.0):
+        if name in ("u", "turn", "drop") and (a.min() < 0.0 or a.max() > 1.0):
             raise ValueError(f"{who}: {name} must lie in [0, 1] (the model's bound Δ holds only "
                              f"there), got [{a.min()}, {a.max()}]")
         out.append(a)

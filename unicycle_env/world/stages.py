@@ -29,6 +29,7 @@ from .columns import (
     B_COST,
     B_SAT,
     B_SPEED,
+    B_TERM,
     F_ACT,
     F_DIAG,
     F_DMIN,
@@ -37,6 +38,7 @@ from .columns import (
     F_NEAR,
     F_REQ,
     F_REWARD,
+    F_RSUM,
     F_TQ,
     F_TRACK,
     F_U,
@@ -193,7 +195,7 @@ def _sense(idx, st, ctl, K: StepConsts, p: Params, ptr, dr, out_f, out_b) -> Non
     dist = np.linalg.norm(z[:, :, None, :] - meas, axis=-1)
     sensed = (dist <= R[None, :, None]) & K.not_self[None]
     if dr.u.size:
-        nx, ny = disc_noise_terms(radius[None, :, None], dr.u, dr.angle)
+        nx, ny = disc_noise_terms(radius[None, :, None], dr.u, dr.turn)
         meas = meas + np.stack([nx, ny], axis=-1)
     if dr.gauss.size:
         s = std[None, :, None]
@@ -230,9 +232,11 @@ def _sense(idx, st, ctl, K: StepConsts, p: Params, ptr, dr, out_f, out_b) -> Non
     out_f[idx, :, F_TRACK] = track
     out_b[idx, :, B_COST] = cost
     out_b[idx, :, B_CONTACT] = contact
-    out_b[idx, :, B_ARENA] = np.any(np.abs(z) > K.arena, axis=-1)
-    out_b[idx, :, B_SPEED] = ((np.abs(state[..., 3]) > K.vp[:, VP_VLIM])
-                              | (np.abs(state[..., 4]) > K.vp[:, VP_WLIM]))
+    arena_out = np.any(np.abs(z) > K.arena, axis=-1)
+    speed_out = ((np.abs(state[..., 3]) > K.vp[:, VP_VLIM])
+                 | (np.abs(state[..., 4]) > K.vp[:, VP_WLIM]))
+    out_b[idx, :, B_ARENA], out_b[idx, :, B_SPEED] = arena_out, speed_out
+    out_b[idx, :, B_TERM] = contact | arena_out | speed_out
     if ctl.rewards:
         u = out_f[idx, :, F_U:F_U + 2]
         w = K.weights
@@ -240,6 +244,7 @@ def _sense(idx, st, ctl, K: StepConsts, p: Params, ptr, dr, out_f, out_b) -> Non
                              w[2], w[3])
         for j, term in enumerate(terms):
             out_f[idx, :, F_REWARD + j] = term
+        out_f[idx, :, F_RSUM] = terms[0] + terms[1] + terms[2] + terms[3]
 
 
 def _observe(idx, st, oc, obs) -> None:
