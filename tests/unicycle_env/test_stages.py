@@ -430,3 +430,25 @@ def test_an_empty_subclass_keeps_the_compiled_stage_and_a_changed_one_does_not()
     assert World("crossing", 1, shield="cbf-qp-robust",
                  backend="compiled").plan.filter == "compiled"
     assert World("crossing", 1, backend="numpy").plan == ("numpy", "python", "numpy", 2)
+
+
+@given(seed=st.integers(0, 2**32 - 1), given_active=st.booleans())
+@PROPERTY
+def test_the_compiled_filter_epilogue_equals_its_numpy_twin(seed, given_active):
+    """What the world enforces around a Python filter's u (bounded onto the disc, huge vectors
+    first scaled, u° kept where inactive or off), compiled == numpy bit for bit, on inputs
+    inside, on and far beyond the rim, equal to u° or not."""
+    rng = np.random.default_rng(seed)
+    B, N = 4, 5
+    mu = rng.uniform(0.1, 2.0, N)
+    u_nom = rng.normal(0.0, 1.0, (B, N, 2)) * mu[:, None]
+    u = u_nom + rng.normal(0.0, 1.0, (B, N, 2)) * rng.choice([0.0, 0.1, 3.0, 1e200], (B, N, 1))
+    u[rng.random((B, N)) < 0.2] = 0.0
+    on = rng.random((B, N) if rng.random() < 0.5 else (1, N)) < 0.7
+    active = rng.random((B, N)) < 0.5
+    a = stages.filter_epilogue(u, u_nom, mu, on, active, given_active)
+    b = _accel.filter_epilogue(u, u_nom, mu, on, active, given_active)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    assert np.all(np.linalg.norm(a[0], axis=-1) <= np.maximum(
+        mu * (1 + 1e-12), np.linalg.norm(u_nom, axis=-1)))

@@ -79,3 +79,26 @@ def test_feasibility_rejects_bad_G():
 def test_invalid_trajectories(make):
     with pytest.raises(ValueError):
         make()
+
+
+def test_a_waypoint_path_is_refused_when_the_world_is_built():
+    """The world's stages evaluate one Lissajous form (circles, figure-eights, set-points): a
+    scenario whose vehicle follows a WaypointPath is refused at make, with a clear error, not
+    at the first reset."""
+    import gymnasium as gym
+
+    import unicycle_env  # noqa: F401
+    from unicycle_env import multi_v0
+    from unicycle_env.params import PRESETS
+    from unicycle_env.scenarios import AgentSpec, Scenario
+    from unicycle_env.world import World
+
+    path = WaypointPath(waypoints=((0.0, 0.0), (1.0, 0.5)), speed=0.05)
+    agent = AgentSpec(params=PRESETS["irobot-create"], reference=path,
+                      initial_state=(-0.2, 0.0, 0.0, 0.0, 0.0), G=0.7)
+    sc = Scenario("waypoints", (agent,), arena=3.0)
+    for make in (lambda: gym.make("unicycle_env/Tracking-v0", scenario=sc),
+                 lambda: multi_v0.parallel_env(scenario=sc), lambda: World(sc, 2)):
+        with pytest.raises(ValueError, match="a World runs references that are circles, "
+                                             "figure-eights or set-points.*WaypointPath"):
+            make()

@@ -102,7 +102,8 @@ from .consts import (
     unpack_consts,
 )
 
-__all__ = ["enabled", "available", "run_for", "Runner", "BACKEND", "ENTRY_KERNELS",
+__all__ = ["enabled", "available", "run_for", "Runner", "filter_epilogue", "BACKEND",
+           "ENTRY_KERNELS",
            "PARALLEL_MIN_WORLDS", "SOURCE_STAMP"]
 
 try:  # pragma: no cover - depends on the installation
@@ -783,15 +784,45 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
     return p, bad
 
 
+def _filter_epilogue(u, u_nominal, mu_bar, on, active, given):
+    """The compiled :func:`.stages.filter_epilogue` (the same arguments and results)."""
+    B, N = u.shape[0], u.shape[1]
+    out = np.empty((B, N, 2))
+    act = np.empty((B, N), dtype=np.bool_)
+    for b in range(B):
+        for i in range(N):
+            x, y = u[b, i, 0], u[b, i, 1]
+            big = max(abs(x), abs(y))
+            if big > 1e150:
+                f = 1e150 / big
+                x, y = x * f, y * f
+            s = _scale(np.sqrt(x * x + y * y), mu_bar[i])
+            x, y = x * s, y * s
+            a = active[b, i] if given else (x != u_nominal[b, i, 0] or y != u_nominal[b, i, 1])
+            a = a and on[b % on.shape[0], i]
+            act[b, i] = a
+            if a:
+                out[b, i, 0], out[b, i, 1] = x, y
+            else:
+                out[b, i, 0], out[b, i, 1] = u_nominal[b, i, 0], u_nominal[b, i, 1]
+    return out, act
+
+
+filter_epilogue = _entry(_filter_epilogue)
+
+
 PARALLEL_MIN_WORLDS = 64
 """From this many worlds on, :func:`run` runs on all cores (numba threads, one world per
 iteration); below, one thread (the thread start-up would dominate)."""
 
 _RUN_SERIAL, _RUN_PARALLEL = _entry(_run), _entry(_run, parallel=True)
 
-ENTRY_KERNELS = {"run": _RUN_SERIAL, "run_parallel": _RUN_PARALLEL}
+ENTRY_KERNELS = {"run": _RUN_SERIAL, "run_parallel": _RUN_PARALLEL,
+                 "filter_epilogue": filter_epilogue}
 """Every kernel called from Python (numba dispatchers when numba is installed; their
 ``stats.cache_hits``/``cache_misses`` tell whether a process loaded or compiled them)."""
+
+
 
 
 class Runner:

@@ -65,7 +65,8 @@ from .consts import (
     unpack_consts,
 )
 
-__all__ = ["run", "nominal_inputs", "nearest_estimates", "delayed_centres", "Params"]
+__all__ = ["run", "filter_epilogue", "nominal_inputs", "nearest_estimates", "delayed_centres",
+           "Params"]
 
 
 class Params:
@@ -275,6 +276,23 @@ def _observe(idx, st, oc, obs) -> None:
             nb = np.concatenate([nb, np.zeros((W, N, n_nb - nb.shape[2], 4))], axis=2)
         parts.append(nb.reshape(W, N, 4 * n_nb))
     obs[idx] = np.concatenate(parts, axis=-1).astype(np.float32)
+
+
+def filter_epilogue(u, u_nominal, mu_bar, on, active, given):
+    """What the world enforces around a Python filter's result (after the checks of
+    :meth:`World.filter_outputs <unicycle_env.world.World.filter_outputs>`): u ``(B, N, 2)``
+    (finite) with a vector beyond 1e150 scaled to it, projected onto ‖u‖ <= mu_bar ``(N,)``;
+    the flags ``active`` ``(B, N)`` if ``given``, else where u differs from ``u_nominal``,
+    and only where ``on`` (``(1, N)`` or ``(B, N)``); ``u_nominal`` bit for bit where not
+    active. Returns ``(u, active)``; compiled: :func:`.kernels.filter_epilogue`."""
+    big = np.abs(u).max(axis=-1, keepdims=True)
+    huge = big > 1e150
+    u = np.where(huge, u * (1e150 / np.where(huge, big, 1.0)), u)  # a finite norm
+    n = np.sqrt(u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1])
+    u = u * disc_scale(n, mu_bar)[..., None]
+    act = active if given else np.any(u != u_nominal, axis=-1)
+    act = act & on
+    return np.where(act[..., None], u, u_nominal), act
 
 
 def run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):

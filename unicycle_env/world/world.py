@@ -68,14 +68,14 @@ from safety.cbf import clearance
 from safety.design import AvoidanceDesign, agent_designs, check_control_period, max_control_dt
 
 from .. import dynamics as dyn
-from ..actions import acceleration_action, clip_to_disc
+from ..actions import acceleration_action
 from ..params import VehicleParams
 from ..scenarios import make_scenario
 from ..scenarios.base import Scenario
 from ..tracking import tracking_law
 from ..trajectories import lissajous
 from . import kernels, stages
-from .columns import B_ACTIVE, F_DIAG, F_NEAR, F_UFILT, F_Z, F_ZDOT, N_BOOL, N_FLOAT, StepOutput
+from .columns import B_ACTIVE, F_DIAG, F_NEAR, F_UFILT, F_ZDOT, N_BOOL, N_FLOAT, StepOutput
 from .consts import FILTER_IDS, RULE_IDS, StepConsts, pack_consts
 from .noise import (
     RandomNoise,
@@ -203,6 +203,7 @@ class StepSwitches(NamedTuple):
     background: np.ndarray  # (N,) scripted vehicles (law (10))
     any_on: bool            # some filter is on
     filter: SafetyFilter    # the world's filter they were made for
+    on_full: np.ndarray     # (B, N) on, a read-only view (what a Python filter is given)
 
 
 class StepPlan(NamedTuple):
@@ -410,6 +411,7 @@ class World:
         self._c = pack_consts(self.consts)
         self._all = np.arange(self.B, dtype=np.int64)
         self._no_oc = (np.zeros((self.N, 5)), np.zeros(self.E, dtype=bool), 0)
+        self._no_active = np.zeros((self.B, self.N), dtype=bool)  # the epilogue's "not given"
         self._idle = (np.zeros((self.B, self.N, N_FLOAT)), np.zeros((self.B, self.N, N_BOOL),
                                                                     bool))
         self.noise: SensingNoise = RandomNoise()
@@ -549,7 +551,8 @@ class World:
         tq = np.zeros(self.N, bool) if torque is None else np.array(torque, bool) & ~bg
         on = np.ascontiguousarray(on.reshape(1, self.N) if on.ndim == 1 else on)
         return StepSwitches(torque=tq, on=on, background=bg, any_on=bool(on.any()),
-                            filter=self.filter)
+                            filter=self.filter,
+                            on_full=_ro(np.broadcast_to(on, (self.B, self.N))))
 
     def step(self, action: np.ndarray, rng, *, torque=None, shielded=None, background=None,
              switches: StepSwitches | None = None, layout=None) -> StepOutput:
@@ -643,13 +646,13 @@ class World:
 
     def _run_filter(self, out_f, out_b, switches: StepSwitches) -> None:
         """The filter stage as the filter's own Python: on u^o within the disc (column
-        ``u_filtered``, written by the command stage), checked like every filter's output
-        (:meth:`filter_outputs`), written back where it acted."""
-        on = np.broadcast_to(switches.on, (self.B, self.N))
+        ``u_filtered``, written by the command stage), its result checked and bounded like
+        every filter's (:meth:`filter_outputs`), written back where it acted."""
+        block = out_f[:, :, F_UFILT:F_ZDOT + 2].copy()  # u^o on the disc, z, ż (adjacent)
         u_in = out_f[:, :, F_UFILT:F_UFILT + 2].copy()
-        inputs = self._inputs(u_in.copy(), out_f[:, :, F_Z:F_Z + 2].copy(),
-                              out_f[:, :, F_ZDOT:F_ZDOT + 2].copy(), on)
-        u, active, diag = self.filter_outputs(self.filter.filter(inputs), u_in, on)
+        inputs = self._inputs(block[:, :, 0:2], block[:, :, 2:4], block[:, :, 4:6],
+                              switches.on_full)
+        u, active, diag = self.filter_outputs(self.filter.filter(inputs), u_in, switches.on)
         out_f[:, :, F_UFILT:F_UFILT + 2] = u
         out_b[:, :, B_ACTIVE] = active
         for j, name in enumerate(self.filter.diagnostics):
@@ -676,10 +679,12 @@ class World:
 
     def filter_outputs(self, res, u_nominal: np.ndarray, on: np.ndarray):
         """``(u, active, diagnostics)`` of a filter's result ``res`` for the disc-bounded
-        nominal inputs ``u_nominal`` ``(B, N, 2)`` and switches ``on`` ``(B, N)``: u bounded to
-        ‖u‖ <= mu_bar and equal to ``u_nominal`` bit for bit where the filter is off or did
-        not act; the flags (default: where u differs from ``u_nominal``), and the declared
-        diagnostics as ``(B, N)`` floats.
+        nominal inputs ``u_nominal`` ``(B, N, 2)`` and switches ``on`` (``(1, N)`` or
+        ``(B, N)``): u bounded to ‖u‖ <= mu_bar (a vector beyond 1e150 first scaled to it) and
+        equal to ``u_nominal`` bit for bit where the filter is off or did not act; the flags
+        (default: where u differs from ``u_nominal``), and the declared diagnostics as
+        ``(B, N)`` floats. The bounding is the filter's epilogue, compiled or numpy as the
+        world's backend (:func:`.stages.filter_epilogue`).
 
         Raises:
             ValueError: the filter returned something else than ``u`` or ``(u, dict)``, a u
@@ -688,59 +693,45 @@ class World:
                 non-finite.
         """
         f = self.filter
-        who = f"safety filter {f.name!r} ({type(f).__name__})"
         shape = (self.B, self.N)
         if isinstance(res, tuple):
             if len(res) != 2 or not isinstance(res[1], Mapping):
-                raise ValueError(f"{who} must return u or (u, dict of diagnostics), got a "
+                raise ValueError(f"{_who(f)} must return u or (u, dict of diagnostics), got a "
                                  f"tuple of {len(res)}" + ("" if len(res) != 2 else
                                                            f" with a {type(res[1]).__name__}"))
             u, diag = res
         else:
-            u, diag = res, {}
-        u = np.asarray(u)
-        real = u.dtype.kind in "fiu"
-        if real:
-            with np.errstate(over="ignore"):
-                u = u.astype(float)  # float64; a long double beyond its range is then inf
-        if not real or u.shape != shape + (2,) or not np.isfinite(u).all():
-            raise ValueError(f"{who} must return finite real inputs of shape {shape + (2,)}, "
-                             f"got dtype {u.dtype} and shape {u.shape}"
-                             + ("" if u.shape != shape + (2,) or not real
-                                else " with non-finite entries (as float64)"))
-        big = np.abs(u).max(axis=-1, keepdims=True)
-        huge = big > 1e150
-        u = np.where(huge, u * (1e150 / np.where(huge, big, 1.0)), u)  # a finite norm
-        diag = dict(diag)
-        active = diag.pop("active", None)
-        if set(diag) != set(f.diagnostics):
-            missing, extra = set(f.diagnostics) - set(diag), set(diag) - set(f.diagnostics)
-            raise ValueError(f"{who} must return exactly its declared diagnostics "
+            u, diag = res, None
+        u = _checked_input(u, shape, f)
+        active = None
+        if diag:
+            diag = dict(diag)
+            active = diag.pop("active", None)
+        if set(diag or ()) != set(f.diagnostics):
+            got = set(diag or ())
+            missing, extra = set(f.diagnostics) - got, got - set(f.diagnostics)
+            raise ValueError(f"{_who(f)} must return exactly its declared diagnostics "
                              f"{tuple(f.diagnostics)} (and optionally 'active'); missing "
                              f"{sorted(missing)}, undeclared {sorted(extra)}")
-        u = clip_to_disc(u, self.mu_bar)
-        if active is None:
-            active = np.any(u != u_nominal, axis=-1)
-        active = np.asarray(active)
-        if active.dtype != bool or active.shape != shape:
-            raise ValueError(f"{who}: 'active' must be booleans of shape {shape}, got dtype "
-                             f"{active.dtype} and shape {active.shape}")
-        active = active & on
-        for name, val in diag.items():
-            val = np.asarray(val)
-            ok = val.dtype.kind in "biuf"
-            if ok:
-                with np.errstate(over="ignore"):
-                    val = val.astype(float)
-            if not ok or val.shape != shape or not np.isfinite(val).all():
-                raise ValueError(f"{who}: diagnostic {name!r} must be finite real numbers of "
-                                 f"shape {shape}, got dtype {val.dtype} and shape {val.shape}")
-            diag[name] = val
-        return np.where(active[..., None], u, u_nominal), active, diag
+        if active is not None:
+            active = np.asarray(active)
+            if active.dtype != bool or active.shape != shape:
+                raise ValueError(f"{_who(f)}: 'active' must be booleans of shape {shape}, got "
+                                 f"dtype {active.dtype} and shape {active.shape}")
+        diag = {name: _checked_diagnostic(diag[name], name, shape, f)
+                for name in f.diagnostics}
+        epilogue = stages.filter_epilogue if self.backend == "numpy" else kernels.filter_epilogue
+        u, active = epilogue(u, np.ascontiguousarray(u_nominal, dtype=np.float64), self.mu_bar,
+                             np.ascontiguousarray(on, dtype=bool),
+                             self._no_active if active is None else np.ascontiguousarray(active),
+                             active is not None)
+        return u, active, diag
 
     def _inputs(self, u_nominal, z, z_dot, on) -> FilterInputs:
         """The :class:`~safety.base.FilterInputs` of the current state: read-only arrays, so a
-        filter cannot change the world through them (not even by setting the flag back)."""
+        filter cannot change the world through them (not even by setting the flag back: the
+        per-step arrays are the filter's own copies, the constants and ``on`` read-only views
+        of read-only arrays)."""
         const = self._filter_consts
         if const is None:
             ones = np.ones(self.N)
@@ -749,11 +740,12 @@ class World:
                 speed_bounds=self.speed_bounds, mu_bar=self.mu_bar, k=_ro(self.k * ones),
                 L=self.L, r=self.gain_r, R=self.gain_R, h=self.gain_h, K_a=self.gain_K,
                 Delta=self.Delta, Delta_hold=self.Delta_hold, rule=self.rule, dt=self.dt)
-        on = _frozen(np.array(on, dtype=bool))
-        return FilterInputs(u_nominal=_frozen(u_nominal), z=_frozen(z), z_dot=_frozen(z_dot),
-                            estimates=_frozen(self.est.copy()),
-                            sensed=_frozen(self.sensed.copy()), on=on, shielding=on,
-                            t=_frozen(self.t.copy()), **const)
+        inputs = object.__new__(FilterInputs)  # the frozen dataclass, without 23 setattrs
+        inputs.__dict__.update(
+            u_nominal=_frozen(u_nominal), z=_frozen(z), z_dot=_frozen(z_dot),
+            estimates=_frozen(self.est.copy()), sensed=_frozen(self.sensed.copy()), on=on,
+            shielding=on, t=_frozen(self.t.copy()), **const)
+        return inputs
 
     def shield_inputs(self, u_nominal: np.ndarray, on):
         """The world's filter on ``u_nominal`` ``(B, N, 2)`` (within ‖u‖ <= mu_bar) for the
@@ -770,7 +762,8 @@ class World:
         nominal inputs ``u_nominal`` ``(B, N, 2)`` (within the disc) and switches ``on``
         ``(B, N)`` (read-only copies)."""
         return self._inputs(np.array(u_nominal, dtype=float), self.front_points(),
-                            self.front_velocities(), np.broadcast_to(on, (self.B, self.N)))
+                            self.front_velocities(),
+                            _ro(np.broadcast_to(np.asarray(on, dtype=bool), (self.B, self.N))))
 
     def check_shield_period(self, on) -> None:
         """``ValueError`` when a vehicle switched on in ``on`` (``(N,)`` or ``(B, N)``) cannot
@@ -994,6 +987,42 @@ class World:
         """``(B, N, 2)`` acceleration actions of the analytic law (10) (see
         :func:`unicycle_env.actions.acceleration_action`): what the scripted vehicles do."""
         return acceleration_action(self.tracking_inputs(), self.mu_bar)
+
+
+def _who(f) -> str:
+    return f"safety filter {f.name!r} ({type(f).__name__})"
+
+
+def _checked_input(u, shape, f) -> np.ndarray:
+    """A filter's u as float64 of ``shape + (2,)``, finite, or ``ValueError`` naming it."""
+    if type(u) is not np.ndarray or u.dtype != np.float64:
+        u = np.asarray(u)
+        if u.dtype.kind in "fiu":
+            with np.errstate(over="ignore"):
+                u = u.astype(float)  # float64; a long double beyond its range is then inf
+    real = u.dtype.kind == "f"
+    if real and u.shape == shape + (2,):
+        flat = u.ravel()
+        if (all(map(math.isfinite, flat.tolist())) if flat.size <= 64
+                else bool(np.isfinite(u).all())):
+            return u
+    raise ValueError(f"{_who(f)} must return finite real inputs of shape {shape + (2,)}, "
+                     f"got dtype {u.dtype} and shape {u.shape}"
+                     + ("" if u.shape != shape + (2,) or not real
+                        else " with non-finite entries (as float64)"))
+
+
+def _checked_diagnostic(val, name, shape, f) -> np.ndarray:
+    """A filter's diagnostic as ``(B, N)`` finite floats, or ``ValueError`` naming it."""
+    val = np.asarray(val)
+    ok = val.dtype.kind in "biuf"
+    if ok:
+        with np.errstate(over="ignore"):
+            val = val.astype(float)
+    if not ok or val.shape != shape or not np.isfinite(val).all():
+        raise ValueError(f"{_who(f)}: diagnostic {name!r} must be finite real numbers of "
+                         f"shape {shape}, got dtype {val.dtype} and shape {val.shape}")
+    return val
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
