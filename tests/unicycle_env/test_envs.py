@@ -250,3 +250,21 @@ def test_docstring_examples():
     for mod in (single, multi_v0):
         res = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
         assert res.attempted > 0 and res.failed == 0
+
+
+def test_every_env_steps_the_backend_this_run_asks_for():
+    """The envs' worlds run the backend the process chose (``UNICYCLE_BACKEND=numpy``: the
+    numpy stages, the second pass of ``make test``; else the compiled ones when numba is
+    installed), so a pass under either one tests what it names."""
+    import os
+
+    from unicycle_env.world import kernels
+
+    want = ("numpy" if os.environ.get("UNICYCLE_BACKEND", "").lower() == "numpy"
+            or not kernels.available() else "compiled")
+    env = gym.make("unicycle_env/Tracking-v0", scenario="crossing")
+    par = multi_v0.parallel_env(scenario="crossing")
+    venv = gym.make_vec("unicycle_env/Tracking-v0", num_envs=2,
+                        vectorization_mode="vector_entry_point", scenario="crossing")
+    for world in (env.unwrapped.world, par.world, venv.unwrapped.world):
+        assert world.plan.backend == want

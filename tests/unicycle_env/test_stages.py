@@ -400,8 +400,23 @@ def test_switches_are_made_for_the_filter_and_masks_are_read_only():
     w = World("crossing", 2)
     sw = w.switches()
     w.set_filter("cbf-qp")
-    with pytest.raises(ValueError, match="made for another filter"):
+    with pytest.raises(ValueError, match="made for another world or filter"):
         w.step(np.zeros((2, w.N, 2)), np.random.default_rng(0), switches=sw)
+    # advance trusts its arguments' values, not their kinds: what the compiled stages would
+    # misread (another world's switches or layout, an action of another dtype or layout) is
+    # refused before any stage runs
+    other = World(make_scenario("crossing", n_agents=3), 2)
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    sw = w.switches()
+    for bad in (np.zeros((2, w.N, 2), np.float32), np.zeros((2, w.N, 4))[..., ::2],
+                np.zeros((2, w.N + 1, 2))):
+        with pytest.raises(ValueError, match="advance needs a C-contiguous float64 action"):
+            w.advance(bad, rng, sw)
+    with pytest.raises(ValueError, match="another world"):
+        w.advance(np.zeros((2, w.N, 2)), rng, other.switches())
+    with pytest.raises(ValueError, match="layout belongs to another world"):
+        w.advance(np.zeros((2, w.N, 2)), rng, sw, ObservationLayout(other))
     with pytest.raises(TypeError, match="booleans"):
         w.switches(shielded=np.ones(w.N))
     env = gym.make("unicycle_env/Tracking-v0", scenario="crossing", action_type="wheel_torque")

@@ -204,6 +204,7 @@ class StepSwitches(NamedTuple):
     any_on: bool            # some filter is on
     filter: SafetyFilter    # the world's filter they were made for
     on_full: np.ndarray     # (B, N) on, a read-only view (what a Python filter is given)
+    world: object           # the World they were made for
 
 
 class StepPlan(NamedTuple):
@@ -552,7 +553,7 @@ class World:
         on = np.ascontiguousarray(on.reshape(1, self.N) if on.ndim == 1 else on)
         return StepSwitches(torque=tq, on=on, background=bg, any_on=bool(on.any()),
                             filter=self.filter,
-                            on_full=_ro(np.broadcast_to(on, (self.B, self.N))))
+                            on_full=_ro(np.broadcast_to(on, (self.B, self.N))), world=self)
 
     def step(self, action: np.ndarray, rng, *, torque=None, shielded=None, background=None,
              switches: StepSwitches | None = None, layout=None) -> StepOutput:
@@ -603,11 +604,20 @@ class World:
 
     def advance(self, action: np.ndarray, rng, switches: StepSwitches,
                 layout=None) -> StepOutput:
-        """:meth:`step` of a checked action (a finite C-contiguous float64 ``(B, N, 2)`` array),
-        generator and switches: the envs' path, which validated them. See :meth:`step`."""
-        if switches.filter is not self.filter:
-            raise ValueError("these switches were made for another filter (set_filter since): "
-                             "make them again with world.switches(...)")
+        """:meth:`step` of a checked action (a finite C-contiguous float64 ``(B, N, 2)`` array:
+        ``ValueError`` for another array; finiteness is the caller's to check), generator and
+        switches: the envs' path, which validated them. See :meth:`step`."""
+        if (type(action) is not np.ndarray or action.dtype != np.float64
+                or action.shape != (self.B, self.N, 2) or not action.flags.c_contiguous):
+            raise ValueError(f"advance needs a C-contiguous float64 action of shape "
+                             f"{(self.B, self.N, 2)}, got {type(action).__name__} "
+                             f"{getattr(action, 'dtype', '')} {np.shape(action)} (World.step "
+                             "takes any real array)")
+        if switches.world is not self or switches.filter is not self.filter:
+            raise ValueError("these switches were made for another world or filter (set_filter "
+                             "since): make them again with world.switches(...)")
+        if layout is not None and layout.world is not self:
+            raise ValueError("the layout belongs to another world")
         plan = self._plan
         B, N = self.B, self.N
         out_f = np.empty((B, N, plan.n_float))
@@ -840,13 +850,7 @@ class World:
                 ``[0, n_worlds)``.
         """
         rng = self._check_rng(rng)
-        idx = np.arange(self.B) if worlds is None else np.atleast_1d(np.asarray(worlds))
-        if idx.size and (idx.dtype.kind not in "iu" or idx.ndim != 1):
-            raise TypeError(f"worlds must be None or 1-D integer indices in [0, {self.B}), got "
-                            f"dtype {idx.dtype} and shape {idx.shape}")
-        idx = idx.astype(np.intp)
-        if idx.size and (idx.min() < 0 or idx.max() >= self.B):
-            raise ValueError(f"worlds must be indices in [0, {self.B}), got {idx.tolist()}")
+        idx = self._world_indices(worlds)
         for b in idx:
             ep = self.family.sample(rng if isinstance(rng, np.random.Generator) else rng[b])
             self._check_structure(ep)
@@ -871,15 +875,33 @@ class World:
         self.hist[idx] = pos[:, None]
         self.has_est[idx] = False
         self.drops[idx] = 0
-        self.sense(rng, idx)
+        self._sense(rng, idx)
+
+    def _world_indices(self, worlds) -> np.ndarray:
+        """``worlds`` (None: all) as int64 indices in ``[0, B)``; ``TypeError``/``ValueError``
+        naming the argument otherwise."""
+        idx = np.arange(self.B) if worlds is None else np.atleast_1d(np.asarray(worlds))
+        if idx.size and (idx.dtype.kind not in "iu" or idx.ndim != 1):
+            raise TypeError(f"worlds must be None or 1-D integer indices in [0, {self.B}), got "
+                            f"dtype {idx.dtype} and shape {idx.shape}")
+        idx = np.ascontiguousarray(idx, dtype=np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.B):
+            raise ValueError(f"worlds must be indices in [0, {self.B}), got {idx.tolist()}")
+        return idx
 
     def sense(self, rng, worlds=None) -> None:
         """A sensing update of ``worlds`` (indices; default all) at the current state, no step
         taken: the gate, fresh estimates (the world's noise, from ``rng``), the measurements
         and nearest estimates of :meth:`idle_output`. :meth:`reset` ends with it; research code
-        that places vehicles by hand (``world.state[...] = ...``) calls it to sense there."""
-        rng = self._check_rng(rng)
-        idx = self._all if worlds is None else np.ascontiguousarray(worlds, dtype=np.int64)
+        that places vehicles by hand (``world.state[...] = ...``) calls it to sense there.
+
+        Raises:
+            TypeError, ValueError: as :meth:`reset` for ``rng`` and ``worlds``.
+        """
+        self._sense(self._check_rng(rng), self._world_indices(worlds))
+
+    def _sense(self, rng, idx) -> None:
+        """:meth:`sense` of checked arguments (``idx`` int64 indices)."""
         out_f, out_b = self._idle
         out_f[idx] = 0.0
         out_b[idx] = False
