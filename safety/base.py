@@ -51,7 +51,7 @@ import numpy as np
 __all__ = ["FilterInputs", "SafetyFilter", "CompiledFilter", "NoFilter", "register_filter",
            "unregister_filter", "make_filter", "filter_names", "filter_name", "is_no_filter",
            "SHIELD_ALIASES", "BUILTIN_FILTERS", "RESERVED_DIAGNOSTICS", "COMPILED_KINDS",
-           "intervention_terms", "inherits"]
+           "intervention_terms", "inherits", "freeze_compiled"]
 
 
 def intervention_terms(du1, du2):
@@ -173,7 +173,43 @@ def inherits(obj, originals: dict) -> bool:
                for n, fn in originals.items())
 
 
-class SafetyFilter:
+_FROZEN_CLASSES: set = set()
+"""Filter classes of which a World runs an instance compiled (:func:`freeze_compiled`)."""
+
+
+class _FilterClass(type):
+    """The metaclass of :class:`SafetyFilter`: a class of which a World runs an instance
+    compiled (or a base of it) refuses a new or replaced attribute, other than ``name``, from
+    then on — a patched ``filter`` or option would otherwise reach the worlds that run it in
+    Python and not those that run its compiled twin. A patch before any such world is made
+    counts: that class has no compiled stage then (:func:`inherits`)."""
+
+    def __setattr__(cls, name, value):
+        if cls in _FROZEN_CLASSES and name != "name":
+            raise AttributeError(
+                f"{cls.__name__}.{name} cannot be assigned: a World runs a {cls.__name__} "
+                "compiled, from the class as it was when the filter was set; patch a new "
+                "subclass of it instead")
+        super().__setattr__(name, value)
+
+    def __delattr__(cls, name):
+        if cls in _FROZEN_CLASSES:
+            raise AttributeError(f"{cls.__name__}.{name} cannot be deleted: a World runs a "
+                                 f"{cls.__name__} compiled")
+        super().__delattr__(name)
+
+
+def freeze_compiled(f: SafetyFilter) -> None:
+    """Mark ``f`` as run compiled by a World: from now on ``f`` refuses new attributes and its
+    class and bases (up to :class:`SafetyFilter`) refuse patches (``AttributeError``), so the
+    compiled copy of what the world read cannot go stale."""
+    object.__setattr__(f, "_compiled_in", True)
+    for cls in type(f).__mro__:
+        if isinstance(cls, _FilterClass) and cls is not SafetyFilter:
+            _FROZEN_CLASSES.add(cls)
+
+
+class SafetyFilter(metaclass=_FilterClass):
     """Base class of the safety filters (see the module docstring).
 
     Subclasses implement :meth:`filter`. Class attributes:

@@ -71,13 +71,28 @@ def test_an_instance_patch_of_constraints_runs_its_python_on_both_backends():
 
 
 @compiled
-def test_a_class_patch_of_constraints_is_not_bypassed(monkeypatch):
-    monkeypatch.setattr(CBFQPFilter, "constraints",
-                        _never_constrain(CBFQPFilter.constraints))
-    assert World("crossing", 1, shield=CBFQPFilter()).plan.filter == "python"
-    s_np, a_np = _rollout("numpy", CBFQPFilter)
-    s_c, a_c = _rollout("auto", CBFQPFilter)
+def test_a_class_patch_of_constraints_is_not_bypassed():
+    """A class patched before any World runs it compiled has no compiled stage; once a World
+    runs an instance compiled, the class (and its bases) refuse patches instead of letting the
+    compiled worlds go stale."""
+    class Patched(CBFQPFilter):
+        pass
+
+    Patched.constraints = _never_constrain(CBFQPFilter.constraints)
+    assert World("crossing", 1, shield=Patched()).plan.filter == "python"
+    s_np, a_np = _rollout("numpy", Patched)
+    s_c, a_c = _rollout("auto", Patched)
     assert a_c == a_np == 0 and np.array_equal(s_c, s_np), (a_np, a_c)
+
+    class Later(CBFQPFilter):
+        pass
+
+    assert World("crossing", 1, shield=Later()).plan.filter == "compiled"
+    for cls in (Later, CBFQPFilter):
+        with pytest.raises(AttributeError, match="runs a .* compiled"):
+            cls.constraints = _never_constrain(CBFQPFilter.constraints)
+        with pytest.raises(AttributeError, match="runs a .* compiled"):
+            cls.filter = lambda self, inputs: inputs.u_nominal
 
 
 @compiled

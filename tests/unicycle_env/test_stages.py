@@ -467,3 +467,74 @@ def test_the_compiled_filter_epilogue_equals_its_numpy_twin(seed, given_active):
     np.testing.assert_array_equal(a[1], b[1])
     assert np.all(np.linalg.norm(a[0], axis=-1) <= np.maximum(
         mu * (1 + 1e-12), np.linalg.norm(u_nom, axis=-1)))
+
+
+def test_what_the_compiled_stages_trust_cannot_be_changed_from_outside():
+    """The holes an attack found in the closed World, each closed: its own attributes (filter,
+    noise, history slot, plan) cannot be assigned; a layout and switches are immutable; a
+    refused filter leaves the world and the env as they were; repeated world indices are
+    refused; a copy keeps its constants read-only; a class run compiled refuses patches."""
+    import copy
+
+    from safety.cbf import CBFQPFilter
+    from unicycle_env.world.observations import ObservationLayout
+
+    w = World("crossing", 2)
+    for name, value in (("filter", CBFQPFilter()), ("noise", RandomNoise()), ("ptr", 10 ** 7),
+                        ("_plan", None), ("_geometric", True)):
+        with pytest.raises(AttributeError, match="World is closed"):
+            setattr(w, name, value)
+    layout = ObservationLayout(w, 4)
+    with pytest.raises(dc.FrozenInstanceError):
+        layout.n_neighbours = 1
+    sw = w.switches()
+    with pytest.raises(AttributeError, match="immutable"):
+        sw.on = np.ones((1, w.N), bool)
+    with pytest.raises(ValueError, match="read-only"):
+        sw.on[0, 0] = True
+    with pytest.raises(TypeError, match="made by World.switches"):
+        type(sw)(sw.torque, sw.on, sw.background, True, w.filter, sw.on_full, w)
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="distinct"):
+        w.sense(rng, [0, 0])
+    with pytest.raises(ValueError, match="distinct"):
+        w.reset(rng, [1, 1])
+
+    slow = World("crossing", 1, shield="none", control_dt=0.18)
+    with pytest.raises(ValueError, match="control_dt"):
+        slow.set_filter(CBFQPFilter())
+    assert slow.plan.filter == "none"
+    slow.reset(rng)
+    slow.step(np.zeros((1, slow.N, 2)), rng)
+    env = multi_v0.parallel_env(scenario="crossing", control_dt=0.18, shield=False)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="control_dt"):
+        env.set_safety_filter("cbf-qp")
+    assert env.world.plan.filter == "none"
+    env.step({a: np.zeros(2, np.float32) for a in env.agents})
+
+    # placed by hand, then sensed there (exact sensing: no delay, no noise)
+    from unicycle_env.scenarios import conditioned
+
+    exact = World(conditioned("crossing", "exact"), 2)
+    exact.reset(rng)
+    placed = np.array([[0.0, 0.0], [0.3, 0.0], [0.0, 0.3], [0.3, 0.3]])
+    exact.state[0, :, :2] = placed
+    exact.sense(rng, [0])
+    assert exact.sensed[0].sum() == exact.N * (exact.N - 1)
+    assert np.array_equal(exact.est[0, 0, 1], placed[1])
+
+    for twin in (copy.deepcopy(w),):
+        for arr in (twin.mu_bar, twin.gain_r, twin.consts.vp):
+            with pytest.raises(ValueError, match="read-only"):
+                arr[...] = 1.0
+
+    if _accel.enabled():
+        class Mine(AvoidanceFilter):
+            pass
+
+        assert World("crossing", 1, shield=Mine()).plan.filter == "compiled"
+        for cls in (Mine, AvoidanceFilter):
+            with pytest.raises(AttributeError, match="runs a .* compiled"):
+                cls.filter = lambda self, inputs: inputs.u_nominal
+        Mine.name = "mine"  # the registered name stays settable

@@ -18,7 +18,20 @@ from ..world.columns import (
 )
 
 __all__ = ["StepInfo", "StepOutput", "INFO_FORMATS", "NESTED", "check_info_format", "nest_info",
-           "vehicle_infos", "info_arrays", "agent_mask", "RenderingMixin"]
+           "vehicle_infos", "info_arrays", "agent_mask", "RenderingMixin", "use_filter"]
+
+
+def use_filter(env, shielding) -> None:
+    """Make ``shielding`` (:func:`~unicycle_env.world.who_shields`) the filter of ``env``'s
+    world and ``env``'s switches (``env._use``), all or nothing: when either refuses (e.g. a
+    filter switched on at ``k·control_dt > 1``) the env keeps the filter and switches it had."""
+    old = env.world.filter
+    env.world.set_filter(shielding.filter)
+    try:
+        env._use(shielding)
+    except BaseException:
+        env.world.set_filter(old)
+        raise
 
 
 def agent_mask(agents, names) -> np.ndarray:

@@ -17,7 +17,7 @@ from ..world import RewardWeights, World, scenario_flags, who_shields
 from ..world.columns import vehicle_infos, vehicle_steps
 from ..world.observations import ObservationLayout
 from ._checks import ResetNeeded, check_count, check_options, check_seed
-from .common import RenderingMixin, agent_mask, check_info_format
+from .common import RenderingMixin, agent_mask, check_info_format, use_filter
 
 __all__ = ["MultiTrackingEnv", "CheckedParallelToAEC", "global_state", "parallel_env", "raw_env",
            "env"]
@@ -128,9 +128,9 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
     def _use(self, shielding) -> None:
         """Step with the shielding of :func:`~unicycle_env.world.who_shields` (switches made
         once)."""
-        self._shielding = shielding
         self._switches = self.world.switches(torque=self._torque,
                                              shielded=shielding.flags(shielding.learners_shield))
+        self._shielding = shielding  # (after the switches: they may refuse)
 
     def set_safety_filter(self, shield, shielded_agents=None) -> None:
         """Give the agents the filter ``shield`` (:func:`safety.base.make_filter`): those of
@@ -140,8 +140,7 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
                 else agent_mask(shielded_agents, self.possible_agents))
         shielding = who_shields(scenario_flags(self.scenario), shield,
                                 np.ones(self.world.N, bool), mask)
-        self.world.set_filter(shielding.filter)
-        self._use(shielding)
+        use_filter(self, shielding)
 
     @property
     def torque_mask(self) -> np.ndarray:

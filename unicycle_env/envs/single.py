@@ -14,7 +14,7 @@ from ..world import RewardWeights, World, scenario_flags, who_shields
 from ..world.columns import vehicle_infos, vehicle_steps
 from ..world.observations import ObservationLayout
 from ._checks import ResetNeeded, check_options, check_seed
-from .common import RenderingMixin, check_info_format
+from .common import RenderingMixin, check_info_format, use_filter
 
 __all__ = ["TrackingEnv", "make_tracking_env"]
 
@@ -167,17 +167,16 @@ class TrackingEnv(RenderingMixin, gym.Env):
     def _use(self, shielding) -> None:
         """Step with the shielding of :func:`~unicycle_env.world.who_shields`: the ego's filter
         on when one was chosen (the scripted vehicles keep theirs), switches made once."""
-        self._shielding = shielding
         self._switches = self.world.switches(torque=self._torque,
                                              shielded=shielding.flags(shielding.learners_shield),
                                              background=~self._learners)
+        self._shielding = shielding  # (after the switches: they may refuse)
 
     def set_safety_filter(self, shield) -> None:
         """Give the ego the filter ``shield`` (:func:`safety.base.make_filter`), inside this
         env's own step (what :class:`~unicycle_env.envs.shield.ShieldWrapper` does)."""
         shielding = who_shields(scenario_flags(self.scenario), shield, self._learners)
-        self.world.set_filter(shielding.filter)
-        self._use(shielding)
+        use_filter(self, shielding)
 
     @property
     def torque_mask(self) -> np.ndarray:

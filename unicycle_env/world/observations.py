@@ -51,9 +51,12 @@ MAX_NEIGHBOURS = 1024
 (:data:`unicycle_env.scenarios.base.MAX_AGENTS` + obstacles + movers stay far below it)."""
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class ObservationLayout:
-    """Builds observations ``(B, N, D)`` of a :class:`World` and their per-vehicle bounds."""
+    """Builds observations ``(B, N, D)`` of a :class:`World` and their per-vehicle bounds.
+    Frozen (``dataclasses.FrozenInstanceError`` on assignment): the observation stage writes
+    ``16 + 4·n_neighbours`` entries per row from what it was built with; for another K build
+    another layout."""
 
     world: World
     n_neighbours: int = 4
@@ -66,7 +69,8 @@ class ObservationLayout:
         if not 0 <= k <= MAX_NEIGHBOURS:
             raise ValueError(f"n_neighbours must be an int >= 0 and <= {MAX_NEIGHBOURS} "
                              f"(MAX_NEIGHBOURS), got {k!r}")
-        self.n_neighbours = int(k)
+        set_ = object.__setattr__  # (frozen: the fields are set here only)
+        set_(self, "n_neighbours", int(k))
         w = self.world
         p = w.params
         b = w.bounds
@@ -89,15 +93,16 @@ class ObservationLayout:
         for _ in range(self.n_neighbours):
             high += [pos * ones, pos * ones, ones, ones]
             low += [-pos * ones, -pos * ones, 0.0 * ones, 0.0 * ones]
-        self.high = np.stack(high, axis=-1).astype(np.float32)
-        self.low = np.stack(low, axis=-1).astype(np.float32)
-        self.names = list(BASE_FIELDS) + [f"{f}_{j}" for j in range(self.n_neighbours)
-                                          for f in NEIGHBOUR_FIELDS]
+        set_(self, "high", np.stack(high, axis=-1).astype(np.float32))
+        set_(self, "low", np.stack(low, axis=-1).astype(np.float32))
+        set_(self, "names", list(BASE_FIELDS) + [f"{f}_{j}" for j in range(self.n_neighbours)
+                                          for f in NEIGHBOUR_FIELDS])
         n = np.ones(N)
         consts = np.ascontiguousarray(np.stack(
             [w.k * n, w.mu_bar * n, w.G * n, w.kappa * n, p.L * n], axis=-1), dtype=float)
         moving = np.ascontiguousarray(w.kind == MOVING)
-        self._stage = (consts, moving, self.n_neighbours)
+        consts.flags.writeable = moving.flags.writeable = False
+        set_(self, "_stage", (consts, moving, self.n_neighbours))
 
     @property
     def dim(self) -> int:

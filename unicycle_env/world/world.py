@@ -63,7 +63,7 @@ import numpy as np
 
 from safety.avoidance import RULES, UNSAFE_RULES
 from safety.avoidance_filter import AvoidanceFilter
-from safety.base import FilterInputs, SafetyFilter, is_no_filter, make_filter
+from safety.base import FilterInputs, SafetyFilter, freeze_compiled, is_no_filter, make_filter
 from safety.cbf import clearance
 from safety.design import AvoidanceDesign, agent_designs, check_control_period, max_control_dt
 
@@ -194,17 +194,42 @@ def world_bytes(n_worlds: int, n_vehicles: int, n_entities: int, history: float)
     return 8.0 * B * (2.0 * min(float(history), 1e30) * E + 40.0 * N * E + 64.0 * N)
 
 
-class StepSwitches(NamedTuple):
-    """The switches of one kind of step, checked once (:meth:`World.switches`): pass them to
-    :meth:`World.step` (``switches=``) to step with them."""
+class StepSwitches:
+    """The switches of one kind of step, checked once and made only by
+    :meth:`World.switches`: pass them to :meth:`World.step` (``switches=``) or
+    :meth:`World.advance` to step with them. Immutable, their arrays read-only: the compiled
+    stages read them as they were checked.
 
-    torque: np.ndarray      # (N,) wheel-torque actions (not the scripted vehicles')
-    on: np.ndarray          # (1, N) or (B, N) the vehicles whose filter is on
-    background: np.ndarray  # (N,) scripted vehicles (law (10))
-    any_on: bool            # some filter is on
-    filter: SafetyFilter    # the world's filter they were made for
-    on_full: np.ndarray     # (B, N) on, a read-only view (what a Python filter is given)
-    world: object           # the World they were made for
+    Attributes: ``torque`` ``(N,)`` wheel-torque actions (not the scripted vehicles'); ``on``
+    ``(1, N)`` or ``(B, N)`` the vehicles whose filter is on; ``background`` ``(N,)`` scripted
+    vehicles (law (10)); ``any_on`` some filter is on; ``filter`` the world's filter they were
+    made for; ``on_full`` ``(B, N)`` ``on`` (what a Python filter is given); ``world`` the World
+    they were made for.
+    """
+
+    __slots__ = ("torque", "on", "background", "any_on", "filter", "on_full", "world")
+
+    def __init__(self, *args, **kwargs):
+        raise TypeError("StepSwitches are made by World.switches(...)")
+
+    @classmethod
+    def _checked(cls, **fields) -> StepSwitches:
+        """Switches of fields :meth:`World.switches` checked (its arrays made read-only)."""
+        obj = object.__new__(cls)
+        for name in cls.__slots__:
+            value = fields[name]
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+            object.__setattr__(obj, name, value)
+        return obj
+
+    def __setattr__(self, name, value):
+        raise AttributeError("StepSwitches are immutable: make new ones with "
+                             "world.switches(...)")
+
+    def __repr__(self) -> str:
+        return (f"StepSwitches(torque={self.torque.tolist()}, on={self.on.tolist()}, "
+                f"background={self.background.tolist()}, filter={self.filter!r})")
 
 
 class StepPlan(NamedTuple):
@@ -229,9 +254,6 @@ class _Plan(NamedTuple):
 
 _NO_OBS = np.zeros((0, 0, 0), dtype=np.float32)
 _NO_DRAWS = tuple(empty_draws())
-_MUTABLE = frozenset({"ptr", "_plan", "filter", "noise", "_noise_builtin", "_warned",
-                      "_filter_consts", "_idle"})
-"""Attributes a World changes itself after construction (through its methods)."""
 
 
 class World:
@@ -417,23 +439,44 @@ class World:
                                                                     bool))
         self.noise: SensingNoise = RandomNoise()
         self._noise_builtin = True
+        self._geometric = False
         self.filter: SafetyFilter = make_filter("none")
         self.set_filter(shield)
         self.set_noise(noise)
         self.__dict__["_closed"] = True
 
     def __setattr__(self, name, value):
-        if self.__dict__.get("_closed") and name not in _MUTABLE:
+        # After construction a World changes its own attributes through ``__dict__`` only (in
+        # set_filter, set_noise and the steps), never through an assignment.
+        if self.__dict__.get("_closed"):
             what = ("edit it in place (world.state[...] = ...)"
                     if isinstance(self.__dict__.get(name), np.ndarray)
                     and self.__dict__[name].flags.writeable
-                    else "it is fixed at construction: build a new World")
-            raise AttributeError(f"World.{name} cannot be assigned: {what} (World is closed; "
-                                 "set_filter and set_noise change its filter and noise)")
+                    else "set_filter and set_noise change the filter and the noise"
+                    if name in ("filter", "noise")
+                    else "it is fixed at construction, or the world's own: build a new World")
+            raise AttributeError(f"World.{name} cannot be assigned: {what} (World is closed)")
         object.__setattr__(self, name, value)
 
     def __delattr__(self, name):
         raise AttributeError(f"World.{name} cannot be deleted (World is closed)")
+
+    def __getstate__(self) -> dict:
+        # A pickle or deep copy keeps which constants are read-only (numpy's pickles do not).
+        state = dict(self.__dict__)
+        state["_read_only"] = tuple(name for name, v in state.items()
+                                    if isinstance(v, np.ndarray) and not v.flags.writeable)
+        state["_filter_consts"] = None  # made again at the first hook call, of the copy's own
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        state = dict(state)
+        names = state.pop("_read_only", ())
+        for name in names:
+            state[name] = _ro(state[name])
+        state["consts"] = type(state["consts"])(*(
+            _ro(v) if isinstance(v, np.ndarray) else v for v in state["consts"]))
+        self.__dict__.update(state)
 
     # --- the filter, the noise and the plan -------------------------------------------------
     def set_filter(self, shield) -> None:
@@ -456,14 +499,20 @@ class World:
         else:  # pragma: no cover - safety.base.CompiledFilter checks its kind
             raise ValueError(f"unknown compiled filter kind {spec.kind!r}")
         run = stages.run if self.backend == "numpy" else kernels.run_for(self.B)
+        plan = _Plan(run=run, hook=spec is None and not is_no_filter(f), fc=fc,
+                     n_float=N_FLOAT + len(f.diagnostics))
+        new = {"filter": f, "_plan": plan,
+               "_filter_consts": None,  # FilterInputs' constant part, made at the first hook
+               "_idle": (np.zeros((self.B, self.N, plan.n_float)), self._idle[1])}
+        old = {name: self.__dict__.get(name) for name in new}
+        self.__dict__.update(new)
+        try:
+            self.check_shield_period(self.shielded)
+        except BaseException:  # refused: the world keeps the filter it had
+            self.__dict__.update(old)
+            raise
         if spec is not None:  # what the compiled stage read stays as it was read
-            object.__setattr__(f, "_compiled_in", True)
-        self.filter = f
-        self._plan = _Plan(run=run, hook=spec is None and not is_no_filter(f), fc=fc,
-                           n_float=N_FLOAT + len(f.diagnostics))
-        self._filter_consts = None  # FilterInputs' constant part, made at the first hook call
-        self._idle = (np.zeros((self.B, self.N, self._plan.n_float)), self._idle[1])
-        self.check_shield_period(self.shielded)
+            freeze_compiled(f)
 
     def set_noise(self, noise: SensingNoise | None) -> None:
         """Make ``noise`` (a :class:`~unicycle_env.world.noise.SensingNoise`, None: the
@@ -473,8 +522,8 @@ class World:
         if not isinstance(noise, SensingNoise):
             raise TypeError(f"noise must be a unicycle_env.world.noise.SensingNoise, got "
                             f"{type(noise).__name__}")
-        self.noise = noise
-        self._noise_builtin = type(noise) is RandomNoise
+        self.__dict__.update(noise=noise, _noise_builtin=type(noise) is RandomNoise,
+                             _geometric=bool(noise.geometric))
 
     @property
     def plan(self) -> StepPlan:
@@ -483,9 +532,9 @@ class World:
         compiled = self.backend == "compiled"
         filt = ("none" if is_no_filter(self.filter) else
                 "python" if self._plan.hook else "compiled")
-        noise = ("compiled" if compiled and self._noise_builtin and not self.noise.geometric
+        noise = ("compiled" if compiled and self._noise_builtin and not self._geometric
                  else "numpy" if self._noise_builtin else "python")
-        calls = 1 + (filt == "python") + bool(self.noise.geometric)
+        calls = 1 + (filt == "python") + self._geometric
         return StepPlan(self.backend, filt, noise, calls)
 
     @property
@@ -551,9 +600,10 @@ class World:
         bg = np.zeros(self.N, bool) if background is None else np.array(background, bool)
         tq = np.zeros(self.N, bool) if torque is None else np.array(torque, bool) & ~bg
         on = np.ascontiguousarray(on.reshape(1, self.N) if on.ndim == 1 else on)
-        return StepSwitches(torque=tq, on=on, background=bg, any_on=bool(on.any()),
-                            filter=self.filter,
-                            on_full=_ro(np.broadcast_to(on, (self.B, self.N))), world=self)
+        return StepSwitches._checked(torque=tq, on=on, background=bg, any_on=bool(on.any()),
+                                     filter=self.filter,
+                                     on_full=_ro(np.broadcast_to(on, (self.B, self.N))),
+                                     world=self)
 
     def step(self, action: np.ndarray, rng, *, torque=None, shielded=None, background=None,
              switches: StepSwitches | None = None, layout=None) -> StepOutput:
@@ -630,7 +680,7 @@ class World:
         ctl = (action, switches.torque, switches.on, switches.background, switches.any_on,
                self.ptr, True)
         hook = plan.hook and switches.any_on
-        if self.noise.geometric:  # draws after the move, at the geometry they are for
+        if self._geometric:  # draws after the move, at the geometry they are for
             if hook:
                 run(0, 0, idx, st, ctl, c, fc, _NO_DRAWS, out_f, out_b, oc, obs)
                 self._run_filter(out_f, out_b, switches)
@@ -745,7 +795,7 @@ class World:
         const = self._filter_consts
         if const is None:
             ones = np.ones(self.N)
-            const = self._filter_consts = dict(
+            const = self.__dict__["_filter_consts"] = dict(
                 kinds=self.kind, cooperative=self.cooperative, radii=_ro(0.5 * self.diam),
                 speed_bounds=self.speed_bounds, mu_bar=self.mu_bar, k=_ro(self.k * ones),
                 L=self.L, r=self.gain_r, R=self.gain_R, h=self.gain_h, K_a=self.gain_K,
@@ -785,7 +835,7 @@ class World:
         flags = on.any(axis=0) if on.ndim == 2 else on
         if (self.rule in UNSAFE_RULES and self.E - 1 >= 2 and flags.any() and not self._warned
                 and isinstance(self.filter, AvoidanceFilter)):
-            self._warned = True
+            self.__dict__["_warned"] = True
             warnings.warn(
                 f"rule={self.rule!r} is unsafe when a vehicle senses several entities (their "
                 "gradients cancel; measured on crossing N = 8: 96.6 % of episodes inside the "
@@ -887,18 +937,24 @@ class World:
         idx = np.ascontiguousarray(idx, dtype=np.int64)
         if idx.size and (idx.min() < 0 or idx.max() >= self.B):
             raise ValueError(f"worlds must be indices in [0, {self.B}), got {idx.tolist()}")
+        if idx.size > 1 and np.unique(idx).size != idx.size:
+            raise ValueError(f"worlds must be distinct indices, got {idx.tolist()}")
         return idx
 
     def sense(self, rng, worlds=None) -> None:
         """A sensing update of ``worlds`` (indices; default all) at the current state, no step
         taken: the gate, fresh estimates (the world's noise, from ``rng``), the measurements
         and nearest estimates of :meth:`idle_output`. :meth:`reset` ends with it; research code
-        that places vehicles by hand (``world.state[...] = ...``) calls it to sense there.
+        that places vehicles by hand (``world.state[...] = ...``) calls it to sense there: the
+        present slot of the delay buffer is set to the entities' centres first, so an estimate
+        without delay is of the placed position (older slots keep where they were).
 
         Raises:
             TypeError, ValueError: as :meth:`reset` for ``rng`` and ``worlds``.
         """
-        self._sense(self._check_rng(rng), self._world_indices(worlds))
+        rng, idx = self._check_rng(rng), self._world_indices(worlds)
+        self.hist[idx, self.ptr] = self.entity_positions()[idx]  # the present, as placed
+        self._sense(rng, idx)
 
     def _sense(self, rng, idx) -> None:
         """:meth:`sense` of checked arguments (``idx`` int64 indices)."""
