@@ -22,7 +22,9 @@ from unicycle_env.scenarios import make_scenario
 from unicycle_env.world import World
 from unicycle_env.world import kernels as _accel
 
-BACKENDS = ["compiled", "numpy"] if _accel.enabled() else ["numpy"]
+# The claims run on the backend of the pass (the compiled one where numba is installed): every
+# stage equals its numpy twin bit for bit (tests/unicycle_env/test_stages.py).
+BACKENDS = ["compiled"] if _accel.enabled() else ["numpy"]
 
 
 @pytest.fixture(params=BACKENDS)

@@ -3,8 +3,8 @@
 Each kernel of :mod:`unicycle_env.world.kernels` called from Python is cached on disk; the first
 process compiles it, every later one (a subprocess env, a Ray worker, the next command) loads
 it. The evidence is numba's own dispatcher statistics (``stats.cache_hits`` and
-``cache_misses`` per signature), not timing. The processes use a cache folder of their own
-(``NUMBA_CACHE_DIR``), so the test neither reads nor disturbs the checkout's cache.
+``cache_misses`` per signature), not timing. The ``slow`` test starts from a cache folder of
+its own (``NUMBA_CACHE_DIR``); the quick one uses the checkout's, as every command does.
 """
 
 from __future__ import annotations
@@ -59,9 +59,12 @@ print(json.dumps({name: [sum(d.stats.cache_hits.values()), sum(d.stats.cache_mis
 """
 
 
-def _run(cache: Path) -> dict:
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONPATH": str(ROOT)}
+def _run(cache: Path | None) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     env.pop("UNICYCLE_BACKEND", None)
+    env.pop("NUMBA_CACHE_DIR", None)
+    if cache is not None:
+        env["NUMBA_CACHE_DIR"] = str(cache)
     done = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
                           text=True, timeout=600, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -69,18 +72,37 @@ def _run(cache: Path) -> dict:
 
 
 def _files(cache: Path) -> dict[str, int]:
-    return {str(p.relative_to(cache)): p.stat().st_size for p in cache.rglob("*") if p.is_file()}
+    return {str(p.relative_to(cache)): p.stat().st_size for p in cache.rglob("*")
+            if p.is_file() and p.suffix in (".nbi", ".nbc")}
 
 
+def _check_second(second: dict) -> None:
+    assert set(second) == set(_accel.ENTRY_KERNELS)
+    for name, (hits, misses) in second.items():
+        assert misses == 0, f"{name} was compiled again in a second process: {second}"
+        assert hits >= 1, f"{name} was not loaded from the cache: {second}"
+
+
+@pytest.mark.slow
 def test_a_second_process_loads_every_kernel_and_compiles_none(tmp_path):
+    """From an empty cache of its own: the first process compiles every kernel, the second
+    none (``slow``: the first compiles everything, about 35 s)."""
     first = _run(tmp_path)
     assert set(first) == set(_accel.ENTRY_KERNELS)
     compiled = {name for name, (_, misses) in first.items() if misses}
     assert compiled == set(_accel.ENTRY_KERNELS), first  # the script reaches every kernel
     files = _files(tmp_path)
-    second = _run(tmp_path)
-    for name, (hits, misses) in second.items():
-        assert misses == 0, f"{name} was compiled again in a second process: {second}"
-        assert hits >= 1, f"{name} was not loaded from the cache: {second}"
+    _check_second(_run(tmp_path))
     # Bounded: the second process added no entry (same files, same sizes).
     assert _files(tmp_path) == files
+
+
+def test_a_later_process_loads_every_kernel_from_the_checkouts_cache():
+    """The same claim on numba's own cache beside the sources (what every command uses): a
+    process that finds a kernel missing compiles it (the first after an install), the one
+    after it compiles none and writes no new entry."""
+    first = _run(None)
+    assert set(first) == set(_accel.ENTRY_KERNELS)
+    files = _files(ROOT / "unicycle_env")
+    _check_second(_run(None))
+    assert _files(ROOT / "unicycle_env") == files

@@ -212,7 +212,7 @@ class TrackingVectorEnv(VectorEnv):
         a = check_action(actions, (self.num_envs, 2), name="actions", clip=False)
         w = self.world
         self._actions[:, self._L] = a.reshape(self.n_worlds, self.n_learners, 2)
-        out = w.advance(self._actions, self._rng, self._switches)
+        out = w.advance(self._actions, self._rng, self._switches, self.layout)  # + observe
         L = self._L
         reward = out.reward[:, L].reshape(-1)
         flags = out.terminated
@@ -226,7 +226,8 @@ class TrackingVectorEnv(VectorEnv):
         truncated = np.zeros(self.n_worlds, dtype=bool)
         if self.max_episode_steps is not None:
             truncated = (self._steps >= self.max_episode_steps) & ~ended
-        return (self.observe(), reward.astype(np.float64), self.per_env(ended),
+        return (out.obs[:, L].reshape(self.num_envs, -1), reward.astype(np.float64),
+                self.per_env(ended),
                 self.per_env(truncated), self.sub_env_infos(out, info_keys))
 
     def set_termination_penalty(self, on: bool, discount: float = 1.0) -> None:
@@ -373,8 +374,10 @@ def _column(mask: np.ndarray, val: np.ndarray) -> np.ndarray:
 def _masked(infos: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
     """Gymnasium's vector infos: each value where ``mask`` (else 0) and its ``_key`` mask."""
     out: dict[str, np.ndarray] = {}
+    every = bool(mask.all())  # (then each value is a copy of itself: the same numbers)
     for key, val in infos.items():
-        out[key] = np.where(_column(mask, val), val, np.zeros_like(val))
+        out[key] = (np.array(val) if every
+                    else np.where(_column(mask, val), val, np.zeros_like(val)))
         out[f"_{key}"] = mask.copy()
     return out
 

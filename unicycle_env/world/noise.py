@@ -34,7 +34,8 @@ import numpy as np
 
 from .consts import StepDraws
 
-__all__ = ["SensingNoise", "RandomNoise", "SensingView", "check_draws", "random_draws"]
+__all__ = ["SensingNoise", "RandomNoise", "SensingView", "check_draws", "random_draws",
+           "random_draws_each"]
 
 _NONE3, _NONE4 = np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 2))  # a noise source that is off
 
@@ -112,6 +113,28 @@ def random_draws(rng: np.random.Generator, shape: tuple, sources: tuple) -> tupl
         u, turn = _NONE3, _NONE3
     return (u, turn, rng.standard_normal(shape + (2,)) if gauss else _NONE4,
             rng.random(shape) if drop else _NONE3)
+
+
+def random_draws_each(rngs, idx, shape: tuple, sources: tuple) -> tuple:
+    """:func:`random_draws` of worlds ``idx``, world ``b`` from its own generator ``rngs[b]``
+    (``shape`` ``(N, E)``): the same numbers, in the same order per generator, as a call of
+    :func:`random_draws` per world with ``(1, N, E)``, written into one array per source."""
+    disc, gauss, drop = sources
+    n = len(idx)
+    raw = np.empty((n, 2) + shape) if disc else None
+    g = np.empty((n,) + shape + (2,)) if gauss else _NONE4
+    d = np.empty((n,) + shape) if drop else _NONE3
+    for j, b in enumerate(idx):
+        r = rngs[b]
+        if disc:
+            r.random(out=raw[j])
+        if gauss:
+            r.standard_normal(out=g[j])
+        if drop:
+            r.random(out=d[j])
+    if disc:
+        return (np.ascontiguousarray(raw[:, 0]), np.ascontiguousarray(raw[:, 1]), g, d)
+    return (_NONE3, _NONE3, g, d)
 
 
 def empty_draws() -> StepDraws:

@@ -89,7 +89,8 @@ def who_shields(scenario_flags, shield, learners, shielded_agents=None) -> Shiel
                 f"vehicles it is for ({which}) shields: the scenario does not make them "
                 "(AgentSpec.shield=False)" + ("" if shielded_agents is None else
                                               " and shielded_agents names none of them")
-                + "; name them in shielded_agents or give the scenario's vehicles a shield")
+                + "; give the scenario's vehicles a shield (AgentSpec.shield=True), or name "
+                "them in shielded_agents where the entry point takes it (multi_v0, World)")
         on, off, world_filter = flags, scripted, chosen
     for a in (on, off, learners):
         a.flags.writeable = False

@@ -84,6 +84,7 @@ from .noise import (
     check_draws,
     empty_draws,
     random_draws,
+    random_draws_each,
 )
 
 __all__ = ["RewardWeights", "World", "StepSwitches", "StepPlan", "STATIC", "MOVING", "MAX_SUBSTEPS",
@@ -729,11 +730,12 @@ class World:
             view = SensingView(self, idx, p)
             d = noise.draws(rng, view)
             return tuple(d if self._noise_builtin else check_draws(d, view, repr(noise)))
+        if self._noise_builtin:  # world by world from each one's generator, without views
+            return random_draws_each(rng, idx, (self.N, self.E), self._sources)
         parts = []
         for b in idx:
             view = SensingView(self, np.array([b]), p)
-            d = noise.draws(rng[b], view)
-            parts.append(d if self._noise_builtin else check_draws(d, view, repr(noise)))
+            parts.append(check_draws(noise.draws(rng[b], view), view, repr(noise)))
         return tuple(np.concatenate([q[j] for q in parts]) if parts[0][j].size else parts[0][j]
                      for j in range(4))
 
