@@ -151,6 +151,11 @@ def _inner(fn):
     return fn if numba is None else numba.njit(error_model="numpy")(fn)
 
 
+def _stage(fn):
+    """A stage of :func:`_run`, inlined into it (identity without numba)."""
+    return fn if numba is None else numba.njit(error_model="numpy", inline="always")(fn)
+
+
 _UNCACHED = False  # set when numba could not cache a kernel (warned once)
 
 
@@ -458,7 +463,7 @@ def _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L):
 
 
 # --- the stages of one world ----------------------------------------------------------------
-@_inner
+@_stage
 def _command(b, state, t, ref, est, sensed, action, torque, background, vp, out_f, out_b):
     """Stage 0 of world ``b``: the action (clipped; law (10) for the scripted vehicles), u^o,
     u^o on the disc as the filter's default output, z, ż, the nearest estimate; the filter's
@@ -501,7 +506,7 @@ def _command(b, state, t, ref, est, sensed, action, torque, background, vp, out_
         out_b[b, i, B_ACTIVE] = False
 
 
-@_inner
+@_stage
 def _filter(b, est, sensed, on, vp, gr, gR, gh, gK, rule, eta, moving, cooperative, fc,
             out_f, out_b, rel, values, qx, qy, qb, qm, qw):
     """Stage 1 of world ``b``: the built-in filter ``fc`` (:data:`.consts.FILTER_IDS`) on the
@@ -540,7 +545,7 @@ def _filter(b, est, sensed, on, vp, gr, gR, gh, gK, rule, eta, moving, cooperati
             out_b[b, i, B_ACTIVE] = True
 
 
-@_inner
+@_stage
 def _actuate(b, state, t, obst, mover, hist, torque, on, any_on, vp, dt, substeps, p, out_f,
              out_b):
     """Stage 2 of world ``b``: the filtered input back to an action where the filter acted (a
@@ -617,7 +622,7 @@ def _actuate(b, state, t, obst, mover, hist, torque, on, any_on, vp, dt, substep
     return bad
 
 
-@_inner
+@_stage
 def _sense(q, b, state, t, ref, hist, est, has_est, drops, sensed, vp, sens, lag_lo, lag_frac,
            max_drops, gr, not_self, diam, weights, arena, draws_u, draws_turn, draws_g,
            draws_drop, p, rewards, out_f, out_b):
@@ -697,7 +702,7 @@ def _sense(q, b, state, t, ref, hist, est, has_est, drops, sensed, vp, sens, lag
         out_b[b, i, B_TERM] = contact or arena_out or speed_out
 
 
-@_inner
+@_stage
 def _observe(b, state, t, ref, est, sensed, oconsts, omoving, K, obs, taken, dist):
     """Stage 4 of world ``b``: the observation rows (:mod:`.observations`)."""
     N, E = est.shape[1], est.shape[2]
