@@ -229,17 +229,18 @@ def vehicle_infos(out: StepOutput, b: int, vehicles, info_format: str = "flat") 
     infos = []
     for i in vehicles:
         fr, br = f[i], bo[i]
+        x = list(fr)  # the row's numbers as np.float64 scalars (quicker than one index each)
         info = StepInfo(
-            time=t, cost=_COST[cost[i]], min_distance=fr[F_DMIN],
-            tracking_error=fr[F_TRACK], wheel_torques=fr[F_TQ:F_TQ + 2],
+            time=t, cost=_COST[cost[i]], min_distance=x[F_DMIN],
+            tracking_error=x[F_TRACK], wheel_torques=fr[F_TQ:F_TQ + 2],
             requested_torques=fr[F_REQ:F_REQ + 2], saturated=br[B_SAT, ...],
             contact=br[B_CONTACT, ...], overspeed=br[B_SPEED, ...],
             out_of_arena=br[B_ARENA, ...], shield_active=br[B_ACTIVE, ...],
             shield_u_nominal=fr[F_UNOM:F_UNOM + 2], shield_u=fr[F_U:F_U + 2],
-            shield_intervention=fr[F_INTERV], shield_nearest_estimate=fr[F_NEAR],
-            **{key: fr[col] for key, col in diags},
-            reward_tracking=fr[F_REWARD], reward_effort=fr[F_REWARD + 1],
-            reward_safety=fr[F_REWARD + 2], reward_contact=fr[F_REWARD + 3])
+            shield_intervention=x[F_INTERV], shield_nearest_estimate=x[F_NEAR],
+            **{key: x[col] for key, col in diags},
+            reward_tracking=x[F_REWARD], reward_effort=x[F_REWARD + 1],
+            reward_safety=x[F_REWARD + 2], reward_contact=x[F_REWARD + 3])
         infos.append(info)
     return infos if info_format == "flat" else [nest_info(info) for info in infos]
 
