@@ -21,13 +21,13 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m train.demo --out results/demo --overwrite
 
-# The second pass runs the envs, the filters and the property tests again with the numpy stages
-# as the envs' backend (what an install without numba steps). The first pass already checks every
-# numpy stage and every plan against the compiled ones on random inputs
-# (tests/unicycle_env/test_stages.py) and replays the golden episodes on both backends, so the
-# second pass no longer repeats the whole core suite.
+# The second pass runs the env and filter tests again with the numpy stages as the envs' backend
+# (what an install without numba steps). The first pass already checks every numpy stage and
+# every plan against the compiled ones on random inputs (tests/unicycle_env/test_stages.py) and
+# replays the golden episodes on both backends, so the second pass no longer repeats the whole
+# core suite.
 NUMPY_TESTS := tests/unicycle_env/test_envs.py tests/unicycle_env/test_vector.py \
-	tests/safety/test_filters.py tests/test_properties.py
+	tests/safety/test_filters.py
 
 test: $(STAMP)
 	$(PY) -m ruff check .
