@@ -710,9 +710,8 @@ class World:
         ``u_filtered``, written by the command stage), its result checked and bounded like
         every filter's (:meth:`filter_outputs`), written back where it acted."""
         block = out_f[:, :, F_UFILT:F_ZDOT + 2].copy()  # u^o on the disc, z, ż (adjacent)
-        u_in = out_f[:, :, F_UFILT:F_UFILT + 2].copy()
-        inputs = self._inputs(block[:, :, 0:2], block[:, :, 2:4], block[:, :, 4:6],
-                              switches.on_full)
+        u_in = block[:, :, 0:2]  # (read-only once given to the filter: nothing changes it)
+        inputs = self._inputs(u_in, block[:, :, 2:4], block[:, :, 4:6], switches.on_full)
         u, active, diag = self.filter_outputs(self.filter.filter(inputs), u_in, switches.on)
         out_f[:, :, F_UFILT:F_UFILT + 2] = u
         out_b[:, :, B_ACTIVE] = active
@@ -728,8 +727,7 @@ class World:
             if self._noise_builtin:  # the built-in noise reads no geometry: no view
                 return random_draws(rng, (len(idx), self.N, self.E), self._sources)
             view = SensingView(self, idx, p)
-            d = noise.draws(rng, view)
-            return tuple(d if self._noise_builtin else check_draws(d, view, repr(noise)))
+            return tuple(check_draws(noise.draws(rng, view), view, repr(noise)))
         if self._noise_builtin:  # world by world from each one's generator, without views
             return random_draws_each(rng, idx, (self.N, self.E), self._sources)
         parts = []
