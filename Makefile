@@ -29,10 +29,15 @@ demo: $(STAMP)
 NUMPY_TESTS := tests/unicycle_env/test_envs.py tests/unicycle_env/test_vector.py \
 	tests/safety/test_filters.py
 
+# Both passes run on TEST_WORKERS processes (pytest-xdist), one test file per worker at a time
+# (--dist loadfile: a module's fixtures are built once; the Ray tests of a file share a cluster).
+TEST_WORKERS ?= 2
+PYTEST := $(PY) -m pytest -m "not slow" -q -n $(TEST_WORKERS) --dist loadfile
+
 test: $(STAMP)
 	$(PY) -m ruff check .
-	$(PY) -m pytest -m "not slow" -q
-	UNICYCLE_BACKEND=numpy $(PY) -m pytest -m "not slow" -q $(NUMPY_TESTS)
+	$(PYTEST)
+	UNICYCLE_BACKEND=numpy $(PYTEST) $(NUMPY_TESTS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
