@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PIP := $(PY) -m pip install --quiet -c constraints.txt
 
-.PHONY: demo test lint install clean
+.PHONY: demo test test-fast lint install clean docs
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml constraints.txt
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m train.demo --out results/demo --overwrite
+	$(PY) -m unicycle_env.train.demo --out results/demo --overwrite
 
 # The second pass runs the env and filter tests again with the numpy stages as the envs' backend
 # (what an install without numba steps). The first pass already checks every numpy stage and
@@ -39,8 +39,21 @@ test: $(STAMP)
 	$(PYTEST)
 	UNICYCLE_BACKEND=numpy $(PYTEST) $(NUMPY_TESTS)
 
+# The suite without the tests marked ray (a Ray instance) or e2e (whole commands, full paper
+# episodes, fresh processes): the quick loop while working; make test (CI) runs everything.
+test-fast: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m pytest -m "not slow and not ray and not e2e" -q -n $(TEST_WORKERS) --dist loadfile
+
 lint: $(STAMP)
 	$(PY) -m ruff check .
+
+# The documentation site (mkdocs.yml, docs/) into site/; --strict makes every warning an error.
+# The API pages are read from the sources, so the docs extra is all the site needs.
+docs:
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) -e '.[docs]'
+	$(PY) -m mkdocs build --strict --site-dir site
 
 clean:
 	rm -rf $(VENV) results .pytest_cache

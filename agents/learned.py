@@ -11,12 +11,19 @@ of ``unicycle train --engine benchmarl`` (``run.json`` with ``"engine": "benchma
 from __future__ import annotations
 
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .base import ArrayPolicy
 from .runfiles import read_json
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from torch.nn import Module
 
 __all__ = ["LearnedPolicy", "BenchMARLPolicy", "load_policy"]
 
@@ -39,20 +46,26 @@ class LearnedPolicy(ArrayPolicy):
 
     Attributes:
         model: the SB3 model (CPU).
-        normalization: the saved statistics (``train.sb3.normalization_state``) or ``None``.
+        normalization: the saved statistics (``unicycle_env.train.sb3.normalization_state``) or
+            ``None``.
         run: the run's ``run.json`` (``action_type``, ``n_neighbours``, ...) or ``{}``.
     """
 
-    def __init__(self, model, normalization: dict | None = None, run: dict | None = None):
+    def __init__(self, model: BaseAlgorithm, normalization: dict | None = None,
+                 run: dict | None = None) -> None:
         self.model, self.normalization, self.run = model, normalization, run or {}
-        self.obs_dim = int(model.observation_space.shape[0])
+        self.obs_dim = int(model.observation_space.shape[0])  # type: ignore[index, unused-ignore]  # (a Box)
 
     @property
     def action_type(self) -> str | None:
+        """The action space the run trained in (``"acceleration"`` or ``"wheel_torque"``),
+        from its ``run.json``; ``None`` for a bare model."""
         return self.run.get("action_type")
 
     @property
     def n_neighbours(self) -> int | None:
+        """The neighbour slots of the run's observations, from its ``run.json``; ``None``
+        for a bare model."""
         return self.run.get("n_neighbours")
 
     @property
@@ -62,6 +75,7 @@ class LearnedPolicy(ArrayPolicy):
         return self.run.get("agents")
 
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        """The model's actions ``(..., 2)`` for normalised observation rows ``(..., D)``."""
         obs = np.asarray(obs, dtype=np.float32)
         if obs.shape[-1] != self.obs_dim:
             raise ValueError(f"the policy was trained on observations of size {self.obs_dim} "
@@ -71,7 +85,10 @@ class LearnedPolicy(ArrayPolicy):
         action, _ = self.model.predict(flat, deterministic=deterministic)
         return np.asarray(action, dtype=np.float32).reshape(lead + (2,))
 
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+    def predict(self, observation: ArrayLike | Mapping[str, ArrayLike], state: Any = None,
+                episode_start: Any = None, deterministic: bool = True,
+                ) -> tuple[np.ndarray | dict[str, np.ndarray], Any]:
+        """SB3's ``predict``, deterministic by default."""
         return super().predict(observation, state, episode_start, deterministic)
 
 
@@ -81,14 +98,14 @@ class BenchMARLPolicy(ArrayPolicy):
     ``("agents", "action")``).
 
     Rows of observations are read world-major (row ``b·N + i`` is vehicle i of world b, as
-    :func:`train.rollout.run_episodes` and the vector env give them), so each vehicle meets the
-    parameters it trained with. With shared parameters (BenchMARL's default) any number of rows
-    works: each row is evaluated as every agent's input and the first agent's output is kept.
+    :func:`unicycle_env.train.rollout.run_episodes` and the vector env give them), so each vehicle
+    meets the parameters it trained with. With shared parameters (BenchMARL's default) any number of
+    rows works: each row is evaluated as every agent's input and the first agent's output is kept.
     Deterministic actions are the distribution's mode (TorchRL's ``DETERMINISTIC``
     exploration), stochastic ones a sample.
     """
 
-    def __init__(self, module, run: dict):
+    def __init__(self, module: Module, run: dict) -> None:
         self.module, self.run = module, run
         self.obs_dim = int(run["observation_dim"])
         self.n_agents = int(run["n_agents"])
@@ -102,13 +119,18 @@ class BenchMARLPolicy(ArrayPolicy):
     def team_size(self) -> int | None:
         """The number of vehicles a scenario must have for this policy (its agents' own
         parameters), or None with shared parameters (any number);
-        :func:`train.rollout.run_episodes` refuses a scenario of another size."""
+        :func:`unicycle_env.train.rollout.run_episodes` refuses a scenario of another size."""
         return None if self.shared else self.n_agents
 
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+    def predict(self, observation: ArrayLike | Mapping[str, ArrayLike], state: Any = None,
+                episode_start: Any = None, deterministic: bool = True,
+                ) -> tuple[np.ndarray | dict[str, np.ndarray], Any]:
+        """SB3's ``predict``, deterministic by default."""
         return super().predict(observation, state, episode_start, deterministic)
 
     def act(self, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        """The actor's actions ``(..., 2)`` for observation rows ``(..., D)``, world-major (the
+        distribution's mode when ``deterministic``, else a sample)."""
         import torch
         from tensordict import TensorDict
         from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -116,7 +138,8 @@ class BenchMARLPolicy(ArrayPolicy):
         obs = np.asarray(obs, dtype=np.float32)
         if obs.shape[-1] != self.obs_dim:
             raise ValueError(f"the policy was trained on observations of size {self.obs_dim} "
-                             f"(n_neighbours={self.n_neighbours}), got {obs.shape[-1]}")
+                             f"(n_neighbours={self.n_neighbours}), "  # type: ignore[misc]
+                             f"got {obs.shape[-1]}")  # (the shared property reads self.run only)
         lead, N = obs.shape[:-1], self.n_agents
         rows = obs.reshape(-1, self.obs_dim)
         if len(rows) % N == 0:
@@ -150,12 +173,12 @@ def _load_benchmarl(path: Path, run: dict) -> BenchMARLPolicy:
     return BenchMARLPolicy(module, run)
 
 
-def _load_model(path: Path):
+def _load_model(path: Path) -> BaseAlgorithm:
     try:
         import stable_baselines3 as sb3
     except ImportError:  # pragma: no cover - the learn extra is installed by make
         raise ValueError("loading a trained policy needs the 'learn' extra "
-                         "(pip install -e .[learn])") from None
+                         "(pip install -c constraints.txt -e '.[learn]')") from None
     if not path.is_file() or not zipfile.is_zipfile(path):
         raise ValueError(f"{path} is not an SB3 model file (a .zip archive)")
     with zipfile.ZipFile(path) as zf:
@@ -170,7 +193,7 @@ def _load_model(path: Path):
     raise ValueError(f"{path} could not be loaded as PPO, SAC or TD3: {'; '.join(errors)}")
 
 
-def load_policy(path: str | Path) -> LearnedPolicy:
+def load_policy(path: str | Path) -> LearnedPolicy | BenchMARLPolicy:
     """Load a run folder of ``unicycle train`` or an SB3 ``.zip``; ``ValueError`` if it is not
     one of ours to read (missing, corrupted or foreign files, another schema version)."""
     path = Path(path)

@@ -1,16 +1,24 @@
 """The policies known by name, and the one function that makes a policy from a name or a path.
 
 ``--policy`` of every command goes through :func:`make_policy`: ``tracking`` (law (10),
-:class:`agents.tracking.TrackingAgent`), ``tracking-resolve`` (law (10) with the deadlock
-resolution of :mod:`agents.resolve`), ``zero``, ``random``, a trained run folder or SB3 model
-(:func:`agents.learned.load_policy`), or any of them behind :data:`RESOLVE_PREFIX`.
+:class:`unicycle_env.agents.tracking.TrackingAgent`), ``tracking-resolve`` (law (10) with the
+deadlock resolution of :mod:`unicycle_env.agents.resolve`), ``zero``, ``random``, a trained run
+folder or SB3 model (:func:`unicycle_env.agents.learned.load_policy`), or any of them behind
+:data:`RESOLVE_PREFIX`.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from unicycle_env.params import VehicleParams
+    from unicycle_env.scenarios.base import ScenarioFamily
+
+    from .base import Policy
 
 __all__ = ["NAMED_POLICIES", "RESOLVE_PREFIX", "policy_path", "check_policy", "make_policy"]
 
@@ -19,7 +27,7 @@ NAMED_POLICIES = ("tracking", "tracking-resolve", "zero", "random")
 
 RESOLVE_PREFIX = "resolve:"
 """``--policy resolve:NAME`` is policy NAME (a name or a run folder) with the deadlock
-resolution of :mod:`agents.resolve` in its nominal layer; ``tracking-resolve`` is
+resolution of :mod:`unicycle_env.agents.resolve` in its nominal layer; ``tracking-resolve`` is
 ``resolve:tracking``."""
 
 
@@ -45,7 +53,7 @@ def check_policy(name: str) -> None:
                          f"resolution over it); {name!r} is none of them")
 
 
-def _shared_params(scenario):
+def _shared_params(scenario: ScenarioFamily) -> VehicleParams:
     agents = scenario.sample(np.random.default_rng(0)).agents
     if len({tuple(a.params.as_dict().items()) for a in agents}) > 1:
         raise ValueError("the tracking agent and the resolution act in wheel torques only when "
@@ -53,12 +61,12 @@ def _shared_params(scenario):
     return agents[0].params
 
 
-def make_policy(name: str, scenario, action_type: str = "acceleration", seed: int = 0,
-                control_dt: float = 0.02):
+def make_policy(name: str, scenario: ScenarioFamily, action_type: str = "acceleration",
+                seed: int = 0, control_dt: float = 0.02) -> Policy:
     """A policy from a name of :data:`NAMED_POLICIES`, a path to a trained model, or either
     behind :data:`RESOLVE_PREFIX`: ``tracking-resolve`` = ``resolve:tracking`` is law (10) with
-    the deadlock resolution of :mod:`agents.resolve` (its default parameters, called every
-    ``control_dt`` [s]); ``resolve:runs/ppo`` resolves a trained policy's actions."""
+    the deadlock resolution of :mod:`unicycle_env.agents.resolve` (its default parameters, called
+    every ``control_dt`` [s]); ``resolve:runs/ppo`` resolves a trained policy's actions."""
     from .base import RandomPolicy, ZeroPolicy
     from .resolve import ResolvingPolicy
     from .tracking import TrackingAgent

@@ -66,10 +66,18 @@ env's control period (the CLIs pass theirs).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from unicycle_env.world.consts import OBS
+
+if TYPE_CHECKING:
+    from unicycle_env.params import VehicleParams
+
+    from .base import Policy
 
 __all__ = ["RESOLVE_DEFAULTS", "SIDES", "ABOUT", "progress_rate", "tangent", "resolved_input",
            "stall_update", "ResolvingPolicy"]
@@ -95,7 +103,7 @@ def progress_rate(err: np.ndarray, vel: np.ndarray, ref_vel: np.ndarray) -> np.n
     return -(err[..., 0] * rate[..., 0] + err[..., 1] * rate[..., 1]) / np.maximum(n, _TINY)
 
 
-def tangent(rel: np.ndarray, side: str = "right") -> np.ndarray:
+def tangent(rel: ArrayLike, side: str = "right") -> np.ndarray:
     """Unit vector ``(..., 2)`` of ``rel = ẑ_e − z`` turned by −90° (``"right"``: pass with the
     entity on the left) or +90° (``"left"``); 0 where ``rel`` is 0."""
     rel = np.asarray(rel, dtype=float)
@@ -104,11 +112,11 @@ def tangent(rel: np.ndarray, side: str = "right") -> np.ndarray:
     return t if side == "right" else -t
 
 
-def resolved_input(u: np.ndarray, rel: np.ndarray, mu_bar, gain: float,
+def resolved_input(u: ArrayLike, rel: ArrayLike, mu_bar: ArrayLike, gain: float,
                    side: str = "right") -> np.ndarray:
     """The resolved nominal input ``Π(u + gain·mu_bar·t̂)`` [m/s^2] ``(..., 2)``: ``t̂`` of
     :func:`tangent` around the estimate at ``rel`` [m], Π onto ``‖u‖ <= mu_bar`` [m/s^2]."""
-    from safety.avoidance import clip_to_disc
+    from unicycle_env.safety.avoidance import clip_to_disc
 
     mu = np.asarray(mu_bar, dtype=float)
     return clip_to_disc(np.asarray(u, dtype=float) + gain * mu[..., None] * tangent(rel, side),
@@ -116,7 +124,7 @@ def resolved_input(u: np.ndarray, rel: np.ndarray, mu_bar, gain: float,
 
 
 def stall_update(state: dict, progress: np.ndarray, blocked_now: np.ndarray, *, dt: float,
-                 window: float, hold: float, progress_speed) -> np.ndarray:
+                 window: float, hold: float, progress_speed: float | np.ndarray) -> np.ndarray:
     """Advance the rule's state by one period ``dt`` [s] (in place) and return ``(...)`` bool:
     resolve on this period. ``progress`` is the rate of :func:`progress_rate` [m/s];
     ``blocked_now`` the conflict-and-far condition; the smoothed progress must also be below
@@ -129,7 +137,7 @@ def stall_update(state: dict, progress: np.ndarray, blocked_now: np.ndarray, *, 
     return state["hold"] > 0.0
 
 
-def _check(name: str, value, *, positive: bool = True) -> float:
+def _check(name: str, value: Any, *, positive: bool = True) -> float:
     ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
           and math.isfinite(value) and (value > 0 if positive else value >= 0))
     if not ok:
@@ -143,7 +151,7 @@ class ResolvingPolicy:
 
     Args:
         base: the policy whose actions are resolved (anything with SB3's ``predict`` acting on
-            arrays of observation rows); ``None``: law (10) (:class:`~agents.tracking.
+            arrays of observation rows); ``None``: law (10) (:class:`~unicycle_env.agents.tracking.
             TrackingAgent`), resolved on its input u^o directly.
         action_type: the action space of the base policy (and of the returned actions).
         params: the :class:`~unicycle_env.params.VehicleParams` (``"wheel_torque"`` only).
@@ -154,10 +162,16 @@ class ResolvingPolicy:
     estimate: observations without neighbour slots (``n_neighbours=0``) are refused.
     """
 
-    def __init__(self, base=None, *, action_type: str = "acceleration", params=None,
+    # What :func:`unicycle_env.agents.registry.make_policy` copies from the base policy.
+    n_neighbours: int | None
+    agents: str | None
+    team_size: int | None
+
+    def __init__(self, base: Policy | None = None, *, action_type: str = "acceleration",
+                 params: VehicleParams | None = None,
                  window: float = 0.5, hold: float = 2.0, progress: float = 0.5,
                  tolerance: float = 0.1, gain: float = 2.0, conflict_radius: float | None = None,
-                 side: str = "right", control_dt: float = 0.02, about: str = "goal"):
+                 side: str = "right", control_dt: float = 0.02, about: str = "goal") -> None:
         from .tracking import TrackingAgent, check_action_type
 
         check_action_type(action_type, params)
@@ -180,7 +194,7 @@ class ResolvingPolicy:
         self.side, self.about, self.action_type, self.params = side, about, action_type, params
         self.tracking = TrackingAgent(action_type, params=params) if base is None else None
         self.base = base
-        self._memory = None
+        self._memory: dict | None = None
 
     @property
     def parameters(self) -> dict:
@@ -193,7 +207,7 @@ class ResolvingPolicy:
 
     def reseed(self, c: int) -> None:
         """Reseed the policy under the resolution for batch ``c``, if it has seeds
-        (:meth:`agents.base.RandomPolicy.reseed`)."""
+        (:meth:`unicycle_env.agents.base.RandomPolicy.reseed`)."""
         reseed = getattr(self.base, "reseed", None)
         if reseed is not None:
             reseed(c)
@@ -202,8 +216,8 @@ class ResolvingPolicy:
         """The state of ``shape`` rows at the start of an episode."""
         return {k: np.zeros(shape) for k in _STATE}
 
-    def resolve(self, obs: np.ndarray, state: dict,
-                episode_start=None) -> tuple[np.ndarray, np.ndarray]:
+    def resolve(self, obs: ArrayLike, state: dict,
+                episode_start: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``(action, resolving)`` for observation rows ``(..., D)``; ``state`` (arrays of the
         rows' shape) is advanced in place; ``resolving`` ``(...)`` marks the rows changed."""
         from .tracking import action_to_input, input_to_action
@@ -231,13 +245,14 @@ class ResolvingPolicy:
             u = self.tracking.nominal_input(obs)
             action = input_to_action(u, obs, self.action_type, self.params)
         else:
+            assert self.base is not None  # (no tracking agent: the base policy is given)
             action, _ = self.base.predict(obs.astype(np.float32), deterministic=True)
             action = np.asarray(action).reshape(obs.shape[:-1] + (2,))  # its dtype kept
         if not resolving.any():
             return action, resolving
         if self.tracking is None:
             u = action_to_input(action, obs, self.action_type, self.params)
-        from safety.avoidance import clip_to_disc
+        from unicycle_env.safety.avoidance import clip_to_disc
 
         mu = obs[..., OBS["mu_bar"]]
         about = -err if self.about == "goal" else rel
@@ -246,12 +261,17 @@ class ResolvingPolicy:
                           input_to_action(resolved, obs, self.action_type, self.params), action)
         return action, resolving
 
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+    def predict(self, observation: ArrayLike | Mapping[str, ArrayLike], state: Any = None,
+                episode_start: ArrayLike | dict[str, bool] | None = None,
+                deterministic: bool = True) -> tuple[np.ndarray | dict[str, np.ndarray], Any]:
         """SB3's ``predict``: arrays of rows ``(..., D)`` or agent dicts (PettingZoo); returns
         ``(action, state)`` (module docstring, *State*)."""
-        names = list(observation) if isinstance(observation, dict) else None
-        obs = (np.stack([np.asarray(observation[n]) for n in names]) if names is not None
-               else np.asarray(observation))
+        names: list[str] | None
+        if isinstance(observation, dict):
+            names = list(observation)
+            obs = np.stack([np.asarray(observation[n]) for n in names])
+        else:
+            names, obs = None, np.asarray(observation)
         keep = state is None
         if keep:
             state = self._memory
@@ -272,7 +292,8 @@ class ResolvingPolicy:
             return {n: action[i] for i, n in enumerate(names)}, out
         return action, out
 
-    def _state_for(self, state, names, shape) -> dict:
+    def _state_for(self, state: Any, names: Sequence[str] | None,
+                   shape: tuple[int, ...]) -> dict:
         if state is None:
             return self.initial_state(shape)
         if names is not None:  # agent name -> that agent's numbers (new agents start fresh)

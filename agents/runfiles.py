@@ -2,8 +2,9 @@
 
 Every JSON file of the package carries ``"schema_version"`` and ``"sha256"``, the hash of a
 canonical JSON of its other content; :func:`read_json` refuses a file whose content no longer
-matches (edited by hand or damaged). :mod:`train.io` writes them (atomically);
-:func:`agents.learned.load_policy` reads a trained run's ``run.json`` and ``normalization.json``.
+matches (edited by hand or damaged). :mod:`unicycle_env.train.io` writes them (atomically);
+:func:`unicycle_env.agents.learned.load_policy` reads a trained run's ``run.json`` and
+``normalization.json``.
 """
 
 from __future__ import annotations
@@ -11,18 +12,19 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
+from typing import Any
 
 __all__ = ["SCHEMA_VERSION", "content_hash", "read_json"]
 
 SCHEMA_VERSION = 3
 """Version of every JSON file the package writes (the ``"schema_version"`` key). 2: every file
 carries ``"sha256"``; run outputs and checkpoints record ``"command"`` and ``"args"``. 3: the
-metrics come from the registry of :mod:`train.metrics`: rows and summaries hold every
+metrics come from the registry of :mod:`unicycle_env.train.metrics`: rows and summaries hold every
 registered metric (``return`` and ``steps`` summarised too), and the summaries of eval,
 compare and certify record their ``"metric_definitions"`` (name, key, kind, unit, label,
 ...)."""
 
-def _canonical(obj) -> str:
+def _canonical(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
 
 

@@ -7,7 +7,11 @@ constants ``k, mu_bar, G, kappa`` from the observation rows (named indices of
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any, cast
+
 import numpy as np
+from numpy.typing import ArrayLike
 
 from unicycle_env.tracking import (  # noqa: F401 (the law's names, also reachable from here)
     G_FUNCTIONS,
@@ -18,6 +22,9 @@ from unicycle_env.tracking import (  # noqa: F401 (the law's names, also reachab
     tracking_law,
 )
 from unicycle_env.world.consts import OBS
+
+if TYPE_CHECKING:
+    from unicycle_env.params import VehicleParams
 
 __all__ = ["observed_state", "check_action_type", "input_to_action", "action_to_input",
            "TrackingAgent", "tracking_law", "G_FUNCTIONS"]
@@ -32,7 +39,7 @@ def observed_state(obs: np.ndarray) -> np.ndarray:
     return np.stack([zero, zero, phi, obs[..., OBS["v"]], obs[..., OBS["omega"]]], axis=-1)
 
 
-def check_action_type(action_type: str, params=None) -> None:
+def check_action_type(action_type: str, params: VehicleParams | None = None) -> None:
     """``ValueError`` unless ``action_type`` is one of
     :data:`~unicycle_env.actions.ACTION_TYPES`, with the vehicle's ``params`` for
     ``"wheel_torque"`` (what :func:`input_to_action` and :func:`action_to_input` need)."""
@@ -44,8 +51,8 @@ def check_action_type(action_type: str, params=None) -> None:
         raise ValueError("params (the VehicleParams) are needed for wheel_torque actions")
 
 
-def input_to_action(u: np.ndarray, obs: np.ndarray, action_type: str = "acceleration",
-                    params=None) -> np.ndarray:
+def input_to_action(u: np.ndarray, obs: ArrayLike, action_type: str = "acceleration",
+                    params: VehicleParams | None = None) -> np.ndarray:
     """The action in ``[-1, 1]²`` that asks for the linearised input u [m/s^2] ``(..., 2)``.
 
     ``"acceleration"``: :func:`~unicycle_env.actions.acceleration_action` with the observed
@@ -59,13 +66,14 @@ def input_to_action(u: np.ndarray, obs: np.ndarray, action_type: str = "accelera
     if action_type == "acceleration":
         return acceleration_action(u, obs[..., OBS["mu_bar"]]).astype(np.float32)
     state = observed_state(obs)
-    force, tau = dyn.linearising_input(state, u, params.L)
-    torques = dyn.wheel_torques(state, force, tau, params)
-    return np.clip(torques / params.M, -1.0, 1.0).astype(np.float32)
+    p = cast("VehicleParams", params)  # given for wheel torques (check_action_type)
+    force, tau = dyn.linearising_input(state, u, p.L)
+    torques = dyn.wheel_torques(state, force, tau, p)
+    return np.clip(torques / p.M, -1.0, 1.0).astype(np.float32)
 
 
-def action_to_input(action: np.ndarray, obs: np.ndarray, action_type: str = "acceleration",
-                    params=None) -> np.ndarray:
+def action_to_input(action: ArrayLike, obs: ArrayLike, action_type: str = "acceleration",
+                    params: VehicleParams | None = None) -> np.ndarray:
     """The linearised input u [m/s^2] ``(..., 2)`` an action in ``[-1, 1]²`` asks for: the
     inverse of :func:`input_to_action` (for wheel torques the exact inverses of (2) and (5); u
     may then lie outside ‖u‖ <= mu_bar)."""
@@ -77,8 +85,9 @@ def action_to_input(action: np.ndarray, obs: np.ndarray, action_type: str = "acc
     if action_type == "acceleration":
         return obs[..., OBS["mu_bar"], None] * square_to_disc(a)
     state = observed_state(obs)
-    force, tau = dyn.force_torque(state, a * params.M, params)
-    return dyn.linearised_input(state, force, tau, params.L)
+    p = cast("VehicleParams", params)  # given for wheel torques (check_action_type)
+    force, tau = dyn.force_torque(state, a * p.M, p)
+    return dyn.linearised_input(state, force, tau, p.L)
 
 
 class TrackingAgent:
@@ -92,7 +101,8 @@ class TrackingAgent:
     observation, and the torques are returned divided by M.
     """
 
-    def __init__(self, action_type: str = "acceleration", g: str = "saturated", params=None):
+    def __init__(self, action_type: str = "acceleration", g: str = "saturated",
+                 params: VehicleParams | None = None) -> None:
         check_action_type(action_type, params)
         if g not in G_FUNCTIONS:
             raise ValueError(f"g must be one of {sorted(G_FUNCTIONS)}, got {g!r}")
@@ -106,9 +116,15 @@ class TrackingAgent:
         return tracking_law(err, np.zeros_like(err), zd, zdd, k, G, kappa=kappa, g=self.g)
 
     def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """The action that asks for law (10)'s u^o, ``(..., 2)`` (always deterministic)."""
         return input_to_action(self.nominal_input(obs), obs, self.action_type, self.params)
 
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+    def predict(self, observation: ArrayLike | Mapping[str, ArrayLike], state: Any = None,
+                episode_start: Any = None, deterministic: bool = True,
+                ) -> tuple[np.ndarray | dict[str, np.ndarray], Any]:
+        """SB3's ``predict`` (:meth:`unicycle_env.agents.base.ArrayPolicy.predict`)."""
         from .base import ArrayPolicy
 
-        return ArrayPolicy.predict(self, observation, state, episode_start, deterministic)
+        # (ArrayPolicy's predict needs only act(), which this class has)
+        return ArrayPolicy.predict(self, observation, state,  # type: ignore[arg-type]
+                                   episode_start, deterministic)

@@ -1,5 +1,6 @@
 """safety: the bounded avoidance law (16)-(18), its parameter design (Section 4.3, App. C), and
-the safety-filter interface every shield of the package plugs into (:mod:`safety.base`)."""
+the safety-filter interface every shield of the package plugs into
+(:mod:`unicycle_env.safety.base`)."""
 
 from .avoidance_filter import AvoidanceFilter
 from .base import (

@@ -4,8 +4,8 @@ Geometry: ``z_rel = ẑ_ij = z_i − ẑ_j`` is the vector from the *estimated* 
 agent to the front point of the shielding vehicle [m], last axis of size 2; ``s = ‖z_rel‖``.
 Radii [m]: ``r`` (avoidance), ``h = r̄ + Δ`` (inner radius of (17)), ``R`` (detection);
 ``mu_bar`` [m/s^2] is the vehicle's input bound and ``K_a = 4Γ(R² − r²)`` [m^4/s^2 as (18)
-dimensions it; the paper's tables label it 1/s^2] comes from :mod:`safety.design`. All radii
-and gains broadcast against the batch axes.
+dimensions it; the paper's tables label it 1/s^2] comes from :mod:`unicycle_env.safety.design`. All
+radii and gains broadcast against the batch axes.
 
 Sign of (18). The paper prints ``∂V/∂z_i = +K_a(R² − s²)/(s² − r²)³ ẑ`` and ``+mu_bar ẑ/s``;
 differentiating (17) gives the opposite sign (notes §1). This module implements the true
@@ -16,6 +16,7 @@ other agent (Appendix B uses exactly this). A finite-difference test guards it.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from unicycle_env.actions import clip_to_disc, disc_scale
 
@@ -60,7 +61,8 @@ UNSAFE_RULES = ("saturated_sum",)
 _TINY = 1e-300
 
 
-def gamma_c(r, R, h, mu_bar):
+def gamma_c(r: float | np.ndarray, R: float | np.ndarray, h: float | np.ndarray,
+            mu_bar: float | np.ndarray) -> tuple[float | np.ndarray, float | np.ndarray]:
     """Γ and c of (17) [m^2/s^2], elementwise."""
     r2, R2, h2 = r * r, R * R, h * h
     gamma = mu_bar * (h2 - r2) ** 3 / (4.0 * h * (R2 - h2) * (R2 - r2))
@@ -68,7 +70,9 @@ def gamma_c(r, R, h, mu_bar):
     return gamma, c
 
 
-def value_terms(zx, zy, r, R, h, mu_bar, gamma, c):
+def value_terms(zx: float | np.ndarray, zy: float | np.ndarray, r: float | np.ndarray,
+                R: float | np.ndarray, h: float | np.ndarray, mu_bar: float | np.ndarray,
+                gamma: float | np.ndarray, c: float | np.ndarray) -> float | np.ndarray:
     """Avoidance function (17) from the components of ẑ_ij, elementwise (scalars or arrays),
     given Γ and c of :func:`gamma_c`.
 
@@ -84,7 +88,9 @@ def value_terms(zx, zy, r, R, h, mu_bar, gamma, c):
     return (1.0 - near) * outer + near * inner
 
 
-def gradient_terms(zx, zy, r, R, h, mu_bar, K_a):
+def gradient_terms(zx: float | np.ndarray, zy: float | np.ndarray, r: float | np.ndarray,
+                   R: float | np.ndarray, h: float | np.ndarray, mu_bar: float | np.ndarray,
+                   K_a: float | np.ndarray) -> tuple[float | np.ndarray, float | np.ndarray]:
     """True gradient of (17), ``(∂V/∂z_x, ∂V/∂z_y)``, elementwise (the sign of (18) corrected).
 
     The one copy of the gradient: :func:`avoidance_gradient` and the compiled shield call it.
@@ -106,8 +112,9 @@ def gradient_terms(zx, zy, r, R, h, mu_bar, K_a):
     return -mag * ux, -mag * uy
 
 
-def avoidance_value(z_rel: np.ndarray, r, R, h, mu_bar) -> np.ndarray:
-    """Avoidance function (17) V^a [m^2/s^2], ``(...,)``.
+def avoidance_value(z_rel: ArrayLike, r: float | np.ndarray, R: float | np.ndarray,
+                    h: float | np.ndarray, mu_bar: float | np.ndarray) -> float | np.ndarray:
+    """Avoidance function (17) V^a [m^2/s^2], ``(...,)`` (a number for one vector).
 
     ``Γ (min{0, (s² − R²)/(s² − r²)})²`` for ``s >= h`` and ``−mu_bar s + c`` for ``s < h``,
     with Γ and c of Section 4.2. Non-negative, continuous, zero for ``s >= R``, at most c.
@@ -117,7 +124,9 @@ def avoidance_value(z_rel: np.ndarray, r, R, h, mu_bar) -> np.ndarray:
     return value_terms(z_rel[..., 0], z_rel[..., 1], r, R, h, mu_bar, gamma, c)
 
 
-def avoidance_gradient(z_rel: np.ndarray, r, R, h, mu_bar, K_a) -> np.ndarray:
+def avoidance_gradient(z_rel: ArrayLike, r: float | np.ndarray, R: float | np.ndarray,
+                       h: float | np.ndarray, mu_bar: float | np.ndarray, K_a: float | np.ndarray,
+                       ) -> np.ndarray:
     """True gradient ∂V^a/∂z_i of (17) [m/s^2], ``(..., 2)`` (see :func:`gradient_terms`).
 
     ``‖∇V‖`` equals mu_bar at h, decreases strictly on ``(h, R)`` and vanishes at R, so
@@ -128,7 +137,7 @@ def avoidance_gradient(z_rel: np.ndarray, r, R, h, mu_bar, K_a) -> np.ndarray:
     return np.stack([gx, gy], axis=-1)
 
 
-def avoidance_law(u_nominal: np.ndarray, grad: np.ndarray, mu_bar) -> np.ndarray:
+def avoidance_law(u_nominal: ArrayLike, grad: ArrayLike, mu_bar: ArrayLike) -> np.ndarray:
     """Law (9) with (16): ``u = u^o + u^a``, ``u^a = −(‖∇V‖/mu_bar) u^o − ∇V`` [m/s^2].
 
     ``u_nominal`` is first projected onto ``‖u^o‖ <= mu_bar`` (the hypothesis of Theorem 5.1);
@@ -143,7 +152,9 @@ def avoidance_law(u_nominal: np.ndarray, grad: np.ndarray, mu_bar) -> np.ndarray
     return np.stack([ux, uy], axis=-1)
 
 
-def law_terms(ux, uy, gx, gy, mu_bar, scale):
+def law_terms(ux: float | np.ndarray, uy: float | np.ndarray, gx: float | np.ndarray,
+              gy: float | np.ndarray, mu_bar: float | np.ndarray, scale: float | np.ndarray,
+              ) -> tuple[float | np.ndarray, float | np.ndarray]:
     """Law (9) with (16) elementwise: ``(1 − ‖∇V‖/mu_bar)·(scale·u^o) − ∇V`` [m/s^2], where
     ``scale = disc_scale(‖u^o‖, mu_bar)`` projects u^o onto the disc first.
 
@@ -153,7 +164,8 @@ def law_terms(ux, uy, gx, gy, mu_bar, scale):
     return ux * scale * (1.0 - a) - gx, uy * scale * (1.0 - a) - gy
 
 
-def compose_gradients(grads: np.ndarray, mask: np.ndarray, mu_bar, rule: str = "most_urgent"):
+def compose_gradients(grads: ArrayLike, mask: ArrayLike, mu_bar: ArrayLike,
+                      rule: str = "most_urgent") -> np.ndarray:
     """Combine per-neighbour gradients ``(..., K, 2)`` into one ``(..., 2)`` with ‖·‖ <= mu_bar.
 
     Args:
@@ -183,8 +195,10 @@ def compose_gradients(grads: np.ndarray, mask: np.ndarray, mu_bar, rule: str = "
     return np.where(ok[..., None], scaled, urgent)
 
 
-def shielded_input(u_nominal: np.ndarray, z_rel: np.ndarray, mask: np.ndarray, r, R, h, mu_bar,
-                   K_a, rule: str = "most_urgent"):
+def shielded_input(u_nominal: ArrayLike, z_rel: ArrayLike, mask: np.ndarray, r: float | np.ndarray,
+                   R: float | np.ndarray, h: float | np.ndarray, mu_bar: ArrayLike,
+                   K_a: float | np.ndarray, rule: str = "most_urgent",
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The avoidance law (16) against K estimated neighbours.
 
     Args:

@@ -2,10 +2,11 @@
 
 Registered as ``"avoidance"`` (``shield=True`` means it). Per vehicle, against every sensed
 entity's estimate: the true gradient of (17) (the sign of (18) corrected, notes §1), composed
-over several entities by the world's rule (:data:`safety.avoidance.RULES`), then law (16)
-``u = u^o − (‖∇V‖/mu_bar) u^o − ∇V``. The math is :func:`safety.avoidance.shielded_input`; the
-world's compiled filter stage runs the same elementwise functions (:meth:`AvoidanceFilter.
-compiled`) unless a subclass overrides ``filter``.
+over several entities by the world's rule (:data:`unicycle_env.safety.avoidance.RULES`), then
+law (16) ``u = u^o − (‖∇V‖/mu_bar) u^o − ∇V``. The math is
+:func:`unicycle_env.safety.avoidance.shielded_input`; the world's compiled filter stage runs the
+same elementwise functions (:meth:`AvoidanceFilter.compiled`) unless a subclass overrides
+``filter``.
 """
 
 from __future__ import annotations
@@ -30,7 +31,9 @@ class AvoidanceFilter(SafetyFilter):
     diagnostics = ("V",)
     uses_rule = True
 
-    def filter(self, inputs: FilterInputs):
+    def filter(self, inputs: FilterInputs) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Law (16) against every sensed entity (:func:`~.avoidance.shielded_input`): u [m/s^2]
+        ``(B, N, 2)``, ``active`` and ``V`` ``(B, N)``."""
         rel = inputs.offsets
         mask = inputs.sensed & inputs.on[..., None]
         u, _, values = shielded_input(inputs.u_nominal, rel, mask, inputs.r, inputs.R,

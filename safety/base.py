@@ -8,7 +8,7 @@ train --shield ...``). A filter is chosen by name (:func:`make_filter`) or given
 
 Writing one (one new file)::
 
-    from safety import SafetyFilter, register_filter
+    from unicycle_env.safety import SafetyFilter, register_filter
 
     @register_filter("brake")
     class Brake(SafetyFilter):
@@ -21,8 +21,8 @@ The world does the rest, for every filter alike (so a filter cannot break these)
 
 * It hands the filter :class:`FilterInputs`; ``u_nominal`` is already bounded to ‖u^o‖ <= mu_bar
   (the hypothesis of Theorems 4.1/4.2 for any nominal input).
-* It bounds the returned u to ‖u‖ <= mu_bar (:func:`safety.avoidance.clip_to_disc`), keeps
-  ``u = u^o`` bit for bit where the vehicle's filter is off (``inputs.on`` False) or where the
+* It bounds the returned u to ‖u‖ <= mu_bar (:func:`unicycle_env.safety.avoidance.clip_to_disc`),
+  keeps ``u = u^o`` bit for bit where the vehicle's filter is off (``inputs.on`` False) or where the
   filter reports itself inactive, and maps u back to the action type (accelerations radially,
   wheel torques through the exact inverses of (5) and (2)).
 * the infos always show ``shield_active``, ``shield_u_nominal``, ``shield_u``,
@@ -44,17 +44,18 @@ from __future__ import annotations
 
 import dataclasses
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from typing import Any, TypeAlias, TypeVar, overload
 
 import numpy as np
 
 __all__ = ["FilterInputs", "SafetyFilter", "CompiledFilter", "NoFilter", "register_filter",
            "unregister_filter", "make_filter", "filter_names", "filter_name", "is_no_filter",
            "SHIELD_ALIASES", "BUILTIN_FILTERS", "RESERVED_DIAGNOSTICS", "COMPILED_KINDS",
-           "intervention_terms", "inherits", "freeze_compiled"]
+           "intervention_terms", "inherits", "freeze_compiled", "ShieldSpec", "FilterOutput"]
 
 
-def intervention_terms(du1, du2):
+def intervention_terms(du1: float | np.ndarray, du2: float | np.ndarray) -> float | np.ndarray:
     """The intervention ‖u − u^o‖ [m/s^2] from the components of ``u − u^o`` (elementwise;
     numbers or arrays): how far a filter moved the nominal input (``shield_intervention``)."""
     return np.sqrt(du1 * du1 + du2 * du2)
@@ -104,8 +105,10 @@ class FilterInputs:
             entity: avoidance radius r [m], detection radius R [m], inner radius h = r̄ + Δ [m]
             of (17), gain K_a of (18) [m^4/s^2], sensing error bound Δ of (24) [m];
         Delta_hold: ``(N, E)`` what the torque hold adds to that error over one control period,
-            ``(η_z + η_j^c)·dt`` [m] (:attr:`safety.design.AvoidanceDesign.Delta_hold`).
-        rule: the composition rule for several entities (:data:`safety.avoidance.RULES`).
+            ``(η_z + η_j^c)·dt`` [m]
+            (:attr:`unicycle_env.safety.design.AvoidanceDesign.Delta_hold`).
+        rule: the composition rule for several entities
+            (:data:`unicycle_env.safety.avoidance.RULES`).
         dt: control period [s]; t: ``(B,)`` time [s].
     """
 
@@ -165,7 +168,7 @@ class CompiledFilter:
                              f"{self.kind!r}")
 
 
-def inherits(obj, originals: dict) -> bool:
+def inherits(obj: object, originals: Mapping[str, Callable[..., Any]]) -> bool:
     """Whether ``obj``'s methods are the ``originals`` (name -> function, as the class defined
     them): not overridden by a subclass, set on the instance or patched on the class. Then a
     compiled stage written for them still stands for them."""
@@ -173,7 +176,7 @@ def inherits(obj, originals: dict) -> bool:
                for n, fn in originals.items())
 
 
-_FROZEN_CLASSES: set = set()
+_FROZEN_CLASSES: set[type] = set()
 """Filter classes of which a World runs an instance compiled (:func:`freeze_compiled`)."""
 
 
@@ -184,7 +187,7 @@ class _FilterClass(type):
     Python and not those that run its compiled twin. A patch before any such world is made
     counts: that class has no compiled stage then (:func:`inherits`)."""
 
-    def __setattr__(cls, name, value):
+    def __setattr__(cls, name: str, value: Any) -> None:
         if cls in _FROZEN_CLASSES and name != "name":
             raise AttributeError(
                 f"{cls.__name__}.{name} cannot be assigned: a World runs a {cls.__name__} "
@@ -192,7 +195,7 @@ class _FilterClass(type):
                 "subclass of it instead")
         super().__setattr__(name, value)
 
-    def __delattr__(cls, name):
+    def __delattr__(cls, name: str) -> None:
         if cls in _FROZEN_CLASSES:
             raise AttributeError(f"{cls.__name__}.{name} cannot be deleted: a World runs a "
                                  f"{cls.__name__} compiled")
@@ -229,7 +232,7 @@ class SafetyFilter(metaclass=_FilterClass):
     diagnostics: tuple[str, ...] = ()
     uses_rule: bool = False
 
-    def __setattr__(self, name, value):
+    def __setattr__(self, name: str, value: Any) -> None:
         if getattr(self, "_compiled_in", False) and name != "name":
             raise AttributeError(
                 f"{type(self).__name__}.{name} cannot be assigned: a World runs this filter "
@@ -237,7 +240,7 @@ class SafetyFilter(metaclass=_FilterClass):
                 "set it (world.set_filter)")
         object.__setattr__(self, name, value)
 
-    def filter(self, inputs: FilterInputs):
+    def filter(self, inputs: FilterInputs) -> FilterOutput:
         """Filtered inputs from :class:`FilterInputs`.
 
         Returns:
@@ -258,6 +261,17 @@ class SafetyFilter(metaclass=_FilterClass):
         return f"{type(self).__name__}()"
 
 
+FilterOutput: TypeAlias = np.ndarray | tuple[np.ndarray, Mapping[str, np.ndarray]]
+"""What :meth:`SafetyFilter.filter` returns: ``u`` ``(B, N, 2)`` [m/s^2], or ``(u,
+diagnostics)`` with named ``(B, N)`` arrays."""
+
+ShieldSpec: TypeAlias = bool | np.bool_ | str | SafetyFilter
+"""What a ``shield`` argument takes (:func:`make_filter`): ``True``/``False``, a registered name
+(or ``"on"``/``"off"``), or a :class:`SafetyFilter` instance."""
+
+_F = TypeVar("_F", bound=Callable[[], SafetyFilter])
+_C = TypeVar("_C", bound="SafetyFilter | type[SafetyFilter]")
+
 _REGISTRY: dict[str, Callable[[], SafetyFilter]] = {}
 
 SHIELD_ALIASES = {True: "avoidance", False: "none", "on": "avoidance", "off": "none"}
@@ -267,8 +281,17 @@ BUILTIN_FILTERS = ("none", "avoidance")
 """Names that cannot be replaced or removed: ``shield=True``/``False`` always mean them."""
 
 
+@overload
+def register_filter(name: str, factory: None = None, *,
+                    replace: bool = False) -> Callable[[_F], _F]: ...
+
+
+@overload
+def register_filter(name: str, factory: _F, *, replace: bool = False) -> _F: ...
+
+
 def register_filter(name: str, factory: Callable[[], SafetyFilter] | None = None, *,
-                    replace: bool = False):
+                    replace: bool = False) -> Any:
     """Register a filter under ``name``: ``register_filter("x")(cls)`` (a decorator) or
     ``register_filter("x", factory)`` for a callable returning a configured instance (for
     example ``lambda: MyFilter(gain=2)``). ``ValueError`` for an empty name, a name with a comma
@@ -286,7 +309,7 @@ def register_filter(name: str, factory: Callable[[], SafetyFilter] | None = None
     if name in ("on", "off", "both"):
         raise ValueError(f"{name!r} is a shield alias of the CLIs, not a filter name")
 
-    def add(obj):
+    def add(obj: _F) -> _F:
         if name in _REGISTRY and name in BUILTIN_FILTERS:
             raise ValueError(f"{name!r} is a built-in safety filter and cannot be replaced "
                              "(shield=True/False mean it); register yours under another name")
@@ -318,7 +341,7 @@ def filter_names() -> tuple[str, ...]:
     return tuple(_REGISTRY)
 
 
-def make_filter(spec) -> SafetyFilter:
+def make_filter(spec: ShieldSpec | None) -> SafetyFilter:
     """The filter ``spec`` names: ``False``/``"none"`` (:class:`NoFilter`), ``True``/
     ``"avoidance"`` (the paper's law (16)), another registered name, or a
     :class:`SafetyFilter` instance (returned as is).
@@ -341,8 +364,8 @@ def make_filter(spec) -> SafetyFilter:
     if not isinstance(spec, str):
         raise TypeError(
             f"shield must be a filter name ({', '.join(filter_names())}), True/False or a "
-            f"safety.SafetyFilter instance, got {type(spec).__name__}; which vehicles shield is "
-            "a separate argument (shielded_agents)")
+            f"unicycle_env.safety.SafetyFilter instance, got {type(spec).__name__}; which vehicles "
+            "shield is a separate argument (shielded_agents)")
     spec = SHIELD_ALIASES.get(spec, spec)
     if spec not in _REGISTRY:
         raise ValueError(f"unknown safety filter {spec!r}; registered: "
@@ -350,12 +373,12 @@ def make_filter(spec) -> SafetyFilter:
     made = _REGISTRY[spec]()
     if not isinstance(made, SafetyFilter):
         raise TypeError(f"the factory registered as {spec!r} returned "
-                        f"{type(made).__name__}, not a safety.SafetyFilter")
+                        f"{type(made).__name__}, not a unicycle_env.safety.SafetyFilter")
     made.name = spec  # the instance is named by its registration
     return check_filter(made)
 
 
-def check_filter(f):
+def check_filter(f: _C) -> _C:
     """``f`` (a filter or its class) with ``diagnostics`` a tuple of distinct strings, none of
     :data:`RESERVED_DIAGNOSTICS`; ``ValueError`` naming the filter otherwise."""
     diags = getattr(f, "diagnostics", ())
@@ -370,14 +393,14 @@ def check_filter(f):
     return f
 
 
-def is_no_filter(f) -> bool:
+def is_no_filter(f: object) -> bool:
     """Whether ``f`` is the built-in :class:`NoFilter`, unpatched (a subclass, or a patched
     ``filter``, is a filter that runs)."""
     return (type(f) is NoFilter and NoFilter.filter is _NOFILTER_FN
             and "filter" not in vars(f))
 
 
-def filter_name(spec) -> str:
+def filter_name(spec: ShieldSpec) -> str:
     """The name a filter spec stands for in tables and run records (``"none"``,
     ``"avoidance"``, a registered name, or an instance's ``name``)."""
     return make_filter(spec).name
@@ -387,7 +410,8 @@ def filter_name(spec) -> str:
 class NoFilter(SafetyFilter):
     """No safety filter: u = u^o (the vehicles it is given to do not shield)."""
 
-    def filter(self, inputs: FilterInputs):
+    def filter(self, inputs: FilterInputs) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """``u = u^o``, never active."""
         return inputs.u_nominal, {"active": np.zeros(inputs.on.shape, dtype=bool)}
 
 

@@ -25,8 +25,8 @@ outrun the entity (η_e < mu_bar/k, the speed condition of Theorem 4.1); it is f
 
 *Sampled data.* The robust filter also adds the hold error of the paper's design,
 ``Δ_hold = (η_z + η_j^c)·dt`` (``inputs.Delta_hold``, the design's
-:attr:`~safety.design.AvoidanceDesign.Delta_hold`: how far the two can move while the input is
-held over one control period), to D.
+:attr:`~unicycle_env.safety.design.AvoidanceDesign.Delta_hold`: how far the two can move while the
+input is held over one control period), to D.
 
 *Barrier.* Full braking stops the approach within v_n²/(2a), so
 
@@ -62,8 +62,8 @@ is one half-plane ``nᵀu >= b`` with ``b = −γh − ψ' v_n − ‖ż_⊥‖�
 filter adds the worst case of the unknown ż_e (‖ż_e‖ <= η_e) to b: ``η_e (ψ' + ‖ż_⊥‖/d)``.
 :func:`barrier_terms` is the one copy of h and b (the numpy filter and the compiled step call
 it). The filter solves ``min ‖u − u°‖² s.t. nᵀu >= b (every sensed entity within R),
-‖u‖ <= mu_bar`` exactly (:mod:`safety.qp2`); an infeasible program is relaxed by the smallest
-uniform slack and reported (diagnostics ``infeasible`` 0/1 and ``slack`` [m/s^2]). The
+‖u‖ <= mu_bar`` exactly (:mod:`unicycle_env.safety.qp2`); an infeasible program is relaxed by the
+smallest uniform slack and reported (diagnostics ``infeasible`` 0/1 and ``slack`` [m/s^2]). The
 filter is *active* (``info["shield_active"]``, the intervention rate) where the program
 changed u°: a constraint that applies but does not bind leaves u° as it is.
 
@@ -74,7 +74,10 @@ theorem here — ``unicycle certify --shield cbf-qp`` measures them.
 
 from __future__ import annotations
 
+from typing import Any, cast
+
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .base import CompiledFilter, FilterInputs, SafetyFilter, inherits, register_filter
 from .qp2 import solve
@@ -90,7 +93,7 @@ BOUNDARY_LAYER = 0.01
 _TINY = 1e-6
 
 
-def clearance(L, radii) -> np.ndarray:
+def clearance(L: ArrayLike, radii: ArrayLike) -> np.ndarray:
     """``(N, E)`` the front-point distance ``L_i + (d_i + d_e)/2`` [m] that keeps the bodies of
     vehicle i and entity e apart whatever the heading: ‖c_i − c_e‖ >= ‖z_i − c_e‖ − L_i, so a
     front point that stays beyond it keeps the centroids ``(d_i + d_e)/2`` apart even when the
@@ -102,7 +105,10 @@ def clearance(L, radii) -> np.ndarray:
     return L[:, None] + radii[:N, None] + radii[None, :]
 
 
-def braking_terms(mu_bar, k, eta, moving, cooperative, robust):
+def braking_terms(mu_bar: float | np.ndarray, k: float | np.ndarray, eta: float | np.ndarray,
+                  moving: float | np.ndarray | bool, cooperative: float | np.ndarray | bool,
+                  robust: float | np.ndarray | bool,
+                  ) -> tuple[float | np.ndarray, float | np.ndarray, float | np.ndarray]:
     """``(a, β, w)`` of the barrier for one vehicle and entity, elementwise (module docstring):
     the available braking a [m/s^2] (floored at :data:`BRAKING_FLOOR`·mu_bar), the share β of
     the distance budget (1/2 against a cooperative vehicle) and the entity's approach speed w
@@ -115,7 +121,12 @@ def braking_terms(mu_bar, k, eta, moving, cooperative, robust):
     return a, beta, w
 
 
-def barrier_terms(dx, dy, vx, vy, D, eps, a, beta, w, k, gamma):
+def barrier_terms(dx: float | np.ndarray, dy: float | np.ndarray, vx: float | np.ndarray,
+                  vy: float | np.ndarray, D: float | np.ndarray, eps: float | np.ndarray,
+                  a: float | np.ndarray, beta: float | np.ndarray, w: float | np.ndarray,
+                  k: float | np.ndarray, gamma: float | np.ndarray,
+                  ) -> tuple[float | np.ndarray, float | np.ndarray,
+                             float | np.ndarray, float | np.ndarray]:
     """The barrier h and its half-plane ``nᵀu >= b`` for one vehicle and entity, elementwise:
     ``(n_x, n_y, b, h)``.
 
@@ -164,9 +175,13 @@ class CBFQPFilter(SafetyFilter):
 
     diagnostics = ("infeasible", "slack")
     _OPTIONS = ("gamma", "safety_distance", "robust", "boundary_layer")
+    gamma: float
+    safety_distance: float | None
+    robust: bool
+    boundary_layer: float
 
     def __init__(self, gamma: float = 1.0, safety_distance: float | None = None,
-                 robust: bool = False, boundary_layer: float = BOUNDARY_LAYER):
+                 robust: bool = False, boundary_layer: float = BOUNDARY_LAYER) -> None:
         set_ = object.__setattr__
         set_(self, "gamma", gamma)
         set_(self, "safety_distance", safety_distance)
@@ -179,7 +194,7 @@ class CBFQPFilter(SafetyFilter):
         if type(self) is CBFQPFilter and self.robust:
             self.name = "cbf-qp-robust"  # as its registration names it
 
-    def __setattr__(self, name, value):
+    def __setattr__(self, name: str, value: Any) -> None:
         if name in self._OPTIONS:
             raise AttributeError(f"CBFQPFilter.{name} is fixed at construction (a world reads "
                                  f"the options when the filter is set): make a new "
@@ -195,7 +210,7 @@ class CBFQPFilter(SafetyFilter):
 
     def check_options(self) -> None:
         """``ValueError`` naming the option when one is out of its range (at construction)."""
-        def number(x):
+        def number(x: object) -> bool:
             return (isinstance(x, (int, float, np.integer, np.floating))
                     and not isinstance(x, (bool, np.bool_)) and bool(np.isfinite(x)))
 
@@ -215,11 +230,12 @@ class CBFQPFilter(SafetyFilter):
         return (f"CBFQPFilter(gamma={self.gamma}, safety_distance={self.safety_distance}, "
                 f"robust={self.robust}, boundary_layer={self.boundary_layer})")
 
-    def distances(self, r, Delta, Delta_hold, clearance) -> np.ndarray:
+    def distances(self, r: ArrayLike, Delta: np.ndarray, Delta_hold: np.ndarray,
+                  clearance: np.ndarray) -> np.ndarray:
         """D [m] per vehicle and entity ``(N, E)`` from the design tables r, Δ and the hold
-        error (:class:`~safety.base.FilterInputs`) and the body clearance ``L_i + (d_i +
-        d_e)/2`` (:func:`clearance`): r, raised to the clearance where it is smaller (or
-        ``safety_distance``), plus Δ and the hold error when robust."""
+        error (:class:`~unicycle_env.safety.base.FilterInputs`) and the body clearance
+        ``L_i + (d_i + d_e)/2`` (:func:`clearance`): r, raised to the clearance where it is smaller
+        (or ``safety_distance``), plus Δ and the hold error when robust."""
         r = np.asarray(r, float)
         if self.safety_distance is None:
             D = np.maximum(r, clearance)
@@ -227,7 +243,7 @@ class CBFQPFilter(SafetyFilter):
             D = np.full(r.shape, float(self.safety_distance))
         return D + Delta + Delta_hold if self.robust else np.array(D, float)
 
-    def constraints(self, inputs: FilterInputs):
+    def constraints(self, inputs: FilterInputs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(a, b, mask)``: the half-planes ``aᵀu >= b`` ``(B, N, E, 2)``, ``(B, N, E)`` and
         where they apply (the entity sensed, within R, the vehicle's filter on)."""
         rel = inputs.offsets                                           # (B, N, E, 2)
@@ -249,9 +265,10 @@ class CBFQPFilter(SafetyFilter):
                                                     clearance(inputs.L, inputs.radii)),
                                      self.boundary_layer, a, beta, w,
                                      k, self.gamma)
-        return np.stack([nx, ny], axis=-1), b, mask
+        return np.stack([nx, ny], axis=-1), cast(np.ndarray, b), mask  # (b: an array here)
 
-    def filter(self, inputs: FilterInputs):
+    def filter(self, inputs: FilterInputs) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The QP's solution where a constraint applies and changed u°, u° elsewhere."""
         a, b, mask = self.constraints(inputs)
         u0 = np.asarray(inputs.u_nominal)
         u, slack = solve(u0, a, b, np.asarray(inputs.mu_bar)[None, :], mask)

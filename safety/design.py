@@ -43,8 +43,8 @@ hold costs the guarantee three things, and the certificate charges the first two
    ``u − kż`` by terms of order dt (the frozen damping and the rotation of the body frame); at
    the velocity level the difference is of order dt² per period. No inequality here covers it;
    ``unicycle certify`` samples the control period up to the bound and the cross-entropy
-   adversary (:mod:`train.adversary`) searches for action sequences and in-bound sensing errors
-   that exploit it.
+   adversary (:mod:`unicycle_env.train.adversary`) searches for action sequences and in-bound
+   sensing errors that exploit it.
 
 Units: lengths [m], speeds [m/s], θ [rad], mu_bar [m/s^2], k and ω [1/s], δ [s], Γ and c
 [m^2/s^2], K_a [m^4/s^2] (the paper's tables label it 1/s^2); control_dt [s].
@@ -54,13 +54,19 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from unicycle_env.params import VehicleParams
 from unicycle_env.sensing import SensingModel
 
 from .avoidance import gamma_c
+
+if TYPE_CHECKING:
+    from unicycle_env.scenarios.base import Scenario
 
 __all__ = [
     "MODES",
@@ -91,25 +97,26 @@ HOLD_KDT_MAX = 1.0
 docstring, item 1)."""
 
 
-def hold_speed(vehicle: VehicleParams):
+def hold_speed(vehicle: VehicleParams) -> float | np.ndarray:
     """``η_z = sqrt((F/k)² + (L·tau_max/k)²)`` [m/s]: the bound on the front-point speed
     ‖ż‖ = ‖(v, Lω)‖ that Lemma 2.1 gives, exactly, under a zero-order hold with ``k·dt <= 1``."""
     return np.hypot(vehicle.v_max, vehicle.L * vehicle.omega_max)
 
 
-def hold_error(vehicle: VehicleParams, other_speed, control_dt):
+def hold_error(vehicle: VehicleParams, other_speed: float | np.ndarray,
+               control_dt: float | np.ndarray) -> float | np.ndarray:
     """``Δ_hold = (η_z + η_j^c)·control_dt`` [m]: what the zero-order hold adds to the error of
     the law's inputs (module docstring, item 2); 0 in continuous time."""
     return (float(hold_speed(vehicle)) + other_speed) * control_dt
 
 
-def max_control_dt(vehicle: VehicleParams):
+def max_control_dt(vehicle: VehicleParams) -> float | np.ndarray:
     """Longest control period [s] for the guarantees: ``HOLD_KDT_MAX / k`` (module docstring)."""
     return HOLD_KDT_MAX / np.asarray(vehicle.k, dtype=float)
 
 
-def check_control_period(vehicle: VehicleParams, control_dt: float, shielded=True,
-                         names=None) -> None:
+def check_control_period(vehicle: VehicleParams, control_dt: float, shielded: ArrayLike = True,
+                         names: Sequence[object] | None = None) -> None:
     """``ValueError`` when a shielded vehicle's control period exceeds :func:`max_control_dt`.
 
     Args:
@@ -132,7 +139,7 @@ def check_control_period(vehicle: VehicleParams, control_dt: float, shielded=Tru
 
 # --- the formulas, vectorised over arrays of candidate designs -------------------------------
 
-def theta_upper(r_eps, Delta):
+def theta_upper(r_eps: ArrayLike, Delta: ArrayLike) -> np.ndarray:
     """Upper end of θ's range, ``asin(√(r_eps² − Δ²)/r_eps)`` [rad] (Lemma 4.1).
 
     NaN where ``Δ >= r_eps`` (the range is empty).
@@ -148,7 +155,9 @@ def _sigma21(mode, k, delta, eta_i, eta_j, r_eps, other_L):
     return 1.0 + other_L * np.exp(k * delta) / r_eps
 
 
-def eq21_lhs(k, eta_i, eta_j, r_eps, Delta, theta, *, mode="noncooperative", other_L=0.0):
+def eq21_lhs(k: ArrayLike, eta_i: ArrayLike, eta_j: ArrayLike, r_eps: ArrayLike,
+             Delta: ArrayLike, theta: ArrayLike, *, mode: str = "noncooperative",
+             other_L: float | np.ndarray = 0.0) -> float | np.ndarray:
     """Left side of (21) [1/s]; the theorem needs it >= 0. Broadcasts over all arguments."""
     k, eta_i, eta_j = (np.asarray(a, dtype=float) for a in (k, eta_i, eta_j))
     r_eps, Delta, theta = (np.asarray(a, dtype=float) for a in (r_eps, Delta, theta))
@@ -173,20 +182,28 @@ def _alpha_sigma_c(mode, eta_i, eta_j, mu_bar, theta, R, Delta):
     return alpha, sigma
 
 
-def eq34_radius(eta_i, eta_j, mu_bar, theta, eps, R, Delta, r_star, *, mode="noncooperative"):
+def eq34_radius(eta_i: float | np.ndarray, eta_j: float | np.ndarray, mu_bar: float | np.ndarray,
+                theta: float | np.ndarray, eps: float | np.ndarray, R: float | np.ndarray,
+                Delta: float | np.ndarray, r_star: float | np.ndarray, *,
+                mode: str = "noncooperative") -> float | np.ndarray:
     """Avoidance radius (34) of Theorem C.1 [m]."""
     alpha, sigma = _alpha_sigma_c(mode, eta_i, eta_j, mu_bar, theta, R, Delta)
     inner = (alpha * sigma + Delta * (1.0 - np.cos(theta))) / np.sin(theta)
     return np.maximum(r_star, np.sqrt(inner**2 + Delta**2) - eps)
 
 
-def eq30_rhs(eta_i, eta_j, mu_bar, theta, eps, R, Delta, r_star, *, mode="noncooperative"):
+def eq30_rhs(eta_i: float | np.ndarray, eta_j: float | np.ndarray, mu_bar: float | np.ndarray,
+             theta: float | np.ndarray, eps: float | np.ndarray, R: float | np.ndarray,
+             Delta: float | np.ndarray, r_star: float | np.ndarray, *, mode: str = "noncooperative",
+             ) -> float | np.ndarray:
     """Right side of (30) [m]: Theorem C.1 guarantees a design when ``R`` exceeds it."""
     r34 = eq34_radius(eta_i, eta_j, mu_bar, theta, eps, R, Delta, r_star, mode=mode)
     return Delta + (theta + 1.0) * r34
 
 
-def eq33_lhs(eta_i, eta_j, mu_bar, theta, r_eps, R, Delta, *, mode="noncooperative"):
+def eq33_lhs(eta_i: float | np.ndarray, eta_j: float | np.ndarray, mu_bar: float | np.ndarray,
+             theta: float | np.ndarray, r_eps: float | np.ndarray, R: float | np.ndarray,
+             Delta: float | np.ndarray, *, mode: str = "noncooperative") -> float | np.ndarray:
     """Left side of (33) [m], Appendix C's conservative substitute for (21) (needs >= 0)."""
     alpha, sigma = _alpha_sigma_c(mode, eta_i, eta_j, mu_bar, theta, R, Delta)
     with np.errstate(invalid="ignore"):
@@ -208,6 +225,7 @@ class Condition:
     required: bool = True
 
     def to_dict(self) -> dict:
+        """The condition as a plain dict (``holds``, ``margin``, ``reference``, ``required``)."""
         return {"holds": self.holds, "margin": self.margin, "reference": self.reference,
                 "required": self.required}
 
@@ -237,6 +255,8 @@ class Certificate:
         return [n for n, c in self.conditions.items() if c.required and not c.holds]
 
     def to_dict(self) -> dict:
+        """The certificate as a plain dict: ``certified``, ``theorem``, every condition and the
+        suggestions."""
         return {"certified": self.certified, "theorem": self.theorem,
                 "conditions": {n: c.to_dict() for n, c in self.conditions.items()},
                 "suggestions": list(self.suggestions)}
@@ -268,14 +288,17 @@ class AvoidanceDesign:
     other_L: float = 0.0
     mode: str = "noncooperative"
     control_dt: float = 0.0
-    certificate: Certificate | None = None
+    # Every design of design()/auto_design() has one (None only while design() builds it).
+    certificate: Certificate = None  # type: ignore[assignment]
 
     @property
     def mu_bar(self) -> float:
+        """The vehicle's input bound mu_bar = F(1 − tau_max/k²) (Remark 2.1) [m/s^2]."""
         return float(self.vehicle.mu_bar)
 
     @property
     def eta(self) -> float:
+        """The vehicle's front-point speed bound η_i = mu_bar/k (Lemma 2.2) [m/s]."""
         return float(self.vehicle.eta)
 
     @property
@@ -295,7 +318,7 @@ class AvoidanceDesign:
 
     @property
     def Gamma(self) -> float:
-        """Γ of (17) [m^2/s^2] (:func:`safety.avoidance.gamma_c`)."""
+        """Γ of (17) [m^2/s^2] (:func:`unicycle_env.safety.avoidance.gamma_c`)."""
         return float(gamma_c(self.r, self.R, self.h, self.mu_bar)[0])
 
     @property
@@ -322,19 +345,24 @@ class AvoidanceDesign:
     def Delta_hold(self) -> float:
         """``(η_z + η_j^c)·control_dt`` [m]: what the zero-order hold adds to the error of the
         law's inputs (module docstring, item 2); 0 in continuous time."""
-        return hold_error(self.vehicle, self.other_speed, self.control_dt)
+        return float(hold_error(self.vehicle, self.other_speed, self.control_dt))
 
     def gains(self) -> dict[str, float]:
-        """The arrays the law needs: ``r, R, h, mu_bar, K_a`` (see :mod:`safety.avoidance`)."""
+        """The arrays the law needs: ``r, R, h, mu_bar, K_a`` (see
+        :mod:`unicycle_env.safety.avoidance`)."""
         return {"r": self.r, "R": self.R, "h": self.h, "mu_bar": self.mu_bar, "K_a": self.K_a}
 
     def avoidance_dict(self) -> dict[str, float]:
+        """The law's radii [m], θ [rad], ε [m], Γ and c [m^2/s^2], K_a [m^4/s^2], the control
+        period [s] and the hold error [m] as a plain dict."""
         return {"r": self.r, "r_eps": self.r_eps, "r_bar": self.r_bar, "h": self.h, "R": self.R,
                 "Delta": self.Delta, "theta": self.theta, "eps": self.eps,
                 "Gamma": self.Gamma, "c": self.c, "K_a": self.K_a,
                 "control_dt": self.control_dt, "Delta_hold": self.Delta_hold}
 
     def to_dict(self) -> dict:
+        """The design as a plain dict: the vehicle's bounds, :meth:`avoidance_dict`, the
+        certificate and the assumptions (mode, r*, η_j^c, L_j, the physical parameters)."""
         return {"vehicle": self.vehicle.derived(), "avoidance": self.avoidance_dict(),
                 "certificate": self.certificate.to_dict() if self.certificate else None,
                 "assumptions": {"mode": self.mode, "r_star": self.r_star,
@@ -350,7 +378,7 @@ L_j): far beyond any vehicle (the paper's R is 0.75 m), and small enough that th
 squares and products (R², K_a = 4Γ(R² − r²), ...) stay finite (``R = 1e300`` overflowed)."""
 
 
-def _check_number(name: str, value, *, positive: bool = True, unit: str = "m") -> float:
+def _check_number(name: str, value: Any, *, positive: bool = True, unit: str = "m") -> float:
     """``value`` as a float; ``ValueError`` naming ``name`` unless it is a real number (not a
     bool or a str), finite, ``> 0`` (``>= 0`` when not ``positive``) and at most
     :data:`DESIGN_INPUT_MAX`."""
@@ -368,7 +396,8 @@ def _check_number(name: str, value, *, positive: bool = True, unit: str = "m") -
     return value
 
 
-def _resolve_delta(Delta, sensing: SensingModel | None, other_speed: float) -> float:
+def _resolve_delta(Delta: float | None, sensing: SensingModel | None,
+                   other_speed: float) -> float:
     if (Delta is None) == (sensing is None):
         raise ValueError(
             "give exactly one of Delta (the error bound, m) or sensing (a SensingModel)"
@@ -469,8 +498,9 @@ def certify(d: AvoidanceDesign) -> Certificate:
 _N_SPLIT = 24
 
 
-def sampled_eq21(vehicle: VehicleParams, r, r_bar, Delta, other_speed, control_dt, *,
-                 mode="noncooperative", other_L=0.0):
+def sampled_eq21(vehicle: VehicleParams, r: ArrayLike, r_bar: ArrayLike, Delta: ArrayLike,
+                 other_speed: float, control_dt: float, *, mode: str = "noncooperative",
+                 other_L: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The sampled-data (21) [1/s] of the law with avoidance radius ``r`` and inner radius
     ``h = r_bar + Δ``, at ``control_dt`` [s] (module docstring, item 2).
 
@@ -607,7 +637,8 @@ def _eq21_margin(cert: Certificate) -> float:
     return c["eq21_sampled"].margin if "eq21_sampled" in c else c["eq21"].margin
 
 
-def _certifiable(d: AvoidanceDesign, *, R=None, Delta=None, r=None) -> bool:
+def _certifiable(d: AvoidanceDesign, *, R: float | None = None, Delta: float | None = None,
+                 r: float | None = None) -> bool:
     R = d.R if R is None else R
     Delta = d.Delta if Delta is None else Delta
     r = d.r if r is None else r
@@ -680,7 +711,7 @@ def suggestions(d: AvoidanceDesign, cert: Certificate) -> list[str]:
     return out
 
 
-def _moving_speed(scenario, i: int) -> float:
+def _moving_speed(scenario: Scenario, i: int) -> float:
     spec = scenario.agents[i]
     if spec.other_speed > 0:
         return spec.other_speed
@@ -689,7 +720,8 @@ def _moving_speed(scenario, i: int) -> float:
     return max(speeds, default=0.0)
 
 
-def agent_designs(scenario, control_dt: float = 0.0) -> list[dict[str, AvoidanceDesign]]:
+def agent_designs(scenario: Scenario,
+                  control_dt: float = 0.0) -> list[dict[str, AvoidanceDesign]]:
     """For every vehicle of a scenario, its designs by kind of the other agent.
 
     ``"static"`` (η_j^c = 0) against obstacles, ``"moving"`` against the other vehicles and the
@@ -707,9 +739,9 @@ def agent_designs(scenario, control_dt: float = 0.0) -> list[dict[str, Avoidance
         others = [a for j, a in enumerate(agents) if j != i]
         movers = tuple(getattr(scenario, "movers", ()))
         other_L = max((float(a.params.L) for a in others), default=0.0)
-        base = dict(R=spec.R, r_star=spec.antitarget, sensing=spec.design_sensing, r=spec.r,
-                    control_dt=control_dt)
-        kinds = {}
+        base: dict[str, Any] = dict(R=spec.R, r_star=spec.antitarget,
+                                    sensing=spec.design_sensing, r=spec.r, control_dt=control_dt)
+        kinds: dict[str, dict[str, Any]] = {}
         if scenario.obstacles or not (others or movers):
             kinds["static"] = dict(other_speed=0.0, other_L=0.0, mode="noncooperative")
         if others or movers:
@@ -727,7 +759,8 @@ def agent_designs(scenario, control_dt: float = 0.0) -> list[dict[str, Avoidance
     return out
 
 
-def scenario_designs(scenario, control_dt: float = 0.0) -> list[tuple[str, AvoidanceDesign]]:
+def scenario_designs(scenario: Scenario,
+                     control_dt: float = 0.0) -> list[tuple[str, AvoidanceDesign]]:
     """One labelled design per shielding vehicle and kind of other agent of a scenario.
 
     A vehicle among other vehicles is designed against the fastest of them; a vehicle alone

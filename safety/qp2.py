@@ -30,6 +30,7 @@ slack can meet it).
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .avoidance import disc_scale
 
@@ -42,7 +43,7 @@ TOL = 1e-9
 _BIG = np.inf
 
 
-def _unit(a, b):
+def _unit(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rows scaled to unit ‖a‖ (zero rows kept zero): ``(a', b')``."""
     n = np.sqrt(a[..., 0] * a[..., 0] + a[..., 1] * a[..., 1])
     n = np.where(n > 0, n, 1.0)
@@ -59,7 +60,10 @@ def _feasible(u, a, b, mask, rho, tol):
     return ok_lin & ok_disc & np.isfinite(u).all(axis=-1)
 
 
-def line_circle_terms(ax, ay, b, rho, tol):
+def line_circle_terms(ax: float | np.ndarray, ay: float | np.ndarray, b: float | np.ndarray,
+                      rho: float | np.ndarray, tol: float | np.ndarray,
+                      ) -> tuple[float | np.ndarray, float | np.ndarray, float | np.ndarray,
+                                 float | np.ndarray, float | np.ndarray]:
     """The intersections of the line ``aᵀu = b`` (unit a) with the circle ``‖u‖ = ρ``,
     elementwise: ``(x1, y1, x2, y2, ok)``, ``ok`` 1.0 where they meet (a line within ``tol``
     of tangent touches at its foot), else 0.0 (the points are then meaningless). The one copy
@@ -71,7 +75,9 @@ def line_circle_terms(ax, ay, b, rho, tol):
     return cx - h * ay, cy + h * ax, cx + h * ay, cy - h * ax, ok
 
 
-def line_line_terms(a1x, a1y, b1, a2x, a2y, b2):
+def line_line_terms(a1x: float | np.ndarray, a1y: float | np.ndarray, b1: float | np.ndarray,
+                    a2x: float | np.ndarray, a2y: float | np.ndarray, b2: float | np.ndarray,
+                    ) -> tuple[float | np.ndarray, float | np.ndarray, float | np.ndarray]:
     """The intersection of the lines ``a1ᵀu = b1`` and ``a2ᵀu = b2``, elementwise:
     ``(x, y, ok)``, ``ok`` 0.0 where they are parallel (``|det| <= 1e-12``)."""
     det = a1x * a2y - a1y * a2x
@@ -80,7 +86,10 @@ def line_line_terms(a1x, a1y, b1, a2x, a2y, b2):
     return (b1 * a2y - b2 * a1y) / d, (a1x * b2 - a2x * b1) / d, ok
 
 
-def three_pieces_terms(a1x, a1y, b1, a2x, a2y, b2, a3x, a3y, b3):
+def three_pieces_terms(a1x: float | np.ndarray, a1y: float | np.ndarray, b1: float | np.ndarray,
+                       a2x: float | np.ndarray, a2y: float | np.ndarray, b2: float | np.ndarray,
+                       a3x: float | np.ndarray, a3y: float | np.ndarray, b3: float | np.ndarray,
+                       ) -> tuple[float | np.ndarray, float | np.ndarray, float | np.ndarray]:
     """The point where three affine pieces ``b_k − a_kᵀu`` are equal, elementwise (Cramer's
     rule on ``a_kᵀu + t = b_k``): ``(x, y, ok)``, ``ok`` 0.0 where the system is singular
     (``|det| <= 1e-12``)."""
@@ -99,7 +108,7 @@ def _line_circle(a, b, rho, tol=0.0):
     x1, y1, x2, y2, ok = line_circle_terms(a[..., 0], a[..., 1], b, r,
                                            np.asarray(tol, float)[..., None])
     pts = np.stack([np.stack([x1, y1], axis=-1), np.stack([x2, y2], axis=-1)], axis=-2)
-    return np.where((ok > 0)[..., None, None], pts, np.nan)
+    return np.where((np.asarray(ok) > 0)[..., None, None], pts, np.nan)
 
 
 def _line_line(a, b):
@@ -108,7 +117,7 @@ def _line_line(a, b):
     q, p = np.triu_indices(b.shape[-1], 1)
     x, y, ok = line_line_terms(a[..., q, 0], a[..., q, 1], b[..., q], a[..., p, 0],
                                a[..., p, 1], b[..., p])
-    return np.where((ok > 0)[..., None], np.stack([x, y], axis=-1), np.nan)
+    return np.where((np.asarray(ok) > 0)[..., None], np.stack([x, y], axis=-1), np.nan)
 
 
 def _scale(u0, b, rho, mask):
@@ -116,7 +125,8 @@ def _scale(u0, b, rho, mask):
                               np.hypot(u0[..., 0], u0[..., 1])])
 
 
-def project(u0, a, b, rho, mask=None):
+def project(u0: ArrayLike, a: ArrayLike, b: ArrayLike, rho: ArrayLike,
+            mask: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The exact solution of the program (module docstring), ``(..., 2)``, and a flag ``(...)``
     that is False where the program is infeasible (the solution is then NaN).
 
@@ -167,11 +177,12 @@ def _project(u0, a, b, rho, mask):
     # A candidate accepted within the tolerance outside the disc is put on its rim (left as
     # it is within 1e-14 of it, as clip_to_disc leaves u°: no phantom change of u°).
     nb = np.hypot(best[..., 0], best[..., 1])
-    best = best * disc_scale(nb, rho)[..., None]
+    best = best * np.asarray(disc_scale(nb, rho))[..., None]
     return np.where(feasible[..., None], best, np.nan), feasible
 
 
-def min_slack(a, b, rho, mask=None):
+def min_slack(a: ArrayLike, b: ArrayLike, rho: ArrayLike,
+              mask: ArrayLike | None = None) -> np.ndarray:
     """``s* = min_{‖u‖<=ρ} max_k (b_k − a_kᵀu)`` over the applying constraints (``-inf`` when
     none applies), exactly, ``(...)``; with the normals scaled to unit length, so the slack is
     a distance [m/s^2 for the filter]."""
@@ -232,7 +243,8 @@ def _min_slack(a, b, rho, mask, point=False):
     return out
 
 
-def solve(u0, a, b, rho, mask=None):
+def solve(u0: ArrayLike, a: ArrayLike, b: ArrayLike, rho: ArrayLike,
+          mask: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The program with the smallest uniform relaxation that makes it feasible (module
     docstring): ``(u, slack)``, ``u`` ``(..., 2)`` within the disc and ``slack`` ``(...)`` >= 0
     (0 where the program was feasible; with unit-normalised constraints)."""
@@ -253,7 +265,7 @@ def solve(u0, a, b, rho, mask=None):
     return u, np.where(ok, 0.0, s)
 
 
-def _finite(u0, a, b, rho):
+def _finite(u0: ArrayLike, a: ArrayLike, b: ArrayLike, rho: ArrayLike) -> list[np.ndarray]:
     """The arrays as floats; ``ValueError`` naming the first non-finite one (a NaN row would
     otherwise read as satisfied or violated depending on the comparison)."""
     out = []

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from train import cli
+from unicycle_env.train import cli
 
 
 def run_unicycle(argv, capsys) -> tuple[int, str]:
@@ -32,9 +32,9 @@ def push_beyond_lemma_2_1(env) -> float:
 def compiled_qp_solve(u0, a, b, rho, mask=None):
     """The compiled stages' two-variable QP (``unicycle_env.world.kernels._qp_solve``, the
     function the CBF-QP's compiled filter stage calls per vehicle), called from Python on
-    programs ``(..., 2)``, ``(..., K, 2)``, ``(..., K)`` like :func:`safety.qp2.solve` (its
-    checks included): ``(u, slack)``. numba compiles the function for this call."""
-    from safety.qp2 import _finite
+    programs ``(..., 2)``, ``(..., K, 2)``, ``(..., K)`` like :func:`unicycle_env.safety.qp2.solve`
+    (its checks included): ``(u, slack)``. numba compiles the function for this call."""
+    from unicycle_env.safety.qp2 import _finite
     from unicycle_env.world import kernels
 
     u0, a, b, rho = _finite(u0, a, b, rho)

@@ -1,22 +1,26 @@
 """The import contract: the core imports no optional extra and no CLI module, and the package
 has no import cycles (function-local imports included)."""
 
+import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-EXTRAS = ("torch", "stable_baselines3", "train", "tensorboard", "moviepy", "ray", "torchrl",
+EXTRAS = ("torch", "stable_baselines3", "tensorboard", "moviepy", "ray", "torchrl",
           "benchmarl")
 
 
 def test_core_imports_no_optional_extra():
-    code = ("import sys, gymnasium as gym, unicycle_env, unicycle_env.envs.shield, safety.design, "
-            "agents.tracking, agents.learned\n"
+    code = ("import sys, gymnasium as gym, unicycle_env, unicycle_env.envs.shield, "
+            "unicycle_env.safety.design, "
+            "unicycle_env.agents.tracking, unicycle_env.agents.learned\n"
             "from unicycle_env import multi_v0\n"
             "env = gym.make('unicycle_env/Tracking-v0', shield=True); env.reset(seed=0)\n"
-            f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {EXTRAS!r})\n"
+            f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {EXTRAS!r} "
+            f"or m.startswith('unicycle_env.train'))\n"
             "print(','.join(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, cwd=Path(__file__).resolve().parents[1])
@@ -25,8 +29,10 @@ def test_core_imports_no_optional_extra():
 
 def test_engine_modules_import_no_engine():
     """The CLI checks --engine, --algo and --ray before it imports BenchMARL, TorchRL, torch or
-    Ray: train.marl, train.algos and train.distributed import none of them."""
-    code = ("import sys, unicycle_env, train.marl, train.algos, train.distributed\n"
+    Ray: unicycle_env.train.marl, unicycle_env.train.algos and unicycle_env.train.distributed import
+    none of them."""
+    code = ("import sys, unicycle_env, unicycle_env.train.marl, unicycle_env.train.algos, "
+            "unicycle_env.train.distributed\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
             "('torch', 'torchrl', 'benchmarl', 'ray'))\n"
             "print(','.join(bad))")
@@ -35,13 +41,21 @@ def test_engine_modules_import_no_engine():
     assert out.stdout.strip() == "", f"imported {out.stdout.strip()}"
 
 
-def test_no_import_cycles():
+def test_no_import_cycles(tmp_path):
     tool = Path(__file__).resolve().parents[2] / "shared" / "tools" / "import-cycles"
     if not tool.exists():
         pytest.skip("shared/tools/import-cycles is not beside this checkout")
-    out = subprocess.run([sys.executable, str(tool)], capture_output=True, text=True,
-                         cwd=Path(__file__).resolve().parents[1])
+    # The tool names modules by their path and does not follow links: it reads a copy of
+    # unicycle_env/ with its linked safety/, agents/ and train/ as real folders.
+    root = Path(__file__).resolve().parents[1]
+    tree = tmp_path / "unicycle_env"
+    shutil.copytree(root / "unicycle_env", tree, ignore=shutil.ignore_patterns("__pycache__"))
+    assert (tree / "safety" / "base.py").is_file() and not (tree / "safety").is_symlink()
+    out = subprocess.run([sys.executable, str(tool), "unicycle_env"], capture_output=True,
+                         text=True, cwd=tmp_path)
     assert "0 import cycle(s)" in out.stdout, out.stdout[-2000:]
+    counted = re.search(r"among (\d+) modules", out.stdout)  # it read every module
+    assert counted and int(counted.group(1)) == sum(1 for _ in tree.rglob("*.py")), out.stdout
 
 
 def test_clis_validate_options_before_importing_extras():
@@ -50,7 +64,7 @@ def test_clis_validate_options_before_importing_extras():
     code = ("import sys\n"
             "for m in ('stable_baselines3', 'torch', 'tensorboard'):\n"
             "    sys.modules[m] = None\n"
-            "from train import train\n"
+            "from unicycle_env.train import train\n"
             "sys.exit(train.main(['--n-envs', '0', '--out', '/tmp/unused-train-out']))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1])

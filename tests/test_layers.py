@@ -16,21 +16,22 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("unicycle_env", "safety", "agents", "train")
+FOLDERS = {"unicycle_env": "unicycle_env", "safety": "unicycle_env.safety",
+           "agents": "unicycle_env.agents", "train": "unicycle_env.train"}
+"""Each top-level folder of the repository and its installed package name."""
 MATH = {"params", "dynamics", "sensing", "trajectories", "actions", "rewards", "tracking",
         "errors", "__init__"}
 
 
 def layer(module: str) -> int:
     parts = module.split(".")
-    top = parts[0]
-    if top == "train":
-        return 5
-    if top == "agents":
-        return 4
-    if top == "safety":
-        return 1
     sub = parts[1] if len(parts) > 1 else "__init__"
+    if sub == "train":
+        return 5
+    if sub == "agents":
+        return 4
+    if sub == "safety":
+        return 1
     if sub in MATH:
         return 0
     if sub == "scenarios":
@@ -41,10 +42,11 @@ def layer(module: str) -> int:
 
 
 def modules():
-    for pkg in PACKAGES:
-        for path in sorted((ROOT / pkg).rglob("*.py")):
-            rel = path.relative_to(ROOT).with_suffix("")
-            name = ".".join(rel.parts)
+    """``(installed module name, path)`` of every module of the four folders."""
+    for folder, package in FOLDERS.items():
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            rel = path.relative_to(ROOT / folder).with_suffix("")
+            name = ".".join((package, *rel.parts))
             yield (name[: -len(".__init__")] if name.endswith(".__init__") else name), path
 
 
@@ -65,7 +67,7 @@ def imports(name: str, path: Path):
         else:
             continue
         for t in targets:
-            if t.split(".")[0] in PACKAGES:
+            if t.split(".")[0] in FOLDERS:
                 yield t, node.lineno
 
 
@@ -90,3 +92,19 @@ def test_the_layering_check_sees_an_upward_import(tmp_path):
     found = list(imports("unicycle_env.dynamics", path))
     assert found == [("unicycle_env.world", 1), ("unicycle_env.world.World", 1)]
     assert layer("unicycle_env.world") > layer("unicycle_env.dynamics")
+
+
+def test_every_import_uses_the_installed_names():
+    """No module imports ``safety``, ``agents`` or ``train`` as a top-level name: they are
+    installed under ``unicycle_env`` only (a user's ``safety.py`` must not be picked up)."""
+    bare = [f"{path.relative_to(ROOT)}:{line} imports {target}"
+            for name, path in modules() for target, line in imports(name, path)
+            if target.split(".")[0] != "unicycle_env"]
+    assert not bare, "imports of names that are not installed:\n" + "\n".join(bare)
+
+
+def test_the_installed_name_check_sees_a_bare_import(tmp_path):
+    path = tmp_path / "shield.py"
+    path.write_text("def f():\n    from safety.base import SafetyFilter\n")
+    assert list(imports("unicycle_env.envs.shield", path)) == [
+        ("safety.base", 2), ("safety.base.SafetyFilter", 2)]

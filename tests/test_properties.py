@@ -10,11 +10,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import unicycle_env  # noqa: F401
-from safety.avoidance import RULES, avoidance_gradient, avoidance_law, shielded_input
-from safety.design import auto_design
 from unicycle_env import dynamics as dyn
 from unicycle_env.actions import check_action, disc_to_square, square_to_disc
 from unicycle_env.params import PRESETS, VehicleParams
+from unicycle_env.safety.avoidance import RULES, avoidance_gradient, avoidance_law, shielded_input
+from unicycle_env.safety.design import auto_design
 
 SETTINGS = settings(max_examples=60, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])

@@ -15,8 +15,14 @@ import dataclasses
 import sys
 import typing
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, NoReturn, TypeVar
 
 import tomllib
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+_T = TypeVar("_T", bound="DataclassInstance")
 
 __all__ = ["Parser", "make_parser", "add_dataclass_options", "parse_into", "parse_assignments",
            "check_minimums", "check_count", "run_cli", "MAX_DURATION", "INTERRUPTED"]
@@ -25,7 +31,8 @@ __all__ = ["Parser", "make_parser", "add_dataclass_options", "parse_into", "pars
 class Parser(argparse.ArgumentParser):
     """argparse with one-line errors: ``PROG: error: MESSAGE`` on stderr, exit status 2."""
 
-    def error(self, message: str):
+    def error(self, message: str) -> NoReturn:
+        """Print ``PROG: error: MESSAGE`` on stderr and exit with status 2."""
         sys.stderr.write(f"{self.prog}: error: {message} (see {self.prog} --help)\n")
         sys.exit(2)
 
@@ -40,7 +47,8 @@ def _base_type(tp):
     return args[0] if args else tp
 
 
-def add_dataclass_options(parser: argparse.ArgumentParser, cls) -> argparse.ArgumentParser:
+def add_dataclass_options(parser: argparse.ArgumentParser,
+                          cls: type[DataclassInstance]) -> argparse.ArgumentParser:
     """Add one option per dataclass field of ``cls`` to ``parser``."""
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
@@ -61,7 +69,7 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls) -> argparse.Argu
     return parser
 
 
-def parse_into(cls, parser: argparse.ArgumentParser, argv: Sequence[str] | None):
+def parse_into(cls: type[_T], parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> _T:
     """Parse ``argv`` and return an instance of ``cls``."""
     ns = parser.parse_args(argv)
     return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)
@@ -72,7 +80,7 @@ MAX_DURATION = 86_400.0
 """Longest episode a CLI accepts [s] (a day of simulated time; 4.3 M control periods at 50 Hz)."""
 
 
-def check_count(flag: str, value, minimum: int = 1) -> None:
+def check_count(flag: str, value: float | None, minimum: int = 1) -> None:
     """``ValueError`` unless the count ``value`` of option ``flag`` is at least ``minimum``
     (``None``, an unset option, passes)."""
     if value is not None and value < minimum:
@@ -85,7 +93,7 @@ COUNT_MAX = 10**9
 one machine)."""
 
 
-def check_minimums(args) -> None:
+def check_minimums(args: DataclassInstance) -> None:
     """Check every count field of the dataclass instance ``args`` (metadata ``min``): at least
     ``min`` and at most ``max`` (default :data:`COUNT_MAX`)."""
     for f in dataclasses.fields(args):

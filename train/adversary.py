@@ -62,17 +62,23 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from safety.avoidance import RULES
-from safety.base import make_filter
+from unicycle_env.safety.avoidance import RULES
+from unicycle_env.safety.base import make_filter
 from unicycle_env.scenarios import make_scenario
 from unicycle_env.scenarios.base import Scenario
 from unicycle_env.world import SensingNoise, SensingView, StepDraws, World, kernels, who_shields
 
 from ._args import make_parser, run_cli
+
+if TYPE_CHECKING:
+    from unicycle_env.safety.base import ShieldSpec
+    from unicycle_env.scenarios.base import ScenarioFamily
 
 __all__ = ["ACTION_TYPES", "SENSING", "INTERPOLATIONS", "CONTROLLED", "BASELINES",
            "SPEED_LIMITS", "AdversaryResult",
@@ -113,7 +119,8 @@ class WorstCaseNoise(SensingNoise):
 
     geometric = True
 
-    def draws(self, rng, view: SensingView) -> StepDraws:
+    def draws(self, rng: np.random.Generator, view: SensingView) -> StepDraws:
+        """The worst-case draws of one sensing update (class docstring; ``rng`` unread)."""
         shape = view.shape
         disc, gaussian, dropout = view.sources
         d = view.delayed_centres - view.front_points[:, :, None, :]
@@ -156,7 +163,7 @@ class AdversaryResult:
         population, elite_count, knots: the budget; seed; init_std: the knots' initial
             standard deviation [-].
         certified: every design of every judged vehicle is certified at this control period
-            (:func:`safety.design.agent_designs` with ``control_dt``) and the scene is
+            (:func:`unicycle_env.safety.design.agent_designs` with ``control_dt``) and the scene is
             pairwise, as the theorems are (one other vehicle or mover and no obstacles, or only
             obstacles at least 2R apart): the claim under test holds on paper.
             allow_unsafe_period: the world's period check was lifted.
@@ -208,14 +215,14 @@ class AdversaryResult:
 
 
 # --- argument checks -------------------------------------------------------------------------
-def _int(name: str, value, minimum: int) -> int:
+def _int(name: str, value: Any, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
 
 
-def _number(name: str, value, *, lo=0.0, hi=math.inf, lo_open=True, hi_open=False,
-            unit="") -> float:
+def _number(name: str, value: Any, *, lo: float = 0.0, hi: float = math.inf,
+            lo_open: bool = True, hi_open: bool = False, unit: str = "") -> float:
     ok = (isinstance(value, (int, float, np.floating, np.integer))
           and not isinstance(value, bool) and math.isfinite(value))
     ok = ok and (value > lo if lo_open else value >= lo) and (value < hi if hi_open
@@ -228,13 +235,13 @@ def _number(name: str, value, *, lo=0.0, hi=math.inf, lo_open=True, hi_open=Fals
     return float(value)
 
 
-def _choice(name: str, value, allowed: Sequence[str]) -> str:
+def _choice(name: str, value: Any, allowed: Sequence[str]) -> str:
     if value not in allowed:
         raise ValueError(f"{name} must be one of {tuple(allowed)}, got {value!r}")
     return value
 
 
-def _fixed_scenario(scenario, seed: int) -> Scenario:
+def _fixed_scenario(scenario: str | ScenarioFamily, seed: int) -> Scenario:
     """A fixed :class:`Scenario`: names go through ``make_scenario``; a generator is sampled
     once with ``default_rng([seed, 2])`` so that every world plays the same episode."""
     if isinstance(scenario, str):
@@ -269,7 +276,7 @@ class _Setup:
     seed: int
     allow_unsafe_period: bool
     speed_limit: str
-    safety_filter: object = "avoidance"
+    safety_filter: ShieldSpec = "avoidance"
 
     def world(self, n: int) -> World:
         return World(self.scenario, n, control_dt=self.control_dt, substeps=self.substeps,
@@ -277,7 +284,8 @@ class _Setup:
                      shield=self.safety_filter,
                      noise=WorstCaseNoise() if self.sensing == "worst" else None)
 
-    def flags(self, w: World):
+    def flags(self, w: World,
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(ctrl, torque, shield, background, judged)`` for world ``w``."""
         N = w.N
         ctrl = np.zeros(N, bool)
@@ -305,9 +313,10 @@ class _Setup:
         return j0, j0 + 1, x - j0
 
 
-def _setup(scenario, *, action_type, control_dt, knots, horizon, sensing, seed, rule, shield,
-           interpolation, controlled, substeps, allow_unsafe_period, speed_limit,
-           safety_filter="avoidance") -> _Setup:
+def _setup(scenario: str | ScenarioFamily, *, action_type: str, control_dt: float, knots: int,
+           horizon: float | None, sensing: str, seed: int, rule: str, shield: bool,
+           interpolation: str, controlled: str, substeps: int, allow_unsafe_period: bool,
+           speed_limit: str, safety_filter: ShieldSpec = "avoidance") -> _Setup:
     _choice("action_type", action_type, ACTION_TYPES)
     _choice("sensing", sensing, SENSING)
     _choice("rule", rule, RULES)
@@ -333,8 +342,8 @@ def _setup(scenario, *, action_type, control_dt, knots, horizon, sensing, seed, 
 
 
 # --- rollouts --------------------------------------------------------------------------------
-def _rollout(setup: _Setup, w: World, knots: np.ndarray | None, rng, *,
-             policy: str = "knots", act_rng=None) -> dict[str, np.ndarray]:
+def _rollout(setup: _Setup, w: World, knots: np.ndarray | None, rng: np.random.Generator, *,
+             policy: str = "knots", act_rng: Any = None) -> dict[str, np.ndarray]:
     """Play one episode in each of the ``w.B`` worlds.
 
     ``knots``: ``(B, K, C, 2)`` (``policy="knots"``); ``policy="tracking"`` drives the
@@ -367,6 +376,7 @@ def _rollout(setup: _Setup, w: World, knots: np.ndarray | None, rng, *,
     for s in range(setup.steps):
         if policy == "knots":
             f = frac[s]
+            assert knots is not None  # (given with policy="knots")
             a = knots[:, j0[s]] if f == 0.0 else (1.0 - f) * knots[:, j0[s]] + f * knots[:, j1[s]]
             action[:, ci] = a
         elif policy == "random":
@@ -400,7 +410,7 @@ def _speed_ratio(state: np.ndarray, v_lim: np.ndarray, w_lim: np.ndarray) -> np.
     return r.max(axis=1)
 
 
-def evaluate_knots(scenario, sequence, **options) -> dict:
+def evaluate_knots(scenario: str | ScenarioFamily, sequence: ArrayLike, **options: Any) -> dict:
     """Replay knot sequences ``sequence`` of shape ``(K, C, 2)`` or ``(P, K, C, 2)`` (K knots,
     C controlled vehicles; e.g. :attr:`AdversaryResult.best_knots`) with the options of
     :func:`search` (``action_type``, ``control_dt``, ``horizon``, ``sensing``, ``seed``,
@@ -426,7 +436,8 @@ def evaluate_knots(scenario, sequence, **options) -> dict:
         return _rollout(setup, w, np.clip(x, -1.0, 1.0), np.random.default_rng([setup.seed, 1]))
 
 
-def baseline(scenario, policy: str = "tracking", *, episodes: int = 1, **options) -> dict:
+def baseline(scenario: str | ScenarioFamily, policy: str = "tracking", *, episodes: int = 1,
+             **options: Any) -> dict:
     """The margin without the adversary: the controlled vehicles driven by the analytic law
     (10) (``"tracking"``), uniform random actions every control period (``"random"``), or zero
     actions (``"zero"``), with the same options as :func:`search`.
@@ -459,14 +470,15 @@ def _options(options: Mapping) -> dict:
 
 
 # --- the search ------------------------------------------------------------------------------
-def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0.02,
+def search(scenario: str | ScenarioFamily, *, action_type: str = "acceleration",
+           control_dt: float = 0.02,
            population: int = 64, iterations: int = 10, elite: float = 0.125, knots: int = 12,
            horizon: float | None = None, sensing: str = "worst", seed: int = 0,
            rule: str = "most_urgent", shield: bool = True, interpolation: str = "constant",
            controlled: str = "first", smoothing: float = 0.7, init_std: float | None = None,
            min_std: float = 0.002, substeps: int = 4, threads: int | None = 1,
            allow_unsafe_period: bool = False, speed_limit: str = "world",
-           safety_filter="avoidance",
+           safety_filter: ShieldSpec = "avoidance",
            progress: Callable[[dict], None] | None = None) -> AdversaryResult:
     """Cross-entropy search for the action sequence of smallest margin (module docstring).
 
@@ -484,11 +496,12 @@ def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0
         sensing: ``"worst"`` (in-bound worst case, :class:`WorstCaseNoise`) or ``"random"``.
         seed: integer >= 0 (the CE's ``default_rng(seed)``, the world's ``default_rng([seed,
             1])``).
-        rule: the shield's composition rule (:data:`safety.avoidance.RULES`).
+        rule: the shield's composition rule (:data:`unicycle_env.safety.avoidance.RULES`).
         shield: the controlled vehicles' shields on (the claim under test) or off (to show the
             search finds violations when there is no shield).
-        safety_filter: the filter of the shielding vehicles (:func:`safety.base.make_filter`:
-            a registered name or an instance; default the paper's law).
+        safety_filter: the filter of the shielding vehicles
+            (:func:`unicycle_env.safety.base.make_filter`: a registered name or an instance; default
+            the paper's law).
         interpolation: ``"constant"`` (piecewise-constant) or ``"linear"``.
         controlled: ``"first"`` (vehicle 0; the others run law (10)) or ``"all"``.
         smoothing: weight of the elite fit in the update, in (0, 1] [-].
@@ -541,13 +554,13 @@ def search(scenario, *, action_type: str = "acceleration", control_dt: float = 0
 
 
 @contextlib.contextmanager
-def _numba_threads(n: int | None):
+def _numba_threads(n: int | None) -> Iterator[None]:
     numba = kernels.numba
     if n is None or numba is None or not kernels.enabled():
         yield
         return
     old = numba.get_num_threads()
-    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined, unused-ignore]
     try:
         yield
     finally:
@@ -555,14 +568,16 @@ def _numba_threads(n: int | None):
 
 
 def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: float,
-            init_std: float, min_std: float, progress, t0: float) -> AdversaryResult:
+            init_std: float, min_std: float, progress: Callable[[dict], None] | None,
+            t0: float) -> AdversaryResult:
     ce_rng = np.random.default_rng(setup.seed)
     world_rng = np.random.default_rng([setup.seed, 1])
     w = setup.world(P)
     ctrl = setup.flags(w)[0]
     shape = (setup.knots, int(np.count_nonzero(ctrl)), 2)
     mean, std = np.zeros(shape), np.full(shape, init_std)
-    best_x, best = None, {"margin": math.inf, "time": 0.0, "vehicle": 0, "speed": 0.0}
+    best_x: np.ndarray | None = None
+    best: dict[str, Any] = {"margin": math.inf, "time": 0.0, "vehicle": 0, "speed": 0.0}
     violated = contact = False
     per_iter: list[float] = []
     for it in range(iterations):
@@ -587,6 +602,7 @@ def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: flo
             progress({"iteration": it + 1, "iterations": iterations,
                       "min_margin": best["margin"], "iteration_margin": per_iter[-1],
                       "episodes": P * (it + 1), "seconds": time.perf_counter() - t0})
+    assert best_x is not None  # (iterations >= 1)
     return AdversaryResult(
         scenario=setup.scenario.name, action_type=setup.action_type, sensing=setup.sensing,
         shield=setup.shield, control_dt=setup.control_dt, horizon=setup.horizon,
@@ -619,7 +635,8 @@ def _certified(w: World, setup: _Setup) -> bool:
 
 # --- a report over named cases ---------------------------------------------------------------
 def run_cases(cases: Mapping[str, Mapping] | Iterable[tuple[str, Mapping]], *,
-              progress: Callable[[str, dict], None] | None = None, **budget) -> list[dict]:
+              progress: Callable[[str, dict], None] | None = None,
+              **budget: Any) -> list[dict]:
     """Run :func:`search` over named cases for a report.
 
     Args:
@@ -674,9 +691,10 @@ def markdown(rows: Sequence[dict]) -> str:
 
 
 # --- command line ----------------------------------------------------------------------------
-def main(argv: Sequence[str] | None = None, prog: str = "python -m train.adversary") -> int:
-    """``python -m train.adversary``: one search per (action type, control period); prints a
-    markdown table (``--json``: the rows)."""
+def main(argv: Sequence[str] | None = None,
+         prog: str = "python -m unicycle_env.train.adversary") -> int:
+    """``python -m unicycle_env.train.adversary``: one search per (action type, control period);
+    prints a markdown table (``--json``: the rows)."""
     p = make_parser(prog, __doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="paper-example1", help="scenario name")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
@@ -734,19 +752,27 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m train.adversa
                                                      "control_dt": dt}
                  for a in args.action_type for dt in args.control_dt}
 
-        def show(name, info):
-            if not args.quiet:
-                print(f"{name}: iteration {info['iteration']}/{info['iterations']}, min margin "
-                      f"{info['min_margin']:+.5f} m, {info['seconds']:.1f} s", file=sys.stderr)
+        from .progress import Progress
 
-        rows = run_cases(cases, progress=show, population=args.population,
-                         iterations=args.iterations, elite=args.elite, knots=args.knots,
-                         horizon=args.horizon, sensing=args.sensing,
-                         interpolation=args.interpolation, controlled=args.controlled,
-                         rule=args.rule, shield=not args.no_shield, seed=args.seed,
-                         init_std=args.init_std, threads=args.threads,
-                         allow_unsafe_period=args.allow_unsafe_period,
-                         speed_limit=args.speed_limit)
+        names = list(cases)
+        bar = Progress("adversary", len(cases) * args.iterations, unit="iterations",
+                       enabled=not args.quiet)
+
+        def show(name, info):
+            # iterations of the cases before this one (a refused case counts as searched)
+            bar.set_note(f"{name}: min margin {info['min_margin']:+.5f} m")
+            bar.update_to(names.index(name) * args.iterations + info["iteration"])
+
+        with bar:
+            rows = run_cases(cases, progress=show, population=args.population,
+                             iterations=args.iterations, elite=args.elite, knots=args.knots,
+                             horizon=args.horizon, sensing=args.sensing,
+                             interpolation=args.interpolation, controlled=args.controlled,
+                             rule=args.rule, shield=not args.no_shield, seed=args.seed,
+                             init_std=args.init_std, threads=args.threads,
+                             allow_unsafe_period=args.allow_unsafe_period,
+                             speed_limit=args.speed_limit)
+            bar.update_to(bar.total)
         print(json.dumps(rows, indent=1) if args.json else markdown(rows), end="")
         return 0
 

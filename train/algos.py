@@ -2,10 +2,10 @@
 validates ``--engine``/``--algo`` before it imports one)."""
 
 SB3_ALGOS = ("ppo", "sac", "td3")
-"""Stable-Baselines3's (``--engine sb3``, the default; :mod:`train.sb3`)."""
+"""Stable-Baselines3's (``--engine sb3``, the default; :mod:`unicycle_env.train.sb3`)."""
 
 BENCHMARL_ALGOS = ("mappo", "ippo", "masac")
-"""BenchMARL's (``--engine benchmarl``, the ``marl`` extra; :mod:`train.marl`)."""
+"""BenchMARL's (``--engine benchmarl``, the ``marl`` extra; :mod:`unicycle_env.train.marl`)."""
 
 ENGINES = {"sb3": SB3_ALGOS, "benchmarl": BENCHMARL_ALGOS}
 """Each engine's algorithms."""

@@ -1,9 +1,11 @@
 """``unicycle bench``: our step times side by side with Pendulum-v1, MPE2 and VMAS.
 
-Installs nothing: peers come from the optional extra ``bench`` (``pip install -e .[bench]``:
-mpe2, vmas); a missing peer is skipped with a line saying so. Each comparison alternates ours
-and the peer in the same process (``--repeats`` rounds after a warm-up) and reports medians
-and min–max. Actions are pre-generated random actions on both sides.
+Installs nothing: peers come from the optional extra ``bench``
+(``pip install -c constraints.txt -e .[bench]``: mpe2, vmas); a missing peer is skipped with
+a line saying so. Each comparison alternates ours and the peer in the same process
+(``--repeats`` rounds after a warm-up) and reports medians and min–max. Actions
+are pre-generated random actions on both sides. Each item is announced on stderr as it starts
+(``bench [k/9] ...: started``) and its result printed there when it is done.
 
 1. single env step: ``gym.make("unicycle_env/Tracking-v0")`` on a bench scenario with one
    obstacle in range, sensing with delay and noise, shield on — against ``Pendulum-v1``;
@@ -18,8 +20,8 @@ and min–max. Actions are pre-generated random actions on both sides.
    share of vehicle-steps where they did is reported);
 5. one world with N in {4, 16, 64, 256}: time per agent-step;
    and a user's safety filter against the built-in paper's law: an empty subclass of
-   :class:`~safety.avoidance_filter.AvoidanceFilter` and a Python filter that returns u°, in
-   the single env of item 1 and in one World of B = 1024 × 4 vehicles (item 4's);
+   :class:`~unicycle_env.safety.avoidance_filter.AvoidanceFilter` and a Python filter that returns
+   u°, in the single env of item 1 and in one World of B = 1024 × 4 vehicles (item 4's);
    and the cold start: the first step of item 1's env in a fresh process (two processes in a
    row: the second loads the compiled kernels from numba's on-disk cache);
 6. SB3 PPO fps on ``Tracking-v0`` against PPO on ``Pendulum-v1`` (DummyVecEnv × 8,
@@ -43,11 +45,16 @@ import statistics
 import sys
 import time
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ._args import check_count, make_parser, run_cli
 from .io import atomic_write_json, atomic_write_text, claim_out, run_record
+from .progress import duration, write
+
+if TYPE_CHECKING:
+    from unicycle_env.scenarios import Scenario
 
 __all__ = ["bench_scenario", "OUTPUTS", "main"]
 
@@ -61,7 +68,7 @@ RATIO_KEYS = ("single_vs_pendulum", "multi_vs_mpe2", "batched_vs_vmas_1", "batch
               "user_python_vs_builtin_1024", "ppo_fps_vs_pendulum", "ppo_native_fps_vs_pendulum")
 
 
-def bench_scenario():
+def bench_scenario() -> Scenario:
     """One vehicle holding a set-point 0.6 m from an obstacle (always in range), with a 0.5 s
     sensing delay and 0.05 m disc noise."""
     from unicycle_env.params import PRESETS
@@ -98,7 +105,7 @@ def _timed(step: Callable[[int], None], n: int) -> Callable[[], float]:
 
 
 # --- 1. single env ---------------------------------------------------------------------------
-def _single(n: int, repeats: int, log) -> dict:
+def _single(n: int, repeats: int, log: Callable[[str], object]) -> dict:
     import gymnasium as gym
 
     import unicycle_env  # noqa: F401
@@ -128,7 +135,7 @@ def _single(n: int, repeats: int, log) -> dict:
 
 
 # --- 2. multi env ----------------------------------------------------------------------------
-def _multi(n: int, repeats: int, log) -> dict:
+def _multi(n: int, repeats: int, log: Callable[[str], object]) -> dict:
     from unicycle_env import multi_v0
 
     par = multi_v0.parallel_env(scenario="crossing", n_agents=3, shield=True)
@@ -145,7 +152,8 @@ def _multi(n: int, repeats: int, log) -> dict:
     fns = {"ours": _timed(step_ours, n)}
     spread = _mpe2_spread()
     if spread is None:
-        log("2. multi env: MPE2 not installed (pip install -e .[bench]); peer skipped")
+        log("2. multi env: MPE2 not installed (pip install -c constraints.txt -e '.[bench]'); "
+            "peer skipped")
     else:
         peer = spread.parallel_env(N=3, continuous_actions=True, max_cycles=10**9)
         peer.reset(seed=0)
@@ -193,7 +201,7 @@ def _mpe2_spread():
 # --- 3-5. batched engine ---------------------------------------------------------------------
 def _world_stepper(B: int, n_agents: int = 4, shield: bool = True, steps: int = 100,
                    safety_filter: str = "avoidance", conflict: dict | None = None,
-                   **options) -> Callable[[], float]:
+                   **options: Any) -> Callable[[], float]:
     """A timed step (and its observations) of B ``crossing`` worlds under random actions, or,
     with ``conflict`` (a dict that receives the share of vehicles whose filter acted), under
     law (10) for every vehicle after it has driven them into the centre, where every filter
@@ -227,14 +235,14 @@ def _world_stepper(B: int, n_agents: int = 4, shield: bool = True, steps: int = 
     return _timed(step, steps)
 
 
-def _vmas_stepper(B: int, steps: int):
+def _vmas_stepper(B: int, steps: int) -> Callable[[], float]:
     import torch
     import vmas
     from vmas.simulator.dynamics.diff_drive import DiffDrive
 
     nav = __import__("vmas.scenarios.navigation", fromlist=["Scenario"])
 
-    class DiffDriveNavigation(nav.Scenario):
+    class DiffDriveNavigation(nav.Scenario):  # type: ignore[name-defined]  # (vmas, untyped)
         def make_world(self, batch_dim, device, **kwargs):
             world = super().make_world(batch_dim, device, **kwargs)
             for agent in world.agents:
@@ -249,13 +257,14 @@ def _vmas_stepper(B: int, steps: int):
     return _timed(lambda i: env.step(acts[i % 8]), steps)
 
 
-def _batched(sizes, steps, repeats, log) -> dict:
+def _batched(sizes: Sequence[int], steps: int, repeats: int, log: Callable[[str], object]) -> dict:
     out = {}
     try:
         import vmas  # noqa: F401
         have_vmas = True
     except ImportError:
-        log("3. batched: VMAS not installed (pip install -e .[bench]); peer skipped")
+        log("3. batched: VMAS not installed (pip install -c constraints.txt -e '.[bench]'); "
+            "peer skipped")
         have_vmas = False
     for B in sizes:
         n = max(2, steps // max(1, B // 64))
@@ -276,8 +285,9 @@ def _batched(sizes, steps, repeats, log) -> dict:
     return out
 
 
-def _overheads(B, steps, repeats, log) -> dict:
-    acted_a, acted_c = {}, {}
+def _overheads(B: int, steps: int, repeats: int, log: Callable[[str], object]) -> dict:
+    acted_a: dict[str, Any] = {}
+    acted_c: dict[str, Any] = {}
     res = _rounds({"shield_on": _world_stepper(B, shield=True, steps=steps),
                    "shield_off": _world_stepper(B, shield=False, steps=steps),
                    "delay_on": _world_stepper(B, shield=True, steps=steps, delay=0.5),
@@ -300,7 +310,7 @@ def _overheads(B, steps, repeats, log) -> dict:
     return out
 
 
-def _scaling(sizes, steps, repeats, log) -> dict:
+def _scaling(sizes: Sequence[int], steps: int, repeats: int, log: Callable[[str], object]) -> dict:
     res = _rounds({str(N): _world_stepper(1, n_agents=N, steps=steps) for N in sizes}, repeats)
     out = {N: {**r, "per_agent_step": r["median"] / int(N)} for N, r in res.items()}
     log("5. scaling: " + ", ".join(f"N={N}: {v['per_agent_step'] * 1e6:.1f} us/agent-step"
@@ -311,8 +321,8 @@ def _scaling(sizes, steps, repeats, log) -> dict:
 # --- a user's filter ---------------------------------------------------------------------------
 def _user_filters():
     """The built-in paper's law, an empty subclass of it and a Python filter returning u°."""
-    from safety.avoidance_filter import AvoidanceFilter
-    from safety.base import SafetyFilter
+    from unicycle_env.safety.avoidance_filter import AvoidanceFilter
+    from unicycle_env.safety.base import SafetyFilter
 
     class Subclass(AvoidanceFilter):
         """An empty subclass of the paper's law (its compiled stage stands for it)."""
@@ -328,7 +338,7 @@ def _user_filters():
     return {"builtin": AvoidanceFilter(), "subclass": Subclass(), "python": PassThrough()}
 
 
-def _user_filter(n: int, steps_1024: int, repeats: int, log) -> dict:
+def _user_filter(n: int, steps_1024: int, repeats: int, log: Callable[[str], object]) -> dict:
     import gymnasium as gym
 
     import unicycle_env  # noqa: F401
@@ -384,7 +394,7 @@ print(w.H, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
 """
 
 
-def _memory(log) -> dict:
+def _memory(log: Callable[[str], object]) -> dict:
     """Peak resident memory of a process stepping B = 8192 worlds of 4 vehicles with a 1.25 s
     delay buffer (the issue's memory target: < 300 MB)."""
     import subprocess
@@ -409,7 +419,7 @@ t0 = time.perf_counter()
 import gymnasium as gym
 import unicycle_env
 from unicycle_env.world import kernels as _accel
-from train.bench import bench_scenario
+from unicycle_env.train.bench import bench_scenario
 env = gym.make("unicycle_env/Tracking-v0", scenario=bench_scenario(), shield=True)
 env.reset(seed=0)
 t1 = time.perf_counter()
@@ -421,7 +431,7 @@ print(json.dumps({"ready_s": t1 - t0, "first_step_s": t2 - t1, "compiled": sum(
 """
 
 
-def _cold_start(log) -> dict:
+def _cold_start(log: Callable[[str], object]) -> dict:
     """A fresh process's first step of the single env (item 1's configuration), twice: the
     first process may compile the kernels (a new checkout or an edited source), the second must
     load them from numba's on-disk cache; ``ready_s`` is the import, ``gym.make`` and reset
@@ -441,17 +451,18 @@ def _cold_start(log) -> dict:
 
 
 # --- 6. PPO ----------------------------------------------------------------------------------
-def _ppo(total: int, repeats: int, log) -> dict:
+def _ppo(total: int, repeats: int, log: Callable[[str], object]) -> dict:
     try:
         import gymnasium as gym
         from stable_baselines3 import PPO
         from stable_baselines3.common.env_util import make_vec_env
     except ImportError:
-        log("6. PPO: stable-baselines3 not installed (pip install -e .[learn]); skipped")
+        log("6. PPO: stable-baselines3 not installed (pip install -c constraints.txt -e "
+            "'.[learn]'); skipped")
         return {}
     import unicycle_env  # noqa: F401
 
-    def learn(venv) -> float:
+    def learn(venv: Any) -> float:
         model = PPO("MlpPolicy", venv, n_steps=256, seed=0, device="cpu", verbose=0)
         t0 = time.perf_counter()
         model.learn(total_timesteps=total)
@@ -509,7 +520,8 @@ def _load_warning(busy: float | None = None) -> str:
 
 
 def _versions() -> dict:
-    out = {"python": platform.python_version(), "machine": platform.machine()}
+    out: dict[str, str | None] = {"python": platform.python_version(),
+                                  "machine": platform.machine()}
     for pkg in ("numpy", "gymnasium", "pettingzoo", "stable-baselines3", "torch", "mpe2", "vmas"):
         try:
             out[pkg] = md.version(pkg)
@@ -556,6 +568,7 @@ def markdown(doc: dict) -> str:
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int:
+    """Entry point of ``unicycle bench`` / ``python -m unicycle_env.train.bench``."""
     parser = make_parser(prog, __doc__)
     parser.add_argument("--out", default="results/bench", help="output folder")
     parser.add_argument("--quick", action="store_true",
@@ -584,22 +597,45 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
             return max(2, int(k * args.scale))
 
         n = s(300 if quick else 2000)
-        log = print
         load = _load_warning()
         if load:
-            log(load)
-        results = {"single": _single(n, repeats, log), "multi": _multi(n // 2, repeats, log)}
-        results["batched"] = _batched([1, 1024] if quick else [1, 1024, 8192],
-                                      s(200 if quick else 400), repeats, log)
-        results["overheads"] = _overheads(256 if quick else 1024, s(20 if quick else 50),
-                                          repeats, log)
+            write(load)
         sizes = [4, 16, 64] if quick else [4, 16, 64, 256]
-        results["scaling"] = _scaling(sizes, s(50 if quick else 200), repeats, log)
-        results["user_filter"] = _user_filter(n, s(20 if quick else 50), repeats, log)
-        results["memory"] = _memory(log)
-        results["cold_start"] = _cold_start(log)
-        results["ppo"] = ({} if args.skip_ppo
-                          else _ppo(2048 if quick else 20000, 1 if quick else 3, log))
+        items = [  # (key, what it measures, the measurement given a log)
+            ("single", "single env step against Pendulum-v1",
+             lambda log: _single(n, repeats, log)),
+            ("multi", "multi env, N = 3, against MPE2", lambda log: _multi(n // 2, repeats, log)),
+            ("batched", "batched engine against VMAS",
+             lambda log: _batched([1, 1024] if quick else [1, 1024, 8192],
+                                  s(200 if quick else 400), repeats, log)),
+            ("overheads", "shield, delay and CBF-QP overheads",
+             lambda log: _overheads(256 if quick else 1024, s(20 if quick else 50), repeats,
+                                    log)),
+            ("scaling", f"one world, N in {sizes}",
+             lambda log: _scaling(sizes, s(50 if quick else 200), repeats, log)),
+            ("user_filter", "a user's safety filter against the built-in one",
+             lambda log: _user_filter(n, s(20 if quick else 50), repeats, log)),
+            ("memory", "memory of B = 8192 worlds (a fresh process)", _memory),
+            ("cold_start", "cold start (two fresh processes)", _cold_start),
+            ("ppo", "SB3 PPO fps against Pendulum-v1",
+             lambda log: ({} if args.skip_ppo
+                          else _ppo(2048 if quick else 20000, 1 if quick else 3, log))),
+        ]
+        results: dict[str, Any] = {}
+        began = time.perf_counter()
+        for k, (key, what, measure) in enumerate(items, 1):
+            tag = f"bench [{k}/{len(items)}]"
+            if key == "ppo" and args.skip_ppo:
+                write(f"{tag} {what}: skipped (--skip-ppo)")
+                results[key] = {}
+                continue
+            write(f"{tag} {what}: started ({duration(time.perf_counter() - began)} elapsed)")
+            t0 = time.perf_counter()
+
+            def log(text, tag=tag, t0=t0):
+                write(f"{tag} {text} [{time.perf_counter() - t0:.1f} s]")
+
+            results[key] = measure(log)
         b = results["batched"]
         sc = results["scaling"]
         ratios = {

@@ -5,16 +5,16 @@ Inside. ``--episodes`` randomised episodes (default 10,000) over ``--vehicles`` 
 types (default 50). A type draws physical parameters from :data:`RANGES`, a sensing model
 (delay, disc noise, quantisation, refreshed every control period), a detection radius R, and
 either two static obstacles or one non-cooperative mover slower than its η_i; the automatic
-design of :mod:`safety.design` must **certify** it (Theorem 4.1), or the type is redrawn (the
-count is reported). Each episode of a type draws a reference circle (Theorem 3.1 feasible),
-places the obstacles near it (never two within 2R of each other, so at most one is sensed at a
-time, as the theorems assume) or sends the mover across it, and starts the vehicle on its
+design of :mod:`unicycle_env.safety.design` must **certify** it (Theorem 4.1), or the type is
+redrawn (the count is reported). Each episode of a type draws a reference circle (Theorem 3.1
+feasible), places the obstacles near it (never two within 2R of each other, so at most one is sensed
+at a time, as the theorems assume) or sends the mover across it, and starts the vehicle on its
 reference outside every detection region. The analytic law (10) drives (``--policy
-tracking-resolve``: with the deadlock resolution of :mod:`agents.resolve` above it), the shield
-is on.
+tracking-resolve``: with the deadlock resolution of :mod:`unicycle_env.agents.resolve` above it),
+the shield is on.
 Each type also draws its control period, log-uniform in [:data:`MIN_CONTROL_DT`, 1/k] (1/k is
-the hold bound of :mod:`safety.design`), and is kept only if its design is certified at that
-period, the sampled-data conditions included; the report breaks the episodes down by
+the hold bound of :mod:`unicycle_env.safety.design`), and is kept only if its design is certified at
+that period, the sampled-data conditions included; the report breaks the episodes down by
 ``k·control_dt`` (the control-period sweep).
 Expected: no entry into an avoidance region (true ‖z_i − z_j^c‖ < r) and requested wheel
 torques within ±M, in every episode. The report gives the smallest margin and where.
@@ -25,8 +25,8 @@ holds) the design ignores, a delay 0.5 s beyond the design's, a mover at 1.5 η_
 design assumes 0.9 η_i, a control period in [1/(2k), 1/k] for types certified at 50 Hz (within
 the hold bound, mostly beyond their sampled-data certificate), and several neighbours at once
 (``crossing`` with N = 3 … 8, all cooperative) under every composition rule of
-:data:`safety.avoidance.RULES` (the rule sweep; ``saturated_sum`` is the documented unsafe one).
-Violation and collision rates with Wilson 95 % intervals; nothing is tuned away.
+:data:`unicycle_env.safety.avoidance.RULES` (the rule sweep; ``saturated_sum`` is the documented
+unsafe one). Violation and collision rates with Wilson 95 % intervals; nothing is tuned away.
 
 Filters (``--shield``). The claim tested is that of the safety filter the shielding vehicles run
 (default ``avoidance``, the paper's law; ``--shield NAME`` any registered filter, ``--plugin
@@ -34,8 +34,8 @@ FILE`` to register one). A comma list (``--shield avoidance,none,NAME``) runs th
 once per filter on the same episodes, into ``DIR/<filter>/`` each, and writes
 ``DIR/filters.json`` and ``DIR/filters.md`` comparing them.
 
-Adversarial (``--adversarial``). The cross-entropy adversary of :mod:`train.adversary` searches
-open-loop action sequences (both action types) under in-bound worst-case sensing errors for
+Adversarial (``--adversarial``). The cross-entropy adversary of :mod:`unicycle_env.train.adversary`
+searches open-loop action sequences (both action types) under in-bound worst-case sensing errors for
 the smallest margin, on the cases of :func:`adversarial_cases`; inside the certified
 assumptions it must find none below zero.
 
@@ -43,11 +43,11 @@ Outputs (atomic): ``DIR/certify.json`` (``{"inside": {"episodes", "violations", 
 "min_margin", "peak_torque_ratio", "metrics", ...}, "outside": [{"case", "episodes",
 "violation_rate", "collision_rate", "ci95", "metrics"}], "metric_definitions"}``),
 ``DIR/certify.md``, ``DIR/certify.png``. The claim's counts come from the metrics of
-:mod:`train.metrics` (``violation``, ``collision``, ``min_margin``, ``peak_torque_ratio``,
-``intervention_rate``), each episode's vehicles combined by the metric's rule; ``"metrics"``
-holds every registered metric summarised over the case's episodes (value, 95 % interval, n; as
-``unicycle eval``), and the report tables those with ``table=True``. An interrupted run
-resumes from ``DIR/checkpoint.json`` with the same options: finished units (one vehicle type of
+:mod:`unicycle_env.train.metrics` (``violation``, ``collision``, ``min_margin``,
+``peak_torque_ratio``, ``intervention_rate``), each episode's vehicles combined by the metric's
+rule; ``"metrics"`` holds every registered metric summarised over the case's episodes (value, 95 %
+interval, n; as ``unicycle eval``), and the report tables those with ``table=True``. An interrupted
+run resumes from ``DIR/checkpoint.json`` with the same options: finished units (one vehicle type of
 one case) are neither lost nor counted twice. The checkpoint and ``certify.json`` record the
 options (``"command"``, ``"args"``) and a sha256 of their content: a checkpoint edited by hand
 or damaged, or one of other options, is an error, never merged. ``--out`` is checked before any
@@ -63,15 +63,16 @@ import dataclasses
 import math
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from safety.avoidance import RULES, UNSAFE_RULES
-from safety.base import make_filter
-from safety.design import agent_designs, max_control_dt
 from unicycle_env.params import VehicleParams
+from unicycle_env.safety.avoidance import RULES, UNSAFE_RULES
+from unicycle_env.safety.base import make_filter
+from unicycle_env.safety.design import agent_designs, max_control_dt
 from unicycle_env.scenarios import AgentSpec, Mover, Obstacle, Scenario, make_scenario
 from unicycle_env.scenarios.generators import feasible_omega
 from unicycle_env.sensing import SensingModel
@@ -86,7 +87,7 @@ from ._args import (
     run_cli,
 )
 from .distributed import WHERE, check_ray_options, ray_field, run_units, workers_field
-from .figures import pyplot, save_png
+from .figures import MAX_WIDTH, pyplot, save_png
 from .io import (
     Throttled,
     atomic_write_json,
@@ -105,7 +106,7 @@ from .plugins import (
     plugin_field,
     plugin_fingerprints,
 )
-from .progress import Progress
+from .progress import Counter, Progress
 from .stats import summarise as summarise_values
 from .stats import wilson
 
@@ -151,12 +152,15 @@ class SafetyFamily:
 
     @property
     def G(self) -> float:
+        """Tracking bound G = ``G_fraction``·mu_bar [m/s^2]."""
         return self.G_fraction * float(self.vehicle.mu_bar)
 
     def _radius_range(self) -> tuple[float, float]:
         return (max(1.0, 1.2 * self.R), max(2.0, 2.4 * self.R))
 
     def bounds(self) -> dict[str, float]:
+        """Arena [m] and the largest reference speed [m/s] and acceleration [m/s^2] over the
+        radii the family draws."""
         lo, hi = self._radius_range()
         radii = np.linspace(lo, hi, 101)
         w = np.array([feasible_omega(r, self.vehicle, self.G, 0.8) for r in radii])
@@ -164,6 +168,8 @@ class SafetyFamily:
                 "ref_acceleration": float(np.max(radii * w**2))}
 
     def sample(self, rng: np.random.Generator) -> Scenario:
+        """One episode from ``rng``: a random circle with its obstacles or mover, drawn again
+        until they start outside the detection radius."""
         p = self.vehicle
         lo, hi = self._radius_range()
         for _ in range(1000):
@@ -175,7 +181,8 @@ class SafetyFamily:
             heading = phase + math.copysign(math.pi / 2, w)
             L = float(p.L)
             c0 = z0 - L * np.array([math.cos(heading), math.sin(heading)])
-            obstacles, movers = (), ()
+            obstacles: tuple[Obstacle, ...] = ()
+            movers: tuple[Mover, ...] = ()
             # Obstacles or the mover's crossing point lie ahead, within the arc the reference
             # covers in the episode, so that most episodes meet them.
             sgn = math.copysign(1.0, w)
@@ -187,7 +194,8 @@ class SafetyFamily:
                 if np.linalg.norm(pts[0] - pts[1]) < 2 * self.R + 0.2:
                     continue
                 near = np.linalg.norm(pts - z0, axis=-1).min()
-                obstacles = tuple(Obstacle(tuple(map(float, q))) for q in pts)
+                obstacles = tuple(Obstacle(tuple(map(float, q)))  # type: ignore[arg-type]
+                                  for q in pts)  # (q: a 2-vector)
             else:
                 a = phase + sgn * rng.uniform(np.pi / 3, reach)
                 center = radius * np.array([math.cos(a), math.sin(a)])
@@ -254,7 +262,8 @@ def random_family(rng: np.random.Generator, kind: str, case: str = "inside",
         v["k"] = float(rng.uniform(0.8, 1.5)) * math.sqrt(3 * tau)
         p = VehicleParams(**v)
         # The world refreshes the estimates every control period; the design charges the hold
-        # (safety.design, Delta_hold), so the sensing model itself has no sample period.
+        # (unicycle_env.safety.design, Delta_hold), so the sensing model itself has no sample
+        # period.
         sensing = SensingModel(delay=float(rng.uniform(0.0, 0.25)),
                                noise_radius=float(rng.uniform(0.0, 0.04)),
                                quantization=float(rng.uniform(0.0, 0.02)))
@@ -281,7 +290,7 @@ def random_family(rng: np.random.Generator, kind: str, case: str = "inside",
     raise ValueError(f"no certified vehicle type in {max_tries} draws")
 
 
-def _perturb(f: SafetyFamily, case: str, rng) -> SafetyFamily:
+def _perturb(f: SafetyFamily, case: str, rng: np.random.Generator) -> SafetyFamily:
     if case.startswith("delta_under_"):
         under = int(case.rsplit("_", 1)[1]) / 100.0
         return dataclasses.replace(f, assumed=_scaled(f.sensing, 1.0 - under))
@@ -315,8 +324,8 @@ class CertifyArgs:
     overwrite: bool = dataclasses.field(default=False, metadata={
         "help": "delete the outputs of an earlier run in --out and start over"})
     adversarial: bool = dataclasses.field(default=False, metadata={
-        "help": "add the cross-entropy adversary's cases (train.adversary): action sequences "
-                "and in-bound worst-case sensing errors that minimise the margin"})
+        "help": "add the cross-entropy adversary's cases (unicycle_env.train.adversary): action "
+                "sequences and in-bound worst-case sensing errors that minimise the margin"})
     adversary_population: int = dataclasses.field(default=128, metadata={
         "help": "adversary: sequences per CE iteration [-]", "min": 2})
     adversary_iterations: int = dataclasses.field(default=15, metadata={
@@ -326,8 +335,8 @@ class CertifyArgs:
                 "campaign per filter in DIR/<filter>/ and DIR/filters.md comparing them"})
     policy: str = dataclasses.field(default="tracking", metadata={
         "help": "nominal layer above the shield: tracking (law (10)) or tracking-resolve "
-                "(law (10) with the deadlock resolution of agents.resolve; the theorems hold "
-                "for any nominal input within mu_bar, so the claim must not change)",
+                "(law (10) with the deadlock resolution of unicycle_env.agents.resolve; the "
+                "theorems hold for any nominal input within mu_bar, so the claim must not change)",
         "choices": ["tracking", "tracking-resolve"]})
     plugin: str = plugin_field()
     ray: str | None = ray_field()
@@ -338,7 +347,8 @@ OUTPUTS = ("checkpoint.json", "certify.json", "certify.md", "certify.png")
 """The files a certify run writes into its ``--out``."""
 
 def claim(args: CertifyArgs) -> tuple[Path, dict]:
-    """``(out, options)``: ``--out`` checked before any work (:func:`train.io.claim_out`)."""
+    """``(out, options)``: ``--out`` checked before any work
+    (:func:`unicycle_env.train.io.claim_out`)."""
     options = {k: v for k, v in dataclasses.asdict(args).items()
                if k not in ("out", "quiet", "overwrite", *WHERE)}
     options["plugin_sha256"] = plugin_fingerprints(args.plugin)
@@ -347,7 +357,7 @@ def claim(args: CertifyArgs) -> tuple[Path, dict]:
 
 
 def adversarial_cases(seed: int) -> list[tuple[str, dict]]:
-    """The ``--adversarial`` cases: ``(name, options of train.adversary.search)``.
+    """The ``--adversarial`` cases: ``(name, options of unicycle_env.train.adversary.search)``.
 
     Inside the certified assumptions (the claim: no violation): the paper's Example 1 at the
     envs' 50 Hz and at its longest certified period, with both action types; two random
@@ -355,9 +365,10 @@ def adversarial_cases(seed: int) -> list[tuple[str, dict]]:
     periods. Outside: Example 1 at ``0.8/k``, within the hold bound but beyond its sampled-data
     certificate.
     """
-    from safety.design import scenario_designs
+    from unicycle_env.safety.design import scenario_designs
 
     ex1 = make_scenario("paper-example1")
+    assert isinstance(ex1, Scenario)  # (a fixed scenario)
     (_, d), = scenario_designs(ex1)
     lo, hi = CONTROL_DT, float(max_control_dt(d.vehicle))
     for _ in range(40):  # the longest certified period, by bisection
@@ -383,16 +394,19 @@ def adversarial_cases(seed: int) -> list[tuple[str, dict]]:
     return cases
 
 
-def _run_adversary(args: CertifyArgs, done: dict, write, quiet: bool) -> list[dict]:
+def _run_adversary(args: CertifyArgs, done: dict, write: Callable[[], None],
+                   quiet: bool) -> list[dict]:
     """The adversarial cases, each a checkpointed unit (``adversarial/<j>``)."""
     from .adversary import run_cases
+    from .progress import write as say
 
     rows = []
-    for j, (name, opts) in enumerate(adversarial_cases(args.seed)):
+    cases = adversarial_cases(args.seed)
+    for j, (name, opts) in enumerate(cases):
         key = f"adversarial/{j}"
         if key not in done:
             if not quiet:
-                print(f"certify: adversary {j + 1}: {name}", file=sys.stderr)
+                say(f"certify: adversary {j + 1}/{len(cases)}: {name}")
             row, = run_cases([(name, {**opts, "safety_filter": args.shield})],
                              population=args.adversary_population,
                              iterations=args.adversary_iterations, seed=args.seed)
@@ -426,8 +440,9 @@ def _units(args: CertifyArgs) -> list[tuple[str, int, int]]:
     return [u for u in units if u[2] > 0]
 
 
-def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float, progress,
-              shield: str = "avoidance", policy: str = "tracking") -> dict:
+def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float,
+              progress: Progress | None, shield: str = "avoidance",
+              policy: str = "tracking") -> dict:
     from .evaluate import make_policy
     from .rollout import run_episodes
 
@@ -455,13 +470,16 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float, prog
                 "k_control_dt": float(family.vehicle.k) * control_dt,
                 "certified_at_run": all(d.certificate.certified for d in designs.values())}
     unit_seed = int(np.random.SeedSequence([seed, case_id, t, 1]).generate_state(1)[0])
+    if progress is not None:
+        progress.set_note(f"{case}, vehicle type {t + 1}")
+    count = Counter(progress)  # the steps played, returned: the progress of a unit on Ray
     with warnings.catch_warnings():
         if rule in UNSAFE_RULES:  # measured on purpose: the report shows the failure
             warnings.filterwarnings("ignore", message=f"rule={rule!r} is unsafe")
         rows, _ = run_episodes(family, make_policy(policy, family, control_dt=control_dt),
                                shield=shield, episodes=episodes,
                                seed=unit_seed, batch=min(episodes, 256), control_dt=control_dt,
-                               rule=rule, progress=progress)
+                               rule=rule, progress=count)
     # Per episode, every metric with its vehicles combined by the metric's rule (any violation,
     # the smallest margin, the largest torque ratio, ...); the claim's counts come from them.
     per_ep = {m.name: episode_values(rows, m) for m in metrics()}
@@ -472,7 +490,8 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float, prog
             "collisions": int(sum(per_ep["collision"])),
             "exercised": sum(v > 0 for v in per_ep["intervention_rate"]),
             "min_margin": float(margins[worst]), "min_margin_episode": worst,
-            "peak_torque_ratio": max(per_ep["peak_torque_ratio"]), "metrics": per_ep, **info}
+            "peak_torque_ratio": max(per_ep["peak_torque_ratio"]), "metrics": per_ep,
+            "steps": count.steps, **info}
 
 
 def certify(args: CertifyArgs) -> dict:
@@ -502,8 +521,9 @@ def certify(args: CertifyArgs) -> dict:
     done: dict[str, dict] = saved["units"] if saved is not None else {}
     units = _units(args)
     total = sum(u[2] for u in units)
-    prog = Progress("certify", total, sum(done[f"{c}/{t}"]["episodes"] for c, t, _ in units
-                                          if f"{c}/{t}" in done), enabled=not args.quiet)
+    prog = Progress(f"certify {args.shield}" + (" on Ray" if args.ray else ""), total,
+                    sum(done[f"{c}/{t}"]["episodes"] for c, t, _ in units if f"{c}/{t}" in done),
+                    enabled=not args.quiet)
     def save() -> None:
         write_checkpoint(ckpt_path, "certify", options, {"units": done})
 
@@ -521,12 +541,15 @@ def certify(args: CertifyArgs) -> dict:
     checkpoint = Throttled(save)  # the whole checkpoint grows with the units: not every time
 
     def finished(key: str, unit: dict) -> None:
+        steps = unit.pop("steps", 0)  # a count for the progress line, not a result
         done[key] = unit
         checkpoint.touch()
         if args.ray:  # in this process the unit advanced the bar step by step
-            prog.advance_episodes(unit["episodes"])
+            prog.advance(unit["episodes"], steps=steps)
 
-    with checkpoint:  # written at the end, also when interrupted
+    # The checkpoint written and the last progress line printed at the end, also when
+    # interrupted.
+    with checkpoint, prog:
         run_units(todo, _run_unit, finished, ray=args.ray, workers=args.workers,
                   plugin=args.plugin)
     result = summarise([done[f"{c}/{t}"] for c, t, _ in units])
@@ -598,7 +621,7 @@ def summarise(units: list[dict]) -> dict:
     """``certify.json``'s content from the finished units."""
     inside = [u for u in units if u["case"] == "inside"]
     worst = min(inside, key=lambda u: u["min_margin"])
-    res = {"inside": {
+    res: dict[str, Any] = {"inside": {
         "episodes": sum(u["episodes"] for u in inside),
         "vehicle_types": len(inside),
         "rejected_types": sum(u["rejected_types"] for u in inside),
@@ -676,8 +699,9 @@ def markdown(res: dict) -> str:
     lo, hi = i["violation_ci95"]
     lines = [
         f"# unicycle certify: filter {res.get('shield', 'avoidance')}", "",
-        *([f"Nominal layer: {res['policy']} (the deadlock resolution of agents.resolve above "
-           "law (10)).", ""] if res.get("policy", "tracking") != "tracking" else []),
+        *([f"Nominal layer: {res['policy']} (the deadlock resolution of "
+           "unicycle_env.agents.resolve above law (10)).", ""]
+          if res.get("policy", "tracking") != "tracking" else []),
         f"Inside the assumptions: {i['episodes']} episodes over {i['vehicle_types']} certified "
         f"vehicle types ({i['rejected_types']} draws redrawn: uncertified or no room); the shield "
         f"acted in "
@@ -741,7 +765,7 @@ def _metric_table(res: dict) -> list[str]:
     cases += [(o["description"], o) for o in res["outside"]]
     if not cols or not all("metrics" in c for _, c in cases):
         return []
-    lines = ["", "Every metric per episode (95 % intervals; train.metrics):", "",
+    lines = ["", "Every metric per episode (95 % intervals; unicycle_env.train.metrics):", "",
              "| case | episodes | " + " | ".join(m.header for m in cols) + " |",
              "|---|---|" + "---|" * len(cols)]
     for name, c in cases:
@@ -759,7 +783,7 @@ def _plot(res: dict, path: Path) -> None:
              list(wilson(i["collisions"], i["episodes"])))]
     rows += [(o["case"], o["violation_rate"], o["ci95"]["violation"], o["collision_rate"],
               o["ci95"]["collision"]) for o in res["outside"]]
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = plt.subplots(figsize=(min(MAX_WIDTH, max(9.0, 0.35 * len(rows) + 2.0)), 5.5))
     x = np.arange(len(rows))
     for off, idx, label, color in ((-0.2, 1, "avoidance violation", "tab:orange"),
                                    (0.2, 3, "collision", "tab:red")):
@@ -768,12 +792,12 @@ def _plot(res: dict, path: Path) -> None:
         ax.bar(x + off, vals, 0.4, color=color, label=label,
                yerr=np.clip([vals - ci[:, 0], ci[:, 1] - vals], 0, None), capsize=3)
     ax.set_xticks(x)
-    ax.set_xticklabels([r[0] for r in rows], rotation=30, ha="right", fontsize=8)
+    ax.set_xticklabels([r[0] for r in rows])  # turned as far as they need (save_png)
     ax.set_ylabel("share of episodes [-]")
     ax.set_ylim(0, 1.05)
-    ax.legend()
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title(f"unicycle certify, filter {res.get('shield', 'avoidance')}: inside and outside "
-                 "the theorems' assumptions (95 % Wilson)", fontsize=9)
+                 "the theorems' assumptions (95 % Wilson)")
     save_png(fig, path)
 
 
@@ -783,6 +807,7 @@ def build_parser(prog: str = "unicycle certify") -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle certify") -> int:
+    """Entry point of ``unicycle certify`` / ``python -m unicycle_env.train.certify``."""
     args = parse_into(CertifyArgs, build_parser(prog), argv)
 
     def run() -> int:

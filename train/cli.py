@@ -13,17 +13,24 @@ from collections.abc import Sequence
 __all__ = ["COMMANDS", "main"]
 
 COMMANDS = {
-    "scenarios": ("train.scenarios", "every scenario with its options, defaults and units"),
-    "design": ("train.design", "avoidance design of Section 4.3 and its certificate"),
-    "eval": ("train.eval", "evaluate a policy with the shield on, off or both"),
-    "reproduce": ("train.reproduce", "the paper's five scenarios: figures, summary, report"),
-    "train": ("train.train", "train PPO, SAC, TD3 (SB3) or MAPPO, IPPO, MASAC (BenchMARL)"),
-    "sweep": ("train.sweep", "training sweeps over seeds and hyperparameters (Ray Tune: --ray)"),
-    "compare": ("train.compare", "every policy x scenario x shield: one table and plots"),
-    "certify": ("train.certify", "the safety claim at scale, inside and outside the assumptions"),
-    "adversary": ("train.adversary", "cross-entropy search for what breaks the shield's claim"),
-    "bench": ("train.bench", "step times and ratios against Pendulum, MPE2 and VMAS"),
-    "demo": ("train.demo", "the main job on the embedded paper scenarios (make demo)"),
+    "scenarios": ("unicycle_env.train.scenarios",
+                  "every scenario with its options, defaults and units"),
+    "design": ("unicycle_env.train.design", "avoidance design of Section 4.3 and its certificate"),
+    "eval": ("unicycle_env.train.eval", "evaluate a policy with the shield on, off or both"),
+    "reproduce": ("unicycle_env.train.reproduce",
+                  "the paper's five scenarios: figures, summary, report"),
+    "train": ("unicycle_env.train.train",
+              "train PPO, SAC, TD3 (SB3) or MAPPO, IPPO, MASAC (BenchMARL)"),
+    "sweep": ("unicycle_env.train.sweep",
+              "training sweeps over seeds and hyperparameters (Ray Tune: --ray)"),
+    "compare": ("unicycle_env.train.compare",
+                "every policy x scenario x shield: one table and plots"),
+    "certify": ("unicycle_env.train.certify",
+                "the safety claim at scale, inside and outside the assumptions"),
+    "adversary": ("unicycle_env.train.adversary",
+                  "cross-entropy search for what breaks the shield's claim"),
+    "bench": ("unicycle_env.train.bench", "step times and ratios against Pendulum, MPE2 and VMAS"),
+    "demo": ("unicycle_env.train.demo", "the main job on the embedded paper scenarios (make demo)"),
 }
 
 
@@ -34,7 +41,7 @@ def _usage() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Dispatch ``unicycle COMMAND ...`` to ``train.COMMAND.main``."""
+    """Dispatch ``unicycle COMMAND ...`` to ``unicycle_env.train.COMMAND.main``."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())

@@ -6,8 +6,8 @@ as-designed,delta-2x --shield none,avoidance --episodes 100 --out DIR``. Each po
 ``unicycle eval`` or a run folder of ``unicycle train``) is evaluated on each scenario under
 each sensing condition of ``--conditions`` (:mod:`unicycle_env.scenarios.conditions`; ``all``
 = every registered one; default ``as-designed``, the scenario as written) by
-:func:`train.evaluate.evaluate` — the same episodes (seeded per batch) for every policy,
-condition and filter of ``--shield`` (a comma list of registered names; ``both`` =
+:func:`unicycle_env.train.evaluate.evaluate` — the same episodes (seeded per batch) for every
+policy, condition and filter of ``--shield`` (a comma list of registered names; ``both`` =
 avoidance,none; ``--plugin FILE`` registers more filters and conditions) — into
 ``DIR/runs/<policy>__<scenario>/`` (``as-designed``) and
 ``DIR/runs/<policy>__<scenario>__<condition>/`` (the others), each resumable on its own. Then:
@@ -15,12 +15,12 @@ avoidance,none; ``--plugin FILE`` registers more filters and conditions) — int
 * ``DIR/compare.md`` and ``DIR/compare.csv``: one row per policy × scenario × condition ×
   shield with the metrics of ``unicycle eval`` and their 95 % intervals (Wilson for rates,
   bootstrap for means) and the measured step time; ``DIR/compare.json`` with the same and the
-  metric definitions. The CSV and JSON hold every metric registered in :mod:`train.metrics`
-  and always a ``condition`` column; the markdown table the unsafe rate and the metrics with
-  ``table=True`` (or those of ``--columns``), a ``condition`` column when a condition other
-  than ``as-designed`` is run, and ``step [µs]``: the wall time of one environment step of one
-  episode (``step_time_us`` of :mod:`train.evaluate`, a measurement without interval, never
-  part of the recorded options);
+  metric definitions. The CSV and JSON hold every metric registered in
+  :mod:`unicycle_env.train.metrics` and always a ``condition`` column; the markdown table the unsafe
+  rate and the metrics with ``table=True`` (or those of ``--columns``), a ``condition`` column when
+  a condition other than ``as-designed`` is run, and ``step [µs]``: the wall time of one environment
+  step of one episode (``step_time_us`` of :mod:`unicycle_env.train.evaluate`, a measurement without
+  interval, never part of the recorded options);
 * ``DIR/safety_vs_tracking.png``: the rate of unsafe episodes (a collision or an avoidance
   violation) against the tracking RMSE, one marker per run with both intervals;
 * ``DIR/intervention.png``: the shield's intervention rate per policy and scenario;
@@ -32,8 +32,8 @@ avoidance,none; ``--plugin FILE`` registers more filters and conditions) — int
   policies).
 
 ``--ray local|auto|ADDRESS`` (``--workers N``) runs the units of every eval run (policy ×
-scenario × condition × filter × batch, :class:`train.evaluate.EvalRun`) as Ray tasks, all in
-one pool, and gives the same ``compare.json`` as the comparison here (step times aside).
+scenario × condition × filter × batch, :class:`unicycle_env.train.evaluate.EvalRun`) as Ray tasks,
+all in one pool, and gives the same ``compare.json`` as the comparison here (step times aside).
 
 ``compare.json`` records the options (``"command"``, ``"args"``) and a sha256 of its content.
 Before any work every output folder is checked as ``unicycle eval`` checks its ``--out``:
@@ -53,6 +53,7 @@ import io
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -78,7 +79,7 @@ from .evaluate import (
     run_all,
 )
 from .evaluate import OUTPUTS as EVAL_OUTPUTS
-from .figures import pyplot, save_png
+from .figures import MAX_WIDTH, legend_below, pyplot, save_png, wrap
 from .io import (
     atomic_write_json,
     atomic_write_text,
@@ -130,9 +131,9 @@ class CompareArgs:
         "help": "steps per episode [-] (default: each scenario's duration)", "min": 1})
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress lines"})
     columns: str = dataclasses.field(default="", metadata={
-        "help": "comma-separated metrics of the markdown tables (names of train.metrics; "
-                "default: unsafe and those with table=True); the CSV and JSON hold every "
-                "metric"})
+        "help": "comma-separated metrics of the markdown tables (names of "
+                "unicycle_env.train.metrics; default: unsafe and those with table=True); the CSV "
+                "and JSON hold every metric"})
     overwrite: bool = dataclasses.field(default=False, metadata={
         "help": "delete the outputs of an earlier comparison in --out (and its runs/) and "
                 "start over"})
@@ -298,38 +299,81 @@ def _shield_colors(runs: list[dict]) -> dict[str, str]:
     return {n: c for n, c in colors.items() if any(r["shield"] == n for r in runs)}
 
 
+SAFETY_LEGEND_RUNS = 12
+"""Up to this many runs the safety figure's legend names each run; beyond, it keys the
+marker's shape, colour, fill and size."""
+
+
 def _plot_safety(runs: list[dict], path: Path, x: str = "tracking_rmse",
                  y: str = "unsafe") -> None:
-    """Metric ``y`` against metric ``x`` (names), one marker per run with both intervals."""
+    """Metric ``y`` against metric ``x`` (names), one marker per run with both intervals: the
+    marker's shape is the policy's, its colour the filter's, its fill the scenario's and, with
+    several sensing conditions, its size the condition's. No labels on the points (they would
+    overlap): the legend below names each run, or (more than :data:`SAFETY_LEGEND_RUNS` runs)
+    keys the shapes, colours, fills and sizes."""
+    from matplotlib.lines import Line2D
+
     mx, my = get_metric(x), get_metric(y)
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = plt.subplots(figsize=(8, 5))
     markers = "osD^v<>pP*X"
+    fills = ("full", "none", "left", "right", "bottom", "top")
     policies = sorted({r["policy"] for r in runs})
     scenarios = sorted({r["scenario"] for r in runs})
+    conditions = _conditions_of(runs)
     colors = _shield_colors(runs)
-    several = len(_conditions_of(runs)) > 1
+    several = len(conditions) > 1
+    per_run = len(runs) <= SAFETY_LEGEND_RUNS
+
+    def size(r: dict) -> float:
+        return 7.0 + (3.0 * conditions.index(_condition(r)) if several else 0.0)
+
     for r in runs:
-        x, y = r.get(mx.key), r.get(my.key)
-        if x is None or y is None or not np.isfinite(x["value"]):
+        vx, vy = r.get(mx.key), r.get(my.key)  # (the summaries of the two metrics)
+        if vx is None or vy is None or not np.isfinite(vx["value"]):
             continue
-        ax.errorbar(x["value"], y["value"], xerr=_err(x), yerr=_err(y),
+        label = " / ".join([r["policy"], r["scenario"], *([_condition(r)] if several else []),
+                            f"filter {r['shield']}"])
+        ax.errorbar(vx["value"], vy["value"], xerr=_err(vx), yerr=_err(vy),
                     marker=markers[policies.index(r["policy"]) % len(markers)],
-                    color=colors[r["shield"]], ms=7, capsize=3, lw=0.8,
-                    mfc="none" if scenarios.index(r["scenario"]) % 2 else colors[r["shield"]])
-        text = f"{r['policy']}/{r['scenario']}" + (f"/{_condition(r)}" if several else "")
-        ax.annotate(text, (x["value"], y["value"]), fontsize=7,
-                    xytext=(4, 4), textcoords="offset points")
+                    color=colors[r["shield"]], ms=size(r), capsize=3, lw=0.8,
+                    fillstyle=fills[scenarios.index(r["scenario"]) % len(fills)],
+                    label=wrap(label, 45) if per_run else None)
     ax.set_xlabel(mx.header)
-    ax.set_ylabel(my.header + (" [share of episodes]" if my.kind == "rate" else ""))
+    ax.set_ylabel(wrap(my.header + (" [share of episodes]" if my.kind == "rate" else ""), 40))
     if my.percent:
         ax.set_ylim(-0.05, 1.05)
     ax.set_xscale("log")
-    for key, c in colors.items():
-        ax.plot([], [], "s", color=c, label=f"filter {key}")
-    ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     ax.set_title(f"{my.label} against {mx.label}, 95 % intervals")
+    if per_run:
+        n = len(ax.get_legend_handles_labels()[1])
+        legend_below(fig, ax, ncol=1 if n <= 4 else 2,
+                     title=("policy / scenario / condition / filter (shape: policy, colour: "
+                            "filter, fill: scenario, size: condition)") if several else
+                     "policy / scenario / filter (shape: policy, colour: filter, fill: "
+                     "scenario)")
+    else:  # one column per key: filter colours, policy shapes, scenario fills, condition sizes
+        def entry(label: str, **style: Any) -> Line2D:
+            return Line2D([], [], ls="none", color=style.pop("color", "gray"), label=label,
+                          **style)
+
+        keys = [[entry("colour: filter", alpha=0)]
+                + [entry(k, color=c, marker="s", ms=8) for k, c in colors.items()],
+                [entry("shape: policy", alpha=0)]
+                + [entry(wrap(p, 30), marker=markers[k % len(markers)], ms=8)
+                   for k, p in enumerate(policies)],
+                [entry("fill: scenario", alpha=0)]
+                + [entry(sc, marker="o", ms=8, fillstyle=fills[k % len(fills)])
+                   for k, sc in enumerate(scenarios)]]
+        if several:
+            keys.append([entry("size: condition", alpha=0)]
+                        + [entry(c, marker="o", ms=7.0 + 3.0 * k)
+                           for k, c in enumerate(conditions)])
+        rows = max(len(k) for k in keys)
+        handles = [h for k in keys for h in k + [entry("", alpha=0)] * (rows - len(k))]
+        fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.0),
+                   ncol=len(keys), frameon=False)
     save_png(fig, path)
 
 
@@ -350,8 +394,8 @@ def _bar(run: dict, several: bool, conditions: bool = False) -> str:
 def _plot_arrivals(folders: list[tuple[str, str]], path: Path, until: float,
                    name: str = "time_to_arrival") -> None:
     """The share of vehicles arrived against time up to the horizon ``until`` [s]
-    (:mod:`train.metrics`' ``time_to_arrival``, every vehicle of every episode), one line per
-    run (policy × scenario × condition × shield), from the runs' ``episodes.csv``; nothing
+    (:mod:`unicycle_env.train.metrics`' ``time_to_arrival``, every vehicle of every episode), one
+    line per run (policy × scenario × condition × shield), from the runs' ``episodes.csv``; nothing
     when that metric is not registered."""
     import math
 
@@ -384,7 +428,7 @@ def _plot_arrivals(folders: list[tuple[str, str]], path: Path, until: float,
     ax.set_xlim(0, until)
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    legend_below(fig, ax, ncol=1 if len(runs) <= 4 else 2 if len(runs) <= 24 else 3)
     ax.set_title("Arrivals: the share of vehicles at their references, against time")
     save_png(fig, path)
 
@@ -396,12 +440,13 @@ def _plot_intervention(runs: list[dict], path: Path, name: str = "intervention_r
     on = [r for r in runs if r["shield"] != "none"]
     several = len({r["shield"] for r in on}) > 1
     conds = len(_conditions_of(on)) > 1
-    fig, ax = plt.subplots(figsize=(7, 4))
     policies = list(dict.fromkeys(_bar(r, several, conds) for r in on))
+    fig, ax = plt.subplots(figsize=(min(MAX_WIDTH, max(8.0, 0.45 * len(policies) + 2.0)), 4.5))
     scenarios = list(dict.fromkeys(r["scenario"] for r in on))
     width = 0.8 / max(len(scenarios), 1)
     for k, sc in enumerate(scenarios):
-        vals, errs = [], [[], []]
+        vals: list[float] = []
+        errs: list[list[float]] = [[], []]
         for p in policies:
             r = next((r for r in on if _bar(r, several, conds) == p and r["scenario"] == sc),
                      None)
@@ -413,20 +458,23 @@ def _plot_intervention(runs: list[dict], path: Path, name: str = "intervention_r
         ax.bar(np.arange(len(policies)) + k * width, vals, width, yerr=errs, capsize=3,
                label=sc)
     ax.set_xticks(np.arange(len(policies)) + 0.4 - width / 2)
-    ax.set_xticklabels(policies)
-    ax.set_ylabel(metric.header + (f": {metric.doc}" if metric.doc else ""), fontsize=8)
+    # a few bars: a label of stacked lines each; many: one line each (they are turned)
+    ax.set_xticklabels(["\n".join(wrap(line, 18) for line in p.split("\n"))
+                        if len(policies) <= 6 else p.replace("\n", " / ") for p in policies])
+    ax.set_ylabel(wrap(metric.header + (f": {metric.doc}" if metric.doc else ""), 40))
     ax.set_title(f"{metric.label} per policy (with a filter)")
-    if scenarios:
-        ax.legend(fontsize=8)
+    legend_below(fig, ax, title="scenario")
     save_png(fig, path)
 
 
 def _plot_conditions(runs: list[dict], path: Path,
                      names: Sequence[str] = ("unsafe", "tracking_rmse")) -> None:
-    """One column of panels per scenario, one row per metric of ``names`` (default: the
+    """One row of panels per scenario, one column per metric of ``names`` (default: the
     unsafe-episode rate with its Wilson interval, the tracking RMSE with its bootstrap
     interval): x = sensing condition, one bar per shield (per policy and shield when the runs
-    have several policies), 95 % intervals as error bars."""
+    have several policies), 95 % intervals as error bars; the legend below. At most
+    :data:`~unicycle_env.train.figures.MAX_WIDTH` inches wide, whatever the number of
+    scenarios (they add rows)."""
     shown = [get_metric(n) for n in names]
     plt = pyplot()
     scenarios = list(dict.fromkeys(r["scenario"] for r in runs))
@@ -440,12 +488,12 @@ def _plot_conditions(runs: list[dict], path: Path,
     colors = {} if several else _shield_colors(runs)
     width = 0.8 / max(len(groups), 1)
     nan = {"value": np.nan, "ci95": [np.nan, np.nan]}
-    fig, axes = plt.subplots(len(shown), len(scenarios), squeeze=False, sharex=True,
-                             figsize=(max(4.0, 1.1 * len(conditions) + 1.5) * len(scenarios)
-                                      + 2.0, 3.2 * len(shown)))
+    panel = min(MAX_WIDTH / len(shown), max(4.5, 0.9 * len(conditions) + 1.5))
+    fig, axes = plt.subplots(len(scenarios), len(shown), squeeze=False, sharex=True,
+                             figsize=(panel * len(shown), 2.8 * len(scenarios) + 0.8))
     x = np.arange(len(conditions))
-    for col, sc in enumerate(scenarios):
-        for row, metric in enumerate(shown):
+    for row, sc in enumerate(scenarios):
+        for col, metric in enumerate(shown):
             ax = axes[row][col]
             for k, g in enumerate(groups):
                 ms = [next((r.get(metric.key) or nan for r in runs if r["scenario"] == sc
@@ -456,19 +504,18 @@ def _plot_conditions(runs: list[dict], path: Path,
                        width, yerr=errs, capsize=3, label=g, color=colors.get(g))
             if metric.percent:
                 ax.set_ylim(0, 1.05)
-            ax.set_ylabel(metric.header + (" [share of episodes]" if metric.kind == "rate"
-                                           else ""), fontsize=8)
+            ax.set_ylabel(wrap(metric.header + (" [share of episodes]" if metric.kind == "rate"
+                                                else ""), 28))
             ax.grid(axis="y", alpha=0.3)
-            if row == 0:
-                ax.set_title(sc)
-            if row == len(shown) - 1:
+            ax.set_title(f"{sc}: {metric.label}")
+            if row == len(scenarios) - 1:
                 ax.set_xticks(x)
-                ax.set_xticklabels(conditions, fontsize=8)
+                ax.set_xticklabels(conditions)
                 ax.set_xlabel("sensing condition")
-    axes[0][-1].legend(fontsize=7, title="policy / shield" if several else "shield",
-                       title_fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    fig.suptitle(f"{' and '.join(m.label for m in shown)}\nper sensing condition, 95 % "
-                 "intervals", fontsize=9)
+    legend_below(fig, axes[0][0], ncol=min(4, len(groups)),
+                 title="policy / shield" if several else "shield")
+    fig.suptitle(f"{' and '.join(m.label for m in shown)} per sensing condition, 95 % "
+                 "intervals")
     save_png(fig, path)
 
 
@@ -481,6 +528,7 @@ def build_parser(prog: str = "unicycle compare") -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle compare") -> int:
+    """Entry point of ``unicycle compare`` / ``python -m unicycle_env.train.compare``."""
     parser = build_parser(prog)
     args = parse_into(CompareArgs, parser, argv)
 

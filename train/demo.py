@@ -20,19 +20,20 @@ from __future__ import annotations
 
 import io
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from safety.avoidance import avoidance_gradient
-from safety.design import scenario_designs
+from unicycle_env.safety.avoidance import avoidance_gradient
+from unicycle_env.safety.design import AvoidanceDesign, scenario_designs
 from unicycle_env.scenarios import PAPER_SCENARIOS, paper_scenario
 from unicycle_env.trajectories import feasibility
 
 from ._args import make_parser, parse_into, run_cli
 from .design import report
-from .figures import pyplot, save_png
+from .figures import legend_below, pyplot, save_png
 from .io import (
     atomic_write_bytes,
     atomic_write_json,
@@ -41,6 +42,7 @@ from .io import (
     run_record,
     validate_out,
 )
+from .progress import duration, write
 
 __all__ = ["DESIGN_OUTPUTS", "main"]
 
@@ -74,7 +76,7 @@ def _claim_all(root: Path, overwrite: bool, designs_only: bool) -> Path:
     return out
 
 
-def _figure(rows, path: Path) -> None:
+def _figure(rows: list[tuple[str, AvoidanceDesign]], path: Path) -> None:
     plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
@@ -87,9 +89,9 @@ def _figure(rows, path: Path) -> None:
     ax.set_xlabel("estimated distance ‖z_i − ẑ_j‖ [m]")
     ax.set_ylabel("avoidance authority ‖∇V‖ / μ̄  [-]")
     ax.set_title("Avoidance law (16)-(18) of each paper design (dotted: r)")
-    ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    save_png(fig, path, dpi=120)
+    legend_below(fig, ax, ncol=2, title="design")
+    save_png(fig, path)
 
 
 def _frame(name: str, path: Path, seconds: float = 10.0) -> None:
@@ -97,7 +99,7 @@ def _frame(name: str, path: Path, seconds: float = 10.0) -> None:
     from unicycle_env.scenarios import make_scenario
 
     scenario = make_scenario(name)
-    shield = {f"robot_{i}" for i in scenario.shielding}
+    shield = {f"robot_{i}" for i in scenario.shielding}  # type: ignore[attr-defined]  # (fixed)
     par = multi_v0.parallel_env(scenario=name, shield="avoidance", shielded_agents=shield,
                                 render_mode="rgb_array")
     par.reset(seed=0)
@@ -107,6 +109,7 @@ def _frame(name: str, path: Path, seconds: float = 10.0) -> None:
         a = w.tracking_actions()[0]
         par.step({agent: a[i] for i, agent in enumerate(par.agents)})
     frame = par.render()
+    assert frame is not None  # (render_mode="rgb_array")
     import matplotlib.image
 
     buf = io.BytesIO()
@@ -116,6 +119,7 @@ def _frame(name: str, path: Path, seconds: float = 10.0) -> None:
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
+    """Entry point of ``unicycle demo`` / ``python -m unicycle_env.train.demo``."""
     parser = make_parser(prog, __doc__)
     parser.add_argument("--out", default="results/demo",
                         help="output folder (default: %(default)s)")
@@ -128,6 +132,13 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
     def run() -> int:
         root = Path(args.out)
         out = _claim_all(root, args.overwrite, args.designs_only)
+        began, stages = time.perf_counter(), 1 if args.designs_only else 4
+
+        def stage(k: int, what: str) -> None:
+            write(f"demo [{k}/{stages}] {what} ({duration(time.perf_counter() - began)} "
+                  "elapsed)")
+
+        stage(1, f"designs, certificates and frames of the paper scenarios: {out}")
         rows, table, feas = [], [], []
         for name in PAPER_SCENARIOS:
             scenario = paper_scenario(name)
@@ -151,9 +162,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
                       f"{'yes' if c.certified else 'no: ' + ', '.join(c.failed)} |")
         md += ["", "| scenario | vehicle | max ‖z̈d + k żd‖ [m/s²] | μ̄ − G [m/s²] | "
                "Theorem 3.1 feasible |", "|---|---|---|---|---|"]
-        for f in feas:
-            md.append(f"| {f['scenario']} | {f['vehicle']} | {f['worst_value']:.4f} | "
-                      f"{f['limit']:.4f} | {'yes' if f['feasible'] else 'no'} |")
+        for fe in feas:
+            md.append(f"| {fe['scenario']} | {fe['vehicle']} | {fe['worst_value']:.4f} | "
+                      f"{fe['limit']:.4f} | {'yes' if fe['feasible'] else 'no'} |")
         atomic_write_text(out / "designs.md", "\n".join(md) + "\n")
         atomic_write_json(out / "designs.json", {**run_record("demo", {}), "designs": table,
                                                  "feasibility": feas})
@@ -167,17 +178,22 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
         from . import evaluate, reproduce
 
         ow = ["--overwrite"] if args.overwrite else []
+        stage(2, f"unicycle reproduce: the five paper scenarios in full: {root / 'reproduce'}")
         code = reproduce.main(["--out", str(root / "reproduce"), *ow])
         if code:
             return code
+        stage(3, f"unicycle eval: 16 clutter episodes, shield on and off: {root / 'eval'}")
         code = evaluate.main([*EVAL_ARGV, "--out", str(root / "eval"), *ow])
         if code:
             return code
         from . import certify
 
+        stage(4, f"unicycle certify: 400 episodes inside the assumptions, 40 per case outside: "
+                 f"{root / 'certify'}")
         code = certify.main([*CERTIFY_ARGV, "--out", str(root / "certify"), *ow])
         if code:
             return code
+        write(f"demo: done in {duration(time.perf_counter() - began)}")
         print(f"\nresults:\n  designs and frames: {out}\n  reproduction: "
               f"{root / 'reproduce' / 'report.md'} (figures beside it)\n  evaluation: "
               f"{root / 'eval' / 'summary.md'}\n  certification (small; `unicycle certify` "

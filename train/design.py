@@ -4,7 +4,7 @@ Either one design per shielding vehicle of a paper scenario (``--scenario NAME``
 from raw physical parameters (``--m --l --rho --J --M --k --R --r-star`` and a sensing model).
 Without ``--theta``/``--eps`` the automatic design searches them. ``--control-dt`` (default
 0.02 s, the envs' period; 0 for the paper's continuous time) adds the sampled-data conditions
-(``hold_stability``, ``eq21_sampled``; see :mod:`safety.design`). ``--json`` prints
+(``hold_stability``, ``eq21_sampled``; see :mod:`unicycle_env.safety.design`). ``--json`` prints
 ``{"vehicles": [{"name", "vehicle", "avoidance", "certificate", "assumptions"}]}``.
 
 Exit status: 0 with a report (certified or not; ``--require-certified`` makes an uncertified
@@ -18,9 +18,10 @@ import dataclasses
 import json
 import sys
 from collections.abc import Sequence
+from typing import Any
 
-from safety.design import MODES, AvoidanceDesign, auto_design, design, scenario_designs
 from unicycle_env.params import VehicleParams
+from unicycle_env.safety.design import MODES, AvoidanceDesign, auto_design, design, scenario_designs
 from unicycle_env.scenarios import PAPER_SCENARIOS, paper_scenario
 from unicycle_env.sensing import SensingModel
 
@@ -30,7 +31,7 @@ from .io import SCHEMA_VERSION
 __all__ = ["DesignArgs", "designs_for", "report", "main"]
 
 
-def _opt(help_text: str, **kw):
+def _opt(help_text: str, **kw: Any) -> Any:
     return dataclasses.field(default=None, metadata={"help": help_text, **kw})
 
 
@@ -71,7 +72,7 @@ class DesignArgs:
     control_dt: float = dataclasses.field(
         default=0.02, metadata={"help": "control period [s] the law runs at, as in the envs "
                                         "(0: the paper's continuous time); adds the "
-                                        "sampled-data conditions of safety.design"})
+                                        "sampled-data conditions of unicycle_env.safety.design"})
     json: bool = dataclasses.field(default=False, metadata={"help": "print JSON"})
     require_certified: bool = dataclasses.field(
         default=False, metadata={"help": "exit 1 when a design is not certified"})
@@ -96,19 +97,22 @@ def designs_for(args: DesignArgs) -> list[tuple[str, AvoidanceDesign]]:
     if missing:
         raise ValueError("give --scenario NAME, or all of --m --l --rho --J --M --k --R "
                          f"(missing: --{', --'.join(missing)})")
-    vehicle = VehicleParams(m=args.m, l=args.l, rho=args.rho, J=args.J, M=args.M, k=args.k,
+    # (none of them None: checked just above)
+    vehicle = VehicleParams(m=args.m, l=args.l, rho=args.rho, J=args.J, M=args.M, k=args.k,  # type: ignore[arg-type]
                             d=args.d)
     sensing = SensingModel(delay=args.delay, noise_radius=args.noise,
                            quantization=args.quantization)
     r_star = float(vehicle.r_star) if args.r_star is None else args.r_star
     other_L = float(vehicle.L) if args.other_L is None else args.other_L
-    kwargs = dict(R=args.R, r_star=r_star, sensing=sensing, other_speed=args.other_speed,
-                  other_L=other_L, r=args.r, mode=args.mode, control_dt=args.control_dt)
+    kwargs: dict[str, Any] = dict(R=args.R, r_star=r_star, sensing=sensing,
+                                  other_speed=args.other_speed, other_L=other_L, r=args.r,
+                                  mode=args.mode, control_dt=args.control_dt)
     if (args.theta is None) != (args.eps is None):
         raise ValueError("give both --theta and --eps, or neither (automatic design)")
     if args.theta is None:
         d = auto_design(vehicle, objective=args.objective, **kwargs)
     else:
+        assert args.eps is not None  # (given with theta: checked just above)
         d = design(vehicle, theta=args.theta, eps=args.eps, **kwargs)
     return [("vehicle", d)]
 
@@ -152,7 +156,7 @@ def build_parser(prog: str = "unicycle design") -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle design") -> int:
-    """Entry point of ``unicycle design`` / ``python -m train.design``."""
+    """Entry point of ``unicycle design`` / ``python -m unicycle_env.train.design``."""
     args = parse_into(DesignArgs, build_parser(prog), argv)
 
     def run() -> int:

@@ -37,7 +37,7 @@ MAX_RETRIES = 3
 bad option would fail the same way again)."""
 
 
-def ray_field():
+def ray_field() -> Any:
     """The ``--ray`` option of a command's dataclass."""
     return dataclasses.field(default=None, metadata={
         "help": "run the work units as Ray tasks: local (a Ray instance on this machine), auto "
@@ -45,7 +45,7 @@ def ray_field():
                 "default: one after another in this process (needs the distributed extra)"})
 
 
-def workers_field():
+def workers_field() -> Any:
     """The ``--workers`` option (with ``--ray``)."""
     return dataclasses.field(default=None, metadata={
         "help": "with --ray: at most this many units in flight (and, for --ray local, the CPUs "
@@ -70,10 +70,12 @@ def check_ray_options(ray: str | None, workers: int | None) -> None:
                          "-e .[distributed])")
 
 
-def _init(ray_module, address: str, workers: int | None) -> None:
+def _init(ray_module: Any, address: str, workers: int | None) -> None:
     if ray_module.is_initialized():
         return
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    import unicycle_env  # the folder that holds the package (the checkout, or site-packages)
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(unicycle_env.__file__)))
     # One thread per task: Ray counts a task as one CPU, and the compiled step would otherwise
     # spread every batch over all cores (numba's prange), several tasks fighting for them.
     runtime = {"env_vars": {"PYTHONPATH": os.pathsep.join(

@@ -1,4 +1,5 @@
-"""``python -m train.eval``: the module form of ``unicycle eval`` (see :mod:`train.evaluate`)."""
+"""``python -m unicycle_env.train.eval``: the module form of ``unicycle eval`` (see
+:mod:`unicycle_env.train.evaluate`)."""
 
 import sys
 

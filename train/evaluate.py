@@ -15,23 +15,26 @@ Writes ``DIR/episodes.csv`` (one row per episode and vehicle), ``DIR/summary.jso
 ``DIR/summary.png``, all atomically. ``step_time_us`` is a measurement, not a metric: the wall
 time [µs] of one environment step of one episode, the run's stepping loops (observations,
 policy, filter, world step, metrics) divided by control periods × episodes of each batch
-(:func:`train.rollout.run_episodes`' ``timing``; ``null`` when nothing was timed); it varies
-with the machine and its load, has no interval and is never part of the recorded options.
-The metrics are those registered in :mod:`train.metrics` (a metric registered there is in
-every output with no edit here): per episode its vehicles are combined by the metric's rule (any
+(:func:`unicycle_env.train.rollout.run_episodes`' ``timing``; ``null`` when nothing was timed); it
+varies with the machine and its load, has no interval and is never part of the recorded options.
+The metrics are those registered in :mod:`unicycle_env.train.metrics` (a metric registered there is
+in every output with no edit here): per episode its vehicles are combined by the metric's rule (any
 collision, violation or deadlock; the smallest margin; the mean RMSE and intervention rate;
 the largest torque ratio; success when every vehicle succeeds), then summarised over episodes
 with a 95 % interval by its kind (Wilson for rates, a seeded bootstrap for means; minima also
 give the worst). The markdown table and the plot show the metrics with ``table=True``, or
-those of ``--columns``.
+those of ``--columns``. ``--trajectories`` adds ``DIR/trajectories_<shield>.png``;
+``--video K`` films episode K of each run as the envs' ``rgb_array`` render mode draws it,
+``DIR/video_<scenario>_<shield>_episode<K>.mp4`` (moviepy, the ``video`` extra; else ``.gif``),
+and prints its path (:mod:`unicycle_env.train.video`).
 
 The work is cut into units, one per filter and batch of ``--batch`` episodes, each seeded from
 the run's seed and its batch index alone (a ``random`` policy too: it is reseeded per batch).
-``--ray local|auto|ADDRESS`` runs them as Ray tasks (:mod:`train.distributed`; ``--workers N``
-caps the tasks in flight) and gives the same ``summary.json`` and ``episodes.csv`` as the run
-here (``step_time_us`` aside, a measurement); one progress line counts the episodes as units
-finish. ``--ray`` and ``--workers`` are not recorded: a run started here resumes on Ray and the
-other way round.
+``--ray local|auto|ADDRESS`` runs them as Ray tasks (:mod:`unicycle_env.train.distributed`;
+``--workers N`` caps the tasks in flight) and gives the same ``summary.json`` and ``episodes.csv``
+as the run here (``step_time_us`` aside, a measurement); one progress line counts the episodes as
+units finish. ``--ray`` and ``--workers`` are not recorded: a run started here resumes on Ray and
+the other way round.
 
 A run interrupted after some units resumes from ``DIR/checkpoint.json`` when started again
 with the same options; finished units (``"batches"``: their indices, per filter) are neither
@@ -55,16 +58,17 @@ import functools
 import io
 import re
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agents import registry
-from agents.registry import NAMED_POLICIES, RESOLVE_PREFIX, check_policy, policy_path
-from safety.avoidance import RULES
 from unicycle_env import scenarios as _scenarios
 from unicycle_env.actions import ACTION_TYPES
+from unicycle_env.agents import registry
+from unicycle_env.agents.registry import NAMED_POLICIES, RESOLVE_PREFIX, check_policy, policy_path
+from unicycle_env.safety.avoidance import RULES
 from unicycle_env.scenarios import DEFAULT_CONDITION, conditioned, make_scenario
 
 from ._args import (
@@ -76,7 +80,7 @@ from ._args import (
     run_cli,
 )
 from .distributed import WHERE, check_ray_options, ray_field, run_units, workers_field
-from .figures import pyplot, save_png, trajectory_panels
+from .figures import legend_below, pyplot, save_png, trajectory_panels, wrap
 from .io import (
     Throttled,
     atomic_write_json,
@@ -98,16 +102,22 @@ from .plugins import (
     plugin_field,
     plugin_fingerprints,
 )
-from .progress import Progress
+from .progress import Counter, Progress
 from .rollout import episode_steps, run_episodes
+
+if TYPE_CHECKING:
+    from unicycle_env.agents.base import Policy
+    from unicycle_env.scenarios.base import ScenarioFamily
+    from unicycle_env.world import World
 
 __all__ = ["EvalArgs", "NAMED_POLICIES", "RESOLVE_PREFIX", "policy_path", "check_policy",
            "file_slug", "horizon", "OUTPUTS",
-           "run_args", "prepare", "make_policy", "policy_interface", "evaluate", "aggregate",
+           "run_args", "prepare", "check_video", "make_policy", "policy_interface", "evaluate",
+           "aggregate",
            "step_time_us", "markdown", "main"]
 
 OUTPUTS = ("checkpoint.json", "summary.json", "summary.md", "summary.png", "episodes.csv",
-           "trajectories_*.png")
+           "trajectories_*.png", "video_*.mp4", "video_*.gif")
 """The files an eval run writes into its ``--out``."""
 
 @dataclasses.dataclass
@@ -116,9 +126,9 @@ class EvalArgs:
 
     policy: str = dataclasses.field(default="tracking", metadata={
         "help": "tracking (law (10)), tracking-resolve (law (10) with deadlock resolution, "
-                "agents.resolve), zero, random, or a run folder of unicycle train or an SB3 "
-                "model (.zip); a run acts with its own action type and neighbours; resolve:POLICY "
-                "adds the deadlock resolution to any of them"})
+                "unicycle_env.agents.resolve), zero, random, or a run folder of unicycle train or "
+                "an SB3 model (.zip); a run acts with its own action type and neighbours; "
+                "resolve:POLICY adds the deadlock resolution to any of them"})
     scenario: str = dataclasses.field(default="paper-example1", metadata={
         "help": "scenario name (unicycle scenarios lists them)"})
     shield: str = dataclasses.field(default="both", metadata={
@@ -137,7 +147,7 @@ class EvalArgs:
         "min": 1})
     control_dt: float = dataclasses.field(default=0.02, metadata={
         "help": "control period [s]; with the shield at most 1/k (the hold bound of "
-                "safety.design)"})
+                "unicycle_env.safety.design)"})
     rule: str = dataclasses.field(default="most_urgent", metadata={
         "help": "composition rule for several sensed entities (saturated_sum is unsafe with "
                 "several neighbours)", "choices": list(RULES)})
@@ -146,12 +156,18 @@ class EvalArgs:
     quiet: bool = dataclasses.field(default=False, metadata={"help": "no progress line"})
     columns: str = dataclasses.field(default="", metadata={
         "help": "comma-separated metrics of the markdown table and plot (names of "
-                "train.metrics; default: those with table=True); the CSV and JSON hold every "
-                "metric"})
+                "unicycle_env.train.metrics; default: those with table=True); the CSV and JSON "
+                "hold every metric"})
     trajectories: bool = dataclasses.field(default=False, metadata={
         "help": "also draw episode 0 of each run at four moments (10, 20, 35 and 100 %% of the "
                 "horizon) with the detection, conflict and avoidance circles: "
                 "trajectories_<shield>.png"})
+    video: int | None = dataclasses.field(default=None, metadata={
+        "metavar": "K", "help": "also film episode K of each run (K: an episode number of "
+                "episodes.csv, 0 to --episodes minus 1) as the envs' rgb_array render mode "
+                "draws it: video_<scenario>_<shield>_episode<K>.mp4 with moviepy (the video "
+                "extra), else .gif; real time at 25 frames per second (a frame per 0.04 s of "
+                "simulated time), sped up for episodes longer than 12 s (at most 300 frames)"})
     overwrite: bool = dataclasses.field(default=False, metadata={
         "help": "delete the outputs of an earlier run in --out and start over (without it, "
                 "--out must hold no outputs or those of a run with the same options)"})
@@ -164,9 +180,11 @@ class EvalArgs:
 
 def run_args(args: EvalArgs) -> dict:
     """The options that define an eval run's outputs (recorded in them, compared on resume),
-    with the sha256 of a policy given as a path (:func:`train.io.policy_fingerprint`)."""
+    with the sha256 of a policy given as a path
+    (:func:`unicycle_env.train.io.policy_fingerprint`)."""
     out = {k: v for k, v in dataclasses.asdict(args).items()
-           if k not in ("out", "quiet", "overwrite", "columns", "trajectories", *WHERE)}
+           if k not in ("out", "quiet", "overwrite", "columns", "trajectories", "video",
+                        *WHERE)}
     out["policy_sha256"] = policy_fingerprint(policy_path(args.policy))
     out["plugin_sha256"] = plugin_fingerprints(args.plugin)
     return out
@@ -177,6 +195,7 @@ def prepare(args: EvalArgs) -> Path:
     plugins are imported first, ``args.shield`` becomes the list of filter names and
     ``args.condition`` is checked."""
     check_minimums(args)
+    check_video(args.video, args.episodes)
     load_plugins([args.plugin])
     args.plugin = canonical_plugins(args.plugin)
     args.shield = ",".join(parse_shields(args.shield))
@@ -193,13 +212,24 @@ def prepare(args: EvalArgs) -> Path:
                      overwrite=args.overwrite)
 
 
-def make_policy(name: str, scenario, action_type: str = "acceleration", seed: int = 0,
-                control_dt: float = 0.02):
-    """:func:`agents.registry.make_policy`, with torch limited to one thread for a BenchMARL
-    actor: a small network called once per control period, where torch's thread pool costs
+def check_video(video: int | None, episodes: int) -> None:
+    """``ValueError`` naming ``--video`` unless it is None or an episode number of the run
+    (an integer in ``[0, episodes - 1]``)."""
+    if video is None:
+        return
+    if isinstance(video, bool) or not isinstance(video, (int, np.integer)) or \
+            not 0 <= video < episodes:
+        raise ValueError(f"--video must be an episode number from 0 to {episodes - 1} (the "
+                         f"run has --episodes {episodes}), got {video!r}")
+
+
+def make_policy(name: str, scenario: ScenarioFamily, action_type: str = "acceleration",
+                seed: int = 0, control_dt: float = 0.02) -> Policy:
+    """:func:`unicycle_env.agents.registry.make_policy`, with torch limited to one thread for a
+    BenchMARL actor: a small network called once per control period, where torch's thread pool costs
     more than it gives (8.3 ms a call with 2 threads, 1.0 ms with 1, measured here). The
     commands own their process, so they set it; library users keep theirs."""
-    from agents.learned import BenchMARLPolicy
+    from unicycle_env.agents.learned import BenchMARLPolicy
 
     policy = registry.make_policy(name, scenario, action_type, seed, control_dt)
     if isinstance(policy, BenchMARLPolicy):
@@ -209,7 +239,7 @@ def make_policy(name: str, scenario, action_type: str = "acceleration", seed: in
     return policy
 
 
-def policy_interface(policy, action_type: str) -> tuple[str, int]:
+def policy_interface(policy: Policy, action_type: str) -> tuple[str, int]:
     """``(action_type, n_neighbours)`` a policy acts with: a trained run's own, else the given
     action type and the envs' default of 4 neighbours."""
     trained_type = getattr(policy, "action_type", None)
@@ -219,7 +249,8 @@ def policy_interface(policy, action_type: str) -> tuple[str, int]:
 
 def aggregate(rows: list[dict], selected: Sequence[Metric] | None = None) -> dict:
     """The metrics of one run from its episode-and-vehicle rows: ``{"episodes", KEY: {"value",
-    "ci95", "n"}}`` for every registered (or ``selected``) metric (:mod:`train.metrics`)."""
+    "ci95", "n"}}`` for every registered (or ``selected``) metric
+    (:mod:`unicycle_env.train.metrics`)."""
     episodes = len({r["episode"] for r in rows})
     return {"episodes": episodes, **summarise_rows(rows, selected)}
 
@@ -236,7 +267,8 @@ one run: the policy, a model perhaps, is loaded once)."""
 def unit_spec(args: EvalArgs) -> dict:
     """What a work unit of the eval run needs, as plain values (sent to Ray workers). A policy
     given as a path is made absolute (a worker may run in another folder) and carries its
-    sha256 (:func:`train.io.policy_fingerprint`), which every unit checks before it plays."""
+    sha256 (:func:`unicycle_env.train.io.policy_fingerprint`), which every unit checks before it
+    plays."""
     spec = {k: getattr(args, k) for k in (
         "policy", "scenario", "condition", "episodes", "seed", "batch", "max_steps",
         "control_dt", "rule", "action_type", "scenario_options")}
@@ -248,13 +280,17 @@ def unit_spec(args: EvalArgs) -> dict:
 
 
 def run_unit(spec: dict, shield: str, c: int, record: bool = False,
-             progress=None) -> dict:
+             progress: Callable[[], Progress] | None = None,
+             on_step: Callable[[int, World, np.ndarray], object] | None = None) -> dict:
     """Batch ``c`` of an eval run (``spec`` of :func:`unit_spec`) under the filter ``shield``:
-    ``{"rows", "timing", "recording"}``. Its rows depend on the run's seed and ``c`` alone
-    (:func:`train.rollout.run_episodes`), so it runs here or on a Ray worker alike.
-    ``progress``, a callable returning a :class:`~train.progress.Progress`, is advanced step by
-    step (in this process only); ``record`` keeps a :class:`~train.rollout.Recording` of
-    episode 0 (batch 0, in this process only)."""
+    ``{"rows", "timing", "recording", "steps"}``. Its rows depend on the run's seed and ``c``
+    alone (:func:`unicycle_env.train.rollout.run_episodes`), so it runs here or on a Ray worker
+    alike; ``steps`` counts the environment steps it played (B per control period of its B
+    episodes: the progress of a unit run elsewhere). ``progress``, a callable returning a
+    :class:`~unicycle_env.train.progress.Progress`, is advanced step by step (in this process
+    only); ``record`` keeps a :class:`~unicycle_env.train.rollout.Recording` of episode 0
+    (batch 0, in this process only); ``on_step`` is ``run_episodes``' (a video, in this
+    process only)."""
     import json
 
     if spec["policy_sha256"] is not None:  # the driver's model, not another under its path
@@ -276,7 +312,7 @@ def run_unit(spec: dict, shield: str, c: int, record: bool = False,
     scenario, policy = _UNIT_SETUP["scenario"], _UNIT_SETUP["policy"]
     action_type, n_neighbours = policy_interface(policy, spec["action_type"])
     timing: dict = {}
-    count = _Count() if progress is None else progress()
+    count = Counter(None if progress is None else progress())
     args = EvalArgs(**{k: spec[k] for k in ("max_steps", "control_dt")})
     rows, rec = run_episodes(
         scenario, policy, shield=shield, episodes=spec["episodes"], seed=spec["seed"],
@@ -285,30 +321,18 @@ def run_unit(spec: dict, shield: str, c: int, record: bool = False,
         agents=getattr(policy, "agents", None) or "all", first_batch=c, stop_batch=c + 1,
         timing=timing, record=record and c == 0,
         snapshot_times=_snapshot_times(scenario, args) if record else (),
-        progress=count)
-    return {"rows": rows, "timing": timing, "recording": rec,
-            "periods": count.steps if isinstance(count, _Count) else None}
-
-
-class _Count:
-    """Counts the control periods a unit played (the progress of a unit run elsewhere)."""
-
-    steps = 0
-
-    def advance_steps(self, n: int) -> None:
-        self.steps += n
-
-    def advance_episodes(self, n: int) -> None:
-        pass
+        progress=count, on_step=on_step)
+    return {"rows": rows, "timing": timing, "recording": rec, "steps": count.steps}
 
 
 class EvalRun:
-    """One eval run cut into work units (filter × batch of episodes; :mod:`train.distributed`):
-    built from checked options (``--out`` claimed, the checkpoint read), it lists the units not
-    done yet (:meth:`units`), records each as it finishes (:meth:`finished`: into the checkpoint,
-    in any order) and writes the outputs once all are in (:meth:`finish`)."""
+    """One eval run cut into work units (filter × batch of episodes;
+    :mod:`unicycle_env.train.distributed`): built from checked options (``--out`` claimed, the
+    checkpoint read), it lists the units not done yet (:meth:`units`), records each as it finishes
+    (:meth:`finished`: into the checkpoint, in any order) and writes the outputs once all are in
+    (:meth:`finish`)."""
 
-    def __init__(self, args: EvalArgs):
+    def __init__(self, args: EvalArgs) -> None:
         self.args = args
         self.out = prepare(args)
         self.options = run_args(args)
@@ -326,22 +350,24 @@ class EvalRun:
         self.spec = unit_spec(args)
         self.checkpoint = Throttled(lambda: write_checkpoint(
             self.ckpt_path, "eval", self.options, {"runs": self.state}))
-        self._progress: dict = {}
+        self.episode_steps = episode_steps(
+            _scenarios.make_scenario(args.scenario, **args.scenario_options)
+            .sample(np.random.default_rng(0)).duration, args.control_dt, args.max_steps)
+        self.bar: Progress | None = None  # the progress line (run_all's, shared by its runs)
         self.recordings: dict = {}
 
     def _label(self, shield: str) -> str:
         a = self.args
-        return (f"eval {a.policy} {a.scenario} shield={shield}"
+        return (f"{a.policy} {a.scenario} shield={shield}"
                 + ("" if a.condition == DEFAULT_CONDITION else f" {a.condition}"))
 
     def progress(self, shield: str) -> Progress:
-        """The progress line of one filter's episodes, made on first use."""
-        if shield not in self._progress:
-            st = self.state[shield]
-            done = sum(self._size(c) for c in st["batches"])
-            self._progress[shield] = Progress(self._label(shield), self.args.episodes, done,
-                                              enabled=not self.args.quiet)
-        return self._progress[shield]
+        """The progress line the units of ``shield`` advance (:func:`run_all`'s, shared by
+        its runs; made here on first use otherwise), its note naming the run."""
+        if self.bar is None:
+            self.bar = _progress([self], "eval")
+        self.bar.set_note(self._label(shield))
+        return self.bar
 
     def _size(self, c: int) -> int:
         return min(self.args.batch, self.args.episodes - c * self.args.batch)
@@ -349,6 +375,11 @@ class EvalRun:
     def episodes_left(self) -> int:
         return sum(self._size(c) for shield in self.shields for c in range(self.n_batches)
                    if c not in self.state[shield]["batches"])
+
+    def steps_left(self) -> int:
+        """The environment steps the units not done yet take at most (every episode to the
+        horizon) [-]."""
+        return self.episodes_left() * self.episode_steps
 
     def units(self, here: bool = True) -> list[tuple[tuple[str, int], tuple]]:
         """The units not done yet, ``((shield, c), args of run_unit)``; ``here``: they run in
@@ -408,30 +439,66 @@ class EvalRun:
         summary = {**run_record("eval", self.options), "runs": runs,
                    "metric_definitions": definitions(self.selected)}
         _write_outputs(out, all_rows, summary, self.selected, select_metrics(args.columns))
+        if args.video is not None:  # the paths are returned, not part of summary.json
+            return {**summary, "videos": [str(self.video(shield)) for shield in self.shields]}
         return summary
+
+    def video(self, shield: str) -> Path:
+        """Film episode ``--video`` of the run under ``shield`` (its batch played again here:
+        the same episode, :mod:`unicycle_env.train.video`) and return the file written."""
+        from .progress import write
+        from .video import EpisodeVideo, frame_stride
+
+        args = self.args
+        k = args.video
+        assert k is not None  # (a video was asked for)
+        c, b = divmod(k, args.batch)
+        cond = "" if args.condition == DEFAULT_CONDITION else f"_{file_slug(args.condition)}"
+        name = f"video_{file_slug(args.scenario)}_{file_slug(shield)}{cond}_episode{k}"
+        if not args.quiet:
+            write(f"eval: filming episode {k} ({self._label(shield)})")
+        film = EpisodeVideo(self.out / name, c, b, frame_stride(self.episode_steps,
+                                                                 args.control_dt),
+                            title=f"{args.policy} / {args.scenario} / shield {shield}: "
+                                  f"episode {k}")
+        try:
+            _UNIT_SETUP.clear()  # a fresh policy, as the batch had
+            run_unit(self.spec, shield, c, on_step=film)
+            return film.finish()
+        finally:
+            film.close()
+
+
+def _progress(runs: Sequence[EvalRun], label: str) -> Progress:
+    """One progress line for the episodes of every filter of ``runs`` (those of finished units
+    counted as done), silent when every run is ``--quiet``."""
+    total = sum(r.args.episodes * len(r.shields) for r in runs)
+    return Progress(label, total, total - sum(r.episodes_left() for r in runs),
+                    enabled=not all(r.args.quiet for r in runs),
+                    steps_total=sum(r.steps_left() for r in runs))
 
 
 def run_all(runs: Sequence[EvalRun], ray: str | None, workers: int | None, plugin: str,
             label: str) -> None:
-    """Every unit of ``runs``, here in order or on Ray (:func:`train.distributed.run_units`);
-    on Ray one progress line counts the episodes of all runs as their units finish."""
+    """Every unit of ``runs``, here in order or on Ray
+    (:func:`unicycle_env.train.distributed.run_units`). One progress line counts the episodes
+    and steps of all runs: here step by step, on Ray as each unit returns (its episodes and
+    the steps it played)."""
     here = ray is None
     units = [((i, *key), args) for i, run in enumerate(runs) for key, args in run.units(here)]
-    bar = None
-    if not here:
-        total = sum(r.args.episodes * len(r.shields) for r in runs)
-        bar = Progress(f"{label} on Ray", total, total - sum(r.episodes_left() for r in runs),
-                       enabled=not all(r.args.quiet for r in runs))
+    bar = _progress(runs, label if here else f"{label} on Ray")
+    for run in runs:
+        run.bar = bar
 
-    def finished(key, result) -> None:
+    def finished(key: tuple, result: dict) -> None:
         runs[key[0]].finished(key[1:], result)
-        if bar is not None:
-            bar.steps += result["periods"] or 0
-            bar.advance_episodes(len({r["episode"] for r in result["rows"]}))
+        if not here:
+            bar.advance(len({r["episode"] for r in result["rows"]}), steps=result["steps"])
 
     try:
         run_units(units, run_unit, finished, ray=ray, workers=workers, plugin=plugin)
     finally:  # the checkpoints are written at the end, also when interrupted
+        bar.close()
         for run in runs:
             run.checkpoint.flush()
 
@@ -448,14 +515,14 @@ TRAJECTORY_FRACTIONS = (0.1, 0.2, 0.35, 1.0)
 """The moments of ``--trajectories``' four panels, as shares of the horizon."""
 
 
-def horizon(scenario, args: EvalArgs) -> float:
+def horizon(scenario: ScenarioFamily, args: EvalArgs) -> float:
     """The episodes' horizon [s]: ``--max-steps`` periods, else the scenario's duration, in
     whole control periods."""
     duration = scenario.sample(np.random.default_rng(0)).duration
     return episode_steps(duration, args.control_dt, args.max_steps) * args.control_dt
 
 
-def _snapshot_times(scenario, args: EvalArgs) -> list[float]:
+def _snapshot_times(scenario: ScenarioFamily, args: EvalArgs) -> list[float]:
     return [f * horizon(scenario, args) for f in TRAJECTORY_FRACTIONS]
 
 
@@ -466,7 +533,7 @@ def file_slug(text: str) -> str:
 
 def step_time_us(timing: dict) -> float | None:
     """Wall time [µs] of one environment step of one episode from a ``timing`` dict of
-    :func:`train.rollout.run_episodes` (``None`` when no step was timed)."""
+    :func:`unicycle_env.train.rollout.run_episodes` (``None`` when no step was timed)."""
     steps = timing.get("steps", 0)
     return 1e6 * float(timing["seconds"]) / steps if steps else None
 
@@ -492,7 +559,7 @@ def _check_state(path: Path, state: dict, args: EvalArgs,
                          "over") from None
     n_batches = -(-args.episodes // args.batch)
 
-    def index(c) -> bool:
+    def index(c: object) -> bool:
         return isinstance(c, int) and not isinstance(c, bool)
 
     if index(batches):
@@ -542,7 +609,7 @@ def _write_outputs(out: Path, rows: list[dict], summary: dict,
     _plot(summary["runs"], out / "summary.png", columns)
 
 
-def _fmt(m: dict | None, pct: bool = False) -> str:
+def _fmt(m: dict | None, pct: bool | None = False) -> str:
     """``value [lo, hi]`` of one summary entry (``–`` for a run without it, ``– (n = 0)`` when
     no episode has a value), and ``; worst w``
     for the metrics that keep their extreme over the episodes (``min_margin``: the mean of the
@@ -606,17 +673,16 @@ def _plot(runs: list[dict], path: Path,
                         for m in ms]).reshape(-1, 2).T
         ax.bar(np.arange(len(shown)) + k * width, vals, width,
                yerr=np.clip(np.nan_to_num(err), 0.0, None),
-               capsize=3, label=f"{r['policy']} / {r['scenario']} / shield {r['shield']}"
-               + ("" if r.get("condition", DEFAULT_CONDITION) == DEFAULT_CONDITION
-                  else f" / {r['condition']}"))
+               capsize=3, label=wrap(f"{r['policy']} / {r['scenario']} / shield {r['shield']}"
+                                     + ("" if r.get("condition", DEFAULT_CONDITION)
+                                        == DEFAULT_CONDITION else f" / {r['condition']}"), 40))
     ax.set_xticks(np.arange(len(shown)) + 0.4 - width / 2)
-    ax.set_xticklabels([m.label for m in shown], fontsize=8)
+    ax.set_xticklabels([wrap(m.label, 12) for m in shown])
     per_step = [m.label for m in shown if m.kind != "rate"]
-    ax.set_ylabel("share of episodes [-]" + (f"; {', '.join(per_step)}: mean per episode"
-                                             if per_step else ""), fontsize=8)
+    ax.set_ylabel(wrap("share of episodes [-]" + (f"; {', '.join(per_step)}: mean per episode"
+                                                  if per_step else ""), 40))
     ax.set_ylim(0, 1.05)
-    if runs:
-        ax.legend(fontsize=7)
+    legend_below(fig, ax, ncol=min(2, len(runs)), title="policy / scenario / filter")
     ax.set_title("Evaluation with 95 % intervals")
     save_png(fig, path)
 
@@ -630,6 +696,7 @@ def build_parser(prog: str = "unicycle eval") -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle eval") -> int:
+    """Entry point of ``unicycle eval`` / ``python -m unicycle_env.train.eval``."""
     parser = build_parser(prog)
     args = parse_into(EvalArgs, parser, argv)
 
@@ -638,6 +705,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle eval") -> int:
         summary = evaluate(args)
         print(markdown(summary["runs"], args.columns))
         print(f"results: {Path(args.out) / 'summary.json'}, {Path(args.out) / 'episodes.csv'}")
+        for path in summary.get("videos", ()):
+            print(f"video: {path}")
         return 0
 
     return run_cli(run)

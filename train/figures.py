@@ -1,18 +1,44 @@
-"""What the commands' figures share: matplotlib without a display, the atomic PNG write, and
-the trajectory panels of a recorded episode (``unicycle reproduce``, ``unicycle eval
---trajectories``)."""
+"""What the commands' figures share: matplotlib without a display, the atomic PNG write with
+readable text, and the trajectory panels of a recorded episode (``unicycle reproduce``,
+``unicycle eval --trajectories``).
+
+Readable: every figure is written at :data:`DPI` with no text below :data:`MIN_FONT` points,
+its x tick labels turned when they would overlap, and cut to what it draws, legends
+outside the axes included; the figures are at most :data:`MAX_WIDTH` inches wide.
+"""
 
 from __future__ import annotations
 
 import io
+import math
+import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from .io import atomic_write_bytes
 
-__all__ = ["pyplot", "save_png", "trajectory_panels"]
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+    from matplotlib.legend import Legend
+
+    from unicycle_env.world import World
+
+    from .rollout import Recording
+
+__all__ = ["DPI", "MIN_FONT", "MAX_WIDTH", "pyplot", "save_png", "readable", "wrap",
+           "legend_below",
+           "trajectory_panels", "trajectory_figure", "world_legend", "learning_curves"]
+
+DPI = 150
+"""Dots per inch of the PNG figures [1/in]."""
+MIN_FONT = 9.0
+"""Smallest text of a figure [pt]."""
+MAX_WIDTH = 12.0
+"""Widest figure the commands make [in] (1800 px at :data:`DPI`)."""
 
 
-def pyplot():
+def pyplot() -> Any:  # the module matplotlib.pyplot
     """``matplotlib.pyplot`` on the Agg backend (no display needed)."""
     import matplotlib
 
@@ -22,29 +48,153 @@ def pyplot():
     return plt
 
 
-def save_png(fig, path: Path, dpi: int = 110) -> None:
-    """Lay out ``fig``, write it to ``path`` as a PNG atomically and close it."""
+def _layout(fig: Figure) -> None:
+    with warnings.catch_warnings():  # a legend outside the axes: the saved box holds it
+        warnings.simplefilter("ignore", UserWarning)
+        fig.tight_layout()
+
+
+def readable(fig: Figure) -> None:
+    """No text of ``fig`` below :data:`MIN_FONT` points, and x tick labels that would overlap
+    (or come closer than about a space) turned (anchored at their right end) by 30°, or 45° or
+    90° where the ticks are too close for that, then laid out (``tight_layout``)."""
+    from matplotlib.text import Text
+
+    for ax in fig.axes:
+        for which in ("x", "y"):
+            axis = ax.xaxis if which == "x" else ax.yaxis
+            sizes = [float(t.get_fontsize()) for t in axis.get_ticklabels(which="both")]
+            if sizes and min(sizes) < MIN_FONT:
+                ax.tick_params(axis=which, which="both", labelsize=MIN_FONT)
+    for text in fig.findobj(Text):
+        if float(text.get_fontsize()) < MIN_FONT:
+            text.set_fontsize(MIN_FONT)
+    _layout(fig)
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]  # Agg's canvas
+    turned = False
+    for ax in fig.axes:
+        labels = [t for t in ax.get_xticklabels() if t.get_visible() and t.get_text()]
+        if not labels or labels[0].get_rotation() != 0:
+            continue
+        boxes = sorted((t.get_window_extent(renderer) for t in labels), key=lambda b: b.x0)
+        gap = 0.6 * float(labels[0].get_fontsize()) * fig.dpi / 72  # about a space apart
+        if any(a.x1 > b.x0 - gap for a, b in zip(boxes, boxes[1:], strict=False)):
+            # Turned labels are parallel: they clear each other when the distance between
+            # two ticks times sin(angle) exceeds a label's height (30°, else 45°, else 90°).
+            centres = [0.5 * (b.x0 + b.x1) for b in boxes]
+            spacing = min(b - a for a, b in zip(centres, centres[1:], strict=False))
+            height = 1.15 * max(b.height for b in boxes)
+            angle = next((a for a in (30, 45) if spacing * math.sin(math.radians(a)) >= height),
+                         90)
+            for t in labels:
+                t.set_rotation(angle)
+                t.set_horizontalalignment("right")
+                t.set_rotation_mode("anchor")
+            turned = True
+    if turned:
+        _layout(fig)
+
+
+def save_png(fig: Figure, path: Path, dpi: int = DPI) -> None:
+    """Make ``fig`` :func:`readable`, write it to ``path`` as a PNG atomically (cut to what it
+    draws, legends outside the axes included) and close it."""
     plt = pyplot()
+    readable(fig)
     buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=dpi)
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", pad_inches=0.1)
     plt.close(fig)
     atomic_write_bytes(path, buf.getvalue())
 
 
-def trajectory_panels(rec, path: Path, title: str | None = None) -> None:
-    """The recorded episode's snapshots (:class:`train.rollout.Recording`, up to four) as the
-    paper draws them: bodies, front-point trails, the detection, conflict and avoidance circles
-    and the estimates (:func:`unicycle_env.render.draw_world`)."""
+def legend_below(fig: Figure, ax: Axes | None = None, ncol: int | None = None,
+                 **kwargs: Any) -> Legend | None:
+    """A figure legend of ``ax``'s labelled artists (default: every axes'), centred below the
+    figure (the saved PNG is cut to include it), where it hides no data; ``ncol``: its columns
+    (default: up to three)."""
+    axes = fig.axes if ax is None else [ax]
+    seen: dict = {}
+    for a in axes:
+        for handle, label in zip(*a.get_legend_handles_labels(), strict=True):
+            seen.setdefault(label, handle)
+    if not seen:
+        return None
+    return fig.legend(list(seen.values()), list(seen), loc="upper center",
+                      bbox_to_anchor=(0.5, 0.0), ncol=ncol or min(3, len(seen)),
+                      frameon=False, **kwargs)
+
+
+def wrap(text: str, width: int = 20) -> str:
+    """``text`` on lines of at most ``width`` characters (words kept whole), for tick labels,
+    axis labels and legend entries."""
+    import textwrap
+
+    return "\n".join(textwrap.wrap(text, width, break_long_words=False,
+                                    break_on_hyphens=False)) or text
+
+
+def world_legend(world: World, show_estimates: bool = True) -> list[Any]:
+    """Legend entries of what :func:`unicycle_env.render.draw_world` draws of ``world``: each
+    vehicle (its colour: body, front point, front-point trail; up to eight, then one entry),
+    the centroid trails, the references, the obstacles and movers it has, the detection,
+    conflict and avoidance circles and the sensed estimates."""
+    import numpy as np
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    from unicycle_env.render import COLORS
+
+    handles: list[Any] = []
+    if world.N <= 8:
+        for i in range(world.N):
+            handles.append(Line2D([], [], color=COLORS[i % len(COLORS)], lw=0.8, marker="o",
+                                  ms=7, alpha=0.8, label=f"vehicle {i + 1} and its trail"))
+    else:
+        handles.append(Line2D([], [], color="tab:blue", lw=0.8, marker="o", ms=7, alpha=0.8,
+                              label=f"vehicles 1-{world.N} (a colour each) and their trails"))
+    handles.append(Line2D([], [], color="green", lw=0.6, alpha=0.7, label="centroid trail"))
+    handles.append(Line2D([], [], color="gray", lw=4, alpha=0.35, label="reference"))
+    if not np.all(np.any(np.asarray(world.ref["amp"][0]).reshape(world.N, -1) != 0, axis=1)):
+        handles.append(Line2D([], [], color="gray", marker="x", ls="none", ms=8,
+                              label="set-point"))
+    if world.M:
+        handles.append(Patch(color="lightcoral", alpha=0.6, label="obstacle"))
+    if world.P:
+        handles.append(Patch(color="orange", alpha=0.6, label="mover (non-cooperative)"))
+    handles += [Line2D([], [], color="gray", lw=0.8, ls="--", label="detection radius R"),
+                Line2D([], [], color="gray", lw=0.6, label="conflict radius r̄"),
+                Line2D([], [], color="gray", lw=1.8, label="avoidance radius r")]
+    if show_estimates:
+        handles.append(Line2D([], [], color="darkred", marker="x", ls="none", ms=6,
+                              label="sensed estimate"))
+    return handles
+
+
+def trajectory_figure(rec: Recording, title: str | None = None) -> Figure:
+    """The figure of :func:`trajectory_panels` (not saved): up to four snapshot panels and,
+    below them, a legend of what they draw (:func:`world_legend`)."""
     from unicycle_env.render import draw_world
 
     plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(10, 10))
     for ax, (snap_world, trails) in zip(axes.ravel(), rec.snapshots, strict=False):
         draw_world(ax, snap_world, 0, trails, show_estimates=True)
+    for ax in axes.ravel()[len(rec.snapshots):]:
+        ax.set_visible(False)
+    if rec.snapshots:
+        handles = world_legend(rec.snapshots[0][0])
+        fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.0),
+                   ncol=min(4, len(handles)), fontsize=MIN_FONT + 1, frameon=False)
     if title:
         fig.suptitle(title)
-    save_png(fig, path)
+    return fig
+
+
+def trajectory_panels(rec: Recording, path: Path, title: str | None = None) -> None:
+    """The recorded episode's snapshots (:class:`unicycle_env.train.rollout.Recording`, up to four)
+    as the paper draws them: bodies, front-point trails, the detection, conflict and avoidance
+    circles and the estimates (:func:`unicycle_env.render.draw_world`), with a legend."""
+    save_png(trajectory_figure(rec, title), path)
 
 
 def learning_curves(curves: dict, path: Path, title: str | None = None) -> None:
@@ -57,8 +207,7 @@ def learning_curves(curves: dict, path: Path, title: str | None = None) -> None:
     ax.set_xlabel("frames [millions of world steps]")
     ax.set_ylabel("mean episode return (training reward)")
     ax.grid(alpha=0.3)
-    if len(curves) > 1:
-        ax.legend(fontsize=8)
+    ax.legend(title="algorithm" if len(curves) > 1 else None)
     if title:
-        ax.set_title(title, fontsize=9)
+        ax.set_title(title, fontsize=10)
     save_png(fig, path)

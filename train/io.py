@@ -22,10 +22,10 @@ import os
 import shutil
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from agents.runfiles import SCHEMA_VERSION, _plain, content_hash, read_json
+from unicycle_env.agents.runfiles import SCHEMA_VERSION, _plain, content_hash, read_json
 
 __all__ = ["SCHEMA_VERSION", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
            "policy_fingerprint", "read_json", "content_hash", "validate_out", "claim_out",
@@ -142,7 +142,7 @@ def _flag(key: str) -> str:
     return _FLAGS.get(key, "--" + key.replace("_", "-"))
 
 
-def _show(value) -> str:
+def _show(value: object) -> str:
     if value is _MISSING:
         return "(none)"
     if value is None:
@@ -275,16 +275,19 @@ class Throttled:
     an interrupt (``with`` does). Only a process killed outright loses the changes of its last
     interval, which a resumed run redoes (the same units, the same results)."""
 
-    def __init__(self, write, min_interval: float = 1.0, share: float = 0.05):
+    def __init__(self, write: Callable[[], object], min_interval: float = 1.0,
+                 share: float = 0.05) -> None:
         self.write, self.min_interval, self.share = write, min_interval, share
         self.last, self.cost, self.pending = -math.inf, 0.0, False
 
     def touch(self) -> None:
+        """Note a change; write it now if the last write is old enough (class docstring)."""
         self.pending = True
         if time.monotonic() - self.last >= max(self.min_interval, self.cost / self.share):
             self.flush()
 
     def flush(self) -> None:
+        """Write what is pending, if anything."""
         if not self.pending:
             return
         t0 = time.monotonic()
@@ -295,7 +298,7 @@ class Throttled:
     def __enter__(self) -> Throttled:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.flush()
 
 

@@ -6,7 +6,7 @@ The task. :class:`UnicycleTask` lists the scenarios as BenchMARL tasks (``CROSSI
     from benchmarl.algorithms import MappoConfig
     from benchmarl.experiment import Experiment, ExperimentConfig
     from benchmarl.models.mlp import MlpConfig
-    from train.marl import UnicycleTask
+    from unicycle_env.train.marl import UnicycleTask
 
     task = UnicycleTask.CROSSING.get_task({"n_agents": 4, "shield": "avoidance"})
     Experiment(task, MappoConfig.get_from_yaml(), MlpConfig.get_from_yaml(), seed=0,
@@ -40,8 +40,8 @@ fields of BenchMARL's ``ExperimentConfig`` that are not ours to set (``lr``, ``g
 ``on_policy_collected_frames_per_batch``, ...), of the algorithm's config (``clip_epsilon``,
 ``entropy_coef``, ...) and of the MLP (``num_cells``); see :data:`DEFAULTS`.
 
-:func:`agents.learned.load_policy` opens such a run folder as a policy for ``unicycle eval``
-and ``compare``.
+:func:`unicycle_env.agents.learned.load_policy` opens such a run folder as a policy for
+``unicycle eval`` and ``compare``.
 """
 
 from __future__ import annotations
@@ -121,8 +121,8 @@ def _task_base():
 def task_config(scenario: str, config: dict | None = None) -> dict:
     """The task config of ``scenario``: ``config`` checked (its scenario options are the
     scenario's own, the other keys :data:`TASK_KEYS`), default ``shield="none"``."""
-    from safety.base import make_filter
     from unicycle_env.errors import OptionError
+    from unicycle_env.safety.base import make_filter
     from unicycle_env.scenarios import make_scenario
 
     config = {"shield": "none", **(config or {})}
@@ -143,8 +143,8 @@ def _make_task_classes():
 
     from unicycle_env.envs.torchrl_env import GROUP, TorchRLTrackingEnv
 
-    class UnicycleTaskClass(TaskClass):
-        """A scenario of the package as a BenchMARL task (see :mod:`train.marl`)."""
+    class UnicycleTaskClass(TaskClass):  # type: ignore[valid-type, misc]  # (BenchMARL's)
+        """A scenario of the package as a BenchMARL task (see :mod:`unicycle_env.train.marl`)."""
 
         def get_env_fun(self, num_envs, continuous_actions, seed, device):
             config = dict(self.config)
@@ -172,10 +172,10 @@ def _make_task_classes():
         def supports_discrete_actions(self) -> bool:
             return False
 
-        def has_render(self, env) -> bool:
+        def has_render(self, env: Any) -> bool:
             return False
 
-        def max_steps(self, env) -> int:
+        def max_steps(self, env: Any) -> int:
             return env.max_steps
 
         def group_map(self, env):
@@ -209,7 +209,7 @@ def _make_task_classes():
             return "unicycle"
 
         @staticmethod
-        def log_info(batch) -> dict[str, float]:
+        def log_info(batch: Any) -> dict[str, float]:
             info = batch.get(("next", GROUP, "info"))
             return {"safety/cost_rate": info["cost"].mean().item(),
                     "safety/shield_active_rate": info["shield_active"].mean().item(),
@@ -217,7 +217,7 @@ def _make_task_classes():
                     "safety/min_distance": info["min_distance"].min().item(),
                     "tracking/error_mean": info["tracking_error"].mean().item()}
 
-    class UnicycleTask(Task):
+    class UnicycleTask(Task):  # type: ignore[valid-type, misc]  # (BenchMARL's, lazily)
         """The package's multi-agent scenarios as BenchMARL tasks."""
 
         CROSSING = None
@@ -228,7 +228,7 @@ def _make_task_classes():
         def associated_class():
             return UnicycleTaskClass
 
-        def get_from_yaml(self, path: str | None = None):
+        def get_from_yaml(self, path: str | None = None) -> Any:
             """The task with its default config (``shield="none"``, the scenario's defaults),
             or the config in the yaml file ``path``."""
             config = {}
@@ -238,7 +238,7 @@ def _make_task_classes():
                 config = dict(_read_yaml_config(path))
             return self.get_task(task_config(self.name.lower(), config))
 
-        def get_task(self, config: dict | None = None):
+        def get_task(self, config: dict | None = None) -> Any:
             return UnicycleTaskClass(self.name, task_config(self.name.lower(), config))
 
     UnicycleTaskClass.__module__ = UnicycleTask.__module__ = __name__
@@ -247,7 +247,7 @@ def _make_task_classes():
     return UnicycleTaskClass, UnicycleTask
 
 
-def __getattr__(name: str):
+def __getattr__(name: str) -> type:
     """``UnicycleTaskClass`` and ``UnicycleTask`` are built on first access, so that importing
     this module does not import BenchMARL (the CLI validates its options first)."""
     if name in ("UnicycleTaskClass", "UnicycleTask"):
@@ -298,7 +298,7 @@ POSITIVE = ("lr", "reward_scale", "gamma", "adam_eps", "polyak_tau", "clip_epsil
 ``lmbda`` at most 1)."""
 
 
-def _checked(algo: str, key: str, value, default):
+def _checked(algo: str, key: str, value: Any, default: Any) -> Any:
     """``value`` for ``key`` if it has the default's type and an allowed value, else
     ``ValueError`` naming the key and what is allowed."""
     def bad(kind):
@@ -336,7 +336,7 @@ def _checked(algo: str, key: str, value, default):
 
 
 # --- the run --------------------------------------------------------------------------------
-def _experiment(options: dict, hp: dict, out: Path, restore: Path | None):
+def _experiment(options: dict, hp: dict, out: Path, restore: Path | None) -> Any:
     """BenchMARL's ``Experiment`` for the run's options (restored from ``restore``)."""
     algos, ExperimentConfig, MlpConfig = _benchmarl()
     from benchmarl.experiment import Experiment
@@ -438,8 +438,8 @@ def train_benchmarl(options: dict, overrides: tuple[dict, ...], saved: dict | No
                     out: Path, quiet: bool = False, threads: int = 1) -> dict:
     """Run (or, with ``saved`` — the run's ``args.json`` — resume) a BenchMARL run of
     ``unicycle train`` in ``out``; returns ``run.json``'s content. ``options`` are the run's
-    (checked by :func:`train.train.train`), ``overrides`` the ``--config`` table and the
-    ``--hp`` values of a new run; ``threads`` torch's intra-op threads (a property of the
+    (checked by :func:`unicycle_env.train.train.train`), ``overrides`` the ``--config`` table and
+    the ``--hp`` values of a new run; ``threads`` torch's intra-op threads (a property of the
     machine, not of the run: not recorded)."""
     if quiet:  # read by tqdm when it is imported (with BenchMARL, just below)
         os.environ["TQDM_DISABLE"] = "1"
@@ -518,7 +518,7 @@ def train_benchmarl(options: dict, overrides: tuple[dict, ...], saved: dict | No
     return run
 
 
-def _link_tensorboard(experiment, out: Path) -> None:
+def _link_tensorboard(experiment: Any, out: Path) -> None:
     """Point ``tb/`` at BenchMARL's TensorBoard folder (a JSON note where links fail)."""
     folder = Path(experiment.folder_name).resolve()
     tb = out / "tb"

@@ -1,33 +1,34 @@
-"""The metrics registry: every per-episode metric of :func:`train.rollout.run_episodes`, defined
-once, and used by ``unicycle eval``, ``unicycle compare`` and ``unicycle certify``.
+"""The metrics registry: every per-episode metric of
+:func:`unicycle_env.train.rollout.run_episodes`, defined once, and used by ``unicycle eval``,
+``unicycle compare`` and ``unicycle certify``.
 
 A metric is a :class:`Metric`: its per-step update (from the world's step output ``out``, the
 world ``w``, the mask ``live`` ``(B, 1)`` of the worlds whose episode still runs, and its own
 state arrays ``(B, N)``), its per-episode value (a float, bool or int per world × vehicle), and
 how it is summarised: ``kind`` over episodes (``"rate"``: a Wilson interval; ``"mean"``: a
 seeded bootstrap; ``"min"``/``"max"``: the mean of the per-episode extremes with its bootstrap
-interval, plus ``"worst"``; :func:`train.stats.summarise`) after combining the vehicles of an
-episode by ``vehicles`` (``any``, ``all``, ``min``, ``max`` or ``mean``). A label and a unit
+interval, plus ``"worst"``; :func:`unicycle_env.train.stats.summarise`) after combining the vehicles
+of an episode by ``vehicles`` (``any``, ``all``, ``min``, ``max`` or ``mean``). A label and a unit
 head the tables and plots; ``doc`` says what it measures. A metric computed from others
 (``unsafe``, ``success``) names them in ``depends`` and gets their values.
 
 A new metric is one file::
 
     import numpy as np
-    from train.metrics import Metric, register_metric
+    from unicycle_env.train.metrics import Metric, register_metric
 
     @register_metric
     class ShieldSteps(Metric):
         name, kind, label, unit = "shield_steps", "mean", "shield steps", "-"
         doc = "control periods on which the shield acted"
 
-        def start(self, w):
+        def start(self, w: World) -> dict:
             return {"n": np.zeros((w.B, w.N))}
 
-        def update(self, s, out, w, live):
+        def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
             s["n"] += out["shield_active"] & live
 
-        def value(self, s, deps):
+        def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
             return s["n"]
 
 Importing it registers it: the rows of ``run_episodes``, ``episodes.csv``, ``summary.json``,
@@ -79,11 +80,16 @@ The built-in metrics, per episode and vehicle (true positions, for measurement o
 from __future__ import annotations
 
 import types
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, TypeVar, overload
 
 import numpy as np
 
 from .stats import KINDS, summarise
+
+if TYPE_CHECKING:
+    from unicycle_env.world import World
+    from unicycle_env.world.columns import StepOutput
 
 __all__ = ["Metric", "METRICS", "KINDS", "VEHICLE_RULES", "RESERVED", "register_metric",
            "unregister_metric", "metrics", "get_metric", "select_metrics", "definitions",
@@ -139,7 +145,8 @@ class Metric:
 
     Attributes:
         name: the row and CSV column; an identifier, not one of :data:`RESERVED`.
-        kind: ``"rate"``, ``"mean"``, ``"min"`` or ``"max"`` (:data:`train.stats.KINDS`).
+        kind: ``"rate"``, ``"mean"``, ``"min"`` or ``"max"``
+            (:data:`unicycle_env.train.stats.KINDS`).
         label: its name in tables and plots (default: the name with spaces); unit: ``"-"`` for
             none; doc: one line on what it measures.
         key: its key in the summaries (``summary.json`` runs, ``compare.csv``; default the name).
@@ -163,7 +170,7 @@ class Metric:
     table: bool = False
     depends: tuple[str, ...] = ()
 
-    def __init__(self, **fields):
+    def __init__(self, **fields: Any) -> None:
         for k, v in fields.items():
             if k not in _FIELDS + _METHODS:
                 raise TypeError(f"Metric got an unknown field {k!r}; fields: "
@@ -199,12 +206,12 @@ class Metric:
             raise ValueError(f"{what} depends on itself")
 
     # --- the three methods a metric defines -------------------------------------------------
-    def start(self, w) -> dict:
+    def start(self, w: World) -> dict:
         """The state at the start of a batch of ``w.B`` episodes of ``w.N`` vehicles: a dict of
         arrays, usually ``(B, N)`` (none for a metric computed from others)."""
         return {}
 
-    def update(self, state: dict, out: dict, w, live: np.ndarray) -> None:
+    def update(self, state: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
         """Update ``state`` in place after one control period: ``out`` is the world's step
         output, ``w`` the world after the step, ``live`` ``(B, 1)`` the worlds whose episode
         ran this step (the others ended earlier and must not count)."""
@@ -231,11 +238,21 @@ class Metric:
 
 
 _REGISTRY: dict[str, Metric] = {}
+_M = TypeVar("_M", bound="Metric | type[Metric]")
 METRICS = types.MappingProxyType(_REGISTRY)
 """The registered metrics by name, in registration order (a live, read-only view)."""
 
 
-def register_metric(metric=None, *, replace: bool = False):
+@overload
+def register_metric(metric: None = None, *, replace: bool = False) -> Callable[[_M], _M]: ...
+
+
+@overload
+def register_metric(metric: _M, *, replace: bool = False) -> _M: ...
+
+
+def register_metric(metric: Metric | type[Metric] | None = None, *,
+                    replace: bool = False) -> Any:
     """Register a :class:`Metric` instance or subclass (instantiated with no arguments); as a
     decorator it returns the class. ``replace=True`` redefines a metric of the same name in
     its place; otherwise a taken name or summary key is a ``ValueError``, as are dependencies
@@ -344,13 +361,14 @@ class MetricSet:
     """The states of ``metrics`` over one batched world ``w``: :meth:`update` after every step,
     :meth:`rows` at the end."""
 
-    def __init__(self, w, selected: Sequence[Metric] | None = None):
+    def __init__(self, w: World, selected: Sequence[Metric] | None = None) -> None:
         self.metrics = tuple(metrics() if selected is None else selected)
         self._order = _order(self.metrics)
         self.B, self.N = w.B, w.N
         self.states = {m.name: m.start(w) for m in self.metrics}
 
-    def update(self, out: dict, w, live: np.ndarray) -> None:
+    def update(self, out: StepOutput, w: World, live: np.ndarray) -> None:
+        """Every metric's :meth:`Metric.update` after one step."""
         for m in self.metrics:
             m.update(self.states[m.name], out, w, live)
 
@@ -402,7 +420,7 @@ def episode_values(rows: Sequence[dict], metric: Metric | str) -> list[float]:
 
 def summarise_rows(rows: Sequence[dict], selected: Iterable[Metric] | None = None) -> dict:
     """``{key: {"value", "ci95", "n", ...}}`` of every (selected) metric over the episodes of
-    ``rows`` (:func:`train.stats.summarise` of :func:`episode_values`)."""
+    ``rows`` (:func:`unicycle_env.train.stats.summarise` of :func:`episode_values`)."""
     return {m.key: summarise(episode_values(rows, m), m.kind)
             for m in (metrics() if selected is None else selected)}
 
@@ -420,13 +438,13 @@ class _Flag(Metric):
 
     kind, dtype, field = "rate", bool, ""
 
-    def start(self, w):
+    def start(self, w: World) -> dict:
         return {"any": np.zeros((w.B, w.N), bool)}
 
-    def update(self, s, out, w, live):
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
         s["any"] |= out[self.field] & live
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return s["any"]
 
 
@@ -446,13 +464,13 @@ class MinMargin(Metric):
                                            "min margin", "m", True)
     doc = "min over time and entities of ‖z_i − z_e^c‖ − r"
 
-    def start(self, w):
+    def start(self, w: World) -> dict:
         return {"min": np.full((w.B, w.N), np.inf)}
 
-    def update(self, s, out, w, live):
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
         s["min"] = np.where(live, np.minimum(s["min"], out["margin"]), s["min"])
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return s["min"]
 
 
@@ -460,15 +478,15 @@ class TrackingRMSE(Metric):
     name, label, unit, table = "tracking_rmse", "tracking RMSE", "m", True
     doc = "RMS of ‖z − z^d‖ over the steps with nothing sensed within R (NaN if none)"
 
-    def start(self, w):
+    def start(self, w: World) -> dict:
         return {"sq": np.zeros((w.B, w.N)), "n": np.zeros((w.B, w.N))}
 
-    def update(self, s, out, w, live):
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
         free = live & ~w.sensed.any(axis=-1)
         s["sq"] += np.where(free, out["tracking_error"] ** 2, 0.0)
         s["n"] += free
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         n = s["n"]
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(n > 0, np.sqrt(s["sq"] / np.where(n > 0, n, 1.0)), np.nan)
@@ -479,13 +497,13 @@ class InterventionRate(Metric):
                                             ("steps",))
     doc = "share of steps on which the shield acted"
 
-    def start(self, w):
+    def start(self, w: World) -> dict:
         return {"n": np.zeros((w.B, w.N))}
 
-    def update(self, s, out, w, live):
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
         s["n"] += out["shield_active"] & live
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return s["n"] / np.maximum(deps["steps"], 1)
 
 
@@ -494,14 +512,14 @@ class PeakTorqueRatio(Metric):
     doc = ("max |τ|/M of the wheel torques the controller asked for, before saturation "
            "(> 1: the torque limit was hit)")
 
-    def start(self, w):
+    def start(self, w: World) -> dict:
         return {"peak": np.zeros((w.B, w.N)), "M": np.asarray(w.params.M, dtype=float)}
 
-    def update(self, s, out, w, live):
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
         ratio = np.abs(out["requested_torques"]).max(-1) / s["M"]
         s["peak"] = np.where(live, np.maximum(s["peak"], ratio), s["peak"])
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return s["peak"]
 
 
@@ -512,11 +530,11 @@ class Deadlock(Metric):
            f"‖z − z^d‖ > {DEADLOCK_ERROR:g} m, never {DEADLOCK_PROGRESS:g} m below its value at "
            f"the stretch's start, the front point within {DEADLOCK_RADIUS:g} m of where it was")
 
-    def start(self, w):
+    def start(self, w: World) -> dict:
         return {"stall": np.zeros((w.B, w.N)), "err": np.full((w.B, w.N), np.inf),
                 "at": np.zeros((w.B, w.N, 2)), "any": np.zeros((w.B, w.N), bool)}
 
-    def update(self, s, out, w, live):
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
         err, z = out["tracking_error"], w.front_points()
         far = (err > DEADLOCK_ERROR) & live
         restart = ((err < s["err"] - DEADLOCK_PROGRESS)
@@ -526,7 +544,7 @@ class Deadlock(Metric):
         s["stall"] = np.where(far & ~restart, s["stall"] + w.dt, 0.0)
         s["any"] |= s["stall"] >= DEADLOCK_TIME - 1e-9
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return s["any"]
 
 
@@ -536,7 +554,7 @@ class Unsafe(Metric):
     depends = ("collision", "violation")
     doc = "a collision or a violation"
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return deps["collision"] | deps["violation"]
 
 
@@ -545,7 +563,7 @@ class Success(Metric):
     depends = ("collision", "violation", "deadlock")
     doc = "no collision, no violation and no deadlock (an episode: every vehicle)"
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return ~(deps["collision"] | deps["violation"] | deps["deadlock"])
 
 
@@ -553,13 +571,13 @@ class Return(Metric):
     name = "return"
     doc = "sum of the reward terms over the episode"
 
-    def start(self, w):
+    def start(self, w: World) -> dict:
         return {"sum": np.zeros((w.B, w.N))}
 
-    def update(self, s, out, w, live):
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
         s["sum"] += np.where(live, sum(w.rewards(out).values()), 0.0)
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return s["sum"]
 
 
@@ -567,13 +585,13 @@ class Steps(Metric):
     name, dtype, vehicles = "steps", int, "max"
     doc = "control periods the episode ran"
 
-    def start(self, w):
+    def start(self, w: World) -> dict:
         return {"n": np.zeros((w.B, w.N), dtype=int)}
 
-    def update(self, s, out, w, live):
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
         s["n"] += live
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return s["n"]
 
 
@@ -583,19 +601,19 @@ class InfeasibleRate(Metric):
     doc = ("share of steps on which the filter's program was infeasible (solved with a slack; "
            "filters reporting an 'infeasible' diagnostic, such as cbf-qp; 0 for the others)")
 
-    def start(self, w):
+    def start(self, w: World) -> dict:
         return {"n": np.zeros((w.B, w.N))}
 
-    def update(self, s, out, w, live):
-        flag = out.get("shield_diagnostics", {}).get("infeasible")
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
+        flag = out.get("shield_diagnostics", {}).get("infeasible")  # type: ignore[union-attr]
         if flag is not None:
             s["n"] += (np.asarray(flag) > 0) & live
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return s["n"] / np.maximum(deps["steps"], 1)
 
 
-def _tracking_errors(w) -> np.ndarray:
+def _tracking_errors(w: World) -> np.ndarray:
     """``(B, N)`` ‖z − z^d‖ [m] of the world's present state (the step output's
     ``tracking_error``, for the state before the first step)."""
     return np.linalg.norm(w.front_points() - w.references()[0], axis=-1)
@@ -607,19 +625,19 @@ class TimeToArrival(Metric):
            f"{ARRIVAL_HOLD:g} s, with ‖z − z^d‖ < {ARRIVAL_TOLERANCE:g} m (NaN: not arrived, "
            "or the body touched something)")
 
-    def start(self, w):
+    def start(self, w: World) -> dict:
         t = np.broadcast_to(np.asarray(w.t, float)[:, None], (w.B, w.N))
         below = _tracking_errors(w) < ARRIVAL_TOLERANCE
         return {"since": np.where(below, t, np.nan), "end": t.copy()}
 
-    def update(self, s, out, w, live):
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
         t = np.broadcast_to(np.asarray(w.t, float)[:, None], s["end"].shape)
         below = out["tracking_error"] < ARRIVAL_TOLERANCE
         since = np.where(below, np.where(np.isnan(s["since"]), t, s["since"]), np.nan)
         s["since"] = np.where(live, since, s["since"])
         s["end"] = np.where(live, t, s["end"])
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         held = np.isfinite(s["since"])
         held[held] = s["end"][held] - s["since"][held] >= ARRIVAL_HOLD - 1e-9
         return np.where(held & ~deps["collision"], s["since"], np.nan)
@@ -632,7 +650,7 @@ class Arrival(Metric):
     doc = ("at its reference when the episode ends: a finite time_to_arrival (an episode: every "
            "vehicle)")
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return np.isfinite(deps["time_to_arrival"])
 
 
@@ -642,7 +660,7 @@ class Makespan(Metric):
     doc = ("the last arrival of the episode, max of time_to_arrival over its vehicles (NaN: one "
            "did not arrive)")
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         t = deps["time_to_arrival"]  # NaN propagates: the episode has no makespan
         return np.broadcast_to(t.max(axis=-1, keepdims=True), t.shape)
 
@@ -652,17 +670,17 @@ class PathLengthRatio(Metric):
     doc = (f"front-point path length over ‖z(0) − z^d(0)‖ + ∫‖ż^d‖dt (NaN when that is below "
            f"{PATH_MIN_LENGTH:g} m)")
 
-    def start(self, w):
+    def start(self, w: World) -> dict:
         return {"z": w.front_points().copy(), "ref": w.references()[0].copy(),
                 "path": np.zeros((w.B, w.N)), "ideal": _tracking_errors(w)}
 
-    def update(self, s, out, w, live):
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
         z, ref = w.front_points(), w.references()[0]
         s["path"] += np.where(live, np.linalg.norm(z - s["z"], axis=-1), 0.0)
         s["ideal"] += np.where(live, np.linalg.norm(ref - s["ref"], axis=-1), 0.0)
         s["z"], s["ref"] = z.copy(), ref.copy()
 
-    def value(self, s, deps):
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         ok = s["ideal"] >= PATH_MIN_LENGTH
         return np.where(ok, s["path"] / np.where(ok, s["ideal"], 1.0), np.nan)
 

@@ -2,8 +2,9 @@
 ``--condition(s)`` lists.
 
 A researcher's filter, scenario, sensing condition or metric is one file that registers itself
-(:func:`safety.register_filter`, :func:`unicycle_env.scenarios.register_scenario`,
-:func:`unicycle_env.scenarios.register_condition`, :func:`train.metrics.register_metric`).
+(:func:`unicycle_env.safety.register_filter`, :func:`unicycle_env.scenarios.register_scenario`,
+:func:`unicycle_env.scenarios.register_condition`,
+:func:`unicycle_env.train.metrics.register_metric`).
 ``unicycle eval|compare|certify|train --plugin my_filter.py`` imports it before the options
 are checked, so its names are valid there; ``--plugin`` takes a file path or a dotted module
 name, repeated or comma-separated. The
@@ -20,8 +21,9 @@ import os
 import sys
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
-from safety.base import SHIELD_ALIASES, filter_names
+from unicycle_env.safety.base import SHIELD_ALIASES, filter_names
 from unicycle_env.scenarios.conditions import DEFAULT_CONDITION, condition_names
 
 __all__ = ["plugin_field", "load_plugins", "parse_shields", "parse_conditions",
@@ -43,7 +45,7 @@ PLUGIN_HELP = ("comma-separated files (path.py) or modules that register safety 
                f"scenarios or metrics, imported before the options are checked (also ${ENV_VAR})")
 
 
-def plugin_field():
+def plugin_field() -> Any:
     """The ``--plugin`` option of a command's options dataclass (recorded with the run's
     options, so a resumed run must load the same plugins)."""
     import dataclasses
@@ -92,6 +94,8 @@ def _exec_file(path: Path) -> None:
     if key in sys.modules:
         return
     module_spec = importlib.util.spec_from_file_location(key, path)
+    if module_spec is None or module_spec.loader is None:  # (a file without the .py suffix)
+        raise ValueError(f"--plugin {str(path)!r}: not a Python file (give a path ending in .py)")
     module = importlib.util.module_from_spec(module_spec)
     sys.modules[key] = module
     sys.path.insert(0, str(path.parent))  # the plugin may import modules beside it
@@ -138,7 +142,7 @@ def load_plugins(specs: Iterable[str] = ()) -> list[str]:
                     root = Path(f).resolve().parent
                     _FILES[spec] = sorted({str(Path(f).resolve()), *_new_files(before, root)})
         except ValueError as exc:
-            if str(exc).startswith(f"--plugin {spec!r}"):
+            if str(exc).startswith("--plugin "):
                 raise
             raise ValueError(f"--plugin {spec!r} failed to import: {exc}") from None
         except (Exception, SystemExit) as exc:

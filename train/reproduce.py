@@ -22,11 +22,12 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agents.tracking import TrackingAgent
-from safety.design import scenario_designs
+from unicycle_env.agents.tracking import TrackingAgent
+from unicycle_env.safety.design import scenario_designs
 from unicycle_env.scenarios import PAPER_SCENARIOS, make_scenario
 
 from ._args import MAX_DURATION, make_parser, run_cli
@@ -34,12 +35,16 @@ from .evaluate import make_policy
 from .figures import pyplot, save_png, trajectory_panels
 from .io import atomic_write_json, atomic_write_text, claim_out, run_record
 from .plugins import PLUGIN_HELP, SHIELD_HELP, canonical_plugins, load_plugins, parse_shields
-from .progress import Progress
-from .rollout import run_episodes
+from .progress import Counter, Progress
+from .rollout import Recording, run_episodes
+
+if TYPE_CHECKING:
+    from unicycle_env.safety.base import ShieldSpec
+    from unicycle_env.world import World
 
 REPRODUCE_POLICIES = ("tracking", "tracking-resolve")
 """The nominal layers ``unicycle reproduce --policy`` runs (the paper's law (10), or with the
-deadlock resolution of :mod:`agents.resolve` above it)."""
+deadlock resolution of :mod:`unicycle_env.agents.resolve` above it)."""
 
 __all__ = ["reproduce_scenario", "CLAIMS", "OUTPUTS", "build_parser", "prepare", "main"]
 
@@ -65,14 +70,19 @@ CLAIMS = {
 """The paper's claim for each scenario (Sections 6 and 7)."""
 
 
-def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
+def reproduce_scenario(name: str, *, shield: ShieldSpec = True, seed: int = 0,
                        duration: float | None = None, quiet: bool = True,
-                       policy: str = "tracking"):
-    """Run one paper scenario with law (10) and return ``(summary, recording, scenario)``.
+                       policy: str = "tracking", progress: Progress | None = None,
+                       ) -> tuple[dict, Recording, World]:
+    """Run one paper scenario with law (10) and return ``(summary, recording, world)``.
+
+    ``progress``: a :class:`~unicycle_env.train.progress.Progress` whose steps the run advances
+    (``unicycle reproduce``'s line over its scenarios; the caller counts the scenario done);
+    without it the run has a line of its own unless ``quiet``.
 
     ``shield`` is the safety filter of the scenario's shielding vehicles (a spec of
-    :func:`safety.base.make_filter`: ``True``/``"avoidance"``, the paper's law; ``"none"``; any
-    registered name or an instance).
+    :func:`unicycle_env.safety.base.make_filter`: ``True``/``"avoidance"``, the paper's law;
+    ``"none"``; any registered name or an instance).
 
     ``tracking_claim_holds`` is judged over the whole horizon: for trajectories every free
     stretch of >= 20 s ends below 1 cm *and* the run ends with nothing sensed and every error
@@ -81,7 +91,7 @@ def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
     headings settled (Theorem 3.2). ``converged_at`` [s] is the first recorded time from which
     every error stays below that tolerance (``convergence_tolerance`` [m]) to the end, or None;
     ``ends_in_conflict``: something is sensed at the last step."""
-    from safety.base import is_no_filter, make_filter
+    from unicycle_env.safety.base import is_no_filter, make_filter
 
     chosen = make_filter(shield)
     scenario = make_scenario(name)
@@ -90,11 +100,17 @@ def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
     T = template.duration if duration is None else duration
     steps = int(round(T / dt))
     snaps = [T * f for f in (0.25, 0.5, 0.75, 1.0)]
-    prog = Progress(f"reproduce {name}", 1, enabled=not quiet)
+    prog: Progress | Counter
+    if progress is None:
+        prog = Progress(f"reproduce {name}", 1, enabled=not quiet)
+    else:
+        progress.set_note(name)
+        prog = Counter(progress, episodes=False)
     agent = TrackingAgent() if policy == "tracking" else make_policy(policy, scenario)
     rows, rec = run_episodes(scenario, agent, shield=chosen, episodes=1, seed=seed,
                              batch=1, max_steps=steps, record=True, snapshot_times=snaps,
                              progress=prog)
+    assert rec is not None  # (record=True)
     arr = rec.arrays()
     designs = scenario_designs(template)
     shielding = [] if is_no_filter(chosen) else template.shielding
@@ -109,7 +125,8 @@ def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
     r = float(np.min(world.gain_r[firsts]))
     entered = bool(np.any(dist[:, firsts, :] < world.gain_r[firsts][None]))
     peak = float(np.max(np.abs(arr["torques"]) / np.asarray(world.params.M)[None, :, None]))
-    set_point = all(not np.any(a.reference.lissajous()["amp"]) for a in template.agents)
+    set_point = all(not np.any(a.reference.lissajous()["amp"])  # type: ignore[attr-defined]
+                    for a in template.agents)  # (the paper's references are Lissajous forms)
     heading = None
     if set_point:
         k5 = int(round(5.0 / dt))
@@ -130,7 +147,7 @@ def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
     # nothing sensed and every error below 1 cm (a run cut inside a conflict, or stalled,
     # fails); a set-point run within 5 cm with the heading settled.
     tol = 0.05 if set_point else 0.01
-    ends_in_conflict = bool(not free[-1])
+    ends_in_conflict = bool(not free[-1])  # type: ignore[index]  # (numpy types any(axis) loosely)
     if set_point:
         tracking_ok = max(final) < tol and bool(heading)
     else:
@@ -163,7 +180,7 @@ def reproduce_scenario(name: str, *, shield=True, seed: int = 0,
     return summary, rec, world
 
 
-def _figures(name: str, rec, world, out: Path, shield: str = "avoidance",
+def _figures(name: str, rec: Recording, world: World, out: Path, shield: str = "avoidance",
              policy: str = "tracking") -> list[Path]:
     plt = pyplot()
     paths = []
@@ -189,6 +206,7 @@ def _figures(name: str, rec, world, out: Path, shield: str = "avoidance",
     ax.axhline(world.gain_r[i0].max(), color="tab:blue", lw=2, label="r (avoidance)")
     ax.axhline(world.R[i0], color="tab:blue", lw=1, ls="--", label="R (detection)")
     d0 = world.designs[i0].get("moving") or world.designs[i0].get("static")
+    assert d0 is not None  # (every vehicle has a moving or a static design)
     ax.axhline(d0.r_bar, color="tab:blue", lw=0.6, label="r̄ (conflict)")
     ax.set_ylim(0, max(2.0 * world.R.max(), 1.0))
     ax.set_xlabel("t [s]")
@@ -239,7 +257,7 @@ def report(results: dict, shield: str = "avoidance", policy: str = "tracking") -
            else f"the safety filter {shield!r}")
     nominal = ("Analytic tracking law (10) with g = (23)" if policy == "tracking" else
                "Analytic tracking law (10) with g = (23) and the deadlock resolution of "
-               "agents.resolve above it")
+               "unicycle_env.agents.resolve above it")
     lines = ["# Reproduction of the paper's examples and experiments", "",
              f"{nominal}, {law} as the shield of each scenario's "
              "avoiding vehicles, 50 Hz control, RK4 with 4 substeps, torques held between "
@@ -279,6 +297,7 @@ def report(results: dict, shield: str = "avoidance", policy: str = "tracking") -
 
 
 def build_parser(prog: str = "unicycle reproduce") -> argparse.ArgumentParser:
+    """The argument parser of ``unicycle reproduce`` (its module docstring as the help)."""
     parser = make_parser(prog, __doc__)
     parser.add_argument("--out", default="results/reproduce", help="output folder")
     parser.add_argument("--scenarios", default=",".join(PAPER_SCENARIOS),
@@ -290,7 +309,8 @@ def build_parser(prog: str = "unicycle reproduce") -> argparse.ArgumentParser:
                              + SHIELD_HELP + " (one; default: avoidance, the paper's law)")
     parser.add_argument("--policy", default="tracking", choices=REPRODUCE_POLICIES,
                         help="the vehicles' nominal layer: tracking (law (10), the paper's) or "
-                             "tracking-resolve (with the deadlock resolution of agents.resolve)")
+                             "tracking-resolve (with the deadlock resolution of "
+                             "unicycle_env.agents.resolve)")
     parser.add_argument("--plugin", default="", metavar="FILE_OR_MODULE",
                         help=PLUGIN_HELP)
     parser.add_argument("--quiet", action="store_true", help="no progress line")
@@ -329,20 +349,33 @@ def _run_args(args: argparse.Namespace, names: list[str]) -> dict:
             "shield": args.shield, "plugin": canonical_plugins(args.plugin)}
 
 
+def _steps(name: str, duration: float | None) -> int:
+    """Control periods of one scenario's run [-] (its duration, or ``duration``, at 50 Hz)."""
+    T = make_scenario(name).sample(np.random.default_rng(0)).duration if duration is None \
+        else duration
+    return int(round(T / 0.02))
+
+
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle reproduce") -> int:
+    """Entry point of ``unicycle reproduce`` / ``python -m unicycle_env.train.reproduce``."""
     args = build_parser(prog).parse_args(argv)
 
     def run() -> int:
         out, names = prepare(args)
         record = run_record("reproduce", _run_args(args, names))
         results = {}
-        for name in names:
-            summary, rec, world = reproduce_scenario(name, shield=args.shield, policy=args.policy,
-                                                     duration=args.duration, quiet=args.quiet)
-            summary["figures"] = [p.name for p in _figures(name, rec, world, out, args.shield,
-                                                           args.policy)]
-            results[name] = summary
-            atomic_write_json(out / "summary.json", {**record, "scenarios": results})
+        bar = Progress("reproduce", len(names), unit="scenarios", enabled=not args.quiet,
+                       steps_total=sum(_steps(name, args.duration) for name in names))
+        with bar:
+            for name in names:
+                summary, rec, world = reproduce_scenario(
+                    name, shield=args.shield, policy=args.policy, duration=args.duration,
+                    progress=bar)
+                summary["figures"] = [p.name for p in _figures(name, rec, world, out,
+                                                               args.shield, args.policy)]
+                results[name] = summary
+                atomic_write_json(out / "summary.json", {**record, "scenarios": results})
+                bar.advance(1)
         text = report(results, args.shield, args.policy)
         atomic_write_text(out / "report.md", text)
         print(text)

@@ -7,7 +7,7 @@ every vehicle from the observations of :class:`~unicycle_env.world.observations.
 as ``multi_v0``; with ``agents="ego"`` vehicle 0, as ``Tracking-v0``.
 
 Each row holds one episode and vehicle: ``episode``, ``agent`` and every metric registered in
-:mod:`train.metrics` when the run starts (true positions, for measurement only): today
+:mod:`unicycle_env.train.metrics` when the run starts (true positions, for measurement only): today
 ``collision``, ``violation``, ``min_margin``, ``tracking_rmse``, ``intervention_rate``,
 ``peak_torque_ratio``, ``deadlock``, ``unsafe``, ``success``, ``return`` and ``steps``, defined
 there. :func:`_play` steps the world and hands every step's output to the metrics; the only
@@ -18,15 +18,32 @@ the arena or at overspeed).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from unicycle_env.world import World, scenario_flags, who_shields
+from unicycle_env.world import StepSwitches, World, scenario_flags, who_shields
+from unicycle_env.world.columns import StepOutput
 from unicycle_env.world.observations import ObservationLayout
 
-from .metrics import DEADLOCK_ERROR, DEADLOCK_PROGRESS, DEADLOCK_TIME, METRICS, MetricSet, metrics
-from .progress import Progress
+from .metrics import (
+    DEADLOCK_ERROR,
+    DEADLOCK_PROGRESS,
+    DEADLOCK_TIME,
+    METRICS,
+    Metric,
+    MetricSet,
+    metrics,
+)
+from .progress import Counter, Progress
+
+if TYPE_CHECKING:
+    from unicycle_env.agents.base import Policy
+    from unicycle_env.safety.base import ShieldSpec
+    from unicycle_env.scenarios.base import ScenarioFamily
 
 __all__ = ["METRICS", "DEADLOCK_PROGRESS", "DEADLOCK_ERROR", "DEADLOCK_TIME", "Recording",
            "episode_steps", "run_episodes"]
@@ -47,7 +64,8 @@ class Recording:
     sensed: list = dataclasses.field(default_factory=list)
     snapshots: list = dataclasses.field(default_factory=list)
 
-    def append(self, w: World, out: dict | None) -> None:
+    def append(self, w: World, out: StepOutput | None) -> None:
+        """Record world 0 now (``out``: the step's output; None at the reset)."""
         self.t.append(float(w.t[0]))
         self.z.append(w.front_points()[0].copy())
         self.centroid.append(w.state[0, :, :2].copy())
@@ -60,6 +78,7 @@ class Recording:
         self.sensed.append(w.sensed[0].any(axis=-1).copy())
 
     def arrays(self) -> dict[str, np.ndarray]:
+        """Every series (not the snapshots) as an array, time first."""
         return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)
                 if f.name != "snapshots"}
 
@@ -70,28 +89,33 @@ def episode_steps(duration: float, control_dt: float, max_steps: int | None = No
     return int(round(duration / control_dt)) if max_steps is None else int(max_steps)
 
 
-def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: int = 16,
+def run_episodes(scenario: ScenarioFamily, policy: Policy, *, shield: ShieldSpec,
+                 episodes: int, seed: int, batch: int = 16,
                  max_steps: int | None = None, action_type: str = "acceleration",
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
-                 n_neighbours: int = 4, record: bool = False, snapshot_times=(),
-                 progress: Progress | None = None, first_batch: int = 0,
-                 on_batch=None, agents: str = "all", timing: dict | None = None,
-                 stop_batch: int | None = None) -> tuple[list[dict], Recording | None]:
+                 n_neighbours: int = 4, record: bool = False,
+                 snapshot_times: Sequence[float] = (),
+                 progress: Progress | Counter | None = None, first_batch: int = 0,
+                 on_batch: Callable[[int, list[dict]], object] | None = None,
+                 agents: str = "all", timing: dict | None = None,
+                 stop_batch: int | None = None,
+                 on_step: Callable[[int, World, np.ndarray], object] | None = None,
+                 ) -> tuple[list[dict], Recording | None]:
     """Play ``episodes`` episodes in batches of ``batch`` and return one row per episode and
     vehicle (see the module docstring), plus a :class:`Recording` of episode 0 if ``record``.
 
     Batch c draws its episodes from ``default_rng([seed, c])``, and a policy with a
-    ``reseed(c)`` method (:class:`agents.base.RandomPolicy`) is reseeded with c before it, so
-    shield on and off see the same episodes, a batch's rows depend on the run's seed and c
+    ``reseed(c)`` method (:class:`unicycle_env.agents.base.RandomPolicy`) is reseeded with c before
+    it, so shield on and off see the same episodes, a batch's rows depend on the run's seed and c
     alone, and a run resumed at ``first_batch`` continues as if never stopped. The batches
     played are ``first_batch`` up to ``stop_batch`` (excluded; default: all), so one batch can
-    be played anywhere (a work unit of :mod:`train.distributed`).
+    be played anywhere (a work unit of :mod:`unicycle_env.train.distributed`).
     ``on_batch(c, rows)`` is called after each batch (for checkpoints). ``agents="ego"`` (a
     policy trained on the single env) drives vehicle 0 only: the others run law (10) with their
     scenario shields, as in ``Tracking-v0``, and the rows are vehicle 0's.
 
     ``shield`` is the safety filter of the scenario's shielding vehicles
-    (:func:`safety.base.make_filter`: ``True``/``"avoidance"``, ``False``/``"none"``, a
+    (:func:`unicycle_env.safety.base.make_filter`: ``True``/``"avoidance"``, ``False``/``"none"``, a
     registered name or an instance); with ``agents="ego"`` it is vehicle 0's, and the others
     shield with it too (with the paper's law when it is ``"none"``), as in ``Tracking-v0``.
 
@@ -103,6 +127,13 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
     episodes included), so ``seconds / steps`` is the wall time of one environment step of
     one episode. It is updated before ``on_batch`` is called. A measurement: it varies with
     the machine and its load, and is never part of a row.
+
+    ``progress`` (a :class:`~unicycle_env.train.progress.Progress` or anything with its
+    ``advance_steps`` and ``advance_episodes``) counts B steps per control period of a batch of
+    B episodes and the batch's episodes when it ends. ``on_step(c, world, running)`` is called
+    after each batch's reset and after each of its steps, ``running`` the episodes still
+    running after that step (those that ended at it are not): a video of one episode
+    (:mod:`unicycle_env.train.video`) draws its frames from it.
     """
     if agents not in ("all", "ego"):
         raise ValueError(f"agents must be 'all' or 'ego', got {agents!r}")
@@ -142,15 +173,20 @@ def run_episodes(scenario, policy, *, shield, episodes: int, seed: int, batch: i
         steps = episode_steps(w.template.duration, w.dt, max_steps)
         new = _play(w, layout, policy, switches, rng, steps, c * batch,
                     recording if c == 0 else None, snapshot_times, progress,
-                    metrics=selected, timing=timing)
+                    metrics=selected, timing=timing,
+                    on_step=None if on_step is None else functools.partial(on_step, c))
         rows += [r for r in new if agents == "all" or r["agent"] == 0]
         if on_batch is not None:
             on_batch(c, rows)
     return rows, recording
 
 
-def _play(w: World, layout, policy, switches, rng, steps, first_episode, recording,
-          snapshot_times, progress, metrics=None, timing=None) -> list[dict]:
+def _play(w: World, layout: ObservationLayout, policy: Policy, switches: StepSwitches,
+          rng: np.random.Generator, steps: int, first_episode: int,
+          recording: Recording | None, snapshot_times: Sequence[float],
+          progress: Progress | Counter | None, metrics: Sequence[Metric] | None = None,
+          timing: dict | None = None,
+          on_step: Callable[[World, np.ndarray], object] | None = None) -> list[dict]:
     """Step the batch ``w`` for at most ``steps`` control periods (each world until its episode
     ends) and return its rows: one per episode and vehicle with every metric of ``metrics``
     (default: the registered ones). ``timing`` (a dict) accumulates the loop's wall time and
@@ -164,6 +200,8 @@ def _play(w: World, layout, policy, switches, rng, steps, first_episode, recordi
     snaps = sorted(snapshot_times)
     if recording is not None:
         recording.append(w, None)
+    if on_step is not None:
+        on_step(w, alive.copy())
     start, stepped = None, 0  # timed from the end of the first step (kernels loaded by then)
     state = None
     obs = layout.build()
@@ -183,17 +221,20 @@ def _play(w: World, layout, policy, switches, rng, steps, first_episode, recordi
             recording.append(w, out)
             # Snapshots at their times; when episode 0 ends first (a contact, or the last
             # step), one more at its end, so the figure shows how it ended.
-            last = bool(done[0]) or stepped == steps
+            last = bool(done[0]) or stepped == steps  # type: ignore[index]  # (numpy: any(axis))
             while snaps and (w.t[0] >= snaps[0] - 1e-9 or last):
                 recording.snapshots.append((copy.deepcopy(w), [list(map(tuple, np.c_[
                     np.asarray(recording.z)[:, i], np.asarray(recording.centroid)[:, i]]))
                     for i in range(N)]))
                 snaps = [] if w.t[0] < snaps[0] - 1e-9 else snaps[1:]
         alive &= ~done
+        if on_step is not None:
+            on_step(w, alive.copy())
         if progress is not None:
-            progress.advance_steps(1)
+            progress.advance_steps(B)
         if not alive.any():
             break
+        assert out.obs is not None  # (the step was given the layout)
         obs = out.obs
     if timing is not None:
         timed = 0.0 if start is None else time.perf_counter() - start

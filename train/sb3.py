@@ -10,7 +10,7 @@ same-step autoreset: when a world ends, the last observation goes to
 SB3 bootstraps on them and not on terminations), and the world restarts in the same step.
 
 Normalisation (SB3's ``VecNormalize``) is saved as ``normalization.json`` — plain numbers, no
-pickle — and frozen at evaluation by :func:`agents.learned.normalize_observation`.
+pickle — and frozen at evaluation by :func:`unicycle_env.agents.learned.normalize_observation`.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
@@ -28,6 +28,14 @@ from unicycle_env.envs.vector import TrackingVectorEnv
 
 from .algos import SB3_ALGOS
 from .io import atomic_write_json, read_json
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.vec_env import VecNormalize
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
+
+    from .progress import Progress
 
 __all__ = ["ALGOS", "DEFAULTS", "SB3VecEnv", "resolve_hyperparameters", "build_model",
            "normalization_state", "CheckpointCallback",
@@ -76,7 +84,7 @@ def resolve_hyperparameters(algo: str, *overrides: dict) -> dict[str, Any]:
     return hp
 
 
-def _check_type(algo: str, key: str, value, default):
+def _check_type(algo: str, key: str, value: Any, default: Any) -> Any:
     def bad(kind):
         return ValueError(f"hyperparameter {key!r} of {algo} must be {kind}, got {value!r}")
 
@@ -115,24 +123,28 @@ class SB3VecEnv(VecEnv):
     module docstring). Also accumulates the shield's intervention and the safety cost for the
     training logs (:meth:`pop_stats`)."""
 
-    def __init__(self, venv: TrackingVectorEnv):
+    def __init__(self, venv: TrackingVectorEnv) -> None:
         self.venv = venv
         super().__init__(venv.num_envs, venv.single_observation_space,
                         venv.single_action_space)
-        self._actions = None
+        self._actions: np.ndarray | None = None
         self._stats = np.zeros(4)  # steps, cost, shield active, tracking error
 
-    def reset(self):
+    def reset(self) -> np.ndarray:
+        """Reset every world (with the seeds of SB3's ``seed()``, if set); the observations."""
         obs, _ = self.venv.reset(seed=self._seeds[0])
         self._reset_seeds()
         self._reset_options()
         return obs
 
-    def step_async(self, actions) -> None:
+    def step_async(self, actions: np.ndarray) -> None:
+        """Take the actions of the next :meth:`step_wait`."""
         self._actions = actions
 
-    def step_wait(self):
+    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+        """Step every world; ended sub-envs reset at once (SB3's ``terminal_observation``)."""
         v = self.venv
+        assert self._actions is not None  # (step_async first)
         obs, reward, term, trunc, raw = v.advance(self._actions, _STAT_KEYS)
         self._stats += (len(reward), raw["cost"].sum(), raw["shield_active"].sum(),
                         raw["tracking_error"].sum())
@@ -157,19 +169,26 @@ class SB3VecEnv(VecEnv):
         return {"cost": cost / n, "shield_active": active / n, "tracking_error": err / n}
 
     def close(self) -> None:
+        """Close the vector env."""
         self.venv.close()
 
-    def get_attr(self, attr_name, indices=None):
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """The vector env's attribute, once per sub-env asked for."""
         return [getattr(self.venv, attr_name)] * len(self._get_indices(indices))
 
-    def set_attr(self, attr_name, value, indices=None) -> None:
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set the vector env's attribute (for every sub-env)."""
         setattr(self.venv, attr_name, value)
 
-    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
+                   **method_kwargs: Any) -> list[Any]:
+        """Call the vector env's method once; its result once per sub-env asked for."""
         result = getattr(self.venv, method_name)(*method_args, **method_kwargs)
         return [result] * len(self._get_indices(indices))
 
-    def env_is_wrapped(self, wrapper_class, indices=None):
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper],
+                       indices: VecEnvIndices = None) -> list[bool]:
+        """False for every sub-env: no Gymnasium wrapper."""
         return [False] * len(self._get_indices(indices))
 
     def _get_indices(self, indices):
@@ -178,7 +197,8 @@ class SB3VecEnv(VecEnv):
         return [indices] if isinstance(indices, int) else list(indices)
 
 
-def build_model(algo: str, env, hp: dict, seed: int, tensorboard_log: str | None):
+def build_model(algo: str, env: VecEnv, hp: dict, seed: int,
+                tensorboard_log: str | None) -> BaseAlgorithm:
     """An SB3 model of ``algo`` on ``env`` (already normalised if asked) from resolved ``hp``."""
     import stable_baselines3 as sb3
 
@@ -190,7 +210,7 @@ def build_model(algo: str, env, hp: dict, seed: int, tensorboard_log: str | None
     if "action_noise" in hp and hp["action_noise"] > 0:
         from stable_baselines3.common.noise import NormalActionNoise
 
-        dim = env.action_space.shape[0]
+        dim = env.action_space.shape[0]  # type: ignore[index, unused-ignore]  # (a Box)
         kwargs["action_noise"] = NormalActionNoise(np.zeros(dim), hp["action_noise"] * np.ones(dim))
     cls = getattr(sb3, algo.upper())
     try:
@@ -202,9 +222,9 @@ def build_model(algo: str, env, hp: dict, seed: int, tensorboard_log: str | None
 
 
 # --- normalisation ---------------------------------------------------------------------------
-def normalization_state(vec_normalize) -> dict:
+def normalization_state(vec_normalize: VecNormalize) -> dict:
     """The statistics of an SB3 ``VecNormalize`` as plain numbers."""
-    vn = vec_normalize
+    vn: Any = vec_normalize  # (SB3 types its statistics for dict observations too)
     state = {"norm_obs": bool(vn.norm_obs), "norm_reward": bool(vn.norm_reward),
              "ret_mean": float(vn.ret_rms.mean), "ret_var": float(vn.ret_rms.var),
              "ret_count": float(vn.ret_rms.count), "clip_obs": float(vn.clip_obs),
@@ -216,9 +236,9 @@ def normalization_state(vec_normalize) -> dict:
     return state
 
 
-def restore_normalization(vec_normalize, state: dict) -> None:
+def restore_normalization(vec_normalize: VecNormalize, state: dict) -> None:
     """Load :func:`normalization_state` output into an SB3 ``VecNormalize``."""
-    vn = vec_normalize
+    vn: Any = vec_normalize  # (SB3 types its statistics for dict observations too)
     if vn.norm_obs:
         vn.obs_rms.mean = np.asarray(state["obs_mean"], dtype=np.float64)
         vn.obs_rms.var = np.asarray(state["obs_var"], dtype=np.float64)
@@ -234,17 +254,18 @@ class CheckpointCallback(BaseCallback):
     buffer of off-policy algorithms, and the env RNG; ``checkpoints/latest.json`` points at it.
     Keeps the last ``keep`` checkpoints."""
 
-    def __init__(self, folder: Path, every: int, venv: SB3VecEnv, normalizer=None,
-                 keep: int = 3):
+    def __init__(self, folder: Path, every: int, venv: SB3VecEnv,
+                 normalizer: VecNormalize | None = None, keep: int = 3) -> None:
         super().__init__()
         self.folder, self.every, self.keep = Path(folder), int(every), int(keep)
         self.env, self.normalizer = venv, normalizer
-        self.last = None
+        self.last: int | None = None
 
     def _on_training_start(self) -> None:
         self.last = self.model.num_timesteps
 
     def _on_rollout_start(self) -> None:
+        assert self.last is not None  # (set when training starts)
         if self.model.num_timesteps - self.last >= self.every:
             self.save()
 
@@ -252,10 +273,12 @@ class CheckpointCallback(BaseCallback):
         return True
 
     def _on_training_end(self) -> None:
+        assert self.last is not None  # (set when training starts)
         if self.model.num_timesteps > self.last:
             self.save()
 
     def save(self) -> dict:
+        """Write a checkpoint now; its entry in ``latest.json``."""
         n = int(self.model.num_timesteps)
         self.folder.mkdir(parents=True, exist_ok=True)
         model_path = self.folder / f"model_{n}.zip"
@@ -271,7 +294,7 @@ class CheckpointCallback(BaseCallback):
         if hasattr(self.model, "replay_buffer") and self.model.replay_buffer is not None:
             rb = self.folder / f"replay_{n}.pkl"
             tmp_rb = self.folder / f".replay_{n}.tmp.pkl"
-            self.model.save_replay_buffer(tmp_rb)
+            self.model.save_replay_buffer(tmp_rb)  # type: ignore[attr-defined, unused-ignore]  # (off-policy)
             tmp_rb.replace(rb)
             entry["replay_buffer"] = rb.name
         latest = read_json(self.folder / "latest.json", "checkpoint index") \
@@ -287,23 +310,32 @@ class CheckpointCallback(BaseCallback):
 
 
 class ProgressCallback(BaseCallback):
-    """A progress line on stderr (steps, %, steps/s, ETA, mean episode return) and, every
-    rollout, the shield's intervention rate, the cost rate and the tracking error in the logs
-    (TensorBoard ``rollout/``)."""
+    """A progress line on stderr (:class:`~unicycle_env.train.progress.Progress`: timesteps of
+    the requested total, %, timesteps/s, ETA, mean episode return) and, every rollout, the
+    shield's intervention rate, the cost rate and the tracking error in the logs (TensorBoard
+    ``rollout/``). The count stops at the total: SB3 finishes its last rollout (``n_steps`` ×
+    ``n_envs`` timesteps), so a run may play more, which the last line says."""
 
     def __init__(self, total: int, venv: SB3VecEnv, label: str, enabled: bool = True,
-                 stream=None):
-        import sys
-
+                 stream: TextIO | None = None) -> None:
         super().__init__()
         self.total, self.env, self.label, self.enabled = int(total), venv, label, enabled
-        self.stream = stream or sys.stderr
-        self.t0 = self.last = self.logged = time.monotonic()
-        self.start = None
+        self.stream = stream
+        self.logged = time.monotonic()
+        self.start: int | None = None
+        self.bar: Progress | None = None
 
     def _on_training_start(self) -> None:
+        from .progress import Progress
+
         self.start = self.model.num_timesteps
-        self.t0 = time.monotonic()
+        self.bar = Progress(self.label, self.total, self.start, stream=self.stream,
+                            enabled=self.enabled, unit="timesteps", note=self._return,
+                            auto_close=False)
+
+    def _return(self) -> str:
+        buf = self.model.ep_info_buffer
+        return f"mean return {np.mean([e['r'] for e in buf]):.3g}" if buf else ""
 
     def _on_rollout_end(self) -> None:
         # Off-policy rollouts can be one step long: log the shield and safety statistics over
@@ -315,29 +347,15 @@ class ProgressCallback(BaseCallback):
                 self.logger.record(f"rollout/{key}", value)
 
     def _on_step(self) -> bool:
-        now = time.monotonic()
-        if now - self.last >= (1.0 if self._tty() else 15.0):
-            self._print()
+        assert self.bar is not None  # (made when training starts)
+        self.bar.update_to(self.model.num_timesteps)
         return True
 
     def _on_training_end(self) -> None:
-        self._print(final=True)
-
-    def _tty(self) -> bool:
-        return getattr(self.stream, "isatty", lambda: False)()
-
-    def _print(self, final: bool = False) -> None:
-        if not self.enabled:
-            return
-        self.last = now = time.monotonic()
-        n = self.model.num_timesteps
-        rate = (n - self.start) / max(now - self.t0, 1e-9)
-        eta = (self.total - n) / rate if rate > 0 else float("inf")
-        buf = self.model.ep_info_buffer
-        ret = f", mean return {np.mean([e['r'] for e in buf]):.3g}" if buf else ""
-        tty = self._tty()
-        line = (f"{chr(13) if tty else ''}{self.label}: {n}/{self.total} steps "
-                f"({100 * n / max(self.total, 1):.0f} %), {rate:.0f} steps/s, "
-                f"ETA {eta:.0f} s{ret}")
-        self.stream.write(line + ("\n" if final or not tty else ""))
-        self.stream.flush()
+        n, ret = self.model.num_timesteps, self._return()
+        assert self.bar is not None  # (made when training starts)
+        if n > self.total:
+            played = f"{n} played: SB3 completes its last rollout"
+            self.bar.set_note(f"{ret}; {played}" if ret else played)
+        self.bar.update_to(n)
+        self.bar.close()

@@ -29,7 +29,7 @@ from .plugins import PLUGIN_HELP, load_plugins
 __all__ = ["type_name", "to_json", "table", "main"]
 
 
-def type_name(tp) -> str:
+def type_name(tp: object) -> str:
     """``float``, ``int``, ``tuple[float, float]``, ``float|None``, ...: an option's type as
     text (one word: a union's members are joined by ``|``)."""
     if isinstance(tp, str):
@@ -79,7 +79,7 @@ def table(infos: Sequence[ScenarioInfo]) -> str:
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle scenarios") -> int:
-    """Entry point of ``unicycle scenarios`` / ``python -m train.scenarios``."""
+    """Entry point of ``unicycle scenarios`` / ``python -m unicycle_env.train.scenarios``."""
     parser = make_parser(prog, __doc__)
     parser.add_argument("names", nargs="*", metavar="NAME",
                         help="scenarios to list (default: every registered one)")

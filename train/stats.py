@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = ["KINDS", "wilson", "bootstrap_mean", "summarise"]
 
 Z95 = 1.959963984540054
 
 KINDS = ("rate", "mean", "min", "max")
-"""The aggregation kinds of :func:`summarise` (a metric's ``kind``, :mod:`train.metrics`)."""
+"""The aggregation kinds of :func:`summarise` (a metric's ``kind``,
+:mod:`unicycle_env.train.metrics`)."""
 
 
 def wilson(successes: int, n: int) -> tuple[float, float]:
@@ -28,7 +31,8 @@ def wilson(successes: int, n: int) -> tuple[float, float]:
     return (lo, hi)
 
 
-def bootstrap_mean(values, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+def bootstrap_mean(values: Iterable[float], resamples: int = 2000,
+                   seed: int = 0) -> tuple[float, float]:
     """95 % percentile-bootstrap interval of the mean (seeded, so reproducible)."""
     v = np.asarray([x for x in values if np.isfinite(x)], dtype=float)
     if v.size == 0:
@@ -40,7 +44,7 @@ def bootstrap_mean(values, resamples: int = 2000, seed: int = 0) -> tuple[float,
     return (float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975)))
 
 
-def summarise(values, kind: str) -> dict:
+def summarise(values: ArrayLike, kind: str) -> dict:
     """``{"value", "ci95", "n"}`` over episodes: a rate (``kind="rate"``, Wilson) or a mean
     (``"mean"``, bootstrap); ``"min"`` is the mean of per-episode minima with its bootstrap
     interval, plus ``"worst"``, the smallest of them; ``"max"`` the same of maxima, ``"worst"``

@@ -80,10 +80,12 @@ import json
 import math
 import re
 import sys
+import time
 import traceback
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import tomllib
 
@@ -102,9 +104,13 @@ from .io import (
     remove_folders,
     run_record,
 )
-from .metrics import definitions, metrics, select_metrics
+from .metrics import Metric, definitions, metrics, select_metrics
 from .plugins import canonical_plugins, load_plugins, parse_conditions, parse_shields
+from .progress import duration
 from .train import TrainArgs, _scenario, train
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 __all__ = ["SweepArgs", "OUTPUTS", "TRAIN_KEYS", "EVAL_KEYS", "HEADLINE", "TIMING", "MAX_TRIALS",
            "read_sweep", "trials", "trial_name", "run_trial", "sweep", "markdown", "table_csv",
@@ -154,14 +160,14 @@ class SweepArgs:
 
 
 # --- the TOML file -----------------------------------------------------------------------------
-def _kind(tp) -> tuple[type, str]:
+def _kind(tp: Any) -> tuple[type, str]:
     args = [a for a in typing.get_args(tp) if a is not type(None)]
     tp = args[0] if args else tp
     return tp, {bool: "true or false", int: "an integer", float: "a number",
                 str: "a string"}.get(tp, tp.__name__)
 
 
-def _checked(cls, key: str, value, where: str):
+def _checked(cls: type[DataclassInstance], key: str, value: Any, where: str) -> Any:
     """``value`` of the field ``key`` of ``cls`` with its type and choices checked."""
     field = {f.name: f for f in dataclasses.fields(cls)}[key]
     tp, kind = _kind(typing.get_type_hints(cls)[key])
@@ -184,14 +190,14 @@ def _table(data: dict, key: str, where: str) -> dict:
     return dict(value)
 
 
-def _unknown(keys, allowed: Sequence[str], where: str, why: str = "") -> None:
+def _unknown(keys: Iterable[str], allowed: Sequence[str], where: str, why: str = "") -> None:
     bad = [k for k in keys if k not in allowed]
     if bad:
         raise ValueError(f"{where} has unknown key(s) {', '.join(bad)}{why}; allowed: "
                          f"{', '.join(allowed)}")
 
 
-def _owned(keys, where: str) -> str:
+def _owned(keys: Iterable[str], where: str) -> str:
     owned = [k for k in keys if k in _SWEEP_OWNED]
     if not owned:
         return ""
@@ -320,7 +326,7 @@ def read_sweep(path: str | None) -> dict:
 
 
 # --- the trials --------------------------------------------------------------------------------
-def _show(value) -> str:
+def _show(value: object) -> str:
     if isinstance(value, str):
         return value
     return json.dumps(value, separators=(",", ":"), sort_keys=True)
@@ -531,7 +537,7 @@ def _tune_trial(config: dict, specs: list[dict]) -> None:
     tune.report({"action": result.get("action", ""), "error": result.get("error", "")})
 
 
-def _tune_dirname(trial) -> str:
+def _tune_dirname(trial: Any) -> str:
     return f"trial_{trial.config['trial']}"
 
 
@@ -559,7 +565,7 @@ def _record(spec: dict, error: str | None) -> dict:
     return rec
 
 
-def _number(x, digits: str = ".4g") -> str:
+def _number(x: Any, digits: str = ".4g") -> str:
     return "–" if x is None else format(x, digits)
 
 
@@ -567,7 +573,7 @@ def _shields(records: list[dict]) -> list[str]:
     return list(dict.fromkeys(r["shield"] for rec in records for r in rec.get("eval", ())))
 
 
-def markdown(summary: dict, columns) -> str:
+def markdown(summary: dict, columns: Sequence[Metric]) -> str:
     """``sweep.md``: one row per trial, its grid values, steps, mean return and the
     ``columns`` metrics per filter (95 % intervals)."""
     records = summary["trials"]
@@ -619,7 +625,8 @@ def table_csv(summary: dict) -> str:
     return buf.getvalue()
 
 
-def _write(out: Path, options: dict, specs: list[dict], errors: dict, columns) -> dict:
+def _write(out: Path, options: dict, specs: list[dict], errors: dict,
+           columns: Sequence[Metric]) -> dict:
     summary = {**run_record("sweep", options),
                "trials": [_record(s, errors.get(s["index"])) for s in specs],
                "columns": [m.name for m in columns],
@@ -643,6 +650,7 @@ def sweep(args: SweepArgs) -> dict:
     check_minimums(args)
     check_ray_options(args.ray, args.workers)
     options = read_sweep(args.config)
+    assert args.config is not None  # (read_sweep refuses a missing --config)
     trial_list = trials(options)
     out_dir = Path(args.out).absolute()  # Tune and the workers may run elsewhere
     specs = []
@@ -676,6 +684,15 @@ def sweep(args: SweepArgs) -> dict:
     where = "here" if args.ray is None else f"on Ray ({args.ray})"
     if pending:
         _say(f"sweep: {len(pending)} of {n} trials to run {where}")
+    started, finished = time.monotonic(), [0]
+
+    def so_far() -> str:
+        """``sweep: 3/8 trials (38 %), 5:02 elapsed, ETA 8:20`` (this run's trials)."""
+        k, left = finished[0], len(pending)
+        elapsed = time.monotonic() - started
+        eta = duration(elapsed * (left - k) / k) if k < left else None
+        return (f"sweep: {k}/{left} trials ({math.floor(100 * k / max(left, 1))} %), "
+                f"{duration(elapsed)} elapsed" + (f", ETA {eta}" if eta else ""))
 
     def done(spec: dict, result: dict) -> None:
         if result.get("error"):
@@ -686,7 +703,8 @@ def sweep(args: SweepArgs) -> dict:
             rec = _record(spec, None)
             what = (f"{result.get('action')} ({_number(rec.get('timesteps'), 'd')} steps, mean "
                     f"return {_number(rec.get('mean_episode_return_last_100'))})")
-        _say(f"trial {spec['index'] + 1}/{n} {spec['name']}: {what}")
+        finished[0] += 1
+        _say(f"trial {spec['index'] + 1}/{n} {spec['name']}: {what}; {so_far()}")
         _write(out, options, specs, errors, columns)
 
     if args.ray is None:
@@ -698,13 +716,15 @@ def sweep(args: SweepArgs) -> dict:
     return summary
 
 
-def _run_tune(pending: list[dict], args: SweepArgs, out: Path, done) -> None:
+def _run_tune(pending: list[dict], args: SweepArgs, out: Path,
+              done: Callable[[dict, dict], None]) -> None:
     """The pending trials as Ray Tune trials; ``done(spec, result)`` as each reports."""
     import ray
     from ray import tune
 
     from .distributed import init_ray
 
+    assert args.ray is not None  # (Tune runs with --ray)
     init_ray(args.ray, args.workers)
     cap = args.workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
     reported: set[int] = set()
@@ -729,7 +749,7 @@ def _run_tune(pending: list[dict], args: SweepArgs, out: Path, done) -> None:
                                   failure_config=tune.FailureConfig(max_failures=MAX_RETRIES)))
     with contextlib.redirect_stdout(sys.stderr):  # Tune's banner; stdout keeps the table
         results = tuner.fit()
-    for result in results:
+    for result in results:  # type: ignore[attr-defined, unused-ignore]  # (a ResultGrid iterates its results)
         k = result.config["trial"]
         if result.error is not None and k not in reported:
             reported.add(k)
@@ -743,6 +763,7 @@ def build_parser(prog: str = "unicycle sweep") -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle sweep") -> int:
+    """Entry point of ``unicycle sweep`` / ``python -m unicycle_env.train.sweep``."""
     args = parse_into(SweepArgs, build_parser(prog), argv)
 
     def run() -> int:

@@ -1,15 +1,16 @@
 """``unicycle train``: Stable-Baselines3 PPO, SAC or TD3 on the tracking task, shielded or not;
 or, with ``--engine benchmarl``, BenchMARL's MAPPO, IPPO or MASAC with every vehicle learning
-(:mod:`train.marl`: the run folder also holds ``policy.pt``, ``curve.json``, ``curve.png`` and
-BenchMARL's experiment in ``benchmarl/``; ``--timesteps`` then counts frames — world steps —
-rounded up to whole batches of ``--n-envs`` × 100, and ``--hp`` takes BenchMARL's keys).
+(:mod:`unicycle_env.train.marl`: the run folder also holds ``policy.pt``, ``curve.json``,
+``curve.png`` and BenchMARL's experiment in ``benchmarl/``; ``--timesteps`` then counts frames —
+world steps — rounded up to whole batches of ``--n-envs`` × 100, and ``--hp`` takes BenchMARL's
+keys).
 
 ``unicycle train --algo ppo --env circle --shield none --timesteps 200000 --n-envs 8 --seed 0
 --out runs/ppo``. ``--env`` is a scenario name (see ``unicycle eval --help``) or the Gymnasium
 id ``unicycle_env/Tracking-v0`` (its default scenario). ``--agents all`` trains one policy
 shared by every vehicle of the scenario (parameter sharing: all vehicles of all ``--n-envs``
-worlds are one SB3 VecEnv, see :mod:`train.sb3`); ``--agents ego`` (default) trains vehicle 0
-while the others run law (10) with their scenario shields.
+worlds are one SB3 VecEnv, see :mod:`unicycle_env.train.sb3`); ``--agents ego`` (default) trains
+vehicle 0 while the others run law (10) with their scenario shields.
 
 With ``--shield avoidance`` (alias ``on``) the learning vehicles' actions pass through the
 avoidance law (16) inside every env step — or through any registered safety filter
@@ -17,8 +18,8 @@ avoidance law (16) inside every env step — or through any registered safety fi
 shield and learns what it lets through (``args.json`` and ``run.json`` record ``"shield"`` and
 ``"trained_through_shield"``).
 
-Hyperparameters: the per-algorithm table :data:`train.sb3.DEFAULTS`, then a TOML or JSON file
-(``--config FILE``: a flat table, or one table per algorithm such as ``[ppo]``), then
+Hyperparameters: the per-algorithm table :data:`unicycle_env.train.sb3.DEFAULTS`, then a TOML or
+JSON file (``--config FILE``: a flat table, or one table per algorithm such as ``[ppo]``), then
 ``--hp KEY=VALUE`` (a TOML value: ``--hp learning_rate=1e-4 --hp net_arch=[128,128]``); unknown
 keys are errors. Scenario options: ``--option KEY=VALUE`` (``--option n_agents=4``).
 
@@ -51,6 +52,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import tomllib
 
@@ -84,6 +86,11 @@ from .plugins import (
     plugin_fingerprints,
 )
 
+if TYPE_CHECKING:
+    from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+
+    from .sb3 import SB3VecEnv
+
 __all__ = ["TrainArgs", "OUTPUTS", "train", "main"]
 
 OUTPUTS = ("args.json", "run.json", "model.zip", "normalization.json", "checkpoints/latest.json",
@@ -93,7 +100,8 @@ OUTPUTS = ("args.json", "run.json", "model.zip", "normalization.json", "checkpoi
 
 MARL_OUTPUTS = ("policy.pt", "curve.json", "curve.png", "benchmarl/*/config.pkl",
                 "benchmarl/*/checkpoints/checkpoint_*.pt")
-"""The files a BenchMARL run adds (:mod:`train.marl`; its experiment is in ``benchmarl/``)."""
+"""The files a BenchMARL run adds (:mod:`unicycle_env.train.marl`; its experiment is in
+``benchmarl/``)."""
 
 ENV_ID = "unicycle_env/Tracking-v0"
 
@@ -195,7 +203,8 @@ def _scenario(env: str) -> str:
     return env
 
 
-def make_training_env(options: dict, hp: dict):
+def make_training_env(options: dict, hp: dict,
+                      ) -> tuple[VecEnv, SB3VecEnv, VecNormalize | None]:
     """``(vec_env, sb3_vec, normalizer)`` for the saved options of a run."""
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
@@ -215,7 +224,7 @@ def make_training_env(options: dict, hp: dict):
                              termination_discount=(float(hp["gamma"]) if options.get(
                                  "termination_penalty") else 1.0))
     sb = SB3VecEnv(venv)
-    env = VecMonitor(sb)
+    env: VecEnv = VecMonitor(sb)
     normalizer = None
     if hp["normalize_obs"] or hp["normalize_reward"]:
         normalizer = env = VecNormalize(env, norm_obs=hp["normalize_obs"],
@@ -396,7 +405,7 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
            "shield": options["shield"],
            "trained_through_shield": options["trained_through_shield"],
            "action_type": options["action_type"], "n_neighbours": options["n_neighbours"],
-           "observation_dim": int(env.observation_space.shape[0]),
+           "observation_dim": int(env.observation_space.shape[0]),  # type: ignore[index, unused-ignore]  # (Box)
            "timesteps": int(model.num_timesteps), "wall_time_s": wall,
            "fps": (model.num_timesteps - start) / max(wall, 1e-9),
            "normalized": normalizer is not None,
@@ -410,7 +419,8 @@ def _tensorboard_dir(out: Path) -> str | None:
     try:
         import tensorboard  # noqa: F401
     except ImportError:
-        print("tensorboard is not installed (pip install -e .[learn]); no TensorBoard logs",
+        print("tensorboard is not installed (pip install -c constraints.txt -e '.[learn]'); "
+              "no TensorBoard logs",
               file=sys.stderr)
         return None
     return str(out / "tb")
@@ -435,6 +445,7 @@ def _given(prog: str, argv: Sequence[str] | None) -> frozenset:
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "unicycle train") -> int:
+    """Entry point of ``unicycle train`` / ``python -m unicycle_env.train.train``."""
     parser = build_parser(prog)
     ns = parser.parse_args(argv)
     args = parse_into(TrainArgs, parser, argv)

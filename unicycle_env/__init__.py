@@ -5,6 +5,8 @@ Avoidance for Nonholonomic Vehicles with Acceleration Constraints and Limited Se
 The physics lives once, in :mod:`unicycle_env.dynamics`.
 """
 
+from types import ModuleType as _ModuleType
+
 import gymnasium as _gym
 
 from .errors import OptionError
@@ -27,7 +29,7 @@ if "unicycle_env/Tracking-v0" not in _gym.registry:
 
 
 
-def __getattr__(name: str):
+def __getattr__(name: str) -> _ModuleType:
     # ``unicycle_env.multi_v0`` is imported on first use: the envs import ``safety``, which
     # imports ``unicycle_env.params``, so an eager import here would be circular.
     if name == "multi_v0":

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = ["ACTION_TYPES", "square_to_disc", "disc_to_square", "square_to_disc_terms",
            "disc_to_square_terms", "disc_scale", "clip_to_disc", "acceleration_action",
@@ -27,7 +28,7 @@ _DISC_TOL = 1e-14
 _SCALE_TINY = 1e-300
 
 
-def disc_scale(n, radius):
+def disc_scale(n: float | np.ndarray, radius: float | np.ndarray) -> float | np.ndarray:
     """Factor that projects a vector of norm ``n`` onto the disc of ``radius``: exactly 1
     within a relative ``1e-14`` of the rim or inside (so the projection is idempotent)."""
     outside = 1.0 * (n > radius * (1.0 + _DISC_TOL))
@@ -36,7 +37,7 @@ def disc_scale(n, radius):
     return outside * (radius / np.maximum(n, np.maximum(radius, _SCALE_TINY))) + (1.0 - outside)
 
 
-def clip_to_disc(u: np.ndarray, radius) -> np.ndarray:
+def clip_to_disc(u: ArrayLike, radius: float | np.ndarray) -> np.ndarray:
     """Project u onto the disc ``‖u‖ <= radius``; exactly the identity inside it.
 
     Vectors within a relative ``1e-14`` of the rim are left as they are, so that the projection
@@ -44,36 +45,39 @@ def clip_to_disc(u: np.ndarray, radius) -> np.ndarray:
     """
     u = np.asarray(u, dtype=float)
     n = np.sqrt(u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1])
-    return u * disc_scale(n, np.asarray(radius, dtype=float))[..., None]
+    # (n is a numpy scalar for one vector: np.asarray makes the factor a 0-d array either way)
+    return u * np.asarray(disc_scale(n, np.asarray(radius, dtype=float)))[..., None]
 
 
-def square_to_disc_terms(a1, a2):
+def square_to_disc_terms(a1: float | np.ndarray, a2: float | np.ndarray,
+                         ) -> tuple[float | np.ndarray, float | np.ndarray]:
     """:func:`square_to_disc` elementwise on the two components (the one copy)."""
     n2 = np.sqrt(a1 * a1 + a2 * a2)
     f = np.maximum(np.abs(a1), np.abs(a2)) / np.maximum(n2, _TINY)
     return a1 * f, a2 * f
 
 
-def disc_to_square_terms(u1, u2):
+def disc_to_square_terms(u1: float | np.ndarray, u2: float | np.ndarray,
+                         ) -> tuple[float | np.ndarray, float | np.ndarray]:
     """:func:`disc_to_square` elementwise on the two components (the one copy)."""
     ninf = np.maximum(np.abs(u1), np.abs(u2))
     f = np.sqrt(u1 * u1 + u2 * u2) / np.maximum(ninf, _TINY)
     return u1 * f, u2 * f
 
 
-def square_to_disc(a: np.ndarray) -> np.ndarray:
+def square_to_disc(a: ArrayLike) -> np.ndarray:
     """Radial map of the unit square onto the unit disc, ``a ‖a‖_∞/‖a‖₂`` (0 at 0)."""
     a = np.asarray(a, dtype=float)
     return np.stack(square_to_disc_terms(a[..., 0], a[..., 1]), axis=-1)
 
 
-def disc_to_square(u: np.ndarray) -> np.ndarray:
+def disc_to_square(u: ArrayLike) -> np.ndarray:
     """Inverse of :func:`square_to_disc`: the unit disc onto the unit square."""
     u = np.asarray(u, dtype=float)
     return np.stack(disc_to_square_terms(u[..., 0], u[..., 1]), axis=-1)
 
 
-def acceleration_action(u: np.ndarray, mu_bar) -> np.ndarray:
+def acceleration_action(u: ArrayLike, mu_bar: float | np.ndarray) -> np.ndarray:
     """The ``"acceleration"`` action in ``[-1, 1]²`` that asks for the input u [m/s^2].
 
     u is first projected onto ‖u‖ <= mu_bar (direction kept), then mapped by
@@ -83,7 +87,7 @@ def acceleration_action(u: np.ndarray, mu_bar) -> np.ndarray:
     return np.clip(disc_to_square(clip_to_disc(u, mu[..., 0]) / mu), -1.0, 1.0)
 
 
-def check_action(action, shape: tuple[int, ...], name: str = "action",
+def check_action(action: ArrayLike, shape: tuple[int, ...], name: str = "action",
                  clip: bool = True) -> np.ndarray:
     """Validate an action and clip it to ``[-1, 1]`` (``clip=False``: unclipped, for a caller
     whose world step clips it); ``ValueError`` on a wrong shape, a dtype that is not real

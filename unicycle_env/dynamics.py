@@ -16,10 +16,10 @@ the tables and the torque bound is ``ω̇ = l(τ_R − τ_L)/(ρJ)``, used here;
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
-
-from .params import VehicleParams
+from numpy.typing import ArrayLike
 
 __all__ = [
     "rhs",
@@ -41,15 +41,58 @@ __all__ = [
     "rk4",
     "step_torque_hold",
     "step_input_hold",
+    "VehicleLike",
 ]
 
 
-def _split(state: np.ndarray):
+class VehicleLike(Protocol):
+    """The vehicle parameters the functions below read: a
+    :class:`~unicycle_env.params.VehicleParams` (one vehicle's numbers, or ``(N,)`` arrays of a
+    stack), or any object with these attributes (the numpy stages' packed table)."""
+
+    @property
+    def rho(self) -> float | np.ndarray:
+        """Wheel radius ρ [m]."""
+        ...
+
+    @property
+    def m(self) -> float | np.ndarray:
+        """Mass [kg]."""
+        ...
+
+    @property
+    def l(self) -> float | np.ndarray:
+        """Distance between the wheels [m]."""
+        ...
+
+    @property
+    def J(self) -> float | np.ndarray:
+        """Moment of inertia [kg m^2]."""
+        ...
+
+    @property
+    def M(self) -> float | np.ndarray:
+        """Wheel torque bound [N m]."""
+        ...
+
+    @property
+    def k(self) -> float | np.ndarray:
+        """Damping gain of the pre-compensation (2) [1/s]."""
+        ...
+
+    @property
+    def L(self) -> float | np.ndarray:
+        """Offset of the front point, L = F/tau_max [m]."""
+        ...
+
+
+def _split(state: ArrayLike,
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     state = np.asarray(state, dtype=float)
     return state[..., 0], state[..., 1], state[..., 2], state[..., 3], state[..., 4]
 
 
-def rhs(state: np.ndarray, torques: np.ndarray, p: VehicleParams) -> np.ndarray:
+def rhs(state: np.ndarray, torques: np.ndarray, p: VehicleLike) -> np.ndarray:
     """Right-hand side of the dynamics (1) driven by wheel torques.
 
     Args:
@@ -69,7 +112,11 @@ def rhs(state: np.ndarray, torques: np.ndarray, p: VehicleParams) -> np.ndarray:
     return out
 
 
-def rhs_terms(phi, v, omega, tau_l, tau_r, rho, m, l, J):
+def rhs_terms(phi: float | np.ndarray, v: float | np.ndarray, omega: float | np.ndarray,
+              tau_l: float | np.ndarray, tau_r: float | np.ndarray, rho: float | np.ndarray,
+              m: float | np.ndarray, l: float | np.ndarray, J: float | np.ndarray,
+              ) -> tuple[float | np.ndarray, float | np.ndarray, float | np.ndarray,
+                         float | np.ndarray, float | np.ndarray]:
     """The five components of (1) — ẋ, ẏ, φ̇, v̇, ω̇ — elementwise on scalars or arrays.
 
     The one copy of (1): :func:`rhs` applies it to state arrays and the compiled integrator
@@ -79,7 +126,8 @@ def rhs_terms(phi, v, omega, tau_l, tau_r, rho, m, l, J):
             l * (tau_r - tau_l) / (rho * J))
 
 
-def rhs_linearised(state: np.ndarray, f: np.ndarray, tau: np.ndarray, k) -> np.ndarray:
+def rhs_linearised(state: np.ndarray, f: float | np.ndarray, tau: float | np.ndarray,
+                   k: float | np.ndarray) -> np.ndarray:
     """Right-hand side of the pre-compensated dynamics (3) with inputs f [m/s^2], τ [rad/s^2]."""
     _, _, phi, v, omega = _split(state)
     return np.stack(
@@ -87,8 +135,8 @@ def rhs_linearised(state: np.ndarray, f: np.ndarray, tau: np.ndarray, k) -> np.n
     )
 
 
-def wheel_torques(state: np.ndarray, f: np.ndarray, tau: np.ndarray,
-                  p: VehicleParams) -> np.ndarray:
+def wheel_torques(state: np.ndarray, f: float | np.ndarray, tau: float | np.ndarray,
+                  p: VehicleLike) -> np.ndarray:
     """Wheel torques (2) from the new inputs f [m/s^2] and τ [rad/s^2]; returns ``(..., 2)`` [N m].
 
     ``τ_R = ρm/2 (f − kv) + ρJ/(2l) (τ − kω)``, ``τ_L = ρm/2 (f − kv) − ρJ/(2l) (τ − kω)``.
@@ -100,14 +148,18 @@ def wheel_torques(state: np.ndarray, f: np.ndarray, tau: np.ndarray,
     return out
 
 
-def wheel_terms(v, omega, f, tau, rho, m, J, l, k):
+def wheel_terms(v: float | np.ndarray, omega: float | np.ndarray, f: float | np.ndarray,
+                tau: float | np.ndarray, rho: float | np.ndarray, m: float | np.ndarray,
+                J: float | np.ndarray, l: float | np.ndarray, k: float | np.ndarray,
+                ) -> tuple[float | np.ndarray, float | np.ndarray]:
     """(2) elementwise: ``(τ_L, τ_R)`` [N m] from f [m/s^2], τ [rad/s^2] (the one copy)."""
     linear = 0.5 * rho * m * (f - k * v)
     angular = 0.5 * rho * J / l * (tau - k * omega)
     return linear - angular, linear + angular
 
 
-def force_torque(state: np.ndarray, torques: np.ndarray, p: VehicleParams):
+def force_torque(state: np.ndarray, torques: np.ndarray,
+                 p: VehicleLike) -> tuple[float | np.ndarray, float | np.ndarray]:
     """Exact inverse of (2): ``(f, τ)`` [m/s^2, rad/s^2] from wheel torques ``(..., 2)`` [N m]."""
     _, _, _, v, omega = _split(state)
     torques = np.asarray(torques, dtype=float)
@@ -115,14 +167,17 @@ def force_torque(state: np.ndarray, torques: np.ndarray, p: VehicleParams):
                               p.k)
 
 
-def force_torque_terms(v, omega, tau_l, tau_r, rho, m, J, l, k):
+def force_torque_terms(v: float | np.ndarray, omega: float | np.ndarray, tau_l: float | np.ndarray,
+                       tau_r: float | np.ndarray, rho: float | np.ndarray, m: float | np.ndarray,
+                       J: float | np.ndarray, l: float | np.ndarray, k: float | np.ndarray,
+                       ) -> tuple[float | np.ndarray, float | np.ndarray]:
     """Inverse of (2) elementwise: ``(f, τ)`` from wheel torques (the one copy)."""
     f = (tau_r + tau_l) / (rho * m) + k * v
     tau = l * (tau_r - tau_l) / (rho * J) + k * omega
     return f, tau
 
 
-def front_point(state: np.ndarray, L) -> np.ndarray:
+def front_point(state: np.ndarray, L: float | np.ndarray) -> np.ndarray:
     """Front point (4), ``z = [x + L cos φ, y + L sin φ]`` [m]; returns ``(..., 2)``."""
     x, y, phi, _, _ = _split(state)
     out = np.empty(np.shape(x) + (2,))
@@ -130,18 +185,20 @@ def front_point(state: np.ndarray, L) -> np.ndarray:
     return out
 
 
-def front_terms(x, y, phi, L):
+def front_terms(x: float | np.ndarray, y: float | np.ndarray, phi: float | np.ndarray,
+                L: float | np.ndarray) -> tuple[float | np.ndarray, float | np.ndarray]:
     """(4) elementwise: the front point ``(z_1, z_2)`` [m] (the one copy)."""
     return x + L * np.cos(phi), y + L * np.sin(phi)
 
 
-def front_velocity_terms(phi, v, omega, L):
+def front_velocity_terms(phi: float | np.ndarray, v: float | np.ndarray, omega: float | np.ndarray,
+                         L: float | np.ndarray) -> tuple[float | np.ndarray, float | np.ndarray]:
     """Elementwise ``ż = (v cos φ − Lω sin φ, v sin φ + Lω cos φ)`` [m/s] (the one copy)."""
     c, s = np.cos(phi), np.sin(phi)
     return v * c - L * omega * s, v * s + L * omega * c
 
 
-def front_velocity(state: np.ndarray, L) -> np.ndarray:
+def front_velocity(state: np.ndarray, L: float | np.ndarray) -> np.ndarray:
     """Velocity of the front point, ``ż = [v cos φ − Lω sin φ, v sin φ + Lω cos φ]`` [m/s]."""
     _, _, phi, v, omega = _split(state)
     out = np.empty(np.broadcast_shapes(np.shape(v), np.shape(L)) + (2,))
@@ -149,7 +206,8 @@ def front_velocity(state: np.ndarray, L) -> np.ndarray:
     return out
 
 
-def linearising_input(state: np.ndarray, u: np.ndarray, L):
+def linearising_input(state: np.ndarray, u: np.ndarray,
+                      L: float | np.ndarray) -> tuple[float | np.ndarray, float | np.ndarray]:
     """The input–output linearising map (5): ``(f, τ)`` from the linearised input u [m/s^2].
 
     ``f = u₁ cos φ + u₂ sin φ + Lω²`` and ``Lτ = −u₁ sin φ + u₂ cos φ − vω`` (the closed form of
@@ -160,7 +218,9 @@ def linearising_input(state: np.ndarray, u: np.ndarray, L):
     return linearising_terms(phi, v, omega, u[..., 0], u[..., 1], L)
 
 
-def linearising_terms(phi, v, omega, u1, u2, L):
+def linearising_terms(phi: float | np.ndarray, v: float | np.ndarray, omega: float | np.ndarray,
+                      u1: float | np.ndarray, u2: float | np.ndarray, L: float | np.ndarray,
+                      ) -> tuple[float | np.ndarray, float | np.ndarray]:
     """(5) elementwise: ``(f, τ)`` from u (the one copy)."""
     c, s = np.cos(phi), np.sin(phi)
     f = u1 * c + u2 * s + L * omega * omega
@@ -168,7 +228,9 @@ def linearising_terms(phi, v, omega, u1, u2, L):
     return f, tau
 
 
-def linearised_terms(phi, v, omega, f, tau, L):
+def linearised_terms(phi: float | np.ndarray, v: float | np.ndarray, omega: float | np.ndarray,
+                     f: float | np.ndarray, tau: float | np.ndarray, L: float | np.ndarray,
+                     ) -> tuple[float | np.ndarray, float | np.ndarray]:
     """Inverse of (5) elementwise: u from ``(f, τ)`` (the one copy)."""
     c, s = np.cos(phi), np.sin(phi)
     a = f - L * omega * omega
@@ -176,13 +238,14 @@ def linearised_terms(phi, v, omega, f, tau, L):
     return a * c - b * s, a * s + b * c
 
 
-def linearised_input(state: np.ndarray, f: np.ndarray, tau: np.ndarray, L) -> np.ndarray:
+def linearised_input(state: np.ndarray, f: float | np.ndarray, tau: float | np.ndarray,
+                     L: float | np.ndarray) -> np.ndarray:
     """Exact inverse of (5): the linearised input u [m/s^2], ``(..., 2)``, realised by (f, τ)."""
     _, _, phi, v, omega = _split(state)
     return np.stack(linearised_terms(phi, v, omega, f, tau, L), axis=-1)
 
 
-def saturate(torques: np.ndarray, M):
+def saturate(torques: ArrayLike, M: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Actuator saturation: clip wheel torques to ``[-M, M]`` [N m].
 
     Returns:
@@ -195,7 +258,8 @@ def saturate(torques: np.ndarray, M):
     return clipped, np.any(clipped != torques, axis=-1)
 
 
-def rk4(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, dt: float, substeps: int = 1):
+def rk4(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, dt: float,
+        substeps: int = 1) -> np.ndarray:
     """Classical fourth-order Runge–Kutta for the autonomous ``ẋ = f(x)`` over ``dt`` [s].
 
     The one integrator of the package. Inputs are held by ``f`` (a zero-order hold over the
@@ -213,7 +277,8 @@ def rk4(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, dt: float, substep
     return x
 
 
-def step_torque_hold(state, torques, p: VehicleParams, dt: float, substeps: int = 1):
+def step_torque_hold(state: ArrayLike, torques: ArrayLike, p: VehicleLike, dt: float,
+                     substeps: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Advance (1) by ``dt`` [s] with wheel torques held constant (zero-order hold).
 
     The torques are saturated at ±M first. Returns ``(next_state, applied_torques, saturated)``.
@@ -226,16 +291,17 @@ def step_torque_hold(state, torques, p: VehicleParams, dt: float, substeps: int 
     return nxt, applied, saturated
 
 
-def step_input_hold(state, u, p: VehicleParams, dt: float, substeps: int = 1):
+def step_input_hold(state: ArrayLike, u: ArrayLike, p: VehicleLike, dt: float,
+                    substeps: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Advance (1) by ``dt`` [s] holding the linearised input u, with (5) and (2) re-evaluated
     at every RK4 stage (an inner loop at the physics rate) and torques saturated at ±M there.
 
     Returns ``(next_state, saturated)`` where ``saturated`` flags any stage that clipped.
     """
     u = np.asarray(u, dtype=float)
-    flags = []
+    flags: list[np.ndarray] = []
 
-    def f(x):
+    def f(x: np.ndarray) -> np.ndarray:
         force, tau = linearising_input(x, u, p.L)
         applied, sat = saturate(wheel_torques(x, force, tau, p), p.M)
         flags.append(sat)

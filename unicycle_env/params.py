@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import numbers
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -31,7 +32,7 @@ every derived bound (F, tau_max, L, mu_bar, eta and the design's products of the
 and non-zero in double precision (beyond it, ``unicycle design --m 1e300`` divided by zero)."""
 
 
-def _describe(value) -> str:
+def _describe(value: object) -> str:
     """A one-line description of a rejected value (arrays by dtype and shape)."""
     if isinstance(value, np.ndarray) and value.ndim > 0:
         return f"an array of dtype {value.dtype} and shape {value.shape}"
@@ -40,7 +41,7 @@ def _describe(value) -> str:
     return f"{text} ({type(value).__name__})"
 
 
-def _first(value, bad) -> str:
+def _first(value: Any, bad: Any) -> str:
     """The value, or for arrays the first entry where ``bad`` holds, as one line."""
     if np.ndim(value) == 0:
         return repr(value)
@@ -74,13 +75,13 @@ class VehicleParams:
             (then mu_bar <= 0 and no admissible input exists, Remark 2.1).
     """
 
-    m: float
-    l: float
-    rho: float
-    J: float
-    M: float
-    k: float
-    d: float = 0.33
+    m: float | np.ndarray
+    l: float | np.ndarray
+    rho: float | np.ndarray
+    J: float | np.ndarray
+    M: float | np.ndarray
+    k: float | np.ndarray
+    d: float | np.ndarray = 0.33
 
     def __post_init__(self) -> None:
         lo, hi = PARAM_RANGE
@@ -116,22 +117,22 @@ class VehicleParams:
 
     # --- derived bounds (Section 2, Remark 2.1, Theorem 5.1) -------------------------------
     @property
-    def F(self):
+    def F(self) -> float | np.ndarray:
         """Bound on the control force input, |f| <= F = M/(2mρ) (Lemma 2.1) [m/s^2]."""
         return self.M / (2.0 * self.m * self.rho)
 
     @property
-    def tau_max(self):
+    def tau_max(self) -> float | np.ndarray:
         """Bound on the control torque input, |τ| <= lM/(2Jρ) (the paper's T) [1/s^2]."""
         return self.l * self.M / (2.0 * self.J * self.rho)
 
     @property
-    def L(self):
+    def L(self) -> float | np.ndarray:
         """Offset of the front point z from the centroid, L = F/tau_max (Remark 2.1) [m]."""
         return self.F / self.tau_max
 
     @property
-    def mu_bar(self):
+    def mu_bar(self) -> float | np.ndarray:
         """Bound on the linearised input, ‖u‖ <= mu_bar = F(1 - tau_max/k^2) (Remark 2.1) [m/s^2].
 
         The misprint ``F(1 - Tk^2)`` of Theorem 5.1 is read as ``F(1 - T/k^2)`` (notes §3).
@@ -139,22 +140,22 @@ class VehicleParams:
         return self.F * (1.0 - self.tau_max / self.k**2)
 
     @property
-    def eta(self):
+    def eta(self) -> float | np.ndarray:
         """Bound on the front-point speed, ‖ż‖ <= eta = mu_bar/k (Lemma 2.2) [m/s]."""
         return self.mu_bar / self.k
 
     @property
-    def v_max(self):
+    def v_max(self) -> float | np.ndarray:
         """Bound on the linear (centroid) speed, |v| <= F/k (Lemma 2.1) [m/s]."""
         return self.F / self.k
 
     @property
-    def omega_max(self):
+    def omega_max(self) -> float | np.ndarray:
         """Bound on the angular speed, |ω| <= tau_max/k (Lemma 2.1) [rad/s]."""
         return self.tau_max / self.k
 
     @property
-    def centroid_speed_bound(self):
+    def centroid_speed_bound(self) -> float | np.ndarray:
         """Bound on ‖ż^c‖ = |v| for a vehicle driven by the bounded law [m/s].
 
         ‖ż‖² = v² + L²ω² gives |v| <= ‖ż‖ <= eta (Lemma 2.2), and Lemma 2.1 gives |v| <= F/k;
@@ -164,7 +165,7 @@ class VehicleParams:
         return np.minimum(self.eta, self.v_max)
 
     @property
-    def r_star(self):
+    def r_star(self) -> float | np.ndarray:
         """Antitarget radius against an equal body, r* = d + L (Example 1) [m].
 
         Example 1 prints ``r* = d + L = 0.443`` m with d = 0.33 m and L = 0.123 m, whose sum is
@@ -206,7 +207,7 @@ class VehicleParams:
         return cls(**{name: np.array([float(getattr(v, name)) for v in vehicles])
                       for name in _FIELDS})
 
-    def __getitem__(self, index) -> VehicleParams:
+    def __getitem__(self, index: int | slice | Sequence[int] | np.ndarray) -> VehicleParams:
         """Select vehicles of a stacked batch (numpy indexing)."""
         return type(self)(**{name: np.asarray(getattr(self, name))[index] for name in _FIELDS})
 

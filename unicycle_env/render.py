@@ -9,9 +9,15 @@ matplotlib is imported only when a frame is drawn.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from .world import MOVING, World
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
 
 __all__ = ["Renderer", "draw_world"]
 
@@ -21,10 +27,13 @@ COLORS = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:b
 
 def _design_radii(world: World, i: int) -> tuple[float, float, float]:
     d = world.designs[i].get("moving") or world.designs[i].get("static")
+    assert d is not None  # (every vehicle has a moving or a static design)
     return d.R, d.r_bar, d.r
 
 
-def draw_world(ax, world: World, b: int = 0, trails=None, show_estimates: bool = True) -> None:
+def draw_world(ax: Axes, world: World, b: int = 0,
+               trails: Sequence[Sequence[tuple[float, float, float, float]]] | None = None,
+               show_estimates: bool = True) -> None:
     """Draw world ``b`` of ``world`` on a matplotlib axes (see the module docstring)."""
     from matplotlib.patches import Circle as Disc
     from matplotlib.patches import Polygon
@@ -89,8 +98,8 @@ def draw_world(ax, world: World, b: int = 0, trails=None, show_estimates: bool =
 class Renderer:
     """Keeps trails and a figure for one world; ``render()`` returns an RGB frame or shows it."""
 
-    def __init__(self, world: World, mode: str = "rgb_array", b: int = 0, size=(6.0, 6.0),
-                 dpi: int = 80):
+    def __init__(self, world: World, mode: str = "rgb_array", b: int = 0,
+                 size: tuple[float, float] = (6.0, 6.0), dpi: int = 80) -> None:
         import matplotlib
 
         if mode == "rgb_array":
@@ -114,21 +123,26 @@ class Renderer:
         self.reset()
 
     def reset(self) -> None:
-        self.trails = [[] for _ in range(self.world.N)]
+        """Start the trails afresh (a new episode) from the current state."""
+        self.trails: list[list[tuple[float, float, float, float]]] = [
+            [] for _ in range(self.world.N)]
         self.record()
 
     def record(self) -> None:
+        """Append the current front points and centroids [m] to the trails."""
         z = self.world.front_points()[self.b]
         c = self.world.state[self.b, :, :2]
         for i in range(self.world.N):
             self.trails[i].append((z[i, 0], z[i, 1], c[i, 0], c[i, 1]))
 
-    def render(self):
+    def render(self) -> np.ndarray | None:
+        """The frame as an ``(H, W, 3)`` uint8 RGB array (``"rgb_array"``), or drawn in the
+        window (``"human"``: None)."""
         self.ax.clear()
         draw_world(self.ax, self.world, self.b, self.trails)
         self.fig.canvas.draw()
         if self.mode == "rgb_array":
-            buf = np.asarray(self.fig.canvas.buffer_rgba())
+            buf = np.asarray(self.fig.canvas.buffer_rgba())  # type: ignore[attr-defined]  # (Agg)
             return buf[..., :3].copy()
         if self.interactive:
             import matplotlib.pyplot as plt
@@ -137,6 +151,7 @@ class Renderer:
         return None
 
     def close(self) -> None:
+        """Close the window (``"human"``)."""
         if self.mode == "human":
             import matplotlib.pyplot as plt
 

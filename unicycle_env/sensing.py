@@ -3,8 +3,8 @@
 Assumption 4.2 of the paper: the estimate is ``ẑ_j = z_j^c + d_ij`` with ``‖d_ij‖ <= Δ_ij``. A
 :class:`SensingModel` describes the error sources — delay (24), noise, quantisation, dropouts —
 and :meth:`SensingModel.error_bound` gives the Δ they imply for another agent whose centroid
-speed is bounded by ``other_speed`` [m/s]; :mod:`safety.design` consumes it (notes §3: Δ is
-derived from the model, never typed in).
+speed is bounded by ``other_speed`` [m/s]; :mod:`unicycle_env.safety.design` consumes it (notes §3:
+Δ is derived from the model, never typed in).
 """
 
 from __future__ import annotations
@@ -89,7 +89,8 @@ class SensingModel:
 
 
 # --- the error sources, elementwise (the numpy world and the compiled step both call these) ---
-def disc_noise_terms(radius, u, turn):
+def disc_noise_terms(radius: float | np.ndarray, u: float | np.ndarray, turn: float | np.ndarray,
+                     ) -> tuple[float | np.ndarray, float | np.ndarray]:
     """A point uniform in the disc of ``radius`` [m] from ``u`` and ``turn`` uniform in
     [0, 1): ``radius·√u·(cos φ, sin φ)`` at the angle ``φ = −π + 2π·turn`` [rad] (for a uniform
     ``turn`` the angle is ``rng.uniform(-π, π)``'s, bit for bit)."""
@@ -98,7 +99,8 @@ def disc_noise_terms(radius, u, turn):
     return rad * np.cos(angle), rad * np.sin(angle)
 
 
-def clip_norm_terms(g1, g2, cap):
+def clip_norm_terms(g1: float | np.ndarray, g2: float | np.ndarray, cap: float | np.ndarray,
+                    ) -> tuple[float | np.ndarray, float | np.ndarray]:
     """Gaussian noise ``g`` truncated in norm at ``cap`` [m] (radially)."""
     gn = np.sqrt(g1 * g1 + g2 * g2)
     over = 1.0 * (gn > cap)
@@ -106,7 +108,7 @@ def clip_norm_terms(g1, g2, cap):
     return g1 * f, g2 * f
 
 
-def quantize_terms(m, q):
+def quantize_terms(m: float | np.ndarray, q: float | np.ndarray) -> float | np.ndarray:
     """Rounding to the grid of step ``q`` [m] (round half to even); the identity for q = 0."""
     on = 1.0 * (q > 0)
     return on * (np.rint(m / (q + (1.0 - on))) * q) + (1.0 - on) * m

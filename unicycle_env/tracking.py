@@ -1,7 +1,7 @@
 """The bounded tracking law (10) and the g functions of Remark 3.1, as pure batched functions.
 
 The math below the world: the world's law (10) for its scripted vehicles, the compiled stages
-and the analytic agent (:class:`agents.tracking.TrackingAgent`) all call these.
+and the analytic agent (:class:`unicycle_env.agents.tracking.TrackingAgent`) all call these.
 
 ``u^o = z̈^d + k ż^d − g(z̃)`` with ``z̃ = z − z^d`` (10). Each g satisfies P1–P4 with
 ``‖g‖ <= G`` and ``G <= mu_bar``; Theorem 3.1 then gives ``‖u^o‖ <= mu_bar`` for a feasible
@@ -11,7 +11,10 @@ axes and a last axis of size 2; gains broadcast against the batch axes.
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = ["g_saturated", "g_saturated_terms", "g_rational", "g_arctan", "G_FUNCTIONS",
            "law10_terms", "tracking_law"]
@@ -24,7 +27,7 @@ def _norm(x: np.ndarray) -> np.ndarray:
     return np.linalg.norm(x, axis=-1, keepdims=True)
 
 
-def g_saturated(x: np.ndarray, kappa, G) -> np.ndarray:
+def g_saturated(x: ArrayLike, kappa: ArrayLike, G: ArrayLike) -> np.ndarray:
     """Remark 3.1 (a) = (23): ``κx`` for ``‖x‖ <= G/κ``, ``G x/‖x‖`` otherwise.
 
     Args:
@@ -40,19 +43,21 @@ def g_saturated(x: np.ndarray, kappa, G) -> np.ndarray:
                                       np.asarray(G, dtype=float)), axis=-1)
 
 
-def g_saturated_terms(x1, x2, kappa, G):
+def g_saturated_terms(x1: float | np.ndarray, x2: float | np.ndarray, kappa: float | np.ndarray,
+                      G: float | np.ndarray) -> tuple[float | np.ndarray, float | np.ndarray]:
     """(23) elementwise on the two components of z̃ (the one copy): ``min(κ, G/‖x‖)·x``,
     written so that x = 0 never divides by zero."""
     scale = np.minimum(kappa, G / np.maximum(np.sqrt(x1 * x1 + x2 * x2), _TINY))
     return scale * x1, scale * x2
 
 
-def law10_terms(zdd_d, zd_d, k, g):
+def law10_terms(zdd_d: float | np.ndarray, zd_d: float | np.ndarray, k: float | np.ndarray,
+                g: float | np.ndarray) -> float | np.ndarray:
     """(10) elementwise: ``u^o = z̈^d + k ż^d − g`` [m/s^2] (the one copy)."""
     return zdd_d + k * zd_d - g
 
 
-def g_rational(x: np.ndarray, G, p: int = 1, scale=1.0) -> np.ndarray:
+def g_rational(x: ArrayLike, G: ArrayLike, p: int = 1, scale: ArrayLike = 1.0) -> np.ndarray:
     """Remark 3.1 (b): ``G ‖y‖^(2p−2) y / (1 + ‖y‖^(2p−1))`` with ``y = scale·x``.
 
     The printed ``x^(2p−1)`` is read radially (``‖x‖^(2p−2) x``): the element-wise power has a
@@ -70,7 +75,7 @@ def g_rational(x: np.ndarray, G, p: int = 1, scale=1.0) -> np.ndarray:
     return G * n ** (2 * p - 2) * y / (1.0 + n ** (2 * p - 1))
 
 
-def g_arctan(x: np.ndarray, G, scale=1.0) -> np.ndarray:
+def g_arctan(x: ArrayLike, G: ArrayLike, scale: ArrayLike = 1.0) -> np.ndarray:
     """Remark 3.1 (c): ``(√2 G/π) [arctan(y₁), arctan(y₂)]`` with ``y = scale·x``.
 
     As printed, ``2Gπ⁻¹ arctan`` bounds each component by G, so ‖g‖ can reach √2·G and P2
@@ -88,8 +93,9 @@ G_FUNCTIONS = {"saturated": g_saturated, "rational": g_rational, "arctan": g_arc
 """The g functions by name: ``saturated`` = (a)/(23), ``rational`` = (b), ``arctan`` = (c)."""
 
 
-def tracking_law(z: np.ndarray, z_d: np.ndarray, zd_d: np.ndarray, zdd_d: np.ndarray, k,
-                 G, *, kappa=3.0, g: str = "saturated", p: int = 1, scale=1.0) -> np.ndarray:
+def tracking_law(z: ArrayLike, z_d: ArrayLike, zd_d: ArrayLike, zdd_d: ArrayLike,
+                 k: ArrayLike, G: ArrayLike, *, kappa: ArrayLike = 3.0, g: str = "saturated",
+                 p: int = 1, scale: ArrayLike = 1.0) -> np.ndarray:
     """Bounded tracking law (10): ``u^o = z̈^d + k ż^d − g(z − z^d)`` [m/s^2].
 
     Args:
@@ -114,4 +120,6 @@ def tracking_law(z: np.ndarray, z_d: np.ndarray, zd_d: np.ndarray, zdd_d: np.nda
     else:
         raise ValueError(f"g must be one of {sorted(G_FUNCTIONS)}, got {g!r}")
     k = np.asarray(k, dtype=float)[..., None]
-    return law10_terms(np.asarray(zdd_d, dtype=float), np.asarray(zd_d, dtype=float), k, gx)
+    # an array: g(z̃) has the last axis (a cast, no conversion)
+    return cast(np.ndarray, law10_terms(np.asarray(zdd_d, dtype=float),
+                                        np.asarray(zd_d, dtype=float), k, gx))

@@ -12,9 +12,10 @@ at ``t`` of shape ``(T, 1)`` gives ``(T, 2, 2)``.
 from __future__ import annotations
 
 import dataclasses
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol, cast
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = [
     "Trajectory",
@@ -33,7 +34,9 @@ __all__ = [
 class Trajectory(Protocol):
     """Anything that maps times [s] to ``(z_d, zd_d, zdd_d)``."""
 
-    def __call__(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+    def __call__(self, t: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(z_d, zd_d, zdd_d)`` at times ``t`` [s], each of shape ``t.shape + (2,)``."""
+        ...
 
     @property
     def horizon(self) -> float:
@@ -41,24 +44,26 @@ class Trajectory(Protocol):
         ...
 
 
-def _vec(a, b) -> np.ndarray:
+def _vec(a: ArrayLike, b: ArrayLike) -> np.ndarray:
     return np.stack(np.broadcast_arrays(a, b), axis=-1)
 
 
-def _finite_positive(name: str, value) -> None:
+def _finite_positive(name: str, value: ArrayLike) -> None:
     value = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(value)) or np.any(value <= 0):
         raise ValueError(f"{name} must be finite and > 0, got {value!r}")
 
 
-def _lissajous_params(center, amp, freq, phase) -> dict[str, np.ndarray]:
+def _lissajous_params(center: ArrayLike, amp: ArrayLike, freq: ArrayLike,
+                      phase: ArrayLike) -> dict[str, np.ndarray]:
     arrays = [np.asarray(a, dtype=float) for a in (center, amp, freq, phase)]
     shape = np.broadcast_shapes(*(a.shape for a in arrays))
     c, a, f, p = (np.broadcast_to(x, shape) for x in arrays)
     return {"center": c, "amp": a, "freq": f, "phase": p}
 
 
-def lissajous(t, center, amp, freq, phase):
+def lissajous(t: ArrayLike, center: np.ndarray, amp: np.ndarray, freq: np.ndarray,
+              phase: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The common form of circles, figure-eights and set-points, per axis ``a``:
 
     ``z_a = c_a + A_a sin(w_a t + p_a)``, ``ż_a = A_a w_a cos(w_a t + p_a)``,
@@ -72,10 +77,14 @@ def lissajous(t, center, amp, freq, phase):
         ``(z_d, zd_d, zdd_d)`` of shape ``broadcast(S + (1,), params)``.
     """
     t = np.asarray(t, dtype=float)[..., None]
-    return lissajous_terms(t, center, amp, freq, phase)
+    # arrays: t has an axis (a cast, no conversion: the one copy's results as they are)
+    return cast("tuple[np.ndarray, np.ndarray, np.ndarray]",
+                lissajous_terms(t, center, amp, freq, phase))
 
 
-def lissajous_terms(t, center, amp, freq, phase):
+def lissajous_terms(t: float | np.ndarray, center: float | np.ndarray, amp: float | np.ndarray,
+                    freq: float | np.ndarray, phase: float | np.ndarray,
+                    ) -> tuple[float | np.ndarray, float | np.ndarray, float | np.ndarray]:
     """:func:`lissajous` elementwise on scalars or broadcasting arrays (the one copy)."""
     arg = freq * t + phase
     s, c = np.sin(arg), np.cos(arg)
@@ -106,14 +115,18 @@ class Lissajous:
 
     @property
     def horizon(self) -> float:
+        """One period [s] of the slowest non-constant axis (0 for a constant point)."""
         f = np.asarray(self.freq, dtype=float)
         f = f[f > 0]
         return float(2 * np.pi / f.min()) if f.size else 0.0
 
     def lissajous(self) -> dict[str, np.ndarray]:
+        """The parameters of :func:`lissajous` as arrays broadcast to one shape."""
         return _lissajous_params(self.center, self.amp, self.freq, self.phase)
 
-    def __call__(self, t):
+    def __call__(self, t: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(z_d, zd_d, zdd_d)`` at times ``t`` [s]: position [m], velocity [m/s] and
+        acceleration [m/s^2], each of shape ``t.shape + (2,)`` (module docstring)."""
         return lissajous(t, **self.lissajous())
 
 
@@ -145,6 +158,7 @@ class Circle:
 
     @property
     def horizon(self) -> float:
+        """One period 2π/|ω| [s] (the longest, for arrays of ω)."""
         return float(np.max(2.0 * np.pi / np.abs(self.omega)))
 
     def lissajous(self) -> dict[str, np.ndarray]:
@@ -153,7 +167,9 @@ class Circle:
         return _lissajous_params(self.center, _vec(rc, rc), _vec(w, w),
                                  _vec(ph + np.pi / 2, ph))
 
-    def __call__(self, t):
+    def __call__(self, t: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(z_d, zd_d, zdd_d)`` at times ``t`` [s]: position [m], velocity [m/s] and
+        acceleration [m/s^2], each of shape ``t.shape + (2,)`` (module docstring)."""
         return lissajous(t, **self.lissajous())
 
 
@@ -186,6 +202,7 @@ class FigureEight:
 
     @property
     def horizon(self) -> float:
+        """One period 2π/ω [s] (the longest, for arrays of ω)."""
         return float(np.max(2.0 * np.pi / np.asarray(self.omega)))
 
     def lissajous(self) -> dict[str, np.ndarray]:
@@ -194,7 +211,9 @@ class FigureEight:
         return _lissajous_params(self.center, _vec(self.A, self.B), _vec(w, 2 * w),
                                  _vec(ph, 2 * ph))
 
-    def __call__(self, t):
+    def __call__(self, t: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(z_d, zd_d, zdd_d)`` at times ``t`` [s]: position [m], velocity [m/s] and
+        acceleration [m/s^2], each of shape ``t.shape + (2,)`` (module docstring)."""
         return lissajous(t, **self.lissajous())
 
 
@@ -214,6 +233,7 @@ class SetPoint:
 
     @property
     def horizon(self) -> float:
+        """0 [s]: a constant reference needs no time span."""
         return 0.0
 
     def lissajous(self) -> dict[str, np.ndarray]:
@@ -222,7 +242,9 @@ class SetPoint:
         zero = np.zeros_like(p)
         return _lissajous_params(p, zero, zero, zero)
 
-    def __call__(self, t):
+    def __call__(self, t: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(z_d, zd_d, zdd_d)`` at times ``t`` [s]: position [m], velocity [m/s] and
+        acceleration [m/s^2], each of shape ``t.shape + (2,)`` (module docstring)."""
         return lissajous(t, **self.lissajous())
 
 
@@ -243,6 +265,10 @@ class WaypointPath:
     waypoints: tuple = ((0.0, 0.0), (1.0, 0.0))
     speed: float = 0.1
     t0: float = 0.0
+    if TYPE_CHECKING:  # set by __post_init__: waypoints [m], knot times [s], velocities [m/s]
+        _pts: np.ndarray = dataclasses.field(init=False, repr=False)
+        _knots: np.ndarray = dataclasses.field(init=False, repr=False)
+        _vel: np.ndarray = dataclasses.field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.waypoints, dtype=float)
@@ -264,9 +290,12 @@ class WaypointPath:
 
     @property
     def horizon(self) -> float:
+        """From ``t0`` to the arrival at the last waypoint [s]."""
         return float(self._knots[-1] - self.t0)
 
-    def __call__(self, t):
+    def __call__(self, t: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(z_d, zd_d, zdd_d)`` at times ``t`` [s]: position [m], velocity [m/s] and
+        acceleration [m/s^2], each of shape ``t.shape + (2,)`` (module docstring)."""
         t = np.asarray(t, dtype=float)
         knots, pts, vel = self._knots, self._pts, self._vel
         tc = np.clip(t, knots[0], knots[-1])

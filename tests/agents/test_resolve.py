@@ -1,11 +1,12 @@
-"""The deadlock resolution of agents.resolve: its bound, its detector, its state, and that it
-makes the vehicles arrive where law (10) alone deadlocks — without changing the shield's claim."""
+"""The deadlock resolution of unicycle_env.agents.resolve: its bound, its detector, its state, and
+that it makes the vehicles arrive where law (10) alone deadlocks — without changing the shield's
+claim."""
 
 import numpy as np
 import pytest
 
-from agents.base import RandomPolicy
-from agents.resolve import (
+from unicycle_env.agents.base import RandomPolicy
+from unicycle_env.agents.resolve import (
     RESOLVE_DEFAULTS,
     ResolvingPolicy,
     progress_rate,
@@ -13,7 +14,7 @@ from agents.resolve import (
     stall_update,
     tangent,
 )
-from agents.tracking import TrackingAgent, action_to_input, input_to_action
+from unicycle_env.agents.tracking import TrackingAgent, action_to_input, input_to_action
 from unicycle_env.params import PRESETS
 from unicycle_env.scenarios import make_scenario
 
@@ -167,8 +168,8 @@ def test_observations_without_neighbours_are_refused():
 def test_resolution_makes_crossing_arrive_where_law_10_deadlocks():
     """crossing N = 4 with the shield: law (10) alone deadlocks (the progress-based deadlock
     metric sees the vehicles bouncing in place), the resolution arrives, both stay safe."""
-    from train.metrics import episode_values
-    from train.rollout import run_episodes
+    from unicycle_env.train.metrics import episode_values
+    from unicycle_env.train.rollout import run_episodes
 
     sc = make_scenario("crossing", n_agents=4)
     got = {}
@@ -190,9 +191,9 @@ def test_resolution_breaks_the_mirror_symmetric_start_of_experiment_3():
     symmetric, so it converges (measured: 28.3 s)."""
     import dataclasses
 
-    from train.metrics import episode_values
-    from train.rollout import run_episodes
     from unicycle_env.scenarios import paper
+    from unicycle_env.train.metrics import episode_values
+    from unicycle_env.train.rollout import run_episodes
 
     sc = paper.experiment3()
     a1, a2 = sc.agents
@@ -231,7 +232,7 @@ def test_state_none_after_carried_state_starts_afresh_and_dict_starts_are_per_ag
 
 
 def test_a_huge_input_bound_stays_finite():
-    from safety.avoidance import avoidance_law, clip_to_disc
+    from unicycle_env.safety.avoidance import avoidance_law, clip_to_disc
 
     assert np.all(clip_to_disc(np.zeros(2), 2e8) == 0) and np.all(
         np.isfinite(avoidance_law(np.zeros(2), np.zeros(2), 2e8)))

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from agents.tracking import g_arctan, g_rational, g_saturated, tracking_law
 from unicycle_env import dynamics as dyn
+from unicycle_env.agents.tracking import g_arctan, g_rational, g_saturated, tracking_law
 from unicycle_env.params import PRESETS
 from unicycle_env.trajectories import Circle, SetPoint
 

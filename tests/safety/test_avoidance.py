@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from safety.avoidance import (
+from unicycle_env.params import PRESETS
+from unicycle_env.safety.avoidance import (
     RULES,
     avoidance_gradient,
     avoidance_law,
@@ -12,8 +13,7 @@ from safety.avoidance import (
     compose_gradients,
     shielded_input,
 )
-from safety.design import design
-from unicycle_env.params import PRESETS
+from unicycle_env.safety.design import design
 
 D = design(PRESETS["paper-example1"], R=0.75, r_star=0.443, theta=0.04, eps=0.01, Delta=0.2)
 GAINS = D.gains()

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 import unicycle_env  # noqa: F401
-from agents.tracking import TrackingAgent
-from safety import CBFQPFilter, make_filter
-from train.rollout import run_episodes
 from unicycle_env import multi_v0
+from unicycle_env.agents.tracking import TrackingAgent
+from unicycle_env.safety import CBFQPFilter, make_filter
 from unicycle_env.scenarios import make_scenario
+from unicycle_env.train.rollout import run_episodes
 from unicycle_env.world import World
 
 
@@ -76,7 +76,7 @@ def test_the_barrier_is_c1_with_its_zero_level_at_D():
     """ψ and its slope are continuous at d = D + 2ε (the tangent tail), h = 0 at d = D with
     v_n = w, and the constraint stays finite and pushes out (b > 0 when approaching) inside D,
     where the square root alone was singular."""
-    from safety.cbf import barrier_terms
+    from unicycle_env.safety.cbf import barrier_terms
 
     D, eps, a, beta, k, gamma = 0.5, 0.01, 1.2, 0.5, 2.0, 1.0
     j = D + 2 * eps

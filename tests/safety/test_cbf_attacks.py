@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 import unicycle_env  # noqa: F401  (registers the envs)
-from safety import CBFQPFilter
-from safety.avoidance import clip_to_disc
-from safety.qp2 import solve
 from tests.helpers import compiled_qp_solve
+from unicycle_env.safety import CBFQPFilter
+from unicycle_env.safety.avoidance import clip_to_disc
+from unicycle_env.safety.qp2 import solve
 from unicycle_env.world import World
 from unicycle_env.world import kernels as _accel
 
@@ -234,15 +234,15 @@ CONTACT_KNOTS = [
 def test_no_collision_inside_the_certified_assumptions(shield):
     """Example 1 at 50 Hz, acceleration actions, the adversary's in-bound worst-case sensing,
     every step within Lemma 2.1's bounds (certified=True): an open-loop sequence found by the
-    cross-entropy adversary (train.adversary, linear knots, seed 1) makes cbf-qp-robust keep
-    the front point 7 mm outside r (no violation) while the vehicle *reverses* into an
+    cross-entropy adversary (unicycle_env.train.adversary, linear knots, seed 1) makes cbf-qp-robust
+    keep the front point 7 mm outside r (no violation) while the vehicle *reverses* into an
     obstacle: the bodies overlap by 2.3 mm at t = 47.9 s (contact = a collision, 'unsafe' in
     every table). The design's r = 0.443 m < L + (d + d_obs)/2 = 0.453 m, so a filter that
     holds the front point at r + Δ_hold does not keep the bodies apart; the paper's law keeps
     a 0.19 m body gap on the same actions."""
-    from train.adversary import _rollout as adv_rollout
-    from train.adversary import _setup
-    from train.certify import adversarial_cases
+    from unicycle_env.train.adversary import _rollout as adv_rollout
+    from unicycle_env.train.adversary import _setup
+    from unicycle_env.train.certify import adversarial_cases
 
     name, opts = adversarial_cases(1)[0]
     assert name == "inside: Example 1, acceleration, 50 Hz"
@@ -258,11 +258,11 @@ def test_no_collision_inside_the_certified_assumptions(shield):
 
 
 def test_evaluate_knots_replays_a_cbf_counter_example():
-    """train.adversary.evaluate_knots: 'with the options of search' — but safety_filter is not
-    one of them (ValueError: unknown option), so a counter-example found with
+    """unicycle_env.train.adversary.evaluate_knots: 'with the options of search' — but safety_filter
+    is not one of them (ValueError: unknown option), so a counter-example found with
     search(..., safety_filter='cbf-qp-robust') cannot be replayed (it would silently need the
     private _setup/_rollout)."""
-    from train.adversary import evaluate_knots
+    from unicycle_env.train.adversary import evaluate_knots
 
     x = np.array(CONTACT_KNOTS).reshape(16, 1, 2)
     out = evaluate_knots("paper-example1", x, horizon=1.0, sensing="worst", seed=1,

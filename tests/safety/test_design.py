@@ -5,8 +5,8 @@ import re
 import numpy as np
 import pytest
 
-from safety.design import auto_design, design, eq21_lhs, scenario_designs, theta_upper
 from unicycle_env.params import PRESETS
+from unicycle_env.safety.design import auto_design, design, eq21_lhs, scenario_designs, theta_upper
 from unicycle_env.scenarios import PAPER_SCENARIOS, paper_scenario
 from unicycle_env.sensing import SensingModel
 
@@ -41,7 +41,7 @@ def test_example1_certified_with_notes_margins():
     # Theorem C.1 is only sufficient: (30) asks R > 0.83 m and (34) r = 0.604 m (notes §4).
     assert not c.conditions["eq30"].holds and not c.conditions["eq30"].required
     assert d.R - c.conditions["eq30"].margin == pytest.approx(0.83, abs=5e-3)
-    from safety.design import eq34_radius
+    from unicycle_env.safety.design import eq34_radius
     r34 = eq34_radius(d.eta, 0.0, d.mu_bar, d.theta, d.eps, d.R, d.Delta, d.r_star)
     assert r34 == pytest.approx(0.604, abs=1e-3)
 

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 import unicycle_env  # noqa: F401  (registers the env ids)
-from agents.tracking import TrackingAgent
-from safety import (
+from unicycle_env import multi_v0
+from unicycle_env.agents.tracking import TrackingAgent
+from unicycle_env.safety import (
     AvoidanceFilter,
     NoFilter,
     SafetyFilter,
@@ -19,7 +20,6 @@ from safety import (
     register_filter,
     unregister_filter,
 )
-from unicycle_env import multi_v0
 from unicycle_env.world import World
 from unicycle_env.world import kernels as _accel
 

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from safety.qp2 import min_slack, project, solve
 from tests.helpers import compiled_qp_solve
+from unicycle_env.safety.qp2 import min_slack, project, solve
 from unicycle_env.world import kernels as _accel
 
 clarabel = pytest.importorskip("clarabel")

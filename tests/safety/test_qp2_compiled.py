@@ -1,7 +1,7 @@
 """The compiled two-variable QP of the CBF-QP's filter stage (``unicycle_env.world.kernels.
 _qp_solve``, called from Python by :func:`tests.helpers.compiled_qp_solve`) equals the numpy
-specification :func:`safety.qp2.solve` on random programs — masked, zero and parallel rows,
-tangent lines, infeasible ones. The compiled filter stage itself is checked against the
+specification :func:`unicycle_env.safety.qp2.solve` on random programs — masked, zero and parallel
+rows, tangent lines, infeasible ones. The compiled filter stage itself is checked against the
 filter's ``filter`` in ``tests/unicycle_env/test_stages.py``."""
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from safety import CBFQPFilter
-from safety.cbf import clearance
-from safety.qp2 import solve
 from tests.helpers import compiled_qp_solve
+from unicycle_env.safety import CBFQPFilter
+from unicycle_env.safety.cbf import clearance
+from unicycle_env.safety.qp2 import solve
 from unicycle_env.world import World
 from unicycle_env.world import kernels as _accel
 

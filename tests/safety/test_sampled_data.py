@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 
 import unicycle_env  # noqa: F401  (registers the envs)
-from agents.tracking import TrackingAgent
-from safety.design import (
+from tests.helpers import push_beyond_lemma_2_1
+from unicycle_env import multi_v0
+from unicycle_env.agents.tracking import TrackingAgent
+from unicycle_env.params import preset
+from unicycle_env.safety.design import (
     HOLD_KDT_MAX,
     design,
     hold_speed,
@@ -15,9 +18,6 @@ from safety.design import (
     sampled_eq21,
     scenario_designs,
 )
-from tests.helpers import push_beyond_lemma_2_1
-from unicycle_env import multi_v0
-from unicycle_env.params import preset
 from unicycle_env.scenarios import make_scenario
 from unicycle_env.world import World
 from unicycle_env.world import kernels as _accel
@@ -205,7 +205,7 @@ def test_saturated_sum_warns_with_several_neighbours():
 @pytest.mark.filterwarnings("ignore:rule='saturated_sum' is unsafe:UserWarning")
 def test_saturated_sum_fails_where_most_urgent_holds():
     """The measured failure the docs state: crossing N = 8, every vehicle on law (10)."""
-    from train.rollout import run_episodes
+    from unicycle_env.train.rollout import run_episodes
 
     res = {}
     for rule in ("saturated_sum", "most_urgent"):
@@ -280,8 +280,8 @@ def test_the_shield_filters_the_action_an_action_wrapper_hands_the_env():
     transformed action."""
     from gymnasium.wrappers import TransformAction
 
-    from train.bench import bench_scenario  # an obstacle always in range
     from unicycle_env.envs.shield import ShieldWrapper
+    from unicycle_env.train.bench import bench_scenario  # an obstacle always in range
 
     base = gym.make("unicycle_env/Tracking-v0", scenario=bench_scenario())
     flipped = ShieldWrapper(TransformAction(base, lambda a: -a, base.action_space))

@@ -83,7 +83,7 @@ def test_wrapper_and_world_shield_are_the_same_function():
 def test_shield_bounds_and_info_on_an_approach():
     env = gym.make("unicycle_env/Tracking-v0", scenario="paper-example1", shield=True,
                    action_type="wheel_torque")
-    from agents.tracking import TrackingAgent
+    from unicycle_env.agents.tracking import TrackingAgent
 
     agent = TrackingAgent("wheel_torque", params=env.unwrapped.world.params[0])
     obs, _ = env.reset(seed=0)
@@ -111,7 +111,7 @@ def test_parallel_wrapper_shields_only_the_named_agents():
     assert par.shielded_agents == frozenset({"robot_0"})
     par.reset(seed=0)
     active = {a: 0 for a in par.possible_agents}
-    from agents.tracking import TrackingAgent
+    from unicycle_env.agents.tracking import TrackingAgent
 
     agent = TrackingAgent()
     obs, _ = par.reset(seed=0)
@@ -134,8 +134,8 @@ def test_parallel_wrapper_shields_only_the_named_agents():
 
 
 def test_policies_satisfy_the_protocol():
-    from agents.base import Policy, RandomPolicy, ZeroPolicy
-    from agents.tracking import TrackingAgent
+    from unicycle_env.agents.base import Policy, RandomPolicy, ZeroPolicy
+    from unicycle_env.agents.tracking import TrackingAgent
 
     par = multi_v0.parallel_env(scenario="paper-example2")
     obs, _ = par.reset(seed=0)
@@ -152,8 +152,8 @@ def test_policies_satisfy_the_protocol():
 def test_the_shield_is_part_of_the_envs_own_step():
     """gym.make(..., shield=True).unwrapped.step is shielded (it ran unshielded, colliding on
     clutter, when the shield lived in the wrapper only); the same for the PettingZoo env."""
-    from agents.tracking import TrackingAgent
     from unicycle_env import multi_v0
+    from unicycle_env.agents.tracking import TrackingAgent
 
     def roll(env):
         obs, _ = env.reset(seed=0)

@@ -8,13 +8,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from train import adversary as adv
 from unicycle_env.params import PRESETS
 from unicycle_env.scenarios import AgentSpec, Mover, Obstacle, Scenario, make_scenario
 from unicycle_env.sensing import SensingModel
+from unicycle_env.train import adversary as adv
 from unicycle_env.trajectories import Circle, Lissajous
 from unicycle_env.world import RandomNoise, World
 from unicycle_env.world import kernels as _accel
+
+pytestmark = pytest.mark.e2e  # cross-entropy searches over whole episodes
 
 IROBOT = PRESETS["irobot-create"]
 EX1 = "paper-example1"
@@ -81,6 +83,7 @@ def test_crossing_the_adversary_drives_vehicle_0_the_others_run_the_law():
     assert both.controlled_vehicles == (0, 1, 2) and np.shape(both.best_knots) == (3, 3, 2)
 
 
+@pytest.mark.e2e  # a search over control periods
 def test_beyond_the_period_bound_the_world_refuses_and_the_search_shows_why():
     with pytest.raises(ValueError, match="control_dt"):
         adv.search(EX1, control_dt=0.242, population=4, iterations=1)
@@ -191,7 +194,7 @@ def test_search_agrees_on_both_backends(monkeypatch):
 
 
 def test_random_sensing_uses_the_model_draws():
-    from train.adversary import _setup
+    from unicycle_env.train.adversary import _setup
 
     setup = _setup(_mixed(FULL), action_type="acceleration", control_dt=0.02, knots=2,
                    horizon=1.0, sensing="random", seed=0, rule="most_urgent", shield=True,

@@ -5,11 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from safety.avoidance import RULES
-from safety.design import agent_designs, max_control_dt
-from train import certify as cf
-from train._args import INTERRUPTED
-from train.stats import wilson
+from unicycle_env.safety.avoidance import RULES
+from unicycle_env.safety.design import agent_designs, max_control_dt
+from unicycle_env.train import certify as cf
+from unicycle_env.train._args import INTERRUPTED
+from unicycle_env.train.stats import wilson
+
+pytestmark = pytest.mark.e2e  # whole commands, full paper episodes or fresh processes
 
 
 @pytest.mark.parametrize("kind", ["static", "mover"])

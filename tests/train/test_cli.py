@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from train import cli, demo
-from train import design as design_cli
+from unicycle_env.train import cli, demo
+from unicycle_env.train import design as design_cli
 
 RAW = ["--m", "2.5", "--l", "0.26", "--rho", "0.032", "--J", "0.08", "--M", "0.333333",
        "--k", "8.23", "--R", "0.75", "--r-star", "0.443"]
@@ -93,11 +93,13 @@ def test_console_script_installed():
 
 
 def test_python_m_module():
-    res = subprocess.run([sys.executable, "-m", "train.design", "--scenario", "paper-example1"],
+    res = subprocess.run([sys.executable, "-m", "unicycle_env.train.design", "--scenario",
+                          "paper-example1"],
                          capture_output=True, text=True, check=False)
     assert res.returncode == 0 and "CERTIFIED" in res.stdout
 
 
+@pytest.mark.e2e  # the demo's job
 def test_demo_writes_results(tmp_path, capsys):
     assert demo.main(["--out", str(tmp_path), "--designs-only"]) == 0
     tmp_path = tmp_path / "design"
@@ -109,8 +111,9 @@ def test_demo_writes_results(tmp_path, capsys):
     assert not list(tmp_path.glob(".*.tmp"))
 
 
+@pytest.mark.e2e  # the whole bench, quick
 def test_bench_smoke_writes_ratios(tmp_path, capsys):
-    from train import bench
+    from unicycle_env.train import bench
 
     assert bench.main(["--quick", "--repeats", "1", "--skip-ppo", "--scale", "0.05",
                        "--out", str(tmp_path)]) == 0
@@ -127,7 +130,7 @@ def test_bench_warns_on_a_loaded_machine(monkeypatch):
     """Other processes keeping cores busy give the warning line (a reviewer measured a
     B = 1024 step 13x slower with one core taken), an idle machine none; /proc/stat is read
     while the bench sleeps."""
-    from train import bench
+    from unicycle_env.train import bench
 
     assert "keep 1.9 cores busy" in bench._load_warning(1.9)
     assert "OMP_WAIT_POLICY=passive" in bench._load_warning(1.0)

@@ -9,9 +9,11 @@ import json
 import pytest
 
 from tests.helpers import run_unicycle as _run
-from train import compare as cmp
-from train import evaluate as ev
-from train.plugins import parse_conditions
+from unicycle_env.train import compare as cmp
+from unicycle_env.train import evaluate as ev
+from unicycle_env.train.plugins import parse_conditions
+
+pytestmark = pytest.mark.e2e  # whole commands, full paper episodes or fresh processes
 
 TINY = ["--episodes", "2", "--max-steps", "20", "--quiet"]
 
@@ -20,7 +22,8 @@ def _no_work(monkeypatch):
     def work(*args, **kwargs):
         raise RuntimeError("started working before checking its options")
 
-    monkeypatch.setattr(importlib.import_module("train.evaluate"), "make_scenario", work)
+    monkeypatch.setattr(importlib.import_module("unicycle_env.train.evaluate"), "make_scenario",
+                        work)
 
 
 def test_parse_conditions():

@@ -8,9 +8,11 @@ import ray  # noqa: E402 - the distributed extra is part of make test's install
 
 from tests.helpers import run_unicycle
 from tests.train import ray_units
-from train import certify as certify_mod
-from train._args import INTERRUPTED
-from train.distributed import check_ray_options, run_units
+from unicycle_env.train import certify as certify_mod
+from unicycle_env.train._args import INTERRUPTED
+from unicycle_env.train.distributed import check_ray_options, run_units
+
+pytestmark = pytest.mark.ray  # starts a Ray instance (tens of seconds)
 
 TINY = ["--episodes", "12", "--vehicles", "3", "--outside-episodes", "5", "--duration", "4",
         "--quiet"]
@@ -109,7 +111,7 @@ def _summary(path):
 def test_a_batch_played_alone_equals_the_same_batch_of_a_whole_run():
     """A unit's rows depend on the seed and its index alone — the random policy too, which is
     reseeded per batch instead of drawing on from the batches before."""
-    from train import evaluate as ev
+    from unicycle_env.train import evaluate as ev
 
     args = ev.EvalArgs(policy="random", scenario="crossing", episodes=6, batch=2, max_steps=30)
     spec = ev.unit_spec(args)
@@ -122,7 +124,7 @@ def test_a_batch_played_alone_equals_the_same_batch_of_a_whole_run():
 
 
 def test_eval_on_ray_equals_the_local_run_and_resumes(tmp_path, capsys, monkeypatch):
-    from train import evaluate as ev
+    from unicycle_env.train import evaluate as ev
 
     code, err = run_unicycle(["eval", "--policy", "random", *EVAL, "--out", tmp_path / "here"],
                              capsys)

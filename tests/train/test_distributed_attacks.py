@@ -26,9 +26,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from train import cli
-from train import evaluate as ev
-from train.io import write_checkpoint
+from unicycle_env.train import cli
+from unicycle_env.train import evaluate as ev
+from unicycle_env.train.io import write_checkpoint
+
+pytestmark = pytest.mark.e2e  # commands run end to end, fresh processes
 
 ROOT = Path(ev.__file__).resolve().parents[1]  # the checkout under test
 PY = sys.executable
@@ -36,7 +38,7 @@ PY = sys.executable
 
 def _cli(argv, env=None, timeout=240) -> subprocess.CompletedProcess:
     """``unicycle ARGV`` in a fresh process (own Ray / numba state)."""
-    code = "import sys; from train.cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from unicycle_env.train.cli import main; sys.exit(main(sys.argv[1:]))"
     return subprocess.run([PY, "-c", code, *map(str, argv)], cwd=ROOT, capture_output=True,
                           text=True, timeout=timeout, env={**os.environ, **(env or {})})
 
@@ -118,8 +120,8 @@ def test_fixed_relative_policy_path_is_opened_in_the_workers_folder(models, tmp_
 
 # --- D2: the per-process unit cache serves a stale model -----------------------------------------
 def test_fixed_same_process_evaluation_uses_the_stale_cached_model(models, tmp_path):
-    """``train.evaluate._UNIT_SETUP`` is keyed by the options only (the policy *path*), not by
-    the model: evaluate a run folder, retrain it in place, evaluate again in the same process
+    """``unicycle_env.train.evaluate._UNIT_SETUP`` is keyed by the options only (the policy *path*),
+    not by the model: evaluate a run folder, retrain it in place, evaluate again in the same process
     (library use, a notebook) -> the old model's rows under the new model's policy_sha256."""
     pol = tmp_path / "pol"
     shutil.copytree(models[0], pol)
@@ -136,6 +138,7 @@ def test_fixed_same_process_evaluation_uses_the_stale_cached_model(models, tmp_p
 
 
 # --- D3: --ray local does not start a local instance when a cluster is known ----------------------
+@pytest.mark.ray  # starts a Ray instance (tens of seconds)
 def test_fixed_ray_local_joins_an_existing_cluster_instead(tmp_path):
     """``--ray local`` calls ``ray.init(num_cpus=...)`` without ``address="local"``, so with
     ``RAY_ADDRESS`` set (or a ``ray start`` cluster on the machine, or a stale
@@ -204,9 +207,9 @@ def test_fixed_old_count_checkpoint_of_random_policy_is_merged_silently(tmp_path
     reseeded per batch: the resumed run is neither the old nor the new result, exit 0. (Made
     for real with the code of 9b7166c: interrupted after 2 batches, resumed here -> episodes.csv
     differs from an uninterrupted run, tracking_rmse 2.87651 vs 2.87634.)"""
-    from agents.base import RandomPolicy
-    from train.rollout import run_episodes
+    from unicycle_env.agents.base import RandomPolicy
     from unicycle_env.scenarios import conditioned, make_scenario
+    from unicycle_env.train.rollout import run_episodes
 
     ref, cut = tmp_path / "ref", tmp_path / "cut"
     assert ev.main(EVAL_RANDOM + ["--out", str(ref)]) == 0
@@ -236,6 +239,7 @@ EVAL_TRACK = ["--policy", "tracking", "--scenario", "crossing", "--episodes", "6
               "2", "--max-steps", "20", "--shield", "none", "--quiet"]
 
 
+@pytest.mark.ray  # starts a Ray instance (tens of seconds)
 def test_fixed_an_interrupt_anywhere_in_a_units_recording_leaves_a_resumable_checkpoint(
         tmp_path):
     """``EvalRun.finished`` updated the batch list and then the rows: Ctrl-C between them (with
@@ -281,8 +285,8 @@ def test_fixed_an_interrupt_anywhere_in_a_units_recording_leaves_a_resumable_che
 
 # --- D7/D8: a hand-edited checkpoint (hash recomputed) merged or crashing ----------------------
 def _forged(tmp_path, name, mutate) -> tuple[int | str, Path, Path]:
-    """A finished run's checkpoint edited by ``mutate`` and re-hashed (train.io is public),
-    then resumed; returns (exit status or exception, the run folder, the reference)."""
+    """A finished run's checkpoint edited by ``mutate`` and re-hashed (unicycle_env.train.io is
+    public), then resumed; returns (exit status or exception, the run folder, the reference)."""
     ref = tmp_path / "ref"
     if not ref.exists():
         assert ev.main(EVAL_TRACK + ["--out", str(ref)]) == 0
@@ -334,8 +338,8 @@ def test_fixed_import_fails_when_numba_finds_no_writable_cache_folder():
             raise PermissionError(13, "Permission denied", self.get_cache_path())
         c._CacheLocator.ensure_cache_path = deny
         import unicycle_env.world.kernels  # noqa: F401
-        from train.rollout import run_episodes
-        from train.evaluate import make_policy
+        from unicycle_env.train.rollout import run_episodes
+        from unicycle_env.train.evaluate import make_policy
         from unicycle_env.scenarios import make_scenario
         sc = make_scenario("crossing")
         run_episodes(sc, make_policy("tracking", sc), shield="avoidance", episodes=2, seed=0,
@@ -366,6 +370,7 @@ def test_fixed_sweep_grid_values_equal_after_coercion_are_two_trials(tmp_path):
 
 
 # --- D11 (minor): a unit's error on Ray is not the local one line --------------------------------
+@pytest.mark.ray  # starts a Ray instance (tens of seconds)
 def test_fixed_a_units_error_on_ray_is_not_the_same_one_line():
     """A ValueError raised in a unit surfaces through ``run_cli`` as ``error: \\x1b[36mray::
     _call()\\x1b[39m (pid=..., ip=...) File "...distributed.py", line 101, in _call return
@@ -375,8 +380,8 @@ def test_fixed_a_units_error_on_ray_is_not_the_same_one_line():
     and re-raise its ``cause``; ``ray.cancel`` the rest."""
     script = textwrap.dedent("""
         import ray
-        from train._args import run_cli
-        from train.distributed import run_units
+        from unicycle_env.train._args import run_cli
+        from unicycle_env.train.distributed import run_units
         run_cli(lambda: run_units([(0, ("x",))], int, lambda k, r: None, ray="local",
                                   workers=1))
         ray.shutdown()
@@ -478,7 +483,7 @@ def test_kill_9_of_the_driver_then_resume_equals_an_uninterrupted_run(tmp_path):
             "--batch", "2", "--max-steps", "200", "--shield", "both", "--quiet"]
     assert _cli([*argv, "--out", tmp_path / "ref"]).returncode == 0
     cut = tmp_path / "cut"
-    code = "import sys; from train.cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from unicycle_env.train.cli import main; sys.exit(main(sys.argv[1:]))"
     p = subprocess.Popen([PY, "-c", code, *map(str, argv), "--out", str(cut)], cwd=ROOT,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
@@ -502,8 +507,8 @@ PROBE = textwrap.dedent("""
     import json, sys
     import numba
     import unicycle_env.world.kernels as A
-    from train.rollout import run_episodes
-    from train.evaluate import make_policy
+    from unicycle_env.train.rollout import run_episodes
+    from unicycle_env.train.evaluate import make_policy
     from unicycle_env.scenarios import make_scenario
     B = int(sys.argv[1])
     if len(sys.argv) > 2:
@@ -535,25 +540,24 @@ def test_editing_a_terms_file_recompiles_and_runs_the_new_code(tmp_path):
     """A copy of the packages (its own __pycache__): the second process loads, an edit of
     unicycle_env/rewards.py recompiles and uses the new reward, the cache stays one entry per
     kernel."""
-    for pkg in ("unicycle_env", "safety", "agents", "train"):
-        shutil.copytree(ROOT / pkg, tmp_path / pkg,
-                        ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(ROOT / "unicycle_env", tmp_path / "unicycle_env",  # links as folders
+                    ignore=shutil.ignore_patterns("__pycache__"))
     env = {"PYTHONPATH": str(tmp_path)}
     first = _probe(tmp_path, 4, env=env)
     second = _probe(tmp_path, 4, env=env)
-    assert second["stats"]["step"] == [1, 0] and second["ret"] == first["ret"]
+    assert second["stats"]["run"] == [1, 0] and second["ret"] == first["ret"]
     cache = tmp_path / "unicycle_env" / "__pycache__"
     files = sorted(p.name for p in cache.glob("*.nb*"))
     rewards = tmp_path / "unicycle_env" / "rewards.py"
     rewards.write_text(rewards.read_text().replace("return (-w_tracking * error,",
                                                    "return (-2.0 * w_tracking * error,"))
     edited = _probe(tmp_path, 4, env=env)
-    assert edited["stats"]["step"] == [0, 1], "stale compiled step after an edit"
+    assert edited["stats"]["run"] == [0, 1], "stale compiled step after an edit"
     assert edited["ret"] != first["ret"]
     numpy = _probe(tmp_path, 4, env={**env, "UNICYCLE_BACKEND": "numpy"})
     assert float(numpy["ret"]) == pytest.approx(float(edited["ret"]), rel=1e-9)
     again = _probe(tmp_path, 4, env=env)
-    assert again["stats"]["step"] == [1, 0]
+    assert again["stats"]["run"] == [1, 0]
     assert sorted(p.name for p in cache.glob("*.nb*")) == files  # bounded: no new files
 
 
@@ -562,8 +566,8 @@ def test_serial_and_parallel_kernels_are_distinct_and_agree():
     par = _probe(ROOT, 64)
     ser = _probe(ROOT, 64, "serial")
     assert par["layer"] is not None and ser["layer"] is None  # the parallel one ran threads
-    assert par["stats"]["step_parallel"][0] + par["stats"]["step_parallel"][1] == 1
-    assert ser["stats"]["step"][0] + ser["stats"]["step"][1] == 1
+    assert par["stats"]["run_parallel"][0] + par["stats"]["run_parallel"][1] == 1
+    assert ser["stats"]["run"][0] + ser["stats"]["run"][1] == 1
     assert (par["ret"], par["margin"]) == (ser["ret"], ser["margin"])
 
 
@@ -582,7 +586,7 @@ def test_every_entry_kernel_carries_the_source_stamp():
 def test_numba_cache_dir_is_honoured(tmp_path):
     env = {"NUMBA_CACHE_DIR": str(tmp_path / "nc")}
     _probe(ROOT, 4, env=env)
-    assert _probe(ROOT, 4, env=env)["stats"]["step"] == [1, 0]
+    assert _probe(ROOT, 4, env=env)["stats"]["run"] == [1, 0]
     assert any((tmp_path / "nc").rglob("*.nbi"))
 
 
@@ -620,7 +624,7 @@ def test_sweep_grid_edge_cases_fail_before_any_work(tmp_path, grid, message):
 
 
 def test_an_empty_grid_is_one_trial(tmp_path):
-    from train import sweep as sw
+    from unicycle_env.train import sweep as sw
 
     config = tmp_path / "sweep.toml"
     config.write_text(SWEEP.replace("[grid]\nseed = [0]\n", "[grid]\n"))
@@ -628,7 +632,7 @@ def test_an_empty_grid_is_one_trial(tmp_path):
 
 
 def test_a_random_batch_depends_on_seed_and_index_alone():
-    from agents.base import RandomPolicy
+    from unicycle_env.agents.base import RandomPolicy
 
     spec = ev.unit_spec(ev.EvalArgs(policy="resolve:random", scenario="crossing", episodes=6,
                                     batch=2, max_steps=20))

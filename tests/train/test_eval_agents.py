@@ -1,8 +1,8 @@
 """eval honours how a policy was trained: a run of ``--agents ego`` drives vehicle 0 only."""
 
-from agents.base import ZeroPolicy
-from train.rollout import run_episodes
+from unicycle_env.agents.base import ZeroPolicy
 from unicycle_env.scenarios import make_scenario
+from unicycle_env.train.rollout import run_episodes
 
 
 class EgoZero(ZeroPolicy):
@@ -22,7 +22,7 @@ def test_an_ego_policy_drives_vehicle_0_and_the_others_run_law_10():
 
 
 def test_eval_reads_the_policys_agents(monkeypatch, tmp_path):
-    from train import evaluate
+    from unicycle_env.train import evaluate
 
     seen = {}
     real = evaluate.run_episodes

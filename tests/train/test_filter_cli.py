@@ -11,12 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from safety import filter_names, unregister_filter
-from train.plugins import load_plugins, parse_shields
+from unicycle_env.safety import filter_names, unregister_filter
+from unicycle_env.train.plugins import load_plugins, parse_shields
+
+pytestmark = pytest.mark.e2e  # whole commands, full paper episodes or fresh processes
 
 PLUGIN = textwrap.dedent('''
     import numpy as np
-    from safety import SafetyFilter, register_filter
+    from unicycle_env.safety import SafetyFilter, register_filter
 
     @register_filter("freeze_cli")
     class FreezeCLI(SafetyFilter):
@@ -55,10 +57,13 @@ def test_parse_shields_and_plugin_errors(plugin, tmp_path):
         load_plugins([str(tmp_path / "missing.py")])
     with pytest.raises(ValueError, match="no module of that name"):
         load_plugins(["no_such_module_xyz"])
+    (tmp_path / "filters").write_text("x = 1\n")  # a file, but not a .py one
+    with pytest.raises(ValueError, match="not a Python file"):
+        load_plugins([str(tmp_path / "filters")])
 
 
 def test_eval_and_compare_run_a_plugin_filter(plugin, tmp_path):
-    from train import compare, evaluate
+    from unicycle_env.train import compare, evaluate
 
     out = tmp_path / "eval"
     assert evaluate.main(["--plugin", plugin, "--shield", "none,avoidance,freeze_cli",
@@ -84,7 +89,7 @@ def test_eval_and_compare_run_a_plugin_filter(plugin, tmp_path):
 
 
 def test_an_unknown_filter_is_one_line_before_any_work(tmp_path, capsys):
-    from train import evaluate
+    from unicycle_env.train import evaluate
 
     code = evaluate.main(["--shield", "avoidance,nope", "--quiet", "--out", str(tmp_path / "e")])
     err = capsys.readouterr().err.strip()
@@ -93,7 +98,7 @@ def test_an_unknown_filter_is_one_line_before_any_work(tmp_path, capsys):
 
 
 def test_certify_compares_filters_on_the_same_episodes(plugin, tmp_path):
-    from train import certify
+    from unicycle_env.train import certify
 
     out = tmp_path / "cert"
     assert certify.main(["--plugin", plugin, "--shield", "avoidance,freeze_cli", "--episodes",
@@ -110,7 +115,7 @@ def test_certify_compares_filters_on_the_same_episodes(plugin, tmp_path):
 
 @pytest.mark.slow
 def test_train_through_a_plugin_filter(plugin, tmp_path):
-    from train import train as train_cli
+    from unicycle_env.train import train as train_cli
 
     out = tmp_path / "run"
     assert train_cli.main(["--plugin", plugin, "--shield", "freeze_cli", "--env", "clutter",
@@ -124,7 +129,7 @@ EXTENSIONS = textwrap.dedent('''
     import dataclasses
 
     import numpy as np
-    from train.metrics import Metric, register_metric
+    from unicycle_env.train.metrics import Metric, register_metric
     from unicycle_env.params import PRESETS
     from unicycle_env.scenarios import (AgentSpec, Obstacle, Scenario, register_scenario,
                                         scenario_option)
@@ -159,8 +164,8 @@ EXTENSIONS = textwrap.dedent('''
 
 @pytest.fixture
 def extensions(tmp_path):
-    from train.metrics import unregister_metric
     from unicycle_env.scenarios import unregister_scenario
+    from unicycle_env.train.metrics import unregister_metric
 
     path = tmp_path / "extensions_cli.py"
     path.write_text(EXTENSIONS)
@@ -177,7 +182,7 @@ def extensions(tmp_path):
 
 
 def test_a_plugin_scenario_and_metric_through_eval(extensions, tmp_path):
-    from train import evaluate
+    from unicycle_env.train import evaluate
 
     out = tmp_path / "eval"
     assert evaluate.main(["--plugin", extensions, "--scenario", "ring_cli", "--option",
@@ -191,7 +196,7 @@ def test_a_plugin_scenario_and_metric_through_eval(extensions, tmp_path):
 
 
 def test_an_edited_plugin_is_refused_on_resume(plugin, tmp_path, capsys):
-    from train import evaluate
+    from unicycle_env.train import evaluate
 
     out = tmp_path / "e"
     argv = ["--plugin", plugin, "--shield", "freeze_cli", "--scenario", "clutter", "--episodes",
@@ -207,7 +212,7 @@ def test_an_edited_plugin_is_refused_on_resume(plugin, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_train_resume_loads_the_runs_plugin(plugin, tmp_path):
-    from train import train as train_cli
+    from unicycle_env.train import train as train_cli
 
     out = tmp_path / "run"
     assert train_cli.main(["--plugin", plugin, "--shield", "freeze_cli", "--env", "clutter",
@@ -223,7 +228,7 @@ def test_train_resume_loads_the_runs_plugin(plugin, tmp_path):
 
 
 def test_a_module_plugin_and_its_siblings_are_fingerprinted(tmp_path, monkeypatch):
-    from train.plugins import changed_plugins, plugin_fingerprints
+    from unicycle_env.train.plugins import changed_plugins, plugin_fingerprints
 
     pkg = tmp_path / "mods"
     pkg.mkdir()
@@ -231,7 +236,7 @@ def test_a_module_plugin_and_its_siblings_are_fingerprinted(tmp_path, monkeypatc
     (pkg / "plug_fp.py").write_text(textwrap.dedent('''
         import numpy as np
         import helper_fp
-        from safety import SafetyFilter, register_filter
+        from unicycle_env.safety import SafetyFilter, register_filter
 
         @register_filter("half_fp")
         class HalfFP(SafetyFilter):
@@ -252,7 +257,7 @@ def test_a_module_plugin_and_its_siblings_are_fingerprinted(tmp_path, monkeypatc
 
 
 def test_a_huge_integer_scenario_option_is_one_line(tmp_path, capsys):
-    from train import evaluate
+    from unicycle_env.train import evaluate
 
     code = evaluate.main(["--scenario", "crossing", "--option", f"n_agents={10**400}",
                           "--episodes", "1", "--quiet", "--out", str(tmp_path / "e")])

@@ -12,12 +12,14 @@ from torchrl.envs import GymEnv, GymWrapper, PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
 
 import unicycle_env  # noqa: F401  (registers the ids)
-from agents.learned import BenchMARLPolicy, load_policy
 from tests.helpers import run_unicycle
-from train import marl
 from unicycle_env import multi_v0
+from unicycle_env.agents.learned import BenchMARLPolicy, load_policy
 from unicycle_env.envs.torchrl_env import TorchRLTrackingEnv
 from unicycle_env.envs.vector import TrackingVectorEnv
+from unicycle_env.train import marl
+
+pytestmark = pytest.mark.e2e  # TorchRL and BenchMARL runs
 
 
 # --- TorchRL's three entry points ---------------------------------------------------------
@@ -182,6 +184,7 @@ TINY = ["--engine", "benchmarl", "--env", "crossing", "--option", "n_agents=3", 
         "--hp", "on_policy_n_minibatch_iters=1", "--hp", "num_cells=[8]"]
 
 
+@pytest.mark.e2e  # a BenchMARL run
 def test_train_benchmarl_run_folder_resume_and_policy(tmp_path, capsys):
     out = tmp_path / "run"
     code, err = run_unicycle(["train", "--algo", "mappo", "--shield", "avoidance",
@@ -200,7 +203,7 @@ def test_train_benchmarl_run_folder_resume_and_policy(tmp_path, capsys):
     code, err = run_unicycle(["train", "--resume", out, "--timesteps", "240"], capsys)
     assert code == 0, err
     assert marl.latest_checkpoint(out).name == "checkpoint_240.pt"
-    from train.io import read_json
+    from unicycle_env.train.io import read_json
 
     assert read_json(out / "run.json", "run")["frames"] == 240
     # the learned team in compare, shield on and off

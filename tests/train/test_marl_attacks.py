@@ -20,15 +20,15 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 import unicycle_env  # noqa: F401  (registers the ids)
-from agents.learned import BenchMARLPolicy, load_policy
-from safety import SafetyFilter, register_filter
-from safety.base import unregister_filter
 from tests.helpers import run_unicycle
-from train import cli, marl
 from unicycle_env import multi_v0
+from unicycle_env.agents.learned import BenchMARLPolicy, load_policy
 from unicycle_env.envs.shield import ShieldParallelWrapper, ShieldWrapper
 from unicycle_env.envs.torchrl_env import TorchRLTrackingEnv
 from unicycle_env.envs.vector import TrackingVectorEnv
+from unicycle_env.safety import SafetyFilter, register_filter
+from unicycle_env.safety.base import unregister_filter
+from unicycle_env.train import cli, marl
 
 TRACKING = "unicycle_env/Tracking-v0"
 
@@ -286,7 +286,7 @@ def test_gamma_zero_is_taken_without_the_termination_penalty():
     """``--hp gamma=0.0`` (a myopic learner) fails with "termination_discount must be a
     number in (0, 1]" although --termination-penalty is off: the CLI always passes the run's
     gamma as the discount, and the env checks it even when the penalty is off."""
-    from train.train import make_training_env
+    from unicycle_env.train.train import make_training_env
 
     options = dict(n_envs=1, scenario="circle", scenario_options={}, agents="ego",
                    shield="none", action_type="acceleration", n_neighbours=4,
@@ -348,15 +348,15 @@ def test_resume_takes_only_the_runs_own_checkpoints(team_run, tmp_path):
     foreign = run / "benchmarl" / "foreign" / "checkpoints"
     foreign.mkdir(parents=True)
     (foreign / "checkpoint_600.pt").write_bytes(b"not ours")
-    from train.io import read_json
+    from unicycle_env.train.io import read_json
 
     own = read_json(run / "run.json", "run")["experiment_folder"]
     assert marl.latest_checkpoint(run).is_relative_to(run / own)
 
 
 def test_benchmarl_policy_predicts_deterministically_by_default(team_run):
-    """load_policy's policies act deterministically by default (agents.learned); the SB3
-    LearnedPolicy overrides predict for it, BenchMARLPolicy inherits ArrayPolicy's False."""
+    """load_policy's policies act deterministically by default (unicycle_env.agents.learned); the
+    SB3 LearnedPolicy overrides predict for it, BenchMARLPolicy inherits ArrayPolicy's False."""
     policy = load_policy(team_run)
     obs = np.random.default_rng(0).normal(size=(6, policy.obs_dim)).astype(np.float32)
     np.testing.assert_array_equal(policy.predict(obs)[0],
@@ -367,8 +367,8 @@ def test_a_per_agent_policy_refuses_another_team_size(team_run):
     """A policy with one set of parameters per agent (N = 3) on a 2-vehicle scenario: with
     --batch 2 (4 rows) it is refused, with --batch 3 (6 rows) it runs, grouping vehicles of
     different worlds as one team. Either way the run should be refused up front."""
-    from train.rollout import run_episodes
     from unicycle_env.scenarios import make_scenario
+    from unicycle_env.train.rollout import run_episodes
 
     policy = load_policy(team_run)
     assert isinstance(policy, BenchMARLPolicy) and not policy.shared

@@ -1,6 +1,6 @@
-"""The metrics registry (train.metrics): the built-ins give exactly the numbers of the code they
-replaced, and a metric registered from outside reaches run_episodes, eval, compare and certify
-with no other edit."""
+"""The metrics registry (unicycle_env.train.metrics): the built-ins give exactly the numbers of the
+code they replaced, and a metric registered from outside reaches run_episodes, eval, compare and
+certify with no other edit."""
 
 import csv
 import json
@@ -9,17 +9,17 @@ import math
 import numpy as np
 import pytest
 
-from agents.base import RandomPolicy, ZeroPolicy
-from agents.tracking import TrackingAgent
-from train import certify as cf
-from train import compare as cmp
-from train import evaluate as ev
-from train import metrics as mt
-from train import rollout as ro
-from train._args import INTERRUPTED
-from train.stats import summarise
+from unicycle_env.agents.base import RandomPolicy, ZeroPolicy
+from unicycle_env.agents.tracking import TrackingAgent
 from unicycle_env.params import PRESETS
 from unicycle_env.scenarios import AgentSpec, Obstacle, Scenario, make_scenario
+from unicycle_env.train import certify as cf
+from unicycle_env.train import compare as cmp
+from unicycle_env.train import evaluate as ev
+from unicycle_env.train import metrics as mt
+from unicycle_env.train import rollout as ro
+from unicycle_env.train._args import INTERRUPTED
+from unicycle_env.train.stats import summarise
 from unicycle_env.trajectories import SetPoint
 from unicycle_env.world import World
 
@@ -58,8 +58,8 @@ def _same(a, b) -> bool:
 
 # --- 1. the built-ins reproduce the metrics of the former _play ------------------------------
 def _reference_rows(w, trace, first_episode):
-    """The per-episode metrics exactly as ``train.rollout._play`` computed them before the
-    registry (commit 1df58cb), fed from the recorded step outputs of one batch: the same
+    """The per-episode metrics exactly as ``unicycle_env.train.rollout._play`` computed them before
+    the registry (commit 1df58cb), fed from the recorded step outputs of one batch: the same
     accumulators, statement by statement (only ``out``/``w`` read from the trace); the deadlock
     accumulator is the rule of issue 14, written out per vehicle."""
     B, N = w.B, w.N
@@ -442,9 +442,10 @@ def test_episode_values_and_the_max_kind():
 def test_the_readme_metric_example_runs_and_cleans_up():
     from tests.test_readme_examples import EXAMPLES
 
-    code = EXAMPLES["metric"]
+    code = EXAMPLES["docs/evaluation.md::metric"]
     assert "register_metric" in code and "run_episodes" in code
-    exec(compile(code, "README.md <!-- example: metric -->", "exec"), {"__name__": "readme"})
+    exec(compile(code, "docs/evaluation.md <!-- example: metric -->", "exec"),
+         {"__name__": "readme"})
     assert tuple(mt.METRICS) == BUILTIN
 
 

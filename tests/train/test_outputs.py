@@ -13,8 +13,10 @@ from pathlib import Path
 import pytest
 
 from tests.helpers import run_unicycle as _run
-from train import cli
-from train._args import INTERRUPTED
+from unicycle_env.train import cli
+from unicycle_env.train._args import INTERRUPTED
+
+pytestmark = pytest.mark.e2e  # whole commands and their run folders
 
 # Valid, tiny options of each command that writes into --out.
 BASE = {
@@ -29,11 +31,13 @@ BASE = {
     "demo": ["--designs-only"],
 }
 # The first piece of real work of each command: it must not be reached on an error.
-WORK = {"eval": ("train.evaluate", "make_scenario"), "certify": ("train.certify", "_run_unit"),
-        "compare": ("train.evaluate", "make_scenario"),
-        "train": ("train.train", "make_training_env"), "bench": ("train.bench", "_single"),
-        "reproduce": ("train.reproduce", "reproduce_scenario"),
-        "demo": ("train.demo", "paper_scenario")}
+WORK = {"eval": ("unicycle_env.train.evaluate", "make_scenario"),
+        "certify": ("unicycle_env.train.certify", "_run_unit"),
+        "compare": ("unicycle_env.train.evaluate", "make_scenario"),
+        "train": ("unicycle_env.train.train", "make_training_env"),
+        "bench": ("unicycle_env.train.bench", "_single"),
+        "reproduce": ("unicycle_env.train.reproduce", "reproduce_scenario"),
+        "demo": ("unicycle_env.train.demo", "paper_scenario")}
 
 
 def _no_work(monkeypatch, command):
@@ -109,7 +113,7 @@ def test_resume_folder_is_checked_like_out(tmp_path, capsys):
 
 
 def test_filesystem_errors_and_multi_line_messages_are_one_line(capsys):
-    from train._args import run_cli
+    from unicycle_env.train._args import run_cli
 
     def refused():
         raise PermissionError(13, "Permission denied", "/somewhere/summary.json")
@@ -163,9 +167,9 @@ def test_eval_max_steps_0_no_longer_reports_success(tmp_path, capsys):
 
 
 def test_run_episodes_rejects_zero_steps():
-    from agents.tracking import TrackingAgent
-    from train.rollout import run_episodes
+    from unicycle_env.agents.tracking import TrackingAgent
     from unicycle_env.scenarios import make_scenario
+    from unicycle_env.train.rollout import run_episodes
 
     with pytest.raises(ValueError, match="max_steps must be a positive integer"):
         run_episodes(make_scenario("circle"), TrackingAgent(), shield=False, episodes=1, seed=0,
@@ -198,7 +202,7 @@ def test_eval_checkpoint_with_edited_batches_is_refused(tmp_path, capsys):
 
 
 def test_eval_checkpoint_of_other_options_is_refused(tmp_path, capsys, interrupt_call):
-    import train.rollout as ro
+    import unicycle_env.train.rollout as ro
 
     out = tmp_path / "ev"
     interrupt_call(ro, "_play")
@@ -210,7 +214,7 @@ def test_eval_checkpoint_of_other_options_is_refused(tmp_path, capsys, interrupt
 
 
 def test_checkpoint_with_a_recomputed_hash_but_other_arguments_is_refused(tmp_path):
-    from train.io import content_hash, read_checkpoint, write_checkpoint
+    from unicycle_env.train.io import content_hash, read_checkpoint, write_checkpoint
 
     path = tmp_path / "checkpoint.json"
     write_checkpoint(path, "eval", {"episodes": 4, "seed": 0}, {"runs": {}})
@@ -265,7 +269,7 @@ def test_compare_run_checkpoint_with_edited_content_is_refused(tmp_path, capsys,
 
 
 def test_read_json_keeps_its_clear_errors_and_checks_the_hash(tmp_path):
-    from train.io import SCHEMA_VERSION, atomic_write_json, read_json
+    from unicycle_env.train.io import SCHEMA_VERSION, atomic_write_json, read_json
 
     assert SCHEMA_VERSION == 3
     path = tmp_path / "a.json"
@@ -334,7 +338,7 @@ def test_reproduce_into_the_folder_of_another_run(tmp_path, capsys, monkeypatch)
 
 
 def test_bench_into_the_folder_of_another_run(tmp_path, capsys, monkeypatch):
-    from train.io import atomic_write_json, run_record
+    from unicycle_env.train.io import atomic_write_json, run_record
 
     out = tmp_path / "b"
     atomic_write_json(out / "bench.json", {**run_record("bench", {
@@ -451,7 +455,7 @@ def test_run_folder_files_get_the_umask_mode(trained):
 
 
 def test_atomic_writes_get_the_umask_mode(tmp_path):
-    from train.io import atomic_write_bytes
+    from unicycle_env.train.io import atomic_write_bytes
 
     old = os.umask(0o002)
     try:
@@ -467,13 +471,13 @@ def test_atomic_writes_get_the_umask_mode(tmp_path):
 def test_counts_have_an_upper_bound(module, flag, tmp_path, capsys):
     import importlib
 
-    mod = importlib.import_module(f"train.{module}")
+    mod = importlib.import_module(f"unicycle_env.train.{module}")
     assert mod.main([flag, str(10**20), "--out", str(tmp_path / "o")]) == 2
     assert f"{flag} must be <= 1e+09" in capsys.readouterr().err
 
 
 def test_a_throttled_checkpoint_writes_at_most_once_an_interval_and_always_at_the_end():
-    from train.io import Throttled
+    from unicycle_env.train.io import Throttled
 
     writes = []
     ckpt = Throttled(lambda: writes.append(len(writes)), min_interval=3600.0)

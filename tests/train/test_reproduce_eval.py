@@ -6,11 +6,13 @@ import json
 import numpy as np
 import pytest
 
-from agents.tracking import TrackingAgent
-from train import evaluate as ev
-from train import reproduce as rp
-from train.rollout import run_episodes
+from unicycle_env.agents.tracking import TrackingAgent
 from unicycle_env.scenarios import PAPER_SCENARIOS, make_scenario
+from unicycle_env.train import evaluate as ev
+from unicycle_env.train import reproduce as rp
+from unicycle_env.train.rollout import run_episodes
+
+pytestmark = pytest.mark.e2e  # whole commands, full paper episodes or fresh processes
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +142,7 @@ def test_eval_resumes_without_losing_or_double_counting(tmp_path, monkeypatch,
     ref = tmp_path / "ref"
     assert ev.main(common + ["--out", str(ref)]) == 0
     cut = tmp_path / "cut"
-    import train.rollout as ro
+    import unicycle_env.train.rollout as ro
 
     real = ro._play
     interrupt_call(ro, "_play")
@@ -188,10 +190,10 @@ def test_every_subcommand_has_a_module_form():
     import subprocess
     import sys
 
-    from train.cli import COMMANDS
+    from unicycle_env.train.cli import COMMANDS
 
     for name, (module, _) in COMMANDS.items():
-        assert module == f"train.{name}"
+        assert module == f"unicycle_env.train.{name}"
         res = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True,
                              text=True, check=False)
         assert res.returncode == 0 and "usage" in res.stdout, (name, res.stderr)

@@ -7,15 +7,17 @@ import json
 import numpy as np
 import pytest
 
-from agents.base import RandomPolicy, ZeroPolicy
-from agents.resolve import ResolvingPolicy
 from tests.helpers import run_unicycle
-from train import certify as cf
-from train import compare, evaluate
-from train.certify import random_family
-from train.metrics import episode_values
-from train.rollout import run_episodes
+from unicycle_env.agents.base import RandomPolicy, ZeroPolicy
+from unicycle_env.agents.resolve import ResolvingPolicy
 from unicycle_env.scenarios import make_scenario
+from unicycle_env.train import certify as cf
+from unicycle_env.train import compare, evaluate
+from unicycle_env.train.certify import random_family
+from unicycle_env.train.metrics import episode_values
+from unicycle_env.train.rollout import run_episodes
+
+pytestmark = pytest.mark.e2e  # whole commands, full paper episodes or fresh processes
 
 
 class StateSpy(ZeroPolicy):

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 import unicycle_env  # noqa: F401
-from agents.base import ArrayPolicy
-from agents.tracking import TrackingAgent
-from train.rollout import run_episodes
 from unicycle_env import multi_v0
+from unicycle_env.agents.base import ArrayPolicy
+from unicycle_env.agents.tracking import TrackingAgent
 from unicycle_env.scenarios import make_scenario
+from unicycle_env.train.rollout import run_episodes
 
 SEED, STEPS = 4, 600
 

@@ -15,9 +15,11 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 from tests.helpers import run_unicycle  # noqa: E402
-from train import cli  # noqa: E402
-from train import sweep as sweep_mod  # noqa: E402
-from train._args import INTERRUPTED
+from unicycle_env.train import cli  # noqa: E402
+from unicycle_env.train import sweep as sweep_mod  # noqa: E402
+from unicycle_env.train._args import INTERRUPTED
+
+pytestmark = pytest.mark.ray  # starts a Ray instance (tens of seconds)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -144,7 +146,7 @@ def test_a_rerun_skips_finished_trials_and_resumes_an_interrupted_one(
         local_sweep, tmp_path, capsys, monkeypatch):
     config, _, _ = local_sweep
     out = tmp_path / "sweep"
-    from train import sb3
+    from unicycle_env.train import sb3
 
     real = sb3.CheckpointCallback.save
 
@@ -206,7 +208,7 @@ def test_the_trials_folder_exists_before_any_trial_runs(tmp_path, capsys, monkey
     def trial(spec):
         parent = Path(spec["folder"]).parent
         seen.append(parent.is_dir())
-        from train.io import validate_out
+        from unicycle_env.train.io import validate_out
 
         validate_out(spec["folder"])  # the check a trial makes: it must leave trials/ alone
         seen.append(parent.is_dir())
@@ -299,7 +301,7 @@ def test_option_errors_are_one_line_before_any_extra_is_imported(tmp_path):
     cases["no config"] = (["sweep"], "--config FILE is required")
     code = (
         "import contextlib, io, json, sys\n"
-        "from train import cli\n"
+        "from unicycle_env.train import cli\n"
         f"cases = {json.dumps({k: v[0] for k, v in cases.items()})}\n"
         "got = {}\n"
         "for name, argv in cases.items():\n"

@@ -12,16 +12,18 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from agents.learned import LearnedPolicy, load_policy, normalize_observation  # noqa: E402
-from train import compare as compare_cli  # noqa: E402
-from train import train as train_cli  # noqa: E402
-from train.sb3 import (  # noqa: E402
+from unicycle_env.agents.learned import LearnedPolicy, load_policy, normalize_observation  # noqa: E402
+from unicycle_env.envs.vector import TrackingVectorEnv  # noqa: E402
+from unicycle_env.train import compare as compare_cli  # noqa: E402
+from unicycle_env.train import train as train_cli  # noqa: E402
+from unicycle_env.train.sb3 import (  # noqa: E402
     DEFAULTS,
     SB3VecEnv,
     normalization_state,
     resolve_hyperparameters,
 )
-from unicycle_env.envs.vector import TrackingVectorEnv  # noqa: E402
+
+pytestmark = pytest.mark.e2e  # training runs (SB3) and their comparisons
 
 TINY = {"ppo": ["--hp", "n_steps=32", "--hp", "batch_size=64", "--hp", "net_arch=[16,16]"],
         "sac": ["--hp", "learning_starts=40", "--hp", "batch_size=32",
@@ -170,9 +172,10 @@ def test_an_existing_run_is_not_overwritten(tmp_path, capsys):
     assert code == 2 and "--resume" in capsys.readouterr().err
 
 
+@pytest.mark.e2e  # a killed training process
 def test_killed_run_resumes_from_its_last_checkpoint(tmp_path):
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "train.train", "--algo", "ppo", "--env", "circle",
+    cmd = [sys.executable, "-m", "unicycle_env.train.train", "--algo", "ppo", "--env", "circle",
            "--n-envs", "2", "--timesteps", "1000000", "--checkpoint-every", "64", "--quiet",
            "--out", str(out), *TINY["ppo"]]
     proc = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[2],
@@ -249,7 +252,7 @@ def test_compare_table_and_plots(tmp_path):
 
 
 def test_eval_takes_scenario_options(tmp_path):
-    from train import evaluate as eval_cli
+    from unicycle_env.train import evaluate as eval_cli
 
     out = tmp_path / "ev"
     assert eval_cli.main(["--scenario", "crossing", "--option", "n_agents=3", "--episodes",

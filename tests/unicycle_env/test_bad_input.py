@@ -11,9 +11,6 @@ import numpy as np
 import pytest
 
 import unicycle_env  # noqa: F401  (registers the env ids)
-from safety.design import auto_design, design
-from train import cli
-from train import design as design_cli
 from unicycle_env import multi_v0
 from unicycle_env.envs._checks import ResetNeeded
 from unicycle_env.envs.multi import MultiTrackingEnv
@@ -21,7 +18,10 @@ from unicycle_env.envs.shield import ShieldParallelWrapper
 from unicycle_env.envs.single import TrackingEnv
 from unicycle_env.envs.vector import TrackingVectorEnv
 from unicycle_env.params import PRESETS, VehicleParams
+from unicycle_env.safety.design import auto_design, design
 from unicycle_env.scenarios import Obstacle, Scenario, make_scenario
+from unicycle_env.train import cli
+from unicycle_env.train import design as design_cli
 from unicycle_env.world import RewardWeights, World
 
 TRACKING = "unicycle_env/Tracking-v0"
@@ -315,8 +315,8 @@ def test_n_neighbours_type_and_bound():
 
 def test_design_at_a_huge_detection_radius_is_warning_free():
     """R = 600 m made 0·inf in Appendix C's σ (a RuntimeWarning, an error under pytest)."""
-    from safety.design import auto_design
     from unicycle_env.params import preset
+    from unicycle_env.safety.design import auto_design
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the check itself, whatever pytest's filters
@@ -325,7 +325,7 @@ def test_design_at_a_huge_detection_radius_is_warning_free():
 
 
 def test_certify_rejects_a_negative_seed(capsys):
-    from train import certify
+    from unicycle_env.train import certify
 
     assert certify.main(["--seed", "-1", "--out", "/tmp/unused-certify-out"]) == 2
     assert "--seed must be >= 0" in capsys.readouterr().err
@@ -356,7 +356,7 @@ def test_generator_options_are_bounded(kw):
 
 
 def test_cli_durations_and_empty_out_are_one_line_errors(capsys):
-    from train import certify, evaluate, reproduce
+    from unicycle_env.train import certify, evaluate, reproduce
 
     assert certify.main(["--duration", "1e308", "--out", "/tmp/unused-c"]) == 2
     assert reproduce.main(["--duration", "1e308", "--out", "/tmp/unused-r"]) == 2
@@ -367,7 +367,7 @@ def test_cli_durations_and_empty_out_are_one_line_errors(capsys):
 
 
 def test_a_policy_path_is_fingerprinted_in_the_run_options(tmp_path):
-    from train.evaluate import EvalArgs, run_args
+    from unicycle_env.train.evaluate import EvalArgs, run_args
 
     model = tmp_path / "model.zip"
     model.write_bytes(b"first")
@@ -378,7 +378,7 @@ def test_a_policy_path_is_fingerprinted_in_the_run_options(tmp_path):
 
 
 def test_eval_takes_the_control_period_and_rule(tmp_path, capsys):
-    from train import evaluate
+    from unicycle_env.train import evaluate
 
     assert evaluate.main(["--episodes", "1", "--control-dt", "0.15", "--quiet",
                           "--out", str(tmp_path / "a")]) == 2

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import unicycle_env  # noqa: F401  (registers the env ids)
-from safety.design import agent_designs
+from unicycle_env.safety.design import agent_designs
 from unicycle_env.scenarios import (
     DEFAULT_CONDITION,
     AgentSpec,

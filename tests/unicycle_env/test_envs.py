@@ -146,7 +146,7 @@ def test_observations_stay_in_bounds(scenario, action_type):
 
 def test_tracking_agent_acts_from_observation_alone():
     """Observation entries 0-15 suffice for law (10) in the acceleration action type."""
-    from agents.tracking import tracking_law
+    from unicycle_env.agents.tracking import tracking_law
 
     env = gym.make("unicycle_env/Tracking-v0", scenario="circle")
     obs, _ = env.reset(seed=1)

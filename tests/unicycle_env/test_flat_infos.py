@@ -17,13 +17,15 @@ import pytest
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import unicycle_env  # noqa: F401  (registers the ids)
-from agents.tracking import TrackingAgent
 from tests.helpers import push_beyond_lemma_2_1
 from unicycle_env import multi_v0
+from unicycle_env.agents.tracking import TrackingAgent
 from unicycle_env.envs.common import NESTED, nest_info
 from unicycle_env.envs.multi import MultiTrackingEnv
 from unicycle_env.envs.shield import ShieldParallelWrapper, ShieldWrapper
 from unicycle_env.envs.single import TrackingEnv
+
+pytestmark = pytest.mark.e2e  # every env through the field's clients (TorchRL, PettingZoo)
 
 TRACKING = "unicycle_env/Tracking-v0"
 SCALARS = (bool, int, float)  # or numpy scalars: numbers with a dtype

@@ -19,6 +19,8 @@ import pytest
 
 from unicycle_env.world import kernels as _accel
 
+pytestmark = pytest.mark.e2e  # whole commands, full paper episodes or fresh processes
+
 GOLDEN = Path(__file__).resolve().parents[1] / "data" / "golden"
 _spec = importlib.util.spec_from_file_location("golden_make_golden", GOLDEN / "make_golden.py")
 make_golden = sys.modules.setdefault(_spec.name, importlib.util.module_from_spec(_spec))

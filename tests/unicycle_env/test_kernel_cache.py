@@ -19,7 +19,8 @@ import pytest
 
 from unicycle_env.world import kernels as _accel
 
-pytestmark = pytest.mark.skipif(not _accel.enabled(), reason="the compiled kernels are off")
+pytestmark = [pytest.mark.skipif(not _accel.enabled(), reason="the compiled kernels are off"),
+              pytest.mark.e2e]  # fresh processes that load or compile every kernel
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -38,7 +39,7 @@ env = gym.make("unicycle_env/Tracking-v0")
 env.reset(seed=0)
 for _ in range(3):
     env.step(env.action_space.sample())
-from safety import SafetyFilter
+from unicycle_env.safety import SafetyFilter
 from unicycle_env.world import World
 
 class Mine(SafetyFilter):

@@ -311,7 +311,7 @@ def test_the_old_circle_option_names_the_new_ones():
 # --- unicycle scenarios ------------------------------------------------------------------------
 
 def test_the_cli_lists_every_scenario_and_option(user_scenario, capsys):
-    from train import scenarios as cli
+    from unicycle_env.train import scenarios as cli
 
     assert cli.main([]) == 0
     blocks = capsys.readouterr().out.split("\n\n")
@@ -340,13 +340,13 @@ def test_the_cli_lists_every_scenario_and_option(user_scenario, capsys):
 
 
 def test_the_cli_is_a_unicycle_command_without_torch():
-    from train.cli import COMMANDS
+    from unicycle_env.train.cli import COMMANDS
 
-    assert COMMANDS["scenarios"][0] == "train.scenarios"
+    assert COMMANDS["scenarios"][0] == "unicycle_env.train.scenarios"
     code = ("import sys\n"
             "for m in ('torch', 'stable_baselines3'):\n"
             "    sys.modules[m] = None\n"
-            "from train.cli import main\n"
+            "from unicycle_env.train.cli import main\n"
             "sys.exit(main(['scenarios', 'clutter']))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[2], check=False)

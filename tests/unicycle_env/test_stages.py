@@ -23,9 +23,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import unicycle_env  # noqa: F401
-from safety import AvoidanceFilter, SafetyFilter
 from unicycle_env import dynamics as dyn
 from unicycle_env import multi_v0
+from unicycle_env.safety import AvoidanceFilter, SafetyFilter
 from unicycle_env.scenarios import make_scenario
 from unicycle_env.sensing import SensingModel
 from unicycle_env.world import RandomNoise, SensingNoise, World, stages
@@ -476,7 +476,7 @@ def test_what_the_compiled_stages_trust_cannot_be_changed_from_outside():
     refused; a copy keeps its constants read-only; a class run compiled refuses patches."""
     import copy
 
-    from safety.cbf import CBFQPFilter
+    from unicycle_env.safety.cbf import CBFQPFilter
     from unicycle_env.world.observations import ObservationLayout
 
     w = World("crossing", 2)

@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from safety.design import agent_designs
 from unicycle_env.params import PRESETS
+from unicycle_env.safety.design import agent_designs
 from unicycle_env.scenarios import Crossing, Swap, describe, make_scenario, options
 from unicycle_env.scenarios.swap import SWAP_MAX_AGENTS
 from unicycle_env.trajectories import SetPoint
@@ -142,8 +142,8 @@ def test_a_seed_reproduces_the_episode():
     assert _same(one, again)
     other = gen.sample(np.random.default_rng(8))
     assert not np.array_equal(_starts(one), _starts(other))
-    from agents.tracking import TrackingAgent
-    from train.rollout import run_episodes
+    from unicycle_env.agents.tracking import TrackingAgent
+    from unicycle_env.train.rollout import run_episodes
 
     runs = [run_episodes(make_scenario("swap", n_agents=4, jitter=0.05), TrackingAgent(),
                          shield=True, episodes=2, seed=5, batch=2, max_steps=100)[0]

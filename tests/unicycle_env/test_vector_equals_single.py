@@ -23,6 +23,8 @@ import unicycle_env  # noqa: F401  (registers the ids)
 from unicycle_env.scenarios import make_scenario
 from unicycle_env.sensing import SensingModel
 
+pytestmark = pytest.mark.e2e  # whole commands, full paper episodes or fresh processes
+
 B = 3
 TOL = dict(rtol=1e-12, atol=1e-12)
 SEEDS = [11, 12, 13]

@@ -20,7 +20,7 @@ class ResetNeeded(gym.error.ResetNeeded, ValueError):
     """
 
 
-def check_seed(seed, name: str = "seed", allow_none: bool = True) -> int | None:
+def check_seed(seed: object, name: str = "seed", allow_none: bool = True) -> int | None:
     """``seed`` as an int or None: ``TypeError`` unless it is an int (a Python or numpy
     integer, not a bool) or None (when ``allow_none``), ``ValueError`` if it is negative."""
     allowed = "an int >= 0 or None" if allow_none else "an int >= 0"
@@ -33,7 +33,7 @@ def check_seed(seed, name: str = "seed", allow_none: bool = True) -> int | None:
     return int(seed)
 
 
-def check_count(name: str, value, minimum: int = 1) -> int:
+def check_count(name: str, value: object, minimum: int = 1) -> int:
     """``value`` as an int: ``TypeError`` unless it is an int (Python or numpy, not a bool),
     ``ValueError`` if it is below ``minimum``."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
@@ -44,7 +44,7 @@ def check_count(name: str, value, minimum: int = 1) -> int:
     return int(value)
 
 
-def check_options(options, allowed: tuple[str, ...] = (), where: str = "reset()",
+def check_options(options: object, allowed: tuple[str, ...] = (), where: str = "reset()",
                   check_keys: bool = True) -> dict:
     """``options`` as a dict: ``TypeError`` unless it is None or a dict, ``ValueError`` for a
     key outside ``allowed`` (when ``check_keys``)."""

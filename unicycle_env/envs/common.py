@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
+from typing import TYPE_CHECKING, Any, Protocol
+
 import gymnasium as gym
 import numpy as np
 
@@ -17,11 +20,25 @@ from ..world.columns import (
     vehicle_infos,
 )
 
+if TYPE_CHECKING:
+    from ..render import Renderer
+    from ..scenarios.base import ScenarioFamily
+    from ..world import World
+    from ..world.shielding import Shielding
+
 __all__ = ["StepInfo", "StepOutput", "INFO_FORMATS", "NESTED", "check_info_format", "nest_info",
            "vehicle_infos", "info_arrays", "agent_mask", "RenderingMixin", "use_filter"]
 
 
-def use_filter(env, shielding) -> None:
+class _FilterUser(Protocol):
+    """What :func:`use_filter` needs of an env: its world and its ``_use(shielding)``."""
+
+    world: World
+
+    def _use(self, shielding: Shielding) -> None: ...
+
+
+def use_filter(env: _FilterUser, shielding: Shielding) -> None:
     """Make ``shielding`` (:func:`~unicycle_env.world.who_shields`) the filter of ``env``'s
     world and ``env``'s switches (``env._use``), all or nothing: when either refuses (e.g. a
     filter switched on at ``k·control_dt > 1``) the env keeps the filter and switches it had."""
@@ -34,7 +51,7 @@ def use_filter(env, shielding) -> None:
         raise
 
 
-def agent_mask(agents, names) -> np.ndarray:
+def agent_mask(agents: str | Iterable[str] | None, names: Iterable[str]) -> np.ndarray:
     """``(N,)`` bools of the agents ``agents`` names among ``names``: ``None`` (all), one agent
     name, or a set, frozenset, list or tuple of names. Other types raise ``TypeError``, unknown
     names ``ValueError`` listing the agents."""
@@ -61,7 +78,14 @@ class RenderingMixin:
     :class:`..render.Renderer` of world 0 (needs ``self.world``, ``self.render_mode`` and
     ``self._renderer``)."""
 
-    def _check_options(self, action_type, render_mode, scenario, scenario_options):
+    world: World
+    render_mode: str | None
+    metadata: dict[str, Any]
+    _renderer: Renderer | None
+
+    def _check_options(self, action_type: str, render_mode: str | None,
+                       scenario: str | ScenarioFamily,
+                       scenario_options: Mapping[str, Any]) -> ScenarioFamily:
         from ..actions import ACTION_TYPES
         from ..scenarios import make_scenario
 
@@ -72,7 +96,9 @@ class RenderingMixin:
                              f"None, got {render_mode!r}")
         return make_scenario(scenario, **scenario_options)
 
-    def render(self):
+    def render(self) -> np.ndarray | None:
+        """The frame of world 0 as an RGB array (``render_mode="rgb_array"``), or drawn in a
+        window (``"human"``: None); None with a warning without a ``render_mode``."""
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode=...")
             return None
@@ -82,7 +108,8 @@ class RenderingMixin:
             self._renderer = Renderer(self.world, mode=self.render_mode)
         return self._renderer.render()
 
-    def close(self):
+    def close(self) -> None:
+        """Close the renderer's window, if any."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

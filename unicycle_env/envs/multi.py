@@ -3,21 +3,28 @@
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Iterable, Mapping
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
+from numpy.typing import ArrayLike
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
-from safety.base import NoFilter
+from unicycle_env.safety.base import NoFilter, SafetyFilter, ShieldSpec
 
 from ..actions import check_action
+from ..scenarios.base import ScenarioFamily
 from ..world import RewardWeights, World, scenario_flags, who_shields
 from ..world.columns import vehicle_infos, vehicle_steps
 from ..world.observations import ObservationLayout
+from ..world.shielding import Shielding
 from ._checks import ResetNeeded, check_count, check_options, check_seed
 from .common import RenderingMixin, agent_mask, check_info_format, use_filter
+
+if TYPE_CHECKING:
+    from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 __all__ = ["MultiTrackingEnv", "CheckedParallelToAEC", "global_state", "parallel_env", "raw_env",
            "env"]
@@ -45,12 +52,12 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
 
     Arguments: ``scenario`` (name or object) with its options as keywords (for example
     ``parallel_env(scenario="crossing", n_agents=4, shield=True)``), ``shield`` (the safety
-    filter, :func:`safety.base.make_filter`: default ``False``/``"none"`` as in
+    filter, :func:`unicycle_env.safety.base.make_filter`: default ``False``/``"none"`` as in
     ``Tracking-v0``; ``True``/``"avoidance"`` is the paper's law; any registered name or a
-    :class:`safety.SafetyFilter` instance), ``shielded_agents`` (``None``: the scenario's
-    shielding vehicles, :mod:`unicycle_env.world.shielding` — every agent of the generators,
-    vehicle 1 alone in ``paper-experiment1``; one agent name or a set/list/tuple of names: the
-    non-cooperative case), ``action_type``,
+    :class:`unicycle_env.safety.SafetyFilter` instance), ``shielded_agents`` (``None``: the
+    scenario's shielding vehicles, :mod:`unicycle_env.world.shielding` — every agent of the
+    generators, vehicle 1 alone in ``paper-experiment1``; one agent name or a set/list/tuple of
+    names: the non-cooperative case), ``action_type``,
     ``n_neighbours``,
     ``control_dt`` [s], ``substeps``, ``rule``, ``reward_weights`` (a
     :class:`~unicycle_env.world.RewardWeights` or a dict of some of its names), ``max_steps``,
@@ -64,12 +71,14 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
     metadata = {"name": "unicycle_multi_v0", "render_modes": ["human", "rgb_array"],
                 "render_fps": 50, "is_parallelizable": True}
 
-    def __init__(self, scenario="crossing", *, action_type: str = "acceleration",
-                 n_neighbours: int = 4, control_dt: float = 0.02, substeps: int = 4,
-                 rule: str = "most_urgent", reward_weights: RewardWeights | None = None,
+    def __init__(self, scenario: str | ScenarioFamily = "crossing", *,
+                 action_type: str = "acceleration", n_neighbours: int = 4,
+                 control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
+                 reward_weights: RewardWeights | Mapping[str, float] | None = None,
                  max_steps: int | None = None, max_cycles: int | None = None,
-                 render_mode: str | None = None, shield=False, shielded_agents=None,
-                 info_format: str = "flat", **scenario_options: Any):
+                 render_mode: str | None = None, shield: ShieldSpec = False,
+                 shielded_agents: str | Iterable[str] | None = None,
+                 info_format: str = "flat", **scenario_options: Any) -> None:
         self.info_format = check_info_format(info_format)
         self.scenario = self._check_options(action_type, render_mode, scenario,
                                             scenario_options)
@@ -125,17 +134,18 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         self._action_buffer = np.zeros((1, n, 2))
         self._use(shielding)
 
-    def _use(self, shielding) -> None:
+    def _use(self, shielding: Shielding) -> None:
         """Step with the shielding of :func:`~unicycle_env.world.who_shields` (switches made
         once)."""
         self._switches = self.world.switches(torque=self._torque,
                                              shielded=shielding.flags(shielding.learners_shield))
         self._shielding = shielding  # (after the switches: they may refuse)
 
-    def set_safety_filter(self, shield, shielded_agents=None) -> None:
-        """Give the agents the filter ``shield`` (:func:`safety.base.make_filter`): those of
-        ``shielded_agents`` (names; None: the scenario's shielding vehicles), inside this env's
-        own step (what :class:`~unicycle_env.envs.shield.ShieldParallelWrapper` does)."""
+    def set_safety_filter(self, shield: ShieldSpec,
+                          shielded_agents: str | Iterable[str] | None = None) -> None:
+        """Give the agents the filter ``shield`` (:func:`unicycle_env.safety.base.make_filter`):
+        those of ``shielded_agents`` (names; None: the scenario's shielding vehicles), inside this
+        env's own step (what :class:`~unicycle_env.envs.shield.ShieldParallelWrapper` does)."""
         mask = (None if shielded_agents is None
                 else agent_mask(shielded_agents, self.possible_agents))
         shielding = who_shields(scenario_flags(self.scenario), shield,
@@ -147,13 +157,18 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         """``(N,)`` the vehicles that act in wheel torques (read-only)."""
         return self._torque
 
-    def observation_space(self, agent):
+    def observation_space(self, agent: str) -> gym.spaces.Box:
+        """The observation space of ``agent`` (its own bounds)."""
         return self.observation_spaces[agent]
 
-    def action_space(self, agent):
+    def action_space(self, agent: str) -> gym.spaces.Box:
+        """The action space of ``agent``: ``[-1, 1]²``."""
         return self.action_spaces[agent]
 
-    def reset(self, seed: int | None = None, options: dict | None = None):
+    def reset(self, seed: int | None = None, options: dict | None = None,
+              ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
+        """Start an episode (every agent live): a new sample of the scenario from the env's
+        generator (re-seeded by ``seed``); returns the observations and infos by agent."""
         seed = check_seed(seed)
         check_options(options, where="MultiTrackingEnv.reset()", check_keys=False)
         if seed is not None or not hasattr(self, "_seeded"):
@@ -205,29 +220,35 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
     def shielded_agents(self) -> frozenset:
         """The agents whose actions pass through the world's safety filter in :meth:`step`."""
         sh = self._shielding
-        on = sh.on if sh.learners_shield else np.zeros(self.world.N, bool)
+        on = sh.on if sh.learners_shield else np.zeros(self.world.N, dtype=bool)
         return frozenset(a for a, f in zip(self.possible_agents, on, strict=True) if f)
 
     @property
-    def safety_filter(self):
-        """The :class:`safety.SafetyFilter` of the shielded agents (``NoFilter`` if none)."""
+    def safety_filter(self) -> SafetyFilter:
+        """The :class:`unicycle_env.safety.SafetyFilter` of the shielded agents (``NoFilter`` if
+        none)."""
         return self.world.filter if self._shielding.learners_shield else NoFilter()
 
-    def step(self, actions: dict):
+    def step(self, actions: dict[str, ArrayLike]) -> tuple[
+            dict[str, np.ndarray], dict[str, float], dict[str, bool], dict[str, bool],
+            dict[str, dict[str, Any]]]:
+        """One control period with every live agent's action in ``[-1, 1]²`` (clipped):
+        observations, rewards, terminations, truncations and infos by agent."""
         w = self.world
         action = self.validate_actions(actions, clip=False)  # the world clips
         out = w.advance(action, self._rng, self._switches, self.layout)
-        rewards, terminal = vehicle_steps(out, 0, self._all)
-        infos = vehicle_infos(out, 0, self._all, self.info_format)
+        assert out.obs is not None  # (the step was given the layout)
+        vehicle_rewards, terminal = vehicle_steps(out, 0, self._all)
+        vehicle_info = vehicle_infos(out, 0, self._all, self.info_format)
         self._steps += 1
         done = any(terminal)
         trunc = self._steps >= self.max_steps
         names = self.agents
         observations = dict(zip(names, out.obs[0], strict=True))
-        rewards = dict(zip(names, rewards, strict=True))
+        rewards = dict(zip(names, vehicle_rewards, strict=True))
         terminations = dict.fromkeys(names, done)
         truncations = dict.fromkeys(names, trunc and not done)
-        infos = dict(zip(names, infos, strict=True))
+        infos = dict(zip(names, vehicle_info, strict=True))
         if done or trunc:
             self.agents = []
             self._live = frozenset()
@@ -239,12 +260,13 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
             self._renderer.record()
         return observations, rewards, terminations, truncations, infos
 
-    def close(self):
+    def close(self) -> None:
         """Release the renderer; ``step()`` is refused until the next ``reset()``."""
         super().close()
         self._stopped = "after close()"
 
     def state(self) -> np.ndarray:
+        """The global state of the world (:func:`global_state`)."""
         return global_state(self.world)[0]
 
 
@@ -266,7 +288,8 @@ class CheckedParallelToAEC(parallel_to_aec_wrapper):
     gives it (:func:`unicycle_env.actions.check_action`: ``ValueError`` naming the agent for NaN,
     inf, a wrong shape or dtype), not when the last agent's turn steps the parallel env."""
 
-    def step(self, action):
+    def step(self, action: ArrayLike) -> None:
+        """The action of the agent whose turn it is, validated now (if it is live)."""
         agent = getattr(self, "agent_selection", None)
         if agent is None:
             raise ResetNeeded("step() called before reset(); call reset() to start an episode")
@@ -276,19 +299,19 @@ class CheckedParallelToAEC(parallel_to_aec_wrapper):
         super().step(action)
 
 
-def parallel_env(**kwargs):
+def parallel_env(**kwargs: Any) -> MultiTrackingEnv:
     """The parallel env :class:`MultiTrackingEnv` (see its arguments: ``shield`` is the
     safety filter, default ``"none"``, and ``shielded_agents`` the agents that run it)."""
     return MultiTrackingEnv(**kwargs)
 
 
-def raw_env(**kwargs):
+def raw_env(**kwargs: Any) -> CheckedParallelToAEC:
     """The AEC form of :func:`parallel_env` without the order-enforcing wrapper (each action
     is validated at its agent's turn, :class:`CheckedParallelToAEC`)."""
     return CheckedParallelToAEC(parallel_env(**kwargs))
 
 
-def env(**kwargs):
+def env(**kwargs: Any) -> OrderEnforcingWrapper:
     """The AEC form of :func:`parallel_env`, order-enforced (agents act in turn, each action
     is validated at its agent's turn, the world steps when all have acted)."""
     from pettingzoo.utils.wrappers import OrderEnforcingWrapper

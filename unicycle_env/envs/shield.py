@@ -19,11 +19,17 @@ largest avoidance value (17) over sensed entities [m^2/s^2]).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Any, cast
+
 import gymnasium as gym
-from pettingzoo import AECEnv
+from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from safety.base import is_no_filter, make_filter
+from unicycle_env.safety.base import ShieldSpec, is_no_filter, make_filter
+
+if TYPE_CHECKING:
+    from .single import TrackingEnv
 
 __all__ = ["ShieldWrapper", "ShieldParallelWrapper"]
 
@@ -35,19 +41,19 @@ class ShieldWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         env: a :class:`unicycle_env.envs.single.TrackingEnv` made without a filter, possibly
             under other wrappers (``TimeLimit``, ``OrderEnforcing``, observation, reward and
             action wrappers, …).
-        shield: the filter (:func:`safety.base.make_filter`; default the paper's law). It
-            becomes the world's filter, so the scenario's other shielding vehicles use it too.
+        shield: the filter (:func:`unicycle_env.safety.base.make_filter`; default the paper's law).
+            It becomes the world's filter, so the scenario's other shielding vehicles use it too.
 
     The filter runs inside the env's own world step (``env.unwrapped.step`` is shielded from
     then on), on the action the env receives: a wrapper beneath that transforms actions is
     filtered after it. An env that already has a filter is refused (``ValueError``).
     """
 
-    def __init__(self, env: gym.Env, shield="avoidance"):
+    def __init__(self, env: gym.Env, shield: ShieldSpec = "avoidance") -> None:
         # recorded, so that env.spec can make the wrapped env again (Gymnasium's check_env)
         gym.utils.RecordConstructorArgs.__init__(self, shield=shield)
         gym.Wrapper.__init__(self, env)
-        base = env.unwrapped
+        base = cast("TrackingEnv", env.unwrapped)  # (checked just below)
         if not hasattr(base, "world") or not hasattr(base, "set_safety_filter"):
             raise ValueError(f"ShieldWrapper needs a unicycle_env TrackingEnv, got {base!r}")
         chosen = make_filter(shield)
@@ -65,14 +71,15 @@ class ShieldParallelWrapper(BaseParallelWrapper):
 
     Args:
         env: a :class:`unicycle_env.envs.multi.MultiTrackingEnv` made without a filter.
-        shield: the filter (:func:`safety.base.make_filter`; default the paper's law).
+        shield: the filter (:func:`unicycle_env.safety.base.make_filter`; default the paper's law).
         shielded_agents: the agents that shield: ``None`` (the scenario's shielding vehicles,
             :mod:`unicycle_env.world.shielding`), one agent name (``"robot_0"``) or a set,
             frozenset, list or tuple of names (a subset is the non-cooperative case). Other
             types raise ``TypeError``, unknown names ``ValueError`` listing the agents.
     """
 
-    def __init__(self, env, shield="avoidance", shielded_agents=None):
+    def __init__(self, env: ParallelEnv, shield: ShieldSpec = "avoidance",
+                 shielded_agents: str | Iterable[str] | None = None) -> None:
         super().__init__(env)
         base = env.unwrapped
         if not hasattr(base, "world") or not hasattr(base, "possible_agents") or isinstance(
@@ -96,9 +103,11 @@ class ShieldParallelWrapper(BaseParallelWrapper):
         self.action_spaces = base.action_spaces
 
     @property
-    def agents(self):
+    def agents(self) -> list[Any]:
+        """The live agents of the wrapped env."""
         return self.env.agents
 
     @property
-    def render_mode(self):
+    def render_mode(self) -> str | None:
+        """The wrapped env's render mode."""
         return self.env.render_mode

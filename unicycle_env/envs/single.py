@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from numpy.typing import ArrayLike
 
-from safety.base import NoFilter
+from unicycle_env.safety.base import NoFilter, SafetyFilter, ShieldSpec
 
 from ..actions import check_action
+from ..scenarios.base import ScenarioFamily
 from ..world import RewardWeights, World, scenario_flags, who_shields
 from ..world.columns import vehicle_infos, vehicle_steps
 from ..world.observations import ObservationLayout
+from ..world.shielding import Shielding
 from ._checks import ResetNeeded, check_options, check_seed
 from .common import RenderingMixin, check_info_format, use_filter
 
@@ -29,8 +33,8 @@ class TrackingEnv(RenderingMixin, gym.Env):
     avoidance settings. It senses others only within its detection radius R, with the delays,
     noise, quantisation and dropouts of its sensing model. With a shield (``shield=True`` or
     ``"avoidance"``: the bounded avoidance law (16)–(18); or any registered
-    :class:`safety.SafetyFilter`, by name or instance) the filter sits between the action and
-    the wheels inside the env's own step, fed only by the ego's estimates.
+    :class:`unicycle_env.safety.SafetyFilter`, by name or instance) the filter sits between the
+    action and the wheels inside the env's own step, fed only by the ego's estimates.
 
     ## Action Space
     ``Box(-1, 1, (2,), float32)``; out-of-range values are clipped to the box (NaN, inf or a
@@ -105,13 +109,13 @@ class TrackingEnv(RenderingMixin, gym.Env):
 
     ## Arguments
     ``scenario`` (name or object, default ``"paper-example1"``; generator options as extra
-    keywords), ``shield`` (the ego's safety filter, :func:`safety.base.make_filter`: default
-    ``False``/``"none"`` as in ``multi_v0``; ``True``/``"avoidance"`` is the paper's law; who
-    shields follows :mod:`unicycle_env.world.shielding`: the scenario's shielding vehicles run
+    keywords), ``shield`` (the ego's safety filter, :func:`unicycle_env.safety.base.make_filter`:
+    default ``False``/``"none"`` as in ``multi_v0``; ``True``/``"avoidance"`` is the paper's law;
+    who shields follows :mod:`unicycle_env.world.shielding`: the scenario's shielding vehicles run
     it, the ego among them, and the scenario's other vehicles keep their shields, with the
     paper's law when the ego's is ``"none"``), ``action_type``, ``n_neighbours`` (K, default 4),
     ``control_dt`` [s] (0.02; with a shield at most ``1/k``, the sampled-data bound of
-    :mod:`safety.design`), ``substeps`` (4, at most
+    :mod:`unicycle_env.safety.design`), ``substeps`` (4, at most
     :data:`~unicycle_env.world.MAX_SUBSTEPS`), ``rule`` (several-neighbour composition;
     ``"saturated_sum"`` is unsafe with several neighbours and warns),
     ``reward_weights`` (a :class:`~unicycle_env.world.RewardWeights` or a dict of some of its
@@ -134,11 +138,12 @@ class TrackingEnv(RenderingMixin, gym.Env):
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 25}
 
-    def __init__(self, scenario="paper-example1", *, action_type: str = "acceleration",
-                 n_neighbours: int = 4,
+    def __init__(self, scenario: str | ScenarioFamily = "paper-example1", *,
+                 action_type: str = "acceleration", n_neighbours: int = 4,
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
-                 reward_weights: RewardWeights | None = None, render_mode: str | None = None,
-                 shield=False, info_format: str = "flat", **scenario_options: Any):
+                 reward_weights: RewardWeights | Mapping[str, float] | None = None,
+                 render_mode: str | None = None, shield: ShieldSpec = False,
+                 info_format: str = "flat", **scenario_options: Any) -> None:
         self.info_format = check_info_format(info_format)
         self.scenario = self._check_options(action_type, render_mode, scenario,
                                             scenario_options)
@@ -164,7 +169,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         self._use(shielding)
         self._stopped: str | None = "before reset()"  # why step() is refused (None: it is not)
 
-    def _use(self, shielding) -> None:
+    def _use(self, shielding: Shielding) -> None:
         """Step with the shielding of :func:`~unicycle_env.world.who_shields`: the ego's filter
         on when one was chosen (the scripted vehicles keep theirs), switches made once."""
         self._switches = self.world.switches(torque=self._torque,
@@ -172,9 +177,9 @@ class TrackingEnv(RenderingMixin, gym.Env):
                                              background=~self._learners)
         self._shielding = shielding  # (after the switches: they may refuse)
 
-    def set_safety_filter(self, shield) -> None:
-        """Give the ego the filter ``shield`` (:func:`safety.base.make_filter`), inside this
-        env's own step (what :class:`~unicycle_env.envs.shield.ShieldWrapper` does)."""
+    def set_safety_filter(self, shield: ShieldSpec) -> None:
+        """Give the ego the filter ``shield`` (:func:`unicycle_env.safety.base.make_filter`), inside
+        this env's own step (what :class:`~unicycle_env.envs.shield.ShieldWrapper` does)."""
         shielding = who_shields(scenario_flags(self.scenario), shield, self._learners)
         use_filter(self, shielding)
 
@@ -190,12 +195,15 @@ class TrackingEnv(RenderingMixin, gym.Env):
         return self._shielding.learners_shield
 
     @property
-    def safety_filter(self):
-        """The ego's :class:`safety.SafetyFilter` (:class:`~safety.base.NoFilter` when
-        unshielded)."""
+    def safety_filter(self) -> SafetyFilter:
+        """The ego's :class:`unicycle_env.safety.SafetyFilter`
+        (:class:`~unicycle_env.safety.base.NoFilter` when unshielded)."""
         return self.world.filter if self.shielded else NoFilter()
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None,
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode: a new sample of the scenario from the env's generator (seeded by
+        ``seed``); returns the ego's observation and info. ``options`` must be None or ``{}``."""
         seed = check_seed(seed)
         check_options(options, where="TrackingEnv.reset()")
         super().reset(seed=seed)
@@ -206,11 +214,15 @@ class TrackingEnv(RenderingMixin, gym.Env):
         obs = self.layout.build()[0, 0]
         return obs, vehicle_infos(self.world.idle_output(), 0, (0,), self.info_format)[0]
 
-    def step(self, action):
+    def step(self, action: ArrayLike,
+             ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One control period with the ego's ``action`` in ``[-1, 1]²`` (clipped; the others
+        run law (10)): ``(obs, reward, terminated, truncated, info)``."""
         if self._stopped is not None:
             raise ResetNeeded(f"step() called {self._stopped}; call reset() to start an episode")
         self._action[0, 0] = check_action(action, (2,), clip=False)  # the world clips
         out = self.world.advance(self._action, self.np_random, self._switches, self.layout)
+        assert out.obs is not None  # (the step was given the layout)
         rewards, terminal = vehicle_steps(out, 0, (0,))
         terminated = terminal[0]
         info = vehicle_infos(out, 0, (0,), self.info_format)[0]
@@ -222,13 +234,13 @@ class TrackingEnv(RenderingMixin, gym.Env):
             self._renderer.record()
         return out.obs[0, 0], rewards[0], terminated, False, info
 
-    def close(self):
+    def close(self) -> None:
         """Release the renderer; ``step()`` is refused until the next ``reset()``."""
         super().close()
         self._stopped = "after close()"
 
 
-def make_tracking_env(**kwargs) -> gym.Env:
+def make_tracking_env(**kwargs: Any) -> gym.Env:
     """Entry point of ``unicycle_env/Tracking-v0``: a :class:`TrackingEnv` (its ``shield``
     argument puts the filter inside the env's own step)."""
     return TrackingEnv(**kwargs)

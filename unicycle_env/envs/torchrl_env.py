@@ -36,6 +36,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from unicycle_env.safety.base import ShieldSpec
+
+from ..scenarios.base import ScenarioFamily
 from .multi import global_state
 from .vector import TrackingVectorEnv
 
@@ -51,8 +54,8 @@ class TorchRLTrackingEnv(EnvBase):
     Args:
         num_envs: worlds B stepped together.
         scenario: a scenario name or object; its options (``n_agents=4``, ...) as keywords.
-        shield: the safety filter every vehicle runs (:func:`safety.base.make_filter`; default
-            none, as ``multi_v0``).
+        shield: the safety filter every vehicle runs (:func:`unicycle_env.safety.base.make_filter`;
+            default none, as ``multi_v0``).
         max_steps: the time limit in control periods (default: the scenario's duration).
         termination_penalty: the training reward of
             :class:`~unicycle_env.envs.vector.TrackingVectorEnv` (default False: the rewards
@@ -64,9 +67,10 @@ class TorchRLTrackingEnv(EnvBase):
         ``rule``, ``reward_weights``) as for ``multi_v0.parallel_env``.
     """
 
-    def __init__(self, num_envs: int = 1, scenario="crossing", *, shield=False,
-                 max_steps: int | None = None, termination_penalty: bool = False,
-                 termination_discount: float = 1.0, device="cpu", **options: Any):
+    def __init__(self, num_envs: int = 1, scenario: str | ScenarioFamily = "crossing", *,
+                 shield: ShieldSpec = False, max_steps: int | None = None,
+                 termination_penalty: bool = False, termination_discount: float = 1.0,
+                 device: str | torch.device = "cpu", **options: Any) -> None:
         venv = TrackingVectorEnv(num_envs, scenario, agents="all", shield=shield,
                                  max_episode_steps=max_steps, autoreset_mode="DISABLED",
                                  **options)
@@ -120,7 +124,9 @@ class TorchRLTrackingEnv(EnvBase):
         w = self.venv.world
         return torch.as_tensor(global_state(w), dtype=torch.float32)
 
-    def _pack(self, obs, infos, reward=None, terminated=None, truncated=None) -> TensorDict:
+    def _pack(self, obs: np.ndarray, infos: dict, reward: np.ndarray | None = None,
+              terminated: np.ndarray | None = None,
+              truncated: np.ndarray | None = None) -> TensorDict:
         B, N = self.venv.n_worlds, self.n_agents
         agents = {"observation": torch.as_tensor(obs.reshape(B, N, -1), dtype=torch.float32),
                   "info": TensorDict(self._info_arrays(infos), batch_size=(B, N))}
@@ -136,7 +142,7 @@ class TorchRLTrackingEnv(EnvBase):
             batch_size=(B,), device=self.device)
 
     # --- EnvBase ---------------------------------------------------------------------------
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         mask = None if tensordict is None else tensordict.get("_reset", None)
         B = self.venv.n_worlds
         if mask is not None:
@@ -167,14 +173,15 @@ class TorchRLTrackingEnv(EnvBase):
         self._last_infos = infos
         return self._pack(obs, infos, reward, terminated, truncated)
 
-    def _set_seed(self, seed: int | None):
+    def _set_seed(self, seed: int | None) -> int | None:
         self._seed = None if seed is None else int(seed)
         return seed
 
-    def render(self, mode: str = "rgb_array"):
+    def render(self, mode: str = "rgb_array") -> np.ndarray | None:
         """World 0 as an RGB array (``render_mode="rgb_array"`` given at construction)."""
         return self.venv.render()
 
-    def close(self, *, raise_if_closed: bool = True):
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Close the vector env and the TorchRL env."""
         self.venv.close()
         super().close(raise_if_closed=raise_if_closed)

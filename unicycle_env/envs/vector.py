@@ -13,7 +13,7 @@ Parameter sharing. With ``agents="all"`` every vehicle of every world is a sub-e
 vehicle i of world b), each with the observation, reward and shield of the PettingZoo env
 :class:`~unicycle_env.envs.multi.MultiTrackingEnv`; a world ends for all its vehicles at once
 (contact, arena, over-speed, or the time limit), as in the PettingZoo env. This is the form
-that multi-agent training with one shared policy uses (``train.sb3``).
+that multi-agent training with one shared policy uses (``unicycle_env.train.sb3``).
 
 Autoreset (``autoreset_mode``, Gymnasium 1.x's :class:`~gymnasium.vector.AutoresetMode`, the
 enum or its name or value; also ``env.autoreset_mode`` and ``metadata["autoreset_mode"]``):
@@ -50,16 +50,21 @@ only the worlds it names are reset (and seeded, when a seed is given).
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
+from numpy.typing import ArrayLike
+
+from unicycle_env.safety.base import ShieldSpec
 
 from ..actions import ACTION_TYPES, check_action
 from ..scenarios import make_scenario
+from ..scenarios.base import ScenarioFamily
 from ..world import RewardWeights, World, scenario_flags, who_shields
-from ..world.columns import info_arrays
+from ..world.columns import StepOutput, info_arrays
 from ..world.observations import ObservationLayout
 from ._checks import check_count, check_options, check_seed
 from .common import RenderingMixin
@@ -77,9 +82,9 @@ class TrackingVectorEnv(VectorEnv):
         num_envs: the number of worlds B.
         agents: ``"ego"`` (vehicle 0 learns, the others run law (10); ``num_envs`` sub-envs) or
             ``"all"`` (every vehicle is a sub-env; ``num_envs × N`` sub-envs).
-        shield: the learning vehicles' safety filter (:func:`safety.base.make_filter`; default
-            ``False``/``"none"``, as the single and multi envs); the scenario's other vehicles
-            shield with it too, or with the paper's law when it is ``"none"``.
+        shield: the learning vehicles' safety filter (:func:`unicycle_env.safety.base.make_filter`;
+            default ``False``/``"none"``, as the single and multi envs); the scenario's other
+            vehicles shield with it too, or with the paper's law when it is ``"none"``.
 
         termination_penalty: a training option (default False: the rewards of the single
             and multi envs). When True, a sub-env whose episode *terminates* (contact, arena,
@@ -99,16 +104,19 @@ class TrackingVectorEnv(VectorEnv):
     """
 
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    single_observation_space: gym.spaces.Box
+    single_action_space: gym.spaces.Box
 
-    def __init__(self, num_envs: int = 1, scenario="paper-example1", *, agents: str = "ego",
-                 shield: bool = False, action_type: str = "acceleration", n_neighbours: int = 4,
+    def __init__(self, num_envs: int = 1, scenario: str | ScenarioFamily = "paper-example1", *,
+                 agents: str = "ego", shield: ShieldSpec = False,
+                 action_type: str = "acceleration", n_neighbours: int = 4,
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
-                 reward_weights: RewardWeights | None = None,
+                 reward_weights: RewardWeights | Mapping[str, float] | None = None,
                  max_episode_steps: int | None = None,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
                  render_mode: str | None = None, termination_penalty: bool = False,
                  termination_discount: float = 1.0, info_format: str = "flat",
-                 **scenario_options: Any):
+                 **scenario_options: Any) -> None:
         if info_format != "flat":
             raise ValueError(f"info_format must be 'flat' for the vector env (its infos are "
                              f"arrays per key), got {info_format!r}")
@@ -175,37 +183,37 @@ class TrackingVectorEnv(VectorEnv):
         self._rng = [np.random.default_rng() for _ in range(self.n_worlds)]
         self._actions = np.zeros((self.n_worlds, N, 2))
 
-    # --- the core, without autoreset (also used by train.sb3) -----------------------------
+    # --- the core, without autoreset (also used by unicycle_env.train.sb3) -----------------
     def observe(self) -> np.ndarray:
         """``(num_envs, D)`` observations of the learning vehicles now."""
         obs = self.layout.build()[:, self._L]
         return obs.reshape(self.num_envs, -1)
 
-    def per_env(self, world_values: np.ndarray) -> np.ndarray:
+    def per_env(self, world_values: ArrayLike) -> np.ndarray:
         """Repeat per-world values ``(B,)`` for every sub-env ``(num_envs,)``."""
         return np.repeat(world_values, self.n_learners)
 
     @property
-    def rng_state(self) -> list[dict]:
+    def rng_state(self) -> list[Mapping[str, Any]]:
         """The worlds' generator states (``bit_generator.state``, one per world): what a
         checkpoint saves to resume the same episodes."""
         return [g.bit_generator.state for g in self._rng]
 
     @rng_state.setter
-    def rng_state(self, states) -> None:
+    def rng_state(self, states: Sequence[Mapping[str, Any]]) -> None:
         if not isinstance(states, (list, tuple)) or len(states) != self.n_worlds:
             raise ValueError(f"rng_state must be a list of n_worlds = {self.n_worlds} generator "
                              f"states, got {type(states).__name__}")
         for g, st in zip(self._rng, states, strict=True):
             g.bit_generator.state = st
 
-    def reset_worlds(self, idx) -> None:
+    def reset_worlds(self, idx: np.ndarray | Sequence[int]) -> None:
         """Start new episodes in worlds ``idx``, each from its own generator."""
         self.world.reset(self._rng, idx)
         self._steps[idx] = 0
 
-    def advance(self, actions, info_keys=None) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                         np.ndarray, dict]:
+    def advance(self, actions: ArrayLike, info_keys: Iterable[str] | None = None,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         """Step every world once, no autoreset: ``(obs, reward, terminated, truncated,
         infos)`` per sub-env, infos a dict of arrays (no masks; only ``info_keys`` when
         given)."""
@@ -219,6 +227,7 @@ class TrackingVectorEnv(VectorEnv):
         ended = flags.any(axis=1) if self.agents == "all" else flags[:, 0]
         self._steps += 1
         if self.termination_penalty and ended.any():
+            assert self.max_episode_steps is not None  # (the penalty needs it: checked when set)
             left = np.where(ended, self.max_episode_steps - self._steps, 0)[:, None]
             g = self.termination_discount
             steps = left if g == 1.0 else (1.0 - g ** left) / (1.0 - g)
@@ -226,6 +235,7 @@ class TrackingVectorEnv(VectorEnv):
         truncated = np.zeros(self.n_worlds, dtype=bool)
         if self.max_episode_steps is not None:
             truncated = (self._steps >= self.max_episode_steps) & ~ended
+        assert out.obs is not None  # (the step was given the layout)
         return (out.obs[:, L].reshape(self.num_envs, -1), reward.astype(np.float64),
                 self.per_env(ended),
                 self.per_env(truncated), self.sub_env_infos(out, info_keys))
@@ -244,7 +254,8 @@ class TrackingVectorEnv(VectorEnv):
                              "are counted to it)")
         self.termination_penalty, self.termination_discount = on, float(discount)
 
-    def sub_env_infos(self, out, keys=None) -> dict[str, np.ndarray]:
+    def sub_env_infos(self, out: StepOutput,
+                      keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
         """The flat infos of :func:`~unicycle_env.world.columns.info_arrays` per sub-env:
         ``(num_envs,)`` arrays, ``(num_envs, 2)`` for the 2-vectors (no masks; only ``keys``
         when given)."""
@@ -257,14 +268,15 @@ class TrackingVectorEnv(VectorEnv):
         """:meth:`sub_env_infos` at the current state (the start of an episode)."""
         return self.sub_env_infos(self.world.idle_output())
 
-    def _with_reset_infos(self, infos, slots) -> dict[str, np.ndarray]:
+    def _with_reset_infos(self, infos: dict[str, np.ndarray],
+                          slots: np.ndarray) -> dict[str, np.ndarray]:
         """``infos`` with the sub-envs ``slots`` (just reset) reporting their reset infos, as
         Gymnasium's vector envs do after an autoreset."""
         start = self._reset_infos()
         return {key: np.where(_column(slots, val), start[key], val) for key, val in infos.items()}
 
     # --- Gymnasium's VectorEnv -------------------------------------------------------------
-    def _check_seed(self, seed):
+    def _check_seed(self, seed: object) -> int | list[int] | None:
         """``seed`` as None, an int or a list of ints (see the module docstring)."""
         allowed = f"None, an int >= 0 or a list of num_envs = {self.num_envs} ints >= 0"
         if not isinstance(seed, (list, tuple)):
@@ -277,9 +289,14 @@ class TrackingVectorEnv(VectorEnv):
             raise ValueError(f"seed must be {allowed}, got a {type(seed).__name__} of "
                              f"{len(seed)}")
         # The list is combined into one seed sequence, so every entry must be an int.
-        return [check_seed(s, name=f"seed[{i}]", allow_none=False) for i, s in enumerate(seed)]
+        return cast("list[int]", [check_seed(s, name=f"seed[{i}]", allow_none=False)  # (ints)
+                                  for i, s in enumerate(seed)])
 
-    def reset(self, *, seed=None, options: dict | None = None):
+    def reset(self, *, seed: int | Sequence[int] | None = None,
+              options: dict | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset every world (or those of ``options["reset_mask"]``), seeded by ``seed`` (an
+        int for all, world b then ``seed + b``, or one int per sub-env); returns the
+        observations and the masked infos."""
         seed = self._check_seed(seed)
         options = check_options(options, ("reset_mask",), where="TrackingVectorEnv.reset()")
         worlds = (self._reset_worlds_of(options["reset_mask"]) if "reset_mask" in options
@@ -296,7 +313,7 @@ class TrackingVectorEnv(VectorEnv):
         slots[worlds] = True
         return self.observe(), _masked(self._reset_infos(), self.per_env(slots))
 
-    def _reset_worlds_of(self, mask) -> np.ndarray:
+    def _reset_worlds_of(self, mask: object) -> np.ndarray:
         """The worlds a Gymnasium ``reset_mask`` ``(num_envs,)`` of bools names: with
         ``agents="all"`` every vehicle of a world is in it or none (a world resets whole)."""
         if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_:
@@ -313,7 +330,11 @@ class TrackingVectorEnv(VectorEnv):
             raise ValueError("options['reset_mask'] must contain at least one True value")
         return np.flatnonzero(per[:, 0])
 
-    def step(self, actions):
+    def step(self, actions: ArrayLike,
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """One control period of every world with the sub-envs' ``actions`` ``(num_envs, 2)``
+        in ``[-1, 1]`` (clipped), autoreset by :attr:`autoreset_mode`: ``(obs, reward,
+        terminated, truncated, infos)``."""
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
             return self._step_next_step(actions)
         if self.autoreset_mode == AutoresetMode.DISABLED and self._ended.any():
@@ -338,12 +359,13 @@ class TrackingVectorEnv(VectorEnv):
         self._ended = ended
         return obs, reward, terminated, truncated, _masked(infos, np.ones(self.num_envs, bool))
 
-    def render(self):
+    def render(self) -> np.ndarray | None:  # type: ignore[override]  # (world 0's frame)
         """World 0 as an RGB array (``render_mode="rgb_array"``), drawn like the single env's;
         ``None`` with a warning without a render mode."""
-        return RenderingMixin.render(self)
+        return RenderingMixin.render(self)  # type: ignore[arg-type]  # (it has world, _renderer)
 
-    def _step_next_step(self, actions):
+    def _step_next_step(self, actions: ArrayLike,
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         restart = self._autoreset
         saved = {b: self._rng[b].bit_generator.state for b in np.flatnonzero(restart)}
         obs, reward, terminated, truncated, raw = self.advance(actions)
@@ -362,8 +384,9 @@ class TrackingVectorEnv(VectorEnv):
             raw = self._with_reset_infos(raw, self.per_env(restart))
         return obs, reward, terminated, truncated, _masked(raw, np.ones(self.num_envs, bool))
 
-    def close_extras(self, **kwargs):
-        RenderingMixin.close(self)
+    def close_extras(self, **kwargs: Any) -> None:
+        """Close the renderer's window, if any."""
+        RenderingMixin.close(self)  # type: ignore[arg-type]  # (it has _renderer)
 
 
 def _column(mask: np.ndarray, val: np.ndarray) -> np.ndarray:
@@ -371,7 +394,7 @@ def _column(mask: np.ndarray, val: np.ndarray) -> np.ndarray:
     return mask.reshape(mask.shape + (1,) * (val.ndim - 1))
 
 
-def _masked(infos: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
+def _masked(infos: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, Any]:
     """Gymnasium's vector infos: each value where ``mask`` (else 0) and its ``_key`` mask."""
     out: dict[str, np.ndarray] = {}
     every = bool(mask.all())  # (then each value is a copy of itself: the same numbers)
@@ -382,7 +405,7 @@ def _masked(infos: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndar
     return out
 
 
-def _autoreset_mode(mode) -> AutoresetMode:
+def _autoreset_mode(mode: object) -> AutoresetMode:
     """``mode`` as an :class:`gymnasium.vector.AutoresetMode` (the enum, its value such as
     ``"SameStep"``, or its name such as ``"SAME_STEP"``); ``ValueError`` naming the allowed."""
     if isinstance(mode, AutoresetMode):

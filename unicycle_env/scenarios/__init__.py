@@ -62,7 +62,7 @@ __all__ = ["AgentSpec", "Mover", "Obstacle", "Scenario", "reference_bounds", "PA
            "each_agent", "design_model"]
 
 
-def __getattr__(name: str):
+def __getattr__(name: str) -> tuple[str, ...]:
     """``SCENARIOS``: every registered name (registration order, the paper's first), read
     afresh at each access, so a scenario registered later is included. ``from
     unicycle_env.scenarios import SCENARIOS`` at a module's top binds the names registered

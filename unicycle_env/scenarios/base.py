@@ -1,13 +1,14 @@
 """Scenario data: vehicles with their references, controllers, sensing and avoidance designs.
 
 A scenario is plain data (frozen dataclasses). The environments wire it into spaces and
-stepping; :mod:`safety.design` turns each shielding vehicle's entry into a design.
+stepping; :mod:`unicycle_env.safety.design` turns each shielding vehicle's entry into a design.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Protocol
 
 import numpy as np
 
@@ -15,8 +16,8 @@ from ..params import VehicleParams
 from ..sensing import SensingModel
 from ..trajectories import Trajectory
 
-__all__ = ["AgentSpec", "Obstacle", "Mover", "Scenario", "reference_bounds", "MAX_AGENTS",
-           "MAX_OBSTACLES", "MAX_MOVERS"]
+__all__ = ["AgentSpec", "Obstacle", "Mover", "Scenario", "ScenarioFamily", "reference_bounds",
+           "MAX_AGENTS", "MAX_OBSTACLES", "MAX_MOVERS"]
 
 MAX_AGENTS = 256
 """Most vehicles a scenario may have (``n_agents`` of ``crossing``). Every vehicle gets its own
@@ -98,7 +99,7 @@ class AgentSpec:
         return float(self.params.r_star) if self.r_star is None else self.r_star
 
 
-def _check_disc(what: str, diameter, center=None) -> None:
+def _check_disc(what: str, diameter: object, center: object = None) -> None:
     """``TypeError``/``ValueError`` for a body that is not a finite disc (a NaN centre would be
     silently 'far away' in a compiled minimum)."""
     if isinstance(diameter, bool) or not isinstance(diameter, (int, float, np.floating,
@@ -240,3 +241,18 @@ class Scenario:
         return {"arena": self.arena,
                 "ref_velocity": max(b[1] for b in refs),
                 "ref_acceleration": max(b[2] for b in refs)}
+
+
+class ScenarioFamily(Protocol):
+    """What the worlds and envs play (the type of their ``scenario`` argument, once a name is
+    made): a :class:`Scenario` (its own sample), a registered generator, or any object with
+    ``sample(rng)`` and ``bounds()``."""
+
+    def sample(self, rng: np.random.Generator) -> Scenario:
+        """One episode, drawn from ``rng``."""
+        ...
+
+    def bounds(self) -> dict[str, float]:
+        """``{"arena": W [m], "ref_velocity": [m/s], "ref_acceleration": [m/s^2]}`` bounding
+        every sample."""
+        ...

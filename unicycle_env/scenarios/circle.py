@@ -71,6 +71,7 @@ class CircleTracking:
         return self.max_radius + ARENA_MARGIN
 
     def sample(self, rng: np.random.Generator) -> Scenario:
+        """One episode, its random draws from ``rng`` (see the class docstring)."""
         radius = float(rng.uniform(self.min_radius, self.max_radius))
         w = self.omega_at(radius)
         w = w if rng.random() < 0.5 else -w

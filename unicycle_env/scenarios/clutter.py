@@ -77,6 +77,7 @@ class Clutter:
         return self.radius + ARENA_MARGIN
 
     def sample(self, rng: np.random.Generator) -> Scenario:
+        """One episode, its random draws from ``rng`` (see the class docstring)."""
         w = self.omega
         phase = float(rng.uniform(-np.pi, np.pi))
         start_angle = phase

@@ -3,8 +3,8 @@
 A study of safety filters runs every scenario under several *sensing conditions*: what the
 vehicles truly sense (:attr:`AgentSpec.sensing`, what the world simulates) against what their
 avoidance design assumes (:attr:`AgentSpec.assumed_sensing`, from which
-:func:`safety.design.agent_designs` derives Δ and so r, h and K_a; ``None`` means the design
-assumes the true model). A condition maps a sampled :class:`~.base.Scenario` to another
+:func:`unicycle_env.safety.design.agent_designs` derives Δ and so r, h and K_a; ``None`` means the
+design assumes the true model). A condition maps a sampled :class:`~.base.Scenario` to another
 (``dataclasses.replace`` of the frozen data, nothing is mutated); the built-ins change every
 vehicle's :class:`~.base.AgentSpec` and nothing else:
 
@@ -25,7 +25,7 @@ name) into one whose ``sample(rng)`` is ``apply_condition(base.sample(rng), name
 exactly the random numbers of the base, so runs under different conditions with the same seed
 play the same episodes (same references, starts and obstacles). It is accepted wherever a
 scenario is (:class:`~unicycle_env.world.World`, ``gym.make(..., scenario=...)``,
-``multi_v0``, :func:`train.rollout.run_episodes`); ``unicycle eval --condition`` and
+``multi_v0``, :func:`unicycle_env.train.rollout.run_episodes`); ``unicycle eval --condition`` and
 ``unicycle compare --conditions`` use it.
 
 Example::
@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from ..sensing import SensingModel
-from .base import AgentSpec, Scenario
+from .base import AgentSpec, Scenario, ScenarioFamily
 
 __all__ = ["DEFAULT_CONDITION", "SensingCondition", "ConditionedScenario", "register_condition",
            "unregister_condition", "condition_names", "describe_condition", "apply_condition",
@@ -89,7 +89,7 @@ class SensingCondition:
 _REGISTRY: dict[str, SensingCondition] = {}
 
 
-def _unknown(name) -> ValueError:
+def _unknown(name: object) -> ValueError:
     return ValueError(f"unknown sensing condition {name!r}; allowed: {', '.join(_REGISTRY)}")
 
 
@@ -184,7 +184,7 @@ def each_agent(fn: Callable[[AgentSpec], AgentSpec]) -> Callable[[Scenario], Sce
 
 def design_model(spec: AgentSpec) -> SensingModel:
     """The sensing model ``spec``'s design assumes (:attr:`AgentSpec.design_sensing`, which
-    :func:`safety.design.agent_designs` reads)."""
+    :func:`unicycle_env.safety.design.agent_designs` reads)."""
     return spec.design_sensing
 
 
@@ -227,7 +227,8 @@ class ConditionedScenario:
         return self.base.bounds()
 
 
-def conditioned(scenario, name: str = DEFAULT_CONDITION) -> ConditionedScenario:
+def conditioned(scenario: str | ScenarioFamily,
+                name: str = DEFAULT_CONDITION) -> ConditionedScenario:
     """``scenario`` (a registered name with its default options, a :class:`Scenario` or a
     generator) under sensing condition ``name``; see :class:`ConditionedScenario`.
 

@@ -141,6 +141,7 @@ class AntipodalSwap:
         return self.start_radius + ARENA_MARGIN
 
     def sample(self, rng: np.random.Generator) -> Scenario:
+        """One episode, its random draws from ``rng`` (see the class docstring)."""
         n = int(self.n_agents)
         radius = self.start_radius
         ang = 2 * np.pi * np.arange(n) / n + rng.uniform(-self.jitter, self.jitter, n)

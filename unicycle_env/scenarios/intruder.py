@@ -83,6 +83,7 @@ class Intruder:
         return self.amplitude + self.ARENA_MARGIN
 
     def sample(self, rng: np.random.Generator) -> Scenario:
+        """One episode, its random draws from ``rng`` (see the class docstring)."""
         w = self.omega
         amp = self.amplitude
         start = np.array([self.radius, 0.0])

@@ -25,6 +25,8 @@ What the paper leaves open, and the choices made here (notes §5):
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from ..params import PRESETS
@@ -63,8 +65,8 @@ def example2() -> Scenario:
     (it reports conflicts near 225 s and 450 s and convergence once apart, Fig. 7).
     """
     w = np.pi / 230.0
-    common = dict(params=_EX2, kappa=3.0, R=0.75, r_star=0.407, r=0.407, eps=0.001,
-                  other_speed=0.155, mode="cooperative")
+    common: dict[str, Any] = dict(params=_EX2, kappa=3.0, R=0.75, r_star=0.407, r=0.407,
+                                  eps=0.001, other_speed=0.155, mode="cooperative")
     v1 = AgentSpec(reference=FigureEight(A=3.0, B=1.5, omega=w),
                    initial_state=(-0.5, -0.25, np.pi / 2, 0.0, 0.0), G=0.469, theta=0.070,
                    sensing=SensingModel(delay=1.0, noise_radius=0.1), **common)
@@ -79,8 +81,9 @@ def _experiment12(name: str, both_avoid: bool) -> Scenario:
     w = np.pi / 40.0
     sensing = SensingModel(delay=0.5)
     # G1 = 0.787 breaks Theorem 3.1 by 1.2e-4 m/s^2 (README, notes); the law projects u^o.
-    design = dict(R=0.80, r_star=0.443, r=0.443, theta=0.090, eps=0.01, sensing=sensing,
-                  other_speed=0.255, mode="noncooperative", feasibility_tolerance=2e-4)
+    design: dict[str, Any] = dict(R=0.80, r_star=0.443, r=0.443, theta=0.090, eps=0.01,
+                                  sensing=sensing, other_speed=0.255, mode="noncooperative",
+                                  feasibility_tolerance=2e-4)
     # Both start off their circles (radius 1.2 m and 1.0 m), 1.4 m apart: outside each other's
     # detection region, so outside the conflict and avoidance regions as the theorems assume.
     v1 = AgentSpec(params=_IROBOT, reference=Circle(radius=1.2, omega=w),
@@ -121,9 +124,10 @@ def experiment3() -> Scenario:
     60 s duration covers that; the paper states no horizon.
     """
     mu = float(_IROBOT.mu_bar)
-    common = dict(params=_IROBOT, G=mu, kappa=6.0, R=0.75, r_star=0.443, r=0.463, theta=0.090,
-                  eps=0.006, sensing=SensingModel(delay=1.0), other_speed=0.191,
-                  mode="cooperative")
+    common: dict[str, Any] = dict(params=_IROBOT, G=mu, kappa=6.0, R=0.75, r_star=0.443,
+                                  r=0.463, theta=0.090, eps=0.006,
+                                  sensing=SensingModel(delay=1.0), other_speed=0.191,
+                                  mode="cooperative")
     v1 = AgentSpec(reference=SetPoint((1.25, 1.25)),
                    initial_state=(-1.5, -1.5, 0.0, 0.0, 0.0), **common)
     v2 = AgentSpec(reference=SetPoint((-1.25, -1.25)),

@@ -17,8 +17,8 @@ A scenario is registered where it is defined, never in a central dict:
 :func:`options` lists a scenario's options as :class:`ScenarioOption` records (``unicycle
 scenarios`` prints them all); :data:`SCENARIOS` is the tuple of names in registration order,
 the paper's first, read afresh at each access (a scenario registered later is included; a
-module binding ``SCENARIOS`` at its top, as ``train.evaluate``'s ``--scenario`` choices do,
-holds the names registered by then — :func:`scenario_names` gives the current ones).
+module binding ``SCENARIOS`` at its top, as ``unicycle_env.train.evaluate``'s ``--scenario`` choices
+do, holds the names registered by then — :func:`scenario_names` gives the current ones).
 Registering a name twice is a ``ValueError`` unless ``replace=True``.
 
 Option vocabulary of the built-in generators — one name for one concept:
@@ -52,14 +52,14 @@ from __future__ import annotations
 import dataclasses
 import re
 import typing
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from types import MappingProxyType
-from typing import Any
+from typing import Any, TypeVar, cast
 
 import numpy as np
 
 from ..errors import OptionError
-from .base import Scenario
+from .base import Scenario, ScenarioFamily
 
 __all__ = ["ScenarioOption", "ScenarioInfo", "register_scenario", "register_fixed",
            "unregister_scenario", "scenario_option", "make_scenario", "options", "describe",
@@ -67,6 +67,8 @@ __all__ = ["ScenarioOption", "ScenarioInfo", "register_scenario", "register_fixe
 
 KINDS = ("fixed", "generator")
 """The two kinds of scenario: fixed (no options) and generator (a dataclass of options)."""
+
+_T = TypeVar("_T")
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 
@@ -119,7 +121,7 @@ GENERATORS: Mapping[str, type] = MappingProxyType(_GENERATOR_CLASSES)
 with :func:`register_scenario`)."""
 
 
-def scenario_option(default: Any, unit: str, help: str, **metadata: Any):
+def scenario_option(default: Any, unit: str, help: str, **metadata: Any) -> Any:
     """A dataclass field for a generator option: ``default`` in ``unit`` (``"-"`` when
     dimensionless), with a one-line ``help``."""
     return dataclasses.field(default=default, metadata={"unit": unit, "help": help, **metadata})
@@ -130,17 +132,17 @@ def scenario_names() -> tuple[str, ...]:
     return tuple(_REGISTRY)
 
 
-def __getattr__(name: str):
+def __getattr__(name: str) -> tuple[str, ...]:
     if name == "SCENARIOS":  # read afresh: a scenario registered later is included
         return scenario_names()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def _unknown(name) -> ValueError:
+def _unknown(name: object) -> ValueError:
     return ValueError(f"unknown scenario {name!r}; allowed: {', '.join(_REGISTRY)}")
 
 
-def _check_name(name, replace: bool) -> None:
+def _check_name(name: object, replace: bool) -> None:
     if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise ValueError(f"a scenario name must be letters, digits, '_', '.' or '-' (not "
                          f"starting with a punctuation mark), got {name!r}")
@@ -151,7 +153,7 @@ def _check_name(name, replace: bool) -> None:
                          "replace=True to override it")
 
 
-def _first_line(obj) -> str:
+def _first_line(obj: object) -> str:
     doc = (getattr(obj, "__doc__", None) or "").strip()
     return doc.splitlines()[0].strip().replace("``", "") if doc else ""
 
@@ -159,12 +161,12 @@ def _first_line(obj) -> str:
 def _add(info: ScenarioInfo) -> None:
     _REGISTRY[info.name] = info
     if info.kind == "generator":
-        _GENERATOR_CLASSES[info.name] = info.factory
+        _GENERATOR_CLASSES[info.name] = cast(type, info.factory)  # (a generator's is its class)
     else:
         _GENERATOR_CLASSES.pop(info.name, None)
 
 
-def _generator_options(cls, name: str) -> tuple[ScenarioOption, ...]:
+def _generator_options(cls: type, name: str) -> tuple[ScenarioOption, ...]:
     where = f"generator {cls.__qualname__} (scenario {name!r})"
     try:
         hints = typing.get_type_hints(cls)
@@ -196,7 +198,8 @@ def _generator_options(cls, name: str) -> tuple[ScenarioOption, ...]:
 
 
 def register_scenario(name: str, *, description: str | None = None, replace: bool = False,
-                      renamed: Mapping[str, str] | None = None):
+                      renamed: Mapping[str, str] | None = None,
+                      ) -> Callable[[type[_T]], type[_T]]:
     """Class decorator: register a generator dataclass under ``name``.
 
     Arguments:
@@ -213,7 +216,7 @@ def register_scenario(name: str, *, description: str | None = None, replace: boo
     """
     _check_name(name, replace)
 
-    def decorate(cls):
+    def decorate(cls: type[_T]) -> type[_T]:
         _check_name(name, replace)
         if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
             raise ValueError(f"register_scenario({name!r}) decorates a dataclass, got {cls!r}")
@@ -234,7 +237,8 @@ def register_scenario(name: str, *, description: str | None = None, replace: boo
 
 
 def register_fixed(name: str, scenario: Scenario | Callable[[], Scenario], *,
-                   description: str | None = None, replace: bool = False):
+                   description: str | None = None, replace: bool = False,
+                   ) -> Scenario | Callable[[], Scenario]:
     """Register a fixed scenario (no options): a :class:`Scenario`, or a builder called with no
     argument each time the name is made (its docstring's first line is the default
     ``description``; a Scenario's own ``description`` is). Returns ``scenario``.
@@ -244,16 +248,17 @@ def register_fixed(name: str, scenario: Scenario | Callable[[], Scenario], *,
             callable.
     """
     _check_name(name, replace)
+    factory: Callable[[], Scenario]
     if isinstance(scenario, Scenario):
-        def build(_s=scenario):
+        def build(_s: Scenario = scenario) -> Scenario:
             return _s
-        text = description or scenario.description
+        factory, text = build, description or scenario.description
     elif callable(scenario):
-        build, text = scenario, description or _first_line(scenario)
+        factory, text = scenario, description or _first_line(scenario)
     else:
         raise ValueError(f"register_fixed({name!r}, ...) takes a Scenario or a builder without "
                          f"arguments, got {type(scenario).__name__}")
-    _add(ScenarioInfo(name, "fixed", text, (), MappingProxyType({}), build))
+    _add(ScenarioInfo(name, "fixed", text, (), MappingProxyType({}), factory))
     return scenario
 
 
@@ -282,14 +287,15 @@ def options(name: str) -> list[ScenarioOption]:
     return list(describe(name).options)
 
 
-def _unexpected(names) -> str:
+def _unexpected(names: Iterable[str]) -> str:
     """Python's own words for unexpected keywords, ``"unexpected keyword argument 'x': "``:
     clients such as TorchRL's ``GymEnv`` drop an option an env refuses only when the
     ``TypeError`` says so (it tries ``frameskip``)."""
     return "".join(f"unexpected keyword argument {n!r}: " for n in sorted(names))
 
 
-def make_scenario(scenario="paper-example1", **options):
+def make_scenario(scenario: str | ScenarioFamily = "paper-example1",
+                  **options: Any) -> ScenarioFamily:
     """A scenario from a name (with generator options as keywords) or an object with ``sample``.
 
     Raises:
@@ -327,7 +333,7 @@ def make_scenario(scenario="paper-example1", **options):
     return info.factory(**options)
 
 
-def _typed(scenario: str, option: ScenarioOption, value):
+def _typed(scenario: str, option: ScenarioOption, value: Any) -> Any:
     """``value`` of ``option`` checked against its declared ``int``/``float``/``bool``/``str``
     type (an int is a float too; a float with an integral value is an int); ``ValueError``
     naming the option otherwise. Other annotations are passed through."""

@@ -39,12 +39,13 @@ class Swap(AntipodalSwap):
     """
 
     n_agents: int = scenario_option(8, "-", "number of vehicles N, in [2, 16]")
-    radius: float | None = scenario_option(
+    # (None: automatic, AUTOMATIC; AntipodalSwap's options are numbers)
+    radius: float | None = scenario_option(  # type: ignore[assignment]
         None, "m", "radius of the start circle (None: the smallest keeping neighbouring starts "
                    "more than R + L apart, at least 1.5 m)")
     jitter: float = scenario_option(0.0, "rad", "random start angle perturbation (0: exact "
                                                 "symmetry)")
-    duration: float | None = scenario_option(
+    duration: float | None = scenario_option(  # type: ignore[assignment]
         None, "s", "episode length (None: 4 half-circle roundabouts of the start radius at the "
                    "speed bound eta)")
     name: str = "swap"

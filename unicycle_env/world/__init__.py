@@ -9,7 +9,7 @@
 * :mod:`.noise`: the sensing-noise hook; :mod:`.shielding`: who shields;
   :mod:`.observations`: the observation rows and their bounds.
 
-The extension points are objects — a :class:`safety.SafetyFilter`, a
+The extension points are objects — a :class:`unicycle_env.safety.SafetyFilter`, a
 :class:`~.noise.SensingNoise`, :class:`RewardWeights`, a scenario, a metric — not methods of
 the World, which is closed.
 """

@@ -12,7 +12,8 @@ them; nothing else builds an info.
 from __future__ import annotations
 
 import copy
-from collections.abc import Mapping
+from collections.abc import Iterable, Iterator, Mapping
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -41,7 +42,7 @@ FLOAT_COLUMNS = (("u_nominal", 2), ("u_filtered", 2), ("z", 2), ("z_dot", 2),
   ``margin`` [m]: min of ‖z_i − z_e^c‖ − r_ie; ``tracking_error`` [m]: ‖z − z^d‖;
 * ``reward_<term>``: the reward terms (:data:`~unicycle_env.rewards.REWARD_TERMS`);
   ``reward``: their sum, in that order; ``intervention`` [m/s^2]: ‖u − u^o‖
-  (:func:`safety.base.intervention_terms`).
+  (:func:`unicycle_env.safety.base.intervention_terms`).
 
 The filter's declared diagnostics follow from column :data:`N_FLOAT` on, in declared order."""
 BOOL_COLUMNS = (("shield_active", 1), ("saturated", 1), ("cost", 1), ("contact", 1),
@@ -53,7 +54,7 @@ ends here (contact, out of arena or over-speed: the one termination test, in the
 stage)."""
 
 
-def _offsets(columns) -> dict[str, int]:
+def _offsets(columns: Iterable[tuple[str, int]]) -> dict[str, int]:
     out, at = {}, 0
     for name, width in columns:
         out[name] = at
@@ -84,7 +85,7 @@ _OUTPUT_KEYS = ("u_nominal", "nearest_estimate", "action", "u", "requested_torqu
                 "reward", "reward_terms", "shield_diagnostics")
 
 
-class StepOutput(Mapping):
+class StepOutput(Mapping[str, "np.ndarray | dict[str, np.ndarray]"]):
     """What one step of B worlds gives, per vehicle: a read-only mapping of named views of the
     step's columns (``out["contact"]`` is ``(B, N)`` bools, ``out["torques"]`` ``(B, N, 2)``
     [N m], ``out["reward_terms"]`` and ``out["shield_diagnostics"]`` dicts of ``(B, N)``
@@ -102,11 +103,18 @@ class StepOutput(Mapping):
 
     __slots__ = ("f", "b", "diagnostics", "t", "obs")
 
-    def __init__(self, f: np.ndarray, b: np.ndarray, diagnostics: tuple[str, ...], t,
-                 obs: np.ndarray | None = None):
+    def __init__(self, f: np.ndarray, b: np.ndarray, diagnostics: tuple[str, ...],
+                 t: np.ndarray, obs: np.ndarray | None = None) -> None:
         self.f, self.b, self.diagnostics, self.t, self.obs = f, b, diagnostics, t, obs
 
-    def __getitem__(self, key):
+    @overload  # (the two named keys give dicts of arrays, every other key an array)
+    def __getitem__(  # type: ignore[overload-overlap]
+            self, key: Literal["reward_terms", "shield_diagnostics"]) -> dict[str, np.ndarray]: ...
+
+    @overload
+    def __getitem__(self, key: str) -> np.ndarray: ...
+
+    def __getitem__(self, key: str) -> np.ndarray | dict[str, np.ndarray]:
         col = _FLOAT_VIEW.get(key)
         if col is not None:
             return self.f[:, :, col]
@@ -119,7 +127,7 @@ class StepOutput(Mapping):
             return {name: self.f[:, :, F_DIAG + j] for j, name in enumerate(self.diagnostics)}
         raise KeyError(key)
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[str]:
         return iter(_OUTPUT_KEYS)
 
     def __len__(self) -> int:
@@ -137,7 +145,8 @@ class StepOutput(Mapping):
         return self.f[:, :, F_RSUM]
 
 
-def vehicle_steps(out: StepOutput, b: int, vehicles) -> tuple[list[float], list[bool]]:
+def vehicle_steps(out: StepOutput, b: int,
+                  vehicles: Iterable[int]) -> tuple[list[float], list[bool]]:
     """The rewards (Python floats, :attr:`StepOutput.reward`) and terminations (Python bools,
     :attr:`StepOutput.terminated`) of ``vehicles`` in world ``b``, read row by row (what the
     single and multi env return)."""
@@ -170,7 +179,7 @@ class StepInfo(dict):
 
     __slots__ = ()
 
-    def __deepcopy__(self, memo):
+    def __deepcopy__(self, memo: dict[int, Any]) -> StepInfo:
         new = type(self)(self)  # the shared values; the others replaced below
         memo[id(self)] = new
         for key, value in self.items():
@@ -187,7 +196,7 @@ class StepInfo(dict):
         return new
 
 
-def check_info_format(value) -> str:
+def check_info_format(value: object) -> str:
     """``value`` if it is one of :data:`INFO_FORMATS`, else ``ValueError`` naming them."""
     if not isinstance(value, str) or value not in INFO_FORMATS:
         raise ValueError(f"info_format must be one of {INFO_FORMATS}, got {value!r}")
@@ -210,7 +219,8 @@ def nest_info(info: dict) -> dict:
 _F64 = np.float64
 
 
-def vehicle_infos(out: StepOutput, b: int, vehicles, info_format: str = "flat") -> list[dict]:
+def vehicle_infos(out: StepOutput, b: int, vehicles: Iterable[int],
+                  info_format: str = "flat") -> list[dict]:
     """The info dicts of ``vehicles`` in world ``b``: views of one step's columns (fresh
     arrays per step, so nothing else writes them).
 
@@ -226,7 +236,7 @@ def vehicle_infos(out: StepOutput, b: int, vehicles, info_format: str = "flat") 
     f, bo = out.f[b], out.b[b]
     cost = out.b[b, :, B_COST].tolist()  # Python bools (a numpy bool is a slow dict key)
     diags = _diag_keys(out.diagnostics)
-    infos = []
+    infos: list[dict] = []
     for i in vehicles:
         fr, br = f[i], bo[i]
         x = list(fr)  # the row's numbers as np.float64 scalars (quicker than one index each)
@@ -269,19 +279,20 @@ def info_keys(diagnostics: tuple[str, ...]) -> tuple[str, ...]:
             + tuple(f"reward_{k}" for k in REWARD_TERMS))
 
 
-_ARRAY_OF = {"cost": (B_COST, True), "min_distance": (F_DMIN, False),
-             "tracking_error": (F_TRACK, False), "wheel_torques": (slice(F_TQ, F_TQ + 2), False),
-             "requested_torques": (slice(F_REQ, F_REQ + 2), False),
-             "saturated": (B_SAT, True), "contact": (B_CONTACT, True),
-             "overspeed": (B_SPEED, True), "out_of_arena": (B_ARENA, True),
-             "shield_active": (B_ACTIVE, True),
-             "shield_u_nominal": (slice(F_UNOM, F_UNOM + 2), False),
-             "shield_u": (slice(F_U, F_U + 2), False), "shield_intervention": (F_INTERV, False),
-             "shield_nearest_estimate": (F_NEAR, False),
-             **{f"reward_{k}": (F_REWARD + j, False) for j, k in enumerate(REWARD_TERMS)}}
+_ARRAY_OF: dict[str, tuple[int | slice, bool]] = {
+    "cost": (B_COST, True), "min_distance": (F_DMIN, False),
+    "tracking_error": (F_TRACK, False), "wheel_torques": (slice(F_TQ, F_TQ + 2), False),
+    "requested_torques": (slice(F_REQ, F_REQ + 2), False),
+    "saturated": (B_SAT, True), "contact": (B_CONTACT, True),
+    "overspeed": (B_SPEED, True), "out_of_arena": (B_ARENA, True),
+    "shield_active": (B_ACTIVE, True),
+    "shield_u_nominal": (slice(F_UNOM, F_UNOM + 2), False),
+    "shield_u": (slice(F_U, F_U + 2), False), "shield_intervention": (F_INTERV, False),
+    "shield_nearest_estimate": (F_NEAR, False),
+    **{f"reward_{k}": (F_REWARD + j, False) for j, k in enumerate(REWARD_TERMS)}}
 
 
-def info_arrays(out: StepOutput, keys=None) -> dict[str, np.ndarray]:
+def info_arrays(out: StepOutput, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
     """The flat infos of every vehicle of every world as arrays: ``(B, N)``, ``(B, N, 2)`` for
     the 2-vectors (``cost`` as floats, the flags as bools): the keys of :func:`info_keys`
     (only ``keys`` when given), views of the step's columns."""

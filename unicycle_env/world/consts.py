@@ -45,8 +45,8 @@ OBS = {"err": O_ERR, "ref_v": O_REF_V, "ref_a": O_REF_A, "vel": O_VEL, "cos_phi"
        "sin_phi": O_SIN, "v": O_V, "omega": O_OMEGA, "k": O_K, "mu_bar": O_MU, "G": O_G,
        "kappa": O_KAPPA, "neighbours": O_NB}
 """Where each entry of an observation row starts (a 2-vector takes two entries): the one place
-the observation stages and the agents that read rows (:mod:`agents.tracking`,
-:mod:`agents.resolve`) take their indices from (``O_*``, the same as ints)."""
+the observation stages and the agents that read rows (:mod:`unicycle_env.agents.tracking`,
+:mod:`unicycle_env.agents.resolve`) take their indices from (``O_*``, the same as ints)."""
 
 
 class StepState(NamedTuple):
@@ -119,10 +119,10 @@ SENS_COLUMNS = ("noise_radius", "noise_std", "noise_clip", "quantization", "drop
 N_VP, N_SENS = len(VP_COLUMNS), len(SENS_COLUMNS)
 
 RULE_IDS = {"saturated_sum": 0, "most_urgent": 1, "normalised_sum": 2}
-"""The composition rules (:data:`safety.avoidance.RULES`) as the stages number them."""
+"""The composition rules (:data:`unicycle_env.safety.avoidance.RULES`) as the stages number them."""
 FILTER_IDS = {"avoidance": 0, "cbf-qp": 1}
 """The built-in filters the compiled filter stage implements
-(:meth:`safety.base.SafetyFilter.compiled`)."""
+(:meth:`unicycle_env.safety.base.SafetyFilter.compiled`)."""
 
 _CONST_FLOATS = ("vp", "sens", "lag_frac", "gain_r", "gain_R", "gain_h", "gain_K", "diam",
                  "weights", "eta", "moving")
@@ -134,7 +134,7 @@ def pack_consts(c: StepConsts) -> tuple:
     """``c`` as the stages take it: its arrays flattened into one float, one int and one bool
     array in :class:`StepConsts`' field order, then ``rule, dt, substeps, arena``."""
 
-    def flat(names, dtype):
+    def flat(names: tuple[str, ...], dtype: type) -> np.ndarray:
         return np.ascontiguousarray(np.concatenate(
             [np.ravel(getattr(c, k)).astype(dtype) for k in names]))
 
@@ -143,7 +143,7 @@ def pack_consts(c: StepConsts) -> tuple:
             float(c.arena))
 
 
-def unpack_consts(c, N, E):
+def unpack_consts(c: tuple, N: int, E: int) -> tuple:
     """The :class:`StepConsts` fields (views, as a plain tuple) of :func:`pack_consts`' arrays
     for N vehicles and E entities (compiled into the kernels too)."""
     cf, ci, cb, rule, dt, substeps, arena = c

@@ -5,10 +5,10 @@ Used when numba is importable and the world's backend is ``"compiled"`` (the def
 stage is a per-world function built from the package's own elementwise math (``*_terms`` of
 :mod:`unicycle_env.dynamics`, :mod:`unicycle_env.actions`, :mod:`unicycle_env.sensing`,
 :mod:`unicycle_env.trajectories`, :mod:`unicycle_env.tracking`, :mod:`unicycle_env.rewards`,
-:mod:`safety.avoidance`, :mod:`safety.cbf` and :mod:`safety.qp2`), compiled for scalars, so no
-equation is written twice; what the stages add is plumbing (loops, the selection of the
-composition rule and of the nearest neighbours, the QP's candidate order). Tests check every
-stage against its numpy twin on random inputs.
+:mod:`unicycle_env.safety.avoidance`, :mod:`unicycle_env.safety.cbf` and
+:mod:`unicycle_env.safety.qp2`), compiled for scalars, so no equation is written twice; what the
+stages add is plumbing (loops, the selection of the composition rule and of the nearest neighbours,
+the QP's candidate order). Tests check every stage against its numpy twin on random inputs.
 
 :func:`run` is the one entry: it runs the stages ``first … last`` of :data:`.consts.STAGES`
 for each world of ``idx``, world by world (the stages of one world in one pass, from
@@ -25,14 +25,16 @@ import inspect
 import os
 import types
 import warnings
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
-from safety.avoidance import gamma_c, gradient_terms, law_terms, value_terms
-from safety.base import intervention_terms
-from safety.cbf import barrier_terms, braking_terms
-from safety.qp2 import TOL, line_circle_terms, line_line_terms, three_pieces_terms
+from unicycle_env.safety.avoidance import gamma_c, gradient_terms, law_terms, value_terms
+from unicycle_env.safety.base import intervention_terms
+from unicycle_env.safety.cbf import barrier_terms, braking_terms
+from unicycle_env.safety.qp2 import TOL, line_circle_terms, line_line_terms, three_pieces_terms
 
 from ..actions import disc_scale, disc_to_square_terms, square_to_disc_terms
 from ..dynamics import (
@@ -109,7 +111,7 @@ __all__ = ["enabled", "available", "run_for", "Runner", "filter_epilogue", "BACK
 try:  # pragma: no cover - depends on the installation
     import numba
 except ImportError:  # pragma: no cover
-    numba = None
+    numba = None  # type: ignore[assignment, unused-ignore]  # (the numpy backend only)
 
 
 BACKEND = os.environ.get("UNICYCLE_BACKEND", "auto").lower()
@@ -137,7 +139,7 @@ def enabled() -> bool:
 # every entry kernel is stamped with the contents of all the files its code comes from: an edit
 # of any of them recompiles, and the cache holds one entry per kernel and signature.
 
-_SOURCES = sorted({inspect.getsourcefile(f) for f in (
+_SOURCES = sorted({cast(str, inspect.getsourcefile(f)) for f in (
     rhs_terms, reward_terms, disc_to_square_terms, clip_norm_terms, lissajous_terms,
     g_saturated_terms, gradient_terms, barrier_terms, line_circle_terms, intervention_terms)}
     | {__file__, _columns.__file__, _consts.__file__})
@@ -159,7 +161,7 @@ def _stage(fn):
 _UNCACHED = False  # set when numba could not cache a kernel (warned once)
 
 
-def _entry(fn, parallel: bool = False):
+def _entry(fn: Callable[..., Any], parallel: bool = False) -> Any:
     """A kernel called from Python, cached on disk under :data:`SOURCE_STAMP`. The parallel
     variant of a function is a copy under another name (``<name>_parallel``): numba's cache key
     does not hold the compile options, so the two would otherwise share one entry."""
@@ -180,7 +182,7 @@ def _entry(fn, parallel: bool = False):
                           "NUMBA_CACHE_DIR to a writable folder", RuntimeWarning, stacklevel=2)
         return numba.njit(parallel=parallel, error_model="numpy")(fn)
     index = getattr(getattr(d, "_cache", None), "_cache_file", None)
-    if hasattr(index, "_source_stamp"):
+    if index is not None and hasattr(index, "_source_stamp"):
         index._source_stamp = SOURCE_STAMP
     return d
 
@@ -254,9 +256,9 @@ def _shield_one(ux, uy, rel, mask, r, R, h, K, mu, rule, values):
     return True, u1, u2
 
 
-# The exact two-variable QP of :mod:`safety.qp2` for one program, compiled: the same candidates
-# (the faces of the feasible set, then the smallest uniform slack) from the same elementwise
-# primitives, in the same order, so it equals :func:`safety.qp2.solve`.
+# The exact two-variable QP of :mod:`unicycle_env.safety.qp2` for one program, compiled: the same
+# candidates (the faces of the feasible set, then the smallest uniform slack) from the same
+# elementwise primitives, in the same order, so it equals :func:`unicycle_env.safety.qp2.solve`.
 _lc, _ll = _inner(line_circle_terms), _inner(line_line_terms)
 _three = _inner(three_pieces_terms)
 
@@ -293,7 +295,8 @@ def _qp_consider(x, y, u0x, u0y, ax, ay, b, mask, K, rho, tol, best, bx, by):
 
 @_inner
 def _qp_project(u0x, u0y, ax, ay, b, mask, rho, K):
-    """``(x, y, feasible)`` of :func:`safety.qp2.project` (rows already unit-scaled)."""
+    """``(x, y, feasible)`` of :func:`unicycle_env.safety.qp2.project` (rows already
+    unit-scaled)."""
     big = 0.0
     for q in range(K):
         if _qp_live(mask, b, q, rho):
@@ -354,7 +357,8 @@ def _qp_slack_at(x, y, ax, ay, b, mask, K, lim, best, bx, by):
 
 @_inner
 def _qp_min_slack(ax, ay, b, mask, rho, K):
-    """:func:`safety.qp2.min_slack` and its minimiser ``(s, x, y)`` (rows unit-scaled)."""
+    """:func:`unicycle_env.safety.qp2.min_slack` and its minimiser ``(s, x, y)`` (rows
+    unit-scaled)."""
     anyk = False
     for q in range(K):
         anyk = anyk or mask[q]
@@ -390,8 +394,8 @@ def _qp_min_slack(ax, ay, b, mask, rho, K):
 
 @_inner
 def _qp_solve(u0x, u0y, ax, ay, b, mask, rho, K, wb):
-    """``(x, y, slack)`` of :func:`safety.qp2.solve`, with the same scalings in the same
-    order (at the smallest slack the relaxed set is a point, whose position moves as the
+    """``(x, y, slack)`` of :func:`unicycle_env.safety.qp2.solve`, with the same scalings in the
+    same order (at the smallest slack the relaxed set is a point, whose position moves as the
     square root of a rounding difference). ``ax, ay, b`` are scaled in place; ``wb``
     scratch."""
     _qp_unit(ax, ay, b, K)
@@ -408,8 +412,9 @@ def _qp_solve(u0x, u0y, ax, ay, b, mask, rho, K, wb):
     return x, y, s
 
 
-# The CBF-QP filter (:class:`safety.cbf.CBFQPFilter`) of one vehicle, compiled from the same
-# :func:`~safety.cbf.braking_terms`, :func:`~safety.cbf.barrier_terms` and QP.
+# The CBF-QP filter (:class:`unicycle_env.safety.cbf.CBFQPFilter`) of one vehicle, compiled from the
+# same :func:`~unicycle_env.safety.cbf.braking_terms`,
+# :func:`~unicycle_env.safety.cbf.barrier_terms` and QP.
 _brake, _barrier = _inner(braking_terms), _inner(barrier_terms)
 
 
@@ -842,10 +847,11 @@ class Runner:
 
     __slots__ = ("dispatcher", "_entry")
 
-    def __init__(self, dispatcher):
+    def __init__(self, dispatcher: Any) -> None:  # a numba dispatcher
         self.dispatcher, self._entry = dispatcher, None
 
-    def __call__(self, *args):
+    def __call__(self, *args: Any) -> Any:
+        """The compiled stages on ``args`` (the arguments of :func:`.stages.run`)."""
         entry = self._entry
         if entry is not None:
             return entry(*args)
@@ -856,7 +862,8 @@ class Runner:
             self._entry = getattr(cres, "entry_point", None)
         return res
 
-    def __reduce__(self):  # a copied world resolves its entry again
+    def __reduce__(self) -> tuple[type[Runner], tuple[Any]]:
+        # a copied world resolves its entry again
         return (Runner, (self.dispatcher,))
 
 

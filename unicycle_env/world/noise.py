@@ -15,7 +15,7 @@ draws outside their ranges (``ValueError``).
 the geometry; it runs inside the world's compiled step. A noise with ``geometric = True`` sees
 the geometry of the update it draws for (:class:`SensingView`: the front points after the
 move and the delayed centres the vehicles measure) — the adversary's worst case
-(:class:`train.adversary.WorstCaseNoise`) is one. Writing one::
+(:class:`unicycle_env.train.adversary.WorstCaseNoise`) is one. Writing one::
 
     from unicycle_env.world import RandomNoise, SensingNoise, World
 
@@ -29,6 +29,9 @@ move and the delayed centres the vehicles measure) — the adversary's worst cas
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -54,7 +57,8 @@ class SensingView:
             measure (before the noise) [m].
     """
 
-    def __init__(self, world, idx, p: int):
+    def __init__(self, world: Any, idx: np.ndarray, p: int) -> None:
+        # world: the World (not imported: unicycle_env.world.world imports this module)
         self._world, self._idx, self._p = world, idx, p
         self.shape = (len(idx), world.N, world.E)
         self.sources = world._sources
@@ -63,12 +67,15 @@ class SensingView:
 
     @property
     def front_points(self) -> np.ndarray:
+        """``(n, N, 2)`` the front points z_i at the update [m] (read-only)."""
         out = self._world.front_points()[self._idx]
         out.flags.writeable = False
         return out
 
     @property
     def delayed_centres(self) -> np.ndarray:
+        """``(n, N, E, 2)`` the entities' centres z_e^c(t − T_i) the vehicles measure, before
+        the noise [m] (read-only)."""
         out = self._world.delayed_centres(self._idx, self._p)
         out.flags.writeable = False
         return out
@@ -99,6 +106,7 @@ class RandomNoise(SensingNoise):
     source that is off), so the generator's stream does not depend on the geometry."""
 
     def draws(self, rng: np.random.Generator, view: SensingView) -> StepDraws:
+        """:func:`random_draws` of ``view.shape`` for the sources that are on."""
         return StepDraws(*random_draws(rng, view.shape, view.sources))
 
 
@@ -115,13 +123,14 @@ def random_draws(rng: np.random.Generator, shape: tuple, sources: tuple) -> tupl
             rng.random(shape) if drop else _NONE3)
 
 
-def random_draws_each(rngs, idx, shape: tuple, sources: tuple) -> tuple:
+def random_draws_each(rngs: Sequence[np.random.Generator], idx: Sequence[int] | np.ndarray,
+                      shape: tuple, sources: tuple) -> tuple:
     """:func:`random_draws` of worlds ``idx``, world ``b`` from its own generator ``rngs[b]``
     (``shape`` ``(N, E)``): the same numbers, in the same order per generator, as a call of
     :func:`random_draws` per world with ``(1, N, E)``, written into one array per source."""
     disc, gauss, drop = sources
     n = len(idx)
-    raw = np.empty((n, 2) + shape) if disc else None
+    raw = np.empty((n, 2) + shape) if disc else _NONE3  # (not read when the source is off)
     g = np.empty((n,) + shape + (2,)) if gauss else _NONE4
     d = np.empty((n,) + shape) if drop else _NONE3
     for j, b in enumerate(idx):
@@ -142,7 +151,7 @@ def empty_draws() -> StepDraws:
     return StepDraws(_NONE3, _NONE3, _NONE4, _NONE3)
 
 
-def check_draws(draws, view: SensingView, who: str) -> StepDraws:
+def check_draws(draws: object, view: SensingView, who: str) -> StepDraws:
     """``draws`` as a :class:`StepDraws` of float64 arrays, or ``ValueError`` naming ``who``:
     each source's array of shape ``view.shape`` (``(…, 2)`` for the Gaussian pairs) when the
     source is on, empty when off; ``u``, ``turn`` and ``drop`` in [0, 1], everything

@@ -31,6 +31,7 @@ control period of the largest acceleration).
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -60,6 +61,11 @@ class ObservationLayout:
 
     world: World
     n_neighbours: int = 4
+    if TYPE_CHECKING:  # set by __post_init__ (see the properties and table())
+        high: np.ndarray = dataclasses.field(init=False)  # (N, D) float32 upper bounds
+        low: np.ndarray = dataclasses.field(init=False)   # (N, D) float32 lower bounds
+        names: list[str] = dataclasses.field(init=False)  # (D,) entry names
+        _stage: tuple = dataclasses.field(init=False)     # stage_consts
 
     def __post_init__(self) -> None:
         k = self.n_neighbours
@@ -80,7 +86,8 @@ class ObservationLayout:
         dw = 2.0 * p.l * p.M / (p.rho * p.J) * w.dt
         v_b = SPEED_LIMIT_FACTOR * p.v_max + dv
         w_b = SPEED_LIMIT_FACTOR * p.omega_max + dw
-        const_b = 10.0 * np.maximum.reduce([p.k, p.mu_bar, w.G, w.kappa]) + 1.0
+        const_b = 10.0 * np.maximum.reduce([np.asarray(p.k), np.asarray(p.mu_bar), w.G,
+                                            w.kappa]) + 1.0
         N = w.N
         ones = np.ones(N)
         high = [pos * ones, pos * ones,
@@ -99,7 +106,7 @@ class ObservationLayout:
                                           for f in NEIGHBOUR_FIELDS])
         n = np.ones(N)
         consts = np.ascontiguousarray(np.stack(
-            [w.k * n, w.mu_bar * n, w.G * n, w.kappa * n, p.L * n], axis=-1), dtype=float)
+            [w.k * n, w.mu_bar * n, w.G * n, w.kappa * n, p.L * n], axis=-1), dtype=np.float64)
         moving = np.ascontiguousarray(w.kind == MOVING)
         consts.flags.writeable = moving.flags.writeable = False
         set_(self, "_stage", (consts, moving, self.n_neighbours))

@@ -3,15 +3,15 @@
 The scenario says which vehicles run a safety filter (:attr:`AgentSpec.shield
 <unicycle_env.scenarios.AgentSpec>`: in ``paper-experiment1`` only vehicle 1 avoids);
 ``shielded_agents`` names others instead. ``shield`` is the filter those vehicles run
-(:func:`safety.base.make_filter`). The vehicles split into *learners* — those a caller's policy
-drives: the ego of ``Tracking-v0``, every agent of ``multi_v0``, the sub-envs of the vector env,
-the policy's vehicles in ``unicycle eval`` — and the *scripted* vehicles, which follow law (10)
-in the background. ``shield="none"`` switches the learners' filters off; the scripted vehicles
-keep the scenario's shields, with the paper's law when the learners have none (so the
+(:func:`unicycle_env.safety.base.make_filter`). The vehicles split into *learners* — those a
+caller's policy drives: the ego of ``Tracking-v0``, every agent of ``multi_v0``, the sub-envs of the
+vector env, the policy's vehicles in ``unicycle eval`` — and the *scripted* vehicles, which follow
+law (10) in the background. ``shield="none"`` switches the learners' filters off; the scripted
+vehicles keep the scenario's shields, with the paper's law when the learners have none (so the
 scenario's traffic is the same whichever filter a learner tries).
 
 ``Tracking-v0``, ``multi_v0`` (parallel and AEC), the vector env, TorchRL's and BenchMARL's
-envs and :func:`train.rollout.run_episodes` all call :func:`who_shields`.
+envs and :func:`unicycle_env.train.rollout.run_episodes` all call :func:`who_shields`.
 """
 
 from __future__ import annotations
@@ -19,8 +19,11 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from safety.base import SafetyFilter, is_no_filter, make_filter
+from unicycle_env.safety.base import SafetyFilter, ShieldSpec, is_no_filter, make_filter
+
+from ..scenarios.base import ScenarioFamily
 
 __all__ = ["Shielding", "who_shields", "scenario_flags"]
 
@@ -31,8 +34,8 @@ class Shielding:
 
     Attributes:
         filter: the world's filter (the chosen one, or the paper's law for the scripted
-            vehicles when the learners have none; :class:`~safety.base.NoFilter` when nobody
-            shields).
+            vehicles when the learners have none; :class:`~unicycle_env.safety.base.NoFilter` when
+            nobody shields).
         chosen: the filter the caller asked for (``NoFilter`` for ``"none"``).
         on: ``(N,)`` the vehicles that run ``filter`` when the learners' shields are on.
         off: ``(N,)`` those that run it when the learners' shields are off (the scripted
@@ -56,12 +59,13 @@ class Shielding:
         return self.on if shield_on else self.off
 
 
-def who_shields(scenario_flags, shield, learners, shielded_agents=None) -> Shielding:
+def who_shields(scenario_flags: ArrayLike, shield: ShieldSpec, learners: ArrayLike,
+                shielded_agents: ArrayLike | None = None) -> Shielding:
     """The rule of the module docstring.
 
     Args:
         scenario_flags: ``(N,)`` the scenario's shielding vehicles (``AgentSpec.shield``).
-        shield: the filter spec (:func:`safety.base.make_filter`).
+        shield: the filter spec (:func:`unicycle_env.safety.base.make_filter`).
         learners: ``(N,)`` booleans, the vehicles a policy drives.
         shielded_agents: ``(N,)`` booleans replacing ``scenario_flags``, or None.
 
@@ -97,7 +101,7 @@ def who_shields(scenario_flags, shield, learners, shielded_agents=None) -> Shiel
     return Shielding(filter=world_filter, chosen=chosen, on=on, off=off, learners=learners)
 
 
-def scenario_flags(scenario) -> np.ndarray:
+def scenario_flags(scenario: ScenarioFamily) -> np.ndarray:
     """``(N,)`` the shield flags a scenario gives its vehicles (:attr:`AgentSpec.shield
     <unicycle_env.scenarios.AgentSpec>`; its structure is fixed, so the episode a World samples
     for it, from ``default_rng(0)``, tells)."""

@@ -12,9 +12,11 @@ filter's own ``filter`` (run by the world between two calls, :meth:`World.step
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from safety.base import intervention_terms
+from unicycle_env.safety.base import intervention_terms
 
 from .. import dynamics as dyn
 from ..actions import disc_scale, disc_to_square, square_to_disc
@@ -65,6 +67,9 @@ from .consts import (
     unpack_consts,
 )
 
+if TYPE_CHECKING:
+    from .consts import StepControl, StepDraws, StepState
+
 __all__ = ["run", "filter_epilogue", "nominal_inputs", "nearest_estimates", "delayed_centres",
            "Params"]
 
@@ -73,14 +78,15 @@ class Params:
     """The vehicle parameters of the packed table ``vp`` ``(N, 13)`` as attributes of ``(N,)``
     arrays (what the batched functions of :mod:`unicycle_env.dynamics` read)."""
 
-    def __init__(self, vp: np.ndarray):
+    def __init__(self, vp: np.ndarray) -> None:
         self.rho, self.m, self.l, self.J = (vp[:, VP_RHO], vp[:, VP_M], vp[:, VP_L_AXLE],
                                             vp[:, VP_J])
         self.M, self.k, self.L, self.mu_bar = (vp[:, VP_TORQUE], vp[:, VP_K], vp[:, VP_L],
                                                vp[:, VP_MU])
 
 
-def nominal_inputs(state, action, torque, p: Params):
+def nominal_inputs(state: np.ndarray, action: np.ndarray, torque: np.ndarray,
+                   p: Params) -> np.ndarray:
     """The linearised inputs u^o ``(W, N, 2)`` [m/s^2] that actions in ``[-1, 1]`` ask for:
     accelerations radially onto ‖u‖ <= mu_bar, torque actions (``torque`` ``(N,)`` True)
     ``a·M`` through the exact inverses of (2) and (5)."""
@@ -91,14 +97,15 @@ def nominal_inputs(state, action, torque, p: Params):
     return u
 
 
-def nearest_estimates(z, est, sensed) -> np.ndarray:
+def nearest_estimates(z: np.ndarray, est: np.ndarray, sensed: np.ndarray) -> np.ndarray:
     """``(W, N)`` nearest estimated distance ‖z_i − ẑ_e‖ over sensed entities [m] (inf when
     nothing is sensed)."""
     rel = np.linalg.norm(z[:, :, None, :] - est, axis=-1)
     return np.where(sensed, rel, np.inf).min(axis=-1, initial=np.inf)
 
 
-def delayed_centres(hist, p, lag_lo, lag_frac) -> np.ndarray:
+def delayed_centres(hist: np.ndarray, p: int, lag_lo: np.ndarray,
+                    lag_frac: np.ndarray) -> np.ndarray:
     """``(W, N, E, 2)`` entity centres at ``t − T_i`` by linear interpolation (24) in the
     history ``(W, H, E, 2)`` whose present slot is ``p``."""
     H = hist.shape[1]
@@ -108,7 +115,8 @@ def delayed_centres(hist, p, lag_lo, lag_frac) -> np.ndarray:
     return (1.0 - f) * hist[:, lo] + f * hist[:, hi]
 
 
-def _command(idx, st, ctl, K: StepConsts, p: Params, out_f, out_b):
+def _command(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p: Params,
+             out_f: np.ndarray, out_b: np.ndarray) -> None:
     """Stage 0 (:func:`.kernels._command`)."""
     state, t, ref = st.state[idx], st.t[idx], st.ref[idx]
     action = np.clip(ctl.action[idx], -1.0, 1.0)
@@ -118,16 +126,16 @@ def _command(idx, st, ctl, K: StepConsts, p: Params, out_f, out_b):
         z_d, zd_d, zdd_d = lissajous(t[:, None], ref[:, :, 0], ref[:, :, 1], ref[:, :, 2],
                                      ref[:, :, 3])
         u = tracking_law(z, z_d, zd_d, zdd_d, vp[:, VP_K], vp[:, VP_G], kappa=vp[:, VP_KAPPA])
-        law = np.clip(disc_to_square(u * disc_scale(np.sqrt(u[..., 0] * u[..., 0]
-                                                            + u[..., 1] * u[..., 1]),
-                                                    p.mu_bar)[..., None]
+        law = np.clip(disc_to_square(u * np.asarray(disc_scale(np.sqrt(u[..., 0] * u[..., 0]
+                                                                       + u[..., 1] * u[..., 1]),
+                                                               p.mu_bar))[..., None]
                                      / p.mu_bar[:, None]), -1.0, 1.0)
         action = np.where(ctl.background[:, None], law, action)
     u_nom = nominal_inputs(state, action, ctl.torque, p)
     n = np.sqrt(u_nom[..., 0] * u_nom[..., 0] + u_nom[..., 1] * u_nom[..., 1])
     out_f[idx, :, F_ACT:F_ACT + 2] = action
     out_f[idx, :, F_UNOM:F_UNOM + 2] = u_nom
-    out_f[idx, :, F_UFILT:F_UFILT + 2] = u_nom * disc_scale(n, p.mu_bar)[..., None]
+    out_f[idx, :, F_UFILT:F_UFILT + 2] = u_nom * np.asarray(disc_scale(n, p.mu_bar))[..., None]
     out_f[idx, :, F_Z:F_Z + 2] = z
     out_f[idx, :, F_ZDOT:F_ZDOT + 2] = dyn.front_velocity(state, p.L)
     out_f[idx, :, F_NEAR] = nearest_estimates(z, st.est[idx], st.sensed[idx])
@@ -135,7 +143,8 @@ def _command(idx, st, ctl, K: StepConsts, p: Params, out_f, out_b):
     out_b[idx, :, B_ACTIVE] = False
 
 
-def _actuate(idx, st, ctl, K: StepConsts, p: Params, ptr, out_f, out_b) -> int:
+def _actuate(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p: Params,
+             ptr: int, out_f: np.ndarray, out_b: np.ndarray) -> int:
     """Stage 2 (:func:`.kernels._actuate`)."""
     state = st.state[idx]
     a_cmd = out_f[idx, :, F_ACT:F_ACT + 2]
@@ -182,7 +191,8 @@ def _actuate(idx, st, ctl, K: StepConsts, p: Params, ptr, out_f, out_b) -> int:
     return int((~np.isfinite(nxt).all(axis=-1)).sum())
 
 
-def _sense(idx, st, ctl, K: StepConsts, p: Params, ptr, dr, out_f, out_b) -> None:
+def _sense(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p: Params, ptr: int,
+           dr: StepDraws, out_f: np.ndarray, out_b: np.ndarray) -> None:
     """Stage 3 (:func:`.kernels._sense`)."""
     state = st.state[idx]
     z = dyn.front_point(state, p.L)
@@ -203,7 +213,7 @@ def _sense(idx, st, ctl, K: StepConsts, p: Params, ptr, dr, out_f, out_b) -> Non
         gx, gy = clip_norm_terms(dr.gauss[..., 0] * s, dr.gauss[..., 1] * s,
                                  clip[None, :, None] * s)
         meas = meas + np.stack([gx, gy], axis=-1)
-    meas = quantize_terms(meas, quant[None, :, None, None])
+    meas = np.asarray(quantize_terms(meas, quant[None, :, None, None]))
     has_est, drops = st.has_est[idx], st.drops[idx]
     fresh = np.ones(meas.shape[:-1], dtype=bool)
     if dr.drop.size:
@@ -248,7 +258,7 @@ def _sense(idx, st, ctl, K: StepConsts, p: Params, ptr, dr, out_f, out_b) -> Non
         out_f[idx, :, F_RSUM] = terms[0] + terms[1] + terms[2] + terms[3]
 
 
-def _observe(idx, st, oc, obs) -> None:
+def _observe(idx: np.ndarray, st: StepState, oc: tuple, obs: np.ndarray) -> None:
     """Stage 4 (:func:`.kernels._observe`): the rows of
     :class:`~unicycle_env.world.observations.ObservationLayout`."""
     oconsts, omoving, n_nb = oc
@@ -278,7 +288,8 @@ def _observe(idx, st, oc, obs) -> None:
     obs[idx] = np.concatenate(parts, axis=-1).astype(np.float32)
 
 
-def filter_epilogue(u, u_nominal, mu_bar, on, active, given):
+def filter_epilogue(u: np.ndarray, u_nominal: np.ndarray, mu_bar: np.ndarray, on: np.ndarray,
+                    active: np.ndarray, given: bool) -> tuple[np.ndarray, np.ndarray]:
     """What the world enforces around a Python filter's result (after the checks of
     :meth:`World.filter_outputs <unicycle_env.world.World.filter_outputs>`): u ``(B, N, 2)``
     (finite) with a vector beyond 1e150 scaled to it, projected onto ‖u‖ <= mu_bar ``(N,)``;
@@ -289,13 +300,15 @@ def filter_epilogue(u, u_nominal, mu_bar, on, active, given):
     huge = big > 1e150
     u = np.where(huge, u * (1e150 / np.where(huge, big, 1.0)), u)  # a finite norm
     n = np.sqrt(u[..., 0] * u[..., 0] + u[..., 1] * u[..., 1])
-    u = u * disc_scale(n, mu_bar)[..., None]
+    u = u * np.asarray(disc_scale(n, mu_bar))[..., None]
     act = active if given else np.any(u != u_nominal, axis=-1)
     act = act & on
     return np.where(act[..., None], u, u_nominal), act
 
 
-def run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
+def run(first: int, last: int, idx: np.ndarray, st: tuple, ctl: tuple, c: tuple, fc: tuple,
+        dr: tuple, out_f: np.ndarray, out_b: np.ndarray, oc: tuple,
+        obs: np.ndarray) -> tuple[int, int]:
     """Stages ``first … last`` of :data:`.consts.STAGES` for the worlds ``idx`` (int64
     indices), in numpy; returns ``(ptr, bad)``: the history's slot after the step and the
     number of vehicles whose state is no longer finite.

@@ -3,7 +3,7 @@
 Every environment of the package (single-agent, multi-agent, vector, TorchRL) and every command
 steps a :class:`World`. All per-step work is array work over ``(B, N, ...)``; the physics is
 :mod:`unicycle_env.dynamics`, law (10) :mod:`unicycle_env.tracking`, the shield a
-:class:`safety.SafetyFilter` — nothing here re-implements an equation.
+:class:`unicycle_env.safety.SafetyFilter` — nothing here re-implements an equation.
 
 Entities. Each vehicle senses the *entities* ``e = 0 … E−1``: the N vehicles (itself excluded),
 then the M obstacles, then the P movers. Distances are measured as in the paper, from the
@@ -38,8 +38,8 @@ command, filter, actuate, sense, observe — each with a numpy implementation
 (:mod:`.stages`, the specification) and a compiled one (:mod:`.kernels`, numba) of the same
 signature. The world's backend (``backend=``) is chosen when it is built, and its plan when its
 filter or noise is set (:meth:`World.set_filter`, :meth:`World.set_noise`), never per step:
-with a built-in filter (:meth:`safety.base.SafetyFilter.compiled`) and the built-in noise the
-compiled step is one call; a filter of one's own runs its Python ``filter`` between two
+with a built-in filter (:meth:`unicycle_env.safety.base.SafetyFilter.compiled`) and the built-in
+noise the compiled step is one call; a filter of one's own runs its Python ``filter`` between two
 compiled calls, a geometric noise its ``draws`` between two more. What stays open is objects:
 the filter, the noise, the reward weights, the scenario, the metrics. The World itself is
 closed — it cannot be subclassed, and its attributes cannot be reassigned; its state arrays
@@ -56,22 +56,37 @@ import dataclasses
 import math
 import numbers
 import warnings
-from collections.abc import Mapping
-from typing import NamedTuple
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, NamedTuple, NoReturn, TypeAlias
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from safety.avoidance import RULES, UNSAFE_RULES
-from safety.avoidance_filter import AvoidanceFilter
-from safety.base import FilterInputs, SafetyFilter, freeze_compiled, is_no_filter, make_filter
-from safety.cbf import clearance
-from safety.design import AvoidanceDesign, agent_designs, check_control_period, max_control_dt
+from unicycle_env.safety.avoidance import RULES, UNSAFE_RULES
+from unicycle_env.safety.avoidance_filter import AvoidanceFilter
+from unicycle_env.safety.base import (
+    FilterInputs,
+    FilterOutput,
+    SafetyFilter,
+    ShieldSpec,
+    freeze_compiled,
+    is_no_filter,
+    make_filter,
+)
+from unicycle_env.safety.cbf import clearance
+from unicycle_env.safety.design import (
+    AvoidanceDesign,
+    agent_designs,
+    check_control_period,
+    max_control_dt,
+)
 
 from .. import dynamics as dyn
 from ..actions import acceleration_action
 from ..params import VehicleParams
 from ..scenarios import make_scenario
-from ..scenarios.base import Scenario
+from ..scenarios.base import Scenario, ScenarioFamily
+from ..sensing import SensingModel
 from ..tracking import tracking_law
 from ..trajectories import lissajous
 from . import kernels, stages
@@ -91,6 +106,9 @@ __all__ = ["RewardWeights", "World", "StepSwitches", "StepPlan", "STATIC", "MOVI
            "MAX_WORLD_BYTES", "world_bytes", "SPEED_LIMIT_FACTOR", "BACKENDS"]
 
 STATIC, MOVING = 0, 1
+Generators: TypeAlias = np.random.Generator | Sequence[np.random.Generator]
+"""What :meth:`World.reset`, :meth:`World.step` and :meth:`World.sense` draw from: one
+generator for all worlds, or one per world."""
 _LISSAJOUS_KEYS = ("center", "amp", "freq", "phase")
 BACKENDS = ("numpy", "compiled")
 """The step's backends: the numpy stages (the specification) and the compiled ones (numba)."""
@@ -98,8 +116,8 @@ BACKENDS = ("numpy", "compiled")
 SPEED_LIMIT_FACTOR = 2.0
 """Over-speed termination: |v| > 2 F/k or |ω| > 2 tau_max/k. Under the bounded law (‖u‖ <=
 mu_bar, acceleration actions, or the shield acting) and ``k·control_dt <= 1`` Lemma 2.1 holds
-exactly under the torque hold (:mod:`safety.design`), so |v| <= F/k and the limit is never
-reached. It is reached by raw wheel-torque actions — (1) has no friction, so held torques
+exactly under the torque hold (:mod:`unicycle_env.safety.design`), so |v| <= F/k and the limit is
+never reached. It is reached by raw wheel-torque actions — (1) has no friction, so held torques
 accelerate without bound, shielded or not while nothing is sensed — and by control periods
 beyond ``1/k`` (the worlds refuse a shield there; unshielded vehicles at ``k·dt > 1`` can
 over-speed under law (10) too)."""
@@ -131,12 +149,12 @@ class RewardWeights:
             if isinstance(v, bool) or not isinstance(v, numbers.Real):
                 raise TypeError(f"RewardWeights.{f.name} must be a real number (int or float, "
                                 f"not bool or str), got {v!r} ({type(v).__name__})")
-            if not (math.isfinite(v) and v >= 0):
+            if not (math.isfinite(v) and v >= 0):  # type: ignore[operator]  # (a Real: ordered)
                 raise ValueError(f"RewardWeights.{f.name} must be a finite number >= 0, got {v!r}")
             object.__setattr__(self, f.name, float(v))
 
     @classmethod
-    def coerce(cls, value) -> RewardWeights:
+    def coerce(cls, value: RewardWeights | Mapping[str, float] | None) -> RewardWeights:
         """The weights ``value`` asks for: ``None`` (the defaults), a :class:`RewardWeights`,
         or a mapping of some of the term names to weights (the others keep their defaults).
 
@@ -159,7 +177,7 @@ class RewardWeights:
                         f"{', '.join(names)} -> weight, got {type(value).__name__}")
 
 
-def _as_lissajous(refs, what: str = "reference") -> dict[str, np.ndarray]:
+def _as_lissajous(refs: Sequence[object], what: str = "reference") -> dict[str, np.ndarray]:
     """Stack references (or mover paths) into Lissajous parameters ``(len(refs), 2)``;
     ValueError for a path the world's stages cannot run."""
     params = []
@@ -209,12 +227,19 @@ class StepSwitches:
     """
 
     __slots__ = ("torque", "on", "background", "any_on", "filter", "on_full", "world")
+    torque: np.ndarray
+    on: np.ndarray
+    background: np.ndarray
+    any_on: bool
+    filter: SafetyFilter
+    on_full: np.ndarray
+    world: World
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args: object, **kwargs: object) -> None:
         raise TypeError("StepSwitches are made by World.switches(...)")
 
     @classmethod
-    def _checked(cls, **fields) -> StepSwitches:
+    def _checked(cls, **fields: Any) -> StepSwitches:
         """Switches of fields :meth:`World.switches` checked (its arrays made read-only)."""
         obj = object.__new__(cls)
         for name in cls.__slots__:
@@ -224,13 +249,24 @@ class StepSwitches:
             object.__setattr__(obj, name, value)
         return obj
 
-    def __setattr__(self, name, value):
+    def __setattr__(self, name: str, value: object) -> NoReturn:
         raise AttributeError("StepSwitches are immutable: make new ones with "
                              "world.switches(...)")
+
+    def __reduce__(self) -> tuple:
+        # A pickle (SuperSuit's and Gymnasium's process-based vector envs, deepcopy) rebuilds
+        # them through _checked: the same fields, read-only again (pickle keeps the world and
+        # the filter they share with the env one object each).
+        return (_rebuild_switches, (tuple(getattr(self, name) for name in self.__slots__),))
 
     def __repr__(self) -> str:
         return (f"StepSwitches(torque={self.torque.tolist()}, on={self.on.tolist()}, "
                 f"background={self.background.tolist()}, filter={self.filter!r})")
+
+
+def _rebuild_switches(values: tuple) -> StepSwitches:
+    """:class:`StepSwitches` from the values of its fields, in ``__slots__`` order (unpickling)."""
+    return StepSwitches._checked(**dict(zip(StepSwitches.__slots__, values, strict=True)))
 
 
 class StepPlan(NamedTuple):
@@ -247,7 +283,7 @@ class StepPlan(NamedTuple):
 class _Plan(NamedTuple):
     """How the world steps, chosen when its filter or noise is set."""
 
-    run: object             # stages.run or a compiled kernel (the same signature)
+    run: Callable[..., tuple[int, int]]  # stages.run or a compiled kernel (the same signature)
     hook: bool              # the filter runs as its Python filter() (else compiled, stage 1)
     fc: tuple               # the compiled filter's options (FILTER_IDS kind, γ, ε, robust, D)
     n_float: int            # float columns: N_FLOAT + the filter's diagnostics
@@ -266,14 +302,15 @@ class World:
         n_worlds: B (an int >= 1; the arrays must fit :data:`MAX_WORLD_BYTES`).
         control_dt: control period [s] (> 0).
         substeps: RK4 steps per control period (an int in ``[1, MAX_SUBSTEPS]``).
-        shield: the safety filter (:func:`safety.base.make_filter`): ``True``/
+        shield: the safety filter (:func:`unicycle_env.safety.base.make_filter`): ``True``/
             ``"avoidance"`` (the paper's law (16), the default), ``False``/``"none"`` (no
             filter: nobody shields), another registered name or a
-            :class:`safety.SafetyFilter` instance.
+            :class:`unicycle_env.safety.SafetyFilter` instance.
         shielded_agents: which vehicles run the filter by default: ``None`` (the scenario's
             shielding vehicles), ``(N,)`` booleans, or vehicle indices.
-        rule: composition rule for several sensed entities, see :data:`safety.avoidance.RULES`
-            (used by the paper's law; other filters may read it from ``inputs.rule``).
+        rule: composition rule for several sensed entities, see
+            :data:`unicycle_env.safety.avoidance.RULES` (used by the paper's law; other filters may
+            read it from ``inputs.rule``).
         reward_weights: :class:`RewardWeights`, a dict of some of its names (see
             :meth:`RewardWeights.coerce`) or None (the defaults).
         noise: the sensing noise (:class:`~unicycle_env.world.noise.SensingNoise`; default
@@ -281,24 +318,98 @@ class World:
         backend: ``"numpy"``, ``"compiled"`` (numba) or None (compiled when numba is installed
             and ``UNICYCLE_BACKEND`` is not ``numpy``).
         allow_unsafe_period: lift the refusal of a filter at ``k·control_dt > 1``
-            (:func:`safety.design.check_control_period`), only to measure what that refusal
-            prevents (``unicycle adversary``).
+            (:func:`unicycle_env.safety.design.check_control_period`), only to measure what that
+            refusal prevents (``unicycle adversary``).
 
     Wrong types raise ``TypeError``, wrong values ``ValueError``, each naming the argument.
     The structure (N, M, P, vehicle parameters, designs, sensing) is fixed at construction from
     ``scenario.sample(default_rng(0))``; every reset samples a new episode of the same shape.
     """
 
-    def __init_subclass__(cls, **kwargs):
+    # The attributes, fixed at construction (arrays read-only) unless the state below.
+    backend: str
+    allow_unsafe_period: bool
+    family: ScenarioFamily
+    B: int  # worlds
+    N: int  # vehicles
+    M: int  # static obstacles
+    P: int  # scripted movers
+    E: int  # entities, N + M + P
+    H: int  # slots of the delay buffer
+    dt: float  # control period [s]
+    substeps: int
+    rule: str
+    weights: RewardWeights
+    k: np.ndarray  # (N,) per vehicle: damping [1/s], input bound [m/s^2], offset [m], ...
+    mu_bar: np.ndarray
+    L: np.ndarray
+    v_limit: np.ndarray
+    omega_limit: np.ndarray
+    G: np.ndarray
+    kappa: np.ndarray
+    R: np.ndarray
+    shielded_agents: np.ndarray
+    kind: np.ndarray  # (E,) per entity: STATIC or MOVING, cooperative, diameter [m], speed
+    cooperative: np.ndarray
+    diam: np.ndarray
+    speed_bounds: np.ndarray
+    not_self: np.ndarray  # (N, E) tables
+    gain_r: np.ndarray
+    gain_R: np.ndarray
+    gain_h: np.ndarray
+    gain_K: np.ndarray
+    Delta: np.ndarray
+    Delta_hold: np.ndarray
+    sensing: tuple[SensingModel, ...]
+    delay: np.ndarray  # (N,) the sensing models' parameters
+    noise_radius: np.ndarray
+    noise_std: np.ndarray
+    noise_clip: np.ndarray
+    quant: np.ndarray
+    dropout: np.ndarray
+    max_drops: np.ndarray
+    bounds: dict[str, float]
+    consts: StepConsts
+    # The state (edited in place; ``ptr`` is the delay buffer's present slot).
+    state: np.ndarray
+    t: np.ndarray
+    obstacles: np.ndarray
+    hist: np.ndarray
+    est: np.ndarray
+    has_est: np.ndarray
+    drops: np.ndarray
+    sensed: np.ndarray
+    ptr: int
+    _all_periods_ok: bool
+    _warned: bool
+    _sources: tuple[bool, bool, bool]
+    _lag_lo: np.ndarray
+    _lag_frac: np.ndarray
+    _c: tuple
+    _all: np.ndarray
+    _no_oc: tuple
+    _no_active: np.ndarray
+    _idle: tuple[np.ndarray, np.ndarray]
+    _noise_builtin: bool
+    _geometric: bool
+    _plan: _Plan
+    _filter_consts: dict[str, Any] | None
+    _ref: np.ndarray
+    _mover: np.ndarray
+    _st: tuple
+
+    def __init_subclass__(cls, **kwargs: object) -> NoReturn:
         raise TypeError("World is closed: its extension points are objects — the safety filter "
                         "(shield=, set_filter), the sensing noise (noise=, set_noise), the "
                         "reward weights, the scenario, the metrics — not overridden methods")
 
-    def __init__(self, scenario, n_worlds: int = 1, *, control_dt: float = 0.02,
-                 substeps: int = 4, shield="avoidance", shielded_agents=None,
-                 rule: str = "most_urgent", reward_weights: RewardWeights | None = None,
+    def __init__(self, scenario: str | ScenarioFamily, n_worlds: int = 1, *,
+                 control_dt: float = 0.02, substeps: int = 4,
+                 shield: ShieldSpec = "avoidance", shielded_agents: ArrayLike | None = None,
+                 rule: str = "most_urgent",
+                 reward_weights: RewardWeights | Mapping[str, float] | None = None,
                  noise: SensingNoise | None = None, backend: str | None = None,
-                 allow_unsafe_period: bool = False):
+                 allow_unsafe_period: bool = False) -> None:
         for name, value, hi in (("n_worlds", n_worlds, None), ("substeps", substeps,
                                                                MAX_SUBSTEPS)):
             allowed = f"an int >= 1{'' if hi is None else f' and <= {hi} (MAX_SUBSTEPS)'}"
@@ -324,8 +435,8 @@ class World:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS} or None, got {backend!r}")
         if backend == "compiled" and not kernels.available():
-            raise ValueError("backend='compiled' needs numba (pip install numba, the 'fast' "
-                             "extra); use backend='numpy'")
+            raise ValueError("backend='compiled' needs numba (pip install -c constraints.txt "
+                             "-e '.[fast]'); use backend='numpy'")
         self.backend = backend
         self.allow_unsafe_period = bool(allow_unsafe_period)
         self.family = scenario
@@ -368,8 +479,9 @@ class World:
 
         # Designs: per vehicle and kind, broadcast to (N, E) gain tables.
         self.designs: list[dict[str, AvoidanceDesign]] = agent_designs(tpl, self.dt)
-        # Sampled data: a shield needs k·control_dt <= 1 (safety.design, Lemma 2.1 under the
-        # torque hold); checked for the default shields here and for others when switched on.
+        # Sampled data: a shield needs k·control_dt <= 1 (unicycle_env.safety.design, Lemma 2.1
+        # under the torque hold); checked for the default shields here and for others when switched
+        # on.
         self._all_periods_ok = bool(np.all(self.dt <= max_control_dt(self.params)
                                            * (1 + 1e-12)))
         self._warned = False  # the unsafe-rule warning, once per world
@@ -446,7 +558,7 @@ class World:
         self.set_noise(noise)
         self.__dict__["_closed"] = True
 
-    def __setattr__(self, name, value):
+    def __setattr__(self, name: str, value: Any) -> None:
         # After construction a World changes its own attributes through ``__dict__`` only (in
         # set_filter, set_noise and the steps), never through an assignment.
         if self.__dict__.get("_closed"):
@@ -459,10 +571,10 @@ class World:
             raise AttributeError(f"World.{name} cannot be assigned: {what} (World is closed)")
         object.__setattr__(self, name, value)
 
-    def __delattr__(self, name):
+    def __delattr__(self, name: str) -> NoReturn:
         raise AttributeError(f"World.{name} cannot be deleted (World is closed)")
 
-    def __getstate__(self) -> dict:
+    def __getstate__(self) -> dict[str, Any]:
         # A pickle or deep copy keeps which constants are read-only (numpy's pickles do not).
         state = dict(self.__dict__)
         state["_read_only"] = tuple(name for name, v in state.items()
@@ -470,7 +582,7 @@ class World:
         state["_filter_consts"] = None  # made again at the first hook call, of the copy's own
         return state
 
-    def __setstate__(self, state: dict) -> None:
+    def __setstate__(self, state: dict[str, Any]) -> None:
         state = dict(state)
         names = state.pop("_read_only", ())
         for name in names:
@@ -480,12 +592,12 @@ class World:
         self.__dict__.update(state)
 
     # --- the filter, the noise and the plan -------------------------------------------------
-    def set_filter(self, shield) -> None:
-        """Make ``shield`` (a spec of :func:`safety.base.make_filter`) the world's filter and
-        choose how it runs: compiled when the backend is compiled and the filter has a
-        compiled stage (:meth:`safety.base.SafetyFilter.compiled`), else its own ``filter``
-        between two compiled calls. Checked like the constructor's (``k·control_dt <= 1`` for
-        the default shields). Switches made before (:meth:`switches`) must be made again."""
+    def set_filter(self, shield: ShieldSpec) -> None:
+        """Make ``shield`` (a spec of :func:`unicycle_env.safety.base.make_filter`) the world's
+        filter and choose how it runs: compiled when the backend is compiled and the filter has a
+        compiled stage (:meth:`unicycle_env.safety.base.SafetyFilter.compiled`), else its own
+        ``filter`` between two compiled calls. Checked like the constructor's (``k·control_dt <= 1``
+        for the default shields). Switches made before (:meth:`switches`) must be made again."""
         f = make_filter(shield)
         spec = None if self.backend == "numpy" else f.compiled()
         if spec is None:
@@ -493,11 +605,12 @@ class World:
         elif spec.kind == "avoidance":
             fc = (FILTER_IDS["avoidance"], 0.0, 1.0, 0.0, np.zeros((self.N, self.E)))
         elif spec.kind == "cbf-qp":
-            D = f.distances(self.gain_r, self.Delta, self.Delta_hold,
+            # (a filter naming the compiled CBF-QP stage is a CBFQPFilter: it has distances)
+            D = f.distances(self.gain_r, self.Delta, self.Delta_hold,  # type: ignore[attr-defined]
                             clearance(self.L, 0.5 * self.diam))
             fc = (FILTER_IDS["cbf-qp"], float(spec.gamma), float(spec.boundary_layer),
                   float(spec.robust), np.ascontiguousarray(D, dtype=float))
-        else:  # pragma: no cover - safety.base.CompiledFilter checks its kind
+        else:  # pragma: no cover - unicycle_env.safety.base.CompiledFilter checks its kind
             raise ValueError(f"unknown compiled filter kind {spec.kind!r}")
         run = stages.run if self.backend == "numpy" else kernels.run_for(self.B)
         plan = _Plan(run=run, hook=spec is None and not is_no_filter(f), fc=fc,
@@ -541,11 +654,12 @@ class World:
     @property
     def shielded(self) -> np.ndarray:
         """``(N,)`` the vehicles that run the world's filter by default (none with
-        :class:`~safety.base.NoFilter`); :meth:`step`'s ``shielded`` overrides it per step."""
+        :class:`~unicycle_env.safety.base.NoFilter`); :meth:`step`'s ``shielded`` overrides it per
+        step."""
         return (np.zeros(self.N, dtype=bool) if is_no_filter(self.filter)
                 else self.shielded_agents.copy())
 
-    def _agent_mask(self, agents, default: np.ndarray) -> np.ndarray:
+    def _agent_mask(self, agents: Any, default: np.ndarray) -> np.ndarray:
         """``(N,)`` bools from ``None`` (``default``), N booleans or vehicle indices."""
         if agents is None:
             return default.astype(bool)
@@ -567,14 +681,15 @@ class World:
         mask[arr.astype(np.intp)] = True
         return mask
 
-    def switches(self, *, torque=None, shielded=None, background=None) -> StepSwitches:
+    def switches(self, *, torque: ArrayLike | None = None, shielded: ArrayLike | None = None,
+                 background: ArrayLike | None = None) -> StepSwitches:
         """The switches of :meth:`step`, checked once, for steps that reuse them.
 
         Args:
             torque: ``(N,)`` bools, True where the action is ``"wheel_torque"`` (``a·M``), else
                 ``"acceleration"`` (see :mod:`unicycle_env.actions`); default all acceleration.
             shielded: ``(N,)`` or ``(B, N)`` switches of the world's filter; default
-                :attr:`shielded`. With :class:`~safety.base.NoFilter` nobody shields.
+                :attr:`shielded`. With :class:`~unicycle_env.safety.base.NoFilter` nobody shields.
             background: ``(N,)`` bools, True for vehicles whose action is replaced by law (10)
                 (:meth:`tracking_actions`): the envs' scripted vehicles. They act in
                 accelerations.
@@ -606,8 +721,10 @@ class World:
                                      on_full=_ro(np.broadcast_to(on, (self.B, self.N))),
                                      world=self)
 
-    def step(self, action: np.ndarray, rng, *, torque=None, shielded=None, background=None,
-             switches: StepSwitches | None = None, layout=None) -> StepOutput:
+    def step(self, action: ArrayLike, rng: Generators, *,
+             torque: ArrayLike | None = None, shielded: ArrayLike | None = None,
+             background: ArrayLike | None = None, switches: StepSwitches | None = None,
+             layout: Any = None) -> StepOutput:
         """Advance every world by one control period.
 
         Args:
@@ -653,8 +770,8 @@ class World:
                              f"{action[b, i].tolist()}")
         return self.advance(action, self._check_rng(rng), switches, layout)
 
-    def advance(self, action: np.ndarray, rng, switches: StepSwitches,
-                layout=None) -> StepOutput:
+    def advance(self, action: np.ndarray, rng: Generators,
+                switches: StepSwitches, layout: Any = None) -> StepOutput:
         """:meth:`step` of a checked action (a finite C-contiguous float64 ``(B, N, 2)`` array:
         ``ValueError`` for another array; finiteness is the caller's to check), generator and
         switches: the envs' path, which validated them. See :meth:`step`."""
@@ -705,7 +822,7 @@ class World:
         return StepOutput(out_f, out_b, self.filter.diagnostics, self.t.copy(),
                           obs if layout is not None else None)
 
-    def _run_filter(self, out_f, out_b, switches: StepSwitches) -> None:
+    def _run_filter(self, out_f: np.ndarray, out_b: np.ndarray, switches: StepSwitches) -> None:
         """The filter stage as the filter's own Python: on u^o within the disc (column
         ``u_filtered``, written by the command stage), its result checked and bounded like
         every filter's (:meth:`filter_outputs`), written back where it acted."""
@@ -718,7 +835,7 @@ class World:
         for j, name in enumerate(self.filter.diagnostics):
             out_f[:, :, F_DIAG + j] = diag[name]
 
-    def _draws(self, rng, idx, p: int):
+    def _draws(self, rng: Generators, idx: np.ndarray, p: int) -> tuple:
         """The noise's draws of a sensing update of worlds ``idx`` with the history's present
         slot ``p``: from the one generator, or world by world from each world's own (the
         built-in noise's unchecked, any other's checked by :func:`.noise.check_draws`)."""
@@ -737,7 +854,8 @@ class World:
         return tuple(np.concatenate([q[j] for q in parts]) if parts[0][j].size else parts[0][j]
                      for j in range(4))
 
-    def filter_outputs(self, res, u_nominal: np.ndarray, on: np.ndarray):
+    def filter_outputs(self, res: FilterOutput, u_nominal: np.ndarray,
+                       on: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """``(u, active, diagnostics)`` of a filter's result ``res`` for the disc-bounded
         nominal inputs ``u_nominal`` ``(B, N, 2)`` and switches ``on`` (``(1, N)`` or
         ``(B, N)``): u bounded to ‖u‖ <= mu_bar (a vector beyond 1e150 first scaled to it) and
@@ -778,7 +896,8 @@ class World:
             if active.dtype != bool or active.shape != shape:
                 raise ValueError(f"{_who(f)}: 'active' must be booleans of shape {shape}, got "
                                  f"dtype {active.dtype} and shape {active.shape}")
-        diag = {name: _checked_diagnostic(diag[name], name, shape, f)
+        # (diag is None only for a filter without diagnostics: checked just above)
+        diag = {name: _checked_diagnostic(diag[name], name, shape, f)  # type: ignore[index]
                 for name in f.diagnostics}
         epilogue = stages.filter_epilogue if self.backend == "numpy" else kernels.filter_epilogue
         u, active = epilogue(u, np.ascontiguousarray(u_nominal, dtype=np.float64), self.mu_bar,
@@ -787,10 +906,11 @@ class World:
                              active is not None)
         return u, active, diag
 
-    def _inputs(self, u_nominal, z, z_dot, on) -> FilterInputs:
-        """The :class:`~safety.base.FilterInputs` of the current state: read-only arrays, so a
-        filter cannot change the world through them (not even by setting the flag back: the
-        per-step arrays are the filter's own copies, the constants and ``on`` read-only views
+    def _inputs(self, u_nominal: np.ndarray, z: np.ndarray, z_dot: np.ndarray,
+                on: np.ndarray) -> FilterInputs:
+        """The :class:`~unicycle_env.safety.base.FilterInputs` of the current state: read-only
+        arrays, so a filter cannot change the world through them (not even by setting the flag back:
+        the per-step arrays are the filter's own copies, the constants and ``on`` read-only views
         of read-only arrays)."""
         const = self._filter_consts
         if const is None:
@@ -807,7 +927,8 @@ class World:
             shielding=on, t=_frozen(self.t.copy()), **const)
         return inputs
 
-    def shield_inputs(self, u_nominal: np.ndarray, on):
+    def shield_inputs(self, u_nominal: ArrayLike, on: ArrayLike,
+                      ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """The world's filter on ``u_nominal`` ``(B, N, 2)`` (within ‖u‖ <= mu_bar) for the
         vehicles switched on in ``on`` (``(N,)`` or ``(B, N)``), at the current state, as its
         Python ``filter`` runs in the step: ``(u, active, diagnostics)`` of
@@ -817,20 +938,20 @@ class World:
         return self.filter_outputs(self.filter.filter(self.filter_inputs(u_nominal, on)),
                                    u_nominal, on)  # the filter's inputs are copies
 
-    def filter_inputs(self, u_nominal: np.ndarray, on: np.ndarray) -> FilterInputs:
-        """The :class:`~safety.base.FilterInputs` a filter sees at the current state for
-        nominal inputs ``u_nominal`` ``(B, N, 2)`` (within the disc) and switches ``on``
+    def filter_inputs(self, u_nominal: ArrayLike, on: ArrayLike) -> FilterInputs:
+        """The :class:`~unicycle_env.safety.base.FilterInputs` a filter sees at the current state
+        for nominal inputs ``u_nominal`` ``(B, N, 2)`` (within the disc) and switches ``on``
         ``(B, N)`` (read-only copies)."""
         return self._inputs(np.array(u_nominal, dtype=float), self.front_points(),
                             self.front_velocities(),
                             _ro(np.broadcast_to(np.asarray(on, dtype=bool), (self.B, self.N))))
 
-    def check_shield_period(self, on) -> None:
+    def check_shield_period(self, on: ArrayLike) -> None:
         """``ValueError`` when a vehicle switched on in ``on`` (``(N,)`` or ``(B, N)``) cannot
-        shield at this control period (``k·control_dt > 1``, :func:`safety.design.
+        shield at this control period (``k·control_dt > 1``, :func:`unicycle_env.safety.design.
         check_control_period`; lifted by ``allow_unsafe_period``); a ``UserWarning`` (once)
         when shields are on under an unsafe composition rule with several entities
-        (:data:`safety.avoidance.UNSAFE_RULES`)."""
+        (:data:`unicycle_env.safety.avoidance.UNSAFE_RULES`)."""
         on = np.asarray(on, dtype=bool)
         flags = on.any(axis=0) if on.ndim == 2 else on
         if (self.rule in UNSAFE_RULES and self.E - 1 >= 2 and flags.any() and not self._warned
@@ -839,7 +960,7 @@ class World:
             warnings.warn(
                 f"rule={self.rule!r} is unsafe when a vehicle senses several entities (their "
                 "gradients cancel; measured on crossing N = 8: 96.6 % of episodes inside the "
-                "avoidance region, see safety.avoidance.RULES); use 'most_urgent'",
+                "avoidance region, see unicycle_env.safety.avoidance.RULES); use 'most_urgent'",
                 UserWarning, stacklevel=3)
         if self._all_periods_ok or self.allow_unsafe_period:
             return
@@ -877,7 +998,7 @@ class World:
         """The movers' Lissajous parameters, each ``(B, P, 2)`` (views, as :attr:`ref`)."""
         return {k: self._mover[:, :, j] for j, k in enumerate(_LISSAJOUS_KEYS)}
 
-    def _check_rng(self, rng):
+    def _check_rng(self, rng: object) -> Generators:
         """``rng`` as given: one ``numpy.random.Generator`` for all worlds, or a list/tuple of
         :attr:`B` generators, one per world (world b then draws from ``rng[b]`` alone, so it
         equals a B = 1 world stepped with that generator); ``TypeError`` otherwise."""
@@ -890,7 +1011,8 @@ class World:
                         f"seed)) or a list of n_worlds = {self.B} of them, got {rng!r} "
                         f"({type(rng).__name__})")
 
-    def reset(self, rng, worlds=None) -> None:
+    def reset(self, rng: Generators,
+              worlds: ArrayLike | None = None) -> None:
         """Sample new episodes for ``worlds`` (indices; default all) from ``rng`` (one
         generator, or one per world: see :meth:`_check_rng`), and sense once.
 
@@ -927,7 +1049,7 @@ class World:
         self.drops[idx] = 0
         self._sense(rng, idx)
 
-    def _world_indices(self, worlds) -> np.ndarray:
+    def _world_indices(self, worlds: ArrayLike | None) -> np.ndarray:
         """``worlds`` (None: all) as int64 indices in ``[0, B)``; ``TypeError``/``ValueError``
         naming the argument otherwise."""
         idx = np.arange(self.B) if worlds is None else np.atleast_1d(np.asarray(worlds))
@@ -941,7 +1063,8 @@ class World:
             raise ValueError(f"worlds must be distinct indices, got {idx.tolist()}")
         return idx
 
-    def sense(self, rng, worlds=None) -> None:
+    def sense(self, rng: Generators,
+              worlds: ArrayLike | None = None) -> None:
         """A sensing update of ``worlds`` (indices; default all) at the current state, no step
         taken: the gate, fresh estimates (the world's noise, from ``rng``), the measurements
         and nearest estimates of :meth:`idle_output`. :meth:`reset` ends with it; research code
@@ -956,7 +1079,7 @@ class World:
         self.hist[idx, self.ptr] = self.entity_positions()[idx]  # the present, as placed
         self._sense(rng, idx)
 
-    def _sense(self, rng, idx) -> None:
+    def _sense(self, rng: Generators, idx: np.ndarray) -> None:
         """:meth:`sense` of checked arguments (``idx`` int64 indices)."""
         out_f, out_b = self._idle
         out_f[idx] = 0.0
@@ -980,7 +1103,7 @@ class World:
         f, b = self._idle
         return StepOutput(f.copy(), b.copy(), self.filter.diagnostics, self.t.copy())
 
-    def observe(self, layout) -> np.ndarray:
+    def observe(self, layout: Any) -> np.ndarray:
         """``(B, N, D)`` float32 observations of ``layout`` (an
         :class:`~unicycle_env.world.observations.ObservationLayout` of this world) at the
         current state: the observation stage of the world's backend."""
@@ -1023,18 +1146,19 @@ class World:
             parts.append(lissajous(self.t[:, None], **self.mover)[0])
         return np.concatenate(parts, axis=1)
 
-    def references(self):
+    def references(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(z_d, zd_d, zdd_d)``, each ``(B, N, 2)``, at the current time."""
         return lissajous(self.t[:, None], **self.ref)
 
-    def true_offsets(self, z=None, pos=None) -> np.ndarray:
+    def true_offsets(self, z: np.ndarray | None = None,
+                     pos: np.ndarray | None = None) -> np.ndarray:
         """``(B, N, E, 2)`` vectors ``z_i − z_e^c`` from each entity's true centre [m]
         (``z``, ``pos``: the front points and entity positions, when already at hand)."""
         z = self.front_points() if z is None else z
         pos = self.entity_positions() if pos is None else pos
         return z[:, :, None, :] - pos[:, None, :, :]
 
-    def delayed_centres(self, idx=None, p: int | None = None) -> np.ndarray:
+    def delayed_centres(self, idx: np.ndarray | None = None, p: int | None = None) -> np.ndarray:
         """``(b, N, E, 2)`` the entities' centres at ``t − T_i`` (24) of worlds ``idx``
         (default all), what the vehicles measure before the noise [m]."""
         idx = self._all if idx is None else idx
@@ -1050,7 +1174,7 @@ class World:
         nothing is sensed)."""
         return stages.nearest_estimates(self.front_points(), self.est, self.sensed)
 
-    def error_bounds(self, speeds) -> np.ndarray:
+    def error_bounds(self, speeds: ArrayLike) -> np.ndarray:
         """``(N, E)`` sensing error bounds Δ [m] given per-entity centroid speed bounds [m/s]."""
         speeds = np.asarray(speeds, dtype=float)
         return np.array([[s.error_bound(float(v)) for v in speeds] for s in self.sensing])
@@ -1067,11 +1191,11 @@ class World:
         return acceleration_action(self.tracking_inputs(), self.mu_bar)
 
 
-def _who(f) -> str:
+def _who(f: SafetyFilter) -> str:
     return f"safety filter {f.name!r} ({type(f).__name__})"
 
 
-def _checked_input(u, shape, f) -> np.ndarray:
+def _checked_input(u: Any, shape: tuple[int, int], f: SafetyFilter) -> np.ndarray:
     """A filter's u as float64 of ``shape + (2,)``, finite, or ``ValueError`` naming it."""
     if type(u) is not np.ndarray or u.dtype != np.float64:
         u = np.asarray(u)
@@ -1090,7 +1214,8 @@ def _checked_input(u, shape, f) -> np.ndarray:
                         else " with non-finite entries (as float64)"))
 
 
-def _checked_diagnostic(val, name, shape, f) -> np.ndarray:
+def _checked_diagnostic(val: Any, name: str, shape: tuple[int, int],
+                        f: SafetyFilter) -> np.ndarray:
     """A filter's diagnostic as ``(B, N)`` finite floats, or ``ValueError`` naming it."""
     val = np.asarray(val)
     ok = val.dtype.kind in "biuf"
