@@ -47,6 +47,7 @@ test-fast: $(STAMP)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
+	$(PY) -m mypy
 
 # The documentation site (mkdocs.yml, docs/) into site/; --strict makes every warning an error.
 # The API pages are read from the sources, so the docs extra is all the site needs.
@@ -56,4 +57,4 @@ docs:
 	$(PY) -m mkdocs build --strict --site-dir site
 
 clean:
-	rm -rf $(VENV) results .pytest_cache
+	rm -rf $(VENV) results site .pytest_cache .mypy_cache

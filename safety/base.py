@@ -8,10 +8,11 @@ train --shield ...``). A filter is chosen by name (:func:`make_filter`) or given
 
 Writing one (one new file)::
 
+    import numpy as np
     from unicycle_env.safety import SafetyFilter, register_filter
 
-    @register_filter("brake")
-    class Brake(SafetyFilter):
+    @register_filter("half-near")
+    class HalfNear(SafetyFilter):
         '''Halve the input whenever anything is sensed.'''
         def filter(self, inputs):
             near = inputs.sensed.any(axis=-1, keepdims=True)           # (B, N, 1)
@@ -25,6 +26,8 @@ The world does the rest, for every filter alike (so a filter cannot break these)
   keeps ``u = u^o`` bit for bit where the vehicle's filter is off (``inputs.on`` False) or where the
   filter reports itself inactive, and maps u back to the action type (accelerations radially,
   wheel torques through the exact inverses of (5) and (2)).
+* The filter's diagnostics must be finite ``(B, N)`` numbers (they become info values and
+  table columns): report a stand-in such as R for "nothing sensed", not inf.
 * the infos always show ``shield_active``, ``shield_u_nominal``, ``shield_u``,
   ``shield_intervention`` ‖u − u^o‖ and ``shield_nearest_estimate``, plus ``shield_<name>`` for
   the filter's own per-vehicle diagnostics (such as ``shield_V`` for the paper's law), named in

@@ -7,6 +7,7 @@ option with units).
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -41,7 +42,17 @@ def _usage() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Dispatch ``unicycle COMMAND ...`` to ``unicycle_env.train.COMMAND.main``."""
+    """Dispatch ``unicycle COMMAND ...`` to ``unicycle_env.train.COMMAND.main``; a reader that
+    closes the pipe early (``unicycle --help | head -1``) ends it quietly."""
+    try:
+        return _dispatch(argv)
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)  # (flushing at exit would raise again)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, what a shell reports for a command killed by the pipe
+
+
+def _dispatch(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())

@@ -127,9 +127,12 @@ def legend_below(fig: Figure, ax: Axes | None = None, ncol: int | None = None,
 def wrap(text: str, width: int = 20) -> str:
     """``text`` on lines of at most ``width`` characters (words kept whole), for tick labels,
     axis labels and legend entries."""
+    import re
     import textwrap
 
-    return "\n".join(textwrap.wrap(text, width, break_long_words=False,
+    # a unit in brackets stays on one line ("[share of episodes]"): no-break spaces inside
+    kept = re.sub(r"\[[^\]]*\]", lambda m: m.group(0).replace(" ", "\u00a0"), text)
+    return "\n".join(textwrap.wrap(kept, width, break_long_words=False,
                                     break_on_hyphens=False)) or text
 
 

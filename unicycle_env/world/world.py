@@ -1222,9 +1222,15 @@ def _checked_diagnostic(val: Any, name: str, shape: tuple[int, int],
     if ok:
         with np.errstate(over="ignore"):
             val = val.astype(float)
-    if not ok or val.shape != shape or not np.isfinite(val).all():
+    if not ok or val.shape != shape:
         raise ValueError(f"{_who(f)}: diagnostic {name!r} must be finite real numbers of "
                          f"shape {shape}, got dtype {val.dtype} and shape {val.shape}")
+    if not np.isfinite(val).all():
+        bad = val[~np.isfinite(val)]
+        raise ValueError(f"{_who(f)}: diagnostic {name!r} must be finite real numbers (they "
+                         f"are info values and table columns), got {bad.size} non-finite "
+                         f"value(s) such as {bad.flat[0]!r}: report a finite stand-in, such as "
+                         "R for 'nothing sensed'")
     return val
 
 
