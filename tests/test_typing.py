@@ -128,6 +128,7 @@ def test_public_api_is_annotated() -> None:
         problems)
 
 
+@pytest.mark.e2e  # mypy over the whole tree in a fresh process (~50 s without its cache)
 @pytest.mark.skipif(importlib.util.find_spec("mypy") is None,
                     reason="mypy is not installed (pip install -e '.[dev]')")
 def test_mypy_reports_no_issues() -> None:

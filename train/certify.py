@@ -398,22 +398,24 @@ def _run_adversary(args: CertifyArgs, done: dict, write: Callable[[], None],
                    quiet: bool) -> list[dict]:
     """The adversarial cases, each a checkpointed unit (``adversarial/<j>``)."""
     from .adversary import run_cases
-    from .progress import write as say
 
     rows = []
     cases = adversarial_cases(args.seed)
-    for j, (name, opts) in enumerate(cases):
-        key = f"adversarial/{j}"
-        if key not in done:
-            if not quiet:
-                say(f"certify: adversary {j + 1}/{len(cases)}: {name}")
-            row, = run_cases([(name, {**opts, "safety_filter": args.shield})],
-                             population=args.adversary_population,
-                             iterations=args.adversary_iterations, seed=args.seed)
-            row.pop("knots", None)
-            done[key] = {**row, "inside": name.startswith("inside")}
-            write()
-        rows.append(done[key])
+    finished = sum(f"adversarial/{j}" in done for j in range(len(cases)))
+    with Progress("certify: adversary", len(cases), finished, enabled=not quiet,
+                  unit="cases") as bar:
+        for j, (name, opts) in enumerate(cases):
+            key = f"adversarial/{j}"
+            if key not in done:
+                bar.set_note(name)
+                row, = run_cases([(name, {**opts, "safety_filter": args.shield})],
+                                 population=args.adversary_population,
+                                 iterations=args.adversary_iterations, seed=args.seed)
+                row.pop("knots", None)
+                done[key] = {**row, "inside": name.startswith("inside")}
+                write()
+                bar.advance(1)
+            rows.append(done[key])
     return rows
 
 

@@ -336,14 +336,16 @@ def _plot_safety(runs: list[dict], path: Path, x: str = "tracking_rmse",
                             f"filter {r['shield']}"])
         ax.errorbar(vx["value"], vy["value"], xerr=_err(vx), yerr=_err(vy),
                     marker=markers[policies.index(r["policy"]) % len(markers)],
-                    color=colors[r["shield"]], ms=size(r), capsize=3, lw=0.8,
+                    color=colors[r["shield"]], ms=size(r), capsize=3, lw=0.8, alpha=0.7,
                     fillstyle=fills[scenarios.index(r["scenario"]) % len(fills)],
-                    label=wrap(label, 45) if per_run else None)
+                    label=wrap(label, 45) if per_run else None)  # (alpha: coincident runs show)
     ax.set_xlabel(mx.header)
     ax.set_ylabel(wrap(my.header + (" [share of episodes]" if my.kind == "rate" else ""), 40))
     if my.percent:
         ax.set_ylim(-0.05, 1.05)
-    ax.set_xscale("log")
+    lo, hi = ax.get_xlim()
+    if lo > 0 and hi / lo > 10:  # a log axis where the runs span a decade, else ticks by them
+        ax.set_xscale("log")
     ax.grid(alpha=0.3)
     ax.set_title(f"{my.label} against {mx.label}, 95 % intervals")
     if per_run:
@@ -456,7 +458,7 @@ def _plot_intervention(runs: list[dict], path: Path, name: str = "intervention_r
             errs[0].append(e[0][0])
             errs[1].append(e[1][0])
         ax.bar(np.arange(len(policies)) + k * width, vals, width, yerr=errs, capsize=3,
-               label=sc)
+               label=sc, color=f"C{k % 10}", edgecolor=f"C{k % 10}", linewidth=1.5)
     ax.set_xticks(np.arange(len(policies)) + 0.4 - width / 2)
     # a few bars: a label of stacked lines each; many: one line each (they are turned)
     ax.set_xticklabels(["\n".join(wrap(line, 18) for line in p.split("\n"))

@@ -446,7 +446,6 @@ class EvalRun:
     def video(self, shield: str) -> Path:
         """Film episode ``--video`` of the run under ``shield`` (its batch played again here:
         the same episode, :mod:`unicycle_env.train.video`) and return the file written."""
-        from .progress import write
         from .video import EpisodeVideo, frame_stride
 
         args = self.args
@@ -455,12 +454,12 @@ class EvalRun:
         c, b = divmod(k, args.batch)
         cond = "" if args.condition == DEFAULT_CONDITION else f"_{file_slug(args.condition)}"
         name = f"video_{file_slug(args.scenario)}_{file_slug(shield)}{cond}_episode{k}"
-        if not args.quiet:
-            write(f"eval: filming episode {k} ({self._label(shield)})")
+        meter = Progress(f"eval: filming episode {k} ({self._label(shield)})",
+                         self.episode_steps, enabled=not args.quiet, unit="steps")
         film = EpisodeVideo(self.out / name, c, b, frame_stride(self.episode_steps,
                                                                  args.control_dt),
                             title=f"{args.policy} / {args.scenario} / shield {shield}: "
-                                  f"episode {k}")
+                                  f"episode {k}", progress=meter)
         try:
             _UNIT_SETUP.clear()  # a fresh policy, as the batch had
             run_unit(self.spec, shield, c, on_step=film)
@@ -671,7 +670,8 @@ def _plot(runs: list[dict], path: Path,
         vals = [m["value"] for m in ms]
         err = np.array([[m["value"] - m["ci95"][0], m["ci95"][1] - m["value"]]
                         for m in ms]).reshape(-1, 2).T
-        ax.bar(np.arange(len(shown)) + k * width, vals, width,
+        ax.bar(np.arange(len(shown)) + k * width, vals, width, color=f"C{k % 10}",
+               edgecolor=f"C{k % 10}", linewidth=1.5,  # (a zero bar stays a line of its colour)
                yerr=np.clip(np.nan_to_num(err), 0.0, None),
                capsize=3, label=wrap(f"{r['policy']} / {r['scenario']} / shield {r['shield']}"
                                      + ("" if r.get("condition", DEFAULT_CONDITION)
@@ -704,7 +704,10 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle eval") -> int:
         args.scenario_options = parse_assignments(parser.parse_args(argv).option, "--option")
         summary = evaluate(args)
         print(markdown(summary["runs"], args.columns))
-        print(f"results: {Path(args.out) / 'summary.json'}, {Path(args.out) / 'episodes.csv'}")
+        out = Path(args.out)
+        written = [out / n for n in ("summary.json", "summary.md", "episodes.csv", "summary.png")
+                   if (out / n).is_file()] + sorted(out.glob("trajectories_*.png"))
+        print(f"results in {out}: {', '.join(p.name for p in written)}")
         for path in summary.get("videos", ()):
             print(f"video: {path}")
         return 0

@@ -155,7 +155,8 @@ def world_legend(world: World, show_estimates: bool = True) -> list[Any]:
     else:
         handles.append(Line2D([], [], color="tab:blue", lw=0.8, marker="o", ms=7, alpha=0.8,
                               label=f"vehicles 1-{world.N} (a colour each) and their trails"))
-    handles.append(Line2D([], [], color="green", lw=0.6, alpha=0.7, label="centroid trail"))
+    handles.append(Line2D([], [], color="black", ls=":", lw=0.9, alpha=0.8,
+                          label="centroid trail"))
     handles.append(Line2D([], [], color="gray", lw=4, alpha=0.35, label="reference"))
     if not np.all(np.any(np.asarray(world.ref["amp"][0]).reshape(world.N, -1) != 0, axis=1)):
         handles.append(Line2D([], [], color="gray", marker="x", ls="none", ms=8,

@@ -198,19 +198,20 @@ def _figures(name: str, rec: Recording, world: World, out: Path, shield: str = "
         for e in range(world.E):
             if e == i:
                 continue
-            label = (f"z_{i + 1} to vehicle {e + 1}" if e < world.N else
-                     f"z_{i + 1} to obstacle {e - world.N + 1}" if e < world.N + world.M else
-                     f"z_{i + 1} to mover {e - world.N - world.M + 1}")
+            label = (f"$z_{i + 1}$ to vehicle {e + 1}" if e < world.N else
+                     f"$z_{i + 1}$ to obstacle {e - world.N + 1}" if e < world.N + world.M else
+                     f"$z_{i + 1}$ to mover {e - world.N - world.M + 1}")
             ax.plot(t, arr["distance"][:, i, e], lw=1, label=label)
     i0 = firsts[0]
-    ax.axhline(world.gain_r[i0].max(), color="tab:blue", lw=2, label="r (avoidance)")
-    ax.axhline(world.R[i0], color="tab:blue", lw=1, ls="--", label="R (detection)")
+    # the radii in greys and black, never a curve's colour: the curves use the colour cycle
+    ax.axhline(world.gain_r[i0].max(), color="black", lw=1.6, label="r (avoidance)")
+    ax.axhline(world.R[i0], color="dimgray", lw=1, ls="--", label="R (detection)")
     d0 = world.designs[i0].get("moving") or world.designs[i0].get("static")
     assert d0 is not None  # (every vehicle has a moving or a static design)
-    ax.axhline(d0.r_bar, color="tab:blue", lw=0.6, label="r̄ (conflict)")
+    ax.axhline(d0.r_bar, color="gray", lw=1, ls=":", label=r"$\bar{r}$ (conflict)")
     ax.set_ylim(0, max(2.0 * world.R.max(), 1.0))
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("‖z_i − z_j^c‖ [m]")
+    ax.set_ylabel(r"$\|z_i - z_j^c\|$ [m]")
     ax.legend(fontsize=7, ncol=2)
     ax.set_title(f"{title}: distances (Figures 4a, 7a, 12a, 14a, 16a)")
     p = out / f"{name}_distances.png"

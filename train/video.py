@@ -28,6 +28,8 @@ if TYPE_CHECKING:
     from unicycle_env.render import Renderer
     from unicycle_env.world import World
 
+    from .progress import Progress
+
 __all__ = ["FPS", "MAX_FRAMES", "video_format", "frame_stride", "EpisodeVideo"]
 
 FPS = 25
@@ -55,7 +57,8 @@ class EpisodeVideo:
     :func:`video_format` says or ``fmt`` asks) and returns the path written."""
 
     def __init__(self, path: str | os.PathLike, c: int, b: int, stride: int = 1,
-                 title: str = "", fmt: str | None = None) -> None:
+                 title: str = "", fmt: str | None = None,
+                 progress: Progress | None = None) -> None:
         self.fmt = fmt or video_format()
         if self.fmt not in ("mp4", "gif"):
             raise ValueError(f"video format must be mp4 or gif, got {self.fmt!r}")
@@ -67,6 +70,7 @@ class EpisodeVideo:
         self.k = 0  # control periods filmed
         self.drawn = -1  # the period of the last frame
         self.ended = False
+        self.progress = progress  # counts the control periods filmed (None: silent)
 
     def __call__(self, c: int, world: World, running: np.ndarray) -> None:
         """Film the step just played (``on_step(c, world, running)``)."""
@@ -82,9 +86,13 @@ class EpisodeVideo:
             return
         self.k += 1
         self.renderer.record()
+        if self.progress is not None:
+            self.progress.update_to(self.k)
         if not running[self.b]:  # the episode ended at this step: its last frame
             self.ended = True
             self._frame()
+            if self.progress is not None:  # (ended before the horizon: all that was to film)
+                self.progress.update_to(self.progress.total)
         elif self.k % self.stride == 0:
             self._frame()
 
@@ -119,6 +127,8 @@ class EpisodeVideo:
     def close(self) -> None:
         """Drop what was not written (an interrupted or failed video): no temporary file
         stays."""
+        if self.progress is not None:
+            self.progress.close()
         if self.sink is not None:
             self.sink.discard()
             self.sink = None

@@ -75,7 +75,7 @@ def draw_world(ax: Axes, world: World, b: int = 0,
         if trails is not None and len(trails[i]) > 1:
             tr = np.asarray(trails[i])
             ax.plot(tr[:, 0], tr[:, 1], color=c, lw=0.8, zorder=4)
-            ax.plot(tr[:, 2], tr[:, 3], color="green", lw=0.6, alpha=0.7, zorder=4)
+            ax.plot(tr[:, 2], tr[:, 3], color="black", ls=":", lw=0.9, alpha=0.8, zorder=4)
         d = float(np.asarray(world.params.d)[i])
         ax.add_patch(Disc(tuple(x[i, :2]), d / 2, color=c, alpha=0.45, zorder=5))
         phi = x[i, 2]
