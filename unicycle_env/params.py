@@ -2,9 +2,9 @@
 
 All symbols follow Rodríguez-Seda, Tang, Spong & Stipanović, *Trajectory Tracking with Collision
 Avoidance for Nonholonomic Vehicles with Acceleration Constraints and Limited Sensing*
-(``shared/paper``), Section 2, Remark 2.1 and Theorem 5.1. The paper writes ``T`` both for the
-torque-input bound ``lM/(2Jρ)`` and for sensing delays; here the former is ``tau_max`` and the
-latter is ``delay`` (see ``NOTES-ON-THE-PAPER.md`` §3).
+Section 2, Remark 2.1 and Theorem 5.1. The paper writes ``T`` both for the torque-input bound
+``lM/(2Jρ)`` and for sensing delays; here the former is ``tau_max`` and the latter is ``delay``
+(the errata page of the docs, ``docs/errata.md``).
 
 A :class:`VehicleParams` holds one vehicle (float fields) or, through :meth:`VehicleParams.stack`,
 a batch of vehicles (array fields of shape ``(N,)``). Every derived bound is a property computed

@@ -80,7 +80,7 @@ def example2() -> Scenario:
 def _experiment12(name: str, both_avoid: bool) -> Scenario:
     w = np.pi / 40.0
     sensing = SensingModel(delay=0.5)
-    # G1 = 0.787 breaks Theorem 3.1 by 1.2e-4 m/s^2 (README, notes); the law projects u^o.
+    # G1 = 0.787 breaks Theorem 3.1 by 5.6e-6 m/s^2 (docs/paper.md); the law projects u^o.
     design: dict[str, Any] = dict(R=0.80, r_star=0.443, r=0.443, theta=0.090, eps=0.01,
                                   sensing=sensing, other_speed=0.255, mode="noncooperative",
                                   feasibility_tolerance=2e-4)
