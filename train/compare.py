@@ -464,7 +464,7 @@ def _plot_intervention(runs: list[dict], path: Path, name: str = "intervention_r
     ax.set_xticklabels(["\n".join(wrap(line, 18) for line in p.split("\n"))
                         if len(policies) <= 6 else p.replace("\n", " / ") for p in policies])
     ax.set_ylabel(wrap(metric.header + (f": {metric.doc}" if metric.doc else ""), 40))
-    if metric.kind == "rate":  # a share: never below 0 (an all-zero plot shows [0, 1])
+    if metric.percent:  # a share: never below 0 (an all-zero plot shows [0, 1])
         top = ax.get_ylim()[1]
         ax.set_ylim(0.0, top if top > 0 else 1.0)
     ax.set_title(f"{metric.label} per policy (with a filter)")
