@@ -75,10 +75,14 @@ _DEVICES = {"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)),
 
 @dataclasses.dataclass(frozen=True)
 class FilterInputs:
-    """What a filter may use, for B worlds of N vehicles sensing E entities.
+    """What a filter may use, for B worlds of N vehicles, each with C neighbour slots.
 
     Entities ``e = 0 … E−1`` are the N vehicles (a vehicle never senses itself), then the
-    static obstacles, then the scripted movers (:mod:`unicycle_env.world`).
+    static obstacles, then the scripted movers (:mod:`unicycle_env.world`). Each vehicle holds
+    what it senses in C *slots* (the last axis of the per-neighbour arrays): its sensed
+    entities in increasing entity index, then empty slots (``sensed`` False, ``entities`` −1).
+    So a filter written over that axis (sums, minima, masks with ``sensed``) costs O(N·C),
+    not O(N·E), and C grows only with the densest neighbourhood.
 
     Every array is a read-only view or a copy: a filter cannot change the world through them
     (writing raises ``ValueError: assignment destination is read-only``).
@@ -87,28 +91,32 @@ class FilterInputs:
         u_nominal: ``(B, N, 2)`` nominal linearised inputs u^o of (6), ‖u^o‖ <= mu_bar [m/s^2].
         z: ``(B, N, 2)`` front points z_i (4) [m] (the vehicle's own state, known exactly).
         z_dot: ``(B, N, 2)`` front-point velocities ż_i [m/s].
-        estimates: ``(B, N, E, 2)`` estimated entity centres ẑ_e (delayed, noisy, quantised,
+        estimates: ``(B, N, C, 2)`` estimated entity centres ẑ_e (delayed, noisy, quantised,
             held over dropouts) [m]; meaningful where ``sensed``.
-        sensed: ``(B, N, E)`` True where vehicle i holds an estimate of entity e (its delayed
+        sensed: ``(B, N, C)`` True where the slot holds an estimate (the entity's delayed
             centre z_e^c(t − T_i) within the detection radius R of z_i, see
             :mod:`unicycle_env.world`; never itself).
+        entities: ``(B, N, C)`` the entity index of each slot (−1 where empty).
         on: ``(B, N)`` True where the vehicle's filter is switched on.
         shielding: ``(B, N)`` True where the vehicle runs a safety filter in this step (equal
             to ``on``: every filter runs inside the world's step). What a cooperative filter
-            (the CBF-QP's reciprocal split) reads.
-        kinds: ``(E,)`` 0 for static obstacles, 1 for vehicles and movers.
-        cooperative: ``(E,)`` True for the vehicles (entities that run a filter of their own
-            may share the avoidance effort; obstacles and movers do not).
-        radii: ``(E,)`` body radii of the entities [m].
-        speed_bounds: ``(E,)`` bounds on the entities' centre speeds [m/s]: F/k (Lemma 2.1)
-            for vehicles, the path's bound for movers, 0 for static obstacles.
+            (the CBF-QP's reciprocal split) reads, at ``shielding[b, entities]`` for the
+            slots that hold vehicles.
+        kinds: ``(B, N, C)`` per slot: 0 for static obstacles, 1 for vehicles and movers.
+        cooperative: ``(B, N, C)`` per slot: True for the vehicles (entities that run a filter
+            of their own may share the avoidance effort; obstacles and movers do not).
+        radii: ``(B, N, C)`` per slot: the entity's body radius [m].
+        speed_bounds: ``(B, N, C)`` per slot: the bound on the entity's centre speed [m/s]:
+            F/k (Lemma 2.1) for vehicles, the path's bound for movers, 0 for static obstacles.
+        body_radius: ``(N,)`` the vehicles' own body radii [m].
         mu_bar: ``(N,)`` input bounds of (6) [m/s^2]; k: ``(N,)`` damping [1/s]; L: ``(N,)``
             front-point offsets [m].
-        r, R, h, K_a, Delta: ``(N, E)`` the avoidance design of Section 4.3 per vehicle and
-            entity: avoidance radius r [m], detection radius R [m], inner radius h = r̄ + Δ [m]
-            of (17), gain K_a of (18) [m^4/s^2], sensing error bound Δ of (24) [m];
-        Delta_hold: ``(N, E)`` what the torque hold adds to that error over one control period,
-            ``(η_z + η_j^c)·dt`` [m]
+        r, R, h, K_a, Delta: ``(B, N, C)`` per slot, the avoidance design of Section 4.3 of
+            the vehicle against the slot's entity: avoidance radius r [m], detection radius R
+            [m], inner radius h = r̄ + Δ [m] of (17), gain K_a of (18) [m^4/s^2], sensing error
+            bound Δ of (24) [m] (the design against a moving entity in empty slots);
+        Delta_hold: ``(B, N, C)`` what the torque hold adds to that error over one control
+            period, ``(η_z + η_j^c)·dt`` [m]
             (:attr:`unicycle_env.safety.design.AvoidanceDesign.Delta_hold`).
         rule: the composition rule for several entities
             (:data:`unicycle_env.safety.avoidance.RULES`).
@@ -120,12 +128,14 @@ class FilterInputs:
     z_dot: np.ndarray
     estimates: np.ndarray
     sensed: np.ndarray
+    entities: np.ndarray
     on: np.ndarray
     shielding: np.ndarray
     kinds: np.ndarray
     cooperative: np.ndarray
     radii: np.ndarray
     speed_bounds: np.ndarray
+    body_radius: np.ndarray
     mu_bar: np.ndarray
     k: np.ndarray
     L: np.ndarray
@@ -141,7 +151,8 @@ class FilterInputs:
 
     @property
     def offsets(self) -> np.ndarray:
-        """``(B, N, E, 2)`` vectors ``z_i − ẑ_e`` from each estimate to the front point [m]."""
+        """``(B, N, C, 2)`` vectors ``z_i − ẑ_e`` from each slot's estimate to the front point
+        [m]."""
         return self.z[:, :, None, :] - self.estimates
 
 

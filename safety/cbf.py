@@ -82,7 +82,8 @@ from numpy.typing import ArrayLike
 from .base import CompiledFilter, FilterInputs, SafetyFilter, inherits, register_filter
 from .qp2 import solve
 
-__all__ = ["CBFQPFilter", "barrier_terms", "braking_terms", "clearance", "BOUNDARY_LAYER"]
+__all__ = ["CBFQPFilter", "barrier_terms", "braking_terms", "clearance", "distance_terms",
+           "BOUNDARY_LAYER"]
 
 BRAKING_FLOOR = 0.05
 """Smallest available braking, as a share of mu_bar (see the module docstring)."""
@@ -93,16 +94,28 @@ BOUNDARY_LAYER = 0.01
 _TINY = 1e-6
 
 
-def clearance(L: ArrayLike, radii: ArrayLike) -> np.ndarray:
-    """``(N, E)`` the front-point distance ``L_i + (d_i + d_e)/2`` [m] that keeps the bodies of
-    vehicle i and entity e apart whatever the heading: ‖c_i − c_e‖ >= ‖z_i − c_e‖ − L_i, so a
-    front point that stays beyond it keeps the centroids ``(d_i + d_e)/2`` apart even when the
-    vehicle reverses into the entity. ``L`` ``(N,)`` [m], ``radii`` ``(E,)`` body radii [m], the
-    vehicles first."""
+def clearance(L: ArrayLike, own_radii: ArrayLike, radii: ArrayLike) -> np.ndarray:
+    """The front-point distance ``L_i + (d_i + d_e)/2`` [m] that keeps the bodies of vehicle i
+    and entity e apart whatever the heading: ‖c_i − c_e‖ >= ‖z_i − c_e‖ − L_i, so a front
+    point that stays beyond it keeps the centroids ``(d_i + d_e)/2`` apart even when the
+    vehicle reverses into the entity. ``L``, ``own_radii`` ``(N,)`` [m] (the vehicles' offsets
+    and body radii), ``radii`` the entities' body radii [m]: ``(E,)`` (gives ``(N, E)``) or per
+    vehicle ``(..., N, C)`` (slots)."""
     L = np.asarray(L, float)
+    own = np.asarray(own_radii, float)
     radii = np.asarray(radii, float)
-    N = L.shape[0]
-    return L[:, None] + radii[:N, None] + radii[None, :]
+    return (L[:, None] + own[:, None]) + radii
+
+
+def distance_terms(r: float | np.ndarray, Delta: float | np.ndarray,
+                   Delta_hold: float | np.ndarray, clear: float | np.ndarray,
+                   safety_distance: float, robust: float) -> float | np.ndarray:
+    """The safety distance D [m] of :meth:`CBFQPFilter.distances`, elementwise: the design's r
+    raised to the clearance ``clear`` where r is smaller (``safety_distance`` when it is > 0,
+    given as −1 when None), plus Δ and the hold error when ``robust`` (1.0, else 0.0)."""
+    given = 1.0 * (safety_distance > 0)
+    D = given * safety_distance + (1.0 - given) * np.maximum(r, clear)
+    return D + robust * Delta + robust * Delta_hold
 
 
 def braking_terms(mu_bar: float | np.ndarray, k: float | np.ndarray, eta: float | np.ndarray,
@@ -230,39 +243,43 @@ class CBFQPFilter(SafetyFilter):
         return (f"CBFQPFilter(gamma={self.gamma}, safety_distance={self.safety_distance}, "
                 f"robust={self.robust}, boundary_layer={self.boundary_layer})")
 
-    def distances(self, r: ArrayLike, Delta: np.ndarray, Delta_hold: np.ndarray,
-                  clearance: np.ndarray) -> np.ndarray:
-        """D [m] per vehicle and entity ``(N, E)`` from the design tables r, Δ and the hold
+    def distances(self, r: ArrayLike, Delta: ArrayLike, Delta_hold: ArrayLike,
+                  clearance: ArrayLike) -> np.ndarray:
+        """D [m] per vehicle and entity (or slot) from the design tables r, Δ and the hold
         error (:class:`~unicycle_env.safety.base.FilterInputs`) and the body clearance
-        ``L_i + (d_i + d_e)/2`` (:func:`clearance`): r, raised to the clearance where it is smaller
-        (or ``safety_distance``), plus Δ and the hold error when robust."""
-        r = np.asarray(r, float)
-        if self.safety_distance is None:
-            D = np.maximum(r, clearance)
-        else:
-            D = np.full(r.shape, float(self.safety_distance))
-        return D + Delta + Delta_hold if self.robust else np.array(D, float)
+        ``L_i + (d_i + d_e)/2`` (:func:`clearance`): r, raised to the clearance where it is
+        smaller (or ``safety_distance``), plus Δ and the hold error when robust
+        (:func:`distance_terms`)."""
+        sd = -1.0 if self.safety_distance is None else float(self.safety_distance)
+        return np.asarray(distance_terms(np.asarray(r, float), np.asarray(Delta, float),
+                                         np.asarray(Delta_hold, float),
+                                         np.asarray(clearance, float), sd,
+                                         1.0 if self.robust else 0.0), dtype=float)
 
     def constraints(self, inputs: FilterInputs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(a, b, mask)``: the half-planes ``aᵀu >= b`` ``(B, N, E, 2)``, ``(B, N, E)`` and
-        where they apply (the entity sensed, within R, the vehicle's filter on)."""
-        rel = inputs.offsets                                           # (B, N, E, 2)
+        """``(a, b, mask)``: the half-planes ``aᵀu >= b`` ``(B, N, C, 2)``, ``(B, N, C)`` per
+        neighbour slot and where they apply (the slot sensed, within R, the vehicle's filter
+        on)."""
+        rel = inputs.offsets                                           # (B, N, C, 2)
         d = np.hypot(rel[..., 0], rel[..., 1])
         mask = inputs.sensed & inputs.on[..., None] & (d < inputs.R)
         zd = np.asarray(inputs.z_dot)[:, :, None, :]                   # (B, N, 1, 2)
         mu = np.asarray(inputs.mu_bar)[None, :, None]
         k = np.asarray(inputs.k)[None, :, None]
-        eta = np.asarray(inputs.speed_bounds)[None, None, :]
-        N, E = inputs.on.shape[1], d.shape[-1]
-        vehicle = np.arange(E) < N
-        coop = np.zeros(d.shape, bool)
-        coop[..., vehicle] = (inputs.shielding[:, None, :N]
-                              & np.asarray(inputs.cooperative)[vehicle])
-        moving = np.asarray(inputs.kinds)[None, None, :] == 1
+        eta = np.asarray(inputs.speed_bounds)
+        ent = np.asarray(inputs.entities)
+        N = inputs.on.shape[1]
+        vehicle = (ent >= 0) & (ent < N)
+        shielding = np.asarray(inputs.shielding)
+        other_on = shielding[np.arange(shielding.shape[0])[:, None, None],
+                             np.where(vehicle, ent, 0)]                # (B, N, C)
+        coop = vehicle & other_on & np.asarray(inputs.cooperative)
+        moving = np.asarray(inputs.kinds) == 1
         a, beta, w = braking_terms(mu, k, eta, moving, coop, self.robust)
         nx, ny, b, _ = barrier_terms(rel[..., 0], rel[..., 1], zd[..., 0], zd[..., 1],
                                      self.distances(inputs.r, inputs.Delta, inputs.Delta_hold,
-                                                    clearance(inputs.L, inputs.radii)),
+                                                    clearance(inputs.L, inputs.body_radius,
+                                                              inputs.radii)),
                                      self.boundary_layer, a, beta, w,
                                      k, self.gamma)
         return np.stack([nx, ny], axis=-1), cast(np.ndarray, b), mask  # (b: an array here)

@@ -711,13 +711,13 @@ def suggestions(d: AvoidanceDesign, cert: Certificate) -> list[str]:
     return out
 
 
-def _moving_speed(scenario: Scenario, i: int) -> float:
-    spec = scenario.agents[i]
-    if spec.other_speed > 0:
-        return spec.other_speed
-    speeds = [float(a.params.v_max) for j, a in enumerate(scenario.agents) if j != i]
-    speeds += [m.speed_bound for m in getattr(scenario, "movers", ())]
-    return max(speeds, default=0.0)
+def _max_but(values: Sequence[float]) -> list[float]:
+    """For each i, the largest of ``values`` without entry i (0 when there is none), in
+    O(n): the largest and the second largest."""
+    order = sorted(range(len(values)), key=lambda j: -values[j])[:2]
+    top = values[order[0]] if order else 0.0
+    second = values[order[1]] if len(order) > 1 else 0.0
+    return [second if order and j == order[0] else top for j in range(len(values))]
 
 
 def agent_designs(scenario: Scenario,
@@ -735,26 +735,38 @@ def agent_designs(scenario: Scenario,
     """
     out = []
     agents = scenario.agents
+    movers = tuple(getattr(scenario, "movers", ()))
+    # Per vehicle, the largest of the other vehicles' speed bounds and offsets (O(N) for all).
+    speeds = _max_but([float(a.params.v_max) for a in agents])
+    lengths = _max_but([float(a.params.L) for a in agents])
+    mover_speed = max((m.speed_bound for m in movers), default=0.0)
+    cache: dict[str, AvoidanceDesign] = {}  # identical vehicles share their designs
     for i, spec in enumerate(agents):
-        others = [a for j, a in enumerate(agents) if j != i]
-        movers = tuple(getattr(scenario, "movers", ()))
-        other_L = max((float(a.params.L) for a in others), default=0.0)
+        has_others = len(agents) > 1
+        other_L = lengths[i] if has_others else 0.0
         base: dict[str, Any] = dict(R=spec.R, r_star=spec.antitarget,
                                     sensing=spec.design_sensing, r=spec.r, control_dt=control_dt)
         kinds: dict[str, dict[str, Any]] = {}
-        if scenario.obstacles or not (others or movers):
+        if scenario.obstacles or not (has_others or movers):
             kinds["static"] = dict(other_speed=0.0, other_L=0.0, mode="noncooperative")
-        if others or movers:
-            kinds["moving"] = dict(other_speed=_moving_speed(scenario, i), other_L=other_L,
+        if has_others or movers:
+            other_speed = (spec.other_speed if spec.other_speed > 0
+                           else max(speeds[i] if has_others else 0.0, mover_speed))
+            kinds["moving"] = dict(other_speed=other_speed, other_L=other_L,
                                    mode=spec.mode if not movers else "noncooperative")
         designs = {}
         for kind, kw in kinds.items():
             if kw["mode"] == "cooperative" and kw["other_L"] == 0.0:
                 kw["other_L"] = float(spec.params.L)
-            if spec.theta is not None and spec.eps is not None:
-                designs[kind] = design(spec.params, theta=spec.theta, eps=spec.eps, **base, **kw)
-            else:
-                designs[kind] = auto_design(spec.params, **base, **kw)
+            key = repr((spec.params, spec.theta, spec.eps, sorted(base.items()),
+                        sorted(kw.items())))
+            if key not in cache:
+                if spec.theta is not None and spec.eps is not None:
+                    cache[key] = design(spec.params, theta=spec.theta, eps=spec.eps, **base,
+                                        **kw)
+                else:
+                    cache[key] = auto_design(spec.params, **base, **kw)
+            designs[kind] = cache[key]
         out.append(designs)
     return out
 

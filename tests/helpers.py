@@ -20,12 +20,15 @@ def run_unicycle(argv, capsys) -> tuple[int, str]:
 def push_beyond_lemma_2_1(env) -> float:
     """Put the ego of a reset ``Tracking-v0`` (possibly wrapped) beyond Lemma 2.1's speeds
     (1.9 × v_max and ω_max, which raw torques can reach), heading at Example 1's first
-    obstacle, and sense it; returns its torque limit M [N m]."""
+    obstacle, and sense it without error (the estimates set to the true centres: the push
+    does not hang on one noise draw); returns its torque limit M [N m]."""
     w = env.unwrapped.world
     p = w.params
     w.state[0, 0] = [1.665 - 0.6 - float(p.L[0]), 0.0, 0.0, 1.9 * float(p.v_max[0]),
                      1.9 * float(p.omega_max[0])]
     w.sense(env.unwrapped.np_random)
+    held = w.neighbours[0, 0] >= 0
+    w.est[0, 0, held] = w.hist[0, w.ptr, w.neighbours[0, 0, held]]
     return float(p.M[0])
 
 

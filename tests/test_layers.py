@@ -20,7 +20,7 @@ FOLDERS = {"unicycle_env": "unicycle_env", "safety": "unicycle_env.safety",
            "agents": "unicycle_env.agents", "train": "unicycle_env.train"}
 """Each top-level folder of the repository and its installed package name."""
 MATH = {"params", "dynamics", "sensing", "trajectories", "actions", "rewards", "tracking",
-        "errors", "__init__"}
+        "geometry", "errors", "__init__"}
 
 
 def layer(module: str) -> int:

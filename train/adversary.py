@@ -102,8 +102,8 @@ _NONE3, _NONE4 = np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 2))  # a noise source t
 class WorstCaseNoise(SensingNoise):
     """The in-bound worst case of the sensing errors (``sensing="worst"``), as a world's noise
     (:mod:`unicycle_env.world.noise`): at every sensing update, from its geometry (the front
-    points after the move and the delayed centres the vehicles measure), so the world draws it
-    between two compiled calls and both backends see the same draws.
+    points after the move and the delayed centres of the slots the vehicles measure), so the
+    world draws it between two compiled calls and both backends see the same draws.
 
     * disc noise ``u = 1`` (full radius), its angle (``turn``, a fraction of the turn from −π)
       the direction from the front point ``z_i`` to the entity's delayed centre (the estimate
@@ -116,8 +116,6 @@ class WorstCaseNoise(SensingNoise):
     A zero direction (the front point on the centre) takes ``[1, 0]``. The generator is not
     read.
     """
-
-    geometric = True
 
     def draws(self, rng: np.random.Generator, view: SensingView) -> StepDraws:
         """The worst-case draws of one sensing update (class docstring; ``rng`` unread)."""

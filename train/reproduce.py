@@ -122,8 +122,9 @@ def reproduce_scenario(name: str, *, shield: ShieldSpec = True, seed: int = 0,
     from unicycle_env.world import World
 
     world = World(scenario, 1)
-    r = float(np.min(world.gain_r[firsts]))
-    entered = bool(np.any(dist[:, firsts, :] < world.gain_r[firsts][None]))
+    r_pairs = world.pair_table(world.gain_r)  # (N, E)
+    r = float(np.min(r_pairs[firsts]))
+    entered = bool(np.any(dist[:, firsts, :] < r_pairs[firsts][None]))
     peak = float(np.max(np.abs(arr["torques"]) / np.asarray(world.params.M)[None, :, None]))
     set_point = all(not np.any(a.reference.lissajous()["amp"])  # type: ignore[attr-defined]
                     for a in template.agents)  # (the paper's references are Lissajous forms)
@@ -204,7 +205,8 @@ def _figures(name: str, rec: Recording, world: World, out: Path, shield: str = "
             ax.plot(t, arr["distance"][:, i, e], lw=1, label=label)
     i0 = firsts[0]
     # the radii in greys and black, never a curve's colour: the curves use the colour cycle
-    ax.axhline(world.gain_r[i0].max(), color="black", lw=1.6, label="r (avoidance)")
+    ax.axhline(world.pair_table(world.gain_r)[i0].max(), color="black", lw=1.6,
+               label="r (avoidance)")
     ax.axhline(world.R[i0], color="dimgray", lw=1, ls="--", label="R (detection)")
     d0 = world.designs[i0].get("moving") or world.designs[i0].get("static")
     assert d0 is not None  # (every vehicle has a moving or a static design)

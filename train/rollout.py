@@ -73,7 +73,7 @@ class Recording:
         self.error.append(np.linalg.norm(w.front_points()[0] - w.references()[0][0], axis=-1))
         self.torques.append(np.zeros((w.N, 2)) if out is None else out["torques"][0].copy())
         off = np.linalg.norm(w.true_offsets()[0], axis=-1)
-        self.distance.append(np.where(w.not_self, off, np.inf))
+        self.distance.append(np.where(w.not_self(), off, np.inf))
         self.active.append(np.zeros(w.N, bool) if out is None else out["shield_active"][0].copy())
         self.sensed.append(w.sensed[0].any(axis=-1).copy())
 

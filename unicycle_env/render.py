@@ -89,7 +89,7 @@ def draw_world(ax: Axes, world: World, b: int = 0,
         ax.add_patch(Disc(tuple(z[i]), r, fill=False, lw=1.8, color=c, zorder=7))
         if show_estimates:
             est = world.est[b, i][world.sensed[b, i]]
-            kinds = world.kind[world.sensed[b, i]]
+            kinds = world.kind[world.neighbours[b, i][world.sensed[b, i]]]
             for e, kd in zip(est, kinds, strict=True):
                 ax.plot(*e, marker="x", ms=5, color=c if kd == MOVING else "darkred", zorder=8)
     ax.set_title(f"t = {world.t[b]:.1f} s")

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 
-__all__ = ["SensingModel", "disc_noise_terms", "clip_norm_terms", "quantize_terms"]
+__all__ = ["SensingModel", "disc_noise_terms", "clip_norm_terms", "quantize_terms",
+           "counter_uniform_terms", "normal_pair_terms", "DRAW_CHANNELS"]
 
 _TINY = np.finfo(float).tiny
 
@@ -112,3 +114,51 @@ def quantize_terms(m: float | np.ndarray, q: float | np.ndarray) -> float | np.n
     """Rounding to the grid of step ``q`` [m] (round half to even); the identity for q = 0."""
     on = 1.0 * (q > 0)
     return on * (np.rint(m / (q + (1.0 - on))) * q) + (1.0 - on) * m
+
+
+# --- the random draws of the sensing errors: counter-based ----------------------------------
+# A draw is a pure function of (the world's key, the step, the vehicle, the entity, the
+# channel): splitmix64 (Steele, Lea & Flood, OOPSLA 2014) chained over the counters. So a pair's
+# noise does not depend on which other entities are sensed, on the neighbour search, on the
+# backend, or on the order of the work; only the pairs that are sensed are drawn.
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+_N_CHANNELS = np.uint64(8)
+_UNIT = 1.0 / 9007199254740992.0  # 2**-53
+
+DRAW_CHANNELS = ("u", "turn", "gauss_1", "gauss_2", "drop")
+"""The channels of :func:`counter_uniform_terms`, numbered in this order: the disc noise's
+radius and angle draws, the two uniforms of a Gaussian pair (:func:`normal_pair_terms`), the
+dropout draw."""
+
+
+def counter_uniform_terms(key: Any, tick: Any, i: Any, e: Any, channel: Any) -> Any:
+    """A uniform draw in [0, 1) (53 bits) for the world's ``key`` (uint64), its step counter
+    ``tick``, vehicle ``i``, entity ``e`` and channel ``channel`` (:data:`DRAW_CHANNELS`):
+    splitmix64 chained over the counters. Elementwise on numpy arrays (uint64 ``key``, integer
+    counters; give at least one array: numpy warns on a scalar's wrap-around) and compiled for
+    numba scalars."""
+    z = np.uint64(tick) + _GOLDEN  # splitmix64 of the step
+    z = (z ^ (z >> _S30)) * _MIX1
+    z = (z ^ (z >> _S27)) * _MIX2
+    z = (key ^ z ^ (z >> _S31)) + _GOLDEN  # ... of the key and that
+    z = (z ^ (z >> _S30)) * _MIX1
+    z = (z ^ (z >> _S27)) * _MIX2
+    z = (z ^ (z >> _S31) ^ np.uint64(i)) + _GOLDEN  # ... and the vehicle
+    z = (z ^ (z >> _S30)) * _MIX1
+    z = (z ^ (z >> _S27)) * _MIX2
+    z = (z ^ (z >> _S31) ^ (np.uint64(e) * _N_CHANNELS + np.uint64(channel))) + _GOLDEN
+    z = (z ^ (z >> _S30)) * _MIX1  # ... and the entity's channel
+    z = (z ^ (z >> _S27)) * _MIX2
+    z = z ^ (z >> _S31)
+    return (z >> _S11) * _UNIT
+
+
+def normal_pair_terms(u1: float | np.ndarray, u2: float | np.ndarray,
+                      ) -> tuple[float | np.ndarray, float | np.ndarray]:
+    """A standard normal pair from two uniforms in [0, 1) (Box–Muller: radius
+    ``√(−2 ln(1 − u1))``, angle ``2π·u2``)."""
+    rad = np.sqrt(-2.0 * np.log(1.0 - u1))
+    angle = (2.0 * np.pi) * u2
+    return rad * np.cos(angle), rad * np.sin(angle)

@@ -49,12 +49,12 @@ def test_the_constraint_is_the_derived_half_plane():
     w = World("clutter", 1, shield="cbf-qp")
     rng = np.random.default_rng(0)
     w.reset(rng)
-    for _ in range(3000):
+    for _ in range(3000):  # until an estimate is within R (the constraint applies)
         w.step(np.zeros((1, w.N, 2)), rng, background=np.ones(w.N, bool))
-        if w.sensed[0, 0].any():
+        inputs = w.filter_inputs(np.zeros((1, w.N, 2)), np.ones((1, w.N), bool))
+        a, b, mask = w.filter.constraints(inputs)
+        if mask[0, 0].any():
             break
-    inputs = w.filter_inputs(np.zeros((1, w.N, 2)), np.ones((1, w.N), bool))
-    a, b, mask = w.filter.constraints(inputs)
     e = int(np.flatnonzero(mask[0, 0])[0])
     rel = inputs.offsets[0, 0, e]
     d = np.linalg.norm(rel)
@@ -62,7 +62,7 @@ def test_the_constraint_is_the_derived_half_plane():
     np.testing.assert_allclose(a[0, 0, e], n, rtol=1e-12)
     zd = inputs.z_dot[0, 0]
     vn = n @ zd
-    mu, k, r = float(inputs.mu_bar[0]), float(inputs.k[0]), float(inputs.r[0, e])
+    mu, k, r = float(inputs.mu_bar[0]), float(inputs.k[0]), float(inputs.r[0, 0, e])
     eps = w.filter.boundary_layer
     assert d > r + 2 * eps
     s = np.sqrt(2 * mu * (d - r - eps))

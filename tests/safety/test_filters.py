@@ -387,22 +387,25 @@ def test_the_wrapper_over_other_wrappers_gives_the_filter_the_env_steps_inputs()
 
 
 def test_a_filter_cannot_reach_the_world_by_resetting_the_flag():
-    """The per-step arrays are copies (a filter may make them writeable: harmless); the
-    design tables are read-only views of the world's constants, whose flag cannot be set."""
+    """The per-step arrays (the slots and their design tables) are copies (a filter may make
+    them writeable: harmless); the per-vehicle constants are read-only views of the world's,
+    whose flag cannot be set."""
     class Sly(SafetyFilter):
         def filter(self, inputs):
-            for a in (inputs.estimates, inputs.sensed):
+            for a in (inputs.estimates, inputs.sensed, inputs.entities, inputs.r):
                 a.flags.writeable = True  # an owned copy: allowed, and harmless
                 a[...] = 0
-            with pytest.raises(ValueError, match="WRITEABLE"):
-                inputs.r.flags.writeable = True
+            for a in (inputs.mu_bar, inputs.L, inputs.body_radius):
+                with pytest.raises(ValueError, match="WRITEABLE"):
+                    a.flags.writeable = True
             return inputs.u_nominal.copy()
 
     w, rng = _shielded_world(Sly())
-    est, r = w.est.copy(), w.gain_r.copy()
+    est, r, nb = w.est.copy(), w.gain_r.copy(), w.neighbours.copy()
     w.shield_inputs(np.zeros((2, w.N, 2)), np.ones((2, w.N), bool))
     np.testing.assert_array_equal(w.est, est)
     np.testing.assert_array_equal(w.gain_r, r)
+    np.testing.assert_array_equal(w.neighbours, nb)
 
 
 def test_instances_with_reserved_or_bad_diagnostics_and_long_doubles_are_refused():

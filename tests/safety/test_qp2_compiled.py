@@ -70,9 +70,17 @@ def test_a_subclass_keeps_the_compiled_stage_and_options_are_fixed():
     with pytest.raises(AttributeError, match="fixed at construction"):
         f.gamma = 1.0
     w = World("crossing", 2, shield=f, backend="compiled")
-    assert w._plan.fc[1:4] == (3.0, f.boundary_layer, 1.0)
-    np.testing.assert_array_equal(w._plan.fc[4], f.distances(
-        w.gain_r, w.Delta, w.Delta_hold, clearance(w.L, 0.5 * w.diam)))
+    assert w._plan.fc[1:5] == (3.0, f.boundary_layer, 1.0, -1.0)  # (no safety_distance)
+    np.testing.assert_array_equal(w._plan.fc[5][..., 0], w.Delta)
+    np.testing.assert_array_equal(w._plan.fc[5][..., 1], w.Delta_hold)
+    # the stage's distance per slot is the filter's own distances of the slot's tables
+    fixed = CBFQPFilter(safety_distance=0.7)
+    assert World("crossing", 1, shield=fixed, backend="compiled")._plan.fc[4] == 0.7
+    clear = clearance(w.L, 0.5 * w.diam[:w.N], 0.5 * w.diam)
+    r = w.pair_table(w.gain_r)
+    D = f.distances(r, w.pair_table(w.Delta), w.pair_table(w.Delta_hold), clear)
+    np.testing.assert_array_equal(D, np.maximum(r, clear) + w.pair_table(w.Delta)
+                                  + w.pair_table(w.Delta_hold))
 
 
 def test_a_nominal_input_on_the_rim_within_the_tolerance():

@@ -128,9 +128,9 @@ def test_worst_draws_stay_within_delta_over_a_rollout(backend):
         pos = w.entity_positions()
         speed_max = np.maximum(speed_max, (np.linalg.norm(pos - prev, axis=-1) / w.dt).max(0))
         prev = pos
-        err = np.linalg.norm(w.est - pos[:, None], axis=-1)
+        err = np.linalg.norm(w.estimates_by_entity() - pos[:, None], axis=-1)
         bound = np.broadcast_to(w.error_bounds(speed_max * 1.001 + 1e-9), err.shape)
-        held = w.has_est & w.not_self[None]
+        held = w.sensed_entities() & w.not_self()[None]
         assert np.all(err[held] <= bound[held] + 1e-12)
         if held.any():
             worst_ratio = max(worst_ratio, float((err[held] / bound[held]).max()))
@@ -142,7 +142,7 @@ def test_worst_draws_stay_within_delta_over_a_rollout(backend):
 def test_worst_noise_sits_at_the_bound_pointing_away(backend):
     sensing = SensingModel(noise_radius=0.05, noise_std=0.01, noise_clip=3.0)
     w = World(_mixed(sensing), 2, noise=adv.WorstCaseNoise())
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(5)  # (a seed whose random actions bring the obstacle in range)
     w.reset(rng)
     checked = 0
     for _ in range(50):
@@ -150,10 +150,11 @@ def test_worst_noise_sits_at_the_bound_pointing_away(backend):
         pos = w.entity_positions()
         z = w.front_points()
         static = w.N  # the obstacle: no delay error, so the error is the noise alone
-        s = w.sensed[:, :, static]
+        s = w.sensed_entities()[:, :, static]
         if not s.any():
             continue
-        est, c = w.est[:, :, static][s], np.broadcast_to(pos[:, None, static], z.shape)[s]
+        est = w.estimates_by_entity()[:, :, static][s]
+        c = np.broadcast_to(pos[:, None, static], z.shape)[s]
         err = np.linalg.norm(est - c, axis=-1)
         np.testing.assert_allclose(err, 0.05 + 3.0 * 0.01, rtol=0, atol=1e-12)
         # away from the front point: the estimate is farther by exactly the bound
@@ -204,7 +205,9 @@ def test_random_sensing_uses_the_model_draws():
     assert type(w.noise) is RandomNoise
     from unicycle_env.world import SensingView
 
-    u, ang, gauss, drop = w.noise.draws(np.random.default_rng(0), SensingView(w, np.arange(2), 0))
+    w.reset(np.random.default_rng(0))
+    d = w.noise.draws(np.random.default_rng(0), SensingView(w, np.arange(2), 0))
+    u, drop = d.u, d.drop
     assert 0 <= u.min() and u.max() < 1 and not np.all(u == 1) and drop.max() > 0
 
 

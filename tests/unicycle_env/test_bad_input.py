@@ -80,7 +80,8 @@ def test_vehicle_params_values_and_shapes_raise_value_error():
 # --- 2. bounds on counts and sizes -----------------------------------------------------------
 
 def test_clutter_obstacle_count_is_bounded():
-    with deadline(30), pytest.raises(ValueError, match=r"n_obstacles .*<= 256 \(MAX_OBSTACLES\)"):
+    with deadline(30), pytest.raises(ValueError,
+                                     match=r"n_obstacles .*<= 256 \(CLUTTER_MAX_OBSTACLES\)"):
         gym.make(TRACKING, scenario="clutter", n_obstacles=10**6)
 
 
@@ -89,15 +90,15 @@ def test_eval_cli_with_too_many_obstacles_exits_2(tmp_path, capsys):
         code = cli.main(["eval", "--scenario", "clutter", "--option", "n_obstacles=1000000",
                          "--episodes", "1", "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err.strip()
-    assert code == 2 and "\n" not in err and "MAX_OBSTACLES" in err
+    assert code == 2 and "\n" not in err and "CLUTTER_MAX_OBSTACLES" in err
 
 
 def test_agent_and_entity_counts_are_bounded():
-    with pytest.raises(ValueError, match=r"n_agents .*<= 256 \(MAX_AGENTS\)"):
+    with pytest.raises(ValueError, match=r"n_agents .*<= 4096 \(MAX_AGENTS\)"):
         multi_v0.parallel_env(scenario="crossing", n_agents=10**6)
     tpl = make_scenario("circle").sample(np.random.default_rng(0))
-    far = tuple(Obstacle((100.0 + i, 100.0)) for i in range(300))
-    with pytest.raises(ValueError, match=r"300 obstacles; at most 256 .*MAX_OBSTACLES"):
+    far = tuple(Obstacle((100.0 + i, 100.0)) for i in range(8193))
+    with pytest.raises(ValueError, match=r"8193 obstacles; at most 8192 .*MAX_OBSTACLES"):
         Scenario("many", tpl.agents, far)
 
 

@@ -446,8 +446,9 @@ class OwnParallelStep(MultiTrackingEnv):
 @pytest.mark.parametrize("shield", ["avoidance", "cbf-qp"])
 def test_shield_parallel_wrapper_writes_flat_or_nested_keys(own_step, shield):
     cls = OwnParallelStep if own_step else MultiTrackingEnv
-    flat = ShieldParallelWrapper(cls(**MULTI), shield, "robot_1")
-    nested = ShieldParallelWrapper(cls(info_format="nested", **MULTI), shield, "robot_1")
+    whole = {**MULTI, "max_steps": 200}  # the whole episode: its conflict makes both act
+    flat = ShieldParallelWrapper(cls(**whole), shield, "robot_1")
+    nested = ShieldParallelWrapper(cls(info_format="nested", **whole), shield, "robot_1")
     assert flat.shielded_agents == nested.shielded_agents == {"robot_1"}
     diag = DIAGNOSTICS[True if shield == "avoidance" else shield]
     obs, infos = flat.reset(seed=0)

@@ -43,9 +43,10 @@ def test_errors_within_bound_and_nothing_beyond_R(sensing):
         pos = w.entity_positions()
         speed_max = np.maximum(speed_max, (np.linalg.norm(pos - prev, axis=-1) / w.dt).max(0))
         prev = pos
-        err = np.linalg.norm(w.est - pos[:, None], axis=-1)  # (B, N, E)
+        sensed = w.sensed_entities()  # (B, N, E)
+        err = np.linalg.norm(w.estimates_by_entity() - pos[:, None], axis=-1)  # (B, N, E)
         bound = w.error_bounds(speed_max * 1.001 + 1e-9)
-        held = w.has_est & w.not_self[None]
+        held = sensed & w.not_self()[None]
         assert np.all(err[held] <= np.broadcast_to(bound, err.shape)[held] + 1e-12)
         if held.any():
             worst_ratio = max(worst_ratio, float(
@@ -54,12 +55,12 @@ def test_errors_within_bound_and_nothing_beyond_R(sensing):
         # true distance of a sensed entity exceeds R by at most the delay's T·(speed bound).
         gate = np.linalg.norm(w.front_points()[:, :, None] - w.delayed_centres(),
                               axis=-1)
-        assert np.array_equal(w.sensed, (gate <= 0.9) & w.not_self[None])
+        assert np.array_equal(sensed, (gate <= 0.9) & w.not_self()[None])
         dist = np.linalg.norm(w.true_offsets(), axis=-1)
         lag = sensing.delay * speed_max * 1.001 + 1e-9
-        assert np.all(dist[w.sensed] <= (0.9 + np.broadcast_to(lag, dist.shape))[w.sensed])
-        assert not np.any(w.sensed[:, np.arange(w.N), np.arange(w.N)])
-        n_sensed += int(w.sensed.sum())
+        assert np.all(dist[sensed] <= (0.9 + np.broadcast_to(lag, dist.shape))[sensed])
+        assert not np.any(sensed[:, np.arange(w.N), np.arange(w.N)])
+        n_sensed += int(sensed.sum())
     assert n_sensed > 0 and worst_ratio > 0.3  # the check was exercised
 
 
@@ -89,12 +90,13 @@ def test_the_gate_is_the_reported_position_not_the_present_one(delay):
             w.reset(rng)
             changed = []
             for _ in range(2000):
-                before = bool(w.sensed[0, 0, 1])
+                before = bool(w.sensed_entities()[0, 0, 1])
                 w.step(np.zeros((1, 1, 2)), rng)
                 gate = np.linalg.norm(w.front_points()[0, 0] - w.delayed_centres()[0, 0, 1])
                 true = np.linalg.norm(w.true_offsets()[0, 0, 1])
-                assert bool(w.sensed[0, 0, 1]) == (gate <= 0.9)
-                if bool(w.sensed[0, 0, 1]) != before:
+                now = bool(w.sensed_entities()[0, 0, 1])
+                assert now == (gate <= 0.9)
+                if now != before:
                     changed.append(true)
         finally:
             _accel.BACKEND = old
@@ -124,8 +126,8 @@ def test_delay_is_realised_by_interpolation():
     # The delayed centre every measurement starts from (an estimate exists only in range).
     delayed = w.delayed_centres()[0, 0, mover]
     np.testing.assert_allclose(delayed, true_then, atol=1e-4)  # chord vs arc only
-    if w.sensed[0, 0, mover]:
-        np.testing.assert_allclose(w.est[0, 0, mover], true_then, atol=1e-4)
+    if w.sensed_entities()[0, 0, mover]:
+        np.testing.assert_allclose(w.estimates_by_entity()[0, 0, mover], true_then, atol=1e-4)
 
 
 def test_shield_uses_estimates_not_truth():
@@ -138,12 +140,13 @@ def test_shield_uses_estimates_not_truth():
     w.sense(rng)
     u0 = np.zeros((1, 1, 2))
     u_a, active_a, _ = w.shield_inputs(u0, np.ones((1, 1), bool))
-    w.est[0, 0, 2] += np.array([0.0, 0.3])
+    slot = int(np.flatnonzero(w.neighbours[0, 0] == 2)[0])  # obstacle 2's track
+    w.est[0, 0, slot] += np.array([0.0, 0.3])
     u_b, active_b, _ = w.shield_inputs(u0, np.ones((1, 1), bool))
     assert active_a.all() and active_b.all()
     assert not np.allclose(u_a, u_b)
     # The reaction points away from the (shifted) estimate.
-    rel = w.front_points()[0, 0] - w.est[0, 0, 2]
+    rel = w.front_points()[0, 0] - w.est[0, 0, slot]
     assert np.dot(u_b[0, 0], rel) > 0
 
 
@@ -156,12 +159,13 @@ def test_tracks_exist_only_in_range_and_restart_fresh():
     w.reset(rng)
     entered = 0
     for _ in range(1500):
-        before = w.sensed.copy()
+        before = w.sensed_entities()
         w.step(rng.uniform(-1, 1, (2, w.N, 2)), rng)
-        np.testing.assert_array_equal(w.has_est, w.sensed)
+        np.testing.assert_array_equal(w.sensed, w.neighbours >= 0)  # tracks only in range
         assert not w.drops[~w.sensed].any()
-        new = w.sensed & ~before
-        assert not w.drops[new].any()  # a fresh sample on entering range
+        b, i, slot = np.nonzero(w.sensed)
+        new = ~before[b, i, w.neighbours[b, i, slot]]  # slots of entities that just entered
+        assert not w.drops[b[new], i[new], slot[new]].any()  # a fresh sample on entering
         entered += int(new.sum())
     assert entered > 0
 

@@ -74,26 +74,45 @@ def _world(name, shield="avoidance", B=5, rule="most_urgent") -> World:
     return _WORLDS[key]
 
 
+def _random_sets(w: World, rng, p: float) -> np.ndarray:
+    """``(B, N, C)`` random sets of entities (each vehicle's in increasing index, never
+    itself, then −1), each entity in with probability ``p``, at most C."""
+    B, N, E, C = w.B, w.N, w.E, w.slots
+    out = np.full((B, N, C), -1, dtype=np.int64)
+    for b in range(B):
+        for i in range(N):
+            pick = np.flatnonzero((rng.random(E) < p) & (np.arange(E) != i))[:C]
+            out[b, i, :len(pick)] = pick
+    return out
+
+
 def _randomise(w: World, rng):
     """Random arrays of every kind a stage reads, around the world's episode."""
-    B, N, E, H = w.B, w.N, w.E, w.H
+    B, N, E, H, C = w.B, w.N, w.E, w.H, w.slots
     st_ = [a.copy() for a in w._st]
-    state, t, ref, obst, mover, hist, est, has_est, drops, sensed = st_
+    state, t, tick, key, ref, obst, mover, hist, nb, est, drops, sensed, nxt, over = st_
     scale = float(w.bounds["arena"]) / 3
     state[..., :2] += rng.normal(0.0, scale / 4, (B, N, 2))
     state[..., 2] = rng.uniform(-np.pi, np.pi, (B, N))
     state[..., 3] = rng.uniform(-1, 1, (B, N)) * w.params.v_max
     state[..., 4] = rng.uniform(-1, 1, (B, N)) * w.params.omega_max
     t[:] = rng.uniform(0, 50, B)
+    tick[:] = rng.integers(0, 10**6, B)
+    key[:] = rng.integers(0, 2**63, B, dtype=np.int64)
     centres = np.concatenate([state[..., :2], w.entity_positions()[:, N:]], axis=1)
     hist[:] = centres[:, None] + rng.normal(0.0, 0.3, (B, H, E, 2))
     z = dyn.front_point(state, w.L)
+    nb[:] = _random_sets(w, rng, 0.7)
+    sensed[:] = nb >= 0
+    e = np.maximum(nb, 0)
     # estimates near the front points (inside R and h, so the filters act), some far
-    near = z[:, :, None] + rng.normal(0.0, 0.4, (B, N, E, 2))
-    est[:] = np.where(rng.random((B, N, E, 1)) < 0.8, near, centres[:, None])
-    sensed[:] = (rng.random((B, N, E)) < 0.7) & w.not_self[None]
-    has_est[:] = sensed | (rng.random((B, N, E)) < 0.2)
-    drops[:] = rng.integers(0, 8, (B, N, E))
+    near = z[:, :, None] + rng.normal(0.0, 0.4, (B, N, C, 2))
+    far = centres[np.arange(B)[:, None, None], e]
+    est[:] = np.where(sensed[..., None], np.where(rng.random((B, N, C, 1)) < 0.8, near, far),
+                      0.0)
+    drops[:] = np.where(sensed, rng.integers(0, 8, (B, N, C)), 0)
+    nxt[:] = _random_sets(w, rng, 0.6)  # the search's sets (what the sense stage reads)
+    over[:] = 0
     return st_
 
 
@@ -128,7 +147,18 @@ def _columns(w: World, rng, n_float):
 
 
 def _draws(w: World, rng, n):
-    return tuple(RandomNoise().draws(rng, _view(w, n)))
+    """The sense stage's draws: the counter-based ones (made in the stage), or arrays given
+    per slot for the sources that are on (a noise hook's)."""
+    if rng.random() < 0.5:
+        return (*_NONE, True)
+    disc, gauss, drop = w._sources
+    shape = (n, w.N, w.slots)
+    return (rng.random(shape) if disc else _NONE[0], rng.random(shape) if disc else _NONE[1],
+            rng.normal(0.0, 1.0, shape + (2,)) if gauss else _NONE[2],
+            rng.random(shape) if drop else _NONE[3], False)
+
+
+_NONE = (np.zeros((0, 0, 0)), np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 2)), np.zeros((0, 0, 0)))
 
 
 def _view(w, n):
@@ -165,7 +195,8 @@ def _both(w: World, first, last, seed, fc=None, layout=None):
 
 def _assert_equal(res, where):
     a, b = res["numpy"], res["compiled"]
-    names = ("state", "t", "ref", "obst", "mover", "hist", "est", "has_est", "drops", "sensed")
+    names = ("state", "t", "tick", "key", "ref", "obst", "mover", "hist", "neighbours", "est",
+             "drops", "sensed", "next", "over")
     for name, x, y in zip(names, a[0], b[0], strict=True):
         np.testing.assert_array_equal(x, y, err_msg=f"{where}: {name}")
     np.testing.assert_array_equal(a[1], b[1], err_msg=f"{where}: float columns")
@@ -175,12 +206,12 @@ def _assert_equal(res, where):
 
 
 @pytest.mark.parametrize("scenario", list(SCENARIOS))
-@pytest.mark.parametrize("stage", [0, 2, 3, 4])
+@pytest.mark.parametrize("stage", [0, 2, 3, 4, 5])
 @given(seed=st.integers(0, 2**32 - 1))
 @PROPERTY
 def test_a_compiled_stage_equals_its_numpy_stage(scenario, stage, seed):
     w = _world(scenario)
-    layout = ObservationLayout(w, 3) if stage == 4 else None
+    layout = ObservationLayout(w, 3) if stage == 5 else None
     res = _both(w, stage, stage, seed, layout=layout)
     _assert_equal(res, f"{scenario}, stage {stage}, seed {seed}")
 
@@ -247,7 +278,7 @@ def test_the_filter_stage_acts_in_the_property_tests():
 @given(seed=st.integers(0, 2**32 - 1))
 @PROPERTY
 def test_the_fused_stages_equal_the_stages_one_by_one(scenario, seed):
-    """One compiled call of stages 0, 2, 3 and 4 equals the four calls one after the other
+    """One compiled call of the stages 0, 2 … 5 equals them in three calls one after the other
     (the composition the world uses when it fuses, and when it splits around a hook)."""
     w = _world(scenario)
     w_none = _world(scenario, "none")
@@ -270,9 +301,9 @@ def test_the_fused_stages_equal_the_stages_one_by_one(scenario, seed):
             ptr, bad = run(2, 2, idx, *args)
             c2 = ctl[:5] + (ptr, ctl[6])
             args = (s2, c2) + args[2:]
-            run(3, 4, idx, *args)
+            run(3, 5, idx, *args)
         else:
-            ptr, bad = run(0, 4, idx, *args)
+            ptr, bad = run(0, 5, idx, *args)
         outs.append((s2, f2, b2, obs, ptr))
     for x, y in zip(outs[0][0], outs[1][0], strict=True):
         np.testing.assert_array_equal(x, y)
@@ -284,8 +315,6 @@ def test_the_fused_stages_equal_the_stages_one_by_one(scenario, seed):
 # --- how the world composes the stages ------------------------------------------------------
 class Louder(SensingNoise):
     """Every disc-noise sample at the rim, pointing away from the vehicle (geometric)."""
-
-    geometric = True
 
     def draws(self, rng, view):
         d = RandomNoise().draws(rng, view)
@@ -352,31 +381,43 @@ def test_a_geometric_noise_runs_and_its_draws_are_checked():
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_one_call_draws_give_the_uniform_angles(seed):
-    """RandomNoise takes the disc noise's radius and angle draws from one ``rng.random``
-    call, and the stages turn a draw v into the angle −π + 2π·v: ``rng.uniform(-π, π)``'s
-    angles bit for bit, in numpy and compiled alike; the stream goes on as with separate
-    calls."""
-    from unicycle_env.sensing import disc_noise_terms
-    from unicycle_env.world.kernels import _dnoise
+def test_the_counter_draws_are_uniform_and_the_same_everywhere(seed):
+    """The built-in draws are a function of (key, step, vehicle, entity, channel) only: the
+    compiled term equals the numpy one bit for bit, the values are uniform on [0, 1)
+    (Kolmogorov–Smirnov), the channels and neighbouring counters uncorrelated; a view's
+    :class:`RandomNoise` arrays are those numbers at its slots' entities. The disc noise
+    turns a draw v into the angle −π + 2π·v: ``rng.uniform(-π, π)``'s angles bit for bit."""
+    from scipy import stats
 
+    from unicycle_env.sensing import counter_uniform_terms, disc_noise_terms
+    from unicycle_env.world.kernels import _dnoise, _uniform
+
+    rng = np.random.default_rng(seed)
+    n = 20000
+    key = np.uint64(rng.integers(0, 2**63))
+    tick, i, e = (rng.integers(0, 10**6, n), rng.integers(0, 4096, n), rng.integers(0, 5000, n))
+    ch = rng.integers(0, 5, n)
+    u = counter_uniform_terms(key, tick, i, e, ch)
+    assert stats.kstest(u, "uniform").pvalue > 1e-3
+    assert all(_uniform(key, tick[k], i[k], e[k], ch[k]) == u[k] for k in range(500))
+    nxt = counter_uniform_terms(key, tick, i, e + 1, ch)
+    other = counter_uniform_terms(key, tick, i, e, (ch + 1) % 5)
+    assert abs(np.corrcoef(u, nxt)[0, 1]) < 0.05 and abs(np.corrcoef(u, other)[0, 1]) < 0.05
     w = World(_noisy("crossing", n_agents=4), 3)
-    shape = (3, w.N, w.E)
-    a, b = np.random.default_rng(seed), np.random.default_rng(seed)
-    u, turn, gauss, drop = RandomNoise().draws(a, _view(w, 3))
-    want_u, want_ang = b.random(shape), b.uniform(-np.pi, np.pi, shape)
-    np.testing.assert_array_equal(u, want_u)
-    np.testing.assert_array_equal(-np.pi + (2.0 * np.pi) * turn, want_ang)
-    np.testing.assert_array_equal(gauss, b.standard_normal(shape + (2,)))
-    np.testing.assert_array_equal(drop, b.random(shape))
-    assert a.random() == b.random()
+    w.reset(rng)
+    view = _view(w, 3)
+    d = RandomNoise().draws(None, view)
+    ent = view.entities
+    b_, i_, s_ = np.nonzero(ent >= 0)
+    want = counter_uniform_terms(w.key[b_], w.tick[b_], i_, ent[b_, i_, s_], 0)
+    np.testing.assert_array_equal(d.u[b_, i_, s_], want)
     big = np.random.default_rng(seed).random(10**5)
     ang = np.random.default_rng(seed).uniform(-np.pi, np.pi, 10**5)
     nx, ny = disc_noise_terms(1.0, 1.0, big)
     np.testing.assert_array_equal(nx, np.cos(ang))
     np.testing.assert_array_equal(ny, np.sin(ang))
-    for v, want in zip(big[:2000], zip(nx[:2000], ny[:2000], strict=True), strict=True):
-        assert _dnoise(1.0, 1.0, v) == want  # the compiled term, one value at a time
+    for v, want_ in zip(big[:2000], zip(nx[:2000], ny[:2000], strict=True), strict=True):
+        assert _dnoise(1.0, 1.0, v) == want_  # the compiled term, one value at a time
 
 
 @pytest.mark.parametrize("B", [2, _accel.PARALLEL_MIN_WORLDS])
@@ -481,7 +522,7 @@ def test_what_the_compiled_stages_trust_cannot_be_changed_from_outside():
 
     w = World("crossing", 2)
     for name, value in (("filter", CBFQPFilter()), ("noise", RandomNoise()), ("ptr", 10 ** 7),
-                        ("_plan", None), ("_geometric", True)):
+                        ("_plan", None), ("_noise_builtin", False)):
         with pytest.raises(AttributeError, match="World is closed"):
             setattr(w, name, value)
     layout = ObservationLayout(w, 4)
@@ -522,7 +563,7 @@ def test_what_the_compiled_stages_trust_cannot_be_changed_from_outside():
     exact.state[0, :, :2] = placed
     exact.sense(rng, [0])
     assert exact.sensed[0].sum() == exact.N * (exact.N - 1)
-    assert np.array_equal(exact.est[0, 0, 1], placed[1])
+    assert np.array_equal(exact.estimates_by_entity()[0, 0, 1], placed[1])
 
     for twin in (copy.deepcopy(w),):
         for arr in (twin.mu_bar, twin.gain_r, twin.consts.vp):

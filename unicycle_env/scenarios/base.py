@@ -12,6 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ..geometry import close_pairs
 from ..params import VehicleParams
 from ..sensing import SensingModel
 from ..trajectories import Trajectory
@@ -19,17 +20,15 @@ from ..trajectories import Trajectory
 __all__ = ["AgentSpec", "Obstacle", "Mover", "Scenario", "ScenarioFamily", "reference_bounds",
            "MAX_AGENTS", "MAX_OBSTACLES", "MAX_MOVERS"]
 
-MAX_AGENTS = 256
-"""Most vehicles a scenario may have (``n_agents`` of ``crossing``). Every vehicle gets its own
-avoidance design (the set-up grows as N) and senses every entity (a step grows as N²: 256
-vehicles take about 2 ms per world step, 6 ms per step of the PettingZoo env with its
-per-agent dicts); at 256 vehicles a World's memory limit
-(:data:`unicycle_env.world.MAX_WORLD_BYTES`) allows about 200 worlds."""
+MAX_AGENTS = 4096
+"""Most vehicles a scenario may have (``n_agents`` of ``crossing`` and ``goals``). Identical
+vehicles share their avoidance designs and the world's neighbour search is a grid, so the
+set-up and a step grow as N (GCBF+'s benchmark goes to 1,024 agents; 4,096 is the bench's
+largest world)."""
 
-MAX_OBSTACLES = 256
-"""Most static obstacles a scenario may have (``n_obstacles`` of ``clutter``). Placing random
-discs costs up to ``1000·n`` tries of ``O(n)`` each (256: about 1.5 s before a clear "do not
-fit" error; ``n_obstacles=10**6`` never returned)."""
+MAX_OBSTACLES = 8192
+"""Most static obstacles a scenario may have (``goals`` keeps about one per vehicle, up to
+N = 4,096; ``clutter`` has its own, smaller, bound)."""
 
 MAX_MOVERS = 256
 """Most scripted movers a scenario may have (same reasoning as :data:`MAX_OBSTACLES`)."""
@@ -218,13 +217,19 @@ class Scenario:
                    for j, o in enumerate(self.obstacles)]
         starts += [(f"mover {j}", np.asarray(m.path(0.0)[0], float), m.diameter)
                    for j, m in enumerate(self.movers)]
-        for i, (name, c, d) in enumerate(starts[:len(self.agents)]):
-            for other, c2, d2 in starts[i + 1:]:
-                gap = float(np.linalg.norm(c - c2))
-                if gap < 0.5 * (d + d2):
-                    raise ValueError(
-                        f"scenario {self.name!r}: {name} starts overlapping {other} (centres "
-                        f"{gap:.3g} m apart, bodies need {0.5 * (d + d2):.3g} m)")
+        if len(starts) > 1:  # a vehicle overlapping anything (cell lists: O(n))
+            centres = np.array([c for _, c, _ in starts])
+            diam = np.array([d for _, _, d in starts])
+            ii, jj = close_pairs(centres, max(float(diam.max()), 1e-9))
+            gap = np.linalg.norm(centres[ii] - centres[jj], axis=-1)
+            bad = np.flatnonzero((gap < 0.5 * (diam[ii] + diam[jj])) & (ii < len(self.agents)))
+            if bad.size:
+                k = bad[0]
+                i, j = int(ii[k]), int(jj[k])
+                raise ValueError(
+                    f"scenario {self.name!r}: {starts[i][0]} starts overlapping {starts[j][0]} "
+                    f"(centres {gap[k]:.3g} m apart, bodies need "
+                    f"{0.5 * (diam[i] + diam[j]):.3g} m)")
 
     @property
     def shielding(self) -> list[int]:

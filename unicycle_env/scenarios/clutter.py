@@ -20,10 +20,15 @@ from ._common import (
     _positive,
     feasible_omega,
 )
-from .base import MAX_OBSTACLES, AgentSpec, Obstacle, Scenario
+from .base import AgentSpec, Obstacle, Scenario
 from .registry import register_scenario, scenario_option
 
-__all__ = ["Clutter"]
+__all__ = ["Clutter", "CLUTTER_MAX_OBSTACLES"]
+
+
+CLUTTER_MAX_OBSTACLES = 256
+"""Most discs of ``clutter`` (its rejection placement costs up to ``TRIES·n`` tries of O(n)
+each: 256 take about 1.5 s before a clear "do not fit" error)."""
 
 
 @register_scenario("clutter")
@@ -36,13 +41,15 @@ class Clutter:
     budget, and shields with R = :data:`~._common.DETECTION_RADIUS`.
 
     Attributes:
-        n_obstacles: number of discs, an integer in ``[1, MAX_OBSTACLES]`` (256,
-            :data:`~.base.MAX_OBSTACLES`) [-]; obstacle_diameter [m].
+        n_obstacles: number of discs, an integer in ``[1, CLUTTER_MAX_OBSTACLES]`` (256:
+            discs placed by rejection along one circle; many obstacles at a density are the
+            ``goals`` scenario's) [-]; obstacle_diameter [m].
         radius: reference circle radius [m]; noise: sensing disc-noise radius [m].
         duration: episode length [s].
     """
 
-    n_obstacles: int = scenario_option(4, "-", "number of static discs, in [1, MAX_OBSTACLES]")
+    n_obstacles: int = scenario_option(4, "-",
+                                       "number of static discs, in [1, CLUTTER_MAX_OBSTACLES]")
     obstacle_diameter: float = scenario_option(0.33, "m", "diameter of every disc")
     radius: float = scenario_option(1.5, "m", "reference circle radius")
     noise: float = scenario_option(0.05, "m", "radius of the uniform disc noise of sensing")
@@ -60,7 +67,7 @@ class Clutter:
 
     def __post_init__(self) -> None:
         _positive("n_obstacles", self.n_obstacles, integer=True, minimum=1,
-                  maximum=MAX_OBSTACLES, limit_name="MAX_OBSTACLES")
+                  maximum=CLUTTER_MAX_OBSTACLES, limit_name="CLUTTER_MAX_OBSTACLES")
         _positive("obstacle_diameter", self.obstacle_diameter)
         _positive("radius", self.radius)
         _positive("noise", self.noise, minimum=0)

@@ -173,7 +173,7 @@ class Crossing(AntipodalSwap):
     The options and their defaults are :class:`AntipodalSwap`'s.
 
     Attributes:
-        n_agents: N, an integer in ``[2, MAX_AGENTS]`` (256, :data:`~.base.MAX_AGENTS`) [-].
+        n_agents: N, an integer in ``[2, MAX_AGENTS]`` (4096, :data:`~.base.MAX_AGENTS`) [-].
         radius: radius of the start circle [m].
         jitter: random start angle perturbation [rad] (0 keeps the exact symmetry).
         delay: sensing delay [s]; noise: disc noise radius [m].

@@ -16,9 +16,10 @@ import numpy as np
 
 __all__ = ["OBS_FIELDS", "OBS_NEIGHBOUR_FIELDS", "OBS", "StepState", "StepControl",
            "StepConsts", "StepDraws", "VP_COLUMNS", "SENS_COLUMNS", "RULE_IDS", "FILTER_IDS",
-           "pack_consts", "unpack_consts", "STAGES"]
+           "pack_consts", "unpack_consts", "STAGES", "SEARCHES", "S_COMMAND", "S_FILTER",
+           "S_ACTUATE", "S_SEARCH", "S_SENSE", "S_OBSERVE", "GRID_CELLS_PER_ENTITY"]
 
-STAGES = ("command", "filter", "actuate", "sense", "observe")
+STAGES = ("command", "filter", "actuate", "search", "sense", "observe")
 """The stages of one control period, in order (their numbers are the indices here):
 
 0. ``command``: the action in ``[-1, 1]²`` (law (10) for the scripted vehicles), the input u^o
@@ -27,10 +28,27 @@ STAGES = ("command", "filter", "actuate", "sense", "observe")
    own Python, between two compiled calls);
 2. ``actuate``: the filtered input back to an action, the wheel torques (5)/(2), saturation at
    ±M, RK4 of (1) under the torque hold, the time, the entities' centres into the delay buffer;
-3. ``sense``: the draws of the sensing noise (given), the gate, delayed noisy quantised
-   estimates with dropouts, the measurements and the reward terms;
-4. ``observe``: the observation rows of :class:`~unicycle_env.world.observations.ObservationLayout`.
+3. ``search``: the neighbour search on a uniform grid of the entities' centres (cell lists,
+   O(N + E) per world): every vehicle's new sensed set (the gate on the delayed centres, in
+   entity order, into the slots of ``next``) and the true-distance measurements (nearest
+   entity, margin to r, the cost and contact flags);
+4. ``sense``: the sensing noise (its draws: counter-based in the stage, or given by a Python
+   noise between two compiled calls), delayed noisy quantised estimates with dropouts, merged
+   with the held tracks, the tracking error, the reward terms and the termination flags;
+5. ``observe``: the observation rows of :class:`~unicycle_env.world.observations.ObservationLayout`.
 """
+
+S_COMMAND, S_FILTER, S_ACTUATE, S_SEARCH, S_SENSE, S_OBSERVE = range(len(STAGES))
+"""The stages' numbers (what the runs ``first … last`` take)."""
+
+GRID_CELLS_PER_ENTITY = 2
+"""The search grid's cells per entity, at most (its cell is the larger of the largest search
+radius and the side that keeps the cells below ``2·E``): O(N + E) memory and work per world."""
+
+SEARCHES = {"all-pairs": 0, "grid": 1}
+"""The neighbour searches of the search stage: every entity against every vehicle (the
+reference), or the uniform grid (the default). Both give the same sets and measurements bit
+for bit (tested)."""
 
 
 OBS_FIELDS = ("err_x", "err_y", "ref_vx", "ref_vy", "ref_ax", "ref_ay", "vel_x", "vel_y",
@@ -50,18 +68,26 @@ the observation stages and the agents that read rows (:mod:`unicycle_env.agents.
 
 
 class StepState(NamedTuple):
-    """The world's arrays the stages read and update in place (persistent: never rebound)."""
+    """The world's arrays the stages read and update in place (persistent: never rebound,
+    except the neighbour slots, reallocated when a vehicle senses more than their capacity C).
+
+    Each vehicle holds its tracks in C *slots*: slots ``0 … n−1`` hold the n entities it senses,
+    in increasing entity index, the others ``−1``."""
 
     state: np.ndarray     # (B, N, 5) [x, y, φ, v, ω]
     t: np.ndarray         # (B,) time [s]
+    tick: np.ndarray      # (B,) int64 control periods since the reset (the draws' counter)
+    key: np.ndarray       # (B,) uint64 the world's noise key (drawn at the reset)
     ref: np.ndarray       # (B, N, 4, 2) Lissajous parameters of the references
     obst: np.ndarray      # (B, M, 2) obstacle centres [m]
     mover: np.ndarray     # (B, P, 4, 2) Lissajous parameters of the movers
     hist: np.ndarray      # (B, H, E, 2) past entity centres [m] (ring buffer)
-    est: np.ndarray       # (B, N, E, 2) estimates ẑ_e [m]
-    has_est: np.ndarray   # (B, N, E) an estimate is held
-    drops: np.ndarray     # (B, N, E) consecutive lost samples
-    sensed: np.ndarray    # (B, N, E) delayed centre within R
+    nb: np.ndarray        # (B, N, C) int64 the entity of each slot (−1: empty)
+    est: np.ndarray       # (B, N, C, 2) estimates ẑ_e [m]
+    drops: np.ndarray     # (B, N, C) int64 consecutive lost samples
+    sensed: np.ndarray    # (B, N, C) the slot holds a sensed entity (nb >= 0)
+    next: np.ndarray      # (B, N, C) int64 the search stage's new sets (the sense stage's input)
+    over: np.ndarray      # (B,) int64 the search's largest set where it exceeds C, else 0
 
 
 class StepControl(NamedTuple):
@@ -77,27 +103,34 @@ class StepControl(NamedTuple):
 
 
 class StepDraws(NamedTuple):
-    """The random numbers of one sensing update (:mod:`.noise`; empty arrays when off)."""
+    """The random numbers of one sensing update, per slot of the search's new sets
+    (:mod:`.noise`): arrays ``(n, N, C)`` given by a Python noise (empty for a source that is
+    off), or, with ``counter`` True, none: the sense stage draws them itself
+    (:func:`unicycle_env.sensing.counter_uniform_terms`)."""
 
-    u: np.ndarray       # (B, N, E) disc noise: radius draws in [0, 1] (the radius is √u·r)
-    turn: np.ndarray    # (B, N, E) disc noise: angle draws in [0, 1] (the angle −π + 2π·turn)
-    gauss: np.ndarray   # (B, N, E, 2) standard normal pairs
-    drop: np.ndarray    # (B, N, E) dropout draws in [0, 1)
+    u: np.ndarray       # (n, N, C) disc noise: radius draws in [0, 1] (the radius is √u·r)
+    turn: np.ndarray    # (n, N, C) disc noise: angle draws in [0, 1] (the angle −π + 2π·turn)
+    gauss: np.ndarray   # (n, N, C, 2) standard normal pairs
+    drop: np.ndarray    # (n, N, C) dropout draws in [0, 1)
+    counter: bool = False  # the built-in counter-based draws, made in the stage
 
 
 class StepConsts(NamedTuple):
-    """Per-vehicle and per-pair constants (:func:`unpack_consts` of the packed arrays)."""
+    """Per-vehicle, per-kind and per-entity constants (:func:`unpack_consts` of the packed
+    arrays). The design tables are per vehicle and entity kind (0 static, 1 moving: the
+    column ``int(moving[e])``)."""
 
     vp: np.ndarray         # (N, 13) vehicle parameters, columns VP_COLUMNS
     sens: np.ndarray       # (N, 6) sensing, columns SENS_COLUMNS
     lag_lo: np.ndarray     # (N,) whole control periods of the delay
     lag_frac: np.ndarray   # (N,) fraction of a period of the delay
     max_drops: np.ndarray  # (N,) longest dropout hold [periods]
-    gain_r: np.ndarray     # (N, E) design r [m]
-    gain_R: np.ndarray     # (N, E) design R [m]
-    gain_h: np.ndarray     # (N, E) design h [m]
-    gain_K: np.ndarray     # (N, E) design K_a [m^4/s^2]
-    not_self: np.ndarray   # (N, E)
+    lag_group: np.ndarray  # (N,) the vehicle's delay among the distinct delays
+    lag_rep: np.ndarray    # (G,) a vehicle of each distinct delay
+    gain_r: np.ndarray     # (N, 2) design r [m]
+    gain_R: np.ndarray     # (N, 2) design R [m]
+    gain_h: np.ndarray     # (N, 2) design h [m]
+    gain_K: np.ndarray     # (N, 2) design K_a [m^4/s^2]
     diam: np.ndarray       # (E,) body diameters [m]
     rule: int              # RULE_IDS
     dt: float              # control period [s]
@@ -107,6 +140,8 @@ class StepConsts(NamedTuple):
     eta: np.ndarray        # (E,) entity speed bounds [m/s]
     moving: np.ndarray     # (E,) 1.0 for vehicles and movers
     cooperative: np.ndarray  # (E,) the vehicles
+    reach: np.ndarray      # (N,) contact reach L_i + (d_i + max d_e)/2 from z_i [m]
+    search: int            # SEARCHES
 
 
 VP_COLUMNS = ("rho", "m", "l", "J", "M", "k", "L", "mu_bar", "G", "kappa", "d", "v_limit",
@@ -125,14 +160,14 @@ FILTER_IDS = {"avoidance": 0, "cbf-qp": 1}
 (:meth:`unicycle_env.safety.base.SafetyFilter.compiled`)."""
 
 _CONST_FLOATS = ("vp", "sens", "lag_frac", "gain_r", "gain_R", "gain_h", "gain_K", "diam",
-                 "weights", "eta", "moving")
-_CONST_INTS = ("lag_lo", "max_drops")
-_CONST_BOOLS = ("not_self", "cooperative")
+                 "weights", "eta", "moving", "reach")
+_CONST_INTS = ("lag_lo", "max_drops", "lag_group", "lag_rep")
+_CONST_BOOLS = ("cooperative",)
 
 
 def pack_consts(c: StepConsts) -> tuple:
     """``c`` as the stages take it: its arrays flattened into one float, one int and one bool
-    array in :class:`StepConsts`' field order, then ``rule, dt, substeps, arena``."""
+    array in :class:`StepConsts`' field order, then ``rule, dt, substeps, arena, search``."""
 
     def flat(names: tuple[str, ...], dtype: type) -> np.ndarray:
         return np.ascontiguousarray(np.concatenate(
@@ -140,13 +175,13 @@ def pack_consts(c: StepConsts) -> tuple:
 
     return (flat(_CONST_FLOATS, np.float64), flat(_CONST_INTS, np.int64),
             flat(_CONST_BOOLS, np.bool_), int(c.rule), float(c.dt), int(c.substeps),
-            float(c.arena))
+            float(c.arena), int(c.search))
 
 
 def unpack_consts(c: tuple, N: int, E: int) -> tuple:
     """The :class:`StepConsts` fields (views, as a plain tuple) of :func:`pack_consts`' arrays
     for N vehicles and E entities (compiled into the kernels too)."""
-    cf, ci, cb, rule, dt, substeps, arena = c
+    cf, ci, cb, rule, dt, substeps, arena, search = c
     o = 0
     vp = cf[o:o + N * N_VP].reshape((N, N_VP))
     o += N * N_VP
@@ -154,15 +189,15 @@ def unpack_consts(c: tuple, N: int, E: int) -> tuple:
     o += N * N_SENS
     lag_frac = cf[o:o + N]
     o += N
-    gr = cf[o:o + N * E].reshape((N, E))
-    gR = cf[o + N * E:o + 2 * N * E].reshape((N, E))
-    gh = cf[o + 2 * N * E:o + 3 * N * E].reshape((N, E))
-    gK = cf[o + 3 * N * E:o + 4 * N * E].reshape((N, E))
-    o += 4 * N * E
+    gr = cf[o:o + N * 2].reshape((N, 2))
+    gR = cf[o + N * 2:o + 4 * N].reshape((N, 2))
+    gh = cf[o + 4 * N:o + 6 * N].reshape((N, 2))
+    gK = cf[o + 6 * N:o + 8 * N].reshape((N, 2))
+    o += 8 * N
     diam = cf[o:o + E]
     weights = cf[o + E:o + E + 4]
     eta = cf[o + E + 4:o + 2 * E + 4]
     moving = cf[o + 2 * E + 4:o + 3 * E + 4]
-    not_self = cb[0:N * E].reshape((N, E))
-    return (vp, sens, ci[0:N], lag_frac, ci[N:2 * N], gr, gR, gh, gK, not_self, diam, rule,
-            dt, substeps, arena, weights, eta, moving, cb[N * E:N * E + E])
+    reach = cf[o + 3 * E + 4:o + 3 * E + 4 + N]
+    return (vp, sens, ci[0:N], lag_frac, ci[N:2 * N], ci[2 * N:3 * N], ci[3 * N:], gr, gR, gh,
+            gK, diam, rule, dt, substeps, arena, weights, eta, moving, cb[0:E], reach, search)

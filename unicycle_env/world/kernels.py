@@ -33,7 +33,7 @@ import numpy as np
 
 from unicycle_env.safety.avoidance import gamma_c, gradient_terms, law_terms, value_terms
 from unicycle_env.safety.base import intervention_terms
-from unicycle_env.safety.cbf import barrier_terms, braking_terms
+from unicycle_env.safety.cbf import barrier_terms, braking_terms, distance_terms
 from unicycle_env.safety.qp2 import TOL, line_circle_terms, line_line_terms, three_pieces_terms
 
 from ..actions import disc_scale, disc_to_square_terms, square_to_disc_terms
@@ -47,7 +47,13 @@ from ..dynamics import (
     wheel_terms,
 )
 from ..rewards import reward_terms
-from ..sensing import clip_norm_terms, disc_noise_terms, quantize_terms
+from ..sensing import (
+    clip_norm_terms,
+    counter_uniform_terms,
+    disc_noise_terms,
+    normal_pair_terms,
+    quantize_terms,
+)
 from ..tracking import g_saturated_terms, law10_terms
 from ..trajectories import lissajous_terms
 from . import columns as _columns
@@ -78,6 +84,7 @@ from .columns import (
     F_ZDOT,
 )
 from .consts import (
+    GRID_CELLS_PER_ENTITY,
     O_COS,
     O_ERR,
     O_K,
@@ -141,7 +148,8 @@ def enabled() -> bool:
 
 _SOURCES = sorted({cast(str, inspect.getsourcefile(f)) for f in (
     rhs_terms, reward_terms, disc_to_square_terms, clip_norm_terms, lissajous_terms,
-    g_saturated_terms, gradient_terms, barrier_terms, line_circle_terms, intervention_terms)}
+    g_saturated_terms, gradient_terms, barrier_terms, line_circle_terms, intervention_terms,
+    counter_uniform_terms)}
     | {__file__, _columns.__file__, _consts.__file__})
 SOURCE_STAMP = hashlib.sha256(b"".join(Path(f).read_bytes() for f in _SOURCES)).digest()
 """sha256 of the source files of the kernels' code (this file, the column and constant
@@ -416,29 +424,29 @@ def _qp_solve(u0x, u0y, ax, ay, b, mask, rho, K, wb):
 # same :func:`~unicycle_env.safety.cbf.braking_terms`,
 # :func:`~unicycle_env.safety.cbf.barrier_terms` and QP.
 _brake, _barrier = _inner(braking_terms), _inner(barrier_terms)
+_distance = _inner(distance_terms)
 
 
 @_inner
-def _cbf_one(ux, uy, rel, vx, vy, sensed, R, D, eps, gamma, robust, mu, k, eta, moving,
-             cooperative, on_row, ax, ay, bb, mk, wb):
-    """``(active, u_x, u_y, slack)`` for the input u° (within the disc) of one vehicle."""
-    E = rel.shape[0]
-    N = on_row.shape[0]
-    K = 0  # the applying constraints, compacted in entity order (the QP's order)
-    for e in range(E):
-        if not sensed[e] or not np.hypot(rel[e, 0], rel[e, 1]) < R[e]:
+def _cbf_one(ux, uy, rel, vx, vy, sensed, R, D, eps, gamma, robust, mu, k, eta, moving, coop,
+             n, ax, ay, bb, mk, wb):
+    """``(active, u_x, u_y, slack)`` for the input u° (within the disc) of one vehicle, from
+    its first ``n`` slots (per slot: ``rel`` z − ẑ, R, D, the entity's speed bound, whether it
+    moves, whether it cooperates)."""
+    K = 0  # the applying constraints, compacted in slot (= entity) order (the QP's order)
+    for s in range(n):
+        if not sensed[s] or not np.hypot(rel[s, 0], rel[s, 1]) < R[s]:
             continue
-        coop = 1.0 if (e < N and on_row[e] and cooperative[e]) else 0.0
-        a, beta, w = _brake(mu, k, eta[e], moving[e], coop, robust)
-        ax[K], ay[K], bb[K], _ = _barrier(rel[e, 0], rel[e, 1], vx, vy, D[e], eps, a, beta,
+        a, beta, w = _brake(mu, k, eta[s], moving[s], coop[s], robust)
+        ax[K], ay[K], bb[K], _ = _barrier(rel[s, 0], rel[s, 1], vx, vy, D[s], eps, a, beta,
                                           w, k, gamma)
         mk[K] = True
         K += 1
     if K == 0:
         return False, ux, uy, 0.0
-    x, y, s = _qp_solve(ux, uy, ax, ay, bb, mk, mu, K, wb)
-    if s > 0 or x != ux or y != uy:  # the program changed u°
-        return True, x, y, s
+    x, y, s_ = _qp_solve(ux, uy, ax, ay, bb, mk, mu, K, wb)
+    if s_ > 0 or x != ux or y != uy:  # the program changed u°
+        return True, x, y, s_
     return False, ux, uy, 0.0
 
 
@@ -449,6 +457,7 @@ _s2d, _d2s = _inner(square_to_disc_terms), _inner(disc_to_square_terms)
 _liss, _gsat, _law10 = _inner(lissajous_terms), _inner(g_saturated_terms), _inner(law10_terms)
 _dnoise, _cnoise = _inner(disc_noise_terms), _inner(clip_norm_terms)
 _quant = _inner(quantize_terms)
+_uniform, _normal = _inner(counter_uniform_terms), _inner(normal_pair_terms)
 
 
 @_inner
@@ -473,7 +482,7 @@ def _command(b, state, t, ref, est, sensed, action, torque, background, vp, out_
     """Stage 0 of world ``b``: the action (clipped; law (10) for the scripted vehicles), u^o,
     u^o on the disc as the filter's default output, z, ż, the nearest estimate; the filter's
     outputs cleared."""
-    N, E = est.shape[1], est.shape[2]
+    N, C = est.shape[1], est.shape[2]
     n_diag = out_f.shape[2] - F_DIAG
     for i in range(N):
         rho, m, l, J, M, k = (vp[i, VP_RHO], vp[i, VP_M], vp[i, VP_L_AXLE], vp[i, VP_J],
@@ -501,9 +510,9 @@ def _command(b, state, t, ref, est, sensed, action, torque, background, vp, out_
         row[F_Z], row[F_Z + 1] = zx, zy
         row[F_ZDOT], row[F_ZDOT + 1] = _fvel(x[2], x[3], x[4], L)
         nearest = np.inf
-        for e in range(E):
-            if sensed[b, i, e]:
-                rx, ry = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
+        for s in range(C):
+            if sensed[b, i, s]:
+                rx, ry = zx - est[b, i, s, 0], zy - est[b, i, s, 1]
                 nearest = min(nearest, np.sqrt(rx * rx + ry * ry))
         row[F_NEAR] = nearest
         for j in range(n_diag):
@@ -512,12 +521,14 @@ def _command(b, state, t, ref, est, sensed, action, torque, background, vp, out_
 
 
 @_stage
-def _filter(b, est, sensed, on, vp, gr, gR, gh, gK, rule, eta, moving, cooperative, fc,
-            out_f, out_b, rel, values, qx, qy, qb, qm, qw):
+def _filter(b, nb, est, sensed, on, vp, gr, gR, gh, gK, rule, diam, eta, moving, cooperative,
+            fc, out_f, out_b, rel, values, slot, qx, qy, qb, qm, qw):
     """Stage 1 of world ``b``: the built-in filter ``fc`` (:data:`.consts.FILTER_IDS`) on the
-    disc-bounded u^o of every vehicle switched on; where it acts, its u and the flag."""
-    N, E = est.shape[1], est.shape[2]
-    fkind, fgamma, feps, frobust, fD = fc
+    disc-bounded u^o of every vehicle switched on, against its sensed slots; where it acts,
+    its u and the flag. ``slot`` ``(8, C)`` scratch: the slots' r, R, h, K_a, η_e, moving,
+    cooperating, D."""
+    N, C = est.shape[1], est.shape[2]
+    fkind, fgamma, feps, frobust, fsd, fdelta = fc
     on_row = on[b % on.shape[0]]
     for i in range(N):
         if not on_row[i]:
@@ -525,21 +536,42 @@ def _filter(b, est, sensed, on, vp, gr, gR, gh, gK, rule, eta, moving, cooperati
         row = out_f[b, i]
         mu, k = vp[i, VP_MU], vp[i, VP_K]
         zx, zy = row[F_Z], row[F_Z + 1]
-        for e in range(E):
-            rel[e, 0], rel[e, 1] = zx - est[b, i, e, 0], zy - est[b, i, e, 1]
-            values[e] = 0.0
+        n = 0
+        for s in range(C):  # the sensed entities fill the first slots
+            e = nb[b, i, s]
+            if e < 0:
+                break
+            n += 1
+            kd = int(moving[e])
+            rel[s, 0], rel[s, 1] = zx - est[b, i, s, 0], zy - est[b, i, s, 1]
+            values[s] = 0.0
+            slot[0, s], slot[1, s] = gr[i, kd], gR[i, kd]
+            slot[2, s], slot[3, s] = gh[i, kd], gK[i, kd]
+            if fkind == 1:
+                slot[4, s], slot[5, s] = eta[e], moving[e]
+                slot[6, s] = 1.0 if (e < N and on_row[e] and cooperative[e]) else 0.0
+                clear = (vp[i, VP_L] + 0.5 * vp[i, VP_D]) + 0.5 * diam[e]
+                slot[7, s] = _distance(gr[i, kd], fdelta[i, kd, 0], fdelta[i, kd, 1], clear,
+                                       fsd, frobust)
         u1, u2 = row[F_UFILT], row[F_UFILT + 1]
+        if n == 0:
+            if fkind == 0:
+                row[F_DIAG] = 0.0
+            else:
+                row[F_DIAG] = row[F_DIAG + 1] = 0.0
+            continue
         if fkind == 0:
-            active, us1, us2 = _shield_one(u1, u2, rel, sensed[b, i], gr[i], gR[i], gh[i],
-                                           gK[i], mu, rule, values)
+            active, us1, us2 = _shield_one(u1, u2, rel[:n], sensed[b, i, :n], slot[0, :n],
+                                           slot[1, :n], slot[2, :n], slot[3, :n], mu, rule,
+                                           values[:n])
             vmax = 0.0
-            for e in range(E):
-                vmax = max(vmax, values[e])
+            for s in range(n):
+                vmax = max(vmax, values[s])
             row[F_DIAG] = vmax
         else:
             active, us1, us2, slack = _cbf_one(
-                u1, u2, rel, row[F_ZDOT], row[F_ZDOT + 1], sensed[b, i], gR[i], fD[i], feps,
-                fgamma, frobust, mu, k, eta, moving, cooperative, on_row, qx, qy, qb, qm, qw)
+                u1, u2, rel, row[F_ZDOT], row[F_ZDOT + 1], sensed[b, i], slot[1], slot[7],
+                feps, fgamma, frobust, mu, k, slot[4], slot[5], slot[6], n, qx, qy, qb, qm, qw)
             if active:  # onto the disc, as the world does with any filter's u
                 g = _scale(np.sqrt(us1 * us1 + us2 * us2), mu)
                 us1, us2 = us1 * g, us2 * g
@@ -551,8 +583,8 @@ def _filter(b, est, sensed, on, vp, gr, gR, gh, gK, rule, eta, moving, cooperati
 
 
 @_stage
-def _actuate(b, state, t, obst, mover, hist, torque, on, any_on, vp, dt, substeps, p, out_f,
-             out_b):
+def _actuate(b, state, t, tick, obst, mover, hist, torque, on, any_on, vp, dt, substeps, p,
+             out_f, out_b):
     """Stage 2 of world ``b``: the filtered input back to an action where the filter acted (a
     torque action beyond the disc is bounded even where it did not), the wheel torques,
     saturation, RK4 of (1) under the torque hold, the time, the centres into the history slot
@@ -614,6 +646,7 @@ def _actuate(b, state, t, obst, mover, hist, torque, on, any_on, vp, dt, substep
                 and np.isfinite(s4)):
             bad += 1
     t[b] = t[b] + dt
+    tick[b] = tick[b] + 1
     Mo = obst.shape[1]
     for i in range(N):
         hist[b, p, i, 0], hist[b, p, i, 1] = state[b, i, 0], state[b, i, 1]
@@ -627,74 +660,235 @@ def _actuate(b, state, t, obst, mover, hist, torque, on, any_on, vp, dt, substep
     return bad
 
 
+@_inner
+def _visit(b, i, c, cstart, citems, hist, p, lo, hi, fr, zx, zy, x0, y0, Ri, di, gr_i0,
+           gr_i1, diam, moving, cand, n, dmin, margin, cost, contact):
+    """The entities of grid cell ``c`` against vehicle i (the search stage's inner loop)."""
+    for t_ in range(cstart[c], cstart[c + 1]):
+        e = citems[t_]
+        if e == i:
+            continue
+        px, py = hist[b, p, e, 0], hist[b, p, e, 1]
+        ox, oy = zx - px, zy - py
+        dist = np.sqrt(ox * ox + oy * oy)
+        dmin = min(dmin, dist)
+        r_ie = gr_i1 if moving[e] > 0.5 else gr_i0
+        margin = min(margin, dist - r_ie)
+        if dist < r_ie:
+            cost = True
+        bx, by = x0 - px, y0 - py
+        if np.sqrt(bx * bx + by * by) < 0.5 * (di + diam[e]):
+            contact = True
+        # the gate: the delayed noise-free centre within R (see the world's docstring)
+        m1 = (1.0 - fr) * hist[b, lo, e, 0] + fr * hist[b, hi, e, 0]
+        m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
+        sx, sy = zx - m1, zy - m2
+        if np.sqrt(sx * sx + sy * sy) <= Ri:
+            cand[n] = e
+            n += 1
+    return n, dmin, margin, cost, contact
+
+
+@_inner
+def _cell_of(v, lo, cell, n):
+    c = np.floor((v - lo) / cell)
+    if not c >= 0.0:  # (below the box by a rounding)
+        return 0
+    return min(int(c), n - 1)
+
+
 @_stage
-def _sense(q, b, state, t, ref, hist, est, has_est, drops, sensed, vp, sens, lag_lo, lag_frac,
-           max_drops, gr, not_self, diam, weights, arena, draws_u, draws_turn, draws_g,
-           draws_drop, p, rewards, out_f, out_b):
-    """Stage 3 of world ``b`` (row ``q`` of the draws): the gate on the delayed centre, the
-    estimates with the noise of the draws, quantisation and dropouts, then the measurements
-    at the present centres (history slot ``p``) and, with ``rewards``, the reward terms."""
-    N, E = est.shape[1], est.shape[2]
-    H = hist.shape[1]
+def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, lag_rep, gr,
+            diam, moving, reach_c, grid, p, out_f, out_b, zf, shift, gate, cand):
+    """Stage 3 of world ``b`` (:func:`.stages._search`): the grid of the present centres, then
+    per vehicle the rings of cells around its front point until every entity that can matter
+    was seen; the new sensed sets (entity order) into ``nxt``, the measurements into the
+    columns; ``over[b]`` the largest set beyond the C slots (its vehicle's row not written)."""
+    N, E, H, C = state.shape[1], hist.shape[2], hist.shape[1], nxt.shape[2]
+    lox = loy = np.inf
+    hix = hiy = -np.inf
+    for i in range(N):
+        x = state[b, i]
+        zx, zy = _front(x[0], x[1], x[2], vp[i, VP_L])
+        zf[i, 0], zf[i, 1] = zx, zy
+        lox, loy, hix, hiy = min(lox, zx), min(loy, zy), max(hix, zx), max(hiy, zy)
+    for e in range(E):
+        cx, cy = hist[b, p, e, 0], hist[b, p, e, 1]
+        lox, loy, hix, hiy = min(lox, cx), min(loy, cy), max(hix, cx), max(hiy, cy)
+    for g in range(lag_rep.shape[0]):  # how far the delayed centres lie from the present
+        j = lag_rep[g]
+        lo, hi, fr = (p - lag_lo[j]) % H, (p - lag_lo[j] - 1) % H, lag_frac[j]
+        d = 0.0
+        for e in range(E):
+            m1 = (1.0 - fr) * hist[b, lo, e, 0] + fr * hist[b, hi, e, 0]
+            m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
+            dx, dy = hist[b, p, e, 0] - m1, hist[b, p, e, 1] - m2
+            d = max(d, np.sqrt(dx * dx + dy * dy))
+        shift[g] = d
+    rad = 0.0
+    for i in range(N):
+        gi = sens[i, 5] + shift[lag_group[i]]
+        gi = gi + 1e-9 * (1.0 + gi + max(abs(zf[i, 0]), abs(zf[i, 1])))
+        gate[i] = max(gi, reach_c[i])
+        rad = max(rad, gate[i])
+    ext = max(hix - lox, hiy - loy)
+    eps = 1e-9 * (1.0 + ext + max(abs(lox), abs(loy)) + max(abs(hix), abs(hiy)))
+    side = np.ceil(np.sqrt(GRID_CELLS_PER_ENTITY * max(E, 1)))
+    cell = max(max(rad, ext / side), 1e-9)
+    if grid:
+        nx, ny = int(np.floor((hix - lox) / cell)) + 1, int(np.floor((hiy - loy) / cell)) + 1
+    else:
+        nx = ny = 1
+    ncell = nx * ny
+    cstart = np.zeros(ncell + 1, dtype=np.int64)  # cell lists: a counting sort by cell
+    citems = np.empty(max(E, 1), dtype=np.int64)
+    cfill = np.empty(ncell, dtype=np.int64)
+    for e in range(E):
+        c = (_cell_of(hist[b, p, e, 0], lox, cell, nx) * ny
+             + _cell_of(hist[b, p, e, 1], loy, cell, ny))
+        cstart[c + 1] += 1
+    for c in range(ncell):
+        cstart[c + 1] += cstart[c]
+        cfill[c] = cstart[c]
+    for e in range(E):  # in entity order within each cell
+        c = (_cell_of(hist[b, p, e, 0], lox, cell, nx) * ny
+             + _cell_of(hist[b, p, e, 1], loy, cell, ny))
+        citems[cfill[c]] = e
+        cfill[c] += 1
+    kmax = max(nx, ny)
+    over[b] = 0
+    for i in range(N):
+        zx, zy = zf[i, 0], zf[i, 1]
+        x0, y0 = state[b, i, 0], state[b, i, 1]
+        jx, jy = _cell_of(zx, lox, cell, nx), _cell_of(zy, loy, cell, ny)
+        lo, hi, fr = (p - lag_lo[i]) % H, (p - lag_lo[i] - 1) % H, lag_frac[i]
+        Ri, di, g0, g1 = sens[i, 5], vp[i, VP_D], gr[i, 0], gr[i, 1]
+        rmax = max(g0, g1)
+        dmin = margin = np.inf
+        cost = contact = False
+        n = 0
+        k = 0
+        while True:
+            if k == 0:
+                n, dmin, margin, cost, contact = _visit(
+                    b, i, jx * ny + jy, cstart, citems, hist, p, lo, hi, fr, zx, zy, x0, y0, Ri,
+                    di, g0, g1, diam, moving, cand, n, dmin, margin, cost, contact)
+            else:
+                for dx in range(-k, k + 1):
+                    cx = jx + dx
+                    if cx < 0 or cx >= nx:
+                        continue
+                    step = 1 if (dx == -k or dx == k) else 2 * k
+                    for dy in range(-k, k + 1, step):
+                        cy = jy + dy
+                        if cy < 0 or cy >= ny:
+                            continue
+                        n, dmin, margin, cost, contact = _visit(
+                            b, i, cx * ny + cy, cstart, citems, hist, p, lo, hi, fr, zx, zy,
+                            x0, y0, Ri, di, g0, g1, diam, moving, cand, n, dmin, margin, cost,
+                            contact)
+            lb = k * cell - eps  # the entities beyond ring k lie at least this far from z
+            if lb >= max(max(gate[i], dmin), margin + rmax) or k >= kmax:
+                break
+            k += 1
+        for a in range(1, n):  # the set in entity order (insertion sort: sets are small)
+            v = cand[a]
+            c = a - 1
+            while c >= 0 and cand[c] > v:
+                cand[c + 1] = cand[c]
+                c -= 1
+            cand[c + 1] = v
+        if n > C:
+            over[b] = max(over[b], n)
+        else:
+            for s in range(n):
+                nxt[b, i, s] = cand[s]
+            for s in range(n, C):
+                nxt[b, i, s] = -1
+        row = out_f[b, i]
+        row[F_DMIN], row[F_MARGIN] = dmin, margin
+        out_b[b, i, B_COST], out_b[b, i, B_CONTACT] = cost, contact
+
+
+@_inner
+def _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp, sens, lag_lo,
+           lag_frac, max_drops, weights, arena, draws_u, draws_turn, draws_g, draws_drop,
+           counter, p, rewards, out_f, out_b, old_id, old_est, old_drops):
+    """Stage 4 of world ``b`` (row ``q`` of given draws): each new slot's estimate (the delayed
+    centre, the noise of the draws — counter-based with ``counter`` —, quantisation, dropouts
+    against the held track of the same entity), then the tracking error, rewards (with
+    ``rewards``) and the termination flags."""
+    N, C, H = nb.shape[1], nb.shape[2], hist.shape[1]
+    if counter:
+        disc = gauss = dropping = False
+        for i in range(N):
+            disc = disc or sens[i, 0] > 0
+            gauss = gauss or sens[i, 1] > 0
+            dropping = dropping or sens[i, 4] > 0
+    else:
+        disc, gauss, dropping = draws_u.size > 0, draws_g.size > 0, draws_drop.size > 0
     for i in range(N):
         L, mu = vp[i, VP_L], vp[i, VP_MU]
+        for s in range(C):
+            old_id[s] = nb[b, i, s]
+            old_est[s, 0], old_est[s, 1] = est[b, i, s, 0], est[b, i, s, 1]
+            old_drops[s] = drops[b, i, s]
+        lo, hi, fr = (p - lag_lo[i]) % H, (p - lag_lo[i] - 1) % H, lag_frac[i]
+        j = 0
+        for s in range(C):
+            e = nxt[b, i, s]
+            if e < 0:
+                nb[b, i, s] = -1
+                est[b, i, s, 0] = est[b, i, s, 1] = 0.0
+                drops[b, i, s] = 0
+                sensed[b, i, s] = False
+                continue
+            while j < C and old_id[j] >= 0 and old_id[j] < e:
+                j += 1
+            had = j < C and old_id[j] == e
+            m1 = (1.0 - fr) * hist[b, lo, e, 0] + fr * hist[b, hi, e, 0]
+            m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
+            if disc:
+                if counter:
+                    u_, tr = _uniform(key[b], tick[b], i, e, 0), _uniform(key[b], tick[b], i, e, 1)
+                else:
+                    u_, tr = draws_u[q, i, s], draws_turn[q, i, s]
+                n1, n2 = _dnoise(sens[i, 0], u_, tr)
+                m1, m2 = m1 + n1, m2 + n2
+            if gauss:
+                if counter:
+                    g1, g2 = _normal(_uniform(key[b], tick[b], i, e, 2),
+                                     _uniform(key[b], tick[b], i, e, 3))
+                else:
+                    g1, g2 = draws_g[q, i, s, 0], draws_g[q, i, s, 1]
+                std = sens[i, 1]
+                c1, c2 = _cnoise(g1 * std, g2 * std, sens[i, 2] * std)
+                m1, m2 = m1 + c1, m2 + c2
+            m1, m2 = _quant(m1, sens[i, 3]), _quant(m2, sens[i, 3])
+            fresh = True
+            od = old_drops[j] if had else 0
+            if dropping:
+                dd = _uniform(key[b], tick[b], i, e, 4) if counter else draws_drop[q, i, s]
+                fresh = (not (dd < sens[i, 4])) or od >= max_drops[i] or not had
+            nb[b, i, s] = e
+            sensed[b, i, s] = True
+            if fresh:
+                est[b, i, s, 0], est[b, i, s, 1] = m1, m2
+                drops[b, i, s] = 0
+            else:
+                est[b, i, s, 0], est[b, i, s, 1] = old_est[j, 0], old_est[j, 1]
+                drops[b, i, s] = od + 1
         x = state[b, i]
         zx, zy = _front(x[0], x[1], x[2], L)
-        lo = (p - lag_lo[i]) % H
-        hi = (p - lag_lo[i] - 1) % H
-        fr = lag_frac[i]
         zd1, _, _ = _liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0], ref[b, i, 2, 0],
                           ref[b, i, 3, 0])
         zd2, _, _ = _liss(t[b], ref[b, i, 0, 1], ref[b, i, 1, 1], ref[b, i, 2, 1],
                           ref[b, i, 3, 1])
         ex, ey = zx - zd1, zy - zd2
-        dmin = np.inf
-        margin = np.inf
-        cost = contact = False
-        for e in range(E):
-            px, py = hist[b, p, e, 0], hist[b, p, e, 1]
-            ox, oy = zx - px, zy - py
-            dist = np.sqrt(ox * ox + oy * oy)
-            # the gate: the delayed noise-free centre within R (see the world's docstring)
-            m1 = (1.0 - fr) * hist[b, lo, e, 0] + fr * hist[b, hi, e, 0]
-            m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
-            sx, sy = zx - m1, zy - m2
-            inside = (np.sqrt(sx * sx + sy * sy) <= sens[i, 5]) and not_self[i, e]
-            sensed[b, i, e] = inside
-            if inside:  # only entities in range are measured
-                if draws_u.size:
-                    n1, n2 = _dnoise(sens[i, 0], draws_u[q, i, e], draws_turn[q, i, e])
-                    m1, m2 = m1 + n1, m2 + n2
-                if draws_g.size:
-                    std = sens[i, 1]
-                    g1, g2 = _cnoise(draws_g[q, i, e, 0] * std, draws_g[q, i, e, 1] * std,
-                                     sens[i, 2] * std)
-                    m1, m2 = m1 + g1, m2 + g2
-                m1, m2 = _quant(m1, sens[i, 3]), _quant(m2, sens[i, 3])
-                fresh = True
-                if draws_drop.size:
-                    fresh = ((not (draws_drop[q, i, e] < sens[i, 4]))
-                             or drops[b, i, e] >= max_drops[i] or not has_est[b, i, e])
-                if fresh:
-                    est[b, i, e, 0], est[b, i, e, 1] = m1, m2
-                    drops[b, i, e] = 0
-                else:
-                    drops[b, i, e] += 1
-            else:
-                drops[b, i, e] = 0
-            has_est[b, i, e] = inside
-            if not_self[i, e]:
-                dmin = min(dmin, dist)
-                margin = min(margin, dist - gr[i, e])
-                if dist < gr[i, e]:
-                    cost = True
-                cx_, cy_ = x[0] - px, x[1] - py
-                if np.sqrt(cx_ * cx_ + cy_ * cy_) < 0.5 * (vp[i, VP_D] + diam[e]):
-                    contact = True
         track = np.sqrt(ex * ex + ey * ey)
         row = out_f[b, i]
-        row[F_DMIN], row[F_MARGIN], row[F_TRACK] = dmin, margin, track
-        out_b[b, i, B_COST], out_b[b, i, B_CONTACT] = cost, contact
+        row[F_TRACK] = track
+        cost, contact = out_b[b, i, B_COST], out_b[b, i, B_CONTACT]
         if rewards:
             r1, r2, r3, r4 = _rewards(track, row[F_U], row[F_U + 1], mu, cost, contact,
                                       weights[0], weights[1], weights[2], weights[3])
@@ -708,9 +902,9 @@ def _sense(q, b, state, t, ref, hist, est, has_est, drops, sensed, vp, sens, lag
 
 
 @_stage
-def _observe(b, state, t, ref, est, sensed, oconsts, omoving, K, obs, taken, dist):
-    """Stage 4 of world ``b``: the observation rows (:mod:`.observations`)."""
-    N, E = est.shape[1], est.shape[2]
+def _observe(b, state, t, ref, nb, est, sensed, oconsts, omoving, K, obs, taken, dist):
+    """Stage 5 of world ``b``: the observation rows (:mod:`.observations`)."""
+    N, C = est.shape[1], est.shape[2]
     for i in range(N):
         x = state[b, i]
         L = oconsts[i, 4]
@@ -727,19 +921,19 @@ def _observe(b, state, t, ref, est, sensed, oconsts, omoving, K, obs, taken, dis
         row[O_V], row[O_OMEGA] = x[3], x[4]
         for c in range(4):  # k, mu_bar, G, kappa
             row[O_K + c] = oconsts[i, c]
-        for e in range(E):
-            taken[e] = False
-            if sensed[b, i, e]:
-                rx, ry = est[b, i, e, 0] - zx, est[b, i, e, 1] - zy
-                dist[e] = np.sqrt(rx * rx + ry * ry)
+        for s in range(C):
+            taken[s] = False
+            if sensed[b, i, s]:
+                rx, ry = est[b, i, s, 0] - zx, est[b, i, s, 1] - zy
+                dist[s] = np.sqrt(rx * rx + ry * ry)
             else:
-                dist[e] = np.inf
+                dist[s] = np.inf
         for j in range(K):
             base = O_NB + 4 * j
             best = -1
-            for e in range(E):  # the stable order: smallest distance, then index
-                if not taken[e] and sensed[b, i, e] and (best < 0 or dist[e] < dist[best]):
-                    best = e
+            for s in range(C):  # the stable order: smallest distance, then slot (entity)
+                if not taken[s] and sensed[b, i, s] and (best < 0 or dist[s] < dist[best]):
+                    best = s
             if best < 0:
                 row[base] = row[base + 1] = row[base + 2] = row[base + 3] = 0.0
                 continue
@@ -747,30 +941,38 @@ def _observe(b, state, t, ref, est, sensed, oconsts, omoving, K, obs, taken, dis
             row[base] = est[b, i, best, 0] - zx
             row[base + 1] = est[b, i, best, 1] - zy
             row[base + 2] = 1.0
-            row[base + 3] = 1.0 if omoving[best] else 0.0
+            row[base + 3] = 1.0 if omoving[nb[b, i, best]] else 0.0
 
 
 def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
     """Stages ``first … last`` (:data:`.consts.STAGES`) of the worlds ``idx``, world by world;
     returns ``(ptr, bad)``: the history's slot after the step and the number of vehicles whose
-    state is no longer finite. The arguments are those of :func:`.stages.run`."""
-    state, t, ref, obst, mover, hist, est, has_est, drops, sensed = st
+    state is no longer finite. A world whose search overflowed the slots (``over``) skips the
+    stages after it. The arguments are those of :func:`.stages.run`."""
+    state, t, tick, key, ref, obst, mover, hist, nb, est, drops, sensed, nxt, over = st
     action, torque, on, background, any_on, ptr, rewards = ctl
-    N, E = est.shape[1], est.shape[2]
-    (vp, sens, lag_lo, lag_frac, max_drops, gr, gR, gh, gK, not_self, diam, rule, dt,
-     substeps, arena, weights, eta, moving, cooperative) = _unpack(c, N, E)
-    draws_u, draws_turn, draws_g, draws_drop = dr
+    N, C, E = nb.shape[1], nb.shape[2], hist.shape[2]
+    (vp, sens, lag_lo, lag_frac, max_drops, lag_group, lag_rep, gr, gR, gh, gK, diam, rule, dt,
+     substeps, arena, weights, eta, moving, cooperative, reach, search) = _unpack(c, N, E)
+    draws_u, draws_turn, draws_g, draws_drop, counter = dr
     oconsts, omoving, K = oc
     H = hist.shape[1]
     p = (ptr + 1) % H if first <= 2 <= last else ptr
     W = idx.shape[0]
-    # Scratch of every world, allocated once per call (rows inside the loop): z_i − ẑ_e of
-    # one vehicle, its values (17), the CBF-QP's constraints and its solver's scratch, the
-    # observation's neighbour selection.
-    rel_all, val_all, dist_all = np.empty((W, E, 2)), np.empty((W, E)), np.empty((W, E))
-    q_all = np.empty((W, 4, E))
-    qm_all = np.empty((W, E), dtype=np.bool_)
-    taken_all = np.empty((W, E), dtype=np.bool_)
+    G = lag_rep.shape[0]
+    # Scratch of every world, allocated once per call (rows inside the loop): z_i − ẑ of one
+    # vehicle's slots, its values (17), the slots' constants, the CBF-QP's constraints and
+    # its solver's scratch, the observation's selection, the search's front points, shifts,
+    # radii and set, the sense stage's copy of a vehicle's old slots.
+    rel_all, val_all, dist_all = np.empty((W, C, 2)), np.empty((W, C)), np.empty((W, C))
+    slot_all = np.empty((W, 8, C))
+    q_all = np.empty((W, 4, C))
+    qm_all = np.empty((W, C), dtype=np.bool_)
+    taken_all = np.empty((W, C), dtype=np.bool_)
+    zf_all, shift_all, gate_all = np.empty((W, N, 2)), np.empty((W, G)), np.empty((W, N))
+    cand_all = np.empty((W, max(E, 1)), dtype=np.int64)
+    oid_all, oest_all = np.empty((W, C), dtype=np.int64), np.empty((W, C, 2))
+    odr_all = np.empty((W, C), dtype=np.int64)
     bad = 0
     for q in numba.prange(W):  # worlds are independent (threads when compiled parallel)
         b = idx[q]
@@ -778,18 +980,29 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
             _command(b, state, t, ref, est, sensed, action, torque, background, vp, out_f,
                      out_b)
         if first <= 1 <= last and any_on:
-            _filter(b, est, sensed, on, vp, gr, gR, gh, gK, rule, eta, moving, cooperative, fc,
-                    out_f, out_b, rel_all[q], val_all[q], q_all[q, 0], q_all[q, 1],
-                    q_all[q, 2], qm_all[q], q_all[q, 3])
+            _filter(b, nb, est, sensed, on, vp, gr, gR, gh, gK, rule, diam, eta, moving,
+                    cooperative, fc, out_f, out_b, rel_all[q], val_all[q], slot_all[q],
+                    q_all[q, 0], q_all[q, 1], q_all[q, 2], qm_all[q], q_all[q, 3])
+        bad_b = 0
         if first <= 2 <= last:
-            bad += _actuate(b, state, t, obst, mover, hist, torque, on, any_on, vp, dt,
-                            substeps, p, out_f, out_b)
+            bad_b = _actuate(b, state, t, tick, obst, mover, hist, torque, on, any_on, vp, dt,
+                             substeps, p, out_f, out_b)
+            bad += bad_b
+        if bad_b:  # the world raises FloatingPointError: nothing is sensed from it
+            continue
         if first <= 3 <= last:
-            _sense(q, b, state, t, ref, hist, est, has_est, drops, sensed, vp, sens, lag_lo,
-                   lag_frac, max_drops, gr, not_self, diam, weights, arena, draws_u, draws_turn,
-                   draws_g, draws_drop, p, rewards, out_f, out_b)
+            _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, lag_rep,
+                    gr, diam, moving, reach, search, p, out_f, out_b, zf_all[q], shift_all[q],
+                    gate_all[q], cand_all[q])
+            if over[b] > 0:  # the world grows the slots and runs the rest again
+                continue
         if first <= 4 <= last:
-            _observe(b, state, t, ref, est, sensed, oconsts, omoving, K, obs, taken_all[q],
+            _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp, sens,
+                   lag_lo, lag_frac, max_drops, weights, arena, draws_u, draws_turn, draws_g,
+                   draws_drop, counter, p, rewards, out_f, out_b, oid_all[q], oest_all[q],
+                   odr_all[q])
+        if first <= 5 <= last:
+            _observe(b, state, t, ref, nb, est, sensed, oconsts, omoving, K, obs, taken_all[q],
                      dist_all[q])
     return p, bad
 

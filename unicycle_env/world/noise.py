@@ -6,15 +6,18 @@ entity e it measures, the random part of the error model of vehicle i's
 angle) for the disc noise, a standard normal pair for the Gaussian noise (truncated by the
 world at ``noise_clip`` standard deviations), and a uniform draw in [0, 1) that loses the
 sample when below ``dropout_prob``. The delay and the quantisation are not random. A
-:class:`SensingNoise` supplies those draws (:class:`~unicycle_env.world.consts.StepDraws`); the
-world turns them into estimates, so whatever a noise returns, every estimate stays within the
-model's bound Δ (:meth:`~unicycle_env.sensing.SensingModel.error_bound`): the world refuses
-draws outside their ranges (``ValueError``).
+:class:`SensingNoise` supplies those draws (:class:`~unicycle_env.world.consts.StepDraws`), one
+per *slot* of the sets the search stage just found (:class:`SensingView`: which entity each
+slot holds, where it is); the world turns them into estimates, so whatever a noise returns,
+every estimate stays within the model's bound Δ (:meth:`~unicycle_env.sensing.SensingModel.
+error_bound`): the world refuses draws outside their ranges (``ValueError``).
 
-:class:`RandomNoise` (the default) draws from the env's generator in a fixed order, whatever
-the geometry; it runs inside the world's compiled step. A noise with ``geometric = True`` sees
-the geometry of the update it draws for (:class:`SensingView`: the front points after the
-move and the delayed centres the vehicles measure) — the adversary's worst case
+:class:`RandomNoise` (the default) is counter-based: each draw is a pure function of the
+world's key (drawn from the env's generator at the reset), the step, the vehicle, the entity
+and the channel (:func:`unicycle_env.sensing.counter_uniform_terms`), so a pair's noise does not
+depend on the geometry, on which other pairs are sensed, on the search or on the backend; it
+runs inside the world's compiled step. Any other noise runs its Python ``draws`` between two
+compiled calls, after the search — the adversary's worst case
 (:class:`unicycle_env.train.adversary.WorstCaseNoise`) is one. Writing one::
 
     from unicycle_env.world import RandomNoise, SensingNoise, World
@@ -30,40 +33,49 @@ move and the delayed centres the vehicles measure) — the adversary's worst cas
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
+from ..sensing import counter_uniform_terms, normal_pair_terms
 from .consts import StepDraws
 
-__all__ = ["SensingNoise", "RandomNoise", "SensingView", "check_draws", "random_draws",
-           "random_draws_each"]
+__all__ = ["SensingNoise", "RandomNoise", "SensingView", "check_draws", "counter_draws",
+           "empty_draws"]
 
 _NONE3, _NONE4 = np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 2))  # a noise source that is off
 
 
 class SensingView:
-    """What a noise may read of one sensing update of ``n`` worlds (read-only arrays).
+    """What a noise may read of one sensing update of ``n`` worlds (read-only arrays), per
+    slot of the sets the search found (slots ``0 … k−1`` of a vehicle hold its k sensed
+    entities in increasing index, the others −1; a draw for an empty slot is not used).
 
     Attributes:
-        shape: ``(n, N, E)``: worlds, vehicles, entities.
+        shape: ``(n, N, C)``: worlds, vehicles, slots.
         sources: ``(disc, gauss, dropout)``: which error sources are on (some vehicle has a
             positive ``noise_radius``, ``noise_std``, ``dropout_prob``); a draw is an empty
             array for a source that is off.
         noise_radius, noise_std, noise_clip, dropout: ``(N,)`` the vehicles' sensing models.
+        entities: ``(n, N, C)`` the entity of each slot (−1: empty).
+        keys: ``(n,)`` uint64 the worlds' noise keys; ticks: ``(n,)`` their step counters
+            (what :class:`RandomNoise` draws from).
         front_points: ``(n, N, 2)`` the front points z_i at the update [m].
-        delayed_centres: ``(n, N, E, 2)`` the entities' centres z_e^c(t − T_i) the vehicles
-            measure (before the noise) [m].
+        delayed_centres: ``(n, N, C, 2)`` the slots' entity centres z_e^c(t − T_i) the
+            vehicles measure (before the noise; 0 in empty slots) [m].
     """
 
     def __init__(self, world: Any, idx: np.ndarray, p: int) -> None:
         # world: the World (not imported: unicycle_env.world.world imports this module)
         self._world, self._idx, self._p = world, idx, p
-        self.shape = (len(idx), world.N, world.E)
+        self.entities = world._next[idx]
+        self.entities.flags.writeable = False
+        self.shape = self.entities.shape
         self.sources = world._sources
         self.noise_radius, self.noise_std = world.noise_radius, world.noise_std
         self.noise_clip, self.dropout = world.noise_clip, world.dropout
+        self.keys, self.ticks = world.key[idx], world.tick[idx]
+        self.keys.flags.writeable = self.ticks.flags.writeable = False
 
     @property
     def front_points(self) -> np.ndarray:
@@ -74,22 +86,25 @@ class SensingView:
 
     @property
     def delayed_centres(self) -> np.ndarray:
-        """``(n, N, E, 2)`` the entities' centres z_e^c(t − T_i) the vehicles measure, before
-        the noise [m] (read-only)."""
-        out = self._world.delayed_centres(self._idx, self._p)
+        """``(n, N, C, 2)`` the slots' entity centres z_e^c(t − T_i) the vehicles measure,
+        before the noise [m] (read-only; 0 in empty slots)."""
+        w, e = self._world, self.entities
+        hist = w.hist[self._idx]
+        H = hist.shape[1]
+        lo = ((self._p - w._lag_lo) % H)[None, :, None]
+        hi = ((self._p - w._lag_lo - 1) % H)[None, :, None]
+        f = w._lag_frac[None, :, None, None]
+        rows = np.arange(len(self._idx))[:, None, None]
+        ee = np.maximum(e, 0)
+        out = (1.0 - f) * hist[rows, lo, ee] + f * hist[rows, hi, ee]
+        out = np.where((e >= 0)[..., None], out, 0.0)
         out.flags.writeable = False
         return out
 
 
 class SensingNoise:
-    """Base class of the sensing noise hooks (see the module docstring).
-
-    Subclasses implement :meth:`draws`. ``geometric``: whether the draws depend on the
-    geometry (the world then draws after the move, between two compiled calls); a noise that
-    does not read ``view.front_points`` or ``view.delayed_centres`` leaves it False.
-    """
-
-    geometric: bool = False
+    """Base class of the sensing noise hooks (see the module docstring). Subclasses implement
+    :meth:`draws`; the world calls it after the search stage of every sensing update."""
 
     def draws(self, rng: np.random.Generator, view: SensingView) -> StepDraws:
         """The draws of one sensing update of ``view.shape`` from ``rng`` (the env's
@@ -101,49 +116,30 @@ class SensingNoise:
 
 
 class RandomNoise(SensingNoise):
-    """The sensing models' random errors, drawn from the generator in a fixed order (the disc
-    noise's radius and angle draws in one call, Gaussian pairs, dropout draws; nothing for a
-    source that is off), so the generator's stream does not depend on the geometry."""
+    """The sensing models' random errors, counter-based (module docstring): the built-in
+    noise, drawn inside the world's sense stage. :meth:`draws` gives the same numbers as
+    arrays (for a noise that modifies them)."""
 
     def draws(self, rng: np.random.Generator, view: SensingView) -> StepDraws:
-        """:func:`random_draws` of ``view.shape`` for the sources that are on."""
-        return StepDraws(*random_draws(rng, view.shape, view.sources))
+        """The counter-based draws of ``view``'s slots for the sources that are on (``rng``
+        is not read: the worlds' keys were drawn from it at the reset)."""
+        disc, gauss, drop = view.sources
+        e = np.maximum(view.entities, 0)
+        key = view.keys[:, None, None]
+        tick = np.broadcast_to(view.ticks[:, None, None], e.shape)
+        i = np.arange(e.shape[1])[None, :, None]
+
+        def draw(ch: int) -> np.ndarray:
+            return np.asarray(counter_uniform_terms(key, tick, i, e, ch))
+
+        return StepDraws(draw(0) if disc else _NONE3, draw(1) if disc else _NONE3,
+                         np.stack(normal_pair_terms(draw(2), draw(3)), axis=-1) if gauss
+                         else _NONE4, draw(4) if drop else _NONE3)
 
 
-def random_draws(rng: np.random.Generator, shape: tuple, sources: tuple) -> tuple:
-    """:class:`RandomNoise`'s draws for ``shape`` ``(n, N, E)`` and the ``sources`` that are
-    on, as a plain tuple in :class:`~.consts.StepDraws`' order."""
-    disc, gauss, drop = sources
-    if disc:  # radius and angle draws in one call (the angles rng.uniform(-pi, pi)'s)
-        raw = rng.random((2,) + shape)
-        u, turn = raw[0], raw[1]
-    else:
-        u, turn = _NONE3, _NONE3
-    return (u, turn, rng.standard_normal(shape + (2,)) if gauss else _NONE4,
-            rng.random(shape) if drop else _NONE3)
-
-
-def random_draws_each(rngs: Sequence[np.random.Generator], idx: Sequence[int] | np.ndarray,
-                      shape: tuple, sources: tuple) -> tuple:
-    """:func:`random_draws` of worlds ``idx``, world ``b`` from its own generator ``rngs[b]``
-    (``shape`` ``(N, E)``): the same numbers, in the same order per generator, as a call of
-    :func:`random_draws` per world with ``(1, N, E)``, written into one array per source."""
-    disc, gauss, drop = sources
-    n = len(idx)
-    raw = np.empty((n, 2) + shape) if disc else _NONE3  # (not read when the source is off)
-    g = np.empty((n,) + shape + (2,)) if gauss else _NONE4
-    d = np.empty((n,) + shape) if drop else _NONE3
-    for j, b in enumerate(idx):
-        r = rngs[b]
-        if disc:
-            r.random(out=raw[j])
-        if gauss:
-            r.standard_normal(out=g[j])
-        if drop:
-            r.random(out=d[j])
-    if disc:
-        return (np.ascontiguousarray(raw[:, 0]), np.ascontiguousarray(raw[:, 1]), g, d)
-    return (_NONE3, _NONE3, g, d)
+def counter_draws() -> StepDraws:
+    """The built-in noise's draws as the stages take them: no arrays, ``counter`` set."""
+    return StepDraws(_NONE3, _NONE3, _NONE4, _NONE3, True)
 
 
 def empty_draws() -> StepDraws:
@@ -156,12 +152,13 @@ def check_draws(draws: object, view: SensingView, who: str) -> StepDraws:
     each source's array of shape ``view.shape`` (``(…, 2)`` for the Gaussian pairs) when the
     source is on, empty when off; ``u``, ``turn`` and ``drop`` in [0, 1], everything
     finite."""
-    if not (isinstance(draws, tuple) and len(draws) == 4):
-        raise ValueError(f"{who} must return a StepDraws (u, turn, gauss, drop), got "
+    if not (isinstance(draws, tuple) and (len(draws) == 4 or (
+            isinstance(draws, StepDraws) and not draws.counter))):
+        raise ValueError(f"{who} must return a StepDraws (u, turn, gauss, drop) of arrays, got "
                          f"{type(draws).__name__}")
     shape = view.shape
     out = []
-    for name, arr, on, want in zip(StepDraws._fields, draws, view.sources[:1] * 2
+    for name, arr, on, want in zip(StepDraws._fields[:4], draws[:4], view.sources[:1] * 2
                                    + view.sources[1:], (shape, shape, shape + (2,), shape),
                                    strict=True):
         a = np.asarray(arr)
@@ -182,4 +179,4 @@ def check_draws(draws: object, view: SensingView, who: str) -> StepDraws:
             raise ValueError(f"{who}: {name} must lie in [0, 1] (the model's bound Δ holds only "
                              f"there), got [{a.min()}, {a.max()}]")
         out.append(a)
-    return StepDraws(*out)
+    return StepDraws(out[0], out[1], out[2], out[3])

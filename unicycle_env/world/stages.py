@@ -21,7 +21,13 @@ from unicycle_env.safety.base import intervention_terms
 from .. import dynamics as dyn
 from ..actions import disc_scale, disc_to_square, square_to_disc
 from ..rewards import reward_terms
-from ..sensing import clip_norm_terms, disc_noise_terms, quantize_terms
+from ..sensing import (
+    clip_norm_terms,
+    counter_uniform_terms,
+    disc_noise_terms,
+    normal_pair_terms,
+    quantize_terms,
+)
 from ..tracking import tracking_law
 from ..trajectories import lissajous
 from .columns import (
@@ -50,6 +56,7 @@ from .columns import (
     F_ZDOT,
 )
 from .consts import (
+    GRID_CELLS_PER_ENTITY,
     VP_D,
     VP_G,
     VP_J,
@@ -71,7 +78,7 @@ if TYPE_CHECKING:
     from .consts import StepControl, StepDraws, StepState
 
 __all__ = ["run", "filter_epilogue", "nominal_inputs", "nearest_estimates", "delayed_centres",
-           "Params"]
+           "grid_geometry", "Params"]
 
 
 class Params:
@@ -98,10 +105,11 @@ def nominal_inputs(state: np.ndarray, action: np.ndarray, torque: np.ndarray,
 
 
 def nearest_estimates(z: np.ndarray, est: np.ndarray, sensed: np.ndarray) -> np.ndarray:
-    """``(W, N)`` nearest estimated distance ‖z_i − ẑ_e‖ over sensed entities [m] (inf when
-    nothing is sensed)."""
-    rel = np.linalg.norm(z[:, :, None, :] - est, axis=-1)
-    return np.where(sensed, rel, np.inf).min(axis=-1, initial=np.inf)
+    """``(W, N)`` nearest estimated distance ‖z_i − ẑ_e‖ over the sensed slots [m] (inf when
+    nothing is sensed); ``est`` ``(W, N, C, 2)``, ``sensed`` ``(W, N, C)``."""
+    rel = z[:, :, None, :] - est
+    d = np.sqrt(rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1])
+    return np.where(sensed, d, np.inf).min(axis=-1, initial=np.inf)
 
 
 def delayed_centres(hist: np.ndarray, p: int, lag_lo: np.ndarray,
@@ -181,6 +189,7 @@ def _actuate(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p:
     out_b[idx, :, B_SAT] = np.any(np.abs(requested) > p.M[:, None], axis=-1)
     st.state[idx] = nxt
     st.t[idx] = st.t[idx] + K.dt
+    st.tick[idx] = st.tick[idx] + 1
     t = st.t[idx]
     parts = [nxt[..., :2], st.obst[idx]]
     if st.mover.shape[1]:
@@ -191,67 +200,232 @@ def _actuate(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p:
     return int((~np.isfinite(nxt).all(axis=-1)).sum())
 
 
+def grid_geometry(centres: np.ndarray, z: np.ndarray, radius: np.ndarray, E: int,
+                  grid: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The search grid of each world: ``(origin (W, 2), cell (W,), dims (W, 2), eps (W,))``
+    over the bounding box of the entity centres ``(W, E, 2)`` and front points ``(W, N, 2)``:
+    cell side the larger of the largest search ``radius`` ``(W,)`` [m] and the side that keeps
+    at most :data:`GRID_CELLS_PER_ENTITY`·E cells; one cell when ``grid`` is False (the
+    all-pairs search). ``eps`` [m] bounds the rounding of a cell assignment (what the ring
+    bounds give away)."""
+    lo = np.minimum(centres.min(axis=1, initial=np.inf), z.min(axis=1))
+    hi = np.maximum(centres.max(axis=1, initial=-np.inf), z.max(axis=1))
+    ext = (hi - lo).max(axis=-1)
+    eps = 1e-9 * (1.0 + ext + np.abs(lo).max(axis=-1) + np.abs(hi).max(axis=-1))
+    side = np.ceil(np.sqrt(GRID_CELLS_PER_ENTITY * max(E, 1)))
+    cell = np.maximum(np.maximum(radius, ext / side), 1e-9)
+    if grid:
+        dims = np.floor((hi - lo) / cell[:, None]).astype(np.int64) + 1
+    else:
+        dims = np.ones((len(cell), 2), dtype=np.int64)
+    return lo, cell, dims, eps
+
+
+def _cells(pos: np.ndarray, lo: np.ndarray, cell: np.ndarray, dims: np.ndarray) -> np.ndarray:
+    """``(..., 2)`` int64 cell coordinates of points ``pos`` ``(W, K, 2)`` (clipped into the
+    grid: a rounding at the box's edge)."""
+    c = np.floor((pos - lo[:, None]) / cell[:, None, None]).astype(np.int64)
+    return np.clip(c, 0, dims[:, None] - 1)
+
+
+def _search(idx: np.ndarray, st: StepState, K: StepConsts, p: Params, ptr: int,
+            out_f: np.ndarray, out_b: np.ndarray) -> None:
+    """Stage 3 (:func:`.kernels._search`): the new sensed sets into ``st.next`` and the
+    true-distance measurements, by rings of grid cells around each front point until every
+    entity that can matter was seen.
+
+    Per vehicle i: entity e (not itself) is sensed iff ``‖z_i − z_e^c(t − T_i)‖ <= R_i``
+    (the delayed centre, interpolated in the history); the present centres are within
+    ``D_i = max_e ‖z_e^c(t) − z_e^c(t − T_i)‖`` of the delayed ones, so the rings reach
+    ``R_i + D_i`` of the present centres, the contact reach ``L_i + (d_i + max d_e)/2``, and
+    far enough to settle the nearest entity (``min_distance``) and the smallest margin
+    ``‖z_i − z_e^c‖ − r_ie`` exactly. A set larger than the slots (C) is not written: the
+    world's ``over`` holds its size and the world grows the slots and searches again."""
+    W, N, C = len(idx), st.nb.shape[1], st.nb.shape[2]
+    E = st.hist.shape[2]
+    H = st.hist.shape[1]
+    x = st.state[idx]
+    z = dyn.front_point(x, p.L)
+    hist = st.hist[idx]
+    cen = hist[:, ptr]  # (W, E, 2) the present centres
+    R = K.sens[:, 5]
+    kind = K.moving.astype(np.int64)
+    gr_e = K.gain_r[:, kind]  # (N, E)
+    rmax = K.gain_r.max(axis=1)
+    lo_i, hi_i = (ptr - K.lag_lo) % H, (ptr - K.lag_lo - 1) % H
+    f = K.lag_frac
+    # D_i: how far the delayed centres a vehicle measures lie from the present ones
+    shift = np.zeros((W, N))
+    for g, j in enumerate(K.lag_rep.tolist()):
+        m = (1.0 - f[j]) * hist[:, lo_i[j]] + f[j] * hist[:, hi_i[j]]
+        dx, dy = cen[..., 0] - m[..., 0], cen[..., 1] - m[..., 1]
+        shift[:, K.lag_group == g] = np.sqrt(dx * dx + dy * dy).max(axis=1, initial=0.0)[:, None]
+    gate = R[None] + shift
+    gate = gate + 1e-9 * (1.0 + gate + np.abs(z).max(axis=-1))
+    reach = np.maximum(gate, K.reach[None])  # (W, N) every pair within must be seen
+    lo, cell, dims, eps = grid_geometry(cen, z, reach.max(axis=1), E, bool(K.search))
+    ce = _cells(cen, lo, cell, dims)  # (W, E, 2)
+    ncell = dims[:, 0] * dims[:, 1]
+    base = np.concatenate([[0], np.cumsum(ncell)[:-1]])
+    gid = (base[:, None] + ce[..., 0] * dims[:, 1:2] + ce[..., 1]).ravel()
+    order = np.argsort(gid, kind="stable")  # entities by cell, then index
+    sorted_gid = gid[order]
+    ent = order % E
+    zc = _cells(z, lo, cell, dims)  # (W, N, 2)
+    Q = W * N
+    qw = np.repeat(np.arange(W), N)
+    qi = np.tile(np.arange(N), W)
+    zq, xq = z.reshape(Q, 2), x.reshape(Q, 5)
+    dmin = np.full(Q, np.inf)
+    margin = np.full(Q, np.inf)
+    cost = np.zeros(Q, dtype=bool)
+    contact = np.zeros(Q, dtype=bool)
+    gates_q, gates_e = [], []
+    active = np.arange(Q)
+    k = 0
+    while active.size:
+        if k == 0:
+            off = np.zeros((1, 2), dtype=np.int64)
+        else:
+            r_ = np.arange(-k, k + 1)
+            off = np.array([(a, b) for a in r_ for b in r_ if max(abs(a), abs(b)) == k],
+                           dtype=np.int64)
+        aw = qw[active]
+        cx = zc.reshape(Q, 2)[active, None, 0] + off[None, :, 0]
+        cy = zc.reshape(Q, 2)[active, None, 1] + off[None, :, 1]
+        ok = (cx >= 0) & (cy >= 0) & (cx < dims[aw, None, 0]) & (cy < dims[aw, None, 1])
+        g = base[aw, None] + cx * dims[aw, None, 1] + cy
+        start = np.searchsorted(sorted_gid, g, side="left")
+        count = np.where(ok, np.searchsorted(sorted_gid, g, side="right") - start, 0)
+        n = count.ravel()
+        rows = np.repeat(np.repeat(active, len(off)), n)
+        first = np.repeat(start.ravel(), n)
+        within = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+        pos = first + within
+        e = ent[pos]
+        i = qi[rows]
+        keep = e != i  # never itself (vehicles are the entities 0 … N−1)
+        rows, e, i = rows[keep], e[keep], i[keep]
+        w = qw[rows]
+        ox, oy = zq[rows, 0] - cen[w, e, 0], zq[rows, 1] - cen[w, e, 1]
+        dist = np.sqrt(ox * ox + oy * oy)
+        np.minimum.at(dmin, rows, dist)
+        r_ie = gr_e[i, e]
+        np.minimum.at(margin, rows, dist - r_ie)
+        cost[rows[dist < r_ie]] = True
+        bx, by = xq[rows, 0] - cen[w, e, 0], xq[rows, 1] - cen[w, e, 1]
+        touch = np.sqrt(bx * bx + by * by) < 0.5 * (K.vp[i, VP_D] + K.diam[e])
+        contact[rows[touch]] = True
+        fi = f[i]
+        m1 = (1.0 - fi) * hist[w, lo_i[i], e, 0] + fi * hist[w, hi_i[i], e, 0]
+        m2 = (1.0 - fi) * hist[w, lo_i[i], e, 1] + fi * hist[w, hi_i[i], e, 1]
+        sx, sy = zq[rows, 0] - m1, zq[rows, 1] - m2
+        inside = np.sqrt(sx * sx + sy * sy) <= R[i]
+        gates_q.append(rows[inside])
+        gates_e.append(e[inside])
+        # Entities beyond ring k lie at least k·cell from z (less the rounding eps).
+        lb = k * cell[qw[active]] - eps[qw[active]]
+        need = np.maximum(np.maximum(reach.ravel()[active], dmin[active]),
+                          margin[active] + rmax[qi[active]])
+        done = (lb >= need) | (k >= dims[qw[active]].max(axis=-1))
+        active = active[~done]
+        k += 1
+    gq = np.concatenate(gates_q) if gates_q else np.zeros(0, np.int64)
+    ge = np.concatenate(gates_e) if gates_e else np.zeros(0, np.int64)
+    o = np.argsort(gq * E + ge, kind="stable")
+    gq, ge = gq[o], ge[o]
+    n_q = np.bincount(gq, minlength=Q)
+    slot = np.arange(gq.size) - np.repeat(np.cumsum(n_q) - n_q, n_q)
+    big = n_q.reshape(W, N).max(axis=1, initial=0)
+    st.over[idx] = np.where(big > C, big, 0)
+    fits = n_q[gq] <= C
+    nxt = np.full((W, N, C), -1, dtype=np.int64)
+    nxt[qw[gq[fits]], qi[gq[fits]], slot[fits]] = ge[fits]
+    st.next[idx] = np.where((n_q.reshape(W, N) > C)[..., None], st.next[idx], nxt)
+    out_f[idx, :, F_DMIN] = dmin.reshape(W, N)
+    out_f[idx, :, F_MARGIN] = margin.reshape(W, N)
+    out_b[idx, :, B_COST] = cost.reshape(W, N)
+    out_b[idx, :, B_CONTACT] = contact.reshape(W, N)
+
+
 def _sense(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p: Params, ptr: int,
            dr: StepDraws, out_f: np.ndarray, out_b: np.ndarray) -> None:
-    """Stage 3 (:func:`.kernels._sense`)."""
+    """Stage 4 (:func:`.kernels._sense`): the estimates of the new sets (``st.next``), merged
+    with the held tracks (``st.nb``), then the tracking error, rewards and termination."""
+    W, N, C = len(idx), st.nb.shape[1], st.nb.shape[2]
+    E, H = st.hist.shape[2], st.hist.shape[1]
     state = st.state[idx]
     z = dyn.front_point(state, p.L)
     hist = st.hist[idx]
-    meas = delayed_centres(hist, ptr, K.lag_lo, K.lag_frac)
     sens = K.sens
-    R, radius, std, clip, quant, dropout = (sens[:, 5], sens[:, 0], sens[:, 1], sens[:, 2],
-                                            sens[:, 3], sens[:, 4])
-    # The gate: the delayed noise-free centre z_e^c(t − T_i) within R_i of z_i(t), the
-    # position the measurement reports (the world's module docstring, "Sensing").
-    dist = np.linalg.norm(z[:, :, None, :] - meas, axis=-1)
-    sensed = (dist <= R[None, :, None]) & K.not_self[None]
-    if dr.u.size:
-        nx, ny = disc_noise_terms(radius[None, :, None], dr.u, dr.turn)
+    radius, std, clip, quant, dropout = sens[:, 0], sens[:, 1], sens[:, 2], sens[:, 3], sens[:, 4]
+    nxt, old = st.next[idx], st.nb[idx]
+    sensed = nxt >= 0
+    # The held track of each new slot's entity (both rows in increasing entity order).
+    rowid = np.arange(W * N).reshape(W, N, 1) * (E + 1)
+    old_key = np.where(old >= 0, rowid + old, rowid + E).ravel()
+    new_key = np.where(sensed, rowid + nxt, rowid + E).ravel()
+    at = np.minimum(np.searchsorted(old_key, new_key), old_key.size - 1)
+    had = (old_key[at] == new_key).reshape(W, N, C) & sensed
+    old_est = st.est[idx].reshape(-1, 2)[at].reshape(W, N, C, 2)
+    old_drops = st.drops[idx].ravel()[at].reshape(W, N, C)
+    e = np.maximum(nxt, 0)
+    ii = np.arange(N)[None, :, None]
+    wi = np.arange(W)[:, None, None]
+    lo_i, hi_i = ((ptr - K.lag_lo) % H)[None, :, None], ((ptr - K.lag_lo - 1) % H)[None, :, None]
+    fr = K.lag_frac[None, :, None, None]
+    meas = (1.0 - fr) * hist[wi, lo_i, e] + fr * hist[wi, hi_i, e]
+    if dr.counter:
+        key = st.key[idx][:, None, None]
+        tick = np.broadcast_to(st.tick[idx][:, None, None], e.shape)
+
+        def draw(ch: int) -> np.ndarray:
+            return np.asarray(counter_uniform_terms(key, tick, ii, e, ch))
+
+        u, turn = (draw(0), draw(1)) if np.any(radius > 0) else (None, None)
+        gauss = (np.stack(normal_pair_terms(draw(2), draw(3)), axis=-1) if np.any(std > 0)
+                 else None)
+        drop = draw(4) if np.any(dropout > 0) else None
+    else:
+        u, turn = (dr.u, dr.turn) if dr.u.size else (None, None)
+        gauss = dr.gauss if dr.gauss.size else None
+        drop = dr.drop if dr.drop.size else None
+    if u is not None and turn is not None:
+        nx, ny = disc_noise_terms(radius[None, :, None], u, turn)
         meas = meas + np.stack([nx, ny], axis=-1)
-    if dr.gauss.size:
+    if gauss is not None:
         s = std[None, :, None]
-        gx, gy = clip_norm_terms(dr.gauss[..., 0] * s, dr.gauss[..., 1] * s,
-                                 clip[None, :, None] * s)
+        gx, gy = clip_norm_terms(gauss[..., 0] * s, gauss[..., 1] * s, clip[None, :, None] * s)
         meas = meas + np.stack([gx, gy], axis=-1)
     meas = np.asarray(quantize_terms(meas, quant[None, :, None, None]))
-    has_est, drops = st.has_est[idx], st.drops[idx]
-    fresh = np.ones(meas.shape[:-1], dtype=bool)
-    if dr.drop.size:
-        lost = dr.drop < dropout[None, :, None]
-        forced = drops >= K.max_drops[None, :, None]
-        fresh = ~lost | forced | ~has_est
+    fresh = np.ones(sensed.shape, dtype=bool)
+    if drop is not None:
+        lost = drop < dropout[None, :, None]
+        forced = old_drops >= K.max_drops[None, :, None]
+        fresh = ~lost | forced | ~had
     # Only entities in range are measured; out of range a track is dropped, so the first
     # sample after entering range is always received.
-    st.est[idx] = np.where((fresh & sensed)[..., None], meas, st.est[idx])
-    st.drops[idx] = np.where(sensed & ~fresh, drops + 1, 0)
-    st.has_est[idx] = sensed
+    st.est[idx] = np.where((fresh & sensed)[..., None], meas,
+                           np.where(sensed[..., None], old_est, 0.0))
+    st.drops[idx] = np.where(sensed & ~fresh, old_drops + 1, 0)
+    st.nb[idx] = nxt
     st.sensed[idx] = sensed
-    # The measurements, at the present centres (true positions, for metrics only).
-    centres = hist[:, ptr]
-    off = np.linalg.norm(z[:, :, None, :] - centres[:, None], axis=-1)
-    dist = np.where(K.not_self[None], off, np.inf)
     t = st.t[idx]
     ref = st.ref[idx]
     z_d = lissajous(t[:, None], ref[:, :, 0], ref[:, :, 1], ref[:, :, 2], ref[:, :, 3])[0]
-    track = np.linalg.norm(z - z_d, axis=-1)
-    cdist = np.linalg.norm(state[:, :, None, :2] - centres[:, None], axis=-1)
-    touch = cdist < 0.5 * (K.vp[:, VP_D][:, None] + K.diam[None, :])
-    contact = np.any(touch & K.not_self[None], axis=-1)
-    cost = np.any(dist < K.gain_r[None], axis=-1)
-    out_f[idx, :, F_DMIN] = dist.min(axis=-1, initial=np.inf)
-    out_f[idx, :, F_MARGIN] = (dist - K.gain_r[None]).min(axis=-1, initial=np.inf)
+    dz = z - z_d
+    track = np.sqrt(dz[..., 0] * dz[..., 0] + dz[..., 1] * dz[..., 1])
+    cost, contact = out_b[idx, :, B_COST], out_b[idx, :, B_CONTACT]
     out_f[idx, :, F_TRACK] = track
-    out_b[idx, :, B_COST] = cost
-    out_b[idx, :, B_CONTACT] = contact
     arena_out = np.any(np.abs(z) > K.arena, axis=-1)
     speed_out = ((np.abs(state[..., 3]) > K.vp[:, VP_VLIM])
                  | (np.abs(state[..., 4]) > K.vp[:, VP_WLIM]))
     out_b[idx, :, B_ARENA], out_b[idx, :, B_SPEED] = arena_out, speed_out
     out_b[idx, :, B_TERM] = contact | arena_out | speed_out
     if ctl.rewards:
-        u = out_f[idx, :, F_U:F_U + 2]
+        u_ = out_f[idx, :, F_U:F_U + 2]
         w = K.weights
-        terms = reward_terms(track, u[..., 0], u[..., 1], p.mu_bar, cost, contact, w[0], w[1],
+        terms = reward_terms(track, u_[..., 0], u_[..., 1], p.mu_bar, cost, contact, w[0], w[1],
                              w[2], w[3])
         for j, term in enumerate(terms):
             out_f[idx, :, F_REWARD + j] = term
@@ -259,7 +433,7 @@ def _sense(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p: P
 
 
 def _observe(idx: np.ndarray, st: StepState, oc: tuple, obs: np.ndarray) -> None:
-    """Stage 4 (:func:`.kernels._observe`): the rows of
+    """Stage 5 (:func:`.kernels._observe`): the rows of
     :class:`~unicycle_env.world.observations.ObservationLayout`."""
     oconsts, omoving, n_nb = oc
     x = st.state[idx]
@@ -273,13 +447,14 @@ def _observe(idx: np.ndarray, st: StepState, oc: tuple, obs: np.ndarray) -> None
     parts = [z - z_d, zd_d, zdd_d, dyn.front_velocity(x, L), np.cos(x[..., 2:3]),
              np.sin(x[..., 2:3]), x[..., 3:5], const]
     if n_nb:
-        est, sensed = st.est[idx], st.sensed[idx]
+        est, sensed, nb = st.est[idx], st.sensed[idx], st.nb[idx]
         rel = est - z[:, :, None, :]
-        dist = np.where(sensed, np.linalg.norm(rel, axis=-1), np.inf)
-        order = np.argsort(dist, axis=-1, kind="stable")[..., :n_nb]
+        dist = np.where(sensed, np.sqrt(rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1]),
+                        np.inf)
+        order = np.argsort(dist, axis=-1, kind="stable")[..., :n_nb]  # ties: entity order
         sel_rel = np.take_along_axis(rel, order[..., None], axis=-2)
         present = np.take_along_axis(sensed, order, axis=-1)
-        moving = omoving[order] & present
+        moving = omoving[np.maximum(np.take_along_axis(nb, order, axis=-1), 0)] & present
         sel_rel = np.where(present[..., None], sel_rel, 0.0)
         nb = np.concatenate([sel_rel, present[..., None], moving[..., None]], axis=-1)
         if nb.shape[2] < n_nb:
@@ -311,36 +486,56 @@ def run(first: int, last: int, idx: np.ndarray, st: tuple, ctl: tuple, c: tuple,
         obs: np.ndarray) -> tuple[int, int]:
     """Stages ``first … last`` of :data:`.consts.STAGES` for the worlds ``idx`` (int64
     indices), in numpy; returns ``(ptr, bad)``: the history's slot after the step and the
-    number of vehicles whose state is no longer finite.
+    number of vehicles whose state is no longer finite. A world whose search found a set
+    larger than the slots (``st.over``) skips the stages after the search (the world grows
+    the slots and runs them again).
 
     Args:
         st: the world's :class:`~.consts.StepState` (a tuple in its field order), updated in
             place; ctl: the :class:`~.consts.StepControl`; c: the packed constants
             (:func:`~.consts.pack_consts`); fc: the built-in filter's options (unused: in numpy
             stage 1 is the filter's own ``filter``, which the world runs between two calls,
-            and nothing here); dr: the
-            :class:`~.consts.StepDraws` of the sensing update, one row per world of ``idx``;
-            out_f, out_b: the step's columns (:mod:`.columns`), written for the worlds
-            ``idx``; oc: the observation's constants ``(consts (N, 5), moving (E,), K)``; obs:
-            ``(B, N, D)`` float32 observations, written by stage 4.
+            and nothing here); dr: the :class:`~.consts.StepDraws` of the sensing update (one
+            row per world of ``idx``, or ``counter``); out_f, out_b: the step's columns
+            (:mod:`.columns`), written for the worlds ``idx``; oc: the observation's constants
+            ``(consts (N, 5), moving (E,), K)``; obs: ``(B, N, D)`` float32 observations,
+            written by the observe stage.
     """
-    from .consts import StepControl, StepDraws, StepState
+    from .consts import (
+        S_ACTUATE,
+        S_COMMAND,
+        S_OBSERVE,
+        S_SEARCH,
+        S_SENSE,
+        StepControl,
+        StepDraws,
+        StepState,
+    )
 
     st, ctl, dr = StepState(*st), StepControl(*ctl), StepDraws(*dr)
-    N, E = st.est.shape[1], st.est.shape[2]
+    N, E = st.nb.shape[1], st.hist.shape[2]
     K = StepConsts(*unpack_consts(c, N, E))
     p = Params(K.vp)
-    ptr = (ctl.ptr + 1) % st.hist.shape[1] if first <= 2 <= last else ctl.ptr
+    ptr = (ctl.ptr + 1) % st.hist.shape[1] if first <= S_ACTUATE <= last else ctl.ptr
     bad = 0
-    if first <= 0 <= last:
+    if first <= S_COMMAND <= last:
         _command(idx, st, ctl, K, p, out_f, out_b)
-    if first <= 2 <= last:
+    if first <= S_ACTUATE <= last:
         with np.errstate(invalid="ignore", over="ignore"):  # a non-finite state is counted
             bad = _actuate(idx, st, ctl, K, p, ptr, out_f, out_b)
         if bad:  # the world raises FloatingPointError: nothing is sensed from it
             return ptr, bad
-    if first <= 3 <= last:
+    if first <= S_SEARCH <= last:
+        _search(idx, st, K, p, ptr, out_f, out_b)
+        if last > S_SEARCH:
+            rest = st.over[idx] == 0
+            if not rest.all():
+                if dr.u.size or dr.gauss.size or dr.drop.size:  # the draws' rows follow idx
+                    u, turn, gauss, drop = (a[rest] if a.size else a for a in dr[:4])
+                    dr = StepDraws(u, turn, gauss, drop, dr.counter)
+                idx = idx[rest]
+    if first <= S_SENSE <= last:
         _sense(idx, st, ctl, K, p, ptr, dr, out_f, out_b)
-    if first <= 4 <= last:
+    if first <= S_OBSERVE <= last:
         _observe(idx, st, oc, obs)
     return ptr, bad

@@ -24,8 +24,10 @@ interpolated centre is within ``T_i·η_e^c`` of the true one (24), so an entity
 ``R_i − T_i·η_e^c`` is sensed and (20)'s ``r̄ < R − Δ`` still puts the conflict region inside
 the gate. Entities out of range are not measured and their track is dropped, so the first
 sample after an entity enters range is always received. The random parts of the errors come
-from the world's :class:`~unicycle_env.world.noise.SensingNoise` (by default drawn from the
-env's generator for every pair each step, so its stream does not depend on the geometry). The
+from the world's :class:`~unicycle_env.world.noise.SensingNoise` (by default counter-based:
+a pure function of the world's key, drawn from the env's generator at the reset, the step, the
+vehicle and the entity, so a pair's noise does not depend on the geometry, on the other pairs
+or on the search). The
 delay uses linear interpolation in a history buffer of past centres, so the delay error is
 bounded by ``T_i ·`` (speed bound) exactly as in (24). The shield uses only these estimates.
 
@@ -33,14 +35,25 @@ Time. Control runs at ``1/control_dt`` (default 50 Hz); wheel torques are held o
 period (zero-order hold) and (1) is integrated by RK4 with ``substeps`` steps (default 4);
 states agree to 1e-6 between 1 and 8 substeps over 10 s (tested).
 
+Neighbours. Each vehicle keeps its tracks in C *slots* (``neighbours``, ``est``, ``drops``,
+``sensed``: ``(B, N, C)``), its sensed entities in increasing entity index, then empty slots
+(−1). The search stage finds them on a uniform grid of the entity centres (cell lists: a cell
+is the larger of the largest search radius and the side that keeps about two cells per
+entity), ring by ring around each front point until every entity that can matter was seen,
+so a step costs O(N + E) per world, not O(N·E); ``search="all-pairs"`` checks every pair
+instead (the reference: the same sets, estimates and measurements bit for bit). C starts at
+``min(E − 1, 16)`` and doubles when a vehicle senses more (the slot arrays are then
+reallocated, the step searched again).
+
 The step. One control period is the stages of :data:`~unicycle_env.world.consts.STAGES` —
-command, filter, actuate, sense, observe — each with a numpy implementation
+command, filter, actuate, search, sense, observe — each with a numpy implementation
 (:mod:`.stages`, the specification) and a compiled one (:mod:`.kernels`, numba) of the same
 signature. The world's backend (``backend=``) is chosen when it is built, and its plan when its
 filter or noise is set (:meth:`World.set_filter`, :meth:`World.set_noise`), never per step:
 with a built-in filter (:meth:`unicycle_env.safety.base.SafetyFilter.compiled`) and the built-in
 noise the compiled step is one call; a filter of one's own runs its Python ``filter`` between two
-compiled calls, a geometric noise its ``draws`` between two more. What stays open is objects:
+compiled calls, a noise of one's own its ``draws`` between two more (after the search, per
+slot). What stays open is objects:
 the filter, the noise, the reward weights, the scenario, the metrics. The World itself is
 closed — it cannot be subclassed, and its attributes cannot be reassigned; its state arrays
 (``state``, ``est``, …) may be edited in place.
@@ -73,7 +86,6 @@ from unicycle_env.safety.base import (
     is_no_filter,
     make_filter,
 )
-from unicycle_env.safety.cbf import clearance
 from unicycle_env.safety.design import (
     AvoidanceDesign,
     agent_designs,
@@ -91,19 +103,34 @@ from ..tracking import tracking_law
 from ..trajectories import lissajous
 from . import kernels, stages
 from .columns import B_ACTIVE, F_DIAG, F_NEAR, F_UFILT, F_ZDOT, N_BOOL, N_FLOAT, StepOutput
-from .consts import FILTER_IDS, RULE_IDS, StepConsts, pack_consts
+from .consts import (
+    FILTER_IDS,
+    RULE_IDS,
+    S_ACTUATE,
+    S_COMMAND,
+    S_OBSERVE,
+    S_SEARCH,
+    S_SENSE,
+    SEARCHES,
+    StepConsts,
+    pack_consts,
+)
 from .noise import (
     RandomNoise,
     SensingNoise,
     SensingView,
     check_draws,
+    counter_draws,
     empty_draws,
-    random_draws,
-    random_draws_each,
 )
 
 __all__ = ["RewardWeights", "World", "StepSwitches", "StepPlan", "STATIC", "MOVING", "MAX_SUBSTEPS",
-           "MAX_WORLD_BYTES", "world_bytes", "SPEED_LIMIT_FACTOR", "BACKENDS"]
+           "MAX_WORLD_BYTES", "world_bytes", "SPEED_LIMIT_FACTOR", "BACKENDS", "SEARCHES",
+           "INITIAL_SLOTS"]
+
+INITIAL_SLOTS = 16
+"""Neighbour slots per vehicle of a new world (fewer when it has fewer other entities): the
+capacity doubles whenever a vehicle senses more (the world's module docstring)."""
 
 STATIC, MOVING = 0, 1
 Generators: TypeAlias = np.random.Generator | Sequence[np.random.Generator]
@@ -198,19 +225,23 @@ MAX_SUBSTEPS = 1000
 any use, and a larger count only makes a step slower (``substeps=10**9`` never returned)."""
 
 MAX_WORLD_BYTES = 4 * 2**30
-"""Largest estimated memory of a :class:`World`'s arrays (:func:`world_bytes`): 4 GiB. Enough
-for 8192 worlds of 4 vehicles or about 200 worlds of 256 vehicles; a larger request (many
-worlds, vehicles or obstacles, or a long sensing delay over a short control period) is refused
-with the estimate instead of exhausting the machine's memory."""
+"""Largest estimated memory of a :class:`World`'s arrays (:func:`world_bytes`): 4 GiB, which a
+request of many worlds, vehicles, obstacles or a long sensing delay over a short control
+period can exceed: it is refused with the estimate instead of exhausting the machine's
+memory."""
 
 
-def world_bytes(n_worlds: int, n_vehicles: int, n_entities: int, history: float) -> float:
-    """Estimated peak memory [bytes] of a world: 8-byte floats ``B·(2·H·E + 40·N·E + 64·N)``
-    for B worlds, N vehicles, E entities and H history steps (the delayed centres ``(B, H, E,
-    2)``, then the per-pair estimates, masks and step temporaries: peaks of about 35 floats per
-    vehicle-entity pair were measured)."""
-    B, N, E = (float(min(n, 2**62)) for n in (n_worlds, n_vehicles, n_entities))
-    return 8.0 * B * (2.0 * min(float(history), 1e30) * E + 40.0 * N * E + 64.0 * N)
+def world_bytes(n_worlds: int, n_vehicles: int, n_entities: int, history: float,
+                slots: int | None = None) -> float:
+    """Estimated peak memory [bytes] of a world: 8-byte floats
+    ``B·(2·H·E + 10·N·C + 64·N + 8·E)`` for B worlds, N vehicles, E entities, H history
+    steps and C neighbour slots (default :data:`INITIAL_SLOTS`): the delayed centres
+    ``(B, H, E, 2)``, the slots (estimates, entities, dropout counts, the search's sets), the
+    step's columns and the search grid. Linear in N and E: nothing is per pair."""
+    C = INITIAL_SLOTS if slots is None else slots
+    B, N, E, S = (float(min(n, 2**62)) for n in (n_worlds, n_vehicles, n_entities,
+                                                  max(min(C, n_entities), 1)))
+    return 8.0 * B * (2.0 * min(float(history), 1e30) * E + 10.0 * N * S + 64.0 * N + 8.0 * E)
 
 
 class StepSwitches:
@@ -275,8 +306,9 @@ class StepPlan(NamedTuple):
     backend: str   # "compiled" or "numpy"
     filter: str    # "compiled" (inside the step's call), "python" (its own filter() between
     #                two calls) or "none"
-    noise: str     # "compiled" (the built-in, drawn before the call), "numpy" (the built-in
-    #                on the numpy backend) or "python" (a noise hook)
+    noise: str     # "compiled" (the built-in counter-based draws, in the sense stage),
+    #                "numpy" (the same on the numpy backend) or "python" (a noise hook, whose
+    #                draws for the search's sets are made between two calls)
     calls: int     # calls of the stages per step (1: everything fused)
 
 
@@ -285,12 +317,14 @@ class _Plan(NamedTuple):
 
     run: Callable[..., tuple[int, int]]  # stages.run or a compiled kernel (the same signature)
     hook: bool              # the filter runs as its Python filter() (else compiled, stage 1)
-    fc: tuple               # the compiled filter's options (FILTER_IDS kind, γ, ε, robust, D)
+    fc: tuple               # the compiled filter's options (FILTER_IDS kind, γ, ε, robust,
+    #                         safety distance or −1, (N, 2, 2) Δ and Δ_hold per kind)
     n_float: int            # float columns: N_FLOAT + the filter's diagnostics
 
 
 _NO_OBS = np.zeros((0, 0, 0), dtype=np.float32)
 _NO_DRAWS = tuple(empty_draws())
+_COUNTER = tuple(counter_draws())
 
 
 class World:
@@ -320,6 +354,9 @@ class World:
         allow_unsafe_period: lift the refusal of a filter at ``k·control_dt > 1``
             (:func:`unicycle_env.safety.design.check_control_period`), only to measure what that
             refusal prevents (``unicycle adversary``).
+        search: the neighbour search, ``"grid"`` (O(N + E) per world and step, the default)
+            or ``"all-pairs"`` (the reference; the same results bit for bit), see
+            :data:`~unicycle_env.world.consts.SEARCHES`.
 
     Wrong types raise ``TypeError``, wrong values ``ValueError``, each naming the argument.
     The structure (N, M, P, vehicle parameters, designs, sensing) is fixed at construction from
@@ -353,13 +390,13 @@ class World:
     cooperative: np.ndarray
     diam: np.ndarray
     speed_bounds: np.ndarray
-    not_self: np.ndarray  # (N, E) tables
-    gain_r: np.ndarray
+    gain_r: np.ndarray  # (N, 2) design tables per vehicle and entity kind (STATIC, MOVING)
     gain_R: np.ndarray
     gain_h: np.ndarray
     gain_K: np.ndarray
     Delta: np.ndarray
     Delta_hold: np.ndarray
+    search: str
     sensing: tuple[SensingModel, ...]
     delay: np.ndarray  # (N,) the sensing models' parameters
     noise_radius: np.ndarray
@@ -375,8 +412,10 @@ class World:
     t: np.ndarray
     obstacles: np.ndarray
     hist: np.ndarray
+    tick: np.ndarray
+    key: np.ndarray
+    neighbours: np.ndarray
     est: np.ndarray
-    has_est: np.ndarray
     drops: np.ndarray
     sensed: np.ndarray
     ptr: int
@@ -391,7 +430,6 @@ class World:
     _no_active: np.ndarray
     _idle: tuple[np.ndarray, np.ndarray]
     _noise_builtin: bool
-    _geometric: bool
     _plan: _Plan
     _filter_consts: dict[str, Any] | None
     _ref: np.ndarray
@@ -409,7 +447,7 @@ class World:
                  rule: str = "most_urgent",
                  reward_weights: RewardWeights | Mapping[str, float] | None = None,
                  noise: SensingNoise | None = None, backend: str | None = None,
-                 allow_unsafe_period: bool = False) -> None:
+                 allow_unsafe_period: bool = False, search: str = "grid") -> None:
         for name, value, hi in (("n_worlds", n_worlds, None), ("substeps", substeps,
                                                                MAX_SUBSTEPS)):
             allowed = f"an int >= 1{'' if hi is None else f' and <= {hi} (MAX_SUBSTEPS)'}"
@@ -430,6 +468,9 @@ class World:
                             f"sample(rng), got {type(scenario).__name__}")
         if rule not in RULES:
             raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+        if search not in SEARCHES:
+            raise ValueError(f"search must be one of {tuple(SEARCHES)}, got {search!r}")
+        self.search = search
         if backend is None:
             backend = "compiled" if kernels.enabled() else "numpy"
         if backend not in BACKENDS:
@@ -473,11 +514,7 @@ class World:
         self.speed_bounds = _ro(np.concatenate([np.asarray(p.v_max, dtype=float) * n,
                                                 np.zeros(self.M),
                                                 [m.speed_bound for m in tpl.movers]]))
-        not_self = np.ones((self.N, self.E), dtype=bool)
-        not_self[np.arange(self.N), np.arange(self.N)] = False
-        self.not_self = _ro(not_self)
-
-        # Designs: per vehicle and kind, broadcast to (N, E) gain tables.
+        # Designs: per vehicle and kind, tables (N, 2) (column STATIC or MOVING).
         self.designs: list[dict[str, AvoidanceDesign]] = agent_designs(tpl, self.dt)
         # Sampled data: a shield needs k·control_dt <= 1 (unicycle_env.safety.design, Lemma 2.1
         # under the torque hold); checked for the default shields here and for others when switched
@@ -486,14 +523,14 @@ class World:
                                            * (1 + 1e-12)))
         self._warned = False  # the unsafe-rule warning, once per world
         names = {STATIC: "static", MOVING: "moving"}
-        table = {key: np.zeros((self.N, self.E))
+        table = {key: np.zeros((self.N, 2))
                  for key in ("r", "R", "h", "K_a", "Delta", "Delta_hold")}
         for i, ds in enumerate(self.designs):
-            fallback = next(iter(ds.values()))  # for pairs that never occur (itself)
-            for e in range(self.E):
-                d = ds.get(names[self.kind[e]], fallback)
+            fallback = ds.get("moving", next(iter(ds.values())))  # a kind that never occurs
+            for kind, name in names.items():
+                d = ds.get(name, fallback)
                 for key in table:
-                    table[key][i, e] = getattr(d, key)
+                    table[key][i, kind] = getattr(d, key)
         self.gain_r, self.gain_R, self.gain_h = (_ro(table[k]) for k in ("r", "R", "h"))
         self.gain_K, self.Delta = _ro(table["K_a"]), _ro(table["Delta"])
         self.Delta_hold = _ro(table["Delta_hold"])  # (η_z + η_j^c)·control_dt of each design
@@ -512,7 +549,8 @@ class World:
             else int(math.floor(s.max_dropout_time / self.dt + 1e-9)) for s in sens]))
         self._sources = (bool(np.any(self.noise_radius > 0)), bool(np.any(self.noise_std > 0)),
                          bool(np.any(self.dropout > 0)))
-        need = world_bytes(self.B, self.N, self.E, float(np.max(self.delay)) / self.dt + 2)
+        need = world_bytes(self.B, self.N, self.E, float(np.max(self.delay)) / self.dt + 2,
+                           self._initial_slots())
         if need > MAX_WORLD_BYTES:
             raise ValueError(
                 f"n_worlds = {self.B} worlds of {self.N} vehicles and {self.E} entities with a "
@@ -523,6 +561,10 @@ class World:
         steps = self.delay / self.dt
         self._lag_lo = _ro(np.floor(steps + 1e-12).astype(np.int64))
         self._lag_frac = _ro(steps - self._lag_lo)
+        lags = list(zip(self._lag_lo.tolist(), self._lag_frac.tolist(), strict=True))
+        distinct = sorted(set(lags))
+        lag_group = np.array([distinct.index(g) for g in lags], dtype=np.int64)
+        lag_rep = np.array([lags.index(g) for g in distinct], dtype=np.int64)
         self.H = int(self._lag_lo.max()) + 2
         self.bounds = scenario.bounds()
         self._allocate()
@@ -537,12 +579,15 @@ class World:
             sens=_ro(np.stack([self.noise_radius, self.noise_std, self.noise_clip, self.quant,
                                self.dropout, self.R], axis=-1)),
             lag_lo=self._lag_lo, lag_frac=self._lag_frac, max_drops=self.max_drops,
+            lag_group=_ro(lag_group), lag_rep=_ro(lag_rep),
             gain_r=self.gain_r, gain_R=self.gain_R, gain_h=self.gain_h, gain_K=self.gain_K,
-            not_self=self.not_self, diam=self.diam, rule=RULE_IDS[rule], dt=self.dt,
+            diam=self.diam, rule=RULE_IDS[rule], dt=self.dt,
             substeps=self.substeps, arena=float(self.bounds["arena"]),
             weights=_ro(np.array([wt.tracking, wt.effort, wt.safety, wt.contact], float)),
             eta=self.speed_bounds, moving=_ro((self.kind == MOVING).astype(float)),
-            cooperative=self.cooperative)
+            cooperative=self.cooperative,
+            reach=_ro(self.L + 0.5 * (np.asarray(p.d, float) * n + float(self.diam.max()))),
+            search=SEARCHES[search])
         """The constants every stage reads (:class:`~unicycle_env.world.consts.StepConsts`)."""
         self._c = pack_consts(self.consts)
         self._all = np.arange(self.B, dtype=np.int64)
@@ -552,7 +597,6 @@ class World:
                                                                     bool))
         self.noise: SensingNoise = RandomNoise()
         self._noise_builtin = True
-        self._geometric = False
         self.filter: SafetyFilter = make_filter("none")
         self.set_filter(shield)
         self.set_noise(noise)
@@ -600,16 +644,17 @@ class World:
         for the default shields). Switches made before (:meth:`switches`) must be made again."""
         f = make_filter(shield)
         spec = None if self.backend == "numpy" else f.compiled()
+        deltas = np.ascontiguousarray(np.stack([self.Delta, self.Delta_hold], axis=-1))
         if spec is None:
-            fc = (0, 0.0, 1.0, 0.0, np.zeros((self.N, self.E)))
+            fc = (0, 0.0, 1.0, 0.0, -1.0, deltas)
         elif spec.kind == "avoidance":
-            fc = (FILTER_IDS["avoidance"], 0.0, 1.0, 0.0, np.zeros((self.N, self.E)))
+            fc = (FILTER_IDS["avoidance"], 0.0, 1.0, 0.0, -1.0, deltas)
         elif spec.kind == "cbf-qp":
-            # (a filter naming the compiled CBF-QP stage is a CBFQPFilter: it has distances)
-            D = f.distances(self.gain_r, self.Delta, self.Delta_hold,  # type: ignore[attr-defined]
-                            clearance(self.L, 0.5 * self.diam))
+            # (a filter naming the compiled CBF-QP stage is a CBFQPFilter: its distances are
+            # distance_terms of these options, per slot in the stage)
+            sd = f.safety_distance  # type: ignore[attr-defined]
             fc = (FILTER_IDS["cbf-qp"], float(spec.gamma), float(spec.boundary_layer),
-                  float(spec.robust), np.ascontiguousarray(D, dtype=float))
+                  float(spec.robust), -1.0 if sd is None else float(sd), deltas)
         else:  # pragma: no cover - unicycle_env.safety.base.CompiledFilter checks its kind
             raise ValueError(f"unknown compiled filter kind {spec.kind!r}")
         run = stages.run if self.backend == "numpy" else kernels.run_for(self.B)
@@ -636,8 +681,7 @@ class World:
         if not isinstance(noise, SensingNoise):
             raise TypeError(f"noise must be a unicycle_env.world.noise.SensingNoise, got "
                             f"{type(noise).__name__}")
-        self.__dict__.update(noise=noise, _noise_builtin=type(noise) is RandomNoise,
-                             _geometric=bool(noise.geometric))
+        self.__dict__.update(noise=noise, _noise_builtin=type(noise) is RandomNoise)
 
     @property
     def plan(self) -> StepPlan:
@@ -646,9 +690,9 @@ class World:
         compiled = self.backend == "compiled"
         filt = ("none" if is_no_filter(self.filter) else
                 "python" if self._plan.hook else "compiled")
-        noise = ("compiled" if compiled and self._noise_builtin and not self._geometric
+        noise = ("compiled" if compiled and self._noise_builtin
                  else "numpy" if self._noise_builtin else "python")
-        calls = 1 + (filt == "python") + self._geometric
+        calls = 1 + (filt == "python") + (not self._noise_builtin)
         return StepPlan(self.backend, filt, noise, calls)
 
     @property
@@ -791,36 +835,85 @@ class World:
         out_f = np.empty((B, N, plan.n_float))
         out_b = np.empty((B, N, N_BOOL), dtype=np.bool_)
         if layout is not None:
-            obs, oc, last = np.empty((B, N, layout.dim), np.float32), layout._stage, 4
+            obs, oc, last = np.empty((B, N, layout.dim), np.float32), layout._stage, S_OBSERVE
         else:
-            obs, oc, last = _NO_OBS, self._no_oc, 3
-        st, c, fc, idx, run = self._st, self._c, plan.fc, self._all, plan.run
+            obs, oc, last = _NO_OBS, self._no_oc, S_SENSE
+        c, fc, idx, run = self._c, plan.fc, self._all, plan.run
         ctl = (action, switches.torque, switches.on, switches.background, switches.any_on,
                self.ptr, True)
         hook = plan.hook and switches.any_on
-        if self._geometric:  # draws after the move, at the geometry they are for
-            if hook:
-                run(0, 0, idx, st, ctl, c, fc, _NO_DRAWS, out_f, out_b, oc, obs)
-                self._run_filter(out_f, out_b, switches)
-            ptr, bad = run(2 if hook else 0, 2, idx, st, ctl, c, fc, _NO_DRAWS, out_f,
-                           out_b, oc, obs)
-            ctl = ctl[:5] + (ptr, True)
-            run(3, last, idx, st, ctl, c, fc, self._draws(rng, idx, ptr), out_f, out_b, oc,
+        first = S_COMMAND
+        if hook:  # the filter's own Python between the command and the actuation
+            run(S_COMMAND, S_COMMAND, idx, self._st, ctl, c, fc, _COUNTER, out_f, out_b, oc,
                 obs)
-        else:
-            draws = self._draws(rng, idx, self.ptr)
-            if hook:
-                run(0, 0, idx, st, ctl, c, fc, draws, out_f, out_b, oc, obs)
-                self._run_filter(out_f, out_b, switches)
-            ptr, bad = run(2 if hook else 0, last, idx, st, ctl, c, fc, draws, out_f, out_b,
+            self._run_filter(out_f, out_b, switches)
+            first = S_ACTUATE
+        if self._noise_builtin:
+            ptr, bad = run(first, last, idx, self._st, ctl, c, fc, _COUNTER, out_f, out_b, oc,
+                           obs)
+        else:  # a noise hook draws for the search's sets, between two calls
+            ptr, bad = run(first, S_SEARCH, idx, self._st, ctl, c, fc, _NO_DRAWS, out_f, out_b,
                            oc, obs)
         self.__dict__["ptr"] = ptr  # (World.__setattr__ checks assignments from outside)
         if bad:
             b, i = np.argwhere(~np.isfinite(self.state).all(axis=-1))[0]
             raise FloatingPointError(f"the state of world {b}, vehicle {i} is not finite: "
                                      f"{self.state[b, i].tolist()}")
+        ctl = ctl[:5] + (ptr, True)
+        self._finish(rng, idx, ctl, out_f, out_b, oc, obs, last, searched=True)
         return StepOutput(out_f, out_b, self.filter.diagnostics, self.t.copy(),
                           obs if layout is not None else None)
+
+    def _finish(self, rng: Generators, idx: np.ndarray, ctl: tuple, out_f: np.ndarray,
+                out_b: np.ndarray, oc: tuple, obs: np.ndarray, last: int,
+                searched: bool) -> None:
+        """The stages after the search that have not run: for the worlds whose search found
+        more entities than the slots hold, grow the slots and search again; with a noise hook,
+        its draws for the new sets, then the sense stage and what follows (``last``).
+        ``searched``: the search stage ran for ``idx`` (else it runs here first)."""
+        run, c, fc = self._plan.run, self._c, self._plan.fc
+        if not searched:
+            run(S_SEARCH, S_SEARCH, idx, self._st, ctl, c, fc, _NO_DRAWS, out_f, out_b, oc, obs)
+        # what still needs the sense stage: everything after a search of its own or before a
+        # noise hook; after the fused step only the worlds searched again
+        todo = idx if (not searched or not self._noise_builtin) else idx[:0]
+        while True:
+            over = self._st[13][idx]  # StepState.over
+            if not over.any():
+                break
+            self._grow(int(over.max()))
+            again = idx[over > 0]
+            run(S_SEARCH, S_SEARCH, again, self._st, ctl, c, fc, _NO_DRAWS, out_f, out_b, oc,
+                obs)
+            todo = np.union1d(todo, again)
+        if not todo.size:
+            return
+        draws = _COUNTER if self._noise_builtin else self._draws(rng, todo, ctl[5])
+        run(S_SENSE, last, todo, self._st, ctl, c, fc, draws, out_f, out_b, oc, obs)
+
+    def _initial_slots(self) -> int:
+        return max(1, min(self.E - 1, INITIAL_SLOTS))
+
+    def _grow(self, need: int) -> None:
+        """Reallocate the neighbour slots for ``need`` (or twice as many) per vehicle, keeping
+        what they hold."""
+        C = self.neighbours.shape[2]
+        new = max(1, min(self.E - 1, max(2 * C, need)))
+        B, N = self.B, self.N
+        arrays = {"neighbours": np.full((B, N, new), -1, dtype=np.int64),
+                  "est": np.zeros((B, N, new, 2)), "drops": np.zeros((B, N, new), np.int64),
+                  "sensed": np.zeros((B, N, new), dtype=bool),
+                  "_next": np.full((B, N, new), -1, dtype=np.int64)}
+        for name, arr in arrays.items():
+            arr[:, :, :C] = self.__dict__[name]
+        self.__dict__.update(arrays)
+        self._bind_state()
+
+    def _bind_state(self) -> None:
+        self.__dict__["_st"] = (self.state, self.t, self.tick, self.key, self._ref,
+                                self.obstacles, self._mover, self.hist, self.neighbours,
+                                self.est, self.drops, self.sensed, self._next, self._over)
+        """The :class:`~unicycle_env.world.consts.StepState` the stages update in place."""
 
     def _run_filter(self, out_f: np.ndarray, out_b: np.ndarray, switches: StepSwitches) -> None:
         """The filter stage as the filter's own Python: on u^o within the disc (column
@@ -836,23 +929,19 @@ class World:
             out_f[:, :, F_DIAG + j] = diag[name]
 
     def _draws(self, rng: Generators, idx: np.ndarray, p: int) -> tuple:
-        """The noise's draws of a sensing update of worlds ``idx`` with the history's present
-        slot ``p``: from the one generator, or world by world from each world's own (the
-        built-in noise's unchecked, any other's checked by :func:`.noise.check_draws`)."""
+        """A noise hook's draws for the search's new sets of worlds ``idx`` (history slot
+        ``p``), checked by :func:`.noise.check_draws`: from the one generator, or world by
+        world from each world's own."""
         noise = self.noise
         if isinstance(rng, np.random.Generator):
-            if self._noise_builtin:  # the built-in noise reads no geometry: no view
-                return random_draws(rng, (len(idx), self.N, self.E), self._sources)
             view = SensingView(self, idx, p)
             return tuple(check_draws(noise.draws(rng, view), view, repr(noise)))
-        if self._noise_builtin:  # world by world from each one's generator, without views
-            return random_draws_each(rng, idx, (self.N, self.E), self._sources)
         parts = []
         for b in idx:
             view = SensingView(self, np.array([b]), p)
             parts.append(check_draws(noise.draws(rng[b], view), view, repr(noise)))
-        return tuple(np.concatenate([q[j] for q in parts]) if parts[0][j].size else parts[0][j]
-                     for j in range(4))
+        return tuple(np.concatenate([q[j] for q in parts]) if parts[0][j].size  # type: ignore[union-attr]
+                     else parts[0][j] for j in range(4)) + (False,)
 
     def filter_outputs(self, res: FilterOutput, u_nominal: np.ndarray,
                        on: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
@@ -916,15 +1005,26 @@ class World:
         if const is None:
             ones = np.ones(self.N)
             const = self.__dict__["_filter_consts"] = dict(
-                kinds=self.kind, cooperative=self.cooperative, radii=_ro(0.5 * self.diam),
-                speed_bounds=self.speed_bounds, mu_bar=self.mu_bar, k=_ro(self.k * ones),
-                L=self.L, r=self.gain_r, R=self.gain_R, h=self.gain_h, K_a=self.gain_K,
-                Delta=self.Delta, Delta_hold=self.Delta_hold, rule=self.rule, dt=self.dt)
-        inputs = object.__new__(FilterInputs)  # the frozen dataclass, without 23 setattrs
+                body_radius=_ro(0.5 * self.diam[:self.N]), mu_bar=self.mu_bar,
+                k=_ro(self.k * ones), L=self.L, rule=self.rule, dt=self.dt)
+        nb = self.neighbours
+        e = np.maximum(nb, 0)
+        kind = np.where(nb >= 0, self.kind[e], MOVING)  # (the moving design in empty slots)
+        rows = np.arange(self.N)[None, :, None]
+        per_slot = {name: _frozen(table[rows, kind]) for name, table in (
+            ("r", self.gain_r), ("R", self.gain_R), ("h", self.gain_h), ("K_a", self.gain_K),
+            ("Delta", self.Delta), ("Delta_hold", self.Delta_hold))}
+        sensed = nb >= 0
+        inputs = object.__new__(FilterInputs)  # the frozen dataclass, without 25 setattrs
         inputs.__dict__.update(
             u_nominal=_frozen(u_nominal), z=_frozen(z), z_dot=_frozen(z_dot),
-            estimates=_frozen(self.est.copy()), sensed=_frozen(self.sensed.copy()), on=on,
-            shielding=on, t=_frozen(self.t.copy()), **const)
+            estimates=_frozen(self.est.copy()), sensed=_frozen(self.sensed.copy()),
+            entities=_frozen(nb.copy()), on=on, shielding=on, t=_frozen(self.t.copy()),
+            kinds=_frozen(np.where(sensed, self.kind[e], 0)),
+            cooperative=_frozen(sensed & self.cooperative[e]),
+            radii=_frozen(np.where(sensed, 0.5 * self.diam[e], 0.0)),
+            speed_bounds=_frozen(np.where(sensed, self.speed_bounds[e], 0.0)),
+            **per_slot, **const)
         return inputs
 
     def shield_inputs(self, u_nominal: ArrayLike, on: ArrayLike,
@@ -970,21 +1070,24 @@ class World:
     # --- state ---------------------------------------------------------------------------
     def _allocate(self) -> None:
         B, N, M, P, E = self.B, self.N, self.M, self.P, self.E
+        C = self._initial_slots()
         self.state = np.zeros((B, N, 5))
         self.t = np.zeros(B)
+        self.tick = np.zeros(B, dtype=np.int64)
+        self.key = np.zeros(B, dtype=np.uint64)
         # Lissajous parameters of references and movers, ``(B, ·, 4, 2)`` (see ``ref``).
         self._ref = np.zeros((B, N, 4, 2))
         self._mover = np.zeros((B, P, 4, 2))
         self.obstacles = np.zeros((B, M, 2))
         self.hist = np.zeros((B, self.H, E, 2))
         self.ptr = 0
-        self.est = np.zeros((B, N, E, 2))
-        self.has_est = np.zeros((B, N, E), dtype=bool)
-        self.drops = np.zeros((B, N, E), dtype=np.int64)
-        self.sensed = np.zeros((B, N, E), dtype=bool)
-        self._st = (self.state, self.t, self._ref, self.obstacles, self._mover, self.hist,
-                    self.est, self.has_est, self.drops, self.sensed)
-        """The :class:`~unicycle_env.world.consts.StepState` the stages update in place."""
+        self.neighbours = np.full((B, N, C), -1, dtype=np.int64)
+        self.est = np.zeros((B, N, C, 2))
+        self.drops = np.zeros((B, N, C), dtype=np.int64)
+        self.sensed = np.zeros((B, N, C), dtype=bool)
+        self._next = np.full((B, N, C), -1, dtype=np.int64)
+        self._over = np.zeros(B, dtype=np.int64)
+        self._bind_state()
 
     @property
     def ref(self) -> dict[str, np.ndarray]:
@@ -1045,8 +1148,16 @@ class World:
                                  "every position, reference and path parameter must be finite")
         pos = self.entity_positions()[idx]
         self.hist[idx] = pos[:, None]
-        self.has_est[idx] = False
+        self.neighbours[idx] = -1  # no track is held: every first sample is received
+        self.est[idx] = 0.0
         self.drops[idx] = 0
+        self.sensed[idx] = False
+        self.tick[idx] = 0
+        if isinstance(rng, np.random.Generator):  # the noise's key, one draw per world
+            self.key[idx] = rng.integers(0, 2**63, size=len(idx), dtype=np.int64)
+        else:
+            for b in idx:
+                self.key[b] = rng[b].integers(0, 2**63, dtype=np.int64)
         self._sense(rng, idx)
 
     def _world_indices(self, worlds: ArrayLike | None) -> np.ndarray:
@@ -1084,8 +1195,8 @@ class World:
         out_f, out_b = self._idle
         out_f[idx] = 0.0
         out_b[idx] = False
-        self._plan.run(3, 3, idx, self._st, self._idle_ctl, self._c, self._plan.fc,
-                       self._draws(rng, idx, self.ptr), out_f, out_b, self._no_oc, _NO_OBS)
+        self._finish(rng, idx, self._idle_ctl, out_f, out_b, self._no_oc, _NO_OBS, S_SENSE,
+                     searched=False)
         out_f[idx, :, F_NEAR] = stages.nearest_estimates(self.front_points()[idx], self.est[idx],
                                                          self.sensed[idx])
 
@@ -1110,8 +1221,9 @@ class World:
         if layout.world is not self:
             raise ValueError("the layout belongs to another world")
         obs = np.empty((self.B, self.N, layout.dim), np.float32)
-        self._plan.run(4, 4, self._all, self._st, self._idle_ctl, self._c, self._plan.fc,
-                       _NO_DRAWS, self._idle[0], self._idle[1], layout.stage_consts, obs)
+        self._plan.run(S_OBSERVE, S_OBSERVE, self._all, self._st, self._idle_ctl, self._c,
+                       self._plan.fc, _NO_DRAWS, self._idle[0], self._idle[1],
+                       layout.stage_consts, obs)
         return obs
 
     @staticmethod
@@ -1153,26 +1265,81 @@ class World:
     def true_offsets(self, z: np.ndarray | None = None,
                      pos: np.ndarray | None = None) -> np.ndarray:
         """``(B, N, E, 2)`` vectors ``z_i − z_e^c`` from each entity's true centre [m]
-        (``z``, ``pos``: the front points and entity positions, when already at hand)."""
+        (``z``, ``pos``: the front points and entity positions, when already at hand). Every
+        pair: research and plotting code for small worlds (the step itself never builds
+        this)."""
         z = self.front_points() if z is None else z
         pos = self.entity_positions() if pos is None else pos
         return z[:, :, None, :] - pos[:, None, :, :]
 
     def delayed_centres(self, idx: np.ndarray | None = None, p: int | None = None) -> np.ndarray:
         """``(b, N, E, 2)`` the entities' centres at ``t − T_i`` (24) of worlds ``idx``
-        (default all), what the vehicles measure before the noise [m]."""
+        (default all), what the vehicles measure before the noise [m] (every pair, as
+        :meth:`true_offsets`)."""
         idx = self._all if idx is None else idx
         return stages.delayed_centres(self.hist[idx], self.ptr if p is None else p,
                                       self._lag_lo, self._lag_frac)
 
+    def not_self(self) -> np.ndarray:
+        """``(N, E)`` False where the entity is the vehicle itself (every pair, as
+        :meth:`true_offsets`)."""
+        out = np.ones((self.N, self.E), dtype=bool)
+        out[np.arange(self.N), np.arange(self.N)] = False
+        return out
+
     def estimated_offsets(self) -> np.ndarray:
-        """``(B, N, E, 2)`` vectors ``z_i − ẑ_e`` from each estimate (what the shield uses)."""
+        """``(B, N, C, 2)`` vectors ``z_i − ẑ_e`` from each slot's estimate (what the shield
+        uses; meaningful where :attr:`sensed`)."""
         return self.front_points()[:, :, None, :] - self.est
+
+    def sensed_entities(self) -> np.ndarray:
+        """``(B, N, E)`` True where vehicle i senses entity e (the slots spread over every
+        entity, as :meth:`true_offsets`)."""
+        out = np.zeros((self.B, self.N, self.E + 1), dtype=bool)
+        b, i = (np.arange(n)[s] for n, s in zip(self.neighbours.shape[:2],
+                                                ((slice(None), None, None),
+                                                 (None, slice(None), None)), strict=True))
+        out[b, i, np.where(self.neighbours >= 0, self.neighbours, self.E)] = True
+        return out[..., :self.E]
+
+    def estimates_by_entity(self) -> np.ndarray:
+        """``(B, N, E, 2)`` each sensed entity's estimate at its entity index (NaN where not
+        sensed), as :meth:`sensed_entities`."""
+        out = np.full((self.B, self.N, self.E + 1, 2), np.nan)
+        b, i = (np.arange(n)[s] for n, s in zip(self.neighbours.shape[:2],
+                                                ((slice(None), None, None),
+                                                 (None, slice(None), None)), strict=True))
+        out[b, i, np.where(self.neighbours >= 0, self.neighbours, self.E)] = self.est
+        return out[..., :self.E, :]
+
+    def pair_table(self, table: np.ndarray) -> np.ndarray:
+        """``(N, E)`` a design table per vehicle and kind (``gain_r``, …, ``(N, 2)``) spread
+        over the entities (every pair, as :meth:`true_offsets`)."""
+        return np.asarray(table)[:, self.kind]
 
     def nearest_estimates(self) -> np.ndarray:
         """``(B, N)`` nearest estimated distance ‖z_i − ẑ_e‖ over sensed entities [m] (inf when
         nothing is sensed)."""
         return stages.nearest_estimates(self.front_points(), self.est, self.sensed)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays the world holds (state, history, slots, constants, the step's
+        idle columns): what :func:`world_bytes` estimates, less the step's temporaries."""
+        seen: set[int] = set()
+        total = 0
+        for value in (*self.__dict__.values(), *self._c[:3]):
+            if isinstance(value, np.ndarray):
+                base = value if value.base is None else value.base
+                if isinstance(base, np.ndarray) and id(base) not in seen:
+                    seen.add(id(base))
+                    total += base.nbytes
+        return total
+
+    @property
+    def slots(self) -> int:
+        """C, the neighbour slots per vehicle now (they grow with the densest set sensed)."""
+        return int(self.neighbours.shape[2])
 
     def error_bounds(self, speeds: ArrayLike) -> np.ndarray:
         """``(N, E)`` sensing error bounds Δ [m] given per-entity centroid speed bounds [m/s]."""

@@ -135,8 +135,9 @@ def rollout(case: str, perturb: float = 0.0) -> dict[str, np.ndarray]:
                 rows[key].append(np.array(rewards[key[len("reward_"):]], copy=True))
             rows["state"].append(w.state.copy())
             # Estimates only where held (an entity out of range has none).
-            rows["est"].append(np.where(w.has_est[..., None], w.est, 0.0))
-            rows["sensed"].append(w.sensed.copy())
+            sensed = w.sensed_entities()  # (B, N, E): the slots spread over the entities
+            rows["est"].append(np.where(sensed[..., None], w.estimates_by_entity(), 0.0))
+            rows["sensed"].append(sensed)
             rows["t"].append(w.t.copy())
             for key in OUTPUTS:
                 rows[key].append(np.array(out[key], copy=True))
