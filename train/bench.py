@@ -18,7 +18,9 @@ are pre-generated random actions on both sides. Each item is announced on stderr
    the paper's law in the batched engine (B = 1024, N = 4), the last in conflict: every vehicle
    on law (10) driven into the centre of ``crossing`` first, so that the filters act (the
    share of vehicle-steps where they did is reported);
-5. one world with N in {4, 16, 64, 256}: time per agent-step;
+5. one world with N in {4, 16, 64, 256}: time per agent-step; swarms: one world of N in
+   {64, 1024, 4096} vehicles under random actions and in ``goals`` (law (10) + the paper's
+   law, GCBF+'s density): time per agent-step, agent-steps/s, the world's memory;
    and a user's safety filter against the built-in paper's law: an empty subclass of
    :class:`~unicycle_env.safety.avoidance_filter.AvoidanceFilter` and a Python filter that returns
    u°, in the single env of item 1 and in one World of B = 1024 × 4 vehicles (item 4's);
@@ -63,7 +65,8 @@ OUTPUTS = ("bench.json", "bench.md")
 
 RATIO_KEYS = ("single_vs_pendulum", "multi_vs_mpe2", "batched_vs_vmas_1", "batched_vs_vmas_1024",
               "batched_vs_vmas_8192", "shield_overhead", "delay_overhead",
-              "cbf_vs_avoidance_step", "scaling_256_vs_4", "user_subclass_vs_builtin_single",
+              "cbf_vs_avoidance_step", "scaling_256_vs_4", "swarm_1024_vs_64",
+              "goals_1024_vs_64", "user_subclass_vs_builtin_single",
               "user_python_vs_builtin_single", "user_subclass_vs_builtin_1024",
               "user_python_vs_builtin_1024", "ppo_fps_vs_pendulum", "ppo_native_fps_vs_pendulum")
 
@@ -318,6 +321,54 @@ def _scaling(sizes: Sequence[int], steps: int, repeats: int, log: Callable[[str]
     return out
 
 
+def _goals_stepper(n_agents: int, steps: int) -> Callable[[], float]:
+    """A timed step (and its observations) of one ``goals`` world of N vehicles at GCBF+'s
+    density, every vehicle on law (10) towards its goal with the paper's law as its shield."""
+    from unicycle_env.scenarios import make_scenario
+    from unicycle_env.world import World
+    from unicycle_env.world.observations import ObservationLayout
+
+    w = World(make_scenario("goals", n_agents=n_agents), 1)
+    layout = ObservationLayout(w)
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    switches = w.switches(background=np.ones(n_agents, bool))
+    zeros = np.zeros((1, n_agents, 2))
+
+    def step(i):
+        w.step(zeros, rng, switches=switches, layout=layout)
+
+    return _timed(step, steps)
+
+
+def _swarm(sizes: Sequence[int], steps: int, repeats: int, log: Callable[[str], object]) -> dict:
+    """Item 5b: one world of N in ``sizes`` vehicles, under random actions (``crossing`` on one
+    circle, as item 5) and in ``goals``; the cost per agent-step, agent-steps/s and the
+    world's memory (:attr:`World.nbytes <unicycle_env.world.World.nbytes>`, its arrays)."""
+    from unicycle_env.scenarios import make_scenario
+    from unicycle_env.world import World, world_bytes
+
+    fns: dict[str, Callable[[], float]] = {}
+    for N in sizes:
+        fns[f"random_{N}"] = _world_stepper(1, n_agents=N, steps=max(2, steps * 64 // N))
+        fns[f"goals_{N}"] = _goals_stepper(N, max(2, steps * 64 // N))
+    res = _rounds(fns, repeats)
+    out: dict[str, Any] = {}
+    for key, r in res.items():
+        N = int(key.rsplit("_", 1)[1])
+        out[key] = {**r, "per_agent_step": r["median"] / N, "agent_steps_per_s": N / r["median"]}
+    for N in sizes:
+        w = World(make_scenario("goals", n_agents=N), 1)
+        w.reset(np.random.default_rng(0))
+        out[f"memory_{N}"] = {"nbytes": w.nbytes, "estimate": world_bytes(
+            1, w.N, w.E, w.H, w.slots), "entities": w.E, "slots": w.slots}
+    log("5b. swarms: " + ", ".join(
+        f"{kind} N={N}: {out[f'{kind}_{N}']['per_agent_step'] * 1e6:.2f} us/agent-step"
+        for kind in ("random", "goals") for N in sizes) + "; memory " + ", ".join(
+        f"N={N}: {out[f'memory_{N}']['nbytes'] / 2**20:.1f} MiB" for N in sizes))
+    return out
+
+
 # --- a user's filter ---------------------------------------------------------------------------
 def _user_filters():
     """The built-in paper's law, an empty subclass of it and a Python filter returning u°."""
@@ -539,6 +590,8 @@ def markdown(doc: dict) -> str:
                "delay_overhead": "(report)",
                "cbf_vs_avoidance_step": "<= 1.5 (cbf-qp step time / the paper's law's, N = 4)",
                "scaling_256_vs_4": "<= 2",
+               "swarm_1024_vs_64": "<= 1.5 (per agent-step, one world, random actions)",
+               "goals_1024_vs_64": "<= 1.5 (per agent-step, one goals world, law (10) + shield)",
                "user_subclass_vs_builtin_single": "<= 3 (an empty subclass of the paper's law)",
                "user_python_vs_builtin_single": "<= 3 (a Python filter returning u°)",
                "user_subclass_vs_builtin_1024": "<= 1.5 (B = 1024, 4 vehicles)",
@@ -549,6 +602,14 @@ def markdown(doc: dict) -> str:
     for k in RATIO_KEYS:
         v = r.get(k)
         lines.append(f"| {k} | {'skipped' if v is None else f'{v:.3g}'} | {targets[k]} |")
+    sw = doc["results"].get("swarm") or {}
+    rates = [(int(k.split("_")[1]), v["agent_steps_per_s"]) for k, v in sw.items()
+             if k.startswith("random_")]
+    if rates:
+        lines += ["", "One world, random actions: " + ", ".join(
+            f"N = {N}: {v:,.0f} agent-steps/s" for N, v in sorted(rates)) + "; its memory "
+            "(goals): " + ", ".join(f"N = {k.split('_')[1]}: {v['nbytes'] / 2**20:.1f} MiB"
+                                   for k, v in sw.items() if k.startswith("memory_")) + "."]
     mem = doc["results"].get("memory")
     if mem:
         lines += ["", f"Memory: B = 8192 worlds of 4 vehicles with a 1.25 s delay buffer: "
@@ -601,6 +662,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
         if load:
             write(load)
         sizes = [4, 16, 64] if quick else [4, 16, 64, 256]
+        swarm = [64, 1024] if quick else [64, 1024, 4096]
         items = [  # (key, what it measures, the measurement given a log)
             ("single", "single env step against Pendulum-v1",
              lambda log: _single(n, repeats, log)),
@@ -613,6 +675,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
                                     log)),
             ("scaling", f"one world, N in {sizes}",
              lambda log: _scaling(sizes, s(50 if quick else 200), repeats, log)),
+            ("swarm", f"one world of N in {swarm} vehicles (random actions, goals)",
+             lambda log: _swarm(swarm, s(20 if quick else 100), repeats, log)),
             ("user_filter", "a user's safety filter against the built-in one",
              lambda log: _user_filter(n, s(20 if quick else 50), repeats, log)),
             ("memory", "memory of B = 8192 worlds (a fresh process)", _memory),
@@ -647,6 +711,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
             "cbf_vs_avoidance_step": results["overheads"]["cbf_vs_avoidance_step"],
             "scaling_256_vs_4": (sc["256"]["per_agent_step"] / sc["4"]["per_agent_step"]
                                  if "256" in sc else None),
+            **{f"{kind}_1024_vs_64": (results["swarm"][f"{name}_1024"]["per_agent_step"]
+                                      / results["swarm"][f"{name}_64"]["per_agent_step"])
+               for kind, name in (("swarm", "random"), ("goals", "goals"))},
             **{f"user_{k}": results["user_filter"][k] for k in (
                 "subclass_vs_builtin_single", "python_vs_builtin_single",
                 "subclass_vs_builtin_1024", "python_vs_builtin_1024")},

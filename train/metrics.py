@@ -75,6 +75,28 @@ The built-in metrics, per episode and vehicle (true positions, for measurement o
   :data:`PATH_MIN_LENGTH` (a vehicle started at its set-point). Every back-and-forth counts:
   a vehicle chattering in place under sensing noise adds path without progress, so it is read
   with ``arrival``, not as a measure of progress.
+
+GCBF+'s per-agent rates (Zhang, So, Garg & Fan, IEEE T-RO 2025; ``test.py`` of
+``MIT-REALM/gcbfplus``: ``safe_rate = 1 − is_unsafe.max(axis=0).mean()``, ``finish_rate =
+is_finish.max(axis=0).mean()``, ``success_rate = ((1 − is_unsafe.max(axis=0)) ·
+is_finish.max(axis=0)).mean()``, the maxima over the steps of the episode, the means over its
+agents), for the ``goals`` scenario. Each is a per-vehicle flag whose episode value is the share
+of its vehicles (``vehicles = "mean"``), summarised as a mean over the episodes with a bootstrap
+interval (the vehicles of an episode are not independent draws) and shown in percent; they are
+not default table columns (``--columns safety_rate,certified_rate,reach_rate,goal_success_rate``,
+:data:`GOAL_COLUMNS`):
+
+* ``safe`` (``safety_rate``): the vehicle's body touched nothing (not ``collision``; GCBF+'s
+  ``collision_mask``: another agent's or an obstacle's body). The episode ends at the first
+  contact, so the other vehicles are safe for the time it ran.
+* ``certified`` (``certified_rate``): never inside the avoidance radius r (not ``violation``:
+  the step's ``cost`` flag), the theorems' claim, stricter than ``safe``.
+* ``reached`` (``reach_rate``): at some step within the horizon, the initial state included,
+  ‖z − z^d‖ < :data:`GOAL_REACH_RADII` body radii, i.e. the body diameter d (GCBF+'s
+  ``finish_mask``: ``‖p − goal‖ < 2 · car_radius``, and its maximum over the steps: reached
+  once counts, being pushed off later does not undo it; ``arrival`` is the strict rule).
+* ``goal_success`` (``goal_success_rate``): ``safe`` and ``reached`` (GCBF+'s
+  ``success_rate``; the key ``success_rate`` is the episode-level ``success``'s).
 """
 
 from __future__ import annotations
@@ -95,7 +117,8 @@ __all__ = ["Metric", "METRICS", "KINDS", "VEHICLE_RULES", "RESERVED", "register_
            "unregister_metric", "metrics", "get_metric", "select_metrics", "definitions",
            "MetricSet", "episode_values", "summarise_rows", "missing_metrics", "BUILTIN",
            "DEADLOCK_PROGRESS", "DEADLOCK_RADIUS", "DEADLOCK_ERROR", "DEADLOCK_TIME",
-           "ARRIVAL_TOLERANCE", "ARRIVAL_HOLD", "PATH_MIN_LENGTH"]
+           "ARRIVAL_TOLERANCE", "ARRIVAL_HOLD", "PATH_MIN_LENGTH", "GOAL_REACH_RADII",
+           "GOAL_COLUMNS"]
 
 DEADLOCK_RADIUS = 0.3
 """Motion [m]: a far vehicle whose front point moves this far from where its stall began is not
@@ -125,6 +148,14 @@ against the episodes (60 s and more), and the time of arrival is the stretch's s
 hold does not delay it."""
 PATH_MIN_LENGTH = 1e-9
 """Ideal path length [m] below which ``path_length_ratio`` is NaN (nothing to travel)."""
+GOAL_REACH_RADII = 2.0
+"""Tolerance of ``reached`` in body radii d/2 [-]: ‖z − z^d‖ < 2·(d/2) = d (0.33 m for the
+iRobot Create), GCBF+'s ``finish_mask`` (``‖p − goal‖ < car_radius * 2``,
+``gcbfplus/env/double_integrator.py`` and its other environments) in this paper's units."""
+GOAL_COLUMNS = ("safe", "certified", "reached", "goal_success")
+"""GCBF+'s four per-agent rates, the table columns of the ``goals`` benchmark (``--columns``
+takes these names or their keys ``safety_rate``, ``certified_rate``, ``reach_rate``,
+``goal_success_rate``)."""
 
 VEHICLE_RULES = ("any", "all", "min", "max", "mean")
 """How the vehicles of one episode combine into the episode's value (``mean`` skips NaN;
@@ -685,10 +716,65 @@ class PathLengthRatio(Metric):
         return np.where(ok, s["path"] / np.where(ok, s["ideal"], 1.0), np.nan)
 
 
+class _AgentShare(Metric):
+    """A per-vehicle flag read as the share of an episode's vehicles (GCBF+'s per-agent rates):
+    a mean over the vehicles, then over the episodes (bootstrap), in percent."""
+
+    kind, dtype, vehicles, percent, table = "mean", bool, "mean", True, False
+
+
+class Safe(_AgentShare):
+    name, key, label, depends = "safe", "safety_rate", "safe", ("collision",)
+    doc = ("the vehicle's body touched nothing (GCBF+'s safety rate, per agent: the share of "
+           "an episode's vehicles)")
+
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
+        return ~deps["collision"]
+
+
+class Certified(_AgentShare):
+    name, key, label, depends = "certified", "certified_rate", "certified", ("violation",)
+    doc = ("never inside the avoidance radius r (no cost flag; per agent: the share of an "
+           "episode's vehicles)")
+
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
+        return ~deps["violation"]
+
+
+class Reached(_AgentShare):
+    name, key, label = "reached", "reach_rate", "reached"
+    doc = (f"at some step ‖z − z^d‖ < {GOAL_REACH_RADII:g} body radii (d), the initial state "
+           "included (GCBF+'s goal-reaching rate, per agent: the share of an episode's "
+           "vehicles)")
+
+    def start(self, w: World) -> dict:
+        tol = np.broadcast_to(0.5 * GOAL_REACH_RADII * np.asarray(w.params.d, dtype=float),
+                              (w.B, w.N)).copy()
+        return {"tol": tol, "hit": _tracking_errors(w) < tol}
+
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
+        s["hit"] |= (out["tracking_error"] < s["tol"]) & live
+
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
+        return s["hit"]
+
+
+class GoalSuccess(_AgentShare):
+    name, key, label, depends = ("goal_success", "goal_success_rate", "safe and reached",
+                                 ("safe", "reached"))
+    doc = ("safe and reached (GCBF+'s success rate, per agent: the share of an episode's "
+           "vehicles)")
+
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
+        return deps["safe"] & deps["reached"]
+
+
 for _cls in (Collision, Violation, MinMargin, TrackingRMSE, InterventionRate, PeakTorqueRatio,
              Deadlock, Unsafe, Success, Return, Steps, InfeasibleRate, TimeToArrival, Arrival,
              Makespan, PathLengthRatio):
     _REGISTRY[_cls.name] = _cls()
+for _goal_cls in (Safe, Certified, Reached, GoalSuccess):  # GCBF+'s per-agent rates
+    _REGISTRY[_goal_cls.name] = _goal_cls()
 _order(_REGISTRY.values())
 BUILTIN = tuple(_REGISTRY)
 """The names of the built-in metrics (in the order of the rows' columns)."""

@@ -28,7 +28,8 @@ FORMER = ("collision", "violation", "min_margin", "tracking_rmse", "intervention
 """The built-ins of the registry's first version, in their column order (checked against a
 copy of the code they replaced)."""
 ARRIVAL = ("time_to_arrival", "arrival", "makespan", "path_length_ratio")  # issue 14
-BUILTIN = FORMER + ("infeasible_rate",) + ARRIVAL  # infeasible_rate: the CBF-QP filter (13)
+GOALS = ("safe", "certified", "reached", "goal_success")  # issue 28: GCBF+'s per-agent rates
+BUILTIN = FORMER + ("infeasible_rate",) + ARRIVAL + GOALS  # infeasible_rate: CBF-QP filter (13)
 
 CASES = {  # scenario, policy, run_episodes options: contacts, deadlocks, NaN, ego, torques
     "crossing_off": ("crossing", lambda: TrackingAgent(),

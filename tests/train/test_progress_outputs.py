@@ -220,21 +220,24 @@ def test_bench_says_each_item_as_it_starts_and_its_result(tmp_path, capsys, monk
         "4. overheads"))
     monkeypatch.setattr(bench, "_scaling", stand_in({"4": {"per_agent_step": 1.0}},
                                                     "5. scaling"))
+    monkeypatch.setattr(bench, "_swarm", stand_in(
+        {f"{k}_{N}": {"per_agent_step": 1.0, "agent_steps_per_s": 1.0} for k in ("random", "goals")
+         for N in (64, 1024)}, "5b. swarms"))
     monkeypatch.setattr(bench, "_user_filter", stand_in(
         {f"{k}_vs_builtin_{w}": 1.0 for k in ("subclass", "python") for w in ("single", "1024")},
-        "5b. a user's filter"))
+        "5c. a user's filter"))
     monkeypatch.setattr(bench, "_memory", stand_in({}, "memory: B=8192"))
     monkeypatch.setattr(bench, "_cold_start", stand_in({}, "cold start: a fresh process"))
     code, err = run_unicycle(["bench", "--quick", "--skip-ppo", "--out", tmp_path], capsys)
     assert code == 0, err
     lines = err.splitlines()
-    for k in range(1, 9):
-        started = [i for i, x in enumerate(lines) if x.startswith(f"bench [{k}/9]")
+    for k in range(1, 10):
+        started = [i for i, x in enumerate(lines) if x.startswith(f"bench [{k}/10]")
                    and ": started" in x]
-        results = [i for i, x in enumerate(lines) if x.startswith(f"bench [{k}/9]")
+        results = [i for i, x in enumerate(lines) if x.startswith(f"bench [{k}/10]")
                    and ": started" not in x]
         assert len(started) == 1 and results and results[0] > started[0], (k, lines)
-    assert any(x.startswith("bench [9/9]") and "skipped (--skip-ppo)" in x for x in lines)
+    assert any(x.startswith("bench [10/10]") and "skipped (--skip-ppo)" in x for x in lines)
 
 
 # --- figures -----------------------------------------------------------------------------------

@@ -36,7 +36,8 @@ from unicycle_env.trajectories import Circle
 from unicycle_env.world import World
 
 UNITS = {"-", "m", "rad", "s", "m/s", "m/s^2", "1/s^2", "rad/s"}
-BUILT_IN = tuple(PAPER_SCENARIOS) + ("circle", "crossing", "clutter", "intruder", "swap")
+BUILT_IN = tuple(PAPER_SCENARIOS) + ("circle", "crossing", "clutter", "intruder", "swap",
+                                     "goals")
 USER = "test-ring"
 IROBOT = PRESETS["irobot-create"]
 
@@ -82,7 +83,7 @@ def user_scenario():
 def test_built_ins_are_registered_in_order():
     assert scenario_names()[:len(BUILT_IN)] == BUILT_IN
     assert scenarios.SCENARIOS[:len(BUILT_IN)] == BUILT_IN
-    assert list(GENERATORS) == ["circle", "crossing", "clutter", "intruder", "swap"]
+    assert list(GENERATORS) == ["circle", "crossing", "clutter", "intruder", "swap", "goals"]
     assert {describe(n).kind for n in PAPER_SCENARIOS} == {"fixed"}
     assert all(describe(n).description for n in BUILT_IN)
 

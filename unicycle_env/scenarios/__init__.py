@@ -2,11 +2,12 @@
 
 Every scenario is registered by name (:mod:`.registry`): the paper's five fixed ones
 (:mod:`.paper`) first, then the generators ``circle``, ``crossing``, ``clutter``,
-``intruder`` and ``swap`` (one module each; ``swap`` is ``crossing``'s construction with the
-liveness benchmark's defaults). :func:`make_scenario` builds one from its name and options,
-:func:`options` lists a scenario's options with units, and :func:`register_scenario` /
-:func:`register_fixed` add new ones. :mod:`.conditions` holds the sensing conditions
-(``as-designed``, ``exact``, ``delta-2x``, ``delay+0.5``; :func:`register_condition`) and
+``intruder``, ``swap`` and ``goals`` (one module each; ``swap`` is ``crossing``'s construction
+with the liveness benchmark's defaults; ``goals`` is GCBF+'s goal-reaching benchmark).
+:func:`make_scenario` builds one from its name and options, :func:`options` lists a scenario's
+options with units, and :func:`register_scenario` / :func:`register_fixed` add new ones.
+:mod:`.conditions` holds the sensing conditions (``as-designed``, ``exact``, ``delta-2x``,
+``delay+0.5``; :func:`register_condition`) and
 :func:`conditioned`, a scenario played under one.
 """
 
@@ -28,7 +29,7 @@ from .registry import (
 )
 
 # Registration order is this import order (SCENARIOS, the "allowed:" lists, unicycle scenarios).
-for _module in ("paper", "circle", "crossing", "clutter", "intruder", "swap"):
+for _module in ("paper", "circle", "crossing", "clutter", "intruder", "swap", "goals"):
     importlib.import_module(f"{__name__}.{_module}")
 del _module
 
@@ -48,18 +49,19 @@ from .conditions import (  # noqa: E402
     unregister_condition,
 )
 from .crossing import Crossing  # noqa: E402
+from .goals import Goals  # noqa: E402
 from .intruder import Intruder  # noqa: E402
 from .paper import PAPER_SCENARIOS, paper_scenario  # noqa: E402
 from .swap import Swap  # noqa: E402
 
 __all__ = ["AgentSpec", "Mover", "Obstacle", "Scenario", "reference_bounds", "PAPER_SCENARIOS",
            "paper_scenario", "GENERATORS", "CircleTracking", "Clutter", "Crossing", "Intruder",
-           "Swap", "SCENARIOS", "make_scenario", "options", "describe", "register_scenario",
-           "register_fixed", "unregister_scenario", "scenario_option", "scenario_names",
-           "ScenarioOption", "ScenarioInfo", "DEFAULT_CONDITION", "SensingCondition",
-           "ConditionedScenario", "register_condition", "unregister_condition",
-           "condition_names", "describe_condition", "apply_condition", "conditioned",
-           "each_agent", "design_model"]
+           "Swap", "Goals", "SCENARIOS", "make_scenario", "options", "describe",
+           "register_scenario", "register_fixed", "unregister_scenario", "scenario_option",
+           "scenario_names", "ScenarioOption", "ScenarioInfo", "DEFAULT_CONDITION",
+           "SensingCondition", "ConditionedScenario", "register_condition",
+           "unregister_condition", "condition_names", "describe_condition", "apply_condition",
+           "conditioned", "each_agent", "design_model"]
 
 
 def __getattr__(name: str) -> tuple[str, ...]:
