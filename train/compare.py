@@ -31,6 +31,14 @@ avoidance,none; ``--plugin FILE`` registers more filters and conditions) — int
   intervals), x = condition, one bar per shield (per policy and shield with several
   policies).
 
+``--sweep KEY=V1,V2,...`` (repeatable) runs every scenario at each combination of the swept
+scenario options (``--sweep n_agents=8,32,128,512:10,1024:10 --sweep density=0.39,0.0975``:
+ten points; ``V:K`` gives that value its own episode count K), into
+``DIR/runs/<policy>__<scenario>__<point>/``; the rows gain a ``point`` column (the CSV one per
+key), and ``DIR/sweep.png`` draws the rates of the table (the metrics shown in percent)
+against the first key, one row of panels per scenario and value of the others, one line per
+policy and shield.
+
 ``--ray local|auto|ADDRESS`` (``--workers N``) runs the units of every eval run (policy ×
 scenario × condition × filter × batch, :class:`unicycle_env.train.evaluate.EvalRun`) as Ray tasks,
 all in one pool, and gives the same ``compare.json`` as the comparison here (step times aside).
@@ -50,12 +58,14 @@ import argparse
 import csv
 import dataclasses
 import io
+import itertools
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomllib
 
 from unicycle_env.scenarios import DEFAULT_CONDITION, make_scenario
 
@@ -103,9 +113,10 @@ from .plugins import (
 __all__ = ["CompareArgs", "OUTPUTS", "compare", "main"]
 
 OUTPUTS = ("compare.json", "compare.md", "compare.csv", "safety_vs_tracking.png",
-           "intervention.png", "arrivals.png", "conditions.png")
+           "intervention.png", "arrivals.png", "conditions.png", "sweep.png")
 """The files a comparison writes into its ``--out`` (beside the eval runs in ``runs/``);
-``conditions.png`` only with more than one sensing condition."""
+``conditions.png`` only with more than one sensing condition, ``sweep.png`` only with
+``--sweep``."""
 
 
 @dataclasses.dataclass
@@ -142,6 +153,62 @@ class CompareArgs:
     workers: int | None = workers_field()
     scenario_options: dict = dataclasses.field(default_factory=dict, metadata={
         "cli": False, "help": "scenario options for every scenario (--option KEY=VALUE)"})
+    sweep: list = dataclasses.field(default_factory=list, metadata={
+        "cli": False, "help": "scenario options swept (--sweep KEY=V1,V2:EPISODES,...)"})
+
+
+def parse_sweep(items: Sequence[str]) -> list[list]:
+    """``["KEY=V1,V2:K,..."]`` (``--sweep``, repeatable) -> ``[[KEY, [[V1, None], [V2, K], ...]],
+    ...]``: TOML values (bare words are strings), each with its own episode count K (an int
+    >= 1) or None (``--episodes``); ``ValueError`` naming ``--sweep`` for a malformed item, a
+    key given twice or a value listed twice."""
+    out: list[list] = []
+    for item in items or ():
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key or not raw.strip():
+            raise ValueError(f"--sweep must be KEY=V1,V2,... (each value optionally :EPISODES), "
+                             f"got {item!r}")
+        if any(k == key for k, _ in out):
+            raise ValueError(f"--sweep: {key!r} is swept twice")
+        values: list[list] = []
+        for part in raw.split(","):
+            text, colon, eps = part.strip().rpartition(":") if ":" in part else (part, "", "")
+            text = text.strip()
+            try:
+                value = tomllib.loads(f"v = {text}")["v"]
+            except tomllib.TOMLDecodeError:
+                value = text
+            n = None
+            if colon:
+                if not eps.strip().isdigit() or int(eps) < 1:
+                    raise ValueError(f"--sweep {key}: the episodes after ':' must be an int "
+                                     f">= 1, got {part.strip()!r}")
+                n = int(eps)
+            if not text or any(v == value for v, _ in values):
+                raise ValueError(f"--sweep {key}: an empty or repeated value in {raw!r}")
+            values.append([value, n])
+        out.append([key, values])
+    return out
+
+
+def sweep_points(sweep: Sequence[Sequence]) -> list[tuple[dict, int | None]]:
+    """The points of a parsed sweep: every combination of its values, in order (the first key
+    slowest), each with its episode count (the smallest given among its values, else None).
+    One point without options when nothing is swept."""
+    if not sweep:
+        return [({}, None)]
+    out = []
+    for combo in itertools.product(*[values for _, values in sweep]):
+        given = [n for _, n in combo if n is not None]
+        out.append(({k: v for (k, _), (v, _) in zip(sweep, combo, strict=True)},
+                    min(given) if given else None))
+    return out
+
+
+def point_label(point: dict) -> str:
+    """``key=value`` pairs of a sweep point, comma-separated (the table's ``point``)."""
+    return ",".join(f"{k}={v}" for k, v in point.items())
 
 
 def _label(policy: str) -> str:
@@ -201,23 +268,35 @@ def compare(args: CompareArgs) -> list[dict]:
         for sub in (out / "runs").iterdir():
             if sub.is_dir():
                 remove_outputs(sub, EVAL_OUTPUTS)
+    points = sweep_points(args.sweep)
+    swept = {k for k, _ in args.sweep}
+    clash = swept & set(args.scenario_options)
+    if clash:
+        raise ValueError(f"--sweep and --option both set {', '.join(sorted(clash))}")
     evals = []
     for policy, label in zip(policies, labels, strict=True):
         for scenario in scenarios:
-            for condition in conditions:
-                ev = EvalArgs(policy=policy, scenario=scenario, condition=condition,
-                              shield=args.shield, plugin=args.plugin,
-                              episodes=args.episodes, seed=args.seed, batch=args.batch,
-                              max_steps=args.max_steps, quiet=args.quiet, columns=args.columns,
-                              out=str(out / "runs" / _run_folder(label, scenario, condition)),
-                              scenario_options=dict(args.scenario_options))
-                evals.append((label, ev, EvalRun(ev)))  # every folder checked before any run
+            for point, n in points:
+                for condition in conditions:
+                    folder = _run_folder(label, scenario, condition)
+                    if point:
+                        folder += "__" + file_slug(point_label(point))
+                    ev = EvalArgs(policy=policy, scenario=scenario, condition=condition,
+                                  shield=args.shield, plugin=args.plugin,
+                                  episodes=args.episodes if n is None else n, seed=args.seed,
+                                  batch=args.batch, max_steps=args.max_steps,
+                                  quiet=args.quiet, columns=args.columns,
+                                  out=str(out / "runs" / folder),
+                                  scenario_options={**args.scenario_options, **point})
+                    # every folder checked before any run
+                    evals.append((label, point, ev, EvalRun(ev)))
     selected = metrics()  # as the comparison starts
-    run_all([run for _, _, run in evals], args.ray, args.workers, args.plugin, "compare")
+    run_all([run for *_, run in evals], args.ray, args.workers, args.plugin, "compare")
     runs = []
-    for label, _, run in evals:
+    for label, point, _, run in evals:
         for r in run.finish()["runs"]:
-            runs.append({**r, "policy": label})
+            runs.append({**r, "policy": label,
+                         **({"point": point_label(point), "sweep": point} if point else {})})
     atomic_write_json(out / "compare.json", {**run_record("compare", _run_args(args)),
                                              "runs": runs,
                                              "metric_definitions": definitions(selected)})
@@ -227,9 +306,11 @@ def compare(args: CompareArgs) -> list[dict]:
     _plot_intervention(runs, out / "intervention.png")
     if len(conditions) > 1:
         _plot_conditions(runs, out / "conditions.png")
-    _plot_arrivals([(label, ev.out) for label, ev, _ in evals], out / "arrivals.png",
+    if args.sweep:
+        _plot_sweep(runs, args.sweep, out / "sweep.png", columns)
+    _plot_arrivals([(label, ev.out) for label, _, ev, _ in evals], out / "arrivals.png",
                    max(horizon(make_scenario(ev.scenario, **ev.scenario_options), ev)
-                       for _, ev, _ in evals))
+                       for _, _, ev, _ in evals))
     return runs
 
 
@@ -246,14 +327,15 @@ def _csv(runs: list[dict], selected: Sequence[Metric] | None = None) -> str:
     ``step_time_us`` [µs] last (empty when none was measured)."""
     selected = metrics() if selected is None else selected
     buf = io.StringIO()
-    cols = ["policy", "scenario", "condition", "shield", "episodes"]
+    keys = list(dict.fromkeys(k for r in runs for k in r.get("sweep", {})))
+    cols = ["policy", "scenario", *keys, "condition", "shield", "episodes"]
     for m in selected:
         cols += [m.key, f"{m.key}_lo", f"{m.key}_hi"]
     w = csv.writer(buf)
     w.writerow(cols + ["step_time_us"])
     for r in runs:
-        row = [r["policy"], r["scenario"], r.get("condition", DEFAULT_CONDITION), r["shield"],
-               r["episodes"]]
+        row = [r["policy"], r["scenario"], *(r.get("sweep", {}).get(k, "") for k in keys),
+               r.get("condition", DEFAULT_CONDITION), r["shield"], r["episodes"]]
         for m in selected:
             s = r.get(m.key)
             row += ["", "", ""] if s is None else [s["value"], *s["ci95"]]
@@ -524,11 +606,77 @@ def _plot_conditions(runs: list[dict], path: Path,
     save_png(fig, path)
 
 
+def _plot_sweep(runs: list[dict], sweep: Sequence[Sequence], path: Path,
+                columns: Sequence[Metric]) -> None:
+    """The swept rates: one column of panels per rate among ``columns`` (the metrics shown in
+    percent), one row per scenario and value of the other swept keys; x = the first swept
+    key's values (a log axis for numbers spanning a decade or more), one line per policy and
+    shield with its 95 % intervals; the legend below."""
+    shown = [m for m in columns if m.percent] or [get_metric("unsafe")]
+    plt = pyplot()
+    first = sweep[0][0]
+    xs = [v for v, _ in sweep[0][1]]
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in xs)
+    rest = [k for k, _ in sweep[1:]]
+    rows = list(dict.fromkeys((r["scenario"], tuple(r["sweep"].get(k) for k in rest))
+                              for r in runs if "sweep" in r))
+    several = len({r["policy"] for r in runs}) > 1
+    lines = list(dict.fromkeys((r["policy"], r["shield"]) for r in runs))
+    colors = _shield_colors(runs)
+    panel = min(MAX_WIDTH / len(shown), 4.5)
+    fig, axes = plt.subplots(len(rows), len(shown), squeeze=False, sharex=True,
+                             figsize=(panel * len(shown), 2.8 * len(rows) + 0.9))
+    nan = {"value": np.nan, "ci95": [np.nan, np.nan]}
+    styles = ["-", "--", ":", "-."]
+    for i, (sc, others) in enumerate(rows):
+        for j, metric in enumerate(shown):
+            ax = axes[i][j]
+            for k, (pol, sh) in enumerate(lines):
+                ms = [next((r.get(metric.key) or nan for r in runs
+                            if r["scenario"] == sc and r["policy"] == pol and r["shield"] == sh
+                            and r.get("sweep", {}).get(first) == x
+                            and tuple(r["sweep"].get(q) for q in rest) == others), nan)
+                      for x in xs]
+                pos = xs if numeric else list(range(len(xs)))
+                errs = np.array([e for m in ms for e in _err(m)]).reshape(-1, 2).T
+                policies = sorted({p for p, _ in lines})
+                ax.errorbar(pos, [m["value"] for m in ms], yerr=errs, capsize=3, marker="o",
+                            ms=max(3.0, 8.0 - 1.5 * k), alpha=0.85,  # coincident lines show
+                            color=colors.get(sh),
+                            ls=styles[policies.index(pol) % len(styles)] if several else "-",
+                            label=f"{pol} / {sh}" if several else sh)
+            if numeric and min(xs) > 0 and max(xs) / min(xs) >= 10:
+                ax.set_xscale("log")
+                ax.set_xticks(xs)
+                ax.set_xticklabels([f"{v:g}" for v in xs])
+                ax.minorticks_off()
+            elif not numeric:
+                ax.set_xticks(range(len(xs)))
+                ax.set_xticklabels([str(v) for v in xs])
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+            where = ", ".join(f"{q}={v}" for q, v in zip(rest, others, strict=True))
+            if i == 0:
+                ax.set_title(wrap(metric.label, 30))
+            if i == len(rows) - 1:
+                ax.set_xlabel(first)
+            if j == 0:
+                ax.set_ylabel(wrap(f"{sc}{', ' + where if where else ''}: share", 28))
+    legend_below(fig, axes[0][0], ncol=min(4, len(lines)),
+                 title="policy / shield" if several else "shield")
+    fig.suptitle(f"rates against {first}, 95 % intervals")
+    save_png(fig, path)
+
+
 def build_parser(prog: str = "unicycle compare") -> argparse.ArgumentParser:
     parser = make_parser(prog, __doc__)
     add_dataclass_options(parser, CompareArgs)
     parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                         help="scenario option (TOML value) for every scenario, repeatable")
+    parser.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2,...",
+                        help="a scenario option swept over its values (each value "
+                             "optionally V:EPISODES, its own episode count), repeatable (the "
+                             "runs cover every combination); writes sweep.png")
     return parser
 
 
@@ -538,7 +686,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle compare") -> i
     args = parse_into(CompareArgs, parser, argv)
 
     def run() -> int:
-        args.scenario_options = parse_assignments(parser.parse_args(argv).option, "--option")
+        raw = parser.parse_args(argv)
+        args.scenario_options = parse_assignments(raw.option, "--option")
+        args.sweep = parse_sweep(raw.sweep)
         runs = compare(args)
         print(markdown(runs, args.columns))
         out = Path(args.out)

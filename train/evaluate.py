@@ -645,7 +645,9 @@ def markdown(runs: list[dict], columns: str | Sequence[Metric | str] | None = No
     ``as-designed``; ``step_time`` adds the measured ``step [µs]`` last."""
     cols = _columns(columns)
     cond = any(r.get("condition", DEFAULT_CONDITION) != DEFAULT_CONDITION for r in runs)
-    keys = ["policy", "scenario", *(["condition"] if cond else []), "shield", "episodes"]
+    point = any("point" in r for r in runs)  # a compare --sweep's runs
+    keys = ["policy", "scenario", *(["point"] if point else []), *(["condition"] if cond else []),
+            "shield", "episodes"]
     heads = keys + [m.header for m in cols] + (["step [µs]"] if step_time else [])
     lines = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
     for r in runs:
