@@ -415,7 +415,7 @@ def _user_filter(n: int, steps_1024: int, repeats: int, log: Callable[[str], obj
     for where, res in (("single", res_single), ("1024", res_1024)):
         for k in ("subclass", "python"):
             out[f"{k}_vs_builtin_{where}"] = res[k]["median"] / res["builtin"]["median"]
-    log(f"5b. a user's filter / the built-in: single env {out['subclass_vs_builtin_single']:.2f} "
+    log(f"5c. a user's filter / the built-in: single env {out['subclass_vs_builtin_single']:.2f} "
         f"(empty subclass), {out['python_vs_builtin_single']:.2f} (Python, u = u°; "
         f"{res_single['python']['median'] * 1e6:.1f} us vs "
         f"{res_single['builtin']['median'] * 1e6:.1f} us); B = 1024: "

@@ -12,7 +12,9 @@ Each row holds one episode and vehicle: ``episode``, ``agent`` and every metric 
 ``peak_torque_ratio``, ``deadlock``, ``unsafe``, ``success``, ``return`` and ``steps``, defined
 there. :func:`_play` steps the world and hands every step's output to the metrics; the only
 state it keeps itself is which episodes still run (an episode ends at a contact, on leaving
-the arena or at overspeed).
+the arena or at overspeed; a scenario with ``until_horizon``, such as ``goals``, runs every
+episode to its horizon, as GCBF+'s evaluation does, and each vehicle's contacts and exits are
+its own).
 """
 
 from __future__ import annotations
@@ -196,6 +198,7 @@ def _play(w: World, layout: ObservationLayout, policy: Policy, switches: StepSwi
 
     B, N = w.B, w.N
     alive = np.ones(B, dtype=bool)
+    ends = not getattr(w.template, "until_horizon", False)  # an episode ends at a termination
     tracked = MetricSet(w, metrics)
     snaps = sorted(snapshot_times)
     if recording is not None:
@@ -216,7 +219,7 @@ def _play(w: World, layout: ObservationLayout, policy: Policy, switches: StepSwi
         action = np.asarray(action, dtype=float).reshape(B, N, 2)  # the world clips it
         out = w.step(action, rng, switches=switches, layout=layout)
         tracked.update(out, w, alive[:, None])
-        done = out.terminated.any(axis=-1)
+        done = out.terminated.any(axis=-1) & ends  # (GCBF+'s protocol: to the horizon)
         if recording is not None and alive[0]:
             recording.append(w, out)
             # Snapshots at their times; when episode 0 ends first (a contact, or the last

@@ -31,21 +31,39 @@ def close_pairs(points: ArrayLike, reach: float) -> tuple[np.ndarray, np.ndarray
     n = len(pts)
     if n < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    cell = np.floor((pts - pts.min(axis=0)) / reach).astype(np.int64)
-    ny = int(cell[:, 1].max()) + 3  # (a margin: the offsets never wrap a row)
-    key = (cell[:, 0] + 1) * ny + cell[:, 1] + 1
-    order = np.argsort(key, kind="stable")
-    skey = key[order]
-    nbr = key[:, None] + (_OFFSETS[:, 0] * ny + _OFFSETS[:, 1])[None, :]   # (n, 9)
-    start = np.searchsorted(skey, nbr, side="left")
-    count = (np.searchsorted(skey, nbr, side="right") - start).ravel()
-    rows = np.repeat(np.repeat(np.arange(n), 9), count)
-    first = np.repeat(start.ravel(), count)
-    j = order[first + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)]
-    keep = rows < j
-    i, j = rows[keep], j[keep]
-    d = pts[i] - pts[j]
-    close = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) < reach
-    i, j = i[close], j[close]
-    o = np.lexsort((j, i))
-    return i[o], j[o]
+    with np.errstate(over="ignore", invalid="ignore"):
+        scaled = np.floor(pts / reach)
+    far = ~(np.abs(scaled) < 2.0**50).all(axis=1)  # cells beyond int64's exact range
+    ii, jj = [], []
+    if far.any():  # each far point against every point (there are few, if any)
+        for a in np.flatnonzero(far):
+            others = np.arange(n) != a
+            with np.errstate(over="ignore", invalid="ignore"):
+                d = np.hypot(*(pts[others] - pts[a]).T)
+            b = np.arange(n)[others][d < reach]
+            ii.append(np.minimum(a, b))
+            jj.append(np.maximum(a, b))
+    near = np.flatnonzero(~far)
+    if len(near) > 1:
+        cell = (scaled[near] - scaled[near].min(axis=0)).astype(np.int64)
+        ny = int(cell[:, 1].max()) + 3  # (a margin: the offsets never wrap a row)
+        key = (cell[:, 0] + 1) * ny + cell[:, 1] + 1
+        order = np.argsort(key, kind="stable")
+        skey = key[order]
+        nbr = key[:, None] + (_OFFSETS[:, 0] * ny + _OFFSETS[:, 1])[None, :]   # (m, 9)
+        start = np.searchsorted(skey, nbr, side="left")
+        count = (np.searchsorted(skey, nbr, side="right") - start).ravel()
+        rows = np.repeat(np.repeat(np.arange(len(near)), 9), count)
+        first = np.repeat(start.ravel(), count)
+        j = order[first + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)]
+        keep = rows < j
+        i, j = near[rows[keep]], near[j[keep]]
+        d = pts[i] - pts[j]
+        close = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) < reach
+        ii.append(i[close])
+        jj.append(j[close])
+    if not ii:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    i, j = np.concatenate(ii), np.concatenate(jj)
+    pairs = np.unique(np.stack([i, j], axis=1), axis=0)  # (a far point's pairs twice at most)
+    return pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)

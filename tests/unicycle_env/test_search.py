@@ -37,6 +37,7 @@ def _swarm(n: int = 40, n_obstacles: int = 12) -> Scenario:
     rng = np.random.default_rng(1)
     obstacles = tuple(Obstacle(tuple(rng.uniform(-2.0, 2.0, 2)), float(rng.uniform(0.2, 0.9)))
                       for _ in range(n_obstacles))
+    obstacles += (Obstacle((300.0, 40.0), 0.5),)  # far outside the vehicles' box: edge cells
     mover = Mover(Lissajous(center=(0.0, 0.0), amp=(1.5, 1.0), freq=(0.05, 0.07)), 0.4)
     return Scenario("swarm-test", agents, obstacles, movers=(mover,), arena=20.0)
 
@@ -142,3 +143,46 @@ def test_a_lone_vehicle_measures_the_farthest_obstacle():
 def test_search_option_is_checked():
     with pytest.raises(ValueError, match="search must be one of"):
         World("crossing", 1, search="kd-tree")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_coordinates_near_the_float_limit_and_non_finite_edits(backend):
+    """Obstacles at ±1.5e308 m (finite: accepted) leave the grid as exact as every pair (the
+    box's extent would overflow: one cell then); a centre edited to inf or NaN is refused by
+    ``sense`` instead of being searched."""
+    tpl = make_scenario("crossing", n_agents=4).sample(np.random.default_rng(0))
+    sc = Scenario("far", tpl.agents, (Obstacle((1.5e308, 0.0), 0.5),
+                                      Obstacle((-1.5e308, 0.0), 0.5)), arena=5.0)
+    got = {}
+    for search in ("grid", "all-pairs"):
+        w = World(sc, 1, backend=backend, search=search)
+        rng = np.random.default_rng(0)
+        w.reset(rng)
+        w.state[0, :, :3] = [[0, 0, 0], [0.5, 0, np.pi], [3, 3, 0], [-3, -3, 0]]
+        w.hist[:] = w.entity_positions()[:, None]
+        w.sense(rng)
+        out = w.step(np.zeros((1, w.N, 2)), rng)
+        got[search] = (w.neighbours.copy(), out.f.copy())
+        assert w.sensed[0].sum(axis=-1).tolist() == [1, 1, 0, 0]
+        w.obstacles[0, 0] = (np.inf, 0.0)
+        with pytest.raises(ValueError, match="must be finite"):
+            w.sense(rng)
+    for a, b in zip(got["grid"], got["all-pairs"], strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_slots_grow_within_the_memory_bound_and_shrink_at_a_full_reset(monkeypatch):
+    from unicycle_env.world import world as world_module
+
+    w = World(_swarm(), 2, backend=BACKENDS[-1])
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    _cluster(w, rng, 1.0)
+    assert w.slots > 16
+    w.reset(rng, [0])  # a partial reset keeps them (the other world holds its tracks)
+    assert w.slots > 16
+    w.reset(rng)
+    assert w.slots == 16
+    monkeypatch.setattr(world_module, "MAX_WORLD_BYTES", w.nbytes * 1.2)
+    with pytest.raises(ValueError, match="MAX_WORLD_BYTES"):
+        _cluster(w, rng, 1.0)

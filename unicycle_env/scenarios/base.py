@@ -175,6 +175,11 @@ class Scenario:
         arena: half-width W [m] of the square ``[-W, W]²``; a front point leaving it ends the
             episode.
         description: one line.
+        until_horizon: the evaluation's episodes run to their horizon whatever happens
+            (GCBF+'s protocol: each vehicle's contacts and exits are recorded, the others go
+            on); False (the default): an episode ends at its first contact, exit or
+            over-speed (:func:`unicycle_env.train.rollout.run_episodes`). The envs end a
+            vehicle's episode at its own termination either way.
 
     :meth:`sample` returns the episode to play; a fixed scenario returns itself, generators
     (see :mod:`unicycle_env.scenarios.generators`) draw a new one from the rng.
@@ -187,6 +192,7 @@ class Scenario:
     description: str = ""
     movers: tuple[Mover, ...] = ()
     arena: float = 5.0
+    until_horizon: bool = False
 
     def __post_init__(self) -> None:
         """Reject more entities than :data:`MAX_AGENTS`, :data:`MAX_OBSTACLES`,

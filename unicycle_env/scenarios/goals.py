@@ -289,10 +289,10 @@ class Goals:
             most = self.density * MAX_COVERAGE / coverage
             raise ValueError(
                 f"density = {self.density!r} is infeasible with obstacle_share = {share!r}: "
-                f"the starts' exclusion discs would cover {coverage:.3g} of the "
-                f"{free:.3g} of the square clear of obstacles, more than MAX_COVERAGE = "
-                f"{MAX_COVERAGE:g} (random placement jams near 0.55); use density <= "
-                f"{most:.4g}, or a lower obstacle_share")
+                f"the starts' exclusion discs would need {100 * coverage:.3g} % of the area "
+                f"clear of obstacles ({100 * free:.3g} % of the square), more than "
+                f"MAX_COVERAGE = {100 * MAX_COVERAGE:g} % (random placement jams near 55 %); "
+                f"use density <= {most:.4g}, or a lower obstacle_share")
 
     # --- the geometry -----------------------------------------------------------------------
     @property
@@ -382,7 +382,7 @@ class Goals:
         obstacles = tuple(Obstacle((float(c[0]), float(c[1])), self.obstacle_diameter)
                           for c in lay["obstacles"])
         return Scenario(self.name, agents, obstacles, duration=self.episode_duration,
-                        arena=self.arena,
+                        arena=self.arena, until_horizon=True,
                         description=f"{self.n_agents} vehicles to random goals among "
                                     f"{len(obstacles)} discs")
 

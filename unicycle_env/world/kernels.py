@@ -691,10 +691,13 @@ def _visit(b, i, c, cstart, citems, hist, p, lo, hi, fr, zx, zy, x0, y0, Ri, di,
 
 @_inner
 def _cell_of(v, lo, cell, n):
+    """The cell of coordinate v (outside the box, or not finite: an edge cell)."""
     c = np.floor((v - lo) / cell)
-    if not c >= 0.0:  # (below the box by a rounding)
+    if not c >= 0.0:  # below the box (or NaN)
         return 0
-    return min(int(c), n - 1)
+    if c >= n - 1:
+        return n - 1
+    return int(c)
 
 
 @_stage
@@ -705,16 +708,13 @@ def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, la
     was seen; the new sensed sets (entity order) into ``nxt``, the measurements into the
     columns; ``over[b]`` the largest set beyond the C slots (its vehicle's row not written)."""
     N, E, H, C = state.shape[1], hist.shape[2], hist.shape[1], nxt.shape[2]
-    lox = loy = np.inf
+    lox = loy = np.inf  # the box of the front points (entities beyond: its edge cells)
     hix = hiy = -np.inf
     for i in range(N):
         x = state[b, i]
         zx, zy = _front(x[0], x[1], x[2], vp[i, VP_L])
         zf[i, 0], zf[i, 1] = zx, zy
         lox, loy, hix, hiy = min(lox, zx), min(loy, zy), max(hix, zx), max(hiy, zy)
-    for e in range(E):
-        cx, cy = hist[b, p, e, 0], hist[b, p, e, 1]
-        lox, loy, hix, hiy = min(lox, cx), min(loy, cy), max(hix, cx), max(hiy, cy)
     for g in range(lag_rep.shape[0]):  # how far the delayed centres lie from the present
         j = lag_rep[g]
         lo, hi, fr = (p - lag_lo[j]) % H, (p - lag_lo[j] - 1) % H, lag_frac[j]
@@ -735,7 +735,7 @@ def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, la
     eps = 1e-9 * (1.0 + ext + max(abs(lox), abs(loy)) + max(abs(hix), abs(hiy)))
     side = np.ceil(np.sqrt(GRID_CELLS_PER_ENTITY * max(E, 1)))
     cell = max(max(rad, ext / side), 1e-9)
-    if grid:
+    if grid and np.isfinite(ext) and np.isfinite(cell):
         nx, ny = int(np.floor((hix - lox) / cell)) + 1, int(np.floor((hiy - loy) / cell)) + 1
     else:
         nx = ny = 1
@@ -791,13 +791,7 @@ def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, la
             if lb >= max(max(gate[i], dmin), margin + rmax) or k >= kmax:
                 break
             k += 1
-        for a in range(1, n):  # the set in entity order (insertion sort: sets are small)
-            v = cand[a]
-            c = a - 1
-            while c >= 0 and cand[c] > v:
-                cand[c + 1] = cand[c]
-                c -= 1
-            cand[c + 1] = v
+        cand[:n].sort()  # the set in entity order
         if n > C:
             over[b] = max(over[b], n)
         else:

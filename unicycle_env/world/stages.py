@@ -203,29 +203,33 @@ def _actuate(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p:
 def grid_geometry(centres: np.ndarray, z: np.ndarray, radius: np.ndarray, E: int,
                   grid: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The search grid of each world: ``(origin (W, 2), cell (W,), dims (W, 2), eps (W,))``
-    over the bounding box of the entity centres ``(W, E, 2)`` and front points ``(W, N, 2)``:
-    cell side the larger of the largest search ``radius`` ``(W,)`` [m] and the side that keeps
-    at most :data:`GRID_CELLS_PER_ENTITY`·E cells; one cell when ``grid`` is False (the
-    all-pairs search). ``eps`` [m] bounds the rounding of a cell assignment (what the ring
-    bounds give away)."""
-    lo = np.minimum(centres.min(axis=1, initial=np.inf), z.min(axis=1))
-    hi = np.maximum(centres.max(axis=1, initial=-np.inf), z.max(axis=1))
+    over the bounding box of the front points ``(W, N, 2)`` (entities outside it go to its
+    edge cells, which keeps every ring bound: they are farther still, so a far obstacle does
+    not coarsen the grid): cell side the larger of the largest search ``radius`` ``(W,)`` [m]
+    and the side that keeps at most :data:`GRID_CELLS_PER_ENTITY`·E cells; one cell when
+    ``grid`` is False (the all-pairs search) or the box is not finite. ``eps`` [m] bounds the
+    rounding of a cell assignment (what the ring bounds give away). ``centres`` is unused
+    (the same signature as the compiled stage's geometry)."""
+    del centres
+    lo, hi = z.min(axis=1), z.max(axis=1)
     ext = (hi - lo).max(axis=-1)
     eps = 1e-9 * (1.0 + ext + np.abs(lo).max(axis=-1) + np.abs(hi).max(axis=-1))
     side = np.ceil(np.sqrt(GRID_CELLS_PER_ENTITY * max(E, 1)))
-    cell = np.maximum(np.maximum(radius, ext / side), 1e-9)
-    if grid:
-        dims = np.floor((hi - lo) / cell[:, None]).astype(np.int64) + 1
-    else:
-        dims = np.ones((len(cell), 2), dtype=np.int64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        cell = np.maximum(np.maximum(radius, ext / side), 1e-9)
+        fine = np.isfinite(ext) & np.isfinite(cell) & grid
+        n = np.floor((hi - lo) / np.where(fine, cell, 1.0)[:, None]) + 1
+    dims = np.where(fine[:, None], n, 1).astype(np.int64)
     return lo, cell, dims, eps
 
 
 def _cells(pos: np.ndarray, lo: np.ndarray, cell: np.ndarray, dims: np.ndarray) -> np.ndarray:
     """``(..., 2)`` int64 cell coordinates of points ``pos`` ``(W, K, 2)`` (clipped into the
     grid: a rounding at the box's edge)."""
-    c = np.floor((pos - lo[:, None]) / cell[:, None, None]).astype(np.int64)
-    return np.clip(c, 0, dims[:, None] - 1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        c = np.floor((pos - lo[:, None]) / cell[:, None, None])
+    c = np.clip(np.nan_to_num(c, nan=0.0), 0, dims[:, None] - 1)  # (outside: the edge cells)
+    return c.astype(np.int64)
 
 
 def _search(idx: np.ndarray, st: StepState, K: StepConsts, p: Params, ptr: int,
@@ -526,7 +530,8 @@ def run(first: int, last: int, idx: np.ndarray, st: tuple, ctl: tuple, c: tuple,
         if bad:  # the world raises FloatingPointError: nothing is sensed from it
             return ptr, bad
     if first <= S_SEARCH <= last:
-        _search(idx, st, K, p, ptr, out_f, out_b)
+        with np.errstate(over="ignore", invalid="ignore"):  # far centres: infinite distances
+            _search(idx, st, K, p, ptr, out_f, out_b)
         if last > S_SEARCH:
             rest = st.over[idx] == 0
             if not rest.all():
@@ -535,7 +540,8 @@ def run(first: int, last: int, idx: np.ndarray, st: tuple, ctl: tuple, c: tuple,
                     dr = StepDraws(u, turn, gauss, drop, dr.counter)
                 idx = idx[rest]
     if first <= S_SENSE <= last:
-        _sense(idx, st, ctl, K, p, ptr, dr, out_f, out_b)
+        with np.errstate(over="ignore", invalid="ignore"):
+            _sense(idx, st, ctl, K, p, ptr, dr, out_f, out_b)
     if first <= S_OBSERVE <= last:
         _observe(idx, st, oc, obs)
     return ptr, bad

@@ -894,18 +894,27 @@ class World:
     def _initial_slots(self) -> int:
         return max(1, min(self.E - 1, INITIAL_SLOTS))
 
-    def _grow(self, need: int) -> None:
+    def _grow(self, need: int, shrink: bool = False) -> None:
         """Reallocate the neighbour slots for ``need`` (or twice as many) per vehicle, keeping
-        what they hold."""
+        what they hold (with ``shrink``: exactly ``need``, the slots then empty). ``ValueError``
+        when the world would then exceed :data:`MAX_WORLD_BYTES`."""
         C = self.neighbours.shape[2]
-        new = max(1, min(self.E - 1, max(2 * C, need)))
+        new = need if shrink else max(1, min(self.E - 1, max(2 * C, need)))
         B, N = self.B, self.N
+        size = world_bytes(B, N, self.E, self.H, new)
+        if size > MAX_WORLD_BYTES:
+            raise ValueError(
+                f"a vehicle senses {need} entities at once: {new} neighbour slots for "
+                f"{B} worlds of {N} vehicles need about {size / 2**30:.3g} GiB (world_bytes), "
+                f"more than MAX_WORLD_BYTES = {MAX_WORLD_BYTES / 2**30:g} GiB; use fewer "
+                "worlds, a smaller detection radius or a lower density")
         arrays = {"neighbours": np.full((B, N, new), -1, dtype=np.int64),
                   "est": np.zeros((B, N, new, 2)), "drops": np.zeros((B, N, new), np.int64),
                   "sensed": np.zeros((B, N, new), dtype=bool),
                   "_next": np.full((B, N, new), -1, dtype=np.int64)}
         for name, arr in arrays.items():
-            arr[:, :, :C] = self.__dict__[name]
+            if not shrink:
+                arr[:, :, :C] = self.__dict__[name]
         self.__dict__.update(arrays)
         self._bind_state()
 
@@ -1148,6 +1157,8 @@ class World:
                                  "every position, reference and path parameter must be finite")
         pos = self.entity_positions()[idx]
         self.hist[idx] = pos[:, None]
+        if len(idx) == self.B and self.slots > self._initial_slots():
+            self._grow(self._initial_slots(), shrink=True)  # back to the initial slots
         self.neighbours[idx] = -1  # no track is held: every first sample is received
         self.est[idx] = 0.0
         self.drops[idx] = 0
@@ -1187,7 +1198,11 @@ class World:
             TypeError, ValueError: as :meth:`reset` for ``rng`` and ``worlds``.
         """
         rng, idx = self._check_rng(rng), self._world_indices(worlds)
-        self.hist[idx, self.ptr] = self.entity_positions()[idx]  # the present, as placed
+        pos = self.entity_positions()[idx]
+        if not (np.isfinite(pos).all() and np.isfinite(self.state[idx]).all()):
+            raise ValueError("sense: every vehicle state and entity centre must be finite (an "
+                             "edit placed inf or NaN); the search cannot place it")
+        self.hist[idx, self.ptr] = pos  # the present, as placed
         self._sense(rng, idx)
 
     def _sense(self, rng: Generators, idx: np.ndarray) -> None:
