@@ -89,14 +89,11 @@ class SensingView:
         """``(n, N, C, 2)`` the slots' entity centres z_e^c(t − T_i) the vehicles measure,
         before the noise [m] (read-only; 0 in empty slots)."""
         w, e = self._world, self.entities
-        hist = w.hist[self._idx]
-        H = hist.shape[1]
-        lo = ((self._p - w._lag_lo) % H)[None, :, None]
-        hi = ((self._p - w._lag_lo - 1) % H)[None, :, None]
-        f = w._lag_frac[None, :, None, None]
+        from .stages import delayed_at  # (the stages import nothing of the noise)
+
         rows = np.arange(len(self._idx))[:, None, None]
-        ee = np.maximum(e, 0)
-        out = (1.0 - f) * hist[rows, lo, ee] + f * hist[rows, hi, ee]
+        out = delayed_at(w.hist[self._idx], self._p, w._lag_lo, w._lag_frac, rows,
+                         np.arange(e.shape[1])[None, :, None], np.maximum(e, 0))
         out = np.where((e >= 0)[..., None], out, 0.0)
         out.flags.writeable = False
         return out

@@ -112,15 +112,26 @@ def nearest_estimates(z: np.ndarray, est: np.ndarray, sensed: np.ndarray) -> np.
     return np.where(sensed, d, np.inf).min(axis=-1, initial=np.inf)
 
 
+def delayed_at(hist: np.ndarray, p: int, lag_lo: np.ndarray, lag_frac: np.ndarray,
+               w: np.ndarray, i: np.ndarray | int, e: np.ndarray) -> np.ndarray:
+    """``(..., 2)`` the centres of entities ``e`` at ``t − T_i`` as vehicles ``i`` measure
+    them, by linear interpolation (24) in the history ``(W, H, E, 2)`` (rows ``w``) whose
+    present slot is ``p``; ``w``, ``i``, ``e`` are broadcasting integer indices. The one numpy
+    copy of the delayed centre (the compiled stages inline it per pair)."""
+    H = hist.shape[1]
+    i = np.asarray(i, dtype=np.int64)
+    lo, hi = (p - lag_lo[i]) % H, (p - lag_lo[i] - 1) % H
+    f = np.asarray(lag_frac[i])[..., None]
+    return (1.0 - f) * hist[w, lo, e] + f * hist[w, hi, e]
+
+
 def delayed_centres(hist: np.ndarray, p: int, lag_lo: np.ndarray,
                     lag_frac: np.ndarray) -> np.ndarray:
-    """``(W, N, E, 2)`` entity centres at ``t − T_i`` by linear interpolation (24) in the
-    history ``(W, H, E, 2)`` whose present slot is ``p``."""
-    H = hist.shape[1]
-    lo = (p - lag_lo) % H
-    hi = (p - lag_lo - 1) % H
-    f = lag_frac[None, :, None, None]
-    return (1.0 - f) * hist[:, lo] + f * hist[:, hi]
+    """``(W, N, E, 2)`` entity centres at ``t − T_i`` (:func:`delayed_at` of every pair) in
+    the history ``(W, H, E, 2)`` whose present slot is ``p``."""
+    W, E, N = hist.shape[0], hist.shape[2], len(lag_lo)
+    return delayed_at(hist, p, lag_lo, lag_frac, np.arange(W)[:, None, None],
+                      np.arange(N)[None, :, None], np.arange(E)[None, None, :])
 
 
 def _command(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p: Params,
@@ -200,7 +211,7 @@ def _actuate(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p:
     return int((~np.isfinite(nxt).all(axis=-1)).sum())
 
 
-def grid_geometry(centres: np.ndarray, z: np.ndarray, radius: np.ndarray, E: int,
+def grid_geometry(z: np.ndarray, radius: np.ndarray, E: int,
                   grid: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The search grid of each world: ``(origin (W, 2), cell (W,), dims (W, 2), eps (W,))``
     over the bounding box of the front points ``(W, N, 2)`` (entities outside it go to its
@@ -208,9 +219,7 @@ def grid_geometry(centres: np.ndarray, z: np.ndarray, radius: np.ndarray, E: int
     not coarsen the grid): cell side the larger of the largest search ``radius`` ``(W,)`` [m]
     and the side that keeps at most :data:`GRID_CELLS_PER_ENTITY`·E cells; one cell when
     ``grid`` is False (the all-pairs search) or the box is not finite. ``eps`` [m] bounds the
-    rounding of a cell assignment (what the ring bounds give away). ``centres`` is unused
-    (the same signature as the compiled stage's geometry)."""
-    del centres
+    rounding of a cell assignment (what the ring bounds give away)."""
     lo, hi = z.min(axis=1), z.max(axis=1)
     ext = (hi - lo).max(axis=-1)
     eps = 1e-9 * (1.0 + ext + np.abs(lo).max(axis=-1) + np.abs(hi).max(axis=-1))
@@ -247,7 +256,6 @@ def _search(idx: np.ndarray, st: StepState, K: StepConsts, p: Params, ptr: int,
     world's ``over`` holds its size and the world grows the slots and searches again."""
     W, N, C = len(idx), st.nb.shape[1], st.nb.shape[2]
     E = st.hist.shape[2]
-    H = st.hist.shape[1]
     x = st.state[idx]
     z = dyn.front_point(x, p.L)
     hist = st.hist[idx]
@@ -256,18 +264,17 @@ def _search(idx: np.ndarray, st: StepState, K: StepConsts, p: Params, ptr: int,
     kind = K.moving.astype(np.int64)
     gr_e = K.gain_r[:, kind]  # (N, E)
     rmax = K.gain_r.max(axis=1)
-    lo_i, hi_i = (ptr - K.lag_lo) % H, (ptr - K.lag_lo - 1) % H
-    f = K.lag_frac
     # D_i: how far the delayed centres a vehicle measures lie from the present ones
     shift = np.zeros((W, N))
     for g, j in enumerate(K.lag_rep.tolist()):
-        m = (1.0 - f[j]) * hist[:, lo_i[j]] + f[j] * hist[:, hi_i[j]]
+        m = delayed_at(hist, ptr, K.lag_lo, K.lag_frac, np.arange(W)[:, None], j,
+                       np.arange(E)[None])
         dx, dy = cen[..., 0] - m[..., 0], cen[..., 1] - m[..., 1]
         shift[:, K.lag_group == g] = np.sqrt(dx * dx + dy * dy).max(axis=1, initial=0.0)[:, None]
     gate = R[None] + shift
     gate = gate + 1e-9 * (1.0 + gate + np.abs(z).max(axis=-1))
     reach = np.maximum(gate, K.reach[None])  # (W, N) every pair within must be seen
-    lo, cell, dims, eps = grid_geometry(cen, z, reach.max(axis=1), E, bool(K.search))
+    lo, cell, dims, eps = grid_geometry(z, reach.max(axis=1), E, bool(K.search))
     ce = _cells(cen, lo, cell, dims)  # (W, E, 2)
     ncell = dims[:, 0] * dims[:, 1]
     base = np.concatenate([[0], np.cumsum(ncell)[:-1]])
@@ -320,10 +327,8 @@ def _search(idx: np.ndarray, st: StepState, K: StepConsts, p: Params, ptr: int,
         bx, by = xq[rows, 0] - cen[w, e, 0], xq[rows, 1] - cen[w, e, 1]
         touch = np.sqrt(bx * bx + by * by) < 0.5 * (K.vp[i, VP_D] + K.diam[e])
         contact[rows[touch]] = True
-        fi = f[i]
-        m1 = (1.0 - fi) * hist[w, lo_i[i], e, 0] + fi * hist[w, hi_i[i], e, 0]
-        m2 = (1.0 - fi) * hist[w, lo_i[i], e, 1] + fi * hist[w, hi_i[i], e, 1]
-        sx, sy = zq[rows, 0] - m1, zq[rows, 1] - m2
+        m = delayed_at(hist, ptr, K.lag_lo, K.lag_frac, w, i, e)
+        sx, sy = zq[rows, 0] - m[:, 0], zq[rows, 1] - m[:, 1]
         inside = np.sqrt(sx * sx + sy * sy) <= R[i]
         gates_q.append(rows[inside])
         gates_e.append(e[inside])
@@ -357,7 +362,7 @@ def _sense(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p: P
     """Stage 4 (:func:`.kernels._sense`): the estimates of the new sets (``st.next``), merged
     with the held tracks (``st.nb``), then the tracking error, rewards and termination."""
     W, N, C = len(idx), st.nb.shape[1], st.nb.shape[2]
-    E, H = st.hist.shape[2], st.hist.shape[1]
+    E = st.hist.shape[2]
     state = st.state[idx]
     z = dyn.front_point(state, p.L)
     hist = st.hist[idx]
@@ -376,9 +381,7 @@ def _sense(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p: P
     e = np.maximum(nxt, 0)
     ii = np.arange(N)[None, :, None]
     wi = np.arange(W)[:, None, None]
-    lo_i, hi_i = ((ptr - K.lag_lo) % H)[None, :, None], ((ptr - K.lag_lo - 1) % H)[None, :, None]
-    fr = K.lag_frac[None, :, None, None]
-    meas = (1.0 - fr) * hist[wi, lo_i, e] + fr * hist[wi, hi_i, e]
+    meas = delayed_at(hist, ptr, K.lag_lo, K.lag_frac, wi, ii, e)
     if dr.counter:
         key = st.key[idx][:, None, None]
         tick = np.broadcast_to(st.tick[idx][:, None, None], e.shape)
