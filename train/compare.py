@@ -628,6 +628,7 @@ def _plot_sweep(runs: list[dict], sweep: Sequence[Sequence], path: Path,
                              figsize=(panel * len(shown), 2.8 * len(rows) + 0.9))
     nan = {"value": np.nan, "ci95": [np.nan, np.nan]}
     styles = ["-", "--", ":", "-."]
+    policies = sorted({p for p, _ in lines})
     for i, (sc, others) in enumerate(rows):
         for j, metric in enumerate(shown):
             ax = axes[i][j]
@@ -639,7 +640,6 @@ def _plot_sweep(runs: list[dict], sweep: Sequence[Sequence], path: Path,
                       for x in xs]
                 pos = xs if numeric else list(range(len(xs)))
                 errs = np.array([e for m in ms for e in _err(m)]).reshape(-1, 2).T
-                policies = sorted({p for p, _ in lines})
                 ax.errorbar(pos, [m["value"] for m in ms], yerr=errs, capsize=3, marker="o",
                             ms=max(3.0, 8.0 - 1.5 * k), alpha=0.85,  # coincident lines show
                             color=colors.get(sh),

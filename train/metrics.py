@@ -723,22 +723,23 @@ class _AgentShare(Metric):
     kind, dtype, vehicles, percent, table = "mean", bool, "mean", True, False
 
 
-class Safe(_AgentShare):
+class _Never(_AgentShare):
+    """The vehicle never had the flag of the one metric it depends on."""
+
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
+        return ~deps[self.depends[0]]
+
+
+class Safe(_Never):
     name, key, label, depends = "safe", "safety_rate", "safe", ("collision",)
     doc = ("the vehicle's body touched nothing (GCBF+'s safety rate, per agent: the share of "
            "an episode's vehicles)")
 
-    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
-        return ~deps["collision"]
 
-
-class Certified(_AgentShare):
+class Certified(_Never):
     name, key, label, depends = "certified", "certified_rate", "certified", ("violation",)
     doc = ("never inside the avoidance radius r (no cost flag; per agent: the share of an "
            "episode's vehicles)")
-
-    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
-        return ~deps["violation"]
 
 
 class Reached(_AgentShare):

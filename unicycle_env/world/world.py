@@ -878,7 +878,7 @@ class World:
         # noise hook; after the fused step only the worlds searched again
         todo = idx if (not searched or not self._noise_builtin) else idx[:0]
         while True:
-            over = self._st[13][idx]  # StepState.over
+            over = self._over[idx]
             if not over.any():
                 break
             self._grow(int(over.max()))
