@@ -59,7 +59,15 @@ TangentBug):
    right-hand rule of the tangential rule, so vehicles meeting at a centre circle it the same
    way), an obstacle on the side the go mode was turning to. Following ends (go again) when
    the vehicle is ``leave`` [m] nearer the reference than where it started following and the
-   segment to the reference is free, when nothing is sensed, or after ``follow_time`` [s].
+   segment to the reference is free, when nothing is sensed, or when its time is spent:
+   ``follow_time`` [s] of following a static obstacle, or of following a vehicle, the two
+   spent in proportion (each control period takes ``dt`` of the kind the nearest estimate is
+   then). The default gives both kinds 15 s. A shorter time for vehicles (``(15, 2)``) ends
+   the loops a follower draws around a vehicle that moves on (``crossing`` N = 8 arrives in
+   99 % of 100 episodes instead of 85 %), but at density it sends vehicles back into the
+   crowd sooner and the composition of several neighbours fails more often (``goals``
+   N = 128, 50 episodes: reach 94.0 % instead of 95.6 %, 8 % of the episodes with a collision
+   instead of none; the liveness page of the docs).
 
 Parameters of the detour rule (defaults for the paper's iRobot Create with R = 0.75 m; the
 clearances lie between the conflict radius h of each kind and R, :data:`DETOUR_DEFAULTS`):
@@ -74,7 +82,7 @@ parameter           default       unit   meaning
 ``hysteresis``      0.3           rad    cost of turning to the other side than the last
 ``leave``           0.2           m      progress on the reference before following ends
 ``follow_gain``     2.0           -      pull toward the clearance while following
-``follow_time``     15.0          s      longest stretch of following
+``follow_time``     (15.0, 15.0)  s      longest following of (a static, a moving) estimate
 ==================  ============  =====  ================================================
 
 The other parameters (``tolerance``, ``control_dt``) are shared; ``hold``, ``gain``,
@@ -113,6 +121,7 @@ env's control period (the CLIs pass theirs).
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -140,14 +149,17 @@ RESOLVE_DEFAULTS = {"window": 0.5, "hold": 2.0, "progress": 0.5, "tolerance": 0.
 """The rule's parameters and their defaults (module docstring)."""
 
 DETOUR_DEFAULTS = {"window": 1.0, "progress": 0.25, "clearance": (0.62, 0.64), "bias": 0.2,
-                   "hysteresis": 0.3, "leave": 0.2, "follow_gain": 2.0, "follow_time": 15.0}
+                   "hysteresis": 0.3, "leave": 0.2, "follow_gain": 2.0,
+                   "follow_time": (15.0, 15.0)}
 """The detour rule's parameters and their defaults (module docstring; ``window`` and
 ``progress`` replace the tangential rule's defaults)."""
 
 DETOUR_STATE = ("progress", "blocked", "mode", "side", "start", "follow", "last")
 """The detour rule's state per row: p̄ [m/s], the blocked time [s], the mode (0 go, 1
 follow), the side of the followed estimate (+1 on the right, −1 on the left), ‖z̃‖ where the
-following started [m], the time followed [s], the side of the last detour (0: none)."""
+following started [m], the time followed [s] (counted in the static kind's seconds: a
+period following a vehicle counts ``follow_time[0]/follow_time[1]`` periods), the side of the
+last detour (0: none)."""
 
 _TINY = np.finfo(float).tiny
 _FIRST = OBS["neighbours"]  # index of the first neighbour slot of the observation row
@@ -300,13 +312,21 @@ def _blocked_to_reference(err: np.ndarray, slots: tuple[np.ndarray, ...]) -> np.
     return (present & segment_blocked(qx, qy, ex, ey, L, c)).any(axis=1)
 
 
+def _pair(name: str, value: Any, unit: str) -> tuple[float, float]:
+    """``(static, moving)``: two finite numbers > 0, one per kind of entity."""
+    if not isinstance(value, (tuple, list, np.ndarray)) or np.shape(value) != (2,):
+        raise ValueError(f"{name} must be two finite numbers > 0 [{unit}] (static, moving), "
+                         f"got {value!r}")
+    return _check(f"{name}[0]", value[0]), _check(f"{name}[1]", value[1])
+
+
 def _check(name: str, value: Any, *, positive: bool = True) -> float:
-    ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
-          and math.isfinite(value) and (value > 0 if positive else value >= 0))
-    if not ok:
+    number = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+    v = float(value) if number else math.nan
+    if not (math.isfinite(v) and (v > 0 if positive else v >= 0)):
         raise ValueError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, "
                          f"got {value!r}")
-    return float(value)
+    return v
 
 
 class ResolvingPolicy:
@@ -342,7 +362,8 @@ class ResolvingPolicy:
                  side: str = "right", control_dt: float = 0.02, about: str = "goal",
                  rule: str = "tangent", clearance: tuple[float, float] = (0.62, 0.64),
                  bias: float = 0.2, hysteresis: float = 0.3, leave: float = 0.2,
-                 follow_gain: float = 2.0, follow_time: float = 15.0) -> None:
+                 follow_gain: float = 2.0,
+                 follow_time: tuple[float, float] = (15.0, 15.0)) -> None:
         from .tracking import TrackingAgent, check_action_type
 
         check_action_type(action_type, params)
@@ -361,17 +382,12 @@ class ResolvingPolicy:
         self.progress = _check("progress",
                                defaults["progress"] if progress is None else progress,
                                positive=False)
-        if (not isinstance(clearance, (tuple, list)) or len(clearance) != 2
-                or isinstance(clearance, str)):
-            raise ValueError("clearance must be two finite numbers > 0 [m] (static, moving), "
-                             f"got {clearance!r}")
-        self.clearance = (_check("clearance[0]", clearance[0]),
-                          _check("clearance[1]", clearance[1]))
+        self.clearance = _pair("clearance", clearance, "m")
         self.bias = _check("bias", bias, positive=False)
         self.hysteresis = _check("hysteresis", hysteresis, positive=False)
         self.leave = _check("leave", leave, positive=False)
         self.follow_gain = _check("follow_gain", follow_gain, positive=False)
-        self.follow_time = _check("follow_time", follow_time)
+        self.follow_time = _pair("follow_time", follow_time, "s")
         self.tolerance = _check("tolerance", tolerance, positive=False)
         self.gain = _check("gain", gain)
         self.control_dt = _check("control_dt", control_dt)
@@ -494,10 +510,13 @@ class ResolvingPolicy:
         st["blocked"][:] = np.where(enter, 0.0, st["blocked"])
         follow_psi = _follow(err, near, st["side"], self.follow_gain)
         following = st["mode"] == 1
-        st["follow"][:] = np.where(following, st["follow"] + dt, st["follow"])
+        # Time followed in the static kind's seconds: a period following a vehicle counts
+        # follow_time[0] / follow_time[1] of them (with equal times, exactly dt).
+        rate = np.where(near[4], self.follow_time[0] / self.follow_time[1], 1.0)
+        st["follow"][:] = np.where(following, st["follow"] + dt * rate, st["follow"])
         free = ~_blocked_to_reference(err, slots)
         done = following & (((L < st["start"] - self.leave) & free) | ~sensed
-                            | (st["follow"] > self.follow_time))
+                            | (st["follow"] > self.follow_time[0]))
         st["mode"][:] = np.where(done, 0.0, st["mode"])
         following = st["mode"] == 1
         psi = np.where(following, follow_psi, psi)

@@ -37,7 +37,9 @@ ten points; ``V:K`` gives that value its own episode count K), into
 ``DIR/runs/<policy>__<scenario>__<point>/``; the rows gain a ``point`` column (the CSV one per
 key), and ``DIR/sweep.png`` draws the rates of the table (the metrics shown in percent)
 against the first key, one row of panels per scenario and value of the others, one line per
-policy and shield.
+policy and shield, and in grey the published curves the scenario lists for that key and metric
+(``goals``: GCBF's success rates against N, their dynamics and sensing,
+:mod:`unicycle_env.scenarios.published`) where the other keys are at their defaults.
 
 ``--ray local|auto|ADDRESS`` (``--workers N``) runs the units of every eval run (policy ×
 scenario × condition × filter × batch, :class:`unicycle_env.train.evaluate.EvalRun`) as Ray tasks,
@@ -67,7 +69,9 @@ from typing import Any
 import numpy as np
 import tomllib
 
-from unicycle_env.scenarios import DEFAULT_CONDITION, make_scenario
+from unicycle_env.scenarios import DEFAULT_CONDITION, GENERATORS, make_scenario
+from unicycle_env.scenarios import options as scenario_options
+from unicycle_env.scenarios.published import PublishedCurve
 
 from ._args import (
     add_dataclass_options,
@@ -312,7 +316,7 @@ def compare(args: CompareArgs) -> list[dict]:
     if len(conditions) > 1:
         _plot_conditions(runs, out / "conditions.png")
     if args.sweep:
-        _plot_sweep(runs, args.sweep, out / "sweep.png", columns)
+        _plot_sweep(runs, args.sweep, out / "sweep.png", columns, args.scenario_options)
     _plot_arrivals([(label, ev.out) for label, _, ev, _ in evals], out / "arrivals.png",
                    max(horizon(make_scenario(ev.scenario, **ev.scenario_options), ev)
                        for _, _, ev, _ in evals))
@@ -612,11 +616,13 @@ def _plot_conditions(runs: list[dict], path: Path,
 
 
 def _plot_sweep(runs: list[dict], sweep: Sequence[Sequence], path: Path,
-                columns: Sequence[Metric]) -> None:
+                columns: Sequence[Metric], fixed: dict | None = None) -> None:
     """The swept rates: one column of panels per rate among ``columns`` (the metrics shown in
     percent), one row per scenario and value of the other swept keys; x = the first swept
     key's values (a log axis for numbers spanning a decade or more), one line per policy and
-    shield with its 95 % intervals; the legend below."""
+    shield with its 95 % intervals, and the scenario's published curves of the metric against
+    that key (:mod:`unicycle_env.scenarios.published`) in grey where the other keys and the
+    ``fixed`` options (``--option``) are at their defaults; the legend below."""
     shown = [m for m in columns if m.percent] or [get_metric("unsafe")]
     plt = pyplot()
     first = sweep[0][0]
@@ -634,6 +640,7 @@ def _plot_sweep(runs: list[dict], sweep: Sequence[Sequence], path: Path,
     nan = {"value": np.nan, "ci95": [np.nan, np.nan]}
     styles = ["-", "--", ":", "-."]
     policies = sorted({p for p, _ in lines})
+    published = False
     for i, (sc, others) in enumerate(rows):
         for j, metric in enumerate(shown):
             ax = axes[i][j]
@@ -650,6 +657,16 @@ def _plot_sweep(runs: list[dict], sweep: Sequence[Sequence], path: Path,
                             color=colors.get(sh),
                             ls=styles[policies.index(pol) % len(styles)] if several else "-",
                             label=f"{pol} / {sh}" if several else sh)
+            curves = (_published(sc, metric.key, first,
+                                 {**(fixed or {}), **dict(zip(rest, others, strict=True))})
+                      if numeric else [])
+            published |= bool(curves)
+            for c, curve in enumerate(curves):  # within the swept range
+                inside = [(x, y) for x, y in curve.points if min(xs) <= x <= max(xs)]
+                if inside:
+                    px, py = zip(*inside, strict=True)
+                    ax.plot(px, py, ls=("--", ":", "-.")[c % 3], marker="x+d"[c % 3], ms=5,
+                            color="0.5", lw=1.0, label=curve.label)
             if numeric and min(xs) > 0 and max(xs) / min(xs) >= 10:
                 ax.set_xscale("log")
                 ax.set_xticks(xs)
@@ -667,10 +684,31 @@ def _plot_sweep(runs: list[dict], sweep: Sequence[Sequence], path: Path,
                 ax.set_xlabel(first)
             if j == 0:
                 ax.set_ylabel(wrap(f"{sc}{', ' + where if where else ''}: share", 28))
-    legend_below(fig, axes[0][0], ncol=min(4, len(lines)),
-                 title="policy / shield" if several else "shield")
+    title = "policy / shield" if several else "shield"
+    legend_below(fig, None, ncol=min(4, len(lines)),
+                 title=title + ("; grey: published results" if published else ""))
     fig.suptitle(f"rates against {first}, 95 % intervals")
     save_png(fig, path)
+
+
+def _published(scenario: str, metric: str, option: str,
+               others: dict[str, Any]) -> list[PublishedCurve]:
+    """The published curves of ``scenario``'s generator (its ``published``) of ``metric``
+    against ``option``, when every other option given (``others``: swept or fixed) is at its
+    default."""
+    cls = GENERATORS.get(scenario)
+    if cls is None:
+        return []
+    defaults = {o.name: o.default for o in scenario_options(scenario)}
+    if any(not _same(v, defaults.get(k)) for k, v in others.items()):
+        return []
+    return [c for c in getattr(cls, "published", ()) if c.metric == metric and c.option == option]
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return bool(np.isclose(a, b, rtol=1e-9, atol=0.0))
+    return bool(a == b)
 
 
 def build_parser(prog: str = "unicycle compare") -> argparse.ArgumentParser:

@@ -16,11 +16,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .io import atomic_write_bytes
+from .metrics import GOAL_REACH_RADII
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
     from matplotlib.legend import Legend
+    from numpy import ndarray
 
     from unicycle_env.world import World
 
@@ -145,9 +147,22 @@ def world_legend(world: World, show_estimates: bool = True) -> list[Any]:
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    from unicycle_env.render import COLORS
+    from unicycle_env.render import COLORS, SWARM_VIEW
 
     handles: list[Any] = []
+    if world.N > SWARM_VIEW:  # the swarm view
+        handles = [Line2D([], [], color=c, lw=0.6, marker="o", ms=5, label=label)
+                   for c, label in (("tab:blue", "vehicle on its way, and its trail"),
+                                    ("tab:green", "vehicle at its set-point "
+                                                  f"(‖z − z^d‖ < {GOAL_REACH_RADII:g} body "
+                                                  "radii)"))]
+        handles.append(Line2D([], [], color="0.45", marker="x", ls="none", ms=5,
+                              label="set-point"))
+        if world.M:
+            handles.append(Patch(color="lightcoral", alpha=0.7, label="obstacle"))
+        if world.P:
+            handles.append(Patch(color="orange", alpha=0.7, label="mover (non-cooperative)"))
+        return handles
     if world.N <= 8:
         for i in range(world.N):
             handles.append(Line2D([], [], color=COLORS[i % len(COLORS)], lw=0.8, marker="o",
@@ -174,6 +189,16 @@ def world_legend(world: World, show_estimates: bool = True) -> list[Any]:
     return handles
 
 
+def at_set_point(world: World, b: int = 0) -> ndarray:
+    """``(N,)`` the vehicles of world ``b`` whose front point is within
+    :data:`~unicycle_env.train.metrics.GOAL_REACH_RADII` body radii of its reference now."""
+    import numpy as np
+
+    z, goal = world.front_points()[b], world.references()[0][b]
+    tol = 0.5 * GOAL_REACH_RADII * np.asarray(world.params.d, dtype=float)
+    return np.linalg.norm(z - goal, axis=-1) < tol
+
+
 def trajectory_figure(rec: Recording, title: str | None = None) -> Figure:
     """The figure of :func:`trajectory_panels` (not saved): up to four snapshot panels and,
     below them, a legend of what they draw (:func:`world_legend`)."""
@@ -182,7 +207,8 @@ def trajectory_figure(rec: Recording, title: str | None = None) -> Figure:
     plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(10, 10))
     for ax, (snap_world, trails) in zip(axes.ravel(), rec.snapshots, strict=False):
-        draw_world(ax, snap_world, 0, trails, show_estimates=True)
+        draw_world(ax, snap_world, 0, trails, show_estimates=True,
+                   at_goal=at_set_point(snap_world))
     for ax in axes.ravel()[len(rec.snapshots):]:
         ax.set_visible(False)
     if rec.snapshots:

@@ -4,7 +4,11 @@ Vehicles are filled discs of their body diameter with an inner triangle whose ve
 front point z_i; around z_i the detection (dashed), conflict (fine) and avoidance (bold)
 circles; the front point and the centroid leave fine trails; references are bold light lines;
 obstacles light red discs with a cross; movers orange discs; sensed estimates small crosses.
-matplotlib is imported only when a frame is drawn.
+A world of more than :data:`SWARM_VIEW` vehicles is drawn as a swarm instead (the circles and
+crosses of each vehicle would cover the scene): bodies, obstacles and movers to scale,
+set-points as small grey crosses, front-point trails as thin lines, the vehicles at their
+set-points (``at_goal``, given by the caller) green and the others blue. matplotlib is imported
+only when a frame is drawn.
 """
 
 from __future__ import annotations
@@ -19,7 +23,10 @@ from .world import MOVING, World
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
-__all__ = ["Renderer", "draw_world"]
+__all__ = ["Renderer", "draw_world", "SWARM_VIEW"]
+
+SWARM_VIEW = 32
+"""Most vehicles :func:`draw_world` draws one by one with their circles; more: the swarm view."""
 
 COLORS = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown",
           "tab:pink", "tab:olive", "tab:cyan", "tab:gray"]
@@ -32,9 +39,11 @@ def _design_radii(world: World, i: int) -> tuple[float, float, float]:
 
 
 def draw_world(ax: Axes, world: World, b: int = 0,
-               trails: Sequence[Sequence[tuple[float, float, float, float]]] | None = None,
-               show_estimates: bool = True) -> None:
-    """Draw world ``b`` of ``world`` on a matplotlib axes (see the module docstring)."""
+               trails: Sequence[np.ndarray | Sequence[tuple[float, float, float, float]]]
+               | None = None,
+               show_estimates: bool = True, at_goal: np.ndarray | None = None) -> None:
+    """Draw world ``b`` of ``world`` on a matplotlib axes (see the module docstring);
+    ``at_goal`` ``(N,)``: the vehicles the swarm view draws as arrived."""
     from matplotlib.patches import Circle as Disc
     from matplotlib.patches import Polygon
 
@@ -45,6 +54,9 @@ def draw_world(ax: Axes, world: World, b: int = 0,
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(alpha=0.2)
+    if world.N > SWARM_VIEW:
+        _draw_swarm(ax, world, b, trails, at_goal)
+        return
     from .trajectories import lissajous
 
     ref_params = {k: v[b] for k, v in world.ref.items()}
@@ -93,6 +105,43 @@ def draw_world(ax: Axes, world: World, b: int = 0,
             for e, kd in zip(est, kinds, strict=True):
                 ax.plot(*e, marker="x", ms=5, color=c if kd == MOVING else "darkred", zorder=8)
     ax.set_title(f"t = {world.t[b]:.1f} s")
+
+
+def _discs(ax: Axes, centres: np.ndarray, diameters: np.ndarray, color: object,
+           alpha: float, zorder: int) -> None:
+    """Discs of ``diameters`` [m] at ``centres`` ``(n, 2)`` [m], to scale, as one collection."""
+    from matplotlib.collections import EllipseCollection
+
+    if len(centres):
+        ax.add_collection(EllipseCollection(
+            diameters, diameters, np.zeros(len(centres)), units="xy", offsets=centres,
+            offset_transform=ax.transData, facecolors=color, edgecolors="none", alpha=alpha,
+            zorder=zorder))
+
+
+def _draw_swarm(ax: Axes, world: World, b: int,
+                trails: Sequence[np.ndarray | Sequence[tuple[float, float, float, float]]]
+                | None,
+                at_goal: np.ndarray | None) -> None:
+    from matplotlib.collections import LineCollection
+
+    N, M, P = world.N, world.M, world.P
+    done = np.zeros(N, bool) if at_goal is None else np.asarray(at_goal, bool)
+    colors = np.where(done, "tab:green", "tab:blue")
+    pos = world.entity_positions()[b]
+    _discs(ax, pos[N:N + M], world.diam[N:N + M], "lightcoral", 0.7, 2)
+    _discs(ax, pos[N + M:N + M + P], world.diam[N + M:], "orange", 0.7, 2)
+    goal = world.references()[0][b]
+    ax.plot(goal[:, 0], goal[:, 1], ls="none", marker="x", ms=2, mew=0.5, color="0.45",
+            zorder=3)
+    if trails is not None:
+        lines = [np.asarray(t)[:, :2] for t in trails]
+        ax.add_collection(LineCollection(lines, colors=list(colors), linewidths=0.3, alpha=0.45,
+                                         zorder=4))
+    _discs(ax, world.state[b, :, :2], np.asarray(world.params.d, dtype=float) * np.ones(N),
+           list(colors), 0.9, 5)
+    ax.set_title(f"t = {world.t[b]:.1f} s" + (f": {int(done.sum())} of {N} at their set-points"
+                                            if at_goal is not None else ""))
 
 
 class Renderer:

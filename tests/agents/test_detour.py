@@ -154,10 +154,31 @@ def test_the_detour_follows_after_a_stall_and_state_is_per_agent():
         ResolvingPolicy(rule="detour").predict(row[None], state={"progress": np.zeros(1)})
 
 
+def test_following_spends_the_time_of_the_kind_it_follows():
+    """``follow_time`` (static, moving): a stalled row following an obstacle keeps following
+    for its 15 s; following a vehicle with 0.2 s it is back in the go mode after 10 periods
+    (and stalls again)."""
+    modes = {}
+    for moving in (0, 1):
+        policy = ResolvingPolicy(rule="detour", window=0.1, follow_time=(15.0, 0.2))
+        row = _rows((-3.0, 0.0), [0.62, 0.0, 1, moving]).astype(np.float32)  # vel = 0
+        state, seen = None, []
+        for _ in range(40):
+            _, state = policy.predict(row, state)
+            seen.append(float(state["mode"][0]))
+        modes[moving] = seen
+    first = modes[0].index(1.0)
+    assert modes[1].index(1.0) == first  # both stall after the same window
+    assert all(m == 1.0 for m in modes[0][first:])
+    back = modes[1].index(0.0, first)
+    assert back - first in (10, 11) and 1.0 in modes[1][back:]
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"rule": "bug"}, "rule"), ({"clearance": 0.6}, "clearance"),
     ({"clearance": (0.6, -1.0)}, "clearance"), ({"clearance": (0.6, float("nan"))}, "clearance"),
     ({"bias": -0.1}, "bias"), ({"follow_time": 0.0}, "follow_time"),
+    ({"follow_time": (15.0, 0.0)}, r"follow_time\[1\]"),
     ({"leave": float("inf")}, "leave"), ({"hysteresis": "x"}, "hysteresis")])
 def test_bad_detour_parameters_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -48,3 +48,58 @@ def test_a_sweep_runs_every_point_once(tmp_path, capsys):
     code = cli.main(["compare", "--scenarios", "goals", "--sweep", "n_agents=2",
                      "--option", "n_agents=3", "--out", str(tmp_path / "clash")])
     assert code == 2 and "--sweep and --option both set n_agents" in capsys.readouterr().err
+
+
+def test_the_published_curves_are_drawn_where_the_sweep_matches_them():
+    """``goals`` lists GCBF's success rates against N (``published``); the sweep figure takes
+    them for that metric and key only with the other swept keys at their defaults."""
+    from unicycle_env.scenarios.goals import DEFAULT_DENSITY
+    from unicycle_env.scenarios.published import GCBF_SUCCESS, PublishedCurve
+    from unicycle_env.train.compare import _published
+
+    assert _published("goals", "goal_success_rate", "n_agents", {}) == list(GCBF_SUCCESS)
+    assert _published("goals", "goal_success_rate", "n_agents",
+                      {"density": DEFAULT_DENSITY}) == list(GCBF_SUCCESS)
+    assert _published("goals", "goal_success_rate", "n_agents", {"density": 0.0975}) == []
+    assert _published("goals", "reach_rate", "n_agents", {}) == []
+    assert _published("goals", "goal_success_rate", "density", {}) == []
+    assert _published("crossing", "goal_success_rate", "n_agents", {}) == []
+    assert _published("paper-example1", "goal_success_rate", "n_agents", {}) == []
+    with pytest.raises(ValueError, match="share in"):
+        PublishedCurve("x", "goal_success_rate", "n_agents", ((16, 99.0),), "here")
+
+
+def test_the_docs_table_of_the_field_is_the_published_data():
+    """docs/evaluation.md's reference table prints the numbers the figure draws."""
+    import re
+    from pathlib import Path
+
+    from unicycle_env.scenarios.published import GCBF_SUCCESS
+
+    text = (Path(__file__).parents[2] / "docs" / "evaluation.md").read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| GCBF") or
+            line.startswith("| GCBF's baseline")]
+    tables = [[int(v) for v in re.findall(r"(\d+) %", line)] for line in rows
+              if "success rate |" in line and "%" in line]
+    expected = [[round(100 * v) for _, v in c.points] for c in GCBF_SUCCESS]
+    assert tables[:3] == expected
+
+
+def test_a_fixed_option_counts_for_the_published_curves(tmp_path, capsys, monkeypatch):
+    """``--option density=...`` (not swept) moves the runs off GCBF's density: no curves."""
+    from unicycle_env.train import compare
+
+    asked = []
+    real = compare._published
+    monkeypatch.setattr(compare, "_published",
+                        lambda *a: asked.append(a) or real(*a))
+    for density, drawn in ((0.0975, False), (0.39, True)):
+        asked.clear()
+        code = cli.main(["compare", "--policies", "tracking", "--scenarios", "goals",
+                         "--shield", "none", "--option", f"density={density}",
+                         "--sweep", "n_agents=2,3", "--episodes", "1", "--max-steps", "3",
+                         "--quiet", "--columns", "goal_success_rate",
+                         "--out", str(tmp_path / str(density))])
+        assert code == 0, capsys.readouterr().err
+        assert asked and all(a[3] == {"density": density} for a in asked)
+        assert bool(real(*asked[0])) is drawn

@@ -334,6 +334,39 @@ def test_trajectory_panels_have_a_legend_of_vehicles_obstacles_and_references():
     figures.pyplot().close(fig)
 
 
+def test_a_swarm_is_drawn_to_scale_with_who_has_arrived():
+    """Above SWARM_VIEW vehicles the snapshot is the swarm view: one collection of bodies
+    coloured by arrival (the title counts them), the obstacles to scale, no per-vehicle
+    circles; its legend says what the colours mean."""
+    from matplotlib.collections import EllipseCollection, LineCollection
+
+    from unicycle_env.render import SWARM_VIEW
+    from unicycle_env.scenarios import make_scenario
+    from unicycle_env.train import figures
+    from unicycle_env.train.evaluate import make_policy
+    from unicycle_env.train.rollout import run_episodes
+
+    scenario = make_scenario("goals", n_agents=SWARM_VIEW + 1)
+    _, rec = run_episodes(scenario, make_policy("tracking", scenario), shield="avoidance",
+                          episodes=1, seed=0, batch=1, max_steps=20, record=True,
+                          snapshot_times=(0.2,))
+    world, _ = rec.snapshots[0]
+    done = figures.at_set_point(world)
+    assert done.shape == (SWARM_VIEW + 1,) and not done.any()  # 0.2 s in: none arrived
+    world.ref["center"][0, :3] = world.front_points()[0, :3]  # three at their set-points
+    assert figures.at_set_point(world).sum() == 3
+    fig = figures.trajectory_figure(rec, "swarm")
+    ax = fig.axes[0]
+    discs = [c for c in ax.collections if isinstance(c, EllipseCollection)]
+    assert len(discs) == 2 and any(isinstance(c, LineCollection) for c in ax.collections)
+    assert not ax.patches  # no per-vehicle circles
+    assert ax.get_title().endswith(f"3 of {SWARM_VIEW + 1} at their set-points")
+    labels = [t.get_text() for lg in fig.legends for t in lg.get_texts()]
+    assert "vehicle on its way, and its trail" in labels and "obstacle" in labels
+    assert "detection radius R" not in labels
+    figures.pyplot().close(fig)
+
+
 def test_overlapping_tick_labels_are_turned_and_small_text_grows():
     from unicycle_env.train import figures
 

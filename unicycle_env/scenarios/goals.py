@@ -48,6 +48,7 @@ from . import base
 from ._common import _IROBOT, ARENA_MARGIN, DETECTION_RADIUS, OPTION_MAX, _positive
 from .base import AgentSpec, Obstacle, Scenario
 from .crossing import AntipodalSwap
+from .published import GCBF_SUCCESS, PublishedCurve
 from .registry import register_scenario, scenario_option
 
 __all__ = ["Goals", "place_points", "DEFAULT_DENSITY", "SPARSE_DENSITY", "OBSTACLE_SHARE",
@@ -250,6 +251,9 @@ class Goals:
         2.0, "-", "automatic episode length in diagonals of the square at the free speed")
     name: str = "goals"
 
+    published: ClassVar[tuple[PublishedCurve, ...]] = GCBF_SUCCESS
+    """The field's results beside this benchmark (:mod:`unicycle_env.scenarios.published`):
+    GCBF's success rates against N, under their dynamics and sensing."""
     KAPPA: ClassVar[float] = AntipodalSwap.KAPPA
     """Gain κ of (23) of every vehicle [1/s^2] (``crossing``'s)."""
     R_STAR: ClassVar[float] = float(_IROBOT.r_star)
