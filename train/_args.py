@@ -129,13 +129,16 @@ def run_cli(fn: Callable[[], int]) -> int:
 
 
 def parse_assignments(items: Sequence[str], what: str) -> dict:
-    """``["key=value", ...]`` with TOML values (bare words are strings) -> dict."""
-    out = {}
+    """``["key=value", ...]`` with TOML values (bare words are strings) -> dict; a key given
+    twice is a ``ValueError`` (one value per key: the last would silently win)."""
+    out: dict = {}
     for item in items or ():
         key, sep, raw = item.partition("=")
         key = key.strip()
         if not sep or not key:
             raise ValueError(f"{what} must be KEY=VALUE, got {item!r}")
+        if key in out:
+            raise ValueError(f"{what} {key!r} is given twice; give it once")
         try:
             out[key] = tomllib.loads(f"v = {raw.strip()}")["v"]
         except tomllib.TOMLDecodeError:

@@ -75,6 +75,7 @@ from unicycle_env.scenarios.base import Scenario
 from unicycle_env.world import SensingNoise, SensingView, StepDraws, World, kernels, who_shields
 
 from ._args import make_parser, run_cli
+from .rollout import bounded_steps
 
 if TYPE_CHECKING:
     from unicycle_env.safety.base import ShieldSpec
@@ -333,7 +334,8 @@ def _setup(scenario: str | ScenarioFamily, *, action_type: str, control_dt: floa
     if horizon is None:
         horizon = float(sc.duration)
     horizon = _number("horizon", horizon, hi=float(sc.duration), unit="s")
-    steps = max(1, int(math.ceil(horizon / control_dt - 1e-9)))
+    steps = max(1, int(math.ceil(bounded_steps(horizon / control_dt, horizon, control_dt)
+                                 - 1e-9)))
     return _Setup(sc, action_type, control_dt, horizon, steps, knots, interpolation, sensing,
                   bool(shield), controlled, rule, substeps, seed, bool(allow_unsafe_period),
                   speed_limit, safety_filter)
@@ -772,6 +774,9 @@ def main(argv: Sequence[str] | None = None,
                              speed_limit=args.speed_limit)
             bar.update_to(bar.total)
         print(json.dumps(rows, indent=1) if args.json else markdown(rows), end="")
+        if all("error" in r for r in rows):  # nothing searched: not a clean result
+            raise ValueError(f"every case was refused, nothing was searched (first: "
+                             f"{rows[0]['error']})")
         return 0
 
     return run_cli(run)

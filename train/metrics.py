@@ -76,6 +76,14 @@ The built-in metrics, per episode and vehicle (true positions, for measurement o
   a vehicle chattering in place under sensing noise adds path without progress, so it is read
   with ``arrival``, not as a measure of progress.
 
+* ``uncertified_time``: the share of the vehicle's control periods spent outside what the
+  design's certificate covers (:class:`UncertifiedTime`): it sensed more than one entity within
+  R at once (Theorems 4.1/4.2 are pairwise; with several neighbours the law sums their terms
+  and no theorem bounds the result), or an entity whose design, made at the world's control
+  period, is not certified, or it sensed something without a shield. A rate of violations is
+  read with it: what part of the run the guarantee spoke for. It is the paper's law's
+  certificate whatever filter runs (a CBF-QP's feasibility guarantee is another claim).
+
 GCBF+'s per-agent rates (Zhang, So, Garg & Fan, IEEE T-RO 2025; ``test.py`` of
 ``MIT-REALM/gcbfplus``: ``safe_rate = 1 − is_unsafe.max(axis=0).mean()``, ``finish_rate =
 is_finish.max(axis=0).mean()``, ``success_rate = ((1 − is_unsafe.max(axis=0)) ·
@@ -650,6 +658,38 @@ def _tracking_errors(w: World) -> np.ndarray:
     return np.linalg.norm(w.front_points() - w.references()[0], axis=-1)
 
 
+class UncertifiedTime(Metric):
+    name, label, percent, table, depends = ("uncertified_time", "outside the certificate",
+                                            True, False, ("steps",))
+    doc = ("share of the vehicle's control periods outside its certificate: more than one "
+           "entity sensed within R at once (the theorems are pairwise), an entity whose design "
+           "at the world's control period is not certified, or anything sensed unshielded")
+
+    def start(self, w: World) -> dict:
+        from unicycle_env.safety.design import certify
+        from unicycle_env.world import MOVING, STATIC
+
+        ok = np.zeros((w.N, 2), dtype=bool)  # certified per vehicle and entity kind
+        for i, designs in enumerate(w.designs):
+            for kind, name in ((STATIC, "static"), (MOVING, "moving")):
+                d = designs.get(name)
+                ok[i, kind] = d is not None and certify(d).certified
+        return {"n": np.zeros((w.B, w.N)), "ok": ok, "shielded": np.asarray(w.shielded, bool)}
+
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
+        sensed = w.sensed  # (B, N, C) slots within R
+        count = sensed.sum(axis=-1)
+        kinds = w.kind[np.maximum(w.neighbours, 0)]
+        covered = np.take_along_axis(np.broadcast_to(s["ok"][None], (w.B,) + s["ok"].shape),
+                                     kinds, axis=-1)
+        outside = ((count > 1) | (sensed & ~covered).any(axis=-1)
+                   | ((count > 0) & ~s["shielded"]))
+        s["n"] += outside & live
+
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
+        return s["n"] / np.maximum(deps["steps"], 1)
+
+
 class TimeToArrival(Metric):
     name, label, unit, depends = "time_to_arrival", "time to arrival", "s", ("collision",)
     doc = (f"start of the final stretch, lasting until the episode's end and at least "
@@ -771,8 +811,8 @@ class GoalSuccess(_AgentShare):
 
 
 for _cls in (Collision, Violation, MinMargin, TrackingRMSE, InterventionRate, PeakTorqueRatio,
-             Deadlock, Unsafe, Success, Return, Steps, InfeasibleRate, TimeToArrival, Arrival,
-             Makespan, PathLengthRatio):
+             Deadlock, Unsafe, Success, Return, Steps, InfeasibleRate, UncertifiedTime,
+             TimeToArrival, Arrival, Makespan, PathLengthRatio):
     _REGISTRY[_cls.name] = _cls()
 for _goal_cls in (Safe, Certified, Reached, GoalSuccess):  # GCBF+'s per-agent rates
     _REGISTRY[_goal_cls.name] = _goal_cls()

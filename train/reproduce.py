@@ -130,7 +130,7 @@ def reproduce_scenario(name: str, *, shield: ShieldSpec = True, seed: int = 0,
                     for a in template.agents)  # (the paper's references are Lissajous forms)
     heading = None
     if set_point:
-        k5 = int(round(5.0 / dt))
+        k5 = min(int(round(5.0 / dt)), len(arr["phi"]))  # the last 5 s (or the whole run)
         heading = bool(np.max(np.abs(arr["phi"][-1] - arr["phi"][-k5])) < 1e-3)
     # Return to the reference after each conflict: every stretch of at least 20 s with nothing
     # sensed ends with a tracking error below 1 cm (trajectories); set-points must be reached.

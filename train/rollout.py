@@ -48,12 +48,33 @@ if TYPE_CHECKING:
     from unicycle_env.scenarios.base import ScenarioFamily
 
 __all__ = ["METRICS", "DEADLOCK_PROGRESS", "DEADLOCK_ERROR", "DEADLOCK_TIME", "Recording",
+           "RECORDED_PAIRS", "TRAIL_POINTS", "TRAIL_BUDGET", "MAX_EPISODE_STEPS",
+           "bounded_steps",
            "episode_steps", "run_episodes"]
+
+
+RECORDED_PAIRS = 65_536
+"""Largest world (vehicles × entities) whose every series a :class:`Recording` keeps."""
+
+TRAIL_POINTS = 5_000
+"""Most points of one vehicle's trail in a snapshot (longer trails are thinned evenly)."""
+
+TRAIL_BUDGET = 2_000_000
+"""Most trail points of one snapshot over all its vehicles (a swarm's trails are thinner)."""
 
 
 @dataclasses.dataclass
 class Recording:
-    """Time series of world 0 (``record=True``): arrays with a leading time axis."""
+    """Time series of world 0 (``record=True``): arrays with a leading time axis.
+
+    Every series is kept for worlds of at most :data:`RECORDED_PAIRS` vehicle–entity pairs
+    (every paper scenario; ``distance`` ``(T, N, E)`` is every vehicle's distance to every
+    entity [m]); a swarm's recording keeps ``t``, ``z`` and ``centroid`` only (the trails of
+    its snapshots), the others empty (N·E numbers per step would not fit). A snapshot keeps a
+    copy of the world and each vehicle's trail so far, ``(k, 4)`` arrays of front point and
+    centroid [m], thinned evenly to at most :data:`TRAIL_POINTS` points (and
+    :data:`TRAIL_BUDGET` over the vehicles), the last point kept.
+    """
 
     t: list = dataclasses.field(default_factory=list)
     z: list = dataclasses.field(default_factory=list)
@@ -71,6 +92,8 @@ class Recording:
         self.t.append(float(w.t[0]))
         self.z.append(w.front_points()[0].copy())
         self.centroid.append(w.state[0, :, :2].copy())
+        if w.N * w.E > RECORDED_PAIRS:  # a swarm: the trails only
+            return
         self.phi.append(w.state[0, :, 2].copy())
         self.error.append(np.linalg.norm(w.front_points()[0] - w.references()[0][0], axis=-1))
         self.torques.append(np.zeros((w.N, 2)) if out is None else out["torques"][0].copy())
@@ -85,10 +108,42 @@ class Recording:
                 if f.name != "snapshots"}
 
 
+def _trails(recording: Recording) -> list[np.ndarray]:
+    """Each vehicle's trail so far, a ``(k, 4)`` array of ``(z_x, z_y, x, y)`` [m], thinned
+    evenly to at most :data:`TRAIL_POINTS` points and :data:`TRAIL_BUDGET` over the vehicles
+    (the last point kept)."""
+    z, c = np.asarray(recording.z), np.asarray(recording.centroid)
+    n = max(2, min(TRAIL_POINTS, TRAIL_BUDGET // max(z.shape[1], 1)))
+    keep = np.unique(np.r_[np.linspace(0, len(z) - 1, min(len(z), n)).astype(int), len(z) - 1])
+    both = np.concatenate([z[keep], c[keep]], axis=-1)  # (k, N, 4)
+    return [both[:, i].copy() for i in range(z.shape[1])]
+
+
+MAX_EPISODE_STEPS = 10_000_000
+"""Most control periods of one episode (55 simulated hours at the paper's 0.02 s; the longest
+built-in episode, ``goals`` N = 1,024 4× sparser, is about 10⁵)."""
+
+
 def episode_steps(duration: float, control_dt: float, max_steps: int | None = None) -> int:
     """Control periods an episode runs: ``max_steps``, else the scenario's ``duration`` [s] in
-    whole periods of ``control_dt`` [s]."""
-    return int(round(duration / control_dt)) if max_steps is None else int(max_steps)
+    whole periods of ``control_dt`` [s]; ``ValueError`` above :data:`MAX_EPISODE_STEPS`."""
+    if max_steps is not None:
+        return int(bounded_steps(int(max_steps), None, control_dt))
+    return int(round(bounded_steps(duration / control_dt, duration, control_dt)))
+
+
+def bounded_steps(steps: float, duration: float | None, control_dt: float) -> float:
+    """``steps`` (a count of control periods, possibly fractional or infinite before it is
+    rounded) if at most :data:`MAX_EPISODE_STEPS`, else a ``ValueError`` naming the episode's
+    ``duration`` [s] (None: ``max_steps`` gave the count) and ``control_dt`` [s]."""
+    if not steps <= MAX_EPISODE_STEPS + 0.5:  # (inf and NaN too: a subnormal control_dt)
+        what = ("max_steps" if duration is None
+                else f"an episode of {duration:g} s at control_dt = {control_dt:g} s")
+        count = f"{int(steps):,}" if math.isfinite(steps) and steps < 1e15 else f"{steps:.3g}"
+        raise ValueError(f"{what} is {count} control periods, more than "
+                         f"MAX_EPISODE_STEPS = {MAX_EPISODE_STEPS:,}; use a larger control_dt "
+                         "or a shorter episode")
+    return steps
 
 
 def run_episodes(scenario: ScenarioFamily, policy: Policy, *, shield: ShieldSpec,
@@ -226,9 +281,7 @@ def _play(w: World, layout: ObservationLayout, policy: Policy, switches: StepSwi
             # step), one more at its end, so the figure shows how it ended.
             last = bool(done[0]) or stepped == steps  # type: ignore[index]  # (numpy: any(axis))
             while snaps and (w.t[0] >= snaps[0] - 1e-9 or last):
-                recording.snapshots.append((copy.deepcopy(w), [list(map(tuple, np.c_[
-                    np.asarray(recording.z)[:, i], np.asarray(recording.centroid)[:, i]]))
-                    for i in range(N)]))
+                recording.snapshots.append((copy.deepcopy(w), _trails(recording)))
                 snaps = [] if w.t[0] < snaps[0] - 1e-9 else snaps[1:]
         alive &= ~done
         if on_step is not None:

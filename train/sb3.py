@@ -248,16 +248,57 @@ def restore_normalization(vec_normalize: VecNormalize, state: dict) -> None:
 
 
 # --- callbacks -------------------------------------------------------------------------------
+CHECKPOINT_FILES = ("model", "normalization", "replay_buffer")
+"""The files of a checkpoint entry in ``latest.json``."""
+
+
+def _file_sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def run_identity(options: dict, hyperparameters: dict) -> str:
+    """The identity of a training run: the hash of its options but the total ``timesteps`` (a
+    resume may raise it) and of its resolved hyperparameters, so a checkpoint of another run
+    is recognised."""
+    from .io import content_hash
+
+    return content_hash({"options": {k: v for k, v in options.items() if k != "timesteps"},
+                         "hyperparameters": hyperparameters})
+
+
+def check_checkpoint(folder: Path, entry: dict, run: str) -> None:
+    """``ValueError`` unless the checkpoint ``entry`` of ``latest.json`` in ``folder`` was
+    written by the run ``run`` (:func:`run_identity`) and its files are the ones written."""
+    for key in CHECKPOINT_FILES:
+        if key in entry and not (folder / entry[key]).is_file():
+            raise ValueError(f"checkpoint file {folder / entry[key]} is missing; the run "
+                             "cannot resume from it")
+    if entry.get("run") != run:
+        raise ValueError(f"{folder / 'latest.json'} is the checkpoint of another run (other "
+                         "options or hyperparameters, or written by a version that recorded "
+                         "no run); a run resumes only from its own checkpoints")
+    sums = entry.get("file_sha256", {})
+    for key in CHECKPOINT_FILES:
+        if key in entry and sums.get(key) != _file_sha256(folder / entry[key]):
+            raise ValueError(f"checkpoint file {folder / entry[key]} is not the one this run "
+                             "wrote (its sha256 differs from latest.json's); the run cannot "
+                             "resume from it")
+
+
 class CheckpointCallback(BaseCallback):
     """Saves a checkpoint every ``every`` steps at the start of a rollout (after the previous
     one was trained on, so nothing counted is lost): the model, the normalisation, the replay
-    buffer of off-policy algorithms, and the env RNG; ``checkpoints/latest.json`` points at it.
-    Keeps the last ``keep`` checkpoints."""
+    buffer of off-policy algorithms, and the env RNG; ``checkpoints/latest.json`` points at it,
+    with the ``run`` it belongs to (:func:`run_identity`) and the sha256 of each file
+    (:func:`check_checkpoint` reads them back). Keeps the last ``keep`` checkpoints."""
 
     def __init__(self, folder: Path, every: int, venv: SB3VecEnv,
-                 normalizer: VecNormalize | None = None, keep: int = 3) -> None:
+                 normalizer: VecNormalize | None = None, keep: int = 3, run: str = "") -> None:
         super().__init__()
         self.folder, self.every, self.keep = Path(folder), int(every), int(keep)
+        self.run = run
         self.env, self.normalizer = venv, normalizer
         self.last: int | None = None
 
@@ -285,8 +326,8 @@ class CheckpointCallback(BaseCallback):
         tmp = self.folder / f".model_{n}.tmp.zip"
         self.model.save(tmp)
         tmp.replace(model_path)
-        entry = {"timesteps": n, "model": model_path.name,
-                 "env_rng": self.env.venv.rng_state}
+        entry: dict[str, Any] = {"timesteps": n, "model": model_path.name,
+                                 "env_rng": self.env.venv.rng_state}
         if self.normalizer is not None:
             norm = self.folder / f"normalization_{n}.json"
             atomic_write_json(norm, normalization_state(self.normalizer))
@@ -297,6 +338,9 @@ class CheckpointCallback(BaseCallback):
             self.model.save_replay_buffer(tmp_rb)  # type: ignore[attr-defined, unused-ignore]  # (off-policy)
             tmp_rb.replace(rb)
             entry["replay_buffer"] = rb.name
+        entry["run"] = self.run
+        entry["file_sha256"] = {k: _file_sha256(self.folder / entry[k]) for k in CHECKPOINT_FILES
+                           if k in entry}
         latest = read_json(self.folder / "latest.json", "checkpoint index") \
             if (self.folder / "latest.json").exists() else {"history": []}
         history = latest.get("history", []) + [entry]

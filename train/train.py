@@ -32,7 +32,12 @@ run's (or the new) total: weights, optimiser, step count, normalisation, replay 
 RNG are restored; episodes in flight at the checkpoint restart. A resumed run keeps its
 options: any other option given with ``--resume`` must agree with ``args.json``. Every JSON
 file of the run carries a sha256 of its content; one edited by hand or damaged (``args.json``,
-``checkpoints/latest.json``, ...) is an error, never trusted.
+``checkpoints/latest.json``, ...) is an error, never trusted; ``latest.json`` records the run
+its checkpoints belong to (a hash of the options but ``timesteps``, and of the
+hyperparameters) and the sha256 of each checkpoint file, so another run's checkpoint folder,
+or another run's model zip copied over one of this run's, is refused before any step
+(Stable-Baselines3 runs; a BenchMARL run resumes from BenchMARL's own checkpoints, which carry
+no such record).
 
 ``--out`` is checked before any work and before Stable-Baselines3 is imported: it must be, or
 be creatable as, a writable folder, and must not hold a run (``args.json``: continue it with
@@ -329,9 +334,11 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
         CheckpointCallback,
         ProgressCallback,
         build_model,
+        check_checkpoint,
         normalization_state,
         resolve_hyperparameters,
         restore_normalization,
+        run_identity,
     )
 
     if args.resume is not None:
@@ -351,10 +358,7 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     if args.resume is not None and (ckpt_dir / "latest.json").exists():
         entry = read_json(ckpt_dir / "latest.json", "the checkpoint index",
                           ("timesteps", "model", "env_rng"))
-        for key in ("model", "normalization", "replay_buffer"):
-            if key in entry and not (ckpt_dir / entry[key]).is_file():
-                raise ValueError(f"checkpoint file {ckpt_dir / entry[key]} is missing; the "
-                                 "run cannot resume from it")
+        check_checkpoint(ckpt_dir, entry, run_identity(saved["options"], hp))
         model = cls.load(ckpt_dir / entry["model"], env=env, device="cpu", tensorboard_log=tb)
         if normalizer is not None and "normalization" in entry:
             restore_normalization(normalizer, read_json(ckpt_dir / entry["normalization"],
@@ -386,7 +390,8 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     remaining = total - (0 if reset else model.num_timesteps)
     label = (f"train {options['algo']} {options['scenario']} agents={options['agents']} "
              f"shield={options['shield']}")
-    ckpt = CheckpointCallback(ckpt_dir, options["checkpoint_every"], sb, normalizer)
+    ckpt = CheckpointCallback(ckpt_dir, options["checkpoint_every"], sb, normalizer,
+                              run=run_identity(options, hp))
     progress = ProgressCallback(total, sb, label, enabled=not args.quiet)
     t0 = time.perf_counter()
     start = 0 if reset else model.num_timesteps

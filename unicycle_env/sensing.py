@@ -36,8 +36,10 @@ class SensingModel:
         max_dropout_time: longest hold caused by consecutive dropouts [s]; ``None`` means
             unbounded (then Δ is infinite whenever ``dropout_prob > 0``).
         sample_period: the estimate is refreshed every sample_period [s] and held between
-            refreshes (0 in the paper's continuous-time analysis; the envs set the control
-            period).
+            refreshes (0, every control period, in the paper's continuous-time analysis). The
+            world refreshes every ``max(1, floor(sample_period/control_dt))`` control periods
+            (``World.sample_steps``: never staler than the model) and counts
+            ``max_dropout_time`` in samples.
     """
 
     delay: float = 0.0

@@ -287,6 +287,18 @@ def test_run_cases_report_and_cli(capsys):
     assert "paper-example1 wheel_torque dt=0.05" in out
 
 
+def test_cli_exits_2_when_every_case_is_refused(capsys):
+    """A run that searched nothing is not a result: the table of refusals, then exit 2."""
+    code = adv.main(["--population", "4", "--iterations", "1", "--knots", "2",
+                     "--horizon", "1e4", "--action-type", "acceleration", "--quiet"])
+    out, err = capsys.readouterr()
+    assert code == 2 and "refused" in out
+    assert err.count("\n") == 1 and "every case was refused" in err and "horizon" in err
+    # A period so short the episode's arrays would not fit: refused, nothing allocated.
+    assert adv.main(["--control-dt", "1e-9", "--action-type", "acceleration", "--quiet"]) == 2
+    assert "MAX_EPISODE_STEPS" in capsys.readouterr().err
+
+
 def test_result_is_frozen_and_json_ready():
     import json
 

@@ -29,7 +29,8 @@ FORMER = ("collision", "violation", "min_margin", "tracking_rmse", "intervention
 copy of the code they replaced)."""
 ARRIVAL = ("time_to_arrival", "arrival", "makespan", "path_length_ratio")  # issue 14
 GOALS = ("safe", "certified", "reached", "goal_success")  # issue 28: GCBF+'s per-agent rates
-BUILTIN = FORMER + ("infeasible_rate",) + ARRIVAL + GOALS  # infeasible_rate: CBF-QP filter (13)
+BUILTIN = (FORMER + ("infeasible_rate", "uncertified_time") + ARRIVAL  # infeasible_rate:
+           + GOALS)  # CBF-QP filter (issue 13); uncertified_time: issue 29
 
 CASES = {  # scenario, policy, run_episodes options: contacts, deadlocks, NaN, ego, torques
     "crossing_off": ("crossing", lambda: TrackingAgent(),

@@ -173,3 +173,28 @@ def test_an_episode_that_ends_early_still_gets_its_last_snapshot():
     assert rows[0]["collision"] and rows[0]["steps"] * 0.02 < 10.0  # ends before the first
     assert len(rec.snapshots) == 1
     assert abs(float(rec.snapshots[0][0].t[0]) - rows[0]["steps"] * 0.02) < 1e-9
+
+
+def test_a_swarm_recording_keeps_no_pair_table_and_thin_trails(monkeypatch):
+    """A recording keeps its series (every vehicle–entity distance among them) only for small
+    worlds — a swarm's keeps the trails' positions (N·E numbers per step would fill the
+    memory) — and a snapshot's trails are thinned evenly, the last point kept."""
+    from unicycle_env.train import rollout
+
+    sc = make_scenario("swap", n_agents=4)
+    kwargs = dict(shield="avoidance", episodes=1, seed=0, batch=1, max_steps=40, record=True,
+                  snapshot_times=[0.7])
+    _, full = run_episodes(sc, ResolvingPolicy(), **kwargs)
+    assert np.asarray(full.distance).shape == (41, 4, 4)
+    monkeypatch.setattr(rollout, "RECORDED_PAIRS", 15)  # 4 × 4 pairs: one too many
+    monkeypatch.setattr(rollout, "TRAIL_POINTS", 10)
+    _, thin = run_episodes(sc, ResolvingPolicy(), **kwargs)
+    assert thin.distance == thin.torques == thin.phi == thin.sensed == []
+    assert np.array_equal(np.asarray(thin.z), np.asarray(full.z))
+    assert np.array_equal(np.asarray(thin.centroid), np.asarray(full.centroid))
+    trails, whole = thin.snapshots[0][1], full.snapshots[0][1]
+    assert whole[0].shape == (36, 4) and all(t.shape == (10, 4) for t in trails)  # 0…35
+    assert np.array_equal(trails[2][[0, -1]], whole[2][[0, -1]])
+    monkeypatch.setattr(rollout, "TRAIL_BUDGET", 12)  # 3 points for each of 4 vehicles
+    _, budget = run_episodes(sc, ResolvingPolicy(), **kwargs)
+    assert all(t.shape == (3, 4) for t in budget.snapshots[0][1])

@@ -33,9 +33,14 @@ TINY = {"ppo": ["--hp", "n_steps=32", "--hp", "batch_size=64", "--hp", "net_arch
 
 
 def _train(tmp_path, algo, *extra, name="run"):
+    """A tiny run; an ``--hp`` of ``extra`` replaces TINY's of the same key (a key given twice
+    is refused)."""
     out = tmp_path / name
+    given = {v.split("=")[0] for k, v in zip(extra, extra[1:], strict=False) if k == "--hp"}
+    tiny = [a for k, v in zip(TINY[algo][::2], TINY[algo][1::2], strict=True)
+            if v.split("=")[0] not in given for a in (k, v)]
     code = train_cli.main(["--algo", algo, "--env", "clutter", "--n-envs", "2", "--quiet",
-                           "--out", str(out), *TINY[algo], *extra])
+                           "--out", str(out), *tiny, *extra])
     return code, out
 
 
@@ -270,6 +275,40 @@ def test_resume_of_a_broken_run_is_a_clear_error(tmp_path, capsys):
     (run / "args.json").write_text("\x00\x01")
     assert train_cli.main(["--resume", str(run), "--quiet"]) == 2
     assert "not valid JSON" in capsys.readouterr().err
+
+
+def test_resume_refuses_checkpoints_it_did_not_write(tmp_path, capsys):
+    """A run resumes only from its own checkpoint files: another run's model zip copied over
+    one of them, or another run's whole checkpoint folder, is refused before any step."""
+    import shutil
+
+    code, a = _train(tmp_path, "ppo", "--timesteps", "64", "--checkpoint-every", "32",
+                     name="a")
+    assert code == 0
+    code, b = _train(tmp_path, "ppo", "--timesteps", "64", "--checkpoint-every", "32",
+                     "--seed", "1", name="b")
+    assert code == 0
+    entry = json.loads((a / "checkpoints" / "latest.json").read_text())
+    assert len(entry["run"]) == 64 and set(entry["file_sha256"]) == {"model", "normalization"}
+    mine = a / "checkpoints" / entry["model"]
+    kept = mine.read_bytes()
+    theirs = json.loads((b / "checkpoints" / "latest.json").read_text())["model"]
+    shutil.copyfile(b / "checkpoints" / theirs, mine)
+    assert train_cli.main(["--resume", str(a), "--timesteps", "128", "--quiet"]) == 2
+    assert "not the one this run wrote" in capsys.readouterr().err
+    mine.write_bytes(kept)
+    shutil.rmtree(a / "checkpoints")
+    shutil.copytree(b / "checkpoints", a / "checkpoints")
+    assert train_cli.main(["--resume", str(a), "--timesteps", "128", "--quiet"]) == 2
+    assert "checkpoint of another run" in capsys.readouterr().err
+    # The same options, other hyperparameters: another run too.
+    code, c = _train(tmp_path, "ppo", "--timesteps", "64", "--checkpoint-every", "32",
+                     "--hp", "learning_rate=0.0001", name="c")
+    assert code == 0
+    shutil.rmtree(a / "checkpoints")
+    shutil.copytree(c / "checkpoints", a / "checkpoints")
+    assert train_cli.main(["--resume", str(a), "--timesteps", "128", "--quiet"]) == 2
+    assert "checkpoint of another run" in capsys.readouterr().err
 
 
 def test_reward_only_normalisation_trains_and_loads(tmp_path):

@@ -353,3 +353,24 @@ def test_the_cli_is_a_unicycle_command_without_torch():
                          cwd=Path(__file__).resolve().parents[2], check=False)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "obstacle_diameter  float  0.33     m" in res.stdout
+
+
+def test_clutter_refuses_at_construction_the_counts_its_placement_jams_on():
+    """A count of discs is placed at every reset or refused when the scenario is made, at
+    once: 5 discs (7 of 200 resets failed when a jammed placement was not started over) place
+    at every one of 200 seeds; 6 and 7 (accepted and failing at resets, 7 of 0.26 m in 4 of 40)
+    are refused; the band's capacity refuses 256, and 256 tiny discs on a wide circle (a
+    minute of trial placements) are refused at once."""
+    import time
+
+    sc = make_scenario("clutter", n_obstacles=5)
+    for seed in range(200):
+        assert len(sc.sample(np.random.default_rng(seed)).obstacles) == 5
+    assert make_scenario("clutter").sample(np.random.default_rng(6)).obstacles  # default: 4
+    for given in ({"n_obstacles": 6}, {"n_obstacles": 7}, {"n_obstacles": 256},
+                    {"n_obstacles": 7, "obstacle_diameter": 0.26},
+                    {"n_obstacles": 256, "radius": 22.0, "obstacle_diameter": 0.01}):
+        start = time.perf_counter()
+        with pytest.raises(ValueError, match=r"n_obstacles = \d+ discs .* do not fit"):
+            make_scenario("clutter", **given)
+        assert time.perf_counter() - start < 5.0, given  # (a guard: ~0.05 s measured)

@@ -1,6 +1,8 @@
 """Sensing in the world: errors within the reported Δ, the gate on the delayed centre (nothing
 beyond R in the reported position), the delay realised."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -29,6 +31,8 @@ def _scenario(sensing):
     SensingModel(delay=0.13, noise_std=0.02, noise_clip=2.0, dropout_prob=0.3,
                  max_dropout_time=0.1),
     SensingModel(delay=1.0),
+    SensingModel(delay=0.1, noise_radius=0.02, sample_period=0.3, dropout_prob=0.3,
+                 max_dropout_time=0.6),
 ])
 def test_errors_within_bound_and_nothing_beyond_R(sensing):
     w = World(_scenario(sensing), 3)
@@ -238,3 +242,60 @@ def test_shield_wrapper_keeps_an_overridden_step():
     obs, r, term, trunc, info = env.step(np.zeros(2))
     assert Counting.calls == 1 and {"shield_active", "shield_u", "shield_V"} <= set(info)
     assert "shield" not in info  # flat by default, also on the wrapper's fallback path
+
+
+@pytest.mark.parametrize("backend", ["numpy", "compiled"])
+def test_estimates_refresh_every_sample_period_and_are_held_between(backend):
+    """``sample_period``: a held track's estimate changes only every ``sample_steps`` control
+    periods (the whole periods within it), new tracks are measured at once, lost samples are
+    counted in samples; both backends give the same estimates bit for bit."""
+    if backend == "compiled":
+        pytest.importorskip("numba")
+    sensing = SensingModel(delay=0.05, noise_radius=0.03, sample_period=0.1, dropout_prob=0.4,
+                           max_dropout_time=0.25)
+    worlds = {b: World(_scenario(sensing), 2, backend=b) for b in ("numpy", backend)}
+    w = worlds[backend]
+    assert w.sample_steps.tolist() == [5, 5, 5] and w.max_drops.tolist() == [2, 2, 2]
+    assert World(_scenario(SensingModel(sample_period=0.05)), 1).sample_steps.tolist() == [2] * 3
+    assert World(_scenario(SensingModel()), 1).sample_steps.tolist() == [1] * 3
+    clutter = make_scenario("clutter").sample(np.random.default_rng(0))  # static entities only
+    far = dataclasses.replace(clutter, agents=tuple(dataclasses.replace(
+        a, sensing=SensingModel(sample_period=1e18)) for a in clutter.agents))
+    assert World(far, 1).sample_steps.tolist() == [2**62]  # beyond any episode: measured once
+    for v in worlds.values():
+        v.reset(np.random.default_rng(3))
+    rng = np.random.default_rng(0)
+    last = {}
+    changed_between = changed = 0
+    for _ in range(400):
+        a = rng.uniform(-1, 1, (2, w.N, 2))
+        for v in worlds.values():
+            v.step(a, np.random.default_rng(int(v.tick[0])))
+        np.testing.assert_array_equal(worlds["numpy"].est, w.est)
+        est = w.estimates_by_entity()
+        sensed = w.sensed_entities()
+        on_sample = int(w.tick[0]) % 5 == 0
+        for key in zip(*np.nonzero(sensed), strict=True):
+            if key in last and not np.array_equal(last[key], est[key]):
+                changed += 1
+                changed_between += not on_sample
+        last = {k: est[k].copy() for k in zip(*np.nonzero(sensed), strict=True)}
+    assert changed > 20 and changed_between == 0
+
+
+@pytest.mark.parametrize("backend", ["numpy", "compiled"])
+def test_sense_measures_a_hand_placed_world_afresh_between_samples(backend):
+    """``World.sense()`` after placing a vehicle by hand measures it there, also between two
+    samples of a sample period (no held estimate survives it)."""
+    if backend == "compiled":
+        pytest.importorskip("numba")
+    w = World(_scenario(SensingModel(sample_period=0.1)), 1, backend=backend)
+    w.reset(np.random.default_rng(0))
+    w.state[0, 1, :3] = w.state[0, 0, :3] + np.array([0.6, 0.0, 0.0])
+    w.sense(np.random.default_rng(1))
+    w.step(np.zeros((1, w.N, 2)), np.random.default_rng(1))  # tick 1: between samples
+    assert w.sensed_entities()[0, 0, 1]
+    w.state[0, 1, 1] += 0.2
+    w.sense(np.random.default_rng(2))
+    np.testing.assert_allclose(w.estimates_by_entity()[0, 0, 1], w.entity_positions()[0, 1],
+                               atol=1e-12)

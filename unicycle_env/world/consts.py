@@ -121,7 +121,7 @@ class StepConsts(NamedTuple):
     column ``int(moving[e])``)."""
 
     vp: np.ndarray         # (N, 13) vehicle parameters, columns VP_COLUMNS
-    sens: np.ndarray       # (N, 6) sensing, columns SENS_COLUMNS
+    sens: np.ndarray       # (N, 7) sensing, columns SENS_COLUMNS
     lag_lo: np.ndarray     # (N,) whole control periods of the delay
     lag_frac: np.ndarray   # (N,) fraction of a period of the delay
     max_drops: np.ndarray  # (N,) longest dropout hold [periods]
@@ -149,8 +149,10 @@ VP_COLUMNS = ("rho", "m", "l", "J", "M", "k", "L", "mu_bar", "G", "kappa", "d", 
 """Columns of :attr:`StepConsts.vp` (``v_limit``, ``omega_limit``: the over-speed limits)."""
 (VP_RHO, VP_M, VP_L_AXLE, VP_J, VP_TORQUE, VP_K, VP_L, VP_MU, VP_G, VP_KAPPA, VP_D, VP_VLIM,
  VP_WLIM) = range(len(VP_COLUMNS))
-SENS_COLUMNS = ("noise_radius", "noise_std", "noise_clip", "quantization", "dropout", "R")
-"""Columns of :attr:`StepConsts.sens` (R: the detection radius [m])."""
+SENS_COLUMNS = ("noise_radius", "noise_std", "noise_clip", "quantization", "dropout", "R",
+                "sample_steps")
+"""Columns of :attr:`StepConsts.sens` (R: the detection radius [m]; sample_steps: the control
+periods between two refreshes of an estimate, ``World.sample_steps``)."""
 N_VP, N_SENS = len(VP_COLUMNS), len(SENS_COLUMNS)
 
 RULE_IDS = {"saturated_sum": 0, "most_urgent": 1, "normalised_sum": 2}

@@ -823,6 +823,7 @@ def _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp
         disc, gauss, dropping = draws_u.size > 0, draws_g.size > 0, draws_drop.size > 0
     for i in range(N):
         L, mu = vp[i, VP_L], vp[i, VP_MU]
+        between = tick[b] % np.int64(sens[i, 6]) != 0  # a held track keeps its estimate
         for s in range(C):
             old_id[s] = nb[b, i, s]
             old_est[s, 0], old_est[s, 1] = est[b, i, s, 0], est[b, i, s, 1]
@@ -864,14 +865,15 @@ def _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp
             if dropping:
                 dd = _uniform(key[b], tick[b], i, e, 4) if counter else draws_drop[q, i, s]
                 fresh = (not (dd < sens[i, 4])) or od >= max_drops[i] or not had
+            held = between and had
             nb[b, i, s] = e
             sensed[b, i, s] = True
-            if fresh:
+            if fresh and not held:
                 est[b, i, s, 0], est[b, i, s, 1] = m1, m2
                 drops[b, i, s] = 0
             else:
                 est[b, i, s, 0], est[b, i, s, 1] = old_est[j, 0], old_est[j, 1]
-                drops[b, i, s] = od + 1
+                drops[b, i, s] = od if held else od + 1
         x = state[b, i]
         zx, zy = _front(x[0], x[1], x[2], L)
         zd1, _, _ = _liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0], ref[b, i, 2, 0],

@@ -410,11 +410,15 @@ def _sense(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p: P
         lost = drop < dropout[None, :, None]
         forced = old_drops >= K.max_drops[None, :, None]
         fresh = ~lost | forced | ~had
+    # Between samples (every sample_steps periods) a held track keeps its estimate and its
+    # count of lost samples.
+    between = (st.tick[idx][:, None] % sens[:, 6].astype(np.int64)[None, :] != 0)[..., None] & had
+    fresh &= ~between
     # Only entities in range are measured; out of range a track is dropped, so the first
     # sample after entering range is always received.
     st.est[idx] = np.where((fresh & sensed)[..., None], meas,
                            np.where(sensed[..., None], old_est, 0.0))
-    st.drops[idx] = np.where(sensed & ~fresh, old_drops + 1, 0)
+    st.drops[idx] = np.where(sensed & ~fresh, np.where(between, old_drops, old_drops + 1), 0)
     st.nb[idx] = nxt
     st.sensed[idx] = sensed
     t = st.t[idx]

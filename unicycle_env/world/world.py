@@ -404,7 +404,8 @@ class World:
     noise_clip: np.ndarray
     quant: np.ndarray
     dropout: np.ndarray
-    max_drops: np.ndarray
+    sample_steps: np.ndarray  # (N,) control periods between refreshes of an estimate
+    max_drops: np.ndarray  # (N,) most consecutive lost samples (max_dropout_time)
     bounds: dict[str, float]
     consts: StepConsts
     # The state (edited in place; ``ptr`` is the delay buffer's present slot).
@@ -544,9 +545,15 @@ class World:
         self.noise_clip = _ro(np.array([s.noise_clip for s in sens], float))
         self.quant = _ro(np.array([s.quantization for s in sens], float))
         self.dropout = _ro(np.array([s.dropout_prob for s in sens], float))
+        # Estimates refresh every sample_steps control periods (the whole periods within
+        # sample_period, at least one: never staler than the model), held in between.
+        self.sample_steps = _ro(np.array([  # (capped: a period beyond any episode)
+            min(max(1, int(math.floor(s.sample_period / self.dt + 1e-9))), 2**62)
+            for s in sens], np.int64))
         self.max_drops = _ro(np.array([
             np.iinfo(np.int64).max if s.max_dropout_time is None
-            else int(math.floor(s.max_dropout_time / self.dt + 1e-9)) for s in sens]))
+            else int(math.floor(s.max_dropout_time / (m * self.dt) + 1e-9))
+            for s, m in zip(sens, self.sample_steps, strict=True)]))
         self._sources = (bool(np.any(self.noise_radius > 0)), bool(np.any(self.noise_std > 0)),
                          bool(np.any(self.dropout > 0)))
         need = world_bytes(self.B, self.N, self.E, float(np.max(self.delay)) / self.dt + 2,
@@ -577,7 +584,8 @@ class World:
         self.consts = StepConsts(
             vp=_ro(np.stack([np.asarray(cols[k], float) * n for k in VP_COLUMNS], axis=-1)),
             sens=_ro(np.stack([self.noise_radius, self.noise_std, self.noise_clip, self.quant,
-                               self.dropout, self.R], axis=-1)),
+                               self.dropout, self.R, self.sample_steps.astype(float)],
+                              axis=-1)),
             lag_lo=self._lag_lo, lag_frac=self._lag_frac, max_drops=self.max_drops,
             lag_group=_ro(lag_group), lag_rep=_ro(lag_rep),
             gain_r=self.gain_r, gain_R=self.gain_R, gain_h=self.gain_h, gain_K=self.gain_K,
@@ -1192,7 +1200,8 @@ class World:
         and nearest estimates of :meth:`idle_output`. :meth:`reset` ends with it; research code
         that places vehicles by hand (``world.state[...] = ...``) calls it to sense there: the
         present slot of the delay buffer is set to the entities' centres first, so an estimate
-        without delay is of the placed position (older slots keep where they were).
+        without delay is of the placed position (older slots keep where they were), and every
+        track is measured afresh (no estimate is held, by a sample period or a dropout).
 
         Raises:
             TypeError, ValueError: as :meth:`reset` for ``rng`` and ``worlds``.
@@ -1203,6 +1212,7 @@ class World:
             raise ValueError("sense: every vehicle state and entity centre must be finite (an "
                              "edit placed inf or NaN); the search cannot place it")
         self.hist[idx, self.ptr] = pos  # the present, as placed
+        self.neighbours[idx] = -1  # no held track: each sensed entity is measured now
         self._sense(rng, idx)
 
     def _sense(self, rng: Generators, idx: np.ndarray) -> None:
