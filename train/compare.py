@@ -37,9 +37,10 @@ ten points; ``V:K`` gives that value its own episode count K), into
 ``DIR/runs/<policy>__<scenario>__<point>/``; the rows gain a ``point`` column (the CSV one per
 key), and ``DIR/sweep.png`` draws the rates of the table (the metrics shown in percent)
 against the first key, one row of panels per scenario and value of the others, one line per
-policy and shield, and in grey the published curves the scenario lists for that key and metric
-(``goals``: GCBF's success rates against N, their dynamics and sensing,
-:mod:`unicycle_env.scenarios.published`) where the other keys are at their defaults.
+policy, shield and sensing condition, and in grey the published curves the scenario lists for
+that key and metric (``goals``: GCBF's success rates against N, their dynamics and sensing,
+:mod:`unicycle_env.scenarios.published`) where the other keys and the ``--option`` values are
+at their defaults.
 
 ``--ray local|auto|ADDRESS`` (``--workers N``) runs the units of every eval run (policy ×
 scenario × condition × filter × batch, :class:`unicycle_env.train.evaluate.EvalRun`) as Ray tasks,
@@ -619,10 +620,11 @@ def _plot_sweep(runs: list[dict], sweep: Sequence[Sequence], path: Path,
                 columns: Sequence[Metric], fixed: dict | None = None) -> None:
     """The swept rates: one column of panels per rate among ``columns`` (the metrics shown in
     percent), one row per scenario and value of the other swept keys; x = the first swept
-    key's values (a log axis for numbers spanning a decade or more), one line per policy and
-    shield with its 95 % intervals, and the scenario's published curves of the metric against
-    that key (:mod:`unicycle_env.scenarios.published`) in grey where the other keys and the
-    ``fixed`` options (``--option``) are at their defaults; the legend below."""
+    key's values (a log axis for numbers spanning a decade or more), one line per policy,
+    shield and sensing condition with its 95 % intervals, and the scenario's published curves
+    of the metric against that key (:mod:`unicycle_env.scenarios.published`) in grey where the
+    other keys and the ``fixed`` options (``--option``) are at their defaults; the legend
+    below."""
     shown = [m for m in columns if m.percent] or [get_metric("unsafe")]
     plt = pyplot()
     first = sweep[0][0]
@@ -632,31 +634,35 @@ def _plot_sweep(runs: list[dict], sweep: Sequence[Sequence], path: Path,
     rows = list(dict.fromkeys((r["scenario"], tuple(r["sweep"].get(k) for k in rest))
                               for r in runs if "sweep" in r))
     several = len({r["policy"] for r in runs}) > 1
-    lines = list(dict.fromkeys((r["policy"], r["shield"]) for r in runs))
+    conditions = len({r.get("condition") for r in runs}) > 1  # one line per condition too
+    lines = list(dict.fromkeys((r["policy"], r["shield"], r.get("condition")) for r in runs))
     colors = _shield_colors(runs)
     panel = min(MAX_WIDTH / len(shown), 4.5)
     fig, axes = plt.subplots(len(rows), len(shown), squeeze=False, sharex=True,
                              figsize=(panel * len(shown), 2.8 * len(rows) + 0.9))
     nan = {"value": np.nan, "ci95": [np.nan, np.nan]}
     styles = ["-", "--", ":", "-."]
-    policies = sorted({p for p, _ in lines})
+    policies = sorted({p for p, _, _ in lines})
+    markers = {c: "os^vDP*X"[n % 8] for n, c in enumerate(dict.fromkeys(c for *_, c in lines))}
     published = False
     for i, (sc, others) in enumerate(rows):
         for j, metric in enumerate(shown):
             ax = axes[i][j]
-            for k, (pol, sh) in enumerate(lines):
+            for k, (pol, sh, cond) in enumerate(lines):
                 ms = [next((r.get(metric.key) or nan for r in runs
                             if r["scenario"] == sc and r["policy"] == pol and r["shield"] == sh
+                            and r.get("condition") == cond
                             and r.get("sweep", {}).get(first) == x
                             and tuple(r["sweep"].get(q) for q in rest) == others), nan)
                       for x in xs]
                 pos = xs if numeric else list(range(len(xs)))
                 errs = np.array([e for m in ms for e in _err(m)]).reshape(-1, 2).T
-                ax.errorbar(pos, [m["value"] for m in ms], yerr=errs, capsize=3, marker="o",
-                            ms=max(3.0, 8.0 - 1.5 * k), alpha=0.85,  # coincident lines show
-                            color=colors.get(sh),
+                label = " / ".join([pol] * several + [sh] + [str(cond)] * conditions)
+                ax.errorbar(pos, [m["value"] for m in ms], yerr=errs, capsize=3,
+                            marker=markers[cond], ms=max(3.0, 8.0 - 1.5 * k), alpha=0.85,
+                            color=colors.get(sh),  # (sizes: coincident lines show)
                             ls=styles[policies.index(pol) % len(styles)] if several else "-",
-                            label=f"{pol} / {sh}" if several else sh)
+                            label=label)
             curves = (_published(sc, metric.key, first,
                                  {**(fixed or {}), **dict(zip(rest, others, strict=True))})
                       if numeric else [])
@@ -684,7 +690,7 @@ def _plot_sweep(runs: list[dict], sweep: Sequence[Sequence], path: Path,
                 ax.set_xlabel(first)
             if j == 0:
                 ax.set_ylabel(wrap(f"{sc}{', ' + where if where else ''}: share", 28))
-    title = "policy / shield" if several else "shield"
+    title = " / ".join(["policy"] * several + ["shield"] + ["condition"] * conditions)
     legend_below(fig, None, ncol=min(4, len(lines)),
                  title=title + ("; grey: published results" if published else ""))
     fig.suptitle(f"rates against {first}, 95 % intervals")

@@ -103,3 +103,32 @@ def test_a_fixed_option_counts_for_the_published_curves(tmp_path, capsys, monkey
         assert code == 0, capsys.readouterr().err
         assert asked and all(a[3] == {"density": density} for a in asked)
         assert bool(real(*asked[0])) is drawn
+
+
+def test_each_sensing_condition_of_a_sweep_is_its_own_line(tmp_path, capsys, monkeypatch):
+    """With ``--conditions`` the sweep figure draws one line per condition (it drew the first
+    matching condition's rows only)."""
+    from unicycle_env.train import compare
+
+    drawn = []
+    real = compare._plot_sweep
+
+    def spy(runs, *a, **k):
+        drawn.append({(r["policy"], r["shield"], r.get("condition")) for r in runs})
+        return real(runs, *a, **k)
+
+    monkeypatch.setattr(compare, "_plot_sweep", spy)
+    import matplotlib.axes
+
+    labels = []
+    errorbar = matplotlib.axes.Axes.errorbar
+    monkeypatch.setattr(matplotlib.axes.Axes, "errorbar",
+                        lambda self, *a, **k: labels.append(k.get("label"))
+                        or errorbar(self, *a, **k))
+    code = cli.main(["compare", "--policies", "tracking", "--scenarios", "crossing",
+                     "--shield", "avoidance", "--conditions", "as-designed,exact",
+                     "--sweep", "n_agents=2,3", "--episodes", "1", "--max-steps", "3",
+                     "--quiet", "--columns", "collision", "--out", str(tmp_path / "c")])
+    assert code == 0, capsys.readouterr().err
+    assert drawn and {c for *_, c in drawn[0]} == {"as-designed", "exact"}
+    assert {"avoidance / as-designed", "avoidance / exact"} <= set(labels)

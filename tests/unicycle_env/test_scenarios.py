@@ -374,3 +374,5 @@ def test_clutter_refuses_at_construction_the_counts_its_placement_jams_on():
         with pytest.raises(ValueError, match=r"n_obstacles = \d+ discs .* do not fit"):
             make_scenario("clutter", **given)
         assert time.perf_counter() - start < 5.0, given  # (a guard: ~0.05 s measured)
+    with pytest.raises(ValueError, match="cannot start an episode: .* overlapping obstacle"):
+        make_scenario("clutter", n_obstacles=1, obstacle_diameter=5.0)  # over the start

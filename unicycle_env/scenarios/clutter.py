@@ -93,6 +93,10 @@ class Clutter:
                              f"m do not fit around a circle of radius {self.radius} m (centres "
                              f"more than {spacing:g} m apart); use fewer, smaller discs or a "
                              "larger radius")
+        try:  # a trial episode: discs too large for the start, or the arena, are refused here
+            self.sample(np.random.default_rng(0))
+        except ValueError as exc:
+            raise ValueError(f"clutter with these options cannot start an episode: {exc}") from None
 
     @property
     def omega(self) -> float:
