@@ -203,12 +203,21 @@ def stall_update(state: dict, progress: np.ndarray, blocked_now: np.ndarray, *, 
     resolve on this period. ``progress`` is the rate of :func:`progress_rate` [m/s];
     ``blocked_now`` the conflict-and-far condition; the smoothed progress must also be below
     ``progress_speed`` [m/s] (module docstring, steps 1–3)."""
-    state["progress"] += (dt / window) * (progress - state["progress"])
-    blocked = blocked_now & (state["progress"] < progress_speed)
-    state["blocked"] = np.where(blocked, state["blocked"] + dt, 0.0)
-    stalled = state["blocked"] >= window - 1e-9
+    state["progress"], state["blocked"], stalled = _stall(
+        state["progress"], state["blocked"], progress, blocked_now, dt=dt, window=window,
+        progress_speed=progress_speed)
     state["hold"] = np.where(stalled, hold, np.maximum(state["hold"] - dt, 0.0))
     return state["hold"] > 0.0
+
+
+def _stall(smoothed: np.ndarray, blocked: np.ndarray, progress: np.ndarray,
+           blocked_now: np.ndarray, *, dt: float, window: float,
+           progress_speed: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Steps 1–2 of both rules: ``(p̄, blocked time, stalled)`` one period ``dt`` [s] on from
+    the smoothed progress ``smoothed`` [m/s] and the ``blocked`` time [s]."""
+    smoothed = smoothed + (dt / window) * (progress - smoothed)
+    blocked = np.where(blocked_now & (smoothed < progress_speed), blocked + dt, 0.0)
+    return smoothed, blocked, blocked >= window - 1e-9
 
 
 def rotate_error(err: ArrayLike, psi: ArrayLike) -> np.ndarray:
@@ -492,28 +501,26 @@ class ResolvingPolicy:
         slots = _slots(o, self.clearance)  # read once per call
         near = _nearest(slots)
         sensed = near[5]
+        going = st["mode"] == 0  # a stall starts following; following, nothing accumulates
         rate = progress_rate(err, o[:, OBS["vel"]:OBS["vel"] + 2],
                              o[:, OBS["ref_v"]:OBS["ref_v"] + 2])
-        st["progress"] += (dt / self.window) * (rate - st["progress"])
-        eta = o[:, OBS["mu_bar"]] / o[:, OBS["k"]]
-        going = st["mode"] == 0
-        blocked = going & sensed & (L > self.tolerance) & (st["progress"] < self.progress * eta)
-        st["blocked"][:] = np.where(blocked, st["blocked"] + dt, 0.0)
+        st["progress"][:], st["blocked"][:], enter = _stall(
+            st["progress"], st["blocked"], rate, going & sensed & (L > self.tolerance),
+            dt=dt, window=self.window,
+            progress_speed=self.progress * o[:, OBS["mu_bar"]] / o[:, OBS["k"]])
         psi = _gap(err, slots, self.bias, self.hysteresis, st["last"])
-        enter = going & (st["blocked"] >= self.window - 1e-9)
         turn = np.where(psi > 0, 1.0, np.where(psi < 0, -1.0, np.where(st["last"] != 0,
                                                                          st["last"], -1.0)))
         st["side"][:] = np.where(enter, np.where(near[4], -1.0, turn), st["side"])
         st["mode"][:] = np.where(enter, 1.0, st["mode"])
         st["start"][:] = np.where(enter, L, st["start"])
         st["follow"][:] = np.where(enter, 0.0, st["follow"])
-        st["blocked"][:] = np.where(enter, 0.0, st["blocked"])
         follow_psi = _follow(err, near, st["side"], self.follow_gain)
         following = st["mode"] == 1
         # Time followed in the static kind's seconds: a period following a vehicle counts
         # follow_time[0] / follow_time[1] of them (with equal times, exactly dt).
-        rate = np.where(near[4], self.follow_time[0] / self.follow_time[1], 1.0)
-        st["follow"][:] = np.where(following, st["follow"] + dt * rate, st["follow"])
+        per_period = dt * np.where(near[4], self.follow_time[0] / self.follow_time[1], 1.0)
+        st["follow"][:] = np.where(following, st["follow"] + per_period, st["follow"])
         free = ~_blocked_to_reference(err, slots)
         done = following & (((L < st["start"] - self.leave) & free) | ~sensed
                             | (st["follow"] > self.follow_time[0]))
