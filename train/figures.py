@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .io import atomic_write_bytes
-from .metrics import GOAL_REACH_RADII
+from .metrics import GOAL_REACH_RADII, reach_radius
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -145,7 +145,6 @@ def world_legend(world: World, show_estimates: bool = True) -> list[Any]:
     conflict and avoidance circles and the sensed estimates."""
     import numpy as np
     from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
 
     from unicycle_env.render import COLORS, SWARM_VIEW
 
@@ -158,11 +157,7 @@ def world_legend(world: World, show_estimates: bool = True) -> list[Any]:
                                                   "radii)"))]
         handles.append(Line2D([], [], color="0.45", marker="x", ls="none", ms=5,
                               label="set-point"))
-        if world.M:
-            handles.append(Patch(color="lightcoral", alpha=0.7, label="obstacle"))
-        if world.P:
-            handles.append(Patch(color="orange", alpha=0.7, label="mover (non-cooperative)"))
-        return handles
+        return handles + _entity_patches(world, 0.7)
     if world.N <= 8:
         for i in range(world.N):
             handles.append(Line2D([], [], color=COLORS[i % len(COLORS)], lw=0.8, marker="o",
@@ -176,10 +171,7 @@ def world_legend(world: World, show_estimates: bool = True) -> list[Any]:
     if not np.all(np.any(np.asarray(world.ref["amp"][0]).reshape(world.N, -1) != 0, axis=1)):
         handles.append(Line2D([], [], color="gray", marker="x", ls="none", ms=8,
                               label="set-point"))
-    if world.M:
-        handles.append(Patch(color="lightcoral", alpha=0.6, label="obstacle"))
-    if world.P:
-        handles.append(Patch(color="orange", alpha=0.6, label="mover (non-cooperative)"))
+    handles += _entity_patches(world, 0.6)
     handles += [Line2D([], [], color="gray", lw=0.8, ls="--", label="detection radius R"),
                 Line2D([], [], color="gray", lw=0.6, label="conflict radius r̄"),
                 Line2D([], [], color="gray", lw=1.8, label="avoidance radius r")]
@@ -189,14 +181,22 @@ def world_legend(world: World, show_estimates: bool = True) -> list[Any]:
     return handles
 
 
+def _entity_patches(world: World, alpha: float) -> list[Any]:
+    """Legend patches of the obstacles and movers ``world`` has, drawn at ``alpha``."""
+    from matplotlib.patches import Patch
+
+    return ([Patch(color="lightcoral", alpha=alpha, label="obstacle")] * bool(world.M)
+            + [Patch(color="orange", alpha=alpha, label="mover (non-cooperative)")]
+            * bool(world.P))
+
+
 def at_set_point(world: World, b: int = 0) -> ndarray:
-    """``(N,)`` the vehicles of world ``b`` whose front point is within
-    :data:`~unicycle_env.train.metrics.GOAL_REACH_RADII` body radii of its reference now."""
+    """``(N,)`` the vehicles of world ``b`` within their
+    :func:`~unicycle_env.train.metrics.reach_radius` of their references now."""
     import numpy as np
 
     z, goal = world.front_points()[b], world.references()[0][b]
-    tol = 0.5 * GOAL_REACH_RADII * np.asarray(world.params.d, dtype=float)
-    return np.linalg.norm(z - goal, axis=-1) < tol
+    return np.linalg.norm(z - goal, axis=-1) < reach_radius(world)
 
 
 def trajectory_figure(rec: Recording, title: str | None = None) -> Figure:

@@ -126,6 +126,7 @@ __all__ = ["Metric", "METRICS", "KINDS", "VEHICLE_RULES", "RESERVED", "register_
            "MetricSet", "episode_values", "summarise_rows", "missing_metrics", "BUILTIN",
            "DEADLOCK_PROGRESS", "DEADLOCK_RADIUS", "DEADLOCK_ERROR", "DEADLOCK_TIME",
            "ARRIVAL_TOLERANCE", "ARRIVAL_HOLD", "PATH_MIN_LENGTH", "GOAL_REACH_RADII",
+           "reach_radius",
            "GOAL_COLUMNS"]
 
 DEADLOCK_RADIUS = 0.3
@@ -652,6 +653,12 @@ class InfeasibleRate(Metric):
         return s["n"] / np.maximum(deps["steps"], 1)
 
 
+def reach_radius(w: World) -> np.ndarray:
+    """``(N,)`` the distance [m] from its reference within which a vehicle has reached it:
+    :data:`GOAL_REACH_RADII` body radii (``reached``, GCBF+'s ``finish_mask``)."""
+    return 0.5 * GOAL_REACH_RADII * np.asarray(w.params.d, dtype=float) * np.ones(w.N)
+
+
 def _tracking_errors(w: World) -> np.ndarray:
     """``(B, N)`` ‖z − z^d‖ [m] of the world's present state (the step output's
     ``tracking_error``, for the state before the first step)."""
@@ -670,18 +677,20 @@ class UncertifiedTime(Metric):
         from unicycle_env.world import MOVING, STATIC
 
         ok = np.zeros((w.N, 2), dtype=bool)  # certified per vehicle and entity kind
+        done: dict[int, bool] = {}  # identical vehicles share their design objects
         for i, designs in enumerate(w.designs):
             for kind, name in ((STATIC, "static"), (MOVING, "moving")):
                 d = designs.get(name)
-                ok[i, kind] = d is not None and certify(d).certified
+                if d is not None and id(d) not in done:
+                    done[id(d)] = certify(d).certified
+                ok[i, kind] = d is not None and done[id(d)]
         return {"n": np.zeros((w.B, w.N)), "ok": ok, "shielded": np.asarray(w.shielded, bool)}
 
     def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
         sensed = w.sensed  # (B, N, C) slots within R
         count = sensed.sum(axis=-1)
         kinds = w.kind[np.maximum(w.neighbours, 0)]
-        covered = np.take_along_axis(np.broadcast_to(s["ok"][None], (w.B,) + s["ok"].shape),
-                                     kinds, axis=-1)
+        covered = s["ok"][np.arange(w.N)[None, :, None], kinds]
         outside = ((count > 1) | (sensed & ~covered).any(axis=-1)
                    | ((count > 0) & ~s["shielded"]))
         s["n"] += outside & live
@@ -789,8 +798,7 @@ class Reached(_AgentShare):
            "vehicles)")
 
     def start(self, w: World) -> dict:
-        tol = np.broadcast_to(0.5 * GOAL_REACH_RADII * np.asarray(w.params.d, dtype=float),
-                              (w.B, w.N)).copy()
+        tol = np.broadcast_to(reach_radius(w), (w.B, w.N)).copy()
         return {"tol": tol, "hit": _tracking_errors(w) < tol}
 
     def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
