@@ -19,7 +19,7 @@ so rather than hiding it.
 
 Sampled data (``control_dt`` > 0). The theorems are in continuous time; the package's vehicles
 are controlled at a period ``dt`` with the wheel torques held in between (zero-order hold). The
-hold costs the guarantee three things, and the certificate charges the first two exactly:
+hold costs the guarantee three things, and the certificate charges the first three exactly:
 
 1. *The held pre-compensation −k v.* Under held torques v̇ and ω̇ are constant over a period, so
    ``v_{n+1} = (1 − k dt) v_n + dt f_n`` (and likewise ω with τ). With ``|f_n| <= F`` this gives
@@ -29,17 +29,30 @@ hold costs the guarantee three things, and the certificate charges the first two
    bound holds at every instant. Lemma 2.1 is what Theorem 5.1 (|τ| <= M) and every speed bound
    below rest on, so the certificate requires ``k·dt <= 1`` (:data:`HOLD_KDT_MAX`,
    :func:`max_control_dt`); the worlds refuse a shield beyond it.
-2. *The law acts on inputs one period old.* During ``[t_n, t_n + dt)`` the law uses ``z_i(t_n)``
+2. *The front point's speed under the hold.* Write ``w = (v, Lω)``, the front-point velocity in
+   the body frame (``ż = Rot(ψ) w``, so ``‖ż‖ = ‖w‖``). The linearisation (5) sets
+   ``ẇ = Rot(ψ)ᵀu − k w − ω J w`` (J the rotation by π/2), and the hold freezes ẇ over a period:
+   ``w_{n+1} = (1 − k dt) w_n − dt ω_n J w_n + dt Rot(ψ_n)ᵀ u_n``. ``J w ⟂ w`` gives
+   ``‖w_{n+1}‖ <= ρ ‖w_n‖ + dt mu_bar`` with ``ρ = sqrt((1 − k dt)² + (Ω dt)²)`` and
+   ``Ω = tau_max/k`` (|ω| under 1), so ``‖ż‖ <= η_s = dt mu_bar/(1 − ρ)`` is invariant (and
+   holds between samples, where w is linear in time). It is at least ``η = mu_bar/k`` and tends
+   to it as dt → 0; it is also at most ``η_z = ‖(F/k, L tau_max/k)‖`` (1 alone), so
+   :func:`hold_front_speed` takes the smaller. Example 1 at ``k dt = 1``: η_s = 0.253 m/s where
+   η = 0.190 m/s (the front point reaches 0.235 m/s there): the continuous-time η of
+   Lemma 2.2 is not a bound under the hold, and the sampled inequality below uses η_s.
+3. *The law acts on inputs one period old.* During ``[t_n, t_n + dt)`` the law uses ``z_i(t_n)``
    and the estimate taken at ``t_n``, while the vehicles move on: the error between the law's
-   ``ẑ_ij`` and the true ``z_ij(t)`` grows by at most ``Δ_hold = (η_z + η_j^c)·dt``, where
-   ``η_z = sqrt((F/k)² + (L·tau_max/k)²)`` bounds ‖ż‖ = ‖(v, Lω)‖ under 1 exactly
-   (:func:`hold_speed`; the continuous-time η = mu_bar/k of Lemma 2.2 is not invariant under
-   the hold). The law's inner radius ``h = r̄ + Δ`` is fixed, so full repulsion is guaranteed
-   only while the true distance is below ``r̄ − Δ_hold``: the hold is charged as a larger error
-   ``Δ + Δ_hold`` inside a smaller conflict radius ``r̄ − Δ_hold``, and ``eq21_sampled`` is
-   (21) there, for the best split of that radius into ``(1 + θ')(r + ε')`` (the law depends on
-   r, h and R only, so every split is a valid reading of the theorems; :func:`sampled_eq21`).
-3. *The linearisation (6) holds only at the samples.* Between samples z̈ differs from
+   ``ẑ_ij`` and the true ``z_ij(t)`` grows by at most ``Δ_hold = (η_z + η_j^c)·dt`` (η_z, the
+   looser of the two speed bounds of item 2, keeps the designs made with it). The law's
+   inner radius ``h = r̄ + Δ`` is fixed, so full repulsion is guaranteed only while the true
+   distance is below ``r̄ − Δ_hold``: the hold is charged as a larger error ``Δ + Δ_hold``
+   inside a smaller conflict radius ``r̄ − Δ_hold``, and ``eq21_sampled`` is (21) there, for
+   the best split of that radius into ``(1 + θ')(r + ε')`` (the law depends on r, h and R only,
+   so every split is a valid reading of the theorems; :func:`sampled_eq21`), with η_s as the
+   speed bound of Lemma 4.1 (``ω = −(η_s + η_j^c)/r_ε``, ``δ = θ r_ε/(η_s + η_j^c)`` and
+   ``σ = η_s/η + (η_j^c/η) e^{kδ}``: (19) solved for (21) without ``k = mu_bar/η_s``;
+   :func:`eq21_lhs`'s ``speed``).
+4. *The linearisation (6) holds only at the samples.* Between samples z̈ differs from
    ``u − kż`` by terms of order dt (the frozen damping and the rotation of the body frame); at
    the velocity level the difference is of order dt² per period. No inequality here covers it;
    ``unicycle certify`` samples the control period up to the bound and the cross-entropy
@@ -72,6 +85,7 @@ __all__ = [
     "MODES",
     "HOLD_KDT_MAX",
     "hold_speed",
+    "hold_front_speed",
     "hold_error",
     "max_control_dt",
     "check_control_period",
@@ -100,14 +114,30 @@ docstring, item 1)."""
 
 def hold_speed(vehicle: VehicleParams) -> float | np.ndarray:
     """``η_z = sqrt((F/k)² + (L·tau_max/k)²)`` [m/s]: the bound on the front-point speed
-    ‖ż‖ = ‖(v, Lω)‖ that Lemma 2.1 gives, exactly, under a zero-order hold with ``k·dt <= 1``."""
+    ‖ż‖ = ‖(v, Lω)‖ that Lemma 2.1 alone gives under a zero-order hold with ``k·dt <= 1``
+    (:func:`hold_front_speed` is the tighter bound the certificate uses)."""
     return np.hypot(vehicle.v_max, vehicle.L * vehicle.omega_max)
+
+
+def hold_front_speed(vehicle: VehicleParams, control_dt: float | np.ndarray
+                     ) -> float | np.ndarray:
+    """``η_s`` [m/s]: the bound on the front-point speed ‖ż‖ under the torque hold at
+    ``control_dt`` [s] with ``k·dt <= 1`` (module docstring, item 2): ``min(η_z, dt mu_bar/(1 −
+    ρ))``, ``ρ = sqrt((1 − k dt)² + (tau_max dt/k)²)``; ``η = mu_bar/k`` at ``dt = 0``."""
+    k, mu = np.asarray(vehicle.k, dtype=float), np.asarray(vehicle.mu_bar, dtype=float)
+    dt = np.asarray(control_dt, dtype=float)
+    rho = np.hypot(1.0 - k * dt, np.asarray(vehicle.omega_max, dtype=float) * dt)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        eta_s = np.where(rho < 1.0, dt * mu / np.where(rho < 1.0, 1.0 - rho, 1.0), np.inf)
+    out = np.where(dt > 0, np.minimum(eta_s, hold_speed(vehicle)), mu / k)
+    return float(out) if out.ndim == 0 else out
 
 
 def hold_error(vehicle: VehicleParams, other_speed: float | np.ndarray,
                control_dt: float | np.ndarray) -> float | np.ndarray:
     """``Δ_hold = (η_z + η_j^c)·control_dt`` [m]: what the zero-order hold adds to the error of
-    the law's inputs (module docstring, item 2); 0 in continuous time."""
+    the law's inputs (module docstring, item 3; η_z of :func:`hold_speed`); 0 in continuous
+    time."""
     return (float(hold_speed(vehicle)) + other_speed) * control_dt
 
 
@@ -150,23 +180,31 @@ def theta_upper(r_eps: ArrayLike, Delta: ArrayLike) -> np.ndarray:
         return np.where(Delta < r_eps, np.arcsin(np.sqrt(r_eps**2 - Delta**2) / r_eps), np.nan)
 
 
-def _sigma21(mode, k, delta, eta_i, eta_j, r_eps, other_L):
+def _sigma21(mode, k, delta, eta_i, eta_j, r_eps, other_L, speed):
+    first = speed / eta_i  # 1 unless the speed bound differs from mu_bar/k (item 2)
     if mode == "noncooperative":
-        return 1.0 + (eta_j / eta_i) * np.exp(k * delta)
-    return 1.0 + other_L * np.exp(k * delta) / r_eps
+        return first + (eta_j / eta_i) * np.exp(k * delta)
+    return first + other_L * np.exp(k * delta) / r_eps
 
 
 def eq21_lhs(k: ArrayLike, eta_i: ArrayLike, eta_j: ArrayLike, r_eps: ArrayLike,
              Delta: ArrayLike, theta: ArrayLike, *, mode: str = "noncooperative",
-             other_L: float | np.ndarray = 0.0) -> float | np.ndarray:
-    """Left side of (21) [1/s]; the theorem needs it >= 0. Broadcasts over all arguments."""
+             other_L: float | np.ndarray = 0.0, speed: ArrayLike | None = None,
+             ) -> float | np.ndarray:
+    """Left side of (21) [1/s]; the theorem needs it >= 0. Broadcasts over all arguments.
+
+    ``eta_i = mu_bar/k`` [m/s]; ``speed`` [m/s] is the bound on ‖ż_i‖ that Lemma 4.1 uses for
+    ω, δ and the initial velocity (default ``eta_i``, the paper's; under the torque hold
+    :func:`hold_front_speed`, module docstring item 2), with ``σ = speed/η_i + (η_j^c/η_i)
+    e^{kδ}`` (``speed/η_i + L_j e^{kδ}/r_eps`` cooperative)."""
     k, eta_i, eta_j = (np.asarray(a, dtype=float) for a in (k, eta_i, eta_j))
+    speed = eta_i if speed is None else np.asarray(speed, dtype=float)
     r_eps, Delta, theta = (np.asarray(a, dtype=float) for a in (r_eps, Delta, theta))
     with np.errstate(invalid="ignore", over="ignore"):
         sq = np.sqrt(r_eps**2 - Delta**2)
-        omega = -(eta_i + eta_j) / r_eps
-        delta = theta * r_eps / (eta_i + eta_j)
-        sigma = _sigma21(mode, k, delta, eta_i, eta_j, r_eps, other_L)
+        omega = -(speed + eta_j) / r_eps
+        delta = theta * r_eps / (speed + eta_j)
+        sigma = _sigma21(mode, k, delta, eta_i, eta_j, r_eps, other_L, speed)
         return ((k + omega * Delta / sq) * (np.exp(k * delta) - np.cos(theta))
                 - (omega - k * Delta / sq) * np.sin(theta)
                 - r_eps * (k**2 + omega**2) / (k * sq) * sigma)
@@ -345,7 +383,7 @@ class AvoidanceDesign:
     @property
     def Delta_hold(self) -> float:
         """``(η_z + η_j^c)·control_dt`` [m]: what the zero-order hold adds to the error of the
-        law's inputs (module docstring, item 2); 0 in continuous time."""
+        law's inputs (module docstring, item 3); 0 in continuous time."""
         return float(hold_error(self.vehicle, self.other_speed, self.control_dt))
 
     def gains(self) -> dict[str, float]:
@@ -503,10 +541,11 @@ def sampled_eq21(vehicle: VehicleParams, r: ArrayLike, r_bar: ArrayLike, Delta: 
                  other_speed: float, control_dt: float, *, mode: str = "noncooperative",
                  other_L: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The sampled-data (21) [1/s] of the law with avoidance radius ``r`` and inner radius
-    ``h = r_bar + Δ``, at ``control_dt`` [s] (module docstring, item 2).
+    ``h = r_bar + Δ``, at ``control_dt`` [s] (module docstring, items 2 and 3).
 
     The held law is at full strength while the true distance is below ``r̄_sd = r̄ − Δ_hold``
-    with errors up to ``Δ_sd = Δ + Δ_hold``. The law depends on (r, h, R) only, so any split
+    with errors up to ``Δ_sd = Δ + Δ_hold``, at the hold's speed bound η_s
+    (:func:`hold_front_speed`). The law depends on (r, h, R) only, so any split
     ``r̄_sd = (1 + θ')(r + ε')`` with ε' > 0 is a valid reading of Theorems 4.1/4.2: this returns
     ``(lhs, r_eps', theta')`` for the split that maximises the left side of (21) (searched on
     :data:`_N_SPLIT` values of ``r_eps'`` in ``(r, r̄_sd)``, with θ' inside its range), ``-inf``
@@ -523,7 +562,8 @@ def sampled_eq21(vehicle: VehicleParams, r: ArrayLike, r_bar: ArrayLike, Delta: 
         up = theta_upper(r_eps, Delta_sd)
         ok = (r_bar_sd > r) & (theta > 0) & (theta < np.where(np.isfinite(up), up, -np.inf))
         lhs = np.where(ok, eq21_lhs(k, eta_i, other_speed, r_eps, Delta_sd,
-                                    np.where(ok, theta, 0.1), mode=mode, other_L=other_L),
+                                    np.where(ok, theta, 0.1), mode=mode, other_L=other_L,
+                                    speed=hold_front_speed(vehicle, control_dt)),
                        -np.inf)
     lhs = np.where(np.isfinite(lhs), lhs, -np.inf)
     best = np.argmax(lhs, axis=-1)[..., None]
@@ -533,7 +573,7 @@ def sampled_eq21(vehicle: VehicleParams, r: ArrayLike, r_bar: ArrayLike, Delta: 
 
 
 def _sampled_conditions(d: AvoidanceDesign) -> dict[str, Condition]:
-    """The sampled-data conditions at ``d.control_dt`` (module docstring, items 1 and 2)."""
+    """The sampled-data conditions at ``d.control_dt`` (module docstring, items 1 to 3)."""
     k = float(d.vehicle.k)
     kdt = k * d.control_dt
     cond = {"hold_stability": Condition(

@@ -13,6 +13,7 @@ from unicycle_env.params import preset
 from unicycle_env.safety.design import (
     HOLD_KDT_MAX,
     design,
+    hold_front_speed,
     hold_speed,
     max_control_dt,
     sampled_eq21,
@@ -52,6 +53,49 @@ def test_certificate_reports_the_control_period():
     assert d.certificate.certified  # Example 1 stays certified at the envs' 50 Hz
     # The same law, and its gains, whatever the period: only the certificate changes.
     assert (d.r, d.h, d.K_a) == (cont.r, cont.h, cont.K_a)
+
+
+def test_the_hold_front_point_speed_bound_is_eta_in_the_limit_and_below_lemma_2_1():
+    p = preset("paper-example1")
+    k, eta = float(p.k), float(p.eta)
+    assert hold_front_speed(p, 0.0) == eta
+    speeds = [hold_front_speed(p, kdt / k) for kdt in (1e-6, 0.1, 0.5, 1.0)]
+    assert speeds[0] == pytest.approx(eta, rel=1e-5)
+    assert all(a < b for a, b in zip(speeds, speeds[1:], strict=False))
+    assert eta < speeds[-1] < float(hold_speed(p))
+    assert speeds[-1] == pytest.approx(0.2531, abs=1e-4)  # Example 1 at k·dt = 1
+
+
+@pytest.mark.parametrize("kdt", [1.0, 0.5])
+def test_an_attacker_exceeds_eta_under_the_hold_but_not_the_hold_bound(kdt, backend):
+    """A greedy attacker (full input along the front point's free motion, after lateral pushes
+    that spin the body) in the world at k·dt: its front-point speed ‖(v, Lω)‖ passes the
+    continuous-time η = mu_bar/k (the certificate's premise was false there) and stays within
+    :func:`hold_front_speed`."""
+    from unicycle_env.actions import disc_to_square
+
+    sc = make_scenario("paper-example1")
+    dt = kdt / float(preset("paper-example1").k)
+    w = World(sc, 1, control_dt=dt, shield="none")
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    L = float(w.params.L[0])
+    top = 0.0
+    for n in range(400):
+        psi, v, om = w.state[0, 0, 2:5]
+        if n < 200 and n % 50 < 25:  # push sideways: spin up the body
+            d = np.array([-np.sin(psi), np.cos(psi)]) * (1.0 if om >= 0 else -1.0)
+        else:  # along the velocity the hold would give without input
+            wv = np.array([v, L * om])
+            free = (1.0 - kdt) * wv - dt * om * np.array([-wv[1], wv[0]])
+            d = np.array([np.cos(psi) * free[0] - np.sin(psi) * free[1],
+                          np.sin(psi) * free[0] + np.cos(psi) * free[1]])
+            d = d / max(np.linalg.norm(d), 1e-12)
+        w.step(disc_to_square(d)[None, None, :], rng)
+        top = max(top, float(np.hypot(w.state[0, 0, 3], L * w.state[0, 0, 4])))
+    bound = float(np.atleast_1d(hold_front_speed(w.params, dt))[0])
+    assert top <= bound
+    assert top > float(w.params.eta[0]) * (1.15 if kdt == 1.0 else 1.005)
 
 
 def test_hold_beyond_the_bound_fails_the_certificate_with_a_suggestion():
