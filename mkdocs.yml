@@ -108,6 +108,7 @@ nav:
       - api/unicycle_env.safety.avoidance_filter.md
       - api/unicycle_env.safety.cbf.md
       - api/unicycle_env.safety.design.md
+      - api/unicycle_env.safety.neighbours.md
     - unicycle_env.agents:
       - api/unicycle_env.agents.base.md
       - api/unicycle_env.agents.tracking.md

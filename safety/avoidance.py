@@ -53,7 +53,10 @@ with one neighbour:
 * ``normalised_sum``: the direction of ``Σ_j ∇V_j`` with the magnitude ``max_j ‖∇V_j‖``; falls
   back to ``most_urgent`` when the sum cancels (``‖Σ‖ <= 1e-9 max_j ‖∇V_j‖``).
 
-Neither is safe everywhere with several neighbours (measured, 100 episodes unless said;
+Each is safe with several neighbours where condition (S) of Theorem M holds
+(:mod:`unicycle_env.safety.neighbours`: while one entity is critical, no other within the
+rule's reach — h for ``most_urgent``, R for the sums; the step's ``uncertified`` flag reports
+where it fails). Outside (S) neither is safe everywhere (measured, 100 episodes unless said;
 :mod:`unicycle_env.agents.resolve`'s rules above the shield): in ``swap`` N = 16
 ``normalised_sum`` lets 92–93 % of the episodes collide, ``most_urgent`` none; in ``goals``
 N = 1,024 (one episode, the detour rule) ``most_urgent`` leaves 1.1 % of the vehicles unsafe

@@ -35,7 +35,10 @@ had left Lemma 2.1's speed bounds (``worst_speed_ratio``).
 Controlled vehicles. ``controlled="first"`` (default): the adversary drives vehicle 0 and the
 others run the analytic law (10) (``background=`` of :meth:`World.step`, as the envs' non-
 learning vehicles) under their own shields; ``"all"``: the adversary drives every vehicle. In
-the paper's Example 1 there is one vehicle and both are the same.
+the paper's Example 1 there is one vehicle and both are the same. ``"pursuers"``: the
+adversary drives the scenario's unshielded vehicles — pursuers, the non-cooperative agents of
+Theorem 4.1 moving as they please within their speed bound — and only the shielded ones are
+judged (:func:`pursuit_scenario` builds such a scene; the ``"push"`` baseline then chases).
 
 Sensing. ``sensing="random"``: the world's own random draws (the sensing model's noise and
 dropouts). ``sensing="worst"``: :class:`WorstCaseNoise`, in-bound worst-case draws — at every
@@ -68,10 +71,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from unicycle_env.actions import disc_to_square
+from unicycle_env.params import VehicleParams
 from unicycle_env.safety.avoidance import RULES
-from unicycle_env.safety.base import make_filter
+from unicycle_env.safety.base import is_no_filter, make_filter
 from unicycle_env.scenarios import make_scenario
 from unicycle_env.scenarios.base import Scenario
+from unicycle_env.sensing import SensingModel
 from unicycle_env.world import SensingNoise, SensingView, StepDraws, World, kernels, who_shields
 
 from ._args import make_parser, run_cli
@@ -84,14 +90,18 @@ if TYPE_CHECKING:
 __all__ = ["ACTION_TYPES", "SENSING", "INTERPOLATIONS", "CONTROLLED", "BASELINES",
            "SPEED_LIMITS", "AdversaryResult",
            "WorstCaseNoise", "search", "evaluate_knots", "baseline", "run_cases",
+           "pursuit_scenario",
            "markdown", "main"]
 
 ACTION_TYPES = ("acceleration", "wheel_torque")
 SENSING = ("worst", "random")
 INTERPOLATIONS = ("constant", "linear")
-CONTROLLED = ("first", "all")
-BASELINES = ("tracking", "random", "zero")
+CONTROLLED = ("first", "all", "pursuers")
+BASELINES = ("tracking", "random", "zero", "push")
 SPEED_LIMITS = ("world", "lemma21")
+PUSH_ANGLES = (0.0, math.pi / 4, -math.pi / 4, math.pi / 2, -math.pi / 2)
+"""The directions [rad] of the worst-case errors, from straight away, that every search's push
+baseline tries (:class:`WorstCaseNoise`'s ``angle``): the full error in five directions."""
 LEMMA21_TOLERANCE = 1e-9
 """Relative slack [-] on Lemma 2.1's bounds |v| <= F/k, |ω| <= tau_max/k for
 ``speed_limit="lemma21"`` (they hold exactly under the bounded law and ``k·dt <= 1``)."""
@@ -115,8 +125,16 @@ class WorstCaseNoise(SensingNoise):
       hold reaches ``max_dropout_time``, and always on entering range).
 
     A zero direction (the front point on the centre) takes ``[1, 0]``. The generator is not
-    read.
+    read. ``angle`` [rad] turns that direction (0: straight away; ±π/2: sideways, which turns
+    the law's repulsion by the largest angle Lemma 4.1 allows): the errors keep their full
+    norm, so the estimate stays within Δ in every direction.
     """
+
+    def __init__(self, angle: float = 0.0) -> None:
+        self.angle = float(angle)
+
+    def __repr__(self) -> str:
+        return f"WorstCaseNoise(angle={self.angle!r})"
 
     def draws(self, rng: np.random.Generator, view: SensingView) -> StepDraws:
         """The worst-case draws of one sensing update (class docstring; ``rng`` unread)."""
@@ -128,6 +146,9 @@ class WorstCaseNoise(SensingNoise):
         safe = np.where(pos, n, 1.0)
         ux = np.where(pos, d[..., 0] / safe, 1.0)
         uy = np.where(pos, d[..., 1] / safe, 0.0)
+        if self.angle:
+            c, s = math.cos(self.angle), math.sin(self.angle)
+            ux, uy = c * ux - s * uy, s * ux + c * uy
         turn = (np.arctan2(uy, ux) + np.pi) / (2.0 * np.pi)
         u, turn = (np.ones(shape), turn) if disc else (_NONE3, _NONE3)
         if gaussian:
@@ -162,11 +183,18 @@ class AdversaryResult:
         population, elite_count, knots: the budget; seed; init_std: the knots' initial
             standard deviation [-].
         certified: every design of every judged vehicle is certified at this control period
-            (:func:`unicycle_env.safety.design.agent_designs` with ``control_dt``) and the scene is
-            pairwise, as the theorems are (one other vehicle or mover and no obstacles, or only
-            obstacles at least 2R apart): the claim under test holds on paper.
+            (:func:`unicycle_env.safety.design.agent_designs` with ``control_dt``) and the scene
+            is pairwise (one other vehicle or mover and no obstacles), or has one vehicle among
+            obstacles and movers that stay farther apart than Theorem M's spacing D over the
+            horizon (:mod:`unicycle_env.safety.neighbours`): the claim under test holds on paper.
             allow_unsafe_period: the world's period check was lifted.
         seconds: wall time of the search [s] (not part of the determinism).
+        push_margin: the smallest margin of the ``"push"`` baseline [m] (the controlled
+            vehicles driven at full input toward their nearest estimate), run with the same
+            options and, with ``sensing="worst"``, the errors turned by each angle of
+            :data:`PUSH_ANGLES` (push_angle: the worst one [rad]): the search's result is the
+            smaller of the two (``min(min_margin, push_margin)``; :func:`run_cases` reports it
+            as ``found``).
     """
 
     scenario: str
@@ -198,6 +226,8 @@ class AdversaryResult:
     certified: bool
     allow_unsafe_period: bool
     seconds: float = 0.0
+    push_margin: float = math.inf
+    push_angle: float = 0.0
 
     @property
     def knots_array(self) -> np.ndarray:
@@ -240,6 +270,47 @@ def _choice(name: str, value: Any, allowed: Sequence[str]) -> str:
     return value
 
 
+def pursuit_scenario(target: VehicleParams | None = None, *, pursuers: int = 1,
+                     speed: float = 0.9, R: float = 1.0, sensing: SensingModel | None = None,
+                     duration: float = 40.0) -> Scenario:
+    """A shielded vehicle on a circle and ``pursuers`` unshielded vehicles for
+    ``controlled="pursuers"``: Theorem 4.1's non-cooperative agents, free to move as the
+    adversary likes within their speed bound.
+
+    Each pursuer is the target's vehicle with its torque bound M scaled so that its Lemma 2.1
+    speed bound F/k is ``speed``·η of the target (η = mu_bar/k); the target's design assumes
+    that bound (``other_speed``, non-cooperative). The pursuers start on a circle of radius
+    R + 1 m around the target's start, evenly spaced. ``target`` defaults to the iRobot Create,
+    ``sensing`` to a delay of 0.1 s and disc noise of 0.02 m.
+    """
+    from unicycle_env.params import PRESETS
+    from unicycle_env.scenarios.base import AgentSpec
+    from unicycle_env.scenarios.generators import feasible_omega
+    from unicycle_env.trajectories import Circle, SetPoint
+
+    p = PRESETS["irobot-create"] if target is None else target
+    pursuers = _int("pursuers", pursuers, 1)
+    speed = _number("speed", speed, hi=1.0, unit="-")
+    R = _number("R", R, unit="m")
+    sensing = SensingModel(delay=0.1, noise_radius=0.02) if sensing is None else sensing
+    eta = float(p.eta)
+    chaser = dataclasses.replace(p, M=float(p.M) * speed * eta / float(p.v_max))
+    G, radius = 0.3 * float(p.mu_bar), 1.5
+    w = feasible_omega(radius, p, G, 0.8)
+    L = float(p.L)
+    agents = [AgentSpec(params=p, reference=Circle(radius, w), initial_state=(
+        radius, -L, math.pi / 2, 0.0, 0.0), G=G, R=R, sensing=sensing,
+        other_speed=float(chaser.v_max), mode="noncooperative")]
+    for j in range(pursuers):
+        a = 2 * math.pi * j / pursuers
+        x, y = radius + (R + 1.0) * math.cos(a), (R + 1.0) * math.sin(a)
+        agents.append(AgentSpec(params=chaser, reference=SetPoint((x, y)),
+                                initial_state=(x, y, a + math.pi, 0.0, 0.0), G=0.3 * float(
+                                    chaser.mu_bar), R=R, sensing=sensing, shield=False))
+    return Scenario(f"pursuit-{pursuers}", tuple(agents), duration=duration,
+                    arena=radius + R + 4.0)
+
+
 def _fixed_scenario(scenario: str | ScenarioFamily, seed: int) -> Scenario:
     """A fixed :class:`Scenario`: names go through ``make_scenario``; a generator is sampled
     once with ``default_rng([seed, 2])`` so that every world plays the same episode."""
@@ -277,11 +348,11 @@ class _Setup:
     speed_limit: str
     safety_filter: ShieldSpec = "avoidance"
 
-    def world(self, n: int) -> World:
+    def world(self, n: int, angle: float = 0.0) -> World:
         return World(self.scenario, n, control_dt=self.control_dt, substeps=self.substeps,
                      rule=self.rule, allow_unsafe_period=self.allow_unsafe_period,
                      shield=self.safety_filter,
-                     noise=WorstCaseNoise() if self.sensing == "worst" else None)
+                     noise=WorstCaseNoise(angle) if self.sensing == "worst" else None)
 
     def flags(self, w: World,
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -290,14 +361,18 @@ class _Setup:
         ctrl = np.zeros(N, bool)
         if self.controlled == "first":
             ctrl[0] = True
+        elif self.controlled == "pursuers":  # the vehicles without a shield of their own
+            ctrl = ~np.asarray(w.shielded_agents, bool)
         else:
             ctrl[:] = True
         torque = ctrl & (self.action_type == "wheel_torque")
-        # who shields: the rule of every entry point (unicycle_env.world.shielding), the
-        # controlled vehicles' filters on or off
-        shield = who_shields(w.shielded_agents, w.filter, ctrl).flags(self.shield)
+        if self.controlled == "pursuers":  # they attack unshielded; the others defend
+            shield = np.asarray(w.shielded_agents, bool) & (not is_no_filter(w.filter))
+        else:  # who shields: the rule of every entry point (unicycle_env.world.shielding),
+            # the controlled vehicles' filters on or off
+            shield = who_shields(w.shielded_agents, w.filter, ctrl).flags(self.shield)
         background = ~ctrl
-        judged = ctrl | shield
+        judged = shield if self.controlled == "pursuers" else ctrl | shield
         return ctrl, torque, shield, background, judged
 
     def schedule(self):
@@ -348,12 +423,16 @@ def _rollout(setup: _Setup, w: World, knots: np.ndarray | None, rng: np.random.G
 
     ``knots``: ``(B, K, C, 2)`` (``policy="knots"``); ``policy="tracking"`` drives the
     controlled vehicles by law (10) too, ``"random"`` by uniform random actions from
-    ``act_rng`` each control period, ``"zero"`` by zero actions. Returns per world the
-    smallest judged margin [m], when [s] and for which vehicle, contact and violation flags.
+    ``act_rng`` each control period, ``"zero"`` by zero actions, ``"push"`` by the full input
+    toward the nearest estimate the world's sensing gives them (the nearest true centre while
+    nothing is sensed), in accelerations. Returns per world the smallest judged margin [m],
+    when [s] and for which vehicle, contact and violation flags.
     """
     ctrl, torque, shield, background, judged = setup.flags(w)
     if policy == "tracking":
         background = np.ones(w.N, bool)
+        torque = np.zeros(w.N, bool)
+    if policy == "push":
         torque = np.zeros(w.N, bool)
     switches = w.switches(torque=torque, shielded=shield, background=background)
     B = w.B
@@ -381,6 +460,8 @@ def _rollout(setup: _Setup, w: World, knots: np.ndarray | None, rng: np.random.G
             action[:, ci] = a
         elif policy == "random":
             action[:, ci] = act_rng.uniform(-1.0, 1.0, (B, len(ci), 2))
+        elif policy == "push":
+            action[:, ci] = _push(w, ci)
         out = w.step(action, rng, switches=switches)
         ratio = _speed_ratio(w.state[:, judged], v_lim, w_lim)
         if lemma:  # a state beyond Lemma 2.1's bounds ends the episode before it counts
@@ -400,6 +481,24 @@ def _rollout(setup: _Setup, w: World, knots: np.ndarray | None, rng: np.random.G
             break
     return {"margin": best, "time": when, "vehicle": who, "contact": contact,
             "speed_ratio": peak_at_best}
+
+
+def _push(w: World, ci: np.ndarray) -> np.ndarray:
+    """``(B, C, 2)`` acceleration actions of the vehicles ``ci``: the full input toward the
+    nearest sensed estimate, else toward the nearest true entity centre."""
+    z = w.front_points()[:, ci]  # (B, C, 2)
+    rel = w.est[:, ci] - z[:, :, None]  # (B, C, slots, 2)
+    d = np.where(w.sensed[:, ci], np.hypot(rel[..., 0], rel[..., 1]), np.inf)
+    j = d.argmin(axis=-1)
+    toward = np.take_along_axis(rel, j[..., None, None], axis=-2)[..., 0, :]
+    centres = w.hist[:, w.ptr]  # (B, E, 2): the true centres, the vehicles' own excluded
+    true = centres[:, None] - z[:, :, None]
+    dt = np.hypot(true[..., 0], true[..., 1])
+    dt[:, np.arange(len(ci)), ci] = np.inf
+    nearest = np.take_along_axis(true, dt.argmin(axis=-1)[..., None, None], axis=-2)[..., 0, :]
+    target = np.where(np.isfinite(d.min(axis=-1))[..., None], toward, nearest)
+    n = np.hypot(target[..., 0], target[..., 1])[..., None]
+    return disc_to_square(target / np.maximum(n, 1e-12))
 
 
 def _speed_ratio(state: np.ndarray, v_lim: np.ndarray, w_lim: np.ndarray) -> np.ndarray:
@@ -503,7 +602,11 @@ def search(scenario: str | ScenarioFamily, *, action_type: str = "acceleration",
             (:func:`unicycle_env.safety.base.make_filter`: a registered name or an instance; default
             the paper's law).
         interpolation: ``"constant"`` (piecewise-constant) or ``"linear"``.
-        controlled: ``"first"`` (vehicle 0; the others run law (10)) or ``"all"``.
+        controlled: ``"first"`` (vehicle 0; the others run law (10)), ``"all"``, or
+            ``"pursuers"``: the scenario's vehicles without a shield are driven, unshielded,
+            and only the shielded ones (running law (10) under their shields) are judged — the
+            non-cooperative entities of Theorem 4.1 choosing their motion
+            (:func:`pursuit_scenario`).
         smoothing: weight of the elite fit in the update, in (0, 1] [-].
         init_std: initial standard deviation of the knots (> 0) [-]; default 1.0 for
             accelerations and 0.05 for wheel torques: open-loop torques integrate without
@@ -603,6 +706,14 @@ def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: flo
                       "min_margin": best["margin"], "iteration_margin": per_iter[-1],
                       "episodes": P * (it + 1), "seconds": time.perf_counter() - t0})
     assert best_x is not None  # (iterations >= 1)
+    push_margin, push_angle = math.inf, 0.0
+    for angle in PUSH_ANGLES if setup.sensing == "worst" else (0.0,):
+        push = _rollout(setup, setup.world(1, angle), None,
+                        np.random.default_rng([setup.seed, 1]), policy="push")
+        violated |= bool(push["margin"][0] < 0)
+        contact |= bool(push["contact"][0])
+        if push["margin"][0] < push_margin:
+            push_margin, push_angle = float(push["margin"][0]), angle
     return AdversaryResult(
         scenario=setup.scenario.name, action_type=setup.action_type, sensing=setup.sensing,
         shield=setup.shield, control_dt=setup.control_dt, horizon=setup.horizon,
@@ -615,22 +726,37 @@ def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: flo
         population=P, elite_count=n_elite, knots=setup.knots, interpolation=setup.interpolation,
         controlled=setup.controlled, rule=setup.rule, seed=setup.seed, init_std=init_std,
         certified=_certified(w, setup), allow_unsafe_period=setup.allow_unsafe_period,
-        seconds=time.perf_counter() - t0)
+        seconds=time.perf_counter() - t0, push_margin=push_margin, push_angle=push_angle)
 
 
 def _certified(w: World, setup: _Setup) -> bool:
     judged = setup.flags(w)[4]
     designs = all(d.certificate is not None and d.certificate.certified
                   for i in np.flatnonzero(judged) for d in w.designs[i].values())
-    movers = w.N + w.P - 1  # the other vehicles and movers of each vehicle
-    if movers >= 1:
-        pairwise = movers == 1 and w.M == 0
-    else:  # obstacles only: never two within reach (2R apart), as the theorems assume
-        c = w.obstacles[0]
-        gaps = np.where(np.eye(w.M, dtype=bool), np.inf,
-                        np.linalg.norm(c[:, None] - c[None], axis=-1))
-        pairwise = w.M <= 1 or bool(gaps.min() >= 2 * float(np.max(w.R)))
-    return designs and pairwise
+    others = w.N + w.P + w.M - 1  # every entity but the vehicle itself
+    if others <= 1:
+        return designs
+    if w.N > 1:  # other vehicles move as they please: only a pair is certified
+        return designs and others == 1
+    return designs and _spaced(w, setup)
+
+
+def _spaced(w: World, setup: _Setup) -> bool:
+    """The obstacles and movers stay farther apart than Theorem M's D over the horizon (sampled
+    at the control period; the movers' Lissajous paths are known), so condition (S) holds."""
+    from unicycle_env.safety.neighbours import neighbour_certificate
+
+    D = max(neighbour_certificate(w.designs[0], setup.rule).separation.values())
+    t = np.arange(setup.steps + 1) * setup.control_dt
+    tracks = [np.broadcast_to(np.asarray(o.center, float), (len(t), 2))
+              for o in setup.scenario.obstacles]
+    tracks += [np.asarray(m.path(t)[0], float) for m in setup.scenario.movers]
+    x = np.stack(tracks, axis=1)  # (T, entities, 2)
+    for a in range(x.shape[1]):
+        for b in range(a + 1, x.shape[1]):
+            if np.hypot(*(x[:, a] - x[:, b]).T).min() <= D:
+                return False
+    return True
 
 
 # --- a report over named cases ---------------------------------------------------------------
@@ -649,7 +775,8 @@ def run_cases(cases: Mapping[str, Mapping] | Iterable[tuple[str, Mapping]], *,
             ``iterations``, ``knots``, ``seed``, …); a case's own options override them.
 
     Returns:
-        One dict per case: ``{"case": name, **AdversaryResult.to_dict()}``; a case whose
+        One dict per case: ``{"case": name, **AdversaryResult.to_dict(), "found"}`` (``found``:
+        the smaller of the search's and the push baseline's margins [m]); a case whose
         options are refused (``ValueError``, e.g. a control period the world does not allow)
         gives ``{"case": name, "error": message}``.
     """
@@ -666,24 +793,26 @@ def run_cases(cases: Mapping[str, Mapping] | Iterable[tuple[str, Mapping]], *,
         except ValueError as exc:
             rows.append({"case": name, "error": str(exc)})
             continue
-        rows.append({"case": name, **res.to_dict()})
+        rows.append({"case": name, **res.to_dict(),
+                     "found": min(res.min_margin, res.push_margin)})
     return rows
 
 
 def markdown(rows: Sequence[dict]) -> str:
     """A markdown table of :func:`run_cases` rows."""
     head = ("| case | action | dt [s] | horizon [s] | sensing | shield | certified | "
-            "speed limit | min margin [m] | speed ratio | violated | contact | episodes | "
-            "time [s] |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")
+            "speed limit | min margin [m] | push [m] | speed ratio | violated | contact | "
+            "episodes | time [s] |\n" + "|---" * 15 + "|\n")
     body = []
     for r in rows:
         if "error" in r:
-            body.append(f"| {r['case']} | refused: {r['error']} |" + " |" * 12)
+            body.append(f"| {r['case']} | refused: {r['error']} |" + " |" * 13)
             continue
         body.append(f"| {r['case']} | {r['action_type']} | {r['control_dt']:g} | "
                     f"{r['horizon']:g} | {r['sensing']} | {'on' if r['shield'] else 'off'} | "
                     f"{'yes' if r['certified'] else 'no'} | {r['speed_limit']} | "
-                    f"{r['min_margin']:+.4f} | {r['worst_speed_ratio']:.2f} | "
+                    f"{r['min_margin']:+.4f} | {r['push_margin']:+.4f} | "
+                    f"{r['worst_speed_ratio']:.2f} | "
                     f"{'yes' if r['violated'] else 'no'} | "
                     f"{'yes' if r['contact'] else 'no'} | {r['episodes']} | "
                     f"{r['seconds']:.1f} |")

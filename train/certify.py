@@ -73,10 +73,11 @@ from unicycle_env.params import VehicleParams
 from unicycle_env.safety.avoidance import RULES, UNSAFE_RULES
 from unicycle_env.safety.base import make_filter
 from unicycle_env.safety.design import agent_designs, max_control_dt
+from unicycle_env.safety.neighbours import neighbour_certificate
 from unicycle_env.scenarios import AgentSpec, Mover, Obstacle, Scenario, make_scenario
 from unicycle_env.scenarios.generators import feasible_omega
 from unicycle_env.sensing import SensingModel
-from unicycle_env.trajectories import Circle, Lissajous
+from unicycle_env.trajectories import Circle, Lissajous, SetPoint
 
 from ._args import (
     MAX_DURATION,
@@ -122,6 +123,10 @@ MIN_CONTROL_DT = 0.005
 """Shortest control period a random vehicle type draws [s]; the longest is its ``1/k``."""
 DURATION = 40.0
 CROSSING_N = (3, 4, 5, 6, 7, 8)
+SEVERAL = ("cluster", "converging", "boxed")
+"""The kinds of episodes with several entities met at once (:class:`SafetyFamily`)."""
+NEIGHBOURS = (2, 3, 4)
+"""The numbers m of entities met at once of the several-neighbour campaign."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,6 +141,13 @@ class SafetyFamily:
             assumes [m/s] (equal inside the assumptions).
         G: tracking bound [m/s^2]; duration [s]; control_dt: the control period [s] (the
             design is certified at it, sampled-data conditions included).
+        neighbours: m, the entities met at once by the kinds of several (:data:`SEVERAL`):
+            ``"cluster"`` (m static discs), ``"converging"`` (m movers closing in on one point
+            of the reference in phase), ``"boxed"`` (parked movers and discs in turn), on a
+            regular m-gon around a point of the reference, all within R of it.
+        spacing: D [m] of Theorem M (:func:`unicycle_env.safety.neighbours.separation`, the
+            largest over the kinds' pairs); the m-gon's sides lie in ``[1.02, 1.3]·D``, so
+            condition (S) holds by the spacing lemma.
     """
 
     vehicle: VehicleParams
@@ -149,6 +161,38 @@ class SafetyFamily:
     duration: float = DURATION
     name: str = "certify"
     control_dt: float = CONTROL_DT
+    neighbours: int = 1
+    spacing: float = 0.0
+
+    def _several(self, rng: np.random.Generator, centre: np.ndarray,
+                 t_at: float) -> tuple[tuple[Obstacle, ...], tuple[Mover, ...]]:
+        """The m entities of a kind of several around ``centre`` [m], met at ``t_at`` [s]."""
+        m = self.neighbours
+        side = self.spacing * float(rng.uniform(1.02, self.side_max() / self.spacing))
+        rho = side / (2 * math.sin(math.pi / m))
+        rot = float(rng.uniform(-np.pi, np.pi))
+        units = [np.array([math.cos(rot + 2 * math.pi * k / m),
+                           math.sin(rot + 2 * math.pi * k / m)]) for k in range(m)]
+        vertex = [(float(c[0]), float(c[1])) for c in (centre + rho * u for u in units)]
+        if self.kind == "cluster":
+            return tuple(Obstacle(v) for v in vertex), ()
+        if self.kind == "boxed":
+            return (tuple(Obstacle(v) for v in vertex[::2]),
+                    tuple(Mover(SetPoint(v)) for v in vertex[1::2]))
+        # converging: each mover on a ray, from rho + 2A to rho and back, at the inner end
+        # (the m-gon) when the reference passes the centre
+        amp = float(rng.uniform(1.0, 2.0))
+        f = self.mover_speed / amp
+        ph = -math.pi / 2 - f * t_at
+        far = [(float(c[0]), float(c[1])) for c in (centre + (rho + amp) * u for u in units)]
+        return (), tuple(Mover(Lissajous(center=c, amp=(amp * float(u[0]), amp * float(u[1])),
+                                         freq=(f, f), phase=(ph, ph)))
+                         for c, u in zip(far, units, strict=True))
+
+    def side_max(self) -> float:
+        """The longest side [m] of the m-gon: 1.3·D, and short enough that the m-gon's
+        vertices lie within 0.98 R of its centre (so that all m are sensed there at once)."""
+        return min(1.3 * self.spacing, 0.98 * self.R * 2 * math.sin(math.pi / self.neighbours))
 
     @property
     def G(self) -> float:
@@ -187,7 +231,15 @@ class SafetyFamily:
             # covers in the episode, so that most episodes meet them.
             sgn = math.copysign(1.0, w)
             reach = min(5 * np.pi / 3, max(np.pi, 0.8 * abs(w) * self.duration))
-            if self.kind == "static":
+            if self.kind in SEVERAL:
+                a = phase + sgn * rng.uniform(np.pi / 3, reach)
+                centre = radius * np.array([math.cos(a), math.sin(a)])
+                t_at = ((a - phase) * sgn) / abs(w)  # when the reference passes there
+                obstacles, movers = self._several(rng, centre, t_at)
+                pts = np.array([o.center for o in obstacles]
+                               + [np.asarray(m.path(0.0)[0]) for m in movers])
+                near = float(np.linalg.norm(pts - z0, axis=-1).min())
+            elif self.kind == "static":
                 ang = phase + sgn * rng.uniform(np.pi / 3, reach, 2)
                 rad = radius + rng.uniform(-0.25, 0.25, 2)
                 pts = np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=-1)
@@ -224,6 +276,15 @@ def _crossing_case(n: int, rule: str) -> str:
     return f"crossing_{n}" if rule == "most_urgent" else f"crossing_{n}_{rule}"
 
 
+def _neighbours_case(m: int) -> str:
+    return f"neighbours_{m}"
+
+
+NEIGHBOUR_TYPES = 6
+"""Vehicle types per m of the several-neighbour campaign (two of each kind of
+:data:`SEVERAL`)."""
+
+
 def _parse_crossing(case: str) -> tuple[int, str]:
     """``(n, rule)`` of a crossing case name."""
     head, _, rest = case.partition("_")[2].partition("_")
@@ -246,6 +307,8 @@ CASES = {
     "fast_mover": "mover at 1.5 η_i, the design assumes 0.9 η_i",
     "period_beyond": "control period in [1/(2k), 1/k]: beyond the sampled-data certificate "
                      "of most types, within the hold bound",
+    **{_neighbours_case(m): f"{m} entities met at once, spaced beyond Theorem M's D (a cluster "
+       "of discs, converging movers, a box of parked movers and discs)" for m in NEIGHBOURS},
     **{_crossing_case(n, rule): f"{n} cooperative vehicles crossing, rule {rule}"
        + (" (unsafe with several neighbours, documented)" if rule in UNSAFE_RULES else "")
        for rule in RULES for n in CROSSING_N},
@@ -253,9 +316,13 @@ CASES = {
 
 
 def random_family(rng: np.random.Generator, kind: str, case: str = "inside",
-                  max_tries: int = 200, duration: float = DURATION) -> tuple[SafetyFamily, int]:
+                  max_tries: int = 200, duration: float = DURATION,
+                  neighbours: int = 1) -> tuple[SafetyFamily, int]:
     """A vehicle type whose nominal design is certified, perturbed for ``case``; returns the
-    family and the number of types redrawn (uncertified, or no room to place the entities)."""
+    family and the number of types redrawn (uncertified, or no room to place the entities).
+    A kind of :data:`SEVERAL` meets ``neighbours`` entities at once, spaced beyond Theorem M's
+    D of the type's designs (redrawn when its R cannot hold them)."""
+    several = kind in SEVERAL
     for tries in range(max_tries):
         v = {k: float(rng.uniform(*r)) for k, r in RANGES.items()}
         tau = v["l"] * v["M"] / (2 * v["J"] * v["rho"])
@@ -272,12 +339,13 @@ def random_family(rng: np.random.Generator, kind: str, case: str = "inside",
             dt = float(rng.uniform(0.5, 1.0)) * limit
         else:  # log-uniform up to the hold bound 1/k; the certificate decides what is kept
             dt = float(np.exp(rng.uniform(np.log(MIN_CONTROL_DT), np.log(limit))))
-        R = float(rng.uniform(0.8, 1.1))
+        R = float(rng.uniform(1.0, 1.5) if several else rng.uniform(0.8, 1.1))
         # fast_mover: the design is certified for the 0.9 η_i it assumes (_perturb).
         frac = 0.9 if case == "fast_mover" else float(rng.uniform(0.3, 0.9))
-        speed = frac * float(p.eta) if kind == "mover" else 0.0
+        speed = frac * float(p.eta) if kind in ("mover", "converging") else 0.0
         nominal = SafetyFamily(p, sensing, sensing, R, kind, speed, speed, duration=duration,
-                               control_dt=dt)
+                               control_dt=dt, neighbours=neighbours,
+                               spacing=0.5 * R if several else 0.0)  # (a probe's spacing)
         try:
             # period_beyond: the type is certified at the envs' 50 Hz and run slower.
             designs = agent_designs(nominal.sample(np.random.default_rng(0)),
@@ -286,6 +354,11 @@ def random_family(rng: np.random.Generator, kind: str, case: str = "inside",
             continue
         if not all(d.certificate.certified for d in designs.values()):
             continue
+        if several:
+            D = max(neighbour_certificate(designs).separation.values())
+            nominal = dataclasses.replace(nominal, spacing=D)
+            if not 1.02 * D < nominal.side_max():
+                continue  # R cannot hold m entities at that spacing
         return _perturb(nominal, case, rng), tries
     raise ValueError(f"no certified vehicle type in {max_tries} draws")
 
@@ -315,6 +388,9 @@ class CertifyArgs:
         "help": "random vehicle types inside the assumptions [-]", "min": 1})
     outside_episodes: int = dataclasses.field(default=500, metadata={
         "help": "episodes per case outside the assumptions [-] (0: skip them)", "min": 0})
+    neighbour_episodes: int = dataclasses.field(default=3000, metadata={
+        "help": "episodes per m = 2, 3, 4 of the several-neighbour campaign inside the "
+                "assumptions (Theorem M) [-] (0: skip it)", "min": 0})
     seed: int = dataclasses.field(default=0, metadata={"help": "seed [-]", "min": 0})
     duration: float = dataclasses.field(default=DURATION, metadata={
         "help": "episode length [s]"})
@@ -363,8 +439,12 @@ def adversarial_cases(seed: int) -> list[tuple[str, dict]]:
     Inside the certified assumptions (the claim: no violation): the paper's Example 1 at the
     envs' 50 Hz and at its longest certified period, with both action types; two random
     certified vehicle types of :func:`random_family` (static obstacles, a mover) at their own
-    periods. Outside: Example 1 at ``0.8/k``, within the hold bound but beyond its sampled-data
-    certificate.
+    periods; three with m = 2, 3, 4 entities met at once inside Theorem M (a cluster,
+    converging movers, a box); a pursuer at 0.9 η driven by the adversary
+    (:func:`~unicycle_env.train.adversary.pursuit_scenario`). Every case also runs the push
+    baseline (full input toward the nearest estimate, the errors in five directions); the
+    report gives the smaller margin. Outside: three pursuers at once, and Example 1 at
+    ``0.8/k``, within the hold bound but beyond its sampled-data certificate.
     """
     from unicycle_env.safety.design import scenario_designs
 
@@ -389,6 +469,19 @@ def adversarial_cases(seed: int) -> list[tuple[str, dict]]:
         cases.append((f"inside: random certified type ({kind}), acceleration",
                       dict(scenario=fam.sample(np.random.default_rng([seed, 98])),
                            action_type="acceleration", control_dt=fam.control_dt)))
+    for m, kind in zip(NEIGHBOURS, SEVERAL, strict=True):  # Theorem M: m at once
+        fam, _ = random_family(rng, kind, duration=DURATION, neighbours=m)
+        cases.append((f"inside: {m} entities at once ({kind}), acceleration",
+                      dict(scenario=fam.sample(np.random.default_rng([seed, 97])),
+                           action_type="acceleration", control_dt=fam.control_dt)))
+    from .adversary import pursuit_scenario
+
+    cases.append(("inside: a pursuer at 0.9 η chasing the vehicle, acceleration",
+                  dict(scenario=pursuit_scenario(pursuers=1), action_type="acceleration",
+                       control_dt=CONTROL_DT, controlled="pursuers")))
+    cases.append(("outside: three pursuers at 0.9 η at once (several vehicles), acceleration",
+                  dict(scenario=pursuit_scenario(pursuers=3), action_type="acceleration",
+                       control_dt=CONTROL_DT, controlled="pursuers")))
     cases.append(("outside: Example 1, wheel_torque, 0.8/k (beyond its certificate)",
                   dict(scenario=ex1, action_type="wheel_torque",
                        control_dt=0.8 * float(max_control_dt(d.vehicle)))))
@@ -439,7 +532,14 @@ def _units(args: CertifyArgs) -> list[tuple[str, int, int]]:
                 if sweep or _parse_crossing(case)[1] == "most_urgent":
                     units.append((case, 0, args.outside_episodes))
                 continue
+            if case.startswith("neighbours_"):
+                continue
             units += [(case, t, per_o + (t < extra_o)) for t in range(n_types)]
+    if args.neighbour_episodes:
+        per_n, extra_n = divmod(args.neighbour_episodes, NEIGHBOUR_TYPES)
+        for m in NEIGHBOURS:
+            units += [(_neighbours_case(m), t, per_n + (t < extra_n))
+                      for t in range(NEIGHBOUR_TYPES)]
     return [u for u in units if u[2] > 0]
 
 
@@ -464,25 +564,35 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float,
         kind = "static" if t % 2 == 0 else "mover"
         if case == "fast_mover":
             kind = "mover"
-        family, rejected = random_family(rng, kind, case, duration=duration)
+        m = int(case.rsplit("_", 1)[1]) if case.startswith("neighbours_") else 1
+        if m > 1:
+            kind = SEVERAL[t % len(SEVERAL)]
+        family, rejected = random_family(rng, kind, "inside" if m > 1 else case,
+                                         duration=duration, neighbours=m)
         control_dt = family.control_dt
         designs = agent_designs(family.sample(np.random.default_rng(0)), control_dt)[0]
         info = {"kind": kind, "vehicle": family.vehicle.as_dict(), "R": family.R,
                 "sensing": dataclasses.asdict(family.sensing),
                 "mover_speed": family.mover_speed, "control_dt": control_dt,
                 "k_control_dt": float(family.vehicle.k) * control_dt,
-                "certified_at_run": all(d.certificate.certified for d in designs.values())}
+                "certified_at_run": all(d.certificate.certified for d in designs.values()),
+                "neighbours": m, "spacing": family.spacing}
     unit_seed = int(np.random.SeedSequence([seed, case_id, t, 1]).generate_state(1)[0])
     if progress is not None:
         progress.set_note(f"{case}, vehicle type {t + 1}")
     count = Counter(progress)  # the steps played, returned: the progress of a unit on Ray
+    most = [0]  # the most entities sensed at once by one vehicle
+
+    def on_step(c: Any, w: Any, running: np.ndarray) -> None:
+        most[0] = max(most[0], int(w.sensed.sum(axis=-1).max(initial=0)))
+
     with warnings.catch_warnings():
         if rule in UNSAFE_RULES:  # measured on purpose: the report shows the failure
             warnings.filterwarnings("ignore", message=f"rule={rule!r} is unsafe")
         rows, _ = run_episodes(family, make_policy(policy, family, control_dt=control_dt),
                                shield=shield, episodes=episodes,
                                seed=unit_seed, batch=min(episodes, 256), control_dt=control_dt,
-                               rule=rule, progress=count)
+                               rule=rule, progress=count, on_step=on_step)
     # Per episode, every metric with its vehicles combined by the metric's rule (any violation,
     # the smallest margin, the largest torque ratio, ...); the claim's counts come from them.
     per_ep = {m.name: episode_values(rows, m) for m in metrics()}
@@ -494,7 +604,7 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float,
             "exercised": sum(v > 0 for v in per_ep["intervention_rate"]),
             "min_margin": float(margins[worst]), "min_margin_episode": worst,
             "peak_torque_ratio": max(per_ep["peak_torque_ratio"]), "metrics": per_ep,
-            "steps": count.steps, **info}
+            "most_sensed": most[0], "steps": count.steps, **info}
 
 
 def certify(args: CertifyArgs) -> dict:
@@ -642,9 +752,10 @@ def summarise(units: list[dict]) -> dict:
                        max(u["control_dt"] for u in inside)],
         "by_period": _by_period(inside),
         "metrics": _metrics(inside),
-    }, "outside": [], "rules": _rule_table(units)}
+    }, "outside": [], "rules": _rule_table(units), "neighbours": _neighbour_table(units)}
     for case in CASES:
-        us = [u for u in units if u["case"] == case and case != "inside"]
+        us = [u for u in units if u["case"] == case and case != "inside"
+              and not case.startswith("neighbours_")]
         if not us:
             continue
         n = sum(u["episodes"] for u in us)
@@ -678,6 +789,27 @@ def _by_period(units: list[dict]) -> list[dict]:
                         "violations": sum(u["violations"] for u in us),
                         "min_margin": min(u["min_margin"] for u in us)})
     return out
+
+
+def _neighbour_table(units: list[dict]) -> list[dict]:
+    """The several-neighbour campaign (Theorem M, inside its assumptions): one row per m."""
+    rows = []
+    for m in NEIGHBOURS:
+        us = [u for u in units if u["case"] == _neighbours_case(m)]
+        if not us:
+            continue
+        n, v = sum(u["episodes"] for u in us), sum(u["violations"] for u in us)
+        outside = [x for u in us for x in u["metrics"]["uncertified_time"]]
+        rows.append({"neighbours": m, "episodes": n, "vehicle_types": len(us),
+                     "kinds": sorted({u["kind"] for u in us}), "violations": v,
+                     "collisions": sum(u["collisions"] for u in us),
+                     "violation_ci95": list(wilson(v, n)),
+                     "min_margin": min(u["min_margin"] for u in us),
+                     "most_sensed": max(u["most_sensed"] for u in us),
+                     "episodes_with_shield_action": sum(u["exercised"] for u in us),
+                     "uncertified_time": float(np.mean(outside)) if outside else 0.0,
+                     "spacing": [min(u["spacing"] for u in us), max(u["spacing"] for u in us)]})
+    return rows
 
 
 def _rule_table(units: list[dict]) -> list[dict]:
@@ -724,6 +856,19 @@ def markdown(res: dict) -> str:
     lines += [f"| [{b['k_control_dt'][0]:g}, {b['k_control_dt'][1]:g}] | {b['vehicle_types']} | "
               f"{b['episodes']} | {b['violations']} | {b['min_margin']:.4g} |"
               for b in i["by_period"]]
+    if res.get("neighbours"):
+        lines += ["", "Several entities met at once inside Theorem M's assumptions (a cluster of "
+                  "discs, converging movers, a box of parked movers and discs, spaced beyond D; "
+                  "unicycle_env.safety.neighbours):", "",
+                  "| m | episodes | violations | violation rate 95 % | smallest margin [m] | "
+                  "most sensed at once | shield acted | outside (S) |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for r in res["neighbours"]:
+            lo_n, hi_n = r["violation_ci95"]
+            lines.append(f"| {r['neighbours']} | {r['episodes']} | {r['violations']} | "
+                         f"[{100 * lo_n:.3g} %, {100 * hi_n:.3g} %] | {r['min_margin']:.4g} | "
+                         f"{r['most_sensed']} | {r['episodes_with_shield_action']} | "
+                         f"{100 * r['uncertified_time']:.3g} % |")
     if res["outside"]:
         lines += ["", "Outside the assumptions:", "",
                   "| case | episodes | violation rate [95 %] | collision rate [95 %] | smallest "
@@ -747,15 +892,17 @@ def markdown(res: dict) -> str:
                 + " |")
     if res.get("adversarial"):
         lines += ["", "Cross-entropy adversary (open-loop action sequences, in-bound worst-case "
-                  "sensing errors; smallest margin found):", "",
+                  "sensing errors) and the push baseline (full input toward the nearest "
+                  "estimate); the smaller margin found:", "",
                   "| case | control_dt [s] | episodes | smallest margin [m] | violated |",
                   "|---|---|---|---|---|"]
         for a in res["adversarial"]:
             if "error" in a:
                 lines.append(f"| {a['case']} | refused: {a['error']} | | | |")
                 continue
+            found = a.get("found", a["min_margin"])
             lines.append(f"| {a['case']} | {a['control_dt']:.4g} | {a['episodes']} | "
-                         f"{a['min_margin']:+.4f} | {'yes' if a['violated'] else 'no'} |")
+                         f"{found:+.4f} | {'yes' if a['violated'] else 'no'} |")
     return "\n".join(lines) + "\n"
 
 

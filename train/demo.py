@@ -54,7 +54,8 @@ EVAL_ARGV = ["--policy", "tracking", "--scenario", "clutter", "--shield", "both"
              "--episodes", "16", "--max-steps", "3000", "--seed", "0"]
 CONTROL_DT = 0.02
 """The envs' control period [s]: the designs are certified as they run (sampled data)."""
-CERTIFY_ARGV = ["--episodes", "400", "--vehicles", "8", "--outside-episodes", "40"]
+CERTIFY_ARGV = ["--episodes", "400", "--vehicles", "8", "--outside-episodes", "40",
+                "--neighbour-episodes", "60"]
 
 
 def _claim_all(root: Path, overwrite: bool, designs_only: bool) -> Path:

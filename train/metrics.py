@@ -77,12 +77,20 @@ The built-in metrics, per episode and vehicle (true positions, for measurement o
   with ``arrival``, not as a measure of progress.
 
 * ``uncertified_time``: the share of the vehicle's control periods spent outside what the
-  design's certificate covers (:class:`UncertifiedTime`): it sensed more than one entity within
-  R at once (Theorems 4.1/4.2 are pairwise; with several neighbours the law sums their terms
-  and no theorem bounds the result), or an entity whose design, made at the world's control
-  period, is not certified, or it sensed something without a shield. A rate of violations is
-  read with it: what part of the run the guarantee spoke for. It is the paper's law's
-  certificate whatever filter runs (a CBF-QP's feasibility guarantee is another claim).
+  design's certificate covers (:class:`UncertifiedTime`, the mean of the step's
+  ``uncertified`` flag): condition (S) of Theorem M (:mod:`unicycle_env.safety.neighbours`)
+  broken — an entity within its conflict radius r̄ (true distance) while another estimate lies
+  within the rule's reach (h under ``most_urgent``, where the gradients of (17) would tie at
+  full strength; R under the sums, whose direction every sensed gradient turns) — or an
+  entity whose design, made at the world's control period, is not certified, or it sensed
+  something without a shield.
+  A rate of violations is read with it: what part of the run the guarantee spoke for. It is
+  the paper's law's certificate whatever filter runs (a CBF-QP's feasibility guarantee is
+  another claim).
+* ``unflagged_violation``: the vehicle entered an avoidance region without its flag having
+  been raised at that period or before (:class:`UnflaggedViolation`): the violations Theorem M
+  speaks for. Any above 0 would refute the theorem (or expose the sampled-data gap the design
+  leaves uncharged, item 4 of :mod:`unicycle_env.safety.design`).
 
 GCBF+'s per-agent rates (Zhang, So, Garg & Fan, IEEE T-RO 2025; ``test.py`` of
 ``MIT-REALM/gcbfplus``: ``safe_rate = 1 − is_unsafe.max(axis=0).mean()``, ``finish_rate =
@@ -668,35 +676,39 @@ def _tracking_errors(w: World) -> np.ndarray:
 class UncertifiedTime(Metric):
     name, label, percent, table, depends = ("uncertified_time", "outside the certificate",
                                             True, False, ("steps",))
-    doc = ("share of the vehicle's control periods outside its certificate: more than one "
-           "entity sensed within R at once (the theorems are pairwise), an entity whose design "
-           "at the world's control period is not certified, or anything sensed unshielded")
+    doc = ("share of the vehicle's control periods outside its certificate (the step's "
+           "'uncertified' flag): condition (S) of the several-neighbour theorem broken (an "
+           "entity within its conflict radius while another is within the rule's reach: h "
+           "under most_urgent, R under the sums; Theorems 4.1/4.2 themselves are pairwise), "
+           "an entity whose design at the world's control period is not certified, or anything "
+           "sensed unshielded")
 
     def start(self, w: World) -> dict:
-        from unicycle_env.safety.design import certify
-        from unicycle_env.world import MOVING, STATIC
-
-        ok = np.zeros((w.N, 2), dtype=bool)  # certified per vehicle and entity kind
-        done: dict[int, bool] = {}  # identical vehicles share their design objects
-        for i, designs in enumerate(w.designs):
-            for kind, name in ((STATIC, "static"), (MOVING, "moving")):
-                d = designs.get(name)
-                if d is not None and id(d) not in done:
-                    done[id(d)] = certify(d).certified
-                ok[i, kind] = d is not None and done[id(d)]
-        return {"n": np.zeros((w.B, w.N)), "ok": ok, "shielded": np.asarray(w.shielded, bool)}
+        return {"n": np.zeros((w.B, w.N))}
 
     def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
-        sensed = w.sensed  # (B, N, C) slots within R
-        count = sensed.sum(axis=-1)
-        kinds = w.kind[np.maximum(w.neighbours, 0)]
-        covered = s["ok"][np.arange(w.N)[None, :, None], kinds]
-        outside = ((count > 1) | (sensed & ~covered).any(axis=-1)
-                   | ((count > 0) & ~s["shielded"]))
-        s["n"] += outside & live
+        s["n"] += out["uncertified"] & live
 
     def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return s["n"] / np.maximum(deps["steps"], 1)
+
+
+class UnflaggedViolation(Metric):
+    name, label, percent, table, depends = ("unflagged_violation", "violations inside (S)",
+                                            True, False, ())
+    doc = ("the vehicle entered an avoidance region without having been outside its "
+           "certificate (the 'uncertified' flag) at that period or before: what Theorem M "
+           "excludes (a count above 0 refutes it, or the sampled-data gap of the design)")
+
+    def start(self, w: World) -> dict:
+        return {"flagged": np.zeros((w.B, w.N), bool), "bad": np.zeros((w.B, w.N), bool)}
+
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
+        s["flagged"] |= out["uncertified"] & live
+        s["bad"] |= out["cost"] & live & ~s["flagged"]
+
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
+        return s["bad"]
 
 
 class TimeToArrival(Metric):
@@ -820,7 +832,7 @@ class GoalSuccess(_AgentShare):
 
 for _cls in (Collision, Violation, MinMargin, TrackingRMSE, InterventionRate, PeakTorqueRatio,
              Deadlock, Unsafe, Success, Return, Steps, InfeasibleRate, UncertifiedTime,
-             TimeToArrival, Arrival, Makespan, PathLengthRatio):
+             UnflaggedViolation, TimeToArrival, Arrival, Makespan, PathLengthRatio):
     _REGISTRY[_cls.name] = _cls()
 for _goal_cls in (Safe, Certified, Reached, GoalSuccess):  # GCBF+'s per-agent rates
     _REGISTRY[_goal_cls.name] = _goal_cls()

@@ -83,6 +83,60 @@ def test_crossing_the_adversary_drives_vehicle_0_the_others_run_the_law():
     assert both.controlled_vehicles == (0, 1, 2) and np.shape(both.best_knots) == (3, 3, 2)
 
 
+def test_the_push_baseline_drives_at_the_nearest_estimate_and_every_search_runs_it():
+    """Full input toward the nearest estimate (the world's own sensing) comes closer than the
+    analytic law; with the shield the certified Example 1 stays outside r, without it the
+    vehicle drives in. Every search reports it, and ``found`` is the smaller margin."""
+    opts = dict(horizon=30.0)
+    tracking = adv.baseline(EX1, "tracking", **opts)
+    push = adv.baseline(EX1, "push", **opts)
+    assert 0 < push["min_margin"] < tracking["min_margin"] and not push["violated"]
+    assert adv.baseline(EX1, "push", shield=False, **opts)["violated"]
+    res = adv.search(EX1, population=4, iterations=1, knots=3, **opts)
+    assert res.push_margin == pytest.approx(push["min_margin"], abs=1e-12)
+    row, = adv.run_cases([("ex1", {"scenario": EX1, **opts})], population=4, iterations=1,
+                         knots=3)
+    assert row["found"] == min(row["min_margin"], row["push_margin"])
+
+
+def test_pursuers_chase_the_shielded_vehicle_inside_and_outside_the_assumptions():
+    """One pursuer at 0.9 η of the target (Theorem 4.1's non-cooperative agent, the adversary
+    driving it): certified, and neither the chase (push) nor the search gets in. Three at once
+    are several vehicles (not certified): the chase boxes the target in and enters."""
+    one = adv.pursuit_scenario(pursuers=1)
+    assert not one.agents[1].shield and one.agents[0].other_speed == pytest.approx(
+        0.9 * float(one.agents[0].params.eta))
+    res = adv.search(one, controlled="pursuers", population=8, iterations=2, knots=6)
+    assert res.certified and res.controlled_vehicles == (1,)
+    assert res.push_margin > 0 and res.min_margin > 0 and not res.violated
+    three = adv.search(adv.pursuit_scenario(pursuers=3), controlled="pursuers", population=4,
+                       iterations=1, knots=3)
+    assert not three.certified and three.controlled_vehicles == (1, 2, 3)
+    assert three.push_margin < 0 and three.violated
+    with pytest.raises(ValueError, match="speed must be"):
+        adv.pursuit_scenario(speed=1.5)
+
+
+def test_certified_covers_theorem_m_scenes_spaced_beyond_d():
+    """One vehicle among entities kept farther apart than D is certified (Theorem M); the same
+    cluster squeezed below D is not, nor is a scene with several vehicles."""
+    import dataclasses
+
+    from unicycle_env.train.certify import random_family
+
+    fam, _ = random_family(np.random.default_rng(4), "cluster", neighbours=3)
+    spaced = adv.search(fam.sample(np.random.default_rng(0)), population=2, iterations=1,
+                        knots=2, horizon=5.0, control_dt=fam.control_dt)
+    assert spaced.certified
+    tight = dataclasses.replace(fam, spacing=0.5 * fam.spacing)
+    squeezed = adv.search(tight.sample(np.random.default_rng(0)), population=2,
+                          iterations=1, knots=2, horizon=5.0, control_dt=fam.control_dt)
+    assert not squeezed.certified
+    crossing = adv.search(make_scenario("crossing", n_agents=3), population=2, iterations=1,
+                          knots=2, horizon=5.0)
+    assert not crossing.certified
+
+
 @pytest.mark.e2e  # a search over control periods
 def test_beyond_the_period_bound_the_world_refuses_and_the_search_shows_why():
     with pytest.raises(ValueError, match="control_dt"):
@@ -116,8 +170,9 @@ FULL = SensingModel(delay=0.13, noise_radius=0.03, noise_std=0.01, noise_clip=2.
                     quantization=0.01, dropout_prob=0.3, max_dropout_time=0.1)
 
 
-def test_worst_draws_stay_within_delta_over_a_rollout(backend):
-    w = World(_mixed(FULL), 3, noise=adv.WorstCaseNoise())
+@pytest.mark.parametrize("angle", [0.0, np.pi / 2, -np.pi / 4])
+def test_worst_draws_stay_within_delta_over_a_rollout(backend, angle):
+    w = World(_mixed(FULL), 3, noise=adv.WorstCaseNoise(angle))
     rng = np.random.default_rng(0)
     w.reset(rng)
     speed_max = np.zeros(w.E)

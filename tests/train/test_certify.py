@@ -39,6 +39,48 @@ def test_inside_families_are_certified_and_start_outside_detection(kind):
             assert ep.movers[0].speed_bound < float(a.params.eta)
 
 
+@pytest.mark.parametrize("m", cf.NEIGHBOURS)
+@pytest.mark.parametrize("kind", cf.SEVERAL)
+def test_several_neighbour_families_keep_theorem_m_spacing_within_r(kind, m):
+    """The m entities lie on an m-gon spaced beyond D (condition (S) by the spacing lemma),
+    within R of its centre (all sensed there at once), and start outside detection."""
+    from unicycle_env.safety.neighbours import neighbour_certificate
+
+    family, _ = cf.random_family(np.random.default_rng([m, 7]), kind, neighbours=m)
+    for seed in range(3):
+        ep = family.sample(np.random.default_rng(seed))
+        designs = agent_designs(ep, family.control_dt)[0]
+        assert all(d.certificate.certified for d in designs.values())
+        D = max(neighbour_certificate(designs).separation.values())
+        assert D == pytest.approx(family.spacing)
+        inner = [np.asarray(o.center) for o in ep.obstacles]
+        inner += [np.asarray(mv.path(np.array([0.0]))[0]).reshape(2) for mv in ep.movers]
+        if kind == "converging":  # at the inner end of their rays: the m-gon
+            inner = [np.asarray(mv.path(np.linspace(0, 400, 40001))[0]) for mv in ep.movers]
+            centre = np.mean([p[np.argmin(np.linalg.norm(p - p.mean(0), axis=1))]
+                              for p in inner], axis=0)
+            inner = [p[np.argmin(np.linalg.norm(p - centre, axis=1))] for p in inner]
+        pts = np.array(inner)
+        assert len(pts) == m
+        gaps = np.linalg.norm(pts[:, None] - pts[None], axis=-1)[np.triu_indices(m, 1)]
+        assert gaps.min() > 1.01 * D
+        assert np.linalg.norm(pts - pts.mean(0), axis=1).max() < ep.agents[0].R
+        assert all(mv.speed_bound < float(family.vehicle.eta) for mv in ep.movers)
+
+
+def test_the_several_neighbour_campaign_reports_each_m(tmp_path):
+    assert cf.main(["--episodes", "2", "--vehicles", "1", "--outside-episodes", "0",
+                    "--neighbour-episodes", "12", "--duration", "40", "--quiet",
+                    "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "certify.json").read_text())
+    rows = {r["neighbours"]: r for r in res["neighbours"]}
+    assert sorted(rows) == list(cf.NEIGHBOURS)
+    for r in rows.values():
+        assert r["episodes"] == 12 and r["violations"] == 0 and r["uncertified_time"] == 0.0
+        assert r["kinds"] == sorted(cf.SEVERAL) and r["most_sensed"] >= 2
+    assert "Several entities met at once" in (tmp_path / "certify.md").read_text()
+
+
 def test_outside_cases_perturb_only_what_they_say():
     base, _ = cf.random_family(np.random.default_rng(5), "mover")
     under = cf._perturb(base, "delta_under_50", None)
@@ -59,7 +101,8 @@ def test_wilson_ends_are_exact():
 
 
 def test_small_run_report_and_resume(tmp_path, interrupt_call):
-    common = ["--episodes", "6", "--vehicles", "2", "--outside-episodes", "0", "--quiet",
+    common = ["--episodes", "6", "--vehicles", "2", "--outside-episodes", "0",
+              "--neighbour-episodes", "0", "--quiet",
               "--duration", "5"]
     ref = tmp_path / "ref"
     assert cf.main(common + ["--out", str(ref)]) == 0
@@ -86,10 +129,11 @@ def test_small_run_report_and_resume(tmp_path, interrupt_call):
 def test_outside_case_table(tmp_path):
     out = tmp_path / "o"
     assert cf.main(["--episodes", "2", "--vehicles", "2", "--outside-episodes", "5",
+                    "--neighbour-episodes", "0",
                     "--duration", "1", "--quiet", "--out", str(out)]) == 0
     doc = json.loads((out / "certify.json").read_text())
     cases = [o["case"] for o in doc["outside"]]
-    assert cases == [c for c in cf.CASES if c != "inside"]
+    assert cases == [c for c in cf.CASES if c != "inside" and not c.startswith("neighbours_")]
     for o in doc["outside"]:
         assert o["episodes"] == 5 and 0 <= o["violation_rate"] <= 1
         assert set(o["ci95"]) == {"violation", "collision"}
@@ -107,10 +151,12 @@ def test_corrupted_or_foreign_checkpoint_is_a_clear_error(tmp_path, capsys):
     out.mkdir()
     (out / "checkpoint.json").write_text("{not json")
     assert cf.main(["--episodes", "2", "--vehicles", "1", "--outside-episodes", "0",
+                    "--neighbour-episodes", "0",
                     "--quiet", "--out", str(out)]) == 2
     assert "not valid JSON" in capsys.readouterr().err
     (out / "checkpoint.json").write_text(json.dumps({"schema_version": 99, "units": {}}))
     assert cf.main(["--episodes", "2", "--vehicles", "1", "--outside-episodes", "0",
+                    "--neighbour-episodes", "0",
                     "--quiet", "--out", str(out)]) == 2
     assert "schema version 99" in capsys.readouterr().err
 
@@ -119,7 +165,8 @@ def test_control_period_and_rule_sweeps_and_adversary_in_the_report(tmp_path):
     """certify reports the control periods it sampled (by k·dt), every composition rule on
     crossing N = 3 … 8, and with --adversarial the adversary's smallest margins."""
     out = tmp_path / "c"
-    assert cf.main(["--episodes", "4", "--vehicles", "4", "--outside-episodes", "2", "--quiet",
+    assert cf.main(["--episodes", "4", "--vehicles", "4", "--outside-episodes", "2",
+                    "--neighbour-episodes", "0", "--quiet",
                     "--duration", "4", "--adversarial", "--adversary-population", "4",
                     "--adversary-iterations", "1", "--out", str(out)]) == 0
     doc = json.loads((out / "certify.json").read_text())

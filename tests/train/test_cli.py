@@ -44,6 +44,25 @@ def test_automatic_design_and_report(capsys):
     assert "CERTIFIED by Theorem 4.1" in out and "eq21" in out
 
 
+def test_neighbour_certificate_in_the_report_and_json(capsys):
+    """Theorem M's certificate per design, m asked with --neighbours, a generator scenario with
+    --option (identical vehicles share one report) and its densities."""
+    argv = ["--scenario", "crossing", "--option", "n_agents=4", "--draws", "2"]
+    assert design_cli.main(argv + ["--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert len(doc["vehicles"]) == 1  # four identical vehicles, one design
+    nb = doc["vehicles"][0]["neighbours"]
+    assert nb["certified"] and nb["rule"] == "most_urgent"
+    assert nb["most_sensed"] == {"moving/moving": 3}
+    assert doc["density"]["starts"]["inside"] == 1.0
+    assert design_cli.main(argv + ["--neighbours", "4", "--require-certified"]) == 1
+    out = capsys.readouterr().out
+    assert "NOT CERTIFIED by Theorem M" in out and "suggestion: R >=" in out
+    assert design_cli.main(argv + ["--neighbours", "3", "--require-certified"]) == 0
+    assert design_cli.main(argv + ["--rule", "normalised_sum", "--neighbours", "4",
+                                   "--require-certified"]) == 1
+
+
 def test_require_certified_exit_status(capsys):
     assert design_cli.main(["--scenario", "paper-experiment1", "--require-certified"]) == 1
     assert design_cli.main(["--scenario", "paper-example1", "--require-certified"]) == 0
@@ -56,6 +75,9 @@ def test_require_certified_exit_status(capsys):
     (RAW + ["--theta", "0.04"], "both --theta and --eps"),
     (RAW + ["--noise", "0.5"], "infeasible"),
     (["--scenario", "paper-example1", "--m", "3"], "cannot be combined"),
+    (RAW + ["--option", "n_agents=3"], "--option needs --scenario"),
+    (["--scenario", "crossing", "--option", "n_agents=0"], "n_agents"),
+    (["--scenario", "paper-example1", "--neighbours", "0"], "--neighbours"),
 ])
 def test_invalid_input_is_one_line_and_exit_2(argv, match, capsys):
     assert design_cli.main(argv) == 2

@@ -14,7 +14,8 @@ from unicycle_env.train.distributed import check_ray_options, run_units
 
 pytestmark = pytest.mark.ray  # starts a Ray instance (tens of seconds)
 
-TINY = ["--episodes", "12", "--vehicles", "3", "--outside-episodes", "5", "--duration", "4",
+TINY = ["--episodes", "12", "--vehicles", "3", "--outside-episodes", "5",
+        "--neighbour-episodes", "0", "--duration", "4",
         "--quiet"]
 
 

@@ -102,7 +102,8 @@ def test_certify_compares_filters_on_the_same_episodes(plugin, tmp_path):
 
     out = tmp_path / "cert"
     assert certify.main(["--plugin", plugin, "--shield", "avoidance,freeze_cli", "--episodes",
-                         "4", "--vehicles", "2", "--outside-episodes", "0", "--duration", "20",
+                         "4", "--vehicles", "2", "--outside-episodes", "0",
+                         "--neighbour-episodes", "0", "--duration", "20",
                          "--quiet", "--out", str(out)]) == 0
     doc = json.loads((out / "filters.json").read_text())
     assert [r["shield"] for r in doc["filters"]] == ["avoidance", "freeze_cli"]

@@ -29,8 +29,8 @@ FORMER = ("collision", "violation", "min_margin", "tracking_rmse", "intervention
 copy of the code they replaced)."""
 ARRIVAL = ("time_to_arrival", "arrival", "makespan", "path_length_ratio")  # issue 14
 GOALS = ("safe", "certified", "reached", "goal_success")  # issue 28: GCBF+'s per-agent rates
-BUILTIN = (FORMER + ("infeasible_rate", "uncertified_time") + ARRIVAL  # infeasible_rate:
-           + GOALS)  # CBF-QP filter (issue 13); uncertified_time: issue 29
+BUILTIN = (FORMER + ("infeasible_rate", "uncertified_time", "unflagged_violation")  # issue 29
+           + ARRIVAL + GOALS)  # infeasible_rate: CBF-QP filter (issue 13)
 
 CASES = {  # scenario, policy, run_episodes options: contacts, deadlocks, NaN, ego, torques
     "crossing_off": ("crossing", lambda: TrackingAgent(),
@@ -338,6 +338,7 @@ def test_a_registered_metric_is_in_the_comparison(shield_steps, tmp_path, capsys
 def test_a_registered_metric_is_in_the_certification(shield_steps, tmp_path, capsys):
     out = tmp_path / "c"
     assert cf.main(["--episodes", "2", "--vehicles", "1", "--outside-episodes", "0",
+                    "--neighbour-episodes", "0",
                     "--duration", "1", "--quiet", "--out", str(out)]) == 0
     doc = json.loads((out / "certify.json").read_text())
     inside = doc["inside"]["metrics"]
@@ -350,7 +351,8 @@ def test_a_registered_metric_is_in_the_certification(shield_steps, tmp_path, cap
 
 
 def test_a_certify_checkpoint_without_a_metric_registered_since_is_refused(tmp_path, capsys):
-    args = ["--episodes", "2", "--vehicles", "1", "--outside-episodes", "0", "--duration", "1",
+    args = ["--episodes", "2", "--vehicles", "1", "--outside-episodes", "0",
+            "--neighbour-episodes", "0", "--duration", "1",
             "--quiet", "--out", str(tmp_path / "c")]
     assert cf.main(args) == 0
     mt.register_metric(ShieldSteps)

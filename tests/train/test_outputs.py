@@ -22,6 +22,7 @@ pytestmark = pytest.mark.e2e  # whole commands and their run folders
 BASE = {
     "eval": ["--episodes", "1", "--max-steps", "2", "--shield", "on", "--quiet"],
     "certify": ["--episodes", "1", "--vehicles", "1", "--outside-episodes", "0",
+    "--neighbour-episodes", "0",
                 "--duration", "0.1", "--quiet"],
     "compare": ["--policies", "tracking", "--scenarios", "circle", "--shield", "on",
                 "--episodes", "1", "--max-steps", "2", "--quiet"],
@@ -233,6 +234,7 @@ def test_checkpoint_with_a_recomputed_hash_but_other_arguments_is_refused(tmp_pa
 
 
 CERTIFY = ["certify", "--episodes", "2", "--vehicles", "1", "--outside-episodes", "0",
+           "--neighbour-episodes", "0",
            "--duration", "1", "--quiet"]
 
 

@@ -173,7 +173,8 @@ def test_certify_on_ray_counts_the_steps_units_return(tmp_path, capsys, monkeypa
 
     monkeypatch.setattr(certify, "run_units", _fake_ray)
     code, err = run_unicycle(["certify", "--episodes", "4", "--vehicles", "2",
-                              "--outside-episodes", "0", "--duration", "0.2", "--ray", "local",
+                              "--outside-episodes", "0",
+                              "--neighbour-episodes", "0", "--duration", "0.2", "--ray", "local",
                               "--out", tmp_path], capsys)
     assert code == 0, err
     last = [x for x in err.splitlines() if x.startswith("certify")][-1]

@@ -83,7 +83,8 @@ def test_eval_and_compare_run_tracking_resolve(tmp_path):
 def test_certify_with_the_resolution_as_nominal_layer(tmp_path, capsys):
     out = tmp_path / "c"
     assert cf.main(["--policy", "tracking-resolve", "--episodes", "4", "--vehicles", "2",
-                    "--outside-episodes", "0", "--duration", "20", "--quiet",
+                    "--outside-episodes", "0",
+                    "--neighbour-episodes", "0", "--duration", "20", "--quiet",
                     "--out", str(out)]) == 0
     doc = json.loads((out / "certify.json").read_text())
     assert doc["policy"] == "tracking-resolve" and doc["inside"]["violations"] == 0

@@ -1,60 +1,159 @@
-"""``uncertified_time``: the share of a vehicle's control periods outside what the design's
-certificate covers — several entities sensed at once, an uncertified design, or sensing
-without a shield — checked against the world's own sensing, step by step."""
+"""The step's ``uncertified`` flag and the metric ``uncertified_time``: the share of a vehicle's
+control periods outside what its certificate covers — condition (S) of Theorem M broken, an
+uncertified design, or sensing without a shield — checked step by step against an independent
+reading of the condition from the world's own state."""
 
 import numpy as np
-import pytest
 
 from unicycle_env.agents.tracking import TrackingAgent
 from unicycle_env.safety.design import certify
+from unicycle_env.safety.neighbours import rule_reach
 from unicycle_env.scenarios import make_scenario
 from unicycle_env.train import metrics as mt
 from unicycle_env.train.rollout import run_episodes
+from unicycle_env.world import MOVING, World
+
+
+def _expected(w):
+    """``(B, N)`` the periods outside, read from the state before a step: the estimates the
+    law is about to use, the true centres (the history's present slot) and the designs; a
+    cooperative design (Theorem 4.2) is also outside while a critical partner is."""
+    z, nb, sensed = w.front_points(), w.neighbours, w.sensed
+    centres = w.hist[:, w.ptr]
+    ok = {id(d): certify(d).certified for ds in w.designs for d in ds.values()}
+    own = np.zeros((w.B, w.N), bool)
+    partners = [[[] for _ in range(w.N)] for _ in range(w.B)]
+    for b in range(w.B):
+        for i in range(w.N):
+            designs = w.designs[i]
+            near = critical = bare = False
+            n_reach = 0
+            for s in np.flatnonzero(sensed[b, i]):
+                e = nb[b, i, s]
+                d = designs["moving" if w.kind[e] == MOVING else "static"]
+                n_reach += np.linalg.norm(z[b, i] - w.est[b, i, s]) <= rule_reach(w.rule, d)
+                close = np.linalg.norm(z[b, i] - centres[b, e]) <= d.r_bar
+                critical |= close
+                bare |= not ok[id(d)]
+                near = True
+                if close and e < w.N and d.mode == "cooperative":
+                    partners[b][i].append(e)
+            own[b, i] = bare or (critical and n_reach > 1) or (near and not w.shielded[i])
+    out = own.copy()
+    for b in range(w.B):
+        for i in range(w.N):
+            out[b, i] |= any(own[b, e] for e in partners[b][i])
+    return out
 
 
 def _run(name, shield, steps=1500, **options):
-    """The metric's values and, per vehicle, the steps sensing one and several entities."""
-    seen = {"one": 0, "several": 0, "alive": None}
-
-    def on_step(c, w, running):  # after the reset and each step (running: after it)
-        if seen["alive"] is not None:  # the step counts for the episodes alive before it
-            count = w.sensed[0].sum(axis=-1)
-            seen["one"] = seen["one"] + (count > 0) * seen["alive"]
-            seen["several"] = seen["several"] + (count > 1) * seen["alive"]
-        seen["alive"] = bool(running[0])
-
+    """The metric's values of one episode under law (10)."""
     rows, _ = run_episodes(make_scenario(name, **options), TrackingAgent(), shield=shield,
-                           episodes=1, seed=0, batch=1, max_steps=steps, on_step=on_step)
-    values = np.array([r["uncertified_time"] for r in rows])
-    n = np.array([r["steps"] for r in rows])
-    return values, seen["one"] / n, seen["several"] / n
+                           episodes=1, seed=0, batch=1, max_steps=steps)
+    return np.array([r["uncertified_time"] for r in rows])
+
+
+def _flags(name, shield, rule="most_urgent", steps=1500, **options):
+    """Step a world under law (10): per step the world's flags and the independent reading."""
+    w = World(make_scenario(name, **options), 1, shield=shield, rule=rule)
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    law10 = w.switches(background=np.ones(w.N, bool))
+    got, want, one, several = [], [], [], []
+    for _ in range(steps):
+        want.append(_expected(w)[0])
+        count = w.sensed[0].sum(axis=-1)
+        one.append(count > 0)
+        several.append(count > 1)
+        out = w.step(np.zeros((1, w.N, 2)), rng, switches=law10)
+        got.append(out["uncertified"][0].copy())
+        if out["terminated"].any():
+            break
+    return (np.array(got), np.array(want), np.array(one), np.array(several))
 
 
 def test_it_is_registered_in_percent_and_not_a_default_column():
     m = mt.get_metric("uncertified_time")
-    assert m.percent and not m.table and "pairwise" in m.doc
+    assert m.percent and not m.table and "(S)" in m.doc
 
 
 def test_a_certified_pair_is_covered_and_an_uncertified_design_is_not():
     # Example 1 is certified and meets one obstacle at a time: the whole run is covered.
-    values, one, several = _run("paper-example1", "avoidance", steps=3000)
-    assert one.max() > 0.05 and several.max() == 0 and values.max() == 0.0
+    got, want, one, several = _flags("paper-example1", "avoidance", steps=3000)
+    assert one.mean() > 0.05 and not several.any() and not got.any()
+    np.testing.assert_array_equal(got, want)
     # Example 2's design fails (21): every period sensing the other vehicle is outside.
     sc = make_scenario("paper-example2")
-    from unicycle_env.world import World
-
     assert not certify(World(sc, 1).designs[0]["moving"]).certified
-    values, one, _ = _run("paper-example2", "avoidance", steps=3000)
-    assert one.max() > 0.05
-    np.testing.assert_allclose(values, one, atol=1e-12)
+    got, want, one, _ = _flags("paper-example2", "avoidance", steps=3000)
+    assert one.mean() > 0.05
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(got[:, 0], one[:, 0])
 
 
-@pytest.mark.parametrize("shield", ["avoidance", "none"])
-def test_several_neighbours_at_once_and_no_shield_are_outside(shield):
-    sc = make_scenario("crossing", n_agents=3)
-    from unicycle_env.world import World
+def test_several_sensed_at_once_are_covered_while_condition_s_holds():
+    """crossing N = 3: several vehicles are sensed at once for most of the run, yet no vehicle
+    is ever within its conflict radius while another is within the rule's reach, so the whole
+    run is inside Theorem M (the flags equal the independent reading, step by step)."""
+    for rule in ("most_urgent", "normalised_sum"):
+        got, want, one, several = _flags("crossing", "avoidance", rule=rule, n_agents=3)
+        np.testing.assert_array_equal(got, want)
+        assert several.mean() > 0.5 and not got.any()
 
-    assert all(certify(d).certified for ds in World(sc, 1).designs for d in ds.values())
-    values, one, several = _run("crossing", shield, n_agents=3)
-    assert several.max() > 0.05
-    np.testing.assert_allclose(values, several if shield == "avoidance" else one, atol=1e-12)
+
+def test_condition_s_breaks_where_the_sums_reach_is_wide():
+    """swap N = 16: under normalised_sum (reach R) condition (S) fails for a fifth of the
+    periods (where its documented collisions come from); under most_urgent (reach h) never."""
+    shares = {}
+    for rule in ("most_urgent", "normalised_sum"):
+        got, want, _, several = _flags("swap", "avoidance", rule=rule, n_agents=16)
+        np.testing.assert_array_equal(got, want)
+        assert several.mean() > 0.5
+        shares[rule] = got.mean()
+    assert shares["most_urgent"] == 0.0 and shares["normalised_sum"] > 0.05
+
+
+def test_a_period_beyond_the_certified_one_is_flagged():
+    """Example 1 is certified up to 0.0265 s but accepted up to 1/k = 0.1215 s: at 0.05 s its
+    design fails the sampled (21), and every period sensing an obstacle is flagged."""
+    w = World(make_scenario("paper-example1"), 1, control_dt=0.05)
+    assert not w.covered[0, 0]
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    law10 = w.switches(background=np.ones(1, bool))
+    sensed = flagged = 0
+    for _ in range(1200):
+        one = bool(w.sensed[0, 0].any())
+        out = w.step(np.zeros((1, 1, 2)), rng, switches=law10)
+        assert bool(out["uncertified"][0, 0]) == one
+        sensed += one
+        flagged += bool(out["uncertified"][0, 0])
+    assert sensed > 50 and flagged == sensed
+
+
+def test_no_shield_is_outside_whenever_something_is_sensed():
+    got, want, one, _ = _flags("crossing", "none", n_agents=3, steps=800)
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(got, one)
+
+
+def test_the_metric_is_the_share_of_flagged_periods():
+    values = _run("crossing", "avoidance", n_agents=3)
+    got, *_ = _flags("crossing", "avoidance", n_agents=3)
+    assert values.shape == (3,)
+    np.testing.assert_allclose(values, got.mean(axis=0), atol=1e-12)
+
+
+def test_unflagged_violation_counts_entries_made_before_any_flag():
+    """Vehicle 0 enters an avoidance region never flagged (what Theorem M excludes); vehicle 1
+    was flagged the period before it entered; vehicle 2 entered nothing."""
+    from types import SimpleNamespace
+
+    m = mt.get_metric("unflagged_violation")
+    assert m.percent and not m.table
+    s = m.start(SimpleNamespace(B=1, N=3))
+    live = np.ones((1, 3), bool)
+    for flag, cost in (([0, 1, 0], [0, 0, 0]), ([0, 0, 0], [1, 1, 0])):
+        m.update(s, {"uncertified": np.array([flag], bool), "cost": np.array([cost], bool)},
+                 None, live)
+    np.testing.assert_array_equal(m.value(s, {}), [[True, False, False]])

@@ -31,7 +31,8 @@ TRACKING = "unicycle_env/Tracking-v0"
 SCALARS = (bool, int, float)  # or numpy scalars: numbers with a dtype
 # the keys every env reports besides the shield's and the reward terms'
 BASE_KEYS = {"time", "cost", "min_distance", "tracking_error", "wheel_torques",
-             "requested_torques", "saturated", "contact", "overspeed", "out_of_arena"}
+             "requested_torques", "saturated", "contact", "overspeed", "out_of_arena",
+             "uncertified"}
 SHIELD_KEYS = {"shield_active", "shield_u", "shield_u_nominal", "shield_intervention",
                "shield_nearest_estimate"}
 REWARD_KEYS = {"reward_tracking", "reward_effort", "reward_safety", "reward_contact"}
@@ -64,10 +65,10 @@ def _check_flat(info: dict, diagnostics=("shield_V",)) -> dict:
     assert set(sig) == BASE_KEYS | SHIELD_KEYS | REWARD_KEYS | set(diagnostics), sorted(sig)
     for key in VECTORS:
         assert sig[key] == ("f", (2,)), (key, sig[key])
-    for key in ("saturated", "contact", "overspeed", "out_of_arena", "shield_active"):
+    flags = {"saturated", "contact", "overspeed", "out_of_arena", "uncertified", "shield_active"}
+    for key in flags:
         assert sig[key] == ("b", ()), (key, sig[key])
-    for key in set(sig) - VECTORS - {"saturated", "contact", "overspeed", "out_of_arena",
-                                     "shield_active"}:
+    for key in set(sig) - VECTORS - flags:
         assert sig[key] == ("f", ()), (key, sig[key])
     return sig
 

@@ -98,7 +98,9 @@ class TrackingEnv(RenderingMixin, gym.Env):
     ‖z − z_j^c‖ < r), ``min_distance`` [m], ``tracking_error`` [m], ``wheel_torques`` [N m]
     (applied), ``requested_torques`` [N m] (asked for, the shield's request included; beyond
     ±M when ``saturated``), ``saturated``, ``contact``, ``overspeed`` and ``out_of_arena`` (the
-    termination reasons), ``shield_active``, ``shield_u_nominal``, ``shield_u`` [m/s^2],
+    termination reasons), ``uncertified`` (the period was outside what the vehicle's
+    certificate covers: :mod:`unicycle_env.safety.neighbours`), ``shield_active``,
+    ``shield_u_nominal``, ``shield_u`` [m/s^2],
     ``shield_intervention`` ‖u − u^o‖ [m/s^2], ``shield_nearest_estimate`` [m] (inf when
     nothing is sensed), ``shield_<name>`` for the filter's own diagnostics (such as
     ``shield_V`` of the paper's law [m^2/s^2]), ``time`` [s]. Numbers are ``np.float64``,

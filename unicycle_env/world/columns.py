@@ -1,7 +1,7 @@
 """The step's output: one pair of arrays with named columns, and every view of it.
 
 Every stage of :meth:`World.step <unicycle_env.world.World.step>` writes its results into two
-fresh arrays per step, ``f`` ``(B, N, F)`` float64 and ``b`` ``(B, N, 6)`` bool, whose columns
+fresh arrays per step, ``f`` ``(B, N, F)`` float64 and ``b`` ``(B, N, N_BOOL)`` bool, whose columns
 are named here (:data:`FLOAT_COLUMNS`, :data:`BOOL_COLUMNS`, then one float column per
 diagnostic the world's safety filter declares). Both backends write the same columns. The
 step's dict-like :class:`StepOutput`, the envs' flat and nested per-vehicle infos
@@ -46,12 +46,13 @@ FLOAT_COLUMNS = (("u_nominal", 2), ("u_filtered", 2), ("z", 2), ("z_dot", 2),
 
 The filter's declared diagnostics follow from column :data:`N_FLOAT` on, in declared order."""
 BOOL_COLUMNS = (("shield_active", 1), ("saturated", 1), ("cost", 1), ("contact", 1),
-                ("out_of_arena", 1), ("overspeed", 1), ("terminated", 1))
+                ("out_of_arena", 1), ("overspeed", 1), ("uncertified", 1), ("terminated", 1))
 """The boolean columns per vehicle: the filter acted; a requested torque exceeded ±M; a true
 distance is inside r (the safety cost); bodies touch; the front point left the arena; a speed
-exceeded twice Lemma 2.1's bound (:data:`unicycle_env.world.SPEED_LIMIT_FACTOR`); the episode
-ends here (contact, out of arena or over-speed: the one termination test, in the sense
-stage)."""
+exceeded twice Lemma 2.1's bound (:data:`unicycle_env.world.SPEED_LIMIT_FACTOR`); the period
+is outside what the vehicle's certificate covers (:mod:`unicycle_env.safety.neighbours`: the
+estimates the law used this period, in the command stage); the episode ends here (contact,
+out of arena or over-speed: the one termination test, in the sense stage)."""
 
 
 def _offsets(columns: Iterable[tuple[str, int]]) -> dict[str, int]:
@@ -73,15 +74,16 @@ F_DMIN, F_MARGIN, F_TRACK = (_FO[k] for k in ("min_distance", "margin", "trackin
 F_REWARD = _FO["reward_tracking"]  # the four reward terms follow in REWARD_TERMS' order
 F_RSUM, F_INTERV = _FO["reward"], _FO["intervention"]
 F_DIAG = N_FLOAT  # the filter's diagnostics
-B_ACTIVE, B_SAT, B_COST, B_CONTACT, B_ARENA, B_SPEED, B_TERM = (_BO[k] for k, _ in
-                                                                BOOL_COLUMNS)
+B_ACTIVE, B_SAT, B_COST, B_CONTACT, B_ARENA, B_SPEED, B_UNCERT, B_TERM = (
+    _BO[k] for k, _ in BOOL_COLUMNS)
 
 _WIDTH = dict(FLOAT_COLUMNS)
 _FLOAT_VIEW = {k: (slice(i, i + 2) if _WIDTH[k] == 2 else i) for k, i in _FO.items()}
 _BOOL_VIEW = dict(_BO)
 _OUTPUT_KEYS = ("u_nominal", "nearest_estimate", "action", "u", "requested_torques", "torques",
                 "min_distance", "margin", "tracking_error", "intervention", "shield_active",
-                "saturated", "cost", "contact", "out_of_arena", "overspeed", "terminated",
+                "saturated", "cost", "contact", "out_of_arena", "overspeed", "uncertified",
+                "terminated",
                 "reward", "reward_terms", "shield_diagnostics")
 
 
@@ -228,7 +230,8 @@ def vehicle_infos(out: StepOutput, b: int, vehicles: Iterable[int],
     :class:`~unicycle_env.envs.single.TrackingEnv`): ``time`` [s], ``cost`` (1.0 while a true
     distance is inside r), ``min_distance``, ``tracking_error`` [m], ``wheel_torques``,
     ``requested_torques`` [N m], ``saturated``, ``contact``, ``overspeed``, ``out_of_arena``,
-    ``shield_active``, ``shield_u_nominal``, ``shield_u``, ``shield_intervention`` [m/s^2],
+    ``uncertified`` (the period was outside the certificate), ``shield_active``,
+    ``shield_u_nominal``, ``shield_u``, ``shield_intervention`` [m/s^2],
     ``shield_nearest_estimate`` [m], ``shield_<name>`` per diagnostic of the filter, and
     ``reward_<term>`` per reward term. Numbers are ``np.float64``, flags 0-d bool arrays,
     2-vectors arrays; ``info_format="nested"`` groups them (:func:`nest_info`)."""
@@ -245,7 +248,8 @@ def vehicle_infos(out: StepOutput, b: int, vehicles: Iterable[int],
             tracking_error=x[F_TRACK], wheel_torques=fr[F_TQ:F_TQ + 2],
             requested_torques=fr[F_REQ:F_REQ + 2], saturated=br[B_SAT, ...],
             contact=br[B_CONTACT, ...], overspeed=br[B_SPEED, ...],
-            out_of_arena=br[B_ARENA, ...], shield_active=br[B_ACTIVE, ...],
+            out_of_arena=br[B_ARENA, ...], uncertified=br[B_UNCERT, ...],
+            shield_active=br[B_ACTIVE, ...],
             shield_u_nominal=fr[F_UNOM:F_UNOM + 2], shield_u=fr[F_U:F_U + 2],
             shield_intervention=x[F_INTERV], shield_nearest_estimate=x[F_NEAR],
             **{key: x[col] for key, col in diags},
@@ -274,7 +278,7 @@ def info_keys(diagnostics: tuple[str, ...]) -> tuple[str, ...]:
     """The flat info keys, in order, for a filter with these diagnostics."""
     return (("time", "cost", "min_distance", "tracking_error", "wheel_torques",
              "requested_torques", "saturated", "contact", "overspeed", "out_of_arena",
-             "shield_active", "shield_u_nominal", "shield_u", "shield_intervention",
+             "uncertified", "shield_active", "shield_u_nominal", "shield_u", "shield_intervention",
              "shield_nearest_estimate") + tuple(f"shield_{d}" for d in diagnostics)
             + tuple(f"reward_{k}" for k in REWARD_TERMS))
 
@@ -285,6 +289,7 @@ _ARRAY_OF: dict[str, tuple[int | slice, bool]] = {
     "requested_torques": (slice(F_REQ, F_REQ + 2), False),
     "saturated": (B_SAT, True), "contact": (B_CONTACT, True),
     "overspeed": (B_SPEED, True), "out_of_arena": (B_ARENA, True),
+    "uncertified": (B_UNCERT, True),
     "shield_active": (B_ACTIVE, True),
     "shield_u_nominal": (slice(F_UNOM, F_UNOM + 2), False),
     "shield_u": (slice(F_U, F_U + 2), False), "shield_intervention": (F_INTERV, False),

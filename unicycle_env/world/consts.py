@@ -15,7 +15,8 @@ from typing import NamedTuple
 import numpy as np
 
 __all__ = ["OBS_FIELDS", "OBS_NEIGHBOUR_FIELDS", "OBS", "StepState", "StepControl",
-           "StepConsts", "StepDraws", "VP_COLUMNS", "SENS_COLUMNS", "RULE_IDS", "FILTER_IDS",
+           "StepConsts", "StepDraws", "VP_COLUMNS", "SENS_COLUMNS", "RULE_IDS", "RULE_MOST_URGENT",
+           "FILTER_IDS",
            "pack_consts", "unpack_consts", "STAGES", "SEARCHES", "S_COMMAND", "S_FILTER",
            "S_ACTUATE", "S_SEARCH", "S_SENSE", "S_OBSERVE", "GRID_CELLS_PER_ENTITY"]
 
@@ -140,6 +141,9 @@ class StepConsts(NamedTuple):
     eta: np.ndarray        # (E,) entity speed bounds [m/s]
     moving: np.ndarray     # (E,) 1.0 for vehicles and movers
     cooperative: np.ndarray  # (E,) the vehicles
+    covered: np.ndarray    # (N, 2) bool the vehicle's design against the kind is certified
+    conflict: np.ndarray   # (N, 2) design conflict radius r̄ [m]
+    coop: np.ndarray       # (N,) bool the design against moving entities is cooperative (4.2)
     reach: np.ndarray      # (N,) contact reach L_i + (d_i + max d_e)/2 from z_i [m]
     search: int            # SEARCHES
 
@@ -157,14 +161,17 @@ N_VP, N_SENS = len(VP_COLUMNS), len(SENS_COLUMNS)
 
 RULE_IDS = {"saturated_sum": 0, "most_urgent": 1, "normalised_sum": 2}
 """The composition rules (:data:`unicycle_env.safety.avoidance.RULES`) as the stages number them."""
+RULE_MOST_URGENT = RULE_IDS["most_urgent"]
+"""The rule whose composed input ignores entities outside their inner radius h (the others'
+reach is R: :func:`unicycle_env.safety.neighbours.rule_reach`)."""
 FILTER_IDS = {"avoidance": 0, "cbf-qp": 1}
 """The built-in filters the compiled filter stage implements
 (:meth:`unicycle_env.safety.base.SafetyFilter.compiled`)."""
 
 _CONST_FLOATS = ("vp", "sens", "lag_frac", "gain_r", "gain_R", "gain_h", "gain_K", "diam",
-                 "weights", "eta", "moving", "reach")
+                 "weights", "eta", "moving", "reach", "conflict")
 _CONST_INTS = ("lag_lo", "max_drops", "lag_group", "lag_rep")
-_CONST_BOOLS = ("cooperative",)
+_CONST_BOOLS = ("cooperative", "covered", "coop")
 
 
 def pack_consts(c: StepConsts) -> tuple:
@@ -201,5 +208,7 @@ def unpack_consts(c: tuple, N: int, E: int) -> tuple:
     eta = cf[o + E + 4:o + 2 * E + 4]
     moving = cf[o + 2 * E + 4:o + 3 * E + 4]
     reach = cf[o + 3 * E + 4:o + 3 * E + 4 + N]
+    conflict = cf[o + 3 * E + 4 + N:o + 3 * E + 4 + 3 * N].reshape((N, 2))
     return (vp, sens, ci[0:N], lag_frac, ci[N:2 * N], ci[2 * N:3 * N], ci[3 * N:], gr, gR, gh,
-            gK, diam, rule, dt, substeps, arena, weights, eta, moving, cb[0:E], reach, search)
+            gK, diam, rule, dt, substeps, arena, weights, eta, moving, cb[0:E],
+            cb[E:E + 2 * N].reshape((N, 2)), conflict, cb[E + 2 * N:E + 3 * N], reach, search)

@@ -66,6 +66,7 @@ from .columns import (
     B_SAT,
     B_SPEED,
     B_TERM,
+    B_UNCERT,
     F_ACT,
     F_DIAG,
     F_DMIN,
@@ -95,6 +96,7 @@ from .consts import (
     O_SIN,
     O_V,
     O_VEL,
+    RULE_MOST_URGENT,
     VP_D,
     VP_G,
     VP_J,
@@ -478,11 +480,14 @@ def _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L):
 
 # --- the stages of one world ----------------------------------------------------------------
 @_stage
-def _command(b, state, t, ref, est, sensed, action, torque, background, vp, out_f, out_b):
+def _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, moving, gh,
+             gR, covered, conflict, coop, hist, ptr, on, any_on, rule, out_f, out_b):
     """Stage 0 of world ``b``: the action (clipped; law (10) for the scripted vehicles), u^o,
-    u^o on the disc as the filter's default output, z, ż, the nearest estimate; the filter's
-    outputs cleared."""
+    u^o on the disc as the filter's default output, z, ż, the nearest estimate, the period
+    outside the certificate (:func:`.stages.uncertified_periods`); the filter's outputs
+    cleared."""
     N, C = est.shape[1], est.shape[2]
+    on_row = on[b % on.shape[0]]
     n_diag = out_f.shape[2] - F_DIAG
     for i in range(N):
         rho, m, l, J, M, k = (vp[i, VP_RHO], vp[i, VP_M], vp[i, VP_L_AXLE], vp[i, VP_J],
@@ -510,14 +515,37 @@ def _command(b, state, t, ref, est, sensed, action, torque, background, vp, out_
         row[F_Z], row[F_Z + 1] = zx, zy
         row[F_ZDOT], row[F_ZDOT + 1] = _fvel(x[2], x[3], x[4], L)
         nearest = np.inf
+        n_in, n_reach, critical, bare = 0, 0, False, False
         for s in range(C):
             if sensed[b, i, s]:
+                e = nb[b, i, s]
                 rx, ry = zx - est[b, i, s, 0], zy - est[b, i, s, 1]
-                nearest = min(nearest, np.sqrt(rx * rx + ry * ry))
+                d = np.sqrt(rx * rx + ry * ry)
+                nearest = min(nearest, d)
+                kd = int(moving[e])
+                n_in += 1
+                n_reach += 1 if d <= (gh[i, kd] if rule == RULE_MOST_URGENT else gR[i, kd]) else 0
+                tx, ty = zx - hist[b, ptr, e, 0], zy - hist[b, ptr, e, 1]
+                critical = critical or np.sqrt(tx * tx + ty * ty) <= conflict[i, kd]
+                bare = bare or not covered[i, kd]
         row[F_NEAR] = nearest
+        out_b[b, i, B_UNCERT] = (bare or (critical and n_reach > 1)
+                                 or (n_in > 0 and not (any_on and on_row[i])))
         for j in range(n_diag):
             row[F_DIAG + j] = 0.0
         out_b[b, i, B_ACTIVE] = False
+    # A cooperative pair (Theorem 4.2) also needs the partner inside (S) while it is critical.
+    own = out_b[b, :, B_UNCERT].copy()
+    for i in range(N):
+        if not coop[i] or own[i]:
+            continue
+        zx, zy = out_f[b, i, F_Z], out_f[b, i, F_Z + 1]
+        for s in range(C):
+            e = nb[b, i, s]
+            if sensed[b, i, s] and e < N and own[e]:
+                tx, ty = zx - hist[b, ptr, e, 0], zy - hist[b, ptr, e, 1]
+                if np.sqrt(tx * tx + ty * ty) <= conflict[i, 1]:
+                    out_b[b, i, B_UNCERT] = True
 
 
 @_stage
@@ -949,7 +977,8 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
     action, torque, on, background, any_on, ptr, rewards = ctl
     N, C, E = nb.shape[1], nb.shape[2], hist.shape[2]
     (vp, sens, lag_lo, lag_frac, max_drops, lag_group, lag_rep, gr, gR, gh, gK, diam, rule, dt,
-     substeps, arena, weights, eta, moving, cooperative, reach, search) = _unpack(c, N, E)
+     substeps, arena, weights, eta, moving, cooperative, covered, conflict, coop, reach,
+     search) = _unpack(c, N, E)
     draws_u, draws_turn, draws_g, draws_drop, counter = dr
     oconsts, omoving, K = oc
     H = hist.shape[1]
@@ -973,8 +1002,8 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
     for q in numba.prange(W):  # worlds are independent (threads when compiled parallel)
         b = idx[q]
         if first <= 0 <= last:
-            _command(b, state, t, ref, est, sensed, action, torque, background, vp, out_f,
-                     out_b)
+            _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, moving,
+                     gh, gR, covered, conflict, coop, hist, ptr, on, any_on, rule, out_f, out_b)
         if first <= 1 <= last and any_on:
             _filter(b, nb, est, sensed, on, vp, gr, gR, gh, gK, rule, diam, eta, moving,
                     cooperative, fc, out_f, out_b, rel_all[q], val_all[q], slot_all[q],

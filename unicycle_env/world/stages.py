@@ -38,6 +38,7 @@ from .columns import (
     B_SAT,
     B_SPEED,
     B_TERM,
+    B_UNCERT,
     F_ACT,
     F_DIAG,
     F_DMIN,
@@ -57,6 +58,7 @@ from .columns import (
 )
 from .consts import (
     GRID_CELLS_PER_ENTITY,
+    RULE_MOST_URGENT,
     VP_D,
     VP_G,
     VP_J,
@@ -77,7 +79,8 @@ from .consts import (
 if TYPE_CHECKING:
     from .consts import StepControl, StepDraws, StepState
 
-__all__ = ["run", "filter_epilogue", "nominal_inputs", "nearest_estimates", "delayed_centres",
+__all__ = ["run", "filter_epilogue", "nominal_inputs", "nearest_estimates", "uncertified_periods",
+           "delayed_centres",
            "grid_geometry", "Params"]
 
 
@@ -110,6 +113,33 @@ def nearest_estimates(z: np.ndarray, est: np.ndarray, sensed: np.ndarray) -> np.
     rel = z[:, :, None, :] - est
     d = np.sqrt(rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1])
     return np.where(sensed, d, np.inf).min(axis=-1, initial=np.inf)
+
+
+def uncertified_periods(z: np.ndarray, est: np.ndarray, sensed: np.ndarray, nb: np.ndarray,
+                        centres: np.ndarray, K: StepConsts, on: np.ndarray) -> np.ndarray:
+    """``(W, N)`` the periods outside what the vehicles' certificates cover
+    (:mod:`unicycle_env.safety.neighbours`), from the estimates the law uses this period and
+    the entities' true ``centres`` ``(W, E, 2)``: a sensed entity whose design is not
+    certified (``K.covered``), anything sensed by a vehicle whose shield is off (``on``
+    ``(W, N)``), condition (S) broken: some entity within its conflict radius r̄ (true
+    distance) while more than one estimate lies within the rule's reach (h under
+    ``most_urgent``, R under the other rules), or, for a cooperative design (Theorem 4.2), a
+    vehicle within its conflict radius that is itself outside by the former three."""
+    rel = z[:, :, None, :] - est
+    d = np.sqrt(rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1])
+    e = np.maximum(nb, 0)
+    kind = K.moving[e].astype(np.int64)
+    rows = np.arange(nb.shape[1])[None, :, None]
+    reach = (K.gain_h if K.rule == RULE_MOST_URGENT else K.gain_R)[rows, kind]
+    n_reach = (sensed & (d <= reach)).sum(axis=-1)
+    true = z[:, :, None, :] - centres[np.arange(nb.shape[0])[:, None, None], e]
+    near = sensed & (np.sqrt(true[..., 0] * true[..., 0] + true[..., 1] * true[..., 1])
+                     <= K.conflict[rows, kind])
+    bare = (sensed & ~K.covered[rows, kind]).any(axis=-1)
+    own = bare | (near.any(axis=-1) & (n_reach > 1)) | (sensed.any(axis=-1) & ~on)
+    N = nb.shape[1]
+    partner = near & (e < N) & own[np.arange(nb.shape[0])[:, None, None], np.minimum(e, N - 1)]
+    return own | (K.coop[None, :] & ~own & partner.any(axis=-1))
 
 
 def delayed_at(hist: np.ndarray, p: int, lag_lo: np.ndarray, lag_frac: np.ndarray,
@@ -157,7 +187,11 @@ def _command(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p:
     out_f[idx, :, F_UFILT:F_UFILT + 2] = u_nom * np.asarray(disc_scale(n, p.mu_bar))[..., None]
     out_f[idx, :, F_Z:F_Z + 2] = z
     out_f[idx, :, F_ZDOT:F_ZDOT + 2] = dyn.front_velocity(state, p.L)
-    out_f[idx, :, F_NEAR] = nearest_estimates(z, st.est[idx], st.sensed[idx])
+    est, sensed = st.est[idx], st.sensed[idx]
+    out_f[idx, :, F_NEAR] = nearest_estimates(z, est, sensed)
+    on = np.broadcast_to(ctl.on, (st.state.shape[0], state.shape[1]))[idx] & ctl.any_on
+    out_b[idx, :, B_UNCERT] = uncertified_periods(z, est, sensed, st.nb[idx],
+                                                  st.hist[idx, ctl.ptr], K, on)
     out_f[idx, :, F_DIAG:] = 0.0
     out_b[idx, :, B_ACTIVE] = False
 

@@ -396,6 +396,9 @@ class World:
     gain_K: np.ndarray
     Delta: np.ndarray
     Delta_hold: np.ndarray
+    covered: np.ndarray
+    conflict: np.ndarray
+    coop: np.ndarray
     search: str
     sensing: tuple[SensingModel, ...]
     delay: np.ndarray  # (N,) the sensing models' parameters
@@ -525,13 +528,19 @@ class World:
         self._warned = False  # the unsafe-rule warning, once per world
         names = {STATIC: "static", MOVING: "moving"}
         table = {key: np.zeros((self.N, 2))
-                 for key in ("r", "R", "h", "K_a", "Delta", "Delta_hold")}
+                 for key in ("r", "R", "h", "K_a", "Delta", "Delta_hold", "r_bar")}
+        covered = np.zeros((self.N, 2), dtype=bool)
         for i, ds in enumerate(self.designs):
             fallback = ds.get("moving", next(iter(ds.values())))  # a kind that never occurs
             for kind, name in names.items():
                 d = ds.get(name, fallback)
                 for key in table:
                     table[key][i, kind] = getattr(d, key)
+                covered[i, kind] = d.certificate.certified
+        self.covered = _ro(covered)  # (N, 2) the design against the kind is certified
+        self.conflict = _ro(table["r_bar"])  # (N, 2) its conflict radius r̄ [m]
+        self.coop = _ro(np.array([ds.get("moving", fallback).mode == "cooperative"
+                                  for ds in self.designs]))  # Theorem 4.2 against vehicles
         self.gain_r, self.gain_R, self.gain_h = (_ro(table[k]) for k in ("r", "R", "h"))
         self.gain_K, self.Delta = _ro(table["K_a"]), _ro(table["Delta"])
         self.Delta_hold = _ro(table["Delta_hold"])  # (η_z + η_j^c)·control_dt of each design
@@ -593,7 +602,8 @@ class World:
             substeps=self.substeps, arena=float(self.bounds["arena"]),
             weights=_ro(np.array([wt.tracking, wt.effort, wt.safety, wt.contact], float)),
             eta=self.speed_bounds, moving=_ro((self.kind == MOVING).astype(float)),
-            cooperative=self.cooperative,
+            cooperative=self.cooperative, covered=self.covered, conflict=self.conflict,
+            coop=self.coop,
             reach=_ro(self.L + 0.5 * (np.asarray(p.d, float) * n + float(self.diam.max()))),
             search=SEARCHES[search])
         """The constants every stage reads (:class:`~unicycle_env.world.consts.StepConsts`)."""
