@@ -38,7 +38,7 @@ hold costs the guarantee three things, and the certificate charges the first thr
    holds between samples, where w is linear in time). It is at least ``η = mu_bar/k`` and tends
    to it as dt → 0; it is also at most ``η_z = ‖(F/k, L tau_max/k)‖`` (1 alone), so
    :func:`hold_front_speed` takes the smaller. Example 1 at ``k dt = 1``: η_s = 0.253 m/s where
-   η = 0.190 m/s (the front point reaches 0.235 m/s there): the continuous-time η of
+   η = 0.190 m/s (a greedy attacker reaches 0.228 m/s there, a test): the continuous-time η of
    Lemma 2.2 is not a bound under the hold, and the sampled inequality below uses η_s.
 3. *The law acts on inputs one period old.* During ``[t_n, t_n + dt)`` the law uses ``z_i(t_n)``
    and the estimate taken at ``t_n``, while the vehicles move on: the error between the law's

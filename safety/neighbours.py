@@ -59,9 +59,10 @@ movers move and no design fixes their spacing, so the world checks (S) itself at
 (the step's ``uncertified`` flag, :func:`unicycle_env.world.stages.uncertified_periods`, with
 the true distances, and the metric ``uncertified_time``).
 
-**How many at once.** Entities sensed at once have centres within R + Δ of z_i; pairwise
-farther apart than D, at most :func:`max_sensed` of them fit (circles of radius D/2 packed in
-a circle of radius R + Δ + D/2: the optimal packings for up to seven, the area bound beyond).
+**How many at once.** Entities sensed at once have centres within R + Δ of z_i; how many of
+them fit pairwise farther apart than D, :func:`max_sensed` counts (circles of radius D/2
+packed in a circle of radius R + Δ + D/2: the optimal packings for up to seven, a hexagonal
+lattice beyond, which never claims more than fit).
 ``neighbour_certificate(…, neighbours=m)`` certifies m entities sensed at once when the pair
 designs are certified and m of them fit at that spacing; otherwise it names the change that
 would (the rule, a larger R, a smaller h).
@@ -115,17 +116,33 @@ def separation(a: AvoidanceDesign, b: AvoidanceDesign, rule: str = "most_urgent"
 
 
 def max_sensed(R: float, Delta: float, D: float) -> int:
-    """The most entities [-] a vehicle can sense at once whose centres are pairwise farther apart
-    than ``D`` [m]: centres within ``R + Δ`` [m] of the front point, so circles of radius D/2
-    inside one of radius ``R + Δ + D/2``: exact up to seven (:data:`PACKING_RATIO`), the area
-    bound beyond (an upper bound)."""
+    """How many entities [-] a vehicle can sense at once with centres pairwise farther apart than
+    ``D`` [m]: centres within ``R + Δ`` [m] of the front point, so circles of radius D/2 inside
+    one of radius ``R + Δ + D/2``. Exact up to seven (:data:`PACKING_RATIO`); beyond, the count
+    of a hexagonal lattice of spacing D inside that radius, a packing that exists, so the
+    count never claims more than fit (the best packings can hold more)."""
     if not D > 0:
         raise ValueError(f"D must be > 0 [m], got {D!r}")
     q = 1.0 + 2.0 * (R + Delta) / D  # the container's radius in circle radii
     n = max(1, sum(1 for ratio in PACKING_RATIO if ratio < q))  # (one always fits)
     if n < len(PACKING_RATIO):
         return n
-    return max(n, int(math.floor(q * q)))
+    return max(n, _lattice_count((R + Delta) / D))
+
+
+def _lattice_count(rho: float) -> int:
+    """Points of the hexagonal lattice of unit spacing (scaled up by 1e-9, so that neighbours
+    are farther apart than 1) within ``rho``, centred on a lattice point and on a triangle's
+    centre, whichever holds more."""
+    s = 1.0 + 1e-9
+    k = int(math.ceil(rho / s)) + 2
+    i, j = np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1))
+    x = s * (i + 0.5 * j)
+    y = s * (math.sqrt(3.0) / 2.0) * j
+    best = 0
+    for cx, cy in ((0.0, 0.0), (0.5 * s, s * math.sqrt(3.0) / 6.0)):
+        best = max(best, int(np.count_nonzero(np.hypot(x - cx, y - cy) <= rho)))
+    return best
 
 
 @dataclasses.dataclass(frozen=True)
@@ -250,17 +267,28 @@ def _round4(x: float, up: bool) -> float:
 
 
 def _radius_for(m: int, D: float, R: float, Delta: float, rule: str) -> float:
-    """The detection radius [m] at which m entities pairwise farther apart than D fit
-    (:func:`max_sensed`), inf when none does. Under ``most_urgent`` D does not depend on R;
-    under the sums D = r̄ + R + Δ grows with it, so the ratio ``1 + 2(R + Δ)/D`` stays below 3
-    and at most five ever fit."""
-    q = PACKING_RATIO[m - 1] if m <= len(PACKING_RATIO) else math.sqrt(m)
-    if rule == "most_urgent":
-        x = 0.5 * D * (q - 1.0)
+    """The smallest detection radius [m] at which :func:`max_sensed` counts m entities pairwise
+    farther apart than D, inf when none does. Under ``most_urgent`` D does not depend on R;
+    under the sums D = r̄ + R + Δ grows with it, the ratio ``1 + 2(R + Δ)/D`` stays below 3,
+    and at most five ever fit. By bisection on the count, which grows with R."""
+    grows = rule != "most_urgent"
+    base = D - (R + Delta) if grows else D  # r̄ under the sums: D = r̄ + (R + Δ)
+
+    def fits(radius: float) -> bool:
+        return max_sensed(radius, Delta, base + radius + Delta if grows else D) >= m
+
+    hi = max(R, D)
+    for _ in range(64):  # grow the bracket (the sums: up to a radius where they never fit)
+        if fits(hi):
+            break
+        hi *= 2.0
     else:
-        r_bar = D - (R + Delta)  # D = r̄ + (R + Δ) with the reach R
-        x = (q - 1.0) * r_bar / (3.0 - q) if q < 3.0 else math.inf
-    return (x - Delta) * (1.0 + 1e-9) if math.isfinite(x) else math.inf
+        return math.inf
+    lo = 0.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if fits(mid) else (mid, hi)
+    return hi
 
 
 def _within(a: np.ndarray, b: np.ndarray, radius: float) -> list[np.ndarray]:

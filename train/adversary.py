@@ -733,6 +733,8 @@ def _certified(w: World, setup: _Setup) -> bool:
     judged = setup.flags(w)[4]
     designs = all(d.certificate is not None and d.certificate.certified
                   for i in np.flatnonzero(judged) for d in w.designs[i].values())
+    if setup.controlled == "pursuers" and setup.action_type == "wheel_torque":
+        return False  # raw torques without a shield: no speed bound, so no η_j^c holds
     others = w.N + w.P + w.M - 1  # every entity but the vehicle itself
     if others <= 1:
         return designs

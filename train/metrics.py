@@ -82,11 +82,12 @@ The built-in metrics, per episode and vehicle (true positions, for measurement o
   broken — an entity within its conflict radius r̄ (true distance) while another estimate lies
   within the rule's reach (h under ``most_urgent``, where the gradients of (17) would tie at
   full strength; R under the sums, whose direction every sensed gradient turns) — or an
-  entity whose design, made at the world's control period, is not certified, or it sensed
-  something without a shield.
-  A rate of violations is read with it: what part of the run the guarantee spoke for. It is
-  the paper's law's certificate whatever filter runs (a CBF-QP's feasibility guarantee is
-  another claim).
+  entity whose design, made at the world's control period, is not certified (or whose true
+  sensing errors exceed the model the design assumed: ``AgentSpec.assumed_sensing``, the
+  ``delta-2x``/``delay+0.5`` conditions), or it sensed something without a shield or under a
+  filter other than the paper's law (the theorems are that law's; a CBF-QP's feasibility
+  claim is measured by ``infeasible_rate``). A rate of violations is read with it: what part
+  of the run the guarantee spoke for.
 * ``unflagged_violation``: the vehicle entered an avoidance region without its flag having
   been raised at that period or before (:class:`UnflaggedViolation`): the violations Theorem M
   speaks for. Any above 0 would refute the theorem (or expose the sampled-data gap the design
@@ -680,8 +681,9 @@ class UncertifiedTime(Metric):
            "'uncertified' flag): condition (S) of the several-neighbour theorem broken (an "
            "entity within its conflict radius while another is within the rule's reach: h "
            "under most_urgent, R under the sums; Theorems 4.1/4.2 themselves are pairwise), "
-           "an entity whose design at the world's control period is not certified, or anything "
-           "sensed unshielded")
+           "an entity whose design at the world's control period is not certified or assumes "
+           "smaller sensing errors than the real ones, or anything sensed unshielded or under "
+           "a filter other than the paper's law")
 
     def start(self, w: World) -> dict:
         return {"n": np.zeros((w.B, w.N))}

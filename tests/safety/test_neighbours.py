@@ -53,6 +53,17 @@ def test_max_sensed_is_the_optimal_packing_up_to_seven(n):
         max_sensed(1.0, 0.0, 0.0)
 
 
+def test_beyond_seven_the_count_never_claims_more_than_fit():
+    """Between the seven-circle packing (ratio 3) and the best eight (3.3047) seven fit, not
+    the area bound's ten (found by an attacker); beyond, a hexagonal lattice's count, which
+    grows with R and stays below the area bound."""
+    assert max_sensed(1.1, 0.0, 1.0) == 7
+    counts = [max_sensed(R, 0.0, 1.0) for R in np.linspace(1.0, 4.0, 61)]
+    assert all(a <= b for a, b in zip(counts, counts[1:], strict=False))
+    assert all(c <= (1 + 2 * R) ** 2 for c, R in zip(counts, np.linspace(1.0, 4.0, 61),
+                                                       strict=True))
+
+
 def test_the_certificate_knows_m_and_names_what_would_certify_it():
     designs = _designs()  # crossing: R = 0.75 m, D = 2h ~ 1.19 m, three fit
     fits = max(neighbour_certificate(designs).most_sensed.values())

@@ -34,7 +34,10 @@ def _expected(w):
                 n_reach += np.linalg.norm(z[b, i] - w.est[b, i, s]) <= rule_reach(w.rule, d)
                 close = np.linalg.norm(z[b, i] - centres[b, e]) <= d.r_bar
                 critical |= close
-                bare |= not ok[id(d)]
+                bare |= not ok[id(d)] or not w.covered[i, int(w.kind[e])]
+                if w.kind[e] == MOVING:  # faster than the design assumes
+                    fast = abs(w.state[b, e, 3]) if e < w.N else w.speed_bounds[e]
+                    bare |= fast > w.assumed_speed[i] * (1 + 1e-9)
                 near = True
                 if close and e < w.N and d.mode == "cooperative":
                     partners[b][i].append(e)
@@ -129,6 +132,49 @@ def test_a_period_beyond_the_certified_one_is_flagged():
         sensed += one
         flagged += bool(out["uncertified"][0, 0])
     assert sensed > 50 and flagged == sensed
+
+
+def test_another_filter_or_errors_beyond_the_assumed_model_are_outside():
+    """The certificate is the paper's law's, for the errors the design assumed: under cbf-qp,
+    and with a true noise beyond ``assumed_sensing``, every period sensing something is
+    flagged (found by an attacker: both entered r unflagged)."""
+    from dataclasses import replace
+
+    from unicycle_env.sensing import SensingModel
+
+    got, _, one, _ = _flags("paper-example1", "cbf-qp", steps=3000)
+    assert one.any() and np.array_equal(got, one)
+    sc = make_scenario("paper-example1")
+    (spec,) = sc.agents
+    under = replace(sc, agents=(replace(spec, sensing=SensingModel(noise_radius=0.3),
+                                        assumed_sensing=spec.sensing),))
+    w = World(under, 1)
+    assert w.designs[0]["static"].certificate.certified and not w.covered.any()
+    w.set_filter("avoidance")
+    assert not w.covered.any()
+
+
+def test_a_pursuer_faster_than_the_design_assumes_is_outside():
+    """An unshielded vehicle on wheel torques is bounded by nothing ((1) has no friction): once
+    it is faster than the η_j^c its target's design assumes, the target's periods sensing it
+    are flagged (an attacker drove one to 0.41 m/s against 0.17 m/s, unflagged)."""
+    from unicycle_env.train.adversary import pursuit_scenario
+
+    w = World(pursuit_scenario(pursuers=1), 1)
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    sw = w.switches(torque=np.array([False, True]), background=np.array([True, False]))
+    push = np.zeros((1, 2, 2))
+    push[0, 1] = 1.0  # full torque on both wheels: straight on, ever faster
+    flagged = fast_and_sensed = 0
+    for _ in range(3000):
+        want = _expected(w)[0, 0]
+        fast_and_sensed += bool(w.sensed[0, 0].any()) and abs(w.state[0, 1, 3]) > \
+            w.assumed_speed[0]
+        out = w.step(push, rng, switches=sw)
+        assert bool(out["uncertified"][0, 0]) == want
+        flagged += want
+    assert fast_and_sensed > 0 and flagged >= fast_and_sensed
 
 
 def test_no_shield_is_outside_whenever_something_is_sensed():

@@ -144,6 +144,7 @@ class StepConsts(NamedTuple):
     covered: np.ndarray    # (N, 2) bool the vehicle's design against the kind is certified
     conflict: np.ndarray   # (N, 2) design conflict radius r̄ [m]
     coop: np.ndarray       # (N,) bool the design against moving entities is cooperative (4.2)
+    assumed: np.ndarray    # (N,) the speed bound η_j^c [m/s] the moving design assumes
     reach: np.ndarray      # (N,) contact reach L_i + (d_i + max d_e)/2 from z_i [m]
     search: int            # SEARCHES
 
@@ -169,7 +170,7 @@ FILTER_IDS = {"avoidance": 0, "cbf-qp": 1}
 (:meth:`unicycle_env.safety.base.SafetyFilter.compiled`)."""
 
 _CONST_FLOATS = ("vp", "sens", "lag_frac", "gain_r", "gain_R", "gain_h", "gain_K", "diam",
-                 "weights", "eta", "moving", "reach", "conflict")
+                 "weights", "eta", "moving", "reach", "conflict", "assumed")
 _CONST_INTS = ("lag_lo", "max_drops", "lag_group", "lag_rep")
 _CONST_BOOLS = ("cooperative", "covered", "coop")
 
@@ -209,6 +210,8 @@ def unpack_consts(c: tuple, N: int, E: int) -> tuple:
     moving = cf[o + 2 * E + 4:o + 3 * E + 4]
     reach = cf[o + 3 * E + 4:o + 3 * E + 4 + N]
     conflict = cf[o + 3 * E + 4 + N:o + 3 * E + 4 + 3 * N].reshape((N, 2))
+    assumed = cf[o + 3 * E + 4 + 3 * N:o + 3 * E + 4 + 4 * N]
     return (vp, sens, ci[0:N], lag_frac, ci[N:2 * N], ci[2 * N:3 * N], ci[3 * N:], gr, gR, gh,
             gK, diam, rule, dt, substeps, arena, weights, eta, moving, cb[0:E],
-            cb[E:E + 2 * N].reshape((N, 2)), conflict, cb[E + 2 * N:E + 3 * N], reach, search)
+            cb[E:E + 2 * N].reshape((N, 2)), conflict, cb[E + 2 * N:E + 3 * N], assumed, reach,
+            search)

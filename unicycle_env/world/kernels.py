@@ -481,7 +481,8 @@ def _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L):
 # --- the stages of one world ----------------------------------------------------------------
 @_stage
 def _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, moving, gh,
-             gR, covered, conflict, coop, hist, ptr, on, any_on, rule, out_f, out_b):
+             gR, covered, conflict, coop, assumed, eta, hist, ptr, on, any_on, rule, out_f,
+             out_b):
     """Stage 0 of world ``b``: the action (clipped; law (10) for the scripted vehicles), u^o,
     u^o on the disc as the filter's default output, z, ż, the nearest estimate, the period
     outside the certificate (:func:`.stages.uncertified_periods`); the filter's outputs
@@ -528,6 +529,9 @@ def _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, 
                 tx, ty = zx - hist[b, ptr, e, 0], zy - hist[b, ptr, e, 1]
                 critical = critical or np.sqrt(tx * tx + ty * ty) <= conflict[i, kd]
                 bare = bare or not covered[i, kd]
+                if kd == 1:  # faster than the design assumes: a vehicle's |v|, a mover's bound
+                    fast = abs(state[b, e, 3]) if e < N else eta[e]
+                    bare = bare or fast > assumed[i] * (1.0 + 1e-9)
         row[F_NEAR] = nearest
         out_b[b, i, B_UNCERT] = (bare or (critical and n_reach > 1)
                                  or (n_in > 0 and not (any_on and on_row[i])))
@@ -977,8 +981,8 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
     action, torque, on, background, any_on, ptr, rewards = ctl
     N, C, E = nb.shape[1], nb.shape[2], hist.shape[2]
     (vp, sens, lag_lo, lag_frac, max_drops, lag_group, lag_rep, gr, gR, gh, gK, diam, rule, dt,
-     substeps, arena, weights, eta, moving, cooperative, covered, conflict, coop, reach,
-     search) = _unpack(c, N, E)
+     substeps, arena, weights, eta, moving, cooperative, covered, conflict, coop, assumed,
+     reach, search) = _unpack(c, N, E)
     draws_u, draws_turn, draws_g, draws_drop, counter = dr
     oconsts, omoving, K = oc
     H = hist.shape[1]
@@ -1003,7 +1007,8 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
         b = idx[q]
         if first <= 0 <= last:
             _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, moving,
-                     gh, gR, covered, conflict, coop, hist, ptr, on, any_on, rule, out_f, out_b)
+                     gh, gR, covered, conflict, coop, assumed, eta, hist, ptr, on, any_on, rule,
+                     out_f, out_b)
         if first <= 1 <= last and any_on:
             _filter(b, nb, est, sensed, on, vp, gr, gR, gh, gK, rule, diam, eta, moving,
                     cooperative, fc, out_f, out_b, rel_all[q], val_all[q], slot_all[q],

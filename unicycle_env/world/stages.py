@@ -116,11 +116,16 @@ def nearest_estimates(z: np.ndarray, est: np.ndarray, sensed: np.ndarray) -> np.
 
 
 def uncertified_periods(z: np.ndarray, est: np.ndarray, sensed: np.ndarray, nb: np.ndarray,
-                        centres: np.ndarray, K: StepConsts, on: np.ndarray) -> np.ndarray:
+                        centres: np.ndarray, speed: np.ndarray, K: StepConsts,
+                        on: np.ndarray) -> np.ndarray:
     """``(W, N)`` the periods outside what the vehicles' certificates cover
     (:mod:`unicycle_env.safety.neighbours`), from the estimates the law uses this period and
-    the entities' true ``centres`` ``(W, E, 2)``: a sensed entity whose design is not
-    certified (``K.covered``), anything sensed by a vehicle whose shield is off (``on``
+    the entities' true ``centres`` ``(W, E, 2)``: a sensed entity not covered (``K.covered``:
+    its design uncertified, assuming smaller errors than the real ones, or the world's filter
+    not the paper's law), a moving entity faster than the design assumes (a vehicle's true
+    ``speed`` ``(W, N)`` |v|, a mover's bound ``K.eta``, against ``K.assumed``; a vehicle on
+    wheel torques without a shield is bounded by nothing), anything sensed by a vehicle whose
+    shield is off (``on``
     ``(W, N)``), condition (S) broken: some entity within its conflict radius r̄ (true
     distance) while more than one estimate lies within the rule's reach (h under
     ``most_urgent``, R under the other rules), or, for a cooperative design (Theorem 4.2), a
@@ -135,9 +140,13 @@ def uncertified_periods(z: np.ndarray, est: np.ndarray, sensed: np.ndarray, nb: 
     true = z[:, :, None, :] - centres[np.arange(nb.shape[0])[:, None, None], e]
     near = sensed & (np.sqrt(true[..., 0] * true[..., 0] + true[..., 1] * true[..., 1])
                      <= K.conflict[rows, kind])
-    bare = (sensed & ~K.covered[rows, kind]).any(axis=-1)
-    own = bare | (near.any(axis=-1) & (n_reach > 1)) | (sensed.any(axis=-1) & ~on)
     N = nb.shape[1]
+    fast = np.where(e < N, np.abs(speed[np.arange(nb.shape[0])[:, None, None],
+                                        np.minimum(e, N - 1)]), K.eta[e])
+    bare = (sensed & (~K.covered[rows, kind]
+                      | ((kind == 1) & (fast > K.assumed[None, :, None] * (1.0 + 1e-9))))
+            ).any(axis=-1)
+    own = bare | (near.any(axis=-1) & (n_reach > 1)) | (sensed.any(axis=-1) & ~on)
     partner = near & (e < N) & own[np.arange(nb.shape[0])[:, None, None], np.minimum(e, N - 1)]
     return own | (K.coop[None, :] & ~own & partner.any(axis=-1))
 
@@ -191,7 +200,7 @@ def _command(idx: np.ndarray, st: StepState, ctl: StepControl, K: StepConsts, p:
     out_f[idx, :, F_NEAR] = nearest_estimates(z, est, sensed)
     on = np.broadcast_to(ctl.on, (st.state.shape[0], state.shape[1]))[idx] & ctl.any_on
     out_b[idx, :, B_UNCERT] = uncertified_periods(z, est, sensed, st.nb[idx],
-                                                  st.hist[idx, ctl.ptr], K, on)
+                                                  st.hist[idx, ctl.ptr], state[..., 3], K, on)
     out_f[idx, :, F_DIAG:] = 0.0
     out_b[idx, :, B_ACTIVE] = False
 

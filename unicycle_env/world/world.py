@@ -231,6 +231,12 @@ period can exceed: it is refused with the estimate instead of exhausting the mac
 memory."""
 
 
+def _is_law(f: SafetyFilter) -> bool:
+    """``f`` is the paper's law as the design certifies it: the built-in avoidance filter,
+    unmodified (what its compiled stage stands for)."""
+    return isinstance(f, AvoidanceFilter) and f.compiled() is not None
+
+
 def world_bytes(n_worlds: int, n_vehicles: int, n_entities: int, history: float,
                 slots: int | None = None) -> float:
     """Estimated peak memory [bytes] of a world: 8-byte floats
@@ -396,9 +402,9 @@ class World:
     gain_K: np.ndarray
     Delta: np.ndarray
     Delta_hold: np.ndarray
-    covered: np.ndarray
     conflict: np.ndarray
     coop: np.ndarray
+    assumed_speed: np.ndarray
     search: str
     sensing: tuple[SensingModel, ...]
     delay: np.ndarray  # (N,) the sensing models' parameters
@@ -427,6 +433,7 @@ class World:
     _warned: bool
     _sources: tuple[bool, bool, bool]
     _lag_lo: np.ndarray
+    _certified: np.ndarray
     _lag_frac: np.ndarray
     _c: tuple
     _all: np.ndarray
@@ -529,18 +536,22 @@ class World:
         names = {STATIC: "static", MOVING: "moving"}
         table = {key: np.zeros((self.N, 2))
                  for key in ("r", "R", "h", "K_a", "Delta", "Delta_hold", "r_bar")}
-        covered = np.zeros((self.N, 2), dtype=bool)
+        certified = np.zeros((self.N, 2), dtype=bool)
         for i, ds in enumerate(self.designs):
             fallback = ds.get("moving", next(iter(ds.values())))  # a kind that never occurs
             for kind, name in names.items():
                 d = ds.get(name, fallback)
                 for key in table:
                     table[key][i, kind] = getattr(d, key)
-                covered[i, kind] = d.certificate.certified
-        self.covered = _ro(covered)  # (N, 2) the design against the kind is certified
+                # certified, and for the errors the vehicle really has (not an assumed model)
+                real = tpl.agents[i].sensing.error_bound(d.other_speed)
+                certified[i, kind] = d.certificate.certified and real <= d.Delta * (1 + 1e-12)
+        self._certified = _ro(certified)
         self.conflict = _ro(table["r_bar"])  # (N, 2) its conflict radius r̄ [m]
         self.coop = _ro(np.array([ds.get("moving", fallback).mode == "cooperative"
                                   for ds in self.designs]))  # Theorem 4.2 against vehicles
+        self.assumed_speed = _ro(np.array([  # η_j^c of the design against moving entities
+            ds["moving"].other_speed if "moving" in ds else np.inf for ds in self.designs]))
         self.gain_r, self.gain_R, self.gain_h = (_ro(table[k]) for k in ("r", "R", "h"))
         self.gain_K, self.Delta = _ro(table["K_a"]), _ro(table["Delta"])
         self.Delta_hold = _ro(table["Delta_hold"])  # (η_z + η_j^c)·control_dt of each design
@@ -602,8 +613,8 @@ class World:
             substeps=self.substeps, arena=float(self.bounds["arena"]),
             weights=_ro(np.array([wt.tracking, wt.effort, wt.safety, wt.contact], float)),
             eta=self.speed_bounds, moving=_ro((self.kind == MOVING).astype(float)),
-            cooperative=self.cooperative, covered=self.covered, conflict=self.conflict,
-            coop=self.coop,
+            cooperative=self.cooperative, covered=self._certified, conflict=self.conflict,
+            coop=self.coop, assumed=self.assumed_speed,
             reach=_ro(self.L + 0.5 * (np.asarray(p.d, float) * n + float(self.diam.max()))),
             search=SEARCHES[search])
         """The constants every stage reads (:class:`~unicycle_env.world.consts.StepConsts`)."""
@@ -678,7 +689,9 @@ class World:
         run = stages.run if self.backend == "numpy" else kernels.run_for(self.B)
         plan = _Plan(run=run, hook=spec is None and not is_no_filter(f), fc=fc,
                      n_float=N_FLOAT + len(f.diagnostics))
-        new = {"filter": f, "_plan": plan,
+        # The certificate covers the paper's law only: under another filter no period does.
+        consts = self.consts._replace(covered=_ro(self._certified & _is_law(f)))
+        new = {"filter": f, "_plan": plan, "consts": consts, "_c": pack_consts(consts),
                "_filter_consts": None,  # FilterInputs' constant part, made at the first hook
                "_idle": (np.zeros((self.B, self.N, plan.n_float)), self._idle[1])}
         old = {name: self.__dict__.get(name) for name in new}
@@ -712,6 +725,14 @@ class World:
                  else "numpy" if self._noise_builtin else "python")
         calls = 1 + (filt == "python") + (not self._noise_builtin)
         return StepPlan(self.backend, filt, noise, calls)
+
+    @property
+    def covered(self) -> np.ndarray:
+        """``(N, 2)`` per vehicle and entity kind (STATIC, MOVING): the certificate covers it —
+        the design is certified at the world's control period, for the errors the vehicle's
+        sensing really has (not an assumed model), and the world's filter is the paper's law
+        (:mod:`unicycle_env.safety.neighbours`; the step's ``uncertified`` flag reads it)."""
+        return self.consts.covered
 
     @property
     def shielded(self) -> np.ndarray:
