@@ -9,7 +9,8 @@
 3. ``DIR/eval``: a short ``unicycle eval --shield both`` of the analytic agent on the
    ``clutter`` generator (16 random episodes of 60 s).
 4. ``DIR/certify``: a small ``unicycle certify`` (400 episodes inside the assumptions over 8
-   random certified vehicles, 40 per case outside them).
+   random certified vehicles, 60 per m = 2, 3, 4 with several entities at once, 40 per case
+   outside them).
 
 Every output folder is checked before any work, as each command checks its ``--out``: a
 writable folder (or one that can be created) holding no other run's outputs; ``--overwrite``
@@ -189,8 +190,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle demo") -> int:
             return code
         from . import certify
 
-        stage(4, f"unicycle certify: 400 episodes inside the assumptions, 40 per case outside: "
-                 f"{root / 'certify'}")
+        stage(4, "unicycle certify: 400 episodes inside the assumptions, 60 per m with several "
+                 f"entities at once, 40 per case outside: {root / 'certify'}")
         code = certify.main([*CERTIFY_ARGV, "--out", str(root / "certify"), *ow])
         if code:
             return code
