@@ -55,7 +55,7 @@ def test_max_sensed_is_the_optimal_packing_up_to_seven(n):
 
 def test_beyond_seven_the_count_never_claims_more_than_fit():
     """Between the seven-circle packing (ratio 3) and the best eight (3.3047) seven fit, not
-    the area bound's ten (found by an attacker); beyond, a hexagonal lattice's count, which
+    the area bound's ten; beyond, a hexagonal lattice's count, which
     grows with R and stays below the area bound."""
     assert max_sensed(1.1, 0.0, 1.0) == 7
     counts = [max_sensed(R, 0.0, 1.0) for R in np.linspace(1.0, 4.0, 61)]

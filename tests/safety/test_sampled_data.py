@@ -70,7 +70,7 @@ def test_the_hold_front_point_speed_bound_is_eta_in_the_limit_and_below_lemma_2_
 def test_an_attacker_exceeds_eta_under_the_hold_but_not_the_hold_bound(kdt, backend):
     """A greedy attacker (full input along the front point's free motion, after lateral pushes
     that spin the body) in the world at k·dt: its front-point speed ‖(v, Lω)‖ passes the
-    continuous-time η = mu_bar/k (the certificate's premise was false there) and stays within
+    continuous-time η = mu_bar/k (so η cannot be the certificate's premise there) and stays within
     :func:`hold_front_speed`."""
     from unicycle_env.actions import disc_to_square
 

@@ -137,7 +137,7 @@ def test_a_period_beyond_the_certified_one_is_flagged():
 def test_another_filter_or_errors_beyond_the_assumed_model_are_outside():
     """The certificate is the paper's law's, for the errors the design assumed: under cbf-qp,
     and with a true noise beyond ``assumed_sensing``, every period sensing something is
-    flagged (found by an attacker: both entered r unflagged)."""
+    flagged (otherwise both enter r unflagged)."""
     from dataclasses import replace
 
     from unicycle_env.sensing import SensingModel
@@ -157,7 +157,7 @@ def test_another_filter_or_errors_beyond_the_assumed_model_are_outside():
 def test_a_pursuer_faster_than_the_design_assumes_is_outside():
     """An unshielded vehicle on wheel torques is bounded by nothing ((1) has no friction): once
     it is faster than the η_j^c its target's design assumes, the target's periods sensing it
-    are flagged (an attacker drove one to 0.41 m/s against 0.17 m/s, unflagged)."""
+    are flagged (full torque passes 0.41 m/s against the design's 0.17 m/s)."""
     from unicycle_env.train.adversary import pursuit_scenario
 
     w = World(pursuit_scenario(pursuers=1), 1)

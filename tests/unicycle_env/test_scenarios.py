@@ -357,7 +357,7 @@ def test_the_cli_is_a_unicycle_command_without_torch():
 
 def test_clutter_refuses_at_construction_the_counts_its_placement_jams_on():
     """A count of discs is placed at every reset or refused when the scenario is made, at
-    once: 5 discs (7 of 200 resets failed when a jammed placement was not started over) place
+    once: 5 discs (a jammed placement not started over fails 7 of 200 resets) place
     at every one of 200 seeds; 6 and 7 (accepted and failing at resets, 7 of 0.26 m in 4 of 40)
     are refused; the band's capacity refuses 256, and 256 tiny discs on a wide circle (a
     minute of trial placements) are refused at once."""
