@@ -545,12 +545,13 @@ class InterventionRate(Metric):
     name, label, percent, table, depends = ("intervention_rate", "intervention", True, True,
                                             ("steps",))
     doc = "share of steps on which the shield acted"
+    field = "shield_active"
 
     def start(self, w: World) -> dict:
         return {"n": np.zeros((w.B, w.N))}
 
     def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
-        s["n"] += out["shield_active"] & live
+        s["n"] += out[self.field] & live
 
     def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
         return s["n"] / np.maximum(deps["steps"], 1)
@@ -674,7 +675,7 @@ def _tracking_errors(w: World) -> np.ndarray:
     return np.linalg.norm(w.front_points() - w.references()[0], axis=-1)
 
 
-class UncertifiedTime(Metric):
+class UncertifiedTime(InterventionRate):
     name, label, percent, table, depends = ("uncertified_time", "outside the certificate",
                                             True, False, ("steps",))
     doc = ("share of the vehicle's control periods outside its certificate (the step's "
@@ -684,15 +685,7 @@ class UncertifiedTime(Metric):
            "an entity whose design at the world's control period is not certified or assumes "
            "smaller sensing errors than the real ones, or anything sensed unshielded or under "
            "a filter other than the paper's law")
-
-    def start(self, w: World) -> dict:
-        return {"n": np.zeros((w.B, w.N))}
-
-    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
-        s["n"] += out["uncertified"] & live
-
-    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
-        return s["n"] / np.maximum(deps["steps"], 1)
+    field = "uncertified"  # (the share of steps with the flag, as InterventionRate's)
 
 
 class UnflaggedViolation(Metric):
