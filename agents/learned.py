@@ -25,6 +25,8 @@ if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
     from torch.nn import Module
 
+    from .residual import ResidualPolicy
+
 __all__ = ["LearnedPolicy", "BenchMARLPolicy", "load_policy"]
 
 ALGORITHMS = ("PPO", "SAC", "TD3")
@@ -193,9 +195,33 @@ def _load_model(path: Path) -> BaseAlgorithm:
     raise ValueError(f"{path} could not be loaded as PPO, SAC or TD3: {'; '.join(errors)}")
 
 
-def load_policy(path: str | Path) -> LearnedPolicy | BenchMARLPolicy:
+def _residual(learned: LearnedPolicy, run: dict,
+              control_dt: float | None = None) -> ResidualPolicy:
+    """The residual policy of a ``unicycle train --residual`` run: its base (built as
+    :func:`unicycle_env.agents.registry.make_policy` builds it, called every ``control_dt``
+    [s], by default the run's) plus the learned correction."""
+    from unicycle_env.scenarios import make_scenario
+
+    from .named import NAMED_POLICIES, make_named
+    from .residual import ResidualPolicy
+
+    spec = run["residual"]
+    if not isinstance(spec, dict) or spec.get("base") not in NAMED_POLICIES:
+        raise ValueError(f"run.json's residual must name a base policy of {NAMED_POLICIES}, "
+                         f"got {spec!r}")
+    first = str(run["scenario"]).split(",")[0].split(":")[0]  # a task mix: its first task's
+    scenario = make_scenario(first, **run["scenario_options"])
+    dt = float(spec.get("control_dt", 0.02)) if control_dt is None else control_dt
+    base = make_named(spec["base"], scenario, run["action_type"], control_dt=dt)
+    return ResidualPolicy(base, learned, float(spec["scale"]), run,
+                          fade=float(spec.get("fade", 0.0)))
+
+
+def load_policy(path: str | Path, control_dt: float | None = None,
+                ) -> LearnedPolicy | BenchMARLPolicy | ResidualPolicy:
     """Load a run folder of ``unicycle train`` or an SB3 ``.zip``; ``ValueError`` if it is not
-    one of ours to read (missing, corrupted or foreign files, another schema version)."""
+    one of ours to read (missing, corrupted or foreign files, another schema version).
+    ``control_dt`` [s]: the period a residual run's base is called at (default: the run's)."""
     path = Path(path)
     if path.is_dir():
         if not (path / "run.json").is_file() and (path / "args.json").is_file():
@@ -215,5 +241,7 @@ def load_policy(path: str | Path) -> LearnedPolicy | BenchMARLPolicy:
         if norm is not None and norm["norm_obs"] and len(norm["obs_mean"]) != policy.obs_dim:
             raise ValueError(f"{path / 'normalization.json'} is for observations of size "
                              f"{len(norm['obs_mean'])}, the model's are {policy.obs_dim}")
+        if run.get("residual"):
+            return _residual(policy, run, control_dt)
         return policy
     return LearnedPolicy(_load_model(path))

@@ -13,19 +13,15 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
+from .named import NAMED_POLICIES
 
 if TYPE_CHECKING:
-    from unicycle_env.params import VehicleParams
     from unicycle_env.scenarios.base import ScenarioFamily
 
     from .base import Policy
 
 __all__ = ["NAMED_POLICIES", "RESOLVE_PREFIX", "DETOUR_PREFIX", "policy_path", "check_policy",
            "make_policy"]
-
-NAMED_POLICIES = ("tracking", "tracking-resolve", "tracking-detour", "zero", "random")
-"""The policies ``--policy`` knows by name (anything else is a path to a trained model)."""
 
 RESOLVE_PREFIX = "resolve:"
 """``--policy resolve:NAME`` is policy NAME (a name or a run folder) with the deadlock
@@ -68,14 +64,6 @@ def check_policy(name: str) -> None:
                          f"(the deadlock resolution over it); {name!r} is none of them")
 
 
-def _shared_params(scenario: ScenarioFamily) -> VehicleParams:
-    agents = scenario.sample(np.random.default_rng(0)).agents
-    if len({tuple(a.params.as_dict().items()) for a in agents}) > 1:
-        raise ValueError("the tracking agent and the resolution act in wheel torques only when "
-                         "all vehicles share their physical parameters")
-    return agents[0].params
-
-
 def make_policy(name: str, scenario: ScenarioFamily, action_type: str = "acceleration",
                 seed: int = 0, control_dt: float = 0.02) -> Policy:
     """A policy from a name of :data:`NAMED_POLICIES`, a path to a trained model, or either
@@ -84,32 +72,25 @@ def make_policy(name: str, scenario: ScenarioFamily, action_type: str = "acceler
     :mod:`unicycle_env.agents.resolve` (its tangential rule, default parameters, called every
     ``control_dt`` [s]), ``tracking-detour`` = ``detour:tracking`` with its detour rule;
     ``resolve:runs/ppo`` resolves a trained policy's actions."""
-    from .base import RandomPolicy, ZeroPolicy
+    from .named import make_named, shared_params
     from .resolve import ResolvingPolicy
-    from .tracking import TrackingAgent
 
     check_policy(name)
-    if name in _RESOLVED:
-        name = _RESOLVED[name] + "tracking"
     prefix = _prefix(name)
+    if prefix is not None and policy_path(name) == "tracking":  # resolve:tracking, ...
+        name = next(n for n, p in _RESOLVED.items() if p == prefix)
+    if name in NAMED_POLICIES:
+        return make_named(name, scenario, action_type, seed, control_dt)
     if prefix is not None:
-        inner = policy_path(name)
-        base = make_policy(inner, scenario, action_type, seed, control_dt)
+        base = make_policy(policy_path(name), scenario, action_type, seed, control_dt)
         kind = getattr(base, "action_type", None) or action_type
-        policy = ResolvingPolicy(None if inner == "tracking" else base, action_type=kind,
-                                 params=_shared_params(scenario) if kind == "wheel_torque"
+        policy = ResolvingPolicy(base, action_type=kind,
+                                 params=shared_params(scenario) if kind == "wheel_torque"
                                  else None, control_dt=control_dt, rule=_PREFIXES[prefix])
         policy.n_neighbours = getattr(base, "n_neighbours", None)
         policy.agents = getattr(base, "agents", None)
         policy.team_size = getattr(base, "team_size", None)
         return policy
-    if name == "tracking":
-        params = _shared_params(scenario) if action_type == "wheel_torque" else None
-        return TrackingAgent(action_type, params=params)
-    if name == "zero":
-        return ZeroPolicy()
-    if name == "random":
-        return RandomPolicy(seed)
     from .learned import load_policy
 
-    return load_policy(Path(name))
+    return load_policy(Path(name), control_dt=control_dt)

@@ -1,8 +1,14 @@
 """The algorithms of ``unicycle train``, by engine (no import of either engine here, so the CLI
 validates ``--engine``/``--algo`` before it imports one)."""
 
-SB3_ALGOS = ("ppo", "sac", "td3")
-"""Stable-Baselines3's (``--engine sb3``, the default; :mod:`unicycle_env.train.sb3`)."""
+SB3_ALGOS = ("ppo", "sac", "td3", "ppo-lagrangian")
+"""Stable-Baselines3's (``--engine sb3``, the default; :mod:`unicycle_env.train.sb3`), and
+PPO-Lagrangian on SB3's PPO (:mod:`unicycle_env.train.lagrangian`)."""
+
+
+def sb3_class_name(algo: str) -> str:
+    """The SB3 class an algorithm trains and saves (``ppo-lagrangian`` is a PPO model)."""
+    return "PPO" if algo == "ppo-lagrangian" else algo.upper()
 
 BENCHMARL_ALGOS = ("mappo", "ippo", "masac")
 """BenchMARL's (``--engine benchmarl``, the ``marl`` extra; :mod:`unicycle_env.train.marl`)."""

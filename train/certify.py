@@ -69,6 +69,7 @@ from typing import Any
 
 import numpy as np
 
+from unicycle_env.agents.registry import NAMED_POLICIES, check_policy, policy_path
 from unicycle_env.params import VehicleParams
 from unicycle_env.safety.avoidance import RULES, UNSAFE_RULES
 from unicycle_env.safety.base import make_filter
@@ -94,6 +95,7 @@ from .io import (
     atomic_write_json,
     atomic_write_text,
     claim_out,
+    policy_fingerprint,
     read_checkpoint,
     run_record,
     write_checkpoint,
@@ -412,9 +414,9 @@ class CertifyArgs:
     policy: str = dataclasses.field(default="tracking", metadata={
         "help": "nominal layer above the shield: tracking (law (10)), tracking-resolve or "
                 "tracking-detour (law (10) with the deadlock resolution of "
-                "unicycle_env.agents.resolve; the theorems hold for any nominal input within "
-                "mu_bar, so the claim must not change)",
-        "choices": ["tracking", "tracking-resolve", "tracking-detour"]})
+                "unicycle_env.agents.resolve), a trained run folder of any engine, or "
+                "resolve:RUN / detour:RUN; the theorems hold for any nominal input within "
+                "mu_bar, so the claim must not change"})
     plugin: str = plugin_field()
     ray: str | None = ray_field()
     workers: int | None = workers_field()
@@ -429,6 +431,7 @@ def claim(args: CertifyArgs) -> tuple[Path, dict]:
     options = {k: v for k, v in dataclasses.asdict(args).items()
                if k not in ("out", "quiet", "overwrite", *WHERE)}
     options["plugin_sha256"] = plugin_fingerprints(args.plugin)
+    options["policy_sha256"] = policy_fingerprint(policy_path(args.policy))
     return claim_out(args.out, command="certify", args=options, files=OUTPUTS,
                      overwrite=args.overwrite), options
 
@@ -546,7 +549,7 @@ def _units(args: CertifyArgs) -> list[tuple[str, int, int]]:
 def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float,
               progress: Progress | None, shield: str = "avoidance",
               policy: str = "tracking") -> dict:
-    from .evaluate import make_policy
+    from .evaluate import make_policy, policy_interface
     from .rollout import run_episodes
 
     # The crossing cases of one N share their seed, so the rules compare on the same episodes.
@@ -589,8 +592,10 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float,
     with warnings.catch_warnings():
         if rule in UNSAFE_RULES:  # measured on purpose: the report shows the failure
             warnings.filterwarnings("ignore", message=f"rule={rule!r} is unsafe")
-        rows, _ = run_episodes(family, make_policy(policy, family, control_dt=control_dt),
-                               shield=shield, episodes=episodes,
+        nominal = make_policy(policy, family, control_dt=control_dt)
+        action_type, n_neighbours = policy_interface(nominal, "acceleration")
+        rows, _ = run_episodes(family, nominal, action_type=action_type,
+                               n_neighbours=n_neighbours, shield=shield, episodes=episodes,
                                seed=unit_seed, batch=min(episodes, 256), control_dt=control_dt,
                                rule=rule, progress=count, on_step=on_step)
     # Per episode, every metric with its vehicles combined by the metric's rule (any violation,
@@ -622,6 +627,11 @@ def certify(args: CertifyArgs) -> dict:
     if args.outside_episodes < 0:
         raise ValueError(f"--outside-episodes must be >= 0, got {args.outside_episodes}")
     check_ray_options(args.ray, args.workers)
+    check_policy(args.policy)
+    inner = policy_path(args.policy)
+    if inner not in NAMED_POLICIES:  # a run folder: absolute (a Ray worker runs elsewhere)
+        args = dataclasses.replace(args, policy=args.policy[:len(args.policy) - len(inner)]
+                                   + str(Path(inner).resolve()))
     load_plugins([args.plugin])
     names = parse_shields(args.shield)
     args = dataclasses.replace(args, shield=",".join(names),
@@ -829,13 +839,20 @@ def _rule_table(units: list[dict]) -> list[dict]:
     return rows
 
 
+def _nominal(policy: str) -> str:
+    """The nominal layer a report names."""
+    if policy in ("tracking-resolve", "tracking-detour"):
+        return (f"{policy} (the deadlock resolution of unicycle_env.agents.resolve above law "
+                "(10))")
+    return f"{policy} (a trained policy)"
+
+
 def markdown(res: dict) -> str:
     i = res["inside"]
     lo, hi = i["violation_ci95"]
     lines = [
         f"# unicycle certify: filter {res.get('shield', 'avoidance')}", "",
-        *([f"Nominal layer: {res['policy']} (the deadlock resolution of "
-           "unicycle_env.agents.resolve above law (10)).", ""]
+        *([f"Nominal layer: {_nominal(res['policy'])}.", ""]
           if res.get("policy", "tracking") != "tracking" else []),
         f"Inside the assumptions: {i['episodes']} episodes over {i['vehicle_types']} certified "
         f"vehicle types ({i['rejected_types']} draws redrawn: uncertified or no room); the shield "

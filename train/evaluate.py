@@ -226,14 +226,16 @@ def check_video(video: int | None, episodes: int) -> None:
 
 def make_policy(name: str, scenario: ScenarioFamily, action_type: str = "acceleration",
                 seed: int = 0, control_dt: float = 0.02) -> Policy:
-    """:func:`unicycle_env.agents.registry.make_policy`, with torch limited to one thread for a
-    BenchMARL actor: a small network called once per control period, where torch's thread pool costs
-    more than it gives (8.3 ms a call with 2 threads, 1.0 ms with 1, measured here). The
-    commands own their process, so they set it; library users keep theirs."""
-    from unicycle_env.agents.learned import BenchMARLPolicy
+    """:func:`unicycle_env.agents.registry.make_policy`, with torch limited to one thread once a
+    learned policy of any engine is loaded (an SB3 model, a BenchMARL actor, either under the
+    resolution or a residual): a small network called once per control period, where torch's
+    thread pool costs more than it gives (a BenchMARL actor: 8.3 ms a call with 2 threads, 1.0 ms
+    with 1; an SB3 PPO's evaluation 2,452 µs a step against 760, measured here). The commands
+    own their process, so they set it; library users keep theirs."""
+    import sys
 
     policy = registry.make_policy(name, scenario, action_type, seed, control_dt)
-    if isinstance(policy, BenchMARLPolicy):
+    if "torch" in sys.modules:  # only a learned policy imports it
         import torch
 
         torch.set_num_threads(1)

@@ -30,7 +30,8 @@ if TYPE_CHECKING:
 
 __all__ = ["DPI", "MIN_FONT", "MAX_WIDTH", "pyplot", "save_png", "readable", "wrap",
            "legend_below",
-           "trajectory_panels", "trajectory_figure", "world_legend", "learning_curves"]
+           "trajectory_panels", "trajectory_figure", "world_legend", "learning_curves",
+           "training_curves"]
 
 DPI = 150
 """Dots per inch of the PNG figures [1/in]."""
@@ -227,9 +228,11 @@ def trajectory_panels(rec: Recording, path: Path, title: str | None = None) -> N
     save_png(trajectory_figure(rec, title), path)
 
 
-def learning_curves(curves: dict, path: Path, title: str | None = None) -> None:
-    """Mean episode return [-] against frames (world steps, millions) of one or more training
-    runs (``{label: {"frames": [...], "episode_return": [...]}}``, a run's ``curve.json``)."""
+def learning_curves(curves: dict, path: Path, title: str | None = None,
+                    xlabel: str = "frames [millions of world steps]") -> None:
+    """Mean episode return [-] against frames (world steps, millions; ``xlabel`` names another
+    unit, such as an SB3 run's timesteps) of one or more training runs (``{label: {"frames":
+    [...], "episode_return": [...]}}``, a run's ``curve.json``)."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.0, 3.6))
     for label, curve in curves.items():
@@ -240,4 +243,41 @@ def learning_curves(curves: dict, path: Path, title: str | None = None) -> None:
     ax.legend(title="algorithm" if len(curves) > 1 else None)
     if title:
         ax.set_title(title, fontsize=10)
+    save_png(fig, path)
+
+
+def training_curves(curve: dict, path: Path, title: str | None = None,
+                    window: int = 1) -> None:
+    """The learning curve of an SB3 run (its ``curve.json``) in three panels against timesteps
+    (millions of agent steps): the mean episode return of the last 100 episodes (the training
+    reward), the rollout's mean tracking error [m], and its shield intervention and cost rates
+    [%]; each drawn thin as recorded and, with ``window`` > 1, thick as a running mean over
+    ``window`` points. A rollout sees every world at one stretch of its episode, so its means
+    rise and fall with the episodes' phase (periodically, with one episode's length, however
+    the worlds are staggered): a window of one episode's rollouts shows the trend. With
+    ``--stagger`` the first episodes are cut short at random, so the return starts high and
+    falls while the episodes reach their full length: read the tracking error."""
+    import numpy as np
+
+    plt = pyplot()
+    x = np.array(curve["frames"], dtype=float) / 1e6
+    series = [("mean episode return", [("return", curve["episode_return"])]),
+              ("tracking error [m]", [("tracking error", curve["tracking_error"])]),
+              ("share of steps [%]", [("intervention", [100 * v for v in curve["shield_active"]]),
+                                      ("cost", [100 * v for v in curve["cost"]])])]
+    fig, axes = plt.subplots(1, 3, figsize=(MAX_WIDTH, 3.4))
+    w = max(1, min(int(window), len(x)))
+    for ax, (ylabel, lines) in zip(axes, series, strict=True):
+        for label, y in lines:
+            y = np.asarray(y, dtype=float)
+            base = ax.plot(x, y, lw=0.8, alpha=0.45 if w > 1 else 1.0, label=label)[0]
+            if w > 1:
+                smooth = np.convolve(y, np.ones(w) / w, mode="valid")
+                ax.plot(x[w - 1:], smooth, lw=2.0, color=base.get_color())
+        ax.set_ylabel(ylabel)
+        ax.set_xlabel("timesteps [millions]")
+        ax.grid(alpha=0.3)
+    axes[2].legend()
+    if title:
+        fig.suptitle(title, fontsize=10)
     save_png(fig, path)

@@ -54,6 +54,10 @@ The built-in metrics, per episode and vehicle (true positions, for measurement o
 * ``success``: no collision, no violation and no deadlock.
 * ``return``: the sum of the reward terms over the episode.
 * ``steps``: control periods the episode ran (the same for every vehicle of a world).
+* ``episode_cost``: control periods with the step's ``cost`` flag (inside an avoidance radius
+  r; also on contact in the envs' ``constrained=True`` configuration) over the episode — the
+  undiscounted cost return J_c a constrained learner bounds; ``cost_rate``: its share of the
+  steps.
 * ``time_to_arrival`` [s]: when the vehicle arrived — the start of the stretch of time, lasting
   until the episode's end, over which ‖z − z^d‖ stayed below :data:`ARRIVAL_TOLERANCE` (the
   initial state counts, so a vehicle started at its set-point arrives at 0), provided that
@@ -675,6 +679,28 @@ def _tracking_errors(w: World) -> np.ndarray:
     return np.linalg.norm(w.front_points() - w.references()[0], axis=-1)
 
 
+class CostRate(InterventionRate):
+    name, label, percent, table, depends = "cost_rate", "cost rate", True, False, ("steps",)
+    doc = ("share of the vehicle's control periods with the safety cost flag (inside an "
+           "avoidance radius r; also on contact in the envs' constrained configuration)")
+    field = "cost"  # (the share of steps with the flag, as InterventionRate's)
+
+
+class EpisodeCost(Metric):
+    name, label, table = "episode_cost", "episode cost", False
+    doc = ("control periods with the safety cost flag over the episode (the undiscounted cost "
+           "return J_c of constrained RL, per vehicle)")
+
+    def start(self, w: World) -> dict:
+        return {"n": np.zeros((w.B, w.N))}
+
+    def update(self, s: dict, out: StepOutput, w: World, live: np.ndarray) -> None:
+        s["n"] += out["cost"] & live
+
+    def value(self, s: dict, deps: dict[str, np.ndarray]) -> np.ndarray:
+        return s["n"]
+
+
 class UncertifiedTime(InterventionRate):
     name, label, percent, table, depends = ("uncertified_time", "outside the certificate",
                                             True, False, ("steps",))
@@ -831,6 +857,8 @@ for _cls in (Collision, Violation, MinMargin, TrackingRMSE, InterventionRate, Pe
     _REGISTRY[_cls.name] = _cls()
 for _goal_cls in (Safe, Certified, Reached, GoalSuccess):  # GCBF+'s per-agent rates
     _REGISTRY[_goal_cls.name] = _goal_cls()
+for _cost_cls in (EpisodeCost, CostRate):  # constrained RL's
+    _REGISTRY[_cost_cls.name] = _cost_cls()
 _order(_REGISTRY.values())
 BUILTIN = tuple(_REGISTRY)
 """The names of the built-in metrics (in the order of the rows' columns)."""

@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from unicycle_env.envs.vector import TrackingVectorEnv
 
@@ -37,9 +38,8 @@ if TYPE_CHECKING:
 
     from .progress import Progress
 
-__all__ = ["ALGOS", "DEFAULTS", "SB3VecEnv", "resolve_hyperparameters", "build_model",
-           "normalization_state", "CheckpointCallback",
-           "ProgressCallback"]
+__all__ = ["ALGOS", "DEFAULTS", "SB3VecEnv", "ResidualVecEnv", "resolve_hyperparameters",
+           "build_model", "normalization_state", "CheckpointCallback", "ProgressCallback"]
 
 ALGOS = SB3_ALGOS
 
@@ -52,17 +52,22 @@ DEFAULTS: dict[str, dict[str, Any]] = {
             "learning_starts": 1000, "tau": 0.005, "gamma": 0.99, "train_freq": 1,
             "gradient_steps": 1, "ent_coef": "auto", "net_arch": [256, 256],
             "normalize_obs": True, "normalize_reward": False},
+    "ppo-lagrangian": {},  # PPO's, and the multiplier's (below)
     "td3": {"learning_rate": 1e-3, "buffer_size": 200_000, "batch_size": 256,
             "learning_starts": 1000, "tau": 0.005, "gamma": 0.99, "train_freq": 1,
             "gradient_steps": 1, "policy_delay": 2, "target_policy_noise": 0.2,
             "target_noise_clip": 0.5, "action_noise": 0.1, "net_arch": [256, 256],
             "normalize_obs": True, "normalize_reward": False},
 }
+DEFAULTS["ppo-lagrangian"] = {**DEFAULTS["ppo"], "cost_limit": 0.0, "lagrangian_lr": 0.005,
+                              "lambda_init": 0.0, "lambda_max": 100.0}
 """Per-algorithm defaults. Keys are SB3 constructor arguments except: ``net_arch`` (hidden
 layer sizes of actor and critic), ``log_std_init`` (PPO's initial log standard deviation),
 ``action_noise`` (TD3's Gaussian exploration noise, standard deviation in action units),
 ``normalize_obs`` / ``normalize_reward`` (SB3 ``VecNormalize``; observations clipped at 10
-standard deviations). n_steps and train_freq count steps per sub-env."""
+standard deviations), and ``ppo-lagrangian``'s ``cost_limit``, ``lagrangian_lr``,
+``lambda_init``, ``lambda_max`` (:mod:`unicycle_env.train.lagrangian`). n_steps and train_freq
+count steps per sub-env."""
 
 _POLICY_KEYS = ("net_arch", "log_std_init")
 _ENV_KEYS = ("normalize_obs", "normalize_reward")
@@ -119,23 +124,75 @@ _STAT_KEYS = ("cost", "shield_active", "tracking_error")  # the infos pop_stats 
 
 
 class SB3VecEnv(VecEnv):
-    """A :class:`TrackingVectorEnv` as an SB3 ``VecEnv`` with same-step autoreset (see the
-    module docstring). Also accumulates the shield's intervention and the safety cost for the
+    """One or several :class:`TrackingVectorEnv` as an SB3 ``VecEnv`` with same-step autoreset
+    (see the module docstring). Several (a task mix: ``unicycle train --env crossing,swap``)
+    are concatenated, sub-env by sub-env in the given order, and must share their observation
+    size (their vehicles per world may differ); the observation space spans them all. Every
+    step's infos hold the sub-env's safety ``cost`` (1 inside an avoidance radius r, else 0;
+    also on contact with ``constrained=True``), what a constrained
+    learner reads. Also accumulates the shield's intervention and the safety cost for the
     training logs (:meth:`pop_stats`)."""
 
-    def __init__(self, venv: TrackingVectorEnv) -> None:
-        self.venv = venv
-        super().__init__(venv.num_envs, venv.single_observation_space,
-                        venv.single_action_space)
+    def __init__(self, venv: TrackingVectorEnv | Sequence[TrackingVectorEnv], *,
+                 stagger: bool = False) -> None:
+        import gymnasium as gym
+
+        self.stagger = bool(stagger)
+        parts = [venv] if isinstance(venv, TrackingVectorEnv) else list(venv)
+        if not parts:
+            raise ValueError("SB3VecEnv needs at least one TrackingVectorEnv")
+        first = parts[0]
+        for other in parts[1:]:
+            if other.single_observation_space.shape != first.single_observation_space.shape:
+                raise ValueError("the tasks of a mix must have the same observation size (the "
+                                 "same n_neighbours): got "
+                                 f"{first.single_observation_space.shape} and "
+                                 f"{other.single_observation_space.shape}")
+        self.parts = parts
+        self.venv = first
+        space = first.single_observation_space
+        if len(parts) > 1:
+            low = np.min([p.single_observation_space.low for p in parts], axis=0)
+            high = np.max([p.single_observation_space.high for p in parts], axis=0)
+            space = gym.spaces.Box(low, high, dtype=np.float32)
+        self._sizes = [p.num_envs for p in parts]
+        super().__init__(sum(self._sizes), space, first.single_action_space)
         self._actions: np.ndarray | None = None
         self._stats = np.zeros(4)  # steps, cost, shield active, tracking error
 
+    @property
+    def rng_state(self) -> list:
+        """The generator states of every world of every part (what a checkpoint saves)."""
+        return [st for p in self.parts for st in p.rng_state]
+
+    @rng_state.setter
+    def rng_state(self, states: Sequence) -> None:
+        states = list(states)
+        worlds = [p.n_worlds for p in self.parts]
+        if len(states) != sum(worlds):
+            raise ValueError(f"rng_state must be a list of {sum(worlds)} generator states (one "
+                             f"per world), got {len(states)}")
+        at = 0
+        for p, n in zip(self.parts, worlds, strict=True):
+            p.rng_state, at = states[at:at + n], at + n
+
     def reset(self) -> np.ndarray:
-        """Reset every world (with the seeds of SB3's ``seed()``, if set); the observations."""
-        obs, _ = self.venv.reset(seed=self._seeds[0])
+        """Reset every world (with the seeds of SB3's ``seed()``, if set: world b of the mix
+        gets seed + b); the observations. With ``stagger`` each world's first episode starts
+        as if a uniform share of its time limit had run (drawn from a generator of the same
+        seed), so the episodes of the worlds are out of phase from the start and every rollout
+        sees all phases of an episode (otherwise all worlds start, and every ``max_episode_steps``
+        restart, together, and each PPO update sees one phase only)."""
+        seed, obs, at = self._seeds[0], [], 0
+        rng = np.random.default_rng(None if seed is None else [seed, 1])
+        for p in self.parts:
+            obs.append(p.reset(seed=None if seed is None else seed + at)[0])
+            if self.stagger and p.max_episode_steps is not None:
+                p.set_elapsed_steps(rng.integers(0, p.max_episode_steps, p.n_worlds))
+            at += p.n_worlds
         self._reset_seeds()
         self._reset_options()
-        return obs
+        return np.concatenate(obs)
 
     def step_async(self, actions: np.ndarray) -> None:
         """Take the actions of the next :meth:`step_wait`."""
@@ -143,21 +200,33 @@ class SB3VecEnv(VecEnv):
 
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
         """Step every world; ended sub-envs reset at once (SB3's ``terminal_observation``)."""
-        v = self.venv
         assert self._actions is not None  # (step_async first)
-        obs, reward, term, trunc, raw = v.advance(self._actions, _STAT_KEYS)
+        cuts = np.cumsum(self._sizes)[:-1]
+        results = [self._step_part(p, a) for p, a in
+                   zip(self.parts, np.split(np.asarray(self._actions), cuts), strict=True)]
+        obs, reward, done, cost = (np.concatenate([r[k] for r in results]) for k in range(4))
+        infos: list[dict] = [{"cost": c} for c in cost.tolist()]
+        at = 0
+        for r, n in zip(results, self._sizes, strict=True):
+            for i, info in r[4].items():
+                infos[at + i].update(info)
+            at += n
+        return obs, reward.astype(np.float32), done, infos
+
+    def _step_part(self, v: TrackingVectorEnv, actions: np.ndarray) -> tuple:
+        obs, reward, term, trunc, raw = v.advance(actions, _STAT_KEYS)
         self._stats += (len(reward), raw["cost"].sum(), raw["shield_active"].sum(),
                         raw["tracking_error"].sum())
         done = term | trunc
-        infos: list[dict] = [{} for _ in range(self.num_envs)]
+        ended: dict[int, dict] = {}
         if done.any():
             for i in np.flatnonzero(done):
-                infos[i]["terminal_observation"] = obs[i]
-                infos[i]["TimeLimit.truncated"] = bool(trunc[i] and not term[i])
+                ended[int(i)] = {"terminal_observation": obs[i],
+                                 "TimeLimit.truncated": bool(trunc[i] and not term[i])}
             worlds = np.flatnonzero(done.reshape(v.n_worlds, v.n_learners).any(axis=1))
             v.reset_worlds(worlds)
             obs = v.observe()
-        return obs, reward.astype(np.float32), done, infos
+        return obs, reward, done, raw["cost"].astype(np.float64), ended
 
     def pop_stats(self) -> dict[str, float]:
         """Means since the last call: ``cost`` rate, ``shield_active`` rate, ``tracking_error``
@@ -169,8 +238,9 @@ class SB3VecEnv(VecEnv):
         return {"cost": cost / n, "shield_active": active / n, "tracking_error": err / n}
 
     def close(self) -> None:
-        """Close the vector env."""
-        self.venv.close()
+        """Close the vector envs."""
+        for p in self.parts:
+            p.close()
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         """The vector env's attribute, once per sub-env asked for."""
@@ -197,12 +267,81 @@ class SB3VecEnv(VecEnv):
         return [indices] if isinstance(indices, int) else list(indices)
 
 
+class ResidualVecEnv(VecEnvWrapper):
+    """The SB3 env of a residual run (:mod:`unicycle_env.agents.residual`): the learner's
+    action is a bounded correction of ``base``'s, and its observation the row with the base
+    action appended. Wraps :class:`SB3VecEnv` (before ``VecMonitor``/``VecNormalize``).
+
+    The base runs here, once per step on every sub-env, with its state carried across steps
+    (SB3's recurrent convention: ``episode_start`` on the first step of each episode), so a
+    recurrent base such as the deadlock resolution meets the same stream of observations as
+    in evaluation (:class:`~unicycle_env.agents.residual.ResidualPolicy`). A terminal
+    observation gets the base action of its own step (the value function bootstraps on it)."""
+
+    def __init__(self, venv: VecEnv, base: Any, scale: float, fade: float = 0.0) -> None:
+        import gymnasium as gym
+
+        from unicycle_env.agents.residual import check_fade, check_scale
+
+        space = venv.observation_space
+        low = np.concatenate([space.low, [-1.0, -1.0]]).astype(np.float32)  # type: ignore[attr-defined, unused-ignore]  # (a Box)
+        high = np.concatenate([space.high, [1.0, 1.0]]).astype(np.float32)  # type: ignore[attr-defined, unused-ignore]  # (a Box)
+        super().__init__(venv, observation_space=gym.spaces.Box(low, high, dtype=np.float32))
+        self.base, self.scale, self.fade = base, check_scale(scale), check_fade(fade)
+        self._state: Any = None
+        self._obs: np.ndarray | None = None
+        self._base_action = np.zeros((self.num_envs, 2), dtype=np.float32)
+
+    def _observe(self, obs: np.ndarray, start: np.ndarray) -> np.ndarray:
+        from unicycle_env.agents.residual import residual_input
+
+        action, self._state = self.base.predict(obs, state=self._state, episode_start=start,
+                                                deterministic=True)
+        self._base_action = np.asarray(action, dtype=np.float32).reshape(self.num_envs, 2)
+        self._obs = obs
+        return residual_input(obs, self._base_action)
+
+    def reset(self) -> np.ndarray:
+        """Reset the worlds and the base's state; the observations with the base actions."""
+        self._state = None
+        return self._observe(self.venv.reset(), np.ones(self.num_envs, dtype=bool))  # type: ignore[arg-type, unused-ignore]  # (a Box: arrays)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        """Step with the base actions corrected by ``actions`` (the residual action)."""
+        from unicycle_env.agents.residual import residual_action
+
+        self.venv.step_async(residual_action(self._base_action, actions, self.scale, self._obs,
+                                             self.fade))
+
+    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+        """The step's results, observations (terminal ones too) with the base actions."""
+        from unicycle_env.agents.residual import residual_input
+
+        obs, reward, done, infos = self.venv.step_wait()
+        obs = np.asarray(obs)
+        ended = np.flatnonzero(done)
+        if ended.size:  # the base at each terminal observation, from the state before resets
+            last = obs.copy()
+            for i in ended:
+                last[i] = infos[i]["terminal_observation"]
+            action, _ = self.base.predict(last, state=self._state,
+                                          episode_start=np.zeros(self.num_envs, dtype=bool),
+                                          deterministic=True)
+            action = np.asarray(action, dtype=np.float32).reshape(self.num_envs, 2)
+            for i in ended:
+                infos[i]["terminal_observation"] = residual_input(last[i], action[i])
+        return self._observe(obs, done), reward, done, infos
+
+
 def build_model(algo: str, env: VecEnv, hp: dict, seed: int,
                 tensorboard_log: str | None) -> BaseAlgorithm:
     """An SB3 model of ``algo`` on ``env`` (already normalised if asked) from resolved ``hp``."""
     import stable_baselines3 as sb3
 
-    kwargs = {k: v for k, v in hp.items() if k not in _POLICY_KEYS + _ENV_KEYS
+    from .algos import sb3_class_name
+    from .lagrangian import LAGRANGIAN_KEYS
+
+    kwargs = {k: v for k, v in hp.items() if k not in _POLICY_KEYS + _ENV_KEYS + LAGRANGIAN_KEYS
               and k != "action_noise"}
     policy_kwargs = {"net_arch": list(hp["net_arch"])}
     if "log_std_init" in hp:
@@ -212,7 +351,7 @@ def build_model(algo: str, env: VecEnv, hp: dict, seed: int,
 
         dim = env.action_space.shape[0]  # type: ignore[index, unused-ignore]  # (a Box)
         kwargs["action_noise"] = NormalActionNoise(np.zeros(dim), hp["action_noise"] * np.ones(dim))
-    cls = getattr(sb3, algo.upper())
+    cls = getattr(sb3, sb3_class_name(algo))
     try:
         return cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0,
                    policy_kwargs=policy_kwargs, tensorboard_log=tensorboard_log, **kwargs)
@@ -290,13 +429,16 @@ def check_checkpoint(folder: Path, entry: dict, run: str) -> None:
 class CheckpointCallback(BaseCallback):
     """Saves a checkpoint every ``every`` steps at the start of a rollout (after the previous
     one was trained on, so nothing counted is lost): the model, the normalisation, the replay
-    buffer of off-policy algorithms, and the env RNG; ``checkpoints/latest.json`` points at it,
+    buffer of off-policy algorithms, the env RNG and ``extra()``'s entries (PPO-Lagrangian's
+    multiplier); ``checkpoints/latest.json`` points at it,
     with the ``run`` it belongs to (:func:`run_identity`) and the sha256 of each file
     (:func:`check_checkpoint` reads them back). Keeps the last ``keep`` checkpoints."""
 
     def __init__(self, folder: Path, every: int, venv: SB3VecEnv,
-                 normalizer: VecNormalize | None = None, keep: int = 3, run: str = "") -> None:
+                 normalizer: VecNormalize | None = None, keep: int = 3, run: str = "",
+                 extra: Callable[[], dict] | None = None) -> None:
         super().__init__()
+        self.extra = extra  # more of the run's state for the entry (PPO-Lagrangian's λ)
         self.folder, self.every, self.keep = Path(folder), int(every), int(keep)
         self.run = run
         self.env, self.normalizer = venv, normalizer
@@ -327,7 +469,7 @@ class CheckpointCallback(BaseCallback):
         self.model.save(tmp)
         tmp.replace(model_path)
         entry: dict[str, Any] = {"timesteps": n, "model": model_path.name,
-                                 "env_rng": self.env.venv.rng_state}
+                                 "env_rng": self.env.rng_state}
         if self.normalizer is not None:
             norm = self.folder / f"normalization_{n}.json"
             atomic_write_json(norm, normalization_state(self.normalizer))
@@ -338,6 +480,8 @@ class CheckpointCallback(BaseCallback):
             self.model.save_replay_buffer(tmp_rb)  # type: ignore[attr-defined, unused-ignore]  # (off-policy)
             tmp_rb.replace(rb)
             entry["replay_buffer"] = rb.name
+        if self.extra is not None:
+            entry.update(self.extra())
         entry["run"] = self.run
         entry["file_sha256"] = {k: _file_sha256(self.folder / entry[k]) for k in CHECKPOINT_FILES
                            if k in entry}
@@ -368,6 +512,11 @@ class ProgressCallback(BaseCallback):
         self.logged = time.monotonic()
         self.start: int | None = None
         self.bar: Progress | None = None
+        self.curve: dict[str, list] = {"frames": [], "episode_return": [],
+                                       "tracking_error": [], "cost": [], "shield_active": []}
+        """The learning curve, one point per rollout after the first ended episode:
+        timesteps, mean return of the last 100 episodes (SB3's), and the rollout's tracking
+        error [m], cost rate and shield intervention rate (a run's ``curve.json``)."""
 
     def _on_training_start(self) -> None:
         from .progress import Progress
@@ -387,8 +536,16 @@ class ProgressCallback(BaseCallback):
         now = time.monotonic()
         if now - self.logged >= 1.0:
             self.logged = now
-            for key, value in self.env.pop_stats().items():
+            stats = self.env.pop_stats()
+            for key, value in stats.items():
                 self.logger.record(f"rollout/{key}", value)
+            buf = self.model.ep_info_buffer
+            if buf and stats:
+                c = self.curve
+                c["frames"].append(int(self.model.num_timesteps))
+                c["episode_return"].append(float(np.mean([e["r"] for e in buf])))
+                for key in ("tracking_error", "cost", "shield_active"):
+                    c[key].append(float(stats[key]))
 
     def _on_step(self) -> bool:
         assert self.bar is not None  # (made when training starts)

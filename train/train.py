@@ -71,7 +71,7 @@ from ._args import (
     parse_into,
     run_cli,
 )
-from .algos import BENCHMARL_ALGOS, ENGINES, SB3_ALGOS, check_engine
+from .algos import BENCHMARL_ALGOS, ENGINES, SB3_ALGOS, check_engine, sb3_class_name
 from .io import (
     atomic_write_bytes,
     atomic_write_json,
@@ -109,6 +109,9 @@ MARL_OUTPUTS = ("policy.pt", "curve.json", "curve.png", "benchmarl/*/config.pkl"
 ``benchmarl/``)."""
 
 ENV_ID = "unicycle_env/Tracking-v0"
+RESIDUAL_BASES = ("tracking", "tracking-resolve", "tracking-detour")
+"""The base policies of ``--residual``: law (10), with the tangential or the detour rule of
+:mod:`unicycle_env.agents.resolve`."""
 
 
 @dataclasses.dataclass
@@ -160,6 +163,23 @@ class TrainArgs:
         "help": "training reward: a terminating episode (contact, arena, over-speed) also pays "
                 "the tracking penalty of the steps left to --max-episode-steps (discounted by "
                 "the run's gamma), so a policy cannot shorten its penalty by leaving the arena"})
+    constrained: bool = dataclasses.field(default=False, metadata={
+        "help": "the envs' constrained-RL configuration: the safety cost apart from the reward "
+                "(in the step infos only) and a contact charged as cost instead of ending the "
+                "episode (always on with --algo ppo-lagrangian)"})
+    stagger: bool = dataclasses.field(default=False, metadata={
+        "help": "start each world's first episode at a random share of --max-episode-steps, so "
+                "that rollouts see every phase of an episode at once (otherwise all worlds "
+                "start and time out together)"})
+    residual: str | None = dataclasses.field(default=None, metadata={
+        "help": "learn a bounded correction on top of this base policy instead of an action "
+                "(unicycle_env.agents.residual): the policy's input is the observation with the "
+                "base action appended", "choices": list(RESIDUAL_BASES)})
+    residual_scale: float = dataclasses.field(default=0.5, metadata={
+        "help": "bound of the residual correction per action entry [-] (in (0, 2])"})
+    residual_fade: float = dataclasses.field(default=0.3, metadata={
+        "help": "the residual correction fades as (error/this)^2 within this distance of the "
+                "reference [m] (0: no fade), so law (10) alone holds a vehicle at its goal"})
     threads: int = dataclasses.field(default=1, metadata={
         "help": "torch threads of the training [-] (1: no oversubscription beside the "
                 "collector on small machines)", "min": 1})
@@ -192,10 +212,25 @@ def _read_config(path: str | None, algo: str) -> dict:
 
 
 def _scenario(env: str) -> str:
+    """The scenario ``--env`` names; several, comma-separated, make a task mix (one policy
+    trained on all of them, ``--n-envs`` worlds of each), each ``NAME`` or
+    ``NAME:KEY=VALUE[:KEY=VALUE...]`` with options of its own over the ``--option`` ones
+    (``crossing:n_agents=4,swap:n_agents=4,crossing:n_agents=8``)."""
     import gymnasium as gym
 
     import unicycle_env  # noqa: F401 - registers the id
 
+    if "," in env or ":" in env and not env.startswith("unicycle_env/"):
+        items = [n.strip() for n in env.split(",")]
+        if any(not n or n.startswith("unicycle_env/") for n in items) or \
+                len(set(items)) != len(items):
+            raise ValueError(f"--env with commas must list distinct scenarios (a task mix: "
+                             f"NAME or NAME:KEY=VALUE:...), got {env!r}")
+        for item in items:
+            name, *assignments = item.split(":")
+            _scenario(name)
+            parse_assignments(assignments, f"--env {item}")
+        return ",".join(items)
     if env.startswith("unicycle_env/"):
         if env not in gym.registry:
             raise ValueError(f"--env {env!r} is not registered; allowed ids: {ENV_ID}")
@@ -203,9 +238,20 @@ def _scenario(env: str) -> str:
     from unicycle_env.scenarios import SCENARIOS
 
     if env not in SCENARIOS:
-        raise ValueError(f"--env must be {ENV_ID} or a scenario ({', '.join(SCENARIOS)}), "
-                         f"got {env!r}")
+        raise ValueError(f"--env must be {ENV_ID}, a scenario ({', '.join(SCENARIOS)}) or "
+                         f"several, comma-separated, got {env!r}")
     return env
+
+
+def training_tasks(options: dict) -> list[tuple[str, dict]]:
+    """``(scenario name, its options)`` of each task of a run (one unless a mix): the run's
+    ``--option`` values under each task's own."""
+    tasks = []
+    for item in options["scenario"].split(","):
+        name, *assignments = item.split(":")
+        tasks.append((name, {**options["scenario_options"],
+                             **parse_assignments(assignments, f"--env {item}")}))
+    return tasks
 
 
 def make_training_env(options: dict, hp: dict,
@@ -219,17 +265,35 @@ def make_training_env(options: dict, hp: dict,
     from .sb3 import SB3VecEnv
 
     # The scenario is built first, so --option can only set the scenario's own options.
-    scenario = make_scenario(options["scenario"], **options["scenario_options"])
-    venv = TrackingVectorEnv(options["n_envs"], scenario, agents=options["agents"],
-                             shield=options["shield"], action_type=options["action_type"],
-                             n_neighbours=options["n_neighbours"],
-                             max_episode_steps=options["max_episode_steps"],
-                             termination_penalty=bool(options.get("termination_penalty",
-                                                                  False)),
-                             termination_discount=(float(hp["gamma"]) if options.get(
-                                 "termination_penalty") else 1.0))
-    sb = SB3VecEnv(venv)
-    env: VecEnv = VecMonitor(sb)
+    scenarios = [make_scenario(name, **opts) for name, opts in training_tasks(options)]
+    parts = [TrackingVectorEnv(options["n_envs"], scenario, agents=options["agents"],
+                               shield=options["shield"], action_type=options["action_type"],
+                               n_neighbours=options["n_neighbours"],
+                               max_episode_steps=options["max_episode_steps"],
+                               termination_penalty=bool(options.get("termination_penalty",
+                                                                    False)),
+                               termination_discount=(float(hp["gamma"]) if options.get(
+                                   "termination_penalty") else 1.0),
+                               constrained=bool(options.get("constrained", False)))
+             for scenario in scenarios]
+    sb = SB3VecEnv(parts[0] if len(parts) == 1 else parts,
+                   stagger=bool(options.get("stagger", False)))
+    inner: VecEnv = sb
+    if options.get("residual"):
+        from unicycle_env.agents.registry import make_policy
+
+        from .sb3 import ResidualVecEnv
+
+        base = make_policy(options["residual"], scenarios[0], options["action_type"],
+                           control_dt=parts[0].world.dt)
+        inner = ResidualVecEnv(sb, base, options["residual_scale"],
+                               options.get("residual_fade", 0.0))
+    env: VecEnv = VecMonitor(inner)
+    if options.get("algo") == "ppo-lagrangian":
+        from .lagrangian import LagrangeMultiplier, LagrangianVecEnv
+
+        env = LagrangianVecEnv(env, LagrangeMultiplier(hp["cost_limit"], hp["lagrangian_lr"],
+                                                       hp["lambda_init"], hp["lambda_max"]))
     normalizer = None
     if hp["normalize_obs"] or hp["normalize_reward"]:
         normalizer = env = VecNormalize(env, norm_obs=hp["normalize_obs"],
@@ -243,6 +307,8 @@ def _new_options(args: TrainArgs, scenario_options: dict) -> dict:
                if k not in ("resume", "quiet", "config", "overwrite", "threads")}
     if args.engine == "benchmarl":
         options["agents"] = "all"  # every vehicle learns
+    if args.algo == "ppo-lagrangian":
+        options["constrained"] = True  # the cost is the constraint's, not the reward's
     options.update(timesteps=50_000 if args.timesteps is None else args.timesteps,
                    scenario=_scenario(args.env),
                    scenario_options=scenario_options,
@@ -281,6 +347,13 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     check_minimums(args)
     if args.resume is None:
         check_engine(args.engine, args.algo)
+        if args.residual is not None:
+            from unicycle_env.agents.residual import check_fade, check_scale
+
+            check_scale(args.residual_scale)
+            check_fade(args.residual_fade)
+            if args.engine != "sb3":
+                raise ValueError("--residual trains an SB3 policy (--engine sb3)")
         if args.engine == "benchmarl" and "agents" in given and args.agents != "all":
             raise ValueError("--engine benchmarl trains every vehicle: --agents all (or leave "
                              "--agents out)")
@@ -354,7 +427,12 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     ckpt_dir = out / "checkpoints"
     import stable_baselines3 as sb3
 
-    cls = getattr(sb3, options["algo"].upper())
+    cls = getattr(sb3, sb3_class_name(options["algo"]))
+    from stable_baselines3.common.vec_env import unwrap_vec_wrapper
+
+    from .lagrangian import LagrangianCallback, LagrangianVecEnv
+
+    lagrangian = unwrap_vec_wrapper(env, LagrangianVecEnv)
     if args.resume is not None and (ckpt_dir / "latest.json").exists():
         entry = read_json(ckpt_dir / "latest.json", "the checkpoint index",
                           ("timesteps", "model", "env_rng"))
@@ -365,9 +443,11 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
                                                         "normalisation statistics"))
         if "replay_buffer" in entry:
             model.load_replay_buffer(ckpt_dir / entry["replay_buffer"])
+        if lagrangian is not None and "lagrangian" in entry:
+            lagrangian.multiplier.value = float(entry["lagrangian"]["lambda"])
         # load() re-seeds the env; keep the saved generator so episodes continue from it.
         sb._reset_seeds()
-        sb.venv.rng_state = entry["env_rng"]
+        sb.rng_state = entry["env_rng"]
         reset = False
         if options["timesteps"] != saved["options"]["timesteps"]:
             atomic_write_json(out / "args.json", {**saved, "options": options})
@@ -391,12 +471,17 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     label = (f"train {options['algo']} {options['scenario']} agents={options['agents']} "
              f"shield={options['shield']}")
     ckpt = CheckpointCallback(ckpt_dir, options["checkpoint_every"], sb, normalizer,
-                              run=run_identity(options, hp))
+                              run=run_identity(options, hp),
+                              extra=None if lagrangian is None else
+                              lambda: {"lagrangian": {"lambda": lagrangian.multiplier.value}})
     progress = ProgressCallback(total, sb, label, enabled=not args.quiet)
+    callbacks: list = [ckpt, progress]
+    if lagrangian is not None:
+        callbacks.append(LagrangianCallback(lagrangian, options["max_episode_steps"]))
     t0 = time.perf_counter()
     start = 0 if reset else model.num_timesteps
     if remaining > 0:
-        model.learn(remaining, callback=[ckpt, progress], reset_num_timesteps=reset,
+        model.learn(remaining, callback=callbacks, reset_num_timesteps=reset,
                     tb_log_name="run")
     wall = time.perf_counter() - t0
     buf = io.BytesIO()
@@ -404,6 +489,8 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     atomic_write_bytes(out / "model.zip", buf.getvalue())
     if normalizer is not None:
         atomic_write_json(out / "normalization.json", normalization_state(normalizer))
+    _write_curve(out, progress.curve, start, options["algo"],
+                 options["max_episode_steps"] * env.num_envs)
     returns = [float(e["r"]) for e in model.ep_info_buffer]
     run = {"algo": options["algo"], "env": options["env"], "scenario": options["scenario"],
            "scenario_options": options["scenario_options"], "agents": options["agents"],
@@ -415,9 +502,37 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
            "fps": (model.num_timesteps - start) / max(wall, 1e-9),
            "normalized": normalizer is not None,
            "mean_episode_return_last_100": (sum(returns) / len(returns)) if returns else None}
+    if options.get("constrained"):
+        run["constrained"] = True
+    if lagrangian is not None:
+        run["lagrangian"] = {"lambda": lagrangian.multiplier.value,
+                             "cost_limit": hp["cost_limit"]}
+    if options.get("residual"):
+        run["residual"] = {"base": options["residual"], "scale": options["residual_scale"],
+                           "fade": options["residual_fade"],
+                           "control_dt": sb.venv.world.dt}
     atomic_write_json(out / "run.json", run)
     env.close()
     return run
+
+
+def _write_curve(out: Path, curve: dict, start: int, algo: str, episode: int) -> None:
+    """``curve.json`` (this session's points after those of the sessions before ``start``,
+    when resumed) and ``curve.png`` (smoothed over ``episode`` timesteps: one episode of every
+    sub-env)."""
+    old = read_json(out / "curve.json", "the learning curve") \
+        if (out / "curve.json").exists() else None
+    if old is not None:
+        keep = [i for i, f in enumerate(old["frames"]) if f <= start]
+        curve = {k: [old[k][i] for i in keep] + list(v) for k, v in curve.items() if k in old}
+    atomic_write_json(out / "curve.json", curve)
+    if curve["frames"]:
+        from .figures import training_curves
+
+        frames = curve["frames"]
+        step = (frames[-1] - frames[0]) / (len(frames) - 1) if len(frames) > 1 else episode
+        training_curves(curve, out / "curve.png", title=f"unicycle train --algo {algo}",
+                        window=max(1, round(episode / max(step, 1))))
 
 
 def _tensorboard_dir(out: Path) -> str | None:

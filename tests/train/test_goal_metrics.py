@@ -25,7 +25,8 @@ COLUMNS = ",".join(KEYS)
 # --- the definitions ---------------------------------------------------------------------------
 
 def test_the_four_rates_are_registered_built_ins():
-    assert mt.BUILTIN[-4:] == GOALS == mt.GOAL_COLUMNS
+    at = mt.BUILTIN.index(GOALS[0])  # four consecutive built-ins (constrained RL's follow)
+    assert mt.BUILTIN[at:at + 4] == GOALS == mt.GOAL_COLUMNS
     for name, key in zip(GOALS, KEYS, strict=True):
         m = mt.get_metric(name)
         assert (m.key, m.kind, m.vehicles, m.dtype, m.percent, m.table) == (

@@ -30,7 +30,8 @@ copy of the code they replaced)."""
 ARRIVAL = ("time_to_arrival", "arrival", "makespan", "path_length_ratio")  # issue 14
 GOALS = ("safe", "certified", "reached", "goal_success")  # issue 28: GCBF+'s per-agent rates
 BUILTIN = (FORMER + ("infeasible_rate", "uncertified_time", "unflagged_violation")  # issue 29
-           + ARRIVAL + GOALS)  # infeasible_rate: CBF-QP filter (issue 13)
+           + ARRIVAL + GOALS  # infeasible_rate: CBF-QP filter (issue 13)
+           + ("episode_cost", "cost_rate"))  # constrained RL (issue 30)
 
 CASES = {  # scenario, policy, run_episodes options: contacts, deadlocks, NaN, ego, torques
     "crossing_off": ("crossing", lambda: TrackingAgent(),

@@ -59,3 +59,19 @@ def check_options(options: object, allowed: tuple[str, ...] = (), where: str = "
         raise ValueError(f"unknown key(s) {', '.join(sorted(map(repr, unknown)))} in the "
                          f"options of {where}; allowed: {what}")
     return options
+
+
+def reward_options(constrained: object, reward_weights: object) -> dict:
+    """The :class:`~unicycle_env.world.World` keywords of an env's ``constrained`` option and
+    ``reward_weights``: with ``constrained=True`` (the constrained-RL configuration) the reward
+    leaves out the safety and contact terms (:func:`~unicycle_env.world.constrained_weights`)
+    and a contact is charged as cost instead of ending the episode (``contact_ends=False``);
+    ``TypeError`` for a ``constrained`` that is not a bool."""
+    from ..world import constrained_weights
+
+    if not isinstance(constrained, bool):
+        raise TypeError(f"constrained must be a bool, got {constrained!r}")
+    if not constrained:
+        return {"reward_weights": reward_weights}
+    return {"reward_weights": constrained_weights(reward_weights),  # type: ignore[arg-type]
+            "contact_ends": False}

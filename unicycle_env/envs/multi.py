@@ -20,7 +20,7 @@ from ..world import RewardWeights, World, scenario_flags, who_shields
 from ..world.columns import vehicle_infos, vehicle_steps
 from ..world.observations import ObservationLayout
 from ..world.shielding import Shielding
-from ._checks import ResetNeeded, check_count, check_options, check_seed
+from ._checks import ResetNeeded, check_count, check_options, check_seed, reward_options
 from .common import RenderingMixin, agent_mask, check_info_format, use_filter
 
 if TYPE_CHECKING:
@@ -60,7 +60,8 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
     names: the non-cooperative case), ``action_type``,
     ``n_neighbours``,
     ``control_dt`` [s], ``substeps``, ``rule``, ``reward_weights`` (a
-    :class:`~unicycle_env.world.RewardWeights` or a dict of some of its names), ``max_steps``,
+    :class:`~unicycle_env.world.RewardWeights` or a dict of some of its names),
+    ``constrained`` (as for ``TrackingEnv``), ``max_steps``,
     ``max_cycles`` (PettingZoo's name for ``max_steps``: every agent is truncated after that
     many parallel steps), ``render_mode``, ``info_format`` (``"flat"``, default, or
     ``"nested"``: see the Info section of ``TrackingEnv``). Unknown options raise
@@ -75,6 +76,7 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
                  action_type: str = "acceleration", n_neighbours: int = 4,
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  reward_weights: RewardWeights | Mapping[str, float] | None = None,
+                 constrained: bool = False,
                  max_steps: int | None = None, max_cycles: int | None = None,
                  render_mode: str | None = None, shield: ShieldSpec = False,
                  shielded_agents: str | Iterable[str] | None = None,
@@ -96,7 +98,7 @@ class MultiTrackingEnv(RenderingMixin, ParallelEnv):
         shielding = who_shields(flags, shield, np.ones(n, bool), mask)
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
                            shield=shielding.filter, shielded_agents=shielding.on, rule=rule,
-                           reward_weights=reward_weights)
+                           **reward_options(constrained, reward_weights))
         self.action_type = action_type
         torque = np.full(n, action_type == "wheel_torque")
         torque.flags.writeable = False

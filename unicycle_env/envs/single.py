@@ -17,7 +17,7 @@ from ..world import RewardWeights, World, scenario_flags, who_shields
 from ..world.columns import vehicle_infos, vehicle_steps
 from ..world.observations import ObservationLayout
 from ..world.shielding import Shielding
-from ._checks import ResetNeeded, check_options, check_seed
+from ._checks import ResetNeeded, check_options, check_seed, reward_options
 from .common import RenderingMixin, check_info_format, use_filter
 
 __all__ = ["TrackingEnv", "make_tracking_env"]
@@ -121,7 +121,9 @@ class TrackingEnv(RenderingMixin, gym.Env):
     :data:`~unicycle_env.world.MAX_SUBSTEPS`), ``rule`` (several-neighbour composition;
     ``"saturated_sum"`` is unsafe with several neighbours and warns),
     ``reward_weights`` (a :class:`~unicycle_env.world.RewardWeights` or a dict of some of its
-    names), ``render_mode``, ``info_format`` (``"flat"``, default, or ``"nested"``). Wrong
+    names), ``constrained`` (the constrained-RL configuration: the reward without the safety
+    and contact terms, a contact charged as ``info["cost"]`` instead of ending the episode;
+    default False), ``render_mode``, ``info_format`` (``"flat"``, default, or ``"nested"``). Wrong
     types raise ``TypeError``, wrong values ``ValueError``.
 
     ## Version History
@@ -144,6 +146,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
                  action_type: str = "acceleration", n_neighbours: int = 4,
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  reward_weights: RewardWeights | Mapping[str, float] | None = None,
+                 constrained: bool = False,
                  render_mode: str | None = None, shield: ShieldSpec = False,
                  info_format: str = "flat", **scenario_options: Any) -> None:
         self.info_format = check_info_format(info_format)
@@ -155,7 +158,7 @@ class TrackingEnv(RenderingMixin, gym.Env):
         shielding = who_shields(flags, shield, self._learners)
         self.world = World(self.scenario, 1, control_dt=control_dt, substeps=substeps,
                            shield=shielding.filter, shielded_agents=shielding.on, rule=rule,
-                           reward_weights=reward_weights)
+                           **reward_options(constrained, reward_weights))
         self.action_type = action_type
         self.layout = ObservationLayout(self.world, n_neighbours)
         self.observation_space = gym.spaces.Box(self.layout.low[0], self.layout.high[0],

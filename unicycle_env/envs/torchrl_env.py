@@ -64,7 +64,7 @@ class TorchRLTrackingEnv(EnvBase):
             never a way out.
         device: the torch device of the tensordicts (the physics runs on the CPU in numpy).
         Other keywords (``action_type``, ``n_neighbours``, ``control_dt``, ``substeps``,
-        ``rule``, ``reward_weights``) as for ``multi_v0.parallel_env``.
+        ``rule``, ``reward_weights``, ``constrained``) as for ``multi_v0.parallel_env``.
     """
 
     def __init__(self, num_envs: int = 1, scenario: str | ScenarioFamily = "crossing", *,

@@ -66,7 +66,7 @@ from ..scenarios.base import ScenarioFamily
 from ..world import RewardWeights, World, scenario_flags, who_shields
 from ..world.columns import StepOutput, info_arrays
 from ..world.observations import ObservationLayout
-from ._checks import check_count, check_options, check_seed
+from ._checks import check_count, check_options, check_seed, reward_options
 from .common import RenderingMixin
 
 __all__ = ["TrackingVectorEnv", "AGENT_MODES"]
@@ -95,7 +95,8 @@ class TrackingVectorEnv(VectorEnv):
             arena. Give the learner's discount as γ for the same incentive at a tenth of the
             size (long episodes). Needs ``max_episode_steps``.
 
-    The other arguments are those of :class:`~unicycle_env.envs.single.TrackingEnv`.
+    The other arguments are those of :class:`~unicycle_env.envs.single.TrackingEnv`
+    (``constrained`` included).
     Infos are dicts of arrays with Gymnasium's ``_key`` masks, the keys of
     :func:`~unicycle_env.world.columns.info_arrays` (those of the single env's infos: ``cost``,
     ``min_distance`` [m], ``tracking_error`` [m], ``shield_active``, ``wheel_torques`` [N m],
@@ -112,6 +113,7 @@ class TrackingVectorEnv(VectorEnv):
                  action_type: str = "acceleration", n_neighbours: int = 4,
                  control_dt: float = 0.02, substeps: int = 4, rule: str = "most_urgent",
                  reward_weights: RewardWeights | Mapping[str, float] | None = None,
+                 constrained: bool = False,
                  max_episode_steps: int | None = None,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
                  render_mode: str | None = None, termination_penalty: bool = False,
@@ -145,7 +147,7 @@ class TrackingVectorEnv(VectorEnv):
         self.world = World(self.scenario, self.n_worlds, control_dt=control_dt,
                            substeps=substeps, shield=shielding.filter,
                            shielded_agents=shielding.on, rule=rule,
-                           reward_weights=reward_weights)
+                           **reward_options(constrained, reward_weights))
         N = self.world.N
         self.agents = agents
         self.learners = learners
@@ -211,6 +213,20 @@ class TrackingVectorEnv(VectorEnv):
         """Start new episodes in worlds ``idx``, each from its own generator."""
         self.world.reset(self._rng, idx)
         self._steps[idx] = 0
+
+    def set_elapsed_steps(self, steps: ArrayLike) -> None:
+        """Set the control periods each world's current episode has run ``(n_worlds,)`` ints in
+        ``[0, max_episode_steps)``: what the time limit and the termination penalty count. A
+        trainer staggers its first episodes with it, so that its rollouts, which otherwise see
+        every world in the same phase of an episode, see all phases at once
+        (:class:`unicycle_env.train.sb3.SB3VecEnv`)."""
+        steps = np.asarray(steps)
+        limit = self.max_episode_steps
+        if steps.shape != (self.n_worlds,) or steps.dtype.kind not in "iu" or (
+                steps < 0).any() or (limit is not None and (steps >= limit).any()):
+            raise ValueError(f"steps must be {self.n_worlds} ints in [0, max_episode_steps = "
+                             f"{limit}), got {steps!r}")
+        self._steps[:] = steps
 
     def advance(self, actions: ArrayLike, info_keys: Iterable[str] | None = None,
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:

@@ -29,10 +29,12 @@ from .world import (
     StepPlan,
     StepSwitches,
     World,
+    charge_contact,
+    constrained_weights,
     world_bytes,
 )
 
 __all__ = ["World", "RewardWeights", "StepOutput", "StepSwitches", "StepPlan", "StepDraws",
            "STAGES", "SensingNoise", "RandomNoise", "SensingView", "Shielding", "who_shields",
            "scenario_flags", "STATIC", "MOVING", "MAX_SUBSTEPS", "MAX_WORLD_BYTES", "world_bytes",
-           "SPEED_LIMIT_FACTOR", "BACKENDS"]
+           "SPEED_LIMIT_FACTOR", "BACKENDS", "charge_contact", "constrained_weights"]

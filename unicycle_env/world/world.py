@@ -102,7 +102,21 @@ from ..sensing import SensingModel
 from ..tracking import tracking_law
 from ..trajectories import lissajous
 from . import kernels, stages
-from .columns import B_ACTIVE, F_DIAG, F_NEAR, F_UFILT, F_ZDOT, N_BOOL, N_FLOAT, StepOutput
+from .columns import (
+    B_ACTIVE,
+    B_ARENA,
+    B_CONTACT,
+    B_COST,
+    B_SPEED,
+    B_TERM,
+    F_DIAG,
+    F_NEAR,
+    F_UFILT,
+    F_ZDOT,
+    N_BOOL,
+    N_FLOAT,
+    StepOutput,
+)
 from .consts import (
     FILTER_IDS,
     RULE_IDS,
@@ -124,7 +138,8 @@ from .noise import (
     empty_draws,
 )
 
-__all__ = ["RewardWeights", "World", "StepSwitches", "StepPlan", "STATIC", "MOVING", "MAX_SUBSTEPS",
+__all__ = ["RewardWeights", "World", "charge_contact", "constrained_weights", "StepSwitches",
+           "StepPlan", "STATIC", "MOVING", "MAX_SUBSTEPS",
            "MAX_WORLD_BYTES", "world_bytes", "SPEED_LIMIT_FACTOR", "BACKENDS", "SEARCHES",
            "INITIAL_SLOTS"]
 
@@ -148,6 +163,31 @@ never reached. It is reached by raw wheel-torque actions — (1) has no friction
 accelerate without bound, shielded or not while nothing is sensed — and by control periods
 beyond ``1/k`` (the worlds refuse a shield there; unshielded vehicles at ``k·dt > 1`` can
 over-speed under law (10) too)."""
+
+
+def charge_contact(out_b: np.ndarray) -> None:
+    """The termination rule of a world with ``contact_ends=False`` (the constrained-RL
+    configuration of the envs), on a step's bool columns ``(B, N, N_BOOL)`` in place: a contact
+    sets the step's ``cost`` flag and does not end the episode (leaving the arena and
+    over-speed still do)."""
+    out_b[..., B_COST] |= out_b[..., B_CONTACT]
+    out_b[..., B_TERM] = out_b[..., B_ARENA] | out_b[..., B_SPEED]
+
+
+def constrained_weights(weights: RewardWeights | Mapping[str, float] | None,
+                        ) -> RewardWeights:
+    """The reward weights of the constrained-RL configuration (``constrained=True`` of the
+    envs): ``weights`` (the defaults for None) with the ``safety`` and ``contact`` terms at 0,
+    so the reward is tracking and effort alone and the safety cost is the separate ``cost``
+    signal; ``ValueError`` if a dict ``weights`` asks for either term (a
+    :class:`RewardWeights` keeps its other weights)."""
+    w = RewardWeights.coerce(weights)
+    given = dict(weights) if isinstance(weights, Mapping) else {}
+    charged = [k for k in ("safety", "contact") if given.get(k)]
+    if charged:
+        raise ValueError(f"reward_weights {charged} must be 0 or left out with "
+                         "constrained=True: the cost is kept apart from the reward")
+    return dataclasses.replace(w, safety=0.0, contact=0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -363,6 +403,10 @@ class World:
         search: the neighbour search, ``"grid"`` (O(N + E) per world and step, the default)
             or ``"all-pairs"`` (the reference; the same results bit for bit), see
             :data:`~unicycle_env.world.consts.SEARCHES`.
+        contact_ends: True (the default): a contact ends the vehicle's episode (the
+            ``terminated`` column). False (the envs' ``constrained=True``): a contact sets
+            the step's ``cost`` flag instead and the episode goes on (:func:`charge_contact`),
+            as safe-RL benchmarks charge contacts as cost.
 
     Wrong types raise ``TypeError``, wrong values ``ValueError``, each naming the argument.
     The structure (N, M, P, vehicle parameters, designs, sensing) is fixed at construction from
@@ -458,7 +502,11 @@ class World:
                  rule: str = "most_urgent",
                  reward_weights: RewardWeights | Mapping[str, float] | None = None,
                  noise: SensingNoise | None = None, backend: str | None = None,
-                 allow_unsafe_period: bool = False, search: str = "grid") -> None:
+                 allow_unsafe_period: bool = False, search: str = "grid",
+                 contact_ends: bool = True) -> None:
+        if not isinstance(contact_ends, (bool, np.bool_)):
+            raise TypeError(f"contact_ends must be a bool, got {contact_ends!r}")
+        self.contact_ends = bool(contact_ends)
         for name, value, hi in (("n_worlds", n_worlds, None), ("substeps", substeps,
                                                                MAX_SUBSTEPS)):
             allowed = f"an int >= 1{'' if hi is None else f' and <= {hi} (MAX_SUBSTEPS)'}"
@@ -900,6 +948,8 @@ class World:
                                      f"{self.state[b, i].tolist()}")
         ctl = ctl[:5] + (ptr, True)
         self._finish(rng, idx, ctl, out_f, out_b, oc, obs, last, searched=True)
+        if not self.contact_ends:
+            charge_contact(out_b)
         return StepOutput(out_f, out_b, self.filter.diagnostics, self.t.copy(),
                           obs if layout is not None else None)
 
