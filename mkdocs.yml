@@ -82,7 +82,8 @@ nav:
     - "CBF study: every row": cbf-study/compare.md
     - "Liveness: every table": liveness/compare.md
     - "Liveness: certify with the resolution": liveness/certify-tracking-resolve.md
-    - "The learned team: every metric": marl/compare.md
+    - "The residual team: every metric": marl/team-compare.md
+    - "MAPPO from scratch: every metric": marl/compare.md
     - "SuperSuit + SB3": supersuit.md
   - Changelog: changelog.md
   - API reference:
@@ -114,6 +115,8 @@ nav:
       - api/unicycle_env.agents.tracking.md
       - api/unicycle_env.agents.resolve.md
       - api/unicycle_env.agents.learned.md
+      - api/unicycle_env.agents.residual.md
+      - api/unicycle_env.agents.named.md
       - api/unicycle_env.agents.registry.md
     - unicycle_env.train:
       - api/unicycle_env.train.metrics.md
@@ -122,4 +125,5 @@ nav:
       - api/unicycle_env.train.certify.md
       - api/unicycle_env.train.compare.md
       - api/unicycle_env.train.sweep.md
+      - api/unicycle_env.train.lagrangian.md
       - api/unicycle_env.train.distributed.md
