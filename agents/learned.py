@@ -25,6 +25,8 @@ if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
     from torch.nn import Module
 
+    from unicycle_env.scenarios.base import ScenarioFamily
+
     from .residual import ResidualPolicy
 
 __all__ = ["LearnedPolicy", "BenchMARLPolicy", "load_policy"]
@@ -195,11 +197,12 @@ def _load_model(path: Path) -> BaseAlgorithm:
     raise ValueError(f"{path} could not be loaded as PPO, SAC or TD3: {'; '.join(errors)}")
 
 
-def _residual(learned: LearnedPolicy, run: dict,
-              control_dt: float | None = None) -> ResidualPolicy:
+def _residual(learned: LearnedPolicy, run: dict, control_dt: float | None = None,
+              scenario: ScenarioFamily | None = None) -> ResidualPolicy:
     """The residual policy of a ``unicycle train --residual`` run: its base (built as
-    :func:`unicycle_env.agents.registry.make_policy` builds it, called every ``control_dt``
-    [s], by default the run's) plus the learned correction."""
+    :func:`unicycle_env.agents.registry.make_policy` builds it for ``scenario``, by default the
+    run's first task, called every ``control_dt`` [s], by default the run's) plus the learned
+    correction."""
     from unicycle_env.scenarios import make_scenario
 
     from .named import NAMED_POLICIES, make_named
@@ -209,20 +212,39 @@ def _residual(learned: LearnedPolicy, run: dict,
     if not isinstance(spec, dict) or spec.get("base") not in NAMED_POLICIES:
         raise ValueError(f"run.json's residual must name a base policy of {NAMED_POLICIES}, "
                          f"got {spec!r}")
-    first = str(run["scenario"]).split(",")[0].split(":")[0]  # a task mix: its first task's
-    scenario = make_scenario(first, **run["scenario_options"])
+    if scenario is None:  # the run's first task (wheel torques need its vehicles' parameters)
+        first, *assignments = str(run["scenario"]).split(",")[0].split(":")
+        own = dict(a.split("=", 1) for a in assignments)
+        scenario = make_scenario(first, **{**run["scenario_options"],
+                                           **{k: _toml(v) for k, v in own.items()}})
     dt = float(spec.get("control_dt", 0.02)) if control_dt is None else control_dt
     base = make_named(spec["base"], scenario, run["action_type"], control_dt=dt)
     return ResidualPolicy(base, learned, float(spec["scale"]), run,
                           fade=float(spec.get("fade", 0.0)))
 
 
+def _toml(raw: str) -> Any:
+    """A ``KEY=VALUE`` value as the CLIs read it (a TOML value, else the bare string)."""
+    import tomllib
+
+    try:
+        return tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw.strip()
+
+
 def load_policy(path: str | Path, control_dt: float | None = None,
+                scenario: ScenarioFamily | None = None,
                 ) -> LearnedPolicy | BenchMARLPolicy | ResidualPolicy:
     """Load a run folder of ``unicycle train`` or an SB3 ``.zip``; ``ValueError`` if it is not
     one of ours to read (missing, corrupted or foreign files, another schema version).
-    ``control_dt`` [s]: the period a residual run's base is called at (default: the run's)."""
+    A residual run's base is called every ``control_dt`` [s] (default: the run's) and acts for
+    the vehicles of ``scenario`` (default: the run's first task; what wheel-torque actions
+    need)."""
     path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path} does not exist: give a run folder of unicycle train or an SB3 "
+                         f"model file (relative paths are read from {Path.cwd()})")
     if path.is_dir():
         if not (path / "run.json").is_file() and (path / "args.json").is_file():
             raise ValueError(f"{path} holds a unicycle train run that did not finish (no "
@@ -242,6 +264,6 @@ def load_policy(path: str | Path, control_dt: float | None = None,
             raise ValueError(f"{path / 'normalization.json'} is for observations of size "
                              f"{len(norm['obs_mean'])}, the model's are {policy.obs_dim}")
         if run.get("residual"):
-            return _residual(policy, run, control_dt)
+            return _residual(policy, run, control_dt, scenario)
         return policy
     return LearnedPolicy(_load_model(path))

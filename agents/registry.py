@@ -83,6 +83,10 @@ def make_policy(name: str, scenario: ScenarioFamily, action_type: str = "acceler
         return make_named(name, scenario, action_type, seed, control_dt)
     if prefix is not None:
         base = make_policy(policy_path(name), scenario, action_type, seed, control_dt)
+        under = getattr(base, "run", {}).get("residual", {}).get("base")
+        if under in _RESOLVED:
+            raise ValueError(f"policy {name!r} resolves a policy twice: the run is a residual "
+                             f"over {under}; give it without {prefix!r}")
         kind = getattr(base, "action_type", None) or action_type
         policy = ResolvingPolicy(base, action_type=kind,
                                  params=shared_params(scenario) if kind == "wheel_torque"
@@ -93,4 +97,4 @@ def make_policy(name: str, scenario: ScenarioFamily, action_type: str = "acceler
         return policy
     from .learned import load_policy
 
-    return load_policy(Path(name), control_dt=control_dt)
+    return load_policy(Path(name), control_dt=control_dt, scenario=scenario)

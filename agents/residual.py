@@ -49,7 +49,7 @@ RESIDUAL_FADE = 0.3
 def check_scale(scale: Any) -> float:
     """``scale`` as a float in (0, 2] (``ValueError`` otherwise: 2 lets the correction reach
     any action from any base action)."""
-    if isinstance(scale, bool) or not isinstance(scale, (int, float, np.floating)) \
+    if isinstance(scale, bool) or not isinstance(scale, (int, float, np.integer, np.floating)) \
             or not np.isfinite(scale) or not 0.0 < float(scale) <= 2.0:
         raise ValueError(f"residual scale must be a number in (0, 2], got {scale!r}")
     return float(scale)
@@ -65,7 +65,7 @@ def residual_input(obs: ArrayLike, base_action: ArrayLike) -> np.ndarray:
 
 def check_fade(fade: Any) -> float:
     """``fade`` as a float >= 0 [m] (``ValueError`` otherwise; 0: no fade)."""
-    if isinstance(fade, bool) or not isinstance(fade, (int, float, np.floating)) \
+    if isinstance(fade, bool) or not isinstance(fade, (int, float, np.integer, np.floating)) \
             or not np.isfinite(fade) or float(fade) < 0.0:
         raise ValueError(f"residual fade must be a number >= 0 [m], got {fade!r}")
     return float(fade)
@@ -150,6 +150,13 @@ class ResidualPolicy:
                 ) -> tuple[np.ndarray | dict[str, np.ndarray], Any]:
         """SB3's ``predict`` on arrays of rows ``(..., D)`` or agent dicts: the base's action
         and state, the learned correction added (deterministic by default)."""
+        width = getattr(self.learned, "obs_dim", None)
+        rows = (next(iter(observation.values()), None) if isinstance(observation, Mapping)
+                else observation)
+        if width is not None and rows is not None and np.shape(rows)[-1] + 2 != width:
+            raise ValueError(f"the residual policy takes observation rows of {width - 2} "
+                             f"entries (n_neighbours={self.n_neighbours}), got "
+                             f"{np.shape(rows)[-1]}")
         base, state = self.base.predict(observation, state=state, episode_start=episode_start,
                                         deterministic=True)
         if isinstance(observation, Mapping):

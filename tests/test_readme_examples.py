@@ -179,6 +179,7 @@ def test_example_runs(key, tmp_path, monkeypatch):
     for module in ex.needs:
         pytest.importorskip(module, reason=f"{ex.id} needs {module} (in no extra)")
     monkeypatch.chdir(tmp_path)  # anything an example writes stays out of the checkout
+    (tmp_path / "examples").symlink_to(ROOT / "examples")  # the shipped policies, as from the root
     if ex.lang == "toml":
         _run_toml(ex, tmp_path)
     else:

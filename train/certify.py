@@ -841,10 +841,13 @@ def _rule_table(units: list[dict]) -> list[dict]:
 
 def _nominal(policy: str) -> str:
     """The nominal layer a report names."""
-    if policy in ("tracking-resolve", "tracking-detour"):
-        return (f"{policy} (the deadlock resolution of unicycle_env.agents.resolve above law "
-                "(10))")
-    return f"{policy} (a trained policy)"
+    inner = policy_path(policy)
+    resolved = inner != policy or policy in ("tracking-resolve", "tracking-detour")
+    what = ("law (10)" if inner in ("tracking", "tracking-resolve", "tracking-detour")
+            else "a named baseline" if inner in NAMED_POLICIES else "a trained policy")
+    if resolved:
+        return f"{policy} (the deadlock resolution of unicycle_env.agents.resolve above {what})"
+    return f"{policy} ({what})"
 
 
 def markdown(res: dict) -> str:

@@ -28,6 +28,7 @@ Hyperparameters (besides PPO's, :data:`unicycle_env.train.sb3.DEFAULTS`): ``cost
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Any
 
 import numpy as np
@@ -52,24 +53,31 @@ class LagrangeMultiplier:
 
     def __init__(self, cost_limit: float, lr: float, init: float = 0.0,
                  max_value: float = 100.0) -> None:
-        for name, value, low in (("cost_limit", cost_limit, 0.0), ("lagrangian_lr", lr, None),
-                                 ("lambda_max", max_value, None)):
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) \
-                and math.isfinite(value) and (value >= 0 if low is not None else value > 0)
-            if not ok:
-                raise ValueError(f"{name} must be a finite number "
-                                 f"{'>= 0' if low is not None else '> 0'}, got {value!r}")
-        if not (isinstance(init, (int, float)) and math.isfinite(init)
-                and 0.0 <= init <= max_value):
+        def number(name: str, value: Any) -> float:
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real) \
+                    or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+            return float(value)
+
+        cost_limit, lr, init, max_value = (number(n, v) for n, v in (
+            ("cost_limit", cost_limit), ("lagrangian_lr", lr), ("lambda_init", init),
+            ("lambda_max", max_value)))
+        if cost_limit < 0:
+            raise ValueError(f"cost_limit must be >= 0 [cost steps per episode], got {cost_limit}")
+        for name, value in (("lagrangian_lr", lr), ("lambda_max", max_value)):
+            if value <= 0:
+                raise ValueError(f"{name} must be a finite number > 0, got {value}")
+        if not 0.0 <= init <= max_value:
             raise ValueError(f"lambda_init must be a number in [0, lambda_max = {max_value}], "
-                             f"got {init!r}")
+                             f"got {init}")
         self.cost_limit, self.lr, self.max_value = float(cost_limit), float(lr), float(max_value)
         self.value = float(init)
 
     def update(self, episode_cost: float) -> float:
         """One projected ascent step on the estimated episode cost Ĵ_c; the new λ."""
-        if not math.isfinite(episode_cost):
-            raise ValueError(f"episode_cost must be finite, got {episode_cost!r}")
+        if isinstance(episode_cost, (bool, np.bool_)) or \
+                not isinstance(episode_cost, numbers.Real) or not math.isfinite(episode_cost):
+            raise ValueError(f"episode_cost must be a finite number, got {episode_cost!r}")
         step = self.value + self.lr * (float(episode_cost) - self.cost_limit)
         self.value = min(self.max_value, max(0.0, step))
         return self.value

@@ -16,7 +16,6 @@ pickle — and frozen at evaluation by :func:`unicycle_env.agents.learned.normal
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
@@ -201,9 +200,13 @@ class SB3VecEnv(VecEnv):
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
         """Step every world; ended sub-envs reset at once (SB3's ``terminal_observation``)."""
         assert self._actions is not None  # (step_async first)
+        from unicycle_env.actions import check_action
+
+        # The whole action is checked before any task steps (a bad row steps none of them).
+        actions = check_action(self._actions, (self.num_envs, 2), name="actions", clip=False)
         cuts = np.cumsum(self._sizes)[:-1]
         results = [self._step_part(p, a) for p, a in
-                   zip(self.parts, np.split(np.asarray(self._actions), cuts), strict=True)]
+                   zip(self.parts, np.split(actions, cuts), strict=True)]
         obs, reward, done, cost = (np.concatenate([r[k] for r in results]) for k in range(4))
         infos: list[dict] = [{"cost": c} for c in cost.tolist()]
         at = 0
@@ -242,19 +245,27 @@ class SB3VecEnv(VecEnv):
         for p in self.parts:
             p.close()
 
+    def _owners(self, indices: VecEnvIndices) -> list[TrackingVectorEnv]:
+        """The task (vector env) of each sub-env asked for."""
+        owner = [p for p in self.parts for _ in range(p.num_envs)]
+        return [owner[i] for i in self._get_indices(indices)]
+
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        """The vector env's attribute, once per sub-env asked for."""
-        return [getattr(self.venv, attr_name)] * len(self._get_indices(indices))
+        """The attribute of each sub-env's vector env (its task's, in a mix)."""
+        return [getattr(p, attr_name) for p in self._owners(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        """Set the vector env's attribute (for every sub-env)."""
-        setattr(self.venv, attr_name, value)
+        """Set the attribute of the vector env of every sub-env asked for."""
+        for p in {id(p): p for p in self._owners(indices)}.values():
+            setattr(p, attr_name, value)
 
     def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
                    **method_kwargs: Any) -> list[Any]:
-        """Call the vector env's method once; its result once per sub-env asked for."""
-        result = getattr(self.venv, method_name)(*method_args, **method_kwargs)
-        return [result] * len(self._get_indices(indices))
+        """Call the method once per vector env asked for; its result once per sub-env."""
+        owners = self._owners(indices)
+        results = {id(p): getattr(p, method_name)(*method_args, **method_kwargs)
+                   for p in {id(p): p for p in owners}.values()}
+        return [results[id(p)] for p in owners]
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper],
                        indices: VecEnvIndices = None) -> list[bool]:
@@ -308,8 +319,10 @@ class ResidualVecEnv(VecEnvWrapper):
 
     def step_async(self, actions: np.ndarray) -> None:
         """Step with the base actions corrected by ``actions`` (the residual action)."""
+        from unicycle_env.actions import check_action
         from unicycle_env.agents.residual import residual_action
 
+        actions = check_action(actions, (self.num_envs, 2), name="actions", clip=False)
         self.venv.step_async(residual_action(self._base_action, actions, self.scale, self._obs,
                                              self.fade))
 
@@ -505,18 +518,20 @@ class ProgressCallback(BaseCallback):
     ``n_envs`` timesteps), so a run may play more, which the last line says."""
 
     def __init__(self, total: int, venv: SB3VecEnv, label: str, enabled: bool = True,
-                 stream: TextIO | None = None) -> None:
+                 stream: TextIO | None = None, every: int = 1) -> None:
         super().__init__()
         self.total, self.env, self.label, self.enabled = int(total), venv, label, enabled
         self.stream = stream
-        self.logged = time.monotonic()
+        self.every = max(1, int(every))
+        self.last: int | None = None
         self.start: int | None = None
         self.bar: Progress | None = None
         self.curve: dict[str, list] = {"frames": [], "episode_return": [],
                                        "tracking_error": [], "cost": [], "shield_active": []}
-        """The learning curve, one point per rollout after the first ended episode:
-        timesteps, mean return of the last 100 episodes (SB3's), and the rollout's tracking
-        error [m], cost rate and shield intervention rate (a run's ``curve.json``)."""
+        """The learning curve, one point every ``every`` timesteps (at the end of the rollout
+        that reaches it) once an episode has ended: timesteps, mean return of the last 100
+        episodes (SB3's), and since the last point the tracking error [m], cost rate and
+        shield intervention rate (a run's ``curve.json``)."""
 
     def _on_training_start(self) -> None:
         from .progress import Progress
@@ -531,21 +546,25 @@ class ProgressCallback(BaseCallback):
         return f"mean return {np.mean([e['r'] for e in buf]):.3g}" if buf else ""
 
     def _on_rollout_end(self) -> None:
-        # Off-policy rollouts can be one step long: log the shield and safety statistics over
-        # at least a second of training, not per rollout.
-        now = time.monotonic()
-        if now - self.logged >= 1.0:
-            self.logged = now
-            stats = self.env.pop_stats()
-            for key, value in stats.items():
-                self.logger.record(f"rollout/{key}", value)
-            buf = self.model.ep_info_buffer
-            if buf and stats:
-                c = self.curve
-                c["frames"].append(int(self.model.num_timesteps))
-                c["episode_return"].append(float(np.mean([e["r"] for e in buf])))
-                for key in ("tracking_error", "cost", "shield_active"):
-                    c[key].append(float(stats[key]))
+        # Off-policy rollouts can be one step long: the statistics are logged, and the curve
+        # gets a point, every `every` timesteps (a count, not a clock: the same run gives the
+        # same curve on any machine).
+        n = int(self.model.num_timesteps)
+        if self.last is None:
+            self.last = self.start if self.start is not None else 0
+        if n - self.last < self.every:
+            return
+        self.last = n
+        stats = self.env.pop_stats()
+        for key, value in stats.items():
+            self.logger.record(f"rollout/{key}", value)
+        buf = self.model.ep_info_buffer
+        if buf and stats:
+            c = self.curve
+            c["frames"].append(n)
+            c["episode_return"].append(float(np.mean([e["r"] for e in buf])))
+            for key in ("tracking_error", "cost", "shield_active"):
+                c[key].append(float(stats[key]))
 
     def _on_step(self) -> bool:
         assert self.bar is not None  # (made when training starts)

@@ -126,7 +126,9 @@ class TrainArgs:
                 "batched TorchRL env, every vehicle learning (the marl extra)",
         "choices": list(ENGINES)})
     env: str = dataclasses.field(default="circle", metadata={
-        "help": f"scenario name or the Gymnasium id {ENV_ID}"})
+        "help": f"scenario name or the Gymnasium id {ENV_ID}; a task mix: several, "
+                "comma-separated, each NAME or NAME:KEY=VALUE[:KEY=VALUE...] (--n-envs worlds "
+                "of each)"})
     agents: str = dataclasses.field(default="ego", metadata={
         "help": "ego: vehicle 0 learns; all: one policy shared by every vehicle",
         "choices": ["ego", "all"]})
@@ -222,10 +224,16 @@ def _scenario(env: str) -> str:
 
     if "," in env or ":" in env and not env.startswith("unicycle_env/"):
         items = [n.strip() for n in env.split(",")]
-        if any(not n or n.startswith("unicycle_env/") for n in items) or \
-                len(set(items)) != len(items):
-            raise ValueError(f"--env with commas must list distinct scenarios (a task mix: "
-                             f"NAME or NAME:KEY=VALUE:...), got {env!r}")
+        if any(not n for n in items):
+            raise ValueError(f"--env {env!r} has an empty task (two commas in a row, or one at "
+                             "an end); a task mix is NAME or NAME:KEY=VALUE:..., comma-separated")
+        if any(n.startswith("unicycle_env/") for n in items):
+            raise ValueError(f"--env {env!r}: a task mix lists scenario names, not the "
+                             f"Gymnasium id {ENV_ID}")
+        repeated = sorted({n for n in items if items.count(n) > 1})
+        if repeated:
+            raise ValueError(f"--env {env!r} lists the task(s) {repeated} more than once; "
+                             "give each task once (more worlds of it: --n-envs)")
         for item in items:
             name, *assignments = item.split(":")
             _scenario(name)
@@ -284,6 +292,12 @@ def make_training_env(options: dict, hp: dict,
 
         from .sb3 import ResidualVecEnv
 
+        if options["action_type"] == "wheel_torque" and len(scenarios) > 1:
+            from unicycle_env.agents.named import shared_params
+
+            if len({tuple(shared_params(sc).as_dict().items()) for sc in scenarios}) > 1:
+                raise ValueError("--residual with wheel-torque actions acts through the "
+                                 "vehicles' parameters: the tasks of the mix must share them")
         base = make_policy(options["residual"], scenarios[0], options["action_type"],
                            control_dt=parts[0].world.dt)
         inner = ResidualVecEnv(sb, base, options["residual_scale"],
@@ -354,6 +368,21 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
             check_fade(args.residual_fade)
             if args.engine != "sb3":
                 raise ValueError("--residual trains an SB3 policy (--engine sb3)")
+        else:
+            lone = [f"--{k.replace('_', '-')}" for k in ("residual_scale", "residual_fade")
+                    if k in given]
+            if lone:
+                raise ValueError(f"{' and '.join(lone)} set the correction of --residual; give "
+                                 "--residual BASE with them")
+        if args.engine == "benchmarl":
+            unsupported = [f"--{k}" for k in ("constrained", "stagger") if getattr(args, k)]
+            if unsupported:
+                raise ValueError(f"{', '.join(unsupported)}: options of --engine sb3 (the SB3 "
+                                 "training env); BenchMARL's task config does not take them")
+            if "," in args.env or ":" in args.env and not args.env.startswith("unicycle_env/"):
+                raise ValueError("--engine benchmarl trains on one scenario: a task mix "
+                                 "(commas or NAME:KEY=VALUE) is an --engine sb3 option; give "
+                                 "the scenario's options with --option")
         if args.engine == "benchmarl" and "agents" in given and args.agents != "all":
             raise ValueError("--engine benchmarl trains every vehicle: --agents all (or leave "
                              "--agents out)")
@@ -448,6 +477,7 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
         # load() re-seeds the env; keep the saved generator so episodes continue from it.
         sb._reset_seeds()
         sb.rng_state = entry["env_rng"]
+        sb.stagger = False  # the worlds were staggered when the run started, not at each resume
         reset = False
         if options["timesteps"] != saved["options"]["timesteps"]:
             atomic_write_json(out / "args.json", {**saved, "options": options})
@@ -470,16 +500,30 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     remaining = total - (0 if reset else model.num_timesteps)
     label = (f"train {options['algo']} {options['scenario']} agents={options['agents']} "
              f"shield={options['shield']}")
+    start = 0 if reset else model.num_timesteps
+    # The curve so far (read now: a damaged curve.json stops the run before any work), kept up
+    # to the checkpoint the run resumes from.
+    old_curve = (read_json(out / "curve.json", "the learning curve")
+                 if not reset and (out / "curve.json").exists() else None)
+    every = (hp["n_steps"] if "n_steps" in hp else 100) * env.num_envs  # one PPO rollout
+    progress = ProgressCallback(total, sb, label, enabled=not args.quiet, every=every)
+    episode = options["max_episode_steps"] * env.num_envs
+
+    def checkpoint_extra() -> dict:
+        _write_curve(out, old_curve, progress.curve, start, options["algo"], episode)
+        return {} if lagrangian is None else {
+            "lagrangian": {"lambda": lagrangian.multiplier.value}}
+
     ckpt = CheckpointCallback(ckpt_dir, options["checkpoint_every"], sb, normalizer,
-                              run=run_identity(options, hp),
-                              extra=None if lagrangian is None else
-                              lambda: {"lagrangian": {"lambda": lagrangian.multiplier.value}})
-    progress = ProgressCallback(total, sb, label, enabled=not args.quiet)
+                              run=run_identity(options, hp), extra=checkpoint_extra)
     callbacks: list = [ckpt, progress]
     if lagrangian is not None:
         callbacks.append(LagrangianCallback(lagrangian, options["max_episode_steps"]))
     t0 = time.perf_counter()
-    start = 0 if reset else model.num_timesteps
+    if remaining <= 0:
+        print(f"{out}: the run has {model.num_timesteps} steps, already >= --timesteps "
+              f"{total}; nothing to train (give a larger --timesteps to continue)",
+              file=sys.stderr)
     if remaining > 0:
         model.learn(remaining, callback=callbacks, reset_num_timesteps=reset,
                     tb_log_name="run")
@@ -489,8 +533,7 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     atomic_write_bytes(out / "model.zip", buf.getvalue())
     if normalizer is not None:
         atomic_write_json(out / "normalization.json", normalization_state(normalizer))
-    _write_curve(out, progress.curve, start, options["algo"],
-                 options["max_episode_steps"] * env.num_envs)
+    _write_curve(out, old_curve, progress.curve, start, options["algo"], episode)
     returns = [float(e["r"]) for e in model.ep_info_buffer]
     run = {"algo": options["algo"], "env": options["env"], "scenario": options["scenario"],
            "scenario_options": options["scenario_options"], "agents": options["agents"],
@@ -499,6 +542,7 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
            "action_type": options["action_type"], "n_neighbours": options["n_neighbours"],
            "observation_dim": int(env.observation_space.shape[0]),  # type: ignore[index, unused-ignore]  # (Box)
            "timesteps": int(model.num_timesteps), "wall_time_s": wall,
+           "frames_this_session": int(model.num_timesteps - start),
            "fps": (model.num_timesteps - start) / max(wall, 1e-9),
            "normalized": normalizer is not None,
            "mean_episode_return_last_100": (sum(returns) / len(returns)) if returns else None}
@@ -516,12 +560,11 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
     return run
 
 
-def _write_curve(out: Path, curve: dict, start: int, algo: str, episode: int) -> None:
+def _write_curve(out: Path, old: dict | None, curve: dict, start: int, algo: str,
+                 episode: int) -> None:
     """``curve.json`` (this session's points after those of the sessions before ``start``,
-    when resumed) and ``curve.png`` (smoothed over ``episode`` timesteps: one episode of every
-    sub-env)."""
-    old = read_json(out / "curve.json", "the learning curve") \
-        if (out / "curve.json").exists() else None
+    when resumed: ``old``) and ``curve.png`` (smoothed over ``episode`` timesteps: one episode
+    of every sub-env); written at every checkpoint and at the end."""
     if old is not None:
         keep = [i for i, f in enumerate(old["frames"]) if f <= start]
         curve = {k: [old[k][i] for i in keep] + list(v) for k, v in curve.items() if k in old}

@@ -77,6 +77,13 @@ def test_constrained_refuses_cost_weights_and_non_bools():
         TrackingVectorEnv(1, "swap", constrained=True, reward_weights={"contact": 5.0})
     with pytest.raises(TypeError, match="constrained must be a bool"):
         TrackingVectorEnv(1, "swap", constrained="yes")
+    from unicycle_env.world import RewardWeights
+
+    with pytest.raises(ValueError, match="constrained=True"):  # its defaults charge both
+        TrackingVectorEnv(1, "swap", constrained=True, reward_weights=RewardWeights(tracking=2))
+    ok = TrackingVectorEnv(1, "swap", constrained=True,
+                           reward_weights=RewardWeights(tracking=2, safety=0, contact=0))
+    assert ok.world.weights.tracking == 2.0
 
 
 def test_the_training_vec_env_reports_cost_per_sub_env():
@@ -257,6 +264,17 @@ def test_residual_training_run_is_a_residual_policy(tmp_path):
                                             out=str(tmp_path / "y")), {}, {})
 
 
+@pytest.mark.parametrize("env, match", [("crossing,,swap", "empty task"),
+                                        ("crossing,swap,", "empty task"),
+                                        ("swap,swap", "more than once"),
+                                        ("crossing,unicycle_env/Tracking-v0", "Gymnasium id"),
+                                        ("crossing,nowhere", "scenario")])
+def test_a_bad_task_mix_is_named(env, match):
+    with pytest.raises(ValueError, match=match):
+        train_cli._scenario(env)
+    assert train_cli._scenario("crossing:n_agents=4,crossing:n_agents=8")  # distinct tasks
+
+
 def test_task_mix_concatenates_and_staggers():
     parts = [TrackingVectorEnv(3, name, agents="all", n_agents=2, max_episode_steps=100)
              for name in ("crossing", "swap")]
@@ -276,3 +294,82 @@ def test_task_mix_concatenates_and_staggers():
     assert train_cli.training_tasks({"scenario": "crossing,swap:n_agents=3:radius=2.0",
                                      "scenario_options": {"n_agents": 2}}) == [
         ("crossing", {"n_agents": 2}), ("swap", {"n_agents": 3, "radius": 2.0})]
+
+
+SMALL = ["--algo", "ppo", "--env", "swap", "--option", "n_agents=2", "--agents", "all",
+         "--n-envs", "2", "--max-episode-steps", "50", "--checkpoint-every", "256", "--seed",
+         "1", "--quiet", *TINY]
+
+
+def test_a_staggered_run_resumes_the_same_way_and_its_curve_is_a_count(tmp_path):
+    import shutil
+
+    out = tmp_path / "rs"
+    assert train_cli.main([*SMALL, "--stagger", "--timesteps", "512", "--out", str(out)]) == 0
+    for name in ("a", "b"):
+        shutil.copytree(out, tmp_path / name)
+        assert train_cli.main(["--resume", str(tmp_path / name), "--timesteps", "1024",
+                               "--quiet"]) == 0
+    curves = [json.loads((tmp_path / n / "curve.json").read_text()) for n in ("a", "b")]
+    assert curves[0] == curves[1] and curves[0]["frames"]  # a count of timesteps, not a clock
+    from unicycle_env.agents.learned import load_policy
+
+    pa, pb = load_policy(tmp_path / "a"), load_policy(tmp_path / "b")
+    obs = np.random.default_rng(0).normal(size=(5, pa.obs_dim)).astype(np.float32)
+    np.testing.assert_array_equal(pa.act(obs, True), pb.act(obs, True))
+
+
+def test_a_damaged_curve_stops_a_resume_before_it_trains(tmp_path):
+    out = tmp_path / "cv"
+    assert train_cli.main([*SMALL, "--timesteps", "512", "--out", str(out)]) == 0
+    curve = json.loads((out / "curve.json").read_text())
+    curve["frames"].append(10**9)
+    (out / "curve.json").write_text(json.dumps(curve))
+    before = (out / "model.zip").read_bytes()
+    assert train_cli.main(["--resume", str(out), "--timesteps", "1024", "--quiet"]) == 2
+    assert (out / "model.zip").read_bytes() == before
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["--residual-scale", "0.2"], "--residual BASE"),
+    (["--engine", "benchmarl", "--algo", "mappo", "--constrained"], "--constrained"),
+    (["--engine", "benchmarl", "--algo", "mappo", "--env", "crossing,swap"], "task mix")])
+def test_options_that_do_not_apply_are_refused(tmp_path, extra, match, capsys):
+    assert train_cli.main(["--out", str(tmp_path / "x"), "--quiet", *extra]) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_a_mix_checks_the_whole_action_before_any_task_steps():
+    parts = [TrackingVectorEnv(2, "crossing", agents="all", n_agents=4, max_episode_steps=20),
+             TrackingVectorEnv(1, "swap", agents="all", n_agents=2, max_episode_steps=20)]
+    sb = SB3VecEnv(parts)
+    sb.reset()
+    bad = np.zeros((10, 2))
+    bad[-1, 0] = np.nan
+    with pytest.raises(ValueError, match="actions"):
+        sb.step(bad)
+    with pytest.raises(ValueError, match=r"\(10, 2\)"):
+        sb.step(np.zeros((9, 2)))
+    assert [p.world.t.tolist() for p in parts] == [[0.0, 0.0], [0.0]]
+    assert sb.get_attr("n_learners") == [4] * 8 + [2] * 2
+
+
+def test_a_residual_over_the_resolution_is_not_resolved_again_and_checks_its_rows():
+    from pathlib import Path
+
+    team = Path(__file__).resolve().parents[2] / "examples" / "policies" / "team"
+    scenario = make_scenario("swap", n_agents=2)
+    with pytest.raises(ValueError, match="resolves a policy twice"):
+        make_policy(f"resolve:{team}", scenario)
+    policy = make_policy(str(team), scenario)
+    with pytest.raises(ValueError, match="observation rows of 32"):
+        policy.predict(np.zeros((2, 36), np.float32))
+
+
+def test_the_multiplier_takes_numbers_only():
+    assert LagrangeMultiplier(np.float32(1.0), 0.1).cost_limit == 1.0
+    for bad in (True, "1", float("inf")):
+        with pytest.raises(ValueError, match="episode_cost"):
+            LagrangeMultiplier(0.0, 0.1).update(bad)
+    with pytest.raises(ValueError, match="lambda_init"):
+        LagrangeMultiplier(0.0, 0.1, init=True)

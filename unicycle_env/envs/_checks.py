@@ -67,9 +67,11 @@ def reward_options(constrained: object, reward_weights: object) -> dict:
     leaves out the safety and contact terms (:func:`~unicycle_env.world.constrained_weights`)
     and a contact is charged as cost instead of ending the episode (``contact_ends=False``);
     ``TypeError`` for a ``constrained`` that is not a bool."""
+    import numpy as np
+
     from ..world import constrained_weights
 
-    if not isinstance(constrained, bool):
+    if not isinstance(constrained, (bool, np.bool_)):
         raise TypeError(f"constrained must be a bool, got {constrained!r}")
     if not constrained:
         return {"reward_weights": reward_weights}

@@ -179,10 +179,12 @@ def constrained_weights(weights: RewardWeights | Mapping[str, float] | None,
     """The reward weights of the constrained-RL configuration (``constrained=True`` of the
     envs): ``weights`` (the defaults for None) with the ``safety`` and ``contact`` terms at 0,
     so the reward is tracking and effort alone and the safety cost is the separate ``cost``
-    signal; ``ValueError`` if a dict ``weights`` asks for either term (a
-    :class:`RewardWeights` keeps its other weights)."""
+    signal. ``ValueError`` if ``weights`` asks for either term: a dict that gives one of them
+    a weight other than 0, or a :class:`RewardWeights` whose ``safety`` or ``contact`` is not 0
+    (its defaults are 1 and 10: give ``safety=0, contact=0``, or a dict of the other terms)."""
     w = RewardWeights.coerce(weights)
-    given = dict(weights) if isinstance(weights, Mapping) else {}
+    given = (dict(weights) if isinstance(weights, Mapping)
+             else dataclasses.asdict(w) if isinstance(weights, RewardWeights) else {})
     charged = [k for k in ("safety", "contact") if given.get(k)]
     if charged:
         raise ValueError(f"reward_weights {charged} must be 0 or left out with "
