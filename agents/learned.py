@@ -203,7 +203,7 @@ def _residual(learned: LearnedPolicy, run: dict, control_dt: float | None = None
     :func:`unicycle_env.agents.registry.make_policy` builds it for ``scenario``, by default the
     run's first task, called every ``control_dt`` [s], by default the run's) plus the learned
     correction."""
-    from unicycle_env.scenarios import make_scenario
+    from unicycle_env.scenarios import make_scenario, task_specs
 
     from .named import NAMED_POLICIES, make_named
     from .residual import ResidualPolicy
@@ -213,24 +213,12 @@ def _residual(learned: LearnedPolicy, run: dict, control_dt: float | None = None
         raise ValueError(f"run.json's residual must name a base policy of {NAMED_POLICIES}, "
                          f"got {spec!r}")
     if scenario is None:  # the run's first task (wheel torques need its vehicles' parameters)
-        first, *assignments = str(run["scenario"]).split(",")[0].split(":")
-        own = dict(a.split("=", 1) for a in assignments)
-        scenario = make_scenario(first, **{**run["scenario_options"],
-                                           **{k: _toml(v) for k, v in own.items()}})
+        name, opts = task_specs(str(run["scenario"]), run["scenario_options"])[0]
+        scenario = make_scenario(name, **opts)
     dt = float(spec.get("control_dt", 0.02)) if control_dt is None else control_dt
     base = make_named(spec["base"], scenario, run["action_type"], control_dt=dt)
     return ResidualPolicy(base, learned, float(spec["scale"]), run,
                           fade=float(spec.get("fade", 0.0)))
-
-
-def _toml(raw: str) -> Any:
-    """A ``KEY=VALUE`` value as the CLIs read it (a TOML value, else the bare string)."""
-    import tomllib
-
-    try:
-        return tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        return raw.strip()
 
 
 def load_policy(path: str | Path, control_dt: float | None = None,

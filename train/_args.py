@@ -17,7 +17,7 @@ import typing
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, NoReturn, TypeVar
 
-import tomllib
+from unicycle_env.scenarios.registry import parse_assignments
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
@@ -126,21 +126,3 @@ def run_cli(fn: Callable[[], int]) -> int:
         message = f"{name}{exc.strerror or exc}"
     print("error: " + " ".join(message.split()), file=sys.stderr)
     return 2
-
-
-def parse_assignments(items: Sequence[str], what: str) -> dict:
-    """``["key=value", ...]`` with TOML values (bare words are strings) -> dict; a key given
-    twice is a ``ValueError`` (one value per key: the last would silently win)."""
-    out: dict = {}
-    for item in items or ():
-        key, sep, raw = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ValueError(f"{what} must be KEY=VALUE, got {item!r}")
-        if key in out:
-            raise ValueError(f"{what} {key!r} is given twice; give it once")
-        try:
-            out[key] = tomllib.loads(f"v = {raw.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
-            out[key] = raw.strip()
-    return out

@@ -63,12 +63,12 @@ import dataclasses
 import io
 import itertools
 import sys
+import tomllib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomllib
 
 from unicycle_env.scenarios import DEFAULT_CONDITION, GENERATORS, make_scenario
 from unicycle_env.scenarios import options as scenario_options

@@ -81,13 +81,12 @@ import math
 import re
 import sys
 import time
+import tomllib
 import traceback
 import typing
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
-
-import tomllib
 
 from unicycle_env import scenarios as _scenarios
 

@@ -55,11 +55,10 @@ import json
 import platform
 import sys
 import time
+import tomllib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
-
-import tomllib
 
 from unicycle_env.actions import ACTION_TYPES
 
@@ -253,13 +252,10 @@ def _scenario(env: str) -> str:
 
 def training_tasks(options: dict) -> list[tuple[str, dict]]:
     """``(scenario name, its options)`` of each task of a run (one unless a mix): the run's
-    ``--option`` values under each task's own."""
-    tasks = []
-    for item in options["scenario"].split(","):
-        name, *assignments = item.split(":")
-        tasks.append((name, {**options["scenario_options"],
-                             **parse_assignments(assignments, f"--env {item}")}))
-    return tasks
+    ``--option`` values under each task's own (:func:`unicycle_env.scenarios.task_specs`)."""
+    from unicycle_env.scenarios import task_specs
+
+    return task_specs(options["scenario"], options["scenario_options"])
 
 
 def make_training_env(options: dict, hp: dict,

@@ -21,10 +21,12 @@ from .registry import (
     describe,
     make_scenario,
     options,
+    parse_assignments,
     register_fixed,
     register_scenario,
     scenario_names,
     scenario_option,
+    task_specs,
     unregister_scenario,
 )
 
@@ -58,7 +60,8 @@ __all__ = ["AgentSpec", "Mover", "Obstacle", "Scenario", "reference_bounds", "PA
            "paper_scenario", "GENERATORS", "CircleTracking", "Clutter", "Crossing", "Intruder",
            "Swap", "Goals", "SCENARIOS", "make_scenario", "options", "describe",
            "register_scenario", "register_fixed", "unregister_scenario", "scenario_option",
-           "scenario_names", "ScenarioOption", "ScenarioInfo", "DEFAULT_CONDITION",
+           "scenario_names", "parse_assignments", "task_specs", "ScenarioOption", "ScenarioInfo",
+           "DEFAULT_CONDITION",
            "SensingCondition", "ConditionedScenario", "register_condition",
            "unregister_condition", "condition_names", "describe_condition", "apply_condition",
            "conditioned", "each_agent", "design_model"]

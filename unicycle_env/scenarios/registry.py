@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import tomllib
 import typing
 from collections.abc import Callable, Iterable, Mapping
 from types import MappingProxyType
@@ -63,7 +64,8 @@ from .base import Scenario, ScenarioFamily
 
 __all__ = ["ScenarioOption", "ScenarioInfo", "register_scenario", "register_fixed",
            "unregister_scenario", "scenario_option", "make_scenario", "options", "describe",
-           "scenario_names", "GENERATORS", "KINDS"]  # and SCENARIOS (__getattr__)
+           "scenario_names", "parse_assignments", "task_specs", "GENERATORS",
+           "KINDS"]  # and SCENARIOS (__getattr__)
 
 KINDS = ("fixed", "generator")
 """The two kinds of scenario: fixed (no options) and generator (a dataclass of options)."""
@@ -331,6 +333,38 @@ def make_scenario(scenario: str | ScenarioFamily = "paper-example1",
         if o.name in options:
             options[o.name] = _typed(scenario, o, options[o.name])
     return info.factory(**options)
+
+
+def parse_assignments(items: Iterable[str] | None, what: str) -> dict:
+    """``["key=value", ...]`` with TOML values (bare words are strings) -> dict, the one
+    reading of ``KEY=VALUE`` of every command's ``--option``/``--hp`` and of a task's
+    ``NAME:KEY=VALUE``; a key given twice is a ``ValueError`` (the last would silently win).
+    ``what`` names the source in the error."""
+    out: dict = {}
+    for item in items or ():
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"{what} must be KEY=VALUE, got {item!r}")
+        if key in out:
+            raise ValueError(f"{what} {key!r} is given twice; give it once")
+        try:
+            out[key] = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = raw.strip()
+    return out
+
+
+def task_specs(spec: str, options: Mapping[str, Any] | None = None) -> list[tuple[str, dict]]:
+    """``(scenario name, its options)`` of each task of ``spec``, ``NAME[:KEY=VALUE...]``
+    comma-separated (a training run's task mix, ``crossing:n_agents=4,swap``): ``options``
+    (the run's ``--option`` values) under each task's own."""
+    tasks = []
+    for item in spec.split(","):
+        name, *assignments = item.split(":")
+        tasks.append((name, {**(options or {}),
+                             **parse_assignments(assignments, f"--env {item}")}))
+    return tasks
 
 
 def _typed(scenario: str, option: ScenarioOption, value: Any) -> Any:
