@@ -408,6 +408,9 @@ class CertifyArgs:
         "help": "adversary: sequences per CE iteration [-]", "min": 2})
     adversary_iterations: int = dataclasses.field(default=15, metadata={
         "help": "adversary: CE iterations per case [-]", "min": 1})
+    adversary_horizon: float | None = dataclasses.field(default=None, metadata={
+        "help": "adversary: episode length searched [s], at most each case's duration "
+                "(default: the case's duration)"})
     shield: str = dataclasses.field(default="avoidance", metadata={
         "help": "safety filter(s) whose claim is tested: " + SHIELD_HELP + "; several: one "
                 "campaign per filter in DIR/<filter>/ and DIR/filters.md comparing them"})
@@ -505,6 +508,9 @@ def _run_adversary(args: CertifyArgs, done: dict, write: Callable[[], None],
             key = f"adversarial/{j}"
             if key not in done:
                 bar.set_note(name)
+                if args.adversary_horizon is not None:  # capped at the case's duration
+                    opts = {**opts, "horizon": min(args.adversary_horizon,
+                                                   float(opts["scenario"].duration))}
                 row, = run_cases([(name, {**opts, "safety_filter": args.shield})],
                                  population=args.adversary_population,
                                  iterations=args.adversary_iterations, seed=args.seed)
@@ -624,6 +630,10 @@ def certify(args: CertifyArgs) -> dict:
     if not (math.isfinite(args.duration) and 0 < args.duration <= MAX_DURATION):
         raise ValueError(f"--duration must be a number in (0, {MAX_DURATION:g}] [s], got "
                          f"{args.duration}")
+    if args.adversary_horizon is not None and not (
+            math.isfinite(args.adversary_horizon) and 0 < args.adversary_horizon <= MAX_DURATION):
+        raise ValueError(f"--adversary-horizon must be a number in (0, {MAX_DURATION:g}] [s], "
+                         f"got {args.adversary_horizon}")
     if args.outside_episodes < 0:
         raise ValueError(f"--outside-episodes must be >= 0, got {args.outside_episodes}")
     check_ray_options(args.ray, args.workers)

@@ -168,7 +168,8 @@ def test_control_period_and_rule_sweeps_and_adversary_in_the_report(tmp_path):
     assert cf.main(["--episodes", "4", "--vehicles", "4", "--outside-episodes", "2",
                     "--neighbour-episodes", "0", "--quiet",
                     "--duration", "4", "--adversarial", "--adversary-population", "4",
-                    "--adversary-iterations", "1", "--out", str(out)]) == 0
+                    "--adversary-iterations", "1", "--adversary-horizon", "2",
+                    "--out", str(out)]) == 0
     doc = json.loads((out / "certify.json").read_text())
     lo, hi = doc["inside"]["control_dt"]
     assert cf.MIN_CONTROL_DT <= lo <= hi
@@ -181,6 +182,6 @@ def test_control_period_and_rule_sweeps_and_adversary_in_the_report(tmp_path):
     assert beyond["episodes"] > 0 and beyond["by_period"]
     adv = doc["adversarial"]
     assert len(adv) == len(cf.adversarial_cases(0))
-    assert all("min_margin" in a and a["episodes"] > 0 for a in adv)
+    assert all("min_margin" in a and a["episodes"] > 0 and a["horizon"] == 2.0 for a in adv)
     md = (out / "certify.md").read_text()
     assert "Composition rules" in md and "Cross-entropy adversary" in md and "k·control_dt" in md

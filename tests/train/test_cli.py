@@ -187,6 +187,7 @@ BAD = [
     ("compare", ["--policies", "tracking,tracking"], "twice"),
     ("certify", ["--episodes", "0"], "--episodes"),
     ("certify", ["--duration", "nan"], "--duration"),
+    ("certify", ["--adversary-horizon", "-1"], "--adversary-horizon"),
 ]
 
 
