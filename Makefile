@@ -34,8 +34,11 @@ NUMPY_TESTS := tests/unicycle_env/test_envs.py tests/unicycle_env/test_vector.py
 TEST_WORKERS ?= 2
 PYTEST := $(PY) -m pytest -m "not slow" -q -n $(TEST_WORKERS) --dist loadfile
 
+# The kernels are compiled once, into numba's on-disk cache, before the workers start (each
+# would otherwise compile the same kernel beside the other).
 test: $(STAMP)
 	$(PY) -m ruff check .
+	$(PY) -m unicycle_env.world.warm
 	$(PYTEST)
 	UNICYCLE_BACKEND=numpy $(PYTEST) $(NUMPY_TESTS)
 

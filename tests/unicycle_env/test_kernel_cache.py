@@ -55,8 +55,8 @@ venv = gym.make_vec("unicycle_env/Tracking-v0", num_envs=_accel.PARALLEL_MIN_WOR
 venv.reset(seed=0)
 for _ in range(3):
     venv.step(venv.action_space.sample())
-print(json.dumps({name: [sum(d.stats.cache_hits.values()), sum(d.stats.cache_misses.values())]
-                  for name, d in _accel.ENTRY_KERNELS.items()}))
+print(json.dumps({name: [sum(d.stats.cache_hits.values()), sum(d.stats.cache_misses.values()),
+                         len(d.signatures)] for name, d in _accel.ENTRY_KERNELS.items()}))
 """
 
 
@@ -79,9 +79,12 @@ def _files(cache: Path) -> dict[str, int]:
 
 def _check_second(second: dict) -> None:
     assert set(second) == set(_accel.ENTRY_KERNELS)
-    for name, (hits, misses) in second.items():
+    for name, (hits, misses, signatures) in second.items():
         assert misses == 0, f"{name} was compiled again in a second process: {second}"
         assert hits >= 1, f"{name} was not loaded from the cache: {second}"
+        # Every path passes the same argument types (dtypes, layouts, read-only flags), so a
+        # kernel is compiled once, not once per path (each specialisation costs a compile).
+        assert signatures == 1, f"{name} has {signatures} specialisations: {second}"
 
 
 @pytest.mark.slow
@@ -90,7 +93,7 @@ def test_a_second_process_loads_every_kernel_and_compiles_none(tmp_path):
     none (``slow``: the first compiles everything, about 35 s)."""
     first = _run(tmp_path)
     assert set(first) == set(_accel.ENTRY_KERNELS)
-    compiled = {name for name, (_, misses) in first.items() if misses}
+    compiled = {name for name, (_, misses, _) in first.items() if misses}
     assert compiled == set(_accel.ENTRY_KERNELS), first  # the script reaches every kernel
     files = _files(tmp_path)
     _check_second(_run(tmp_path))

@@ -12,10 +12,10 @@ the QP's candidate order). Tests check every stage against its numpy twin on ran
 
 :func:`run` is the one entry: it runs the stages ``first … last`` of :data:`.consts.STAGES`
 for each world of ``idx``, world by world (the stages of one world in one pass, from
-:data:`PARALLEL_MIN_WORLDS` worlds on one world per thread). The world calls it once per step
-when its filter and noise are built-in (every stage fused), and otherwise around the Python
-hook: ``command`` → the filter's ``filter`` → ``actuate … observe``, or ``… actuate`` → the
-noise's draws → ``sense … observe``.
+:data:`PARALLEL_MIN_WORLDS` worlds on chunks of worlds shared out among the threads). The
+world calls it once per step when its filter and noise are built-in (every stage fused), and
+otherwise around the Python hook: ``command`` → the filter's ``filter`` → ``actuate …
+observe``, or ``… actuate`` → the noise's draws → ``sense … observe``.
 """
 
 from __future__ import annotations
@@ -972,38 +972,30 @@ def _observe(b, state, t, ref, nb, est, sensed, oconsts, omoving, K, obs, taken,
             row[base + 3] = 1.0 if omoving[nb[b, i, best]] else 0.0
 
 
-def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
-    """Stages ``first … last`` (:data:`.consts.STAGES`) of the worlds ``idx``, world by world;
-    returns ``(ptr, bad)``: the history's slot after the step and the number of vehicles whose
-    state is no longer finite. A world whose search overflowed the slots (``over``) skips the
-    stages after it. The arguments are those of :func:`.stages.run`."""
+_CHUNKS = 32
+"""Chunks of worlds per call of :func:`_run` (at most): enough to share out among the threads
+(numba's scheduler balances them), few enough that the calls cost nothing beside the stages."""
+
+
+@_inner
+def _worlds(lo, hi, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, obs, scratch):
+    """Stages ``first … last`` of the worlds ``idx[lo:hi]`` (world ``idx[q]`` uses row ``q`` of
+    the draws and of the scratch): the body of :func:`_run`, one compiled function that the
+    serial and the parallel kernels both call once per chunk of worlds (so the parallel one
+    compiles a small loop around it, not the stages again). ``k`` is
+    :func:`.consts.unpack_consts` of the packed constants; returns the number of vehicles
+    whose state is no longer finite."""
     state, t, tick, key, ref, obst, mover, hist, nb, est, drops, sensed, nxt, over = st
     action, torque, on, background, any_on, ptr, rewards = ctl
-    N, C, E = nb.shape[1], nb.shape[2], hist.shape[2]
     (vp, sens, lag_lo, lag_frac, max_drops, lag_group, lag_rep, gr, gR, gh, gK, diam, rule, dt,
      substeps, arena, weights, eta, moving, cooperative, covered, conflict, coop, assumed,
-     reach, search) = _unpack(c, N, E)
+     reach, search) = k
     draws_u, draws_turn, draws_g, draws_drop, counter = dr
     oconsts, omoving, K = oc
-    H = hist.shape[1]
-    p = (ptr + 1) % H if first <= 2 <= last else ptr
-    W = idx.shape[0]
-    G = lag_rep.shape[0]
-    # Scratch of every world, allocated once per call (rows inside the loop): z_i − ẑ of one
-    # vehicle's slots, its values (17), the slots' constants, the CBF-QP's constraints and
-    # its solver's scratch, the observation's selection, the search's front points, shifts,
-    # radii and set, the sense stage's copy of a vehicle's old slots.
-    rel_all, val_all, dist_all = np.empty((W, C, 2)), np.empty((W, C)), np.empty((W, C))
-    slot_all = np.empty((W, 8, C))
-    q_all = np.empty((W, 4, C))
-    qm_all = np.empty((W, C), dtype=np.bool_)
-    taken_all = np.empty((W, C), dtype=np.bool_)
-    zf_all, shift_all, gate_all = np.empty((W, N, 2)), np.empty((W, G)), np.empty((W, N))
-    cand_all = np.empty((W, max(E, 1)), dtype=np.int64)
-    oid_all, oest_all = np.empty((W, C), dtype=np.int64), np.empty((W, C, 2))
-    odr_all = np.empty((W, C), dtype=np.int64)
+    (rel_all, val_all, dist_all, slot_all, q_all, qm_all, taken_all, zf_all, shift_all,
+     gate_all, cand_all, oid_all, oest_all, odr_all) = scratch
     bad = 0
-    for q in numba.prange(W):  # worlds are independent (threads when compiled parallel)
+    for q in range(lo, hi):
         b = idx[q]
         if first <= 0 <= last:
             _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, moving,
@@ -1017,7 +1009,7 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
         if first <= 2 <= last:
             bad_b = _actuate(b, state, t, tick, obst, mover, hist, torque, on, any_on, vp, dt,
                              substeps, p, out_f, out_b)
-            bad += bad_b
+        bad += bad_b
         if bad_b:  # the world raises FloatingPointError: nothing is sensed from it
             continue
         if first <= 3 <= last:
@@ -1034,6 +1026,40 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
         if first <= 5 <= last:
             _observe(b, state, t, ref, nb, est, sensed, oconsts, omoving, K, obs, taken_all[q],
                      dist_all[q])
+    return bad
+
+
+def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
+    """Stages ``first … last`` (:data:`.consts.STAGES`) of the worlds ``idx``, world by world
+    (:func:`_worlds`); returns ``(ptr, bad)``: the history's slot after the step and the number
+    of vehicles whose state is no longer finite. A world whose search overflowed the slots
+    (``over``) skips the stages after it. The arguments are those of :func:`.stages.run`."""
+    hist, nb = st[7], st[8]
+    ptr = ctl[5]
+    N, C, E = nb.shape[1], nb.shape[2], hist.shape[2]
+    k = _unpack(c, N, E)
+    lag_rep = k[6]
+    H = hist.shape[1]
+    p = (ptr + 1) % H if first <= 2 <= last else ptr
+    W = idx.shape[0]
+    G = lag_rep.shape[0]
+    # Scratch of every world, allocated once per call (rows inside the loop): z_i − ẑ of one
+    # vehicle's slots, its values (17), the slots' constants, the CBF-QP's constraints and
+    # its solver's scratch, the observation's selection, the search's front points, shifts,
+    # radii and set, the sense stage's copy of a vehicle's old slots.
+    scratch = (np.empty((W, C, 2)), np.empty((W, C)), np.empty((W, C)), np.empty((W, 8, C)),
+               np.empty((W, 4, C)), np.empty((W, C), dtype=np.bool_),
+               np.empty((W, C), dtype=np.bool_), np.empty((W, N, 2)), np.empty((W, G)),
+               np.empty((W, N)), np.empty((W, max(E, 1)), dtype=np.int64),
+               np.empty((W, C), dtype=np.int64), np.empty((W, C, 2)),
+               np.empty((W, C), dtype=np.int64))
+    # Worlds are independent: _CHUNKS chunks, one call of _worlds each (int64 bounds: one
+    # compile of it for both kernels), shared out among numba's threads when compiled parallel.
+    T = min(W, _CHUNKS)
+    bad = 0
+    for j in numba.prange(T):
+        bad += _worlds(np.int64(j * W // T), np.int64((j + 1) * W // T), idx, first, last, p,
+                       st, ctl, k, fc, dr, out_f, out_b, oc, obs, scratch)
     return p, bad
 
 
@@ -1065,8 +1091,9 @@ filter_epilogue = _entry(_filter_epilogue)
 
 
 PARALLEL_MIN_WORLDS = 64
-"""From this many worlds on, :func:`run` runs on all cores (numba threads, one world per
-iteration); below, one thread (the thread start-up would dominate)."""
+"""From this many worlds on, :func:`run` runs on all cores (numba threads, each
+running chunks of worlds); below, one thread (the thread start-up would dominate). Both kernels
+call the same compiled body, :func:`_worlds`."""
 
 _RUN_SERIAL, _RUN_PARALLEL = _entry(_run), _entry(_run, parallel=True)
 

@@ -670,8 +670,8 @@ class World:
         """The constants every stage reads (:class:`~unicycle_env.world.consts.StepConsts`)."""
         self._c = pack_consts(self.consts)
         self._all = np.arange(self.B, dtype=np.int64)
-        self._no_oc = (np.zeros((self.N, 5)), np.zeros(self.E, dtype=bool), 0)
-        self._no_active = np.zeros((self.B, self.N), dtype=bool)  # the epilogue's "not given"
+        self._no_oc = (_ro(np.zeros((self.N, 5))), _ro(np.zeros(self.E, dtype=bool)), 0)
+        self._no_active = _ro(np.zeros((self.B, self.N), dtype=bool))  # the epilogue's "not given"
         self._idle = (np.zeros((self.B, self.N, N_FLOAT)), np.zeros((self.B, self.N, N_BOOL),
                                                                     bool))
         self.noise: SensingNoise = RandomNoise()
@@ -1089,9 +1089,10 @@ class World:
         diag = {name: _checked_diagnostic(diag[name], name, shape, f)  # type: ignore[index]
                 for name in f.diagnostics}
         epilogue = stages.filter_epilogue if self.backend == "numpy" else kernels.filter_epilogue
-        u, active = epilogue(u, np.ascontiguousarray(u_nominal, dtype=np.float64), self.mu_bar,
-                             np.ascontiguousarray(on, dtype=bool),
-                             self._no_active if active is None else np.ascontiguousarray(active),
+        # Read-only C arrays always: one compiled specialisation, whatever the filter returned.
+        u, active = epilogue(_ro_c(u, np.float64), _ro_c(u_nominal, np.float64), self.mu_bar,
+                             _ro_c(on, np.bool_),
+                             self._no_active if active is None else _ro_c(active, np.bool_),
                              active is not None)
         return u, active, diag
 
@@ -1311,8 +1312,10 @@ class World:
     @property
     def _idle_ctl(self) -> tuple:
         """The control of a stage run without a step (sensing at a reset, observing)."""
-        return (np.zeros((self.B, self.N, 2)), np.zeros(self.N, bool),
-                np.zeros((1, self.N), bool), np.zeros(self.N, bool), False, self.ptr, False)
+        # read-only flags, as a step's switches: the compiled stages see the types of a step
+        return (np.zeros((self.B, self.N, 2)), _ro(np.zeros(self.N, bool)),
+                _ro(np.zeros((1, self.N), bool)), _ro(np.zeros(self.N, bool)), False, self.ptr,
+                False)
 
     def idle_output(self) -> StepOutput:
         """What :meth:`step` returns, at the current state with no step taken (the envs' infos
@@ -1513,6 +1516,15 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     """``a`` (a fresh array of the caller's, e.g. a copy for a filter) made read-only."""
     a.flags.writeable = False
     return a
+
+
+def _ro_c(a: np.ndarray, dtype: Any) -> np.ndarray:
+    """A read-only C-contiguous view of ``a`` as ``dtype`` (no copy when it already is one):
+    what a compiled kernel is given, so that its argument types, hence its specialisation
+    (a compile of about a minute), do not depend on the caller's flags or layout."""
+    v = np.ascontiguousarray(a, dtype=dtype).view()
+    v.flags.writeable = False
+    return v
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
