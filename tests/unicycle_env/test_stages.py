@@ -188,8 +188,8 @@ def _both(w: World, first, last, seed, fc=None, layout=None):
     for name, run in (("numpy", stages.run), ("compiled", _accel.run_for(w.B))):
         s2 = tuple(a.copy() for a in st_)
         f2, b2, o2 = f.copy(), b.copy(), obs.copy()
-        ptr, bad = run(first, last, idx, s2, ctl, w._c, fc, dr, f2, b2, oc, o2)
-        res[name] = (s2, f2, b2, o2, ptr, bad)
+        ptr, bad, over = run(first, last, idx, s2, ctl, w._c, fc, dr, f2, b2, oc, o2)
+        res[name] = (s2, f2, b2, o2, ptr, bad, over)
     return res
 
 
@@ -297,13 +297,13 @@ def test_the_fused_stages_equal_the_stages_one_by_one(scenario, seed):
         obs = np.zeros((w.B, w.N, layout.dim), np.float32)
         args = (s2, ctl, w_none._c, w_none._plan.fc, dr, f2, b2, layout.stage_consts, obs)
         if split:
-            ptr, bad = run(0, 0, idx, *args)
-            ptr, bad = run(2, 2, idx, *args)
+            run(0, 0, idx, *args)
+            ptr, _, _ = run(2, 2, idx, *args)
             c2 = ctl[:5] + (ptr, ctl[6])
             args = (s2, c2) + args[2:]
             run(3, 5, idx, *args)
         else:
-            ptr, bad = run(0, 5, idx, *args)
+            ptr, _, _ = run(0, 5, idx, *args)
         outs.append((s2, f2, b2, obs, ptr))
     for x, y in zip(outs[0][0], outs[1][0], strict=True):
         np.testing.assert_array_equal(x, y)

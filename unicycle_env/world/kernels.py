@@ -983,8 +983,9 @@ def _worlds(lo, hi, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, o
     the draws and of the scratch): the body of :func:`_run`, one compiled function that the
     serial and the parallel kernels both call once per chunk of worlds (so the parallel one
     compiles a small loop around it, not the stages again). ``k`` is
-    :func:`.consts.unpack_consts` of the packed constants; returns the number of vehicles
-    whose state is no longer finite."""
+    :func:`.consts.unpack_consts` of the packed constants; returns ``(bad, over)``: the
+    number of vehicles whose state is no longer finite and of worlds whose search overflowed
+    the slots."""
     state, t, tick, key, ref, obst, mover, hist, nb, est, drops, sensed, nxt, over = st
     action, torque, on, background, any_on, ptr, rewards = ctl
     (vp, sens, lag_lo, lag_frac, max_drops, lag_group, lag_rep, gr, gR, gh, gK, diam, rule, dt,
@@ -994,7 +995,7 @@ def _worlds(lo, hi, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, o
     oconsts, omoving, K = oc
     (rel_all, val_all, dist_all, slot_all, q_all, qm_all, taken_all, zf_all, shift_all,
      gate_all, cand_all, oid_all, oest_all, odr_all) = scratch
-    bad = 0
+    bad = n_over = 0
     for q in range(lo, hi):
         b = idx[q]
         if first <= 0 <= last:
@@ -1017,6 +1018,7 @@ def _worlds(lo, hi, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, o
                     gr, diam, moving, reach, search, p, out_f, out_b, zf_all[q], shift_all[q],
                     gate_all[q], cand_all[q])
             if over[b] > 0:  # the world grows the slots and runs the rest again
+                n_over += 1
                 continue
         if first <= 4 <= last:
             _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp, sens,
@@ -1026,14 +1028,15 @@ def _worlds(lo, hi, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, o
         if first <= 5 <= last:
             _observe(b, state, t, ref, nb, est, sensed, oconsts, omoving, K, obs, taken_all[q],
                      dist_all[q])
-    return bad
+    return bad, n_over
 
 
 def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
     """Stages ``first … last`` (:data:`.consts.STAGES`) of the worlds ``idx``, world by world
-    (:func:`_worlds`); returns ``(ptr, bad)``: the history's slot after the step and the number
-    of vehicles whose state is no longer finite. A world whose search overflowed the slots
-    (``over``) skips the stages after it. The arguments are those of :func:`.stages.run`."""
+    (:func:`_worlds`); returns ``(ptr, bad, over)``: the history's slot after the step, the
+    number of vehicles whose state is no longer finite and the number of worlds whose search
+    overflowed the slots (``st.over``; such a world skips the stages after the search). The
+    arguments are those of :func:`.stages.run`."""
     hist, nb = st[7], st[8]
     ptr = ctl[5]
     N, C, E = nb.shape[1], nb.shape[2], hist.shape[2]
@@ -1056,11 +1059,13 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
     # Worlds are independent: _CHUNKS chunks, one call of _worlds each (int64 bounds: one
     # compile of it for both kernels), shared out among numba's threads when compiled parallel.
     T = min(W, _CHUNKS)
-    bad = 0
+    bad = n_over = 0
     for j in numba.prange(T):
-        bad += _worlds(np.int64(j * W // T), np.int64((j + 1) * W // T), idx, first, last, p,
-                       st, ctl, k, fc, dr, out_f, out_b, oc, obs, scratch)
-    return p, bad
+        bad_j, over_j = _worlds(np.int64(j * W // T), np.int64((j + 1) * W // T), idx, first,
+                                last, p, st, ctl, k, fc, dr, out_f, out_b, oc, obs, scratch)
+        bad += bad_j
+        n_over += over_j
+    return p, bad, n_over
 
 
 def _filter_epilogue(u, u_nominal, mu_bar, on, active, given):

@@ -537,12 +537,12 @@ def filter_epilogue(u: np.ndarray, u_nominal: np.ndarray, mu_bar: np.ndarray, on
 
 def run(first: int, last: int, idx: np.ndarray, st: tuple, ctl: tuple, c: tuple, fc: tuple,
         dr: tuple, out_f: np.ndarray, out_b: np.ndarray, oc: tuple,
-        obs: np.ndarray) -> tuple[int, int]:
+        obs: np.ndarray) -> tuple[int, int, int]:
     """Stages ``first … last`` of :data:`.consts.STAGES` for the worlds ``idx`` (int64
-    indices), in numpy; returns ``(ptr, bad)``: the history's slot after the step and the
-    number of vehicles whose state is no longer finite. A world whose search found a set
-    larger than the slots (``st.over``) skips the stages after the search (the world grows
-    the slots and runs them again).
+    indices), in numpy; returns ``(ptr, bad, over)``: the history's slot after the step, the
+    number of vehicles whose state is no longer finite and the number of worlds whose search
+    found a set larger than the slots (``st.over``: such a world skips the stages after the
+    search; the world grows the slots and runs them again).
 
     Args:
         st: the world's :class:`~.consts.StepState` (a tuple in its field order), updated in
@@ -571,20 +571,21 @@ def run(first: int, last: int, idx: np.ndarray, st: tuple, ctl: tuple, c: tuple,
     K = StepConsts(*unpack_consts(c, N, E))
     p = Params(K.vp)
     ptr = (ctl.ptr + 1) % st.hist.shape[1] if first <= S_ACTUATE <= last else ctl.ptr
-    bad = 0
+    bad = n_over = 0
     if first <= S_COMMAND <= last:
         _command(idx, st, ctl, K, p, out_f, out_b)
     if first <= S_ACTUATE <= last:
         with np.errstate(invalid="ignore", over="ignore"):  # a non-finite state is counted
             bad = _actuate(idx, st, ctl, K, p, ptr, out_f, out_b)
         if bad:  # the world raises FloatingPointError: nothing is sensed from it
-            return ptr, bad
+            return ptr, bad, n_over
     if first <= S_SEARCH <= last:
         with np.errstate(over="ignore", invalid="ignore"):  # far centres: infinite distances
             _search(idx, st, K, p, ptr, out_f, out_b)
+        rest = st.over[idx] == 0
+        n_over = int(rest.size - np.count_nonzero(rest))
         if last > S_SEARCH:
-            rest = st.over[idx] == 0
-            if not rest.all():
+            if n_over:
                 if dr.u.size or dr.gauss.size or dr.drop.size:  # the draws' rows follow idx
                     u, turn, gauss, drop = (a[rest] if a.size else a for a in dr[:4])
                     dr = StepDraws(u, turn, gauss, drop, dr.counter)
@@ -594,4 +595,4 @@ def run(first: int, last: int, idx: np.ndarray, st: tuple, ctl: tuple, c: tuple,
             _sense(idx, st, ctl, K, p, ptr, dr, out_f, out_b)
     if first <= S_OBSERVE <= last:
         _observe(idx, st, oc, obs)
-    return ptr, bad
+    return ptr, bad, n_over

@@ -363,7 +363,7 @@ class StepPlan(NamedTuple):
 class _Plan(NamedTuple):
     """How the world steps, chosen when its filter or noise is set."""
 
-    run: Callable[..., tuple[int, int]]  # stages.run or a compiled kernel (the same signature)
+    run: Callable[..., tuple[int, int, int]]  # stages.run or a compiled kernel (the same signature)
     hook: bool              # the filter runs as its Python filter() (else compiled, stage 1)
     fc: tuple               # the compiled filter's options (FILTER_IDS kind, γ, ε, robust,
     #                         safety distance or −1, (N, 2, 2) Δ and Δ_hold per kind)
@@ -938,18 +938,18 @@ class World:
             self._run_filter(out_f, out_b, switches)
             first = S_ACTUATE
         if self._noise_builtin:
-            ptr, bad = run(first, last, idx, self._st, ctl, c, fc, _COUNTER, out_f, out_b, oc,
-                           obs)
+            ptr, bad, over = run(first, last, idx, self._st, ctl, c, fc, _COUNTER, out_f, out_b,
+                                 oc, obs)
         else:  # a noise hook draws for the search's sets, between two calls
-            ptr, bad = run(first, S_SEARCH, idx, self._st, ctl, c, fc, _NO_DRAWS, out_f, out_b,
-                           oc, obs)
+            ptr, bad, over = run(first, S_SEARCH, idx, self._st, ctl, c, fc, _NO_DRAWS, out_f,
+                                 out_b, oc, obs)
         self.__dict__["ptr"] = ptr  # (World.__setattr__ checks assignments from outside)
         if bad:
             b, i = np.argwhere(~np.isfinite(self.state).all(axis=-1))[0]
             raise FloatingPointError(f"the state of world {b}, vehicle {i} is not finite: "
                                      f"{self.state[b, i].tolist()}")
         ctl = ctl[:5] + (ptr, True)
-        self._finish(rng, idx, ctl, out_f, out_b, oc, obs, last, searched=True)
+        self._finish(rng, idx, ctl, out_f, out_b, oc, obs, last, over)
         if not self.contact_ends:
             charge_contact(out_b)
         return StepOutput(out_f, out_b, self.filter.diagnostics, self.t.copy(),
@@ -957,25 +957,26 @@ class World:
 
     def _finish(self, rng: Generators, idx: np.ndarray, ctl: tuple, out_f: np.ndarray,
                 out_b: np.ndarray, oc: tuple, obs: np.ndarray, last: int,
-                searched: bool) -> None:
+                over: int | None) -> None:
         """The stages after the search that have not run: for the worlds whose search found
         more entities than the slots hold, grow the slots and search again; with a noise hook,
         its draws for the new sets, then the sense stage and what follows (``last``).
-        ``searched``: the search stage ran for ``idx`` (else it runs here first)."""
+        ``over``: the number of worlds of ``idx`` whose search overflowed (what the stages
+        returned), or None when the search has not run for them (it runs here first)."""
         run, c, fc = self._plan.run, self._c, self._plan.fc
-        if not searched:
-            run(S_SEARCH, S_SEARCH, idx, self._st, ctl, c, fc, _NO_DRAWS, out_f, out_b, oc, obs)
+        searched = over is not None
+        if over is None:
+            over = run(S_SEARCH, S_SEARCH, idx, self._st, ctl, c, fc, _NO_DRAWS, out_f, out_b,
+                       oc, obs)[2]
         # what still needs the sense stage: everything after a search of its own or before a
         # noise hook; after the fused step only the worlds searched again
         todo = idx if (not searched or not self._noise_builtin) else idx[:0]
-        while True:
-            over = self._over[idx]
-            if not over.any():
-                break
-            self._grow(int(over.max()))
-            again = idx[over > 0]
-            run(S_SEARCH, S_SEARCH, again, self._st, ctl, c, fc, _NO_DRAWS, out_f, out_b, oc,
-                obs)
+        while over:
+            need = self._over[idx]
+            self._grow(int(need.max()))
+            again = idx[need > 0]
+            over = run(S_SEARCH, S_SEARCH, again, self._st, ctl, c, fc, _NO_DRAWS, out_f, out_b,
+                       oc, obs)[2]
             todo = np.union1d(todo, again)
         if not todo.size:
             return
@@ -1305,7 +1306,7 @@ class World:
         out_f[idx] = 0.0
         out_b[idx] = False
         self._finish(rng, idx, self._idle_ctl, out_f, out_b, self._no_oc, _NO_OBS, S_SENSE,
-                     searched=False)
+                     None)
         out_f[idx, :, F_NEAR] = stages.nearest_estimates(self.front_points()[idx], self.est[idx],
                                                          self.sensed[idx])
 
