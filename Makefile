@@ -46,6 +46,7 @@ test: $(STAMP)
 # episodes, fresh processes): the quick loop while working; make test (CI) runs everything.
 test-fast: $(STAMP)
 	$(PY) -m ruff check .
+	$(PY) -m unicycle_env.world.warm
 	$(PY) -m pytest -m "not slow and not ray and not e2e" -q -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)

@@ -67,6 +67,27 @@ def write(text: str, stream: TextIO | None = None) -> None:
     print(text, file=stream, flush=True)
 
 
+_COMPILING_NOTED: list[bool] = []
+"""Whether this process has said that the step kernels are compiled (once per process)."""
+
+
+def _note_compiling(label: str, stream: TextIO) -> None:
+    """Once per process, before the first work shown: when numba's cache lacks step kernels
+    (:func:`unicycle_env.world.warm.missing`: the first job after an install or an edit of
+    their sources), say that the first step compiles them, so a silent minute is explained."""
+    if _COMPILING_NOTED:
+        return
+    _COMPILING_NOTED.append(True)
+    from unicycle_env.world.warm import missing
+
+    names = missing()
+    if names:
+        write(f"{label}: the step kernels {', '.join(names)} are not in numba's cache yet (the "
+              "first run after an install or an edit of their sources): the first step compiles "
+              "those this job uses, about 35 s for the serial one and 12 s more for the parallel "
+              "one on 2 cores; `python -m unicycle_env.world.warm` compiles them ahead", stream)
+
+
 class Progress:
     """The progress of ``total`` pieces of work (``unit``: ``"episodes"``, ``"units"``, ...),
     ``done`` of them finished before (a resumed run); see the module docstring.
@@ -107,6 +128,8 @@ class Progress:
         self._bar: Any = None  # the tqdm bar (in a terminal)
         if not enabled:
             return
+        if self.n < self.total:
+            _note_compiling(label, self.stream)
         if self.tty:
             self._bar = _make_bar(label, self.stream, self.text())
             _ACTIVE.append(self)

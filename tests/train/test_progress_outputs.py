@@ -38,7 +38,27 @@ class Tty(io.StringIO):
 def clock(monkeypatch):
     c = Clock()
     monkeypatch.setattr(P, "_now", c)
+    monkeypatch.setattr(P, "_COMPILING_NOTED", [True])  # the lines counted, whatever the cache
     return c
+
+
+def test_the_first_progress_of_a_process_says_when_the_kernels_compile(monkeypatch):
+    """A cold numba cache (the first job after an install) is said once, before the work's
+    first line, naming the kernels; a warm one adds nothing."""
+    from unicycle_env.world import warm
+
+    for lacking, expected in ((["run", "run_parallel"], 1), ([], 0)):
+        monkeypatch.setattr(P, "_COMPILING_NOTED", [])
+        monkeypatch.setattr(warm, "missing", lambda lacking=lacking: lacking)
+        s = io.StringIO()
+        for _ in range(2):
+            P.Progress("eval", 3, stream=s).close()
+        lines = _lines(s.getvalue())
+        noted = [x for x in lines if "not in numba's cache" in x]
+        assert len(noted) == expected, lines
+        if expected:
+            assert lines[0] == noted[0] and "run, run_parallel" in noted[0]
+            assert "python -m unicycle_env.world.warm" in noted[0]
 
 
 def _lines(text: str) -> list[str]:

@@ -101,6 +101,27 @@ def test_a_second_process_loads_every_kernel_and_compiles_none(tmp_path):
     assert _files(tmp_path) == files
 
 
+def _missing(cache: Path | None) -> list:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("UNICYCLE_BACKEND", None)
+    env.pop("NUMBA_CACHE_DIR", None)
+    if cache is not None:
+        env["NUMBA_CACHE_DIR"] = str(cache)
+    done = subprocess.run([sys.executable, "-c", "import json; from unicycle_env.world.warm "
+                           "import missing; print(json.dumps(missing()))"], env=env,
+                          capture_output=True, text=True, timeout=120, cwd=ROOT, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_missing_names_what_a_cache_lacks_without_compiling(tmp_path):
+    """An empty cache lacks every kernel, and asking compiles nothing (no file written); the
+    checkout's cache, once a process has stepped every kernel, lacks none."""
+    assert _missing(tmp_path) == list(_accel.ENTRY_KERNELS)
+    assert _files(tmp_path) == {}
+    _run(None)
+    assert _missing(None) == []
+
+
 def test_a_later_process_loads_every_kernel_from_the_checkouts_cache():
     """The same claim on numba's own cache beside the sources (what every command uses): a
     process that finds a kernel missing compiles it (the first after an install), the one

@@ -23,7 +23,7 @@ import numpy as np
 
 from . import kernels
 
-__all__ = ["warm", "main"]
+__all__ = ["warm", "missing", "main"]
 
 
 def warm(names: Sequence[str] = tuple(kernels.ENTRY_KERNELS)) -> dict[str, dict[str, float]]:
@@ -61,6 +61,26 @@ def warm(names: Sequence[str] = tuple(kernels.ENTRY_KERNELS)) -> dict[str, dict[
         out[name] = {"hits": float(sum(stats.cache_hits.values())),
                      "misses": float(sum(stats.cache_misses.values())),
                      "seconds": time.perf_counter() - start}
+    return out
+
+
+def missing(names: Sequence[str] = tuple(kernels.ENTRY_KERNELS)) -> list[str]:
+    """The kernels of ``names`` that a process would compile at their first call: numba's
+    on-disk index holds no entry of them for these sources (:data:`.kernels.SOURCE_STAMP`), or
+    there is no cache (no writable folder: every process compiles). Reads the index files only,
+    compiles nothing; ``[]`` when the compiled kernels are off."""
+    if not kernels.enabled():
+        return []
+    out = []
+    for name in names:
+        index = getattr(getattr(kernels.ENTRY_KERNELS[name], "_cache", None), "_cache_file",
+                        None)
+        try:
+            cached = index is not None and bool(index._load_index())
+        except Exception:  # noqa: BLE001 - an unreadable index: numba compiles again too
+            cached = False
+        if not cached:
+            out.append(name)
     return out
 
 
