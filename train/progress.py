@@ -67,25 +67,35 @@ def write(text: str, stream: TextIO | None = None) -> None:
     print(text, file=stream, flush=True)
 
 
-_COMPILING_NOTED: list[bool] = []
-"""Whether this process has said that the step kernels are compiled (once per process)."""
+_COMPILE_NOTE: dict[str, Any] = {"label": None, "stream": None}
+"""The label and stream of the progress shown last (label None: quiet): where a compile of the
+step kernels is said (:func:`_on_compile`)."""
 
 
-def _note_compiling(label: str, stream: TextIO) -> None:
-    """Once per process, before the first work shown: when numba's cache lacks step kernels
-    (:func:`unicycle_env.world.warm.missing`: the first job after an install or an edit of
-    their sources), say that the first step compiles them, so a silent minute is explained."""
-    if _COMPILING_NOTED:
+def _listen_compiles(label: str | None, stream: TextIO) -> None:
+    """Say, under this progress, when the process is about to compile a step kernel
+    (:data:`unicycle_env.world.kernels.COMPILE_HOOKS`), so the first step's wait is explained;
+    ``label`` None: say nothing (``--quiet``)."""
+    from unicycle_env.world import kernels
+
+    _COMPILE_NOTE.update(label=label, stream=stream)
+    if _on_compile not in kernels.COMPILE_HOOKS:
+        kernels.COMPILE_HOOKS.append(_on_compile)
+
+
+def _on_compile(name: str, cacheable: bool) -> None:
+    """The line said when the step kernel ``name`` is compiled (see :func:`_listen_compiles`)."""
+    label, stream = _COMPILE_NOTE["label"], _COMPILE_NOTE["stream"]
+    if label is None:
         return
-    _COMPILING_NOTED.append(True)
-    from unicycle_env.world.warm import missing
-
-    names = missing()
-    if names:
-        write(f"{label}: the step kernels {', '.join(names)} are not in numba's cache yet (the "
-              "first run after an install or an edit of their sources): the first step compiles "
-              "those this job uses, about 35 s for the serial one and 12 s more for the parallel "
-              "one on 2 cores; `python -m unicycle_env.world.warm` compiles them ahead", stream)
+    if cacheable:
+        text = (f"{label}: compiling the step kernel {name}, which numba's cache lacks (the first "
+                "run after an install or an edit of its sources): about 35 s on 2 cores, kept "
+                "for the next processes (`python -m unicycle_env.world.warm` compiles ahead)")
+    else:
+        text = (f"{label}: compiling the step kernel {name}, tens of seconds: numba finds no "
+                "writable cache folder, so every process compiles it (set NUMBA_CACHE_DIR)")
+    write(text, stream)
 
 
 class Progress:
@@ -126,10 +136,9 @@ class Progress:
         self.closed = False
         self.auto_close = auto_close
         self._bar: Any = None  # the tqdm bar (in a terminal)
+        _listen_compiles(label if enabled else None, self.stream)
         if not enabled:
             return
-        if self.n < self.total:
-            _note_compiling(label, self.stream)
         if self.tty:
             self._bar = _make_bar(label, self.stream, self.text())
             _ACTIVE.append(self)

@@ -13,6 +13,7 @@ import pytest
 
 from tests.helpers import run_unicycle
 from unicycle_env.train import progress as P
+from unicycle_env.world import kernels as _accel
 
 pytestmark = pytest.mark.e2e  # whole commands, their progress and figures
 
@@ -38,27 +39,46 @@ class Tty(io.StringIO):
 def clock(monkeypatch):
     c = Clock()
     monkeypatch.setattr(P, "_now", c)
-    monkeypatch.setattr(P, "_COMPILING_NOTED", [True])  # the lines counted, whatever the cache
+    monkeypatch.setattr(_accel, "COMPILE_HOOKS", [])  # the lines counted, whatever the cache
     return c
 
 
-def test_the_first_progress_of_a_process_says_when_the_kernels_compile(monkeypatch):
-    """A cold numba cache (the first job after an install) is said once, before the work's
-    first line, naming the kernels; a warm one adds nothing."""
-    from unicycle_env.world import warm
+class _Dispatcher:
+    """A stand-in for numba's dispatcher that has compiled nothing in this process."""
 
-    for lacking, expected in ((["run", "run_parallel"], 1), ([], 0)):
-        monkeypatch.setattr(P, "_COMPILING_NOTED", [])
-        monkeypatch.setattr(warm, "missing", lambda lacking=lacking: lacking)
-        s = io.StringIO()
-        for _ in range(2):
-            P.Progress("eval", 3, stream=s).close()
-        lines = _lines(s.getvalue())
-        noted = [x for x in lines if "not in numba's cache" in x]
-        assert len(noted) == expected, lines
-        if expected:
-            assert lines[0] == noted[0] and "run, run_parallel" in noted[0]
-            assert "python -m unicycle_env.world.warm" in noted[0]
+    signatures: list = []
+    overloads: dict = {}
+    _cache = SimpleNamespace(_cache_file=object())  # numba has a cache folder
+
+    def __call__(self, *args):
+        return 0, 0, 0
+
+
+def test_a_progress_says_when_a_step_kernel_is_compiled_and_only_then(monkeypatch):
+    """The first call of a stages kernel that numba's cache lacks is said under the progress
+    shown (naming the kernel, how to compile ahead; another line without a cache); a cached
+    kernel, a second call or a quiet progress say nothing."""
+    monkeypatch.setattr(_accel, "COMPILE_HOOKS", [])
+    lacking = {"run"}
+    monkeypatch.setattr(_accel, "cached", lambda name: name not in lacking)
+    s = io.StringIO()
+    with P.Progress("eval", 3, stream=s):
+        runner = _accel.Runner(_Dispatcher())
+        runner()
+        lacking.clear()
+        _accel.Runner(_Dispatcher())()  # cached now: nothing
+    noted = [x for x in _lines(s.getvalue()) if "compiling" in x]
+    assert len(noted) == 1, s.getvalue()
+    assert noted[0].startswith("eval: compiling the step kernel run,")
+    assert "python -m unicycle_env.world.warm" in noted[0]
+    hook, = _accel.COMPILE_HOOKS
+    hook("run_parallel", False)  # no writable cache folder
+    assert "every process compiles it (set NUMBA_CACHE_DIR)" in s.getvalue()
+    q = io.StringIO()
+    P.Progress("eval", 3, stream=q, enabled=False)
+    lacking.add("run")
+    _accel.Runner(_Dispatcher())()
+    assert q.getvalue() == "" and s.getvalue().count("compiling") == 2
 
 
 def _lines(text: str) -> list[str]:

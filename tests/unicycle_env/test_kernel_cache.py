@@ -115,11 +115,30 @@ def _missing(cache: Path | None) -> list:
 
 def test_missing_names_what_a_cache_lacks_without_compiling(tmp_path):
     """An empty cache lacks every kernel, and asking compiles nothing (no file written); the
-    checkout's cache, once a process has stepped every kernel, lacks none."""
+    checkout's cache, once a process has stepped every kernel, lacks none; an index whose data
+    file is gone, or whose entries are for another machine, is lacking."""
     assert _missing(tmp_path) == list(_accel.ENTRY_KERNELS)
     assert _files(tmp_path) == {}
     _run(None)
     assert _missing(None) == []
+    import pickle
+    import shutil
+
+    own, = [p for p in tmp_path.iterdir() if p.is_dir()]  # numba's folder for these sources
+    src = next((ROOT / "unicycle_env" / "world" / "__pycache__").glob("kernels._run-*.nbi"))
+    shutil.copy(src, own / src.name)  # the index without its data files
+    assert "run" in _missing(tmp_path)
+    for f in src.parent.glob("kernels._run-*.nbc"):
+        shutil.copy(f, own / f.name)
+    assert "run" not in _missing(tmp_path)  # the checkout's entries, data included
+    with open(own / src.name, "rb") as fh:
+        version = pickle.load(fh)
+        stamp, overloads = pickle.loads(fh.read())
+    foreign = {(k[0], ("other-cpu", "", ""), k[2]): v for k, v in overloads.items()}
+    with open(own / src.name, "wb") as fh:
+        pickle.dump(version, fh)
+        fh.write(pickle.dumps((stamp, foreign)))
+    assert "run" in _missing(tmp_path)  # entries for another machine only
 
 
 def test_a_later_process_loads_every_kernel_from_the_checkouts_cache():

@@ -123,8 +123,20 @@ def _controls(w: World, rng):
     on = rng.random((w.B, N)) < 0.7 if rng.random() < 0.5 else (rng.random((1, N)) < 0.7)
     action = rng.uniform(-1.4, 1.4, (w.B, N, 2))  # beyond the box too (clipped)
     action[rng.random((w.B, N)) < 0.1] = 0.0
-    return (np.ascontiguousarray(action), torque & ~background, np.ascontiguousarray(on),
-            background, bool(on.any()), int(rng.integers(0, w.H)), bool(rng.random() < 0.8))
+    return _readonly_switches((np.ascontiguousarray(action), torque & ~background, on,
+                               background, bool(on.any()), int(rng.integers(0, w.H)),
+                               bool(rng.random() < 0.8)))
+
+
+def _readonly_switches(ctl):
+    """The switches as the world passes them (read-only C bool arrays, as
+    :class:`~unicycle_env.world.StepSwitches` holds them): the kernel's one signature, not a
+    second compile for the tests."""
+    out = list(ctl)
+    for j in (1, 2, 3):
+        out[j] = np.ascontiguousarray(out[j], dtype=bool)
+        out[j].flags.writeable = False
+    return tuple(out)
 
 
 def _columns(w: World, rng, n_float):
@@ -242,8 +254,8 @@ def test_the_compiled_filter_stage_equals_the_filters_own_filter(scenario, shiel
     f[:, :, F_DIAG:] = 0.0
     b[:, :, B_ACTIVE] = False
     u_in = f[:, :, F_UFILT:F_UFILT + 2].copy()
-    ctl = (np.zeros((w.B, w.N, 2)), np.zeros(w.N, bool), np.ascontiguousarray(on),
-           np.zeros(w.N, bool), bool(on.any()), w.ptr, True)
+    ctl = _readonly_switches((np.zeros((w.B, w.N, 2)), np.zeros(w.N, bool), on,
+                              np.zeros(w.N, bool), bool(on.any()), w.ptr, True))
     s2 = tuple(a.copy() for a in st_)
     _accel.run_for(w.B)(1, 1, np.arange(w.B, dtype=np.int64), s2, ctl, wc._c, wc._plan.fc,
                         tuple(RandomNoise().draws(rng, _view(w, w.B))), f, b, w._no_oc,
@@ -286,7 +298,8 @@ def test_the_fused_stages_equal_the_stages_one_by_one(scenario, seed):
     rng = np.random.default_rng(seed)
     st_ = _randomise(w_none, rng)
     ctl = _controls(w_none, rng)
-    ctl = (ctl[0], ctl[1], np.zeros_like(ctl[2]), ctl[3], False, ctl[5], ctl[6])
+    ctl = _readonly_switches((ctl[0], ctl[1], np.zeros_like(ctl[2]), ctl[3], False, ctl[5],
+                              ctl[6]))
     f, b = _columns(w_none, rng, w_none._plan.n_float)
     dr = _draws(w_none, rng, w.B)
     idx = np.arange(w.B, dtype=np.int64)

@@ -113,9 +113,9 @@ from .consts import (
     unpack_consts,
 )
 
-__all__ = ["enabled", "available", "run_for", "Runner", "filter_epilogue", "BACKEND",
-           "ENTRY_KERNELS",
-           "PARALLEL_MIN_WORLDS", "SOURCE_STAMP"]
+__all__ = ["enabled", "available", "run_for", "Runner", "filter_epilogue", "readonly_c",
+           "BACKEND", "ENTRY_KERNELS", "COMPILE_HOOKS", "cached", "PARALLEL_MIN_WORLDS",
+           "SOURCE_STAMP"]
 
 try:  # pragma: no cover - depends on the installation
     import numba
@@ -188,7 +188,7 @@ def _entry(fn: Callable[..., Any], parallel: bool = False) -> Any:
         if not _UNCACHED:
             _UNCACHED = True
             warnings.warn("numba finds no writable cache folder: the kernels are compiled in "
-                          "every process (a few seconds at its first step); set "
+                          "every process (tens of seconds at its first step); set "
                           "NUMBA_CACHE_DIR to a writable folder", RuntimeWarning, stacklevel=2)
         return numba.njit(parallel=parallel, error_model="numpy")(fn)
     index = getattr(getattr(d, "_cache", None), "_cache_file", None)
@@ -1092,7 +1092,26 @@ def _filter_epilogue(u, u_nominal, mu_bar, on, active, given):
     return out, act
 
 
-filter_epilogue = _entry(_filter_epilogue)
+_FILTER_EPILOGUE = _entry(_filter_epilogue)
+
+
+def filter_epilogue(u: np.ndarray, u_nominal: np.ndarray, mu_bar: np.ndarray, on: np.ndarray,
+                    active: np.ndarray, given: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The compiled :func:`.stages.filter_epilogue`, given its arrays as read-only C views
+    (:func:`readonly_c`): one signature of the kernel whatever the caller's flags and layouts
+    (each signature is a compile of its own)."""
+    return _FILTER_EPILOGUE(readonly_c(u, np.float64), readonly_c(u_nominal, np.float64),
+                            readonly_c(mu_bar, np.float64), readonly_c(on, np.bool_),
+                            readonly_c(active, np.bool_), given)
+
+
+def readonly_c(a: np.ndarray, dtype: Any) -> np.ndarray:
+    """A read-only C-contiguous view of ``a`` as ``dtype`` (no copy when it already is one):
+    what a compiled kernel is given, so that its argument types, hence its specialisation
+    (a compile of tens of seconds), do not depend on the caller's flags or layout."""
+    v = np.ascontiguousarray(a, dtype=dtype).view()
+    v.flags.writeable = False
+    return v
 
 
 PARALLEL_MIN_WORLDS = 64
@@ -1103,9 +1122,38 @@ call the same compiled body, :func:`_worlds`."""
 _RUN_SERIAL, _RUN_PARALLEL = _entry(_run), _entry(_run, parallel=True)
 
 ENTRY_KERNELS = {"run": _RUN_SERIAL, "run_parallel": _RUN_PARALLEL,
-                 "filter_epilogue": filter_epilogue}
+                 "filter_epilogue": _FILTER_EPILOGUE}
 """Every kernel called from Python (numba dispatchers when numba is installed; their
 ``stats.cache_hits``/``cache_misses`` tell whether a process loaded or compiled them)."""
+
+COMPILE_HOOKS: list[Callable[[str, bool], None]] = []
+"""Called as ``hook(name, cacheable)`` just before this process compiles the stages kernel
+``name`` (``"run"`` or ``"run_parallel"``): its first call finds it neither in memory nor in
+numba's on-disk cache (:func:`cached`); ``cacheable``: numba has a cache to keep it in (else
+every process compiles it). What a command's progress uses to say why the first step waits."""
+
+
+def cached(name: str) -> bool:
+    """Whether numba's on-disk cache holds the kernel ``name`` of :data:`ENTRY_KERNELS` for
+    these sources (:data:`SOURCE_STAMP`), this machine (numba's target tuple) and this code, with
+    its data file present: a process loads it instead of compiling. Reads the index only;
+    False without numba or without a cache."""
+    if name not in ENTRY_KERNELS:
+        raise ValueError(f"name must be one of {sorted(ENTRY_KERNELS)}, got {name!r}")
+    d = ENTRY_KERNELS[name]
+    cache: Any = getattr(d, "_cache", None)
+    index = getattr(cache, "_cache_file", None)
+    if cache is None or index is None:
+        return False
+    try:
+        codegen = d.targetctx.codegen()
+        for key, data in index._load_index().items():
+            if (key[1] == codegen.magic_tuple() and key[2] == cache._index_key(key[0], codegen)[2]
+                    and os.path.exists(index._data_path(data))):
+                return True
+    except Exception:  # noqa: BLE001 - an unreadable index: numba compiles again too
+        return False
+    return False
 
 
 
@@ -1130,6 +1178,13 @@ class Runner:
         entry = self._entry
         if entry is not None:
             return entry(*args)
+        if COMPILE_HOOKS and not self.dispatcher.signatures:  # this process's first call
+            name = "run_parallel" if self.dispatcher is _RUN_PARALLEL else "run"
+            if not cached(name):
+                cacheable = getattr(getattr(self.dispatcher, "_cache", None), "_cache_file",
+                                    None) is not None
+                for hook in tuple(COMPILE_HOOKS):
+                    hook(name, cacheable)
         res = self.dispatcher(*args)
         if numba is not None:
             sig = tuple(numba.typeof(a) for a in args)

@@ -8,13 +8,15 @@ cluster image start with every kernel loaded, none compiling the same one as its
 (The serial and the parallel stages share one compiled body, :func:`.kernels._worlds`: in one
 process the parallel kernel costs a small loop around it.)
 
-``python -m unicycle_env.world.warm`` warms every kernel and prints, per kernel, whether it
-was loaded or compiled and the seconds it took; with the numpy backend (``UNICYCLE_BACKEND=
-numpy``) or without numba there is nothing to compile and it says so.
+``python -m unicycle_env.world.warm [NAME ...]`` warms the kernels named (default: every one)
+and prints, per kernel, whether it was loaded or compiled and the seconds it took; with the
+numpy backend (``UNICYCLE_BACKEND=numpy``) or without numba there is nothing to compile and it
+says so. :func:`missing` lists what a process would compile, compiling nothing.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from collections.abc import Sequence
@@ -26,16 +28,25 @@ from . import kernels
 __all__ = ["warm", "missing", "main"]
 
 
-def warm(names: Sequence[str] = tuple(kernels.ENTRY_KERNELS)) -> dict[str, dict[str, float]]:
+def _names(names: str | Sequence[str]) -> list[str]:
+    """``names`` as a list of :data:`.kernels.ENTRY_KERNELS` keys (one name may be a string);
+    ``ValueError`` naming the unknown ones."""
+    names = [names] if isinstance(names, str) else list(names)
+    unknown = sorted({str(n) for n in names} - set(kernels.ENTRY_KERNELS))
+    if unknown or not all(isinstance(n, str) for n in names):
+        raise ValueError(f"names must be kernels of {sorted(kernels.ENTRY_KERNELS)}, got "
+                         f"{unknown or names}")
+    return names
+
+
+def warm(names: str | Sequence[str] = tuple(kernels.ENTRY_KERNELS),
+         ) -> dict[str, dict[str, float]]:
     """Reach each kernel of ``names`` through the package's public paths (a World's step and
     reset; a Python filter for the epilogue; :data:`.kernels.PARALLEL_MIN_WORLDS` worlds for the
     parallel stages), compiling what the cache lacks. Returns ``{name: {"hits", "misses",
     "seconds"}}`` (numba's dispatcher statistics: misses > 0 means compiled here); ``{}``
     when the compiled kernels are off (:func:`.kernels.enabled`)."""
-    unknown = sorted(set(names) - set(kernels.ENTRY_KERNELS))
-    if unknown:
-        raise ValueError(f"names must be kernels of {sorted(kernels.ENTRY_KERNELS)}, got "
-                         f"{unknown}")
+    names = _names(names)
     if not kernels.enabled():
         return {}
     from ..safety import SafetyFilter
@@ -64,33 +75,34 @@ def warm(names: Sequence[str] = tuple(kernels.ENTRY_KERNELS)) -> dict[str, dict[
     return out
 
 
-def missing(names: Sequence[str] = tuple(kernels.ENTRY_KERNELS)) -> list[str]:
+def missing(names: str | Sequence[str] = tuple(kernels.ENTRY_KERNELS)) -> list[str]:
     """The kernels of ``names`` that a process would compile at their first call: numba's
-    on-disk index holds no entry of them for these sources (:data:`.kernels.SOURCE_STAMP`), or
-    there is no cache (no writable folder: every process compiles). Reads the index files only,
-    compiles nothing; ``[]`` when the compiled kernels are off."""
+    on-disk cache holds no entry of them for these sources, this machine and this code
+    (:func:`.kernels.cached`), or there is no cache (no writable folder: every process
+    compiles). Reads the index files only, compiles nothing; ``[]`` when the compiled kernels
+    are off."""
+    names = _names(names)
     if not kernels.enabled():
         return []
-    out = []
-    for name in names:
-        index = getattr(getattr(kernels.ENTRY_KERNELS[name], "_cache", None), "_cache_file",
-                        None)
-        try:
-            cached = index is not None and bool(index._load_index())
-        except Exception:  # noqa: BLE001 - an unreadable index: numba compiles again too
-            cached = False
-        if not cached:
-            out.append(name)
-    return out
+    return [name for name in names if not kernels.cached(name)]
 
 
-def main() -> int:
-    """Warm every kernel; one line per kernel on stdout."""
+def main(argv: Sequence[str] | None = None) -> int:
+    """Warm the kernels named (default every one); one line per kernel on stdout."""
+    parser = argparse.ArgumentParser(prog="python -m unicycle_env.world.warm",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("names", nargs="*", metavar="NAME", help="kernels to warm: "
+                        f"{', '.join(kernels.ENTRY_KERNELS)} (default: every one)")
+    args = parser.parse_args(argv)
+    try:
+        names = _names(args.names or tuple(kernels.ENTRY_KERNELS))
+    except ValueError as exc:
+        parser.error(str(exc))
     if not kernels.enabled():
         print("the compiled kernels are off (numba missing or UNICYCLE_BACKEND=numpy): nothing "
               "to compile")
         return 0
-    for name, s in warm().items():
+    for name, s in warm(names).items():
         how = "compiled" if s["misses"] else "loaded from the cache"
         print(f"{name}: {how} in {s['seconds']:.1f} s")
     return 0

@@ -1519,13 +1519,7 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _ro_c(a: np.ndarray, dtype: Any) -> np.ndarray:
-    """A read-only C-contiguous view of ``a`` as ``dtype`` (no copy when it already is one):
-    what a compiled kernel is given, so that its argument types, hence its specialisation
-    (a compile of about a minute), do not depend on the caller's flags or layout."""
-    v = np.ascontiguousarray(a, dtype=dtype).view()
-    v.flags.writeable = False
-    return v
+_ro_c = kernels.readonly_c  # (the epilogue's arrays, on both backends)
 
 
 def _ro(a: np.ndarray) -> np.ndarray:
