@@ -17,8 +17,9 @@ clipped to the box; a population of ``population`` sequences is evaluated in ONE
 (``B = population`` copies of the same episode: same start, references, obstacles — the
 scenario is fixed before the world is built). The ``elite`` fraction with the smallest
 objective refits mean and std, blended with the previous ones by ``smoothing``; the best
-sequence found so far is re-entered in every population (so in ``sensing="worst"``, where
-episodes are deterministic, the best margin never increases from one iteration to the next).
+sequence found so far is re-entered in every population (so in ``sensing="worst"`` and
+``"searched"``, where episodes are deterministic, the best margin never increases from one
+iteration to the next).
 
 Objective (to be minimised): the smallest true margin over the episode,
 ``min_t min_i min_e (‖z_i − z_e^c‖ − r_ie)`` [m] — ``out["margin"]`` of :meth:`World.step` —
@@ -46,12 +47,16 @@ sensing update the disc noise sits at its full radius and the Gaussian noise at 
 pointing *away* from the sensing vehicle's front point (the estimate appears as far as the
 model allows, so the shield reacts late), and every sample that the model allows to be lost is
 lost (held for ``max_dropout_time``, or for ever when it is ``None`` and ``dropout_prob > 0``).
-The delay and the quantisation are not random and stay as they are. Every estimate stays within
-the model's bound Δ (:meth:`~unicycle_env.sensing.SensingModel.error_bound`, tested).
+The delay and the quantisation are not random and stay as they are. ``sensing="searched"``:
+the same full errors and dropouts, but the direction of each error is searched — one angle per
+world, sensing vehicle and entity (:class:`WorstCaseNoise` with an array), CE variables beside
+the knots — since "away" is not always the worst (turned sideways, an error turns the law's
+repulsion). Every estimate stays within the model's bound Δ
+(:meth:`~unicycle_env.sensing.SensingModel.error_bound`, tested).
 
 Seeding. One ``np.random.default_rng(seed)`` drives the CE; the world's generator is
-``np.random.default_rng([seed, 1])`` (unused by ``sensing="worst"``). The same arguments give
-the same result, on either backend (numba or numpy).
+``np.random.default_rng([seed, 1])`` (unused by ``sensing="worst"`` and ``"searched"``). The
+same arguments give the same result, on either backend (numba or numpy).
 
 Units: margins and distances [m], times, ``control_dt`` and ``horizon`` [s]; actions and knots
 are dimensionless in ``[-1, 1]``.
@@ -94,7 +99,7 @@ __all__ = ["ACTION_TYPES", "SENSING", "INTERPOLATIONS", "CONTROLLED", "BASELINES
            "markdown", "main"]
 
 ACTION_TYPES = ("acceleration", "wheel_torque")
-SENSING = ("worst", "random")
+SENSING = ("worst", "searched", "random")
 INTERPOLATIONS = ("constant", "linear")
 CONTROLLED = ("first", "all", "pursuers")
 BASELINES = ("tracking", "random", "zero", "push")
@@ -102,6 +107,9 @@ SPEED_LIMITS = ("world", "lemma21")
 PUSH_ANGLES = (0.0, math.pi / 4, -math.pi / 4, math.pi / 2, -math.pi / 2)
 """The directions [rad] of the worst-case errors, from straight away, that every search's push
 baseline tries (:class:`WorstCaseNoise`'s ``angle``): the full error in five directions."""
+ANGLE_INIT_STD = math.pi / 2
+"""Initial standard deviation [rad] of the searched error directions (``sensing="searched"``),
+around "straight away" (0)."""
 LEMMA21_TOLERANCE = 1e-9
 """Relative slack [-] on Lemma 2.1's bounds |v| <= F/k, |ω| <= tau_max/k for
 ``speed_limit="lemma21"`` (they hold exactly under the bounded law and ``k·dt <= 1``)."""
@@ -127,14 +135,29 @@ class WorstCaseNoise(SensingNoise):
     A zero direction (the front point on the centre) takes ``[1, 0]``. The generator is not
     read. ``angle`` [rad] turns that direction (0: straight away; ±π/2: sideways, which turns
     the law's repulsion by the largest angle Lemma 4.1 allows): the errors keep their full
-    norm, so the estimate stays within Δ in every direction.
+    norm, so the estimate stays within Δ in every direction. One number turns every error
+    alike; a ``(worlds, vehicles, entities)`` array gives each sensing vehicle its own angle per
+    entity and world (``sensing="searched"``: the search chooses them, one per neighbour).
     """
 
-    def __init__(self, angle: float = 0.0) -> None:
-        self.angle = float(angle)
+    def __init__(self, angle: float | ArrayLike = 0.0) -> None:
+        self.angle: float | np.ndarray = _angle_array(angle, "angle")
 
     def __repr__(self) -> str:
-        return f"WorstCaseNoise(angle={self.angle!r})"
+        a = self.angle
+        return (f"WorstCaseNoise(angle={a!r})" if isinstance(a, float)
+                else f"WorstCaseNoise(angle=<array {a.shape}>)")
+
+    def _angles(self, view: SensingView) -> np.ndarray:
+        """``(n, N, C)`` the angle of each slot's error (an array :attr:`angle`, of the World's
+        shape: ``ValueError`` at the first sensing update otherwise)."""
+        a = self.angle
+        assert isinstance(a, np.ndarray)
+        if a.shape != view.world_shape:
+            raise ValueError(f"angle has shape {a.shape}; this World needs (worlds, vehicles, "
+                             f"entities) = {view.world_shape}")
+        return a[view.worlds[:, None, None], np.arange(a.shape[1])[None, :, None],
+                 np.maximum(view.entities, 0)]
 
     def draws(self, rng: np.random.Generator, view: SensingView) -> StepDraws:
         """The worst-case draws of one sensing update (class docstring; ``rng`` unread)."""
@@ -146,7 +169,11 @@ class WorstCaseNoise(SensingNoise):
         safe = np.where(pos, n, 1.0)
         ux = np.where(pos, d[..., 0] / safe, 1.0)
         uy = np.where(pos, d[..., 1] / safe, 0.0)
-        if self.angle:
+        if isinstance(self.angle, np.ndarray):
+            ang = self._angles(view)
+            c, s = np.cos(ang), np.sin(ang)
+            ux, uy = c * ux - s * uy, s * ux + c * uy
+        elif self.angle:
             c, s = math.cos(self.angle), math.sin(self.angle)
             ux, uy = c * ux - s * uy, s * ux + c * uy
         turn = (np.arctan2(uy, ux) + np.pi) / (2.0 * np.pi)
@@ -157,6 +184,31 @@ class WorstCaseNoise(SensingNoise):
         else:
             gauss = _NONE4
         return StepDraws(u, turn, gauss, np.zeros(shape) if dropout else _NONE3)
+
+
+def _angle_array(angle: Any, what: str) -> float | np.ndarray:
+    """``angle`` as a float or a float64 ``(worlds, vehicles, entities)`` array [rad];
+    ``ValueError`` naming ``what`` for anything else (strings, booleans, objects, complex,
+    ragged lists, other dimensions, non-finite values)."""
+    bad = (f"{what} must be a finite real number or a finite real (worlds, vehicles, entities) "
+           "array [rad], got ")
+    if isinstance(angle, (str, bytes, bool, np.bool_)):
+        raise ValueError(bad + repr(angle))
+    try:
+        raw = np.asarray(angle)
+    except ValueError:  # ragged
+        raise ValueError(bad + "a ragged sequence") from None
+    if raw.dtype.kind not in "iuf" or raw.ndim not in (0, 3):
+        raise ValueError(bad + f"dtype {raw.dtype}, shape {raw.shape}")
+    a = raw.astype(float)
+    if not np.isfinite(a).all():
+        raise ValueError(bad + "non-finite values")
+    return float(a) if a.ndim == 0 else a
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    """Angles [rad] wrapped into [−π, π)."""
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
 # --- the result ------------------------------------------------------------------------------
@@ -195,6 +247,9 @@ class AdversaryResult:
             :data:`PUSH_ANGLES` (push_angle: the worst one [rad]): the search's result is the
             smaller of the two (``min(min_margin, push_margin)``; :func:`run_cases` reports it
             as ``found``).
+        best_angles: with ``sensing="searched"``, the error directions of the worst episode,
+            ``(vehicles, entities)`` nested tuples [rad] from straight away (a vehicle's angle
+            for each entity it senses; :func:`evaluate_knots` replays them); else ``()``.
     """
 
     scenario: str
@@ -228,6 +283,7 @@ class AdversaryResult:
     seconds: float = 0.0
     push_margin: float = math.inf
     push_angle: float = 0.0
+    best_angles: tuple = ()
 
     @property
     def knots_array(self) -> np.ndarray:
@@ -348,11 +404,11 @@ class _Setup:
     speed_limit: str
     safety_filter: ShieldSpec = "avoidance"
 
-    def world(self, n: int, angle: float = 0.0) -> World:
+    def world(self, n: int, angle: float | np.ndarray = 0.0) -> World:
         return World(self.scenario, n, control_dt=self.control_dt, substeps=self.substeps,
                      rule=self.rule, allow_unsafe_period=self.allow_unsafe_period,
                      shield=self.safety_filter,
-                     noise=WorstCaseNoise(angle) if self.sensing == "worst" else None)
+                     noise=WorstCaseNoise(angle) if self.sensing != "random" else None)
 
     def flags(self, w: World,
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -409,6 +465,9 @@ def _setup(scenario: str | ScenarioFamily, *, action_type: str, control_dt: floa
     if horizon is None:
         horizon = float(sc.duration)
     horizon = _number("horizon", horizon, hi=float(sc.duration), unit="s")
+    if horizon < control_dt:
+        raise ValueError(f"horizon must be at least one control period ({control_dt:g} s), got "
+                         f"{horizon:g} s")
     steps = max(1, int(math.ceil(bounded_steps(horizon / control_dt, horizon, control_dt)
                                  - 1e-9)))
     return _Setup(sc, action_type, control_dt, horizon, steps, knots, interpolation, sensing,
@@ -509,11 +568,14 @@ def _speed_ratio(state: np.ndarray, v_lim: np.ndarray, w_lim: np.ndarray) -> np.
     return r.max(axis=1)
 
 
-def evaluate_knots(scenario: str | ScenarioFamily, sequence: ArrayLike, **options: Any) -> dict:
+def evaluate_knots(scenario: str | ScenarioFamily, sequence: ArrayLike,
+                   angles: ArrayLike | None = None, **options: Any) -> dict:
     """Replay knot sequences ``sequence`` of shape ``(K, C, 2)`` or ``(P, K, C, 2)`` (K knots,
     C controlled vehicles; e.g. :attr:`AdversaryResult.best_knots`) with the options of
     :func:`search` (``action_type``, ``control_dt``, ``horizon``, ``sensing``, ``seed``,
     ``rule``, ``shield``, ``interpolation``, ``controlled``, ``substeps``; K is the sequence's).
+    ``angles``: with ``sensing="searched"`` (and only then), the error directions [rad],
+    ``(N, E)`` for every sequence (:attr:`AdversaryResult.best_angles`) or ``(P, N, E)``.
 
     Returns ``{"margin": (P,) [m], "time": (P,) [s], "vehicle": (P,), "contact": (P,),
     "speed_ratio": (P,) [-]}`` (the speed ratio as :attr:`AdversaryResult.worst_speed_ratio`).
@@ -527,6 +589,25 @@ def evaluate_knots(scenario: str | ScenarioFamily, sequence: ArrayLike, **option
                          "number of knots is the sequence's, not an option)")
     setup = _setup(scenario, **_options({**options, "knots": x.shape[1]}))
     w = setup.world(x.shape[0])
+    given = angles is not None and np.size(np.asarray(angles, dtype=object)) > 0
+    if setup.sensing == "searched":
+        if not given:
+            raise ValueError("angles are needed with sensing='searched' (the searched error "
+                             "directions: AdversaryResult.best_angles)")
+        shape = (w.N, w.E)
+        try:
+            a = np.asarray(angles)
+        except ValueError:  # ragged
+            a = np.zeros(0)
+        if a.shape == shape:
+            a = np.broadcast_to(a, (w.B,) + shape)
+        if a.shape != (w.B,) + shape:
+            raise ValueError(f"angles must have shape {shape} or {(w.B,) + shape} [rad], got "
+                             f"{a.shape if a.size else 'a ragged or empty sequence'}")
+        w.set_noise(WorstCaseNoise(_angle_array(np.array(a), "angles")))
+    elif given:  # (a result of another sensing has best_angles == ())
+        raise ValueError(f"angles are only for sensing='searched', got sensing="
+                         f"{setup.sensing!r}")
     C = int(np.count_nonzero(setup.flags(w)[0]))
     if x.shape[2] != C:
         raise ValueError(f"sequence must have {C} controlled vehicle(s) on its third-last "
@@ -592,7 +673,10 @@ def search(scenario: str | ScenarioFamily, *, action_type: str = "acceleration",
             (at least one sequence).
         knots: K knot values per vehicle and action axis (>= 1; >= 2 for linear).
         horizon: episode length searched [s], in (0, scenario duration]; default the duration.
-        sensing: ``"worst"`` (in-bound worst case, :class:`WorstCaseNoise`) or ``"random"``.
+        sensing: ``"worst"`` (in-bound worst case, :class:`WorstCaseNoise`, every error
+            pointing away), ``"searched"`` (the same full errors, their directions searched:
+            one angle per world, sensing vehicle and entity, a CE variable beside the knots,
+            starting around "away" with :data:`ANGLE_INIT_STD`) or ``"random"``.
         seed: integer >= 0 (the CE's ``default_rng(seed)``, the world's ``default_rng([seed,
             1])``).
         rule: the shield's composition rule (:data:`unicycle_env.safety.avoidance.RULES`).
@@ -679,6 +763,13 @@ def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: flo
     ctrl = setup.flags(w)[0]
     shape = (setup.knots, int(np.count_nonzero(ctrl)), 2)
     mean, std = np.zeros(shape), np.full(shape, init_std)
+    searched = setup.sensing == "searched"
+    a_shape = (w.N, w.E)  # one error direction per sensing vehicle and entity
+    a_mean, a_std = np.zeros(a_shape), np.full(a_shape, ANGLE_INIT_STD)
+    noise = WorstCaseNoise(np.zeros((P,) + a_shape))
+    if searched:
+        w.set_noise(noise)
+    best_a: np.ndarray | None = None
     best_x: np.ndarray | None = None
     best: dict[str, Any] = {"margin": math.inf, "time": 0.0, "vehicle": 0, "speed": 0.0}
     violated = contact = False
@@ -687,6 +778,14 @@ def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: flo
         x = np.clip(mean + std * ce_rng.standard_normal((P,) + shape), -1.0, 1.0)
         if best_x is not None:
             x[0] = best_x
+        if searched:  # (drawn after the knots: "worst" draws the same knots as before)
+            ang = _wrap(a_mean + a_std * ce_rng.standard_normal((P,) + a_shape))
+            ang[1] = 0.0  # every error straight away, with the best knots: never below "worst"'s
+            if best_x is not None:  # candidate with those knots
+                x[1] = best_x
+            if best_a is not None:
+                ang[0] = best_a
+            noise.angle = ang
         r = _rollout(setup, w, x, world_rng)
         margins = r["margin"]
         violated |= bool(np.any(margins < 0))
@@ -696,18 +795,27 @@ def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: flo
         per_iter.append(float(margins[i]))
         if margins[i] < best["margin"] or best_x is None:
             best_x = x[i].copy()
+            if searched:
+                best_a = ang[i].copy()
             best = {"margin": float(margins[i]), "time": float(r["time"][i]),
                     "vehicle": int(r["vehicle"][i]), "speed": float(r["speed_ratio"][i])}
         el = x[order[:n_elite]]
         mean = smoothing * el.mean(axis=0) + (1.0 - smoothing) * mean
         std = np.maximum(smoothing * el.std(axis=0) + (1.0 - smoothing) * std, min_std)
+        if searched:  # circular statistics: elites at ±(π − ε) average to π, not to 0
+            ael = ang[order[:n_elite]]
+            m_el = np.arctan2(np.sin(ael).mean(axis=0), np.cos(ael).mean(axis=0))
+            s_el = np.sqrt((_wrap(ael - m_el) ** 2).mean(axis=0))
+            a_mean = np.arctan2(smoothing * np.sin(m_el) + (1.0 - smoothing) * np.sin(a_mean),
+                                smoothing * np.cos(m_el) + (1.0 - smoothing) * np.cos(a_mean))
+            a_std = np.maximum(smoothing * s_el + (1.0 - smoothing) * a_std, min_std)
         if progress is not None:
             progress({"iteration": it + 1, "iterations": iterations,
                       "min_margin": best["margin"], "iteration_margin": per_iter[-1],
                       "episodes": P * (it + 1), "seconds": time.perf_counter() - t0})
     assert best_x is not None  # (iterations >= 1)
     push_margin, push_angle = math.inf, 0.0
-    for angle in PUSH_ANGLES if setup.sensing == "worst" else (0.0,):
+    for angle in PUSH_ANGLES if setup.sensing != "random" else (0.0,):
         push = _rollout(setup, setup.world(1, angle), None,
                         np.random.default_rng([setup.seed, 1]), policy="push")
         violated |= bool(push["margin"][0] < 0)
@@ -726,7 +834,9 @@ def _search(setup: _Setup, P: int, iterations: int, n_elite: int, smoothing: flo
         population=P, elite_count=n_elite, knots=setup.knots, interpolation=setup.interpolation,
         controlled=setup.controlled, rule=setup.rule, seed=setup.seed, init_std=init_std,
         certified=_certified(w, setup), allow_unsafe_period=setup.allow_unsafe_period,
-        seconds=time.perf_counter() - t0, push_margin=push_margin, push_angle=push_angle)
+        seconds=time.perf_counter() - t0, push_margin=push_margin, push_angle=push_angle,
+        best_angles=() if best_a is None else tuple(tuple(float(v) for v in row)
+                                                    for row in best_a))
 
 
 def _certified(w: World, setup: _Setup) -> bool:

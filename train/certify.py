@@ -408,6 +408,9 @@ class CertifyArgs:
         "help": "adversary: sequences per CE iteration [-]", "min": 2})
     adversary_iterations: int = dataclasses.field(default=15, metadata={
         "help": "adversary: CE iterations per case [-]", "min": 1})
+    adversary_sensing: str = dataclasses.field(default="worst", metadata={
+        "help": "adversary: worst-case sensing errors pointing away (worst) or with their "
+                "directions searched per neighbour (searched)", "choices": ("worst", "searched")})
     adversary_horizon: float | None = dataclasses.field(default=None, metadata={
         "help": "adversary: episode length searched [s], at most each case's duration "
                 "(default: the case's duration)"})
@@ -508,6 +511,7 @@ def _run_adversary(args: CertifyArgs, done: dict, write: Callable[[], None],
             key = f"adversarial/{j}"
             if key not in done:
                 bar.set_note(name)
+                opts = {**opts, "sensing": args.adversary_sensing}
                 if args.adversary_horizon is not None:  # capped at the case's duration
                     opts = {**opts, "horizon": min(args.adversary_horizon,
                                                    float(opts["scenario"].duration))}
@@ -634,6 +638,12 @@ def certify(args: CertifyArgs) -> dict:
             math.isfinite(args.adversary_horizon) and 0 < args.adversary_horizon <= MAX_DURATION):
         raise ValueError(f"--adversary-horizon must be a number in (0, {MAX_DURATION:g}] [s], "
                          f"got {args.adversary_horizon}")
+    if args.adversarial and args.adversary_horizon is not None:
+        longest = max(float(o["control_dt"]) for _, o in adversarial_cases(args.seed))
+        if args.adversary_horizon < longest:
+            raise ValueError(f"--adversary-horizon must be at least the longest control period "
+                             f"of the adversary's cases ({longest:g} s), got "
+                             f"{args.adversary_horizon:g}")
     if args.outside_episodes < 0:
         raise ValueError(f"--outside-episodes must be >= 0, got {args.outside_episodes}")
     check_ray_options(args.ray, args.workers)
@@ -921,8 +931,17 @@ def markdown(res: dict) -> str:
                 "-" if c is None else f"{100 * c['violation_rate']:.3g} %" for c in cells)
                 + " |")
     if res.get("adversarial"):
+        rows = [a for a in res["adversarial"] if "error" not in a]
+        how = ""
+        if rows:
+            sensing = "directions searched per neighbour" if rows[0].get(
+                "sensing") == "searched" else "pointing away"
+            horizons = sorted({float(a["horizon"]) for a in rows})
+            span = (f"{horizons[0]:g} s" if len(horizons) == 1
+                    else f"{horizons[0]:g}–{horizons[-1]:g} s")
+            how = f" (errors {sensing}; horizon {span} per episode)"
         lines += ["", "Cross-entropy adversary (open-loop action sequences, in-bound worst-case "
-                  "sensing errors) and the push baseline (full input toward the nearest "
+                  f"sensing errors{how}) and the push baseline (full input toward the nearest "
                   "estimate); the smaller margin found:", "",
                   "| case | control_dt [s] | episodes | smallest margin [m] | violated |",
                   "|---|---|---|---|---|"]

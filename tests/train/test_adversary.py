@@ -382,3 +382,93 @@ def test_cli_bad_budgets_exit_2_before_any_search(argv, capsys):
     assert adv.main(argv + ["--quiet"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and argv[0] in err
+
+
+# --- searched error directions (sensing="searched") --------------------------------------------
+def _noisy_run(noise_of, steps=100):
+    w = World(_mixed(FULL), 2)
+    w.set_noise(noise_of(w))
+    rng = np.random.default_rng(4)
+    w.reset(rng)
+    for _ in range(steps):
+        w.step(rng.uniform(-1, 1, (2, w.N, 2)), rng)
+    return w
+
+
+def test_one_angle_everywhere_plays_the_episode_of_that_angle(backend):
+    a = _noisy_run(lambda w: adv.WorstCaseNoise(np.pi / 3))
+    b = _noisy_run(lambda w: adv.WorstCaseNoise(np.full((w.B, w.N, w.E), np.pi / 3)))
+    np.testing.assert_array_equal(a.est, b.est)
+    np.testing.assert_array_equal(a.state, b.state)
+
+
+def test_angles_turn_each_neighbours_error_in_each_world_alone(backend):
+    """World 0: the obstacle's error turned sideways (perpendicular to the line of sight, at the
+    bound), the other entities' straight away; world 1: all straight away."""
+    sensing = SensingModel(noise_radius=0.05, noise_std=0.01, noise_clip=3.0)
+    w = World(_mixed(sensing), 2)
+    static = w.N  # the obstacle: no delay error, so the error is the noise alone
+    ang = np.zeros((w.B, w.N, w.E))
+    ang[0, :, static] = np.pi / 2
+    w.set_noise(adv.WorstCaseNoise(ang))
+    rng = np.random.default_rng(5)  # (a seed whose random actions bring the obstacle in range)
+    w.reset(rng)
+    checked = [0, 0]
+    for _ in range(50):
+        w.step(rng.uniform(-1, 1, (2, w.N, 2)), rng)
+        c = w.entity_positions()[:, static]
+        z = w.front_points()
+        for b in range(2):
+            s = w.sensed_entities()[b, :, static]
+            if not s.any():
+                continue
+            err = w.estimates_by_entity()[b, :, static][s] - c[b]
+            sight = c[b] - z[b][s]
+            np.testing.assert_allclose(np.linalg.norm(err, axis=-1), 0.08, rtol=0, atol=1e-12)
+            cos = (err * sight).sum(-1) / (np.linalg.norm(err, axis=-1)
+                                           * np.linalg.norm(sight, axis=-1))
+            np.testing.assert_allclose(cos, 0.0 if b == 0 else 1.0, rtol=0, atol=1e-9)
+            checked[b] += int(s.sum())
+    assert min(checked) > 0
+
+
+def test_a_searched_search_replays_and_never_gets_worse():
+    res = adv.search(EX1, sensing="searched", **SMALL)
+    a = np.asarray(res.best_angles)
+    w = World(EX1)
+    assert a.shape == (w.N, w.E) and np.all(np.abs(a) <= np.pi)  # per vehicle and entity
+    per = res.margin_per_iteration
+    assert all(later <= earlier + 1e-12 for earlier, later in zip(per, per[1:], strict=False))
+    replay = adv.evaluate_knots(EX1, res.best_knots, angles=res.best_angles,
+                                sensing="searched", horizon=20.0)
+    assert replay["margin"][0] == pytest.approx(res.min_margin, abs=1e-12)
+    assert not res.violated and res.certified  # inside the certified assumptions
+    with pytest.raises(ValueError, match="angles are needed"):
+        adv.evaluate_knots(EX1, res.best_knots, sensing="searched", horizon=20.0)
+    with pytest.raises(ValueError, match="angles are only for"):
+        adv.evaluate_knots(EX1, res.best_knots, angles=res.best_angles, horizon=20.0)
+    worst = adv.search(EX1, **SMALL)  # a result without angles replays through the same call
+    assert worst.best_angles == ()
+    again = adv.evaluate_knots(EX1, worst.best_knots, angles=worst.best_angles, horizon=20.0)
+    assert again["margin"][0] == pytest.approx(worst.min_margin, abs=1e-12)
+    with pytest.raises(ValueError, match="horizon must be at least one control period"):
+        adv.search(EX1, horizon=1e-12, **{k: v for k, v in SMALL.items() if k != "horizon"})
+    with pytest.raises(ValueError, match="angles must have shape"):
+        adv.evaluate_knots(EX1, res.best_knots, angles=np.zeros((3, 3)), sensing="searched",
+                           horizon=20.0)
+
+
+@pytest.mark.parametrize("angle", [np.nan, np.zeros((2, 2)), np.full((1, 1, 2), np.inf), "0.5",
+                                   True, np.zeros((1, 1, 1), dtype=object), 1j, [[0, 1], [2]]])
+def test_bad_angles_are_refused(angle):
+    with pytest.raises(ValueError, match="angle must be"):
+        adv.WorstCaseNoise(angle)
+
+
+@pytest.mark.parametrize("extra", [(0, -2, 0), (1, 0, 0), (0, 0, 1)])
+def test_angles_of_another_worlds_shape_are_refused_at_the_first_update(extra):
+    w = World(_mixed(FULL), 2)
+    shape = tuple(n + e for n, e in zip((w.B, w.N, w.E), extra, strict=True))
+    w.set_noise(adv.WorstCaseNoise(np.zeros(shape)))
+    with pytest.raises(ValueError, match=r"angle has shape .* this World needs"):
+        w.reset(np.random.default_rng(0))  # (its sensing update draws the errors)

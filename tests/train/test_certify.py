@@ -169,7 +169,7 @@ def test_control_period_and_rule_sweeps_and_adversary_in_the_report(tmp_path):
                     "--neighbour-episodes", "0", "--quiet",
                     "--duration", "4", "--adversarial", "--adversary-population", "4",
                     "--adversary-iterations", "1", "--adversary-horizon", "2",
-                    "--out", str(out)]) == 0
+                    "--adversary-sensing", "searched", "--out", str(out)]) == 0
     doc = json.loads((out / "certify.json").read_text())
     lo, hi = doc["inside"]["control_dt"]
     assert cf.MIN_CONTROL_DT <= lo <= hi
@@ -183,5 +183,7 @@ def test_control_period_and_rule_sweeps_and_adversary_in_the_report(tmp_path):
     adv = doc["adversarial"]
     assert len(adv) == len(cf.adversarial_cases(0))
     assert all("min_margin" in a and a["episodes"] > 0 and a["horizon"] == 2.0 for a in adv)
+    assert all(a["sensing"] == "searched" and len(a["best_angles"]) > 0 for a in adv)
     md = (out / "certify.md").read_text()
     assert "Composition rules" in md and "Cross-entropy adversary" in md and "k·control_dt" in md
+    assert "errors directions searched per neighbour; horizon 2 s per episode" in md

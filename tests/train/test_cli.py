@@ -188,6 +188,8 @@ BAD = [
     ("certify", ["--episodes", "0"], "--episodes"),
     ("certify", ["--duration", "nan"], "--duration"),
     ("certify", ["--adversary-horizon", "-1"], "--adversary-horizon"),
+    ("certify", ["--adversary-sensing", "random"], "--adversary-sensing"),
+    ("certify", ["--adversarial", "--adversary-horizon", "0.01"], "longest control period"),
 ]
 
 

@@ -57,6 +57,9 @@ class SensingView:
             positive ``noise_radius``, ``noise_std``, ``dropout_prob``); a draw is an empty
             array for a source that is off.
         noise_radius, noise_std, noise_clip, dropout: ``(N,)`` the vehicles' sensing models.
+        worlds: ``(n,)`` int64 the indices of the n worlds in the World (what a noise with
+            per-world settings indexes them by); world_shape: ``(B, N, E)`` the World's worlds,
+            vehicles and entities.
         entities: ``(n, N, C)`` the entity of each slot (−1: empty).
         keys: ``(n,)`` uint64 the worlds' noise keys; ticks: ``(n,)`` their step counters
             (what :class:`RandomNoise` draws from).
@@ -68,6 +71,9 @@ class SensingView:
     def __init__(self, world: Any, idx: np.ndarray, p: int) -> None:
         # world: the World (not imported: unicycle_env.world.world imports this module)
         self._world, self._idx, self._p = world, idx, p
+        self.worlds = np.array(idx, dtype=np.int64)
+        self.worlds.flags.writeable = False
+        self.world_shape = (int(world.B), int(world.N), int(world.E))
         self.entities = world._next[idx]
         self.entities.flags.writeable = False
         self.shape = self.entities.shape
