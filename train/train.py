@@ -222,22 +222,15 @@ def _scenario(env: str) -> str:
     import unicycle_env  # noqa: F401 - registers the id
 
     if "," in env or ":" in env and not env.startswith("unicycle_env/"):
-        items = [n.strip() for n in env.split(",")]
-        if any(not n for n in items):
-            raise ValueError(f"--env {env!r} has an empty task (two commas in a row, or one at "
-                             "an end); a task mix is NAME or NAME:KEY=VALUE:..., comma-separated")
-        if any(n.startswith("unicycle_env/") for n in items):
+        from unicycle_env.scenarios import task_specs
+
+        tasks = task_specs(env, what="--env")  # (more worlds of one task: --n-envs)
+        if any(name.startswith("unicycle_env/") for name, _ in tasks):
             raise ValueError(f"--env {env!r}: a task mix lists scenario names, not the "
                              f"Gymnasium id {ENV_ID}")
-        repeated = sorted({n for n in items if items.count(n) > 1})
-        if repeated:
-            raise ValueError(f"--env {env!r} lists the task(s) {repeated} more than once; "
-                             "give each task once (more worlds of it: --n-envs)")
-        for item in items:
-            name, *assignments = item.split(":")
+        for name, _ in tasks:
             _scenario(name)
-            parse_assignments(assignments, f"--env {item}")
-        return ",".join(items)
+        return ",".join(n.strip() for n in env.split(","))
     if env.startswith("unicycle_env/"):
         if env not in gym.registry:
             raise ValueError(f"--env {env!r} is not registered; allowed ids: {ENV_ID}")

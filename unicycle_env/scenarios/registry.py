@@ -340,6 +340,8 @@ def parse_assignments(items: Iterable[str] | None, what: str) -> dict:
     reading of ``KEY=VALUE`` of every command's ``--option``/``--hp`` and of a task's
     ``NAME:KEY=VALUE``; a key given twice is a ``ValueError`` (the last would silently win).
     ``what`` names the source in the error."""
+    if isinstance(items, str):
+        raise ValueError(f"{what}: give a list of KEY=VALUE strings, not one string ({items!r})")
     out: dict = {}
     for item in items or ():
         key, sep, raw = item.partition("=")
@@ -355,15 +357,30 @@ def parse_assignments(items: Iterable[str] | None, what: str) -> dict:
     return out
 
 
-def task_specs(spec: str, options: Mapping[str, Any] | None = None) -> list[tuple[str, dict]]:
-    """``(scenario name, its options)`` of each task of ``spec``, ``NAME[:KEY=VALUE...]``
-    comma-separated (a training run's task mix, ``crossing:n_agents=4,swap``): ``options``
-    (the run's ``--option`` values) under each task's own."""
-    tasks = []
-    for item in spec.split(","):
-        name, *assignments = item.split(":")
-        tasks.append((name, {**(options or {}),
-                             **parse_assignments(assignments, f"--env {item}")}))
+def task_specs(spec: str, options: Mapping[str, Any] | None = None,
+               what: str = "task mix") -> list[tuple[str, dict]]:
+    """``(scenario name, its options)`` of each task of ``spec``: tasks comma-separated, each
+    ``NAME`` or ``NAME:KEY=VALUE:KEY=VALUE...`` (a training run's task mix,
+    ``crossing:n_agents=4:radius=2,swap``; spaces around the parts are dropped); ``options``
+    (the run's ``--option`` values) under each task's own. ``ValueError`` (naming ``what``)
+    for an empty task or name and for a task given twice (the same name and options in any
+    order). The names are not looked up here (:func:`make_scenario` does)."""
+    if not isinstance(spec, str):
+        raise ValueError(f"{what} must be a string NAME[:KEY=VALUE...][,...], got {spec!r}")
+    items = [n.strip() for n in spec.split(",")]
+    if any(not n for n in items):
+        raise ValueError(f"{what} {spec!r} has an empty task (two commas in a row, or one at "
+                         "an end); a task mix is NAME or NAME:KEY=VALUE:..., comma-separated")
+    tasks: list[tuple[str, dict]] = []
+    for item in items:
+        name, *assignments = (part.strip() for part in item.split(":"))
+        if not name:
+            raise ValueError(f"{what} {spec!r}: the task {item!r} has no scenario name")
+        task = (name, {**(options or {}), **parse_assignments(assignments, f"{what} {item}")})
+        if task in tasks:
+            raise ValueError(f"{what} {spec!r} lists the task {item!r} more than once; give "
+                             "each task once")
+        tasks.append(task)
     return tasks
 
 
