@@ -934,12 +934,12 @@ def markdown(res: dict) -> str:
         rows = [a for a in res["adversarial"] if "error" not in a]
         how = ""
         if rows:
-            sensing = "directions searched per neighbour" if rows[0].get(
+            sensing = "their directions searched per neighbour" if rows[0].get(
                 "sensing") == "searched" else "pointing away"
             horizons = sorted({float(a["horizon"]) for a in rows})
             span = (f"{horizons[0]:g} s" if len(horizons) == 1
                     else f"{horizons[0]:g}–{horizons[-1]:g} s")
-            how = f" (errors {sensing}; horizon {span} per episode)"
+            how = f" ({sensing}; horizon {span} per episode)"
         lines += ["", "Cross-entropy adversary (open-loop action sequences, in-bound worst-case "
                   f"sensing errors{how}) and the push baseline (full input toward the nearest "
                   "estimate); the smaller margin found:", "",

@@ -90,8 +90,9 @@ def _on_compile(name: str, cacheable: bool) -> None:
         return
     if cacheable:
         text = (f"{label}: compiling the step kernel {name}, which numba's cache lacks (the first "
-                "run after an install or an edit of its sources): about 35 s on 2 cores, kept "
-                "for the next processes (`python -m unicycle_env.world.warm` compiles ahead)")
+                "run after an install or an edit of its sources): up to about 35 s on 2 cores "
+                "(seconds when the process has compiled the other stages kernel), kept for the "
+                "next processes (`python -m unicycle_env.world.warm` compiles ahead)")
     else:
         text = (f"{label}: compiling the step kernel {name}, tens of seconds: numba finds no "
                 "writable cache folder, so every process compiles it (set NUMBA_CACHE_DIR)")

@@ -414,6 +414,10 @@ def train(args: TrainArgs, hp_overrides: dict, scenario_options: dict,
                   overwrite=args.overwrite)
         if args.overwrite:
             remove_folders(out, ("tb", "benchmarl"))
+    from .progress import _listen_compiles
+
+    # the envs are built (and reset: the first step kernel call) before the progress starts
+    _listen_compiles(None if args.quiet else "train", sys.stderr)
     if options.get("engine", "sb3") == "benchmarl":
         from .marl import train_benchmarl
 

@@ -186,4 +186,4 @@ def test_control_period_and_rule_sweeps_and_adversary_in_the_report(tmp_path):
     assert all(a["sensing"] == "searched" and len(a["best_angles"]) > 0 for a in adv)
     md = (out / "certify.md").read_text()
     assert "Composition rules" in md and "Cross-entropy adversary" in md and "k·control_dt" in md
-    assert "errors directions searched per neighbour; horizon 2 s per episode" in md
+    assert "sensing errors (their directions searched per neighbour; horizon 2 s per episode)" in md

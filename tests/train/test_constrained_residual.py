@@ -267,12 +267,20 @@ def test_residual_training_run_is_a_residual_policy(tmp_path):
 @pytest.mark.parametrize("env, match", [("crossing,,swap", "empty task"),
                                         ("crossing,swap,", "empty task"),
                                         ("swap,swap", "more than once"),
+                                        ("crossing:n_agents=3:radius=2,"
+                                         "crossing: radius = 2 :n_agents=3", "more than once"),
+                                        ("crossing,:n_agents=3", "no scenario name"),
                                         ("crossing,unicycle_env/Tracking-v0", "Gymnasium id"),
                                         ("crossing,nowhere", "scenario")])
 def test_a_bad_task_mix_is_named(env, match):
     with pytest.raises(ValueError, match=match):
         train_cli._scenario(env)
     assert train_cli._scenario("crossing:n_agents=4,crossing:n_agents=8")  # distinct tasks
+    from unicycle_env.scenarios import task_specs
+
+    # values of two types are two tasks (True == 1 in Python), spaces around parts dropped
+    assert task_specs("crossing:flag=true, crossing :flag=1") == [
+        ("crossing", {"flag": True}), ("crossing", {"flag": 1})]
 
 
 def test_task_mix_concatenates_and_staggers():

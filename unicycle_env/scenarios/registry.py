@@ -377,11 +377,18 @@ def task_specs(spec: str, options: Mapping[str, Any] | None = None,
         if not name:
             raise ValueError(f"{what} {spec!r}: the task {item!r} has no scenario name")
         task = (name, {**(options or {}), **parse_assignments(assignments, f"{what} {item}")})
-        if task in tasks:
+        if any(_same_task(task, t) for t in tasks):
             raise ValueError(f"{what} {spec!r} lists the task {item!r} more than once; give "
                              "each task once")
         tasks.append(task)
     return tasks
+
+
+def _same_task(a: tuple[str, dict], b: tuple[str, dict]) -> bool:
+    """Two tasks of a mix with the same name and the same options, values of the same type
+    (``flag=true`` and ``flag=1`` are two tasks; defaults are not filled in here)."""
+    return a[0] == b[0] and a[1].keys() == b[1].keys() and all(
+        type(a[1][k]) is type(b[1][k]) and a[1][k] == b[1][k] for k in a[1])
 
 
 def _typed(scenario: str, option: ScenarioOption, value: Any) -> Any:

@@ -1102,7 +1102,7 @@ def filter_epilogue(u: np.ndarray, u_nominal: np.ndarray, mu_bar: np.ndarray, on
     (each signature is a compile of its own)."""
     return _FILTER_EPILOGUE(readonly_c(u, np.float64), readonly_c(u_nominal, np.float64),
                             readonly_c(mu_bar, np.float64), readonly_c(on, np.bool_),
-                            readonly_c(active, np.bool_), given)
+                            readonly_c(active, np.bool_), bool(given))
 
 
 def readonly_c(a: np.ndarray, dtype: Any) -> np.ndarray:

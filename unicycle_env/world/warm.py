@@ -31,11 +31,13 @@ __all__ = ["warm", "missing", "main"]
 def _names(names: str | Sequence[str]) -> list[str]:
     """``names`` as a list of :data:`.kernels.ENTRY_KERNELS` keys (one name may be a string);
     ``ValueError`` naming the unknown ones."""
+    if isinstance(names, (bytes, bytearray)):
+        raise ValueError(f"names must be kernel names (strings), got {names!r}")
     names = [names] if isinstance(names, str) else list(names)
-    unknown = sorted({str(n) for n in names} - set(kernels.ENTRY_KERNELS))
-    if unknown or not all(isinstance(n, str) for n in names):
+    unknown = [n for n in names if not isinstance(n, str) or n not in kernels.ENTRY_KERNELS]
+    if unknown:
         raise ValueError(f"names must be kernels of {sorted(kernels.ENTRY_KERNELS)}, got "
-                         f"{unknown or names}")
+                         f"{unknown!r}")
     return names
 
 
