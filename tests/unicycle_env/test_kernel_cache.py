@@ -14,6 +14,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -60,16 +61,22 @@ print(json.dumps({name: [sum(d.stats.cache_hits.values()), sum(d.stats.cache_mis
 """
 
 
-def _run(cache: Path | None) -> dict:
+def _python(code: str, cache: Path | None, timeout: float) -> Any:
+    """The JSON of the last line ``code`` prints in a fresh process on the compiled backend,
+    with numba's cache in ``cache`` (None: the checkout's)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     env.pop("UNICYCLE_BACKEND", None)
     env.pop("NUMBA_CACHE_DIR", None)
     if cache is not None:
         env["NUMBA_CACHE_DIR"] = str(cache)
-    done = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
-                          text=True, timeout=600, cwd=ROOT)
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-3000:]
     return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _run(cache: Path | None) -> dict:
+    return _python(SCRIPT, cache, 600)
 
 
 def _files(cache: Path) -> dict[str, int]:
@@ -102,15 +109,8 @@ def test_a_second_process_loads_every_kernel_and_compiles_none(tmp_path):
 
 
 def _missing(cache: Path | None) -> list:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    env.pop("UNICYCLE_BACKEND", None)
-    env.pop("NUMBA_CACHE_DIR", None)
-    if cache is not None:
-        env["NUMBA_CACHE_DIR"] = str(cache)
-    done = subprocess.run([sys.executable, "-c", "import json; from unicycle_env.world.warm "
-                           "import missing; print(json.dumps(missing()))"], env=env,
-                          capture_output=True, text=True, timeout=120, cwd=ROOT, check=True)
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    return _python("import json; from unicycle_env.world.warm import missing; "
+                   "print(json.dumps(missing()))", cache, 120)
 
 
 def test_missing_names_what_a_cache_lacks_without_compiling(tmp_path):
@@ -125,10 +125,12 @@ def test_missing_names_what_a_cache_lacks_without_compiling(tmp_path):
     import shutil
 
     own, = [p for p in tmp_path.iterdir() if p.is_dir()]  # numba's folder for these sources
-    src = next((ROOT / "unicycle_env" / "world" / "__pycache__").glob("kernels._run-*.nbi"))
+    # the index of these sources (its name holds the line of _run: an edit leaves older ones)
+    name = _accel.ENTRY_KERNELS["run"]._cache._cache_file._index_name
+    src = ROOT / "unicycle_env" / "world" / "__pycache__" / name
     shutil.copy(src, own / src.name)  # the index without its data files
     assert "run" in _missing(tmp_path)
-    for f in src.parent.glob("kernels._run-*.nbc"):
+    for f in src.parent.glob(src.name[:-len(".nbi")] + ".*.nbc"):
         shutil.copy(f, own / f.name)
     assert "run" not in _missing(tmp_path)  # the checkout's entries, data included
     with open(own / src.name, "rb") as fh:

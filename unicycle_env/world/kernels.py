@@ -171,6 +171,11 @@ def _stage(fn):
 _UNCACHED = False  # set when numba could not cache a kernel (warned once)
 
 
+def _cache_index(dispatcher: Any) -> Any:
+    """numba's on-disk index of a dispatcher's cache, or None (no numba, no cache folder)."""
+    return getattr(getattr(dispatcher, "_cache", None), "_cache_file", None)
+
+
 def _entry(fn: Callable[..., Any], parallel: bool = False) -> Any:
     """A kernel called from Python, cached on disk under :data:`SOURCE_STAMP`. The parallel
     variant of a function is a copy under another name (``<name>_parallel``): numba's cache key
@@ -191,7 +196,7 @@ def _entry(fn: Callable[..., Any], parallel: bool = False) -> Any:
                           "every process (tens of seconds at its first step); set "
                           "NUMBA_CACHE_DIR to a writable folder", RuntimeWarning, stacklevel=2)
         return numba.njit(parallel=parallel, error_model="numpy")(fn)
-    index = getattr(getattr(d, "_cache", None), "_cache_file", None)
+    index = _cache_index(d)
     if index is not None and hasattr(index, "_source_stamp"):
         index._source_stamp = SOURCE_STAMP
     return d
@@ -1142,7 +1147,7 @@ def cached(name: str) -> bool:
         raise ValueError(f"name must be one of {sorted(ENTRY_KERNELS)}, got {name!r}")
     d = ENTRY_KERNELS[name]
     cache: Any = getattr(d, "_cache", None)
-    index = getattr(cache, "_cache_file", None)
+    index = _cache_index(d)
     if cache is None or index is None:
         return False
     try:
@@ -1181,8 +1186,7 @@ class Runner:
         if COMPILE_HOOKS and not self.dispatcher.signatures:  # this process's first call
             name = "run_parallel" if self.dispatcher is _RUN_PARALLEL else "run"
             if not cached(name):
-                cacheable = getattr(getattr(self.dispatcher, "_cache", None), "_cache_file",
-                                    None) is not None
+                cacheable = _cache_index(self.dispatcher) is not None
                 for hook in tuple(COMPILE_HOOKS):
                     hook(name, cacheable)
         res = self.dispatcher(*args)
