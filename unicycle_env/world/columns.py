@@ -152,8 +152,9 @@ def vehicle_steps(out: StepOutput, b: int,
     """The rewards (Python floats, :attr:`StepOutput.reward`) and terminations (Python bools,
     :attr:`StepOutput.terminated`) of ``vehicles`` in world ``b``, read row by row (what the
     single and multi env return)."""
-    r, e = out.f[b, :, F_RSUM].tolist(), out.b[b, :, B_TERM].tolist()
-    return [r[i] for i in vehicles], [e[i] for i in vehicles]
+    f, e = out.f, out.b
+    return ([f.item(b, i, F_RSUM) for i in vehicles],
+            [e.item(b, i, B_TERM) for i in vehicles])
 
 
 # --- infos ------------------------------------------------------------------------------------
@@ -237,24 +238,26 @@ def vehicle_infos(out: StepOutput, b: int, vehicles: Iterable[int],
     2-vectors arrays; ``info_format="nested"`` groups them (:func:`nest_info`)."""
     t = out.t[b]
     f, bo = out.f[b], out.b[b]
-    cost = out.b[b, :, B_COST].tolist()  # Python bools (a numpy bool is a slow dict key)
+    cost = bo[:, B_COST].tolist()  # Python bools (a numpy bool is a slow dict key)
     diags = _diag_keys(out.diagnostics)
     infos: list[dict] = []
     for i in vehicles:
-        fr, br = f[i], bo[i]
-        x = list(fr)  # the row's numbers as np.float64 scalars (quicker than one index each)
+        fr, br = f[i], bo[i]  # (one index per number: quicker than iterating the row)
         info = StepInfo(
-            time=t, cost=_COST[cost[i]], min_distance=x[F_DMIN],
-            tracking_error=x[F_TRACK], wheel_torques=fr[F_TQ:F_TQ + 2],
+            time=t, cost=_COST[cost[i]], min_distance=fr[F_DMIN],
+            tracking_error=fr[F_TRACK], wheel_torques=fr[F_TQ:F_TQ + 2],
             requested_torques=fr[F_REQ:F_REQ + 2], saturated=br[B_SAT, ...],
             contact=br[B_CONTACT, ...], overspeed=br[B_SPEED, ...],
             out_of_arena=br[B_ARENA, ...], uncertified=br[B_UNCERT, ...],
             shield_active=br[B_ACTIVE, ...],
             shield_u_nominal=fr[F_UNOM:F_UNOM + 2], shield_u=fr[F_U:F_U + 2],
-            shield_intervention=x[F_INTERV], shield_nearest_estimate=x[F_NEAR],
-            **{key: x[col] for key, col in diags},
-            reward_tracking=x[F_REWARD], reward_effort=x[F_REWARD + 1],
-            reward_safety=x[F_REWARD + 2], reward_contact=x[F_REWARD + 3])
+            shield_intervention=fr[F_INTERV], shield_nearest_estimate=fr[F_NEAR])
+        for key, col in diags:
+            info[key] = fr[col]
+        info["reward_tracking"] = fr[F_REWARD]
+        info["reward_effort"] = fr[F_REWARD + 1]
+        info["reward_safety"] = fr[F_REWARD + 2]
+        info["reward_contact"] = fr[F_REWARD + 3]
         infos.append(info)
     return infos if info_format == "flat" else [nest_info(info) for info in infos]
 

@@ -948,8 +948,8 @@ class World:
             b, i = np.argwhere(~np.isfinite(self.state).all(axis=-1))[0]
             raise FloatingPointError(f"the state of world {b}, vehicle {i} is not finite: "
                                      f"{self.state[b, i].tolist()}")
-        ctl = ctl[:5] + (ptr, True)
-        self._finish(rng, idx, ctl, out_f, out_b, oc, obs, last, over)
+        if over or not self._noise_builtin:  # (else the fused call ran every stage)
+            self._finish(rng, idx, ctl[:5] + (ptr, True), out_f, out_b, oc, obs, last, over)
         if not self.contact_ends:
             charge_contact(out_b)
         return StepOutput(out_f, out_b, self.filter.diagnostics, self.t.copy(),
