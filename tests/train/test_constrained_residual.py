@@ -381,3 +381,17 @@ def test_the_multiplier_takes_numbers_only():
             LagrangeMultiplier(0.0, 0.1).update(bad)
     with pytest.raises(ValueError, match="lambda_init"):
         LagrangeMultiplier(0.0, 0.1, init=True)
+
+
+def test_task_mix_fills_defaults_and_keeps_toml_values_whole():
+    from unicycle_env.scenarios import options, task_specs
+
+    default = {o.name: o.default for o in options("crossing")}["n_agents"]
+    for spec in (f"crossing,crossing:n_agents={default}",
+                 f"crossing:n_agents={float(default)},crossing:n_agents={default}"):
+        with pytest.raises(ValueError, match="more than once.*'crossing"):
+            task_specs(spec)
+    assert len(task_specs(f"crossing,crossing:n_agents={default + 4}")) == 2
+    # a TOML array or string keeps its commas and colons
+    assert task_specs("swap:radius=[2, 3],crossing:name='a:b,c'") == [
+        ("swap", {"radius": [2, 3]}), ("crossing", {"name": "a:b,c"})]

@@ -364,31 +364,79 @@ def task_specs(spec: str, options: Mapping[str, Any] | None = None,
     ``crossing:n_agents=4:radius=2,swap``; spaces around the parts are dropped); ``options``
     (the run's ``--option`` values) under each task's own. ``ValueError`` (naming ``what``)
     for an empty task or name and for a task given twice (the same name and options in any
-    order). The names are not looked up here (:func:`make_scenario` does)."""
+    order, a registered generator's declared defaults filled in: ``crossing`` and
+    ``crossing:n_agents=4`` are one task where 4 is the default). Commas and colons inside a
+    TOML array, table or string are part of the value (``swap:radius=[2, 3]`` is one task).
+    An unknown name is not refused here (:func:`make_scenario` does)."""
     if not isinstance(spec, str):
         raise ValueError(f"{what} must be a string NAME[:KEY=VALUE...][,...], got {spec!r}")
-    items = [n.strip() for n in spec.split(",")]
+    items = [n.strip() for n in _split_top(spec, ",")]
     if any(not n for n in items):
         raise ValueError(f"{what} {spec!r} has an empty task (two commas in a row, or one at "
                          "an end); a task mix is NAME or NAME:KEY=VALUE:..., comma-separated")
     tasks: list[tuple[str, dict]] = []
+    given: list[str] = []
     for item in items:
-        name, *assignments = (part.strip() for part in item.split(":"))
+        name, *assignments = (part.strip() for part in _split_top(item, ":"))
         if not name:
             raise ValueError(f"{what} {spec!r}: the task {item!r} has no scenario name")
         task = (name, {**(options or {}), **parse_assignments(assignments, f"{what} {item}")})
-        if any(_same_task(task, t) for t in tasks):
-            raise ValueError(f"{what} {spec!r} lists the task {item!r} more than once; give "
-                             "each task once")
+        same = [g for g, t in zip(given, tasks, strict=True) if _same_task(task, t)]
+        if same:
+            raise ValueError(f"{what} {spec!r} lists the task {item!r} more than once ("
+                             f"{same[0]!r} is the same scenario and options, defaults filled "
+                             "in); give each task once")
         tasks.append(task)
+        given.append(item)
     return tasks
 
 
+def _split_top(text: str, sep: str) -> list[str]:
+    """``text`` split at each ``sep`` outside brackets, braces and quotes (a TOML value's
+    array, inline table or string keeps its own commas and colons)."""
+    parts, depth, quote, start = [], 0, "", 0
+    for i, ch in enumerate(text):
+        if quote:
+            quote = "" if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth = max(0, depth - 1)
+        elif ch == sep and depth == 0:
+            parts.append(text[start:i])
+            start = i + 1
+    parts.append(text[start:])
+    return parts
+
+
 def _same_task(a: tuple[str, dict], b: tuple[str, dict]) -> bool:
-    """Two tasks of a mix with the same name and the same options, values of the same type
-    (``flag=true`` and ``flag=1`` are two tasks; defaults are not filled in here)."""
-    return a[0] == b[0] and a[1].keys() == b[1].keys() and all(
-        type(a[1][k]) is type(b[1][k]) and a[1][k] == b[1][k] for k in a[1])
+    """Two tasks of a mix with the same name and the same options once a registered
+    generator's defaults are filled in and its declared types applied (:func:`_filled`);
+    other values compare with their type (``flag=true`` and ``flag=1`` are two tasks)."""
+    (na, oa), (nb, ob) = _filled(a), _filled(b)
+    return na == nb and oa.keys() == ob.keys() and all(
+        type(oa[k]) is type(ob[k]) and oa[k] == ob[k] for k in oa)
+
+
+def _filled(task: tuple[str, dict]) -> tuple[str, dict]:
+    """``task`` with the declared defaults of its generator's options that it does not give,
+    and its values of declared options in their declared type (a value of the wrong type
+    stays as given: :func:`make_scenario` refuses it). Unknown names and fixed scenarios are
+    returned as they are."""
+    name, given = task
+    info = _REGISTRY.get(name)
+    if info is None or info.kind == "fixed":
+        return task
+    full = {o.name: o.default for o in info.options}
+    declared = {o.name: o for o in info.options}
+    for key, value in given.items():
+        try:
+            full[key] = _typed(name, declared[key], value) if key in declared else value
+        except ValueError:
+            full[key] = value
+    return name, full
 
 
 def _typed(scenario: str, option: ScenarioOption, value: Any) -> Any:

@@ -1173,10 +1173,13 @@ class Runner:
     ~30 arguments (about 2 µs a call) is done once. Where numba offers no such entry (another
     version), every call goes through the dispatcher."""
 
-    __slots__ = ("dispatcher", "_entry")
+    __slots__ = ("dispatcher", "_entry", "call")
 
     def __init__(self, dispatcher: Any) -> None:  # a numba dispatcher
         self.dispatcher, self._entry = dispatcher, None
+        # what the world's step calls: this runner until its first call has chosen the
+        # compiled function, then that function itself (no Python frame between)
+        self.call: Callable[..., Any] = self.__call__
 
     def __call__(self, *args: Any) -> Any:
         """The compiled stages on ``args`` (the arguments of :func:`.stages.run`)."""
@@ -1194,6 +1197,8 @@ class Runner:
             sig = tuple(numba.typeof(a) for a in args)
             cres = self.dispatcher.overloads.get(sig)
             self._entry = getattr(cres, "entry_point", None)
+            if self._entry is not None:
+                self.call = self._entry
         return res
 
     def __reduce__(self) -> tuple[type[Runner], tuple[Any]]:

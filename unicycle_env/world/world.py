@@ -928,6 +928,7 @@ class World:
         else:
             obs, oc, last = _NO_OBS, self._no_oc, S_SENSE
         c, fc, idx, run = self._c, plan.fc, self._all, plan.run
+        run = getattr(run, "call", run)  # (a compiled Runner's chosen function, once known)
         ctl = (action, switches.torque, switches.on, switches.background, switches.any_on,
                self.ptr, True)
         hook = plan.hook and switches.any_on
