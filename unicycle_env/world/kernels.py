@@ -176,16 +176,20 @@ def _cache_index(dispatcher: Any) -> Any:
     return getattr(getattr(dispatcher, "_cache", None), "_cache_file", None)
 
 
-def _entry(fn: Callable[..., Any], parallel: bool = False) -> Any:
+def _entry(fn: Callable[..., Any], parallel: bool = False,
+           calls: dict[str, Any] | None = None) -> Any:
     """A kernel called from Python, cached on disk under :data:`SOURCE_STAMP`. The parallel
     variant of a function is a copy under another name (``<name>_parallel``): numba's cache key
-    does not hold the compile options, so the two would otherwise share one entry."""
+    does not hold the compile options, so the two would otherwise share one entry. ``calls``:
+    module globals that this kernel resolves to other functions (its copy of ``fn`` sees them
+    instead)."""
     if numba is None:
         return fn
-    if parallel:
-        fn = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel",
+    if parallel or calls:
+        fn = types.FunctionType(fn.__code__, {**fn.__globals__, **(calls or {})},
+                                fn.__name__ + ("_parallel" if parallel else ""),
                                 fn.__defaults__, fn.__closure__)
-        fn.__qualname__ += "_parallel"
+        fn.__qualname__ += "_parallel" if parallel else ""
     try:
         d = numba.njit(cache=True, parallel=parallel, error_model="numpy")(fn)
     except RuntimeError:  # no writable cache folder (numba: "no locator available")
@@ -985,9 +989,9 @@ _CHUNKS = 32
 @_inner
 def _worlds(lo, hi, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, obs, scratch):
     """Stages ``first … last`` of the worlds ``idx[lo:hi]`` (world ``idx[q]`` uses row ``q`` of
-    the draws and of the scratch): the body of :func:`_run`, one compiled function that the
-    serial and the parallel kernels both call once per chunk of worlds (so the parallel one
-    compiles a small loop around it, not the stages again). ``k`` is
+    the draws and of the scratch): the body of :func:`_run`, inlined into the serial kernel
+    and called once per chunk of worlds by the parallel one (which so compiles a small loop
+    around it, not a second copy of the stages inside its threads). ``k`` is
     :func:`.consts.unpack_consts` of the packed constants; returns ``(bad, over)``: the
     number of vehicles whose state is no longer finite and of worlds whose search overflowed
     the slots."""
@@ -1124,7 +1128,11 @@ PARALLEL_MIN_WORLDS = 64
 running chunks of worlds); below, one thread (the thread start-up would dominate). Both kernels
 call the same compiled body, :func:`_worlds`."""
 
-_RUN_SERIAL, _RUN_PARALLEL = _entry(_run), _entry(_run, parallel=True)
+# The serial kernel has the world loop inlined (one compiled function: about 0.5 µs less per
+# call, what a single env's step pays); the parallel one calls _worlds once per chunk, so it
+# compiles a small loop around the stages, not a second copy of them inside numba's threads.
+_RUN_SERIAL = _entry(_run, calls=None if numba is None else {"_worlds": _stage(_worlds.py_func)})
+_RUN_PARALLEL = _entry(_run, parallel=True)
 
 ENTRY_KERNELS = {"run": _RUN_SERIAL, "run_parallel": _RUN_PARALLEL,
                  "filter_epilogue": _FILTER_EPILOGUE}

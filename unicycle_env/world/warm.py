@@ -5,8 +5,8 @@ A kernel is compiled at its first call in a process that finds it missing from t
 :func:`.kernels.run_for`), and loaded by every later process. Warming compiles each entry kernel
 once, before the work that needs it, so that test workers, subprocess envs, Ray workers or a
 cluster image start with every kernel loaded, none compiling the same one as its neighbour.
-(The serial and the parallel stages share one compiled body, :func:`.kernels._worlds`: in one
-process the parallel kernel costs a small loop around it.)
+(The serial kernel inlines the stages of a world, :func:`.kernels._worlds`; the parallel one
+calls them as one function per chunk of worlds: about 30 s and 22 s from an empty cache here.)
 
 ``python -m unicycle_env.world.warm [NAME ...]`` warms the kernels named (default: every one)
 and prints, per kernel, whether it was loaded or compiled and the seconds it took; with the
