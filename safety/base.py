@@ -85,7 +85,11 @@ class FilterInputs:
     not O(N·E), and C grows only with the densest neighbourhood.
 
     Every array is a read-only view or a copy: a filter cannot change the world through them
-    (writing raises ``ValueError: assignment destination is read-only``).
+    (writing raises ``ValueError: assignment destination is read-only``). The per-slot arrays
+    the world derives from ``entities`` (:data:`DERIVED_FIELDS`: ``kinds`` … ``Delta_hold``)
+    are made at the first access to any of them, from the step's own copy of ``entities``, so
+    a filter that reads none of them does not pay for them (about 15 µs a step in a single
+    env), and a late read still sees the step they were made for.
 
     Attributes:
         u_nominal: ``(B, N, 2)`` nominal linearised inputs u^o of (6), ‖u^o‖ <= mu_bar [m/s^2].
@@ -149,12 +153,35 @@ class FilterInputs:
     dt: float
     t: np.ndarray
 
+    def __getattr__(self, name: str) -> Any:
+        # (called only for a name not in the instance: a derived field not made yet)
+        derive = self.__dict__.get("_derive")
+        if derive is None or name not in DERIVED_FIELDS:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        self._materialise()
+        return self.__dict__[name]
+
+    def _materialise(self) -> None:
+        """Make the derived fields (:data:`DERIVED_FIELDS`) now, if they are not yet."""
+        derive = self.__dict__.pop("_derive", None)
+        if derive is not None:
+            self.__dict__.update(derive())
+
+    def __getstate__(self) -> dict[str, Any]:
+        self._materialise()  # (a copy or a pickle holds every field)
+        return dict(self.__dict__)
+
     @property
     def offsets(self) -> np.ndarray:
         """``(B, N, C, 2)`` vectors ``z_i − ẑ_e`` from each slot's estimate to the front point
         [m]."""
         return self.z[:, :, None, :] - self.estimates
 
+
+DERIVED_FIELDS = frozenset({"kinds", "cooperative", "radii", "speed_bounds", "r", "R", "h",
+                            "K_a", "Delta", "Delta_hold"})
+"""The :class:`FilterInputs` fields a world makes at their first access (per-slot tables
+derived from the step's ``entities``)."""
 
 COMPILED_KINDS = ("avoidance", "cbf-qp")
 """The compiled filter stages the world's kernels implement (:class:`CompiledFilter`)."""

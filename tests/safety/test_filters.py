@@ -460,3 +460,54 @@ def test_a_patched_nofilter_runs():
     w, rng = _shielded_world(f)
     w.step(np.zeros((2, w.N, 2)), rng, background=np.ones(w.N, bool))
     assert calls
+
+
+def test_derived_inputs_are_made_on_first_read_from_the_steps_own_slots():
+    import copy
+    import dataclasses
+    import pickle
+
+    from unicycle_env.safety.base import DERIVED_FIELDS
+
+    kept = []
+
+    class Keeper(SafetyFilter):
+        def filter(self, inputs):
+            kept.append(inputs)
+            return inputs.u_nominal
+
+    w, rng = _shielded_world(Keeper())
+    a = np.zeros((2, w.N, 2))
+    w.step(a, rng, background=np.ones(w.N, bool))
+    # the tables as the world derives them from the slots of that step
+    nb = kept[0].entities
+    e, sensed = np.maximum(nb, 0), nb >= 0
+    kind = np.where(sensed, w.kind[e], 1)
+    rows = np.arange(w.N)[None, :, None]
+    expected = {"kinds": np.where(sensed, w.kind[e], 0), "cooperative": sensed & w.cooperative[e],
+                "radii": np.where(sensed, 0.5 * w.diam[e], 0.0),
+                "speed_bounds": np.where(sensed, w.speed_bounds[e], 0.0),
+                "r": w.gain_r[rows, kind], "R": w.gain_R[rows, kind], "h": w.gain_h[rows, kind],
+                "K_a": w.gain_K[rows, kind], "Delta": w.Delta[rows, kind],
+                "Delta_hold": w.Delta_hold[rows, kind]}
+    assert set(expected) == DERIVED_FIELDS
+    for _ in range(3000):  # the world moves on: the kept inputs still describe their own step
+        w.step(a, rng, background=np.ones(w.N, bool))
+        if not np.array_equal(w.neighbours, nb):
+            break
+    assert not np.array_equal(w.neighbours, nb)  # (the slots changed since)
+    late = kept[0]
+    assert "_derive" in vars(late)  # nothing was read yet
+    for name, value in expected.items():
+        np.testing.assert_array_equal(getattr(late, name), value)
+        assert not getattr(late, name).flags.writeable
+    assert "_derive" not in vars(late)
+    # copies, pickles, replace and equality see every field
+    fresh = kept[1]
+    for dup in (copy.deepcopy(fresh), pickle.loads(pickle.dumps(fresh)),
+                dataclasses.replace(fresh)):
+        assert "_derive" not in vars(dup)
+        for name in DERIVED_FIELDS:
+            np.testing.assert_array_equal(getattr(dup, name), getattr(fresh, name))
+    with pytest.raises(AttributeError, match="no attribute 'nonsense'"):
+        late.nonsense  # noqa: B018

@@ -1110,24 +1110,30 @@ class World:
             const = self.__dict__["_filter_consts"] = dict(
                 body_radius=_ro(0.5 * self.diam[:self.N]), mu_bar=self.mu_bar,
                 k=_ro(self.k * ones), L=self.L, rule=self.rule, dt=self.dt)
-        nb = self.neighbours
-        e = np.maximum(nb, 0)
-        kind = np.where(nb >= 0, self.kind[e], MOVING)  # (the moving design in empty slots)
-        rows = np.arange(self.N)[None, :, None]
-        per_slot = {name: _frozen(table[rows, kind]) for name, table in (
-            ("r", self.gain_r), ("R", self.gain_R), ("h", self.gain_h), ("K_a", self.gain_K),
-            ("Delta", self.Delta), ("Delta_hold", self.Delta_hold))}
-        sensed = nb >= 0
+        nb = _frozen(self.neighbours.copy())
+        tables = (self.kind, self.cooperative, self.diam, self.speed_bounds, self.gain_r,
+                  self.gain_R, self.gain_h, self.gain_K, self.Delta, self.Delta_hold)
+
+        def derive() -> dict[str, np.ndarray]:  # (DERIVED_FIELDS, from this step's slots)
+            kind_of, coop, diam, speed, *design = tables
+            e = np.maximum(nb, 0)
+            sensed = nb >= 0
+            kind = np.where(sensed, kind_of[e], MOVING)  # (the moving design in empty slots)
+            rows = np.arange(nb.shape[1])[None, :, None]
+            return dict(
+                kinds=_frozen(np.where(sensed, kind_of[e], 0)),
+                cooperative=_frozen(sensed & coop[e]),
+                radii=_frozen(np.where(sensed, 0.5 * diam[e], 0.0)),
+                speed_bounds=_frozen(np.where(sensed, speed[e], 0.0)),
+                **{name: _frozen(table[rows, kind]) for name, table in zip(
+                    ("r", "R", "h", "K_a", "Delta", "Delta_hold"), design, strict=True)})
+
         inputs = object.__new__(FilterInputs)  # the frozen dataclass, without 25 setattrs
         inputs.__dict__.update(
             u_nominal=_frozen(u_nominal), z=_frozen(z), z_dot=_frozen(z_dot),
             estimates=_frozen(self.est.copy()), sensed=_frozen(self.sensed.copy()),
-            entities=_frozen(nb.copy()), on=on, shielding=on, t=_frozen(self.t.copy()),
-            kinds=_frozen(np.where(sensed, self.kind[e], 0)),
-            cooperative=_frozen(sensed & self.cooperative[e]),
-            radii=_frozen(np.where(sensed, 0.5 * self.diam[e], 0.0)),
-            speed_bounds=_frozen(np.where(sensed, self.speed_bounds[e], 0.0)),
-            **per_slot, **const)
+            entities=nb, on=on, shielding=on, t=_frozen(self.t.copy()), _derive=derive,
+            **const)
         return inputs
 
     def shield_inputs(self, u_nominal: ArrayLike, on: ArrayLike,
