@@ -89,7 +89,9 @@ class FilterInputs:
     the world derives from ``entities`` (:data:`DERIVED_FIELDS`: ``kinds`` … ``Delta_hold``)
     are made at the first access to any of them, from the step's own copy of ``entities``, so
     a filter that reads none of them does not pay for them (about 15 µs a step in a single
-    env), and a late read still sees the step they were made for.
+    env), and a late read still sees the step they were made for. Until then ``vars(inputs)``
+    holds a private ``_derive`` instead of them: :func:`dataclasses.asdict`,
+    :func:`dataclasses.replace`, copies and pickles see every field.
 
     Attributes:
         u_nominal: ``(B, N, 2)`` nominal linearised inputs u^o of (6), ‖u^o‖ <= mu_bar [m/s^2].

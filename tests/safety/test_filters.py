@@ -467,7 +467,7 @@ def test_derived_inputs_are_made_on_first_read_from_the_steps_own_slots():
     import dataclasses
     import pickle
 
-    from unicycle_env.safety.base import DERIVED_FIELDS
+    from unicycle_env.safety.base import DERIVED_FIELDS, FilterInputs
 
     kept = []
 
@@ -511,3 +511,19 @@ def test_derived_inputs_are_made_on_first_read_from_the_steps_own_slots():
             np.testing.assert_array_equal(getattr(dup, name), getattr(fresh, name))
     with pytest.raises(AttributeError, match="no attribute 'nonsense'"):
         late.nonsense  # noqa: B018
+    rebuilt = FilterInputs(**dataclasses.asdict(kept[-1]))
+    for field in dataclasses.fields(FilterInputs):
+        np.testing.assert_array_equal(getattr(rebuilt, field.name), getattr(kept[-1], field.name))
+
+    class Rewrites(SafetyFilter):  # writes its own copy of the slots before reading a table
+        def filter(self, inputs):
+            entities = inputs.entities
+            entities.flags.writeable = True
+            entities[...] = -1
+            kept.append(inputs.radii)
+            return inputs.u_nominal
+
+    w.set_filter(Rewrites())
+    sensed = w.sensed.copy()
+    w.step(a, rng, background=np.ones(w.N, bool))
+    assert sensed.any() and (kept[-1][sensed] > 0).all()  # the world's slots, not the copy

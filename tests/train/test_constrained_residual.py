@@ -395,3 +395,59 @@ def test_task_mix_fills_defaults_and_keeps_toml_values_whole():
     # a TOML array or string keeps its commas and colons
     assert task_specs("swap:radius=[2, 3],crossing:name='a:b,c'") == [
         ("swap", {"radius": [2, 3]}), ("crossing", {"name": "a:b,c"})]
+
+
+@pytest.mark.parametrize("spec, tasks", [
+    ("crossing:label=don't,swap", [("crossing", {"label": "don't"}), ("swap", {})]),
+    ("crossing:label=a[1,swap", [("crossing", {"label": "a[1"}), ("swap", {})]),
+    ('crossing:name="a\\",b"', [("crossing", {"name": 'a",b'})]),
+    ("crossing:name=" + "'" * 3 + "a,b" + "'" * 3 + ",swap",
+     [("crossing", {"name": "a,b"}), ("swap", {})]),
+    ("x:t={a=1,b=[1,2]},y", [("x", {"t": {"a": 1, "b": [1, 2]}}), ("y", {})]),
+])
+def test_task_mix_values_keep_their_separators(spec, tasks):
+    from unicycle_env.scenarios import task_specs
+
+    assert task_specs(spec) == tasks
+
+
+@pytest.mark.parametrize("spec, match", [
+    ("swap:radius=[2,3,crossing", "array or table open .*missing \\]"),
+    ("crossing:name='abc,swap", "string open"),
+    ("swap:radius=2,swap:radius=2.0", "more than once"),  # radius: float | None
+])
+def test_task_mix_refuses_open_values_and_equal_numbers(spec, match):
+    from unicycle_env.scenarios import task_specs
+
+    with pytest.raises(ValueError, match=match):
+        task_specs(spec)
+
+
+def test_task_mix_compares_array_defaults():
+    import dataclasses
+
+    from unicycle_env.scenarios import register_scenario, task_specs, unregister_scenario
+    from unicycle_env.scenarios.registry import scenario_option
+
+    @dataclasses.dataclass(frozen=True)
+    class Toy:
+        """A toy generator with an array default."""
+
+        weights: np.ndarray = dataclasses.field(default_factory=lambda: np.array([1.0, 2.0]),
+                                                metadata={"unit": "-", "help": "w"})
+        flag: bool = scenario_option(False, "-", "a flag")
+
+        def sample(self, rng):  # pragma: no cover - never sampled here
+            raise NotImplementedError
+
+        def bounds(self):  # pragma: no cover
+            return {"arena": 1.0}
+
+    register_scenario("attack-toy")(Toy)
+    try:
+        for spec in ("attack-toy,attack-toy", "attack-toy:flag=false,attack-toy"):
+            with pytest.raises(ValueError, match="more than once"):
+                task_specs(spec)
+        assert len(task_specs("attack-toy:flag=true,attack-toy")) == 2
+    finally:
+        unregister_scenario("attack-toy")

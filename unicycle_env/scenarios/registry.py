@@ -370,14 +370,14 @@ def task_specs(spec: str, options: Mapping[str, Any] | None = None,
     An unknown name is not refused here (:func:`make_scenario` does)."""
     if not isinstance(spec, str):
         raise ValueError(f"{what} must be a string NAME[:KEY=VALUE...][,...], got {spec!r}")
-    items = [n.strip() for n in _split_top(spec, ",")]
+    items = [n.strip() for n in _split_top(spec, ",", what)]
     if any(not n for n in items):
         raise ValueError(f"{what} {spec!r} has an empty task (two commas in a row, or one at "
                          "an end); a task mix is NAME or NAME:KEY=VALUE:..., comma-separated")
     tasks: list[tuple[str, dict]] = []
     given: list[str] = []
     for item in items:
-        name, *assignments = (part.strip() for part in _split_top(item, ":"))
+        name, *assignments = (part.strip() for part in _split_top(item, ":", what))
         if not name:
             raise ValueError(f"{what} {spec!r}: the task {item!r} has no scenario name")
         task = (name, {**(options or {}), **parse_assignments(assignments, f"{what} {item}")})
@@ -391,22 +391,36 @@ def task_specs(spec: str, options: Mapping[str, Any] | None = None,
     return tasks
 
 
-def _split_top(text: str, sep: str) -> list[str]:
-    """``text`` split at each ``sep`` outside brackets, braces and quotes (a TOML value's
-    array, inline table or string keeps its own commas and colons)."""
-    parts, depth, quote, start = [], 0, "", 0
-    for i, ch in enumerate(text):
+def _split_top(text: str, sep: str, what: str) -> list[str]:
+    """``text`` split at each ``sep`` outside the TOML arrays, inline tables and strings of its
+    values: a quote or bracket opens one only where a value or an element starts (after
+    ``=``, ``[``, ``{`` or ``,``), so a bare word keeps its apostrophes and brackets
+    (``label=don't``); ``ValueError`` for one left open."""
+    parts, closers, start, i = [], [], 0, 0
+    quote, prev = "", sep  # prev: the last character outside strings that is not a space
+    while i < len(text):
+        ch = text[i]
         if quote:
-            quote = "" if ch == quote else quote
-        elif ch in "\"'":
+            if ch == "\\" and quote == '"':
+                i += 1  # (an escaped character of a basic string)
+            elif ch == quote:
+                quote, prev = "", ch
+        elif ch in "\"'" and (prev in "=[{," or prev == ch):  # (prev == ch: a ''' string)
             quote = ch
-        elif ch in "[{":
-            depth += 1
-        elif ch in "]}":
-            depth = max(0, depth - 1)
-        elif ch == sep and depth == 0:
+        elif ch in "[{" and prev in "=[{,":
+            closers.append("]" if ch == "[" else "}")
+        elif closers and ch == closers[-1]:
+            closers.pop()
+        elif ch == sep and not closers:
             parts.append(text[start:i])
             start = i + 1
+        if not quote and not ch.isspace():
+            prev = ch if not (ch == sep and not closers) else sep
+        i += 1
+    if quote or closers:
+        raise ValueError(f"{what} {text!r} leaves a {'string' if quote else 'TOML array or table'} "
+                         f"open (a missing {quote or closers[-1]}); close it, or quote the "
+                         "value")
     parts.append(text[start:])
     return parts
 
@@ -414,10 +428,26 @@ def _split_top(text: str, sep: str) -> list[str]:
 def _same_task(a: tuple[str, dict], b: tuple[str, dict]) -> bool:
     """Two tasks of a mix with the same name and the same options once a registered
     generator's defaults are filled in and its declared types applied (:func:`_filled`);
-    other values compare with their type (``flag=true`` and ``flag=1`` are two tasks)."""
+    other values compare as :func:`_same_value` (``flag=true`` and ``flag=1`` are two tasks)."""
     (na, oa), (nb, ob) = _filled(a), _filled(b)
-    return na == nb and oa.keys() == ob.keys() and all(
-        type(oa[k]) is type(ob[k]) and oa[k] == ob[k] for k in oa)
+    return na == nb and oa.keys() == ob.keys() and all(_same_value(oa[k], ob[k]) for k in oa)
+
+
+def _same_value(x: Any, y: Any) -> bool:
+    """Whether two option values are the same: numbers by value (``2`` and ``2.0``; a bool is
+    not a number here), arrays element by element, anything else of one type by ``==``."""
+    number = (int, float, np.integer, np.floating)
+    if (isinstance(x, number) and isinstance(y, number)
+            and not isinstance(x, (bool, np.bool_)) and not isinstance(y, (bool, np.bool_))):
+        return bool(x == y)
+    if type(x) is not type(y):
+        return False
+    if isinstance(x, np.ndarray):
+        return x.shape == y.shape and bool(np.array_equal(x, y))
+    try:
+        return bool(x == y)
+    except (TypeError, ValueError):  # (a value whose == is not a truth value)
+        return x is y
 
 
 def _filled(task: tuple[str, dict]) -> tuple[str, dict]:

@@ -1110,7 +1110,7 @@ class World:
             const = self.__dict__["_filter_consts"] = dict(
                 body_radius=_ro(0.5 * self.diam[:self.N]), mu_bar=self.mu_bar,
                 k=_ro(self.k * ones), L=self.L, rule=self.rule, dt=self.dt)
-        nb = _frozen(self.neighbours.copy())
+        nb = self.neighbours.copy()  # (the derived tables' own copy: the filter's is apart)
         tables = (self.kind, self.cooperative, self.diam, self.speed_bounds, self.gain_r,
                   self.gain_R, self.gain_h, self.gain_K, self.Delta, self.Delta_hold)
 
@@ -1132,8 +1132,8 @@ class World:
         inputs.__dict__.update(
             u_nominal=_frozen(u_nominal), z=_frozen(z), z_dot=_frozen(z_dot),
             estimates=_frozen(self.est.copy()), sensed=_frozen(self.sensed.copy()),
-            entities=nb, on=on, shielding=on, t=_frozen(self.t.copy()), _derive=derive,
-            **const)
+            entities=_frozen(nb.copy()), on=on, shielding=on, t=_frozen(self.t.copy()),
+            _derive=derive, **const)
         return inputs
 
     def shield_inputs(self, u_nominal: ArrayLike, on: ArrayLike,
