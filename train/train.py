@@ -222,7 +222,7 @@ def _scenario(env: str) -> str:
     import unicycle_env  # noqa: F401 - registers the id
 
     if "," in env or ":" in env and not env.startswith("unicycle_env/"):
-        from unicycle_env.scenarios import task_specs
+        from unicycle_env.scenarios import task_items, task_specs
 
         tasks = task_specs(env, what="--env")  # (more worlds of one task: --n-envs)
         if any(name.startswith("unicycle_env/") for name, _ in tasks):
@@ -230,7 +230,7 @@ def _scenario(env: str) -> str:
                              f"Gymnasium id {ENV_ID}")
         for name, _ in tasks:
             _scenario(name)
-        return ",".join(n.strip() for n in env.split(","))
+        return ",".join(task_items(env, "--env"))  # (a TOML value keeps its own commas)
     if env.startswith("unicycle_env/"):
         if env not in gym.registry:
             raise ValueError(f"--env {env!r} is not registered; allowed ids: {ENV_ID}")

@@ -451,3 +451,9 @@ def test_task_mix_compares_array_defaults():
         assert len(task_specs("attack-toy:flag=true,attack-toy")) == 2
     finally:
         unregister_scenario("attack-toy")
+
+
+def test_a_task_mix_keeps_its_values_in_the_run_options():
+    # the run stores the mix as written (spaces around tasks dropped): a string value keeps
+    # its comma and space
+    assert train_cli._scenario("crossing:label='a, b' , swap") == "crossing:label='a, b',swap"

@@ -26,6 +26,7 @@ from .registry import (
     register_scenario,
     scenario_names,
     scenario_option,
+    task_items,
     task_specs,
     unregister_scenario,
 )
@@ -60,7 +61,8 @@ __all__ = ["AgentSpec", "Mover", "Obstacle", "Scenario", "reference_bounds", "PA
            "paper_scenario", "GENERATORS", "CircleTracking", "Clutter", "Crossing", "Intruder",
            "Swap", "Goals", "SCENARIOS", "make_scenario", "options", "describe",
            "register_scenario", "register_fixed", "unregister_scenario", "scenario_option",
-           "scenario_names", "parse_assignments", "task_specs", "ScenarioOption", "ScenarioInfo",
+           "scenario_names", "parse_assignments", "task_items", "task_specs", "ScenarioOption",
+           "ScenarioInfo",
            "DEFAULT_CONDITION",
            "SensingCondition", "ConditionedScenario", "register_condition",
            "unregister_condition", "condition_names", "describe_condition", "apply_condition",

@@ -357,6 +357,19 @@ def parse_assignments(items: Iterable[str] | None, what: str) -> dict:
     return out
 
 
+def task_items(spec: str, what: str = "task mix") -> list[str]:
+    """The tasks of a task mix as written, spaces around each dropped: ``spec`` split at the
+    commas outside its TOML values (what :func:`task_specs` parses one by one). ``ValueError``
+    (naming ``what``) for a spec that is not a string, an empty task or a value left open."""
+    if not isinstance(spec, str):
+        raise ValueError(f"{what} must be a string NAME[:KEY=VALUE...][,...], got {spec!r}")
+    items = [n.strip() for n in _split_top(spec, ",", what)]
+    if any(not n for n in items):
+        raise ValueError(f"{what} {spec!r} has an empty task (two commas in a row, or one at "
+                         "an end); a task mix is NAME or NAME:KEY=VALUE:..., comma-separated")
+    return items
+
+
 def task_specs(spec: str, options: Mapping[str, Any] | None = None,
                what: str = "task mix") -> list[tuple[str, dict]]:
     """``(scenario name, its options)`` of each task of ``spec``: tasks comma-separated, each
@@ -368,12 +381,7 @@ def task_specs(spec: str, options: Mapping[str, Any] | None = None,
     ``crossing:n_agents=4`` are one task where 4 is the default). Commas and colons inside a
     TOML array, table or string are part of the value (``swap:radius=[2, 3]`` is one task).
     An unknown name is not refused here (:func:`make_scenario` does)."""
-    if not isinstance(spec, str):
-        raise ValueError(f"{what} must be a string NAME[:KEY=VALUE...][,...], got {spec!r}")
-    items = [n.strip() for n in _split_top(spec, ",", what)]
-    if any(not n for n in items):
-        raise ValueError(f"{what} {spec!r} has an empty task (two commas in a row, or one at "
-                         "an end); a task mix is NAME or NAME:KEY=VALUE:..., comma-separated")
+    items = task_items(spec, what)
     tasks: list[tuple[str, dict]] = []
     given: list[str] = []
     for item in items:

@@ -1065,8 +1065,8 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
                np.empty((W, N)), np.empty((W, max(E, 1)), dtype=np.int64),
                np.empty((W, C), dtype=np.int64), np.empty((W, C, 2)),
                np.empty((W, C), dtype=np.int64))
-    # Worlds are independent: _CHUNKS chunks, one call of _worlds each (int64 bounds: one
-    # compile of it for both kernels), shared out among numba's threads when compiled parallel.
+    # Worlds are independent: _CHUNKS chunks, one call of _worlds each, shared out among
+    # numba's threads when compiled parallel (inlined into the serial kernel).
     T = min(W, _CHUNKS)
     bad = n_over = 0
     for j in numba.prange(T):
@@ -1125,8 +1125,8 @@ def readonly_c(a: np.ndarray, dtype: Any) -> np.ndarray:
 
 PARALLEL_MIN_WORLDS = 64
 """From this many worlds on, :func:`run` runs on all cores (numba threads, each
-running chunks of worlds); below, one thread (the thread start-up would dominate). Both kernels
-call the same compiled body, :func:`_worlds`."""
+running chunks of worlds); below, one thread (the thread start-up would dominate). Both run
+the stages of :func:`_worlds` (the serial kernel has them inlined)."""
 
 # The serial kernel has the world loop inlined (one compiled function: about 0.5 µs less per
 # call, what a single env's step pays); the parallel one calls _worlds once per chunk, so it

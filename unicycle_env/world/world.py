@@ -1117,11 +1117,11 @@ class World:
         def derive() -> dict[str, np.ndarray]:  # (DERIVED_FIELDS, from this step's slots)
             kind_of, coop, diam, speed, *design = tables
             e = np.maximum(nb, 0)
-            sensed = nb >= 0
-            kind = np.where(sensed, kind_of[e], MOVING)  # (the moving design in empty slots)
+            sensed, kind_e = nb >= 0, kind_of[e]
+            kind = np.where(sensed, kind_e, MOVING)  # (the moving design in empty slots)
             rows = np.arange(nb.shape[1])[None, :, None]
             return dict(
-                kinds=_frozen(np.where(sensed, kind_of[e], 0)),
+                kinds=_frozen(np.where(sensed, kind_e, 0)),
                 cooperative=_frozen(sensed & coop[e]),
                 radii=_frozen(np.where(sensed, 0.5 * diam[e], 0.0)),
                 speed_bounds=_frozen(np.where(sensed, speed[e], 0.0)),
