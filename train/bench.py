@@ -3,7 +3,8 @@
 Installs nothing: peers come from the optional extra ``bench``
 (``pip install -c constraints.txt -e .[bench]``: mpe2, vmas); a missing peer is skipped with
 a line saying so. Each comparison alternates ours and the peer in the same process
-(``--repeats`` rounds after a warm-up) and reports medians and min–max. Actions
+(``--repeats`` rounds after a warm-up; items 1 and 2, whose rounds last tens of milliseconds,
+three times as many) and reports medians and min–max. Actions
 are pre-generated random actions on both sides. Each item is announced on stderr as it starts
 (``bench [k/9] ...: started``) and its result printed there when it is done.
 
@@ -28,7 +29,11 @@ are pre-generated random actions on both sides. Each item is announced on stderr
    row: the second loads the compiled kernels from numba's on-disk cache);
 6. SB3 PPO fps on ``Tracking-v0`` against PPO on ``Pendulum-v1`` (DummyVecEnv × 8,
    n_steps 256), and, reported beside it, PPO on our own batched SB3 VecEnv (8 worlds, the
-   path of ``unicycle train``).
+   path of ``unicycle train``) and PPO on a free env with ``Tracking-v0``'s spaces (its step
+   returns zeros at no cost): that one's fps over Pendulum's is the most any env with our
+   spaces can reach (PPO's networks and updates on a 32-d observation and a 2-d action cost
+   more than on Pendulum's 3-d and 1-d), and ours over it is the share our env's own cost
+   takes of a PPO run.
 
 Writes ``DIR/bench.json`` (raw figures, ``"ratios"``, the options as ``"args"`` and a sha256 of
 its content) and ``DIR/bench.md`` atomically. ``--out`` is checked before any work and before a
@@ -68,7 +73,8 @@ RATIO_KEYS = ("single_vs_pendulum", "multi_vs_mpe2", "batched_vs_vmas_1", "batch
               "cbf_vs_avoidance_step", "scaling_256_vs_4", "swarm_1024_vs_64",
               "goals_1024_vs_64", "user_subclass_vs_builtin_single",
               "user_python_vs_builtin_single", "user_subclass_vs_builtin_1024",
-              "user_python_vs_builtin_1024", "ppo_fps_vs_pendulum", "ppo_native_fps_vs_pendulum")
+              "user_python_vs_builtin_1024", "ppo_fps_vs_pendulum", "ppo_native_fps_vs_pendulum",
+              "ppo_free_env_fps_vs_pendulum", "ppo_env_share")
 
 
 def bench_scenario() -> Scenario:
@@ -531,12 +537,43 @@ def _ppo(total: int, repeats: int, log: Callable[[str], object]) -> dict:
         venv.seed(0)
         return learn(venv)
 
+    probe = gym.make("unicycle_env/Tracking-v0", scenario="circle")
+    spaces = (probe.observation_space, probe.action_space)
+    probe.close()
+    assert isinstance(spaces[0], gym.spaces.Box)  # (Tracking-v0's observation: a Box)
+    zero_obs = np.zeros(spaces[0].shape, spaces[0].dtype)
+
+    class FreeEnv(gym.Env):
+        """Tracking-v0's spaces, a step that costs nothing: zeros, reward 0, episodes of
+        200 steps (Pendulum's)."""
+
+        def __init__(self) -> None:
+            self.observation_space, self.action_space = spaces
+            self._zero = zero_obs
+            self._k = 0
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            self._k = 0
+            return self._zero.copy(), {}
+
+        def step(self, action):
+            self._k += 1
+            return self._zero.copy(), 0.0, False, self._k >= 200, {}
+
+    def free():
+        return learn(make_vec_env(FreeEnv, n_envs=8, seed=0))
+
     res = _rounds({"ours": dummy("unicycle_env/Tracking-v0", scenario="circle"),
-                   "pendulum": dummy("Pendulum-v1"), "ours_native": native}, repeats)
-    ours, pend, nat = (res[k]["median"] for k in ("ours", "pendulum", "ours_native"))
+                   "pendulum": dummy("Pendulum-v1"), "ours_native": native, "free": free},
+                  repeats)
+    ours, pend, nat, zero = (res[k]["median"]
+                             for k in ("ours", "pendulum", "ours_native", "free"))
     log(f"6. PPO fps (DummyVecEnv x 8, n_steps 256): ours {ours:.0f}, Pendulum-v1 {pend:.0f}; "
-        f"ours through our batched VecEnv (unicycle train) {nat:.0f}")
-    return {"fps": res, "ratio": ours / pend, "native_ratio": nat / pend, "timesteps": total}
+        f"ours through our batched VecEnv (unicycle train) {nat:.0f}; a free env with our "
+        f"spaces {zero:.0f}")
+    return {"fps": res, "ratio": ours / pend, "native_ratio": nat / pend,
+            "ceiling_ratio": zero / pend, "env_share": 1.0 - ours / zero, "timesteps": total}
 
 
 def _busy_cores(interval: float = 0.5) -> float | None:
@@ -597,7 +634,11 @@ def markdown(doc: dict) -> str:
                "user_subclass_vs_builtin_1024": "<= 1.5 (B = 1024, 4 vehicles)",
                "user_python_vs_builtin_1024": "<= 1.5 (B = 1024, 4 vehicles)",
                "ppo_fps_vs_pendulum": ">= 1.0",
-               "ppo_native_fps_vs_pendulum": "(report: our env through its own batched VecEnv)"}
+               "ppo_native_fps_vs_pendulum": "(report: our env through its own batched VecEnv)",
+               "ppo_free_env_fps_vs_pendulum": "(report: a free env with our spaces, the most "
+                                               "ppo_fps_vs_pendulum can reach)",
+               "ppo_env_share": "(report: 1 - our fps / the free env's, the share of a PPO "
+                                "run our env's step takes)"}
     lines = ["| ratio | measured | target |", "|---|---|---|"]
     for k in RATIO_KEYS:
         v = r.get(k)
@@ -665,8 +706,9 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
         swarm = [64, 1024] if quick else [64, 1024, 4096]
         items = [  # (key, what it measures, the measurement given a log)
             ("single", "single env step against Pendulum-v1",
-             lambda log: _single(n, repeats, log)),
-            ("multi", "multi env, N = 3, against MPE2", lambda log: _multi(n // 2, repeats, log)),
+             lambda log: _single(n, 3 * repeats, log)),  # (short rounds: three times as many)
+            ("multi", "multi env, N = 3, against MPE2",
+             lambda log: _multi(n // 2, 3 * repeats, log)),
             ("batched", "batched engine against VMAS",
              lambda log: _batched([1, 1024] if quick else [1, 1024, 8192],
                                   s(200 if quick else 400), repeats, log)),
@@ -719,6 +761,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle bench") -> int
                 "subclass_vs_builtin_1024", "python_vs_builtin_1024")},
             "ppo_fps_vs_pendulum": results["ppo"].get("ratio"),
             "ppo_native_fps_vs_pendulum": results["ppo"].get("native_ratio"),
+            "ppo_free_env_fps_vs_pendulum": results["ppo"].get("ceiling_ratio"),
+            "ppo_env_share": results["ppo"].get("env_share"),
         }
         doc = {**run_record("bench", options), "versions": _versions(), "quick": quick,
                "repeats": repeats, "results": results, "ratios": ratios}

@@ -148,6 +148,23 @@ def test_bench_smoke_writes_ratios(tmp_path, capsys):
     assert "Cold start:" in (tmp_path / "bench.md").read_text()
 
 
+@pytest.mark.e2e  # four short PPO runs
+def test_bench_ppo_item_measures_the_free_env_ceiling():
+    """Item 6 times PPO on a free env with Tracking-v0's spaces beside ours and Pendulum's, and
+    its two ratios are those fps' quotients (the ceiling of ppo_fps_vs_pendulum, our env's
+    share of the run)."""
+    pytest.importorskip("stable_baselines3")
+    from unicycle_env.train import bench
+
+    lines: list[str] = []
+    res = bench._ppo(256, 1, lines.append)
+    fps = {k: v["median"] for k, v in res["fps"].items()}
+    assert set(fps) == {"ours", "pendulum", "ours_native", "free"} and min(fps.values()) > 0
+    assert res["ceiling_ratio"] == pytest.approx(fps["free"] / fps["pendulum"])
+    assert res["env_share"] == pytest.approx(1.0 - fps["ours"] / fps["free"])
+    assert "a free env with our spaces" in lines[-1]
+
+
 def test_bench_warns_on_a_loaded_machine(monkeypatch):
     """Other processes keeping cores busy give the warning line (a reviewer measured a
     B = 1024 step 13x slower with one core taken), an idle machine none; /proc/stat is read
