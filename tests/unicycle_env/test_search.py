@@ -22,6 +22,7 @@ from unicycle_env.sensing import SensingModel
 from unicycle_env.trajectories import Lissajous
 from unicycle_env.world import World
 from unicycle_env.world import kernels as _accel
+from unicycle_env.world.consts import GRID_MIN_ENTITIES
 from unicycle_env.world.observations import ObservationLayout
 
 BACKENDS = ["numpy"] + (["compiled"] if _accel.available() else [])
@@ -91,13 +92,16 @@ def test_both_backends_search_alike():
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_the_sets_and_measurements_are_the_dense_definitions(backend):
+@pytest.mark.parametrize("size", [(40, 12), (8, 3)], ids=["grid", "one-cell"])
+def test_the_sets_and_measurements_are_the_dense_definitions(backend, size):
     """Against every pair, computed here: entity e (not itself) is sensed iff
     ‖z_i − z_e^c(t − T_i)‖ <= R_i; min_distance and margin are the minima over every other
     entity of ‖z_i − z_e^c‖ and of that minus r_ie; cost: some distance < r_ie; contact: some
     centre distance < (d_i + d_e)/2. In clusters and spread out (where the nearest entity is
-    many cells away)."""
-    w = World(_swarm(), 2, backend=backend)
+    many cells away); a world of more entities than GRID_MIN_ENTITIES and one of fewer (the
+    compiled search's one cell)."""
+    w = World(_swarm(*size), 2, backend=backend)
+    assert (w.E > GRID_MIN_ENTITIES) == (size[0] == 40)
     rng = np.random.default_rng(2)
     w.reset(rng)
     arng = np.random.default_rng(3)
@@ -123,7 +127,7 @@ def test_the_sets_and_measurements_are_the_dense_definitions(backend):
         touch = c < 0.5 * (np.asarray(w.params.d)[:, None] + w.diam[None, :])
         np.testing.assert_array_equal(out["contact"], (touch & w.not_self()).any(axis=-1))
         checked += int(want.sum())
-    assert checked > 1000
+    assert checked > (1000 if size[0] == 40 else 100)
 
 
 def test_a_lone_vehicle_measures_the_farthest_obstacle():

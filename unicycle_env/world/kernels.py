@@ -86,6 +86,7 @@ from .columns import (
 )
 from .consts import (
     GRID_CELLS_PER_ENTITY,
+    GRID_MIN_ENTITIES,
     O_COS,
     O_ERR,
     O_K,
@@ -756,8 +757,11 @@ def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, la
         zx, zy = _front(x[0], x[1], x[2], vp[i, VP_L])
         zf[i, 0], zf[i, 1] = zx, zy
         lox, loy, hix, hiy = min(lox, zx), min(loy, zy), max(hix, zx), max(hiy, zy)
-    for g in range(lag_rep.shape[0]):  # how far the delayed centres lie from the present
-        j = lag_rep[g]
+    # a world of at most GRID_MIN_ENTITIES entities is one cell: every entity is seen at
+    # ring 0, so neither the delayed centres' shifts nor the gates that size the cells matter
+    single = not grid or E <= GRID_MIN_ENTITIES
+    for g in range(0 if single else lag_rep.shape[0]):  # how far the delayed centres lie
+        j = lag_rep[g]                                    # from the present
         lo, hi, fr = (p - lag_lo[j]) % H, (p - lag_lo[j] - 1) % H, lag_frac[j]
         d = 0.0
         for e in range(E):
@@ -767,7 +771,7 @@ def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, la
             d = max(d, np.sqrt(dx * dx + dy * dy))
         shift[g] = d
     rad = 0.0
-    for i in range(N):
+    for i in range(0 if single else N):
         gi = sens[i, 5] + shift[lag_group[i]]
         gi = gi + 1e-9 * (1.0 + gi + max(abs(zf[i, 0]), abs(zf[i, 1])))
         gate[i] = max(gi, reach_c[i])
@@ -776,7 +780,7 @@ def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, la
     eps = 1e-9 * (1.0 + ext + max(abs(lox), abs(loy)) + max(abs(hix), abs(hiy)))
     side = np.ceil(np.sqrt(GRID_CELLS_PER_ENTITY * max(E, 1)))
     cell = max(max(rad, ext / side), 1e-9)
-    if grid and np.isfinite(ext) and np.isfinite(cell):
+    if not single and np.isfinite(ext) and np.isfinite(cell):
         nx, ny = int(np.floor((hix - lox) / cell)) + 1, int(np.floor((hiy - loy) / cell)) + 1
     else:
         nx = ny = 1
@@ -828,11 +832,14 @@ def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, la
                             b, i, cx * ny + cy, cstart, citems, hist, p, lo, hi, fr, zx, zy,
                             x0, y0, Ri, di, g0, g1, diam, moving, cand, n, dmin, margin, cost,
                             contact)
+            if ncell == 1:  # (every entity seen)
+                break
             lb = k * cell - eps  # the entities beyond ring k lie at least this far from z
             if lb >= max(max(gate[i], dmin), margin + rmax) or k >= kmax:
                 break
             k += 1
-        cand[:n].sort()  # the set in entity order
+        if ncell > 1:  # the set in entity order (one cell lists the entities in order)
+            cand[:n].sort()
         if n > C:
             over[b] = max(over[b], n)
         else:
