@@ -6,7 +6,7 @@ a line saying so. Each comparison alternates ours and the peer in the same proce
 (``--repeats`` rounds after a warm-up; items 1 and 2, whose rounds last tens of milliseconds,
 three times as many) and reports medians and min–max. Actions
 are pre-generated random actions on both sides. Each item is announced on stderr as it starts
-(``bench [k/9] ...: started``) and its result printed there when it is done.
+(``bench [k/10] ...: started``) and its result printed there when it is done.
 
 1. single env step: ``gym.make("unicycle_env/Tracking-v0")`` on a bench scenario with one
    obstacle in range, sensing with delay and noise, shield on — against ``Pendulum-v1``;
@@ -32,8 +32,8 @@ are pre-generated random actions on both sides. Each item is announced on stderr
    path of ``unicycle train``) and PPO on a free env with ``Tracking-v0``'s spaces (its step
    returns zeros at no cost): that one's fps over Pendulum's is the most any env with our
    spaces can reach (PPO's networks and updates on a 32-d observation and a 2-d action cost
-   more than on Pendulum's 3-d and 1-d), and ours over it is the share our env's own cost
-   takes of a PPO run.
+   more than on Pendulum's 3-d and 1-d), and 1 − ours / free is the share our env's own cost
+   takes of a PPO run. PPO runs its own rounds (3, or 1 with ``--quick``), not ``--repeats``.
 
 Writes ``DIR/bench.json`` (raw figures, ``"ratios"``, the options as ``"args"`` and a sha256 of
 its content) and ``DIR/bench.md`` atomically. ``--out`` is checked before any work and before a

@@ -153,7 +153,8 @@ def test_search_option_is_checked():
 def test_coordinates_near_the_float_limit_and_non_finite_edits(backend):
     """Obstacles at ±1.5e308 m (finite: accepted) leave the grid as exact as every pair (the
     box's extent would overflow: one cell then); a centre edited to inf or NaN is refused by
-    ``sense`` instead of being searched."""
+    ``sense`` instead of being searched, and a step after a NaN edit measures NaN distances in
+    both backends (numpy's minimum keeps a NaN)."""
     tpl = make_scenario("crossing", n_agents=4).sample(np.random.default_rng(0))
     sc = Scenario("far", tpl.agents, (Obstacle((1.5e308, 0.0), 0.5),
                                       Obstacle((-1.5e308, 0.0), 0.5)), arena=5.0)
@@ -171,6 +172,9 @@ def test_coordinates_near_the_float_limit_and_non_finite_edits(backend):
         w.obstacles[0, 0] = (np.inf, 0.0)
         with pytest.raises(ValueError, match="must be finite"):
             w.sense(rng)
+        w.obstacles[0, 0] = (np.nan, 0.0)
+        out = w.step(np.zeros((1, w.N, 2)), rng)
+        assert np.isnan(out["min_distance"]).all() and np.isnan(out["margin"]).all()
     for a, b in zip(got["grid"], got["all-pairs"], strict=True):
         np.testing.assert_array_equal(a, b)
 

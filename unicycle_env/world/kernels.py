@@ -713,9 +713,10 @@ def _visit(b, i, c, cstart, citems, hist, p, lo, hi, fr, zx, zy, x0, y0, Ri, di,
         px, py = hist[b, p, e, 0], hist[b, p, e, 1]
         ox, oy = zx - px, zy - py
         dist = np.sqrt(ox * ox + oy * oy)
-        dmin = min(dmin, dist)
+        dmin = dist if (dist < dmin or dist != dist) else dmin  # (a NaN stays: np.minimum)
         r_ie = gr_i1 if moving[e] > 0.5 else gr_i0
-        margin = min(margin, dist - r_ie)
+        gap = dist - r_ie
+        margin = gap if (gap < margin or gap != gap) else margin
         if dist < r_ie:
             cost = True
         bx, by = x0 - px, y0 - py
