@@ -450,6 +450,25 @@ def test_a_non_finite_state_raises(B):
         env.step(np.zeros(2, np.float32))
 
 
+@pytest.mark.parametrize("backend", ["numpy", "compiled"])
+@pytest.mark.parametrize("which", ["built-in", "python"])
+def test_a_state_edited_non_finite_raises_the_same_error_whatever_runs_the_filter(backend, which):
+    """A vehicle's position edited to NaN before a step, among vehicles that sense it: the
+    non-finite inputs the filter stage gets are the state's fault, so every backend and filter
+    raises the step's FloatingPointError (the numpy stages raised the filter's ValueError)."""
+    w = World("crossing", 2, backend=backend,
+              shield="avoidance" if which == "built-in" else PassThrough())
+    rng = np.random.default_rng(0)
+    w.reset(rng)
+    w.state[:, :, :2] = [[0.0, 0.0], [0.6, 0.0], [0.0, 0.6], [0.6, 0.6]]  # within R of each other
+    w.hist[:] = w.entity_positions()[:, None]
+    w.sense(rng)
+    assert w.sensed[1].any()
+    w.state[1, 2, 0] = np.nan
+    with pytest.raises(FloatingPointError, match="world 1, vehicle 2 is not finite"):
+        w.step(np.zeros((2, w.N, 2)), rng)
+
+
 def test_switches_are_made_for_the_filter_and_masks_are_read_only():
     w = World("crossing", 2)
     sw = w.switches()

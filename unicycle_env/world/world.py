@@ -946,9 +946,7 @@ class World:
                                  out_b, oc, obs)
         self.__dict__["ptr"] = ptr  # (World.__setattr__ checks assignments from outside)
         if bad:
-            b, i = np.argwhere(~np.isfinite(self.state).all(axis=-1))[0]
-            raise FloatingPointError(f"the state of world {b}, vehicle {i} is not finite: "
-                                     f"{self.state[b, i].tolist()}")
+            raise self._not_finite()
         if over or not self._noise_builtin:  # (else the fused call ran every stage)
             self._finish(rng, idx, ctl[:5] + (ptr, True), out_f, out_b, oc, obs, last, over)
         if not self.contact_ends:
@@ -1017,14 +1015,27 @@ class World:
                                 self.est, self.drops, self.sensed, self._next, self._over)
         """The :class:`~unicycle_env.world.consts.StepState` the stages update in place."""
 
+    def _not_finite(self) -> FloatingPointError:
+        """The error of a step whose state is not finite, naming the first such vehicle."""
+        b, i = np.argwhere(~np.isfinite(self.state).all(axis=-1))[0]
+        return FloatingPointError(f"the state of world {b}, vehicle {i} is not finite: "
+                                  f"{self.state[b, i].tolist()}")
+
     def _run_filter(self, out_f: np.ndarray, out_b: np.ndarray, switches: StepSwitches) -> None:
         """The filter stage as the filter's own Python: on u^o within the disc (column
         ``u_filtered``, written by the command stage), its result checked and bounded like
-        every filter's (:meth:`filter_outputs`), written back where it acted."""
+        every filter's (:meth:`filter_outputs`), written back where it acted. A state made
+        non-finite before the step (an edit) is the step's ``FloatingPointError``, as in the
+        compiled filter's step, not the filter's ``ValueError`` for the non-finite u it gets."""
         block = out_f[:, :, F_UFILT:F_ZDOT + 2].copy()  # u^o on the disc, z, ż (adjacent)
         u_in = block[:, :, 0:2]  # (read-only once given to the filter: nothing changes it)
         inputs = self._inputs(u_in, block[:, :, 2:4], block[:, :, 4:6], switches.on_full)
-        u, active, diag = self.filter_outputs(self.filter.filter(inputs), u_in, switches.on)
+        try:
+            u, active, diag = self.filter_outputs(self.filter.filter(inputs), u_in, switches.on)
+        except ValueError as err:
+            if not np.isfinite(self.state).all():
+                raise self._not_finite() from err
+            raise
         out_f[:, :, F_UFILT:F_UFILT + 2] = u
         out_b[:, :, B_ACTIVE] = active
         for j, name in enumerate(self.filter.diagnostics):
