@@ -549,17 +549,16 @@ def _ppo(total: int, repeats: int, log: Callable[[str], object]) -> dict:
 
         def __init__(self) -> None:
             self.observation_space, self.action_space = spaces
-            self._zero = zero_obs
             self._k = 0
 
         def reset(self, *, seed=None, options=None):
             super().reset(seed=seed)
             self._k = 0
-            return self._zero.copy(), {}
+            return zero_obs.copy(), {}
 
         def step(self, action):
             self._k += 1
-            return self._zero.copy(), 0.0, False, self._k >= 200, {}
+            return zero_obs.copy(), 0.0, False, self._k >= 200, {}
 
     def free():
         return learn(make_vec_env(FreeEnv, n_envs=8, seed=0))

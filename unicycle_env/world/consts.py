@@ -46,9 +46,7 @@ S_COMMAND, S_FILTER, S_ACTUATE, S_SEARCH, S_SENSE, S_OBSERVE = range(len(STAGES)
 GRID_MIN_ENTITIES = 16
 """The compiled search puts a world of at most this many entities in one cell (every entity
 against every vehicle, without the delayed centres' shifts that size a grid's cells), where
-that is quicker (about 6 % of the kernel's time in a step of 1,024 worlds of 4 vehicles,
-measured); its sets and
-measurements are the grid's bit for bit either way."""
+that is quicker; its sets and measurements are the grid's bit for bit either way."""
 
 GRID_CELLS_PER_ENTITY = 2
 """The search grid's cells per entity, at most (its cell is the larger of the largest search
