@@ -269,6 +269,14 @@ def _gap(err: np.ndarray, slots: tuple[np.ndarray, ...], bias: float, hysteresis
     alpha = np.where(L * L >= s * s - c * c, tangent_, np.where(cos_end >= 1.0, 0.0, beyond))
     alpha = np.where(s <= c, 0.5 * np.pi, alpha)
     alpha = np.where(present & (s - c < L), alpha, -1.0)  # −1: blocks nothing
+    # A row whose estimates block nothing has one candidate, ψ = 0, and it is free: only the
+    # other rows are searched.
+    psi_all = np.zeros(len(L))
+    rows = np.nonzero((alpha >= 0.0).any(axis=1))[0]
+    if len(rows) < len(L):
+        if not len(rows):
+            return psi_all
+        L, phi, alpha, last = L[rows], phi[rows], alpha[rows], last[rows]
     cand = np.concatenate([np.zeros_like(L), phi + alpha + _EDGE, phi - alpha - _EDGE], axis=1)
     cand = (cand + np.pi) % (2.0 * np.pi) - np.pi
     valid = np.concatenate([np.ones_like(L, dtype=bool), alpha >= 0, alpha >= 0], axis=1)
@@ -279,7 +287,8 @@ def _gap(err: np.ndarray, slots: tuple[np.ndarray, ...], bias: float, hysteresis
     cost = np.where(free, cost, np.inf)
     j = np.argmin(cost, axis=1)
     psi = np.take_along_axis(cand, j[:, None], 1)[:, 0]
-    return np.where(np.isfinite(cost.min(axis=1)), psi, 0.0)
+    psi_all[rows] = np.where(np.isfinite(cost.min(axis=1)), psi, 0.0)
+    return psi_all
 
 
 def follow_heading(err: np.ndarray, obs: np.ndarray, clearance: tuple[float, float],
