@@ -28,6 +28,18 @@ the hold bound, mostly beyond their sampled-data certificate), and several neigh
 :data:`unicycle_env.safety.avoidance.RULES` (the rule sweep; ``saturated_sum`` is the documented
 unsafe one). Violation and collision rates with Wilson 95 % intervals; nothing is tuned away.
 
+Swarm (``--goals-episodes``, default 0: skipped). Episodes of ``goals`` with
+``--goals-agents`` vehicles (default 128) at its default density and horizon (GCBF+'s protocol,
+:mod:`unicycle_env.scenarios.goals`), every vehicle shielded, ``most_urgent``, 50 Hz, the nominal
+layer of ``--policy``, in units of :data:`GOALS_UNIT` episodes (one batched world, one checkpoint
+entry, one Ray task). ``goals``' random obstacles may overlap, so no episode lies inside Theorem
+M's spacing lemma as a whole; the theorem covers a vehicle while the world's run-time check of
+its condition (S) holds. Each vehicle is therefore judged on its own: *inside* are the vehicles
+never flagged (``uncertified_time`` 0), and none of them may enter an avoidance region. The
+report gives, per N, the vehicles inside, their violations with Wilson 95 % bounds per vehicle
+and per episode, their smallest margin, and for all vehicles the violations, the
+``unflagged_violation`` count and the share of time outside (S).
+
 Filters (``--shield``). The claim tested is that of the safety filter the shielding vehicles run
 (default ``avoidance``, the paper's law; ``--shield NAME`` any registered filter, ``--plugin
 FILE`` to register one). A comma list (``--shield avoidance,none,NAME``) runs the whole campaign
@@ -41,19 +53,20 @@ assumptions it must find none below zero.
 
 Outputs (atomic): ``DIR/certify.json`` (``{"inside": {"episodes", "violations", "collisions",
 "min_margin", "peak_torque_ratio", "metrics", ...}, "outside": [{"case", "episodes",
-"violation_rate", "collision_rate", "ci95", "metrics"}], "metric_definitions"}``),
-``DIR/certify.md``, ``DIR/certify.png``. The claim's counts come from the metrics of
-:mod:`unicycle_env.train.metrics` (``violation``, ``collision``, ``min_margin``,
+"violation_rate", "collision_rate", "ci95", "metrics"}], "neighbours": [...], "goals": [{"agents",
+"episodes", "vehicles", "inside_vehicles", "inside_violations", "inside_violation_ci95", ...}],
+"metric_definitions"}``), ``DIR/certify.md``, ``DIR/certify.png``. The claim's counts come from the
+metrics of :mod:`unicycle_env.train.metrics` (``violation``, ``collision``, ``min_margin``,
 ``peak_torque_ratio``, ``intervention_rate``), each episode's vehicles combined by the metric's
 rule; ``"metrics"`` holds every registered metric summarised over the case's episodes (value, 95 %
 interval, n; as ``unicycle eval``), and the report tables those with ``table=True``. An interrupted
 run resumes from ``DIR/checkpoint.json`` with the same options: finished units (one vehicle type of
-one case) are neither lost nor counted twice. The checkpoint and ``certify.json`` record the
-options (``"command"``, ``"args"``) and a sha256 of their content: a checkpoint edited by hand
-or damaged, or one of other options, is an error, never merged. ``--out`` is checked before any
-work (a writable folder, or one that can be created, holding no other run's outputs);
-``--overwrite`` deletes an earlier run's outputs there and starts over. Errors are one line on
-stderr with exit status 2.
+one case, or :data:`GOALS_UNIT` swarm episodes) are neither lost nor counted twice. The checkpoint
+and ``certify.json`` record the options (``"command"``, ``"args"``) and a sha256 of their content:
+a checkpoint edited by hand or damaged, or one of other options, is an error, never merged.
+``--out`` is checked before any work (a writable folder, or one that can be created, holding no
+other run's outputs); ``--overwrite`` deletes an earlier run's outputs there and starts over.
+Errors are one line on stderr with exit status 2.
 """
 
 from __future__ import annotations
@@ -285,6 +298,13 @@ def _neighbours_case(m: int) -> str:
 NEIGHBOUR_TYPES = 6
 """Vehicle types per m of the several-neighbour campaign (two of each kind of
 :data:`SEVERAL`)."""
+GOALS_UNIT = 16
+"""Episodes per unit of the swarm campaign (``--goals-episodes``): one batched world of
+``goals``, one checkpointed unit (one Ray task)."""
+
+
+def _goals_case(n: int) -> str:
+    return f"goals_{n}"
 
 
 def _parse_crossing(case: str) -> tuple[int, str]:
@@ -393,6 +413,12 @@ class CertifyArgs:
     neighbour_episodes: int = dataclasses.field(default=3000, metadata={
         "help": "episodes per m = 2, 3, 4 of the several-neighbour campaign inside the "
                 "assumptions (Theorem M) [-] (0: skip it)", "min": 0})
+    goals_episodes: int = dataclasses.field(default=0, metadata={
+        "help": "episodes of the swarm campaign: goals at its default density (GCBF+'s), "
+                "judged per vehicle, inside Theorem M's assumptions where its run-time check "
+                "never flagged the vehicle [-] (0: skip it)", "min": 0})
+    goals_agents: int = dataclasses.field(default=128, metadata={
+        "help": "vehicles per goals episode of the swarm campaign [-]", "min": 2})
     seed: int = dataclasses.field(default=0, metadata={"help": "seed [-]", "min": 0})
     duration: float = dataclasses.field(default=DURATION, metadata={
         "help": "episode length [s]"})
@@ -431,12 +457,21 @@ class CertifyArgs:
 OUTPUTS = ("checkpoint.json", "certify.json", "certify.md", "certify.png")
 """The files a certify run writes into its ``--out``."""
 
+def _options(args: CertifyArgs) -> dict:
+    """The options a run records (and a checkpoint must match): all but where the outputs go
+    and how the run is shown or placed; the swarm's only when it runs, so that runs without it
+    resume checkpoints written before it existed."""
+    skip = ("out", "quiet", "overwrite", *WHERE,
+            *(("goals_episodes", "goals_agents") if args.goals_episodes == 0 else ()))
+    options = {k: v for k, v in dataclasses.asdict(args).items() if k not in skip}
+    options["plugin_sha256"] = plugin_fingerprints(args.plugin)
+    return options
+
+
 def claim(args: CertifyArgs) -> tuple[Path, dict]:
     """``(out, options)``: ``--out`` checked before any work
     (:func:`unicycle_env.train.io.claim_out`)."""
-    options = {k: v for k, v in dataclasses.asdict(args).items()
-               if k not in ("out", "quiet", "overwrite", *WHERE)}
-    options["plugin_sha256"] = plugin_fingerprints(args.plugin)
+    options = _options(args)
     options["policy_sha256"] = policy_fingerprint(policy_path(args.policy))
     return claim_out(args.out, command="certify", args=options, files=OUTPUTS,
                      overwrite=args.overwrite), options
@@ -553,6 +588,9 @@ def _units(args: CertifyArgs) -> list[tuple[str, int, int]]:
         for m in NEIGHBOURS:
             units += [(_neighbours_case(m), t, per_n + (t < extra_n))
                       for t in range(NEIGHBOUR_TYPES)]
+    full, rest = divmod(args.goals_episodes, GOALS_UNIT)
+    units += [(_goals_case(args.goals_agents), t, GOALS_UNIT if t < full else rest)
+              for t in range(full + (rest > 0))]
     return [u for u in units if u[2] > 0]
 
 
@@ -562,6 +600,8 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float,
     from .evaluate import make_policy, policy_interface
     from .rollout import run_episodes
 
+    if case.startswith("goals_"):
+        return _goals_unit(case, t, episodes, seed, progress, shield, policy)
     # The crossing cases of one N share their seed, so the rules compare on the same episodes.
     seed_case = (_crossing_case(_parse_crossing(case)[0], "most_urgent")
                  if case.startswith("crossing_") else case)
@@ -622,6 +662,56 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float,
             "most_sensed": most[0], "steps": count.steps, **info}
 
 
+def _goals_unit(case: str, t: int, episodes: int, seed: int, progress: Progress | None,
+                shield: str, policy: str) -> dict:
+    """Unit ``t`` of the swarm campaign: ``episodes`` episodes of ``goals`` with
+    ``case``'s N at the default density and horizon, every vehicle shielded (``most_urgent``,
+    50 Hz), each judged on its own. ``goals``' layout is outside Theorem M's spacing lemma
+    (its obstacles may overlap), so the theorem covers a vehicle only while the world's
+    run-time check of (S) holds for it: the vehicles never flagged (``uncertified_time`` 0)
+    are inside, and none of them may enter an avoidance region."""
+    from .evaluate import make_policy, policy_interface
+    from .rollout import run_episodes
+
+    n = int(case.split("_", 1)[1])
+    family = make_scenario("goals", n_agents=n)
+    unit_seed = int(np.random.SeedSequence([seed, 1000 + n, t, 1]).generate_state(1)[0])
+    if progress is not None:
+        progress.set_note(f"{case}, unit {t + 1}")
+    count = Counter(progress)
+    most = [0]
+
+    def on_step(c: Any, w: Any, running: np.ndarray) -> None:
+        most[0] = max(most[0], int(w.sensed.sum(axis=-1).max(initial=0)))
+
+    nominal = make_policy(policy, family, control_dt=CONTROL_DT)
+    action_type, n_neighbours = policy_interface(nominal, "acceleration")
+    rows, _ = run_episodes(family, nominal, action_type=action_type, n_neighbours=n_neighbours,
+                           shield=shield, episodes=episodes, seed=unit_seed, batch=episodes,
+                           control_dt=CONTROL_DT, rule="most_urgent", progress=count,
+                           on_step=on_step)
+    per_ep = {m.name: episode_values(rows, m) for m in metrics()}
+    inside = [r for r in rows if r["uncertified_time"] == 0]
+    worst = min(inside, key=lambda r: r["min_margin"], default=None)
+    return {"case": case, "unit": t, "episodes": episodes, "agents": n,
+            "vehicles": len(rows), "inside_vehicles": len(inside),
+            "inside_violations": sum(bool(r["violation"]) for r in inside),
+            "inside_collisions": sum(bool(r["collision"]) for r in inside),
+            "inside_min_margin": math.inf if worst is None else float(worst["min_margin"]),
+            "inside_min_margin_where": None if worst is None else
+            {"episode": int(worst["episode"]), "agent": int(worst["agent"])},
+            "episodes_inside_violated": len({r["episode"] for r in inside if r["violation"]}),
+            "violating_vehicles": sum(bool(r["violation"]) for r in rows),
+            "colliding_vehicles": sum(bool(r["collision"]) for r in rows),
+            "unflagged_violations": sum(bool(r["unflagged_violation"]) for r in rows),
+            "violations": int(sum(per_ep["violation"])),
+            "collisions": int(sum(per_ep["collision"])),
+            "exercised": sum(v > 0 for v in per_ep["intervention_rate"]),
+            "min_margin": float(min(per_ep["min_margin"])),
+            "peak_torque_ratio": max(per_ep["peak_torque_ratio"]), "metrics": per_ep,
+            "most_sensed": most[0], "steps": count.steps}
+
+
 def certify(args: CertifyArgs) -> dict:
     """Run (or resume) the certification campaign and write its outputs."""
     check_minimums(args)
@@ -653,6 +743,14 @@ def certify(args: CertifyArgs) -> dict:
         args = dataclasses.replace(args, policy=args.policy[:len(args.policy) - len(inner)]
                                    + str(Path(inner).resolve()))
     load_plugins([args.plugin])
+    if args.goals_episodes:  # the swarm's N and the policy for it, before any work
+        from .evaluate import make_policy
+
+        try:
+            swarm = make_scenario("goals", n_agents=args.goals_agents)
+        except ValueError as exc:
+            raise ValueError(f"--goals-agents: {exc}") from None
+        make_policy(args.policy, swarm, control_dt=CONTROL_DT)
     names = parse_shields(args.shield)
     args = dataclasses.replace(args, shield=",".join(names),
                                plugin=canonical_plugins(args.plugin))
@@ -714,9 +812,7 @@ FILTER_OUTPUTS = ("filters.json", "filters.md")
 
 def _certify_filters(args: CertifyArgs, names: list[str]) -> dict:
     """One campaign per filter (``DIR/<filter>/``, each resumable), then their comparison."""
-    options = {k: v for k, v in dataclasses.asdict(args).items()
-               if k not in ("out", "quiet", "overwrite", *WHERE)}
-    options["plugin_sha256"] = plugin_fingerprints(args.plugin)
+    options = _options(args)
     out = claim_out(args.out, command="certify", args=options, files=FILTER_OUTPUTS,
                     overwrite=args.overwrite)
     results = {name: certify(dataclasses.replace(args, shield=name, out=str(out / name)))
@@ -728,7 +824,12 @@ def _certify_filters(args: CertifyArgs, names: list[str]) -> dict:
                      "collisions": i["collisions"], "violation_ci95": i["violation_ci95"],
                      "min_margin": i["min_margin"], "peak_torque_ratio": i["peak_torque_ratio"],
                      "episodes_with_shield_action": i["episodes_with_shield_action"],
-                     "outside": {o["case"]: o["violation_rate"] for o in res["outside"]}})
+                     "outside": {o["case"]: o["violation_rate"] for o in res["outside"]},
+                     "goals": [{k: g[k] for k in ("agents", "episodes", "vehicles",
+                                                  "unflagged_violations", "episodes_unflagged",
+                                                  "inside_vehicles", "violating_vehicles",
+                                                  "colliding_vehicles", "uncertified_time")}
+                               for g in res.get("goals", [])]})
     doc = {**run_record("certify", options), "filters": rows}
     atomic_write_json(out / "filters.json", doc)
     cases = list(dict.fromkeys(c for r in rows for c in r["outside"]))
@@ -749,6 +850,16 @@ def _certify_filters(args: CertifyArgs, names: list[str]) -> dict:
         lines += [f"| {r['shield']} | " + " | ".join(
             f"{100 * r['outside'][c]:.3g} %" if c in r["outside"] else "–"  # not run for it
             for c in cases) + " |" for r in rows]
+    if any(r["goals"] for r in rows):
+        lines += ["", "The swarm (goals; a vehicle is judged while never flagged outside its "
+                  "certificate, which only the paper's law has):", "",
+                  "| filter | N | episodes | vehicles | unflagged violations | never flagged | "
+                  "vehicles in violation (all) | collided | time flagged |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['shield']} | {g['agents']} | {g['episodes']} | {g['vehicles']} | "
+                  f"{g['unflagged_violations']} | {g['inside_vehicles']} | "
+                  f"{g['violating_vehicles']} | {g['colliding_vehicles']} | "
+                  f"{100 * g['uncertified_time']:.3g} % |" for r in rows for g in r["goals"]]
     atomic_write_text(out / "filters.md", "\n".join(lines) + "\n")
     return {"filters": rows, "results": results}
 
@@ -782,7 +893,8 @@ def summarise(units: list[dict]) -> dict:
                        max(u["control_dt"] for u in inside)],
         "by_period": _by_period(inside),
         "metrics": _metrics(inside),
-    }, "outside": [], "rules": _rule_table(units), "neighbours": _neighbour_table(units)}
+    }, "outside": [], "rules": _rule_table(units), "neighbours": _neighbour_table(units),
+        "goals": _goals_table(units)}
     for case in CASES:
         us = [u for u in units if u["case"] == case and case != "inside"
               and not case.startswith("neighbours_")]
@@ -839,6 +951,53 @@ def _neighbour_table(units: list[dict]) -> list[dict]:
                      "episodes_with_shield_action": sum(u["exercised"] for u in us),
                      "uncertified_time": float(np.mean(outside)) if outside else 0.0,
                      "spacing": [min(u["spacing"] for u in us), max(u["spacing"] for u in us)]})
+    return rows
+
+
+def _fmt_margin(x: float | None) -> str:
+    return "–" if x is None else f"{x:.4g}"
+
+
+def _finite(x: float) -> float | None:
+    """``x``, or None for ±inf (nothing measured: JSON has no infinity)."""
+    return x if math.isfinite(x) else None
+
+
+def _goals_table(units: list[dict]) -> list[dict]:
+    """The swarm campaign: one row per N. The claim's count is ``unflagged_violations``: the
+    vehicles that entered an avoidance region at a period with no flag at or before it (what
+    Theorem M excludes), bounded per episode by Wilson 95 % (an episode's vehicles share one
+    world, so episodes are the independent trials). ``inside_*`` are the vehicles never flagged
+    over the whole episode (their violations are unflagged ones too); their Wilson bound treats
+    them as independent, which they are not, and is recorded only as such."""
+    rows = []
+    for n in sorted({u["agents"] for u in units if u["case"].startswith("goals_")}):
+        us = [u for u in units if u["case"] == _goals_case(n)]
+        e, inside = sum(u["episodes"] for u in us), sum(u["inside_vehicles"] for u in us)
+        v_in = sum(u["inside_violations"] for u in us)
+        e_in = sum(u["episodes_inside_violated"] for u in us)
+        e_un = sum(v > 0 for u in us for v in u["metrics"]["unflagged_violation"])
+        worst = min(us, key=lambda u: u["inside_min_margin"])
+        outside = [x for u in us for x in u["metrics"]["uncertified_time"]]
+        rows.append({"agents": n, "episodes": e, "vehicles": sum(u["vehicles"] for u in us),
+                     "unflagged_violations": sum(u["unflagged_violations"] for u in us),
+                     "episodes_unflagged": e_un,
+                     "episodes_unflagged_ci95": list(wilson(e_un, e)),
+                     "inside_vehicles": inside, "inside_violations": v_in,
+                     "inside_collisions": sum(u["inside_collisions"] for u in us),
+                     "episodes_inside_violated": e_in,
+                     "inside_violation_ci95_as_independent":
+                         list(wilson(v_in, inside)) if inside else None,
+                     "inside_min_margin": _finite(worst["inside_min_margin"]),
+                     "inside_min_margin_where": None if worst["inside_min_margin_where"] is None
+                     else {"unit": worst["unit"], **worst["inside_min_margin_where"]},
+                     "violating_vehicles": sum(u["violating_vehicles"] for u in us),
+                     "colliding_vehicles": sum(u["colliding_vehicles"] for u in us),
+                     "min_margin": min(u["min_margin"] for u in us),
+                     "most_sensed": max(u["most_sensed"] for u in us),
+                     "episodes_with_shield_action": sum(u["exercised"] for u in us),
+                     "uncertified_time": float(np.mean(outside)) if outside else 0.0,
+                     "metrics": _metrics(us)})
     return rows
 
 
@@ -909,6 +1068,29 @@ def markdown(res: dict) -> str:
                          f"[{100 * lo_n:.3g} %, {100 * hi_n:.3g} %] | {r['min_margin']:.4g} | "
                          f"{r['most_sensed']} | {r['episodes_with_shield_action']} | "
                          f"{100 * r['uncertified_time']:.3g} % |")
+    if res.get("goals"):
+        lines += ["", "The swarm: goals at GCBF+'s density, every vehicle running the filter and "
+                  "judged on its own. goals' obstacles may overlap, so no episode is inside "
+                  "Theorem M as a whole; the world flags each period a vehicle is outside its "
+                  "certificate (uncertified). Claim: no unflagged violation (a vehicle inside an "
+                  "avoidance region with no flag at or before that period); bound per episode "
+                  "(an episode's vehicles share one world):", "",
+                  "| N | episodes | vehicles | unflagged violations | episodes with one [95 %] "
+                  "| never flagged | their violations | their smallest margin [m] | vehicles in "
+                  "violation (all) | collided | time flagged |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in res["goals"]:
+            lo_e, hi_e = r["episodes_unflagged_ci95"]
+            lines.append(f"| {r['agents']} | {r['episodes']} | {r['vehicles']} | "
+                         f"{r['unflagged_violations']} | {r['episodes_unflagged']} "
+                         f"[{100 * lo_e:.3g} %, {100 * hi_e:.3g} %] | {r['inside_vehicles']} | "
+                         f"{r['inside_violations']} | {_fmt_margin(r['inside_min_margin'])} | "
+                         f"{r['violating_vehicles']} | {r['colliding_vehicles']} | "
+                         f"{100 * r['uncertified_time']:.3g} % |")
+        if res.get("shield", "avoidance") != "avoidance":
+            lines += ["", f"Theorem M is the paper's law's: under {res['shield']} every period "
+                      "with something sensed is flagged, so the vehicles never flagged are those "
+                      "that never sensed anything."]
     if res["outside"]:
         lines += ["", "Outside the assumptions:", "",
                   "| case | episodes | violation rate [95 %] | collision rate [95 %] | smallest "
@@ -962,6 +1144,7 @@ def _metric_table(res: dict) -> list[str]:
     cols = select_metrics(None)
     cases = [("inside the assumptions", res["inside"])]
     cases += [(o["description"], o) for o in res["outside"]]
+    cases += [(f"goals, N = {g['agents']}", g) for g in res.get("goals", [])]
     if not cols or not all("metrics" in c for _, c in cases):
         return []
     lines = ["", "Every metric per episode (95 % intervals; unicycle_env.train.metrics):", "",

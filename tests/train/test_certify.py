@@ -81,6 +81,78 @@ def test_the_several_neighbour_campaign_reports_each_m(tmp_path):
     assert "Several entities met at once" in (tmp_path / "certify.md").read_text()
 
 
+def test_the_swarm_campaign_judges_each_vehicle_never_flagged(tmp_path):
+    """--goals-episodes: goals at the default density in units of GOALS_UNIT episodes; every
+    count adds up against the rows of the same episodes played again by run_episodes."""
+    n_ep = cf.GOALS_UNIT + 1  # two units, the second of one episode
+    assert cf.main(["--episodes", "1", "--vehicles", "1", "--outside-episodes", "0",
+                    "--neighbour-episodes", "0", "--goals-episodes", str(n_ep),
+                    "--goals-agents", "8", "--quiet", "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "certify.json").read_text())
+    (row,) = res["goals"]
+    assert row["agents"] == 8 and row["episodes"] == n_ep and row["vehicles"] == 8 * n_ep
+    assert row["unflagged_violations"] == row["inside_violations"] == 0
+    assert row["episodes_unflagged_ci95"][0] == 0.0 and row["most_sensed"] >= 2
+    assert row["episodes_with_shield_action"] > 0
+    units = json.loads((tmp_path / "checkpoint.json").read_text())["units"]
+    assert [units[f"goals_8/{t}"]["episodes"] for t in range(2)] == [cf.GOALS_UNIT, 1]
+    _check_goals_unit(units["goals_8/1"], "avoidance")
+    assert "The swarm: goals" in (tmp_path / "certify.md").read_text()
+
+
+def _check_goals_unit(unit, shield):
+    """Unit 1 of ``goals_8`` played again: its counts from the rows, by their definitions."""
+    from unicycle_env.scenarios import make_scenario
+    from unicycle_env.train.evaluate import make_policy
+    from unicycle_env.train.rollout import run_episodes
+
+    family = make_scenario("goals", n_agents=8)
+    seed = int(np.random.SeedSequence([0, 1008, 1, 1]).generate_state(1)[0])
+    rows, _ = run_episodes(family, make_policy("tracking", family), shield=shield,
+                           episodes=unit["episodes"], seed=seed, batch=unit["episodes"],
+                           rule="most_urgent")
+    never = [r for r in rows if r["uncertified_time"] == 0]
+    assert unit["vehicles"] == len(rows)
+    assert unit["inside_vehicles"] == len(never)
+    assert unit["inside_violations"] == sum(r["violation"] for r in never)
+    assert unit["violating_vehicles"] == sum(r["violation"] for r in rows)
+    assert unit["unflagged_violations"] == sum(r["unflagged_violation"] for r in rows)
+    assert unit["inside_min_margin"] == min(r["min_margin"] for r in never)
+    return rows
+
+
+def test_the_swarm_campaign_splits_flagged_from_never_flagged_vehicles(tmp_path):
+    """Without a filter every period with something sensed is flagged: most vehicles are, and
+    violate; the few never flagged are counted apart, and the report says why."""
+    assert cf.main(["--episodes", "1", "--vehicles", "1", "--outside-episodes", "0",
+                    "--neighbour-episodes", "0", "--goals-episodes", str(cf.GOALS_UNIT + 2),
+                    "--goals-agents", "8", "--shield", "none", "--quiet",
+                    "--out", str(tmp_path)]) == 0
+    (row,) = json.loads((tmp_path / "certify.json").read_text())["goals"]
+    assert 0 < row["inside_vehicles"] < row["vehicles"]
+    assert row["violating_vehicles"] > 0 and row["uncertified_time"] > 0
+    units = json.loads((tmp_path / "checkpoint.json").read_text())["units"]
+    rows = _check_goals_unit(units["goals_8/1"], "none")
+    assert any(r["uncertified_time"] > 0 for r in rows) and any(r["violation"] for r in rows)
+    assert "never sensed anything" in (tmp_path / "certify.md").read_text()
+
+
+def test_the_swarm_campaign_checks_its_n_before_any_work_and_is_not_recorded_when_off(
+        tmp_path, capsys):
+    out = tmp_path / "big"
+    assert cf.main(["--episodes", "1", "--vehicles", "1", "--outside-episodes", "0",
+                    "--neighbour-episodes", "0", "--goals-episodes", "1", "--goals-agents",
+                    "5000", "--quiet", "--out", str(out)]) == 2
+    assert "--goals-agents" in capsys.readouterr().err
+    assert not (out / "checkpoint.json").exists()
+    off = tmp_path / "off"
+    assert cf.main(["--episodes", "1", "--vehicles", "1", "--outside-episodes", "0",
+                    "--neighbour-episodes", "0", "--duration", "2", "--quiet",
+                    "--out", str(off)]) == 0
+    args = json.loads((off / "certify.json").read_text())["args"]
+    assert "goals_episodes" not in args and "goals_agents" not in args  # older runs resume
+
+
 def test_outside_cases_perturb_only_what_they_say():
     base, _ = cf.random_family(np.random.default_rng(5), "mover")
     under = cf._perturb(base, "delta_under_50", None)
