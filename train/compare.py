@@ -8,7 +8,9 @@ each sensing condition of ``--conditions`` (:mod:`unicycle_env.scenarios.conditi
 = every registered one; default ``as-designed``, the scenario as written) by
 :func:`unicycle_env.train.evaluate.evaluate` — the same episodes (seeded per batch) for every
 policy, condition and filter of ``--shield`` (a comma list of registered names; ``both`` =
-avoidance,none; ``--plugin FILE`` registers more filters and conditions) — into
+avoidance,none; ``--plugin FILE`` registers more filters and conditions; ``--shield-of
+POLICY=NAME1,...``, repeatable, gives one policy its own filters in place of ``--shield``, so a
+study runs its rows rather than every policy × filter pair) — into
 ``DIR/runs/<policy>__<scenario>/`` (``as-designed``) and
 ``DIR/runs/<policy>__<scenario>__<condition>/`` (the others), each resumable on its own. Then:
 
@@ -165,6 +167,9 @@ class CompareArgs:
         "cli": False, "help": "scenario options for every scenario (--option KEY=VALUE)"})
     sweep: list = dataclasses.field(default_factory=list, metadata={
         "cli": False, "help": "scenario options swept (--sweep KEY=V1,V2:EPISODES,...)"})
+    policy_shields: dict = dataclasses.field(default_factory=dict, metadata={
+        "cli": False, "help": "the filters of one policy, in place of --shield "
+                              "(--shield-of POLICY=NAME1,NAME2)"})
 
 
 def parse_sweep(items: Sequence[str]) -> list[list]:
@@ -238,9 +243,27 @@ def _split(text: str, what: str) -> list[str]:
     return items
 
 
+def parse_policy_shields(items: Sequence[str]) -> dict[str, str]:
+    """``["POLICY=NAME1,NAME2", ...]`` (``--shield-of``, repeatable) -> ``{POLICY: "NAME1,NAME2"}``
+    (the names as given; checked against the registered filters by :func:`compare`);
+    ``ValueError`` naming ``--shield-of`` for a malformed item or a policy given twice."""
+    out: dict[str, str] = {}
+    for item in items or ():
+        policy, sep, names = item.rpartition("=")  # (a run folder's path may hold '=')
+        policy = policy.strip()
+        if not sep or not policy or not names.strip():
+            raise ValueError(f"--shield-of must be POLICY=NAME1,NAME2,... (the filters of that "
+                             f"policy), got {item!r}")
+        if policy in out:
+            raise ValueError(f"--shield-of: {policy!r} is given twice")
+        out[policy] = names.strip()
+    return out
+
+
 def _run_args(args: CompareArgs) -> dict:
-    out = {k: v for k, v in dataclasses.asdict(args).items()
-           if k not in ("out", "quiet", "overwrite", "columns", *WHERE)}
+    skip = ("out", "quiet", "overwrite", "columns", *WHERE,
+            *(("policy_shields",) if not args.policy_shields else ()))  # (as before it existed)
+    out = {k: v for k, v in dataclasses.asdict(args).items() if k not in skip}
     out["policy_sha256"] = {p: policy_fingerprint(policy_path(p))
                             for p in _split(args.policies, "policies")
                             if policy_fingerprint(policy_path(p)) is not None}
@@ -255,6 +278,12 @@ def compare(args: CompareArgs) -> list[dict]:
     load_plugins([args.plugin])
     args.plugin = canonical_plugins(args.plugin)
     args.shield = ",".join(parse_shields(args.shield))
+    listed = _split(args.policies, "policies")
+    stray = [p for p in args.policy_shields if p not in listed]
+    if stray:
+        raise ValueError(f"--shield-of names {', '.join(map(repr, stray))}, not among --policies "
+                         f"({', '.join(listed)})")
+    args.policy_shields = {p: ",".join(parse_shields(v)) for p, v in args.policy_shields.items()}
     conditions = parse_conditions(args.conditions)
     args.conditions = ",".join(conditions)  # canonical ("all" expanded) as recorded
     from unicycle_env.scenarios import SCENARIOS  # read now: a plugin's are registered
@@ -292,7 +321,8 @@ def compare(args: CompareArgs) -> list[dict]:
                     if point:
                         folder += "__" + file_slug(point_label(point))
                     ev = EvalArgs(policy=policy, scenario=scenario, condition=condition,
-                                  shield=args.shield, plugin=args.plugin,
+                                  shield=args.policy_shields.get(policy, args.shield),
+                                  plugin=args.plugin,
                                   episodes=args.episodes if n is None else n, seed=args.seed,
                                   batch=args.batch, max_steps=args.max_steps, rule=args.rule,
                                   quiet=args.quiet, columns=args.columns,
@@ -726,6 +756,10 @@ def build_parser(prog: str = "unicycle compare") -> argparse.ArgumentParser:
                         help="a scenario option swept over its values (each value "
                              "optionally V:EPISODES, its own episode count), repeatable (the "
                              "runs cover every combination); writes sweep.png")
+    parser.add_argument("--shield-of", action="append", default=[], metavar="POLICY=NAME1,...",
+                        help="the safety filters of one policy of --policies, in place of "
+                             "--shield (repeatable: the rows of a study that pairs policies "
+                             "and filters, not all of them)")
     return parser
 
 
@@ -738,6 +772,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "unicycle compare") -> i
         raw = parser.parse_args(argv)
         args.scenario_options = parse_assignments(raw.option, "--option")
         args.sweep = parse_sweep(raw.sweep)
+        args.policy_shields = parse_policy_shields(raw.shield_of)
         runs = compare(args)
         print(markdown(runs, args.columns))
         out = Path(args.out)

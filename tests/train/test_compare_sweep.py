@@ -9,7 +9,7 @@ import json
 import pytest
 
 from unicycle_env.train import cli
-from unicycle_env.train.compare import parse_sweep, sweep_points
+from unicycle_env.train.compare import parse_policy_shields, parse_sweep, sweep_points
 
 
 def test_the_sweep_is_parsed_with_its_episode_counts():
@@ -48,6 +48,35 @@ def test_a_sweep_runs_every_point_once(tmp_path, capsys):
     code = cli.main(["compare", "--scenarios", "goals", "--sweep", "n_agents=2",
                      "--option", "n_agents=3", "--out", str(tmp_path / "clash")])
     assert code == 2 and "--sweep and --option both set n_agents" in capsys.readouterr().err
+
+
+def test_a_policy_gets_its_own_filters_with_shield_of(tmp_path, capsys):
+    """--shield-of: the study's rows (the N sweep's four), not every policy × filter pair; the
+    pairs not asked for are not run."""
+    out = tmp_path / "rows"
+    code = cli.main(["compare", "--policies", "tracking,tracking-detour", "--scenarios",
+                     "goals", "--shield", "none,avoidance",
+                     "--shield-of", "tracking-detour=avoidance,cbf-qp-robust",
+                     "--option", "n_agents=2", "--episodes", "1", "--max-steps", "5",
+                     "--quiet", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    doc = json.loads((out / "compare.json").read_text())
+    rows = sorted((r["policy"], r["shield"]) for r in doc["runs"])
+    assert rows == [("tracking", "avoidance"), ("tracking", "none"),
+                    ("tracking-detour", "avoidance"), ("tracking-detour", "cbf-qp-robust")]
+    assert doc["args"]["policy_shields"] == {"tracking-detour": "avoidance,cbf-qp-robust"}
+    assert parse_policy_shields(["runs/a=b=avoidance"]) == {"runs/a=b": "avoidance"}
+    for bad, match in ((["tracking"], "POLICY=NAME1"), (["tracking="], "POLICY=NAME1"),
+                       (["tracking=none", "tracking=avoidance"], "given twice")):
+        with pytest.raises(ValueError, match=match):
+            parse_policy_shields(bad)
+    for extra, match in ((["--shield-of", "zero=none"], "not among --policies"),
+                         (["--shield-of", "tracking=nosuch"], "nosuch")):
+        code = cli.main(["compare", "--policies", "tracking", "--scenarios", "goals",
+                         "--option", "n_agents=2", "--episodes", "1", "--max-steps", "2",
+                         "--quiet", "--out", str(tmp_path / "bad"), *extra])
+        assert code == 2 and match in capsys.readouterr().err
+    assert not (tmp_path / "bad" / "compare.json").exists()
 
 
 def test_the_published_curves_are_drawn_where_the_sweep_matches_them():
