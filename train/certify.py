@@ -34,11 +34,12 @@ Swarm (``--goals-episodes``, default 0: skipped). Episodes of ``goals`` with
 layer of ``--policy``, in units of :data:`GOALS_UNIT` episodes (one batched world, one checkpoint
 entry, one Ray task). ``goals``' random obstacles may overlap, so no episode lies inside Theorem
 M's spacing lemma as a whole; the theorem covers a vehicle while the world's run-time check of
-its condition (S) holds. Each vehicle is therefore judged on its own: *inside* are the vehicles
-never flagged (``uncertified_time`` 0), and none of them may enter an avoidance region. The
-report gives, per N, the vehicles inside, their violations with Wilson 95 % bounds per vehicle
-and per episode, their smallest margin, and for all vehicles the violations, the
-``unflagged_violation`` count and the share of time outside (S).
+its condition (S) holds. Each vehicle is therefore judged on its own. The claim: no vehicle
+enters an avoidance region at a period with no flag at or before it (``unflagged_violation``),
+bounded by Wilson 95 % per episode (an episode's vehicles share one world: they are not
+independent trials). The report also gives, per N, the vehicles never flagged over the episode
+(``uncertified_time`` 0), their violations and smallest margin, and for all vehicles those in
+violation or collision and the share of time flagged.
 
 Filters (``--shield``). The claim tested is that of the safety filter the shielding vehicles run
 (default ``avoidance``, the paper's law; ``--shield NAME`` any registered filter, ``--plugin
@@ -54,19 +55,20 @@ assumptions it must find none below zero.
 Outputs (atomic): ``DIR/certify.json`` (``{"inside": {"episodes", "violations", "collisions",
 "min_margin", "peak_torque_ratio", "metrics", ...}, "outside": [{"case", "episodes",
 "violation_rate", "collision_rate", "ci95", "metrics"}], "neighbours": [...], "goals": [{"agents",
-"episodes", "vehicles", "inside_vehicles", "inside_violations", "inside_violation_ci95", ...}],
-"metric_definitions"}``), ``DIR/certify.md``, ``DIR/certify.png``. The claim's counts come from the
-metrics of :mod:`unicycle_env.train.metrics` (``violation``, ``collision``, ``min_margin``,
-``peak_torque_ratio``, ``intervention_rate``), each episode's vehicles combined by the metric's
-rule; ``"metrics"`` holds every registered metric summarised over the case's episodes (value, 95 %
-interval, n; as ``unicycle eval``), and the report tables those with ``table=True``. An interrupted
-run resumes from ``DIR/checkpoint.json`` with the same options: finished units (one vehicle type of
-one case, or :data:`GOALS_UNIT` swarm episodes) are neither lost nor counted twice. The checkpoint
-and ``certify.json`` record the options (``"command"``, ``"args"``) and a sha256 of their content:
-a checkpoint edited by hand or damaged, or one of other options, is an error, never merged.
-``--out`` is checked before any work (a writable folder, or one that can be created, holding no
-other run's outputs); ``--overwrite`` deletes an earlier run's outputs there and starts over.
-Errors are one line on stderr with exit status 2.
+"episodes", "vehicles", "unflagged_violations", "episodes_unflagged", "episodes_unflagged_ci95",
+"inside_vehicles", "inside_violations", ...}], "metric_definitions"}``), ``DIR/certify.md``,
+``DIR/certify.png``. The claim's counts come from the metrics of :mod:`unicycle_env.train.metrics`
+(``violation``, ``collision``, ``min_margin``, ``peak_torque_ratio``, ``intervention_rate``), each
+episode's vehicles combined by the metric's rule; ``"metrics"`` holds every registered metric
+summarised over the case's episodes (value, 95 % interval, n; as ``unicycle eval``), and the report
+tables those with ``table=True``. An interrupted run resumes from ``DIR/checkpoint.json`` with the
+same options: finished units (one vehicle type of one case, or :data:`GOALS_UNIT` swarm episodes)
+are neither lost nor counted twice. The checkpoint and ``certify.json`` record the options
+(``"command"``, ``"args"``) and a sha256 of their content: a checkpoint edited by hand or damaged,
+or one of other options, is an error, never merged. ``--out`` is checked before any work (a
+writable folder, or one that can be created, holding no other run's outputs); ``--overwrite``
+deletes an earlier run's outputs there and starts over. Errors are one line on stderr with exit
+status 2.
 """
 
 from __future__ import annotations
@@ -415,8 +417,8 @@ class CertifyArgs:
                 "assumptions (Theorem M) [-] (0: skip it)", "min": 0})
     goals_episodes: int = dataclasses.field(default=0, metadata={
         "help": "episodes of the swarm campaign: goals at its default density (GCBF+'s), "
-                "judged per vehicle, inside Theorem M's assumptions where its run-time check "
-                "never flagged the vehicle [-] (0: skip it)", "min": 0})
+                "each vehicle judged by Theorem M's run-time check (no violation at a period "
+                "without a flag at or before it) [-] (0: skip it)", "min": 0})
     goals_agents: int = dataclasses.field(default=128, metadata={
         "help": "vehicles per goals episode of the swarm campaign [-]", "min": 2})
     seed: int = dataclasses.field(default=0, metadata={"help": "seed [-]", "min": 0})
@@ -668,8 +670,9 @@ def _goals_unit(case: str, t: int, episodes: int, seed: int, progress: Progress 
     ``case``'s N at the default density and horizon, every vehicle shielded (``most_urgent``,
     50 Hz), each judged on its own. ``goals``' layout is outside Theorem M's spacing lemma
     (its obstacles may overlap), so the theorem covers a vehicle only while the world's
-    run-time check of (S) holds for it: the vehicles never flagged (``uncertified_time`` 0)
-    are inside, and none of them may enter an avoidance region."""
+    run-time check of (S) holds for it: no vehicle may enter an avoidance region unflagged
+    (``unflagged_violation``), and the vehicles never flagged (``uncertified_time`` 0) are
+    counted apart."""
     from .evaluate import make_policy, policy_interface
     from .rollout import run_episodes
 

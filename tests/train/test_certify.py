@@ -137,6 +137,20 @@ def test_the_swarm_campaign_splits_flagged_from_never_flagged_vehicles(tmp_path)
     assert "never sensed anything" in (tmp_path / "certify.md").read_text()
 
 
+def test_the_filter_comparison_carries_the_swarm(tmp_path):
+    out = tmp_path / "filters"
+    assert cf.main(["--episodes", "1", "--vehicles", "1", "--outside-episodes", "0",
+                    "--neighbour-episodes", "0", "--goals-episodes", "2", "--goals-agents", "8",
+                    "--shield", "avoidance,none", "--quiet", "--out", str(out)]) == 0
+    rows = json.loads((out / "filters.json").read_text())["filters"]
+    for r in rows:
+        (g,) = r["goals"]
+        sub = json.loads((out / r["shield"] / "certify.json").read_text())["goals"][0]
+        assert g == {k: sub[k] for k in g} and g["agents"] == 8 and g["episodes"] == 2
+    assert rows[1]["goals"][0]["violating_vehicles"] > rows[0]["goals"][0]["violating_vehicles"]
+    assert "The swarm (goals" in (out / "filters.md").read_text()
+
+
 def test_the_swarm_campaign_checks_its_n_before_any_work_and_is_not_recorded_when_off(
         tmp_path, capsys):
     out = tmp_path / "big"
