@@ -599,9 +599,6 @@ def _units(args: CertifyArgs) -> list[tuple[str, int, int]]:
 def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float,
               progress: Progress | None, shield: str = "avoidance",
               policy: str = "tracking") -> dict:
-    from .evaluate import make_policy, policy_interface
-    from .rollout import run_episodes
-
     if case.startswith("goals_"):
         return _goals_unit(case, t, episodes, seed, progress, shield, policy)
     # The crossing cases of one N share their seed, so the rules compare on the same episodes.
@@ -633,35 +630,49 @@ def _run_unit(case: str, t: int, episodes: int, seed: int, duration: float,
                 "certified_at_run": all(d.certificate.certified for d in designs.values()),
                 "neighbours": m, "spacing": family.spacing}
     unit_seed = int(np.random.SeedSequence([seed, case_id, t, 1]).generate_state(1)[0])
+    with warnings.catch_warnings():
+        if rule in UNSAFE_RULES:  # measured on purpose: the report shows the failure
+            warnings.filterwarnings("ignore", message=f"rule={rule!r} is unsafe")
+        _, per_ep, played = _play_unit(family, policy, shield, episodes, unit_seed,
+                                       min(episodes, 256), control_dt, rule, progress,
+                                       f"{case}, vehicle type {t + 1}")
+    margins = per_ep["min_margin"]
+    worst = int(np.argmin(margins))
+    return {"case": case, "unit": t, "episodes": len(margins), "rejected_types": rejected,
+            "min_margin": float(margins[worst]), "min_margin_episode": worst, **played, **info}
+
+
+def _play_unit(family: Any, policy: str, shield: str, episodes: int, seed: int, batch: int,
+               control_dt: float, rule: str, progress: Progress | None,
+               note: str) -> tuple[list[dict], dict[str, list[float]], dict]:
+    """The episodes of one unit (:func:`unicycle_env.train.rollout.run_episodes`): their rows,
+    every metric per episode (its vehicles combined by the metric's rule: any violation, the
+    smallest margin, the largest torque ratio, ...; the claim's counts come from them), and the
+    unit's fields common to every case (violating and colliding episodes, episodes where the
+    filter acted, the peak torque ratio, the metrics, the most entities one vehicle sensed at
+    once, and the steps played: the progress of a unit on Ray)."""
+    from .evaluate import make_policy, policy_interface
+    from .rollout import run_episodes
+
     if progress is not None:
-        progress.set_note(f"{case}, vehicle type {t + 1}")
-    count = Counter(progress)  # the steps played, returned: the progress of a unit on Ray
-    most = [0]  # the most entities sensed at once by one vehicle
+        progress.set_note(note)
+    count = Counter(progress)
+    most = [0]
 
     def on_step(c: Any, w: Any, running: np.ndarray) -> None:
         most[0] = max(most[0], int(w.sensed.sum(axis=-1).max(initial=0)))
 
-    with warnings.catch_warnings():
-        if rule in UNSAFE_RULES:  # measured on purpose: the report shows the failure
-            warnings.filterwarnings("ignore", message=f"rule={rule!r} is unsafe")
-        nominal = make_policy(policy, family, control_dt=control_dt)
-        action_type, n_neighbours = policy_interface(nominal, "acceleration")
-        rows, _ = run_episodes(family, nominal, action_type=action_type,
-                               n_neighbours=n_neighbours, shield=shield, episodes=episodes,
-                               seed=unit_seed, batch=min(episodes, 256), control_dt=control_dt,
-                               rule=rule, progress=count, on_step=on_step)
-    # Per episode, every metric with its vehicles combined by the metric's rule (any violation,
-    # the smallest margin, the largest torque ratio, ...); the claim's counts come from them.
+    nominal = make_policy(policy, family, control_dt=control_dt)
+    action_type, n_neighbours = policy_interface(nominal, "acceleration")
+    rows, _ = run_episodes(family, nominal, action_type=action_type, n_neighbours=n_neighbours,
+                           shield=shield, episodes=episodes, seed=seed, batch=batch,
+                           control_dt=control_dt, rule=rule, progress=count, on_step=on_step)
     per_ep = {m.name: episode_values(rows, m) for m in metrics()}
-    margins = per_ep["min_margin"]
-    worst = int(np.argmin(margins))
-    return {"case": case, "unit": t, "episodes": len(margins), "rejected_types": rejected,
-            "violations": int(sum(per_ep["violation"])),
-            "collisions": int(sum(per_ep["collision"])),
-            "exercised": sum(v > 0 for v in per_ep["intervention_rate"]),
-            "min_margin": float(margins[worst]), "min_margin_episode": worst,
-            "peak_torque_ratio": max(per_ep["peak_torque_ratio"]), "metrics": per_ep,
-            "most_sensed": most[0], "steps": count.steps, **info}
+    return rows, per_ep, {"violations": int(sum(per_ep["violation"])),
+                          "collisions": int(sum(per_ep["collision"])),
+                          "exercised": sum(v > 0 for v in per_ep["intervention_rate"]),
+                          "peak_torque_ratio": max(per_ep["peak_torque_ratio"]),
+                          "metrics": per_ep, "most_sensed": most[0], "steps": count.steps}
 
 
 def _goals_unit(case: str, t: int, episodes: int, seed: int, progress: Progress | None,
@@ -673,27 +684,12 @@ def _goals_unit(case: str, t: int, episodes: int, seed: int, progress: Progress 
     run-time check of (S) holds for it: no vehicle may enter an avoidance region unflagged
     (``unflagged_violation``), and the vehicles never flagged (``uncertified_time`` 0) are
     counted apart."""
-    from .evaluate import make_policy, policy_interface
-    from .rollout import run_episodes
-
     n = int(case.split("_", 1)[1])
     family = make_scenario("goals", n_agents=n)
     unit_seed = int(np.random.SeedSequence([seed, 1000 + n, t, 1]).generate_state(1)[0])
-    if progress is not None:
-        progress.set_note(f"{case}, unit {t + 1}")
-    count = Counter(progress)
-    most = [0]
-
-    def on_step(c: Any, w: Any, running: np.ndarray) -> None:
-        most[0] = max(most[0], int(w.sensed.sum(axis=-1).max(initial=0)))
-
-    nominal = make_policy(policy, family, control_dt=CONTROL_DT)
-    action_type, n_neighbours = policy_interface(nominal, "acceleration")
-    rows, _ = run_episodes(family, nominal, action_type=action_type, n_neighbours=n_neighbours,
-                           shield=shield, episodes=episodes, seed=unit_seed, batch=episodes,
-                           control_dt=CONTROL_DT, rule="most_urgent", progress=count,
-                           on_step=on_step)
-    per_ep = {m.name: episode_values(rows, m) for m in metrics()}
+    rows, per_ep, played = _play_unit(family, policy, shield, episodes, unit_seed, episodes,
+                                      CONTROL_DT, "most_urgent", progress,
+                                      f"{case}, unit {t + 1}")
     inside = [r for r in rows if r["uncertified_time"] == 0]
     worst = min(inside, key=lambda r: r["min_margin"], default=None)
     return {"case": case, "unit": t, "episodes": episodes, "agents": n,
@@ -707,12 +703,7 @@ def _goals_unit(case: str, t: int, episodes: int, seed: int, progress: Progress 
             "violating_vehicles": sum(bool(r["violation"]) for r in rows),
             "colliding_vehicles": sum(bool(r["collision"]) for r in rows),
             "unflagged_violations": sum(bool(r["unflagged_violation"]) for r in rows),
-            "violations": int(sum(per_ep["violation"])),
-            "collisions": int(sum(per_ep["collision"])),
-            "exercised": sum(v > 0 for v in per_ep["intervention_rate"]),
-            "min_margin": float(min(per_ep["min_margin"])),
-            "peak_torque_ratio": max(per_ep["peak_torque_ratio"]), "metrics": per_ep,
-            "most_sensed": most[0], "steps": count.steps}
+            "min_margin": float(min(per_ep["min_margin"])), **played}
 
 
 def certify(args: CertifyArgs) -> dict:
