@@ -114,6 +114,7 @@ nav:
       - api/unicycle_env.agents.base.md
       - api/unicycle_env.agents.tracking.md
       - api/unicycle_env.agents.resolve.md
+      - api/unicycle_env.agents.navigate.md
       - api/unicycle_env.agents.learned.md
       - api/unicycle_env.agents.residual.md
       - api/unicycle_env.agents.named.md

@@ -16,8 +16,13 @@ if TYPE_CHECKING:
 
 __all__ = ["NAMED_POLICIES", "shared_params", "make_named"]
 
-NAMED_POLICIES = ("tracking", "tracking-resolve", "tracking-detour", "zero", "random")
+NAMED_POLICIES = ("tracking", "tracking-resolve", "tracking-detour", "tracking-navigate",
+                  "zero", "random")
 """The policies ``--policy`` knows by name (anything else is a path to a trained model)."""
+
+
+_RULES = {"tracking-resolve": "tangent", "tracking-detour": "detour",
+          "tracking-navigate": "navigate"}
 
 
 def shared_params(scenario: ScenarioFamily) -> VehicleParams:
@@ -33,9 +38,11 @@ def shared_params(scenario: ScenarioFamily) -> VehicleParams:
 def make_named(name: str, scenario: ScenarioFamily, action_type: str = "acceleration",
                seed: int = 0, control_dt: float = 0.02) -> Policy:
     """The policy of a name of :data:`NAMED_POLICIES`: ``tracking`` (law (10)),
-    ``tracking-resolve`` / ``tracking-detour`` (law (10) with the tangential / detour rule of
-    :mod:`unicycle_env.agents.resolve`, called every ``control_dt`` [s]), ``zero``, ``random``
-    (seeded with ``seed``)."""
+    ``tracking-resolve`` / ``tracking-detour`` / ``tracking-navigate`` (law (10) with the
+    tangential / detour / navigation rule of :mod:`unicycle_env.agents.resolve`, called every
+    ``control_dt`` [s]; the navigation rule plans on the static map it is given by
+    ``on_reset``, :mod:`unicycle_env.agents.navigate`), ``zero``, ``random`` (seeded with
+    ``seed``)."""
     from .base import RandomPolicy, ZeroPolicy
     from .resolve import ResolvingPolicy
     from .tracking import TrackingAgent
@@ -43,10 +50,9 @@ def make_named(name: str, scenario: ScenarioFamily, action_type: str = "accelera
     if name not in NAMED_POLICIES:
         raise ValueError(f"policy must be one of {', '.join(NAMED_POLICIES)}, got {name!r}")
     params = shared_params(scenario) if action_type == "wheel_torque" else None
-    if name in ("tracking-resolve", "tracking-detour"):
+    if name in _RULES:
         policy = ResolvingPolicy(None, action_type=action_type, params=params,
-                                 control_dt=control_dt,
-                                 rule="tangent" if name == "tracking-resolve" else "detour")
+                                 control_dt=control_dt, rule=_RULES[name])
         policy.n_neighbours = policy.agents = policy.team_size = None  # law (10)'s: any
         return policy
     if name == "tracking":

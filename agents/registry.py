@@ -3,9 +3,11 @@
 ``--policy`` of every command goes through :func:`make_policy`: ``tracking`` (law (10),
 :class:`unicycle_env.agents.tracking.TrackingAgent`), ``tracking-resolve`` (law (10) with the
 deadlock resolution of :mod:`unicycle_env.agents.resolve`, its tangential rule),
-``tracking-detour`` (law (10) with its detour rule), ``zero``, ``random``, a trained run
-folder or SB3 model (:func:`unicycle_env.agents.learned.load_policy`), or any of them behind
-:data:`RESOLVE_PREFIX` or :data:`DETOUR_PREFIX`.
+``tracking-detour`` (law (10) with its detour rule), ``tracking-navigate`` (law (10) with the
+detour toward a carrot on the static map, :mod:`unicycle_env.agents.navigate`), ``zero``,
+``random``, a trained run folder or SB3 model (:func:`unicycle_env.agents.learned.load_policy`),
+or any of them behind :data:`RESOLVE_PREFIX`, :data:`DETOUR_PREFIX` or
+:data:`NAVIGATE_PREFIX`.
 """
 
 from __future__ import annotations
@@ -20,8 +22,8 @@ if TYPE_CHECKING:
 
     from .base import Policy
 
-__all__ = ["NAMED_POLICIES", "RESOLVE_PREFIX", "DETOUR_PREFIX", "policy_path", "check_policy",
-           "make_policy"]
+__all__ = ["NAMED_POLICIES", "RESOLVE_PREFIX", "DETOUR_PREFIX", "NAVIGATE_PREFIX", "policy_path",
+           "check_policy", "make_policy"]
 
 RESOLVE_PREFIX = "resolve:"
 """``--policy resolve:NAME`` is policy NAME (a name or a run folder) with the deadlock
@@ -33,8 +35,14 @@ DETOUR_PREFIX = "detour:"
 :mod:`unicycle_env.agents.resolve` in its nominal layer; ``tracking-detour`` is
 ``detour:tracking``."""
 
-_PREFIXES = {RESOLVE_PREFIX: "tangent", DETOUR_PREFIX: "detour"}
-_RESOLVED = {"tracking-resolve": RESOLVE_PREFIX, "tracking-detour": DETOUR_PREFIX}
+NAVIGATE_PREFIX = "navigate:"
+"""``--policy navigate:NAME`` is policy NAME with the navigation rule
+(:mod:`unicycle_env.agents.navigate`) in its nominal layer; ``tracking-navigate`` is
+``navigate:tracking``."""
+
+_PREFIXES = {RESOLVE_PREFIX: "tangent", DETOUR_PREFIX: "detour", NAVIGATE_PREFIX: "navigate"}
+_RESOLVED = {"tracking-resolve": RESOLVE_PREFIX, "tracking-detour": DETOUR_PREFIX,
+             "tracking-navigate": NAVIGATE_PREFIX}
 
 
 def _prefix(name: str) -> str | None:
@@ -42,16 +50,18 @@ def _prefix(name: str) -> str | None:
 
 
 def policy_path(name: str) -> str:
-    """The policy a ``--policy`` value names, without the :data:`RESOLVE_PREFIX` or
-    :data:`DETOUR_PREFIX` (what a fingerprint or a label is taken of)."""
+    """The policy a ``--policy`` value names, without its prefix (:data:`RESOLVE_PREFIX`,
+    :data:`DETOUR_PREFIX`, :data:`NAVIGATE_PREFIX`): what a fingerprint or a label is taken
+    of."""
     prefix = _prefix(name)
     return name if prefix is None else name[len(prefix):]
 
 
 def check_policy(name: str) -> None:
     """``ValueError`` unless ``name`` is a policy :func:`make_policy` can build: a name of
-    :data:`NAMED_POLICIES`, an existing path, or either behind :data:`RESOLVE_PREFIX` or
-    :data:`DETOUR_PREFIX` once (checked without loading a model)."""
+    :data:`NAMED_POLICIES`, an existing path, or either behind one prefix once
+    (:data:`RESOLVE_PREFIX`, :data:`DETOUR_PREFIX`, :data:`NAVIGATE_PREFIX`; checked without
+    loading a model)."""
     inner = policy_path(name)
     if _prefix(inner) is not None or (inner != name and inner in _RESOLVED):
         raise ValueError(f"policy {name!r} resolves a policy twice; give it once")
@@ -60,17 +70,20 @@ def check_policy(name: str) -> None:
                          f"{', '.join(NAMED_POLICIES)} or a run folder")
     if inner not in NAMED_POLICIES and not Path(inner).exists():
         raise ValueError(f"policy must be one of {', '.join(NAMED_POLICIES)}, an existing "
-                         f"path, or one of them after {RESOLVE_PREFIX!r} or {DETOUR_PREFIX!r} "
+                         f"path, or one of them after {RESOLVE_PREFIX!r}, {DETOUR_PREFIX!r} or "
+                         f"{NAVIGATE_PREFIX!r} "
                          f"(the deadlock resolution over it); {name!r} is none of them")
 
 
 def make_policy(name: str, scenario: ScenarioFamily, action_type: str = "acceleration",
                 seed: int = 0, control_dt: float = 0.02) -> Policy:
     """A policy from a name of :data:`NAMED_POLICIES`, a path to a trained model, or either
-    behind :data:`RESOLVE_PREFIX` or :data:`DETOUR_PREFIX`: ``tracking-resolve`` =
+    behind :data:`RESOLVE_PREFIX`, :data:`DETOUR_PREFIX` or :data:`NAVIGATE_PREFIX`:
+    ``tracking-resolve`` =
     ``resolve:tracking`` is law (10) with the deadlock resolution of
     :mod:`unicycle_env.agents.resolve` (its tangential rule, default parameters, called every
-    ``control_dt`` [s]), ``tracking-detour`` = ``detour:tracking`` with its detour rule;
+    ``control_dt`` [s]), ``tracking-detour`` = ``detour:tracking`` with its detour rule,
+    ``tracking-navigate`` = ``navigate:tracking`` with the navigation rule;
     ``resolve:runs/ppo`` resolves a trained policy's actions."""
     from .named import make_named, shared_params
     from .resolve import ResolvingPolicy

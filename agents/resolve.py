@@ -141,8 +141,9 @@ __all__ = ["RESOLVE_DEFAULTS", "DETOUR_DEFAULTS", "DETOUR_STATE", "SIDES", "ABOU
 
 SIDES = ("right", "left")
 ABOUT = ("goal", "nearest")
-RULES = ("tangent", "detour")
-"""The rules: the tangential component at a stall, or the detour (module docstring)."""
+RULES = ("tangent", "detour", "navigate")
+"""The rules: the tangential component at a stall, the detour (module docstring), or the detour
+toward a carrot on the static map (:mod:`.navigate`)."""
 RESOLVE_DEFAULTS = {"window": 0.5, "hold": 2.0, "progress": 0.5, "tolerance": 0.1,
                     "gain": 2.0, "conflict_radius": None, "side": "right",
                     "control_dt": 0.02, "about": "goal"}
@@ -330,6 +331,45 @@ def _blocked_to_reference(err: np.ndarray, slots: tuple[np.ndarray, ...]) -> np.
     return (present & segment_blocked(qx, qy, ex, ey, L, c)).any(axis=1)
 
 
+def _angle_from(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(R,)`` the signed angle [rad] that turns direction ``a`` ``(R, 2)`` to ``b``; 0 where
+    they agree to 1e-12 rad (so a row toward its reference keeps law (10) bit for bit)."""
+    psi = np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])
+    return np.where(np.abs(psi) < 1e-12, 0.0, psi)
+
+
+def _navigation(rule: str, given: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The navigation rule's parameters (:data:`.navigate.NAVIGATE_DEFAULTS` and ``given``)."""
+    from .navigate import MAX_CELL, MAX_LOOK, MIN_CELL, NAVIGATE_DEFAULTS
+
+    if given is None:
+        given = {}
+    if not isinstance(given, Mapping):
+        raise ValueError(f"navigation must be a dict of {sorted(NAVIGATE_DEFAULTS)}, got "
+                         f"{type(given).__name__}")
+    if given and rule != "navigate":
+        raise ValueError(f"navigation is the navigate rule's; rule is {rule!r}")
+    unknown = sorted(map(str, set(given) - set(NAVIGATE_DEFAULTS)))
+    if unknown:
+        raise ValueError(f"navigation has unknown parameters {unknown}; known: "
+                         f"{sorted(NAVIGATE_DEFAULTS)}")
+    out = {**NAVIGATE_DEFAULTS, **given}
+    for k in ("cell", "margin", "plan_clearance", "goal_radius", "near"):
+        out[k] = _check(f"navigation[{k!r}]", out[k], positive=k != "near")
+    for k in ("wall", "goal_cost"):
+        out[k] = _check(f"navigation[{k!r}]", out[k], positive=False)
+    look = out["look"]
+    if (isinstance(look, bool) or not isinstance(look, numbers.Integral)
+            or not 1 <= int(look) <= MAX_LOOK):
+        raise ValueError(f"navigation['look'] must be an integer in [1, {MAX_LOOK}], got "
+                         f"{look!r}")
+    if not MIN_CELL <= out["cell"] <= MAX_CELL:
+        raise ValueError(f"navigation['cell'] must be in [{MIN_CELL}, {MAX_CELL}] m, got "
+                         f"{out['cell']!r}")
+    out["look"] = int(look)
+    return out
+
+
 def _pair(name: str, value: Any, unit: str) -> tuple[float, float]:
     """``(static, moving)``: two finite numbers > 0, one per kind of entity."""
     if not isinstance(value, (tuple, list, np.ndarray)) or np.shape(value) != (2,):
@@ -358,11 +398,15 @@ class ResolvingPolicy:
         params: the :class:`~unicycle_env.params.VehicleParams` (``"wheel_torque"`` only).
         window, hold, progress, tolerance, gain, conflict_radius, side, about, control_dt:
             the tangential rule's parameters (:data:`RESOLVE_DEFAULTS`; ``window`` and
-            ``progress`` default to :data:`DETOUR_DEFAULTS`' with ``rule="detour"``).
-        rule: ``"tangent"`` (the tangential component at a stall) or ``"detour"``
-            (:data:`RULES`; module docstring).
+            ``progress`` default to :data:`DETOUR_DEFAULTS`' with the detour and navigation
+            rules).
+        rule: ``"tangent"`` (the tangential component at a stall), ``"detour"`` (module
+            docstring) or ``"navigate"`` (the detour toward a carrot on the static map,
+            :mod:`.navigate`; it needs :meth:`on_reset` after each reset) (:data:`RULES`).
         clearance, bias, hysteresis, leave, follow_gain, follow_time: the detour rule's
-            parameters (:data:`DETOUR_DEFAULTS`).
+            parameters (:data:`DETOUR_DEFAULTS`), the navigation rule's too.
+        navigation: the navigation rule's own parameters, a dict of some of the keys of
+            :data:`.navigate.NAVIGATE_DEFAULTS` (the others keep their defaults).
 
     ``ValueError`` names a parameter out of its range. The rule needs the nearest sensed
     estimate: observations without neighbour slots (``n_neighbours=0``) are refused.
@@ -381,7 +425,8 @@ class ResolvingPolicy:
                  rule: str = "tangent", clearance: tuple[float, float] = (0.62, 0.64),
                  bias: float = 0.2, hysteresis: float = 0.3, leave: float = 0.2,
                  follow_gain: float = 2.0,
-                 follow_time: tuple[float, float] = (15.0, 15.0)) -> None:
+                 follow_time: tuple[float, float] = (15.0, 15.0),
+                 navigation: Mapping[str, Any] | None = None) -> None:
         from .tracking import TrackingAgent, check_action_type
 
         check_action_type(action_type, params)
@@ -394,7 +439,11 @@ class ResolvingPolicy:
         if rule not in RULES:
             raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
         self.rule = rule
-        defaults = DETOUR_DEFAULTS if rule == "detour" else RESOLVE_DEFAULTS
+        defaults = RESOLVE_DEFAULTS if rule == "tangent" else DETOUR_DEFAULTS
+        self.navigation = _navigation(rule, navigation)
+        self._fields: Any = None  # the navigation rule's map (on_reset)
+        self._agents: list[str] | None = None  # its vehicles' names, in the world's order
+        self._fresh = False  # on_reset since the last call
         self.window = _check("window", defaults["window"] if window is None else window)
         self.hold = _check("hold", hold, positive=False)
         self.progress = _check("progress",
@@ -422,17 +471,45 @@ class ResolvingPolicy:
     def parameters(self) -> dict:
         """The rule's parameters: ``rule`` and the keys of :data:`RESOLVE_DEFAULTS` (and of
         :data:`DETOUR_DEFAULTS` for the detour rule)."""
-        keys = list(RESOLVE_DEFAULTS) + (list(DETOUR_DEFAULTS) if self.rule == "detour" else [])
-        return {"rule": self.rule, **{k: getattr(self, k) for k in keys}}
+        keys = list(RESOLVE_DEFAULTS) + (list(DETOUR_DEFAULTS) if self.rule != "tangent" else [])
+        extra = {"navigation": dict(self.navigation)} if self.rule == "navigate" else {}
+        return {"rule": self.rule, **{k: getattr(self, k) for k in keys}, **extra}
 
     @property
     def state_keys(self) -> tuple[str, ...]:
         """The names of the state's arrays (one number per row each)."""
-        return DETOUR_STATE if self.rule == "detour" else _STATE
+        return _STATE if self.rule == "tangent" else DETOUR_STATE
 
     def reset(self) -> None:
-        """Forget the state kept for calls without ``state`` (a new episode)."""
+        """Forget the state kept for calls without ``state`` (a new episode), and the
+        navigation rule's map (give the next one with :meth:`on_reset`)."""
         self._memory = None
+        self._fields = None
+
+    def on_reset(self, world: Any, agents: Sequence[str] | None = None) -> None:
+        """Take the static map of ``world`` (a :class:`~unicycle_env.world.World` just reset)
+        for the episodes it starts: the navigation rule plans its fields on it
+        (:mod:`.navigate`; rows ``b·N + i`` of the world's vehicles; ``agents``: the names of
+        its N vehicles in the world's order, for PettingZoo's dicts of observations); the
+        other rules ignore it. A base policy with an ``on_reset`` is given the world too."""
+        hook = getattr(self.base, "on_reset", None)
+        if hook is not None:
+            hook(world)
+        if self.rule != "navigate":
+            return
+        from .navigate import StaticMap, plan_fields
+
+        if agents is not None and len(list(agents)) != world.N:
+            raise ValueError(f"agents has {len(list(agents))} names; the world has "
+                             f"{world.N} vehicles")
+        self._agents = None if agents is None else [str(a) for a in agents]
+        self._fresh = True
+
+        nav = self.navigation
+        self._fields = plan_fields(
+            StaticMap.of_world(world), world.front_points(), cell=nav["cell"],
+            margin=nav["margin"], plan_clearance=nav["plan_clearance"], wall=nav["wall"],
+            goal_cost=nav["goal_cost"], goal_radius=nav["goal_radius"])
 
     def reseed(self, c: int) -> None:
         """Reseed the policy under the resolution for batch ``c``, if it has seeds
@@ -456,11 +533,17 @@ class ResolvingPolicy:
             raise ValueError("the resolution rule needs the nearest sensed estimate: give "
                              "observations with n_neighbours >= 1 (rows of at least "
                              f"{_FIRST + 4} entries), got shape {obs.shape}")
+        if self.rule == "navigate":  # a new episode needs its own map
+            new = episode_start is not None and bool(np.any(episode_start))
+            if new and self._fields is not None and not self._fresh:
+                raise ValueError("an episode started without on_reset(world) since the last "
+                                 "one: the navigation rule's map is of the last episode")
+            self._fresh = False
         if episode_start is not None:
             start = np.broadcast_to(np.asarray(episode_start, dtype=bool), obs.shape[:-1])
             for k in self.state_keys:
                 state[k] = np.where(start, 0.0, state[k])
-        if self.rule == "detour":
+        if self.rule != "tangent":
             seen, resolving = self._detour(obs, state)
             if self.tracking is not None:
                 u = self.tracking.nominal_input(seen)
@@ -511,13 +594,20 @@ class ResolvingPolicy:
         near = _nearest(slots)
         sensed = near[5]
         going = st["mode"] == 0  # a stall starts following; following, nothing accumulates
-        rate = progress_rate(err, o[:, OBS["vel"]:OBS["vel"] + 2],
-                             o[:, OBS["ref_v"]:OBS["ref_v"] + 2])
+        vel = o[:, OBS["vel"]:OBS["vel"] + 2]
+        rate = progress_rate(err, vel, o[:, OBS["ref_v"]:OBS["ref_v"] + 2])
+        aim, planned = err, None
+        if self.rule == "navigate":  # toward the carrot (:mod:`.navigate`), which stands still;
+            aim, planned = self._toward_carrot(err)  # a row without a tree: the detour rule
+            rate = np.where(planned, progress_rate(aim, vel, np.zeros_like(vel)), rate)
         st["progress"][:], st["blocked"][:], enter = _stall(
             st["progress"], st["blocked"], rate, going & sensed & (L > self.tolerance),
             dt=dt, window=self.window,
             progress_speed=self.progress * o[:, OBS["mu_bar"]] / o[:, OBS["k"]])
-        psi = _gap(err, slots, self.bias, self.hysteresis, st["last"])
+        psi = _gap(aim, slots, self.bias, self.hysteresis, st["last"])
+        if planned is not None:  # a disc's way around is the field's: follow vehicles only
+            enter = enter & (near[4] | ~planned)
+            psi = np.where(planned, _angle_from(-err, -rotate_error(aim, psi)), psi)
         turn = np.where(psi > 0, 1.0, np.where(psi < 0, -1.0, np.where(st["last"] != 0,
                                                                          st["last"], -1.0)))
         st["side"][:] = np.where(enter, np.where(near[4], -1.0, turn), st["side"])
@@ -530,7 +620,7 @@ class ResolvingPolicy:
         # follow_time[0] / follow_time[1] of them (with equal times, exactly dt).
         per_period = dt * np.where(near[4], self.follow_time[0] / self.follow_time[1], 1.0)
         st["follow"][:] = np.where(following, st["follow"] + per_period, st["follow"])
-        free = ~_blocked_to_reference(err, slots)
+        free = ~_blocked_to_reference(aim, slots)
         done = following & (((L < st["start"] - self.leave) & free) | ~sensed
                             | (st["follow"] > self.follow_time[0]))
         st["mode"][:] = np.where(done, 0.0, st["mode"])
@@ -542,6 +632,23 @@ class ResolvingPolicy:
         seen[:, OBS["err"]:OBS["err"] + 2] = rotate_error(err, psi)
         return seen.reshape(obs.shape), (psi != 0).reshape(shape)
 
+    def _toward_carrot(self, err: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(z − carrot [m] (R, 2), planned (R,))`` of tracking errors ``(R, 2)``
+        (:mod:`.navigate`): the error itself in the rows without a tree."""
+        f = self._fields
+        if f is None:
+            raise ValueError("the navigation rule plans on the world's static map: call "
+                             "on_reset(world) after each reset (run_episodes does), before "
+                             "the first action")
+        if len(err) != len(f.goals):
+            raise ValueError(f"{len(err)} observation rows for a map of {len(f.goals)} "
+                             f"vehicles: give one row per vehicle of the mapped worlds, "
+                             f"b·N + i")
+        z = err + f.goals  # the front points (a set-point's error)
+        nav = self.navigation
+        aim = z - f.carrot(z, nav["look"], nav["near"])
+        return np.where(f.planned[:, None], aim, err), f.planned
+
     def predict(self, observation: ArrayLike | Mapping[str, ArrayLike], state: Any = None,
                 episode_start: ArrayLike | dict[str, bool] | None = None,
                 deterministic: bool = True) -> tuple[np.ndarray | dict[str, np.ndarray], Any]:
@@ -550,6 +657,13 @@ class ResolvingPolicy:
         names: list[str] | None
         if isinstance(observation, dict):
             names = list(observation)
+            if self.rule == "navigate":  # the rows in the map's order, by name
+                if self._agents is None or set(names) != set(self._agents):
+                    raise ValueError(f"the navigation rule matches a dict's observations to "
+                                     f"its map by name: give on_reset(world, agents=...) the "
+                                     f"names of the world's vehicles in its order (got "
+                                     f"{sorted(names)}, mapped {self._agents})")
+                names = list(self._agents)
             obs = np.stack([np.asarray(observation[n]) for n in names])
         else:
             names, obs = None, np.asarray(observation)

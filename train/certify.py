@@ -446,11 +446,11 @@ class CertifyArgs:
         "help": "safety filter(s) whose claim is tested: " + SHIELD_HELP + "; several: one "
                 "campaign per filter in DIR/<filter>/ and DIR/filters.md comparing them"})
     policy: str = dataclasses.field(default="tracking", metadata={
-        "help": "nominal layer above the shield: tracking (law (10)), tracking-resolve or "
-                "tracking-detour (law (10) with the deadlock resolution of "
-                "unicycle_env.agents.resolve), a trained run folder of any engine, or "
-                "resolve:RUN / detour:RUN; the theorems hold for any nominal input within "
-                "mu_bar, so the claim must not change"})
+        "help": "nominal layer above the shield: tracking (law (10)), tracking-resolve, "
+                "tracking-detour or tracking-navigate (law (10) with the deadlock resolution "
+                "of unicycle_env.agents.resolve), a trained run folder of any engine, or "
+                "resolve:RUN / detour:RUN / navigate:RUN; the theorems hold for any nominal "
+                "input within mu_bar, so the claim must not change"})
     plugin: str = plugin_field()
     ray: str | None = ray_field()
     workers: int | None = workers_field()
@@ -1015,8 +1015,9 @@ def _rule_table(units: list[dict]) -> list[dict]:
 def _nominal(policy: str) -> str:
     """The nominal layer a report names."""
     inner = policy_path(policy)
-    resolved = inner != policy or policy in ("tracking-resolve", "tracking-detour")
-    what = ("law (10)" if inner in ("tracking", "tracking-resolve", "tracking-detour")
+    rules = ("tracking-resolve", "tracking-detour", "tracking-navigate")
+    resolved = inner != policy or policy in rules
+    what = ("law (10)" if inner == "tracking" or inner in rules
             else "a named baseline" if inner in NAMED_POLICIES else "a trained policy")
     if resolved:
         return f"{policy} (the deadlock resolution of unicycle_env.agents.resolve above {what})"

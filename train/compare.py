@@ -133,9 +133,10 @@ class CompareArgs:
     """Options of ``unicycle compare``."""
 
     policies: str = dataclasses.field(default="tracking,zero", metadata={
-        "help": "comma-separated policies: tracking, tracking-resolve, tracking-detour, zero, "
-                "random or run folders, each also as resolve:POLICY or detour:POLICY (with the "
-                "deadlock resolution's tangential or detour rule)"})
+        "help": "comma-separated policies: tracking, tracking-resolve, tracking-detour, "
+                "tracking-navigate, zero, random or run folders, each also as resolve:POLICY, "
+                "detour:POLICY or navigate:POLICY (with the deadlock resolution's tangential, "
+                "detour or navigation rule)"})
     scenarios: str = dataclasses.field(default="clutter", metadata={
         "help": "comma-separated scenario names"})
     conditions: str = dataclasses.field(default=DEFAULT_CONDITION, metadata={

@@ -125,10 +125,11 @@ class EvalArgs:
     """Options of ``unicycle eval``."""
 
     policy: str = dataclasses.field(default="tracking", metadata={
-        "help": "tracking (law (10)), tracking-resolve / tracking-detour (law (10) with the "
-                "deadlock resolution's tangential / detour rule, unicycle_env.agents.resolve), "
-                "zero, random, or a run folder of unicycle train or an SB3 model (.zip); a run "
-                "acts with its own action type and neighbours; resolve:POLICY / detour:POLICY "
+        "help": "tracking (law (10)), tracking-resolve / tracking-detour / tracking-navigate "
+                "(law (10) with the deadlock resolution's tangential / detour / navigation "
+                "rule, unicycle_env.agents.resolve and .navigate), zero, random, or a run "
+                "folder of unicycle train or an SB3 model (.zip); a run acts with its own "
+                "action type and neighbours; resolve:POLICY / detour:POLICY / navigate:POLICY "
                 "adds the deadlock resolution to any of them"})
     scenario: str = dataclasses.field(default="paper-example1", metadata={
         "help": "scenario name (unicycle scenarios lists them)"})

@@ -164,7 +164,9 @@ def run_episodes(scenario: ScenarioFamily, policy: Policy, *, shield: ShieldSpec
     Batch c draws its episodes from ``default_rng([seed, c])``, and a policy with a
     ``reseed(c)`` method (:class:`unicycle_env.agents.base.RandomPolicy`) is reseeded with c before
     it, so shield on and off see the same episodes, a batch's rows depend on the run's seed and c
-    alone, and a run resumed at ``first_batch`` continues as if never stopped. The batches
+    alone, and a run resumed at ``first_batch`` continues as if never stopped. A policy with an
+    ``on_reset(world)`` method (the navigation rule of :mod:`unicycle_env.agents.navigate`) is
+    given each batch's World after its reset, before its first action. The batches
     played are ``first_batch`` up to ``stop_batch`` (excluded; default: all), so one batch can
     be played anywhere (a work unit of :mod:`unicycle_env.train.distributed`).
     ``on_batch(c, rows)`` is called after each batch (for checkpoints). ``agents="ego"`` (a
@@ -215,6 +217,7 @@ def run_episodes(scenario: ScenarioFamily, policy: Policy, *, shield: ShieldSpec
     recording = Recording() if record else None
     n_batches = math.ceil(episodes / batch)
     reseed = getattr(policy, "reseed", None)
+    on_reset = getattr(policy, "on_reset", None)
     for c in range(first_batch, n_batches if stop_batch is None else min(stop_batch, n_batches)):
         if reseed is not None:
             reseed(c)
@@ -227,6 +230,8 @@ def run_episodes(scenario: ScenarioFamily, policy: Policy, *, shield: ShieldSpec
                               background=~learners)
         rng = np.random.default_rng([seed, c])
         w.reset(rng)
+        if on_reset is not None:  # a policy that plans on the static map (agents.navigate)
+            on_reset(w)
         steps = episode_steps(w.template.duration, w.dt, max_steps)
         new = _play(w, layout, policy, switches, rng, steps, c * batch,
                     recording if c == 0 else None, snapshot_times, progress,
