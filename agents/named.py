@@ -14,15 +14,17 @@ if TYPE_CHECKING:
 
     from .base import Policy
 
-__all__ = ["NAMED_POLICIES", "shared_params", "make_named"]
+__all__ = ["NAMED_POLICIES", "RESOLVED_POLICIES", "shared_params", "make_named"]
 
 NAMED_POLICIES = ("tracking", "tracking-resolve", "tracking-detour", "tracking-navigate",
                   "zero", "random")
 """The policies ``--policy`` knows by name (anything else is a path to a trained model)."""
 
 
-_RULES = {"tracking-resolve": "tangent", "tracking-detour": "detour",
-          "tracking-navigate": "navigate"}
+RESOLVED_POLICIES = {"tracking-resolve": "tangent", "tracking-detour": "detour",
+                     "tracking-navigate": "navigate"}
+"""The named policies that are law (10) under a rule of :mod:`unicycle_env.agents.resolve`:
+name -> rule."""
 
 
 def shared_params(scenario: ScenarioFamily) -> VehicleParams:
@@ -50,9 +52,9 @@ def make_named(name: str, scenario: ScenarioFamily, action_type: str = "accelera
     if name not in NAMED_POLICIES:
         raise ValueError(f"policy must be one of {', '.join(NAMED_POLICIES)}, got {name!r}")
     params = shared_params(scenario) if action_type == "wheel_torque" else None
-    if name in _RULES:
+    if name in RESOLVED_POLICIES:
         policy = ResolvingPolicy(None, action_type=action_type, params=params,
-                                 control_dt=control_dt, rule=_RULES[name])
+                                 control_dt=control_dt, rule=RESOLVED_POLICIES[name])
         policy.n_neighbours = policy.agents = policy.team_size = None  # law (10)'s: any
         return policy
     if name == "tracking":

@@ -165,12 +165,10 @@ class StaticMap:
     @classmethod
     def of_world(cls, world: Any) -> StaticMap:
         """The map of a :class:`~unicycle_env.world.World` (its state at reset)."""
-        amp = np.asarray(world.ref["amp"], dtype=float)
-        planned = np.all(np.abs(amp) == 0.0, axis=(0, 2)) if amp.ndim == 3 else (
-            np.zeros(world.N, bool))
+        amp = np.asarray(world.ref["amp"], dtype=float)  # (B, N, 2); a set-point's is 0
         return cls(discs=np.array(world.obstacles, dtype=float),
                    goals=np.array(world.references()[0], dtype=float),
-                   planned=np.asarray(planned, dtype=bool),
+                   planned=np.all(amp == 0.0, axis=(0, 2)),
                    arena=float(world.bounds["arena"]))
 
 
@@ -234,14 +232,13 @@ def plan_fields(m: StaticMap, starts: np.ndarray, *, cell: float, margin: float,
     offset = np.zeros(B * N, dtype=np.int64)
     trees: list[np.ndarray] = []
     at = 0
-    r_goal = int(math.ceil(goal_radius / cell)) + 1
     for b in range(B):
         walls = np.zeros((n, n), dtype=bool)  # the discs' dilations, once per world
         for d in m.discs[b]:
             _stamp(walls, d, plan_clearance, lo, cell, centres)
         crowd = np.zeros((n, n))  # how many goals are near each cell
         for g in m.goals[b]:
-            _stamp(crowd, g, goal_radius, lo, cell, centres, add=True, pad=r_goal)
+            _stamp(crowd, g, goal_radius, lo, cell, centres, add=True)
         for i in range(N):
             r = b * N + i
             if not m.planned[i]:
@@ -276,11 +273,11 @@ def plan_fields(m: StaticMap, starts: np.ndarray, *, cell: float, margin: float,
 
 
 def _stamp(grid: np.ndarray, c: np.ndarray, radius: float, lo: np.ndarray, cell: float,
-           centres: np.ndarray, add: bool = False, pad: int | None = None) -> None:
+           centres: np.ndarray, add: bool = False) -> None:
     """Mark (or count, ``add``) the cells of ``grid`` whose centres lie within ``radius`` of
     the point ``c``."""
     n = grid.shape[0]
-    p = int(math.ceil(radius / cell)) + 1 if pad is None else pad
+    p = int(math.ceil(radius / cell)) + 1
     k = np.floor((np.asarray(c, dtype=float) - lo) / cell)
     if not np.isfinite(k).all():
         return

@@ -15,7 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .named import NAMED_POLICIES
+from .named import NAMED_POLICIES, RESOLVED_POLICIES
 
 if TYPE_CHECKING:
     from unicycle_env.scenarios.base import ScenarioFamily
@@ -41,8 +41,8 @@ NAVIGATE_PREFIX = "navigate:"
 ``navigate:tracking``."""
 
 _PREFIXES = {RESOLVE_PREFIX: "tangent", DETOUR_PREFIX: "detour", NAVIGATE_PREFIX: "navigate"}
-_RESOLVED = {"tracking-resolve": RESOLVE_PREFIX, "tracking-detour": DETOUR_PREFIX,
-             "tracking-navigate": NAVIGATE_PREFIX}
+_RESOLVED = {name: next(p for p, r in _PREFIXES.items() if r == rule)
+             for name, rule in RESOLVED_POLICIES.items()}  # tracking-detour: "detour:", ...
 
 
 def _prefix(name: str) -> str | None:

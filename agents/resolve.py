@@ -263,7 +263,7 @@ def _gap(err: np.ndarray, slots: tuple[np.ndarray, ...], bias: float, hysteresis
     L = np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2)[:, None]
     gx, gy = -err[:, 0:1] / np.maximum(L, _TINY), -err[:, 1:2] / np.maximum(L, _TINY)
     s = np.sqrt(qx * qx + qy * qy)
-    phi = np.arctan2(gx * qy - gy * qx, gx * qx + gy * qy)  # [rad] from the reference's direction
+    phi = _signed_angle(gx, gy, qx, qy)  # [rad] from the reference's direction
     tangent_ = np.arcsin(np.clip(c / np.maximum(s, _TINY), 0.0, 1.0))
     cos_end = (L * L + s * s - c * c) / np.maximum(2.0 * L * s, 1e-12)  # reference nearer
     beyond = np.arccos(np.clip(cos_end, -1.0, 1.0))
@@ -319,8 +319,7 @@ def _follow(err: np.ndarray, near: tuple[np.ndarray, ...], side: np.ndarray,
     ux, uy, sn, cn = near[:4]
     pull = gain * (sn - cn) / cn
     hx, hy = -uy * side + pull * ux, ux * side + pull * uy
-    gx, gy = -err[:, 0], -err[:, 1]
-    return np.arctan2(gx * hy - gy * hx, gx * hx + gy * hy)
+    return _signed_angle(-err[:, 0], -err[:, 1], hx, hy)
 
 
 def _blocked_to_reference(err: np.ndarray, slots: tuple[np.ndarray, ...]) -> np.ndarray:
@@ -331,10 +330,16 @@ def _blocked_to_reference(err: np.ndarray, slots: tuple[np.ndarray, ...]) -> np.
     return (present & segment_blocked(qx, qy, ex, ey, L, c)).any(axis=1)
 
 
+def _signed_angle(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray,
+                  by: np.ndarray) -> np.ndarray:
+    """The signed angle [rad] that turns direction ``(ax, ay)`` to ``(bx, by)`` (broadcast)."""
+    return np.arctan2(ax * by - ay * bx, ax * bx + ay * by)
+
+
 def _angle_from(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``(R,)`` the signed angle [rad] that turns direction ``a`` ``(R, 2)`` to ``b``; 0 where
     they agree to 1e-12 rad (so a row toward its reference keeps law (10) bit for bit)."""
-    psi = np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])
+    psi = _signed_angle(a[:, 0], a[:, 1], b[:, 0], b[:, 1])
     return np.where(np.abs(psi) < 1e-12, 0.0, psi)
 
 
@@ -499,10 +504,11 @@ class ResolvingPolicy:
             return
         from .navigate import StaticMap, plan_fields
 
-        if agents is not None and len(list(agents)) != world.N:
-            raise ValueError(f"agents has {len(list(agents))} names; the world has "
-                             f"{world.N} vehicles")
-        self._agents = None if agents is None else [str(a) for a in agents]
+        names = None if agents is None else [str(a) for a in agents]
+        if names is not None and len(names) != world.N:
+            raise ValueError(f"agents has {len(names)} names; the world has {world.N} "
+                             f"vehicles")
+        self._agents = names
         self._fresh = True
 
         nav = self.navigation

@@ -84,6 +84,7 @@ from typing import Any
 
 import numpy as np
 
+from unicycle_env.agents.named import RESOLVED_POLICIES
 from unicycle_env.agents.registry import NAMED_POLICIES, check_policy, policy_path
 from unicycle_env.params import VehicleParams
 from unicycle_env.safety.avoidance import RULES, UNSAFE_RULES
@@ -1015,9 +1016,8 @@ def _rule_table(units: list[dict]) -> list[dict]:
 def _nominal(policy: str) -> str:
     """The nominal layer a report names."""
     inner = policy_path(policy)
-    rules = ("tracking-resolve", "tracking-detour", "tracking-navigate")
-    resolved = inner != policy or policy in rules
-    what = ("law (10)" if inner == "tracking" or inner in rules
+    resolved = inner != policy or policy in RESOLVED_POLICIES
+    what = ("law (10)" if inner == "tracking" or inner in RESOLVED_POLICIES
             else "a named baseline" if inner in NAMED_POLICIES else "a trained policy")
     if resolved:
         return f"{policy} (the deadlock resolution of unicycle_env.agents.resolve above {what})"
