@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["SensingModel", "disc_noise_terms", "clip_norm_terms", "quantize_terms",
-           "counter_uniform_terms", "normal_pair_terms", "DRAW_CHANNELS"]
+           "counter_uniform_terms", "counter_stream_terms", "counter_vehicle_terms",
+           "counter_draw_terms", "normal_pair_terms", "DRAW_CHANNELS"]
 
 _TINY = np.finfo(float).tiny
 
@@ -135,26 +136,46 @@ radius and angle draws, the two uniforms of a Gaussian pair (:func:`normal_pair_
 dropout draw."""
 
 
-def counter_uniform_terms(key: Any, tick: Any, i: Any, e: Any, channel: Any) -> Any:
-    """A uniform draw in [0, 1) (53 bits) for the world's ``key`` (uint64), its step counter
-    ``tick``, vehicle ``i``, entity ``e`` and channel ``channel`` (:data:`DRAW_CHANNELS`):
-    splitmix64 chained over the counters. Elementwise on numpy arrays (uint64 ``key``, integer
-    counters; give at least one array: numpy warns on a scalar's wrap-around) and compiled for
-    numba scalars."""
+def counter_stream_terms(key: Any, tick: Any) -> Any:
+    """The first links of :func:`counter_uniform_terms`' chain: splitmix64 of the step
+    ``tick``, then of the world's ``key`` (uint64) and that; the same for every draw of one
+    world and step (what a kernel computes once per world)."""
     z = np.uint64(tick) + _GOLDEN  # splitmix64 of the step
     z = (z ^ (z >> _S30)) * _MIX1
     z = (z ^ (z >> _S27)) * _MIX2
     z = (key ^ z ^ (z >> _S31)) + _GOLDEN  # ... of the key and that
     z = (z ^ (z >> _S30)) * _MIX1
-    z = (z ^ (z >> _S27)) * _MIX2
-    z = (z ^ (z >> _S31) ^ np.uint64(i)) + _GOLDEN  # ... and the vehicle
+    return (z ^ (z >> _S27)) * _MIX2
+
+
+def counter_vehicle_terms(stream: Any, i: Any) -> Any:
+    """The next link of the chain: :func:`counter_stream_terms`' ``stream`` and vehicle ``i``
+    (the same for every draw of one vehicle in one world and step)."""
+    z = (stream ^ (stream >> _S31) ^ np.uint64(i)) + _GOLDEN
     z = (z ^ (z >> _S30)) * _MIX1
-    z = (z ^ (z >> _S27)) * _MIX2
-    z = (z ^ (z >> _S31) ^ (np.uint64(e) * _N_CHANNELS + np.uint64(channel))) + _GOLDEN
-    z = (z ^ (z >> _S30)) * _MIX1  # ... and the entity's channel
+    return (z ^ (z >> _S27)) * _MIX2
+
+
+def counter_draw_terms(vehicle: Any, e: Any, channel: Any) -> Any:
+    """The last link: :func:`counter_vehicle_terms`' ``vehicle``, entity ``e`` and channel
+    ``channel``, as a uniform in [0, 1) (its top 53 bits)."""
+    z = (vehicle ^ (vehicle >> _S31) ^ (np.uint64(e) * _N_CHANNELS + np.uint64(channel)))
+    z = z + _GOLDEN
+    z = (z ^ (z >> _S30)) * _MIX1
     z = (z ^ (z >> _S27)) * _MIX2
     z = z ^ (z >> _S31)
     return (z >> _S11) * _UNIT
+
+
+def counter_uniform_terms(key: Any, tick: Any, i: Any, e: Any, channel: Any) -> Any:
+    """A uniform draw in [0, 1) (53 bits) for the world's ``key`` (uint64), its step counter
+    ``tick``, vehicle ``i``, entity ``e`` and channel ``channel`` (:data:`DRAW_CHANNELS`):
+    splitmix64 chained over the counters (:func:`counter_stream_terms`, then
+    :func:`counter_vehicle_terms`, then :func:`counter_draw_terms`). Elementwise on numpy
+    arrays (uint64 ``key``, integer counters; give at least one array: numpy warns on a
+    scalar's wrap-around) and compiled for numba scalars."""
+    return counter_draw_terms(counter_vehicle_terms(counter_stream_terms(key, tick), i), e,
+                              channel)
 
 
 def normal_pair_terms(u1: float | np.ndarray, u2: float | np.ndarray,

@@ -200,7 +200,7 @@ def _both(w: World, first, last, seed, fc=None, layout=None):
     for name, run in (("numpy", stages.run), ("compiled", _accel.run_for(w.B))):
         s2 = tuple(a.copy() for a in st_)
         f2, b2, o2 = f.copy(), b.copy(), obs.copy()
-        ptr, bad, over = run(first, last, idx, s2, ctl, w._c, fc, dr, f2, b2, oc, o2)
+        ptr, bad, over = run(first, last, idx, s2, ctl, w._c, fc, dr, f2, b2, oc, o2, w._work)
         res[name] = (s2, f2, b2, o2, ptr, bad, over)
     return res
 
@@ -259,7 +259,7 @@ def test_the_compiled_filter_stage_equals_the_filters_own_filter(scenario, shiel
     s2 = tuple(a.copy() for a in st_)
     _accel.run_for(w.B)(1, 1, np.arange(w.B, dtype=np.int64), s2, ctl, wc._c, wc._plan.fc,
                         tuple(RandomNoise().draws(rng, _view(w, w.B))), f, b, w._no_oc,
-                        np.zeros((0, 0, 0), np.float32))
+                        np.zeros((0, 0, 0), np.float32), w._work)
     u, active, diag = w.shield_inputs(u_in, on)
     where = f"{scenario}, {shield}, seed {seed}"
     np.testing.assert_array_equal(f[:, :, F_UFILT:F_UFILT + 2], u, err_msg=where)
@@ -308,7 +308,8 @@ def test_the_fused_stages_equal_the_stages_one_by_one(scenario, seed):
     for split in (False, True):
         s2, f2, b2 = tuple(a.copy() for a in st_), f.copy(), b.copy()
         obs = np.zeros((w.B, w.N, layout.dim), np.float32)
-        args = (s2, ctl, w_none._c, w_none._plan.fc, dr, f2, b2, layout.stage_consts, obs)
+        args = (s2, ctl, w_none._c, w_none._plan.fc, dr, f2, b2, layout.stage_consts, obs,
+                w_none._work)
         if split:
             run(0, 0, idx, *args)
             ptr, _, _ = run(2, 2, idx, *args)
@@ -396,14 +397,14 @@ def test_a_geometric_noise_runs_and_its_draws_are_checked():
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_counter_draws_are_uniform_and_the_same_everywhere(seed):
     """The built-in draws are a function of (key, step, vehicle, entity, channel) only: the
-    compiled term equals the numpy one bit for bit, the values are uniform on [0, 1)
+    compiled chain equals the numpy term bit for bit, the values are uniform on [0, 1)
     (Kolmogorov–Smirnov), the channels and neighbouring counters uncorrelated; a view's
     :class:`RandomNoise` arrays are those numbers at its slots' entities. The disc noise
     turns a draw v into the angle −π + 2π·v: ``rng.uniform(-π, π)``'s angles bit for bit."""
     from scipy import stats
 
     from unicycle_env.sensing import counter_uniform_terms, disc_noise_terms
-    from unicycle_env.world.kernels import _dnoise, _uniform
+    from unicycle_env.world.kernels import _dnoise, _draw, _stream, _vehicle
 
     rng = np.random.default_rng(seed)
     n = 20000
@@ -412,7 +413,10 @@ def test_the_counter_draws_are_uniform_and_the_same_everywhere(seed):
     ch = rng.integers(0, 5, n)
     u = counter_uniform_terms(key, tick, i, e, ch)
     assert stats.kstest(u, "uniform").pvalue > 1e-3
-    assert all(_uniform(key, tick[k], i[k], e[k], ch[k]) == u[k] for k in range(500))
+    # the compiled chain in its three links (the world's, the vehicle's, the draw's; numba
+    # returns a uint64 as a Python int, typed int64 again below 2**63: hence np.uint64)
+    assert all(_draw(np.uint64(_vehicle(np.uint64(_stream(key, tick[k])), i[k])), e[k],
+                     ch[k]) == u[k] for k in range(500))
     nxt = counter_uniform_terms(key, tick, i, e + 1, ch)
     other = counter_uniform_terms(key, tick, i, e, (ch + 1) % 5)
     assert abs(np.corrcoef(u, nxt)[0, 1]) < 0.05 and abs(np.corrcoef(u, other)[0, 1]) < 0.05

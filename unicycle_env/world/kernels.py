@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import inspect
+import math
 import os
 import types
 import warnings
@@ -49,7 +50,10 @@ from ..dynamics import (
 from ..rewards import reward_terms
 from ..sensing import (
     clip_norm_terms,
+    counter_draw_terms,
+    counter_stream_terms,
     counter_uniform_terms,
+    counter_vehicle_terms,
     disc_noise_terms,
     normal_pair_terms,
     quantize_terms,
@@ -115,6 +119,7 @@ from .consts import (
 )
 
 __all__ = ["enabled", "available", "run_for", "Runner", "filter_epilogue", "readonly_c",
+           "work_arrays",
            "BACKEND", "ENTRY_KERNELS", "COMPILE_HOOKS", "cached", "PARALLEL_MIN_WORLDS",
            "SOURCE_STAMP"]
 
@@ -469,7 +474,9 @@ _s2d, _d2s = _inner(square_to_disc_terms), _inner(disc_to_square_terms)
 _liss, _gsat, _law10 = _inner(lissajous_terms), _inner(g_saturated_terms), _inner(law10_terms)
 _dnoise, _cnoise = _inner(disc_noise_terms), _inner(clip_norm_terms)
 _quant = _inner(quantize_terms)
-_uniform, _normal = _inner(counter_uniform_terms), _inner(normal_pair_terms)
+# the draws' chain in its three links (the world's and the vehicle's once, then each draw)
+_stream, _vehicle = _inner(counter_stream_terms), _inner(counter_vehicle_terms)
+_draw, _normal = _inner(counter_draw_terms), _inner(normal_pair_terms)
 
 
 @_inner
@@ -492,11 +499,11 @@ def _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L):
 @_stage
 def _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, moving, gh,
              gR, covered, conflict, coop, assumed, eta, hist, ptr, on, any_on, rule, out_f,
-             out_b):
+             out_b, own):
     """Stage 0 of world ``b``: the action (clipped; law (10) for the scripted vehicles), u^o,
     u^o on the disc as the filter's default output, z, ż, the nearest estimate, the period
     outside the certificate (:func:`.stages.uncertified_periods`); the filter's outputs
-    cleared."""
+    cleared. ``own``: N flags of scratch (the period's own flags, before a cooperative pair's)."""
     N, C = est.shape[1], est.shape[2]
     on_row = on[b % on.shape[0]]
     n_diag = out_f.shape[2] - F_DIAG
@@ -549,8 +556,11 @@ def _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, 
             row[F_DIAG + j] = 0.0
         out_b[b, i, B_ACTIVE] = False
     # A cooperative pair (Theorem 4.2) also needs the partner inside (S) while it is critical.
-    own = out_b[b, :, B_UNCERT].copy()
+    any_coop = False
     for i in range(N):
+        own[i] = out_b[b, i, B_UNCERT]
+        any_coop = any_coop or coop[i]
+    for i in range(N if any_coop else 0):
         if not coop[i] or own[i]:
             continue
         zx, zy = out_f[b, i, F_Z], out_f[b, i, F_Z + 1]
@@ -743,13 +753,24 @@ def _cell_of(v, lo, cell, n):
     return int(c)
 
 
+def _grid_cells_max(E: int) -> int:
+    """The most cells the search's grid of ``E`` entities can have: its cell is at least
+    ``ext / side`` with ``side = ceil(sqrt(GRID_CELLS_PER_ENTITY·E))``, so at most ``side + 1``
+    cells a row (one more for rounding)."""
+    side = math.ceil(math.sqrt(GRID_CELLS_PER_ENTITY * max(E, 1)))
+    return (side + 2) * (side + 2)
+
+
 @_stage
 def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, lag_rep, gr,
-            diam, moving, reach_c, grid, p, out_f, out_b, zf, shift, gate, cand):
+            diam, moving, reach_c, grid, p, out_f, out_b, zf, shift, gate, cand, cstart, citems,
+            cfill):
     """Stage 3 of world ``b`` (:func:`.stages._search`): the grid of the present centres, then
     per vehicle the rings of cells around its front point until every entity that can matter
     was seen; the new sensed sets (entity order) into ``nxt``, the measurements into the
-    columns; ``over[b]`` the largest set beyond the C slots (its vehicle's row not written)."""
+    columns; ``over[b]`` the largest set beyond the C slots (its vehicle's row not written).
+    ``cstart``, ``citems``, ``cfill``: the cell lists' work arrays (:func:`_grid_cells_max`
+    + 1, E and :func:`_grid_cells_max` entries)."""
     N, E, H, C = state.shape[1], hist.shape[2], hist.shape[1], nxt.shape[2]
     lox = loy = np.inf  # the box of the front points (entities beyond: its edge cells)
     hix = hiy = -np.inf
@@ -786,21 +807,26 @@ def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, la
     else:
         nx = ny = 1
     ncell = nx * ny
-    cstart = np.zeros(ncell + 1, dtype=np.int64)  # cell lists: a counting sort by cell
-    citems = np.empty(max(E, 1), dtype=np.int64)
-    cfill = np.empty(ncell, dtype=np.int64)
-    for e in range(E):
-        c = (_cell_of(hist[b, p, e, 0], lox, cell, nx) * ny
-             + _cell_of(hist[b, p, e, 1], loy, cell, ny))
-        cstart[c + 1] += 1
-    for c in range(ncell):
-        cstart[c + 1] += cstart[c]
-        cfill[c] = cstart[c]
-    for e in range(E):  # in entity order within each cell
-        c = (_cell_of(hist[b, p, e, 0], lox, cell, nx) * ny
-             + _cell_of(hist[b, p, e, 1], loy, cell, ny))
-        citems[cfill[c]] = e
-        cfill[c] += 1
+    cstart[0] = 0  # cell lists: a counting sort by cell (one cell: the entities in order)
+    if ncell == 1:
+        cstart[1] = E
+        for e in range(E):
+            citems[e] = e
+    else:
+        for c in range(ncell):
+            cstart[c + 1] = 0
+        for e in range(E):
+            c = (_cell_of(hist[b, p, e, 0], lox, cell, nx) * ny
+                 + _cell_of(hist[b, p, e, 1], loy, cell, ny))
+            cstart[c + 1] += 1
+        for c in range(ncell):
+            cstart[c + 1] += cstart[c]
+            cfill[c] = cstart[c]
+        for e in range(E):  # in entity order within each cell
+            c = (_cell_of(hist[b, p, e, 0], lox, cell, nx) * ny
+                 + _cell_of(hist[b, p, e, 1], loy, cell, ny))
+            citems[cfill[c]] = e
+            cfill[c] += 1
     kmax = max(nx, ny)
     over[b] = 0
     for i in range(N):
@@ -870,8 +896,10 @@ def _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp
             dropping = dropping or sens[i, 4] > 0
     else:
         disc, gauss, dropping = draws_u.size > 0, draws_g.size > 0, draws_drop.size > 0
+    stream = _stream(key[b], tick[b]) if counter else np.uint64(0)
     for i in range(N):
         L, mu = vp[i, VP_L], vp[i, VP_MU]
+        kv = _vehicle(stream, i) if counter else np.uint64(0)
         between = tick[b] % np.int64(sens[i, 6]) != 0  # a held track keeps its estimate
         for s in range(C):
             old_id[s] = nb[b, i, s]
@@ -894,15 +922,14 @@ def _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp
             m2 = (1.0 - fr) * hist[b, lo, e, 1] + fr * hist[b, hi, e, 1]
             if disc:
                 if counter:
-                    u_, tr = _uniform(key[b], tick[b], i, e, 0), _uniform(key[b], tick[b], i, e, 1)
+                    u_, tr = _draw(kv, e, 0), _draw(kv, e, 1)
                 else:
                     u_, tr = draws_u[q, i, s], draws_turn[q, i, s]
                 n1, n2 = _dnoise(sens[i, 0], u_, tr)
                 m1, m2 = m1 + n1, m2 + n2
             if gauss:
                 if counter:
-                    g1, g2 = _normal(_uniform(key[b], tick[b], i, e, 2),
-                                     _uniform(key[b], tick[b], i, e, 3))
+                    g1, g2 = _normal(_draw(kv, e, 2), _draw(kv, e, 3))
                 else:
                     g1, g2 = draws_g[q, i, s, 0], draws_g[q, i, s, 1]
                 std = sens[i, 1]
@@ -912,7 +939,7 @@ def _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp
             fresh = True
             od = old_drops[j] if had else 0
             if dropping:
-                dd = _uniform(key[b], tick[b], i, e, 4) if counter else draws_drop[q, i, s]
+                dd = _draw(kv, e, 4) if counter else draws_drop[q, i, s]
                 fresh = (not (dd < sens[i, 4])) or od >= max_drops[i] or not had
             held = between and had
             nb[b, i, s] = e
@@ -1011,14 +1038,14 @@ def _worlds(lo, hi, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, o
     draws_u, draws_turn, draws_g, draws_drop, counter = dr
     oconsts, omoving, K = oc
     (rel_all, val_all, dist_all, slot_all, q_all, qm_all, taken_all, zf_all, shift_all,
-     gate_all, cand_all, oid_all, oest_all, odr_all) = scratch
+     gate_all, cand_all, oid_all, oest_all, odr_all, cs_all, ci_all, cf_all, own_all) = scratch
     bad = n_over = 0
     for q in range(lo, hi):
         b = idx[q]
         if first <= 0 <= last:
             _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, moving,
                      gh, gR, covered, conflict, coop, assumed, eta, hist, ptr, on, any_on, rule,
-                     out_f, out_b)
+                     out_f, out_b, own_all[q])
         if first <= 1 <= last and any_on:
             _filter(b, nb, est, sensed, on, vp, gr, gR, gh, gK, rule, diam, eta, moving,
                     cooperative, fc, out_f, out_b, rel_all[q], val_all[q], slot_all[q],
@@ -1033,7 +1060,7 @@ def _worlds(lo, hi, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, o
         if first <= 3 <= last:
             _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, lag_rep,
                     gr, diam, moving, reach, search, p, out_f, out_b, zf_all[q], shift_all[q],
-                    gate_all[q], cand_all[q])
+                    gate_all[q], cand_all[q], cs_all[q], ci_all[q], cf_all[q])
             if over[b] > 0:  # the world grows the slots and runs the rest again
                 n_over += 1
                 continue
@@ -1048,38 +1075,47 @@ def _worlds(lo, hi, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, o
     return bad, n_over
 
 
-def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs):
+def work_arrays(n_worlds: int, N: int, C: int, E: int, G: int) -> tuple[np.ndarray, ...]:
+    """The compiled stages' work arrays for ``n_worlds`` worlds of N vehicles, C slots, E
+    entities and G distinct delays (rows per world, the q-th world of a call's ``idx`` using
+    row q): z_i − ẑ of one vehicle's slots, its values (17), the slots' constants, the
+    CBF-QP's constraints and its solver's scratch, the observation's selection, the search's
+    front points, shifts, radii, set and cell lists, the sense stage's copy of a vehicle's old
+    slots, the command stage's own flags. A world allocates them once (and again when its slots
+    grow): a step allocates nothing inside the kernel, so its memory is not handed back to the
+    system and faulted in again at every step."""
+    W, cells = max(int(n_worlds), 1), _grid_cells_max(E)
+    return (np.empty((W, C, 2)), np.empty((W, C)), np.empty((W, C)), np.empty((W, 8, C)),
+            np.empty((W, 4, C)), np.empty((W, C), dtype=np.bool_),
+            np.empty((W, C), dtype=np.bool_), np.empty((W, N, 2)), np.empty((W, G)),
+            np.empty((W, N)), np.empty((W, max(E, 1)), dtype=np.int64),
+            np.empty((W, C), dtype=np.int64), np.empty((W, C, 2)),
+            np.empty((W, C), dtype=np.int64), np.empty((W, cells + 1), dtype=np.int64),
+            np.empty((W, max(E, 1)), dtype=np.int64), np.empty((W, cells), dtype=np.int64),
+            np.empty((W, N), dtype=np.bool_))
+
+
+def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs, work):
     """Stages ``first … last`` (:data:`.consts.STAGES`) of the worlds ``idx``, world by world
     (:func:`_worlds`); returns ``(ptr, bad, over)``: the history's slot after the step, the
     number of vehicles whose state is no longer finite and the number of worlds whose search
     overflowed the slots (``st.over``; such a world skips the stages after the search). The
-    arguments are those of :func:`.stages.run`."""
+    arguments are those of :func:`.stages.run` (``work``: :func:`work_arrays`, at least
+    ``len(idx)`` rows)."""
     hist, nb = st[7], st[8]
     ptr = ctl[5]
-    N, C, E = nb.shape[1], nb.shape[2], hist.shape[2]
-    k = _unpack(c, N, E)
-    lag_rep = k[6]
     H = hist.shape[1]
     p = (ptr + 1) % H if first <= 2 <= last else ptr
+    N, E = nb.shape[1], hist.shape[2]
+    k = _unpack(c, N, E)
     W = idx.shape[0]
-    G = lag_rep.shape[0]
-    # Scratch of every world, allocated once per call (rows inside the loop): z_i − ẑ of one
-    # vehicle's slots, its values (17), the slots' constants, the CBF-QP's constraints and
-    # its solver's scratch, the observation's selection, the search's front points, shifts,
-    # radii and set, the sense stage's copy of a vehicle's old slots.
-    scratch = (np.empty((W, C, 2)), np.empty((W, C)), np.empty((W, C)), np.empty((W, 8, C)),
-               np.empty((W, 4, C)), np.empty((W, C), dtype=np.bool_),
-               np.empty((W, C), dtype=np.bool_), np.empty((W, N, 2)), np.empty((W, G)),
-               np.empty((W, N)), np.empty((W, max(E, 1)), dtype=np.int64),
-               np.empty((W, C), dtype=np.int64), np.empty((W, C, 2)),
-               np.empty((W, C), dtype=np.int64))
     # Worlds are independent: _CHUNKS chunks, one call of _worlds each, shared out among
     # numba's threads when compiled parallel (inlined into the serial kernel).
     T = min(W, _CHUNKS)
     bad = n_over = 0
     for j in numba.prange(T):
         bad_j, over_j = _worlds(np.int64(j * W // T), np.int64((j + 1) * W // T), idx, first,
-                                last, p, st, ctl, k, fc, dr, out_f, out_b, oc, obs, scratch)
+                                last, p, st, ctl, k, fc, dr, out_f, out_b, oc, obs, work)
         bad += bad_j
         n_over += over_j
     return p, bad, n_over

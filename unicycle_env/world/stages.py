@@ -536,8 +536,8 @@ def filter_epilogue(u: np.ndarray, u_nominal: np.ndarray, mu_bar: np.ndarray, on
 
 
 def run(first: int, last: int, idx: np.ndarray, st: tuple, ctl: tuple, c: tuple, fc: tuple,
-        dr: tuple, out_f: np.ndarray, out_b: np.ndarray, oc: tuple,
-        obs: np.ndarray) -> tuple[int, int, int]:
+        dr: tuple, out_f: np.ndarray, out_b: np.ndarray, oc: tuple, obs: np.ndarray,
+        work: tuple = ()) -> tuple[int, int, int]:
     """Stages ``first … last`` of :data:`.consts.STAGES` for the worlds ``idx`` (int64
     indices), in numpy; returns ``(ptr, bad, over)``: the history's slot after the step, the
     number of vehicles whose state is no longer finite and the number of worlds whose search
@@ -553,7 +553,8 @@ def run(first: int, last: int, idx: np.ndarray, st: tuple, ctl: tuple, c: tuple,
             row per world of ``idx``, or ``counter``); out_f, out_b: the step's columns
             (:mod:`.columns`), written for the worlds ``idx``; oc: the observation's constants
             ``(consts (N, 5), moving (E,), K)``; obs: ``(B, N, D)`` float32 observations,
-            written by the observe stage.
+            written by the observe stage; work: the compiled stages' work arrays
+            (:func:`.kernels.work_arrays`, which the world holds), unused here.
     """
     from .consts import (
         S_ACTUATE,

@@ -492,6 +492,8 @@ class World:
     _ref: np.ndarray
     _mover: np.ndarray
     _st: tuple
+    _work: tuple[np.ndarray, ...]
+    _lag_groups: int
 
     def __init_subclass__(cls, **kwargs: object) -> NoReturn:
         raise TypeError("World is closed: its extension points are objects — the safety filter "
@@ -643,6 +645,7 @@ class World:
         lag_group = np.array([distinct.index(g) for g in lags], dtype=np.int64)
         lag_rep = np.array([lags.index(g) for g in distinct], dtype=np.int64)
         self.H = int(self._lag_lo.max()) + 2
+        self._lag_groups = len(distinct)
         self.bounds = scenario.bounds()
         self._allocate()
         wt = self.weights
@@ -935,15 +938,15 @@ class World:
         first = S_COMMAND
         if hook:  # the filter's own Python between the command and the actuation
             run(S_COMMAND, S_COMMAND, idx, self._st, ctl, c, fc, _COUNTER, out_f, out_b, oc,
-                obs)
+                obs, self._work)
             self._run_filter(out_f, out_b, switches)
             first = S_ACTUATE
         if self._noise_builtin:
             ptr, bad, over = run(first, last, idx, self._st, ctl, c, fc, _COUNTER, out_f, out_b,
-                                 oc, obs)
+                                 oc, obs, self._work)
         else:  # a noise hook draws for the search's sets, between two calls
             ptr, bad, over = run(first, S_SEARCH, idx, self._st, ctl, c, fc, _NO_DRAWS, out_f,
-                                 out_b, oc, obs)
+                                 out_b, oc, obs, self._work)
         self.__dict__["ptr"] = ptr  # (World.__setattr__ checks assignments from outside)
         if bad:
             raise self._not_finite()
@@ -966,7 +969,7 @@ class World:
         searched = over is not None
         if over is None:
             over = run(S_SEARCH, S_SEARCH, idx, self._st, ctl, c, fc, _NO_DRAWS, out_f, out_b,
-                       oc, obs)[2]
+                       oc, obs, self._work)[2]
         # what still needs the sense stage: everything after a search of its own or before a
         # noise hook; after the fused step only the worlds searched again
         todo = idx if (not searched or not self._noise_builtin) else idx[:0]
@@ -975,12 +978,12 @@ class World:
             self._grow(int(need.max()))
             again = idx[need > 0]
             over = run(S_SEARCH, S_SEARCH, again, self._st, ctl, c, fc, _NO_DRAWS, out_f, out_b,
-                       oc, obs)[2]
+                       oc, obs, self._work)[2]
             todo = np.union1d(todo, again)
         if not todo.size:
             return
         draws = _COUNTER if self._noise_builtin else self._draws(rng, todo, ctl[5])
-        run(S_SENSE, last, todo, self._st, ctl, c, fc, draws, out_f, out_b, oc, obs)
+        run(S_SENSE, last, todo, self._st, ctl, c, fc, draws, out_f, out_b, oc, obs, self._work)
 
     def _initial_slots(self) -> int:
         return max(1, min(self.E - 1, INITIAL_SLOTS))
@@ -1014,6 +1017,10 @@ class World:
                                 self.obstacles, self._mover, self.hist, self.neighbours,
                                 self.est, self.drops, self.sensed, self._next, self._over)
         """The :class:`~unicycle_env.world.consts.StepState` the stages update in place."""
+        self.__dict__["_work"] = kernels.work_arrays(self.B, self.N, self.slots, self.E,
+                                                     self._lag_groups)
+        """The compiled stages' work arrays (:func:`~.kernels.work_arrays`), sized for the
+        slots: every call of the stages is given them."""
 
     def _not_finite(self) -> FloatingPointError:
         """The error of a step whose state is not finite, naming the first such vehicle."""
@@ -1353,7 +1360,7 @@ class World:
         obs = np.empty((self.B, self.N, layout.dim), np.float32)
         self._plan.run(S_OBSERVE, S_OBSERVE, self._all, self._st, self._idle_ctl, self._c,
                        self._plan.fc, _NO_DRAWS, self._idle[0], self._idle[1],
-                       layout.stage_consts, obs)
+                       layout.stage_consts, obs, self._work)
         return obs
 
     @staticmethod
@@ -1455,10 +1462,11 @@ class World:
     @property
     def nbytes(self) -> int:
         """Bytes of the arrays the world holds (state, history, slots, constants, the step's
-        idle columns): what :func:`world_bytes` estimates, less the step's temporaries."""
+        idle columns, the stages' work arrays): what :func:`world_bytes` estimates, less the
+        step's temporaries."""
         seen: set[int] = set()
         total = 0
-        for value in (*self.__dict__.values(), *self._c[:3]):
+        for value in (*self.__dict__.values(), *self._c[:3], *self._work):
             if isinstance(value, np.ndarray):
                 base = value if value.base is None else value.base
                 if isinstance(base, np.ndarray) and id(base) not in seen:
