@@ -537,7 +537,7 @@ def filter_epilogue(u: np.ndarray, u_nominal: np.ndarray, mu_bar: np.ndarray, on
 
 def run(first: int, last: int, idx: np.ndarray, st: tuple, ctl: tuple, c: tuple, fc: tuple,
         dr: tuple, out_f: np.ndarray, out_b: np.ndarray, oc: tuple, obs: np.ndarray,
-        work: tuple = ()) -> tuple[int, int, int]:
+        work: tuple) -> tuple[int, int, int]:
     """Stages ``first … last`` of :data:`.consts.STAGES` for the worlds ``idx`` (int64
     indices), in numpy; returns ``(ptr, bad, over)``: the history's slot after the step, the
     number of vehicles whose state is no longer finite and the number of worlds whose search

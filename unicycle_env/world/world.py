@@ -706,6 +706,7 @@ class World:
         state["_read_only"] = tuple(name for name, v in state.items()
                                     if isinstance(v, np.ndarray) and not v.flags.writeable)
         state["_filter_consts"] = None  # made again at the first hook call, of the copy's own
+        del state["_work"]  # scratch: made again for the copy (a pickle holds no garbage)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -716,6 +717,7 @@ class World:
         state["consts"] = type(state["consts"])(*(
             _ro(v) if isinstance(v, np.ndarray) else v for v in state["consts"]))
         self.__dict__.update(state)
+        self.__dict__["_work"] = self._work_arrays()
 
     # --- the filter, the noise and the plan -------------------------------------------------
     def set_filter(self, shield: ShieldSpec) -> None:
@@ -1013,14 +1015,17 @@ class World:
         self._bind_state()
 
     def _bind_state(self) -> None:
+        work = self._work_arrays()  # first: a failed allocation leaves both as they were
         self.__dict__["_st"] = (self.state, self.t, self.tick, self.key, self._ref,
                                 self.obstacles, self._mover, self.hist, self.neighbours,
                                 self.est, self.drops, self.sensed, self._next, self._over)
         """The :class:`~unicycle_env.world.consts.StepState` the stages update in place."""
-        self.__dict__["_work"] = kernels.work_arrays(self.B, self.N, self.slots, self.E,
-                                                     self._lag_groups)
+        self.__dict__["_work"] = work
         """The compiled stages' work arrays (:func:`~.kernels.work_arrays`), sized for the
         slots: every call of the stages is given them."""
+
+    def _work_arrays(self) -> tuple[np.ndarray, ...]:
+        return kernels.work_arrays(self.B, self.N, self.slots, self.E, self._lag_groups)
 
     def _not_finite(self) -> FloatingPointError:
         """The error of a step whose state is not finite, naming the first such vehicle."""
