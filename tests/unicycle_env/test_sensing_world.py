@@ -213,6 +213,28 @@ def test_copied_worlds_keep_their_parameters_linked():
         np.testing.assert_array_equal(clone.mover["freq"], clone._mover[:, :, 2])
 
 
+def test_copied_worlds_keep_which_arrays_are_read_only():
+    # numpy's pickles drop the flag; a copy whose constants came back writable would make the
+    # compiled kernel compile a second signature at its first step (about 40 s)
+    import copy
+    import pickle
+
+    w = World(make_scenario("crossing", n_agents=3), 2, shield="avoidance")
+
+    def flags(world):
+        out = {}
+        for name, v in vars(world).items():
+            items = [v] if isinstance(v, np.ndarray) else list(v) if isinstance(v, tuple) else []
+            out[name] = [x.flags.writeable for x in items if isinstance(x, np.ndarray)]
+        return out
+
+    assert any(False in f for name, f in flags(w).items() if name == "_no_oc")
+    for clone in (copy.deepcopy(w), pickle.loads(pickle.dumps(w))):
+        got = flags(clone)
+        assert {k: v for k, v in got.items() if k != "_work"} == {
+            k: v for k, v in flags(w).items() if k != "_work"}
+
+
 def test_nearest_estimate_is_reported_without_a_shield():
     w = World(_scenario(SensingModel()), 1, shielded_agents=np.zeros(3, bool))
     rng = np.random.default_rng(0)
