@@ -1022,11 +1022,14 @@ _CHUNKS = 32
 
 
 @_inner
-def _worlds(lo, hi, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, obs, scratch):
+def _worlds(lo, hi, w, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, obs,
+            scratch):
     """Stages ``first … last`` of the worlds ``idx[lo:hi]`` (world ``idx[q]`` uses row ``q`` of
-    the draws and of the scratch): the body of :func:`_run`, inlined into the serial kernel
-    and called once per chunk of worlds by the parallel one (which so compiles a small loop
-    around it, not a second copy of the stages inside its threads). ``k`` is
+    the draws; all of them row ``w`` of the scratch, the chunk's: its worlds run one after
+    the other and a stage leaves nothing in the scratch for another, so the row stays in the
+    cache however many worlds there are): the body of :func:`_run`, inlined into the serial
+    kernel and called once per chunk of worlds by the parallel one (which so compiles a small
+    loop around it, not a second copy of the stages inside its threads). ``k`` is
     :func:`.consts.unpack_consts` of the packed constants; returns ``(bad, over)``: the
     number of vehicles whose state is no longer finite and of worlds whose search overflowed
     the slots."""
@@ -1045,11 +1048,11 @@ def _worlds(lo, hi, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, o
         if first <= 0 <= last:
             _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, moving,
                      gh, gR, covered, conflict, coop, assumed, eta, hist, ptr, on, any_on, rule,
-                     out_f, out_b, own_all[q])
+                     out_f, out_b, own_all[w])
         if first <= 1 <= last and any_on:
             _filter(b, nb, est, sensed, on, vp, gr, gR, gh, gK, rule, diam, eta, moving,
-                    cooperative, fc, out_f, out_b, rel_all[q], val_all[q], slot_all[q],
-                    q_all[q, 0], q_all[q, 1], q_all[q, 2], qm_all[q], q_all[q, 3])
+                    cooperative, fc, out_f, out_b, rel_all[w], val_all[w], slot_all[w],
+                    q_all[w, 0], q_all[w, 1], q_all[w, 2], qm_all[w], q_all[w, 3])
         bad_b = 0
         if first <= 2 <= last:
             bad_b = _actuate(b, state, t, tick, obst, mover, hist, torque, on, any_on, vp, dt,
@@ -1059,32 +1062,33 @@ def _worlds(lo, hi, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, o
             continue
         if first <= 3 <= last:
             _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, lag_rep,
-                    gr, diam, moving, reach, search, p, out_f, out_b, zf_all[q], shift_all[q],
-                    gate_all[q], cand_all[q], cs_all[q], ci_all[q], cf_all[q])
+                    gr, diam, moving, reach, search, p, out_f, out_b, zf_all[w], shift_all[w],
+                    gate_all[w], cand_all[w], cs_all[w], ci_all[w], cf_all[w])
             if over[b] > 0:  # the world grows the slots and runs the rest again
                 n_over += 1
                 continue
         if first <= 4 <= last:
             _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp, sens,
                    lag_lo, lag_frac, max_drops, weights, arena, draws_u, draws_turn, draws_g,
-                   draws_drop, counter, p, rewards, out_f, out_b, oid_all[q], oest_all[q],
-                   odr_all[q])
+                   draws_drop, counter, p, rewards, out_f, out_b, oid_all[w], oest_all[w],
+                   odr_all[w])
         if first <= 5 <= last:
-            _observe(b, state, t, ref, nb, est, sensed, oconsts, omoving, K, obs, taken_all[q],
-                     dist_all[q])
+            _observe(b, state, t, ref, nb, est, sensed, oconsts, omoving, K, obs, taken_all[w],
+                     dist_all[w])
     return bad, n_over
 
 
 def work_arrays(n_worlds: int, N: int, C: int, E: int, G: int) -> tuple[np.ndarray, ...]:
-    """The compiled stages' work arrays for ``n_worlds`` worlds of N vehicles, C slots, E
-    entities and G distinct delays (rows per world, the q-th world of a call's ``idx`` using
-    row q): z_i − ẑ of one vehicle's slots, its values (17), the slots' constants, the
-    CBF-QP's constraints and its solver's scratch, the observation's selection, the search's
-    front points, shifts, radii, set and cell lists, the sense stage's copy of a vehicle's old
-    slots, the command stage's own flags. A world allocates them once (and again when its slots
-    grow): a step allocates nothing inside the kernel, so its memory is not handed back to the
-    system and faulted in again at every step."""
-    W, cells = max(int(n_worlds), 1), _grid_cells_max(E)
+    """The compiled stages' work arrays for calls of up to ``n_worlds`` worlds of N vehicles,
+    C slots, E entities and G distinct delays (one row per chunk of worlds of :func:`_run`, at
+    most :data:`_CHUNKS`; the worlds of a chunk run one after the other and share it): z_i − ẑ
+    of one vehicle's slots, its values (17), the slots' constants, the CBF-QP's constraints and
+    its solver's scratch, the observation's selection, the search's front points, shifts,
+    radii, set and cell lists, the sense stage's copy of a vehicle's old slots, the command
+    stage's own flags. A world allocates them once (and again when its slots grow): a step
+    allocates nothing inside the kernel, so its memory is not handed back to the system and
+    faulted in again at every step."""
+    W, cells = max(min(int(n_worlds), _CHUNKS), 1), _grid_cells_max(E)
     return (np.empty((W, C, 2)), np.empty((W, C)), np.empty((W, C)), np.empty((W, 8, C)),
             np.empty((W, 4, C)), np.empty((W, C), dtype=np.bool_),
             np.empty((W, C), dtype=np.bool_), np.empty((W, N, 2)), np.empty((W, G)),
@@ -1101,7 +1105,7 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs, work):
     number of vehicles whose state is no longer finite and the number of worlds whose search
     overflowed the slots (``st.over``; such a world skips the stages after the search). The
     arguments are those of :func:`.stages.run` (``work``: :func:`work_arrays`, at least
-    ``len(idx)`` rows)."""
+    ``min(len(idx), _CHUNKS)`` rows)."""
     hist, nb = st[7], st[8]
     ptr = ctl[5]
     H = hist.shape[1]
@@ -1114,8 +1118,8 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs, work):
     T = min(W, _CHUNKS)
     bad = n_over = 0
     for j in numba.prange(T):
-        bad_j, over_j = _worlds(np.int64(j * W // T), np.int64((j + 1) * W // T), idx, first,
-                                last, p, st, ctl, k, fc, dr, out_f, out_b, oc, obs, work)
+        bad_j, over_j = _worlds(np.int64(j * W // T), np.int64((j + 1) * W // T), j, idx,
+                                first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, obs, work)
         bad += bad_j
         n_over += over_j
     return p, bad, n_over
