@@ -57,17 +57,24 @@ TangentBug):
    its tangent, plus ``follow_gain·(s − c)/c`` of the unit vector toward it (held at the
    clearance), with the estimate kept on one side: a vehicle always on the left (the
    right-hand rule of the tangential rule, so vehicles meeting at a centre circle it the same
-   way), an obstacle on the side the go mode was turning to. Following ends (go again) when
-   the vehicle is ``leave`` [m] nearer the reference than where it started following and the
-   segment to the reference is free, when nothing is sensed, or when its time is spent:
-   ``follow_time`` [s] of following a static obstacle, or of following a vehicle, the two
-   spent in proportion (each control period takes ``dt`` of the kind the nearest estimate is
-   then). The default gives both kinds 15 s. A shorter time for vehicles (``(15, 2)``) ends
-   the loops a follower draws around a vehicle that moves on (``crossing`` N = 8 arrives in
-   99 % of 100 episodes instead of 85 %), but at density it sends vehicles back into the
-   crowd sooner and the composition of several neighbours fails more often (``goals``
-   N = 128, 50 episodes: reach 94.0 % instead of 95.6 %, 8 % of the episodes with a collision
-   instead of none; the liveness page of the docs).
+   way), an obstacle on the side the go mode was turning to. Following ends (go again):
+
+   - when the vehicle is ``leave`` [m] nearer the reference than where it started following
+     and the segment to the reference is free (the bug algorithm's leave test: a follower
+     does not leave a static obstacle where it would meet it again);
+   - with ``leave_vehicles=True`` (a setting for open scenes; off by default), when the
+     vehicle followed is the only estimate sensed and the segment is free: a vehicle moves
+     on, and the progress test only carries the follower around it and away from its goal
+     (the loops that make ``crossing`` N = 8 arrive in 84–90 % of 100 episodes; with it
+     100 %). At density it costs safety: leaving sooner sends vehicles back into the crowd,
+     where the composition of several neighbours fails more often (``goals`` N = 128:
+     31 % of the episodes with a violation against 16 %; the liveness page of the docs);
+   - when nothing is sensed;
+   - when its time is spent: ``follow_time`` [s] of following a static obstacle, or of
+     following a vehicle, the two spent in proportion (each control period takes ``dt`` of
+     the kind the nearest estimate is then). The default gives both kinds 15 s. A shorter
+     time for vehicles (``(15, 2)``) also ends those loops, at the same kind of cost at
+     density (the liveness page of the docs).
 
 Parameters of the detour rule (defaults for the paper's iRobot Create with R = 0.75 m; the
 clearances lie between the conflict radius h of each kind and R, :data:`DETOUR_DEFAULTS`):
@@ -83,6 +90,7 @@ parameter           default       unit   meaning
 ``leave``           0.2           m      progress on the reference before following ends
 ``follow_gain``     2.0           -      pull toward the clearance while following
 ``follow_time``     (15.0, 15.0)  s      longest following of (a static, a moving) estimate
+``leave_vehicles``  False         -      leave a lone followed vehicle once the way is free
 ==================  ============  =====  ================================================
 
 The other parameters (``tolerance``, ``control_dt``) are shared; ``hold``, ``gain``,
@@ -151,7 +159,7 @@ RESOLVE_DEFAULTS = {"window": 0.5, "hold": 2.0, "progress": 0.5, "tolerance": 0.
 
 DETOUR_DEFAULTS = {"window": 1.0, "progress": 0.25, "clearance": (0.62, 0.64), "bias": 0.2,
                    "hysteresis": 0.3, "leave": 0.2, "follow_gain": 2.0,
-                   "follow_time": (15.0, 15.0)}
+                   "follow_time": (15.0, 15.0), "leave_vehicles": False}
 """The detour rule's parameters and their defaults (module docstring; ``window`` and
 ``progress`` replace the tangential rule's defaults)."""
 
@@ -408,8 +416,8 @@ class ResolvingPolicy:
         rule: ``"tangent"`` (the tangential component at a stall), ``"detour"`` (module
             docstring) or ``"navigate"`` (the detour toward a carrot on the static map,
             :mod:`.navigate`; it needs :meth:`on_reset` after each reset) (:data:`RULES`).
-        clearance, bias, hysteresis, leave, follow_gain, follow_time: the detour rule's
-            parameters (:data:`DETOUR_DEFAULTS`), the navigation rule's too.
+        clearance, bias, hysteresis, leave, follow_gain, follow_time, leave_vehicles: the
+            detour rule's parameters (:data:`DETOUR_DEFAULTS`), the navigation rule's too.
         navigation: the navigation rule's own parameters, a dict of some of the keys of
             :data:`.navigate.NAVIGATE_DEFAULTS` (the others keep their defaults).
 
@@ -431,6 +439,7 @@ class ResolvingPolicy:
                  bias: float = 0.2, hysteresis: float = 0.3, leave: float = 0.2,
                  follow_gain: float = 2.0,
                  follow_time: tuple[float, float] = (15.0, 15.0),
+                 leave_vehicles: bool = False,
                  navigation: Mapping[str, Any] | None = None) -> None:
         from .tracking import TrackingAgent, check_action_type
 
@@ -460,6 +469,9 @@ class ResolvingPolicy:
         self.leave = _check("leave", leave, positive=False)
         self.follow_gain = _check("follow_gain", follow_gain, positive=False)
         self.follow_time = _pair("follow_time", follow_time, "s")
+        if not isinstance(leave_vehicles, (bool, np.bool_)):
+            raise ValueError(f"leave_vehicles must be True or False, got {leave_vehicles!r}")
+        self.leave_vehicles = bool(leave_vehicles)
         self.tolerance = _check("tolerance", tolerance, positive=False)
         self.gain = _check("gain", gain)
         self.control_dt = _check("control_dt", control_dt)
@@ -627,7 +639,10 @@ class ResolvingPolicy:
         per_period = dt * np.where(near[4], self.follow_time[0] / self.follow_time[1], 1.0)
         st["follow"][:] = np.where(following, st["follow"] + per_period, st["follow"])
         free = ~_blocked_to_reference(aim, slots)
-        done = following & (((L < st["start"] - self.leave) & free) | ~sensed
+        # A vehicle followed, the only estimate sensed: the way free is enough (it moves on).
+        alone = (free & near[4] & (slots[2].sum(axis=1) == 1) if self.leave_vehicles
+                 else np.zeros_like(free))
+        done = following & (((L < st["start"] - self.leave) & free) | alone | ~sensed
                             | (st["follow"] > self.follow_time[0]))
         st["mode"][:] = np.where(done, 0.0, st["mode"])
         following = st["mode"] == 1

@@ -174,12 +174,34 @@ def test_following_spends_the_time_of_the_kind_it_follows():
     assert back - first in (10, 11) and 1.0 in modes[1][back:]
 
 
+@pytest.mark.parametrize("leave_vehicles", [True, False])
+def test_following_a_lone_vehicle_ends_when_the_way_is_free(leave_vehicles):
+    """``leave_vehicles``: a row following a vehicle, the only estimate it senses, goes again
+    as soon as the segment to its reference is free, without the progress ``leave`` asks for;
+    with another estimate sensed the bug algorithm's test holds (as without the option)."""
+    def run(second):
+        policy = ResolvingPolicy(rule="detour", window=0.1, leave_vehicles=leave_vehicles)
+        blocked = _rows((-3.0, 0.0), [[0.62, 0.0, 1, 1], second]).astype(np.float32)
+        state = None
+        for _ in range(8):  # no progress (vel = 0): a stall, then following
+            _, state = policy.predict(blocked, state)
+        assert float(state["mode"][0]) == 1.0
+        aside = _rows((-3.0, 0.0), [[0.0, 0.7, 1, 1], second]).astype(np.float32)
+        _, state = policy.predict(aside, state)  # the vehicle moved aside: the way is free
+        return float(state["mode"][0])
+
+    assert run([0, 0, 0, 0]) == (0.0 if leave_vehicles else 1.0)
+    assert run([-1.0, -0.72, 1, 0]) == 1.0  # a disc behind, clear of the way: keep following
+    assert run([-1.0, -0.72, 1, 1]) == 1.0  # another vehicle: the same
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"rule": "bug"}, "rule"), ({"clearance": 0.6}, "clearance"),
     ({"clearance": (0.6, -1.0)}, "clearance"), ({"clearance": (0.6, float("nan"))}, "clearance"),
     ({"bias": -0.1}, "bias"), ({"follow_time": 0.0}, "follow_time"),
     ({"follow_time": (15.0, 0.0)}, r"follow_time\[1\]"),
-    ({"leave": float("inf")}, "leave"), ({"hysteresis": "x"}, "hysteresis")])
+    ({"leave": float("inf")}, "leave"), ({"hysteresis": "x"}, "hysteresis"),
+    ({"leave_vehicles": "yes"}, "leave_vehicles")])
 def test_bad_detour_parameters_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
         ResolvingPolicy(**{"rule": "detour", **kwargs})
