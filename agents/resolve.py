@@ -63,7 +63,9 @@ TangentBug):
      and the segment to the reference is free (the bug algorithm's leave test: a follower
      does not leave a static obstacle where it would meet it again);
    - with ``leave_vehicles=True`` (a setting for open scenes; off by default), when the
-     vehicle followed is the only estimate sensed and the segment is free: a vehicle moves
+     vehicle followed (an estimate of the moving kind: a vehicle or a scripted mover) is the
+     only estimate sensed and the segment is free (it needs two neighbour slots or more in
+     the observation to tell; one is refused): a vehicle moves
      on, and the progress test only carries the follower around it and away from its goal
      (the loops that make ``crossing`` N = 8 arrive in 84–90 % of 100 episodes; with it
      100 %). At density it costs safety: leaving sooner sends vehicles back into the crowd,
@@ -429,6 +431,7 @@ class ResolvingPolicy:
     n_neighbours: int | None
     agents: str | None
     team_size: int | None
+    leave_vehicles: bool = False  # (the default of a policy pickled before the option)
 
     def __init__(self, base: Policy | None = None, *, action_type: str = "acceleration",
                  params: VehicleParams | None = None,
@@ -609,6 +612,11 @@ class ResolvingPolicy:
         L = np.sqrt(err[:, 0] ** 2 + err[:, 1] ** 2)
         dt = self.control_dt
         slots = _slots(o, self.clearance)  # read once per call
+        if self.leave_vehicles and slots[2].shape[1] < 2:
+            raise ValueError(f"leave_vehicles=True needs at least 2 neighbour slots in the "
+                             f"observation (n_neighbours >= 2) to tell that the vehicle "
+                             f"followed is the only estimate sensed, got "
+                             f"{slots[2].shape[1]}")
         near = _nearest(slots)
         sensed = near[5]
         going = st["mode"] == 0  # a stall starts following; following, nothing accumulates

@@ -193,6 +193,10 @@ def test_following_a_lone_vehicle_ends_when_the_way_is_free(leave_vehicles):
     assert run([0, 0, 0, 0]) == (0.0 if leave_vehicles else 1.0)
     assert run([-1.0, -0.72, 1, 0]) == 1.0  # a disc behind, clear of the way: keep following
     assert run([-1.0, -0.72, 1, 1]) == 1.0  # another vehicle: the same
+    if leave_vehicles:  # one slot cannot tell that nothing else is sensed: refused
+        one = _rows((-3.0, 0.0), [0.62, 0.0, 1, 1]).astype(np.float32)
+        with pytest.raises(ValueError, match="leave_vehicles=True needs at least 2"):
+            ResolvingPolicy(rule="detour", leave_vehicles=True).predict(one)
 
 
 @pytest.mark.parametrize("kwargs, match", [
