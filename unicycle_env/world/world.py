@@ -703,11 +703,12 @@ class World:
     def __getstate__(self) -> dict[str, Any]:
         # A pickle or deep copy keeps which constants are read-only (numpy's pickles do not).
         state = dict(self.__dict__)
-        # (an attribute, or an item of a tuple attribute: index -1 the attribute itself)
+        # (an attribute, or an item of a tuple attribute, the constants' named tuple too:
+        # index -1 the attribute itself)
         state["_read_only"] = tuple(
             (name, j) for name, v in state.items()
             for j, x in ([(-1, v)] if isinstance(v, np.ndarray) else
-                         enumerate(v) if isinstance(v, tuple) and name != "consts" else ())
+                         enumerate(v) if isinstance(v, tuple) else ())
             if isinstance(x, np.ndarray) and not x.flags.writeable)
         state["_filter_consts"] = None  # made again at the first hook call, of the copy's own
         del state["_work"]  # scratch: made again for the copy (a pickle holds no garbage)
@@ -722,9 +723,8 @@ class World:
             else:  # (a tuple attribute's read-only item: the kernels' signature keeps it)
                 v = list(state[name])
                 v[j] = _ro(v[j])
-                state[name] = tuple(v)
-        state["consts"] = type(state["consts"])(*(
-            _ro(v) if isinstance(v, np.ndarray) else v for v in state["consts"]))
+                old = state[name]
+                state[name] = type(old)(*v) if hasattr(old, "_fields") else tuple(v)
         self.__dict__.update(state)
         self.__dict__["_work"] = self._work_arrays()
 
