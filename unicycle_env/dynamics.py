@@ -30,9 +30,13 @@ __all__ = [
     "force_torque",
     "force_torque_terms",
     "front_terms",
+    "front_cs_terms",
     "front_velocity_terms",
+    "front_velocity_cs_terms",
     "linearising_terms",
+    "linearising_cs_terms",
     "linearised_terms",
+    "linearised_cs_terms",
     "front_point",
     "front_velocity",
     "linearising_input",
@@ -185,16 +189,35 @@ def front_point(state: np.ndarray, L: float | np.ndarray) -> np.ndarray:
     return out
 
 
+def front_cs_terms(x: float | np.ndarray, y: float | np.ndarray, c: float | np.ndarray,
+                   s: float | np.ndarray, L: float | np.ndarray,
+                   ) -> tuple[float | np.ndarray, float | np.ndarray]:
+    """(4) elementwise from the heading's cosine ``c`` and sine ``s``: the front point
+    ``(z_1, z_2)`` [m] (the one copy; the compiled stages compute ``cos φ, sin φ`` once a
+    vehicle and state)."""
+    return x + L * c, y + L * s
+
+
 def front_terms(x: float | np.ndarray, y: float | np.ndarray, phi: float | np.ndarray,
                 L: float | np.ndarray) -> tuple[float | np.ndarray, float | np.ndarray]:
-    """(4) elementwise: the front point ``(z_1, z_2)`` [m] (the one copy)."""
-    return x + L * np.cos(phi), y + L * np.sin(phi)
+    """(4) elementwise: the front point ``(z_1, z_2)`` [m] of heading φ [rad]
+    (:func:`front_cs_terms`)."""
+    return front_cs_terms(x, y, np.cos(phi), np.sin(phi), L)
 
 
 def front_velocity_terms(phi: float | np.ndarray, v: float | np.ndarray, omega: float | np.ndarray,
                          L: float | np.ndarray) -> tuple[float | np.ndarray, float | np.ndarray]:
-    """Elementwise ``ż = (v cos φ − Lω sin φ, v sin φ + Lω cos φ)`` [m/s] (the one copy)."""
-    c, s = np.cos(phi), np.sin(phi)
+    """Elementwise ``ż = (v cos φ − Lω sin φ, v sin φ + Lω cos φ)`` [m/s]
+    (:func:`front_velocity_cs_terms`)."""
+    return front_velocity_cs_terms(np.cos(phi), np.sin(phi), v, omega, L)
+
+
+def front_velocity_cs_terms(c: float | np.ndarray, s: float | np.ndarray,
+                            v: float | np.ndarray, omega: float | np.ndarray,
+                            L: float | np.ndarray,
+                            ) -> tuple[float | np.ndarray, float | np.ndarray]:
+    """Elementwise ``ż = (v c − Lω s, v s + Lω c)`` [m/s], ``c, s = cos φ, sin φ``
+    (the one copy)."""
     return v * c - L * omega * s, v * s + L * omega * c
 
 
@@ -221,8 +244,15 @@ def linearising_input(state: np.ndarray, u: np.ndarray,
 def linearising_terms(phi: float | np.ndarray, v: float | np.ndarray, omega: float | np.ndarray,
                       u1: float | np.ndarray, u2: float | np.ndarray, L: float | np.ndarray,
                       ) -> tuple[float | np.ndarray, float | np.ndarray]:
-    """(5) elementwise: ``(f, τ)`` from u (the one copy)."""
-    c, s = np.cos(phi), np.sin(phi)
+    """(5) elementwise: ``(f, τ)`` from u (:func:`linearising_cs_terms`)."""
+    return linearising_cs_terms(np.cos(phi), np.sin(phi), v, omega, u1, u2, L)
+
+
+def linearising_cs_terms(c: float | np.ndarray, s: float | np.ndarray, v: float | np.ndarray,
+                         omega: float | np.ndarray, u1: float | np.ndarray,
+                         u2: float | np.ndarray, L: float | np.ndarray,
+                         ) -> tuple[float | np.ndarray, float | np.ndarray]:
+    """(5) elementwise from ``c, s = cos φ, sin φ``: ``(f, τ)`` from u (the one copy)."""
     f = u1 * c + u2 * s + L * omega * omega
     tau = (-u1 * s + u2 * c - v * omega) / L
     return f, tau
@@ -231,8 +261,16 @@ def linearising_terms(phi: float | np.ndarray, v: float | np.ndarray, omega: flo
 def linearised_terms(phi: float | np.ndarray, v: float | np.ndarray, omega: float | np.ndarray,
                      f: float | np.ndarray, tau: float | np.ndarray, L: float | np.ndarray,
                      ) -> tuple[float | np.ndarray, float | np.ndarray]:
-    """Inverse of (5) elementwise: u from ``(f, τ)`` (the one copy)."""
-    c, s = np.cos(phi), np.sin(phi)
+    """Inverse of (5) elementwise: u from ``(f, τ)`` (:func:`linearised_cs_terms`)."""
+    return linearised_cs_terms(np.cos(phi), np.sin(phi), v, omega, f, tau, L)
+
+
+def linearised_cs_terms(c: float | np.ndarray, s: float | np.ndarray, v: float | np.ndarray,
+                        omega: float | np.ndarray, f: float | np.ndarray,
+                        tau: float | np.ndarray, L: float | np.ndarray,
+                        ) -> tuple[float | np.ndarray, float | np.ndarray]:
+    """Inverse of (5) elementwise from ``c, s = cos φ, sin φ``: u from ``(f, τ)`` (the one
+    copy)."""
     a = f - L * omega * omega
     b = L * tau + v * omega
     return a * c - b * s, a * s + b * c

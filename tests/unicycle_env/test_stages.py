@@ -615,3 +615,21 @@ def test_what_the_compiled_stages_trust_cannot_be_changed_from_outside():
             with pytest.raises(AttributeError, match="runs a .* compiled"):
                 cls.filter = lambda self, inputs: inputs.u_nominal
         Mine.name = "mine"  # the registered name stays settable
+
+
+@pytest.mark.skipif(not _accel.available(), reason="needs numba")
+def test_borrowed_views_are_the_same_memory_and_keep_the_other_items():
+    import numba
+
+    @numba.njit
+    def write(t):
+        a, k, (b, x) = _accel._borrowed(t)
+        a[1] = 7.5
+        b[0] = True
+        v = a[1:]  # a view of a borrowed view
+        v[1] = -2.0
+        return k + x, a.shape[0], b.sum()
+
+    a, b = np.zeros(3), np.zeros(2, dtype=np.bool_)
+    assert write((a, 3, (b, 0.5))) == (3.5, 3, 1)
+    assert a.tolist() == [0.0, 7.5, -2.0] and b.tolist() == [True, False]

@@ -40,10 +40,10 @@ from unicycle_env.safety.qp2 import TOL, line_circle_terms, line_line_terms, thr
 from ..actions import disc_scale, disc_to_square_terms, square_to_disc_terms
 from ..dynamics import (
     force_torque_terms,
-    front_terms,
-    front_velocity_terms,
-    linearised_terms,
-    linearising_terms,
+    front_cs_terms,
+    front_velocity_cs_terms,
+    linearised_cs_terms,
+    linearising_cs_terms,
     rhs_terms,
     wheel_terms,
 )
@@ -468,8 +468,10 @@ def _cbf_one(ux, uy, rel, vx, vy, sensed, R, D, eps, gamma, robust, mu, k, eta, 
 
 
 _rewards = _inner(reward_terms)
-_front, _lin, _lin_inv = _inner(front_terms), _inner(linearising_terms), _inner(linearised_terms)
-_fvel, _wheel, _ft = _inner(front_velocity_terms), _inner(wheel_terms), _inner(force_torque_terms)
+# (the heading's cosine and sine come from the world's row of them: see _headings)
+_front, _lin = _inner(front_cs_terms), _inner(linearising_cs_terms)
+_lin_inv, _fvel = _inner(linearised_cs_terms), _inner(front_velocity_cs_terms)
+_wheel, _ft = _inner(wheel_terms), _inner(force_torque_terms)
 _s2d, _d2s = _inner(square_to_disc_terms), _inner(disc_to_square_terms)
 _liss, _gsat, _law10 = _inner(lissajous_terms), _inner(g_saturated_terms), _inner(law10_terms)
 _dnoise, _cnoise = _inner(disc_noise_terms), _inner(clip_norm_terms)
@@ -485,25 +487,35 @@ def _clip1(a):
 
 
 @_inner
-def _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L):
+def _nominal(x, c, s, a1, a2, tq, mu, M, rho, m, J, l, k, L):
     """u^o of an action: accelerations radially onto the disc, torques ``a·M`` through the
-    inverses of (2) and (5) (:func:`.stages.nominal_inputs`)."""
+    inverses of (2) and (5) (:func:`.stages.nominal_inputs`; ``c, s``: cos φ, sin φ)."""
     if tq:
         f, tau = _ft(x[3], x[4], a1 * M, a2 * M, rho, m, J, l, k)
-        return _lin_inv(x[2], x[3], x[4], f, tau, L)
+        return _lin_inv(c, s, x[3], x[4], f, tau, L)
     d1, d2 = _s2d(a1, a2)
     return mu * d1, mu * d2
 
 
 # --- the stages of one world ----------------------------------------------------------------
+@_inner
+def _headings(b, state, trig):
+    """``trig[i] = (cos φ_i, sin φ_i)`` of world ``b``'s vehicles [-]: computed once a state, for
+    every stage that needs (4), ż or (5) (the same numbers as ``np.cos``/``np.sin`` of φ there)."""
+    for i in range(state.shape[1]):
+        phi = state[b, i, 2]
+        trig[i, 0], trig[i, 1] = np.cos(phi), np.sin(phi)
+
+
 @_stage
 def _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, moving, gh,
              gR, covered, conflict, coop, assumed, eta, hist, ptr, on, any_on, rule, out_f,
-             out_b, own):
+             out_b, own, trig):
     """Stage 0 of world ``b``: the action (clipped; law (10) for the scripted vehicles), u^o,
     u^o on the disc as the filter's default output, z, ż, the nearest estimate, the period
     outside the certificate (:func:`.stages.uncertified_periods`); the filter's outputs
-    cleared. ``own``: N flags of scratch (the period's own flags, before a cooperative pair's)."""
+    cleared. ``own``: N flags of scratch (the period's own flags, before a cooperative pair's);
+    ``trig``: the headings' cosines and sines (:func:`_headings`)."""
     N, C = est.shape[1], est.shape[2]
     on_row = on[b % on.shape[0]]
     n_diag = out_f.shape[2] - F_DIAG
@@ -512,7 +524,8 @@ def _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, 
                               vp[i, VP_TORQUE], vp[i, VP_K])
         L, mu, G, kap = vp[i, VP_L], vp[i, VP_MU], vp[i, VP_G], vp[i, VP_KAPPA]
         x = state[b, i]
-        zx, zy = _front(x[0], x[1], x[2], L)
+        c_, s_ = trig[i, 0], trig[i, 1]
+        zx, zy = _front(x[0], x[1], c_, s_, L)
         a1, a2 = _clip1(action[b, i, 0]), _clip1(action[b, i, 1])
         if background[i]:
             zd1, vd1, ad1 = _liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0], ref[b, i, 2, 0],
@@ -524,14 +537,14 @@ def _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, 
             f = _scale(np.sqrt(u1 * u1 + u2 * u2), mu)
             a1, a2 = _d2s((u1 * f) / mu, (u2 * f) / mu)
             a1, a2 = _clip1(a1), _clip1(a2)
-        un1, un2 = _nominal(x, a1, a2, torque[i], mu, M, rho, m, J, l, k, L)
+        un1, un2 = _nominal(x, c_, s_, a1, a2, torque[i], mu, M, rho, m, J, l, k, L)
         f = _scale(np.sqrt(un1 * un1 + un2 * un2), mu)
         row = out_f[b, i]
         row[F_ACT], row[F_ACT + 1] = a1, a2
         row[F_UNOM], row[F_UNOM + 1] = un1, un2
         row[F_UFILT], row[F_UFILT + 1] = un1 * f, un2 * f
         row[F_Z], row[F_Z + 1] = zx, zy
-        row[F_ZDOT], row[F_ZDOT + 1] = _fvel(x[2], x[3], x[4], L)
+        row[F_ZDOT], row[F_ZDOT + 1] = _fvel(c_, s_, x[3], x[4], L)
         nearest = np.inf
         n_in, n_reach, critical, bare = 0, 0, False, False
         for s in range(C):
@@ -636,11 +649,12 @@ def _filter(b, nb, est, sensed, on, vp, gr, gR, gh, gK, rule, diam, eta, moving,
 
 @_stage
 def _actuate(b, state, t, tick, obst, mover, hist, torque, on, any_on, vp, dt, substeps, p,
-             out_f, out_b):
+             out_f, out_b, trig):
     """Stage 2 of world ``b``: the filtered input back to an action where the filter acted (a
     torque action beyond the disc is bounded even where it did not), the wheel torques,
     saturation, RK4 of (1) under the torque hold, the time, the centres into the history slot
-    ``p``. Returns the number of vehicles whose state is no longer finite."""
+    ``p``; ``trig`` (:func:`_headings`) of the state before the step, then of the state after
+    it. Returns the number of vehicles whose state is no longer finite."""
     N = state.shape[1]
     h_ = dt / substeps
     on_row = on[b % on.shape[0]]
@@ -663,7 +677,7 @@ def _actuate(b, state, t, tick, obst, mover, hist, torque, on, any_on, vp, dt, s
             if active:
                 us1, us2 = row[F_UFILT], row[F_UFILT + 1]
                 if tq:
-                    f4, tau4 = _lin(x[2], x[3], x[4], us1, us2, L)
+                    f4, tau4 = _lin(trig[i, 0], trig[i, 1], x[3], x[4], us1, us2, L)
                     rq1, rq2 = _wheel(x[3], x[4], f4, tau4, rho, m, J, l, k)
                     a1, a2 = rq1 / M, rq2 / M
                 else:
@@ -671,13 +685,13 @@ def _actuate(b, state, t, tick, obst, mover, hist, torque, on, any_on, vp, dt, s
                 a1, a2 = _clip1(a1), _clip1(a2)
         out_b[b, i, B_ACTIVE] = active
         row[F_ACT], row[F_ACT + 1] = a1, a2
-        u1, u2 = _nominal(x, a1, a2, tq, mu, M, rho, m, J, l, k, L)
+        u1, u2 = _nominal(x, trig[i, 0], trig[i, 1], a1, a2, tq, mu, M, rho, m, J, l, k, L)
         row[F_U], row[F_U + 1] = u1, u2
         row[F_INTERV] = _interv(u1 - un1, u2 - un2)
         if tq:
             tl, tr = a1 * M, a2 * M
         else:
-            f5, tau5 = _lin(x[2], x[3], x[4], u1, u2, L)
+            f5, tau5 = _lin(trig[i, 0], trig[i, 1], x[3], x[4], u1, u2, L)
             tl, tr = _wheel(x[3], x[4], f5, tau5, rho, m, J, l, k)
         if active and tq:  # the filter's request, which clipping the action hides
             row[F_REQ], row[F_REQ + 1] = rq1, rq2
@@ -697,6 +711,7 @@ def _actuate(b, state, t, tick, obst, mover, hist, torque, on, any_on, vp, dt, s
         if not (np.isfinite(s0) and np.isfinite(s1) and np.isfinite(s2) and np.isfinite(s3)
                 and np.isfinite(s4)):
             bad += 1
+    _headings(b, state, trig)
     t[b] = t[b] + dt
     tick[b] = tick[b] + 1
     Mo = obst.shape[1]
@@ -764,7 +779,7 @@ def _grid_cells_max(E: int) -> int:
 @_stage
 def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, lag_rep, gr,
             diam, moving, reach_c, grid, p, out_f, out_b, zf, shift, gate, cand, cstart, citems,
-            cfill):
+            cfill, trig):
     """Stage 3 of world ``b`` (:func:`.stages._search`): the grid of the present centres, then
     per vehicle the rings of cells around its front point until every entity that can matter
     was seen; the new sensed sets (entity order) into ``nxt``, the measurements into the
@@ -776,7 +791,7 @@ def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, la
     hix = hiy = -np.inf
     for i in range(N):
         x = state[b, i]
-        zx, zy = _front(x[0], x[1], x[2], vp[i, VP_L])
+        zx, zy = _front(x[0], x[1], trig[i, 0], trig[i, 1], vp[i, VP_L])
         zf[i, 0], zf[i, 1] = zx, zy
         lox, loy, hix, hiy = min(lox, zx), min(loy, zy), max(hix, zx), max(hiy, zy)
     # a world of at most GRID_MIN_ENTITIES entities is one cell: every entity is seen at
@@ -882,7 +897,7 @@ def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, la
 @_inner
 def _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp, sens, lag_lo,
            lag_frac, max_drops, weights, arena, draws_u, draws_turn, draws_g, draws_drop,
-           counter, p, rewards, out_f, out_b, old_id, old_est, old_drops):
+           counter, p, rewards, out_f, out_b, old_id, old_est, old_drops, trig):
     """Stage 4 of world ``b`` (row ``q`` of given draws): each new slot's estimate (the delayed
     centre, the noise of the draws — counter-based with ``counter`` —, quantisation, dropouts
     against the held track of the same entity), then the tracking error, rewards (with
@@ -951,7 +966,7 @@ def _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp
                 est[b, i, s, 0], est[b, i, s, 1] = old_est[j, 0], old_est[j, 1]
                 drops[b, i, s] = od if held else od + 1
         x = state[b, i]
-        zx, zy = _front(x[0], x[1], x[2], L)
+        zx, zy = _front(x[0], x[1], trig[i, 0], trig[i, 1], L)
         zd1, _, _ = _liss(t[b], ref[b, i, 0, 0], ref[b, i, 1, 0], ref[b, i, 2, 0],
                           ref[b, i, 3, 0])
         zd2, _, _ = _liss(t[b], ref[b, i, 0, 1], ref[b, i, 1, 1], ref[b, i, 2, 1],
@@ -974,13 +989,14 @@ def _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp
 
 
 @_stage
-def _observe(b, state, t, ref, nb, est, sensed, oconsts, omoving, K, obs, taken, dist):
+def _observe(b, state, t, ref, nb, est, sensed, oconsts, omoving, K, obs, taken, dist, trig):
     """Stage 5 of world ``b``: the observation rows (:mod:`.observations`)."""
     N, C = est.shape[1], est.shape[2]
     for i in range(N):
         x = state[b, i]
         L = oconsts[i, 4]
-        zx, zy = _front(x[0], x[1], x[2], L)
+        c_, s_ = trig[i, 0], trig[i, 1]
+        zx, zy = _front(x[0], x[1], c_, s_, L)
         row = obs[b, i]
         for ax in range(2):
             z_, v_, a_ = _liss(t[b], ref[b, i, 0, ax], ref[b, i, 1, ax], ref[b, i, 2, ax],
@@ -988,8 +1004,8 @@ def _observe(b, state, t, ref, nb, est, sensed, oconsts, omoving, K, obs, taken,
             row[O_ERR + ax] = (zx if ax == 0 else zy) - z_
             row[O_REF_V + ax] = v_
             row[O_REF_A + ax] = a_
-        row[O_VEL], row[O_VEL + 1] = _fvel(x[2], x[3], x[4], L)
-        row[O_COS], row[O_SIN] = np.cos(x[2]), np.sin(x[2])
+        row[O_VEL], row[O_VEL + 1] = _fvel(c_, s_, x[3], x[4], L)
+        row[O_COS], row[O_SIN] = c_, s_
         row[O_V], row[O_OMEGA] = x[3], x[4]
         for c in range(4):  # k, mu_bar, G, kappa
             row[O_K + c] = oconsts[i, c]
@@ -1041,14 +1057,17 @@ def _worlds(lo, hi, w, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc
     draws_u, draws_turn, draws_g, draws_drop, counter = dr
     oconsts, omoving, K = oc
     (rel_all, val_all, dist_all, slot_all, q_all, qm_all, taken_all, zf_all, shift_all,
-     gate_all, cand_all, oid_all, oest_all, odr_all, cs_all, ci_all, cf_all, own_all) = scratch
+     gate_all, cand_all, oid_all, oest_all, odr_all, cs_all, ci_all, cf_all, own_all,
+     trig_all) = scratch
     bad = n_over = 0
     for q in range(lo, hi):
         b = idx[q]
+        trig = trig_all[w]
+        _headings(b, state, trig)  # (the actuation makes them again for the new state)
         if first <= 0 <= last:
             _command(b, state, t, ref, est, sensed, action, torque, background, vp, nb, moving,
                      gh, gR, covered, conflict, coop, assumed, eta, hist, ptr, on, any_on, rule,
-                     out_f, out_b, own_all[w])
+                     out_f, out_b, own_all[w], trig)
         if first <= 1 <= last and any_on:
             _filter(b, nb, est, sensed, on, vp, gr, gR, gh, gK, rule, diam, eta, moving,
                     cooperative, fc, out_f, out_b, rel_all[w], val_all[w], slot_all[w],
@@ -1056,14 +1075,14 @@ def _worlds(lo, hi, w, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc
         bad_b = 0
         if first <= 2 <= last:
             bad_b = _actuate(b, state, t, tick, obst, mover, hist, torque, on, any_on, vp, dt,
-                             substeps, p, out_f, out_b)
+                             substeps, p, out_f, out_b, trig)
         bad += bad_b
         if bad_b:  # the world raises FloatingPointError: nothing is sensed from it
             continue
         if first <= 3 <= last:
             _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, lag_rep,
                     gr, diam, moving, reach, search, p, out_f, out_b, zf_all[w], shift_all[w],
-                    gate_all[w], cand_all[w], cs_all[w], ci_all[w], cf_all[w])
+                    gate_all[w], cand_all[w], cs_all[w], ci_all[w], cf_all[w], trig)
             if over[b] > 0:  # the world grows the slots and runs the rest again
                 n_over += 1
                 continue
@@ -1071,10 +1090,10 @@ def _worlds(lo, hi, w, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc
             _sense(q, b, state, t, tick, key, ref, hist, nb, est, drops, sensed, nxt, vp, sens,
                    lag_lo, lag_frac, max_drops, weights, arena, draws_u, draws_turn, draws_g,
                    draws_drop, counter, p, rewards, out_f, out_b, oid_all[w], oest_all[w],
-                   odr_all[w])
+                   odr_all[w], trig)
         if first <= 5 <= last:
             _observe(b, state, t, ref, nb, est, sensed, oconsts, omoving, K, obs, taken_all[w],
-                     dist_all[w])
+                     dist_all[w], trig)
     return bad, n_over
 
 
@@ -1085,9 +1104,9 @@ def work_arrays(n_worlds: int, N: int, C: int, E: int, G: int) -> tuple[np.ndarr
     of one vehicle's slots, its values (17), the slots' constants, the CBF-QP's constraints and
     its solver's scratch, the observation's selection, the search's front points, shifts,
     radii, set and cell lists, the sense stage's copy of a vehicle's old slots, the command
-    stage's own flags. A world allocates them once (and again when its slots grow): a step
-    allocates nothing inside the kernel, so its memory is not handed back to the system and
-    faulted in again at every step."""
+    stage's own flags, the headings' cosines and sines. A world allocates them once (and again
+    when its slots grow): a step allocates nothing inside the kernel, so its memory is not
+    handed back to the system and faulted in again at every step."""
     W, cells = max(min(int(n_worlds), _CHUNKS), 1), _grid_cells_max(E)
     return (np.empty((W, C, 2)), np.empty((W, C)), np.empty((W, C)), np.empty((W, 8, C)),
             np.empty((W, 4, C)), np.empty((W, C), dtype=np.bool_),
@@ -1096,7 +1115,45 @@ def work_arrays(n_worlds: int, N: int, C: int, E: int, G: int) -> tuple[np.ndarr
             np.empty((W, C), dtype=np.int64), np.empty((W, C, 2)),
             np.empty((W, C), dtype=np.int64), np.empty((W, cells + 1), dtype=np.int64),
             np.empty((W, max(E, 1)), dtype=np.int64), np.empty((W, cells), dtype=np.int64),
-            np.empty((W, N), dtype=np.bool_))
+            np.empty((W, N), dtype=np.bool_), np.empty((W, N, 2)))
+
+
+def _borrowed_terms(x: Any) -> Any:
+    """``x`` (an array, or a tuple of arrays and numbers, nested) as it is: what
+    :func:`_borrowed` is without numba."""
+    return x
+
+
+_borrowed: Callable[[Any], Any]
+if numba is None:  # pragma: no cover - the numpy backend only
+    _borrowed = _borrowed_terms
+else:
+    from numba.core import cgutils as _cgutils
+    from numba.core import types as _types
+    from numba.extending import intrinsic as _intrinsic
+
+    def _borrow_value(context: Any, builder: Any, ty: Any, value: Any) -> Any:
+        if isinstance(ty, _types.Array):
+            a = _cgutils.create_struct_proxy(ty)(context, builder, value=value)
+            a.meminfo = _cgutils.get_null_value(a.meminfo.type)
+            a.parent = _cgutils.get_null_value(a.parent.type)
+            return a._getvalue()
+        if isinstance(ty, _types.BaseTuple):
+            items = [_borrow_value(context, builder, t, builder.extract_value(value, j))
+                     for j, t in enumerate(cast(Any, ty))]
+            return context.make_tuple(builder, ty, items)
+        return value
+
+    @_intrinsic
+    def _borrowed(typingctx: Any, x: Any) -> Any:
+        """``x`` (an array, or a tuple of arrays and numbers, nested) with every array a
+        borrowed view of the same memory: no NRT meminfo, so that the stages' views and calls
+        of it make no reference-count operations (an atomic instruction each, several hundred
+        a call: most of a small world's step). The caller keeps the arrays alive: the kernel's
+        arguments, held by the Python caller until the call returns."""
+        def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+            return _borrow_value(context, builder, sig.args[0], args[0])
+        return x(x), codegen
 
 
 def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs, work):
@@ -1106,6 +1163,10 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs, work):
     overflowed the slots (``st.over``; such a world skips the stages after the search). The
     arguments are those of :func:`.stages.run` (``work``: :func:`work_arrays`, at least
     ``min(len(idx), _CHUNKS)`` rows)."""
+    idx, st, ctl, c, fc, dr = (_borrowed(idx), _borrowed(st), _borrowed(ctl), _borrowed(c),
+                               _borrowed(fc), _borrowed(dr))
+    out_f, out_b, oc, obs, work = (_borrowed(out_f), _borrowed(out_b), _borrowed(oc),
+                                   _borrowed(obs), _borrowed(work))
     hist, nb = st[7], st[8]
     ptr = ctl[5]
     H = hist.shape[1]
