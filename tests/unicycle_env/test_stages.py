@@ -617,19 +617,11 @@ def test_what_the_compiled_stages_trust_cannot_be_changed_from_outside():
         Mine.name = "mine"  # the registered name stays settable
 
 
-@pytest.mark.skipif(not _accel.available(), reason="needs numba")
-def test_borrowed_views_are_the_same_memory_and_keep_the_other_items():
-    import numba
 
-    @numba.njit
-    def write(t):
-        a, k, (b, x) = _accel._borrowed(t)
-        a[1] = 7.5
-        b[0] = True
-        v = a[1:]  # a view of a borrowed view
-        v[1] = -2.0
-        return k + x, a.shape[0], b.sum()
-
-    a, b = np.zeros(3), np.zeros(2, dtype=np.bool_)
-    assert write((a, 3, (b, 0.5))) == (3.5, 3, 1)
-    assert a.tolist() == [0.0, 7.5, -2.0] and b.tolist() == [True, False]
+@pytest.mark.parametrize("n", [0, 1, 2, 5, 16, 17, 40, 257])
+def test_the_kernels_sort_orders_like_numpy(n):
+    rng = np.random.default_rng(n)
+    a = rng.permutation(3 * n + 5)[: n + 3].astype(np.int64)  # distinct, some left beyond n
+    want = np.concatenate([np.sort(a[:n]), a[n:]])
+    _accel._sort_ints(a, n)
+    assert a.tolist() == want.tolist()

@@ -183,21 +183,23 @@ def _cache_index(dispatcher: Any) -> Any:
 
 
 def _entry(fn: Callable[..., Any], parallel: bool = False,
-           calls: dict[str, Any] | None = None) -> Any:
+           calls: dict[str, Any] | None = None, nrt: bool = True) -> Any:
     """A kernel called from Python, cached on disk under :data:`SOURCE_STAMP`. The parallel
     variant of a function is a copy under another name (``<name>_parallel``): numba's cache key
     does not hold the compile options, so the two would otherwise share one entry. ``calls``:
     module globals that this kernel resolves to other functions (its copy of ``fn`` sees them
-    instead)."""
+    instead); ``nrt=False``: compiled without numba's runtime (no reference counts, cheaper
+    unboxing of the arguments; the kernel must allocate nothing)."""
     if numba is None:
         return fn
+    runtime: dict[str, Any] = {"_nrt": nrt}  # (numba's own option, not in its stubs)
     if parallel or calls:
         fn = types.FunctionType(fn.__code__, {**fn.__globals__, **(calls or {})},
                                 fn.__name__ + ("_parallel" if parallel else ""),
                                 fn.__defaults__, fn.__closure__)
         fn.__qualname__ += "_parallel" if parallel else ""
     try:
-        d = numba.njit(cache=True, parallel=parallel, error_model="numpy")(fn)
+        d = numba.njit(cache=True, parallel=parallel, error_model="numpy", **runtime)(fn)
     except RuntimeError:  # no writable cache folder (numba: "no locator available")
         global _UNCACHED
         if not _UNCACHED:
@@ -205,7 +207,7 @@ def _entry(fn: Callable[..., Any], parallel: bool = False,
             warnings.warn("numba finds no writable cache folder: the kernels are compiled in "
                           "every process (tens of seconds at its first step); set "
                           "NUMBA_CACHE_DIR to a writable folder", RuntimeWarning, stacklevel=2)
-        return numba.njit(parallel=parallel, error_model="numpy")(fn)
+        return numba.njit(parallel=parallel, error_model="numpy", **runtime)(fn)
     index = _cache_index(d)
     if index is not None and hasattr(index, "_source_stamp"):
         index._source_stamp = SOURCE_STAMP
@@ -486,7 +488,7 @@ def _clip1(a):
     return min(max(a, -1.0), 1.0)
 
 
-@_inner
+@_stage
 def _nominal(x, c, s, a1, a2, tq, mu, M, rho, m, J, l, k, L):
     """u^o of an action: accelerations radially onto the disc, torques ``a·M`` through the
     inverses of (2) and (5) (:func:`.stages.nominal_inputs`; ``c, s``: cos φ, sin φ)."""
@@ -498,7 +500,7 @@ def _nominal(x, c, s, a1, a2, tq, mu, M, rho, m, J, l, k, L):
 
 
 # --- the stages of one world ----------------------------------------------------------------
-@_inner
+@_stage
 def _headings(b, state, trig):
     """``trig[i] = (cos φ_i, sin φ_i)`` of world ``b``'s vehicles [-]: computed once a state, for
     every stage that needs (4), ż or (5) (the same numbers as ``np.cos``/``np.sin`` of φ there)."""
@@ -727,7 +729,7 @@ def _actuate(b, state, t, tick, obst, mover, hist, torque, on, any_on, vp, dt, s
     return bad
 
 
-@_inner
+@_stage
 def _visit(b, i, c, cstart, citems, hist, p, lo, hi, fr, zx, zy, x0, y0, Ri, di, gr_i0,
            gr_i1, diam, moving, cand, n, dmin, margin, cost, contact):
     """The entities of grid cell ``c`` against vehicle i (the search stage's inner loop)."""
@@ -755,6 +757,41 @@ def _visit(b, i, c, cstart, citems, hist, p, lo, hi, fr, zx, zy, x0, y0, Ri, di,
             cand[n] = e
             n += 1
     return n, dmin, margin, cost, contact
+
+
+@_inner
+def _sort_ints(a, n):
+    """``a[:n]`` sorted in place (distinct ints: any sort gives the same order): insertion sort
+    for a few, heapsort beyond; allocates nothing (the kernels run without numba's runtime)."""
+    if n <= 16:
+        for j in range(1, n):
+            v = a[j]
+            k = j - 1
+            while k >= 0 and a[k] > v:
+                a[k + 1] = a[k]
+                k -= 1
+            a[k + 1] = v
+        return
+    for start in range(n // 2 - 1, -1, -1):  # heapify, then pop the largest to the end
+        _sift(a, start, n)
+    for end in range(n - 1, 0, -1):
+        a[0], a[end] = a[end], a[0]
+        _sift(a, 0, end)
+
+
+@_inner
+def _sift(a, root, n):
+    """Sift ``a[root]`` down the max-heap ``a[:n]`` (:func:`_sort_ints`)."""
+    while True:
+        child = 2 * root + 1
+        if child >= n:
+            return
+        if child + 1 < n and a[child + 1] > a[child]:
+            child += 1
+        if a[root] >= a[child]:
+            return
+        a[root], a[child] = a[child], a[root]
+        root = child
 
 
 @_inner
@@ -881,7 +918,7 @@ def _search(b, state, hist, nxt, over, vp, sens, lag_lo, lag_frac, lag_group, la
                 break
             k += 1
         if ncell > 1:  # the set in entity order (one cell lists the entities in order)
-            cand[:n].sort()
+            _sort_ints(cand, n)
         if n > C:
             over[b] = max(over[b], n)
         else:
@@ -1058,7 +1095,7 @@ def _worlds(lo, hi, w, idx, first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc
     oconsts, omoving, K = oc
     (rel_all, val_all, dist_all, slot_all, q_all, qm_all, taken_all, zf_all, shift_all,
      gate_all, cand_all, oid_all, oest_all, odr_all, cs_all, ci_all, cf_all, own_all,
-     trig_all) = scratch
+     trig_all, _) = scratch
     bad = n_over = 0
     for q in range(lo, hi):
         b = idx[q]
@@ -1104,9 +1141,10 @@ def work_arrays(n_worlds: int, N: int, C: int, E: int, G: int) -> tuple[np.ndarr
     of one vehicle's slots, its values (17), the slots' constants, the CBF-QP's constraints and
     its solver's scratch, the observation's selection, the search's front points, shifts,
     radii, set and cell lists, the sense stage's copy of a vehicle's old slots, the command
-    stage's own flags, the headings' cosines and sines. A world allocates them once (and again
-    when its slots grow): a step allocates nothing inside the kernel, so its memory is not
-    handed back to the system and faulted in again at every step."""
+    stage's own flags, the headings' cosines and sines, each chunk's counts. A world allocates
+    them once (and again when its slots grow): a step allocates nothing inside the kernel (it
+    is compiled without numba's runtime), so its memory is not handed back to the system and
+    faulted in again at every step."""
     W, cells = max(min(int(n_worlds), _CHUNKS), 1), _grid_cells_max(E)
     return (np.empty((W, C, 2)), np.empty((W, C)), np.empty((W, C)), np.empty((W, 8, C)),
             np.empty((W, 4, C)), np.empty((W, C), dtype=np.bool_),
@@ -1115,45 +1153,8 @@ def work_arrays(n_worlds: int, N: int, C: int, E: int, G: int) -> tuple[np.ndarr
             np.empty((W, C), dtype=np.int64), np.empty((W, C, 2)),
             np.empty((W, C), dtype=np.int64), np.empty((W, cells + 1), dtype=np.int64),
             np.empty((W, max(E, 1)), dtype=np.int64), np.empty((W, cells), dtype=np.int64),
-            np.empty((W, N), dtype=np.bool_), np.empty((W, N, 2)))
-
-
-def _borrowed_terms(x: Any) -> Any:
-    """``x`` (an array, or a tuple of arrays and numbers, nested) as it is: what
-    :func:`_borrowed` is without numba."""
-    return x
-
-
-_borrowed: Callable[[Any], Any]
-if numba is None:  # pragma: no cover - the numpy backend only
-    _borrowed = _borrowed_terms
-else:
-    from numba.core import cgutils as _cgutils
-    from numba.core import types as _types
-    from numba.extending import intrinsic as _intrinsic
-
-    def _borrow_value(context: Any, builder: Any, ty: Any, value: Any) -> Any:
-        if isinstance(ty, _types.Array):
-            a = _cgutils.create_struct_proxy(ty)(context, builder, value=value)
-            a.meminfo = _cgutils.get_null_value(a.meminfo.type)
-            a.parent = _cgutils.get_null_value(a.parent.type)
-            return a._getvalue()
-        if isinstance(ty, _types.BaseTuple):
-            items = [_borrow_value(context, builder, t, builder.extract_value(value, j))
-                     for j, t in enumerate(cast(Any, ty))]
-            return context.make_tuple(builder, ty, items)
-        return value
-
-    @_intrinsic
-    def _borrowed(typingctx: Any, x: Any) -> Any:
-        """``x`` (an array, or a tuple of arrays and numbers, nested) with every array a
-        borrowed view of the same memory: no NRT meminfo, so that the stages' views and calls
-        of it make no reference-count operations (an atomic instruction each, several hundred
-        a call: most of a small world's step). The caller keeps the arrays alive: the kernel's
-        arguments, held by the Python caller until the call returns."""
-        def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
-            return _borrow_value(context, builder, sig.args[0], args[0])
-        return x(x), codegen
+            np.empty((W, N), dtype=np.bool_), np.empty((W, N, 2)),
+            np.empty((W, 2), dtype=np.int64))
 
 
 def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs, work):
@@ -1163,10 +1164,6 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs, work):
     overflowed the slots (``st.over``; such a world skips the stages after the search). The
     arguments are those of :func:`.stages.run` (``work``: :func:`work_arrays`, at least
     ``min(len(idx), _CHUNKS)`` rows)."""
-    idx, st, ctl, c, fc, dr = (_borrowed(idx), _borrowed(st), _borrowed(ctl), _borrowed(c),
-                               _borrowed(fc), _borrowed(dr))
-    out_f, out_b, oc, obs, work = (_borrowed(out_f), _borrowed(out_b), _borrowed(oc),
-                                   _borrowed(obs), _borrowed(work))
     hist, nb = st[7], st[8]
     ptr = ctl[5]
     H = hist.shape[1]
@@ -1176,13 +1173,18 @@ def _run(first, last, idx, st, ctl, c, fc, dr, out_f, out_b, oc, obs, work):
     W = idx.shape[0]
     # Worlds are independent: _CHUNKS chunks, one call of _worlds each, shared out among
     # numba's threads when compiled parallel (inlined into the serial kernel).
+    # Each chunk's counts go to its row of the last work array and are summed after the loop
+    # (a parallel reduction would allocate: the kernel runs without numba's runtime).
     T = min(W, _CHUNKS)
-    bad = n_over = 0
+    counts = work[-1]
     for j in numba.prange(T):
-        bad_j, over_j = _worlds(np.int64(j * W // T), np.int64((j + 1) * W // T), j, idx,
-                                first, last, p, st, ctl, k, fc, dr, out_f, out_b, oc, obs, work)
-        bad += bad_j
-        n_over += over_j
+        counts[j, 0], counts[j, 1] = _worlds(np.int64(j * W // T), np.int64((j + 1) * W // T),
+                                             j, idx, first, last, p, st, ctl, k, fc, dr, out_f,
+                                             out_b, oc, obs, work)
+    bad = n_over = 0
+    for j in range(T):
+        bad += counts[j, 0]
+        n_over += counts[j, 1]
     return p, bad, n_over
 
 
@@ -1240,8 +1242,10 @@ the stages of :func:`_worlds` (the serial kernel has them inlined)."""
 # The serial kernel has the world loop inlined (one compiled function: about 0.5 µs less per
 # call, what a single env's step pays); the parallel one calls _worlds once per chunk, so it
 # compiles a small loop around the stages, not a second copy of them inside numba's threads.
-_RUN_SERIAL = _entry(_run, calls=None if numba is None else {"_worlds": _stage(_worlds.py_func)})
-_RUN_PARALLEL = _entry(_run, parallel=True)
+# (both without numba's runtime: the stages allocate nothing, see work_arrays)
+_RUN_SERIAL = _entry(_run, calls=None if numba is None else {"_worlds": _stage(_worlds.py_func)},
+                     nrt=False)
+_RUN_PARALLEL = _entry(_run, parallel=True, nrt=False)
 
 ENTRY_KERNELS = {"run": _RUN_SERIAL, "run_parallel": _RUN_PARALLEL,
                  "filter_epilogue": _FILTER_EPILOGUE}
