@@ -43,3 +43,15 @@ def test_a_pickled_single_env_steps_as_the_original():
     for k in range(30):
         a = np.array([np.sin(k), np.cos(k)], np.float32)
         np.testing.assert_array_equal(twin.step(a)[0], env.step(a)[0])
+
+
+@pytest.mark.parametrize("how", ["pickle", "deepcopy"])
+def test_a_copied_observation_layout_keeps_its_stage_constants_read_only(how):
+    """The compiled observation stage's signature holds the read-only flags of the layout's
+    constants: a copy with writable ones compiled the kernel a second time."""
+    env = gym.make("unicycle_env/Tracking-v0").unwrapped
+    layout = env.layout
+    dup = pickle.loads(pickle.dumps(layout)) if how == "pickle" else copy.deepcopy(layout)
+    for a, b in zip(layout.stage_consts[:2], dup.stage_consts[:2], strict=True):
+        assert not b.flags.writeable and np.array_equal(a, b)
+    assert dup.stage_consts[2] == layout.stage_consts[2]

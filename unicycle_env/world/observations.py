@@ -111,6 +111,14 @@ class ObservationLayout:
         consts.flags.writeable = moving.flags.writeable = False
         set_(self, "_stage", (consts, moving, self.n_neighbours))
 
+    def __setstate__(self, state: dict) -> None:
+        """A pickled or deep-copied layout: its stage constants come back writable, and the
+        compiled observation stage's signature holds the arrays' read-only flags (a writable
+        copy would compile the kernel a second time), so they are made read-only again."""
+        self.__dict__.update(state)
+        for a in state["_stage"][:2]:
+            a.flags.writeable = False
+
     @property
     def dim(self) -> int:
         """D, the length of one vehicle's observation (16 + 4K)."""
